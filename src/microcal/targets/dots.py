@@ -1,0 +1,528 @@
+"""Dot-field and planar targets: marker ids, nominal coordinates, sizes, kinds.
+
+Every target is a :class:`DotTarget` (or :class:`ChessboardTarget`): thin
+metadata plus arrays, built by a parametric generator whose parameters are
+kept in ``layout`` so the file that describes a target is just
+``{"target": "<generator>", "params": {...}}``. Coordinates are millimetres
+in the target's own frame (X right, Y up as seen by the camera, Z up towards
+the camera; docs/conventions.md).
+
+Examples
+--------
+>>> f = stepped_field()
+>>> sorted(set(f.kind))
+['cross', 'dot', 'square', 'triangle']
+>>> f.xyz[f.kind == "square"][0].tolist()
+[0.0, 0.0, 0.0]
+>>> stepped_field(pitch_mm=-1)
+Traceback (most recent call last):
+...
+microcal.errors.InputError: stepped_field: pitch_mm must be > 0, got -1
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..errors import InputError
+
+KINDS = ("dot", "square", "triangle", "cross")
+
+__all__ = [
+    "DotTarget",
+    "ChessboardTarget",
+    "stepped_field",
+    "glass_field",
+    "circle_grid",
+    "chessboard",
+    "lattice_id",
+]
+
+
+def lattice_id(i, j):
+    """Marker id of lattice place (i, j): ``(j + 1000) * 1000 + (i + 500)``."""
+    return (np.asarray(j, dtype=np.int64) + 1000) * 1000 + (np.asarray(i, dtype=np.int64) + 500)
+
+
+@dataclass(frozen=True, eq=False)
+class DotTarget:
+    """A field of circular markers (plus optional special markers).
+
+    Attributes
+    ----------
+    name : str
+        Generator name (``"stepped-field"``, ``"glass-field"``,
+        ``"circle-grid"``, ``"custom"``).
+    ids : (N,) ndarray of int64
+        Unique marker ids.
+    xyz : (N, 3) ndarray
+        Coordinates in mm (nominal, or measured when replaced by
+        :meth:`with_coordinates`).
+    diameter : (N,) ndarray
+        Circle diameter in mm; for a special marker its size (square side,
+        triangle base, cross arm length).
+    kind : (N,) ndarray of str
+        One of ``dot``, ``square``, ``triangle``, ``cross``.
+    lattice : (N, 2) ndarray of int
+        Lattice indices ``(i, j)`` (i along a line, j the line index).
+    classes : (N,) ndarray of int
+        Size class (glass field: 0 = smallest dots), else 0.
+    polarity : str
+        ``"bright"`` (bright markers on a dark ground) or ``"dark"``.
+    layout : dict
+        The generator's parameters (pitch, line spacing, heights, ...).
+    source : str
+        Where the coordinates come from: ``"nominal"`` or a file path.
+    """
+
+    name: str
+    ids: np.ndarray
+    xyz: np.ndarray
+    diameter: np.ndarray
+    kind: np.ndarray
+    lattice: np.ndarray
+    classes: np.ndarray
+    polarity: str = "bright"
+    layout: dict = field(default_factory=dict)
+    source: str = "nominal"
+
+    def __post_init__(self):
+        n = len(self.ids)
+        for nm, shape in (("xyz", (n, 3)), ("diameter", (n,)), ("kind", (n,)), ("lattice", (n, 2)), ("classes", (n,))):
+            if np.shape(getattr(self, nm)) != shape:
+                raise InputError(f"target {self.name!r}: {nm} has shape {np.shape(getattr(self, nm))}, expected {shape}")
+        if len(np.unique(self.ids)) != n:
+            raise InputError(f"target {self.name!r}: marker ids are not unique")
+        bad = set(np.unique(self.kind)) - set(KINDS)
+        if bad:
+            raise InputError(f"target {self.name!r}: unknown marker kind(s) {sorted(bad)}; expected one of {KINDS}")
+        if self.polarity not in ("bright", "dark"):
+            raise InputError(f"target {self.name!r}: polarity must be 'bright' or 'dark', got {self.polarity!r}")
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    @property
+    def is_planar(self) -> bool:
+        """True when every marker has the same Z."""
+        return bool(np.ptp(self.xyz[:, 2]) == 0.0)
+
+    def dots(self) -> np.ndarray:
+        """Boolean mask of the ordinary circular markers."""
+        return self.kind == "dot"
+
+    def index_of(self, ids) -> np.ndarray:
+        """Row index of each id (``-1`` where the id is not in the target)."""
+        ids = np.asarray(ids, dtype=np.int64)
+        order = np.argsort(self.ids)
+        pos = np.searchsorted(self.ids[order], ids)
+        pos = np.clip(pos, 0, len(order) - 1)
+        rows = order[pos]
+        return np.where(self.ids[rows] == ids, rows, -1)
+
+    def by_id(self, ids) -> np.ndarray:
+        """Coordinates ``(N, 3)`` of the given ids; InputError for unknown ids."""
+        rows = self.index_of(ids)
+        if np.any(rows < 0):
+            missing = np.asarray(ids)[rows < 0][:5].tolist()
+            raise InputError(f"target {self.name!r}: unknown marker id(s) {missing}")
+        return self.xyz[rows]
+
+    def with_coordinates(self, ids, xyz, source: str = "measured") -> "DotTarget":
+        """A copy whose coordinates of ``ids`` are replaced by ``xyz``."""
+        rows = self.index_of(ids)
+        if np.any(rows < 0):
+            missing = np.asarray(ids)[rows < 0][:5].tolist()
+            raise InputError(f"measured coordinates name marker id(s) {missing} that the target {self.name!r} lacks")
+        new = self.xyz.copy()
+        new[rows] = np.asarray(xyz, dtype=np.float64).reshape(-1, 3)
+        return dataclasses.replace(self, xyz=new, source=source)
+
+    def subset(self, mask) -> "DotTarget":
+        """A copy with only the rows in ``mask``."""
+        m = np.asarray(mask)
+        return dataclasses.replace(
+            self,
+            ids=self.ids[m],
+            xyz=self.xyz[m],
+            diameter=self.diameter[m],
+            kind=self.kind[m],
+            lattice=self.lattice[m],
+            classes=self.classes[m],
+        )
+
+    # -- serialisation --------------------------------------------------
+    def to_dict(self, *, explicit: bool = True) -> dict:
+        """JSON-able dict (``"model": "dot-target"``)."""
+        d = {
+            "model": "dot-target",
+            "version": 1,
+            "name": self.name,
+            "polarity": self.polarity,
+            "layout": _jsonable(self.layout),
+            "source": self.source,
+        }
+        if explicit:
+            d["markers"] = [
+                {
+                    "id": int(i),
+                    "xyz_mm": [float(v) for v in p],
+                    "diameter_mm": float(dm),
+                    "kind": str(k),
+                    "lattice": [int(a) for a in lat],
+                    "class": int(c),
+                }
+                for i, p, dm, k, lat, c in zip(self.ids, self.xyz, self.diameter, self.kind, self.lattice, self.classes)
+            ]
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict, *, where: str = "target") -> "DotTarget":
+        """Inverse of :meth:`to_dict`; InputError names the offending key."""
+        if not isinstance(d, dict):
+            raise InputError(f"{where}: expected a mapping, got {type(d).__name__}")
+        if "markers" not in d:
+            raise InputError(f"{where}: missing key 'markers' (or give 'target' and 'params' for a generator)")
+        ms = d["markers"]
+        if not isinstance(ms, list) or not ms:
+            raise InputError(f"{where}: key 'markers' must be a non-empty list")
+        ids, xyz, dia, kind, lat, cls_ = [], [], [], [], [], []
+        for n, m in enumerate(ms):
+            key = f"{where}: markers[{n}]"
+            if not isinstance(m, dict):
+                raise InputError(f"{key}: expected a mapping")
+            for k in ("id", "xyz_mm", "diameter_mm"):
+                if k not in m:
+                    raise InputError(f"{key}: missing key '{k}'")
+            try:
+                ids.append(int(m["id"]))
+            except (TypeError, ValueError):
+                raise InputError(f"{key}.id: expected an integer, got {m['id']!r}") from None
+            p = m["xyz_mm"]
+            if not (isinstance(p, (list, tuple)) and len(p) == 3 and all(isinstance(v, (int, float)) for v in p)):
+                raise InputError(f"{key}.xyz_mm: expected three numbers, got {p!r}")
+            xyz.append([float(v) for v in p])
+            try:
+                dm = float(m["diameter_mm"])
+            except (TypeError, ValueError):
+                raise InputError(f"{key}.diameter_mm: expected a number, got {m['diameter_mm']!r}") from None
+            if not dm > 0:
+                raise InputError(f"{key}.diameter_mm: must be > 0, got {dm}")
+            dia.append(dm)
+            k = m.get("kind", "dot")
+            if k not in KINDS:
+                raise InputError(f"{key}.kind: expected one of {KINDS}, got {k!r}")
+            kind.append(k)
+            lt = m.get("lattice", [n, 0])
+            if not (isinstance(lt, (list, tuple)) and len(lt) == 2):
+                raise InputError(f"{key}.lattice: expected two integers, got {lt!r}")
+            lat.append([int(lt[0]), int(lt[1])])
+            cls_.append(int(m.get("class", 0)))
+        return cls(
+            name=str(d.get("name", "custom")),
+            ids=np.array(ids, dtype=np.int64),
+            xyz=np.array(xyz, dtype=np.float64),
+            diameter=np.array(dia),
+            kind=np.array(kind, dtype="<U8"),
+            lattice=np.array(lat, dtype=np.int64),
+            classes=np.array(cls_, dtype=np.int64),
+            polarity=str(d.get("polarity", "bright")),
+            layout=dict(d.get("layout", {})),
+            source=str(d.get("source", "nominal")),
+        )
+
+
+@dataclass(frozen=True, eq=False)
+class ChessboardTarget:
+    """A planar chessboard; the points are its inner corners (Z = 0).
+
+    ``cols`` x ``rows`` inner corners, ``square_mm`` apart; corner (c, r)
+    sits at ``X = c * square_mm``, ``Y = -r * square_mm`` (rows run down the
+    image, Y up), in the order cv2.findChessboardCorners returns them for
+    pattern size ``(cols, rows)``.
+    """
+
+    cols: int
+    rows: int
+    square_mm: float
+    name: str = "chessboard"
+
+    @property
+    def ids(self) -> np.ndarray:
+        return np.arange(self.cols * self.rows, dtype=np.int64)
+
+    @property
+    def xyz(self) -> np.ndarray:
+        c, r = np.meshgrid(np.arange(self.cols), np.arange(self.rows))
+        return np.stack([c.ravel() * self.square_mm, -r.ravel() * self.square_mm, np.zeros(c.size)], axis=1).astype(np.float64)
+
+    @property
+    def pattern_size(self) -> tuple[int, int]:
+        return (self.cols, self.rows)
+
+    @property
+    def layout(self) -> dict:
+        return {"cols": self.cols, "rows": self.rows, "square_mm": self.square_mm}
+
+    is_planar = True
+
+    def __len__(self) -> int:
+        return self.cols * self.rows
+
+    def to_dict(self, **_) -> dict:
+        return {"model": "chessboard-target", "version": 1, "target": "chessboard", "params": self.layout}
+
+
+def _jsonable(obj):
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, np.generic):
+        return obj.item()
+    return obj
+
+
+def _positive(fn: str, **kw):
+    for k, v in kw.items():
+        if not (isinstance(v, (int, float, np.integer, np.floating)) and v > 0):
+            raise InputError(f"{fn}: {k} must be > 0, got {v}")
+
+
+def stepped_field(
+    *,
+    pitch_mm: float = 2.5,
+    line_spacing_mm: float = 1.25,
+    stagger_mm: float | None = None,
+    heights_mm: tuple[float, ...] = (0.5, 0.0, 0.5, 1.0),
+    height_offset: int = 1,
+    dot_diameter_mm: float = 0.8,
+    i_range: tuple[int, int] = (-6, 6),
+    j_range: tuple[int, int] = (-24, 24),
+    square_mm: float | None = 1.6,
+    triangle: tuple[float, float] | None = (1.4, 1.2),
+    triangle_line: int = -2,
+    cross: tuple[float, float] | None = (1.3, 0.35),
+    cross_line: int = 2,
+    omit_around_square: bool = True,
+    polarity: str = "bright",
+) -> DotTarget:
+    """The 3D stepped dot field of H Sec. 2.2 / Fig. 3, parametric.
+
+    Dots lie on lines parallel to X. A dot at lattice place ``(i, j)`` sits at
+    ``X = pitch_mm * i + stagger_mm * (j mod 2)``, ``Y = line_spacing_mm * j``,
+    ``Z = heights_mm[(j + height_offset) mod len(heights_mm)]``.
+
+    Defaults (H Sec. 2.2, Eq. 16; dimensions the paper leaves open are our
+    choice and parameters): 2.5 mm in-line pitch, 1.25 mm line spacing,
+    odd lines staggered by half the pitch (1.25 mm) so nearest neighbours
+    form 90 degree angles; three height levels 0.5 mm apart assigned by line
+    index as H Eq. 16 with the square's line as line index 1: Z = 0 on the
+    square's line, 0.5 mm on lines +-1, 1.0 mm on lines +-2 (a stepped
+    profile repeating every four lines); dots 0.8 mm in diameter (our choice);
+    lattice i in [-6, 6], j in [-24, 24] (a 30 x 60 mm field, our choice).
+    Special markers (our sizes): a 1.6 mm square at the origin (it replaces
+    dot (0, 0); the four diagonal dots next to it are left out so its two
+    nearest neighbours are the in-line dots at X = +-2.5 mm, as H Eq. 8
+    needs), an isosceles triangle (base 1.4 mm, height 1.2 mm, apex towards
+    +Y) replacing the dot on line ``triangle_line`` at X = 0 and a cross
+    (arms 1.3 mm long, 0.35 mm wide) replacing the dot on line
+    ``cross_line`` at X = 0. Pass ``None`` to leave a special marker out.
+    White laser-marked dots on black anodised aluminium: polarity "bright".
+    """
+    if stagger_mm is None:
+        stagger_mm = pitch_mm / 2.0
+    _positive("stepped_field", pitch_mm=pitch_mm, line_spacing_mm=line_spacing_mm, dot_diameter_mm=dot_diameter_mm)
+    if not heights_mm:
+        raise InputError("stepped_field: heights_mm must name at least one height")
+    if i_range[0] > i_range[1] or j_range[0] > j_range[1]:
+        raise InputError(f"stepped_field: empty lattice range i {i_range}, j {j_range}")
+    heights = np.asarray(heights_mm, dtype=np.float64)
+    ii, jj = np.meshgrid(np.arange(i_range[0], i_range[1] + 1), np.arange(j_range[0], j_range[1] + 1))
+    ii, jj = ii.ravel(), jj.ravel()
+    keep = np.ones(ii.size, dtype=bool)
+    if square_mm is not None and omit_around_square:
+        # the dots next to the square along the diagonals: (0 or -1, +-1) lattice places at X = +-stagger
+        for di in (-1, 0):
+            for dj in (-1, 1):
+                keep &= ~((ii == di) & (jj == dj))
+    ii, jj = ii[keep], jj[keep]
+    X = pitch_mm * ii + stagger_mm * np.mod(jj, 2)
+    Y = line_spacing_mm * jj
+    Z = heights[np.mod(jj + height_offset, len(heights))]
+    kind = np.full(ii.size, "dot", dtype="<U8")
+    dia = np.full(ii.size, float(dot_diameter_mm))
+    specials = {}
+    if square_mm is not None:
+        specials["square"] = (0, 0, float(square_mm))
+    if triangle is not None:
+        specials["triangle"] = (0, int(triangle_line), float(triangle[0]))
+    if cross is not None:
+        specials["cross"] = (0, int(cross_line), float(cross[0]))
+    for name, (si, sj, size) in specials.items():
+        hit = np.nonzero((ii == si) & (jj == sj))[0]
+        if hit.size != 1:
+            raise InputError(f"stepped_field: the {name} sits on lattice place ({si}, {sj}) outside the field")
+        kind[hit[0]] = name
+        dia[hit[0]] = size
+    if square_mm is not None:
+        # the origin is the square's centre
+        k = np.nonzero(kind == "square")[0][0]
+        X, Y, Z = X - X[k], Y - Y[k], Z - Z[k]
+    layout = {
+        "generator": "stepped-field",
+        "pitch_mm": pitch_mm,
+        "line_spacing_mm": line_spacing_mm,
+        "stagger_mm": stagger_mm,
+        "heights_mm": list(map(float, heights)),
+        "height_offset": height_offset,
+        "dot_diameter_mm": dot_diameter_mm,
+        "i_range": list(i_range),
+        "j_range": list(j_range),
+        "square_mm": square_mm,
+        "triangle": list(triangle) if triangle is not None else None,
+        "triangle_line": triangle_line,
+        "cross": list(cross) if cross is not None else None,
+        "cross_line": cross_line,
+        "omit_around_square": omit_around_square,
+    }
+    return DotTarget(
+        name="stepped-field",
+        ids=lattice_id(ii, jj),
+        xyz=np.stack([X, Y, Z], axis=1).astype(np.float64),
+        diameter=dia,
+        kind=kind,
+        lattice=np.stack([ii, jj], axis=1).astype(np.int64),
+        classes=np.zeros(ii.size, dtype=np.int64),
+        polarity=polarity,
+        layout=layout,
+    )
+
+
+def glass_field(
+    *,
+    diameters_mm: tuple[float, float, float] = (0.25, 0.5, 1.0),
+    pitches_mm: tuple[float, float, float] = (0.5, 1.0, 2.0),
+    counts: tuple[int, int, int] = (9, 13, 15),
+    polarity: str = "bright",
+) -> DotTarget:
+    """The 2D glass evaluation field of H Sec. 2.2 / Fig. 3b, d.
+
+    Three nested square areas of chromium dots on glass, all at Z = 0:
+    ``counts[c] x counts[c]`` places of class c at pitch ``pitches_mm[c]``,
+    centred on the middle of the smallest area; places of class c that fall
+    inside the area of class c - 1 (within half a pitch of its outer dots)
+    are left empty. Defaults: 0.25, 0.5 and 1.0 mm dots at 0.5, 1.0 and
+    2.0 mm pitch (H Sec. 2.2); 9 x 9, 13 x 13 and 15 x 15 places (our
+    choice: 4, 12 and 28 mm wide areas). The origin is the upper-left dot of
+    the smallest area (H Sec. 2.5.2), Y up, so the field extends to +X and
+    -Y from it. Lattice (i, j): column and row within the class's own grid,
+    row 0 at the top. ids: ``class * 100000 + row * 100 + col``.
+    """
+    _positive("glass_field", **{f"diameters_mm[{k}]": v for k, v in enumerate(diameters_mm)})
+    _positive("glass_field", **{f"pitches_mm[{k}]": v for k, v in enumerate(pitches_mm)})
+    n0 = counts[0]
+    centre = np.array([(n0 - 1) / 2 * pitches_mm[0], -(n0 - 1) / 2 * pitches_mm[0]])
+    ids, xyz, dia, lat, cls_ = [], [], [], [], []
+    inner_half = -1.0
+    for c, (d, p, n) in enumerate(zip(diameters_mm, pitches_mm, counts)):
+        half = (n - 1) / 2 * p
+        for row in range(n):
+            for col in range(n):
+                ox = -half + col * p
+                oy = half - row * p
+                if max(abs(ox), abs(oy)) < inner_half + p / 2 + 1e-9 and inner_half >= 0:
+                    continue
+                ids.append(c * 100000 + row * 100 + col)
+                xyz.append([centre[0] + ox, centre[1] + oy, 0.0])
+                dia.append(d)
+                lat.append([col, row])
+                cls_.append(c)
+        inner_half = half
+    return DotTarget(
+        name="glass-field",
+        ids=np.array(ids, dtype=np.int64),
+        xyz=np.array(xyz, dtype=np.float64),
+        diameter=np.array(dia, dtype=np.float64),
+        kind=np.full(len(ids), "dot", dtype="<U8"),
+        lattice=np.array(lat, dtype=np.int64),
+        classes=np.array(cls_, dtype=np.int64),
+        polarity=polarity,
+        layout={
+            "generator": "glass-field",
+            "diameters_mm": list(diameters_mm),
+            "pitches_mm": list(pitches_mm),
+            "counts": list(counts),
+        },
+    )
+
+
+def circle_grid(
+    rows: int,
+    cols: int,
+    *,
+    diameter: float,
+    spacing: float,
+    hexagonal: bool = False,
+    polarity: str = "dark",
+) -> DotTarget:
+    """A planar regular or hexagonal circle grid as BoofCV describes it.
+
+    Regular (``CIRCLE_GRID``): ``rows x cols`` circles ``spacing`` apart,
+    circle (col c, row r) at ``X = c * spacing``, ``Y = -r * spacing``.
+    Hexagonal (``CIRCLE_HEXAGONAL``): rows ``spacing * sin(60 deg)`` apart,
+    and in row r only the columns with ``(r + c)`` even hold a circle,
+    ``spacing / 2`` apart in X, so each circle's six neighbours are
+    ``spacing`` away. Units are those of ``diameter`` and ``spacing``
+    (BoofCV's files give no unit; ours are read as mm). Black circles on
+    white paper: polarity "dark". ids: ``r * cols + c``.
+    """
+    _positive("circle_grid", rows=rows, cols=cols, diameter=diameter, spacing=spacing)
+    rr, cc = np.meshgrid(np.arange(rows), np.arange(cols), indexing="ij")
+    rr, cc = rr.ravel(), cc.ravel()
+    if hexagonal:
+        m = (rr + cc) % 2 == 0
+        rr, cc = rr[m], cc[m]
+        X = cc * spacing / 2.0
+        Y = -rr * spacing * np.sqrt(3.0) / 2.0
+    else:
+        X = cc * float(spacing)
+        Y = -rr * float(spacing)
+    n = rr.size
+    return DotTarget(
+        name="circle-grid",
+        ids=(rr * cols + cc).astype(np.int64),
+        xyz=np.stack([X, Y, np.zeros(n)], axis=1).astype(np.float64),
+        diameter=np.full(n, float(diameter)),
+        kind=np.full(n, "dot", dtype="<U8"),
+        lattice=np.stack([cc, rr], axis=1).astype(np.int64),
+        classes=np.zeros(n, dtype=np.int64),
+        polarity=polarity,
+        layout={
+            "generator": "circle-grid",
+            "rows": rows,
+            "cols": cols,
+            "diameter": diameter,
+            "spacing": spacing,
+            "hexagonal": hexagonal,
+        },
+    )
+
+
+def chessboard(cols: int = 19, rows: int = 19, square_mm: float = 1.2) -> ChessboardTarget:
+    """A planar chessboard of ``cols x rows`` inner corners.
+
+    Default: 19 x 19 inner corners of 1.2 mm squares (a 24 mm board, our
+    choice, filling the 10 mm / 5.9 mm preset's field of view) for the
+    Zhang baseline of H Sec. 2.1. OpenCV's sample board is
+    ``chessboard(9, 6, 1.0)`` (built-in name ``chessboard-9x6``).
+    """
+    _positive("chessboard", cols=cols, rows=rows, square_mm=square_mm)
+    if cols < 2 or rows < 2:
+        raise InputError(f"chessboard: needs at least 2 x 2 inner corners, got {cols} x {rows}")
+    return ChessboardTarget(int(cols), int(rows), float(square_mm))
