@@ -295,11 +295,15 @@ class Distortion:
                     break
                 lam[worse] *= 0.5
             x[idx] = cand
-        # final verification on every point
+        # final verification on every point: the polynomial reproduces the
+        # target, the map is orientation preserving there, and the solution
+        # lies inside the monotone part of the radial map (not behind a fold)
         val, jx, _ = self._native(x, jac=True)
         err = np.abs(val - tg).max(axis=-1)
         _, det = _inv2(jx)
-        ok = (err <= thr) & (det > 0) & np.all(np.isfinite(x), axis=-1)
+        with np.errstate(invalid="ignore"):
+            ok = (err <= thr) & (det > 0) & np.all(np.isfinite(x), axis=-1)
+        ok[ok] = self._radially_monotone(np.einsum("ni,ni->n", x[ok], x[ok]))
         if not ok.all():
             if on_fail == "raise":
                 bad = np.flatnonzero(~ok)
@@ -313,6 +317,16 @@ class Distortion:
                 )
             x[~ok] = np.nan
         return x.reshape(shape)
+
+    def _radially_monotone(self, r2: np.ndarray, n: int = 32) -> np.ndarray:
+        """True where rho g(rho^2) increases on [0, rho] with g > 0 (checked at n points)."""
+        k1, k2, k3, k4 = self.k4
+        if not (k1 or k2 or k3 or k4):
+            return np.ones(r2.shape, dtype=bool)
+        q = r2[:, None] * (np.arange(1, n + 1) / n)[None, :] ** 2
+        g = 1.0 + q * (k1 + q * (k2 + q * (k3 + q * k4)))
+        dg = k1 + q * (2.0 * k2 + q * (3.0 * k3 + q * 4.0 * k4))
+        return np.all((g > 0) & (g + 2.0 * q * dg > 0), axis=1)
 
     # -- the two directions -------------------------------------------------
     def distort(self, xy_ideal: Any, *, on_fail: str = "raise", tol: float = _DEFAULT_TOL,
