@@ -1,0 +1,55 @@
+"""The command line: version, info, --json, and user errors as one line + exit 2."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from microcal.cli import STAGES, main
+
+
+def run(*args):
+    return subprocess.run([sys.executable, "-m", "microcal.cli", *args], capture_output=True, text=True, timeout=120)
+
+
+def test_version():
+    r = run("--version")
+    assert r.returncode == 0 and r.stdout.startswith("microcal ")
+
+
+def test_info_json_is_one_object():
+    r = run("info", "--json")
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert out["targets"]["stepped-field"]["markers"] == 633
+
+
+def test_unknown_command_is_usage_error():
+    r = run("no-such-command")
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+
+
+def test_user_error_is_one_line(tmp_path, capsys):
+    from microcal.cli import app
+    import typer
+
+    # a command that raises a MicrocalError must print one line and return 2
+    from microcal.errors import InputError
+
+    sub = typer.Typer()
+
+    @app.command("_raise-for-test", hidden=True)
+    def _boom():
+        raise InputError(f"{tmp_path}/x.png: image file not found")
+
+    code = main(["_raise-for-test"])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert err.strip().count("\n") == 0 and "image file not found" in err and "Traceback" not in err
+
+
+def test_every_stage_registered():
+    from microcal import cli
+
+    assert cli.MISSING_STAGES == [], f"stages without commands: {cli.MISSING_STAGES}"
