@@ -124,3 +124,29 @@ def test_bad_manifest_names_key(tmp_path, over, msg):
 def test_missing_manifest(tmp_path):
     with pytest.raises(InputError, match="no dataset.json"):
         io.load_dataset(tmp_path)
+
+
+@pytest.mark.parametrize("convention", ["opencv", "undistort"])
+def test_opencv_yaml_export_read_by_filestorage(tmp_path, convention):
+    from microcal.camera import Distortion, PinholeCamera
+
+    cam = PinholeCamera(cx=2600.0, cy=2601.0, hx=1020.0, hy=1030.0,
+                        distortion=Distortion(k=(-0.05, 0.01), t=(1e-4, -2e-4), convention=convention),
+                        image_size=(2048, 2048))
+    p = tmp_path / "cam.yml"
+    io.write_opencv_yaml(p, cam)
+    fs = cv2.FileStorage(str(p), cv2.FILE_STORAGE_READ)
+    K = fs.getNode("camera_matrix").mat()
+    d = fs.getNode("distortion_coefficients").mat().ravel()
+    w, h = fs.getNode("image_width").real(), fs.getNode("image_height").real()
+    res = fs.getNode("conversion_residual_px").real()
+    fs.release()
+    assert np.allclose(K, cam.K) and (w, h) == (2048, 2048) and len(d) >= 5
+    # the exported coefficients reproduce our projection through OpenCV itself
+    X = np.array([[x, y, 20.0] for x in np.linspace(-3, 3, 5) for y in np.linspace(-3, 3, 5)])
+    ours = cam.project(X)
+    theirs = cv2.projectPoints(X, np.zeros(3), np.zeros(3), K, d)[0].reshape(-1, 2)
+    assert np.abs(ours - theirs).max() <= max(1e-9, 2 * res + 1e-9)
+    if convention == "opencv":
+        assert res == 0.0
+    assert io.read_opencv_yaml(p)["camera_matrix"].shape == (3, 3)
