@@ -68,7 +68,10 @@ def info(json_out: bool = typer.Option(False, "--json", help="Print one JSON obj
     try:
         from .simulate import optics
 
-        out["lens_presets"] = {name: p.summary() for name, p in optics.PRESETS.items()}
+        keys = ("focal_mm", "spacer_mm", "magnification", "object_distance_mm", "principal_distance_px", "dof_um", "table_dof_um")
+        out["lens_presets"] = {
+            name: {k: v for k, v in p.to_dict().items() if k in keys} for name, p in optics.PRESETS.items()
+        }
     except (ImportError, AttributeError):
         out["lens_presets"] = {}
     try:
@@ -100,13 +103,14 @@ def info(json_out: bool = typer.Option(False, "--json", help="Print one JSON obj
         tab.add_row(name, str(t["markers"]))
     con.print(tab)
     if out["lens_presets"]:
+        short = {"focal_mm": "f mm", "spacer_mm": "spacer mm", "magnification": "magn.", "object_distance_mm": "object mm",
+                 "principal_distance_px": "c px", "dof_um": "DOF um", "table_dof_um": "H DOF um"}
         tab = Table(title="Lens presets (H Table 1)")
-        keys = list(next(iter(out["lens_presets"].values())).keys())
         tab.add_column("preset")
-        for k in keys:
+        for k in short.values():
             tab.add_column(k, justify="right")
         for name, s in out["lens_presets"].items():
-            tab.add_row(name, *[f"{v:.4g}" if isinstance(v, float) else str(v) for v in s.values()])
+            tab.add_row(name, *[f"{s[k]:.4g}" if isinstance(s.get(k), float) else str(s.get(k, "")) for k in short])
         con.print(tab)
     if out["telecentric_presets"]:
         con.print("Telecentric presets:", to_jsonable(out["telecentric_presets"]))
