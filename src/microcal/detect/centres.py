@@ -1,0 +1,379 @@
+"""Sub-pixel marker centres: the direct least-squares ellipse fit of
+Fitzgibbon et al. (H ref. 21, in Halir and Flusser's stable form) on
+sub-pixel iso-level edge points, the intensity-weighted centroid, and the
+Cramer-Rao bound of a blurred disc's centre.
+
+All work is done in small regions of interest (ROIs) around candidates, in
+full-resolution pixel coordinates (docs/conventions.md).  The image-space
+centre of an ellipse is the centre of the marker's *outline*; under
+perspective or distortion it is biased against the projection of the
+circle's centre (a calibration with conic projection corrects that), which
+is why every marker also carries its conic (axes, angle).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from math import erf, sqrt, pi
+
+import cv2
+import numpy as np
+from skimage.measure import find_contours
+
+__all__ = [
+    "fit_ellipse",
+    "conic_to_ellipse",
+    "SubpixelResult",
+    "refine_markers",
+    "crb_disc_centre_px",
+    "crb_disc_centre_numeric_px",
+]
+
+
+# --------------------------------------------------------------------------- ellipse fit
+def fit_ellipse(xy: np.ndarray) -> np.ndarray | None:
+    """Direct least-squares ellipse fit (Fitzgibbon, Pilu, Fisher 1999; Halir-Flusser 1998).
+
+    Parameters
+    ----------
+    xy : (N, 2) ndarray, N >= 6
+        Points (u, v).
+
+    Returns
+    -------
+    conic : (6,) ndarray ``(A, B, C, D, E, F)`` of ``A u^2 + B uv + C v^2 + D u + E v + F = 0``
+        in the input coordinates, or ``None`` when the fit is degenerate.
+    """
+    xy = np.asarray(xy, dtype=np.float64)
+    if xy.shape[0] < 6:
+        return None
+    m = xy.mean(axis=0)
+    s = float(np.sqrt(np.mean(np.sum((xy - m) ** 2, axis=1))))
+    if not s > 0:
+        return None
+    x = (xy[:, 0] - m[0]) / s
+    y = (xy[:, 1] - m[1]) / s
+    D1 = np.stack([x * x, x * y, y * y], axis=1)
+    D2 = np.stack([x, y, np.ones_like(x)], axis=1)
+    S1 = D1.T @ D1
+    S2 = D1.T @ D2
+    S3 = D2.T @ D2
+    try:
+        T = -np.linalg.solve(S3, S2.T)
+    except np.linalg.LinAlgError:
+        return None
+    M = S1 + S2 @ T
+    M = np.array([M[2] / 2.0, -M[1], M[0] / 2.0])
+    try:
+        w, v = np.linalg.eig(M)
+    except np.linalg.LinAlgError:
+        return None
+    v = np.real(v)
+    cond = 4.0 * v[0] * v[2] - v[1] ** 2
+    ok = np.nonzero(cond > 0)[0]
+    if ok.size == 0:
+        return None
+    a1 = v[:, ok[0]]
+    a2 = T @ a1
+    A, B, C = a1
+    D, E, F = a2
+    # undo normalisation: x = (u - m0)/s, y = (v - m1)/s
+    u0, v0 = m
+    A2, B2, C2 = A / s**2, B / s**2, C / s**2
+    D2_ = D / s - 2 * A2 * u0 - B2 * v0
+    E2_ = E / s - 2 * C2 * v0 - B2 * u0
+    F2_ = F + A2 * u0**2 + B2 * u0 * v0 + C2 * v0**2 - D / s * u0 - E / s * v0
+    conic = np.array([A2, B2, C2, D2_, E2_, F2_])
+    n = np.linalg.norm(conic)
+    return conic / n if n > 0 else None
+
+
+def conic_to_ellipse(conic: np.ndarray) -> tuple[np.ndarray, float, float, float] | None:
+    """Centre, full axis lengths and angle of the ellipse of a conic.
+
+    Returns
+    -------
+    (centre (2,), major, minor, angle_deg) or ``None`` if the conic is not a real ellipse.
+    ``angle_deg`` is the major axis direction, degrees from +u towards +v.
+    """
+    A, B, C, D, E, F = conic
+    den = B * B - 4 * A * C
+    if not den < 0:
+        return None
+    u0 = (2 * C * D - B * E) / den
+    v0 = (2 * A * E - B * D) / den
+    # value at centre
+    Fc = A * u0 * u0 + B * u0 * v0 + C * v0 * v0 + D * u0 + E * v0 + F
+    Mq = np.array([[A, B / 2], [B / 2, C]])
+    lam, vec = np.linalg.eigh(Mq)
+    if Fc == 0:
+        return None
+    ax2 = -Fc / lam
+    if np.any(ax2 <= 0):
+        return None
+    semi = np.sqrt(ax2)
+    i_major = int(np.argmax(semi))
+    d = vec[:, i_major]
+    ang = float(np.degrees(np.arctan2(d[1], d[0])))
+    ang = (ang + 90.0) % 180.0 - 90.0
+    return np.array([u0, v0]), float(2 * semi.max()), float(2 * semi.min()), ang
+
+
+# --------------------------------------------------------------------------- per-ROI refinement
+@dataclass
+class SubpixelResult:
+    """Sub-pixel results for N candidates (NaN rows where a fit failed).
+
+    Attributes
+    ----------
+    uv_ellipse : (N, 2)  ellipse-fit centre of the half-contrast outline
+    uv_centroid : (N, 2) intensity-weighted centroid (local plane background removed)
+    axes_px : (N, 2)     (major, minor) full lengths of the fitted ellipse
+    angle_deg : (N,)     major axis direction
+    fit_rms_px : (N,)    rms geometric residual of the edge points
+    contrast : (N,)      marker level above the local background (DN)
+    n_edge : (N,) int    edge points used
+    """
+
+    uv_ellipse: np.ndarray
+    uv_centroid: np.ndarray
+    axes_px: np.ndarray
+    angle_deg: np.ndarray
+    fit_rms_px: np.ndarray
+    contrast: np.ndarray
+    n_edge: np.ndarray
+
+
+_EL3 = np.ones((3, 3), np.uint8)
+
+
+def _quantile(a: np.ndarray, q: float) -> float:
+    k = int(min(a.size - 1, max(0, round(q * (a.size - 1)))))
+    return float(np.partition(a, k)[k])
+
+
+def _closed_contour_around(contours, p):
+    best = None
+    best_len = 0
+    for c in contours:
+        if c.shape[0] < 6:
+            continue
+        if np.abs(c[0] - c[-1]).max() > 1e-6:
+            continue  # open contour (touches the ROI border)
+        # contains p ? (row, col) coordinates
+        cc = c[:, ::-1].astype(np.float32)
+        if cv2.pointPolygonTest(cc.reshape(-1, 1, 2), (float(p[0]), float(p[1])), False) < 0:
+            continue
+        if c.shape[0] > best_len:
+            best, best_len = c, c.shape[0]
+    return best
+
+
+def _geometric_residuals(conic, xy):
+    A, B, C, D, E, F = conic
+    u, v = xy[:, 0], xy[:, 1]
+    val = A * u * u + B * u * v + C * v * v + D * u + E * v + F
+    gu = 2 * A * u + B * v + D
+    gv = B * u + 2 * C * v + E
+    g = np.sqrt(gu * gu + gv * gv)
+    return val / np.maximum(g, 1e-300)
+
+
+def refine_markers(
+    flat: np.ndarray,
+    boxes: np.ndarray,
+    seeds_uv: np.ndarray,
+    margin_px: float | None = None,
+    blur_px: float = 1.0,
+    robust: bool = True,
+) -> SubpixelResult:
+    """Sub-pixel centres of bright markers in a shading-corrected image.
+
+    For each candidate a ROI (its bounding box grown by ``margin_px``) is cut
+    out; a plane fitted to the ROI's ground pixels is subtracted, the marker
+    level is the median of its inner pixels, and
+
+    * the **ellipse** centre is the Fitzgibbon fit to the sub-pixel
+      half-contrast iso-contour (marching squares) enclosing the seed, with
+      one robust re-fit that drops edge points more than
+      ``max(3 x 1.4826 MAD, 0.15 px)`` from the first ellipse (dust, scratch
+      bumps);
+    * the **centroid** is the intensity-weighted centroid of
+      ``clip(I / level, 0, 1)`` over the marker's region grown by the blur
+      margin.
+
+    Parameters
+    ----------
+    flat : (M, N) float32 ndarray
+        Bright markers, ground roughly flat (see ``preprocess.shading_correction``).
+    boxes : (K, 4) ndarray
+        Full-resolution (u0, v0, w, h) boxes of the candidates.
+    seeds_uv : (K, 2) ndarray
+        A point inside each marker (e.g. its centroid).
+    margin_px : float, optional
+        ROI growth; default ``max(3, 2 blur_px + 2, 0.3 x box size)``.
+    blur_px : float
+        Expected edge blur (Gaussian sigma, px); sets the margins.
+    robust : bool
+        Do the outlier-rejecting re-fit.
+
+    Returns
+    -------
+    SubpixelResult
+    """
+    H, W = flat.shape
+    K = boxes.shape[0]
+    uv_e = np.full((K, 2), np.nan)
+    uv_c = np.full((K, 2), np.nan)
+    axes = np.full((K, 2), np.nan)
+    ang = np.full(K, np.nan)
+    rms = np.full(K, np.nan)
+    contrast = np.full(K, np.nan)
+    n_edge = np.zeros(K, int)
+    grow = int(np.ceil(2 * blur_px + 1))
+    el_grow = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * grow + 1, 2 * grow + 1))
+    for k in range(K):
+        u0, v0, bw, bh = (int(x) for x in boxes[k])
+        m = int(np.ceil(margin_px if margin_px is not None else max(3.0, 2 * blur_px + 2, 0.3 * max(bw, bh))))
+        a0, b0 = max(0, u0 - m), max(0, v0 - m)
+        a1, b1 = min(W, u0 + bw + m), min(H, v0 + bh + m)
+        roi = flat[b0:b1, a0:a1].astype(np.float64)
+        if roi.shape[0] < 5 or roi.shape[1] < 5:
+            continue
+        seed = np.asarray(seeds_uv[k], float) - (a0, b0)
+        # first split: halfway between border ring median and inner high percentile
+        ring = np.concatenate([roi[0], roi[-1], roi[1:-1, 0], roi[1:-1, -1]])
+        lo = min(_quantile(ring, 0.5), _quantile(roi.ravel(), 0.05))
+        hi = _quantile(roi.ravel(), 0.98)
+        if not hi > lo:
+            continue
+        fg = (roi > 0.5 * (lo + hi)).astype(np.uint8)
+        ncc, lab = cv2.connectedComponents(fg, connectivity=8)
+        si, sj = int(round(seed[1])), int(round(seed[0]))
+        si = min(max(si, 0), roi.shape[0] - 1)
+        sj = min(max(sj, 0), roi.shape[1] - 1)
+        lid = lab[si, sj]
+        if lid == 0:
+            # seed on a hole/edge: take the component with most pixels
+            if ncc <= 1:
+                continue
+            lid = 1 + int(np.argmax(np.bincount(lab.ravel(), minlength=ncc)[1:]))
+        me = (lab == lid).astype(np.uint8)
+        any_fg = cv2.dilate(fg, _EL3)
+        ground = any_fg == 0
+        if ground.sum() < 0.1 * ground.size:
+            ground = fg == 0
+        rr, cc = np.nonzero(ground)
+        plane = lo
+        if rr.size >= 6:
+            x = cc - roi.shape[1] / 2.0
+            y = rr - roi.shape[0] / 2.0
+            z = roi[rr, cc]
+            N = float(rr.size)
+            sx, sy = x.sum(), y.sum()
+            G = np.array([[N, sx, sy], [sx, (x * x).sum(), (x * y).sum()], [sy, (x * y).sum(), (y * y).sum()]])
+            rhs = np.array([z.sum(), (x * z).sum(), (y * z).sum()])
+            try:
+                coef = np.linalg.solve(G, rhs)
+                xs = np.arange(roi.shape[1]) - roi.shape[1] / 2.0
+                ys = np.arange(roi.shape[0]) - roi.shape[0] / 2.0
+                plane = coef[0] + coef[1] * xs[None, :] + coef[2] * ys[:, None]
+            except np.linalg.LinAlgError:
+                pass
+        r = roi - plane
+        me_d = cv2.dilate(me, el_grow)
+        others = cv2.dilate(fg & (1 - me), _EL3) & (1 - me_d)
+        if others.any():
+            r = r.copy()
+            r[others > 0] = np.minimum(r[others > 0], 0.0)
+        inner = cv2.erode(me, el_grow)
+        if inner.any():
+            level = _quantile(r[inner > 0], 0.5)
+        else:
+            level = float(np.max(r[me > 0]))
+        if not level > 0:
+            continue
+        contrast[k] = level
+        # intensity-weighted centroid over the grown region
+        wmask = me_d > 0
+        wgt = np.clip(r / level, 0.0, 1.0) * wmask
+        sw = wgt.sum()
+        if sw > 0:
+            ii, jj = np.nonzero(wmask)
+            ww = wgt[ii, jj]
+            uv_c[k] = (np.sum(ww * jj) / sw + a0, np.sum(ww * ii) / sw + b0)
+        # sub-pixel half-contrast contour
+        cs = find_contours(r, 0.5 * level)
+        c = _closed_contour_around(cs, seed if lab[si, sj] == lid else np.array(np.nonzero(me))[::-1, 0])
+        if c is None:
+            continue
+        pts = c[:-1, ::-1]  # (u, v), drop repeated end point
+        conic = fit_ellipse(pts)
+        if conic is None:
+            continue
+        if robust:
+            res = _geometric_residuals(conic, pts)
+            mad = 1.4826 * np.median(np.abs(res - np.median(res)))
+            keep = np.abs(res) <= max(3.0 * mad, 0.15)
+            if keep.sum() >= 6 and keep.sum() < pts.shape[0]:
+                c2 = fit_ellipse(pts[keep])
+                if c2 is not None:
+                    conic, pts = c2, pts[keep]
+        el = conic_to_ellipse(conic)
+        if el is None:
+            continue
+        cen, maj, mino, a = el
+        uv_e[k] = cen + (a0, b0)
+        axes[k] = (maj, mino)
+        ang[k] = a
+        rms[k] = float(np.sqrt(np.mean(_geometric_residuals(conic, pts) ** 2)))
+        n_edge[k] = pts.shape[0]
+    return SubpixelResult(uv_e, uv_c, axes, ang, rms, contrast, n_edge)
+
+
+# --------------------------------------------------------------------------- Cramer-Rao bound
+def crb_disc_centre_px(radius_px: float, blur_sigma_px: float, contrast_dn: float, noise_dn: float) -> float:
+    """Cramer-Rao bound (standard deviation, px, per axis) of the centre of a blurred disc.
+
+    Model: ``I(x) = b + A Phi((R - |x - x0|) / s)`` (a disc of radius R
+    blurred by a Gaussian of sigma s, plus white Gaussian noise of sigma
+    ``n`` per pixel, unit pixels, s << R).  With
+    ``dI/du0 = (A / s) phi((R - r) / s) cos(theta)`` the Fisher information is
+
+        F = (1 / n^2) sum_pixels (dI/du0)^2
+          ~ (A^2 / n^2) (pi R / s^2) integral phi(t/s)^2 dt
+          = sqrt(pi) A^2 R / (2 s n^2),
+
+    so ``sigma_u0 >= n / A * sqrt(2 s / (sqrt(pi) R))``.  The nuisance
+    parameters (A, b, R, s) are radially symmetric and decouple from u0.
+    Pixel integration adds 1/12 px^2 to ``s^2`` (box of one pixel).
+
+    Parameters
+    ----------
+    radius_px, blur_sigma_px, contrast_dn, noise_dn : float
+    """
+    s = sqrt(blur_sigma_px**2 + 1.0 / 12.0)
+    return noise_dn / contrast_dn * sqrt(2.0 * s / (sqrt(pi) * radius_px))
+
+
+def crb_disc_centre_numeric_px(
+    radius_px: float, blur_sigma_px: float, contrast_dn: float, noise_dn: float, oversample: int = 8
+) -> float:
+    """The same bound by summing ``(dI/du0)^2`` over a pixel grid (pixel-integrated model).
+
+    Checks the closed form of :func:`crb_disc_centre_px` without its
+    large-radius approximation.
+    """
+    half = int(np.ceil(radius_px + 6 * blur_sigma_px + 3))
+    n = 2 * half + 1
+    o = oversample
+    t = (np.arange(n * o) + 0.5) / o - 0.5 - half
+    X, Y = np.meshgrid(t, t)
+    r = np.hypot(X, Y)
+    s = max(blur_sigma_px, 1e-6)
+    phi = np.exp(-0.5 * ((radius_px - r) / s) ** 2) / (sqrt(2 * pi) * s)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        d = np.where(r > 0, contrast_dn * phi * X / r, 0.0)
+    dpix = d.reshape(n, o, n, o).mean(axis=(1, 3))
+    F = float(np.sum(dpix**2)) / noise_dn**2
+    return 1.0 / sqrt(F)

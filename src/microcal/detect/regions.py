@@ -1,0 +1,154 @@
+"""Connected regions of a binary marker mask and their properties (area,
+centroids, normalised second central moments, axes, eccentricity, bounding
+box) and the property filter of H Sec. 2.4.
+
+Coordinates follow docs/conventions.md: (u, v) = (column, row) of pixel
+centres.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+__all__ = ["Regions", "region_properties", "property_filter"]
+
+
+@dataclass
+class Regions:
+    """Properties of N connected regions (one row each).
+
+    Attributes
+    ----------
+    label : (N,) int         label in ``labels`` image (of the scale they came from)
+    area : (N,) float        pixel count
+    centroid : (N, 2) float  (u, v) mean of the pixel centres
+    weighted_centroid : (N, 2) float  intensity-weighted centroid (H's c_w)
+    bbox : (N, 4) int        (u0, v0, width, height)
+    major, minor : (N,) float  full axis lengths of the ellipse with the same
+                              normalised second central moments (4 sqrt(lambda))
+    angle_deg : (N,) float   direction of the major axis, degrees from +u towards +v
+    eccentricity : (N,) float
+    mean_intensity : (N,) float
+    touches_border : (N,) bool
+    """
+
+    label: np.ndarray
+    area: np.ndarray
+    centroid: np.ndarray
+    weighted_centroid: np.ndarray
+    bbox: np.ndarray
+    major: np.ndarray
+    minor: np.ndarray
+    angle_deg: np.ndarray
+    eccentricity: np.ndarray
+    mean_intensity: np.ndarray
+    touches_border: np.ndarray
+    labels: np.ndarray | None = field(default=None, repr=False)
+
+    def __len__(self) -> int:
+        return int(self.area.shape[0])
+
+    def take(self, idx) -> "Regions":
+        """Rows ``idx`` (mask or indices) as a new :class:`Regions` (labels image shared)."""
+        idx = np.asarray(idx)
+        return Regions(
+            **{
+                k: getattr(self, k)[idx]
+                for k in (
+                    "label", "area", "centroid", "weighted_centroid", "bbox", "major", "minor",
+                    "angle_deg", "eccentricity", "mean_intensity", "touches_border",
+                )
+            },
+            labels=self.labels,
+        )
+
+
+def region_properties(mask: np.ndarray, image: np.ndarray | None = None, connectivity: int = 8) -> Regions:
+    """Label ``mask`` and compute the properties of every region.
+
+    Parameters
+    ----------
+    mask : (M, N) uint8 ndarray, non-zero = foreground (bright markers).
+    image : (M, N) ndarray, optional
+        Intensities for the weighted centroid (background-subtracted is best;
+        negative values are clipped at 0).  Without it the weighted centroid
+        equals the centroid.
+    connectivity : {4, 8}
+
+    Returns
+    -------
+    Regions
+    """
+    mask = np.ascontiguousarray(mask, dtype=np.uint8)
+    n, labels, stats, cents = cv2.connectedComponentsWithStats(mask, connectivity=connectivity, ltype=cv2.CV_32S)
+    h, w = mask.shape
+    n_reg = n - 1
+    if n_reg <= 0:
+        z = np.zeros(0)
+        return Regions(
+            label=np.zeros(0, int), area=z, centroid=np.zeros((0, 2)), weighted_centroid=np.zeros((0, 2)),
+            bbox=np.zeros((0, 4), int), major=z, minor=z, angle_deg=z, eccentricity=z,
+            mean_intensity=z, touches_border=np.zeros(0, bool), labels=labels,
+        )
+    rr, cc = np.nonzero(labels)
+    lab = labels[rr, cc]
+    area = stats[1:, cv2.CC_STAT_AREA].astype(np.float64)
+    cent = cents[1:].astype(np.float64)
+    du = cc - cent[lab - 1, 0]
+    dv = rr - cent[lab - 1, 1]
+    mu20 = np.bincount(lab, du * du, minlength=n)[1:] / area + 1.0 / 12.0
+    mu02 = np.bincount(lab, dv * dv, minlength=n)[1:] / area + 1.0 / 12.0
+    mu11 = np.bincount(lab, du * dv, minlength=n)[1:] / area
+    tr = mu20 + mu02
+    disc = np.sqrt(np.maximum(0.25 * (mu20 - mu02) ** 2 + mu11**2, 0.0))
+    l1 = 0.5 * tr + disc
+    l2 = np.maximum(0.5 * tr - disc, 0.0)
+    major = 4.0 * np.sqrt(l1)
+    minor = 4.0 * np.sqrt(l2)
+    ecc = np.sqrt(np.clip(1.0 - l2 / np.maximum(l1, 1e-12), 0.0, 1.0))
+    ang = 0.5 * np.degrees(np.arctan2(2.0 * mu11, mu20 - mu02))
+    if image is not None:
+        wv = np.maximum(np.asarray(image, dtype=np.float64)[rr, cc], 0.0)
+        sw = np.bincount(lab, wv, minlength=n)[1:]
+        wu = np.bincount(lab, wv * cc, minlength=n)[1:]
+        wvv = np.bincount(lab, wv * rr, minlength=n)[1:]
+        ok = sw > 0
+        wc = cent.copy()
+        wc[ok, 0] = wu[ok] / sw[ok]
+        wc[ok, 1] = wvv[ok] / sw[ok]
+        mean_i = sw / area
+    else:
+        wc = cent.copy()
+        mean_i = np.zeros(n_reg)
+    bbox = stats[1:, :4].astype(int)
+    touches = (bbox[:, 0] <= 0) | (bbox[:, 1] <= 0) | (bbox[:, 0] + bbox[:, 2] >= w) | (bbox[:, 1] + bbox[:, 3] >= h)
+    return Regions(
+        label=np.arange(1, n, dtype=int), area=area, centroid=cent, weighted_centroid=wc, bbox=bbox,
+        major=major, minor=minor, angle_deg=ang, eccentricity=ecc, mean_intensity=mean_i,
+        touches_border=touches, labels=labels,
+    )
+
+
+def property_filter(
+    regions: Regions,
+    min_area_px: float = 10.0,
+    max_eccentricity: float = 0.9,
+    drop_border: bool = True,
+    max_area_px: float | None = None,
+) -> np.ndarray:
+    """Boolean mask of the regions that pass H's property filter.
+
+    Removes regions with an area below ``min_area_px`` (H: 10 px), an
+    eccentricity above ``max_eccentricity`` (scratches, hairs) and, with
+    ``drop_border``, a bounding box touching the image border (markers not
+    fully visible).
+    """
+    keep = (regions.area >= min_area_px) & (regions.eccentricity <= max_eccentricity)
+    if max_area_px is not None:
+        keep &= regions.area <= max_area_px
+    if drop_border:
+        keep &= ~regions.touches_border
+    return keep
