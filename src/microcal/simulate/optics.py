@@ -38,11 +38,18 @@ Where the defaults come from
   out ``(1 + m)`` times the table value (+3 % .. +76 %); see
   :func:`table1_comparison`.
 - Distortion: a barrel Brown-Conrady polynomial per lens (normalised
-  coordinates, "opencv" convention), 10 mm strongest.  The 10 mm values are
-  chosen so the stepped field's nearest-neighbour 90-degree pairs are off by
-  about 4.5 degrees on average before correction, as H Sec. 3.2 reports
-  (measured by ``tests/simulate/test_optics.py`` and docs/simulator.md);
-  16 and 25 mm lenses get weaker, typical C-mount values (assumption).
+  coordinates, "opencv" convention), 10 mm strongest: k = (-0.12, 0.02),
+  i.e. -3.3 % at the image corner of the 10 mm / 5.9 mm preset.  Chosen so
+  that (a) the stepped field's nearest-neighbour 90-degree pairs are off by
+  about 4.5 degrees on average before correction, as H Sec. 3.2 reports: we
+  measure 4.2 degrees, of which 4.1 come from the perspective of the 0.5 mm
+  height steps at a 32 mm object distance (a flat field with this
+  distortion gives 0.7 degrees), and (b) the projected circle centre lies
+  up to 0.06 px (0.044 px RMS) from the centre of the dot's projected
+  outline, as issue 3's clarification states for the 10 mm lens (we measure
+  0.065 / 0.043 px).  Both are measured by tests/simulate and
+  bench/bench_render.py.  16 and 25 mm lenses get weaker, typical C-mount
+  values (assumption).
 """
 
 from __future__ import annotations
@@ -126,9 +133,9 @@ _F_NUMBER_EXCEPTIONS = {(10.0, 5.9): 3.3}
 #: 10 mm: tuned to H Sec. 3.2's 4.5 deg neighbour-angle error (module doc);
 #: 16 / 25 mm: weaker barrel distortion typical of C-mount lenses (assumption).
 _DISTORTION = {
-    10.0: ((-0.30, 0.12), (1.5e-4, -1.0e-4)),
-    16.0: ((-0.12, 0.04), (1.0e-4, -0.6e-4)),
-    25.0: ((-0.05, 0.01), (0.5e-4, -0.3e-4)),
+    10.0: ((-0.12, 0.02), (1.0e-4, -1.0e-4)),
+    16.0: ((-0.05, 0.008), (0.6e-4, -0.6e-4)),
+    25.0: ((-0.02, 0.0), (0.3e-4, -0.3e-4)),
 }
 
 
