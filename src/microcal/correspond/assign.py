@@ -1,0 +1,1050 @@
+"""Assignment of detected markers to target ids and nominal 3D coordinates (H Sec. 2.5.2).
+
+The markers of every supported target lie on a 2D lattice in the image
+(square lattice rotated by 45 degrees for the stepped field, square for the
+glass field's classes and regular grids, hexagonal for BoofCV's hexagonal
+grid). Instead of cutting lines at fixed pixel intervals, which breaks under
+strong distortion and perspective, the lattice is grown from a seed marker:
+every empty neighbour place is predicted by a local affine fit of the places
+already found around it, and the nearest marker is taken only when it is
+close and unambiguous. The grown lattice is then tied to the target:
+
+- stepped field: the square is the origin, the triangle (or cross, or the
+  detector's up direction) the +Y direction; line index j gives Z (H Eq. 16,
+  read from the target), the position in the line gives X;
+- glass field: size classes, then each class's lattice; the upper-left dot of
+  the smallest dots is the origin (it must be seen to be the corner);
+- planar circle grids: the whole grid must be visible; of the orientations
+  the grid's symmetry allows, the one whose +X is closest to image +u is used.
+
+A wrong id is worse than a missing one: every marker is checked by a
+leave-one-out local affine prediction and a global low-order polynomial fit
+(target XY(Z) -> image); markers that fail are dropped, and an image whose
+assignment is inconsistent raises :class:`CorrespondenceError` naming it.
+"""
+
+from __future__ import annotations
+
+import heapq
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from microcal.errors import CorrespondenceError, InputError
+
+__all__ = [
+    "Correspondences",
+    "Lattice",
+    "grow_lattice",
+    "lattice_right_angle_triples",
+    "lattice_lines",
+    "assign",
+    "assign_stepped_field",
+    "assign_glass_field",
+    "assign_grid",
+]
+
+_NONE = np.iinfo(np.int64).min // 4
+
+
+@dataclass
+class Correspondences:
+    """2D-3D correspondences of one image.
+
+    Attributes
+    ----------
+    path : str or None
+    ids : (N,) int
+    uv : (N, 2) observed centres, px
+    uv_corrected : (N, 2) pre-corrected centres, px (equal to uv without pre-correction)
+    xyz : (N, 3) nominal target coordinates, mm
+    kind : (N,) str
+    axes_px : (N, 2) major, minor axis lengths carried from detection
+    angle_deg : (N,) ellipse angle carried from detection
+    n_markers : int
+        Markers given to the assignment.
+    n_dropped : int
+        Markers the checks removed (not assigned).
+    lattice_residual_px : float
+        RMS residual of the global polynomial check, px.
+    info : dict
+        Anything else (orientation, origin, checks).
+    """
+
+    path: str | None
+    ids: np.ndarray
+    uv: np.ndarray
+    uv_corrected: np.ndarray
+    xyz: np.ndarray
+    kind: np.ndarray
+    axes_px: np.ndarray
+    angle_deg: np.ndarray
+    n_markers: int = 0
+    n_dropped: int = 0
+    lattice_residual_px: float = float("nan")
+    info: dict = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return int(len(self.ids))
+
+    def to_dict(self) -> dict:
+        pts = []
+        for k in range(len(self.ids)):
+            pts.append(
+                {
+                    "id": int(self.ids[k]),
+                    "kind": str(self.kind[k]),
+                    "u": float(self.uv[k, 0]),
+                    "v": float(self.uv[k, 1]),
+                    "u_corr": float(self.uv_corrected[k, 0]),
+                    "v_corr": float(self.uv_corrected[k, 1]),
+                    "X": float(self.xyz[k, 0]),
+                    "Y": float(self.xyz[k, 1]),
+                    "Z": float(self.xyz[k, 2]),
+                    "axes_px": [float(self.axes_px[k, 0]), float(self.axes_px[k, 1])],
+                    "angle_deg": float(self.angle_deg[k]),
+                }
+            )
+        return {
+            "path": self.path,
+            "points": pts,
+            "n_markers": int(self.n_markers),
+            "n_assigned": int(len(self.ids)),
+            "n_dropped": int(self.n_dropped),
+            "lattice_residual_px": float(self.lattice_residual_px),
+            "info": _jsonable(self.info),
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Correspondences":
+        try:
+            pts = d["points"]
+            n = len(pts)
+            return cls(
+                path=d.get("path"),
+                ids=np.array([p["id"] for p in pts], dtype=np.int64),
+                uv=np.array([[p["u"], p["v"]] for p in pts], dtype=np.float64).reshape(n, 2),
+                uv_corrected=np.array(
+                    [[p.get("u_corr", p["u"]), p.get("v_corr", p["v"])] for p in pts], dtype=np.float64
+                ).reshape(n, 2),
+                xyz=np.array([[p["X"], p["Y"], p["Z"]] for p in pts], dtype=np.float64).reshape(n, 3),
+                kind=np.array([p.get("kind", "dot") for p in pts], dtype="<U8"),
+                axes_px=np.array([p.get("axes_px", [np.nan, np.nan]) for p in pts], dtype=np.float64).reshape(n, 2),
+                angle_deg=np.array([p.get("angle_deg", np.nan) for p in pts], dtype=np.float64),
+                n_markers=int(d.get("n_markers", n)),
+                n_dropped=int(d.get("n_dropped", 0)),
+                lattice_residual_px=float(d.get("lattice_residual_px", float("nan"))),
+                info=dict(d.get("info", {})),
+            )
+        except (KeyError, TypeError, ValueError) as exc:
+            raise InputError(f"correspondences: bad dictionary ({exc})") from None
+
+
+def _jsonable(o):
+    if isinstance(o, dict):
+        return {str(k): _jsonable(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_jsonable(v) for v in o]
+    if isinstance(o, np.ndarray):
+        return _jsonable(o.tolist())
+    if isinstance(o, (np.integer,)):
+        return int(o)
+    if isinstance(o, (np.floating,)):
+        return float(o)
+    if isinstance(o, (np.bool_,)):
+        return bool(o)
+    return o
+
+
+# ----------------------------------------------------------------------------- lattice growth
+
+
+@dataclass
+class Lattice:
+    """A lattice grown over image points.
+
+    Attributes
+    ----------
+    pq : (N, 2) int
+        Lattice place of every input point; rows of unassigned points hold a
+        large negative sentinel (use ``mask``).
+    mask : (N,) bool
+        Points that got a place.
+    basis_px : (2, 2)
+        Image vectors of the unit steps along p and q at the seed (rows).
+    spacing_px : float
+        Median nearest-neighbour distance.
+    n_rejected : int
+        Points removed by the leave-one-out check.
+    """
+
+    pq: np.ndarray
+    mask: np.ndarray
+    basis_px: np.ndarray
+    spacing_px: float
+    n_rejected: int = 0
+
+    def sites(self) -> dict:
+        return {(int(p), int(q)): int(k) for k, (p, q) in enumerate(self.pq) if self.mask[k]}
+
+
+def _affine_fit(pq, uv, w=None):
+    """Weighted affine map pq -> uv; returns (A (2,2), b (2,)) or None if degenerate."""
+    pq = np.asarray(pq, float)
+    if len(pq) < 3:
+        return None
+    X = np.column_stack([pq, np.ones(len(pq))])
+    if np.linalg.matrix_rank(X[:, :2] - X[:, :2].mean(axis=0), tol=1e-9) < 2:
+        return None
+    if w is None:
+        w = np.ones(len(pq))
+    sw = np.sqrt(w)[:, None]
+    sol, *_ = np.linalg.lstsq(X * sw, uv * sw, rcond=None)
+    return sol[:2].T, sol[2]
+
+
+def _local_affine(sites, uv, centre, exclude=None, radius=2, max_radius=4, min_pts=4):
+    """Affine fit of the assigned places around lattice place ``centre``."""
+    cp, cq = centre
+    for r in range(radius, max_radius + 1):
+        pts, vals, w = [], [], []
+        for dp in range(-r, r + 1):
+            for dq in range(-r, r + 1):
+                if dp == 0 and dq == 0:
+                    continue
+                k = sites.get((cp + dp, cq + dq))
+                if k is None or k == exclude:
+                    continue
+                pts.append((cp + dp, cq + dq))
+                vals.append(uv[k])
+                w.append(1.0 / (dp * dp + dq * dq))
+        if len(pts) >= min_pts:
+            fit = _affine_fit(np.array(pts), np.array(vals), np.array(w))
+            if fit is not None:
+                return fit, len(pts)
+    return None, 0
+
+
+def grow_lattice(uv, *, tol: float = 0.33, seed_index: int | None = None, verify: bool = True) -> Lattice:
+    """Grow an integer lattice over image points by local affine prediction.
+
+    Parameters
+    ----------
+    uv : (N, 2) array_like
+        Points of one lattice (one size class), px.
+    tol : float
+        A predicted place takes the nearest point only if it lies within
+        ``tol`` local lattice steps and the second nearest is at least twice
+        as far.
+    seed_index : int or None
+        Start point; by default the point with the most regular
+        neighbourhood nearest the centroid.
+    verify : bool
+        Run the leave-one-out check afterwards (points whose position
+        disagrees with the affine prediction of their neighbours by more than
+        ``tol`` steps lose their place).
+
+    Returns
+    -------
+    Lattice
+
+    Raises
+    ------
+    CorrespondenceError
+        Too few points or no regular neighbourhood to start from.
+    """
+    uv = np.asarray(uv, dtype=np.float64)
+    n = len(uv)
+    if n < 4:
+        raise CorrespondenceError(f"lattice: only {n} markers")
+    tree = cKDTree(uv)
+    kk = min(9, n)
+    dist, idx = tree.query(uv, k=kk)
+    spacing = float(np.median(dist[:, 1]))
+    if not spacing > 0:
+        raise CorrespondenceError("lattice: markers coincide")
+    # seed: 4 nearest neighbours at a regular distance; nearest the centroid
+    reg = np.all((dist[:, 1:min(5, kk)] > 0.7 * spacing) & (dist[:, 1:min(5, kk)] < 1.45 * spacing), axis=1)
+    if seed_index is None:
+        cand = np.nonzero(reg)[0]
+        if cand.size == 0:
+            raise CorrespondenceError("lattice: no marker with a regular neighbourhood to start from")
+        c = np.median(uv, axis=0)
+        seed_index = int(cand[np.argmin(np.linalg.norm(uv[cand] - c, axis=1))])
+    s = seed_index
+    a_idx = idx[s, 1]
+    a = uv[a_idx] - uv[s]
+    b_idx, best = None, None
+    for m in range(2, kk):
+        v = uv[idx[s, m]] - uv[s]
+        if np.linalg.norm(v) > 1.45 * np.linalg.norm(a):
+            break
+        ang = np.degrees(np.arccos(np.clip(v @ a / (np.linalg.norm(v) * np.linalg.norm(a)), -1, 1)))
+        if 35 <= ang <= 145:
+            score = abs(ang - 90)
+            if best is None or score < best:
+                best, b_idx = score, idx[s, m]
+    if b_idx is None:
+        raise CorrespondenceError("lattice: could not find two independent neighbour directions at the seed")
+    b = uv[b_idx] - uv[s]
+    sites = {(0, 0): s, (1, 0): int(a_idx), (0, 1): int(b_idx)}
+    owner = {s: (0, 0), int(a_idx): (1, 0), int(b_idx): (0, 1)}
+    failed = set()
+    lo = uv.min(axis=0) - 2 * spacing
+    hi = uv.max(axis=0) + 2 * spacing
+    heap = []
+
+    def push_neighbours(site):
+        p, q = site
+        for dp in (-1, 0, 1):
+            for dq in (-1, 0, 1):
+                t = (p + dp, q + dq)
+                if t in sites or t in failed:
+                    continue
+                sup = sum(((t[0] + e, t[1] + f) in sites) for e in (-1, 0, 1) for f in (-1, 0, 1))
+                heapq.heappush(heap, (-sup, abs(t[0]) + abs(t[1]), t))
+
+    for st in list(sites):
+        push_neighbours(st)
+    while heap:
+        negsup, _, t = heapq.heappop(heap)
+        if t in sites or t in failed:
+            continue
+        sup = sum(((t[0] + e, t[1] + f) in sites) for e in (-1, 0, 1) for f in (-1, 0, 1))
+        if sup != -negsup:
+            heapq.heappush(heap, (-sup, abs(t[0]) + abs(t[1]), t))
+            continue
+        fit, _ = _local_affine(sites, uv, t, min_pts=3)
+        if fit is None:
+            failed.add(t)
+            continue
+        A, b0 = fit
+        pred = A @ np.array(t, float) + b0
+        step = float(min(np.linalg.norm(A[:, 0]), np.linalg.norm(A[:, 1])))
+        if np.any(pred < lo) or np.any(pred > hi) or step <= 0:
+            failed.add(t)
+            continue
+        dd, ii = tree.query(pred, k=2)
+        if dd[0] > tol * step or dd[1] < 2.0 * dd[0] or int(ii[0]) in owner:
+            failed.add(t)
+            continue
+        k = int(ii[0])
+        sites[t] = k
+        owner[k] = t
+        push_neighbours(t)
+    n_rej = 0
+    if verify:
+        for _ in range(3):
+            bad = []
+            for t, k in sites.items():
+                fit, _ = _local_affine(sites, uv, t, exclude=k, min_pts=4)
+                if fit is None:
+                    bad.append(t)
+                    continue
+                A, b0 = fit
+                step = float(min(np.linalg.norm(A[:, 0]), np.linalg.norm(A[:, 1])))
+                if np.linalg.norm(A @ np.array(t, float) + b0 - uv[k]) > tol * step:
+                    bad.append(t)
+            if not bad:
+                break
+            for t in bad:
+                del sites[t]
+            n_rej += len(bad)
+    pq = np.full((n, 2), _NONE, dtype=np.int64)
+    mask = np.zeros(n, dtype=bool)
+    for t, k in sites.items():
+        pq[k] = t
+        mask[k] = True
+    return Lattice(pq=pq, mask=mask, basis_px=np.array([a, b]), spacing_px=spacing, n_rejected=n_rej)
+
+
+def lattice_right_angle_triples(pq, mask, steps) -> np.ndarray:
+    """Triples (centre, a, b) whose vectors are the lattice steps ``steps``.
+
+    Parameters
+    ----------
+    pq : (N, 2) int
+        Lattice places.
+    mask : (N,) bool
+        Which rows hold a place.
+    steps : sequence of ((dp1, dq1), (dp2, dq2))
+        Step pairs that are perpendicular on the target.
+
+    Returns
+    -------
+    (M, 3) ndarray of int
+    """
+    sites = {(int(p), int(q)): k for k, (p, q) in enumerate(pq) if mask[k]}
+    out = []
+    for (p, q), k in sites.items():
+        for s1, s2 in steps:
+            a = sites.get((p + s1[0], q + s1[1]))
+            b = sites.get((p + s2[0], q + s2[1]))
+            if a is not None and b is not None:
+                out.append((k, a, b))
+    return np.array(out, dtype=np.int64).reshape(-1, 3)
+
+
+def _square_steps(m=1):
+    """Perpendicular step pairs of a square lattice, each step m places long."""
+    e = [(m, 0), (0, m), (-m, 0), (0, -m)]
+    return [(e[i], e[(i + 1) % 4]) for i in range(4)]
+
+
+def lattice_lines(pq, mask, direction, min_points: int = 3) -> list:
+    """Index arrays of the points on each lattice line along ``direction``.
+
+    ``direction`` is a primitive lattice step such as (1, 0) or (1, 1); the
+    points of a line are sorted along it.
+    """
+    d = np.asarray(direction, dtype=np.int64)
+    nrm = np.array([-d[1], d[0]])
+    keys = {}
+    for k in np.nonzero(mask)[0]:
+        key = int(pq[k] @ nrm)
+        keys.setdefault(key, []).append(k)
+    lines = []
+    for key in sorted(keys):
+        ks = np.array(keys[key])
+        ks = ks[np.argsort(pq[ks] @ d)]
+        if len(ks) >= min_points:
+            lines.append(ks)
+    return lines
+
+
+# ----------------------------------------------------------------------------- target lattices
+
+
+def _native(target, sel):
+    """Integer target coordinates ``n`` with ``XY = XY0 + G @ n`` for rows ``sel``.
+
+    Returns (native (M, 2) int, G (2, 2), XY0 (2,), neighbour steps (K, 2) int).
+    """
+    lay = target.layout or {}
+    gen = lay.get("generator", target.name)
+    lat = target.lattice[sel]
+    if gen == "stepped-field":
+        i, j = lat[:, 0], lat[:, 1]
+        nat = np.stack([2 * i + np.mod(j, 2), j], axis=1)
+    else:
+        nat = lat.copy()
+    xy = target.xyz[sel, :2]
+    X = np.column_stack([nat.astype(float), np.ones(len(nat))])
+    sol, *_ = np.linalg.lstsq(X, xy, rcond=None)
+    G, xy0 = sol[:2].T, sol[2]
+    if np.max(np.abs(X @ sol - xy)) > 1e-6 * max(1.0, np.max(np.abs(xy))):
+        raise InputError(f"target {target.name}: marker coordinates are not a lattice (measured coordinates?)")
+    # neighbour steps: native differences of the shortest XY distance
+    tree = cKDTree(xy)
+    d, ii = tree.query(xy, k=2)
+    dmin = float(np.min(d[:, 1]))
+    steps = set()
+    pairs = tree.query_pairs(dmin * 1.01)
+    for a, b in pairs:
+        s = tuple(int(x) for x in (nat[b] - nat[a]))
+        steps.add(s)
+        steps.add((-s[0], -s[1]))
+    return nat.astype(np.int64), G, xy0, np.array(sorted(steps), dtype=np.int64)
+
+
+def _candidates(J, G, steps, x_dir=None, mirrored=False):
+    """Integer maps B (native = B pq + o) consistent with the lattice metric.
+
+    Returns a list of (score, B, L) sorted by score, L = J (G B)^-1 mapping
+    target XY steps to image px. With ``x_dir`` the score is the angle (deg)
+    between the image direction of target +X and ``x_dir``; otherwise the
+    metric mismatch (0 = similarity).
+    """
+    out = []
+    for n1 in steps:
+        for n2 in steps:
+            B = np.column_stack([n1, n2]).astype(float)
+            if abs(np.linalg.det(B)) < 0.5:
+                continue
+            GB = G @ B
+            L = J @ np.linalg.inv(GB)
+            det = np.linalg.det(L)
+            if (det < 0) == bool(mirrored):
+                continue
+            # metric check: L should be close to a similarity (with reflection)
+            M = L.T @ L
+            sc = np.trace(M) / 2.0
+            metric = float(np.linalg.norm(M / sc - np.eye(2)))
+            if metric > 0.6:
+                continue
+            if x_dir is not None:
+                ex = L @ np.array([1.0, 0.0])
+                ang = float(np.degrees(np.arccos(np.clip(ex @ x_dir / np.linalg.norm(ex) / np.linalg.norm(x_dir), -1, 1))))
+                out.append((ang, metric, B.astype(np.int64), L))
+            else:
+                out.append((metric, 0.0, B.astype(np.int64), L))
+    out.sort(key=lambda t: (t[0], t[1]))
+    return out
+
+
+def _lattice_J(lat: Lattice, uv):
+    """Global affine pq -> uv of a grown lattice (for orientation only)."""
+    k = np.nonzero(lat.mask)[0]
+    fit = _affine_fit(lat.pq[k], uv[k])
+    if fit is None:
+        raise CorrespondenceError("lattice: grown places are collinear")
+    return fit
+
+
+def _place_of(uv_point, lat: Lattice, uv, n_near=12):
+    """Fractional lattice place of an image point from the nearest placed points."""
+    k = np.nonzero(lat.mask)[0]
+    d = np.linalg.norm(uv[k] - uv_point, axis=1)
+    o = np.argsort(d)[: max(n_near, 4)]
+    kk = k[o]
+    w = 1.0 / np.maximum(d[o], 1e-9) ** 2
+    fit = _affine_fit(lat.pq[kk], uv[kk], w)
+    if fit is None:
+        return None
+    A, b0 = fit
+    return np.linalg.solve(A, np.asarray(uv_point, float) - b0)
+
+
+def _poly_design(xyz, with_z):
+    x, y = xyz[:, 0], xyz[:, 1]
+    cols = [np.ones_like(x), x, y, x * x, x * y, y * y, x ** 3, x * x * y, x * y * y, y ** 3]
+    if with_z:
+        z = xyz[:, 2]
+        cols += [z, z * x, z * y]
+    return np.column_stack(cols)
+
+
+def _global_check(xyz, uv, tol_px, with_z):
+    """Robust cubic (+ Z terms) fit target -> image; mask of points within tol_px.
+
+    Returns (keep mask, rms residual px of the kept points).
+    """
+    n = len(xyz)
+    keep = np.ones(n, dtype=bool)
+    s = np.max(np.abs(xyz[:, :2])) or 1.0
+    xs = xyz / s
+    D = _poly_design(xs, with_z)
+    if n < D.shape[1] + 3:
+        # too few for the cubic: affine + Z
+        D = np.column_stack([np.ones(n), xs[:, 0], xs[:, 1]] + ([xs[:, 2]] if with_z else []))
+    if n < D.shape[1] + 2:
+        return keep, float("nan")
+    for _ in range(10):
+        sol, *_ = np.linalg.lstsq(D[keep], uv[keep], rcond=None)
+        r = np.linalg.norm(D @ sol - uv, axis=1)
+        new = r <= tol_px
+        worst = np.argmax(np.where(keep, r, -1))
+        if r[worst] <= tol_px:
+            break
+        keep[worst] = False  # drop the worst one at a time
+        if keep.sum() < D.shape[1] + 2:
+            break
+    sol, *_ = np.linalg.lstsq(D[keep], uv[keep], rcond=None)
+    r = np.linalg.norm(D @ sol - uv, axis=1)
+    keep &= r <= tol_px
+    return keep, float(np.sqrt(np.mean(r[keep] ** 2))) if keep.any() else float("nan")
+
+
+def _drop_worst_iter(xyz, uv, tol_px, with_z, max_drop):
+    """Iterated robust check: drop the worst point while any exceeds tol_px."""
+    keep = np.ones(len(xyz), dtype=bool)
+    n0 = len(xyz)
+    rms = float("nan")
+    while True:
+        sub = np.nonzero(keep)[0]
+        k2, rms = _global_check(xyz[sub], uv[sub], tol_px, with_z)
+        if k2.all():
+            break
+        keep[sub[~k2]] = False
+        if n0 - keep.sum() > max_drop:
+            break
+    return keep, rms
+
+
+# ----------------------------------------------------------------------------- helpers on markers
+
+
+def _get(markers, name, default=None):
+    if isinstance(markers, dict):
+        return markers.get(name, default)
+    return getattr(markers, name, default)
+
+
+def _marker_arrays(markers):
+    uv = np.asarray(_get(markers, "uv"), dtype=np.float64).reshape(-1, 2)
+    n = len(uv)
+    kind = _get(markers, "kind")
+    kind = np.full(n, "dot", dtype="<U8") if kind is None else np.asarray(kind).astype("<U8")
+    area = _get(markers, "area_px")
+    area = np.full(n, np.nan) if area is None else np.asarray(area, dtype=np.float64).reshape(n)
+    axes = _get(markers, "axes_px")
+    axes = np.full((n, 2), np.nan) if axes is None else np.asarray(axes, dtype=np.float64).reshape(n, 2)
+    ang = _get(markers, "angle_deg")
+    ang = np.full(n, np.nan) if ang is None else np.asarray(ang, dtype=np.float64).reshape(n)
+    return uv, kind, area, axes, ang
+
+
+def _name(markers):
+    p = _get(markers, "path")
+    return str(p) if p else "<image>"
+
+
+def _build(markers, rows, ids, xyz, kinds, uv_corr, info, n_dropped, rms):
+    uv, kind, area, axes, ang = _marker_arrays(markers)
+    rows = np.asarray(rows, dtype=np.int64)
+    order = np.argsort(ids, kind="stable")
+    rows, ids, xyz, kinds = rows[order], np.asarray(ids)[order], np.asarray(xyz)[order], np.asarray(kinds)[order]
+    return Correspondences(
+        path=_get(markers, "path"),
+        ids=np.asarray(ids, dtype=np.int64),
+        uv=uv[rows],
+        uv_corrected=uv_corr[rows],
+        xyz=np.asarray(xyz, dtype=np.float64).reshape(-1, 3),
+        kind=np.asarray(kinds).astype("<U8"),
+        axes_px=axes[rows],
+        angle_deg=ang[rows],
+        n_markers=len(uv),
+        n_dropped=int(n_dropped),
+        lattice_residual_px=float(rms),
+        info=info,
+    )
+
+
+def _corrected(markers, precorrection):
+    uv = np.asarray(_get(markers, "uv"), dtype=np.float64).reshape(-1, 2)
+    if precorrection is None:
+        return uv
+    uc = getattr(precorrection, "uv_corrected", None)
+    if uc is not None and np.shape(uc) == uv.shape:
+        return np.asarray(uc, dtype=np.float64)
+    return precorrection.apply(uv)
+
+
+# ----------------------------------------------------------------------------- stepped field
+
+
+def _unit(v):
+    v = np.asarray(v, dtype=np.float64)
+    n = np.linalg.norm(v)
+    return v / n if n > 0 else v
+
+
+def assign_stepped_field(markers, target, precorrection=None, *, up_direction=None, tol: float = 0.33,
+                         check_tol: float = 0.25, mirrored: bool = False, lattice: Lattice | None = None):
+    """Assign the markers of one image of the stepped 3D field (H Sec. 2.5.2).
+
+    Parameters
+    ----------
+    markers : MarkerSet (or an object/dict with uv, kind, area_px, axes_px, angle_deg, path, up_direction)
+    target : DotTarget
+        ``stepped_field(...)`` (its layout gives the line and height rules).
+    precorrection : PreCorrection or None
+        Corrected positions are used for the lattice and the checks.
+    up_direction : (2,) or None
+        Image direction of the target's +Y, used when neither the triangle
+        nor the cross is seen (e.g. from the other images of a stage series).
+    tol, check_tol : float
+        Lattice-growth tolerance and global-check tolerance, in lattice steps.
+    mirrored : bool
+        Image mirrored (never for a camera looking at the field's front).
+    lattice : Lattice or None
+        A lattice already grown over the dots (on the same positions).
+
+    Returns
+    -------
+    Correspondences
+
+    Raises
+    ------
+    CorrespondenceError
+        No square seen, orientation unknown, or inconsistent special markers.
+    """
+    name = _name(markers)
+    uv_obs, kind, area, axes, ang = _marker_arrays(markers)
+    uvc = _corrected(markers, precorrection)
+    sq = np.nonzero(kind == "square")[0]
+    if sq.size == 0:
+        raise CorrespondenceError(f"{name}: the square marker (field origin) is not visible; cannot assign the stepped field")
+    if sq.size > 1:
+        sq = sq[np.argsort(-np.nan_to_num(area[sq], nan=0.0))]
+    sq = int(sq[0])
+    dots = np.nonzero(kind == "dot")[0]
+    if dots.size < 8:
+        raise CorrespondenceError(f"{name}: only {dots.size} dots to assign")
+    try:
+        lat = lattice if lattice is not None else grow_lattice(uvc[dots], tol=tol)
+    except CorrespondenceError as exc:
+        raise CorrespondenceError(f"{name}: {exc}") from None
+    sel = np.nonzero(target.kind == target.kind)[0]
+    nat_t, G, xy0, steps = _native(target, sel)
+    # orientation: +Y from triangle -> cross / square
+    tri = np.nonzero(kind == "triangle")[0]
+    crs = np.nonzero(kind == "cross")[0]
+    lay = target.layout or {}
+    tl, cl = int(lay.get("triangle_line", -2)), int(lay.get("cross_line", 2))
+    ydir = None
+    src = None
+    if tri.size and crs.size:
+        ydir, src = _unit(uvc[crs[0]] - uvc[tri[0]]) * np.sign(cl - tl), "triangle+cross"
+    elif tri.size:
+        ydir, src = _unit(uvc[sq] - uvc[tri[0]]) * np.sign(-tl), "triangle"
+    elif crs.size:
+        ydir, src = _unit(uvc[crs[0]] - uvc[sq]) * np.sign(cl), "cross"
+    elif _get(markers, "up_direction") is not None:
+        ydir, src = _unit(_get(markers, "up_direction")), "detector up_direction"
+    elif up_direction is not None:
+        ydir, src = _unit(up_direction), "given up_direction"
+    if ydir is None or not np.all(np.isfinite(ydir)):
+        raise CorrespondenceError(
+            f"{name}: neither triangle nor cross visible and no up direction given; field orientation unknown"
+        )
+    xdir = np.array([-ydir[1], ydir[0]])
+    if mirrored:
+        xdir = -xdir
+    uvd = uvc[dots]
+    A, _ = _lattice_J(lat, uvd)
+    cands = _candidates(A, G, steps, x_dir=xdir, mirrored=mirrored)
+    if not cands or cands[0][0] > 30.0:
+        raise CorrespondenceError(f"{name}: lattice directions do not fit the field orientation ({src})")
+    B = cands[0][2]
+    pos = _place_of(uvc[sq], lat, uvd)
+    if pos is None or np.max(np.abs(pos - np.round(pos))) > 0.3:
+        raise CorrespondenceError(f"{name}: the square does not sit on the dot lattice")
+    pq_sq = np.round(pos).astype(np.int64)
+    nat_sq = nat_t[target.kind[sel] == "square"]
+    nat_sq = nat_sq[0] if len(nat_sq) else np.zeros(2, np.int64)
+    o = nat_sq - B @ pq_sq
+    # the special markers must sit on their own places
+    lookup = {tuple(int(x) for x in nt): int(r) for nt, r in zip(nat_t, sel)}
+    special_rows, special_t = [sq], [lookup.get(tuple(int(x) for x in nat_sq))]
+    for kname, ks in (("triangle", tri), ("cross", crs)):
+        want = nat_t[target.kind[sel] == kname]
+        for k in ks[:1]:
+            p = _place_of(uvc[k], lat, uvd)
+            if p is None or not len(want):
+                continue
+            got = B @ np.round(p).astype(np.int64) + o
+            if np.max(np.abs(p - np.round(p))) > 0.35 or not np.array_equal(got, want[0]):
+                raise CorrespondenceError(
+                    f"{name}: the {kname} is not where the square and lattice put it; refusing to assign"
+                )
+            special_rows.append(int(k))
+            special_t.append(lookup.get(tuple(int(x) for x in want[0])))
+    rows, trows = [], []
+    n_out = 0
+    for m in np.nonzero(lat.mask)[0]:
+        nt = tuple(int(x) for x in (B @ lat.pq[m] + o))
+        r = lookup.get(nt)
+        if r is None or target.kind[r] != "dot":
+            n_out += 1
+            continue
+        rows.append(int(dots[m]))
+        trows.append(r)
+    for k, r in zip(special_rows, special_t):
+        if r is not None:
+            rows.append(int(k))
+            trows.append(r)
+    rows, trows = np.array(rows, dtype=np.int64), np.array(trows, dtype=np.int64)
+    if len(rows) < 6:
+        raise CorrespondenceError(f"{name}: only {len(rows)} markers could be assigned")
+    tolpx = check_tol * lat.spacing_px
+    keep, rms = _drop_worst_iter(target.xyz[trows], uvc[rows], tolpx, True, max_drop=max(3, len(rows) // 5))
+    if keep.sum() < 0.8 * len(rows):
+        raise CorrespondenceError(
+            f"{name}: {len(rows) - keep.sum()} of {len(rows)} assigned markers fail the global check; refusing to assign"
+        )
+    n_dropped = int((len(dots) - lat.mask.sum()) + n_out + (~keep).sum())
+    rows, trows = rows[keep], trows[keep]
+    info = {
+        "target": "stepped-field",
+        "orientation_from": src,
+        "x_direction": xdir,
+        "y_direction": ydir,
+        "spacing_px": lat.spacing_px,
+        "n_lattice": int(lat.mask.sum()),
+        "n_outside_target": int(n_out),
+        "n_failed_check": int((~keep).sum()),
+    }
+    return _build(markers, rows, target.ids[trows], target.xyz[trows], target.kind[trows], uvc, info, n_dropped, rms)
+
+
+# ----------------------------------------------------------------------------- glass field
+
+
+def _size_groups(area, spacing_hint=None):
+    """Split markers into size groups at jumps of the log area (factor >= 1.8)."""
+    la = np.log2(np.maximum(area, 1e-9))
+    o = np.argsort(la)
+    gaps = np.diff(la[o])
+    cut = np.nonzero(gaps > np.log2(1.8))[0]
+    groups = np.split(o, cut + 1)
+    return [g for g in groups if len(g)]
+
+
+def assign_glass_field(markers, target, precorrection=None, *, x_direction=(1.0, 0.0), tol: float = 0.33,
+                       check_tol: float = 0.25, mirrored: bool = False):
+    """Assign the markers of one image of the 2D glass field (H Sec. 2.5.2).
+
+    Markers are split by size (area jumps), the smallest group is class 0,
+    the others are numbered by the ratio of their lattice spacing to class
+    0's. Each class grows its own lattice; the field's +X is the lattice
+    direction nearest ``x_direction`` (the field is set up square to the
+    camera, H's normal case). The origin is class 0's upper-left dot, which
+    must be seen to be the corner; the other classes are tied to class 0's
+    centre.
+
+    Raises
+    ------
+    CorrespondenceError
+        No smallest dots, or their upper-left corner not visible, or
+        inconsistent classes.
+    """
+    name = _name(markers)
+    uv_obs, kind, area, axes, ang = _marker_arrays(markers)
+    uvc = _corrected(markers, precorrection)
+    dots = np.nonzero(kind == "dot")[0]
+    if np.any(~np.isfinite(area[dots])):
+        raise CorrespondenceError(f"{name}: marker areas missing; the glass field needs them for the size classes")
+    groups = [dots[g] for g in _size_groups(area[dots])]
+    groups = [g for g in groups if len(g) >= 6]
+    if not groups:
+        raise CorrespondenceError(f"{name}: no group of equally sized dots")
+    pitches = list((target.layout or {}).get("pitches_mm", [0.5, 1.0, 2.0]))
+    xdir = _unit(np.asarray(x_direction, dtype=np.float64))
+    img_size = _get(markers, "image_size")
+    lats = []
+    for g in groups:
+        try:
+            lat = grow_lattice(uvc[g], tol=tol)
+        except CorrespondenceError as exc:
+            raise CorrespondenceError(f"{name}: size group of {len(g)} dots: {exc}") from None
+        lats.append(lat)
+    s0 = lats[0].spacing_px
+    classes = [0]
+    for lat in lats[1:]:
+        ratio = lat.spacing_px / s0
+        c = int(np.round(np.log2(ratio / (pitches[1] / pitches[0])) + 1)) if len(pitches) > 1 else -1
+        classes.append(c)
+    if len(set(classes)) != len(classes) or any(c < 0 or c >= len(pitches) for c in classes):
+        raise CorrespondenceError(f"{name}: size groups do not match the field's classes (spacings {[l.spacing_px for l in lats]})")
+    tcls = target.classes
+    # class 0 first
+    out_rows, out_trows = [], []
+    centre_img = None
+    n_out = 0
+    class_info = {}
+    for gi, (g, lat, c) in enumerate(sorted(zip(groups, lats, classes), key=lambda t: t[2])):
+        sel = np.nonzero((tcls == c) & (target.kind == "dot"))[0]
+        nat_t, G, xy0, steps = _native(target, sel)
+        uvg = uvc[g]
+        A, b0 = _lattice_J(lat, uvg)
+        cands = _candidates(A, G, steps, x_dir=xdir, mirrored=mirrored)
+        if not cands or cands[0][0] > 40.0:
+            raise CorrespondenceError(f"{name}: class {c} lattice does not fit the field orientation")
+        B = cands[0][2]
+        placed = np.nonzero(lat.mask)[0]
+        nat = lat.pq[placed] @ B.T
+        if c == 0:
+            if gi != 0:
+                raise CorrespondenceError(f"{name}: the smallest dots (class 0) are not visible")
+            # corner: smallest native col and row (native row grows downwards in the image)
+            cmin, rmin = nat[:, 0].min(), nat[:, 1].min()
+            # is it the corner? the places left of / above it must be inside the image
+            Bi = np.linalg.inv(B.astype(float))
+            if img_size is None:
+                w, h = uv_obs.max(axis=0) + 1
+            else:
+                w, h = img_size
+            sites = lat.sites()
+            for axis_, val in ((0, cmin), (1, rmin)):
+                edge = placed[nat[:, axis_] == val]
+                for m in edge[:3]:
+                    nn = (B @ lat.pq[m]).astype(float)
+                    nn[axis_] -= 1
+                    pqo = Bi @ nn
+                    fit, _ = _local_affine(sites, uvg, tuple(np.round(pqo).astype(int)), min_pts=3, max_radius=4)
+                    if fit is None:
+                        raise CorrespondenceError(f"{name}: cannot check the corner of the smallest dots")
+                    pred_obs = fit[0] @ pqo + fit[1]
+                    if precorrection is not None:
+                        pred_obs = _uncorrect(precorrection, pred_obs)
+                    marg = 0.5 * lat.spacing_px
+                    if not (marg <= pred_obs[0] <= w - 1 - marg and marg <= pred_obs[1] <= h - 1 - marg):
+                        raise CorrespondenceError(
+                            f"{name}: the upper-left corner of the smallest dots is not visible; cannot fix the origin"
+                        )
+            nat_min = nat_t.min(axis=0)
+            o = nat_min - np.array([cmin, rmin])
+            nat_all = nat + o
+            # class 0 centre in the image (target XY of the field centre)
+            ctr_nat = (nat_t.min(axis=0) + nat_t.max(axis=0)) / 2.0
+            pq_ctr = np.linalg.solve(B.astype(float), ctr_nat - o)
+            fit, _ = _local_affine(lat.sites(), uvg, tuple(np.round(pq_ctr).astype(int)), min_pts=3, max_radius=6)
+            if fit is None:
+                raise CorrespondenceError(f"{name}: cannot locate the centre of the smallest dots")
+            centre_img = fit[0] @ pq_ctr + fit[1]
+        else:
+            if centre_img is None:
+                raise CorrespondenceError(f"{name}: class {c} seen without the smallest dots")
+            p = _place_of(centre_img, lat, uvg)
+            ctr_nat = (nat_t.min(axis=0) + nat_t.max(axis=0)) / 2.0
+            if p is None or np.max(np.abs(p - np.round(p))) > 0.3:
+                raise CorrespondenceError(f"{name}: class {c} lattice not centred on the smallest dots")
+            o = np.round(ctr_nat).astype(np.int64) - B @ np.round(p).astype(np.int64)
+            nat_all = nat + o
+        lookup = {tuple(int(x) for x in nt): int(r) for nt, r in zip(nat_t, sel)}
+        nin = 0
+        for m, nt in zip(placed, nat_all):
+            r = lookup.get(tuple(int(x) for x in nt))
+            if r is None:
+                n_out += 1
+                continue
+            out_rows.append(int(g[m]))
+            out_trows.append(r)
+            nin += 1
+        class_info[str(c)] = {"n": nin, "spacing_px": lat.spacing_px}
+    rows, trows = np.array(out_rows, np.int64), np.array(out_trows, np.int64)
+    if len(rows) < 6:
+        raise CorrespondenceError(f"{name}: only {len(rows)} markers could be assigned")
+    # global check, tolerance by class spacing: use the smallest class's step in px
+    tolpx = check_tol * s0
+    keep, rms = _drop_worst_iter(target.xyz[trows], uvc[rows], tolpx, False, max_drop=max(3, len(rows) // 5))
+    if keep.sum() < 0.8 * len(rows):
+        raise CorrespondenceError(f"{name}: {len(rows) - keep.sum()} of {len(rows)} assigned markers fail the global check")
+    n_dropped = int(len(dots) - len(rows) + (~keep).sum())
+    rows, trows = rows[keep], trows[keep]
+    info = {"target": "glass-field", "classes": class_info, "x_direction": xdir, "n_failed_check": int((~keep).sum())}
+    return _build(markers, rows, target.ids[trows], target.xyz[trows], target.kind[trows], uvc, info, n_dropped, rms)
+
+
+def _uncorrect(pre, uvc, iters=20):
+    """Invert the radial pre-correction for one or a few points (fixed point)."""
+    uvc = np.asarray(uvc, dtype=np.float64)
+    x = uvc.copy()
+    for _ in range(iters):
+        x = x + (uvc - pre.apply(x[None] if x.ndim == 1 else x).reshape(x.shape))
+    return x
+
+
+# ----------------------------------------------------------------------------- planar grids
+
+
+def assign_grid(markers, target, precorrection=None, *, tol: float = 0.33, check_tol: float = 0.25,
+                mirrored: bool = False, check: str = "poly"):
+    """Assign a planar regular or hexagonal circle grid (BoofCV layout).
+
+    The whole grid must be visible (its extent fixes the origin). Of the
+    orientations the grid's symmetry allows, the one whose target +X points
+    closest to image +u is chosen (a 180-degree symmetric grid has two
+    equally valid labellings; BoofCV resolves the same ambiguity by a rule
+    too).
+
+    Parameters
+    ----------
+    check : "poly" or "homography"
+        Global check model: cubic polynomial (absorbs lens distortion) or a
+        plane homography (for pre-corrected or distortion-free views).
+
+    Raises
+    ------
+    CorrespondenceError
+        Not all dots seen, or an extent that fits no orientation.
+    """
+    name = _name(markers)
+    uv_obs, kind, area, axes, ang = _marker_arrays(markers)
+    uvc = _corrected(markers, precorrection)
+    dots = np.nonzero(kind == "dot")[0]
+    sel = np.nonzero(target.kind == "dot")[0]
+    nat_t, G, xy0, steps = _native(target, sel)
+    try:
+        lat = grow_lattice(uvc[dots], tol=tol)
+    except CorrespondenceError as exc:
+        raise CorrespondenceError(f"{name}: {exc}") from None
+    uvd = uvc[dots]
+    A, _ = _lattice_J(lat, uvd)
+    cands = _candidates(A, G, steps, x_dir=None, mirrored=mirrored)
+    placed = np.nonzero(lat.mask)[0]
+    if len(placed) < len(sel):
+        raise CorrespondenceError(
+            f"{name}: only {len(placed)} of the grid's {len(sel)} dots found on the lattice; the whole grid must be visible"
+        )
+    tset = {tuple(int(x) for x in nt): int(r) for nt, r in zip(nat_t, sel)}
+    best = None
+    good = []
+    for metric, _, B, L in cands:
+        nat = lat.pq[placed] @ B.T
+        o = nat_t.min(axis=0) - nat.min(axis=0)
+        o2 = nat_t.max(axis=0) - nat.max(axis=0)
+        if not np.array_equal(o, o2):
+            continue
+        mapped = nat + o
+        if all(tuple(int(x) for x in m) in tset for m in mapped):
+            ex = L @ np.array([1.0, 0.0])
+            angle = float(np.degrees(np.arccos(np.clip(ex[0] / np.linalg.norm(ex), -1, 1))))
+            good.append((angle, metric, B, o))
+    if not good:
+        raise CorrespondenceError(f"{name}: the grown lattice fits the grid in no orientation")
+    good.sort(key=lambda t: (round(t[0], 3), t[1]))
+    angle, metric, B, o = good[0]
+    nat = lat.pq[placed] @ B.T + o
+    rows = dots[placed]
+    trows = np.array([tset[tuple(int(x) for x in m)] for m in nat], dtype=np.int64)
+    tolpx = check_tol * lat.spacing_px
+    if check == "homography":
+        keep, rms = _homography_check(target.xyz[trows, :2], uvc[rows], tolpx)
+    else:
+        keep, rms = _drop_worst_iter(target.xyz[trows], uvc[rows], tolpx, False, max_drop=max(3, len(rows) // 5))
+    if keep.sum() < 0.8 * len(rows):
+        raise CorrespondenceError(f"{name}: {len(rows) - keep.sum()} of {len(rows)} grid dots fail the global check")
+    n_dropped = int(len(dots) - keep.sum())
+    rows, trows = rows[keep], trows[keep]
+    info = {"target": "circle-grid", "x_angle_deg": angle, "n_orientations": len(good), "check": check}
+    return _build(markers, rows, target.ids[trows], target.xyz[trows], target.kind[trows], uvc, info, n_dropped, rms)
+
+
+def homography_residual_px(xy, uv):
+    """Residuals (px) of a least-squares plane homography xy -> uv (DLT, normalised)."""
+    import cv2
+
+    H, _ = cv2.findHomography(np.asarray(xy, np.float64), np.asarray(uv, np.float64), 0)
+    if H is None:
+        return np.full(len(xy), np.inf)
+    p = cv2.perspectiveTransform(np.asarray(xy, np.float64).reshape(-1, 1, 2), H).reshape(-1, 2)
+    return np.linalg.norm(p - uv, axis=1)
+
+
+def _homography_check(xy, uv, tol_px):
+    keep = np.ones(len(xy), dtype=bool)
+    for _ in range(len(xy)):
+        r = homography_residual_px(xy[keep], uv[keep])
+        if r.max() <= tol_px:
+            break
+        idx = np.nonzero(keep)[0]
+        keep[idx[np.argmax(r)]] = False
+    r = homography_residual_px(xy[keep], uv[keep])
+    return keep, float(np.sqrt(np.mean(r ** 2)))
+
+
+# ----------------------------------------------------------------------------- dispatch
+
+
+def assign(markers, target, precorrection=None, **options) -> Correspondences:
+    """Assign one image's markers to ``target`` ids and nominal coordinates.
+
+    Dispatches on the target's generator: stepped field, glass field or
+    planar circle grid (see the functions of this module).
+
+    Raises
+    ------
+    CorrespondenceError
+        The assignment cannot be made safely; the message names the image.
+    """
+    gen = (getattr(target, "layout", None) or {}).get("generator", getattr(target, "name", ""))
+    if gen == "stepped-field":
+        return assign_stepped_field(markers, target, precorrection, **options)
+    if gen == "glass-field":
+        return assign_glass_field(markers, target, precorrection, **options)
+    if gen == "circle-grid":
+        return assign_grid(markers, target, precorrection, **options)
+    raise InputError(f"assign: target {getattr(target, 'name', target)!r} has no lattice assignment")
