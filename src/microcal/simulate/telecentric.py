@@ -1,0 +1,565 @@
+"""Simulated telecentric micro-vision bench (Q Sec. IV): ball silhouettes, sensor, stages, manipulator and capture plans.
+
+Everything that a real bench would give its defaults from is named here with
+its source.  The renderer draws backlit ball silhouettes through a
+:class:`~microcal.camera.telecentric.TelecentricCamera`: orthographic, so a
+sphere's outline is the circle of its radius about its centre in the camera's
+XY plane, mapped to an ellipse by the affine intrinsics (Q Eq. 13).  Each
+pixel's value is the analytic area coverage of the blurred silhouette: the
+signed distance of the pixel centre to the outline, divided by
+``sqrt(sigma_psf**2 + 1/12)`` (the Gaussian PSF and the pixel's box, whose
+projection on the edge normal has variance 1/12 for every edge direction),
+through the normal CDF.  The PSF's sigma grows with the distance from the
+focus plane (Q Sec. II.B).  Sensor noise (shot, read, 8-bit quantisation,
+saturation) comes from a seeded numpy Generator.
+
+World frame: camera 1's frame with its focus stage at 0 (Q Sec. III.D), in
+micrometres.  Each camera's focus plane at stage position 0 passes through
+the world origin; moving the stage by ``l`` moves the camera by
+``l * focus_axis`` (see :class:`TelecentricCamera`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+from scipy.special import ndtr
+
+from ..camera.telecentric import TelecentricCamera
+from ..errors import InputError
+from ..geometry import euler_to_matrix
+from ..targets.balls import OneBall, TwoBall
+
+__all__ = [
+    "Sensor",
+    "Aperture",
+    "APERTURES",
+    "SENSOR",
+    "ESW_THRESHOLD_PX",
+    "TABLE1_VECTORS_UM",
+    "default_cameras",
+    "render_balls",
+    "make_move_and_grab",
+    "simulate_telecentric",
+    "presets_summary",
+    "true_dof_um",
+]
+
+#: Q Sec. IV.B: maximum acceptable blur circle 40 um on the CCD = 11.6 px.
+ESW_THRESHOLD_PX = 11.6
+
+#: Q Table I, the eight manipulator moves (um, manipulator frame).
+TABLE1_VECTORS_UM = np.array(
+    [
+        [-387, -1013, -1125],
+        [-93, -1209, 93],
+        [-744, 1302, -744],
+        [-97, -307, 1084],
+        [-269, -995, 659],
+        [-1110, -222, 0],
+        [-12, 2361, -1836],
+        [-321, -1786, 0],
+    ],
+    dtype=np.float64,
+)
+
+
+@dataclass(frozen=True)
+class Sensor:
+    """An 8-bit machine-vision sensor.
+
+    Defaults: Q Sec. IV.A, Basler piA2400-17gm: 2456 x 2058 px, 3.45 um
+    pitch (Sony ICX625).  Full well about 10 000 e- and read noise about
+    2 DN at 8 bit: issue 3 "Defaults are a real bench's" (the ICX625's
+    datasheet full well is ~10 ke- at the camera's gain).  Backlight level
+    80 % of full scale (exposure set below saturation, usual practice), ball
+    (stray light on the dark side of the silhouette) 6 %, vignetting 3 %
+    from centre to corner ("illumination non-uniformity of a few percent",
+    issue 3).
+    """
+
+    width: int = 2456
+    height: int = 2058
+    pixel_pitch_um: float = 3.45
+    full_well_e: float = 10000.0
+    read_noise_dn: float = 2.0
+    bits: int = 8
+    background: float = 0.80
+    ball_level: float = 0.06
+    shading: float = 0.03
+
+    @property
+    def image_size(self) -> tuple[int, int]:
+        return (self.width, self.height)
+
+
+SENSOR = Sensor()
+
+
+@dataclass(frozen=True)
+class Aperture:
+    """Blur of one aperture setting: ``sigma(dz) = sqrt(sigma_min**2 + (k dz)**2)`` px.
+
+    ``k`` (px of sigma per um of defocus) is the geometric blur-circle growth
+    ``2 NA |dz| M / pitch / 4`` folded into one number; ``sigma_min`` is the
+    least blur circle (Q Sec. II.B).
+    """
+
+    name: str
+    k_px_per_um: float
+    sigma_min_px: float
+
+    def sigma_px(self, defocus_um):
+        """PSF sigma (px) at a distance ``defocus_um`` from the focus plane."""
+        d = np.asarray(defocus_um, dtype=np.float64)
+        return np.sqrt(self.sigma_min_px**2 + (self.k_px_per_um * d) ** 2)
+
+    def true_dof_um(self, threshold_px: float = ESW_THRESHOLD_PX) -> float:
+        """Length of the focus range with ESW = 4 sigma <= ``threshold_px``."""
+        s = threshold_px / 4.0
+        if s <= self.sigma_min_px:
+            return 0.0
+        return 2.0 * math.sqrt(s * s - self.sigma_min_px**2) / self.k_px_per_um
+
+
+#: Least blur circle sigma 1.0 px (ESW 4 px at best focus): Q IV.A's optical
+#: resolution 2.5 um is 0.72 px at x1.0; with the pixel's own spread and
+#: residual aberration a best-focus edge of ~4 px ESW, about a third of
+#: Phi_t, is what a x1.0 telecentric lens gives.
+SIGMA_MIN_PX = 1.0
+
+
+def _aperture_for_dof(name: str, dof_um: float) -> Aperture:
+    s = ESW_THRESHOLD_PX / 4.0
+    k = math.sqrt(s * s - SIGMA_MIN_PX**2) / (dof_um / 2.0)
+    return Aperture(name, k, SIGMA_MIN_PX)
+
+
+#: Aperture presets chosen so the true DOF at ESW <= 11.6 px is Q Sec. IV.B's
+#: 450, 550 and 950 um for aperture sizes 1 > 2 > 3 (NA about 0.085, 0.07, 0.04).
+APERTURES = {
+    "1": _aperture_for_dof("1", 450.0),
+    "2": _aperture_for_dof("2", 550.0),
+    "3": _aperture_for_dof("3", 950.0),
+}
+
+
+def true_dof_um(aperture: str, threshold_px: float = ESW_THRESHOLD_PX) -> float:
+    """True DOF (um) of an aperture preset."""
+    return APERTURES[str(aperture)].true_dof_um(threshold_px)
+
+
+def default_cameras(sensor: Sensor = SENSOR) -> dict[int, TelecentricCamera]:
+    """The two cameras of Q Sec. IV.
+
+    Intrinsics: Q Sec. IV.D (alpha1 = 0.286505, beta1 = 0.287274,
+    gamma1 = 0.000583377; alpha2 = 0.287571, beta2 = 0.287516,
+    gamma2 = 0.000187692 px/um).  Image offsets: Q Sec. IV.C
+    ([0.000860294, -0.00359510] and [-0.000154902, 0.000296078] px/um).
+    Rotation of camera 2: Q Sec. IV.E, omega = 91.0107, phi = -0.167998,
+    kappa = -90.6705 degrees, ``R = Rz(kappa) Ry(phi) Rx(omega)``.
+    ``u0, v0``: the sensor centre (the world origin images there).
+    """
+    c = ((sensor.width - 1) / 2.0, (sensor.height - 1) / 2.0)
+    R2 = euler_to_matrix(np.radians([91.0107, -0.167998, -90.6705]), "xyz")
+    cam1 = TelecentricCamera(0.286505, 0.287274, 0.000583377, c[0], c[1], np.eye(3), [0.000860294, -0.00359510], sensor.image_size)
+    cam2 = TelecentricCamera(0.287571, 0.287516, 0.000187692, c[0], c[1], R2, [-0.000154902, 0.000296078], sensor.image_size)
+    return {1: cam1, 2: cam2}
+
+
+# ----------------------------------------------------------------------
+# rendering
+
+
+def _ball_coverage(cam, centre_um, radius_um, focus_um, sigma_px, x0, y0, w, h):
+    """Blurred, area-integrated coverage of one ball in the ROI (h, w), or None if far away."""
+    c = cam.project(np.asarray(centre_um, float), focus_um)
+    K = cam.K
+    Kinv = np.linalg.inv(K)
+    # extent of the ellipse: |K q| for |q| = r, max over directions
+    smax = np.linalg.svd(K, compute_uv=False)[0]
+    reach = radius_um * smax + 7.0 * math.sqrt(sigma_px**2 + 1 / 12.0) + 2.0
+    bx0 = max(int(math.floor(c[0] - reach)), x0)
+    bx1 = min(int(math.ceil(c[0] + reach)) + 1, x0 + w)
+    by0 = max(int(math.floor(c[1] - reach)), y0)
+    by1 = min(int(math.ceil(c[1] + reach)) + 1, y0 + h)
+    if bx0 >= bx1 or by0 >= by1:
+        return None
+    du = np.arange(bx0, bx1, dtype=np.float64) - c[0]
+    dv = np.arange(by0, by1, dtype=np.float64) - c[1]
+    # q = Kinv @ (p - c): q_x = a*du + b*dv, q_y = d*dv
+    qx = Kinv[0, 0] * du[None, :] + Kinv[0, 1] * dv[:, None]
+    qy = np.broadcast_to(Kinv[1, 1] * dv[:, None], qx.shape)
+    rq = np.hypot(qx, qy)
+    rq = np.maximum(rq, 1e-12)
+    f = rq - radius_um
+    # |grad_p f| = |Kinv^T q_hat|
+    gx = Kinv[0, 0] * qx / rq
+    gy = (Kinv[0, 1] * qx + Kinv[1, 1] * qy) / rq
+    d_px = f / np.hypot(gx, gy)
+    cov = ndtr(-d_px / math.sqrt(sigma_px**2 + 1.0 / 12.0))
+    return (by0 - y0, by1 - y0, bx0 - x0, bx1 - x0), cov
+
+
+def render_balls(
+    cam: TelecentricCamera,
+    balls,
+    focus_um: float,
+    aperture: Aperture,
+    *,
+    sensor: Sensor = SENSOR,
+    rng: np.random.Generator | None = None,
+    roi=None,
+    noise: bool = True,
+) -> np.ndarray:
+    """Render backlit ball silhouettes.
+
+    Parameters
+    ----------
+    cam : TelecentricCamera
+    balls : sequence of (centre_um (3,), radius_um)
+        World-frame ball centres and radii.
+    focus_um : float
+        Actual focus-stage position.
+    aperture : Aperture
+        Blur model.
+    sensor : Sensor
+    rng : numpy.random.Generator, optional
+        Noise source; required when ``noise`` is True.
+    roi : (x0, y0, w, h), optional
+        Sensor window to read out (default: the full sensor).
+    noise : bool
+        False gives the noiseless float image scaled to DN (for tests).
+
+    Returns
+    -------
+    (h, w) uint8 image (float64 when ``noise`` is False).
+    """
+    x0, y0, w, h = (0, 0, sensor.width, sensor.height) if roi is None else (int(v) for v in roi)
+    if w <= 0 or h <= 0:
+        raise InputError(f"roi: expected a positive width and height, got {roi!r}")
+    # illumination with vignetting
+    cx, cy = (sensor.width - 1) / 2.0, (sensor.height - 1) / 2.0
+    rmax2 = cx * cx + cy * cy
+    u = (np.arange(x0, x0 + w, dtype=np.float64) - cx) ** 2
+    v = (np.arange(y0, y0 + h, dtype=np.float64) - cy) ** 2
+    bg = sensor.background * (1.0 - sensor.shading * (v[:, None] + u[None, :]) / rmax2)
+    clear = np.ones((h, w))
+    for centre, radius in balls:
+        depth = float(cam.depth(np.asarray(centre, float), focus_um))
+        sigma = float(aperture.sigma_px(depth))
+        res = _ball_coverage(cam, centre, float(radius), focus_um, sigma, x0, y0, w, h)
+        if res is None:
+            continue
+        (r0, r1, c0, c1), cov = res
+        clear[r0:r1, c0:c1] *= 1.0 - cov
+    frac = sensor.ball_level + (bg - sensor.ball_level) * clear
+    full = float(2**sensor.bits - 1)
+    if not noise:
+        return frac * full
+    if rng is None:
+        raise InputError("rng: a numpy Generator is needed to render sensor noise")
+    e = frac * sensor.full_well_e
+    # shot noise (Gaussian approximation of Poisson: every pixel holds > 500 e-)
+    e = e + np.sqrt(e) * rng.standard_normal(e.shape)
+    dn = e * (full / sensor.full_well_e) + sensor.read_noise_dn * rng.standard_normal(e.shape)
+    return np.clip(np.rint(dn), 0, full).astype(np.uint8 if sensor.bits <= 8 else np.uint16)
+
+
+def make_move_and_grab(cam, balls, aperture, *, seed=0, sensor: Sensor = SENSOR, roi=None, stage_sigma_um=1.0):
+    """A simulated focus stage + camera: ``move_and_grab(focus_um) -> image``.
+
+    Each call moves the stage to the commanded position (plus a repeatability
+    error of ``stage_sigma_um``, issue 3: "stage repeatability of about
+    1 um") and grabs a noisy image.  The closure counts its calls in
+    ``move_and_grab.calls``.
+    """
+    rng = np.random.default_rng(seed)
+
+    def move_and_grab(focus_um: float) -> np.ndarray:
+        move_and_grab.calls += 1
+        actual = float(focus_um) + stage_sigma_um * rng.standard_normal()
+        return render_balls(cam, balls, actual, aperture, sensor=sensor, rng=rng, roi=roi)
+
+    move_and_grab.calls = 0
+    return move_and_grab
+
+
+def presets_summary() -> dict:
+    """Aperture presets and sensor, for ``microcal info``."""
+    return {
+        "sensor": asdict(SENSOR),
+        "esw_threshold_px": ESW_THRESHOLD_PX,
+        "apertures": {
+            k: {"k_px_per_um": a.k_px_per_um, "sigma_min_px": a.sigma_min_px, "true_dof_um": a.true_dof_um()} for k, a in APERTURES.items()
+        },
+    }
+
+
+# ----------------------------------------------------------------------
+# capture plan
+
+
+@dataclass
+class _Plan:
+    """Numbers of one capture plan (full or quick)."""
+
+    one_ball: OneBall
+    two_ball: TwoBall
+    measure_radius_um: float
+    sweep_half_um: float
+    sweep_step_um: float
+    offset_half_um: float
+    offset_step_um: float
+    n_attitudes: int
+    crop: bool
+    jacobian_cube_um: float = 700.0
+    table1: np.ndarray = field(default_factory=lambda: TABLE1_VECTORS_UM.copy())
+
+
+def _plan(quick: bool) -> _Plan:
+    if not quick:
+        # Q IV.B: sweep -1000..+1000 um in 50 um steps; Q IV.C: -400..+400 in 50 um
+        # steps; Q IV.E: 7 attitudes (we take 8); measure ball 3 mm (ours:
+        # Q does not give it; the largest that keeps every Table I position in
+        # both fields of view).
+        return _Plan(OneBall(3175.0), TwoBall(), 1500.0, 1000.0, 50.0, 400.0, 50.0, 8, False)
+    # quick: sensor windows (ROI readout) around the balls, smaller balls,
+    # the same cameras, optics, noise and Table I moves.
+    return _Plan(OneBall(1000.0), TwoBall(1000.0, 750.0), 600.0, 700.0, 50.0, 400.0, 100.0, 7, True)
+
+
+def _roi_for(cams_imgs, sensor: Sensor, margin_px: float):
+    """Bounding window (x0, y0, w, h) of ellipses given as (centre_px, radius_px)."""
+    lo = np.array([np.inf, np.inf])
+    hi = -lo
+    for c, r in cams_imgs:
+        lo = np.minimum(lo, np.asarray(c) - r - margin_px)
+        hi = np.maximum(hi, np.asarray(c) + r + margin_px)
+    x0 = int(max(0, math.floor(lo[0])))
+    y0 = int(max(0, math.floor(lo[1])))
+    x1 = int(min(sensor.width, math.ceil(hi[0]) + 1))
+    y1 = int(min(sensor.height, math.ceil(hi[1]) + 1))
+    return (x0, y0, x1 - x0, y1 - y0)
+
+
+def _attitudes(rng, n, L, r1, r2, cams, sensor):
+    """Unit directions of the two-ball axis that both cameras can use (depth and field)."""
+    out = []
+    z2 = cams[2].R[2]
+    half = np.array([sensor.width, sensor.height]) / 2.0 - 40.0
+    tries = 0
+    while len(out) < n:
+        tries += 1
+        if tries > 100000:
+            raise InputError("two-ball plan: no attitude fits both fields of view; use smaller balls")
+        d = rng.standard_normal(3)
+        d /= np.linalg.norm(d)
+        if d[2] < 0:
+            d = -d
+        dz1, dz2 = abs(d[2]), abs(d @ z2)
+        if not (0.3 <= dz1 <= 0.8 and 0.3 <= dz2 <= 0.8):
+            continue
+        if any(abs(d @ o) > 0.97 for o in out):
+            continue
+        ok = True
+        for cam in cams.values():
+            J = cam.J
+            for sgn in (-1, 1):
+                pa = J @ (-0.5 * L * d)
+                pb = J @ (0.5 * L * d)
+                ext = np.abs(np.array([pa, pb])) + np.array([[r1], [r2]]) * cam.alpha
+                if np.any(ext > half):
+                    ok = False
+        if ok:
+            out.append(d)
+    return out
+
+
+def simulate_telecentric(out_dir, seed: int = 0, quick: bool = False, *, sensor: Sensor = SENSOR, progress=None) -> Path:
+    """Write a simulated telecentric dataset (images, dataset.json, truth.json).
+
+    The plan follows Q Sec. IV: camera 1 focus sweeps at the three aperture
+    presets (-1000..+1000 um about the focus in 50 um steps, Q IV.B); offset
+    sweeps of both cameras at aperture 3 (-400..+400 um in 50 um steps,
+    Q IV.C); one intrinsics image per camera at best focus (Q IV.D); the
+    two-ball object at 8 attitudes, each camera focused on each ball
+    (Q IV.E); a ball on the manipulator moved by Q Table I's eight vectors
+    (Q IV.F) and, for the active-motion baseline, through the eight corners
+    of a +-700 um cube (Q IV.E's "translated for 8 times").  Stage and
+    manipulator repeatability 1 um (issue 3), autofocus error 2 um, manual
+    focus error of the sweeps' start 30 um (a hand-focused start, Q IV.B).
+
+    ``quick=True`` keeps the cameras, optics, noise and moves, but reads out
+    sensor windows around smaller balls (one-ball r = 1000 um, two-ball
+    1000 + 750 um, measure ball 600 um), sweeps -700..+700 um and the offset
+    -400..+400 um in 100 um steps, and takes 7 attitudes.
+
+    Parameters
+    ----------
+    out_dir : path
+        Folder to write (created).
+    seed : int
+        Seed of every random number; the same seed gives identical files.
+    quick : bool
+    sensor : Sensor
+    progress : callable(str), optional
+
+    Returns
+    -------
+    Path of the dataset folder.
+    """
+    from ..io import write_dataset, write_image, write_json
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(seed)
+    plan = _plan(quick)
+    cams = default_cameras(sensor)
+    ap3 = APERTURES["3"]
+    stage_sigma = 1.0  # issue 3: stage repeatability about 1 um
+    manip_sigma = 1.0  # Q IV.A: manipulator resolution 1 um
+    af_sigma = 2.0
+    images: list[dict] = []
+    truth_images: list[dict] = []
+    say = progress or (lambda s: None)
+
+    def focus_cmd(cam, X):
+        return float(np.rint(cam.focus_for(X) + af_sigma * rng.standard_normal()))
+
+    def shoot(name, cam_id, balls, focus_cmd_um, aperture, record, margin_px=30.0):
+        cam = cams[cam_id]
+        actual = focus_cmd_um + stage_sigma * rng.standard_normal()
+        roi = None
+        if plan.crop:
+            ell = []
+            for c, r in balls:
+                depth = float(cam.depth(np.asarray(c), actual))
+                s = float(aperture.sigma_px(depth))
+                ell.append((cam.project(np.asarray(c), actual), r * np.linalg.svd(cam.K, compute_uv=False)[0] + 5 * s))
+            roi = _roi_for(ell, sensor, margin_px)
+        img = render_balls(cam, balls, actual, aperture, sensor=sensor, rng=rng, roi=roi)
+        write_image(out / name, img)
+        rec = {"path": name, "camera_id": cam_id, "focus_um": focus_cmd_um, "aperture": aperture.name, **record}
+        if roi is not None:
+            rec["roi_px"] = [roi[0], roi[1]]
+        images.append(rec)
+        truth_images.append(
+            {
+                "path": name,
+                "camera_id": cam_id,
+                "focus_um_actual": actual,
+                "ball_centres_um": [list(map(float, c)) for c, _ in balls],
+                "radii_um": [float(r) for _, r in balls],
+                "centres_px": [cam.project(np.asarray(c), actual).tolist() for c, _ in balls],
+                "depth_um": [float(cam.depth(np.asarray(c), actual)) for c, _ in balls],
+                "psf_sigma_px": [float(aperture.sigma_px(cam.depth(np.asarray(c), actual))) for c, _ in balls],
+            }
+        )
+
+    # -- one-ball object near the world origin -------------------------
+    rb = plan.one_ball.radius_um
+    ball0 = np.array([35.0, -22.0, 12.0])
+    cam1 = cams[1]
+    l_true = cam1.focus_for(ball0)
+    steps = np.arange(-plan.sweep_half_um, plan.sweep_half_um + 1e-9, plan.sweep_step_um)
+    manual = 30.0 * rng.standard_normal()
+    start = float(np.rint(l_true + manual))
+    for ap_name, ap in APERTURES.items():
+        say(f"focus sweep, aperture {ap_name}")
+        for i, s in enumerate(steps):
+            shoot(f"sweep_a{ap_name}_{i:03d}.png", 1, [(ball0, rb)], start + float(s), ap, {"role": "focus-sweep", "ball": "one"})
+    # -- offset sweeps + intrinsics, both cameras, aperture 3 -------------
+    offs = np.arange(-plan.offset_half_um, plan.offset_half_um + 1e-9, plan.offset_step_um)
+    for cid, cam in cams.items():
+        say(f"offset sweep, camera {cid}")
+        af = focus_cmd(cam, ball0)
+        for i, s in enumerate(offs):
+            shoot(f"offset_c{cid}_{i:03d}.png", cid, [(ball0, rb)], af + float(s), ap3, {"role": "offset-sweep", "ball": "one"})
+        shoot(f"intrinsics_c{cid}.png", cid, [(ball0, rb)], focus_cmd(cam, ball0), ap3, {"role": "intrinsics", "ball": "one"})
+    # -- two-ball object ----------------------------------------------------
+    tb = plan.two_ball
+    L = tb.L_b
+    dirs = _attitudes(rng, plan.n_attitudes, L, tb.r1_um, tb.r2_um, cams, sensor)
+    two_truth = []
+    say("two-ball attitudes")
+    for k, d in enumerate(dirs):
+        mid = rng.uniform(-150.0, 150.0, 3)
+        A = mid - 0.5 * L * d
+        B = mid + 0.5 * L * d
+        balls = [(A, tb.r1_um), (B, tb.r2_um)]
+        for cid, cam in cams.items():
+            for name, X in (("A", A), ("B", B)):
+                shoot(
+                    f"twoball_c{cid}_att{k}_{name}.png",
+                    cid,
+                    balls,
+                    focus_cmd(cam, X),
+                    ap3,
+                    {"role": "two-ball", "ball": name, "attitude": k},
+                    margin_px=40.0,
+                )
+        two_truth.append({"attitude": k, "A_um": A.tolist(), "B_um": B.tolist(), "dP_c1_um": (B - A).tolist(), "dP_c2_um": (cams[2].R @ (B - A)).tolist()})
+    # -- manipulator moves ------------------------------------------------
+    rm = plan.measure_radius_um
+    table = plan.table1
+    cum = np.vstack([np.zeros(3), np.cumsum(table, axis=0)])
+    home = -0.5 * (cum.min(axis=0) + cum.max(axis=0))
+    # manipulator frame {M}: mounted at a small rotation to camera 1 (hand set-up)
+    R_w_m = euler_to_matrix(np.radians([0.8, -0.5, 1.2]), "xyz")
+    cube = plan.jacobian_cube_um * np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=float)
+    manip = {}
+    for set_name, cmd in (("jacobian", np.vstack([np.zeros(3), cube])), ("table1", cum)):
+        say(f"manipulator moves ({set_name})")
+        actual = cmd + manip_sigma * rng.standard_normal(cmd.shape)
+        world = (home + actual) @ R_w_m.T
+        manip[set_name] = {"commanded_um": cmd.tolist(), "actual_um": actual.tolist(), "centres_world_um": world.tolist()}
+        for i, Xw in enumerate(world):
+            for cid, cam in cams.items():
+                shoot(
+                    f"measure_{set_name}_{i:02d}_c{cid}.png",
+                    cid,
+                    [(Xw, rm)],
+                    focus_cmd(cam, Xw),
+                    ap3,
+                    {"role": "measure", "ball": "measure", "move_set": set_name, "position": i, "move_um": cmd[i].tolist()},
+                )
+    # -- write -------------------------------------------------------------
+    balls_meta = {
+        "one_ball": plan.one_ball.to_dict(),
+        "two_ball": tb.to_dict(),
+        "measure_ball": OneBall(rm).to_dict(),
+    }
+    manifest = {
+        "kind": "telecentric",
+        "target": "balls",
+        "camera": {"pixel_pitch_um": sensor.pixel_pitch_um, "image_size": [sensor.width, sensor.height], "magnification": 1.0},
+        "balls": balls_meta,
+        "esw_threshold_px": ESW_THRESHOLD_PX,
+        "images": images,
+    }
+    R21 = cams[2].R @ cams[1].R.T
+    truth = {
+        "seed": int(seed),
+        "quick": bool(quick),
+        "cameras": {str(k): c.to_dict() for k, c in cams.items()},
+        "offsets_px_per_um": {str(k): c.offset.tolist() for k, c in cams.items()},
+        "rotation": {"R_c2_c1": R21.tolist(), "euler_deg": [91.0107, -0.167998, -90.6705], "convention": "xyz"},
+        "apertures": {
+            k: {"k_px_per_um": a.k_px_per_um, "sigma_min_px": a.sigma_min_px, "dof_um": a.true_dof_um()} for k, a in APERTURES.items()
+        },
+        "dof_um": {k: a.true_dof_um() for k, a in APERTURES.items()},
+        "best_focus_um": {"one_ball_camera_1": l_true},
+        "balls": balls_meta,
+        "one_ball_centre_um": ball0.tolist(),
+        "two_ball": two_truth,
+        "manipulator": {"home_um": home.tolist(), "R_world_manipulator": R_w_m.tolist(), **manip},
+        "sensor": asdict(sensor),
+        "images": truth_images,
+    }
+    write_json(out / "truth.json", truth)
+    write_dataset(out, manifest)
+    return out
