@@ -1,0 +1,484 @@
+"""The least-squares solver of every perspective calibration: residuals, the
+analytic sparse Jacobian, scipy's trust-region solve and its result object.
+
+The camera is the pinhole model of docs/api.md (``x_cam = R (X - C)``,
+OpenCV forward distortion on normalised coordinates, ``u = cx xd + s yd +
+hx``, ``v = cy yd + hy``).  Optionally each marker is projected as the conic
+outline of its circle (radius ``rho`` in the plane ``Z = const`` through the
+marker) and the *centre of that ellipse* is compared with the detection
+(:mod:`microcal.calibrate.conic` explains the model).  The Jacobian is
+derived analytically here (checked against finite differences in
+tests/calibrate/test_bundle.py).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.optimize import least_squares
+from scipy.spatial.transform import Rotation
+
+from microcal.calibrate.params import CameraState, ParamLayout
+from microcal.errors import InputError
+
+__all__ = [
+    "rotation_and_jr",
+    "project_state",
+    "Observations",
+    "BundleResult",
+    "solve_bundle",
+    "inner_constraint_basis",
+]
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    """(..., 3) -> (..., 3, 3) cross-product matrices."""
+    z = np.zeros(v.shape[:-1])
+    return np.stack(
+        [
+            np.stack([z, -v[..., 2], v[..., 1]], -1),
+            np.stack([v[..., 2], z, -v[..., 0]], -1),
+            np.stack([-v[..., 1], v[..., 0], z], -1),
+        ],
+        -2,
+    )
+
+
+def rotation_and_jr(rvecs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rotation matrices and right Jacobians of SO(3) for Rodrigues vectors.
+
+    ``R(w + d) v ~ R(w) v - R(w) [v]x Jr(w) d``.
+
+    Parameters
+    ----------
+    rvecs : (M, 3) ndarray
+
+    Returns
+    -------
+    R : (M, 3, 3) ndarray
+    Jr : (M, 3, 3) ndarray
+    """
+    rvecs = np.asarray(rvecs, float).reshape(-1, 3)
+    R = Rotation.from_rotvec(rvecs).as_matrix().reshape(-1, 3, 3)
+    th = np.linalg.norm(rvecs, axis=1)
+    W = _skew(rvecs)
+    W2 = W @ W
+    small = th < 1e-6
+    ths = np.where(small, 1.0, th)
+    a = np.where(small, 0.5 - th**2 / 24.0, (1 - np.cos(ths)) / ths**2)
+    b = np.where(small, 1.0 / 6.0 - th**2 / 120.0, (ths - np.sin(ths)) / ths**3)
+    Jr = np.eye(3)[None] - a[:, None, None] * W + b[:, None, None] * W2
+    return R, Jr
+
+
+def project_state(
+    state: CameraState,
+    img: np.ndarray,
+    X: np.ndarray,
+    rho: np.ndarray | None = None,
+    jac: bool = False,
+):
+    """Project world points seen by images ``img`` with the cameras of ``state``.
+
+    Parameters
+    ----------
+    state : CameraState
+    img : (n,) int
+        Image index of each observation.
+    X : (n, 3) ndarray
+        World points in mm.
+    rho : (n,) ndarray or None
+        Circle radius (mm) per observation for the conic model; 0 or None
+        gives the projection of the point itself.
+    jac : bool
+        Also return the Jacobian blocks.
+
+    Returns
+    -------
+    uv : (n, 2) ndarray
+    blocks : dict, only if ``jac``
+        ``"intrinsics"`` (n, 2, 5) [cx, cy, hx, hy, s], ``"distortion"``
+        (n, 2, 6) [k1..k4, p1, p2], ``"pose"`` (n, 2, 6) [rvec, C],
+        ``"points"`` (n, 2, 3).
+    """
+    img = np.asarray(img, int)
+    X = np.asarray(X, float)
+    n = X.shape[0]
+    Rm, Jr = rotation_and_jr(state.rvecs)
+    R = Rm[img]
+    d = X - state.C[img]
+    c = np.einsum("nij,nj->ni", R, d)
+    if rho is None:
+        rho = np.zeros(n)
+    rho = np.asarray(rho, float)
+    a = rho[:, None] * R[:, :, 0]
+    b = rho[:, None] * R[:, :, 1]
+    # centre of the projected circle outline (pole of the line at infinity
+    # of the dual conic a a^T + b b^T - c c^T); rho = 0 gives -c c_z
+    m = a * a[:, 2:3] + b * b[:, 2:3] - c * c[:, 2:3]
+    mz = m[:, 2]
+    x = m[:, 0] / mz
+    y = m[:, 1] / mz
+    k = np.zeros(4)
+    k[: state.k.size] = state.k
+    p1, p2 = (state.t if state.t.size == 2 else np.zeros(2))
+    r2 = x * x + y * y
+    g = 1 + r2 * (k[0] + r2 * (k[1] + r2 * (k[2] + r2 * k[3])))
+    xd = x * g + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+    yd = y * g + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+    cx, cy, hx, hy, s = state.intrinsics
+    uv = np.stack([cx * xd + s * yd + hx, cy * yd + hy], -1)
+    if not jac:
+        return uv
+    gp = k[0] + r2 * (2 * k[1] + r2 * (3 * k[2] + r2 * 4 * k[3]))
+    # d(xd, yd)/d(x, y)
+    Dxy = np.empty((n, 2, 2))
+    Dxy[:, 0, 0] = g + 2 * x * x * gp + 2 * p1 * y + 6 * p2 * x
+    Dxy[:, 0, 1] = 2 * x * y * gp + 2 * p1 * x + 2 * p2 * y
+    Dxy[:, 1, 0] = 2 * x * y * gp + 2 * p1 * x + 2 * p2 * y
+    Dxy[:, 1, 1] = g + 2 * y * y * gp + 6 * p1 * y + 2 * p2 * x
+    A = np.zeros((n, 2, 2))
+    A[:, 0, 0] = cx
+    A[:, 0, 1] = s
+    A[:, 1, 1] = cy
+    Jint = np.zeros((n, 2, 5))
+    Jint[:, 0, 0] = xd
+    Jint[:, 1, 1] = yd
+    Jint[:, 0, 2] = 1
+    Jint[:, 1, 3] = 1
+    Jint[:, 0, 4] = yd
+    Jdd = np.zeros((n, 2, 6))
+    rp = np.ones(n)
+    for i in range(4):
+        rp = rp * r2
+        Jdd[:, 0, i] = x * rp
+        Jdd[:, 1, i] = y * rp
+    Jdd[:, 0, 4] = 2 * x * y
+    Jdd[:, 1, 4] = r2 + 2 * y * y
+    Jdd[:, 0, 5] = r2 + 2 * x * x
+    Jdd[:, 1, 5] = 2 * x * y
+    Jdist = np.einsum("nij,njk->nik", A, Jdd)
+    # d(x, y)/dm
+    Dm = np.zeros((n, 2, 3))
+    Dm[:, 0, 0] = 1 / mz
+    Dm[:, 0, 2] = -x / mz
+    Dm[:, 1, 1] = 1 / mz
+    Dm[:, 1, 2] = -y / mz
+    G = np.einsum("nij,njk,nkl->nil", A, Dxy, Dm)  # d uv / d m  (n,2,3)
+    eye = np.eye(3)[None]
+    e3 = np.array([0.0, 0.0, 1.0])
+    dm_dc = -(c[:, 2, None, None] * eye + c[:, :, None] * e3[None, None, :])
+    dm_da = a[:, 2, None, None] * eye + a[:, :, None] * e3[None, None, :]
+    dm_db = b[:, 2, None, None] * eye + b[:, :, None] * e3[None, None, :]
+    JrI = Jr[img]
+    dc_dw = -np.einsum("nij,njk,nkl->nil", R, _skew(d), JrI)
+    ex = np.zeros((n, 3))
+    ex[:, 0] = 1.0
+    ey = np.zeros((n, 3))
+    ey[:, 1] = 1.0
+    da_dw = -rho[:, None, None] * np.einsum("nij,njk,nkl->nil", R, _skew(ex), JrI)
+    db_dw = -rho[:, None, None] * np.einsum("nij,njk,nkl->nil", R, _skew(ey), JrI)
+    dm_dw = dm_dc @ dc_dw + dm_da @ da_dw + dm_db @ db_dw
+    dm_dX = dm_dc @ R
+    Jpose = np.concatenate([G @ dm_dw, -(G @ dm_dX)], axis=2)
+    Jpts = G @ dm_dX
+    return uv, {"intrinsics": Jint, "distortion": Jdist, "pose": Jpose, "points": Jpts}
+
+
+def inner_constraint_basis(X0: np.ndarray) -> np.ndarray:
+    """(3P, 7) basis of the similarity modes (translation, rotation, scale)
+    of a point set, for the free-network datum of a joint adjustment."""
+    X0 = np.asarray(X0, float)
+    P = X0.shape[0]
+    Xc = X0 - X0.mean(0)
+    sc = np.sqrt((Xc**2).sum() / P)
+    Xc = Xc / max(sc, 1e-12)
+    B = np.zeros((P, 3, 7))
+    B[:, :, :3] = np.eye(3)[None]
+    B[:, :, 3:6] = -_skew(Xc)  # d(w x X)/dw = -[X]x
+    B[:, :, 6] = Xc
+    B = B.reshape(3 * P, 7)
+    q, _ = np.linalg.qr(B)
+    return q
+
+
+@dataclass
+class Observations:
+    """2D observations of field points.
+
+    Attributes
+    ----------
+    img : (n,) int
+        Image (camera) index.
+    pt : (n,) int
+        Index into the point table.
+    uv : (n, 2) float
+        Observed image points (px).
+    points : (P, 3) float
+        Field coordinates (mm): fixed, or the start of refined points.
+    rho : (P,) float or None
+        Circle radius (mm) per point for the conic model (0 = plain point).
+    weight : (n,) float or None
+        Weight of each observation (1/sigma).
+    """
+
+    img: np.ndarray
+    pt: np.ndarray
+    uv: np.ndarray
+    points: np.ndarray
+    rho: np.ndarray | None = None
+    weight: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        self.img = np.asarray(self.img, int)
+        self.pt = np.asarray(self.pt, int)
+        self.uv = np.asarray(self.uv, float).reshape(-1, 2)
+        self.points = np.asarray(self.points, float).reshape(-1, 3)
+        n = self.uv.shape[0]
+        if self.img.shape != (n,) or self.pt.shape != (n,):
+            raise InputError("observations: img, pt and uv must have the same length")
+        if n and (self.pt.max() >= self.points.shape[0] or self.pt.min() < 0):
+            raise InputError("observations: point index out of range")
+        if not np.all(np.isfinite(self.uv)):
+            raise InputError("observations: uv contains NaN or inf")
+
+    @property
+    def n(self) -> int:
+        return self.uv.shape[0]
+
+
+@dataclass
+class BundleResult:
+    """Result of :func:`solve_bundle` (scipy ``least_squares`` style).
+
+    Attributes
+    ----------
+    x : ndarray
+        Full parameter vector at the solution (frozen entries included).
+    state : CameraState
+        The unpacked solution.
+    layout : ParamLayout
+    residuals_px : (n, 2) ndarray
+        Projected minus observed, unweighted, px.
+    cost : float
+        Half the sum of squared weighted residuals.
+    sigma0 : float
+        Residual standard deviation (a-posteriori, px per coordinate).
+    covariance : (n_free, n_free) ndarray
+        ``sigma0^2 (J^T J)^-1`` over the free parameters.
+    std : dict
+        Name -> standard deviation of every free parameter.
+    log : list of dict
+        One entry per residual evaluation: ``{"nfev", "cost", "t_s"}``.
+    status, message, success, nfev, njev, time_s
+        From scipy, plus wall time of the solve.
+    """
+
+    x: np.ndarray
+    state: CameraState
+    layout: ParamLayout
+    residuals_px: np.ndarray
+    cost: float
+    sigma0: float
+    covariance: np.ndarray | None
+    std: dict
+    log: list = field(default_factory=list)
+    status: int = 0
+    message: str = ""
+    success: bool = False
+    nfev: int = 0
+    njev: int = 0
+    time_s: float = 0.0
+    jacobian: object = None
+
+    @property
+    def rms_px(self) -> float:
+        """RMS of the residual vector length (px)."""
+        r = self.residuals_px
+        return float(np.sqrt(np.mean(np.sum(r**2, axis=1)))) if r.size else float("nan")
+
+    @property
+    def mean_px(self) -> float:
+        r = self.residuals_px
+        return float(np.mean(np.linalg.norm(r, axis=1))) if r.size else float("nan")
+
+    def per_image_rms_px(self, img: np.ndarray) -> np.ndarray:
+        out = np.full(self.layout.n_images, np.nan)
+        d2 = np.sum(self.residuals_px**2, axis=1)
+        for j in range(self.layout.n_images):
+            m = img == j
+            if m.any():
+                out[j] = np.sqrt(d2[m].mean())
+        return out
+
+
+def solve_bundle(
+    layout: ParamLayout,
+    x0: np.ndarray,
+    obs: Observations,
+    *,
+    conic: bool = False,
+    datum_weight: float = 0.0,
+    max_nfev: int = 200,
+    ftol: float = 1e-12,
+    xtol: float = 1e-12,
+    gtol: float = 1e-12,
+    dense_limit: int = 400,
+    covariance: bool = True,
+) -> BundleResult:
+    """Minimise the reprojection error (H Eqs. 18/19) over the free parameters.
+
+    Parameters
+    ----------
+    layout : ParamLayout
+        Layout of the vector; frozen entries of ``x0`` are kept.
+    x0 : ndarray
+        Full start vector (``layout.pack(state)``).
+    obs : Observations
+    conic : bool
+        Compare with the centre of the projected circle outline (needs
+        ``obs.rho``).
+    datum_weight : float
+        When field points are parameters: weight (px per mm) of the seven
+        inner constraints (no net translation, rotation, scale of the points
+        against ``obs.points``) that fix the datum of a free network.  0
+        means the datum comes from frozen point coordinates instead.
+    max_nfev : int
+        Limit of residual evaluations; reaching it is a status, not an error.
+    dense_limit : int
+        Up to this many free parameters the Jacobian is passed dense and the
+        trust-region subproblem solved exactly; above it, sparse with LSMR.
+
+    Returns
+    -------
+    BundleResult
+    """
+    x0 = np.asarray(x0, float)
+    if x0.shape != (layout.size,):
+        raise InputError(f"x0: expected {layout.size} parameters, got shape {x0.shape}")
+    if conic and obs.rho is None:
+        raise InputError("conic: the conic model needs marker radii (obs.rho)")
+    free = layout.free_mask()
+    fmap = layout.free_index_map()
+    n_free = int(free.sum())
+    n = obs.n
+    if n_free == 0:
+        raise InputError("layout: every parameter is frozen")
+    w = np.ones(n) if obs.weight is None else np.asarray(obs.weight, float)
+    rho_obs = obs.rho[obs.pt] if conic else None
+    refine_pts = layout.n_points > 0
+    if refine_pts and layout.n_points != obs.points.shape[0]:
+        raise InputError("layout: n_points differs from the observation point table")
+
+    # column pattern of each observation: 5 intr + 6 dist slots + 6 pose + 3 pts
+    dcols = layout.distortion_columns()
+    cols = np.empty((n, 20), int)
+    cols[:, :5] = np.arange(5)[None]
+    cols[:, 5:11] = dcols[None]
+    pose_start = layout.slice_of("poses").start
+    blk = np.zeros(n, int) if layout.stage_mode else obs.img
+    cols[:, 11:17] = pose_start + 6 * blk[:, None] + np.arange(6)[None]
+    if refine_pts:
+        cols[:, 17:20] = layout.slice_of("points").start + 3 * obs.pt[:, None] + np.arange(3)[None]
+    else:
+        cols[:, 17:20] = -1
+    fcols = np.where(cols >= 0, fmap[np.clip(cols, 0, None)], -1)
+    keep = fcols >= 0  # (n, 20)
+    rows2 = np.stack([2 * np.arange(n), 2 * np.arange(n) + 1], 1)  # (n,2)
+    rr = np.broadcast_to(rows2[:, :, None], (n, 2, 20))
+    cc = np.broadcast_to(fcols[:, None, :], (n, 2, 20))
+    kk = np.broadcast_to(keep[:, None, :], (n, 2, 20))
+    J_rows = rr[kk]
+    J_cols = cc[kk]
+
+    datum_B = None
+    if refine_pts and datum_weight > 0:
+        pcols_all = fmap[layout.slice_of("points")].reshape(-1, 3)
+        dpts = np.flatnonzero(np.all(pcols_all >= 0, axis=1))  # points with all 3 free
+        if len(dpts) < 3:
+            raise InputError("datum: inner constraints need at least three free points")
+        datum_B = inner_constraint_basis(obs.points[dpts])  # (3P', 7)
+        pcols = pcols_all[dpts].ravel()
+        drow = 2 * n + np.repeat(np.arange(7), 3 * len(dpts))
+        dcol = np.tile(pcols, 7)
+        J_rows = np.concatenate([J_rows, drow])
+        J_cols = np.concatenate([J_cols, dcol])
+    m_rows = 2 * n + (7 if datum_B is not None else 0)
+    use_dense = n_free <= dense_limit
+
+    log: list = []
+    t0 = time.perf_counter()
+    cache: dict = {}
+
+    def _eval(xf):
+        key = xf.tobytes()
+        if cache.get("key") == key:
+            return cache["val"]
+        xfull = layout.from_free(xf, x0)
+        st = layout.unpack(xfull)
+        P = st.points if refine_pts else obs.points
+        uv, J = project_state(st, obs.img, P[obs.pt], rho_obs, jac=True)
+        cache["key"] = key
+        cache["val"] = (xfull, st, uv, J)
+        return cache["val"]
+
+    def fun(xf):
+        xfull, st, uv, _ = _eval(xf)
+        r = ((uv - obs.uv) * w[:, None]).ravel()
+        if datum_B is not None:
+            dp = (st.points[dpts] - obs.points[dpts]).ravel()
+            r = np.concatenate([r, datum_weight * (datum_B.T @ dp)])
+        log.append({"nfev": len(log) + 1, "cost": float(0.5 * r @ r),
+                    "t_s": time.perf_counter() - t0})
+        return r
+
+    def jac(xf):
+        _, _, _, J = _eval(xf)
+        vals = np.concatenate(
+            [J["intrinsics"], J["distortion"], J["pose"],
+             J["points"] if refine_pts else np.zeros((n, 2, 3))], axis=2
+        ) * w[:, None, None]
+        v = vals[kk]
+        if datum_B is not None:
+            v = np.concatenate([v, datum_weight * datum_B.T.ravel()])
+        M = sp.coo_matrix((v, (J_rows, J_cols)), shape=(m_rows, n_free)).tocsr()
+        return M.toarray() if use_dense else M
+
+    xf0 = layout.to_free(x0)
+    res = least_squares(
+        fun, xf0, jac=jac, method="trf", x_scale="jac", max_nfev=max_nfev,
+        ftol=ftol, xtol=xtol, gtol=gtol, tr_solver="exact" if use_dense else "lsmr",
+    )
+    elapsed = time.perf_counter() - t0
+    xfull = layout.from_free(res.x, x0)
+    st = layout.unpack(xfull)
+    P = st.points if refine_pts else obs.points
+    uv = project_state(st, obs.img, P[obs.pt], rho_obs, jac=False)
+    resid = uv - obs.uv
+    rw = (resid * w[:, None]).ravel()
+    dof = max(2 * n - n_free + (7 if datum_B is not None else 0), 1)
+    sigma0 = float(np.sqrt(rw @ rw / dof))
+    cov = None
+    std: dict = {}
+    Jm = jac(res.x)
+    if covariance:
+        Jd = Jm if isinstance(Jm, np.ndarray) else Jm.toarray()
+        JtJ = Jd.T @ Jd
+        try:
+            # scale for conditioning, then invert
+            dsc = np.sqrt(np.clip(np.diag(JtJ), 1e-300, None))
+            Ns = JtJ / dsc[:, None] / dsc[None, :]
+            cov = np.linalg.pinv(Ns, rcond=1e-13) / dsc[:, None] / dsc[None, :] * sigma0**2
+            sd = np.sqrt(np.clip(np.diag(cov), 0, None))
+            std = dict(zip(layout.free_names(), sd.tolist()))
+        except np.linalg.LinAlgError:
+            cov = None
+    return BundleResult(
+        x=xfull, state=st, layout=layout, residuals_px=resid, cost=float(res.cost),
+        sigma0=sigma0, covariance=cov, std=std, log=log, status=int(res.status),
+        message=str(res.message), success=bool(res.success), nfev=int(res.nfev),
+        njev=int(res.njev or 0), time_s=elapsed, jacobian=Jm,
+    )
