@@ -58,8 +58,11 @@ def points_in_view(cam: PinholeCamera, rng, n=40, max_r=0.3) -> np.ndarray:
 def test_opencv_projection_equals_cv2_project_points(seed):
     rng = np.random.default_rng(seed)
     cam = random_camera(rng, "opencv", skew=False, n_k=3)   # cv2 ignores skew
+    # give both sides the same rotation matrix: cv2 rebuilds R from rvec, and
+    # its matrix -> vector -> matrix round trip alone costs up to ~1e-13 near pi
+    rvec = rng.normal(size=3)
+    cam = cam.with_pose(cv2.Rodrigues(rvec)[0], cam.C)
     X = points_in_view(cam, rng, max_r=0.45)
-    rvec, _ = cv2.Rodrigues(cam.R)
     ref, _ = cv2.projectPoints(X.reshape(-1, 1, 3), rvec, cam.t, cam.K,
                                np.array(cam.distortion.to_opencv()))
     assert np.abs(ref.reshape(-1, 2) - cam.project(X)).max() <= 1e-9

@@ -123,11 +123,12 @@ def _finite_tuple(values: Any, name: str, lengths: tuple[int, ...]) -> tuple[flo
 # ---------------------------------------------------------------------------
 # the polynomial (one kernel for both conventions)
 # ---------------------------------------------------------------------------
-def _poly(xy: np.ndarray, k4: np.ndarray, a: float, b: float, jac: bool):
+def _poly(xy: np.ndarray, k4: np.ndarray, a: float, b: float, level: int = 0):
     """OpenCV-form Brown polynomial with tangential coefficients (a, b) = (p1, p2).
 
-    Returns value (..., 2) and, if ``jac``, d value / d xy (..., 2, 2) and
-    d value / d [k1, k2, k3, k4, a, b] (..., 2, 6).
+    Returns the value (..., 2); with ``level >= 1`` also d value / d xy
+    (..., 2, 2); with ``level == 2`` also d value / d [k1, k2, k3, k4, a, b]
+    (..., 2, 6).
     """
     x = xy[..., 0]
     y = xy[..., 1]
@@ -138,7 +139,7 @@ def _poly(xy: np.ndarray, k4: np.ndarray, a: float, b: float, jac: bool):
     out = np.empty(xy.shape, dtype=np.float64)
     out[..., 0] = x * g + 2.0 * a * xy_ + b * (r2 + 2.0 * x * x)
     out[..., 1] = y * g + a * (r2 + 2.0 * y * y) + 2.0 * b * xy_
-    if not jac:
+    if level == 0:
         return out
     dg = k1 + r2 * (2.0 * k2 + r2 * (3.0 * k3 + r2 * 4.0 * k4))  # dg / d r2
     jx = np.empty(xy.shape + (2,), dtype=np.float64)
@@ -147,6 +148,8 @@ def _poly(xy: np.ndarray, k4: np.ndarray, a: float, b: float, jac: bool):
     jx[..., 0, 1] = off
     jx[..., 1, 0] = off
     jx[..., 1, 1] = g + 2.0 * y * y * dg + 6.0 * a * y + 2.0 * b * x
+    if level == 1:
+        return out, jx
     jp = np.empty(xy.shape + (6,), dtype=np.float64)
     p = r2
     for i in range(4):
@@ -158,6 +161,15 @@ def _poly(xy: np.ndarray, k4: np.ndarray, a: float, b: float, jac: bool):
     jp[..., 0, 5] = r2 + 2.0 * x * x
     jp[..., 1, 5] = 2.0 * xy_
     return out, jx, jp
+
+
+def _solve2(j: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """Solve the (n, 2, 2) systems j s = r for s (n, 2); non-finite where singular."""
+    det = j[:, 0, 0] * j[:, 1, 1] - j[:, 0, 1] * j[:, 1, 0]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s0 = (j[:, 1, 1] * r[:, 0] - j[:, 0, 1] * r[:, 1]) / det
+        s1 = (j[:, 0, 0] * r[:, 1] - j[:, 1, 0] * r[:, 0]) / det
+    return np.stack([s0, s1], axis=-1)
 
 
 def _inv2(j: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -239,11 +251,12 @@ class Distortion:
         t1, t2 = self.t
         return (t1, t2) if self.convention == "opencv" else (t2, t1)
 
-    def _native(self, xy: np.ndarray, jac: bool):
-        """The polynomial in its native direction; Jacobian columns in PARAM_NAMES order."""
+    def _native(self, xy: np.ndarray, level: int = 0):
+        """The polynomial in its native direction (``level`` as in ``_poly``);
+        parameter Jacobian columns in PARAM_NAMES order."""
         a, b = self._ab()
-        res = _poly(xy, self.k4, a, b, jac)
-        if not jac or self.convention == "opencv":
+        res = _poly(xy, self.k4, a, b, level)
+        if level < 2 or self.convention == "opencv":
             return res
         out, jx, jp = res
         jp = jp[..., [0, 1, 2, 3, 5, 4]]  # kernel (a, b) = (t2, t1) -> (t1, t2)
@@ -252,7 +265,7 @@ class Distortion:
     def polynomial(self, xy: Any) -> np.ndarray:
         """Evaluate the convention's own polynomial (forward for "opencv",
         observed -> ideal for "undistort") on ``(..., 2)`` points."""
-        return self._native(_as_xy(xy, "xy"), jac=False)
+        return self._native(_as_xy(xy, "xy"))
 
     # -- the iteration ------------------------------------------------------
     def _solve(self, target: np.ndarray, on_fail: str, tol: float, max_iter: int,
@@ -261,56 +274,69 @@ class Distortion:
         _check_on_fail(on_fail)
         shape = target.shape
         tg = target.reshape(-1, 2)
-        x = tg.copy()
-        scale = np.maximum(1.0, np.abs(tg).max(axis=-1))
-        thr = tol * scale
-        active = np.ones(len(tg), dtype=bool)
-        err = np.full(len(tg), np.inf)
+        n = len(tg)
+        thr = tol * np.maximum(1.0, np.abs(tg).max(axis=-1))
+        # start from the inverse of the radial factor (one fixed-point step)
+        k1, k2, k3, k4 = self.k4
+        r2 = np.einsum("ni,ni->n", tg, tg)
+        g = 1.0 + r2 * (k1 + r2 * (k2 + r2 * (k3 + r2 * k4)))
+        x = np.where((g > 0.5)[:, None], tg / np.where(g > 0.5, g, 1.0)[:, None], tg)
+        idx = np.arange(n)
+        xa, ta, tha = x, tg, thr
         for _ in range(max_iter):
-            idx = np.flatnonzero(active)
-            if idx.size == 0:
-                break
-            xa = x[idx]
-            val, jx, _ = self._native(xa, jac=True)
-            res = val - tg[idx]
+            val, jx = self._native(xa, 1)
+            res = val - ta
             e = np.abs(res).max(axis=-1)
-            err[idx] = e
-            _, det = _inv2(jx)
-            done = (e <= thr[idx]) & (det > 0)
-            active[idx[done]] = False
-            idx, xa, res, jx, e = idx[~done], xa[~done], res[~done], jx[~done], e[~done]
+            done = e <= tha
+            if done.any():
+                x[idx[done]] = xa[done]
+                keep = ~done
+                idx, xa, ta, tha, res, jx, e = (
+                    idx[keep], xa[keep], ta[keep], tha[keep], res[keep], jx[keep], e[keep])
             if idx.size == 0:
                 break
-            inv, det = _inv2(jx)
-            step = np.einsum("nij,nj->ni", inv, res)
+            step = _solve2(jx, res)
             bad = ~np.all(np.isfinite(step), axis=-1)
-            step[bad] = res[bad]  # fall back to a fixed-point step
-            # backtracking: halve steps that do not reduce the residual
-            lam = np.ones(idx.size)
-            for _ in range(30):
-                cand = xa - lam[:, None] * step
-                ec = np.abs(self._native(cand, jac=False) - tg[idx]).max(axis=-1)
-                worse = ~(ec < e) & (e > thr[idx])
-                if not worse.any():
-                    break
-                lam[worse] *= 0.5
-            x[idx] = cand
+            if bad.any():
+                step[bad] = res[bad]  # singular Jacobian: fall back to a fixed-point step
+            cand = xa - step
+            ec = np.abs(self._native(cand) - ta).max(axis=-1)
+            worse = ~(ec < e)
+            if worse.any():  # backtracking: halve the steps that do not reduce the residual
+                w = np.flatnonzero(worse)
+                lam = 1.0
+                for _ in range(30):
+                    lam *= 0.5
+                    c = xa[w] - lam * step[w]
+                    ecw = np.abs(self._native(c) - ta[w]).max(axis=-1)
+                    better = ecw < e[w]
+                    cand[w[better]] = c[better]
+                    w = w[~better]
+                    if w.size == 0:
+                        break
+                if w.size:
+                    cand[w] = xa[w] - lam * step[w]
+            xa = cand
+        if idx.size:
+            x[idx] = xa
         # final verification on every point: the polynomial reproduces the
         # target, the map is orientation preserving there, and the solution
         # lies inside the monotone part of the radial map (not behind a fold)
-        val, jx, _ = self._native(x, jac=True)
+        val, jx = self._native(x, 1)
         err = np.abs(val - tg).max(axis=-1)
-        _, det = _inv2(jx)
+        det = jx[:, 0, 0] * jx[:, 1, 1] - jx[:, 0, 1] * jx[:, 1, 0]
+        r2x = np.einsum("ni,ni->n", x, x)
         with np.errstate(invalid="ignore"):
-            ok = (err <= thr) & (det > 0) & np.all(np.isfinite(x), axis=-1)
-        ok[ok] = self._radially_monotone(np.einsum("ni,ni->n", x[ok], x[ok]))
+            ok = (err <= thr) & (det > 0)
+            if ok.any():
+                ok &= r2x < self.fold_r2(float(r2x[ok].max()))
         if not ok.all():
             if on_fail == "raise":
                 bad = np.flatnonzero(~ok)
                 i = int(bad[0])
                 raise ConvergenceError(
                     f"{what}: Newton inversion of the {self.convention!r} distortion did not "
-                    f"converge for {bad.size} of {len(tg)} point(s) (first: index {i}, "
+                    f"converge for {bad.size} of {n} point(s) (first: index {i}, "
                     f"normalised ({tg[i, 0]:.6g}, {tg[i, 1]:.6g}), residual {err[i]:.3g}, "
                     f"det J {det[i]:.3g}); the distortion folds or is too strong there "
                     f"- use on_fail='nan' to get NaN rows instead"
@@ -318,15 +344,35 @@ class Distortion:
             x[~ok] = np.nan
         return x.reshape(shape)
 
-    def _radially_monotone(self, r2: np.ndarray, n: int = 32) -> np.ndarray:
-        """True where rho g(rho^2) increases on [0, rho] with g > 0 (checked at n points)."""
+    def fold_r2(self, r2_max: float) -> float:
+        """Smallest squared radius in ``(0, r2_max]`` where the radial map
+        ``r g(r^2)`` stops increasing (``inf`` if it increases throughout).
+
+        That is the first zero of ``d(r g)/dr = 1 + 3 k1 r^2 + 5 k2 r^4 +
+        7 k3 r^6 + 9 k4 r^8``, found on 2049 samples of ``[0, r2_max]`` and
+        refined by bisection.  Iterated solutions beyond it lie behind a fold
+        and are rejected.
+        """
         k1, k2, k3, k4 = self.k4
-        if not (k1 or k2 or k3 or k4):
-            return np.ones(r2.shape, dtype=bool)
-        q = r2[:, None] * (np.arange(1, n + 1) / n)[None, :] ** 2
-        g = 1.0 + q * (k1 + q * (k2 + q * (k3 + q * k4)))
-        dg = k1 + q * (2.0 * k2 + q * (3.0 * k3 + q * 4.0 * k4))
-        return np.all((g > 0) & (g + 2.0 * q * dg > 0), axis=1)
+
+        def h(q):
+            return 1.0 + q * (3.0 * k1 + q * (5.0 * k2 + q * (7.0 * k3 + q * 9.0 * k4)))
+
+        if not (k1 or k2 or k3 or k4) or not np.isfinite(r2_max) or r2_max <= 0:
+            return float("inf")
+        q = np.linspace(0.0, float(r2_max), 2049)
+        with np.errstate(over="ignore", invalid="ignore"):
+            neg = np.flatnonzero(~(h(q) > 0))
+        if neg.size == 0:
+            return float("inf")
+        lo, hi = float(q[neg[0] - 1]), float(q[neg[0]])
+        for _ in range(80):
+            mid = 0.5 * (lo + hi)
+            if h(mid) > 0:
+                lo = mid
+            else:
+                hi = mid
+        return hi
 
     # -- the two directions -------------------------------------------------
     def distort(self, xy_ideal: Any, *, on_fail: str = "raise", tol: float = _DEFAULT_TOL,
@@ -334,7 +380,7 @@ class Distortion:
         """Normalised ideal -> normalised observed coordinates, shape (..., 2)."""
         xy = _as_xy(xy_ideal, "xy_ideal")
         if self.convention == "opencv":
-            return self._native(xy, jac=False)
+            return self._native(xy)
         return self._solve(xy, on_fail, tol, max_iter, "distort")
 
     def undistort(self, xy_obs: Any, *, on_fail: str = "raise", tol: float = _DEFAULT_TOL,
@@ -342,7 +388,7 @@ class Distortion:
         """Normalised observed -> normalised ideal coordinates, shape (..., 2)."""
         xy = _as_xy(xy_obs, "xy_obs")
         if self.convention == "undistort":
-            return self._native(xy, jac=False)
+            return self._native(xy)
         return self._solve(xy, on_fail, tol, max_iter, "undistort")
 
     def distort_jacobian(self, xy_ideal: Any, *, on_fail: str = "raise",
@@ -360,9 +406,9 @@ class Distortion:
         """
         xy = _as_xy(xy_ideal, "xy_ideal")
         if self.convention == "opencv":
-            return self._native(xy, jac=True)
+            return self._native(xy, 2)
         obs = self._solve(xy, on_fail, tol, max_iter, "distort")
-        _, jx, jp = self._native(obs, jac=True)
+        _, jx, jp = self._native(obs, 2)
         inv, _ = _inv2(jx)
         return obs, inv, -np.einsum("...ij,...jk->...ik", inv, jp)
 
@@ -371,9 +417,9 @@ class Distortion:
         """Ideal points, d ideal / d observed (..., 2, 2) and d ideal / d params (..., 2, 6)."""
         xy = _as_xy(xy_obs, "xy_obs")
         if self.convention == "undistort":
-            return self._native(xy, jac=True)
+            return self._native(xy, 2)
         ideal = self._solve(xy, on_fail, tol, max_iter, "undistort")
-        _, jx, jp = self._native(ideal, jac=True)
+        _, jx, jp = self._native(ideal, 2)
         inv, _ = _inv2(jx)
         return ideal, inv, -np.einsum("...ij,...jk->...ik", inv, jp)
 
@@ -561,7 +607,7 @@ def convert(dist: Distortion, convention: str, *, K: Any, image_size: Any,
         src, dst = obs, ideal
     # target polynomial:  dst = src + J_p(src) @ params  (linear in params)
     a0, b0 = 0.0, 0.0
-    _, _, jp = _poly(src, np.zeros(4), a0, b0, jac=True)
+    _, _, jp = _poly(src, np.zeros(4), a0, b0, 2)
     if convention == "undistort":
         jp = jp[..., [0, 1, 2, 3, 5, 4]]
     cols = list(range(n_k)) + [4, 5]
@@ -574,7 +620,7 @@ def convert(dist: Distortion, convention: str, *, K: Any, image_size: Any,
     params = np.zeros(6)
     params[cols] = sol
     out = Distortion.from_params(params, convention=convention, n_k=n_k)
-    pred = out._native(src, jac=False)
+    pred = out._native(src)
     d_px = np.linalg.norm((pred - dst) @ M.T, axis=-1)
     res = float(d_px.max()) if residual == "max" else float(np.sqrt(np.mean(d_px ** 2)))
     return out, res
