@@ -18,7 +18,6 @@ from math import erf, sqrt, pi
 
 import cv2
 import numpy as np
-from skimage.measure import find_contours
 
 __all__ = [
     "fit_ellipse",
@@ -150,6 +149,39 @@ _EL3 = np.ones((3, 3), np.uint8)
 def _quantile(a: np.ndarray, q: float) -> float:
     k = int(min(a.size - 1, max(0, round(q * (a.size - 1)))))
     return float(np.partition(a, k)[k])
+
+
+def _edge_crossings(r: np.ndarray, level: float, me: np.ndarray, grow: int):
+    """Sub-pixel points where ``r`` crosses ``level`` between 4-neighbour pixels,
+    in a band of +-``grow`` px around the outer boundary of region ``me``
+    (holes filled), as (u, v) in ROI coordinates."""
+    cs, _ = cv2.findContours(me, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    if not cs:
+        return None
+    filled = np.zeros_like(me)
+    cv2.drawContours(filled, [max(cs, key=cv2.contourArea)], -1, 1, -1)
+    el = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * grow + 1, 2 * grow + 1))
+    band = (cv2.dilate(filled, el) > 0) & ~(cv2.erode(filled, el) > 0)
+    a = r - level
+    pos = a >= 0
+    out = []
+    # horizontal neighbours (i, j) - (i, j + 1)
+    m = (pos[:, :-1] != pos[:, 1:]) & band[:, :-1] & band[:, 1:]
+    ii, jj = np.nonzero(m)
+    if ii.size:
+        a1, a2 = a[ii, jj], a[ii, jj + 1]
+        t = a1 / (a1 - a2)
+        out.append(np.stack([jj + t, ii.astype(float)], axis=1))
+    m = (pos[:-1, :] != pos[1:, :]) & band[:-1, :] & band[1:, :]
+    ii, jj = np.nonzero(m)
+    if ii.size:
+        a1, a2 = a[ii, jj], a[ii + 1, jj]
+        t = a1 / (a1 - a2)
+        out.append(np.stack([jj.astype(float), ii + t], axis=1))
+    if not out:
+        return None
+    pts = np.concatenate(out, axis=0)
+    return pts if pts.shape[0] >= 6 else None
 
 
 def _closed_contour_around(contours, p):
@@ -302,12 +334,10 @@ def refine_markers(
             ii, jj = np.nonzero(wmask)
             ww = wgt[ii, jj]
             uv_c[k] = (np.sum(ww * jj) / sw + a0, np.sum(ww * ii) / sw + b0)
-        # sub-pixel half-contrast contour
-        cs = find_contours(r, 0.5 * level)
-        c = _closed_contour_around(cs, seed if lab[si, sj] == lid else np.array(np.nonzero(me))[::-1, 0])
-        if c is None:
+        # sub-pixel half-contrast edge points (the crossings marching squares would give)
+        pts = _edge_crossings(r, 0.5 * level, me, grow)
+        if pts is None:
             continue
-        pts = c[:-1, ::-1]  # (u, v), drop repeated end point
         conic = fit_ellipse(pts)
         if conic is None:
             continue

@@ -186,3 +186,610 @@ def _finish(reg, sub, method, scale, timings, path, image_shape, kind=None):
         method=method, timings_s=dict(timings), image_size=(int(image_shape[1]), int(image_shape[0])),
         uv_ellipse=uv_e, uv_centroid=uv_c, fit_rms_px=sub.fit_rms_px,
     )
+
+
+# =========================================================================== detection
+import cv2  # noqa: E402
+from scipy.spatial import cKDTree  # noqa: E402
+
+from microcal.errors import DetectionError  # noqa: E402
+
+from . import preprocess as pp  # noqa: E402
+from .centres import refine_markers  # noqa: E402
+from .regions import Regions, property_filter, region_properties  # noqa: E402
+
+__all__ += [
+    "detect_markers", "find_square", "find_triangle_and_cross", "triangle_orientation", "knn_filter",
+    "lattice_model", "size_classes", "shape_descriptors",
+]
+
+DEFAULTS = {
+    "polarity": None,          # None: the target's
+    "method": "ellipse",       # default centre estimator (measured more accurate, docs/detection.md)
+    "n_scales": 5,
+    "start_scale": 0,
+    "k_neighbours": 8,         # kNN filter (H Eqs. 9-14); H uses 5 (2D) and 30-40 (3D)
+    "angle_tol_deg": 10.0,     # H: +-10 deg
+    "ratio_tol": 0.2,          # H: +-0.2
+    "min_pairs": 2,            # H: at least two pairs of neighbour vectors at the model angle
+    "min_markers": None,       # too few -> next scale; default 30 (3D, H Sec. 4) / 12 (2D)
+    "max_eccentricity": 0.9,
+    "min_area_px": 10.0,
+    "blur_px": 1.5,
+    "reflection_px": None,     # opening element of the mask; default ~ dot diameter / 6
+    "use_rel_v": None,         # check H Eq. 10's Rel_v (min/max norm of the k vectors); default k <= 8
+}
+
+
+def _target(target):
+    if isinstance(target, str) or hasattr(target, "__fspath__"):
+        from microcal.targets import load_target
+        return load_target(target)
+    return target
+
+
+# --------------------------------------------------------------------------- shapes
+def shape_descriptors(labels: np.ndarray, reg: Regions, rows) -> dict:
+    """Solidity, ellipse fill and minimum-rectangle fill of regions ``rows``.
+
+    ``solidity`` = area / convex hull area (cross ~0.65, others ~1);
+    ``ellipse_fill`` = area / (pi/4 major minor) of the moment ellipse
+    (disc 1, square 0.95, triangle 0.83, cross 0.73);
+    ``rect_fill`` = area / minimum-area rectangle (square ~1, disc 0.79).
+    """
+    sol, ef, rf = [], [], []
+    for r in rows:
+        u0, v0, w, h = reg.bbox[r]
+        crop = (labels[v0:v0 + h, u0:u0 + w] == reg.label[r]).astype(np.uint8)
+        cs, _ = cv2.findContours(crop, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+        if not cs:
+            sol.append(np.nan); ef.append(np.nan); rf.append(np.nan)
+            continue
+        c = max(cs, key=len)
+        hull = cv2.convexHull(c)
+        # contour areas are of pixel-centre polygons: add half a pixel around
+        per = cv2.arcLength(hull, True)
+        ha = cv2.contourArea(hull) + 0.5 * per + 1.0
+        (_, _), (rw, rh), _ = cv2.minAreaRect(c)
+        ra = (rw + 1.0) * (rh + 1.0)
+        a = reg.area[r]
+        sol.append(a / ha if ha > 0 else np.nan)
+        rf.append(a / ra if ra > 0 else np.nan)
+        ef.append(a / (np.pi / 4 * reg.major[r] * reg.minor[r]) if reg.minor[r] > 0 else np.nan)
+    return {"solidity": np.array(sol), "ellipse_fill": np.array(ef), "rect_fill": np.array(rf)}
+
+
+# --------------------------------------------------------------------------- lattice model
+def lattice_model(xy_mm: np.ndarray, k: int = 8) -> dict:
+    """Neighbour geometry of a marker layout, the reference of the kNN filter.
+
+    From the markers' (X, Y) in mm: the nearest-neighbour distance ``d_nn``,
+    the angles between first-shell neighbour vectors (the "90 degrees" of H
+    Eq. 13/14, 60 for hexagonal grids), and H Eq. 10's ``Rel_v`` (min/max
+    norm of the k neighbour vectors) of an interior marker.
+    """
+    xy = np.asarray(xy_mm, float)[:, :2]
+    n = xy.shape[0]
+    kk = min(k, n - 1)
+    tree = cKDTree(xy)
+    d, idx = tree.query(xy, k=kk + 1)
+    d, idx = d[:, 1:], idx[:, 1:]
+    d_nn = float(np.median(d[:, 0]))
+    # interior markers: those whose k-th neighbour is no further than the median
+    inner = d[:, -1] <= np.median(d[:, -1]) + 1e-9
+    shell = d <= 1.05 * d_nn
+    angles = set()
+    for i in np.nonzero(inner)[0][:200]:
+        vs = xy[idx[i][shell[i]]] - xy[i]
+        for a in range(len(vs)):
+            for b in range(a + 1, len(vs)):
+                cosv = np.dot(vs[a], vs[b]) / (np.linalg.norm(vs[a]) * np.linalg.norm(vs[b]))
+                ang = float(np.degrees(np.arccos(np.clip(cosv, -1, 1))))
+                if ang < 170:
+                    angles.add(round(ang))
+    rel_v = float(np.median(d[inner, 0] / d[inner, -1]))
+    return {"d_nn_mm": d_nn, "angles_deg": sorted(angles), "rel_v": rel_v, "k": kk}
+
+
+def knn_filter(
+    uv: np.ndarray,
+    model: dict,
+    k: int = 8,
+    unit_px: float | None = None,
+    angle_tol_deg: float = 10.0,
+    ratio_tol: float = 0.2,
+    min_pairs: int = 2,
+    use_rel_v: bool = False,
+    candidates: np.ndarray | None = None,
+) -> np.ndarray:
+    """The k-nearest-neighbour geometric filter of H Eqs. 9-14, from a layout model.
+
+    For each point the vectors ``v_i`` to its ``k`` nearest neighbours
+    (scipy cKDTree) are formed; it is a marker if at least ``min_pairs``
+    pairs ``(v_i, v_j)`` of first-shell vectors make one of the model's
+    angles within ``angle_tol_deg`` (H Eq. 9, 13, 14: 90 +- 10 degrees) with
+    a norm ratio ``min/max`` within ``ratio_tol`` of 1 (H Eq. 10/13:
+    0.8..1.2).  The first shell are the vectors whose norm is within
+    ``1 +- ratio_tol`` of ``unit_px`` (= ``d_nn`` in px: H's Rel_o, Eq. 12,
+    relative to the field direction vector found at the square) or, without
+    ``unit_px``, of the point's shortest vector.  With ``use_rel_v`` H Eq.
+    10's ``Rel_v = min |v_i| / max |v_i|`` over all ``k`` vectors must also
+    be within ``ratio_tol`` of the model's.
+
+    Parameters
+    ----------
+    uv : (N, 2) all candidate centres (artefacts included)
+    model : dict from :func:`lattice_model`
+    candidates : (N,) bool, optional
+        Points to test (default all); all points serve as neighbours.
+
+    Returns
+    -------
+    (N,) bool
+    """
+    n = uv.shape[0]
+    ok = np.zeros(n, bool)
+    if n < 3:
+        return ok
+    kk = min(k, n - 1)
+    d, idx = cKDTree(uv).query(uv, k=kk + 1)
+    d, idx = d[:, 1:], idx[:, 1:]
+    angs = np.asarray(model["angles_deg"], float)
+    test = np.arange(n) if candidates is None else np.nonzero(candidates)[0]
+    for i in test:
+        ref = unit_px if unit_px is not None else d[i, 0]
+        if unit_px is not None and not (abs(d[i, 0] / unit_px - 1.0) <= ratio_tol):
+            continue  # H Rel_o (Eq. 12)
+        if use_rel_v and abs(d[i, 0] / d[i, -1] - model["rel_v"]) > ratio_tol:
+            continue  # H Rel_v (Eq. 10)
+        sh = np.abs(d[i] / ref - 1.0) <= ratio_tol
+        if sh.sum() < 2:
+            continue
+        V = uv[idx[i][sh]] - uv[i]
+        nv = np.linalg.norm(V, axis=1)
+        cosm = (V @ V.T) / np.outer(nv, nv)
+        A = np.degrees(np.arccos(np.clip(cosm, -1.0, 1.0)))
+        R = np.minimum.outer(nv, nv) / np.maximum.outer(nv, nv)
+        iu = np.triu_indices(len(nv), 1)
+        a, r = A[iu], R[iu]
+        good = (np.min(np.abs(a[:, None] - angs[None, :]), axis=1) <= angle_tol_deg) & (r >= 1.0 - ratio_tol)
+        if good.sum() >= min_pairs:
+            ok[i] = True
+    return ok
+
+
+# --------------------------------------------------------------------------- special markers
+def find_square(uv, reg: Regions, shapes: dict, dot_area: float, target, px_hint=None):
+    """The square marker: the largest region passing H Eq. 8 (and a square shape).
+
+    H Eq. 8: with N1, N2 two nearest markers on opposite sides
+    (``|v_s| / |v_l| < 0.1``), ``r_a(R) < 3 r_a(N)`` and ``|v_l|, |v_r| <
+    1.5 r_a(R)`` (scaled by our layout's pitch / square size).  The
+    neighbour pair is searched among the 6 nearest regions (the built-in
+    field has four at equal distance: two dots on the square's line and the
+    triangle and cross).  Returns ``(row, n1, n2)`` or ``None``.
+    """
+    lay = target.layout
+    sq_mm = float(lay.get("square_mm") or 0)
+    pitch = float(lay.get("pitch_mm", 2.5))
+    dot_mm = float(lay.get("dot_diameter_mm", np.median(target.diameter[target.kind == "dot"])))
+    exp_ratio = sq_mm**2 / (np.pi / 4 * dot_mm**2)
+    ra_mm = 4.0 * np.sqrt(sq_mm**2 / 12.0)  # major axis of the square's moment ellipse
+    n = len(reg)
+    if n < 3:
+        return None
+    tree = cKDTree(uv)
+    order = np.argsort(-reg.area)
+    for r in order:
+        a = reg.area[r]
+        if a < 0.45 * exp_ratio * dot_area:
+            break
+        if a > 2.2 * exp_ratio * dot_area:
+            continue
+        if not (shapes["solidity"][r] > 0.88 and shapes["rect_fill"][r] > 0.8):
+            continue
+        ra = reg.major[r]
+        d, nb = tree.query(uv[r], k=min(7, n))
+        d, nb = d[1:], nb[1:]
+        exp_v = pitch / ra_mm * ra
+        best = None
+        for x in range(len(nb)):
+            for y in range(x + 1, len(nb)):
+                vl = uv[r] - uv[nb[x]]
+                vr = uv[r] - uv[nb[y]]
+                nl, nr = np.linalg.norm(vl), np.linalg.norm(vr)
+                vs = np.linalg.norm(vl + vr)
+                if not (vs / nl < 0.1 and vs / nr < 0.1):
+                    continue
+                if not (ra < 3 * reg.major[nb[x]] and ra < 3 * reg.major[nb[y]]):
+                    continue
+                if not (abs(nl / exp_v - 1) < 0.3 and abs(nr / exp_v - 1) < 0.3):
+                    continue
+                # the pair should be dots (similar size, round)
+                if not all(0.4 < reg.area[q] / dot_area < 2.5 and shapes["ellipse_fill"][q] > 0.9 for q in (nb[x], nb[y])):
+                    continue
+                score = vs / nl
+                if best is None or score < best[0]:
+                    best = (score, int(nb[x]), int(nb[y]))
+        if best is not None:
+            return int(r), best[1], best[2]
+    return None
+
+
+def triangle_orientation(labels, reg: Regions, row: int, line_dir: np.ndarray) -> np.ndarray:
+    """Unit vector from the triangle's base towards its apex (H Fig. 3e).
+
+    The triangle's pixels are rotated into the field frame (u along
+    ``line_dir``); the bounding box there gives the centres of its four edges
+    and the distances ``d1..d4`` from the triangle's centroid; the smallest
+    distance marks the base, the apex is opposite.
+    """
+    u0, v0, w, h = reg.bbox[row]
+    crop = labels[v0:v0 + h, u0:u0 + w] == reg.label[row]
+    rr, cc = np.nonzero(crop)
+    p = np.stack([cc + u0, rr + v0], axis=1).astype(float)
+    c = p.mean(axis=0)
+    e1 = line_dir / np.linalg.norm(line_dir)
+    e2 = np.array([-e1[1], e1[0]])
+    q = (p - c) @ np.stack([e1, e2], axis=1)
+    lo, hi = q.min(axis=0) - 0.5, q.max(axis=0) + 0.5
+    mid = 0.5 * (lo + hi)
+    # edge centres: (lo0, mid1), (hi0, mid1), (mid0, lo1), (mid0, hi1); centroid at 0
+    cands = [np.array([lo[0], mid[1]]), np.array([hi[0], mid[1]]), np.array([mid[0], lo[1]]), np.array([mid[0], hi[1]])]
+    dists = [np.linalg.norm(x) for x in cands]
+    base = cands[int(np.argmin(dists))]
+    up_local = -base / np.linalg.norm(base)
+    up = up_local[0] * e1 + up_local[1] * e2
+    return up / np.linalg.norm(up)
+
+
+def find_triangle_and_cross(uv, reg, shapes, labels, sq, line_dir, px_per_mm, target, dot_area):
+    """Locate the triangle and the cross where the layout puts them relative to the square.
+
+    The triangle is the region, of the shape of a triangle (solidity > 0.85,
+    moment-ellipse fill < 0.93) and larger than the dots, nearest the place
+    the layout predicts on either side of the square's line (H: the second
+    largest region passing Eq. 8); its orientation (``up``, from d1..d4)
+    decides which side is +Y.  The cross is the non-convex region
+    (solidity < 0.82) at its predicted place.  Returns ``(tri_row, cross_row,
+    up)``; rows are ``None`` when absent.
+    """
+    kinds = target.kind
+    xyz = target.xyz
+    sq_xy = xyz[kinds == "square"][0, :2]
+    e1 = line_dir / np.linalg.norm(line_dir)
+    e2 = np.array([-e1[1], e1[0]])  # image direction of +Y if not mirrored... sign resolved below
+    tree = cKDTree(uv)
+
+    def near(pred, tol):
+        d, j = tree.query(pred, k=min(3, len(uv)))
+        return [int(jj) for dd, jj in zip(np.atleast_1d(d), np.atleast_1d(j)) if dd < tol]
+
+    tol = 0.35 * float(target.layout.get("pitch_mm", 2.5)) * px_per_mm
+    tri_row = cross_row = None
+    up = None
+    res = {}
+    for name in ("triangle", "cross"):
+        if not np.any(kinds == name):
+            continue
+        off = xyz[kinds == name][0, :2] - sq_xy  # mm, (X, Y)
+        for sign in (1.0, -1.0):
+            # +Y maps to sign * e2 (up), +X to -sign... X = rot(up) -> for sign=+1, X = e1
+            upv = sign * e2
+            xv = np.array([-upv[1], upv[0]])
+            pred = uv[sq] + px_per_mm * (off[0] * xv + off[1] * upv)
+            for j in near(pred, tol):
+                if j == sq:
+                    continue
+                s_ok = shapes["solidity"][j]
+                a_ok = reg.area[j] / dot_area
+                if name == "triangle" and s_ok > 0.85 and shapes["ellipse_fill"][j] < 0.93 and a_ok > 1.1:
+                    res.setdefault(name, []).append((j, sign))
+                if name == "cross" and s_ok < 0.82 and a_ok > 0.8:
+                    res.setdefault(name, []).append((j, sign))
+    if "triangle" in res:
+        # orientation from d1..d4 picks the sign
+        for j, sign in res["triangle"]:
+            u = triangle_orientation(labels, reg, j, e1)
+            if np.dot(u, sign * e2) > 0.7:
+                tri_row, up = j, sign * e2
+                break
+        if tri_row is None:
+            j, sign = res["triangle"][0]
+            tri_row, up = j, triangle_orientation(labels, reg, j, e1)
+    if "cross" in res:
+        for j, sign in res["cross"]:
+            if up is None or np.dot(sign * e2, up) > 0:
+                cross_row = j
+                if up is None:
+                    up = sign * e2
+                break
+    if up is not None:
+        up = up / np.linalg.norm(up)
+    return tri_row, cross_row, up
+
+
+def size_classes(area: np.ndarray, class_diameters: np.ndarray, tol_log: float = 0.45):
+    """Assign regions to the target's size classes by area (glass field).
+
+    Finds the scale ``s`` (px^2 per mm^2) at which most areas match
+    ``s * pi/4 d_c^2`` within ``exp(+-tol_log)``, then gives each region the
+    class it matches (-1 = none).
+    """
+    la = np.log(np.maximum(area, 1e-9))
+    ref = np.log(np.pi / 4 * np.asarray(class_diameters, float) ** 2)
+    cand = (la[:, None] - ref[None, :]).ravel()
+    best, best_n = None, -1
+    for s in cand:
+        n = int(np.sum(np.min(np.abs(la[:, None] - (ref[None, :] + s)), axis=1) < tol_log))
+        if n > best_n:
+            best, best_n = s, n
+    dd = np.abs(la[:, None] - (ref[None, :] + best))
+    cls = np.argmin(dd, axis=1)
+    cls[np.min(dd, axis=1) >= tol_log] = -1
+    # refine scale with the matched members and redo
+    m = cls >= 0
+    if m.any():
+        best = float(np.median(la[m] - ref[cls[m]]))
+        dd = np.abs(la[:, None] - (ref[None, :] + best))
+        cls = np.argmin(dd, axis=1)
+        cls[np.min(dd, axis=1) >= tol_log] = -1
+    return cls, float(np.exp(best))
+
+
+# --------------------------------------------------------------------------- per scale
+def _candidates(level_img, scale, dot_px_est, opts, full_shape):
+    """Regions of one scale-space level, in full-resolution coordinates."""
+    f = 2**scale
+    d_s = dot_px_est / f if dot_px_est else None
+    flat, _ = pp.shading_correction(level_img, (d_s * opts["_max_marker_ratio"]) if d_s else None)
+    mask, thr = pp.otsu_mask(flat, sample=2 if flat.size > 1e6 else 1)
+    rp = opts["reflection_px"]
+    if rp is None:
+        rp = int(np.clip(round(d_s / 6.0), 1, 5)) if d_s else 3
+    mask = pp.remove_small_reflections(mask, rp)
+    reg = region_properties(mask, flat)
+    keep = property_filter(reg, min_area_px=opts["min_area_px"], max_eccentricity=1.0)
+    reg = reg.take(np.nonzero(keep)[0])
+    labels = reg.labels
+    # to full resolution
+    full = Regions(
+        label=reg.label, area=reg.area * f * f, centroid=reg.centroid * f, weighted_centroid=reg.weighted_centroid * f,
+        bbox=np.stack([reg.bbox[:, 0] * f - f // 2, reg.bbox[:, 1] * f - f // 2, reg.bbox[:, 2] * f, reg.bbox[:, 3] * f], axis=1)
+        if len(reg) else reg.bbox,
+        major=reg.major * f, minor=reg.minor * f, angle_deg=reg.angle_deg, eccentricity=reg.eccentricity,
+        mean_intensity=reg.mean_intensity, touches_border=reg.touches_border, labels=None,
+    )
+    return full, reg, labels
+
+
+def _estimate_dot_px(img_bright, target):
+    """Typical dot diameter (px) of the image (mode of blob sizes)."""
+    from .grid import estimate_dot_diameter_px
+    try:
+        return estimate_dot_diameter_px(img_bright, max_eccentricity=0.9)
+    except DetectionError:
+        return None
+
+
+def _stepped_on_scale(full, reg_s, labels, scale, target, opts, model):
+    """Classify the regions of one scale (stepped field). Returns dict or raises _Fail."""
+    n = len(full)
+    if n < 3:
+        raise _Fail(f"only {n} regions after the property filter")
+    shapes = shape_descriptors(labels, reg_s, range(len(reg_s)))
+    uv = full.centroid
+    roundish = (shapes["ellipse_fill"] > 0.88) & (full.eccentricity < opts["max_eccentricity"])
+    dot_area = float(np.median(full.area[roundish])) if roundish.any() else float(np.median(full.area))
+    has_sq = bool(np.any(target.kind == "square"))
+    out = {"uv": uv, "kind": np.full(n, "", dtype="<U8"), "line_dir": None, "up": None, "px_per_mm": None}
+    unit_px = None
+    if has_sq:
+        sq = find_square(uv, full, shapes, dot_area, target)
+        if sq is None:
+            raise _Fail("no square marker passing H Eq. 8")
+        r, n1, n2 = sq
+        out["kind"][r] = "square"
+        v = uv[n2] - uv[n1]
+        if v[0] < 0 or (v[0] == 0 and v[1] < 0):
+            v = -v
+        line_dir = v / np.linalg.norm(v)
+        pitch = float(target.layout.get("pitch_mm", 2.5))
+        px_per_mm = 0.5 * np.linalg.norm(uv[n2] - uv[n1]) / pitch
+        out["px_per_mm"] = px_per_mm
+        unit_px = model["d_nn_mm"] * px_per_mm
+        tri, cro, up = find_triangle_and_cross(uv, full, shapes, labels, r, line_dir, px_per_mm, target, dot_area)
+        if np.any(target.kind == "triangle") and tri is None:
+            raise _Fail("square found but no triangle where the layout puts it")
+        if tri is not None:
+            out["kind"][tri] = "triangle"
+        if np.any(target.kind == "cross") and cro is not None:
+            out["kind"][cro] = "cross"
+        if up is not None:
+            out["up"] = up
+            out["line_dir"] = np.array([-up[1], up[0]])
+        else:
+            out["line_dir"] = line_dir
+    dotlike = (
+        (full.area > 0.35 * dot_area) & (full.area < 2.8 * dot_area) & (shapes["ellipse_fill"] > 0.85)
+        & (full.eccentricity < opts["max_eccentricity"]) & (out["kind"] == "") & ~full.touches_border
+    )
+    ok = knn_filter(
+        uv, model, k=opts["k_neighbours"], unit_px=unit_px, angle_tol_deg=opts["angle_tol_deg"],
+        ratio_tol=opts["ratio_tol"], min_pairs=opts["min_pairs"], use_rel_v=opts["_use_rel_v"],
+        candidates=dotlike,
+    )
+    out["kind"][ok] = "dot"
+    return out
+
+
+def _glass_on_scale(full, reg_s, labels, scale, target, opts, model_by_class):
+    n = len(full)
+    if n < 3:
+        raise _Fail(f"only {n} regions after the property filter")
+    shapes = shape_descriptors(labels, reg_s, range(len(reg_s)))
+    uv = full.centroid
+    classes = np.asarray(target.classes)
+    ucls = np.unique(classes)
+    diam = np.array([np.median(target.diameter[classes == c]) for c in ucls])
+    roundish = (shapes["ellipse_fill"] > 0.85) & (full.eccentricity < opts["max_eccentricity"]) & ~full.touches_border
+    cls, s = size_classes(full.area, diam)
+    cls[~roundish] = -1
+    px_per_mm = float(np.sqrt(s))
+    kind = np.full(n, "", dtype="<U8")
+    size_class = np.full(n, -1, int)
+    for ci, c in enumerate(ucls):
+        m = cls == ci
+        if m.sum() < 3:
+            continue
+        sel = np.nonzero(m)[0]
+        mod = model_by_class[int(c)]
+        ok = knn_filter(
+            uv[sel], mod, k=opts["k_neighbours"], unit_px=mod["d_nn_mm"] * px_per_mm,
+            angle_tol_deg=opts["angle_tol_deg"], ratio_tol=opts["ratio_tol"], min_pairs=opts["min_pairs"],
+            use_rel_v=False,
+        )
+        kind[sel[ok]] = "dot"
+        size_class[sel[ok]] = int(c)
+    counts = [int(np.sum(size_class == c)) for c in ucls]
+    if sum(1 for x in counts if x >= 4) < min(2, len(ucls)):
+        raise _Fail(f"dots per size class {counts}: the glass field needs at least 4 in two classes")
+    return {"uv": uv, "kind": kind, "size_class": size_class, "line_dir": None, "up": None, "px_per_mm": px_per_mm,
+            "class_counts": counts}
+
+
+class _Fail(Exception):
+    pass
+
+
+def detect_markers(image, target="stepped-field", path: str | None = None, **options) -> MarkerSet:
+    """Detect the markers of a dot field in one image (H Sec. 2.4, Fig. 4).
+
+    Steps: validation, polarity (markers made bright), scale space of up to
+    five levels (Gaussian + down-sampling by two); on each level from
+    ``start_scale``: shading correction, Otsu threshold, small-reflection
+    removal, regions and the property filter; then, for a stepped field, the
+    square (H Eq. 8), triangle (orientation from d1..d4) and cross, and the
+    kNN geometric filter (H Eqs. 9-14) with the layout's own neighbour
+    geometry; for the glass field the three size classes each filtered
+    alone; for a circle grid :func:`microcal.detect.grid.detect_dot_grid`.
+    If no square, or fewer than ``min_markers`` markers, are found on a
+    level, the next level is tried.  Sub-pixel centres are computed at full
+    resolution (:func:`microcal.detect.centres.refine_markers`).
+
+    Parameters
+    ----------
+    image : (M, N) ndarray
+        Grey image, uint8/uint16/float.
+    target : DotTarget or str
+        A target or a built-in name / target file (``microcal.targets.load_target``).
+    path : str, optional
+        Image path, for messages and the result.
+    **options
+        See ``microcal.detect.markers.DEFAULTS``.
+
+    Returns
+    -------
+    MarkerSet
+
+    Raises
+    ------
+    DetectionError
+        ``"poor image quality: ..."`` with the reason of every scale's failure.
+    """
+    t_start = time.perf_counter()
+    unknown = set(options) - set(DEFAULTS)
+    if unknown:
+        raise DetectionError(f"unknown detect_markers option(s): {sorted(unknown)}")
+    opts = dict(DEFAULTS)
+    opts.update(options)
+    name = path or "image"
+    target = _target(target)
+    gen = (getattr(target, "layout", {}) or {}).get("generator", getattr(target, "name", ""))
+    if gen == "circle-grid" or getattr(target, "name", "") == "circle-grid":
+        from .grid import detect_dot_grid
+        lay = target.layout
+        return detect_dot_grid(
+            image, rows=lay.get("rows"), cols=lay.get("cols"), hexagonal=bool(lay.get("hexagonal")),
+            polarity=opts["polarity"] or "auto", method=opts["method"], path=path,
+        )
+    if gen not in ("stepped-field", "glass-field"):
+        if not hasattr(target, "kind"):
+            raise DetectionError(f"detect_markers: target {getattr(target, 'name', target)!r} is not a dot field")
+    raw = None if image is None else np.asarray(image)
+    img = pp.as_grey_float(raw, name)
+    fs = pp.full_scale(raw.dtype) if raw.dtype.kind in "ui" else max(1.0, float(img.max()))
+    pp.check_image_quality(img, fs, name)
+    polarity = opts["polarity"] or getattr(target, "polarity", "bright")
+    bright = pp.to_bright_on_dark(img, polarity)
+    is_glass = gen == "glass-field" or (len(np.unique(target.classes)) > 1 and not np.any(target.kind == "square"))
+    kinds = np.asarray(target.kind)
+    dotsel = kinds == "dot"
+    dot_mm = float(np.median(target.diameter[dotsel]))
+    opts["_max_marker_ratio"] = 2.5 * float(np.max(target.diameter)) / float(np.min(target.diameter[dotsel]))
+    if opts["min_markers"] is None:
+        opts["min_markers"] = 12 if is_glass else 30
+    k = int(opts["k_neighbours"])
+    opts["_use_rel_v"] = (k <= 8) if opts["use_rel_v"] is None else bool(opts["use_rel_v"])
+    if is_glass:
+        models = {int(c): lattice_model(target.xyz[target.classes == c], k=k) for c in np.unique(target.classes)}
+    else:
+        models = lattice_model(target.xyz[kinds != "cross"], k=k)  # specials take lattice places
+    t_pre = time.perf_counter()
+    dot_px = _estimate_dot_px(bright if max(bright.shape) <= 1024 else cv2.pyrDown(bright), target)
+    if dot_px is not None and max(bright.shape) > 1024:
+        dot_px *= 2
+    pyr = pp.scale_space(bright, opts["n_scales"])
+    timings = {"validate_s": t_pre - t_start}
+    reasons = []
+    found = None
+    for s in range(int(opts["start_scale"]), len(pyr)):
+        t0 = time.perf_counter()
+        if dot_px is not None and dot_px / 2**s < 3.0:
+            reasons.append(f"scale {s}: dots below 3 px")
+            break
+        full, reg_s, labels = _candidates(pyr[s], s, dot_px, opts, bright.shape)
+        try:
+            if is_glass:
+                res = _glass_on_scale(full, reg_s, labels, s, target, opts, models)
+            else:
+                res = _stepped_on_scale(full, reg_s, labels, s, target, opts, models)
+            nm = int(np.sum(res["kind"] != ""))
+            if nm < opts["min_markers"]:
+                raise _Fail(f"only {nm} markers pass the geometric filter (need {opts['min_markers']})")
+        except _Fail as e:
+            reasons.append(f"scale {s}: {e}")
+            timings[f"scale{s}_s"] = time.perf_counter() - t0
+            continue
+        timings[f"scale{s}_s"] = time.perf_counter() - t0
+        found = (s, full, res)
+        break
+    if found is None:
+        raise DetectionError(f"poor image quality: {name}: " + "; ".join(reasons or ["no scale to try"]))
+    s, full, res = found
+    t1 = time.perf_counter()
+    sel = np.nonzero(res["kind"] != "")[0]
+    regs = full.take(sel)
+    # sub-pixel work at full resolution, on a shading-corrected image
+    flat0, _ = pp.shading_correction(bright, dot_px * opts["_max_marker_ratio"] if dot_px else None)
+    t2 = time.perf_counter()
+    is_dot = res["kind"][sel] == "dot"
+    sub = refine_markers(flat0, regs.bbox, regs.centroid, blur_px=opts["blur_px"])
+    # special markers: centroid is their centre (not ellipses)
+    t3 = time.perf_counter()
+    ms = _finish(regs, sub, opts["method"], s, {}, path, img.shape, kind=res["kind"][sel])
+    spec = ~is_dot
+    if spec.any():
+        ms.uv[spec] = np.where(np.isfinite(sub.uv_centroid[spec]), sub.uv_centroid[spec], regs.weighted_centroid[spec])
+    if "size_class" in res:
+        ms.size_class = res["size_class"][sel].astype(int)
+    ms.field_direction = None if res["line_dir"] is None else np.asarray(res["line_dir"], float)
+    ms.up_direction = None if res["up"] is None else np.asarray(res["up"], float)
+    ms.extra = {"polarity": polarity, "dot_diameter_px": dot_px, "px_per_mm": res.get("px_per_mm"),
+                "scale_failures": reasons, "target": getattr(target, "name", None)}
+    if "class_counts" in res:
+        ms.extra["class_counts"] = res["class_counts"]
+    timings.update({"classify_s": t1 - t_pre, "shading_full_s": t2 - t1, "subpixel_s": t3 - t2,
+                    "total_s": time.perf_counter() - t_start})
+    ms.timings_s = timings
+    return ms

@@ -66,7 +66,9 @@ class Regions:
         )
 
 
-def region_properties(mask: np.ndarray, image: np.ndarray | None = None, connectivity: int = 8) -> Regions:
+def region_properties(
+    mask: np.ndarray, image: np.ndarray | None = None, connectivity: int = 8, min_area_px: float = 0.0
+) -> Regions:
     """Label ``mask`` and compute the properties of every region.
 
     Parameters
@@ -77,31 +79,46 @@ def region_properties(mask: np.ndarray, image: np.ndarray | None = None, connect
         negative values are clipped at 0).  Without it the weighted centroid
         equals the centroid.
     connectivity : {4, 8}
+    min_area_px : float
+        Regions smaller than this are dropped before their moments are
+        computed (speed; H's property filter uses 10 px).
 
     Returns
     -------
     Regions
+        Moments of each region come from ``cv2.moments`` of its bounding-box
+        crop; the axes include the 1/12 px^2 of each pixel's own extent.
     """
     mask = np.ascontiguousarray(mask, dtype=np.uint8)
     n, labels, stats, cents = cv2.connectedComponentsWithStats(mask, connectivity=connectivity, ltype=cv2.CV_32S)
     h, w = mask.shape
-    n_reg = n - 1
-    if n_reg <= 0:
-        z = np.zeros(0)
-        return Regions(
-            label=np.zeros(0, int), area=z, centroid=np.zeros((0, 2)), weighted_centroid=np.zeros((0, 2)),
-            bbox=np.zeros((0, 4), int), major=z, minor=z, angle_deg=z, eccentricity=z,
-            mean_intensity=z, touches_border=np.zeros(0, bool), labels=labels,
-        )
-    rr, cc = np.nonzero(labels)
-    lab = labels[rr, cc]
-    area = stats[1:, cv2.CC_STAT_AREA].astype(np.float64)
-    cent = cents[1:].astype(np.float64)
-    du = cc - cent[lab - 1, 0]
-    dv = rr - cent[lab - 1, 1]
-    mu20 = np.bincount(lab, du * du, minlength=n)[1:] / area + 1.0 / 12.0
-    mu02 = np.bincount(lab, dv * dv, minlength=n)[1:] / area + 1.0 / 12.0
-    mu11 = np.bincount(lab, du * dv, minlength=n)[1:] / area
+    area_all = stats[:, cv2.CC_STAT_AREA].astype(np.float64)
+    sel = np.nonzero(area_all[1:] >= max(min_area_px, 1))[0] + 1
+    m = sel.size
+    area = area_all[sel]
+    cent = cents[sel].astype(np.float64)
+    bbox = stats[sel, :4].astype(int)
+    mu20 = np.empty(m)
+    mu02 = np.empty(m)
+    mu11 = np.empty(m)
+    wc = cent.copy()
+    mean_i = np.zeros(m)
+    img = None if image is None else np.asarray(image, dtype=np.float32)
+    for q in range(m):
+        u0, v0, bw, bh = bbox[q]
+        crop = (labels[v0:v0 + bh, u0:u0 + bw] == sel[q]).astype(np.uint8)
+        mo = cv2.moments(crop, binaryImage=True)
+        mu20[q] = mo["mu20"] / mo["m00"]
+        mu02[q] = mo["mu02"] / mo["m00"]
+        mu11[q] = mo["mu11"] / mo["m00"]
+        if img is not None:
+            wi = np.maximum(img[v0:v0 + bh, u0:u0 + bw], 0.0) * crop
+            mw = cv2.moments(wi, binaryImage=False)
+            if mw["m00"] > 0:
+                wc[q] = (u0 + mw["m10"] / mw["m00"], v0 + mw["m01"] / mw["m00"])
+                mean_i[q] = mw["m00"] / area[q]
+    mu20 += 1.0 / 12.0
+    mu02 += 1.0 / 12.0
     tr = mu20 + mu02
     disc = np.sqrt(np.maximum(0.25 * (mu20 - mu02) ** 2 + mu11**2, 0.0))
     l1 = 0.5 * tr + disc
@@ -110,23 +127,9 @@ def region_properties(mask: np.ndarray, image: np.ndarray | None = None, connect
     minor = 4.0 * np.sqrt(l2)
     ecc = np.sqrt(np.clip(1.0 - l2 / np.maximum(l1, 1e-12), 0.0, 1.0))
     ang = 0.5 * np.degrees(np.arctan2(2.0 * mu11, mu20 - mu02))
-    if image is not None:
-        wv = np.maximum(np.asarray(image, dtype=np.float64)[rr, cc], 0.0)
-        sw = np.bincount(lab, wv, minlength=n)[1:]
-        wu = np.bincount(lab, wv * cc, minlength=n)[1:]
-        wvv = np.bincount(lab, wv * rr, minlength=n)[1:]
-        ok = sw > 0
-        wc = cent.copy()
-        wc[ok, 0] = wu[ok] / sw[ok]
-        wc[ok, 1] = wvv[ok] / sw[ok]
-        mean_i = sw / area
-    else:
-        wc = cent.copy()
-        mean_i = np.zeros(n_reg)
-    bbox = stats[1:, :4].astype(int)
     touches = (bbox[:, 0] <= 0) | (bbox[:, 1] <= 0) | (bbox[:, 0] + bbox[:, 2] >= w) | (bbox[:, 1] + bbox[:, 3] >= h)
     return Regions(
-        label=np.arange(1, n, dtype=int), area=area, centroid=cent, weighted_centroid=wc, bbox=bbox,
+        label=sel.astype(int), area=area, centroid=cent, weighted_centroid=wc, bbox=bbox.reshape(m, 4),
         major=major, minor=minor, angle_deg=ang, eccentricity=ecc, mean_intensity=mean_i,
         touches_border=touches, labels=labels,
     )
