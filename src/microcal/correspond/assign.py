@@ -43,6 +43,7 @@ __all__ = [
     "assign_stepped_field",
     "assign_glass_field",
     "assign_grid",
+    "homography_residual_px",
 ]
 
 _NONE = np.iinfo(np.int64).min // 4
@@ -265,9 +266,14 @@ def grow_lattice(uv, *, tol: float = 0.33, seed_index: int | None = None, verify
     if not spacing > 0:
         raise CorrespondenceError("lattice: markers coincide")
     # seed: 4 nearest neighbours at a regular distance; nearest the centroid
-    reg = np.all((dist[:, 1:min(5, kk)] > 0.7 * spacing) & (dist[:, 1:min(5, kk)] < 1.45 * spacing), axis=1)
+    regular = (dist[:, 1:min(5, kk)] > 0.7 * spacing) & (dist[:, 1:min(5, kk)] < 1.45 * spacing)
+    nreg = np.sum(np.cumprod(regular, axis=1), axis=1)
     if seed_index is None:
-        cand = np.nonzero(reg)[0]
+        top = min(4, kk - 1)
+        for need in range(top, 1, -1):
+            cand = np.nonzero(nreg >= need)[0]
+            if cand.size:
+                break
         if cand.size == 0:
             raise CorrespondenceError("lattice: no marker with a regular neighbourhood to start from")
         c = np.median(uv, axis=0)
@@ -278,11 +284,11 @@ def grow_lattice(uv, *, tol: float = 0.33, seed_index: int | None = None, verify
     b_idx, best = None, None
     for m in range(2, kk):
         v = uv[idx[s, m]] - uv[s]
-        if np.linalg.norm(v) > 1.45 * np.linalg.norm(a):
+        if np.linalg.norm(v) > 1.8 * np.linalg.norm(a):
             break
         ang = np.degrees(np.arccos(np.clip(v @ a / (np.linalg.norm(v) * np.linalg.norm(a)), -1, 1)))
         if 35 <= ang <= 145:
-            score = abs(ang - 90)
+            score = np.linalg.norm(v)  # shortest independent neighbour: a primitive basis
             if best is None or score < best:
                 best, b_idx = score, idx[s, m]
     if b_idx is None:
@@ -440,7 +446,7 @@ def _native(target, sel):
     d, ii = tree.query(xy, k=2)
     dmin = float(np.min(d[:, 1]))
     steps = set()
-    pairs = tree.query_pairs(dmin * 1.01)
+    pairs = tree.query_pairs(dmin * 1.45)
     for a, b in pairs:
         s = tuple(int(x) for x in (nat[b] - nat[a]))
         steps.add(s)
@@ -448,7 +454,7 @@ def _native(target, sel):
     return nat.astype(np.int64), G, xy0, np.array(sorted(steps), dtype=np.int64)
 
 
-def _candidates(J, G, steps, x_dir=None, mirrored=False):
+def _candidates(J, G, steps, x_dir=None, mirrored=False, max_metric=0.6):
     """Integer maps B (native = B pq + o) consistent with the lattice metric.
 
     Returns a list of (score, B, L) sorted by score, L = J (G B)^-1 mapping
@@ -471,7 +477,7 @@ def _candidates(J, G, steps, x_dir=None, mirrored=False):
             M = L.T @ L
             sc = np.trace(M) / 2.0
             metric = float(np.linalg.norm(M / sc - np.eye(2)))
-            if metric > 0.6:
+            if metric > max_metric:
                 continue
             if x_dir is not None:
                 ex = L @ np.array([1.0, 0.0])
@@ -814,12 +820,19 @@ def assign_glass_field(markers, target, precorrection=None, *, x_direction=(1.0,
     xdir = _unit(np.asarray(x_direction, dtype=np.float64))
     img_size = _get(markers, "image_size")
     lats = []
-    for g in groups:
+    skipped = []
+    kept_groups = []
+    for gi, g in enumerate(groups):
         try:
             lat = grow_lattice(uvc[g], tol=tol)
         except CorrespondenceError as exc:
-            raise CorrespondenceError(f"{name}: size group of {len(g)} dots: {exc}") from None
+            if gi == 0:
+                raise CorrespondenceError(f"{name}: smallest dots ({len(g)}): {exc}") from None
+            skipped.append(f"size group of {len(g)} dots not assigned: {exc}")
+            continue
         lats.append(lat)
+        kept_groups.append(g)
+    groups = kept_groups
     s0 = lats[0].spacing_px
     classes = [0]
     for lat in lats[1:]:
@@ -841,7 +854,10 @@ def assign_glass_field(markers, target, precorrection=None, *, x_direction=(1.0,
         A, b0 = _lattice_J(lat, uvg)
         cands = _candidates(A, G, steps, x_dir=xdir, mirrored=mirrored)
         if not cands or cands[0][0] > 40.0:
-            raise CorrespondenceError(f"{name}: class {c} lattice does not fit the field orientation")
+            if c == 0:
+                raise CorrespondenceError(f"{name}: class 0 lattice does not fit the field orientation")
+            skipped.append(f"class {c}: lattice does not fit the field orientation")
+            continue
         B = cands[0][2]
         placed = np.nonzero(lat.mask)[0]
         nat = lat.pq[placed] @ B.T
@@ -890,7 +906,8 @@ def assign_glass_field(markers, target, precorrection=None, *, x_direction=(1.0,
             p = _place_of(centre_img, lat, uvg)
             ctr_nat = (nat_t.min(axis=0) + nat_t.max(axis=0)) / 2.0
             if p is None or np.max(np.abs(p - np.round(p))) > 0.3:
-                raise CorrespondenceError(f"{name}: class {c} lattice not centred on the smallest dots")
+                skipped.append(f"class {c}: lattice not centred on the smallest dots")
+                continue
             o = np.round(ctr_nat).astype(np.int64) - B @ np.round(p).astype(np.int64)
             nat_all = nat + o
         lookup = {tuple(int(x) for x in nt): int(r) for nt, r in zip(nat_t, sel)}
@@ -914,7 +931,7 @@ def assign_glass_field(markers, target, precorrection=None, *, x_direction=(1.0,
         raise CorrespondenceError(f"{name}: {len(rows) - keep.sum()} of {len(rows)} assigned markers fail the global check")
     n_dropped = int(len(dots) - len(rows) + (~keep).sum())
     rows, trows = rows[keep], trows[keep]
-    info = {"target": "glass-field", "classes": class_info, "x_direction": xdir, "n_failed_check": int((~keep).sum())}
+    info = {"target": "glass-field", "classes": class_info, "skipped": skipped, "x_direction": xdir, "n_failed_check": int((~keep).sum())}
     return _build(markers, rows, target.ids[trows], target.xyz[trows], target.kind[trows], uvc, info, n_dropped, rms)
 
 
@@ -963,26 +980,21 @@ def assign_grid(markers, target, precorrection=None, *, tol: float = 0.33, check
         raise CorrespondenceError(f"{name}: {exc}") from None
     uvd = uvc[dots]
     A, _ = _lattice_J(lat, uvd)
-    cands = _candidates(A, G, steps, x_dir=None, mirrored=mirrored)
+    cands = _candidates(A, G, steps, x_dir=None, mirrored=mirrored, max_metric=np.inf)
     placed = np.nonzero(lat.mask)[0]
     if len(placed) < len(sel):
         raise CorrespondenceError(
             f"{name}: only {len(placed)} of the grid's {len(sel)} dots found on the lattice; the whole grid must be visible"
         )
     tset = {tuple(int(x) for x in nt): int(r) for nt, r in zip(nat_t, sel)}
-    best = None
-    good = []
-    for metric, _, B, L in cands:
-        nat = lat.pq[placed] @ B.T
-        o = nat_t.min(axis=0) - nat.min(axis=0)
-        o2 = nat_t.max(axis=0) - nat.max(axis=0)
-        if not np.array_equal(o, o2):
-            continue
-        mapped = nat + o
-        if all(tuple(int(x) for x in m) in tset for m in mapped):
-            ex = L @ np.array([1.0, 0.0])
-            angle = float(np.degrees(np.arccos(np.clip(ex[0] / np.linalg.norm(ex), -1, 1))))
-            good.append((angle, metric, B, o))
+    good = _grid_orientations(lat, placed, cands, nat_t, tset)
+    flipped = False
+    if not good:
+        # the target file may describe the grid seen from its back (a mirrored
+        # layout); for a plane that is the same points rotated 180 deg about Y
+        cands = _candidates(A, G, steps, x_dir=None, mirrored=not mirrored, max_metric=np.inf)
+        good = _grid_orientations(lat, placed, cands, nat_t, tset)
+        flipped = bool(good)
     if not good:
         raise CorrespondenceError(f"{name}: the grown lattice fits the grid in no orientation")
     good.sort(key=lambda t: (round(t[0], 3), t[1]))
@@ -999,8 +1011,25 @@ def assign_grid(markers, target, precorrection=None, *, tol: float = 0.33, check
         raise CorrespondenceError(f"{name}: {len(rows) - keep.sum()} of {len(rows)} grid dots fail the global check")
     n_dropped = int(len(dots) - keep.sum())
     rows, trows = rows[keep], trows[keep]
-    info = {"target": "circle-grid", "x_angle_deg": angle, "n_orientations": len(good), "check": check}
+    info = {"target": "circle-grid", "x_angle_deg": angle, "n_orientations": len(good), "check": check,
+            "seen_from_back": flipped}
     return _build(markers, rows, target.ids[trows], target.xyz[trows], target.kind[trows], uvc, info, n_dropped, rms)
+
+
+def _grid_orientations(lat, placed, cands, nat_t, tset):
+    good = []
+    for metric, _, B, L in cands:
+        nat = lat.pq[placed] @ B.T
+        o = nat_t.min(axis=0) - nat.min(axis=0)
+        o2 = nat_t.max(axis=0) - nat.max(axis=0)
+        if not np.array_equal(o, o2):
+            continue
+        mapped = nat + o
+        if all(tuple(int(x) for x in m) in tset for m in mapped):
+            ex = L @ np.array([1.0, 0.0])
+            angle = float(np.degrees(np.arccos(np.clip(ex[0] / np.linalg.norm(ex), -1, 1))))
+            good.append((angle, metric, B, o))
+    return good
 
 
 def homography_residual_px(xy, uv):
