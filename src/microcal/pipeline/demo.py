@@ -1,0 +1,420 @@
+"""``microcal demo``: both systems end to end on built-in simulated data, with tables and an HTML report.
+
+:func:`run_demo` simulates a perspective dataset (the 10 mm lens with the
+5.9 mm spacer, H's best setup) and a telecentric two-camera dataset (Q
+Sec. IV), runs every pipeline on them (detection, distortion pre-correction,
+SC, MC, MCCo and Zhang calibration with the evaluation on the glass field;
+telecentric DOF, intrinsics, image offsets, rotation, Jacobians and the
+vector measurement), prints a table like H Table 2 and one like Q Table I,
+and writes the datasets, ``results.json`` and ``report.html`` into a fresh
+folder.  A stage that is missing or fails is recorded as skipped/failed
+with its reason; the others still run.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+import traceback
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from microcal.errors import InputError, MicrocalError
+
+__all__ = ["run_demo", "DEMO_PRESET", "DEMO_METHODS", "DEMO_LENS", "new_output_folder", "h_table_rows",
+           "q_table_rows", "print_tables"]
+
+#: H's best setup (H Table 2: MCCo 2.27 um with the 10 mm lens and the 5.9 mm spacer).
+DEMO_PRESET = "10mm-5.9"
+#: The methods the demo compares (H Table 2 rows with a stepped-field calibration, plus Zhang).
+DEMO_METHODS = ("sc", "mc", "mcco", "zhang")
+#: Two radial coefficients (H Sec. 3.4: "we consider two parameters as sufficient").
+DEMO_LENS = "k1-k2"
+
+
+def new_output_folder(out_dir=None, *, prefix: str = "microcal-demo") -> Path:
+    """A new, empty output folder: ``out_dir`` if it does not exist or is empty, else an InputError.
+
+    With ``out_dir=None``: ``./<prefix>-<UTC timestamp>/`` (a ``-2``, ``-3``
+    ... suffix when that exists already).  Nothing is ever overwritten.
+    """
+    if out_dir is not None:
+        p = Path(out_dir)
+        if p.exists() and (not p.is_dir() or any(p.iterdir())):
+            raise InputError(f"{p}: exists and is not empty; give a new folder (nothing was overwritten)")
+        p.mkdir(parents=True, exist_ok=True)
+        return p
+    stamp = datetime.now(timezone.utc).strftime("%Y%m%d-%H%M%S")
+    base = Path.cwd() / f"{prefix}-{stamp}"
+    p, n = base, 1
+    while True:
+        try:
+            p.mkdir(parents=True, exist_ok=False)
+            return p
+        except FileExistsError:
+            n += 1
+            p = base.with_name(f"{base.name}-{n}")
+
+
+class _Runner:
+    """Runs named steps with one rich progress display on stderr; records what ran, was skipped or failed."""
+
+    def __init__(self, progress: bool, total: int, console=None):
+        self.steps: list[dict] = []
+        self.progress = None
+        self.console = console
+        if progress:
+            from rich.console import Console
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
+
+            self.console = console or Console(stderr=True)
+            self.progress = Progress(SpinnerColumn(), TextColumn("[bold]{task.description}"), BarColumn(),
+                                     MofNCompleteColumn(), TimeElapsedColumn(), console=self.console,
+                                     transient=False)
+            self.progress.start()
+            self.overall = self.progress.add_task("microcal demo", total=total)
+            self.current = None
+
+    def sub(self, text: str) -> None:
+        """Update the running step's line (used as a pipeline's progress callback)."""
+        if self.progress is not None and self.current is not None:
+            self.progress.update(self.current, description=text)
+
+    def run(self, name: str, fn: Callable[[], Any], *, needs: str | None = None) -> Any:
+        """Run ``fn``; ``needs`` names a missing prerequisite (the step is skipped)."""
+        if needs:
+            self.steps.append({"name": name, "status": "skipped", "time_s": 0.0, "detail": needs})
+            self._advance()
+            return None
+        if self.progress is not None:
+            self.current = self.progress.add_task(name, total=None)
+        t0 = time.perf_counter()
+        out = None
+        try:
+            out = fn()
+            rec = {"name": name, "status": "ran", "time_s": time.perf_counter() - t0, "detail": ""}
+        except _Missing as exc:
+            rec = {"name": name, "status": "skipped", "time_s": time.perf_counter() - t0, "detail": str(exc)}
+        except Exception as exc:  # noqa: BLE001 - the demo reports a failing stage and goes on
+            rec = {"name": name, "status": "failed", "time_s": time.perf_counter() - t0, "detail": _err(exc)}
+        self.steps.append(rec)
+        if self.progress is not None and self.current is not None:
+            mark = {"ran": "[green]done[/green]", "skipped": "[yellow]skipped[/yellow]", "failed": "[red]failed[/red]"}
+            self.progress.update(self.current, description=f"{name}: {mark[rec['status']]} ({rec['time_s']:.1f} s)",
+                                 total=1, completed=1)
+            self.current = None
+        self._advance()
+        return out
+
+    def _advance(self):
+        if self.progress is not None:
+            self.progress.advance(self.overall)
+
+    def close(self):
+        if self.progress is not None:
+            self.progress.stop()
+
+
+class _Missing(Exception):
+    """A stage that is not installed (its module is missing): the step is skipped."""
+
+
+def _err(exc: BaseException) -> str:
+    msg = str(exc).splitlines()[0] if str(exc) else ""
+    if isinstance(exc, MicrocalError):
+        return f"{type(exc).__name__}: {msg}"
+    tb = traceback.extract_tb(exc.__traceback__)
+    where = f" (at {Path(tb[-1].filename).name}:{tb[-1].lineno})" if tb else ""
+    return f"{type(exc).__name__}: {msg}{where}"
+
+
+def _import(module: str, name: str):
+    import importlib
+
+    try:
+        mod = importlib.import_module(module)
+    except ModuleNotFoundError as exc:
+        if exc.name and module.startswith(exc.name):
+            raise _Missing(f"{module} is not available yet") from exc
+        raise
+    fn = getattr(mod, name, None)
+    if fn is None:
+        raise _Missing(f"{module}.{name} is not available yet")
+    return fn
+
+
+# ----------------------------------------------------------------------------- extraction
+def _f(v: Any) -> float | None:
+    if isinstance(v, dict):
+        v = v.get("mean", v.get("rms"))
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        return None
+    return f if math.isfinite(f) else None
+
+
+def _precorrection_entries(corr: Any, detect: Any = None) -> list[dict]:
+    """Per-image ``{"path", "angle_error_deg", "uv", "uv_corrected"}`` from correspond_dataset's output."""
+    if not isinstance(corr, dict):
+        return []
+    images = corr.get("images") or []
+    out = []
+    for im in images:
+        if not isinstance(im, dict):
+            continue
+        pre = im.get("precorrection") or im.get("pre_correction") or {}
+        ang = pre.get("angle_error_deg") if isinstance(pre, dict) else None
+        if ang is None:
+            ang = im.get("angle_error_deg")
+        pts = im.get("points") or []
+        uv = uvc = None
+        if isinstance(pre, dict) and pre.get("uv") is not None and pre.get("uv_corrected") is not None:
+            uv, uvc = pre["uv"], pre["uv_corrected"]
+        elif pts and isinstance(pts[0], dict) and "u_corrected" in pts[0]:
+            uv = [[p["u"], p["v"]] for p in pts]
+            uvc = [[p["u_corrected"], p["v_corrected"]] for p in pts]
+        elif im.get("uv") is not None and im.get("uv_corrected") is not None:
+            uv, uvc = im["uv"], im["uv_corrected"]
+        if ang is None and uv is None:
+            continue
+        out.append({"path": im.get("path"), "angle_error_deg": list(ang or []), "uv": uv, "uv_corrected": uvc,
+                    "k": pre.get("k") if isinstance(pre, dict) else None})
+    return out
+
+
+def _detection_summary(det: Any) -> dict:
+    if not isinstance(det, dict):
+        return {}
+    ims = []
+    for im in det.get("images") or []:
+        if isinstance(im, dict):
+            ims.append({"path": im.get("path"), "n_markers": len(im.get("markers") or []) or im.get("n_markers", 0),
+                        "scale": im.get("scale"), "time_s": _f((im.get("timings_s") or {}).get("total"))
+                        if isinstance(im.get("timings_s"), dict) else im.get("time_s")})
+    return {"images": ims, "n_images": len(ims), "n_markers": int(sum(i["n_markers"] or 0 for i in ims))}
+
+
+def h_table_rows(methods: list[dict]) -> list[dict]:
+    """Rows of the H-Table-2-like summary: method, repro (px), recon mean/xy/z (um), time (s), status."""
+    rows = []
+    for m in methods:
+        ev = m.get("errors") or {}
+        rec = ev.get("recon_error_um") or {}
+        rep = ev.get("repro_error_px") or {}
+        cam = m.get("camera") or {}
+        rows.append({"method": m["method"], "lens": m.get("lens"), "repro_px": _f(cam.get("repro_error_px")),
+                     "repro_eval_px": _f(rep.get("mean")) if isinstance(rep, dict) else None,
+                     "recon_um": _f(rec.get("mean")) if isinstance(rec, dict) else None,
+                     "recon_xy_um": _f(rec.get("xy")) if isinstance(rec, dict) else None,
+                     "recon_z_um": _f(rec.get("z")) if isinstance(rec, dict) else None,
+                     "time_s": m.get("time_s"), "error": m.get("error")})
+    return rows
+
+
+def q_table_rows(tele: Any) -> list[dict]:
+    """Rows of the Q-Table-I-like summary from run_telecentric's output."""
+    from microcal.report.html import q_table1_rows
+
+    return q_table1_rows(tele) if isinstance(tele, dict) else []
+
+
+def print_tables(results: dict, console=None) -> None:
+    """Print the H-Table-2-like and Q-Table-I-like tables (rich) of a demo's results."""
+    from rich.console import Console
+    from rich.table import Table
+
+    con = console or Console()
+
+    def f(v, d=4):
+        return "-" if v is None else f"{v:.{d}g}"
+
+    p = results.get("perspective") or {}
+    rows = h_table_rows(p.get("methods") or [])
+    if rows:
+        tab = Table(title=f"Perspective, preset {p.get('preset')} (like H Tables 2-3): errors per method")
+        for c in ("method", "lens model", "repro cal (px)", "repro eval (px)", "recon (um)", "recon xy (um)",
+                  "recon z (um)", "time (s)"):
+            tab.add_column(c, justify="left" if c in ("method", "lens model") else "right")
+        for r in rows:
+            if r["error"]:
+                tab.add_row(r["method"].upper(), str(r["lens"]), *(["-"] * 5), f(r["time_s"], 3))
+                tab.add_row("", f"[red]{r['error']}[/red]")
+            else:
+                tab.add_row(r["method"].upper(), str(r["lens"]), f(r["repro_px"]), f(r["repro_eval_px"]),
+                            f(r["recon_um"]), f(r["recon_xy_um"]), f(r["recon_z_um"]), f(r["time_s"], 3))
+        con.print(tab)
+    t = results.get("telecentric") or {}
+    qrows = q_table_rows(t)
+    if qrows:
+        tab = Table(title="Telecentric (like Q Table I): 3D vector measurement")
+        for c in ("i", "true vector (um)", "measured vector (um)", "e_l (um)", "e_psi (deg)"):
+            tab.add_column(c, justify="right")
+        for i, r in enumerate(qrows, 1):
+            vec = lambda v: "-" if not v else "[" + ", ".join(f"{x:.1f}" for x in v) + "]"  # noqa: E731
+            tab.add_row(str(i), vec(r["true_um"]), vec(r["measured_um"]), f(_f(r["e_l_um"]), 3),
+                        f(_f(r["e_psi_deg"]), 3))
+        con.print(tab)
+    steps = results.get("steps") or []
+    skipped = [s for s in steps if s["status"] != "ran"]
+    if skipped:
+        tab = Table(title="Steps not run")
+        for c in ("step", "status", "reason"):
+            tab.add_column(c)
+        for s in skipped:
+            tab.add_row(s["name"], s["status"], s.get("detail", ""))
+        con.print(tab)
+
+
+# ----------------------------------------------------------------------------- the demo
+def _perspective(run: _Runner, root: Path, quick: bool, methods, lens: str, preset: str) -> dict:
+    out: dict = {"preset": preset, "lens": lens}
+    ds_dir = root / "perspective"
+
+    def simulate():
+        sim = _import("microcal.simulate.scenes", "simulate_perspective")
+        kw = {"grid": (2, 2)} if quick else {}
+        return sim(ds_dir, preset=preset, seed=0, quick=quick, **kw)
+
+    made = run.run(f"simulate perspective dataset ({preset})", simulate)
+    if made is None:
+        return out
+    ds = Path(made)
+    ds = ds.parent if ds.name == "dataset.json" else ds
+    out["dataset"] = str(ds)
+    try:
+        from microcal.io import load_dataset
+
+        d = load_dataset(ds)
+        out["image_size"] = list(d.image_size or ())
+        out["n_calibration_images"] = len(d.by_role("calibration"))
+        out["n_evaluation_images"] = len(d.by_role("evaluation"))
+    except MicrocalError:
+        pass
+
+    det = run.run("detect markers", lambda: _import("microcal.pipeline.detect", "detect_dataset")(ds))
+    out["detection"] = _detection_summary(det)
+    corr = run.run("pre-correct distortion and assign correspondences",
+                   lambda: _import("microcal.pipeline.correspond", "correspond_dataset")(ds))
+    out["precorrection"] = _precorrection_entries(corr)
+    out["methods"] = []
+    for m in methods:
+        rec = {"method": m, "lens": lens if m != "zhang" else lens}
+        t0 = time.perf_counter()
+
+        def calib(m=m):
+            return _import("microcal.pipeline.perspective", "calibrate_dataset")(ds, m, lens)
+
+        cam = run.run(f"calibrate {m.upper()} ({lens})", calib)
+        failed = run.steps[-1]
+        if cam is None:
+            if failed["status"] == "skipped":
+                continue
+            rec["error"] = failed["detail"]
+            rec["time_s"] = time.perf_counter() - t0
+            out["methods"].append(rec)
+            continue
+        rec["camera"] = cam
+        rec["time_s"] = time.perf_counter() - t0
+        ev = run.run(f"evaluate {m.upper()} on the glass field",
+                     lambda: _import("microcal.pipeline.perspective", "evaluate_dataset")(ds, cam))
+        if ev is None:
+            rec["error"] = f"evaluation: {run.steps[-1]['detail']}"
+        else:
+            rec["errors"] = ev
+        try:
+            from microcal.io import write_json
+
+            write_json(root / "cameras" / f"{m}.json", cam)
+            rec["camera_file"] = str(root / "cameras" / f"{m}.json")
+        except MicrocalError:
+            pass
+        out["methods"].append(rec)
+    return out
+
+
+def _telecentric(run: _Runner, root: Path, quick: bool) -> dict:
+    out: dict = {}
+    ds_dir = root / "telecentric"
+
+    def simulate():
+        sim = _import("microcal.simulate.telecentric", "simulate_telecentric")
+        return sim(ds_dir, seed=0, quick=quick, progress=run.sub)
+
+    made = run.run("simulate telecentric dataset (two cameras, ball objects)", simulate)
+    if made is None:
+        return out
+    ds = Path(made)
+    ds = ds.parent if ds.name == "dataset.json" else ds
+
+    def tele():
+        fn = _import("microcal.pipeline.telecentric", "run_telecentric")
+        return fn(ds, progress=run.sub)
+
+    res = run.run("telecentric: DOF, intrinsics, offsets, rotation, Jacobians, measurement", tele)
+    if isinstance(res, dict):
+        out.update(res)
+    out["dataset"] = str(ds)
+    return out
+
+
+def run_demo(out_dir=None, quick: bool = False, *, progress: bool = True, print_results: bool = True,
+             methods=DEMO_METHODS, lens: str = DEMO_LENS, preset: str = DEMO_PRESET, console=None) -> dict:
+    """Simulate both systems, run every pipeline, print the tables, write datasets, results.json and report.html.
+
+    Parameters
+    ----------
+    out_dir : folder, optional
+        A new (or empty) folder; default ``./microcal-demo-<UTC timestamp>/``.
+        An existing non-empty folder is an InputError (nothing is overwritten).
+    quick : bool
+        Smaller datasets (``quick=True`` of both simulators, a 2 x 2 stage grid).
+    progress : bool
+        A rich progress display on stderr.
+    print_results : bool
+        Print the H-Table-2-like and Q-Table-I-like tables on stdout.
+
+    Returns
+    -------
+    dict
+        The results (as written to ``results.json``) plus ``"out_dir"``,
+        ``"report"`` and ``"wall_s"``.
+    """
+    t0 = time.perf_counter()
+    root = new_output_folder(out_dir)
+    n_steps = 3 + 2 * len(methods) + 2 + 1
+    run = _Runner(progress, n_steps, console)
+    results: dict = {"microcal_results": 1, "title": f"microcal demo{' (quick)' if quick else ''}",
+                     "created_utc": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M:%S UTC"),
+                     "quick": bool(quick), "out_dir": str(root)}
+    try:
+        results["perspective"] = _perspective(run, root, quick, list(methods), lens, preset)
+        results["telecentric"] = _telecentric(run, root, quick)
+        results["steps"] = run.steps
+
+        def report():
+            from microcal.io import write_json
+            from microcal.report import write_report
+
+            results["wall_s"] = time.perf_counter() - t0
+            write_json(root / "results.json", results)
+            return write_report(results, root / "report.html")
+
+        rep = run.run("write results.json and report.html", report)
+    finally:
+        run.close()
+    results["steps"] = run.steps
+    results["report"] = str(rep) if rep else None
+    results["wall_s"] = time.perf_counter() - t0
+    try:  # the final step list and wall time, so `microcal report` redraws exactly this
+        from microcal.io import write_json
+
+        write_json(root / "results.json", results)
+    except MicrocalError:
+        pass
+    if print_results:
+        print_tables(results)
+    return results
