@@ -1,0 +1,173 @@
+"""The correspondence job: a dataset's images -> markers -> pre-correction -> 2D-3D correspondences JSON.
+
+Wires :mod:`microcal.detect` and :mod:`microcal.correspond`; no camera model
+is used anywhere (H Sec. 2.5.1-2.5.2).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from microcal.correspond import (
+    NOTE,
+    PreCorrection,
+    assign,
+    grow_lattice,
+    lattice_lines,
+    lattice_right_angle_triples,
+    precorrect,
+    precorrect_lines,
+)
+from microcal.errors import CorrespondenceError, DegenerateGeometryError, MicrocalError
+
+__all__ = ["precorrect_markers", "correspond_markers", "correspond_dataset"]
+
+
+def _identity(uv, image_size, why):
+    w, h = image_size if image_size is not None else (uv.max(axis=0) + 1)
+    pc = PreCorrection(k=(), centre_px=np.array([(w - 1) / 2.0, (h - 1) / 2.0]), scale_px=0.5 * float(np.hypot(w, h)),
+                       angle_error_deg=[], uv_corrected=np.asarray(uv, float).copy(), criterion="none")
+    pc.note = f"no pre-correction ({why}); " + NOTE
+    return pc
+
+
+def _gen(target):
+    return (getattr(target, "layout", None) or {}).get("generator", getattr(target, "name", ""))
+
+
+def precorrect_markers(markers, target, image_size=None, n_k: int = 4) -> PreCorrection:
+    """Pre-correct one image's markers with the criterion that suits ``target``.
+
+    Stepped field: H Eq. 15 over right angles whose two legs each join dots
+    of one height level (two lattice steps along the field's diagonals:
+    5 mm along X within a line and 5 mm across to line j +- 4), so the
+    steps in Z do not disturb the angles. Glass field: H Eq. 15 over
+    nearest-neighbour right angles (H Eq. 13). Circle grids: line
+    straightness (lines stay straight under perspective, angles do not).
+    Returns an identity pre-correction (``criterion="none"``) when the
+    markers do not give enough pairs.
+    """
+    uv = np.asarray(markers.uv if not isinstance(markers, dict) else markers["uv"], dtype=np.float64)
+    kind = np.asarray(markers.kind if not isinstance(markers, dict) else markers["kind"]).astype(str)
+    if image_size is None:
+        image_size = getattr(markers, "image_size", None) if not isinstance(markers, dict) else markers.get("image_size")
+    dots = np.nonzero(kind == "dot")[0]
+    gen = _gen(target)
+    try:
+        if gen == "stepped-field":
+            lat = grow_lattice(uv[dots])
+            steps = [((2, 2), (2, -2)), ((2, -2), (-2, -2)), ((-2, -2), (-2, 2)), ((-2, 2), (2, 2))]
+            tri = lattice_right_angle_triples(lat.pq, lat.mask, steps)
+            pc = precorrect(uv[dots], image_size, n_k=n_k, neighbours=tri)
+        elif gen == "circle-grid":
+            lat = grow_lattice(uv[dots])
+            dirs = [(1, 0), (0, 1), (1, 1), (1, -1)]
+            lines = [ln for d in dirs for ln in lattice_lines(lat.pq, lat.mask, d, min_points=4)]
+            pc = precorrect_lines(uv[dots], lines, image_size, n_k=min(n_k, 2))
+        else:
+            pc = precorrect(uv[dots], image_size, n_k=n_k)
+    except (DegenerateGeometryError, CorrespondenceError) as exc:
+        return _identity(uv, image_size, str(exc))
+    # correct every marker (special markers too) with the same coefficients
+    pc.uv_corrected = pc.apply(uv)
+    return pc
+
+
+def correspond_markers(markers, target, image_size=None, *, precorrection=True, **options):
+    """Pre-correct and assign one image's markers.
+
+    Returns
+    -------
+    (Correspondences, PreCorrection)
+    """
+    pc = precorrect_markers(markers, target, image_size) if precorrection else None
+    corr = assign(markers, target, pc, **options)
+    return corr, pc
+
+
+def correspond_dataset(dataset_dir, progress=None) -> dict:
+    """Detect, pre-correct and assign every image of a dataset.
+
+    Parameters
+    ----------
+    dataset_dir : path
+        Folder with ``dataset.json`` (DESIGN.md manifest).
+    progress : callable or None
+        Called as ``progress(i, n, name)`` before each image.
+
+    Returns
+    -------
+    dict
+        ``{"images": [{"path", "points": [{"id", "u", "v", "u_corr",
+        "v_corr", "X", "Y", "Z", ...}], "precorrection": {...}, ...}],
+        "failed": [{"path", "error"}], "note": ...}``. Chessboard images
+        (Zhang baseline) are left to their own detector and listed in
+        ``"skipped"``.
+
+    Raises
+    ------
+    CorrespondenceError
+        No image of the dataset could be assigned.
+    """
+    from microcal.detect import markers as _dm
+    from microcal.io import load_dataset, read_image
+
+    ds = load_dataset(dataset_dir)
+    out_images, failed, skipped = [], [], []
+    pending = []  # stepped-field images waiting for an up direction
+    ups = []
+    n = len(ds.images)
+    for i, rec in enumerate(ds.images):
+        if progress is not None:
+            progress(i, n, rec.name)
+        try:
+            target = ds.target_of(rec)
+        except MicrocalError as exc:
+            failed.append({"path": rec.name, "error": str(exc)})
+            continue
+        if not hasattr(target, "lattice"):
+            skipped.append({"path": rec.name, "reason": f"target {getattr(target, 'name', '?')} has no dot lattice"})
+            continue
+        try:
+            img = read_image(rec.path)
+            image_size = (img.shape[1], img.shape[0])
+            ms = _dm.detect_markers(img, target, path=rec.name)
+            corr, pc = correspond_markers(ms, target, image_size)
+        except CorrespondenceError as exc:
+            if "orientation unknown" in str(exc):
+                pending.append((rec, target, ms, image_size))
+                continue
+            failed.append({"path": rec.name, "error": str(exc)})
+            continue
+        except MicrocalError as exc:
+            failed.append({"path": rec.name, "error": str(exc)})
+            continue
+        if "y_direction" in corr.info:
+            ups.append(np.asarray(corr.info["y_direction"], float))
+        out_images.append(_image_entry(rec, corr, pc))
+    for rec, target, ms, image_size in pending:
+        # the normal case moves the stage in x-y only: the field keeps its
+        # orientation from image to image, so borrow it from the others
+        if not ups:
+            failed.append({"path": rec.name, "error": f"{rec.name}: neither triangle nor cross visible and no other image gives the field orientation"})
+            continue
+        up = np.mean(ups, axis=0)
+        try:
+            corr, pc = correspond_markers(ms, target, image_size, up_direction=up / np.linalg.norm(up))
+            out_images.append(_image_entry(rec, corr, pc))
+        except MicrocalError as exc:
+            failed.append({"path": rec.name, "error": str(exc)})
+    if not out_images:
+        first = failed[0]["error"] if failed else "no image with a dot target"
+        raise CorrespondenceError(f"{ds.root}: no image could be assigned ({first})")
+    order = {r.name: k for k, r in enumerate(ds.images)}
+    out_images.sort(key=lambda e: order.get(e["path"], 0))
+    return {"images": out_images, "failed": failed, "skipped": skipped, "note": NOTE}
+
+
+def _image_entry(rec, corr, pc):
+    d = corr.to_dict()
+    d["path"] = rec.name
+    d["role"] = rec.role
+    d["precorrection"] = pc.to_dict() if pc is not None else None
+    return d
