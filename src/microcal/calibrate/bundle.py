@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.sparse as sp
+import scipy.sparse.linalg as spla
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
@@ -315,6 +316,81 @@ class BundleResult:
         return out
 
 
+def _lm(fun, jac, x0, *, max_nfev, ftol, xtol, gtol):
+    """Levenberg-Marquardt on the normal equations (sparse J^T J, Jacobian-
+    scaled damping as scipy's ``x_scale="jac"``), Nielsen's damping update.
+
+    Returns a namespace like scipy's OptimizeResult.
+    """
+    from types import SimpleNamespace
+
+    x = np.array(x0, float)
+    r = fun(x)
+    cost = 0.5 * float(r @ r)
+    J = sp.csr_matrix(jac(x))
+    nfev, njev = 1, 1
+    lam = None
+    nu = 2.0
+    D2 = None
+    status, message = 0, "maximum number of function evaluations exceeded"
+    n = x.size
+    while nfev < max_nfev:
+        big = n > 300
+        A = (J.T @ J).tocsc() if big else (J.T @ J).toarray()
+        g = J.T @ r
+        d2 = np.clip(A.diagonal(), 1e-300, None)
+        D2 = d2 if D2 is None else np.maximum(D2, d2)
+        if np.max(np.abs(g) / np.sqrt(D2)) < gtol * max(np.sqrt(2 * cost), 1e-300):
+            status, message = 1, "gtol: the scaled gradient vanished"
+            break
+        if lam is None:
+            lam = 1e-3 * float(np.max(d2 / D2))
+        while True:
+            try:
+                if big:
+                    dx = -spla.spsolve(A + sp.diags(lam * D2, format="csc"), g)
+                    if not np.all(np.isfinite(dx)):
+                        raise np.linalg.LinAlgError("singular")
+                else:
+                    dx = -np.linalg.solve(A + np.diag(lam * D2), g)
+            except (np.linalg.LinAlgError, RuntimeError):
+                lam *= nu
+                nu *= 2
+                continue
+            x_new = x + dx
+            r_new = fun(x_new)
+            nfev += 1
+            cost_new = 0.5 * float(r_new @ r_new)
+            pred = -(g @ dx) - 0.5 * float(dx @ (A @ dx))
+            rho = (cost - cost_new) / pred if pred > 0 else -1.0
+            if np.isfinite(cost_new) and rho > 0:
+                break
+            lam *= nu
+            nu *= 2
+            if nfev >= max_nfev or lam > 1e30:
+                break
+        if not (np.isfinite(cost_new) and rho > 0):
+            if lam > 1e30:
+                status, message = 2, "ftol: no decrease possible (damping exhausted)"
+            break
+        step = np.sqrt(np.sum(D2 * dx**2))
+        xn = np.sqrt(np.sum(D2 * x**2))
+        dcost = cost - cost_new
+        x, r, cost = x_new, r_new, cost_new
+        J = sp.csr_matrix(jac(x))
+        njev += 1
+        lam *= max(1.0 / 3.0, 1 - (2 * rho - 1) ** 3)
+        nu = 2.0
+        if dcost < ftol * cost:
+            status, message = 2, "ftol: the relative cost decrease fell below ftol"
+            break
+        if step < xtol * (xtol + xn):
+            status, message = 3, "xtol: the scaled step fell below xtol"
+            break
+    return SimpleNamespace(x=x, cost=cost, fun=r, status=status, message=message,
+                           success=status > 0, nfev=nfev, njev=njev)
+
+
 def solve_bundle(
     layout: ParamLayout,
     x0: np.ndarray,
@@ -323,11 +399,12 @@ def solve_bundle(
     conic: bool = False,
     datum_weight: float = 0.0,
     max_nfev: int = 200,
-    ftol: float = 1e-12,
-    xtol: float = 1e-12,
+    ftol: float = 1e-10,
+    xtol: float = 1e-10,
     gtol: float = 1e-12,
     dense_limit: int = 400,
     covariance: bool = True,
+    solver: str = "lm",
 ) -> BundleResult:
     """Minimise the reprojection error (H Eqs. 18/19) over the free parameters.
 
@@ -349,8 +426,15 @@ def solve_bundle(
     max_nfev : int
         Limit of residual evaluations; reaching it is a status, not an error.
     dense_limit : int
-        Up to this many free parameters the Jacobian is passed dense and the
-        trust-region subproblem solved exactly; above it, sparse with LSMR.
+        ``solver="trf"``: up to this many free parameters the Jacobian is
+        passed dense and the trust-region subproblem solved exactly; above
+        it, sparse with LSMR.
+    solver : {"lm", "trf"}
+        ``"lm"``: Levenberg-Marquardt on the sparse normal equations (the
+        default: no large dense factorisation per step, which matters on a
+        machine whose BLAS threads compete); ``"trf"``: scipy's
+        ``least_squares(method="trf", x_scale="jac")`` with the same
+        analytic Jacobian.
 
     Returns
     -------
@@ -447,11 +531,28 @@ def solve_bundle(
         M = sp.coo_matrix((v, (J_rows, J_cols)), shape=(m_rows, n_free)).tocsr()
         return M.toarray() if use_dense else M
 
+    def jac_sparse(xf):
+        _, _, _, J = _eval(xf)
+        vals = np.concatenate(
+            [J["intrinsics"], J["distortion"], J["pose"],
+             J["points"] if refine_pts else np.zeros((n, 2, 3))], axis=2
+        ) * w[:, None, None]
+        v = vals[kk]
+        if datum_B is not None:
+            v = np.concatenate([v, datum_weight * datum_B.T.ravel()])
+        return sp.coo_matrix((v, (J_rows, J_cols)), shape=(m_rows, n_free)).tocsr()
+
     xf0 = layout.to_free(x0)
-    res = least_squares(
-        fun, xf0, jac=jac, method="trf", x_scale="jac", max_nfev=max_nfev,
-        ftol=ftol, xtol=xtol, gtol=gtol, tr_solver="exact" if use_dense else "lsmr",
-    )
+    if solver == "trf":
+        res = least_squares(
+            fun, xf0, jac=jac, method="trf", x_scale="jac", max_nfev=max_nfev,
+            ftol=ftol, xtol=xtol, gtol=gtol, tr_solver="exact" if use_dense else "lsmr",
+        )
+    elif solver == "lm":
+        res = _lm(fun, lambda xf: jac_sparse(xf), xf0, max_nfev=max_nfev, ftol=ftol,
+                  xtol=xtol, gtol=gtol)
+    else:
+        raise InputError(f"solver: expected 'lm' or 'trf', got {solver!r}")
     elapsed = time.perf_counter() - t0
     xfull = layout.from_free(res.x, x0)
     st = layout.unpack(xfull)
@@ -463,10 +564,10 @@ def solve_bundle(
     sigma0 = float(np.sqrt(rw @ rw / dof))
     cov = None
     std: dict = {}
-    Jm = jac(res.x)
+    Jm = jac_sparse(res.x)
     if covariance:
-        Jd = Jm if isinstance(Jm, np.ndarray) else Jm.toarray()
-        JtJ = Jd.T @ Jd
+        Js = sp.csr_matrix(Jm)
+        JtJ = (Js.T @ Js).toarray()  # sparse product: no threaded BLAS on a busy machine
         try:
             # scale for conditioning, then invert
             dsc = np.sqrt(np.clip(np.diag(JtJ), 1e-300, None))

@@ -114,7 +114,7 @@ def dlt(uv, xyz, *, what: str = "points") -> np.ndarray:
     u, v, w = x[:, 0:1], x[:, 1:2], x[:, 2:3]
     A[0::2] = np.hstack([z, -w * X, v * X])
     A[1::2] = np.hstack([w * X, z, -u * X])
-    _, s, Vt = np.linalg.svd(A)
+    _, s, Vt = np.linalg.svd(A, full_matrices=False)
     if s[-2] <= 1e-12 * s[0]:
         raise DegenerateGeometryError(f"{what}: the DLT system has a rank deficiency")
     Pn = Vt[-1].reshape(3, 4)
@@ -184,6 +184,6 @@ def homography(xy, uv) -> np.ndarray:
     A[0::2, 6:9] = -b[:, 0:1] * a
     A[1::2, 3:6] = a
     A[1::2, 6:9] = -b[:, 1:2] * a
-    _, _, Vt = np.linalg.svd(A)
+    _, _, Vt = np.linalg.svd(A, full_matrices=False)
     H = np.linalg.inv(T2) @ Vt[-1].reshape(3, 3) @ T1
     return H / H[2, 2]

@@ -770,7 +770,7 @@ def calibrate(
         lone = np.flatnonzero(nview < 2)
         layout = layout.freeze(*[f"point{p}.{a}" for p in lone for a in "XYZ"])
     resj = solve_bundle(layout, layout.pack(st1), obs, conic=conic, datum_weight=dw,
-                        max_nfev=200, dense_limit=400)
+                        max_nfev=200)
     history.append({"iteration": 1, "rms_px": resj.rms_px, "mean_px": resj.mean_px,
                     "status": resj.status, "joint": True})
     return _result("mcco-joint", lens, image_size, views, resj, obs, ids, stage, use_stage, conic,
