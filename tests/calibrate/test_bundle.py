@@ -102,6 +102,7 @@ def test_solver_status_on_iteration_limit():
     rng = np.random.default_rng(3)
     st = _state(rng, 1)
     st.k = st.k[:2]
+    st.t = np.zeros(2)
     X = np.c_[rng.uniform(-2, 2, (40, 2)), rng.uniform(0, 1, 40)]
     uv = project_state(st, np.zeros(40, int), X)
     lay = ParamLayout(1, "k1-k2", frozen=("s",))
