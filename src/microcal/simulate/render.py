@@ -135,7 +135,10 @@ def pixel_to_ideal(camera, uv: np.ndarray, *, tol: float = 1e-13) -> np.ndarray:
         return dist.undistort(np.stack([x_d, y_d], axis=-1))
     k = dist.k4
     p1, p2 = dist.t
-    x, y = x_d.copy(), y_d.copy()
+    # start from one fixed-point step of the radial part (saves iterations)
+    r2 = x_d * x_d + y_d * y_d
+    g0 = 1.0 + r2 * (k[0] + r2 * (k[1] + r2 * (k[2] + r2 * k[3])))
+    x, y = x_d / g0, y_d / g0
     for it in range(40):
         fx, fy, j00, j01, j11 = _brown_opencv(x, y, k, p1, p2)
         rx, ry = fx - x_d, fy - y_d
@@ -600,7 +603,7 @@ def render_dots(camera, xyz: np.ndarray, shapes: list[Shape], *, ids=None,
                 shading: bool = True, artefacts: bool = False, artefact_density: float = 1.0,
                 supersample: int = DEFAULTS.supersample, full_well_e: float = DEFAULTS.full_well_e,
                 read_noise_dn: float = DEFAULTS.read_noise_dn, mark_variation: float = 0.03,
-                kinds=None, return_float: bool = False):
+                plane_axes=None, return_float: bool = False):
     """Render horizontal markers (dots and special markers) through ``camera``.
 
     Parameters
@@ -636,6 +639,10 @@ def render_dots(camera, xyz: np.ndarray, shapes: list[Shape], *, ids=None,
     mark_variation : float
         Relative sd of the brightness of individual marks (laser marking
         varies, ~3 %: our choice).
+    plane_axes : ((3,), (3,)), optional
+        World directions of the markers' own s and t axes (default world X
+        and Y: markers parallel to the stage); for a target posed with a
+        rotation R these are R[:, 0], R[:, 1].
 
     Returns
     -------
@@ -679,9 +686,25 @@ def render_dots(camera, xyz: np.ndarray, shapes: list[Shape], *, ids=None,
     key = np.round(depth / 0.02).astype(np.int64)
     layers: dict[int, np.ndarray] = {}
     e1, e2 = np.array([1.0, 0, 0]), np.array([0.0, 1, 0])
-    truths = outline_truth(camera, xyz, shapes)
-    for k in range(len(xyz)):
-        tr = truths[k]
+    if plane_axes is not None:
+        e1 = np.asarray(plane_axes[0], dtype=np.float64)
+        e2 = np.asarray(plane_axes[1], dtype=np.float64)
+    # cull markers whose outline cannot reach the image (the truth lists
+    # only markers whose outline lies at least partly inside it)
+    uvc = camera.project(xyz, on_fail="nan")
+    rad = np.array([sh.radius for sh in shapes])
+    with np.errstate(invalid="ignore", divide="ignore"):
+        r_px = 1.3 * rad * camera.cx / np.where(depth > 0, depth, np.nan) + 4.0
+    near = (np.isfinite(uvc).all(axis=1) & np.isfinite(r_px) & (uvc[:, 0] > -r_px)
+            & (uvc[:, 0] < w - 1 + r_px) & (uvc[:, 1] > -r_px) & (uvc[:, 1] < h - 1 + r_px))
+    sel_idx = np.flatnonzero(near)
+    truths_sel = outline_truth(camera, xyz[sel_idx], [shapes[k] for k in sel_idx], e1, e2)
+    truths = []
+    for k, tr in zip(sel_idx, truths_sel):
+        if tr["bbox"] is None:
+            continue
+        truths.append(tr)
+        tr["_k"] = int(k)
         tr["id"] = int(ids[k])
         tr["blur_px"] = float(blur_d[k])
         if tr["bbox"] is None:
@@ -697,7 +720,10 @@ def render_dots(camera, xyz: np.ndarray, shapes: list[Shape], *, ids=None,
             lay = layers[int(key[k])] = np.zeros((h, w), dtype=np.float32)
         patch = cov * contrast[k]
         if texture:
-            patch = patch * (1.0 + 0.02 * rng.standard_normal(patch.shape))
+            grain = rng.standard_normal(patch.shape)
+            grain = 0.5 * grain + 0.125 * (np.roll(grain, 1, 0) + np.roll(grain, -1, 0)
+                                           + np.roll(grain, 1, 1) + np.roll(grain, -1, 1))
+            patch = patch * (1.0 + 0.05 * grain)  # laser-marking grain, ~3.5 % sd
         lay[r0:r1, c0:c1] += patch.astype(np.float32)
     img = np.full((h, w), ground_dn, dtype=np.float32)
     if texture:
@@ -719,6 +745,7 @@ def render_dots(camera, xyz: np.ndarray, shapes: list[Shape], *, ids=None,
                              ground_dn=ground_dn)
     for tr in truths:
         tr.pop("bbox", None)
+        tr["index"] = int(tr.pop("_k"))
     truth = {"markers": truths, "artefacts": arts, "focus_z_mm": float(focus_z_mm)}
     if return_float:
         return img, truth

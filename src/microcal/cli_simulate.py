@@ -1,0 +1,95 @@
+"""The ``microcal simulate`` sub-command: write simulated datasets
+(perspective bench here; the telecentric bench from
+:mod:`microcal.cli_telecentric`)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import typer
+
+from .errors import InputError
+
+
+def _parse_grid(grid: str) -> tuple[int, int]:
+    try:
+        a, b = grid.lower().replace("*", "x").split("x")
+        nx, ny = int(a), int(b)
+    except ValueError:
+        raise InputError(f"--grid: expected NXxNY such as 3x3, got {grid!r}") from None
+    if nx < 1 or ny < 1:
+        raise InputError(f"--grid: expected positive counts, got {grid!r}")
+    return nx, ny
+
+
+def register(app: typer.Typer) -> None:
+    """Add the ``simulate`` sub-app (``perspective``, ``telecentric``) to ``app``."""
+    sim = typer.Typer(help="Write simulated datasets with ground truth (truth.json).\n\n"
+                           "Example: microcal simulate perspective --preset 10mm-5.9 "
+                           "--grid 3x3 --out data/",
+                      no_args_is_help=True)
+
+    @sim.command("perspective")
+    def perspective(
+        out: Path = typer.Option(..., "--out", help="Folder to write (dataset.json, truth.json, PNGs)."),
+        preset: str = typer.Option("10mm-5.9", "--preset", help="Lens preset of H Table 1, e.g. 10mm-5.9, 16mm-10.1, 25mm-16.2."),
+        grid: str = typer.Option("", "--grid", help="Stage positions NXxNY (default 3x3; 2x2 with --quick)."),
+        seed: int = typer.Option(0, "--seed", help="Seed: the same seed writes identical files."),
+        step_mm: float = typer.Option(None, "--step-mm", help="Stage step in mm (default 25 % of the field of view)."),
+        zhang_views: int = typer.Option(None, "--zhang-views", help="Number of chessboard images (default 10; 4 with --quick)."),
+        no_artefacts: bool = typer.Option(False, "--no-artefacts", help="No dust, scratches or reflections."),
+        quick: bool = typer.Option(False, "--quick", help="Small, fast variant (1024 x 1024 crop, 2x2 grid)."),
+        json_out: bool = typer.Option(False, "--json", help="Print one JSON object on stdout."),
+    ):
+        """Simulate the ultra-close-range normal-case bench (H Sec. 2.1): stepped
+        field, glass field and chessboard images from a grid of stage positions.
+
+        Example: microcal simulate perspective --preset 10mm-5.9 --grid 3x3 --out data/
+        """
+        import time
+
+        from rich.console import Console
+
+        from .simulate.scenes import simulate_perspective
+
+        con = Console(stderr=True)
+        g = _parse_grid(grid) if grid else None
+        t0 = time.perf_counter()
+        with con.status(f"simulating {preset} into {out}"):
+            path = simulate_perspective(out, preset=preset, grid=g, seed=seed, step_mm=step_mm,
+                                        artefacts=not no_artefacts, zhang_views=zhang_views,
+                                        quick=quick)
+        manifest = json.loads(Path(path).read_text())
+        roles: dict[str, int] = {}
+        for im in manifest["images"]:
+            roles[im["role"]] = roles.get(im["role"], 0) + 1
+        res = {"dataset": str(path), "truth": str(Path(path).parent / "truth.json"),
+               "preset": preset, "seed": seed, "images": roles,
+               "elapsed_s": round(time.perf_counter() - t0, 2)}
+        if json_out:
+            typer.echo(json.dumps(res))
+        else:
+            con.print(f"wrote {path} ({', '.join(f'{v} {k}' for k, v in roles.items())}) "
+                      f"in {res['elapsed_s']} s")
+
+    @sim.command("telecentric")
+    def telecentric(
+        out: Path = typer.Option(..., "--out", help="Folder to write."),
+        seed: int = typer.Option(0, "--seed", help="Seed: the same seed writes identical files."),
+        quick: bool = typer.Option(False, "--quick", help="Small, fast variant."),
+        json_out: bool = typer.Option(False, "--json", help="Print one JSON object on stdout."),
+    ):
+        """Simulate the telecentric micro-vision bench (Q Sec. IV).
+
+        Example: microcal simulate telecentric --out tele/
+        """
+        from .cli_telecentric import simulate_command
+
+        res = simulate_command(out, seed, quick)
+        if json_out:
+            from .io import to_jsonable
+
+            typer.echo(json.dumps(to_jsonable(res if res is not None else {"dataset": str(out)})))
+
+    app.add_typer(sim, name="simulate")

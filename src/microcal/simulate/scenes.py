@@ -1,0 +1,457 @@
+"""Capture plans of the perspective bench (H Sec. 2.1): the simulated
+camera, the field's manufacturing deviations, stage positions, and the
+datasets (images + dataset.json + truth.json) they produce; plus
+:func:`render_target`, one image of any target for other stages' tests.
+
+The bench (defaults, each with its source)
+------------------------------------------
+- Camera: the lens preset's principal distance (thin lens, H Table 1, see
+  :mod:`microcal.simulate.optics`), square pixels, no skew, principal point
+  offset (+10, -6) px from the sensor centre (a typical mounting offset of
+  a C-mount sensor; our choice), the lens's distortion.
+- Mount: the optical axis tilted 0.2 deg from the stage normal (rotation
+  vector (0.16, 0.12, 0) deg: a real mount is never exactly normal; our
+  choice) and the sensor rows rolled 0.3 deg against the stage's x axis.
+- Normal case (H Sec. 1.3): R fixed for every image, no z motion; the x-y
+  stage moves the camera over the field.  The recorded ``stage_xy_mm`` is
+  the commanded position; the true one differs by N(0, 1 um) per axis
+  (stage repeatability ~1 um, issue 3).
+- Focus plane at the middle height level of the stepped field (Z = 0.5 mm),
+  so the three levels are at -0.5, 0, +0.5 mm of defocus.
+- 3D field: :func:`microcal.targets.stepped_field`, true coordinates =
+  nominal + N(0, 5 um) in x, y and z (issue 3: "about 5 um", what a
+  structured-light check at 2 um accuracy would find, H Sec. 2.2).
+- 2D glass field: :func:`microcal.targets.glass_field`, chromium on glass,
+  deviations N(0, 0.5 um) (H Sec. 2.2: "an accuracy of 0.5 um"), its top
+  surface at the focus plane (Z = 0.5 mm), rotated 0.3 deg about Z and
+  centred under the grid (our choice).
+- Chessboard (Zhang baseline, H Sec. 2.1): 15 x 15 inner corners with the
+  square chosen so the board spans ~78 % of the field of view, tilted by
+  at most the angle the depth of field allows (``atan(DOF / FOV)``).
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from microcal.errors import InputError
+
+__all__ = [
+    "BENCH",
+    "perspective_camera",
+    "target_shapes",
+    "field_with_deviations",
+    "render_target",
+    "simulate_perspective",
+    "chessboard_for",
+]
+
+#: Bench defaults (see the module docstring for sources).
+BENCH = {
+    "principal_offset_px": (10.0, -6.0),
+    "tilt_rvec_deg": (0.16, 0.12, 0.0),
+    "roll_deg": 0.3,
+    "focus_z_mm": 0.5,
+    "field_sd_um": (5.0, 5.0, 5.0),
+    "glass_sd_um": 0.5,
+    "glass_rot_deg": 0.3,
+    "stage_repeat_um": 1.0,
+    "step_fraction": 0.25,
+    "zhang_views": 10,
+    "chess_corners": 15,
+}
+
+
+def _rng(seed) -> np.random.Generator:
+    return seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
+
+
+def perspective_camera(preset: Any = "10mm-5.9", *, stage_xy_mm=(0.0, 0.0),
+                       focus_z_mm: float = BENCH["focus_z_mm"],
+                       principal_offset_px=BENCH["principal_offset_px"],
+                       tilt_rvec_deg=BENCH["tilt_rvec_deg"], roll_deg: float = BENCH["roll_deg"],
+                       image_size=None, distortion=None):
+    """The bench camera for a lens preset, over stage position ``stage_xy_mm``.
+
+    ``R_cam_world = Rx/y(tilt) @ diag(1, -1, -1) @ Rz(roll)`` (looking down
+    at the field, docs/conventions.md), ``C = (x, y, focus_z + a)`` with the
+    thin-lens object distance ``a``.  ``image_size`` defaults to the
+    preset's (2048 x 2048); a smaller size crops the sensor around its
+    centre (same pitch and principal distance).
+    """
+    from microcal.camera.pinhole import PinholeCamera
+    from microcal.geometry import rodrigues
+
+    from .optics import get_preset
+
+    p = get_preset(preset)
+    w, h = p.image_size if image_size is None else (int(image_size[0]), int(image_size[1]))
+    c = p.principal_distance_px
+    Rt = rodrigues(np.radians(np.asarray(tilt_rvec_deg, dtype=np.float64)))
+    Rr = rodrigues(np.array([0.0, 0.0, math.radians(roll_deg)]))
+    R = Rr @ np.diag([1.0, -1.0, -1.0]) @ Rt
+    C = np.array([float(stage_xy_mm[0]), float(stage_xy_mm[1]), focus_z_mm + p.object_distance_mm])
+    return PinholeCamera(cx=c, cy=c, hx=(w - 1) / 2 + principal_offset_px[0],
+                         hy=(h - 1) / 2 + principal_offset_px[1], s=0.0,
+                         distortion=p.distortion() if distortion is None else distortion,
+                         R=R, C=C, image_size=(w, h))
+
+
+def target_shapes(target) -> list:
+    """One :class:`~microcal.simulate.render.Shape` per marker of a DotTarget.
+
+    Dots: circles of their diameter; the square: its side; the triangle:
+    base and height from ``layout["triangle"]`` (default 1.4 x 1.2 mm), its
+    centroid at the marker position, apex towards +Y; the cross: arm length
+    and width from ``layout["cross"]`` (default 1.3 x 0.35 mm).
+    """
+    from .render import Shape
+
+    lay = getattr(target, "layout", {}) or {}
+    tri = lay.get("triangle") or (1.4, 1.2)
+    cro = lay.get("cross") or (1.3, 0.35)
+    out = []
+    for k, d in zip(target.kind, target.diameter):
+        k = str(k)
+        if k == "dot":
+            out.append(Shape("circle", float(d)))
+        elif k == "square":
+            out.append(Shape("square", float(d)))
+        elif k == "triangle":
+            out.append(Shape("triangle", float(d), height=float(tri[1])))
+        elif k == "cross":
+            out.append(Shape("cross", float(d), width=float(cro[1])))
+        else:
+            raise InputError(f"target {target.name!r}: marker kind {k!r} cannot be rendered")
+    return out
+
+
+def field_with_deviations(target, sd_um=BENCH["field_sd_um"], seed=0) -> np.ndarray:
+    """True coordinates: nominal + N(0, sd) per axis (sd in um, scalar or 3)."""
+    rng = _rng(seed)
+    sd = np.broadcast_to(np.asarray(sd_um, dtype=np.float64), (3,)) / 1000.0
+    return target.xyz + rng.standard_normal(target.xyz.shape) * sd
+
+
+def _levels_for(target) -> tuple[float, float]:
+    from .render import DEFAULTS
+
+    if getattr(target, "name", "") == "glass-field":
+        return DEFAULTS.glass_ground_dn, DEFAULTS.glass_mark_dn
+    return DEFAULTS.stepped_ground_dn, DEFAULTS.stepped_mark_dn
+
+
+def render_target(camera, target, *, seed=0, noise: bool = True, artefacts: bool = False,
+                  blur: bool = True, shading: bool = True, focus_z_mm: float | None = None,
+                  optics: Any = None, xyz=None, R_world_target=None, t_world_target=None,
+                  psf: str = "gaussian", texture: bool | None = None,
+                  supersample: int | None = None, **kw):
+    """Render one image of a target through a PinholeCamera.
+
+    Parameters
+    ----------
+    camera : PinholeCamera
+    target : DotTarget, ChessboardTarget or a name for ``load_target``
+    seed : int or Generator
+        All randomness; same seed, same image.
+    noise, artefacts, blur, shading, texture : bool
+        Switches (texture follows noise unless given).
+    focus_z_mm : float, optional
+        World Z of the focus plane (default: dot targets the median marker Z
+        after posing, chessboards the board's centre).
+    optics : LensPreset or name, optional
+        f-number / CoC / pitch for the defocus (default "10mm-5.9").
+    xyz : (N, 3), optional
+        True marker coordinates in the target frame (e.g. with manufacturing
+        deviations); default the target's own.
+    R_world_target, t_world_target : optional
+        Pose of the target: ``X_world = R @ X_target + t`` (default identity).
+    psf : "gaussian" | "pillbox"
+    supersample : int, optional
+        Sub-samples per edge-pixel side (default 8 for dots, 4 for boards).
+    **kw
+        Passed to :func:`microcal.simulate.render.render_dots` (grey levels,
+        noise parameters, ``artefact_density``...).
+
+    Returns
+    -------
+    image : (H, W) uint8
+    truth : dict
+        ``"markers"``: list of ``{"id", "kind", "u", "v", "u_ell", "v_ell",
+        "u_proj", "v_proj", "visible", "area_px", "blur_px"}`` (chessboards:
+        inner corners with ``kind = "corner"``), ``"artefacts"``,
+        ``"focus_z_mm"``.
+    """
+    from microcal.targets import ChessboardTarget, load_target
+
+    from .render import render_chessboard, render_dots
+
+    target = load_target(target)
+    Rw = np.eye(3) if R_world_target is None else np.asarray(R_world_target, dtype=np.float64)
+    tw = np.zeros(3) if t_world_target is None else np.asarray(t_world_target, dtype=np.float64)
+    if isinstance(target, ChessboardTarget):
+        xc = target.xyz.mean(axis=0)
+        fz = float((Rw @ xc + tw)[2]) if focus_z_mm is None else focus_z_mm
+        img, tr = render_chessboard(camera, target.cols, target.rows, target.square_mm, Rw, tw,
+                                    optics=optics, focus_z_mm=fz, seed=seed, noise=noise,
+                                    texture=texture, blur=blur, shading=shading,
+                                    artefacts=artefacts, supersample=supersample or 4)
+        markers = []
+        for c in tr.pop("corners"):
+            markers.append({"id": c["id"], "kind": "corner", "u": c["u"], "v": c["v"],
+                            "u_proj": c["u"], "v_proj": c["v"], "visible": c["visible"]})
+        tr["markers"] = markers
+        return img, tr
+    X_t = target.xyz if xyz is None else np.asarray(xyz, dtype=np.float64)
+    if X_t.shape != target.xyz.shape:
+        raise InputError(f"xyz: expected shape {target.xyz.shape} for target {target.name!r}, "
+                         f"got {X_t.shape}")
+    X = X_t @ Rw.T + tw
+    g, m = _levels_for(target)
+    kw.setdefault("ground_dn", g)
+    kw.setdefault("mark_dn", m)
+    img, tr = render_dots(camera, X, target_shapes(target), ids=target.ids, optics=optics,
+                          polarity=target.polarity, focus_z_mm=focus_z_mm, seed=seed,
+                          noise=noise, texture=texture, blur=blur, psf=psf, shading=shading,
+                          artefacts=artefacts, supersample=supersample or 8,
+                          plane_axes=(Rw[:, 0], Rw[:, 1]), **kw)
+    for mk in tr["markers"]:
+        mk["kind"] = str(target.kind[mk.pop("index")])
+    return img, tr
+
+
+def chessboard_for(preset: Any, image_size=None, corners: int = BENCH["chess_corners"]):
+    """A square chessboard spanning ~78 % of the preset's field of view:
+    ``corners x corners`` inner corners, square rounded to 0.05 mm."""
+    from microcal.targets import chessboard
+
+    from .optics import get_preset
+
+    p = get_preset(preset)
+    w = p.image_size[0] if image_size is None else image_size[0]
+    fov = w * p.mm_per_px
+    sq = max(0.05, round(0.78 * fov / (corners + 1) / 0.05) * 0.05)
+    return chessboard(corners, corners, sq)
+
+
+def _marker_list(tr: dict) -> list[dict]:
+    keys = ("id", "kind", "u", "v", "u_ell", "v_ell", "u_proj", "v_proj", "visible", "blur_px")
+    out = []
+    for m in tr["markers"]:
+        out.append({k: m[k] for k in keys if k in m})
+    return out
+
+
+def simulate_perspective(out_dir, preset: str = "10mm-5.9", grid=None, seed: int = 0,
+                         step_mm: float | None = None, artefacts: bool = True,
+                         zhang_views: int | None = None, quick: bool = False,
+                         **overrides) -> Path:
+    """Write a perspective dataset: calibration images of the stepped field,
+    evaluation images of the glass field, chessboard images for Zhang.
+
+    Parameters
+    ----------
+    out_dir : path
+        Folder to write (created); ``dataset.json``, ``truth.json`` and PNGs.
+    preset : str
+        Lens preset (:data:`microcal.simulate.optics.PRESETS`).
+    grid : (nx, ny), optional
+        Stage positions, centred on the field's origin, row by row
+        (default 3 x 3; 2 x 2 with ``quick``).
+    seed : int
+        Everything random (field deviations, stage errors, images) derives
+        from it: the same seed writes identical files.
+    step_mm : float, optional
+        Stage step; default 25 % of the field of view (views overlap by 75 %).
+    artefacts : bool
+        Dust, scratches, reflections (H Sec. 2.4) in the calibration images
+        (evaluation and chessboard images get a few at half density).
+    zhang_views : int, optional
+        Number of chessboard images (default 10; 4 with ``quick``).
+    quick : bool
+        A small, fast variant for tests and ``microcal demo --quick``:
+        1024 x 1024 px sensor crop, 2 x 2 grid unless ``grid`` is given,
+        4 chessboard views, 4 x 4 supersampling.
+    **overrides
+        ``field_sd_um``, ``glass_sd_um``, ``stage_repeat_um``, ``focus_z_mm``,
+        ``principal_offset_px``, ``tilt_rvec_deg``, ``roll_deg``,
+        ``image_size``, ``noise``, ``blur``, ``shading``, ``psf``,
+        ``evaluation`` (bool, default True), ``supersample``, ``pixel_pitch_um``.
+
+    Returns
+    -------
+    Path of the written ``dataset.json``.
+    """
+    from microcal.io import write_dataset, write_image, write_json
+    from microcal.targets import glass_field, stepped_field
+
+    from .optics import get_preset
+
+    allowed = {"field_sd_um", "glass_sd_um", "stage_repeat_um", "focus_z_mm",
+               "principal_offset_px", "tilt_rvec_deg", "roll_deg", "image_size", "noise",
+               "blur", "shading", "psf", "evaluation", "supersample", "pixel_pitch_um"}
+    bad = set(overrides) - allowed
+    if bad:
+        raise InputError(f"simulate_perspective: unknown option(s) {sorted(bad)}; "
+                         f"known: {sorted(allowed)}")
+    if grid is None:
+        grid = (2, 2) if quick else (3, 3)
+    try:
+        nx, ny = (int(grid[0]), int(grid[1]))
+    except (TypeError, ValueError, IndexError):
+        raise InputError(f"grid: expected (nx, ny), got {grid!r}") from None
+    if nx < 1 or ny < 1 or nx * ny > 400:
+        raise InputError(f"grid: expected 1..400 positions, got {nx} x {ny}")
+    p = get_preset(preset)
+    if "pixel_pitch_um" in overrides:
+        p = p.with_options(pixel_pitch_um=float(overrides["pixel_pitch_um"]))
+    image_size = overrides.get("image_size", (1024, 1024) if quick else p.image_size)
+    image_size = (int(image_size[0]), int(image_size[1]))
+    if zhang_views is None:
+        zhang_views = 4 if quick else BENCH["zhang_views"]
+    supersample = int(overrides.get("supersample", 4 if quick else 8))
+    focus_z = float(overrides.get("focus_z_mm", BENCH["focus_z_mm"]))
+    noise = bool(overrides.get("noise", True))
+    blur = bool(overrides.get("blur", True))
+    shading = bool(overrides.get("shading", True))
+    psf = overrides.get("psf", "gaussian")
+    cam_kw = {k: overrides[k] for k in ("principal_offset_px", "tilt_rvec_deg", "roll_deg")
+              if k in overrides}
+    fov = image_size[0] * p.mm_per_px
+    if step_mm is None:
+        step_mm = round(BENCH["step_fraction"] * fov, 2)
+    step_mm = float(step_mm)
+    if not step_mm >= 0:
+        raise InputError(f"step_mm: expected a number >= 0, got {step_mm!r}")
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    ss = np.random.SeedSequence(int(seed))
+    s_field, s_glass, s_stage, s_img, s_chess = ss.spawn(5)
+    field = stepped_field()
+    field_xyz = field_with_deviations(field, overrides.get("field_sd_um", BENCH["field_sd_um"]),
+                                      np.random.default_rng(s_field))
+    glass = glass_field()
+    glass_xyz_t = field_with_deviations(glass, overrides.get("glass_sd_um", BENCH["glass_sd_um"]),
+                                        np.random.default_rng(s_glass))
+    a = math.radians(BENCH["glass_rot_deg"])
+    R_glass = np.array([[math.cos(a), -math.sin(a), 0.0], [math.sin(a), math.cos(a), 0.0],
+                        [0.0, 0.0, 1.0]])
+    gc = glass.xyz.mean(axis=0)
+    t_glass = np.array([0.0, 0.0, focus_z]) - R_glass @ np.array([gc[0], gc[1], 0.0])
+    rng_stage = np.random.default_rng(s_stage)
+    rep = float(overrides.get("stage_repeat_um", BENCH["stage_repeat_um"])) / 1000.0
+    positions = []
+    for iy in range(ny):
+        for ix in range(nx):
+            cmd = ((ix - (nx - 1) / 2) * step_mm, ((ny - 1) / 2 - iy) * step_mm)
+            true = (cmd[0] + rep * rng_stage.standard_normal(),
+                    cmd[1] + rep * rng_stage.standard_normal())
+            positions.append((cmd, true))
+    img_seeds = s_img.spawn(2 * len(positions))
+    images, truth_images = [], []
+    ev = bool(overrides.get("evaluation", True))
+    jobs = [("calibration", "stepped-field", k) for k in range(len(positions))]
+    if ev:
+        jobs += [("evaluation", "glass-field", k) for k in range(len(positions))]
+    for role, tname, k in jobs:
+        cmd, true = positions[k]
+        cam = perspective_camera(p, stage_xy_mm=true, focus_z_mm=focus_z,
+                                 image_size=image_size, **cam_kw)
+        if role == "calibration":
+            name = f"cal_{k:02d}.png"
+            img, tr = render_target(cam, field, xyz=field_xyz, seed=np.random.default_rng(img_seeds[k]),
+                                    noise=noise, artefacts=artefacts, blur=blur, shading=shading,
+                                    focus_z_mm=focus_z, optics=p, psf=psf, supersample=supersample)
+        else:
+            name = f"eval_{k:02d}.png"
+            img, tr = render_target(cam, glass, xyz=glass_xyz_t, R_world_target=R_glass,
+                                    t_world_target=t_glass,
+                                    seed=np.random.default_rng(img_seeds[len(positions) + k]),
+                                    noise=noise, artefacts=artefacts, artefact_density=0.3,
+                                    blur=blur, shading=shading, focus_z_mm=focus_z, optics=p,
+                                    psf=psf, supersample=supersample)
+        write_image(out / name, img)
+        rec = {"path": name, "role": role, "stage_xy_mm": [float(cmd[0]), float(cmd[1])]}
+        if role == "evaluation":
+            rec["target"] = "glass-field"
+        images.append(rec)
+        truth_images.append({"path": name, "role": role, "target": tname,
+                             "stage_xy_mm": rec["stage_xy_mm"],
+                             "stage_xy_true_mm": [float(true[0]), float(true[1])],
+                             "camera": cam.to_dict(), "markers": _marker_list(tr),
+                             "artefacts": tr["artefacts"], "focus_z_mm": tr["focus_z_mm"]})
+    # chessboard views for the Zhang baseline
+    board = chessboard_for(p, image_size)
+    board_name = f"chessboard:{board.cols}x{board.rows}:{board.square_mm:g}"
+    rng_ch = np.random.default_rng(s_chess)
+    tilt_max = math.atan(p.dof_um / 1000.0 / fov)
+    cam0 = perspective_camera(p, stage_xy_mm=(0.0, 0.0), focus_z_mm=focus_z,
+                              image_size=image_size, **cam_kw)
+    ch_seeds = s_chess.spawn(max(zhang_views, 0))
+    from microcal.geometry import rodrigues
+
+    for k in range(max(zhang_views, 0)):
+        mag = tilt_max * rng_ch.uniform(0.5, 1.0)
+        phi = 2 * math.pi * (k / max(zhang_views, 1)) + rng_ch.uniform(-0.3, 0.3)
+        rot_z = math.radians(rng_ch.uniform(-10, 10))
+        Rb = rodrigues(np.array([mag * math.cos(phi), mag * math.sin(phi), 0.0])) @ \
+            rodrigues(np.array([0.0, 0.0, rot_z]))
+        half = np.array([(board.cols - 1) / 2 * board.square_mm,
+                         -(board.rows - 1) / 2 * board.square_mm, 0.0])
+        shift = np.array([rng_ch.uniform(-0.03, 0.03) * fov, rng_ch.uniform(-0.03, 0.03) * fov, 0.0])
+        tb = np.array([0.0, 0.0, focus_z]) + shift - Rb @ half
+        img, tr = render_target(cam0, board, R_world_target=Rb, t_world_target=tb,
+                                seed=np.random.default_rng(ch_seeds[k]), noise=noise,
+                                artefacts=artefacts, blur=blur, shading=shading,
+                                focus_z_mm=focus_z, optics=p, supersample=min(supersample, 4))
+        name = f"zhang_{k:02d}.png"
+        write_image(out / name, img)
+        images.append({"path": name, "role": "zhang", "target": board_name})
+        truth_images.append({"path": name, "role": "zhang", "target": board_name,
+                             "camera": cam0.to_dict(), "markers": _marker_list(tr),
+                             "board_pose": {"R_world_board": Rb.tolist(),
+                                            "t_world_board": tb.tolist()},
+                             "tilt_deg": math.degrees(mag),
+                             "artefacts": tr["artefacts"], "focus_z_mm": tr["focus_z_mm"]})
+    manifest = {
+        "kind": "perspective",
+        "target": "stepped-field",
+        "camera": {"pixel_pitch_um": p.pixel_pitch_um, "image_size": list(image_size)},
+        "lens": p.name,
+        "simulated": True,
+        "images": images,
+    }
+    truth = {
+        "seed": int(seed),
+        "preset": p.name,
+        "quick": bool(quick),
+        "optics": p.to_dict(),
+        "bench": {"focus_z_mm": focus_z, "step_mm": step_mm, "grid": [nx, ny],
+                  "stage_repeat_um": rep * 1000.0,
+                  "field_sd_um": list(np.broadcast_to(np.asarray(
+                      overrides.get("field_sd_um", BENCH["field_sd_um"]), float), (3,))),
+                  "glass_sd_um": float(overrides.get("glass_sd_um", BENCH["glass_sd_um"])),
+                  "chessboard_max_tilt_deg": math.degrees(tilt_max),
+                  "truth_centre": "u, v: centroid of the area enclosed by the projected "
+                                  "outline (720 samples); u_ell, v_ell: centre of the conic "
+                                  "fitted to it; u_proj, v_proj: projected marker centre"},
+        "cameras": {"calibration": cam0.to_dict()},
+        "field_true": {"ids": field.ids.tolist(), "xyz": field_xyz.tolist(),
+                       "kind": [str(k) for k in field.kind]},
+        "field_nominal": {"ids": field.ids.tolist(), "xyz": field.xyz.tolist()},
+        "glass_true": {"ids": glass.ids.tolist(),
+                       "xyz": (glass_xyz_t @ R_glass.T + t_glass).tolist(),
+                       "xyz_target": glass_xyz_t.tolist()},
+        "glass_nominal": {"ids": glass.ids.tolist(), "xyz": glass.xyz.tolist()},
+        "glass_pose": {"R_world_target": R_glass.tolist(), "t_world_target": t_glass.tolist()},
+        "chessboard": {"name": board_name, "cols": board.cols, "rows": board.rows,
+                       "square_mm": board.square_mm},
+        "images": truth_images,
+    }
+    write_json(out / "truth.json", truth)
+    return write_dataset(out, manifest)
