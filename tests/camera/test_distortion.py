@@ -326,3 +326,20 @@ def test_bad_arguments_name_the_argument():
         convert(d, "undistort", K=K, image_size=(W,))
     with pytest.raises(InputError, match="^convention"):
         convert(d, "zhang", K=K, image_size=(W, H))
+
+
+def test_large_batches_are_processed_in_blocks_consistently():
+    """More points than one cache block (2**15): same numbers, global indices in errors."""
+    rng = np.random.default_rng(9)
+    xy = rng.uniform(-0.4, 0.4, (100_003, 2))
+    for conv in CONVENTIONS:
+        d = Distortion(k=(-0.25, 0.05), t=(3e-4, 1e-4), convention=conv)
+        big_fwd, big_inv = d.distort(xy), d.undistort(xy)
+        part = slice(70_000, 70_050)
+        np.testing.assert_array_equal(big_fwd[part], d.distort(xy[part]))
+        np.testing.assert_allclose(big_inv[part], d.undistort(xy[part]), rtol=0, atol=1e-15)
+    fold = Distortion(k=(-1.0,), convention="opencv")
+    pts = np.full((70_000, 2), 0.1)
+    pts[66_000] = (0.5, 0.0)
+    with pytest.raises(ConvergenceError, match="1 of 70000 point.*index 66000"):
+        fold.undistort(pts)

@@ -77,6 +77,7 @@ PARAM_NAMES = ("k1", "k2", "k3", "k4", "t1", "t2")
 
 _DEFAULT_TOL = 1e-14
 _DEFAULT_MAX_ITER = 60
+_CHUNK = 1 << 15
 
 
 # ---------------------------------------------------------------------------
@@ -123,33 +124,85 @@ def _finite_tuple(values: Any, name: str, lengths: tuple[int, ...]) -> tuple[flo
 # ---------------------------------------------------------------------------
 # the polynomial (one kernel for both conventions)
 # ---------------------------------------------------------------------------
-def _poly(xy: np.ndarray, k4: np.ndarray, a: float, b: float, level: int = 0):
-    """OpenCV-form Brown polynomial with tangential coefficients (a, b) = (p1, p2).
+def _kern(x: np.ndarray, y: np.ndarray, k4: Any, a: float, b: float, jac: bool):
+    """OpenCV-form Brown polynomial on contiguous 1-D arrays (the hot loop).
+
+    Returns ``(ox, oy)``, or with ``jac`` also the (symmetric) Jacobian
+    entries ``(j00, j01, j11)`` of d(ox, oy) / d(x, y).
+    """
+    k1, k2, k3, k4_ = k4
+    x2 = x * x
+    y2 = y * y
+    r2 = x2 + y2
+    g = k4_ * r2
+    g += k3
+    g *= r2
+    g += k2
+    g *= r2
+    g += k1
+    g *= r2
+    g += 1.0
+    xy_ = x * y
+    ox = x * g
+    oy = y * g
+    if a:
+        ox += (2.0 * a) * xy_
+        oy += a * (r2 + 2.0 * y2)
+    if b:
+        ox += b * (r2 + 2.0 * x2)
+        oy += (2.0 * b) * xy_
+    if not jac:
+        return ox, oy
+    dg = (4.0 * k4_) * r2
+    dg += 3.0 * k3
+    dg *= r2
+    dg += 2.0 * k2
+    dg *= r2
+    dg += k1                                  # dg / d r2
+    dg2 = 2.0 * dg
+    j00 = g + dg2 * x2
+    j11 = g + dg2 * y2
+    j01 = dg2 * xy_
+    if a:
+        j00 += (2.0 * a) * y
+        j11 += (6.0 * a) * y
+        j01 += (2.0 * a) * x
+    if b:
+        j00 += (6.0 * b) * x
+        j11 += (2.0 * b) * x
+        j01 += (2.0 * b) * y
+    return ox, oy, j00, j01, j11
+
+
+def _poly(xy: np.ndarray, k4: Any, a: float, b: float, level: int = 0):
+    """:func:`_kern` on ``(..., 2)`` arrays.
 
     Returns the value (..., 2); with ``level >= 1`` also d value / d xy
     (..., 2, 2); with ``level == 2`` also d value / d [k1, k2, k3, k4, a, b]
     (..., 2, 6).
     """
-    x = xy[..., 0]
-    y = xy[..., 1]
-    r2 = x * x + y * y
-    k1, k2, k3, k4 = k4
-    g = 1.0 + r2 * (k1 + r2 * (k2 + r2 * (k3 + r2 * k4)))
-    xy_ = x * y
-    out = np.empty(xy.shape, dtype=np.float64)
-    out[..., 0] = x * g + 2.0 * a * xy_ + b * (r2 + 2.0 * x * x)
-    out[..., 1] = y * g + a * (r2 + 2.0 * y * y) + 2.0 * b * xy_
+    if level == 0 and xy.size > 2 * _CHUNK:  # blocks that stay in cache
+        flat = xy.reshape(-1, 2)
+        out = np.empty(flat.shape)
+        for lo in range(0, len(flat), _CHUNK):
+            blk = flat[lo:lo + _CHUNK]
+            ox, oy = _kern(np.ascontiguousarray(blk[:, 0]), np.ascontiguousarray(blk[:, 1]),
+                           k4, a, b, False)
+            out[lo:lo + _CHUNK, 0] = ox
+            out[lo:lo + _CHUNK, 1] = oy
+        return out.reshape(xy.shape)
+    x = np.ascontiguousarray(xy[..., 0])
+    y = np.ascontiguousarray(xy[..., 1])
+    res = _kern(x, y, k4, a, b, level > 0)
+    out = np.stack(res[:2], axis=-1)
     if level == 0:
         return out
-    dg = k1 + r2 * (2.0 * k2 + r2 * (3.0 * k3 + r2 * 4.0 * k4))  # dg / d r2
-    jx = np.empty(xy.shape + (2,), dtype=np.float64)
-    off = 2.0 * xy_ * dg + 2.0 * a * x + 2.0 * b * y
-    jx[..., 0, 0] = g + 2.0 * x * x * dg + 2.0 * a * y + 6.0 * b * x
-    jx[..., 0, 1] = off
-    jx[..., 1, 0] = off
-    jx[..., 1, 1] = g + 2.0 * y * y * dg + 6.0 * a * y + 2.0 * b * x
+    _, _, j00, j01, j11 = res
+    jx = np.stack([np.stack([j00, j01], -1), np.stack([j01, j11], -1)], -2)
     if level == 1:
         return out, jx
+    r2 = x * x + y * y
+    xy_ = x * y
     jp = np.empty(xy.shape + (6,), dtype=np.float64)
     p = r2
     for i in range(4):
@@ -161,15 +214,6 @@ def _poly(xy: np.ndarray, k4: np.ndarray, a: float, b: float, level: int = 0):
     jp[..., 0, 5] = r2 + 2.0 * x * x
     jp[..., 1, 5] = 2.0 * xy_
     return out, jx, jp
-
-
-def _solve2(j: np.ndarray, r: np.ndarray) -> np.ndarray:
-    """Solve the (n, 2, 2) systems j s = r for s (n, 2); non-finite where singular."""
-    det = j[:, 0, 0] * j[:, 1, 1] - j[:, 0, 1] * j[:, 1, 0]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        s0 = (j[:, 1, 1] * r[:, 0] - j[:, 0, 1] * r[:, 1]) / det
-        s1 = (j[:, 0, 0] * r[:, 1] - j[:, 1, 0] * r[:, 0]) / det
-    return np.stack([s0, s1], axis=-1)
 
 
 def _inv2(j: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -275,61 +319,28 @@ class Distortion:
         shape = target.shape
         tg = target.reshape(-1, 2)
         n = len(tg)
-        thr = tol * np.maximum(1.0, np.abs(tg).max(axis=-1))
-        # start from the inverse of the radial factor (one fixed-point step)
-        k1, k2, k3, k4 = self.k4
-        r2 = np.einsum("ni,ni->n", tg, tg)
-        g = 1.0 + r2 * (k1 + r2 * (k2 + r2 * (k3 + r2 * k4)))
-        x = np.where((g > 0.5)[:, None], tg / np.where(g > 0.5, g, 1.0)[:, None], tg)
-        idx = np.arange(n)
-        xa, ta, tha = x, tg, thr
-        for _ in range(max_iter):
-            val, jx = self._native(xa, 1)
-            res = val - ta
-            e = np.abs(res).max(axis=-1)
-            done = e <= tha
-            if done.any():
-                x[idx[done]] = xa[done]
-                keep = ~done
-                idx, xa, ta, tha, res, jx, e = (
-                    idx[keep], xa[keep], ta[keep], tha[keep], res[keep], jx[keep], e[keep])
-            if idx.size == 0:
-                break
-            step = _solve2(jx, res)
-            bad = ~np.all(np.isfinite(step), axis=-1)
-            if bad.any():
-                step[bad] = res[bad]  # singular Jacobian: fall back to a fixed-point step
-            cand = xa - step
-            ec = np.abs(self._native(cand) - ta).max(axis=-1)
-            worse = ~(ec < e)
-            if worse.any():  # backtracking: halve the steps that do not reduce the residual
-                w = np.flatnonzero(worse)
-                lam = 1.0
-                for _ in range(30):
-                    lam *= 0.5
-                    c = xa[w] - lam * step[w]
-                    ecw = np.abs(self._native(c) - ta[w]).max(axis=-1)
-                    better = ecw < e[w]
-                    cand[w[better]] = c[better]
-                    w = w[~better]
-                    if w.size == 0:
-                        break
-                if w.size:
-                    cand[w] = xa[w] - lam * step[w]
-            xa = cand
-        if idx.size:
-            x[idx] = xa
+        tx_all = np.ascontiguousarray(tg[:, 0])
+        ty_all = np.ascontiguousarray(tg[:, 1])
+        thr_all = tol * np.maximum(1.0, np.maximum(np.abs(tx_all), np.abs(ty_all)))
+        x_all = np.empty(n)
+        y_all = np.empty(n)
+        err_all = np.empty(n)
+        det_all = np.empty(n)
+        for lo in range(0, n, _CHUNK):  # blocks that stay in cache
+            sl = slice(lo, lo + _CHUNK)
+            with np.errstate(over="ignore", invalid="ignore"):  # diverging points
+                x_all[sl], y_all[sl], err_all[sl], det_all[sl] = self._newton_block(
+                    tx_all[sl], ty_all[sl], thr_all[sl], max_iter)
+        x, y, err, det, tx, ty, thr = x_all, y_all, err_all, det_all, tx_all, ty_all, thr_all
         # final verification on every point: the polynomial reproduces the
         # target, the map is orientation preserving there, and the solution
         # lies inside the monotone part of the radial map (not behind a fold)
-        val, jx = self._native(x, 1)
-        err = np.abs(val - tg).max(axis=-1)
-        det = jx[:, 0, 0] * jx[:, 1, 1] - jx[:, 0, 1] * jx[:, 1, 0]
-        r2x = np.einsum("ni,ni->n", x, x)
         with np.errstate(invalid="ignore"):
             ok = (err <= thr) & (det > 0)
+            r2x = x * x + y * y
             if ok.any():
                 ok &= r2x < self.fold_r2(float(r2x[ok].max()))
+        out = np.stack([x, y], axis=-1)
         if not ok.all():
             if on_fail == "raise":
                 bad = np.flatnonzero(~ok)
@@ -337,12 +348,80 @@ class Distortion:
                 raise ConvergenceError(
                     f"{what}: Newton inversion of the {self.convention!r} distortion did not "
                     f"converge for {bad.size} of {n} point(s) (first: index {i}, "
-                    f"normalised ({tg[i, 0]:.6g}, {tg[i, 1]:.6g}), residual {err[i]:.3g}, "
+                    f"normalised ({tx[i]:.6g}, {ty[i]:.6g}), residual {err[i]:.3g}, "
                     f"det J {det[i]:.3g}); the distortion folds or is too strong there "
                     f"- use on_fail='nan' to get NaN rows instead"
                 )
-            x[~ok] = np.nan
-        return x.reshape(shape)
+            out[~ok] = np.nan
+        return out.reshape(shape)
+
+    def _newton_block(self, tx: np.ndarray, ty: np.ndarray, thr: np.ndarray, max_iter: int):
+        """Newton on one block; returns x, y, residual and det J at the end."""
+        n = len(tx)
+        kk = tuple(self.k4)
+        a, b = self._ab()
+        # start from the inverse of the radial factor (one fixed-point step)
+        k1, k2, k3, k4 = kk
+        r2 = tx * tx + ty * ty
+        g = 1.0 + r2 * (k1 + r2 * (k2 + r2 * (k3 + r2 * k4)))
+        g = np.where(g > 0.5, g, 1.0)
+        x = tx / g
+        y = ty / g
+        idx = np.arange(n)
+        xa, ya, txa, tya, tha = x, y, tx, ty, thr
+        for _ in range(max_iter):
+            ox, oy, j00, j01, j11 = _kern(xa, ya, kk, a, b, True)
+            rx = ox - txa
+            ry = oy - tya
+            e = np.maximum(np.abs(rx), np.abs(ry))
+            done = e <= tha
+            if done.any():
+                x[idx[done]] = xa[done]
+                y[idx[done]] = ya[done]
+                keep = ~done
+                idx, xa, ya, txa, tya, tha = idx[keep], xa[keep], ya[keep], txa[keep], tya[keep], tha[keep]
+                rx, ry, j00, j01, j11, e = rx[keep], ry[keep], j00[keep], j01[keep], j11[keep], e[keep]
+            if idx.size == 0:
+                break
+            det = j00 * j11 - j01 * j01
+            with np.errstate(divide="ignore", invalid="ignore"):
+                sx = (j11 * rx - j01 * ry) / det
+                sy = (j00 * ry - j01 * rx) / det
+            bad = ~(np.isfinite(sx) & np.isfinite(sy))
+            if bad.any():  # singular Jacobian: fall back to a fixed-point step
+                sx[bad] = rx[bad]
+                sy[bad] = ry[bad]
+            cx = xa - sx
+            cy = ya - sy
+            ox, oy = _kern(cx, cy, kk, a, b, False)
+            with np.errstate(invalid="ignore"):
+                worse = ~(np.maximum(np.abs(ox - txa), np.abs(oy - tya)) < e)
+            if worse.any():  # backtracking: halve the steps that do not reduce the residual
+                w = np.flatnonzero(worse)
+                lam = 1.0
+                for _ in range(30):
+                    lam *= 0.5
+                    wx = xa[w] - lam * sx[w]
+                    wy = ya[w] - lam * sy[w]
+                    ox, oy = _kern(wx, wy, kk, a, b, False)
+                    with np.errstate(invalid="ignore"):
+                        better = np.maximum(np.abs(ox - txa[w]), np.abs(oy - tya[w])) < e[w]
+                    cx[w[better]] = wx[better]
+                    cy[w[better]] = wy[better]
+                    w = w[~better]
+                    if w.size == 0:
+                        break
+                if w.size:
+                    cx[w] = xa[w] - lam * sx[w]
+                    cy[w] = ya[w] - lam * sy[w]
+            xa, ya = cx, cy
+        if idx.size:
+            x[idx] = xa
+            y[idx] = ya
+        ox, oy, j00, j01, j11 = _kern(x, y, kk, a, b, True)
+        with np.errstate(invalid="ignore"):
+            err = np.maximum(np.abs(ox - tx), np.abs(oy - ty))
+        return x, y, err, j00 * j11 - j01 * j01
 
     def fold_r2(self, r2_max: float) -> float:
         """Smallest squared radius in ``(0, r2_max]`` where the radial map
