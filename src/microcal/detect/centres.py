@@ -222,11 +222,13 @@ def refine_markers(
     """Sub-pixel centres of bright markers in a shading-corrected image.
 
     For each candidate a ROI (its bounding box grown by ``margin_px``) is cut
-    out; a plane fitted to the ROI's ground pixels is subtracted, the marker
+    out; a plane fitted to the ground pixels of the ROI's border frame is subtracted, the marker
     level is the median of its inner pixels, and
 
     * the **ellipse** centre is the Fitzgibbon fit to the sub-pixel
-      half-contrast iso-contour (marching squares) enclosing the seed, with
+      half-contrast iso-level crossings between neighbouring pixels (the
+      points marching squares would give) in a band around the marker's outer
+      boundary, with
       one robust re-fit that drops edge points more than
       ``max(3 x 1.4826 MAD, 0.15 px)`` from the first ellipse (dust, scratch
       bumps);
@@ -243,7 +245,7 @@ def refine_markers(
     seeds_uv : (K, 2) ndarray
         A point inside each marker (e.g. its centroid).
     margin_px : float, optional
-        ROI growth; default ``max(3, 2 blur_px + 2, 0.3 x box size)``.
+        ROI growth; default ``max(3 blur_px + 3, 0.12 x box size)``.
     blur_px : float
         Expected edge blur (Gaussian sigma, px); sets the margins.
     robust : bool
@@ -266,10 +268,10 @@ def refine_markers(
     el_grow = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * grow + 1, 2 * grow + 1))
     for k in range(K):
         u0, v0, bw, bh = (int(x) for x in boxes[k])
-        m = int(np.ceil(margin_px if margin_px is not None else max(3.0, 2 * blur_px + 2, 0.3 * max(bw, bh))))
+        m = int(np.ceil(margin_px if margin_px is not None else max(3.0 * blur_px + 3, 0.12 * max(bw, bh))))
         a0, b0 = max(0, u0 - m), max(0, v0 - m)
         a1, b1 = min(W, u0 + bw + m), min(H, v0 + bh + m)
-        roi = flat[b0:b1, a0:a1].astype(np.float64)
+        roi = flat[b0:b1, a0:a1]
         if roi.shape[0] < 5 or roi.shape[1] < 5:
             continue
         seed = np.asarray(seeds_uv[k], float) - (a0, b0)
@@ -292,15 +294,20 @@ def refine_markers(
             lid = 1 + int(np.argmax(np.bincount(lab.ravel(), minlength=ncc)[1:]))
         me = (lab == lid).astype(np.uint8)
         any_fg = cv2.dilate(fg, _EL3)
-        ground = any_fg == 0
-        if ground.sum() < 0.1 * ground.size:
-            ground = fg == 0
+        # ground plane from a frame of width fw along the ROI border (markers excluded)
+        fw = max(2, m // 2)
+        frame = np.zeros(fg.shape, bool)
+        frame[:fw] = frame[-fw:] = True
+        frame[:, :fw] = frame[:, -fw:] = True
+        ground = frame & (any_fg == 0)
         rr, cc = np.nonzero(ground)
+        if rr.size < 12:
+            rr, cc = np.nonzero(fg == 0)
         plane = lo
-        if rr.size >= 6:
+        if rr.size >= 12:
             x = cc - roi.shape[1] / 2.0
             y = rr - roi.shape[0] / 2.0
-            z = roi[rr, cc]
+            z = roi[rr, cc].astype(np.float64)
             N = float(rr.size)
             sx, sy = x.sum(), y.sum()
             G = np.array([[N, sx, sy], [sx, (x * x).sum(), (x * y).sum()], [sy, (x * y).sum(), (y * y).sum()]])
@@ -309,9 +316,11 @@ def refine_markers(
                 coef = np.linalg.solve(G, rhs)
                 xs = np.arange(roi.shape[1]) - roi.shape[1] / 2.0
                 ys = np.arange(roi.shape[0]) - roi.shape[0] / 2.0
-                plane = coef[0] + coef[1] * xs[None, :] + coef[2] * ys[:, None]
+                plane = (coef[0] + coef[1] * xs[None, :] + coef[2] * ys[:, None]).astype(np.float32)
             except np.linalg.LinAlgError:
                 pass
+        elif rr.size:
+            plane = float(np.median(roi[rr, cc]))
         r = roi - plane
         me_d = cv2.dilate(me, el_grow)
         others = cv2.dilate(fg & (1 - me), _EL3) & (1 - me_d)

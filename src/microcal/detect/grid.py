@@ -33,7 +33,7 @@ def estimate_dot_diameter_px(img_bright: np.ndarray, max_eccentricity: float = 0
     filter; used to size the shading-correction element.
     """
     m, _ = pp.otsu_mask(img_bright, sample=1)
-    reg = region_properties(m)
+    reg = region_properties(m, min_area_px=10)
     k = property_filter(reg, max_eccentricity=max_eccentricity)
     if k.sum() < 3:
         raise DetectionError("poor image quality: fewer than 3 blob-like regions after Otsu threshold")
@@ -139,7 +139,7 @@ def _detect_one_polarity(img, polarity, opts):
     t1 = time.perf_counter()
     mask, thr = pp.otsu_mask(flat)
     mask = pp.remove_small_reflections(mask, opts["reflection_px"])
-    reg = region_properties(mask, flat)
+    reg = region_properties(mask, flat, min_area_px=opts["min_area_px"])
     keep = property_filter(reg, min_area_px=opts["min_area_px"], max_eccentricity=opts["max_eccentricity"])
     reg = reg.take(np.nonzero(keep)[0])
     diam = 0.5 * (reg.major + reg.minor)

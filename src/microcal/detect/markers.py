@@ -158,6 +158,12 @@ def _jsonable(o):
     return o
 
 
+def _take_sub(sub, m):
+    from .centres import SubpixelResult
+    return SubpixelResult(*(getattr(sub, f)[m] for f in (
+        "uv_ellipse", "uv_centroid", "axes_px", "angle_deg", "fit_rms_px", "contrast", "n_edge")))
+
+
 def _finish(reg, sub, method, scale, timings, path, image_shape, kind=None):
     """Build a MarkerSet from full-resolution regions and sub-pixel results."""
     if method not in ("ellipse", "centroid"):
@@ -207,7 +213,7 @@ DEFAULTS = {
     "polarity": None,          # None: the target's
     "method": "ellipse",       # default centre estimator (measured more accurate, docs/detection.md)
     "n_scales": 5,
-    "start_scale": 0,
+    "start_scale": None,       # None: the first level where dots are <= 24 px (>= 12 px), then coarser, then finer
     "k_neighbours": 8,         # kNN filter (H Eqs. 9-14); H uses 5 (2D) and 30-40 (3D)
     "angle_tol_deg": 10.0,     # H: +-10 deg
     "ratio_tol": 0.2,          # H: +-0.2
@@ -260,6 +266,18 @@ def shape_descriptors(labels: np.ndarray, reg: Regions, rows) -> dict:
 
 
 # --------------------------------------------------------------------------- lattice model
+_MODEL_CACHE: dict = {}
+
+
+def _cached_model(xy_mm: np.ndarray, k: int) -> dict:
+    key = (xy_mm.shape, hash(np.ascontiguousarray(xy_mm[:, :2]).tobytes()), int(k))
+    if key not in _MODEL_CACHE:
+        if len(_MODEL_CACHE) > 64:
+            _MODEL_CACHE.clear()
+        _MODEL_CACHE[key] = lattice_model(xy_mm, k)
+    return _MODEL_CACHE[key]
+
+
 def lattice_model(xy_mm: np.ndarray, k: int = 8) -> dict:
     """Neighbour geometry of a marker layout, the reference of the kNN filter.
 
@@ -279,7 +297,7 @@ def lattice_model(xy_mm: np.ndarray, k: int = 8) -> dict:
     inner = d[:, -1] <= np.median(d[:, -1]) + 1e-9
     shell = d <= 1.05 * d_nn
     angles = set()
-    for i in np.nonzero(inner)[0][:200]:
+    for i in np.nonzero(inner)[0][:: max(1, int(inner.sum()) // 40)]:
         vs = xy[idx[i][shell[i]]] - xy[i]
         for a in range(len(vs)):
             for b in range(a + 1, len(vs)):
@@ -301,6 +319,7 @@ def knn_filter(
     min_pairs: int = 2,
     use_rel_v: bool = False,
     candidates: np.ndarray | None = None,
+    grow: bool = True,
 ) -> np.ndarray:
     """The k-nearest-neighbour geometric filter of H Eqs. 9-14, from a layout model.
 
@@ -322,6 +341,11 @@ def knn_filter(
     model : dict from :func:`lattice_model`
     candidates : (N,) bool, optional
         Points to test (default all); all points serve as neighbours.
+    grow : bool
+        Then accept, repeatedly, candidates at the edge of the view that
+        have one accepted first-shell neighbour whose own accepted
+        first-shell vectors make a model angle (or 180 deg) with theirs
+        (H's "two pairs" cannot hold where the view cuts the lattice).
 
     Returns
     -------
@@ -355,6 +379,45 @@ def knn_filter(
         good = (np.min(np.abs(a[:, None] - angs[None, :]), axis=1) <= angle_tol_deg) & (r >= 1.0 - ratio_tol)
         if good.sum() >= min_pairs:
             ok[i] = True
+    if grow:
+        ok = _grow(uv, ok, d, idx, angs, unit_px, angle_tol_deg, ratio_tol, test)
+    return ok
+
+
+def _grow(uv, ok, d, idx, angs, unit_px, angle_tol_deg, ratio_tol, test):
+    """Accept markers at the edge of the field of view: a candidate whose
+    first-shell vector ``w`` from an accepted marker ``a`` makes a model
+    angle (or 180 degrees) with one of ``a``'s accepted first-shell vectors."""
+    cand = np.zeros(ok.shape, bool)
+    cand[test] = True
+    angs2 = np.concatenate([angs, [180.0]])
+    for _ in range(20):
+        changed = False
+        for i in np.nonzero(cand & ~ok)[0]:
+            ref_i = unit_px if unit_px is not None else None
+            for q in range(idx.shape[1]):
+                a = idx[i, q]
+                if not ok[a]:
+                    continue
+                ref = ref_i if ref_i is not None else d[a, 0]
+                if abs(d[i, q] / ref - 1.0) > ratio_tol:
+                    continue
+                w = uv[i] - uv[a]
+                # a's accepted first-shell vectors
+                sh = ok[idx[a]] & (np.abs(d[a] / ref - 1.0) <= ratio_tol) & (idx[a] != i)
+                if not sh.any():
+                    continue
+                V = uv[idx[a][sh]] - uv[a]
+                c = V @ w / (np.linalg.norm(V, axis=1) * np.linalg.norm(w))
+                A = np.degrees(np.arccos(np.clip(c, -1, 1)))
+                nr = np.linalg.norm(V, axis=1) / np.linalg.norm(w)
+                r = np.minimum(nr, 1 / nr)
+                if np.any((np.min(np.abs(A[:, None] - angs2[None, :]), axis=1) <= angle_tol_deg) & (r >= 1 - ratio_tol)):
+                    ok[i] = True
+                    changed = True
+                    break
+        if not changed:
+            break
     return ok
 
 
@@ -419,7 +482,8 @@ def find_square(uv, reg: Regions, shapes: dict, dot_area: float, target, px_hint
 def triangle_orientation(labels, reg: Regions, row: int, line_dir: np.ndarray) -> np.ndarray:
     """Unit vector from the triangle's base towards its apex (H Fig. 3e).
 
-    The triangle's pixels are rotated into the field frame (u along
+    ``reg`` are the regions of the scale ``labels`` belongs to.  The
+    triangle's pixels are rotated into the field frame (u along
     ``line_dir``); the bounding box there gives the centres of its four edges
     and the distances ``d1..d4`` from the triangle's centroid; the smallest
     distance marks the base, the apex is opposite.
@@ -443,7 +507,7 @@ def triangle_orientation(labels, reg: Regions, row: int, line_dir: np.ndarray) -
     return up / np.linalg.norm(up)
 
 
-def find_triangle_and_cross(uv, reg, shapes, labels, sq, line_dir, px_per_mm, target, dot_area):
+def find_triangle_and_cross(uv, reg, shapes, labels, sq, line_dir, px_per_mm, target, dot_area, reg_labels=None):
     """Locate the triangle and the cross where the layout puts them relative to the square.
 
     The triangle is the region, of the shape of a triangle (solidity > 0.85,
@@ -490,13 +554,13 @@ def find_triangle_and_cross(uv, reg, shapes, labels, sq, line_dir, px_per_mm, ta
     if "triangle" in res:
         # orientation from d1..d4 picks the sign
         for j, sign in res["triangle"]:
-            u = triangle_orientation(labels, reg, j, e1)
+            u = triangle_orientation(labels, reg_labels if reg_labels is not None else reg, j, e1)
             if np.dot(u, sign * e2) > 0.7:
                 tri_row, up = j, sign * e2
                 break
         if tri_row is None:
             j, sign = res["triangle"][0]
-            tri_row, up = j, triangle_orientation(labels, reg, j, e1)
+            tri_row, up = j, triangle_orientation(labels, reg_labels if reg_labels is not None else reg, j, e1)
     if "cross" in res:
         for j, sign in res["cross"]:
             if up is None or np.dot(sign * e2, up) > 0:
@@ -548,8 +612,8 @@ def _candidates(level_img, scale, dot_px_est, opts, full_shape):
     if rp is None:
         rp = int(np.clip(round(d_s / 6.0), 1, 5)) if d_s else 3
     mask = pp.remove_small_reflections(mask, rp)
-    reg = region_properties(mask, flat)
-    keep = property_filter(reg, min_area_px=opts["min_area_px"], max_eccentricity=1.0)
+    reg = region_properties(mask, flat, min_area_px=opts["min_area_px"])
+    keep = property_filter(reg, min_area_px=opts["min_area_px"], max_eccentricity=1.0, drop_border=False)
     reg = reg.take(np.nonzero(keep)[0])
     labels = reg.labels
     # to full resolution
@@ -560,7 +624,7 @@ def _candidates(level_img, scale, dot_px_est, opts, full_shape):
         major=reg.major * f, minor=reg.minor * f, angle_deg=reg.angle_deg, eccentricity=reg.eccentricity,
         mean_intensity=reg.mean_intensity, touches_border=reg.touches_border, labels=None,
     )
-    return full, reg, labels
+    return full, reg, labels, flat
 
 
 def _estimate_dot_px(img_bright, target):
@@ -598,7 +662,7 @@ def _stepped_on_scale(full, reg_s, labels, scale, target, opts, model):
         px_per_mm = 0.5 * np.linalg.norm(uv[n2] - uv[n1]) / pitch
         out["px_per_mm"] = px_per_mm
         unit_px = model["d_nn_mm"] * px_per_mm
-        tri, cro, up = find_triangle_and_cross(uv, full, shapes, labels, r, line_dir, px_per_mm, target, dot_area)
+        tri, cro, up = find_triangle_and_cross(uv, full, shapes, labels, r, line_dir, px_per_mm, target, dot_area, reg_s)
         if np.any(target.kind == "triangle") and tri is None:
             raise _Fail("square found but no triangle where the layout puts it")
         if tri is not None:
@@ -612,7 +676,7 @@ def _stepped_on_scale(full, reg_s, labels, scale, target, opts, model):
             out["line_dir"] = line_dir
     dotlike = (
         (full.area > 0.35 * dot_area) & (full.area < 2.8 * dot_area) & (shapes["ellipse_fill"] > 0.85)
-        & (full.eccentricity < opts["max_eccentricity"]) & (out["kind"] == "") & ~full.touches_border
+        & (full.eccentricity < opts["max_eccentricity"]) & (out["kind"] == "") & _not_cut(full, shapes, dot_area, scale)
     )
     ok = knn_filter(
         uv, model, k=opts["k_neighbours"], unit_px=unit_px, angle_tol_deg=opts["angle_tol_deg"],
@@ -632,8 +696,12 @@ def _glass_on_scale(full, reg_s, labels, scale, target, opts, model_by_class):
     classes = np.asarray(target.classes)
     ucls = np.unique(classes)
     diam = np.array([np.median(target.diameter[classes == c]) for c in ucls])
-    roundish = (shapes["ellipse_fill"] > 0.85) & (full.eccentricity < opts["max_eccentricity"]) & ~full.touches_border
+    roundish = (shapes["ellipse_fill"] > 0.85) & (full.eccentricity < opts["max_eccentricity"])
     cls, s = size_classes(full.area, diam)
+    if scale == 0:
+        roundish &= ~full.touches_border
+    else:  # a box touching the border at a coarse scale may still be inside at full resolution
+        roundish &= ~full.touches_border | (shapes["ellipse_fill"] > 0.9)
     cls[~roundish] = -1
     px_per_mm = float(np.sqrt(s))
     kind = np.full(n, "", dtype="<U8")
@@ -656,6 +724,29 @@ def _glass_on_scale(full, reg_s, labels, scale, target, opts, model_by_class):
         raise _Fail(f"dots per size class {counts}: the glass field needs at least 4 in two classes")
     return {"uv": uv, "kind": kind, "size_class": size_class, "line_dir": None, "up": None, "px_per_mm": px_per_mm,
             "class_counts": counts}
+
+
+def _not_cut(full, shapes, dot_area, scale):
+    """H's border rule: drop regions whose box touches the image border.  On a
+    coarse scale a box can touch while the marker is inside at full
+    resolution: keep those that look whole there (the full-resolution ellipse
+    is checked against the border after the sub-pixel fit)."""
+    if scale == 0:
+        return ~full.touches_border
+    whole = (shapes["ellipse_fill"] > 0.9) & (full.area > 0.75 * dot_area)
+    return ~full.touches_border | whole
+
+
+def _inside_image(uv, axes, angle_deg, image_shape):
+    """True where the ellipse (centre, full axes, angle) lies inside the image (pixel edges)."""
+    a = 0.5 * axes[:, 0]
+    b = 0.5 * axes[:, 1]
+    t = np.radians(angle_deg)
+    hu = np.sqrt((a * np.cos(t)) ** 2 + (b * np.sin(t)) ** 2)
+    hv = np.sqrt((a * np.sin(t)) ** 2 + (b * np.cos(t)) ** 2)
+    h, w = image_shape
+    with np.errstate(invalid="ignore"):
+        return (uv[:, 0] - hu >= -0.5) & (uv[:, 0] + hu <= w - 0.5) & (uv[:, 1] - hv >= -0.5) & (uv[:, 1] + hv <= h - 0.5)
 
 
 class _Fail(Exception):
@@ -732,23 +823,47 @@ def detect_markers(image, target="stepped-field", path: str | None = None, **opt
     k = int(opts["k_neighbours"])
     opts["_use_rel_v"] = (k <= 8) if opts["use_rel_v"] is None else bool(opts["use_rel_v"])
     if is_glass:
-        models = {int(c): lattice_model(target.xyz[target.classes == c], k=k) for c in np.unique(target.classes)}
+        models = {int(c): _cached_model(target.xyz[target.classes == c], k) for c in np.unique(target.classes)}
     else:
-        models = lattice_model(target.xyz[kinds != "cross"], k=k)  # specials take lattice places
+        models = _cached_model(target.xyz[kinds != "cross"], k)  # specials take lattice places
     t_pre = time.perf_counter()
-    dot_px = _estimate_dot_px(bright if max(bright.shape) <= 1024 else cv2.pyrDown(bright), target)
-    if dot_px is not None and max(bright.shape) > 1024:
-        dot_px *= 2
-    pyr = pp.scale_space(bright, opts["n_scales"])
+    small = bright
+    f_est = 1
+    while max(small.shape) > 1024:
+        small = cv2.pyrDown(small)
+        f_est *= 2
+    dot_px = _estimate_dot_px(small, target)
+    if dot_px is not None:
+        dot_px *= f_est
+    pyr = [bright]
+    n_levels = int(opts["n_scales"])
+
+    def level(s):
+        while len(pyr) <= s:
+            if min(pyr[-1].shape) < 64:
+                return None
+            pyr.append(cv2.pyrDown(pyr[-1]))
+        return pyr[s]
+
+    s0 = opts["start_scale"]
+    if s0 is None:
+        s0 = 0
+        if dot_px is not None:
+            while s0 + 1 < n_levels and dot_px / 2 ** (s0 + 1) >= 12.0:
+                s0 += 1
+    order = list(range(int(s0), n_levels)) + list(range(int(s0) - 1, -1, -1))
     timings = {"validate_s": t_pre - t_start}
     reasons = []
     found = None
-    for s in range(int(opts["start_scale"]), len(pyr)):
+    for s in order:
         t0 = time.perf_counter()
         if dot_px is not None and dot_px / 2**s < 3.0:
             reasons.append(f"scale {s}: dots below 3 px")
-            break
-        full, reg_s, labels = _candidates(pyr[s], s, dot_px, opts, bright.shape)
+            continue
+        lv = level(s)
+        if lv is None:
+            continue
+        full, reg_s, labels, flat_s = _candidates(lv, s, dot_px, opts, bright.shape)
         try:
             if is_glass:
                 res = _glass_on_scale(full, reg_s, labels, s, target, opts, models)
@@ -762,22 +877,26 @@ def detect_markers(image, target="stepped-field", path: str | None = None, **opt
             timings[f"scale{s}_s"] = time.perf_counter() - t0
             continue
         timings[f"scale{s}_s"] = time.perf_counter() - t0
-        found = (s, full, res)
+        found = (s, full, res, flat_s)
         break
     if found is None:
         raise DetectionError(f"poor image quality: {name}: " + "; ".join(reasons or ["no scale to try"]))
-    s, full, res = found
+    s, full, res, flat_s = found
     t1 = time.perf_counter()
     sel = np.nonzero(res["kind"] != "")[0]
     regs = full.take(sel)
-    # sub-pixel work at full resolution, on a shading-corrected image
-    flat0, _ = pp.shading_correction(bright, dot_px * opts["_max_marker_ratio"] if dot_px else None)
+    # sub-pixel work at full resolution; each ROI removes its own background plane
     t2 = time.perf_counter()
     is_dot = res["kind"][sel] == "dot"
-    sub = refine_markers(flat0, regs.bbox, regs.centroid, blur_px=opts["blur_px"])
+    sub = refine_markers(bright, regs.bbox, regs.centroid, blur_px=opts["blur_px"])
     # special markers: centroid is their centre (not ellipses)
     t3 = time.perf_counter()
     ms = _finish(regs, sub, opts["method"], s, {}, path, img.shape, kind=res["kind"][sel])
+    if s > 0:  # markers kept at a coarse scale although their box touched the border
+        cut = is_dot & regs.touches_border & ~_inside_image(ms.uv_ellipse, sub.axes_px, sub.angle_deg, img.shape)
+        if cut.any():
+            keep = ~cut
+            ms, sub, regs, is_dot, sel = ms.take(keep), _take_sub(sub, keep), regs.take(np.nonzero(keep)[0]), is_dot[keep], sel[keep]
     spec = ~is_dot
     if spec.any():
         ms.uv[spec] = np.where(np.isfinite(sub.uv_centroid[spec]), sub.uv_centroid[spec], regs.weighted_centroid[spec])
@@ -789,7 +908,7 @@ def detect_markers(image, target="stepped-field", path: str | None = None, **opt
                 "scale_failures": reasons, "target": getattr(target, "name", None)}
     if "class_counts" in res:
         ms.extra["class_counts"] = res["class_counts"]
-    timings.update({"classify_s": t1 - t_pre, "shading_full_s": t2 - t1, "subpixel_s": t3 - t2,
+    timings.update({"classify_s": t1 - t_pre, "subpixel_s": t3 - t2,
                     "total_s": time.perf_counter() - t_start})
     ms.timings_s = timings
     return ms
