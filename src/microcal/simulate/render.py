@@ -289,6 +289,8 @@ def outline_truth(camera, centres_xyz: np.ndarray, shapes: "list[Shape]", e1=Non
     e1 = np.array([1.0, 0, 0]) if e1 is None else np.asarray(e1, float)
     e2 = np.array([0.0, 1, 0]) if e2 is None else np.asarray(e2, float)
     centres = np.asarray(centres_xyz, dtype=np.float64).reshape(-1, 3)
+    if len(centres) == 0:
+        return []
     cache: dict = {}
     outl = []
     for sh in shapes:
