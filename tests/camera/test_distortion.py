@@ -343,3 +343,12 @@ def test_large_batches_are_processed_in_blocks_consistently():
     pts[66_000] = (0.5, 0.0)
     with pytest.raises(ConvergenceError, match="1 of 70000 point.*index 66000"):
         fold.undistort(pts)
+
+
+def test_module_docstring_examples_run():
+    import doctest
+
+    import microcal.camera.distortion as mod
+
+    res = doctest.testmod(mod)
+    assert res.attempted >= 5 and res.failed == 0

@@ -306,3 +306,20 @@ def test_bad_arguments_name_the_argument():
         cam.cx = 3.0
     with pytest.raises(ValueError):
         cam.R[0, 0] = 2.0
+
+
+def test_pickle_keeps_the_camera_frozen():
+    import pickle
+
+    cam = random_camera(np.random.default_rng(12), "undistort")
+    back = pickle.loads(pickle.dumps(cam))
+    assert back == cam and not back.R.flags.writeable and not back.C.flags.writeable
+
+
+def test_module_docstring_examples_run():
+    import doctest
+
+    import microcal.camera.pinhole as mod
+
+    res = doctest.testmod(mod)
+    assert res.attempted >= 4 and res.failed == 0

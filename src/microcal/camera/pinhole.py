@@ -167,6 +167,11 @@ class PinholeCamera:
 
     __hash__ = None  # type: ignore[assignment]
 
+    def __reduce__(self):
+        # rebuild through __init__ so that R and C come back validated and read-only
+        return (PinholeCamera, (self.cx, self.cy, self.hx, self.hy, self.s, self.distortion,
+                                self.R, self.C, self.image_size))
+
     # -- derived matrices -------------------------------------------------
     @property
     def K(self) -> np.ndarray:
