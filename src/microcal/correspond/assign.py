@@ -268,77 +268,109 @@ def grow_lattice(uv, *, tol: float = 0.33, seed_index: int | None = None, verify
     # seed: 4 nearest neighbours at a regular distance; nearest the centroid
     regular = (dist[:, 1:min(5, kk)] > 0.7 * spacing) & (dist[:, 1:min(5, kk)] < 1.45 * spacing)
     nreg = np.sum(np.cumprod(regular, axis=1), axis=1)
+    c = np.median(uv, axis=0)
     if seed_index is None:
         top = min(4, kk - 1)
+        cand = np.zeros(0, dtype=np.int64)
         for need in range(top, 1, -1):
             cand = np.nonzero(nreg >= need)[0]
             if cand.size:
                 break
         if cand.size == 0:
             raise CorrespondenceError("lattice: no marker with a regular neighbourhood to start from")
-        c = np.median(uv, axis=0)
-        seed_index = int(cand[np.argmin(np.linalg.norm(uv[cand] - c, axis=1))])
-    s = seed_index
-    a_idx = idx[s, 1]
-    a = uv[a_idx] - uv[s]
-    b_idx, best = None, None
-    for m in range(2, kk):
-        v = uv[idx[s, m]] - uv[s]
-        if np.linalg.norm(v) > 1.8 * np.linalg.norm(a):
-            break
-        ang = np.degrees(np.arccos(np.clip(v @ a / (np.linalg.norm(v) * np.linalg.norm(a)), -1, 1)))
-        if 35 <= ang <= 145:
-            score = np.linalg.norm(v)  # shortest independent neighbour: a primitive basis
-            if best is None or score < best:
-                best, b_idx = score, idx[s, m]
-    if b_idx is None:
-        raise CorrespondenceError("lattice: could not find two independent neighbour directions at the seed")
-    b = uv[b_idx] - uv[s]
-    sites = {(0, 0): s, (1, 0): int(a_idx), (0, 1): int(b_idx)}
-    owner = {s: (0, 0), int(a_idx): (1, 0), int(b_idx): (0, 1)}
-    failed = set()
+        cand = cand[np.argsort(np.linalg.norm(uv[cand] - c, axis=1))]
+    else:
+        cand = np.array([int(seed_index)])
     lo = uv.min(axis=0) - 2 * spacing
     hi = uv.max(axis=0) + 2 * spacing
-    heap = []
 
-    def push_neighbours(site):
-        p, q = site
-        for dp in (-1, 0, 1):
-            for dq in (-1, 0, 1):
-                t = (p + dp, q + dq)
-                if t in sites or t in failed:
-                    continue
-                sup = sum(((t[0] + e, t[1] + f) in sites) for e in (-1, 0, 1) for f in (-1, 0, 1))
+    def basis_at(s):
+        a_idx = idx[s, 1]
+        a = uv[a_idx] - uv[s]
+        b_idx, best = None, None
+        for m in range(2, kk):
+            v = uv[idx[s, m]] - uv[s]
+            if np.linalg.norm(v) > 1.8 * np.linalg.norm(a):
+                break
+            ang = np.degrees(np.arccos(np.clip(v @ a / (np.linalg.norm(v) * np.linalg.norm(a)), -1, 1)))
+            if 35 <= ang <= 145:
+                score = np.linalg.norm(v)  # shortest independent neighbour: a primitive basis
+                if best is None or score < best:
+                    best, b_idx = score, idx[s, m]
+        if b_idx is None:
+            return None
+        b = uv[b_idx] - uv[s]
+        # confirm the basis: the points at -a, -b and a+b exist
+        for w in (-a, -b, a + b):
+            dd, _ = tree.query(uv[s] + w)
+            if dd > 0.2 * np.linalg.norm(a):
+                return None
+        return int(a_idx), int(b_idx), a, b
+
+    def grow_from(s, a_idx, b_idx):
+        sites = {(0, 0): s, (1, 0): a_idx, (0, 1): b_idx}
+        owner = {s: (0, 0), a_idx: (1, 0), b_idx: (0, 1)}
+        failed = set()
+        heap = []
+
+        def support(t):
+            return sum(((t[0] + e, t[1] + f) in sites) for e in (-1, 0, 1) for f in (-1, 0, 1))
+
+        def push_neighbours(site):
+            p, q = site
+            for dp in (-1, 0, 1):
+                for dq in (-1, 0, 1):
+                    t = (p + dp, q + dq)
+                    if t in sites or t in failed:
+                        continue
+                    heapq.heappush(heap, (-support(t), abs(t[0]) + abs(t[1]), t))
+
+        for st in list(sites):
+            push_neighbours(st)
+        while heap:
+            negsup, _, t = heapq.heappop(heap)
+            if t in sites or t in failed:
+                continue
+            sup = support(t)
+            if sup != -negsup:
                 heapq.heappush(heap, (-sup, abs(t[0]) + abs(t[1]), t))
+                continue
+            fit, _ = _local_affine(sites, uv, t, min_pts=3)
+            if fit is None:
+                failed.add(t)
+                continue
+            A, b0 = fit
+            pred = A @ np.array(t, float) + b0
+            step = float(min(np.linalg.norm(A[:, 0]), np.linalg.norm(A[:, 1])))
+            if np.any(pred < lo) or np.any(pred > hi) or step <= 0:
+                failed.add(t)
+                continue
+            dd, ii = tree.query(pred, k=2)
+            if dd[0] > tol * step or dd[1] < 2.0 * dd[0] or int(ii[0]) in owner:
+                failed.add(t)
+                continue
+            k = int(ii[0])
+            sites[t] = k
+            owner[k] = t
+            push_neighbours(t)
+        return sites
 
-    for st in list(sites):
-        push_neighbours(st)
-    while heap:
-        negsup, _, t = heapq.heappop(heap)
-        if t in sites or t in failed:
+    best_sites, basis = None, None
+    tries = 0
+    for s in cand:
+        bs = basis_at(int(s))
+        if bs is None:
             continue
-        sup = sum(((t[0] + e, t[1] + f) in sites) for e in (-1, 0, 1) for f in (-1, 0, 1))
-        if sup != -negsup:
-            heapq.heappush(heap, (-sup, abs(t[0]) + abs(t[1]), t))
-            continue
-        fit, _ = _local_affine(sites, uv, t, min_pts=3)
-        if fit is None:
-            failed.add(t)
-            continue
-        A, b0 = fit
-        pred = A @ np.array(t, float) + b0
-        step = float(min(np.linalg.norm(A[:, 0]), np.linalg.norm(A[:, 1])))
-        if np.any(pred < lo) or np.any(pred > hi) or step <= 0:
-            failed.add(t)
-            continue
-        dd, ii = tree.query(pred, k=2)
-        if dd[0] > tol * step or dd[1] < 2.0 * dd[0] or int(ii[0]) in owner:
-            failed.add(t)
-            continue
-        k = int(ii[0])
-        sites[t] = k
-        owner[k] = t
-        push_neighbours(t)
+        tries += 1
+        st = grow_from(int(s), bs[0], bs[1])
+        if best_sites is None or len(st) > len(best_sites):
+            best_sites, basis = st, (bs[2], bs[3])
+        if len(best_sites) >= 0.6 * n or tries >= 5:
+            break
+    if best_sites is None:
+        raise CorrespondenceError("lattice: could not find two independent neighbour directions at any seed")
+    sites = best_sites
+    a, b = basis
     n_rej = 0
     if verify:
         for _ in range(3):
@@ -552,8 +584,28 @@ def _global_check(xyz, uv, tol_px, with_z):
     return keep, float(np.sqrt(np.mean(r[keep] ** 2))) if keep.any() else float("nan")
 
 
+def _robust_tol(xyz, uv, tol_px, with_z, k_sigma=6.0, floor_px=0.3):
+    """Tolerance of the global check: ``k_sigma`` robust sigmas of a first fit
+    (median of the 2D residual / 1.1774 for a Rayleigh norm), at least
+    ``floor_px``, at most ``tol_px``."""
+    s = np.max(np.abs(xyz[:, :2])) or 1.0
+    D = _poly_design(xyz / s, with_z)
+    if len(xyz) < D.shape[1] + 5:
+        return tol_px
+    sol, *_ = np.linalg.lstsq(D, uv, rcond=None)
+    r = np.linalg.norm(D @ sol - uv, axis=1)
+    # refit on the better half to keep gross errors out of sigma
+    good = r <= np.median(r)
+    sol, *_ = np.linalg.lstsq(D[good], uv[good], rcond=None)
+    r = np.linalg.norm(D @ sol - uv, axis=1)
+    sigma = float(np.median(r)) / 1.1774
+    return float(min(tol_px, max(k_sigma * sigma, floor_px)))
+
+
 def _drop_worst_iter(xyz, uv, tol_px, with_z, max_drop):
-    """Iterated robust check: drop the worst point while any exceeds tol_px."""
+    """Iterated robust check: drop the worst point while any exceeds the
+    tolerance (:func:`_robust_tol`, at most ``tol_px``)."""
+    tol_px = _robust_tol(xyz, uv, tol_px, with_z)
     keep = np.ones(len(xyz), dtype=bool)
     n0 = len(xyz)
     rms = float("nan")

@@ -131,7 +131,11 @@ def correspond_dataset(dataset_dir, progress=None) -> dict:
         try:
             img = read_image(rec.path)
             image_size = (img.shape[1], img.shape[0])
-            ms = _dm.detect_markers(img, target, path=rec.name)
+            try:
+                ms = _dm.detect_markers(img, target, path=rec.name)
+            except (ValueError, IndexError, ZeroDivisionError) as exc:  # a detector bug must not sink the dataset
+                failed.append({"path": rec.name, "error": f"{rec.name}: detection failed ({type(exc).__name__}: {exc})"})
+                continue
             corr, pc = correspond_markers(ms, target, image_size)
         except CorrespondenceError as exc:
             if "orientation unknown" in str(exc):
