@@ -835,7 +835,10 @@ def _read(rec):
     return read_image(rec.path)
 
 
-def calibrate_system(dataset, progress=None) -> TelecentricSystem:
+STEPS = ("dof", "offset", "intrinsics", "rotation", "active")
+
+
+def calibrate_system(dataset, progress=None, *, steps=None) -> TelecentricSystem:
     """Run the whole calibration of Q Sec. III on a telecentric dataset.
 
     In order: DOF per aperture from the focus sweeps (Q III.A); image offset
@@ -849,8 +852,21 @@ def calibrate_system(dataset, progress=None) -> TelecentricSystem:
     ----------
     dataset : Dataset or path
     progress : callable(str), optional
+    steps : iterable of str, optional
+        Subset of ``("dof", "offset", "intrinsics", "rotation", "active")``;
+        the steps a chosen one needs run too (rotation needs offset and
+        intrinsics; intrinsics uses the offset for ``u0, v0``).  Default: all.
     """
     from ..io import Dataset, load_dataset
+
+    want = set(STEPS if steps is None else steps)
+    bad = want - set(STEPS)
+    if bad:
+        raise InputError(f"steps: unknown step(s) {sorted(bad)}; expected some of {STEPS}")
+    if "rotation" in want:
+        want |= {"offset", "intrinsics"}
+    if "active" in want:
+        want |= {"offset", "intrinsics"}
 
     ds = dataset if isinstance(dataset, Dataset) else load_dataset(dataset)
     if ds.kind != "telecentric":
@@ -865,7 +881,7 @@ def calibrate_system(dataset, progress=None) -> TelecentricSystem:
         key = (int(_key(rec, "camera_id", ds)), str(rec.extra.get("aperture", "?")))
         sweeps.setdefault(key, []).append(rec)
     dof = {}
-    for (cid, ap), recs in sorted(sweeps.items()):
+    for (cid, ap), recs in sorted(sweeps.items() if "dof" in want else []):
         say(f"DOF: camera {cid}, aperture {ap} ({len(recs)} images)")
         l = [float(_key(r, "focus_um", ds)) for r in recs]
         e = [_esw_or_nan(_read(r), r.name) for r in recs]
@@ -875,7 +891,7 @@ def calibrate_system(dataset, progress=None) -> TelecentricSystem:
     # -- offsets ----------------------------------------------------------
     cam_ids = sorted({int(_key(r, "camera_id", ds)) for r in ds.images})
     offsets = {}
-    for cid in cam_ids:
+    for cid in cam_ids if "offset" in want else []:
         recs = [r for r in ds.by_role("offset-sweep") if int(r.extra.get("camera_id", -1)) == cid]
         if len(recs) < 2:
             raise InputError(f"{ds.root / 'dataset.json'}: camera {cid} has {len(recs)} offset-sweep images; need >= 2")
@@ -884,11 +900,14 @@ def calibrate_system(dataset, progress=None) -> TelecentricSystem:
         cs = [ball_centre(_read(r), name=r.name, roi_px=_roi(r.extra))[0] for r in recs]
         offsets[cid] = offset_matrix(l, cs)
     report["offset"] = {str(k): v.to_dict() for k, v in offsets.items()}
+    zero = OffsetResult(np.zeros(2), np.zeros(2), np.zeros(2), np.zeros(0), np.zeros((0, 2)), np.zeros((0, 2)))
+    for cid in cam_ids:
+        offsets.setdefault(cid, zero)
     # -- intrinsics ---------------------------------------------------------
     rb = float(balls["one_ball"]["radius_um"])
     cams = {}
     intr = {}
-    for cid in cam_ids:
+    for cid in cam_ids if "intrinsics" in want else []:
         recs = [r for r in ds.by_role("intrinsics") if int(r.extra.get("camera_id", -1)) == cid]
         if not recs:
             raise InputError(f"{ds.root / 'dataset.json'}: camera {cid} has no intrinsics image")
@@ -904,10 +923,12 @@ def calibrate_system(dataset, progress=None) -> TelecentricSystem:
         intr[str(cid)] = {"alpha": a, "beta": b, "gamma": g, "conics": conics}
         cams[cid] = TelecentricCamera(a, b, g, u0, v0, np.eye(3), offsets[cid].offset, ds.image_size or (2456, 2058))
     report["intrinsics"] = intr
+    if not cams:
+        return TelecentricSystem({}, np.eye(3), {}, dof, {}, report)
     # -- two-ball -------------------------------------------------------------
     tb = balls.get("two_ball")
     R21 = np.eye(3)
-    if len(cam_ids) >= 2 and tb is not None:
+    if len(cam_ids) >= 2 and tb is not None and "rotation" in want:
         r1, r2 = float(tb["r1_um"]), float(tb["r2_um"])
         L = r1 + r2
         dof_big = max((v["dof_fit_um"] for v in dof.values()), default=None)
@@ -948,7 +969,7 @@ def calibrate_system(dataset, progress=None) -> TelecentricSystem:
     # -- active-motion baseline -----------------------------------------------------
     active = {}
     mrecs = [r for r in ds.by_role("measure") if r.extra.get("move_set", "jacobian") == "jacobian"]
-    if mrecs:
+    if mrecs and "active" in want:
         rep = {}
         for cid in cam_ids:
             rs = sorted((r for r in mrecs if int(r.extra.get("camera_id", -1)) == cid), key=lambda r: int(r.extra.get("position", 0)))
