@@ -222,6 +222,9 @@ DEFAULTS = {
     "max_eccentricity": 0.9,
     "min_area_px": 10.0,
     "blur_px": 1.5,
+    "refine_scale": 0,         # scale-space level of the sub-pixel fit (0 = full resolution, most accurate);
+                               # None: coarsest level with dots >= refine_min_px (faster, see docs/detection.md)
+    "refine_min_px": 32.0,
     "reflection_px": None,     # opening element of the mask; default ~ dot diameter / 6
     "use_rel_v": None,         # check H Eq. 10's Rel_v (min/max norm of the k vectors); default k <= 8
 }
@@ -888,7 +891,23 @@ def detect_markers(image, target="stepped-field", path: str | None = None, **opt
     # sub-pixel work at full resolution; each ROI removes its own background plane
     t2 = time.perf_counter()
     is_dot = res["kind"][sel] == "dot"
-    sub = refine_markers(bright, regs.bbox, regs.centroid, blur_px=opts["blur_px"])
+    rs = opts["refine_scale"]
+    if rs is None:  # refine where the dots are still >= refine_min_px across (speed; docs/detection.md)
+        rs = 0
+        while dot_px is not None and dot_px / 2 ** (rs + 1) >= opts["refine_min_px"] and rs + 1 <= s:
+            rs += 1
+    lv = level(int(rs))
+    f = 2 ** int(rs)
+    if f > 1:
+        bb = regs.bbox.astype(float)
+        boxes = np.stack([np.floor(bb[:, 0] / f), np.floor(bb[:, 1] / f), np.ceil(bb[:, 2] / f) + 1, np.ceil(bb[:, 3] / f) + 1], 1)
+        sub = refine_markers(lv, boxes.astype(int), regs.centroid / f, blur_px=max(0.7, opts["blur_px"] / f))
+        sub.uv_ellipse *= f
+        sub.uv_centroid *= f
+        sub.axes_px *= f
+        sub.fit_rms_px *= f
+    else:
+        sub = refine_markers(bright, regs.bbox, regs.centroid, blur_px=opts["blur_px"])
     # special markers: centroid is their centre (not ellipses)
     t3 = time.perf_counter()
     ms = _finish(regs, sub, opts["method"], s, {}, path, img.shape, kind=res["kind"][sel])
@@ -904,7 +923,7 @@ def detect_markers(image, target="stepped-field", path: str | None = None, **opt
         ms.size_class = res["size_class"][sel].astype(int)
     ms.field_direction = None if res["line_dir"] is None else np.asarray(res["line_dir"], float)
     ms.up_direction = None if res["up"] is None else np.asarray(res["up"], float)
-    ms.extra = {"polarity": polarity, "dot_diameter_px": dot_px, "px_per_mm": res.get("px_per_mm"),
+    ms.extra = {"refine_scale": int(rs), "polarity": polarity, "dot_diameter_px": dot_px, "px_per_mm": res.get("px_per_mm"),
                 "scale_failures": reasons, "target": getattr(target, "name", None)}
     if "class_counts" in res:
         ms.extra["class_counts"] = res["class_counts"]
