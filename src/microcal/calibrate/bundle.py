@@ -398,6 +398,7 @@ def solve_bundle(
     *,
     conic: bool = False,
     datum_weight: float = 0.0,
+    prior_weight: float = 0.0,
     max_nfev: int = 200,
     ftol: float = 1e-10,
     xtol: float = 1e-10,
@@ -423,6 +424,10 @@ def solve_bundle(
         inner constraints (no net translation, rotation, scale of the points
         against ``obs.points``) that fix the datum of a free network.  0
         means the datum comes from frozen point coordinates instead.
+    prior_weight : float
+        When field points are parameters: weight (px per mm) of a prior
+        tying each point to its nominal coordinates (``sigma_px /
+        sigma_field_mm``: the manufacturing tolerance as knowledge).
     max_nfev : int
         Limit of residual evaluations; reaching it is a status, not an error.
     dense_limit : int
@@ -490,7 +495,16 @@ def solve_bundle(
         dcol = np.tile(pcols, 7)
         J_rows = np.concatenate([J_rows, drow])
         J_cols = np.concatenate([J_cols, dcol])
-    m_rows = 2 * n + (7 if datum_B is not None else 0)
+    n_prior = 0
+    if refine_pts and prior_weight > 0:
+        pc = fmap[layout.slice_of("points")]
+        prior_cols = pc[pc >= 0]
+        prior_idx = np.flatnonzero(pc >= 0)  # index into the flattened point table
+        n_prior = len(prior_cols)
+        base = 2 * n + (7 if datum_B is not None else 0)
+        J_rows = np.concatenate([J_rows, base + np.arange(n_prior)])
+        J_cols = np.concatenate([J_cols, prior_cols])
+    m_rows = 2 * n + (7 if datum_B is not None else 0) + n_prior
     use_dense = n_free <= dense_limit
 
     log: list = []
@@ -515,6 +529,8 @@ def solve_bundle(
         if datum_B is not None:
             dp = (st.points[dpts] - obs.points[dpts]).ravel()
             r = np.concatenate([r, datum_weight * (datum_B.T @ dp)])
+        if n_prior:
+            r = np.concatenate([r, prior_weight * (st.points - obs.points).ravel()[prior_idx]])
         log.append({"nfev": len(log) + 1, "cost": float(0.5 * r @ r),
                     "t_s": time.perf_counter() - t0})
         return r
@@ -528,6 +544,8 @@ def solve_bundle(
         v = vals[kk]
         if datum_B is not None:
             v = np.concatenate([v, datum_weight * datum_B.T.ravel()])
+        if n_prior:
+            v = np.concatenate([v, np.full(n_prior, prior_weight)])
         M = sp.coo_matrix((v, (J_rows, J_cols)), shape=(m_rows, n_free)).tocsr()
         return M.toarray() if use_dense else M
 
@@ -540,6 +558,8 @@ def solve_bundle(
         v = vals[kk]
         if datum_B is not None:
             v = np.concatenate([v, datum_weight * datum_B.T.ravel()])
+        if n_prior:
+            v = np.concatenate([v, np.full(n_prior, prior_weight)])
         return sp.coo_matrix((v, (J_rows, J_cols)), shape=(m_rows, n_free)).tocsr()
 
     xf0 = layout.to_free(x0)
@@ -560,7 +580,7 @@ def solve_bundle(
     uv = project_state(st, obs.img, P[obs.pt], rho_obs, jac=False)
     resid = uv - obs.uv
     rw = (resid * w[:, None]).ravel()
-    dof = max(2 * n - n_free + (7 if datum_B is not None else 0), 1)
+    dof = max(2 * n - n_free + (7 if datum_B is not None else 0) + n_prior, 1)
     sigma0 = float(np.sqrt(rw @ rw / dof))
     cov = None
     std: dict = {}

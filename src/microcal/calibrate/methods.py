@@ -285,7 +285,12 @@ class CalibrationResult:
             "history": self.history,
         }
         if b is not None and b.covariance is not None:
-            d["covariance"] = {"names": b.layout.free_names(), "matrix": b.covariance.tolist()}
+            names = b.layout.free_names()
+            keep = [i for i, n in enumerate(names) if not n.startswith("point")]
+            d["covariance"] = {"names": [names[i] for i in keep],
+                               "matrix": b.covariance[np.ix_(keep, keep)].tolist()}
+        elif getattr(self, "_covariance_json", None) is not None:
+            d["covariance"] = self._covariance_json
         if self.field_xyz is not None:
             d["field"] = {"ids": [int(i) for i in self.field_ids],
                           "xyz": np.asarray(self.field_xyz).tolist()}
@@ -303,7 +308,7 @@ class CalibrationResult:
                 raise InputError("camera: only the 'opencv' distortion convention is read here")
             poses = d["poses"]
             st = [p.get("stage_xy_mm") for p in poses]
-            return cls(
+            out = cls(
                 method=d.get("method", "unknown"), lens=d.get("lens", "unknown"),
                 image_size=tuple(d["image_size"]), K=np.array(d["K"], float),
                 k=tuple(dist.get("k", ())), t=tuple(dist.get("t", (0.0, 0.0))),
@@ -317,6 +322,12 @@ class CalibrationResult:
                 use_stage=bool(d.get("use_stage", False)),
                 conic=bool(d.get("conic", False)),
             )
+            out._covariance_json = d.get("covariance")
+            out._sigma0 = (d.get("solver") or {}).get("sigma0_px")
+            if "field" in d:
+                out.field_ids = np.array(d["field"]["ids"], int)
+                out.field_xyz = np.array(d["field"]["xyz"], float)
+            return out
         except KeyError as e:
             raise InputError(f"camera: missing key {e}") from None
 
@@ -562,7 +573,9 @@ def calibrate(
     fix_skew: bool = True,
     diameters: dict | None = None,
     max_iter: int = 10,
-    datum: str = "inner",
+    datum: str = "prior",
+    field_sd_um: float = 5.0,
+    prior_px: float = 0.05,
     image: int = 0,
     zhang_flags: int | None = None,
 ) -> CalibrationResult:
@@ -606,9 +619,15 @@ def calibrate(
     max_iter : int
         Outer iterations of ``mcco``.
     datum : str
-        ``mcco-joint``: ``"inner"`` (no net similarity motion of the field
-        against its nominal coordinates: free network) or ``"three-points"``
-        (two points fixed, Z of a third).
+        ``mcco-joint``: ``"prior"`` (default: inner constraints plus a prior
+        of ``field_sd_um`` on every point against its nominal coordinates,
+        weighted against ``prior_px`` image noise; this keeps the normal
+        case's depth-relief/principal-distance mode fixed), ``"inner"`` (no
+        net similarity motion of the field against its nominal coordinates:
+        free network) or ``"three-points"`` (two points fixed, Z of a third).
+    field_sd_um, prior_px : float
+        The field's manufacturing tolerance and the image noise assumed by
+        ``datum="prior"``.
     image : int
         The image used by ``sc`` / ``sc2d``.
     zhang_flags : int, optional
@@ -758,19 +777,23 @@ def calibrate(
     st1 = res.state.copy()
     st1.points = obs.points.copy()
     dw = 0.0
+    pw = 0.0
     if datum == "inner":
         dw = 1e4
+    elif datum == "prior":
+        dw = 1e4
+        pw = prior_px / (field_sd_um * 1e-3)
     elif datum == "three-points":
         layout = layout.freeze(*_three_point_datum(obs.points))
     else:
-        raise InputError(f"datum: expected 'inner' or 'three-points', got {datum!r}")
+        raise InputError(f"datum: expected 'prior', 'inner' or 'three-points', got {datum!r}")
     nview = np.bincount(obs.pt, minlength=len(obs.points))
     if np.any(nview < 2):
         # points seen once cannot move against the cameras: hold them
         lone = np.flatnonzero(nview < 2)
         layout = layout.freeze(*[f"point{p}.{a}" for p in lone for a in "XYZ"])
     resj = solve_bundle(layout, layout.pack(st1), obs, conic=conic, datum_weight=dw,
-                        max_nfev=200)
+                        prior_weight=pw, max_nfev=200)
     history.append({"iteration": 1, "rms_px": resj.rms_px, "mean_px": resj.mean_px,
                     "status": resj.status, "joint": True})
     return _result("mcco-joint", lens, image_size, views, resj, obs, ids, stage, use_stage, conic,

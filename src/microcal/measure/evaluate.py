@@ -1,0 +1,262 @@
+"""The error figures of a calibration (H Sec. 2.6): reconstruction of the
+independent 2D glass field from its images by linear triangulation, rigid
+(Kabsch) alignment to the field's coordinates, epsilon_recon split into
+(x, y) and z, epsilon_repro, and the reconstruction uncertainty predicted
+from the calibration's covariance.
+
+Definitions (all distances of the aligned reconstruction from the field's
+coordinates, per point ``e_i = R X_recon,i + t - X_i``):
+
+- ``recon_error_um["mean"]``: mean distance ``mean |e_i|``;
+- ``recon_error_um["rms"]``: RMS distance ``sqrt(mean |e_i|^2)``;
+- ``recon_error_um["h_eq20_um2"]``: H Eq. 20 as printed, ``mean |e_i|^2``
+  (um^2);
+- ``recon_error_um["xy"]`` / ``["z"]``: RMS of the lateral ``|e_xy|`` and
+  vertical ``|e_z|`` components, so ``rms^2 = xy^2 + z^2`` (H Table 3's
+  2.27 um = sqrt(1.4^2 + 1.8^2) fits this reading); ``xy_mean`` / ``z_mean``
+  are the mean absolute values.
+- ``repro_error_px``: distances between the observed marker centres and the
+  projection of the field's (aligned) coordinates, mean and RMS.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from microcal.calibrate.bundle import project_state
+from microcal.calibrate.methods import CalibrationResult, View, as_views
+from microcal.calibrate.params import CameraState, ParamLayout
+from microcal.errors import CalibrationError, InputError
+from microcal.measure.triangulate import normalise_pixels, triangulate, undistort_normalised
+
+__all__ = ["eval_cameras", "reconstruct", "evaluate_reconstruction", "recon_statistics",
+           "kabsch_align"]
+
+
+def kabsch_align(A: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rigid ``B ~ R A + t`` (geometry.kabsch)."""
+    from microcal.geometry import kabsch
+
+    return kabsch(A, B)
+
+
+def _pose_map(cal: CalibrationResult, views: list[View]) -> list[tuple[int, np.ndarray]]:
+    """For each evaluation view: (calibration pose index, centre offset).
+
+    Matched by stage position when both sides know it (a position the
+    calibration lacks gets the nearest pose moved by the stage difference,
+    the normal case: same rotation), else by order.
+    """
+    st_cal = cal.stage_xy_mm
+    out = []
+    have = st_cal is not None and all(s is not None for s in st_cal) and \
+        all(v.stage_xy_mm is not None for v in views)
+    if have:
+        S = np.asarray(st_cal, float)
+        for v in views:
+            s = np.asarray(v.stage_xy_mm, float)
+            d = np.linalg.norm(S - s, axis=1)
+            j = int(np.argmin(d))
+            off = np.zeros(3) if d[j] < 1e-9 else np.r_[s - S[j], 0.0]
+            out.append((j, off))
+        return out
+    if len(views) > len(cal.R):
+        raise InputError(
+            f"evaluation: {len(views)} images but the camera has {len(cal.R)} poses and no "
+            "stage positions to place the others")
+    return [(j, np.zeros(3)) for j in range(len(views))]
+
+
+def eval_cameras(cal: CalibrationResult, views: list[View], state: CameraState | None = None
+                 ) -> CameraState:
+    """CameraState with one camera per evaluation view."""
+    st = cal.state() if state is None else state
+    pm = _pose_map(cal, views)
+    rv = np.array([st.rvecs[j] for j, _ in pm])
+    C = np.array([st.C[j] + off for j, off in pm])
+    return CameraState(st.intrinsics, st.k, st.t, rv, C)
+
+
+def _obs(views: list[View]):
+    ids = np.unique(np.concatenate([v.ids for v in views]))
+    img, pt, uv = [], [], []
+    for j, v in enumerate(views):
+        img.append(np.full(len(v.ids), j))
+        pt.append(np.searchsorted(ids, v.ids))
+        uv.append(v.uv)
+    return ids, np.concatenate(img), np.concatenate(pt), np.concatenate(uv)
+
+
+def reconstruct(cams: CameraState, img, pt, uv, n_points):
+    """Triangulate (undistorted observations, linear N-view DLT)."""
+    xy = undistort_normalised(normalise_pixels(uv, cams.K), cams.k, cams.t)
+    Rs = Rotation.from_rotvec(cams.rvecs).as_matrix().reshape(-1, 3, 3)
+    return triangulate(Rs, cams.C, img, pt, xy, n_points)
+
+
+def recon_statistics(e_mm: np.ndarray) -> dict:
+    """Error statistics in um of per-point error vectors (mm)."""
+    e = np.asarray(e_mm, float) * 1e3
+    d = np.linalg.norm(e, axis=1)
+    exy = np.linalg.norm(e[:, :2], axis=1)
+    ez = np.abs(e[:, 2])
+    return {
+        "mean": float(d.mean()), "rms": float(np.sqrt(np.mean(d**2))),
+        "xy": float(np.sqrt(np.mean(exy**2))), "z": float(np.sqrt(np.mean(ez**2))),
+        "xy_mean": float(exy.mean()), "z_mean": float(ez.mean()),
+        "max": float(d.max()), "h_eq20_um2": float(np.mean(d**2)), "n_points": int(len(d)),
+    }
+
+
+def _rigid_basis(X: np.ndarray) -> np.ndarray:
+    """(3P, 6) orthonormal basis of small rigid motions of a point set."""
+    Xc = X - X.mean(0)
+    P = len(X)
+    B = np.zeros((P, 3, 6))
+    B[:, :, :3] = np.eye(3)[None]
+    for a in range(3):
+        e = np.zeros(3)
+        e[a] = 1
+        B[:, :, 3 + a] = np.cross(e[None], Xc)
+    q, _ = np.linalg.qr(B.reshape(3 * P, 6))
+    return q
+
+
+def _layout_of(cal: CalibrationResult):
+    """Layout, full vector and covariance of the cameras (None if unknown)."""
+    b = cal.bundle
+    if b is not None and b.covariance is not None and b.layout.n_images == len(cal.R):
+        lay = b.layout
+        names = lay.free_names()
+        cov = b.covariance
+        if lay.n_points:
+            keep = [i for i, n in enumerate(names) if not n.startswith("point")]
+            cov = cov[np.ix_(keep, keep)]
+            lay = ParamLayout(lay.n_images, lay.lens, 0, lay.stage_xy_mm,
+                              frozen=frozenset(f for f in lay.frozen if not f.startswith("point")))
+        x = lay.pack(cal.state()) if not lay.stage_mode else lay.pack(b.state)
+        return lay, x, cov
+    cj = getattr(cal, "_covariance_json", None)
+    if cj is None or b is not None:
+        return None
+    names = cj["names"]
+    stage = cal.stage_xy_mm if cal.use_stage else None
+    lay0 = ParamLayout(len(cal.R), cal.lens, 0, stage)
+    frozen = [n for n in lay0.names if n not in set(names)]
+    lay = ParamLayout(len(cal.R), cal.lens, 0, stage, frozen=frozenset(frozen))
+    if lay.free_names() != list(names):
+        return None
+    return lay, lay.pack(cal.state()), np.asarray(cj["matrix"], float)
+
+
+def _predict(cal, views, ids, img, pt, uv, X, ok, R_al, sigma_px):
+    """Predicted reconstruction RMS (um): calibration covariance propagated
+    through the triangulation (rigid part removed, as the alignment does)
+    plus the image noise of the evaluation observations."""
+    out = {}
+    lay_x = _layout_of(cal)
+    Pn = int(ok.sum())
+    if lay_x is not None:
+        lay, x, cov = lay_x
+        free = np.flatnonzero(lay.free_mask())
+        sd = np.sqrt(np.clip(np.diag(cov), 0, None))
+        D = np.zeros((3 * Pn, len(free)))
+        for c, (fi, s) in enumerate(zip(free, sd)):
+            h = max(s, 1e-12) * 1e-2
+            xp = x.copy()
+            xp[fi] += h
+            xm = x.copy()
+            xm[fi] -= h
+            Xp, _ = reconstruct(eval_cameras(cal, views, lay.unpack(xp)), img, pt, uv, len(ids))
+            Xm, _ = reconstruct(eval_cameras(cal, views, lay.unpack(xm)), img, pt, uv, len(ids))
+            D[:, c] = ((Xp[ok] - Xm[ok]) / (2 * h) @ R_al.T).ravel()
+        Q = _rigid_basis(X[ok])
+        D = D - Q @ (Q.T @ D)
+        C3 = np.einsum("ik,kl,il->i", D, cov, D).reshape(Pn, 3)  # per-point variances
+        out["calibration_rms_um"] = float(np.sqrt(C3.sum(1).mean()) * 1e3)
+        out["calibration_xy_um"] = float(np.sqrt(C3[:, :2].sum(1).mean()) * 1e3)
+        out["calibration_z_um"] = float(np.sqrt(C3[:, 2].mean()) * 1e3)
+    # image noise: sigma^2 (A^T A)^-1 of each point's triangulation
+    cams = eval_cameras(cal, views)
+    sel = ok[pt]
+    _, J = project_state(cams, img[sel], X[pt[sel]], None, jac=True)
+    A = np.zeros((len(ids), 3, 3))
+    np.add.at(A, pt[sel], np.einsum("nij,nik->njk", J["points"], J["points"]))
+    Cn = np.linalg.inv(A[ok]) * sigma_px**2
+    Cn = np.einsum("ij,njk,lk->nil", R_al, Cn, R_al)
+    out["noise_rms_um"] = float(np.sqrt(np.trace(Cn, axis1=1, axis2=2).mean()) * 1e3)
+    out["noise_xy_um"] = float(np.sqrt((Cn[:, 0, 0] + Cn[:, 1, 1]).mean()) * 1e3)
+    out["noise_z_um"] = float(np.sqrt(Cn[:, 2, 2].mean()) * 1e3)
+    out["sigma_px"] = float(sigma_px)
+    tot = out["noise_rms_um"] ** 2 + out.get("calibration_rms_um", 0.0) ** 2
+    out["rms_um"] = float(np.sqrt(tot))
+    out["xy_um"] = float(np.sqrt(out["noise_xy_um"] ** 2 + out.get("calibration_xy_um", 0.0) ** 2))
+    out["z_um"] = float(np.sqrt(out["noise_z_um"] ** 2 + out.get("calibration_z_um", 0.0) ** 2))
+    return out
+
+
+def evaluate_reconstruction(cal: CalibrationResult, evaluation, field_ids, field_xyz, *,
+                            predict: bool = True, sigma_px: float | None = None) -> dict:
+    """Reconstruct the evaluation field and compare it with its coordinates.
+
+    Parameters
+    ----------
+    cal : CalibrationResult
+        The calibrated cameras (poses at the calibration's stage positions).
+    evaluation : list
+        Correspondences of the evaluation images (:func:`as_views` forms),
+        each ideally with ``stage_xy_mm``.
+    field_ids, field_xyz : (P,) int, (P, 3) float
+        The evaluation field's marker ids and coordinates (mm).
+    predict : bool
+        Also give the reconstruction uncertainty predicted from the
+        calibration's covariance and ``sigma_px`` image noise.
+    sigma_px : float, optional
+        Image noise per coordinate for the prediction (default: the
+        calibration's a-posteriori sigma0, else 0.05 px).
+
+    Returns
+    -------
+    dict
+        ``{"recon_error_um": {...}, "repro_error_px": {"mean", "rms"},
+        "predicted_um": {...}, "n_images", "per_point_um"}`` (see the module
+        docstring for the definitions).
+    """
+    views = as_views(evaluation)
+    field_ids = np.asarray(field_ids, int)
+    field_xyz = np.asarray(field_xyz, float)
+    ids, img, pt, uv = _obs(views)
+    cams = eval_cameras(cal, views)
+    X, nview = reconstruct(cams, img, pt, uv, len(ids))
+    known = np.isin(ids, field_ids)
+    ok = (nview >= 2) & np.all(np.isfinite(X), 1) & known
+    if ok.sum() < 3:
+        raise CalibrationError(
+            f"evaluation: only {int(ok.sum())} field points seen in two or more images; "
+            "need at least 3 to align")
+    order = np.argsort(field_ids)
+    F = field_xyz[order][np.searchsorted(field_ids[order], ids[ok])]
+    R_al, t_al = kabsch_align(X[ok], F)
+    e = X[ok] @ R_al.T + t_al - F
+    stats = recon_statistics(e)
+    # reprojection of the field's coordinates placed in the reconstruction frame
+    Fw = np.full_like(X, np.nan)
+    Fw[ok] = (F - t_al) @ R_al
+    sel = ok[pt]
+    uvp = project_state(cams, img[sel], Fw[pt[sel]])
+    d = np.linalg.norm(uvp - uv[sel], axis=1)
+    out = {
+        "recon_error_um": stats,
+        "repro_error_px": {"mean": float(d.mean()), "rms": float(np.sqrt(np.mean(d**2)))},
+        "n_images": len(views),
+        "n_points": int(ok.sum()),
+        "per_point_um": {"ids": [int(i) for i in ids[ok]], "error": (e * 1e3).tolist()},
+    }
+    if predict:
+        if sigma_px is None:
+            b = cal.bundle
+            sigma_px = float(b.sigma0) if b is not None else float(
+                getattr(cal, "_sigma0", None) or 0.05)
+        out["predicted_um"] = _predict(cal, views, ids, img, pt, uv, X, ok, R_al, sigma_px)
+    return out
