@@ -160,8 +160,9 @@ def _fit_erf(t, y, s0):
         f = b[:, None] + a[:, None] * Phi
         r = y - f
         Jm = np.stack([np.ones_like(z), Phi, -a[:, None] * phi / s[:, None], -a[:, None] * phi * z / s[:, None]], axis=-1)
-        JTJ = np.einsum("nmi,nmj->nij", Jm, Jm)
-        JTr = np.einsum("nmi,nm->ni", Jm, r)
+        JmT = Jm.transpose(0, 2, 1)
+        JTJ = JmT @ Jm
+        JTr = (JmT @ r[..., None])[..., 0]
         JTJ[:, range(4), range(4)] *= 1.0 + 1e-6
         JTJ[:, range(4), range(4)] += 1e-12
         try:
@@ -352,14 +353,15 @@ def edge_spread_width(
         f = a[:, None] / sg[:, None] * e
         res = g - f
         J = np.stack([e / sg[:, None], f * z / sg[:, None], f * (z * z - 1) / sg[:, None]], axis=-1)
-        JTJ = np.einsum("nmi,nmj->nij", J, J)
+        JT = J.transpose(0, 2, 1)
+        JTJ = JT @ J
         JTJ[:, range(3), range(3)] *= 1.0 + 1e-6
         JTJ[:, range(3), range(3)] += 1e-12
-        d = np.linalg.solve(JTJ, np.einsum("nmi,nm->ni", J, res)[..., None])[..., 0]
+        d = np.linalg.solve(JTJ, JT @ res[..., None])[..., 0]
         a = a + d[:, 0]
         mu = mu + np.clip(d[:, 1], -2, 2)
         sg = np.clip(sg + np.clip(d[:, 2], -0.3 * sg, 0.3 * sg), 0.3, length_px / 3)
-        if np.max(np.abs(d[:, 2])) < 1e-6:
+        if np.max(np.abs(d[:, 2])) < 1e-5:
             break
     good = np.isfinite(sg) & (a > 0) & (np.abs(mu - R) < length_px / 3) & (sg < length_px / 3.5)
     if good.sum() < 10:

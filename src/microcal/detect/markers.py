@@ -390,32 +390,40 @@ def knn_filter(
 def _grow(uv, ok, d, idx, angs, unit_px, angle_tol_deg, ratio_tol, test):
     """Accept markers at the edge of the field of view: a candidate whose
     first-shell vector ``w`` from an accepted marker ``a`` makes a model
-    angle (or 180 degrees) with one of ``a``'s accepted first-shell vectors."""
+    angle (or 180 degrees) with one of ``a``'s accepted first-shell vectors.
+
+    Tolerances are 1.5 x H's (+-15 deg, +-0.3): in the corners of a short
+    focal length view the parallax of the 0.5 mm steps (r dZ / D, up to
+    ~25 % of the neighbour distance) and the distortion bend the lattice
+    more than H's +-10 deg / +-0.2 allow; size and shape gates still apply.
+    """
     cand = np.zeros(ok.shape, bool)
     cand[test] = True
     angs2 = np.concatenate([angs, [180.0]])
     for _ in range(20):
         changed = False
         for i in np.nonzero(cand & ~ok)[0]:
-            ref_i = unit_px if unit_px is not None else None
             for q in range(idx.shape[1]):
                 a = idx[i, q]
                 if not ok[a]:
                     continue
-                ref = ref_i if ref_i is not None else d[a, 0]
-                if abs(d[i, q] / ref - 1.0) > ratio_tol:
-                    continue
-                w = uv[i] - uv[a]
-                # a's accepted first-shell vectors
-                sh = ok[idx[a]] & (np.abs(d[a] / ref - 1.0) <= ratio_tol) & (idx[a] != i)
+                # a's accepted first-shell vectors, the local reference (magnification and
+                # distortion vary over the view: the global unit is only a loose gate here)
+                g = unit_px if unit_px is not None else d[a, 0]
+                sh = ok[idx[a]] & (np.abs(d[a] / g - 1.0) <= 1.75 * ratio_tol) & (idx[a] != i)
                 if not sh.any():
                     continue
+                ref = float(np.median(d[a][sh]))
+                if abs(d[i, q] / ref - 1.0) > 1.5 * ratio_tol:
+                    continue
+                w = uv[i] - uv[a]
                 V = uv[idx[a][sh]] - uv[a]
                 c = V @ w / (np.linalg.norm(V, axis=1) * np.linalg.norm(w))
                 A = np.degrees(np.arccos(np.clip(c, -1, 1)))
                 nr = np.linalg.norm(V, axis=1) / np.linalg.norm(w)
                 r = np.minimum(nr, 1 / nr)
-                if np.any((np.min(np.abs(A[:, None] - angs2[None, :]), axis=1) <= angle_tol_deg) & (r >= 1 - ratio_tol)):
+                if np.any((np.min(np.abs(A[:, None] - angs2[None, :]), axis=1) <= 1.5 * angle_tol_deg)
+                          & (r >= 1 - 1.5 * ratio_tol)):
                     ok[i] = True
                     changed = True
                     break

@@ -1,0 +1,133 @@
+"""The detection job: every image of a dataset (or a list of images) through
+:func:`microcal.detect.detect_markers`, as the markers JSON of DESIGN.md,
+with optional overlay PNGs."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+from microcal.errors import DetectionError, InputError
+
+__all__ = ["detect_dataset", "DOT_TARGET_KINDS"]
+
+DOT_TARGET_KINDS = ("stepped-field", "glass-field", "circle-grid")
+_SUFFIXES = (".png", ".tif", ".tiff", ".bmp", ".jpg", ".jpeg")
+
+
+def _inputs(dataset_dir_or_images, target):
+    """List of (path, target_spec, base) from a dataset folder, an image folder or image paths."""
+    from microcal.io import load_dataset
+
+    src = dataset_dir_or_images
+    if isinstance(src, (str, Path)):
+        p = Path(src)
+        if p.is_dir() and (p / "dataset.json").is_file() or (p.is_file() and p.name == "dataset.json"):
+            ds = load_dataset(p)
+            if ds.kind != "perspective":
+                raise InputError(f"{ds.root}: detect works on perspective datasets (dot fields), this one is {ds.kind!r}")
+            return [(im.path, target or im.target or ds.target, ds.root) for im in ds.images], ds.root
+        if p.is_dir():
+            files = sorted(q for q in p.iterdir() if q.suffix.lower() in _SUFFIXES)
+            if not files:
+                raise InputError(f"{p}: no dataset.json and no images (PNG, TIFF, BMP, JPEG) in this folder")
+            return [(q, target, p) for q in files], p
+        if not p.exists():
+            raise InputError(f"{p}: no such dataset folder or image")
+        return [(p, target, p.parent)], p.parent
+    items = [Path(x) for x in src]
+    if not items:
+        raise InputError("detect_dataset: no images given")
+    return [(q, target, q.parent) for q in items], None
+
+
+def detect_dataset(dataset_dir_or_images, target=None, overlay_dir=None, progress=None, strict: bool = False,
+                   **options) -> dict:
+    """Detect the markers of every image; return the markers JSON object.
+
+    Parameters
+    ----------
+    dataset_dir_or_images : path or list of paths
+        A dataset folder (with ``dataset.json``), a folder of images, one
+        image, or a list of image paths.
+    target : str or DotTarget, optional
+        Overrides the manifest's targets (required for plain images).
+    overlay_dir : path, optional
+        Write ``<image stem>.png`` overlays there.
+    progress : callable(i, n, path), optional
+        Called before each image.
+    strict : bool
+        Raise on the first image that fails instead of recording its error.
+    **options
+        Passed to :func:`microcal.detect.detect_markers`.
+
+    Returns
+    -------
+    dict
+        ``{"images": [{"path", "scale", "method", "centre", "markers": [{"u", "v", "kind",
+        "area_px", "axes_px", "angle_deg", ...}], "timings_s", ...}], "centre", "n_images",
+        "n_failed"}``; an image that failed has ``"error"`` and no markers; images
+        whose target is not a dot field (chessboards) are listed with ``"skipped"``.
+
+    Raises
+    ------
+    DetectionError
+        If no image could be detected (the first image's reason).
+    InputError
+        Bad paths, manifest, or no target for plain images.
+    """
+    from microcal.detect import detect_markers
+    from microcal.detect.markers import CENTRE_NOTE
+    from microcal.io import read_image
+    from microcal.targets import load_target
+
+    items, root = _inputs(dataset_dir_or_images, target)
+    if overlay_dir is not None:
+        overlay_dir = Path(overlay_dir)
+        overlay_dir.mkdir(parents=True, exist_ok=True)
+    out_images = []
+    first_error = None
+    cache = {}
+    n_ok = 0
+    for k, (path, spec, base) in enumerate(items):
+        if progress is not None:
+            progress(k, len(items), str(path))
+        rel = str(path.relative_to(root)) if root is not None and path.is_relative_to(root) else str(path)
+        if spec is None:
+            raise InputError(f"{path}: no target given (use --target stepped-field|glass-field|<file>)")
+        key = spec if isinstance(spec, str) else id(spec)
+        if key not in cache:
+            cache[key] = load_target(spec, base=base) if isinstance(spec, str) else spec
+        tg = cache[key]
+        gen = (getattr(tg, "layout", {}) or {}).get("generator", getattr(tg, "name", ""))
+        if not hasattr(tg, "kind") or gen not in DOT_TARGET_KINDS:
+            out_images.append({"path": rel, "skipped": f"target {getattr(tg, 'name', spec)!r} is not a dot field"})
+            continue
+        t0 = time.perf_counter()
+        img = read_image(path)
+        t_read = time.perf_counter() - t0
+        try:
+            ms = detect_markers(img, tg, path=rel, **options)
+        except DetectionError as exc:
+            if strict:
+                raise
+            first_error = first_error or exc
+            out_images.append({"path": rel, "error": str(exc), "markers": []})
+            continue
+        ms.timings_s["read_s"] = t_read
+        d = ms.to_dict()
+        d["target"] = getattr(tg, "name", str(spec))
+        if overlay_dir is not None:
+            from microcal.detect.overlay import write_overlay
+            op = overlay_dir / (Path(rel).with_suffix("").as_posix().replace("/", "_") + ".png")
+            write_overlay(op, img, ms)
+            d["overlay"] = str(op)
+        out_images.append(d)
+        n_ok += 1
+    n_failed = sum(1 for d in out_images if "error" in d)
+    if n_ok == 0 and first_error is not None:
+        raise first_error
+    return {
+        "images": out_images, "centre": CENTRE_NOTE.get(options.get("method", "ellipse")),
+        "n_images": len(out_images), "n_failed": n_failed,
+    }

@@ -1,0 +1,71 @@
+"""Shared helpers of the detection tests (and bench/bench_detect.py): render
+a target with the simulator and score a MarkerSet against its truth."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+REAL = __import__("pathlib").Path(__file__).resolve().parents[3] / "shared" / "data" / "real"
+
+
+def render(preset="10mm-5.9", target="stepped-field", seed=0, artefacts=False, noise=True, **kw):
+    """(image, truth) of ``target`` through the bench camera of ``preset``."""
+    sim = pytest.importorskip("microcal.simulate.scenes")
+    from microcal.targets import load_target
+
+    tg = load_target(target) if isinstance(target, str) else target
+    cam = sim.perspective_camera(preset, **{k: kw.pop(k) for k in list(kw) if k in ("stage_xy_mm", "image_size", "tilt_rvec_deg", "roll_deg")})
+    img, truth = sim.render_target(cam, tg, seed=seed, artefacts=artefacts, noise=noise, optics=preset, **kw)
+    return img, truth, tg
+
+
+def score(ms, truth, tol_px=None):
+    """Match detected markers to the visible truth markers.
+
+    Returns a dict: n_visible, found (visible truth markers matched), false
+    (detections matching no visible truth marker), wrong_kind (matched with
+    another kind), missed (list of truth markers), err (matched dots' uv - truth uv),
+    err_ell / err_cen for both estimators.
+    """
+    vis = [m for m in truth["markers"] if m.get("visible")]
+    tu = np.array([[m["u"], m["v"]] for m in vis], float).reshape(-1, 2)
+    tk = np.array([m["kind"] for m in vis])
+    if tol_px is None:
+        tol_px = 0.25 * float(np.median(ms.axes_px[:, 1])) if len(ms) else 1.0
+    out = {"n_visible": len(vis), "n_detected": len(ms)}
+    if len(ms) == 0 or len(vis) == 0:
+        out.update(found=0, false=len(ms), wrong_kind=0, missed=vis, err=np.zeros((0, 2)))
+        return out
+    d, i = cKDTree(tu).query(ms.uv)
+    hit = d < tol_px
+    # each truth marker matched at most once
+    uniq, cnt = np.unique(i[hit], return_counts=True)
+    dup = int(np.sum(cnt - 1))
+    # detections of markers that are not 'visible' in truth but inside (partly cut) count as false
+    out["found"] = int(uniq.size)
+    out["false"] = int(np.sum(~hit)) + dup
+    out["wrong_kind"] = int(np.sum(ms.kind[hit] != tk[i[hit]]))
+    out["missed"] = [vis[j] for j in sorted(set(range(len(vis))) - set(uniq.tolist()))]
+    dots = hit & (ms.kind == "dot")
+    out["err"] = ms.uv[dots] - tu[i[dots]]
+    if ms.uv_ellipse is not None:
+        out["err_ell"] = ms.uv_ellipse[dots] - tu[i[dots]]
+    if ms.uv_centroid is not None:
+        out["err_cen"] = ms.uv_centroid[dots] - tu[i[dots]]
+    out["truth_rows"] = i[dots]
+    return out
+
+
+def rms(e):
+    e = np.asarray(e, float).reshape(-1, 2)
+    e = e[np.isfinite(e).all(axis=1)]
+    return float(np.sqrt(np.mean(np.sum(e**2, axis=1)))) if len(e) else float("nan")
+
+
+def rms_axis(e):
+    """RMS per axis (the CRB is per axis)."""
+    e = np.asarray(e, float).reshape(-1, 2)
+    e = e[np.isfinite(e).all(axis=1)]
+    return float(np.sqrt(np.mean(e**2))) if len(e) else float("nan")
