@@ -566,11 +566,12 @@ def _ground_texture(shape_hw, rng: np.random.Generator, amp_low: float, amp_grai
     lo = rng.standard_normal((h // 32 + 3, w // 32 + 3)).astype(np.float32)
     lo = cv2.GaussianBlur(lo, (0, 0), 1.0)
     lo = cv2.resize(lo, (w + 96, h + 96), interpolation=cv2.INTER_CUBIC)[48:48 + h, 48:48 + w]
-    lo *= amp_low / max(float(lo.std()), 1e-6)
+    lo *= amp_low / max(float(lo[::7, ::7].std()), 1e-6)
     gr = rng.standard_normal((h, w), dtype=np.float32)
     gr = cv2.GaussianBlur(gr, (0, 0), 0.8)
-    gr *= amp_grain / max(float(gr.std()), 1e-6)
-    return lo + gr
+    gr *= amp_grain / max(float(gr[::7, ::7].std()), 1e-6)
+    gr += lo
+    return gr
 
 
 # ---------------------------------------------------------------------------
@@ -684,9 +685,10 @@ def render_dots(camera, xyz: np.ndarray, shapes: list[Shape], *, ids=None,
     # per-marker contrast (random brightness of each mark)
     gains = 1.0 + mark_variation * rng.standard_normal(len(xyz)) if texture else np.ones(len(xyz))
     contrast = mark_dn * gains - ground_dn
-    # group markers by their blur (depth level rounded to 20 um)
-    key = np.round(depth / 0.02).astype(np.int64)
+    # group markers into layers of equal blur (Gaussian sigma to 0.03 px)
+    key = np.round(np.hypot(blur_d / 4.0, optics.blur_floor_px) / 0.03).astype(np.int64)
     layers: dict[int, np.ndarray] = {}
+    extent: dict[int, list[int]] = {}  # bounding box (r0, r1, c0, c1) of each layer
     e1, e2 = np.array([1.0, 0, 0]), np.array([0.0, 1, 0])
     if plane_axes is not None:
         e1 = np.asarray(plane_axes[0], dtype=np.float64)
@@ -720,25 +722,43 @@ def render_dots(camera, xyz: np.ndarray, shapes: list[Shape], *, ids=None,
         lay = layers.get(int(key[k]))
         if lay is None:
             lay = layers[int(key[k])] = np.zeros((h, w), dtype=np.float32)
+            extent[int(key[k])] = [r0, r1, c0, c1]
+        else:
+            ex = extent[int(key[k])]
+            ex[0], ex[1], ex[2], ex[3] = min(ex[0], r0), max(ex[1], r1), min(ex[2], c0), max(ex[3], c1)
         patch = cov * contrast[k]
         if texture:
-            grain = rng.standard_normal(patch.shape)
-            grain = 0.5 * grain + 0.125 * (np.roll(grain, 1, 0) + np.roll(grain, -1, 0)
-                                           + np.roll(grain, 1, 1) + np.roll(grain, -1, 1))
-            patch = patch * (1.0 + 0.05 * grain)  # laser-marking grain, ~3.5 % sd
+            import cv2
+
+            grain = cv2.GaussianBlur(rng.standard_normal(patch.shape, dtype=np.float32),
+                                     (5, 5), 0.7)
+            patch = patch * (1.0 + 0.1 * grain)  # laser-marking grain, ~3.5 % sd
         lay[r0:r1, c0:c1] += patch.astype(np.float32)
-    img = np.full((h, w), ground_dn, dtype=np.float32)
     if texture:
-        img *= 1.0 + _ground_texture((h, w), rng, 0.06, 0.04)
+        img = _ground_texture((h, w), rng, 0.06, 0.04)
+        img += 1.0
+        img *= ground_dn
+    else:
+        img = np.full((h, w), ground_dn, dtype=np.float32)
     for kk, lay in layers.items():
-        if blur:
-            sel = key == kk
-            d = float(np.mean(blur_d[sel]))
-            if psf == "gaussian":
-                lay = _blur(lay, math.hypot(d / 4.0, optics.blur_floor_px))
-            else:
-                lay = _blur(lay, optics.blur_floor_px, pill_d=d)
-        img += lay
+        if not blur:
+            img += lay
+            continue
+        sel = key == kk
+        d = float(np.mean(blur_d[sel]))
+        sig = math.hypot(d / 4.0, optics.blur_floor_px)
+        # blur only the layer's extent plus the kernel's reach (zeros beyond)
+        m = int(math.ceil(4.0 * sig + d / 2.0)) + 2
+        r0, r1, c0, c1 = extent[kk]
+        r0, c0 = max(0, r0 - m), max(0, c0 - m)
+        r1, c1 = min(h, r1 + m), min(w, c1 + m)
+        sub = np.zeros((r1 - r0 + 2 * m, c1 - c0 + 2 * m), dtype=np.float32)
+        sub[m:-m, m:-m] = lay[r0:r1, c0:c1]
+        if psf == "gaussian":
+            sub = _blur(sub, sig)
+        else:
+            sub = _blur(sub, optics.blur_floor_px, pill_d=d)
+        img[r0:r1, c0:c1] += sub[m:-m, m:-m]
     if shading:
         img *= shading_map((w, h), rng=rng if texture else None)
     arts: list[dict] = []
@@ -800,28 +820,35 @@ def render_chessboard(camera, cols: int, rows: int, square_mm: float, R_world_bo
     Rb = np.asarray(R_world_board, float)
     tb = np.asarray(t_world_board, float)
     w, h = camera.image_size
-    g = _plane_grid(camera, (0, h, 0, w), tb, Rb[:, 0], Rb[:, 1])
-    cov = coverage_patch(g, _checker_sdf(cols, rows, square_mm), supersample).astype(np.float32)
+    sdf = _checker_sdf(cols, rows, square_mm)
+    cov = np.empty((h, w), dtype=np.float32)
+    sig = np.empty((h, w), dtype=np.float32)
+    zf = _focus_depth(camera, focus_z_mm)
+    Rc = np.asarray(camera.R, float)
+    Cc = np.asarray(camera.C, float)
+    strip = 128  # rows per strip: bounded memory
+    for r0 in range(0, h, strip):
+        r1 = min(h, r0 + strip)
+        g = _plane_grid(camera, (r0, r1, 0, w), tb, Rb[:, 0], Rb[:, 1])
+        cov[r0:r1] = coverage_patch(g, sdf, supersample)
+        if blur:
+            cen = 0.25 * (g[:-1, :-1] + g[1:, :-1] + g[:-1, 1:] + g[1:, 1:])
+            Xw = tb[None, None, :] + cen[..., :1] * Rb[:, 0] + cen[..., 1:] * Rb[:, 1]
+            depth = (Xw - Cc) @ Rc[2]
+            d = _defocus_px(camera, optics, depth, zf)
+            sig[r0:r1] = np.hypot(d / 4.0, optics.blur_floor_px)
     img = (white_dn + (black_dn - white_dn) * cov).astype(np.float32)
+    del cov
     if texture:
         img *= 1.0 + _ground_texture((h, w), rng, 0.02, 0.02)
-    zf = _focus_depth(camera, focus_z_mm)
     if blur:
-        cen = 0.25 * (g[:-1, :-1] + g[1:, :-1] + g[:-1, 1:] + g[1:, 1:])
-        Xw = tb[None, None, :] + cen[..., :1] * Rb[:, 0] + cen[..., 1:] * Rb[:, 1]
-        depth = (Xw - np.asarray(camera.C, float)) @ np.asarray(camera.R, float)[2]
-        d = _defocus_px(camera, optics, depth, zf)
-        sig = np.hypot(d / 4.0, optics.blur_floor_px).astype(np.float32)
         levels = np.linspace(float(sig.min()), float(sig.max()) + 1e-6, max(2, n_blur_levels))
-        stack = [_blur(img, float(s)) for s in levels]
-        pos = np.clip((sig - levels[0]) / (levels[1] - levels[0]), 0, len(levels) - 1 - 1e-6)
-        i0 = pos.astype(np.int64)
-        fr = (pos - i0).astype(np.float32)
+        pos = (sig - levels[0]) / (levels[1] - levels[0])
         out = np.zeros_like(img)
-        for i in range(len(levels) - 1):
-            m = i0 == i
-            if m.any():
-                out[m] = stack[i][m] * (1 - fr[m]) + stack[i + 1][m] * fr[m]
+        for i, s_i in enumerate(levels):
+            wgt = np.clip(1.0 - np.abs(pos - i), 0.0, 1.0).astype(np.float32)
+            if wgt.any():
+                out += _blur(img, float(s_i)) * wgt
         img = out
     if shading:
         img *= shading_map((w, h), rng=rng if texture else None)

@@ -1,0 +1,156 @@
+"""Benchmark of the perspective renderer (issue 3): one 2048 x 2048 field
+image <= 2 s on one core and <= 1 GiB, against a peer (OpenCV's
+anti-aliased cv2.circle drawing of the same dots at their projected
+centres, plus the same blur), and the simulator's accuracy figures.
+
+Run:  cd /work/main && PYTHONPATH=src python bench/bench_render.py
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("MKL_NUM_THREADS", "1")
+
+import math  # noqa: E402
+import resource  # noqa: E402
+import time  # noqa: E402
+import tracemalloc  # noqa: E402
+
+import cv2  # noqa: E402
+import numpy as np  # noqa: E402
+
+cv2.setNumThreads(1)
+
+from microcal.camera.pinhole import PinholeCamera  # noqa: E402
+from microcal.simulate.optics import get_preset  # noqa: E402
+from microcal.simulate.render import Shape, outline_truth, render_dots  # noqa: E402
+from microcal.simulate.scenes import chessboard_for, perspective_camera, render_target  # noqa: E402
+from microcal.targets import glass_field, stepped_field  # noqa: E402
+
+
+def timed(fn, repeat=3):
+    """Best wall time and best CPU time (process_time: the time on one core,
+    which does not count waiting for the shared machine's other jobs)."""
+    best, best_cpu, out = math.inf, math.inf, None
+    for _ in range(repeat):
+        t, c = time.perf_counter(), time.process_time()
+        out = fn()
+        best = min(best, time.perf_counter() - t)
+        best_cpu = min(best_cpu, time.process_time() - c)
+    return (best, best_cpu), out
+
+
+def peak_mem(fn):
+    tracemalloc.start()
+    fn()
+    _, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    return peak
+
+
+def peer_cv2_circles(cam, xyz, diam, optics):
+    """cv2.circle(LINE_AA, 8 fractional bits) of each dot at its projected
+    centre with its projected radius, one Gaussian blur, noise: the usual
+    quick way to fake such an image."""
+    w, h = cam.image_size
+    img = np.full((h, w), 14.0, np.float32)
+    uv = cam.project(xyz)
+    depth = (xyz - cam.C) @ cam.R[2]
+    r_px = 0.5 * diam * cam.cx / depth
+    S = 256
+    for (u, v), r in zip(uv, r_px):
+        if -r < u < w + r and -r < v < h + r:
+            cv2.circle(img, (int(round(u * S)), int(round(v * S))), int(round(r * S)), 200.0, -1,
+                       cv2.LINE_AA, 8)
+    img = cv2.GaussianBlur(img, (0, 0), 1.0)
+    rng = np.random.default_rng(0)
+    img += rng.standard_normal(img.shape, dtype=np.float32) * 2.0
+    return np.clip(np.rint(img), 0, 255).astype(np.uint8)
+
+
+def centroid_accuracy(n=40, supersample=8):
+    cam = PinholeCamera(cx=2644.6, cy=2644.6, hx=80.3, hy=79.8, R=np.diag([1.0, -1, -1]),
+                        C=np.array([0.0, 0.0, 32.0]), image_size=(160, 160))
+    rng = np.random.default_rng(11)
+    worst_sim = worst_peer = 0.0
+    v, u = np.mgrid[:160, :160]
+    for _ in range(n):
+        X = np.array([[rng.uniform(-0.06, 0.06), rng.uniform(-0.06, 0.06), 0.0]])
+        img, _ = render_dots(cam, X, [Shape("circle", 0.8)], noise=False, blur=False, shading=False,
+                             ground_dn=0.0, mark_dn=1.0, return_float=True, supersample=supersample)
+        c = cam.project(X)[0]
+        e = np.hypot((img * u).sum() / img.sum() - c[0], (img * v).sum() / img.sum() - c[1])
+        worst_sim = max(worst_sim, e)
+        pk = np.zeros((160, 160), np.float32)
+        r = 0.4 * 2644.6 / 32.0
+        cv2.circle(pk, (int(round(c[0] * 256)), int(round(c[1] * 256))), int(round(r * 256)), 1.0, -1,
+                   cv2.LINE_AA, 8)
+        e2 = np.hypot((pk * u).sum() / pk.sum() - c[0], (pk * v).sum() / pk.sum() - c[1])
+        worst_peer = max(worst_peer, e2)
+    return worst_sim, worst_peer
+
+
+def main():
+    p = get_preset("10mm-5.9")
+    cam = perspective_camera(p)
+    field = stepped_field()
+    glass = glass_field()
+    rows = []
+
+    # warm-up (imports, caches)
+    render_target(cam, field, seed=0, artefacts=True)
+    t_step, (img, tr) = timed(lambda: render_target(cam, field, seed=0, artefacts=True))
+    m_step = peak_mem(lambda: render_target(cam, field, seed=0, artefacts=True))
+    n_in = sum(1 for m in tr["markers"])
+    rows.append(("stepped field 2048^2 (artefacts, blur, noise)", t_step, m_step, n_in))
+    gc = glass.xyz.mean(axis=0)
+    t_glass, (gimg, gtr) = timed(lambda: render_target(cam, glass, seed=0,
+                                                        t_world_target=np.array([-gc[0], -gc[1], 0.5])))
+    m_glass = peak_mem(lambda: render_target(cam, glass, seed=0, t_world_target=np.array([-gc[0], -gc[1], 0.5])))
+    rows.append(("glass field 2048^2", t_glass, m_glass, len(gtr["markers"])))
+    board = chessboard_for(p)
+    half = np.array([(board.cols - 1) / 2 * board.square_mm, -(board.rows - 1) / 2 * board.square_mm, 0.0])
+    t_ch, _ = timed(lambda: render_target(cam, board, seed=0, t_world_target=np.array([0, 0, 0.5]) - half),
+                    repeat=1)
+    m_ch = peak_mem(lambda: render_target(cam, board, seed=0, t_world_target=np.array([0, 0, 0.5]) - half))
+    rows.append(("chessboard 2048^2", t_ch, m_ch, board.cols * board.rows))
+    dots = field.kind == "dot"
+    t_peer, _ = timed(lambda: peer_cv2_circles(cam, field.xyz[dots], field.diameter[dots], p))
+    m_peer = peak_mem(lambda: peer_cv2_circles(cam, field.xyz[dots], field.diameter[dots], p))
+    rows.append(("peer: cv2.circle LINE_AA + blur + noise", t_peer, m_peer, int(dots.sum())))
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+    print("Renderer speed and memory (single-threaded numpy/OpenCV; best of 3)")
+    print(f"load average now: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+    print(f"{'case':48s} {'wall s':>8s} {'cpu s':>8s} {'peak MiB':>9s} {'markers':>8s}")
+    for name, (t, c), m, n in rows:
+        print(f"{name:48s} {t:8.3f} {c:8.3f} {m / 2**20:9.1f} {n:8d}")
+    print(f"ratio stepped field / peer: wall {t_step[0] / t_peer[0]:.1f}x, cpu {t_step[1] / t_peer[1]:.1f}x")
+    print(f"process max RSS: {rss:.0f} MiB (tracemalloc peak above: numpy allocations)")
+    print(f"target: stepped field <= 2 s on one core: cpu {t_step[1]:.2f} s "
+          f"{'met' if t_step[1] <= 2 else 'MISSED'} (wall {t_step[0]:.2f} s on the shared machine); "
+          f"<= 1 GiB: {'met' if m_step <= 2**30 and rss <= 1024 else 'MISSED'}")
+
+    print("\nAccuracy of a noiseless, unblurred, undistorted frontal dot (40 positions)")
+    ws, wp = centroid_accuracy()
+    print(f"  worst intensity-centroid error, microcal renderer: {ws:.5f} px (target 0.002)")
+    print(f"  worst intensity-centroid error, cv2.circle LINE_AA: {wp:.5f} px")
+
+    print("\nDistortion bias of ellipse centres, 10 mm / 5.9 mm preset, camera over the origin")
+    sel = field.kind == "dot"
+    truth = outline_truth(cam, field.xyz[sel], [Shape("circle", 0.8)] * int(sel.sum()))
+    vis = [m for m in truth if m["visible"]]
+    d = np.array([[m["u"] - m["u_proj"], m["v"] - m["v_proj"]] for m in vis])
+    e = np.array([[m["u"] - m["u_ell"], m["v"] - m["v_ell"]] for m in vis])
+    n = np.hypot(*d.T)
+    print(f"  visible dots: {len(vis)}")
+    print(f"  |outline centre - projected centre|: max {n.max():.4f} px, RMS {np.sqrt((n**2).mean()):.4f} px "
+          f"(issue clarification: up to 0.06, 0.044 RMS)")
+    print(f"  |area centroid - fitted-conic centre| of the outline: max {np.hypot(*e.T).max():.2e} px")
+
+
+if __name__ == "__main__":
+    main()
