@@ -40,7 +40,7 @@ UV = RNG.uniform(0, 1000, (30, 2))
     lambda: plots.esw_curve(np.arange(-500, 501, 50), np.abs(np.arange(-500, 501, 50)) / 30 + 5, 11.6, (-180, 180)),
     lambda: plots.offset_vs_stage(np.arange(0, 801, 100), np.outer(np.arange(0, 801, 100), [0.001, -0.003]),
                                   [0.001, -0.003]),
-    lambda: plots.measured_vs_true([[1, 2, 3], [-4, 5, 0]], [[1.1, 2, 3], [-4, 5.2, 0.1]]),
+    lambda: plots.measured_vs_true([[1, 2, 3], [-4, 5, 0]], [[1.1, 2, 3], [-4, 5.2, 0.1]], [[1, 2.1, 3], [-4, 5, 0]]),
 ])
 def test_every_figure_is_a_png_of_a_readable_size(make):
     h, w = _png_shape(make())[:2]

@@ -174,9 +174,10 @@ def _precorrection_entries(corr: Any, detect: Any = None) -> list[dict]:
         uv = uvc = None
         if isinstance(pre, dict) and pre.get("uv") is not None and pre.get("uv_corrected") is not None:
             uv, uvc = pre["uv"], pre["uv_corrected"]
-        elif pts and isinstance(pts[0], dict) and "u_corrected" in pts[0]:
+        elif pts and isinstance(pts[0], dict) and ("u_corr" in pts[0] or "u_corrected" in pts[0]):
+            ku, kv = ("u_corr", "v_corr") if "u_corr" in pts[0] else ("u_corrected", "v_corrected")
             uv = [[p["u"], p["v"]] for p in pts]
-            uvc = [[p["u_corrected"], p["v_corrected"]] for p in pts]
+            uvc = [[p[ku], p[kv]] for p in pts]
         elif im.get("uv") is not None and im.get("uv_corrected") is not None:
             uv, uvc = im["uv"], im["uv_corrected"]
         if ang is None and uv is None:
@@ -187,15 +188,20 @@ def _precorrection_entries(corr: Any, detect: Any = None) -> list[dict]:
 
 
 def _detection_summary(det: Any) -> dict:
+    """Markers per image from detect_dataset's or correspond_dataset's output."""
     if not isinstance(det, dict):
         return {}
     ims = []
     for im in det.get("images") or []:
         if isinstance(im, dict):
-            ims.append({"path": im.get("path"), "n_markers": len(im.get("markers") or []) or im.get("n_markers", 0),
-                        "scale": im.get("scale"), "time_s": _f((im.get("timings_s") or {}).get("total"))
-                        if isinstance(im.get("timings_s"), dict) else im.get("time_s")})
-    return {"images": ims, "n_images": len(ims), "n_markers": int(sum(i["n_markers"] or 0 for i in ims))}
+            n = im.get("n_markers")
+            if n is None:
+                n = len(im.get("markers") or [])
+            ims.append({"path": im.get("path"), "n_markers": n, "n_assigned": im.get("n_assigned"),
+                        "role": im.get("role"), "scale": im.get("scale"),
+                        "lattice_residual_px": im.get("lattice_residual_px")})
+    return {"images": ims, "n_images": len(ims), "n_markers": int(sum(i["n_markers"] or 0 for i in ims)),
+            "failed": det.get("failed") or [], "skipped": det.get("skipped") or []}
 
 
 def h_table_rows(methods: list[dict]) -> list[dict]:
@@ -295,10 +301,13 @@ def _perspective(run: _Runner, root: Path, quick: bool, methods, lens: str, pres
     except MicrocalError:
         pass
 
-    det = run.run("detect markers", lambda: _import("microcal.pipeline.detect", "detect_dataset")(ds))
-    out["detection"] = _detection_summary(det)
-    corr = run.run("pre-correct distortion and assign correspondences",
-                   lambda: _import("microcal.pipeline.correspond", "correspond_dataset")(ds))
+    def correspond():
+        fn = _import("microcal.pipeline.correspond", "correspond_dataset")
+        return fn(ds, progress=lambda i, n, name: run.sub(f"detect + pre-correct + assign: {name} ({i + 1}/{n})"))
+
+    # correspond_dataset detects the markers itself (H Fig. 4), pre-corrects (H Eq. 15) and assigns
+    corr = run.run("detect markers, pre-correct distortion (H Eq. 15), assign 2D-3D", correspond)
+    out["detection"] = _detection_summary(corr)
     out["precorrection"] = _precorrection_entries(corr)
     out["methods"] = []
     for m in methods:
@@ -385,7 +394,7 @@ def run_demo(out_dir=None, quick: bool = False, *, progress: bool = True, print_
     """
     t0 = time.perf_counter()
     root = new_output_folder(out_dir)
-    n_steps = 3 + 2 * len(methods) + 2 + 1
+    n_steps = 2 + 2 * len(methods) + 2 + 1
     run = _Runner(progress, n_steps, console)
     results: dict = {"microcal_results": 1, "title": f"microcal demo{' (quick)' if quick else ''}",
                      "created_utc": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M:%S UTC"),

@@ -257,7 +257,9 @@ def q_table1_rows(tele: Mapping) -> list[dict]:
         if not isinstance(v, Mapping):
             continue
         rows.append({"true_um": v.get("true_um"), "measured_um": _get(v, "measured_um", "measured"),
-                     "e_l_um": v.get("e_l_um"), "e_psi_deg": v.get("e_psi_deg")})
+                     "e_l_um": v.get("e_l_um"), "e_psi_deg": v.get("e_psi_deg"),
+                     "baseline_e_l_um": v.get("baseline_e_l_um"), "baseline_e_psi_deg": v.get("baseline_e_psi_deg"),
+                     "baseline_measured_um": v.get("baseline_measured_um")})
     return rows
 
 
@@ -285,8 +287,13 @@ def _section_perspective(p: Mapping) -> str:
         rows = []
         for im in det["images"][:40]:
             n = im.get("n_markers", len(im.get("markers", []) or []))
-            rows.append([Path(str(im.get("path", ""))).name, n, im.get("scale"), im.get("time_s")])
-        out.append("<h3>Detection</h3>" + _table(["image", "markers", "scale level", "time (s)"], rows))
+            rows.append([Path(str(im.get("path", ""))).name, str(im.get("role") or ""), n, im.get("n_assigned"),
+                         im.get("lattice_residual_px")])
+        out.append("<h3>Detection and assignment</h3>" + _table(["image", "role", "markers detected", "assigned",
+                                                                 "lattice check RMS (px)"], rows, left=2))
+        bad = list(det.get("failed") or [])
+        if bad:
+            out.append(_table(["image", "error"], [[str(b.get("path")), str(b.get("error"))] for b in bad], left=2))
     methods = p.get("methods") or []
     rows = h_table2_rows(methods)
     if rows:
@@ -400,22 +407,32 @@ def _section_telecentric(t: Mapping) -> str:
             pos = _get(d, "position_um", "positions_um", "focus_um")
             esw = _get(d, "esw_px", "esw")
             thr = _scalar(_get(d, "threshold_px", "esw_threshold_px", default=float("nan")))
-            rng = _get(d, "range_um", "dof_range_um", "in_focus_range_um")
+            rng = _get(d, "range_um", "dof_range_um", "dof_band_um", "in_focus_range_um")
+            if rng is None and d.get("near_um") is not None and d.get("far_um") is not None:
+                rng = [d["near_um"], d["far_um"]]
             dof_v = _scalar(_get(d, "dof_um"))
-            rows.append([f"aperture {name}" if name else "-", dof_v, _scalar(_get(d, "true_dof_um", "dof_true_um")), thr])
+            if d.get("aperture") is not None and not str(name).endswith(str(d["aperture"])):
+                name = f"{name} {d['aperture']}".strip()
+            rows.append([str(name).replace("_", " ") or "-", dof_v, _scalar(d.get("dof_fit_um")),
+                         _scalar(_get(d, "true_dof_um", "dof_true_um")), _scalar(d.get("best_focus_um")), thr])
             if pos is not None and esw is not None:
                 figs.append(_safe_fig(plots.esw_curve, pos, esw, thr if thr is not None else np.inf, rng,
-                                      title=f"Q Fig. 5: ESW, aperture {name}",
-                                      caption=f"Q Fig. 5: ESW against position, aperture {name}."))
-        out.append(_table(["aperture", "DOF measured (um)", "DOF true (um)", "ESW threshold (px)"], rows))
+                                      title=f"Q Fig. 5: ESW, {str(name).replace('_', ' ')}",
+                                      caption=f"Q Fig. 5: ESW against position, {str(name).replace('_', ' ')}."))
+        out.append(_table(["camera / aperture", "DOF, samples (um)", "DOF, fitted (um)", "DOF true (um)",
+                           "best focus (um)", "ESW threshold (px)"], rows))
         out.append("".join(figs))
     intr = _cameras_of(_get(t, "intrinsics"))
     if intr:
         out.append("<h3>Intrinsics from the ball's ellipse (Q Eq. 16)</h3>")
         keys = ["alpha", "beta", "gamma", "u0", "v0"]
         rows = []
+        sys_cams = (_get(t, "system") or {}).get("cameras") or {}
         for cid, d in intr:
-            est = d.get("estimate", d) if isinstance(d.get("estimate"), Mapping) else d
+            est = dict(d.get("estimate", d) if isinstance(d.get("estimate"), Mapping) else d)
+            for k in ("u0", "v0"):
+                if est.get(k) is None and isinstance(sys_cams.get(cid), Mapping):
+                    est[k] = sys_cams[cid].get(k)
             rows.append([f"camera {cid}"] + [_scalar(est.get(k)) for k in keys])
             tr = _get(d, "true", "truth")
             if isinstance(tr, Mapping):
@@ -430,13 +447,19 @@ def _section_telecentric(t: Mapping) -> str:
             mat = np.asarray(mat, float).ravel() if mat is not None else np.full(2, np.nan)
             rms = _get(d, "rms_px", "residual_rms_px")
             rms = np.asarray(rms, float).ravel() if rms is not None else np.full(2, np.nan)
-            rows.append([f"camera {cid}", *mat[:2], *rms[:2]])
+            tru = d.get("true_offset_px_per_um")
+            tru = np.asarray(tru, float).ravel() if tru is not None else np.full(2, np.nan)
+            rows.append([f"camera {cid}", *mat[:2], *tru[:2], *rms[:2]])
             dl = _get(d, "dl_um", "delta_l_um", "stage_um")
+            if dl is None and d.get("focus_um") is not None:
+                fu = np.asarray(d["focus_um"], float)
+                dl = (fu - fu[0]).tolist()
             dp = _get(d, "dp_px", "delta_p_px", "offsets_px")
             if dl is not None and dp is not None:
                 figs.append(_safe_fig(plots.offset_vs_stage, dl, dp, mat[:2],
                                       title=f"Q Fig. 6: camera {cid}", caption=f"Q Fig. 6: image offset, camera {cid}."))
-        out.append(_table(["camera", "du/dl (px/um)", "dv/dl (px/um)", "RMS u (px)", "RMS v (px)"], rows))
+        out.append(_table(["camera", "du/dl (px/um)", "dv/dl (px/um)", "du/dl true", "dv/dl true", "RMS u (px)",
+                           "RMS v (px)"], rows))
         out.append("".join(figs))
     rot = _get(t, "rotation")
     if isinstance(rot, Mapping):
@@ -448,19 +471,33 @@ def _section_telecentric(t: Mapping) -> str:
             if te is not None:
                 rows.append(["true", *np.asarray(te, float).ravel()[:3]])
             out.append(_table(["", "omega (deg)", "phi (deg)", "kappa (deg)"], rows))
-        for key in ("R", "R_c2_c1", "R_estimated"):
+        for key in ("R_c2_c1", "R", "R_estimated"):
             if key in rot:
-                out.append(_matrix_html(rot[key], f"rotation {key}"))
+                out.append(_matrix_html(rot[key], f"rotation {key} (estimated)"))
                 break
-        for key in ("angle_error_deg", "rotation_error_deg", "E"):
+        for key in ("true_R_c2_c1", "R_true"):
             if key in rot:
-                out.append(f'<p class="note">{_e(key)} = {_num(_scalar(rot[key]))}</p>')
+                out.append(_matrix_html(rot[key], f"rotation {key.replace('true_', '')} (true)"))
+        notes = []
+        for key in ("E", "angle_std_deg", "rms_um", "n_attitudes", "method"):
+            if key in rot:
+                notes.append(f"{_e(key)} = {_num(rot[key]) if not isinstance(rot[key], str) else _e(rot[key])}")
+        err = (_get(t, "truth_comparison") or {}).get("rotation_error_deg")
+        if err is not None:
+            notes.append(f"rotation error against the truth = {_num(err)} deg")
+        if notes:
+            out.append('<p class="note">' + " &middot; ".join(notes) + "</p>")
     jac = _get(t, "jacobians", "jacobian")
     if isinstance(jac, Mapping):
         out.append("<h3>Image Jacobians (Q Eqs. 23-24)</h3>")
         for k, v in jac.items():
             if isinstance(v, (list, tuple)) and v and isinstance(v[0], (list, tuple)):
-                out.append(_matrix_html(v, k))
+                out.append(_matrix_html(v, f"{k} (two-ball method)"))
+        act = _get(t, "active_jacobians")
+        for cid, v in _cameras_of(act):
+            J = v.get("J") if isinstance(v, Mapping) else None
+            if J is not None:
+                out.append(_matrix_html(J, f"J{cid} (active-motion baseline, RMS {_num(v.get('rms_px'))} px)"))
     rows = q_table1_rows(t)
     if rows:
         out.append("<h3>3D relative vector measurement (like Q Table I)</h3>")
@@ -469,12 +506,22 @@ def _section_telecentric(t: Mapping) -> str:
             tr = r["true_um"]
             me = r["measured_um"]
             trows.append([str(i), " ".join(_num(x, 5) for x in tr) if tr else "-",
-                          " ".join(_num(x, 5) for x in me) if me else "-", r["e_l_um"], r["e_psi_deg"]])
-        out.append(_table(["i", "true vector (um)", "measured vector (um)", "e_l (um)", "e_psi (deg)"], trows, left=3))
+                          " ".join(_num(x, 5) for x in me) if me else "-", r["e_l_um"], r["e_psi_deg"],
+                          r["baseline_e_l_um"], r["baseline_e_psi_deg"]])
+        out.append(_table(["i", "true vector (um)", "measured vector (um)", "e_l (um)", "e_psi (deg)",
+                           "e'_l active motion (um)", "e'_psi active motion (deg)"], trows, left=3))
         good = [r for r in rows if r["true_um"] and r["measured_um"]]
         if good:
+            base = [r["baseline_measured_um"] for r in good]
             out.append(_safe_fig(plots.measured_vs_true, [r["true_um"] for r in good], [r["measured_um"] for r in good],
-                                 caption="Q Table I: measured against true vectors and the length errors."))
+                                 base if all(b for b in base) else None,
+                                 caption="Q Table I: measured against true lengths, e_l and e_psi per vector "
+                                         "(two-ball calibration in camera 1's frame; active motion in the "
+                                         "manipulator's)."))
+    cmp = _get(t, "truth_comparison")
+    if isinstance(cmp, Mapping) and cmp:
+        out.append("<h3>Against the simulator's truth</h3>")
+        out.append(_table(["quantity", "error"], [[str(k), _scalar(v)] for k, v in cmp.items()]))
     tab = _get(t, "table", "table1", "rows")
     if isinstance(tab, list) and tab and isinstance(tab[0], Mapping) and not rows:
         keys = list(tab[0].keys())

@@ -453,31 +453,62 @@ def offset_vs_stage(dl_um: Any, dp_px: Any, slope_px_per_um: Sequence[float] | N
     return fig_to_png(fig)
 
 
-def measured_vs_true(true_um: Any, measured_um: Any, title: str = "Q Table I: measured vs true vectors") -> bytes:
-    """Q Table I: each measured vector component against the true one, and the length error per vector."""
+def _angle_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    c = np.sum(a * b, axis=1) / (np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1))
+    return np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))
+
+
+def measured_vs_true(true_um: Any, measured_um: Any, baseline_measured_um: Any = None,
+                     title: str = "Q Table I: measured vs true vectors") -> bytes:
+    """Q Table I: measured against true vector lengths, and the errors ``e_l`` and ``e_psi`` per vector.
+
+    The ball-calibrated measurement is in camera 1's frame and the true moves
+    in the manipulator's, so only frame-free figures are compared (as Q
+    does): lengths, ``e_l = |dP_measured| - |dP_true|`` and the change of
+    the angle between consecutive vectors, ``e_psi``.
+
+    Parameters
+    ----------
+    true_um, measured_um : (N, 3) arrays
+    baseline_measured_um : (N, 3) array, optional
+        The active-motion baseline's measurement (drawn beside).
+    """
     t = _arr(true_um, 3, "true_um")
     m = _arr(measured_um, 3, "measured_um")
     if t.shape != m.shape:
         raise InputError(f"measured_vs_true: true {t.shape} and measured {m.shape} differ")
-    fig, (a1, a2) = plt.subplots(1, 2, figsize=(9.0, 3.8))
-    for j, lab in enumerate("xyz"):
-        a1.plot(t[:, j], m[:, j], "o", ms=5, color=f"C{j}", label=lab)
-    lim = np.nanmax(np.abs(np.concatenate([t.ravel(), m.ravel()])), initial=1.0) * 1.1
-    a1.plot([-lim, lim], [-lim, lim], "k-", lw=0.7)
-    a1.set_xlim(-lim, lim)
-    a1.set_ylim(-lim, lim)
-    a1.set_aspect("equal")
-    a1.set_xlabel("true component (um)")
-    a1.set_ylabel("measured component (um)")
-    a1.grid(alpha=0.3)
-    a1.legend(fontsize=7)
-    e_l = np.linalg.norm(m, axis=1) - np.linalg.norm(t, axis=1)
+    sets = [("two-ball", m, "C0")]
+    if baseline_measured_um is not None:
+        b = _arr(baseline_measured_um, 3, "baseline_measured_um")
+        if b.shape != t.shape:
+            raise InputError(f"measured_vs_true: true {t.shape} and baseline {b.shape} differ")
+        sets.append(("active motion", b, "C1"))
+    fig, (a1, a2, a3) = plt.subplots(1, 3, figsize=(12.5, 3.9), constrained_layout=True)
+    lt = np.linalg.norm(t, axis=1)
+    lim = float(np.nanmax(lt, initial=1.0)) * 1.1
+    a1.plot([0, lim], [0, lim], "k-", lw=0.7)
     idx = np.arange(1, len(t) + 1)
-    a2.bar(idx, e_l, color="C0")
-    a2.axhline(0, color="k", lw=0.7)
-    a2.set_xticks(idx)
-    a2.set_xlabel("vector i")
-    a2.set_ylabel("length error e_l (um)")
-    a2.grid(alpha=0.3, axis="y")
+    width = 0.8 / len(sets)
+    for k, (lab, v, c) in enumerate(sets):
+        lv = np.linalg.norm(v, axis=1)
+        a1.plot(lt, lv, "o", ms=5, color=c, label=lab)
+        a2.bar(idx + (k - (len(sets) - 1) / 2) * width, lv - lt, width=width, color=c, label=lab)
+        if len(t) > 1:
+            e_psi = _angle_deg(v[1:], v[:-1]) - _angle_deg(t[1:], t[:-1])
+            a3.bar(idx[1:] + (k - (len(sets) - 1) / 2) * width, e_psi, width=width, color=c, label=lab)
+    a1.set_xlim(0, lim)
+    a1.set_ylim(0, lim)
+    a1.set_aspect("equal")
+    a1.set_xlabel("true length (um)")
+    a1.set_ylabel("measured length (um)")
+    a1.legend(fontsize=7)
+    for ax, lab in ((a2, "length error e_l (um)"), (a3, "angle error e_psi (deg)")):
+        ax.axhline(0, color="k", lw=0.7)
+        ax.set_xticks(idx)
+        ax.set_xlabel("vector i")
+        ax.set_ylabel(lab)
+        ax.legend(fontsize=7)
+    for ax in (a1, a2, a3):
+        ax.grid(alpha=0.3)
     fig.suptitle(title)
     return fig_to_png(fig)
