@@ -860,7 +860,10 @@ def detect_markers(image, target="stepped-field", path: str | None = None, **opt
     if s0 is None:
         s0 = 0
         if dot_px is not None:
-            while s0 + 1 < n_levels and dot_px / 2 ** (s0 + 1) >= 12.0:
+            # the smallest marker class must stay >= 8 px (the mode may be any class)
+            small_px = dot_px * float(np.min(target.diameter)) / float(np.max(target.diameter[dotsel])) if is_glass else dot_px
+            need = 8.0 if is_glass else 12.0
+            while s0 + 1 < n_levels and small_px / 2 ** (s0 + 1) >= need:
                 s0 += 1
     order = list(range(int(s0), n_levels)) + list(range(int(s0) - 1, -1, -1))
     timings = {"validate_s": t_pre - t_start}
