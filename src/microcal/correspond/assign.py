@@ -553,11 +553,26 @@ def _poly_design(xyz, with_z):
     return np.column_stack(cols)
 
 
+def _planar_base(xyz, uv, with_z):
+    """For a plane (``with_z`` False) the projective part of target -> image:
+    a least-squares homography whose prediction the polynomial then corrects."""
+    if with_z or len(xyz) < 8:
+        return np.zeros_like(uv)
+    import cv2
+
+    H, _ = cv2.findHomography(xyz[:, :2].astype(np.float64), uv.astype(np.float64), 0)
+    if H is None:
+        return np.zeros_like(uv)
+    return cv2.perspectiveTransform(xyz[:, :2].reshape(-1, 1, 2).astype(np.float64), H).reshape(-1, 2)
+
+
 def _global_check(xyz, uv, tol_px, with_z):
-    """Robust cubic (+ Z terms) fit target -> image; mask of points within tol_px.
+    """Robust cubic (+ Z terms) fit target -> image (on top of a homography for a
+    plane); mask of points within tol_px.
 
     Returns (keep mask, rms residual px of the kept points).
     """
+    uv = uv - _planar_base(xyz, uv, with_z)
     n = len(xyz)
     keep = np.ones(n, dtype=bool)
     s = np.max(np.abs(xyz[:, :2])) or 1.0
@@ -584,14 +599,15 @@ def _global_check(xyz, uv, tol_px, with_z):
     return keep, float(np.sqrt(np.mean(r[keep] ** 2))) if keep.any() else float("nan")
 
 
-def _robust_tol(xyz, uv, tol_px, with_z, k_sigma=6.0, floor_px=0.3):
+def _robust_tol(xyz, uv, tol_px, with_z, k_sigma=6.0, floor_frac=0.4, floor_px=0.5):
     """Tolerance of the global check: ``k_sigma`` robust sigmas of a first fit
     (median of the 2D residual / 1.1774 for a Rayleigh norm), at least
-    ``floor_px``, at most ``tol_px``."""
+    ``floor_frac * tol_px`` and ``floor_px``, at most ``tol_px``."""
     s = np.max(np.abs(xyz[:, :2])) or 1.0
     D = _poly_design(xyz / s, with_z)
     if len(xyz) < D.shape[1] + 5:
         return tol_px
+    uv = uv - _planar_base(xyz, uv, with_z)
     sol, *_ = np.linalg.lstsq(D, uv, rcond=None)
     r = np.linalg.norm(D @ sol - uv, axis=1)
     # refit on the better half to keep gross errors out of sigma
@@ -599,7 +615,7 @@ def _robust_tol(xyz, uv, tol_px, with_z, k_sigma=6.0, floor_px=0.3):
     sol, *_ = np.linalg.lstsq(D[good], uv[good], rcond=None)
     r = np.linalg.norm(D @ sol - uv, axis=1)
     sigma = float(np.median(r)) / 1.1774
-    return float(min(tol_px, max(k_sigma * sigma, floor_px)))
+    return float(min(tol_px, max(k_sigma * sigma, floor_frac * tol_px, floor_px)))
 
 
 def _drop_worst_iter(xyz, uv, tol_px, with_z, max_drop):

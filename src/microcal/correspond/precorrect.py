@@ -232,6 +232,29 @@ def right_angle_triples_knn(uv, k_neighbours: int = 8, tol_deg: float = 10.0, ra
     return t.astype(np.int64)
 
 
+def _line_index(lines):
+    """Concatenated indices, segment id per point and segment starts of a line list."""
+    lines = [np.asarray(ln, dtype=np.int64) for ln in lines]
+    if not lines:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), 0
+    idx = np.concatenate(lines)
+    seg = np.concatenate([np.full(len(ln), i) for i, ln in enumerate(lines)])
+    return idx, seg, len(lines)
+
+
+def _straightness(uv, idx, seg, nseg):
+    p = uv[idx]
+    cnt = np.bincount(seg, minlength=nseg).astype(float)
+    mx = np.bincount(seg, p[:, 0], nseg) / cnt
+    my = np.bincount(seg, p[:, 1], nseg) / cnt
+    qx, qy = p[:, 0] - mx[seg], p[:, 1] - my[seg]
+    sxx = np.bincount(seg, qx * qx, nseg)
+    syy = np.bincount(seg, qy * qy, nseg)
+    sxy = np.bincount(seg, qx * qy, nseg)
+    th = 0.5 * np.arctan2(2 * sxy, sxx - syy)  # direction of the line (largest spread)
+    return -qx * np.sin(th)[seg] + qy * np.cos(th)[seg]
+
+
 def straightness_px(uv, lines) -> np.ndarray:
     """Signed perpendicular distance (px) of each line point from the
     total-least-squares line through its line's points.
@@ -248,15 +271,17 @@ def straightness_px(uv, lines) -> np.ndarray:
         Distances concatenated over the lines, in the order given.
     """
     uv = np.asarray(uv, dtype=np.float64)
-    out = []
-    for ln in lines:
-        p = uv[np.asarray(ln)]
-        q = p - p.mean(axis=0)
-        # normal = eigenvector of the smallest eigenvalue of the scatter
-        s = q.T @ q
-        w, v = np.linalg.eigh(s)
-        out.append(q @ v[:, 0])
-    return np.concatenate(out) if out else np.zeros(0)
+    idx, seg, nseg = _line_index(lines)
+    if nseg == 0:
+        return np.zeros(0)
+    return _straightness(uv, idx, seg, nseg)
+
+
+def _line_spacing(uv, idx, seg, nseg):
+    p = uv[idx]
+    d = np.linalg.norm(np.diff(p, axis=0), axis=1)
+    same = seg[1:] == seg[:-1]
+    return np.bincount(seg[1:][same], d[same], nseg) / np.maximum(np.bincount(seg[1:][same], minlength=nseg), 1)
 
 
 def _default_centre_scale(uv, image_size, centre):
@@ -469,8 +494,8 @@ def precorrect_lines(
         raise DegenerateGeometryError(f"precorrect_lines: only {len(lines)} lines of >= 3 points")
     c0, scale = _default_centre_scale(uv, image_size, centre)
     n_par = n_k + (2 if fit_centre else 0)
-    spacing0 = np.array([np.mean(np.linalg.norm(np.diff(uv[ln], axis=0), axis=1)) for ln in lines])
-    seg = np.concatenate([np.full(len(ln), i) for i, ln in enumerate(lines)])
+    idx, seg, nseg = _line_index(lines)
+    spacing0 = _line_spacing(uv, idx, seg, nseg)
 
     def unpack(x):
         k = tuple(x[:n_k])
@@ -480,8 +505,8 @@ def precorrect_lines(
     def fun(x):
         k, c = unpack(x)
         p = apply_radial(uv, k, c, scale)
-        sp = np.array([np.mean(np.linalg.norm(np.diff(p[ln], axis=0), axis=1)) for ln in lines])
-        return straightness_px(p, lines) / sp[seg] * spacing0[seg]
+        sp = _line_spacing(p, idx, seg, nseg)
+        return _straightness(p, idx, seg, nseg) / sp[seg] * spacing0[seg]
 
     x = np.zeros(n_par)
     s_before = float(np.sqrt(np.mean(fun(x) ** 2)))
