@@ -32,11 +32,11 @@ def distortions(draw, convention=None, n_k=None):
     return Distortion(k=ks, t=(draw(tang), draw(tang)), convention=conv)
 
 
-def image_points(seed: int, n: int = 200) -> np.ndarray:
+def image_points(seed: int, n: int = 200, c_px: float = C_PX) -> np.ndarray:
     """Normalised coordinates of random pixels inside the 2048 x 2048 image."""
     rng = np.random.default_rng(seed)
     uv = rng.uniform([0, 0], [W - 1, H - 1], size=(n, 2))
-    return (uv - K[:2, 2]) / np.diag(K)[:2]
+    return (uv - K[:2, 2]) / (np.array([1.0, 1.001]) * c_px)
 
 
 def below_10_percent(d: Distortion, xy: np.ndarray) -> np.ndarray:
@@ -45,37 +45,40 @@ def below_10_percent(d: Distortion, xy: np.ndarray) -> np.ndarray:
     return disp < 0.1 * np.linalg.norm(xy, axis=-1)
 
 
+def invertible(d: Distortion, xy: np.ndarray) -> np.ndarray:
+    """Points where the polynomial can be inverted at all: inside the radius where the
+    radial map folds, and with a Jacobian determinant above 0.05 (not next to a fold)."""
+    r2 = (xy ** 2).sum(-1)
+    jx = d.undistort_jacobian(xy)[1] if d.convention == "undistort" else d.distort_jacobian(xy)[1]
+    return (r2 < d.fold_r2(float(r2.max(initial=0.0)))) & (np.linalg.det(jx) > 0.05)
+
+
 # ---------------------------------------------------------------------------
 # round trips
 # ---------------------------------------------------------------------------
 @PROP
-@given(d=distortions(), seed=seeds)
-def test_round_trip_both_directions_below_1e9_px(d, seed):
-    xy = image_points(seed)
-    xy = xy[below_10_percent(d, xy)]
-    if len(xy) == 0:
-        return
-    # ideal -> observed -> ideal, and observed -> ideal -> observed
-    back = d.undistort(d.distort(xy))
-    assert np.abs(back - xy).max() * C_PX <= 1e-9
-    again = d.distort(d.undistort(xy))
-    assert np.abs(again - xy).max() * C_PX <= 1e-9
+@given(d=distortions(), seed=seeds, c_px=st.sampled_from([800.0, 1500.0, 2600.0, 8000.0]))
+def test_round_trip_both_directions_below_1e9_px(d, seed, c_px):
+    """Every point of the image where the distortion is below 10 % of the radius
+    (and the polynomial does not fold there) survives both round trips to 1e-9 px.
 
-
-@PROP
-@given(d=distortions(), seed=seeds)
-def test_iterated_direction_recovers_the_generating_point(d, seed):
-    """Feed the iteration an exact polynomial image and get the preimage back."""
-    xy = image_points(seed)
-    xy = xy[below_10_percent(d, xy)]
-    if len(xy) == 0:
+    ``p`` is where the convention's polynomial is evaluated (ideal for "opencv",
+    observed for "undistort") and ``q`` its polynomial image, so the iterated
+    direction is fed points that have a preimage.
+    """
+    p = image_points(seed, c_px=c_px)
+    p = p[below_10_percent(d, p) & invertible(d, p)]
+    if len(p) == 0:
         return
-    mapped = d.polynomial(xy)
-    if d.convention == "opencv":
-        recovered = d.undistort(mapped)
-    else:
-        recovered = d.distort(mapped)
-    assert np.abs(recovered - xy).max() * C_PX <= 1e-9
+    q = d.polynomial(p)
+    if d.convention == "opencv":        # p ideal, q observed
+        ideal, obs = p, q
+        assert np.abs(d.undistort(d.distort(ideal)) - ideal).max() * c_px <= 1e-9
+        assert np.abs(d.distort(d.undistort(obs)) - obs).max() * c_px <= 1e-9
+    else:                               # p observed, q ideal
+        obs, ideal = p, q
+        assert np.abs(d.distort(d.undistort(obs)) - obs).max() * c_px <= 1e-9
+        assert np.abs(d.undistort(d.distort(ideal)) - ideal).max() * c_px <= 1e-9
 
 
 def test_leading_axes_are_kept():
@@ -352,3 +355,18 @@ def test_module_docstring_examples_run():
 
     res = doctest.testmod(mod)
     assert res.attempted >= 5 and res.failed == 0
+
+
+def test_target_near_the_fold_is_restarted_inside_the_monotone_region():
+    """r g(r^2) peaks at r ~ 0.89 here; the default start (beyond the peak) would
+    converge to the second root behind the fold, the restart finds the right one."""
+    d = Distortion(k=(0.4071, -0.1187, -0.3308, -0.1523), convention="opencv")
+    r_fold = np.sqrt(d.fold_r2(1.0))
+    assert 0.87 < r_fold < 0.89
+    u = np.array([-0.963, -0.269]) / np.hypot(-0.963, -0.269)
+    ideal = np.array([0.98 * r_fold * u, 0.5 * u])
+    obs = d.distort(ideal)
+    np.testing.assert_allclose(d.undistort(obs), ideal, rtol=0, atol=1e-14)
+    # a target beyond the peak of the radial map has no preimage at all
+    with pytest.raises(ConvergenceError, match="index 0"):
+        d.undistort([1.01 * np.linalg.norm(obs[0]) * u])

@@ -28,13 +28,19 @@ swapped: H's ``t1`` multiplies ``3 x**2 + y**2`` in x, which is what OpenCV's
 under ``"opencv"``; :func:`convert` maps between them.
 
 ``distort`` always means ideal -> observed and ``undistort`` observed ->
-ideal.  The direction a convention lacks is solved by a vectorised Newton
-iteration with the analytic 2x2 Jacobian; a point converges when the
-polynomial reproduces its target to ``tol`` (normalised units, default
-``1e-14``, i.e. 2.6e-11 px at a principal distance of 2600 px) at a point
-where the map is orientation preserving (``det J > 0``).  Points that do not
-converge raise :class:`~microcal.errors.ConvergenceError`, or give NaN rows
-with ``on_fail="nan"``.
+ideal.  The direction a convention lacks is solved by a vectorised, damped
+Newton iteration with the analytic 2x2 Jacobian, started from the inverse of
+the radial factor.  A point is accepted when the polynomial reproduces its
+target to ``tol`` (normalised units, default ``1e-14 * max(1, |x|)``, i.e.
+2.6e-11 px at a principal distance of 2600 px), the map is orientation
+preserving there (``det J > 0``) and the solution lies inside the radius
+where the radial map ``r g(r^2)`` still increases (:meth:`Distortion.fold_r2`);
+a point that lands behind a fold is restarted from the radial solution found
+by bisection inside that radius.  Targets with no such preimage (beyond the
+fold of a strong lens) raise :class:`~microcal.errors.ConvergenceError`, or
+give NaN rows with ``on_fail="nan"``.  Measured (tests/camera): round trips
+<= 1e-10 px wherever the distortion is below 10 % of the radius and the map
+does not fold.
 
 Examples
 --------
@@ -322,24 +328,33 @@ class Distortion:
         tx_all = np.ascontiguousarray(tg[:, 0])
         ty_all = np.ascontiguousarray(tg[:, 1])
         thr_all = tol * np.maximum(1.0, np.maximum(np.abs(tx_all), np.abs(ty_all)))
-        x_all = np.empty(n)
-        y_all = np.empty(n)
-        err_all = np.empty(n)
-        det_all = np.empty(n)
-        for lo in range(0, n, _CHUNK):  # blocks that stay in cache
-            sl = slice(lo, lo + _CHUNK)
-            with np.errstate(over="ignore", invalid="ignore"):  # diverging points
-                x_all[sl], y_all[sl], err_all[sl], det_all[sl] = self._newton_block(
-                    tx_all[sl], ty_all[sl], thr_all[sl], max_iter)
-        x, y, err, det, tx, ty, thr = x_all, y_all, err_all, det_all, tx_all, ty_all, thr_all
-        # final verification on every point: the polynomial reproduces the
-        # target, the map is orientation preserving there, and the solution
-        # lies inside the monotone part of the radial map (not behind a fold)
+        x, y, err, det = self._newton_blocks(tx_all, ty_all, thr_all, max_iter)
+        tx, ty, thr = tx_all, ty_all, thr_all
+        # verification on every point: the polynomial reproduces the target,
+        # the map is orientation preserving there, and the solution lies
+        # inside the monotone part of the radial map (not behind a fold)
         with np.errstate(invalid="ignore"):
             ok = (err <= thr) & (det > 0)
             r2x = x * x + y * y
+            r2_max = 4.0 * float(np.max(tx * tx + ty * ty, initial=0.0))
             if ok.any():
-                ok &= r2x < self.fold_r2(float(r2x[ok].max()))
+                r2_max = max(r2_max, float(r2x[ok].max()))
+            fold = self.fold_r2(r2_max)
+            ok &= r2x < fold
+        if not ok.all():
+            # Newton went past a fold: restart those points from the radial
+            # solution inside the monotone region (bisection), then verify again
+            bad = np.flatnonzero(~ok)
+            x0, y0, reach = self._radial_start(tx[bad], ty[bad], fold)
+            sub = bad[reach]
+            if sub.size:
+                xs, ys, es, ds = self._newton_blocks(tx[sub], ty[sub], thr[sub], max_iter,
+                                                     x0[reach], y0[reach])
+                with np.errstate(invalid="ignore"):
+                    oks = (es <= thr[sub]) & (ds > 0) & (xs * xs + ys * ys < fold)
+                good = sub[oks]
+                x[good], y[good], err[good], det[good] = xs[oks], ys[oks], es[oks], ds[oks]
+                ok[good] = True
         out = np.stack([x, y], axis=-1)
         if not ok.all():
             if on_fail == "raise":
@@ -355,18 +370,68 @@ class Distortion:
             out[~ok] = np.nan
         return out.reshape(shape)
 
-    def _newton_block(self, tx: np.ndarray, ty: np.ndarray, thr: np.ndarray, max_iter: int):
+    def _newton_blocks(self, tx, ty, thr, max_iter, x0=None, y0=None):
+        """:meth:`_newton_block` over cache-sized blocks."""
+        n = len(tx)
+        x, y, err, det = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
+        for lo in range(0, n, _CHUNK):
+            sl = slice(lo, lo + _CHUNK)
+            with np.errstate(over="ignore", invalid="ignore"):  # diverging points
+                x[sl], y[sl], err[sl], det[sl] = self._newton_block(
+                    tx[sl], ty[sl], thr[sl], max_iter,
+                    None if x0 is None else x0[sl], None if y0 is None else y0[sl])
+        return x, y, err, det
+
+    def _radial_start(self, tx, ty, fold):
+        """Radius solving ``r g(r^2) = |target|`` inside the monotone region, by bisection.
+
+        Returns start points on the target's ray and a mask of targets the
+        monotone region can reach at all.
+        """
+        k1, k2, k3, k4 = self.k4
+
+        def f(r):
+            q = r * r
+            return r * (1.0 + q * (k1 + q * (k2 + q * (k3 + q * k4))))
+
+        rho = np.hypot(tx, ty)
+        with np.errstate(over="ignore", invalid="ignore"):
+            if np.isfinite(fold):
+                hi = np.full(rho.shape, np.sqrt(fold))
+            else:
+                hi = np.maximum(2.0 * rho, 1e-12)
+                for _ in range(60):
+                    short = ~(f(hi) >= rho)
+                    if not short.any():
+                        break
+                    hi[short] *= 2.0
+            reach = f(hi) >= rho
+            lo = np.zeros(rho.shape)
+            for _ in range(80):
+                mid = 0.5 * (lo + hi)
+                below = f(mid) < rho
+                lo = np.where(below, mid, lo)
+                hi = np.where(below, hi, mid)
+            scale = np.where(rho > 0, 0.5 * (lo + hi) / np.where(rho > 0, rho, 1.0), 1.0)
+        return tx * scale, ty * scale, reach
+
+    def _newton_block(self, tx: np.ndarray, ty: np.ndarray, thr: np.ndarray, max_iter: int,
+                      x0=None, y0=None):
         """Newton on one block; returns x, y, residual and det J at the end."""
         n = len(tx)
         kk = tuple(self.k4)
         a, b = self._ab()
-        # start from the inverse of the radial factor (one fixed-point step)
-        k1, k2, k3, k4 = kk
-        r2 = tx * tx + ty * ty
-        g = 1.0 + r2 * (k1 + r2 * (k2 + r2 * (k3 + r2 * k4)))
-        g = np.where(g > 0.5, g, 1.0)
-        x = tx / g
-        y = ty / g
+        if x0 is not None:
+            x = np.array(x0, dtype=np.float64)
+            y = np.array(y0, dtype=np.float64)
+        else:
+            # start from the inverse of the radial factor (one fixed-point step)
+            k1, k2, k3, k4 = kk
+            r2 = tx * tx + ty * ty
+            g = 1.0 + r2 * (k1 + r2 * (k2 + r2 * (k3 + r2 * k4)))
+            g = np.where(g > 0.5, g, 1.0)
+            x = tx / g
+            y = ty / g
         idx = np.arange(n)
         xa, ya, txa, tya, tha = x, y, tx, ty, thr
         for _ in range(max_iter):
