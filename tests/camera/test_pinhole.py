@@ -323,3 +323,14 @@ def test_module_docstring_examples_run():
 
     res = doctest.testmod(mod)
     assert res.attempted >= 4 and res.failed == 0
+
+
+def test_from_dict_pose_index_is_checked():
+    d = _good()
+    d["poses"] = [{"R": np.eye(3).tolist(), "C": [0, 0, 1]}]
+    for bad in (1, -1, "0", 0.5):
+        with pytest.raises(InputError, match="poses"):
+            PinholeCamera.from_dict(d, pose=bad)
+    d["poses"] = [{"R": [[1, 0, 0]], "C": [0, 0, 1]}]
+    with pytest.raises(InputError, match=r"poses\[0\]\.R"):
+        PinholeCamera.from_dict(d, pose=0)

@@ -73,10 +73,7 @@ def _matrix(v: Any, shape: tuple[int, ...], name: str) -> np.ndarray:
     except (TypeError, ValueError):
         raise InputError(f"{name}: expected a numeric array of shape {shape}") from None
     if a.shape != shape:
-        if a.size == int(np.prod(shape)) and a.ndim == 1 and len(shape) == 1:
-            a = a.reshape(shape)
-        else:
-            raise InputError(f"{name}: expected shape {shape}, got {a.shape}")
+        raise InputError(f"{name}: expected shape {shape}, got {a.shape}")
     if not np.all(np.isfinite(a)):
         raise InputError(f"{name}: contains NaN or infinite values")
     return a
@@ -431,8 +428,9 @@ class PinholeCamera:
         where = ""
         if pose is not None:
             poses = d.get("poses")
-            if not isinstance(poses, list) or not 0 <= int(pose) < len(poses):
-                raise InputError(f"poses: no pose number {pose} in the model")
+            if not isinstance(poses, list) or not isinstance(pose, (int, np.integer)) \
+                    or not 0 <= pose < len(poses):
+                raise InputError(f"poses: no pose number {pose!r} in the model")
             src, where = poses[int(pose)], f"poses[{int(pose)}]."
             if not isinstance(src, dict):
                 raise InputError(f"{where[:-1]}: expected an object with R and C")
