@@ -1,0 +1,106 @@
+"""Telecentric system end to end on the full simulated bench (Q Sec. IV): every issue-7 figure against truth, Table I for the ball-calibrated system beside the active-motion baseline.
+
+Usage::
+
+    PYTHONPATH=src python bench/bench_telecentric.py            # full set, seed 0 (simulates into a temp dir)
+    PYTHONPATH=src python bench/bench_telecentric.py --data DIR # reuse a dataset written by `microcal simulate telecentric`
+    PYTHONPATH=src python bench/bench_telecentric.py --quick    # the quick set the tests use
+    PYTHONPATH=src python bench/bench_telecentric.py --json out.json
+
+Peer run in the same process: the active-motion baseline (Q IV.E) on the
+same images; the table prints the ratio ball-calibrated / baseline.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
+
+from microcal.pipeline.telecentric import run_telecentric  # noqa: E402
+from microcal.simulate.telecentric import simulate_telecentric  # noqa: E402
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", type=Path, default=None)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--json", type=Path, default=None)
+    a = ap.parse_args(argv)
+    tmp = None
+    t0 = time.perf_counter()
+    if a.data is None:
+        tmp = tempfile.TemporaryDirectory()
+        data = simulate_telecentric(Path(tmp.name) / "tele", seed=a.seed, quick=a.quick, progress=lambda s: print("  sim:", s, file=sys.stderr))
+    else:
+        data = a.data
+    t_sim = time.perf_counter() - t0
+    n_img = len(json.loads((Path(data) / "dataset.json").read_text())["images"])
+    t0 = time.perf_counter()
+    res = run_telecentric(data, progress=lambda s: print("  run:", s, file=sys.stderr))
+    t_run = time.perf_counter() - t0
+    c = res["truth_comparison"]
+
+    rows = []
+
+    def row(name, value, target, ok):
+        rows.append((name, value, target, "met" if ok else "MISSED"))
+
+    for cam in ("1", "2"):
+        row(f"alpha cam{cam} rel. error", f"{c[f'alpha_rel_error_cam{cam}']:+.2e}", "|.| <= 1e-4", abs(c[f"alpha_rel_error_cam{cam}"]) <= 1e-4)
+        row(f"beta cam{cam} rel. error", f"{c[f'beta_rel_error_cam{cam}']:+.2e}", "|.| <= 1e-4", abs(c[f"beta_rel_error_cam{cam}"]) <= 1e-4)
+        row(f"gamma cam{cam} abs. error px/um", f"{c[f'gamma_abs_error_cam{cam}']:+.2e}", "|.| <= 1e-5", abs(c[f"gamma_abs_error_cam{cam}"]) <= 1e-5)
+    for k, v in res["dof"].items():
+        row(f"DOF {k} fit / Q-count / true um", f"{v['dof_fit_um']:.1f} / {v['dof_um']:.0f} / {v['true_dof_um']:.0f}", "within 50 um", abs(v["dof_fit_um"] - v["true_dof_um"]) <= 50)
+        row(f"best focus {k} error um", f"{v['best_focus_um'] - v['true_best_focus_um']:+.2f}", "(info)", True)
+    for cam in ("1", "2"):
+        o = res["offset"][cam]
+        row(f"offset cam{cam} rel. error", f"{100 * c[f'offset_rel_error_cam{cam}']:.2f} % (est {o['offset_px_per_um'][0]:.6g}, {o['offset_px_per_um'][1]:.6g}; RMS {o['rms_px'][0]:.4f}, {o['rms_px'][1]:.4f} px)", "<= 2 %", c[f"offset_rel_error_cam{cam}"] <= 0.02)
+    r = res["rotation"]
+    row("rotation error deg (vector LM)", f"{c['rotation_error_deg']:.4f} (1-sigma {r['angle_std_deg']:.4f})", "<= 0.05", c["rotation_error_deg"] <= 0.05)
+    row("rotation error deg (Kabsch)", f"{c['rotation_error_deg_kabsch']:.4f}", "<= 0.05", c["rotation_error_deg_kabsch"] <= 0.05)
+    row("rotation error deg (Q LM, Eqs. 21-22)", f"{c['rotation_error_deg_q_lm']:.4f}", "(info)", True)
+    row("euler deg omega, phi, kappa", ", ".join(f"{x:.4f}" for x in r["euler_deg"]), "Q: 91.0107, -0.167998, -90.6705", True)
+    row("E (Q Eq. 21)", f"{r['E']:.2e}", "Q: 9.0e-9", True)
+    m = res["measure"]
+    row("Table I max |e_l| um, ball-calibrated", f"{m['max_abs_e_l_um']:.3f}", "<= 2", m["max_abs_e_l_um"] <= 2)
+    row("Table I max |e_psi| deg, ball-calibrated", f"{m['max_abs_e_psi_deg']:.4f}", "<= 0.06", m["max_abs_e_psi_deg"] <= 0.06)
+    row("Table I max |e_l| um, active-motion peer", f"{m['baseline_max_abs_e_l_um']:.3f}", "(peer; Q: 2.2)", True)
+    row("Table I max |e_psi| deg, active-motion peer", f"{m['baseline_max_abs_e_psi_deg']:.4f}", "(peer; Q: 0.06)", True)
+    row("ratio ball / peer, max |e_l|", f"{m['max_abs_e_l_um'] / m['baseline_max_abs_e_l_um']:.3f}", "(info)", True)
+    row("ratio ball / peer, max |e_psi|", f"{m['max_abs_e_psi_deg'] / m['baseline_max_abs_e_psi_deg']:.3f}", "(info)", True)
+    row("images", str(n_img), "", True)
+    row("simulate s / run s / run s per image", f"{t_sim:.1f} / {t_run:.1f} / {t_run / n_img:.2f}", "(info)", True)
+
+    w = max(len(x[0]) for x in rows)
+    w2 = max(len(x[1]) for x in rows)
+    print(f"\nTelecentric system, {'quick' if a.quick else 'full'} simulated set, seed {a.seed}")
+    print(f"{'figure':<{w}}  {'measured':<{w2}}  {'target':<32} status")
+    for n, v, t, s in rows:
+        print(f"{n:<{w}}  {v:<{w2}}  {t:<32} {s}")
+    print("\nQ Table I: 3D vectors (reference: " + m["reference"] + ")")
+    print(f"{'true um':>28} {'measured (ball) um':>30} {'e_l':>7} {'e_psi':>8} | {'e_l peer':>8} {'e_psi peer':>10}")
+    for v in m["vectors"]:
+        f = lambda x: "[" + ", ".join(f"{y:7.1f}" for y in x) + "]"  # noqa: E731
+        ep = "-" if v["e_psi_deg"] is None else f"{v['e_psi_deg']:+.4f}"
+        epb = "-" if v.get("baseline_e_psi_deg") is None else f"{v['baseline_e_psi_deg']:+.4f}"
+        print(f"{f(v['true_um']):>28} {f(v['measured_um']):>30} {v['e_l_um']:+7.3f} {ep:>8} | {v['baseline_e_l_um']:+8.3f} {epb:>10}")
+    missed = [x for x in rows if x[3] == "MISSED"]
+    print(f"\n{len(rows) - len(missed)} of {len(rows)} rows met; missed: {', '.join(x[0] for x in missed) or 'none'}")
+    if a.json:
+        a.json.write_text(json.dumps(res))
+    if tmp is not None:
+        tmp.cleanup()
+    return 0 if not missed else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
