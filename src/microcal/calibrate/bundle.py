@@ -48,6 +48,16 @@ def _skew(v: np.ndarray) -> np.ndarray:
     )
 
 
+def _bmm(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """Batched product of tiny matrices (n, i, j) x (n, j, k) by broadcasting."""
+    return (A[:, :, :, None] * B[:, None, :, :]).sum(2)
+
+
+def _bmv(A: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Batched (n, i, j) x (n, j)."""
+    return (A * v[:, None, :]).sum(2)
+
+
 def rotation_and_jr(rvecs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Rotation matrices and right Jacobians of SO(3) for Rodrigues vectors.
 
@@ -111,7 +121,7 @@ def project_state(
     Rm, Jr = rotation_and_jr(state.rvecs)
     R = Rm[img]
     d = X - state.C[img]
-    c = np.einsum("nij,nj->ni", R, d)
+    c = _bmv(R, d)
     if rho is None:
         rho = np.zeros(n)
     rho = np.asarray(rho, float)
@@ -141,10 +151,6 @@ def project_state(
     Dxy[:, 0, 1] = 2 * x * y * gp + 2 * p1 * x + 2 * p2 * y
     Dxy[:, 1, 0] = 2 * x * y * gp + 2 * p1 * x + 2 * p2 * y
     Dxy[:, 1, 1] = g + 2 * y * y * gp + 6 * p1 * y + 2 * p2 * x
-    A = np.zeros((n, 2, 2))
-    A[:, 0, 0] = cx
-    A[:, 0, 1] = s
-    A[:, 1, 1] = cy
     Jint = np.zeros((n, 2, 5))
     Jint[:, 0, 0] = xd
     Jint[:, 1, 1] = yd
@@ -161,31 +167,39 @@ def project_state(
     Jdd[:, 1, 4] = r2 + 2 * y * y
     Jdd[:, 0, 5] = r2 + 2 * x * x
     Jdd[:, 1, 5] = 2 * x * y
-    Jdist = np.einsum("nij,njk->nik", A, Jdd)
-    # d(x, y)/dm
-    Dm = np.zeros((n, 2, 3))
-    Dm[:, 0, 0] = 1 / mz
-    Dm[:, 0, 2] = -x / mz
-    Dm[:, 1, 1] = 1 / mz
-    Dm[:, 1, 2] = -y / mz
-    G = np.einsum("nij,njk,nkl->nil", A, Dxy, Dm)  # d uv / d m  (n,2,3)
-    eye = np.eye(3)[None]
-    e3 = np.array([0.0, 0.0, 1.0])
-    dm_dc = -(c[:, 2, None, None] * eye + c[:, :, None] * e3[None, None, :])
-    dm_da = a[:, 2, None, None] * eye + a[:, :, None] * e3[None, None, :]
-    dm_db = b[:, 2, None, None] * eye + b[:, :, None] * e3[None, None, :]
+    # A = [[cx, s], [0, cy]]: d uv / d (xd, yd); all products below are
+    # written out elementwise (tiny matrices: einsum/matmul are slow here)
+    Jdist = np.empty_like(Jdd)
+    Jdist[:, 0] = cx * Jdd[:, 0] + s * Jdd[:, 1]
+    Jdist[:, 1] = cy * Jdd[:, 1]
+    AD = np.empty((n, 2, 2))
+    AD[:, 0] = cx * Dxy[:, 0] + s * Dxy[:, 1]
+    AD[:, 1] = cy * Dxy[:, 1]
+    G = np.empty((n, 2, 3))  # d uv / d m
+    G[:, :, 0] = AD[:, :, 0] / mz[:, None]
+    G[:, :, 1] = AD[:, :, 1] / mz[:, None]
+    G[:, :, 2] = -(AD[:, :, 0] * x[:, None] + AD[:, :, 1] * y[:, None]) / mz[:, None]
+    # d c / d w = -R [d]x Jr ; columns k: -R (d x Jr[:, k])
     JrI = Jr[img]
-    dc_dw = -np.einsum("nij,njk,nkl->nil", R, _skew(d), JrI)
-    ex = np.zeros((n, 3))
-    ex[:, 0] = 1.0
-    ey = np.zeros((n, 3))
-    ey[:, 1] = 1.0
-    da_dw = -rho[:, None, None] * np.einsum("nij,njk,nkl->nil", R, _skew(ex), JrI)
-    db_dw = -rho[:, None, None] * np.einsum("nij,njk,nkl->nil", R, _skew(ey), JrI)
-    dm_dw = dm_dc @ dc_dw + dm_da @ da_dw + dm_db @ db_dw
-    dm_dX = dm_dc @ R
-    Jpose = np.concatenate([G @ dm_dw, -(G @ dm_dX)], axis=2)
-    Jpts = G @ dm_dX
+    dc_dw = np.empty((n, 3, 3))
+    for kcol in range(3):
+        dc_dw[:, :, kcol] = -_bmv(R, np.cross(d, JrI[:, :, kcol]))
+    # dm = dm/dc dc + dm/da da + dm/db db with
+    # dm/dc V = -(c_z V + c V[2]), dm/da V = a_z V + a V[2]
+    dm_dw = -(c[:, 2, None, None] * dc_dw + c[:, :, None] * dc_dw[:, 2:3, :])
+    if np.any(rho):
+        # per image: -R [e]x Jr for e = e1, e2, times rho
+        e1 = np.array([1.0, 0.0, 0.0])
+        e2 = np.array([0.0, 1.0, 0.0])
+        Ra = -Rm @ _skew(e1)[None] @ Jr
+        Rb = -Rm @ _skew(e2)[None] @ Jr
+        da_dw = rho[:, None, None] * Ra[img]
+        db_dw = rho[:, None, None] * Rb[img]
+        dm_dw += a[:, 2, None, None] * da_dw + a[:, :, None] * da_dw[:, 2:3, :]
+        dm_dw += b[:, 2, None, None] * db_dw + b[:, :, None] * db_dw[:, 2:3, :]
+    dm_dX = -(c[:, 2, None, None] * R + c[:, :, None] * R[:, 2:3, :])
+    Jpts = _bmm(G, dm_dX)
+    Jpose = np.concatenate([_bmm(G, dm_dw), -Jpts], axis=2)
     return uv, {"intrinsics": Jint, "distortion": Jdist, "pose": Jpose, "points": Jpts}
 
 
@@ -592,7 +606,15 @@ def solve_bundle(
             # scale for conditioning, then invert
             dsc = np.sqrt(np.clip(np.diag(JtJ), 1e-300, None))
             Ns = JtJ / dsc[:, None] / dsc[None, :]
-            cov = np.linalg.pinv(Ns, rcond=1e-13) / dsc[:, None] / dsc[None, :] * sigma0**2
+            # LU inverse (np.linalg.inv): SVD/eigh-based pinv is 1000x slower
+            # when BLAS threads compete; fall back to pinv when singular
+            try:
+                Ni = np.linalg.inv(Ns)
+                if not np.all(np.isfinite(Ni)) or np.abs(Ni @ Ns - np.eye(len(Ns))).max() > 1e-6:
+                    raise np.linalg.LinAlgError("ill-conditioned")
+            except np.linalg.LinAlgError:
+                Ni = np.linalg.pinv(Ns, rcond=1e-13)
+            cov = Ni / dsc[:, None] / dsc[None, :] * sigma0**2
             sd = np.sqrt(np.clip(np.diag(cov), 0, None))
             std = dict(zip(layout.free_names(), sd.tolist()))
         except np.linalg.LinAlgError:

@@ -170,9 +170,10 @@ def _predict(cal, views, ids, img, pt, uv, X, ok, R_al, sigma_px):
             xm[fi] -= h
             Xp, _ = reconstruct(eval_cameras(cal, views, lay.unpack(xp)), img, pt, uv, len(ids))
             Xm, _ = reconstruct(eval_cameras(cal, views, lay.unpack(xm)), img, pt, uv, len(ids))
-            D[:, c] = ((Xp[ok] - Xm[ok]) / (2 * h) @ R_al.T).ravel()
-        Q = _rigid_basis(X[ok])
+            D[:, c] = ((Xp[ok] - Xm[ok]) / (2 * h)).ravel()
+        Q = _rigid_basis(X[ok])  # rigid modes in the reconstruction's own frame
         D = D - Q @ (Q.T @ D)
+        D = np.einsum("ij,pjc->pic", R_al, D.reshape(Pn, 3, -1)).reshape(3 * Pn, -1)
         C3 = np.einsum("ik,kl,il->i", D, cov, D).reshape(Pn, 3)  # per-point variances
         out["calibration_rms_um"] = float(np.sqrt(C3.sum(1).mean()) * 1e3)
         out["calibration_xy_um"] = float(np.sqrt(C3[:, :2].sum(1).mean()) * 1e3)
@@ -180,7 +181,13 @@ def _predict(cal, views, ids, img, pt, uv, X, ok, R_al, sigma_px):
     # image noise: sigma^2 (A^T A)^-1 of each point's triangulation
     cams = eval_cameras(cal, views)
     sel = ok[pt]
-    _, J = project_state(cams, img[sel], X[pt[sel]], None, jac=True)
+    uvt, J = project_state(cams, img[sel], X[pt[sel]], None, jac=True)
+    if sigma_px is None:
+        # the evaluation images' own noise, from the triangulation residuals
+        r = uvt - uv[sel]
+        nobs = int(sel.sum())
+        dof = max(2 * nobs - 3 * Pn, 1)
+        sigma_px = float(np.sqrt(np.sum(r**2) / dof))
     A = np.zeros((len(ids), 3, 3))
     np.add.at(A, pt[sel], np.einsum("nij,nik->njk", J["points"], J["points"]))
     Cn = np.linalg.inv(A[ok]) * sigma_px**2
@@ -211,10 +218,12 @@ def evaluate_reconstruction(cal: CalibrationResult, evaluation, field_ids, field
         The evaluation field's marker ids and coordinates (mm).
     predict : bool
         Also give the reconstruction uncertainty predicted from the
-        calibration's covariance and ``sigma_px`` image noise.
+        calibration's covariance (scaled by its a-posteriori sigma0) and
+        ``sigma_px`` image noise.
     sigma_px : float, optional
-        Image noise per coordinate for the prediction (default: the
-        calibration's a-posteriori sigma0, else 0.05 px).
+        Image noise per coordinate of the evaluation images for the
+        prediction (default: estimated from the triangulation residuals of
+        the evaluation images themselves).
 
     Returns
     -------
@@ -254,9 +263,5 @@ def evaluate_reconstruction(cal: CalibrationResult, evaluation, field_ids, field
         "per_point_um": {"ids": [int(i) for i in ids[ok]], "error": (e * 1e3).tolist()},
     }
     if predict:
-        if sigma_px is None:
-            b = cal.bundle
-            sigma_px = float(b.sigma0) if b is not None else float(
-                getattr(cal, "_sigma0", None) or 0.05)
         out["predicted_um"] = _predict(cal, views, ids, img, pt, uv, X, ok, R_al, sigma_px)
     return out

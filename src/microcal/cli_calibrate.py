@@ -1,0 +1,110 @@
+"""The ``microcal calibrate`` and ``microcal evaluate`` commands: a dataset ->
+camera model JSON (+ OpenCV YAML), and a camera model -> glass-field errors."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+
+def _opencv_yaml(path: Path, cam: dict) -> None:
+    from microcal.calibrate.methods import CalibrationResult
+    from microcal.io import write_opencv_yaml
+
+    res = CalibrationResult.from_dict(cam)
+    write_opencv_yaml(path, res.camera(0))
+
+
+def register(app: typer.Typer) -> None:
+    """Add ``calibrate`` and ``evaluate`` to the microcal app."""
+
+    @app.command("calibrate")
+    def calibrate_cmd(
+        dataset: Path = typer.Argument(..., help="dataset folder (with dataset.json)"),
+        method: str = typer.Option("mcco", "--method", "-m",
+                                   help="dlt | sc | mc | mcco | mcco-joint | zhang | sc2d"),
+        lens: str = typer.Option("k1-k2", "--lens", "-k",
+                                 help="none | k1 | k1-k2 | k1-k3 | k1-k4 | k1-k4-t1-t2 | opencv"),
+        out: Path = typer.Option(Path("camera.json"), "--out", "-o", help="camera model JSON"),
+        opencv_yaml: Optional[Path] = typer.Option(None, "--opencv-yaml",
+                                                   help="also write OpenCV FileStorage YAML"),
+        use_stage: bool = typer.Option(False, "--use-stage",
+                                       help="cameras differ only by the recorded stage moves"),
+        conic: bool = typer.Option(False, "--conic", help="fit projected circle outlines' centres"),
+        correspondences: Optional[Path] = typer.Option(
+            None, "--correspondences", help="reuse a `microcal correspond` JSON"),
+        json_: bool = typer.Option(False, "--json", help="print the camera model JSON on stdout"),
+    ) -> None:
+        """Calibrate a normal-case camera (H Sec. 2.5).
+
+        Example: microcal calibrate data/sim10 --method mcco --lens k1-k2 --out camera.json
+        """
+        import json
+
+        from rich.console import Console
+
+        from microcal.io import read_json, to_jsonable, write_json
+        from microcal.pipeline.perspective import calibrate_dataset
+
+        con = Console(stderr=True)
+        corr = read_json(correspondences) if correspondences else None
+        con.print(f"calibrating {dataset} with {method}, lens {lens}")
+        cam = calibrate_dataset(dataset, method, lens, use_stage=use_stage, conic=conic,
+                                correspondences=corr)
+        write_json(out, cam)
+        if opencv_yaml is not None:
+            _opencv_yaml(opencv_yaml, cam)
+        if json_:
+            typer.echo(json.dumps(to_jsonable(cam)))
+            return
+        K = cam["K"]
+        r = cam["repro_error_px"]
+        con.print(f"K: cx {K[0][0]:.3f}  cy {K[1][1]:.3f}  hx {K[0][2]:.3f}  hy {K[1][2]:.3f} px")
+        std = cam.get("std", {})
+        if std:
+            con.print("std: " + "  ".join(f"{k} {std[k]:.3g}" for k in ("cx", "cy", "hx", "hy") if k in std))
+        con.print(f"distortion ({cam['distortion']['convention']}): k {cam['distortion']['k']} "
+                  f"t {cam['distortion']['t']}")
+        for p in cam["poses"]:
+            con.print(f"  {p['path']}: rms {p.get('rms_px', float('nan')):.4f} px")
+        con.print(f"repro error: mean {r['mean']:.4f} px, rms {r['rms']:.4f} px; "
+                  f"solver: {cam['solver']['message']}")
+        con.print(f"written {out}")
+
+    @app.command("evaluate")
+    def evaluate_cmd(
+        dataset: Path = typer.Argument(..., help="dataset folder with glass-field images"),
+        camera: Path = typer.Option(..., "--camera", "-c", help="camera model JSON"),
+        correspondences: Optional[Path] = typer.Option(
+            None, "--correspondences", help="reuse a `microcal correspond` JSON"),
+        json_: bool = typer.Option(False, "--json", help="print one JSON object on stdout"),
+    ) -> None:
+        """Reconstruction error of the glass field (H Sec. 2.6).
+
+        Example: microcal evaluate data/sim10 --camera camera.json --json
+        """
+        import json
+
+        from rich.console import Console
+
+        from microcal.io import read_json, to_jsonable
+        from microcal.pipeline.perspective import evaluate_dataset
+
+        con = Console(stderr=True)
+        corr = read_json(correspondences) if correspondences else None
+        res = evaluate_dataset(dataset, read_json(camera), correspondences=corr)
+        if json_:
+            typer.echo(json.dumps(to_jsonable(res)))
+            return
+        e = res["recon_error_um"]
+        r = res["repro_error_px"]
+        con.print(f"recon error: mean {e['mean']:.3f} um, rms {e['rms']:.3f} um, "
+                  f"xy {e['xy']:.3f} um, z {e['z']:.3f} um ({e['n_points']} points)")
+        con.print(f"repro error: mean {r['mean']:.4f} px, rms {r['rms']:.4f} px")
+        p = res.get("predicted_um")
+        if p:
+            con.print(f"predicted: rms {p['rms_um']:.3f} um (calibration "
+                      f"{p.get('calibration_rms_um', float('nan')):.3f}, image noise "
+                      f"{p['noise_rms_um']:.3f} um at {p['sigma_px']:.3f} px)")

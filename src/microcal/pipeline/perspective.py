@@ -1,0 +1,242 @@
+"""The perspective job: a dataset folder -> detection and correspondences ->
+normal-case calibration (camera model JSON) -> evaluation on the glass field.
+
+The only place that knows the order of the stages for a perspective
+dataset; everything numeric lives in :mod:`microcal.calibrate` and
+:mod:`microcal.measure`.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from microcal.errors import CalibrationError, InputError
+
+__all__ = ["correspondences_of", "calibration_views", "evaluation_views",
+           "calibrate_dataset", "evaluate_dataset", "load_camera"]
+
+_CACHE: dict = {}
+
+
+def correspondences_of(dataset_dir, *, source: str = "detect") -> dict:
+    """Correspondences of every image of a dataset (cached per process).
+
+    Parameters
+    ----------
+    source : {"detect", "truth"}
+        ``"detect"``: the detection and correspondence stages
+        (:func:`microcal.pipeline.correspond.correspond_dataset`);
+        ``"truth"``: the simulator's truth.json marker centres (development
+        and tests only).
+    """
+    root = Path(dataset_dir)
+    man = root / "dataset.json"
+    if not man.is_file():
+        raise InputError(f"{root}: no dataset.json in the dataset folder")
+    key = (str(root.resolve()), source, os.path.getmtime(man))
+    if key in _CACHE:
+        return _CACHE[key]
+    if source == "detect":
+        from microcal.pipeline.correspond import correspond_dataset
+
+        out = correspond_dataset(root)
+    elif source == "truth":
+        out = _truth_correspondences(root)
+    else:
+        raise InputError(f"source: expected 'detect' or 'truth', got {source!r}")
+    _CACHE[key] = out
+    return out
+
+
+def _truth_correspondences(root: Path) -> dict:
+    from microcal.io import load_dataset, read_json
+
+    ds = load_dataset(root)
+    tr = read_json(ds.truth_path)
+    out = []
+    for im in tr["images"]:
+        if im.get("role") == "zhang":
+            continue
+        rec = next((r for r in ds.images if r.name == im["path"]), None)
+        target = ds.target_of(rec) if rec is not None else None
+        if target is None or not hasattr(target, "ids"):
+            continue
+        nom = dict(zip(np.asarray(target.ids).tolist(), np.asarray(target.xyz).tolist()))
+        pts = []
+        for m in im["markers"]:
+            if not m.get("visible", True) or m["id"] not in nom:
+                continue
+            X, Y, Z = nom[m["id"]]
+            pts.append({"id": int(m["id"]), "kind": m.get("kind", "dot"), "u": m["u"], "v": m["v"],
+                        "u_corr": m["u"], "v_corr": m["v"], "X": X, "Y": Y, "Z": Z})
+        out.append({"path": im["path"], "role": im.get("role"), "points": pts})
+    return {"images": out, "failed": [], "source": "truth"}
+
+
+def _stage_of(ds) -> dict:
+    return {r.name: r.stage_xy_mm for r in ds.images}
+
+
+def _diameters(target) -> dict | None:
+    if target is None or not hasattr(target, "diameter"):
+        return None
+    return dict(zip(np.asarray(target.ids).tolist(), np.asarray(target.diameter, float).tolist()))
+
+
+def calibration_views(dataset_dir, corr: dict | None = None, *, role: str = "calibration",
+                      source: str = "detect") -> list[dict]:
+    """The correspondences of one role with their stage positions attached."""
+    from microcal.io import load_dataset
+
+    ds = load_dataset(dataset_dir)
+    corr = corr if corr is not None else correspondences_of(dataset_dir, source=source)
+    stage = _stage_of(ds)
+    roles = {r.name: r.role for r in ds.images}
+    out = []
+    for im in corr["images"]:
+        if roles.get(im["path"], im.get("role")) != role:
+            continue
+        v = dict(im)
+        st = stage.get(im["path"])
+        v["stage_xy_mm"] = None if st is None else list(st)
+        out.append(v)
+    if not out:
+        failed = [f["path"] + ": " + f["error"] for f in corr.get("failed", [])][:3]
+        raise CalibrationError(f"{dataset_dir}: no {role} image has correspondences"
+                               + (f" ({'; '.join(failed)})" if failed else ""))
+    return out
+
+
+def evaluation_views(dataset_dir, corr: dict | None = None, *, source: str = "detect"):
+    return calibration_views(dataset_dir, corr, role="evaluation", source=source)
+
+
+def _zhang_views(ds):
+    from microcal.calibrate.methods import detect_chessboard
+    from microcal.io import read_image
+
+    recs = ds.by_role("zhang")
+    if not recs:
+        raise InputError(f"{ds.root}: method zhang needs images with role 'zhang'")
+    target = ds.target_of(recs[0])
+    cols = int(getattr(target, "cols"))
+    rows = int(getattr(target, "rows"))
+    sq = float(getattr(target, "square_mm"))
+    imgs = [read_image(r.path) for r in recs]
+    views = detect_chessboard(imgs, (cols, rows), sq, paths=[r.name for r in recs])
+    if len(views) < 2:
+        raise CalibrationError(f"{ds.root}: chessboard found in {len(views)} of {len(recs)} "
+                               "zhang images; need at least 2")
+    return views
+
+
+def calibrate_dataset(dataset_dir, method: str = "mcco", lens: str = "k1-k2", *,
+                      use_stage: bool = False, conic: bool = False, source: str = "detect",
+                      correspondences: dict | None = None, **opts: Any) -> dict:
+    """Calibrate the camera of a perspective dataset.
+
+    Parameters
+    ----------
+    dataset_dir : path
+        Folder with ``dataset.json``: calibration images of the stepped field
+        (role ``calibration``, with ``stage_xy_mm``), optionally chessboard
+        images (role ``zhang``) and glass-field images (role ``evaluation``).
+    method : str
+        One of :data:`microcal.calibrate.methods.METHODS`.  ``zhang``
+        calibrates the intrinsics on the chessboard images
+        (cv2.calibrateCamera) and places a camera at each calibration stage
+        position by resection on the stepped field; ``sc2d`` calibrates on
+        the first glass-field image and places the others by the stage moves.
+    lens : str
+        Lens model (``none``, ``k1``, ``k1-k2``, ``k1-k3``, ``k1-k4``,
+        ``k1-k4-t1-t2``, ``opencv``).
+    use_stage, conic : bool
+        See :func:`microcal.calibrate.methods.calibrate`.
+    source : {"detect", "truth"}
+        Where the correspondences come from (``truth``: simulator truth,
+        for development only).
+    correspondences : dict, optional
+        Precomputed output of ``correspond_dataset`` (saves the detection).
+    **opts
+        Passed to :func:`microcal.calibrate.methods.calibrate`.
+
+    Returns
+    -------
+    dict
+        Camera model JSON (DESIGN.md) with per-image poses, residuals,
+        standard deviations and the covariance.
+    """
+    from microcal.calibrate.methods import calibrate, resect
+    from microcal.io import load_dataset
+
+    ds = load_dataset(dataset_dir)
+    size = ds.image_size
+    corr = correspondences if correspondences is not None else correspondences_of(
+        dataset_dir, source=source)
+    views = calibration_views(dataset_dir, corr, source=source)
+    image_size = tuple(size) if size else (2048, 2048)
+    tgt = ds.target_of(ds.by_role("calibration")[0]) if ds.by_role("calibration") else None
+    diam = _diameters(tgt) if conic else None
+    if method == "zhang":
+        zv = _zhang_views(ds)
+        zl = lens if lens in ("none", "k1", "k1-k2", "k1-k3", "opencv") else "k1-k2"
+        zres = calibrate(zv, "zhang", zl, image_size, **opts)
+        res = resect(zres, views)
+        res.method = "zhang"
+        res.stage_xy_mm = [tuple(v["stage_xy_mm"]) if v.get("stage_xy_mm") else None for v in views]
+        out = res.to_dict()
+        out["zhang"] = {"n_views": len(zv), "repro_error_px": zres.repro_error_px,
+                        "per_image_rms_px": zres.per_image_rms_px}
+        out.pop("covariance", None)
+    elif method == "sc2d":
+        ev = evaluation_views(dataset_dir, corr, source=source)
+        res = calibrate(ev, "sc2d", lens, image_size, use_stage=True, **opts)
+        out = res.to_dict()
+    else:
+        res = calibrate(views, method, lens, image_size, use_stage=use_stage, conic=conic,
+                        diameters=diam, **opts)
+        out = res.to_dict()
+    out["dataset"] = str(Path(dataset_dir))
+    out["correspondences"] = corr.get("source", "detect") if corr else source
+    out["n_observations"] = int(sum(len(v["points"]) for v in views))
+    return out
+
+
+def load_camera(camera) -> "CalibrationResult":  # noqa: F821
+    """A camera model from a dict or a JSON file path."""
+    from microcal.calibrate.methods import CalibrationResult
+    from microcal.io import read_json
+
+    d = camera if isinstance(camera, dict) else read_json(camera)
+    return CalibrationResult.from_dict(d)
+
+
+def evaluate_dataset(dataset_dir, camera_json, *, source: str = "detect",
+                     correspondences: dict | None = None, predict: bool = True) -> dict:
+    """Reconstruction and reprojection errors of a camera model on the
+    dataset's glass-field images (H Sec. 2.6).
+
+    Returns
+    -------
+    dict
+        ``{"recon_error_um": {"mean", "rms", "xy", "z", ...},
+        "repro_error_px": {"mean", "rms"}, "predicted_um": {...}, ...}``
+    """
+    from microcal.io import load_dataset
+    from microcal.measure.evaluate import evaluate_reconstruction
+
+    cal = load_camera(camera_json)
+    ds = load_dataset(dataset_dir)
+    corr = correspondences if correspondences is not None else correspondences_of(dataset_dir, source=source)
+    ev = evaluation_views(dataset_dir, corr, source=source)
+    recs = ds.by_role("evaluation")
+    target = ds.target_of(recs[0])
+    out = evaluate_reconstruction(cal, ev, target.ids, target.xyz, predict=predict)
+    out["method"] = cal.method
+    out["lens"] = cal.lens
+    out.pop("per_point_um", None)
+    return out
