@@ -4,6 +4,8 @@ anti-aliased cv2.circle drawing of the same dots at their projected
 centres, plus the same blur), and the simulator's accuracy figures.
 
 Run:  cd /work/main && PYTHONPATH=src python bench/bench_render.py
+      (add ``--sheets docs/img`` to also write the contact sheets of
+      docs/simulator.md)
 """
 
 from __future__ import annotations
@@ -152,5 +154,104 @@ def main():
     print(f"  |area centroid - fitted-conic centre| of the outline: max {np.hypot(*e.T).max():.2e} px")
 
 
+def _label(img, text):
+    out = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR) if img.ndim == 2 else img.copy()
+    cv2.rectangle(out, (0, 0), (out.shape[1], 26), (0, 0, 0), -1)
+    cv2.putText(out, text, (6, 19), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (80, 220, 255), 1, cv2.LINE_AA)
+    return out
+
+
+def _zoom(img, r, c, size, z):
+    h, w = img.shape
+    r = int(min(max(r - size // 2, 0), h - size))
+    c = int(min(max(c - size // 2, 0), w - size))
+    return cv2.resize(img[r:r + size, c:c + size], None, fx=z, fy=z, interpolation=cv2.INTER_NEAREST)
+
+
+def contact_sheets(out_dir):
+    """Write docs/img/sim_*.png from one seeded 10 mm / 5.9 mm bench."""
+    from pathlib import Path
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    p = get_preset("10mm-5.9")
+    cam = perspective_camera(p, stage_xy_mm=(1.2, -0.8))
+    field, glass = stepped_field(), glass_field()
+    img, tr = render_target(cam, field, seed=1, artefacts=True)
+    half = cv2.resize(img, (768, 768), interpolation=cv2.INTER_AREA)
+    crop = _zoom(img, 1024, 1024, 384, 2)
+    cv2.imwrite(str(out / "sim_stepped_field.png"),
+                np.hstack([_label(half, "stepped field, 10mm-5.9, 2048 px at 3/8"),
+                           _label(crop, "centre 384 px at 2x: square, triangle, cross")]))
+    gc = glass.xyz.mean(axis=0)
+    gimg, _ = render_target(cam, glass, seed=2, artefacts=True, artefact_density=0.3,
+                            t_world_target=np.array([-gc[0], -gc[1], 0.5]))
+    ghalf = cv2.resize(gimg, (768, 768), interpolation=cv2.INTER_AREA)
+    gcrop = _zoom(gimg, 1024 + 80, 1024 + 80, 384, 2)
+    cv2.imwrite(str(out / "sim_glass_field.png"),
+                np.hstack([_label(ghalf, "glass field (chromium on glass), 3/8"),
+                           _label(gcrop, "0.25 / 0.5 mm dots at 2x")]))
+    board = chessboard_for(p)
+    from microcal.geometry import rodrigues
+
+    tilt = math.atan(p.dof_um / 1000 / (2048 * p.mm_per_px))
+    Rb = rodrigues(np.array([0.8 * tilt, 0.3 * tilt, math.radians(6)]))
+    hb = np.array([(board.cols - 1) / 2 * board.square_mm, -(board.rows - 1) / 2 * board.square_mm, 0])
+    cimg, _ = render_target(cam, board, seed=3, R_world_target=Rb,
+                            t_world_target=np.array([1.2, -0.8, 0.5]) - Rb @ hb, artefacts=True)
+    chalf = cv2.resize(cimg, (768, 768), interpolation=cv2.INTER_AREA)
+    ccrop = _zoom(cimg, 300, 300, 192, 4)
+    cv2.imwrite(str(out / "sim_chessboard.png"),
+                np.hstack([_label(chalf, f"chessboard {board.cols}x{board.rows} x {board.square_mm:g} mm,"
+                                         f" tilt {math.degrees(0.85 * tilt):.1f} deg, 3/8"),
+                           _label(ccrop, "corner of the board at 4x (defocus by tilt)")]))
+    # artefacts close-up: one of each kind (from a dirtier image, density 3)
+    img, tr = render_target(cam, field, seed=4, artefacts=True, artefact_density=3.0)
+    tiles = []
+    for kind in ("dust", "fibre", "scratch", "reflection", "sensor-dust"):
+        uvm = np.array([[m["u"], m["v"]] for m in tr["markers"]])
+        cand = [a for a in tr["artefacts"] if a["kind"] == kind
+                and 100 < a["u"] < 1948 and 100 < a["v"] < 1948]
+        if kind == "sensor-dust":  # it shows where it shades a bright mark
+            cand = sorted(cand, key=lambda a: np.hypot(*(uvm - [a["u"], a["v"]]).T).min())[:1]
+        if kind == "scratch" and cand:
+            a = max(cand, key=lambda a: a["size_px"])
+        elif cand:
+            a = max(cand, key=lambda a: a["size_px"])
+        else:
+            continue
+        size = 96 if kind != "sensor-dust" else 192
+        z = 4 if kind != "sensor-dust" else 2
+        t = _zoom(img, a["v"], a["u"], size, z)
+        t = cv2.resize(t, (300, 300), interpolation=cv2.INTER_NEAREST)
+        if kind == "sensor-dust":  # stretch the contrast of the bright mark
+            t = np.clip((t.astype(np.float32) - 120) * 2.5, 0, 255).astype(np.uint8)
+        tiles.append(_label(t, f"{kind} ({a['size_px']:.0f} px)"
+                            + (", on a mark, contrast x2.5" if kind == "sensor-dust" else "")))
+    cv2.imwrite(str(out / "sim_artefacts.png"), np.hstack(tiles))
+    # defocus per level: one dot of each height level, 4x, noiseless
+    nimg, ntr = render_target(cam, field, seed=1, noise=False, shading=False)
+    tiles = []
+    xyz = {int(i): x for i, x in zip(field.ids, field.xyz)}
+    for z in (0.0, 0.5, 1.0):
+        best = None
+        for m in ntr["markers"]:
+            if m["visible"] and m["kind"] == "dot" and abs(xyz[m["id"]][2] - z) < 1e-9:
+                d = math.hypot(m["u"] - 1024, m["v"] - 1024)
+                if best is None or d < best[0]:
+                    best = (d, m)
+        m = best[1]
+        t = _zoom(nimg, m["v"], m["u"], 88, 4)
+        t = _label(t, f"Z = {z:.1f} mm: blur circle {m['blur_px']:.1f} px")
+        tiles.append(t)
+    cv2.imwrite(str(out / "sim_defocus.png"), np.hstack(tiles))
+    print(f"wrote contact sheets into {out}")
+
+
 if __name__ == "__main__":
-    main()
+    import sys
+
+    if "--sheets" in sys.argv:
+        contact_sheets(sys.argv[sys.argv.index("--sheets") + 1])
+    else:
+        main()

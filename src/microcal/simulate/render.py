@@ -606,7 +606,9 @@ def render_dots(camera, xyz: np.ndarray, shapes: list[Shape], *, ids=None,
                 shading: bool = True, artefacts: bool = False, artefact_density: float = 1.0,
                 supersample: int = DEFAULTS.supersample, full_well_e: float = DEFAULTS.full_well_e,
                 read_noise_dn: float = DEFAULTS.read_noise_dn, mark_variation: float = 0.03,
-                plane_axes=None, return_float: bool = False):
+                plane_axes=None, mark_grain: float = 0.035,
+                ground_texture: tuple[float, float] = (0.06, 0.04),
+                return_float: bool = False):
     """Render horizontal markers (dots and special markers) through ``camera``.
 
     Parameters
@@ -642,6 +644,12 @@ def render_dots(camera, xyz: np.ndarray, shapes: list[Shape], *, ids=None,
     mark_variation : float
         Relative sd of the brightness of individual marks (laser marking
         varies, ~3 %: our choice).
+    mark_grain : float
+        Relative sd of the pixel-scale grain inside each mark (laser
+        marking ~3.5 %, chromium on glass ~0.5 %: our choice from H Fig. 3).
+    ground_texture : (float, float)
+        Relative sd of the ground's low-frequency (~100 px) and grain
+        (~1.5 px) variation (anodised aluminium 6 % / 4 %, glass 2 % / 1 %).
     plane_axes : ((3,), (3,)), optional
         World directions of the markers' own s and t axes (default world X
         and Y: markers parallel to the stage); for a target posed with a
@@ -732,10 +740,10 @@ def render_dots(camera, xyz: np.ndarray, shapes: list[Shape], *, ids=None,
 
             grain = cv2.GaussianBlur(rng.standard_normal(patch.shape, dtype=np.float32),
                                      (5, 5), 0.7)
-            patch = patch * (1.0 + 0.1 * grain)  # laser-marking grain, ~3.5 % sd
+            patch = patch * (1.0 + (mark_grain / 0.35) * grain)  # blurred grain has sd 0.35
         lay[r0:r1, c0:c1] += patch.astype(np.float32)
     if texture:
-        img = _ground_texture((h, w), rng, 0.06, 0.04)
+        img = _ground_texture((h, w), rng, float(ground_texture[0]), float(ground_texture[1]))
         img += 1.0
         img *= ground_dn
     else:

@@ -137,12 +137,15 @@ def field_with_deviations(target, sd_um=BENCH["field_sd_um"], seed=0) -> np.ndar
     return target.xyz + rng.standard_normal(target.xyz.shape) * sd
 
 
-def _levels_for(target) -> tuple[float, float]:
+def _looks_for(target) -> dict:
+    """Grey levels and textures: chromium on glass (smooth) or laser marks on
+    anodised aluminium (grainy) -- see render.DEFAULTS / render_dots."""
     from .render import DEFAULTS
 
     if getattr(target, "name", "") == "glass-field":
-        return DEFAULTS.glass_ground_dn, DEFAULTS.glass_mark_dn
-    return DEFAULTS.stepped_ground_dn, DEFAULTS.stepped_mark_dn
+        return {"ground_dn": DEFAULTS.glass_ground_dn, "mark_dn": DEFAULTS.glass_mark_dn,
+                "mark_grain": 0.005, "ground_texture": (0.02, 0.01), "mark_variation": 0.005}
+    return {"ground_dn": DEFAULTS.stepped_ground_dn, "mark_dn": DEFAULTS.stepped_mark_dn}
 
 
 def render_target(camera, target, *, seed=0, noise: bool = True, artefacts: bool = False,
@@ -211,9 +214,8 @@ def render_target(camera, target, *, seed=0, noise: bool = True, artefacts: bool
         raise InputError(f"xyz: expected shape {target.xyz.shape} for target {target.name!r}, "
                          f"got {X_t.shape}")
     X = X_t @ Rw.T + tw
-    g, m = _levels_for(target)
-    kw.setdefault("ground_dn", g)
-    kw.setdefault("mark_dn", m)
+    for k, v in _looks_for(target).items():
+        kw.setdefault(k, v)
     img, tr = render_dots(camera, X, target_shapes(target), ids=target.ids, optics=optics,
                           polarity=target.polarity, focus_z_mm=focus_z_mm, seed=seed,
                           noise=noise, texture=texture, blur=blur, psf=psf, shading=shading,
