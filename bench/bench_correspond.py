@@ -1,0 +1,147 @@
+"""Correspondence benchmark: simulated stepped-field images per lens preset (artefacts on),
+detected, pre-corrected (H Eq. 15) and assigned; ids compared with the simulator's truth.
+
+Peer run in the same process: H's own line assignment (rotate by the field direction, cut
+lines at 1.25 mm intervals with px/mm from the square, x by rounding the position in the
+line) on the same pre-corrected markers, and on the raw markers.
+
+    PYTHONPATH=src python bench/bench_correspond.py [--n 50] [--presets 10mm-5.9,16mm-10.1,25mm-16.2] [--all]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+import numpy as np
+
+
+def h_line_assignment(uv, kind, area, target, y_dir):
+    """H Sec. 2.5.2 literally: rotate, bin lines at 1.25 mm, x from the position in the line."""
+    sq = np.nonzero(kind == "square")[0]
+    if sq.size == 0:
+        return None
+    sq = sq[0]
+    px_per_mm = np.sqrt(area[sq]) / 1.6  # the square's side
+    x_dir = np.array([-y_dir[1], y_dir[0]])
+    d = uv - uv[sq]
+    x_mm = d @ x_dir / px_per_mm
+    y_mm = d @ y_dir / px_per_mm
+    j = np.round(y_mm / 1.25).astype(int)
+    i = np.round((x_mm - 1.25 * np.mod(j, 2)) / 2.5).astype(int)
+    lut = {(int(a), int(b)): int(t) for (a, b), t in zip(target.lattice, target.ids)}
+    return np.array([lut.get((int(a), int(b)), -1) for a, b in zip(i, j)])
+
+
+def run_preset(preset, n, seed0=1000):
+    from microcal.detect.markers import detect_markers
+    from microcal.errors import MicrocalError
+    from microcal.pipeline.correspond import correspond_markers
+    from microcal.simulate.optics import get_preset
+    from microcal.simulate.scenes import perspective_camera, render_target
+    from microcal.targets import stepped_field
+
+    T = stepped_field()
+    p = get_preset(preset)
+    fov = np.array(p.field_of_view_mm)
+    rng = np.random.default_rng(seed0)
+    st = dict(images=0, refused=0, visible=0, detected=0, assigned=0, correct=0, wrong=0,
+              h_correct=0, h_wrong=0, hr_correct=0, hr_wrong=0, ang0=[], ang1=[], t_corr=[], t_h=[], errors=[])
+    for k in range(n):
+        stage = rng.uniform(-0.3, 0.3, 2) * np.minimum(fov, 30.0)
+        cam = perspective_camera(preset, stage_xy_mm=stage)
+        img, truth = render_target(cam, T, seed=seed0 + k, artefacts=True)
+        tm = truth["markers"]
+        t_uv = np.array([[m["u"], m["v"]] for m in tm])
+        t_id = np.array([m["id"] for m in tm])
+        vis = np.array([m["visible"] for m in tm])
+        st["images"] += 1
+        st["visible"] += int(vis.sum())
+        try:
+            ms = detect_markers(img, T, path=f"{preset}#{k}")
+        except MicrocalError as exc:
+            st["refused"] += 1
+            st["errors"].append(str(exc))
+            continue
+        st["detected"] += len(ms.uv)
+        t0 = time.perf_counter()
+        try:
+            corr, pc = correspond_markers(ms, T)
+        except MicrocalError as exc:
+            st["refused"] += 1
+            st["errors"].append(str(exc))
+            continue
+        st["t_corr"].append(time.perf_counter() - t0)
+        if pc is not None and pc.angle_error_deg:
+            st["ang0"].append(pc.angle_error_deg[0])
+            st["ang1"].append(pc.angle_error_deg[-1])
+        for u, i in zip(corr.uv, corr.ids):
+            dd = np.linalg.norm(t_uv - u, axis=1)
+            m = int(np.argmin(dd))
+            st["assigned"] += 1
+            if dd[m] < 3.0 and t_id[m] == i:
+                st["correct"] += 1
+            else:
+                st["wrong"] += 1
+        # peer: H's line binning on the same pre-corrected markers
+        t0 = time.perf_counter()
+        y_dir = np.asarray(corr.info["y_direction"], float)
+        hid = h_line_assignment(pc.uv_corrected, np.asarray(ms.kind), np.asarray(ms.area_px), T, y_dir)
+        st["t_h"].append(time.perf_counter() - t0)
+        hraw = h_line_assignment(np.asarray(ms.uv, float), np.asarray(ms.kind), np.asarray(ms.area_px), T, y_dir)
+        for ids_, key in ((hid, "h"), (hraw, "hr")):
+            if ids_ is None:
+                continue
+            for u, i in zip(ms.uv, ids_):
+                if i < 0:
+                    continue
+                dd = np.linalg.norm(t_uv - u, axis=1)
+                m = int(np.argmin(dd))
+                if dd[m] < 3.0 and t_id[m] == i:
+                    st[key + "_correct"] += 1
+                else:
+                    st[key + "_wrong"] += 1
+    return st
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--n", type=int, default=50)
+    ap.add_argument("--presets", default="10mm-5.9,16mm-10.1,25mm-16.2")
+    ap.add_argument("--all", action="store_true", help="every lens preset")
+    a = ap.parse_args(argv)
+    from microcal.simulate.optics import preset_names
+
+    presets = preset_names() if a.all else a.presets.split(",")
+    print(f"{'preset':10s} {'imgs':>4s} {'refused':>7s} {'visible':>7s} {'assigned':>8s} {'frac':>6s} "
+          f"{'ids ok %':>8s} {'wrong':>5s} {'ang0 deg':>8s} {'ang1 deg':>8s} {'ms/img':>6s} | "
+          f"{'H-bin ok %':>10s} {'H wrong':>7s} {'ms/img':>6s} {'H-bin raw ok %':>14s} {'raw wrong':>9s}")
+    worst_ang10 = None
+    ok_all = True
+    for pre in presets:
+        t = time.time()
+        s = run_preset(pre, a.n)
+        frac = s["assigned"] / max(s["visible"], 1)
+        okp = 100.0 * s["correct"] / max(s["assigned"], 1)
+        hok = 100.0 * s["h_correct"] / max(s["h_correct"] + s["h_wrong"], 1)
+        hrok = 100.0 * s["hr_correct"] / max(s["hr_correct"] + s["hr_wrong"], 1)
+        a0 = np.mean(s["ang0"]) if s["ang0"] else float("nan")
+        a1 = np.mean(s["ang1"]) if s["ang1"] else float("nan")
+        if pre.startswith("10mm") and s["ang1"]:
+            worst_ang10 = max(worst_ang10 or 0.0, float(np.max(s["ang1"])))
+        ok_all &= s["wrong"] == 0
+        print(f"{pre:10s} {s['images']:4d} {s['refused']:7d} {s['visible']:7d} {s['assigned']:8d} {frac:6.3f} "
+              f"{okp:8.3f} {s['wrong']:5d} {a0:8.3f} {a1:8.3f} {1000 * np.mean(s['t_corr'] or [np.nan]):6.1f} | "
+              f"{hok:10.3f} {s['h_wrong']:7d} {1000 * np.mean(s['t_h'] or [np.nan]):6.2f} {hrok:14.3f} {s['hr_wrong']:9d}"
+              f"   ({time.time() - t:.0f} s)")
+        for e in sorted(set(s["errors"]))[:3]:
+            print(f"    refused: {e}")
+        sys.stdout.flush()
+    print(f"all assigned ids equal the truth: {ok_all}")
+    if worst_ang10 is not None:
+        print(f"10 mm presets: worst angle error after pre-correction {worst_ang10:.3f} deg (target < 0.2)")
+
+
+if __name__ == "__main__":
+    main()
