@@ -379,7 +379,9 @@ def _attitudes(rng, n, L, r1, r2, cams, sensor):
     return out
 
 
-def simulate_telecentric(out_dir, seed: int = 0, quick: bool = False, *, sensor: Sensor = SENSOR, progress=None) -> Path:
+def simulate_telecentric(
+    out_dir, seed: int = 0, quick: bool = False, *, sensor: Sensor = SENSOR, stage_wobble_um: float = 0.0, progress=None
+) -> Path:
     """Write a simulated telecentric dataset (images, dataset.json, truth.json).
 
     The plan follows Q Sec. IV: camera 1 focus sweeps at the three aperture
@@ -406,6 +408,12 @@ def simulate_telecentric(out_dir, seed: int = 0, quick: bool = False, *, sensor:
         Seed of every random number; the same seed gives identical files.
     quick : bool
     sensor : Sensor
+    stage_wobble_um : float
+        Lateral (perpendicular to the focus axis) random error of the camera
+        position at each stage move, 1-sigma per axis.  Default 0: issue 3's
+        bench names only the along-axis repeatability (1 um); Q IV.C's
+        offset-fit residuals (0.02-0.1 px RMS) suggest 0.1-0.3 um on Q's
+        stages, which the bench's sensitivity run uses.
     progress : callable(str), optional
 
     Returns
@@ -433,6 +441,9 @@ def simulate_telecentric(out_dir, seed: int = 0, quick: bool = False, *, sensor:
     def shoot(name, cam_id, balls, focus_cmd_um, aperture, record, margin_px=30.0):
         cam = cams[cam_id]
         actual = focus_cmd_um + stage_sigma * rng.standard_normal()
+        if stage_wobble_um > 0:
+            w = cam.R.T @ np.array([*(stage_wobble_um * rng.standard_normal(2)), 0.0])
+            balls = [(np.asarray(c, float) - w, r) for c, r in balls]
         roi = None
         if plan.crop:
             ell = []
@@ -545,6 +556,7 @@ def simulate_telecentric(out_dir, seed: int = 0, quick: bool = False, *, sensor:
     truth = {
         "seed": int(seed),
         "quick": bool(quick),
+        "stage_wobble_um": float(stage_wobble_um),
         "cameras": {str(k): c.to_dict() for k, c in cams.items()},
         "offsets_px_per_um": {str(k): c.offset.tolist() for k, c in cams.items()},
         "rotation": {"R_c2_c1": R21.tolist(), "euler_deg": [91.0107, -0.167998, -90.6705], "convention": "xyz"},
