@@ -218,6 +218,7 @@ def refine_markers(
     margin_px: float | None = None,
     blur_px: float = 1.0,
     robust: bool = True,
+    smooth_px: float = 1.0,
 ) -> SubpixelResult:
     """Sub-pixel centres of bright markers in a shading-corrected image.
 
@@ -250,6 +251,11 @@ def refine_markers(
         Expected edge blur (Gaussian sigma, px); sets the margins.
     robust : bool
         Do the outlier-rejecting re-fit.
+    smooth_px : float
+        Gaussian sigma applied to the ROI before the edge crossings are
+        interpolated (default 1 px, measured best on discs of 4-16 px radius
+        with 0.5-1 px blur; 0 = none); a symmetric filter, it moves no centre but
+        makes linear interpolation of sharp (under-sampled) edges exact-er.
 
     Returns
     -------
@@ -344,7 +350,8 @@ def refine_markers(
             ww = wgt[ii, jj]
             uv_c[k] = (np.sum(ww * jj) / sw + a0, np.sum(ww * ii) / sw + b0)
         # sub-pixel half-contrast edge points (the crossings marching squares would give)
-        pts = _edge_crossings(r, 0.5 * level, me, grow)
+        rc = cv2.GaussianBlur(r, (0, 0), smooth_px) if smooth_px > 0 else r
+        pts = _edge_crossings(rc, 0.5 * level, me, grow)
         if pts is None:
             continue
         conic = fit_ellipse(pts)

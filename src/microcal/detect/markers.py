@@ -390,7 +390,8 @@ def knn_filter(
 def _grow(uv, ok, d, idx, angs, unit_px, angle_tol_deg, ratio_tol, test):
     """Accept markers at the edge of the field of view: a candidate whose
     first-shell vector ``w`` from an accepted marker ``a`` makes a model
-    angle (or 180 degrees) with one of ``a``'s accepted first-shell vectors.
+    angle (or 180 degrees) with one of ``a``'s first-shell vectors (to
+    accepted or candidate dots).
 
     Tolerances are 1.5 x H's (+-15 deg, +-0.3): in the corners of a short
     focal length view the parallax of the 0.5 mm steps (r dZ / D, up to
@@ -410,7 +411,7 @@ def _grow(uv, ok, d, idx, angs, unit_px, angle_tol_deg, ratio_tol, test):
                 # a's accepted first-shell vectors, the local reference (magnification and
                 # distortion vary over the view: the global unit is only a loose gate here)
                 g = unit_px if unit_px is not None else d[a, 0]
-                sh = ok[idx[a]] & (np.abs(d[a] / g - 1.0) <= 1.75 * ratio_tol) & (idx[a] != i)
+                sh = (ok[idx[a]] | cand[idx[a]]) & (np.abs(d[a] / g - 1.0) <= 1.75 * ratio_tol) & (idx[a] != i)
                 if not sh.any():
                     continue
                 ref = float(np.median(d[a][sh]))
