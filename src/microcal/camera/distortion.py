@@ -385,8 +385,8 @@ class Distortion:
     def _radial_start(self, tx, ty, fold):
         """Radius solving ``r g(r^2) = |target|`` inside the monotone region, by bisection.
 
-        Returns start points on the target's ray and a mask of targets the
-        monotone region can reach at all.
+        Returns start points on the target's ray (at most 0.999 of the fold
+        radius) and a mask of the finite ones.
         """
         k1, k2, k3, k4 = self.k4
 
@@ -405,14 +405,18 @@ class Distortion:
                     if not short.any():
                         break
                     hi[short] *= 2.0
-            reach = f(hi) >= rho
+            # a target beyond the radial peak may still have a preimage inside
+            # the fold (tangential terms): start those just inside the fold
+            hi_f = hi.copy()
             lo = np.zeros(rho.shape)
             for _ in range(80):
                 mid = 0.5 * (lo + hi)
                 below = f(mid) < rho
                 lo = np.where(below, mid, lo)
                 hi = np.where(below, hi, mid)
-            scale = np.where(rho > 0, 0.5 * (lo + hi) / np.where(rho > 0, rho, 1.0), 1.0)
+            r = np.minimum(0.5 * (lo + hi), (1.0 - 1e-3) * hi_f)
+            scale = np.where(rho > 0, r / np.where(rho > 0, rho, 1.0), 1.0)
+            reach = np.isfinite(scale)
         return tx * scale, ty * scale, reach
 
     def _newton_block(self, tx: np.ndarray, ty: np.ndarray, thr: np.ndarray, max_iter: int,
