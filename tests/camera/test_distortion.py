@@ -370,3 +370,12 @@ def test_target_near_the_fold_is_restarted_inside_the_monotone_region():
     # a target beyond the peak of the radial map has no preimage at all
     with pytest.raises(ConvergenceError, match="index 0"):
         d.undistort([1.01 * np.linalg.norm(obs[0]) * u])
+
+
+def test_convert_accepts_the_api_md_positional_order():
+    d = Distortion(k=(-0.1, 0.02), convention="undistort")
+    a = convert(d, "opencv", (W, H), K)
+    b = convert(d, "opencv", K=K, image_size=(W, H))
+    assert a == b
+    with pytest.raises(InputError, match="K and image_size"):
+        convert(d, "opencv")

@@ -39,8 +39,8 @@ a point that lands behind a fold is restarted from the radial solution found
 by bisection inside that radius.  Targets with no such preimage (beyond the
 fold of a strong lens) raise :class:`~microcal.errors.ConvergenceError`, or
 give NaN rows with ``on_fail="nan"``.  Measured (tests/camera): round trips
-<= 1e-10 px wherever the distortion is below 10 % of the radius and the map
-does not fold.
+within 1.3e-10 px wherever the distortion is below 10 % of the radius and
+the map does not fold.
 
 Examples
 --------
@@ -674,7 +674,7 @@ def _intrinsics(K: Any) -> tuple[float, float, float, float, float]:
     return Km[0, 0], Km[1, 1], Km[0, 2], Km[1, 2], Km[0, 1]
 
 
-def convert(dist: Distortion, convention: str, *, K: Any, image_size: Any,
+def convert(dist: Distortion, convention: str, image_size: Any = None, K: Any = None, *,
             n_k: int | None = None, grid: int = 41, residual: str = "max",
             ) -> tuple[Distortion, float]:
     """Express ``dist`` in ``convention``, exactly where possible.
@@ -684,11 +684,11 @@ def convert(dist: Distortion, convention: str, *, K: Any, image_size: Any,
     dist : Distortion
     convention : {"opencv", "undistort"}
         Target convention.
-    K : (3, 3) array_like
-        Camera matrix (principal distances, skew, principal point in px).
     image_size : (width, height)
         The fit covers the image with a ``grid x grid`` lattice of observed
         pixels, corners included.
+    K : (3, 3) array_like
+        Camera matrix (principal distances, skew, principal point in px).
     n_k : int, optional
         Radial terms of the result: default 3 for ``"opencv"`` (so that
         :meth:`Distortion.to_opencv` is exact afterwards) and 4 for
@@ -713,6 +713,8 @@ def convert(dist: Distortion, convention: str, *, K: Any, image_size: Any,
     """
     if not isinstance(dist, Distortion):
         raise InputError(f"dist: expected a Distortion, got {type(dist).__name__}")
+    if K is None or image_size is None:
+        raise InputError("convert: K and image_size are required (the fit covers the image)")
     if convention not in CONVENTIONS:
         raise InputError(f"convention: expected one of {CONVENTIONS}, got {convention!r}")
     if residual not in ("max", "rms"):
