@@ -118,6 +118,95 @@ class _Runner:
             self.progress.stop()
 
 
+class _QueueRunner(_Runner):
+    """The runner of a child process: sends its steps' start, progress and end to the parent's queue."""
+
+    def __init__(self, queue):
+        super().__init__(False, 0)
+        self.queue = queue
+
+    def sub(self, text: str) -> None:
+        self.queue.put(("sub", text))
+
+    def run(self, name, fn, *, needs=None):
+        self.queue.put(("start", name))
+        out = super().run(name, fn, needs=needs)
+        self.queue.put(("end", self.steps[-1]))
+        return out
+
+
+def _telecentric_child(root: str, quick: bool, queue) -> None:
+    """Entry of the telecentric branch in its own process (the two systems run side by side on 2 cores)."""
+    run = _QueueRunner(queue)
+    try:
+        out = _telecentric(run, Path(root), quick)
+        queue.put(("result", out, run.steps))
+    except BaseException as exc:  # noqa: BLE001 - the parent records it
+        queue.put(("result", {}, run.steps + [{"name": "telecentric branch", "status": "failed", "time_s": 0.0,
+                                                "detail": _err(exc)}]))
+
+
+class _Branch:
+    """The telecentric branch in a spawned process, mirrored into the parent's progress display."""
+
+    def __init__(self, run: _Runner, root: Path, quick: bool):
+        import multiprocessing as mp
+        import threading
+
+        ctx = mp.get_context("spawn")
+        self.queue = ctx.Queue()
+        self.proc = ctx.Process(target=_telecentric_child, args=(str(root), quick, self.queue), daemon=True)
+        self.run = run
+        self.result: tuple | None = None
+        self.proc.start()
+        self.thread = threading.Thread(target=self._listen, daemon=True)
+        self.thread.start()
+
+    def _listen(self):
+        import queue as _q
+
+        prog = self.run.progress
+        task = None
+        while True:
+            try:
+                msg = self.queue.get(timeout=0.5)
+            except _q.Empty:
+                if not self.proc.is_alive():
+                    try:
+                        msg = self.queue.get(timeout=2.0)
+                    except _q.Empty:
+                        return
+                else:
+                    continue
+            kind = msg[0]
+            if kind == "result":
+                self.result = (msg[1], msg[2])
+                return
+            if prog is None:
+                continue
+            if kind == "start":
+                task = prog.add_task(f"[cyan]telecentric[/cyan] {msg[1]}", total=None)
+            elif kind == "sub" and task is not None:
+                prog.update(task, description=f"[cyan]telecentric[/cyan] {msg[1]}")
+            elif kind == "end" and task is not None:
+                rec = msg[1]
+                mark = {"ran": "[green]done[/green]", "skipped": "[yellow]skipped[/yellow]",
+                        "failed": "[red]failed[/red]"}[rec["status"]]
+                prog.update(task, description=f"[cyan]telecentric[/cyan] {rec['name']}: {mark} ({rec['time_s']:.1f} s)",
+                            total=1, completed=1)
+                prog.advance(self.run.overall)
+                task = None
+
+    def join(self) -> tuple[dict, list]:
+        self.thread.join()
+        self.proc.join(timeout=30)
+        if self.result is None:
+            code = self.proc.exitcode
+            return {}, [{"name": "telecentric branch", "status": "failed", "time_s": 0.0,
+                         "detail": f"the telecentric process ended without a result (exit code {code})"}]
+        return self.result
+
+
 class _Missing(Exception):
     """A stage that is not installed (its module is missing): the step is skipped."""
 
@@ -204,6 +293,32 @@ def _detection_summary(det: Any) -> dict:
             "failed": det.get("failed") or [], "skipped": det.get("skipped") or []}
 
 
+def camera_residuals(cam: dict, corr: dict) -> list[dict]:
+    """Per-image residuals (observed - projected, px) of a camera model on its calibration correspondences.
+
+    Recomputed here from the model's K, distortion and per-image poses (the
+    model JSON has no residual arrays); the field coordinates are the
+    model's corrected ones (MCCo) where it has them, else the nominal ones.
+    """
+    from microcal.camera.pinhole import PinholeCamera
+
+    field = cam.get("field") or {}
+    fxyz = {int(i): x for i, x in zip(field.get("ids") or [], field.get("xyz") or [])}
+    by_path = {str(im.get("path")): im for im in (corr or {}).get("images") or [] if isinstance(im, dict)}
+    out = []
+    for k, pose in enumerate(cam.get("poses") or []):
+        im = by_path.get(str(pose.get("path")))
+        if im is None or not im.get("points"):
+            continue
+        pts = im["points"]
+        uv = np.array([[p["u"], p["v"]] for p in pts], float)
+        xyz = np.array([fxyz.get(int(p["id"]), (p["X"], p["Y"], p["Z"])) for p in pts], float)
+        pc = PinholeCamera.from_dict(cam, pose=k)
+        proj = pc.project(xyz, on_fail="nan")
+        out.append({"path": pose.get("path"), "uv": uv.tolist(), "residual_px": (uv - proj).tolist()})
+    return out
+
+
 def h_table_rows(methods: list[dict]) -> list[dict]:
     """Rows of the H-Table-2-like summary: method, repro (px), recon mean/xy/z (um), time (s), status."""
     rows = []
@@ -260,7 +375,7 @@ def print_tables(results: dict, console=None) -> None:
         for c in ("i", "true vector (um)", "measured vector (um)", "e_l (um)", "e_psi (deg)"):
             tab.add_column(c, justify="right")
         for i, r in enumerate(qrows, 1):
-            vec = lambda v: "-" if not v else "[" + ", ".join(f"{x:.1f}" for x in v) + "]"  # noqa: E731
+            vec = lambda v: "-" if not v else "[" + ", ".join(f"{x:.0f}" for x in v) + "]"  # noqa: E731
             tab.add_row(str(i), vec(r["true_um"]), vec(r["measured_um"]), f(_f(r["e_l_um"]), 3),
                         f(_f(r["e_psi_deg"]), 3))
         con.print(tab)
@@ -315,7 +430,8 @@ def _perspective(run: _Runner, root: Path, quick: bool, methods, lens: str, pres
         t0 = time.perf_counter()
 
         def calib(m=m):
-            return _import("microcal.pipeline.perspective", "calibrate_dataset")(ds, m, lens)
+            fn = _import("microcal.pipeline.perspective", "calibrate_dataset")
+            return fn(ds, m, lens, correspondences=corr) if corr is not None else fn(ds, m, lens)
 
         cam = run.run(f"calibrate {m.upper()} ({lens})", calib)
         failed = run.steps[-1]
@@ -328,8 +444,17 @@ def _perspective(run: _Runner, root: Path, quick: bool, methods, lens: str, pres
             continue
         rec["camera"] = cam
         rec["time_s"] = time.perf_counter() - t0
-        ev = run.run(f"evaluate {m.upper()} on the glass field",
-                     lambda: _import("microcal.pipeline.perspective", "evaluate_dataset")(ds, cam))
+        if corr is not None and not cam.get("residuals"):
+            try:
+                cam = dict(cam, residuals=camera_residuals(cam, corr))
+                rec["camera"] = cam
+            except Exception as exc:  # noqa: BLE001 - the figure is optional
+                rec["residuals_error"] = _err(exc)
+        def evaluate(cam=cam):
+            fn = _import("microcal.pipeline.perspective", "evaluate_dataset")
+            return fn(ds, cam, correspondences=corr) if corr is not None else fn(ds, cam)
+
+        ev = run.run(f"evaluate {m.upper()} on the glass field (H Sec. 2.6)", evaluate)
         if ev is None:
             rec["error"] = f"evaluation: {run.steps[-1]['detail']}"
         else:
@@ -371,7 +496,8 @@ def _telecentric(run: _Runner, root: Path, quick: bool) -> dict:
 
 
 def run_demo(out_dir=None, quick: bool = False, *, progress: bool = True, print_results: bool = True,
-             methods=DEMO_METHODS, lens: str = DEMO_LENS, preset: str = DEMO_PRESET, console=None) -> dict:
+             methods=DEMO_METHODS, lens: str = DEMO_LENS, preset: str = DEMO_PRESET, console=None,
+             parallel: bool = True) -> dict:
     """Simulate both systems, run every pipeline, print the tables, write datasets, results.json and report.html.
 
     Parameters
@@ -385,6 +511,9 @@ def run_demo(out_dir=None, quick: bool = False, *, progress: bool = True, print_
         A rich progress display on stderr.
     print_results : bool
         Print the H-Table-2-like and Q-Table-I-like tables on stdout.
+    parallel : bool
+        Run the telecentric branch in a second process beside the
+        perspective one (2 cores); False runs them one after the other.
 
     Returns
     -------
@@ -400,8 +529,15 @@ def run_demo(out_dir=None, quick: bool = False, *, progress: bool = True, print_
                      "created_utc": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M:%S UTC"),
                      "quick": bool(quick), "out_dir": str(root)}
     try:
+        branch = _Branch(run, root, quick) if parallel else None
         results["perspective"] = _perspective(run, root, quick, list(methods), lens, preset)
-        results["telecentric"] = _telecentric(run, root, quick)
+        if branch is not None:
+            run.sub("waiting for the telecentric branch")
+            tele, tsteps = branch.join()
+            results["telecentric"] = tele
+            run.steps.extend(tsteps)
+        else:
+            results["telecentric"] = _telecentric(run, root, quick)
         results["steps"] = run.steps
 
         def report():

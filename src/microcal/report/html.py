@@ -274,6 +274,14 @@ def _section_steps(steps: Sequence[Mapping]) -> str:
     return f'<section id="steps"><h2>What was run</h2>{tab}</section>'
 
 
+def _main_method(methods: Sequence[Mapping]) -> int:
+    """Index of the method whose residuals are all drawn: MCCo if there, else the first."""
+    for i, m in enumerate(methods):
+        if str(m.get("method")).lower() == "mcco" and m.get("camera"):
+            return i
+    return 0
+
+
 def _section_perspective(p: Mapping) -> str:
     out = ['<section id="perspective"><h2>Perspective system (normal case, ultra-close range)</h2>']
     info = []
@@ -317,8 +325,8 @@ def _section_perspective(p: Mapping) -> str:
                                  [r["recon_mean_um"] if r["recon_mean_um"] is not None else np.nan for r in ok],
                                  title=f"errors per method, preset {p.get('preset', '')}",
                                  caption="Reprojection (calibration) and reconstruction error per method."))
-    # the camera models
-    for m in methods:
+    # the camera models: every image's residuals for the first (best-known) method, one for the others
+    for mi, m in enumerate(methods):
         cam = m.get("camera")
         if not isinstance(cam, Mapping) or "K" not in cam:
             continue
@@ -341,7 +349,7 @@ def _section_perspective(p: Mapping) -> str:
                                   caption=f"{name}: the lens distortion field."))
         except Exception as exc:  # noqa: BLE001
             figs.append(f'<p class="note">distortion field not drawn: {_e(exc)}</p>')
-        for label, uv, d in residual_sets(cam)[:4]:
+        for label, uv, d in residual_sets(cam)[:(9 if mi == _main_method(methods) else 1)]:
             figs.append(_safe_fig(plots.residual_quiver, uv, d, cam.get("image_size"), title=f"{name}: {label}",
                                   caption=f"{name}: residual vectors of {label}."))
         out.append("".join(figs))
