@@ -192,6 +192,9 @@ class CalibrationResult:
     stage_xy_mm : list or None
         Stage moves per image when known.
     status, message : solver status and message; ``success``.
+    per_image : list of dict or None
+        H's SC: every image has its own ``{"K", "k", "t", "std"}``; ``K``,
+        ``k``, ``t`` above are then those of the first image.
     """
 
     method: str
@@ -217,6 +220,7 @@ class CalibrationResult:
     message: str = ""
     success: bool = True
     time_s: float = 0.0
+    per_image: list | None = None
 
     @property
     def intrinsics(self) -> dict:
@@ -271,7 +275,12 @@ class CalibrationResult:
                 {"path": p, "R": np.asarray(R).tolist(), "C": np.asarray(C).tolist(),
                  **({"stage_xy_mm": list(self.stage_xy_mm[j])}
                     if self.stage_xy_mm is not None and self.stage_xy_mm[j] is not None else {}),
-                 "rms_px": float(self.per_image_rms_px[j])}
+                 "rms_px": float(self.per_image_rms_px[j]),
+                 **({"K": np.asarray(self.per_image[j]["K"]).tolist(),
+                     "distortion": {"convention": "opencv",
+                                    "k": [float(x) for x in self.per_image[j]["k"]],
+                                    "t": [float(x) for x in self.per_image[j]["t"]]},
+                     "std": self.per_image[j].get("std", {})} if self.per_image else {})}
                 for j, (p, R, C) in enumerate(zip(self.paths, self.R, self.C))
             ],
             "repro_error_px": dict(self.repro_error_px),
@@ -322,6 +331,10 @@ class CalibrationResult:
                 use_stage=bool(d.get("use_stage", False)),
                 conic=bool(d.get("conic", False)),
             )
+            if all("K" in p for p in poses):
+                out.per_image = [{"K": np.array(p["K"], float), "k": tuple(p["distortion"]["k"]),
+                                  "t": tuple(p["distortion"]["t"]), "std": p.get("std", {})}
+                                 for p in poses]
             out._covariance_json = d.get("covariance")
             out._sigma0 = (d.get("solver") or {}).get("sigma0_px")
             if "field" in d:
@@ -576,7 +589,7 @@ def calibrate(
     datum: str = "prior",
     field_sd_um: float = 5.0,
     prior_px: float = 0.05,
-    image: int = 0,
+    image: int | None = None,
     zhang_flags: int | None = None,
 ) -> CalibrationResult:
     """Calibrate a normal-case camera from 2D-3D correspondences.
@@ -588,8 +601,10 @@ def calibrate(
         ``sc2d`` the views of a planar target.
     method : str
         ``"dlt"`` (H Eq. 17, per image; the shared K is the median),
-        ``"sc"`` (single image ``image``, LM over all parameters, H Eq. 18;
-        the other images get their pose by resection with these intrinsics),
+        ``"sc"`` (H Eq. 18, LM over all parameters of one image: by default
+        every image is calibrated on its own, with its own intrinsics, as H's
+        SC; with ``image=j`` image j's intrinsics are used for all and the
+        other images get their pose by resection),
         ``"mc"`` (shared intrinsics, a pose per image, H Eq. 19),
         ``"mcco"`` (H Sec. 2.5.5: triangulate the field from all views,
         replace its coordinates, recalibrate, until the reprojection error
@@ -628,8 +643,8 @@ def calibrate(
     field_sd_um, prior_px : float
         The field's manufacturing tolerance and the image noise assumed by
         ``datum="prior"``.
-    image : int
-        The image used by ``sc`` / ``sc2d``.
+    image : int, optional
+        The image used by ``sc`` (see above) / ``sc2d`` (default 0).
     zhang_flags : int, optional
         cv2.calibrateCamera flags for ``zhang`` (default
         ``CALIB_FIX_ASPECT_RATIO``).
@@ -678,6 +693,25 @@ def calibrate(
     if method == "zhang":
         return _zhang(views, lens, image_size, zhang_flags, stage, t0)
 
+    if method == "sc" and image is None:
+        # H Sec. 2.5.3 for every image on its own: own intrinsics, lens, pose
+        singles = [calibrate([v], "sc", lens, image_size, conic=conic, start=None, fix=fix,
+                             fix_skew=fix_skew, diameters=diameters, image=0) for v in views]
+        first = singles[0]
+        alld = np.concatenate([np.linalg.norm(r.bundle.residuals_px, axis=1) for r in singles])
+        out = CalibrationResult(
+            "sc", lens, tuple(image_size), first.K, first.k, first.t,
+            [r.R[0] for r in singles], [r.C[0] for r in singles], [v.path for v in views],
+            {"mean": float(alld.mean()), "rms": float(np.sqrt(np.mean(alld**2)))},
+            [r.per_image_rms_px[0] for r in singles], std=first.std, bundle=None,
+            stage_xy_mm=stage, conic=conic, status=min(r.status for r in singles),
+            message="independent single-image calibrations (H SC)",
+            success=all(r.success for r in singles), time_s=time.perf_counter() - t0,
+            per_image=[{"K": r.K, "k": r.k, "t": r.t, "std": r.std} for r in singles],
+        )
+        return out
+    if image is None:
+        image = 0
     if method in ("sc", "sc2d"):
         if not 0 <= image < len(views):
             raise InputError(f"image: index {image} out of range for {len(views)} images")

@@ -30,7 +30,7 @@ from microcal.calibrate.params import CameraState, ParamLayout
 from microcal.errors import CalibrationError, InputError
 from microcal.measure.triangulate import normalise_pixels, triangulate, undistort_normalised
 
-__all__ = ["eval_cameras", "reconstruct", "evaluate_reconstruction", "recon_statistics",
+__all__ = ["ViewCameras", "eval_cameras", "reconstruct", "evaluate_reconstruction", "recon_statistics",
            "kabsch_align"]
 
 
@@ -68,14 +68,67 @@ def _pose_map(cal: CalibrationResult, views: list[View]) -> list[tuple[int, np.n
     return [(j, np.zeros(3)) for j in range(len(views))]
 
 
+class ViewCameras:
+    """One camera per evaluation view, each with its own intrinsics and lens
+    (shared ones repeated; H's SC gives every image its own)."""
+
+    def __init__(self, states: list[CameraState]):
+        self.states = states
+
+    def __len__(self) -> int:
+        return len(self.states)
+
+    @property
+    def Rs(self) -> np.ndarray:
+        return np.array([Rotation.from_rotvec(s.rvecs[0]).as_matrix() for s in self.states])
+
+    @property
+    def Cs(self) -> np.ndarray:
+        return np.array([s.C[0] for s in self.states])
+
+    def project(self, img, X, jac: bool = False):
+        img = np.asarray(img, int)
+        uv = np.full((len(img), 2), np.nan)
+        Jp = np.zeros((len(img), 2, 3))
+        for j, st in enumerate(self.states):
+            m = img == j
+            if not m.any():
+                continue
+            if jac:
+                uv[m], J = project_state(st, np.zeros(m.sum(), int), X[m], None, jac=True)
+                Jp[m] = J["points"]
+            else:
+                uv[m] = project_state(st, np.zeros(m.sum(), int), X[m])
+        return (uv, Jp) if jac else uv
+
+    def ideal(self, img, uv) -> np.ndarray:
+        """Undistorted normalised coordinates of pixel observations."""
+        img = np.asarray(img, int)
+        xy = np.full((len(img), 2), np.nan)
+        for j, st in enumerate(self.states):
+            m = img == j
+            if m.any():
+                xy[m] = undistort_normalised(normalise_pixels(uv[m], st.K), st.k, st.t)
+        return xy
+
+
 def eval_cameras(cal: CalibrationResult, views: list[View], state: CameraState | None = None
-                 ) -> CameraState:
-    """CameraState with one camera per evaluation view."""
+                 ) -> ViewCameras:
+    """One camera per evaluation view (pose matched by stage position)."""
     st = cal.state() if state is None else state
     pm = _pose_map(cal, views)
-    rv = np.array([st.rvecs[j] for j, _ in pm])
-    C = np.array([st.C[j] + off for j, off in pm])
-    return CameraState(st.intrinsics, st.k, st.t, rv, C)
+    per = getattr(cal, "per_image", None)
+    out = []
+    for j, off in pm:
+        if per:
+            K = np.asarray(per[j]["K"], float)
+            intr = np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]])
+            k = np.asarray(per[j]["k"], float)
+            t = np.asarray(per[j]["t"], float)
+        else:
+            intr, k, t = st.intrinsics, st.k, st.t
+        out.append(CameraState(intr, k, t, st.rvecs[j][None], (st.C[j] + off)[None]))
+    return ViewCameras(out)
 
 
 def _obs(views: list[View]):
@@ -88,11 +141,9 @@ def _obs(views: list[View]):
     return ids, np.concatenate(img), np.concatenate(pt), np.concatenate(uv)
 
 
-def reconstruct(cams: CameraState, img, pt, uv, n_points):
+def reconstruct(cams: ViewCameras, img, pt, uv, n_points):
     """Triangulate (undistorted observations, linear N-view DLT)."""
-    xy = undistort_normalised(normalise_pixels(uv, cams.K), cams.k, cams.t)
-    Rs = Rotation.from_rotvec(cams.rvecs).as_matrix().reshape(-1, 3, 3)
-    return triangulate(Rs, cams.C, img, pt, xy, n_points)
+    return triangulate(cams.Rs, cams.Cs, img, pt, cams.ideal(img, uv), n_points)
 
 
 def recon_statistics(e_mm: np.ndarray) -> dict:
@@ -155,7 +206,7 @@ def _predict(cal, views, ids, img, pt, uv, X, ok, R_al, sigma_px):
     through the triangulation (rigid part removed, as the alignment does)
     plus the image noise of the evaluation observations."""
     out = {}
-    lay_x = _layout_of(cal)
+    lay_x = None if getattr(cal, "per_image", None) else _layout_of(cal)
     Pn = int(ok.sum())
     if lay_x is not None:
         lay, x, cov = lay_x
@@ -181,7 +232,7 @@ def _predict(cal, views, ids, img, pt, uv, X, ok, R_al, sigma_px):
     # image noise: sigma^2 (A^T A)^-1 of each point's triangulation
     cams = eval_cameras(cal, views)
     sel = ok[pt]
-    uvt, J = project_state(cams, img[sel], X[pt[sel]], None, jac=True)
+    uvt, Jpts = cams.project(img[sel], X[pt[sel]], jac=True)
     if sigma_px is None:
         # the evaluation images' own noise, from the triangulation residuals
         r = uvt - uv[sel]
@@ -189,7 +240,7 @@ def _predict(cal, views, ids, img, pt, uv, X, ok, R_al, sigma_px):
         dof = max(2 * nobs - 3 * Pn, 1)
         sigma_px = float(np.sqrt(np.sum(r**2) / dof))
     A = np.zeros((len(ids), 3, 3))
-    np.add.at(A, pt[sel], np.einsum("nij,nik->njk", J["points"], J["points"]))
+    np.add.at(A, pt[sel], np.einsum("nij,nik->njk", Jpts, Jpts))
     Cn = np.linalg.inv(A[ok]) * sigma_px**2
     Cn = np.einsum("ij,njk,lk->nil", R_al, Cn, R_al)
     out["noise_rms_um"] = float(np.sqrt(np.trace(Cn, axis1=1, axis2=2).mean()) * 1e3)
@@ -253,7 +304,7 @@ def evaluate_reconstruction(cal: CalibrationResult, evaluation, field_ids, field
     Fw = np.full_like(X, np.nan)
     Fw[ok] = (F - t_al) @ R_al
     sel = ok[pt]
-    uvp = project_state(cams, img[sel], Fw[pt[sel]])
+    uvp = cams.project(img[sel], Fw[pt[sel]])
     d = np.linalg.norm(uvp - uv[sel], axis=1)
     out = {
         "recon_error_um": stats,
