@@ -153,6 +153,34 @@ def main():
           f"(issue clarification: up to 0.06, 0.044 RMS)")
     print(f"  |area centroid - fitted-conic centre| of the outline: max {np.hypot(*e.T).max():.2e} px")
 
+    print("\nNeighbour-angle error before correction (H Sec. 3.2 reports 4.5 deg, 10 mm lens)")
+    from scipy.spatial import cKDTree
+
+    def ang_err(uv):
+        ins = (uv[:, 0] > 0) & (uv[:, 0] < 2047) & (uv[:, 1] > 0) & (uv[:, 1] < 2047)
+        uv = uv[ins]
+        d, idx = cKDTree(uv).query(uv, 5)
+        errs = []
+        for a in range(len(uv)):
+            if d[a, 4] > 1.3 * d[a, 1]:
+                continue
+            v = uv[idx[a, 1:]] - uv[a]
+            ang = np.sort(np.arctan2(v[:, 1], v[:, 0]))
+            errs.extend(np.abs(np.degrees(np.diff(np.r_[ang, ang[0] + 2 * np.pi])) - 90))
+        return float(np.mean(errs))
+
+    X = field.xyz[sel]
+    flat = X.copy()
+    flat[:, 2] = 0.5
+    from microcal.camera.distortion import Distortion
+
+    ideal = cam.with_distortion(Distortion())
+    for name in ("10mm-5.9", "16mm-10.1", "25mm-16.2"):
+        c = perspective_camera(name)
+        print(f"  {name:10s} stepped field {ang_err(c.project(X)):.2f} deg; same field flat "
+              f"(distortion only) {ang_err(c.project(flat)):.2f} deg")
+    print(f"  10mm-5.9 without distortion (perspective of the steps only): {ang_err(ideal.project(X)):.2f} deg")
+
 
 def _label(img, text):
     out = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR) if img.ndim == 2 else img.copy()

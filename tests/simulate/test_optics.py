@@ -146,7 +146,7 @@ def test_10mm_neighbour_angle_error_before_correction_is_about_4_5_deg():
     inside = (uv[:, 0] > 0) & (uv[:, 0] < 2047) & (uv[:, 1] > 0) & (uv[:, 1] < 2047)
     err, n = _mean_neighbour_angle_error_deg(uv[inside])
     assert n > 400
-    # measured 4.17 deg (4.14 of it from the perspective of the 0.5 mm steps)
+    # measured 4.37 deg (4.14 without distortion: the perspective of the 0.5 mm steps)
     assert 3.8 < err < 5.2, err
     # the lens adds to it: a flat field shows the distortion alone
     Xf = X.copy()

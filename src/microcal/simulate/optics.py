@@ -42,9 +42,9 @@ Where the defaults come from
   i.e. -3.3 % at the image corner of the 10 mm / 5.9 mm preset.  Chosen so
   that (a) the stepped field's nearest-neighbour 90-degree pairs are off by
   about 4.5 degrees on average before correction, as H Sec. 3.2 reports: we
-  measure 4.2 degrees, of which 4.1 come from the perspective of the 0.5 mm
-  height steps at a 32 mm object distance (a flat field with this
-  distortion gives 0.7 degrees), and (b) the projected circle centre lies
+  measure 4.4 degrees with the bench camera, 4.1 of them without any
+  distortion (the perspective of the 0.5 mm height steps at a 32 mm object
+  distance; a flat field with this distortion gives 0.7 degrees), and (b) the projected circle centre lies
   up to 0.06 px (0.044 px RMS) from the centre of the dot's projected
   outline, as issue 3's clarification states for the 10 mm lens (we measure
   0.065 / 0.043 px).  Both are measured by tests/simulate and

@@ -27,7 +27,8 @@ The bench (defaults, each with its source)
   centred under the grid (our choice).
 - Chessboard (Zhang baseline, H Sec. 2.1): 15 x 15 inner corners with the
   square chosen so the board spans ~78 % of the field of view, tilted by
-  at most the angle the depth of field allows (``atan(DOF / FOV)``).
+  at most the angle the depth of field allows (``atan(DOF / FOV)``, and
+  never more than 20 deg), 50-100 % of it, in evenly spread directions.
 """
 
 from __future__ import annotations
@@ -268,7 +269,9 @@ def simulate_perspective(out_dir, preset: str = "10mm-5.9", grid=None, seed: int
         Everything random (field deviations, stage errors, images) derives
         from it: the same seed writes identical files.
     step_mm : float, optional
-        Stage step; default 25 % of the field of view (views overlap by 75 %).
+        Stage step; default 25 % of the field of view (views overlap by
+        75 %), at most 6.25 mm (fields of view over 25 mm hold the whole
+        30 x 60 mm field anyway).
     artefacts : bool
         Dust, scratches, reflections (H Sec. 2.4) in the calibration images
         (evaluation and chessboard images get a few at half density).
@@ -325,7 +328,9 @@ def simulate_perspective(out_dir, preset: str = "10mm-5.9", grid=None, seed: int
               if k in overrides}
     fov = image_size[0] * p.mm_per_px
     if step_mm is None:
-        step_mm = round(BENCH["step_fraction"] * fov, 2)
+        # 25 % of the field of view, but no more than the 3D field (30 x 60 mm)
+        # allows for low magnifications, whose view holds the whole field
+        step_mm = round(BENCH["step_fraction"] * min(fov, 25.0), 2)
     step_mm = float(step_mm)
     if not step_mm >= 0:
         raise InputError(f"step_mm: expected a number >= 0, got {step_mm!r}")
@@ -391,7 +396,7 @@ def simulate_perspective(out_dir, preset: str = "10mm-5.9", grid=None, seed: int
     board = chessboard_for(p, image_size)
     board_name = f"chessboard:{board.cols}x{board.rows}:{board.square_mm:g}"
     rng_ch = np.random.default_rng(s_chess)
-    tilt_max = math.atan(p.dof_um / 1000.0 / fov)
+    tilt_max = min(math.atan(p.dof_um / 1000.0 / fov), math.radians(20.0))
     cam0 = perspective_camera(p, stage_xy_mm=(0.0, 0.0), focus_z_mm=focus_z,
                               image_size=image_size, **cam_kw)
     ch_seeds = s_chess.spawn(max(zhang_views, 0))
