@@ -334,7 +334,8 @@ def knn_filter(
     0.8..1.2).  The first shell are the vectors whose norm is within
     ``1 +- ratio_tol`` of ``unit_px`` (= ``d_nn`` in px: H's Rel_o, Eq. 12,
     relative to the field direction vector found at the square) or, without
-    ``unit_px``, of the point's shortest vector.  With ``use_rel_v`` H Eq.
+    ``unit_px``, of the point's shortest vector (a closer artefact does not
+    veto a marker: only first-shell vectors enter the angle test).  With ``use_rel_v`` H Eq.
     10's ``Rel_v = min |v_i| / max |v_i|`` over all ``k`` vectors must also
     be within ``ratio_tol`` of the model's.
 
@@ -365,8 +366,6 @@ def knn_filter(
     test = np.arange(n) if candidates is None else np.nonzero(candidates)[0]
     for i in test:
         ref = unit_px if unit_px is not None else d[i, 0]
-        if unit_px is not None and not (abs(d[i, 0] / unit_px - 1.0) <= ratio_tol):
-            continue  # H Rel_o (Eq. 12)
         if use_rel_v and abs(d[i, 0] / d[i, -1] - model["rel_v"]) > ratio_tol:
             continue  # H Rel_v (Eq. 10)
         sh = np.abs(d[i] / ref - 1.0) <= ratio_tol
