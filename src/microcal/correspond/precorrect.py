@@ -324,6 +324,17 @@ def _fd_jacobian(fn, x, h=1e-6):
     return J
 
 
+def _solver_options(n_k, fit_centre):
+    """Levenberg-Marquardt for k only; with the centre, a trust region that keeps the
+    centre within 0.2 normalising radii of its estimate (a far-away centre with large
+    k can also straighten lines: a spurious minimum)."""
+    if not fit_centre:
+        return {"method": "lm"}
+    lo = np.r_[np.full(n_k, -np.inf), -2.0, -2.0]
+    hi = np.r_[np.full(n_k, np.inf), 2.0, 2.0]
+    return {"method": "trf", "bounds": (lo, hi)}
+
+
 def precorrect(
     uv,
     image_size=None,
@@ -413,8 +424,8 @@ def precorrect(
             history.append(metric(x, fun(x)))
         if n_par:
             rec = _Recorder(fun, metric)
-            res = least_squares(rec, x, jac=lambda x, fun=fun: _fd_jacobian(fun, x), method="lm",
-                                max_nfev=max_iterations, x_scale=1.0)
+            res = least_squares(rec, x, jac=lambda x, fun=fun: _fd_jacobian(fun, x), max_nfev=max_iterations,
+                                **_solver_options(n_k, fit_centre))
             x = res.x
             iterations += len(rec.history)
             best = history[-1] if history else np.inf
@@ -513,7 +524,8 @@ def precorrect_lines(
     iterations = 0
     if n_par:
         rec = _Recorder(fun, lambda x, r: float(np.sqrt(np.mean(r * r))))
-        res = least_squares(rec, x, jac=lambda x: _fd_jacobian(fun, x), method="lm", max_nfev=max_iterations)
+        res = least_squares(rec, x, jac=lambda x: _fd_jacobian(fun, x), max_nfev=max_iterations,
+                            **_solver_options(n_k, fit_centre))
         x = res.x
         iterations = len(rec.history)
     k, c = unpack(x)
