@@ -116,28 +116,52 @@ def study_cells(presets: Sequence[str] = (), methods: Sequence[str] = DEFAULT_ME
     return cells
 
 
-def _dataset_key(preset: str, seed: int, quick: bool) -> str:
-    return f"{preset}-seed{seed}{'-quick' if quick else ''}"
+def _dataset_key(preset: str, seed: int, quick: bool, simulate_opts: dict | None = None) -> str:
+    extra = ""
+    if simulate_opts:
+        import hashlib
+        import json
+
+        extra = "-" + hashlib.sha1(json.dumps(simulate_opts, sort_keys=True, default=str).encode()).hexdigest()[:8]
+    return f"{preset}-seed{seed}{'-quick' if quick else ''}{extra}"
 
 
-def simulate_cached(preset: str, seed: int, work_dir: str, quick: bool = False) -> dict:
-    """Simulate the dataset of one preset and seed into ``work_dir`` once; reuse it after.
+CORR_FILE = "correspondences.json"
 
-    Returns ``{"dataset": folder, "simulate_s": seconds (0 when cached), "error": None}``
-    or, when the simulation failed, ``{"dataset": None, "error": "Type: message"}``
-    (so the dependent cells record it instead of dying).
+
+def _correspondences(folder: Path) -> Path:
+    """Detect and assign a dataset once, cached as ``correspondences.json`` in the work folder."""
+    from microcal.io import write_json
+    from microcal.pipeline.correspond import correspond_dataset
+
+    path = folder / CORR_FILE
+    if not path.exists():
+        write_json(path, correspond_dataset(folder))
+    return path
+
+
+def simulate_cached(preset: str, seed: int, work_dir: str, quick: bool = False,
+                    simulate_opts: dict | None = None) -> dict:
+    """Simulate the dataset of one preset and seed into ``work_dir`` once and detect it once; reuse both after.
+
+    Returns ``{"dataset": folder, "correspondences": file or None, "simulate_s":
+    seconds (0 when cached), "error": None}`` or, when the simulation failed,
+    ``{"dataset": None, "error": "Type: message"}`` (so the dependent cells
+    record it instead of dying).  A failed detection is left to the cells
+    (each reports it).
     """
     t0 = time.perf_counter()
-    final = Path(work_dir) / _dataset_key(preset, seed, quick)
+    final = Path(work_dir) / _dataset_key(preset, seed, quick, simulate_opts)
     if (final / "dataset.json").exists():
-        return {"dataset": str(final), "simulate_s": 0.0, "error": None}
+        return {"dataset": str(final), "simulate_s": 0.0, "error": None,
+                "correspondences": _corr_or_none(final)}
     try:
         from microcal.simulate.scenes import simulate_perspective
 
         Path(work_dir).mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.", dir=work_dir))
         try:
-            simulate_perspective(tmp, preset=preset, seed=seed, quick=quick)
+            simulate_perspective(tmp, preset=preset, seed=seed, quick=quick, **(simulate_opts or {}))
             try:
                 os.replace(tmp, final)  # atomic: a half-written dataset is never seen
             except OSError:
@@ -146,9 +170,17 @@ def simulate_cached(preset: str, seed: int, work_dir: str, quick: bool = False) 
         finally:
             if tmp.exists():
                 shutil.rmtree(tmp, ignore_errors=True)
-        return {"dataset": str(final), "simulate_s": time.perf_counter() - t0, "error": None}
+        return {"dataset": str(final), "simulate_s": time.perf_counter() - t0, "error": None,
+                "correspondences": _corr_or_none(final)}
     except Exception as exc:  # noqa: BLE001 - recorded in the cells
         return {"dataset": None, "simulate_s": time.perf_counter() - t0, "error": _error_text(exc)}
+
+
+def _corr_or_none(folder: Path) -> str | None:
+    try:
+        return str(_correspondences(folder))
+    except Exception:  # noqa: BLE001 - the cells run the detection again and report its error
+        return None
 
 
 def _error_text(exc: BaseException) -> str:
@@ -199,8 +231,14 @@ def run_cell(cell: dict, sim: dict | None = None, calibrate_opts: dict | None = 
             raise InputError(f"cell {row['preset']}: no dataset")
         from microcal.pipeline.perspective import calibrate_dataset, evaluate_dataset
 
-        cam = calibrate_dataset(row["dataset"], row["method"], row["lens_model"], **(calibrate_opts or {}))
-        ev = evaluate_dataset(row["dataset"], cam)
+        kw = {}
+        cfile = (sim or {}).get("correspondences")
+        if cfile:
+            from microcal.io import read_json
+
+            kw["correspondences"] = read_json(cfile)
+        cam = calibrate_dataset(row["dataset"], row["method"], row["lens_model"], **kw, **(calibrate_opts or {}))
+        ev = evaluate_dataset(row["dataset"], cam, **kw)
         rec = ev.get("recon_error_um") or {}
         rep = ev.get("repro_error_px") or {}
         row.update(repro_px=_f(cam.get("repro_error_px")), repro_eval_px=_f(rep.get("mean")),
@@ -254,7 +292,8 @@ def run_study(out_dir, presets: Sequence[str] = ("10mm-5.9",), methods: Sequence
               lens_models: Sequence[str] = DEFAULT_LENS_MODELS, seeds: int = 1,
               datasets: Sequence[str | os.PathLike] = (), n_workers: int = 2, scheduler: str | None = None,
               quick: bool = False, work_dir=None, progress: bool = True, report: bool = True,
-              calibrate_opts: dict | None = None, on_row: Callable[[dict], None] | None = None) -> dict:
+              calibrate_opts: dict | None = None, simulate_opts: dict | None = None,
+              on_row: Callable[[dict], None] | None = None) -> dict:
     """Run a study grid on dask.distributed and write ``study.csv``, ``results.json`` and ``report.html``.
 
     Parameters
@@ -272,6 +311,9 @@ def run_study(out_dir, presets: Sequence[str] = ("10mm-5.9",), methods: Sequence
         Smaller simulated datasets (``simulate_perspective(quick=True)``).
     work_dir : folder, optional
         The simulation cache; ``out_dir/datasets`` by default.
+    calibrate_opts, simulate_opts : dict, optional
+        Passed to ``calibrate_dataset`` / ``simulate_perspective`` (e.g.
+        ``{"grid": (2, 2), "zhang_views": 4}``); the cache key includes them.
 
     Returns
     -------
@@ -310,9 +352,10 @@ def run_study(out_dir, presets: Sequence[str] = ("10mm-5.9",), methods: Sequence
             if c["dataset"] is None:
                 key = (c["preset"], c["seed"])
                 if key not in sims:
-                    sims[key] = client.submit(simulate_cached, c["preset"], c["seed"], str(work), quick,
-                                              key=f"simulate-{_dataset_key(c['preset'], c['seed'], quick)}-{os.getpid()}-{t0}",
-                                              pure=False)
+                    sims[key] = client.submit(
+                        simulate_cached, c["preset"], c["seed"], str(work), quick, simulate_opts,
+                        key=f"simulate-{_dataset_key(c['preset'], c['seed'], quick, simulate_opts)}-{os.getpid()}-{t0}",
+                        pure=False)
                 sim = sims[key]
             futures.append(client.submit(run_cell, c, sim, calibrate_opts, key=f"cell-{i}-{os.getpid()}-{t0}",
                                          pure=False))
