@@ -6,6 +6,11 @@ lines at 1.25 mm intervals with px/mm from the square, x by rounding the positio
 line) on the same pre-corrected markers, and on the raw markers.
 
     PYTHONPATH=src python bench/bench_correspond.py [--n 50] [--presets 10mm-5.9,16mm-10.1,25mm-16.2] [--all]
+        [--target glass-field]
+
+ang0/ang1: mean |alpha - 90| over the pre-correction's own pairs (same-height 5 mm
+diagonals on the stepped field) before/after; NN-pair ang0/ang1: over H Eq. 13
+nearest-neighbour pairs (which cross height levels on the stepped field).
 """
 
 from __future__ import annotations
@@ -34,22 +39,26 @@ def h_line_assignment(uv, kind, area, target, y_dir):
     return np.array([lut.get((int(a), int(b)), -1) for a, b in zip(i, j)])
 
 
-def run_preset(preset, n, seed0=1000):
+def run_preset(preset, n, seed0=1000, target_name="stepped-field"):
     from microcal.detect.markers import detect_markers
     from microcal.errors import MicrocalError
     from microcal.pipeline.correspond import correspond_markers
     from microcal.simulate.optics import get_preset
     from microcal.simulate.scenes import perspective_camera, render_target
-    from microcal.targets import stepped_field
+    from microcal.correspond import angle_errors_deg, right_angle_triples_knn
+    from microcal.targets import load_target
 
-    T = stepped_field()
+    T = load_target(target_name)
+    stepped = target_name == "stepped-field"
     p = get_preset(preset)
     fov = np.array(p.field_of_view_mm)
     rng = np.random.default_rng(seed0)
     st = dict(images=0, refused=0, visible=0, detected=0, assigned=0, correct=0, wrong=0,
-              h_correct=0, h_wrong=0, hr_correct=0, hr_wrong=0, ang0=[], ang1=[], t_corr=[], t_h=[], errors=[])
+              h_correct=0, h_wrong=0, hr_correct=0, hr_wrong=0, knn0=[], knn1=[], ang0=[], ang1=[], t_corr=[], t_h=[], errors=[])
     for k in range(n):
         stage = rng.uniform(-0.3, 0.3, 2) * np.minimum(fov, 30.0)
+        if not stepped:
+            stage = stage * 0.3 + np.array([2.0, -2.0])  # the glass field's centre
         cam = perspective_camera(preset, stage_xy_mm=stage)
         img, truth = render_target(cam, T, seed=seed0 + k, artefacts=True)
         tm = truth["markers"]
@@ -84,6 +93,15 @@ def run_preset(preset, n, seed0=1000):
                 st["correct"] += 1
             else:
                 st["wrong"] += 1
+        dots = np.asarray(ms.kind) == "dot"
+        try:
+            tri = right_angle_triples_knn(np.asarray(ms.uv, float)[dots])
+            st["knn0"].append(float(np.mean(np.abs(angle_errors_deg(np.asarray(ms.uv, float)[dots], tri)))))
+            st["knn1"].append(float(np.mean(np.abs(angle_errors_deg(pc.uv_corrected[dots], tri)))))
+        except MicrocalError:
+            pass
+        if not stepped:
+            continue
         # peer: H's line binning on the same pre-corrected markers
         t0 = time.perf_counter()
         y_dir = np.asarray(corr.info["y_direction"], float)
@@ -110,18 +128,20 @@ def main(argv=None):
     ap.add_argument("--n", type=int, default=50)
     ap.add_argument("--presets", default="10mm-5.9,16mm-10.1,25mm-16.2")
     ap.add_argument("--all", action="store_true", help="every lens preset")
+    ap.add_argument("--target", default="stepped-field", help="stepped-field or glass-field")
     a = ap.parse_args(argv)
     from microcal.simulate.optics import preset_names
 
     presets = preset_names() if a.all else a.presets.split(",")
     print(f"{'preset':10s} {'imgs':>4s} {'refused':>7s} {'visible':>7s} {'assigned':>8s} {'frac':>6s} "
           f"{'ids ok %':>8s} {'wrong':>5s} {'ang0 deg':>8s} {'ang1 deg':>8s} {'ms/img':>6s} | "
-          f"{'H-bin ok %':>10s} {'H wrong':>7s} {'ms/img':>6s} {'H-bin raw ok %':>14s} {'raw wrong':>9s}")
+          f"{'H-bin ok %':>10s} {'H wrong':>7s} {'ms/img':>6s} {'H-bin raw ok %':>14s} {'raw wrong':>9s} | "
+          f"{'NN-pair ang0':>12s} {'ang1':>6s}")
     worst_ang10 = None
     ok_all = True
     for pre in presets:
         t = time.time()
-        s = run_preset(pre, a.n)
+        s = run_preset(pre, a.n, target_name=a.target)
         frac = s["assigned"] / max(s["visible"], 1)
         okp = 100.0 * s["correct"] / max(s["assigned"], 1)
         hok = 100.0 * s["h_correct"] / max(s["h_correct"] + s["h_wrong"], 1)
@@ -134,6 +154,7 @@ def main(argv=None):
         print(f"{pre:10s} {s['images']:4d} {s['refused']:7d} {s['visible']:7d} {s['assigned']:8d} {frac:6.3f} "
               f"{okp:8.3f} {s['wrong']:5d} {a0:8.3f} {a1:8.3f} {1000 * np.mean(s['t_corr'] or [np.nan]):6.1f} | "
               f"{hok:10.3f} {s['h_wrong']:7d} {1000 * np.mean(s['t_h'] or [np.nan]):6.2f} {hrok:14.3f} {s['hr_wrong']:9d}"
+              f" | {np.mean(s['knn0'] or [np.nan]):12.3f} {np.mean(s['knn1'] or [np.nan]):6.3f}"
               f"   ({time.time() - t:.0f} s)")
         for e in sorted(set(s["errors"]))[:3]:
             print(f"    refused: {e}")
