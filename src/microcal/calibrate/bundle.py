@@ -58,6 +58,44 @@ def _bmv(A: np.ndarray, v: np.ndarray) -> np.ndarray:
     return (A * v[:, None, :]).sum(2)
 
 
+def _distort(xy: np.ndarray, k: np.ndarray, p1: float, p2: float) -> np.ndarray:
+    x, y = xy[:, 0], xy[:, 1]
+    r2 = x * x + y * y
+    g = 1 + r2 * (k[0] + r2 * (k[1] + r2 * (k[2] + r2 * k[3])))
+    return np.stack([x * g + 2 * p1 * x * y + p2 * (r2 + 2 * x * x),
+                     y * g + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y], 1)
+
+
+def _distort_jac(xy: np.ndarray, k: np.ndarray, p1: float, p2: float) -> np.ndarray:
+    x, y = xy[:, 0], xy[:, 1]
+    r2 = x * x + y * y
+    g = 1 + r2 * (k[0] + r2 * (k[1] + r2 * (k[2] + r2 * k[3])))
+    gp = k[0] + r2 * (2 * k[1] + r2 * (3 * k[2] + r2 * 4 * k[3]))
+    D = np.empty((len(x), 2, 2))
+    D[:, 0, 0] = g + 2 * x * x * gp + 2 * p1 * y + 6 * p2 * x
+    D[:, 0, 1] = 2 * x * y * gp + 2 * p1 * x + 2 * p2 * y
+    D[:, 1, 0] = D[:, 0, 1]
+    D[:, 1, 1] = g + 2 * y * y * gp + 6 * p1 * y + 2 * p2 * x
+    return D
+
+
+def _conic_correction(xy0, ap, bp, k, p1, p2) -> np.ndarray:
+    """Shift of the distorted disk's area centroid from the distorted ideal
+    ellipse centre: ``1/2 H : S + J S grad(log det J)`` with ``S = (a' a'^T +
+    b' b'^T) / 4`` (``a', b'``: conjugate semi-diameters of the ideal
+    ellipse, normalised); ``H[v, v] = f(m + v) + f(m - v) - 2 f(m)``."""
+    f0 = _distort(xy0, k, p1, p2)
+    J0 = _distort_jac(xy0, k, p1, p2)
+    corr = np.zeros_like(f0)
+    for v in (ap, bp):
+        corr += 0.125 * (_distort(xy0 + v, k, p1, p2) + _distort(xy0 - v, k, p1, p2) - 2 * f0)
+        dp = np.linalg.det(_distort_jac(xy0 + v, k, p1, p2))
+        dm = np.linalg.det(_distort_jac(xy0 - v, k, p1, p2))
+        dl = 0.5 * (np.log(dp) - np.log(dm))  # v . grad(log det J)
+        corr += 0.25 * _bmv(J0, v * dl[:, None])
+    return corr
+
+
 def rotation_and_jr(rvecs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Rotation matrices and right Jacobians of SO(3) for Rodrigues vectors.
 
@@ -140,6 +178,17 @@ def project_state(
     g = 1 + r2 * (k[0] + r2 * (k[1] + r2 * (k[2] + r2 * k[3])))
     xd = x * g + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
     yd = y * g + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+    conic_dist = bool(np.any(rho)) and (bool(np.any(k)) or bool(p1) or bool(p2))
+    if conic_dist:
+        # second order of the distortion across the outline (see
+        # microcal.calibrate.conic): area centroid of the distorted disk
+        cz = c[:, 2:3]
+        ap = (a[:, :2] * cz - c[:, :2] * a[:, 2:3]) / cz**2
+        bp = (b[:, :2] * cz - c[:, :2] * b[:, 2:3]) / cz**2
+        xy0 = np.stack([x, y], 1)
+        corr = _conic_correction(xy0, ap, bp, k, p1, p2)
+        xd = xd + corr[:, 0]
+        yd = yd + corr[:, 1]
     cx, cy, hx, hy, s = state.intrinsics
     uv = np.stack([cx * xd + s * yd + hx, cy * yd + hy], -1)
     if not jac:
@@ -167,6 +216,20 @@ def project_state(
     Jdd[:, 1, 4] = r2 + 2 * y * y
     Jdd[:, 0, 5] = r2 + 2 * x * x
     Jdd[:, 1, 5] = 2 * x * y
+    if conic_dist:
+        # the correction's dependence on the lens coefficients (forward
+        # differences; its dependence on pose and points is second order)
+        hstep = 1e-7
+        for i in range(6):
+            kk = k.copy()
+            q1, q2 = p1, p2
+            if i < 4:
+                kk[i] += hstep
+            elif i == 4:
+                q1 += hstep
+            else:
+                q2 += hstep
+            Jdd[:, :, i] += (_conic_correction(xy0, ap, bp, kk, q1, q2) - corr) / hstep
     # A = [[cx, s], [0, cy]]: d uv / d (xd, yd); all products below are
     # written out elementwise (tiny matrices: einsum/matmul are slow here)
     Jdist = np.empty_like(Jdd)
