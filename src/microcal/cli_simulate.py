@@ -42,8 +42,11 @@ def register(app: typer.Typer) -> None:
         quick: bool = typer.Option(False, "--quick", help="Small, fast variant (1024 x 1024 crop, 2x2 grid)."),
         json_out: bool = typer.Option(False, "--json", help="Print one JSON object on stdout."),
     ):
-        """Simulate the ultra-close-range normal-case bench (H Sec. 2.1): stepped
-        field, glass field and chessboard images from a grid of stage positions.
+        """Simulate H's normal-case bench: stepped field, glass field, chessboard.
+
+        Calibration images of the 3D field and evaluation images of the glass
+        field from a grid of x-y stage positions, chessboard images for the
+        Zhang baseline (H Sec. 2.1), with truth.json.
 
         Example: microcal simulate perspective --preset 10mm-5.9 --grid 3x3 --out data/
         """

@@ -216,3 +216,48 @@ def test_chessboard_corners_found_by_opencv_match_truth():
     assert len(set(d.argmin(axis=1))) == len(truth)
     err = d.min(axis=1).max()
     assert err < 0.15, err
+
+
+@pytest.mark.parametrize("psf", ["gaussian", "pillbox"])
+def test_defocus_conserves_flux_and_keeps_the_centroid(psf):
+    cam = _cam(size=200)
+    X = np.array([[0.02, -0.01, -0.8]])  # 0.8 mm below the focus plane
+    sharp, tr = render_dots(cam, X, [Shape("circle", 0.8)], noise=False, blur=False, shading=False,
+                            ground_dn=0.0, mark_dn=1.0, focus_z_mm=0.0, return_float=True)
+    soft, _ = render_dots(cam, X, [Shape("circle", 0.8)], noise=False, blur=True, psf=psf,
+                          shading=False, ground_dn=0.0, mark_dn=1.0, focus_z_mm=0.0,
+                          return_float=True)
+    assert tr["markers"][0]["blur_px"] > 3.0
+    assert soft.sum() == pytest.approx(sharp.sum(), rel=1e-4)
+    assert np.hypot(*(_centroid(soft.astype(np.float64)) - _centroid(sharp.astype(np.float64)))) < 2e-3
+    assert soft.max() <= 1.0 + 1e-5 and np.abs(soft - sharp).max() > 0.2
+
+
+def test_a_tilted_target_plane_is_rendered_in_its_own_plane():
+    """A glass field posed with a 6 deg tilt: intensity centroids of the
+    smallest dots agree with the truth computed on the tilted plane."""
+    g = glass_field()
+    Rw = rodrigues(np.radians([6.0, 0.0, 0.0]))
+    gc = g.xyz.mean(axis=0)
+    tw = -Rw @ gc
+    cam = _cam(size=400, c=2644.6)
+    img, tr = render_target(cam, g, R_world_target=Rw, t_world_target=tw, noise=False,
+                            blur=False, shading=False, ground_dn=0.0, mark_dn=1.0,
+                            return_float=True)
+    img = img.astype(np.float64)
+    n = 0
+    for m in tr["markers"]:
+        k = int(np.flatnonzero(g.ids == m["id"])[0])
+        if not m["visible"] or g.classes[k] != 0:
+            continue
+        u, v = int(round(m["u"])), int(round(m["v"]))
+        r = 18
+        if u < r or v < r or u >= 400 - r or v >= 400 - r:
+            continue
+        patch = img[v - r: v + r + 1, u - r: u + r + 1]
+        c = _centroid(patch) + [u - r, v - r]
+        assert np.hypot(c[0] - m["u"], c[1] - m["v"]) < 0.003
+        up = cam.project((Rw @ g.xyz[k] + tw)[None])[0]
+        assert np.hypot(m["u_proj"] - up[0], m["v_proj"] - up[1]) < 1e-9
+        n += 1
+    assert n >= 20
