@@ -313,7 +313,9 @@ def camera_residuals(cam: dict, corr: dict) -> list[dict]:
         pts = im["points"]
         uv = np.array([[p["u"], p["v"]] for p in pts], float)
         xyz = np.array([fxyz.get(int(p["id"]), (p["X"], p["Y"], p["Z"])) for p in pts], float)
-        pc = PinholeCamera.from_dict(cam, pose=k)
+        # single-image methods (SC) carry their own intrinsics and distortion per pose
+        own = {kk: pose[kk] for kk in ("K", "distortion") if pose.get(kk) is not None}
+        pc = PinholeCamera.from_dict(dict(cam, **own), pose=k)
         proj = pc.project(xyz, on_fail="nan")
         out.append({"path": pose.get("path"), "uv": uv.tolist(), "residual_px": (uv - proj).tolist()})
     return out

@@ -338,10 +338,21 @@ def _section_perspective(p: Mapping) -> str:
         poses = cam.get("poses") or []
         if poses:
             prow = []
+            own = any(ps.get("K") is not None for ps in poses)
             for ps in poses[:12]:
                 C = ps.get("C", [None] * 3)
-                prow.append([Path(str(ps.get("path", ""))).name, *(C if len(C) == 3 else [None] * 3)])
-            out.append(_table(["pose (image)", "C_x (mm)", "C_y (mm)", "C_z (mm)"], prow))
+                row = [Path(str(ps.get("path", ""))).name, *(C if len(C) == 3 else [None] * 3), ps.get("rms_px")]
+                if own and ps.get("K") is not None:
+                    Kp = np.asarray(ps["K"], float)
+                    kk = list((ps.get("distortion") or {}).get("k") or [])
+                    row += [Kp[0, 0], Kp[1, 1], Kp[0, 2], Kp[1, 2], " ".join(_num(x) for x in kk)]
+                prow.append(row)
+            head = ["pose (image)", "C_x (mm)", "C_y (mm)", "C_z (mm)", "RMS (px)"]
+            if own:
+                head += ["c_x (px)", "c_y (px)", "h_x (px)", "h_y (px)", "k"]
+                out.append('<p class="note">A single-image method: every image has its own intrinsics and '
+                           "distortion (the table above shows the first image's).</p>")
+            out.append(_table(head, prow))
         figs = []
         try:
             uv, d, size = distortion_grid(cam)
