@@ -261,3 +261,31 @@ def test_a_tilted_target_plane_is_rendered_in_its_own_plane():
         assert np.hypot(m["u_proj"] - up[0], m["v_proj"] - up[1]) < 1e-9
         n += 1
     assert n >= 20
+
+
+def test_a_bowed_board_with_displaced_lines_moves_the_corners_as_its_truth_says():
+    """The truth corners of an imperfect board are projections of the true
+    (displaced, bowed) corners; OpenCV finds them there, not at the nominal."""
+    cam = perspective_camera("10mm-5.9", image_size=(640, 640))
+    board = chessboard(7, 7, 0.8)
+    tb = np.array([-2.4, 2.4, 0.5])
+    rng = np.random.default_rng(0)
+    dev = (0.004 * rng.standard_normal(9), 0.004 * rng.standard_normal(9))
+    img, tr = render_target(cam, board, t_world_target=tb, seed=1, noise=False, focus_z_mm=0.5,
+                            line_dev_mm=dev, bow_mm=0.05)
+    truth = np.array([[m["u"], m["v"]] for m in tr["markers"]])
+    c, r = np.meshgrid(np.arange(7) * 0.8 + dev[0][1:-1], -(np.arange(7) * 0.8 + dev[1][1:-1]))
+    from microcal.simulate.render import board_height_mm
+
+    st = np.stack([c.ravel(), r.ravel()], axis=1)
+    X = np.column_stack([st + tb[:2], tb[2] + board_height_mm(st, 7, 7, 0.8, 0.05)])
+    assert np.abs(cam.project(X) - truth).max() < 1e-9
+    ok, corners = cv2.findChessboardCorners(img, (7, 7))
+    assert ok
+    corners = cv2.cornerSubPix(img, corners, (7, 7), (-1, -1),
+                               (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 50, 1e-4))
+    found = corners.reshape(-1, 2)
+    nominal = cam.project(np.column_stack([board.xyz[:, :2] + tb[:2], np.full(49, tb[2])]))
+    d_t = np.linalg.norm(truth[:, None] - found[None], axis=-1).min(axis=1)
+    d_n = np.linalg.norm(nominal[:, None] - found[None], axis=-1).min(axis=1)
+    assert d_t.max() < 0.15 and np.sqrt((d_t ** 2).mean()) < 0.5 * np.sqrt((d_n ** 2).mean())

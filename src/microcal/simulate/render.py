@@ -783,25 +783,46 @@ def render_dots(camera, xyz: np.ndarray, shapes: list[Shape], *, ids=None,
                             noise=noise), truth
 
 
-def _checker_sdf(cols: int, rows: int, sq: float):
+def _checker_sdf(cols: int, rows: int, sq: float, dev_s=None, dev_t=None):
     """Signed distance (negative on black) of a chessboard with ``cols x rows``
     inner corners in its own plane: corner (c, r) at (c sq, -r sq); squares
     from -sq to cols*sq in s and from sq to -rows*sq in t; black where
-    floor(s/sq) + floor(-t/sq) is even (the outer top-left square black)."""
+    floor(s/sq) + floor(-t/sq) is even (the outer top-left square black).
+
+    ``dev_s`` (cols + 2 values) and ``dev_t`` (rows + 2 values) displace the
+    board's lines (index -1 .. cols / rows, mm; t along -t): a board whose
+    printed lines are not exactly where they should be.
+    """
+    Ls = np.arange(-1, cols + 1, dtype=np.float64) * sq
+    Lt = np.arange(-1, rows + 1, dtype=np.float64) * sq
+    if dev_s is not None:
+        Ls = Ls + np.asarray(dev_s, dtype=np.float64)
+    if dev_t is not None:
+        Lt = Lt + np.asarray(dev_t, dtype=np.float64)
+
+    def axis(x, L):
+        k = np.clip(np.searchsorted(L, x) - 1, 0, len(L) - 2)  # cell between L[k], L[k+1]
+        d = np.minimum(np.abs(x - L[k]), np.abs(L[k + 1] - x))
+        outside = np.maximum(L[0] - x, x - L[-1])  # > 0 beyond the board
+        return k, d, outside
 
     def sdf(st):
-        s = st[..., 0] / sq
-        t = -st[..., 1] / sq
-        fs = s - np.round(s)
-        ft = t - np.round(t)
-        dist = np.minimum(np.abs(fs), np.abs(ft)) * sq
-        par = (np.floor(s) + np.floor(t)) % 2 == 0
+        ks, ds, os_ = axis(st[..., 0], Ls)
+        kt, dt, ot = axis(-st[..., 1], Lt)
+        dist = np.minimum(ds, dt)
+        par = (ks + kt) % 2 == 0
         d_ch = np.where(par, -dist, dist)
-        # board rectangle [-1, cols] x [-1, rows] squares
-        rect = np.maximum(np.maximum(-1 - s, s - cols), np.maximum(-1 - t, t - rows)) * sq
-        return np.maximum(d_ch, rect)
+        return np.maximum(d_ch, np.maximum(os_, ot))
 
     return sdf
+
+
+def board_height_mm(st: np.ndarray, cols: int, rows: int, sq: float, bow_mm: float) -> np.ndarray:
+    """Height (mm, along the board's +z) of a board bowed by ``bow_mm`` at its
+    centre, falling parabolically to 0 at the corners of its outer squares."""
+    sc, tc = (cols - 1) * sq / 2, -(rows - 1) * sq / 2
+    R2 = ((cols + 1) * sq / 2) ** 2 + ((rows + 1) * sq / 2) ** 2
+    return bow_mm * (1.0 - ((st[..., 0] - sc) ** 2 + (st[..., 1] - tc) ** 2) / R2)
 
 
 def render_chessboard(camera, cols: int, rows: int, square_mm: float, R_world_board,
@@ -810,9 +831,16 @@ def render_chessboard(camera, cols: int, rows: int, square_mm: float, R_world_bo
                       texture: bool | None = None, blur: bool = True, shading: bool = True,
                       artefacts: bool = False, supersample: int = 4,
                       white_dn: float = DEFAULTS.chess_white_dn,
-                      black_dn: float = DEFAULTS.chess_black_dn, n_blur_levels: int = 6):
-    """Render a planar chessboard (board frame: corners at ``(c sq, -r sq, 0)``)
+                      black_dn: float = DEFAULTS.chess_black_dn, n_blur_levels: int = 6,
+                      line_dev_mm=None, bow_mm: float = 0.0):
+    """Render a chessboard (board frame: corners at ``(c sq, -r sq, 0)``)
     posed by ``X_world = R_world_board @ X_board + t_world_board``.
+
+    ``line_dev_mm = (dev_s, dev_t)`` displaces the printed lines (see
+    :func:`_checker_sdf`), ``bow_mm`` bows the board towards +z
+    (:func:`board_height_mm`); rays are intersected with the bowed surface
+    (3 fixed-point iterations, converged far below 1e-6 mm for bows of tens of
+    um).  The truth corners are the true, displaced and bowed ones.
 
     Defocus varies across a tilted board: the sharp image is blurred at
     ``n_blur_levels`` sigmas spanning the board's depth range and blended
@@ -828,7 +856,8 @@ def render_chessboard(camera, cols: int, rows: int, square_mm: float, R_world_bo
     Rb = np.asarray(R_world_board, float)
     tb = np.asarray(t_world_board, float)
     w, h = camera.image_size
-    sdf = _checker_sdf(cols, rows, square_mm)
+    dev_s, dev_t = (None, None) if line_dev_mm is None else line_dev_mm
+    sdf = _checker_sdf(cols, rows, square_mm, dev_s, dev_t)
     cov = np.empty((h, w), dtype=np.float32)
     sig = np.empty((h, w), dtype=np.float32)
     zf = _focus_depth(camera, focus_z_mm)
@@ -838,6 +867,21 @@ def render_chessboard(camera, cols: int, rows: int, square_mm: float, R_world_bo
     for r0 in range(0, h, strip):
         r1 = min(h, r0 + strip)
         g = _plane_grid(camera, (r0, r1, 0, w), tb, Rb[:, 0], Rb[:, 1])
+        if bow_mm:
+            # intersect the rays with the bowed surface: move the plane to the
+            # local height and intersect again
+            U, V = np.meshgrid(np.arange(w + 1, dtype=np.float64) - 0.5,
+                               np.arange(r0, r1 + 1, dtype=np.float64) - 0.5)
+            xy = pixel_to_ideal(camera, np.stack([U, V], axis=-1))
+            Rc_ = np.asarray(camera.R, float)
+            Cw = np.asarray(camera.C, float)
+            dw = xy[..., :1] * Rc_[0] + xy[..., 1:] * Rc_[1] + Rc_[2]  # world ray dirs
+            nrm = Rb[:, 2]
+            for _ in range(3):
+                hgt = board_height_mm(g, cols, rows, square_mm, bow_mm)
+                lam = ((tb - Cw) @ nrm + hgt) / (dw @ nrm)
+                P = Cw + lam[..., None] * dw - tb
+                g = np.stack([P @ Rb[:, 0], P @ Rb[:, 1]], axis=-1)
         cov[r0:r1] = coverage_patch(g, sdf, supersample)
         if blur:
             cen = 0.25 * (g[:-1, :-1] + g[1:, :-1] + g[:-1, 1:] + g[1:, 1:])
@@ -861,14 +905,17 @@ def render_chessboard(camera, cols: int, rows: int, square_mm: float, R_world_bo
     if shading:
         img *= shading_map((w, h), rng=rng if texture else None)
     arts = add_artefacts(img, rng, polarity="bright", density=0.5) if artefacts else []
-    Xb = np.stack(np.meshgrid(np.arange(cols) * square_mm, -np.arange(rows) * square_mm),
-                  axis=-1).reshape(-1, 2)
-    Xw = tb[None, :] + Xb[:, :1] * Rb[:, 0] + Xb[:, 1:] * Rb[:, 1]
+    cs = np.arange(cols) * square_mm + (0.0 if dev_s is None else np.asarray(dev_s)[1:-1])
+    rt = np.arange(rows) * square_mm + (0.0 if dev_t is None else np.asarray(dev_t)[1:-1])
+    Xb = np.stack(np.meshgrid(cs, -rt), axis=-1).reshape(-1, 2)
+    hz = board_height_mm(Xb, cols, rows, square_mm, bow_mm) if bow_mm else np.zeros(len(Xb))
+    Xw = tb[None, :] + Xb[:, :1] * Rb[:, 0] + Xb[:, 1:] * Rb[:, 1] + hz[:, None] * Rb[:, 2]
     uv = camera.project(Xw, on_fail="nan")
     corners = []
     for i, (u, v) in enumerate(uv):
         vis = bool(np.isfinite(u) and -0.5 <= u <= w - 0.5 and -0.5 <= v <= h - 0.5)
         corners.append({"id": i, "u": float(u), "v": float(v), "visible": vis})
     truth = {"corners": corners, "artefacts": arts, "focus_z_mm": float(focus_z_mm),
-             "R_world_board": Rb.tolist(), "t_world_board": tb.tolist()}
+             "R_world_board": Rb.tolist(), "t_world_board": tb.tolist(),
+             "corners_world_mm": Xw.tolist(), "bow_mm": float(bow_mm)}
     return add_sensor_noise(img, rng, noise=noise), truth

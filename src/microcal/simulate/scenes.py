@@ -29,6 +29,11 @@ The bench (defaults, each with its source)
   square chosen so the board spans ~78 % of the field of view, tilted by
   at most the angle the depth of field allows (``atan(DOF / FOV)``, and
   never more than 20 deg), 50-100 % of it, in evenly spread directions.
+  The board is not perfect: its printed lines sit N(0, 2 um) off their
+  nominal places and it bows 5 um towards the camera at its centre (a
+  photoplotted film target on a glass carrier; our assumption, configurable
+  with ``chess_line_sd_um`` and ``chess_bow_um``).  At this magnification
+  5 um of height moves a corner at the image edge by ~0.15 px.
 """
 
 from __future__ import annotations
@@ -64,6 +69,8 @@ BENCH = {
     "step_fraction": 0.25,
     "zhang_views": 10,
     "chess_corners": 15,
+    "chess_line_sd_um": 2.0,
+    "chess_bow_um": 5.0,
 }
 
 
@@ -179,7 +186,8 @@ def render_target(camera, target, *, seed=0, noise: bool = True, artefacts: bool
         Sub-samples per edge-pixel side (default 8 for dots, 4 for boards).
     **kw
         Passed to :func:`microcal.simulate.render.render_dots` (grey levels,
-        noise parameters, ``artefact_density``...).
+        noise parameters, ``artefact_density``...); for chessboards
+        ``line_dev_mm`` and ``bow_mm`` (:func:`~microcal.simulate.render.render_chessboard`).
 
     Returns
     -------
@@ -203,7 +211,11 @@ def render_target(camera, target, *, seed=0, noise: bool = True, artefacts: bool
         img, tr = render_chessboard(camera, target.cols, target.rows, target.square_mm, Rw, tw,
                                     optics=optics, focus_z_mm=fz, seed=seed, noise=noise,
                                     texture=texture, blur=blur, shading=shading,
-                                    artefacts=artefacts, supersample=supersample or 4)
+                                    artefacts=artefacts, supersample=supersample or 4,
+                                    line_dev_mm=kw.pop("line_dev_mm", None),
+                                    bow_mm=float(kw.pop("bow_mm", 0.0)))
+        if kw:
+            raise InputError(f"render_target: option(s) {sorted(kw)} do not apply to a chessboard")
         markers = []
         for c in tr.pop("corners"):
             markers.append({"id": c["id"], "kind": "corner", "u": c["u"], "v": c["v"],
@@ -239,6 +251,17 @@ def chessboard_for(preset: Any, image_size=None, corners: int = BENCH["chess_cor
     fov = w * p.mm_per_px
     sq = max(0.05, round(0.78 * fov / (corners + 1) / 0.05) * 0.05)
     return chessboard(corners, corners, sq)
+
+
+def _board_corners(board, line_dev, bow_mm) -> np.ndarray:
+    """True inner corners of a displaced, bowed board in its own frame (N, 3)."""
+    from .render import board_height_mm
+
+    cs = np.arange(board.cols) * board.square_mm + np.asarray(line_dev[0])[1:-1]
+    rt = np.arange(board.rows) * board.square_mm + np.asarray(line_dev[1])[1:-1]
+    xy = np.stack(np.meshgrid(cs, -rt), axis=-1).reshape(-1, 2)
+    z = board_height_mm(xy, board.cols, board.rows, board.square_mm, bow_mm)
+    return np.column_stack([xy, z])
 
 
 def _marker_list(tr: dict) -> list[dict]:
@@ -285,6 +308,7 @@ def simulate_perspective(out_dir, preset: str = "10mm-5.9", grid=None, seed: int
         ``field_sd_um``, ``glass_sd_um``, ``stage_repeat_um``, ``focus_z_mm``,
         ``principal_offset_px``, ``tilt_rvec_deg``, ``roll_deg``,
         ``image_size``, ``noise``, ``blur``, ``shading``, ``psf``,
+        ``chess_line_sd_um``, ``chess_bow_um``,
         ``evaluation`` (bool, default True), ``supersample``, ``pixel_pitch_um``.
 
     Returns
@@ -297,6 +321,7 @@ def simulate_perspective(out_dir, preset: str = "10mm-5.9", grid=None, seed: int
     from .optics import get_preset
 
     allowed = {"field_sd_um", "glass_sd_um", "stage_repeat_um", "focus_z_mm",
+               "chess_line_sd_um", "chess_bow_um",
                "principal_offset_px", "tilt_rvec_deg", "roll_deg", "image_size", "noise",
                "blur", "shading", "psf", "evaluation", "supersample", "pixel_pitch_um"}
     bad = set(overrides) - allowed
@@ -400,6 +425,11 @@ def simulate_perspective(out_dir, preset: str = "10mm-5.9", grid=None, seed: int
     cam0 = perspective_camera(p, stage_xy_mm=(0.0, 0.0), focus_z_mm=focus_z,
                               image_size=image_size, **cam_kw)
     ch_seeds = s_chess.spawn(max(zhang_views, 0))
+    rng_board = np.random.default_rng(s_chess.spawn(1)[0])
+    lsd = float(overrides.get("chess_line_sd_um", BENCH["chess_line_sd_um"])) / 1000.0
+    bow = float(overrides.get("chess_bow_um", BENCH["chess_bow_um"])) / 1000.0
+    line_dev = (lsd * rng_board.standard_normal(board.cols + 2),
+                lsd * rng_board.standard_normal(board.rows + 2))
     from microcal.geometry import rodrigues
 
     for k in range(max(zhang_views, 0)):
@@ -415,7 +445,8 @@ def simulate_perspective(out_dir, preset: str = "10mm-5.9", grid=None, seed: int
         img, tr = render_target(cam0, board, R_world_target=Rb, t_world_target=tb,
                                 seed=np.random.default_rng(ch_seeds[k]), noise=noise,
                                 artefacts=artefacts, blur=blur, shading=shading,
-                                focus_z_mm=focus_z, optics=p, supersample=min(supersample, 4))
+                                focus_z_mm=focus_z, optics=p, supersample=min(supersample, 4),
+                                line_dev_mm=line_dev, bow_mm=bow)
         name = f"zhang_{k:02d}.png"
         write_image(out / name, img)
         images.append({"path": name, "role": "zhang", "target": board_name})
@@ -424,6 +455,7 @@ def simulate_perspective(out_dir, preset: str = "10mm-5.9", grid=None, seed: int
                              "board_pose": {"R_world_board": Rb.tolist(),
                                             "t_world_board": tb.tolist()},
                              "tilt_deg": math.degrees(mag),
+                             "corners_world_mm": tr["corners_world_mm"],
                              "artefacts": tr["artefacts"], "focus_z_mm": tr["focus_z_mm"]})
     manifest = {
         "kind": "perspective",
@@ -457,7 +489,9 @@ def simulate_perspective(out_dir, preset: str = "10mm-5.9", grid=None, seed: int
         "glass_nominal": {"ids": glass.ids.tolist(), "xyz": glass.xyz.tolist()},
         "glass_pose": {"R_world_target": R_glass.tolist(), "t_world_target": t_glass.tolist()},
         "chessboard": {"name": board_name, "cols": board.cols, "rows": board.rows,
-                       "square_mm": board.square_mm},
+                       "square_mm": board.square_mm, "bow_um": bow * 1000.0,
+                       "line_dev_um": [(line_dev[0] * 1000).tolist(), (line_dev[1] * 1000).tolist()],
+                       "corners_true_board_mm": _board_corners(board, line_dev, bow).tolist()},
         "images": truth_images,
     }
     write_json(out / "truth.json", truth)
