@@ -10,8 +10,27 @@ from scipy.spatial import cKDTree
 REAL = __import__("pathlib").Path(__file__).resolve().parents[3] / "shared" / "data" / "real"
 
 
+_CACHE: dict = {}
+
+
 def render(preset="10mm-5.9", target="stepped-field", seed=0, artefacts=False, noise=True, **kw):
-    """(image, truth) of ``target`` through the bench camera of ``preset``."""
+    """(image, truth, target) of ``target`` through the bench camera of ``preset``
+    (named targets are cached per process: tests share images)."""
+    key = None
+    if isinstance(target, str):
+        key = (preset, target, seed, artefacts, noise, tuple(sorted((k, str(v)) for k, v in kw.items())))
+        if key in _CACHE:
+            img, truth, tg = _CACHE[key]
+            return img.copy(), truth, tg
+    out = _render(preset, target, seed, artefacts, noise, **kw)
+    if key is not None:
+        if len(_CACHE) > 8:
+            _CACHE.clear()
+        _CACHE[key] = out
+    return out[0].copy(), out[1], out[2]
+
+
+def _render(preset, target, seed, artefacts, noise, **kw):
     sim = pytest.importorskip("microcal.simulate.scenes")
     from microcal.targets import load_target
 

@@ -176,7 +176,7 @@ def test_knn_filter_rejects_clutter_and_keeps_the_lattice():
 
 
 def test_markerset_json_round_trip_and_centre_note():
-    img, truth, tg = render("10mm-2.4", "stepped-field", seed=51, image_size=(1024, 1024))
+    img, truth, tg = render("10mm-2.4", "stepped-field", seed=11, image_size=(1024, 1024))
     ms = detect_markers(img, tg, path="x.png")
     d = json.loads(json.dumps(ms.to_dict()))
     assert set(d["markers"][0]) >= {"u", "v", "kind", "area_px", "axes_px", "angle_deg"}
