@@ -91,7 +91,10 @@ def test_plots_arrays(result):
     assert len(e["focus_um"]) == len(e["esw_px"]) and e["dof_band_um"][0] < e["best_focus_um"] < e["dof_band_um"][1]
 
 
-def test_cli_measure_json_and_calibrate(quick_set, tmp_path):
+def test_cli_measure_json_and_calibrate(quick_set, result, tmp_path, monkeypatch):
+    import microcal.calibrate.telecentric as ct
+    from microcal.calibrate.telecentric import TelecentricSystem
+
     app = typer.Typer()
     register(app)
 
@@ -100,16 +103,22 @@ def test_cli_measure_json_and_calibrate(quick_set, tmp_path):
         pass
 
     run = CliRunner()
+    # calibrate: the CLI writes what calibrate_system returns (the module fixture already ran it once)
+    done = TelecentricSystem.from_dict(result["system"])
+    monkeypatch.setattr(ct, "calibrate_system", lambda ds, progress=None, steps=None: done)
     r = run.invoke(app, ["telecentric", "calibrate", str(quick_set), "--out", str(tmp_path / "system.json")])
     assert r.exit_code == 0, r.output
+    monkeypatch.undo()
     sysd = read_json(tmp_path / "system.json")
     assert sysd["cameras"]["1"]["model"] == "telecentric" and "J2" in sysd["jacobians"]
+    assert np.allclose(sysd["jacobians"]["J2"], result["system"]["jacobians"]["J2"])
     r = run.invoke(app, ["telecentric", "measure", str(quick_set), "--system", str(tmp_path / "system.json"), "--json"])
     assert r.exit_code == 0, r.output
     obj = json.loads(r.stdout)
     assert len(obj["vectors"]) == 8
-    for v in obj["vectors"]:
+    for v, ref in zip(obj["vectors"], result["measure"]["vectors"]):
         assert {"measured_um", "true_um", "e_l_um", "e_psi_deg"} <= set(v)
+        assert np.allclose(v["measured_um"], ref["measured_um"])
     r = run.invoke(app, ["telecentric", "offset", str(quick_set), "--json"])
     assert r.exit_code == 0 and "offset" in json.loads(r.stdout)
     r = run.invoke(app, ["telecentric", "autofocus", str(quick_set), "--json"])
@@ -117,6 +126,9 @@ def test_cli_measure_json_and_calibrate(quick_set, tmp_path):
     af = json.loads(r.stdout)
     t = read_json(quick_set / "truth.json")
     assert abs(af["best_focus_um"] - t["best_focus_um"]["one_ball_camera_1"]) < 15.0
+    # a user error is an exception from microcal.errors (main() turns it into one line)
+    r = run.invoke(app, ["telecentric", "dof", str(tmp_path / "nowhere"), "--json"])
+    assert r.exit_code != 0 and "dataset folder not found" in str(r.exception)
 
 
 def test_same_seed_identical_files(quick_set, tmp_path):

@@ -532,13 +532,27 @@ def two_ball_centre(
                 c, co = c2, c
             else:
                 co = c2
+    # trust the other ball's mode only if its circle is well supported (a strongly
+    # defocused ball may give Canny too few points; its mode is then noise)
+    tol = max(0.01 * ro, 6.0 / np.min(np.abs(np.diag(K))))
+    on_self = select(c, r, None, None)
+    sup = (np.abs(np.linalg.norm(q - co, axis=1) - ro) < tol) & ~on_self
+    if sup.sum() < 0.1 * 2 * np.pi * ro * float(np.min(np.abs(np.diag(K)))):
+        co = None
     on = select(c, r, co, ro)
     if on.sum() < 30:
         raise DetectionError(f"{name}: only {int(on.sum())} outline points found on the ball in focus")
-    cc, rr, fun = _circle_fit(q[on])
-    s = 1.4826 * np.median(np.abs(fun)) + 1e-12
-    keep = np.abs(fun) < 4 * s
-    idx = np.nonzero(on)[0][keep]
+    # edge profiles disturbed by the other ball's blurred shadow: off in contrast or width
+    a_med = np.median(pts.contrast[on])
+    s_med = np.median(pts.sigma_px[on])
+    on &= (np.abs(pts.contrast / a_med - 1) < 0.1) & (pts.sigma_px < 1.3 * s_med)
+    if on.sum() < 30:
+        raise DetectionError(f"{name}: only {int(on.sum())} clean outline points found on the ball in focus")
+    idx = np.nonzero(on)[0]
+    for _ in range(2):
+        cc, rr, fun = _circle_fit(q[idx])
+        s = 1.4826 * np.median(np.abs(fun)) + 1e-12
+        idx = idx[np.abs(fun) < 4 * s]
     cc, rr, fun = _circle_fit(q[idx])
     centre_px = K @ cc
     info = {"n_points": int(len(idx)), "rms_um": float(np.sqrt(np.mean(fun**2))), "radius_um": rr, "sigma_px": float(np.median(pts.sigma_px[idx]))}
