@@ -172,13 +172,12 @@ def main():
     print(f"{'step':52s} {'time s':>8s}")
     for k, v in times.items():
         print(f"{k:52s} {v:8.3f}")
-    best_ours = min(r[4] for r in rows if r[0].startswith("ours"))
-    disc = [r for r in rows if r[0] == "discorpy (own estimate)"][0][4]
-    best_ours_A = min(r[1] for r in rows if r[0].startswith("ours"))
-    discA = [r for r in rows if r[0] == "discorpy (own estimate)"][0][1]
+    disc = [r for r in rows if r[0] == "discorpy (own estimate)"][0]
     print()
-    print(f"straightness rms ratio ours/discorpy: {best_ours / disc:.3f} on our set, {best_ours_A / discA:.3f} on discorpy's set"
-          " (<= 1: ours corrects at least as well)")
+    for r in rows:
+        if r[0].startswith("ours"):
+            print(f"straightness rms ratio {r[0]} / discorpy: {r[4] / disc[4]:.3f} on our set, "
+                  f"{r[1] / disc[1]:.3f} on discorpy's set (<= 1: at least as good)")
     return 0
 
 
