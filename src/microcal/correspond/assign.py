@@ -586,7 +586,6 @@ def _global_check(xyz, uv, tol_px, with_z):
     for _ in range(10):
         sol, *_ = np.linalg.lstsq(D[keep], uv[keep], rcond=None)
         r = np.linalg.norm(D @ sol - uv, axis=1)
-        new = r <= tol_px
         worst = np.argmax(np.where(keep, r, -1))
         if r[worst] <= tol_px:
             break
@@ -750,7 +749,7 @@ def assign_stepped_field(markers, target, precorrection=None, *, up_direction=No
         lat = lattice if lattice is not None else grow_lattice(uvc[dots], tol=tol)
     except CorrespondenceError as exc:
         raise CorrespondenceError(f"{name}: {exc}") from None
-    sel = np.nonzero(target.kind == target.kind)[0]
+    sel = np.arange(len(target.ids))
     nat_t, G, xy0, steps = _native(target, sel)
     # orientation: +Y from triangle -> cross / square
     tri = np.nonzero(kind == "triangle")[0]
