@@ -393,9 +393,10 @@ class BundleResult:
         return out
 
 
-def _lm(fun, jac, x0, *, max_nfev, ftol, xtol, gtol):
-    """Levenberg-Marquardt on the normal equations (sparse J^T J, Jacobian-
-    scaled damping as scipy's ``x_scale="jac"``), Nielsen's damping update.
+def _lm(fun, normal, x0, *, max_nfev, ftol, xtol, gtol):
+    """Levenberg-Marquardt on the normal equations ``normal(x, r) -> (J^T J,
+    J^T r)`` (dense array or sparse CSC), Jacobian-scaled damping as scipy's
+    ``x_scale="jac"``, Nielsen's damping update.
 
     Returns a namespace like scipy's OptimizeResult.
     """
@@ -404,7 +405,7 @@ def _lm(fun, jac, x0, *, max_nfev, ftol, xtol, gtol):
     x = np.array(x0, float)
     r = fun(x)
     cost = 0.5 * float(r @ r)
-    J = sp.csr_matrix(jac(x))
+    A, g = normal(x, r)
     nfev, njev = 1, 1
     lam = None
     nu = 2.0
@@ -412,9 +413,7 @@ def _lm(fun, jac, x0, *, max_nfev, ftol, xtol, gtol):
     status, message = 0, "maximum number of function evaluations exceeded"
     n = x.size
     while nfev < max_nfev:
-        big = n > 300
-        A = (J.T @ J).tocsc() if big else (J.T @ J).toarray()
-        g = J.T @ r
+        big = sp.issparse(A)
         d2 = np.clip(A.diagonal(), 1e-300, None)
         D2 = d2 if D2 is None else np.maximum(D2, d2)
         if np.max(np.abs(g) / np.sqrt(D2)) < gtol * max(np.sqrt(2 * cost), 1e-300):
@@ -454,7 +453,7 @@ def _lm(fun, jac, x0, *, max_nfev, ftol, xtol, gtol):
         xn = np.sqrt(np.sum(D2 * x**2))
         dcost = cost - cost_new
         x, r, cost = x_new, r_new, cost_new
-        J = sp.csr_matrix(jac(x))
+        A, g = normal(x, r)
         njev += 1
         lam *= max(1.0 / 3.0, 1 - (2 * rho - 1) ** 3)
         nu = 2.0
@@ -639,6 +638,35 @@ def solve_bundle(
             v = np.concatenate([v, np.full(n_prior, prior_weight)])
         return sp.coo_matrix((v, (J_rows, J_cols)), shape=(m_rows, n_free)).tocsr()
 
+    dense_normal = (not refine_pts) and n_free <= 300
+    if dense_normal:
+        # without field points every observation of image j has the same
+        # column pattern: J^T J = sum_j scatter(V_j^T V_j), V_j (2 n_j, 20)
+        groups = []
+        for j in np.unique(obs.img):
+            rows_j = np.flatnonzero(obs.img == j)
+            cj = fcols[rows_j[0]]
+            kj = cj >= 0
+            groups.append((rows_j, np.flatnonzero(kj), cj[kj]))
+
+    def normal(xf, r):
+        """J^T J and J^T r: per-image blocks (small products) when there are
+        no field points, else the sparse product."""
+        if not dense_normal:
+            Js = jac_sparse(xf)
+            return (Js.T @ Js).tocsc(), Js.T @ r
+        _, _, _, J = _eval(xf)
+        vals = np.concatenate([J["intrinsics"], J["distortion"], J["pose"]], axis=2) \
+            * w[:, None, None]
+        rr2 = r[: 2 * n].reshape(n, 2)
+        N = np.zeros((n_free, n_free))
+        gg = np.zeros(n_free)
+        for rows_j, kidx, cj in groups:
+            V = vals[rows_j][:, :, kidx].reshape(-1, len(kidx))
+            N[np.ix_(cj, cj)] += V.T @ V
+            gg[cj] += V.T @ rr2[rows_j].ravel()
+        return N, gg
+
     xf0 = layout.to_free(x0)
     if solver == "trf":
         res = least_squares(
@@ -646,8 +674,7 @@ def solve_bundle(
             ftol=ftol, xtol=xtol, gtol=gtol, tr_solver="exact" if use_dense else "lsmr",
         )
     elif solver == "lm":
-        res = _lm(fun, lambda xf: jac_sparse(xf), xf0, max_nfev=max_nfev, ftol=ftol,
-                  xtol=xtol, gtol=gtol)
+        res = _lm(fun, normal, xf0, max_nfev=max_nfev, ftol=ftol, xtol=xtol, gtol=gtol)
     else:
         raise InputError(f"solver: expected 'lm' or 'trf', got {solver!r}")
     elapsed = time.perf_counter() - t0

@@ -1,0 +1,331 @@
+"""Normal-case calibration bench (H Tables 2-3, Figs. 8-10) on the simulator's
+lens presets, peer runs against OpenCV (and mrcal if installed), and the real
+chessboard / dot-grid photographs.
+
+Run:  PYTHONPATH=src python bench/bench_calibrate.py [--quick] [--sections a,b,...]
+
+Sections: table (H Tables 2/3 for 10/16/25 mm), lens (H Fig. 10), peer
+(our mc vs cv2.calibrateCamera and mrcal, same correspondences), real
+(OpenCV chessboard and BoofCV dot grids).  Simulated datasets are written
+once to $MICROCAL_BENCH_DIR (default /tmp/microcal_bench) with their
+correspondences (detection + correspondence stages) beside them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import glob
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "src"))
+
+from microcal.calibrate.methods import CalibrationResult, as_views, calibrate, detect_chessboard  # noqa: E402
+from microcal.measure.evaluate import evaluate_reconstruction  # noqa: E402
+from microcal.pipeline.perspective import (calibrate_dataset, calibration_views,  # noqa: E402
+                                           evaluate_dataset, evaluation_views, load_camera)
+
+BENCH_DIR = Path(os.environ.get("MICROCAL_BENCH_DIR", "/tmp/microcal_bench"))
+PRESETS = ["10mm-5.9", "16mm-10.1", "25mm-16.2"]
+REAL = ROOT.parent / "shared" / "data" / "real"
+if not REAL.exists():
+    REAL = Path("/work/shared/data/real")
+H_TABLE2 = {  # H Table 2/3: epsilon_recon (um) and (xy, z) for the best spacers
+    "mcco": {"10mm-5.9": (2.27, 1.4, 1.8), "16mm-10.1": (15.3, 6.0, 13.5), "25mm-16.2": (15.0, 4.2, 13.9)},
+    "mc": {"10mm-5.9": (14.0, 6.4, 11.9), "16mm-10.1": (15.5, 6.4, 13.2), "25mm-16.2": (20.6, 2.2, 20.4)},
+    "sc": {"10mm-5.9": (203.0, 184.0, 85.0), "16mm-10.1": (416.6, 285.5, 303.2), "25mm-16.2": (765.5, 688.6, 334.1)},
+    "sc2d": {"10mm-5.9": (1172.3, 406.3, 1098.9), "16mm-10.1": (1260.5, 583.5, 1116.5), "25mm-16.2": (1580.5, 1163.6, 1067.3)},
+    "zhang": {"10mm-5.9": (221.2, 209.7, 57.2), "16mm-10.1": (1398.1, 1396.2, 56.4), "25mm-16.2": (6477.1, 6451.0, 459.2)},
+}
+
+
+def dataset(preset: str, seed: int = 1, quick: bool = False) -> tuple[Path, dict]:
+    """The simulated dataset of a preset and its correspondences (cached)."""
+    from microcal.pipeline.correspond import correspond_dataset
+    from microcal.simulate.scenes import simulate_perspective
+
+    d = BENCH_DIR / f"{preset}_s{seed}{'_quick' if quick else ''}"
+    cj = Path(str(d) + ".corr.json")
+    if not (d / "dataset.json").exists():
+        t = time.perf_counter()
+        print(f"  simulating {preset} (seed {seed}) into {d} ...", file=sys.stderr, flush=True)
+        simulate_perspective(d, preset, seed=seed, quick=quick)
+        print(f"  ... {time.perf_counter() - t:.0f} s", file=sys.stderr, flush=True)
+    if not cj.exists():
+        corr = correspond_dataset(d)
+        cj.write_text(json.dumps(corr))
+    return d, json.loads(cj.read_text())
+
+
+def truth_K(d: Path) -> np.ndarray:
+    tr = json.loads((d / "truth.json").read_text())
+    return np.array(tr["images"][0]["camera"]["K"])
+
+
+def run(d, corr, method, lens="k1-k2", **kw):
+    t = time.perf_counter()
+    cam = calibrate_dataset(d, method, lens, correspondences=corr, **kw)
+    t_cal = time.perf_counter() - t
+    ev = evaluate_dataset(d, cam, correspondences=corr)
+    return cam, ev, t_cal
+
+
+def _row(name, cam, ev, t, Kt=None, h=None):
+    e = ev["recon_error_um"]
+    K = cam["K"]
+    s = (f"{name:<22s} {cam['repro_error_px']['rms']:8.3f} {e['mean']:8.2f} {e['rms']:8.2f} "
+         f"{e['xy']:7.2f} {e['z']:7.2f} {ev['predicted_um']['rms_um']:8.2f} {K[0][0]:9.1f}")
+    if Kt is not None:
+        sd = cam.get("std", {}).get("cx")
+        dev = (K[0][0] - Kt[0, 0]) / sd if sd else float("nan")
+        s += f" {dev:7.1f}"
+    s += f" {t:6.2f}"
+    if h:
+        s += f"   H: {h[0]:7.2f} ({h[1]}, {h[2]})"
+    return s
+
+
+HEADER = (f"{'method':<22s} {'repro':>8s} {'recMean':>8s} {'recRMS':>8s} {'xy':>7s} {'z':>7s} "
+          f"{'predRMS':>8s} {'cx':>9s} {'dcx/sd':>7s} {'t_s':>6s}")
+
+
+def section_table(quick=False):
+    print("\n== H Table 2/3: epsilon_recon (um) of the glass field, epsilon_repro (px) of the calibration ==")
+    print("   repro: RMS px; recMean/recRMS: mean / RMS distance (um); xy, z: RMS components (um);")
+    print("   predRMS: reconstruction RMS predicted from the covariance + image noise; dcx/sd: (cx - true) / std")
+    results = {}
+    for p in (PRESETS[:1] if quick else PRESETS):
+        d, corr = dataset(p, quick=quick)
+        Kt = truth_K(d)
+        print(f"\n-- {p}: true cx {Kt[0, 0]:.1f}, hx {Kt[0, 2]:.1f}, hy {Kt[1, 2]:.1f}")
+        print(HEADER)
+        for name, m, kw in [("MCCo", "mcco", {}), ("MCCo conic", "mcco", {"conic": True}),
+                            ("MCCo stage", "mcco", {"use_stage": True}),
+                            ("MCCo-joint", "mcco-joint", {}), ("MC", "mc", {}),
+                            ("MC stage", "mc", {"use_stage": True}), ("SC", "sc", {}),
+                            ("SC2D", "sc2d", {}), ("Zhang", "zhang", {})]:
+            try:
+                cam, ev, t = run(d, corr, m, **kw)
+            except Exception as exc:  # report, keep going
+                print(f"{name:<22s} failed: {exc}")
+                continue
+            results[(p, name)] = (cam, ev)
+            h = H_TABLE2.get(m, {}).get(p) if not kw else None
+            print(_row(name, cam, ev, t, Kt, h))
+        r = {n: results[(p, n)][1]["recon_error_um"]["rms"] for n in ("MCCo", "MC", "SC", "Zhang")
+             if (p, n) in results}
+        if len(r) == 4:
+            order = r["MCCo"] < r["MC"] < r["SC"] < r["Zhang"]
+            print(f"   ordering MCCo < MC < SC < Zhang: {order} "
+                  f"({r['MCCo']:.2f} < {r['MC']:.2f} < {r['SC']:.2f} < {r['Zhang']:.2f}); "
+                  f"Zhang / MCCo = {r['Zhang'] / r['MCCo']:.1f} (target >= 20)")
+        if (p, "MCCo") in results:
+            cam = results[(p, "MCCo")][0]
+            K = np.array(cam["K"])
+            std = cam["std"]
+            devs = {n: (v - t) / std[n] for n, v, t in (("cx", K[0, 0], Kt[0, 0]), ("cy", K[1, 1], Kt[1, 1]),
+                                                       ("hx", K[0, 2], Kt[0, 2]), ("hy", K[1, 2], Kt[1, 2]))}
+            print("   MCCo intrinsics - truth in std: " + ", ".join(f"{k} {v:+.1f}" for k, v in devs.items())
+                  + f" (within 3 sd: {all(abs(v) <= 3 for v in devs.values())})")
+        if (p, "SC") in results and (p, "MCCo") in results:
+            sc = results[(p, "SC")]
+            print(f"   SC: repro {sc[0]['repro_error_px']['rms']:.3f} px, recon {sc[1]['recon_error_um']['rms']:.2f} um "
+                  "(H Figs. 8-9: small repro, large recon)")
+    return results
+
+
+def section_lens(quick=False):
+    print("\n== H Fig. 10: lens models, 10 mm / 5.9 mm, MC and MCCo ==")
+    d, corr = dataset("10mm-5.9", quick=quick)
+    print(f"{'lens':<14s} {'MC repro':>9s} {'MC recon':>9s} {'MCCo repro':>11s} {'MCCo recon':>11s}")
+    for lens in ["none", "k1", "k1-k2", "k1-k3", "k1-k4", "k1-k4-t1-t2"]:
+        row = [lens]
+        for m in ("mc", "mcco"):
+            try:
+                cam, ev, _ = run(d, corr, m, lens)
+                row += [cam["repro_error_px"]["rms"], ev["recon_error_um"]["rms"]]
+            except Exception as exc:
+                row += [float("nan"), float("nan")]
+                print(f"  {lens} {m}: {exc}", file=sys.stderr)
+        print(f"{row[0]:<14s} {row[1]:9.3f} {row[2]:9.2f} {row[3]:11.3f} {row[4]:11.2f}")
+
+
+def _cv_result(K, dist, rvecs, tvecs, views, size):
+    import cv2
+
+    Rs = [cv2.Rodrigues(r)[0] for r in rvecs]
+    Cs = [-R.T @ np.asarray(t).ravel() for R, t in zip(Rs, tvecs)]
+    d = np.asarray(dist).ravel()
+    return CalibrationResult("opencv", "opencv", size, K, (d[0], d[1], d[4]), (d[2], d[3]), Rs, Cs,
+                             [v.path for v in views], {}, [0.0] * len(views),
+                             stage_xy_mm=[tuple(v.stage_xy_mm) for v in views])
+
+
+def section_peer(quick=False):
+    import cv2
+
+    print("\n== Peer run: same correspondences (10 mm / 5.9 mm, 9 images), lens k1,k2,p1,p2,k3 ==")
+    d, corr = dataset("10mm-5.9", quick=quick)
+    cal = calibration_views(d, corr)
+    views = as_views(cal)
+    ev_views = evaluation_views(d, corr)
+    from microcal.io import load_dataset
+
+    ds = load_dataset(d)
+    gt = ds.target_of(ds.by_role("evaluation")[0])
+    size = ds.image_size
+    n_obs = sum(len(v.ids) for v in views)
+    print(f"  {len(views)} images, {n_obs} observations ({n_obs / len(views):.0f} per image)")
+    # ours (start from DLT, as OpenCV is started from the same K guess)
+    start = calibrate(views, "dlt", "none", size)
+    reps = 3
+    t_ours = []
+    for _ in range(reps):
+        t = time.perf_counter()
+        ours = calibrate(views, "mc", "opencv", size)
+        t_ours.append(time.perf_counter() - t)
+    e_ours = evaluate_reconstruction(ours, ev_views, gt.ids, gt.xyz, predict=False)
+    # OpenCV: non-planar points need CALIB_USE_INTRINSIC_GUESS
+    objp = [v.xyz.astype(np.float32) for v in views]
+    imgp = [v.uv.astype(np.float32).reshape(-1, 1, 2) for v in views]
+    K0 = start.K.copy()
+    K0[0, 1] = 0.0  # OpenCV has no skew
+    t_cv = []
+    for _ in range(reps):
+        t = time.perf_counter()
+        rms, K, dist, rv, tv = cv2.calibrateCamera(objp, imgp, tuple(size), K0.copy(), np.zeros(5),
+                                                   flags=cv2.CALIB_USE_INTRINSIC_GUESS)
+        t_cv.append(time.perf_counter() - t)
+    cvres = _cv_result(K, dist, rv, tv, views, size)
+    e_cv = evaluate_reconstruction(cvres, ev_views, gt.ids, gt.xyz, predict=False)
+    print(f"{'solver':<28s} {'repro rms':>9s} {'recon rms':>9s} {'cx':>9s} {'time s':>8s}")
+    print(f"{'microcal mc (LM, sparse)':<28s} {ours.repro_error_px['rms']:9.4f} "
+          f"{e_ours['recon_error_um']['rms']:9.3f} {ours.K[0, 0]:9.2f} {min(t_ours):8.3f}")
+    print(f"{'cv2.calibrateCamera':<28s} {rms:9.4f} {e_cv['recon_error_um']['rms']:9.3f} {K[0, 0]:9.2f} "
+          f"{min(t_cv):8.3f}")
+    print(f"  time ratio microcal / OpenCV = {min(t_ours) / min(t_cv):.2f} (target <= 2; includes our DLT start "
+          "and covariance, OpenCV was handed the start K)")
+    # scipy trf with the same analytic Jacobian, from the same start as our LM
+    from microcal.calibrate.bundle import solve_bundle
+    from microcal.calibrate.methods import _initial_state
+
+    b = ours.bundle
+    x0 = b.layout.pack(_initial_state(views, "opencv", size))
+    for solver in ("lm", "trf"):
+        t = time.perf_counter()
+        rb = solve_bundle(b.layout, x0, _obs_of(ours, views), solver=solver)
+        print(f"  solve_bundle solver={solver}: {time.perf_counter() - t:.3f} s, {rb.nfev} evaluations, "
+              f"rms {rb.rms_px:.4f} px, {rb.message}")
+    # mrcal
+    try:
+        sys.path.append("/usr/lib/python3/dist-packages")
+        import mrcal  # noqa: F401
+
+        print(f"  mrcal {getattr(mrcal, '__version__', '?')} importable: surveyed-points solve not wired in this bench")
+    except Exception as exc:
+        print(f"  mrcal: not available here ({type(exc).__name__}: {exc})")
+
+
+def _obs_of(res, views):
+    from microcal.calibrate.methods import _make_obs
+
+    return _make_obs(views)[1]
+
+
+def section_real():
+    import cv2
+
+    print("\n== Real photographs ==")
+    files = sorted(glob.glob(str(REAL / "opencv-chessboard" / "left*.jpg")))
+    if not files:
+        print("  opencv-chessboard not found; skipped")
+        return
+    imgs = [cv2.imread(f, cv2.IMREAD_GRAYSCALE) for f in files]
+    views = detect_chessboard(imgs, (9, 6), 1.0, paths=[Path(f).name for f in files])
+    objp = [v.xyz.astype(np.float32) for v in views]
+    imgp = [v.uv.astype(np.float32) for v in views]
+    t = time.perf_counter()
+    rms, K, dist, _, _ = cv2.calibrateCamera(objp, imgp, (640, 480), None, None)
+    t_cv = time.perf_counter() - t
+    t = time.perf_counter()
+    mc = calibrate(views, "mc", "opencv", (640, 480))
+    t_mc = time.perf_counter() - t
+    rel = max(abs(mc.K[0, 0] / K[0, 0] - 1), abs(mc.K[1, 1] / K[1, 1] - 1), abs(mc.K[0, 2] / K[0, 2] - 1),
+              abs(mc.K[1, 2] / K[1, 2] - 1))
+    print(f"  chessboard ({len(views)} views): OpenCV cx {K[0, 0]:.4f} cy {K[1, 1]:.4f} hx {K[0, 2]:.4f} "
+          f"hy {K[1, 2]:.4f} rms {rms:.5f} ({t_cv:.3f} s)")
+    print(f"  microcal mc (opencv lens): cx {mc.K[0, 0]:.4f} cy {mc.K[1, 1]:.4f} hx {mc.K[0, 2]:.4f} "
+          f"hy {mc.K[1, 2]:.4f} rms {mc.repro_error_px['rms']:.5f} ({t_mc:.3f} s)")
+    print(f"  max relative intrinsics difference {rel * 100:.2e} % (target 0.05 %), "
+          f"rms difference {abs(mc.repro_error_px['rms'] - rms):.2e} px (target 0.001)")
+    z = calibrate(views, "zhang", "opencv", (640, 480))
+    ref = {"f": 535.9157, "cx": 342.2832, "cy": 235.5708}
+    print(f"  zhang (FIX_ASPECT_RATIO): f {z.K[0, 0]:.4f} hx {z.K[0, 2]:.4f} hy {z.K[1, 2]:.4f}; "
+          f"left_intrinsics.yml f {ref['f']} hx {ref['cx']} hy {ref['cy']}: differences "
+          f"{z.K[0, 0] - ref['f']:+.3f}, {z.K[0, 2] - ref['cx']:+.3f}, {z.K[1, 2] - ref['cy']:+.3f} px (target 0.5)")
+    for name in ("boofcv-circle-regular", "boofcv-circle-hexagonal"):
+        folder = REAL / name
+        try:
+            from microcal.pipeline.correspond import correspond_dataset  # noqa: F401
+
+            res = _dot_grid(folder)
+        except Exception as exc:
+            print(f"  {name}: not calibrated ({type(exc).__name__}: {exc})")
+            continue
+        print(f"  {name}: {len(res.paths)} views, repro rms {res.repro_error_px['rms']:.3f} px, "
+              f"cx {res.K[0, 0]:.1f} cy {res.K[1, 1]:.1f} hx {res.K[0, 2]:.1f} hy {res.K[1, 2]:.1f}")
+        for p, r in zip(res.paths, res.per_image_rms_px):
+            print(f"      {p}: rms {r:.3f} px")
+
+
+def _dot_grid(folder: Path) -> CalibrationResult:
+    """Dot-grid views through the detection + correspondence stages."""
+    from microcal.detect.markers import detect_markers
+    from microcal.io import read_image
+    from microcal.pipeline.correspond import correspond_markers
+    from microcal.targets import load_target
+
+    target = load_target(folder / "calibration_target.yaml")
+    views = []
+    for f in sorted(glob.glob(str(folder / "image*.jpg"))):
+        img = read_image(f)
+        try:
+            ms = detect_markers(img, target, path=Path(f).name)
+            corr, _ = correspond_markers(ms, target, (img.shape[1], img.shape[0]))
+        except Exception as exc:
+            print(f"      {Path(f).name}: skipped ({exc})", file=sys.stderr)
+            continue
+        d = corr.to_dict()
+        d["path"] = Path(f).name
+        views.append(d)
+    if len(views) < 3:
+        raise RuntimeError(f"only {len(views)} views assigned")
+    return calibrate(views, "mc", "k1-k2-t1-t2", (img.shape[1], img.shape[0]))
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--sections", default="table,lens,peer,real")
+    a = ap.parse_args()
+    secs = a.sections.split(",")
+    t0 = time.perf_counter()
+    if "table" in secs:
+        section_table(a.quick)
+    if "lens" in secs:
+        section_lens(a.quick)
+    if "peer" in secs:
+        section_peer(a.quick)
+    if "real" in secs:
+        section_real()
+    print(f"\nbench total {time.perf_counter() - t0:.0f} s")
+
+
+if __name__ == "__main__":
+    main()
