@@ -80,9 +80,9 @@ def test_hexagonal_every_dot_assigned(hexagonal):
         assert np.sqrt(np.mean(r ** 2)) < 0.5 and r.max() < 0.1 * _spacing_px(c), name
 
 
-@pytest.mark.xfail(strict=False, reason="measured max homography residual 0.52-0.73 px in 6 views, "
-                   "1.085 px for one dot of image07.jpg; target < 1 px")
 def test_hexagonal_homography_below_1px(hexagonal):
+    """Issue 5: every dot right, checked by a homography fit whose residual stays below 1 px
+    (after one straightness pre-correction shared by the 7 views; measured 0.54-0.74 px)."""
     T, views, pc = hexagonal
     worst = max(homography_residual_px(c.xyz[:, :2], pc.apply(c.uv)).max() for _, _, c in views)
     assert worst < 1.0
@@ -99,7 +99,7 @@ def test_regular_every_dot_assigned(regular):
         assert np.sqrt(np.mean(r ** 2)) < 1.0 and r.max() < 0.1 * _spacing_px(c), name
 
 
-@pytest.mark.xfail(strict=False, reason="measured max homography residual 0.64-1.27 px on the 1.5 cm dots "
+@pytest.mark.xfail(strict=False, reason="measured max homography residual 0.76-1.46 px (rms 0.28-0.59) on the 1.5 cm dots "
                    "(ellipse-centre perspective bias, not radial distortion); target < 1 px")
 def test_regular_homography_below_1px(regular):
     T, views, pc = regular
