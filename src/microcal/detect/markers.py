@@ -218,7 +218,7 @@ DEFAULTS = {
     "angle_tol_deg": 10.0,     # H: +-10 deg
     "ratio_tol": 0.2,          # H: +-0.2
     "min_pairs": 2,            # H: at least two pairs of neighbour vectors at the model angle
-    "min_markers": None,       # too few -> next scale; default 30 (3D, H Sec. 4) / 12 (2D)
+    "min_markers": None,       # too few -> next scale; default 30 (3D, H Sec. 4) / 12 (2D), at most half the view's
     "max_eccentricity": 0.9,
     "min_area_px": 10.0,
     "blur_px": 1.5,
@@ -323,6 +323,7 @@ def knn_filter(
     use_rel_v: bool = False,
     candidates: np.ndarray | None = None,
     grow: bool = True,
+    seeds: np.ndarray | None = None,
 ) -> np.ndarray:
     """The k-nearest-neighbour geometric filter of H Eqs. 9-14, from a layout model.
 
@@ -350,6 +351,10 @@ def knn_filter(
         have one accepted first-shell neighbour whose own accepted
         first-shell vectors make a model angle (or 180 deg) with theirs
         (H's "two pairs" cannot hold where the view cuts the lattice).
+    seeds : (N,) bool, optional
+        Points accepted a priori as growth seeds (the special markers, which
+        take lattice places); they are not returned as accepted unless they
+        are also candidates.
 
     Returns
     -------
@@ -382,7 +387,11 @@ def knn_filter(
         if good.sum() >= min_pairs:
             ok[i] = True
     if grow:
+        if seeds is not None:
+            ok = ok | seeds
         ok = _grow(uv, ok, d, idx, angs, unit_px, angle_tol_deg, ratio_tol, test)
+        if seeds is not None:
+            ok &= ~seeds | (candidates if candidates is not None else True)
     return ok
 
 
@@ -692,7 +701,7 @@ def _stepped_on_scale(full, reg_s, labels, scale, target, opts, model):
     ok = knn_filter(
         uv, model, k=opts["k_neighbours"], unit_px=unit_px, angle_tol_deg=opts["angle_tol_deg"],
         ratio_tol=opts["ratio_tol"], min_pairs=opts["min_pairs"], use_rel_v=opts["_use_rel_v"],
-        candidates=dotlike,
+        candidates=dotlike, seeds=out["kind"] != "",
     )
     out["kind"][ok] = "dot"
     return out
@@ -758,6 +767,20 @@ def _inside_image(uv, axes, angle_deg, image_shape):
     h, w = image_shape
     with np.errstate(invalid="ignore"):
         return (uv[:, 0] - hu >= -0.5) & (uv[:, 0] + hu <= w - 0.5) & (uv[:, 1] - hv >= -0.5) & (uv[:, 1] + hv <= h - 0.5)
+
+
+def _default_min_markers(target, px_per_mm, shape, is_glass):
+    """H Sec. 4: "at least 30 markers" (3D field; 12 for the glass field), but
+    no more than half of what the view can hold at the measured scale (small
+    sensor crops, large magnification), and at least 8."""
+    base = 12 if is_glass else 30
+    if not px_per_mm:
+        return base
+    xy = np.asarray(target.xyz)[:, :2]
+    ext = np.ptp(xy, axis=0) * px_per_mm  # field extent in px
+    area = min(shape[1], ext[0]) * min(shape[0], ext[1])
+    density = len(xy) / max(float(np.prod(np.ptp(xy, axis=0))), 1e-9) / px_per_mm**2
+    return int(max(8, min(base, 0.5 * density * area)))
 
 
 class _Fail(Exception):
@@ -829,8 +852,6 @@ def detect_markers(image, target="stepped-field", path: str | None = None, **opt
     dotsel = kinds == "dot"
     dot_mm = float(np.median(target.diameter[dotsel]))
     opts["_max_marker_ratio"] = 2.5 * float(np.max(target.diameter)) / float(np.min(target.diameter[dotsel]))
-    if opts["min_markers"] is None:
-        opts["min_markers"] = 12 if is_glass else 30
     k = int(opts["k_neighbours"])
     opts["_use_rel_v"] = (k <= 8) if opts["use_rel_v"] is None else bool(opts["use_rel_v"])
     if is_glass:
@@ -884,8 +905,11 @@ def detect_markers(image, target="stepped-field", path: str | None = None, **opt
             else:
                 res = _stepped_on_scale(full, reg_s, labels, s, target, opts, models)
             nm = int(np.sum(res["kind"] != ""))
-            if nm < opts["min_markers"]:
-                raise _Fail(f"only {nm} markers pass the geometric filter (need {opts['min_markers']})")
+            need = opts["min_markers"]
+            if need is None:
+                need = _default_min_markers(target, res.get("px_per_mm"), bright.shape, is_glass)
+            if nm < need:
+                raise _Fail(f"only {nm} markers pass the geometric filter (need {need})")
         except _Fail as e:
             reasons.append(f"scale {s}: {e}")
             timings[f"scale{s}_s"] = time.perf_counter() - t0
