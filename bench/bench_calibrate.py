@@ -222,14 +222,49 @@ def section_peer(quick=False):
         rb = solve_bundle(b.layout, x0, _obs_of(ours, views), solver=solver)
         print(f"  solve_bundle solver={solver}: {time.perf_counter() - t:.3f} s, {rb.nfev} evaluations, "
               f"rms {rb.rms_px:.4f} px, {rb.message}")
-    # mrcal
-    try:
-        sys.path.append("/usr/lib/python3/dist-packages")
-        import mrcal  # noqa: F401
+    # mrcal (Debian's python3-mrcal, built for the system python and its numpy)
+    _mrcal_peer(views, ev_views, gt, size, start, min(t_cv))
 
-        print(f"  mrcal {getattr(mrcal, '__version__', '?')} importable: surveyed-points solve not wired in this bench")
-    except Exception as exc:
-        print(f"  mrcal: not available here ({type(exc).__name__}: {exc})")
+
+def _mrcal_peer(views, ev_views, gt, size, start, t_cv):
+    import subprocess
+    import tempfile
+
+    import cv2
+
+    syspy = "/usr/bin/python3"
+    chk = subprocess.run([syspy, "-c", "import mrcal"], capture_output=True, text=True)
+    if chk.returncode != 0:
+        print(f"  mrcal: not importable with {syspy} ({chk.stderr.strip().splitlines()[-1:]}); "
+              "install python3-mrcal (apt) to compare")
+        return
+    obs = _obs_of(None, views)
+    st = start.state()
+    rt0 = np.array([np.r_[r, -cv2.Rodrigues(r)[0] @ c] for r, c in zip(st.rvecs, st.C)])
+    with tempfile.TemporaryDirectory() as tmp:
+        npz = Path(tmp) / "in.npz"
+        np.savez(npz, uv=obs.uv, img=obs.img, pt=obs.pt, points=obs.points, K0=start.K,
+                 size=np.array(size), rt0=rt0)
+        out = Path(tmp) / "out.json"
+        run = subprocess.run([syspy, str(ROOT / "bench" / "_mrcal_peer.py"), str(npz), str(out)],
+                             capture_output=True, text=True)
+        if run.returncode != 0:
+            print(f"  mrcal: solve failed ({run.stderr.strip().splitlines()[-1:]})")
+            return
+        res = json.loads(out.read_text())
+    q = res["intrinsics"]
+    K = np.array([[q[0], 0, q[2]], [0, q[1], q[3]], [0, 0, 1.0]])
+    dist = np.array([q[4], q[5], q[6], q[7], q[8]])
+    rts = np.array(res["rt"])
+    mr = _cv_result(K, dist, rts[:, :3], rts[:, 3:], views, size)
+    e = evaluate_reconstruction(mr, ev_views, gt.ids, gt.xyz, predict=False)
+    uvp = mr.state()
+    from microcal.calibrate.bundle import project_state
+
+    rr = project_state(uvp, obs.img, obs.points[obs.pt]) - obs.uv
+    rms = float(np.sqrt(np.mean(np.sum(rr**2, 1))))
+    print(f"{'mrcal ' + str(res['version']) + ' (surveyed)':<28s} {rms:9.4f} {e['recon_error_um']['rms']:9.3f} "
+          f"{K[0, 0]:9.2f} {res['time_s']:8.3f}   (ratio mrcal / OpenCV time {res['time_s'] / t_cv:.2f})")
 
 
 def _obs_of(res, views):

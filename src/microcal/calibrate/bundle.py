@@ -242,15 +242,20 @@ def project_state(
     G[:, :, 0] = AD[:, :, 0] / mz[:, None]
     G[:, :, 1] = AD[:, :, 1] / mz[:, None]
     G[:, :, 2] = -(AD[:, :, 0] * x[:, None] + AD[:, :, 1] * y[:, None]) / mz[:, None]
-    # d c / d w = -R [d]x Jr ; columns k: -R (d x Jr[:, k])
+    dm_dX = -(c[:, 2, None, None] * R + c[:, :, None] * R[:, 2:3, :])
+    Jpts = _bmm(G, dm_dX)  # = (G dm/dc) R
     JrI = Jr[img]
-    dc_dw = np.empty((n, 3, 3))
-    for kcol in range(3):
-        dc_dw[:, :, kcol] = -_bmv(R, np.cross(d, JrI[:, :, kcol]))
-    # dm = dm/dc dc + dm/da da + dm/db db with
-    # dm/dc V = -(c_z V + c V[2]), dm/da V = a_z V + a V[2]
-    dm_dw = -(c[:, 2, None, None] * dc_dw + c[:, :, None] * dc_dw[:, 2:3, :])
-    if np.any(rho):
+    if not np.any(rho):
+        # d uv/dw = (G dm/dc) (-R [d]x Jr) = -(Jpts [d]x) Jr, rows v [d]x = (v x d)
+        Jw = -_bmm(np.cross(Jpts, d[:, None, :]), JrI)
+    else:
+        # d c / d w = -R [d]x Jr ; columns k: -R (d x Jr[:, k])
+        dc_dw = np.empty((n, 3, 3))
+        for kcol in range(3):
+            dc_dw[:, :, kcol] = -_bmv(R, np.cross(d, JrI[:, :, kcol]))
+        # dm = dm/dc dc + dm/da da + dm/db db with
+        # dm/dc V = -(c_z V + c V[2]), dm/da V = a_z V + a V[2]
+        dm_dw = -(c[:, 2, None, None] * dc_dw + c[:, :, None] * dc_dw[:, 2:3, :])
         # per image: -R [e]x Jr for e = e1, e2, times rho
         e1 = np.array([1.0, 0.0, 0.0])
         e2 = np.array([0.0, 1.0, 0.0])
@@ -260,9 +265,8 @@ def project_state(
         db_dw = rho[:, None, None] * Rb[img]
         dm_dw += a[:, 2, None, None] * da_dw + a[:, :, None] * da_dw[:, 2:3, :]
         dm_dw += b[:, 2, None, None] * db_dw + b[:, :, None] * db_dw[:, 2:3, :]
-    dm_dX = -(c[:, 2, None, None] * R + c[:, :, None] * R[:, 2:3, :])
-    Jpts = _bmm(G, dm_dX)
-    Jpose = np.concatenate([_bmm(G, dm_dw), -Jpts], axis=2)
+        Jw = _bmm(G, dm_dw)
+    Jpose = np.concatenate([Jw, -Jpts], axis=2)
     return uv, {"intrinsics": Jint, "distortion": Jdist, "pose": Jpose, "points": Jpts}
 
 
