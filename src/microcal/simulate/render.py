@@ -61,6 +61,7 @@ __all__ = [
     "DEFAULTS",
     "Shape",
     "pixel_to_ideal",
+    "warm_ideal_cache",
     "outline_points",
     "outline_truth",
     "coverage_patch",
@@ -153,6 +154,45 @@ def pixel_to_ideal(camera, uv: np.ndarray, *, tol: float = 1e-13) -> np.ndarray:
             f"pixel_to_ideal: distortion inversion did not converge (residual {err:.3g}); "
             "the distortion folds inside the image")
     return np.stack([x, y], axis=-1)
+
+
+_IDEAL_CACHE: dict = {}
+
+
+def _camera_key(camera) -> tuple:
+    d = camera.distortion
+    return (float(camera.cx), float(camera.cy), float(camera.hx), float(camera.hy),
+            float(camera.s), d.convention, tuple(d.k), tuple(d.t), tuple(camera.image_size))
+
+
+def warm_ideal_cache(camera) -> None:
+    """Compute and keep (one camera at a time, ~67 MB for 2048 x 2048) the
+    ideal normalised coordinates of every pixel corner of ``camera``'s image,
+    so that later renders with the same intrinsics and distortion slice it
+    instead of inverting the distortion again."""
+    key = _camera_key(camera)
+    if key in _IDEAL_CACHE:
+        return
+    w, h = camera.image_size
+    out = np.empty((h + 1, w + 1, 2), dtype=np.float64)
+    u = np.arange(w + 1, dtype=np.float64) - 0.5
+    for r0 in range(0, h + 1, 256):
+        r1 = min(h + 1, r0 + 256)
+        U, V = np.meshgrid(u, np.arange(r0, r1, dtype=np.float64) - 0.5)
+        out[r0:r1] = pixel_to_ideal(camera, np.stack([U, V], axis=-1))
+    _IDEAL_CACHE.clear()
+    _IDEAL_CACHE[key] = out
+
+
+def _ideal_corners(camera, box: tuple[int, int, int, int]) -> np.ndarray:
+    """Ideal normalised coordinates of the pixel corners of box (r0, r1, c0, c1)."""
+    r0, r1, c0, c1 = box
+    cached = _IDEAL_CACHE.get(_camera_key(camera))
+    if cached is not None:
+        return cached[r0:r1 + 1, c0:c1 + 1]
+    U, V = np.meshgrid(np.arange(c0, c1 + 1, dtype=np.float64) - 0.5,
+                       np.arange(r0, r1 + 1, dtype=np.float64) - 0.5)
+    return pixel_to_ideal(camera, np.stack([U, V], axis=-1))
 
 
 def _rays_to_plane(camera, xy_n: np.ndarray, origin: np.ndarray, e1: np.ndarray,
@@ -386,11 +426,7 @@ def coverage_patch(corner_st: np.ndarray, sdf: Callable[[np.ndarray], np.ndarray
 
 def _plane_grid(camera, box: tuple[int, int, int, int], origin, e1, e2) -> np.ndarray:
     """Exact plane coordinates of the pixel corners of a box (r0, r1, c0, c1)."""
-    r0, r1, c0, c1 = box
-    u = np.arange(c0, c1 + 1, dtype=np.float64) - 0.5
-    v = np.arange(r0, r1 + 1, dtype=np.float64) - 0.5
-    U, V = np.meshgrid(u, v)
-    xy = pixel_to_ideal(camera, np.stack([U, V], axis=-1))
+    xy = _ideal_corners(camera, box)
     return _rays_to_plane(camera, xy, origin, e1, e2)
 
 
@@ -856,6 +892,7 @@ def render_chessboard(camera, cols: int, rows: int, square_mm: float, R_world_bo
     Rb = np.asarray(R_world_board, float)
     tb = np.asarray(t_world_board, float)
     w, h = camera.image_size
+    warm_ideal_cache(camera)  # a board fills the image: every corner is needed
     dev_s, dev_t = (None, None) if line_dev_mm is None else line_dev_mm
     sdf = _checker_sdf(cols, rows, square_mm, dev_s, dev_t)
     cov = np.empty((h, w), dtype=np.float32)
@@ -866,27 +903,32 @@ def render_chessboard(camera, cols: int, rows: int, square_mm: float, R_world_bo
     strip = 128  # rows per strip: bounded memory
     for r0 in range(0, h, strip):
         r1 = min(h, r0 + strip)
-        g = _plane_grid(camera, (r0, r1, 0, w), tb, Rb[:, 0], Rb[:, 1])
+        xy = _ideal_corners(camera, (r0, r1, 0, w))
+        g = _rays_to_plane(camera, xy, tb, Rb[:, 0], Rb[:, 1])
         if bow_mm:
-            # intersect the rays with the bowed surface: move the plane to the
-            # local height and intersect again
-            U, V = np.meshgrid(np.arange(w + 1, dtype=np.float64) - 0.5,
-                               np.arange(r0, r1 + 1, dtype=np.float64) - 0.5)
-            xy = pixel_to_ideal(camera, np.stack([U, V], axis=-1))
+            # intersect the rays with the bowed surface: the plane moved to the
+            # local height, along the board normal; s, t are affine in lambda
             Rc_ = np.asarray(camera.R, float)
             Cw = np.asarray(camera.C, float)
-            dw = xy[..., :1] * Rc_[0] + xy[..., 1:] * Rc_[1] + Rc_[2]  # world ray dirs
-            nrm = Rb[:, 2]
+            e1, e2, nrm = Rb[:, 0], Rb[:, 1], Rb[:, 2]
+            dcoef = Rc_.T  # world direction = dcoef @ (x, y, 1)
+
+            def comp(vec):
+                c = dcoef.T @ vec  # (x, y, 1) . c
+                return xy[..., 0] * c[0] + xy[..., 1] * c[1] + c[2]
+
+            dn, a1, a2 = comp(nrm), comp(e1), comp(e2)
+            c0 = float((tb - Cw) @ nrm)
+            k1, k2 = float((Cw - tb) @ e1), float((Cw - tb) @ e2)
             for _ in range(3):
-                hgt = board_height_mm(g, cols, rows, square_mm, bow_mm)
-                lam = ((tb - Cw) @ nrm + hgt) / (dw @ nrm)
-                P = Cw + lam[..., None] * dw - tb
-                g = np.stack([P @ Rb[:, 0], P @ Rb[:, 1]], axis=-1)
+                lam = (c0 + board_height_mm(g, cols, rows, square_mm, bow_mm)) / dn
+                g = np.stack([k1 + lam * a1, k2 + lam * a2], axis=-1)
         cov[r0:r1] = coverage_patch(g, sdf, supersample)
         if blur:
             cen = 0.25 * (g[:-1, :-1] + g[1:, :-1] + g[:-1, 1:] + g[1:, 1:])
-            Xw = tb[None, None, :] + cen[..., :1] * Rb[:, 0] + cen[..., 1:] * Rb[:, 1]
-            depth = (Xw - Cc) @ Rc[2]
+            ax = Rc[2]
+            depth = (float((tb - Cc) @ ax) + cen[..., 0] * float(Rb[:, 0] @ ax)
+                     + cen[..., 1] * float(Rb[:, 1] @ ax))
             d = _defocus_px(camera, optics, depth, zf)
             sig[r0:r1] = np.hypot(d / 4.0, optics.blur_floor_px)
     img = (white_dn + (black_dn - white_dn) * cov).astype(np.float32)

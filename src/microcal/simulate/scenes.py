@@ -385,6 +385,10 @@ def simulate_perspective(out_dir, preset: str = "10mm-5.9", grid=None, seed: int
                     cmd[1] + rep * rng_stage.standard_normal())
             positions.append((cmd, true))
     img_seeds = s_img.spawn(2 * len(positions))
+    from .render import warm_ideal_cache
+
+    # every image shares the intrinsics: invert the distortion once
+    warm_ideal_cache(perspective_camera(p, focus_z_mm=focus_z, image_size=image_size, **cam_kw))
     images, truth_images = [], []
     ev = bool(overrides.get("evaluation", True))
     jobs = [("calibration", "stepped-field", k) for k in range(len(positions))]
