@@ -93,6 +93,8 @@ def register(app: typer.Typer) -> None:
         if json_out:
             from .io import to_jsonable
 
-            typer.echo(json.dumps(to_jsonable(res if res is not None else {"dataset": str(out)})))
+            if not isinstance(res, dict):
+                res = {"dataset": str(res if res is not None else out)}
+            typer.echo(json.dumps(to_jsonable(res)))
 
     app.add_typer(sim, name="simulate")
