@@ -32,10 +32,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 def _grid_only(presets, methods, work, quick, n_workers, out, simulate_opts):
     from microcal.pipeline.study import run_study
 
-    t0 = time.perf_counter()
     res = run_study(out, presets=presets, methods=methods, lens_models=["k1-k2"], seeds=1, n_workers=n_workers,
                     quick=quick, work_dir=work, progress=True, report=False, simulate_opts=simulate_opts)
-    return res, time.perf_counter() - t0
+    return res, res["compute_s"]
 
 
 def main(argv=None) -> int:
@@ -45,6 +44,9 @@ def main(argv=None) -> int:
     ap.add_argument("--methods", default="sc,mc,mcco,zhang")
     ap.add_argument("--work", default=None, help="simulation cache (default: a new temporary folder)")
     ap.add_argument("--out", default=None, help="where study.csv / report.html of the 2-worker run go")
+    ap.add_argument("--cold-peer", action="store_true",
+                    help="also simulate + detect everything again on 1 worker (a second, cold cache) for the "
+                         "speed-up of the whole study (doubles the run time)")
     args = ap.parse_args(argv)
 
     from microcal.pipeline.study import run_study
@@ -59,10 +61,14 @@ def main(argv=None) -> int:
 
     # 1. simulate + detect every dataset once (cold cache, 2 workers): a study with a method that
     #    needs nothing but the dataset (dlt is the cheapest calibration) fills the cache
-    t0 = time.perf_counter()
-    run_study(work / "warm", presets=presets, methods=["dlt"], lens_models=["none"], n_workers=2, quick=args.quick,
-              work_dir=work, progress=True, report=False)
-    t_sim = time.perf_counter() - t0
+    warm = run_study(work / "warm", presets=presets, methods=["dlt"], lens_models=["none"], n_workers=2,
+                     quick=args.quick, work_dir=work, progress=True, report=False)
+    t_sim = warm["compute_s"]
+    t_sim1 = None
+    if args.cold_peer:
+        w1 = run_study(work / "warm1", presets=presets, methods=["dlt"], lens_models=["none"], n_workers=1,
+                       quick=args.quick, work_dir=work / "cold1", progress=True, report=False)
+        t_sim1 = w1["compute_s"]
 
     # 2. the grid over the cached datasets, 1 worker then 2 workers
     r1, t1 = _grid_only(presets, methods, work, args.quick, 1, work / "one", None)
@@ -82,10 +88,14 @@ def main(argv=None) -> int:
     print()
     print(f"{'figure':58s} {'value':>12s}")
     print(f"{'-' * 58} {'-' * 12}")
+    print(f"{'LocalCluster start, 2 workers (s)':58s} {r2['cluster_start_s']:12.1f}")
     print(f"{'simulate + detect all datasets, 2 workers (s)':58s} {t_sim:12.1f}")
+    if t_sim1 is not None:
+        print(f"{'simulate + detect all datasets, 1 worker (s)':58s} {t_sim1:12.1f}")
+        print(f"{'speed-up of simulate + detect, 2 workers / 1 worker':58s} {t_sim1 / t_sim:12.2f}")
     print(f"{'grid calibrate+evaluate, 1 worker (s)':58s} {t1:12.1f}")
     print(f"{'grid calibrate+evaluate, 2 workers (s)':58s} {t2:12.1f}")
-    print(f"{'speed-up 2 workers / 1 worker (peer: 1 worker)':58s} {t1 / t2:12.2f}")
+    print(f"{'speed-up of the grid, 2 workers / 1 worker (peer: 1 worker)':58s} {t1 / t2:12.2f}")
     print(f"{'sum of cell times, 1 worker (s)':58s} {cpu1:12.1f}")
     print(f"{'full study on 2 cores: simulate+detect + 2-worker grid (s)':58s} {t_sim + t2:12.1f}")
     print(f"{'cells / failed':58s} {r2['n_cells']:>7d} / {r2['n_failed']:<3d}")

@@ -318,7 +318,9 @@ def run_study(out_dir, presets: Sequence[str] = ("10mm-5.9",), methods: Sequence
     Returns
     -------
     dict
-        ``{"rows", "csv", "wall_s", "n_workers", "scheduler", "n_cells", "n_failed", "work_dir"}``.
+        ``{"rows", "csv", "wall_s", "compute_s" (submission to last result, no
+        cluster start), "cluster_start_s", "n_workers", "scheduler", "n_cells",
+        "n_failed", "work_dir"}``.
     """
     from distributed import Client, LocalCluster
 
@@ -343,6 +345,7 @@ def run_study(out_dir, presets: Sequence[str] = ("10mm-5.9",), methods: Sequence
                                dashboard_address=None, silence_logs=40)
         client = Client(cluster)
     rows: list[dict] = []
+    t_ready = time.perf_counter()
     try:
         n_used = len(client.scheduler_info().get("workers", {}))
         sims: dict[tuple, Any] = {}
@@ -374,6 +377,7 @@ def run_study(out_dir, presets: Sequence[str] = ("10mm-5.9",), methods: Sequence
             if on_row is not None:
                 on_row(row)
         rows = [done[i] for i in range(len(cells))]
+        t_done = time.perf_counter()
     finally:
         client.close()
         if cluster is not None:
@@ -382,7 +386,8 @@ def run_study(out_dir, presets: Sequence[str] = ("10mm-5.9",), methods: Sequence
     csv_path = out / "study.csv"
     with atomic_write(csv_path, "w") as fh:
         fh.write(rows_to_csv(rows))
-    study = {"rows": rows, "csv": str(csv_path), "wall_s": wall, "n_workers": n_used,
+    study = {"rows": rows, "csv": str(csv_path), "wall_s": wall, "compute_s": t_done - t_ready,
+             "cluster_start_s": t_ready - t0, "n_workers": n_used,
              "scheduler": scheduler or "LocalCluster", "n_cells": len(rows),
              "n_failed": sum(r.get("status") != "ok" for r in rows), "work_dir": str(work)}
     from datetime import datetime, timezone

@@ -147,8 +147,8 @@ def residual_quiver(uv_px: Any, residual_px: Any, image_size: Sequence[int] | No
     image_size : (width, height), optional
         Frames the plot; the image's v axis points down as in the image.
     scale_px : float, optional
-        Arrow length drawn for a 1 px residual; chosen so the median
-        residual is about 4 % of the image width when None.
+        Arrow length drawn for a 1 px residual; chosen so the 90th
+        percentile residual is about 5 % of the image width when None.
     """
     uv = _arr(uv_px, 2, "uv_px")
     r = _arr(residual_px, 2, "residual_px")
@@ -160,8 +160,8 @@ def residual_quiver(uv_px: Any, residual_px: Any, image_size: Sequence[int] | No
     mag = np.hypot(r[:, 0], r[:, 1])
     finite = np.isfinite(mag)
     if scale_px is None:
-        med = float(np.median(mag[finite])) if finite.any() else 0.0
-        scale_px = 0.04 * float(w) / med if med > 0 else 1.0
+        p90 = float(np.percentile(mag[finite], 90)) if finite.any() else 0.0
+        scale_px = 0.05 * float(w) / p90 if p90 > 0 else 1.0
     fig, ax = plt.subplots(figsize=(5.2, 5.2 * float(h) / float(w) + 0.4))
     if finite.any():
         q = ax.quiver(uv[finite, 0], uv[finite, 1], r[finite, 0] * scale_px, r[finite, 1] * scale_px,
@@ -237,7 +237,7 @@ def angle_error_iterations(curves: Mapping[str, Sequence[float]], zoom_from: int
     zoom_from, zoom_to : int
         Iteration range of the right panel (H: iterations 2-12).
     """
-    fig, (a1, a2) = plt.subplots(1, 2, figsize=(9.0, 3.6))
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(9.0, 3.8), constrained_layout=True)
     any_curve = False
     for i, (label, ys) in enumerate(curves.items()):
         y = _arr(ys, None, f"curves[{label!r}]")
@@ -266,9 +266,21 @@ def detected_vs_corrected(uv_detected_px: Any, uv_corrected_px: Any, image_size:
     """H Fig. 7: detected markers as crosses and pre-corrected ones as circles."""
     a = _arr(uv_detected_px, 2, "uv_detected_px")
     b = _arr(uv_corrected_px, 2, "uv_corrected_px")
-    fig, ax = plt.subplots(figsize=(5.4, 5.4))
+    if a.shape != b.shape:
+        raise InputError(f"detected_vs_corrected: detected {a.shape} and corrected {b.shape} differ")
+    fig, ax = plt.subplots(figsize=(5.4, 5.6))
+    shift = np.hypot(*(b - a).T) if len(a) else np.zeros(0)
+    span = float(np.ptp(a[:, 0])) if len(a) else 1.0
+    smax = float(np.nanmax(shift, initial=0.0))
+    gain = 1.0
+    if smax > 0 and smax < 0.01 * span:  # shifts too small to see: draw them magnified
+        gain = 0.03 * span / smax
+    if smax > 0:
+        ends = a + gain * (b - a)
+        ax.plot(np.stack([a[:, 0], ends[:, 0]]), np.stack([a[:, 1], ends[:, 1]]), "-", color="0.5", lw=0.8)
     ax.plot(a[:, 0], a[:, 1], "x", ms=4, color="C3", label="detected")
     ax.plot(b[:, 0], b[:, 1], "o", ms=4, mfc="none", color="C0", label="corrected")
+    title = f"{title}\nmax shift {smax:.3g} px" + (f" (grey lines: shift x{gain:.3g})" if gain != 1.0 else "")
     if image_size is not None:
         ax.set_xlim(0, image_size[0])
         ax.set_ylim(image_size[1], 0)
@@ -299,7 +311,8 @@ def method_bars(methods: Sequence[str], repro_px: Sequence[float], recon_um: Seq
         for xi, vi in zip(x, vals):
             ax.text(xi, vi if np.isfinite(vi) and vi > 0 else 1e-3, _fmt(vi, 3), ha="center", va="bottom", fontsize=8)
         ax.set_xticks(x, [k.upper() for k in m])
-        if np.isfinite(v).any():
+        fin = v[np.isfinite(v)]
+        if fin.size and fin.max() / fin.min() > 20:  # log only for errors spanning decades
             ax.set_yscale("log")
         ax.set_ylabel(lab)
         ax.grid(alpha=0.3, axis="y")
@@ -507,7 +520,8 @@ def measured_vs_true(true_um: Any, measured_um: Any, baseline_measured_um: Any =
         ax.set_xticks(idx)
         ax.set_xlabel("vector i")
         ax.set_ylabel(lab)
-        ax.legend(fontsize=7)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=7)
     for ax in (a1, a2, a3):
         ax.grid(alpha=0.3)
     fig.suptitle(title)
