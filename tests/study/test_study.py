@@ -60,3 +60,11 @@ def test_a_failed_cell_is_recorded_and_the_other_finishes(tmp_path):
     assert json.loads((tmp_path / "out" / "results.json").read_text())["study"]["n_failed"] == 1
     html = (tmp_path / "out" / "report.html").read_text()
     assert "Setup study" in html and bad["error"].split(":")[0] in html
+
+
+def test_study_cli_rejects_an_unknown_preset_before_starting(tmp_path):
+    from microcal.cli import main
+
+    out = tmp_path / "st"
+    assert main(["study", "--presets", "10mm-77", "--out", str(out)]) == 2
+    assert not out.exists()  # nothing started, nothing written
