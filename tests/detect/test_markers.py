@@ -53,9 +53,9 @@ def test_clean_stepped_field_every_marker_and_orientation(preset, size):
     assert rms_axis(s["err"]) < 0.02
 
 
-@pytest.mark.parametrize("preset", ["10mm-5.9", "25mm-16.2"])
-def test_clean_glass_field_size_classes(preset):
-    img, truth, tg = render(preset, "glass-field", seed=12)
+@pytest.mark.parametrize("preset,size", [("10mm-5.9", 2048), ("25mm-16.2", 1024)])
+def test_clean_glass_field_size_classes(preset, size):
+    img, truth, tg = render(preset, "glass-field", seed=12, image_size=(size, size))
     ms = detect_markers(img, tg)
     s = _check_clean(ms, truth, tg)
     vis = [m for m in truth["markers"] if m["visible"]]
