@@ -137,24 +137,26 @@ def section_speed(preset="10mm-5.9"):
 
 
 def section_knn(n=5, preset="10mm-3.4"):
-    print(f"\n## 5. kNN filter: neighbour count k and H's Rel_v, {n} dirty images ({preset}, stepped field)")
-    print(f"{'k':>3s} {'Rel_v':>6s} {'visible':>7s} {'found':>6s} {'false':>5s} {'failed':>6s}")
+    print(f"\n## 5. kNN filter: neighbour count k, H's Rel_v, growth; {n} dirty images ({preset}, stepped field)")
+    print(f"{'k':>3s} {'Rel_v':>6s} {'grow':>5s} {'visible':>7s} {'found':>6s} {'found %':>7s} {'false':>5s} {'failed':>6s}")
     imgs = [render(preset, "stepped-field", seed=2000 + s, artefacts=True) for s in range(n)]
-    for k in (5, 8, 30, 40):
-        for rv in (False, True):
-            tot = [0, 0, 0, 0]
-            for img, truth, tg in imgs:
-                try:
-                    ms = detect_markers(img, tg, k_neighbours=k, use_rel_v=rv)
-                except DetectionError:
-                    tot[3] += 1
-                    tot[0] += sum(1 for m in truth["markers"] if m["visible"])
-                    continue
-                s = score(ms, truth)
-                tot[0] += s["n_visible"]
-                tot[1] += s["found"]
-                tot[2] += s["false"]
-            print(f"{k:3d} {str(rv):>6s} {tot[0]:7d} {tot[1]:6d} {tot[2]:5d} {tot[3]:6d}", flush=True)
+    for grow in (False, True):
+        for k in (5, 8, 30, 40):
+            for rv in (False, True):
+                tot = [0, 0, 0, 0]
+                for img, truth, tg in imgs:
+                    try:
+                        ms = detect_markers(img, tg, k_neighbours=k, use_rel_v=rv, grow=grow, min_markers=1)
+                    except DetectionError:
+                        tot[3] += 1
+                        tot[0] += sum(1 for m in truth["markers"] if m["visible"])
+                        continue
+                    s = score(ms, truth)
+                    tot[0] += s["n_visible"]
+                    tot[1] += s["found"]
+                    tot[2] += s["false"]
+                print(f"{k:3d} {str(rv):>6s} {str(grow):>5s} {tot[0]:7d} {tot[1]:6d} {100.0 * tot[1] / max(1, tot[0]):7.1f} "
+                      f"{tot[2]:5d} {tot[3]:6d}", flush=True)
 
 
 def main():

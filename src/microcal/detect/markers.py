@@ -218,6 +218,7 @@ DEFAULTS = {
     "angle_tol_deg": 10.0,     # H: +-10 deg
     "ratio_tol": 0.2,          # H: +-0.2
     "min_pairs": 2,            # H: at least two pairs of neighbour vectors at the model angle
+    "grow": True,              # then grow to the edges of the view (markers.knn_filter)
     "min_markers": None,       # too few -> next scale; default 30 (3D, H Sec. 4) / 12 (2D), at most half the view's
     "max_eccentricity": 0.9,
     "min_area_px": 10.0,
@@ -701,7 +702,7 @@ def _stepped_on_scale(full, reg_s, labels, scale, target, opts, model):
     ok = knn_filter(
         uv, model, k=opts["k_neighbours"], unit_px=unit_px, angle_tol_deg=opts["angle_tol_deg"],
         ratio_tol=opts["ratio_tol"], min_pairs=opts["min_pairs"], use_rel_v=opts["_use_rel_v"],
-        candidates=dotlike, seeds=out["kind"] != "",
+        candidates=dotlike, seeds=out["kind"] != "", grow=opts["grow"],
     )
     out["kind"][ok] = "dot"
     return out
@@ -735,7 +736,7 @@ def _glass_on_scale(full, reg_s, labels, scale, target, opts, model_by_class):
         ok = knn_filter(
             uv[sel], mod, k=opts["k_neighbours"], unit_px=mod["d_nn_mm"] * px_per_mm,
             angle_tol_deg=opts["angle_tol_deg"], ratio_tol=opts["ratio_tol"], min_pairs=opts["min_pairs"],
-            use_rel_v=False,
+            use_rel_v=False, grow=opts["grow"],
         )
         kind[sel[ok]] = "dot"
         size_class[sel[ok]] = int(c)
