@@ -452,6 +452,11 @@ def simulate_telecentric(
                 s = float(aperture.sigma_px(depth))
                 ell.append((cam.project(np.asarray(c), actual), r * np.linalg.svd(cam.K, compute_uv=False)[0] + 5 * s))
             roi = _roi_for(ell, sensor, margin_px)
+        smax = float(np.linalg.svd(cam.K, compute_uv=False)[0])
+        for c, r in balls:
+            p = cam.project(np.asarray(c, float), actual)
+            if np.any(p - r * smax < 2) or p[0] + r * smax > sensor.width - 3 or p[1] + r * smax > sensor.height - 3:
+                raise InputError(f"capture plan: a ball of {name} leaves camera {cam_id}'s field of view; use smaller balls or moves")
         img = render_balls(cam, balls, actual, aperture, sensor=sensor, rng=rng, roi=roi)
         write_image(out / name, img)
         rec = {"path": name, "camera_id": cam_id, "focus_um": focus_cmd_um, "aperture": aperture.name, **record}
@@ -526,7 +531,9 @@ def simulate_telecentric(
     for set_name, cmd in (("jacobian", np.vstack([np.zeros(3), cube])), ("table1", cum)):
         say(f"manipulator moves ({set_name})")
         actual = cmd + manip_sigma * rng.standard_normal(cmd.shape)
-        world = (home + actual) @ R_w_m.T
+        # Table I runs from the home that centres its path; the cube about the manipulator's zero
+        base = home if set_name == "table1" else np.zeros(3)
+        world = (base + actual) @ R_w_m.T
         manip[set_name] = {"commanded_um": cmd.tolist(), "actual_um": actual.tolist(), "centres_world_um": world.tolist()}
         for i, Xw in enumerate(world):
             for cid, cam in cams.items():
@@ -568,7 +575,7 @@ def simulate_telecentric(
         "balls": balls_meta,
         "one_ball_centre_um": ball0.tolist(),
         "two_ball": two_truth,
-        "manipulator": {"home_um": home.tolist(), "R_world_manipulator": R_w_m.tolist(), **manip},
+        "manipulator": {"home_um": home.tolist(), "home_note": "table1 starts at home_um, the jacobian cube at the manipulator's zero", "R_world_manipulator": R_w_m.tolist(), **manip},
         "sensor": asdict(sensor),
         "images": truth_images,
     }
