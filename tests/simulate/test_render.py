@@ -289,3 +289,16 @@ def test_a_bowed_board_with_displaced_lines_moves_the_corners_as_its_truth_says(
     d_t = np.linalg.norm(truth[:, None] - found[None], axis=-1).min(axis=1)
     d_n = np.linalg.norm(nominal[:, None] - found[None], axis=-1).min(axis=1)
     assert d_t.max() < 0.15 and np.sqrt((d_t ** 2).mean()) < 0.5 * np.sqrt((d_n ** 2).mean())
+
+
+def test_the_cached_inverse_map_equals_the_direct_one():
+    from microcal.simulate import render
+
+    cam = perspective_camera("10mm-5.9", image_size=(300, 200))
+    render._IDEAL_CACHE.clear()
+    direct = render._ideal_corners(cam, (20, 60, 100, 180))
+    render.warm_ideal_cache(cam)
+    cached = render._ideal_corners(cam, (20, 60, 100, 180))
+    render._IDEAL_CACHE.clear()
+    assert cached.shape == direct.shape == (41, 81, 2)
+    assert np.abs(cached - direct).max() < 1e-15
