@@ -196,8 +196,10 @@ def _affine_fit(pq, uv, w=None):
     if len(pq) < 3:
         return None
     X = np.column_stack([pq, np.ones(len(pq))])
-    if np.linalg.matrix_rank(X[:, :2] - X[:, :2].mean(axis=0), tol=1e-9) < 2:
-        return None
+    q = X[:, :2] - X[:, :2].mean(axis=0)
+    cov = q.T @ q
+    if cov[0, 0] * cov[1, 1] - cov[0, 1] ** 2 < 1e-9 * max(np.trace(cov) ** 2, 1e-300):
+        return None  # collinear places
     if w is None:
         w = np.ones(len(pq))
     sw = np.sqrt(w)[:, None]

@@ -59,6 +59,7 @@ def precorrect_markers(markers, target, image_size=None, n_k: int = 4) -> PreCor
             steps = [((2, 2), (2, -2)), ((2, -2), (-2, -2)), ((-2, -2), (-2, 2)), ((-2, 2), (2, 2))]
             tri = lattice_right_angle_triples(lat.pq, lat.mask, steps)
             pc = precorrect(uv[dots], image_size, n_k=n_k, neighbours=tri)
+            pc.lattice = lat  # reused by the assignment (same dots, same order)
         elif gen == "circle-grid":
             lat = grow_lattice(uv[dots])
             dirs = [(1, 0), (0, 1), (1, 1), (1, -1)]
@@ -81,6 +82,9 @@ def correspond_markers(markers, target, image_size=None, *, precorrection=True, 
     (Correspondences, PreCorrection)
     """
     pc = precorrect_markers(markers, target, image_size) if precorrection else None
+    lat = getattr(pc, "lattice", None)
+    if lat is not None and _gen(target) == "stepped-field" and "lattice" not in options:
+        options = dict(options, lattice=lat)
     corr = assign(markers, target, pc, **options)
     return corr, pc
 
