@@ -125,13 +125,15 @@ def section_table(quick=False):
             print(f"   ordering MCCo < MC < SC < Zhang: {order} "
                   f"({r['MCCo']:.2f} < {r['MC']:.2f} < {r['SC']:.2f} < {r['Zhang']:.2f}); "
                   f"Zhang / MCCo = {r['Zhang'] / r['MCCo']:.1f} (target >= 20)")
-        if (p, "MCCo") in results:
-            cam = results[(p, "MCCo")][0]
+        for nm in ("MC", "MCCo"):
+            if (p, nm) not in results:
+                continue
+            cam = results[(p, nm)][0]
             K = np.array(cam["K"])
             std = cam["std"]
             devs = {n: (v - t) / std[n] for n, v, t in (("cx", K[0, 0], Kt[0, 0]), ("cy", K[1, 1], Kt[1, 1]),
                                                        ("hx", K[0, 2], Kt[0, 2]), ("hy", K[1, 2], Kt[1, 2]))}
-            print("   MCCo intrinsics - truth in std: " + ", ".join(f"{k} {v:+.1f}" for k, v in devs.items())
+            print(f"   {nm} intrinsics - truth in std: " + ", ".join(f"{k} {v:+.1f}" for k, v in devs.items())
                   + f" (within 3 sd: {all(abs(v) <= 3 for v in devs.values())})")
         if (p, "SC") in results and (p, "MCCo") in results:
             sc = results[(p, "SC")]

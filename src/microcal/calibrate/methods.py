@@ -289,10 +289,12 @@ class CalibrationResult:
             "conic": bool(self.conic),
             "solver": {"status": int(self.status), "message": self.message,
                        "success": bool(self.success), "time_s": float(self.time_s),
-                       "nfev": int(b.nfev) if b else 0,
-                       "sigma0_px": float(b.sigma0) if b else None},
+                       "nfev": int(getattr(self, "_nfev", None) or (b.nfev if b else 0)),
+                       "sigma0_px": float(getattr(self, "_sigma0", None) or b.sigma0) if b else None},
             "history": self.history,
         }
+        if getattr(self, "std_field_fixed", None):
+            d["std_field_fixed"] = dict(self.std_field_fixed)
         if b is not None and b.covariance is not None:
             names = b.layout.free_names()
             keep = [i for i, n in enumerate(names) if not n.startswith("point")]
@@ -802,8 +804,22 @@ def calibrate(
             best = (res_i, obs_i)
             pts = new_pts
         res, obs = best
-        return _result("mcco", lens, image_size, views, res, obs, ids, stage, use_stage, conic,
-                       history, time.perf_counter() - t0)
+        out = _result("mcco", lens, image_size, views, res, obs, ids, stage, use_stage, conic,
+                      history, time.perf_counter() - t0)
+        # the covariance above treats the corrected field as exact; the
+        # standard deviations reported are those of the same solution with
+        # the field points as parameters under a field_sd_um prior
+        try:
+            jb = _field_covariance(views, lens, res, obs, stage, use_stage, conic, fixx,
+                                   field_sd_um, prior_px)
+            out.std_field_fixed = out.std
+            out._nfev = res.nfev
+            out._sigma0 = res.sigma0
+            out.std = {k: v for k, v in jb.std.items() if not k.startswith("point")}
+            out.bundle = jb
+        except Exception as exc:  # keep the fixed-field covariance
+            out.message += f"; field covariance unavailable ({exc})"
+        return out
 
     # mcco-joint: cameras and field points in one adjustment
     layout = ParamLayout(len(views), lens, n_points=len(obs.points),
@@ -832,6 +848,21 @@ def calibrate(
                     "status": resj.status, "joint": True})
     return _result("mcco-joint", lens, image_size, views, resj, obs, ids, stage, use_stage, conic,
                    history, time.perf_counter() - t0)
+
+
+def _field_covariance(views, lens, res, obs, stage, use_stage, conic, fixx, field_sd_um, prior_px):
+    """Covariance at a solution with the field points as parameters tied to
+    their current coordinates by a ``field_sd_um`` prior (no step taken)."""
+    layout = ParamLayout(len(views), lens, n_points=len(obs.points),
+                         stage_xy_mm=stage if use_stage else None, frozen=frozenset(fixx))
+    nview = np.bincount(obs.pt, minlength=len(obs.points))
+    lone = np.flatnonzero(nview < 2)
+    if len(lone):
+        layout = layout.freeze(*[f"point{p}.{a}" for p in lone for a in "XYZ"])
+    st = res.state.copy()
+    st.points = obs.points.copy()
+    return solve_bundle(layout, layout.pack(st), obs, conic=conic,
+                        prior_weight=prior_px / (field_sd_um * 1e-3), max_nfev=1)
 
 
 def _three_point_datum(P: np.ndarray) -> list[str]:
