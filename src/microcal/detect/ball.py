@@ -307,8 +307,8 @@ def edge_spread_width(
     ``G(r) = a / sigma exp(-(r - mu)^2 / 2 sigma^2)`` (Q Eq. 9) by maximum
     likelihood under i.i.d. Gaussian noise on the gradient samples (least
     squares); ``ESW = 4 sqrt(mean_sigma^2 - sigma0^2)`` (Q Eqs. 10-11).
-    Segments that leave the image, run into another dark region or whose
-    fit fails are dropped; fits more than 4 MADs from the median too.
+    Segments that leave the image or whose fit fails are dropped; fits more
+    than 4 MADs from the median too.
 
     Parameters
     ----------

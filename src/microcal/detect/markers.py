@@ -758,8 +758,10 @@ def _not_cut(full, shapes, dot_area, scale):
     return ~full.touches_border | whole
 
 
-def _inside_image(uv, axes, angle_deg, image_shape):
-    """True where the ellipse (centre, full axes, angle) lies inside the image (pixel edges)."""
+def _inside_image(uv, axes, angle_deg, image_shape, margin_px: float = 0.3):
+    """True where the ellipse (centre, full axes, angle) lies inside the image's pixel
+    edges by ``margin_px`` (the half-contrast outline is ~0.1-0.2 px smaller than the
+    geometric one under blur)."""
     a = 0.5 * axes[:, 0]
     b = 0.5 * axes[:, 1]
     t = np.radians(angle_deg)
@@ -767,7 +769,8 @@ def _inside_image(uv, axes, angle_deg, image_shape):
     hv = np.sqrt((a * np.sin(t)) ** 2 + (b * np.cos(t)) ** 2)
     h, w = image_shape
     with np.errstate(invalid="ignore"):
-        return (uv[:, 0] - hu >= -0.5) & (uv[:, 0] + hu <= w - 0.5) & (uv[:, 1] - hv >= -0.5) & (uv[:, 1] + hv <= h - 0.5)
+        lo = -0.5 + margin_px
+        return (uv[:, 0] - hu >= lo) & (uv[:, 0] + hu <= w - 1 - lo) & (uv[:, 1] - hv >= lo) & (uv[:, 1] + hv <= h - 1 - lo)
 
 
 def _default_min_markers(target, px_per_mm, shape, is_glass):
@@ -947,8 +950,9 @@ def detect_markers(image, target="stepped-field", path: str | None = None, **opt
     # special markers: centroid is their centre (not ellipses)
     t3 = time.perf_counter()
     ms = _finish(regs, sub, opts["method"], s, {}, path, img.shape, kind=res["kind"][sel])
-    if s > 0:  # markers kept at a coarse scale although their box touched the border
-        cut = is_dot & regs.touches_border & ~_inside_image(ms.uv_ellipse, sub.axes_px, sub.angle_deg, img.shape)
+    # H's border rule at full resolution: a dot whose fitted outline leaves the image is not fully visible
+    if len(ms):
+        cut = is_dot & ~_inside_image(ms.uv_ellipse, sub.axes_px, sub.angle_deg, img.shape)
         if cut.any():
             keep = ~cut
             ms, sub, regs, is_dot, sel = ms.take(keep), _take_sub(sub, keep), regs.take(np.nonzero(keep)[0]), is_dot[keep], sel[keep]

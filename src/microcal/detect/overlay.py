@@ -61,7 +61,7 @@ def draw_markers(image, markers, scale: float | None = None, label: str | None =
     sq = np.nonzero(markers.kind == "square")[0]
     if sq.size:
         p = markers.uv[sq[0]] * scale
-        L = 4 * float(np.nanmax(markers.axes_px[sq[0]])) * scale
+        L = 2.5 * float(np.nanmax(markers.axes_px[sq[0]])) * scale
         for d, col in ((markers.field_direction, (0, 0, 255)), (markers.up_direction, (255, 0, 255))):
             if d is not None:
                 q = p + L * np.asarray(d)
