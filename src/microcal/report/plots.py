@@ -302,7 +302,7 @@ def method_bars(methods: Sequence[str], repro_px: Sequence[float], recon_um: Seq
     r2 = _arr(recon_um, None, "recon_um")
     if not (len(m) == r1.size == r2.size):
         raise InputError("method_bars: methods, repro_px and recon_um must have the same length")
-    fig, (a1, a2) = plt.subplots(1, 2, figsize=(9.0, 3.4))
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(9.0, 3.6), constrained_layout=True)
     x = np.arange(len(m))
     cols = [_colour(k, i) for i, k in enumerate(m)]
     for ax, vals, lab in ((a1, r1, "reprojection error (px)"), (a2, r2, "reconstruction error (um)")):
@@ -340,7 +340,8 @@ def errors_by_spacer(rows: Sequence[Mapping[str, Any]], metric: str = "recon_um"
     lenses = sorted({float(r["lens_mm"]) for r in rows if r.get("lens_mm") is not None})
     if not lenses:
         lenses = [float("nan")]
-    fig, axes = plt.subplots(1, len(lenses), figsize=(4.2 * len(lenses), 3.6), squeeze=False)
+    fig, axes = plt.subplots(1, len(lenses), figsize=(4.2 * len(lenses), 3.8), squeeze=False,
+                             constrained_layout=True)
     methods = list(dict.fromkeys(str(r["method"]) for r in rows))
     for ax, lens in zip(axes[0], lenses):
         for i, meth in enumerate(methods):
@@ -378,7 +379,7 @@ def errors_by_lens_model(rows: Sequence[Mapping[str, Any]], method: str | None =
     sel = [r for r in rows if method is None or str(r.get("method")) == method]
     models = list(dict.fromkeys(str(r["lens_model"]) for r in sel))
     spacers = sorted({float(r["spacer_mm"]) for r in sel})
-    fig, (a1, a2) = plt.subplots(1, 2, figsize=(9.0, 3.6))
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(9.0, 3.8), constrained_layout=True)
     x = np.arange(len(models))
     for i, sp in enumerate(spacers):
         for ax, key in ((a1, "repro_px"), (a2, "recon_um")):
