@@ -44,11 +44,25 @@ def score(ms, truth, tol_px=None):
     """Match detected markers to the visible truth markers.
 
     Returns a dict: n_visible, found (visible truth markers matched), false
-    (detections matching no visible truth marker), wrong_kind (matched with
+    (detections matching no visible truth marker; markers whose outline lies
+    within 0.5 px of the image border either way are ambiguous and excluded
+    from both counts, ``n_ambiguous``), wrong_kind (matched with
     another kind), missed (list of truth markers), err (matched dots' uv - truth uv),
     err_ell / err_cen for both estimators.
     """
-    vis = [m for m in truth["markers"] if m.get("visible")]
+    W, H = truth.get("image_size", (None, None)) if isinstance(truth.get("image_size"), (list, tuple)) else (None, None)
+    if W is None:
+        W, H = ms.image_size
+
+    def edge_gap(m):  # distance of the outline to the image's pixel edge (px), dots only
+        r = float(np.sqrt(max(m.get("area_px", 0.0), 0.0) / np.pi))
+        return min(m["u"] + 0.5, m["v"] + 0.5, W - 0.5 - m["u"], H - 0.5 - m["v"]) - r
+
+    # markers whose outline is within 0.5 px of the border (either side) are ambiguous:
+    # their blurred edge is cut; a detection of one is neither found nor false
+    amb = [m for m in truth["markers"] if np.isfinite(m.get("u", np.nan)) and abs(edge_gap(m)) < 0.5]
+    au = np.array([[m["u"], m["v"]] for m in amb], float).reshape(-1, 2)
+    vis = [m for m in truth["markers"] if m.get("visible") and not (np.isfinite(m["u"]) and abs(edge_gap(m)) < 0.5)]
     tu = np.array([[m["u"], m["v"]] for m in vis], float).reshape(-1, 2)
     tk = np.array([m["kind"] for m in vis])
     if tol_px is None:
@@ -59,12 +73,18 @@ def score(ms, truth, tol_px=None):
         return out
     d, i = cKDTree(tu).query(ms.uv)
     hit = d < tol_px
+    if len(au):
+        da, _ = cKDTree(au).query(ms.uv)
+        ignore = (da < tol_px) & ~hit
+    else:
+        ignore = np.zeros(len(ms), bool)
+    out["n_ambiguous"] = len(amb)
     # each truth marker matched at most once
     uniq, cnt = np.unique(i[hit], return_counts=True)
     dup = int(np.sum(cnt - 1))
     # detections of markers that are not 'visible' in truth but inside (partly cut) count as false
     out["found"] = int(uniq.size)
-    out["false"] = int(np.sum(~hit)) + dup
+    out["false"] = int(np.sum(~hit & ~ignore)) + dup
     out["wrong_kind"] = int(np.sum(ms.kind[hit] != tk[i[hit]]))
     out["missed"] = [vis[j] for j in sorted(set(range(len(vis))) - set(uniq.tolist()))]
     dots = hit & (ms.kind == "dot")
