@@ -227,7 +227,7 @@ DEFAULTS = {
                                # None: coarsest level with dots >= refine_min_px (faster, see docs/detection.md)
     "refine_min_px": 32.0,
     "reflection_px": None,     # opening element of the mask; default ~ dot diameter / 6
-    "use_rel_v": None,         # check H Eq. 10's Rel_v (min/max norm of the k vectors); default k <= 8
+    "use_rel_v": False,        # check H Eq. 10's Rel_v (min/max norm of the k vectors): measured no gain (bench 5)
 }
 
 
