@@ -329,8 +329,8 @@ def refine_markers(
             plane = float(np.median(roi[rr, cc]))
         r = roi - plane
         me_d = cv2.dilate(me, el_grow)
-        others = cv2.dilate(fg & (1 - me), _EL3) & (1 - me_d)
-        if others.any():
+        others = cv2.dilate(fg & (1 - me), _EL3) & (1 - me_d) if ncc > 2 else None
+        if others is not None and others.any():
             r = r.copy()
             r[others > 0] = np.minimum(r[others > 0], 0.0)
         inner = cv2.erode(me, el_grow)
