@@ -343,7 +343,17 @@ def _dot_grid(folder: Path) -> CalibrationResult:
         views.append(d)
     if len(views) < 3:
         raise RuntimeError(f"only {len(views)} views assigned")
-    return calibrate(views, "mc", "k1-k2-t1-t2", (img.shape[1], img.shape[0]))
+    size = (img.shape[1], img.shape[0])
+    res = calibrate(views, "mc", "k1-k2-t1-t2", size)
+    try:
+        dia = dict(zip(np.asarray(target.ids).tolist(), np.asarray(target.diameter, float).tolist()))
+        con = calibrate(views, "mc", "k1-k2-t1-t2", size, conic=True, diameters=dia)
+        print(f"      conic model: repro rms {con.repro_error_px['rms']:.3f} px (point model "
+              f"{res.repro_error_px['rms']:.3f}), cx {con.K[0, 0]:.1f} (point {res.K[0, 0]:.1f}, "
+              f"std {res.std.get('cx', float('nan')):.1f})")
+    except Exception as exc:
+        print(f"      conic model failed: {exc}")
+    return res
 
 
 def main():
