@@ -333,6 +333,8 @@ def stepped_field(
     +Y) replacing the dot on line ``triangle_line`` at X = 0 and a cross
     (arms 1.3 mm long, 0.35 mm wide) replacing the dot on line
     ``cross_line`` at X = 0. Pass ``None`` to leave a special marker out.
+    A special marker's coordinates are its area centroid (for the triangle:
+    one third of its height above its base).
     White laser-marked dots on black anodised aluminium: polarity "bright".
     """
     if stagger_mm is None:
