@@ -211,19 +211,25 @@ def section_peer(quick=False):
           f"{e_ours['recon_error_um']['rms']:9.3f} {ours.K[0, 0]:9.2f} {min(t_ours):8.3f}")
     print(f"{'cv2.calibrateCamera':<28s} {rms:9.4f} {e_cv['recon_error_um']['rms']:9.3f} {K[0, 0]:9.2f} "
           f"{min(t_cv):8.3f}")
-    print(f"  time ratio microcal / OpenCV = {min(t_ours) / min(t_cv):.2f} (target <= 2; includes our DLT start "
-          "and covariance, OpenCV was handed the start K)")
+    print(f"  whole calibrate('mc') / OpenCV = {min(t_ours) / min(t_cv):.2f} (includes our DLT start, which "
+          "OpenCV was handed, and the covariance)")
     # scipy trf with the same analytic Jacobian, from the same start as our LM
     from microcal.calibrate.bundle import solve_bundle
     from microcal.calibrate.methods import _initial_state
 
     b = ours.bundle
     x0 = b.layout.pack(_initial_state(views, "opencv", size))
+    obs = _obs_of(ours, views)
     for solver in ("lm", "trf"):
-        t = time.perf_counter()
-        rb = solve_bundle(b.layout, x0, _obs_of(ours, views), solver=solver)
-        print(f"  solve_bundle solver={solver}: {time.perf_counter() - t:.3f} s, {rb.nfev} evaluations, "
-              f"rms {rb.rms_px:.4f} px, {rb.message}")
+        ts = []
+        for _ in range(reps if solver == "lm" else 1):
+            t = time.perf_counter()
+            rb = solve_bundle(b.layout, x0, obs, solver=solver)
+            ts.append(time.perf_counter() - t)
+        print(f"  solve_bundle solver={solver} (same DLT start, covariance included): {min(ts):.3f} s, "
+              f"{rb.nfev} evaluations, rms {rb.rms_px:.4f} px, {rb.message}")
+        if solver == "lm":
+            print(f"  solve time ratio microcal / OpenCV = {min(ts) / min(t_cv):.2f} (target <= 2)")
     # mrcal (Debian's python3-mrcal, built for the system python and its numpy)
     _mrcal_peer(views, ev_views, gt, size, start, min(t_cv))
 

@@ -424,7 +424,7 @@ def _lm(fun, normal, x0, *, max_nfev, ftol, xtol, gtol):
             status, message = 1, "gtol: the scaled gradient vanished"
             break
         if lam is None:
-            lam = 1e-3 * float(np.max(d2 / D2))
+            lam = 1e-9 * float(np.max(d2 / D2))
         while True:
             try:
                 if big:
