@@ -738,6 +738,15 @@ def _glass_on_scale(full, reg_s, labels, scale, target, opts, model_by_class):
             angle_tol_deg=opts["angle_tol_deg"], ratio_tol=opts["ratio_tol"], min_pairs=opts["min_pairs"],
             use_rel_v=False, grow=opts["grow"],
         )
+        if not ok.any() and len(sel) >= 3:
+            # a class seen only as one line at the edge of the view: no 90 degree pair exists;
+            # accept straight runs at the class's pitch (180 deg pairs, norms +-0.2 of d_nn)
+            line_mod = dict(mod, angles_deg=[180.0])
+            ok = knn_filter(
+                uv[sel], line_mod, k=opts["k_neighbours"], unit_px=mod["d_nn_mm"] * px_per_mm,
+                angle_tol_deg=opts["angle_tol_deg"], ratio_tol=opts["ratio_tol"], min_pairs=1,
+                use_rel_v=False, grow=opts["grow"],
+            )
         kind[sel[ok]] = "dot"
         size_class[sel[ok]] = int(c)
     counts = [int(np.sum(size_class == c)) for c in ucls]
