@@ -342,13 +342,11 @@ def refine_markers(
             continue
         contrast[k] = level
         # intensity-weighted centroid over the grown region
-        wmask = me_d > 0
-        wgt = np.clip(r / level, 0.0, 1.0) * wmask
-        sw = wgt.sum()
-        if sw > 0:
-            ii, jj = np.nonzero(wmask)
-            ww = wgt[ii, jj]
-            uv_c[k] = (np.sum(ww * jj) / sw + a0, np.sum(ww * ii) / sw + b0)
+        wgt = np.clip(r * (1.0 / level), 0.0, 1.0).astype(np.float32)
+        wgt[me_d == 0] = 0.0
+        mo = cv2.moments(wgt)
+        if mo["m00"] > 0:
+            uv_c[k] = (mo["m10"] / mo["m00"] + a0, mo["m01"] / mo["m00"] + b0)
         # sub-pixel half-contrast edge points (the crossings marching squares would give)
         rc = cv2.GaussianBlur(r, (0, 0), smooth_px) if smooth_px > 0 else r
         pts = _edge_crossings(rc, 0.5 * level, me, grow)
