@@ -592,6 +592,7 @@ def calibrate(
     field_sd_um: float = 5.0,
     prior_px: float = 0.05,
     image: int | None = None,
+    mcco_datum: str = "none",
     zhang_flags: int | None = None,
 ) -> CalibrationResult:
     """Calibrate a normal-case camera from 2D-3D correspondences.
@@ -645,6 +646,17 @@ def calibrate(
     field_sd_um, prior_px : float
         The field's manufacturing tolerance and the image noise assumed by
         ``datum="prior"``.
+    mcco_datum : {"nominal", "similarity", "none"}
+        ``mcco``: the triangulated field is the field only up to the datum
+        of the cameras it was triangulated with; before it replaces the
+        field coordinates its net similarity motion against the nominal
+        field (``"similarity"``), and also its net scale of the relief in Z
+        (``"nominal"``: the relief of the field's levels is known far
+        better than the calibration determines it), can be removed.
+        ``"none"`` (default): H Sec. 2.5.5 as printed.  Measured on the
+        simulated presets: "nominal" brings the principal distance within
+        2 sd of the truth (none: 3-6 sd) but raises the glass-field error
+        (10 mm: 2.16 against 1.78 um RMS).
     image : int, optional
         The image used by ``sc`` (see above) / ``sc2d`` (default 0).
     zhang_flags : int, optional
@@ -786,12 +798,13 @@ def calibrate(
 
         best = (res, obs)
         pts = obs.points.copy()
+        nominal = obs.points.copy()
         for it in range(1, max_iter + 1):
             bres, bobs = best
             X, nview = triangulate_state(bres.state, bobs.img, bobs.pt, bobs.uv, len(pts))
             ok = nview >= 2
             new_pts = pts.copy()
-            new_pts[ok] = X[ok]
+            new_pts[ok] = _datum(X[ok], nominal[ok], mcco_datum)
             _, obs_i, res_i = _solve_mc(
                 views, lens, image_size, state0=bres.state, stage=stage, use_stage=use_stage,
                 conic=conic, fix=fixx, points_xyz=new_pts, diameters=diameters)
@@ -848,6 +861,25 @@ def calibrate(
                     "status": resj.status, "joint": True})
     return _result("mcco-joint", lens, image_size, views, resj, obs, ids, stage, use_stage, conic,
                    history, time.perf_counter() - t0)
+
+
+def _datum(X: np.ndarray, X0: np.ndarray, how: str) -> np.ndarray:
+    """Remove the net similarity (and Z relief scale) motion of X against X0."""
+    if how == "none":
+        return X
+    if how not in ("nominal", "similarity"):
+        raise InputError(f"mcco_datum: expected 'nominal', 'similarity' or 'none', got {how!r}")
+    from microcal.geometry import umeyama
+
+    s, R, t = umeyama(X, X0, with_scale=True)
+    Y = s * X @ R.T + t
+    if how == "nominal":
+        zc = Y[:, 2] - Y[:, 2].mean()
+        z0 = X0[:, 2] - X0[:, 2].mean()
+        den = float(zc @ zc)
+        if den > 0:
+            Y[:, 2] = Y[:, 2].mean() + zc * float(zc @ z0) / den
+    return Y
 
 
 def _field_covariance(views, lens, res, obs, stage, use_stage, conic, fixx, field_sd_um, prior_px):
