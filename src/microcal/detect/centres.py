@@ -151,17 +151,21 @@ def _quantile(a: np.ndarray, q: float) -> float:
     return float(np.partition(a, k)[k])
 
 
-def _edge_crossings(r: np.ndarray, level: float, me: np.ndarray, grow: int):
-    """Sub-pixel points where ``r`` crosses ``level`` between 4-neighbour pixels,
-    in a band of +-``grow`` px around the outer boundary of region ``me``
-    (holes filled), as (u, v) in ROI coordinates."""
-    cs, _ = cv2.findContours(me, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
-    if not cs:
-        return None
+def _outer_filled(me: np.ndarray) -> np.ndarray:
+    """Region ``me`` with its holes filled (outer boundary only)."""
+    cs, _ = cv2.findContours(me, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_SIMPLE)
+    if len(cs) <= 1:
+        return me
     filled = np.zeros_like(me)
-    cv2.drawContours(filled, [max(cs, key=cv2.contourArea)], -1, 1, -1)
-    el = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * grow + 1, 2 * grow + 1))
-    band = (cv2.dilate(filled, el) > 0) & ~(cv2.erode(filled, el) > 0)
+    cs2, _ = cv2.findContours(me, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    cv2.drawContours(filled, [max(cs2, key=cv2.contourArea)], -1, 1, -1)
+    return filled
+
+
+def _edge_crossings(r: np.ndarray, level: float, band: np.ndarray):
+    """Sub-pixel points where ``r`` crosses ``level`` between 4-neighbour pixels
+    whose both pixels lie in ``band`` (a ring around the marker's outer
+    boundary), as (u, v) in ROI coordinates."""
     a = r - level
     pos = a >= 0
     out = []
@@ -231,7 +235,7 @@ def refine_markers(
       points marching squares would give) in a band around the marker's outer
       boundary, with
       one robust re-fit that drops edge points more than
-      ``max(3 x 1.4826 MAD, 0.15 px)`` from the first ellipse (dust, scratch
+      ``max(4 x 1.4826 MAD, 0.25 px)`` from the first ellipse (dust, scratch
       bumps);
     * the **centroid** is the intensity-weighted centroid of
       ``clip(I / level, 0, 1)`` over the marker's region grown by the blur
@@ -328,12 +332,14 @@ def refine_markers(
         elif rr.size:
             plane = float(np.median(roi[rr, cc]))
         r = roi - plane
-        me_d = cv2.dilate(me, el_grow)
+        filled = _outer_filled(me)
+        me_d = cv2.dilate(filled, el_grow)
+        inner = cv2.erode(filled, el_grow)
+        band = (me_d > 0) & (inner == 0)
         others = cv2.dilate(fg & (1 - me), _EL3) & (1 - me_d) if ncc > 2 else None
         if others is not None and others.any():
             r = r.copy()
             r[others > 0] = np.minimum(r[others > 0], 0.0)
-        inner = cv2.erode(me, el_grow)
         if inner.any():
             level = _quantile(r[inner > 0], 0.5)
         else:
@@ -349,7 +355,7 @@ def refine_markers(
             uv_c[k] = (mo["m10"] / mo["m00"] + a0, mo["m01"] / mo["m00"] + b0)
         # sub-pixel half-contrast edge points (the crossings marching squares would give)
         rc = cv2.GaussianBlur(r, (0, 0), smooth_px) if smooth_px > 0 else r
-        pts = _edge_crossings(rc, 0.5 * level, me, grow)
+        pts = _edge_crossings(rc, 0.5 * level, band)
         if pts is None:
             continue
         conic = fit_ellipse(pts)
@@ -358,7 +364,7 @@ def refine_markers(
         if robust:
             res = _geometric_residuals(conic, pts)
             mad = 1.4826 * np.median(np.abs(res - np.median(res)))
-            keep = np.abs(res) <= max(3.0 * mad, 0.15)
+            keep = np.abs(res) <= max(4.0 * mad, 0.25)
             if keep.sum() >= 6 and keep.sum() < pts.shape[0]:
                 c2 = fit_ellipse(pts[keep])
                 if c2 is not None:
