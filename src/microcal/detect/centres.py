@@ -14,7 +14,7 @@ is why every marker also carries its conic (axes, angle).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from math import erf, sqrt, pi
+from math import pi, sqrt
 
 import cv2
 import numpy as np

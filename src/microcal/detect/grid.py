@@ -196,7 +196,7 @@ def detect_dot_grid(
     DetectionError
         ``"poor image quality: ..."`` when no grid is found or the count differs.
     """
-    from .markers import MarkerSet, _finish
+    from .markers import _finish
 
     opts = {
         "max_gap": 2.6, "min_neighbours": 2, "max_eccentricity": 0.95, "min_area_px": 10.0,

@@ -12,7 +12,15 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
+from scipy.spatial import cKDTree
+
+from microcal.errors import DetectionError
+
+from . import preprocess as pp
+from .centres import refine_markers
+from .regions import Regions, property_filter, region_properties
 
 __all__ = ["MarkerSet", "CENTRE_NOTE"]
 
@@ -167,7 +175,6 @@ def _take_sub(sub, m):
 def _finish(reg, sub, method, scale, timings, path, image_shape, kind=None):
     """Build a MarkerSet from full-resolution regions and sub-pixel results."""
     if method not in ("ellipse", "centroid"):
-        from microcal.errors import DetectionError
         raise DetectionError(f"method must be 'ellipse' or 'centroid', got {method!r}")
     n = len(reg)
     uv_e = sub.uv_ellipse
@@ -195,14 +202,6 @@ def _finish(reg, sub, method, scale, timings, path, image_shape, kind=None):
 
 
 # =========================================================================== detection
-import cv2  # noqa: E402
-from scipy.spatial import cKDTree  # noqa: E402
-
-from microcal.errors import DetectionError  # noqa: E402
-
-from . import preprocess as pp  # noqa: E402
-from .centres import refine_markers  # noqa: E402
-from .regions import Regions, property_filter, region_properties  # noqa: E402
 
 __all__ += [
     "detect_markers", "find_square", "find_triangle_and_cross", "triangle_orientation", "knn_filter",
