@@ -142,3 +142,19 @@ def test_lens_models_and_errors(synth):
     line = [{"path": "line.png", "points": [dict(p, X=0.0, Z=0.0) for p in views[0]["points"][:20]]}]
     with pytest.raises(DegenerateGeometryError, match="collinear"):
         calibrate(line, "dlt")
+
+
+def test_mcco_datum_removes_similarity_and_relief_scale():
+    from microcal.calibrate.methods import _datum
+
+    rng = np.random.default_rng(7)
+    X0 = np.c_[rng.uniform(-10, 10, (100, 2)), rng.choice([0.0, 0.5, 1.0], 100)]
+    Xs = X0.copy()
+    Xs[:, 2] = 0.5 + (Xs[:, 2] - 0.5) * 1.002  # relief stretched
+    R = cv2.Rodrigues(np.array([0.001, -0.002, 0.01]))[0]
+    X = 1.0003 * Xs @ R.T + np.array([0.01, -0.02, 0.003])
+    np.testing.assert_allclose(_datum(X, X0, "nominal"), X0, atol=1e-5)
+    assert np.abs(_datum(X, X0, "similarity") - X0).max() > 1e-4
+    np.testing.assert_array_equal(_datum(X, X0, "none"), X)
+    with pytest.raises(InputError, match="mcco_datum"):
+        _datum(X, X0, "bad")

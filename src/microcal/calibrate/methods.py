@@ -614,7 +614,9 @@ def calibrate(
         stops falling or ``max_iter``), ``"mcco-joint"`` (one bundle
         adjustment over cameras and field points, datum fixed),
         ``"zhang"`` (cv2.calibrateCamera on planar views), ``"sc2d"``
-        (single planar view).
+        (single planar view: principal point at the image centre and the
+        principal distance from the view's homography held, pose and lens
+        fitted).
     lens : str
         Lens model, see :data:`microcal.calibrate.params.LENS_MODELS`.
     image_size : (width, height)
@@ -736,9 +738,10 @@ def calibrate(
             raise InputError(f"{v.path}: sc2d expects a planar target")
         fx = fixx
         if method == "sc2d":
-            # one view of a plane fixes at most two intrinsics: principal point
-            # at the image centre, one principal distance (cx = cy)
-            fx = tuple(fx) + ("hx", "hy")
+            # one view of a plane does not fix the principal distance stably:
+            # it comes from the closed form of that view's homography
+            # (principal point at the image centre, cx = cy) and is held
+            fx = tuple(fx) + ("hx", "hy", "cx", "cy")
         st0 = _initial_state([v], lens, image_size, start=start)
         if method == "sc2d":
             w, h = image_size
