@@ -153,8 +153,7 @@ def test_mcco_datum_removes_similarity_and_relief_scale():
     Xs[:, 2] = 0.5 + (Xs[:, 2] - 0.5) * 1.002  # relief stretched
     R = cv2.Rodrigues(np.array([0.001, -0.002, 0.01]))[0]
     X = 1.0003 * Xs @ R.T + np.array([0.01, -0.02, 0.003])
-    # similarity then relief scale, fitted one after the other: to 0.1 um
-    np.testing.assert_allclose(_datum(X, X0, "nominal"), X0, atol=1e-4)
+    np.testing.assert_allclose(_datum(X, X0, "nominal"), X0, atol=1e-6)
     assert np.abs(_datum(X, X0, "similarity") - X0).max() > 1e-4
     np.testing.assert_array_equal(_datum(X, X0, "none"), X)
     with pytest.raises(InputError, match="mcco_datum"):

@@ -874,14 +874,16 @@ def _datum(X: np.ndarray, X0: np.ndarray, how: str) -> np.ndarray:
         raise InputError(f"mcco_datum: expected 'nominal', 'similarity' or 'none', got {how!r}")
     from microcal.geometry import umeyama
 
-    s, R, t = umeyama(X, X0, with_scale=True)
-    Y = s * X @ R.T + t
-    if how == "nominal":
-        zc = Y[:, 2] - Y[:, 2].mean()
-        z0 = X0[:, 2] - X0[:, 2].mean()
-        den = float(zc @ zc)
-        if den > 0:
-            Y[:, 2] = Y[:, 2].mean() + zc * float(zc @ z0) / den
+    Y = np.array(X, float)
+    for _ in range(20 if how == "nominal" else 1):  # alternate the two fits
+        s, R, t = umeyama(Y, X0, with_scale=True)
+        Y = s * Y @ R.T + t
+        if how == "nominal":
+            zc = Y[:, 2] - Y[:, 2].mean()
+            z0 = X0[:, 2] - X0[:, 2].mean()
+            den = float(zc @ zc)
+            if den > 0:
+                Y[:, 2] = Y[:, 2].mean() + zc * float(zc @ z0) / den
     return Y
 
 
