@@ -30,13 +30,15 @@ __all__ = [
 
 
 # --------------------------------------------------------------------------- ellipse fit
-def fit_ellipse(xy: np.ndarray) -> np.ndarray | None:
+def fit_ellipse(xy: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray | None:
     """Direct least-squares ellipse fit (Fitzgibbon, Pilu, Fisher 1999; Halir-Flusser 1998).
 
     Parameters
     ----------
     xy : (N, 2) ndarray, N >= 6
         Points (u, v).
+    weights : (N,) ndarray, optional
+        Weights of the points' algebraic residuals (e.g. inverse variances).
 
     Returns
     -------
@@ -54,6 +56,10 @@ def fit_ellipse(xy: np.ndarray) -> np.ndarray | None:
     y = (xy[:, 1] - m[1]) / s
     D1 = np.stack([x * x, x * y, y * y], axis=1)
     D2 = np.stack([x, y, np.ones_like(x)], axis=1)
+    if weights is not None:
+        sw = np.sqrt(np.asarray(weights, float))[:, None]
+        D1 = D1 * sw
+        D2 = D2 * sw
     S1 = D1.T @ D1
     S2 = D1.T @ D2
     S3 = D2.T @ D2
@@ -172,20 +178,25 @@ def _edge_crossings(r: np.ndarray, level: float, band: np.ndarray):
     # horizontal neighbours (i, j) - (i, j + 1)
     m = (pos[:, :-1] != pos[:, 1:]) & band[:, :-1] & band[:, 1:]
     ii, jj = np.nonzero(m)
+    wts = []
     if ii.size:
         a1, a2 = a[ii, jj], a[ii, jj + 1]
         t = a1 / (a1 - a2)
         out.append(np.stack([jj + t, ii.astype(float)], axis=1))
+        wts.append((a1 - a2) ** 2)
     m = (pos[:-1, :] != pos[1:, :]) & band[:-1, :] & band[1:, :]
     ii, jj = np.nonzero(m)
     if ii.size:
         a1, a2 = a[ii, jj], a[ii + 1, jj]
         t = a1 / (a1 - a2)
         out.append(np.stack([jj.astype(float), ii + t], axis=1))
+        wts.append((a1 - a2) ** 2)
     if not out:
-        return None
+        return None, None
     pts = np.concatenate(out, axis=0)
-    return pts if pts.shape[0] >= 6 else None
+    w = np.concatenate(wts).astype(np.float64)
+    w /= max(float(w.mean()), 1e-300)
+    return (pts, w) if pts.shape[0] >= 6 else (None, None)
 
 
 def _closed_contour_around(contours, p):
@@ -223,6 +234,7 @@ def refine_markers(
     blur_px: float = 1.0,
     robust: bool = True,
     smooth_px: float = 1.0,
+    weighted: bool = False,
 ) -> SubpixelResult:
     """Sub-pixel centres of bright markers in a shading-corrected image.
 
@@ -260,6 +272,12 @@ def refine_markers(
         interpolated (default 1 px, measured best on discs of 4-16 px radius
         with 0.5-1 px blur; 0 = none); a symmetric filter, it moves no centre but
         makes linear interpolation of sharp (under-sampled) edges exact-er.
+
+    weighted : bool
+        Weight each crossing by the squared intensity step across its pixel
+        pair (its inverse variance, up to a constant: a crossing along a pair
+        nearly parallel to the edge is poorly determined).  Measured worse on
+        the simulator (0.0057 vs 0.0050 px on 10mm-2.4), so off by default.
 
     Returns
     -------
@@ -355,10 +373,12 @@ def refine_markers(
             uv_c[k] = (mo["m10"] / mo["m00"] + a0, mo["m01"] / mo["m00"] + b0)
         # sub-pixel half-contrast edge points (the crossings marching squares would give)
         rc = cv2.GaussianBlur(r, (0, 0), smooth_px) if smooth_px > 0 else r
-        pts = _edge_crossings(rc, 0.5 * level, band)
+        pts, pw = _edge_crossings(rc, 0.5 * level, band)
         if pts is None:
             continue
-        conic = fit_ellipse(pts)
+        if not weighted:
+            pw = None
+        conic = fit_ellipse(pts, pw)
         if conic is None:
             continue
         if robust:
@@ -366,7 +386,7 @@ def refine_markers(
             mad = 1.4826 * np.median(np.abs(res - np.median(res)))
             keep = np.abs(res) <= max(4.0 * mad, 0.25)
             if keep.sum() >= 6 and keep.sum() < pts.shape[0]:
-                c2 = fit_ellipse(pts[keep])
+                c2 = fit_ellipse(pts[keep], None if pw is None else pw[keep])
                 if c2 is not None:
                     conic, pts = c2, pts[keep]
         el = conic_to_ellipse(conic)
