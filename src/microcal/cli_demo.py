@@ -17,6 +17,9 @@ def register(app: typer.Typer) -> None:
         out: Path = typer.Option(None, "--out", "-o", help="New folder for datasets, results.json and report.html "
                                                            "(default ./microcal-demo-<timestamp>/; never overwritten)."),
         json_out: bool = typer.Option(False, "--json", help="Print one JSON object on stdout (the tables' numbers)."),
+        full_telecentric: bool = typer.Option(False, "--full-telecentric",
+                                              help="Render full telecentric frames (slow: minutes) instead of "
+                                                   "sensor windows around the balls."),
     ):
         """Simulate both systems, calibrate and measure with every method, print tables, write an HTML report.
 
@@ -28,7 +31,8 @@ def register(app: typer.Typer) -> None:
         from microcal.pipeline.demo import h_table_rows, q_table_rows, run_demo
 
         err = Console(stderr=True)
-        res = run_demo(out, quick=quick, progress=True, print_results=not json_out, console=err)
+        res = run_demo(out, quick=quick, progress=True, print_results=not json_out, console=err,
+                       full_telecentric=full_telecentric)
         if json_out:
             summary = {"out_dir": res["out_dir"], "report": res.get("report"), "wall_s": res["wall_s"],
                        "steps": res["steps"],

@@ -480,7 +480,8 @@ def _telecentric(run: _Runner, root: Path, quick: bool) -> dict:
         sim = _import("microcal.simulate.telecentric", "simulate_telecentric")
         return sim(ds_dir, seed=0, quick=quick, progress=run.sub)
 
-    made = run.run("simulate telecentric dataset (two cameras, ball objects)", simulate)
+    made = run.run(f"simulate telecentric dataset (two cameras, ball objects{', windowed' if quick else ''})",
+                   simulate)
     if made is None:
         return out
     ds = Path(made)
@@ -499,7 +500,7 @@ def _telecentric(run: _Runner, root: Path, quick: bool) -> dict:
 
 def run_demo(out_dir=None, quick: bool = False, *, progress: bool = True, print_results: bool = True,
              methods=DEMO_METHODS, lens: str = DEMO_LENS, preset: str = DEMO_PRESET, console=None,
-             parallel: bool = True) -> dict:
+             parallel: bool = True, full_telecentric: bool = False) -> dict:
     """Simulate both systems, run every pipeline, print the tables, write datasets, results.json and report.html.
 
     Parameters
@@ -516,6 +517,12 @@ def run_demo(out_dir=None, quick: bool = False, *, progress: bool = True, print_
     parallel : bool
         Run the telecentric branch in a second process beside the
         perspective one (2 cores); False runs them one after the other.
+    full_telecentric : bool
+        Simulate full 2456 x 2058 telecentric frames.  By default the
+        telecentric dataset is ``simulate_telecentric(quick=True)`` (the same
+        cameras, optics, noise and moves, read out in windows around
+        smaller balls): the full frames take about four CPU-minutes to
+        render, which alone would break the demo's 3-minute budget.
 
     Returns
     -------
@@ -531,7 +538,9 @@ def run_demo(out_dir=None, quick: bool = False, *, progress: bool = True, print_
                      "created_utc": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M:%S UTC"),
                      "quick": bool(quick), "out_dir": str(root)}
     try:
-        branch = _Branch(run, root, quick) if parallel else None
+        tquick = quick or not full_telecentric
+        results["telecentric_quick"] = tquick
+        branch = _Branch(run, root, tquick) if parallel else None
         results["perspective"] = _perspective(run, root, quick, list(methods), lens, preset)
         if branch is not None:
             run.sub("waiting for the telecentric branch")
@@ -539,7 +548,7 @@ def run_demo(out_dir=None, quick: bool = False, *, progress: bool = True, print_
             results["telecentric"] = tele
             run.steps.extend(tsteps)
         else:
-            results["telecentric"] = _telecentric(run, root, quick)
+            results["telecentric"] = _telecentric(run, root, tquick)
         results["steps"] = run.steps
 
         def report():
