@@ -35,6 +35,12 @@ DEMO_METHODS = ("sc", "mc", "mcco", "zhang")
 DEMO_LENS = "k1-k2"
 
 
+#: H Table 2, 10 mm lens: the paper's best reconstruction error per method (um), for reference beside ours.
+H_TABLE2_10MM_UM = {"mcco": 2.27, "mc": 14.0, "scco": 183.0, "sc": 203.0, "sc2d": 1172.3, "zhang": 221.2}
+#: Q Table I: the paper's length errors e_l (um) of the eight vectors with the two-ball calibration.
+Q_TABLE1_E_L_UM = (-0.7, 1.7, 0.5, -4.7, 4.2, 4.0, 4.1, 7.3)
+
+
 def new_output_folder(out_dir=None, *, prefix: str = "microcal-demo") -> Path:
     """A new, empty output folder: ``out_dir`` if it does not exist or is empty, else an InputError.
 
@@ -358,28 +364,37 @@ def print_tables(results: dict, console=None) -> None:
     p = results.get("perspective") or {}
     rows = h_table_rows(p.get("methods") or [])
     if rows:
-        tab = Table(title=f"Perspective, preset {p.get('preset')} (like H Tables 2-3): errors per method")
+        tab = Table(title=f"Perspective, preset {p.get('preset')} (like H Tables 2-3): errors per method",
+                    caption="recon: 3D reconstruction error of the glass field (H Sec. 2.6); the last column is "
+                            "the paper's value for reference")
         for c in ("method", "lens model", "repro cal (px)", "repro eval (px)", "recon (um)", "recon xy (um)",
-                  "recon z (um)", "time (s)"):
+                  "recon z (um)", "time (s)", "H Table 2, 10 mm (um)"):
             tab.add_column(c, justify="left" if c in ("method", "lens model") else "right")
         for r in rows:
+            ref = H_TABLE2_10MM_UM.get(r["method"].lower())
+            ref = "-" if ref is None else f"{ref:g}"
             if r["error"]:
-                tab.add_row(r["method"].upper(), str(r["lens"]), *(["-"] * 5), f(r["time_s"], 3))
+                tab.add_row(r["method"].upper(), str(r["lens"]), *(["-"] * 5), f(r["time_s"], 3), ref)
                 tab.add_row("", f"[red]{r['error']}[/red]")
             else:
                 tab.add_row(r["method"].upper(), str(r["lens"]), f(r["repro_px"]), f(r["repro_eval_px"]),
-                            f(r["recon_um"]), f(r["recon_xy_um"]), f(r["recon_z_um"]), f(r["time_s"], 3))
+                            f(r["recon_um"]), f(r["recon_xy_um"]), f(r["recon_z_um"]), f(r["time_s"], 3), ref)
         con.print(tab)
     t = results.get("telecentric") or {}
     qrows = q_table_rows(t)
     if qrows:
-        tab = Table(title="Telecentric (like Q Table I): 3D vector measurement")
-        for c in ("i", "true vector (um)", "measured vector (um)", "e_l (um)", "e_psi (deg)"):
+        tab = Table(title="Telecentric (like Q Table I): 3D vector measurement",
+                    caption="measured in camera 1's frame (the two-ball method's world frame, Q Sec. III.E), true "
+                            "in the manipulator's: compare lengths (e_l) and angles (e_psi)")
+        for c in ("i", "true vector (um)", "measured vector (um)", "e_l (um)", "e_psi (deg)",
+                  "e'_l active motion (um)", "e'_psi active motion (deg)", "Q Table I e_l (um)"):
             tab.add_column(c, justify="right")
         for i, r in enumerate(qrows, 1):
             vec = lambda v: "-" if not v else "[" + ", ".join(f"{x:.0f}" for x in v) + "]"  # noqa: E731
+            ref = f"{Q_TABLE1_E_L_UM[i - 1]:g}" if i <= len(Q_TABLE1_E_L_UM) else "-"
             tab.add_row(str(i), vec(r["true_um"]), vec(r["measured_um"]), f(_f(r["e_l_um"]), 3),
-                        f(_f(r["e_psi_deg"]), 3))
+                        f(_f(r["e_psi_deg"]), 3), f(_f(r.get("baseline_e_l_um")), 3),
+                        f(_f(r.get("baseline_e_psi_deg")), 3), ref)
         con.print(tab)
     steps = results.get("steps") or []
     skipped = [s for s in steps if s["status"] != "ran"]
