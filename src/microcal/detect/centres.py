@@ -21,6 +21,8 @@ import numpy as np
 
 __all__ = [
     "fit_ellipse",
+    "fit_ellipses_batch",
+    "conics_to_ellipses",
     "conic_to_ellipse",
     "SubpixelResult",
     "refine_markers",
@@ -93,6 +95,102 @@ def fit_ellipse(xy: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray
     return conic / n if n > 0 else None
 
 
+def fit_ellipses_batch(xy: np.ndarray, seg: np.ndarray, n_seg: int) -> np.ndarray:
+    """:func:`fit_ellipse` for many point sets at once (vectorised over sets).
+
+    Parameters
+    ----------
+    xy : (N, 2) points of all sets
+    seg : (N,) int, set index of each point in ``0 .. n_seg - 1``
+    n_seg : int
+
+    Returns
+    -------
+    conics : (n_seg, 6), NaN rows where a set has < 6 points or is degenerate.
+    """
+    xy = np.asarray(xy, float)
+    seg = np.asarray(seg, int)
+    out = np.full((n_seg, 6), np.nan)
+    cnt = np.bincount(seg, minlength=n_seg).astype(float)
+    good = cnt >= 6
+    if not good.any():
+        return out
+    c = np.maximum(cnt, 1.0)
+    m = np.stack([np.bincount(seg, xy[:, 0], n_seg) / c, np.bincount(seg, xy[:, 1], n_seg) / c], 1)
+    d = xy - m[seg]
+    sc = np.sqrt(np.bincount(seg, np.sum(d * d, axis=1), n_seg) / c)
+    good &= sc > 0
+    sc = np.where(sc > 0, sc, 1.0)
+    x = d[:, 0] / sc[seg]
+    y = d[:, 1] / sc[seg]
+    one = np.ones_like(x)
+    D = np.stack([x * x, x * y, y * y, x, y, one], axis=1)            # (N, 6)
+    S = np.zeros((n_seg, 6, 6))
+    P = D[:, :, None] * D[:, None, :]
+    np.add.at(S, seg, P)
+    S1, S2, S3 = S[:, :3, :3], S[:, :3, 3:], S[:, 3:, 3:]
+    g = np.nonzero(good)[0]
+    S1, S2, S3 = S1[g], S2[g], S3[g]
+    det = np.linalg.det(S3)
+    okd = np.abs(det) > 1e-12 * np.abs(S3).max(axis=(1, 2)) ** 3
+    S3 = np.where(okd[:, None, None], S3, np.eye(3))
+    T = -np.linalg.solve(S3, np.transpose(S2, (0, 2, 1)))              # (G, 3, 3)
+    M = S1 + S2 @ T
+    M = np.stack([M[:, 2] / 2.0, -M[:, 1], M[:, 0] / 2.0], axis=1)
+    w, v = np.linalg.eig(M)
+    v = np.real(v)
+    cond = 4.0 * v[:, 0, :] * v[:, 2, :] - v[:, 1, :] ** 2             # (G, 3) per eigenvector
+    has = (cond > 0).any(axis=1) & okd
+    pick = np.argmax(cond > 0, axis=1)
+    a1 = v[np.arange(len(g)), :, pick]                                 # (G, 3)
+    a2 = np.einsum("gij,gj->gi", T, a1)
+    A, B, C = a1.T
+    Dd, E, F = a2.T
+    u0, v0 = m[g, 0], m[g, 1]
+    s_ = sc[g]
+    A2, B2, C2 = A / s_**2, B / s_**2, C / s_**2
+    D2_ = Dd / s_ - 2 * A2 * u0 - B2 * v0
+    E2_ = E / s_ - 2 * C2 * v0 - B2 * u0
+    F2_ = F + A2 * u0**2 + B2 * u0 * v0 + C2 * v0**2 - Dd / s_ * u0 - E / s_ * v0
+    con = np.stack([A2, B2, C2, D2_, E2_, F2_], axis=1)
+    nrm = np.linalg.norm(con, axis=1, keepdims=True)
+    con = con / np.where(nrm > 0, nrm, 1.0)
+    con[~has] = np.nan
+    out[g] = con
+    return out
+
+
+def conics_to_ellipses(conics: np.ndarray):
+    """Vectorised :func:`conic_to_ellipse`: (centres (K, 2), major (K,), minor (K,), angle_deg (K,)),
+    NaN where a conic is not a real ellipse."""
+    A, B, C, D, E, F = np.asarray(conics, float).T
+    with np.errstate(invalid="ignore", divide="ignore"):
+        den = B * B - 4 * A * C
+        u0 = (2 * C * D - B * E) / den
+        v0 = (2 * A * E - B * D) / den
+        Fc = A * u0 * u0 + B * u0 * v0 + C * v0 * v0 + D * u0 + E * v0 + F
+        tr = A + C
+        disc = np.sqrt(np.maximum((A - C) ** 2 + B * B, 0.0))
+        l1 = 0.5 * (tr - disc)
+        l2 = 0.5 * (tr + disc)
+        a2 = -Fc / l1
+        b2 = -Fc / l2
+        ok = (den < 0) & (a2 > 0) & (b2 > 0) & np.isfinite(a2) & np.isfinite(b2)
+        semi_a = np.sqrt(np.where(ok, a2, np.nan))
+        semi_b = np.sqrt(np.where(ok, b2, np.nan))
+        major = 2 * np.maximum(semi_a, semi_b)
+        minor = 2 * np.minimum(semi_a, semi_b)
+        # direction of the major axis: eigenvector of [[A, B/2], [B/2, C]] with the smaller |eigenvalue| ratio
+        lam_major = np.where(semi_a >= semi_b, l1, l2)
+        ang = np.degrees(np.arctan2(lam_major - A, B / 2.0))
+        ang = np.where(np.abs(B) < 1e-300, np.where(np.abs(lam_major - A) <= np.abs(lam_major - C), 0.0, 90.0), ang)
+        ang = (ang + 90.0) % 180.0 - 90.0
+    cen = np.stack([u0, v0], axis=1)
+    cen[~ok] = np.nan
+    ang = np.where(ok, ang, np.nan)
+    return cen, major, minor, ang
+
+
 def conic_to_ellipse(conic: np.ndarray) -> tuple[np.ndarray, float, float, float] | None:
     """Centre, full axis lengths and angle of the ellipse of a conic.
 
@@ -150,6 +248,47 @@ class SubpixelResult:
 
 
 _EL3 = np.ones((3, 3), np.uint8)
+
+
+def _fit_batch(P, sg, K, w=None):
+    if w is None:
+        return fit_ellipses_batch(P, sg, K)
+    # weighted: scale the rows (rare path, loop)
+    out = np.full((K, 6), np.nan)
+    for k in np.unique(sg):
+        m = sg == k
+        c = fit_ellipse(P[m], w[m])
+        if c is not None:
+            out[k] = c
+    return out
+
+
+def _residuals_batch(con, P, sg):
+    """Geometric (Sampson-like) residual of each point to its set's conic."""
+    c = con[sg]
+    u, v = P[:, 0], P[:, 1]
+    A, B, C, D, E, F = c.T
+    val = A * u * u + B * u * v + C * v * v + D * u + E * v + F
+    gu = 2 * A * u + B * v + D
+    gv = B * u + 2 * C * v + E
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return val / np.sqrt(gu * gu + gv * gv)
+
+
+def _seg_median(vals, sg, K):
+    """Lower median of ``vals`` per segment (NaN-free segments; empty -> NaN)."""
+    out = np.full(K, np.nan)
+    fin = np.isfinite(vals)
+    v, s_ = vals[fin], sg[fin]
+    if not v.size:
+        return out
+    order = np.lexsort((v, s_))
+    v, s_ = v[order], s_[order]
+    cnt = np.bincount(s_, minlength=K)
+    start = np.cumsum(cnt) - cnt
+    has = cnt > 0
+    out[has] = v[start[has] + (cnt[has] - 1) // 2]
+    return out
 
 
 def _quantile(a: np.ndarray, q: float) -> float:
@@ -294,6 +433,9 @@ def refine_markers(
     n_edge = np.zeros(K, int)
     grow = int(np.ceil(2 * blur_px + 1))
     el_grow = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * grow + 1, 2 * grow + 1))
+    all_pts, all_seg, all_w = [], [], []
+    frames: dict = {}
+    xs_all = np.arange(max(H, W) + 1, dtype=np.float64)
     for k in range(K):
         u0, v0, bw, bh = (int(x) for x in boxes[k])
         m = int(np.ceil(margin_px if margin_px is not None else max(3.0 * blur_px + 3, 0.12 * max(bw, bh))))
@@ -324,31 +466,34 @@ def refine_markers(
         any_fg = cv2.dilate(fg, _EL3)
         # ground plane from a frame of width fw along the ROI border (markers excluded)
         fw = max(2, m // 2)
-        frame = np.zeros(fg.shape, bool)
-        frame[:fw] = frame[-fw:] = True
-        frame[:, :fw] = frame[:, -fw:] = True
-        ground = frame & (any_fg == 0)
-        rr, cc = np.nonzero(ground)
-        if rr.size < 12:
-            rr, cc = np.nonzero(fg == 0)
+        key = (fg.shape, fw)
+        frame = frames.get(key)
+        if frame is None:
+            frame = np.zeros(fg.shape, np.uint8)
+            frame[:fw] = frame[-fw:] = 1
+            frame[:, :fw] = frame[:, -fw:] = 1
+            frames[key] = frame
+        ground = frame & (1 - any_fg)
+        mg = cv2.moments(ground, binaryImage=True)
+        if mg["m00"] < 12:
+            ground = 1 - fg
+            mg = cv2.moments(ground, binaryImage=True)
         plane = lo
-        if rr.size >= 12:
-            x = cc - roi.shape[1] / 2.0
-            y = rr - roi.shape[0] / 2.0
-            z = roi[rr, cc].astype(np.float64)
-            N = float(rr.size)
-            sx, sy = x.sum(), y.sum()
-            G = np.array([[N, sx, sy], [sx, (x * x).sum(), (x * y).sum()], [sy, (x * y).sum(), (y * y).sum()]])
-            rhs = np.array([z.sum(), (x * z).sum(), (y * z).sum()])
+        if mg["m00"] >= 12:
+            mz = cv2.moments(roi * ground, binaryImage=False)
+            # plane z = c0 + c1 x + c2 y (x, y pixel indices) by the normal equations from moments
+            N, sx, sy = mg["m00"], mg["m10"], mg["m01"]
+            sxx = mg["mu20"] + sx * sx / N
+            syy = mg["mu02"] + sy * sy / N
+            sxy = mg["mu11"] + sx * sy / N
+            G = np.array([[N, sx, sy], [sx, sxx, sxy], [sy, sxy, syy]])
+            rhs = np.array([mz["m00"], mz["m10"], mz["m01"]])
             try:
                 coef = np.linalg.solve(G, rhs)
-                xs = np.arange(roi.shape[1]) - roi.shape[1] / 2.0
-                ys = np.arange(roi.shape[0]) - roi.shape[0] / 2.0
-                plane = (coef[0] + coef[1] * xs[None, :] + coef[2] * ys[:, None]).astype(np.float32)
+                plane = (coef[0] + coef[1] * xs_all[: roi.shape[1]][None, :]
+                         + coef[2] * xs_all[: roi.shape[0]][:, None]).astype(np.float32)
             except np.linalg.LinAlgError:
                 pass
-        elif rr.size:
-            plane = float(np.median(roi[rr, cc]))
         r = roi - plane
         filled = _outer_filled(me)
         me_d = cv2.dilate(filled, el_grow)
@@ -376,28 +521,46 @@ def refine_markers(
         pts, pw = _edge_crossings(rc, 0.5 * level, band)
         if pts is None:
             continue
-        if not weighted:
-            pw = None
-        conic = fit_ellipse(pts, pw)
-        if conic is None:
-            continue
+        all_pts.append(pts + (a0, b0))
+        all_seg.append(np.full(pts.shape[0], k))
+        if weighted:
+            all_w.append(pw)
+    # ellipse fits of all markers at once (vectorised), one robust re-fit
+    if all_pts:
+        P = np.concatenate(all_pts)
+        sg = np.concatenate(all_seg)
+        Wt = np.concatenate(all_w) if weighted else None
+        con = _fit_batch(P, sg, K, Wt)
         if robust:
-            res = _geometric_residuals(conic, pts)
-            mad = 1.4826 * np.median(np.abs(res - np.median(res)))
-            keep = np.abs(res) <= max(4.0 * mad, 0.25)
-            if keep.sum() >= 6 and keep.sum() < pts.shape[0]:
-                c2 = fit_ellipse(pts[keep], None if pw is None else pw[keep])
-                if c2 is not None:
-                    conic, pts = c2, pts[keep]
-        el = conic_to_ellipse(conic)
-        if el is None:
-            continue
-        cen, maj, mino, a = el
-        uv_e[k] = cen + (a0, b0)
-        axes[k] = (maj, mino)
-        ang[k] = a
-        rms[k] = float(np.sqrt(np.mean(_geometric_residuals(conic, pts) ** 2)))
-        n_edge[k] = pts.shape[0]
+            res = _residuals_batch(con, P, sg)
+            med = _seg_median(res, sg, K)
+            dev = np.abs(res - med[sg])
+            mad = 1.4826 * _seg_median(dev, sg, K)
+            keep = dev <= np.maximum(4.0 * mad, 0.25)[sg]
+            keep |= ~np.isfinite(res)
+            nk = np.bincount(sg[keep], minlength=K)
+            redo = (nk >= 6) & (nk < np.bincount(sg, minlength=K))
+            if redo.any():
+                sel = keep & redo[sg]
+                con2 = _fit_batch(P[sel], sg[sel], K, None if Wt is None else Wt[sel])
+                ok2 = redo & np.isfinite(con2).all(axis=1)
+                con[ok2] = con2[ok2]
+                drop = ~keep & ok2[sg]
+                P, sg = P[~drop], sg[~drop]
+        cen, maj, mino, an = conics_to_ellipses(con)
+        good = np.isfinite(cen).all(axis=1)
+        uv_e[good] = cen[good]
+        axes[good, 0] = maj[good]
+        axes[good, 1] = mino[good]
+        ang[good] = an[good]
+        res = _residuals_batch(con, P, sg)
+        fin = np.isfinite(res)
+        cnt = np.bincount(sg[fin], minlength=K)
+        ss = np.bincount(sg[fin], res[fin] ** 2, minlength=K)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            r_ = np.sqrt(ss / cnt)
+        rms[good] = r_[good]
+        n_edge[good] = cnt[good]
     return SubpixelResult(uv_e, uv_c, axes, ang, rms, contrast, n_edge)
 
 
