@@ -141,3 +141,23 @@ def test_active_motion_jacobian_exact_and_degenerate():
         Mf = M.copy()
         Mf[:, 2] = 0
         active_motion_jacobian(Mf, P)
+
+
+def test_system_round_trip_and_bad_input():
+    from microcal.calibrate.telecentric import TelecentricSystem
+    from microcal.errors import InputError
+
+    cams = tsim.default_cameras()
+    J1, J2 = image_jacobians(cams[1].K, cams[2].K, cams[2].R)
+    s = TelecentricSystem(cams, cams[2].R, {"J1": J1, "J2": J2}, {"a": 1}, {"J1": J1 * 1.01, "J2": J2})
+    d = s.to_dict()
+    assert d["model"] == "telecentric-system" and d["cameras"]["2"]["model"] == "telecentric"
+    s2 = TelecentricSystem.from_dict(d)
+    assert np.allclose(s2.R_c2_c1, cams[2].R) and np.allclose(s2.J_stack("active")[0], J1 * 1.01)
+    assert np.allclose(s2.cameras[1].offset, cams[1].offset)
+    with pytest.raises(InputError, match="telecentric-system"):
+        TelecentricSystem.from_dict({"model": "pinhole"})
+    with pytest.raises(InputError):
+        dof_from_sweep([0, 1], [1, 2, 3])
+    with pytest.raises(DegenerateGeometryError, match="rank"):
+        measure_vector([J1], [np.zeros(2)])
