@@ -386,7 +386,7 @@ def refine_markers(
       points marching squares would give) in a band around the marker's outer
       boundary, with
       one robust re-fit that drops edge points more than
-      ``max(4 x 1.4826 MAD, 0.25 px)`` from the first ellipse (dust, scratch
+      ``max(3 x 1.4826 MAD, 0.15 px)`` from the first ellipse (dust, scratch
       bumps);
     * the **centroid** is the intensity-weighted centroid of
       ``clip(I / level, 0, 1)`` over the marker's region grown by the blur
@@ -536,7 +536,7 @@ def refine_markers(
             med = _seg_median(res, sg, K)
             dev = np.abs(res - med[sg])
             mad = 1.4826 * _seg_median(dev, sg, K)
-            keep = dev <= np.maximum(4.0 * mad, 0.25)[sg]
+            keep = dev <= np.maximum(3.0 * mad, 0.15)[sg]
             keep |= ~np.isfinite(res)
             nk = np.bincount(sg[keep], minlength=K)
             redo = (nk >= 6) & (nk < np.bincount(sg, minlength=K))
