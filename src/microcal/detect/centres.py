@@ -127,7 +127,11 @@ def fit_ellipses_batch(xy: np.ndarray, seg: np.ndarray, n_seg: int) -> np.ndarra
     D = np.stack([x * x, x * y, y * y, x, y, one], axis=1)            # (N, 6)
     S = np.zeros((n_seg, 6, 6))
     P = D[:, :, None] * D[:, None, :]
-    np.add.at(S, seg, P)
+    if np.all(seg[1:] >= seg[:-1]):  # sets contiguous: one reduceat
+        starts = np.flatnonzero(np.r_[True, seg[1:] != seg[:-1]])
+        S[seg[starts]] = np.add.reduceat(P, starts, axis=0)
+    else:
+        np.add.at(S, seg, P)
     S1, S2, S3 = S[:, :3, :3], S[:, :3, 3:], S[:, 3:, 3:]
     g = np.nonzero(good)[0]
     S1, S2, S3 = S1[g], S2[g], S3[g]
@@ -282,8 +286,10 @@ def _seg_median(vals, sg, K):
     v, s_ = vals[fin], sg[fin]
     if not v.size:
         return out
-    order = np.lexsort((v, s_))
-    v, s_ = v[order], s_[order]
+    # one float sort: segment index + a monotone map of the value into (0, 1)
+    key = np.sort(s_ + (0.5 + np.arctan(v) / np.pi))
+    s_ = np.floor(key).astype(int)
+    v = np.tan((key - s_ - 0.5) * np.pi)
     cnt = np.bincount(s_, minlength=K)
     start = np.cumsum(cnt) - cnt
     has = cnt > 0
