@@ -186,7 +186,7 @@ def section_peer(quick=False):
     print(f"  {len(views)} images, {n_obs} observations ({n_obs / len(views):.0f} per image)")
     # ours (start from DLT, as OpenCV is started from the same K guess)
     start = calibrate(views, "dlt", "none", size)
-    reps = 3
+    reps = 7
     t_ours = []
     for _ in range(reps):
         t = time.perf_counter()

@@ -7,6 +7,7 @@ Usage::
     PYTHONPATH=src python bench/bench_telecentric.py --quick    # the quick set the tests use
     PYTHONPATH=src python bench/bench_telecentric.py --json out.json
     PYTHONPATH=src python bench/bench_telecentric.py --quick --wobble-um 0.2   # sensitivity: Q-like stage wobble
+    PYTHONPATH=src python bench/bench_telecentric.py --quick --gap-um 2        # sensitivity: 2 um glue gap in the two-ball object
 
 Peer run in the same process: the active-motion baseline (Q IV.E) on the
 same images; the table prints the ratio ball-calibrated / baseline.
@@ -35,13 +36,14 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--gap-um", type=float, default=0.0, help="glue gap between the two balls, unknown to the calibration (sensitivity run)")
     ap.add_argument("--wobble-um", type=float, default=0.0, help="lateral focus-stage error (sensitivity run; default 0 = issue 3 bench)")
     a = ap.parse_args(argv)
     tmp = None
     t0 = time.perf_counter()
     if a.data is None:
         tmp = tempfile.TemporaryDirectory()
-        data = simulate_telecentric(Path(tmp.name) / "tele", seed=a.seed, quick=a.quick, stage_wobble_um=a.wobble_um, progress=lambda s: print("  sim:", s, file=sys.stderr))
+        data = simulate_telecentric(Path(tmp.name) / "tele", seed=a.seed, quick=a.quick, stage_wobble_um=a.wobble_um, two_ball_gap_um=a.gap_um, progress=lambda s: print("  sim:", s, file=sys.stderr))
     else:
         data = a.data
     t_sim = time.perf_counter() - t0
@@ -84,7 +86,7 @@ def main(argv=None):
 
     w = max(len(x[0]) for x in rows)
     w2 = max(len(x[1]) for x in rows)
-    print(f"\nTelecentric system, {'quick' if a.quick else 'full'} simulated set, seed {a.seed}, lateral stage wobble {a.wobble_um} um")
+    print(f"\nTelecentric system, {'quick' if a.quick else 'full'} simulated set, seed {a.seed}, lateral stage wobble {a.wobble_um} um, two-ball gap {a.gap_um} um")
     print(f"{'figure':<{w}}  {'measured':<{w2}}  {'target':<32} status")
     for n, v, t, s in rows:
         print(f"{n:<{w}}  {v:<{w2}}  {t:<32} {s}")
