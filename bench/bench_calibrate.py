@@ -29,7 +29,7 @@ sys.path.insert(0, str(ROOT / "src"))
 from microcal.calibrate.methods import CalibrationResult, as_views, calibrate, detect_chessboard  # noqa: E402
 from microcal.measure.evaluate import evaluate_reconstruction  # noqa: E402
 from microcal.pipeline.perspective import (calibrate_dataset, calibration_views,  # noqa: E402
-                                           evaluate_dataset, evaluation_views, load_camera)
+                                           evaluate_dataset, evaluation_views)
 
 BENCH_DIR = Path(os.environ.get("MICROCAL_BENCH_DIR", "/tmp/microcal_bench"))
 PRESETS = ["10mm-5.9", "16mm-10.1", "25mm-16.2"]

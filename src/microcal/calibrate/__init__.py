@@ -1,6 +1,7 @@
 """Correspondences -> perspective camera models: DLT (H Eq. 17), SC, MC,
 MCCo (H Sec. 2.5.3-2.5.5), MCCo-joint, the conic marker model, and the Zhang
-and SC2D baselines.  See docs/calibration.md.
+and SC2D baselines.  See docs/calibration.md.  (The telecentric
+calibration, :mod:`microcal.calibrate.telecentric`, is its own module.)
 
 Public surface: :func:`calibrate`, :class:`CalibrationResult`,
 :func:`resect`, :func:`detect_chessboard`, :data:`METHODS`,

@@ -1,6 +1,7 @@
 """Camera models + features -> 3D points and the error figures:
 linear N-view triangulation and the glass-field reconstruction error
-(H Sec. 2.6) with its predicted uncertainty.
+(H Sec. 2.6) with its predicted uncertainty.  (Telecentric vector
+measurement: :mod:`microcal.measure.telecentric`, its own module.)
 
 Public surface: :func:`triangulate`, :func:`triangulate_state`,
 :func:`evaluate_reconstruction`, :func:`recon_statistics`.
