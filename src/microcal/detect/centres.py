@@ -313,7 +313,7 @@ def _outer_filled(me: np.ndarray) -> np.ndarray:
     return filled
 
 
-def _edge_crossings(r: np.ndarray, level: float, band: np.ndarray):
+def _edge_crossings(r: np.ndarray, level: float, band: np.ndarray, weights: bool = False):
     """Sub-pixel points where ``r`` crosses ``level`` between 4-neighbour pixels
     whose both pixels lie in ``band`` (a ring around the marker's outer
     boundary), as (u, v) in ROI coordinates."""
@@ -328,20 +328,26 @@ def _edge_crossings(r: np.ndarray, level: float, band: np.ndarray):
         a1, a2 = a[ii, jj], a[ii, jj + 1]
         t = a1 / (a1 - a2)
         out.append(np.stack([jj + t, ii.astype(float)], axis=1))
-        wts.append((a1 - a2) ** 2)
+        if weights:
+            wts.append((a1 - a2) ** 2)
     m = (pos[:-1, :] != pos[1:, :]) & band[:-1, :] & band[1:, :]
     ii, jj = np.nonzero(m)
     if ii.size:
         a1, a2 = a[ii, jj], a[ii + 1, jj]
         t = a1 / (a1 - a2)
         out.append(np.stack([jj.astype(float), ii + t], axis=1))
-        wts.append((a1 - a2) ** 2)
+        if weights:
+            wts.append((a1 - a2) ** 2)
     if not out:
         return None, None
     pts = np.concatenate(out, axis=0)
+    if pts.shape[0] < 6:
+        return None, None
+    if not weights:
+        return pts, None
     w = np.concatenate(wts).astype(np.float64)
     w /= max(float(w.mean()), 1e-300)
-    return (pts, w) if pts.shape[0] >= 6 else (None, None)
+    return pts, w
 
 
 def _closed_contour_around(contours, p):
@@ -451,10 +457,12 @@ def refine_markers(
         if roi.shape[0] < 5 or roi.shape[1] < 5:
             continue
         seed = np.asarray(seeds_uv[k], float) - (a0, b0)
-        # first split: halfway between border ring median and inner high percentile
-        ring = np.concatenate([roi[0], roi[-1], roi[1:-1, 0], roi[1:-1, -1]])
-        lo = min(_quantile(ring, 0.5), _quantile(roi.ravel(), 0.05))
-        hi = _quantile(roi.ravel(), 0.98)
+        # first split: halfway between the ROI's 5 % and 98 % grey levels
+        flat_roi = roi.ravel()
+        k05 = int(round(0.05 * (flat_roi.size - 1)))
+        k98 = int(round(0.98 * (flat_roi.size - 1)))
+        qq = np.partition(flat_roi, (k05, k98))
+        lo, hi = float(qq[k05]), float(qq[k98])
         if not hi > lo:
             continue
         fg = (roi > 0.5 * (lo + hi)).astype(np.uint8)
@@ -524,7 +532,7 @@ def refine_markers(
             uv_c[k] = (mo["m10"] / mo["m00"] + a0, mo["m01"] / mo["m00"] + b0)
         # sub-pixel half-contrast edge points (the crossings marching squares would give)
         rc = cv2.GaussianBlur(r, (0, 0), smooth_px) if smooth_px > 0 else r
-        pts, pw = _edge_crossings(rc, 0.5 * level, band)
+        pts, pw = _edge_crossings(rc, 0.5 * level, band, weighted)
         if pts is None:
             continue
         all_pts.append(pts + (a0, b0))
