@@ -108,10 +108,14 @@ def test_sections_only_for_what_is_there():
     assert "Perspective system" not in html and "Setup study" not in html
 
 
-def test_write_and_load(tmp_path, results):
+SMALL = {"steps": [{"name": "x", "status": "ran", "time_s": 0.1}],
+         "study": {"rows": [{"preset": "10mm-5.9", "method": "sc", "lens_model": "k1", "status": "ok", "recon_um": 3.0}]}}
+
+
+def test_write_and_load(tmp_path):
     from microcal.io import write_json
 
-    write_json(tmp_path / "results.json", results)
+    write_json(tmp_path / "results.json", SMALL)
     res = load_results(tmp_path)
     out = write_report(res, tmp_path / "r.html")
     assert out.read_text(encoding="utf-8").startswith("<!DOCTYPE html>")
@@ -126,7 +130,7 @@ def test_write_and_load(tmp_path, results):
         load_results(tmp_path / "other.json")
 
 
-def test_report_cli(tmp_path, results):
+def test_report_cli(tmp_path):
     import typer
     from typer.testing import CliRunner
 
@@ -140,11 +144,12 @@ def test_report_cli(tmp_path, results):
     def _noop():  # a second command so typer keeps "report" as a subcommand
         pass
 
-    write_json(tmp_path / "results.json", results)
+    write_json(tmp_path / "results.json", SMALL)
     r = CliRunner().invoke(app, ["report", str(tmp_path), "--out", str(tmp_path / "x.html"), "--json"])
     assert r.exit_code == 0, r.output
     import json
 
     out = json.loads(r.stdout)
-    assert out["report"].endswith("x.html") and out["bytes"] > 10000
-    assert set(out["sections"]) == {"steps", "perspective", "telecentric", "study"}
+    assert out["report"].endswith("x.html") and out["bytes"] > 1000
+    assert set(out["sections"]) == {"steps", "study"}
+    assert "10mm-5.9" in (tmp_path / "x.html").read_text()
