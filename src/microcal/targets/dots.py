@@ -477,10 +477,13 @@ def circle_grid(
 
     Regular (``CIRCLE_GRID``): ``rows x cols`` circles ``spacing`` apart,
     circle (col c, row r) at ``X = c * spacing``, ``Y = -r * spacing``.
-    Hexagonal (``CIRCLE_HEXAGONAL``): rows ``spacing * sin(60 deg)`` apart,
-    and in row r only the columns with ``(r + c)`` even hold a circle,
-    ``spacing / 2`` apart in X, so each circle's six neighbours are
-    ``spacing`` away. Units are those of ``diameter`` and ``spacing``
+    Hexagonal (``CIRCLE_HEXAGONAL``): as BoofCV's current
+    ``CalibrationDetectorCircleHexagonalGrid.createLayout``: row r at
+    ``Y = r * spacing * sin(60 deg)`` and in row r only the columns with
+    ``(r + c)`` even hold a circle, at ``X = c * spacing / 2``, so each
+    circle's six neighbours are ``spacing`` away. (Older BoofCV releases
+    counted rows the other way, which mirrors the layout; the real BoofCV
+    views in shared/data/real fit this one.) Units are those of ``diameter`` and ``spacing``
     (BoofCV's files give no unit; ours are read as mm). Black circles on
     white paper: polarity "dark". ids: ``r * cols + c``.
     """
@@ -491,7 +494,7 @@ def circle_grid(
         m = (rr + cc) % 2 == 0
         rr, cc = rr[m], cc[m]
         X = cc * spacing / 2.0
-        Y = -rr * spacing * np.sqrt(3.0) / 2.0
+        Y = rr * spacing * np.sqrt(3.0) / 2.0
     else:
         X = cc * float(spacing)
         Y = -rr * float(spacing)
