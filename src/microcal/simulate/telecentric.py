@@ -346,11 +346,16 @@ def _roi_for(cams_imgs, sensor: Sensor, margin_px: float):
     return (x0, y0, x1 - x0, y1 - y0)
 
 
-def _attitudes(rng, n, L, r1, r2, cams, sensor):
-    """Unit directions of the two-ball axis that both cameras can use (depth and field)."""
+def _attitudes(rng, n, L, r1, r2, cams, sensor, mid_um=150.0):
+    """Two-ball placements that both cameras can use: (direction, midpoint) pairs.
+
+    The axis makes 37-72 degrees with each optical axis (``0.3 <= |d.z| <= 0.8``,
+    so both cameras see a depth difference and a clear silhouette of each
+    ball), the midpoint is within +-``mid_um`` of the world origin, and both
+    balls stay 20 px inside both images.
+    """
     out = []
     z2 = cams[2].R[2]
-    half = np.array([sensor.width, sensor.height]) / 2.0 - 40.0
     tries = 0
     while len(out) < n:
         tries += 1
@@ -360,27 +365,33 @@ def _attitudes(rng, n, L, r1, r2, cams, sensor):
         d /= np.linalg.norm(d)
         if d[2] < 0:
             d = -d
+        mid = rng.uniform(-mid_um, mid_um, 3)
         dz1, dz2 = abs(d[2]), abs(d @ z2)
         if not (0.3 <= dz1 <= 0.8 and 0.3 <= dz2 <= 0.8):
             continue
-        if any(abs(d @ o) > 0.97 for o in out):
+        if any(abs(d @ o) > 0.97 for o, _ in out):
             continue
         ok = True
         for cam in cams.values():
-            J = cam.J
-            for sgn in (-1, 1):
-                pa = J @ (-0.5 * L * d)
-                pb = J @ (0.5 * L * d)
-                ext = np.abs(np.array([pa, pb])) + np.array([[r1], [r2]]) * cam.alpha
-                if np.any(ext > half):
+            smax = float(np.linalg.svd(cam.K, compute_uv=False)[0])
+            for X, r in ((mid - 0.5 * L * d, r1), (mid + 0.5 * L * d, r2)):
+                p = cam.project(X, cam.focus_for(X))
+                if np.any(p - r * smax < 20) or p[0] + r * smax > sensor.width - 20 or p[1] + r * smax > sensor.height - 20:
                     ok = False
         if ok:
-            out.append(d)
+            out.append((d, mid))
     return out
 
 
 def simulate_telecentric(
-    out_dir, seed: int = 0, quick: bool = False, *, sensor: Sensor = SENSOR, stage_wobble_um: float = 0.0, progress=None
+    out_dir,
+    seed: int = 0,
+    quick: bool = False,
+    *,
+    sensor: Sensor = SENSOR,
+    stage_wobble_um: float = 0.0,
+    two_ball_gap_um: float = 0.0,
+    progress=None,
 ) -> Path:
     """Write a simulated telecentric dataset (images, dataset.json, truth.json).
 
@@ -414,6 +425,10 @@ def simulate_telecentric(
         bench names only the along-axis repeatability (1 um); Q IV.C's
         offset-fit residuals (0.02-0.1 px RMS) suggest 0.1-0.3 um on Q's
         stages, which the bench's sensitivity run uses.
+    two_ball_gap_um : float
+        Gap between the two balls (a glue layer): the true centre distance
+        is ``r1 + r2 + gap`` while the manifest states the nominal
+        ``L_b = r1 + r2``.  Default 0 (tangent, as Q Sec. III.D assumes).
     progress : callable(str), optional
 
     Returns
@@ -498,12 +513,11 @@ def simulate_telecentric(
         shoot(f"intrinsics_c{cid}.png", cid, [(ball0, rb)], focus_cmd(cam, ball0), ap3, {"role": "intrinsics", "ball": "one"})
     # -- two-ball object ----------------------------------------------------
     tb = plan.two_ball
-    L = tb.L_b
+    L = tb.L_b + float(two_ball_gap_um)
     dirs = _attitudes(rng, plan.n_attitudes, L, tb.r1_um, tb.r2_um, cams, sensor)
     two_truth = []
     say("two-ball attitudes")
-    for k, d in enumerate(dirs):
-        mid = rng.uniform(-150.0, 150.0, 3)
+    for k, (d, mid) in enumerate(dirs):
         A = mid - 0.5 * L * d
         B = mid + 0.5 * L * d
         balls = [(A, tb.r1_um), (B, tb.r2_um)]
@@ -564,6 +578,7 @@ def simulate_telecentric(
         "seed": int(seed),
         "quick": bool(quick),
         "stage_wobble_um": float(stage_wobble_um),
+        "two_ball_gap_um": float(two_ball_gap_um),
         "cameras": {str(k): c.to_dict() for k, c in cams.items()},
         "offsets_px_per_um": {str(k): c.offset.tolist() for k, c in cams.items()},
         "rotation": {"R_c2_c1": R21.tolist(), "euler_deg": [91.0107, -0.167998, -90.6705], "convention": "xyz"},
