@@ -95,6 +95,16 @@ def fit_ellipse(xy: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray
     return conic / n if n > 0 else None
 
 
+def _mono_idx() -> np.ndarray:
+    exps = [(4, 0), (3, 1), (2, 2), (1, 3), (0, 4), (3, 0), (2, 1), (1, 2), (0, 3),
+            (2, 0), (1, 1), (0, 2), (1, 0), (0, 1), (0, 0)]
+    row = [(2, 0), (1, 1), (0, 2), (1, 0), (0, 1), (0, 0)]
+    return np.array([[exps.index((a[0] + b[0], a[1] + b[1])) for b in row] for a in row])
+
+
+_MONO_IDX = _mono_idx()
+
+
 def fit_ellipses_batch(xy: np.ndarray, seg: np.ndarray, n_seg: int) -> np.ndarray:
     """:func:`fit_ellipse` for many point sets at once (vectorised over sets).
 
@@ -123,15 +133,22 @@ def fit_ellipses_batch(xy: np.ndarray, seg: np.ndarray, n_seg: int) -> np.ndarra
     sc = np.where(sc > 0, sc, 1.0)
     x = d[:, 0] / sc[seg]
     y = d[:, 1] / sc[seg]
-    one = np.ones_like(x)
-    D = np.stack([x * x, x * y, y * y, x, y, one], axis=1)            # (N, 6)
-    S = np.zeros((n_seg, 6, 6))
-    P = D[:, :, None] * D[:, None, :]
+    # scatter matrix of the rows (x^2, xy, y^2, x, y, 1): its 36 entries are sums of
+    # the 15 monomials x^a y^b, a + b <= 4, summed per set
+    x2, xy_, y2 = x * x, x * y, y * y
+    Mo = np.empty((15, x.size))
+    for c, col in enumerate((x2 * x2, x2 * xy_, x2 * y2, xy_ * y2, y2 * y2,
+                             x2 * x, x2 * y, x * y2, y2 * y, x2, xy_, y2, x, y)):
+        Mo[c] = col
+    Mo[14] = 1.0
+    Ms = np.zeros((n_seg, 15))
     if np.all(seg[1:] >= seg[:-1]):  # sets contiguous: one reduceat
         starts = np.flatnonzero(np.r_[True, seg[1:] != seg[:-1]])
-        S[seg[starts]] = np.add.reduceat(P, starts, axis=0)
+        Ms[seg[starts]] = np.add.reduceat(Mo, starts, axis=1).T
     else:
-        np.add.at(S, seg, P)
+        for c in range(15):
+            Ms[:, c] = np.bincount(seg, Mo[c], n_seg)
+    S = Ms[:, _MONO_IDX]                                               # (n_seg, 6, 6)
     S1, S2, S3 = S[:, :3, :3], S[:, :3, 3:], S[:, 3:, 3:]
     g = np.nonzero(good)[0]
     S1, S2, S3 = S1[g], S2[g], S3[g]
@@ -444,55 +461,77 @@ def refine_markers(
     contrast = np.full(K, np.nan)
     n_edge = np.zeros(K, int)
     grow = int(np.ceil(2 * blur_px + 1))
-    el_grow = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * grow + 1, 2 * grow + 1))
+    el_grow = _ellipse_el(grow)
+    # ROI geometry of every candidate, vectorised
+    bx = np.asarray(boxes).astype(np.int64).reshape(-1, 4)
+    if margin_px is not None:
+        mm = np.full(K, int(np.ceil(margin_px)), np.int64)
+    else:
+        mm = np.ceil(np.maximum(3.0 * blur_px + 3, 0.12 * np.maximum(bx[:, 2], bx[:, 3]))).astype(np.int64)
+    A0 = np.maximum(0, bx[:, 0] - mm)
+    B0 = np.maximum(0, bx[:, 1] - mm)
+    A1 = np.minimum(W, bx[:, 0] + bx[:, 2] + mm)
+    B1 = np.minimum(H, bx[:, 1] + bx[:, 3] + mm)
+    RW, RH = A1 - A0, B1 - B0
+    usable = (RW >= 5) & (RH >= 5)
+    seeds = np.asarray(seeds_uv, float).reshape(-1, 2)
+    SI = np.clip(np.round(seeds[:, 1] - B0), 0, np.maximum(RH - 1, 0)).astype(np.int64)
+    SJ = np.clip(np.round(seeds[:, 0] - A0), 0, np.maximum(RW - 1, 0)).astype(np.int64)
+    # edge-crossing mosaics: the ROIs of equal width stacked with one empty row between
+    # them, so the crossings of all markers come from a few whole-array operations
+    groups: dict = {}
+    row_off = np.zeros(K, np.int64)
+    if not weighted:
+        for k in np.nonzero(usable)[0]:
+            g = groups.setdefault(int(RW[k]), [0, []])
+            row_off[k] = g[0]
+            g[0] += int(RH[k]) + 1
+            g[1].append(k)
+        mosaic = {w: (np.zeros((n, w), np.float32), np.zeros((n, w), bool)) for w, (n, _) in groups.items()}
     all_pts, all_seg, all_w = [], [], []
     frames: dict = {}
     xs_all = np.arange(max(H, W) + 1, dtype=np.float64)
-    for k in range(K):
-        u0, v0, bw, bh = (int(x) for x in boxes[k])
-        m = int(np.ceil(margin_px if margin_px is not None else max(3.0 * blur_px + 3, 0.12 * max(bw, bh))))
-        a0, b0 = max(0, u0 - m), max(0, v0 - m)
-        a1, b1 = min(W, u0 + bw + m), min(H, v0 + bh + m)
+    geo = np.stack([A0, B0, A1, B1, mm, SI, SJ], 1).tolist()
+    for k in np.nonzero(usable)[0].tolist():
+        a0, b0, a1, b1, m, si, sj = geo[k]
         roi = flat[b0:b1, a0:a1]
-        if roi.shape[0] < 5 or roi.shape[1] < 5:
-            continue
-        seed = np.asarray(seeds_uv[k], float) - (a0, b0)
+        rh, rw = roi.shape
         # first split: halfway between the ROI's 5 % and 98 % grey levels
         flat_roi = roi.ravel()
-        k05 = int(round(0.05 * (flat_roi.size - 1)))
-        k98 = int(round(0.98 * (flat_roi.size - 1)))
-        qq = np.partition(flat_roi, (k05, k98))
-        lo, hi = float(qq[k05]), float(qq[k98])
+        n_roi = flat_roi.size
+        k05 = int(round(0.05 * (n_roi - 1)))
+        k98 = int(round(0.98 * (n_roi - 1)))
+        qq = np.partition(flat_roi, k05)
+        lo = float(qq[k05])
+        up = qq[k05 + 1:]
+        hi = float(np.partition(up, k98 - k05 - 1)[k98 - k05 - 1]) if k98 > k05 else lo
         if not hi > lo:
             continue
-        fg = (roi > 0.5 * (lo + hi)).astype(np.uint8)
+        fg = np.greater(roi, 0.5 * (lo + hi)).view(np.uint8)
         ncc, lab = cv2.connectedComponents(fg, connectivity=8)
-        si, sj = int(round(seed[1])), int(round(seed[0]))
-        si = min(max(si, 0), roi.shape[0] - 1)
-        sj = min(max(sj, 0), roi.shape[1] - 1)
         lid = lab[si, sj]
         if lid == 0:
             # seed on a hole/edge: take the component with most pixels
             if ncc <= 1:
                 continue
             lid = 1 + int(np.argmax(np.bincount(lab.ravel(), minlength=ncc)[1:]))
-        me = (lab == lid).astype(np.uint8)
+        me = np.equal(lab, lid).view(np.uint8)
         any_fg = cv2.dilate(fg, _EL3)
         # ground plane from a frame of width fw along the ROI border (markers excluded)
         fw = max(2, m // 2)
-        key = (fg.shape, fw)
+        key = (rh, rw, fw)
         frame = frames.get(key)
         if frame is None:
             frame = np.zeros(fg.shape, np.uint8)
             frame[:fw] = frame[-fw:] = 1
             frame[:, :fw] = frame[:, -fw:] = 1
             frames[key] = frame
-        ground = frame & (1 - any_fg)
+        ground = np.greater(frame, any_fg).view(np.uint8)
         mg = cv2.moments(ground, binaryImage=True)
         if mg["m00"] < 12:
             ground = 1 - fg
             mg = cv2.moments(ground, binaryImage=True)
-        plane = lo
+        r = None
         if mg["m00"] >= 12:
             mz = cv2.moments(roi * ground, binaryImage=False)
             # plane z = c0 + c1 x + c2 y (x, y pixel indices) by the normal equations from moments
@@ -500,45 +539,55 @@ def refine_markers(
             sxx = mg["mu20"] + sx * sx / N
             syy = mg["mu02"] + sy * sy / N
             sxy = mg["mu11"] + sx * sy / N
-            G = np.array([[N, sx, sy], [sx, sxx, sxy], [sy, sxy, syy]])
-            rhs = np.array([mz["m00"], mz["m10"], mz["m01"]])
-            try:
-                coef = np.linalg.solve(G, rhs)
-                plane = (coef[0] + coef[1] * xs_all[: roi.shape[1]][None, :]
-                         + coef[2] * xs_all[: roi.shape[0]][:, None]).astype(np.float32)
-            except np.linalg.LinAlgError:
-                pass
-        r = roi - plane
+            coef = _solve3(N, sx, sy, sxx, sxy, syy, mz["m00"], mz["m10"], mz["m01"])
+            if coef is not None:
+                plane = np.add((coef[0] + coef[1] * xs_all[:rw])[None, :], (coef[2] * xs_all[:rh])[:, None],
+                               dtype=np.float32, casting="unsafe")
+                r = np.subtract(roi, plane, out=plane)
+        if r is None:
+            r = roi - np.float32(lo)
         filled = _outer_filled(me)
         me_d = cv2.dilate(filled, el_grow)
         inner = cv2.erode(filled, el_grow)
-        band = (me_d > 0) & (inner == 0)
-        others = cv2.dilate(fg & (1 - me), _EL3) & (1 - me_d) if ncc > 2 else None
-        if others is not None and others.any():
-            r = r.copy()
-            r[others > 0] = np.minimum(r[others > 0], 0.0)
-        if inner.any():
-            level = _quantile(r[inner > 0], 0.5)
+        if ncc > 2:
+            others = cv2.dilate(fg & (1 - me), _EL3) & (1 - me_d)
+            if others.any():
+                ob = others > 0
+                r[ob] = np.minimum(r[ob], 0.0)
+        innb = inner.view(bool)
+        if innb.any():
+            level = _quantile(r[innb], 0.5)
         else:
             level = float(np.max(r[me > 0]))
         if not level > 0:
             continue
         contrast[k] = level
         # intensity-weighted centroid over the grown region
-        wgt = np.clip(r * (1.0 / level), 0.0, 1.0).astype(np.float32)
-        wgt[me_d == 0] = 0.0
+        wgt = np.multiply(r, np.float32(1.0 / level))
+        np.clip(wgt, 0.0, 1.0, out=wgt)
+        wgt *= me_d
         mo = cv2.moments(wgt)
         if mo["m00"] > 0:
             uv_c[k] = (mo["m10"] / mo["m00"] + a0, mo["m01"] / mo["m00"] + b0)
         # sub-pixel half-contrast edge points (the crossings marching squares would give)
         rc = cv2.GaussianBlur(r, (0, 0), smooth_px) if smooth_px > 0 else r
-        pts, pw = _edge_crossings(rc, 0.5 * level, band, weighted)
-        if pts is None:
-            continue
-        all_pts.append(pts + (a0, b0))
-        all_seg.append(np.full(pts.shape[0], k))
         if weighted:
+            band = (me_d > 0) & (inner == 0)
+            pts, pw = _edge_crossings(rc, 0.5 * level, band, weighted)
+            if pts is None:
+                continue
+            all_pts.append(pts + (a0, b0))
+            all_seg.append(np.full(pts.shape[0], k))
             all_w.append(pw)
+        else:
+            am, bm = mosaic[rw]
+            o = int(row_off[k])
+            np.subtract(rc, np.float32(0.5 * level), out=am[o:o + rh])
+            np.greater(me_d, inner, out=bm[o:o + rh])
+    if not weighted and groups:
+        P, sg = _mosaic_crossings(groups, mosaic, row_off, A0, B0, K)
+        if P is not None:
+            all_pts, all_seg = [P], [sg]
     # ellipse fits of all markers at once (vectorised), one robust re-fit
     if all_pts:
         P = np.concatenate(all_pts)
@@ -576,6 +625,73 @@ def refine_markers(
         rms[good] = r_[good]
         n_edge[good] = cnt[good]
     return SubpixelResult(uv_e, uv_c, axes, ang, rms, contrast, n_edge)
+
+
+_EL_CACHE: dict = {}
+
+
+def _ellipse_el(grow: int) -> np.ndarray:
+    el = _EL_CACHE.get(grow)
+    if el is None:
+        el = _EL_CACHE[grow] = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * grow + 1, 2 * grow + 1))
+    return el
+
+
+def _solve3(N, sx, sy, sxx, sxy, syy, z0, z1, z2):
+    """Solve the 3 x 3 normal equations of a plane fit (None when singular)."""
+    G = np.array([[N, sx, sy], [sx, sxx, sxy], [sy, sxy, syy]])
+    try:
+        return np.linalg.solve(G, np.array([z0, z1, z2]))
+    except np.linalg.LinAlgError:
+        return None
+
+
+def _mosaic_crossings(groups, mosaic, row_off, A0, B0, K):
+    """Half-level crossings of every marker from the width-grouped mosaics.
+
+    Each mosaic holds ``a = smoothed ROI - level`` and the band of its markers,
+    one empty (band-free) row between markers; a crossing is a 4-neighbour pair
+    with a sign change whose both pixels are in the band.  Returns all points in
+    image coordinates, each marker's horizontal crossings (row-major) then its
+    vertical ones, as :func:`_edge_crossings` gives them per ROI, and markers
+    with fewer than 6 points left out.
+    """
+    pts, seg, typ = [], [], []
+    for w, (n, ks) in groups.items():
+        a, band = mosaic[w]
+        ks = np.asarray(ks, np.int64)
+        rows_k = np.repeat(ks, np.diff(np.r_[row_off[ks], n]))  # marker of each mosaic row
+        pos = a >= 0
+        m = (pos[:, :-1] != pos[:, 1:]) & band[:, :-1] & band[:, 1:]
+        ii, jj = np.nonzero(m)
+        if ii.size:
+            a1, a2 = a[ii, jj], a[ii, jj + 1]
+            t = a1 / (a1 - a2)
+            kk = rows_k[ii]
+            pts.append(np.stack([jj + t + A0[kk], (ii - row_off[kk] + B0[kk]).astype(float)], axis=1))
+            seg.append(kk)
+            typ.append(np.zeros(ii.size, np.int8))
+        m = (pos[:-1, :] != pos[1:, :]) & band[:-1, :] & band[1:, :]
+        ii, jj = np.nonzero(m)
+        if ii.size:
+            a1, a2 = a[ii, jj], a[ii + 1, jj]
+            t = a1 / (a1 - a2)
+            kk = rows_k[ii]
+            pts.append(np.stack([(jj + A0[kk]).astype(float), ii + t - row_off[kk] + B0[kk]], axis=1))
+            seg.append(kk)
+            typ.append(np.ones(ii.size, np.int8))
+    if not pts:
+        return None, None
+    P = np.concatenate(pts)
+    sg = np.concatenate(seg)
+    ty = np.concatenate(typ)
+    order = np.lexsort((ty, sg))  # stable: per marker horizontal then vertical, each row-major
+    P, sg = P[order], sg[order]
+    cnt = np.bincount(sg, minlength=K)
+    ok = cnt[sg] >= 6
+    if not ok.all():
+        P, sg = P[ok], sg[ok]
+    return (P, sg) if sg.size else (None, None)
 
 
 # --------------------------------------------------------------------------- Cramer-Rao bound
