@@ -341,8 +341,10 @@ def run_study(out_dir, presets: Sequence[str] = ("10mm-5.9",), methods: Sequence
         except (OSError, TimeoutError) as exc:
             raise InputError(f"scheduler {scheduler}: cannot connect ({exc})") from exc
     else:
+        # no fixed dashboard port (":0" picks a free one); worker shutdown chatter is not the user's business:
+        # every cell's error is in its row
         cluster = LocalCluster(n_workers=int(n_workers), threads_per_worker=1, processes=True,
-                               dashboard_address=None, silence_logs=40)
+                               dashboard_address=":0", silence_logs=50)
         client = Client(cluster)
     rows: list[dict] = []
     t_ready = time.perf_counter()
