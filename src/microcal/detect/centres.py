@@ -286,9 +286,9 @@ def _fit_batch(P, sg, K, w=None):
 
 def _residuals_batch(con, P, sg):
     """Geometric (Sampson-like) residual of each point to its set's conic."""
-    c = con[sg]
+    ct = np.ascontiguousarray(np.asarray(con, float).T)
     u, v = P[:, 0], P[:, 1]
-    A, B, C, D, E, F = c.T
+    A, B, C, D, E, F = (ct[i][sg] for i in range(6))
     val = A * u * u + B * u * v + C * v * v + D * u + E * v + F
     gu = 2 * A * u + B * v + D
     gv = B * u + 2 * C * v + E

@@ -369,23 +369,26 @@ def knn_filter(
     d, idx = d[:, 1:], idx[:, 1:]
     angs = np.asarray(model["angles_deg"], float)
     test = np.arange(n) if candidates is None else np.nonzero(candidates)[0]
-    for i in test:
-        ref = unit_px if unit_px is not None else d[i, 0]
-        if use_rel_v and abs(d[i, 0] / d[i, -1] - model["rel_v"]) > ratio_tol:
-            continue  # H Rel_v (Eq. 10)
-        sh = np.abs(d[i] / ref - 1.0) <= ratio_tol
-        if sh.sum() < 2:
-            continue
-        V = uv[idx[i][sh]] - uv[i]
-        nv = np.linalg.norm(V, axis=1)
-        cosm = (V @ V.T) / np.outer(nv, nv)
-        A = np.degrees(np.arccos(np.clip(cosm, -1.0, 1.0)))
-        R = np.minimum.outer(nv, nv) / np.maximum.outer(nv, nv)
-        iu = np.triu_indices(len(nv), 1)
-        a, r = A[iu], R[iu]
-        good = (np.min(np.abs(a[:, None] - angs[None, :]), axis=1) <= angle_tol_deg) & (r >= 1.0 - ratio_tol)
-        if good.sum() >= min_pairs:
-            ok[i] = True
+    # all tested points at once: first-shell vectors (n_t, k, 2), their pairwise angles and norm ratios
+    dt = d[test]
+    ref = np.full(len(test), float(unit_px)) if unit_px is not None else dt[:, 0]
+    sh = np.abs(dt / ref[:, None] - 1.0) <= ratio_tol
+    if use_rel_v:
+        sh &= (np.abs(dt[:, 0] / dt[:, -1] - model["rel_v"]) <= ratio_tol)[:, None]  # H Rel_v (Eq. 10)
+    sel = sh.sum(axis=1) >= 2
+    ti, shi = test[sel], sh[sel]
+    if ti.size:
+        V = uv[idx[ti]] - uv[ti][:, None, :]
+        nv = np.linalg.norm(V, axis=2)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            cosm = np.einsum("nid,njd->nij", V, V) / (nv[:, :, None] * nv[:, None, :])
+            A = np.degrees(np.arccos(np.clip(cosm, -1.0, 1.0)))
+            R = np.minimum(nv[:, :, None], nv[:, None, :]) / np.maximum(nv[:, :, None], nv[:, None, :])
+        iu = np.triu_indices(kk, 1)
+        a, r = A[:, iu[0], iu[1]], R[:, iu[0], iu[1]]
+        both = shi[:, iu[0]] & shi[:, iu[1]]
+        good = (np.min(np.abs(a[:, :, None] - angs[None, None, :]), axis=2) <= angle_tol_deg) & (r >= 1.0 - ratio_tol) & both
+        ok[ti[good.sum(axis=1) >= min_pairs]] = True
     if grow:
         if seeds is not None:
             ok = ok | seeds
