@@ -68,3 +68,17 @@ def test_study_cli_rejects_an_unknown_preset_before_starting(tmp_path):
     out = tmp_path / "st"
     assert main(["study", "--presets", "10mm-77", "--out", str(out)]) == 2
     assert not out.exists()  # nothing started, nothing written
+
+
+def test_an_existing_scheduler_is_used(tmp_path):
+    from distributed import LocalCluster
+
+    broken = tmp_path / "no-manifest"
+    broken.mkdir()
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=":0") as cluster:
+        res = run_study(tmp_path / "out", datasets=[broken], methods=["mc"], scheduler=cluster.scheduler_address,
+                        progress=False, report=False)
+    assert res["scheduler"] == cluster.scheduler_address and res["n_workers"] == 1
+    (row,) = res["rows"]
+    assert row["status"] == "failed" and "dataset.json" in row["error"]
+    assert row["worker"].startswith(("tcp://", "inproc://"))

@@ -288,7 +288,7 @@ def _progress_iter(futures, total: int, progress: bool, label: str):
             bar.advance(task)
 
 
-def run_study(out_dir, presets: Sequence[str] = ("10mm-5.9",), methods: Sequence[str] = DEFAULT_METHODS,
+def run_study(out_dir, presets: Sequence[str] | None = None, methods: Sequence[str] = DEFAULT_METHODS,
               lens_models: Sequence[str] = DEFAULT_LENS_MODELS, seeds: int = 1,
               datasets: Sequence[str | os.PathLike] = (), n_workers: int = 2, scheduler: str | None = None,
               quick: bool = False, work_dir=None, progress: bool = True, report: bool = True,
@@ -302,7 +302,8 @@ def run_study(out_dir, presets: Sequence[str] = ("10mm-5.9",), methods: Sequence
         Where the outputs go (created; existing files of the same names are
         replaced atomically).
     presets, methods, lens_models, seeds, datasets
-        The grid (see :func:`study_cells`).
+        The grid (see :func:`study_cells`); ``presets=None`` means
+        ``["10mm-5.9"]`` without ``datasets`` and none with them.
     n_workers : int
         Worker processes of the LocalCluster (one thread each); ignored with ``scheduler``.
     scheduler : str, optional
@@ -328,6 +329,8 @@ def run_study(out_dir, presets: Sequence[str] = ("10mm-5.9",), methods: Sequence
 
     if int(n_workers) < 1:
         raise InputError(f"n_workers: expected at least 1, got {n_workers}")
+    if presets is None:
+        presets = [] if datasets else ["10mm-5.9"]
     cells = study_cells(presets, methods, lens_models, seeds, datasets)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
