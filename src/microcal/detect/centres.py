@@ -118,13 +118,21 @@ def fit_ellipses_batch(xy: np.ndarray, seg: np.ndarray, n_seg: int) -> np.ndarra
     -------
     conics : (n_seg, 6), NaN rows where a set has < 6 points or is degenerate.
     """
+    st = _scatter_state(xy, seg, n_seg)
+    if st is None:
+        return np.full((n_seg, 6), np.nan)
+    return _conics_from_sums(st["sums"], st["good"], st["mean"], st["scale"])
+
+
+def _scatter_state(xy, seg, n_seg):
+    """Per-set normalisation (centroid, rms radius), the 15 monomials of every point
+    and their per-set sums (None when no set has >= 6 points)."""
     xy = np.asarray(xy, float)
     seg = np.asarray(seg, int)
-    out = np.full((n_seg, 6), np.nan)
     cnt = np.bincount(seg, minlength=n_seg).astype(float)
     good = cnt >= 6
     if not good.any():
-        return out
+        return None
     c = np.maximum(cnt, 1.0)
     m = np.stack([np.bincount(seg, xy[:, 0], n_seg) / c, np.bincount(seg, xy[:, 1], n_seg) / c], 1)
     d = xy - m[seg]
@@ -137,20 +145,38 @@ def fit_ellipses_batch(xy: np.ndarray, seg: np.ndarray, n_seg: int) -> np.ndarra
     # the 15 monomials x^a y^b, a + b <= 4, summed per set
     x2, xy_, y2 = x * x, x * y, y * y
     Mo = np.empty((15, x.size))
-    for c, col in enumerate((x2 * x2, x2 * xy_, x2 * y2, xy_ * y2, y2 * y2,
-                             x2 * x, x2 * y, x * y2, y2 * y, x2, xy_, y2, x, y)):
-        Mo[c] = col
+    for c_, col in enumerate((x2 * x2, x2 * xy_, x2 * y2, xy_ * y2, y2 * y2,
+                              x2 * x, x2 * y, x * y2, y2 * y, x2, xy_, y2, x, y)):
+        Mo[c_] = col
     Mo[14] = 1.0
-    Ms = np.zeros((n_seg, 15))
+    return {"sums": _seg_sums(Mo, seg, n_seg), "good": good, "mean": m, "scale": sc, "mono": Mo, "count": cnt}
+
+
+def _seg_sums(Mo, seg, n_seg):
+    """Per-set sums of the monomial rows ``Mo`` (15, N) -> (n_seg, 15)."""
+    Ms = np.zeros((n_seg, Mo.shape[0]))
+    if seg.size == 0:
+        return Ms
     if np.all(seg[1:] >= seg[:-1]):  # sets contiguous: one reduceat
         starts = np.flatnonzero(np.r_[True, seg[1:] != seg[:-1]])
         Ms[seg[starts]] = np.add.reduceat(Mo, starts, axis=1).T
     else:
-        for c in range(15):
+        for c in range(Mo.shape[0]):
             Ms[:, c] = np.bincount(seg, Mo[c], n_seg)
+    return Ms
+
+
+def _conics_from_sums(Ms, good, m, sc):
+    """Halir-Flusser solution of every set from its monomial sums (normalised frame
+    ``(p - m) / sc``), mapped back to image coordinates; NaN rows where not ``good``
+    or degenerate."""
+    n_seg = Ms.shape[0]
+    out = np.full((n_seg, 6), np.nan)
     S = Ms[:, _MONO_IDX]                                               # (n_seg, 6, 6)
     S1, S2, S3 = S[:, :3, :3], S[:, :3, 3:], S[:, 3:, 3:]
     g = np.nonzero(good)[0]
+    if g.size == 0:
+        return out
     S1, S2, S3 = S1[g], S2[g], S3[g]
     det = np.linalg.det(S3)
     okd = np.abs(det) > 1e-12 * np.abs(S3).max(axis=(1, 2)) ** 3
@@ -535,11 +561,7 @@ def refine_markers(
         if mg["m00"] >= 12:
             mz = cv2.moments(roi * ground, binaryImage=False)
             # plane z = c0 + c1 x + c2 y (x, y pixel indices) by the normal equations from moments
-            N, sx, sy = mg["m00"], mg["m10"], mg["m01"]
-            sxx = mg["mu20"] + sx * sx / N
-            syy = mg["mu02"] + sy * sy / N
-            sxy = mg["mu11"] + sx * sy / N
-            coef = _solve3(N, sx, sy, sxx, sxy, syy, mz["m00"], mz["m10"], mz["m01"])
+            coef = _plane_from_moments(mg, mz)
             if coef is not None:
                 plane = np.add((coef[0] + coef[1] * xs_all[:rw])[None, :], (coef[2] * xs_all[:rh])[:, None],
                                dtype=np.float32, casting="unsafe")
@@ -593,7 +615,13 @@ def refine_markers(
         P = np.concatenate(all_pts)
         sg = np.concatenate(all_seg)
         Wt = np.concatenate(all_w) if weighted else None
-        con = _fit_batch(P, sg, K, Wt)
+        st = None if weighted else _scatter_state(P, sg, K)
+        if weighted:
+            con = _fit_batch(P, sg, K, Wt)
+        elif st is None:
+            con = np.full((K, 6), np.nan)
+        else:
+            con = _conics_from_sums(st["sums"], st["good"], st["mean"], st["scale"])
         if robust:
             res = _residuals_batch(con, P, sg)
             med = _seg_median(res, sg, K)
@@ -604,8 +632,15 @@ def refine_markers(
             nk = np.bincount(sg[keep], minlength=K)
             redo = (nk >= 6) & (nk < np.bincount(sg, minlength=K))
             if redo.any():
-                sel = keep & redo[sg]
-                con2 = _fit_batch(P[sel], sg[sel], K, None if Wt is None else Wt[sel])
+                if st is None:
+                    sel = keep & redo[sg]
+                    con2 = _fit_batch(P[sel], sg[sel], K, None if Wt is None else Wt[sel])
+                else:
+                    # the re-fit's sums are the first fit's minus those of the dropped points
+                    # (same normalisation frame: the direct fit is similarity-invariant)
+                    dr = ~keep & redo[sg]
+                    sums = st["sums"] - _seg_sums(st["mono"][:, dr], sg[dr], K)
+                    con2 = _conics_from_sums(sums, redo & st["good"], st["mean"], st["scale"])
                 ok2 = redo & np.isfinite(con2).all(axis=1)
                 con[ok2] = con2[ok2]
                 drop = ~keep & ok2[sg]
@@ -637,13 +672,22 @@ def _ellipse_el(grow: int) -> np.ndarray:
     return el
 
 
-def _solve3(N, sx, sy, sxx, sxy, syy, z0, z1, z2):
-    """Solve the 3 x 3 normal equations of a plane fit (None when singular)."""
-    G = np.array([[N, sx, sy], [sx, sxx, sxy], [sy, sxy, syy]])
-    try:
-        return np.linalg.solve(G, np.array([z0, z1, z2]))
-    except np.linalg.LinAlgError:
+def _plane_from_moments(mg: dict, mz: dict):
+    """Least-squares plane ``z = c0 + c1 x + c2 y`` over a mask from ``cv2.moments`` of the
+    mask (``mg``) and of the masked image (``mz``): the normal equations in coordinates
+    centred on the mask's centroid, where they decouple into 1 + 2 x 2 (None when singular)."""
+    n = mg["m00"]
+    xm, ym = mg["m10"] / n, mg["m01"] / n
+    a, b, c = mg["mu20"], mg["mu11"], mg["mu02"]
+    det = a * c - b * b
+    if not det > 1e-12 * max(a * c, 1e-300):
         return None
+    z0 = mz["m00"]
+    z1 = mz["m10"] - xm * z0  # sum (x - xm) z
+    z2 = mz["m01"] - ym * z0
+    c1 = (c * z1 - b * z2) / det
+    c2 = (a * z2 - b * z1) / det
+    return (z0 / n - c1 * xm - c2 * ym, c1, c2)
 
 
 def _mosaic_crossings(groups, mosaic, row_off, A0, B0, K):
@@ -661,25 +705,32 @@ def _mosaic_crossings(groups, mosaic, row_off, A0, B0, K):
         a, band = mosaic[w]
         ks = np.asarray(ks, np.int64)
         rows_k = np.repeat(ks, np.diff(np.r_[row_off[ks], n]))  # marker of each mosaic row
-        pos = a >= 0
-        m = (pos[:, :-1] != pos[:, 1:]) & band[:, :-1] & band[:, 1:]
-        ii, jj = np.nonzero(m)
-        if ii.size:
-            a1, a2 = a[ii, jj], a[ii, jj + 1]
+        af = a.ravel()
+        bf = band.ravel()
+        pos = af >= 0
+        # horizontal pairs (f, f + 1) on the flat mosaic, none across a row end
+        m = (pos[:-1] != pos[1:]) & bf[:-1] & bf[1:]
+        m[w - 1::w] = False
+        f = np.flatnonzero(m)
+        if f.size:
+            ii, jj = np.divmod(f, w)
+            a1, a2 = af[f], af[f + 1]
             t = a1 / (a1 - a2)
             kk = rows_k[ii]
             pts.append(np.stack([jj + t + A0[kk], (ii - row_off[kk] + B0[kk]).astype(float)], axis=1))
             seg.append(kk)
-            typ.append(np.zeros(ii.size, np.int8))
-        m = (pos[:-1, :] != pos[1:, :]) & band[:-1, :] & band[1:, :]
-        ii, jj = np.nonzero(m)
-        if ii.size:
-            a1, a2 = a[ii, jj], a[ii + 1, jj]
+            typ.append(np.zeros(f.size, np.int8))
+        # vertical pairs (f, f + w)
+        m = (pos[:-w] != pos[w:]) & bf[:-w] & bf[w:]
+        f = np.flatnonzero(m)
+        if f.size:
+            ii, jj = np.divmod(f, w)
+            a1, a2 = af[f], af[f + w]
             t = a1 / (a1 - a2)
             kk = rows_k[ii]
             pts.append(np.stack([(jj + A0[kk]).astype(float), ii + t - row_off[kk] + B0[kk]], axis=1))
             seg.append(kk)
-            typ.append(np.ones(ii.size, np.int8))
+            typ.append(np.ones(f.size, np.int8))
     if not pts:
         return None, None
     P = np.concatenate(pts)

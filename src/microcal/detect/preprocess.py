@@ -56,8 +56,9 @@ def as_grey_float(image, name: str = "image") -> np.ndarray:
         raise DetectionError(f"poor image quality: {name} must be a 2-D grey image, got shape {a.shape}")
     if a.shape[0] < 8 or a.shape[1] < 8:
         raise DetectionError(f"poor image quality: {name} is too small ({a.shape[1]}x{a.shape[0]} px)")
+    was_int = a.dtype.kind in "uib"
     a = np.ascontiguousarray(a, dtype=np.float32)
-    if not np.all(np.isfinite(a)):
+    if not was_int and not np.all(np.isfinite(a)):  # integers are always finite
         raise DetectionError(f"poor image quality: {name} contains NaN or inf")
     return a
 
