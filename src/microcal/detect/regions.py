@@ -98,25 +98,34 @@ def region_properties(
     area = area_all[sel]
     cent = cents[sel].astype(np.float64)
     bbox = stats[sel, :4].astype(int)
-    mu20 = np.empty(m)
-    mu02 = np.empty(m)
-    mu11 = np.empty(m)
     wc = cent.copy()
     mean_i = np.zeros(m)
     img = None if image is None else np.asarray(image, dtype=np.float32)
-    for q in range(m):
-        u0, v0, bw, bh = bbox[q]
-        crop = (labels[v0:v0 + bh, u0:u0 + bw] == sel[q]).astype(np.uint8)
-        mo = cv2.moments(crop, binaryImage=True)
-        mu20[q] = mo["mu20"] / mo["m00"]
-        mu02[q] = mo["mu02"] / mo["m00"]
-        mu11[q] = mo["mu11"] / mo["m00"]
-        if img is not None:
-            wi = np.maximum(img[v0:v0 + bh, u0:u0 + bw], 0.0) * crop
-            mw = cv2.moments(wi, binaryImage=False)
-            if mw["m00"] > 0:
-                wc[q] = (u0 + mw["m10"] / mw["m00"], v0 + mw["m01"] / mw["m00"])
-                mean_i[q] = mw["m00"] / area[q]
+    if labels.size > 4000 * max(m, 1):
+        # few large regions: cv2.moments of each bounding-box crop is faster
+        mu20 = np.empty(m)
+        mu02 = np.empty(m)
+        mu11 = np.empty(m)
+        for q in range(m):
+            u0, v0, bw, bh = bbox[q]
+            crop = (labels[v0:v0 + bh, u0:u0 + bw] == sel[q]).astype(np.uint8)
+            mo = cv2.moments(crop, binaryImage=True)
+            mu20[q] = mo["mu20"] / mo["m00"]
+            mu02[q] = mo["mu02"] / mo["m00"]
+            mu11[q] = mo["mu11"] / mo["m00"]
+            if img is not None:
+                wi = np.maximum(img[v0:v0 + bh, u0:u0 + bw], 0.0) * crop
+                if bw == 2:  # cv2.moments reads a float (N, 2) array as N points, not an image
+                    wi = wi.astype(np.float64)
+                    mw = {"m00": float(wi.sum()), "m10": float(wi[:, 1].sum()),
+                          "m01": float(wi.sum(axis=1) @ np.arange(bh, dtype=np.float64))}
+                else:
+                    mw = cv2.moments(wi, binaryImage=False)
+                if mw["m00"] > 0:
+                    wc[q] = (u0 + mw["m10"] / mw["m00"], v0 + mw["m01"] / mw["m00"])
+                    mean_i[q] = mw["m00"] / area[q]
+    else:
+        mu20, mu02, mu11 = _moments_all(labels, n, sel, stats, area, bbox, img, wc, mean_i)
     mu20 += 1.0 / 12.0
     mu02 += 1.0 / 12.0
     tr = mu20 + mu02
@@ -133,6 +142,46 @@ def region_properties(
         major=major, minor=minor, angle_deg=ang, eccentricity=ecc, mean_intensity=mean_i,
         touches_border=touches, labels=labels,
     )
+
+
+def _moments_all(labels, n, sel, stats, area, bbox, img, wc, mean_i):
+    """Normalised central second moments of the regions ``sel`` from per-label sums over
+    the foreground pixels (many small regions: faster than a crop each); fills the
+    intensity-weighted centroid ``wc`` and ``mean_i`` in place."""
+    m = sel.size
+    w = labels.shape[1]
+    # moments of all regions at once: per-label sums over the foreground pixels, in each
+    # region's bounding-box coordinates (as cv2.moments of its crop)
+    fi = np.flatnonzero(labels)
+    lab = labels.ravel()[fi]
+    keep_lab = np.zeros(n, bool)
+    keep_lab[sel] = True
+    ks = keep_lab[lab]
+    fi, lab = fi[ks], lab[ks]
+    yy, xx = np.divmod(fi, w)
+    xl = (xx - stats[lab, cv2.CC_STAT_LEFT]).astype(np.float64)
+    yl = (yy - stats[lab, cv2.CC_STAT_TOP]).astype(np.float64)
+
+    def bc(wt):
+        return np.bincount(lab, wt, minlength=n)[sel]
+
+    m00 = area
+    m10, m01 = bc(xl), bc(yl)
+    m20, m02, m11 = bc(xl * xl), bc(yl * yl), bc(xl * yl)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        inv = 1.0 / m00  # the operation order of cv2.moments
+        cx, cy = m10 * inv, m01 * inv
+        mu20 = (m20 - m10 * cx) / m00
+        mu02 = (m02 - m01 * cy) / m00
+        mu11 = (m11 - m10 * cy) / m00
+    if img is not None and m:
+        vals = np.maximum(img.ravel()[fi], 0.0).astype(np.float64)
+        w00 = bc(vals)
+        w10, w01 = bc(vals * xl), bc(vals * yl)
+        pos = w00 > 0
+        wc[pos] = np.stack([bbox[pos, 0] + w10[pos] / w00[pos], bbox[pos, 1] + w01[pos] / w00[pos]], axis=1)
+        mean_i[pos] = w00[pos] / area[pos]
+    return mu20, mu02, mu11
 
 
 def property_filter(
