@@ -129,6 +129,22 @@ def _dataset_key(preset: str, seed: int, quick: bool, simulate_opts: dict | None
 CORR_FILE = "correspondences.json"
 
 
+def _one_thread_per_worker() -> None:
+    """Inside a dask worker, keep OpenCV to one thread: the cluster's workers are the parallelism."""
+    try:
+        from distributed import get_worker
+
+        get_worker()
+    except (ImportError, ValueError):
+        return
+    try:
+        import cv2
+
+        cv2.setNumThreads(1)
+    except Exception:  # noqa: BLE001 - an optimisation only
+        pass
+
+
 def _correspondences(folder: Path) -> Path:
     """Detect and assign a dataset once, cached as ``correspondences.json`` in the work folder."""
     from microcal.io import write_json
@@ -151,6 +167,7 @@ def simulate_cached(preset: str, seed: int, work_dir: str, quick: bool = False,
     (each reports it).
     """
     t0 = time.perf_counter()
+    _one_thread_per_worker()
     final = Path(work_dir) / _dataset_key(preset, seed, quick, simulate_opts)
     if (final / "dataset.json").exists():
         return {"dataset": str(final), "simulate_s": 0.0, "error": None,
@@ -210,6 +227,7 @@ def run_cell(cell: dict, sim: dict | None = None, calibrate_opts: dict | None = 
     simulated cell (None for a real dataset).
     """
     t0 = time.perf_counter()
+    _one_thread_per_worker()
     row = {k: cell.get(k) for k in ("preset", "dataset", "lens_mm", "spacer_mm", "method", "lens_model", "seed")}
     row.update(status="ok", error=None, simulate_s=(sim or {}).get("simulate_s", 0.0))
     try:
