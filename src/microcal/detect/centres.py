@@ -143,26 +143,26 @@ def _scatter_state(xy, seg, n_seg):
     y = d[:, 1] / sc[seg]
     # scatter matrix of the rows (x^2, xy, y^2, x, y, 1): its 36 entries are sums of
     # the 15 monomials x^a y^b, a + b <= 4, summed per set
-    x2, xy_, y2 = x * x, x * y, y * y
-    Mo = np.empty((15, x.size))
-    for c_, col in enumerate((x2 * x2, x2 * xy_, x2 * y2, xy_ * y2, y2 * y2,
-                              x2 * x, x2 * y, x * y2, y2 * y, x2, xy_, y2, x, y)):
-        Mo[c_] = col
-    Mo[14] = 1.0
-    return {"sums": _seg_sums(Mo, seg, n_seg), "good": good, "mean": m, "scale": sc, "mono": Mo, "count": cnt}
+    return {"sums": _seg_sums(x, y, seg, n_seg), "good": good, "mean": m, "scale": sc, "x": x, "y": y, "count": cnt}
 
 
-def _seg_sums(Mo, seg, n_seg):
-    """Per-set sums of the monomial rows ``Mo`` (15, N) -> (n_seg, 15)."""
-    Ms = np.zeros((n_seg, Mo.shape[0]))
+def _seg_sums(x, y, seg, n_seg):
+    """Per-set sums of the 15 monomials ``x^a y^b`` (a + b <= 4, order of ``_MONO_IDX``) -> (n_seg, 15)."""
+    Ms = np.zeros((n_seg, 15))
     if seg.size == 0:
         return Ms
-    if np.all(seg[1:] >= seg[:-1]):  # sets contiguous: one reduceat
+    x2, xy_, y2 = x * x, x * y, y * y
+    cols = (x2 * x2, x2 * xy_, x2 * y2, xy_ * y2, y2 * y2, x2 * x, x2 * y, x * y2, y2 * y, x2, xy_, y2, x, y)
+    if np.all(seg[1:] >= seg[:-1]):  # sets contiguous: reduceat per monomial
         starts = np.flatnonzero(np.r_[True, seg[1:] != seg[:-1]])
-        Ms[seg[starts]] = np.add.reduceat(Mo, starts, axis=1).T
+        at = seg[starts]
+        for c, col in enumerate(cols):
+            Ms[at, c] = np.add.reduceat(col, starts)
+        Ms[at, 14] = np.diff(np.r_[starts, seg.size])
     else:
-        for c in range(Mo.shape[0]):
-            Ms[:, c] = np.bincount(seg, Mo[c], n_seg)
+        for c, col in enumerate(cols):
+            Ms[:, c] = np.bincount(seg, col, n_seg)
+        Ms[:, 14] = np.bincount(seg, minlength=n_seg)
     return Ms
 
 
@@ -639,7 +639,7 @@ def refine_markers(
                     # the re-fit's sums are the first fit's minus those of the dropped points
                     # (same normalisation frame: the direct fit is similarity-invariant)
                     dr = ~keep & redo[sg]
-                    sums = st["sums"] - _seg_sums(st["mono"][:, dr], sg[dr], K)
+                    sums = st["sums"] - _seg_sums(st["x"][dr], st["y"][dr], sg[dr], K)
                     con2 = _conics_from_sums(sums, redo & st["good"], st["mean"], st["scale"])
                 ok2 = redo & np.isfinite(con2).all(axis=1)
                 con[ok2] = con2[ok2]

@@ -874,15 +874,17 @@ def detect_markers(image, target="stepped-field", path: str | None = None, **opt
     else:
         models = _cached_model(target.xyz[kinds != "cross"], k)  # specials take lattice places
     t_pre = time.perf_counter()
-    small = bright
-    f_est = 1
+    pyr = [bright]  # scale space; the dot-size estimate's levels are its first ones
+    small, f_est, share = bright, 1, True
     while max(small.shape) > 1024:
+        share = share and min(small.shape) >= 64  # as level() below builds them
         small = cv2.pyrDown(small)
+        if share:
+            pyr.append(small)
         f_est *= 2
     dot_px = _estimate_dot_px(small, target)
     if dot_px is not None:
         dot_px *= f_est
-    pyr = [bright]
     n_levels = int(opts["n_scales"])
 
     def level(s):
