@@ -523,14 +523,18 @@ def refine_markers(
         roi = flat[b0:b1, a0:a1]
         rh, rw = roi.shape
         # first split: halfway between the ROI's 5 % and 98 % grey levels
-        flat_roi = roi.ravel()
-        n_roi = flat_roi.size
+        qq = roi.flatten()  # own copy, partitioned in place
+        n_roi = qq.size
         k05 = int(round(0.05 * (n_roi - 1)))
         k98 = int(round(0.98 * (n_roi - 1)))
-        qq = np.partition(flat_roi, k05)
+        qq.partition(k05)
         lo = float(qq[k05])
-        up = qq[k05 + 1:]
-        hi = float(np.partition(up, k98 - k05 - 1)[k98 - k05 - 1]) if k98 > k05 else lo
+        if k98 > k05:
+            up = qq[k05 + 1:]  # the values above the 5 % level, a view
+            up.partition(k98 - k05 - 1)
+            hi = float(up[k98 - k05 - 1])
+        else:
+            hi = lo
         if not hi > lo:
             continue
         fg = np.greater(roi, 0.5 * (lo + hi)).view(np.uint8)
