@@ -115,13 +115,20 @@ def evaluation_views(dataset_dir, corr: dict | None = None, *, source: str = "de
     return calibration_views(dataset_dir, corr, role="evaluation", source=source)
 
 
-def _zhang_views(ds):
+def _chessboard_records(ds, roles=("zhang",)):
+    from microcal.targets import ChessboardTarget
+
+    recs = [r for r in ds.images if r.role in roles]
+    return [r for r in recs if isinstance(ds.target_of(r), ChessboardTarget)]
+
+
+def _zhang_views(ds, roles=("zhang",)):
     from microcal.calibrate.methods import detect_chessboard
     from microcal.io import read_image
 
-    recs = ds.by_role("zhang")
+    recs = _chessboard_records(ds, roles)
     if not recs:
-        raise InputError(f"{ds.root}: method zhang needs images with role 'zhang'")
+        raise InputError(f"{ds.root}: method zhang needs chessboard images (role {' or '.join(map(repr, roles))})")
     target = ds.target_of(recs[0])
     cols = int(getattr(target, "cols"))
     rows = int(getattr(target, "rows"))
@@ -130,8 +137,40 @@ def _zhang_views(ds):
     views = detect_chessboard(imgs, (cols, rows), sq, paths=[r.name for r in recs])
     if len(views) < 2:
         raise CalibrationError(f"{ds.root}: chessboard found in {len(views)} of {len(recs)} "
-                               "zhang images; need at least 2")
+                               "images; need at least 2")
     return views
+
+
+def _image_size(ds) -> tuple[int, int]:
+    if ds.image_size:
+        return tuple(ds.image_size)
+    from microcal.io import read_image
+
+    h, w = read_image(ds.images[0].path).shape[:2]
+    return (int(w), int(h))
+
+
+def _calibrate_chessboard_dataset(ds, method, lens, **opts) -> dict:
+    """A dataset of chessboard views only (an ordinary planar target):
+    ``zhang`` is cv2.calibrateCamera on them, every other method is our
+    solver on the same corners, started from homographies."""
+    from microcal.calibrate.methods import calibrate
+
+    views = _zhang_views(ds, roles=("calibration", "zhang"))
+    image_size = _image_size(ds)
+    if method == "zhang":
+        zl = lens if lens in ("none", "k1", "k1-k2", "k1-k3", "opencv") else "k1-k2"
+        res = calibrate(views, "zhang", zl, image_size, **opts)
+    elif method in ("mc", "sc", "dlt"):
+        res = calibrate(views, method, lens, image_size, **opts)
+    else:
+        raise InputError(f"method {method!r} needs a 3D field or stage positions; a chessboard-only "
+                         "dataset calibrates with 'zhang' or 'mc'")
+    out = res.to_dict()
+    out["dataset"] = str(ds.root)
+    out["correspondences"] = "chessboard corners (cv2.findChessboardCorners + cornerSubPix)"
+    out["n_observations"] = int(sum(len(v.ids) if hasattr(v, "ids") else len(v["points"]) for v in views))
+    return out
 
 
 def calibrate_dataset(dataset_dir, method: str = "mcco", lens: str = "k1-k2", *,
@@ -174,6 +213,9 @@ def calibrate_dataset(dataset_dir, method: str = "mcco", lens: str = "k1-k2", *,
     from microcal.io import load_dataset
 
     ds = load_dataset(dataset_dir)
+    cal_recs = ds.by_role("calibration")
+    if (cal_recs and _chessboard_records(ds, ("calibration",))) or (not cal_recs and _chessboard_records(ds)):
+        return _calibrate_chessboard_dataset(ds, method, lens, **opts)
     size = ds.image_size
     corr = correspondences if correspondences is not None else correspondences_of(
         dataset_dir, source=source)
