@@ -213,6 +213,31 @@ class _Branch:
         return self.result
 
 
+class _cv2_threads:
+    """Context: OpenCV's thread count set to ``n`` inside (None: unchanged)."""
+
+    def __init__(self, n: int | None):
+        self.n, self.old = n, None
+
+    def __enter__(self):
+        if self.n is not None:
+            try:
+                import cv2
+
+                self.old = cv2.getNumThreads()
+                cv2.setNumThreads(self.n)
+            except Exception:  # noqa: BLE001 - an optimisation only
+                self.old = None
+        return self
+
+    def __exit__(self, *exc):
+        if self.old is not None:
+            import cv2
+
+            cv2.setNumThreads(self.old)
+        return False
+
+
 class _Missing(Exception):
     """A stage that is not installed (its module is missing): the step is skipped."""
 
@@ -547,7 +572,7 @@ def run_demo(out_dir=None, quick: bool = False, *, progress: bool = True, print_
     """
     t0 = time.perf_counter()
     root = new_output_folder(out_dir)
-    n_steps = 2 + 2 * len(methods) + 2 + 1
+    n_steps = 2 + 2 * len(methods) + 2 + 1 + (1 if parallel else 0)
     run = _Runner(progress, n_steps, console)
     results: dict = {"microcal_results": 1, "title": f"microcal demo{' (quick)' if quick else ''}",
                      "created_utc": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M:%S UTC"),
@@ -556,9 +581,17 @@ def run_demo(out_dir=None, quick: bool = False, *, progress: bool = True, print_
         tquick = quick or not full_telecentric
         results["telecentric_quick"] = tquick
         branch = _Branch(run, root, tquick) if parallel else None
-        results["perspective"] = _perspective(run, root, quick, list(methods), lens, preset)
+        sections: dict = {}
+        with _cv2_threads(1 if parallel else None):  # leave the second core to the telecentric branch
+            results["perspective"] = _perspective(run, root, quick, list(methods), lens, preset)
         if branch is not None:
-            run.sub("waiting for the telecentric branch")
+            # draw the perspective figures while the telecentric branch is still running
+            def draw():
+                from microcal.report.html import render_section
+
+                sections["perspective"] = render_section(results, "perspective")
+
+            run.run("draw the perspective figures", draw)
             tele, tsteps = branch.join()
             results["telecentric"] = tele
             run.steps.extend(tsteps)
@@ -572,7 +605,7 @@ def run_demo(out_dir=None, quick: bool = False, *, progress: bool = True, print_
 
             results["wall_s"] = time.perf_counter() - t0
             write_json(root / "results.json", results)
-            return write_report(results, root / "report.html")
+            return write_report(results, root / "report.html", sections=sections)
 
         rep = run.run("write results.json and report.html", report)
     finally:

@@ -32,7 +32,7 @@ from microcal.errors import InputError
 
 from . import plots
 
-__all__ = ["build_report", "write_report", "load_results", "camera_parameters", "distortion_grid",
+__all__ = ["build_report", "write_report", "load_results", "render_section", "camera_parameters", "distortion_grid",
            "residual_sets", "h_table2_rows", "q_table1_rows"]
 
 _CSS = """
@@ -617,25 +617,40 @@ def load_results(path) -> dict:
     return obj
 
 
-def build_report(results: Mapping) -> str:
-    """The report for a results dict as one self-contained HTML string."""
+def render_section(results: Mapping, key: str) -> str:
+    """The HTML of one section (``"steps"``, ``"perspective"``, ``"telecentric"``, ``"study"``), '' if absent.
+
+    Lets a caller draw a finished section early (the demo draws the
+    perspective figures while the telecentric branch still runs) and hand it
+    to :func:`build_report` as ``sections={key: html}``.
+    """
+    value = results.get(key)
+    if key == "steps":
+        return _section_steps(value) if value else ""
+    if not isinstance(value, Mapping):
+        return ""
+    return {"perspective": _section_perspective, "telecentric": _section_telecentric,
+            "study": _section_study}[key](value)
+
+
+def build_report(results: Mapping, sections: Mapping[str, str] | None = None) -> str:
+    """The report for a results dict as one self-contained HTML string.
+
+    ``sections`` may hold sections already drawn by :func:`render_section`
+    (for the same results); the others are drawn here.
+    """
     if not isinstance(results, Mapping):
         raise InputError(f"results: expected a mapping, got {type(results).__name__}")
     title = str(results.get("title", "microcal report"))
     created = results.get("created_utc", "")
     parts, nav = [], []
-    if results.get("steps"):
-        parts.append(_section_steps(results["steps"]))
-        nav.append(("steps", "What was run"))
-    if isinstance(results.get("perspective"), Mapping):
-        parts.append(_section_perspective(results["perspective"]))
-        nav.append(("perspective", "Perspective"))
-    if isinstance(results.get("telecentric"), Mapping):
-        parts.append(_section_telecentric(results["telecentric"]))
-        nav.append(("telecentric", "Telecentric"))
-    if isinstance(results.get("study"), Mapping):
-        parts.append(_section_study(results["study"]))
-        nav.append(("study", "Study"))
+    pre = dict(sections or {})
+    for key, label in (("steps", "What was run"), ("perspective", "Perspective"), ("telecentric", "Telecentric"),
+                       ("study", "Study")):
+        text = pre[key] if key in pre else render_section(results, key)
+        if text:
+            parts.append(text)
+            nav.append((key, label))
     if not parts:
         parts.append('<section><h2>Empty</h2><p>No results to report.</p></section>')
     from microcal import __version__
@@ -651,11 +666,12 @@ def build_report(results: Mapping) -> str:
     )
 
 
-def write_report(results: Mapping, out_path, *, overwrite: bool = True) -> Path:
+def write_report(results: Mapping, out_path, *, overwrite: bool = True,
+                 sections: Mapping[str, str] | None = None) -> Path:
     """Build the report and write it atomically to ``out_path``; returns the path."""
     from microcal.io import atomic_write
 
-    text = build_report(results)
+    text = build_report(results, sections)
     out = Path(out_path)
     with atomic_write(out, "w", overwrite=overwrite) as fh:
         fh.write(text)
