@@ -7,15 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..calibrate.telecentric import (
-    TelecentricSystem,
-    _roi,
-    autofocus,
-    ball_centre,
-    calibrate_system,
-    dof_from_sweep,
-    _esw_or_nan,
-)
+from ..calibrate.telecentric import TelecentricSystem, _roi, autofocus, ball_centre, calibrate_system
 from ..errors import InputError
 from ..io import load_dataset, read_image, read_json, to_jsonable
 from ..measure.telecentric import measure_vector, vector_errors
