@@ -134,15 +134,18 @@ def _scatter_state(xy, seg, n_seg):
     if not good.any():
         return None
     c = np.maximum(cnt, 1.0)
-    m = np.stack([np.bincount(seg, xy[:, 0], n_seg) / c, np.bincount(seg, xy[:, 1], n_seg) / c], 1)
-    d = xy - m[seg]
-    sc = np.sqrt(np.bincount(seg, np.sum(d * d, axis=1), n_seg) / c)
+    pu, pv = np.ascontiguousarray(xy[:, 0]), np.ascontiguousarray(xy[:, 1])
+    mu, mv = np.bincount(seg, pu, n_seg) / c, np.bincount(seg, pv, n_seg) / c
+    m = np.stack([mu, mv], 1)
+    du, dv = pu - mu[seg], pv - mv[seg]
+    sc = np.sqrt(np.bincount(seg, du * du + dv * dv, n_seg) / c)
     good &= sc > 0
     sc = np.where(sc > 0, sc, 1.0)
-    x = d[:, 0] / sc[seg]
-    y = d[:, 1] / sc[seg]
-    # scatter matrix of the rows (x^2, xy, y^2, x, y, 1): its 36 entries are sums of
-    # the 15 monomials x^a y^b, a + b <= 4, summed per set
+    isc = sc[seg]
+    x = du / isc
+    y = dv / isc
+    # the scatter matrix of the rows (x^2, xy, y^2, x, y, 1): its 36 entries are sums
+    # of the 15 monomials x^a y^b, a + b <= 4, summed per set
     return {"sums": _seg_sums(x, y, seg, n_seg), "good": good, "mean": m, "scale": sc, "x": x, "y": y, "count": cnt}
 
 
@@ -328,6 +331,14 @@ def _seg_median(vals, sg, K):
     fin = np.isfinite(vals)
     v, s_ = vals[fin], sg[fin]
     if not v.size:
+        return out
+    starts = np.flatnonzero(np.r_[True, s_[1:] != s_[:-1]]) if np.all(s_[1:] >= s_[:-1]) else None
+    if starts is not None and 200 * starts.size < v.size:
+        # long contiguous segments: one partition of each segment's slice (exact)
+        ends = np.r_[starts[1:], v.size]
+        for k, a, b in zip(s_[starts].tolist(), starts.tolist(), ends.tolist()):
+            q = (b - a - 1) // 2
+            out[k] = np.partition(v[a:b], q)[q]
         return out
     # one float sort: segment index + a monotone map of the value into (0, 1)
     key = np.sort(s_ + (0.5 + np.arctan(v) / np.pi))
