@@ -487,6 +487,13 @@ def refine_markers(
     Returns
     -------
     SubpixelResult
+
+    Notes
+    -----
+    Levels, plane, band and centroid are computed per ROI; the edge crossings
+    of all markers at once on mosaics of the equal-width ROIs
+    (:func:`_mosaic_crossings`) and the ellipse fits vectorised over markers
+    (speed, docs/detection.md section 4).
     """
     H, W = flat.shape
     K = boxes.shape[0]
