@@ -79,26 +79,29 @@ def atomic_write(path, mode: str = "w", *, overwrite: bool = True):
         raise
 
 
-def to_jsonable(obj):
-    """Numpy arrays and scalars, tuples, Paths and dataclasses to JSON types.
+def to_jsonable(obj, *, nan_to_none: bool = True):
+    """Numpy arrays and scalars, tuples, Paths and objects with ``to_dict``
+    to plain Python/JSON types.
 
-    Non-finite floats become ``None`` so the output is strict JSON.
+    With ``nan_to_none`` (the default) non-finite floats become ``None`` so
+    the output is strict JSON; without, they stay floats (for in-memory
+    round trips).
     """
     if hasattr(obj, "to_dict") and callable(obj.to_dict):
-        return to_jsonable(obj.to_dict())
+        return to_jsonable(obj.to_dict(), nan_to_none=nan_to_none)
     if isinstance(obj, dict):
-        return {str(k): to_jsonable(v) for k, v in obj.items()}
+        return {str(k): to_jsonable(v, nan_to_none=nan_to_none) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
-        return [to_jsonable(v) for v in obj]
+        return [to_jsonable(v, nan_to_none=nan_to_none) for v in obj]
     if isinstance(obj, np.ndarray):
-        return to_jsonable(obj.tolist())
+        return to_jsonable(obj.tolist(), nan_to_none=nan_to_none)
     if isinstance(obj, (np.bool_,)):
         return bool(obj)
     if isinstance(obj, np.integer):
         return int(obj)
     if isinstance(obj, (float, np.floating)):
         f = float(obj)
-        return f if math.isfinite(f) else None
+        return f if (math.isfinite(f) or not nan_to_none) else None
     if isinstance(obj, Path):
         return str(obj)
     return obj

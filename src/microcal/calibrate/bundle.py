@@ -616,17 +616,7 @@ def solve_bundle(
         return r
 
     def jac(xf):
-        _, _, _, J = _eval(xf)
-        vals = np.concatenate(
-            [J["intrinsics"], J["distortion"], J["pose"],
-             J["points"] if refine_pts else np.zeros((n, 2, 3))], axis=2
-        ) * w[:, None, None]
-        v = vals[kk]
-        if datum_B is not None:
-            v = np.concatenate([v, datum_weight * datum_B.T.ravel()])
-        if n_prior:
-            v = np.concatenate([v, np.full(n_prior, prior_weight)])
-        M = sp.coo_matrix((v, (J_rows, J_cols)), shape=(m_rows, n_free)).tocsr()
+        M = jac_sparse(xf)
         return M.toarray() if use_dense else M
 
     def jac_sparse(xf):

@@ -32,6 +32,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from microcal.errors import CorrespondenceError, InputError
+from microcal.io import to_jsonable
 
 __all__ = [
     "Correspondences",
@@ -143,19 +144,7 @@ class Correspondences:
 
 
 def _jsonable(o):
-    if isinstance(o, dict):
-        return {str(k): _jsonable(v) for k, v in o.items()}
-    if isinstance(o, (list, tuple)):
-        return [_jsonable(v) for v in o]
-    if isinstance(o, np.ndarray):
-        return _jsonable(o.tolist())
-    if isinstance(o, (np.integer,)):
-        return int(o)
-    if isinstance(o, (np.floating,)):
-        return float(o)
-    if isinstance(o, (np.bool_,)):
-        return bool(o)
-    return o
+    return to_jsonable(o, nan_to_none=False)
 
 
 # ----------------------------------------------------------------------------- lattice growth

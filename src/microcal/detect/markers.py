@@ -17,6 +17,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from microcal.errors import DetectionError
+from microcal.io import to_jsonable
 
 from . import preprocess as pp
 from .centres import refine_markers
@@ -153,17 +154,7 @@ def _f(x):
 
 
 def _jsonable(o):
-    if isinstance(o, dict):
-        return {str(k): _jsonable(v) for k, v in o.items()}
-    if isinstance(o, (list, tuple)):
-        return [_jsonable(v) for v in o]
-    if isinstance(o, np.ndarray):
-        return _jsonable(o.tolist())
-    if isinstance(o, (np.floating,)):
-        return float(o)
-    if isinstance(o, (np.integer,)):
-        return int(o)
-    return o
+    return to_jsonable(o, nan_to_none=False)
 
 
 def _take_sub(sub, m):

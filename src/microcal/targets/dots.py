@@ -277,15 +277,9 @@ class ChessboardTarget:
 
 
 def _jsonable(obj):
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, np.generic):
-        return obj.item()
-    return obj
+    from ..io import to_jsonable
+
+    return to_jsonable(obj, nan_to_none=False)
 
 
 def _positive(fn: str, **kw):
