@@ -150,3 +150,14 @@ def test_opencv_yaml_export_read_by_filestorage(tmp_path, convention):
     if convention == "opencv":
         assert res == 0.0
     assert io.read_opencv_yaml(p)["camera_matrix"].shape == (3, 3)
+
+
+def test_outputs_get_the_ordinary_file_mode(tmp_path):
+    import os
+    import stat
+
+    p = tmp_path / "r.json"
+    io.write_json(p, {"a": 1})
+    mask = os.umask(0)
+    os.umask(mask)
+    assert stat.S_IMODE(p.stat().st_mode) == 0o666 & ~mask

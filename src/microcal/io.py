@@ -51,6 +51,12 @@ __all__ = [
 IMAGE_SUFFIXES = (".png", ".tif", ".tiff", ".bmp", ".jpg", ".jpeg")
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 @contextlib.contextmanager
 def atomic_write(path, mode: str = "w", *, overwrite: bool = True):
     """Open a temporary file beside ``path``; rename it over ``path`` on success.
@@ -68,6 +74,8 @@ def atomic_write(path, mode: str = "w", *, overwrite: bool = True):
         folder.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
     try:
+        # mkstemp makes the file private (0600); give it the mode a plain open() would
+        os.chmod(tmp, 0o666 & ~_umask())
         with os.fdopen(fd, mode, **({} if "b" in mode else {"encoding": "utf-8"})) as fh:
             yield fh
             fh.flush()
@@ -228,6 +236,7 @@ def write_opencv_yaml(path, camera, *, overwrite: bool = True) -> None:
     folder.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".yml", dir=folder)
     os.close(fd)
+    os.chmod(tmp, 0o666 & ~_umask())
     try:
         fs = cv2.FileStorage(tmp, cv2.FILE_STORAGE_WRITE)
         fs.write("image_width", int(camera.image_size[0]))
