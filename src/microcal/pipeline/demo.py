@@ -13,6 +13,7 @@ with its reason; the others still run.
 
 from __future__ import annotations
 
+import sys
 import math
 import time
 import traceback
@@ -381,7 +382,7 @@ def print_tables(results: dict, console=None) -> None:
     from rich.console import Console
     from rich.table import Table
 
-    con = console or Console()
+    con = console or Console(width=None if sys.stdout.isatty() else 132)
 
     def f(v, d=4):
         return "-" if v is None else f"{v:.{d}g}"
