@@ -375,6 +375,14 @@ class BundleResult:
     njev: int = 0
     time_s: float = 0.0
     jacobian: object = None
+    _jacobian_fn: object = field(default=None, repr=False)
+
+    def weighted_jacobian(self):
+        """The weighted Jacobian (sparse CSR) of the residuals at the solution
+        (``jacobian`` holds it already when the solve built it)."""
+        if self.jacobian is None and self._jacobian_fn is not None:
+            self.jacobian = self._jacobian_fn()
+        return self.jacobian
 
     @property
     def rms_px(self) -> float:
@@ -682,10 +690,15 @@ def solve_bundle(
     sigma0 = float(np.sqrt(rw @ rw / dof))
     cov = None
     std: dict = {}
-    Jm = jac_sparse(res.x)
+    # the weighted Jacobian at the solution is built only when it is needed
+    # (the per-image normal blocks give J^T J directly in the dense case)
+    Jm = None if dense_normal else jac_sparse(res.x)
     if covariance:
-        Js = sp.csr_matrix(Jm)
-        JtJ = (Js.T @ Js).toarray()  # sparse product: no threaded BLAS on a busy machine
+        if dense_normal:
+            JtJ = normal(res.x, rw)[0]
+        else:
+            Js = sp.csr_matrix(Jm)
+            JtJ = (Js.T @ Js).toarray()  # sparse product: no threaded BLAS on a busy machine
         try:
             # scale for conditioning, then invert
             dsc = np.sqrt(np.clip(np.diag(JtJ), 1e-300, None))
@@ -708,4 +721,5 @@ def solve_bundle(
         sigma0=sigma0, covariance=cov, std=std, log=log, status=int(res.status),
         message=str(res.message), success=bool(res.success), nfev=int(res.nfev),
         njev=int(res.njev or 0), time_s=elapsed, jacobian=Jm,
+        _jacobian_fn=(lambda: jac_sparse(res.x)),
     )
