@@ -105,55 +105,20 @@ DEFAULTS = _Defaults()
 # ---------------------------------------------------------------------------
 # camera helpers (duck-typed on PinholeCamera's attributes)
 # ---------------------------------------------------------------------------
-def _brown_opencv(x, y, k, p1, p2):
-    r2 = x * x + y * y
-    g = 1.0 + r2 * (k[0] + r2 * (k[1] + r2 * (k[2] + r2 * k[3])))
-    xy = x * y
-    fx = x * g + 2.0 * p1 * xy + p2 * (r2 + 2.0 * x * x)
-    fy = y * g + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * xy
-    dg = k[0] + r2 * (2.0 * k[1] + r2 * (3.0 * k[2] + r2 * 4.0 * k[3]))
-    j00 = g + 2.0 * x * x * dg + 2.0 * p1 * y + 6.0 * p2 * x
-    j01 = 2.0 * xy * dg + 2.0 * p1 * x + 2.0 * p2 * y
-    j11 = g + 2.0 * y * y * dg + 6.0 * p1 * y + 2.0 * p2 * x
-    return fx, fy, j00, j01, j11
-
-
-def pixel_to_ideal(camera, uv: np.ndarray, *, tol: float = 1e-13) -> np.ndarray:
+def pixel_to_ideal(camera, uv: np.ndarray) -> np.ndarray:
     """Observed pixels ``(..., 2)`` -> ideal normalised coordinates ``(..., 2)``.
 
-    Removes K (with skew) and inverts the camera's distortion.  For the
-    ``"opencv"`` convention a vectorised Newton iteration on the Brown
-    polynomial (converged to ``tol`` in normalised units, ~3e-10 px; raises
-    ConvergenceError otherwise); for ``"undistort"`` the polynomial itself.
+    Removes K (with skew) and inverts the camera's distortion with the
+    camera model's own :meth:`~microcal.camera.Distortion.undistort` (the
+    Newton inverse for the ``"opencv"`` convention, converged to 1e-14 in
+    normalised units, raising ConvergenceError where the distortion folds;
+    the polynomial itself for ``"undistort"``).
     """
     uv = np.asarray(uv, dtype=np.float64)
-    y_d = (uv[..., 1] - camera.hy) / camera.cy
-    x_d = (uv[..., 0] - camera.hx - camera.s * y_d) / camera.cx
-    dist = camera.distortion
-    if dist.is_identity:
-        return np.stack([x_d, y_d], axis=-1)
-    if dist.convention != "opencv":
-        return dist.undistort(np.stack([x_d, y_d], axis=-1))
-    k = dist.k4
-    p1, p2 = dist.t
-    # start from one fixed-point step of the radial part (saves iterations)
-    r2 = x_d * x_d + y_d * y_d
-    g0 = 1.0 + r2 * (k[0] + r2 * (k[1] + r2 * (k[2] + r2 * k[3])))
-    x, y = x_d / g0, y_d / g0
-    for it in range(40):
-        fx, fy, j00, j01, j11 = _brown_opencv(x, y, k, p1, p2)
-        rx, ry = fx - x_d, fy - y_d
-        err = max(float(np.abs(rx).max(initial=0.0)), float(np.abs(ry).max(initial=0.0)))
-        if err < tol:
-            break
-        det = j00 * j11 - j01 * j01
-        x = x - (j11 * rx - j01 * ry) / det
-        y = y - (j00 * ry - j01 * rx) / det
-    else:
-        raise ConvergenceError(
-            f"pixel_to_ideal: distortion inversion did not converge (residual {err:.3g}); "
-            "the distortion folds inside the image")
-    return np.stack([x, y], axis=-1)
+    xy = camera.pixel_to_normalised(uv.reshape(-1, 2))
+    if not camera.distortion.is_identity:
+        xy = camera.distortion.undistort(xy)
+    return xy.reshape(uv.shape)
 
 
 _IDEAL_CACHE: dict = {}
