@@ -34,6 +34,13 @@ def _normaliser(x: np.ndarray) -> np.ndarray:
     return T
 
 
+def hartley_normalise(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Hartley normalisation of (N, d) points: the similarity ``T`` and the
+    normalised points in homogeneous form (N, d + 1), ``(T @ [x, 1]^T)^T``."""
+    T = _normaliser(x)
+    return T, (T @ np.c_[x, np.ones(len(x))].T).T
+
+
 def check_geometry(xyz: np.ndarray, *, need_3d: bool = True, min_points: int = 6,
                    what: str = "points") -> None:
     """Raise DegenerateGeometryError when points cannot fix a projection.
@@ -104,10 +111,8 @@ def dlt(uv, xyz, *, what: str = "points") -> np.ndarray:
     su = np.linalg.svd(uv - uv.mean(0), compute_uv=False)
     if su[1] / su[0] < _PLANAR_TOL:
         raise DegenerateGeometryError(f"{what}: the image points are collinear")
-    T = _normaliser(uv)
-    U = _normaliser(xyz)
-    x = (T @ np.c_[uv, np.ones(len(uv))].T).T
-    X = (U @ np.c_[xyz, np.ones(len(xyz))].T).T
+    T, x = hartley_normalise(uv)
+    U, X = hartley_normalise(xyz)
     n = len(uv)
     A = np.zeros((2 * n, 12))
     z = np.zeros((n, 4))
@@ -174,10 +179,8 @@ def homography(xy, uv) -> np.ndarray:
     sv = np.linalg.svd(xy - xy.mean(0), compute_uv=False)
     if sv[1] / sv[0] < _PLANAR_TOL:
         raise DegenerateGeometryError("homography: the target points are collinear")
-    T1 = _normaliser(xy)
-    T2 = _normaliser(uv)
-    a = (T1 @ np.c_[xy, np.ones(len(xy))].T).T
-    b = (T2 @ np.c_[uv, np.ones(len(uv))].T).T
+    T1, a = hartley_normalise(xy)
+    T2, b = hartley_normalise(uv)
     n = len(xy)
     A = np.zeros((2 * n, 9))
     A[0::2, 0:3] = a

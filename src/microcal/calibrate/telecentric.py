@@ -15,6 +15,8 @@ from scipy.optimize import least_squares
 
 from ..camera.telecentric import TelecentricCamera
 from ..detect.ball import edge_points, edge_spread_width, segment_balls
+from ..detect.centres import conic_sampson_distance, fit_ellipse
+from .dlt import hartley_normalise
 from ..errors import CalibrationError, DegenerateGeometryError, DetectionError, InputError
 from ..geometry import euler_to_matrix, matrix_to_euler, rotation_between
 
@@ -65,10 +67,8 @@ class ConicFit:
 
 
 def _hartley(uv):
-    m = uv.mean(axis=0)
-    s = math.sqrt(2.0) / max(np.mean(np.linalg.norm(uv - m, axis=1)), 1e-12)
-    T = np.array([[s, 0, -s * m[0]], [0, s, -s * m[1]], [0, 0, 1.0]])
-    return T, (uv - m) * s
+    T, xh = hartley_normalise(uv)
+    return T, xh[:, :2]
 
 
 def _conic_matrix(c):
@@ -81,12 +81,7 @@ def _from_matrix(M):
 
 
 def _sampson_rms(c, uv):
-    A, B, C, D, E, F = c
-    u, v = uv[:, 0], uv[:, 1]
-    f = A * u * u + B * u * v + C * v * v + D * u + E * v + F
-    gu = 2 * A * u + B * v + D
-    gv = B * u + 2 * C * v + E
-    d = f / np.maximum(np.hypot(gu, gv), 1e-300)
+    d = conic_sampson_distance(c, uv)
     return float(np.sqrt(np.mean(d * d))), d
 
 
@@ -120,25 +115,13 @@ def fit_conic(uv, method: str = "normalised", *, name: str = "points") -> ConicF
     Dm = np.column_stack([x[:, 0] ** 2, x[:, 0] * x[:, 1], x[:, 1] ** 2, x[:, 0], x[:, 1], np.ones(len(x))])
     if method in ("normalised", "sampson"):
         _, _, Vt = np.linalg.svd(Dm, full_matrices=False)
-        cn = Vt[-1]
+        c = _from_matrix(T.T @ _conic_matrix(Vt[-1]) @ T)
     elif method == "fitzgibbon":
-        D1, D2 = Dm[:, :3], Dm[:, 3:]
-        S1, S2, S3 = D1.T @ D1, D1.T @ D2, D2.T @ D2
-        Tm = -np.linalg.solve(S3, S2.T)
-        Mm = S1 + S2 @ Tm
-        Mm = np.array([Mm[2] / 2, -Mm[1], Mm[0] / 2])
-        w, V = np.linalg.eig(Mm)
-        V = np.real(V)
-        cond = 4 * V[0] * V[2] - V[1] ** 2
-        k = np.nonzero(cond > 0)[0]
-        if len(k) == 0:
+        c = fit_ellipse(uv)  # the detector's direct ellipse fit, in pixel coordinates
+        if c is None:
             raise CalibrationError(f"{name}: the outline points are not on an ellipse (direct ellipse fit found none)")
-        a1 = V[:, k[0]]
-        cn = np.concatenate([a1, Tm @ a1])
     else:
         raise InputError(f"method: expected 'normalised', 'fitzgibbon' or 'sampson', got {method!r}")
-    M = T.T @ _conic_matrix(cn) @ T
-    c = _from_matrix(M)
     if abs(c[0]) < 1e-300:
         raise CalibrationError(f"{name}: degenerate conic (A = 0)")
     c = c / c[0]

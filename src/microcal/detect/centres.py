@@ -421,7 +421,9 @@ def _closed_contour_around(contours, p):
     return best
 
 
-def _geometric_residuals(conic, xy):
+def conic_sampson_distance(conic, xy):
+    """First-order geometric (Sampson) distance of points ``xy`` (N, 2) to the
+    conic ``(A, B, C, D, E, F)``: its value over its gradient's length, signed."""
     A, B, C, D, E, F = conic
     u, v = xy[:, 0], xy[:, 1]
     val = A * u * u + B * u * v + C * v * v + D * u + E * v + F
