@@ -350,7 +350,13 @@ class BundleResult:
     sigma0 : float
         Residual standard deviation (a-posteriori, px per coordinate).
     covariance : (n_free, n_free) ndarray
-        ``sigma0^2 (J^T J)^-1`` over the free parameters.
+        ``sigma0^2 (J^T J)^-1`` over the free parameters; with
+        ``noise="images"`` ``sigma_img^2 (J^T J)^-1``.
+    sigma_img : float
+        Image-noise estimate (px per coordinate): the image residuals' sum
+        of squares over their own redundancy ``2n - tr(N^-1 J_img^T J_img)``
+        (Helmert's variance component of the image group).  Equal to
+        ``sigma0`` without prior or datum rows.
     std : dict
         Name -> standard deviation of every free parameter.
     log : list of dict
@@ -376,6 +382,8 @@ class BundleResult:
     time_s: float = 0.0
     jacobian: object = None
     _jacobian_fn: object = field(default=None, repr=False)
+    sigma_img: float = float("nan")
+    redundancy_img: float = float("nan")
 
     def weighted_jacobian(self):
         """The weighted Jacobian (sparse CSR) of the residuals at the solution
@@ -479,6 +487,34 @@ def _lm(fun, normal, x0, *, max_nfev, ftol, xtol, gtol):
                            success=status > 0, nfev=nfev, njev=njev)
 
 
+def _field_sandwich(st, obs, rho_obs, w, fcols, keep, n_free, Ninv, rw, sd_mm):
+    """Covariance of a fixed-field solution with the field's deviations as
+    shared errors (see ``solve_bundle(point_sd_mm=...)``)."""
+    n = obs.n
+    _, J = project_state(st, obs.img, obs.points[obs.pt], rho_obs, jac=True)
+    vals = np.concatenate([J["intrinsics"], J["distortion"], J["pose"]], axis=2) * w[:, None, None]
+    Jx = J["points"] * w[:, None, None]  # (n, 2, 3)
+    P = obs.points.shape[0]
+    # G = J^T J_X, accumulated per observation: (n_free, 3P)
+    G = np.zeros((n_free, 3 * P))
+    for a in range(17):
+        m = keep[:, a]
+        if not m.any():
+            continue
+        # contribution of column slot a: sum over the 2 rows of vals[:, r, a] * Jx[:, r, :]
+        contrib = np.einsum("nr,nrk->nk", vals[m, :, a], Jx[m])  # (m, 3)
+        np.add.at(G, (fcols[m, a][:, None], 3 * obs.pt[m][:, None] + np.arange(3)[None]), contrib)
+    F = float((Jx**2).sum())
+    NG = Ninv @ G
+    T = float(np.einsum("ij,ij->", NG, G))
+    dof = max(2 * n - n_free, 1)
+    ss = float(rw[: 2 * n] @ rw[: 2 * n])
+    s2 = (ss - sd_mm**2 * (F - T)) / dof
+    s2 = max(s2, 1e-4 * ss / dof)  # the stated tolerance explains all residuals
+    cov = s2 * Ninv + sd_mm**2 * NG @ NG.T
+    return cov, float(np.sqrt(s2)), float(dof)
+
+
 def solve_bundle(
     layout: ParamLayout,
     x0: np.ndarray,
@@ -494,6 +530,8 @@ def solve_bundle(
     dense_limit: int = 400,
     covariance: bool = True,
     solver: str = "lm",
+    noise: str = "all",
+    point_sd_mm: float | None = None,
 ) -> BundleResult:
     """Minimise the reprojection error (H Eqs. 18/19) over the free parameters.
 
@@ -528,6 +566,21 @@ def solve_bundle(
         machine whose BLAS threads compete); ``"trf"``: scipy's
         ``least_squares(method="trf", x_scale="jac")`` with the same
         analytic Jacobian.
+    noise : {"all", "images"}
+        Scale of the covariance: ``"all"`` the a-posteriori ``sigma0`` of
+        every row; ``"images"`` the image group's own variance component
+        ``sigma_img`` (use it when the prior rows are weighted with a known
+        tolerance: their residuals then say nothing about the image noise).
+    point_sd_mm : float, optional
+        With fixed field points: their manufacturing tolerance (mm, per
+        coordinate).  The covariance then counts the field's deviations as
+        what they are, errors shared by every image that sees a point:
+        ``N^-1 (s^2 N + sd^2 G G^T) N^-1`` with ``G = J^T J_X`` (``J_X`` the
+        Jacobian of the image points by the field points) and the image noise
+        ``s^2 = (SS - sd^2 (|J_X|^2 - tr(N^-1 G G^T))) / (2n - n_free)``;
+        ``sigma_img`` is that ``s``.  Without it the residuals are taken as
+        independent, which understates the uncertainty by a factor ~3 when
+        the field deviations dominate them (tests/calibrate).
 
     Returns
     -------
@@ -690,6 +743,9 @@ def solve_bundle(
     sigma0 = float(np.sqrt(rw @ rw / dof))
     cov = None
     std: dict = {}
+    sigma_img = red_img = float("nan")
+    if not (n_prior or datum_B is not None):
+        sigma_img, red_img = sigma0, float(dof)
     # the weighted Jacobian at the solution is built only when it is needed
     # (the per-image normal blocks give J^T J directly in the dense case)
     Jm = None if dense_normal else jac_sparse(res.x)
@@ -711,7 +767,29 @@ def solve_bundle(
                     raise np.linalg.LinAlgError("ill-conditioned")
             except np.linalg.LinAlgError:
                 Ni = np.linalg.pinv(Ns, rcond=1e-13)
-            cov = Ni / dsc[:, None] / dsc[None, :] * sigma0**2
+            Ninv = Ni / dsc[:, None] / dsc[None, :]
+            # redundancy of the image rows: 2n - tr(N^-1 J_img^T J_img), the
+            # prior and datum rows' shares subtracted from n_free
+            tr_other = 0.0
+            if n_prior:
+                tr_other += prior_weight**2 * float(np.diag(Ninv)[prior_cols].sum())
+            if datum_B is not None:
+                pcf = pcols_all[dpts].ravel()
+                Bp = datum_B
+                tr_other += datum_weight**2 * float(np.einsum("ik,ij,jk->", Bp, Ninv[np.ix_(pcf, pcf)], Bp))
+            r_img = 2 * n - (n_free - tr_other)
+            ss_img = float(rw[: 2 * n] @ rw[: 2 * n])
+            sigma_img = float(np.sqrt(ss_img / r_img)) if r_img > 0.5 else float("nan")
+            red_img = float(r_img)
+            scale = sigma0
+            if noise == "images" and np.isfinite(sigma_img):
+                scale = sigma_img
+            elif noise not in ("all", "images"):
+                raise InputError(f"noise: expected 'all' or 'images', got {noise!r}")
+            cov = Ninv * scale**2
+            if point_sd_mm and not refine_pts:
+                cov, sigma_img, red_img = _field_sandwich(
+                    st, obs, rho_obs, w, fcols, keep, n_free, Ninv, rw, float(point_sd_mm))
             sd = np.sqrt(np.clip(np.diag(cov), 0, None))
             std = dict(zip(layout.free_names(), sd.tolist()))
         except np.linalg.LinAlgError:
@@ -722,4 +800,5 @@ def solve_bundle(
         message=str(res.message), success=bool(res.success), nfev=int(res.nfev),
         njev=int(res.njev or 0), time_s=elapsed, jacobian=Jm,
         _jacobian_fn=(lambda: jac_sparse(res.x)),
+        sigma_img=sigma_img, redundancy_img=red_img,
     )

@@ -510,6 +510,20 @@ def _resect_init(K, v: View):
 
 
 # --------------------------------------------------------------------------- solves
+def _subset_view(v: View, keep_ids: set) -> View:
+    """The view restricted to the markers in ``keep_ids``."""
+    m = np.array([i in keep_ids for i in v.ids.tolist()], bool)
+    cut = (lambda a: None if a is None else np.asarray(a)[m])
+    return View(v.path, v.ids[m], v.uv[m], v.xyz[m], cut(v.uv_corr), cut(v.kind),
+                cut(v.diameter_mm), v.stage_xy_mm)
+
+
+def _with_points(v: View, xyz_of: dict) -> View:
+    """The view with its field coordinates replaced from ``xyz_of`` (id -> XYZ)."""
+    xyz = np.array([xyz_of[i] for i in v.ids.tolist()], float).reshape(-1, 3)
+    return View(v.path, v.ids, v.uv, xyz, v.uv_corr, v.kind, v.diameter_mm, v.stage_xy_mm)
+
+
 def _make_obs(views, points_xyz=None, diameters=None):
     ids, xyz, rho, img, pt, uv = _point_table(views, diameters)
     if points_xyz is not None:
@@ -546,7 +560,7 @@ def _stage_list(views, stage_xy_mm):
 
 
 def _solve_mc(views, lens, image_size, *, state0, stage, use_stage, conic, fix, points_xyz=None,
-              diameters=None, max_nfev=200):
+              diameters=None, max_nfev=200, point_sd_mm=None):
     ids, obs = _make_obs(views, points_xyz, diameters)
     if conic and not np.any(obs.rho > 0):
         raise InputError("conic: no marker diameters known (give diameter_mm or a target)")
@@ -563,7 +577,7 @@ def _solve_mc(views, lens, image_size, *, state0, stage, use_stage, conic, fix, 
                              np.repeat(Rm.as_rotvec()[None], len(views), 0),
                              C_ref[None] + np.c_[st0, np.zeros(len(st0))])
     x0 = layout.pack(state0)
-    res = solve_bundle(layout, x0, obs, conic=conic, max_nfev=max_nfev)
+    res = solve_bundle(layout, x0, obs, conic=conic, max_nfev=max_nfev, point_sd_mm=point_sd_mm)
     return ids, obs, res
 
 
@@ -590,9 +604,10 @@ def calibrate(
     max_iter: int = 10,
     datum: str = "prior",
     field_sd_um: float = 5.0,
-    prior_px: float = 0.05,
+    prior_px: float | None = None,
     image: int | None = None,
     mcco_datum: str = "none",
+    mcco_points: str = "triangulated",
     zhang_flags: int | None = None,
 ) -> CalibrationResult:
     """Calibrate a normal-case camera from 2D-3D correspondences.
@@ -646,8 +661,12 @@ def calibrate(
         net similarity motion of the field against its nominal coordinates:
         free network) or ``"three-points"`` (two points fixed, Z of a third).
     field_sd_um, prior_px : float
-        The field's manufacturing tolerance and the image noise assumed by
-        ``datum="prior"``.
+        The field's manufacturing tolerance (um, per coordinate) and the
+        image noise (px) that weight the prior of ``datum="prior"`` and
+        MCCo's covariance.  ``prior_px=None`` (default): the image noise is
+        estimated from the image residuals' own redundancy (variance
+        component estimation), so the prior weighs what the images do not
+        determine by the stated tolerance and nothing else.
     mcco_datum : {"nominal", "similarity", "none"}
         ``mcco``: the triangulated field is the field only up to the datum
         of the cameras it was triangulated with; before it replaces the
@@ -659,6 +678,14 @@ def calibrate(
         simulated presets: "nominal" brings the principal distance within
         2 sd of the truth (none: 3-6 sd) but raises the glass-field error
         (10 mm: 2.16 against 1.78 um RMS).
+    mcco_points : {"triangulated", "all"}
+        ``mcco``: which points recalibrate the camera in the loop.
+        ``"triangulated"`` (default; H Sec. 2.5.5: "these points were used to
+        recalibrate"): the points seen in two or more views, whose
+        coordinates the loop corrects; ``"all"``: also the points seen once,
+        at their nominal coordinates (their manufacturing deviations then
+        bias the cameras: measured on the 10 mm preset, principal point
+        +2.6 / -2.8 sd and principal distance +2.7 sd against <= 1 sd).
     image : int, optional
         The image used by ``sc`` (see above) / ``sc2d`` (default 0).
     zhang_flags : int, optional
@@ -788,8 +815,10 @@ def calibrate(
     if start is None and not all(_is_planar(v) for v in views):
         # H Sec. 2.5.4: a first free solve (no shared-stage constraint)
         pass
+    sd_mm = field_sd_um * 1e-3 if field_sd_um else None
     ids, obs, res = _solve_mc(views, lens, image_size, state0=st0, stage=stage,
-                              use_stage=use_stage, conic=conic, fix=fixx, diameters=diameters)
+                              use_stage=use_stage, conic=conic, fix=fixx, diameters=diameters,
+                              point_sd_mm=sd_mm)
     history = [{"iteration": 0, "rms_px": res.rms_px, "mean_px": res.mean_px,
                 "status": res.status}]
     if method == "mc":
@@ -799,42 +828,62 @@ def calibrate(
     if method == "mcco":
         from microcal.measure.triangulate import triangulate_state
 
-        best = (res, obs)
-        pts = obs.points.copy()
-        nominal = obs.points.copy()
+        if mcco_points not in ("triangulated", "all"):
+            raise InputError(f"mcco_points: expected 'triangulated' or 'all', got {mcco_points!r}")
+        cur = dict(zip(ids.tolist(), obs.points.copy()))
+        nominal = dict(cur)
+        loop_views = views
+        if mcco_points == "triangulated":
+            # H Sec. 2.5.5: "these points" (the triangulated ones) recalibrate
+            # the camera.  A point seen in one view cannot be triangulated; at
+            # its nominal coordinates its manufacturing deviation would pull
+            # the cameras (on the 10 mm preset: the principal point 10+ sd)
+            nview0 = np.bincount(obs.pt, minlength=len(ids))
+            keep_ids = set(ids[nview0 >= 2].tolist())
+            sub = [_subset_view(v, keep_ids) for v in views]
+            if all(len(v.ids) >= 6 for v in sub):
+                loop_views = sub
+        res_mc = res
+        best = (res, obs, ids)
         for it in range(1, max_iter + 1):
-            bres, bobs = best
-            X, nview = triangulate_state(bres.state, bobs.img, bobs.pt, bobs.uv, len(pts))
+            bres, bobs, bids = best
+            X, nview = triangulate_state(bres.state, bobs.img, bobs.pt, bobs.uv, len(bobs.points))
             ok = nview >= 2
-            new_pts = pts.copy()
-            new_pts[ok] = _datum(X[ok], nominal[ok], mcco_datum)
-            _, obs_i, res_i = _solve_mc(
-                views, lens, image_size, state0=bres.state, stage=stage, use_stage=use_stage,
-                conic=conic, fix=fixx, points_xyz=new_pts, diameters=diameters)
+            okids = bids[ok]
+            Xd = _datum(X[ok], np.array([nominal[i] for i in okids.tolist()]), mcco_datum)
+            new = dict(cur)
+            new.update(zip(okids.tolist(), Xd))
+            lv = [_with_points(v, new) for v in loop_views]
+            ids_i, obs_i, res_i = _solve_mc(
+                lv, lens, image_size, state0=bres.state, stage=stage, use_stage=use_stage,
+                conic=conic, fix=fixx, diameters=diameters)
             history.append({"iteration": it, "rms_px": res_i.rms_px, "mean_px": res_i.mean_px,
-                            "status": res_i.status, "n_corrected": int(ok.sum())})
+                            "status": res_i.status, "n_corrected": int(ok.sum()),
+                            "n_points": int(len(ids_i))})
             if res_i.rms_px >= bres.rms_px * (1 - 1e-4):
                 if res_i.rms_px < bres.rms_px:
-                    best = (res_i, obs_i)
+                    best = (res_i, obs_i, ids_i)
                 break
-            best = (res_i, obs_i)
-            pts = new_pts
-        res, obs = best
-        out = _result("mcco", lens, image_size, views, res, obs, ids, stage, use_stage, conic,
+            best = (res_i, obs_i, ids_i)
+            cur = new
+        res, obs, ids_b = best
+        out = _result("mcco", lens, image_size, views, res, obs, ids_b, stage, use_stage, conic,
                       history, time.perf_counter() - t0)
-        # the covariance above treats the corrected field as exact; the
-        # standard deviations reported are those of the same solution with
-        # the field points as parameters under a field_sd_um prior
-        try:
-            jb = _field_covariance(views, lens, res, obs, stage, use_stage, conic, fixx,
-                                   field_sd_um, prior_px)
-            out.std_field_fixed = out.std
-            out._nfev = res.nfev
-            out._sigma0 = res.sigma0
-            out.std = {k: v for k, v in jb.std.items() if not k.startswith("point")}
-            out.bundle = jb
-        except Exception as exc:  # keep the fixed-field covariance
-            out.message += f"; field covariance unavailable ({exc})"
+        # The covariance of the last solve treats the corrected field as exact
+        # (kept as std_field_fixed).  MCCo's loop is block-coordinate descent
+        # of a free-network bundle: along the network's flat modes (the
+        # normal case's translation-only motion leaves the principal distance
+        # and the field's relief scale nearly free together) it cannot move
+        # far from its MC start, so there its error is MC's.  The reported
+        # std is therefore MC's, with the field deviations as shared errors
+        # (field_sd_um).  Over 10 seeded synthetic calibrations: rms of
+        # (estimate - truth) / std = 1.16, 1.16, 0.87, 0.73 for cx, cy, hx,
+        # hy, against 2.9 with the last solve's own covariance.
+        out.std_field_fixed = out.std
+        out._nfev = res.nfev
+        out._sigma0 = res.sigma0
+        out.std = dict(res_mc.std)
+        out.bundle = res_mc
         return out
 
     # mcco-joint: cameras and field points in one adjustment
@@ -848,18 +897,22 @@ def calibrate(
         dw = 1e4
     elif datum == "prior":
         dw = 1e4
-        pw = prior_px / (field_sd_um * 1e-3)
+        pw = (prior_px or 0.05) / (field_sd_um * 1e-3)
     elif datum == "three-points":
         layout = layout.freeze(*_three_point_datum(obs.points))
     else:
         raise InputError(f"datum: expected 'prior', 'inner' or 'three-points', got {datum!r}")
     nview = np.bincount(obs.pt, minlength=len(obs.points))
-    if np.any(nview < 2):
-        # points seen once cannot move against the cameras: hold them
+    if np.any(nview < 2) and pw == 0.0:
+        # without a prior, points seen once cannot move against the cameras:
+        # hold them (under the prior they are parameters like the others)
         lone = np.flatnonzero(nview < 2)
         layout = layout.freeze(*[f"point{p}.{a}" for p in lone for a in "XYZ"])
-    resj = solve_bundle(layout, layout.pack(st1), obs, conic=conic, datum_weight=dw,
-                        prior_weight=pw, max_nfev=200)
+    if datum == "prior":
+        resj = _solve_with_prior(layout, layout.pack(st1), obs, conic, dw, field_sd_um, prior_px)
+    else:
+        resj = solve_bundle(layout, layout.pack(st1), obs, conic=conic, datum_weight=dw,
+                            prior_weight=pw, max_nfev=200)
     history.append({"iteration": 1, "rms_px": resj.rms_px, "mean_px": resj.mean_px,
                     "status": resj.status, "joint": True})
     return _result("mcco-joint", lens, image_size, views, resj, obs, ids, stage, use_stage, conic,
@@ -887,19 +940,29 @@ def _datum(X: np.ndarray, X0: np.ndarray, how: str) -> np.ndarray:
     return Y
 
 
-def _field_covariance(views, lens, res, obs, stage, use_stage, conic, fixx, field_sd_um, prior_px):
-    """Covariance at a solution with the field points as parameters tied to
-    their current coordinates by a ``field_sd_um`` prior (no step taken)."""
-    layout = ParamLayout(len(views), lens, n_points=len(obs.points),
-                         stage_xy_mm=stage if use_stage else None, frozen=frozenset(fixx))
-    nview = np.bincount(obs.pt, minlength=len(obs.points))
-    lone = np.flatnonzero(nview < 2)
-    if len(lone):
-        layout = layout.freeze(*[f"point{p}.{a}" for p in lone for a in "XYZ"])
-    st = res.state.copy()
-    st.points = obs.points.copy()
-    return solve_bundle(layout, layout.pack(st), obs, conic=conic,
-                        prior_weight=prior_px / (field_sd_um * 1e-3), max_nfev=1)
+def _solve_with_prior(layout, x0, obs, conic, datum_weight, field_sd_um, prior_px,
+                      max_nfev=200, max_rounds=4):
+    """Joint adjustment under the field prior.  The prior's weight is the
+    ratio of image noise to field tolerance; when ``prior_px`` is None the
+    image noise is estimated from the image rows' own variance component
+    and the solve repeated until it changes by < 2 % (Helmert's variance
+    component estimation with the field tolerance held known)."""
+    s_img = float(prior_px) if prior_px else 0.05
+    res = None
+    for _ in range(1 if prior_px else max_rounds):
+        res = solve_bundle(layout, x0 if res is None else res.x, obs, conic=conic,
+                           datum_weight=datum_weight,
+                           prior_weight=s_img / (field_sd_um * 1e-3), max_nfev=max_nfev,
+                           noise="images")
+        est = res.sigma_img
+        if prior_px or not np.isfinite(est) or est <= 0:
+            break
+        done = abs(est - s_img) <= 0.02 * s_img
+        s_img = est
+        if done:
+            break
+    res.prior_px = s_img
+    return res
 
 
 def _three_point_datum(P: np.ndarray) -> list[str]:

@@ -331,6 +331,9 @@ def camera_residuals(cam: dict, corr: dict) -> list[dict]:
     Recomputed here from the model's K, distortion and per-image poses (the
     model JSON has no residual arrays); the field coordinates are the
     model's corrected ones (MCCo) where it has them, else the nominal ones.
+    A model with a field table was fitted to those points only (MCCo leaves
+    out the points seen in one view, which it cannot correct), so only they
+    are drawn.
     """
     from microcal.camera.pinhole import PinholeCamera
 
@@ -342,7 +345,9 @@ def camera_residuals(cam: dict, corr: dict) -> list[dict]:
         im = by_path.get(str(pose.get("path")))
         if im is None or not im.get("points"):
             continue
-        pts = im["points"]
+        pts = [p for p in im["points"] if not fxyz or int(p["id"]) in fxyz]
+        if not pts:
+            continue
         uv = np.array([[p["u"], p["v"]] for p in pts], float)
         xyz = np.array([fxyz.get(int(p["id"]), (p["X"], p["Y"], p["Z"])) for p in pts], float)
         # single-image methods (SC) carry their own intrinsics and distortion per pose
