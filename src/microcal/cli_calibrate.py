@@ -79,6 +79,10 @@ def register(app: typer.Typer) -> None:
         camera: Path = typer.Option(..., "--camera", "-c", help="camera model JSON"),
         correspondences: Optional[Path] = typer.Option(
             None, "--correspondences", help="reuse a `microcal correspond` JSON"),
+        field_sd_um: Optional[float] = typer.Option(
+            None, "--field-sd-um", min=0.0,
+            help="glass field's tolerance (um per axis) for the predicted error "
+                 "[default: the manifest's evaluation_field_sd_um]"),
         json_: bool = typer.Option(False, "--json", help="print one JSON object on stdout"),
     ) -> None:
         """Reconstruction error of the glass field (H Sec. 2.6).
@@ -94,7 +98,8 @@ def register(app: typer.Typer) -> None:
 
         con = Console(stderr=True)
         corr = read_json(correspondences) if correspondences else None
-        res = evaluate_dataset(dataset, read_json(camera), correspondences=corr)
+        res = evaluate_dataset(dataset, read_json(camera), correspondences=corr,
+                               field_sd_um=field_sd_um)
         if json_:
             typer.echo(json.dumps(to_jsonable(res)))
             return
@@ -107,4 +112,6 @@ def register(app: typer.Typer) -> None:
         if p:
             con.print(f"predicted: rms {p['rms_um']:.3f} um (calibration "
                       f"{p.get('calibration_rms_um', float('nan')):.3f}, image noise "
-                      f"{p['noise_rms_um']:.3f} um at {p['sigma_px']:.3f} px)")
+                      f"{p['noise_rms_um']:.3f} um at {p['sigma_px']:.3f} px"
+                      + (f", glass field {p['field_rms_um']:.3f} um" if "field_rms_um" in p else "")
+                      + ")")

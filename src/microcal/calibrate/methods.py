@@ -847,7 +847,8 @@ def calibrate(
         best = (res, obs, ids)
         for it in range(1, max_iter + 1):
             bres, bobs, bids = best
-            X, nview = triangulate_state(bres.state, bobs.img, bobs.pt, bobs.uv, len(bobs.points))
+            X, nview = triangulate_state(bres.state, bobs.img, bobs.pt, bobs.uv, len(bobs.points),
+                                         rho=bobs.rho if conic else None)
             ok = nview >= 2
             okids = bids[ok]
             Xd = _datum(X[ok], np.array([nominal[i] for i in okids.tolist()]), mcco_datum)

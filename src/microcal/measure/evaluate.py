@@ -86,7 +86,9 @@ class ViewCameras:
     def Cs(self) -> np.ndarray:
         return np.array([s.C[0] for s in self.states])
 
-    def project(self, img, X, jac: bool = False):
+    def project(self, img, X, jac: bool = False, rho=None):
+        """Project points (``rho``: circle radii per observation, mm: the
+        centre of each circle's image outline instead)."""
         img = np.asarray(img, int)
         uv = np.full((len(img), 2), np.nan)
         Jp = np.zeros((len(img), 2, 3))
@@ -94,11 +96,12 @@ class ViewCameras:
             m = img == j
             if not m.any():
                 continue
+            r = None if rho is None else np.asarray(rho, float)[m]
             if jac:
-                uv[m], J = project_state(st, np.zeros(m.sum(), int), X[m], None, jac=True)
+                uv[m], J = project_state(st, np.zeros(m.sum(), int), X[m], r, jac=True)
                 Jp[m] = J["points"]
             else:
-                uv[m] = project_state(st, np.zeros(m.sum(), int), X[m])
+                uv[m] = project_state(st, np.zeros(m.sum(), int), X[m], r)
         return (uv, Jp) if jac else uv
 
     def ideal(self, img, uv) -> np.ndarray:
@@ -141,9 +144,26 @@ def _obs(views: list[View]):
     return ids, np.concatenate(img), np.concatenate(pt), np.concatenate(uv)
 
 
-def reconstruct(cams: ViewCameras, img, pt, uv, n_points):
-    """Triangulate (undistorted observations, linear N-view DLT)."""
-    return triangulate(cams.Rs, cams.Cs, img, pt, cams.ideal(img, uv), n_points)
+def reconstruct(cams: ViewCameras, img, pt, uv, n_points, rho=None, iterations: int = 3):
+    """Triangulate (undistorted observations, linear N-view DLT).
+
+    ``rho`` (per point, mm): the observations are outline centres of circles
+    (conic model); their bias against the projected centres is predicted at
+    the triangulated points and removed, ``iterations`` times (see
+    :func:`microcal.measure.triangulate.triangulate_state`)."""
+    X, nview = triangulate(cams.Rs, cams.Cs, img, pt, cams.ideal(img, uv), n_points)
+    if rho is None or not np.any(np.asarray(rho) > 0):
+        return X, nview
+    rho = np.asarray(rho, float)
+    for _ in range(int(iterations)):
+        ok = np.all(np.isfinite(X[pt]), 1) & (rho[pt] > 0)
+        if not ok.any():
+            break
+        bias = np.zeros_like(uv)
+        bias[ok] = (cams.project(img[ok], X[pt[ok]], rho=rho[pt[ok]])
+                    - cams.project(img[ok], X[pt[ok]]))
+        X, nview = triangulate(cams.Rs, cams.Cs, img, pt, cams.ideal(img, uv - bias), n_points)
+    return X, nview
 
 
 def recon_statistics(e_mm: np.ndarray) -> dict:
@@ -201,7 +221,7 @@ def _layout_of(cal: CalibrationResult):
     return lay, lay.pack(cal.state()), np.asarray(cj["matrix"], float)
 
 
-def _predict(cal, views, ids, img, pt, uv, X, ok, R_al, sigma_px):
+def _predict(cal, views, ids, img, pt, uv, X, ok, R_al, sigma_px, field_sd_um=None):
     """Predicted reconstruction RMS (um): calibration covariance propagated
     through the triangulation (rigid part removed, as the alignment does)
     plus the image noise of the evaluation observations."""
@@ -247,15 +267,24 @@ def _predict(cal, views, ids, img, pt, uv, X, ok, R_al, sigma_px):
     out["noise_xy_um"] = float(np.sqrt((Cn[:, 0, 0] + Cn[:, 1, 1]).mean()) * 1e3)
     out["noise_z_um"] = float(np.sqrt(Cn[:, 2, 2].mean()) * 1e3)
     out["sigma_px"] = float(sigma_px)
-    tot = out["noise_rms_um"] ** 2 + out.get("calibration_rms_um", 0.0) ** 2
+    f2 = 0.0
+    if field_sd_um:
+        # the evaluation field's own deviations from its coordinates (per
+        # axis), less the six dof the rigid alignment takes
+        f2 = float(field_sd_um) ** 2 * max(3 * Pn - 6, 1) / (3 * Pn)
+        out["field_rms_um"] = float(np.sqrt(3 * f2))
+    tot = out["noise_rms_um"] ** 2 + out.get("calibration_rms_um", 0.0) ** 2 + 3 * f2
     out["rms_um"] = float(np.sqrt(tot))
-    out["xy_um"] = float(np.sqrt(out["noise_xy_um"] ** 2 + out.get("calibration_xy_um", 0.0) ** 2))
-    out["z_um"] = float(np.sqrt(out["noise_z_um"] ** 2 + out.get("calibration_z_um", 0.0) ** 2))
+    out["xy_um"] = float(np.sqrt(out["noise_xy_um"] ** 2 + out.get("calibration_xy_um", 0.0) ** 2
+                                 + 2 * f2))
+    out["z_um"] = float(np.sqrt(out["noise_z_um"] ** 2 + out.get("calibration_z_um", 0.0) ** 2 + f2))
     return out
 
 
 def evaluate_reconstruction(cal: CalibrationResult, evaluation, field_ids, field_xyz, *,
-                            predict: bool = True, sigma_px: float | None = None) -> dict:
+                            predict: bool = True, sigma_px: float | None = None,
+                            field_diameter_mm=None, conic: bool | None = None,
+                            field_sd_um: float | None = None) -> dict:
     """Reconstruct the evaluation field and compare it with its coordinates.
 
     Parameters
@@ -275,6 +304,16 @@ def evaluate_reconstruction(cal: CalibrationResult, evaluation, field_ids, field
         Image noise per coordinate of the evaluation images for the
         prediction (default: estimated from the triangulation residuals of
         the evaluation images themselves).
+    field_diameter_mm : (P,) float, optional
+        Dot diameter per field point, for the conic model.
+    conic : bool, optional
+        Take the observations as outline centres of the dots (the conic
+        model) and remove their bias before triangulating.  Default: as the
+        calibration did (``cal.conic``), when the diameters are given.
+    field_sd_um : float, optional
+        The evaluation field's manufacturing tolerance (um per axis); the
+        prediction then includes what it adds to the measured error (the
+        glass field of H: 0.5 um, which alone gives 0.87 um RMS distance).
 
     Returns
     -------
@@ -288,7 +327,16 @@ def evaluate_reconstruction(cal: CalibrationResult, evaluation, field_ids, field
     field_xyz = np.asarray(field_xyz, float)
     ids, img, pt, uv = _obs(views)
     cams = eval_cameras(cal, views)
-    X, nview = reconstruct(cams, img, pt, uv, len(ids))
+    rho = None
+    if conic is None:
+        conic = bool(getattr(cal, "conic", False)) and field_diameter_mm is not None
+    if conic:
+        if field_diameter_mm is None:
+            raise InputError("evaluation: the conic model needs the field's dot diameters")
+        dia = dict(zip(field_ids.tolist(), np.broadcast_to(
+            np.asarray(field_diameter_mm, float), field_ids.shape).tolist()))
+        rho = np.array([dia.get(int(i), 0.0) / 2 for i in ids], float)
+    X, nview = reconstruct(cams, img, pt, uv, len(ids), rho=rho)
     known = np.isin(ids, field_ids)
     ok = (nview >= 2) & np.all(np.isfinite(X), 1) & known
     if ok.sum() < 3:
@@ -304,15 +352,17 @@ def evaluate_reconstruction(cal: CalibrationResult, evaluation, field_ids, field
     Fw = np.full_like(X, np.nan)
     Fw[ok] = (F - t_al) @ R_al
     sel = ok[pt]
-    uvp = cams.project(img[sel], Fw[pt[sel]])
+    uvp = cams.project(img[sel], Fw[pt[sel]], rho=None if rho is None else rho[pt[sel]])
     d = np.linalg.norm(uvp - uv[sel], axis=1)
     out = {
         "recon_error_um": stats,
         "repro_error_px": {"mean": float(d.mean()), "rms": float(np.sqrt(np.mean(d**2)))},
         "n_images": len(views),
         "n_points": int(ok.sum()),
+        "conic": bool(conic),
         "per_point_um": {"ids": [int(i) for i in ids[ok]], "error": (e * 1e3).tolist()},
     }
     if predict:
-        out["predicted_um"] = _predict(cal, views, ids, img, pt, uv, X, ok, R_al, sigma_px)
+        out["predicted_um"] = _predict(cal, views, ids, img, pt, uv, X, ok, R_al, sigma_px,
+                                       field_sd_um)
     return out

@@ -127,10 +127,38 @@ def triangulate(Rs: np.ndarray, Cs: np.ndarray, img: np.ndarray, pt: np.ndarray,
     return X, nview
 
 
-def triangulate_state(state, img, pt, uv, n_points: int):
+def triangulate_state(state, img, pt, uv, n_points: int, rho=None, iterations: int = 3):
     """Triangulate from pixel observations with the cameras of a
-    :class:`microcal.calibrate.params.CameraState` (distortion removed first)."""
-    xy = normalise_pixels(uv, state.K)
-    xy = undistort_normalised(xy, state.k, state.t)
+    :class:`microcal.calibrate.params.CameraState` (distortion removed first).
+
+    ``rho`` (per point, mm; 0 = plain point): the observations are the
+    centres of circles' image outlines (the conic model of
+    :mod:`microcal.calibrate.conic`), not projected centres.  Their bias
+    (outline centre minus projected centre, up to 0.06 px under the 10 mm
+    lens) is then predicted at the current points and removed, and the
+    points triangulated again, ``iterations`` times (the bias changes by
+    ~1e-4 px per um of point motion, so two rounds settle it)."""
     Rs = Rotation.from_rotvec(np.asarray(state.rvecs).reshape(-1, 3)).as_matrix().reshape(-1, 3, 3)
-    return triangulate(Rs, state.C, img, pt, xy, n_points)
+    uv = np.asarray(uv, float)
+
+    def tri(u):
+        xy = undistort_normalised(normalise_pixels(u, state.K), state.k, state.t)
+        return triangulate(Rs, state.C, img, pt, xy, n_points)
+
+    X, nview = tri(uv)
+    if rho is None or not np.any(np.asarray(rho) > 0):
+        return X, nview
+    from microcal.calibrate.bundle import project_state
+
+    rho = np.asarray(rho, float)
+    img = np.asarray(img, int)
+    pt = np.asarray(pt, int)
+    for _ in range(int(iterations)):
+        ok = np.all(np.isfinite(X[pt]), 1) & (rho[pt] > 0)
+        if not ok.any():
+            break
+        bias = np.zeros_like(uv)
+        bias[ok] = (project_state(state, img[ok], X[pt[ok]], rho[pt[ok]])
+                    - project_state(state, img[ok], X[pt[ok]]))
+        X, nview = tri(uv - bias)
+    return X, nview

@@ -258,9 +258,17 @@ def load_camera(camera) -> "CalibrationResult":  # noqa: F821
 
 
 def evaluate_dataset(dataset_dir, camera_json, *, source: str = "detect",
-                     correspondences: dict | None = None, predict: bool = True) -> dict:
+                     correspondences: dict | None = None, predict: bool = True,
+                     field_sd_um: float | None = None) -> dict:
     """Reconstruction and reprojection errors of a camera model on the
     dataset's glass-field images (H Sec. 2.6).
+
+    ``field_sd_um``: the glass field's manufacturing tolerance (um per axis)
+    for the predicted error; default the manifest's
+    ``evaluation_field_sd_um`` if it has one (the simulator writes it).
+    A camera calibrated with the conic model (``conic``) has the dots'
+    outline-centre bias removed before triangulation, from the glass field's
+    dot diameters.
 
     Returns
     -------
@@ -277,7 +285,14 @@ def evaluate_dataset(dataset_dir, camera_json, *, source: str = "detect",
     ev = evaluation_views(dataset_dir, corr, source=source)
     recs = ds.by_role("evaluation")
     target = ds.target_of(recs[0])
-    out = evaluate_reconstruction(cal, ev, target.ids, target.xyz, predict=predict)
+    dia = getattr(target, "diameter", None)
+    if field_sd_um is None:
+        field_sd_um = ds.manifest.get("evaluation_field_sd_um")
+        if field_sd_um is not None and not (isinstance(field_sd_um, (int, float)) and field_sd_um >= 0):
+            raise InputError(f"{ds.root}/dataset.json: evaluation_field_sd_um must be a number >= 0, "
+                             f"got {field_sd_um!r}")
+    out = evaluate_reconstruction(cal, ev, target.ids, target.xyz, predict=predict,
+                                  field_diameter_mm=dia, field_sd_um=field_sd_um)
     out["method"] = cal.method
     out["lens"] = cal.lens
     out.pop("per_point_um", None)

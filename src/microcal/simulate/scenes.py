@@ -467,6 +467,7 @@ def simulate_perspective(out_dir, preset: str = "10mm-5.9", grid=None, seed: int
         "camera": {"pixel_pitch_um": p.pixel_pitch_um, "image_size": list(image_size)},
         "lens": p.name,
         "simulated": True,
+        "evaluation_field_sd_um": float(overrides.get("glass_sd_um", BENCH["glass_sd_um"])),
         "images": images,
     }
     truth = {
