@@ -107,7 +107,8 @@ def section_table(quick=False):
         print(HEADER)
         for name, m, kw in [("MCCo", "mcco", {}), ("MCCo conic", "mcco", {"conic": True}),
                             ("MCCo stage", "mcco", {"use_stage": True}),
-                            ("MCCo-joint", "mcco-joint", {}), ("MC", "mc", {}),
+                            ("MCCo-joint", "mcco-joint", {}),
+                            ("MCCo-joint conic", "mcco-joint", {"conic": True}), ("MC", "mc", {}),
                             ("MC stage", "mc", {"use_stage": True}), ("SC", "sc", {}),
                             ("SC2D", "sc2d", {}), ("Zhang", "zhang", {})]:
             try:
@@ -125,7 +126,7 @@ def section_table(quick=False):
             print(f"   ordering MCCo < MC < SC < Zhang: {order} "
                   f"({r['MCCo']:.2f} < {r['MC']:.2f} < {r['SC']:.2f} < {r['Zhang']:.2f}); "
                   f"Zhang / MCCo = {r['Zhang'] / r['MCCo']:.1f} (target >= 20)")
-        for nm in ("MC", "MCCo"):
+        for nm in ("MC", "MCCo", "MCCo-joint", "Zhang"):
             if (p, nm) not in results:
                 continue
             cam = results[(p, nm)][0]
@@ -134,7 +135,8 @@ def section_table(quick=False):
             devs = {n: (v - t) / std[n] for n, v, t in (("cx", K[0, 0], Kt[0, 0]), ("cy", K[1, 1], Kt[1, 1]),
                                                        ("hx", K[0, 2], Kt[0, 2]), ("hy", K[1, 2], Kt[1, 2]))}
             print(f"   {nm} intrinsics - truth in std: " + ", ".join(f"{k} {v:+.1f}" for k, v in devs.items())
-                  + f" (within 3 sd: {all(abs(v) <= 3 for v in devs.values())})")
+                  + f" (within 3 sd: {all(abs(v) <= 3 for v in devs.values())}); principal distance "
+                  f"{100 * (K[0, 0] / Kt[0, 0] - 1):+.2f} % (sd {100 * std['cx'] / Kt[0, 0]:.2f} %)")
         if (p, "SC") in results and (p, "MCCo") in results:
             sc = results[(p, "SC")]
             print(f"   SC: repro {sc[0]['repro_error_px']['rms']:.3f} px, recon {sc[1]['recon_error_um']['rms']:.2f} um "

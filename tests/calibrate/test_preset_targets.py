@@ -40,13 +40,14 @@ def _run(preset10, method, **kw):
 def test_mcco_reaches_the_papers_best(preset10):
     cam, ev = _run(preset10, "mcco")
     rec = ev["recon_error_um"]
-    assert rec["rms"] <= H_MCCO_BEST_UM, rec  # measured 1.40 (mean 1.27)
+    assert rec["rms"] <= H_MCCO_BEST_UM, rec  # measured 1.38 (mean 1.25)
     assert rec["xy"] < 1.4 and rec["z"] < 1.8  # H Table 3: 1.4, 1.8; measured 1.08, 0.89
 
 
-def test_ordering_mcco_mc_sc(preset10):
-    r = {m: _run(preset10, m)[1]["recon_error_um"]["rms"] for m in ("mcco", "mc", "sc")}
-    assert r["mcco"] < r["mc"] < r["sc"], r  # measured 1.40 < 2.30 < 2.93
+def test_ordering_of_h_table_2(preset10):
+    """MCCo < MC < SC < Zhang (H Table 2)."""
+    r = {m: _run(preset10, m)[1]["recon_error_um"]["rms"] for m in ("mcco", "mc", "sc", "zhang")}
+    assert r["mcco"] < r["mc"] < r["sc"] < r["zhang"], r  # measured 1.38 < 2.30 < 2.95 < 5.67
 
 
 @pytest.mark.parametrize("method", ["mc", "mcco", "mcco-joint"])
@@ -64,7 +65,7 @@ def test_zhang_at_least_twenty_times_worse_than_mcco(preset10):
     bench/bench_sensitivity.py for what the glass-field evaluation can see."""
     z = _run(preset10, "zhang")[1]["recon_error_um"]["rms"]
     co = _run(preset10, "mcco")[1]["recon_error_um"]["rms"]
-    assert z > co  # the baseline is worse at all: measured 2.43 vs 1.40
+    assert z > co  # the baseline is worse at all: measured 5.67 vs 1.38
     if not z >= 20 * co:
         pytest.xfail(f"measured Zhang {z:.2f} um vs MCCo {co:.2f} um ({z / co:.1f}x), target >= 20x")
 

@@ -1066,9 +1066,21 @@ def _zhang(views, lens, image_size, flags, stage, t0) -> CalibrationResult:
         raise InputError("zhang: OpenCV's polynomial model has at most k1-k3 (use lens k1-k3 or opencv)")
     objp = [np.c_[v.xyz[:, :2], np.zeros(len(v.xyz))].astype(np.float32) for v in views]
     imgp = [v.uv.astype(np.float32).reshape(-1, 1, 2) for v in views]
-    rms, K, dist, rvecs, tvecs = cv2.calibrateCamera(objp, imgp, tuple(int(x) for x in image_size),
-                                                     None, None, flags=flags)
+    rms, K, dist, rvecs, tvecs, sd_in, _, _ = cv2.calibrateCameraExtended(
+        objp, imgp, tuple(int(x) for x in image_size), None, None, flags=flags)
     dist = np.asarray(dist).ravel()
+    # OpenCV's standard deviations (its covariance, scaled by the residuals)
+    sd_in = np.asarray(sd_in, float).ravel()
+    std = {}
+    for name, i in (("cx", 0), ("cy", 1), ("hx", 2), ("hy", 3), ("k1", 4), ("k2", 5),
+                    ("t1", 6), ("t2", 7), ("k3", 8)):
+        if i < len(sd_in) and sd_in[i] > 0:
+            std[name] = float(sd_in[i])
+    if flags & cv2.CALIB_FIX_ASPECT_RATIO:
+        # OpenCV reports the free focal length (fy) and 0 for the tied fx
+        f_sd = max(std.get("cx", 0.0), std.get("cy", 0.0))
+        if f_sd > 0:
+            std["cx"] = std["cy"] = f_sd
     Rs, Cs = [], []
     for rv, tv, v in zip(rvecs, tvecs, views):
         R = cv2.Rodrigues(rv)[0]
@@ -1087,6 +1099,6 @@ def _zhang(views, lens, image_size, flags, stage, t0) -> CalibrationResult:
     return CalibrationResult(
         "zhang", lens, tuple(image_size), K, k, t, Rs, Cs, [v.path for v in views],
         {"mean": float(allr.mean()), "rms": float(np.sqrt(np.mean(allr**2))),
-         "opencv_rms": float(rms)}, per, stage_xy_mm=None, status=1,
+         "opencv_rms": float(rms)}, per, std=std, stage_xy_mm=None, status=1,
         message=f"cv2.calibrateCamera flags={flags}", time_s=time.perf_counter() - t0,
     )

@@ -228,6 +228,8 @@ def calibrate_dataset(dataset_dir, method: str = "mcco", lens: str = "k1-k2", *,
         zl = lens if lens in ("none", "k1", "k1-k2", "k1-k3", "opencv") else "k1-k2"
         zres = calibrate(zv, "zhang", zl, image_size, **opts)
         res = resect(zres, views)
+        # intrinsics' std from OpenCV (chessboard views), the poses' from the resection
+        res.std = {**zres.std, **{k: v for k, v in res.std.items() if k.startswith("pose")}}
         res.method = "zhang"
         res.stage_xy_mm = [tuple(v["stage_xy_mm"]) if v.get("stage_xy_mm") else None for v in views]
         out = res.to_dict()
