@@ -6,7 +6,8 @@ Run:  PYTHONPATH=src python bench/bench_calibrate.py [--quick] [--sections a,b,.
 
 Sections: table (H Tables 2/3 for 10/16/25 mm), lens (H Fig. 10), peer
 (our mc vs cv2.calibrateCamera and mrcal, same correspondences), real
-(OpenCV chessboard and BoofCV dot grids).  Simulated datasets are written
+(OpenCV chessboard and BoofCV dot grids), zhang (the Zhang baseline against
+the chessboard's quality and the seed).  Simulated datasets are written
 once to $MICROCAL_BENCH_DIR (default /tmp/microcal_bench) with their
 correspondences (detection + correspondence stages) beside them.
 """
@@ -45,17 +46,19 @@ H_TABLE2 = {  # H Table 2/3: epsilon_recon (um) and (xy, z) for the best spacers
 }
 
 
-def dataset(preset: str, seed: int = 1, quick: bool = False) -> tuple[Path, dict]:
-    """The simulated dataset of a preset and its correspondences (cached)."""
+def dataset(preset: str, seed: int = 1, quick: bool = False, **overrides) -> tuple[Path, dict]:
+    """The simulated dataset of a preset and its correspondences (cached;
+    ``overrides`` go to simulate_perspective and into the cache name)."""
     from microcal.pipeline.correspond import correspond_dataset
     from microcal.simulate.scenes import simulate_perspective
 
-    d = BENCH_DIR / f"{preset}_s{seed}{'_quick' if quick else ''}"
+    tag = "".join(f"_{k}{v:g}" for k, v in sorted(overrides.items()))
+    d = BENCH_DIR / f"{preset}_s{seed}{'_quick' if quick else ''}{tag}"
     cj = Path(str(d) + ".corr.json")
     if not (d / "dataset.json").exists():
         t = time.perf_counter()
         print(f"  simulating {preset} (seed {seed}) into {d} ...", file=sys.stderr, flush=True)
-        simulate_perspective(d, preset, seed=seed, quick=quick)
+        simulate_perspective(d, preset, seed=seed, quick=quick, **overrides)
         print(f"  ... {time.perf_counter() - t:.0f} s", file=sys.stderr, flush=True)
     if not cj.exists():
         corr = correspond_dataset(d)
@@ -364,10 +367,37 @@ def _dot_grid(folder: Path) -> CalibrationResult:
     return res
 
 
+def section_zhang(quick=False):
+    """Zhang's baseline against the chessboard's quality and the seed: its
+    principal distance is what epsilon_recon sees (bench_sensitivity.py:
+    ~5 um per 1 % on the 10 mm preset), and under the DOF-limited tilts it
+    is uncertain by ~2 % (OpenCV's own standard deviation)."""
+    print("\n== Zhang baseline: chessboard quality and seed (10 mm / 5.9 mm, 10 views, "
+          "tilt <= atan(DOF / FOV)) ==")
+    print(f"{'board':<44s} {'seed':>4s} {'c err %':>8s} {'c sd %':>7s} {'err/sd':>7s} "
+          f"{'recRMS':>7s} {'MCCo':>6s} {'ratio':>6s}")
+    boards = [("film on glass: lines 2 um, bow 5 um (default)", {}),
+              ("film, poorly flat carrier: bow 50 um", {"chess_bow_um": 50.0}),
+              ("laser-printed paper: lines 10 um, bow 200 um",
+               {"chess_line_sd_um": 10.0, "chess_bow_um": 200.0})]
+    runs = [(b, kw, 1) for b, kw in boards] + [(boards[0][0], {}, s) for s in (2, 3)]
+    for label, kw, seed in runs[:2] if quick else runs:
+        d, corr = dataset("10mm-5.9", seed=seed, quick=quick, **kw)
+        Kt = truth_K(d)
+        cam, ev, _ = run(d, corr, "zhang")
+        _, ev_co, _ = run(d, corr, "mcco")
+        K = np.array(cam["K"])
+        sd = cam["std"].get("cx", float("nan"))
+        z, co = ev["recon_error_um"]["rms"], ev_co["recon_error_um"]["rms"]
+        print(f"{label:<44s} {seed:4d} {100 * (K[0, 0] / Kt[0, 0] - 1):+8.2f} {100 * sd / Kt[0, 0]:7.2f} "
+              f"{(K[0, 0] - Kt[0, 0]) / sd:+7.1f} {z:7.2f} {co:6.2f} {z / co:6.1f}")
+    print("   ratio: Zhang / MCCo epsilon_recon RMS (H Table 2: 221.2 / 2.27 = 97; target >= 20)")
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--sections", default="table,lens,peer,real")
+    ap.add_argument("--sections", default="table,lens,peer,real,zhang")
     a = ap.parse_args()
     secs = a.sections.split(",")
     t0 = time.perf_counter()
@@ -379,6 +409,8 @@ def main():
         section_peer(a.quick)
     if "real" in secs:
         section_real()
+    if "zhang" in secs:
+        section_zhang(a.quick)
     print(f"\nbench total {time.perf_counter() - t0:.0f} s")
 
 
