@@ -99,9 +99,45 @@ def test_regular_every_dot_assigned(regular):
         assert np.sqrt(np.mean(r ** 2)) < 1.0 and r.max() < 0.1 * _spacing_px(c), name
 
 
-@pytest.mark.xfail(strict=False, reason="measured max homography residual 0.76-1.46 px (rms 0.28-0.59) on the 1.5 cm dots "
-                   "(ellipse-centre perspective bias, not radial distortion); target < 1 px")
+@pytest.mark.xfail(strict=False, reason="measured max homography residual 0.76-1.46 px (rms 0.28-0.59) on the 1.5 cm dots; "
+                   "target < 1 px. Not the ellipse-centre bias (a homography fitted to the circles' outline "
+                   "centres changes the max by < 0.002 px: test_regular_residual_is_not_the_ellipse_centre_bias) and at "
+                   "the level of a full lens-model calibration's residuals on these photos (0.28-0.59 px RMS)")
 def test_regular_homography_below_1px(regular):
     T, views, pc = regular
     worst = max(homography_residual_px(c.xyz[:, :2], pc.apply(c.uv)).max() for _, _, c in views)
     assert worst < 1.0
+
+
+def test_circle_image_centre_matches_a_sampled_outline():
+    """The dual-conic centre against an independent computation: 720 points
+    of the circle mapped by the homography, their least-squares ellipse."""
+    from microcal.correspond import circle_image_centres
+
+    H = np.array([[30.0, 2.0, 300.0], [-1.5, 28.0, 200.0], [4e-3, -3e-3, 1.0]])
+    xy = np.array([[0.0, 0.0], [5.0, -4.0], [-6.0, 7.5]])
+    got = circle_image_centres(H, xy, 0.75)
+    t = np.linspace(0, 2 * np.pi, 720, endpoint=False)
+    for (x0, y0), g in zip(xy, got):
+        P = np.stack([x0 + 0.75 * np.cos(t), y0 + 0.75 * np.sin(t), np.ones_like(t)], 1) @ H.T
+        uv = P[:, :2] / P[:, 2:]
+        c = uv.mean(0)
+        u, v = (uv - c).T
+        _, _, Vt = np.linalg.svd(np.stack([u * u, u * v, v * v, u, v, np.ones_like(u)], 1))
+        a, b, cc, d, e, _ = Vt[-1]
+        ref = c + np.linalg.solve([[2 * a, b], [b, 2 * cc]], [-d, -e])
+        plain = (H @ [x0, y0, 1.0])[:2] / (H @ [x0, y0, 1.0])[2]
+        assert np.linalg.norm(g - ref) < 1e-6
+        assert np.linalg.norm(plain - ref) > 1e-3  # there is a bias to model
+
+
+def test_regular_residual_is_not_the_ellipse_centre_bias(regular):
+    """What the < 1 px miss is not: fitting the homography to the circles'
+    outline centres (1.5 cm dots) changes the max residual by < 0.01 px."""
+    T, views, pc = regular
+    r = float(T.diameter[0]) / 2
+    for name, _, c in views:
+        uv = pc.apply(c.uv)
+        plain = homography_residual_px(c.xyz[:, :2], uv).max()
+        conic = homography_residual_px(c.xyz[:, :2], uv, radius=r).max()
+        assert abs(plain - conic) < 0.01, (name, plain, conic)

@@ -10,6 +10,7 @@ from .assign import (
     assign_stepped_field,
     grow_lattice,
     homography_residual_px,
+    circle_image_centres,
     lattice_lines,
     lattice_right_angle_triples,
 )
@@ -37,6 +38,7 @@ __all__ = [
     "assign_stepped_field",
     "grow_lattice",
     "homography_residual_px",
+    "circle_image_centres",
     "lattice_lines",
     "lattice_right_angle_triples",
     "precorrect",

@@ -45,6 +45,7 @@ __all__ = [
     "assign_glass_field",
     "assign_grid",
     "homography_residual_px",
+    "circle_image_centres",
 ]
 
 _NONE = np.iinfo(np.int64).min // 4
@@ -1090,14 +1091,45 @@ def _grid_orientations(lat, placed, cands, nat_t, tset):
     return good
 
 
-def homography_residual_px(xy, uv):
-    """Residuals (px) of a least-squares plane homography xy -> uv (DLT, normalised)."""
+def circle_image_centres(H, xy, radius):
+    """Centres of the images of circles (centres ``xy``, ``radius``, plane
+    units) under the plane homography ``H``: with ``G = H diag-shift`` the
+    image of the unit circle, the dual conic ``a a^T + b b^T - c c^T`` of its
+    columns has the ellipse centre ``a a_z + b b_z - c c_z`` (homogeneous)."""
+    xy = np.asarray(xy, np.float64).reshape(-1, 2)
+    r = np.broadcast_to(np.asarray(radius, np.float64), (len(xy),))
+    H = np.asarray(H, np.float64)
+    a = H[:, 0][None] * r[:, None]
+    b = H[:, 1][None] * r[:, None]
+    c = xy @ H[:, :2].T + H[:, 2][None]
+    m = a * a[:, 2:3] + b * b[:, 2:3] - c * c[:, 2:3]
+    return m[:, :2] / m[:, 2:3]
+
+
+def homography_residual_px(xy, uv, radius=None, iterations: int = 5):
+    """Residuals (px) of a least-squares plane homography xy -> uv (DLT, normalised).
+
+    ``radius`` (plane units): ``uv`` are the centres of circles' image
+    outlines; the fit then compares them with the circles' image centres
+    (:func:`circle_image_centres`), the perspective bias removed by
+    ``iterations`` rounds of re-fitting."""
     import cv2
 
-    H, _ = cv2.findHomography(np.asarray(xy, np.float64), np.asarray(uv, np.float64), 0)
+    xy = np.asarray(xy, np.float64)
+    uv = np.asarray(uv, np.float64)
+    uvc = uv
+    for _ in range(int(iterations) if radius is not None else 0):
+        H, _ = cv2.findHomography(xy, uvc, 0)
+        if H is None:
+            return np.full(len(xy), np.inf)
+        p = cv2.perspectiveTransform(xy.reshape(-1, 1, 2), H).reshape(-1, 2)
+        uvc = uv - (circle_image_centres(H, xy, radius) - p)
+    H, _ = cv2.findHomography(xy, uvc, 0)
     if H is None:
         return np.full(len(xy), np.inf)
-    p = cv2.perspectiveTransform(np.asarray(xy, np.float64).reshape(-1, 1, 2), H).reshape(-1, 2)
+    if radius is not None:
+        return np.linalg.norm(circle_image_centres(H, xy, radius) - uv, axis=1)
+    p = cv2.perspectiveTransform(xy.reshape(-1, 1, 2), H).reshape(-1, 2)
     return np.linalg.norm(p - uv, axis=1)
 
 
