@@ -28,7 +28,8 @@ from microcal.calibrate.bundle import project_state
 from microcal.calibrate.methods import CalibrationResult, View, as_views
 from microcal.calibrate.params import CameraState, ParamLayout
 from microcal.errors import CalibrationError, InputError
-from microcal.measure.triangulate import normalise_pixels, triangulate, undistort_normalised
+from microcal.measure.triangulate import (normalise_pixels, remove_outline_bias, triangulate,
+                                          undistort_normalised)
 
 __all__ = ["ViewCameras", "eval_cameras", "reconstruct", "evaluate_reconstruction", "recon_statistics",
            "kabsch_align"]
@@ -151,19 +152,9 @@ def reconstruct(cams: ViewCameras, img, pt, uv, n_points, rho=None, iterations: 
     (conic model); their bias against the projected centres is predicted at
     the triangulated points and removed, ``iterations`` times (see
     :func:`microcal.measure.triangulate.triangulate_state`)."""
-    X, nview = triangulate(cams.Rs, cams.Cs, img, pt, cams.ideal(img, uv), n_points)
-    if rho is None or not np.any(np.asarray(rho) > 0):
-        return X, nview
-    rho = np.asarray(rho, float)
-    for _ in range(int(iterations)):
-        ok = np.all(np.isfinite(X[pt]), 1) & (rho[pt] > 0)
-        if not ok.any():
-            break
-        bias = np.zeros_like(uv)
-        bias[ok] = (cams.project(img[ok], X[pt[ok]], rho=rho[pt[ok]])
-                    - cams.project(img[ok], X[pt[ok]]))
-        X, nview = triangulate(cams.Rs, cams.Cs, img, pt, cams.ideal(img, uv - bias), n_points)
-    return X, nview
+    return remove_outline_bias(
+        lambda u: triangulate(cams.Rs, cams.Cs, img, pt, cams.ideal(img, u), n_points),
+        lambda i, P, r: cams.project(i, P, rho=r), img, pt, uv, rho, iterations)
 
 
 def recon_statistics(e_mm: np.ndarray) -> dict:

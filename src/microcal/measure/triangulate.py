@@ -9,7 +9,7 @@ from scipy.spatial.transform import Rotation
 from microcal.errors import ConvergenceError, InputError
 
 __all__ = ["distort_normalised", "undistort_normalised", "normalise_pixels",
-           "triangulate", "triangulate_state"]
+           "triangulate", "triangulate_state", "remove_outline_bias"]
 
 
 def distort_normalised(xy: np.ndarray, k, t) -> np.ndarray:
@@ -139,17 +139,26 @@ def triangulate_state(state, img, pt, uv, n_points: int, rho=None, iterations: i
     points triangulated again, ``iterations`` times (the bias changes by
     ~1e-4 px per um of point motion, so two rounds settle it)."""
     Rs = Rotation.from_rotvec(np.asarray(state.rvecs).reshape(-1, 3)).as_matrix().reshape(-1, 3, 3)
-    uv = np.asarray(uv, float)
 
     def tri(u):
         xy = undistort_normalised(normalise_pixels(u, state.K), state.k, state.t)
         return triangulate(Rs, state.C, img, pt, xy, n_points)
 
+    from microcal.calibrate.bundle import project_state
+
+    return remove_outline_bias(tri, lambda i, P, r: project_state(state, i, P, r),
+                               img, pt, uv, rho, iterations)
+
+
+def remove_outline_bias(tri, project, img, pt, uv, rho, iterations: int = 3):
+    """``X = tri(uv)``, then ``iterations`` rounds of: predict each outline
+    centre's bias ``project(img, X, rho) - project(img, X, None)`` at the
+    current points, subtract it from ``uv``, triangulate again.  ``rho``
+    None or all 0: the plain triangulation."""
+    uv = np.asarray(uv, float)
     X, nview = tri(uv)
     if rho is None or not np.any(np.asarray(rho) > 0):
         return X, nview
-    from microcal.calibrate.bundle import project_state
-
     rho = np.asarray(rho, float)
     img = np.asarray(img, int)
     pt = np.asarray(pt, int)
@@ -158,7 +167,6 @@ def triangulate_state(state, img, pt, uv, n_points: int, rho=None, iterations: i
         if not ok.any():
             break
         bias = np.zeros_like(uv)
-        bias[ok] = (project_state(state, img[ok], X[pt[ok]], rho[pt[ok]])
-                    - project_state(state, img[ok], X[pt[ok]]))
+        bias[ok] = project(img[ok], X[pt[ok]], rho[pt[ok]]) - project(img[ok], X[pt[ok]], None)
         X, nview = tri(uv - bias)
     return X, nview
