@@ -33,6 +33,10 @@ def register(app: typer.Typer) -> None:
         use_stage: bool = typer.Option(False, "--use-stage",
                                        help="cameras differ only by the recorded stage moves"),
         conic: bool = typer.Option(False, "--conic", help="fit projected circle outlines' centres"),
+        field_sd_um: float = typer.Option(
+            5.0, "--field-sd-um", min=0.0,
+            help="calibration field's manufacturing tolerance (um per coordinate): the "
+                 "standard deviations count it, mcco-joint weighs its prior by it"),
         correspondences: Optional[Path] = typer.Option(
             None, "--correspondences", help="reuse a `microcal correspond` JSON"),
         json_: bool = typer.Option(False, "--json", help="print the camera model JSON on stdout"),
@@ -52,7 +56,7 @@ def register(app: typer.Typer) -> None:
         corr = read_json(correspondences) if correspondences else None
         con.print(f"calibrating {dataset} with {method}, lens {lens}")
         cam = calibrate_dataset(dataset, method, lens, use_stage=use_stage, conic=conic,
-                                correspondences=corr)
+                                correspondences=corr, field_sd_um=field_sd_um)
         write_json(out, cam)
         if opencv_yaml is not None:
             _opencv_yaml(opencv_yaml, cam)

@@ -883,8 +883,15 @@ def calibrate(
         out.std_field_fixed = out.std
         out._nfev = res.nfev
         out._sigma0 = res.sigma0
-        out.std = dict(res_mc.std)
-        out.bundle = res_mc
+        cov_src = res_mc
+        if sd_mm:
+            try:  # the same sandwich, linearised at MCCo's own solution
+                cov_src = solve_bundle(res.layout, res.x, obs, conic=conic, max_nfev=1,
+                                       point_sd_mm=sd_mm)
+            except Exception:  # noqa: BLE001 - keep MC's
+                cov_src = res_mc
+        out.std = dict(cov_src.std)
+        out.bundle = cov_src
         return out
 
     # mcco-joint: cameras and field points in one adjustment
