@@ -77,7 +77,7 @@ def test_sc_small_repro_large_recon(preset10):
     mc_cam, mc_ev = _run(preset10, "mc")
     rep_sc, rep_mc = sc_cam["repro_error_px"]["rms"], mc_cam["repro_error_px"]["rms"]
     rec_sc, rec_mc = sc_ev["recon_error_um"]["rms"], mc_ev["recon_error_um"]["rms"]
-    assert rep_sc <= rep_mc and rec_sc > rec_mc  # the direction: measured 0.569 <= 0.573 px, 2.93 > 2.30 um
+    assert rep_sc <= rep_mc and rec_sc > rec_mc  # the direction: measured 0.569 <= 0.574 px, 2.95 > 2.30 um
     if not rec_sc >= 5 * rec_mc:
         pytest.xfail(f"measured SC recon {rec_sc:.2f} um vs MC {rec_mc:.2f} um ({rec_sc / rec_mc:.1f}x), "
                      "target: large (>= 5x; H 14.5x)")
