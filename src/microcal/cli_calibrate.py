@@ -119,3 +119,7 @@ def register(app: typer.Typer) -> None:
                       f"{p['noise_rms_um']:.3f} um at {p['sigma_px']:.3f} px"
                       + (f", glass field {p['field_rms_um']:.3f} um" if "field_rms_um" in p else "")
                       + ")")
+            if p.get("reliable") is False:
+                con.print(f"  (not reliable: the principal distance is uncertain by "
+                          f"{100 * p['principal_distance_rel_sd']:.1f} % > 1 %, where the linear "
+                          "prediction overstates the error; see docs/calibration.md)")

@@ -45,6 +45,11 @@ def test_calibrate_dataset_recovers_truth(quick_ds):
     assert set(ev["repro_error_px"]) >= {"mean", "rms"}
     co = calibrate_dataset(d, "mcco", "k1-k2", correspondences=corr)
     ev_co = evaluate_dataset(d, co, correspondences=corr)
+    # ~40 markers in four 1024-px views: the principal distance is uncertain
+    # by > 1 %, where the linear prediction is flagged (it overstates the
+    # error: measured 2.1 um, predicted ~300 um, docs/calibration.md)
+    assert ev_co["predicted_um"]["principal_distance_rel_sd"] > 0.01
+    assert ev_co["predicted_um"]["reliable"] is False
     # the corrected field reconstructs the glass field better than MC
     assert ev_co["recon_error_um"]["rms"] < ev["recon_error_um"]["rms"] < 20.0
     with pytest.raises(InputError, match="method"):

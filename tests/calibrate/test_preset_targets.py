@@ -134,4 +134,5 @@ def test_joint_conic_is_the_best_and_its_prediction_holds(preset10):
     assert ev["conic"]
     assert rec < co and rec < 1.2, (rec, co)  # measured 1.00 against MCCo's 1.38
     pred = ev["predicted_um"]["rms_um"]
+    assert ev["predicted_um"]["reliable"]  # principal distance sd 0.08 %
     assert rec / 1.5 < pred < rec * 1.5, (pred, rec)

@@ -266,6 +266,15 @@ def _predict(cal, views, ids, img, pt, uv, X, ok, R_al, sigma_px, field_sd_um=No
         out["field_rms_um"] = float(np.sqrt(3 * f2))
     tot = out["noise_rms_um"] ** 2 + out.get("calibration_rms_um", 0.0) ** 2 + 3 * f2
     out["rms_um"] = float(np.sqrt(tot))
+    # the linear propagation holds while the principal distance is known to
+    # about 1 %: beyond that the estimates' errors follow the normal case's
+    # curved flat mode, on which the reconstruction stays right, and the
+    # linearisation at the estimate overstates it (docs/calibration.md)
+    c_sd = (cal.std or {}).get("cx") if isinstance(getattr(cal, "std", None), dict) else None
+    if c_sd and np.isfinite(c_sd):
+        rel = float(c_sd) / float(np.asarray(cal.K)[0, 0])
+        out["principal_distance_rel_sd"] = rel
+        out["reliable"] = bool(rel <= 0.01)
     out["xy_um"] = float(np.sqrt(out["noise_xy_um"] ** 2 + out.get("calibration_xy_um", 0.0) ** 2
                                  + 2 * f2))
     out["z_um"] = float(np.sqrt(out["noise_z_um"] ** 2 + out.get("calibration_z_um", 0.0) ** 2 + f2))
