@@ -31,8 +31,8 @@ from microcal.calibrate import calibrate  # noqa: E402
 from microcal.calibrate.methods import as_views  # noqa: E402
 from microcal.camera import PinholeCamera  # noqa: E402
 from microcal.io import read_json  # noqa: E402
-from microcal.measure.evaluate import (_layout_of, _obs, _rigid_basis, eval_cameras,  # noqa: E402
-                                       evaluate_reconstruction, reconstruct)
+from microcal.measure.evaluate import (_layout_of, _obs, eval_cameras,  # noqa: E402
+                                       evaluate_reconstruction, recon_jacobian, reconstruct)
 from microcal.simulate.scenes import simulate_perspective  # noqa: E402
 
 
@@ -87,17 +87,7 @@ def main(argv=None) -> int:
     gi, img, pt, uv = _obs(views)
     X0, nv = reconstruct(eval_cameras(r, views, lay.unpack(x)), img, pt, uv, len(gi))
     ok = nv >= 2
-    D = np.zeros((3 * ok.sum(), len(free)))
-    for c, (fi, s) in enumerate(zip(free, sd)):
-        h = s * 1e-2
-        xp, xm = x.copy(), x.copy()
-        xp[fi] += h
-        xm[fi] -= h
-        Xp, _ = reconstruct(eval_cameras(r, views, lay.unpack(xp)), img, pt, uv, len(gi))
-        Xm, _ = reconstruct(eval_cameras(r, views, lay.unpack(xm)), img, pt, uv, len(gi))
-        D[:, c] = ((Xp[ok] - Xm[ok]) / (2 * h)).ravel()
-    Q = _rigid_basis(X0[ok])
-    D = D - Q @ (Q.T @ D)
+    D = recon_jacobian(r, views, lay, x, sd, img, pt, uv, len(gi), X0, ok)
 
     ref = copy.deepcopy(r.state())
     est, meas = [], []

@@ -32,7 +32,7 @@ from microcal.measure.triangulate import (normalise_pixels, remove_outline_bias,
                                           undistort_normalised)
 
 __all__ = ["ViewCameras", "eval_cameras", "reconstruct", "evaluate_reconstruction", "recon_statistics",
-           "kabsch_align"]
+           "kabsch_align", "recon_jacobian"]
 
 
 def kabsch_align(A: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -212,6 +212,26 @@ def _layout_of(cal: CalibrationResult):
     return lay, lay.pack(cal.state()), np.asarray(cj["matrix"], float)
 
 
+def recon_jacobian(cal, views, lay, x, sd, img, pt, uv, n_points, X, ok) -> np.ndarray:
+    """(3P, n_free) derivative of the reconstructed points ``X[ok]`` by the
+    free camera parameters of layout ``lay`` at ``x`` (central differences,
+    steps of 1 % of ``sd``), with the reconstruction's rigid modes removed
+    (the alignment removes them)."""
+    free = np.flatnonzero(lay.free_mask())
+    D = np.zeros((3 * int(ok.sum()), len(free)))
+    for c, (fi, s) in enumerate(zip(free, sd)):
+        h = max(float(s), 1e-12) * 1e-2
+        xp = x.copy()
+        xp[fi] += h
+        xm = x.copy()
+        xm[fi] -= h
+        Xp, _ = reconstruct(eval_cameras(cal, views, lay.unpack(xp)), img, pt, uv, n_points)
+        Xm, _ = reconstruct(eval_cameras(cal, views, lay.unpack(xm)), img, pt, uv, n_points)
+        D[:, c] = ((Xp[ok] - Xm[ok]) / (2 * h)).ravel()
+    Q = _rigid_basis(X[ok])  # rigid modes in the reconstruction's own frame
+    return D - Q @ (Q.T @ D)
+
+
 def _predict(cal, views, ids, img, pt, uv, X, ok, R_al, sigma_px, field_sd_um=None):
     """Predicted reconstruction RMS (um): calibration covariance propagated
     through the triangulation (rigid part removed, as the alignment does)
@@ -221,20 +241,8 @@ def _predict(cal, views, ids, img, pt, uv, X, ok, R_al, sigma_px, field_sd_um=No
     Pn = int(ok.sum())
     if lay_x is not None:
         lay, x, cov = lay_x
-        free = np.flatnonzero(lay.free_mask())
-        sd = np.sqrt(np.clip(np.diag(cov), 0, None))
-        D = np.zeros((3 * Pn, len(free)))
-        for c, (fi, s) in enumerate(zip(free, sd)):
-            h = max(s, 1e-12) * 1e-2
-            xp = x.copy()
-            xp[fi] += h
-            xm = x.copy()
-            xm[fi] -= h
-            Xp, _ = reconstruct(eval_cameras(cal, views, lay.unpack(xp)), img, pt, uv, len(ids))
-            Xm, _ = reconstruct(eval_cameras(cal, views, lay.unpack(xm)), img, pt, uv, len(ids))
-            D[:, c] = ((Xp[ok] - Xm[ok]) / (2 * h)).ravel()
-        Q = _rigid_basis(X[ok])  # rigid modes in the reconstruction's own frame
-        D = D - Q @ (Q.T @ D)
+        D = recon_jacobian(cal, views, lay, x, np.sqrt(np.clip(np.diag(cov), 0, None)),
+                           img, pt, uv, len(ids), X, ok)
         D = np.einsum("ij,pjc->pic", R_al, D.reshape(Pn, 3, -1)).reshape(3 * Pn, -1)
         C3 = np.einsum("ik,kl,il->i", D, cov, D).reshape(Pn, 3)  # per-point variances
         out["calibration_rms_um"] = float(np.sqrt(C3.sum(1).mean()) * 1e3)
