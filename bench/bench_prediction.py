@@ -106,6 +106,23 @@ def main(argv=None) -> int:
     def prop(C):
         return float(np.sqrt(np.einsum("ik,kl,il->i", D, C, D).reshape(-1, 3).sum(1).mean()) * 1e3)
 
+    # the same propagation with the Jacobian at the true cameras
+    from scipy.spatial.transform import Rotation
+
+    tc = [PinholeCamera.from_dict(im["camera"]) for im in cal_ims]
+    stt = copy.deepcopy(ref)
+    Kt = tc[0].K
+    stt.intrinsics = np.array([Kt[0, 0], Kt[1, 1], Kt[0, 2], Kt[1, 2], 0.0])
+    stt.k = np.array(tc[0].distortion.k[: len(stt.k)])
+    stt.rvecs = np.array([_near(Rotation.from_matrix(c.R).as_rotvec(), w) for c, w in zip(tc, ref.rvecs)])
+    stt.C = np.array([c.C for c in tc])
+    xt = lay.pack(stt)
+    Xt, nvt = reconstruct(eval_cameras(r, views, lay.unpack(xt)), img, pt, uv, len(gi))
+    Dt = recon_jacobian(r, views, lay, xt, sd, img, pt, uv, len(gi), Xt, nvt >= 2)
+
+    def prop_t(C):
+        return float(np.sqrt(np.einsum("ik,kl,il->i", Dt, C, Dt).reshape(-1, 3).sum(1).mean()) * 1e3)
+
     names = lay.free_names()
     ratio = np.sqrt(np.diag(emp)) / sd
     print(f"== Predicted reconstruction error on few-marker views ({a.runs} MC re-calibrations, "
@@ -115,7 +132,8 @@ def main(argv=None) -> int:
     print(f"empirical / reported sd, all {len(free)} parameters: median {np.median(ratio):.2f}, "
           f"range {ratio.min():.2f}-{ratio.max():.2f}")
     print(f"calibration term of the glass reconstruction: linear covariance {prop(cov):.1f} um, "
-          f"empirical covariance {prop(emp):.1f} um (same Jacobian)")
+          f"empirical covariance {prop(emp):.1f} um (same Jacobian, at the first estimate); "
+          f"at the true cameras {prop_t(cov):.1f} and {prop_t(emp):.1f} um")
     print(f"measured epsilon_recon over the runs: mean {np.mean(meas):.2f} um, "
           f"max {np.max(meas):.2f} um; predicted (total) {e0['predicted_um']['rms_um']:.1f} um")
     print(f"\nbench total {time.perf_counter() - t0:.0f} s")
