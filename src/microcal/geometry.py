@@ -203,15 +203,21 @@ def rotation_between(a, b, weights=None) -> np.ndarray:
     DegenerateGeometryError
         Fewer than two non-parallel vectors.
     """
-    A = as_points(a, 3, "a")
-    B = as_points(b, 3, "b")
-    if A.shape != B.shape:
-        raise InputError(f"a and b: shapes differ, {A.shape} vs {B.shape}")
+    A, B = _point_pairs(a, b, "a", "b")
     w = np.ones(len(A)) if weights is None else np.asarray(weights, dtype=np.float64)
     H = (A * w[:, None]).T @ B
     if np.linalg.matrix_rank(H, tol=1e-12 * max(1.0, np.abs(H).max())) < 2:
         raise DegenerateGeometryError("rotation_between: the vectors span fewer than two directions; need two non-parallel vectors")
     return _proper_rotation(H)
+
+
+def _point_pairs(a, b, na: str, nb: str) -> tuple[np.ndarray, np.ndarray]:
+    """Two (N, 3) point sets of the same shape (InputError naming them)."""
+    A = as_points(a, 3, na)
+    B = as_points(b, 3, nb)
+    if A.shape != B.shape:
+        raise InputError(f"{na} and {nb}: shapes differ, {A.shape} vs {B.shape}")
+    return A, B
 
 
 def kabsch(A, B, weights=None) -> tuple[np.ndarray, np.ndarray]:
@@ -234,10 +240,7 @@ def umeyama(A, B, with_scale: bool = True, weights=None) -> tuple[float, np.ndar
     DegenerateGeometryError
         Fewer than three non-collinear points.
     """
-    A = as_points(A, 3, "A")
-    B = as_points(B, 3, "B")
-    if A.shape != B.shape:
-        raise InputError(f"A and B: shapes differ, {A.shape} vs {B.shape}")
+    A, B = _point_pairs(A, B, "A", "B")
     if len(A) < 3:
         raise DegenerateGeometryError(f"alignment needs at least 3 points, got {len(A)}")
     w = np.ones(len(A)) if weights is None else np.asarray(weights, dtype=np.float64)

@@ -78,20 +78,21 @@ def measure_table(ds, system: TelecentricSystem, *, move_set: str = "table1", tr
     out = {"move_set": move_set, "vectors": rows}
     ref = np.array(trues) if trues[0] is not None else np.array([r["commanded_um"] for r in rows])
     out["reference"] = "truth (actual manipulator moves)" if trues[0] is not None else "commanded manipulator moves"
-    el, ep = vector_errors(np.array(meas_b), ref)
-    for r, a_, b_ in zip(rows, el, ep):
-        r["e_l_um"] = float(a_)
-        r["e_psi_deg"] = None if not math.isfinite(b_) else float(b_)
-    out["max_abs_e_l_um"] = float(np.max(np.abs(el)))
-    out["max_abs_e_psi_deg"] = float(np.nanmax(np.abs(ep)))
+    _add_vector_errors(out, rows, meas_b, ref, "")
     if Ja is not None:
-        ela, epa = vector_errors(np.array(meas_a), ref)
-        for r, a_, b_ in zip(rows, ela, epa):
-            r["baseline_e_l_um"] = float(a_)
-            r["baseline_e_psi_deg"] = None if not math.isfinite(b_) else float(b_)
-        out["baseline_max_abs_e_l_um"] = float(np.max(np.abs(ela)))
-        out["baseline_max_abs_e_psi_deg"] = float(np.nanmax(np.abs(epa)))
+        _add_vector_errors(out, rows, meas_a, ref, "baseline_")
     return out
+
+
+def _add_vector_errors(out: dict, rows: list, measured, ref, prefix: str) -> None:
+    """Q Eq. 33-34 errors of ``measured`` against ``ref``: per row
+    ``<prefix>e_l_um`` / ``<prefix>e_psi_deg`` and their maxima in ``out``."""
+    el, ep = vector_errors(np.array(measured), ref)
+    for r, a_, b_ in zip(rows, el, ep):
+        r[f"{prefix}e_l_um"] = float(a_)
+        r[f"{prefix}e_psi_deg"] = None if not math.isfinite(b_) else float(b_)
+    out[f"{prefix}max_abs_e_l_um"] = float(np.max(np.abs(el)))
+    out[f"{prefix}max_abs_e_psi_deg"] = float(np.nanmax(np.abs(ep)))
 
 
 def replay_autofocus(ds, camera_id: int = 1, aperture: str | None = None) -> dict:

@@ -427,12 +427,7 @@ def esw_curve(position_um: Any, esw_px: Any, threshold_px: float, dof_range_um: 
     ax.plot(x[inside], y[inside], "*", ms=8, color="C2", label="ESW <= threshold")
     ax.plot(x[~inside], y[~inside], "o", ms=5, mfc="none", color="C3", label="ESW > threshold")
     ax.axhline(threshold_px, ls="--", color="k", lw=0.8, label=f"threshold {threshold_px:.3g} px")
-    ax.set_xlabel("camera position (um)")
-    ax.set_ylabel("ESW (px)")
-    ax.set_title(title)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
-    return fig_to_png(fig)
+    return _finish(fig, ax, "camera position (um)", "ESW (px)", title)
 
 
 def offset_vs_stage(dl_um: Any, dp_px: Any, slope_px_per_um: Sequence[float] | None = None,
@@ -459,8 +454,13 @@ def offset_vs_stage(dl_um: Any, dp_px: Any, slope_px_per_um: Sequence[float] | N
             s = float(slope_px_per_um[j])
             xx = np.array([min(0.0, x.min(initial=0.0)), max(0.0, x.max(initial=0.0))])
             ax.plot(xx, s * xx, "-", color=c, lw=1, label=f"{lab} fit {s:.4g} px/um")
-    ax.set_xlabel("camera translation (um)")
-    ax.set_ylabel("image offset (px)")
+    return _finish(fig, ax, "camera translation (um)", "image offset (px)", title)
+
+
+def _finish(fig, ax, xlabel: str, ylabel: str, title: str) -> bytes:
+    """Labels, title, grid and legend of a one-axes figure, as PNG bytes."""
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
     ax.set_title(title)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
