@@ -487,11 +487,11 @@ def _lm(fun, normal, x0, *, max_nfev, ftol, xtol, gtol):
                            success=status > 0, nfev=nfev, njev=njev)
 
 
-def _field_sandwich(st, obs, rho_obs, w, fcols, keep, n_free, Ninv, rw, sd_mm):
+def _field_sandwich(J, obs, w, fcols, keep, n_free, Ninv, rw, sd_mm):
     """Covariance of a fixed-field solution with the field's deviations as
-    shared errors (see ``solve_bundle(point_sd_mm=...)``)."""
+    shared errors (see ``solve_bundle(point_sd_mm=...)``); ``J`` the
+    projection Jacobian blocks at the solution."""
     n = obs.n
-    _, J = project_state(st, obs.img, obs.points[obs.pt], rho_obs, jac=True)
     vals = np.concatenate([J["intrinsics"], J["distortion"], J["pose"]], axis=2) * w[:, None, None]
     Jx = J["points"] * w[:, None, None]  # (n, 2, 3)
     P = obs.points.shape[0]
@@ -789,7 +789,7 @@ def solve_bundle(
             cov = Ninv * scale**2
             if point_sd_mm and not refine_pts:
                 cov, sigma_img, red_img = _field_sandwich(
-                    st, obs, rho_obs, w, fcols, keep, n_free, Ninv, rw, float(point_sd_mm))
+                    _eval(res.x)[3], obs, w, fcols, keep, n_free, Ninv, rw, float(point_sd_mm))
             sd = np.sqrt(np.clip(np.diag(cov), 0, None))
             std = dict(zip(layout.free_names(), sd.tolist()))
         except np.linalg.LinAlgError:

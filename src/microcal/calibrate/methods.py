@@ -816,9 +816,10 @@ def calibrate(
         # H Sec. 2.5.4: a first free solve (no shared-stage constraint)
         pass
     sd_mm = field_sd_um * 1e-3 if field_sd_um else None
+    # the field-deviation covariance only where it is the one reported (mc)
     ids, obs, res = _solve_mc(views, lens, image_size, state0=st0, stage=stage,
                               use_stage=use_stage, conic=conic, fix=fixx, diameters=diameters,
-                              point_sd_mm=sd_mm)
+                              point_sd_mm=sd_mm if method == "mc" else None)
     history = [{"iteration": 0, "rms_px": res.rms_px, "mean_px": res.mean_px,
                 "status": res.status}]
     if method == "mc":
@@ -843,7 +844,6 @@ def calibrate(
             sub = [_subset_view(v, keep_ids) for v in views]
             if all(len(v.ids) >= 6 for v in sub):
                 loop_views = sub
-        res_mc = res
         best = (res, obs, ids)
         for it in range(1, max_iter + 1):
             bres, bobs, bids = best
@@ -880,18 +880,14 @@ def calibrate(
         # (field_sd_um).  Over 10 seeded synthetic calibrations: rms of
         # (estimate - truth) / std = 1.16, 1.16, 0.87, 0.73 for cx, cy, hx,
         # hy, against 2.9 with the last solve's own covariance.
-        out.std_field_fixed = out.std
-        out._nfev = res.nfev
-        out._sigma0 = res.sigma0
-        cov_src = res_mc
         if sd_mm:
-            try:  # the same sandwich, linearised at MCCo's own solution
-                cov_src = solve_bundle(res.layout, res.x, obs, conic=conic, max_nfev=1,
-                                       point_sd_mm=sd_mm)
-            except Exception:  # noqa: BLE001 - keep MC's
-                cov_src = res_mc
-        out.std = dict(cov_src.std)
-        out.bundle = cov_src
+            # MC's sandwich, linearised at MCCo's own solution (no step taken)
+            sw = solve_bundle(res.layout, res.x, obs, conic=conic, max_nfev=1, point_sd_mm=sd_mm)
+            out.std_field_fixed = out.std
+            out._nfev = res.nfev
+            out._sigma0 = res.sigma0
+            out.std = dict(sw.std)
+            out.bundle = sw
         return out
 
     # mcco-joint: cameras and field points in one adjustment

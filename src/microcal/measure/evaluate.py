@@ -278,7 +278,7 @@ def _predict(cal, views, ids, img, pt, uv, X, ok, R_al, sigma_px, field_sd_um=No
     # about 1 %: beyond that the estimates' errors follow the normal case's
     # curved flat mode, on which the reconstruction stays right, and the
     # linearisation at the estimate overstates it (docs/calibration.md)
-    c_sd = (cal.std or {}).get("cx") if isinstance(getattr(cal, "std", None), dict) else None
+    c_sd = (getattr(cal, "std", None) or {}).get("cx")
     if c_sd and np.isfinite(c_sd):
         rel = float(c_sd) / float(np.asarray(cal.K)[0, 0])
         out["principal_distance_rel_sd"] = rel
