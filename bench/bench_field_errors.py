@@ -18,8 +18,8 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _synth import project_views  # noqa: E402
 from bench_calibrate import dataset  # noqa: E402
-from microcal.camera import PinholeCamera
 from microcal.calibrate import calibrate
 from microcal.measure.evaluate import evaluate_reconstruction
 d, _ = dataset('10mm-5.9')
@@ -29,24 +29,6 @@ gids = np.array(tr['glass_true']['ids']); gtrue = np.array(tr['glass_true']['xyz
 cal_ims = [im for im in tr['images'] if im['role'] == 'calibration']
 ev_ims = [im for im in tr['images'] if im['role'] == 'evaluation']
 rng = np.random.default_rng(5)
-def views_for(ims, pid, pts, noise):
-    out = []
-    for im in ims:
-        cam = PinholeCamera.from_dict(im['camera'])
-        uv = cam.project(pts, on_fail='nan')
-        w, h = cam.image_size
-        ok = np.isfinite(uv).all(1) & (uv[:, 0] > 40) & (uv[:, 0] < w - 40) & (uv[:, 1] > 40) & (uv[:, 1] < h - 40)
-        uvn = uv[ok] + rng.normal(0, noise, (ok.sum(), 2))
-        out.append({"path": im['path'], "stage_xy_mm": im['stage_xy_mm'],
-                    "points": [{"id": int(i), "u": float(a), "v": float(b), "X": 0.0, "Y": 0.0, "Z": 0.0}
-                               for i, (a, b) in zip(pid[ok], uvn)]})
-    return out
-def set_xyz(views, pid, xyz):
-    d = dict(zip(pid.tolist(), xyz.tolist()))
-    for v in views:
-        for p in v['points']:
-            p['X'], p['Y'], p['Z'] = d[p['id']]
-    return views
 levels = np.round(nom[:, 2], 3)
 for label, dev in [
     ("iid 5 um", rng.normal(0, 0.005, nom.shape)),
@@ -55,8 +37,8 @@ for label, dev in [
      + rng.normal(0, 0.002, nom.shape)),
 ]:
     true = nom + dev
-    cv = set_xyz(views_for(cal_ims, ids, true, 0.01), ids, nom)
-    ev = views_for(ev_ims, gids, gtrue, 0.01)
+    cv = project_views(cal_ims, ids, true, nom, 0.01, rng)
+    ev = project_views(ev_ims, gids, gtrue, gtrue, 0.01, rng)
     row = []
     for m in ("sc", "mc", "mcco"):
         r = calibrate(cv, m, "k1-k2", (2048, 2048))

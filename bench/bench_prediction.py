@@ -26,29 +26,16 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
+sys.path.insert(0, str(ROOT / "bench"))
 
+from _synth import project_views  # noqa: E402
 from microcal.calibrate import calibrate  # noqa: E402
 from microcal.calibrate.methods import as_views  # noqa: E402
-from microcal.camera import PinholeCamera  # noqa: E402
+from microcal.calibrate.params import CameraState  # noqa: E402
 from microcal.io import read_json  # noqa: E402
 from microcal.measure.evaluate import (_layout_of, _obs, eval_cameras,  # noqa: E402
                                        evaluate_reconstruction, recon_jacobian, reconstruct)
-from microcal.simulate.scenes import simulate_perspective  # noqa: E402
-
-
-def _views(ims, pid, pts, xyz_given, noise, rng, margin=40):
-    out = []
-    for im in ims:
-        cam = PinholeCamera.from_dict(im["camera"])
-        uv = cam.project(pts, on_fail="nan")
-        w, h = cam.image_size
-        ok = np.isfinite(uv).all(1) & (uv[:, 0] > margin) & (uv[:, 0] < w - margin) \
-            & (uv[:, 1] > margin) & (uv[:, 1] < h - margin)
-        uvn = uv[ok] + rng.normal(0, noise, (ok.sum(), 2))
-        out.append({"path": im["path"], "stage_xy_mm": im["stage_xy_mm"], "points": [
-            {"id": int(i), "u": float(a), "v": float(b), "X": float(x), "Y": float(y), "Z": float(z)}
-            for i, (a, b), (x, y, z) in zip(pid[ok], uvn, xyz_given[ok])]})
-    return out
+from microcal.simulate.scenes import simulate_perspective, truth_calibration  # noqa: E402
 
 
 def _near(rv, ref):
@@ -76,8 +63,8 @@ def main(argv=None) -> int:
     size = tuple(cal_ims[0]["camera"]["image_size"])
 
     rng = np.random.default_rng(0)
-    cv = _views(cal_ims, ids, nom + rng.normal(0, 0.005, nom.shape), nom, 0.02, rng)
-    ev = _views(ev_ims, gids, gxyz, gxyz, 0.02, rng)
+    cv = project_views(cal_ims, ids, nom + rng.normal(0, 0.005, nom.shape), nom, 0.02, rng)
+    ev = project_views(ev_ims, gids, gxyz, gxyz, 0.02, rng)
     r = calibrate(cv, "mc", "k1-k2", size)
     e0 = evaluate_reconstruction(r, ev, gids, gxyz)
     lay, x, cov = _layout_of(r)
@@ -93,8 +80,8 @@ def main(argv=None) -> int:
     est, meas = [], []
     for k in range(a.runs):
         rk = np.random.default_rng(100 + k)
-        cvk = _views(cal_ims, ids, nom + rk.normal(0, 0.005, nom.shape), nom, 0.02, rk)
-        evk = _views(ev_ims, gids, gxyz, gxyz, 0.02, rk)
+        cvk = project_views(cal_ims, ids, nom + rk.normal(0, 0.005, nom.shape), nom, 0.02, rk)
+        evk = project_views(ev_ims, gids, gxyz, gxyz, 0.02, rk)
         rr = calibrate(cvk, "mc", "k1-k2", size)
         st = rr.state()
         st.rvecs = np.array([_near(v, w) for v, w in zip(st.rvecs, ref.rvecs)])
@@ -107,15 +94,9 @@ def main(argv=None) -> int:
         return float(np.sqrt(np.einsum("ik,kl,il->i", D, C, D).reshape(-1, 3).sum(1).mean()) * 1e3)
 
     # the same propagation with the Jacobian at the true cameras
-    from scipy.spatial.transform import Rotation
-
-    tc = [PinholeCamera.from_dict(im["camera"]) for im in cal_ims]
-    stt = copy.deepcopy(ref)
-    Kt = tc[0].K
-    stt.intrinsics = np.array([Kt[0, 0], Kt[1, 1], Kt[0, 2], Kt[1, 2], 0.0])
-    stt.k = np.array(tc[0].distortion.k[: len(stt.k)])
-    stt.rvecs = np.array([_near(Rotation.from_matrix(c.R).as_rotvec(), w) for c, w in zip(tc, ref.rvecs)])
-    stt.C = np.array([c.C for c in tc])
+    tru = truth_calibration(d).state()  # in the bench's lens model (k1-k2: no tangential terms)
+    stt = CameraState(tru.intrinsics, tru.k[: len(ref.k)], ref.t,
+                      np.array([_near(v, w) for v, w in zip(tru.rvecs, ref.rvecs)]), tru.C)
     xt = lay.pack(stt)
     Xt, nvt = reconstruct(eval_cameras(r, views, lay.unpack(xt)), img, pt, uv, len(gi))
     Dt = recon_jacobian(r, views, lay, xt, sd, img, pt, uv, len(gi), Xt, nvt >= 2)

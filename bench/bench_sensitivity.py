@@ -20,7 +20,6 @@ Run:  PYTHONPATH=src python bench/bench_sensitivity.py [--quick]
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -36,18 +35,7 @@ from microcal.calibrate.methods import CalibrationResult, resect  # noqa: E402
 from microcal.io import load_dataset  # noqa: E402
 from microcal.measure.evaluate import evaluate_reconstruction  # noqa: E402
 from microcal.pipeline.perspective import calibration_views, evaluation_views  # noqa: E402
-
-
-def true_calibration(d: Path) -> CalibrationResult:
-    tr = json.loads((d / "truth.json").read_text())
-    cal = [im for im in tr["images"] if im["role"] == "calibration"]
-    cam0 = cal[0]["camera"]
-    doc = {"model": "pinhole", "method": "truth", "lens": "k1-k2-t1-t2",
-           "image_size": cam0["image_size"], "K": cam0["K"],
-           "distortion": cam0["distortion"],
-           "poses": [{"path": im["path"], "R": im["camera"]["R"], "C": im["camera"]["C"],
-                      "stage_xy_mm": im["stage_xy_mm"]} for im in cal]}
-    return CalibrationResult.from_dict(doc)
+from microcal.simulate.scenes import truth_calibration  # noqa: E402
 
 
 def perturbed(cal: CalibrationResult, *, dc=0.0, dh=(0.0, 0.0), dk1=0.0, dt=(0.0, 0.0),
@@ -65,22 +53,12 @@ def perturbed(cal: CalibrationResult, *, dc=0.0, dh=(0.0, 0.0), dk1=0.0, dt=(0.0
     C = [c0 + (c - c0) * np.array([1 + baseline, 1 + baseline, 1.0]) for c in C]
     if jitter_um:
         C = [c + np.r_[rng.normal(0, jitter_um * 1e-3, 2), 0.0] for c in C]
-    out = CalibrationResult.from_dict(dict(_doc(cal), K=K.tolist(),
+    out = CalibrationResult.from_dict(dict(cal.to_dict(), K=K.tolist(),
                                            distortion={"convention": "opencv", "k": k, "t": list(t)}))
     out.R = [np.array(r) for r in cal.R]
     out.C = C
     out.lens = cal.lens
     return out
-
-
-def _doc(cal):
-    return {"model": "pinhole", "method": cal.method, "lens": cal.lens,
-            "image_size": list(cal.image_size), "K": np.asarray(cal.K).tolist(),
-            "distortion": {"convention": "opencv", "k": list(cal.k), "t": list(cal.t)},
-            "poses": [{"path": p, "R": np.asarray(R).tolist(), "C": np.asarray(C).tolist(),
-                       **({"stage_xy_mm": list(s)} if s is not None else {})}
-                      for p, R, C, s in zip(cal.paths, cal.R, cal.C,
-                                            cal.stage_xy_mm or [None] * len(cal.paths))]}
 
 
 def main(argv=None) -> int:
@@ -94,7 +72,7 @@ def main(argv=None) -> int:
     gt = ds.target_of(ds.by_role("evaluation")[0])
     ev_views = evaluation_views(d, corr)
     cal_views = calibration_views(d, corr)
-    truth = true_calibration(d)
+    truth = truth_calibration(d)
     c_true = truth.K[0, 0]
     print(f"== What epsilon_recon sees: {a.preset}, true camera perturbed (c = {c_true:.1f} px) ==")
 

@@ -15,8 +15,9 @@ R_DOWN = np.diag([1.0, -1.0, -1.0])
 
 
 def make_views(seed=0, noise_px=0.03, dev_um=5.0, tilt_deg=0.3, step_mm=3.0, z_cam=32.5,
-               dist=TRUE_DIST, K=TRUE_K, field=None):
-    """Stepped field with manufacturing deviations seen from a 3x3 stage grid."""
+               dist=TRUE_DIST, K=TRUE_K, field=None, grid=None):
+    """Stepped field with manufacturing deviations seen from a stage grid
+    (``grid``: the x and y offsets, default a 3x3 grid of ``step_mm``)."""
     rng = np.random.default_rng(seed)
     t = stepped_field() if field is None else field
     X_nom = t.xyz
@@ -24,8 +25,9 @@ def make_views(seed=0, noise_px=0.03, dev_um=5.0, tilt_deg=0.3, step_mm=3.0, z_c
     tilt = cv2.Rodrigues(np.deg2rad(np.array([tilt_deg, -0.5 * tilt_deg, 0.2])))[0]
     R = tilt @ R_DOWN
     views, poses = [], []
-    for sx in (-step_mm, 0.0, step_mm):
-        for sy in (-step_mm, 0.0, step_mm):
+    offsets = (-step_mm, 0.0, step_mm) if grid is None else tuple(grid)
+    for sx in offsets:
+        for sy in offsets:
             C = np.array([0.3 + sx, -0.2 + sy, z_cam])
             rvec = cv2.Rodrigues(R)[0]
             tvec = -R @ C

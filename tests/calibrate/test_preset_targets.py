@@ -83,19 +83,6 @@ def test_sc_small_repro_large_recon(preset10):
                      "target: large (>= 5x; H 14.5x)")
 
 
-def _true_calibration(d):
-    from microcal.calibrate.methods import CalibrationResult
-
-    tr = json.loads((d / "truth.json").read_text())
-    cal = [im for im in tr["images"] if im["role"] == "calibration"]
-    cam0 = cal[0]["camera"]
-    return CalibrationResult.from_dict({
-        "model": "pinhole", "method": "truth", "lens": "k1-k2-t1-t2",
-        "image_size": cam0["image_size"], "K": cam0["K"], "distortion": cam0["distortion"],
-        "poses": [{"path": im["path"], "R": im["camera"]["R"], "C": im["camera"]["C"],
-                   "stage_xy_mm": im["stage_xy_mm"]} for im in cal]}), tr
-
-
 def test_conic_triangulation_removes_the_outline_centre_bias(preset10):
     """With the simulator's true cameras and its exact outline centres, the
     conic-aware triangulation reproduces the true glass field; treating the
@@ -104,8 +91,11 @@ def test_conic_triangulation_removes_the_outline_centre_bias(preset10):
     from microcal.measure.evaluate import evaluate_reconstruction
     from microcal.pipeline.perspective import evaluation_views
 
+    from microcal.simulate.scenes import truth_calibration
+
     d, corr, _ = preset10
-    cal, tr = _true_calibration(d)
+    cal = truth_calibration(d)
+    tr = json.loads((d / "truth.json").read_text())
     marks = {im["path"]: {m["id"]: m for m in im["markers"]} for im in tr["images"]}
     views = []
     for v in evaluation_views(d, corr):

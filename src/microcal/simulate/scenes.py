@@ -54,6 +54,7 @@ __all__ = [
     "render_target",
     "simulate_perspective",
     "chessboard_for",
+    "truth_calibration",
 ]
 
 #: Bench defaults (see the module docstring for sources).
@@ -501,3 +502,24 @@ def simulate_perspective(out_dir, preset: str = "10mm-5.9", grid=None, seed: int
     }
     write_json(out / "truth.json", truth)
     return write_dataset(out, manifest)
+
+
+def truth_calibration(dataset_dir):
+    """The simulator's true cameras of a perspective dataset's calibration
+    images as a ``microcal.calibrate.CalibrationResult`` (lens k1-k2-t1-t2,
+    the true poses at the true stage positions, recorded stage moves
+    attached): the reference that benches and tests perturb or compare with.
+    """
+    from microcal.calibrate.methods import CalibrationResult
+    from microcal.io import read_json
+
+    tr = read_json(Path(dataset_dir) / "truth.json")
+    cal = [im for im in tr["images"] if im["role"] == "calibration"]
+    if not cal:
+        raise InputError(f"{dataset_dir}/truth.json: no calibration images")
+    cam0 = cal[0]["camera"]
+    return CalibrationResult.from_dict({
+        "model": "pinhole", "method": "truth", "lens": "k1-k2-t1-t2",
+        "image_size": cam0["image_size"], "K": cam0["K"], "distortion": cam0["distortion"],
+        "poses": [{"path": im["path"], "R": im["camera"]["R"], "C": im["camera"]["C"],
+                   "stage_xy_mm": im["stage_xy_mm"]} for im in cal]})
