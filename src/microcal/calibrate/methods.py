@@ -661,9 +661,10 @@ def calibrate(
         net similarity motion of the field against its nominal coordinates:
         free network) or ``"three-points"`` (two points fixed, Z of a third).
     field_sd_um, prior_px : float
-        The field's manufacturing tolerance (um, per coordinate) and the
-        image noise (px) that weight the prior of ``datum="prior"`` and
-        MCCo's covariance.  ``prior_px=None`` (default): the image noise is
+        The field's manufacturing tolerance (um, per coordinate; the
+        standard deviations of ``mc`` and ``mcco`` count it as an error
+        shared by the images) and the image noise (px) that weight the prior
+        of ``datum="prior"``.  ``prior_px=None`` (default): the image noise is
         estimated from the image residuals' own redundancy (variance
         component estimation), so the prior weighs what the images do not
         determine by the stated tolerance and nothing else.
@@ -896,29 +897,25 @@ def calibrate(
     st1 = res.state.copy()
     st1.points = obs.points.copy()
     dw = 0.0
-    pw = 0.0
-    if datum == "inner":
+    if datum in ("inner", "prior"):
         dw = 1e4
-    elif datum == "prior":
-        dw = 1e4
-        pw = (prior_px or 0.05) / (field_sd_um * 1e-3)
     elif datum == "three-points":
         layout = layout.freeze(*_three_point_datum(obs.points))
     else:
         raise InputError(f"datum: expected 'prior', 'inner' or 'three-points', got {datum!r}")
     nview = np.bincount(obs.pt, minlength=len(obs.points))
-    if np.any(nview < 2) and pw == 0.0:
+    if np.any(nview < 2) and datum != "prior":
         # without a prior, points seen once cannot move against the cameras:
         # hold them (under the prior they are parameters like the others)
         lone = np.flatnonzero(nview < 2)
         layout = layout.freeze(*[f"point{p}.{a}" for p in lone for a in "XYZ"])
+    entry = {"iteration": 1, "joint": True}
     if datum == "prior":
-        resj = _solve_with_prior(layout, layout.pack(st1), obs, conic, dw, field_sd_um, prior_px)
+        resj, entry["prior_px"] = _solve_with_prior(layout, layout.pack(st1), obs, conic, dw,
+                                                    field_sd_um, prior_px)
     else:
-        resj = solve_bundle(layout, layout.pack(st1), obs, conic=conic, datum_weight=dw,
-                            prior_weight=pw, max_nfev=200)
-    history.append({"iteration": 1, "rms_px": resj.rms_px, "mean_px": resj.mean_px,
-                    "status": resj.status, "joint": True})
+        resj = solve_bundle(layout, layout.pack(st1), obs, conic=conic, datum_weight=dw, max_nfev=200)
+    history.append({**entry, "rms_px": resj.rms_px, "mean_px": resj.mean_px, "status": resj.status})
     return _result("mcco-joint", lens, image_size, views, resj, obs, ids, stage, use_stage, conic,
                    history, time.perf_counter() - t0)
 
@@ -950,7 +947,8 @@ def _solve_with_prior(layout, x0, obs, conic, datum_weight, field_sd_um, prior_p
     ratio of image noise to field tolerance; when ``prior_px`` is None the
     image noise is estimated from the image rows' own variance component
     and the solve repeated until it changes by < 2 % (Helmert's variance
-    component estimation with the field tolerance held known)."""
+    component estimation with the field tolerance held known).  Returns the
+    solution and the image noise used."""
     s_img = float(prior_px) if prior_px else 0.05
     res = None
     for _ in range(1 if prior_px else max_rounds):
@@ -965,8 +963,7 @@ def _solve_with_prior(layout, x0, obs, conic, datum_weight, field_sd_um, prior_p
         s_img = est
         if done:
             break
-    res.prior_px = s_img
-    return res
+    return res, s_img
 
 
 def _three_point_datum(P: np.ndarray) -> list[str]:
