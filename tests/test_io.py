@@ -101,7 +101,7 @@ def test_dataset_round_trip(tmp_path):
     assert ds.kind == "perspective" and ds.image_size == (8, 8)
     (im,) = ds.by_role("calibration")
     assert im.stage_xy_mm == (1.0, 2.0) and im.path.is_file()
-    assert len(ds.target_of(im)) == 633
+    # the image's target: tests/pipeline/test_dataset.py (targets resolve in the pipeline)
 
 
 @pytest.mark.parametrize(

@@ -10,7 +10,7 @@ import typer
 
 
 def _opencv_yaml(path: Path, cam: dict) -> None:
-    from microcal.calibrate.methods import CalibrationResult
+    from microcal.camera.rig import CalibrationResult
     from microcal.io import write_opencv_yaml
 
     res = CalibrationResult.from_dict(cam)

@@ -314,15 +314,6 @@ class Dataset:
         """Images with the given role, in manifest order."""
         return [im for im in self.images if im.role == role]
 
-    def target_of(self, record: ImageRecord):
-        """The target of an image (its own, else the dataset's), loaded."""
-        from .targets import load_target
-
-        spec = record.target or self.target
-        if spec is None:
-            raise InputError(f"{self.root / 'dataset.json'}: image {record.name!r} has no target and the dataset names none")
-        return load_target(spec, base=self.root)
-
     @property
     def image_size(self) -> tuple[int, int] | None:
         s = self.camera.get("image_size")

@@ -13,7 +13,7 @@ from microcal.calibrate.bundle import BundleResult, Observations, project_state,
 from microcal.calibrate.dlt import decompose_projection, homography
 from microcal.calibrate.methods import (METHODS, CalibrationResult, View, as_views, calibrate,
                                         detect_chessboard, resect)
-from microcal.calibrate.params import LENS_MODELS, CameraState, ParamLayout
+from microcal.camera.params import LENS_MODELS, CameraState, ParamLayout
 
 __all__ = [
     "METHODS", "LENS_MODELS", "CalibrationResult", "View", "as_views", "calibrate", "resect",

@@ -20,7 +20,7 @@ is bent as well.  The calibration can therefore compare like with like:
   for the presets (measured in tests/calibrate/test_conic.py against
   sampled, distorted outlines).
 
-:func:`microcal.calibrate.bundle.project_state` evaluates this model (and
+:func:`microcal.camera.projection.project_state` evaluates this model (and
 its analytic Jacobian) when given radii; ``calibrate(..., conic=True)``
 uses it.  This module gives the stand-alone functions: the predicted
 centre, the bias against the projected centre, and a sampled-outline
@@ -31,8 +31,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from microcal.calibrate.bundle import project_state
-from microcal.calibrate.params import CameraState
+from microcal.camera.params import CameraState
+from microcal.camera.projection import project_state
 
 __all__ = ["ellipse_centre_px", "centre_bias_px", "sampled_outline_centre_px"]
 

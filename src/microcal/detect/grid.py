@@ -21,6 +21,7 @@ from microcal.errors import DetectionError
 
 from . import preprocess as pp
 from .centres import refine_markers
+from .markerset import _finish
 from .regions import property_filter, region_properties
 
 __all__ = ["detect_dot_grid", "grid_consistency_filter", "estimate_dot_diameter_px"]
@@ -196,8 +197,6 @@ def detect_dot_grid(
     DetectionError
         ``"poor image quality: ..."`` when no grid is found or the count differs.
     """
-    from .markers import _finish
-
     opts = {
         "max_gap": 2.6, "min_neighbours": 2, "max_eccentricity": 0.95, "min_area_px": 10.0,
         "reflection_px": 3, "blur_px": 1.0, "dot_diameter_px": None, "strict_count": True,

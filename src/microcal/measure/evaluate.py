@@ -24,12 +24,13 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from microcal.calibrate.bundle import project_state
-from microcal.calibrate.methods import CalibrationResult, View, as_views
-from microcal.calibrate.params import CameraState, ParamLayout
+from microcal.camera.params import CameraState, ParamLayout
+from microcal.camera.projection import project_state
+from microcal.camera.rig import CalibrationResult, View, as_views
+from microcal.camera.triangulate import (normalise_pixels, remove_outline_bias, triangulate,
+                                         undistort_normalised)
 from microcal.errors import CalibrationError, InputError
-from microcal.measure.triangulate import (normalise_pixels, remove_outline_bias, triangulate,
-                                          undistort_normalised)
+from microcal.geometry import kabsch
 
 __all__ = ["ViewCameras", "eval_cameras", "reconstruct", "evaluate_reconstruction", "recon_statistics",
            "kabsch_align", "recon_jacobian"]
@@ -37,8 +38,6 @@ __all__ = ["ViewCameras", "eval_cameras", "reconstruct", "evaluate_reconstructio
 
 def kabsch_align(A: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Rigid ``B ~ R A + t`` (geometry.kabsch)."""
-    from microcal.geometry import kabsch
-
     return kabsch(A, B)
 
 
@@ -151,7 +150,7 @@ def reconstruct(cams: ViewCameras, img, pt, uv, n_points, rho=None, iterations: 
     ``rho`` (per point, mm): the observations are outline centres of circles
     (conic model); their bias against the projected centres is predicted at
     the triangulated points and removed, ``iterations`` times (see
-    :func:`microcal.measure.triangulate.triangulate_state`)."""
+    :func:`microcal.camera.triangulate.triangulate_state`)."""
     return remove_outline_bias(
         lambda u: triangulate(cams.Rs, cams.Cs, img, pt, cams.ideal(img, u), n_points),
         lambda i, P, r: cams.project(i, P, rho=r), img, pt, uv, rho, iterations)

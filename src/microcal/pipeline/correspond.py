@@ -18,7 +18,10 @@ from microcal.correspond import (
     precorrect,
     precorrect_lines,
 )
+from microcal.detect import markers as _dm
 from microcal.errors import CorrespondenceError, DegenerateGeometryError, MicrocalError
+from microcal.io import read_image
+from microcal.pipeline.dataset import open_dataset
 
 __all__ = ["precorrect_markers", "correspond_markers", "correspond_dataset"]
 
@@ -89,15 +92,19 @@ def correspond_markers(markers, target, image_size=None, *, precorrection=True, 
     return corr, pc
 
 
-def correspond_dataset(dataset_dir, progress=None) -> dict:
-    """Detect, pre-correct and assign every image of a dataset.
+def correspond_dataset(dataset_dir, progress=None, *, roles=None) -> dict:
+    """Detect, pre-correct and assign the images of a dataset.
 
     Parameters
     ----------
-    dataset_dir : path
-        Folder with ``dataset.json`` (DESIGN.md manifest).
+    dataset_dir : path or microcal.pipeline.dataset.OpenDataset
+        Folder with ``dataset.json`` (the dataset manifest), or the dataset
+        a job has opened already (its targets are then reused).
     progress : callable or None
         Called as ``progress(i, n, name)`` before each image.
+    roles : collection of str, optional
+        Only the images with these roles (default: all); the others are
+        neither read nor detected.
 
     Returns
     -------
@@ -113,15 +120,13 @@ def correspond_dataset(dataset_dir, progress=None) -> dict:
     CorrespondenceError
         No image of the dataset could be assigned.
     """
-    from microcal.detect import markers as _dm
-    from microcal.io import load_dataset, read_image
-
-    ds = load_dataset(dataset_dir)
+    ds = open_dataset(dataset_dir)
+    records = [r for r in ds.images if roles is None or r.role in roles]
     out_images, failed, skipped = [], [], []
     pending = []  # stepped-field images waiting for an up direction
     ups = []
-    n = len(ds.images)
-    for i, rec in enumerate(ds.images):
+    n = len(records)
+    for i, rec in enumerate(records):
         if progress is not None:
             progress(i, n, rec.name)
         try:

@@ -14,55 +14,70 @@ from typing import Any
 
 import numpy as np
 
+from microcal.calibrate.methods import calibrate, detect_chessboard, resect
+from microcal.camera.rig import CalibrationResult
 from microcal.errors import CalibrationError, InputError
+from microcal.io import read_image, read_json
+from microcal.measure.evaluate import evaluate_reconstruction
+from microcal.pipeline.correspond import correspond_dataset
+from microcal.pipeline.dataset import OpenDataset, open_dataset
+from microcal.targets import ChessboardTarget
 
 __all__ = ["correspondences_of", "calibration_views", "evaluation_views",
            "calibrate_dataset", "evaluate_dataset", "load_camera"]
 
+#: (dataset root, source, manifest mtime) -> [(roles or None, correspondences)]
 _CACHE: dict = {}
 
 
-def correspondences_of(dataset_dir, *, source: str = "detect") -> dict:
-    """Correspondences of every image of a dataset (cached per process).
+def _select_roles(corr: dict, roles) -> dict:
+    if roles is None:
+        return corr
+    keep = [im for im in corr["images"] if im.get("role") in roles]
+    return {**corr, "images": keep}
+
+
+def correspondences_of(dataset, *, source: str = "detect", roles=None) -> dict:
+    """Correspondences of the images of a dataset (cached per process).
 
     Parameters
     ----------
+    dataset : path or OpenDataset
     source : {"detect", "truth"}
         ``"detect"``: the detection and correspondence stages
         (:func:`microcal.pipeline.correspond.correspond_dataset`);
         ``"truth"``: the simulator's truth.json marker centres (development
         and tests only).
+    roles : sequence of str, optional
+        Only the images of these roles (default: every role); an earlier
+        call that covered them is reused, so no image is detected twice in
+        one process.
     """
-    root = Path(dataset_dir)
-    man = root / "dataset.json"
-    if not man.is_file():
-        raise InputError(f"{root}: no dataset.json in the dataset folder")
-    key = (str(root.resolve()), source, os.path.getmtime(man))
-    if key in _CACHE:
-        return _CACHE[key]
-    if source == "detect":
-        from microcal.pipeline.correspond import correspond_dataset
-
-        out = correspond_dataset(root)
-    elif source == "truth":
-        out = _truth_correspondences(root)
-    else:
+    if source not in ("detect", "truth"):
         raise InputError(f"source: expected 'detect' or 'truth', got {source!r}")
-    _CACHE[key] = out
+    job = open_dataset(dataset)
+    man = job.root / "dataset.json"
+    key = (str(job.root.resolve()), source, os.path.getmtime(man))
+    want = None if roles is None else frozenset(roles)
+    for have, out in _CACHE.get(key, []):
+        if have is None or (want is not None and want <= have):
+            return _select_roles(out, want)
+    if source == "detect":
+        out = correspond_dataset(job, roles=want)
+    else:
+        out = _select_roles(_truth_correspondences(job), want)
+    _CACHE.setdefault(key, []).append((want, out))
     return out
 
 
-def _truth_correspondences(root: Path) -> dict:
-    from microcal.io import load_dataset, read_json
-
-    ds = load_dataset(root)
-    tr = read_json(ds.truth_path)
+def _truth_correspondences(job: OpenDataset) -> dict:
+    tr = read_json(job.dataset.truth_path)
     out = []
     for im in tr["images"]:
         if im.get("role") == "zhang":
             continue
-        rec = next((r for r in ds.images if r.name == im["path"]), None)
-        target = ds.target_of(rec) if rec is not None else None
+        rec = next((r for r in job.images if r.name == im["path"]), None)
+        target = job.target_of(rec) if rec is not None else None
         if target is None or not hasattr(target, "ids"):
             continue
         nom = dict(zip(np.asarray(target.ids).tolist(), np.asarray(target.xyz).tolist()))
@@ -73,12 +88,9 @@ def _truth_correspondences(root: Path) -> dict:
             X, Y, Z = nom[m["id"]]
             pts.append({"id": int(m["id"]), "kind": m.get("kind", "dot"), "u": m["u"], "v": m["v"],
                         "u_corr": m["u"], "v_corr": m["v"], "X": X, "Y": Y, "Z": Z})
-        out.append({"path": im["path"], "role": im.get("role"), "points": pts})
+        out.append({"path": im["path"], "role": rec.role if rec is not None else im.get("role"),
+                    "points": pts})
     return {"images": out, "failed": [], "source": "truth"}
-
-
-def _stage_of(ds) -> dict:
-    return {r.name: r.stage_xy_mm for r in ds.images}
 
 
 def _diameters(target) -> dict | None:
@@ -87,15 +99,13 @@ def _diameters(target) -> dict | None:
     return dict(zip(np.asarray(target.ids).tolist(), np.asarray(target.diameter, float).tolist()))
 
 
-def calibration_views(dataset_dir, corr: dict | None = None, *, role: str = "calibration",
+def calibration_views(dataset, corr: dict | None = None, *, role: str = "calibration",
                       source: str = "detect") -> list[dict]:
     """The correspondences of one role with their stage positions attached."""
-    from microcal.io import load_dataset
-
-    ds = load_dataset(dataset_dir)
-    corr = corr if corr is not None else correspondences_of(dataset_dir, source=source)
-    stage = _stage_of(ds)
-    roles = {r.name: r.role for r in ds.images}
+    job = open_dataset(dataset)
+    corr = corr if corr is not None else correspondences_of(job, source=source, roles=(role,))
+    stage = {r.name: r.stage_xy_mm for r in job.images}
+    roles = {r.name: r.role for r in job.images}
     out = []
     for im in corr["images"]:
         if roles.get(im["path"], im.get("role")) != role:
@@ -106,71 +116,74 @@ def calibration_views(dataset_dir, corr: dict | None = None, *, role: str = "cal
         out.append(v)
     if not out:
         failed = [f["path"] + ": " + f["error"] for f in corr.get("failed", [])][:3]
-        raise CalibrationError(f"{dataset_dir}: no {role} image has correspondences"
+        raise CalibrationError(f"{job.root}: no {role} image has correspondences"
                                + (f" ({'; '.join(failed)})" if failed else ""))
     return out
 
 
-def evaluation_views(dataset_dir, corr: dict | None = None, *, source: str = "detect"):
-    return calibration_views(dataset_dir, corr, role="evaluation", source=source)
+def evaluation_views(dataset, corr: dict | None = None, *, source: str = "detect"):
+    """The correspondences of the evaluation (glass-field) images."""
+    return calibration_views(dataset, corr, role="evaluation", source=source)
 
 
-def _chessboard_records(ds, roles=("zhang",)):
-    from microcal.targets import ChessboardTarget
-
-    recs = [r for r in ds.images if r.role in roles]
-    return [r for r in recs if isinstance(ds.target_of(r), ChessboardTarget)]
+def _chessboard_records(job: OpenDataset, roles=("zhang",)):
+    recs = [r for r in job.images if r.role in roles]
+    return [r for r in recs if isinstance(job.target_of(r), ChessboardTarget)]
 
 
-def _zhang_views(ds, roles=("zhang",)):
-    from microcal.calibrate.methods import detect_chessboard
-    from microcal.io import read_image
-
-    recs = _chessboard_records(ds, roles)
+def _zhang_views(job: OpenDataset, roles=("zhang",)):
+    recs = _chessboard_records(job, roles)
     if not recs:
-        raise InputError(f"{ds.root}: method zhang needs chessboard images (role {' or '.join(map(repr, roles))})")
-    target = ds.target_of(recs[0])
-    cols = int(getattr(target, "cols"))
-    rows = int(getattr(target, "rows"))
-    sq = float(getattr(target, "square_mm"))
+        raise InputError(f"{job.root}: method zhang needs chessboard images (role {' or '.join(map(repr, roles))})")
+    target = job.target_of(recs[0])
     imgs = [read_image(r.path) for r in recs]
-    views = detect_chessboard(imgs, (cols, rows), sq, paths=[r.name for r in recs])
+    views = detect_chessboard(imgs, (int(target.cols), int(target.rows)), float(target.square_mm),
+                              paths=[r.name for r in recs])
     if len(views) < 2:
-        raise CalibrationError(f"{ds.root}: chessboard found in {len(views)} of {len(recs)} "
+        raise CalibrationError(f"{job.root}: chessboard found in {len(views)} of {len(recs)} "
                                "images; need at least 2")
     return views
 
 
-def _image_size(ds) -> tuple[int, int]:
-    if ds.image_size:
-        return tuple(ds.image_size)
-    from microcal.io import read_image
-
-    h, w = read_image(ds.images[0].path).shape[:2]
+def _image_size(job: OpenDataset, records) -> tuple[int, int]:
+    """``(width, height)`` from the manifest, else from the first image the
+    method uses (never a guess: the principal point's start, and sc2d's fixed
+    principal point, sit at the image centre)."""
+    if job.image_size:
+        return tuple(job.image_size)
+    if not records:
+        raise InputError(f"{job.root / 'dataset.json'}: camera.image_size missing and no image to read it from")
+    h, w = read_image(records[0].path).shape[:2]
     return (int(w), int(h))
 
 
-def _calibrate_chessboard_dataset(ds, method, lens, **opts) -> dict:
+def _zhang_lens(lens: str) -> str:
+    return lens if lens in ("none", "k1", "k1-k2", "k1-k3", "opencv") else "k1-k2"
+
+
+def _calibrate_chessboard_dataset(job: OpenDataset, method, lens, **opts) -> dict:
     """A dataset of chessboard views only (an ordinary planar target):
     ``zhang`` is cv2.calibrateCamera on them, every other method is our
     solver on the same corners, started from homographies."""
-    from microcal.calibrate.methods import calibrate
-
-    views = _zhang_views(ds, roles=("calibration", "zhang"))
-    image_size = _image_size(ds)
+    roles = ("calibration", "zhang")
+    views = _zhang_views(job, roles=roles)
+    image_size = _image_size(job, _chessboard_records(job, roles))
     if method == "zhang":
-        zl = lens if lens in ("none", "k1", "k1-k2", "k1-k3", "opencv") else "k1-k2"
-        res = calibrate(views, "zhang", zl, image_size, **opts)
+        res = calibrate(views, "zhang", _zhang_lens(lens), image_size, **opts)
     elif method in ("mc", "sc", "dlt"):
         res = calibrate(views, method, lens, image_size, **opts)
     else:
         raise InputError(f"method {method!r} needs a 3D field or stage positions; a chessboard-only "
                          "dataset calibrates with 'zhang' or 'mc'")
     out = res.to_dict()
-    out["dataset"] = str(ds.root)
+    out["dataset"] = str(job.root)
     out["correspondences"] = "chessboard corners (cv2.findChessboardCorners + cornerSubPix)"
     out["n_observations"] = int(sum(len(v.ids) if hasattr(v, "ids") else len(v["points"]) for v in views))
     return out
+
+
+#: the image roles each method reads (the others are not loaded)
+_ROLES_OF_METHOD = {"sc2d": ("evaluation",)}
 
 
 def calibrate_dataset(dataset_dir, method: str = "mcco", lens: str = "k1-k2", *,
@@ -206,27 +219,22 @@ def calibrate_dataset(dataset_dir, method: str = "mcco", lens: str = "k1-k2", *,
     Returns
     -------
     dict
-        Camera model JSON (DESIGN.md) with per-image poses, residuals,
+        Camera model JSON (docs/api.md) with per-image poses, residuals,
         standard deviations and the covariance.
     """
-    from microcal.calibrate.methods import calibrate, resect
-    from microcal.io import load_dataset
-
-    ds = load_dataset(dataset_dir)
-    cal_recs = ds.by_role("calibration")
-    if (cal_recs and _chessboard_records(ds, ("calibration",))) or (not cal_recs and _chessboard_records(ds)):
-        return _calibrate_chessboard_dataset(ds, method, lens, **opts)
-    size = ds.image_size
+    job = open_dataset(dataset_dir)
+    cal_recs = job.by_role("calibration")
+    if (cal_recs and _chessboard_records(job, ("calibration",))) or \
+            (not cal_recs and _chessboard_records(job)):
+        return _calibrate_chessboard_dataset(job, method, lens, **opts)
+    role = _ROLES_OF_METHOD.get(method, ("calibration",))[0]
     corr = correspondences if correspondences is not None else correspondences_of(
-        dataset_dir, source=source)
-    views = calibration_views(dataset_dir, corr, source=source)
-    image_size = tuple(size) if size else (2048, 2048)
-    tgt = ds.target_of(ds.by_role("calibration")[0]) if ds.by_role("calibration") else None
-    diam = _diameters(tgt) if conic else None
+        job, source=source, roles=(role,))
+    views = calibration_views(job, corr, role=role, source=source)
+    image_size = _image_size(job, job.by_role(role))
     if method == "zhang":
-        zv = _zhang_views(ds)
-        zl = lens if lens in ("none", "k1", "k1-k2", "k1-k3", "opencv") else "k1-k2"
-        zres = calibrate(zv, "zhang", zl, image_size, **opts)
+        zv = _zhang_views(job)
+        zres = calibrate(zv, "zhang", _zhang_lens(lens), image_size, **opts)
         res = resect(zres, views)
         # intrinsics' std from OpenCV (chessboard views), the poses' from the resection
         res.std = {**zres.std, **{k: v for k, v in res.std.items() if k.startswith("pose")}}
@@ -237,10 +245,10 @@ def calibrate_dataset(dataset_dir, method: str = "mcco", lens: str = "k1-k2", *,
                         "per_image_rms_px": zres.per_image_rms_px}
         out.pop("covariance", None)
     elif method == "sc2d":
-        ev = evaluation_views(dataset_dir, corr, source=source)
-        res = calibrate(ev, "sc2d", lens, image_size, use_stage=True, **opts)
+        res = calibrate(views, "sc2d", lens, image_size, use_stage=True, **opts)
         out = res.to_dict()
     else:
+        diam = _diameters(job.target_of(cal_recs[0])) if conic and cal_recs else None
         res = calibrate(views, method, lens, image_size, use_stage=use_stage, conic=conic,
                         diameters=diam, **opts)
         out = res.to_dict()
@@ -250,9 +258,9 @@ def calibrate_dataset(dataset_dir, method: str = "mcco", lens: str = "k1-k2", *,
     return out
 
 
-def load_camera(camera) -> "CalibrationResult":  # noqa: F821
+def load_camera(camera) -> CalibrationResult:
     """A camera model from a dict or a JSON file path."""
-    from microcal.calibrate.methods import CalibrationResult
+    from microcal.camera.rig import CalibrationResult
     from microcal.io import read_json
 
     d = camera if isinstance(camera, dict) else read_json(camera)
@@ -278,13 +286,11 @@ def evaluate_dataset(dataset_dir, camera_json, *, source: str = "detect",
         ``{"recon_error_um": {"mean", "rms", "xy", "z", ...},
         "repro_error_px": {"mean", "rms"}, "predicted_um": {...}, ...}``
     """
-    from microcal.io import load_dataset
-    from microcal.measure.evaluate import evaluate_reconstruction
-
     cal = load_camera(camera_json)
-    ds = load_dataset(dataset_dir)
-    corr = correspondences if correspondences is not None else correspondences_of(dataset_dir, source=source)
-    ev = evaluation_views(dataset_dir, corr, source=source)
+    ds = open_dataset(dataset_dir)
+    corr = correspondences if correspondences is not None else correspondences_of(
+        ds, source=source, roles=("evaluation",))
+    ev = evaluation_views(ds, corr, source=source)
     recs = ds.by_role("evaluation")
     target = ds.target_of(recs[0])
     dia = getattr(target, "diameter", None)

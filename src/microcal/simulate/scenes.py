@@ -506,11 +506,11 @@ def simulate_perspective(out_dir, preset: str = "10mm-5.9", grid=None, seed: int
 
 def truth_calibration(dataset_dir):
     """The simulator's true cameras of a perspective dataset's calibration
-    images as a ``microcal.calibrate.CalibrationResult`` (lens k1-k2-t1-t2,
+    images as a ``microcal.camera.rig.CalibrationResult`` (lens k1-k2-t1-t2,
     the true poses at the true stage positions, recorded stage moves
     attached): the reference that benches and tests perturb or compare with.
     """
-    from microcal.calibrate.methods import CalibrationResult
+    from microcal.camera.rig import CalibrationResult
     from microcal.io import read_json
 
     tr = read_json(Path(dataset_dir) / "truth.json")

@@ -1,0 +1,301 @@
+"""The calibrated camera rig as a value: the observations it was fitted to
+(:class:`View`, one per image) and the cameras (:class:`CalibrationResult`:
+one intrinsics set, a pose per image, uncertainty and solver record) with
+their camera-model JSON.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from microcal.camera.distortion import Distortion
+from microcal.camera.params import CameraState
+from microcal.camera.pinhole import PinholeCamera
+from microcal.errors import CalibrationError, InputError
+
+__all__ = ["View", "as_views", "CalibrationResult"]
+
+
+# --------------------------------------------------------------------------- input
+@dataclass
+class View:
+    """The correspondences of one image, as the calibration sees them.
+
+    Attributes
+    ----------
+    path : str
+    ids : (n,) int
+    uv : (n, 2) float
+        Observed image points (px).
+    uv_corr : (n, 2) float or None
+        Pre-corrected image points (start values only).
+    xyz : (n, 3) float
+        Field coordinates (mm).
+    kind : (n,) str or None
+    diameter_mm : (n,) float or None
+        Circle diameter per point (conic model).
+    stage_xy_mm : (2,) or None
+    """
+
+    path: str
+    ids: np.ndarray
+    uv: np.ndarray
+    xyz: np.ndarray
+    uv_corr: np.ndarray | None = None
+    kind: np.ndarray | None = None
+    diameter_mm: np.ndarray | None = None
+    stage_xy_mm: tuple | None = None
+
+
+def _view_from_dict(d: dict, i: int) -> View:
+    pts = d.get("points")
+    if pts is None:
+        raise InputError(f"correspondences[{i}]: missing key 'points'")
+    path = str(d.get("path", f"image{i}"))
+    if len(pts) == 0:
+        return View(path, np.zeros(0, int), np.zeros((0, 2)), np.zeros((0, 3)))
+    try:
+        ids = np.array([p["id"] for p in pts], int)
+        uv = np.array([[p["u"], p["v"]] for p in pts], float)
+        xyz = np.array([[p["X"], p["Y"], p["Z"]] for p in pts], float)
+    except KeyError as e:
+        raise InputError(f"correspondences[{i}] ({path}): point lacks key {e}") from None
+    uvc = None
+    if all("u_corr" in p and p["u_corr"] is not None for p in pts):
+        uvc = np.array([[p["u_corr"], p["v_corr"]] for p in pts], float)
+    kind = np.array([p.get("kind", "dot") for p in pts]) if any("kind" in p for p in pts) else None
+    dia = None
+    if all("diameter_mm" in p for p in pts):
+        dia = np.array([p["diameter_mm"] for p in pts], float)
+    st = d.get("stage_xy_mm")
+    return View(path, ids, uv, xyz, uvc, kind, dia, None if st is None else tuple(st))
+
+
+def as_views(correspondences: Any) -> list[View]:
+    """Normalise the accepted inputs to a list of :class:`View`.
+
+    Accepts a list of :class:`View`, of ``microcal.correspond.Correspondences``
+    objects (attributes ``ids, uv, uv_corrected, xyz, kind``), of dicts
+    ``{"path", "points": [{"id", "u", "v", "X", "Y", "Z", ["u_corr", "v_corr"]}]}``
+    or the whole ``{"images": [...]}`` document of ``microcal correspond``.
+    """
+    if isinstance(correspondences, dict) and "images" in correspondences:
+        correspondences = correspondences["images"]
+    if correspondences is None or len(correspondences) == 0:
+        raise InputError("correspondences: no images given")
+    out = []
+    for i, c in enumerate(correspondences):
+        if isinstance(c, View):
+            out.append(c)
+        elif isinstance(c, dict):
+            out.append(_view_from_dict(c, i))
+        elif hasattr(c, "uv") and hasattr(c, "xyz"):
+            uvc = getattr(c, "uv_corrected", None)
+            out.append(View(
+                str(getattr(c, "path", None) or f"image{i}"),
+                np.asarray(getattr(c, "ids", np.arange(len(c.uv))), int),
+                np.asarray(c.uv, float).reshape(-1, 2), np.asarray(c.xyz, float).reshape(-1, 3),
+                None if uvc is None else np.asarray(uvc, float).reshape(-1, 2),
+                None if getattr(c, "kind", None) is None else np.asarray(c.kind),
+                getattr(c, "diameter_mm", None),
+                getattr(c, "stage_xy_mm", None),
+            ))
+        else:
+            raise InputError(f"correspondences[{i}]: expected a dict or Correspondences, got {type(c).__name__}")
+    for v in out:
+        if len(v.ids) != len(v.uv) or len(v.uv) != len(v.xyz):
+            raise InputError(f"{v.path}: ids, uv and xyz differ in length")
+        if len(np.unique(v.ids)) != len(v.ids):
+            raise InputError(f"{v.path}: a marker id occurs twice")
+    return out
+
+
+# --------------------------------------------------------------------------- result
+@dataclass
+class CalibrationResult:
+    """A calibrated normal-case camera (one intrinsics set, a pose per image).
+
+    Attributes
+    ----------
+    method, lens : str
+    image_size : (width, height)
+    K : (3, 3) ndarray
+    k : tuple
+        Radial coefficients, OpenCV forward convention, normalised.
+    t : tuple
+        Tangential ``(p1, p2)`` (OpenCV order).
+    R : list of (3, 3) ndarray
+        ``R_cam_world`` per image.
+    C : list of (3,) ndarray
+        Projection centre per image (world mm).
+    paths : list of str
+    repro_error_px : dict
+        ``{"mean", "rms"}`` over all observations (px).
+    per_image_rms_px : list of float
+    std : dict
+        Standard deviation of every free parameter (by name).
+    bundle : BundleResult or None
+        The final solve (covariance, log, status).
+    field_ids, field_xyz : ndarray or None
+        The (corrected) field coordinates used in the final solve.
+    history : list of dict
+        One entry per outer iteration (MCCo).
+    stage_xy_mm : list or None
+        Stage moves per image when known.
+    status, message : solver status and message; ``success``.
+    per_image : list of dict or None
+        H's SC: every image has its own ``{"K", "k", "t", "std"}``; ``K``,
+        ``k``, ``t`` above are then those of the first image.
+    """
+
+    method: str
+    lens: str
+    image_size: tuple
+    K: np.ndarray
+    k: tuple
+    t: tuple
+    R: list
+    C: list
+    paths: list
+    repro_error_px: dict
+    per_image_rms_px: list
+    std: dict = field(default_factory=dict)
+    bundle: Any = None
+    field_ids: np.ndarray | None = None
+    field_xyz: np.ndarray | None = None
+    history: list = field(default_factory=list)
+    stage_xy_mm: list | None = None
+    use_stage: bool = False
+    conic: bool = False
+    status: int = 1
+    message: str = ""
+    success: bool = True
+    time_s: float = 0.0
+    per_image: list | None = None
+
+    @property
+    def intrinsics(self) -> dict:
+        """``{"cx", "cy", "hx", "hy", "s"}`` in px."""
+        K = self.K
+        return {"cx": float(K[0, 0]), "cy": float(K[1, 1]), "hx": float(K[0, 2]),
+                "hy": float(K[1, 2]), "s": float(K[0, 1])}
+
+    def state(self) -> CameraState:
+        """The cameras as a :class:`CameraState` (for projection/triangulation)."""
+        n_k = len(self.k)
+        return CameraState(
+            np.array([self.K[0, 0], self.K[1, 1], self.K[0, 2], self.K[1, 2], self.K[0, 1]]),
+            np.array(self.k, float).reshape(n_k), np.array(self.t, float),
+            np.array([Rotation.from_matrix(R).as_rotvec() for R in self.R]).reshape(-1, 3),
+            np.array(self.C, float).reshape(-1, 3),
+        )
+
+    def opencv_distortion(self) -> np.ndarray:
+        """OpenCV ``(k1, k2, p1, p2, k3[, k4, k5, k6])``; k4 needs the rational slot
+        and is only exact when it is 0 (OpenCV's k4 is a denominator term)."""
+        k = list(self.k) + [0.0] * (4 - len(self.k))
+        if abs(k[3]) > 0:
+            raise CalibrationError("opencv: a k4 (r^8) term has no OpenCV equivalent")
+        return np.array([k[0], k[1], self.t[0], self.t[1], k[2]])
+
+    def camera(self, j: int = 0):
+        """``microcal.camera.PinholeCamera`` of image ``j``."""
+        i = self.intrinsics
+        return PinholeCamera(
+            cx=i["cx"], cy=i["cy"], hx=i["hx"], hy=i["hy"], s=i["s"],
+            distortion=Distortion(k=tuple(self.k), t=tuple(self.t), convention="opencv"),
+            R=np.asarray(self.R[j]), C=np.asarray(self.C[j]), image_size=tuple(self.image_size),
+        )
+
+    def to_dict(self) -> dict:
+        """Camera model JSON (docs/api.md), plus uncertainty and solver info."""
+        b = self.bundle
+        d: dict = {
+            "model": "pinhole",
+            "version": 1,
+            "method": self.method,
+            "lens": self.lens,
+            "image_size": [int(self.image_size[0]), int(self.image_size[1])],
+            "K": np.asarray(self.K).tolist(),
+            "distortion": {"convention": "opencv", "k": [float(x) for x in self.k],
+                           "t": [float(x) for x in self.t]},
+            "poses": [
+                {"path": p, "R": np.asarray(R).tolist(), "C": np.asarray(C).tolist(),
+                 **({"stage_xy_mm": list(self.stage_xy_mm[j])}
+                    if self.stage_xy_mm is not None and self.stage_xy_mm[j] is not None else {}),
+                 "rms_px": float(self.per_image_rms_px[j]),
+                 **({"K": np.asarray(self.per_image[j]["K"]).tolist(),
+                     "distortion": {"convention": "opencv",
+                                    "k": [float(x) for x in self.per_image[j]["k"]],
+                                    "t": [float(x) for x in self.per_image[j]["t"]]},
+                     "std": self.per_image[j].get("std", {})} if self.per_image else {})}
+                for j, (p, R, C) in enumerate(zip(self.paths, self.R, self.C))
+            ],
+            "repro_error_px": dict(self.repro_error_px),
+            "std": dict(self.std),
+            "use_stage": bool(self.use_stage),
+            "conic": bool(self.conic),
+            "solver": {"status": int(self.status), "message": self.message,
+                       "success": bool(self.success), "time_s": float(self.time_s),
+                       "nfev": int(getattr(self, "_nfev", None) or (b.nfev if b else 0)),
+                       "sigma0_px": float(getattr(self, "_sigma0", None) or b.sigma0) if b else None},
+            "history": self.history,
+        }
+        if getattr(self, "std_field_fixed", None):
+            d["std_field_fixed"] = dict(self.std_field_fixed)
+        if b is not None and b.covariance is not None:
+            names = b.layout.free_names()
+            keep = [i for i, n in enumerate(names) if not n.startswith("point")]
+            d["covariance"] = {"names": [names[i] for i in keep],
+                               "matrix": b.covariance[np.ix_(keep, keep)].tolist()}
+        elif getattr(self, "_covariance_json", None) is not None:
+            d["covariance"] = self._covariance_json
+        if self.field_xyz is not None:
+            d["field"] = {"ids": [int(i) for i in self.field_ids],
+                          "xyz": np.asarray(self.field_xyz).tolist()}
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "CalibrationResult":
+        """Read a camera model written by :meth:`to_dict` (or any pinhole JSON
+        with ``K``, ``distortion`` (opencv convention) and ``poses``)."""
+        try:
+            if d.get("model") != "pinhole":
+                raise InputError(f"camera: expected model 'pinhole', got {d.get('model')!r}")
+            dist = d["distortion"]
+            if dist.get("convention", "opencv") != "opencv":
+                raise InputError("camera: only the 'opencv' distortion convention is read here")
+            poses = d["poses"]
+            st = [p.get("stage_xy_mm") for p in poses]
+            out = cls(
+                method=d.get("method", "unknown"), lens=d.get("lens", "unknown"),
+                image_size=tuple(d["image_size"]), K=np.array(d["K"], float),
+                k=tuple(dist.get("k", ())), t=tuple(dist.get("t", (0.0, 0.0))),
+                R=[np.array(p["R"], float) for p in poses],
+                C=[np.array(p["C"], float) for p in poses],
+                paths=[p.get("path", f"image{j}") for j, p in enumerate(poses)],
+                repro_error_px=d.get("repro_error_px", {}),
+                per_image_rms_px=[p.get("rms_px", float("nan")) for p in poses],
+                std=d.get("std", {}),
+                stage_xy_mm=None if all(s is None for s in st) else st,
+                use_stage=bool(d.get("use_stage", False)),
+                conic=bool(d.get("conic", False)),
+            )
+            if all("K" in p for p in poses):
+                out.per_image = [{"K": np.array(p["K"], float), "k": tuple(p["distortion"]["k"]),
+                                  "t": tuple(p["distortion"]["t"]), "std": p.get("std", {})}
+                                 for p in poses]
+            out._covariance_json = d.get("covariance")
+            out._sigma0 = (d.get("solver") or {}).get("sigma0_px")
+            if "field" in d:
+                out.field_ids = np.array(d["field"]["ids"], int)
+                out.field_xyz = np.array(d["field"]["xyz"], float)
+            return out
+        except KeyError as e:
+            raise InputError(f"camera: missing key {e}") from None
+
+

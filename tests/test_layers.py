@@ -1,0 +1,44 @@
+"""The package's layers, held by the import-linter contracts in pyproject.toml:
+a backward import (a stage importing the pipeline, calibrate importing
+measure, the simulator importing what it judges) or an import cycle fails CI."""
+
+import os
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _lint_imports(*args):
+    exe = shutil.which("lint-imports")
+    if exe is None:
+        pytest.fail("lint-imports not found: install the test extra (import-linter)")
+    env = dict(os.environ, PYTHONPATH=str(ROOT / "src") + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    return subprocess.run([exe, "--no-cache", *args], cwd=ROOT, env=env, capture_output=True,
+                          text=True, timeout=120)
+
+
+def test_every_import_contract_is_kept():
+    r = _lint_imports()
+    assert r.returncode == 0, r.stdout[-4000:] + r.stderr[-2000:]
+    assert "0 broken" in r.stdout
+
+
+def test_a_backward_import_breaks_a_contract(tmp_path):
+    """The contracts can fail: a copy of the package where measure imports
+    calibrate is reported broken."""
+    src = tmp_path / "src"
+    shutil.copytree(ROOT / "src" / "microcal", src / "microcal",
+                    ignore=shutil.ignore_patterns("__pycache__", "data"))
+    bad = src / "microcal" / "measure" / "_backward.py"
+    bad.write_text("from microcal.calibrate import methods  # noqa: F401\n")
+    shutil.copy(ROOT / "pyproject.toml", tmp_path / "pyproject.toml")
+    env = dict(os.environ, PYTHONPATH=str(src))
+    r = subprocess.run([shutil.which("lint-imports") or "lint-imports", "--no-cache"], cwd=tmp_path,
+                       env=env, capture_output=True, text=True, timeout=120)
+    assert r.returncode != 0
+    assert "calibrate and measure are independent of each other BROKEN" in r.stdout
+
