@@ -85,7 +85,7 @@ def _row(name, cam, ev, t, Kt=None, h=None):
     s = (f"{name:<22s} {cam['repro_error_px']['rms']:8.3f} {e['mean']:8.2f} {e['rms']:8.2f} "
          f"{e['xy']:7.2f} {e['z']:7.2f} {ev['predicted_um']['rms_um']:8.2f} {K[0][0]:9.1f}")
     if Kt is not None:
-        sd = cam.get("std", {}).get("cx")
+        sd = cam.get("std", {}).get("fx")
         dev = (K[0][0] - Kt[0, 0]) / sd if sd else float("nan")
         s += f" {dev:7.1f}"
     s += f" {t:6.2f}"
@@ -95,18 +95,18 @@ def _row(name, cam, ev, t, Kt=None, h=None):
 
 
 HEADER = (f"{'method':<22s} {'repro':>8s} {'recMean':>8s} {'recRMS':>8s} {'xy':>7s} {'z':>7s} "
-          f"{'predRMS':>8s} {'cx':>9s} {'dcx/sd':>7s} {'t_s':>6s}")
+          f"{'predRMS':>8s} {'fx':>9s} {'dfx/sd':>7s} {'t_s':>6s}")
 
 
 def section_table(quick=False):
     print("\n== H Table 2/3: epsilon_recon (um) of the glass field, epsilon_repro (px) of the calibration ==")
     print("   repro: RMS px; recMean/recRMS: mean / RMS distance (um); xy, z: RMS components (um);")
-    print("   predRMS: reconstruction RMS predicted from the covariance + image noise; dcx/sd: (cx - true) / std")
+    print("   predRMS: reconstruction RMS predicted from the covariance + image noise; dfx/sd: (fx - true) / std")
     results = {}
     for p in (PRESETS[:1] if quick else PRESETS):
         d, corr = dataset(p, quick=quick)
         Kt = truth_K(d)
-        print(f"\n-- {p}: true cx {Kt[0, 0]:.1f}, hx {Kt[0, 2]:.1f}, hy {Kt[1, 2]:.1f}")
+        print(f"\n-- {p}: true fx {Kt[0, 0]:.1f}, cx {Kt[0, 2]:.1f}, cy {Kt[1, 2]:.1f}")
         print(HEADER)
         for name, m, kw in [("MCCo", "mcco", {}), ("MCCo conic", "mcco", {"conic": True}),
                             ("MCCo stage", "mcco", {"use_stage": True}),
@@ -135,11 +135,11 @@ def section_table(quick=False):
             cam = results[(p, nm)][0]
             K = np.array(cam["K"])
             std = cam["std"]
-            devs = {n: (v - t) / std[n] for n, v, t in (("cx", K[0, 0], Kt[0, 0]), ("cy", K[1, 1], Kt[1, 1]),
-                                                       ("hx", K[0, 2], Kt[0, 2]), ("hy", K[1, 2], Kt[1, 2]))}
+            devs = {n: (v - t) / std[n] for n, v, t in (("fx", K[0, 0], Kt[0, 0]), ("fy", K[1, 1], Kt[1, 1]),
+                                                       ("cx", K[0, 2], Kt[0, 2]), ("cy", K[1, 2], Kt[1, 2]))}
             print(f"   {nm} intrinsics - truth in std: " + ", ".join(f"{k} {v:+.1f}" for k, v in devs.items())
                   + f" (within 3 sd: {all(abs(v) <= 3 for v in devs.values())}); principal distance "
-                  f"{100 * (K[0, 0] / Kt[0, 0] - 1):+.2f} % (sd {100 * std['cx'] / Kt[0, 0]:.2f} %)")
+                  f"{100 * (K[0, 0] / Kt[0, 0] - 1):+.2f} % (sd {100 * std['fx'] / Kt[0, 0]:.2f} %)")
         if (p, "SC") in results and (p, "MCCo") in results:
             sc = results[(p, "SC")]
             print(f"   SC: repro {sc[0]['repro_error_px']['rms']:.3f} px, recon {sc[1]['recon_error_um']['rms']:.2f} um "
@@ -182,9 +182,9 @@ def section_peer(quick=False):
     cal = calibration_views(d, corr)
     views = as_views(cal)
     ev_views = evaluation_views(d, corr)
-    from microcal.io import load_dataset
+    from microcal.pipeline.dataset import open_dataset
 
-    ds = load_dataset(d)
+    ds = open_dataset(d)
     gt = ds.target_of(ds.by_role("evaluation")[0])
     size = ds.image_size
     n_obs = sum(len(v.ids) for v in views)
@@ -211,7 +211,7 @@ def section_peer(quick=False):
         t_cv.append(time.perf_counter() - t)
     cvres = _cv_result(K, dist, rv, tv, views, size)
     e_cv = evaluate_reconstruction(cvres, ev_views, gt.ids, gt.xyz, predict=False)
-    print(f"{'solver':<28s} {'repro rms':>9s} {'recon rms':>9s} {'cx':>9s} {'time s':>8s}")
+    print(f"{'solver':<28s} {'repro rms':>9s} {'recon rms':>9s} {'fx':>9s} {'time s':>8s}")
     print(f"{'microcal mc (LM, sparse)':<28s} {ours.repro_error_px['rms']:9.4f} "
           f"{e_ours['recon_error_um']['rms']:9.3f} {ours.K[0, 0]:9.2f} {min(t_ours):8.3f}")
     print(f"{'cv2.calibrateCamera':<28s} {rms:9.4f} {e_cv['recon_error_um']['rms']:9.3f} {K[0, 0]:9.2f} "
@@ -306,16 +306,16 @@ def section_real():
     t_mc = time.perf_counter() - t
     rel = max(abs(mc.K[0, 0] / K[0, 0] - 1), abs(mc.K[1, 1] / K[1, 1] - 1), abs(mc.K[0, 2] / K[0, 2] - 1),
               abs(mc.K[1, 2] / K[1, 2] - 1))
-    print(f"  chessboard ({len(views)} views): OpenCV cx {K[0, 0]:.4f} cy {K[1, 1]:.4f} hx {K[0, 2]:.4f} "
-          f"hy {K[1, 2]:.4f} rms {rms:.5f} ({t_cv:.3f} s)")
-    print(f"  microcal mc (opencv lens): cx {mc.K[0, 0]:.4f} cy {mc.K[1, 1]:.4f} hx {mc.K[0, 2]:.4f} "
-          f"hy {mc.K[1, 2]:.4f} rms {mc.repro_error_px['rms']:.5f} ({t_mc:.3f} s)")
+    print(f"  chessboard ({len(views)} views): OpenCV fx {K[0, 0]:.4f} fy {K[1, 1]:.4f} cx {K[0, 2]:.4f} "
+          f"cy {K[1, 2]:.4f} rms {rms:.5f} ({t_cv:.3f} s)")
+    print(f"  microcal mc (opencv lens): fx {mc.K[0, 0]:.4f} fy {mc.K[1, 1]:.4f} cx {mc.K[0, 2]:.4f} "
+          f"cy {mc.K[1, 2]:.4f} rms {mc.repro_error_px['rms']:.5f} ({t_mc:.3f} s)")
     print(f"  max relative intrinsics difference {rel * 100:.2e} % (target 0.05 %), "
           f"rms difference {abs(mc.repro_error_px['rms'] - rms):.2e} px (target 0.001)")
     z = calibrate(views, "zhang", "opencv", (640, 480))
     ref = {"f": 535.9157, "cx": 342.2832, "cy": 235.5708}
-    print(f"  zhang (FIX_ASPECT_RATIO): f {z.K[0, 0]:.4f} hx {z.K[0, 2]:.4f} hy {z.K[1, 2]:.4f}; "
-          f"left_intrinsics.yml f {ref['f']} hx {ref['cx']} hy {ref['cy']}: differences "
+    print(f"  zhang (FIX_ASPECT_RATIO): f {z.K[0, 0]:.4f} cx {z.K[0, 2]:.4f} cy {z.K[1, 2]:.4f}; "
+          f"left_intrinsics.yml f {ref['f']} cx {ref['cx']} cy {ref['cy']}: differences "
           f"{z.K[0, 0] - ref['f']:+.3f}, {z.K[0, 2] - ref['cx']:+.3f}, {z.K[1, 2] - ref['cy']:+.3f} px (target 0.5)")
     for name in ("boofcv-circle-regular", "boofcv-circle-hexagonal"):
         folder = REAL / name
@@ -387,7 +387,7 @@ def section_zhang(quick=False):
         cam, ev, _ = run(d, corr, "zhang")
         _, ev_co, _ = run(d, corr, "mcco")
         K = np.array(cam["K"])
-        sd = cam["std"].get("cx", float("nan"))
+        sd = cam["std"].get("fx", float("nan"))
         z, co = ev["recon_error_um"]["rms"], ev_co["recon_error_um"]["rms"]
         print(f"{label:<44s} {seed:4d} {100 * (K[0, 0] / Kt[0, 0] - 1):+8.2f} {100 * sd / Kt[0, 0]:7.2f} "
               f"{(K[0, 0] - Kt[0, 0]) / sd:+7.1f} {z:7.2f} {co:6.2f} {z / co:6.1f}")

@@ -20,6 +20,7 @@ Run:  PYTHONPATH=src python bench/bench_sensitivity.py [--quick]
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -32,8 +33,8 @@ sys.path.insert(0, str(ROOT / "bench"))
 
 from bench_calibrate import dataset  # noqa: E402
 from microcal.calibrate.methods import CalibrationResult, resect  # noqa: E402
-from microcal.io import load_dataset  # noqa: E402
 from microcal.measure.evaluate import evaluate_reconstruction  # noqa: E402
+from microcal.pipeline.dataset import open_dataset  # noqa: E402
 from microcal.pipeline.perspective import calibration_views, evaluation_views  # noqa: E402
 from microcal.simulate.scenes import truth_calibration  # noqa: E402
 
@@ -55,10 +56,7 @@ def perturbed(cal: CalibrationResult, *, dc=0.0, dh=(0.0, 0.0), dk1=0.0, dt=(0.0
         C = [c + np.r_[rng.normal(0, jitter_um * 1e-3, 2), 0.0] for c in C]
     out = CalibrationResult.from_dict(dict(cal.to_dict(), K=K.tolist(),
                                            distortion={"convention": "opencv", "k": k, "t": list(t)}))
-    out.R = [np.array(r) for r in cal.R]
-    out.C = C
-    out.lens = cal.lens
-    return out
+    return dataclasses.replace(out, R=[np.array(r) for r in cal.R], C=C, lens=cal.lens)
 
 
 def main(argv=None) -> int:
@@ -68,7 +66,7 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     t0 = time.perf_counter()
     d, corr = dataset(a.preset, quick=a.quick)
-    ds = load_dataset(d)
+    ds = open_dataset(d)
     gt = ds.target_of(ds.by_role("evaluation")[0])
     ev_views = evaluation_views(d, corr)
     cal_views = calibration_views(d, corr)

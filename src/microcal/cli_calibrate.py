@@ -65,10 +65,10 @@ def register(app: typer.Typer) -> None:
             return
         K = cam["K"]
         r = cam["repro_error_px"]
-        con.print(f"K: cx {K[0][0]:.3f}  cy {K[1][1]:.3f}  hx {K[0][2]:.3f}  hy {K[1][2]:.3f} px")
+        con.print(f"K: fx {K[0][0]:.3f}  fy {K[1][1]:.3f}  cx {K[0][2]:.3f}  cy {K[1][2]:.3f} px")
         std = cam.get("std", {})
         if std:
-            con.print("std: " + "  ".join(f"{k} {std[k]:.3g}" for k in ("cx", "cy", "hx", "hy") if k in std))
+            con.print("std: " + "  ".join(f"{k} {std[k]:.3g}" for k in ("fx", "fy", "cx", "cy") if k in std))
         con.print(f"distortion ({cam['distortion']['convention']}): k {cam['distortion']['k']} "
                   f"t {cam['distortion']['t']}")
         for p in cam["poses"]:

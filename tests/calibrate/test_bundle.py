@@ -96,7 +96,7 @@ def test_layout_pack_unpack_freeze():
     np.testing.assert_array_equal(back.C, st.C)
     assert lay.size == 5 + 6 + 12
     assert lay.names[lay.index("k3")] == "k3"
-    assert x[lay.index("hy")] == st.intrinsics[3]
+    assert x[lay.index("cy")] == st.intrinsics[3]
     f = lay.freeze("s", "distortion")
     assert f.free_mask().sum() == lay.size - 1 - 6
     assert "s" not in f.free_names() and "k1" not in f.free_names()

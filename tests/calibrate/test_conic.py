@@ -46,8 +46,8 @@ def test_conic_fit_removes_bias():
             views.append({"path": f"v{len(views)}", "points": [
                 {"id": int(i), "u": u, "v": v, "X": x, "Y": y, "Z": z, "diameter_mm": 0.8, "kind": "dot"}
                 for i, (u, v), (x, y, z) in zip(t.ids[ok], uv[ok], t.xyz[ok])]})
-    plain = calibrate(views, "mc", lens="k1-k2")
-    con = calibrate(views, "mc", lens="k1-k2", conic=True)
+    plain = calibrate(views, "mc", lens="k1-k2", image_size=(2048, 2048))
+    con = calibrate(views, "mc", lens="k1-k2", image_size=(2048, 2048), conic=True)
     assert con.repro_error_px["rms"] < 1e-5
     assert plain.repro_error_px["rms"] > 100 * con.repro_error_px["rms"]
     np.testing.assert_allclose(con.K[0, 0], 2644.6, atol=1e-3)

@@ -64,7 +64,7 @@ def test_mc_recovers_intrinsics(synth):
     assert 0.3 < res.repro_error_px["rms"] < 0.75
     for (R, C), Re, Ce in zip(poses, res.R, res.C):
         assert np.linalg.norm(Ce - C) < 0.1
-    assert res.std["cx"] > 0
+    assert res.std["fx"] > 0
 
 
 def test_mc_exact_data_recovers_truth_tightly():
@@ -82,7 +82,7 @@ def test_mc_exact_data_recovers_truth_tightly():
 def test_mc_within_three_sigma_without_field_errors():
     views, _, _, _ = make_views(seed=2, noise_px=0.05, dev_um=0.0)
     res = calibrate(views, "mc", lens="k1-k2-t1-t2", image_size=(2048, 2048))
-    truth = {"cx": TRUE_K[0, 0], "cy": TRUE_K[1, 1], "hx": TRUE_K[0, 2], "hy": TRUE_K[1, 2]}
+    truth = {"fx": TRUE_K[0, 0], "fy": TRUE_K[1, 1], "cx": TRUE_K[0, 2], "cy": TRUE_K[1, 2]}
     for name, val in truth.items():
         est = res.intrinsics[name]
         assert abs(est - val) < 3 * res.std[name], (name, est, val, res.std[name])
@@ -137,13 +137,15 @@ def test_lens_models_and_errors(synth):
         calibrate(views, "nope")
     flat = [{"path": "flat.png", "points": [dict(p, Z=0.0) for p in views[0]["points"]]}]
     with pytest.raises(DegenerateGeometryError, match="planar"):
-        calibrate(flat, "dlt")
+        calibrate(flat, "dlt", image_size=(2048, 2048))
     few = [{"path": "few.png", "points": views[0]["points"][:5]}]
     with pytest.raises(DegenerateGeometryError, match="too few"):
-        calibrate(few, "dlt")
+        calibrate(few, "dlt", image_size=(2048, 2048))
     line = [{"path": "line.png", "points": [dict(p, X=0.0, Z=0.0) for p in views[0]["points"][:20]]}]
     with pytest.raises(DegenerateGeometryError, match="collinear"):
-        calibrate(line, "dlt")
+        calibrate(line, "dlt", image_size=(2048, 2048))
+    with pytest.raises(InputError, match="image_size: expected \\(width, height\\)"):
+        calibrate(views, "mc", lens="k1")  # no silent default size
 
 
 def test_mcco_datum_removes_similarity_and_relief_scale():

@@ -37,7 +37,7 @@ def test_calibrate_dataset_recovers_truth(quick_ds):
     sd = cam["std"]
     # quick set: 2 x 2 views of 1024 px, ~40 markers each, 5 um field errors:
     # MC's intrinsics within three standard deviations of the truth
-    for (i, j), name in (((0, 0), "cx"), ((1, 1), "cy"), ((0, 2), "hx"), ((1, 2), "hy")):
+    for (i, j), name in (((0, 0), "fx"), ((1, 1), "fy"), ((0, 2), "cx"), ((1, 2), "cy")):
         assert abs(K[i, j] - Kt[i, j]) < 3 * sd[name], (name, K[i, j], Kt[i, j], sd[name])
     assert len(cam["poses"]) == 4 and all("rms_px" in p for p in cam["poses"])
     ev = evaluate_dataset(d, cam, correspondences=corr)
@@ -67,7 +67,7 @@ def test_cli_calibrate_and_evaluate(quick_ds, tmp_path):
                          "--opencv-yaml", str(yml), "--correspondences", str(cj), "--json"])
     assert res.exit_code == 0, res.output
     cam = json.loads(res.stdout)
-    assert cam["model"] == "pinhole" and "std" in cam and cam["std"]["cx"] > 0
+    assert cam["model"] == "pinhole" and "std" in cam and cam["std"]["fx"] > 0
     assert json.loads(out.read_text())["K"] == cam["K"]
     assert yml.exists()
     res = r.invoke(app, ["evaluate", str(d), "--camera", str(out), "--correspondences", str(cj), "--json"])

@@ -55,7 +55,7 @@ def test_intrinsics_within_three_sd_of_the_truth(preset10, method):
     cam, _ = _run(preset10, method)
     Kt = preset10[2]
     K = np.array(cam["K"])
-    for (i, j), name in (((0, 0), "cx"), ((1, 1), "cy"), ((0, 2), "hx"), ((1, 2), "hy")):
+    for (i, j), name in (((0, 0), "fx"), ((1, 1), "fy"), ((0, 2), "cx"), ((1, 2), "cy")):
         dev = (K[i, j] - Kt[i, j]) / cam["std"][name]
         assert abs(dev) <= 3.0, (method, name, K[i, j], Kt[i, j], cam["std"][name])
 
@@ -87,8 +87,8 @@ def test_conic_triangulation_removes_the_outline_centre_bias(preset10):
     """With the simulator's true cameras and its exact outline centres, the
     conic-aware triangulation reproduces the true glass field; treating the
     outline centres as projected centres leaves ~1.1 um of relief."""
-    from microcal.io import load_dataset
     from microcal.measure.evaluate import evaluate_reconstruction
+    from microcal.pipeline.dataset import open_dataset
     from microcal.pipeline.perspective import evaluation_views
 
     from microcal.simulate.scenes import truth_calibration
@@ -102,7 +102,7 @@ def test_conic_triangulation_removes_the_outline_centre_bias(preset10):
         pts = [dict(p, u=marks[v["path"]][p["id"]]["u"], v=marks[v["path"]][p["id"]]["v"])
                for p in v["points"] if p["id"] in marks[v["path"]]]
         views.append(dict(v, points=pts))
-    glass = load_dataset(d)
+    glass = open_dataset(d)
     gt = glass.target_of(glass.by_role("evaluation")[0])
     ids, xyz = np.array(tr["glass_true"]["ids"]), np.array(tr["glass_true"]["xyz"])
     dia = dict(zip(gt.ids.tolist(), gt.diameter.tolist()))

@@ -36,7 +36,7 @@ def test_mc_reproduces_opencv_on_real_chessboard(chess_views):
                  (res.K[1, 2], K[1, 2])]:
         assert abs(a / b - 1) < 5e-4  # 0.05 %
     assert abs(res.repro_error_px["rms"] - rms) < 1e-3
-    assert res.std["cx"] > 0 and res.bundle.success
+    assert res.std["fx"] > 0 and res.bundle.success
 
 
 def test_zhang_reproduces_opencv_reference_file(chess_views):

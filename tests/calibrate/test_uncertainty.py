@@ -14,7 +14,7 @@ from microcal.calibrate.methods import calibrate
 
 from .test_methods import TRUE_K, make_views
 
-TRUTH = {"cx": TRUE_K[0, 0], "cy": TRUE_K[1, 1], "hx": TRUE_K[0, 2], "hy": TRUE_K[1, 2]}
+TRUTH = {"fx": TRUE_K[0, 0], "fy": TRUE_K[1, 1], "cx": TRUE_K[0, 2], "cy": TRUE_K[1, 2]}
 SEEDS = range(10)
 
 

@@ -74,8 +74,8 @@ def test_exact_cameras_give_zero_error(sc):
 
 def test_mc_and_mcco_reconstruct_within_microns(sc):
     cal_v, ev, gf, _ = sc
-    mc = calibrate(cal_v, "mc", lens="k1-k2-t1-t2")
-    co = calibrate(cal_v, "mcco", lens="k1-k2-t1-t2")
+    mc = calibrate(cal_v, "mc", lens="k1-k2-t1-t2", image_size=(2048, 2048))
+    co = calibrate(cal_v, "mcco", lens="k1-k2-t1-t2", image_size=(2048, 2048))
     e_mc = evaluate_reconstruction(mc, ev, gf.ids, gf.xyz)
     e_co = evaluate_reconstruction(co, ev, gf.ids, gf.xyz)
     assert e_co["recon_error_um"]["rms"] < e_mc["recon_error_um"]["rms"]

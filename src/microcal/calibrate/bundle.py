@@ -273,6 +273,229 @@ def _field_sandwich(J, obs, w, fcols, keep, n_free, Ninv, rw, sd_mm):
     return cov, float(np.sqrt(s2)), float(dof)
 
 
+class _Problem:
+    """The assembled least-squares problem of one bundle: the residual rows
+    (image points, datum, prior), the sparse Jacobian's pattern, and the
+    normal equations, with one cached projection per parameter vector."""
+
+    def __init__(self, layout: ParamLayout, x0: np.ndarray, obs: Observations, *, conic: bool,
+                 datum_weight: float, prior_weight: float, dense_limit: int):
+        self.layout, self.x0, self.obs = layout, x0, obs
+        self.datum_weight, self.prior_weight = datum_weight, prior_weight
+        fmap = layout.free_index_map()
+        self.n_free = int(layout.free_mask().sum())
+        self.n = obs.n
+        if self.n_free == 0:
+            raise InputError("layout: every parameter is frozen")
+        self.w = np.ones(self.n) if obs.weight is None else np.asarray(obs.weight, float)
+        self.rho_obs = obs.rho[obs.pt] if conic else None
+        self.refine_pts = layout.n_points > 0
+        if self.refine_pts and layout.n_points != obs.points.shape[0]:
+            raise InputError("layout: n_points differs from the observation point table")
+        self._image_pattern(fmap)
+        self._datum_rows(fmap)
+        self._prior_rows(fmap)
+        self.m_rows = 2 * self.n + (7 if self.datum_B is not None else 0) + self.n_prior
+        self.use_dense = self.n_free <= dense_limit
+        self._normal_groups()
+        self.log: list = []
+        self.t0 = time.perf_counter()
+        self._cache: dict = {}
+
+    def _image_pattern(self, fmap):
+        """Column pattern of each observation: 5 intr + 6 dist slots + 6 pose + 3 pts."""
+        layout, obs, n = self.layout, self.obs, self.n
+        dcols = layout.distortion_columns()
+        cols = np.empty((n, 20), int)
+        cols[:, :5] = np.arange(5)[None]
+        cols[:, 5:11] = dcols[None]
+        pose_start = layout.slice_of("poses").start
+        blk = np.zeros(n, int) if layout.stage_mode else obs.img
+        cols[:, 11:17] = pose_start + 6 * blk[:, None] + np.arange(6)[None]
+        if self.refine_pts:
+            cols[:, 17:20] = layout.slice_of("points").start + 3 * obs.pt[:, None] + np.arange(3)[None]
+        else:
+            cols[:, 17:20] = -1
+        self.fcols = np.where(cols >= 0, fmap[np.clip(cols, 0, None)], -1)
+        self.keep = self.fcols >= 0  # (n, 20)
+        rows2 = np.stack([2 * np.arange(n), 2 * np.arange(n) + 1], 1)  # (n,2)
+        rr = np.broadcast_to(rows2[:, :, None], (n, 2, 20))
+        cc = np.broadcast_to(self.fcols[:, None, :], (n, 2, 20))
+        self.kk = np.broadcast_to(self.keep[:, None, :], (n, 2, 20))
+        self.J_rows = rr[self.kk]
+        self.J_cols = cc[self.kk]
+
+    def _datum_rows(self, fmap):
+        """Seven inner-constraint rows on the free points (free-network datum)."""
+        self.datum_B = None
+        if not (self.refine_pts and self.datum_weight > 0):
+            return
+        self.pcols_all = fmap[self.layout.slice_of("points")].reshape(-1, 3)
+        self.dpts = np.flatnonzero(np.all(self.pcols_all >= 0, axis=1))  # points with all 3 free
+        if len(self.dpts) < 3:
+            raise InputError("datum: inner constraints need at least three free points")
+        self.datum_B = inner_constraint_basis(self.obs.points[self.dpts])  # (3P', 7)
+        pcols = self.pcols_all[self.dpts].ravel()
+        drow = 2 * self.n + np.repeat(np.arange(7), 3 * len(self.dpts))
+        dcol = np.tile(pcols, 7)
+        self.J_rows = np.concatenate([self.J_rows, drow])
+        self.J_cols = np.concatenate([self.J_cols, dcol])
+
+    def _prior_rows(self, fmap):
+        """One row per free point coordinate tying it to its nominal value."""
+        self.n_prior = 0
+        if not (self.refine_pts and self.prior_weight > 0):
+            return
+        pc = fmap[self.layout.slice_of("points")]
+        self.prior_cols = pc[pc >= 0]
+        self.prior_idx = np.flatnonzero(pc >= 0)  # index into the flattened point table
+        self.n_prior = len(self.prior_cols)
+        base = 2 * self.n + (7 if self.datum_B is not None else 0)
+        self.J_rows = np.concatenate([self.J_rows, base + np.arange(self.n_prior)])
+        self.J_cols = np.concatenate([self.J_cols, self.prior_cols])
+
+    def _normal_groups(self):
+        self.dense_normal = (not self.refine_pts) and self.n_free <= 300
+        if not self.dense_normal:
+            return
+        # without field points every observation of image j has the same
+        # column pattern: J^T J = sum_j scatter(V_j^T V_j), V_j (2 n_j, 20)
+        self.groups = []
+        for j in np.unique(self.obs.img):
+            rows_j = np.flatnonzero(self.obs.img == j)
+            cj = self.fcols[rows_j[0]]
+            kj = cj >= 0
+            self.groups.append((rows_j, np.flatnonzero(kj), cj[kj]))
+
+    def evaluate(self, xf):
+        """(full vector, state, projections, Jacobian blocks) at free vector ``xf``."""
+        key = xf.tobytes()
+        if self._cache.get("key") == key:
+            return self._cache["val"]
+        xfull = self.layout.from_free(xf, self.x0)
+        st = self.layout.unpack(xfull)
+        P = st.points if self.refine_pts else self.obs.points
+        uv, J = project_state(st, self.obs.img, P[self.obs.pt], self.rho_obs, jac=True)
+        self._cache["key"] = key
+        self._cache["val"] = (xfull, st, uv, J)
+        return self._cache["val"]
+
+    def fun(self, xf):
+        """Weighted residual vector (image rows, then datum and prior rows)."""
+        obs = self.obs
+        xfull, st, uv, _ = self.evaluate(xf)
+        r = ((uv - obs.uv) * self.w[:, None]).ravel()
+        if self.datum_B is not None:
+            dp = (st.points[self.dpts] - obs.points[self.dpts]).ravel()
+            r = np.concatenate([r, self.datum_weight * (self.datum_B.T @ dp)])
+        if self.n_prior:
+            r = np.concatenate([r, self.prior_weight * (st.points - obs.points).ravel()[self.prior_idx]])
+        self.log.append({"nfev": len(self.log) + 1, "cost": float(0.5 * r @ r),
+                         "t_s": time.perf_counter() - self.t0})
+        return r
+
+    def jac(self, xf):
+        M = self.jac_sparse(xf)
+        return M.toarray() if self.use_dense else M
+
+    def jac_sparse(self, xf):
+        """Weighted Jacobian of :meth:`fun` (CSR)."""
+        n = self.n
+        _, _, _, J = self.evaluate(xf)
+        vals = np.concatenate(
+            [J["intrinsics"], J["distortion"], J["pose"],
+             J["points"] if self.refine_pts else np.zeros((n, 2, 3))], axis=2
+        ) * self.w[:, None, None]
+        v = vals[self.kk]
+        if self.datum_B is not None:
+            v = np.concatenate([v, self.datum_weight * self.datum_B.T.ravel()])
+        if self.n_prior:
+            v = np.concatenate([v, np.full(self.n_prior, self.prior_weight)])
+        return sp.coo_matrix((v, (self.J_rows, self.J_cols)), shape=(self.m_rows, self.n_free)).tocsr()
+
+    def normal(self, xf, r):
+        """J^T J and J^T r: per-image blocks (small products) when there are
+        no field points, else the sparse product."""
+        if not self.dense_normal:
+            Js = self.jac_sparse(xf)
+            return (Js.T @ Js).tocsc(), Js.T @ r
+        n, n_free = self.n, self.n_free
+        _, _, _, J = self.evaluate(xf)
+        vals = np.concatenate([J["intrinsics"], J["distortion"], J["pose"]], axis=2) \
+            * self.w[:, None, None]
+        rr2 = r[: 2 * n].reshape(n, 2)
+        N = np.zeros((n_free, n_free))
+        gg = np.zeros(n_free)
+        for rows_j, kidx, cj in self.groups:
+            V = vals[rows_j][:, :, kidx].reshape(-1, len(kidx))
+            N[np.ix_(cj, cj)] += V.T @ V
+            gg[cj] += V.T @ rr2[rows_j].ravel()
+        return N, gg
+
+
+def _minimise(pb: _Problem, solver: str, *, max_nfev, ftol, xtol, gtol):
+    """LM on the normal equations or scipy's TRF, from the layout's start."""
+    xf0 = pb.layout.to_free(pb.x0)
+    if solver == "trf":
+        return least_squares(
+            pb.fun, xf0, jac=pb.jac, method="trf", x_scale="jac", max_nfev=max_nfev,
+            ftol=ftol, xtol=xtol, gtol=gtol, tr_solver="exact" if pb.use_dense else "lsmr",
+        )
+    if solver == "lm":
+        return _lm(pb.fun, pb.normal, xf0, max_nfev=max_nfev, ftol=ftol, xtol=xtol, gtol=gtol)
+    raise InputError(f"solver: expected 'lm' or 'trf', got {solver!r}")
+
+
+def _inverse_normal(JtJ: np.ndarray) -> np.ndarray:
+    """N^-1 with diagonal scaling for conditioning (LU; pinv when singular)."""
+    dsc = np.sqrt(np.clip(np.diag(JtJ), 1e-300, None))
+    Ns = JtJ / dsc[:, None] / dsc[None, :]
+    # LU inverse (np.linalg.inv): SVD/eigh-based pinv is 1000x slower
+    # when BLAS threads compete; fall back to pinv when singular
+    try:
+        Ni = np.linalg.inv(Ns)
+        if not np.all(np.isfinite(Ni)) or np.abs(Ni @ Ns - np.eye(len(Ns))).max() > 1e-6:
+            raise np.linalg.LinAlgError("ill-conditioned")
+    except np.linalg.LinAlgError:
+        Ni = np.linalg.pinv(Ns, rcond=1e-13)
+    return Ni / dsc[:, None] / dsc[None, :]
+
+
+def _covariance(pb: _Problem, xf, Jm, rw, sigma0, *, noise, point_sd_mm):
+    """(covariance, std by name, sigma_img, image redundancy) at the solution."""
+    n, n_free = pb.n, pb.n_free
+    if pb.dense_normal:
+        JtJ = pb.normal(xf, rw)[0]
+    else:
+        Js = sp.csr_matrix(Jm)
+        JtJ = (Js.T @ Js).toarray()  # sparse product: no threaded BLAS on a busy machine
+    Ninv = _inverse_normal(JtJ)
+    # redundancy of the image rows: 2n - tr(N^-1 J_img^T J_img), the
+    # prior and datum rows' shares subtracted from n_free
+    tr_other = 0.0
+    if pb.n_prior:
+        tr_other += pb.prior_weight**2 * float(np.diag(Ninv)[pb.prior_cols].sum())
+    if pb.datum_B is not None:
+        pcf = pb.pcols_all[pb.dpts].ravel()
+        Bp = pb.datum_B
+        tr_other += pb.datum_weight**2 * float(np.einsum("ik,ij,jk->", Bp, Ninv[np.ix_(pcf, pcf)], Bp))
+    r_img = 2 * n - (n_free - tr_other)
+    ss_img = float(rw[: 2 * n] @ rw[: 2 * n])
+    sigma_img = float(np.sqrt(ss_img / r_img)) if r_img > 0.5 else float("nan")
+    red_img = float(r_img)
+    scale = sigma0
+    if noise == "images" and np.isfinite(sigma_img):
+        scale = sigma_img
+    elif noise not in ("all", "images"):
+        raise InputError(f"noise: expected 'all' or 'images', got {noise!r}")
+    cov = Ninv * scale**2
+    if point_sd_mm and not pb.refine_pts:
+        cov, sigma_img, red_img = _field_sandwich(
+            pb.evaluate(xf)[3], pb.obs, pb.w, pb.fcols, pb.keep, n_free, Ninv, rw, float(point_sd_mm))
+    sd = np.sqrt(np.clip(np.diag(cov), 0, None))
+    return cov, dict(zip(pb.layout.free_names(), sd.tolist())), sigma_img, red_img
+
+
 def solve_bundle(
     layout: ParamLayout,
     x0: np.ndarray,
@@ -349,214 +572,37 @@ def solve_bundle(
         raise InputError(f"x0: expected {layout.size} parameters, got shape {x0.shape}")
     if conic and obs.rho is None:
         raise InputError("conic: the conic model needs marker radii (obs.rho)")
-    free = layout.free_mask()
-    fmap = layout.free_index_map()
-    n_free = int(free.sum())
-    n = obs.n
-    if n_free == 0:
-        raise InputError("layout: every parameter is frozen")
-    w = np.ones(n) if obs.weight is None else np.asarray(obs.weight, float)
-    rho_obs = obs.rho[obs.pt] if conic else None
-    refine_pts = layout.n_points > 0
-    if refine_pts and layout.n_points != obs.points.shape[0]:
-        raise InputError("layout: n_points differs from the observation point table")
-
-    # column pattern of each observation: 5 intr + 6 dist slots + 6 pose + 3 pts
-    dcols = layout.distortion_columns()
-    cols = np.empty((n, 20), int)
-    cols[:, :5] = np.arange(5)[None]
-    cols[:, 5:11] = dcols[None]
-    pose_start = layout.slice_of("poses").start
-    blk = np.zeros(n, int) if layout.stage_mode else obs.img
-    cols[:, 11:17] = pose_start + 6 * blk[:, None] + np.arange(6)[None]
-    if refine_pts:
-        cols[:, 17:20] = layout.slice_of("points").start + 3 * obs.pt[:, None] + np.arange(3)[None]
-    else:
-        cols[:, 17:20] = -1
-    fcols = np.where(cols >= 0, fmap[np.clip(cols, 0, None)], -1)
-    keep = fcols >= 0  # (n, 20)
-    rows2 = np.stack([2 * np.arange(n), 2 * np.arange(n) + 1], 1)  # (n,2)
-    rr = np.broadcast_to(rows2[:, :, None], (n, 2, 20))
-    cc = np.broadcast_to(fcols[:, None, :], (n, 2, 20))
-    kk = np.broadcast_to(keep[:, None, :], (n, 2, 20))
-    J_rows = rr[kk]
-    J_cols = cc[kk]
-
-    datum_B = None
-    if refine_pts and datum_weight > 0:
-        pcols_all = fmap[layout.slice_of("points")].reshape(-1, 3)
-        dpts = np.flatnonzero(np.all(pcols_all >= 0, axis=1))  # points with all 3 free
-        if len(dpts) < 3:
-            raise InputError("datum: inner constraints need at least three free points")
-        datum_B = inner_constraint_basis(obs.points[dpts])  # (3P', 7)
-        pcols = pcols_all[dpts].ravel()
-        drow = 2 * n + np.repeat(np.arange(7), 3 * len(dpts))
-        dcol = np.tile(pcols, 7)
-        J_rows = np.concatenate([J_rows, drow])
-        J_cols = np.concatenate([J_cols, dcol])
-    n_prior = 0
-    if refine_pts and prior_weight > 0:
-        pc = fmap[layout.slice_of("points")]
-        prior_cols = pc[pc >= 0]
-        prior_idx = np.flatnonzero(pc >= 0)  # index into the flattened point table
-        n_prior = len(prior_cols)
-        base = 2 * n + (7 if datum_B is not None else 0)
-        J_rows = np.concatenate([J_rows, base + np.arange(n_prior)])
-        J_cols = np.concatenate([J_cols, prior_cols])
-    m_rows = 2 * n + (7 if datum_B is not None else 0) + n_prior
-    use_dense = n_free <= dense_limit
-
-    log: list = []
-    t0 = time.perf_counter()
-    cache: dict = {}
-
-    def _eval(xf):
-        key = xf.tobytes()
-        if cache.get("key") == key:
-            return cache["val"]
-        xfull = layout.from_free(xf, x0)
-        st = layout.unpack(xfull)
-        P = st.points if refine_pts else obs.points
-        uv, J = project_state(st, obs.img, P[obs.pt], rho_obs, jac=True)
-        cache["key"] = key
-        cache["val"] = (xfull, st, uv, J)
-        return cache["val"]
-
-    def fun(xf):
-        xfull, st, uv, _ = _eval(xf)
-        r = ((uv - obs.uv) * w[:, None]).ravel()
-        if datum_B is not None:
-            dp = (st.points[dpts] - obs.points[dpts]).ravel()
-            r = np.concatenate([r, datum_weight * (datum_B.T @ dp)])
-        if n_prior:
-            r = np.concatenate([r, prior_weight * (st.points - obs.points).ravel()[prior_idx]])
-        log.append({"nfev": len(log) + 1, "cost": float(0.5 * r @ r),
-                    "t_s": time.perf_counter() - t0})
-        return r
-
-    def jac(xf):
-        M = jac_sparse(xf)
-        return M.toarray() if use_dense else M
-
-    def jac_sparse(xf):
-        _, _, _, J = _eval(xf)
-        vals = np.concatenate(
-            [J["intrinsics"], J["distortion"], J["pose"],
-             J["points"] if refine_pts else np.zeros((n, 2, 3))], axis=2
-        ) * w[:, None, None]
-        v = vals[kk]
-        if datum_B is not None:
-            v = np.concatenate([v, datum_weight * datum_B.T.ravel()])
-        if n_prior:
-            v = np.concatenate([v, np.full(n_prior, prior_weight)])
-        return sp.coo_matrix((v, (J_rows, J_cols)), shape=(m_rows, n_free)).tocsr()
-
-    dense_normal = (not refine_pts) and n_free <= 300
-    if dense_normal:
-        # without field points every observation of image j has the same
-        # column pattern: J^T J = sum_j scatter(V_j^T V_j), V_j (2 n_j, 20)
-        groups = []
-        for j in np.unique(obs.img):
-            rows_j = np.flatnonzero(obs.img == j)
-            cj = fcols[rows_j[0]]
-            kj = cj >= 0
-            groups.append((rows_j, np.flatnonzero(kj), cj[kj]))
-
-    def normal(xf, r):
-        """J^T J and J^T r: per-image blocks (small products) when there are
-        no field points, else the sparse product."""
-        if not dense_normal:
-            Js = jac_sparse(xf)
-            return (Js.T @ Js).tocsc(), Js.T @ r
-        _, _, _, J = _eval(xf)
-        vals = np.concatenate([J["intrinsics"], J["distortion"], J["pose"]], axis=2) \
-            * w[:, None, None]
-        rr2 = r[: 2 * n].reshape(n, 2)
-        N = np.zeros((n_free, n_free))
-        gg = np.zeros(n_free)
-        for rows_j, kidx, cj in groups:
-            V = vals[rows_j][:, :, kidx].reshape(-1, len(kidx))
-            N[np.ix_(cj, cj)] += V.T @ V
-            gg[cj] += V.T @ rr2[rows_j].ravel()
-        return N, gg
-
-    xf0 = layout.to_free(x0)
-    if solver == "trf":
-        res = least_squares(
-            fun, xf0, jac=jac, method="trf", x_scale="jac", max_nfev=max_nfev,
-            ftol=ftol, xtol=xtol, gtol=gtol, tr_solver="exact" if use_dense else "lsmr",
-        )
-    elif solver == "lm":
-        res = _lm(fun, normal, xf0, max_nfev=max_nfev, ftol=ftol, xtol=xtol, gtol=gtol)
-    else:
-        raise InputError(f"solver: expected 'lm' or 'trf', got {solver!r}")
-    elapsed = time.perf_counter() - t0
+    pb = _Problem(layout, x0, obs, conic=conic, datum_weight=datum_weight, prior_weight=prior_weight,
+                  dense_limit=dense_limit)
+    res = _minimise(pb, solver, max_nfev=max_nfev, ftol=ftol, xtol=xtol, gtol=gtol)
+    elapsed = time.perf_counter() - pb.t0
     xfull = layout.from_free(res.x, x0)
     st = layout.unpack(xfull)
-    P = st.points if refine_pts else obs.points
-    uv = project_state(st, obs.img, P[obs.pt], rho_obs, jac=False)
+    P = st.points if pb.refine_pts else obs.points
+    uv = project_state(st, obs.img, P[obs.pt], pb.rho_obs, jac=False)
     resid = uv - obs.uv
-    rw = (resid * w[:, None]).ravel()
-    dof = max(2 * n - n_free + (7 if datum_B is not None else 0) + n_prior, 1)
+    rw = (resid * pb.w[:, None]).ravel()
+    dof = max(2 * pb.n - pb.n_free + (7 if pb.datum_B is not None else 0) + pb.n_prior, 1)
     sigma0 = float(np.sqrt(rw @ rw / dof))
     cov = None
     std: dict = {}
     sigma_img = red_img = float("nan")
-    if not (n_prior or datum_B is not None):
+    if not (pb.n_prior or pb.datum_B is not None):
         sigma_img, red_img = sigma0, float(dof)
     # the weighted Jacobian at the solution is built only when it is needed
     # (the per-image normal blocks give J^T J directly in the dense case)
-    Jm = None if dense_normal else jac_sparse(res.x)
+    Jm = None if pb.dense_normal else pb.jac_sparse(res.x)
     if covariance:
-        if dense_normal:
-            JtJ = normal(res.x, rw)[0]
-        else:
-            Js = sp.csr_matrix(Jm)
-            JtJ = (Js.T @ Js).toarray()  # sparse product: no threaded BLAS on a busy machine
         try:
-            # scale for conditioning, then invert
-            dsc = np.sqrt(np.clip(np.diag(JtJ), 1e-300, None))
-            Ns = JtJ / dsc[:, None] / dsc[None, :]
-            # LU inverse (np.linalg.inv): SVD/eigh-based pinv is 1000x slower
-            # when BLAS threads compete; fall back to pinv when singular
-            try:
-                Ni = np.linalg.inv(Ns)
-                if not np.all(np.isfinite(Ni)) or np.abs(Ni @ Ns - np.eye(len(Ns))).max() > 1e-6:
-                    raise np.linalg.LinAlgError("ill-conditioned")
-            except np.linalg.LinAlgError:
-                Ni = np.linalg.pinv(Ns, rcond=1e-13)
-            Ninv = Ni / dsc[:, None] / dsc[None, :]
-            # redundancy of the image rows: 2n - tr(N^-1 J_img^T J_img), the
-            # prior and datum rows' shares subtracted from n_free
-            tr_other = 0.0
-            if n_prior:
-                tr_other += prior_weight**2 * float(np.diag(Ninv)[prior_cols].sum())
-            if datum_B is not None:
-                pcf = pcols_all[dpts].ravel()
-                Bp = datum_B
-                tr_other += datum_weight**2 * float(np.einsum("ik,ij,jk->", Bp, Ninv[np.ix_(pcf, pcf)], Bp))
-            r_img = 2 * n - (n_free - tr_other)
-            ss_img = float(rw[: 2 * n] @ rw[: 2 * n])
-            sigma_img = float(np.sqrt(ss_img / r_img)) if r_img > 0.5 else float("nan")
-            red_img = float(r_img)
-            scale = sigma0
-            if noise == "images" and np.isfinite(sigma_img):
-                scale = sigma_img
-            elif noise not in ("all", "images"):
-                raise InputError(f"noise: expected 'all' or 'images', got {noise!r}")
-            cov = Ninv * scale**2
-            if point_sd_mm and not refine_pts:
-                cov, sigma_img, red_img = _field_sandwich(
-                    _eval(res.x)[3], obs, w, fcols, keep, n_free, Ninv, rw, float(point_sd_mm))
-            sd = np.sqrt(np.clip(np.diag(cov), 0, None))
-            std = dict(zip(layout.free_names(), sd.tolist()))
+            cov, std, sigma_img, red_img = _covariance(pb, res.x, Jm, rw, sigma0, noise=noise,
+                                                       point_sd_mm=point_sd_mm)
         except np.linalg.LinAlgError:
             cov = None
     return BundleResult(
         x=xfull, state=st, layout=layout, residuals_px=resid, cost=float(res.cost),
-        sigma0=sigma0, covariance=cov, std=std, log=log, status=int(res.status),
+        sigma0=sigma0, covariance=cov, std=std, log=pb.log, status=int(res.status),
         message=str(res.message), success=bool(res.success), nfev=int(res.nfev),
         njev=int(res.njev or 0), time_s=elapsed, jacobian=Jm,
-        _jacobian_fn=(lambda: jac_sparse(res.x)),
+        _jacobian_fn=(lambda: pb.jac_sparse(res.x)),
         sigma_img=sigma_img, redundancy_img=red_img,
     )

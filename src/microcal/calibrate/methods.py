@@ -17,7 +17,7 @@ microcal.errors.InputError: correspondences: no images given
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, replace
 from typing import Any, Sequence
 
 import numpy as np
@@ -38,7 +38,14 @@ __all__ = [
     "CalibrationResult",
     "calibrate",
     "resect",
+    "zhang_on_field",
     "detect_chessboard",
+    "METHOD_TABLE",
+    "SingleOptions",
+    "McOptions",
+    "MccoOptions",
+    "JointOptions",
+    "ZhangOptions",
 ]
 
 METHODS = ("dlt", "sc", "mc", "mcco", "mcco-joint", "zhang", "sc2d")
@@ -309,11 +316,325 @@ def _default_fix(fix, fix_skew):
     return fix
 
 
+# --------------------------------------------------------------------------- options
+@dataclass(frozen=True)
+class Common:
+    """What every method is given: the lens, the image, the stage and the
+    parameters held (``fix`` with the skew default applied)."""
+
+    lens: str
+    image_size: tuple
+    stage: list | None
+    use_stage: bool
+    conic: bool
+    start: Any
+    fix: tuple
+    fix_given: tuple
+    fix_skew: bool
+    diameters: dict | None
+    t0: float
+
+
+@dataclass(frozen=True)
+class SingleOptions:
+    """``sc`` / ``sc2d``: the image calibrated (``sc``: None = every image on
+    its own, H's SC; ``sc2d``: default 0)."""
+
+    image: int | None = None
+
+
+@dataclass(frozen=True)
+class McOptions:
+    """``mc``: the field's manufacturing tolerance the standard deviations count."""
+
+    field_sd_um: float = 5.0
+
+
+@dataclass(frozen=True)
+class MccoOptions:
+    """``mcco``: outer iterations, datum of the triangulated field, the points
+    that recalibrate, and the field tolerance of the reported std."""
+
+    max_iter: int = 10
+    datum: str = "none"
+    points: str = "triangulated"
+    field_sd_um: float = 5.0
+
+
+@dataclass(frozen=True)
+class JointOptions:
+    """``mcco-joint``: the datum, and the prior's field tolerance and image noise."""
+
+    datum: str = "prior"
+    field_sd_um: float = 5.0
+    prior_px: float | None = None
+
+
+@dataclass(frozen=True)
+class ZhangOptions:
+    """``zhang``: cv2.calibrateCamera flags (None: ``CALIB_FIX_ASPECT_RATIO``)."""
+
+    flags: int | None = None
+
+
+def _repro(d2: np.ndarray) -> dict:
+    return {"mean": float(np.sqrt(d2).mean()), "rms": float(np.sqrt(d2.mean()))}
+
+
+# --------------------------------------------------------------------------- methods
+def _calibrate_dlt(views, method, c: Common, opts) -> CalibrationResult:
+    """H Eq. 17 per image; the shared K is the median of the images' K."""
+    dec = [_dlt_view(v) for v in views]
+    K = np.median(np.array([d[0] for d in dec]), axis=0)
+    ids, obs = _make_obs(views)
+    n_k = lens_spec(c.lens)[0]
+    st = CameraState(np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]]), np.zeros(n_k),
+                     np.zeros(2), np.array([Rotation.from_matrix(d[1]).as_rotvec() for d in dec]),
+                     np.array([d[2] for d in dec]))
+    uv = project_state(st, obs.img, obs.points[obs.pt])
+    d2 = ((uv - obs.uv) ** 2).sum(1)
+    per = [float(np.sqrt(d2[obs.img == j].mean())) for j in range(len(views))]
+    return CalibrationResult(
+        "dlt", c.lens, tuple(c.image_size), K, tuple(np.zeros(n_k)), (0.0, 0.0),
+        [d[1] for d in dec], [d[2] for d in dec], [v.path for v in views], _repro(d2), per,
+        field_ids=ids, field_xyz=obs.points, stage_xy_mm=c.stage, status=1,
+        message="linear DLT per image (K = median)", time_s=time.perf_counter() - c.t0,
+    )
+
+
+def _calibrate_zhang(views, method, c: Common, opts: ZhangOptions) -> CalibrationResult:
+    return _zhang(views, c.lens, c.image_size, opts.flags, c.stage, c.t0)
+
+
+def _calibrate_sc_each(views, c: Common) -> CalibrationResult:
+    """H Sec. 2.5.3 for every image on its own: own intrinsics, lens, pose."""
+    singles = [calibrate([v], "sc", c.lens, c.image_size, conic=c.conic, start=None, fix=c.fix_given,
+                         fix_skew=c.fix_skew, diameters=c.diameters, image=0) for v in views]
+    first = singles[0]
+    alld = np.concatenate([np.linalg.norm(r.bundle.residuals_px, axis=1) for r in singles])
+    return CalibrationResult(
+        "sc", c.lens, tuple(c.image_size), first.K, first.k, first.t,
+        [r.R[0] for r in singles], [r.C[0] for r in singles], [v.path for v in views],
+        {"mean": float(alld.mean()), "rms": float(np.sqrt(np.mean(alld**2)))},
+        [r.per_image_rms_px[0] for r in singles], std=first.std, bundle=None,
+        stage_xy_mm=c.stage, conic=c.conic, status=min(r.status for r in singles),
+        message="independent single-image calibrations (H SC)",
+        success=all(r.success for r in singles), time_s=time.perf_counter() - c.t0,
+        per_image=[{"K": r.K, "k": r.k, "t": r.t, "std": r.std} for r in singles],
+    )
+
+
+def _single_view(views, method, image: int) -> View:
+    if not 0 <= image < len(views):
+        raise InputError(f"image: index {image} out of range for {len(views)} images")
+    v = views[image]
+    if method == "sc" and _is_planar(v):
+        raise DegenerateGeometryError(f"{v.path}: sc needs a 3D field; use sc2d for a planar one")
+    if method == "sc2d" and not _is_planar(v):
+        raise InputError(f"{v.path}: sc2d expects a planar target")
+    return v
+
+
+def _poses_from_stage(single: CalibrationResult, res1: BundleResult, views, image: int,
+                      c: Common) -> CalibrationResult:
+    """The single image's camera moved by the recorded stage moves (normal case)."""
+    Rj = [single.R[0]] * len(views)
+    d0 = np.r_[c.stage[image], 0.0]
+    Cj = [single.C[0] + np.r_[s, 0.0] - d0 for s in c.stage]
+    ids, obs = _make_obs(views, diameters=c.diameters)
+    stf = CameraState(res1.state.intrinsics, res1.state.k, res1.state.t,
+                      np.array([Rotation.from_matrix(R).as_rotvec() for R in Rj]), np.array(Cj))
+    uv = project_state(stf, obs.img, obs.points[obs.pt], obs.rho[obs.pt] if c.conic else None)
+    d2 = ((uv - obs.uv) ** 2).sum(1)
+    per = [float(np.sqrt(d2[obs.img == j].mean())) for j in range(len(views))]
+    return replace(single, R=Rj, C=Cj, paths=[x.path for x in views], repro_error_px=_repro(d2),
+                   per_image_rms_px=per, stage_xy_mm=c.stage, use_stage=True,
+                   time_s=time.perf_counter() - c.t0)
+
+
+def _calibrate_sc(views, method, c: Common, opts: SingleOptions) -> CalibrationResult:
+    """``sc`` (H Eq. 18 on one image) and ``sc2d`` (one planar view: principal
+    point at the image centre and principal distance from the view's
+    homography held); the other images by the stage moves or by resection."""
+    if method == "sc" and opts.image is None:
+        return _calibrate_sc_each(views, c)
+    image = 0 if opts.image is None else opts.image
+    v = _single_view(views, method, image)
+    fix_sc = c.fix
+    st0 = _initial_state([v], c.lens, c.image_size, start=c.start)
+    if method == "sc2d":
+        # one view of a plane does not fix the principal distance stably:
+        # it comes from the closed form of that view's homography
+        # (principal point at the image centre, fx = fy) and is held
+        fix_sc = tuple(fix_sc) + ("cx", "cy", "fx", "fy")
+        w, h = c.image_size
+        f = 0.5 * (st0.intrinsics[0] + st0.intrinsics[1])
+        st0.intrinsics[:4] = [f, f, (w - 1) / 2, (h - 1) / 2]
+    ids1, obs1, res1 = _solve_mc([v], c.lens, c.image_size, state0=st0, stage=None,
+                                 use_stage=False, conic=c.conic, fix=fix_sc, diameters=c.diameters)
+    single = _result(method, c.lens, c.image_size, [v], res1, obs1, ids1, None, False, c.conic)
+    if len(views) == 1:
+        return replace(single, time_s=time.perf_counter() - c.t0)
+    # poses of the other images: from the stage moves (normal case) when
+    # asked and known, else by resection with the intrinsics held
+    if c.use_stage and c.stage is not None:
+        return _poses_from_stage(single, res1, views, image, c)
+    out = resect(single, views, conic=c.conic, diameters=c.diameters)
+    return replace(out, method=method, std=single.std, bundle=single.bundle, stage_xy_mm=c.stage,
+                   time_s=time.perf_counter() - c.t0)
+
+
+def _first_solve(views, method, c: Common, field_sd_um):
+    """The multi-image solve every multi-image method starts from (H Sec. 2.5.4)."""
+    st0 = _initial_state(views, c.lens, c.image_size, start=c.start)
+    sd_mm = field_sd_um * 1e-3 if field_sd_um else None
+    # the field-deviation covariance only where it is the one reported (mc)
+    ids, obs, res = _solve_mc(views, c.lens, c.image_size, state0=st0, stage=c.stage,
+                              use_stage=c.use_stage, conic=c.conic, fix=c.fix, diameters=c.diameters,
+                              point_sd_mm=sd_mm if method == "mc" else None)
+    history = [{"iteration": 0, "rms_px": res.rms_px, "mean_px": res.mean_px, "status": res.status}]
+    return ids, obs, res, history
+
+
+def _calibrate_mc(views, method, c: Common, opts: McOptions) -> CalibrationResult:
+    """H Eq. 19: shared intrinsics and lens, a pose per image."""
+    ids, obs, res, history = _first_solve(views, "mc", c, opts.field_sd_um)
+    return _result("mc", c.lens, c.image_size, views, res, obs, ids, c.stage, c.use_stage, c.conic,
+                   history, time.perf_counter() - c.t0)
+
+
+def _mcco_loop_views(views, ids, obs, points: str):
+    if points not in ("triangulated", "all"):
+        raise InputError(f"mcco_points: expected 'triangulated' or 'all', got {points!r}")
+    if points == "triangulated":
+        # H Sec. 2.5.5: "these points" (the triangulated ones) recalibrate
+        # the camera.  A point seen in one view cannot be triangulated; at
+        # its nominal coordinates its manufacturing deviation would pull
+        # the cameras (on the 10 mm preset: the principal point 10+ sd)
+        nview0 = np.bincount(obs.pt, minlength=len(ids))
+        keep_ids = set(ids[nview0 >= 2].tolist())
+        sub = [_subset_view(v, keep_ids) for v in views]
+        if all(len(v.ids) >= 6 for v in sub):
+            return sub
+    return views
+
+
+def _calibrate_mcco(views, method, c: Common, opts: MccoOptions) -> CalibrationResult:
+    """H Sec. 2.5.5: triangulate the field from all views, replace its
+    coordinates, recalibrate, until the reprojection error stops falling."""
+    ids, obs, res, history = _first_solve(views, "mcco", c, opts.field_sd_um)
+    loop_views = _mcco_loop_views(views, ids, obs, opts.points)
+    cur = dict(zip(ids.tolist(), obs.points.copy()))
+    nominal = dict(cur)
+    best = (res, obs, ids)
+    for it in range(1, opts.max_iter + 1):
+        bres, bobs, bids = best
+        X, nview = triangulate_state(bres.state, bobs.img, bobs.pt, bobs.uv, len(bobs.points),
+                                     rho=bobs.rho if c.conic else None)
+        ok = nview >= 2
+        okids = bids[ok]
+        Xd = _datum(X[ok], np.array([nominal[i] for i in okids.tolist()]), opts.datum)
+        new = dict(cur)
+        new.update(zip(okids.tolist(), Xd))
+        lv = [_with_points(v, new) for v in loop_views]
+        ids_i, obs_i, res_i = _solve_mc(
+            lv, c.lens, c.image_size, state0=bres.state, stage=c.stage, use_stage=c.use_stage,
+            conic=c.conic, fix=c.fix, diameters=c.diameters)
+        history.append({"iteration": it, "rms_px": res_i.rms_px, "mean_px": res_i.mean_px,
+                        "status": res_i.status, "n_corrected": int(ok.sum()),
+                        "n_points": int(len(ids_i))})
+        if res_i.rms_px >= bres.rms_px * (1 - 1e-4):
+            if res_i.rms_px < bres.rms_px:
+                best = (res_i, obs_i, ids_i)
+            break
+        best = (res_i, obs_i, ids_i)
+        cur = new
+    res, obs, ids_b = best
+    out = _result("mcco", c.lens, c.image_size, views, res, obs, ids_b, c.stage, c.use_stage,
+                  c.conic, history, time.perf_counter() - c.t0)
+    return _mcco_std(out, res, obs, c, opts.field_sd_um)
+
+
+def _mcco_std(out: CalibrationResult, res: BundleResult, obs, c: Common, field_sd_um):
+    """MCCo's reported std.
+
+    The covariance of the last solve treats the corrected field as exact
+    (kept as std_field_fixed).  MCCo's loop is block-coordinate descent of a
+    free-network bundle: along the network's flat modes (the normal case's
+    translation-only motion leaves the principal distance and the field's
+    relief scale nearly free together) it cannot move far from its MC
+    start, so there its error is MC's.  The reported std is therefore MC's,
+    with the field deviations as shared errors (field_sd_um).  Over 10
+    seeded synthetic calibrations: rms of (estimate - truth) / std = 1.16,
+    1.16, 0.87, 0.73 for fx, fy, cx, cy, against 2.9 with the last solve's
+    own covariance.
+    """
+    if not field_sd_um:
+        return out
+    # MC's sandwich, linearised at MCCo's own solution (no step taken)
+    sw = solve_bundle(res.layout, res.x, obs, conic=c.conic, max_nfev=1,
+                      point_sd_mm=field_sd_um * 1e-3)
+    return replace(out, std_field_fixed=out.std, nfev=res.nfev, sigma0=res.sigma0,
+                   std=dict(sw.std), bundle=sw)
+
+
+def _joint_layout(views, obs, c: Common, datum: str):
+    layout = ParamLayout(len(views), c.lens, n_points=len(obs.points),
+                         stage_xy_mm=c.stage if c.use_stage else None, frozen=frozenset(c.fix))
+    if datum == "three-points":
+        layout = layout.freeze(*_three_point_datum(obs.points))
+    elif datum not in ("inner", "prior"):
+        raise InputError(f"datum: expected 'prior', 'inner' or 'three-points', got {datum!r}")
+    nview = np.bincount(obs.pt, minlength=len(obs.points))
+    if np.any(nview < 2) and datum != "prior":
+        # without a prior, points seen once cannot move against the cameras:
+        # hold them (under the prior they are parameters like the others)
+        lone = np.flatnonzero(nview < 2)
+        layout = layout.freeze(*[f"point{p}.{a}" for p in lone for a in "XYZ"])
+    return layout
+
+
+def _calibrate_joint(views, method, c: Common, opts: JointOptions) -> CalibrationResult:
+    """MCCo-joint: cameras and field points in one adjustment, datum fixed."""
+    ids, obs, res, history = _first_solve(views, "mcco-joint", c, opts.field_sd_um)
+    layout = _joint_layout(views, obs, c, opts.datum)
+    st1 = res.state.copy()
+    st1.points = obs.points.copy()
+    dw = 1e4 if opts.datum in ("inner", "prior") else 0.0
+    entry = {"iteration": 1, "joint": True}
+    if opts.datum == "prior":
+        resj, entry["prior_px"] = _solve_with_prior(layout, layout.pack(st1), obs, c.conic, dw,
+                                                    opts.field_sd_um, opts.prior_px)
+    else:
+        resj = solve_bundle(layout, layout.pack(st1), obs, conic=c.conic, datum_weight=dw,
+                            max_nfev=200)
+    history.append({**entry, "rms_px": resj.rms_px, "mean_px": resj.mean_px, "status": resj.status})
+    return _result("mcco-joint", c.lens, c.image_size, views, resj, obs, ids, c.stage, c.use_stage,
+                   c.conic, history, time.perf_counter() - c.t0)
+
+
+#: method name -> (function, its option class, calibrate()'s keywords -> option fields)
+METHOD_TABLE: dict[str, tuple] = {
+    "dlt": (_calibrate_dlt, None, {}),
+    "sc": (_calibrate_sc, SingleOptions, {"image": "image"}),
+    "mc": (_calibrate_mc, McOptions, {"field_sd_um": "field_sd_um"}),
+    "mcco": (_calibrate_mcco, MccoOptions, {"max_iter": "max_iter", "mcco_datum": "datum",
+                                            "mcco_points": "points", "field_sd_um": "field_sd_um"}),
+    "mcco-joint": (_calibrate_joint, JointOptions, {"datum": "datum", "field_sd_um": "field_sd_um",
+                                                    "prior_px": "prior_px"}),
+    "zhang": (_calibrate_zhang, ZhangOptions, {"zhang_flags": "flags"}),
+    "sc2d": (_calibrate_sc, SingleOptions, {"image": "image"}),
+}
+
+#: the methods that can tie the cameras to the recorded stage moves
+_STAGE_METHODS = ("mc", "mcco", "mcco-joint", "sc", "sc2d")
+
+
 def calibrate(
     correspondences: Sequence,
     method: str,
     lens: str = "k1-k2",
-    image_size: tuple = (2048, 2048),
+    image_size: tuple | None = None,
     *,
     stage_xy_mm=None,
     use_stage: bool = False,
@@ -332,6 +653,11 @@ def calibrate(
     zhang_flags: int | None = None,
 ) -> CalibrationResult:
     """Calibrate a normal-case camera from 2D-3D correspondences.
+
+    The method is looked up in :data:`METHOD_TABLE`; the keywords that
+    belong to it become its option object (:class:`SingleOptions`,
+    :class:`McOptions`, :class:`MccoOptions`, :class:`JointOptions`,
+    :class:`ZhangOptions`).
 
     Parameters
     ----------
@@ -356,6 +682,8 @@ def calibrate(
     lens : str
         Lens model, see :data:`microcal.camera.params.LENS_MODELS`.
     image_size : (width, height)
+        Required: the start values (and sc2d's fixed principal point) sit at
+        the image centre.
     stage_xy_mm : (M, 2) array, optional
         Recorded stage moves (else taken from the views when all have them).
     use_stage : bool
@@ -367,7 +695,9 @@ def calibrate(
     start : CalibrationResult or CameraState, optional
         Start values instead of the DLT / homography start.
     fix : sequence of str
-        Parameters or groups held at their start values.
+        Parameters or groups held at their start values (names of
+        :class:`microcal.camera.params.ParamLayout`: ``fx, fy, cx, cy, s``,
+        ``k1`` ..., or a group).
     fix_skew : bool
         Hold the skew at 0 (default).
     diameters : dict, optional
@@ -417,227 +747,33 @@ def calibrate(
     Returns
     -------
     CalibrationResult
+        Frozen: built once by the method.
 
     Raises
     ------
     InputError
-        Unknown method or lens, malformed correspondences.
+        Unknown method or lens, no image size, malformed correspondences.
     DegenerateGeometryError
         Planar, collinear or too few points for the method.
     """
-    if method not in METHODS:
+    if method not in METHOD_TABLE:
         raise InputError(f"method: unknown method {method!r}; expected one of {list(METHODS)}")
     lens_spec(lens)
     views = as_views(correspondences)
-    t0 = time.perf_counter()
-    stage = _stage_list(views, stage_xy_mm)
-    fixx = _default_fix(fix, fix_skew)
-    if use_stage and method not in ("mc", "mcco", "mcco-joint", "sc", "sc2d"):
+    if image_size is None:
+        raise InputError("image_size: expected (width, height) in px, got None (the dataset's "
+                         "camera.image_size, or the size of its images)")
+    if use_stage and method not in _STAGE_METHODS:
         raise InputError(f"use_stage: not available for method {method!r}")
-
-    if method == "dlt":
-        dec = [_dlt_view(v) for v in views]
-        K = np.median(np.array([d[0] for d in dec]), axis=0)
-        ids, obs = _make_obs(views)
-        n_k = lens_spec(lens)[0]
-        st = CameraState(np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]]), np.zeros(n_k),
-                         np.zeros(2), np.array([Rotation.from_matrix(d[1]).as_rotvec() for d in dec]),
-                         np.array([d[2] for d in dec]))
-        uv = project_state(st, obs.img, obs.points[obs.pt])
-        r = uv - obs.uv
-        d2 = (r**2).sum(1)
-        per = [float(np.sqrt(d2[obs.img == j].mean())) for j in range(len(views))]
-        return CalibrationResult(
-            "dlt", lens, tuple(image_size), K, tuple(np.zeros(n_k)), (0.0, 0.0),
-            [d[1] for d in dec], [d[2] for d in dec], [v.path for v in views],
-            {"mean": float(np.sqrt(d2).mean()), "rms": float(np.sqrt(d2.mean()))}, per,
-            field_ids=ids, field_xyz=obs.points, stage_xy_mm=stage, status=1,
-            message="linear DLT per image (K = median)", time_s=time.perf_counter() - t0,
-        )
-
-    if method == "zhang":
-        return _zhang(views, lens, image_size, zhang_flags, stage, t0)
-
-    if method == "sc" and image is None:
-        # H Sec. 2.5.3 for every image on its own: own intrinsics, lens, pose
-        singles = [calibrate([v], "sc", lens, image_size, conic=conic, start=None, fix=fix,
-                             fix_skew=fix_skew, diameters=diameters, image=0) for v in views]
-        first = singles[0]
-        alld = np.concatenate([np.linalg.norm(r.bundle.residuals_px, axis=1) for r in singles])
-        out = CalibrationResult(
-            "sc", lens, tuple(image_size), first.K, first.k, first.t,
-            [r.R[0] for r in singles], [r.C[0] for r in singles], [v.path for v in views],
-            {"mean": float(alld.mean()), "rms": float(np.sqrt(np.mean(alld**2)))},
-            [r.per_image_rms_px[0] for r in singles], std=first.std, bundle=None,
-            stage_xy_mm=stage, conic=conic, status=min(r.status for r in singles),
-            message="independent single-image calibrations (H SC)",
-            success=all(r.success for r in singles), time_s=time.perf_counter() - t0,
-            per_image=[{"K": r.K, "k": r.k, "t": r.t, "std": r.std} for r in singles],
-        )
-        return out
-    if image is None:
-        image = 0
-    if method in ("sc", "sc2d"):
-        if not 0 <= image < len(views):
-            raise InputError(f"image: index {image} out of range for {len(views)} images")
-        v = views[image]
-        if method == "sc" and _is_planar(v):
-            raise DegenerateGeometryError(f"{v.path}: sc needs a 3D field; use sc2d for a planar one")
-        if method == "sc2d" and not _is_planar(v):
-            raise InputError(f"{v.path}: sc2d expects a planar target")
-        fx = fixx
-        if method == "sc2d":
-            # one view of a plane does not fix the principal distance stably:
-            # it comes from the closed form of that view's homography
-            # (principal point at the image centre, cx = cy) and is held
-            fx = tuple(fx) + ("hx", "hy", "cx", "cy")
-        st0 = _initial_state([v], lens, image_size, start=start)
-        if method == "sc2d":
-            w, h = image_size
-            f = 0.5 * (st0.intrinsics[0] + st0.intrinsics[1])
-            st0.intrinsics[:4] = [f, f, (w - 1) / 2, (h - 1) / 2]
-        ids1, obs1, res1 = _solve_mc([v], lens, image_size, state0=st0, stage=None,
-                                     use_stage=False, conic=conic, fix=fx, diameters=diameters)
-        single = _result(method, lens, image_size, [v], res1, obs1, ids1, None, False, conic)
-        if len(views) == 1:
-            single.time_s = time.perf_counter() - t0
-            return single
-        # poses of the other images: from the stage moves (normal case) when
-        # asked and known, else by resection with the intrinsics held
-        if use_stage and stage is not None:
-            Rj = [single.R[0]] * len(views)
-            d0 = np.r_[stage[image], 0.0]
-            Cj = [single.C[0] + np.r_[s, 0.0] - d0 for s in stage]
-            ids, obs = _make_obs(views, diameters=diameters)
-            layout = ParamLayout(len(views), lens, frozen=frozenset(("intrinsics", "distortion", "poses")) )
-            stf = CameraState(res1.state.intrinsics, res1.state.k, res1.state.t,
-                              np.array([Rotation.from_matrix(R).as_rotvec() for R in Rj]), np.array(Cj))
-            uv = project_state(stf, obs.img, obs.points[obs.pt], obs.rho[obs.pt] if conic else None)
-            d2 = ((uv - obs.uv) ** 2).sum(1)
-            per = [float(np.sqrt(d2[obs.img == j].mean())) for j in range(len(views))]
-            out = single
-            out.R, out.C, out.paths = Rj, Cj, [x.path for x in views]
-            out.repro_error_px = {"mean": float(np.sqrt(d2).mean()), "rms": float(np.sqrt(d2.mean()))}
-            out.per_image_rms_px = per
-            out.stage_xy_mm = stage
-            out.use_stage = True
-            out.time_s = time.perf_counter() - t0
-            del layout
-            return out
-        out = resect(single, views, conic=conic, diameters=diameters)
-        out.method = method
-        out.std = single.std
-        out.bundle = single.bundle
-        out.stage_xy_mm = stage
-        out.time_s = time.perf_counter() - t0
-        return out
-
-    # multi-image methods
-    st0 = _initial_state(views, lens, image_size, start=start)
-    if start is None and not all(_is_planar(v) for v in views):
-        # H Sec. 2.5.4: a first free solve (no shared-stage constraint)
-        pass
-    sd_mm = field_sd_um * 1e-3 if field_sd_um else None
-    # the field-deviation covariance only where it is the one reported (mc)
-    ids, obs, res = _solve_mc(views, lens, image_size, state0=st0, stage=stage,
-                              use_stage=use_stage, conic=conic, fix=fixx, diameters=diameters,
-                              point_sd_mm=sd_mm if method == "mc" else None)
-    history = [{"iteration": 0, "rms_px": res.rms_px, "mean_px": res.mean_px,
-                "status": res.status}]
-    if method == "mc":
-        return _result("mc", lens, image_size, views, res, obs, ids, stage, use_stage, conic,
-                       history, time.perf_counter() - t0)
-
-    if method == "mcco":
-
-        if mcco_points not in ("triangulated", "all"):
-            raise InputError(f"mcco_points: expected 'triangulated' or 'all', got {mcco_points!r}")
-        cur = dict(zip(ids.tolist(), obs.points.copy()))
-        nominal = dict(cur)
-        loop_views = views
-        if mcco_points == "triangulated":
-            # H Sec. 2.5.5: "these points" (the triangulated ones) recalibrate
-            # the camera.  A point seen in one view cannot be triangulated; at
-            # its nominal coordinates its manufacturing deviation would pull
-            # the cameras (on the 10 mm preset: the principal point 10+ sd)
-            nview0 = np.bincount(obs.pt, minlength=len(ids))
-            keep_ids = set(ids[nview0 >= 2].tolist())
-            sub = [_subset_view(v, keep_ids) for v in views]
-            if all(len(v.ids) >= 6 for v in sub):
-                loop_views = sub
-        best = (res, obs, ids)
-        for it in range(1, max_iter + 1):
-            bres, bobs, bids = best
-            X, nview = triangulate_state(bres.state, bobs.img, bobs.pt, bobs.uv, len(bobs.points),
-                                         rho=bobs.rho if conic else None)
-            ok = nview >= 2
-            okids = bids[ok]
-            Xd = _datum(X[ok], np.array([nominal[i] for i in okids.tolist()]), mcco_datum)
-            new = dict(cur)
-            new.update(zip(okids.tolist(), Xd))
-            lv = [_with_points(v, new) for v in loop_views]
-            ids_i, obs_i, res_i = _solve_mc(
-                lv, lens, image_size, state0=bres.state, stage=stage, use_stage=use_stage,
-                conic=conic, fix=fixx, diameters=diameters)
-            history.append({"iteration": it, "rms_px": res_i.rms_px, "mean_px": res_i.mean_px,
-                            "status": res_i.status, "n_corrected": int(ok.sum()),
-                            "n_points": int(len(ids_i))})
-            if res_i.rms_px >= bres.rms_px * (1 - 1e-4):
-                if res_i.rms_px < bres.rms_px:
-                    best = (res_i, obs_i, ids_i)
-                break
-            best = (res_i, obs_i, ids_i)
-            cur = new
-        res, obs, ids_b = best
-        out = _result("mcco", lens, image_size, views, res, obs, ids_b, stage, use_stage, conic,
-                      history, time.perf_counter() - t0)
-        # The covariance of the last solve treats the corrected field as exact
-        # (kept as std_field_fixed).  MCCo's loop is block-coordinate descent
-        # of a free-network bundle: along the network's flat modes (the
-        # normal case's translation-only motion leaves the principal distance
-        # and the field's relief scale nearly free together) it cannot move
-        # far from its MC start, so there its error is MC's.  The reported
-        # std is therefore MC's, with the field deviations as shared errors
-        # (field_sd_um).  Over 10 seeded synthetic calibrations: rms of
-        # (estimate - truth) / std = 1.16, 1.16, 0.87, 0.73 for cx, cy, hx,
-        # hy, against 2.9 with the last solve's own covariance.
-        if sd_mm:
-            # MC's sandwich, linearised at MCCo's own solution (no step taken)
-            sw = solve_bundle(res.layout, res.x, obs, conic=conic, max_nfev=1, point_sd_mm=sd_mm)
-            out.std_field_fixed = out.std
-            out._nfev = res.nfev
-            out._sigma0 = res.sigma0
-            out.std = dict(sw.std)
-            out.bundle = sw
-        return out
-
-    # mcco-joint: cameras and field points in one adjustment
-    layout = ParamLayout(len(views), lens, n_points=len(obs.points),
-                         stage_xy_mm=stage if use_stage else None, frozen=frozenset(fixx))
-    st1 = res.state.copy()
-    st1.points = obs.points.copy()
-    dw = 0.0
-    if datum in ("inner", "prior"):
-        dw = 1e4
-    elif datum == "three-points":
-        layout = layout.freeze(*_three_point_datum(obs.points))
-    else:
-        raise InputError(f"datum: expected 'prior', 'inner' or 'three-points', got {datum!r}")
-    nview = np.bincount(obs.pt, minlength=len(obs.points))
-    if np.any(nview < 2) and datum != "prior":
-        # without a prior, points seen once cannot move against the cameras:
-        # hold them (under the prior they are parameters like the others)
-        lone = np.flatnonzero(nview < 2)
-        layout = layout.freeze(*[f"point{p}.{a}" for p in lone for a in "XYZ"])
-    entry = {"iteration": 1, "joint": True}
-    if datum == "prior":
-        resj, entry["prior_px"] = _solve_with_prior(layout, layout.pack(st1), obs, conic, dw,
-                                                    field_sd_um, prior_px)
-    else:
-        resj = solve_bundle(layout, layout.pack(st1), obs, conic=conic, datum_weight=dw, max_nfev=200)
-    history.append({**entry, "rms_px": resj.rms_px, "mean_px": resj.mean_px, "status": resj.status})
-    return _result("mcco-joint", lens, image_size, views, resj, obs, ids, stage, use_stage, conic,
-                   history, time.perf_counter() - t0)
+    kw = {"image": image, "field_sd_um": field_sd_um, "max_iter": max_iter, "mcco_datum": mcco_datum,
+          "mcco_points": mcco_points, "datum": datum, "prior_px": prior_px, "zhang_flags": zhang_flags}
+    fn, option_class, fields = METHOD_TABLE[method]
+    opts = option_class(**{f: kw[k] for k, f in fields.items()}) if option_class else None
+    common = Common(lens=lens, image_size=tuple(image_size), stage=_stage_list(views, stage_xy_mm),
+                    use_stage=use_stage, conic=conic, start=start, fix=_default_fix(fix, fix_skew),
+                    fix_given=tuple(fix or ()), fix_skew=fix_skew, diameters=diameters,
+                    t0=time.perf_counter())
+    return fn(views, method, common, opts)
 
 
 def _datum(X: np.ndarray, X0: np.ndarray, how: str) -> np.ndarray:
@@ -725,6 +861,26 @@ def resect(cal: CalibrationResult, correspondences, *, conic=False, diameters=No
     return out
 
 
+def zhang_on_field(zhang: CalibrationResult, correspondences) -> CalibrationResult:
+    """The Zhang baseline on the field's images: the chessboard intrinsics
+    (``zhang``, from ``calibrate(..., "zhang")``) held and a pose placed on
+    each field image by resection.
+
+    The intrinsics' std are OpenCV's (chessboard views), the poses' the
+    resection's; the resection's covariance is not kept (it holds the
+    intrinsics exact), the chessboard calibration is recorded in ``zhang``.
+    """
+    views = as_views(correspondences)
+    res = resect(zhang, views)
+    std = {**zhang.std, **{k: v for k, v in res.std.items() if k.startswith("pose")}}
+    stage = [tuple(v.stage_xy_mm) if v.stage_xy_mm is not None else None for v in views]
+    b = res.bundle
+    return replace(res, method="zhang", std=std, stage_xy_mm=stage, bundle=None,
+                   nfev=b.nfev, sigma0=b.sigma0,
+                   zhang={"n_views": len(zhang.paths), "repro_error_px": zhang.repro_error_px,
+                          "per_image_rms_px": zhang.per_image_rms_px})
+
+
 # --------------------------------------------------------------------------- zhang
 def detect_chessboard(images: Sequence, pattern=(9, 6), square_mm: float = 1.0, *,
                       paths: Sequence[str] | None = None) -> list[View]:
@@ -791,15 +947,15 @@ def _zhang(views, lens, image_size, flags, stage, t0) -> CalibrationResult:
     # OpenCV's standard deviations (its covariance, scaled by the residuals)
     sd_in = np.asarray(sd_in, float).ravel()
     std = {}
-    for name, i in (("cx", 0), ("cy", 1), ("hx", 2), ("hy", 3), ("k1", 4), ("k2", 5),
+    for name, i in (("fx", 0), ("fy", 1), ("cx", 2), ("cy", 3), ("k1", 4), ("k2", 5),
                     ("t1", 6), ("t2", 7), ("k3", 8)):
         if i < len(sd_in) and sd_in[i] > 0:
             std[name] = float(sd_in[i])
     if flags & cv2.CALIB_FIX_ASPECT_RATIO:
         # OpenCV reports the free focal length (fy) and 0 for the tied fx
-        f_sd = max(std.get("cx", 0.0), std.get("cy", 0.0))
+        f_sd = max(std.get("fx", 0.0), std.get("fy", 0.0))
         if f_sd > 0:
-            std["cx"] = std["cy"] = f_sd
+            std["fx"] = std["fy"] = f_sd
     Rs, Cs = [], []
     for rv, tv, v in zip(rvecs, tvecs, views):
         R = cv2.Rodrigues(rv)[0]

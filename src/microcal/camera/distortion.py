@@ -661,7 +661,7 @@ def _positive(v: Any, name: str) -> float:
 
 
 def _intrinsics(K: Any) -> tuple[float, float, float, float, float]:
-    """(cx, cy, hx, hy, s) from a 3x3 K (validated)."""
+    """(fx, fy, cx, cy, s) from a 3x3 K (validated)."""
     try:
         Km = np.asarray(K, dtype=np.float64)
     except (TypeError, ValueError):
@@ -724,7 +724,7 @@ def convert(dist: Distortion, convention: str, image_size: Any = None, K: Any = 
     if not 0 <= int(n_k) <= 4:
         raise InputError(f"n_k: expected 0..4, got {n_k}")
     n_k = int(n_k)
-    cx, cy, hx, hy, s = _intrinsics(K)
+    fx, fy, cx, cy, s = _intrinsics(K)
     try:
         w, h = (int(v) for v in image_size)
     except (TypeError, ValueError):
@@ -740,8 +740,8 @@ def convert(dist: Distortion, convention: str, image_size: Any = None, K: Any = 
 
     # observed pixel lattice -> normalised observed -> ideal (through dist)
     uu, vv = np.meshgrid(np.linspace(0.0, w - 1.0, grid), np.linspace(0.0, h - 1.0, grid))
-    yo = (vv.ravel() - hy) / cy
-    xo = (uu.ravel() - hx - s * yo) / cx
+    yo = (vv.ravel() - cy) / fy
+    xo = (uu.ravel() - cx - s * yo) / fx
     obs = np.stack([xo, yo], axis=-1)
     ideal = dist.undistort(obs, on_fail="nan")
     keep = np.all(np.isfinite(ideal), axis=-1)
@@ -763,7 +763,7 @@ def convert(dist: Distortion, convention: str, image_size: Any = None, K: Any = 
     cols = list(range(n_k)) + [4, 5]
     A = jp[..., cols]                               # (N, 2, m) normalised
     rhs = dst - src                                 # (N, 2)
-    M = np.array([[cx, s], [0.0, cy]])              # normalised -> px (linear part)
+    M = np.array([[fx, s], [0.0, fy]])              # normalised -> px (linear part)
     A_px = np.einsum("ij,njk->nik", M, A).reshape(-1, len(cols))
     b_px = (rhs @ M.T).reshape(-1)
     sol, *_ = np.linalg.lstsq(A_px, b_px, rcond=None)

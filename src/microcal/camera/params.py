@@ -3,7 +3,7 @@
 Every solver of :mod:`microcal.calibrate` sees a single flat vector.  This
 module alone knows where each named group lives in it:
 
-``intrinsics``  ``cx, cy, hx, hy, s`` (principal distances, principal point,
+``intrinsics``  ``fx, fy, cx, cy, s`` (principal distances, principal point,
                 skew; px; H Eq. 3),
 ``distortion``  ``k1 .. kn`` and optionally ``t1, t2`` (OpenCV forward
                 convention, normalised coordinates, see docs/conventions.md),
@@ -37,7 +37,7 @@ __all__ = [
     "ParamLayout",
 ]
 
-INTRINSIC_NAMES = ("cx", "cy", "hx", "hy", "s")
+INTRINSIC_NAMES = ("fx", "fy", "cx", "cy", "s")
 
 #: lens model name -> (number of radial terms, tangential terms?) (H Fig. 10)
 LENS_MODELS: dict[str, tuple[int, bool]] = {
@@ -76,7 +76,7 @@ class CameraState:
     Attributes
     ----------
     intrinsics : (5,) ndarray
-        ``[cx, cy, hx, hy, s]`` in px.
+        ``[fx, fy, cx, cy, s]`` in px.
     k : (n_k,) ndarray
         Radial coefficients (OpenCV forward convention, normalised).
     t : (2,) ndarray
@@ -99,8 +99,8 @@ class CameraState:
     @property
     def K(self) -> np.ndarray:
         """Calibration matrix (H Eq. 3)."""
-        cx, cy, hx, hy, s = self.intrinsics
-        return np.array([[cx, s, hx], [0.0, cy, hy], [0.0, 0.0, 1.0]])
+        fx, fy, cx, cy, s = self.intrinsics
+        return np.array([[fx, s, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
 
     def R(self, j: int) -> np.ndarray:
         """Rotation ``R_cam_world`` of image ``j``."""

@@ -102,9 +102,11 @@ class PinholeCamera:
     Parameters
     ----------
     cx, cy : float
-        Principal distances in px (H Eq. 3: c_x, c_y), positive.
+        Principal distances in px (H Eq. 3: c_x, c_y), positive; the camera
+        model JSON and the CLI name them ``fx, fy`` (docs/conventions.md).
     hx, hy : float
-        Principal point in px.
+        Principal point in px (H's h_x, h_y; ``cx, cy`` in the camera model
+        JSON).
     s : float
         Skew (K[0, 1]).
     distortion : Distortion
@@ -402,8 +404,9 @@ class PinholeCamera:
         """Inverse of :meth:`to_dict`; InputError names the missing or malformed key.
 
         ``R`` and ``C`` default to identity and zeros when absent.  A
-        calibration model with ``"poses": [{"R", "C", ...}]`` instead gives
-        the pose numbered ``pose``.
+        calibration model with ``"poses": [{"R_cam_world", "C_world", ...}]``
+        (version 2; ``"R", "C"`` in version 1) instead gives the pose
+        numbered ``pose``.
         """
         if not isinstance(d, dict):
             raise InputError(f"camera model: expected a JSON object, got {type(d).__name__}")
@@ -412,8 +415,10 @@ class PinholeCamera:
                 raise InputError(f"camera model: missing key {key!r}")
         if d["model"] != "pinhole":
             raise InputError(f"model: expected 'pinhole', got {d['model']!r}")
-        if d["version"] != 1 or isinstance(d["version"], bool):
-            raise InputError(f"version: only version 1 is supported, got {d['version']!r}")
+        # version 2 is the calibration rig's file (poses R_cam_world, C_world)
+        versions = (1,) if pose is None else (1, 2)
+        if d["version"] not in versions or isinstance(d["version"], bool):
+            raise InputError(f"version: expected {' or '.join(map(str, versions))}, got {d['version']!r}")
         size = _image_size(d["image_size"], "image_size")
         K = _matrix(d["K"], (3, 3), "K")
         if K[2, 2] == 0:
@@ -434,8 +439,10 @@ class PinholeCamera:
             src, where = poses[int(pose)], f"poses[{int(pose)}]."
             if not isinstance(src, dict):
                 raise InputError(f"{where[:-1]}: expected an object with R and C")
-        R = _matrix(src["R"], (3, 3), where + "R") if "R" in src else np.eye(3)
-        C = _matrix(src["C"], (3,), where + "C") if "C" in src else np.zeros(3)
+        rk = "R_cam_world" if "R_cam_world" in src else "R"
+        ck = "C_world" if "C_world" in src else "C"
+        R = _matrix(src[rk], (3, 3), where + rk) if rk in src else np.eye(3)
+        C = _matrix(src[ck], (3,), where + ck) if ck in src else np.zeros(3)
         if not is_rotation(R, tol=_ROT_TOL):
             raise InputError(f"{where}R: not a proper rotation (R.T R != I or det(R) != +1)")
         return cls(cx=K[0, 0], cy=K[1, 1], hx=K[0, 2], hy=K[1, 2], s=K[0, 1],

@@ -2,8 +2,8 @@
 (the one place the solvers, the evaluation and the simulator's checks share).
 
 The camera is the pinhole model of docs/api.md (``x_cam = R (X - C)``,
-OpenCV forward distortion on normalised coordinates, ``u = cx xd + s yd +
-hx``, ``v = cy yd + hy``).  Optionally each marker is projected as the conic
+OpenCV forward distortion on normalised coordinates, ``u = fx xd + s yd +
+cx``, ``v = fy yd + cy``).  Optionally each marker is projected as the conic
 outline of its circle (radius ``rho`` in the plane ``Z = const`` through the
 marker) and the *centre of that ellipse* is compared with the detection
 (:mod:`microcal.calibrate.conic` explains the model).  The Jacobian is
@@ -135,7 +135,7 @@ def project_state(
     -------
     uv : (n, 2) ndarray
     blocks : dict, only if ``jac``
-        ``"intrinsics"`` (n, 2, 5) [cx, cy, hx, hy, s], ``"distortion"``
+        ``"intrinsics"`` (n, 2, 5) [fx, fy, cx, cy, s], ``"distortion"``
         (n, 2, 6) [k1..k4, p1, p2], ``"pose"`` (n, 2, 6) [rvec, C],
         ``"points"`` (n, 2, 3).
     """
@@ -175,8 +175,8 @@ def project_state(
         corr = _conic_correction(xy0, ap, bp, k, p1, p2)
         xd = xd + corr[:, 0]
         yd = yd + corr[:, 1]
-    cx, cy, hx, hy, s = state.intrinsics
-    uv = np.stack([cx * xd + s * yd + hx, cy * yd + hy], -1)
+    fx, fy, cx, cy, s = state.intrinsics
+    uv = np.stack([fx * xd + s * yd + cx, fy * yd + cy], -1)
     if not jac:
         return uv
     gp = k[0] + r2 * (2 * k[1] + r2 * (3 * k[2] + r2 * 4 * k[3]))
@@ -216,14 +216,14 @@ def project_state(
             else:
                 q2 += hstep
             Jdd[:, :, i] += (_conic_correction(xy0, ap, bp, kk, q1, q2) - corr) / hstep
-    # A = [[cx, s], [0, cy]]: d uv / d (xd, yd); all products below are
+    # A = [[fx, s], [0, fy]]: d uv / d (xd, yd); all products below are
     # written out elementwise (tiny matrices: einsum/matmul are slow here)
     Jdist = np.empty_like(Jdd)
-    Jdist[:, 0] = cx * Jdd[:, 0] + s * Jdd[:, 1]
-    Jdist[:, 1] = cy * Jdd[:, 1]
+    Jdist[:, 0] = fx * Jdd[:, 0] + s * Jdd[:, 1]
+    Jdist[:, 1] = fy * Jdd[:, 1]
     AD = np.empty((n, 2, 2))
-    AD[:, 0] = cx * Dxy[:, 0] + s * Dxy[:, 1]
-    AD[:, 1] = cy * Dxy[:, 1]
+    AD[:, 0] = fx * Dxy[:, 0] + s * Dxy[:, 1]
+    AD[:, 1] = fy * Dxy[:, 1]
     G = np.empty((n, 2, 3))  # d uv / d m
     G[:, :, 0] = AD[:, :, 0] / mz[:, None]
     G[:, :, 1] = AD[:, :, 1] / mz[:, None]

@@ -73,10 +73,10 @@ def undistort_normalised(xy_obs: np.ndarray, k, t, *, tol: float = 1e-14,
 def normalise_pixels(uv: np.ndarray, K: np.ndarray) -> np.ndarray:
     """Pixel -> normalised (distorted) coordinates, skew removed."""
     uv = np.asarray(uv, float)
-    cx, s, hx = K[0]
-    cy, hy = K[1, 1], K[1, 2]
-    y = (uv[:, 1] - hy) / cy
-    x = (uv[:, 0] - hx - s * y) / cx
+    fx, s, cx = K[0]
+    fy, cy = K[1, 1], K[1, 2]
+    y = (uv[:, 1] - cy) / fy
+    x = (uv[:, 0] - cx - s * y) / fx
     return np.stack([x, y], 1)
 
 

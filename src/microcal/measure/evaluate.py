@@ -198,7 +198,7 @@ def _layout_of(cal: CalibrationResult):
                               frozen=frozenset(f for f in lay.frozen if not f.startswith("point")))
         x = lay.pack(cal.state()) if not lay.stage_mode else lay.pack(b.state)
         return lay, x, cov
-    cj = getattr(cal, "_covariance_json", None)
+    cj = cal.covariance_json
     if cj is None or b is not None:
         return None
     names = cj["names"]
@@ -277,7 +277,7 @@ def _predict(cal, views, ids, img, pt, uv, X, ok, R_al, sigma_px, field_sd_um=No
     # about 1 %: beyond that the estimates' errors follow the normal case's
     # curved flat mode, on which the reconstruction stays right, and the
     # linearisation at the estimate overstates it (docs/calibration.md)
-    c_sd = (getattr(cal, "std", None) or {}).get("cx")
+    c_sd = (getattr(cal, "std", None) or {}).get("fx")
     if c_sd and np.isfinite(c_sd):
         rel = float(c_sd) / float(np.asarray(cal.K)[0, 0])
         out["principal_distance_rel_sd"] = rel

@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from microcal.calibrate.methods import calibrate, detect_chessboard, resect
+from microcal.calibrate.methods import calibrate, detect_chessboard, zhang_on_field
 from microcal.camera.rig import CalibrationResult
 from microcal.errors import CalibrationError, InputError
 from microcal.io import read_image, read_json
@@ -235,15 +235,7 @@ def calibrate_dataset(dataset_dir, method: str = "mcco", lens: str = "k1-k2", *,
     if method == "zhang":
         zv = _zhang_views(job)
         zres = calibrate(zv, "zhang", _zhang_lens(lens), image_size, **opts)
-        res = resect(zres, views)
-        # intrinsics' std from OpenCV (chessboard views), the poses' from the resection
-        res.std = {**zres.std, **{k: v for k, v in res.std.items() if k.startswith("pose")}}
-        res.method = "zhang"
-        res.stage_xy_mm = [tuple(v["stage_xy_mm"]) if v.get("stage_xy_mm") else None for v in views]
-        out = res.to_dict()
-        out["zhang"] = {"n_views": len(zv), "repro_error_px": zres.repro_error_px,
-                        "per_image_rms_px": zres.per_image_rms_px}
-        out.pop("covariance", None)
+        out = zhang_on_field(zres, views).to_dict()
     elif method == "sc2d":
         res = calibrate(views, "sc2d", lens, image_size, use_stage=True, **opts)
         out = res.to_dict()

@@ -150,8 +150,12 @@ def camera_parameters(camera: Mapping) -> list[tuple[str, float, float | None, s
         for i, v in enumerate(t):
             rows.append([f"t{i + 1}", float(v), ""])
     std = camera.get("std")
-    aliases = {"c_x": ("c_x", "cx", "fx"), "c_y": ("c_y", "cy", "fy"), "h_x": ("h_x", "hx", "u0"),
-               "h_y": ("h_y", "hy", "v0"), "s": ("s", "skew")}
+    if camera.get("version", 1) >= 2:  # fx, fy, cx, cy: the ecosystem's names (docs/conventions.md)
+        aliases = {"c_x": ("c_x", "fx"), "c_y": ("c_y", "fy"), "h_x": ("h_x", "cx", "u0"),
+                   "h_y": ("h_y", "cy", "v0"), "s": ("s", "skew")}
+    else:
+        aliases = {"c_x": ("c_x", "cx", "fx"), "c_y": ("c_y", "cy", "fy"), "h_x": ("h_x", "hx", "u0"),
+                   "h_y": ("h_y", "hy", "v0"), "s": ("s", "skew")}
     out = []
     for i, (name, val, unit) in enumerate(rows):
         sd = None
@@ -340,7 +344,7 @@ def _section_perspective(p: Mapping) -> str:
             prow = []
             own = any(ps.get("K") is not None for ps in poses)
             for ps in poses[:12]:
-                C = ps.get("C", [None] * 3)
+                C = ps.get("C_world", ps.get("C", [None] * 3))
                 row = [Path(str(ps.get("path", ""))).name, *(C if len(C) == 3 else [None] * 3), ps.get("rms_px")]
                 if own and ps.get("K") is not None:
                     Kp = np.asarray(ps["K"], float)
