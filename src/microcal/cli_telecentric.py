@@ -55,7 +55,7 @@ def _emit(obj, json_out: bool, title: str, rows=None):
 
 
 def _cal(dataset, steps, con):
-    from .calibrate.telecentric import calibrate_system
+    from .pipeline.telecentric import calibrate_system
 
     return calibrate_system(dataset, progress=_progress(con), steps=steps)
 

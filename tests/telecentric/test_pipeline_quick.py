@@ -92,7 +92,7 @@ def test_plots_arrays(result):
 
 
 def test_cli_measure_json_and_calibrate(quick_set, result, tmp_path, monkeypatch):
-    import microcal.calibrate.telecentric as ct
+    import microcal.pipeline.telecentric as ct
     from microcal.calibrate.telecentric import TelecentricSystem
 
     app = typer.Typer()

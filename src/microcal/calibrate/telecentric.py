@@ -1,4 +1,4 @@
-"""Calibration of a telecentric micro-vision system with ball objects (Q Sec. III): DOF, autofocus, conic, intrinsics, offset matrix, two-ball rotation, image Jacobians and the active-motion baseline.
+"""The numeric steps of the telecentric calibration with ball objects (Q Sec. III): DOF, autofocus, conic, intrinsics, offset matrix, two-ball rotation, image Jacobians and the active-motion baseline (their order on a dataset: :func:`microcal.pipeline.telecentric.calibrate_system`).
 
 Units follow Q: um in the object space, px in the image, intrinsics and
 Jacobians in px/um (see :mod:`microcal.camera.telecentric`).
@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import least_squares
 
-from ..camera.telecentric import TelecentricCamera
+from ..camera.telecentric import ESW_THRESHOLD_PX, TelecentricCamera
 from ..detect.ball import edge_points, edge_spread_width, segment_balls
 from ..detect.centres import conic_sampson_distance, fit_ellipse
 from .dlt import hartley_normalise
@@ -39,7 +39,6 @@ __all__ = [
     "image_jacobians",
     "active_motion_jacobian",
     "TelecentricSystem",
-    "calibrate_system",
     "TwoBallWarning",
 ]
 
@@ -267,7 +266,7 @@ def _fit_esw_model(l, e, threshold_px):
     return s0, c, l0, float(np.sqrt(np.mean(sol.fun**2)))
 
 
-def dof_from_sweep(focus_um, esw_px, threshold_px: float = 11.6) -> DOFResult:
+def dof_from_sweep(focus_um, esw_px, threshold_px: float = ESW_THRESHOLD_PX) -> DOFResult:
     """DOF and best focus from ESW values along a focus sweep (Q Sec. III.A, IV.B).
 
     Parameters
@@ -327,7 +326,7 @@ def autofocus(
     coarse_step_um: float = 200.0,
     fine_step_um: float = 12.5,
     esw=None,
-    threshold_px: float = 11.6,
+    threshold_px: float = ESW_THRESHOLD_PX,
 ) -> AutofocusResult:
     """Coarse-to-fine search for the focus position of minimum ESW on the ball's outline.
 
@@ -811,173 +810,3 @@ class TelecentricSystem:
         """Jacobians in camera order (``"ball"``: J1, J2; ``"active"``: J1', J2')."""
         src = self.jacobians if which == "ball" else self.active_jacobians
         return [np.asarray(src[f"J{k}"], float) for k in sorted(int(c) for c in self.cameras)]
-
-
-def _balls(ds) -> dict:
-    b = ds.manifest.get("balls")
-    if not isinstance(b, dict):
-        raise InputError(f"{ds.root / 'dataset.json'}: key 'balls' (ball radii) is missing")
-    return b
-
-
-def _key(rec, k, ds):
-    if k not in rec.extra:
-        raise InputError(f"{ds.root / 'dataset.json'}: image {rec.name!r} lacks key {k!r}")
-    return rec.extra[k]
-
-
-def _read(rec):
-    from ..io import read_image
-
-    return read_image(rec.path)
-
-
-STEPS = ("dof", "offset", "intrinsics", "rotation", "active")
-
-
-def calibrate_system(dataset, progress=None, *, steps=None) -> TelecentricSystem:
-    """Run the whole calibration of Q Sec. III on a telecentric dataset.
-
-    In order: DOF per aperture from the focus sweeps (Q III.A); image offset
-    matrices from the offset sweeps (Q III.C); intrinsics from the one-ball
-    images (Q III.B); two-ball vectors and the rotation between the cameras
-    (Q III.D); the image Jacobians (Q Eqs. 23-24); and, where manipulator
-    images with ``"move_set": "jacobian"`` exist, the active-motion
-    Jacobians (Q IV.E baseline).
-
-    Parameters
-    ----------
-    dataset : Dataset or path
-    progress : callable(str), optional
-    steps : iterable of str, optional
-        Subset of ``("dof", "offset", "intrinsics", "rotation", "active")``;
-        the steps a chosen one needs run too (rotation needs offset and
-        intrinsics; intrinsics uses the offset for ``u0, v0``).  Default: all.
-    """
-    from ..io import Dataset, load_dataset
-
-    want = set(STEPS if steps is None else steps)
-    bad = want - set(STEPS)
-    if bad:
-        raise InputError(f"steps: unknown step(s) {sorted(bad)}; expected some of {STEPS}")
-    if "rotation" in want:
-        want |= {"offset", "intrinsics"}
-    if "active" in want:
-        want |= {"offset", "intrinsics"}
-
-    ds = dataset if isinstance(dataset, Dataset) else load_dataset(dataset)
-    if ds.kind != "telecentric":
-        raise InputError(f"{ds.root / 'dataset.json'}: kind is {ds.kind!r}, expected 'telecentric'")
-    say = progress or (lambda s: None)
-    balls = _balls(ds)
-    thr = float(ds.manifest.get("esw_threshold_px", 11.6))
-    report: dict = {}
-    # -- DOF --------------------------------------------------------------
-    sweeps: dict = {}
-    for rec in ds.by_role("focus-sweep"):
-        key = (int(_key(rec, "camera_id", ds)), str(rec.extra.get("aperture", "?")))
-        sweeps.setdefault(key, []).append(rec)
-    dof = {}
-    for (cid, ap), recs in sorted(sweeps.items() if "dof" in want else []):
-        say(f"DOF: camera {cid}, aperture {ap} ({len(recs)} images)")
-        l = [float(_key(r, "focus_um", ds)) for r in recs]
-        e = [_esw_or_nan(_read(r), r.name) for r in recs]
-        res = dof_from_sweep(l, e, thr)
-        dof[f"camera{cid}_aperture{ap}"] = {"camera_id": cid, "aperture": ap, **res.to_dict()}
-    report["dof"] = dof
-    # -- offsets ----------------------------------------------------------
-    cam_ids = sorted({int(_key(r, "camera_id", ds)) for r in ds.images})
-    offsets = {}
-    for cid in cam_ids if "offset" in want else []:
-        recs = [r for r in ds.by_role("offset-sweep") if int(r.extra.get("camera_id", -1)) == cid]
-        if len(recs) < 2:
-            raise InputError(f"{ds.root / 'dataset.json'}: camera {cid} has {len(recs)} offset-sweep images; need >= 2")
-        say(f"offset: camera {cid} ({len(recs)} images)")
-        l = [float(_key(r, "focus_um", ds)) for r in recs]
-        cs = [ball_centre(_read(r), name=r.name, roi_px=_roi(r.extra))[0] for r in recs]
-        offsets[cid] = offset_matrix(l, cs)
-    report["offset"] = {str(k): v.to_dict() for k, v in offsets.items()}
-    zero = OffsetResult(np.zeros(2), np.zeros(2), np.zeros(2), np.zeros(0), np.zeros((0, 2)), np.zeros((0, 2)))
-    for cid in cam_ids:
-        offsets.setdefault(cid, zero)
-    # -- intrinsics ---------------------------------------------------------
-    rb = float(balls["one_ball"]["radius_um"])
-    cams = {}
-    intr = {}
-    for cid in cam_ids if "intrinsics" in want else []:
-        recs = [r for r in ds.by_role("intrinsics") if int(r.extra.get("camera_id", -1)) == cid]
-        if not recs:
-            raise InputError(f"{ds.root / 'dataset.json'}: camera {cid} has no intrinsics image")
-        say(f"intrinsics: camera {cid}")
-        vals, conics, centres = [], [], []
-        for r in recs:
-            c, fit, pts = ball_centre(_read(r), name=r.name, roi_px=_roi(r.extra))
-            vals.append(intrinsics_from_conic(fit.conic, rb, name=r.name))
-            conics.append({"path": r.name, "conic": fit.conic.tolist(), "rms_px": fit.rms_px, "n_points": fit.n_points})
-            centres.append(c - offsets[cid].offset * float(_key(r, "focus_um", ds)))
-        a, b, g = np.mean(vals, axis=0)
-        u0, v0 = np.mean(centres, axis=0)
-        intr[str(cid)] = {"alpha": a, "beta": b, "gamma": g, "conics": conics}
-        cams[cid] = TelecentricCamera(a, b, g, u0, v0, np.eye(3), offsets[cid].offset, ds.image_size or (2456, 2058))
-    report["intrinsics"] = intr
-    if not cams:
-        return TelecentricSystem({}, np.eye(3), {}, dof, {}, report)
-    # -- two-ball -------------------------------------------------------------
-    tb = balls.get("two_ball")
-    R21 = np.eye(3)
-    if len(cam_ids) >= 2 and tb is not None and "rotation" in want:
-        r1, r2 = float(tb["r1_um"]), float(tb["r2_um"])
-        L = r1 + r2
-        dof_big = max((v["dof_fit_um"] for v in dof.values()), default=None)
-        by_att: dict = {}
-        for rec in ds.by_role("two-ball"):
-            k = int(_key(rec, "attitude", ds))
-            by_att.setdefault(k, {})[(int(_key(rec, "camera_id", ds)), str(_key(rec, "ball", ds)).upper())] = rec
-        vec = {c: [] for c in cam_ids[:2]}
-        rows = []
-        warn_list = []
-        for k in sorted(by_att):
-            d = by_att[k]
-            if not all((c, bl) in d for c in cam_ids[:2] for bl in ("A", "B")):
-                raise InputError(f"{ds.root / 'dataset.json'}: two-ball attitude {k} lacks an image (need each camera focused on A and on B)")
-            say(f"two-ball: attitude {k}")
-            row = {"attitude": k}
-            for c in cam_ids[:2]:
-                ra, rbb = d[(c, "A")], d[(c, "B")]
-                pa, ia = two_ball_centre(_read(ra), cams[c].K, r1, r2, name=ra.name, roi_px=_roi(ra.extra))
-                pb, ib = two_ball_centre(_read(rbb), cams[c].K, r2, r1, name=rbb.name, roi_px=_roi(rbb.extra))
-                with warnings.catch_warnings():
-                    warnings.simplefilter("ignore", TwoBallWarning)
-                    v, msg = two_ball_vector(pa, pb, float(ra.extra["focus_um"]), float(rbb.extra["focus_um"]), cams[c].K, cams[c].offset, L, dof_um=dof_big, name=f"attitude {k}, camera {c}")
-                if msg:
-                    warn_list.append(msg)
-                vec[c].append(v)
-                row[f"camera{c}"] = {"pA_px": pa.tolist(), "pB_px": pb.tolist(), "dP_um": v.tolist(), "nA": ia["n_points"], "nB": ib["n_points"]}
-            rows.append(row)
-        c1, c2 = cam_ids[:2]
-        rot = rotation_between_cameras(np.array(vec[c1]), np.array(vec[c2]), L)
-        R21 = rot.R
-        cams[c2] = cams[c2].with_(R=R21)
-        report["two_ball"] = {"vectors": rows, "warnings": warn_list, "L_b_um": L}
-        report["rotation"] = rot.to_dict()
-    J1, J2 = image_jacobians(cams[cam_ids[0]].K, cams[cam_ids[-1]].K, R21)
-    jac = {f"J{cam_ids[0]}": J1, f"J{cam_ids[-1]}": J2}
-    report["jacobians"] = {k: v.tolist() for k, v in jac.items()}
-    # -- active-motion baseline -----------------------------------------------------
-    active = {}
-    mrecs = [r for r in ds.by_role("measure") if r.extra.get("move_set", "jacobian") == "jacobian"]
-    if mrecs and "active" in want:
-        rep = {}
-        for cid in cam_ids:
-            rs = sorted((r for r in mrecs if int(r.extra.get("camera_id", -1)) == cid), key=lambda r: int(r.extra.get("position", 0)))
-            if len(rs) < 4:
-                continue
-            say(f"active motion: camera {cid} ({len(rs)} images)")
-            M = [list(map(float, _key(r, "move_um", ds))) for r in rs]
-            P = [ball_centre(_read(r), name=r.name, roi_px=_roi(r.extra))[0] for r in rs]
-            l = [float(_key(r, "focus_um", ds)) for r in rs]
-            J, rms = active_motion_jacobian(M, P, l, cams[cid].offset)
-            active[f"J{cid}"] = J
-            rep[str(cid)] = {"J": J.tolist(), "rms_px": rms, "n_moves": len(rs) - 1}
-        report["active_motion"] = rep
-    return TelecentricSystem(cams, R21, jac, dof, active, report)

@@ -109,6 +109,40 @@ def rotation_and_jr(rvecs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return R, Jr
 
 
+def _distortion_block(x, y, r2) -> np.ndarray:
+    """d(xd, yd) / d(k1..k4, p1, p2) of the OpenCV forward distortion, (n, 2, 6)."""
+    n = x.shape[0]
+    Jdd = np.zeros((n, 2, 6))
+    rp = np.ones(n)
+    for i in range(4):
+        rp = rp * r2
+        Jdd[:, 0, i] = x * rp
+        Jdd[:, 1, i] = y * rp
+    Jdd[:, 0, 4] = 2 * x * y
+    Jdd[:, 1, 4] = r2 + 2 * y * y
+    Jdd[:, 0, 5] = r2 + 2 * x * x
+    Jdd[:, 1, 5] = 2 * x * y
+    return Jdd
+
+
+def _conic_correction_block(xy0, ap, bp, k, p1, p2, corr) -> np.ndarray:
+    """The conic correction's dependence on the lens coefficients (forward
+    differences; its dependence on pose and points is second order)."""
+    hstep = 1e-7
+    out = np.zeros((xy0.shape[0], 2, 6))
+    for i in range(6):
+        kk = k.copy()
+        q1, q2 = p1, p2
+        if i < 4:
+            kk[i] += hstep
+        elif i == 4:
+            q1 += hstep
+        else:
+            q2 += hstep
+        out[:, :, i] = (_conic_correction(xy0, ap, bp, kk, q1, q2) - corr) / hstep
+    return out
+
+
 def project_state(
     state: CameraState,
     img: np.ndarray,
@@ -192,30 +226,9 @@ def project_state(
     Jint[:, 0, 2] = 1
     Jint[:, 1, 3] = 1
     Jint[:, 0, 4] = yd
-    Jdd = np.zeros((n, 2, 6))
-    rp = np.ones(n)
-    for i in range(4):
-        rp = rp * r2
-        Jdd[:, 0, i] = x * rp
-        Jdd[:, 1, i] = y * rp
-    Jdd[:, 0, 4] = 2 * x * y
-    Jdd[:, 1, 4] = r2 + 2 * y * y
-    Jdd[:, 0, 5] = r2 + 2 * x * x
-    Jdd[:, 1, 5] = 2 * x * y
+    Jdd = _distortion_block(x, y, r2)
     if conic_dist:
-        # the correction's dependence on the lens coefficients (forward
-        # differences; its dependence on pose and points is second order)
-        hstep = 1e-7
-        for i in range(6):
-            kk = k.copy()
-            q1, q2 = p1, p2
-            if i < 4:
-                kk[i] += hstep
-            elif i == 4:
-                q1 += hstep
-            else:
-                q2 += hstep
-            Jdd[:, :, i] += (_conic_correction(xy0, ap, bp, kk, q1, q2) - corr) / hstep
+        Jdd += _conic_correction_block(xy0, ap, bp, k, p1, p2, corr)
     # A = [[fx, s], [0, fy]]: d uv / d (xd, yd); all products below are
     # written out elementwise (tiny matrices: einsum/matmul are slow here)
     Jdist = np.empty_like(Jdd)

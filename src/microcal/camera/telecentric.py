@@ -22,7 +22,11 @@ import numpy as np
 
 from ..errors import InputError
 
-__all__ = ["TelecentricCamera"]
+__all__ = ["TelecentricCamera", "ESW_THRESHOLD_PX"]
+
+#: Q Sec. IV.B: the maximum acceptable blur circle, 40 um on the CCD = 11.6 px
+#: of edge spread width; the depth of field is where the ESW stays below it.
+ESW_THRESHOLD_PX = 11.6
 
 
 def _as_matrix(R) -> np.ndarray:

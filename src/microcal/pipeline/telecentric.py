@@ -1,18 +1,23 @@
-"""The telecentric job, wired end to end: dataset folder in, JSON-able results (and the arrays the report plots) out."""
+"""The telecentric job, wired end to end: dataset folder in, the order of the calibration steps (:func:`calibrate_system`), JSON-able results (and the arrays the report plots) out."""
 
 from __future__ import annotations
 
 import math
+import warnings
 from pathlib import Path
 
 import numpy as np
 
-from ..calibrate.telecentric import TelecentricSystem, _roi, autofocus, ball_centre, calibrate_system
+from ..calibrate.telecentric import (OffsetResult, TelecentricSystem, TwoBallWarning, _esw_or_nan, _roi,
+                                    active_motion_jacobian, autofocus, ball_centre, dof_from_sweep,
+                                    image_jacobians, intrinsics_from_conic, offset_matrix,
+                                    rotation_between_cameras, two_ball_centre, two_ball_vector)
+from ..camera.telecentric import ESW_THRESHOLD_PX, TelecentricCamera
 from ..errors import InputError
-from ..io import load_dataset, read_image, read_json, to_jsonable
+from ..io import Dataset, load_dataset, read_image, read_json, to_jsonable
 from ..measure.telecentric import measure_vector, vector_errors
 
-__all__ = ["run_telecentric", "measure_table", "replay_autofocus", "load_truth"]
+__all__ = ["run_telecentric", "calibrate_system", "STEPS", "measure_table", "replay_autofocus", "load_truth"]
 
 
 def load_truth(ds) -> dict | None:
@@ -227,3 +232,209 @@ def run_telecentric(dataset_dir, progress=None, *, steps=None) -> dict:
         )
     out["plots"] = plots
     return to_jsonable(out)
+
+
+# --------------------------------------------------------------------------- calibration
+#: the steps of :func:`calibrate_system`, in the order they run
+STEPS = ("dof", "offset", "intrinsics", "rotation", "active")
+
+
+def _balls(ds) -> dict:
+    b = ds.manifest.get("balls")
+    if not isinstance(b, dict):
+        raise InputError(f"{ds.root / 'dataset.json'}: key 'balls' (ball radii) is missing")
+    return b
+
+
+def _key(rec, k, ds):
+    if k not in rec.extra:
+        raise InputError(f"{ds.root / 'dataset.json'}: image {rec.name!r} lacks key {k!r}")
+    return rec.extra[k]
+
+
+def _read(rec):
+    return read_image(rec.path)
+
+
+def _steps_wanted(steps) -> set:
+    want = set(STEPS if steps is None else steps)
+    bad = want - set(STEPS)
+    if bad:
+        raise InputError(f"steps: unknown step(s) {sorted(bad)}; expected some of {STEPS}")
+    if "rotation" in want:
+        want |= {"offset", "intrinsics"}
+    if "active" in want:
+        want |= {"offset", "intrinsics"}
+    return want
+
+
+def _dof_step(ds, thr, say) -> dict:
+    """DOF per camera and aperture from the focus sweeps (Q Sec. III.A)."""
+    sweeps: dict = {}
+    for rec in ds.by_role("focus-sweep"):
+        key = (int(_key(rec, "camera_id", ds)), str(rec.extra.get("aperture", "?")))
+        sweeps.setdefault(key, []).append(rec)
+    dof = {}
+    for (cid, ap), recs in sorted(sweeps.items()):
+        say(f"DOF: camera {cid}, aperture {ap} ({len(recs)} images)")
+        l = [float(_key(r, "focus_um", ds)) for r in recs]
+        e = [_esw_or_nan(_read(r), r.name) for r in recs]
+        res = dof_from_sweep(l, e, thr)
+        dof[f"camera{cid}_aperture{ap}"] = {"camera_id": cid, "aperture": ap, **res.to_dict()}
+    return dof
+
+
+def _offset_step(ds, cam_ids, say) -> dict:
+    """Image offset matrix of each camera from its offset sweep (Q Sec. III.C)."""
+    offsets = {}
+    for cid in cam_ids:
+        recs = [r for r in ds.by_role("offset-sweep") if int(r.extra.get("camera_id", -1)) == cid]
+        if len(recs) < 2:
+            raise InputError(f"{ds.root / 'dataset.json'}: camera {cid} has {len(recs)} offset-sweep images; need >= 2")
+        say(f"offset: camera {cid} ({len(recs)} images)")
+        l = [float(_key(r, "focus_um", ds)) for r in recs]
+        cs = [ball_centre(_read(r), name=r.name, roi_px=_roi(r.extra))[0] for r in recs]
+        offsets[cid] = offset_matrix(l, cs)
+    return offsets
+
+
+def _intrinsics_step(ds, cam_ids, offsets, rb, say):
+    """Intrinsics of each camera from its one-ball images (Q Sec. III.B)."""
+    cams, intr = {}, {}
+    for cid in cam_ids:
+        recs = [r for r in ds.by_role("intrinsics") if int(r.extra.get("camera_id", -1)) == cid]
+        if not recs:
+            raise InputError(f"{ds.root / 'dataset.json'}: camera {cid} has no intrinsics image")
+        say(f"intrinsics: camera {cid}")
+        vals, conics, centres = [], [], []
+        size = ds.image_size
+        for r in recs:
+            img = _read(r)
+            size = size or (int(img.shape[1]), int(img.shape[0]))
+            c, fit, pts = ball_centre(img, name=r.name, roi_px=_roi(r.extra))
+            vals.append(intrinsics_from_conic(fit.conic, rb, name=r.name))
+            conics.append({"path": r.name, "conic": fit.conic.tolist(), "rms_px": fit.rms_px, "n_points": fit.n_points})
+            centres.append(c - offsets[cid].offset * float(_key(r, "focus_um", ds)))
+        a, b, g = np.mean(vals, axis=0)
+        u0, v0 = np.mean(centres, axis=0)
+        intr[str(cid)] = {"alpha": a, "beta": b, "gamma": g, "conics": conics}
+        cams[cid] = TelecentricCamera(a, b, g, u0, v0, np.eye(3), offsets[cid].offset, size)
+    return cams, intr
+
+
+def _two_ball_attitude(ds, k, d, cams, cam_ids, r1, r2, L, dof_big, vec, warn_list) -> dict:
+    """The two-ball vector of one attitude in each camera (Q Eqs. 18-19)."""
+    row = {"attitude": k}
+    for c in cam_ids[:2]:
+        ra, rbb = d[(c, "A")], d[(c, "B")]
+        pa, ia = two_ball_centre(_read(ra), cams[c].K, r1, r2, name=ra.name, roi_px=_roi(ra.extra))
+        pb, ib = two_ball_centre(_read(rbb), cams[c].K, r2, r1, name=rbb.name, roi_px=_roi(rbb.extra))
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", TwoBallWarning)
+            v, msg = two_ball_vector(pa, pb, float(ra.extra["focus_um"]), float(rbb.extra["focus_um"]), cams[c].K, cams[c].offset, L, dof_um=dof_big, name=f"attitude {k}, camera {c}")
+        if msg:
+            warn_list.append(msg)
+        vec[c].append(v)
+        row[f"camera{c}"] = {"pA_px": pa.tolist(), "pB_px": pb.tolist(), "dP_um": v.tolist(), "nA": ia["n_points"], "nB": ib["n_points"]}
+    return row
+
+
+def _rotation_step(ds, cams, cam_ids, tb, dof, report, say):
+    """Two-ball vectors and the rotation between the cameras (Q Sec. III.D)."""
+    r1, r2 = float(tb["r1_um"]), float(tb["r2_um"])
+    L = r1 + r2
+    dof_big = max((v["dof_fit_um"] for v in dof.values()), default=None)
+    by_att: dict = {}
+    for rec in ds.by_role("two-ball"):
+        k = int(_key(rec, "attitude", ds))
+        by_att.setdefault(k, {})[(int(_key(rec, "camera_id", ds)), str(_key(rec, "ball", ds)).upper())] = rec
+    vec = {c: [] for c in cam_ids[:2]}
+    rows, warn_list = [], []
+    for k in sorted(by_att):
+        d = by_att[k]
+        if not all((c, bl) in d for c in cam_ids[:2] for bl in ("A", "B")):
+            raise InputError(f"{ds.root / 'dataset.json'}: two-ball attitude {k} lacks an image (need each camera focused on A and on B)")
+        say(f"two-ball: attitude {k}")
+        rows.append(_two_ball_attitude(ds, k, d, cams, cam_ids, r1, r2, L, dof_big, vec, warn_list))
+    c1, c2 = cam_ids[:2]
+    rot = rotation_between_cameras(np.array(vec[c1]), np.array(vec[c2]), L)
+    cams[c2] = cams[c2].with_(R=rot.R)
+    report["two_ball"] = {"vectors": rows, "warnings": warn_list, "L_b_um": L}
+    report["rotation"] = rot.to_dict()
+    return rot.R
+
+
+def _active_step(ds, cam_ids, cams, say):
+    """Active-motion Jacobians from the manipulator images (Q Sec. IV.E baseline)."""
+    mrecs = [r for r in ds.by_role("measure") if r.extra.get("move_set", "jacobian") == "jacobian"]
+    active, rep = {}, {}
+    if not mrecs:
+        return active, None
+    for cid in cam_ids:
+        rs = sorted((r for r in mrecs if int(r.extra.get("camera_id", -1)) == cid), key=lambda r: int(r.extra.get("position", 0)))
+        if len(rs) < 4:
+            continue
+        say(f"active motion: camera {cid} ({len(rs)} images)")
+        M = [list(map(float, _key(r, "move_um", ds))) for r in rs]
+        P = [ball_centre(_read(r), name=r.name, roi_px=_roi(r.extra))[0] for r in rs]
+        l = [float(_key(r, "focus_um", ds)) for r in rs]
+        J, rms = active_motion_jacobian(M, P, l, cams[cid].offset)
+        active[f"J{cid}"] = J
+        rep[str(cid)] = {"J": J.tolist(), "rms_px": rms, "n_moves": len(rs) - 1}
+    return active, rep
+
+
+def calibrate_system(dataset, progress=None, *, steps=None) -> TelecentricSystem:
+    """Run the whole calibration of Q Sec. III on a telecentric dataset.
+
+    In order: DOF per aperture from the focus sweeps (Q III.A); image offset
+    matrices from the offset sweeps (Q III.C); intrinsics from the one-ball
+    images (Q III.B); two-ball vectors and the rotation between the cameras
+    (Q III.D); the image Jacobians (Q Eqs. 23-24); and, where manipulator
+    images with ``"move_set": "jacobian"`` exist, the active-motion
+    Jacobians (Q IV.E baseline).  The numeric steps are those of
+    :mod:`microcal.calibrate.telecentric`; this function owns their order.
+
+    Parameters
+    ----------
+    dataset : Dataset or path
+    progress : callable(str), optional
+    steps : iterable of str, optional
+        Subset of ``("dof", "offset", "intrinsics", "rotation", "active")``;
+        the steps a chosen one needs run too (rotation needs offset and
+        intrinsics; intrinsics uses the offset for ``u0, v0``).  Default: all.
+    """
+    want = _steps_wanted(steps)
+    ds = dataset if isinstance(dataset, Dataset) else load_dataset(dataset)
+    if ds.kind != "telecentric":
+        raise InputError(f"{ds.root / 'dataset.json'}: kind is {ds.kind!r}, expected 'telecentric'")
+    say = progress or (lambda s: None)
+    balls = _balls(ds)
+    thr = float(ds.manifest.get("esw_threshold_px", ESW_THRESHOLD_PX))
+    report: dict = {}
+    dof = _dof_step(ds, thr, say) if "dof" in want else {}
+    report["dof"] = dof
+    cam_ids = sorted({int(_key(r, "camera_id", ds)) for r in ds.images})
+    offsets = _offset_step(ds, cam_ids, say) if "offset" in want else {}
+    report["offset"] = {str(k): v.to_dict() for k, v in offsets.items()}
+    zero = OffsetResult(np.zeros(2), np.zeros(2), np.zeros(2), np.zeros(0), np.zeros((0, 2)), np.zeros((0, 2)))
+    for cid in cam_ids:
+        offsets.setdefault(cid, zero)
+    rb = float(balls["one_ball"]["radius_um"])
+    cams, intr = _intrinsics_step(ds, cam_ids, offsets, rb, say) if "intrinsics" in want else ({}, {})
+    report["intrinsics"] = intr
+    if not cams:
+        return TelecentricSystem({}, np.eye(3), {}, dof, {}, report)
+    tb = balls.get("two_ball")
+    R21 = np.eye(3)
+    if len(cam_ids) >= 2 and tb is not None and "rotation" in want:
+        R21 = _rotation_step(ds, cams, cam_ids, tb, dof, report, say)
+    J1, J2 = image_jacobians(cams[cam_ids[0]].K, cams[cam_ids[-1]].K, R21)
+    jac = {f"J{cam_ids[0]}": J1, f"J{cam_ids[-1]}": J2}
+    report["jacobians"] = {k: v.tolist() for k, v in jac.items()}
+    active = {}
+    if "active" in want:
+        active, rep = _active_step(ds, cam_ids, cams, say)
+        if rep is not None:
+            report["active_motion"] = rep
+    return TelecentricSystem(cams, R21, jac, dof, active, report)

@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 from scipy.special import ndtr
 
-from ..camera.telecentric import TelecentricCamera
+from ..camera.telecentric import ESW_THRESHOLD_PX, TelecentricCamera
 from ..errors import InputError
 from ..geometry import euler_to_matrix
 from ..targets.balls import OneBall, TwoBall
@@ -48,8 +48,6 @@ __all__ = [
     "true_dof_um",
 ]
 
-#: Q Sec. IV.B: maximum acceptable blur circle 40 um on the CCD = 11.6 px.
-ESW_THRESHOLD_PX = 11.6
 
 #: Q Table I, the eight manipulator moves (um, manipulator frame).
 TABLE1_VECTORS_UM = np.array(

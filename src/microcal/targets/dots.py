@@ -10,7 +10,7 @@ the camera; docs/conventions.md).
 Examples
 --------
 >>> f = stepped_field()
->>> sorted(set(f.kind))
+>>> sorted(set(f.kind.tolist()))
 ['cross', 'dot', 'square', 'triangle']
 >>> f.xyz[f.kind == "square"][0].tolist()
 [0.0, 0.0, 0.0]
