@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .errors import DegenerateGeometryError, InputError
+from microcal.errors import DegenerateGeometryError, InputError
 
 __all__ = [
     "as_points",

@@ -13,12 +13,12 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import least_squares
 
-from ..camera.telecentric import ESW_THRESHOLD_PX, TelecentricCamera
-from ..detect.ball import edge_points, edge_spread_width, segment_balls
-from ..detect.centres import conic_sampson_distance, fit_ellipse
-from .dlt import hartley_normalise
-from ..errors import CalibrationError, DegenerateGeometryError, DetectionError, InputError
-from ..geometry import euler_to_matrix, matrix_to_euler, rotation_between
+from microcal.calibrate.dlt import hartley_normalise
+from microcal.camera.telecentric import ESW_THRESHOLD_PX, TelecentricCamera
+from microcal.detect.ball import edge_points, edge_spread_width, segment_balls
+from microcal.detect.centres import conic_sampson_distance, fit_ellipse
+from microcal.errors import CalibrationError, DegenerateGeometryError, DetectionError, InputError
+from microcal.geometry import euler_to_matrix, matrix_to_euler, rotation_between
 
 __all__ = [
     "ConicFit",
@@ -777,7 +777,7 @@ class TelecentricSystem:
     report: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
-        from ..io import to_jsonable
+        from microcal.io import to_jsonable
 
         return to_jsonable(
             {

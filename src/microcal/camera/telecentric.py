@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..errors import InputError
+from microcal.errors import InputError
 
 __all__ = ["TelecentricCamera", "ESW_THRESHOLD_PX"]
 

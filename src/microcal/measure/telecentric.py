@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..errors import DegenerateGeometryError, InputError
+from microcal.errors import DegenerateGeometryError, InputError
 
 __all__ = ["measure_vector", "measure_vectors", "vector_errors", "angle_deg"]
 

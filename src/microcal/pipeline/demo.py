@@ -23,7 +23,16 @@ from typing import Any, Callable
 
 import numpy as np
 
+from microcal.camera.pinhole import PinholeCamera
 from microcal.errors import InputError, MicrocalError
+from microcal.io import load_dataset, write_json
+from microcal.pipeline.correspond import correspond_dataset
+from microcal.pipeline.perspective import calibrate_dataset, evaluate_dataset
+from microcal.pipeline.telecentric import run_telecentric
+from microcal.report import write_report
+from microcal.report.html import q_table1_rows, render_section
+from microcal.simulate.scenes import simulate_perspective
+from microcal.simulate.telecentric import simulate_telecentric
 
 __all__ = ["run_demo", "DEMO_PRESET", "DEMO_METHODS", "DEMO_LENS", "new_output_folder", "h_table_rows",
            "q_table_rows", "print_tables"]
@@ -103,8 +112,6 @@ class _Runner:
         try:
             out = fn()
             rec = {"name": name, "status": "ran", "time_s": time.perf_counter() - t0, "detail": ""}
-        except _Missing as exc:
-            rec = {"name": name, "status": "skipped", "time_s": time.perf_counter() - t0, "detail": str(exc)}
         except Exception as exc:  # noqa: BLE001 - the demo reports a failing stage and goes on
             rec = {"name": name, "status": "failed", "time_s": time.perf_counter() - t0, "detail": _err(exc)}
         self.steps.append(rec)
@@ -239,10 +246,6 @@ class _cv2_threads:
         return False
 
 
-class _Missing(Exception):
-    """A stage that is not installed (its module is missing): the step is skipped."""
-
-
 def _err(exc: BaseException) -> str:
     msg = str(exc).splitlines()[0] if str(exc) else ""
     if isinstance(exc, MicrocalError):
@@ -250,21 +253,6 @@ def _err(exc: BaseException) -> str:
     tb = traceback.extract_tb(exc.__traceback__)
     where = f" (at {Path(tb[-1].filename).name}:{tb[-1].lineno})" if tb else ""
     return f"{type(exc).__name__}: {msg}{where}"
-
-
-def _import(module: str, name: str):
-    import importlib
-
-    try:
-        mod = importlib.import_module(module)
-    except ModuleNotFoundError as exc:
-        if exc.name and module.startswith(exc.name):
-            raise _Missing(f"{module} is not available yet") from exc
-        raise
-    fn = getattr(mod, name, None)
-    if fn is None:
-        raise _Missing(f"{module}.{name} is not available yet")
-    return fn
 
 
 # ----------------------------------------------------------------------------- extraction
@@ -335,7 +323,6 @@ def camera_residuals(cam: dict, corr: dict) -> list[dict]:
     out the points seen in one view, which it cannot correct), so only they
     are drawn.
     """
-    from microcal.camera.pinhole import PinholeCamera
 
     field = cam.get("field") or {}
     fxyz = {int(i): x for i, x in zip(field.get("ids") or [], field.get("xyz") or [])}
@@ -377,7 +364,6 @@ def h_table_rows(methods: list[dict]) -> list[dict]:
 
 def q_table_rows(tele: Any) -> list[dict]:
     """Rows of the Q-Table-I-like summary from run_telecentric's output."""
-    from microcal.report.html import q_table1_rows
 
     return q_table1_rows(tele) if isinstance(tele, dict) else []
 
@@ -444,7 +430,7 @@ def _perspective(run: _Runner, root: Path, quick: bool, methods, lens: str, pres
     ds_dir = root / "perspective"
 
     def simulate():
-        sim = _import("microcal.simulate.scenes", "simulate_perspective")
+        sim = simulate_perspective
         kw = {"grid": (2, 2)} if quick else {}
         return sim(ds_dir, preset=preset, seed=0, quick=quick, **kw)
 
@@ -455,8 +441,6 @@ def _perspective(run: _Runner, root: Path, quick: bool, methods, lens: str, pres
     ds = ds.parent if ds.name == "dataset.json" else ds
     out["dataset"] = str(ds)
     try:
-        from microcal.io import load_dataset
-
         d = load_dataset(ds)
         out["image_size"] = list(d.image_size or ())
         out["n_calibration_images"] = len(d.by_role("calibration"))
@@ -465,7 +449,7 @@ def _perspective(run: _Runner, root: Path, quick: bool, methods, lens: str, pres
         pass
 
     def correspond():
-        fn = _import("microcal.pipeline.correspond", "correspond_dataset")
+        fn = correspond_dataset
         return fn(ds, progress=lambda i, n, name: run.sub(f"detect + pre-correct + assign: {name} ({i + 1}/{n})"))
 
     # correspond_dataset detects the markers itself (H Fig. 4), pre-corrects (H Eq. 15) and assigns
@@ -478,7 +462,7 @@ def _perspective(run: _Runner, root: Path, quick: bool, methods, lens: str, pres
         t0 = time.perf_counter()
 
         def calib(m=m):
-            fn = _import("microcal.pipeline.perspective", "calibrate_dataset")
+            fn = calibrate_dataset
             return fn(ds, m, lens, correspondences=corr) if corr is not None else fn(ds, m, lens)
 
         cam = run.run(f"calibrate {m.upper()} ({lens})", calib)
@@ -499,7 +483,7 @@ def _perspective(run: _Runner, root: Path, quick: bool, methods, lens: str, pres
             except Exception as exc:  # noqa: BLE001 - the figure is optional
                 rec["residuals_error"] = _err(exc)
         def evaluate(cam=cam):
-            fn = _import("microcal.pipeline.perspective", "evaluate_dataset")
+            fn = evaluate_dataset
             return fn(ds, cam, correspondences=corr) if corr is not None else fn(ds, cam)
 
         ev = run.run(f"evaluate {m.upper()} on the glass field (H Sec. 2.6)", evaluate)
@@ -508,8 +492,6 @@ def _perspective(run: _Runner, root: Path, quick: bool, methods, lens: str, pres
         else:
             rec["errors"] = ev
         try:
-            from microcal.io import write_json
-
             write_json(root / "cameras" / f"{m}.json", cam)
             rec["camera_file"] = str(root / "cameras" / f"{m}.json")
         except MicrocalError:
@@ -523,7 +505,7 @@ def _telecentric(run: _Runner, root: Path, quick: bool) -> dict:
     ds_dir = root / "telecentric"
 
     def simulate():
-        sim = _import("microcal.simulate.telecentric", "simulate_telecentric")
+        sim = simulate_telecentric
         return sim(ds_dir, seed=0, quick=quick, progress=run.sub)
 
     made = run.run(f"simulate telecentric dataset (two cameras, ball objects{', windowed' if quick else ''})",
@@ -534,7 +516,7 @@ def _telecentric(run: _Runner, root: Path, quick: bool) -> dict:
     ds = ds.parent if ds.name == "dataset.json" else ds
 
     def tele():
-        fn = _import("microcal.pipeline.telecentric", "run_telecentric")
+        fn = run_telecentric
         return fn(ds, progress=run.sub)
 
     res = run.run("telecentric: DOF, intrinsics, offsets, rotation, Jacobians, measurement", tele)
@@ -593,8 +575,6 @@ def run_demo(out_dir=None, quick: bool = False, *, progress: bool = True, print_
         if branch is not None:
             # draw the perspective figures while the telecentric branch is still running
             def draw():
-                from microcal.report.html import render_section
-
                 sections["perspective"] = render_section(results, "perspective")
 
             run.run("draw the perspective figures", draw)
@@ -606,9 +586,6 @@ def run_demo(out_dir=None, quick: bool = False, *, progress: bool = True, print_
         results["steps"] = run.steps
 
         def report():
-            from microcal.io import write_json
-            from microcal.report import write_report
-
             results["wall_s"] = time.perf_counter() - t0
             write_json(root / "results.json", results)
             return write_report(results, root / "report.html", sections=sections)
@@ -620,7 +597,6 @@ def run_demo(out_dir=None, quick: bool = False, *, progress: bool = True, print_
     results["report"] = str(rep) if rep else None
     results["wall_s"] = time.perf_counter() - t0
     try:  # the final step list and wall time, so `microcal report` redraws exactly this
-        from microcal.io import write_json
 
         write_json(root / "results.json", results)
     except MicrocalError:

@@ -7,7 +7,12 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
+from microcal.detect import detect_markers
+from microcal.detect.markers import CENTRE_NOTE
+from microcal.detect.overlay import write_overlay
 from microcal.errors import DetectionError, InputError
+from microcal.io import load_dataset, read_image
+from microcal.targets import load_target
 
 __all__ = ["detect_dataset", "DOT_TARGET_KINDS"]
 
@@ -17,7 +22,6 @@ _SUFFIXES = (".png", ".tif", ".tiff", ".bmp", ".jpg", ".jpeg")
 
 def _inputs(dataset_dir_or_images, target):
     """List of (path, target_spec, base) from a dataset folder, an image folder or image paths."""
-    from microcal.io import load_dataset
 
     src = dataset_dir_or_images
     if isinstance(src, (str, Path)):
@@ -76,10 +80,6 @@ def detect_dataset(dataset_dir_or_images, target=None, overlay_dir=None, progres
     InputError
         Bad paths, manifest, or no target for plain images.
     """
-    from microcal.detect import detect_markers
-    from microcal.detect.markers import CENTRE_NOTE
-    from microcal.io import read_image
-    from microcal.targets import load_target
 
     items, root = _inputs(dataset_dir_or_images, target)
     if overlay_dir is not None:
@@ -118,7 +118,6 @@ def detect_dataset(dataset_dir_or_images, target=None, overlay_dir=None, progres
         d = ms.to_dict()
         d["target"] = getattr(tg, "name", str(spec))
         if overlay_dir is not None:
-            from microcal.detect.overlay import write_overlay
             op = overlay_dir / (Path(rel).with_suffix("").as_posix().replace("/", "_") + ".png")
             write_overlay(op, img, ms)
             d["overlay"] = str(op)

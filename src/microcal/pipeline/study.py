@@ -32,6 +32,12 @@ from pathlib import Path
 from typing import Any, Callable, Sequence
 
 from microcal.errors import InputError, MicrocalError
+from microcal.io import atomic_write, read_json, write_json
+from microcal.pipeline.correspond import correspond_dataset
+from microcal.pipeline.perspective import calibrate_dataset, evaluate_dataset
+from microcal.report import write_report
+from microcal.simulate.optics import PRESETS
+from microcal.simulate.scenes import simulate_perspective
 
 __all__ = [
     "DEFAULT_METHODS",
@@ -86,8 +92,6 @@ def study_cells(presets: Sequence[str] = (), methods: Sequence[str] = DEFAULT_ME
     if not presets and not datasets:
         raise InputError("presets/datasets: expected at least one preset or dataset folder")
     if presets:
-        from microcal.simulate.optics import PRESETS
-
         unknown = [p for p in presets if p not in PRESETS]
         if unknown:
             raise InputError(f"presets: unknown preset(s) {', '.join(map(str, unknown))}; "
@@ -102,8 +106,6 @@ def study_cells(presets: Sequence[str] = (), methods: Sequence[str] = DEFAULT_ME
         d = Path(d)
         lens = spacer = None
         try:
-            from microcal.io import read_json
-
             cam = (read_json(d / "dataset.json") or {}).get("camera", {})
             lens, spacer = cam.get("lens_mm", cam.get("focal_mm")), cam.get("spacer_mm")
         except MicrocalError:
@@ -147,8 +149,6 @@ def _one_thread_per_worker() -> None:
 
 def _correspondences(folder: Path) -> Path:
     """Detect and assign a dataset once, cached as ``correspondences.json`` in the work folder."""
-    from microcal.io import write_json
-    from microcal.pipeline.correspond import correspond_dataset
 
     path = folder / CORR_FILE
     if not path.exists():
@@ -173,8 +173,6 @@ def simulate_cached(preset: str, seed: int, work_dir: str, quick: bool = False,
         return {"dataset": str(final), "simulate_s": 0.0, "error": None,
                 "correspondences": _corr_or_none(final)}
     try:
-        from microcal.simulate.scenes import simulate_perspective
-
         Path(work_dir).mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.", dir=work_dir))
         try:
@@ -247,13 +245,10 @@ def run_cell(cell: dict, sim: dict | None = None, calibrate_opts: dict | None = 
             row["dataset"] = sim["dataset"]
         if not row["dataset"]:
             raise InputError(f"cell {row['preset']}: no dataset")
-        from microcal.pipeline.perspective import calibrate_dataset, evaluate_dataset
 
         kw = {}
         cfile = (sim or {}).get("correspondences")
         if cfile:
-            from microcal.io import read_json
-
             kw["correspondences"] = read_json(cfile)
         cam = calibrate_dataset(row["dataset"], row["method"], row["lens_model"], **kw, **(calibrate_opts or {}))
         ev = evaluate_dataset(row["dataset"], cam, **kw)
@@ -343,8 +338,6 @@ def run_study(out_dir, presets: Sequence[str] | None = None, methods: Sequence[s
     """
     from distributed import Client, LocalCluster
 
-    from microcal.io import atomic_write, write_json
-
     if int(n_workers) < 1:
         raise InputError(f"n_workers: expected at least 1, got {n_workers}")
     if presets is None:
@@ -419,8 +412,6 @@ def run_study(out_dir, presets: Sequence[str] | None = None, methods: Sequence[s
                "created_utc": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M:%S UTC"), "study": study}
     write_json(out / "results.json", results)
     if report:
-        from microcal.report import write_report
-
         write_report(results, out / "report.html")
         study["report"] = str(out / "report.html")
     return study

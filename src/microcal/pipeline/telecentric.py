@@ -8,14 +8,14 @@ from pathlib import Path
 
 import numpy as np
 
-from ..calibrate.telecentric import (OffsetResult, TelecentricSystem, TwoBallWarning, _esw_or_nan, _roi,
+from microcal.calibrate.telecentric import (OffsetResult, TelecentricSystem, TwoBallWarning, _esw_or_nan, _roi,
                                     active_motion_jacobian, autofocus, ball_centre, dof_from_sweep,
                                     image_jacobians, intrinsics_from_conic, offset_matrix,
                                     rotation_between_cameras, two_ball_centre, two_ball_vector)
-from ..camera.telecentric import ESW_THRESHOLD_PX, TelecentricCamera
-from ..errors import InputError
-from ..io import Dataset, load_dataset, read_image, read_json, to_jsonable
-from ..measure.telecentric import measure_vector, vector_errors
+from microcal.camera.telecentric import ESW_THRESHOLD_PX, TelecentricCamera
+from microcal.errors import InputError
+from microcal.io import Dataset, load_dataset, read_image, read_json, to_jsonable
+from microcal.measure.telecentric import measure_vector, vector_errors
 
 __all__ = ["run_telecentric", "calibrate_system", "STEPS", "measure_table", "replay_autofocus", "load_truth"]
 
