@@ -34,6 +34,7 @@ __all__ = [
     "to_homogeneous",
     "from_homogeneous",
     "is_rotation",
+    "hartley_normalise",
 ]
 
 
@@ -273,3 +274,21 @@ def from_homogeneous(x) -> np.ndarray:
     """Divide by the last coordinate and drop it."""
     x = np.asarray(x, dtype=np.float64)
     return x[..., :-1] / x[..., -1:]
+
+
+def _normaliser(x: np.ndarray) -> np.ndarray:
+    """Hartley's similarity: centroid to the origin, mean distance sqrt(dim)."""
+    d = x.shape[1]
+    c = x.mean(0)
+    s = np.sqrt(d) / max(np.mean(np.linalg.norm(x - c, axis=1)), 1e-300)
+    T = np.eye(d + 1)
+    T[:d, :d] *= s
+    T[:d, d] = -s * c
+    return T
+
+
+def hartley_normalise(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Hartley normalisation of (N, d) points: the similarity ``T`` and the
+    normalised points in homogeneous form (N, d + 1), ``(T @ [x, 1]^T)^T``."""
+    T = _normaliser(x)
+    return T, (T @ np.c_[x, np.ones(len(x))].T).T

@@ -5,7 +5,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from microcal.calibrate.telecentric import conic_centre, fit_conic, intrinsics_from_conic
+from microcal.calibrate.telecentric import intrinsics_from_conic
+from microcal.detect.ball import conic_centre, fit_conic
 from microcal.camera.telecentric import TelecentricCamera
 from microcal.errors import CalibrationError, InputError
 from microcal.geometry import euler_to_matrix

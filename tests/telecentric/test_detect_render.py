@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from microcal.calibrate.telecentric import ball_centre, fit_conic, intrinsics_from_conic, two_ball_centre
+from microcal.calibrate.telecentric import intrinsics_from_conic, two_ball_centre
+from microcal.detect.ball import ball_centre, fit_conic
 from microcal.detect.ball import edge_points, edge_spread_width, segment_balls
 from microcal.errors import DetectionError
 from microcal.simulate import telecentric as tsim

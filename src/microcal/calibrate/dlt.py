@@ -8,6 +8,7 @@ import numpy as np
 import scipy.linalg
 
 from microcal.errors import DegenerateGeometryError, InputError
+from microcal.geometry import hartley_normalise
 
 __all__ = ["dlt", "decompose_projection", "check_geometry", "homography"]
 
@@ -21,24 +22,6 @@ def _as(a, dim, name):
     if not np.all(np.isfinite(a)):
         raise InputError(f"{name}: contains NaN or inf")
     return a
-
-
-def _normaliser(x: np.ndarray) -> np.ndarray:
-    """Hartley's similarity: centroid to the origin, mean distance sqrt(dim)."""
-    d = x.shape[1]
-    c = x.mean(0)
-    s = np.sqrt(d) / max(np.mean(np.linalg.norm(x - c, axis=1)), 1e-300)
-    T = np.eye(d + 1)
-    T[:d, :d] *= s
-    T[:d, d] = -s * c
-    return T
-
-
-def hartley_normalise(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Hartley normalisation of (N, d) points: the similarity ``T`` and the
-    normalised points in homogeneous form (N, d + 1), ``(T @ [x, 1]^T)^T``."""
-    T = _normaliser(x)
-    return T, (T @ np.c_[x, np.ones(len(x))].T).T
 
 
 def check_geometry(xyz: np.ndarray, *, need_3d: bool = True, min_points: int = 6,

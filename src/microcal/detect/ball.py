@@ -1,4 +1,4 @@
-"""Ball silhouettes in telecentric images: segmentation, sub-pixel outline points and the edge spread width (Q Sec. III.A-B).
+"""Ball silhouettes in telecentric images: segmentation, sub-pixel outline points, the edge spread width (Q Sec. III.A-B) and the outline conic and centre (Q Eq. 14).
 
 Nothing here knows a camera model: the functions take an image (and, for a
 cropped sensor window, its offset) and return pixel-space features.
@@ -11,10 +11,14 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 from scipy import ndimage
+from scipy.optimize import least_squares
 
-from ..errors import DetectionError, InputError
+from microcal.detect.centres import conic_sampson_distance, fit_ellipse
+from microcal.errors import CalibrationError, DegenerateGeometryError, DetectionError, InputError
+from microcal.geometry import hartley_normalise
 
-__all__ = ["Blob", "EdgePoints", "ESWResult", "segment_balls", "edge_points", "edge_spread_width"]
+__all__ = ["Blob", "EdgePoints", "ESWResult", "segment_balls", "edge_points", "edge_spread_width",
+           "ConicFit", "fit_conic", "conic_centre", "ball_centre"]
 
 
 @dataclass
@@ -375,3 +379,131 @@ def edge_spread_width(
     esw = 4.0 * np.sqrt(max(sbar**2 - sigma0**2, 0.0))
     esw_psf = 4.0 * np.sqrt(max(sbar**2 - sigma0**2 - step_px**2 / 3.0 - 1.0 / 12.0, 0.0))
     return ESWResult(float(esw), float(esw_psf), sbar, s, np.degrees(th[good][keep]), c, R)
+
+
+# ----------------------------------------------------------------------
+# the ball's outline conic (Q Eq. 14) and its centre
+
+
+@dataclass
+class ConicFit:
+    """A fitted conic ``A u^2 + B uv + C v^2 + D u + E v + F = 0`` (scaled to A = 1)."""
+
+    conic: np.ndarray
+    rms_px: float
+    n_points: int
+    method: str
+
+    @property
+    def centre_px(self) -> np.ndarray:
+        return conic_centre(self.conic)
+
+
+def _hartley(uv):
+    T, xh = hartley_normalise(uv)
+    return T, xh[:, :2]
+
+
+def _conic_matrix(c):
+    A, B, C, D, E, F = c
+    return np.array([[A, B / 2, D / 2], [B / 2, C, E / 2], [D / 2, E / 2, F]])
+
+
+def _from_matrix(M):
+    return np.array([M[0, 0], 2 * M[0, 1], M[1, 1], 2 * M[0, 2], 2 * M[1, 2], M[2, 2]])
+
+
+def _sampson_rms(c, uv):
+    d = conic_sampson_distance(c, uv)
+    return float(np.sqrt(np.mean(d * d))), d
+
+
+def conic_centre(conic) -> np.ndarray:
+    """Centre ``(u, v)`` of an ellipse conic."""
+    A, B, C, D, E, F = np.asarray(conic, float)
+    M = np.array([[2 * A, B], [B, 2 * C]])
+    if abs(np.linalg.det(M)) < 1e-300:
+        raise DegenerateGeometryError("conic_centre: the conic has no centre (parabola)")
+    return np.linalg.solve(M, [-D, -E])
+
+
+def fit_conic(uv, method: str = "normalised", *, name: str = "points") -> ConicFit:
+    """Fit a conic to outline points (Q Eq. 14).
+
+    Parameters
+    ----------
+    uv : (N, 2) array, N >= 6
+    method : {"normalised", "fitzgibbon", "sampson"}
+        ``"normalised"``: Q's linear least squares on Hartley-normalised
+        points (minimise ``|D theta|`` with ``|theta| = 1``).
+        ``"fitzgibbon"``: the ellipse-specific direct fit (Fitzgibbon, Pilu,
+        Fisher 1999; Halir-Flusser's stable form).  ``"sampson"``: the
+        normalised fit refined by Levenberg-Marquardt on the Sampson
+        (first-order geometric) distance.
+    """
+    uv = np.asarray(uv, dtype=np.float64)
+    if uv.ndim != 2 or uv.shape[1] != 2 or len(uv) < 6:
+        raise DegenerateGeometryError(f"{name}: need at least 6 outline points (N, 2) to fit a conic, got shape {uv.shape}")
+    T, x = _hartley(uv)
+    Dm = np.column_stack([x[:, 0] ** 2, x[:, 0] * x[:, 1], x[:, 1] ** 2, x[:, 0], x[:, 1], np.ones(len(x))])
+    if method in ("normalised", "sampson"):
+        _, _, Vt = np.linalg.svd(Dm, full_matrices=False)
+        c = _from_matrix(T.T @ _conic_matrix(Vt[-1]) @ T)
+    elif method == "fitzgibbon":
+        c = fit_ellipse(uv)  # the detector's direct ellipse fit, in pixel coordinates
+        if c is None:
+            raise CalibrationError(f"{name}: the outline points are not on an ellipse (direct ellipse fit found none)")
+    else:
+        raise InputError(f"method: expected 'normalised', 'fitzgibbon' or 'sampson', got {method!r}")
+    if abs(c[0]) < 1e-300:
+        raise CalibrationError(f"{name}: degenerate conic (A = 0)")
+    c = c / c[0]
+    if method == "sampson":
+        # refine in normalised coordinates on theta (scaled so |theta| = 1 is kept by the solver's scale freedom)
+        cn0 = _from_matrix(np.linalg.inv(T).T @ _conic_matrix(c) @ np.linalg.inv(T))
+        cn0 = cn0 / np.linalg.norm(cn0)
+
+        def res(th):
+            return _sampson_rms(th / np.linalg.norm(th), x)[1]
+
+        sol = least_squares(res, cn0, method="lm", xtol=1e-14, ftol=1e-14)
+        th = sol.x / np.linalg.norm(sol.x)
+        c = _from_matrix(T.T @ _conic_matrix(th) @ T)
+        c = c / c[0]
+    rms, _ = _sampson_rms(c, uv)
+    return ConicFit(c, rms, len(uv), method)
+
+
+def _roi(extra) -> np.ndarray:
+    r = (extra or {}).get("roi_px", [0, 0])
+    return np.asarray(r, float)
+
+
+def ball_centre(image, *, name: str = "image", roi_px=(0.0, 0.0), method: str = "normalised", sigma0: float = 1.0):
+    """Centre of one ball's ellipse (and the conic) in sensor pixels.
+
+    Segments the single silhouette (errors for none, two, cut by the border),
+    takes Canny + sub-pixel edge points in a band around its outline, fits
+    the conic (Q Eq. 14) with one round of 3-sigma outlier rejection.
+
+    Returns
+    -------
+    centre_px : (2,) ndarray
+    fit : ConicFit
+    points : EdgePoints
+    """
+    blob = segment_balls(image, name=name, expect="one", sigma0=sigma0)[0]
+    m = blob.mask.astype(np.uint8)
+    band = cv2.dilate(m, np.ones((15, 15), np.uint8)) - cv2.erode(m, np.ones((15, 15), np.uint8))
+    pts = edge_points(image, name=name, sigma0=sigma0, mask=band > 0, offset_px=roi_px)
+    fit = fit_conic(pts.uv, method, name=name)
+    _, d = _sampson_rms(fit.conic, pts.uv)
+    s = 1.4826 * np.median(np.abs(d)) + 1e-9
+    keep = np.abs(d) < 4 * s
+    if keep.sum() < len(d):
+        pts = pts.subset(keep)
+        fit = fit_conic(pts.uv, method, name=name)
+    A, B, C = fit.conic[:3]
+    if B * B - 4 * A * C >= 0:
+        raise CalibrationError(f"{name}: fitted outline is not an ellipse (B^2 - 4AC >= 0)")
+    return fit.centre_px, fit, pts

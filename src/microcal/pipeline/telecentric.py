@@ -8,11 +8,12 @@ from pathlib import Path
 
 import numpy as np
 
-from microcal.calibrate.telecentric import (OffsetResult, TelecentricSystem, TwoBallWarning, _esw_or_nan, _roi,
-                                    active_motion_jacobian, autofocus, ball_centre, dof_from_sweep,
+from microcal.calibrate.telecentric import (OffsetResult, TelecentricSystem, TwoBallWarning, _esw_or_nan,
+                                    active_motion_jacobian, autofocus, dof_from_sweep,
                                     image_jacobians, intrinsics_from_conic, offset_matrix,
                                     rotation_between_cameras, two_ball_centre, two_ball_vector)
 from microcal.camera.telecentric import ESW_THRESHOLD_PX, TelecentricCamera
+from microcal.detect.ball import _roi, ball_centre
 from microcal.errors import InputError
 from microcal.io import Dataset, load_dataset, read_image, read_json, to_jsonable
 from microcal.measure.telecentric import measure_vector, vector_errors
