@@ -360,8 +360,8 @@ def _dot_grid(folder: Path) -> CalibrationResult:
         dia = dict(zip(np.asarray(target.ids).tolist(), np.asarray(target.diameter, float).tolist()))
         con = calibrate(views, "mc", "k1-k2-t1-t2", size, conic=True, diameters=dia)
         print(f"      conic model: repro rms {con.repro_error_px['rms']:.3f} px (point model "
-              f"{res.repro_error_px['rms']:.3f}), cx {con.K[0, 0]:.1f} (point {res.K[0, 0]:.1f}, "
-              f"std {res.std.get('cx', float('nan')):.1f})")
+              f"{res.repro_error_px['rms']:.3f}), fx {con.K[0, 0]:.1f} (point {res.K[0, 0]:.1f}, "
+              f"std {res.std.get('fx', float('nan')):.1f})")
     except Exception as exc:
         print(f"      conic model failed: {exc}")
     return res

@@ -108,7 +108,7 @@ def main(argv=None) -> int:
     ratio = np.sqrt(np.diag(emp)) / sd
     print(f"== Predicted reconstruction error on few-marker views ({a.runs} MC re-calibrations, "
           f"{np.mean([len(v['points']) for v in cv]):.0f} markers per view, 4 views) ==")
-    print(f"principal distance sd {100 * sd[names.index('cx')] / r.K[0, 0]:.2f} % of c "
+    print(f"principal distance sd {100 * sd[names.index('fx')] / r.K[0, 0]:.2f} % of c "
           f"(flag 'reliable': {e0['predicted_um'].get('reliable')})")
     print(f"empirical / reported sd, all {len(free)} parameters: median {np.median(ratio):.2f}, "
           f"range {ratio.min():.2f}-{ratio.max():.2f}")
