@@ -82,8 +82,7 @@ def main(argv=None) -> int:
         r1 = recon(cal_kept)
         s = f"{name:<34s} {r1[0]:10.2f} {r1[1]:8.2f} {r1[2]:8.2f}"
         if resected:
-            rs = resect(cal_kept, cal_views)
-            rs.stage_xy_mm = truth.stage_xy_mm
+            rs = dataclasses.replace(resect(cal_kept, cal_views), stage_xy_mm=truth.stage_xy_mm)
             r2 = recon(rs)
             dz = float(np.mean([c[2] for c in rs.C]) - np.mean([c[2] for c in truth.C]))
             s += f" {r2[0]:10.2f} {r2[1]:8.2f} {r2[2]:8.2f} {dz * 1000:10.0f}"
