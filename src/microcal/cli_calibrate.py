@@ -10,7 +10,7 @@ import typer
 
 
 def _opencv_yaml(path: Path, cam: dict) -> None:
-    from microcal.calibrate.methods import CalibrationResult
+    from microcal.camera.rig import CalibrationResult
     from microcal.io import write_opencv_yaml
 
     res = CalibrationResult.from_dict(cam)
@@ -65,10 +65,10 @@ def register(app: typer.Typer) -> None:
             return
         K = cam["K"]
         r = cam["repro_error_px"]
-        con.print(f"K: cx {K[0][0]:.3f}  cy {K[1][1]:.3f}  hx {K[0][2]:.3f}  hy {K[1][2]:.3f} px")
+        con.print(f"K: fx {K[0][0]:.3f}  fy {K[1][1]:.3f}  cx {K[0][2]:.3f}  cy {K[1][2]:.3f} px")
         std = cam.get("std", {})
         if std:
-            con.print("std: " + "  ".join(f"{k} {std[k]:.3g}" for k in ("cx", "cy", "hx", "hy") if k in std))
+            con.print("std: " + "  ".join(f"{k} {std[k]:.3g}" for k in ("fx", "fy", "cx", "cy") if k in std))
         con.print(f"distortion ({cam['distortion']['convention']}): k {cam['distortion']['k']} "
                   f"t {cam['distortion']['t']}")
         for p in cam["poses"]:

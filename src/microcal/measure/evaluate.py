@@ -24,12 +24,13 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from microcal.calibrate.bundle import project_state
-from microcal.calibrate.methods import CalibrationResult, View, as_views
-from microcal.calibrate.params import CameraState, ParamLayout
+from microcal.camera.params import CameraState, ParamLayout
+from microcal.camera.projection import project_state
+from microcal.camera.rig import CalibrationResult, View, as_views
+from microcal.camera.triangulate import (normalise_pixels, remove_outline_bias, triangulate,
+                                         undistort_normalised)
 from microcal.errors import CalibrationError, InputError
-from microcal.measure.triangulate import (normalise_pixels, remove_outline_bias, triangulate,
-                                          undistort_normalised)
+from microcal.geometry import kabsch
 
 __all__ = ["ViewCameras", "eval_cameras", "reconstruct", "evaluate_reconstruction", "recon_statistics",
            "kabsch_align", "recon_jacobian"]
@@ -37,8 +38,6 @@ __all__ = ["ViewCameras", "eval_cameras", "reconstruct", "evaluate_reconstructio
 
 def kabsch_align(A: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Rigid ``B ~ R A + t`` (geometry.kabsch)."""
-    from microcal.geometry import kabsch
-
     return kabsch(A, B)
 
 
@@ -151,7 +150,7 @@ def reconstruct(cams: ViewCameras, img, pt, uv, n_points, rho=None, iterations: 
     ``rho`` (per point, mm): the observations are outline centres of circles
     (conic model); their bias against the projected centres is predicted at
     the triangulated points and removed, ``iterations`` times (see
-    :func:`microcal.measure.triangulate.triangulate_state`)."""
+    :func:`microcal.camera.triangulate.triangulate_state`)."""
     return remove_outline_bias(
         lambda u: triangulate(cams.Rs, cams.Cs, img, pt, cams.ideal(img, u), n_points),
         lambda i, P, r: cams.project(i, P, rho=r), img, pt, uv, rho, iterations)
@@ -199,7 +198,7 @@ def _layout_of(cal: CalibrationResult):
                               frozen=frozenset(f for f in lay.frozen if not f.startswith("point")))
         x = lay.pack(cal.state()) if not lay.stage_mode else lay.pack(b.state)
         return lay, x, cov
-    cj = getattr(cal, "_covariance_json", None)
+    cj = cal.covariance_json
     if cj is None or b is not None:
         return None
     names = cj["names"]
@@ -278,7 +277,7 @@ def _predict(cal, views, ids, img, pt, uv, X, ok, R_al, sigma_px, field_sd_um=No
     # about 1 %: beyond that the estimates' errors follow the normal case's
     # curved flat mode, on which the reconstruction stays right, and the
     # linearisation at the estimate overstates it (docs/calibration.md)
-    c_sd = (getattr(cal, "std", None) or {}).get("cx")
+    c_sd = (getattr(cal, "std", None) or {}).get("fx")
     if c_sd and np.isfinite(c_sd):
         rel = float(c_sd) / float(np.asarray(cal.K)[0, 0])
         out["principal_distance_rel_sd"] = rel
