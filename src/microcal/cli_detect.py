@@ -17,7 +17,8 @@ def register(app: typer.Typer) -> None:
     def detect(
         inputs: List[Path] = typer.Argument(..., help="A dataset folder (with dataset.json), an image folder, or image files."),
         target: Optional[str] = typer.Option(None, "--target", "-t",
-                                             help="stepped-field | glass-field | <target file> (default: the dataset's)."),
+                                             help="built-in name (microcal info) or target file, a path from the current directory "
+                                                                  "(default: the dataset's, or the folder's calibration_target.yaml)."),
         out: Optional[Path] = typer.Option(None, "--out", "-o", help="Write the markers JSON here."),
         overlay: Optional[Path] = typer.Option(None, "--overlay", help="Write PNG overlays with the markers into this folder."),
         method: str = typer.Option("ellipse", "--method", help="Centre estimator: ellipse | centroid."),
@@ -39,6 +40,9 @@ def register(app: typer.Typer) -> None:
         if method not in ("ellipse", "centroid"):
             raise InputError(f"--method: expected 'ellipse' or 'centroid', got {method!r}")
         src = inputs[0] if len(inputs) == 1 else list(inputs)
+        from microcal.pipeline.init import resolve_target_option
+
+        target = resolve_target_option(target)  # a file path is taken from the current directory
 
         def progress(i, n, p):
             con.print(f"[{i + 1}/{n}] {p}", highlight=False)
@@ -52,7 +56,12 @@ def register(app: typer.Typer) -> None:
         }
         for d in res["images"]:
             if "error" in d:
-                con.print(f"{d['path']}: {d['error']}", highlight=False)
+                con.print(f"failed: {d['path']}: {d['error']}", highlight=False)
+            elif "skipped" in d:
+                con.print(f"skipped: {d['path']}: {d['skipped']}", highlight=False)
+        bad = sum(1 for d in res["images"] if "error" in d or "skipped" in d)
+        if bad:
+            con.print(f"{bad} of {res['n_images']} images without markers (named above)", highlight=False)
         if as_json:
             typer.echo(json.dumps(res if out is None else summary))
         else:

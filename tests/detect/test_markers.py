@@ -144,8 +144,10 @@ def test_bad_input_raises_detection_error_with_reason():
     g, _, gt = render("10mm-5.9", "glass-field", seed=42, image_size=(1024, 1024))
     with pytest.raises(DetectionError, match="square"):
         detect_markers(g, tg)
-    with pytest.raises(DetectionError, match="poor image quality"):
+    # ... said as a wrong target, not as a bad image
+    with pytest.raises(DetectionError, match="wrong target") as ei:
         detect_markers(img, gt)
+    assert "glass-field" in str(ei.value)
 
 
 def test_knn_filter_rejects_clutter_and_keeps_the_lattice():

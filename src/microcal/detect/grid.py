@@ -228,9 +228,15 @@ def detect_dot_grid(
     if rows is not None and cols is not None:
         expected = int(np.ceil(rows * cols / 2)) if hexagonal else rows * cols
         ms.extra["expected_dots"] = expected
+        if opts["strict_count"] and len(ms.uv) > expected:
+            raise DetectionError(
+                f"wrong target? {name} holds {len(ms.uv)} dots, more than the {rows}x{cols} "
+                f"{'hexagonal' if hexagonal else 'regular'} grid's {expected}; give the target the image "
+                "shows (--target, or the manifest's 'target')"
+            )
         if opts["strict_count"] and len(ms.uv) != expected:
             raise DetectionError(
                 f"poor image quality: found {len(ms.uv)} dots in {name}, the {rows}x{cols} "
-                f"{'hexagonal' if hexagonal else 'regular'} grid has {expected}"
+                f"{'hexagonal' if hexagonal else 'regular'} grid has {expected} (part of the grid out of view or hidden?)"
             )
     return ms

@@ -665,6 +665,10 @@ def _stepped_on_scale(full, reg_s, labels, scale, target, opts, model):
     if has_sq:
         sq = find_square(uv, full, shapes, dot_area, target)
         if sq is None:
+            n_round = int(roundish.sum())
+            if n_round >= 20 and np.mean(np.abs(full.area[roundish] / dot_area - 1.0) < 0.5) > 0.8:
+                raise _Fail(f"{_WRONG_TARGET} {n_round} round dots of one size but no square marker "
+                            "passing H Eq. 8")
             raise _Fail("no square marker passing H Eq. 8")
         r, n1, n2 = sq
         out["kind"][r] = "square"
@@ -787,6 +791,21 @@ def _default_min_markers(target, px_per_mm, shape, is_glass):
     area = min(shape[1], ext[0]) * min(shape[0], ext[1])
     density = len(xy) / max(float(np.prod(np.ptp(xy, axis=0))), 1e-9) / px_per_mm**2
     return int(max(8, min(base, 0.5 * density * area)))
+
+
+_WRONG_TARGET = "target mismatch:"
+
+
+def _lattice_instead(img) -> list[str]:
+    """``[reason]`` when the image holds a plain lattice of >= 50 dots (a
+    circle grid, say) though the field's markers were not found, else []."""
+    from .grid import detect_dot_grid
+
+    try:
+        n = len(detect_dot_grid(img).uv)
+    except DetectionError:
+        return []
+    return [f"{_WRONG_TARGET} a lattice of {n} dots that the target's markers do not fit"] if n >= 50 else []
 
 
 class _Fail(Exception):
@@ -926,6 +945,14 @@ def detect_markers(image, target="stepped-field", path: str | None = None, **opt
         found = (s, full, res, flat_s)
         break
     if found is None:
+        wrong = [r for r in reasons if _WRONG_TARGET in r] or _lattice_instead(img)
+        if wrong:
+            tname = getattr(target, "name", "the target")
+            if not is_glass and "square" not in wrong[0]:
+                wrong = [wrong[0] + " (no square marker passing H Eq. 8)"]
+            raise DetectionError(f"wrong target? {name} holds a regular lattice but not "
+                                 f"{tname!r} ({wrong[0].split(_WRONG_TARGET, 1)[1].strip()}); "
+                                 "give the target the image shows (--target, or the manifest's 'target')")
         raise DetectionError(f"poor image quality: {name}: " + "; ".join(reasons or ["no scale to try"]))
     s, full, res, flat_s = found
     t1 = time.perf_counter()

@@ -31,6 +31,10 @@ def _inputs(dataset_dir_or_images, target):
             files = sorted(q for q in p.iterdir() if q.suffix.lower() in _SUFFIXES)
             if not files:
                 raise InputError(f"{p}: no dataset.json and no images (PNG, TIFF, BMP, JPEG) in this folder")
+            if target is None:
+                from microcal.pipeline.init import find_target
+
+                target = find_target(p)  # the folder's own calibration_target.yaml, if any
             return [(q, target, p) for q in files], p
         if not p.exists():
             raise InputError(f"{p}: no such dataset folder or image")
@@ -39,6 +43,22 @@ def _inputs(dataset_dir_or_images, target):
     if not items:
         raise InputError("detect_dataset: no images given")
     return [(q, target, q.parent) for q in items], None
+
+
+def _chessboard_entry(img, target, rel: str, t_read: float) -> dict:
+    """Inner corners of a chessboard image as a markers entry (kind ``corner``)."""
+    from microcal.calibrate.methods import detect_chessboard
+
+    t0 = time.perf_counter()
+    views = detect_chessboard([img], target.pattern_size, target.square_mm, paths=[rel])
+    if not views:
+        raise DetectionError(f"{rel}: no {target.cols}x{target.rows} inner-corner chessboard found "
+                             "(cv2.findChessboardCorners): is the whole board in view and the target right?")
+    v = views[0]
+    ms = [{"u": float(u), "v": float(w), "kind": "corner", "id": int(i)} for i, (u, w) in zip(v.ids, v.uv)]
+    return {"path": rel, "scale": 1.0, "method": "chessboard corners (cv2.findChessboardCorners + cornerSubPix)",
+            "target": getattr(target, "name", "chessboard"), "markers": ms,
+            "timings_s": {"read_s": t_read, "total_s": time.perf_counter() - t0}}
 
 
 def detect_dataset(dataset_dir_or_images, target=None, overlay_dir=None, progress=None, strict: bool = False,
@@ -67,7 +87,8 @@ def detect_dataset(dataset_dir_or_images, target=None, overlay_dir=None, progres
         ``{"images": [{"path", "scale", "method", "centre", "markers": [{"u", "v", "kind",
         "area_px", "axes_px", "angle_deg", ...}], "timings_s", ...}], "centre", "n_images",
         "n_failed"}``; an image that failed has ``"error"`` and no markers; images
-        whose target is not a dot field (chessboards) are listed with ``"skipped"``.
+        of a chessboard target carry its inner corners (kind ``corner``, with
+        ``id``); an image whose target is neither is listed with ``"skipped"``.
 
     Raises
     ------
@@ -79,7 +100,7 @@ def detect_dataset(dataset_dir_or_images, target=None, overlay_dir=None, progres
     from microcal.detect import detect_markers
     from microcal.detect.markers import CENTRE_NOTE
     from microcal.io import read_image
-    from microcal.targets import load_target
+    from microcal.targets import ChessboardTarget, load_target
 
     items, root = _inputs(dataset_dir_or_images, target)
     if overlay_dir is not None:
@@ -94,16 +115,32 @@ def detect_dataset(dataset_dir_or_images, target=None, overlay_dir=None, progres
             progress(k, len(items), str(path))
         rel = str(path.relative_to(root)) if root is not None and path.is_relative_to(root) else str(path)
         if spec is None:
-            raise InputError(f"{path}: no target given (use --target stepped-field|glass-field|<file>)")
+            from microcal.pipeline.init import builtin_hint
+
+            raise InputError(f"{path}: no target given (use --target with {builtin_hint()})")
         key = spec if isinstance(spec, str) else id(spec)
         if key not in cache:
             cache[key] = load_target(spec, base=base) if isinstance(spec, str) else spec
         tg = cache[key]
         gen = (getattr(tg, "layout", {}) or {}).get("generator", getattr(tg, "name", ""))
-        if not hasattr(tg, "kind") or gen not in DOT_TARGET_KINDS:
-            out_images.append({"path": rel, "skipped": f"target {getattr(tg, 'name', spec)!r} is not a dot field"})
-            continue
         t0 = time.perf_counter()
+        if isinstance(tg, ChessboardTarget):
+            img = read_image(path)
+            try:
+                d = _chessboard_entry(img, tg, rel, time.perf_counter() - t0)
+            except DetectionError as exc:
+                if strict:
+                    raise
+                first_error = first_error or exc
+                out_images.append({"path": rel, "error": str(exc), "markers": []})
+                continue
+            out_images.append(d)
+            n_ok += 1
+            continue
+        if not hasattr(tg, "kind") or gen not in DOT_TARGET_KINDS:
+            out_images.append({"path": rel, "skipped": f"target {getattr(tg, 'name', spec)!r} is neither a dot "
+                                                       "field nor a chessboard"})
+            continue
         img = read_image(path)
         t_read = time.perf_counter() - t0
         try:
@@ -127,6 +164,8 @@ def detect_dataset(dataset_dir_or_images, target=None, overlay_dir=None, progres
     n_failed = sum(1 for d in out_images if "error" in d)
     if n_ok == 0 and first_error is not None:
         raise first_error
+    if n_ok == 0:
+        raise DetectionError(f"no image detected: {out_images[0]['path']}: {out_images[0]['skipped']}")
     return {
         "images": out_images, "centre": CENTRE_NOTE.get(options.get("method", "ellipse")),
         "n_images": len(out_images), "n_failed": n_failed,
