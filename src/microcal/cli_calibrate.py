@@ -25,8 +25,10 @@ def register(app: typer.Typer) -> None:
         dataset: Path = typer.Argument(..., help="dataset folder (with dataset.json)"),
         method: str = typer.Option("mcco", "--method", "-m",
                                    help="dlt | sc | mc | mcco | mcco-joint | zhang | sc2d"),
-        lens: str = typer.Option("k1-k2", "--lens", "-k",
-                                 help="none | k1 | k1-k2 | k1-k3 | k1-k4 | k1-k4-t1-t2 | opencv"),
+        lens: Optional[str] = typer.Option(
+            None, "--lens", "-k",
+            help="none | k1 | k1-k2 | k1-k3 | k1-k4 | k1-k2-t1-t2 | k1-k4-t1-t2 | opencv "
+                 "[default: none for dlt, k1-k2 otherwise]"),
         out: Path = typer.Option(Path("camera.json"), "--out", "-o", help="camera model JSON"),
         opencv_yaml: Optional[Path] = typer.Option(None, "--opencv-yaml",
                                                    help="also write OpenCV FileStorage YAML"),
@@ -52,30 +54,45 @@ def register(app: typer.Typer) -> None:
         from microcal.io import read_json, to_jsonable, write_json
         from microcal.pipeline.perspective import calibrate_dataset
 
-        con = Console(stderr=True)
+        from microcal.pipeline.perspective import check_options
+
+        con = Console(stderr=True, soft_wrap=True)
+        lens = check_options(method, lens, use_stage=use_stage, conic=conic)
         corr = read_json(correspondences) if correspondences else None
-        con.print(f"calibrating {dataset} with {method}, lens {lens}")
+        con.print(f"calibrating {dataset} with {method}, lens {lens}", highlight=False)
         cam = calibrate_dataset(dataset, method, lens, use_stage=use_stage, conic=conic,
                                 correspondences=corr, field_sd_um=field_sd_um)
+        for w in cam.get("warnings", []):
+            con.print(f"warning: {w}", highlight=False)
+        for im in cam.get("images_not_used", []):
+            con.print(f"not used: {im['path']}: {im['reason']}", highlight=False)
         write_json(out, cam)
         if opencv_yaml is not None:
             _opencv_yaml(opencv_yaml, cam)
+            # said on stderr even with --json, so a script's log shows it
+            con.print(f"wrote {opencv_yaml} (OpenCV FileStorage YAML)", highlight=False)
         if json_:
             typer.echo(json.dumps(to_jsonable(cam)))
             return
         K = cam["K"]
         r = cam["repro_error_px"]
-        con.print(f"K: cx {K[0][0]:.3f}  cy {K[1][1]:.3f}  hx {K[0][2]:.3f}  hy {K[1][2]:.3f} px")
-        std = cam.get("std", {})
-        if std:
-            con.print("std: " + "  ".join(f"{k} {std[k]:.3g}" for k in ("cx", "cy", "hx", "hy") if k in std))
-        con.print(f"distortion ({cam['distortion']['convention']}): k {cam['distortion']['k']} "
-                  f"t {cam['distortion']['t']}")
+        con.print(f"K px: fx {K[0][0]:.3f}  fy {K[1][1]:.3f}  cx {K[0][2]:.3f}  cy {K[1][2]:.3f} "
+                  "(principal distance fx, fy; principal point cx, cy)", highlight=False)
+        std = cam.get("std", {}) or {}
+        # 1-sigma in the ecosystem's names (older files name them as H does: cx, cy, hx, hy)
+        names = (("fx", "fx"), ("fy", "fy"), ("cx", "cx"), ("cy", "cy")) if "fx" in std else \
+            (("fx", "cx"), ("fy", "cy"), ("cx", "hx"), ("cy", "hy"))
+        if any(k in std for _, k in names):
+            con.print("1-sigma px: " + "  ".join(f"{n} {std[k]:.3g}" for n, k in names if k in std), highlight=False)
+        d = cam["distortion"]
+        con.print(f"distortion ({d['convention']}, on normalised coordinates): k "
+                  f"[{', '.join(f'{v:.6g}' for v in d['k'])}]  t [{', '.join(f'{v:.6g}' for v in d['t'])}]",
+                  highlight=False)
         for p in cam["poses"]:
-            con.print(f"  {p['path']}: rms {p.get('rms_px', float('nan')):.4f} px")
-        con.print(f"repro error: mean {r['mean']:.4f} px, rms {r['rms']:.4f} px; "
-                  f"solver: {cam['solver']['message']}")
-        con.print(f"written {out}")
+            con.print(f"  {p['path']}: reprojection rms {p.get('rms_px', float('nan')):.4f} px", highlight=False)
+        con.print(f"reprojection error: mean {r['mean']:.4f} px, rms {r['rms']:.4f} px; "
+                  f"solver: {cam['solver']['message']}", highlight=False)
+        con.print(f"wrote {out} (camera model JSON)", highlight=False)
 
     @app.command("evaluate")
     def evaluate_cmd(
@@ -100,7 +117,7 @@ def register(app: typer.Typer) -> None:
         from microcal.io import read_json, to_jsonable
         from microcal.pipeline.perspective import evaluate_dataset
 
-        con = Console(stderr=True)
+        con = Console(stderr=True, soft_wrap=True)
         corr = read_json(correspondences) if correspondences else None
         res = evaluate_dataset(dataset, read_json(camera), correspondences=corr,
                                field_sd_um=field_sd_um)
@@ -109,17 +126,18 @@ def register(app: typer.Typer) -> None:
             return
         e = res["recon_error_um"]
         r = res["repro_error_px"]
-        con.print(f"recon error: mean {e['mean']:.3f} um, rms {e['rms']:.3f} um, "
-                  f"xy {e['xy']:.3f} um, z {e['z']:.3f} um ({e['n_points']} points)")
-        con.print(f"repro error: mean {r['mean']:.4f} px, rms {r['rms']:.4f} px")
+        con.print(f"recon error (glass field, aligned): mean {e['mean']:.3f} um, rms {e['rms']:.3f} um, "
+                  f"rms xy {e['xy']:.3f} um, rms z {e['z']:.3f} um ({e['n_points']} points)", highlight=False)
+        con.print(f"reprojection error: mean {r['mean']:.4f} px, rms {r['rms']:.4f} px", highlight=False)
         p = res.get("predicted_um")
         if p:
-            con.print(f"predicted: rms {p['rms_um']:.3f} um (calibration "
-                      f"{p.get('calibration_rms_um', float('nan')):.3f}, image noise "
-                      f"{p['noise_rms_um']:.3f} um at {p['sigma_px']:.3f} px"
-                      + (f", glass field {p['field_rms_um']:.3f} um" if "field_rms_um" in p else "")
-                      + ")")
-            if p.get("reliable") is False:
-                con.print(f"  (not reliable: the principal distance is uncertain by "
-                          f"{100 * p['principal_distance_rel_sd']:.1f} % > 1 %, where the linear "
-                          "prediction overstates the error; see docs/calibration.md)")
+            parts = []
+            if "calibration_rms_um" in p:
+                parts.append(f"calibration {p['calibration_rms_um']:.3f}")
+            parts.append(f"image noise {p['noise_rms_um']:.3f} at {p['sigma_px']:.3f} px")
+            if "field_rms_um" in p:
+                parts.append(f"glass field {p['field_rms_um']:.3f}")
+            con.print(f"predicted recon error: rms {p['rms_um']:.3f} um (terms, rms um: {', '.join(parts)})",
+                      highlight=False)
+            for why in p.get("unreliable_because", []):
+                con.print(f"  prediction not reliable: {why}; see docs/calibration.md", highlight=False)

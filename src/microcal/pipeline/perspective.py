@@ -17,7 +17,11 @@ import numpy as np
 from microcal.errors import CalibrationError, InputError
 
 __all__ = ["correspondences_of", "calibration_views", "evaluation_views",
-           "calibrate_dataset", "evaluate_dataset", "load_camera"]
+           "calibrate_dataset", "evaluate_dataset", "load_camera", "check_options", "ZHANG_LENSES",
+           "judge_prediction"]
+
+#: Lens models cv2.calibrateCamera fits (method ``zhang``).
+ZHANG_LENSES = ("none", "k1", "k1-k2", "k1-k3", "opencv")
 
 _CACHE: dict = {}
 
@@ -141,6 +145,46 @@ def _zhang_views(ds, roles=("zhang",)):
     return views
 
 
+def check_options(method: str, lens: str | None, *, use_stage: bool = False, conic: bool = False) -> str:
+    """The lens model to use, or an InputError for an option the method
+    would silently ignore.
+
+    ``lens=None`` is the method's default (``none`` for ``dlt``, ``k1-k2``
+    otherwise).
+    """
+    from microcal.calibrate.methods import METHODS
+    from microcal.calibrate.params import lens_spec
+
+    if method not in METHODS:
+        raise InputError(f"--method: unknown method {method!r}; expected one of {', '.join(METHODS)}")
+    if lens is None:
+        lens = "none" if method == "dlt" else "k1-k2"
+    lens_spec(lens)
+    if method == "dlt" and lens != "none":
+        raise InputError(f"--lens {lens}: method dlt is a linear DLT per image and fits no lens model; "
+                         "use --lens none, or --method sc / mc for a lens")
+    if method == "zhang" and lens not in ZHANG_LENSES:
+        raise InputError(f"--lens {lens}: method zhang (cv2.calibrateCamera) fits only "
+                         f"{', '.join(ZHANG_LENSES)}")
+    if use_stage and method in ("dlt", "zhang"):
+        raise InputError(f"--use-stage: method {method} does not use the stage positions; "
+                         "use it with sc, mc, mcco or mcco-joint")
+    if conic and method in ("dlt", "zhang"):
+        raise InputError(f"--conic: method {method} has no circle model (it fits point centres); "
+                         "use it with sc, mc, mcco or mcco-joint")
+    return lens
+
+
+def _warnings(method: str, views) -> list[str]:
+    """What the user should know about a run that goes ahead."""
+    out = []
+    if method in ("mc", "mcco", "mcco-joint") and len(views) == 1:
+        out.append(f"method {method} on 1 calibration view: the multi-image solution is not determined "
+                   "better than sc by one view (the principal distance and the field correction "
+                   "are poorly fixed); use several stage positions")
+    return out
+
+
 def _image_size(ds) -> tuple[int, int]:
     if ds.image_size:
         return tuple(ds.image_size)
@@ -157,10 +201,12 @@ def _calibrate_chessboard_dataset(ds, method, lens, **opts) -> dict:
     from microcal.calibrate.methods import calibrate
 
     views = _zhang_views(ds, roles=("calibration", "zhang"))
+    found = {v.path for v in views}
+    missing = [{"path": r.name, "reason": "no chessboard found (cv2.findChessboardCorners)"}
+               for r in _chessboard_records(ds, ("calibration", "zhang")) if r.name not in found]
     image_size = _image_size(ds)
     if method == "zhang":
-        zl = lens if lens in ("none", "k1", "k1-k2", "k1-k3", "opencv") else "k1-k2"
-        res = calibrate(views, "zhang", zl, image_size, **opts)
+        res = calibrate(views, "zhang", lens, image_size, **opts)
     elif method in ("mc", "sc", "dlt"):
         res = calibrate(views, method, lens, image_size, **opts)
     else:
@@ -170,10 +216,12 @@ def _calibrate_chessboard_dataset(ds, method, lens, **opts) -> dict:
     out["dataset"] = str(ds.root)
     out["correspondences"] = "chessboard corners (cv2.findChessboardCorners + cornerSubPix)"
     out["n_observations"] = int(sum(len(v.ids) if hasattr(v, "ids") else len(v["points"]) for v in views))
+    out["warnings"] = _warnings(method, views)
+    out["images_not_used"] = missing
     return out
 
 
-def calibrate_dataset(dataset_dir, method: str = "mcco", lens: str = "k1-k2", *,
+def calibrate_dataset(dataset_dir, method: str = "mcco", lens: str | None = None, *,
                       use_stage: bool = False, conic: bool = False, source: str = "detect",
                       correspondences: dict | None = None, **opts: Any) -> dict:
     """Calibrate the camera of a perspective dataset.
@@ -212,6 +260,7 @@ def calibrate_dataset(dataset_dir, method: str = "mcco", lens: str = "k1-k2", *,
     from microcal.calibrate.methods import calibrate, resect
     from microcal.io import load_dataset
 
+    lens = check_options(method, lens, use_stage=use_stage, conic=conic)
     ds = load_dataset(dataset_dir)
     cal_recs = ds.by_role("calibration")
     if (cal_recs and _chessboard_records(ds, ("calibration",))) or (not cal_recs and _chessboard_records(ds)):
@@ -225,8 +274,7 @@ def calibrate_dataset(dataset_dir, method: str = "mcco", lens: str = "k1-k2", *,
     diam = _diameters(tgt) if conic else None
     if method == "zhang":
         zv = _zhang_views(ds)
-        zl = lens if lens in ("none", "k1", "k1-k2", "k1-k3", "opencv") else "k1-k2"
-        zres = calibrate(zv, "zhang", zl, image_size, **opts)
+        zres = calibrate(zv, "zhang", lens, image_size, **opts)
         res = resect(zres, views)
         # intrinsics' std from OpenCV (chessboard views), the poses' from the resection
         res.std = {**zres.std, **{k: v for k, v in res.std.items() if k.startswith("pose")}}
@@ -247,7 +295,18 @@ def calibrate_dataset(dataset_dir, method: str = "mcco", lens: str = "k1-k2", *,
     out["dataset"] = str(Path(dataset_dir))
     out["correspondences"] = corr.get("source", "detect") if corr else source
     out["n_observations"] = int(sum(len(v["points"]) for v in views))
+    out["warnings"] = _warnings(method, views if method != "sc2d" else ev)
+    out["images_not_used"] = _not_used(corr)
     return out
+
+
+def _not_used(corr) -> list[dict]:
+    """``[{"path", "reason"}]``: the images detection or correspondence failed
+    on or skipped (a chessboard in a dot-field dataset)."""
+    if not corr:
+        return []
+    return ([{"path": f["path"], "reason": f["error"]} for f in corr.get("failed", [])]
+            + [{"path": f["path"], "reason": f["reason"]} for f in corr.get("skipped", [])])
 
 
 def load_camera(camera) -> "CalibrationResult":  # noqa: F821
@@ -284,8 +343,11 @@ def evaluate_dataset(dataset_dir, camera_json, *, source: str = "detect",
     cal = load_camera(camera_json)
     ds = load_dataset(dataset_dir)
     corr = correspondences if correspondences is not None else correspondences_of(dataset_dir, source=source)
-    ev = evaluation_views(dataset_dir, corr, source=source)
     recs = ds.by_role("evaluation")
+    if not recs:
+        raise InputError(f"{ds.root / 'dataset.json'}: the dataset has no evaluation images (role "
+                         "'evaluation', e.g. a glass field); add some to evaluate a calibration")
+    ev = evaluation_views(dataset_dir, corr, source=source)
     target = ds.target_of(recs[0])
     dia = getattr(target, "diameter", None)
     if field_sd_um is None:
@@ -298,4 +360,46 @@ def evaluate_dataset(dataset_dir, camera_json, *, source: str = "detect",
     out["method"] = cal.method
     out["lens"] = cal.lens
     out.pop("per_point_um", None)
+    if out.get("predicted_um"):
+        judge_prediction(out["predicted_um"], cal.method)
     return out
+
+
+#: Above this, an image-noise estimate from triangulation residuals is the
+#: model's misfit rather than noise (marker centres are good to ~0.1 px).
+NOISE_PLAUSIBLE_PX = 1.0
+
+
+def judge_prediction(pred: dict, method: str) -> dict:
+    """Name the terms a predicted error has and flag it when it cannot be trusted.
+
+    Adds ``terms`` (of ``calibration``, ``image noise``, ``glass field``),
+    ``reliable`` (bool) and ``unreliable_because`` (list of reasons) to
+    ``pred`` in place, and returns it. Unreliable when the calibration term
+    is missing (a method that keeps no covariance: the prediction holds
+    the evaluation's image noise only), when the principal distance is
+    uncertain by more than 1 % (the linear propagation does not hold there;
+    it may over- or understate), or when the image-noise estimate exceeds
+    :data:`NOISE_PLAUSIBLE_PX` (it then holds the model's misfit).
+    """
+    terms, why = [], []
+    if "calibration_rms_um" in pred:
+        terms.append("calibration")
+    else:
+        why.append(f"no calibration term (method {method} keeps no covariance): it counts image noise "
+                   "and the glass field only")
+    terms.append("image noise")
+    if "field_rms_um" in pred:
+        terms.append("glass field")
+    rel = pred.get("principal_distance_rel_sd")
+    if rel is not None and rel > 0.01:
+        why.append(f"the principal distance is uncertain by {100 * rel:.1f} % (> 1 %), where the linear "
+                   "propagation does not hold")
+    sig = pred.get("sigma_px")
+    if sig is not None and sig > NOISE_PLAUSIBLE_PX:
+        why.append(f"the image-noise term rests on triangulation residuals of {sig:.2f} px "
+                   f"(> {NOISE_PLAUSIBLE_PX:g} px): the model's misfit, not image noise")
+    pred["terms"] = terms
+    pred["reliable"] = not why
+    pred["unreliable_because"] = why
+    return pred
