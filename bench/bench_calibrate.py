@@ -34,9 +34,8 @@ from microcal.pipeline.perspective import (calibrate_dataset, calibration_views,
 
 BENCH_DIR = Path(os.environ.get("MICROCAL_BENCH_DIR", "/tmp/microcal_bench"))
 PRESETS = ["10mm-5.9", "16mm-10.1", "25mm-16.2"]
-REAL = ROOT.parent / "shared" / "data" / "real"
-if not REAL.exists():
-    REAL = Path("/work/shared/data/real")
+# the real photographs of tests/data/real (MICROCAL_REAL_DATA: another folder of the same layout)
+REAL = Path(os.environ.get("MICROCAL_REAL_DATA") or ROOT / "tests" / "data" / "real")
 H_TABLE2 = {  # H Table 2/3: epsilon_recon (um) and (xy, z) for the best spacers
     "mcco": {"10mm-5.9": (2.27, 1.4, 1.8), "16mm-10.1": (15.3, 6.0, 13.5), "25mm-16.2": (15.0, 4.2, 13.9)},
     "mc": {"10mm-5.9": (14.0, 6.4, 11.9), "16mm-10.1": (15.5, 6.4, 13.2), "25mm-16.2": (20.6, 2.2, 20.4)},

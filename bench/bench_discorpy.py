@@ -14,14 +14,14 @@ from __future__ import annotations
 
 import sys
 import time
+import os
 from pathlib import Path
 
 import numpy as np
 
 HERE = Path(__file__).resolve()
-REAL = HERE.parents[2] / "shared" / "data" / "real" / "discorpy-dot-pattern"
-if not REAL.is_dir():
-    REAL = Path("/work/shared/data/real/discorpy-dot-pattern")
+# the real photographs of tests/data/real (MICROCAL_REAL_DATA: another folder of the same layout)
+REAL = Path(os.environ.get("MICROCAL_REAL_DATA") or HERE.parents[1] / "tests" / "data" / "real") / "discorpy-dot-pattern"
 
 
 def discorpy_undistort(xy, xc, yc, fact, iters=30):

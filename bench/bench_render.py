@@ -1,9 +1,9 @@
-"""Benchmark of the perspective renderer (issue 3): one 2048 x 2048 field
+"""Benchmark of the perspective renderer: one 2048 x 2048 field
 image <= 2 s on one core and <= 1 GiB, against a peer (OpenCV's
 anti-aliased cv2.circle drawing of the same dots at their projected
 centres, plus the same blur), and the simulator's accuracy figures.
 
-Run:  cd /work/main && PYTHONPATH=src python bench/bench_render.py
+Run:  PYTHONPATH=src python bench/bench_render.py
       (add ``--sheets docs/img`` to also write the contact sheets of
       docs/simulator.md)
 """

@@ -37,7 +37,7 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--gap-um", type=float, default=0.0, help="glue gap between the two balls, unknown to the calibration (sensitivity run)")
-    ap.add_argument("--wobble-um", type=float, default=0.0, help="lateral focus-stage error (sensitivity run; default 0 = issue 3 bench)")
+    ap.add_argument("--wobble-um", type=float, default=0.0, help="lateral focus-stage error (sensitivity run; default 0 = the reference bench)")
     a = ap.parse_args(argv)
     tmp = None
     t0 = time.perf_counter()

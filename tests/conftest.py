@@ -9,12 +9,13 @@ import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-REAL = Path(os.environ.get("MICROCAL_REAL_DATA", ROOT.parent / "shared" / "data" / "real"))
+# the real photographs of tests/data/real (MICROCAL_REAL_DATA: another folder of the same layout)
+REAL = Path(os.environ.get("MICROCAL_REAL_DATA") or ROOT / "tests" / "data" / "real")
 
 
 @pytest.fixture
 def real_data() -> Path:
-    """The folder of real photographs (../shared/data/real); skips when absent."""
+    """The folder of real photographs (tests/data/real or MICROCAL_REAL_DATA); skips when absent."""
     if not REAL.is_dir():
         pytest.skip(f"real images not found at {REAL} (set MICROCAL_REAL_DATA)")
     return REAL

@@ -286,7 +286,7 @@ def read_opencv_yaml(path) -> dict:
 
 @dataclass
 class ImageRecord:
-    """One image of a dataset manifest (DESIGN.md, "The dataset manifest").
+    """One image of a dataset manifest (README, "The dataset manifest").
 
     ``path`` is absolute; ``name`` is the path as written in the manifest.
     """
@@ -338,7 +338,7 @@ _ROLES_TELECENTRIC = ("focus-sweep", "offset-sweep", "intrinsics", "two-ball", "
 
 
 def load_dataset(folder) -> Dataset:
-    """Read ``dataset.json`` in ``folder`` and check it against DESIGN.md.
+    """Read ``dataset.json`` in ``folder`` and check it (README, "The dataset manifest").
 
     Raises
     ------
@@ -353,7 +353,7 @@ def load_dataset(folder) -> Dataset:
         raise InputError(f"{root}: dataset folder not found")
     mpath = root / "dataset.json"
     if not mpath.is_file():
-        raise InputError(f"{root}: no dataset.json in this folder (see README, 'The dataset manifest')")
+        raise InputError(f"{root}: no dataset.json in this folder (start one with 'microcal init {root}'; README, 'The dataset manifest')")
     m = read_json(mpath)
     if not isinstance(m, dict):
         raise InputError(f"{mpath}: expected a JSON object at the top level")

@@ -1,4 +1,4 @@
-"""Issue 6's accuracy targets on the simulated 10 mm / 5.9 mm preset (the
+"""The accuracy targets on the simulated 10 mm / 5.9 mm preset (the
 bench's dataset: seed 1, 3 x 3 stage grid), through detection and
 correspondence; truth from the simulator.  `python bench/bench_calibrate.py`
 prints the same figures for all three presets."""

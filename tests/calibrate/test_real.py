@@ -1,7 +1,8 @@
-"""Real photographs (shared/data/real): our solver against OpenCV on the same
+"""Real photographs (tests/data/real): our solver against OpenCV on the same
 chessboard corners, and the Zhang baseline against OpenCV's own calibration
 file.  Skips when the data folder is absent."""
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -10,9 +11,8 @@ import cv2
 
 from microcal.calibrate.methods import calibrate, detect_chessboard
 
-REAL = Path(__file__).resolve().parents[3] / "shared" / "data" / "real"
-if not REAL.exists():
-    REAL = Path("/work/shared/data/real")
+# the real photographs of tests/data/real (MICROCAL_REAL_DATA: another folder of the same layout)
+REAL = Path(os.environ.get("MICROCAL_REAL_DATA") or Path(__file__).resolve().parents[1] / "data" / "real")
 CHESS = REAL / "opencv-chessboard"
 
 

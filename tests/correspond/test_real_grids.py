@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -10,9 +11,8 @@ import pytest
 from microcal.correspond import assign, grow_lattice, homography_residual_px, lattice_lines, precorrect_lines
 from microcal.targets import circle_grid
 
-REAL = Path(__file__).resolve().parents[3] / "shared" / "data" / "real"
-if not REAL.is_dir():
-    REAL = Path("/work/shared/data/real")
+# the real photographs of tests/data/real (MICROCAL_REAL_DATA: another folder of the same layout)
+REAL = Path(os.environ.get("MICROCAL_REAL_DATA") or Path(__file__).resolve().parents[1] / "data" / "real")
 
 GRIDS = {
     "boofcv-circle-hexagonal": dict(rows=24, cols=28, diameter=1.0, spacing=1.2, hexagonal=True),
@@ -23,7 +23,7 @@ GRIDS = {
 def _views(folder):
     d = REAL / folder
     if not d.is_dir():
-        pytest.skip(f"real images not found at {d} (shared/data/real absent)")
+        pytest.skip(f"real images not found at {d} (set MICROCAL_REAL_DATA to the real-data folder)")
     import cv2
 
     from microcal.detect.grid import detect_dot_grid
@@ -81,7 +81,7 @@ def test_hexagonal_every_dot_assigned(hexagonal):
 
 
 def test_hexagonal_homography_below_1px(hexagonal):
-    """Issue 5: every dot right, checked by a homography fit whose residual stays below 1 px
+    """Every dot right, checked by a homography fit whose residual stays below 1 px
     (after one straightness pre-correction shared by the 7 views; measured 0.54-0.74 px)."""
     T, views, pc = hexagonal
     worst = max(homography_residual_px(c.xyz[:, :2], pc.apply(c.uv)).max() for _, _, c in views)

@@ -7,7 +7,9 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-REAL = __import__("pathlib").Path(__file__).resolve().parents[3] / "shared" / "data" / "real"
+# the real photographs of tests/data/real (MICROCAL_REAL_DATA: another folder of the same layout)
+REAL = __import__("pathlib").Path(__import__("os").environ.get("MICROCAL_REAL_DATA")
+                                  or __import__("pathlib").Path(__file__).resolve().parents[1] / "data" / "real")
 
 
 _CACHE: dict = {}

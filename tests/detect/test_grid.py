@@ -1,4 +1,4 @@
-"""Real photographs (../shared/data/real): every dot of BoofCV's regular and
+"""Real photographs (tests/data/real): every dot of BoofCV's regular and
 hexagonal grids in every view and of discorpy's dense pattern, no false dot,
 dark-on-bright and bright-on-dark.  Counts come from the targets' own
 description (calibration_target.yaml) and from independent detectors

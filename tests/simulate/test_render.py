@@ -84,7 +84,7 @@ def test_pixel_to_ideal_inverts_the_cameras_projection():
 
 
 def test_distortion_bias_of_ellipse_centres_is_present_under_the_10mm_lens():
-    """Clarification of issue 3: up to ~0.06 px (0.044 px RMS) between the
+    """Up to ~0.06 px (0.044 px RMS) between the
     projected circle centre and the centre of its projected outline."""
     cam = perspective_camera("10mm-5.9")
     f = stepped_field()

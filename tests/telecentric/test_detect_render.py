@@ -1,4 +1,4 @@
-"""Ball renderer against its analytic ellipse, ESW against the PSF, detection errors (issue 3 and 7)."""
+"""Ball renderer against its analytic ellipse, ESW against the PSF, detection errors."""
 
 import numpy as np
 import pytest

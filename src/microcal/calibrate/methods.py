@@ -260,7 +260,7 @@ class CalibrationResult:
         )
 
     def to_dict(self) -> dict:
-        """Camera model JSON of DESIGN.md (plus uncertainty and solver info)."""
+        """Camera model JSON of docs/calibration.md (plus uncertainty and solver info)."""
         b = self.bundle
         d: dict = {
             "model": "pinhole",

@@ -98,7 +98,7 @@ class MarkerSet:
         )
 
     def to_dict(self) -> dict:
-        """JSON-ready dict in the markers format of DESIGN.md (one image)."""
+        """JSON-ready dict in the markers format of docs/detection.md (one image)."""
         def vec(a):
             return None if a is None else [float(x) for x in a]
         markers = []

@@ -95,7 +95,7 @@ def correspond_dataset(dataset_dir, progress=None) -> dict:
     Parameters
     ----------
     dataset_dir : path
-        Folder with ``dataset.json`` (DESIGN.md manifest).
+        Folder with ``dataset.json`` (the README's "The dataset manifest").
     progress : callable or None
         Called as ``progress(i, n, name)`` before each image.
 

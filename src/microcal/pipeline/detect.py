@@ -1,5 +1,5 @@
 """The detection job: every image of a dataset (or a list of images) through
-:func:`microcal.detect.detect_markers`, as the markers JSON of DESIGN.md,
+:func:`microcal.detect.detect_markers`, as the markers JSON of docs/detection.md,
 with optional overlay PNGs."""
 
 from __future__ import annotations

@@ -254,7 +254,7 @@ def calibrate_dataset(dataset_dir, method: str = "mcco", lens: str | None = None
     Returns
     -------
     dict
-        Camera model JSON (DESIGN.md) with per-image poses, residuals,
+        Camera model JSON (docs/calibration.md) with per-image poses, residuals,
         standard deviations and the covariance.
     """
     from microcal.calibrate.methods import calibrate, resect

@@ -46,7 +46,7 @@ Where the defaults come from
   distortion (the perspective of the 0.5 mm height steps at a 32 mm object
   distance; a flat field with this distortion gives 0.7 degrees), and (b) the projected circle centre lies
   up to 0.06 px (0.044 px RMS) from the centre of the dot's projected
-  outline, as issue 3's clarification states for the 10 mm lens (we measure
+  outline, as is known for the 10 mm lens (we measure
   0.065 / 0.043 px).  Both are measured by tests/simulate and
   bench/bench_render.py.  16 and 25 mm lenses get weaker, typical C-mount
   values (assumption).

@@ -78,11 +78,11 @@ __all__ = [
 # ---------------------------------------------------------------------------
 @dataclass(frozen=True)
 class _Defaults:
-    #: full well in electrons (typical 5.5 um CMOS pixel, issue 3 "about 10 000 e-")
+    #: full well in electrons (typical 5.5 um CMOS pixel, about 10 000 e-)
     full_well_e: float = 10000.0
-    #: read noise in DN (8-bit machine-vision camera, issue 3 "about 2 DN")
+    #: read noise in DN (8-bit machine-vision camera, about 2 DN)
     read_noise_dn: float = 2.0
-    #: peak-to-peak shading of the two bar lights (issue 3 "a few percent")
+    #: peak-to-peak shading of the two bar lights (a few percent)
     shading_bars: float = 0.04
     #: vignetting drop at the image corner (assumption, mild for a lens at f/8)
     shading_vignetting: float = 0.03
@@ -457,7 +457,7 @@ def add_sensor_noise(img_dn: np.ndarray, rng: np.random.Generator, *,
 
     Gain ``full_well_e / 255`` e-/DN (full well at saturation).  Shot noise
     is the Gaussian approximation of Poisson (``sqrt(e-)``), read noise
-    Gaussian ``read_noise_dn``.  Defaults: issue 3 / a typical 8-bit
+    Gaussian ``read_noise_dn``.  Defaults: a typical 8-bit
     machine-vision camera (read ~2 DN, full well ~10 000 e-).
     """
     x = np.asarray(img_dn, dtype=np.float32)

@@ -15,11 +15,11 @@ The bench (defaults, each with its source)
 - Normal case (H Sec. 1.3): R fixed for every image, no z motion; the x-y
   stage moves the camera over the field.  The recorded ``stage_xy_mm`` is
   the commanded position; the true one differs by N(0, 1 um) per axis
-  (stage repeatability ~1 um, issue 3).
+  (stage repeatability ~1 um).
 - Focus plane at the middle height level of the stepped field (Z = 0.5 mm),
   so the three levels are at -0.5, 0, +0.5 mm of defocus.
 - 3D field: :func:`microcal.targets.stepped_field`, true coordinates =
-  nominal + N(0, 5 um) in x, y and z (issue 3: "about 5 um", what a
+  nominal + N(0, 5 um) in x, y and z (about 5 um, what a
   structured-light check at 2 um accuracy would find, H Sec. 2.2).
 - 2D glass field: :func:`microcal.targets.glass_field`, chromium on glass,
   deviations N(0, 0.5 um) (H Sec. 2.2: "an accuracy of 0.5 um"), its top

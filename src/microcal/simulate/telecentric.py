@@ -73,12 +73,12 @@ class Sensor:
 
     Defaults: Q Sec. IV.A, Basler piA2400-17gm: 2456 x 2058 px, 3.45 um
     pitch (Sony ICX625).  Full well about 10 000 e- and read noise about
-    2 DN at 8 bit: issue 3 "Defaults are a real bench's" (the ICX625's
+    2 DN at 8 bit: a real bench's defaults (the ICX625's
     datasheet full well is ~10 ke- at the camera's gain).  Backlight level
     80 % of full scale (exposure set below saturation, usual practice), ball
     (stray light on the dark side of the silhouette) 6 %, vignetting 3 %
     from centre to corner ("illumination non-uniformity of a few percent",
-    issue 3).
+    a real bench).
     """
 
     width: int = 2456
@@ -273,7 +273,7 @@ def make_move_and_grab(cam, balls, aperture, *, seed=0, sensor: Sensor = SENSOR,
     """A simulated focus stage + camera: ``move_and_grab(focus_um) -> image``.
 
     Each call moves the stage to the commanded position (plus a repeatability
-    error of ``stage_sigma_um``, issue 3: "stage repeatability of about
+    error of ``stage_sigma_um`` (a stage repeatability of about
     1 um") and grabs a noisy image.  The closure counts its calls in
     ``move_and_grab.calls``.
     """
@@ -403,7 +403,7 @@ def simulate_telecentric(
     (Q IV.E); a ball on the manipulator moved by Q Table I's eight vectors
     (Q IV.F) and, for the active-motion baseline, through the eight corners
     of a +-700 um cube (Q IV.E's "translated for 8 times").  Stage and
-    manipulator repeatability 1 um (issue 3), autofocus error 2 um, manual
+    manipulator repeatability 1 um, autofocus error 2 um, manual
     focus error of the sweeps' start 30 um (a hand-focused start, Q IV.B).
 
     ``quick=True`` keeps the cameras, optics, noise and moves, but reads out
@@ -421,7 +421,7 @@ def simulate_telecentric(
     sensor : Sensor
     stage_wobble_um : float
         Lateral (perpendicular to the focus axis) random error of the camera
-        position at each stage move, 1-sigma per axis.  Default 0: issue 3's
+        position at each stage move, 1-sigma per axis.  Default 0: the reference bench's
         bench names only the along-axis repeatability (1 um); Q IV.C's
         offset-fit residuals (0.02-0.1 px RMS) suggest 0.1-0.3 um on Q's
         stages, which the bench's sensitivity run uses.
@@ -443,7 +443,7 @@ def simulate_telecentric(
     plan = _plan(quick)
     cams = default_cameras(sensor)
     ap3 = APERTURES["3"]
-    stage_sigma = 1.0  # issue 3: stage repeatability about 1 um
+    stage_sigma = 1.0  # a real stage's repeatability, about 1 um
     manip_sigma = 1.0  # Q IV.A: manipulator resolution 1 um
     af_sigma = 2.0
     images: list[dict] = []

@@ -477,7 +477,7 @@ def circle_grid(
     ``(r + c)`` even hold a circle, at ``X = c * spacing / 2``, so each
     circle's six neighbours are ``spacing`` away. (Older BoofCV releases
     counted rows the other way, which mirrors the layout; the real BoofCV
-    views in shared/data/real fit this one.) Units are those of ``diameter`` and ``spacing``
+    views in the tests' real data fit this one.) Units are those of ``diameter`` and ``spacing``
     (BoofCV's files give no unit; ours are read as mm). Black circles on
     white paper: polarity "dark". ids: ``r * cols + c``.
     """
