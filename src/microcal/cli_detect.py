@@ -36,7 +36,7 @@ def register(app: typer.Typer) -> None:
         from microcal.io import write_json
         from microcal.pipeline.detect import detect_dataset
 
-        con = Console(stderr=True)
+        con = Console(stderr=True, soft_wrap=True)
         if method not in ("ellipse", "centroid"):
             raise InputError(f"--method: expected 'ellipse' or 'centroid', got {method!r}")
         src = inputs[0] if len(inputs) == 1 else list(inputs)

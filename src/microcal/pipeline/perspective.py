@@ -296,17 +296,20 @@ def calibrate_dataset(dataset_dir, method: str = "mcco", lens: str | None = None
     out["correspondences"] = corr.get("source", "detect") if corr else source
     out["n_observations"] = int(sum(len(v["points"]) for v in views))
     out["warnings"] = _warnings(method, views if method != "sc2d" else ev)
-    out["images_not_used"] = _not_used(corr)
+    out["images_not_used"] = _not_used(corr, ds, method)
     return out
 
 
-def _not_used(corr) -> list[dict]:
+def _not_used(corr, ds, method: str) -> list[dict]:  # noqa: ARG001
     """``[{"path", "reason"}]``: the images detection or correspondence failed
-    on or skipped (a chessboard in a dot-field dataset)."""
+    on or skipped (other than the chessboard views method zhang reads)."""
     if not corr:
         return []
-    return ([{"path": f["path"], "reason": f["error"]} for f in corr.get("failed", [])]
-            + [{"path": f["path"], "reason": f["reason"]} for f in corr.get("skipped", [])])
+    zhang = {r.name for r in ds.by_role("zhang")}
+    out = [{"path": f["path"], "reason": f["error"]} for f in corr.get("failed", [])]
+    out += [{"path": f["path"], "reason": f["reason"]} for f in corr.get("skipped", [])
+            if f["path"] not in zhang]
+    return out
 
 
 def load_camera(camera) -> "CalibrationResult":  # noqa: F821
