@@ -141,4 +141,6 @@ def test_mrcal_reads_our_cameramodel_and_projects_the_same(tmp_path):
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     uv = np.array(json.loads(r.stdout))
-    assert np.abs(uv - cam.project(X)).max() < 1e-6
+    err = np.abs(uv - cam.project(X)).max()
+    print(f"mrcal vs microcal projection: max {err:.2e} px over {len(X)} points")
+    assert err < 1e-6

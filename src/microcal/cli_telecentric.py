@@ -45,7 +45,7 @@ def _emit(obj, json_out: bool, title: str, rows=None):
     if rows:
         tab = Table(title=title)
         for h in rows[0]:
-            tab.add_column(str(h))
+            tab.add_column(str(h), overflow="fold")
         for r in rows[1:]:
             tab.add_row(*[f"{v:.6g}" if isinstance(v, float) else str(v) for v in r])
         con.print(tab)
@@ -127,13 +127,32 @@ def jacobians_cmd(dataset: Path = typer.Argument(...), json_out: bool = _JSON):
     con = _console()
     s = _cal(dataset, ["rotation", "active"], con)
     out = {"jacobians": s.report.get("jacobians"), "active_jacobians": s.report.get("active_motion")}
-    _emit(out, json_out, "Image Jacobians (px/um)")
+    rows = [["matrix", "image axis", "d/dx px/um", "d/dy px/um", "d/dz px/um"]]
+    for label, src in (("ball-calibrated", out["jacobians"]), ("active-motion", out["active_jacobians"])):
+        for name, J in sorted((src or {}).items()):
+            J = _as_matrix(J)
+            if J is None:
+                continue
+            for i, row in enumerate(J):
+                rows.append([f"{name} ({label})", "u" if i % 2 == 0 else "v", *[float(v) for v in row]])
+    _emit(out, json_out, "Image Jacobians: image px per um of object motion in camera 1's frame", rows if len(rows) > 1 else None)
+
+
+def _as_matrix(J):
+    """A Jacobian as a 2-D array (rows u, v per camera), or None if it is not one."""
+    import numpy as np
+
+    try:
+        a = np.asarray(J, float)
+    except (TypeError, ValueError):
+        return None
+    return a if a.ndim == 2 and a.shape[1] == 3 else None
 
 
 @tele_app.command("measure")
 def measure_cmd(
     dataset: Path = typer.Argument(...),
-    system: Path = typer.Option(None, "--system", help="system.json from 'telecentric calibrate' (default: calibrate now)."),
+    system: Path = typer.Option(None, "--system", help="system.json from 'telecentric calibrate' (default: DATASET/system.json if there, else calibrate now)."),
     move_set: str = typer.Option("table1", "--move-set", help="Which manipulator moves to measure."),
     json_out: bool = _JSON,
 ):
@@ -147,6 +166,13 @@ def measure_cmd(
 
     con = _console()
     ds = load_dataset(dataset)
+    if system is None and (ds.root / "system.json").is_file():
+        system = ds.root / "system.json"
+        con.print(f"using {system} (from 'telecentric calibrate'; --system FILE for another)", highlight=False)
+    elif system is None:
+        con.print(f"no --system and no system.json in {ds.root}: calibrating from the images first "
+                  "(minutes; 'microcal telecentric calibrate DATASET --out DATASET/system.json' saves it)",
+                  highlight=False)
     sysm = TelecentricSystem.from_dict(read_json(system)) if system else _cal(ds, None, con)
     m = measure_table(ds, sysm, move_set=move_set, truth=load_truth(ds), progress=_progress(con))
     if json_out:
@@ -154,7 +180,7 @@ def measure_cmd(
         obj = {"vectors": [{k: v[k] for k in keys} for v in m["vectors"]], "details": m}
         typer.echo(json.dumps(obj))
         return
-    rows = [["measured um", "true um", "e_l um", "e_psi deg", "baseline e_l um", "baseline e_psi deg"]]
+    rows = [["measured um (x, y, z)", "true um (x, y, z)", "e_l um", "e_psi deg", "active-motion e_l um", "active-motion e_psi deg"]]
     for v in m["vectors"]:
         rows.append(
             [
@@ -166,7 +192,7 @@ def measure_cmd(
                 "-" if v.get("baseline_e_psi_deg") is None else v["baseline_e_psi_deg"],
             ]
         )
-    _emit(m, False, f"3D vectors ({m['reference']})", rows)
+    _emit(m, False, f"3D relative vectors in camera 1's frame, um (errors against the {m['reference']}; Q Eqs. 33-34)", rows)
 
 
 @tele_app.command("autofocus")

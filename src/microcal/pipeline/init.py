@@ -365,7 +365,9 @@ def _target_word(ds, rec) -> tuple[str, str | None]:
         t = ds.target_of(rec)
     except MicrocalError as exc:
         return str(spec), str(exc)
-    return f"{spec} ({type(t).__name__.replace('Target', '').lower() or 'target'}, {len(t)} points)", None
+    if hasattr(t, "cols") and hasattr(t, "rows"):
+        return f"{spec} ({t.cols}x{t.rows} chessboard corners)", None
+    return f"{spec} ({len(t)} markers)", None
 
 
 def check_dataset(folder) -> dict:
