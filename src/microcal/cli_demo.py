@@ -13,7 +13,7 @@ def register(app: typer.Typer) -> None:
 
     @app.command("demo")
     def demo(
-        quick: bool = typer.Option(False, "--quick", help="Smaller datasets: a run of about half a minute."),
+        quick: bool = typer.Option(False, "--quick", help="Smaller datasets: about 45 s of CPU (35-45 s on an idle 2-core machine)."),
         out: Path = typer.Option(None, "--out", "-o", help="New folder for datasets, results.json and report.html "
                                                            "(default ./microcal-demo-<timestamp>/; never overwritten)."),
         json_out: bool = typer.Option(False, "--json", help="Print one JSON object on stdout (the tables' numbers)."),

@@ -78,7 +78,11 @@ class _Runner:
             from rich.progress import BarColumn, MofNCompleteColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
 
             self.console = console or Console(stderr=True)
-            self.progress = Progress(SpinnerColumn(), TextColumn("[bold]{task.description}"), BarColumn(),
+            from rich.table import Column
+
+            # step names fold onto a second line instead of being cut at 80 columns
+            self.progress = Progress(SpinnerColumn(), TextColumn("[bold]{task.description}",
+                                                                 table_column=Column(overflow="fold")), BarColumn(),
                                      MofNCompleteColumn(), TimeElapsedColumn(), console=self.console,
                                      transient=False)
             self.progress.start()
@@ -192,14 +196,14 @@ class _Branch:
             if prog is None:
                 continue
             if kind == "start":
-                task = prog.add_task(f"[cyan]telecentric[/cyan] {msg[1]}", total=None)
+                task = prog.add_task(msg[1], total=None)  # the step names say "telecentric" themselves
             elif kind == "sub" and task is not None:
-                prog.update(task, description=f"[cyan]telecentric[/cyan] {msg[1]}")
+                prog.update(task, description=f"telecentric: {msg[1]}")
             elif kind == "end" and task is not None:
                 rec = msg[1]
                 mark = {"ran": "[green]done[/green]", "skipped": "[yellow]skipped[/yellow]",
                         "failed": "[red]failed[/red]"}[rec["status"]]
-                prog.update(task, description=f"[cyan]telecentric[/cyan] {rec['name']}: {mark} ({rec['time_s']:.1f} s)",
+                prog.update(task, description=f"{rec['name']}: {mark} ({rec['time_s']:.1f} s)",
                             total=1, completed=1)
                 prog.advance(self.run.overall)
                 task = None
