@@ -105,15 +105,28 @@ def info(json_out: bool = typer.Option(False, "--json", help="Print one JSON obj
     if out["lens_presets"]:
         short = {"focal_mm": "f mm", "spacer_mm": "spacer mm", "magnification": "magn.", "object_distance_mm": "object mm",
                  "principal_distance_px": "c px", "dof_um": "DOF um", "table_dof_um": "H DOF um"}
-        tab = Table(title="Lens presets (H Table 1)")
-        tab.add_column("preset")
+        tab = Table(title="Lens presets (H Table 1; DOF: ours, H's)")
+        tab.add_column("preset", no_wrap=True)
         for k in short.values():
-            tab.add_column(k, justify="right")
+            tab.add_column(k, justify="right", no_wrap=True)
+
+        def num(v):  # whole numbers stay whole (no 2.351e+…), at any width
+            return str(v) if not isinstance(v, float) else (f"{v:.0f}" if abs(v) >= 1000 else f"{v:.4g}")
+
         for name, s in out["lens_presets"].items():
-            tab.add_row(name, *[f"{s[k]:.4g}" if isinstance(s.get(k), float) else str(s.get(k, "")) for k in short])
+            tab.add_row(name, *[num(s.get(k, "")) for k in short])
         con.print(tab)
-    if out["telecentric_presets"]:
-        con.print("Telecentric presets:", to_jsonable(out["telecentric_presets"]))
+    tp = out["telecentric_presets"]
+    if tp:
+        tab = Table(title="Telecentric presets")
+        for c in ("aperture", "PSF growth px/um", "min PSF sigma px", "true DOF um"):
+            tab.add_column(c, justify="right", no_wrap=True)
+        for name, a in (tp.get("apertures") or {}).items():
+            tab.add_row(str(name), *[f"{a.get(k, float('nan')):.4g}" for k in ("k_px_per_um", "sigma_min_px", "true_dof_um")])
+        con.print(tab)
+        sen = tp.get("sensor") or {}
+        con.print("sensor: " + ", ".join(f"{k} {v}" for k, v in sen.items())
+                  + f"; ESW threshold {tp.get('esw_threshold_px')} px", soft_wrap=True)
 
 
 def _register_stages() -> list[str]:

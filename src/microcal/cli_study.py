@@ -61,7 +61,9 @@ def register(app: typer.Typer) -> None:
         tab = Table(title=f"study: {res['n_cells']} cells, {res['n_failed']} failed, {res['wall_s']:.1f} s "
                           f"on {res['n_workers']} worker(s)")
         for c in ("preset", "method", "lens model", "seed", "repro (px)", "recon (um)", "xy (um)", "z (um)", "status"):
-            tab.add_column(c, justify="left" if c in ("preset", "method", "lens model", "status") else "right")
+            key = c in ("preset", "method", "lens model", "seed")  # key columns are never cut
+            tab.add_column(c, justify="left" if c in ("preset", "method", "lens model", "status") else "right",
+                           no_wrap=key or c.endswith(")"))
         for r in res["rows"]:
             f = lambda v: "-" if v is None or v != v else f"{v:.4g}"  # noqa: E731
             tab.add_row(str(r["preset"]), str(r["method"]), str(r["lens_model"]), str(r.get("seed")),

@@ -192,7 +192,7 @@ def measure_cmd(
                 "-" if v.get("baseline_e_psi_deg") is None else v["baseline_e_psi_deg"],
             ]
         )
-    _emit(m, False, f"3D relative vectors in camera 1's frame, um (errors against the {m['reference']}; Q Eqs. 33-34)", rows)
+    _emit(m, False, f"3D relative vectors, um: measured in camera 1's frame, true in the manipulator's (compare lengths e_l and angles e_psi against the {m['reference']}, Q Eqs. 33-34)", rows)
 
 
 @tele_app.command("autofocus")

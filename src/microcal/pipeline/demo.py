@@ -400,11 +400,14 @@ def print_tables(results: dict, console=None) -> None:
     rows = h_table_rows(p.get("methods") or [])
     if rows:
         tab = Table(title=f"Perspective, preset {p.get('preset')} (like H Tables 2-3): errors per method",
-                    caption="recon: 3D reconstruction error of the glass field (H Sec. 2.6); the last column is "
-                            "the paper's value for reference")
+                    caption="recon: 3D reconstruction error (RMS) of the glass field (H Sec. 2.6); the last column "
+                            "is the paper's value, from its real bench: H's Zhang (221 um) used a real chessboard, "
+                            "the simulated one is perfect; H's SC (203 um) is 14.5 x its MC, ours about 1.3 x "
+                            "(docs/calibration.md)")
         for c in ("method", "lens model", "repro cal (px)", "repro eval (px)", "recon (um)", "recon xy (um)",
                   "recon z (um)", "time (s)", "H Table 2, 10 mm (um)"):
-            tab.add_column(c, justify="left" if c in ("method", "lens model") else "right")
+            tab.add_column(c, justify="left" if c in ("method", "lens model") else "right",
+                           no_wrap=c in ("method", "lens model"))
         for r in rows:
             ref = H_TABLE2_10MM_UM.get(r["method"].lower())
             ref = "-" if ref is None else f"{ref:g}"
