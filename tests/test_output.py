@@ -40,3 +40,15 @@ def test_telecentric_jacobians_print_as_a_table(monkeypatch, capsys, tmp_path):
     assert "d/dx px/um" in out and "J1 (ball-calibrated)" in out and "J1 (active-motion)" in out
     assert "camera 1's frame" in " ".join(out.split())
     assert "{" not in out  # a table, not a JSON dump
+
+
+def test_report_truth_table_uses_words():
+    from microcal.report.html import _words
+
+    keys = ["dof_error_um_1", "dof_q_error_um_3", "alpha_rel_error_cam1", "beta_rel_error_cam2",
+            "gamma_abs_error_cam1", "offset_rel_error_cam2", "rotation_error_deg", "rotation_error_deg_kabsch",
+            "rotation_error_deg_q_lm", "max_abs_e_l_um", "max_abs_e_psi_deg", "baseline_max_abs_e_l_um",
+            "baseline_max_abs_e_psi_deg"]
+    words = [_words(k) for k in keys]
+    assert all("_" not in w and ("camera" in w or "aperture" in w or "(" in w) for w in words), words
+    assert len(set(words)) == len(words)

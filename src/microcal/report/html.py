@@ -372,8 +372,10 @@ def _section_perspective(p: Mapping) -> str:
         first = [(k, v) for k, v in curves.items()]
         rows = [[k, v[0], v[-1], len(v) - 1] for k, v in first[:20]]
         out.append(_table(["image", "angle error before (deg)", "after (deg)", "iterations"], rows))
+        shown = min(8, len(curves))
+        sample = "" if shown == len(curves) else f" (the first {shown} of {len(curves)} images; the table lists them)"
         out.append(_safe_fig(plots.angle_error_iterations, dict(list(curves.items())[:8]),
-                             caption="H Fig. 6: the mean angle error falling per iteration."))
+                             caption=f"H Fig. 6: the mean angle error falling per iteration{sample}."))
         for c in pre[:1]:
             if c.get("uv") is not None and c.get("uv_corrected") is not None:
                 out.append(_safe_fig(plots.detected_vs_corrected, c["uv"], c["uv_corrected"], p.get("image_size"),
@@ -540,7 +542,7 @@ def _section_telecentric(t: Mapping) -> str:
     cmp = _get(t, "truth_comparison")
     if isinstance(cmp, Mapping) and cmp:
         out.append("<h3>Against the simulator's truth</h3>")
-        out.append(_table(["quantity", "error"], [[str(k), _scalar(v)] for k, v in cmp.items()]))
+        out.append(_table(["quantity", "error"], [[_words(k), _scalar(v)] for k, v in cmp.items()]))
     tab = _get(t, "table", "table1", "rows")
     if isinstance(tab, list) and tab and isinstance(tab[0], Mapping) and not rows:
         keys = list(tab[0].keys())
@@ -548,6 +550,34 @@ def _section_telecentric(t: Mapping) -> str:
                                  for r in tab]))
     out.append("</section>")
     return "".join(out)
+
+
+#: Words for the telecentric truth comparison's keys (regex -> template).
+_TRUTH_WORDS = (
+    (r"dof_error_um_(\w+)", "DOF error, fitted, aperture {0} (um)"),
+    (r"dof_q_error_um_(\w+)", "DOF error, Q's count, aperture {0} (um)"),
+    (r"(alpha|beta)_rel_error_cam(\d+)", "{0} relative error, camera {1}"),
+    (r"gamma_abs_error_cam(\d+)", "gamma error, camera {0} (px/um)"),
+    (r"offset_rel_error_cam(\d+)", "image offset matrix relative error, camera {0}"),
+    (r"rotation_error_deg", "rotation error, vector LM (deg)"),
+    (r"rotation_error_deg_kabsch", "rotation error, Kabsch (deg)"),
+    (r"rotation_error_deg_q_lm", "rotation error, Q's LM (deg)"),
+    (r"max_abs_e_l_um", "max |e_l|, ball-calibrated (um)"),
+    (r"max_abs_e_psi_deg", "max |e_psi|, ball-calibrated (deg)"),
+    (r"baseline_max_abs_e_l_um", "max |e_l|, active-motion baseline (um)"),
+    (r"baseline_max_abs_e_psi_deg", "max |e_psi|, active-motion baseline (deg)"),
+)
+
+
+def _words(key) -> str:
+    """A truth-comparison key as words (``"alpha_rel_error_cam1"`` -> ``"alpha relative error, camera 1"``)."""
+    import re
+
+    for pat, words in _TRUTH_WORDS:
+        m = re.fullmatch(pat, str(key))
+        if m:
+            return words.format(*m.groups())
+    return str(key).replace("_", " ")
 
 
 def _section_study(s: Mapping) -> str:

@@ -169,7 +169,7 @@ def residual_quiver(uv_px: Any, residual_px: Any, image_size: Sequence[int] | No
         cb = fig.colorbar(q, ax=ax, shrink=0.8)
         cb.set_label("|residual| (px)")
         rms = float(np.sqrt(np.mean(mag[finite] ** 2)))
-        ax.set_title(f"{title}\nN = {int(finite.sum())}, RMS {rms:.3g} px, arrows x{scale_px:.3g}")
+        ax.set_title(f"{title}\nN = {int(finite.sum())}, RMS {rms:.3g} px; arrows drawn {scale_px:.0f} times their length")
     else:
         ax.set_title(f"{title}\n(no finite residuals)")
     ax.set_xlim(0, w)
@@ -222,7 +222,7 @@ def distortion_field(grid_uv_px: Any, displacement_px: Any, image_size: Sequence
     ax.set_aspect("equal")
     ax.set_xlabel("u (px)")
     ax.set_ylabel("v (px)")
-    ax.set_title(f"{title}\nmax {mmax:.3g} px (arrows x{gain:.3g})")
+    ax.set_title(f"{title}\nmax {mmax:.3g} px; arrows drawn {gain:.3g} times their length")
     return fig_to_png(fig)
 
 
