@@ -24,7 +24,7 @@ def register(app: typer.Typer) -> None:
         from microcal.io import write_json
         from microcal.pipeline.correspond import correspond_dataset
 
-        con = Console(stderr=True)
+        con = Console(stderr=True, soft_wrap=True)
 
         def progress(i, n, name):
             con.print(f"[{i + 1}/{n}] {name}")
@@ -44,8 +44,14 @@ def register(app: typer.Typer) -> None:
                 for im in res["images"]
             ],
             "failed": res["failed"],
+            "skipped": res.get("skipped", []),
             "note": res["note"],
         }
+        # every image not used is named on stderr, also with --json
+        for f in res["failed"]:
+            con.print(f"failed: {f['path']}: {f['error']}", highlight=False)
+        for f in res.get("skipped", []):
+            con.print(f"skipped: {f['path']}: {f['reason']}", highlight=False)
         if json_:
             typer.echo(json.dumps(summary))
         else:
@@ -53,7 +59,5 @@ def register(app: typer.Typer) -> None:
                 a = im["angle_error_deg"]
                 ang = f", angle error {a[0]:.3f} -> {a[-1]:.3f} deg" if len(a) == 2 else ""
                 con.print(f"{im['path']}: {im['n_assigned']} of {im['n_markers']} markers assigned{ang}")
-            for f in res["failed"]:
-                con.print(f"[red]failed[/red] {f['error']}")
             con.print(res["note"])
-            con.print(f"written {out}")
+            con.print(f"wrote {out}", highlight=False)

@@ -83,6 +83,9 @@ def test_calibrate_names_images_it_could_not_use(real_data, tmp_path, capsys):
     # six significant digits for the distortion coefficients
     k1 = cam["distortion"]["k"][0]
     assert f"{k1:.6g}" in err
+    # correspond names it too, also with --json (stderr)
+    assert main(["correspond", str(d), "--out", str(tmp_path / "corr.json"), "--json"]) == 0
+    assert "failed: image08.png: poor image quality" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("args, why", [
