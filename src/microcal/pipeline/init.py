@@ -333,12 +333,14 @@ def validate_manifest(folder):
 
 
 _USES_PERSPECTIVE = {
-    "calibration": "detect, correspond; calibrate (dlt, sc: first image; mc, mcco, mcco-joint: all; "
+    "calibration": "detect, correspond; calibrate (dlt, sc: each image on its own; mc, mcco, mcco-joint: all; "
                    "zhang: resection)",
     "evaluation": "detect, correspond; evaluate (reconstruction error); calibrate --method sc2d",
     "zhang": "calibrate --method zhang (chessboard corners)",
     "other": "nothing (left out)",
 }
+_USES_CHESSBOARD = ("detect (chessboard corners); calibrate (zhang: cv2.calibrateCamera; mc, sc, dlt: "
+                    "our solver on the corners)")
 _USES_TELECENTRIC = {
     "focus-sweep": "telecentric dof, autofocus (edge spread width vs focus_um)",
     "offset-sweep": "telecentric offset (image offset matrix)",
@@ -413,8 +415,11 @@ def check_dataset(folder) -> dict:
             missing = [k for k in _NEEDS_TELECENTRIC.get(rec.role, ()) if k not in rec.extra]
             if missing:
                 probs.append(f"role {rec.role!r} needs key(s) {', '.join(missing)}")
+        used = uses[rec.role]
+        if ds.kind == "perspective" and rec.role == "calibration" and "chessboard corners" in tword:
+            used = _USES_CHESSBOARD
         rows.append({"path": rec.name, "role": rec.role, "target": tword,
-                     "size": None if wh is None else f"{wh[0]}x{wh[1]}", "used_by": uses[rec.role],
+                     "size": None if wh is None else f"{wh[0]}x{wh[1]}", "used_by": used,
                      "problems": probs})
         problems.extend(f"{rec.name}: {p}" for p in probs)
     if ds.kind == "perspective":
