@@ -31,8 +31,10 @@ def test_telecentric_jacobians_print_as_a_table(monkeypatch, capsys, tmp_path):
     from microcal.cli import main
 
     class _S:
-        report = {"jacobians": {"J1": np.arange(6.0).reshape(2, 3).tolist(), "J2": np.ones((2, 3)).tolist()},
-                  "active_motion": {"J1": np.zeros((2, 3)).tolist()}}
+        jacobians = {"J1": np.arange(6.0).reshape(2, 3), "J2": np.ones((2, 3))}
+        active_jacobians = {"J1": np.zeros((2, 3))}
+        report = {"jacobians": {k: v.tolist() for k, v in jacobians.items()},
+                  "active_motion": {"1": {"J": np.zeros((2, 3)).tolist()}}}
 
     monkeypatch.setattr(ct, "_cal", lambda dataset, steps, con: _S())
     assert main(["telecentric", "jacobians", str(tmp_path)]) == 0
@@ -52,3 +54,37 @@ def test_report_truth_table_uses_words():
     words = [_words(k) for k in keys]
     assert all("_" not in w.replace("e_l", "").replace("e_psi", "") and ("camera" in w or "aperture" in w or "(" in w) for w in words), words
     assert len(set(words)) == len(words)
+
+
+def test_telecentric_measure_reuses_the_datasets_system_json(monkeypatch, capsys, tmp_path):
+    import json
+
+    import microcal.calibrate.telecentric as calt
+    import microcal.cli_telecentric as ct
+    import microcal.pipeline.telecentric as pt
+    from microcal.cli import main
+    from microcal.io import write_image
+
+    write_image(tmp_path / "m.png", np.zeros((8, 8), np.uint8))
+    (tmp_path / "dataset.json").write_text(json.dumps({"kind": "telecentric", "images": [
+        {"path": "m.png", "role": "measure", "camera_id": 1}]}))
+    (tmp_path / "system.json").write_text("{}")
+
+    def no_calibration(*a, **k):
+        raise AssertionError("calibrated although DATASET/system.json is there")
+
+    monkeypatch.setattr(ct, "_cal", no_calibration)
+    monkeypatch.setattr(calt.TelecentricSystem, "from_dict", classmethod(lambda cls, d: "the saved system"))
+    seen = {}
+
+    def fake_measure(ds, system, **kw):
+        seen["system"] = system
+        return {"reference": "commanded manipulator moves", "vectors": [
+            {"measured_um": [1.0, 2.0, 3.0], "true_um": None, "e_l_um": 0.5, "e_psi_deg": 0.01}]}
+
+    monkeypatch.setattr(pt, "measure_table", fake_measure)
+    monkeypatch.setattr(pt, "load_truth", lambda ds: None)
+    assert main(["telecentric", "measure", str(tmp_path)]) == 0
+    cap = capsys.readouterr()
+    assert seen["system"] == "the saved system" and f"using {tmp_path / 'system.json'}" in cap.err
+    assert "measured in camera 1's frame" in " ".join(cap.out.split()) and "[1, 2, 3]" in cap.out

@@ -24,7 +24,7 @@ def register(app: typer.Typer) -> None:
         method: str = typer.Option("ellipse", "--method", help="Centre estimator: ellipse | centroid."),
         as_json: bool = typer.Option(False, "--json", help="Print one JSON object on stdout."),
     ) -> None:
-        """Find the markers of a dot field in each image.
+        """Find the markers of a dot field (or a chessboard's corners) in each image.
 
         Example: microcal detect data/sim --target stepped-field --out markers.json --overlay overlays/
         """

@@ -44,8 +44,8 @@ def _emit(obj, json_out: bool, title: str, rows=None):
     con = Console()
     if rows:
         tab = Table(title=title)
-        for h in rows[0]:
-            tab.add_column(str(h), overflow="fold")
+        for h in rows[0]:  # numbers and names are never cut
+            tab.add_column(str(h), no_wrap=True)
         for r in rows[1:]:
             tab.add_row(*[f"{v:.6g}" if isinstance(v, float) else str(v) for v in r])
         con.print(tab)
@@ -125,10 +125,11 @@ def jacobians_cmd(dataset: Path = typer.Argument(...), json_out: bool = _JSON):
     Example: microcal telecentric jacobians data/tele --json
     """
     con = _console()
-    s = _cal(dataset, ["rotation", "active"], con)
+    s = _saved_system(dataset, con) or _cal(dataset, ["rotation", "active"], con)
     out = {"jacobians": s.report.get("jacobians"), "active_jacobians": s.report.get("active_motion")}
     rows = [["matrix", "image axis", "d/dx px/um", "d/dy px/um", "d/dz px/um"]]
-    for label, src in (("ball-calibrated", out["jacobians"]), ("active-motion", out["active_jacobians"])):
+    ball = {k: v for k, v in (getattr(s, "jacobians", None) or out["jacobians"] or {}).items()}
+    for label, src in (("ball-calibrated", ball), ("active-motion", getattr(s, "active_jacobians", None) or {})):
         for name, J in sorted((src or {}).items()):
             J = _as_matrix(J)
             if J is None:
@@ -136,6 +137,18 @@ def jacobians_cmd(dataset: Path = typer.Argument(...), json_out: bool = _JSON):
             for i, row in enumerate(J):
                 rows.append([f"{name} ({label})", "u" if i % 2 == 0 else "v", *[float(v) for v in row]])
     _emit(out, json_out, "Image Jacobians: image px per um of object motion in camera 1's frame", rows if len(rows) > 1 else None)
+
+
+def _saved_system(dataset, con):
+    """The system of ``DATASET/system.json`` (said on the console), or None."""
+    p = Path(dataset) / "system.json"
+    if not p.is_file():
+        return None
+    from .calibrate.telecentric import TelecentricSystem
+    from .io import read_json
+
+    con.print(f"using {p} (from 'telecentric calibrate'; remove it to calibrate again)", highlight=False)
+    return TelecentricSystem.from_dict(read_json(p))
 
 
 def _as_matrix(J):
@@ -180,19 +193,18 @@ def measure_cmd(
         obj = {"vectors": [{k: v[k] for k in keys} for v in m["vectors"]], "details": m}
         typer.echo(json.dumps(obj))
         return
-    rows = [["measured um (x, y, z)", "true um (x, y, z)", "e_l um", "e_psi deg", "active-motion e_l um", "active-motion e_psi deg"]]
-    for v in m["vectors"]:
-        rows.append(
-            [
-                "[" + ", ".join(f"{x:.1f}" for x in v["measured_um"]) + "]",
-                "-" if v["true_um"] is None else "[" + ", ".join(f"{x:.1f}" for x in v["true_um"]) + "]",
-                v["e_l_um"],
-                "-" if v["e_psi_deg"] is None else v["e_psi_deg"],
-                v.get("baseline_e_l_um", "-"),
-                "-" if v.get("baseline_e_psi_deg") is None else v["baseline_e_psi_deg"],
-            ]
-        )
-    _emit(m, False, f"3D relative vectors, um: measured in camera 1's frame, true in the manipulator's (compare lengths e_l and angles e_psi against the {m['reference']}, Q Eqs. 33-34)", rows)
+    rows = [["i", "measured um", "true um", "e_l um", "e_psi deg"]]
+    base = [["i", "e_l um", "e_psi deg"]]
+    g = lambda v: "-" if v is None or v == "-" else f"{v:.3g}"  # noqa: E731
+    vec = lambda v: "-" if v is None else "[" + ", ".join(f"{x:.0f}" for x in v) + "]"  # noqa: E731
+    for k, v in enumerate(m["vectors"], 1):
+        rows.append([str(k), vec(v["measured_um"]), vec(v["true_um"]), g(v["e_l_um"]), g(v["e_psi_deg"])])
+        if "baseline_e_l_um" in v:
+            base.append([str(k), g(v["baseline_e_l_um"]), g(v.get("baseline_e_psi_deg"))])
+    _emit(m, False, "3D relative vectors (x, y, z) in um: measured in camera 1's frame, true in the "
+                    f"manipulator's; e_l, e_psi against the {m['reference']} (Q Eqs. 33-34)", rows)
+    if len(base) > 1:
+        _emit(None, False, "the same vectors measured with the active-motion Jacobians (Q Sec. IV.E)", base)
 
 
 @tele_app.command("autofocus")
