@@ -88,21 +88,6 @@ def test_convert_refuses_overwrite_and_bad_input(tmp_path, capsys):
     assert format_of(tmp_path / "a.json") == "microcal"
 
 
-def test_calibrated_model_exports(real_data, tmp_path, capsys):
-    """A real calibration (the BoofCV hexagonal views) to mrcal, ROS and back."""
-    d = tmp_path / "hex"
-    shutil.copytree(real_data / "boofcv-circle-hexagonal", d)
-    assert main(["init", str(d)]) == 0
-    assert main(["calibrate", str(d), "--method", "mc", "--out", str(d / "camera.json")]) == 0
-    assert main(["convert", str(d / "camera.json"), str(d / "camera.cameramodel"), "--json"]) == 0
-    out = json.loads(capsys.readouterr().out)
-    assert out["conversion_residual_px"] == 0.0 and out["to"] == "mrcal"
-    cam = read_model(d / "camera.json")
-    back = read_model(d / "camera.cameramodel")
-    X = _points(cam)
-    assert np.abs(back.project(X) - cam.project(X)).max() < 1e-9
-
-
 _MRCAL_SCRIPT = textwrap.dedent("""
     import json, sys
     import numpy as np

@@ -60,6 +60,14 @@ def test_your_own_data_walk(real_data, tmp_path, monkeypatch, capsys):
     K = fs.getNode("camera_matrix").mat()
     fs.release()
     assert f"fx {K[0, 0]:.3f}" in printed and f"cy {K[1, 2]:.3f}" in printed
+    # the mrcal file projects as the calibrated camera does
+    from microcal.export import read_model
+
+    cam, back = read_model("hex/camera.json"), read_model("hex/camera.cameramodel")
+    rng = np.random.default_rng(0)
+    o, dirs = cam.backproject(rng.uniform([10, 10], [630, 470], (40, 2)))
+    X = o + dirs * rng.uniform(20, 60, (40, 1))
+    assert np.abs(back.project(X) - cam.project(X)).max() < 1e-9
 
 
 def _table(sec: str) -> dict:
