@@ -296,11 +296,11 @@ def calibrate_dataset(dataset_dir, method: str = "mcco", lens: str | None = None
     out["correspondences"] = corr.get("source", "detect") if corr else source
     out["n_observations"] = int(sum(len(v["points"]) for v in views))
     out["warnings"] = _warnings(method, views if method != "sc2d" else ev)
-    out["images_not_used"] = _not_used(corr, ds, method)
+    out["images_not_used"] = _not_used(corr, ds)
     return out
 
 
-def _not_used(corr, ds, method: str) -> list[dict]:  # noqa: ARG001
+def _not_used(corr, ds) -> list[dict]:
     """``[{"path", "reason"}]``: the images detection or correspondence failed
     on or skipped (other than the chessboard views method zhang reads)."""
     if not corr:
@@ -345,11 +345,11 @@ def evaluate_dataset(dataset_dir, camera_json, *, source: str = "detect",
 
     cal = load_camera(camera_json)
     ds = load_dataset(dataset_dir)
-    corr = correspondences if correspondences is not None else correspondences_of(dataset_dir, source=source)
     recs = ds.by_role("evaluation")
     if not recs:
         raise InputError(f"{ds.root / 'dataset.json'}: the dataset has no evaluation images (role "
                          "'evaluation', e.g. a glass field); add some to evaluate a calibration")
+    corr = correspondences if correspondences is not None else correspondences_of(dataset_dir, source=source)
     ev = evaluation_views(dataset_dir, corr, source=source)
     target = ds.target_of(recs[0])
     dia = getattr(target, "diameter", None)
