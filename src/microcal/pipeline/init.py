@@ -196,10 +196,9 @@ def resolve_target(spec, folder, cwd=None) -> str:
             load_target(c)
             c = c.resolve()
             try:
-                return c.relative_to(root).as_posix()
-            except ValueError:
-                return os.path.relpath(c, root) if os.path.splitdrive(str(c))[0] == os.path.splitdrive(str(root))[0] \
-                    else str(c)
+                return Path(os.path.relpath(c, root)).as_posix()
+            except ValueError:  # another drive (Windows): keep it absolute
+                return str(c)
     raise InputError(f"--target {s!r}: no such built-in target or file; use {builtin_hint()}")
 
 
