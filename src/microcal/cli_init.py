@@ -56,6 +56,7 @@ def register(app: typer.Typer) -> None:
             None, "--stage-csv", help="CSV with columns path,x_mm,y_mm and/or path,focus_um"),
         check: bool = typer.Option(False, "--check", help="validate FOLDER/dataset.json and list what each "
                                                           "command does with each image"),
+        overwrite: bool = typer.Option(False, "--overwrite", help="replace an existing dataset.json"),
         json_out: bool = typer.Option(False, "--json", help="print one JSON object on stdout"),
     ) -> None:
         """Start a dataset: write a commented dataset.json for a folder of images.
@@ -83,7 +84,7 @@ def register(app: typer.Typer) -> None:
             if not json_out:
                 con.print(f"{folder / 'dataset.json'}: ok", highlight=False)
             return
-        path, man = init_dataset(folder, kind, target=target, role=role, stage_csv=stage_csv)
+        path, man = init_dataset(folder, kind, target=target, role=role, stage_csv=stage_csv, overwrite=overwrite)
         if json_out:
             typer.echo(json.dumps(to_jsonable(man)))
             return

@@ -40,6 +40,8 @@ def test_init_writes_manifest_with_sizes_and_folder_target(hex_folder, capsys):
     # nothing a user has is overwritten
     assert main(["init", str(hex_folder)]) == 2
     assert "exists already" in capsys.readouterr().err
+    assert main(["init", str(hex_folder), "--role", "other", "--overwrite"]) == 0
+    assert {im["role"] for im in json.loads((hex_folder / "dataset.json").read_text())["images"]} == {"other"}
 
 
 def test_init_check_lists_every_image_and_its_commands(hex_folder, capsys):

@@ -316,8 +316,8 @@ def init_dataset(folder, kind: str = "perspective", *, target=None, role=None, s
 
     path = Path(folder) / "dataset.json"
     if path.exists() and not overwrite:
-        raise InputError(f"{path}: exists already; check it with 'microcal init --check {folder}' "
-                         "(nothing was overwritten)")
+        raise InputError(f"{path}: exists already; check it with 'microcal init --check {folder}', or "
+                         "replace it with --overwrite (nothing was overwritten)")
     man = build_manifest(folder, kind, target=target, role=role, stage_csv=stage_csv, cwd=cwd)
     write_json(path, man, overwrite=overwrite)
     return path, man
