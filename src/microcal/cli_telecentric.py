@@ -44,8 +44,8 @@ def _emit(obj, json_out: bool, title: str, rows=None):
     con = Console()
     if rows:
         tab = Table(title=title)
-        for h in rows[0]:
-            tab.add_column(str(h))
+        for h in rows[0]:  # numbers and names are never cut
+            tab.add_column(str(h), no_wrap=True)
         for r in rows[1:]:
             tab.add_row(*[f"{v:.6g}" if isinstance(v, float) else str(v) for v in r])
         con.print(tab)
@@ -125,15 +125,47 @@ def jacobians_cmd(dataset: Path = typer.Argument(...), json_out: bool = _JSON):
     Example: microcal telecentric jacobians data/tele --json
     """
     con = _console()
-    s = _cal(dataset, ["rotation", "active"], con)
+    s = _saved_system(dataset, con) or _cal(dataset, ["rotation", "active"], con)
     out = {"jacobians": s.report.get("jacobians"), "active_jacobians": s.report.get("active_motion")}
-    _emit(out, json_out, "Image Jacobians (px/um)")
+    rows = [["matrix", "image axis", "d/dx px/um", "d/dy px/um", "d/dz px/um"]]
+    ball = {k: v for k, v in (getattr(s, "jacobians", None) or out["jacobians"] or {}).items()}
+    for label, src in (("ball-calibrated", ball), ("active-motion", getattr(s, "active_jacobians", None) or {})):
+        for name, J in sorted((src or {}).items()):
+            J = _as_matrix(J)
+            if J is None:
+                continue
+            for i, row in enumerate(J):
+                rows.append([f"{name} ({label})", "u" if i % 2 == 0 else "v", *[float(v) for v in row]])
+    _emit(out, json_out, "Image Jacobians: image px per um of object motion in camera 1's frame", rows if len(rows) > 1 else None)
+
+
+def _saved_system(dataset, con):
+    """The system of ``DATASET/system.json`` (said on the console), or None."""
+    p = Path(dataset) / "system.json"
+    if not p.is_file():
+        return None
+    from .calibrate.telecentric import TelecentricSystem
+    from .io import read_json
+
+    con.print(f"using {p} (from 'telecentric calibrate'; remove it to calibrate again)", highlight=False)
+    return TelecentricSystem.from_dict(read_json(p))
+
+
+def _as_matrix(J):
+    """A Jacobian as a 2-D array (rows u, v per camera), or None if it is not one."""
+    import numpy as np
+
+    try:
+        a = np.asarray(J, float)
+    except (TypeError, ValueError):
+        return None
+    return a if a.ndim == 2 and a.shape[1] == 3 else None
 
 
 @tele_app.command("measure")
 def measure_cmd(
     dataset: Path = typer.Argument(...),
-    system: Path = typer.Option(None, "--system", help="system.json from 'telecentric calibrate' (default: calibrate now)."),
+    system: Path = typer.Option(None, "--system", help="system.json from 'telecentric calibrate' (default: DATASET/system.json if there, else calibrate now)."),
     move_set: str = typer.Option("table1", "--move-set", help="Which manipulator moves to measure."),
     json_out: bool = _JSON,
 ):
@@ -147,6 +179,13 @@ def measure_cmd(
 
     con = _console()
     ds = load_dataset(dataset)
+    if system is None and (ds.root / "system.json").is_file():
+        system = ds.root / "system.json"
+        con.print(f"using {system} (from 'telecentric calibrate'; --system FILE for another)", highlight=False)
+    elif system is None:
+        con.print(f"no --system and no system.json in {ds.root}: calibrating from the images first "
+                  "(minutes; 'microcal telecentric calibrate DATASET --out DATASET/system.json' saves it)",
+                  highlight=False)
     sysm = TelecentricSystem.from_dict(read_json(system)) if system else _cal(ds, None, con)
     m = measure_table(ds, sysm, move_set=move_set, truth=load_truth(ds), progress=_progress(con))
     if json_out:
@@ -154,19 +193,18 @@ def measure_cmd(
         obj = {"vectors": [{k: v[k] for k in keys} for v in m["vectors"]], "details": m}
         typer.echo(json.dumps(obj))
         return
-    rows = [["measured um", "true um", "e_l um", "e_psi deg", "baseline e_l um", "baseline e_psi deg"]]
-    for v in m["vectors"]:
-        rows.append(
-            [
-                "[" + ", ".join(f"{x:.1f}" for x in v["measured_um"]) + "]",
-                "-" if v["true_um"] is None else "[" + ", ".join(f"{x:.1f}" for x in v["true_um"]) + "]",
-                v["e_l_um"],
-                "-" if v["e_psi_deg"] is None else v["e_psi_deg"],
-                v.get("baseline_e_l_um", "-"),
-                "-" if v.get("baseline_e_psi_deg") is None else v["baseline_e_psi_deg"],
-            ]
-        )
-    _emit(m, False, f"3D vectors ({m['reference']})", rows)
+    rows = [["i", "measured um", "true um", "e_l um", "e_psi deg"]]
+    base = [["i", "e_l um", "e_psi deg"]]
+    g = lambda v: "-" if v is None or v == "-" else f"{v:.3g}"  # noqa: E731
+    vec = lambda v: "-" if v is None else "[" + ", ".join(f"{x:.0f}" for x in v) + "]"  # noqa: E731
+    for k, v in enumerate(m["vectors"], 1):
+        rows.append([str(k), vec(v["measured_um"]), vec(v["true_um"]), g(v["e_l_um"]), g(v["e_psi_deg"])])
+        if "baseline_e_l_um" in v:
+            base.append([str(k), g(v["baseline_e_l_um"]), g(v.get("baseline_e_psi_deg"))])
+    _emit(m, False, "3D relative vectors (x, y, z) in um: measured in camera 1's frame, true in the "
+                    f"manipulator's; e_l, e_psi against the {m['reference']} (Q Eqs. 33-34)", rows)
+    if len(base) > 1:
+        _emit(None, False, "the same vectors measured with the active-motion Jacobians (Q Sec. IV.E)", base)
 
 
 @tele_app.command("autofocus")

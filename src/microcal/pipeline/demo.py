@@ -87,7 +87,11 @@ class _Runner:
             from rich.progress import BarColumn, MofNCompleteColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
 
             self.console = console or Console(stderr=True)
-            self.progress = Progress(SpinnerColumn(), TextColumn("[bold]{task.description}"), BarColumn(),
+            from rich.table import Column
+
+            # step names fold onto a second line instead of being cut at 80 columns
+            self.progress = Progress(SpinnerColumn(), TextColumn("[bold]{task.description}",
+                                                                 table_column=Column(overflow="fold")), BarColumn(),
                                      MofNCompleteColumn(), TimeElapsedColumn(), console=self.console,
                                      transient=False)
             self.progress.start()
@@ -199,14 +203,14 @@ class _Branch:
             if prog is None:
                 continue
             if kind == "start":
-                task = prog.add_task(f"[cyan]telecentric[/cyan] {msg[1]}", total=None)
+                task = prog.add_task(msg[1], total=None)  # the step names say "telecentric" themselves
             elif kind == "sub" and task is not None:
-                prog.update(task, description=f"[cyan]telecentric[/cyan] {msg[1]}")
+                prog.update(task, description=f"telecentric: {msg[1]}")
             elif kind == "end" and task is not None:
                 rec = msg[1]
                 mark = {"ran": "[green]done[/green]", "skipped": "[yellow]skipped[/yellow]",
                         "failed": "[red]failed[/red]"}[rec["status"]]
-                prog.update(task, description=f"[cyan]telecentric[/cyan] {rec['name']}: {mark} ({rec['time_s']:.1f} s)",
+                prog.update(task, description=f"{rec['name']}: {mark} ({rec['time_s']:.1f} s)",
                             total=1, completed=1)
                 prog.advance(self.run.overall)
                 task = None
@@ -382,11 +386,14 @@ def print_tables(results: dict, console=None) -> None:
     rows = h_table_rows(p.get("methods") or [])
     if rows:
         tab = Table(title=f"Perspective, preset {p.get('preset')} (like H Tables 2-3): errors per method",
-                    caption="recon: 3D reconstruction error of the glass field (H Sec. 2.6); the last column is "
-                            "the paper's value for reference")
+                    caption="recon: 3D reconstruction error (RMS) of the glass field (H Sec. 2.6); the last column "
+                            "is the paper's value, from its real bench: H's Zhang (221 um) used a real chessboard, "
+                            "the simulated one is perfect; H's SC (203 um) is 14.5 x its MC, ours about 1.3 x "
+                            "(docs/calibration.md)")
         for c in ("method", "lens model", "repro cal (px)", "repro eval (px)", "recon (um)", "recon xy (um)",
                   "recon z (um)", "time (s)", "H Table 2, 10 mm (um)"):
-            tab.add_column(c, justify="left" if c in ("method", "lens model") else "right")
+            tab.add_column(c, justify="left" if c in ("method", "lens model") else "right",
+                           no_wrap=c in ("method", "lens model"))
         for r in rows:
             ref = H_TABLE2_10MM_UM.get(r["method"].lower())
             ref = "-" if ref is None else f"{ref:g}"

@@ -14,7 +14,8 @@ from typing import Any
 
 import numpy as np
 
-from microcal.calibrate.methods import calibrate, detect_chessboard, zhang_on_field
+from microcal.calibrate.methods import METHODS, calibrate, detect_chessboard, zhang_on_field
+from microcal.camera.params import lens_spec
 from microcal.camera.rig import CalibrationResult
 from microcal.errors import CalibrationError, InputError
 from microcal.io import read_image, read_json
@@ -24,7 +25,11 @@ from microcal.pipeline.dataset import OpenDataset, open_dataset
 from microcal.targets import ChessboardTarget
 
 __all__ = ["correspondences_of", "calibration_views", "evaluation_views",
-           "calibrate_dataset", "evaluate_dataset", "load_camera"]
+           "calibrate_dataset", "evaluate_dataset", "load_camera", "check_options", "ZHANG_LENSES",
+           "judge_prediction"]
+
+#: Lens models cv2.calibrateCamera fits (method ``zhang``).
+ZHANG_LENSES = ("none", "k1", "k1-k2", "k1-k3", "opencv")
 
 #: (dataset root, source, manifest mtime) -> [(roles or None, correspondences)]
 _CACHE: dict = {}
@@ -145,6 +150,43 @@ def _zhang_views(job: OpenDataset, roles=("zhang",)):
     return views
 
 
+def check_options(method: str, lens: str | None, *, use_stage: bool = False, conic: bool = False) -> str:
+    """The lens model to use, or an InputError for an option the method
+    would silently ignore.
+
+    ``lens=None`` is the method's default (``none`` for ``dlt``, ``k1-k2``
+    otherwise).
+    """
+    if method not in METHODS:
+        raise InputError(f"--method: unknown method {method!r}; expected one of {', '.join(METHODS)}")
+    if lens is None:
+        lens = "none" if method == "dlt" else "k1-k2"
+    lens_spec(lens)
+    if method == "dlt" and lens != "none":
+        raise InputError(f"--lens {lens}: method dlt is a linear DLT per image and fits no lens model; "
+                         "use --lens none, or --method sc / mc for a lens")
+    if method == "zhang" and lens not in ZHANG_LENSES:
+        raise InputError(f"--lens {lens}: method zhang (cv2.calibrateCamera) fits only "
+                         f"{', '.join(ZHANG_LENSES)}")
+    if use_stage and method in ("dlt", "zhang"):
+        raise InputError(f"--use-stage: method {method} does not use the stage positions; "
+                         "use it with sc, mc, mcco or mcco-joint")
+    if conic and method in ("dlt", "zhang"):
+        raise InputError(f"--conic: method {method} has no circle model (it fits point centres); "
+                         "use it with sc, mc, mcco or mcco-joint")
+    return lens
+
+
+def _warnings(method: str, views) -> list[str]:
+    """What the user should know about a run that goes ahead."""
+    out = []
+    if method in ("mc", "mcco", "mcco-joint") and len(views) == 1:
+        out.append(f"method {method} on 1 calibration view: the multi-image solution is not determined "
+                   "better than sc by one view (the principal distance and the field correction "
+                   "are poorly fixed); use several stage positions")
+    return out
+
+
 def _image_size(job: OpenDataset, records) -> tuple[int, int]:
     """``(width, height)`` from the manifest, else from the first image the
     method uses (never a guess: the principal point's start, and sc2d's fixed
@@ -157,19 +199,18 @@ def _image_size(job: OpenDataset, records) -> tuple[int, int]:
     return (int(w), int(h))
 
 
-def _zhang_lens(lens: str) -> str:
-    return lens if lens in ("none", "k1", "k1-k2", "k1-k3", "opencv") else "k1-k2"
-
-
 def _calibrate_chessboard_dataset(job: OpenDataset, method, lens, **opts) -> dict:
     """A dataset of chessboard views only (an ordinary planar target):
     ``zhang`` is cv2.calibrateCamera on them, every other method is our
     solver on the same corners, started from homographies."""
     roles = ("calibration", "zhang")
     views = _zhang_views(job, roles=roles)
+    found = {v.path for v in views}
+    missing = [{"path": r.name, "reason": "no chessboard found (cv2.findChessboardCorners)"}
+               for r in _chessboard_records(job, roles) if r.name not in found]
     image_size = _image_size(job, _chessboard_records(job, roles))
     if method == "zhang":
-        res = calibrate(views, "zhang", _zhang_lens(lens), image_size, **opts)
+        res = calibrate(views, "zhang", lens, image_size, **opts)
     elif method in ("mc", "sc", "dlt"):
         res = calibrate(views, method, lens, image_size, **opts)
     else:
@@ -179,6 +220,8 @@ def _calibrate_chessboard_dataset(job: OpenDataset, method, lens, **opts) -> dic
     out["dataset"] = str(job.root)
     out["correspondences"] = "chessboard corners (cv2.findChessboardCorners + cornerSubPix)"
     out["n_observations"] = int(sum(len(v.ids) if hasattr(v, "ids") else len(v["points"]) for v in views))
+    out["warnings"] = _warnings(method, views)
+    out["images_not_used"] = missing
     return out
 
 
@@ -186,7 +229,7 @@ def _calibrate_chessboard_dataset(job: OpenDataset, method, lens, **opts) -> dic
 _ROLES_OF_METHOD = {"sc2d": ("evaluation",)}
 
 
-def calibrate_dataset(dataset_dir, method: str = "mcco", lens: str = "k1-k2", *,
+def calibrate_dataset(dataset_dir, method: str = "mcco", lens: str | None = None, *,
                       use_stage: bool = False, conic: bool = False, source: str = "detect",
                       correspondences: dict | None = None, **opts: Any) -> dict:
     """Calibrate the camera of a perspective dataset.
@@ -219,9 +262,10 @@ def calibrate_dataset(dataset_dir, method: str = "mcco", lens: str = "k1-k2", *,
     Returns
     -------
     dict
-        Camera model JSON (docs/api.md) with per-image poses, residuals,
+        Camera model JSON (docs/calibration.md) with per-image poses, residuals,
         standard deviations and the covariance.
     """
+    lens = check_options(method, lens, use_stage=use_stage, conic=conic)
     job = open_dataset(dataset_dir)
     cal_recs = job.by_role("calibration")
     if (cal_recs and _chessboard_records(job, ("calibration",))) or \
@@ -234,7 +278,7 @@ def calibrate_dataset(dataset_dir, method: str = "mcco", lens: str = "k1-k2", *,
     image_size = _image_size(job, job.by_role(role))
     if method == "zhang":
         zv = _zhang_views(job)
-        zres = calibrate(zv, "zhang", _zhang_lens(lens), image_size, **opts)
+        zres = calibrate(zv, "zhang", lens, image_size, **opts)
         out = zhang_on_field(zres, views).to_dict()
     elif method == "sc2d":
         res = calibrate(views, "sc2d", lens, image_size, use_stage=True, **opts)
@@ -247,6 +291,20 @@ def calibrate_dataset(dataset_dir, method: str = "mcco", lens: str = "k1-k2", *,
     out["dataset"] = str(Path(dataset_dir))
     out["correspondences"] = corr.get("source", "detect") if corr else source
     out["n_observations"] = int(sum(len(v["points"]) for v in views))
+    out["warnings"] = _warnings(method, views)
+    out["images_not_used"] = _not_used(corr, job)
+    return out
+
+
+def _not_used(corr, ds) -> list[dict]:
+    """``[{"path", "reason"}]``: the images detection or correspondence failed
+    on or skipped (other than the chessboard views method zhang reads)."""
+    if not corr:
+        return []
+    zhang = {r.name for r in ds.by_role("zhang")}
+    out = [{"path": f["path"], "reason": f["error"]} for f in corr.get("failed", [])]
+    out += [{"path": f["path"], "reason": f["reason"]} for f in corr.get("skipped", [])
+            if f["path"] not in zhang]
     return out
 
 
@@ -280,10 +338,13 @@ def evaluate_dataset(dataset_dir, camera_json, *, source: str = "detect",
     """
     cal = load_camera(camera_json)
     ds = open_dataset(dataset_dir)
+    recs = ds.by_role("evaluation")
+    if not recs:
+        raise InputError(f"{ds.root / 'dataset.json'}: the dataset has no evaluation images (role "
+                         "'evaluation', e.g. a glass field); add some to evaluate a calibration")
     corr = correspondences if correspondences is not None else correspondences_of(
         ds, source=source, roles=("evaluation",))
     ev = evaluation_views(ds, corr, source=source)
-    recs = ds.by_role("evaluation")
     target = ds.target_of(recs[0])
     dia = getattr(target, "diameter", None)
     if field_sd_um is None:
@@ -296,4 +357,46 @@ def evaluate_dataset(dataset_dir, camera_json, *, source: str = "detect",
     out["method"] = cal.method
     out["lens"] = cal.lens
     out.pop("per_point_um", None)
+    if out.get("predicted_um"):
+        judge_prediction(out["predicted_um"], cal.method)
     return out
+
+
+#: Above this, an image-noise estimate from triangulation residuals is the
+#: model's misfit rather than noise (marker centres are good to ~0.1 px).
+NOISE_PLAUSIBLE_PX = 1.0
+
+
+def judge_prediction(pred: dict, method: str) -> dict:
+    """Name the terms a predicted error has and flag it when it cannot be trusted.
+
+    Adds ``terms`` (of ``calibration``, ``image noise``, ``glass field``),
+    ``reliable`` (bool) and ``unreliable_because`` (list of reasons) to
+    ``pred`` in place, and returns it. Unreliable when the calibration term
+    is missing (a method that keeps no covariance: the prediction holds
+    the evaluation's image noise only), when the principal distance is
+    uncertain by more than 1 % (the linear propagation does not hold there;
+    it may over- or understate), or when the image-noise estimate exceeds
+    :data:`NOISE_PLAUSIBLE_PX` (it then holds the model's misfit).
+    """
+    terms, why = [], []
+    if "calibration_rms_um" in pred:
+        terms.append("calibration")
+    else:
+        why.append(f"no calibration term (method {method} keeps no covariance): it counts image noise "
+                   "and the glass field only")
+    terms.append("image noise")
+    if "field_rms_um" in pred:
+        terms.append("glass field")
+    rel = pred.get("principal_distance_rel_sd")
+    if rel is not None and rel > 0.01:
+        why.append(f"the principal distance is uncertain by {100 * rel:.1f} % (> 1 %), where the linear "
+                   "propagation does not hold")
+    sig = pred.get("sigma_px")
+    if sig is not None and sig > NOISE_PLAUSIBLE_PX:
+        why.append(f"the image-noise term rests on triangulation residuals of {sig:.2f} px "
+                   f"(> {NOISE_PLAUSIBLE_PX:g} px): the model's misfit, not image noise")
+    pred["terms"] = terms
+    pred["reliable"] = not why
+    pred["unreliable_because"] = why
+    return pred
