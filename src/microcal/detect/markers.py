@@ -56,6 +56,8 @@ class MarkerSet:
     uv_ellipse, uv_centroid : (N, 2) both estimators (NaN where one failed)
     fit_rms_px : (N,) rms residual of the ellipse fit
     extra : dict  anything else (polarity, scale of the field, ...)
+    rule : (N,) str or None  which rule identified each marker (``"H Eq. 8"``,
+        ``"target geometry"``, ``"H Eqs. 9-14"``, ``"grid consistency"``, ...)
     """
 
     path: str | None
@@ -75,6 +77,7 @@ class MarkerSet:
     uv_centroid: np.ndarray | None = None
     fit_rms_px: np.ndarray | None = None
     extra: dict = field(default_factory=dict)
+    rule: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.uv.shape[0])
@@ -94,7 +97,7 @@ class MarkerSet:
             angle_deg=t(self.angle_deg), size_class=t(self.size_class), scale=self.scale, method=self.method,
             timings_s=dict(self.timings_s), field_direction=self.field_direction, up_direction=self.up_direction,
             image_size=self.image_size, uv_ellipse=t(self.uv_ellipse), uv_centroid=t(self.uv_centroid),
-            fit_rms_px=t(self.fit_rms_px), extra=dict(self.extra),
+            fit_rms_px=t(self.fit_rms_px), extra=dict(self.extra), rule=t(self.rule),
         )
 
     def to_dict(self) -> dict:
@@ -114,6 +117,8 @@ class MarkerSet:
                 m["u_centroid"], m["v_centroid"] = _f(self.uv_centroid[i, 0]), _f(self.uv_centroid[i, 1])
             if self.fit_rms_px is not None:
                 m["fit_rms_px"] = _f(self.fit_rms_px[i])
+            if self.rule is not None and self.rule[i]:
+                m["rule"] = str(self.rule[i])
             markers.append(m)
         return {
             "path": self.path, "scale": int(self.scale), "method": self.method, "centre": self.centre_note,
@@ -145,6 +150,7 @@ class MarkerSet:
             uv_centroid=np.stack([col("u_centroid"), col("v_centroid")], axis=1) if has_c else None,
             fit_rms_px=col("fit_rms_px") if n and "fit_rms_px" in ms[0] else None,
             extra=dict(d.get("extra", {})),
+            rule=np.array([m.get("rule", "") for m in ms], dtype="<U16") if n and "rule" in ms[0] else None,
         )
 
 
@@ -793,6 +799,26 @@ class _Fail(Exception):
     pass
 
 
+#: which rule found each marker on H's fields (the markers JSON's "rule" key)
+_H_RULES = {"square": "H Eq. 8", "triangle": "H Fig. 3e", "cross": "H layout", "dot": "H Eqs. 9-14"}
+_H_RULES_GLASS = {"dot": "H Eqs. 9-14"}
+_LAYOUT_CACHE: dict = {}
+
+
+def _cached_layout(target):
+    """:func:`microcal.targets.layout.check_target` of a target, cached by identity."""
+    from microcal.targets.layout import check_target
+
+    key = id(target)
+    hit = _LAYOUT_CACHE.get(key)
+    if hit is None or hit[0] is not target:
+        if len(_LAYOUT_CACHE) > 32:
+            _LAYOUT_CACHE.clear()
+        hit = (target, check_target(target))
+        _LAYOUT_CACHE[key] = hit
+    return hit[1]
+
+
 def detect_markers(image, target="stepped-field", path: str | None = None, **options) -> MarkerSet:
     """Detect the markers of a dot field in one image (H Sec. 2.4, Fig. 4).
 
@@ -844,23 +870,27 @@ def detect_markers(image, target="stepped-field", path: str | None = None, **opt
             image, rows=lay.get("rows"), cols=lay.get("cols"), hexagonal=bool(lay.get("hexagonal")),
             polarity=opts["polarity"] or "auto", method=opts["method"], path=path,
         )
-    if gen not in ("stepped-field", "glass-field"):
-        if not hasattr(target, "kind"):
-            raise DetectionError(f"detect_markers: target {getattr(target, 'name', target)!r} is not a dot field")
+    if not hasattr(target, "kind"):
+        raise DetectionError(f"detect_markers: target {getattr(target, 'name', target)!r} is not a dot target "
+                             "(chessboards go to the Zhang baseline's corner detector)")
+    generic = gen not in ("stepped-field", "glass-field")
+    lay = _cached_layout(target) if generic else None
     raw = None if image is None else np.asarray(image)
     img = pp.as_grey_float(raw, name)
     fs = pp.full_scale(raw.dtype) if raw.dtype.kind in "ui" else max(1.0, float(img.max()))
     pp.check_image_quality(img, fs, name)
     polarity = opts["polarity"] or getattr(target, "polarity", "bright")
     bright = pp.to_bright_on_dark(img, polarity)
-    is_glass = gen == "glass-field" or (len(np.unique(target.classes)) > 1 and not np.any(target.kind == "square"))
+    is_glass = not generic and (gen == "glass-field" or (len(np.unique(target.classes)) > 1 and not np.any(target.kind == "square")))
     kinds = np.asarray(target.kind)
     dotsel = kinds == "dot"
     dot_mm = float(np.median(target.diameter[dotsel]))
     opts["_max_marker_ratio"] = 2.5 * float(np.max(target.diameter)) / float(np.min(target.diameter[dotsel]))
     k = int(opts["k_neighbours"])
     opts["_use_rel_v"] = (k <= 8) if opts["use_rel_v"] is None else bool(opts["use_rel_v"])
-    if is_glass:
+    if generic:
+        models = None
+    elif is_glass:
         models = {int(c): _cached_model(target.xyz[target.classes == c], k) for c in np.unique(target.classes)}
     else:
         models = _cached_model(target.xyz[kinds != "cross"], k)  # specials take lattice places
@@ -908,7 +938,12 @@ def detect_markers(image, target="stepped-field", path: str | None = None, **opt
             continue
         full, reg_s, labels, flat_s = _candidates(lv, s, dot_px, opts, bright.shape)
         try:
-            if is_glass:
+            if generic:
+                from .specials import classify_generic
+                shapes = shape_descriptors(labels, reg_s, range(len(reg_s)))
+                res = classify_generic(full, shapes, labels, reg_s, s, target, lay, opts,
+                                       _not_cut(full, shapes, float(np.median(full.area)) if len(full) else 0.0, s))
+            elif is_glass:
                 res = _glass_on_scale(full, reg_s, labels, s, target, opts, models)
             else:
                 res = _stepped_on_scale(full, reg_s, labels, s, target, opts, models)
@@ -965,12 +1000,22 @@ def detect_markers(image, target="stepped-field", path: str | None = None, **opt
         ms.uv[spec] = np.where(np.isfinite(sub.uv_centroid[spec]), sub.uv_centroid[spec], regs.weighted_centroid[spec])
     if "size_class" in res:
         ms.size_class = res["size_class"][sel].astype(int)
+    if "rule" in res:
+        ms.rule = res["rule"][sel]
+    else:
+        names = _H_RULES_GLASS if is_glass else _H_RULES
+        ms.rule = np.array([names.get(str(kk), "") for kk in ms.kind], dtype="<U16")
     ms.field_direction = None if res["line_dir"] is None else np.asarray(res["line_dir"], float)
     ms.up_direction = None if res["up"] is None else np.asarray(res["up"], float)
     ms.extra = {"refine_scale": int(rs), "polarity": polarity, "dot_diameter_px": dot_px, "px_per_mm": res.get("px_per_mm"),
                 "scale_failures": reasons, "target": getattr(target, "name", None)}
     if "class_counts" in res:
         ms.extra["class_counts"] = res["class_counts"]
+    if generic:
+        ms.extra["special_rule"] = lay.special_rule
+        ms.extra["lattice"] = lay.lattice_kind
+        ms.extra["special_scores"] = [{"kind": sp["kind"], "target_id": int(target.ids[sp["row"]]),
+                                       "score": round(float(sp["score"]), 4)} for sp in res.get("specials", [])]
     timings.update({"classify_s": t1 - t_pre, "subpixel_s": t3 - t2,
                     "total_s": time.perf_counter() - t_start})
     ms.timings_s = timings

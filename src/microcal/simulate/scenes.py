@@ -55,6 +55,10 @@ __all__ = [
     "simulate_perspective",
     "chessboard_for",
     "truth_calibration",
+    "SCENES",
+    "scene_camera",
+    "render_scene_image",
+    "simulate_scene",
 ]
 
 #: Bench defaults (see the module docstring for sources).
@@ -114,26 +118,26 @@ def target_shapes(target) -> list:
     """One :class:`~microcal.simulate.render.Shape` per marker of a DotTarget.
 
     Dots: circles of their diameter; the square: its side; the triangle:
-    base and height from ``layout["triangle"]`` (default 1.4 x 1.2 mm), its
-    centroid at the marker position, apex towards +Y; the cross: arm length
-    and width from ``layout["cross"]`` (default 1.3 x 0.35 mm).
+    base and height (:func:`microcal.targets.marker_shape`: ``layout["triangle"]``
+    scaled to the marker's base, else H's 1.4 : 1.2), its centroid at the
+    marker position, apex towards +Y; the cross: arm length and width
+    (``layout["cross"]``, else H's 1.3 : 0.35).
     """
+    from microcal.targets import marker_shape
+
     from .render import Shape
 
-    lay = getattr(target, "layout", {}) or {}
-    tri = lay.get("triangle") or (1.4, 1.2)
-    cro = lay.get("cross") or (1.3, 0.35)
     out = []
-    for k, d in zip(target.kind, target.diameter):
-        k = str(k)
+    for r in range(len(target.kind)):
+        k, d, e = marker_shape(target, r)
         if k == "dot":
-            out.append(Shape("circle", float(d)))
+            out.append(Shape("circle", d))
         elif k == "square":
-            out.append(Shape("square", float(d)))
+            out.append(Shape("square", d))
         elif k == "triangle":
-            out.append(Shape("triangle", float(d), height=float(tri[1])))
+            out.append(Shape("triangle", d, height=e))
         elif k == "cross":
-            out.append(Shape("cross", float(d), width=float(cro[1])))
+            out.append(Shape("cross", d, width=e))
         else:
             raise InputError(f"target {target.name!r}: marker kind {k!r} cannot be rendered")
     return out
@@ -523,3 +527,149 @@ def truth_calibration(dataset_dir):
         "image_size": cam0["image_size"], "K": cam0["K"], "distortion": cam0["distortion"],
         "poses": [{"path": im["path"], "R": im["camera"]["R"], "C": im["camera"]["C"],
                    "stage_xy_mm": im["stage_xy_mm"]} for im in cal]})
+
+
+# ---------------------------------------------------------------------------
+# scenes of any target: a fixed camera, the target moved along its normal
+# ---------------------------------------------------------------------------
+
+#: Scene presets (our choice, each a common real setup; sources in the docs):
+#: a two-level staggered plate seen frontally by a 1024 x 1024 16-bit camera
+#: with a telephoto lens (f = 6400 px, 0.5 m away; the plate moved along its
+#: normal through 7 planes 1 mm apart), the same plate seen by an oblique
+#: camera (35 deg), and H's stepped field seen obliquely (30 deg, 0.42 m).
+SCENES = {
+    "plate-frontal": {"target": "two-level-plate", "tilt_deg": 0.0, "distance_mm": 500.0, "f_px": 6400.0},
+    "plate-oblique": {"target": "two-level-plate", "tilt_deg": 35.0, "distance_mm": 500.0, "f_px": 6400.0},
+    "stepped-oblique": {"target": "stepped-field", "tilt_deg": 30.0, "distance_mm": 420.0, "f_px": 6400.0},
+}
+
+#: the scene camera's sensor and lens (our choice: 5.5 um pixels, f/11, a
+#: telephoto with a little barrel distortion, 16-bit output with a dark,
+#: low-contrast ground as real 12-16 bit cameras under weak light give)
+SCENE_CAMERA = {"image_size": (1024, 1024), "pixel_pitch_um": 5.5, "f_number": 11.0,
+                "k": (-0.08, 0.0), "t": (0.0, 0.0), "principal_offset_px": (6.0, -4.0), "roll_deg": 1.5,
+                "ground_dn": 5.0, "mark_dn": 40.0, "full_well_e": 20000.0, "read_noise_dn16": 24.0}
+
+
+def scene_camera(tilt_deg: float = 0.0, distance_mm: float = 500.0, f_px: float = 6400.0, *, image_size=None):
+    """The scene camera looking at the world origin from ``distance_mm``,
+    tilted by ``tilt_deg`` about world X (its centre at
+    ``(0, -D sin t, D cos t)``), rolled by ``SCENE_CAMERA["roll_deg"]``."""
+    from microcal.camera.distortion import Distortion
+    from microcal.camera.pinhole import PinholeCamera
+    from microcal.geometry import rodrigues
+
+    w, h = SCENE_CAMERA["image_size"] if image_size is None else image_size
+    t = math.radians(tilt_deg)
+    C = np.array([0.0, -distance_mm * math.sin(t), distance_mm * math.cos(t)])
+    z = -C / np.linalg.norm(C)
+    x = np.array([1.0, 0.0, 0.0]) - z[0] * z
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    R = rodrigues(np.array([0.0, 0.0, math.radians(SCENE_CAMERA["roll_deg"])])) @ np.array([x, y, z])
+    off = SCENE_CAMERA["principal_offset_px"]
+    return PinholeCamera(cx=f_px, cy=f_px, hx=(w - 1) / 2 + off[0], hy=(h - 1) / 2 + off[1], s=0.0,
+                         distortion=Distortion(k=SCENE_CAMERA["k"], t=SCENE_CAMERA["t"], convention="opencv"),
+                         R=R, C=C, image_size=(w, h))
+
+
+def _noise16(img_dn8: np.ndarray, rng: np.random.Generator, noise: bool = True) -> np.ndarray:
+    """16-bit sensor: DN of the 0..255 render scale to 0..65535, shot noise from
+    ``SCENE_CAMERA["full_well_e"]`` at saturation, read noise, rounding."""
+    x = np.asarray(img_dn8, dtype=np.float64) * 257.0
+    if noise:
+        gain = SCENE_CAMERA["full_well_e"] / 65535.0
+        sd = np.sqrt(np.maximum(x, 0.0) / gain + SCENE_CAMERA["read_noise_dn16"] ** 2)
+        x = x + sd * rng.standard_normal(x.shape)
+    return np.clip(np.rint(x), 0, 65535).astype(np.uint16)
+
+
+def render_scene_image(camera, target, *, plane_mm: float = 0.0, seed=0, noise: bool = True,
+                       artefacts: bool = False, xyz=None, supersample: int = 4):
+    """One 16-bit image of ``target`` (any dot target) moved by ``plane_mm``
+    along its normal, through ``camera``; returns (image uint16, truth)."""
+    from .optics import get_preset
+
+    target_obj = target
+    optics = get_preset("10mm-5.9").with_options(pixel_pitch_um=SCENE_CAMERA["pixel_pitch_um"],
+                                                 f_number=SCENE_CAMERA["f_number"])
+    rng = _rng(seed)
+    z_mid = float(np.median(target_obj.xyz[:, 2]))
+    img, tr = render_target(camera, target_obj, xyz=xyz, t_world_target=np.array([0.0, 0.0, plane_mm]),
+                            seed=rng, noise=noise, artefacts=artefacts, optics=optics,
+                            focus_z_mm=z_mid, supersample=supersample, return_float=True,
+                            ground_dn=SCENE_CAMERA["ground_dn"], mark_dn=SCENE_CAMERA["mark_dn"])
+    return _noise16(img, rng, noise), tr
+
+
+def simulate_scene(out_dir, scene: str = "plate-frontal", *, target=None, seed: int = 0, n_planes: int = 7,
+                   plane_step_mm: float = 1.0, noise: bool = True, artefacts: bool = True,
+                   field_sd_um: float = 2.0, supersample: int = 4) -> Path:
+    """Write a dataset of one scene preset (:data:`SCENES`): ``n_planes``
+    16-bit images of the target moved along its normal ``plane_step_mm``
+    apart (centred on the start pose), with dataset.json and truth.json.
+
+    Parameters
+    ----------
+    out_dir : path
+    scene : str
+        A key of :data:`SCENES`.
+    target : DotTarget, name or target file, optional
+        Replaces the scene's target (any dot target a target file describes).
+    seed : int
+    n_planes, plane_step_mm : int, float
+    noise, artefacts : bool
+    field_sd_um : float
+        Manufacturing deviations of the plate (N(0, sd) per axis).
+    supersample : int
+
+    Returns
+    -------
+    Path of the written ``dataset.json``.
+    """
+    from microcal.io import write_dataset, write_image, write_json
+    from microcal.targets import DotTarget, load_target
+
+    if scene not in SCENES:
+        raise InputError(f"scene: unknown scene {scene!r}; known: {sorted(SCENES)}")
+    sc = SCENES[scene]
+    spec = sc["target"] if target is None else target
+    tg = load_target(spec)
+    if not isinstance(tg, DotTarget):
+        raise InputError(f"scene {scene!r}: target {getattr(tg, 'name', spec)!r} is not a dot target")
+    if not (1 <= int(n_planes) <= 50):
+        raise InputError(f"n_planes: expected 1..50, got {n_planes}")
+    cam = scene_camera(sc["tilt_deg"], sc["distance_mm"], sc["f_px"])
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    ss = np.random.SeedSequence(int(seed))
+    s_field, s_img = ss.spawn(2)
+    xyz_true = field_with_deviations(tg, field_sd_um, np.random.default_rng(s_field))
+    seeds = s_img.spawn(int(n_planes))
+    target_file = out / "target.json"
+    write_json(target_file, tg.to_dict())
+    images, truth_images = [], []
+    for k in range(int(n_planes)):
+        dz = (k - (int(n_planes) - 1) / 2.0) * float(plane_step_mm)
+        img, tr = render_scene_image(cam, tg, plane_mm=dz, seed=np.random.default_rng(seeds[k]), noise=noise,
+                                     artefacts=artefacts, xyz=xyz_true, supersample=supersample)
+        name = f"plane_{k:02d}.tif"
+        write_image(out / name, img)
+        images.append({"path": name, "role": "calibration"})
+        # the camera in the target's frame: world = target + (0, 0, dz)
+        from microcal.camera.pinhole import PinholeCamera  # noqa: F401  (type of cam)
+        import dataclasses
+
+        cam_t = dataclasses.replace(cam, C=np.asarray(cam.C) - np.array([0.0, 0.0, dz]))
+        truth_images.append({"path": name, "role": "calibration", "plane_mm": dz, "camera": cam_t.to_dict(),
+                             "markers": _marker_list(tr), "artefacts": tr["artefacts"]})
+    manifest = {"kind": "perspective", "target": target_file.name,
+                "camera": {"pixel_pitch_um": SCENE_CAMERA["pixel_pitch_um"], "image_size": list(cam.image_size)},
+                "simulated": True, "scene": scene, "images": images}
+    truth = {"seed": int(seed), "scene": scene, "scene_params": sc, "scene_camera": dict(SCENE_CAMERA),
+             "camera": cam.to_dict(), "field_true": {"ids": tg.ids.tolist(), "xyz": xyz_true.tolist(),
+                                                     "kind": [str(k) for k in tg.kind]},
+             "images": truth_images}
+    write_json(out / "truth.json", truth)
+    return write_dataset(out, manifest)

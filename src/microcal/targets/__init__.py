@@ -12,6 +12,9 @@ or an explicit marker list (what :meth:`DotTarget.to_dict` writes)::
     markers:
       - {id: 1, xyz_mm: [0, 0, 0], diameter_mm: 0.8, kind: dot}
 
+(``lattice`` and ``level`` per marker are optional: the lattice and the
+levels are derived from the coordinates, :mod:`microcal.targets.layout`),
+
 or a BoofCV ``calibration_target.yaml`` (CIRCLE_GRID, CIRCLE_HEXAGONAL).
 A user's measured field (CMM or structured-light scan) loads with
 :func:`load_measured_coordinates` from CSV (``id,X,Y,Z`` in mm) or YAML /
@@ -33,9 +36,13 @@ from .dots import (
     chessboard,
     circle_grid,
     glass_field,
+    hex_plate,
     lattice_id,
+    marker_shape,
     stepped_field,
+    two_level_plate,
 )
+from .layout import TargetLayout, check_target, describe
 
 __all__ = [
     "DotTarget",
@@ -45,6 +52,12 @@ __all__ = [
     "circle_grid",
     "chessboard",
     "lattice_id",
+    "two_level_plate",
+    "hex_plate",
+    "marker_shape",
+    "TargetLayout",
+    "describe",
+    "check_target",
     "BUILTIN",
     "load_target",
     "target_from_dict",
@@ -58,6 +71,8 @@ BUILTIN = {
     "glass-field": glass_field,
     "chessboard": chessboard,
     "chessboard-9x6": lambda: chessboard(9, 6, 1.0),
+    "two-level-plate": two_level_plate,
+    "hex-plate": hex_plate,
     "boofcv-circle-regular": lambda: circle_grid(8, 10, diameter=1.5, spacing=2.5),
     "boofcv-circle-hexagonal": lambda: circle_grid(24, 28, diameter=1.0, spacing=1.2, hexagonal=True),
 }
@@ -67,6 +82,8 @@ _GENERATORS = {
     "glass-field": glass_field,
     "chessboard": chessboard,
     "circle-grid": circle_grid,
+    "two-level-plate": two_level_plate,
+    "hex-plate": hex_plate,
 }
 
 
@@ -110,6 +127,13 @@ def _boofcv(data: dict, where: str):
     raise InputError(f"{where}: BoofCV target type {kind!r} is not supported (CIRCLE_GRID, CIRCLE_HEXAGONAL, CHESSBOARD)")
 
 
+def _checked(t, where):
+    """A dot target with special markers passes :func:`check_target` (else InputError naming ``where``)."""
+    if isinstance(t, DotTarget) and np.any(t.kind != "dot"):
+        check_target(t, where=where)
+    return t
+
+
 def target_from_dict(data: dict, *, where: str = "target"):
     """Build a target from a parsed target file (see the module docstring)."""
     if not isinstance(data, dict):
@@ -117,7 +141,7 @@ def target_from_dict(data: dict, *, where: str = "target"):
     if "boofcv.alg.fiducial.calib.ConfigCalibrationTarget" in data:
         return _boofcv(data, where)
     if "markers" in data:
-        return DotTarget.from_dict(data, where=where)
+        return _checked(DotTarget.from_dict(data, where=where), where)
     if "target" in data:
         gen = data["target"]
         if gen not in _GENERATORS:
@@ -128,9 +152,10 @@ def target_from_dict(data: dict, *, where: str = "target"):
         # YAML lists -> tuples for the generators' tuple parameters
         params = {k: tuple(v) if isinstance(v, list) else v for k, v in params.items()}
         try:
-            return _GENERATORS[gen](**params)
+            t = _GENERATORS[gen](**params)
         except TypeError as exc:
             raise InputError(f"{where}: params: {exc}") from None
+        return _checked(t, where)
     raise InputError(f"{where}: expected key 'target' (a generator with 'params') or 'markers' (an explicit list)")
 
 

@@ -39,6 +39,9 @@ __all__ = [
     "circle_grid",
     "chessboard",
     "lattice_id",
+    "two_level_plate",
+    "hex_plate",
+    "marker_shape",
 ]
 
 
@@ -216,6 +219,8 @@ class DotTarget:
             if k not in KINDS:
                 raise InputError(f"{key}.kind: expected one of {KINDS}, got {k!r}")
             kind.append(k)
+            if "level" in m and not isinstance(m["level"], int):
+                raise InputError(f"{key}.level: expected an integer (0 = lowest Z), got {m['level']!r}")
             lt = m.get("lattice", [n, 0])
             if not (isinstance(lt, (list, tuple)) and len(lt) == 2):
                 raise InputError(f"{key}.lattice: expected two integers, got {lt!r}")
@@ -274,6 +279,167 @@ class ChessboardTarget:
 
     def to_dict(self, **_) -> dict:
         return {"model": "chessboard-target", "version": 1, "target": "chessboard", "params": self.layout}
+
+
+def marker_shape(target, row: int) -> tuple[str, float, float]:
+    """Kind, size and second dimension (mm) of marker ``row``.
+
+    dot: (``"dot"``, diameter, 0); square: side; triangle: base and height
+    (``layout["triangle"]`` = [base, height] when the target gives it, else
+    height = 6/7 of the base, the ratio of H's field); cross: arm length and
+    arm width (``layout["cross"]`` = [length, width], else 0.27 of the length).
+    """
+    k = str(target.kind[row])
+    d = float(target.diameter[row])
+    lay = getattr(target, "layout", {}) or {}
+    if k == "triangle":
+        tri = lay.get("triangle")
+        h = float(tri[1]) * d / float(tri[0]) if tri else d * 1.2 / 1.4
+        return k, d, h
+    if k == "cross":
+        cro = lay.get("cross")
+        w = float(cro[1]) * d / float(cro[0]) if cro else d * 0.35 / 1.3
+        return k, d, w
+    return k, d, 0.0
+
+
+def marker_area_mm2(target, row: int) -> float:
+    """Area (mm^2) of marker ``row``'s outline (:func:`marker_shape`)."""
+    k, d, e = marker_shape(target, row)
+    if k == "dot":
+        return float(np.pi / 4 * d * d)
+    if k == "square":
+        return d * d
+    if k == "triangle":
+        return 0.5 * d * e
+    return 2.0 * d * e - e * e
+
+
+def two_level_plate(
+    *,
+    pitch_mm: float = 15.0,
+    level_gap_mm: float = 3.0,
+    dot_diameter_mm: float = 3.2,
+    i_range: tuple[int, int] = (-3, 3),
+    j_range: tuple[int, int] = (-3, 3),
+    square_mm: float | None = 4.5,
+    square_gap: tuple[int, int] = (1, 0),
+    triangle: tuple[float, float] | None = (5.0, 6.0),
+    triangle_gap: tuple[int, int] = (-2, 1),
+    polarity: str = "bright",
+) -> DotTarget:
+    """A two-level staggered dot plate (stereo-PIV / 3D metrology style).
+
+    Front level (Z = 0): dots at ``(pitch i, pitch j)`` for i, j in the
+    ranges; back level (Z = ``-level_gap_mm``): dots offset by half a pitch
+    in X and Y, ``(pitch (i + 1/2), pitch (j + 1/2))`` for i, j from the
+    lower bound to one below the upper one. Every dot's nearest neighbours
+    lie on the other level, at 45 degrees, ``pitch / sqrt(2)`` away.
+
+    Lattice indices are the native places of the combined lattice,
+    ``(2 X / pitch, 2 Y / pitch)``: front dots sit on (even, even) places,
+    back dots on (odd, odd) ones, and the places with one odd and one even
+    index are the gaps between four dots (two of each level). The special
+    markers sit in gaps rather than replacing a dot: a filled square on the
+    front level at native place ``square_gap`` (default (1, 0): between the
+    front dots (0, 0) and (pitch, 0)) and a filled triangle (base, height;
+    apex towards +Y) on the back level at ``triangle_gap`` (default
+    (-2, 1)). Pass ``None`` to leave one out. Defaults (our choice, a common
+    plate): 15 mm pitch, levels 3 mm apart, 3.2 mm white dots on black
+    anodised aluminium (polarity "bright"), 7 x 7 front and 6 x 6 back dots
+    (a 100 mm plate). The origin is the front dot (0, 0); ids are
+    :func:`lattice_id` of the native place.
+    """
+    _positive("two_level_plate", pitch_mm=pitch_mm, level_gap_mm=level_gap_mm, dot_diameter_mm=dot_diameter_mm)
+    if i_range[0] >= i_range[1] or j_range[0] >= j_range[1]:
+        raise InputError(f"two_level_plate: needs at least 2 x 2 front dots, got i {i_range}, j {j_range}")
+    nat, lev = [], []
+    for j in range(j_range[0], j_range[1] + 1):
+        for i in range(i_range[0], i_range[1] + 1):
+            nat.append((2 * i, 2 * j)); lev.append(0)
+    for j in range(j_range[0], j_range[1]):
+        for i in range(i_range[0], i_range[1]):
+            nat.append((2 * i + 1, 2 * j + 1)); lev.append(1)
+    kind = ["dot"] * len(nat)
+    dia = [float(dot_diameter_mm)] * len(nat)
+    for name, size, gap, level in (("square", square_mm, square_gap, 0), ("triangle", triangle, triangle_gap, 1)):
+        if size is None:
+            continue
+        g = (int(gap[0]), int(gap[1]))
+        if (g[0] + g[1]) % 2 == 0:
+            raise InputError(f"two_level_plate: {name}_gap {list(g)} is a dot place, not a gap (one index odd, one even)")
+        nat.append(g); lev.append(level); kind.append(name)
+        dia.append(float(size if name == "square" else size[0]))
+    nat = np.array(nat, dtype=np.int64)
+    lev = np.array(lev)
+    xyz = np.column_stack([nat * (pitch_mm / 2.0), -level_gap_mm * lev]).astype(np.float64)
+    return DotTarget(
+        name="two-level-plate",
+        ids=lattice_id(nat[:, 0], nat[:, 1]),
+        xyz=xyz,
+        diameter=np.array(dia),
+        kind=np.array(kind, dtype="<U8"),
+        lattice=nat,
+        classes=np.zeros(len(nat), dtype=np.int64),
+        polarity=polarity,
+        layout={
+            "generator": "two-level-plate",
+            "pitch_mm": pitch_mm,
+            "level_gap_mm": level_gap_mm,
+            "dot_diameter_mm": dot_diameter_mm,
+            "i_range": list(i_range),
+            "j_range": list(j_range),
+            "square_mm": square_mm,
+            "square_gap": list(square_gap),
+            "triangle": list(triangle) if triangle is not None else None,
+            "triangle_gap": list(triangle_gap),
+        },
+    )
+
+
+def hex_plate(
+    *,
+    pitch_mm: float = 10.0,
+    rows: int = 9,
+    cols: int = 9,
+    level_gap_mm: float = 2.0,
+    dot_diameter_mm: float = 2.5,
+    triangle: tuple[float, float] | None = (4.0, 3.4),
+    polarity: str = "bright",
+) -> DotTarget:
+    """A hexagonal-lattice 3D plate: rows of dots ``pitch_mm`` apart, every
+    other row shifted by half a pitch, rows ``pitch sqrt(3) / 2`` apart, so
+    each dot has six neighbours at ``pitch_mm``; alternate rows on two levels
+    (even rows Z = 0, odd rows Z = ``-level_gap_mm``). A triangle (apex +Y)
+    sits in the gap at the centre of the triangle of dots (0, 0), (1, 0) and
+    (0, 1) on the front level. Our choice of a test plate; lattice indices
+    ``(2 col + row mod 2, row)``, the origin at dot (0, 0).
+    """
+    _positive("hex_plate", pitch_mm=pitch_mm, rows=rows, cols=cols, level_gap_mm=level_gap_mm,
+              dot_diameter_mm=dot_diameter_mm)
+    r0, c0 = rows // 2, cols // 2
+    nat, xyz = [], []
+    for r in range(-r0, rows - r0):
+        for c in range(-c0, cols - c0):
+            nat.append((2 * c + (r % 2), r))
+            xyz.append([pitch_mm * (c + 0.5 * (r % 2)), pitch_mm * np.sqrt(3) / 2 * r, -level_gap_mm * (r % 2)])
+    kind = ["dot"] * len(nat)
+    dia = [float(dot_diameter_mm)] * len(nat)
+    if triangle is not None:
+        kind.append("triangle")
+        dia.append(float(triangle[0]))
+        nat.append((1, 10000))  # not a lattice place
+        xyz.append([pitch_mm / 2.0, pitch_mm * np.sqrt(3) / 6.0, 0.0])
+    nat = np.array(nat, dtype=np.int64)
+    ids = np.arange(len(nat), dtype=np.int64) + 1
+    return DotTarget(
+        name="hex-plate", ids=ids, xyz=np.array(xyz, dtype=np.float64), diameter=np.array(dia),
+        kind=np.array(kind, dtype="<U8"), lattice=nat, classes=np.zeros(len(nat), dtype=np.int64),
+        polarity=polarity,
+        layout={"generator": "hex-plate", "pitch_mm": pitch_mm, "rows": rows, "cols": cols,
+                "level_gap_mm": level_gap_mm, "dot_diameter_mm": dot_diameter_mm,
+                "triangle": list(triangle) if triangle is not None else None},
+    )
 
 
 def _jsonable(obj):

@@ -1,0 +1,221 @@
+"""Special markers identified from the target's own geometry, and the
+classification of one scale's regions for any dot target a target file can
+describe (two-level staggered plates, square and hexagonal lattices, special
+markers in gaps or in place of a dot).
+
+The rule ("target geometry"): from the target, each special marker's
+neighbourhood is known (:class:`microcal.targets.layout.SpecialSignature`:
+the vectors to its first shell of dots, their levels, its area relative to
+a dot's). In the image, the local map from the target plane to pixels is
+measured at the nearest dot from that dot's own first shell, as an unknown
+affine map plus a shift between levels (the parallax of the levels in an
+oblique view); every candidate region of the right size and shape is tested
+by predicting its neighbours' image vectors through each of the maps the
+lattice's symmetry allows and comparing them with what is there. A triangle
+also fixes the map's rotation: its pixels, taken back to the target plane,
+must point their apex to +Y. H Eq. 8 stays the rule for H's stepped field
+(:func:`microcal.detect.markers.find_square`).
+
+Pixels in, markers out; no camera model.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+__all__ = ["RULE", "first_shell_mm", "local_maps", "find_specials_geometry", "classify_generic"]
+
+RULE = "target geometry"
+
+#: moment-ellipse fill (area / (pi/4 major minor)): affine invariant, so it
+#: holds in oblique views; disc 1.0, square 0.955, triangle 0.83, cross ~0.7
+_FILL = {"square": (0.88, 0.985), "triangle": (0.70, 0.91), "cross": (0.45, 0.85)}
+
+
+def first_shell_mm(lay, target) -> np.ndarray:
+    """Vectors (mm) from an interior dot to its first shell of dots."""
+    xy = target.xyz[lay.dot_rows, :2]
+    c = int(np.argmin(np.linalg.norm(xy - np.median(xy, axis=0), axis=1)))
+    v = xy - xy[c]
+    d = np.linalg.norm(v, axis=1)
+    return v[(d > 0) & (d <= 1.05 * lay.d_nn_mm)]
+
+
+def _angle_order(v, flip_v):
+    return np.argsort(np.arctan2(-v[:, 1] if flip_v else v[:, 1], v[:, 0]))
+
+
+def local_maps(W_px: np.ndarray, T_mm: np.ndarray, max_res: float = 0.15):
+    """Affine maps (L, shift) with ``W ~ T L^T + shift`` for each cyclic pairing.
+
+    ``W_px`` are the image vectors from a dot to its nearest dots, ``T_mm``
+    the target's first-shell vectors (same count). Pairings follow the
+    angular order (the image's v axis points down, so a view of the target's
+    front reverses it; mirrored maps are not returned). ``shift`` is the
+    parallax between the dot's level and its neighbours' when they lie on
+    the other level. Returns a list of ``(L (2, 2), shift (2,), residual)``.
+    """
+    k = len(T_mm)
+    if len(W_px) != k or k < 3:
+        return []
+    W = W_px[_angle_order(W_px, True)]
+    T = T_mm[_angle_order(T_mm, False)]
+    out = []
+    scale = float(np.sqrt(np.mean(np.sum(W ** 2, axis=1))))
+    for s in range(k):
+        Tm = np.roll(T, s, axis=0)
+        X = np.column_stack([Tm, np.ones(k)])
+        sol, *_ = np.linalg.lstsq(X, W, rcond=None)
+        L, sh = sol[:2].T, sol[2]
+        r = float(np.sqrt(np.mean(np.sum((X @ sol - W) ** 2, axis=1)))) / scale
+        if np.linalg.det(L) < 0 and r <= max_res:
+            out.append((L, sh, r))
+    return out
+
+
+def _triangle_up_score(pix_uv, centre, L):
+    """How well the triangle's pixels, mapped back to the target plane, point their apex to +Y (cosine)."""
+    q = np.linalg.solve(L, (pix_uv - centre).T).T
+    q -= q.mean(axis=0)
+    m3 = np.mean(q ** 3, axis=0) / np.maximum(np.mean(q ** 2, axis=0), 1e-12) ** 1.5
+    n = np.linalg.norm(m3)
+    return float(m3[1] / n) if n > 0 else -1.0
+
+
+def _region_pixels(labels, reg_s, row, f):
+    u0, v0, w, h = reg_s.bbox[row]
+    rr, cc = np.nonzero(labels[v0:v0 + h, u0:u0 + w] == reg_s.label[row])
+    return np.stack([(cc + u0) * f, (rr + v0) * f], axis=1).astype(float)
+
+
+def find_specials_geometry(uv, area, fill, is_dot, lay, target, dot_area, *, labels=None, reg_s=None, f=1,
+                           tol: float = 0.3):
+    """Special markers by the target-geometry rule (module docstring).
+
+    Parameters
+    ----------
+    uv : (N, 2) region centres (full resolution)
+    area : (N,) region areas (full resolution)
+    fill : (N,) moment-ellipse fill of each region
+    is_dot : (N,) bool, the regions accepted as dots
+    lay : TargetLayout
+    target : DotTarget
+    dot_area : float
+        Typical dot area (px).
+    labels, reg_s, f : optional
+        Label image, regions and factor of the scale (for the triangle's pixels).
+    tol : float
+        Largest mismatch of a predicted neighbour vector, relative to its length.
+
+    Returns
+    -------
+    list of dict
+        ``{"region", "row", "kind", "score", "L", "up"}`` per special marker
+        found (``up``: image direction of the target's +Y when the marker is
+        a triangle, else None).
+    """
+    dots = np.nonzero(is_dot)[0]
+    if len(dots) < 4 or not lay.specials:
+        return []
+    T = first_shell_mm(lay, target)
+    k = len(T)
+    tree = cKDTree(uv[dots])
+    found = []
+    used = set()
+    for sig in lay.specials:
+        lo_f, hi_f = _FILL.get(sig.kind, (0.0, 1.0))
+        exp_area = sig.area_ratio * dot_area
+        cands = np.nonzero((area > 0.5 * exp_area) & (area < 2.0 * exp_area) & (fill >= lo_f) & (fill <= hi_f))[0]
+        best = None
+        for c in cands:
+            if int(c) in used:
+                continue
+            # local maps at the nearest dot (from its own first shell)
+            _, j0 = tree.query(uv[c], k=1)
+            d0 = dots[j0]
+            dd, jj = tree.query(uv[d0], k=k + 1)
+            W = uv[dots[jj[1:]]] - uv[d0]
+            maps = local_maps(W, T)
+            if not maps:
+                continue
+            K = len(sig.vectors_mm)
+            dd_c, jj_c = tree.query(uv[c], k=min(K, len(dots)))
+            Wc = uv[dots[np.atleast_1d(jj_c)]] - uv[c]
+            other = (sig.neighbour_levels != sig.level).astype(float)
+            for L, sh, _r in maps:
+                for sgn in (0.0, 1.0, -1.0):
+                    P = sig.vectors_mm @ L.T + sgn * other[:, None] * sh[None, :]
+                    pn = np.linalg.norm(P, axis=1)
+                    cost = np.linalg.norm(Wc[:, None, :] - P[None, :, :], axis=2) / pn[None, :]
+                    # each predicted neighbour must be matched by a distinct image neighbour
+                    m = np.argmin(cost, axis=0)
+                    if len(set(m.tolist())) < K:
+                        continue
+                    score = float(np.max(cost[m, np.arange(K)]))
+                    if score > tol:
+                        continue
+                    # the size of the marker under this map
+                    ar = area[c] / (abs(np.linalg.det(L)) * sig.area_ratio * np.pi / 4
+                                    * float(np.median(target.diameter[lay.dot_rows])) ** 2)
+                    if not 0.5 < ar < 2.0:
+                        continue
+                    up = None
+                    if sig.kind == "triangle":
+                        if labels is None:
+                            continue
+                        pix = _region_pixels(labels, reg_s, int(c), f)
+                        cos = _triangle_up_score(pix, uv[c], L)
+                        if cos < 0.8:
+                            continue
+                        y = L @ np.array([0.0, 1.0])
+                        up = y / np.linalg.norm(y)
+                    if best is None or score < best["score"]:
+                        best = {"region": int(c), "row": int(sig.row), "kind": sig.kind, "score": score, "L": L,
+                                "up": up}
+        if best is not None:
+            used.add(best["region"])
+            found.append(best)
+    return found
+
+
+def classify_generic(full, shapes, labels, reg_s, scale, target, lay, opts, not_cut):
+    """Dots and special markers of one scale for any dot target.
+
+    Dots: round regions of the dots' typical size that belong to the largest
+    group of mutually similar neighbours within 1.5 nearest-neighbour
+    distances of the target (:func:`microcal.detect.grid.grid_consistency_filter`,
+    affine-invariant, so oblique views keep their dots); special markers by
+    :func:`find_specials_geometry`. Returns the per-scale dict of
+    :func:`microcal.detect.markers.detect_markers` (``kind``, ``rule``,
+    ``up``, ``px_per_mm``, ``specials``).
+    """
+    from .grid import grid_consistency_filter
+
+    n = len(full)
+    uv = full.centroid
+    fill = shapes["ellipse_fill"]
+    roundish = (fill > 0.85) & (full.eccentricity < opts["max_eccentricity"])
+    dot_area = float(np.median(full.area[roundish])) if roundish.any() else float(np.median(full.area))
+    cand = roundish & (full.area > 0.45 * dot_area) & (full.area < 2.2 * dot_area) & not_cut
+    kind = np.full(n, "", dtype="<U8")
+    rule = np.full(n, "", dtype="<U16")
+    sel = np.nonzero(cand)[0]
+    dot_mm = float(np.median(target.diameter[lay.dot_rows]))
+    if len(sel) >= 3:
+        diam = 0.5 * (full.major[sel] + full.minor[sel])
+        good = grid_consistency_filter(uv[sel], diam, full.area[sel], max_gap=1.5 * lay.d_nn_mm / dot_mm,
+                                       min_neighbours=2, area_ratio=2.2)
+        kind[sel[good]] = "dot"
+    specials = find_specials_geometry(uv, full.area, fill, kind == "dot", lay, target, dot_area,
+                                      labels=labels, reg_s=reg_s, f=2 ** scale)
+    up = None
+    for s in specials:
+        kind[s["region"]] = s["kind"]
+        rule[s["region"]] = RULE
+        if s["up"] is not None and up is None:
+            up = s["up"]
+    rule[kind == "dot"] = "grid consistency"
+    d = np.sqrt(dot_area / np.pi) * 2
+    return {"uv": uv, "kind": kind, "rule": rule, "line_dir": None if up is None else np.array([-up[1], up[0]]),
+            "up": up, "px_per_mm": d / dot_mm, "specials": specials}
