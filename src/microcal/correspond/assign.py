@@ -44,6 +44,7 @@ __all__ = [
     "assign_stepped_field",
     "assign_glass_field",
     "assign_grid",
+    "assign_dot_target",
     "homography_residual_px",
     "circle_image_centres",
 ]
@@ -180,11 +181,29 @@ class Lattice:
         return {(int(p), int(q)): int(k) for k, (p, q) in enumerate(self.pq) if self.mask[k]}
 
 
-def _affine_fit(pq, uv, w=None):
-    """Weighted affine map pq -> uv; returns (A (2,2), b (2,)) or None if degenerate."""
+def _affine_fit(pq, uv, w=None, parity_at=None):
+    """Weighted affine map pq -> uv; returns (A (2,2), b (2,)) or None if degenerate.
+
+    ``parity_at``: a lattice place; the places of odd ``p + q`` parity (the
+    other level of a staggered two-level plate) get their own shift, and
+    ``b`` is the offset for the parity of ``parity_at`` (so ``A @ t + b``
+    predicts place ``t``)."""
     pq = np.asarray(pq, float)
     if len(pq) < 3:
         return None
+    if parity_at is not None:
+        par = np.mod(pq.sum(axis=1), 2)
+        if len(pq) >= 5 and 0 < par.sum() < len(pq):
+            X = np.column_stack([pq, np.ones(len(pq)), par])
+            q = pq - pq.mean(axis=0)
+            cov = q.T @ q
+            if cov[0, 0] * cov[1, 1] - cov[0, 1] ** 2 < 1e-9 * max(np.trace(cov) ** 2, 1e-300):
+                return None
+            ww = np.ones(len(pq)) if w is None else w
+            sw = np.sqrt(ww)[:, None]
+            sol, *_ = np.linalg.lstsq(X * sw, uv * sw, rcond=None)
+            pt = float(np.mod(parity_at[0] + parity_at[1], 2))
+            return sol[:2].T, sol[2] + pt * sol[3]
     X = np.column_stack([pq, np.ones(len(pq))])
     q = X[:, :2] - X[:, :2].mean(axis=0)
     cov = q.T @ q
@@ -197,8 +216,9 @@ def _affine_fit(pq, uv, w=None):
     return sol[:2].T, sol[2]
 
 
-def _local_affine(sites, uv, centre, exclude=None, radius=2, max_radius=4, min_pts=4):
-    """Affine fit of the assigned places around lattice place ``centre``."""
+def _local_affine(sites, uv, centre, exclude=None, radius=2, max_radius=4, min_pts=4, two_level=False):
+    """Affine fit of the assigned places around lattice place ``centre``
+    (``two_level``: with a shift between the two parities, :func:`_affine_fit`)."""
     cp, cq = centre
     for r in range(radius, max_radius + 1):
         pts, vals, w = [], [], []
@@ -213,13 +233,14 @@ def _local_affine(sites, uv, centre, exclude=None, radius=2, max_radius=4, min_p
                 vals.append(uv[k])
                 w.append(1.0 / (dp * dp + dq * dq))
         if len(pts) >= min_pts:
-            fit = _affine_fit(np.array(pts), np.array(vals), np.array(w))
+            fit = _affine_fit(np.array(pts), np.array(vals), np.array(w), parity_at=centre if two_level else None)
             if fit is not None:
                 return fit, len(pts)
     return None, 0
 
 
-def grow_lattice(uv, *, tol: float = 0.33, seed_index: int | None = None, verify: bool = True) -> Lattice:
+def grow_lattice(uv, *, tol: float = 0.33, seed_index: int | None = None, verify: bool = True,
+                 two_level: bool = False) -> Lattice:
     """Grow an integer lattice over image points by local affine prediction.
 
     Parameters
@@ -237,6 +258,11 @@ def grow_lattice(uv, *, tol: float = 0.33, seed_index: int | None = None, verify
         Run the leave-one-out check afterwards (points whose position
         disagrees with the affine prediction of their neighbours by more than
         ``tol`` steps lose their place).
+    two_level : bool
+        The points form a staggered two-level lattice whose nearest
+        neighbours lie on the other level: the local predictions carry a
+        shift between the places of even and odd ``p + q`` (the parallax
+        between the levels in an oblique view).
 
     Returns
     -------
@@ -292,16 +318,24 @@ def grow_lattice(uv, *, tol: float = 0.33, seed_index: int | None = None, verify
         if b_idx is None:
             return None
         b = uv[b_idx] - uv[s]
-        # confirm the basis: the points at -a, -b and a+b exist
-        for w in (-a, -b, a + b):
-            dd, _ = tree.query(uv[s] + w)
-            if dd > 0.2 * np.linalg.norm(a):
+        # confirm the basis: the points at -a, -b and a+b exist (two levels:
+        # -a and -b lie on the other level, shifted by twice the parallax)
+        extra = {}
+        for w, place in ((-a, (-1, 0)), (-b, (0, -1)), (a + b, (1, 1))):
+            dd, jj = tree.query(uv[s] + w)
+            lim = 0.5 if two_level else 0.2
+            if dd > lim * np.linalg.norm(a):
                 return None
-        return int(a_idx), int(b_idx), a, b
+            extra[place] = int(jj)
+        if len(set(extra.values()) | {s, int(a_idx), int(b_idx)}) < 6:
+            return None
+        return int(a_idx), int(b_idx), a, b, extra
 
-    def grow_from(s, a_idx, b_idx):
+    def grow_from(s, a_idx, b_idx, extra):
         sites = {(0, 0): s, (1, 0): a_idx, (0, 1): b_idx}
-        owner = {s: (0, 0), a_idx: (1, 0), b_idx: (0, 1)}
+        if two_level:  # both parities from the start, so the shift between the levels is fitted
+            sites.update(extra)
+        owner = {k: t for t, k in sites.items()}
         failed = set()
         heap = []
 
@@ -327,7 +361,7 @@ def grow_lattice(uv, *, tol: float = 0.33, seed_index: int | None = None, verify
             if sup != -negsup:
                 heapq.heappush(heap, (-sup, abs(t[0]) + abs(t[1]), t))
                 continue
-            fit, _ = _local_affine(sites, uv, t, min_pts=3)
+            fit, _ = _local_affine(sites, uv, t, min_pts=3, two_level=two_level)
             if fit is None:
                 failed.add(t)
                 continue
@@ -354,7 +388,7 @@ def grow_lattice(uv, *, tol: float = 0.33, seed_index: int | None = None, verify
         if bs is None:
             continue
         tries += 1
-        st = grow_from(int(s), bs[0], bs[1])
+        st = grow_from(int(s), bs[0], bs[1], bs[4])
         if best_sites is None or len(st) > len(best_sites):
             best_sites, basis = st, (bs[2], bs[3])
         if len(best_sites) >= 0.6 * n or tries >= 5:
@@ -368,7 +402,7 @@ def grow_lattice(uv, *, tol: float = 0.33, seed_index: int | None = None, verify
         for _ in range(3):
             bad = []
             for t, k in sites.items():
-                fit, _ = _local_affine(sites, uv, t, exclude=k, min_pts=4)
+                fit, _ = _local_affine(sites, uv, t, exclude=k, min_pts=4, two_level=two_level)
                 if fit is None:
                     bad.append(t)
                     continue
@@ -1151,8 +1185,9 @@ def _homography_check(xy, uv, tol_px):
 def assign(markers, target, precorrection=None, **options) -> Correspondences:
     """Assign one image's markers to ``target`` ids and nominal coordinates.
 
-    Dispatches on the target's generator: stepped field, glass field or
-    planar circle grid (see the functions of this module).
+    Dispatches on the target's generator: stepped field, glass field,
+    planar circle grid, and every other dot target (two-level plates,
+    hexagonal plates, explicit marker lists) to :func:`assign_dot_target`.
 
     Raises
     ------
@@ -1166,4 +1201,192 @@ def assign(markers, target, precorrection=None, **options) -> Correspondences:
         return assign_glass_field(markers, target, precorrection, **options)
     if gen == "circle-grid":
         return assign_grid(markers, target, precorrection, **options)
-    raise InputError(f"assign: target {getattr(target, 'name', target)!r} has no lattice assignment")
+    if hasattr(target, "kind") and hasattr(target, "lattice"):
+        return assign_dot_target(markers, target, precorrection, **options)
+    raise InputError(f"assign: target {getattr(target, 'name', target)!r} is not a dot target "
+                     "(chessboards go to the Zhang baseline's corner detector)")
+
+
+# ----------------------------------------------------------------------------- any dot target
+
+
+def _target_layout(target):
+    from microcal.targets.layout import check_target
+
+    key = id(target)
+    hit = _LAYOUTS.get(key)
+    if hit is None or hit[0] is not target:
+        if len(_LAYOUTS) > 32:
+            _LAYOUTS.clear()
+        hit = _LAYOUTS[key] = (target, check_target(target))
+    return hit[1]
+
+
+_LAYOUTS: dict = {}
+
+
+def _hypotheses(lat, uvd, uvc, kind, cands, lay, target):
+    """(B, o) labellings fixed by a detected special marker on a target special of its kind."""
+    Gi = np.linalg.inv(lay.basis_mm.T)
+    t_nat = {s.row: Gi @ (s.xy_mm - lay.origin_mm) for s in lay.specials}
+    hyps = {}
+    for k in np.nonzero(kind != "dot")[0]:
+        p = _place_of(uvc[k], lat, uvd)
+        if p is None:
+            continue
+        for _metric, _x, B, L in cands:
+            nk = B @ p
+            for s in lay.specials:
+                if s.kind != kind[k]:
+                    continue
+                o = t_nat[s.row] - nk
+                if np.max(np.abs(o - np.round(o))) > 0.3:
+                    continue
+                key = (tuple(B.ravel().tolist()), tuple(int(v) for v in np.round(o)))
+                hyps.setdefault(key, (B, np.round(o).astype(np.int64), L))
+    return list(hyps.values()), t_nat
+
+
+def _score(h, lat, uvd, uvc, kind, lay, t_nat, lookup, up):
+    B, o, L = h
+    placed = np.nonzero(lat.mask)[0]
+    nat = lat.pq[placed] @ B.T + o
+    hits = sum(1 for m in nat if tuple(int(x) for x in m) in lookup)
+    sp = []
+    for k in np.nonzero(kind != "dot")[0]:
+        p = _place_of(uvc[k], lat, uvd)
+        if p is None:
+            continue
+        nk = B @ p + o
+        for s in lay.specials:
+            if s.kind == kind[k] and np.max(np.abs(nk - t_nat[s.row])) < 0.3:
+                sp.append((int(k), s.row))
+                break
+    y = L @ np.array([0.0, 1.0])
+    up_ok = None if up is None else bool(np.dot(_unit(y), _unit(up)) > 0.8)
+    return len({r for _, r in sp}), up_ok, hits, sp
+
+
+def assign_dot_target(markers, target, precorrection=None, *, tol: float = 0.33, check_tol: float = 0.25,
+                      mirrored: bool = False, up_direction=None, lattice: Lattice | None = None):
+    """Assign the markers of one image of any dot target (two-level plates,
+    square and hexagonal lattices, explicit marker lists).
+
+    The dots grow one lattice (:func:`grow_lattice`; in a staggered
+    two-level plate the nearest neighbours lie on the other level, so the
+    lattice runs through both levels). The target's own lattice
+    (:func:`microcal.targets.layout.describe`, derived from its coordinates)
+    gives the labellings the lattice's symmetry allows; every detected
+    special marker, placed at its fractional lattice place, proposes the
+    offsets that put it on a target special marker of its kind. A labelling
+    is scored by the special markers it explains, by the agreement of its
+    +Y with the triangle's apex (``markers.up_direction``), and by the dots
+    it puts on target dots. Two labellings that explain the image equally
+    well are refused (never guessed), except for a single symmetric special
+    marker (a square), where the target +X nearest image +u is taken, as
+    for circle grids. Then the global check of the other targets
+    (target XY(Z) -> image polynomial) drops outliers.
+
+    Raises
+    ------
+    CorrespondenceError
+        No special marker visible, an ambiguous labelling, too few dots, or
+        an assignment that fails the global check.
+    """
+    name = _name(markers)
+    uv_obs, kind, area, axes, ang = _marker_arrays(markers)
+    uvc = _corrected(markers, precorrection)
+    lay = _target_layout(target)
+    dots = np.nonzero(kind == "dot")[0]
+    if dots.size < 6:
+        raise CorrespondenceError(f"{name}: only {dots.size} dots to assign")
+    if not np.any(kind != "dot"):
+        raise CorrespondenceError(f"{name}: no special marker visible; the origin of target {target.name!r} is unknown")
+    try:
+        lat = lattice if lattice is not None else grow_lattice(
+            uvc[dots], tol=tol, two_level=lay.lattice_kind == "staggered-two-level")
+    except CorrespondenceError as exc:
+        raise CorrespondenceError(f"{name}: {exc}") from None
+    uvd = uvc[dots]
+    A, _ = _lattice_J(lat, uvd)
+    G = lay.basis_mm.T
+    cands = [c for c in _candidates(A, G, lay.steps, x_dir=None, mirrored=mirrored, max_metric=0.9)
+             if abs(round(np.linalg.det(c[2]))) == 1]
+    if not cands:
+        raise CorrespondenceError(f"{name}: the grown lattice matches the target's {lay.lattice_kind} lattice in no orientation")
+    hyps, t_nat = _hypotheses(lat, uvd, uvc, kind, cands, lay, target)
+    if not hyps:
+        raise CorrespondenceError(f"{name}: no special marker sits where the target's lattice has one; refusing to assign")
+    drows = lay.dot_rows
+    lookup = {tuple(int(x) for x in n): int(r) for n, r in zip(lay.native, drows)}
+    up = _get(markers, "up_direction")
+    if up is None:
+        up = up_direction
+    scored = []
+    for h in hyps:
+        n_sp, up_ok, hits, sp = _score(h, lat, uvd, uvc, kind, lay, t_nat, lookup, up)
+        scored.append(((n_sp, 0 if up_ok is False else 1, hits), h, sp))
+    scored.sort(key=lambda t: t[0], reverse=True)
+    best = scored[0]
+    src = "special markers" + (" and the triangle's apex" if up is not None else "")
+    if len(scored) > 1:
+        second = scored[1]
+        if second[0][:2] == best[0][:2] and second[0][2] >= best[0][2] - 1:
+            rivals = [s for s in scored if s[0][:2] == best[0][:2] and s[0][2] >= best[0][2] - 1]
+            single = len(lay.specials) == 1 and lay.specials[0].kind != "triangle"
+            if not single:
+                raise CorrespondenceError(
+                    f"{name}: {len(rivals)} labellings of the lattice explain the special markers equally well "
+                    f"(symmetric special markers?); refusing to guess")
+            # one symmetric marker: target +X nearest image +u (as for circle grids)
+            def xang(s):
+                ex = s[1][2] @ np.array([1.0, 0.0])
+                return float(np.degrees(np.arccos(np.clip(ex[0] / np.linalg.norm(ex), -1, 1))))
+            rivals.sort(key=xang)
+            if len(rivals) > 1 and abs(xang(rivals[1]) - xang(rivals[0])) < 30:
+                raise CorrespondenceError(f"{name}: the {lay.specials[0].kind} and the lattice leave the orientation "
+                                          "open and the image axes do not decide it; refusing to guess")
+            best = rivals[0]
+            src = f"the {lay.specials[0].kind} plus the lattice, symmetry resolved by target +X nearest image +u"
+    (n_sp, _, hits), (B, o, L), sp = best
+    placed = np.nonzero(lat.mask)[0]
+    rows, trows = [], []
+    n_out = 0
+    for m in placed:
+        r = lookup.get(tuple(int(x) for x in (B @ lat.pq[m] + o)))
+        if r is None:
+            n_out += 1
+            continue
+        rows.append(int(dots[m]))
+        trows.append(r)
+    for k, r in sp:
+        rows.append(k)
+        trows.append(r)
+    rows, trows = np.array(rows, dtype=np.int64), np.array(trows, dtype=np.int64)
+    if len(rows) < 6:
+        raise CorrespondenceError(f"{name}: only {len(rows)} markers could be assigned")
+    with_z = lay.n_levels > 1
+    keep, rms = _drop_worst_iter(target.xyz[trows], uvc[rows], check_tol * lat.spacing_px, with_z,
+                                 max_drop=max(3, len(rows) // 5))
+    if keep.sum() < 0.8 * len(rows):
+        raise CorrespondenceError(
+            f"{name}: {len(rows) - keep.sum()} of {len(rows)} assigned markers fail the global check; refusing to assign")
+    n_dropped = int((len(dots) - lat.mask.sum()) + n_out + (~keep).sum())
+    rows, trows = rows[keep], trows[keep]
+    ex = L @ np.array([1.0, 0.0])
+    ey = L @ np.array([0.0, 1.0])
+    info = {
+        "target": target.name,
+        "lattice": lay.lattice_kind,
+        "levels_z_mm": lay.level_z_mm,
+        "orientation_from": src,
+        "x_direction": _unit(ex),
+        "y_direction": _unit(ey),
+        "special_markers": [{"kind": str(kind[k]), "id": int(target.ids[r])} for k, r in sp],
+        "n_labellings": len(scored),
+        "spacing_px": lat.spacing_px,
+        "n_lattice": int(lat.mask.sum()),
+        "n_outside_target": int(n_out),
+        "n_failed_check": int((~keep).sum()),
+    }
+    return _build(markers, rows, target.ids[trows], target.xyz[trows], target.kind[trows], uvc, info, n_dropped, rms)

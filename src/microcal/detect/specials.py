@@ -131,17 +131,21 @@ def find_specials_geometry(uv, area, fill, is_dot, lay, target, dot_area, *, lab
         for c in cands:
             if int(c) in used:
                 continue
-            # local maps at the nearest dot (from its own first shell)
-            _, j0 = tree.query(uv[c], k=1)
-            d0 = dots[j0]
-            dd, jj = tree.query(uv[d0], k=k + 1)
-            W = uv[dots[jj[1:]]] - uv[d0]
+            # local maps at the nearest dot (from its own first shell); the
+            # candidate itself is never its own neighbour
+            K = len(sig.vectors_mm)
+            _, jc = tree.query(uv[c], k=min(K + 1, len(dots)))
+            jc = [j for j in np.atleast_1d(jc) if dots[j] != c][:K]
+            if len(jc) < K:
+                continue
+            d0 = dots[jc[0]]
+            _, jj = tree.query(uv[d0], k=min(k + 2, len(dots)))
+            jj = [j for j in np.atleast_1d(jj) if dots[j] != c and dots[j] != d0][:k]
+            W = uv[dots[jj]] - uv[d0]
             maps = local_maps(W, T)
             if not maps:
                 continue
-            K = len(sig.vectors_mm)
-            dd_c, jj_c = tree.query(uv[c], k=min(K, len(dots)))
-            Wc = uv[dots[np.atleast_1d(jj_c)]] - uv[c]
+            Wc = uv[dots[jc]] - uv[c]
             other = (sig.neighbour_levels != sig.level).astype(float)
             for L, sh, _r in maps:
                 for sgn in (0.0, 1.0, -1.0):
@@ -195,7 +199,7 @@ def classify_generic(full, shapes, labels, reg_s, scale, target, lay, opts, not_
     n = len(full)
     uv = full.centroid
     fill = shapes["ellipse_fill"]
-    roundish = (fill > 0.85) & (full.eccentricity < opts["max_eccentricity"])
+    roundish = (fill > 0.9) & (full.eccentricity < opts["max_eccentricity"])
     dot_area = float(np.median(full.area[roundish])) if roundish.any() else float(np.median(full.area))
     cand = roundish & (full.area > 0.45 * dot_area) & (full.area < 2.2 * dot_area) & not_cut
     kind = np.full(n, "", dtype="<U8")

@@ -44,6 +44,7 @@ def precorrect_markers(markers, target, image_size=None, n_k: int = 4) -> PreCor
     steps in Z do not disturb the angles. Glass field: H Eq. 15 over
     nearest-neighbour right angles (H Eq. 13). Circle grids: line
     straightness (lines stay straight under perspective, angles do not).
+    Any other dot target: :func:`_precorrect_any` (levels from the target).
     Returns an identity pre-correction (``criterion="none"``) when the
     markers do not give enough pairs.
     """
@@ -65,12 +66,58 @@ def precorrect_markers(markers, target, image_size=None, n_k: int = 4) -> PreCor
             dirs = [(1, 0), (0, 1), (1, 1), (1, -1)]
             lines = [ln for d in dirs for ln in lattice_lines(lat.pq, lat.mask, d, min_points=4)]
             pc = precorrect_lines(uv[dots], lines, image_size, n_k=min(n_k, 2))
-        else:
+        elif gen == "glass-field" or not hasattr(target, "kind"):
             pc = precorrect(uv[dots], image_size, n_k=n_k)
+        else:
+            pc = _precorrect_any(uv[dots], target, image_size, n_k)
+            if pc is None:
+                return _identity(uv, image_size, "the levels of this lattice break its lines and angles")
     except (DegenerateGeometryError, CorrespondenceError) as exc:
         return _identity(uv, image_size, str(exc))
     # correct every marker (special markers too) with the same coefficients
     pc.uv_corrected = pc.apply(uv)
+    return pc
+
+
+#: perpendicular pairs of same-level lattice steps (H Eq. 15's right angles on one level)
+_SAME_LEVEL_RIGHT = {
+    "staggered-two-level": [((1, 1), (1, -1)), ((1, -1), (-1, -1)), ((-1, -1), (-1, 1)), ((-1, 1), (1, 1))],
+    "square": [((1, 0), (0, 1)), ((0, 1), (-1, 0)), ((-1, 0), (0, -1)), ((0, -1), (1, 0))],
+}
+#: lattice lines that stay on one level
+_SAME_LEVEL_LINES = {"staggered-two-level": [(1, 1), (1, -1)], "square": [(1, 0), (0, 1), (1, 1), (1, -1)],
+                     "hexagonal": [(1, 0), (0, 1), (1, -1)], "rectangular": [(1, 0), (0, 1)],
+                     "oblique": [(1, 0), (0, 1)]}
+
+
+def _precorrect_any(uv, target, image_size, n_k):
+    """Pre-correction for any dot target's lattice (levels from the target).
+
+    A view square to the target (its lattice's image metric a similarity
+    within 5 %): H Eq. 15 over right angles whose legs stay on one level.
+    An oblique view (right angles do not survive perspective, straight lines
+    do): straightness of the lattice lines that stay on one level. None when
+    the target's levels leave no such angles or lines (e.g. a multi-level
+    hexagonal plate).
+    """
+    import sys
+
+    am = sys.modules["microcal.correspond.assign"]
+    lay = am._target_layout(target)
+    kind = lay.lattice_kind
+    if lay.n_levels > 1 and kind != "staggered-two-level":
+        return None
+    lat = grow_lattice(uv, two_level=kind == "staggered-two-level")
+    A, _ = am._lattice_J(lat, uv)
+    cands = am._candidates(A, lay.basis_mm.T, lay.steps, x_dir=None, mirrored=False, max_metric=np.inf)
+    frontal = bool(cands) and cands[0][0] < 0.05
+    if frontal and kind in _SAME_LEVEL_RIGHT:
+        tri = lattice_right_angle_triples(lat.pq, lat.mask, _SAME_LEVEL_RIGHT[kind])
+        pc = precorrect(uv, image_size, n_k=n_k, neighbours=tri)
+    else:
+        lines = [ln for d in _SAME_LEVEL_LINES[kind] for ln in lattice_lines(lat.pq, lat.mask, d, min_points=4)]
+        pc = precorrect_lines(uv, lines, image_size, n_k=min(n_k, 2))
+    pc.lattice = lat
     return pc
 
 
@@ -83,7 +130,7 @@ def correspond_markers(markers, target, image_size=None, *, precorrection=True, 
     """
     pc = precorrect_markers(markers, target, image_size) if precorrection else None
     lat = getattr(pc, "lattice", None)
-    if lat is not None and _gen(target) == "stepped-field" and "lattice" not in options:
+    if lat is not None and _gen(target) not in ("glass-field", "circle-grid") and "lattice" not in options:
         options = dict(options, lattice=lat)
     corr = assign(markers, target, pc, **options)
     return corr, pc
