@@ -159,6 +159,8 @@ def correspond_dataset(dataset_dir, progress=None) -> dict:
     ------
     CorrespondenceError
         No image of the dataset could be assigned.
+    InputError
+        A target file the images name is missing or malformed.
     """
     from microcal.detect import markers as _dm
     from microcal.io import load_dataset, read_image
@@ -171,13 +173,10 @@ def correspond_dataset(dataset_dir, progress=None) -> dict:
     for i, rec in enumerate(ds.images):
         if progress is not None:
             progress(i, n, rec.name)
-        try:
-            target = ds.target_of(rec)
-        except MicrocalError as exc:
-            failed.append({"path": rec.name, "error": str(exc)})
-            continue
+        target = ds.target_of(rec)  # a bad target file stops the job (InputError), it is no image's fault
         if not hasattr(target, "lattice"):
-            skipped.append({"path": rec.name, "reason": f"target {getattr(target, 'name', '?')} has no dot lattice"})
+            skipped.append({"path": rec.name, "reason": f"target {getattr(target, 'name', '?')} is a chessboard "
+                                                        "(its corners are found by calibrate)"})
             continue
         try:
             img = read_image(rec.path)

@@ -11,6 +11,9 @@ from microcal.errors import DetectionError, InputError
 
 __all__ = ["detect_dataset", "DOT_TARGET_KINDS"]
 
+#: the dot-target generators with their own detector paths; every other dot
+#: target (two-level plates, explicit marker lists, ...) takes the
+#: target-geometry path of :func:`microcal.detect.detect_markers`
 DOT_TARGET_KINDS = ("stepped-field", "glass-field", "circle-grid")
 _SUFFIXES = (".png", ".tif", ".tiff", ".bmp", ".jpg", ".jpeg")
 
@@ -65,16 +68,18 @@ def detect_dataset(dataset_dir_or_images, target=None, overlay_dir=None, progres
     -------
     dict
         ``{"images": [{"path", "scale", "method", "centre", "markers": [{"u", "v", "kind",
-        "area_px", "axes_px", "angle_deg", ...}], "timings_s", ...}], "centre", "n_images",
+        "area_px", "axes_px", "angle_deg", "rule", ...}], "timings_s", ...}], "centre", "n_images",
         "n_failed"}``; an image that failed has ``"error"`` and no markers; images
-        whose target is not a dot field (chessboards) are listed with ``"skipped"``.
+        of a chessboard (the Zhang baseline's) are listed with ``"skipped"`` and
+        the reason; every dot target a target file can describe is detected.
 
     Raises
     ------
     DetectionError
         If no image could be detected (the first image's reason).
     InputError
-        Bad paths, manifest, or no target for plain images.
+        Bad paths, manifest, or no target for plain images; a bad target
+        file; no image with a dot target at all.
     """
     from microcal.detect import detect_markers
     from microcal.detect.markers import CENTRE_NOTE
@@ -99,9 +104,10 @@ def detect_dataset(dataset_dir_or_images, target=None, overlay_dir=None, progres
         if key not in cache:
             cache[key] = load_target(spec, base=base) if isinstance(spec, str) else spec
         tg = cache[key]
-        gen = (getattr(tg, "layout", {}) or {}).get("generator", getattr(tg, "name", ""))
-        if not hasattr(tg, "kind") or gen not in DOT_TARGET_KINDS:
-            out_images.append({"path": rel, "skipped": f"target {getattr(tg, 'name', spec)!r} is not a dot field"})
+        if not hasattr(tg, "kind"):
+            # a chessboard (the Zhang baseline's images): its corners are found by calibrate
+            out_images.append({"path": rel, "skipped": f"target {getattr(tg, 'name', spec)!r} is a chessboard, "
+                                                        "not a dot target (its corners are found by calibrate)"})
             continue
         t0 = time.perf_counter()
         img = read_image(path)
@@ -127,6 +133,9 @@ def detect_dataset(dataset_dir_or_images, target=None, overlay_dir=None, progres
     n_failed = sum(1 for d in out_images if "error" in d)
     if n_ok == 0 and first_error is not None:
         raise first_error
+    if n_ok == 0:
+        raise InputError(f"{root if root is not None else items[0][0]}: no image has a dot target to detect "
+                         f"({out_images[0]['skipped'] if out_images else 'no images'})")
     return {
         "images": out_images, "centre": CENTRE_NOTE.get(options.get("method", "ellipse")),
         "n_images": len(out_images), "n_failed": n_failed,

@@ -162,7 +162,7 @@ def native_lattice(xy_mm: np.ndarray, *, where: str = "target", tol: float = 0.2
             break
     if b is None:
         raise InputError(f"{where}: the dots lie on a line, not a 2D lattice")
-    if np.cross(a, b) < 0:
+    if a[0] * b[1] - a[1] * b[0] < 0:
         b = -b
     B = np.array([a, b])
     n = np.linalg.solve(B.T, (xy - xy[c]).T).T
