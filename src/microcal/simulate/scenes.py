@@ -663,7 +663,9 @@ def simulate_scene(out_dir, scene: str = "plate-frontal", *, target=None, seed: 
 
         cam_t = dataclasses.replace(cam, C=np.asarray(cam.C) - np.array([0.0, 0.0, dz]))
         truth_images.append({"path": name, "role": "calibration", "plane_mm": dz, "camera": cam_t.to_dict(),
-                             "markers": _marker_list(tr), "artefacts": tr["artefacts"]})
+                             "markers": [dict(mk, area_px=float(m0["area_px"])) for mk, m0 in
+                                         zip(_marker_list(tr), tr["markers"])],
+                             "artefacts": tr["artefacts"]})
     manifest = {"kind": "perspective", "target": target_file.name,
                 "camera": {"pixel_pitch_um": SCENE_CAMERA["pixel_pitch_um"], "image_size": list(cam.image_size)},
                 "simulated": True, "scene": scene, "images": images}
