@@ -961,7 +961,8 @@ def detect_markers(image, target="stepped-field", path: str | None = None, **opt
         found = (s, full, res, flat_s)
         break
     if found is None:
-        raise DetectionError(f"poor image quality: {name}: " + "; ".join(reasons or ["no scale to try"]))
+        raise DetectionError(f"poor image quality: {name}: " + "; ".join(reasons or ["no scale to try"])
+                             + f" (is target {getattr(target, 'name', '?')!r} the one in the image?)")
     s, full, res, flat_s = found
     t1 = time.perf_counter()
     sel = np.nonzero(res["kind"] != "")[0]

@@ -75,12 +75,17 @@ def local_maps(W_px: np.ndarray, T_mm: np.ndarray, max_res: float = 0.15):
 
 
 def _triangle_up_score(pix_uv, centre, L):
-    """How well the triangle's pixels, mapped back to the target plane, point their apex to +Y (cosine)."""
+    """How well the triangle's pixels, mapped back to the target plane, point
+    their apex to +Y: the cosine between +Y and the mean direction of the
+    pixels farthest from the centroid (the apex of an isosceles triangle
+    taller than its base is its farthest point)."""
     q = np.linalg.solve(L, (pix_uv - centre).T).T
     q -= q.mean(axis=0)
-    m3 = np.mean(q ** 3, axis=0) / np.maximum(np.mean(q ** 2, axis=0), 1e-12) ** 1.5
-    n = np.linalg.norm(m3)
-    return float(m3[1] / n) if n > 0 else -1.0
+    r = np.linalg.norm(q, axis=1)
+    far = q[r >= np.quantile(r, 0.97)]
+    m = far.mean(axis=0)
+    n = np.linalg.norm(m)
+    return float(m[1] / n) if n > 0 else -1.0
 
 
 def _region_pixels(labels, reg_s, row, f):

@@ -404,7 +404,7 @@ def hex_plate(
     cols: int = 9,
     level_gap_mm: float = 2.0,
     dot_diameter_mm: float = 2.5,
-    triangle: tuple[float, float] | None = (4.0, 3.4),
+    triangle: tuple[float, float] | None = (4.0, 5.0),
     polarity: str = "bright",
 ) -> DotTarget:
     """A hexagonal-lattice 3D plate: rows of dots ``pitch_mm`` apart, every

@@ -292,6 +292,7 @@ def _symmetric(lay: TargetLayout, target) -> str | None:
             q = (xy[near] - c) @ R.T + c
             dd, jj = tree.query(q)
             if np.all(dd < tol) and np.all(lay.dot_level[jj] == lay.dot_level[near]):
+                c = np.round(c, 6) + 0.0
                 return f"{ang:g} deg about X={c[0]:g}, Y={c[1]:g} mm"
     return None
 
