@@ -118,7 +118,8 @@ class TargetLayout:
             "levels_z_mm": [round(float(z), 6) for z in self.level_z_mm],
             "dots": int(len(self.dot_rows)),
             "special_markers": [{"kind": s.kind, "xy_mm": [round(float(v), 6) for v in s.xy_mm],
-                                 "level": int(s.level), "neighbours": int(len(s.vectors_mm))}
+                                 "level": int(s.level), "z_mm": round(float(self.level_z_mm[s.level]), 6),
+                                 "neighbours": int(len(s.vectors_mm))}
                                 for s in self.specials],
             "special_rule": self.special_rule,
             "orientation": self.orientation,
