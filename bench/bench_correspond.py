@@ -6,7 +6,12 @@ lines at 1.25 mm intervals with px/mm from the square, x by rounding the positio
 line) on the same pre-corrected markers, and on the raw markers.
 
     PYTHONPATH=src python bench/bench_correspond.py [--n 50] [--presets 10mm-5.9,16mm-10.1,25mm-16.2] [--all]
-        [--target glass-field]
+        [--target glass-field] [--no-plate]
+
+Then, in the same run, a two-level staggered plate (special markers in gaps, 16-bit,
+7 planes 1 mm apart, frontal and oblique camera, clean and with artefacts): fully visible
+dots assigned, wrong ids, square and triangle in every image, and mc over the 7 planes
+against the truth with its reprojection RMS beside the image noise.
 
 ang0/ang1: mean |alpha - 90| over the pre-correction's own pairs (same-height 5 mm
 diagonals on the stepped field) before/after; NN-pair ang0/ang1: over H Eq. 13
@@ -18,8 +23,11 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 
 def h_line_assignment(uv, kind, area, target, y_dir):
@@ -132,6 +140,7 @@ def main(argv=None):
     ap.add_argument("--presets", default="10mm-5.9,16mm-10.1,25mm-16.2")
     ap.add_argument("--all", action="store_true", help="every lens preset")
     ap.add_argument("--target", default="stepped-field", help="stepped-field or glass-field")
+    ap.add_argument("--no-plate", action="store_true", help="leave the two-level plate section out")
     a = ap.parse_args(argv)
     from microcal.simulate.optics import preset_names
 
@@ -167,6 +176,59 @@ def main(argv=None):
     print(f"all assigned ids equal the truth: {ok_all}")
     if worst_ang10 is not None:
         print(f"10 mm presets: worst angle error after pre-correction {worst_ang10:.3f} deg (target < 0.2)")
+    if not a.no_plate:
+        plate_section()
+
+
+def plate_section():
+    """The two-level staggered plate, 7 planes, frontal and oblique: ids, special
+    markers, and mc over the 7 planes against the truth (z = error / sd) with
+    its reprojection RMS beside the image noise (detected centres against the
+    truth, with the plate's deviations seen at f / D)."""
+    import tempfile
+
+    from _plate import SCENES, dataset, fully_visible
+
+    from microcal.pipeline.correspond import correspond_dataset
+    from microcal.pipeline.perspective import calibrate_dataset
+    from microcal.simulate.scenes import SCENES as SC
+
+    print("\ntwo-level plate, 7 planes 1 mm apart, mc k1-k2 (z = (estimate - truth) / sd)")
+    print(f"{'scene':14s} {'visible':>7s} {'assigned':>8s} {'wrong':>5s} {'specials':>8s} {'z fx':>6s} {'z fy':>6s} "
+          f"{'z cx':>6s} {'z cy':>6s} {'z k1':>6s} {'rms px':>7s} {'noise px':>8s} {'ratio':>6s}")
+    with tempfile.TemporaryDirectory() as tmp:
+        for scene in SCENES:
+            for dirty in (False, True):
+                root, truth = dataset(Path(tmp), scene, artefacts=dirty)
+                corr = correspond_dataset(root)
+                n_vis = n_as = n_wrong = n_sp = 0
+                err = []
+                for im, tim in zip(corr["images"], truth["images"]):
+                    tid = {m["id"]: m for m in tim["markers"]}
+                    got = {p["id"]: p for p in im["points"]}
+                    full = {i for i, m in tid.items() if fully_visible(m)}
+                    n_vis += len(full)
+                    n_as += len(full & set(got))
+                    n_sp += int({"square", "triangle"} <= {p["kind"] for p in im["points"]})
+                    for i, p in got.items():
+                        e = np.hypot(p["u"] - tid[i]["u"], p["v"] - tid[i]["v"]) if i in tid else np.inf
+                        n_wrong += int(e > 3.0)
+                        if e <= 3.0:
+                            err.append(e)
+                cam = calibrate_dataset(root, "mc", "k1-k2", correspondences=corr)
+                K, K0, sd = np.array(cam["K"]), np.array(truth["camera"]["K"]), cam["std"]
+                z = [(K[0, 0] - K0[0, 0]) / sd["cx"], (K[1, 1] - K0[1, 1]) / sd["cy"], (K[0, 2] - K0[0, 2]) / sd["hx"],
+                     (K[1, 2] - K0[1, 2]) / sd["hy"],
+                     (cam["distortion"]["k"][0] - truth["camera"]["distortion"]["k"][0]) / sd["k1"]]
+                noise = float(np.sqrt(np.mean(np.square(err))))
+                sc = SC[scene]
+                field_px = 2.0 / 1000.0 * sc["f_px"] / sc["distance_mm"] * np.sqrt(2)
+                expect = float(np.hypot(noise, field_px))
+                rms = cam["repro_error_px"]["rms"]
+                name = scene + (" dirty" if dirty else "")
+                print(f"{name:14s} {n_vis:7d} {n_as:8d} {n_wrong:5d} {n_sp:4d} / {len(truth['images'])} "
+                      + " ".join(f"{v:6.2f}" for v in z) + f" {rms:7.4f} {expect:8.4f} {rms / expect:6.2f}",
+                      flush=True)
 
 
 if __name__ == "__main__":

@@ -9,9 +9,13 @@ Prints, each as a table:
   4. speed on one 2048 x 2048 image against cv2.SimpleBlobDetector.detect
      (cv2.setNumThreads(1), one run each, wall and CPU time);
   5. the kNN filter's neighbour count k (H: 5 for 2D, 30-40 for 3D) and H's
-     Rel_v test on dirty images.
+     Rel_v test on dirty images;
+  6. a two-level staggered plate (special markers in gaps, 16-bit, 7 planes),
+     frontal and oblique camera, clean (noise only) and with artefacts: dots
+     found, square and triangle in every image, wrong kinds, RMS centre error
+     beside cv2.SimpleBlobDetector's on the same images.
 
-Usage: PYTHONPATH=src python bench/bench_detect.py [--quick] [--only 1,2,3,4,5]
+Usage: PYTHONPATH=src python bench/bench_detect.py [--quick] [--only 1,2,3,4,5,6]
 """
 
 from __future__ import annotations
@@ -26,6 +30,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "detect"))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _sim import render, rms_axis, score  # noqa: E402
 
 from microcal.detect import detect_markers  # noqa: E402
@@ -159,10 +164,61 @@ def section_knn(n=5, preset="10mm-3.4"):
                       f"{tot[2]:5d} {tot[3]:6d}", flush=True)
 
 
+def section_plate():
+    import tempfile
+
+    from _plate import SCENES, dataset, fully_visible
+
+    from microcal.io import read_image
+    from microcal.targets import load_target
+
+    print("\n## 6. Two-level staggered plate, 7 planes 1 mm apart, 16-bit (target-geometry rule)")
+    print(f"{'scene':14s} {'images':>6s} {'visible':>7s} {'found':>6s} {'false':>5s} {'square':>6s} {'triangle':>8s} "
+          f"{'wrong':>5s} {'rms px':>7s} {'blob rms':>8s} {'ratio':>6s}")
+    blob = blob_detector()
+    with tempfile.TemporaryDirectory() as tmp:
+        for scene in SCENES:
+            for dirty in (False, True):
+                root, truth = dataset(Path(tmp), scene, artefacts=dirty)
+                tg = load_target(root / "target.json")
+                n_vis = n_found = n_false = n_sq = n_tri = n_wrong = 0
+                err, berr = [], []
+                for tim in truth["images"]:
+                    img = read_image(root / tim["path"])
+                    ms = detect_markers(img, tg)
+                    tuv = np.array([[m["u"], m["v"]] for m in tim["markers"]])
+                    tk = np.array([m["kind"] for m in tim["markers"]])
+                    full = np.array([fully_visible(m) for m in tim["markers"]])
+                    d, j = cKDTree(tuv).query(ms.uv)
+                    hit = d < 3.0
+                    n_false += int((~hit).sum())
+                    n_wrong += int(np.sum(hit & (tk[j] != ms.kind)))
+                    got = set(j[hit].tolist())
+                    n_vis += int(full.sum())
+                    n_found += sum(1 for i in np.nonzero(full)[0] if i in got)
+                    n_sq += int(np.any(ms.kind == "square"))
+                    n_tri += int(np.any(ms.kind == "triangle"))
+                    ok = hit & (ms.kind == "dot")
+                    err += d[ok].tolist()
+                    # the peer on the same image (8-bit view of it, the dots' own centres)
+                    lo, hi = np.percentile(img, [0.5, 99.5])
+                    img8 = np.clip((img - lo) * (255.0 / max(hi - lo, 1.0)), 0, 255).astype(np.uint8)
+                    kp = blob.detect(img8)
+                    if kp:
+                        buv = np.array([k.pt for k in kp])
+                        bd, bj = cKDTree(buv).query(tuv[full & (tk == "dot")])
+                        berr += bd[bd < 3.0].tolist()
+                rms = float(np.sqrt(np.mean(np.square(err))))
+                brms = float(np.sqrt(np.mean(np.square(berr)))) if berr else float("nan")
+                name = scene + (" dirty" if dirty else "")
+                print(f"{name:14s} {len(truth['images']):6d} {n_vis:7d} {n_found:6d} {n_false:5d} {n_sq:6d} {n_tri:8d} "
+                      f"{n_wrong:5d} {rms:7.4f} {brms:8.4f} {rms / brms:6.2f}", flush=True)
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="best spacer per lens, 10 dirty images")
-    ap.add_argument("--only", default="1,2,3,4,5")
+    ap.add_argument("--only", default="1,2,3,4,5,6")
     a = ap.parse_args()
     only = set(a.only.split(","))
     if "1" in only:
@@ -175,6 +231,8 @@ def main():
         section_speed()
     if "5" in only:
         section_knn(3 if a.quick else 5)
+    if "6" in only:
+        section_plate()
 
 
 if __name__ == "__main__":

@@ -1267,7 +1267,7 @@ def _score(h, lat, uvd, uvc, kind, lay, t_nat, lookup, up):
     return len({r for _, r in sp}), up_ok, hits, sp
 
 
-def assign_dot_target(markers, target, precorrection=None, *, tol: float = 0.33, check_tol: float = 0.25,
+def assign_dot_target(markers, target, precorrection=None, *, tol: float = 0.33, check_tol: float = 0.08,
                       mirrored: bool = False, up_direction=None, lattice: Lattice | None = None):
     """Assign the markers of one image of any dot target (two-level plates,
     square and hexagonal lattices, explicit marker lists).
@@ -1285,7 +1285,9 @@ def assign_dot_target(markers, target, precorrection=None, *, tol: float = 0.33,
     well are refused (never guessed), except for a single symmetric special
     marker (a square), where the target +X nearest image +u is taken, as
     for circle grids. Then the global check of the other targets
-    (target XY(Z) -> image polynomial) drops outliers.
+    (target XY(Z) -> image polynomial) drops outliers, here with
+    ``check_tol`` 0.08 lattice steps (the plates' steps are 100 px and more:
+    a quarter step would keep a centre 10 px off).
 
     Raises
     ------

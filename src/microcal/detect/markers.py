@@ -996,6 +996,21 @@ def detect_markers(image, target="stepped-field", path: str | None = None, **opt
         if cut.any():
             keep = ~cut
             ms, sub, regs, is_dot, sel = ms.take(keep), _take_sub(sub, keep), regs.take(np.nonzero(keep)[0]), is_dot[keep], sel[keep]
+    n_bad_fit = 0
+    if generic and len(ms) and sub.fit_rms_px is not None:
+        # a dot whose outline is no ellipse (a scratch or a speck across it) is not a clean dot:
+        # its centre would be off by up to px; counted in extra["n_dropped_fit"]
+        fr = np.asarray(sub.fit_rms_px, float)
+        med = float(np.nanmedian(fr[is_dot])) if is_dot.any() else 0.0
+        # ... or whose fitted outline is not the region's (a saturated glint on its edge
+        # takes the half-contrast contour): fitted and moment axes disagree by > 25 %
+        with np.errstate(invalid="ignore", divide="ignore"):
+            ax_ratio = np.asarray(sub.axes_px[:, 0], float) / np.asarray(regs.major, float)
+        bad = is_dot & ((np.isfinite(fr) & (fr > max(0.2, 5.0 * med))) | ~(np.abs(np.log(ax_ratio)) < np.log(1.25)))
+        n_bad_fit = int(bad.sum())
+        if n_bad_fit:
+            keep = ~bad
+            ms, sub, regs, is_dot, sel = ms.take(keep), _take_sub(sub, keep), regs.take(np.nonzero(keep)[0]), is_dot[keep], sel[keep]
     spec = ~is_dot
     if spec.any():
         ms.uv[spec] = np.where(np.isfinite(sub.uv_centroid[spec]), sub.uv_centroid[spec], regs.weighted_centroid[spec])
@@ -1013,6 +1028,7 @@ def detect_markers(image, target="stepped-field", path: str | None = None, **opt
     if "class_counts" in res:
         ms.extra["class_counts"] = res["class_counts"]
     if generic:
+        ms.extra["n_dropped_fit"] = n_bad_fit
         ms.extra["special_rule"] = lay.special_rule
         ms.extra["lattice"] = lay.lattice_kind
         ms.extra["special_scores"] = [{"kind": sp["kind"], "target_id": int(target.ids[sp["row"]]),
