@@ -97,4 +97,26 @@ def register(app: typer.Typer) -> None:
                 res = {"dataset": str(res if res is not None else out)}
             typer.echo(json.dumps(to_jsonable(res)))
 
+    @sim.command("scene")
+    def scene(
+        out: Path = typer.Option(..., "--out", help="Folder to write (dataset.json, truth.json, target.json, TIFFs)."),
+        name: str = typer.Option("plate-frontal", "--scene", help="plate-frontal | plate-oblique | stepped-oblique."),
+        target: str = typer.Option(None, "--target", help="Any dot target (built-in name or target file) instead of the scene's."),
+        planes: int = typer.Option(7, "--planes", help="Number of planes along the target's normal."),
+        seed: int = typer.Option(0, "--seed", help="Seed: the same seed writes identical files."),
+        no_artefacts: bool = typer.Option(False, "--no-artefacts", help="No dust, scratches or reflections."),
+        json_out: bool = typer.Option(False, "--json", help="Print one JSON object on stdout."),
+    ):
+        """Simulate a fixed 16-bit camera looking at any dot target moved along its normal.
+
+        Example: microcal simulate scene --scene plate-oblique --target plate.yaml --out plate/
+        """
+        from .simulate.scenes import simulate_scene
+
+        path = simulate_scene(out, name, target=target, seed=seed, n_planes=planes, artefacts=not no_artefacts)
+        if json_out:
+            typer.echo(json.dumps({"dataset": str(path), "scene": name, "planes": planes}))
+        else:
+            typer.echo(f"wrote {path} ({planes} planes of scene {name})", err=True)
+
     app.add_typer(sim, name="simulate")

@@ -162,3 +162,18 @@ def test_detect_then_correspond_a_plate_dataset_from_the_cli(plate_data):
     assert r.returncode == 0, r.stderr
     rules = {m.get("rule") for im in json.loads(r.stdout)["images"] for m in im["markers"] if m["kind"] != "dot"}
     assert rules == {"target geometry"}
+
+
+def test_h_stepped_field_seen_obliquely():
+    # the stepped-oblique scene (30 deg, 0.42 m): H's own rules still find and assign every marker
+    from microcal.simulate.scenes import SCENES
+    from microcal.targets import stepped_field
+
+    sc = SCENES["stepped-oblique"]
+    tg = stepped_field()
+    cam = scene_camera(sc["tilt_deg"], sc["distance_mm"], sc["f_px"])
+    img, tr = render_scene_image(cam, tg, seed=7, artefacts=False)
+    ms = detect_markers(img, tg)
+    assert set(ms.rule[ms.kind == "square"]) == {"H Eq. 8"}
+    corr, _ = correspond_markers(ms, tg, cam.image_size)
+    _check(corr, tr, ["square", "triangle", "cross"])
