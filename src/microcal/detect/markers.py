@@ -942,7 +942,8 @@ def detect_markers(image, target="stepped-field", path: str | None = None, **opt
                 from .specials import classify_generic
                 shapes = shape_descriptors(labels, reg_s, range(len(reg_s)))
                 res = classify_generic(full, shapes, labels, reg_s, s, target, lay, opts,
-                                       _not_cut(full, shapes, float(np.median(full.area)) if len(full) else 0.0, s))
+                                       _not_cut(full, shapes, float(np.median(full.area)) if len(full) else 0.0, s),
+                                       level_img=lv)
             elif is_glass:
                 res = _glass_on_scale(full, reg_s, labels, s, target, opts, models)
             else:
@@ -1029,6 +1030,7 @@ def detect_markers(image, target="stepped-field", path: str | None = None, **opt
         ms.extra["class_counts"] = res["class_counts"]
     if generic:
         ms.extra["n_dropped_fit"] = n_bad_fit
+        ms.extra["n_dark_ring"] = int(res.get("n_dark_ring", 0))
         ms.extra["special_rule"] = lay.special_rule
         ms.extra["lattice"] = lay.lattice_kind
         ms.extra["special_scores"] = [{"kind": sp["kind"], "target_id": int(target.ids[sp["row"]]),

@@ -24,7 +24,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
-__all__ = ["RULE", "first_shell_mm", "local_maps", "find_specials_geometry", "classify_generic"]
+__all__ = ["RULE", "first_shell_mm", "local_maps", "find_specials_geometry", "dark_ring", "classify_generic"]
 
 RULE = "target geometry"
 
@@ -188,10 +188,37 @@ def find_specials_geometry(uv, area, fill, is_dot, lay, target, dot_area, *, lab
     return found
 
 
-def classify_generic(full, shapes, labels, reg_s, scale, target, lay, opts, not_cut):
+def dark_ring(level_img, uv_s, r_s) -> np.ndarray:
+    """True where a round region sits inside a ring darker than the ground
+    around it (a drilled hole's wall around its bright bore, not a dot).
+
+    ``level_img``: the (bright-marker) image of the scale; ``uv_s``, ``r_s``:
+    centres and radii there. The ring is 1.15-1.5 radii, the ground
+    1.8-2.4 radii (its median); a hole when the ground exceeds the ring by
+    more than 5 % of the region's contrast against the ground.
+    """
+    h, w = level_img.shape
+    out = np.zeros(len(uv_s), bool)
+    for k, ((u, v), r) in enumerate(zip(uv_s, r_s)):
+        R = int(np.ceil(2.4 * r)) + 1
+        u0, v0, u1, v1 = int(u) - R, int(v) - R, int(u) + R + 1, int(v) + R + 1
+        if u0 < 0 or v0 < 0 or u1 > w or v1 > h:
+            continue
+        crop = level_img[v0:v1, u0:u1]
+        yy, xx = np.mgrid[v0:v1, u0:u1]
+        d = np.hypot(xx - u, yy - v) / max(r, 1e-9)
+        inner = float(np.mean(crop[d <= 0.7]))
+        ring = float(np.mean(crop[(d >= 1.15) & (d <= 1.5)]))
+        ground = float(np.median(crop[(d >= 1.8) & (d <= 2.4)]))
+        out[k] = ground - ring > 0.05 * max(inner - ground, 1e-9)
+    return out
+
+
+def classify_generic(full, shapes, labels, reg_s, scale, target, lay, opts, not_cut, level_img=None):
     """Dots and special markers of one scale for any dot target.
 
-    Dots: round regions of the dots' typical size that belong to the largest
+    Dots: round regions of the dots' typical size, not inside a dark ring
+    (:func:`dark_ring`: a drilled hole), that belong to the largest
     group of mutually similar neighbours within 1.5 nearest-neighbour
     distances of the target (:func:`microcal.detect.grid.grid_consistency_filter`,
     affine-invariant, so oblique views keep their dots); special markers by
@@ -210,6 +237,12 @@ def classify_generic(full, shapes, labels, reg_s, scale, target, lay, opts, not_
     kind = np.full(n, "", dtype="<U8")
     rule = np.full(n, "", dtype="<U16")
     sel = np.nonzero(cand)[0]
+    n_holes = 0
+    if level_img is not None and len(sel):
+        f = 2 ** scale
+        hole = dark_ring(level_img, uv[sel] / f, np.sqrt(full.area[sel] / np.pi) / f)
+        n_holes = int(hole.sum())
+        sel = sel[~hole]
     dot_mm = float(np.median(target.diameter[lay.dot_rows]))
     if len(sel) >= 3:
         diam = 0.5 * (full.major[sel] + full.minor[sel])
@@ -227,4 +260,4 @@ def classify_generic(full, shapes, labels, reg_s, scale, target, lay, opts, not_
     rule[kind == "dot"] = "grid consistency"
     d = np.sqrt(dot_area / np.pi) * 2
     return {"uv": uv, "kind": kind, "rule": rule, "line_dir": None if up is None else np.array([-up[1], up[0]]),
-            "up": up, "px_per_mm": d / dot_mm, "specials": specials}
+            "up": up, "px_per_mm": d / dot_mm, "specials": specials, "n_dark_ring": n_holes}

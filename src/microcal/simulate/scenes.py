@@ -600,7 +600,41 @@ def render_scene_image(camera, target, *, plane_mm: float = 0.0, seed=0, noise: 
                             seed=rng, noise=noise, artefacts=artefacts, optics=optics,
                             focus_z_mm=z_mid, supersample=supersample, return_float=True,
                             ground_dn=SCENE_CAMERA["ground_dn"], mark_dn=SCENE_CAMERA["mark_dn"])
+    holes = (getattr(target_obj, "layout", {}) or {}).get("holes_xyz_mm") or []
+    if holes:
+        _draw_holes(img, camera, np.asarray(holes, float) + np.array([0.0, 0.0, plane_mm]),
+                    float(target_obj.layout.get("hole_diameter_mm", 5.0)))
+        tr["holes_uv"] = camera.project(np.asarray(holes, float) + np.array([0.0, 0.0, plane_mm])).tolist()
     return _noise16(img, rng, noise), tr
+
+
+def _draw_holes(img, camera, xyz, diameter_mm, ss: int = 8):
+    """Draw drilled holes into a float image in place: a dark ring (the bore's
+    wall, 30 % of the ground) around a bright bore (the light behind the
+    plate, 90 % of a mark) of 60 % of the hole's diameter; the outlines are
+    projected through the camera and area-sampled ``ss`` x ``ss``."""
+    import cv2
+
+    g, mk = SCENE_CAMERA["ground_dn"], SCENE_CAMERA["mark_dn"]
+    t = np.linspace(0, 2 * np.pi, 96, endpoint=False)
+    h, w = img.shape
+    for c in xyz:
+        for frac, val in ((1.0, 0.3 * g), (0.6, 0.9 * mk)):
+            r = 0.5 * diameter_mm * frac
+            pts = c + np.stack([r * np.cos(t), r * np.sin(t), np.zeros_like(t)], axis=1)
+            uv = camera.project(pts, on_fail="nan")
+            if not np.isfinite(uv).all():
+                continue
+            u0, v0 = np.floor(uv.min(axis=0)).astype(int) - 2
+            u1, v1 = np.ceil(uv.max(axis=0)).astype(int) + 3
+            u0, v0, u1, v1 = max(u0, 0), max(v0, 0), min(u1, w), min(v1, h)
+            if u1 <= u0 or v1 <= v0:
+                continue
+            canvas = np.zeros(((v1 - v0) * ss, (u1 - u0) * ss), np.uint8)
+            poly = np.round((uv - [u0, v0] + 0.5) * ss - 0.5).astype(np.int32)
+            cv2.fillPoly(canvas, [poly], 255)
+            cov = canvas.reshape(v1 - v0, ss, u1 - u0, ss).mean(axis=(1, 3)) / 255.0
+            img[v0:v1, u0:u1] = img[v0:v1, u0:u1] * (1 - cov) + val * cov
 
 
 def simulate_scene(out_dir, scene: str = "plate-frontal", *, target=None, seed: int = 0, n_planes: int = 7,

@@ -326,6 +326,8 @@ def two_level_plate(
     square_gap: tuple[int, int] = (1, 0),
     triangle: tuple[float, float] | None = (5.0, 6.0),
     triangle_gap: tuple[int, int] = (-2, 1),
+    holes: tuple = (),
+    hole_diameter_mm: float = 5.0,
     polarity: str = "bright",
 ) -> DotTarget:
     """A two-level staggered dot plate (stereo-PIV / 3D metrology style).
@@ -348,7 +350,10 @@ def two_level_plate(
     plate): 15 mm pitch, levels 3 mm apart, 3.2 mm white dots on black
     anodised aluminium (polarity "bright"), 7 x 7 front and 6 x 6 back dots
     (a 100 mm plate). The origin is the front dot (0, 0); ids are
-    :func:`lattice_id` of the native place.
+    :func:`lattice_id` of the native place. ``holes``: native gap places of
+    drilled holes (``hole_diameter_mm``) in the front level; they are not
+    markers (the layout keeps them as ``holes_xyz_mm`` for the simulator,
+    which draws each as a dark ring around a bright bore).
     """
     _positive("two_level_plate", pitch_mm=pitch_mm, level_gap_mm=level_gap_mm, dot_diameter_mm=dot_diameter_mm)
     if i_range[0] >= i_range[1] or j_range[0] >= j_range[1]:
@@ -393,6 +398,8 @@ def two_level_plate(
             "square_gap": list(square_gap),
             "triangle": list(triangle) if triangle is not None else None,
             "triangle_gap": list(triangle_gap),
+            "holes_xyz_mm": [[float(g[0]) * pitch_mm / 2, float(g[1]) * pitch_mm / 2, 0.0] for g in holes],
+            "hole_diameter_mm": float(hole_diameter_mm),
         },
     )
 
