@@ -100,16 +100,15 @@ def _precorrect_any(uv, target, image_size, n_k):
     the target's levels leave no such angles or lines (e.g. a multi-level
     hexagonal plate).
     """
-    import sys
+    from microcal.correspond.assign import _candidates, _lattice_J, _target_layout
 
-    am = sys.modules["microcal.correspond.assign"]
-    lay = am._target_layout(target)
+    lay = _target_layout(target)
     kind = lay.lattice_kind
     if lay.n_levels > 1 and kind != "staggered-two-level":
         return None
     lat = grow_lattice(uv, two_level=kind == "staggered-two-level")
-    A, _ = am._lattice_J(lat, uv)
-    cands = am._candidates(A, lay.basis_mm.T, lay.steps, x_dir=None, mirrored=False, max_metric=np.inf)
+    A, _ = _lattice_J(lat, uv)
+    cands = _candidates(A, lay.basis_mm.T, lay.steps, x_dir=None, mirrored=False, max_metric=np.inf)
     frontal = bool(cands) and cands[0][0] < 0.05
     if frontal and kind in _SAME_LEVEL_RIGHT:
         tri = lattice_right_angle_triples(lat.pq, lat.mask, _SAME_LEVEL_RIGHT[kind])
