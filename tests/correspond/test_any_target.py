@@ -177,3 +177,19 @@ def test_h_stepped_field_seen_obliquely():
     assert set(ms.rule[ms.kind == "square"]) == {"H Eq. 8"}
     corr, _ = correspond_markers(ms, tg, cam.image_size)
     _check(corr, tr, ["square", "triangle", "cross"])
+
+
+def test_explicit_list_without_special_markers_needs_the_whole_grid():
+    from microcal.targets import circle_grid
+
+    d = circle_grid(7, 9, diameter=3.0, spacing=8.0).to_dict()
+    d.pop("layout")
+    d.update(name="my grid", polarity="bright")
+    for m in d["markers"]:
+        m.pop("lattice")
+    tg = load_target(d)
+    cam = scene_camera(0.0, 500.0, 6400.0)
+    img, tr = render_scene_image(cam, tg, seed=1, artefacts=False, xyz=tg.xyz - [32.0, -24.0, 0.0])
+    corr, _ = correspond_markers(detect_markers(img, tg), tg, cam.image_size)
+    assert len(corr) == len(tg)
+    _check(corr, tr, [])

@@ -1302,6 +1302,13 @@ def assign_dot_target(markers, target, precorrection=None, *, tol: float = 0.33,
     dots = np.nonzero(kind == "dot")[0]
     if dots.size < 6:
         raise CorrespondenceError(f"{name}: only {dots.size} dots to assign")
+    if not lay.specials:
+        # no special marker at all: the whole grid must be seen, as for a circle grid
+        import dataclasses
+
+        grid = dataclasses.replace(target.subset(lay.dot_rows), lattice=lay.native,
+                                   layout={"generator": "circle-grid"})
+        return assign_grid(markers, grid, precorrection, tol=tol, mirrored=mirrored)
     if not np.any(kind != "dot"):
         raise CorrespondenceError(f"{name}: no special marker visible; the origin of target {target.name!r} is unknown")
     try:
