@@ -122,8 +122,9 @@ def test_special_marker_outside_the_lattice(tmp_path):
         load_target(p)
 
 
-def _cli(*args):
-    return subprocess.run([sys.executable, "-m", "microcal.cli", *args], capture_output=True, text=True, timeout=300)
+def _cli(*args, cwd=None):
+    return subprocess.run([sys.executable, "-m", "microcal.cli", *args], capture_output=True, text=True, timeout=300,
+                          cwd=cwd)
 
 
 @pytest.fixture(scope="module")
@@ -145,7 +146,7 @@ def test_bad_targets_give_one_line_and_exit_2(plate_data, tmp_path, case):
         target, want = str(tmp_path / "o.json"), "outside the dot lattice"
     else:
         target, want = "stepped-field", "is target 'stepped-field' the one in the image?"
-    r = _cli("detect", str(plate_data), "--target", target, "--json")
+    r = _cli("detect", str(plate_data), "--target", target, "--json", cwd=tmp_path)
     assert r.returncode == 2, r.stderr
     # progress lines ("[1/2] image") may precede it; the error is one line
     lines = [ln for ln in r.stderr.strip().splitlines() if "error" in ln]
@@ -153,12 +154,12 @@ def test_bad_targets_give_one_line_and_exit_2(plate_data, tmp_path, case):
     assert lines[0].startswith("microcal: error:")
 
 
-def test_detect_then_correspond_a_plate_dataset_from_the_cli(plate_data):
-    r = _cli("correspond", str(plate_data), "--json")
+def test_detect_then_correspond_a_plate_dataset_from_the_cli(plate_data, tmp_path):
+    r = _cli("correspond", str(plate_data), "--out", str(tmp_path / "corr.json"), "--json", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
     assert len(out["images"]) == 2 and not out["failed"]
-    r = _cli("detect", str(plate_data), "--json")
+    r = _cli("detect", str(plate_data), "--json", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     rules = {m.get("rule") for im in json.loads(r.stdout)["images"] for m in im["markers"] if m["kind"] != "dot"}
     assert rules == {"target geometry"}
