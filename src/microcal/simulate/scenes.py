@@ -662,6 +662,8 @@ def simulate_scene(out_dir, scene: str = "plate-frontal", *, target=None, seed: 
     -------
     Path of the written ``dataset.json``.
     """
+    import dataclasses
+
     from microcal.io import write_dataset, write_image, write_json
     from microcal.targets import DotTarget, load_target
 
@@ -692,9 +694,6 @@ def simulate_scene(out_dir, scene: str = "plate-frontal", *, target=None, seed: 
         write_image(out / name, img)
         images.append({"path": name, "role": "calibration"})
         # the camera in the target's frame: world = target + (0, 0, dz)
-        from microcal.camera.pinhole import PinholeCamera  # noqa: F401  (type of cam)
-        import dataclasses
-
         cam_t = dataclasses.replace(cam, C=np.asarray(cam.C) - np.array([0.0, 0.0, dz]))
         truth_images.append({"path": name, "role": "calibration", "plane_mm": dz, "camera": cam_t.to_dict(),
                              "markers": [dict(mk, area_px=float(m0["area_px"])) for mk, m0 in
