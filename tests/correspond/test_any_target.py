@@ -122,9 +122,21 @@ def test_special_marker_outside_the_lattice(tmp_path):
         load_target(p)
 
 
+def _env():
+    """The subprocess imports the microcal under test, whatever the working folder."""
+    import os
+    from pathlib import Path
+
+    import microcal
+
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(Path(microcal.__file__).resolve().parents[1]), env.get("PYTHONPATH", "")])
+    return env
+
+
 def _cli(*args, cwd=None):
     return subprocess.run([sys.executable, "-m", "microcal.cli", *args], capture_output=True, text=True, timeout=300,
-                          cwd=cwd)
+                          cwd=cwd, env=_env())
 
 
 @pytest.fixture(scope="module")

@@ -12,9 +12,21 @@ from microcal.targets import describe, hex_plate, load_target, stepped_field, tw
 from microcal.targets.layout import check_target, native_lattice
 
 
+def _env():
+    """The subprocess imports the microcal under test, whatever the working folder."""
+    import os
+    from pathlib import Path
+
+    import microcal
+
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(Path(microcal.__file__).resolve().parents[1]), env.get("PYTHONPATH", "")])
+    return env
+
+
 def _cli(*args, cwd=None):
     return subprocess.run([sys.executable, "-m", "microcal.cli", *args], capture_output=True, text=True,
-                          timeout=120, cwd=cwd)
+                          timeout=120, cwd=cwd, env=_env())
 
 
 def test_two_level_plate_geometry():
