@@ -651,6 +651,26 @@ class _Fail(Exception):
     pass
 
 
+#: which rule found each marker on H's fields (the markers JSON's "rule" key)
+_H_RULES = {"square": "H Eq. 8", "triangle": "H Fig. 3e", "cross": "H layout", "dot": "H Eqs. 9-14"}
+_H_RULES_GLASS = {"dot": "H Eqs. 9-14"}
+_LAYOUT_CACHE: dict = {}
+
+
+def _cached_layout(target):
+    """:func:`microcal.targets.layout.check_target` of a target, cached by identity."""
+    from microcal.targets.layout import check_target
+
+    key = id(target)
+    hit = _LAYOUT_CACHE.get(key)
+    if hit is None or hit[0] is not target:
+        if len(_LAYOUT_CACHE) > 32:
+            _LAYOUT_CACHE.clear()
+        hit = (target, check_target(target))
+        _LAYOUT_CACHE[key] = hit
+    return hit[1]
+
+
 def detect_markers(image, target="stepped-field", path: str | None = None, **options) -> MarkerSet:
     """Detect the markers of a dot field in one image (H Sec. 2.4, Fig. 4).
 
@@ -702,23 +722,27 @@ def detect_markers(image, target="stepped-field", path: str | None = None, **opt
             image, rows=lay.get("rows"), cols=lay.get("cols"), hexagonal=bool(lay.get("hexagonal")),
             polarity=opts["polarity"] or "auto", method=opts["method"], path=path,
         )
-    if gen not in ("stepped-field", "glass-field"):
-        if not hasattr(target, "kind"):
-            raise DetectionError(f"detect_markers: target {getattr(target, 'name', target)!r} is not a dot field")
+    if not hasattr(target, "kind"):
+        raise DetectionError(f"detect_markers: target {getattr(target, 'name', target)!r} is not a dot target "
+                             "(chessboards go to the Zhang baseline's corner detector)")
+    generic = gen not in ("stepped-field", "glass-field")
+    lay = _cached_layout(target) if generic else None
     raw = None if image is None else np.asarray(image)
     img = pp.as_grey_float(raw, name)
     fs = pp.full_scale(raw.dtype) if raw.dtype.kind in "ui" else max(1.0, float(img.max()))
     pp.check_image_quality(img, fs, name)
     polarity = opts["polarity"] or getattr(target, "polarity", "bright")
     bright = pp.to_bright_on_dark(img, polarity)
-    is_glass = gen == "glass-field" or (len(np.unique(target.classes)) > 1 and not np.any(target.kind == "square"))
+    is_glass = not generic and (gen == "glass-field" or (len(np.unique(target.classes)) > 1 and not np.any(target.kind == "square")))
     kinds = np.asarray(target.kind)
     dotsel = kinds == "dot"
     dot_mm = float(np.median(target.diameter[dotsel]))
     opts["_max_marker_ratio"] = 2.5 * float(np.max(target.diameter)) / float(np.min(target.diameter[dotsel]))
     k = int(opts["k_neighbours"])
     opts["_use_rel_v"] = (k <= 8) if opts["use_rel_v"] is None else bool(opts["use_rel_v"])
-    if is_glass:
+    if generic:
+        models = None
+    elif is_glass:
         models = {int(c): _cached_model(target.xyz[target.classes == c], k) for c in np.unique(target.classes)}
     else:
         models = _cached_model(target.xyz[kinds != "cross"], k)  # specials take lattice places
@@ -766,7 +790,13 @@ def detect_markers(image, target="stepped-field", path: str | None = None, **opt
             continue
         full, reg_s, labels, flat_s = _candidates(lv, s, dot_px, opts, bright.shape)
         try:
-            if is_glass:
+            if generic:
+                from .specials import classify_generic
+                shapes = shape_descriptors(labels, reg_s, range(len(reg_s)))
+                res = classify_generic(full, shapes, labels, reg_s, s, target, lay, opts,
+                                       _not_cut(full, shapes, float(np.median(full.area)) if len(full) else 0.0, s),
+                                       level_img=lv)
+            elif is_glass:
                 res = _glass_on_scale(full, reg_s, labels, s, target, opts, models)
             else:
                 res = _stepped_on_scale(full, reg_s, labels, s, target, opts, models)
@@ -792,7 +822,8 @@ def detect_markers(image, target="stepped-field", path: str | None = None, **opt
             raise DetectionError(f"wrong target? {name} holds a regular lattice but not "
                                  f"{tname!r} ({wrong[0].split(_WRONG_TARGET, 1)[1].strip()}); "
                                  "give the target the image shows (--target, or the manifest's 'target')")
-        raise DetectionError(f"poor image quality: {name}: " + "; ".join(reasons or ["no scale to try"]))
+        raise DetectionError(f"poor image quality: {name}: " + "; ".join(reasons or ["no scale to try"])
+                             + f" (is target {getattr(target, 'name', '?')!r} the one in the image?)")
     s, full, res, flat_s = found
     t1 = time.perf_counter()
     sel = np.nonzero(res["kind"] != "")[0]
@@ -826,17 +857,44 @@ def detect_markers(image, target="stepped-field", path: str | None = None, **opt
         if cut.any():
             keep = ~cut
             ms, sub, regs, is_dot, sel = ms.take(keep), _take_sub(sub, keep), regs.take(np.nonzero(keep)[0]), is_dot[keep], sel[keep]
+    n_bad_fit = 0
+    if generic and len(ms) and sub.fit_rms_px is not None:
+        # a dot whose outline is no ellipse (a scratch or a speck across it) is not a clean dot:
+        # its centre would be off by up to px; counted in extra["n_dropped_fit"]
+        fr = np.asarray(sub.fit_rms_px, float)
+        med = float(np.nanmedian(fr[is_dot])) if is_dot.any() else 0.0
+        # ... or whose fitted outline is not the region's (a saturated glint on its edge
+        # takes the half-contrast contour): fitted and moment axes disagree by > 25 %
+        with np.errstate(invalid="ignore", divide="ignore"):
+            ax_ratio = np.asarray(sub.axes_px[:, 0], float) / np.asarray(regs.major, float)
+        bad = is_dot & ((np.isfinite(fr) & (fr > max(0.2, 5.0 * med))) | ~(np.abs(np.log(ax_ratio)) < np.log(1.25)))
+        n_bad_fit = int(bad.sum())
+        if n_bad_fit:
+            keep = ~bad
+            ms, sub, regs, is_dot, sel = ms.take(keep), _take_sub(sub, keep), regs.take(np.nonzero(keep)[0]), is_dot[keep], sel[keep]
     spec = ~is_dot
     if spec.any():
         ms.uv[spec] = np.where(np.isfinite(sub.uv_centroid[spec]), sub.uv_centroid[spec], regs.weighted_centroid[spec])
     if "size_class" in res:
         ms.size_class = res["size_class"][sel].astype(int)
+    if "rule" in res:
+        ms.rule = res["rule"][sel]
+    else:
+        names = _H_RULES_GLASS if is_glass else _H_RULES
+        ms.rule = np.array([names.get(str(kk), "") for kk in ms.kind], dtype="<U16")
     ms.field_direction = None if res["line_dir"] is None else np.asarray(res["line_dir"], float)
     ms.up_direction = None if res["up"] is None else np.asarray(res["up"], float)
     ms.extra = {"refine_scale": int(rs), "polarity": polarity, "dot_diameter_px": dot_px, "px_per_mm": res.get("px_per_mm"),
                 "scale_failures": reasons, "target": getattr(target, "name", None)}
     if "class_counts" in res:
         ms.extra["class_counts"] = res["class_counts"]
+    if generic:
+        ms.extra["n_dropped_fit"] = n_bad_fit
+        ms.extra["n_dark_ring"] = int(res.get("n_dark_ring", 0))
+        ms.extra["special_rule"] = lay.special_rule
+        ms.extra["lattice"] = lay.lattice_kind
+        ms.extra["special_scores"] = [{"kind": sp["kind"], "target_id": int(target.ids[sp["row"]]),
+                                       "score": round(float(sp["score"]), 4)} for sp in res.get("specials", [])]
     timings.update({"classify_s": t1 - t_pre, "subpixel_s": t3 - t2,
                     "total_s": time.perf_counter() - t_start})
     ms.timings_s = timings

@@ -44,6 +44,8 @@ class MarkerSet:
     uv_ellipse, uv_centroid : (N, 2) both estimators (NaN where one failed)
     fit_rms_px : (N,) rms residual of the ellipse fit
     extra : dict  anything else (polarity, scale of the field, ...)
+    rule : (N,) str or None  which rule identified each marker (``"H Eq. 8"``,
+        ``"target geometry"``, ``"H Eqs. 9-14"``, ``"grid consistency"``, ...)
     """
 
     path: str | None
@@ -63,6 +65,7 @@ class MarkerSet:
     uv_centroid: np.ndarray | None = None
     fit_rms_px: np.ndarray | None = None
     extra: dict = field(default_factory=dict)
+    rule: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.uv.shape[0])
@@ -82,7 +85,7 @@ class MarkerSet:
             angle_deg=t(self.angle_deg), size_class=t(self.size_class), scale=self.scale, method=self.method,
             timings_s=dict(self.timings_s), field_direction=self.field_direction, up_direction=self.up_direction,
             image_size=self.image_size, uv_ellipse=t(self.uv_ellipse), uv_centroid=t(self.uv_centroid),
-            fit_rms_px=t(self.fit_rms_px), extra=dict(self.extra),
+            fit_rms_px=t(self.fit_rms_px), extra=dict(self.extra), rule=t(self.rule),
         )
 
     def to_dict(self) -> dict:
@@ -102,6 +105,8 @@ class MarkerSet:
                 m["u_centroid"], m["v_centroid"] = _f(self.uv_centroid[i, 0]), _f(self.uv_centroid[i, 1])
             if self.fit_rms_px is not None:
                 m["fit_rms_px"] = _f(self.fit_rms_px[i])
+            if self.rule is not None and self.rule[i]:
+                m["rule"] = str(self.rule[i])
             markers.append(m)
         return {
             "path": self.path, "scale": int(self.scale), "method": self.method, "centre": self.centre_note,
@@ -133,6 +138,7 @@ class MarkerSet:
             uv_centroid=np.stack([col("u_centroid"), col("v_centroid")], axis=1) if has_c else None,
             fit_rms_px=col("fit_rms_px") if n and "fit_rms_px" in ms[0] else None,
             extra=dict(d.get("extra", {})),
+            rule=np.array([m.get("rule", "") for m in ms], dtype="<U16") if n and "rule" in ms[0] else None,
         )
 
 

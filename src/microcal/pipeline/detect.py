@@ -16,6 +16,9 @@ from microcal.targets import ChessboardTarget, load_target
 
 __all__ = ["detect_dataset", "DOT_TARGET_KINDS"]
 
+#: the dot-target generators with their own detector paths; every other dot
+#: target (two-level plates, explicit marker lists, ...) takes the
+#: target-geometry path of :func:`microcal.detect.detect_markers`
 DOT_TARGET_KINDS = ("stepped-field", "glass-field", "circle-grid")
 _SUFFIXES = (".png", ".tif", ".tiff", ".bmp", ".jpg", ".jpeg")
 
@@ -89,17 +92,19 @@ def detect_dataset(dataset_dir_or_images, target=None, overlay_dir=None, progres
     -------
     dict
         ``{"images": [{"path", "scale", "method", "centre", "markers": [{"u", "v", "kind",
-        "area_px", "axes_px", "angle_deg", ...}], "timings_s", ...}], "centre", "n_images",
+        "area_px", "axes_px", "angle_deg", "rule", ...}], "timings_s", ...}], "centre", "n_images",
         "n_failed"}``; an image that failed has ``"error"`` and no markers; images
         of a chessboard target carry its inner corners (kind ``corner``, with
-        ``id``); an image whose target is neither is listed with ``"skipped"``.
+        ``id``); every dot target a target file can describe is detected; an
+        image whose target is neither is listed with ``"skipped"`` and the reason.
 
     Raises
     ------
     DetectionError
         If no image could be detected (the first image's reason).
     InputError
-        Bad paths, manifest, or no target for plain images.
+        Bad paths, manifest, or no target for plain images; a bad target
+        file; no image with a dot target at all.
     """
 
     items, root = _inputs(dataset_dir_or_images, target)
@@ -122,7 +127,6 @@ def detect_dataset(dataset_dir_or_images, target=None, overlay_dir=None, progres
         if key not in cache:
             cache[key] = load_target(spec, base=base) if isinstance(spec, str) else spec
         tg = cache[key]
-        gen = (getattr(tg, "layout", {}) or {}).get("generator", getattr(tg, "name", ""))
         t0 = time.perf_counter()
         if isinstance(tg, ChessboardTarget):
             img = read_image(path)
@@ -137,7 +141,7 @@ def detect_dataset(dataset_dir_or_images, target=None, overlay_dir=None, progres
             out_images.append(d)
             n_ok += 1
             continue
-        if not hasattr(tg, "kind") or gen not in DOT_TARGET_KINDS:
+        if not hasattr(tg, "kind"):
             out_images.append({"path": rel, "skipped": f"target {getattr(tg, 'name', spec)!r} is neither a dot "
                                                        "field nor a chessboard"})
             continue
@@ -164,7 +168,8 @@ def detect_dataset(dataset_dir_or_images, target=None, overlay_dir=None, progres
     if n_ok == 0 and first_error is not None:
         raise first_error
     if n_ok == 0:
-        raise DetectionError(f"no image detected: {out_images[0]['path']}: {out_images[0]['skipped']}")
+        raise InputError(f"{root if root is not None else items[0][0]}: no image has a dot target to detect "
+                         f"({out_images[0]['skipped'] if out_images else 'no images'})")
     return {
         "images": out_images, "centre": CENTRE_NOTE.get(options.get("method", "ellipse")),
         "n_images": len(out_images), "n_failed": n_failed,
