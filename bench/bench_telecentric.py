@@ -36,14 +36,15 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--json", type=Path, default=None)
-    ap.add_argument("--gap-um", type=float, default=0.0, help="glue gap between the two balls, unknown to the calibration (sensitivity run)")
-    ap.add_argument("--wobble-um", type=float, default=0.0, help="lateral focus-stage error (sensitivity run; default 0 = issue 3 bench)")
+    ap.add_argument("--ideal", action="store_true", help="the earlier bench without the named error sources")
+    ap.add_argument("--gap-um", type=float, default=None, help="override the glue gap between the two balls (sensitivity run)")
+    ap.add_argument("--wobble-um", type=float, default=None, help="override the lateral focus-stage error (sensitivity run)")
     a = ap.parse_args(argv)
     tmp = None
     t0 = time.perf_counter()
     if a.data is None:
         tmp = tempfile.TemporaryDirectory()
-        data = simulate_telecentric(Path(tmp.name) / "tele", seed=a.seed, quick=a.quick, stage_wobble_um=a.wobble_um, two_ball_gap_um=a.gap_um, progress=lambda s: print("  sim:", s, file=sys.stderr))
+        data = simulate_telecentric(Path(tmp.name) / "tele", seed=a.seed, quick=a.quick, ideal=a.ideal, stage_wobble_um=a.wobble_um, two_ball_gap_um=a.gap_um, progress=lambda s: print("  sim:", s, file=sys.stderr))
     else:
         data = a.data
     t_sim = time.perf_counter() - t0
@@ -58,45 +59,67 @@ def main(argv=None):
     def row(name, value, target, ok):
         rows.append((name, value, target, "met" if ok else "MISSED"))
 
+    ideal = a.ideal
+    # the accuracy targets of the calibration steps hold on the ideal bench; on the default bench they are figures
+    tgt = (lambda t: t) if ideal else (lambda t: "(info; ideal: " + t + ")")
+    okk = (lambda ok: ok) if ideal else (lambda ok: True)
     for cam in ("1", "2"):
-        row(f"alpha cam{cam} rel. error", f"{c[f'alpha_rel_error_cam{cam}']:+.2e}", "|.| <= 1e-4", abs(c[f"alpha_rel_error_cam{cam}"]) <= 1e-4)
-        row(f"beta cam{cam} rel. error", f"{c[f'beta_rel_error_cam{cam}']:+.2e}", "|.| <= 1e-4", abs(c[f"beta_rel_error_cam{cam}"]) <= 1e-4)
-        row(f"gamma cam{cam} abs. error px/um", f"{c[f'gamma_abs_error_cam{cam}']:+.2e}", "|.| <= 1e-5", abs(c[f"gamma_abs_error_cam{cam}"]) <= 1e-5)
+        row(f"alpha cam{cam} rel. error", f"{c[f'alpha_rel_error_cam{cam}']:+.2e}", tgt("|.| <= 1e-4"), okk(abs(c[f"alpha_rel_error_cam{cam}"]) <= 1e-4))
+        row(f"beta cam{cam} rel. error", f"{c[f'beta_rel_error_cam{cam}']:+.2e}", tgt("|.| <= 1e-4"), okk(abs(c[f"beta_rel_error_cam{cam}"]) <= 1e-4))
+        row(f"gamma cam{cam} abs. error px/um", f"{c[f'gamma_abs_error_cam{cam}']:+.2e}", tgt("|.| <= 1e-5"), okk(abs(c[f"gamma_abs_error_cam{cam}"]) <= 1e-5))
     for k, v in res["dof"].items():
         row(f"DOF {k} fit / Q-count / true um", f"{v['dof_fit_um']:.1f} / {v['dof_um']:.0f} / {v['true_dof_um']:.0f}", "within 50 um", abs(v["dof_fit_um"] - v["true_dof_um"]) <= 50)
         row(f"best focus {k} error um", f"{v['best_focus_um'] - v['true_best_focus_um']:+.2f}", "(info)", True)
     for cam in ("1", "2"):
         o = res["offset"][cam]
-        row(f"offset cam{cam} rel. error", f"{100 * c[f'offset_rel_error_cam{cam}']:.2f} % (est {o['offset_px_per_um'][0]:.6g}, {o['offset_px_per_um'][1]:.6g}; RMS {o['rms_px'][0]:.4f}, {o['rms_px'][1]:.4f} px)", "<= 2 %", c[f"offset_rel_error_cam{cam}"] <= 0.02)
+        row(f"offset cam{cam} rel. error", f"{100 * c[f'offset_rel_error_cam{cam}']:.2f} % (est {o['offset_px_per_um'][0]:.6g}, {o['offset_px_per_um'][1]:.6g}; RMS {o['rms_px'][0]:.4f}, {o['rms_px'][1]:.4f} px)", tgt("<= 2 %"), okk(c[f"offset_rel_error_cam{cam}"] <= 0.02))
     r = res["rotation"]
-    row("rotation error deg (vector LM)", f"{c['rotation_error_deg']:.4f} (1-sigma {r['angle_std_deg']:.4f})", "<= 0.05", c["rotation_error_deg"] <= 0.05)
-    row("rotation error deg (Kabsch)", f"{c['rotation_error_deg_kabsch']:.4f}", "<= 0.05", c["rotation_error_deg_kabsch"] <= 0.05)
+    row("rotation error deg (vector LM)", f"{c['rotation_error_deg']:.4f} (1-sigma {r['angle_std_deg']:.4f})", tgt("<= 0.05"), okk(c["rotation_error_deg"] <= 0.05))
+    row("rotation error deg (Kabsch)", f"{c['rotation_error_deg_kabsch']:.4f}", tgt("<= 0.05"), okk(c["rotation_error_deg_kabsch"] <= 0.05))
     row("rotation error deg (Q LM, Eqs. 21-22)", f"{c['rotation_error_deg_q_lm']:.4f}", "(info)", True)
     row("euler deg omega, phi, kappa", ", ".join(f"{x:.4f}" for x in r["euler_deg"]), "Q: 91.0107, -0.167998, -90.6705", True)
     row("E (Q Eq. 21)", f"{r['E']:.2e}", "Q: 9.0e-9", True)
     m = res["measure"]
-    row("Table I max |e_l| um, ball-calibrated", f"{m['max_abs_e_l_um']:.3f}", "<= 2", m["max_abs_e_l_um"] <= 2)
-    row("Table I max |e_psi| deg, ball-calibrated", f"{m['max_abs_e_psi_deg']:.4f}", "<= 0.06", m["max_abs_e_psi_deg"] <= 0.06)
-    row("Table I max |e_l| um, active-motion peer", f"{m['baseline_max_abs_e_l_um']:.3f}", "(peer; Q: 2.2)", True)
-    row("Table I max |e_psi| deg, active-motion peer", f"{m['baseline_max_abs_e_psi_deg']:.4f}", "(peer; Q: 0.06)", True)
-    row("ratio ball / peer, max |e_l|", f"{m['max_abs_e_l_um'] / m['baseline_max_abs_e_l_um']:.3f}", "(info)", True)
-    row("ratio ball / peer, max |e_psi|", f"{m['max_abs_e_psi_deg'] / m['baseline_max_abs_e_psi_deg']:.3f}", "(info)", True)
+    if ideal:
+        row("Table I max |e_l| um, ball-calibrated (vs actual moves)", f"{m['max_abs_e_l_um']:.3f}", "<= 2", m["max_abs_e_l_um"] <= 2)
+        row("Table I max |e_psi| deg, ball-calibrated (vs actual)", f"{m['max_abs_e_psi_deg']:.4f}", "<= 0.06", m["max_abs_e_psi_deg"] <= 0.06)
+    else:
+        row("Table I max |e_l| um, ball-calibrated (vs actual moves)", f"{m['max_abs_e_l_um']:.3f}", "(info: the method's own error)", True)
+        row("Table I max |e_psi| deg, ball-calibrated (vs actual)", f"{m['max_abs_e_psi_deg']:.4f}", "(info)", True)
+    row("Table I max |e_l| um, active-motion peer (vs actual)", f"{m['baseline_max_abs_e_l_um']:.3f}", "(peer)", True)
+    row("Table I max |e_psi| deg, active-motion peer (vs actual)", f"{m['baseline_max_abs_e_psi_deg']:.4f}", "(peer)", True)
+    # Q Table I's reference: the commanded moves
+    cl, cp = m["commanded_max_abs_e_l_um"], m["commanded_max_abs_e_psi_deg"]
+    bl, bp = m["commanded_baseline_max_abs_e_l_um"], m["commanded_baseline_max_abs_e_psi_deg"]
+    if ideal:
+        row("Q Table I max |e_l| um, balls (vs commanded)", f"{cl:.3f}", "(info; Q: 7.3)", True)
+        row("Q Table I max |e_psi| deg, balls (vs commanded)", f"{cp:.4f}", "(info; Q: 0.27)", True)
+        row("Q Table I max |e_l| um, active motion (vs commanded)", f"{bl:.3f}", "(info; Q: 2.2)", True)
+        row("Q Table I max |e_psi| deg, active motion (vs cmd.)", f"{bp:.4f}", "(info; Q: 0.06)", True)
+    else:
+        row("Q Table I max |e_l| um, balls (vs commanded)", f"{cl:.3f}", "Q's range 1..10 (Q: 7.3)", 1.0 <= cl <= 10.0)
+        row("Q Table I max |e_psi| deg, balls (vs commanded)", f"{cp:.4f}", "Q's range 0.03..0.5 (Q: 0.27)", 0.03 <= cp <= 0.5)
+        row("Q Table I max |e_l| um, active motion (vs commanded)", f"{bl:.3f}", "about 2: 1..4 (Q: 2.2)", 1.0 <= bl <= 4.0)
+        row("Q Table I max |e_psi| deg, active motion (vs cmd.)", f"{bp:.4f}", "Q's range 0.01..0.2 (Q: 0.06)", 0.01 <= bp <= 0.2)
+    row("ratio balls / active motion, max |e_l| (vs commanded)", f"{cl / bl:.3f}", "(info; Q: 3.3)", True)
+    row("ratio balls / active motion, max |e_psi| (vs commanded)", f"{cp / bp:.3f}", "(info; Q: 4.5)", True)
     row("images", str(n_img), "", True)
     row("simulate s / run s / run s per image", f"{t_sim:.1f} / {t_run:.1f} / {t_run / n_img:.2f}", "(info)", True)
 
     w = max(len(x[0]) for x in rows)
     w2 = max(len(x[1]) for x in rows)
-    print(f"\nTelecentric system, {'quick' if a.quick else 'full'} simulated set, seed {a.seed}, lateral stage wobble {a.wobble_um} um, two-ball gap {a.gap_um} um")
+    bench = "ideal bench (no named error sources)" if ideal else "default bench (error sources on)"
+    print(f"\nTelecentric system, {'quick' if a.quick else 'full'} simulated set, seed {a.seed}, {bench}, wobble override {a.wobble_um} um, two-ball gap override {a.gap_um} um")
     print(f"{'figure':<{w}}  {'measured':<{w2}}  {'target':<32} status")
     for n, v, t, s in rows:
         print(f"{n:<{w}}  {v:<{w2}}  {t:<32} {s}")
     print("\nQ Table I: 3D vectors (reference: " + m["reference"] + ")")
-    print(f"{'true um':>28} {'measured (ball) um':>30} {'e_l':>7} {'e_psi':>8} | {'e_l peer':>8} {'e_psi peer':>10}")
+    print(f"{'true um':>28} {'measured (ball) um':>30} {'e_l':>7} {'e_psi':>8} | {'e_l peer':>8} {'e_psi peer':>10} | vs commanded: {'e_l':>7} {'e_l peer':>8}")
     for v in m["vectors"]:
         f = lambda x: "[" + ", ".join(f"{y:7.1f}" for y in x) + "]"  # noqa: E731
         ep = "-" if v["e_psi_deg"] is None else f"{v['e_psi_deg']:+.4f}"
         epb = "-" if v.get("baseline_e_psi_deg") is None else f"{v['baseline_e_psi_deg']:+.4f}"
-        print(f"{f(v['true_um']):>28} {f(v['measured_um']):>30} {v['e_l_um']:+7.3f} {ep:>8} | {v['baseline_e_l_um']:+8.3f} {epb:>10}")
+        print(f"{f(v['true_um']):>28} {f(v['measured_um']):>30} {v['e_l_um']:+7.3f} {ep:>8} | {v['baseline_e_l_um']:+8.3f} {epb:>10} | {'':14}{v['commanded_e_l_um']:+7.3f} {v['commanded_baseline_e_l_um']:+8.3f}")
     missed = [x for x in rows if x[3] == "MISSED"]
     print(f"\n{len(rows) - len(missed)} of {len(rows)} rows met; missed: {', '.join(x[0] for x in missed) or 'none'}")
     if a.json:

@@ -81,15 +81,16 @@ def register(app: typer.Typer) -> None:
         out: Path = typer.Option(..., "--out", help="Folder to write."),
         seed: int = typer.Option(0, "--seed", help="Seed: the same seed writes identical files."),
         quick: bool = typer.Option(False, "--quick", help="Small, fast variant."),
+        ideal: bool = typer.Option(False, "--ideal", help="The earlier bench without the named error sources."),
         json_out: bool = typer.Option(False, "--json", help="Print one JSON object on stdout."),
     ):
-        """Simulate the telecentric micro-vision bench (Q Sec. IV).
+        """Simulate the telecentric micro-vision bench (Q Sec. IV), its error sources on.
 
-        Example: microcal simulate telecentric --out tele/
+        Example: microcal simulate telecentric --out tele/ [--ideal]
         """
         from .cli_telecentric import simulate_command
 
-        res = simulate_command(out, seed, quick)
+        res = simulate_command(out, seed, quick, ideal=ideal)
         if json_out:
             from .io import to_jsonable
 

@@ -210,12 +210,12 @@ def calibrate_cmd(
         typer.echo(json.dumps(summary))
 
 
-def simulate_command(out: Path, seed: int = 0, quick: bool = False) -> Path:
-    """Body of ``microcal simulate telecentric --out DIR [--seed N] [--quick]``."""
+def simulate_command(out: Path, seed: int = 0, quick: bool = False, ideal: bool = False) -> Path:
+    """Body of ``microcal simulate telecentric --out DIR [--seed N] [--quick] [--ideal]``."""
     from .simulate.telecentric import simulate_telecentric
 
     con = _console()
-    p = simulate_telecentric(out, seed=seed, quick=quick, progress=_progress(con))
+    p = simulate_telecentric(out, seed=seed, quick=quick, ideal=ideal, progress=_progress(con))
     con.print(f"wrote telecentric dataset to {p}")
     return p
 

@@ -16,7 +16,7 @@ from microcal.simulate.telecentric import TABLE1_VECTORS_UM, simulate_telecentri
 
 @pytest.fixture(scope="module")
 def quick_set(tmp_path_factory):
-    return simulate_telecentric(tmp_path_factory.mktemp("tele") / "quick", seed=0, quick=True)
+    return simulate_telecentric(tmp_path_factory.mktemp("tele") / "quick", seed=0, quick=True, ideal=True)
 
 
 @pytest.fixture(scope="module")
@@ -132,7 +132,7 @@ def test_cli_measure_json_and_calibrate(quick_set, result, tmp_path, monkeypatch
 
 
 def test_same_seed_identical_files(quick_set, tmp_path):
-    again = simulate_telecentric(tmp_path / "again", seed=0, quick=True)
+    again = simulate_telecentric(tmp_path / "again", seed=0, quick=True, ideal=True)
     names = sorted(p.name for p in quick_set.iterdir())
     assert names == sorted(p.name for p in again.iterdir())
     _, mismatch, errors = filecmp.cmpfiles(quick_set, again, names, shallow=False)

@@ -38,6 +38,9 @@ def measure_table(ds, system: TelecentricSystem, *, move_set: str = "table1", tr
     -------
     dict with ``"vectors"`` (the fixed keys of ``telecentric measure --json``
     plus ``commanded_um`` and the baseline's figures) and summary maxima.
+    With a truth.json the figures are against the actual moves (the
+    method's own error) and, prefixed ``commanded_``, against the commanded
+    moves as Q Table I has them (the manipulator's error counts too).
     """
     say = progress or (lambda s: None)
     recs = [r for r in ds.by_role("measure") if r.extra.get("move_set", move_set) == move_set]
@@ -81,6 +84,12 @@ def measure_table(ds, system: TelecentricSystem, *, move_set: str = "table1", tr
     _add_vector_errors(out, rows, meas_b, ref, "")
     if Ja is not None:
         _add_vector_errors(out, rows, meas_a, ref, "baseline_")
+    if trues[0] is not None:
+        # Q Table I's own reference: the commanded moves (the manipulator's error counts against the method)
+        cmd_ref = np.array([r["commanded_um"] for r in rows])
+        _add_vector_errors(out, rows, meas_b, cmd_ref, "commanded_")
+        if Ja is not None:
+            _add_vector_errors(out, rows, meas_a, cmd_ref, "commanded_baseline_")
     return out
 
 
@@ -194,9 +203,10 @@ def run_telecentric(dataset_dir, progress=None, *, steps=None) -> dict:
         if "measure" in out:
             cmp["max_abs_e_l_um"] = out["measure"]["max_abs_e_l_um"]
             cmp["max_abs_e_psi_deg"] = out["measure"]["max_abs_e_psi_deg"]
-            if "baseline_max_abs_e_l_um" in out["measure"]:
-                cmp["baseline_max_abs_e_l_um"] = out["measure"]["baseline_max_abs_e_l_um"]
-                cmp["baseline_max_abs_e_psi_deg"] = out["measure"]["baseline_max_abs_e_psi_deg"]
+            for k in ("baseline_", "commanded_", "commanded_baseline_"):
+                if f"{k}max_abs_e_l_um" in out["measure"]:
+                    cmp[f"{k}max_abs_e_l_um"] = out["measure"][f"{k}max_abs_e_l_um"]
+                    cmp[f"{k}max_abs_e_psi_deg"] = out["measure"][f"{k}max_abs_e_psi_deg"]
     out["truth_comparison"] = cmp
     out["system"] = system.to_dict()
     plots = {"esw_curves": [], "offsets": []}

@@ -34,6 +34,8 @@ from ..geometry import euler_to_matrix
 from ..targets.balls import OneBall, TwoBall
 
 __all__ = [
+    "BenchErrors",
+    "ERROR_SOURCES",
     "Sensor",
     "Aperture",
     "APERTURES",
@@ -97,6 +99,132 @@ class Sensor:
 
 
 SENSOR = Sensor()
+
+
+@dataclass(frozen=True)
+class BenchErrors:
+    """The bench's error sources, each named, each with its default's source.
+
+    The defaults describe a real bench of Q Sec. IV.A's class; every field set
+    to 0 switches that source off.  :meth:`ideal` is the bench microcal
+    simulated before these sources were named (stage and manipulator
+    repeatability 1 um, autofocus 2 um, nothing else), :meth:`none` switches
+    off even those (sensor noise stays: it is part of the camera).
+
+    Parameters
+    ----------
+    focus_repeat_um : float
+        Focus-stage positioning error along its axis, 1-sigma per move.
+        Q IV.A: Suruga KS102-100 stages with 1 um positioning resolution.
+    focus_wobble_um : float
+        Lateral (perpendicular to the focus axis) random error of the camera
+        position at each stage move, 1-sigma per axis.  0.2 um: Q IV.C's
+        offset-fit residuals of 0.02-0.1 px RMS are 0.07-0.35 um.
+    focus_straightness_um : float
+        Systematic lateral bow of the focus stage over its whole travel
+        (crossed-roller stage of the 100 mm class: a few um of straightness);
+        modelled as ``s (2 l / travel)^2`` along the camera's x axis.
+    focus_travel_um : float
+        Travel the straightness refers to (KS102-100: 100 mm).
+    autofocus_um : float
+        Error of the autofocus that sets each measuring position, 1-sigma.
+    manipulator_repeat_um : float
+        Manipulator positioning error per axis per position, 1-sigma.
+        Q IV.A: Kohzu YA10A-L1 / ZA10A-X1T with 1 um resolution.
+    manipulator_resolution_um : float
+        Step of the manipulator: an extra uniform error of +-step/2 per axis.
+    ball_diameter_tol_um : float
+        Deviation of each ball's mean diameter from its nominal size, uniform
+        within +-tol (the calibration is told the nominal size).  2.54 um:
+        the basic diameter tolerance of grade 10 bearing balls (ABMA, +-0.0001 in).
+    ball_form_um : float
+        Deviation from spherical form of each ball (ISO 3290-1 grade G10:
+        0.25 um), drawn as 2- and 3-lobed outlines of that peak-to-valley.
+    glue_gap_um : float
+        Glue film between the two balls of the two-ball object: the true
+        centre distance is ``r1 + r2 + gap`` while the calibration takes
+        ``L_b = r1 + r2`` (Q Sec. III.D).  3 um: a thin cyanoacrylate film.
+    tv_distortion : float
+        Lens TV distortion, as a fraction: a radial term
+        ``x_d = x (1 + k1 (r / r_corner)^2)`` about the image centre with
+        ``k1 = 2 tv`` (TV distortion is the bow of a frame's edge over its
+        height, SMIA: half the corner displacement).  1e-4: Q IV.A's Myutron
+        MGTL10VC datasheet, "TV distortion < 0.01 %".
+    illumination_gradient : float
+        Backlight non-uniformity: a linear ramp of this fraction from the
+        left to the right edge of the field, on top of the vignetting.  5 %:
+        a backlight of the "95 % uniformity" class.
+    vibration_um : float
+        Relative displacement of object and camera between frames, 1-sigma
+        per axis (an isolated optical table: a fraction of a um).  0.1 um.
+    """
+
+    focus_repeat_um: float = 1.0
+    focus_wobble_um: float = 0.2
+    focus_straightness_um: float = 2.0
+    focus_travel_um: float = 100000.0
+    autofocus_um: float = 2.0
+    manipulator_repeat_um: float = 1.0
+    manipulator_resolution_um: float = 1.0
+    ball_diameter_tol_um: float = 2.54
+    ball_form_um: float = 0.25
+    glue_gap_um: float = 3.0
+    tv_distortion: float = 1e-4
+    illumination_gradient: float = 0.05
+    vibration_um: float = 0.1
+
+    def __post_init__(self):
+        for k, v in asdict(self).items():
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise InputError(f"bench errors: key {k!r} expected a finite number >= 0, got {v!r}")
+        if self.focus_travel_um <= 0:
+            raise InputError(f"bench errors: key 'focus_travel_um' expected > 0, got {self.focus_travel_um!r}")
+
+    @classmethod
+    def ideal(cls) -> "BenchErrors":
+        """The earlier bench: 1 um stage and manipulator repeatability, 2 um autofocus, nothing else."""
+        return cls.none().with_(focus_repeat_um=1.0, autofocus_um=2.0, manipulator_repeat_um=1.0)
+
+    @classmethod
+    def none(cls) -> "BenchErrors":
+        """Every named source off (sensor noise stays)."""
+        return cls(**{k: (v if k == "focus_travel_um" else 0.0) for k, v in asdict(cls()).items()})
+
+    def with_(self, **changes) -> "BenchErrors":
+        """A copy with some fields changed; InputError for an unknown key."""
+        bad = set(changes) - set(asdict(self))
+        if bad:
+            raise InputError(f"bench errors: unknown key(s) {sorted(bad)}; expected some of {sorted(asdict(self))}")
+        return BenchErrors(**{**asdict(self), **changes})
+
+    def only(self, source: str) -> "BenchErrors":
+        """This bench's values for one source of :data:`ERROR_SOURCES`, every other source off."""
+        if source not in ERROR_SOURCES:
+            raise InputError(f"error source {source!r}: expected one of {sorted(ERROR_SOURCES)}")
+        keep = ERROR_SOURCES[source]
+        return BenchErrors.none().with_(**{k: getattr(self, k) for k in keep})
+
+    def to_dict(self) -> dict:
+        return {"model": "telecentric-bench-errors", "version": 1, **asdict(self)}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "BenchErrors":
+        """Inverse of :meth:`to_dict`; missing keys take their defaults."""
+        if not isinstance(d, dict):
+            raise InputError(f"bench errors: expected an object, got {type(d).__name__}")
+        return cls().with_(**{k: v for k, v in d.items() if k not in ("model", "version")})
+
+
+#: The error sources a budget switches on one at a time: name -> fields of :class:`BenchErrors`.
+ERROR_SOURCES = {
+    "focus stage": ("focus_repeat_um", "focus_wobble_um", "focus_straightness_um", "autofocus_um"),
+    "manipulator": ("manipulator_repeat_um", "manipulator_resolution_um"),
+    "ball tolerance": ("ball_diameter_tol_um", "ball_form_um"),
+    "glue gap": ("glue_gap_um",),
+    "lens distortion": ("tv_distortion",),
+    "illumination": ("illumination_gradient",),
+    "vibration": ("vibration_um",),
+}
 
 
 @dataclass(frozen=True)
@@ -174,8 +302,29 @@ def default_cameras(sensor: Sensor = SENSOR) -> dict[int, TelecentricCamera]:
 # rendering
 
 
-def _ball_coverage(cam, centre_um, radius_um, focus_um, sigma_px, x0, y0, w, h):
-    """Blurred, area-integrated coverage of one ball in the ROI (h, w), or None if far away."""
+def _undistort_grid(u, v, k1, sensor):
+    """Ideal pixel coordinates of the observed pixel grid ``u`` (w,), ``v`` (h,) under the radial term ``k1``.
+
+    ``x_d = c + (x - c)(1 + k1 (r / r_corner)^2)`` about the sensor centre
+    ``c``; inverted to first order in ``k1`` (error ``O(k1^2)``, below 1e-6 px
+    for ``k1 <= 1e-3``).
+    """
+    cx, cy = (sensor.width - 1) / 2.0, (sensor.height - 1) / 2.0
+    rc2 = cx * cx + cy * cy
+    du = u[None, :] - cx
+    dv = v[:, None] - cy
+    f = 1.0 / (1.0 + k1 * (du * du + dv * dv) / rc2)
+    return cx + du * f, cy + dv * f
+
+
+def _ball_coverage(cam, centre_um, radius_um, focus_um, sigma_px, x0, y0, w, h, *, k1=0.0, form=None, sensor=SENSOR):
+    """Blurred, area-integrated coverage of one ball in the ROI (h, w), or None if far away.
+
+    ``k1`` distorts the image (see :func:`_undistort_grid`); ``form`` is
+    ``(a2, phi2, a3, phi3)``: the outline's radius is
+    ``r + a2 cos(2 t - phi2) + a3 cos(3 t - phi3)`` at the angle ``t`` about
+    the centre (um, radians).
+    """
     c = cam.project(np.asarray(centre_um, float), focus_um)
     K = cam.K
     Kinv = np.linalg.inv(K)
@@ -188,14 +337,23 @@ def _ball_coverage(cam, centre_um, radius_um, focus_um, sigma_px, x0, y0, w, h):
     by1 = min(int(math.ceil(c[1] + reach)) + 1, y0 + h)
     if bx0 >= bx1 or by0 >= by1:
         return None
-    du = np.arange(bx0, bx1, dtype=np.float64) - c[0]
-    dv = np.arange(by0, by1, dtype=np.float64) - c[1]
+    uu = np.arange(bx0, bx1, dtype=np.float64)
+    vv = np.arange(by0, by1, dtype=np.float64)
+    if k1:
+        ui, vi = _undistort_grid(uu, vv, k1, sensor)
+        du, dv = ui - c[0], vi - c[1]
+    else:
+        du, dv = (uu - c[0])[None, :], (vv - c[1])[:, None]
     # q = Kinv @ (p - c): q_x = a*du + b*dv, q_y = d*dv
-    qx = Kinv[0, 0] * du[None, :] + Kinv[0, 1] * dv[:, None]
-    qy = np.broadcast_to(Kinv[1, 1] * dv[:, None], qx.shape)
+    qx = Kinv[0, 0] * du + Kinv[0, 1] * dv
+    qy = np.broadcast_to(Kinv[1, 1] * dv, qx.shape)
     rq = np.hypot(qx, qy)
     rq = np.maximum(rq, 1e-12)
-    f = rq - radius_um
+    r_out = radius_um
+    if form is not None:
+        t = np.arctan2(qy, qx)
+        r_out = radius_um + form[0] * np.cos(2 * t - form[1]) + form[2] * np.cos(3 * t - form[3])
+    f = rq - r_out
     # |grad_p f| = |Kinv^T q_hat|
     gx = Kinv[0, 0] * qx / rq
     gy = (Kinv[0, 1] * qx + Kinv[1, 1] * qy) / rq
@@ -214,14 +372,17 @@ def render_balls(
     rng: np.random.Generator | None = None,
     roi=None,
     noise: bool = True,
+    tv_distortion: float = 0.0,
+    illumination_gradient: float = 0.0,
 ) -> np.ndarray:
     """Render backlit ball silhouettes.
 
     Parameters
     ----------
     cam : TelecentricCamera
-    balls : sequence of (centre_um (3,), radius_um)
-        World-frame ball centres and radii.
+    balls : sequence of (centre_um (3,), radius_um) or (centre_um, radius_um, form)
+        World-frame ball centres and radii; ``form`` ``(a2, phi2, a3, phi3)``
+        is a lobed outline (see :class:`BenchErrors` ``ball_form_um``).
     focus_um : float
         Actual focus-stage position.
     aperture : Aperture
@@ -233,6 +394,11 @@ def render_balls(
         Sensor window to read out (default: the full sensor).
     noise : bool
         False gives the noiseless float image scaled to DN (for tests).
+    tv_distortion : float
+        Lens TV distortion as a fraction (radial ``k1 = 2 tv``, see
+        :class:`BenchErrors`); 0 for an undistorted lens.
+    illumination_gradient : float
+        Linear backlight ramp across the field, as a fraction.
 
     Returns
     -------
@@ -247,11 +413,15 @@ def render_balls(
     u = (np.arange(x0, x0 + w, dtype=np.float64) - cx) ** 2
     v = (np.arange(y0, y0 + h, dtype=np.float64) - cy) ** 2
     bg = sensor.background * (1.0 - sensor.shading * (v[:, None] + u[None, :]) / rmax2)
+    if illumination_gradient:
+        bg = bg * (1.0 + illumination_gradient * (np.arange(x0, x0 + w, dtype=np.float64)[None, :] - cx) / sensor.width)
     clear = np.ones((h, w))
-    for centre, radius in balls:
+    for ball in balls:
+        centre, radius = ball[0], ball[1]
+        form = ball[2] if len(ball) > 2 else None
         depth = float(cam.depth(np.asarray(centre, float), focus_um))
         sigma = float(aperture.sigma_px(depth))
-        res = _ball_coverage(cam, centre, float(radius), focus_um, sigma, x0, y0, w, h)
+        res = _ball_coverage(cam, centre, float(radius), focus_um, sigma, x0, y0, w, h, k1=2.0 * tv_distortion, form=form, sensor=sensor)
         if res is None:
             continue
         (r0, r1, c0, c1), cov = res
@@ -389,8 +559,10 @@ def simulate_telecentric(
     quick: bool = False,
     *,
     sensor: Sensor = SENSOR,
-    stage_wobble_um: float = 0.0,
-    two_ball_gap_um: float = 0.0,
+    errors: BenchErrors | None = None,
+    ideal: bool = False,
+    stage_wobble_um: float | None = None,
+    two_ball_gap_um: float | None = None,
     progress=None,
 ) -> Path:
     """Write a simulated telecentric dataset (images, dataset.json, truth.json).
@@ -405,6 +577,10 @@ def simulate_telecentric(
     of a +-700 um cube (Q IV.E's "translated for 8 times").  Stage and
     manipulator repeatability 1 um (issue 3), autofocus error 2 um, manual
     focus error of the sweeps' start 30 um (a hand-focused start, Q IV.B).
+    The bench's error sources (:class:`BenchErrors`) are on by default with
+    their documented defaults; ``ideal=True`` gives the earlier bench
+    (:meth:`BenchErrors.ideal`).  The manifest states the nominal ball sizes;
+    truth.json holds the sources' values and every drawn error.
 
     ``quick=True`` keeps the cameras, optics, noise and moves, but reads out
     sensor windows around smaller balls (one-ball r = 1000 um, two-ball
@@ -419,16 +595,15 @@ def simulate_telecentric(
         Seed of every random number; the same seed gives identical files.
     quick : bool
     sensor : Sensor
-    stage_wobble_um : float
-        Lateral (perpendicular to the focus axis) random error of the camera
-        position at each stage move, 1-sigma per axis.  Default 0: issue 3's
-        bench names only the along-axis repeatability (1 um); Q IV.C's
-        offset-fit residuals (0.02-0.1 px RMS) suggest 0.1-0.3 um on Q's
-        stages, which the bench's sensitivity run uses.
-    two_ball_gap_um : float
-        Gap between the two balls (a glue layer): the true centre distance
-        is ``r1 + r2 + gap`` while the manifest states the nominal
-        ``L_b = r1 + r2``.  Default 0 (tangent, as Q Sec. III.D assumes).
+    errors : BenchErrors, optional
+        The bench's error sources; default ``BenchErrors()`` (on, with the
+        defaults documented there).
+    ideal : bool
+        Use :meth:`BenchErrors.ideal` (when ``errors`` is not given).
+    stage_wobble_um : float, optional
+        Override of ``errors.focus_wobble_um`` (sensitivity runs).
+    two_ball_gap_um : float, optional
+        Override of ``errors.glue_gap_um`` (sensitivity runs).
     progress : callable(str), optional
 
     Returns
@@ -440,12 +615,27 @@ def simulate_telecentric(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(seed)
+    E = errors if errors is not None else (BenchErrors.ideal() if ideal else BenchErrors())
+    if stage_wobble_um is not None:
+        E = E.with_(focus_wobble_um=float(stage_wobble_um))
+    if two_ball_gap_um is not None:
+        E = E.with_(glue_gap_um=float(two_ball_gap_um))
+    # the named sources draw from their own stream, so the earlier bench's images stay bit-identical
+    rng_e = np.random.default_rng([int(seed), 1])
     plan = _plan(quick)
     cams = default_cameras(sensor)
     ap3 = APERTURES["3"]
-    stage_sigma = 1.0  # issue 3: stage repeatability about 1 um
-    manip_sigma = 1.0  # Q IV.A: manipulator resolution 1 um
-    af_sigma = 2.0
+    stage_sigma = E.focus_repeat_um
+    manip_sigma = E.manipulator_repeat_um
+    af_sigma = E.autofocus_um
+    drawn = {"vibration_um": [], "focus_lateral_um": []}
+
+    def true_ball(r_nominal):
+        """True radius and lobed form of one physical ball."""
+        r = float(r_nominal) + 0.5 * E.ball_diameter_tol_um * rng_e.uniform(-1.0, 1.0)
+        a = 0.25 * E.ball_form_um
+        form = (a, rng_e.uniform(0, 2 * np.pi), a, rng_e.uniform(0, 2 * np.pi)) if a > 0 else None
+        return r, form
     images: list[dict] = []
     truth_images: list[dict] = []
     say = progress or (lambda s: None)
@@ -456,9 +646,19 @@ def simulate_telecentric(
     def shoot(name, cam_id, balls, focus_cmd_um, aperture, record, margin_px=30.0):
         cam = cams[cam_id]
         actual = focus_cmd_um + stage_sigma * rng.standard_normal()
-        if stage_wobble_um > 0:
-            w = cam.R.T @ np.array([*(stage_wobble_um * rng.standard_normal(2)), 0.0])
-            balls = [(np.asarray(c, float) - w, r) for c, r in balls]
+        forms = [b[2] if len(b) > 2 else None for b in balls]
+        balls = [(np.asarray(b[0], float), float(b[1])) for b in balls]
+        lateral = np.zeros(2)
+        if E.focus_wobble_um > 0:
+            lateral = lateral + E.focus_wobble_um * rng_e.standard_normal(2)
+        if E.focus_straightness_um > 0:
+            lateral[0] += E.focus_straightness_um * (2.0 * actual / E.focus_travel_um) ** 2
+        vib = E.vibration_um * rng_e.standard_normal(3) if E.vibration_um > 0 else np.zeros(3)
+        drawn["focus_lateral_um"].append(lateral.tolist())
+        drawn["vibration_um"].append(vib.tolist())
+        if np.any(lateral) or np.any(vib):
+            w = cam.R.T @ np.array([lateral[0], lateral[1], 0.0]) - vib
+            balls = [(c - w, r) for c, r in balls]
         roi = None
         if plan.crop:
             ell = []
@@ -472,7 +672,17 @@ def simulate_telecentric(
             p = cam.project(np.asarray(c, float), actual)
             if np.any(p - r * smax < 2) or p[0] + r * smax > sensor.width - 3 or p[1] + r * smax > sensor.height - 3:
                 raise InputError(f"capture plan: a ball of {name} leaves camera {cam_id}'s field of view; use smaller balls or moves")
-        img = render_balls(cam, balls, actual, aperture, sensor=sensor, rng=rng, roi=roi)
+        img = render_balls(
+            cam,
+            [(c, r, fm) for (c, r), fm in zip(balls, forms)],
+            actual,
+            aperture,
+            sensor=sensor,
+            rng=rng,
+            roi=roi,
+            tv_distortion=E.tv_distortion,
+            illumination_gradient=E.illumination_gradient,
+        )
         write_image(out / name, img)
         rec = {"path": name, "camera_id": cam_id, "focus_um": focus_cmd_um, "aperture": aperture.name, **record}
         if roi is not None:
@@ -492,7 +702,7 @@ def simulate_telecentric(
         )
 
     # -- one-ball object near the world origin -------------------------
-    rb = plan.one_ball.radius_um
+    rb, form0 = true_ball(plan.one_ball.radius_um)
     ball0 = np.array([35.0, -22.0, 12.0])
     cam1 = cams[1]
     l_true = cam1.focus_for(ball0)
@@ -502,25 +712,26 @@ def simulate_telecentric(
     for ap_name, ap in APERTURES.items():
         say(f"focus sweep, aperture {ap_name}")
         for i, s in enumerate(steps):
-            shoot(f"sweep_a{ap_name}_{i:03d}.png", 1, [(ball0, rb)], start + float(s), ap, {"role": "focus-sweep", "ball": "one"})
+            shoot(f"sweep_a{ap_name}_{i:03d}.png", 1, [(ball0, rb, form0)], start + float(s), ap, {"role": "focus-sweep", "ball": "one"})
     # -- offset sweeps + intrinsics, both cameras, aperture 3 -------------
     offs = np.arange(-plan.offset_half_um, plan.offset_half_um + 1e-9, plan.offset_step_um)
     for cid, cam in cams.items():
         say(f"offset sweep, camera {cid}")
         af = focus_cmd(cam, ball0)
         for i, s in enumerate(offs):
-            shoot(f"offset_c{cid}_{i:03d}.png", cid, [(ball0, rb)], af + float(s), ap3, {"role": "offset-sweep", "ball": "one"})
-        shoot(f"intrinsics_c{cid}.png", cid, [(ball0, rb)], focus_cmd(cam, ball0), ap3, {"role": "intrinsics", "ball": "one"})
+            shoot(f"offset_c{cid}_{i:03d}.png", cid, [(ball0, rb, form0)], af + float(s), ap3, {"role": "offset-sweep", "ball": "one"})
+        shoot(f"intrinsics_c{cid}.png", cid, [(ball0, rb, form0)], focus_cmd(cam, ball0), ap3, {"role": "intrinsics", "ball": "one"})
     # -- two-ball object ----------------------------------------------------
     tb = plan.two_ball
-    L = tb.L_b + float(two_ball_gap_um)
+    (r1t, f1), (r2t, f2) = true_ball(tb.r1_um), true_ball(tb.r2_um)
+    L = r1t + r2t + E.glue_gap_um
     dirs = _attitudes(rng, plan.n_attitudes, L, tb.r1_um, tb.r2_um, cams, sensor)
     two_truth = []
     say("two-ball attitudes")
     for k, (d, mid) in enumerate(dirs):
         A = mid - 0.5 * L * d
         B = mid + 0.5 * L * d
-        balls = [(A, tb.r1_um), (B, tb.r2_um)]
+        balls = [(A, r1t, f1), (B, r2t, f2)]
         for cid, cam in cams.items():
             for name, X in (("A", A), ("B", B)):
                 shoot(
@@ -534,7 +745,8 @@ def simulate_telecentric(
                 )
         two_truth.append({"attitude": k, "A_um": A.tolist(), "B_um": B.tolist(), "dP_c1_um": (B - A).tolist(), "dP_c2_um": (cams[2].R @ (B - A)).tolist()})
     # -- manipulator moves ------------------------------------------------
-    rm = plan.measure_radius_um
+    rm_nominal = plan.measure_radius_um
+    rm, fm_ = true_ball(rm_nominal)
     table = plan.table1
     cum = np.vstack([np.zeros(3), np.cumsum(table, axis=0)])
     home = -0.5 * (cum.min(axis=0) + cum.max(axis=0))
@@ -545,6 +757,8 @@ def simulate_telecentric(
     for set_name, cmd in (("jacobian", np.vstack([np.zeros(3), cube])), ("table1", cum)):
         say(f"manipulator moves ({set_name})")
         actual = cmd + manip_sigma * rng.standard_normal(cmd.shape)
+        if E.manipulator_resolution_um > 0:
+            actual = actual + 0.5 * E.manipulator_resolution_um * rng_e.uniform(-1.0, 1.0, cmd.shape)
         # Table I runs from the home that centres its path; the cube about the manipulator's zero
         base = home if set_name == "table1" else np.zeros(3)
         world = (base + actual) @ R_w_m.T
@@ -554,7 +768,7 @@ def simulate_telecentric(
                 shoot(
                     f"measure_{set_name}_{i:02d}_c{cid}.png",
                     cid,
-                    [(Xw, rm)],
+                    [(Xw, rm, fm_)],
                     focus_cmd(cam, Xw),
                     ap3,
                     {"role": "measure", "ball": "measure", "move_set": set_name, "position": i, "move_um": cmd[i].tolist()},
@@ -563,7 +777,7 @@ def simulate_telecentric(
     balls_meta = {
         "one_ball": plan.one_ball.to_dict(),
         "two_ball": tb.to_dict(),
-        "measure_ball": OneBall(rm).to_dict(),
+        "measure_ball": OneBall(rm_nominal).to_dict(),
     }
     manifest = {
         "kind": "telecentric",
@@ -577,8 +791,18 @@ def simulate_telecentric(
     truth = {
         "seed": int(seed),
         "quick": bool(quick),
-        "stage_wobble_um": float(stage_wobble_um),
-        "two_ball_gap_um": float(two_ball_gap_um),
+        "stage_wobble_um": float(E.focus_wobble_um),
+        "two_ball_gap_um": float(E.glue_gap_um),
+        "bench_errors": E.to_dict(),
+        "true_balls": {
+            "one_ball_radius_um": rb,
+            "two_ball_radii_um": [r1t, r2t],
+            "two_ball_distance_um": L,
+            "two_ball_nominal_L_b_um": tb.L_b,
+            "measure_ball_radius_um": rm,
+            "forms": {"one_ball": form0, "two_ball": [f1, f2], "measure_ball": fm_},
+        },
+        "drawn_errors": drawn,
         "cameras": {str(k): c.to_dict() for k, c in cams.items()},
         "offsets_px_per_um": {str(k): c.offset.tolist() for k, c in cams.items()},
         "rotation": {"R_c2_c1": R21.tolist(), "euler_deg": [91.0107, -0.167998, -90.6705], "convention": "xyz"},
