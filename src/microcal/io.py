@@ -334,7 +334,7 @@ class Dataset:
 
 
 _ROLES_PERSPECTIVE = ("calibration", "evaluation", "zhang", "other")
-_ROLES_TELECENTRIC = ("focus-sweep", "offset-sweep", "intrinsics", "two-ball", "measure", "other")
+_ROLES_TELECENTRIC = ("focus-sweep", "offset-sweep", "intrinsics", "two-ball", "measure", "plate", "other")
 
 
 def load_dataset(folder) -> Dataset:

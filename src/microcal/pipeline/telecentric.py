@@ -26,7 +26,7 @@ def _rot_angle_deg(R):
     return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
 
 
-def measure_table(ds, system: TelecentricSystem, *, move_set: str = "table1", truth: dict | None = None, progress=None) -> dict:
+def measure_table(ds, system: TelecentricSystem, *, move_set: str = "table1", truth: dict | None = None, progress=None, undistort=None) -> dict:
     """Measure the manipulator moves of ``move_set`` with the ball-calibrated and the active-motion Jacobians.
 
     Consecutive positions ``i-1 -> i`` give one vector each (Q Table I).
@@ -38,6 +38,8 @@ def measure_table(ds, system: TelecentricSystem, *, move_set: str = "table1", tr
     -------
     dict with ``"vectors"`` (the fixed keys of ``telecentric measure --json``
     plus ``commanded_um`` and the baseline's figures) and summary maxima.
+    ``undistort`` maps a camera id to a function observed -> ideal pixels
+    applied to the ball centres (a plate calibration's distortion).
     With a truth.json the figures are against the actual moves (the
     method's own error) and, prefixed ``commanded_``, against the commanded
     moves as Q Table I has them (the manipulator's error counts too).
@@ -58,7 +60,10 @@ def measure_table(ds, system: TelecentricSystem, *, move_set: str = "table1", tr
             r = pos[i].get(c)
             if r is None:
                 raise InputError(f"{ds.root / 'dataset.json'}: measure position {i} has no image from camera {c}")
-            cent[(i, c)] = (ball_centre(read_image(r.path), name=r.name, roi_px=_roi(r.extra))[0], float(r.extra["focus_um"]))
+            p = ball_centre(read_image(r.path), name=r.name, roi_px=_roi(r.extra))[0]
+            if undistort is not None and c in undistort:
+                p = undistort[c](p)
+            cent[(i, c)] = (p, float(r.extra["focus_um"]))
     Jb = system.J_stack("ball")
     Ja = system.J_stack("active") if system.active_jacobians else None
     offs = [system.cameras[c].offset for c in cam_ids]

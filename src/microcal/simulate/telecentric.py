@@ -44,6 +44,10 @@ __all__ = [
     "TABLE1_VECTORS_UM",
     "default_cameras",
     "render_balls",
+    "render_plate",
+    "PLATE_TILTS_DEG",
+    "PLATE_FOCUS_OFFSETS_UM",
+    "plate_target",
     "make_move_and_grab",
     "simulate_telecentric",
     "presets_summary",
@@ -157,6 +161,10 @@ class BenchErrors:
     vibration_um : float
         Relative displacement of object and camera between frames, 1-sigma
         per axis (an isolated optical table: a fraction of a um).  0.1 um.
+    plate_dot_sd_um : float
+        Position error of each dot of the glass dot plate, 1-sigma per axis
+        (chromium-on-glass calibration plates of the +-1 um accuracy class,
+        read as 2 sigma).  0.5 um.
     """
 
     focus_repeat_um: float = 1.0
@@ -172,6 +180,7 @@ class BenchErrors:
     tv_distortion: float = 1e-4
     illumination_gradient: float = 0.05
     vibration_um: float = 0.1
+    plate_dot_sd_um: float = 0.5
 
     def __post_init__(self):
         for k, v in asdict(self).items():
@@ -224,6 +233,7 @@ ERROR_SOURCES = {
     "lens distortion": ("tv_distortion",),
     "illumination": ("illumination_gradient",),
     "vibration": ("vibration_um",),
+    "plate tolerance": ("plate_dot_sd_um",),
 }
 
 
@@ -439,6 +449,105 @@ def render_balls(
     return np.clip(np.rint(dn), 0, full).astype(np.uint8 if sensor.bits <= 8 else np.uint16)
 
 
+def plate_target(rows: int = 11, cols: int = 15, dot_mm: float = 0.25, pitch_mm: float = 0.5):
+    """The simulated glass dot plate: chromium dots on glass, dark on the backlight.
+
+    Default 11 x 15 dots of 0.25 mm at 0.5 mm pitch (a 7 x 5 mm grid: the
+    whole grid stays in Q IV.A's 8.5 x 7.1 mm field at a few degrees of
+    tilt), as a :func:`microcal.targets.dots.circle_grid` so that the
+    perspective side's grid detection and assignment apply unchanged.
+    """
+    from ..targets.dots import circle_grid
+
+    return circle_grid(rows, cols, diameter=dot_mm, spacing=pitch_mm, polarity="dark")
+
+
+def render_plate(
+    cam: TelecentricCamera,
+    target,
+    R_world_plate,
+    t_world_plate_um,
+    focus_um: float,
+    aperture: Aperture,
+    *,
+    sensor: Sensor = SENSOR,
+    rng: np.random.Generator | None = None,
+    noise: bool = True,
+    tv_distortion: float = 0.0,
+    illumination_gradient: float = 0.0,
+) -> np.ndarray:
+    """Render a backlit planar dot plate (dark dots on glass) through a telecentric camera.
+
+    A dot of radius ``rho`` about its centre ``X`` on the plate images as the
+    ellipse ``p = c + A q``, ``|q| = rho``, with ``A = K R_cam[:2] R_world_plate[:, :2]``
+    (orthographic: exact).  Each pixel's coverage is the blurred signed
+    distance through the normal CDF as for the balls, with each dot's PSF
+    from its own depth (a tilted plate is sharp along one line only).
+
+    Parameters
+    ----------
+    target : DotTarget
+        Planar target, coordinates in mm in its own frame (Z = 0).
+    R_world_plate : (3, 3) ndarray
+    t_world_plate_um : (3,) ndarray
+        Plate pose: ``X_world = R_world_plate @ X_plate + t`` (um).
+    focus_um, aperture, sensor, rng, noise, tv_distortion, illumination_gradient
+        As :func:`render_balls`.
+
+    Returns
+    -------
+    (h, w) uint8 image (float64 when ``noise`` is False).
+    """
+    Rwp = np.asarray(R_world_plate, float)
+    t = np.asarray(t_world_plate_um, float)
+    w, h = sensor.width, sensor.height
+    cx, cy = (w - 1) / 2.0, (h - 1) / 2.0
+    uu = (np.arange(w, dtype=np.float64) - cx) ** 2
+    vv = (np.arange(h, dtype=np.float64) - cy) ** 2
+    bg = sensor.background * (1.0 - sensor.shading * (vv[:, None] + uu[None, :]) / (cx * cx + cy * cy))
+    if illumination_gradient:
+        bg = bg * (1.0 + illumination_gradient * (np.arange(w, dtype=np.float64)[None, :] - cx) / w)
+    clear = np.ones((h, w))
+    A = cam.K @ cam.R[:2] @ Rwp[:, :2]
+    Ainv = np.linalg.inv(A)
+    smax = float(np.linalg.svd(A, compute_uv=False)[0])
+    k1 = 2.0 * tv_distortion
+    X = np.asarray(target.xyz, float) * 1000.0 @ Rwp.T + t
+    for Xk, dia in zip(X, np.asarray(target.diameter, float) * 1000.0):
+        rho = 0.5 * dia
+        c = cam.project(Xk, focus_um)
+        sig = float(aperture.sigma_px(cam.depth(Xk, focus_um)))
+        reach = rho * smax + 7.0 * math.sqrt(sig**2 + 1 / 12.0) + 2.0
+        bx0, bx1 = max(int(math.floor(c[0] - reach)), 0), min(int(math.ceil(c[0] + reach)) + 1, w)
+        by0, by1 = max(int(math.floor(c[1] - reach)), 0), min(int(math.ceil(c[1] + reach)) + 1, h)
+        if bx0 >= bx1 or by0 >= by1:
+            continue
+        u = np.arange(bx0, bx1, dtype=np.float64)
+        v = np.arange(by0, by1, dtype=np.float64)
+        if k1:
+            ui, vi = _undistort_grid(u, v, k1, sensor)
+            du, dv = ui - c[0], vi - c[1]
+        else:
+            du, dv = np.broadcast_arrays((u - c[0])[None, :], (v - c[1])[:, None])
+        qx = Ainv[0, 0] * du + Ainv[0, 1] * dv
+        qy = Ainv[1, 0] * du + Ainv[1, 1] * dv
+        rq = np.maximum(np.hypot(qx, qy), 1e-12)
+        gx = (Ainv[0, 0] * qx + Ainv[1, 0] * qy) / rq
+        gy = (Ainv[0, 1] * qx + Ainv[1, 1] * qy) / rq
+        d_px = (rq - rho) / np.hypot(gx, gy)
+        clear[by0:by1, bx0:bx1] *= 1.0 - ndtr(-d_px / math.sqrt(sig**2 + 1.0 / 12.0))
+    frac = sensor.ball_level + (bg - sensor.ball_level) * clear
+    full = float(2**sensor.bits - 1)
+    if not noise:
+        return frac * full
+    if rng is None:
+        raise InputError("rng: a numpy Generator is needed to render sensor noise")
+    e = frac * sensor.full_well_e
+    e = e + np.sqrt(e) * rng.standard_normal(e.shape)
+    dn = e * (full / sensor.full_well_e) + sensor.read_noise_dn * rng.standard_normal(e.shape)
+    return np.clip(np.rint(dn), 0, full).astype(np.uint8 if sensor.bits <= 8 else np.uint16)
+
+
 def make_move_and_grab(cam, balls, aperture, *, seed=0, sensor: Sensor = SENSOR, roi=None, stage_sigma_um=1.0):
     """A simulated focus stage + camera: ``move_and_grab(focus_um) -> image``.
 
@@ -553,6 +662,58 @@ def _attitudes(rng, n, L, r1, r2, cams, sensor, mid_um=150.0):
     return out
 
 
+#: Plate attitudes of the simulated plate capture: (omega, phi, kappa) degrees of the tilt
+#: (``R = Rz Ry Rx``) applied to a plate facing the camera (a few degrees: the
+#: 7 x 5 mm plate stays within aperture 3's 950 um DOF).
+PLATE_TILTS_DEG = ((3.0, 0.0, 10.0), (0.0, 3.0, -5.0), (-2.5, 2.5, 0.0), (2.0, -3.0, 5.0), (-3.0, -1.0, -8.0))
+#: Focus positions (um) of each plate attitude about the focus of the plate's centre.
+PLATE_FOCUS_OFFSETS_UM = (-150.0, 150.0)
+
+
+def _shoot_plates(out, cams, E, sensor, seed, images, truth_images, say):
+    """Plate images of every camera (own random stream); returns their truth."""
+    from ..io import write_image
+    from ..targets import save_target
+
+    rng = np.random.default_rng([int(seed), 2])
+    tg = plate_target()
+    save_target(tg, out / "plate_target.json")
+    xyz = tg.xyz.copy()
+    if E.plate_dot_sd_um > 0:
+        xyz[:, :2] += 1e-3 * E.plate_dot_sd_um * rng.standard_normal((len(xyz), 2))
+    physical = tg.with_coordinates(tg.ids, xyz, source="simulated plate")
+    ctr = tg.xyz.mean(axis=0) * 1000.0
+    ap = APERTURES["3"]
+    facing = np.diag([1.0, -1.0, -1.0])  # plate X right, Y up, Z towards the camera
+    truth = {"target": "plate_target.json", "dot_xyz_mm": xyz.tolist(), "cameras": {}}
+    for cid, cam in cams.items():
+        say(f"plate, camera {cid}")
+        poses = []
+        for a, ang in enumerate(PLATE_TILTS_DEG):
+            R_cp = euler_to_matrix(np.radians(ang), "xyz") @ facing
+            R_wp = cam.R.T @ R_cp
+            shift = np.array([rng.uniform(-300, 300), rng.uniform(-300, 300), 0.0])
+            t = cam.R.T @ shift - R_wp @ ctr
+            l0 = cam.focus_for(R_wp @ ctr + t)
+            for j, dl in enumerate(PLATE_FOCUS_OFFSETS_UM):
+                cmd = float(np.rint(l0 + dl + E.autofocus_um * rng.standard_normal()))
+                actual = cmd + E.focus_repeat_um * rng.standard_normal()
+                lateral = E.focus_wobble_um * rng.standard_normal(2)
+                lateral[0] += E.focus_straightness_um * (2.0 * actual / E.focus_travel_um) ** 2
+                vib = E.vibration_um * rng.standard_normal(3)
+                tt = t - (cam.R.T @ np.array([lateral[0], lateral[1], 0.0]) - vib)
+                img = render_plate(
+                    cam, physical, R_wp, tt, actual, ap, sensor=sensor, rng=rng, tv_distortion=E.tv_distortion, illumination_gradient=E.illumination_gradient
+                )
+                name = f"plate_c{cid}_att{a}_{j}.png"
+                write_image(out / name, img)
+                images.append({"path": name, "role": "plate", "camera_id": cid, "focus_um": cmd, "attitude": a, "aperture": ap.name})
+                truth_images.append({"path": name, "camera_id": cid, "focus_um_actual": actual, "R_cam_plate": R_cp.tolist(), "t_world_plate_um": tt.tolist()})
+            poses.append({"attitude": a, "R_cam_plate": R_cp.tolist(), "tilt_deg": float(np.degrees(np.arccos(abs(R_cp[2, 2]))))})
+        truth["cameras"][str(cid)] = {"poses": poses}
+    return truth
+
+
 def simulate_telecentric(
     out_dir,
     seed: int = 0,
@@ -563,6 +724,7 @@ def simulate_telecentric(
     ideal: bool = False,
     stage_wobble_um: float | None = None,
     two_ball_gap_um: float | None = None,
+    plate: bool = False,
     progress=None,
 ) -> Path:
     """Write a simulated telecentric dataset (images, dataset.json, truth.json).
@@ -604,6 +766,12 @@ def simulate_telecentric(
         Override of ``errors.focus_wobble_um`` (sensitivity runs).
     two_ball_gap_um : float, optional
         Override of ``errors.glue_gap_um`` (sensitivity runs).
+    plate : bool
+        Also image a glass dot plate (:func:`plate_target`, written as
+        ``plate_target.json``) with each camera, full frames, aperture 3, at
+        the tilts of :data:`PLATE_TILTS_DEG`, each at the focus positions
+        of :data:`PLATE_FOCUS_OFFSETS_UM` about the plate centre's focus
+        (role ``"plate"``, keys ``attitude`` and ``focus_um``).
     progress : callable(str), optional
 
     Returns
@@ -773,6 +941,10 @@ def simulate_telecentric(
                     ap3,
                     {"role": "measure", "ball": "measure", "move_set": set_name, "position": i, "move_um": cmd[i].tolist()},
                 )
+    # -- glass dot plate ------------------------------------------------------
+    plate_truth = None
+    if plate:
+        plate_truth = _shoot_plates(out, cams, E, sensor, seed, images, truth_images, say)
     # -- write -------------------------------------------------------------
     balls_meta = {
         "one_ball": plan.one_ball.to_dict(),
@@ -787,6 +959,8 @@ def simulate_telecentric(
         "esw_threshold_px": ESW_THRESHOLD_PX,
         "images": images,
     }
+    if plate:
+        manifest["plate_target"] = "plate_target.json"
     R21 = cams[2].R @ cams[1].R.T
     truth = {
         "seed": int(seed),
@@ -803,6 +977,8 @@ def simulate_telecentric(
             "forms": {"one_ball": form0, "two_ball": [f1, f2], "measure_ball": fm_},
         },
         "drawn_errors": drawn,
+        "distortion": {"tv_distortion": E.tv_distortion, "k1": 2.0 * E.tv_distortion, "convention": "x_d = x (1 + k1 |x|^2), x = (p - sensor centre) / half-diagonal"},
+        "plate": plate_truth,
         "cameras": {str(k): c.to_dict() for k, c in cams.items()},
         "offsets_px_per_um": {str(k): c.offset.tolist() for k, c in cams.items()},
         "rotation": {"R_c2_c1": R21.tolist(), "euler_deg": [91.0107, -0.167998, -90.6705], "convention": "xyz"},

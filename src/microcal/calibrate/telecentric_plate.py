@@ -1,0 +1,516 @@
+"""Telecentric calibration from a planar dot plate: affine intrinsics, radial (and tangential) distortion, the focus axis's offset matrix and the resolved tilt of every plate attitude.
+
+A telecentric camera images a plate point ``X`` (plate frame, um, Z = 0) as::
+
+    p = D(K B X_xy + b + offset * focus_um),   B = R_cam_plate[:2, :2]
+
+(Q Eqs. 1, 3, 5 with a plate instead of balls).  ``K = [[alpha, gamma], [0,
+beta]]``; ``b`` is the attitude's image translation (``u0, v0`` and the
+plate's position); ``D`` adds the lens distortion about the sensor centre
+``c`` on coordinates normalised by the half-diagonal ``r_c``
+(``x = (p - c) / r_c``)::
+
+    x_d = x (1 + k1 |x|^2) + [2 p1 x y + p2 (|x|^2 + 2 x^2),  p1 (|x|^2 + 2 y^2) + 2 p2 x y]
+
+A plate at one attitude fixes only ``K B`` (4 numbers for 3 + 3 unknowns),
+so at least three attitudes of different tilt are needed; the top-left
+block ``B`` of a rotation is the same for a tilt and its mirror (``r13,
+r23`` change sign), so the orthographic images cannot tell the tilt's sign.
+The focus stage does: moving the camera by ``l`` moves the plane of best
+focus by ``l tau_z``, so across focus positions the sharp band on a tilted
+plate moves towards its deeper side.  The dots' blur at two or more focus
+positions per attitude picks the sign (a linear least-squares fit of
+``blur^2`` against the candidate depths for each sign; the better fit wins
+and the ratio of the two fits is reported).
+
+The images go through the perspective side's stages unchanged: dot
+detection (:func:`microcal.detect.markers.detect_markers`) and grid
+assignment (:func:`microcal.correspond.assign.assign`), with any planar
+target file the assignment supports.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.optimize import least_squares
+from scipy.spatial.transform import Rotation
+
+from ..camera.telecentric import TelecentricCamera
+from ..errors import CalibrationError, DegenerateGeometryError, DetectionError, InputError
+
+__all__ = [
+    "PlateView",
+    "PlatePose",
+    "PlateCalibration",
+    "distort_plate",
+    "undistort_plate",
+    "image_blur_px",
+    "dot_blur_px",
+    "plate_view",
+    "fit_plate",
+    "calibrate_plate",
+    "MIN_DOTS",
+    "MIN_TILTS",
+]
+
+#: Fewest assigned dots one plate image must give (an affine fit plus distortion needs a spread of points).
+MIN_DOTS = 12
+#: Fewest distinct plate attitudes (each gives one constraint on K beyond the frontal case).
+MIN_TILTS = 3
+#: Two attitudes whose plate normals differ by less than this count as one tilt (degrees).
+SAME_TILT_DEG = 0.2
+
+
+# ----------------------------------------------------------------------
+# distortion
+
+
+def _centre(image_size):
+    w, h = image_size
+    c = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
+    return c, float(np.hypot(*c))
+
+
+def distort_plate(uv_ideal, k1, p=(0.0, 0.0), image_size=(2456, 2058)) -> np.ndarray:
+    """Ideal -> observed pixels under the plate model's distortion (module docstring)."""
+    c, rc = _centre(image_size)
+    x = (np.asarray(uv_ideal, float) - c) / rc
+    r2 = (x**2).sum(axis=-1, keepdims=True)
+    xx, yy = x[..., :1], x[..., 1:]
+    p1, p2 = float(p[0]), float(p[1])
+    t = np.concatenate([2 * p1 * xx * yy + p2 * (r2 + 2 * xx * xx), p1 * (r2 + 2 * yy * yy) + 2 * p2 * xx * yy], axis=-1)
+    return c + rc * (x * (1.0 + k1 * r2) + t)
+
+
+def undistort_plate(uv_observed, k1, p=(0.0, 0.0), image_size=(2456, 2058), iterations: int = 5) -> np.ndarray:
+    """Observed -> ideal pixels (fixed-point inverse of :func:`distort_plate`)."""
+    uv = np.asarray(uv_observed, float)
+    est = uv.copy()
+    for _ in range(iterations):
+        est = est + (uv - distort_plate(est, k1, p, image_size))
+    return est
+
+
+# ----------------------------------------------------------------------
+# blur
+
+
+def _grad_mag(img, sigma0=1.0):
+    import cv2
+
+    f = cv2.GaussianBlur(np.asarray(img, np.float32), (0, 0), sigma0)
+    gx = cv2.Sobel(f, cv2.CV_32F, 1, 0, ksize=3) / 8.0
+    gy = cv2.Sobel(f, cv2.CV_32F, 0, 1, ksize=3) / 8.0
+    return f, np.hypot(gx, gy)
+
+
+def _sigma_from(contrast, gmax, sigma0):
+    """PSF sigma (px) of a blurred step of ``contrast`` whose steepest gradient is ``gmax``."""
+    s2 = (contrast / (math.sqrt(2 * math.pi) * max(gmax, 1e-12))) ** 2 - sigma0**2 - 1.0 / 12.0
+    return math.sqrt(max(s2, 0.0))
+
+
+def image_blur_px(image, sigma0: float = 1.0) -> float:
+    """Edge spread width 4 sigma (px) of the sharpest edges in the image.
+
+    ``sigma`` from the contrast (2nd to 98th percentile) and the steepest
+    gradients (the 99.9th percentile) of a blurred step, after the
+    smoothing ``sigma0`` and the pixel's 1/12; a quick focus check before
+    detection.
+    """
+    f, g = _grad_mag(image, sigma0)
+    lo, hi = np.percentile(f[::2, ::2], [2, 98])
+    return 4.0 * _sigma_from(hi - lo, float(np.percentile(g[::2, ::2], 99.9)), sigma0)
+
+
+def dot_blur_px(image, uv, radius_px: float, sigma0: float = 1.0) -> np.ndarray:
+    """PSF sigma (px) at each dot's edge: contrast over the steepest gradients in a window around it.
+
+    Returns
+    -------
+    (N,) ndarray; NaN for a dot whose window leaves the image.
+    """
+    img = np.asarray(image)
+    h, w = img.shape[:2]
+    half = int(math.ceil(1.4 * radius_px + 4))
+    out = np.full(len(uv), np.nan)
+    for i, (u, v) in enumerate(np.asarray(uv, float)):
+        x0, y0 = int(round(u)) - half, int(round(v)) - half
+        if x0 < 0 or y0 < 0 or x0 + 2 * half + 1 > w or y0 + 2 * half + 1 > h:
+            continue
+        pf, pg = _grad_mag(img[y0 : y0 + 2 * half + 1, x0 : x0 + 2 * half + 1], sigma0)
+        pg = pg[2:-2, 2:-2].ravel()
+        lo, hi = np.percentile(pf, [2, 98])
+        top = np.partition(pg, pg.size - max(8, pg.size // 100))[-max(8, pg.size // 100) :]
+        out[i] = _sigma_from(float(hi - lo), float(np.mean(top)), sigma0)
+    return out
+
+
+# ----------------------------------------------------------------------
+# views
+
+
+@dataclass(frozen=True)
+class PlateView:
+    """One plate image's correspondences.
+
+    Attributes
+    ----------
+    name : str
+    attitude : int
+        Plate attitude (images of one attitude differ only in focus position).
+    focus_um : float
+    uv : (N, 2) ndarray
+        Observed dot centres, px.
+    xy_um : (N, 2) ndarray
+        Nominal plate coordinates, um.
+    blur_px : (N,) ndarray
+        PSF sigma at each dot (NaN where unknown).
+    """
+
+    name: str
+    attitude: int
+    focus_um: float
+    uv: np.ndarray
+    xy_um: np.ndarray
+    blur_px: np.ndarray
+
+
+def plate_view(image, target, *, name: str, attitude: int, focus_um: float, esw_threshold_px: float = 11.6, roi_px=(0.0, 0.0)) -> PlateView:
+    """Detect and assign one plate image (perspective side's stages) and measure each dot's blur.
+
+    Raises
+    ------
+    DetectionError
+        The plate is out of focus (ESW above ``esw_threshold_px``) or the
+        detection fails.
+    CalibrationError
+        Fewer than :data:`MIN_DOTS` dots assigned.
+    """
+    from ..correspond.assign import assign
+    from ..detect.markers import detect_markers
+    from ..errors import MicrocalError
+
+    def out_of_focus(esw):
+        return DetectionError(
+            f"{name}: the plate is out of focus (edge spread width {esw:.1f} px > {esw_threshold_px:.1f} px); "
+            "refocus so the plate lies within the depth of field"
+        )
+
+    if len(target) < MIN_DOTS:
+        raise InputError(f"{name}: the plate target has {len(target)} dots; need >= {MIN_DOTS} (use a plate with more dots)")
+    try:
+        m = detect_markers(image, target, path=name)
+        c = assign(m, target)
+    except MicrocalError as exc:
+        esw = image_blur_px(image)
+        if esw > esw_threshold_px:
+            raise out_of_focus(esw) from None
+        raise type(exc)(f"{name}: plate dots: {exc}") from None
+    if len(c) < MIN_DOTS:
+        raise CalibrationError(f"{name}: {len(c)} plate dots assigned; need >= {MIN_DOTS} (use a plate with more dots or fill the field)")
+    uv = np.asarray(c.uv, float) + np.asarray(roi_px, float)
+    r_px = 0.25 * float(np.median(np.asarray(c.axes_px, float).sum(axis=1)))
+    blur = dot_blur_px(image, np.asarray(c.uv, float), r_px)
+    esw = 4.0 * float(np.nanmin(blur)) if np.any(np.isfinite(blur)) else float("nan")
+    if esw > esw_threshold_px:
+        raise out_of_focus(esw)
+    return PlateView(name, int(attitude), float(focus_um), uv, np.asarray(c.xyz, float)[:, :2] * 1000.0, blur)
+
+
+# ----------------------------------------------------------------------
+# the fit
+
+
+@dataclass(frozen=True)
+class PlatePose:
+    """One plate attitude: rotation camera <- plate (sign resolved where possible) and image translation."""
+
+    attitude: int
+    R_cam_plate: np.ndarray
+    b_px: np.ndarray
+    tilt_deg: float
+    sign_resolved: bool
+    sign_fit_ratio: float
+    n_focus: int
+
+    def to_dict(self) -> dict:
+        return {
+            "attitude": self.attitude,
+            "R_cam_plate": self.R_cam_plate.tolist(),
+            "b_px": self.b_px.tolist(),
+            "tilt_deg": self.tilt_deg,
+            "tilt_sign_resolved": self.sign_resolved,
+            "tilt_sign_fit_ratio": self.sign_fit_ratio,
+            "n_focus_positions": self.n_focus,
+        }
+
+
+@dataclass
+class PlateCalibration:
+    """Result of :func:`fit_plate` (scipy-like: solution, residuals, covariance, status, message)."""
+
+    alpha: float
+    beta: float
+    gamma: float
+    k1: float
+    p: np.ndarray
+    offset: np.ndarray
+    poses: list
+    std: dict
+    cov: np.ndarray
+    rms_px: float
+    n_points: int
+    image_size: tuple
+    tangential: bool
+    success: bool
+    message: str
+    residuals_px: np.ndarray = field(repr=False, default_factory=lambda: np.zeros((0, 2)))
+
+    @property
+    def K(self) -> np.ndarray:
+        return np.array([[self.alpha, self.gamma], [0.0, self.beta]])
+
+    def camera(self, u0=None, v0=None, R=None) -> TelecentricCamera:
+        """The calibrated camera (``u0, v0`` default: the sensor centre; ``R`` default: identity)."""
+        c, _ = _centre(self.image_size)
+        return TelecentricCamera(
+            self.alpha, self.beta, self.gamma, c[0] if u0 is None else u0, c[1] if v0 is None else v0, np.eye(3) if R is None else R, self.offset, self.image_size
+        )
+
+    def undistort(self, uv) -> np.ndarray:
+        """Observed -> ideal pixels with this calibration's distortion."""
+        return undistort_plate(uv, self.k1, self.p, self.image_size)
+
+    def to_dict(self) -> dict:
+        return {
+            "model": "telecentric-plate-calibration",
+            "version": 1,
+            "alpha": self.alpha,
+            "beta": self.beta,
+            "gamma": self.gamma,
+            "distortion": {"convention": "radial k1 + tangential p1, p2 about the sensor centre, on coordinates / half-diagonal", "k": [self.k1], "t": self.p.tolist()},
+            "offset_px_per_um": self.offset.tolist(),
+            "std": self.std,
+            "rms_px": self.rms_px,
+            "n_points": self.n_points,
+            "image_size": list(self.image_size),
+            "poses": [q.to_dict() for q in self.poses],
+            "tilt_signs_resolved": int(sum(q.sign_resolved for q in self.poses)),
+            "success": self.success,
+            "message": self.message,
+            "units": {"alpha": "px/um", "beta": "px/um", "gamma": "px/um", "offset_px_per_um": "px/um"},
+        }
+
+
+def _affine(xy, uv):
+    """uv = M xy + b by linear least squares: M (2, 2), b (2,)."""
+    X = np.column_stack([xy, np.ones(len(xy))])
+    sol, *_ = np.linalg.lstsq(X, uv, rcond=None)
+    return sol[:2].T, sol[2]
+
+
+def _normal_from_B(B):
+    """The plate normal's in-plane part ``(r31, r32)`` of a rotation whose top-left block is ``B`` (one of its two signs)."""
+    M = np.eye(2) - B.T @ B
+    w, V = np.linalg.eigh(0.5 * (M + M.T))
+    return math.sqrt(max(w[-1], 0.0)) * V[:, -1]
+
+
+def _rotation_from_B(B):
+    v = _normal_from_B(B)
+    C = np.array([[B[0, 0], B[0, 1]], [B[1, 0], B[1, 1]], [v[0], v[1]]])
+    U, _, Vt = np.linalg.svd(C, full_matrices=False)
+    C = U @ Vt
+    R = np.column_stack([C, np.cross(C[:, 0], C[:, 1])])
+    return R
+
+
+def _upper_factor(S):
+    """Upper-triangular K with positive diagonal and K K^T = S (2x2 SPD)."""
+    d = math.sqrt(S[1, 1])
+    g = S[0, 1] / d
+    a = math.sqrt(max(S[0, 0] - g * g, 1e-30))
+    return np.array([[a, g], [0.0, d]])
+
+
+def fit_plate(views, image_size=(2456, 2058), *, tangential: bool = False, tau_z: float = 1.0, name: str = "plate") -> PlateCalibration:
+    """Fit K, distortion, offset matrix and attitudes to plate views; resolve each attitude's tilt sign.
+
+    Parameters
+    ----------
+    views : sequence of PlateView
+        At least :data:`MIN_TILTS` attitudes of different tilt; two or more
+        focus positions per attitude to resolve its tilt sign and to give
+        the offset matrix.
+    image_size : (width, height)
+    tangential : bool
+        Also fit the tangential terms ``p1, p2``.
+    tau_z : float
+        Focus axis's component along the optical axis (``cos`` of its small
+        angle; 1 is exact to 1e-4 for Q's offsets).
+
+    Raises
+    ------
+    DegenerateGeometryError
+        All views at one tilt (intrinsics and tilt sign undetermined), or no
+        attitude with two focus positions (no offset matrix, no sign).
+    """
+    views = list(views)
+    if not views:
+        raise InputError(f"{name}: no plate images")
+    atts = sorted({v.attitude for v in views})
+    # -- linear start: per-view affine, per-attitude mean block ----------------
+    Ms, bs = {}, {}
+    for a in atts:
+        vs = [v for v in views if v.attitude == a]
+        fits = [_affine(v.xy_um, v.uv) for v in vs]
+        Ms[a] = np.mean([f[0] for f in fits], axis=0)
+        bs[a] = np.mean([f[1] for f in fits], axis=0)
+    S = np.mean([Ms[a] @ Ms[a].T for a in atts], axis=0)
+    K0 = _upper_factor(S)
+    Bs = {a: np.linalg.solve(K0, Ms[a]) for a in atts}
+    n_tilts = _tilt_count([Bs[a] for a in atts])
+    if len(atts) < MIN_TILTS or n_tilts < MIN_TILTS:
+        raise DegenerateGeometryError(
+            f"{name}: the plate images show {n_tilts} distinct tilt(s) ({len(atts)} attitude(s)); the intrinsics and the tilt sign "
+            f"cannot be resolved: image the plate at >= {MIN_TILTS} different tilts of a few degrees, each at >= 2 focus positions"
+        )
+    n_focus = {a: len({round(v.focus_um, 3) for v in views if v.attitude == a}) for a in atts}
+    if max(n_focus.values()) < 2:
+        raise DegenerateGeometryError(
+            f"{name}: every plate attitude was imaged at one focus position; the offset matrix and the tilt sign need >= 2 focus positions per attitude"
+        )
+    rv0 = {a: Rotation.from_matrix(_rotation_from_B(Bs[a])).as_rotvec() for a in atts}
+    # -- bundle ---------------------------------------------------------------
+    n_g = 5 + 1 + (2 if tangential else 0)
+    idx = {a: n_g + 5 * i for i, a in enumerate(atts)}
+    x0 = np.zeros(n_g + 5 * len(atts))
+    x0[:3] = K0[0, 0], K0[1, 1], K0[0, 1]
+    for a in atts:
+        x0[idx[a] : idx[a] + 3] = rv0[a]
+        x0[idx[a] + 3 : idx[a] + 5] = bs[a]
+    fsum = [(v, idx[v.attitude]) for v in views]
+
+    def model(x, v, j):
+        K = np.array([[x[0], x[2]], [0.0, x[1]]])
+        R = Rotation.from_rotvec(x[j : j + 3]).as_matrix()
+        p = v.xy_um @ (K @ R[:2, :2]).T + x[j + 3 : j + 5] + x[3:5] * v.focus_um
+        return distort_plate(p, x[5], x[6:8] if tangential else (0.0, 0.0), image_size)
+
+    def res(x):
+        return np.concatenate([(model(x, v, j) - v.uv).ravel() for v, j in fsum])
+
+    # focus positions about their mean keep the offset's column well scaled
+    sol = least_squares(res, x0, method="lm", x_scale="jac")
+    r = sol.fun
+    n = r.size
+    dof = max(n - sol.x.size, 1)
+    s2 = float(r @ r) / dof
+    try:
+        cov = s2 * np.linalg.inv(sol.jac.T @ sol.jac)
+    except np.linalg.LinAlgError as exc:
+        raise DegenerateGeometryError(f"{name}: the plate fit is singular ({exc}); use more tilts or more dots") from None
+    sd = np.sqrt(np.clip(np.diag(cov), 0, None))
+    x = sol.x
+    names = ["alpha", "beta", "gamma", "offset_1", "offset_2", "k1"] + (["p1", "p2"] if tangential else [])
+    std = {k: float(sd[i]) for i, k in enumerate(names)}
+    K = np.array([[x[0], x[2]], [0.0, x[1]]])
+    # -- tilt signs from the blur ----------------------------------------------
+    poses = []
+    for a in atts:
+        j = idx[a]
+        R = Rotation.from_rotvec(x[j : j + 3]).as_matrix()
+        ratio, sgn = _tilt_sign(R, [v for v in views if v.attitude == a], tau_z)
+        if sgn < 0:
+            R = np.diag([-1.0, -1.0, 1.0]) @ R @ np.diag([-1.0, -1.0, 1.0])  # r13, r23, r31, r32 -> -, top-left kept
+        tilt = float(np.degrees(np.arccos(np.clip(abs(R[2, 2]), 0, 1))))  # from facing the camera, either side
+        poses.append(PlatePose(a, R, x[j + 3 : j + 5].copy(), tilt, bool(ratio >= SIGN_RATIO), float(ratio), n_focus[a]))
+    resid = r.reshape(-1, 2)
+    msg = sol.message if sol.success else f"plate fit did not converge: {sol.message}"
+    return PlateCalibration(
+        float(K[0, 0]), float(K[1, 1]), float(K[0, 1]), float(x[5]), np.asarray(x[6:8] if tangential else [0.0, 0.0], float), x[3:5].copy(),
+        poses, std, cov[:n_g, :n_g], float(np.sqrt(np.mean(resid**2))), len(resid), tuple(image_size), tangential, bool(sol.success), str(msg), resid,
+    )
+
+
+#: A tilt sign counts as resolved when the wrong sign's blur fit has at least this many times the residual of the right one.
+SIGN_RATIO = 2.0
+
+
+def _tilt_count(Bs) -> int:
+    """Distinct tilts among top-left blocks: plate normals (up to the mirror sign) more than SAME_TILT_DEG apart."""
+    ns = []
+    for B in Bs:
+        v = _normal_from_B(B)
+        v = v * (1.0 if v[np.argmax(np.abs(v))] >= 0 else -1.0)
+        n = np.array([v[0], v[1], math.sqrt(max(1 - v @ v, 0.0))])
+        if all(np.degrees(np.arccos(np.clip(n @ m, -1, 1))) >= SAME_TILT_DEG for m in ns):
+            ns.append(n)
+    return len(ns)
+
+
+def _tilt_sign(R, views, tau_z):
+    """(fit ratio, sign) for one attitude: ``blur^2 = c0 + c1 w + c2 w^2`` with ``w = s z - tau_z l``."""
+    z, l, b = [], [], []
+    for v in views:
+        ok = np.isfinite(v.blur_px)
+        z.append(v.xy_um[ok] @ R[2, :2])
+        l.append(np.full(ok.sum(), v.focus_um))
+        b.append(v.blur_px[ok] ** 2)
+    z, l, b = (np.concatenate(q) for q in (z, l, b))
+    if len({round(q, 3) for q in l}) < 2 or len(b) < 6:
+        return 1.0, 1
+    rss = {}
+    for s in (1, -1):
+        w = s * z - tau_z * l
+        X = np.column_stack([np.ones_like(w), w, w * w])
+        coef, *_ = np.linalg.lstsq(X, b, rcond=None)
+        e = b - X @ coef
+        rss[s] = float(e @ e)
+    best = min(rss, key=rss.get)
+    ratio = rss[-best] / max(rss[best], 1e-300)
+    return float(ratio), best
+
+
+# ----------------------------------------------------------------------
+# dataset level
+
+
+def calibrate_plate(dataset, camera_id: int = 1, *, tangential: bool = False, progress=None) -> PlateCalibration:
+    """Plate calibration of one camera from a telecentric dataset's ``"plate"`` images.
+
+    Each plate image carries ``camera_id``, ``focus_um`` and ``attitude``
+    (images of one attitude differ only by the focus position) and a
+    ``target`` (built-in name or target file; the manifest's
+    ``"plate_target"`` otherwise).
+    """
+    from ..io import Dataset, load_dataset, read_image
+    from ..targets import load_target
+
+    ds = dataset if isinstance(dataset, Dataset) else load_dataset(dataset)
+    where = ds.root / "dataset.json"
+    recs = [r for r in ds.by_role("plate") if int(r.extra.get("camera_id", -1)) == int(camera_id)]
+    if not recs:
+        raise InputError(f"{where}: camera {camera_id} has no 'plate' images")
+    say = progress or (lambda s: None)
+    thr = float(ds.manifest.get("esw_threshold_px", 11.6))
+    views = []
+    cache = {}
+    for r in recs:
+        for k in ("focus_um", "attitude"):
+            if k not in r.extra:
+                raise InputError(f"{where}: plate image {r.name!r} lacks key {k!r}")
+        spec = r.target or ds.manifest.get("plate_target")
+        if spec is None:
+            raise InputError(f"{where}: plate image {r.name!r} names no 'target' and the manifest has no 'plate_target'")
+        key = spec if isinstance(spec, str) else repr(spec)
+        if key not in cache:
+            cache[key] = load_target(spec, base=ds.root)
+        say(f"plate: {r.name}")
+        views.append(plate_view(read_image(r.path), cache[key], name=r.name, attitude=int(r.extra["attitude"]), focus_um=float(r.extra["focus_um"]), esw_threshold_px=thr, roi_px=r.extra.get("roi_px", (0, 0))))
+    size = tuple(ds.image_size or (2456, 2058))
+    return fit_plate(views, size, tangential=tangential, name=f"{where} camera {camera_id}")

@@ -1,0 +1,123 @@
+"""The plate route of the telecentric job: plate intrinsics, distortion and offsets per camera, Q's two-ball rotation on undistorted centres, Table I."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+
+from ..calibrate.telecentric import TelecentricSystem, TwoBallWarning, _roi, image_jacobians, rotation_between_cameras, two_ball_centre, two_ball_vector
+from ..calibrate.telecentric_plate import calibrate_plate
+from ..errors import InputError
+from ..io import load_dataset, read_image, to_jsonable
+from .telecentric import _rot_angle_deg, load_truth, measure_table
+
+__all__ = ["plate_system", "run_plate_route"]
+
+
+def _two_ball_rotation(ds, cams, undistort, progress=None):
+    """Q Sec. III.D on the two-ball images with the given cameras and undistorted ball centres."""
+    say = progress or (lambda s: None)
+    tb = (ds.manifest.get("balls") or {}).get("two_ball")
+    if tb is None:
+        raise InputError(f"{ds.root / 'dataset.json'}: key 'balls.two_ball' (the two-ball object) is missing")
+    r1, r2 = float(tb["r1_um"]), float(tb["r2_um"])
+    L = r1 + r2
+    c1, c2 = sorted(cams)[:2]
+    by_att: dict = {}
+    for rec in ds.by_role("two-ball"):
+        by_att.setdefault(int(rec.extra["attitude"]), {})[(int(rec.extra["camera_id"]), str(rec.extra["ball"]).upper())] = rec
+    vec = {c1: [], c2: []}
+    for k in sorted(by_att):
+        d = by_att[k]
+        if not all((c, b) in d for c in (c1, c2) for b in ("A", "B")):
+            raise InputError(f"{ds.root / 'dataset.json'}: two-ball attitude {k} lacks an image (need each camera focused on A and on B)")
+        say(f"plate route: two-ball attitude {k}")
+        for c in (c1, c2):
+            ra, rb = d[(c, "A")], d[(c, "B")]
+            pa = undistort[c](two_ball_centre(read_image(ra.path), cams[c].K, r1, r2, name=ra.name, roi_px=_roi(ra.extra))[0])
+            pb = undistort[c](two_ball_centre(read_image(rb.path), cams[c].K, r2, r1, name=rb.name, roi_px=_roi(rb.extra))[0])
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", TwoBallWarning)
+                v, _ = two_ball_vector(pa, pb, float(ra.extra["focus_um"]), float(rb.extra["focus_um"]), cams[c].K, cams[c].offset, L, name=f"attitude {k}, camera {c}")
+            vec[c].append(v)
+    return rotation_between_cameras(np.array(vec[c1]), np.array(vec[c2]), L)
+
+
+def plate_system(ds, *, tangential: bool = False, progress=None):
+    """Calibrate every camera from its plate images and relate them through Q's two-ball object.
+
+    Returns
+    -------
+    system : TelecentricSystem
+        Cameras from the plates (``u0, v0`` the sensor centre), the
+        rotation, the Jacobians (Q Eqs. 23-24).
+    plates : dict
+        Camera id -> :class:`~microcal.calibrate.telecentric_plate.PlateCalibration`.
+    rotation : RotationResult
+    """
+    cam_ids = sorted({int(r.extra["camera_id"]) for r in ds.by_role("plate")})
+    if not cam_ids:
+        raise InputError(f"{ds.root / 'dataset.json'}: no 'plate' images")
+    plates = {c: calibrate_plate(ds, c, tangential=tangential, progress=progress) for c in cam_ids}
+    cams = {c: p.camera() for c, p in plates.items()}
+    und = {c: p.undistort for c, p in plates.items()}
+    rot = None
+    R21 = np.eye(3)
+    if len(cam_ids) >= 2:
+        rot = _two_ball_rotation(ds, cams, und, progress)
+        R21 = rot.R
+        cams[cam_ids[1]] = cams[cam_ids[1]].with_(R=R21)
+    J1, J2 = image_jacobians(cams[cam_ids[0]].K, cams[cam_ids[-1]].K, R21)
+    jac = {f"J{cam_ids[0]}": J1, f"J{cam_ids[-1]}": J2}
+    report = {"plate": {str(c): p.to_dict() for c, p in plates.items()}, "rotation": None if rot is None else rot.to_dict()}
+    return TelecentricSystem(cams, R21, jac, {}, {}, report), plates, rot
+
+
+def run_plate_route(dataset_dir, *, tangential: bool = False, progress=None) -> dict:
+    """The plate route end to end, with the truth comparison where a truth.json exists.
+
+    Returns
+    -------
+    dict with ``plate`` (per camera: the calibration), ``rotation``,
+    ``measure`` (Table I rows as :func:`~microcal.pipeline.telecentric.measure_table`)
+    and ``truth_comparison`` (``alpha_rel_error_cam1``, ...,
+    ``k1_error_sd_cam1``, ``offset_rel_error_cam1``,
+    ``tilt_signs_correct_cam1``, ``pose_error_deg_max_cam1``,
+    ``rotation_error_deg``, Table I maxima).
+    """
+    ds = load_dataset(dataset_dir)
+    truth = load_truth(ds)
+    system, plates, rot = plate_system(ds, tangential=tangential, progress=progress)
+    und = {c: p.undistort for c, p in plates.items()}
+    out: dict = {"dataset": str(ds.root), "plate": {str(c): p.to_dict() for c, p in plates.items()}, "rotation": None if rot is None else rot.to_dict()}
+    out["jacobians"] = {k: np.asarray(v).tolist() for k, v in system.jacobians.items()}
+    if any(r.extra.get("move_set") == "table1" for r in ds.by_role("measure")):
+        out["measure"] = measure_table(ds, system, move_set="table1", truth=truth, progress=progress, undistort=und)
+    cmp: dict = {}
+    if truth is not None:
+        for c, p in plates.items():
+            tc = truth["cameras"][str(c)]
+            cmp[f"alpha_rel_error_cam{c}"] = (p.alpha - tc["alpha"]) / tc["alpha"]
+            cmp[f"beta_rel_error_cam{c}"] = (p.beta - tc["beta"]) / tc["beta"]
+            cmp[f"gamma_rel_alpha_error_cam{c}"] = (p.gamma - tc["gamma"]) / tc["alpha"]
+            k1t = float((truth.get("distortion") or {}).get("k1", 0.0))
+            cmp[f"k1_error_cam{c}"] = p.k1 - k1t
+            cmp[f"k1_error_sd_cam{c}"] = (p.k1 - k1t) / max(p.std["k1"], 1e-300)
+            to = np.asarray(truth["offsets_px_per_um"][str(c)], float)
+            cmp[f"offset_rel_error_cam{c}"] = float(np.linalg.norm(p.offset - to) / np.linalg.norm(to))
+            tp = {q["attitude"]: np.asarray(q["R_cam_plate"], float) for q in ((truth.get("plate") or {}).get("cameras", {}).get(str(c), {}).get("poses", []))}
+            if tp:
+                errs = [_rot_angle_deg(q.R_cam_plate @ tp[q.attitude].T) for q in p.poses]
+                cmp[f"pose_error_deg_max_cam{c}"] = float(max(errs))
+                cmp[f"tilt_signs_correct_cam{c}"] = int(sum(e < 1.0 for e in errs))
+                cmp[f"tilt_signs_total_cam{c}"] = len(errs)
+        if rot is not None:
+            cmp["rotation_error_deg"] = _rot_angle_deg(rot.R @ np.asarray(truth["rotation"]["R_c2_c1"], float).T)
+        if "measure" in out:
+            for k in ("", "commanded_"):
+                if f"{k}max_abs_e_l_um" in out["measure"]:
+                    cmp[f"{k}max_abs_e_l_um"] = out["measure"][f"{k}max_abs_e_l_um"]
+                    cmp[f"{k}max_abs_e_psi_deg"] = out["measure"][f"{k}max_abs_e_psi_deg"]
+    out["truth_comparison"] = cmp
+    return to_jsonable(out)
