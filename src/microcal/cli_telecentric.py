@@ -210,6 +210,37 @@ def calibrate_cmd(
         typer.echo(json.dumps(summary))
 
 
+@tele_app.command("plate")
+def plate_cmd(
+    dataset: Path = typer.Argument(..., help="Dataset folder with 'plate' images."),
+    camera: int = typer.Option(1, "--camera", help="Camera id."),
+    tangential: bool = typer.Option(False, "--tangential", help="Also fit the tangential distortion p1, p2."),
+    out: Path = typer.Option(None, "--out", help="Write the calibration JSON here (refuses to overwrite)."),
+    json_out: bool = _JSON,
+):
+    """Intrinsics, distortion, offset matrix and resolved plate tilts from a glass dot plate.
+
+    Example: microcal telecentric plate data/tele --camera 1 --out plate_c1.json
+    """
+    from .calibrate.telecentric_plate import calibrate_plate
+    from .io import write_json
+
+    con = _console()
+    if out is not None and Path(out).exists():
+        from .errors import InputError
+
+        raise InputError(f"{out}: exists; choose a new file for --out (nothing a user gave is overwritten)")
+    d = calibrate_plate(dataset, camera, tangential=tangential, progress=_progress(con)).to_dict()
+    if out is not None:
+        write_json(out, d, overwrite=False)
+        con.print(f"wrote {out}")
+    rows = [["quantity", "value", "1-sigma"]]
+    rows += [[k, d[k], d["std"][k]] for k in ("alpha", "beta", "gamma")]
+    rows += [["k1", d["distortion"]["k"][0], d["std"]["k1"]], ["offset delta1 px/um", d["offset_px_per_um"][0], d["std"]["offset_1"]], ["offset delta2 px/um", d["offset_px_per_um"][1], d["std"]["offset_2"]]]
+    rows += [[f"attitude {q['attitude']} tilt deg", q["tilt_deg"], "sign " + ("resolved" if q["tilt_sign_resolved"] else "NOT resolved") + f" (fit ratio {q['tilt_sign_fit_ratio']:.3g})"] for q in d["poses"]]
+    _emit(d, json_out, "Plate calibration", rows)
+
+
 def simulate_command(out: Path, seed: int = 0, quick: bool = False, ideal: bool = False) -> Path:
     """Body of ``microcal simulate telecentric --out DIR [--seed N] [--quick] [--ideal]``."""
     from .simulate.telecentric import simulate_telecentric
