@@ -8,9 +8,14 @@ Usage::
     PYTHONPATH=src python bench/bench_telecentric.py --json out.json
     PYTHONPATH=src python bench/bench_telecentric.py --quick --wobble-um 0.2   # sensitivity: Q-like stage wobble
     PYTHONPATH=src python bench/bench_telecentric.py --quick --gap-um 2        # sensitivity: 2 um glue gap in the two-ball object
+    PYTHONPATH=src python bench/bench_telecentric.py --quick --ideal           # the earlier bench, without the named error sources
+    PYTHONPATH=src python bench/bench_telecentric.py --quick --no-plate        # skip the planar-plate route
 
-Peer run in the same process: the active-motion baseline (Q IV.E) on the
-same images; the table prints the ratio ball-calibrated / baseline.
+Peer runs in the same process, on the same simulated bench and its error
+sources: the active-motion baseline (Q IV.E) on the same images, and the
+planar-plate route (plate intrinsics, distortion and offsets, Q's two-ball
+rotation, the same Table I images); the side-by-side Table I prints the
+ratios balls / active motion and plate / balls.
 """
 
 from __future__ import annotations
@@ -37,6 +42,7 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--ideal", action="store_true", help="the earlier bench without the named error sources")
+    ap.add_argument("--no-plate", action="store_true", help="skip the planar-plate route")
     ap.add_argument("--gap-um", type=float, default=None, help="override the glue gap between the two balls (sensitivity run)")
     ap.add_argument("--wobble-um", type=float, default=None, help="override the lateral focus-stage error (sensitivity run)")
     a = ap.parse_args(argv)
@@ -44,7 +50,7 @@ def main(argv=None):
     t0 = time.perf_counter()
     if a.data is None:
         tmp = tempfile.TemporaryDirectory()
-        data = simulate_telecentric(Path(tmp.name) / "tele", seed=a.seed, quick=a.quick, ideal=a.ideal, stage_wobble_um=a.wobble_um, two_ball_gap_um=a.gap_um, progress=lambda s: print("  sim:", s, file=sys.stderr))
+        data = simulate_telecentric(Path(tmp.name) / "tele", seed=a.seed, quick=a.quick, ideal=a.ideal, stage_wobble_um=a.wobble_um, two_ball_gap_um=a.gap_um, plate=not a.no_plate, progress=lambda s: print("  sim:", s, file=sys.stderr))
     else:
         data = a.data
     t_sim = time.perf_counter() - t0
@@ -120,10 +126,45 @@ def main(argv=None):
         ep = "-" if v["e_psi_deg"] is None else f"{v['e_psi_deg']:+.4f}"
         epb = "-" if v.get("baseline_e_psi_deg") is None else f"{v['baseline_e_psi_deg']:+.4f}"
         print(f"{f(v['true_um']):>28} {f(v['measured_um']):>30} {v['e_l_um']:+7.3f} {ep:>8} | {v['baseline_e_l_um']:+8.3f} {epb:>10} | {'':14}{v['commanded_e_l_um']:+7.3f} {v['commanded_baseline_e_l_um']:+8.3f}")
+    pl = None
+    has_plate = any(im.get("role") == "plate" for im in json.loads((Path(data) / "dataset.json").read_text())["images"])
+    if has_plate and not a.no_plate:
+        from microcal.pipeline.telecentric_plate import run_plate_route
+
+        t0 = time.perf_counter()
+        pl = run_plate_route(data, progress=lambda s: print("  plate:", s, file=sys.stderr))
+        t_pl = time.perf_counter() - t0
+        pc = pl["truth_comparison"]
+        pm = pl["measure"]
+        prow = []
+        for cam in ("1", "2"):
+            prow.append((f"plate cam{cam} alpha / beta rel., gamma / alpha", f"{pc[f'alpha_rel_error_cam{cam}']:+.2e} / {pc[f'beta_rel_error_cam{cam}']:+.2e}, {pc[f'gamma_rel_alpha_error_cam{cam}']:+.2e}"))
+            prow.append((f"plate cam{cam} k1 error (in sd)", f"{pc[f'k1_error_cam{cam}']:+.2e} ({pc[f'k1_error_sd_cam{cam}']:+.2f} sd)"))
+            prow.append((f"plate cam{cam} offset rel. error", f"{100 * pc[f'offset_rel_error_cam{cam}']:.2f} %"))
+            prow.append((f"plate cam{cam} tilt signs right / poses, max pose error deg", f"{pc[f'tilt_signs_correct_cam{cam}']} / {pc[f'tilt_signs_total_cam{cam}']}, {pc[f'pose_error_deg_max_cam{cam}']:.4f}"))
+        prow.append(("plate route rotation error deg", f"{pc['rotation_error_deg']:.4f}"))
+        prow.append(("plate route s", f"{t_pl:.1f}"))
+        print("\nPlanar plate route (same bench, same two-ball and Table I images)")
+        ww = max(len(x[0]) for x in prow)
+        for n, v in prow:
+            print(f"{n:<{ww}}  {v}")
+        print("\nSide by side, Q Table I against the commanded moves (Q's reference); in brackets against the actual moves")
+        print(f"{'commanded um':>26} | {'e_l balls':>9} {'e_l plate':>9} {'e_l active':>10} | {'e_psi balls':>11} {'e_psi plate':>11} {'e_psi active':>12}")
+        for v, q in zip(m["vectors"], pm["vectors"]):
+            f = lambda x: "[" + ", ".join(f"{y:6.0f}" for y in x) + "]"  # noqa: E731
+            g = lambda x: "-" if x is None else f"{x:+.4f}"  # noqa: E731
+            print(f"{f(v['commanded_um']):>26} | {v['commanded_e_l_um']:+9.3f} {q['commanded_e_l_um']:+9.3f} {v['commanded_baseline_e_l_um']:+10.3f} | "
+                  f"{g(v['commanded_e_psi_deg']):>11} {g(q['commanded_e_psi_deg']):>11} {g(v['commanded_baseline_e_psi_deg']):>12}")
+        print(f"{'max |.|':>26} | {cl:9.3f} {pm['commanded_max_abs_e_l_um']:9.3f} {bl:10.3f} | {cp:11.4f} {pm['commanded_max_abs_e_psi_deg']:11.4f} {bp:12.4f}")
+        print(f"{'(vs actual moves)':>26} | {m['max_abs_e_l_um']:9.3f} {pm['max_abs_e_l_um']:9.3f} {m['baseline_max_abs_e_l_um']:10.3f} | "
+              f"{m['max_abs_e_psi_deg']:11.4f} {pm['max_abs_e_psi_deg']:11.4f} {m['baseline_max_abs_e_psi_deg']:12.4f}")
+        print(f"ratios, max |e_l| vs commanded: plate / balls {pm['commanded_max_abs_e_l_um'] / cl:.3f}, balls / active {cl / bl:.3f}, plate / active {pm['commanded_max_abs_e_l_um'] / bl:.3f}")
+        print(f"ratios, max |e_l| vs actual:    plate / balls {pm['max_abs_e_l_um'] / m['max_abs_e_l_um']:.3f}, balls / active {m['max_abs_e_l_um'] / m['baseline_max_abs_e_l_um']:.3f}, "
+              f"plate / active {pm['max_abs_e_l_um'] / m['baseline_max_abs_e_l_um']:.3f}")
     missed = [x for x in rows if x[3] == "MISSED"]
     print(f"\n{len(rows) - len(missed)} of {len(rows)} rows met; missed: {', '.join(x[0] for x in missed) or 'none'}")
     if a.json:
-        a.json.write_text(json.dumps(res))
+        a.json.write_text(json.dumps({"balls": res, "plate": pl}))
     if tmp is not None:
         tmp.cleanup()
     return 0 if not missed else 1

@@ -12,7 +12,7 @@ __all__ = ["register", "simulate_command", "tele_app"]
 tele_app = typer.Typer(
     name="telecentric",
     help=(
-        "Telecentric micro-vision: DOF, intrinsics, offset matrix, rotation, Jacobians, measurement (Q).\n\n"
+        "Telecentric micro-vision: DOF, intrinsics, offset matrix, rotation, Jacobians, measurement (Q), plate calibration, error budget.\n\n"
         "Example: microcal telecentric calibrate data/tele --out system.json"
     ),
     no_args_is_help=True,
@@ -239,6 +239,51 @@ def plate_cmd(
     rows += [["k1", d["distortion"]["k"][0], d["std"]["k1"]], ["offset delta1 px/um", d["offset_px_per_um"][0], d["std"]["offset_1"]], ["offset delta2 px/um", d["offset_px_per_um"][1], d["std"]["offset_2"]]]
     rows += [[f"attitude {q['attitude']} tilt deg", q["tilt_deg"], "sign " + ("resolved" if q["tilt_sign_resolved"] else "NOT resolved") + f" (fit ratio {q['tilt_sign_fit_ratio']:.3g})"] for q in d["poses"]]
     _emit(d, json_out, "Plate calibration", rows)
+
+
+@tele_app.command("budget")
+def budget_cmd(
+    dataset: Path = typer.Argument(..., help="Dataset folder (its truth.json, if simulated, names the bench's error sources)."),
+    seeds: int = typer.Option(3, "--seeds", help="Monte Carlo seeds per configuration (>= 2)."),
+    errors: Path = typer.Option(None, "--errors", help="JSON of the bench's error sources (keys of BenchErrors); overrides truth.json."),
+    out: Path = typer.Option(None, "--out", help="Write the budget JSON here (refuses to overwrite)."),
+    json_out: bool = _JSON,
+):
+    """Error budget: each bench error source alone and all together, Monte Carlo over seeds (GUM-style table).
+
+    The bench is Q's (cameras and the quick capture plan without DOF
+    sweeps) with the error sources of DATASET's truth.json, of --errors, or
+    the documented defaults; each run simulates and calibrates it in full.
+
+    Example: microcal telecentric budget data/tele --seeds 3 --json
+    """
+    from .errors import InputError
+    from .io import load_dataset, read_json, write_json
+    from .pipeline.telecentric import load_truth
+    from .pipeline.telecentric_budget import budget_rows, run_budget
+    from .simulate.telecentric import BenchErrors
+
+    con = _console()
+    if out is not None and Path(out).exists():
+        raise InputError(f"{out}: exists; choose a new file for --out (nothing a user gave is overwritten)")
+    if seeds < 2:
+        raise InputError(f"--seeds: expected >= 2 (a Monte Carlo scatter needs two runs), got {seeds}")
+    ds = load_dataset(dataset)
+    if errors is not None:
+        E = BenchErrors.from_dict(read_json(errors))
+        src = str(errors)
+    else:
+        t = load_truth(ds) or {}
+        E = BenchErrors.from_dict(t["bench_errors"]) if "bench_errors" in t else BenchErrors()
+        src = "truth.json" if "bench_errors" in t else "the documented defaults"
+    con.print(f"[dim]budget of the bench from {src}: {seeds} seeds x (no source, each source, all)[/dim]")
+    b = run_budget(E, seeds=range(seeds), quick=True, progress=_progress(con))
+    d = b.to_dict()
+    d["bench_errors"] = E.to_dict()
+    if out is not None:
+        write_json(out, d, overwrite=False)
+        con.print(f"wrote {out}")
+    _emit(d, json_out, "Error budget (standard uncertainties and shares)", budget_rows(b))
 
 
 def simulate_command(out: Path, seed: int = 0, quick: bool = False, ideal: bool = False) -> Path:

@@ -725,6 +725,7 @@ def simulate_telecentric(
     stage_wobble_um: float | None = None,
     two_ball_gap_um: float | None = None,
     plate: bool = False,
+    focus_sweeps: bool = True,
     progress=None,
 ) -> Path:
     """Write a simulated telecentric dataset (images, dataset.json, truth.json).
@@ -766,6 +767,9 @@ def simulate_telecentric(
         Override of ``errors.focus_wobble_um`` (sensitivity runs).
     two_ball_gap_um : float, optional
         Override of ``errors.glue_gap_um`` (sensitivity runs).
+    focus_sweeps : bool
+        Write the DOF focus sweeps (False: a smaller set for error budgets,
+        which need no DOF).
     plate : bool
         Also image a glass dot plate (:func:`plate_target`, written as
         ``plate_target.json``) with each camera, full frames, aperture 3, at
@@ -877,7 +881,7 @@ def simulate_telecentric(
     steps = np.arange(-plan.sweep_half_um, plan.sweep_half_um + 1e-9, plan.sweep_step_um)
     manual = 30.0 * rng.standard_normal()
     start = float(np.rint(l_true + manual))
-    for ap_name, ap in APERTURES.items():
+    for ap_name, ap in APERTURES.items() if focus_sweeps else ():
         say(f"focus sweep, aperture {ap_name}")
         for i, s in enumerate(steps):
             shoot(f"sweep_a{ap_name}_{i:03d}.png", 1, [(ball0, rb, form0)], start + float(s), ap, {"role": "focus-sweep", "ball": "one"})

@@ -1,0 +1,128 @@
+"""The simulated bench's named error sources (defaults on, each rendered as stated) and the error budget's arithmetic."""
+
+import math
+
+import numpy as np
+import pytest
+
+from microcal.errors import InputError
+from microcal.pipeline.telecentric_budget import FIGURES, budget_from_runs, budget_rows
+from microcal.simulate import telecentric as ts
+
+AP3 = ts.APERTURES["3"]
+
+
+def test_sources_on_by_default_and_ideal_is_the_earlier_bench():
+    E = ts.BenchErrors()
+    # every named source is on by default
+    for name, keys in ts.ERROR_SOURCES.items():
+        assert any(getattr(E, k) > 0 for k in keys), name
+    assert E.tv_distortion == pytest.approx(1e-4)  # Q IV.A: TV distortion < 0.01 %
+    assert E.manipulator_resolution_um == 1.0 and E.focus_repeat_um == 1.0  # Q IV.A: 1 um resolution
+    assert E.ball_form_um == 0.25  # ISO 3290-1 grade G10
+    I = ts.BenchErrors.ideal()
+    assert (I.focus_repeat_um, I.autofocus_um, I.manipulator_repeat_um) == (1.0, 2.0, 1.0)
+    for k in ("focus_wobble_um", "glue_gap_um", "tv_distortion", "illumination_gradient", "vibration_um", "ball_diameter_tol_um", "plate_dot_sd_um"):
+        assert getattr(I, k) == 0.0
+    only = E.only("glue gap")
+    assert only.glue_gap_um == E.glue_gap_um and only.tv_distortion == 0 and only.focus_repeat_um == 0
+    assert ts.BenchErrors.from_dict(E.to_dict()) == E
+
+
+def test_bad_error_source_values_are_clear_errors():
+    with pytest.raises(InputError, match="'glue_gap_um' expected a finite number >= 0"):
+        ts.BenchErrors(glue_gap_um=-1.0)
+    with pytest.raises(InputError, match="unknown key"):
+        ts.BenchErrors.from_dict({"glue_gap": 3.0})
+    with pytest.raises(InputError, match="error source 'lens'"):
+        ts.BenchErrors().only("lens")
+
+
+def _dark_centroid(img, bg_img):
+    w = np.clip(bg_img - img, 0, None)
+    v, u = np.mgrid[: img.shape[0], : img.shape[1]]
+    return np.array([(w * u).sum() / w.sum(), (w * v).sum() / w.sum()])
+
+
+def test_distortion_moves_a_corner_ball_by_the_radial_term():
+    """A ball near the corner, noiseless, with and without the lens's TV distortion: its silhouette moves by k1 r^3 / r_c^2."""
+    cam = ts.default_cameras()[1]
+    X = np.array([-3600.0, -2900.0, 0.0])  # images ~1030 px left of and ~830 px above the centre
+    tv = 1e-3  # ten times Q's bound, so the shift stands well above the centroid's own error
+    plain = ts.render_balls(cam, [(X, 150.0)], 0.0, AP3, noise=False)
+    dist = ts.render_balls(cam, [(X, 150.0)], 0.0, AP3, noise=False, tv_distortion=tv)
+    empty = ts.render_balls(cam, [], 0.0, AP3, noise=False)
+    c0, c1 = _dark_centroid(plain, empty), _dark_centroid(dist, empty)
+    centre = np.array([(cam.image_size[0] - 1) / 2, (cam.image_size[1] - 1) / 2])
+    d = c0 - centre
+    rc2 = centre @ centre
+    expected = d * 2 * tv * (d @ d) / rc2  # x_d = x (1 + k1 |x|^2 / r_c^2), k1 = 2 tv
+    assert np.linalg.norm(expected) > 0.5
+    assert np.allclose(c1 - c0, expected, atol=0.03)
+
+
+def test_illumination_gradient_is_the_stated_ramp():
+    empty0 = ts.render_balls(ts.default_cameras()[1], [], 0.0, AP3, noise=False)
+    empty = ts.render_balls(ts.default_cameras()[1], [], 0.0, AP3, noise=False, illumination_gradient=0.05)
+    ratio = empty / empty0
+    w = empty.shape[1]
+    cx = (w - 1) / 2
+    assert ratio[1000, 0] == pytest.approx(1 - 0.05 * cx / w, rel=1e-9)
+    assert ratio[1000, -1] == pytest.approx(1 + 0.05 * cx / w, rel=1e-9)
+
+
+def test_ball_form_lobes_stay_within_the_grade():
+    """A lobed outline of 0.25 um form (G10) changes the silhouette by < 0.1 px: the area stays."""
+    cam = ts.default_cameras()[1]
+    ball = (np.zeros(3), 600.0)
+    a = ts.render_balls(cam, [ball], 0.0, AP3, noise=False, roi=(1000, 800, 460, 460))
+    b = ts.render_balls(cam, [(*ball, (0.0625, 0.3, 0.0625, 1.1))], 0.0, AP3, noise=False, roi=(1000, 800, 460, 460))
+    assert 0 < np.abs(a - b).max() < 0.1 * 255
+
+
+# ----------------------------------------------------------------------
+# budget arithmetic on a model with known variances
+
+
+def _synthetic_runs(var, seeds, rng):
+    """Figures of a bench whose sources add independent errors of the given variances (an independent model)."""
+    runs = {}
+    floor = 0.01
+    n = 400  # samples per run: each F is a mean square of n draws
+    for cfg in ["none", "all", *var]:
+        runs[cfg] = {}
+        on = list(var) if cfg == "all" else ([] if cfg == "none" else [cfg])
+        for s in seeds:
+            r = np.random.default_rng([s, 7])  # the same floor draws in every configuration (paired seeds)
+            base = math.sqrt(floor) * r.standard_normal(n)
+            figs = {}
+            for f in FIGURES:
+                e = base.copy()
+                for k in on:
+                    e = e + math.sqrt(var[k]) * rng.standard_normal(n)
+                figs[f] = float(np.mean(e**2))
+            runs[cfg][s] = figs
+    return runs
+
+
+def test_budget_shares_add_up_on_a_known_model():
+    var = {"a": 4.0, "b": 1.0, "c": 0.25}
+    b = budget_from_runs(_synthetic_runs(var, range(6), np.random.default_rng(0)), list(var))
+    tot = sum(var.values())
+    for f in FIGURES:
+        assert sum(b.share[f].values()) == pytest.approx(1.0)
+        assert b.share[f]["a"] == pytest.approx(var["a"] / tot, abs=0.06)
+        assert b.dominant(f) == "a"
+        assert abs(b.diff[f]) <= 3 * b.diff_se[f]  # sum of parts = whole within the MC scatter
+        assert b.u_all[f] == pytest.approx(math.sqrt(tot), rel=0.1)
+    rows = budget_rows(b)
+    assert rows[0][0] == "source" and [r[0] for r in rows[1:4]] == ["a", "b", "c"]
+
+
+def test_budget_needs_paired_seeds():
+    runs = _synthetic_runs({"a": 1.0}, range(3), np.random.default_rng(1))
+    del runs["a"][2]
+    with pytest.raises(InputError, match="configuration 'a' has seeds"):
+        budget_from_runs(runs, ["a"])
+    with pytest.raises(InputError, match=">= 2 seeds"):
+        budget_from_runs(_synthetic_runs({"a": 1.0}, [0], np.random.default_rng(1)), ["a"])
