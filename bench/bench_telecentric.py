@@ -1,4 +1,4 @@
-"""Telecentric system end to end on the full simulated bench (Q Sec. IV): every issue-7 figure against truth, Table I for the ball-calibrated system beside the active-motion baseline.
+"""Telecentric system end to end on the full simulated bench (Q Sec. IV): every calibration figure against truth, Table I for the ball-calibrated system beside the active-motion baseline and the planar-plate route.
 
 Usage::
 
@@ -6,8 +6,8 @@ Usage::
     PYTHONPATH=src python bench/bench_telecentric.py --data DIR # reuse a dataset written by `microcal simulate telecentric`
     PYTHONPATH=src python bench/bench_telecentric.py --quick    # the quick set the tests use
     PYTHONPATH=src python bench/bench_telecentric.py --json out.json
-    PYTHONPATH=src python bench/bench_telecentric.py --quick --wobble-um 0.2   # sensitivity: Q-like stage wobble
-    PYTHONPATH=src python bench/bench_telecentric.py --quick --gap-um 2        # sensitivity: 2 um glue gap in the two-ball object
+    PYTHONPATH=src python bench/bench_telecentric.py --quick --ideal --wobble-um 0.2   # sensitivity on the ideal bench: Q-like stage wobble
+    PYTHONPATH=src python bench/bench_telecentric.py --quick --ideal --gap-um 2        # sensitivity on the ideal bench: 2 um glue gap
     PYTHONPATH=src python bench/bench_telecentric.py --quick --ideal           # the earlier bench, without the named error sources
     PYTHONPATH=src python bench/bench_telecentric.py --quick --no-plate        # skip the planar-plate route
 

@@ -247,6 +247,7 @@ def budget_cmd(
     seeds: int = typer.Option(3, "--seeds", help="Monte Carlo seeds per configuration (>= 2)."),
     errors: Path = typer.Option(None, "--errors", help="JSON of the bench's error sources (keys of BenchErrors); overrides truth.json."),
     out: Path = typer.Option(None, "--out", help="Write the budget JSON here (refuses to overwrite)."),
+    report: Path = typer.Option(None, "--report", help="Write an HTML report with the table and the bar plot (refuses to overwrite)."),
     json_out: bool = _JSON,
 ):
     """Error budget: each bench error source alone and all together, Monte Carlo over seeds (GUM-style table).
@@ -266,6 +267,8 @@ def budget_cmd(
     con = _console()
     if out is not None and Path(out).exists():
         raise InputError(f"{out}: exists; choose a new file for --out (nothing a user gave is overwritten)")
+    if report is not None and Path(report).exists():
+        raise InputError(f"{report}: exists; choose a new file for --report (nothing a user gave is overwritten)")
     if seeds < 2:
         raise InputError(f"--seeds: expected >= 2 (a Monte Carlo scatter needs two runs), got {seeds}")
     ds = load_dataset(dataset)
@@ -283,6 +286,11 @@ def budget_cmd(
     if out is not None:
         write_json(out, d, overwrite=False)
         con.print(f"wrote {out}")
+    if report is not None:
+        from .report.html import write_report
+
+        write_report({"telecentric": {"dataset": str(ds.root), "budget": d}}, report, overwrite=False)
+        con.print(f"wrote {report}")
     _emit(d, json_out, "Error budget (standard uncertainties and shares)", budget_rows(b))
 
 

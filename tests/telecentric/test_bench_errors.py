@@ -126,3 +126,13 @@ def test_budget_needs_paired_seeds():
         budget_from_runs(runs, ["a"])
     with pytest.raises(InputError, match=">= 2 seeds"):
         budget_from_runs(_synthetic_runs({"a": 1.0}, [0], np.random.default_rng(1)), ["a"])
+
+
+def test_budget_table_and_bar_plot_in_the_report(tmp_path):
+    from microcal.report.html import write_report
+
+    b = budget_from_runs(_synthetic_runs({"glue gap": 2.0, "vibration": 0.5}, range(3), np.random.default_rng(2)), ["glue gap", "vibration"])
+    out = write_report({"telecentric": {"budget": b.to_dict()}}, tmp_path / "r.html")
+    html = out.read_text()
+    sec = html[html.index("Error budget") :]
+    assert "glue gap" in sec and "<img" in sec and "not drawn" not in sec

@@ -546,6 +546,18 @@ def _section_telecentric(t: Mapping) -> str:
         keys = list(tab[0].keys())
         out.append(_table(keys, [[r.get(k) if not isinstance(r.get(k), list) else str(r.get(k)) for k in keys]
                                  for r in tab]))
+    bud = t.get("budget")
+    if isinstance(bud, Mapping) and isinstance(bud.get("figures"), Mapping):
+        out.append("<h3>Error budget: each bench error source alone and all together (Monte Carlo)</h3>")
+        figs = bud["figures"]
+        srcs = list(bud.get("sources") or [])
+        head = ["source"] + [f"u {f} ({figs[f].get('unit', '')}) / share %" for f in figs]
+        rows = [[s] + [f"{_num(figs[f]['u'].get(s))} / {_num(100 * figs[f]['share'].get(s, 0.0))}" for f in figs] for s in srcs]
+        rows.append(["all together"] + [_num(figs[f].get("u_all")) for f in figs])
+        rows.append(["sum of parts - all (variance) +- MC s.e."] + [f"{_num(figs[f].get('variance_sum_minus_all'))} +- {_num(figs[f].get('variance_sum_minus_all_se'))}" for f in figs])
+        out.append(_table(head, rows))
+        out.append(_safe_fig(plots.budget_bars, srcs, {f: figs[f]["share"] for f in figs},
+                             caption="Share of each error source in each figure's variance."))
     out.append("</section>")
     return "".join(out)
 

@@ -527,3 +527,21 @@ def measured_vs_true(true_um: Any, measured_um: Any, baseline_measured_um: Any =
         ax.grid(alpha=0.3)
     fig.suptitle(title)
     return fig_to_png(fig)
+
+
+def budget_bars(sources: Sequence[str], shares: Mapping[str, Mapping[str, float]],
+                title: str = "error budget: share of each source") -> bytes:
+    """Share (%) of each error source in each budgeted figure, grouped bars (one group per source)."""
+    src = list(sources)
+    figs = list(shares)
+    if not src or not figs:
+        raise InputError("budget_bars: need at least one source and one figure")
+    fig, ax = plt.subplots(figsize=(max(6.0, 1.1 * len(src) + 2), 3.8), constrained_layout=True)
+    x = np.arange(len(src))
+    wbar = 0.8 / len(figs)
+    for i, f in enumerate(figs):
+        v = [100.0 * float(shares[f].get(s, 0.0)) for s in src]
+        ax.bar(x + (i - (len(figs) - 1) / 2) * wbar, v, wbar, label=f, color=_colour(f, i))
+    ax.set_xticks(x, src, rotation=20, ha="right")
+    ax.set_ylim(0, 100)
+    return _finish(fig, ax, "error source", "share of the variance (%)", title)

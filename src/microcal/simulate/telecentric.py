@@ -79,12 +79,13 @@ class Sensor:
 
     Defaults: Q Sec. IV.A, Basler piA2400-17gm: 2456 x 2058 px, 3.45 um
     pitch (Sony ICX625).  Full well about 10 000 e- and read noise about
-    2 DN at 8 bit: issue 3 "Defaults are a real bench's" (the ICX625's
-    datasheet full well is ~10 ke- at the camera's gain).  Backlight level
+    2 DN at 8 bit (the ICX625's datasheet full well is ~10 ke- at the
+    camera's gain).  Backlight level
     80 % of full scale (exposure set below saturation, usual practice), ball
     (stray light on the dark side of the silhouette) 6 %, vignetting 3 %
-    from centre to corner ("illumination non-uniformity of a few percent",
-    issue 3).
+    from centre to corner (a few percent, usual for a backlight; the
+    bench's extra non-uniformity is :class:`BenchErrors`'s
+    ``illumination_gradient``).
     """
 
     width: int = 2456
@@ -552,8 +553,7 @@ def make_move_and_grab(cam, balls, aperture, *, seed=0, sensor: Sensor = SENSOR,
     """A simulated focus stage + camera: ``move_and_grab(focus_um) -> image``.
 
     Each call moves the stage to the commanded position (plus a repeatability
-    error of ``stage_sigma_um``, issue 3: "stage repeatability of about
-    1 um") and grabs a noisy image.  The closure counts its calls in
+    error of ``stage_sigma_um``, Q IV.A's 1 um positioning resolution) and grabs a noisy image.  The closure counts its calls in
     ``move_and_grab.calls``.
     """
     rng = np.random.default_rng(seed)
@@ -738,7 +738,7 @@ def simulate_telecentric(
     (Q IV.E); a ball on the manipulator moved by Q Table I's eight vectors
     (Q IV.F) and, for the active-motion baseline, through the eight corners
     of a +-700 um cube (Q IV.E's "translated for 8 times").  Stage and
-    manipulator repeatability 1 um (issue 3), autofocus error 2 um, manual
+    manipulator repeatability 1 um (Q IV.A's resolution), autofocus error 2 um, manual
     focus error of the sweeps' start 30 um (a hand-focused start, Q IV.B).
     The bench's error sources (:class:`BenchErrors`) are on by default with
     their documented defaults; ``ideal=True`` gives the earlier bench
