@@ -75,6 +75,16 @@ def test_plate_offset_matrix_within_1_percent(ideal_fit):
     assert np.linalg.norm(res.offset - cam.offset) / np.linalg.norm(cam.offset) <= 0.01
 
 
+def test_tangential_terms_optional_and_near_zero(ideal_views):
+    cam, views, _ = ideal_views
+    res = fit_plate(views, tangential=True)
+    assert set(res.std) >= {"p1", "p2"}
+    for i, k in enumerate(("p1", "p2")):
+        assert abs(res.p[i]) <= 3.0 * res.std[k]  # the simulated lens is radial only
+    assert abs(res.k1 - 2.0 * TV) <= 3.0 * res.std["k1"]
+    assert abs(res.alpha - cam.alpha) / cam.alpha <= 1e-4
+
+
 def test_tilt_signs_resolved_and_poses_right(ideal_fit):
     _, res, truth = ideal_fit
     assert len(res.poses) == len(TILTS)

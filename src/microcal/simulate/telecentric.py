@@ -572,6 +572,7 @@ def presets_summary() -> dict:
     return {
         "sensor": asdict(SENSOR),
         "esw_threshold_px": ESW_THRESHOLD_PX,
+        "bench_errors": BenchErrors().to_dict(),
         "apertures": {
             k: {"k_px_per_um": a.k_px_per_um, "sigma_min_px": a.sigma_min_px, "true_dof_um": a.true_dof_um()} for k, a in APERTURES.items()
         },
