@@ -363,15 +363,25 @@ def fit_plate(views, image_size=(2456, 2058), *, tangential: bool = False, tau_z
     if not views:
         raise InputError(f"{name}: no plate images")
     atts = sorted({v.attitude for v in views})
-    # -- linear start: per-view affine, per-attitude mean block ----------------
+    K0, bs, rv0, n_focus = _start(views, atts, name)
+    x, idx, n_g, sol, cov, std = _bundle(views, atts, K0, bs, rv0, image_size, tangential, name)
+    poses = _poses(x, idx, views, atts, n_focus, tau_z)
+    resid = sol.fun.reshape(-1, 2)
+    msg = sol.message if sol.success else f"plate fit did not converge: {sol.message}"
+    return PlateCalibration(
+        float(x[0]), float(x[1]), float(x[2]), float(x[5]), np.asarray(x[6:8] if tangential else [0.0, 0.0], float), x[3:5].copy(),
+        poses, std, cov[:n_g, :n_g], float(np.sqrt(np.mean(resid**2))), len(resid), tuple(image_size), tangential, bool(sol.success), str(msg), resid,
+    )
+
+
+def _start(views, atts, name):
+    """Linear start (per-view affine, K from the mean ``M M^T``, tilts from ``I - B^T B``) and the geometry checks."""
     Ms, bs = {}, {}
     for a in atts:
-        vs = [v for v in views if v.attitude == a]
-        fits = [_affine(v.xy_um, v.uv) for v in vs]
+        fits = [_affine(v.xy_um, v.uv) for v in views if v.attitude == a]
         Ms[a] = np.mean([f[0] for f in fits], axis=0)
         bs[a] = np.mean([f[1] for f in fits], axis=0)
-    S = np.mean([Ms[a] @ Ms[a].T for a in atts], axis=0)
-    K0 = _upper_factor(S)
+    K0 = _upper_factor(np.mean([Ms[a] @ Ms[a].T for a in atts], axis=0))
     Bs = {a: np.linalg.solve(K0, Ms[a]) for a in atts}
     n_tilts = _tilt_count([Bs[a] for a in atts])
     if len(atts) < MIN_TILTS or n_tilts < MIN_TILTS:
@@ -385,41 +395,43 @@ def fit_plate(views, image_size=(2456, 2058), *, tangential: bool = False, tau_z
             f"{name}: every plate attitude was imaged at one focus position; the offset matrix and the tilt sign need >= 2 focus positions per attitude"
         )
     rv0 = {a: Rotation.from_matrix(_rotation_from_B(Bs[a])).as_rotvec() for a in atts}
-    # -- bundle ---------------------------------------------------------------
-    n_g = 5 + 1 + (2 if tangential else 0)
+    return K0, bs, rv0, n_focus
+
+
+def _bundle(views, atts, K0, bs, rv0, image_size, tangential, name):
+    """Least squares over ``[alpha, beta, gamma, delta1, delta2, k1, (p1, p2)]`` + per attitude ``[rotvec, b]``; covariance of the result."""
+    n_g = 6 + (2 if tangential else 0)
     idx = {a: n_g + 5 * i for i, a in enumerate(atts)}
     x0 = np.zeros(n_g + 5 * len(atts))
     x0[:3] = K0[0, 0], K0[1, 1], K0[0, 1]
     for a in atts:
         x0[idx[a] : idx[a] + 3] = rv0[a]
         x0[idx[a] + 3 : idx[a] + 5] = bs[a]
-    fsum = [(v, idx[v.attitude]) for v in views]
-
-    def model(x, v, j):
-        K = np.array([[x[0], x[2]], [0.0, x[1]]])
-        R = Rotation.from_rotvec(x[j : j + 3]).as_matrix()
-        p = v.xy_um @ (K @ R[:2, :2]).T + x[j + 3 : j + 5] + x[3:5] * v.focus_um
-        return distort_plate(p, x[5], x[6:8] if tangential else (0.0, 0.0), image_size)
+    pairs = [(v, idx[v.attitude]) for v in views]
 
     def res(x):
-        return np.concatenate([(model(x, v, j) - v.uv).ravel() for v, j in fsum])
+        K = np.array([[x[0], x[2]], [0.0, x[1]]])
+        out = []
+        for v, j in pairs:
+            R = Rotation.from_rotvec(x[j : j + 3]).as_matrix()
+            p = v.xy_um @ (K @ R[:2, :2]).T + x[j + 3 : j + 5] + x[3:5] * v.focus_um
+            out.append((distort_plate(p, x[5], x[6:8] if tangential else (0.0, 0.0), image_size) - v.uv).ravel())
+        return np.concatenate(out)
 
-    # focus positions about their mean keep the offset's column well scaled
     sol = least_squares(res, x0, method="lm", x_scale="jac")
     r = sol.fun
-    n = r.size
-    dof = max(n - sol.x.size, 1)
-    s2 = float(r @ r) / dof
+    s2 = float(r @ r) / max(r.size - sol.x.size, 1)
     try:
         cov = s2 * np.linalg.inv(sol.jac.T @ sol.jac)
     except np.linalg.LinAlgError as exc:
         raise DegenerateGeometryError(f"{name}: the plate fit is singular ({exc}); use more tilts or more dots") from None
     sd = np.sqrt(np.clip(np.diag(cov), 0, None))
-    x = sol.x
     names = ["alpha", "beta", "gamma", "offset_1", "offset_2", "k1"] + (["p1", "p2"] if tangential else [])
-    std = {k: float(sd[i]) for i, k in enumerate(names)}
-    K = np.array([[x[0], x[2]], [0.0, x[1]]])
-    # -- tilt signs from the blur ----------------------------------------------
+    return sol.x, idx, n_g, sol, cov, {k: float(sd[i]) for i, k in enumerate(names)}
+
+
+def _poses(x, idx, views, atts, n_focus, tau_z):
+    """Each attitude's rotation with its tilt sign chosen by the blur (:func:`_tilt_sign`)."""
     poses = []
     for a in atts:
         j = idx[a]
@@ -429,12 +441,7 @@ def fit_plate(views, image_size=(2456, 2058), *, tangential: bool = False, tau_z
             R = np.diag([-1.0, -1.0, 1.0]) @ R @ np.diag([-1.0, -1.0, 1.0])  # r13, r23, r31, r32 -> -, top-left kept
         tilt = float(np.degrees(np.arccos(np.clip(abs(R[2, 2]), 0, 1))))  # from facing the camera, either side
         poses.append(PlatePose(a, R, x[j + 3 : j + 5].copy(), tilt, bool(ratio >= SIGN_RATIO), float(ratio), n_focus[a]))
-    resid = r.reshape(-1, 2)
-    msg = sol.message if sol.success else f"plate fit did not converge: {sol.message}"
-    return PlateCalibration(
-        float(K[0, 0]), float(K[1, 1]), float(K[0, 1]), float(x[5]), np.asarray(x[6:8] if tangential else [0.0, 0.0], float), x[3:5].copy(),
-        poses, std, cov[:n_g, :n_g], float(np.sqrt(np.mean(resid**2))), len(resid), tuple(image_size), tangential, bool(sol.success), str(msg), resid,
-    )
+    return poses
 
 
 #: A tilt sign counts as resolved when the wrong sign's blur fit has at least this many times the residual of the right one.
