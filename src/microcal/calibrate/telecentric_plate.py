@@ -209,7 +209,8 @@ def plate_view(image, target, *, name: str, attitude: int, focus_um: float, esw_
         esw = image_blur_px(image)
         if esw > esw_threshold_px:
             raise out_of_focus(esw) from None
-        raise type(exc)(f"{name}: plate dots: {exc}") from None
+        msg = str(exc) if str(exc).startswith(name) else f"{name}: {exc}"
+        raise type(exc)(f"plate dots: {msg}") from None
     if len(c) < MIN_DOTS:
         raise CalibrationError(f"{name}: {len(c)} plate dots assigned; need >= {MIN_DOTS} (use a plate with more dots or fill the field)")
     uv = np.asarray(c.uv, float) + np.asarray(roi_px, float)
