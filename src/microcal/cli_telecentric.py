@@ -222,7 +222,7 @@ def plate_cmd(
 
     Example: microcal telecentric plate data/tele --camera 1 --out plate_c1.json
     """
-    from .calibrate.telecentric_plate import calibrate_plate
+    from .pipeline.telecentric_plate import calibrate_plate
     from .io import write_json
 
     con = _console()

@@ -5,7 +5,8 @@ import json
 import numpy as np
 import pytest
 
-from microcal.calibrate.telecentric_plate import MIN_DOTS, distort_plate, fit_plate, plate_view, undistort_plate
+from microcal.calibrate.telecentric_plate import MIN_DOTS, distort_plate, fit_plate, undistort_plate
+from microcal.pipeline.telecentric_plate import plate_view
 from microcal.errors import CalibrationError, DegenerateGeometryError, DetectionError, InputError, MicrocalError
 from microcal.geometry import euler_to_matrix
 from microcal.simulate import telecentric as ts

@@ -23,10 +23,10 @@ positions per attitude picks the sign (a linear least-squares fit of
 ``blur^2`` against the candidate depths for each sign; the better fit wins
 and the ratio of the two fits is reported).
 
-The images go through the perspective side's stages unchanged: dot
-detection (:func:`microcal.detect.markers.detect_markers`) and grid
-assignment (:func:`microcal.correspond.assign.assign`), with any planar
-target file the assignment supports.
+The plate images reach :func:`fit_plate` through the perspective side's
+stages unchanged (:func:`microcal.pipeline.telecentric_plate.plate_view`:
+dot detection and grid assignment, any planar target file the assignment
+supports).
 """
 
 from __future__ import annotations
@@ -39,7 +39,7 @@ from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 from ..camera.telecentric import TelecentricCamera
-from ..errors import CalibrationError, DegenerateGeometryError, DetectionError, InputError
+from ..errors import DegenerateGeometryError, InputError
 
 __all__ = [
     "PlateView",
@@ -49,9 +49,7 @@ __all__ = [
     "undistort_plate",
     "image_blur_px",
     "dot_blur_px",
-    "plate_view",
     "fit_plate",
-    "calibrate_plate",
     "MIN_DOTS",
     "MIN_TILTS",
 ]
@@ -177,49 +175,6 @@ class PlateView:
     uv: np.ndarray
     xy_um: np.ndarray
     blur_px: np.ndarray
-
-
-def plate_view(image, target, *, name: str, attitude: int, focus_um: float, esw_threshold_px: float = 11.6, roi_px=(0.0, 0.0)) -> PlateView:
-    """Detect and assign one plate image (perspective side's stages) and measure each dot's blur.
-
-    Raises
-    ------
-    DetectionError
-        The plate is out of focus (ESW above ``esw_threshold_px``) or the
-        detection fails.
-    CalibrationError
-        Fewer than :data:`MIN_DOTS` dots assigned.
-    """
-    from ..correspond.assign import assign
-    from ..detect.markers import detect_markers
-    from ..errors import MicrocalError
-
-    def out_of_focus(esw):
-        return DetectionError(
-            f"{name}: the plate is out of focus (edge spread width {esw:.1f} px > {esw_threshold_px:.1f} px); "
-            "refocus so the plate lies within the depth of field"
-        )
-
-    if len(target) < MIN_DOTS:
-        raise InputError(f"{name}: the plate target has {len(target)} dots; need >= {MIN_DOTS} (use a plate with more dots)")
-    try:
-        m = detect_markers(image, target, path=name)
-        c = assign(m, target)
-    except MicrocalError as exc:
-        esw = image_blur_px(image)
-        if esw > esw_threshold_px:
-            raise out_of_focus(esw) from None
-        msg = str(exc) if str(exc).startswith(name) else f"{name}: {exc}"
-        raise type(exc)(f"plate dots: {msg}") from None
-    if len(c) < MIN_DOTS:
-        raise CalibrationError(f"{name}: {len(c)} plate dots assigned; need >= {MIN_DOTS} (use a plate with more dots or fill the field)")
-    uv = np.asarray(c.uv, float) + np.asarray(roi_px, float)
-    r_px = 0.25 * float(np.median(np.asarray(c.axes_px, float).sum(axis=1)))
-    blur = dot_blur_px(image, np.asarray(c.uv, float), r_px)
-    esw = 4.0 * float(np.nanmin(blur)) if np.any(np.isfinite(blur)) else float("nan")
-    if esw > esw_threshold_px:
-        raise out_of_focus(esw)
-    return PlateView(name, int(attitude), float(focus_um), uv, np.asarray(c.xyz, float)[:, :2] * 1000.0, blur)
 
 
 # ----------------------------------------------------------------------
@@ -482,43 +437,3 @@ def _tilt_sign(R, views, tau_z):
     best = min(rss, key=rss.get)
     ratio = rss[-best] / max(rss[best], 1e-300)
     return float(ratio), best
-
-
-# ----------------------------------------------------------------------
-# dataset level
-
-
-def calibrate_plate(dataset, camera_id: int = 1, *, tangential: bool = False, progress=None) -> PlateCalibration:
-    """Plate calibration of one camera from a telecentric dataset's ``"plate"`` images.
-
-    Each plate image carries ``camera_id``, ``focus_um`` and ``attitude``
-    (images of one attitude differ only by the focus position) and a
-    ``target`` (built-in name or target file; the manifest's
-    ``"plate_target"`` otherwise).
-    """
-    from ..io import Dataset, load_dataset, read_image
-    from ..targets import load_target
-
-    ds = dataset if isinstance(dataset, Dataset) else load_dataset(dataset)
-    where = ds.root / "dataset.json"
-    recs = [r for r in ds.by_role("plate") if int(r.extra.get("camera_id", -1)) == int(camera_id)]
-    if not recs:
-        raise InputError(f"{where}: camera {camera_id} has no 'plate' images")
-    say = progress or (lambda s: None)
-    thr = float(ds.manifest.get("esw_threshold_px", 11.6))
-    views = []
-    cache = {}
-    for r in recs:
-        for k in ("focus_um", "attitude"):
-            if k not in r.extra:
-                raise InputError(f"{where}: plate image {r.name!r} lacks key {k!r}")
-        spec = r.target or ds.manifest.get("plate_target")
-        if spec is None:
-            raise InputError(f"{where}: plate image {r.name!r} names no 'target' and the manifest has no 'plate_target'")
-        key = spec if isinstance(spec, str) else repr(spec)
-        if key not in cache:
-            cache[key] = load_target(spec, base=ds.root)
-        say(f"plate: {r.name}")
-        views.append(plate_view(read_image(r.path), cache[key], name=r.name, attitude=int(r.extra["attitude"]), focus_um=float(r.extra["focus_um"]), esw_threshold_px=thr, roi_px=r.extra.get("roi_px", (0, 0))))
-    size = tuple(ds.image_size or (2456, 2058))
-    return fit_plate(views, size, tangential=tangential, name=f"{where} camera {camera_id}")

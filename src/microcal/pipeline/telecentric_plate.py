@@ -1,4 +1,4 @@
-"""The plate route of the telecentric job: plate intrinsics, distortion and offsets per camera, Q's two-ball rotation on undistorted centres, Table I."""
+"""The plate route of the telecentric job: plate images through detection and assignment, plate intrinsics, distortion and offsets per camera, Q's two-ball rotation on undistorted centres, Table I."""
 
 from __future__ import annotations
 
@@ -7,12 +7,92 @@ import warnings
 import numpy as np
 
 from ..calibrate.telecentric import TelecentricSystem, TwoBallWarning, _roi, image_jacobians, rotation_between_cameras, two_ball_centre, two_ball_vector
-from ..calibrate.telecentric_plate import calibrate_plate
-from ..errors import InputError
+from ..calibrate.telecentric_plate import MIN_DOTS, PlateCalibration, PlateView, dot_blur_px, fit_plate, image_blur_px
+from ..errors import CalibrationError, DetectionError, InputError
 from ..io import load_dataset, read_image, to_jsonable
 from .telecentric import _rot_angle_deg, load_truth, measure_table
 
-__all__ = ["plate_system", "run_plate_route"]
+__all__ = ["plate_view", "calibrate_plate", "plate_system", "run_plate_route"]
+
+
+def plate_view(image, target, *, name: str, attitude: int, focus_um: float, esw_threshold_px: float = 11.6, roi_px=(0.0, 0.0)) -> PlateView:
+    """Detect and assign one plate image (perspective side's stages) and measure each dot's blur.
+
+    Raises
+    ------
+    DetectionError
+        The plate is out of focus (ESW above ``esw_threshold_px``) or the
+        detection fails.
+    CalibrationError
+        Fewer than :data:`MIN_DOTS` dots assigned.
+    """
+    from ..correspond.assign import assign
+    from ..detect.markers import detect_markers
+    from ..errors import MicrocalError
+
+    def out_of_focus(esw):
+        return DetectionError(
+            f"{name}: the plate is out of focus (edge spread width {esw:.1f} px > {esw_threshold_px:.1f} px); "
+            "refocus so the plate lies within the depth of field"
+        )
+
+    if len(target) < MIN_DOTS:
+        raise InputError(f"{name}: the plate target has {len(target)} dots; need >= {MIN_DOTS} (use a plate with more dots)")
+    try:
+        m = detect_markers(image, target, path=name)
+        c = assign(m, target)
+    except MicrocalError as exc:
+        esw = image_blur_px(image)
+        if esw > esw_threshold_px:
+            raise out_of_focus(esw) from None
+        msg = str(exc) if str(exc).startswith(name) else f"{name}: {exc}"
+        raise type(exc)(f"plate dots: {msg}") from None
+    if len(c) < MIN_DOTS:
+        raise CalibrationError(f"{name}: {len(c)} plate dots assigned; need >= {MIN_DOTS} (use a plate with more dots or fill the field)")
+    uv = np.asarray(c.uv, float) + np.asarray(roi_px, float)
+    r_px = 0.25 * float(np.median(np.asarray(c.axes_px, float).sum(axis=1)))
+    blur = dot_blur_px(image, np.asarray(c.uv, float), r_px)
+    esw = 4.0 * float(np.nanmin(blur)) if np.any(np.isfinite(blur)) else float("nan")
+    if esw > esw_threshold_px:
+        raise out_of_focus(esw)
+    return PlateView(name, int(attitude), float(focus_um), uv, np.asarray(c.xyz, float)[:, :2] * 1000.0, blur)
+
+
+
+def calibrate_plate(dataset, camera_id: int = 1, *, tangential: bool = False, progress=None) -> PlateCalibration:
+    """Plate calibration of one camera from a telecentric dataset's ``"plate"`` images.
+
+    Each plate image carries ``camera_id``, ``focus_um`` and ``attitude``
+    (images of one attitude differ only by the focus position) and a
+    ``target`` (built-in name or target file; the manifest's
+    ``"plate_target"`` otherwise).
+    """
+    from ..io import Dataset
+    from ..targets import load_target
+
+    ds = dataset if isinstance(dataset, Dataset) else load_dataset(dataset)
+    where = ds.root / "dataset.json"
+    recs = [r for r in ds.by_role("plate") if int(r.extra.get("camera_id", -1)) == int(camera_id)]
+    if not recs:
+        raise InputError(f"{where}: camera {camera_id} has no 'plate' images")
+    say = progress or (lambda s: None)
+    thr = float(ds.manifest.get("esw_threshold_px", 11.6))
+    views = []
+    cache = {}
+    for r in recs:
+        for k in ("focus_um", "attitude"):
+            if k not in r.extra:
+                raise InputError(f"{where}: plate image {r.name!r} lacks key {k!r}")
+        spec = r.target or ds.manifest.get("plate_target")
+        if spec is None:
+            raise InputError(f"{where}: plate image {r.name!r} names no 'target' and the manifest has no 'plate_target'")
+        key = spec if isinstance(spec, str) else repr(spec)
+        if key not in cache:
+            cache[key] = load_target(spec, base=ds.root)
+        say(f"plate: {r.name}")
+        views.append(plate_view(read_image(r.path), cache[key], name=r.name, attitude=int(r.extra["attitude"]), focus_um=float(r.extra["focus_um"]), esw_threshold_px=thr, roi_px=r.extra.get("roi_px", (0, 0))))
+    size = tuple(ds.image_size or (2456, 2058))
+    return fit_plate(views, size, tangential=tangential, name=f"{where} camera {camera_id}")
 
 
 def _two_ball_rotation(ds, cams, undistort, progress=None):
