@@ -136,3 +136,15 @@ def test_budget_table_and_bar_plot_in_the_report(tmp_path):
     html = out.read_text()
     sec = html[html.index("Error budget") :]
     assert "glue gap" in sec and "<img" in sec and "not drawn" not in sec
+
+
+def test_budget_cli_bad_input_is_one_line(tmp_path, capsys):
+    from microcal.cli import main
+
+    code = main(["telecentric", "budget", str(tmp_path), "--seeds", "1"])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("microcal: error:") == 1 and "--seeds: expected >= 2" in err
+    (tmp_path / "b.json").write_text("{}")
+    code = main(["telecentric", "budget", str(tmp_path), "--out", str(tmp_path / "b.json")])
+    err = capsys.readouterr().err
+    assert code == 2 and "exists" in err and (tmp_path / "b.json").read_text() == "{}"
