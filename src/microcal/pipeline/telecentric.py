@@ -32,7 +32,7 @@ def _rot_angle_deg(R):
     return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
 
 
-def measure_table(ds, system: TelecentricSystem, *, move_set: str = "table1", truth: dict | None = None, progress=None) -> dict:
+def measure_table(ds, system: TelecentricSystem, *, move_set: str = "table1", truth: dict | None = None, progress=None, undistort=None) -> dict:
     """Measure the manipulator moves of ``move_set`` with the ball-calibrated and the active-motion Jacobians.
 
     Consecutive positions ``i-1 -> i`` give one vector each (Q Table I).
@@ -44,6 +44,11 @@ def measure_table(ds, system: TelecentricSystem, *, move_set: str = "table1", tr
     -------
     dict with ``"vectors"`` (the fixed keys of ``telecentric measure --json``
     plus ``commanded_um`` and the baseline's figures) and summary maxima.
+    ``undistort`` maps a camera id to a function observed -> ideal pixels
+    applied to the ball centres (a plate calibration's distortion).
+    With a truth.json the figures are against the actual moves (the
+    method's own error) and, prefixed ``commanded_``, against the commanded
+    moves as Q Table I has them (the manipulator's error counts too).
     """
     say = progress or (lambda s: None)
     recs = [r for r in ds.by_role("measure") if r.extra.get("move_set", move_set) == move_set]
@@ -61,7 +66,10 @@ def measure_table(ds, system: TelecentricSystem, *, move_set: str = "table1", tr
             r = pos[i].get(c)
             if r is None:
                 raise InputError(f"{ds.root / 'dataset.json'}: measure position {i} has no image from camera {c}")
-            cent[(i, c)] = (ball_centre(read_image(r.path), name=r.name, roi_px=_roi(r.extra))[0], float(r.extra["focus_um"]))
+            p = ball_centre(read_image(r.path), name=r.name, roi_px=_roi(r.extra))[0]
+            if undistort is not None and c in undistort:
+                p = undistort[c](p)
+            cent[(i, c)] = (p, float(r.extra["focus_um"]))
     Jb = system.J_stack("ball")
     Ja = system.J_stack("active") if system.active_jacobians else None
     offs = [system.cameras[c].offset for c in cam_ids]
@@ -87,6 +95,12 @@ def measure_table(ds, system: TelecentricSystem, *, move_set: str = "table1", tr
     _add_vector_errors(out, rows, meas_b, ref, "")
     if Ja is not None:
         _add_vector_errors(out, rows, meas_a, ref, "baseline_")
+    if trues[0] is not None:
+        # Q Table I's own reference: the commanded moves (the manipulator's error counts against the method)
+        cmd_ref = np.array([r["commanded_um"] for r in rows])
+        _add_vector_errors(out, rows, meas_b, cmd_ref, "commanded_")
+        if Ja is not None:
+            _add_vector_errors(out, rows, meas_a, cmd_ref, "commanded_baseline_")
     return out
 
 
@@ -200,9 +214,10 @@ def run_telecentric(dataset_dir, progress=None, *, steps=None) -> dict:
         if "measure" in out:
             cmp["max_abs_e_l_um"] = out["measure"]["max_abs_e_l_um"]
             cmp["max_abs_e_psi_deg"] = out["measure"]["max_abs_e_psi_deg"]
-            if "baseline_max_abs_e_l_um" in out["measure"]:
-                cmp["baseline_max_abs_e_l_um"] = out["measure"]["baseline_max_abs_e_l_um"]
-                cmp["baseline_max_abs_e_psi_deg"] = out["measure"]["baseline_max_abs_e_psi_deg"]
+            for k in ("baseline_", "commanded_", "commanded_baseline_"):
+                if f"{k}max_abs_e_l_um" in out["measure"]:
+                    cmp[f"{k}max_abs_e_l_um"] = out["measure"][f"{k}max_abs_e_l_um"]
+                    cmp[f"{k}max_abs_e_psi_deg"] = out["measure"][f"{k}max_abs_e_psi_deg"]
     out["truth_comparison"] = cmp
     out["system"] = system.to_dict()
     plots = {"esw_curves": [], "offsets": []}
