@@ -14,15 +14,29 @@ Example::
 
 from __future__ import annotations
 
-import importlib
-import json
 import os
+import signal
 import sys
 
-import typer
 
-from . import __version__
-from .errors import MicrocalError
+def _early_interrupt(signum, frame):  # pragma: no cover - start-up only
+    os.write(2, b"microcal: interrupted\n")
+    os._exit(128 + signum)
+
+
+# Ctrl-C while the command's libraries load: one line and 130, not a traceback
+# (only when this process is the microcal command, not a test importing us)
+if os.path.basename(sys.argv[0] if sys.argv else "") in ("microcal", "cli.py", "__main__.py"):
+    for _sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(_sig, _early_interrupt)
+
+import importlib  # noqa: E402
+import json  # noqa: E402
+
+import typer  # noqa: E402
+
+from . import __version__  # noqa: E402
+from .errors import Interrupted, MicrocalError  # noqa: E402
 
 app = typer.Typer(
     name="microcal",
@@ -48,8 +62,15 @@ def _version(value: bool):
 @app.callback()
 def _root(
     version: bool = typer.Option(False, "--version", callback=_version, is_eager=True, help="Print the version and exit."),
+    limit: list[str] = typer.Option(None, "--limit", metavar="NAME=VALUE",
+                                    help="Raise a resource limit (repeatable), e.g. --limit max_image_pixels=1e9; "
+                                         "names: microcal.limits.DEFAULTS."),
 ):
     """microcal: calibration for cameras ordinary tools cannot handle."""
+    if limit:
+        from . import limits
+
+        limits.set_limits(**dict(limits.parse_assignment(x) for x in limit))
 
 
 @app.command()
@@ -133,29 +154,115 @@ def _register_stages() -> list[str]:
 MISSING_STAGES = _register_stages()
 
 
+#: Signals received by this run (Typer turns an interruption into a return value).
+_SIGNALLED: list[int] = []
+
+
+def _raise_interrupted(signum, frame):
+    _SIGNALLED.append(int(signum))
+    raise Interrupted(signum)
+
+
+def _install_signals() -> dict:
+    """SIGINT and SIGTERM raise :class:`Interrupted` in the main thread, so
+    every ``finally`` (temporary files, worker pools, clusters) runs."""
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return {}
+    old = {}
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        old[sig] = signal.signal(sig, _raise_interrupted)
+    return old
+
+
+def _interrupt_code(exc: BaseException | None) -> int | None:
+    """The exit code of an interruption found in ``exc`` or its causes."""
+    seen = 0
+    while exc is not None and seen < 20:
+        if isinstance(exc, Interrupted):
+            return exc.exit_code
+        if isinstance(exc, KeyboardInterrupt):
+            return 130
+        exc = exc.__cause__ or exc.__context__
+        seen += 1
+    return None
+
+
+def _interrupted(code: int) -> int:
+    # no more signals while the message is printed and the caller exits
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        try:
+            signal.signal(sig, signal.SIG_IGN)
+        except (ValueError, OSError):  # pragma: no cover - not the main thread
+            pass
+    if not _SIGNALLED or _SIGNALLED[-1] != 0:
+        print("microcal: interrupted", file=sys.stderr)
+        _SIGNALLED.append(0)  # printed
+    return code
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Entry point: run the app, turning user errors into one line and exit 2."""
+    """Entry point: run the app, turning user errors into one line and exit 2.
+
+    SIGINT ends with "interrupted" and exit 130, SIGTERM with 143; outputs
+    are written atomically, so an interrupted command leaves none half
+    written.
+    """
+    old = _install_signals()
+    _SIGNALLED.clear()
     try:
-        app(args=argv, standalone_mode=False)
+        code = _run(argv)
+        if _SIGNALLED and code in (0, 130, 128 + _SIGNALLED[0]):
+            return _interrupted(128 + _SIGNALLED[0])
+        if code == 130:  # Typer's return value for an interruption it caught
+            return _interrupted(130)
+        return code
+    except KeyboardInterrupt as exc:  # a signal between the handlers
+        return _interrupted(_interrupt_code(exc) or 130)
+    finally:
+        for sig, handler in old.items():
+            try:
+                signal.signal(sig, handler)
+            except (ValueError, OSError, TypeError):  # pragma: no cover
+                pass
+
+
+def _run(argv) -> int:
+    try:
+        rv = app(args=argv, standalone_mode=False)
+        if isinstance(rv, int) and not isinstance(rv, bool) and rv != 0:
+            return rv
     except MicrocalError as exc:
         msg = str(exc).splitlines()[0] if str(exc) else exc.__class__.__name__
         print(f"microcal: error: {msg}", file=sys.stderr)
         return exc.exit_code
+    except KeyboardInterrupt as exc:
+        return _interrupted(_interrupt_code(exc) or 130)
+    except typer.Abort as exc:
+        code = _interrupt_code(exc.__cause__ or exc.__context__)
+        if code is not None:
+            return _interrupted(code)
+        print("microcal: aborted", file=sys.stderr)
+        return 130
     except (typer.Exit, SystemExit) as exc:
         code = getattr(exc, "exit_code", None)
         if code is None:
             code = getattr(exc, "code", 0)
         return int(code or 0)
-    except typer.Abort:
-        print("microcal: aborted", file=sys.stderr)
-        return 130
-    except KeyboardInterrupt:
-        print("microcal: interrupted", file=sys.stderr)
-        return 130
+    except RecursionError:
+        print("microcal: error: the input is nested too deeply to process (limit max_json_depth)", file=sys.stderr)
+        return 2
+    except MemoryError:
+        print("microcal: error: out of memory; lower the input's size or the limits (--limit)", file=sys.stderr)
+        return 2
     except Exception as exc:  # click usage errors
         if hasattr(exc, "show") and hasattr(exc, "exit_code"):  # click/typer usage errors
             exc.show()
             return 2
+        code = _interrupt_code(exc)
+        if code is not None:
+            return _interrupted(code)
         if os.environ.get("MICROCAL_DEBUG"):
             raise
         first = str(exc).splitlines()[0] if str(exc) else ""

@@ -53,7 +53,7 @@ def register(app: typer.Typer) -> None:
         from microcal.pipeline.perspective import calibrate_dataset
 
         con = Console(stderr=True)
-        corr = read_json(correspondences) if correspondences else None
+        corr = read_json(correspondences, schema="correspondences") if correspondences else None
         con.print(f"calibrating {dataset} with {method}, lens {lens}")
         cam = calibrate_dataset(dataset, method, lens, use_stage=use_stage, conic=conic,
                                 correspondences=corr, field_sd_um=field_sd_um)
@@ -101,8 +101,8 @@ def register(app: typer.Typer) -> None:
         from microcal.pipeline.perspective import evaluate_dataset
 
         con = Console(stderr=True)
-        corr = read_json(correspondences) if correspondences else None
-        res = evaluate_dataset(dataset, read_json(camera), correspondences=corr,
+        corr = read_json(correspondences, schema="correspondences") if correspondences else None
+        res = evaluate_dataset(dataset, camera, correspondences=corr,
                                field_sd_um=field_sd_um)
         if json_:
             typer.echo(json.dumps(to_jsonable(res)))

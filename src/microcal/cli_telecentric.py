@@ -147,7 +147,7 @@ def measure_cmd(
 
     con = _console()
     ds = load_dataset(dataset)
-    sysm = TelecentricSystem.from_dict(read_json(system)) if system else _cal(ds, None, con)
+    sysm = TelecentricSystem.from_dict(read_json(system, schema="system")) if system else _cal(ds, None, con)
     m = measure_table(ds, sysm, move_set=move_set, truth=load_truth(ds), progress=_progress(con))
     if json_out:
         keys = ("measured_um", "true_um", "e_l_um", "e_psi_deg")

@@ -29,12 +29,18 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError
+from .errors import InputError, LimitError, OutputError
 
 __all__ = [
     "IMAGE_SUFFIXES",
     "atomic_write",
     "read_image",
+    "image_size",
+    "read_text",
+    "check_outputs",
+    "atomic_folder",
+    "validate_manifest",
+    "dataset_inputs",
     "write_image",
     "read_json",
     "write_json",
@@ -122,18 +128,139 @@ def write_json(path, obj, *, overwrite: bool = True, indent: int | None = 1) -> 
         fh.write(text + "\n")
 
 
-def read_json(path) -> object:
-    """Read a JSON file; InputError names the file and the position of a fault."""
+def _input_file(path, what: str, limit: str) -> Path:
+    """A path the user gave as an input file: it exists, is a regular file and
+    is not larger than the limit ``limit``; InputError otherwise."""
+    import stat as _stat
+
+    from . import limits
+
     path = Path(path)
-    if not path.is_file():
-        raise InputError(f"{path}: JSON file not found")
-    text = path.read_text(encoding="utf-8", errors="replace")
+    try:
+        st = path.stat()
+    except FileNotFoundError:
+        raise InputError(f"{path}: {what} not found") from None
+    except OSError as exc:  # name too long, permission, loops of symlinks
+        raise InputError(f"{_short_path(path)}: cannot open the {what} ({exc.strerror or exc.__class__.__name__})") from None
+    if _stat.S_ISDIR(st.st_mode):
+        raise InputError(f"{path}: is a folder, not a {what}")
+    if not _stat.S_ISREG(st.st_mode):
+        raise InputError(f"{path}: not a regular file (a FIFO, socket or device); give a {what}")
+    if st.st_size == 0:
+        raise InputError(f"{path}: {what} is empty")
+    limits.check(limit, st.st_size, what=f"{path}: file size in bytes")
+    return path
+
+
+def _short_path(path) -> str:
+    s = str(path)
+    return s if len(s) <= 120 else s[:60] + "..." + s[-40:]
+
+
+def _depth(obj, max_depth: int) -> int:
+    """Nesting depth of parsed JSON, without recursion; stops past ``max_depth``."""
+    stack = [(obj, 1)]
+    deepest = 0
+    while stack:
+        o, d = stack.pop()
+        if isinstance(o, (dict, list)):
+            deepest = max(deepest, d)
+            if deepest > max_depth:
+                return deepest
+            stack.extend((v, d + 1) for v in (o.values() if isinstance(o, dict) else o))
+    return deepest
+
+
+def parse_json_text(text: str, where) -> object:
+    """Parse JSON text with the limits of :mod:`microcal.limits` (depth, digits);
+    InputError names ``where`` and the position of a fault."""
+    from . import limits
+
+    max_depth = int(limits.get("max_json_depth"))
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise InputError(f"{where}: not valid JSON ({exc.msg} at line {exc.lineno}, column {exc.colno})") from None
+    except RecursionError:
+        raise LimitError(f"{where}: JSON nested deeper than the limit max_json_depth = {max_depth}") from None
+    except ValueError as exc:  # integers of more than 4300 digits
+        raise InputError(f"{where}: not usable JSON ({str(exc).splitlines()[0]})") from None
+    if _depth(data, max_depth) > max_depth:
+        raise LimitError(f"{where}: JSON nested deeper than the limit max_json_depth = {max_depth} "
+                         "(raise it with --limit max_json_depth=N)")
+    return data
+
+
+def read_text(path, what: str = "file") -> str:
+    """Text of a user's file, with the size limit ``max_json_bytes``."""
+    path = _input_file(path, what, "max_json_bytes")
+    try:
+        return path.read_text(encoding="utf-8", errors="replace")
+    except OSError as exc:
+        raise InputError(f"{path}: cannot read the {what} ({exc.strerror or exc.__class__.__name__})") from None
+
+
+def read_json(path, schema: str | None = None) -> object:
+    """Read a JSON file; InputError names the file and the position of a fault.
+
+    Parameters
+    ----------
+    schema : str, optional
+        A name of :data:`microcal.schemas.SCHEMAS`: the data are validated
+        against it (the error names the key path); the parsed data are
+        returned either way.
+    """
+    text = read_text(path, "JSON file")
+    path = Path(path)
     if not text.strip():
         raise InputError(f"{path}: file is empty")
+    data = parse_json_text(text, path)
+    if schema is not None:
+        from .schemas import validate
+
+        validate(schema, data, where=str(path))
+    return data
+
+
+def image_size(path) -> tuple[int, int]:
+    """``(width, height)`` of an image from its header, without decoding it,
+    checked against the limits ``max_image_pixels`` and ``max_image_side``.
+
+    Raises
+    ------
+    InputError
+        The header cannot be read (LimitError: it claims more pixels than
+        the limits allow).
+    """
+    from . import limits
+
+    path = Path(path)
+    size = None
     try:
-        return json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise InputError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno}, column {exc.colno})") from None
+        from PIL import Image
+
+        Image.MAX_IMAGE_PIXELS = None  # microcal's own limits apply, below
+        with Image.open(path) as im:  # reads the header only
+            size = (int(im.size[0]), int(im.size[1]))
+    except Exception:
+        size = None
+    if size is None and path.suffix.lower() in (".tif", ".tiff"):
+        try:
+            import tifffile
+
+            with tifffile.TiffFile(str(path)) as tf:
+                shape = tf.pages[0].shape
+                size = (int(shape[1]), int(shape[0]))
+        except Exception:
+            size = None
+    if size is None:
+        raise InputError(f"{path}: cannot decode the image: unreadable header (broken or not a {path.suffix[1:].upper()} file)")
+    w, h = size
+    if w <= 0 or h <= 0:
+        raise InputError(f"{path}: the image header claims {w} x {h} pixels")
+    limits.check("max_image_side", max(w, h), what=f"{path}: image side in px ({w} x {h})")
+    limits.check("max_image_pixels", w * h, what=f"{path}: image pixels ({w} x {h})")
+    return w, h
 
 
 def read_image(path) -> np.ndarray:
@@ -152,14 +279,14 @@ def read_image(path) -> np.ndarray:
     import cv2
 
     path = Path(path)
-    if not path.exists():
-        raise InputError(f"{path}: image file not found")
     if path.is_dir():
         raise InputError(f"{path}: is a folder, not an image")
     if path.suffix.lower() not in IMAGE_SUFFIXES:
+        if not path.exists():
+            raise InputError(f"{path}: image file not found")
         raise InputError(f"{path}: unsupported image format {path.suffix or '(none)'}; use PNG, TIFF, BMP or JPEG")
-    if path.stat().st_size == 0:
-        raise InputError(f"{path}: image file is empty")
+    path = _input_file(path, "image file", "max_image_bytes")
+    image_size(path)  # header checked against the limits before anything is decoded
     img = None
     if path.suffix.lower() in (".tif", ".tiff"):
         try:
@@ -169,8 +296,11 @@ def read_image(path) -> np.ndarray:
         except Exception:
             img = None
     if img is None:
-        buf = np.fromfile(str(path), dtype=np.uint8)
-        img = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
+        try:
+            buf = np.fromfile(str(path), dtype=np.uint8)
+            img = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
+        except (cv2.error, OSError, ValueError, MemoryError) as exc:
+            raise InputError(f"{path}: cannot decode the image ({exc.__class__.__name__})") from None
     if img is None:
         raise InputError(f"{path}: cannot decode the image (broken or not a {path.suffix[1:].upper()} file)")
     img = np.asarray(img)
@@ -184,7 +314,10 @@ def read_image(path) -> np.ndarray:
             code = cv2.COLOR_BGRA2GRAY if img.shape[2] == 4 else cv2.COLOR_BGR2GRAY
             if path.suffix.lower() in (".tif", ".tiff"):
                 code = cv2.COLOR_RGBA2GRAY if img.shape[2] == 4 else cv2.COLOR_RGB2GRAY
-            img = cv2.cvtColor(img, code)
+            try:
+                img = cv2.cvtColor(img, code)
+            except cv2.error:
+                raise InputError(f"{path}: cannot convert the {img.shape[2]}-channel image to grey") from None
         else:
             raise InputError(f"{path}: unsupported image with {img.shape[2]} channels")
     if img.ndim != 2:
@@ -333,59 +466,243 @@ class Dataset:
         return self.root / "truth.json"
 
 
-_ROLES_PERSPECTIVE = ("calibration", "evaluation", "zhang", "other")
-_ROLES_TELECENTRIC = ("focus-sweep", "offset-sweep", "intrinsics", "two-ball", "measure", "other")
+def _inside(path: Path, root: Path) -> bool:
+    try:
+        path.resolve().relative_to(root.resolve())
+        return True
+    except (ValueError, OSError, RuntimeError):
+        return False
 
 
-def load_dataset(folder) -> Dataset:
-    """Read ``dataset.json`` in ``folder`` and check it against DESIGN.md.
+def validate_manifest(path, *, allow_outside: bool = False, check_images: bool = True):
+    """Check a dataset manifest against its schema and against the folder.
+
+    Parameters
+    ----------
+    path : path
+        ``dataset.json`` or the dataset folder.
+    allow_outside : bool
+        Accept image paths outside the dataset folder (absolute paths,
+        ``..``, symlinks pointing out) even when the manifest does not say
+        ``"allow_outside": true``.
+    check_images : bool
+        Also read every image's header: it must exist, be within the
+        limits, and match the manifest's ``camera.image_size`` (a
+        telecentric sensor window at ``roi_px`` must lie inside it).
+
+    Returns
+    -------
+    manifest : microcal.schemas.Manifest
+        The validated manifest (``.images[i].path`` as written).
 
     Raises
     ------
     InputError
-        Missing folder or manifest, a malformed key (named), or an image the
-        manifest lists that is not on disk.
+        Naming ``dataset.json``, the key path and what was expected.
     """
-    root = Path(folder)
-    if root.is_file() and root.name == "dataset.json":
+    from . import limits
+    from .schemas import validate
+
+    root = Path(path)
+    if root.name == "dataset.json" and not root.is_dir():
         root = root.parent
-    if not root.is_dir():
+    try:
+        is_dir = root.is_dir()
+    except OSError as exc:
+        raise InputError(f"{_short_path(root)}: cannot open the dataset folder ({exc.strerror})") from None
+    if not is_dir:
         raise InputError(f"{root}: dataset folder not found")
     mpath = root / "dataset.json"
-    if not mpath.is_file():
+    if not mpath.exists():
         raise InputError(f"{root}: no dataset.json in this folder (see README, 'The dataset manifest')")
-    m = read_json(mpath)
-    if not isinstance(m, dict):
-        raise InputError(f"{mpath}: expected a JSON object at the top level")
-    kind = m.get("kind")
-    if kind not in ("perspective", "telecentric"):
-        raise InputError(f"{mpath}: key 'kind' must be 'perspective' or 'telecentric', got {kind!r}")
-    imgs = m.get("images")
-    if not isinstance(imgs, list) or not imgs:
-        raise InputError(f"{mpath}: key 'images' must be a non-empty list")
-    camera = m.get("camera", {}) or {}
-    if not isinstance(camera, dict):
-        raise InputError(f"{mpath}: key 'camera' must be an object")
-    roles = _ROLES_PERSPECTIVE if kind == "perspective" else _ROLES_TELECENTRIC
+    data = read_json(mpath)
+    if isinstance(data, dict) and isinstance(data.get("images"), list):
+        limits.check("max_images", len(data["images"]), what=f"{mpath}: images")
+    man = validate("manifest", data, where=str(mpath))
+    outside_ok = allow_outside or man.allow_outside
+    size = man.camera.image_size
+    for n, im in enumerate(man.images):
+        key = f"{mpath}: images[{n}].path"
+        rel = Path(im.path)
+        if any(len(part.encode("utf-8", "replace")) > 255 for part in rel.parts):
+            raise InputError(f"{key}: a name in {_short_path(im.path)!r} is longer than 255 bytes")
+        p = root / rel
+        if not outside_ok and (rel.is_absolute() or not _inside(p, root)):
+            raise InputError(f"{key}: {im.path!r} lies outside the dataset folder {root}; "
+                             "set \"allow_outside\": true in the manifest to read it")
+        try:
+            ok = p.is_file()
+        except OSError:
+            ok = False
+        if not ok:
+            raise InputError(f"{key}: image file {im.path!r} not found in {root}")
+        if not check_images:
+            continue
+        if p.suffix.lower() not in IMAGE_SUFFIXES:
+            raise InputError(f"{key}: unsupported image format {p.suffix or '(none)'}; use PNG, TIFF, BMP or JPEG")
+        _input_file(p, "image file", "max_image_bytes")
+        w, h = image_size(p)
+        if size is not None:
+            u0, v0 = im.roi_px if im.roi_px is not None else (0, 0)
+            if im.roi_px is None and man.kind == "perspective" and (w, h) != tuple(size):
+                raise InputError(f"{mpath}: camera.image_size: {list(size)} contradicts {im.path!r}, "
+                                 f"which is {w} x {h} px")
+            if u0 + w > size[0] or v0 + h > size[1]:
+                raise InputError(f"{mpath}: images[{n}]: the {w} x {h} px image at roi_px [{u0}, {v0}] "
+                                 f"does not fit in camera.image_size {list(size)}")
+    return man
+
+
+def load_dataset(folder, *, allow_outside: bool = False) -> Dataset:
+    """Read ``dataset.json`` in ``folder``, validated by :func:`validate_manifest`.
+
+    Raises
+    ------
+    InputError
+        Missing folder or manifest, a malformed key (named), an image the
+        manifest lists that is not on disk or lies outside the folder.
+    """
+    root = Path(folder)
+    if root.name == "dataset.json" and root.is_file():
+        root = root.parent
+    man = validate_manifest(root, allow_outside=allow_outside)
+    m = read_json(root / "dataset.json")
+    known = ("path", "role", "target", "stage_xy_mm")
     records = []
-    for n, im in enumerate(imgs):
-        key = f"{mpath}: images[{n}]"
-        if not isinstance(im, dict) or "path" not in im:
-            raise InputError(f"{key}: missing key 'path'")
-        role = im.get("role", "calibration" if kind == "perspective" else None)
-        if role not in roles:
-            raise InputError(f"{key}.role: expected one of {roles}, got {role!r}")
-        p = root / str(im["path"])
-        if not p.is_file():
-            raise InputError(f"{key}: image file {im['path']!r} not found in {root}")
-        st = im.get("stage_xy_mm")
+    for n, im in enumerate(man.images):
+        raw = m["images"][n]
+        role = im.role or ("calibration" if man.kind == "perspective" else None)
+        st = None if im.stage_xy_mm is None else (float(im.stage_xy_mm[0]), float(im.stage_xy_mm[1]))
+        extra = {k: v for k, v in raw.items() if k not in known}
+        records.append(ImageRecord(path=root / im.path, name=im.path, role=role, target=raw.get("target"),
+                                   stage_xy_mm=st, extra=extra))
+    camera = m.get("camera") or {}
+    return Dataset(root=root, kind=man.kind, target=m.get("target"), camera=camera, images=records, manifest=m)
+
+
+def dataset_inputs(folder) -> list[Path]:
+    """The files a dataset folder hands a command: its manifest, truth.json
+    and every image it lists (for :func:`check_outputs`)."""
+    root = Path(folder)
+    if root.name == "dataset.json" and root.is_file():
+        root = root.parent
+    out = [root / "dataset.json", root / "truth.json"]
+    try:
+        m = json.loads((root / "dataset.json").read_text(encoding="utf-8", errors="replace"))
+        out += [root / str(im["path"]) for im in m.get("images", []) if isinstance(im, dict) and "path" in im]
+    except (OSError, ValueError, AttributeError, TypeError, RecursionError):
+        pass
+    return out
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    try:
+        if a.exists() and b.exists():
+            return os.path.samefile(a, b)
+        return a.resolve() == b.resolve()
+    except (OSError, RuntimeError):
+        return False
+
+
+def check_outputs(outputs, *, inputs=(), overwrite: bool = False, option: str = "--out") -> list[Path]:
+    """The one check every command runs on its output paths before it works.
+
+    Refuses (OutputError, exit 2) an output that is one of the command's
+    inputs (a folder input stands for its dataset's files, see
+    :func:`dataset_inputs`), a name longer than the OS allows, an existing
+    path that is not a regular file (folder, FIFO, device), and an existing
+    file unless ``overwrite``.
+
+    Parameters
+    ----------
+    outputs : path or list of paths
+        Files the command will write (``None`` entries are skipped).
+    inputs : list of paths
+        Files and dataset folders the command reads.
+    overwrite : bool
+        The command's ``--overwrite``.
+    option : str
+        The option that named the outputs, for the message.
+    """
+    import stat as _stat
+
+    if outputs is None or isinstance(outputs, (str, os.PathLike)):
+        outputs = [outputs]
+    ins: list[Path] = []
+    for p in inputs or ():
+        if p is None:
+            continue
+        p = Path(p)
+        ins += dataset_inputs(p) if p.is_dir() else [p]
+    checked = []
+    for out in outputs:
+        if out is None:
+            continue
+        out = Path(out)
+        if any(len(part.encode("utf-8", "replace")) > 255 for part in out.parts) or len(str(out)) > 4000:
+            raise OutputError(f"{option} {_short_path(out)}: a file name is longer than the file system allows (255 bytes)")
+        for p in ins:
+            if _same_file(out, p):
+                raise OutputError(f"{option} {out}: is one of this command's inputs ({p}); choose another output path")
+        try:
+            st = os.stat(out)
+        except FileNotFoundError:
+            st = None
+        except OSError as exc:
+            raise OutputError(f"{option} {_short_path(out)}: cannot use this path ({exc.strerror})") from None
         if st is not None:
-            if not (isinstance(st, (list, tuple)) and len(st) == 2 and all(isinstance(v, (int, float)) for v in st)):
-                raise InputError(f"{key}.stage_xy_mm: expected two numbers [x, y] in mm, got {st!r}")
-            st = (float(st[0]), float(st[1]))
-        extra = {k: v for k, v in im.items() if k not in ("path", "role", "target", "stage_xy_mm")}
-        records.append(ImageRecord(path=p, name=str(im["path"]), role=role, target=im.get("target"), stage_xy_mm=st, extra=extra))
-    return Dataset(root=root, kind=kind, target=m.get("target"), camera=camera, images=records, manifest=m)
+            if not _stat.S_ISREG(st.st_mode):
+                kind = "a folder" if _stat.S_ISDIR(st.st_mode) else "not a regular file (FIFO, socket or device)"
+                raise OutputError(f"{option} {out}: exists and is {kind}; only regular files are written")
+            if not overwrite:
+                raise OutputError(f"{option} {out}: exists already; pass --overwrite to replace it (nothing was written)")
+        parent = out.parent if str(out.parent) else Path(".")
+        if parent.exists() and not parent.is_dir():
+            raise OutputError(f"{option} {out}: {parent} is not a folder")
+        checked.append(out)
+    return checked
+
+
+@contextlib.contextmanager
+def atomic_folder(path, *, overwrite: bool = False, option: str = "--out"):
+    """Build a folder under a temporary sibling name; rename it into place on success.
+
+    An existing non-empty folder is refused unless ``overwrite`` (then it is
+    replaced whole, only after the new one is complete).  On any error or
+    interruption the temporary folder is removed, so ``path`` appears whole
+    or not at all.
+
+    Yields
+    ------
+    tmp : Path
+        The folder to write into.
+    """
+    import shutil
+
+    path = Path(path)
+    if len(path.name.encode("utf-8", "replace")) > 200:
+        raise OutputError(f"{option} {_short_path(path)}: folder name is longer than 200 bytes")
+    if path.exists() and not path.is_dir():
+        raise OutputError(f"{option} {path}: exists and is not a folder")
+    if path.is_dir() and any(path.iterdir()) and not overwrite:
+        raise OutputError(f"{option} {path}: folder exists and is not empty; pass --overwrite to replace it "
+                          "(nothing was written)")
+    parent = path.parent if str(path.parent) else Path(".")
+    parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".partial", dir=parent))
+    os.chmod(tmp, 0o777 & ~_umask())
+    try:
+        yield tmp
+        if path.exists():
+            old = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".old", dir=parent))
+            os.replace(path, old / path.name)
+            os.replace(tmp, path)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(tmp, path)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
 
 
 def write_dataset(folder, manifest: dict) -> Path:

@@ -255,7 +255,10 @@ def load_camera(camera) -> "CalibrationResult":  # noqa: F821
     from microcal.calibrate.methods import CalibrationResult
     from microcal.io import read_json
 
+    from microcal.schemas import validate
+
     d = camera if isinstance(camera, dict) else read_json(camera)
+    validate("camera", d, where=str(camera) if not isinstance(camera, dict) else "camera")
     return CalibrationResult.from_dict(d)
 
 

@@ -71,24 +71,39 @@ _GENERATORS = {
 
 
 def _read_mapping(path: Path) -> dict:
-    if not path.is_file():
-        raise InputError(f"{path}: target file not found")
-    text = path.read_text(encoding="utf-8", errors="replace")
+    from ..io import read_text
+
+    text = read_text(path, "target file")
     if not text.strip():
         raise InputError(f"{path}: target file is empty")
     try:
         if path.suffix.lower() == ".json":
-            data = json.loads(text)
+            from ..io import parse_json_text
+
+            return _mapping(parse_json_text(text, path), path)
         else:
             import yaml
 
             # BoofCV writes a header line of the form "key: value" without a
             # space-free issue, plain YAML otherwise
             data = yaml.safe_load(text)
+    except InputError:
+        raise
     except Exception as exc:  # yaml and json raise many kinds
         raise InputError(f"{path}: not valid {'JSON' if path.suffix.lower() == '.json' else 'YAML'} ({exc.__class__.__name__}: {str(exc).splitlines()[0]})") from None
+    return _mapping(data, path)
+
+
+def _mapping(data, path) -> dict:
+    from .. import limits
+    from ..io import _depth
+
     if not isinstance(data, dict):
         raise InputError(f"{path}: expected a mapping at the top level, got {type(data).__name__}")
+    if _depth(data, int(limits.get("max_json_depth"))) > limits.get("max_json_depth"):
+        from ..errors import LimitError
+
+        raise LimitError(f"{path}: nested deeper than the limit max_json_depth = {limits.get('max_json_depth')}")
     return data
 
 
@@ -114,6 +129,9 @@ def target_from_dict(data: dict, *, where: str = "target"):
     """Build a target from a parsed target file (see the module docstring)."""
     if not isinstance(data, dict):
         raise InputError(f"{where}: expected a mapping, got {type(data).__name__}")
+    from ..schemas import validate
+
+    validate("target", data, where=where)
     if "boofcv.alg.fiducial.calib.ConfigCalibrationTarget" in data:
         return _boofcv(data, where)
     if "markers" in data:
@@ -156,9 +174,13 @@ def load_target(spec, *, base: Path | None = None):
         try:
             _, size, sq = s.split(":")
             c, r = size.lower().split("x")
-            return chessboard(int(c), int(r), float(sq))
+            c, r, sq = int(c), int(r), float(sq)
         except ValueError:
             raise InputError(f"target {s!r}: expected 'chessboard:COLSxROWS:SQUARE_MM', e.g. 'chessboard:9x6:25'") from None
+        from ..schemas import ChessboardParams, validate
+
+        validate(ChessboardParams, {"cols": c, "rows": r, "square_mm": sq}, where=f"target {s!r}")
+        return chessboard(c, r, sq)
     path = Path(s)
     if base is not None and not path.is_absolute():
         path = Path(base) / path
