@@ -39,6 +39,9 @@ def register(app: typer.Typer) -> None:
                  "standard deviations count it, mcco-joint weighs its prior by it"),
         correspondences: Optional[Path] = typer.Option(
             None, "--correspondences", help="reuse a `microcal correspond` JSON"),
+        force: bool = typer.Option(False, "--force",
+                                   help="write a result that fails its sanity checks, marked as failed"),
+        overwrite: bool = typer.Option(False, "--overwrite", help="Replace existing output files."),
         json_: bool = typer.Option(False, "--json", help="print the camera model JSON on stdout"),
     ) -> None:
         """Calibrate a normal-case camera (H Sec. 2.5).
@@ -49,15 +52,20 @@ def register(app: typer.Typer) -> None:
 
         from rich.console import Console
 
-        from microcal.io import read_json, to_jsonable, write_json
+        from microcal.io import check_outputs, read_json, to_jsonable, write_json
         from microcal.pipeline.perspective import calibrate_dataset
 
         con = Console(stderr=True)
+        check_outputs(out, inputs=[dataset, correspondences], overwrite=overwrite)
+        check_outputs(opencv_yaml, inputs=[dataset, correspondences, out], overwrite=overwrite,
+                      option="--opencv-yaml")
         corr = read_json(correspondences, schema="correspondences") if correspondences else None
         con.print(f"calibrating {dataset} with {method}, lens {lens}")
         cam = calibrate_dataset(dataset, method, lens, use_stage=use_stage, conic=conic,
-                                correspondences=corr, field_sd_um=field_sd_um)
+                                correspondences=corr, field_sd_um=field_sd_um, force=force)
         write_json(out, cam)
+        if cam.get("status") == "failed":
+            con.print(f"[red]written marked as failed[/red] (--force): {'; '.join(cam['failed_checks'])}")
         if opencv_yaml is not None:
             _opencv_yaml(opencv_yaml, cam)
         if json_:

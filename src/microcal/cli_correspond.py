@@ -14,6 +14,7 @@ def register(app: typer.Typer) -> None:
     def correspond(
         dataset: Path = typer.Argument(..., help="dataset folder (with dataset.json)"),
         out: Path = typer.Option(Path("correspondences.json"), "--out", "-o", help="output JSON file"),
+        overwrite: bool = typer.Option(False, "--overwrite", help="Replace existing output files."),
         json_: bool = typer.Option(False, "--json", help="print one JSON summary object on stdout"),
     ) -> None:
         """2D-3D correspondences per image (geometry-based pre-correction, H Eq. 15, and assignment, H Sec. 2.5.2)."""
@@ -21,10 +22,11 @@ def register(app: typer.Typer) -> None:
 
         from rich.console import Console
 
-        from microcal.io import write_json
+        from microcal.io import check_outputs, write_json
         from microcal.pipeline.correspond import correspond_dataset
 
         con = Console(stderr=True)
+        check_outputs(out, inputs=[dataset], overwrite=overwrite)
 
         def progress(i, n, name):
             con.print(f"[{i + 1}/{n}] {name}")

@@ -21,6 +21,7 @@ def register(app: typer.Typer) -> None:
         out: Optional[Path] = typer.Option(None, "--out", "-o", help="Write the markers JSON here."),
         overlay: Optional[Path] = typer.Option(None, "--overlay", help="Write PNG overlays with the markers into this folder."),
         method: str = typer.Option("ellipse", "--method", help="Centre estimator: ellipse | centroid."),
+        overwrite: bool = typer.Option(False, "--overwrite", help="Replace existing output files (never the inputs)."),
         as_json: bool = typer.Option(False, "--json", help="Print one JSON object on stdout."),
     ) -> None:
         """Find the markers of a dot field in each image.
@@ -32,10 +33,11 @@ def register(app: typer.Typer) -> None:
         from rich.console import Console
 
         from microcal.errors import InputError
-        from microcal.io import write_json
+        from microcal.io import check_outputs, write_json
         from microcal.pipeline.detect import detect_dataset
 
         con = Console(stderr=True)
+        check_outputs(out, inputs=list(inputs), overwrite=overwrite)
         if method not in ("ellipse", "centroid"):
             raise InputError(f"--method: expected 'ellipse' or 'centroid', got {method!r}")
         src = inputs[0] if len(inputs) == 1 else list(inputs)
@@ -43,7 +45,8 @@ def register(app: typer.Typer) -> None:
         def progress(i, n, p):
             con.print(f"[{i + 1}/{n}] {p}", highlight=False)
 
-        res = detect_dataset(src, target=target, overlay_dir=overlay, progress=progress, method=method)
+        res = detect_dataset(src, target=target, overlay_dir=overlay, progress=progress, method=method,
+                             overwrite=overwrite, outputs_not=[out])
         if out is not None:
             write_json(out, res)
         summary = {

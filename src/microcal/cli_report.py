@@ -16,6 +16,7 @@ def register(app: typer.Typer) -> None:
         results: Path = typer.Argument(..., help="Results folder (with results.json) or results JSON file "
                                                  "written by `microcal demo` or `microcal study`."),
         out: Path = typer.Option(None, "--out", "-o", help="HTML file to write (default: report.html beside the results)."),
+        overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing report file."),
         json_out: bool = typer.Option(False, "--json", help="Print one JSON object on stdout."),
     ):
         """Write the HTML report (plots embedded, no network needed) of a demo or study run.
@@ -26,8 +27,12 @@ def register(app: typer.Typer) -> None:
 
         from microcal.report import load_results, write_report
 
-        res = load_results(results)
+        from microcal.io import check_outputs
+
         target = out if out is not None else ((results if results.is_dir() else results.parent) / "report.html")
+        ins = [results / "results.json"] if results.is_dir() else [results]
+        check_outputs(target, inputs=ins, overwrite=overwrite)
+        res = load_results(results)
         path = write_report(res, target)
         sections = [k for k in ("steps", "perspective", "telecentric", "study") if res.get(k)]
         if json_out:

@@ -40,6 +40,7 @@ def register(app: typer.Typer) -> None:
         zhang_views: int = typer.Option(None, "--zhang-views", help="Number of chessboard images (default 10; 4 with --quick)."),
         no_artefacts: bool = typer.Option(False, "--no-artefacts", help="No dust, scratches or reflections."),
         quick: bool = typer.Option(False, "--quick", help="Small, fast variant (1024 x 1024 crop, 2x2 grid)."),
+        overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing, non-empty --out folder."),
         json_out: bool = typer.Option(False, "--json", help="Print one JSON object on stdout."),
     ):
         """Simulate H's normal-case bench: stepped field, glass field, chessboard.
@@ -54,15 +55,21 @@ def register(app: typer.Typer) -> None:
 
         from rich.console import Console
 
+        from . import limits
+        from .io import atomic_folder
         from .simulate.scenes import simulate_perspective
 
         con = Console(stderr=True)
         g = _parse_grid(grid) if grid else None
+        n_images = 2 * (g[0] * g[1] if g else 9) + (zhang_views or 10)
+        if zhang_views is not None and zhang_views < 0:
+            raise InputError(f"--zhang-views: expected a count >= 0, got {zhang_views}")
+        limits.check("max_simulated_images", n_images, what="--grid and --zhang-views: images to simulate")
         t0 = time.perf_counter()
-        with con.status(f"simulating {preset} into {out}"):
-            path = simulate_perspective(out, preset=preset, grid=g, seed=seed, step_mm=step_mm,
-                                        artefacts=not no_artefacts, zhang_views=zhang_views,
-                                        quick=quick)
+        with con.status(f"simulating {preset} into {out}"), atomic_folder(out, overwrite=overwrite) as tmp:
+            simulate_perspective(tmp, preset=preset, grid=g, seed=seed, step_mm=step_mm,
+                                 artefacts=not no_artefacts, zhang_views=zhang_views, quick=quick)
+        path = Path(out) / "dataset.json"
         manifest = json.loads(Path(path).read_text())
         roles: dict[str, int] = {}
         for im in manifest["images"]:
@@ -81,6 +88,7 @@ def register(app: typer.Typer) -> None:
         out: Path = typer.Option(..., "--out", help="Folder to write."),
         seed: int = typer.Option(0, "--seed", help="Seed: the same seed writes identical files."),
         quick: bool = typer.Option(False, "--quick", help="Small, fast variant."),
+        overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing, non-empty --out folder."),
         json_out: bool = typer.Option(False, "--json", help="Print one JSON object on stdout."),
     ):
         """Simulate the telecentric micro-vision bench (Q Sec. IV).
@@ -89,7 +97,7 @@ def register(app: typer.Typer) -> None:
         """
         from .cli_telecentric import simulate_command
 
-        res = simulate_command(out, seed, quick)
+        res = simulate_command(out, seed, quick, overwrite=overwrite)
         if json_out:
             from .io import to_jsonable
 

@@ -31,6 +31,8 @@ def register(app: typer.Typer) -> None:
         scheduler: str = typer.Option(None, "--scheduler", help="Address of an existing dask scheduler, e.g. tcp://host:8786."),
         quick: bool = typer.Option(False, "--quick", help="Smaller simulated datasets."),
         work_dir: Path = typer.Option(None, "--work-dir", help="Simulation cache (default OUT/datasets)."),
+        overwrite: bool = typer.Option(False, "--overwrite", help="Replace the results of an earlier study in OUT "
+                                                                   "(the dataset cache is reused either way)."),
         json_out: bool = typer.Option(False, "--json", help="Print one JSON object on stdout."),
     ):
         """Run a setup study and write its CSV and HTML report; failed cells are recorded, not fatal.
@@ -50,6 +52,15 @@ def register(app: typer.Typer) -> None:
             pre = list(PRESETS)
         if not pre and not datasets:
             pre = ["10mm-5.9"]
+        from microcal.io import check_outputs
+        from microcal.schemas import validate
+
+        spec = {"presets": pre, "methods": _split(methods) or list(DEFAULT_METHODS),
+                "lens_models": _split(lens_models) or list(DEFAULT_LENS_MODELS), "seeds": seeds,
+                "workers": workers, "scheduler": scheduler, "datasets": [str(d) for d in datasets or []]}
+        validate("study", spec, where="study options")
+        check_outputs([out / "results.json", out / "study.csv", out / "report.html"],
+                      inputs=list(datasets or []), overwrite=overwrite)
         res = run_study(out, presets=pre, methods=_split(methods) or list(DEFAULT_METHODS),
                         lens_models=_split(lens_models) or list(DEFAULT_LENS_MODELS), seeds=seeds,
                         datasets=list(datasets or []), n_workers=workers, scheduler=scheduler, quick=quick,

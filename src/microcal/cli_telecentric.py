@@ -69,6 +69,9 @@ def dof_cmd(dataset: Path = typer.Argument(..., help="Dataset folder."), json_ou
     con = _console()
     s = _cal(dataset, ["dof"], con)
     d = s.report["dof"]
+    from .pipeline.checks import check_telecentric_system
+
+    check_telecentric_system({"dof": d}, where=str(dataset))
     rows = [["sweep", "DOF (Q) um", "DOF fit um", "best focus um", "ESW min px"]]
     rows += [[k, v["dof_um"], v["dof_fit_um"], v["best_focus_um"], v["esw_min_px"]] for k, v in d.items()]
     _emit({"dof": d}, json_out, "Depth of field", rows)
@@ -192,17 +195,21 @@ def autofocus_cmd(
 def calibrate_cmd(
     dataset: Path = typer.Argument(...),
     out: Path = typer.Option(..., "--out", help="Where to write system.json."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing output file."),
+    force: bool = typer.Option(False, "--force", help="Write a result that fails its sanity checks, marked as failed."),
     json_out: bool = _JSON,
 ):
     """Run the whole calibration and write both cameras, offsets, rotation and Jacobians.
 
     Example: microcal telecentric calibrate data/tele --out system.json
     """
-    from .io import write_json
+    from .io import check_outputs, write_json
+    from .pipeline.checks import check_telecentric_system
 
+    check_outputs(out, inputs=[dataset], overwrite=overwrite)
     con = _console()
     s = _cal(dataset, None, con)
-    d = s.to_dict()
+    d = check_telecentric_system(s.to_dict(), force=force, where=str(dataset))
     write_json(out, d)
     con.print(f"wrote {out}")
     summary = {"out": str(out), "cameras": d["cameras"], "rotation": d["rotation"], "jacobians": d["jacobians"]}
@@ -210,12 +217,16 @@ def calibrate_cmd(
         typer.echo(json.dumps(summary))
 
 
-def simulate_command(out: Path, seed: int = 0, quick: bool = False) -> Path:
-    """Body of ``microcal simulate telecentric --out DIR [--seed N] [--quick]``."""
+def simulate_command(out: Path, seed: int = 0, quick: bool = False, *, overwrite: bool = False) -> Path:
+    """Body of ``microcal simulate telecentric --out DIR [--seed N] [--quick]``;
+    the folder appears whole or not at all."""
+    from .io import atomic_folder
     from .simulate.telecentric import simulate_telecentric
 
     con = _console()
-    p = simulate_telecentric(out, seed=seed, quick=quick, progress=_progress(con))
+    with atomic_folder(out, overwrite=overwrite) as tmp:
+        simulate_telecentric(tmp, seed=seed, quick=quick, progress=_progress(con))
+    p = Path(out)
     con.print(f"wrote telecentric dataset to {p}")
     return p
 

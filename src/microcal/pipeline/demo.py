@@ -204,6 +204,15 @@ class _Branch:
                 prog.advance(self.run.overall)
                 task = None
 
+    def stop(self) -> None:
+        """End the telecentric process now (an interruption of the parent)."""
+        if self.proc.is_alive():
+            self.proc.terminate()
+            self.proc.join(timeout=5)
+            if self.proc.is_alive():
+                self.proc.kill()
+                self.proc.join(timeout=5)
+
     def join(self) -> tuple[dict, list]:
         self.thread.join()
         self.proc.join(timeout=30)
@@ -583,6 +592,7 @@ def run_demo(out_dir=None, quick: bool = False, *, progress: bool = True, print_
     results: dict = {"microcal_results": 1, "title": f"microcal demo{' (quick)' if quick else ''}",
                      "created_utc": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M:%S UTC"),
                      "quick": bool(quick), "out_dir": str(root)}
+    branch = None
     try:
         tquick = quick or not full_telecentric
         results["telecentric_quick"] = tquick
@@ -614,6 +624,14 @@ def run_demo(out_dir=None, quick: bool = False, *, progress: bool = True, print_
             return write_report(results, root / "report.html", sections=sections)
 
         rep = run.run("write results.json and report.html", report)
+    except BaseException:
+        # interrupted or broken: stop the telecentric process, leave no partial folder behind
+        if branch is not None:
+            branch.stop()
+        import shutil
+
+        shutil.rmtree(root, ignore_errors=True)
+        raise
     finally:
         run.close()
     results["steps"] = run.steps

@@ -41,8 +41,13 @@ def _inputs(dataset_dir_or_images, target):
     return [(q, target, q.parent) for q in items], None
 
 
+def _overlay_path(overlay_dir: Path, root, path: Path) -> Path:
+    rel = str(path.relative_to(root)) if root is not None and path.is_relative_to(root) else str(path)
+    return overlay_dir / (Path(rel).with_suffix("").as_posix().replace("/", "_") + ".png")
+
+
 def detect_dataset(dataset_dir_or_images, target=None, overlay_dir=None, progress=None, strict: bool = False,
-                   **options) -> dict:
+                   *, overwrite: bool = True, outputs_not=(), **options) -> dict:
     """Detect the markers of every image; return the markers JSON object.
 
     Parameters
@@ -58,6 +63,11 @@ def detect_dataset(dataset_dir_or_images, target=None, overlay_dir=None, progres
         Called before each image.
     strict : bool
         Raise on the first image that fails instead of recording its error.
+    overwrite : bool
+        Replace existing overlay files (an overlay never replaces an input
+        image, whatever this says).
+    outputs_not : list of paths
+        Other outputs of the caller that an overlay must not replace.
     **options
         Passed to :func:`microcal.detect.detect_markers`.
 
@@ -83,7 +93,13 @@ def detect_dataset(dataset_dir_or_images, target=None, overlay_dir=None, progres
 
     items, root = _inputs(dataset_dir_or_images, target)
     if overlay_dir is not None:
+        from microcal.io import check_outputs, dataset_inputs
+
         overlay_dir = Path(overlay_dir)
+        ins = [p for p, _, _ in items] + (dataset_inputs(root) if root is not None else [])
+        ins += [Path(p) for p in outputs_not if p is not None]
+        check_outputs([_overlay_path(overlay_dir, root, p) for p, _, _ in items], inputs=ins,
+                      overwrite=overwrite, option="--overlay")
         overlay_dir.mkdir(parents=True, exist_ok=True)
     out_images = []
     first_error = None
@@ -119,7 +135,7 @@ def detect_dataset(dataset_dir_or_images, target=None, overlay_dir=None, progres
         d["target"] = getattr(tg, "name", str(spec))
         if overlay_dir is not None:
             from microcal.detect.overlay import write_overlay
-            op = overlay_dir / (Path(rel).with_suffix("").as_posix().replace("/", "_") + ".png")
+            op = _overlay_path(overlay_dir, root, path)
             write_overlay(op, img, ms)
             d["overlay"] = str(op)
         out_images.append(d)

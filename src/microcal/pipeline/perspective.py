@@ -175,7 +175,7 @@ def _calibrate_chessboard_dataset(ds, method, lens, **opts) -> dict:
 
 def calibrate_dataset(dataset_dir, method: str = "mcco", lens: str = "k1-k2", *,
                       use_stage: bool = False, conic: bool = False, source: str = "detect",
-                      correspondences: dict | None = None, **opts: Any) -> dict:
+                      correspondences: dict | None = None, force: bool = False, **opts: Any) -> dict:
     """Calibrate the camera of a perspective dataset.
 
     Parameters
@@ -200,6 +200,9 @@ def calibrate_dataset(dataset_dir, method: str = "mcco", lens: str = "k1-k2", *,
         for development only).
     correspondences : dict, optional
         Precomputed output of ``correspond_dataset`` (saves the detection).
+    force : bool
+        Return a result that fails :func:`microcal.pipeline.checks.check_calibration`
+        marked as failed instead of raising ResultCheckError.
     **opts
         Passed to :func:`microcal.calibrate.methods.calibrate`.
 
@@ -215,7 +218,10 @@ def calibrate_dataset(dataset_dir, method: str = "mcco", lens: str = "k1-k2", *,
     ds = load_dataset(dataset_dir)
     cal_recs = ds.by_role("calibration")
     if (cal_recs and _chessboard_records(ds, ("calibration",))) or (not cal_recs and _chessboard_records(ds)):
-        return _calibrate_chessboard_dataset(ds, method, lens, **opts)
+        from microcal.pipeline.checks import check_calibration
+
+        return check_calibration(_calibrate_chessboard_dataset(ds, method, lens, **opts), force=force,
+                                 where=str(dataset_dir))
     size = ds.image_size
     corr = correspondences if correspondences is not None else correspondences_of(
         dataset_dir, source=source)
@@ -247,7 +253,9 @@ def calibrate_dataset(dataset_dir, method: str = "mcco", lens: str = "k1-k2", *,
     out["dataset"] = str(Path(dataset_dir))
     out["correspondences"] = corr.get("source", "detect") if corr else source
     out["n_observations"] = int(sum(len(v["points"]) for v in views))
-    return out
+    from microcal.pipeline.checks import check_calibration
+
+    return check_calibration(out, force=force, where=str(dataset_dir))
 
 
 def load_camera(camera) -> "CalibrationResult":  # noqa: F821
@@ -284,8 +292,11 @@ def evaluate_dataset(dataset_dir, camera_json, *, source: str = "detect",
     from microcal.io import load_dataset
     from microcal.measure.evaluate import evaluate_reconstruction
 
+    from microcal.pipeline.checks import check_camera_matches, check_evaluation
+
     cal = load_camera(camera_json)
     ds = load_dataset(dataset_dir)
+    check_camera_matches({"image_size": list(cal.image_size)}, _image_size(ds), where=str(dataset_dir))
     corr = correspondences if correspondences is not None else correspondences_of(dataset_dir, source=source)
     ev = evaluation_views(dataset_dir, corr, source=source)
     recs = ds.by_role("evaluation")
@@ -301,4 +312,4 @@ def evaluate_dataset(dataset_dir, camera_json, *, source: str = "detect",
     out["method"] = cal.method
     out["lens"] = cal.lens
     out.pop("per_point_um", None)
-    return out
+    return check_evaluation(out, where=str(dataset_dir))

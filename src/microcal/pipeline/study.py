@@ -20,6 +20,7 @@ Example
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import io
 import math
@@ -200,6 +201,60 @@ def _corr_or_none(folder: Path) -> str | None:
         return None
 
 
+def _connect(scheduler: str):
+    """A Client of an existing scheduler within ``scheduler_timeout_s`` of wall
+    time, also when the address accepts connections and never answers."""
+    import dask
+    from distributed import Client
+
+    from microcal import limits
+    from microcal.errors import LimitError
+
+    t = float(limits.get("scheduler_timeout_s"))
+    with dask.config.set({"distributed.comm.timeouts.connect": f"{t}s"}):
+        try:
+            with _wall_clock(t + 2.0, f"scheduler {scheduler}: no answer within {t:g} s (limit scheduler_timeout_s)"):
+                client = Client(scheduler, timeout=f"{t}s")
+                client.scheduler_info()
+        except LimitError:
+            raise
+        except (OSError, TimeoutError, ValueError, TypeError) as exc:
+            raise InputError(f"scheduler {scheduler}: cannot connect ({exc.__class__.__name__}: "
+                             f"{str(exc).splitlines()[0] if str(exc) else ''})") from None
+    return client
+
+
+class _WallClock(BaseException):
+    pass
+
+
+@contextlib.contextmanager
+def _wall_clock(seconds: float, message: str):
+    """Raise LimitError(message) when the block runs longer than ``seconds``
+    (SIGALRM; a no-op outside the main thread)."""
+    import signal
+    import threading
+
+    from microcal.errors import LimitError
+
+    if threading.current_thread() is not threading.main_thread() or not hasattr(signal, "setitimer"):
+        yield
+        return
+
+    def ring(signum, frame):
+        raise _WallClock()
+
+    old = signal.signal(signal.SIGALRM, ring)
+    signal.setitimer(signal.ITIMER_REAL, seconds)
+    try:
+        yield
+    except _WallClock:
+        raise LimitError(message) from None
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, old)
+
+
 def _error_text(exc: BaseException) -> str:
     msg = str(exc).splitlines()[0] if str(exc) else ""
     where = ""
@@ -357,10 +412,7 @@ def run_study(out_dir, presets: Sequence[str] | None = None, methods: Sequence[s
     t0 = time.perf_counter()
     cluster = None
     if scheduler:
-        try:
-            client = Client(scheduler, timeout="10s")
-        except (OSError, TimeoutError) as exc:
-            raise InputError(f"scheduler {scheduler}: cannot connect ({exc})") from exc
+        client = _connect(scheduler)
     else:
         # no fixed dashboard port (":0" picks a free one); worker shutdown chatter is not the user's business:
         # every cell's error is in its row
