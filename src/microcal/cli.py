@@ -211,8 +211,11 @@ def main(argv: list[str] | None = None) -> int:
     """
     old = _install_signals()
     _SIGNALLED.clear()
+    from . import limits
+
     try:
-        code = _run(argv)
+        with limits.raised():  # --limit holds for this run only
+            code = _run(argv)
         if _SIGNALLED and code in (0, 130, 128 + _SIGNALLED[0]):
             return _interrupted(128 + _SIGNALLED[0])
         if code == 130:  # Typer's return value for an interruption it caught

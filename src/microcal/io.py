@@ -57,6 +57,20 @@ __all__ = [
 IMAGE_SUFFIXES = (".png", ".tif", ".tiff", ".bmp", ".jpg", ".jpeg")
 
 
+def _is_dir(p: Path) -> bool:
+    try:
+        return Path(p).is_dir()
+    except OSError:  # a name longer than the file system allows
+        return False
+
+
+def _exists(p: Path) -> bool:
+    try:
+        return Path(p).exists()
+    except OSError:
+        return False
+
+
 def _umask() -> int:
     mask = os.umask(0)
     os.umask(mask)
@@ -279,10 +293,10 @@ def read_image(path) -> np.ndarray:
     import cv2
 
     path = Path(path)
-    if path.is_dir():
+    if _is_dir(path):
         raise InputError(f"{path}: is a folder, not an image")
     if path.suffix.lower() not in IMAGE_SUFFIXES:
-        if not path.exists():
+        if not _exists(path):
             raise InputError(f"{path}: image file not found")
         raise InputError(f"{path}: unsupported image format {path.suffix or '(none)'}; use PNG, TIFF, BMP or JPEG")
     path = _input_file(path, "image file", "max_image_bytes")
@@ -520,7 +534,7 @@ def validate_manifest(path, *, allow_outside: bool = False, check_images: bool =
         limits.check("max_images", len(data["images"]), what=f"{mpath}: images")
     man = validate("manifest", data, where=str(mpath))
     outside_ok = allow_outside or man.allow_outside
-    size = man.camera.image_size
+    size = man.camera.image_size if man.camera is not None else None
     for n, im in enumerate(man.images):
         key = f"{mpath}: images[{n}].path"
         rel = Path(im.path)
@@ -563,7 +577,7 @@ def load_dataset(folder, *, allow_outside: bool = False) -> Dataset:
         manifest lists that is not on disk or lies outside the folder.
     """
     root = Path(folder)
-    if root.name == "dataset.json" and root.is_file():
+    if root.name == "dataset.json" and not _is_dir(root):
         root = root.parent
     man = validate_manifest(root, allow_outside=allow_outside)
     m = read_json(root / "dataset.json")
@@ -580,28 +594,24 @@ def load_dataset(folder, *, allow_outside: bool = False) -> Dataset:
     return Dataset(root=root, kind=man.kind, target=m.get("target"), camera=camera, images=records, manifest=m)
 
 
+
+
 def dataset_inputs(folder) -> list[Path]:
     """The files a dataset folder hands a command: its manifest, truth.json
     and every image it lists (for :func:`check_outputs`)."""
     root = Path(folder)
-    if root.name == "dataset.json" and root.is_file():
+    if root.name == "dataset.json" and not _is_dir(root):
         root = root.parent
     out = [root / "dataset.json", root / "truth.json"]
     try:
-        m = json.loads((root / "dataset.json").read_text(encoding="utf-8", errors="replace"))
+        mp = root / "dataset.json"
+        if not mp.is_file() or mp.stat().st_size > (64 << 20):  # never open a FIFO or a huge file here
+            return out
+        m = json.loads(mp.read_text(encoding="utf-8", errors="replace"))
         out += [root / str(im["path"]) for im in m.get("images", []) if isinstance(im, dict) and "path" in im]
     except (OSError, ValueError, AttributeError, TypeError, RecursionError):
         pass
     return out
-
-
-def _same_file(a: Path, b: Path) -> bool:
-    try:
-        if a.exists() and b.exists():
-            return os.path.samefile(a, b)
-        return a.resolve() == b.resolve()
-    except (OSError, RuntimeError):
-        return False
 
 
 def check_outputs(outputs, *, inputs=(), overwrite: bool = False, option: str = "--out") -> list[Path]:
@@ -633,7 +643,17 @@ def check_outputs(outputs, *, inputs=(), overwrite: bool = False, option: str = 
         if p is None:
             continue
         p = Path(p)
-        ins += dataset_inputs(p) if p.is_dir() else [p]
+        ins += dataset_inputs(p) if _is_dir(p) else [p]
+    # the inputs by file identity (existing) and by absolute path (all)
+    ids: dict[tuple[int, int], Path] = {}
+    names: dict[str, Path] = {}
+    for p in ins:
+        names[os.path.abspath(p)] = p
+        try:
+            st_in = os.stat(p)
+            ids[(st_in.st_dev, st_in.st_ino)] = p
+        except OSError:
+            pass
     checked = []
     for out in outputs:
         if out is None:
@@ -641,15 +661,21 @@ def check_outputs(outputs, *, inputs=(), overwrite: bool = False, option: str = 
         out = Path(out)
         if any(len(part.encode("utf-8", "replace")) > 255 for part in out.parts) or len(str(out)) > 4000:
             raise OutputError(f"{option} {_short_path(out)}: a file name is longer than the file system allows (255 bytes)")
-        for p in ins:
-            if _same_file(out, p):
-                raise OutputError(f"{option} {out}: is one of this command's inputs ({p}); choose another output path")
         try:
             st = os.stat(out)
         except FileNotFoundError:
             st = None
         except OSError as exc:
             raise OutputError(f"{option} {_short_path(out)}: cannot use this path ({exc.strerror})") from None
+        hit = ids.get((st.st_dev, st.st_ino)) if st is not None else None
+        hit = hit or names.get(os.path.abspath(out))
+        if hit is None:
+            try:
+                hit = names.get(os.path.realpath(out))
+            except (OSError, ValueError):
+                hit = None
+        if hit is not None:
+            raise OutputError(f"{option} {out}: is one of this command's inputs ({hit}); choose another output path")
         if st is not None:
             if not _stat.S_ISREG(st.st_mode):
                 kind = "a folder" if _stat.S_ISDIR(st.st_mode) else "not a regular file (FIFO, socket or device)"
@@ -657,7 +683,7 @@ def check_outputs(outputs, *, inputs=(), overwrite: bool = False, option: str = 
             if not overwrite:
                 raise OutputError(f"{option} {out}: exists already; pass --overwrite to replace it (nothing was written)")
         parent = out.parent if str(out.parent) else Path(".")
-        if parent.exists() and not parent.is_dir():
+        if _exists(parent) and not _is_dir(parent):
             raise OutputError(f"{option} {out}: {parent} is not a folder")
         checked.append(out)
     return checked
@@ -719,9 +745,9 @@ def list_images(paths) -> list[Path]:
     out: list[Path] = []
     for p in paths:
         p = Path(p)
-        if p.is_dir():
+        if _is_dir(p):
             out.extend(sorted(q for q in p.iterdir() if q.suffix.lower() in IMAGE_SUFFIXES))
-        elif p.exists():
+        elif _exists(p):
             out.append(p)
         else:
             raise InputError(f"{p}: no such file or folder")

@@ -50,6 +50,9 @@ __all__ = [
 Finite = Annotated[float, Field(strict=True, allow_inf_nan=False)]
 PosFinite = Annotated[float, Field(strict=True, allow_inf_nan=False, gt=0)]
 NonNegFinite = Annotated[float, Field(strict=True, allow_inf_nan=False, ge=0)]
+#: A length or coordinate in mm or um: finite and within +-1e6 (a kilometre in mm)
+Length = Annotated[float, Field(strict=True, allow_inf_nan=False, ge=-1e6, le=1e6)]
+PosLength = Annotated[float, Field(strict=True, allow_inf_nan=False, gt=0, le=1e6)]
 Int = Annotated[int, Field(strict=True, ge=-(2**31), le=2**31 - 1)]
 PosInt = Annotated[int, Field(strict=True, gt=0, le=2**31 - 1)]
 NonNegInt = Annotated[int, Field(strict=True, ge=0, le=2**31 - 1)]
@@ -60,6 +63,8 @@ PathStr = Annotated[str, Field(strict=True, min_length=1, max_length=4096)]
 Vec2 = tuple[Finite, Finite]
 Vec3 = tuple[Finite, Finite, Finite]
 Mat3 = tuple[Vec3, Vec3, Vec3]
+LVec2 = tuple[Length, Length]
+LVec3 = tuple[Length, Length, Length]
 Size = tuple[PosInt, PosInt]
 
 
@@ -77,9 +82,9 @@ ROLES_TELECENTRIC = ("focus-sweep", "offset-sweep", "intrinsics", "two-ball", "m
 class CameraBlock(_Open):
     """The manifest's ``camera`` block: what is known about the sensor."""
 
-    pixel_pitch_um: Optional[PosFinite] = None
+    pixel_pitch_um: Optional[PosLength] = None
     image_size: Optional[Size] = Field(None, description="[width, height] in px")
-    magnification: Optional[PosFinite] = None
+    magnification: Optional[PosLength] = None
 
 
 class ImageEntry(_Open):
@@ -88,15 +93,15 @@ class ImageEntry(_Open):
     path: PathStr
     role: Optional[Name] = None
     target: Optional[Union[Name, dict]] = None
-    stage_xy_mm: Optional[Vec2] = None
-    focus_um: Optional[Finite] = None
+    stage_xy_mm: Optional[LVec2] = None
+    focus_um: Optional[Length] = None
     camera_id: Optional[Int] = None
     aperture: Optional[Union[Name, Int]] = None
     ball: Optional[Name] = None
     attitude: Optional[Int] = None
     move_set: Optional[Name] = None
     position: Optional[Int] = None
-    move_um: Optional[Vec3] = None
+    move_um: Optional[LVec3] = None
     roi_px: Optional[tuple[NonNegInt, NonNegInt]] = Field(None, description="top-left corner [u, v] of a sensor window")
 
 
@@ -105,10 +110,10 @@ class BallSpec(_Open):
 
     model: Name
     version: Optional[PosInt] = None
-    radius_um: Optional[PosFinite] = None
-    r1_um: Optional[PosFinite] = None
-    r2_um: Optional[PosFinite] = None
-    L_b_um: Optional[PosFinite] = None
+    radius_um: Optional[PosLength] = None
+    r1_um: Optional[PosLength] = None
+    r2_um: Optional[PosLength] = None
+    L_b_um: Optional[PosLength] = None
 
 
 #: Keys a telecentric image of a role must carry (the calibration reads them).
@@ -127,11 +132,11 @@ class Manifest(_Open):
     version: Optional[PosInt] = None
     kind: Literal["perspective", "telecentric"]
     target: Optional[Union[Name, dict]] = None
-    camera: CameraBlock = Field(default_factory=CameraBlock)
+    camera: Optional[CameraBlock] = None
     images: list[ImageEntry] = Field(min_length=1)
     allow_outside: Bool = Field(False, description="allow image paths outside the dataset folder")
     evaluation_field_sd_um: Optional[NonNegFinite] = None
-    esw_threshold_px: Optional[PosFinite] = None
+    esw_threshold_px: Optional[PosLength] = None
     balls: Optional[dict[str, BallSpec]] = None
     lens: Optional[Name] = None
     simulated: Optional[Bool] = None
@@ -160,18 +165,18 @@ def _count_range(r) -> int:
 
 
 class SteppedFieldParams(_Open):
-    pitch_mm: Optional[PosFinite] = None
-    line_spacing_mm: Optional[PosFinite] = None
-    stagger_mm: Optional[Finite] = None
-    heights_mm: Optional[list[Finite]] = Field(None, min_length=1)
+    pitch_mm: Optional[PosLength] = None
+    line_spacing_mm: Optional[PosLength] = None
+    stagger_mm: Optional[Length] = None
+    heights_mm: Optional[list[Length]] = Field(None, min_length=1)
     height_offset: Optional[Int] = None
-    dot_diameter_mm: Optional[PosFinite] = None
+    dot_diameter_mm: Optional[PosLength] = None
     i_range: Optional[tuple[Int, Int]] = None
     j_range: Optional[tuple[Int, Int]] = None
-    square_mm: Optional[PosFinite] = None
-    triangle: Optional[Vec2] = None
+    square_mm: Optional[PosLength] = None
+    triangle: Optional[LVec2] = None
     triangle_line: Optional[Int] = None
-    cross: Optional[Vec2] = None
+    cross: Optional[LVec2] = None
     cross_line: Optional[Int] = None
     omit_around_square: Optional[Bool] = None
     polarity: Optional[Literal["bright", "dark"]] = None
@@ -189,8 +194,8 @@ class SteppedFieldParams(_Open):
 
 
 class GlassFieldParams(_Open):
-    diameters_mm: Optional[tuple[PosFinite, PosFinite, PosFinite]] = None
-    pitches_mm: Optional[tuple[PosFinite, PosFinite, PosFinite]] = None
+    diameters_mm: Optional[tuple[PosLength, PosLength, PosLength]] = None
+    pitches_mm: Optional[tuple[PosLength, PosLength, PosLength]] = None
     counts: Optional[tuple[PosInt, PosInt, PosInt]] = None
     polarity: Optional[Literal["bright", "dark"]] = None
 
@@ -204,8 +209,8 @@ class GlassFieldParams(_Open):
 class CircleGridParams(_Open):
     rows: PosInt
     cols: PosInt
-    diameter: PosFinite
-    spacing: PosFinite
+    diameter: PosLength
+    spacing: PosLength
     hexagonal: Optional[Bool] = None
     polarity: Optional[Literal["bright", "dark"]] = None
 
@@ -218,7 +223,7 @@ class CircleGridParams(_Open):
 class ChessboardParams(_Open):
     cols: Optional[Annotated[int, Field(strict=True, ge=2, le=2**31 - 1)]] = None
     rows: Optional[Annotated[int, Field(strict=True, ge=2, le=2**31 - 1)]] = None
-    square_mm: Optional[PosFinite] = None
+    square_mm: Optional[PosLength] = None
 
     @model_validator(mode="after")
     def _size(self):
@@ -238,8 +243,8 @@ class MarkerEntry(_Open):
     """One marker of an explicit marker list."""
 
     id: Int
-    xyz_mm: Vec3
-    diameter_mm: PosFinite
+    xyz_mm: LVec3
+    diameter_mm: PosLength
     kind: Optional[Name] = None
     lattice: Optional[tuple[Int, Int]] = None
     class_: Optional[Int] = Field(None, alias="class")
@@ -297,8 +302,8 @@ class TargetFile(_Open):
 class BoofCVGrid(_Open):
     numRows: PosInt
     numCols: PosInt
-    shapeSize: PosFinite
-    shapeDistance: PosFinite
+    shapeSize: PosLength
+    shapeDistance: PosLength
 
 
 class BoofCVTarget(_Open):
@@ -371,7 +376,7 @@ class CorrespondencesFile(_Open):
 class Distortion(_Open):
     convention: Literal["opencv"] = "opencv"
     k: list[Finite] = Field(default_factory=list, max_length=6)
-    t: Optional[Vec2] = None
+    t: Vec2 = (0.0, 0.0)
 
 
 class Pose(_Open):
@@ -404,7 +409,7 @@ class PinholeCameraV1(_Open):
     diagonal, principal point in the last column)."""
 
     model: Literal["pinhole"]
-    version: Literal[1] = 1
+    version: Annotated[int, Field(strict=True, ge=1, le=1)] = 1
     image_size: Size
     K: Mat3
     distortion: Distortion
@@ -429,7 +434,7 @@ class TelecentricCameraV1(_Open):
     """One telecentric camera (model ``telecentric``, version 1; px/um)."""
 
     model: Literal["telecentric"]
-    version: Literal[1] = 1
+    version: Annotated[int, Field(strict=True, ge=1, le=1)] = 1
     alpha: PosFinite
     beta: PosFinite
     gamma: Finite
@@ -455,7 +460,7 @@ class TelecentricSystemV1(_Open):
     """system.json of ``microcal telecentric calibrate``."""
 
     model: Literal["telecentric-system"]
-    version: Literal[1] = 1
+    version: Annotated[int, Field(strict=True, ge=1, le=1)] = 1
     cameras: dict[Annotated[str, Field(pattern=r"^[0-9]{1,6}$")], TelecentricCameraV1] = Field(min_length=1)
     rotation: Rotation
     jacobians: dict[Name, list[list[Finite]]] = Field(default_factory=dict)
@@ -507,6 +512,10 @@ SCHEMAS: dict[str, type[BaseModel]] = {
 
 
 # ----------------------------------------------------------------- errors
+_TAGS = {"str", "int", "float", "bool", "dict", "list", "tuple", "is-instance", "nullable", "none", "lax-or-strict",
+         "json-or-python", "default", "model", "chain"}
+
+
 def _loc(loc) -> str:
     out = ""
     for part in loc:
@@ -514,8 +523,8 @@ def _loc(loc) -> str:
             out += f"[{part}]"
         elif part in ("function-after", "function-before", "function-wrap") or str(part).startswith(("tagged-union", "union")):
             continue
-        elif str(part) in ("str", "int", "float", "bool", "dict", "list", "tuple", "is-instance"):
-            continue
+        elif "[" in str(part) or str(part) in _TAGS or str(part).startswith(("constrained-", "function-")):
+            continue  # a union member's type tag, not a key
         else:
             out += ("." if out else "") + str(part)
     return out
@@ -564,7 +573,8 @@ def format_error(exc: ValidationError, where: str) -> str:
     elif typ == "missing":
         text = f"{where}: {loc}: missing key" if loc else f"{where}: missing key"
     else:
-        expected = _EXPECT.get(typ) or e["msg"][0].lower() + e["msg"][1:].replace("Input should be", "expected")
+        raw = e["msg"].replace("Input should be", "expected").replace("Value should have", "expected")
+        expected = _EXPECT.get(typ) or raw[0].lower() + raw[1:]
         expected = expected.replace("expected greater", "expected a value greater").replace("expected less", "expected a value less")
         text = f"{where}: {loc + ': ' if loc else ''}{expected}, got {_short(e.get('input'))}"
     more = len(errs) - 1

@@ -21,7 +21,7 @@ def dataset(tmp_path_factory):
     d = tmp_path_factory.mktemp("ds")
     img, truth, _ = render("10mm-2.4", "stepped-field", seed=11, image_size=(1024, 1024))
     write_image(d / "cal_00.png", img)
-    write_image(d / "black.png", np.zeros((256, 256), np.uint8))
+    write_image(d / "black.png", np.zeros((1024, 1024), np.uint8))
     write_dataset(d, {"kind": "perspective", "target": "stepped-field",
                       "camera": {"pixel_pitch_um": 5.5, "image_size": [1024, 1024]},
                       "images": [{"path": "cal_00.png", "role": "calibration"},

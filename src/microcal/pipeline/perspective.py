@@ -134,11 +134,28 @@ def _zhang_views(ds, roles=("zhang",)):
     rows = int(getattr(target, "rows"))
     sq = float(getattr(target, "square_mm"))
     imgs = [read_image(r.path) for r in recs]
-    views = detect_chessboard(imgs, (cols, rows), sq, paths=[r.name for r in recs])
+    # cv2.findChessboardCorners can search a board-less image for a minute:
+    # the quick check (tens of ms) rejects those first
+    keep = [i for i, im in enumerate(imgs) if _may_hold_chessboard(im, (cols, rows))]
+    views = detect_chessboard([imgs[i] for i in keep], (cols, rows), sq, paths=[recs[i].name for i in keep])
     if len(views) < 2:
-        raise CalibrationError(f"{ds.root}: chessboard found in {len(views)} of {len(recs)} "
-                               "images; need at least 2")
+        missing = [r.name for r in recs if r.name not in {v.path for v in views}][:3]
+        raise CalibrationError(f"{ds.root}: chessboard {cols}x{rows} found in {len(views)} of {len(recs)} "
+                               f"images; need at least 2 (not found in {', '.join(missing)})")
     return views
+
+
+def _may_hold_chessboard(img, pattern) -> bool:
+    """cv2.checkChessboard: False when the image cannot hold the board."""
+    import cv2
+
+    g = np.asarray(img)
+    if g.dtype != np.uint8:
+        g = cv2.normalize(g, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+    try:
+        return bool(cv2.checkChessboard(g, tuple(int(v) for v in pattern)))
+    except cv2.error:
+        return True
 
 
 def _image_size(ds) -> tuple[int, int]:

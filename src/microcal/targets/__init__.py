@@ -184,7 +184,11 @@ def load_target(spec, *, base: Path | None = None):
     path = Path(s)
     if base is not None and not path.is_absolute():
         path = Path(base) / path
-    if path.suffix.lower() in (".yaml", ".yml", ".json") or path.exists():
+    try:
+        exists = path.exists()
+    except OSError:  # a name longer than the file system allows
+        exists = False
+    if path.suffix.lower() in (".yaml", ".yml", ".json") or exists:
         return target_from_dict(_read_mapping(path), where=str(path))
     raise InputError(f"unknown target {s!r}: use a built-in name ({', '.join(sorted(BUILTIN))}) or a target file")
 
