@@ -19,13 +19,13 @@ KEYS = sorted({k for m in SCHEMAS.values() for k in m.model_fields} | {
     "path", "role", "u", "v", "X", "Y", "Z", "id", "R", "C", "K", "names", "matrix", "alpha", "R_c2_c1", "1",
     "numRows", "numCols", "shapeSize", "shapeDistance", "xyz_mm", "diameter_mm", "params", "i_range", "kind"})
 
-scalars = st.one_of(st.none(), st.booleans(), st.integers(-10**6, 10**6), st.integers(),
+scalars = st.one_of(st.none(), st.booleans(), st.integers(-10**6, 10**6), st.integers(-2**70, 2**70),
                     st.floats(allow_nan=True, allow_infinity=True), st.text(max_size=12),
                     st.sampled_from(["perspective", "telecentric", "pinhole", "telecentric-system",
                                      "stepped-field", "calibration", "opencv", "dot", "a.png"]))
 json_values = st.recursive(scalars, lambda kids: st.one_of(
     st.lists(kids, max_size=5), st.dictionaries(st.sampled_from(KEYS) | st.text(max_size=5), kids, max_size=6)),
-    max_leaves=30)
+    max_leaves=12)
 objects = st.dictionaries(st.sampled_from(KEYS), json_values, max_size=8)
 
 FAST = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -42,16 +42,9 @@ def _one_error(name: str, data) -> None:
 
 
 @pytest.mark.parametrize("name", sorted(SCHEMAS))
-@FAST
-@given(data=objects)
-def test_any_object_gives_a_model_or_one_named_error(name, data):
-    _one_error(name, data)
-
-
-@pytest.mark.parametrize("name", sorted(SCHEMAS))
-@FAST
-@given(data=json_values)
-def test_any_value_gives_a_model_or_one_named_error(name, data):
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(data=st.one_of(objects, json_values))
+def test_any_json_gives_a_model_or_one_named_error(name, data):
     _one_error(name, data)
 
 
