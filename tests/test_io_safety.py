@@ -1,0 +1,148 @@
+"""Limits read before decoding, outputs that never replace a user's file or an
+input, folders that appear whole or not at all, paths kept inside the dataset."""
+
+from __future__ import annotations
+
+import json
+import os
+import struct
+import zlib
+
+import numpy as np
+import pytest
+
+from microcal import limits
+from microcal.errors import InputError, LimitError, OutputError
+from microcal.io import atomic_folder, check_outputs, read_image, read_json, validate_manifest, write_image
+
+
+def _chunk(kind, data):
+    return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+
+
+def _png_claiming(w, h):
+    return (b"\x89PNG\r\n\x1a\n" + _chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 0, 0, 0, 0))
+            + _chunk(b"IDAT", zlib.compress(b"\x00" * 16)) + _chunk(b"IEND", b""))
+
+
+def test_header_limit_before_decoding(tmp_path, monkeypatch):
+    import cv2
+
+    p = tmp_path / "huge.png"
+    p.write_bytes(_png_claiming(100000, 100000))
+
+    def no_decode(*a, **k):
+        raise AssertionError("decoded although the header is over the limit")
+
+    monkeypatch.setattr(cv2, "imdecode", no_decode)
+    with pytest.raises(LimitError, match=r"huge.png: image side in px \(100000 x 100000\).*max_image_side"):
+        read_image(p)
+    p.write_bytes(_png_claiming(30000, 30000))
+    with pytest.raises(LimitError, match="max_image_pixels"):
+        read_image(p)
+    monkeypatch.undo()
+    with limits.raised(max_image_pixels=10**9):  # raised: the header passes, the broken data do not
+        with pytest.raises(InputError, match="cannot decode"):
+            read_image(p)
+
+
+def test_sparse_file_is_not_read(tmp_path):
+    p = tmp_path / "big.png"
+    with open(p, "wb") as fh:
+        fh.truncate(8 << 30)
+    with pytest.raises(LimitError, match="max_image_bytes"):
+        read_image(p)
+
+
+def test_json_limits_and_special_files(tmp_path):
+    p = tmp_path / "deep.json"
+    p.write_text("[" * 100000 + "]" * 100000)
+    with pytest.raises(LimitError, match="max_json_depth"):
+        read_json(p)
+    p.write_text("[" * 70 + "]" * 70)
+    with pytest.raises(LimitError, match="max_json_depth = 64"):
+        read_json(p)
+    p.write_text("1" * 5000)
+    with pytest.raises(InputError, match="deep.json: not usable JSON"):
+        read_json(p)
+    f = tmp_path / "fifo.json"
+    os.mkfifo(f)
+    with pytest.raises(InputError, match="not a regular file"):
+        read_json(f)
+    with pytest.raises(InputError, match="File name too long|cannot open"):
+        read_json(tmp_path / ("x" * 300 + ".json"))
+
+
+def test_limit_names_and_options(monkeypatch):
+    assert limits.get("max_markers") == limits.DEFAULTS["max_markers"]
+    monkeypatch.setenv("MICROCAL_LIMIT_MAX_MARKERS", "7")
+    assert limits.get("max_markers") == 7
+    with limits.raised(max_markers=9):
+        assert limits.get("max_markers") == 9
+    assert limits.parse_assignment("max_image_pixels=1e9") == ("max_image_pixels", 10**9)
+    with pytest.raises(InputError, match="unknown"):
+        limits.parse_assignment("nope=1")
+
+
+def test_check_outputs(tmp_path):
+    ds = tmp_path / "ds"
+    ds.mkdir()
+    write_image(ds / "a.png", np.zeros((8, 8), np.uint8))
+    (ds / "dataset.json").write_text(json.dumps({"kind": "perspective", "images": [{"path": "a.png"}]}))
+    for out in (ds / "dataset.json", ds / "a.png", ds / "." / "a.png"):
+        with pytest.raises(OutputError, match="is one of this command's inputs"):
+            check_outputs(out, inputs=[ds], overwrite=True)
+    mine = tmp_path / "mine.json"
+    mine.write_text("{}")
+    with pytest.raises(OutputError, match="exists already; pass --overwrite"):
+        check_outputs(mine)
+    assert check_outputs(mine, overwrite=True) == [mine]
+    os.mkfifo(tmp_path / "fifo")
+    for special in (tmp_path / "fifo", tmp_path, "/dev/null"):
+        with pytest.raises(OutputError, match="only regular files are written"):
+            check_outputs(special, overwrite=True)
+    with pytest.raises(OutputError, match="longer than the file system allows"):
+        check_outputs(tmp_path / ("n" * 300))
+    link = tmp_path / "link.json"
+    link.symlink_to(ds / "dataset.json")
+    with pytest.raises(OutputError, match="inputs"):
+        check_outputs(link, inputs=[ds], overwrite=True)
+
+
+def test_atomic_folder_whole_or_nothing(tmp_path):
+    out = tmp_path / "sim"
+    with pytest.raises(KeyboardInterrupt):
+        with atomic_folder(out) as tmp:
+            (tmp / "a.txt").write_text("half")
+            raise KeyboardInterrupt
+    assert not out.exists() and os.listdir(tmp_path) == []
+    with atomic_folder(out) as tmp:
+        (tmp / "a.txt").write_text("whole")
+    assert (out / "a.txt").read_text() == "whole" and os.listdir(tmp_path) == ["sim"]
+    with pytest.raises(OutputError, match="not empty; pass --overwrite"):
+        with atomic_folder(out):
+            pass
+    with atomic_folder(out, overwrite=True) as tmp:
+        (tmp / "b.txt").write_text("new")
+    assert sorted(os.listdir(out)) == ["b.txt"] and os.listdir(tmp_path) == ["sim"]
+
+
+def test_manifest_paths_stay_inside(tmp_path):
+    outside = tmp_path / "elsewhere.png"
+    write_image(outside, np.zeros((8, 8), np.uint8))
+    ds = tmp_path / "ds"
+    ds.mkdir()
+    write_image(ds / "a.png", np.zeros((8, 8), np.uint8))
+    (ds / "b.png").symlink_to(outside)
+    for name in (str(outside), "../elsewhere.png", "b.png"):
+        (ds / "dataset.json").write_text(json.dumps({"kind": "perspective", "images": [{"path": name}]}))
+        with pytest.raises(InputError, match=r"images\[0\].path: .* lies outside the dataset folder"):
+            validate_manifest(ds)
+        validate_manifest(ds, allow_outside=True)
+    (ds / "dataset.json").write_text(json.dumps({"kind": "perspective", "allow_outside": True,
+                                                 "images": [{"path": "../elsewhere.png"}]}))
+    assert validate_manifest(ds).images[0].path == "../elsewhere.png"
+    (ds / "dataset.json").write_text(json.dumps({"kind": "perspective", "camera": {"image_size": [16, 8]},
+                                                 "images": [{"path": "a.png"}]}))
+    with pytest.raises(InputError, match=r"camera.image_size: \[16, 8\] contradicts 'a.png', which is 8 x 8 px"):
+        validate_manifest(ds)
