@@ -167,6 +167,22 @@ def _image_size(ds) -> tuple[int, int]:
     return (int(w), int(h))
 
 
+#: The lens models OpenCV's calibrateCamera (method zhang) can fit.
+_ZHANG_LENSES = ("none", "k1", "k1-k2", "k1-k3", "opencv")
+
+
+def _check_method_lens(method: str, lens: str) -> None:
+    """Method and lens model known, and the lens one the method fits (up front,
+    before any image is read; never a silent substitution)."""
+    from microcal.calibrate.methods import METHODS, lens_spec
+
+    if method not in METHODS:
+        raise InputError(f"--method: expected one of {', '.join(METHODS)}, got {method!r}")
+    lens_spec(lens)
+    if method == "zhang" and lens not in _ZHANG_LENSES:
+        raise InputError(f"--lens {lens}: method zhang (cv2.calibrateCamera) fits only {', '.join(_ZHANG_LENSES)}")
+
+
 def _calibrate_chessboard_dataset(ds, method, lens, **opts) -> dict:
     """A dataset of chessboard views only (an ordinary planar target):
     ``zhang`` is cv2.calibrateCamera on them, every other method is our
@@ -176,8 +192,7 @@ def _calibrate_chessboard_dataset(ds, method, lens, **opts) -> dict:
     views = _zhang_views(ds, roles=("calibration", "zhang"))
     image_size = _image_size(ds)
     if method == "zhang":
-        zl = lens if lens in ("none", "k1", "k1-k2", "k1-k3", "opencv") else "k1-k2"
-        res = calibrate(views, "zhang", zl, image_size, **opts)
+        res = calibrate(views, "zhang", lens, image_size, **opts)
     elif method in ("mc", "sc", "dlt"):
         res = calibrate(views, method, lens, image_size, **opts)
     else:
@@ -232,6 +247,7 @@ def calibrate_dataset(dataset_dir, method: str = "mcco", lens: str = "k1-k2", *,
     from microcal.calibrate.methods import calibrate, resect
     from microcal.io import load_dataset
 
+    _check_method_lens(method, lens)
     ds = load_dataset(dataset_dir)
     cal_recs = ds.by_role("calibration")
     if (cal_recs and _chessboard_records(ds, ("calibration",))) or (not cal_recs and _chessboard_records(ds)):
@@ -248,8 +264,7 @@ def calibrate_dataset(dataset_dir, method: str = "mcco", lens: str = "k1-k2", *,
     diam = _diameters(tgt) if conic else None
     if method == "zhang":
         zv = _zhang_views(ds)
-        zl = lens if lens in ("none", "k1", "k1-k2", "k1-k3", "opencv") else "k1-k2"
-        zres = calibrate(zv, "zhang", zl, image_size, **opts)
+        zres = calibrate(zv, "zhang", lens, image_size, **opts)
         res = resect(zres, views)
         # intrinsics' std from OpenCV (chessboard views), the poses' from the resection
         res.std = {**zres.std, **{k: v for k, v in res.std.items() if k.startswith("pose")}}

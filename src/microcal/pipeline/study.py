@@ -411,17 +411,19 @@ def run_study(out_dir, presets: Sequence[str] | None = None, methods: Sequence[s
     work.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     cluster = None
-    if scheduler:
-        client = _connect(scheduler)
-    else:
-        # no fixed dashboard port (":0" picks a free one); worker shutdown chatter is not the user's business:
-        # every cell's error is in its row
-        cluster = LocalCluster(n_workers=int(n_workers), threads_per_worker=1, processes=True,
-                               dashboard_address=":0", silence_logs=50)
-        client = Client(cluster)
+    client = None
     rows: list[dict] = []
-    t_ready = time.perf_counter()
     try:
+        # inside the try: an interruption while the cluster starts still shuts its workers down
+        if scheduler:
+            client = _connect(scheduler)
+        else:
+            # no fixed dashboard port (":0" picks a free one); worker shutdown chatter is not the user's business:
+            # every cell's error is in its row
+            cluster = LocalCluster(n_workers=int(n_workers), threads_per_worker=1, processes=True,
+                                   dashboard_address=":0", silence_logs=50)
+            client = Client(cluster)
+        t_ready = time.perf_counter()
         n_used = len(client.scheduler_info().get("workers", {}))
         sims: dict[tuple, Any] = {}
         futures = []
@@ -454,7 +456,8 @@ def run_study(out_dir, presets: Sequence[str] | None = None, methods: Sequence[s
         rows = [done[i] for i in range(len(cells))]
         t_done = time.perf_counter()
     finally:
-        client.close()
+        if client is not None:
+            client.close()
         if cluster is not None:
             cluster.close()
     wall = time.perf_counter() - t0
