@@ -16,6 +16,7 @@ def chess_dataset(real_data, tmp_path):
     src = real_data / "opencv-chessboard"
     imgs = sorted(src.glob("left*.jpg"))
     m = {"kind": "perspective", "target": "chessboard-9x6", "camera": {"image_size": [640, 480]},
+         "allow_outside": True,  # the images stay in the real-data folder
          "images": [{"path": os.path.relpath(p, tmp_path), "role": "zhang"} for p in imgs]}
     (tmp_path / "dataset.json").write_text(json.dumps(m))
     return tmp_path, read_opencv_yaml(src / "left_intrinsics.yml")
