@@ -88,8 +88,12 @@ def run_case(case) -> dict:
         os.killpg(proc.pid, signal.SIGKILL)
         out, err = proc.communicate()
     elapsed = time.perf_counter() - t0
-    time.sleep(0.2)
-    left = _group_alive(proc.pid)
+    # a process that ends on its own within 5 s of the command (a worker shutting down) is no leftover
+    for _ in range(25):
+        left = _group_alive(proc.pid)
+        if not left:
+            break
+        time.sleep(0.2)
     if left:
         try:
             os.killpg(proc.pid, signal.SIGKILL)

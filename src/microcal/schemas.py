@@ -92,7 +92,7 @@ class ImageEntry(_Open):
 
     path: PathStr
     role: Optional[Name] = None
-    target: Optional[Union[Name, dict]] = None
+    target: Optional[Union[Name, Annotated[dict, Field(min_length=1)]]] = None
     stage_xy_mm: Optional[LVec2] = None
     focus_um: Optional[Length] = None
     camera_id: Optional[Int] = None
@@ -467,6 +467,13 @@ class TelecentricSystemV1(_Open):
     active_jacobians: dict[Name, list[list[Finite]]] = Field(default_factory=dict)
     dof: Optional[dict] = None
     report: Optional[dict] = None
+
+    @model_validator(mode="after")
+    def _one_jacobian_per_camera(self):
+        for cid in self.cameras:
+            if f"J{int(cid)}" not in self.jacobians:
+                raise ValueError(f"jacobians: missing key 'J{int(cid)}' (one image Jacobian per camera)")
+        return self
 
 
 # ----------------------------------------------------------------- study spec

@@ -249,7 +249,7 @@ def build_corpus(root: Path, base: Path, *, seed: int = 0, tele: Path | None = N
             ("images", 0, "stage_xy_mm"), ("images", 0, "stage_xy_mm", 0), ("images", 0, "target"),
             ("allow_outside",), ("evaluation_field_sd_um",)]
     #: (key, value) pairs where a success is honest (the value is valid, or the key unused by calibrate)
-    benign = {("camera", "pixel_pitch_um"): {"huge-float"}, ("evaluation_field_sd_um",): set(BAD_VALUES),
+    benign = {("camera", "pixel_pitch_um"): {"huge-float", "null"}, ("images", 0, "role"): {"null"}, ("evaluation_field_sd_um",): set(BAD_VALUES),
               ("images", 0, "target"): {"null"}, ("images", 0, "stage_xy_mm"): {"null"},
               ("camera", "image_size"): {"null"}, ("camera",): {"null", "empty-object"},
               ("allow_outside",): {"bool-true", "bool-false"}}
@@ -377,8 +377,10 @@ def build_corpus(root: Path, base: Path, *, seed: int = 0, tele: Path | None = N
             _set(t, key, copy.deepcopy(value))
             p = tdir / f"t{len(cases)}.json"
             p.write_text(dumps(t))
+            ok_t = (key == ("params",) and vname in ("null", "empty-object")) or (
+                key[:2] == ("params", "heights_mm") and vname in ("list3", "negative", "zero"))  # valid heights
             cases.append(Case("target", f"{_label(key)}={vname}", ["detect", img, "--target", str(p), "--json"],
-                              expect=(0, 2) if (key == ("params",) and vname in ("null", "empty-object")) else (2,)))
+                              expect=(0, 2) if ok_t else (2,)))
     for key in (("markers", 0, "xyz_mm"), ("markers", 0, "id"), ("markers", 0, "diameter_mm"),
                 ("markers", 0, "kind"), ("markers", 0, "lattice"), ("markers",)):
         for vname in ("str-number", "bool-true", "nan", "inf", "bigint", "inhomogeneous", "empty-list", "null",
@@ -424,8 +426,11 @@ def build_corpus(root: Path, base: Path, *, seed: int = 0, tele: Path | None = N
             _set(c, key, copy.deepcopy(value))
             p = cdir / f"c{len(cases)}.json"
             p.write_text(dumps(c))
+            ok_c = (key == ("distortion",) and vname == "empty-object") or (
+                key == ("distortion", "k") and vname == "empty-list") or (
+                key == ("distortion", "k", 0) and vname == "zero")  # no distortion is a valid model
             cases.append(Case("camera", f"{_label(key)}={vname}", ["evaluate", str(base), "--camera", str(p), "--json"],
-                              expect=(2,)))
+                              expect=(0, 2) if ok_c else (2,)))
     for name, mut in {"other image size": lambda c: c.update(image_size=[c["image_size"][0] * 2, c["image_size"][1]]),
                       "covariance 3x2": lambda c: c.update(covariance={"names": ["a", "b", "c"],
                                                                        "matrix": [[1, 0], [0, 1], [0, 0]]}),

@@ -97,7 +97,10 @@ def calibration_views(dataset_dir, corr: dict | None = None, *, role: str = "cal
     stage = _stage_of(ds)
     roles = {r.name: r.role for r in ds.images}
     out = []
-    for im in corr["images"]:
+    for n, im in enumerate(corr["images"]):
+        if im["path"] not in roles:
+            raise InputError(f"correspondences: images[{n}].path: {str(im['path'])[:80]!r} is not an image of "
+                             f"{ds.root / 'dataset.json'}")
         if roles.get(im["path"], im.get("role")) != role:
             continue
         v = dict(im)
