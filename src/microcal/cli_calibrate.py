@@ -41,6 +41,9 @@ def register(app: typer.Typer) -> None:
                  "standard deviations count it, mcco-joint weighs its prior by it"),
         correspondences: Optional[Path] = typer.Option(
             None, "--correspondences", help="reuse a `microcal correspond` JSON"),
+        force: bool = typer.Option(False, "--force",
+                                   help="write a result that fails its sanity checks, marked as failed"),
+        overwrite: bool = typer.Option(False, "--overwrite", help="Replace existing output files."),
         json_: bool = typer.Option(False, "--json", help="print the camera model JSON on stdout"),
     ) -> None:
         """Calibrate a normal-case camera (H Sec. 2.5).
@@ -51,22 +54,27 @@ def register(app: typer.Typer) -> None:
 
         from rich.console import Console
 
-        from microcal.io import read_json, to_jsonable, write_json
+        from microcal.io import check_outputs, read_json, to_jsonable, write_json
         from microcal.pipeline.perspective import calibrate_dataset
 
         from microcal.pipeline.perspective import check_options
 
         con = Console(stderr=True, soft_wrap=True)
         lens = check_options(method, lens, use_stage=use_stage, conic=conic)
-        corr = read_json(correspondences) if correspondences else None
+        check_outputs(out, inputs=[dataset, correspondences], overwrite=overwrite)
+        check_outputs(opencv_yaml, inputs=[dataset, correspondences, out], overwrite=overwrite,
+                      option="--opencv-yaml")
+        corr = read_json(correspondences, schema="correspondences") if correspondences else None
         con.print(f"calibrating {dataset} with {method}, lens {lens}", highlight=False)
         cam = calibrate_dataset(dataset, method, lens, use_stage=use_stage, conic=conic,
-                                correspondences=corr, field_sd_um=field_sd_um)
+                                correspondences=corr, field_sd_um=field_sd_um, force=force)
         for w in cam.get("warnings", []):
             con.print(f"warning: {w}", highlight=False)
         for im in cam.get("images_not_used", []):
             con.print(f"not used: {im['path']}: {im['reason']}", highlight=False)
         write_json(out, cam)
+        if cam.get("status") == "failed":
+            con.print(f"[red]written marked as failed[/red] (--force): {'; '.join(cam['failed_checks'])}")
         if opencv_yaml is not None:
             _opencv_yaml(opencv_yaml, cam)
             # said on stderr even with --json, so a script's log shows it
@@ -118,8 +126,8 @@ def register(app: typer.Typer) -> None:
         from microcal.pipeline.perspective import evaluate_dataset
 
         con = Console(stderr=True, soft_wrap=True)
-        corr = read_json(correspondences) if correspondences else None
-        res = evaluate_dataset(dataset, read_json(camera), correspondences=corr,
+        corr = read_json(correspondences, schema="correspondences") if correspondences else None
+        res = evaluate_dataset(dataset, camera, correspondences=corr,
                                field_sd_um=field_sd_um)
         if json_:
             typer.echo(json.dumps(to_jsonable(res)))

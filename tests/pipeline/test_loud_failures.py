@@ -113,9 +113,15 @@ def test_lens_names_in_help_match_the_registry(capsys):
 
 def test_dlt_default_lens_is_none_and_mcco_on_one_view_warns(quick, tmp_path, capsys):
     d, cj = quick
+    # a DLT without a lens model leaves the distortion in its residuals (12.7 px
+    # RMS here): the result check refuses it, so --force writes it marked failed
     assert main(["calibrate", str(d), "--method", "dlt", "--correspondences", str(cj),
+                 "--out", str(tmp_path / "dlt.json")]) == 2
+    assert "sanity checks" in capsys.readouterr().err
+    assert main(["calibrate", str(d), "--method", "dlt", "--correspondences", str(cj), "--force",
                  "--out", str(tmp_path / "dlt.json")]) == 0
-    assert json.loads((tmp_path / "dlt.json").read_text())["lens"] == "none"
+    dlt = json.loads((tmp_path / "dlt.json").read_text())
+    assert dlt["lens"] == "none" and dlt["status"] == "failed"
     capsys.readouterr()
     one = tmp_path / "one"
     one.mkdir()

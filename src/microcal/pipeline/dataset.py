@@ -11,6 +11,8 @@ microcal.errors.InputError: /nonexistent: dataset folder not found
 
 from __future__ import annotations
 
+import json
+
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -70,9 +72,10 @@ class OpenDataset:
         if spec is None:
             raise InputError(f"{self.root / 'dataset.json'}: image {record.name!r} has no target "
                              "and the dataset names none")
-        if spec not in self.targets:
-            self.targets[spec] = load_target(spec, base=self.root)
-        return self.targets[spec]
+        key = spec if isinstance(spec, str) else json.dumps(spec, sort_keys=True, default=str)
+        if key not in self.targets:
+            self.targets[key] = load_target(spec, base=self.root)
+        return self.targets[key]
 
 
 def open_dataset(dataset) -> OpenDataset:

@@ -264,7 +264,7 @@ def build_manifest(folder, kind: str = "perspective", *, target=None, role: str 
     stage_csv : path, optional
         Stage positions, see :func:`read_stage_csv`.
     """
-    from microcal.io import _ROLES_PERSPECTIVE, _ROLES_TELECENTRIC
+    from microcal.schemas import ROLES_PERSPECTIVE as _ROLES_PERSPECTIVE, ROLES_TELECENTRIC as _ROLES_TELECENTRIC
 
     if kind not in KINDS:
         raise InputError(f"--kind: expected one of {', '.join(KINDS)}, got {kind!r}")
@@ -298,8 +298,9 @@ def build_manifest(folder, kind: str = "perspective", *, target=None, role: str 
             rec.setdefault("camera_id", 1)
         man["images"].append(rec)
     if kind == "telecentric":
+        man.setdefault("_comments", []).append(
+            "balls: fill in every null (radii and distance in um); see docs/telecentric.md, 'A full manifest'")
         man["balls"] = {
-            "_note": "fill in every null (radii and distance in um); see docs/telecentric.md, 'A full manifest'",
             "one_ball": {"model": "one-ball", "version": 1, "radius_um": None},
             "two_ball": {"model": "two-ball", "version": 1, "r1_um": None, "r2_um": None, "L_b_um": None},
             "measure_ball": {"model": "one-ball", "version": 1, "radius_um": None},
@@ -326,10 +327,13 @@ def init_dataset(folder, kind: str = "perspective", *, target=None, role=None, s
 
 def validate_manifest(folder):
     """Read and validate a dataset manifest; the one place ``init --check``
-    validates through (returns :class:`microcal.io.Dataset`)."""
+    validates through (returns :class:`microcal.io.Dataset`): the manifest's
+    schema (:func:`microcal.io.validate_manifest`); each image's header is
+    checked by :func:`check_dataset` itself, so every image's problem is
+    listed, not only the first."""
     from microcal.io import load_dataset
 
-    return load_dataset(folder)
+    return load_dataset(folder, check_images=False)
 
 
 _USES_PERSPECTIVE = {

@@ -21,6 +21,7 @@ from microcal.errors import CalibrationError, InputError
 from microcal.io import read_image, read_json
 from microcal.measure.evaluate import evaluate_reconstruction
 from microcal.pipeline.correspond import correspond_dataset
+from microcal.pipeline.checks import check_calibration, check_camera_matches, check_evaluation
 from microcal.pipeline.dataset import OpenDataset, open_dataset
 from microcal.targets import ChessboardTarget
 
@@ -112,7 +113,10 @@ def calibration_views(dataset, corr: dict | None = None, *, role: str = "calibra
     stage = {r.name: r.stage_xy_mm for r in job.images}
     roles = {r.name: r.role for r in job.images}
     out = []
-    for im in corr["images"]:
+    for n, im in enumerate(corr["images"]):
+        if im["path"] not in roles:
+            raise InputError(f"correspondences: images[{n}].path: {str(im['path'])[:80]!r} is not an image of "
+                             f"{ds.root / 'dataset.json'}")
         if roles.get(im["path"], im.get("role")) != role:
             continue
         v = dict(im)
@@ -142,12 +146,29 @@ def _zhang_views(job: OpenDataset, roles=("zhang",)):
         raise InputError(f"{job.root}: method zhang needs chessboard images (role {' or '.join(map(repr, roles))})")
     target = job.target_of(recs[0])
     imgs = [read_image(r.path) for r in recs]
-    views = detect_chessboard(imgs, (int(target.cols), int(target.rows)), float(target.square_mm),
-                              paths=[r.name for r in recs])
+    cols, rows, sq = int(target.cols), int(target.rows), float(target.square_mm)
+    # cv2.findChessboardCorners can search a board-less image for a minute:
+    # the quick check (tens of ms) rejects those first
+    keep = [i for i, im in enumerate(imgs) if _may_hold_chessboard(im, (cols, rows))]
+    views = detect_chessboard([imgs[i] for i in keep], (cols, rows), sq, paths=[recs[i].name for i in keep])
     if len(views) < 2:
-        raise CalibrationError(f"{job.root}: chessboard found in {len(views)} of {len(recs)} "
-                               "images; need at least 2")
+        missing = [r.name for r in recs if r.name not in {v.path for v in views}][:3]
+        raise CalibrationError(f"{job.root}: chessboard {cols}x{rows} found in {len(views)} of {len(recs)} "
+                               f"images; need at least 2 (not found in {', '.join(missing)})")
     return views
+
+
+def _may_hold_chessboard(img, pattern) -> bool:
+    """cv2.checkChessboard: False when the image cannot hold the board."""
+    import cv2
+
+    g = np.asarray(img)
+    if g.dtype != np.uint8:
+        g = cv2.normalize(g, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+    try:
+        return bool(cv2.checkChessboard(g, tuple(int(v) for v in pattern)))
+    except cv2.error:
+        return True
 
 
 def check_options(method: str, lens: str | None, *, use_stage: bool = False, conic: bool = False) -> str:
@@ -231,7 +252,7 @@ _ROLES_OF_METHOD = {"sc2d": ("evaluation",)}
 
 def calibrate_dataset(dataset_dir, method: str = "mcco", lens: str | None = None, *,
                       use_stage: bool = False, conic: bool = False, source: str = "detect",
-                      correspondences: dict | None = None, **opts: Any) -> dict:
+                      correspondences: dict | None = None, force: bool = False, **opts: Any) -> dict:
     """Calibrate the camera of a perspective dataset.
 
     Parameters
@@ -256,6 +277,9 @@ def calibrate_dataset(dataset_dir, method: str = "mcco", lens: str | None = None
         for development only).
     correspondences : dict, optional
         Precomputed output of ``correspond_dataset`` (saves the detection).
+    force : bool
+        Return a result that fails :func:`microcal.pipeline.checks.check_calibration`
+        marked as failed instead of raising ResultCheckError.
     **opts
         Passed to :func:`microcal.calibrate.methods.calibrate`.
 
@@ -270,7 +294,8 @@ def calibrate_dataset(dataset_dir, method: str = "mcco", lens: str | None = None
     cal_recs = job.by_role("calibration")
     if (cal_recs and _chessboard_records(job, ("calibration",))) or \
             (not cal_recs and _chessboard_records(job)):
-        return _calibrate_chessboard_dataset(job, method, lens, **opts)
+        return check_calibration(_calibrate_chessboard_dataset(job, method, lens, **opts), force=force,
+                                 where=str(dataset_dir))
     role = _ROLES_OF_METHOD.get(method, ("calibration",))[0]
     corr = correspondences if correspondences is not None else correspondences_of(
         job, source=source, roles=(role,))
@@ -293,7 +318,7 @@ def calibrate_dataset(dataset_dir, method: str = "mcco", lens: str | None = None
     out["n_observations"] = int(sum(len(v["points"]) for v in views))
     out["warnings"] = _warnings(method, views)
     out["images_not_used"] = _not_used(corr, job)
-    return out
+    return check_calibration(out, force=force, where=str(dataset_dir))
 
 
 def _not_used(corr, ds) -> list[dict]:
@@ -313,7 +338,10 @@ def load_camera(camera) -> CalibrationResult:
     from microcal.camera.rig import CalibrationResult
     from microcal.io import read_json
 
+    from microcal.schemas import validate
+
     d = camera if isinstance(camera, dict) else read_json(camera)
+    validate("camera", d, where=str(camera) if not isinstance(camera, dict) else "camera")
     return CalibrationResult.from_dict(d)
 
 
@@ -342,6 +370,8 @@ def evaluate_dataset(dataset_dir, camera_json, *, source: str = "detect",
     if not recs:
         raise InputError(f"{ds.root / 'dataset.json'}: the dataset has no evaluation images (role "
                          "'evaluation', e.g. a glass field); add some to evaluate a calibration")
+    check_camera_matches({"image_size": list(cal.image_size)}, _image_size(ds, ds.by_role("evaluation")),
+                         where=str(dataset_dir))
     corr = correspondences if correspondences is not None else correspondences_of(
         ds, source=source, roles=("evaluation",))
     ev = evaluation_views(ds, corr, source=source)
@@ -359,7 +389,7 @@ def evaluate_dataset(dataset_dir, camera_json, *, source: str = "detect",
     out.pop("per_point_um", None)
     if out.get("predicted_um"):
         judge_prediction(out["predicted_um"], cal.method)
-    return out
+    return check_evaluation(out, where=str(dataset_dir))
 
 
 #: Above this, an image-noise estimate from triangulation residuals is the

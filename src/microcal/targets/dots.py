@@ -28,8 +28,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import InputError
+from ..schemas import MARKER_KINDS
 
-KINDS = ("dot", "square", "triangle", "cross")
+KINDS = MARKER_KINDS
 
 __all__ = [
     "DotTarget",
