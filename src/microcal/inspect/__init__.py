@@ -1,0 +1,7 @@
+"""Solder-paste inspection: a fused height map and the print program ->
+per-deposit volume, height, area, centroid offset and flags
+(:mod:`microcal.inspect.deposits`)."""
+
+from .deposits import DepositResult, Thresholds, measure_deposits, summary
+
+__all__ = ["DepositResult", "Thresholds", "measure_deposits", "summary"]

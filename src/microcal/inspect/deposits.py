@@ -1,0 +1,273 @@
+"""Per-deposit measurement on a fused height map: segmentation near the
+nominal position, the bare board plane fitted around each deposit, volume
+(nl), maximum and mean height (um), area, centroid offset against the print
+program (um) and the flags (missing, insufficient, excess, offset, bridged).
+
+Defaults of the flags follow IPC-7527 practice: volume outside 50-150 % of
+the programmed volume, the centroid more than half the programmed diameter
+off.  Every threshold is the user's to set (:class:`Thresholds`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from microcal.errors import InputError
+
+__all__ = ["Thresholds", "DepositResult", "measure_deposits", "summary", "FLAGS"]
+
+#: Flag names in the order they are listed.
+FLAGS = ("not-seen", "missing", "insufficient", "excess", "offset", "bridged")
+
+
+@dataclass(frozen=True)
+class Thresholds:
+    """Flag thresholds (percent of the programmed volume; fraction of the
+    programmed diameter; um).
+
+    missing_pct : below this volume a deposit is ``missing`` (default 25 %).
+    insufficient_pct, excess_pct : the volume window (default 50-150 %,
+        IPC-7527 practice); outside it: ``insufficient`` / ``excess``.
+    offset_fraction : centroid offset beyond this fraction of the
+        diameter: ``offset`` (default 0.5).
+    segment_um : height above the local board plane that counts as paste
+        (default 10 um).
+    """
+
+    missing_pct: float = 25.0
+    insufficient_pct: float = 50.0
+    excess_pct: float = 150.0
+    offset_fraction: float = 0.5
+    segment_um: float = 10.0
+
+    def __post_init__(self) -> None:
+        for k, v in asdict(self).items():
+            if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
+                raise InputError(f"thresholds: {k} must be a number >= 0, got {v!r}")
+        if not self.missing_pct <= self.insufficient_pct < self.excess_pct:
+            raise InputError("thresholds: expected missing_pct <= insufficient_pct < excess_pct, got "
+                             f"{self.missing_pct}, {self.insufficient_pct}, {self.excess_pct}")
+
+
+@dataclass
+class DepositResult:
+    """One deposit's measurement (board frame, units in the names)."""
+
+    id: int
+    x_mm: float
+    y_mm: float
+    volume_nominal_nl: float
+    diameter_nominal_um: float
+    volume_nl: float = float("nan")
+    volume_pct: float = float("nan")
+    height_max_um: float = float("nan")
+    height_mean_um: float = float("nan")
+    area_mm2: float = float("nan")
+    centroid_x_mm: float = float("nan")
+    centroid_y_mm: float = float("nan")
+    offset_x_um: float = float("nan")
+    offset_y_um: float = float("nan")
+    offset_um: float = float("nan")
+    confidence: float = 0.0
+    plane_cells: int = 0
+    flags: list = field(default_factory=list)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def _plane_fit(x, y, z):
+    """Least-squares plane z = a + b x + c y with two rounds of 3-sigma rejection."""
+    keep = np.ones(z.size, bool)
+    coef = np.array([np.median(z), 0.0, 0.0])
+    for _ in range(3):
+        if keep.sum() < 10:
+            break
+        A = np.stack([np.ones(keep.sum()), x[keep], y[keep]], 1)
+        coef, *_ = np.linalg.lstsq(A, z[keep], rcond=None)
+        r = z - (coef[0] + coef[1] * x + coef[2] * y)
+        s = 1.4826 * np.median(np.abs(r[keep])) + 1e-6
+        keep = np.abs(r) < 3 * s
+    return coef, int(keep.sum())
+
+
+def _apex(h: np.ndarray, comp: np.ndarray, cell_mm: float) -> float:
+    """Maximum height: a quadratic fitted to the smoothed map within 4
+    cells of its highest point inside the component."""
+    import cv2
+
+    hs = cv2.GaussianBlur(np.where(np.isfinite(h), h, 0).astype(np.float32), (0, 0), 1.0)
+    hs = np.where(comp, hs, -np.inf)
+    i, j = np.unravel_index(int(np.argmax(hs)), hs.shape)
+    r = 4
+    i0, i1, j0, j1 = max(0, i - r), min(h.shape[0], i + r + 1), max(0, j - r), min(h.shape[1], j + r + 1)
+    ii, jj = np.mgrid[i0:i1, j0:j1]
+    z = h[i0:i1, j0:j1]
+    ok = np.isfinite(z) & ((ii - i) ** 2 + (jj - j) ** 2 <= r * r)
+    if ok.sum() < 8:
+        return float(np.nanmax(np.where(comp, h, np.nan)))
+    x, y = (jj - j)[ok].astype(float), (ii - i)[ok].astype(float)
+    A = np.stack([np.ones_like(x), x, y, x * x, y * y, x * y], 1)
+    c, *_ = np.linalg.lstsq(A, z[ok].astype(float), rcond=None)
+    H = np.array([[2 * c[3], c[5]], [c[5], 2 * c[4]]])
+    try:
+        p = -np.linalg.solve(H, c[1:3])
+    except np.linalg.LinAlgError:
+        return float(c[0])
+    if np.any(np.abs(p) > r) or np.any(np.linalg.eigvalsh(H) >= 0):
+        return float(c[0])
+    return float(c[0] + 0.5 * c[1:3] @ p)
+
+
+def measure_deposits(hmap, program, thresholds: Thresholds | None = None,
+                     progress=None) -> list[DepositResult]:
+    """Measure every deposit of ``program`` on ``hmap``.
+
+    Parameters
+    ----------
+    hmap : microcal.measure.stereo.HeightMap
+    program : microcal.targets.board.PrintProgram
+    thresholds : Thresholds, optional
+    progress : callable, optional
+        ``progress(n_done)`` after every deposit.
+
+    Returns
+    -------
+    list of DepositResult, in program order.  A deposit whose surroundings
+    fewer than two images see gets the flag ``not-seen`` and NaN figures.
+
+    Raises
+    ------
+    InputError
+        No deposit of the program lies inside the reconstructed area.
+    """
+    import cv2
+    from scipy.spatial import cKDTree
+
+    th = thresholds or Thresholds()
+    g = hmap.grid
+    cell = g.cell_mm
+    z = hmap.z_mm.astype(np.float64)
+    conf = hmap.confidence
+    centres = program.stage_xy_mm
+    tree = cKDTree(centres)
+    D = program.diameter_um * 1e-3
+    out: list[DepositResult] = []
+    seen_any = False
+    for n in range(len(program)):
+        c = centres[n]
+        res = DepositResult(id=int(program.ids[n]), x_mm=float(program.xy_mm[n, 0]),
+                            y_mm=float(program.xy_mm[n, 1]),
+                            volume_nominal_nl=float(program.volume_nl[n]),
+                            diameter_nominal_um=float(program.diameter_um[n]))
+        out.append(res)
+        r_out = 0.5 * D[n] + 0.35
+        cj, ci = g.to_cell(c)[0]
+        rr = int(np.ceil(r_out / cell))
+        i0, i1 = int(round(ci)) - rr, int(round(ci)) + rr + 1
+        j0, j1 = int(round(cj)) - rr, int(round(cj)) + rr + 1
+        if i0 < 0 or j0 < 0 or i1 > g.shape[0] or j1 > g.shape[1]:
+            res.flags = ["not-seen"]
+            continue
+        zz = z[i0:i1, j0:j1]
+        cc = conf[i0:i1, j0:j1]
+        nv = hmap.n_views[i0:i1, j0:j1]
+        ii, jj = np.mgrid[i0:i1, j0:j1]
+        X = g.origin_mm[0] + jj * cell
+        Y = g.origin_mm[1] + ii * cell
+        rad = np.hypot(X - c[0], Y - c[1])
+        disc = rad <= r_out
+        if np.mean(nv[disc] >= 2) < 0.99 or not np.all(np.isfinite(zz[disc & (rad < 0.5 * D[n] + 0.1)])):
+            res.flags = ["not-seen"]
+            continue
+        seen_any = True
+        # the deposit's own region: nearer to it than to any other nominal centre
+        _, owner = tree.query(np.stack([X.ravel(), Y.ravel()], 1), k=1)
+        own = (owner.reshape(X.shape) == n) & disc
+        # first pass: board plane from the global level, segment, then the local plane
+        h = (zz - hmap.z_board_mm) * 1000.0
+        comp_all = _component(h, th.segment_um, rad, 0.5 * D[n] + 0.1, disc)
+        near = cv2.dilate(comp_all.astype(np.uint8), np.ones((11, 11), np.uint8)) > 0
+        ring = disc & own & ~near & (cc > 0.2) & np.isfinite(zz) & (rad > 0.5 * D[n] + 0.05)
+        if ring.sum() >= 30:
+            coef, res.plane_cells = _plane_fit(X[ring] - c[0], Y[ring] - c[1], zz[ring])
+            plane = coef[0] + coef[1] * (X - c[0]) + coef[2] * (Y - c[1])
+        else:
+            plane = np.full_like(zz, hmap.z_board_mm)
+        h = (zz - plane) * 1000.0
+        comp_all = _component(h, th.segment_um, rad, 0.5 * D[n] + 0.1, disc)
+        comp = comp_all & own
+        bridged = bool(np.any(comp_all & ~own & disc))
+        if not comp.any():
+            res.volume_nl = 0.0
+            res.volume_pct = 0.0
+            res.height_max_um = 0.0
+            res.height_mean_um = 0.0
+            res.area_mm2 = 0.0
+            res.confidence = float(np.mean(cc[rad < 0.5 * D[n]]))
+            res.flags = ["missing"]
+            continue
+        skirt = (cv2.dilate(comp.astype(np.uint8), np.ones((7, 7), np.uint8)) > 0) & own
+        hv = np.where(skirt & np.isfinite(h), h, 0.0)
+        vol_mm3 = float(hv.sum()) * 1e-3 * cell * cell
+        res.volume_nl = vol_mm3 * 1e3
+        res.volume_pct = 100.0 * res.volume_nl / float(program.volume_nl[n])
+        res.area_mm2 = float(comp.sum()) * cell * cell
+        res.height_mean_um = 1000.0 * vol_mm3 / max(res.area_mm2, 1e-12)
+        res.height_max_um = _apex(h, comp, cell)
+        w = np.clip(hv, 0, None)
+        sw = float(w.sum())
+        if sw > 0:
+            cx = float((w * X).sum() / sw) - program.board_origin_mm[0]
+            cy = float((w * Y).sum() / sw) - program.board_origin_mm[1]
+            res.centroid_x_mm, res.centroid_y_mm = cx, cy
+            res.offset_x_um = (cx - res.x_mm) * 1000.0
+            res.offset_y_um = (cy - res.y_mm) * 1000.0
+            res.offset_um = float(np.hypot(res.offset_x_um, res.offset_y_um))
+        res.confidence = float(np.mean(cc[comp]))
+        flags = []
+        if res.volume_pct < th.missing_pct:
+            flags.append("missing")
+        elif res.volume_pct < th.insufficient_pct:
+            flags.append("insufficient")
+        elif res.volume_pct > th.excess_pct:
+            flags.append("excess")
+        if "missing" not in flags and res.offset_um > th.offset_fraction * program.diameter_um[n]:
+            flags.append("offset")
+        if bridged:
+            flags.append("bridged")
+        res.flags = flags
+        if progress is not None:
+            progress(n + 1)
+    if not seen_any:
+        raise InputError("program: no deposit lies inside the area the images reconstruct "
+                         "(check the board origin and the program's coordinates)")
+    return out
+
+
+def _component(h, thr_um, rad, r_in, disc):
+    """The connected region of ``h > thr_um`` inside ``disc`` that overlaps
+    the nominal footprint ``rad <= r_in`` most."""
+    import cv2
+
+    m = (np.nan_to_num(h, nan=0.0) > thr_um) & disc
+    n, lab = cv2.connectedComponents(m.astype(np.uint8), connectivity=8)
+    if n <= 1:
+        return np.zeros_like(m)
+    cnt = np.bincount(lab[(rad <= r_in) & m], minlength=n)
+    cnt[0] = 0
+    if cnt.max() == 0:
+        return np.zeros_like(m)
+    return lab == int(np.argmax(cnt))
+
+
+def summary(results: list[DepositResult]) -> dict:
+    """Counts per flag and the number of deposits measured."""
+    counts = {f: 0 for f in FLAGS}
+    for r in results:
+        for f in r.flags:
+            counts[f] = counts.get(f, 0) + 1
+    return {"deposits": len(results), "flagged": sum(1 for r in results if r.flags),
+            "flags": counts}

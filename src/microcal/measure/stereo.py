@@ -1,0 +1,468 @@
+"""Dense normal-case multi-view stereo: images from x-y stage positions of
+one calibrated camera -> one height map on a board grid, with a confidence
+per cell.
+
+The method
+----------
+1. *Undistort and rectify* (:func:`ortho_image`): every image is resampled
+   onto the board grid at a reference plane ``Z = z_ref`` through the camera
+   model (distortion included).  In the normal case (R fixed, the camera
+   moved by the stage in x-y only) a point at height ``Z`` then appears in
+   view ``i`` displaced by ``(x - C_i) k`` with ``k = (Z - z_ref) /
+   (C_z - Z)``: two views differ by ``(C_j - C_i) k``, a pure x-y
+   translation along the baseline (the rectified pair of a stage move).
+   This is the exact intersection of the two rays, so the heights below are
+   a triangulation with the camera model, in closed form.
+2. *Board plane* (:func:`board_plane_z`): the global shift between two ortho
+   images (phase correlation) gives the board's Z in the camera's frame.
+3. *Start* (:func:`sgbm_heights`): OpenCV's StereoSGBM on each rectified
+   pair with an axis-aligned baseline (a y baseline is transposed);
+   disparity -> height by the relation above.
+4. *Refinement* (:func:`refine_heights`): Gauss-Newton on the heights of
+   all cells at once, over every image that sees a cell: the locally
+   normalised (zero-mean, unit-variance in a Gaussian window: normalised
+   cross-correlation) samples of all views at the cell's current 3D point
+   are pulled together, the update is solved per window (sigma shrinking
+   from 2.5 to 1 cell over the iterations), a weak prior towards the board
+   plane holds textureless cells.  The confidence of a cell is the windowed
+   information ``sum a^2`` against the prior's weight, times the agreement
+   of the views.
+
+Frames: the world is the stage frame (mm), x-y as the stage moves, the
+camera of image ``i`` at ``C_i = (stage_x, stage_y, C_z)``;
+docs/inspection.md.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, Sequence
+
+import numpy as np
+
+from microcal.errors import DegenerateGeometryError, InputError
+
+__all__ = ["BoardGrid", "HeightMap", "grid_for", "ortho_image", "board_plane_z",
+           "sgbm_heights", "refine_heights", "reconstruct", "height_to_z"]
+
+
+@dataclass(frozen=True)
+class BoardGrid:
+    """A regular grid of cell centres in the world x-y plane.
+
+    ``origin_mm`` is the centre of cell ``[0, 0]``; row ``i`` is
+    ``y = origin_y + i cell_mm``, column ``j`` is ``x = origin_x + j cell_mm``.
+    """
+
+    origin_mm: tuple
+    cell_mm: float
+    shape: tuple  # (rows, cols)
+
+    def xy(self) -> tuple[np.ndarray, np.ndarray]:
+        """World X, Y (mm) of every cell, each ``shape``."""
+        x = self.origin_mm[0] + np.arange(self.shape[1]) * self.cell_mm
+        y = self.origin_mm[1] + np.arange(self.shape[0]) * self.cell_mm
+        return np.meshgrid(x, y)
+
+    def to_cell(self, xy_mm) -> np.ndarray:
+        """World (N, 2) mm -> fractional (col, row)."""
+        xy = np.asarray(xy_mm, float).reshape(-1, 2)
+        return (xy - np.asarray(self.origin_mm)) / self.cell_mm
+
+    def to_dict(self) -> dict:
+        return {"origin_mm": list(map(float, self.origin_mm)), "cell_mm": float(self.cell_mm),
+                "shape": [int(self.shape[0]), int(self.shape[1])]}
+
+
+@dataclass
+class HeightMap:
+    """The fused reconstruction.
+
+    Attributes
+    ----------
+    grid : BoardGrid
+    z_mm : (rows, cols) float32
+        Surface Z in the camera's world frame (NaN where fewer than two
+        views see the cell).
+    z_board_mm : float
+        The board plane found by :func:`board_plane_z` (global; the
+        inspection references each deposit to its own local plane).
+    confidence : (rows, cols) float32
+        0 (no texture, views disagree) .. 1.
+    n_views : (rows, cols) uint8
+    """
+
+    grid: BoardGrid
+    z_mm: np.ndarray
+    z_board_mm: float
+    confidence: np.ndarray
+    n_views: np.ndarray
+    info: dict = field(default_factory=dict)
+
+    @property
+    def height_um(self) -> np.ndarray:
+        """Height above the global board plane, um (float32)."""
+        return ((self.z_mm - self.z_board_mm) * 1000.0).astype(np.float32)
+
+
+def height_to_z(k: np.ndarray, z_ref: float, cz: float) -> np.ndarray:
+    """``k = (Z - z_ref) / (C_z - Z)`` -> ``Z``."""
+    return (z_ref + k * cz) / (1.0 + k)
+
+
+def grid_for(cameras: Sequence, z_mm: float, cell_mm: float, bbox_mm=None, margin_px: float = 8.0) -> BoardGrid:
+    """The board grid over the union of the views' footprints at ``z_mm``
+    (clipped to ``bbox_mm = (x0, y0, x1, y1)`` when given)."""
+    xs, ys = [], []
+    for cam in cameras:
+        w, h = cam.image_size
+        uv = np.array([[margin_px, margin_px], [w - 1 - margin_px, margin_px],
+                       [w - 1 - margin_px, h - 1 - margin_px], [margin_px, h - 1 - margin_px]], float)
+        o, d = cam.backproject(uv)
+        lam = (z_mm - o[:, 2]) / d[:, 2]
+        p = o + lam[:, None] * d
+        xs += [p[:, 0].min(), p[:, 0].max()]
+        ys += [p[:, 1].min(), p[:, 1].max()]
+    x0, x1, y0, y1 = min(xs), max(xs), min(ys), max(ys)
+    if bbox_mm is not None:
+        x0, y0 = max(x0, bbox_mm[0]), max(y0, bbox_mm[1])
+        x1, y1 = min(x1, bbox_mm[2]), min(y1, bbox_mm[3])
+    if x1 <= x0 or y1 <= y0:
+        raise InputError("grid: the area asked for lies outside every image")
+    cols = int(math.floor((x1 - x0) / cell_mm)) + 1
+    rows = int(math.floor((y1 - y0) / cell_mm)) + 1
+    return BoardGrid((float(x0), float(y0)), float(cell_mm), (rows, cols))
+
+
+def _project_map(camera, grid: BoardGrid, z_mm, step: int = 8) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel coordinates (u, v) of every cell at height ``z_mm`` (scalar),
+    through the full camera model on every ``step``-th cell, bicubic between."""
+    import cv2
+
+    rows, cols = grid.shape
+    rs = np.arange(0, rows + step, step)
+    cs = np.arange(0, cols + step, step)
+    X = grid.origin_mm[0] + cs * grid.cell_mm
+    Y = grid.origin_mm[1] + rs * grid.cell_mm
+    XX, YY = np.meshgrid(X, Y)
+    P = np.stack([XX.ravel(), YY.ravel(), np.full(XX.size, float(z_mm))], 1)
+    uv = camera.project(P, on_fail="nan").reshape(len(rs), len(cs), 2)
+    # bicubic upsampling of the smooth map (exact at the nodes)
+    full = [uv[..., 0].astype(np.float64), uv[..., 1].astype(np.float64)]
+    from scipy.ndimage import map_coordinates
+
+    jj, ii = np.meshgrid(np.arange(cols) / step, np.arange(rows) / step)
+    u = map_coordinates(full[0], [ii, jj], order=3, mode="nearest")
+    v = map_coordinates(full[1], [ii, jj], order=3, mode="nearest")
+    return u.astype(np.float32), v.astype(np.float32)
+
+
+def ortho_image(image: np.ndarray, camera, grid: BoardGrid, z_mm: float) -> tuple[np.ndarray, np.ndarray]:
+    """The image resampled onto the board grid at plane ``Z = z_mm``
+    (bicubic), float32, and the mask of cells inside the image."""
+    import cv2
+
+    u, v = _project_map(camera, grid, z_mm)
+    w, h = camera.image_size
+    img = np.asarray(image, np.float32)
+    out = _remap(img, u, v, cv2.INTER_CUBIC)
+    ok = (u >= 2) & (v >= 2) & (u <= w - 3) & (v <= h - 3)
+    return out, ok
+
+
+def _remap(img, u, v, interp):
+    import cv2
+
+    if max(u.shape) < 32767:
+        return cv2.remap(img, u, v, interp, borderMode=cv2.BORDER_REPLICATE)
+    out = np.empty(u.shape, np.float32)
+    step = 16384
+    for r in range(0, u.shape[0], step):
+        for c in range(0, u.shape[1], step):
+            out[r:r + step, c:c + step] = cv2.remap(img, np.ascontiguousarray(u[r:r + step, c:c + step]),
+                                                    np.ascontiguousarray(v[r:r + step, c:c + step]),
+                                                    interp, borderMode=cv2.BORDER_REPLICATE)
+    return out
+
+
+def board_plane_z(z_mm: np.ndarray, bin_mm: float = 0.002) -> float:
+    """The board plane's Z: the mode of the reconstructed Z values (the bare
+    board covers most of a patch and is flat, deposits spread over their
+    heights), refined by the mean of the values within two bins of it."""
+    z = np.asarray(z_mm, float)
+    z = z[np.isfinite(z)]
+    if z.size < 100:
+        raise DegenerateGeometryError("no two images overlap on the board: nothing to reconstruct")
+    lo, hi = np.percentile(z, [1, 99])
+    nb = max(3, int(math.ceil((hi - lo) / bin_mm)))
+    hist, edges = np.histogram(z, bins=nb, range=(lo, hi + 1e-12))
+    hs = np.convolve(hist, [1, 2, 3, 2, 1], mode="same")
+    c = 0.5 * (edges[:-1] + edges[1:])[int(np.argmax(hs))]
+    near = z[np.abs(z - c) < 2 * bin_mm]
+    return float(near.mean()) if near.size else float(c)
+
+
+def _sgbm(left: np.ndarray, right: np.ndarray, max_disp: int, min_disp: int, block: int = 5):
+    import cv2
+
+    nd = int(math.ceil((max_disp - min_disp + 1) / 16.0)) * 16
+    sg = cv2.StereoSGBM_create(minDisparity=int(min_disp), numDisparities=nd, blockSize=block,
+                               P1=8 * block * block, P2=32 * block * block, disp12MaxDiff=1,
+                               uniquenessRatio=5, speckleWindowSize=0, speckleRange=0,
+                               mode=cv2.STEREO_SGBM_MODE_SGBM)
+    L = np.clip(left, 0, 255).astype(np.uint8)
+    R = np.clip(right, 0, 255).astype(np.uint8)
+    d = sg.compute(L, R).astype(np.float32) / 16.0
+    d[d < min_disp] = np.nan
+    return d
+
+
+def sgbm_heights(ortho_i, ortho_j, mask_i, mask_j, cam_i, cam_j, grid: BoardGrid, z_ref: float,
+                 h_range_mm=(-0.1, 0.4), min_texture_dn: float = 3.0) -> np.ndarray:
+    """StereoSGBM on one rectified pair (axis-aligned baseline) -> surface Z
+    (mm) on the grid, NaN where SGBM found no match; the disparity is
+    triangulated by the module's relation and moved from view ``i``'s
+    displaced position onto the grid cell (one fixed-point step)."""
+    b = np.asarray(cam_j.C[:2], float) - np.asarray(cam_i.C[:2], float)
+    ax = int(np.argmax(np.abs(b)))
+    if abs(b[1 - ax]) > 0.05 * abs(b[ax]):
+        raise InputError("sgbm_heights: the pair's baseline is not along x or y")
+    cz = 0.5 * float(cam_i.C[2] + cam_j.C[2])
+    L, R = (ortho_i, ortho_j) if b[ax] > 0 else (ortho_j, ortho_i)
+    if ax == 1:
+        L, R = L.T, R.T
+    bl = abs(float(b[ax]))
+    kmin = h_range_mm[0] / (cz - z_ref)
+    kmax = h_range_mm[1] / (cz - z_ref)
+    dmin = int(math.floor(kmin * bl / grid.cell_mm)) - 1
+    dmax = int(math.ceil(kmax * bl / grid.cell_mm)) + 1
+    d = _sgbm(np.ascontiguousarray(L), np.ascontiguousarray(R), dmax, dmin)
+    if ax == 1:
+        d = d.T
+    k = d * grid.cell_mm / bl
+    m = mask_i & mask_j & (_local_sd(ortho_i) > min_texture_dn)
+    k[~m] = np.nan
+    # d is at the left view's position q = x + (x - C_left) k: move it onto x
+    cl = cam_i if b[ax] > 0 else cam_j
+    X, Y = grid.xy()
+    kf = np.where(np.isfinite(k), k, 0.0).astype(np.float32)
+    u = ((X + (X - cl.C[0]) * kf - grid.origin_mm[0]) / grid.cell_mm).astype(np.float32)
+    v = ((Y + (Y - cl.C[1]) * kf - grid.origin_mm[1]) / grid.cell_mm).astype(np.float32)
+    import cv2
+
+    kk = np.where(np.isfinite(k), k, np.nan).astype(np.float32)
+    out = cv2.remap(kk, u, v, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=np.nan)
+    return height_to_z(out.astype(np.float64), z_ref, cz)
+
+
+def _local_sd(img: np.ndarray, s: float = 2.0) -> np.ndarray:
+    import cv2
+
+    mu = cv2.GaussianBlur(img, (0, 0), s)
+    return np.sqrt(np.maximum(cv2.GaussianBlur(img * img, (0, 0), s) - mu * mu, 0.0))
+
+
+def _fill(z: np.ndarray, fallback: float) -> np.ndarray:
+    """NaN cells from a median of their neighbourhood, else ``fallback``."""
+    import cv2
+
+    out = z.copy()
+    bad = ~np.isfinite(out)
+    if not bad.any():
+        return out
+    v = np.where(bad, 0.0, out).astype(np.float32)
+    w = (~bad).astype(np.float32)
+    for s in (2.0, 6.0, 20.0):
+        num = cv2.GaussianBlur(v, (0, 0), s)
+        den = cv2.GaussianBlur(w, (0, 0), s)
+        ok = bad & (den > 0.05)
+        out[ok] = num[ok] / den[ok]
+        bad &= ~ok
+    out[bad] = fallback
+    return out
+
+
+def refine_heights(orthos: Sequence[np.ndarray], masks: Sequence[np.ndarray], cameras: Sequence,
+                   grid: BoardGrid, z_ref: float, z_start: np.ndarray, *,
+                   sigmas=(2.5, 2.0, 1.5), prior_weight: float = 0.002,
+                   max_step_mm: float = 0.02, min_texture_dn: float = 4.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Multi-view Gauss-Newton refinement of the surface Z (module docstring).
+
+    Returns
+    -------
+    z : (rows, cols) float64, mm
+    confidence : (rows, cols) float32
+    n_views : (rows, cols) uint8
+    """
+    import cv2
+
+    X, Y = grid.xy()
+    X = X.astype(np.float32)
+    Y = Y.astype(np.float32)
+    cz = float(np.mean([c.C[2] for c in cameras]))
+    z = z_start.astype(np.float32).copy()
+    ox, oy = grid.origin_mm
+    cell = grid.cell_mm
+    nv = np.zeros(grid.shape, np.uint8)
+    eps = 1.0
+    # cells without texture (bare mask, the middle of a copper pad) keep the start
+    tex = np.mean([_local_sd(o) * m for o, m in zip(orthos, masks)], axis=0)
+    free = tex > min_texture_dn
+    for it, s in enumerate(sigmas):
+        G = lambda a: cv2.GaussianBlur(a, (0, 0), s)  # noqa: E731
+        k = (z - z_ref) / (cz - z)
+        Ns, As, Ms = [], [], []
+        hz = np.float32(0.003)
+        kp = (z + hz - z_ref) / (cz - z - hz)
+        km = (z - hz - z_ref) / (cz - z + hz)
+        for o, m, cam in zip(orthos, masks, cameras):
+            ex = X - np.float32(cam.C[0])
+            ey = Y - np.float32(cam.C[1])
+
+            def at(kk):
+                return cv2.remap(o, (X + ex * kk - ox) / cell, (Y + ey * kk - oy) / cell,
+                                 cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
+
+            u = (X + ex * k - ox) / cell
+            v = (Y + ey * k - oy) / cell
+            W = at(k)
+            # the derivative of the interpolated warp itself (a central difference
+            # over +-3 um of height: exact for the interpolant, unlike a gradient
+            # filter, which under-reads fine texture)
+            g = (at(kp) - at(km)) / (2 * hz)
+            mm = cv2.remap(m.astype(np.float32), u, v, cv2.INTER_NEAREST,
+                           borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+            mu = G(W)
+            sd = np.sqrt(np.maximum(G(W * W) - mu * mu, 0.0)) + eps
+            Ns.append((W - mu) / sd)
+            As.append((g - G(g)) / sd)
+            Ms.append(mm)
+        Msum = np.sum(Ms, axis=0)
+        nv = Msum.astype(np.uint8)
+        den_v = np.maximum(Msum, 1.0)
+        Nbar = np.sum([n * m for n, m in zip(Ns, Ms)], axis=0) / den_v
+        Abar = np.sum([a * m for a, m in zip(As, Ms)], axis=0) / den_v
+        num = np.zeros(grid.shape, np.float32)
+        den = np.zeros(grid.shape, np.float32)
+        res = np.zeros(grid.shape, np.float32)
+        for n, a, m in zip(Ns, As, Ms):
+            r = (n - Nbar) * m
+            aa = (a - Abar) * m
+            num += r * aa
+            den += aa * aa
+            res += r * r
+        num = G(num)
+        den = G(den)
+        lam = np.float32(prior_weight * np.median(den[Msum >= 2]) if np.any(Msum >= 2) else 1.0)
+        # the prior pulls cells without information towards the board plane
+        dz = -(num + lam * (z - z_ref)) / (den + lam)
+        dz = np.clip(dz, -max_step_mm, max_step_mm)
+        dz[(Msum < 2) | ~free] = 0.0
+        z = z + dz
+    info = den / (den + lam)
+    agree = np.exp(-G(res) / np.maximum(Msum, 1.0))
+    conf = (info * agree).astype(np.float32)
+    conf[(nv < 2) | ~free] = 0.0
+    zz = z.astype(np.float64)
+    zz[nv < 2] = np.nan
+    return zz, conf, nv
+
+
+def _orthos(images, cameras, grid, z):
+    out = [ortho_image(im, cam, grid, z) for im, cam in zip(images, cameras)]
+    return [o for o, _ in out], [m for _, m in out]
+
+
+def _axis_pairs(cameras, masks) -> list:
+    """Image pairs whose baseline is along x or y and that share cells."""
+    pairs = []
+    for i in range(len(cameras)):
+        for j in range(i + 1, len(cameras)):
+            b = np.asarray(cameras[j].C[:2]) - np.asarray(cameras[i].C[:2])
+            ax = int(np.argmax(np.abs(b)))
+            if abs(b[1 - ax]) <= 0.05 * abs(b[ax]) and (masks[i] & masks[j]).sum() > 100:
+                pairs.append((i, j))
+    return pairs
+
+
+def reconstruct(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: float = 0.01,
+                bbox_mm=None, z_guess_mm: float | None = None, refine: bool = True,
+                sigmas=None, progress=None) -> HeightMap:
+    """Images of one board from several stage positions -> fused height map.
+
+    Parameters
+    ----------
+    images : sequence of (H, W) arrays
+    cameras : sequence of PinholeCamera
+        One per image; same R and intrinsics (normal case), C from the stage.
+    cell_mm : float
+        Grid cell (default 10 um, about the pixel footprint of 10mm-5.9).
+    bbox_mm : (x0, y0, x1, y1), optional
+        World area to reconstruct (default: the union of the footprints).
+    z_guess_mm : float, optional
+        Board Z to start from (default: the plane 32 mm below the cameras
+        is not assumed; the first camera's optical axis meets ``Z = 0``).
+    refine : bool
+        False: the StereoSGBM start alone (the peer of the bench).
+    progress : callable, optional
+        ``progress(step_name)`` after each step.
+
+    Raises
+    ------
+    InputError
+        An image whose size differs from its camera's.
+    DegenerateGeometryError
+        No two images overlap.
+    """
+    if len(images) != len(cameras) or len(images) < 2:
+        raise InputError(f"reconstruct: expected two or more images with one camera each, "
+                         f"got {len(images)} images and {len(cameras)} cameras")
+    for n, (im, cam) in enumerate(zip(images, cameras)):
+        h, w = np.asarray(im).shape[:2]
+        if (w, h) != tuple(cam.image_size):
+            raise InputError(f"image {n}: {w} x {h} px but the camera is calibrated for "
+                             f"{cam.image_size[0]} x {cam.image_size[1]} px")
+    tick = progress or (lambda name: None)
+    z0 = 0.0 if z_guess_mm is None else float(z_guess_mm)
+    grid = grid_for(cameras, z0, cell_mm, bbox_mm)
+    orthos, masks = _orthos(images, cameras, grid, z0)
+    pairs = _axis_pairs(cameras, masks)
+    if not pairs:
+        raise DegenerateGeometryError("no two images overlap along a stage axis on the board: "
+                                      "nothing to reconstruct")
+    # the board plane from a coarse SGBM over a wide range (4 x 4 cells)
+    import cv2
+
+    f = 4
+    cg = BoardGrid(grid.origin_mm, grid.cell_mm * f, (grid.shape[0] // f, grid.shape[1] // f))
+    sm = lambda a: cv2.resize(a, (cg.shape[1], cg.shape[0]), interpolation=cv2.INTER_AREA)  # noqa: E731
+    i, j = max(pairs, key=lambda p: np.linalg.norm(np.asarray(cameras[p[1]].C[:2]) - cameras[p[0]].C[:2]))
+    zc = sgbm_heights(sm(orthos[i]), sm(orthos[j]), sm(masks[i].astype(np.uint8)) > 0,
+                      sm(masks[j].astype(np.uint8)) > 0, cameras[i], cameras[j], cg, z0,
+                      h_range_mm=(-2.0, 2.0), min_texture_dn=1.0)
+    zb = board_plane_z(zc, bin_mm=0.004)
+    grid = grid_for(cameras, zb, cell_mm, bbox_mm)
+    orthos, masks = _orthos(images, cameras, grid, zb)
+    pairs = _axis_pairs(cameras, masks)
+    tick("rectify")
+    starts = [sgbm_heights(orthos[i], orthos[j], masks[i], masks[j], cameras[i], cameras[j], grid, zb)
+              for i, j in pairs]
+    with np.errstate(all="ignore"):
+        zs = np.nanmedian(np.stack(starts), axis=0) if len(starts) > 1 else starts[0]
+    tick("sgbm")
+    nvm = np.sum(masks, axis=0).astype(np.uint8)
+    if not refine:
+        conf = np.isfinite(zs).astype(np.float32)
+        zz = zs.copy()
+        zz[nvm < 2] = np.nan
+        return HeightMap(grid, zz.astype(np.float32), board_plane_z(zz, bin_mm=0.001), conf, nvm,
+                         info={"method": "sgbm", "pairs": len(starts)})
+    zf = _fill(zs, zb)
+    zf = cv2.GaussianBlur(cv2.medianBlur(zf.astype(np.float32), 5), (0, 0), 1.5)
+    z, conf, nv = refine_heights(orthos, masks, cameras, grid, zb, zf,
+                                 **({} if sigmas is None else {"sigmas": sigmas}))
+    zb = board_plane_z(z[conf > 0.5] if np.sum(conf > 0.5) > 1000 else z, bin_mm=0.001)
+    tick("refine")
+    return HeightMap(grid, z.astype(np.float32), zb, conf, nv,
+                     info={"method": "sgbm+multiview-ncc", "pairs": len(starts)})

@@ -1,0 +1,608 @@
+"""The simulated PCB patch with jet-printed solder-paste deposits: its layout,
+defects and height field, images ray cast into the height field from the
+bench's stage grid (the calibration bench's camera, optics and sensor), and
+the truth every inspection is judged against.
+
+The board (defaults, each with its source)
+------------------------------------------
+- Board plane at world Z = 0 (the stage frame of
+  :func:`microcal.simulate.scenes.perspective_camera`: x-y stage moves of the
+  camera, R fixed), focus plane 50 um above it (the middle of a 100 um
+  deposit; the 10mm-5.9 depth of field is 743 um, so the whole board is
+  sharp to within 0.3 px of defocus blur).
+- Solder mask: dark green ~45 DN with a weak texture (4 % low-frequency, 2 %
+  fine; our choice).  Copper pads: ~140 DN discs of 1.25 x the deposit's
+  diameter, flush with the mask (the mask's ~20 um step is not modelled).
+- Deposits (H Sec. 1.1): spherical caps from 5 nl / 330 um to 50 nl / 1 mm
+  (diameter by :func:`microcal.targets.board.diameter_for_volume_um`), on a
+  jittered grid; the jet's own scatter N(0, 2 %) in volume and N(0, 3 um) in
+  position (our assumption, inside the printer's 33 um accuracy).  The paste
+  is a grainy texture of 15-40 um grains (solder powder type 3-5 clusters),
+  ~115 DN +- 30 %, shaded ``0.75 + 0.25 n_z`` (diffuse ring light); an
+  optional specular lobe (``specular``, DN at the mirror direction,
+  Gaussian in the half-vector angle with 8 deg sigma).
+- Defects from a seeded list (``defect_rate`` of the deposits): missing,
+  50 % and 150 % volume, 60 um offset, a satellite drop (80 um, 0.02 nl,
+  0.35-0.5 mm away), two neighbours bridged by a paste ridge.
+- Images: a ray per pixel centre through the camera model (distortion
+  inverted), marched down into each deposit's height raster (2 um cells)
+  and refined by bisection to 0.1 um; the paste albedo is pre-filtered to
+  the pixel footprint.  Then the bench's shading (two bar lights and
+  vignetting, fixed to the sensor), the preset's blur at the board's
+  defocus and the calibration images' sensor noise
+  (:func:`microcal.simulate.render.add_sensor_noise`).
+
+truth.json
+----------
+``{"seed", "preset", "board": {"z_mm", "origin_stage_xy_mm", "focus_z_mm",
+"pitch_mm", "defect_rate", "specular"}, "deposits": [{"id", "defect",
+"volume_nl", "height_um", "centroid_mm" (board frame), "diameter_um",
+"area_mm2", "bridged_with"}], "satellites": [...], "bridges": [...],
+"height_map": {"path", "origin_mm", "cell_mm", "shape"}, "images":
+[{"path", "stage_xy_mm", "stage_xy_true_mm", "camera"}]}``; the true height
+map (um, float32, board frame, row = y) is a TIFF beside it.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from microcal.errors import InputError
+from microcal.targets.board import PrintProgram, cap_height_mm, diameter_for_volume_um
+
+__all__ = ["BOARD", "DEFECTS", "BoardScene", "make_board", "render_board",
+           "simulate_board", "true_height_map"]
+
+#: Board defaults (module docstring).
+BOARD = {
+    "focus_above_board_mm": 0.05,
+    "pitch_mm": 1.5,
+    "volumes_nl": (5.0, 10.0, 20.0, 35.0, 50.0),
+    "defect_rate": 0.15,
+    "jet_volume_sd": 0.02,
+    "jet_position_sd_um": 3.0,
+    "mask_dn": 45.0,
+    "copper_dn": 140.0,
+    "paste_dn": 115.0,
+    "paste_contrast": 0.30,
+    "grain_um": (15.0, 40.0),
+    "pad_scale": 1.25,
+    "offset_um": 60.0,
+    "satellite_um": 80.0,
+    "raster_mm": 0.002,
+    "specular": 0.0,
+    "specular_sigma_deg": 8.0,
+}
+
+#: The defect kinds the simulator draws from.
+DEFECTS = ("missing", "volume-50", "volume-150", "offset-60um", "satellite", "bridged")
+
+
+@dataclass
+class _Patch:
+    """One height raster (2 um cells) with its paste albedo, world bbox."""
+
+    x0: float
+    y0: float
+    res: float
+    height: np.ndarray      # (H, W) float32, mm
+    albedo: np.ndarray      # (H, W) float32, DN
+    gx: np.ndarray
+    gy: np.ndarray
+
+    @property
+    def hmax(self) -> float:
+        return float(self.height.max())
+
+    @property
+    def bbox(self) -> tuple[float, float, float, float]:
+        h, w = self.height.shape
+        return self.x0, self.y0, self.x0 + w * self.res, self.y0 + h * self.res
+
+
+@dataclass
+class BoardScene:
+    """A simulated board: the program, the truth and the height patches.
+
+    ``caps`` rows: ``(x, y, a, h)`` in world mm of every rendered cap
+    (deposits, satellites); ``ridges``: ``(x1, y1, x2, y2, w, h)``.
+    """
+
+    program: PrintProgram
+    truth: list
+    satellites: list
+    bridges: list
+    caps: np.ndarray
+    ridges: np.ndarray
+    pads: np.ndarray          # (N, 3): x, y, radius (world mm)
+    patches: list
+    region_mm: tuple[float, float, float, float]
+    mask_tex: np.ndarray
+    mask_res: float
+    params: dict
+
+
+# ----------------------------------------------------------------------------- geometry
+def _cap_z(dx, dy, a, h):
+    """Spherical cap heights (mm) at offsets from its centre; 0 outside."""
+    R = (a * a + h * h) / (2 * h)
+    r2 = dx * dx + dy * dy
+    z = np.sqrt(np.maximum(R * R - r2, 0.0)) - (R - h)
+    return np.where(r2 < a * a, np.maximum(z, 0.0), 0.0)
+
+
+def _ridge_z(X, Y, r):
+    x1, y1, x2, y2, w, h = r
+    d = np.array([x2 - x1, y2 - y1])
+    L = float(np.hypot(*d))
+    t = ((X - x1) * d[0] + (Y - y1) * d[1]) / (L * L)
+    inside = (t > 0) & (t < 1)
+    px = X - (x1 + t * d[0])
+    py = Y - (y1 + t * d[1])
+    q = 1 - (px * px + py * py) / (0.25 * w * w)
+    return np.where(inside & (q > 0), h * np.maximum(q, 0.0), 0.0)
+
+
+def _surface(X, Y, caps, ridges):
+    z = np.zeros(np.broadcast(X, Y).shape)
+    for x, y, a, h in caps:
+        z = np.maximum(z, _cap_z(X - x, Y - y, a, h))
+    for r in ridges:
+        z = np.maximum(z, _ridge_z(X, Y, r))
+    return z
+
+
+def true_height_map(scene: BoardScene, origin_mm, cell_mm: float, shape) -> np.ndarray:
+    """The true height (um, float32) at cell centres ``origin + (j, i) cell``
+    of a board-frame grid of ``shape = (rows, cols)`` (row = y)."""
+    org = np.asarray(origin_mm, float) + scene.program.board_origin_mm
+    out = np.zeros(shape, np.float32)
+    for p in scene.patches:
+        bx0, by0, bx1, by1 = p.bbox
+        j0 = max(0, int(math.floor((bx0 - org[0]) / cell_mm)))
+        j1 = min(shape[1], int(math.ceil((bx1 - org[0]) / cell_mm)) + 1)
+        i0 = max(0, int(math.floor((by0 - org[1]) / cell_mm)))
+        i1 = min(shape[0], int(math.ceil((by1 - org[1]) / cell_mm)) + 1)
+        if j1 <= j0 or i1 <= i0:
+            continue
+        X, Y = np.meshgrid(org[0] + np.arange(j0, j1) * cell_mm, org[1] + np.arange(i0, i1) * cell_mm)
+        z = _surface(X, Y, scene.caps, scene.ridges)
+        out[i0:i1, j0:j1] = np.maximum(out[i0:i1, j0:j1], (z * 1000).astype(np.float32))
+    return out
+
+
+# ----------------------------------------------------------------------------- layout
+def make_board(region_mm, *, seed=0, pitch_mm: float = BOARD["pitch_mm"],
+               volumes_nl=BOARD["volumes_nl"], defect_rate: float = BOARD["defect_rate"],
+               defects=DEFECTS, board_origin_mm=(0.0, 0.0), mm_per_px: float = 0.0121,
+               specular: float = BOARD["specular"]) -> BoardScene:
+    """Lay out deposits on a jittered grid inside ``region_mm`` (world
+    ``x0, y0, x1, y1``), draw the jet's scatter and the defects, and build
+    the height patches.
+
+    Parameters
+    ----------
+    region_mm : (4,) float
+        Where deposit centres may lie (world = stage frame, mm).
+    pitch_mm : float
+        Grid pitch; must exceed 1.3 x the largest diameter.
+    volumes_nl : sequence of float
+        Programmed volumes, drawn uniformly per deposit.
+    defect_rate : float
+        Fraction of deposits given a defect from ``defects``.
+    mm_per_px : float
+        Pixel footprint on the board (pre-filter of the paste texture).
+    """
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    vols = np.asarray(volumes_nl, float)
+    if vols.size == 0 or np.any(vols <= 0):
+        raise InputError("volumes_nl: expected positive volumes")
+    dmax = float(diameter_for_volume_um(vols.max())) / 1000.0
+    if pitch_mm < 1.3 * dmax:
+        raise InputError(f"pitch_mm: expected at least {1.3 * dmax:.2f} mm for {vols.max()} nl deposits, got {pitch_mm}")
+    unknown = set(defects) - set(DEFECTS)
+    if unknown:
+        raise InputError(f"defects: unknown kind(s) {sorted(unknown)}; expected some of {DEFECTS}")
+    x0, y0, x1, y1 = (float(v) for v in region_mm)
+    m = 0.5 * dmax + 0.1
+    nx = int((x1 - x0 - 2 * m) // pitch_mm) + 1
+    ny = int((y1 - y0 - 2 * m) // pitch_mm) + 1
+    if nx < 1 or ny < 1:
+        raise InputError(f"region_mm: {region_mm} holds no deposit at pitch {pitch_mm} mm")
+    cx = 0.5 * (x0 + x1) + (np.arange(nx) - (nx - 1) / 2) * pitch_mm
+    cy = 0.5 * (y0 + y1) + (np.arange(ny) - (ny - 1) / 2) * pitch_mm
+    GX, GY = np.meshgrid(cx, cy)
+    n = GX.size
+    V = rng.choice(vols, size=n)
+    D = diameter_for_volume_um(V)
+    jit = 0.1 * (pitch_mm - D[:, None] / 1000.0) * rng.uniform(-1, 1, (n, 2))
+    nom = np.stack([GX.ravel(), GY.ravel()], 1) + jit
+    origin = np.asarray(board_origin_mm, float)
+    prog = PrintProgram(ids=np.arange(1, n + 1), xy_mm=nom - origin, volume_nl=V, diameter_um=D,
+                        board_origin_mm=origin)
+    # defects
+    kind = np.array(["none"] * n, dtype=object)
+    has = rng.random(n) < defect_rate
+    kind[has] = rng.choice(list(defects), size=int(has.sum()))
+    partner = np.full(n, -1)
+    for i in np.flatnonzero(kind == "bridged"):
+        if partner[i] >= 0:
+            continue
+        j = i + 1 if (i + 1) % nx != 0 else i - 1   # the row neighbour
+        if j < 0 or j >= n or partner[j] >= 0 or kind[j] not in ("none", "bridged"):
+            kind[i] = "none"
+            continue
+        kind[j] = "bridged"
+        partner[i], partner[j] = j, i
+    for i in np.flatnonzero((kind == "bridged") & (partner < 0)):
+        kind[i] = "none"
+    vt = V * (1 + BOARD["jet_volume_sd"] * rng.standard_normal(n))
+    pos = nom + BOARD["jet_position_sd_um"] * 1e-3 * rng.standard_normal((n, 2))
+    ang = rng.uniform(0, 2 * np.pi, n)
+    vt[kind == "volume-50"] = 0.5 * V[kind == "volume-50"]
+    vt[kind == "volume-150"] = 1.5 * V[kind == "volume-150"]
+    off = kind == "offset-60um"
+    pos[off] = nom[off] + BOARD["offset_um"] * 1e-3 * np.stack([np.cos(ang[off]), np.sin(ang[off])], 1)
+    # a 150 % deposit spreads wider (a power law in volume), a 50 % one narrower
+    dt = diameter_for_volume_um(np.maximum(vt, 1e-6)) * (D / diameter_for_volume_um(V))
+    a = 0.5e-3 * dt
+    h = cap_height_mm(vt * 1e-3, 2 * a)
+    caps, truth, sats, bridges, ridges = [], [], [], [], []
+    for i in range(n):
+        t = {"id": int(prog.ids[i]), "defect": str(kind[i]),
+             "volume_nl": 0.0, "height_um": 0.0, "centroid_mm": [float(v) for v in pos[i] - origin],
+             "diameter_um": 0.0, "area_mm2": 0.0,
+             "bridged_with": int(prog.ids[partner[i]]) if partner[i] >= 0 else None}
+        if kind[i] != "missing":
+            caps.append((pos[i, 0], pos[i, 1], a[i], h[i]))
+            t.update(volume_nl=float(vt[i]), height_um=float(h[i] * 1000), diameter_um=float(2000 * a[i]),
+                     area_mm2=float(np.pi * a[i] ** 2))
+        truth.append(t)
+        if kind[i] == "satellite":
+            r = rng.uniform(0.35, 0.5) + a[i]
+            s = pos[i] + r * np.array([np.cos(ang[i]), np.sin(ang[i])])
+            sa = 0.5e-3 * BOARD["satellite_um"]
+            sv = 0.02e-3
+            sh = float(cap_height_mm(sv, 2 * sa))
+            caps.append((s[0], s[1], sa, sh))
+            sats.append({"of": int(prog.ids[i]), "centroid_mm": [float(v) for v in s - origin],
+                         "volume_nl": 0.02, "diameter_um": BOARD["satellite_um"], "height_um": sh * 1000})
+        if kind[i] == "bridged" and partner[i] > i:
+            j = partner[i]
+            w = 0.4 * min(2 * a[i], 2 * a[j])
+            rh = 0.4 * min(h[i], h[j])
+            ridges.append((pos[i, 0], pos[i, 1], pos[j, 0], pos[j, 1], w, rh))
+            bridges.append({"ids": [int(prog.ids[i]), int(prog.ids[j])], "width_um": w * 1000,
+                            "height_um": rh * 1000})
+    caps_a = np.array(caps, float).reshape(-1, 4)
+    ridges_a = np.array(ridges, float).reshape(-1, 6)
+    # height patches: one per cap, merged along ridges
+    res = BOARD["raster_mm"]
+    groups: list[list[int]] = [[k] for k in range(len(caps_a))]
+    cap_of = {}
+    k = 0
+    for i in range(n):
+        if kind[i] != "missing":
+            cap_of[i] = k
+            k += 1
+            if kind[i] == "satellite":
+                k += 1
+    for i in range(n):
+        if kind[i] == "bridged" and partner[i] > i:
+            gi, gj = cap_of[i], cap_of[partner[i]]
+            groups[gi] = groups[gi] + groups[gj]
+            groups[gj] = []
+    patches = []
+    sig = 0.29 * mm_per_px / res
+    for g in groups:
+        if not g:
+            continue
+        cs = caps_a[g]
+        bx0 = float((cs[:, 0] - cs[:, 2]).min()) - 0.01
+        by0 = float((cs[:, 1] - cs[:, 2]).min()) - 0.01
+        bx1 = float((cs[:, 0] + cs[:, 2]).max()) + 0.01
+        by1 = float((cs[:, 1] + cs[:, 2]).max()) + 0.01
+        W = int(math.ceil((bx1 - bx0) / res)) + 1
+        H = int(math.ceil((by1 - by0) / res)) + 1
+        X, Y = np.meshgrid(bx0 + np.arange(W) * res, by0 + np.arange(H) * res)
+        rg = [r for r in ridges_a if any(np.allclose(r[:2], c[:2]) for c in cs)]
+        z = _surface(X, Y, cs, rg).astype(np.float32)
+        gy, gx = np.gradient(z, res)
+        alb = _paste_texture((H, W), res, rng)
+        alb = cv2.GaussianBlur(alb, (0, 0), sig)
+        patches.append(_Patch(bx0, by0, res, z, alb, gx.astype(np.float32), gy.astype(np.float32)))
+    pads = np.concatenate([nom, (0.5e-3 * BOARD["pad_scale"] * D)[:, None]], 1)
+    # weak solder-mask texture on a 10 um raster over the region + 2 mm
+    mres = 0.01
+    mw = int((x1 - x0 + 30) / mres)
+    mh = int((y1 - y0 + 30) / mres)
+    lo = rng.standard_normal((mh // 40 + 3, mw // 40 + 3)).astype(np.float32)
+    lo = cv2.resize(cv2.GaussianBlur(lo, (0, 0), 1.0), (mw, mh), interpolation=cv2.INTER_CUBIC)
+    lo *= 0.04 / max(float(lo.std()), 1e-6)
+    fi = cv2.GaussianBlur(rng.standard_normal((mh, mw)).astype(np.float32), (0, 0), 1.2)
+    fi *= 0.02 / max(float(fi.std()), 1e-6)
+    tex = (BOARD["mask_dn"] * (1 + lo + fi)).astype(np.float32)
+    return BoardScene(program=prog, truth=truth, satellites=sats, bridges=bridges, caps=caps_a,
+                      ridges=ridges_a, pads=pads, patches=patches,
+                      region_mm=(x0, y0, x1, y1), mask_tex=tex, mask_res=mres,
+                      params={"pitch_mm": pitch_mm, "defect_rate": defect_rate,
+                              "volumes_nl": vols.tolist(), "specular": float(specular),
+                              "mask_origin_mm": [x0 - 15.0, y0 - 15.0]})
+
+
+def _paste_texture(shape, res, rng) -> np.ndarray:
+    """Grains of 15-40 um diameter, packed (later grains paint over earlier)."""
+    import cv2
+
+    H, W = shape
+    g0, g1 = BOARD["grain_um"]
+    scale = 4  # cv2.circle sub-pixel bits
+    img = np.full((H, W), BOARD["paste_dn"], np.float32)
+    area = H * W * res * res
+    mean_r = 0.25e-3 * (g0 + g1)
+    n = int(1.6 * area / (np.pi * mean_r * mean_r)) + 1
+    cx = rng.uniform(0, W, n)
+    cy = rng.uniform(0, H, n)
+    r = rng.uniform(0.5e-3 * g0, 0.5e-3 * g1, n) / res
+    b = BOARD["paste_dn"] * (1 + BOARD["paste_contrast"] * np.clip(rng.standard_normal(n), -2.5, 2.5))
+    for x, y, rr, bb in zip(cx, cy, r, b):
+        cv2.circle(img, (int(x * 16), int(y * 16)), int(rr * 16), float(bb), -1, cv2.LINE_AA, scale)
+    return cv2.GaussianBlur(img, (0, 0), 1.0)
+
+
+# ----------------------------------------------------------------------------- rendering
+def _sample(img: np.ndarray, u: np.ndarray, v: np.ndarray, border: float = 0.0) -> np.ndarray:
+    """Bilinear samples of ``img`` at float pixel coordinates (any shape)."""
+    import cv2
+
+    sh = u.shape
+    mu = np.ascontiguousarray(u.reshape(1, -1), dtype=np.float32)
+    mv = np.ascontiguousarray(v.reshape(1, -1), dtype=np.float32)
+    out = np.empty(mu.shape, np.float32)
+    # cv2.remap keeps maps below 32767 in width: go in chunks
+    step = 32000
+    for s in range(0, mu.shape[1], step):
+        out[:, s:s + step] = cv2.remap(img, mu[:, s:s + step], mv[:, s:s + step], cv2.INTER_LINEAR,
+                                       borderMode=cv2.BORDER_CONSTANT, borderValue=border)
+    return out.reshape(sh)
+
+
+def _board_albedo(scene: BoardScene, X: np.ndarray, Y: np.ndarray, mm_per_px: float) -> np.ndarray:
+    ox, oy = scene.params["mask_origin_mm"]
+    tex = _sample(scene.mask_tex, (X - ox) / scene.mask_res, (Y - oy) / scene.mask_res,
+                  border=BOARD["mask_dn"])
+    out = tex.astype(np.float32)
+    if len(scene.pads):
+        from scipy.spatial import cKDTree
+
+        tree = cKDTree(scene.pads[:, :2])
+        d, k = tree.query(np.stack([X.ravel(), Y.ravel()], 1), k=1,
+                          distance_upper_bound=float(scene.pads[:, 2].max()) + mm_per_px)
+        ok = np.isfinite(d)
+        cover = np.zeros(X.size, np.float32)
+        cover[ok] = np.clip(0.5 - (d[ok] - scene.pads[k[ok], 2]) / mm_per_px, 0, 1)
+        cover = cover.reshape(X.shape)
+        out += cover * (BOARD["copper_dn"] - out)
+    return out
+
+
+def _pixel_rays(camera):
+    """World ray directions (H, W, 3) through every pixel centre (distortion inverted)."""
+    w, h = camera.image_size
+    U, V = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    xy = camera.pixel_to_normalised(np.stack([U.ravel(), V.ravel()], 1))
+    if not camera.distortion.is_identity:
+        xy = camera.distortion.undistort(xy)
+    d = np.concatenate([xy, np.ones((len(xy), 1))], 1) @ np.asarray(camera.R)
+    return d.reshape(h, w, 3)
+
+
+def _cast_patch(p: _Patch, C: np.ndarray, d: np.ndarray):
+    """March rays (m, 3) from C down into patch ``p``: hit height (mm), x, y."""
+    hmax = p.hmax + 1e-4
+    nz = max(4, int(math.ceil(hmax / 0.006)) + 1)
+    Zs = np.linspace(hmax, 0.0, nz)
+    lam = (Zs[:, None] - C[2]) / d[None, :, 2]
+    X = C[0] + lam * d[None, :, 0]
+    Y = C[1] + lam * d[None, :, 1]
+    Hs = _sample(p.height, (X - p.x0) / p.res, (Y - p.y0) / p.res)
+    below = Zs[:, None] <= Hs + 1e-9
+    below[-1] = True
+    k = np.argmax(below, axis=0)
+    hi = Zs[np.maximum(k - 1, 0)]
+    lo = Zs[k]
+    hi = np.where(k == 0, lo, hi)
+    for _ in range(7):
+        mid = 0.5 * (hi + lo)
+        lm = (mid - C[2]) / d[:, 2]
+        hm = _sample(p.height, (C[0] + lm * d[:, 0] - p.x0) / p.res, (C[1] + lm * d[:, 1] - p.y0) / p.res)
+        inside = mid <= hm
+        lo = np.where(inside, mid, lo)
+        hi = np.where(inside, hi, mid)
+    z = lo
+    lm = (z - C[2]) / d[:, 2]
+    return z, C[0] + lm * d[:, 0], C[1] + lm * d[:, 1]
+
+
+def render_board(scene: BoardScene, camera, *, optics=None, rays=None, seed=0,
+                 noise: bool = True, blur: bool = True, shading: bool = True,
+                 focus_z_mm: float = BOARD["focus_above_board_mm"]) -> np.ndarray:
+    """One uint8 image of the board through ``camera`` (a PinholeCamera).
+
+    ``rays``: the world directions of :func:`_pixel_rays` (the same for every
+    stage position of the normal case; pass them to save the inversion).
+    """
+    import cv2
+
+    from .optics import get_preset
+    from .render import _defocus_px, _focus_depth, add_sensor_noise, shading_map
+
+    rng = np.random.default_rng(seed)
+    optics = get_preset("10mm-5.9") if optics is None else optics
+    d = _pixel_rays(camera) if rays is None else rays
+    h, w = d.shape[:2]
+    C = np.asarray(camera.C, float)
+    lam0 = -C[2] / d[..., 2]
+    X0 = C[0] + lam0 * d[..., 0]
+    Y0 = C[1] + lam0 * d[..., 1]
+    mmpp = optics.mm_per_px
+    img = _board_albedo(scene, X0, Y0, mmpp)
+    spec = float(scene.params.get("specular", 0.0))
+    sig_s = math.radians(BOARD["specular_sigma_deg"])
+    for p in scene.patches:
+        bx0, by0, bx1, by1 = p.bbox
+        # pixels whose ray crosses the patch box anywhere between Z = 0 and its top
+        lam1 = (p.hmax - C[2]) / d[..., 2]
+        xa = np.minimum(X0, C[0] + lam1 * d[..., 0])
+        xb = np.maximum(X0, C[0] + lam1 * d[..., 0])
+        ya = np.minimum(Y0, C[1] + lam1 * d[..., 1])
+        yb = np.maximum(Y0, C[1] + lam1 * d[..., 1])
+        sel = (xb >= bx0) & (xa <= bx1) & (yb >= by0) & (ya <= by1)
+        if not sel.any():
+            continue
+        rr, cc = np.nonzero(sel)
+        dd = d[rr, cc]
+        z, x, y = _cast_patch(p, C, dd)
+        on = z > 1e-5
+        if not on.any():
+            continue
+        u = (x - p.x0) / p.res
+        v = (y - p.y0) / p.res
+        alb = _sample(p.albedo, u, v, border=BOARD["paste_dn"])
+        gx = _sample(p.gx, u, v)
+        gy = _sample(p.gy, u, v)
+        nrm = np.stack([-gx, -gy, np.ones_like(gx)], 1)
+        nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+        val = alb * (0.75 + 0.25 * nrm[:, 2])
+        if spec > 0:
+            view = -dd / np.linalg.norm(dd, axis=1, keepdims=True)
+            half = view + np.array([0.0, 0.0, 1.0])
+            half /= np.linalg.norm(half, axis=1, keepdims=True)
+            ang = np.arccos(np.clip(np.sum(half * nrm, 1), -1, 1))
+            val = val + spec * np.exp(-0.5 * (ang / sig_s) ** 2)
+        # soft edge over the first micrometres of paste
+        wgt = np.clip(z / 0.002, 0, 1).astype(np.float32)
+        cur = img[rr[on], cc[on]]
+        img[rr[on], cc[on]] = cur + wgt[on] * (val[on] - cur)
+    if shading:
+        img = img * shading_map((w, h), rng=rng)
+    if blur:
+        zf = _focus_depth(camera, focus_z_mm)
+        dpx = float(_defocus_px(camera, optics, np.array([zf + focus_z_mm]), zf)[0])
+        from .optics import gaussian_sigma_px
+
+        sg = float(gaussian_sigma_px(dpx, optics.blur_floor_px))
+        img = cv2.GaussianBlur(img.astype(np.float32), (0, 0), sg, borderType=cv2.BORDER_REFLECT)
+    return add_sensor_noise(img, rng, noise=noise)
+
+
+# ----------------------------------------------------------------------------- dataset
+def simulate_board(out_dir, preset: str = "10mm-5.9", grid=(2, 2), seed: int = 0, *,
+                   step_mm: float | None = None, image_size=None, quick: bool = False,
+                   pitch_mm: float = BOARD["pitch_mm"], volumes_nl=BOARD["volumes_nl"],
+                   defect_rate: float = BOARD["defect_rate"], defects=DEFECTS,
+                   specular: float = BOARD["specular"], noise: bool = True,
+                   stage_repeat_um: float = 1.0, truth_cell_mm: float = 0.01,
+                   board_origin_mm=(0.0, 0.0)) -> Path:
+    """Write a board dataset: ``board_NN.png``, ``dataset.json`` (images with
+    role ``other`` and ``stage_xy_mm``, the program's file name and the board
+    origin), ``deposits.csv`` (the print program), ``truth.json`` and
+    ``truth_height_um.tiff``.
+
+    Parameters
+    ----------
+    grid : (nx, ny)
+        Stage positions, centred on the board, stepped by ``step_mm``
+        (default 25 % of the field of view, as the calibration bench).
+    image_size : (w, h), optional
+        Sensor crop (default the preset's 2048 x 2048; 512 x 512 with ``quick``).
+    pitch_mm, volumes_nl, defect_rate, defects, specular
+        See :func:`make_board` and the module docstring.
+
+    Returns
+    -------
+    Path of ``dataset.json``.
+    """
+    import tifffile
+
+    from microcal.io import atomic_write, write_dataset, write_image, write_json
+
+    from .optics import get_preset
+    from .scenes import perspective_camera
+
+    p = get_preset(preset)
+    try:
+        nx, ny = int(grid[0]), int(grid[1])
+    except (TypeError, ValueError, IndexError):
+        raise InputError(f"grid: expected (nx, ny), got {grid!r}") from None
+    if nx < 1 or ny < 1 or nx * ny < 2:
+        raise InputError(f"grid: expected at least two stage positions, got {grid!r}")
+    size = tuple(image_size) if image_size is not None else ((512, 512) if quick else p.image_size)
+    fov = (size[0] * p.mm_per_px, size[1] * p.mm_per_px)
+    step = float(step_mm) if step_mm is not None else 0.25 * min(fov)
+    rng = np.random.default_rng(seed)
+    stages = [((i - (nx - 1) / 2) * step, (j - (ny - 1) / 2) * step) for j in range(ny) for i in range(nx)]
+    # deposits where every image sees them
+    mx, my = 0.5 * fov[0] - 0.5, 0.5 * fov[1] - 0.5
+    xs = [s[0] for s in stages]
+    ys = [s[1] for s in stages]
+    region = (max(xs) - mx, max(ys) - my, min(xs) + mx, min(ys) + my)
+    if region[2] <= region[0] or region[3] <= region[1]:
+        raise InputError(f"step_mm: {step} mm leaves no area seen by every image of the {nx}x{ny} grid")
+    scene = make_board(region, seed=rng, pitch_mm=pitch_mm, volumes_nl=volumes_nl,
+                       defect_rate=defect_rate, defects=defects, board_origin_mm=board_origin_mm,
+                       mm_per_px=p.mm_per_px, specular=specular)
+    focus = BOARD["focus_above_board_mm"]
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    cams = []
+    rays = None
+    images, timgs = [], []
+    for k, s in enumerate(stages):
+        st = np.array(s) + stage_repeat_um * 1e-3 * rng.standard_normal(2)
+        cam = perspective_camera(p, stage_xy_mm=st, focus_z_mm=focus, image_size=size)
+        if rays is None:
+            rays = _pixel_rays(cam)
+        cams.append(cam)
+        img = render_board(scene, cam, optics=p, rays=rays, seed=rng, noise=noise, focus_z_mm=focus)
+        name = f"board_{k:02d}.png"
+        write_image(out / name, img)
+        images.append({"path": name, "role": "other", "stage_xy_mm": [float(s[0]), float(s[1])]})
+        timgs.append({"path": name, "stage_xy_mm": [float(s[0]), float(s[1])],
+                      "stage_xy_true_mm": st.tolist(), "camera": cam.to_dict()})
+    with atomic_write(out / "deposits.csv") as fh:
+        fh.write(scene.program.to_csv())
+    # the true height map on a 10 um board grid over the region
+    x0, y0, x1, y1 = region
+    org = np.array([x0 - 1.0, y0 - 1.0]) - scene.program.board_origin_mm
+    shape = (int((y1 - y0 + 2) / truth_cell_mm) + 1, int((x1 - x0 + 2) / truth_cell_mm) + 1)
+    hmap = true_height_map(scene, org, truth_cell_mm, shape)
+    buf = io.BytesIO()
+    tifffile.imwrite(buf, hmap)
+    with atomic_write(out / "truth_height_um.tiff", "wb") as fh:
+        fh.write(buf.getvalue())
+    truth = {
+        "seed": seed, "preset": p.name, "optics": p.to_dict(),
+        "board": {"z_mm": 0.0, "origin_stage_xy_mm": list(map(float, board_origin_mm)),
+                  "focus_z_mm": focus, "grid": [nx, ny], "step_mm": step, **scene.params,
+                  "region_mm": list(region)},
+        "deposits": scene.truth, "satellites": scene.satellites, "bridges": scene.bridges,
+        "height_map": {"path": "truth_height_um.tiff", "origin_mm": org.tolist(),
+                       "cell_mm": truth_cell_mm, "shape": list(shape), "unit": "um"},
+        "images": timgs,
+    }
+    write_json(out / "truth.json", truth)
+    manifest = {"kind": "perspective", "target": "board",
+                "camera": {"pixel_pitch_um": p.pixel_pitch_um, "image_size": list(size)},
+                "board": {"program": "deposits.csv",
+                          "origin_stage_xy_mm": list(map(float, board_origin_mm))},
+                "images": images}
+    return write_dataset(out, manifest)
