@@ -36,7 +36,7 @@ app = typer.Typer(
 )
 
 #: The stage modules that add commands, in the order of the help text.
-STAGES = ("simulate", "detect", "correspond", "calibrate", "telecentric", "study", "report", "demo")
+STAGES = ("simulate", "detect", "correspond", "calibrate", "telecentric", "inspect", "study", "report", "demo")
 
 
 def _version(value: bool):

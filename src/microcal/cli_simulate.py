@@ -24,7 +24,7 @@ def _parse_grid(grid: str) -> tuple[int, int]:
 
 
 def register(app: typer.Typer) -> None:
-    """Add the ``simulate`` sub-app (``perspective``, ``telecentric``) to ``app``."""
+    """Add the ``simulate`` sub-app (``perspective``, ``board``, ``telecentric``) to ``app``."""
     sim = typer.Typer(help="Write simulated datasets with ground truth (truth.json).\n\n"
                            "Example: microcal simulate perspective --preset 10mm-5.9 "
                            "--grid 3x3 --out data/",
@@ -75,6 +75,51 @@ def register(app: typer.Typer) -> None:
         else:
             con.print(f"wrote {path} ({', '.join(f'{v} {k}' for k, v in roles.items())}) "
                       f"in {res['elapsed_s']} s")
+
+    @sim.command("board")
+    def board(
+        out: Path = typer.Option(..., "--out", help="Folder to write (dataset.json, deposits.csv, truth.json, PNGs)."),
+        preset: str = typer.Option("10mm-5.9", "--preset", help="Lens preset of H Table 1."),
+        grid: str = typer.Option("2x2", "--grid", help="Stage positions NXxNY (at least two images)."),
+        seed: int = typer.Option(0, "--seed", help="Seed: the same seed writes identical files."),
+        step_mm: float = typer.Option(None, "--step-mm", help="Stage step in mm (default 25 % of the field of view)."),
+        pitch_mm: float = typer.Option(1.5, "--pitch-mm", help="Deposit grid pitch, mm."),
+        volumes: str = typer.Option("5,10,20,35,50", "--volumes", help="Programmed volumes to draw from, nl."),
+        defect_rate: float = typer.Option(0.15, "--defect-rate", help="Fraction of deposits with a defect."),
+        specular: float = typer.Option(0.0, "--specular", help="Specular lobe of the paste, DN (0: none)."),
+        quick: bool = typer.Option(False, "--quick", help="Small, fast variant (512 x 512 crop)."),
+        json_out: bool = typer.Option(False, "--json", help="Print one JSON object on stdout."),
+    ):
+        """Simulate a PCB patch with jet-printed solder-paste deposits and defects.
+
+        Images from the bench's stage grid (ray cast into the height field),
+        the print program deposits.csv, truth.json and the true height map.
+
+        Example: microcal simulate board --grid 2x2 --out board/
+        """
+        import time
+
+        from rich.console import Console
+
+        from .simulate.board import simulate_board
+
+        try:
+            vols = [float(v) for v in volumes.split(",") if v.strip()]
+        except ValueError:
+            raise InputError(f"--volumes: expected numbers in nl such as 5,10,50, got {volumes!r}") from None
+        con = Console(stderr=True)
+        t0 = time.perf_counter()
+        with con.status(f"simulating a board into {out}"):
+            path = simulate_board(out, preset=preset, grid=_parse_grid(grid), seed=seed, step_mm=step_mm,
+                                  pitch_mm=pitch_mm, volumes_nl=vols, defect_rate=defect_rate, specular=specular, quick=quick)
+        truth = json.loads((Path(path).parent / "truth.json").read_text())
+        res = {"dataset": str(path), "truth": str(Path(path).parent / "truth.json"),
+               "program": str(Path(path).parent / "deposits.csv"), "deposits": len(truth["deposits"]),
+               "images": len(truth["images"]), "elapsed_s": round(time.perf_counter() - t0, 2)}
+        if json_out:
+            typer.echo(json.dumps(res))
+        else:
+            con.print(f"wrote {path} ({res['images']} images, {res['deposits']} deposits) in {res['elapsed_s']} s")
 
     @sim.command("telecentric")
     def telecentric(

@@ -33,14 +33,14 @@ class Thresholds:
     offset_fraction : centroid offset beyond this fraction of the
         diameter: ``offset`` (default 0.5).
     segment_um : height above the local board plane that counts as paste
-        (default 10 um).
+        (default 15 um).
     """
 
     missing_pct: float = 25.0
     insufficient_pct: float = 50.0
     excess_pct: float = 150.0
     offset_fraction: float = 0.5
-    segment_um: float = 10.0
+    segment_um: float = 15.0
 
     def __post_init__(self) -> None:
         for k, v in asdict(self).items():
@@ -209,7 +209,7 @@ def measure_deposits(hmap, program, thresholds: Thresholds | None = None,
             res.confidence = float(np.mean(cc[rad < 0.5 * D[n]]))
             res.flags = ["missing"]
             continue
-        skirt = (cv2.dilate(comp.astype(np.uint8), np.ones((7, 7), np.uint8)) > 0) & own
+        skirt = (cv2.dilate(comp.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0) & own
         hv = np.where(skirt & np.isfinite(h), h, 0.0)
         vol_mm3 = float(hv.sum()) * 1e-3 * cell * cell
         res.volume_nl = vol_mm3 * 1e3
@@ -253,6 +253,8 @@ def _component(h, thr_um, rad, r_in, disc):
     import cv2
 
     m = (np.nan_to_num(h, nan=0.0) > thr_um) & disc
+    # an opening cuts the thin noise bridges of the flat copper around a deposit
+    m = cv2.morphologyEx(m.astype(np.uint8), cv2.MORPH_OPEN, np.ones((3, 3), np.uint8)) > 0
     n, lab = cv2.connectedComponents(m.astype(np.uint8), connectivity=8)
     if n <= 1:
         return np.zeros_like(m)

@@ -454,11 +454,12 @@ def reconstruct(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: flo
     nvm = np.sum(masks, axis=0).astype(np.uint8)
     if not refine:
         conf = np.isfinite(zs).astype(np.float32)
-        zz = zs.copy()
+        zz = np.where(np.isfinite(zs), zs, board_plane_z(zs, bin_mm=0.001))
         zz[nvm < 2] = np.nan
         return HeightMap(grid, zz.astype(np.float32), board_plane_z(zz, bin_mm=0.001), conf, nvm,
                          info={"method": "sgbm", "pairs": len(starts)})
-    zf = _fill(zs, zb)
+    # cells SGBM could not match (no texture) start on the board plane
+    zf = np.where(np.isfinite(zs), zs, zb)
     zf = cv2.GaussianBlur(cv2.medianBlur(zf.astype(np.float32), 5), (0, 0), 1.5)
     z, conf, nv = refine_heights(orthos, masks, cameras, grid, zb, zf,
                                  **({} if sigmas is None else {"sigmas": sigmas}))

@@ -1,0 +1,70 @@
+"""The ``microcal inspect`` command: solder-paste deposits of a board dataset
+measured with a calibrated camera against the print program."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import typer
+
+
+def register(app: typer.Typer) -> None:
+    """Add ``microcal inspect`` to ``app``."""
+
+    @app.command("inspect")
+    def inspect(
+        data: Path = typer.Argument(..., help="Board dataset folder (dataset.json + images with stage_xy_mm)."),
+        camera: Path = typer.Option(..., "--camera", help="Camera model JSON from `microcal calibrate`."),
+        program: Path = typer.Option(None, "--program", help="Print program CSV or JSON (id,x_mm,y_mm,volume_nl,"
+                                                              "diameter_um); default: the dataset's board.program."),
+        out: Path = typer.Option(..., "--out", help="New output folder (existing files are never overwritten)."),
+        origin: str = typer.Option("", "--board-origin", help="X,Y: the board frame's origin in the stage "
+                                                               "frame, mm (default: the dataset's)."),
+        missing_pct: float = typer.Option(25.0, "--missing-pct", help="Below this volume (%): missing."),
+        insufficient_pct: float = typer.Option(50.0, "--insufficient-pct", help="Below this volume (%): insufficient."),
+        excess_pct: float = typer.Option(150.0, "--excess-pct", help="Above this volume (%): excess."),
+        offset_fraction: float = typer.Option(0.5, "--offset-fraction", help="Centroid offset beyond this "
+                                                                             "fraction of the diameter: offset."),
+        cell_um: float = typer.Option(10.0, "--cell-um", help="Height map cell, um."),
+        sgbm_only: bool = typer.Option(False, "--sgbm-only", help="StereoSGBM alone, no refinement (the peer)."),
+        json_out: bool = typer.Option(False, "--json", help="Print one JSON object on stdout."),
+    ):
+        """Measure every deposit's volume, height, area and offset; flag the bad ones.
+
+        Example: microcal inspect board/ --camera camera.json --program board/deposits.csv --out inspection/
+        """
+        from rich.console import Console
+        from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+        from .errors import InputError
+        from .inspect import Thresholds
+        from .io import to_jsonable
+        from .pipeline.inspect import inspect_dataset, write_outputs
+
+        org = None
+        if origin:
+            try:
+                org = [float(v) for v in origin.split(",")]
+                assert len(org) == 2
+            except (ValueError, AssertionError):
+                raise InputError(f"--board-origin: expected X,Y in mm, got {origin!r}") from None
+        th = Thresholds(missing_pct=missing_pct, insufficient_pct=insufficient_pct, excess_pct=excess_pct,
+                        offset_fraction=offset_fraction)
+        con = Console(stderr=True)
+        with Progress(TextColumn("{task.description}"), BarColumn(), TimeElapsedColumn(),
+                      console=con, transient=True) as bar:
+            task = bar.add_task("inspect", total=1.0)
+            run = inspect_dataset(data, camera, program, thresholds=th, cell_mm=cell_um * 1e-3,
+                                  refine=not sgbm_only, board_origin_mm=org,
+                                  progress=lambda step, f: bar.update(task, description=step,
+                                                                      completed=f))
+        files = write_outputs(out, run, {"camera": str(camera),
+                                         "thresholds": th.__dict__})
+        res = {"out": str(out), "files": files, **run["summary"], "timing_s": run["timing_s"]}
+        if json_out:
+            typer.echo(json.dumps(to_jsonable(res)))
+        else:
+            s = run["summary"]
+            con.print(f"{s['deposits']} deposits, {s['flagged']} flagged "
+                      f"({', '.join(f'{k} {v}' for k, v in s['flags'].items() if v)}); wrote {out}/")

@@ -1,0 +1,196 @@
+"""The inspection job: a board dataset + a calibrated camera + the print
+program -> fused height map -> per-deposit measurement and flags, and the
+files of ``microcal inspect`` (deposits.csv/.json, height map TIFF and PNG,
+PLY point cloud, HTML page)."""
+
+from __future__ import annotations
+
+import csv
+import io
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from microcal.errors import DegenerateGeometryError, InputError
+
+__all__ = ["board_cameras", "inspect_dataset", "write_outputs", "OUTPUT_FILES"]
+
+#: The files ``write_outputs`` writes into the output folder.
+OUTPUT_FILES = ("deposits.csv", "deposits.json", "height_um.tiff", "height.png", "points.ply",
+                "report.html")
+
+
+def board_cameras(camera, records, where: str) -> list:
+    """One PinholeCamera per board image: the calibrated intrinsics and
+    orientation (pose 0), the centre at ``(stage_x, stage_y, C_z)``."""
+    cam0 = camera.camera(0) if hasattr(camera, "camera") else camera
+    out = []
+    for r in records:
+        if r.stage_xy_mm is None:
+            raise InputError(f"{where}: image {r.name!r} has no stage_xy_mm; the inspection needs "
+                             "the stage position of every board image")
+        out.append(cam0.with_pose(cam0.R, [r.stage_xy_mm[0], r.stage_xy_mm[1], float(cam0.C[2])]))
+    return out
+
+
+def _board_records(ds):
+    recs = [r for r in ds.images if r.role == "other"]
+    if len(recs) < 2:
+        raise InputError(f"{ds.root / 'dataset.json'}: expected two or more board images "
+                         f"(role 'other', with stage_xy_mm), found {len(recs)}")
+    return recs
+
+
+def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm: float = 0.01,
+                    refine: bool = True, board_origin_mm=None, progress=None) -> dict:
+    """Inspect the board of a dataset.
+
+    Parameters
+    ----------
+    data_dir : path
+        Folder with ``dataset.json`` and the board images (role ``other``,
+        ``stage_xy_mm`` each); its ``"board"`` object may name the program
+        file and the board origin (docs/inspection.md).
+    camera : path, dict or CalibrationResult
+        The calibrated camera (``microcal calibrate`` output).
+    program : path or PrintProgram, optional
+        Default: the dataset's ``board.program``.
+    thresholds : microcal.inspect.Thresholds, optional
+    refine : bool
+        False: StereoSGBM alone (the comparison peer).
+    progress : callable, optional
+        ``progress(step, fraction)``.
+
+    Returns
+    -------
+    dict
+        ``{"results": [DepositResult], "hmap": HeightMap, "program", "summary", "timing_s"}``
+    """
+    import time
+
+    from microcal.inspect import measure_deposits, summary
+    from microcal.io import load_dataset, read_image
+    from microcal.measure.stereo import reconstruct
+    from microcal.pipeline.perspective import load_camera
+    from microcal.targets.board import PrintProgram, read_program
+
+    tick = progress or (lambda step, frac: None)
+    t0 = time.perf_counter()
+    ds = load_dataset(data_dir)
+    where = str(ds.root / "dataset.json")
+    board = ds.manifest.get("board") or {}
+    if not isinstance(board, dict):
+        raise InputError(f"{where}: key 'board' must be an object")
+    org = board_origin_mm if board_origin_mm is not None else board.get("origin_stage_xy_mm", (0.0, 0.0))
+    if program is None:
+        if "program" not in board:
+            raise InputError(f"{where}: no --program given and the manifest names none (board.program)")
+        program = ds.root / str(board["program"])
+    prog = program if isinstance(program, PrintProgram) else read_program(program, board_origin_mm=org)
+    cal = camera if hasattr(camera, "camera") else load_camera(camera)
+    recs = _board_records(ds)
+    cams = board_cameras(cal, recs, where)
+    cam_name = camera if isinstance(camera, (str, Path)) else "the camera"
+    imgs = []
+    for r, cam in zip(recs, cams):
+        im = read_image(r.path)
+        h, w = im.shape[:2]
+        if (w, h) != tuple(cam.image_size):
+            raise InputError(f"{r.path}: {w} x {h} px, but {cam_name} is calibrated for "
+                             f"{cam.image_size[0]} x {cam.image_size[1]} px")
+        imgs.append(im)
+    tick("load", 1.0)
+    # the area to reconstruct: around the program's deposits
+    c = prog.stage_xy_mm
+    m = 0.5 * prog.diameter_um.max() * 1e-3 + 0.6
+    bbox = (float(c[:, 0].min() - m), float(c[:, 1].min() - m), float(c[:, 0].max() + m),
+            float(c[:, 1].max() + m))
+    inside = np.zeros(len(prog), bool)
+    for cam in cams:
+        uv = cam.project(np.concatenate([c, np.zeros((len(c), 1))], 1), on_fail="nan")
+        w, h = cam.image_size
+        inside |= np.all(np.isfinite(uv), 1) & (uv[:, 0] >= 0) & (uv[:, 1] >= 0) & \
+            (uv[:, 0] <= w - 1) & (uv[:, 1] <= h - 1)
+    if not inside.any():
+        raise InputError(f"{getattr(program, 'name', program)}: no deposit of the program lies inside any "
+                         f"image of {ds.root} (board origin {list(map(float, prog.board_origin_mm))} mm; "
+                         "check the origin and the program's units, mm)")
+    try:
+        hmap = reconstruct(imgs, cams, cell_mm=cell_mm, bbox_mm=bbox, refine=refine,
+                           z_guess_mm=None,
+                           progress=lambda name: tick(name, 1.0))
+    except DegenerateGeometryError as exc:
+        raise InputError(f"{where}: {exc} (stage positions "
+                         f"{[list(r.stage_xy_mm) for r in recs]})") from None
+    except InputError as exc:
+        if "outside every image" in str(exc):
+            raise InputError(f"{getattr(program, 'name', program)}: the program's deposits lie outside "
+                             f"every image of {ds.root}") from None
+        raise
+    t1 = time.perf_counter()
+    n = len(prog)
+    res = measure_deposits(hmap, prog, thresholds, progress=lambda k: tick("measure", k / n))
+    t2 = time.perf_counter()
+    return {"results": res, "hmap": hmap, "program": prog, "summary": summary(res),
+            "timing_s": {"reconstruct": t1 - t0, "measure": t2 - t1, "total": t2 - t0},
+            "dataset": str(ds.root), "n_images": len(imgs)}
+
+
+def _ply(hmap, step: int = 2) -> bytes:
+    X, Y = hmap.grid.xy()
+    z = hmap.z_mm
+    s = (slice(None, None, step), slice(None, None, step))
+    P = np.stack([X[s].ravel(), Y[s].ravel(), z[s].ravel()], 1)
+    P = P[np.all(np.isfinite(P), 1)].astype("<f4")
+    head = ("ply\nformat binary_little_endian 1.0\ncomment microcal inspect: world (stage) frame, mm\n"
+            f"element vertex {len(P)}\nproperty float x\nproperty float y\nproperty float z\nend_header\n")
+    return head.encode("ascii") + P.tobytes()
+
+
+def write_outputs(out_dir, run: dict, meta: dict | None = None) -> dict:
+    """Write :data:`OUTPUT_FILES` into ``out_dir`` atomically; an existing
+    file is never overwritten (InputError)."""
+    import tifffile
+
+    from microcal.io import atomic_write, write_json
+    from microcal.report.inspection import height_png, inspection_html
+
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"{out}: exists and is not a folder")
+    for f in OUTPUT_FILES:
+        if (out / f).exists():
+            raise InputError(f"{out / f}: exists already; choose another --out folder (nothing was overwritten)")
+    out.mkdir(parents=True, exist_ok=True)
+    res = run["results"]
+    hmap = run["hmap"]
+    rows = [r.to_dict() for r in res]
+    keys = [k for k in rows[0] if k != "flags"] + ["flags"]
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(keys)
+    for r in rows:
+        w.writerow([";".join(r["flags"]) if k == "flags" else r[k] for k in keys])
+    with atomic_write(out / "deposits.csv", overwrite=False) as fh:
+        fh.write(buf.getvalue())
+    doc = {"model": "inspection", "version": 1, "summary": run["summary"],
+           "grid": hmap.grid.to_dict(), "z_board_mm": hmap.z_board_mm,
+           "method": hmap.info.get("method"), "timing_s": run["timing_s"], **(meta or {}),
+           "deposits": rows}
+    write_json(out / "deposits.json", doc, overwrite=False)
+    h = hmap.height_um
+    tb = io.BytesIO()
+    tifffile.imwrite(tb, h.astype(np.float32), metadata={"unit": "um", **hmap.grid.to_dict()})
+    with atomic_write(out / "height_um.tiff", "wb", overwrite=False) as fh:
+        fh.write(tb.getvalue())
+    with atomic_write(out / "height.png", "wb", overwrite=False) as fh:
+        fh.write(height_png(h))
+    with atomic_write(out / "points.ply", "wb", overwrite=False) as fh:
+        fh.write(_ply(hmap))
+    page = inspection_html(h, hmap.grid, res, run["program"],
+                           {"dataset": run.get("dataset"), "images": run.get("n_images"),
+                            **run["summary"]["flags"]})
+    with atomic_write(out / "report.html", overwrite=False) as fh:
+        fh.write(page)
+    return {f: str(out / f) for f in OUTPUT_FILES}
