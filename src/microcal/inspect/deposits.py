@@ -94,14 +94,14 @@ def _plane_fit(x, y, z):
 
 
 def _apex(h: np.ndarray, comp: np.ndarray, cell_mm: float) -> float:
-    """Maximum height: a quadratic fitted to the smoothed map within 4
+    """Maximum height: a quadratic fitted to the smoothed map within 6
     cells of its highest point inside the component."""
     import cv2
 
     hs = cv2.GaussianBlur(np.where(np.isfinite(h), h, 0).astype(np.float32), (0, 0), 1.0)
     hs = np.where(comp, hs, -np.inf)
     i, j = np.unravel_index(int(np.argmax(hs)), hs.shape)
-    r = 4
+    r = 6
     i0, i1, j0, j1 = max(0, i - r), min(h.shape[0], i + r + 1), max(0, j - r), min(h.shape[1], j + r + 1)
     ii, jj = np.mgrid[i0:i1, j0:j1]
     z = h[i0:i1, j0:j1]
@@ -209,7 +209,7 @@ def measure_deposits(hmap, program, thresholds: Thresholds | None = None,
             res.confidence = float(np.mean(cc[rad < 0.5 * D[n]]))
             res.flags = ["missing"]
             continue
-        skirt = (cv2.dilate(comp.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0) & own
+        skirt = (cv2.dilate(comp.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0) & own
         hv = np.where(skirt & np.isfinite(h), h, 0.0)
         vol_mm3 = float(hv.sum()) * 1e-3 * cell * cell
         res.volume_nl = vol_mm3 * 1e3

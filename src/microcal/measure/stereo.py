@@ -263,6 +263,12 @@ def _local_sd(img: np.ndarray, s: float = 2.0) -> np.ndarray:
     return np.sqrt(np.maximum(cv2.GaussianBlur(img * img, (0, 0), s) - mu * mu, 0.0))
 
 
+def texture_map(orthos, masks, sigma: float = 1.0) -> np.ndarray:
+    """Mean over the views of the local grey-level standard deviation (DN)
+    in a Gaussian window of ``sigma`` cells: where matching has texture."""
+    return np.mean([_local_sd(o, sigma) * m for o, m in zip(orthos, masks)], axis=0)
+
+
 def _fill(z: np.ndarray, fallback: float) -> np.ndarray:
     """NaN cells from a median of their neighbourhood, else ``fallback``."""
     import cv2
@@ -286,7 +292,7 @@ def _fill(z: np.ndarray, fallback: float) -> np.ndarray:
 def refine_heights(orthos: Sequence[np.ndarray], masks: Sequence[np.ndarray], cameras: Sequence,
                    grid: BoardGrid, z_ref: float, z_start: np.ndarray, *,
                    sigmas=(2.5, 2.0, 1.5), prior_weight: float = 0.002,
-                   max_step_mm: float = 0.02, min_texture_dn: float = 4.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                   max_step_mm: float = 0.02, min_texture_dn: float = 6.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Multi-view Gauss-Newton refinement of the surface Z (module docstring).
 
     Returns
@@ -307,8 +313,7 @@ def refine_heights(orthos: Sequence[np.ndarray], masks: Sequence[np.ndarray], ca
     nv = np.zeros(grid.shape, np.uint8)
     eps = 1.0
     # cells without texture (bare mask, the middle of a copper pad) keep the start
-    tex = np.mean([_local_sd(o) * m for o, m in zip(orthos, masks)], axis=0)
-    free = tex > min_texture_dn
+    free = texture_map(orthos, masks) > min_texture_dn
     for it, s in enumerate(sigmas):
         G = lambda a: cv2.GaussianBlur(a, (0, 0), s)  # noqa: E731
         k = (z - z_ref) / (cz - z)
@@ -388,7 +393,7 @@ def _axis_pairs(cameras, masks) -> list:
 
 def reconstruct(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: float = 0.01,
                 bbox_mm=None, z_guess_mm: float | None = None, refine: bool = True,
-                sigmas=None, progress=None) -> HeightMap:
+                sigmas=None, min_texture_dn: float = 6.0, progress=None) -> HeightMap:
     """Images of one board from several stage positions -> fused height map.
 
     Parameters
@@ -452,6 +457,9 @@ def reconstruct(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: flo
         zs = np.nanmedian(np.stack(starts), axis=0) if len(starts) > 1 else starts[0]
     tick("sgbm")
     nvm = np.sum(masks, axis=0).astype(np.uint8)
+    # cells without texture (bare mask, the middle of a copper pad) lie on the board plane
+    tex = texture_map(orthos, masks) > min_texture_dn
+    zs = np.where(tex, zs, np.nan)
     if not refine:
         conf = np.isfinite(zs).astype(np.float32)
         zz = np.where(np.isfinite(zs), zs, board_plane_z(zs, bin_mm=0.001))
@@ -461,7 +469,7 @@ def reconstruct(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: flo
     # cells SGBM could not match (no texture) start on the board plane
     zf = np.where(np.isfinite(zs), zs, zb)
     zf = cv2.GaussianBlur(cv2.medianBlur(zf.astype(np.float32), 5), (0, 0), 1.5)
-    z, conf, nv = refine_heights(orthos, masks, cameras, grid, zb, zf,
+    z, conf, nv = refine_heights(orthos, masks, cameras, grid, zb, zf, min_texture_dn=min_texture_dn,
                                  **({} if sigmas is None else {"sigmas": sigmas}))
     zb = board_plane_z(z[conf > 0.5] if np.sum(conf > 0.5) > 1000 else z, bin_mm=0.001)
     tick("refine")

@@ -330,6 +330,12 @@ def make_board(region_mm, *, seed=0, pitch_mm: float = BOARD["pitch_mm"],
     fi = cv2.GaussianBlur(rng.standard_normal((mh, mw)).astype(np.float32), (0, 0), 1.2)
     fi *= 0.02 / max(float(fi.std()), 1e-6)
     tex = (BOARD["mask_dn"] * (1 + lo + fi)).astype(np.float32)
+    # copper pads drawn into the raster, anti-aliased (1/16 px positions)
+    cov = np.zeros((mh, mw), np.float32)
+    for x, y, r in pads:
+        cv2.circle(cov, (int(round((x - x0 + 15.0) / mres * 16)), int(round((y - y0 + 15.0) / mres * 16))),
+                   int(round(r / mres * 16)), 1.0, -1, cv2.LINE_AA, 4)
+    tex += cov * (BOARD["copper_dn"] * (1 + 0.5 * fi) - tex)
     return BoardScene(program=prog, truth=truth, satellites=sats, bridges=bridges, caps=caps_a,
                       ridges=ridges_a, pads=pads, patches=patches,
                       region_mm=(x0, y0, x1, y1), mask_tex=tex, mask_res=mres,
@@ -379,19 +385,7 @@ def _board_albedo(scene: BoardScene, X: np.ndarray, Y: np.ndarray, mm_per_px: fl
     ox, oy = scene.params["mask_origin_mm"]
     tex = _sample(scene.mask_tex, (X - ox) / scene.mask_res, (Y - oy) / scene.mask_res,
                   border=BOARD["mask_dn"])
-    out = tex.astype(np.float32)
-    if len(scene.pads):
-        from scipy.spatial import cKDTree
-
-        tree = cKDTree(scene.pads[:, :2])
-        d, k = tree.query(np.stack([X.ravel(), Y.ravel()], 1), k=1,
-                          distance_upper_bound=float(scene.pads[:, 2].max()) + mm_per_px)
-        ok = np.isfinite(d)
-        cover = np.zeros(X.size, np.float32)
-        cover[ok] = np.clip(0.5 - (d[ok] - scene.pads[k[ok], 2]) / mm_per_px, 0, 1)
-        cover = cover.reshape(X.shape)
-        out += cover * (BOARD["copper_dn"] - out)
-    return out
+    return tex.astype(np.float32)
 
 
 def _pixel_rays(camera):
@@ -459,16 +453,18 @@ def render_board(scene: BoardScene, camera, *, optics=None, rays=None, seed=0,
     sig_s = math.radians(BOARD["specular_sigma_deg"])
     for p in scene.patches:
         bx0, by0, bx1, by1 = p.bbox
-        # pixels whose ray crosses the patch box anywhere between Z = 0 and its top
-        lam1 = (p.hmax - C[2]) / d[..., 2]
-        xa = np.minimum(X0, C[0] + lam1 * d[..., 0])
-        xb = np.maximum(X0, C[0] + lam1 * d[..., 0])
-        ya = np.minimum(Y0, C[1] + lam1 * d[..., 1])
-        yb = np.maximum(Y0, C[1] + lam1 * d[..., 1])
-        sel = (xb >= bx0) & (xa <= bx1) & (yb >= by0) & (ya <= by1)
-        if not sel.any():
+        corners = np.array([[x, y, z] for x in (bx0, bx1) for y in (by0, by1) for z in (0.0, p.hmax)])
+        uv = camera.project(corners, on_fail="nan")
+        if not np.all(np.isfinite(uv)):
             continue
-        rr, cc = np.nonzero(sel)
+        c0 = max(0, int(np.floor(uv[:, 0].min())) - 3)
+        c1 = min(w, int(np.ceil(uv[:, 0].max())) + 4)
+        r0 = max(0, int(np.floor(uv[:, 1].min())) - 3)
+        r1 = min(h, int(np.ceil(uv[:, 1].max())) + 4)
+        if c1 <= c0 or r1 <= r0:
+            continue
+        rr, cc = np.mgrid[r0:r1, c0:c1]
+        rr, cc = rr.ravel(), cc.ravel()
         dd = d[rr, cc]
         z, x, y = _cast_patch(p, C, dd)
         on = z > 1e-5
