@@ -34,6 +34,11 @@ class Thresholds:
         diameter: ``offset`` (default 0.5).
     segment_um : height above the local board plane that counts as paste
         (default 15 um).
+    paste_texture_dn : local grey-level standard deviation (DN) above which
+        a cell looks like paste (grains) rather than flat copper or mask;
+        the segmentation keeps only such cells, which undoes the fattening
+        of window matching over the flat surroundings (default 10 DN; 0
+        switches it off).
     """
 
     missing_pct: float = 25.0
@@ -41,6 +46,7 @@ class Thresholds:
     excess_pct: float = 150.0
     offset_fraction: float = 0.5
     segment_um: float = 15.0
+    paste_texture_dn: float = 0.0
 
     def __post_init__(self) -> None:
         for k, v in asdict(self).items():
@@ -172,6 +178,11 @@ def measure_deposits(hmap, program, thresholds: Thresholds | None = None,
             res.flags = ["not-seen"]
             continue
         zz = z[i0:i1, j0:j1]
+        if hmap.texture_dn is not None and th.paste_texture_dn > 0:
+            pt = cv2.dilate((hmap.texture_dn[i0:i1, j0:j1] > th.paste_texture_dn).astype(np.uint8),
+                            np.ones((3, 3), np.uint8)) > 0
+        else:
+            pt = np.ones(zz.shape, bool)
         cc = conf[i0:i1, j0:j1]
         nv = hmap.n_views[i0:i1, j0:j1]
         ii, jj = np.mgrid[i0:i1, j0:j1]
@@ -197,7 +208,7 @@ def measure_deposits(hmap, program, thresholds: Thresholds | None = None,
         else:
             plane = np.full_like(zz, hmap.z_board_mm)
         h = (zz - plane) * 1000.0
-        comp_all = _component(h, th.segment_um, rad, 0.5 * D[n] + 0.1, disc)
+        comp_all = _component(h, th.segment_um, rad, 0.5 * D[n] + 0.1, disc & pt)
         comp = comp_all & own
         bridged = bool(np.any(comp_all & ~own & disc))
         if not comp.any():

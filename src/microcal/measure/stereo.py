@@ -91,6 +91,9 @@ class HeightMap:
     confidence : (rows, cols) float32
         0 (no texture, views disagree) .. 1.
     n_views : (rows, cols) uint8
+    texture_dn : (rows, cols) float32 or None
+        Local grey-level standard deviation of the mean ortho image (DN,
+        Gaussian window of 1.5 cells): the grain texture of the paste.
     """
 
     grid: BoardGrid
@@ -99,6 +102,7 @@ class HeightMap:
     confidence: np.ndarray
     n_views: np.ndarray
     info: dict = field(default_factory=dict)
+    texture_dn: np.ndarray | None = None
 
     @property
     def height_um(self) -> np.ndarray:
@@ -203,7 +207,7 @@ def board_plane_z(z_mm: np.ndarray, bin_mm: float = 0.002) -> float:
     return float(near.mean()) if near.size else float(c)
 
 
-def _sgbm(left: np.ndarray, right: np.ndarray, max_disp: int, min_disp: int, block: int = 5):
+def _sgbm(left: np.ndarray, right: np.ndarray, max_disp: int, min_disp: int, block: int = 3):
     import cv2
 
     nd = int(math.ceil((max_disp - min_disp + 1) / 16.0)) * 16
@@ -269,6 +273,12 @@ def texture_map(orthos, masks, sigma: float = 1.0) -> np.ndarray:
     return np.mean([_local_sd(o, sigma) * m for o, m in zip(orthos, masks)], axis=0)
 
 
+def _mean_texture(orthos, masks) -> np.ndarray:
+    m = np.maximum(np.sum(masks, axis=0), 1)
+    mean = (np.sum([o * k for o, k in zip(orthos, masks)], axis=0) / m).astype(np.float32)
+    return _local_sd(mean, 1.5).astype(np.float32)
+
+
 def _fill(z: np.ndarray, fallback: float) -> np.ndarray:
     """NaN cells from a median of their neighbourhood, else ``fallback``."""
     import cv2
@@ -289,6 +299,32 @@ def _fill(z: np.ndarray, fallback: float) -> np.ndarray:
     return out
 
 
+def _residual(orthos, masks, cameras, grid, z_ref, z, s) -> np.ndarray:
+    """Windowed disagreement of the views' locally normalised samples at
+    the surface ``z`` (Gaussian window ``s`` cells)."""
+    import cv2
+
+    X, Y = grid.xy()
+    X = X.astype(np.float32)
+    Y = Y.astype(np.float32)
+    cz = float(np.mean([c.C[2] for c in cameras]))
+    k = ((z - z_ref) / (cz - z)).astype(np.float32)
+    G = lambda a: cv2.GaussianBlur(a, (0, 0), s)  # noqa: E731
+    Ns, Ms = [], []
+    for o, m, cam in zip(orthos, masks, cameras):
+        u = (X + (X - np.float32(cam.C[0])) * k - grid.origin_mm[0]) / grid.cell_mm
+        v = (Y + (Y - np.float32(cam.C[1])) * k - grid.origin_mm[1]) / grid.cell_mm
+        W = cv2.remap(o, u, v, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
+        mu = G(W)
+        sd = np.sqrt(np.maximum(G(W * W) - mu * mu, 0.0)) + 1.0
+        Ns.append((W - mu) / sd)
+        Ms.append(cv2.remap(m.astype(np.float32), u, v, cv2.INTER_NEAREST,
+                            borderMode=cv2.BORDER_CONSTANT, borderValue=0.0))
+    Msum = np.maximum(np.sum(Ms, axis=0), 1.0)
+    Nbar = np.sum([n * m for n, m in zip(Ns, Ms)], axis=0) / Msum
+    return G(np.sum([(n - Nbar) ** 2 * m for n, m in zip(Ns, Ms)], axis=0) / Msum)
+
+
 def refine_heights(orthos: Sequence[np.ndarray], masks: Sequence[np.ndarray], cameras: Sequence,
                    grid: BoardGrid, z_ref: float, z_start: np.ndarray, *,
                    sigmas=(2.5, 2.0, 1.5), prior_weight: float = 0.002,
@@ -300,6 +336,9 @@ def refine_heights(orthos: Sequence[np.ndarray], masks: Sequence[np.ndarray], ca
     z : (rows, cols) float64, mm
     confidence : (rows, cols) float32
     n_views : (rows, cols) uint8
+    texture_dn : (rows, cols) float32 or None
+        Local grey-level standard deviation of the mean ortho image (DN,
+        Gaussian window of 1.5 cells): the grain texture of the paste.
     """
     import cv2
 
@@ -365,6 +404,12 @@ def refine_heights(orthos: Sequence[np.ndarray], masks: Sequence[np.ndarray], ca
         dz = np.clip(dz, -max_step_mm, max_step_mm)
         dz[(Msum < 2) | ~free] = 0.0
         z = z + dz
+    # the board-plane test: a cell whose views agree better on the board plane
+    # than on the refined surface lies on the board (the windows fatten a
+    # deposit over the flat copper around it; this takes that skirt back)
+    on_board = _residual(orthos, masks, cameras, grid, z_ref, np.full_like(z, z_ref), 1.0) < \
+        _residual(orthos, masks, cameras, grid, z_ref, z, 1.0)
+    z = np.where(on_board & (z > z_ref), np.float32(z_ref), z)
     info = den / (den + lam)
     agree = np.exp(-G(res) / np.maximum(Msum, 1.0))
     conf = (info * agree).astype(np.float32)
@@ -465,7 +510,8 @@ def reconstruct(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: flo
         zz = np.where(np.isfinite(zs), zs, board_plane_z(zs, bin_mm=0.001))
         zz[nvm < 2] = np.nan
         return HeightMap(grid, zz.astype(np.float32), board_plane_z(zz, bin_mm=0.001), conf, nvm,
-                         info={"method": "sgbm", "pairs": len(starts)})
+                         info={"method": "sgbm", "pairs": len(starts)},
+                         texture_dn=_mean_texture(orthos, masks))
     # cells SGBM could not match (no texture) start on the board plane
     zf = np.where(np.isfinite(zs), zs, zb)
     zf = cv2.GaussianBlur(cv2.medianBlur(zf.astype(np.float32), 5), (0, 0), 1.5)
@@ -474,4 +520,5 @@ def reconstruct(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: flo
     zb = board_plane_z(z[conf > 0.5] if np.sum(conf > 0.5) > 1000 else z, bin_mm=0.001)
     tick("refine")
     return HeightMap(grid, z.astype(np.float32), zb, conf, nv,
-                     info={"method": "sgbm+multiview-ncc", "pairs": len(starts)})
+                     info={"method": "sgbm+multiview-ncc", "pairs": len(starts)},
+                     texture_dn=_mean_texture(orthos, masks))

@@ -1,0 +1,237 @@
+"""Solder-paste inspection bench on the simulated 10mm-5.9 bench: deposit
+volume, height and centroid errors against the simulator's truth over
+>= 1000 deposits, with the camera from our own MCCo calibration (not the
+true camera); the StereoSGBM-only peer on the same images with the ratio;
+defect flags; speed against StereoSGBM on one 2048 x 2048 pair; cost per
+image as the board grows; the same inspection with the Zhang and SC cameras.
+
+Run:  PYTHONPATH=src python bench/bench_inspect.py [--boards 6] [--sections accuracy,speed,scaling,cameras]
+
+Simulated data and the calibrated cameras are cached in
+$MICROCAL_BENCH_DIR/inspect (default /tmp/microcal_bench/inspect).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "src"))
+
+from microcal.io import read_json, write_json  # noqa: E402
+
+WORK = Path(os.environ.get("MICROCAL_BENCH_DIR", "/tmp/microcal_bench")) / "inspect"
+PRESET = "10mm-5.9"
+GOOD = ("none",)
+
+
+def cameras(methods=("mcco", "zhang", "sc")) -> dict:
+    """Calibrate the bench camera with each method on a simulated 3 x 3
+    stepped-field dataset (detection + correspondence stages, no truth)."""
+    from microcal.pipeline.correspond import correspond_dataset
+    from microcal.pipeline.perspective import calibrate_dataset
+    from microcal.simulate.scenes import simulate_perspective
+
+    d = WORK / "calibration"
+    if not (d / "dataset.json").is_file():
+        simulate_perspective(d, preset=PRESET, seed=0)
+    out = {}
+    corr = None
+    for m in methods:
+        f = WORK / "cameras" / f"{m}.json"
+        if not f.is_file():
+            if corr is None:
+                corr = correspond_dataset(d)
+            t0 = time.perf_counter()
+            cam = calibrate_dataset(d, m, "k1-k2", correspondences=corr)
+            write_json(f, cam)
+            print(f"calibrated {m} in {time.perf_counter() - t0:.0f} s", flush=True)
+        out[m] = read_json(f)
+    return out
+
+
+def board(k: int, grid=(2, 1), image_size=None, tag="") -> Path:
+    from microcal.simulate.board import simulate_board
+
+    d = WORK / f"board_{k}{tag}"
+    if not (d / "dataset.json").is_file():
+        simulate_board(d, preset=PRESET, grid=grid, seed=100 + k, image_size=image_size)
+    return d
+
+
+def errors(run: dict, truth: dict) -> dict:
+    """Per-deposit errors of one inspection against truth.json."""
+    tr = {t["id"]: t for t in truth["deposits"]}
+    rows = []
+    for r in run["results"]:
+        t = tr[r.id]
+        rows.append({"id": r.id, "defect": t["defect"], "class_nl": r.volume_nominal_nl,
+                     "flags": list(r.flags),
+                     "vol_err_pct": 100 * (r.volume_nl / t["volume_nl"] - 1) if t["volume_nl"] > 0 else np.nan,
+                     "h_err_um": r.height_max_um - t["height_um"],
+                     "c_err_um": 1000 * float(np.hypot(r.centroid_x_mm - t["centroid_mm"][0],
+                                                       r.centroid_y_mm - t["centroid_mm"][1]))})
+    return rows
+
+
+def _rms(a):
+    a = np.asarray(a, float)
+    a = a[np.isfinite(a)]
+    return float(np.sqrt(np.mean(a * a))) if a.size else float("nan")
+
+
+def summarise(rows: list) -> dict:
+    good = [r for r in rows if r["defect"] in GOOD and "not-seen" not in r["flags"]]
+    out = {"n_good": len(good)}
+    for c in (5.0, 50.0):
+        v = [r["vol_err_pct"] for r in good if r["class_nl"] == c]
+        out[f"vol_rms_pct_{int(c)}nl"] = _rms(v)
+        out[f"n_{int(c)}nl"] = len(v)
+    out["vol_rms_pct_all"] = _rms([r["vol_err_pct"] for r in good])
+    out["h_rms_um"] = _rms([r["h_err_um"] for r in good])
+    out["h_mean_um"] = float(np.nanmean([r["h_err_um"] for r in good]))
+    out["c_rms_um"] = _rms([r["c_err_um"] for r in good])
+    want = {"missing": "missing", "volume-50": "insufficient", "volume-150": "excess"}
+    det = {}
+    for dk, fl in want.items():
+        rs = [r for r in rows if r["defect"] == dk]
+        det[dk] = [sum(fl in r["flags"] or (dk == "volume-50" and "missing" in r["flags"]) for r in rs), len(rs)]
+    out["detected"] = det
+    out["false_flags_good"] = sum(1 for r in good if r["flags"])
+    return out
+
+
+def accuracy(n_boards: int, cams: dict, methods=("mcco",)) -> dict:
+    from microcal.pipeline.inspect import inspect_dataset
+
+    res = {}
+    for m in methods:
+        for refine in ((True, False) if m == "mcco" else (True,)):
+            key = f"{m}{'' if refine else '-sgbm-only'}"
+            rows = []
+            t0 = time.perf_counter()
+            for k in range(n_boards):
+                d = board(k)
+                run = inspect_dataset(d, cams[m], refine=refine)
+                rows += errors(run, read_json(d / "truth.json"))
+            s = summarise(rows)
+            s["wall_s"] = time.perf_counter() - t0
+            res[key] = s
+            print(key, json.dumps(s), flush=True)
+    return res
+
+
+def print_accuracy(res: dict) -> None:
+    ours, peer = res.get("mcco"), res.get("mcco-sgbm-only")
+    print("\n== Accuracy over the good deposits (camera: our MCCo calibration) ==")
+    print(f"{'figure':32s} {'ours':>10s} {'SGBM only':>10s} {'peer/ours':>10s}  target")
+    for k, tgt in (("vol_rms_pct_5nl", "<= 2 %"), ("vol_rms_pct_50nl", "<= 1 %"), ("vol_rms_pct_all", ""),
+                   ("h_rms_um", "<= 3 um"), ("c_rms_um", "<= 5 um")):
+        a, b = ours[k], peer[k] if peer else float("nan")
+        print(f"{k:32s} {a:10.2f} {b:10.2f} {b / a:10.2f}  {tgt}")
+    print(f"good deposits: {ours['n_good']} (5 nl: {ours['n_5nl']}, 50 nl: {ours['n_50nl']})")
+    print(f"defects flagged (ours): {ours['detected']}, false flags on good deposits: {ours['false_flags_good']}")
+    if peer:
+        print(f"defects flagged (SGBM only): {peer['detected']}, false flags: {peer['false_flags_good']}")
+    for m in ("zhang", "sc"):
+        if m in res:
+            r = res[m]
+            print(f"camera {m:6s}: vol rms 5 nl {r['vol_rms_pct_5nl']:.2f} %, 50 nl {r['vol_rms_pct_50nl']:.2f} %, "
+                  f"h rms {r['h_rms_um']:.2f} um, centroid rms {r['c_rms_um']:.2f} um, "
+                  f"false flags {r['false_flags_good']}, flagged {r['detected']}")
+
+
+def speed(cams: dict) -> dict:
+    """The whole inspection of one 2048 x 2048 pair against StereoSGBM on
+    the same (rectified) pair, same run."""
+    import cv2
+
+    from microcal.measure import stereo
+    from microcal.pipeline.inspect import board_cameras, inspect_dataset
+    from microcal.io import load_dataset, read_image
+    from microcal.pipeline.perspective import load_camera
+
+    d = board(0)
+    ts, tp = [], []
+    for _ in range(2):
+        t0 = time.perf_counter()
+        inspect_dataset(d, cams["mcco"])
+        ts.append(time.perf_counter() - t0)
+    ds = load_dataset(d)
+    recs = [r for r in ds.images if r.role == "other"]
+    cs = board_cameras(load_camera(cams["mcco"]), recs, "bench")
+    ims = [read_image(r.path) for r in recs]
+    g = stereo.grid_for(cs, 0.45, 0.01)
+    o, m = stereo._orthos(ims, cs, g, 0.45)
+    L = np.clip(o[1], 0, 255).astype(np.uint8)
+    R = np.clip(o[0], 0, 255).astype(np.uint8)
+    sg = cv2.StereoSGBM_create(minDisparity=-2, numDisparities=16, blockSize=5, P1=200, P2=800,
+                               mode=cv2.STEREO_SGBM_MODE_SGBM)
+    for _ in range(2):
+        t0 = time.perf_counter()
+        sg.compute(L, R)
+        tp.append(time.perf_counter() - t0)
+    out = {"ours_s": min(ts), "sgbm_s": min(tp), "grid": list(g.shape), "ratio": min(ts) / min(tp)}
+    print(f"\n== Speed: one 2048 x 2048 pair ==\nwhole inspection {out['ours_s']:.2f} s, StereoSGBM alone on the "
+          f"rectified pair ({g.shape[1]} x {g.shape[0]} cells, 16 disparities) {out['sgbm_s']:.2f} s, "
+          f"ratio {out['ratio']:.1f} (target <= 3)", flush=True)
+    return out
+
+
+def scaling(cams: dict) -> dict:
+    """Cost per image as the board grows: 2, 4 and 16 images (768 x 768
+    crops of the sensor to keep the 16-image grid in memory).  One image
+    cannot be inspected (stereo needs two)."""
+    from microcal.pipeline.inspect import inspect_dataset
+    from microcal.pipeline.perspective import load_camera
+
+    cal = load_camera(cams["mcco"])
+    cd = cal.to_dict()
+    # the calibrated camera cropped like the images: principal point moves with the crop
+    w, h = cd["image_size"]
+    K = np.array(cd["K"])
+    K[0, 2] -= (w - 768) / 2
+    K[1, 2] -= (h - 768) / 2
+    cd = dict(cd, K=K.tolist(), image_size=[768, 768])
+    out = {}
+    print("\n== Cost per image as the board grows (768 x 768 crops) ==")
+    for grid in ((2, 1), (2, 2), (4, 4)):
+        d = board(0, grid=grid, image_size=(768, 768), tag=f"_crop{grid[0]}x{grid[1]}")
+        t0 = time.perf_counter()
+        run = inspect_dataset(d, cd)
+        dt = time.perf_counter() - t0
+        n = grid[0] * grid[1]
+        out[n] = {"total_s": dt, "per_image_s": dt / n, "deposits": len(run["results"])}
+        print(f"{n:3d} images: {dt:6.2f} s, {dt / n:5.2f} s per image, {len(run['results'])} deposits", flush=True)
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--boards", type=int, default=6, help="boards of ~176 deposits (2 images each)")
+    ap.add_argument("--sections", default="accuracy,cameras,speed,scaling")
+    a = ap.parse_args()
+    secs = a.sections.split(",")
+    cams = cameras()
+    res = {}
+    if "accuracy" in secs or "cameras" in secs:
+        ms = (("mcco",) if "accuracy" in secs else ()) + (("zhang", "sc") if "cameras" in secs else ())
+        res.update(accuracy(a.boards, cams, ms))
+        if "mcco" in res:
+            print_accuracy(res)
+    if "speed" in secs:
+        res["speed"] = speed(cams)
+    if "scaling" in secs:
+        res["scaling"] = scaling(cams)
+    write_json(WORK / "results.json", res)
+
+
+if __name__ == "__main__":
+    main()

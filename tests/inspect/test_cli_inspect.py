@@ -1,0 +1,96 @@
+"""`microcal inspect` end to end on a small simulated board (true camera),
+its files, and bad input as one line + exit 2."""
+
+import json
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+
+def run(*args):
+    return subprocess.run([sys.executable, "-m", "microcal.cli", *map(str, args)], capture_output=True,
+                          text=True, timeout=300)
+
+
+@pytest.fixture(scope="module")
+def board(tmp_path_factory):
+    from microcal.io import read_json, write_json
+    from microcal.simulate.board import simulate_board
+
+    d = tmp_path_factory.mktemp("cli_board") / "board"
+    simulate_board(d, grid=(2, 1), image_size=(768, 768), step_mm=4.65, seed=8,
+                   volumes_nl=(5.0, 20.0, 50.0), defect_rate=0.35,
+                   defects=("missing", "volume-50", "volume-150"))
+    tr = read_json(d / "truth.json")
+    c = tr["images"][0]["camera"]
+    cam = d.parent / "camera.json"
+    write_json(cam, {"model": "pinhole", "version": 1, "image_size": c["image_size"], "K": c["K"],
+                     "distortion": c["distortion"], "poses": [{"path": "true", "R": c["R"], "C": c["C"]}]})
+    return d, cam, tr
+
+
+def test_inspect_writes_its_files_and_flags_the_defects(board, tmp_path):
+    d, cam, tr = board
+    out = tmp_path / "inspection"
+    r = run("inspect", d, "--camera", cam, "--program", d / "deposits.csv", "--out", out, "--json")
+    assert r.returncode == 0, r.stderr
+    res = json.loads(r.stdout)
+    for f in ("deposits.csv", "deposits.json", "height_um.tiff", "height.png", "points.ply", "report.html"):
+        assert (out / f).is_file(), f
+    import tifffile
+
+    h = tifffile.imread(out / "height_um.tiff")
+    assert h.dtype == np.float32 and np.nanmax(h) > 80
+    doc = json.loads((out / "deposits.json").read_text())
+    truth = {t["id"]: t for t in tr["deposits"]}
+    kinds = {t["defect"] for t in tr["deposits"]}
+    assert {"missing", "volume-50", "volume-150"} <= kinds  # the seed draws every kind
+    want = {"missing": "missing", "volume-150": "excess"}
+    for dep in doc["deposits"]:
+        t = truth[dep["id"]]
+        if t["defect"] in want:
+            assert want[t["defect"]] in dep["flags"], (dep["id"], t["defect"], dep["flags"])
+        if t["defect"] == "none":
+            assert abs(dep["volume_nl"] / t["volume_nl"] - 1) < 0.3, dep
+    assert res["deposits"] == len(tr["deposits"])
+    # nothing is overwritten
+    r2 = run("inspect", d, "--camera", cam, "--out", out)
+    assert r2.returncode == 2 and "exists already" in r2.stderr and len(r2.stderr.strip().splitlines()) == 1
+
+
+def _one_line_error(r, *needles):
+    assert r.returncode == 2, r.stderr
+    assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    for n in needles:
+        assert n in r.stderr, r.stderr
+
+
+def test_program_outside_every_image(board, tmp_path):
+    d, cam, _ = board
+    p = tmp_path / "far.csv"
+    p.write_text("id,x_mm,y_mm,volume_nl,diameter_um\n1,80,80,5,330\n2,81,80,5,330\n")
+    _one_line_error(run("inspect", d, "--camera", cam, "--program", p, "--out", tmp_path / "o"),
+                    "far.csv", "no deposit of the program lies inside any image")
+
+
+def test_camera_of_another_size(board, tmp_path):
+    d, cam, _ = board
+    c = json.loads(cam.read_text())
+    c["image_size"] = [2048, 2048]
+    bad = tmp_path / "camera2048.json"
+    bad.write_text(json.dumps(c))
+    _one_line_error(run("inspect", d, "--camera", bad, "--out", tmp_path / "o"),
+                    "board_00.png", "768 x 768 px", "2048 x 2048")
+
+
+def test_images_that_do_not_overlap(board, tmp_path):
+    d, cam, _ = board
+    d2 = tmp_path / "apart"
+    shutil.copytree(d, d2)
+    m = json.loads((d2 / "dataset.json").read_text())
+    m["images"][1]["stage_xy_mm"] = [60.0, 0.0]
+    (d2 / "dataset.json").write_text(json.dumps(m))
+    _one_line_error(run("inspect", d2, "--camera", cam, "--out", tmp_path / "o"), "dataset.json", "overlap")

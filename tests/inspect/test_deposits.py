@@ -1,0 +1,96 @@
+"""Deposit measurement and flags on height maps whose truth is known: an
+analytic map of spherical caps (the measurement alone) and the stereo
+reconstruction of a simulated board (the whole chain)."""
+
+import numpy as np
+import pytest
+
+from microcal.errors import InputError
+from microcal.inspect import Thresholds, measure_deposits
+from microcal.measure.stereo import BoardGrid, HeightMap
+from microcal.targets.board import PrintProgram, cap_height_mm, cap_volume_mm3, read_program
+
+
+def _caps_map(deps, noise_um=0.0, seed=0):
+    """A height map (0.01 mm cells) of spherical caps (x, y, V_nl, D_um)."""
+    g = BoardGrid((-1.0, -1.0), 0.01, (300, 600))
+    X, Y = g.xy()
+    z = np.zeros(g.shape)
+    for x, y, v, dd in deps:
+        a = 0.5e-3 * dd
+        h = cap_height_mm(v * 1e-3, 2 * a)
+        R = (a * a + h * h) / (2 * h)
+        r2 = (X - x) ** 2 + (Y - y) ** 2
+        z = np.maximum(z, np.where(r2 < a * a, np.sqrt(np.maximum(R * R - r2, 0)) - (R - h), 0))
+    z += noise_um * 1e-3 * np.random.default_rng(seed).standard_normal(z.shape)
+    z += 0.45  # the board somewhere in the camera's frame
+    return HeightMap(g, z.astype(np.float32), 0.45, np.ones(g.shape, np.float32),
+                     np.full(g.shape, 2, np.uint8))
+
+
+def test_caps_are_measured_and_flagged():
+    prog = PrintProgram(ids=[1, 2, 3, 4, 5], xy_mm=[[0.0, 0.0], [1.5, 0.0], [3.0, 0.0], [0.0, 1.5], [1.5, 1.5]],
+                        volume_nl=[5.0, 20.0, 50.0, 5.0, 10.0], diameter_um=[330.0, 650.0, 1000.0, 330.0, 470.0])
+    printed = [(0.0, 0.0, 5.0, 330.0), (1.5, 0.0, 8.0, 650.0), (3.0, 0.0, 80.0, 1000.0),
+               (0.2, 1.5, 5.0, 330.0)]  # deposit 4: 200 um off; deposit 5 missing
+    hm = _caps_map(printed)
+    res = {r.id: r for r in measure_deposits(hm, prog)}
+    assert res[1].flags == [] and abs(res[1].volume_nl - 5.0) < 0.05
+    assert abs(res[1].height_max_um - 1000 * cap_height_mm(5e-3, 0.33)) < 1.0
+    assert abs(res[1].offset_um) < 1.0
+    assert res[2].flags == ["insufficient"] and abs(res[2].volume_nl - 8.0) < 0.08
+    assert res[3].flags == ["excess"] and abs(res[3].volume_nl - 80.0) < 0.8
+    assert "offset" in res[4].flags and abs(res[4].offset_x_um - 200.0) < 2.0
+    assert res[5].flags == ["missing"]
+    # a stricter user threshold flags the 20 nl deposit printed at 8 nl as missing
+    strict = {r.id: r for r in measure_deposits(hm, prog, Thresholds(missing_pct=45, insufficient_pct=60))}
+    assert strict[2].flags == ["missing"]
+
+
+def test_bridge_is_flagged():
+    prog = PrintProgram(ids=[1, 2], xy_mm=[[0.0, 0.0], [1.0, 0.0]], volume_nl=[5.0, 5.0],
+                        diameter_um=[330.0, 330.0])
+    hm = _caps_map([(0.0, 0.0, 5.0, 330.0), (1.0, 0.0, 5.0, 330.0)])
+    X, Y = hm.grid.xy()
+    ridge = (np.abs(Y) < 0.06) & (X > 0) & (X < 1.0)
+    hm.z_mm[ridge] = np.maximum(hm.z_mm[ridge], 0.45 + 0.04)
+    res = measure_deposits(hm, prog)
+    assert all("bridged" in r.flags for r in res)
+
+
+def test_noise_averages_out_of_the_volume():
+    # 5 um of white noise per cell: the 5 nl volume stays within 2 %
+    prog = PrintProgram(ids=[1], xy_mm=[[0.5, 0.5]], volume_nl=[5.0], diameter_um=[330.0])
+    hm = _caps_map([(0.5, 0.5, 5.0, 330.0)], noise_um=5.0, seed=3)
+    r = measure_deposits(hm, prog)[0]
+    assert abs(r.volume_pct - 100) < 2.0, r.volume_pct
+
+
+def test_program_outside_the_map_is_an_error():
+    prog = PrintProgram(ids=[1], xy_mm=[[40.0, 0.0]], volume_nl=[5.0], diameter_um=[330.0])
+    with pytest.raises(InputError, match="no deposit lies inside"):
+        measure_deposits(_caps_map([]), prog)
+
+
+def test_thresholds_are_checked():
+    with pytest.raises(InputError, match="insufficient_pct"):
+        Thresholds(insufficient_pct=200)
+
+
+def test_program_file_errors(tmp_path):
+    p = tmp_path / "p.csv"
+    p.write_text("id,x_mm,y_mm,volume_nl\n1,0,0,5\n")
+    with pytest.raises(InputError, match=r"p.csv: expected CSV columns .* missing diameter_um"):
+        read_program(p)
+    p.write_text("id,x_mm,y_mm,volume_nl,diameter_um\n1,0,0,five,330\n")
+    with pytest.raises(InputError, match=r"deposit 0: key 'volume_nl' expected a number"):
+        read_program(p)
+    prog = PrintProgram(ids=[3], xy_mm=[[1, 2]], volume_nl=[5], diameter_um=[330])
+    p.write_text(prog.to_csv())
+    q = read_program(p)
+    assert q.ids.tolist() == [3] and q.volume_nl.tolist() == [5.0]
+
+
+def test_cap_formulas_round_trip():
+    h = cap_height_mm(np.array([5e-3, 50e-3]), np.array([0.33, 1.0]))
+    np.testing.assert_allclose(cap_volume_mm3(h, np.array([0.33, 1.0])), [5e-3, 50e-3], rtol=1e-12)

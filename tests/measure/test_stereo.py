@@ -1,0 +1,92 @@
+"""Normal-case multi-view stereo against the board simulator's true height
+map (small board, true cameras) and the closed-form triangulation against
+the DLT triangulation of the measure layer."""
+
+import numpy as np
+import pytest
+
+from microcal.errors import DegenerateGeometryError, InputError
+from microcal.measure import stereo
+from microcal.simulate.scenes import perspective_camera
+
+
+def test_parallax_relation_is_the_ray_intersection():
+    # a point at height Z seen from two stage positions: the closed form
+    # (ortho displacement (x - C) k, k = (Z - z_ref) / (C_z - Z)) equals the
+    # DLT triangulation of its two projections
+    from microcal.measure.triangulate import triangulate
+
+    c1 = perspective_camera("10mm-5.9", stage_xy_mm=(0.0, 0.0))
+    c2 = perspective_camera("10mm-5.9", stage_xy_mm=(6.2, 0.0))
+    X = np.array([[3.1, 1.7, 0.112], [2.0, -4.0, -0.03]])
+    xy = [c.pixel_to_normalised(c.undistort_points(c.project(X))) for c in (c1, c2)]
+    Xt, _ = triangulate(np.stack([c1.R, c2.R]), np.stack([c1.C, c2.C]), np.r_[0, 0, 1, 1],
+                        np.r_[0, 1, 0, 1], np.concatenate([xy[0][:1], xy[1][:1], xy[0][1:], xy[1][1:]]), 2)
+    np.testing.assert_allclose(Xt, X, atol=1e-9)
+    # where each camera's ray meets z_ref, the two points differ by (C2 - C1) k
+    z_ref, cz = 0.05, c1.C[2]
+    hits = []
+    for c in (c1, c2):
+        o, d = c.backproject(c.project(X))
+        hits.append(o + d * ((z_ref - o[:, 2]) / d[:, 2])[:, None])
+    k = (X[:, 2] - z_ref) / (cz - X[:, 2])
+    np.testing.assert_allclose(hits[0][:, :2] - hits[1][:, :2], np.outer(k, c2.C[:2] - c1.C[:2]), atol=1e-10)
+    np.testing.assert_allclose(stereo.height_to_z(k, z_ref, cz), X[:, 2], atol=1e-12)
+
+
+@pytest.fixture(scope="module")
+def board(tmp_path_factory):
+    from microcal.camera.pinhole import PinholeCamera
+    from microcal.io import read_image, read_json
+    from microcal.simulate.board import simulate_board
+
+    d = tmp_path_factory.mktemp("board")
+    simulate_board(d, grid=(2, 1), image_size=(768, 768), step_mm=4.65, seed=1,
+                   volumes_nl=(5.0, 20.0, 50.0))
+    tr = read_json(d / "truth.json")
+    cams = [PinholeCamera.from_dict(im["camera"]) for im in tr["images"]]
+    imgs = [read_image(d / im["path"]) for im in tr["images"]]
+    return d, tr, cams, imgs
+
+
+def _truth_on(hm, d, tr):
+    import tifffile
+    from scipy.ndimage import map_coordinates
+
+    th = tifffile.imread(d / "truth_height_um.tiff")
+    g = tr["height_map"]
+    X, Y = hm.grid.xy()
+    return map_coordinates(th, [(Y - g["origin_mm"][1]) / g["cell_mm"], (X - g["origin_mm"][0]) / g["cell_mm"]],
+                           order=1)
+
+
+def test_reconstruction_beats_sgbm_on_the_paste(board):
+    d, tr, cams, imgs = board
+    r = tr["board"]["region_mm"]
+    bbox = (r[0] - 0.5, r[1] - 0.5, r[2] + 0.5, r[3] + 0.5)
+    ours = stereo.reconstruct(imgs, cams, bbox_mm=bbox)
+    peer = stereo.reconstruct(imgs, cams, bbox_mm=bbox, refine=False)
+    t = _truth_on(ours, d, tr)
+    paste = t > 20
+    e_ours = (ours.height_um - t)[paste]
+    e_peer = (peer.height_um - t)[paste]
+    rms = lambda e: float(np.sqrt(np.nanmean(e * e)))  # noqa: E731
+    # the board plane is found to within a micrometre (the board is at Z = 0)
+    assert abs(ours.z_board_mm) < 0.002
+    # per cell on the paste; measured 8.4 um (ours) against 13.1 um (SGBM alone)
+    assert rms(e_ours) < 11.0
+    assert rms(e_ours) < 0.8 * rms(e_peer)
+    assert ours.confidence[paste].mean() > 0.5
+
+
+def test_image_size_must_match_the_camera(board):
+    _, _, cams, imgs = board
+    with pytest.raises(InputError, match="768 x 768 px but the camera is calibrated for 1024 x 768"):
+        stereo.reconstruct(imgs, [c._replace(image_size=(1024, 768)) for c in cams])
+
+
+def test_no_overlap_is_an_error(board):
+    _, _, cams, imgs = board
+    far = cams[1].moved(40.0, 0.0)
+    with pytest.raises(DegenerateGeometryError, match="overlap"):
+        stereo.reconstruct(imgs, [cams[0], far], bbox_mm=(-20, -5, 60, 5))
