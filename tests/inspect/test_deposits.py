@@ -13,7 +13,7 @@ from microcal.targets.board import PrintProgram, cap_height_mm, cap_volume_mm3, 
 
 def _caps_map(deps, noise_um=0.0, seed=0):
     """A height map (0.01 mm cells) of spherical caps (x, y, V_nl, D_um)."""
-    g = BoardGrid((-1.0, -1.0), 0.01, (300, 600))
+    g = BoardGrid((-1.0, -1.0), 0.01, (400, 600))
     X, Y = g.xy()
     z = np.zeros(g.shape)
     for x, y, v, dd in deps:

@@ -20,8 +20,8 @@ def test_parallax_relation_is_the_ray_intersection():
     c2 = perspective_camera("10mm-5.9", stage_xy_mm=(6.2, 0.0))
     X = np.array([[3.1, 1.7, 0.112], [2.0, -4.0, -0.03]])
     xy = [c.pixel_to_normalised(c.undistort_points(c.project(X))) for c in (c1, c2)]
-    Xt, _ = triangulate(np.stack([c1.R, c2.R]), np.stack([c1.C, c2.C]), np.r_[0, 0, 1, 1],
-                        np.r_[0, 1, 0, 1], np.concatenate([xy[0][:1], xy[1][:1], xy[0][1:], xy[1][1:]]), 2)
+    Xt, _ = triangulate(np.stack([c1.R, c2.R]), np.stack([c1.C, c2.C]), np.r_[0, 1, 0, 1],
+                        np.r_[0, 0, 1, 1], np.concatenate([xy[0][:1], xy[1][:1], xy[0][1:], xy[1][1:]]), 2)
     np.testing.assert_allclose(Xt, X, atol=1e-9)
     # where each camera's ray meets z_ref, the two points differ by (C2 - C1) k
     z_ref, cz = 0.05, c1.C[2]
@@ -74,6 +74,7 @@ def test_reconstruction_beats_sgbm_on_the_paste(board):
     # the board plane is found to within a micrometre (the board is at Z = 0)
     assert abs(ours.z_board_mm) < 0.002
     # per cell on the paste; measured 8.4 um (ours) against 13.1 um (SGBM alone)
+    print("rms ours %.2f peer %.2f" % (rms(e_ours), rms(e_peer)))
     assert rms(e_ours) < 11.0
     assert rms(e_ours) < 0.8 * rms(e_peer)
     assert ours.confidence[paste].mean() > 0.5

@@ -220,7 +220,7 @@ def measure_deposits(hmap, program, thresholds: Thresholds | None = None,
             res.confidence = float(np.mean(cc[rad < 0.5 * D[n]]))
             res.flags = ["missing"]
             continue
-        skirt = (cv2.dilate(comp.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0) & own
+        skirt = (cv2.dilate(comp.astype(np.uint8), np.ones((11, 11), np.uint8)) > 0) & own
         hv = np.where(skirt & np.isfinite(h), h, 0.0)
         vol_mm3 = float(hv.sum()) * 1e-3 * cell * cell
         res.volume_nl = vol_mm3 * 1e3

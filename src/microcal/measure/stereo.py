@@ -300,8 +300,8 @@ def _fill(z: np.ndarray, fallback: float) -> np.ndarray:
 
 
 def _residual(orthos, masks, cameras, grid, z_ref, z, s) -> np.ndarray:
-    """Windowed disagreement of the views' locally normalised samples at
-    the surface ``z`` (Gaussian window ``s`` cells)."""
+    """Windowed disagreement (DN^2) of the views' samples at the surface
+    ``z`` (Gaussian window ``s`` cells)."""
     import cv2
 
     X, Y = grid.xy()
@@ -315,9 +315,7 @@ def _residual(orthos, masks, cameras, grid, z_ref, z, s) -> np.ndarray:
         u = (X + (X - np.float32(cam.C[0])) * k - grid.origin_mm[0]) / grid.cell_mm
         v = (Y + (Y - np.float32(cam.C[1])) * k - grid.origin_mm[1]) / grid.cell_mm
         W = cv2.remap(o, u, v, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
-        mu = G(W)
-        sd = np.sqrt(np.maximum(G(W * W) - mu * mu, 0.0)) + 1.0
-        Ns.append((W - mu) / sd)
+        Ns.append(W)
         Ms.append(cv2.remap(m.astype(np.float32), u, v, cv2.INTER_NEAREST,
                             borderMode=cv2.BORDER_CONSTANT, borderValue=0.0))
     Msum = np.maximum(np.sum(Ms, axis=0), 1.0)
@@ -328,7 +326,8 @@ def _residual(orthos, masks, cameras, grid, z_ref, z, s) -> np.ndarray:
 def refine_heights(orthos: Sequence[np.ndarray], masks: Sequence[np.ndarray], cameras: Sequence,
                    grid: BoardGrid, z_ref: float, z_start: np.ndarray, *,
                    sigmas=(2.5, 2.0, 1.5), prior_weight: float = 0.002,
-                   max_step_mm: float = 0.02, min_texture_dn: float = 6.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                   max_step_mm: float = 0.02, min_texture_dn: float = 6.0,
+                   z_board: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Multi-view Gauss-Newton refinement of the surface Z (module docstring).
 
     Returns
@@ -400,16 +399,18 @@ def refine_heights(orthos: Sequence[np.ndarray], masks: Sequence[np.ndarray], ca
         den = G(den)
         lam = np.float32(prior_weight * np.median(den[Msum >= 2]) if np.any(Msum >= 2) else 1.0)
         # the prior pulls cells without information towards the board plane
-        dz = -(num + lam * (z - z_ref)) / (den + lam)
+        dz = -(num + lam * (z - (z_ref if z_board is None else z_board))) / (den + lam)
         dz = np.clip(dz, -max_step_mm, max_step_mm)
         dz[(Msum < 2) | ~free] = 0.0
         z = z + dz
     # the board-plane test: a cell whose views agree better on the board plane
     # than on the refined surface lies on the board (the windows fatten a
     # deposit over the flat copper around it; this takes that skirt back)
-    on_board = _residual(orthos, masks, cameras, grid, z_ref, np.full_like(z, z_ref), 1.0) < \
-        _residual(orthos, masks, cameras, grid, z_ref, z, 1.0)
-    z = np.where(on_board & (z > z_ref), np.float32(z_ref), z)
+    # (ties, as on flat copper where every height looks alike, go to the board)
+    zbd = np.float32(z_ref if z_board is None else z_board)
+    on_board = _residual(orthos, masks, cameras, grid, z_ref, np.full_like(z, zbd), 1.0) <= \
+        1.2 * _residual(orthos, masks, cameras, grid, z_ref, z, 1.0)
+    z = np.where(on_board & (z > zbd), zbd, z)
     info = den / (den + lam)
     agree = np.exp(-G(res) / np.maximum(Msum, 1.0))
     conf = (info * agree).astype(np.float32)
@@ -492,33 +493,39 @@ def reconstruct(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: flo
                       sm(masks[j].astype(np.uint8)) > 0, cameras[i], cameras[j], cg, z0,
                       h_range_mm=(-2.0, 2.0), min_texture_dn=1.0)
     zb = board_plane_z(zc, bin_mm=0.004)
-    grid = grid_for(cameras, zb, cell_mm, bbox_mm)
-    orthos, masks = _orthos(images, cameras, grid, zb)
-    pairs = _axis_pairs(cameras, masks)
+    # then at full resolution, until the board sits at zero disparity: the
+    # ortho plane is the board plane (textureless cells are held on it)
+    for _ in range(3):
+        grid = grid_for(cameras, zb, cell_mm, bbox_mm)
+        orthos, masks = _orthos(images, cameras, grid, zb)
+        pairs = _axis_pairs(cameras, masks)
+        starts = [sgbm_heights(orthos[i], orthos[j], masks[i], masks[j], cameras[i], cameras[j], grid, zb)
+                  for i, j in pairs]
+        with np.errstate(all="ignore"):
+            zs = np.nanmedian(np.stack(starts), axis=0) if len(starts) > 1 else starts[0]
+        tex = texture_map(orthos, masks) > min_texture_dn
+        zs = np.where(tex, zs, np.nan)
+        zb_new = board_plane_z(zs, bin_mm=0.001)
+        if abs(zb_new - zb) < 0.001:
+            break
+        zb = zb_new
     tick("rectify")
-    starts = [sgbm_heights(orthos[i], orthos[j], masks[i], masks[j], cameras[i], cameras[j], grid, zb)
-              for i, j in pairs]
-    with np.errstate(all="ignore"):
-        zs = np.nanmedian(np.stack(starts), axis=0) if len(starts) > 1 else starts[0]
     tick("sgbm")
     nvm = np.sum(masks, axis=0).astype(np.uint8)
-    # cells without texture (bare mask, the middle of a copper pad) lie on the board plane
-    tex = texture_map(orthos, masks) > min_texture_dn
-    zs = np.where(tex, zs, np.nan)
+    zb1 = zb
     if not refine:
         conf = np.isfinite(zs).astype(np.float32)
-        zz = np.where(np.isfinite(zs), zs, board_plane_z(zs, bin_mm=0.001))
+        zz = np.where(np.isfinite(zs), zs, zb1)
         zz[nvm < 2] = np.nan
-        return HeightMap(grid, zz.astype(np.float32), board_plane_z(zz, bin_mm=0.001), conf, nvm,
+        return HeightMap(grid, zz.astype(np.float32), zb1, conf, nvm,
                          info={"method": "sgbm", "pairs": len(starts)},
                          texture_dn=_mean_texture(orthos, masks))
     # cells SGBM could not match (no texture) start on the board plane
-    zf = np.where(np.isfinite(zs), zs, zb)
+    zf = np.where(np.isfinite(zs), zs, zb1)
     zf = cv2.GaussianBlur(cv2.medianBlur(zf.astype(np.float32), 5), (0, 0), 1.5)
     z, conf, nv = refine_heights(orthos, masks, cameras, grid, zb, zf, min_texture_dn=min_texture_dn,
-                                 **({} if sigmas is None else {"sigmas": sigmas}))
-    zb = board_plane_z(z[conf > 0.5] if np.sum(conf > 0.5) > 1000 else z, bin_mm=0.001)
+                                 z_board=zb1, **({} if sigmas is None else {"sigmas": sigmas}))
     tick("refine")
-    return HeightMap(grid, z.astype(np.float32), zb, conf, nv,
+    return HeightMap(grid, z.astype(np.float32), zb1, conf, nv,
                      info={"method": "sgbm+multiview-ncc", "pairs": len(starts)},
                      texture_dn=_mean_texture(orthos, masks))

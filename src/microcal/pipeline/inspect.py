@@ -23,14 +23,20 @@ OUTPUT_FILES = ("deposits.csv", "deposits.json", "height_um.tiff", "height.png",
 
 def board_cameras(camera, records, where: str) -> list:
     """One PinholeCamera per board image: the calibrated intrinsics and
-    orientation (pose 0), the centre at ``(stage_x, stage_y, C_z)``."""
+    orientation (pose 0), the centre moved by the stage from where the
+    calibration placed it: ``C = C_0 + (s - s_0, 0)`` when the calibration
+    recorded its stage position ``s_0``, else ``(s_x, s_y, C_0z)``."""
     cam0 = camera.camera(0) if hasattr(camera, "camera") else camera
+    st = getattr(camera, "stage_xy_mm", None)
+    s0 = np.asarray(st[0], float) if st and st[0] is not None else None
     out = []
     for r in records:
         if r.stage_xy_mm is None:
             raise InputError(f"{where}: image {r.name!r} has no stage_xy_mm; the inspection needs "
                              "the stage position of every board image")
-        out.append(cam0.with_pose(cam0.R, [r.stage_xy_mm[0], r.stage_xy_mm[1], float(cam0.C[2])]))
+        s = np.asarray(r.stage_xy_mm, float)
+        C = np.r_[cam0.C[:2] + (s - s0), cam0.C[2]] if s0 is not None else np.r_[s, cam0.C[2]]
+        out.append(cam0.with_pose(cam0.R, C))
     return out
 
 
