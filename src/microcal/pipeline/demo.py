@@ -518,6 +518,35 @@ def _perspective(run: _Runner, root: Path, quick: bool, methods, lens: str, pres
     return out
 
 
+def _inspection(run: _Runner, root: Path, persp: dict) -> dict:
+    """A simulated board inspected with the MCCo camera, against the board's truth."""
+    cam = next((m.get("camera") for m in persp.get("methods", []) if m.get("method") == "mcco"), None)
+    if not cam:
+        return {}
+
+    def go():
+        import numpy as np
+
+        from microcal.io import read_json
+        from microcal.pipeline.inspect import inspect_dataset
+        from microcal.simulate.board import simulate_board
+
+        d = root / "board"
+        simulate_board(d, preset=persp.get("preset", DEMO_PRESET), grid=(2, 1), seed=0,
+                       image_size=tuple(cam["image_size"]), volumes_nl=(5.0, 20.0, 50.0))
+        res = inspect_dataset(d, cam)
+        truth = {t["id"]: t for t in read_json(d / "truth.json")["deposits"]}
+        good = [r for r in res["results"] if truth[r.id]["defect"] == "none" and "not-seen" not in r.flags]
+        ve = [100 * (r.volume_nl / truth[r.id]["volume_nl"] - 1) for r in good]
+        he = [r.height_max_um - truth[r.id]["height_um"] for r in good]
+        return {"dataset": str(d), "deposits": len(res["results"]), "good": len(good),
+                "volume_error_rms_pct": float(np.sqrt(np.mean(np.square(ve)))) if ve else None,
+                "height_error_rms_um": float(np.sqrt(np.mean(np.square(he)))) if he else None,
+                "flags": res["summary"]["flags"]}
+
+    return run.run("inspect a simulated solder-paste board with the MCCo camera", go) or {}
+
+
 def _telecentric(run: _Runner, root: Path, quick: bool) -> dict:
     out: dict = {}
     ds_dir = root / "telecentric"
@@ -578,7 +607,7 @@ def run_demo(out_dir=None, quick: bool = False, *, progress: bool = True, print_
     """
     t0 = time.perf_counter()
     root = new_output_folder(out_dir)
-    n_steps = 2 + 2 * len(methods) + 2 + 1 + (1 if parallel else 0)
+    n_steps = 2 + 2 * len(methods) + 2 + 1 + 1 + (1 if parallel else 0)
     run = _Runner(progress, n_steps, console)
     results: dict = {"microcal_results": 1, "title": f"microcal demo{' (quick)' if quick else ''}",
                      "created_utc": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M:%S UTC"),
@@ -590,6 +619,7 @@ def run_demo(out_dir=None, quick: bool = False, *, progress: bool = True, print_
         sections: dict = {}
         with _cv2_threads(1 if parallel else None):  # leave the second core to the telecentric branch
             results["perspective"] = _perspective(run, root, quick, list(methods), lens, preset)
+            results["inspection"] = _inspection(run, root, results["perspective"])
         if branch is not None:
             # draw the perspective figures while the telecentric branch is still running
             def draw():
