@@ -13,8 +13,10 @@ The method
    translation along the baseline (the rectified pair of a stage move).
    This is the exact intersection of the two rays, so the heights below are
    a triangulation with the camera model, in closed form.
-2. *Board plane* (:func:`board_plane_z`): the global shift between two ortho
-   images (phase correlation) gives the board's Z in the camera's frame.
+2. *Board plane* (:func:`board_plane_z`): the mode of the heights of a
+   coarse StereoSGBM (4 x 4 cells, +-2 mm), then of the full-resolution one
+   until the board sits at zero disparity; the ortho plane is then the
+   board plane.
 3. *Start* (:func:`sgbm_heights`): OpenCV's StereoSGBM on each rectified
    pair with an axis-aligned baseline (a y baseline is transposed);
    disparity -> height by the relation above.
@@ -23,14 +25,15 @@ The method
    normalised (zero-mean, unit-variance in a Gaussian window: normalised
    cross-correlation) samples of all views at the cell's current 3D point
    are pulled together, the update is solved per window (sigma shrinking
-   from 2.5 to 1 cell over the iterations), a weak prior towards the board
-   plane holds textureless cells.  The confidence of a cell is the windowed
+   from 2.5 to 1.5 cells over three iterations), textureless cells stay on
+   the board plane, and cells whose views agree better on the board plane
+   than on the refined surface go back to it.  The confidence of a cell is the windowed
    information ``sum a^2`` against the prior's weight, times the agreement
    of the views.
 
-Frames: the world is the stage frame (mm), x-y as the stage moves, the
-camera of image ``i`` at ``C_i = (stage_x, stage_y, C_z)``;
-docs/inspection.md.
+Frames: the world is the calibrated camera's (mm), x-y as the stage moves;
+the camera of each image is given (:mod:`microcal.pipeline.inspect` moves
+the calibrated camera by the stage); docs/inspection.md.
 """
 
 from __future__ import annotations
@@ -279,26 +282,6 @@ def _mean_texture(orthos, masks) -> np.ndarray:
     return _local_sd(mean, 1.5).astype(np.float32)
 
 
-def _fill(z: np.ndarray, fallback: float) -> np.ndarray:
-    """NaN cells from a median of their neighbourhood, else ``fallback``."""
-    import cv2
-
-    out = z.copy()
-    bad = ~np.isfinite(out)
-    if not bad.any():
-        return out
-    v = np.where(bad, 0.0, out).astype(np.float32)
-    w = (~bad).astype(np.float32)
-    for s in (2.0, 6.0, 20.0):
-        num = cv2.GaussianBlur(v, (0, 0), s)
-        den = cv2.GaussianBlur(w, (0, 0), s)
-        ok = bad & (den > 0.05)
-        out[ok] = num[ok] / den[ok]
-        bad &= ~ok
-    out[bad] = fallback
-    return out
-
-
 def _residual(orthos, masks, cameras, grid, z_ref, z, s) -> np.ndarray:
     """Windowed disagreement (DN^2) of the views' samples at the surface
     ``z`` (Gaussian window ``s`` cells)."""
@@ -452,8 +435,8 @@ def reconstruct(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: flo
     bbox_mm : (x0, y0, x1, y1), optional
         World area to reconstruct (default: the union of the footprints).
     z_guess_mm : float, optional
-        Board Z to start from (default: the plane 32 mm below the cameras
-        is not assumed; the first camera's optical axis meets ``Z = 0``).
+        Board Z to start the search from (default 0; the board is searched
+        within +-2 mm of it).
     refine : bool
         False: the StereoSGBM start alone (the peer of the bench).
     progress : callable, optional
@@ -496,23 +479,23 @@ def reconstruct(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: flo
     # then at full resolution, until the board sits at zero disparity: the
     # ortho plane is the board plane (textureless cells are held on it)
     for _ in range(3):
-        grid = grid_for(cameras, zb, cell_mm, bbox_mm)
-        orthos, masks = _orthos(images, cameras, grid, zb)
+        z_ortho = zb
+        grid = grid_for(cameras, z_ortho, cell_mm, bbox_mm)
+        orthos, masks = _orthos(images, cameras, grid, z_ortho)
         pairs = _axis_pairs(cameras, masks)
-        starts = [sgbm_heights(orthos[i], orthos[j], masks[i], masks[j], cameras[i], cameras[j], grid, zb)
-                  for i, j in pairs]
+        starts = [sgbm_heights(orthos[i], orthos[j], masks[i], masks[j], cameras[i], cameras[j], grid,
+                               z_ortho) for i, j in pairs]
         with np.errstate(all="ignore"):
             zs = np.nanmedian(np.stack(starts), axis=0) if len(starts) > 1 else starts[0]
         tex = texture_map(orthos, masks) > min_texture_dn
         zs = np.where(tex, zs, np.nan)
-        zb_new = board_plane_z(zs, bin_mm=0.001)
-        if abs(zb_new - zb) < 0.001:
+        zb = board_plane_z(zs, bin_mm=0.001)
+        if abs(zb - z_ortho) < 0.001:
             break
-        zb = zb_new
     tick("rectify")
     tick("sgbm")
     nvm = np.sum(masks, axis=0).astype(np.uint8)
-    zb1 = zb
+    zb1 = zb       # the board plane; the ortho images are at z_ortho (within a few um of it)
     if not refine:
         conf = np.isfinite(zs).astype(np.float32)
         zz = np.where(np.isfinite(zs), zs, zb1)
@@ -523,7 +506,7 @@ def reconstruct(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: flo
     # cells SGBM could not match (no texture) start on the board plane
     zf = np.where(np.isfinite(zs), zs, zb1)
     zf = cv2.GaussianBlur(cv2.medianBlur(zf.astype(np.float32), 5), (0, 0), 1.5)
-    z, conf, nv = refine_heights(orthos, masks, cameras, grid, zb, zf, min_texture_dn=min_texture_dn,
+    z, conf, nv = refine_heights(orthos, masks, cameras, grid, z_ortho, zf, min_texture_dn=min_texture_dn,
                                  z_board=zb1, **({} if sigmas is None else {"sigmas": sigmas}))
     tick("refine")
     return HeightMap(grid, z.astype(np.float32), zb1, conf, nv,
