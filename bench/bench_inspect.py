@@ -108,12 +108,12 @@ def summarise(rows: list) -> dict:
     return out
 
 
-def accuracy(n_boards: int, cams: dict, methods=("mcco",)) -> dict:
+def accuracy(n_boards: int, cams: dict, methods=("mcco",), peer: bool = True) -> dict:
     from microcal.pipeline.inspect import inspect_dataset
 
     res = {}
     for m in methods:
-        for refine in ((True, False) if m == "mcco" else (True,)):
+        for refine in ((True, False) if m == "mcco" and peer else (True,)):
             key = f"{m}{'' if refine else '-sgbm-only'}"
             rows = []
             t0 = time.perf_counter()
@@ -217,13 +217,14 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--boards", type=int, default=6, help="boards of ~176 deposits (2 images each)")
     ap.add_argument("--sections", default="accuracy,cameras,speed,scaling")
+    ap.add_argument("--no-peer", action="store_true", help="skip the StereoSGBM-only run")
     a = ap.parse_args()
     secs = a.sections.split(",")
     cams = cameras()
     res = {}
     if "accuracy" in secs or "cameras" in secs:
         ms = (("mcco",) if "accuracy" in secs else ()) + (("zhang", "sc") if "cameras" in secs else ())
-        res.update(accuracy(a.boards, cams, ms))
+        res.update(accuracy(a.boards, cams, ms, peer=not a.no_peer))
         if "mcco" in res:
             print_accuracy(res)
     if "speed" in secs:

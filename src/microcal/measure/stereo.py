@@ -478,6 +478,7 @@ def reconstruct(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: flo
     zb = board_plane_z(zc, bin_mm=0.004)
     # then at full resolution, until the board sits at zero disparity: the
     # ortho plane is the board plane (textureless cells are held on it)
+    trace = [zb]
     for _ in range(3):
         z_ortho = zb
         grid = grid_for(cameras, z_ortho, cell_mm, bbox_mm)
@@ -490,6 +491,7 @@ def reconstruct(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: flo
         tex = texture_map(orthos, masks) > min_texture_dn
         zs = np.where(tex, zs, np.nan)
         zb = board_plane_z(zs, bin_mm=0.001)
+        trace.append(zb)
         if abs(zb - z_ortho) < 0.001:
             break
     tick("rectify")
@@ -508,7 +510,18 @@ def reconstruct(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: flo
     zf = cv2.GaussianBlur(cv2.medianBlur(zf.astype(np.float32), 5), (0, 0), 1.5)
     z, conf, nv = refine_heights(orthos, masks, cameras, grid, z_ortho, zf, min_texture_dn=min_texture_dn,
                                  z_board=zb1, **({} if sigmas is None else {"sigmas": sigmas}))
+    # SGBM's sub-pixel disparities lock onto whole disparities, so its board
+    # plane sticks to the ortho plane it started from (up to ~10 um off): take
+    # the board plane again from the refined textured cells near it (pad
+    # edges), and move the cells held on the board onto that plane
+    held = (z == np.float32(zb1)) | (conf <= 0)
+    near = ~held & np.isfinite(z) & (np.abs(z - zb1) < 0.02)
+    if near.sum() > 200:
+        zb2 = board_plane_z(z[near], bin_mm=0.0005)
+        z = np.where(held & np.isfinite(z), zb2, z)
+        zb1 = zb2
     tick("refine")
     return HeightMap(grid, z.astype(np.float32), zb1, conf, nv,
-                     info={"method": "sgbm+multiview-ncc", "pairs": len(starts)},
+                     info={"method": "sgbm+multiview-ncc", "pairs": len(starts), "z_ortho_mm": z_ortho,
+                           "board_plane_trace_mm": trace},
                      texture_dn=_mean_texture(orthos, masks))
