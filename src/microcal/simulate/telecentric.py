@@ -435,17 +435,7 @@ def render_balls(
             continue
         (r0, r1, c0, c1), cov = res
         clear[r0:r1, c0:c1] *= 1.0 - cov
-    frac = sensor.ball_level + (bg - sensor.ball_level) * clear
-    full = float(2**sensor.bits - 1)
-    if not noise:
-        return frac * full
-    if rng is None:
-        raise InputError("rng: a numpy Generator is needed to render sensor noise")
-    e = frac * sensor.full_well_e
-    # shot noise (Gaussian approximation of Poisson: every pixel holds > 500 e-)
-    e = e + np.sqrt(e) * rng.standard_normal(e.shape)
-    dn = e * (full / sensor.full_well_e) + sensor.read_noise_dn * rng.standard_normal(e.shape)
-    return np.clip(np.rint(dn), 0, full).astype(np.uint8 if sensor.bits <= 8 else np.uint16)
+    return _expose(sensor.ball_level + (bg - sensor.ball_level) * clear, sensor, noise, rng)
 
 
 def plate_target(rows: int = 11, cols: int = 15, dot_mm: float = 0.25, pitch_mm: float = 0.5):
@@ -535,7 +525,13 @@ def render_plate(
         gy = (Ainv[0, 1] * qx + Ainv[1, 1] * qy) / rq
         d_px = (rq - rho) / np.hypot(gx, gy)
         clear[by0:by1, bx0:bx1] *= 1.0 - ndtr(-d_px / math.sqrt(sig**2 + 1.0 / 12.0))
-    frac = sensor.ball_level + (bg - sensor.ball_level) * clear
+    return _expose(sensor.ball_level + (bg - sensor.ball_level) * clear, sensor, noise, rng)
+
+
+def _expose(frac, sensor, noise, rng):
+    """Fraction of full scale -> digital numbers: shot noise (Gaussian
+    approximation of Poisson: every pixel holds > 500 e-), read noise,
+    rounding and clipping; ``noise=False`` returns the noiseless DN as floats."""
     full = float(2**sensor.bits - 1)
     if not noise:
         return frac * full
