@@ -67,8 +67,13 @@ def test_telecentric_measure_reuses_the_datasets_system_json(monkeypatch, capsys
 
     write_image(tmp_path / "m.png", np.zeros((8, 8), np.uint8))
     (tmp_path / "dataset.json").write_text(json.dumps({"kind": "telecentric", "images": [
-        {"path": "m.png", "role": "measure", "camera_id": 1}]}))
-    (tmp_path / "system.json").write_text("{}")
+        {"path": "m.png", "role": "measure", "camera_id": 1, "focus_um": 0.0}]}))
+    # a system.json that passes its schema (its content is replaced by the stub below)
+    cam = {"model": "telecentric", "version": 1, "alpha": 1.0, "beta": 1.0, "gamma": 0.0, "u0": 4.0,
+           "v0": 4.0, "R": [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]], "offset": [0.0, 0.0]}
+    (tmp_path / "system.json").write_text(json.dumps({
+        "model": "telecentric-system", "version": 1, "cameras": {"1": cam},
+        "rotation": {"R_c2_c1": cam["R"]}, "jacobians": {"J1": [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]}}))
 
     def no_calibration(*a, **k):
         raise AssertionError("calibrated although DATASET/system.json is there")

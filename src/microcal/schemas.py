@@ -14,7 +14,7 @@ Examples
 ...          "stage_xy_mm": [True, False]}]}, where="dataset.json")
 Traceback (most recent call last):
 ...
-microcal.errors.InputError: dataset.json: images[0].stage_xy_mm[0]: expected a number, got True
+microcal.errors.InputError: dataset.json: images[0].stage_xy_mm[0]: expected a number, got True (and 1 more problem)
 """
 
 from __future__ import annotations
@@ -242,6 +242,9 @@ _PARAMS = {
     "glass-field": GlassFieldParams,
     "circle-grid": CircleGridParams,
     "chessboard": ChessboardParams,
+    # the plate generators check their own arguments (one-line errors naming the key)
+    "two-level-plate": _Open,
+    "hex-plate": _Open,
 }
 
 
@@ -266,7 +269,8 @@ class TargetFile(_Open):
     """A target file: a generator with ``params``, an explicit ``markers`` list,
     or a BoofCV ``ConfigCalibrationTarget``."""
 
-    target: Optional[Literal["stepped-field", "glass-field", "circle-grid", "chessboard"]] = None
+    target: Optional[Literal["stepped-field", "glass-field", "circle-grid", "chessboard", "two-level-plate",
+                             "hex-plate"]] = None
     params: Optional[dict] = None
     markers: Optional[list[MarkerEntry]] = None
     model: Optional[Name] = None
