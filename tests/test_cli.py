@@ -52,4 +52,9 @@ def test_user_error_is_one_line(tmp_path, capsys):
 def test_every_stage_registered():
     from microcal import cli
 
-    assert cli.MISSING_STAGES == [], f"stages without commands: {cli.MISSING_STAGES}"
+    assert set(cli.COMMANDS) == set(STAGES), "the command table and the help order differ"
+    names = {c.name for c in cli.app.registered_commands} | {g.name for g in cli.app.registered_groups}
+    for stage in ("init", "detect", "correspond", "calibrate", "convert", "inspect", "study", "report", "demo"):
+        assert any(n == stage or (n or "").startswith(stage) for n in names), f"no command for {stage}"
+    for group in ("simulate", "target", "telecentric"):
+        assert group in names, f"no command group {group}"

@@ -1,7 +1,7 @@
 """The ``microcal`` command: parse arguments, call a pipeline, print results.
 
 Thin by design: each stage registers its commands from its own
-``microcal.cli_<stage>`` module, heavy imports happen inside the commands
+``microcal.cli_<stage>`` module (the static table :data:`COMMANDS`), heavy imports happen inside the commands
 (so ``microcal --help`` is quick), and every :class:`MicrocalError` becomes
 one line on stderr with exit code 2.
 
@@ -30,12 +30,12 @@ if os.path.basename(sys.argv[0] if sys.argv else "") in ("microcal", "cli.py", "
     for _sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(_sig, _early_interrupt)
 
-import importlib  # noqa: E402
 import json  # noqa: E402
 
 import typer  # noqa: E402
 
-from . import __version__  # noqa: E402
+from . import (__version__, cli_calibrate, cli_convert, cli_correspond, cli_demo, cli_detect,  # noqa: E402
+               cli_init, cli_inspect, cli_report, cli_simulate, cli_study, cli_target, cli_telecentric)
 from .errors import Interrupted, MicrocalError  # noqa: E402
 
 app = typer.Typer(
@@ -151,21 +151,17 @@ def info(json_out: bool = typer.Option(False, "--json", help="Print one JSON obj
                   + f"; ESW threshold {tp.get('esw_threshold_px')} px", soft_wrap=True)
 
 
-def _register_stages() -> list[str]:
-    missing = []
-    for stage in STAGES:
-        try:
-            mod = importlib.import_module(f"microcal.cli_{stage}")
-        except ModuleNotFoundError as exc:
-            if exc.name == f"microcal.cli_{stage}":
-                missing.append(stage)
-                continue
-            raise
-        mod.register(app)
-    return missing
-
-
-MISSING_STAGES = _register_stages()
+#: The command table: stage name -> the module that adds its commands (a
+#: static table, so a missing module is an ImportError at start-up, never a
+#: silently absent command).  Each module imports its heavy dependencies
+#: inside its commands, so ``microcal --help`` stays quick.
+COMMANDS = {
+    "init": cli_init, "simulate": cli_simulate, "detect": cli_detect, "correspond": cli_correspond,
+    "calibrate": cli_calibrate, "convert": cli_convert, "target": cli_target, "telecentric": cli_telecentric,
+    "inspect": cli_inspect, "study": cli_study, "report": cli_report, "demo": cli_demo,
+}
+for _stage in STAGES:
+    COMMANDS[_stage].register(app)
 
 
 #: Signals received by this run (Typer turns an interruption into a return value).
