@@ -47,8 +47,6 @@ DEFAULTS: dict[str, float] = {
     "max_images": 100_000,
     # images a simulation may write (e.g. --zhang-views)
     "max_simulated_images": 1000,
-    # seconds for the chessboard search in one image
-    "chessboard_timeout_s": 20.0,
     # seconds to connect to a dask scheduler
     "scheduler_timeout_s": 10.0,
 }
