@@ -387,14 +387,19 @@ class Distortion(_Open):
     t: Vec2 = (0.0, 0.0)
 
 
-class Pose(_Open):
+class _PoseCommon(_Open):
+    """What a camera.json pose holds besides its rotation and centre."""
+
     path: Optional[PathStr] = None
-    R: Mat3
-    C: Vec3
     stage_xy_mm: Optional[Vec2] = None
     rms_px: Optional[Finite] = None
     K: Optional[Mat3] = None
     distortion: Optional[Distortion] = None
+
+
+class Pose(_PoseCommon):
+    R: Mat3
+    C: Vec3
 
 
 class Covariance(_Open):
@@ -438,14 +443,9 @@ class PinholeCameraV1(_Open):
         return self
 
 
-class PoseV2(_Open):
-    path: Optional[PathStr] = None
+class PoseV2(_PoseCommon):
     R_cam_world: Mat3
     C_world: Vec3
-    stage_xy_mm: Optional[Vec2] = None
-    rms_px: Optional[Finite] = None
-    K: Optional[Mat3] = None
-    distortion: Optional[Distortion] = None
 
 
 class PinholeCameraV2(PinholeCameraV1):
