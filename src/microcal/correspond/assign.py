@@ -1211,18 +1211,11 @@ def assign(markers, target, precorrection=None, **options) -> Correspondences:
 
 
 def _target_layout(target):
-    from microcal.targets.layout import check_target
+    from microcal.targets.layout import cached_layout
 
-    key = id(target)
-    hit = _LAYOUTS.get(key)
-    if hit is None or hit[0] is not target:
-        if len(_LAYOUTS) > 32:
-            _LAYOUTS.clear()
-        hit = _LAYOUTS[key] = (target, check_target(target))
-    return hit[1]
+    return cached_layout(target)
 
 
-_LAYOUTS: dict = {}
 
 
 def _hypotheses(lat, uvd, uvc, kind, cands, lay, target):

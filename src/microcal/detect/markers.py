@@ -654,21 +654,13 @@ class _Fail(Exception):
 #: which rule found each marker on H's fields (the markers JSON's "rule" key)
 _H_RULES = {"square": "H Eq. 8", "triangle": "H Fig. 3e", "cross": "H layout", "dot": "H Eqs. 9-14"}
 _H_RULES_GLASS = {"dot": "H Eqs. 9-14"}
-_LAYOUT_CACHE: dict = {}
 
 
 def _cached_layout(target):
-    """:func:`microcal.targets.layout.check_target` of a target, cached by identity."""
-    from microcal.targets.layout import check_target
+    """:func:`microcal.targets.layout.cached_layout` (imported when first needed)."""
+    from microcal.targets.layout import cached_layout
 
-    key = id(target)
-    hit = _LAYOUT_CACHE.get(key)
-    if hit is None or hit[0] is not target:
-        if len(_LAYOUT_CACHE) > 32:
-            _LAYOUT_CACHE.clear()
-        hit = (target, check_target(target))
-        _LAYOUT_CACHE[key] = hit
-    return hit[1]
+    return cached_layout(target)
 
 
 def detect_markers(image, target="stepped-field", path: str | None = None, **options) -> MarkerSet:

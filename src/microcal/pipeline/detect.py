@@ -144,40 +144,31 @@ def detect_dataset(dataset_dir_or_images, target=None, overlay_dir=None, progres
             cache[key] = load_target(spec, base=base) if isinstance(spec, str) else spec
         tg = cache[key]
         t0 = time.perf_counter()
-        if isinstance(tg, ChessboardTarget):
-            img = read_image(path)
-            try:
-                d = _chessboard_entry(img, tg, rel, time.perf_counter() - t0)
-            except DetectionError as exc:
-                if strict:
-                    raise
-                first_error = first_error or exc
-                out_images.append({"path": rel, "error": str(exc), "markers": []})
-                continue
-            out_images.append(d)
-            n_ok += 1
-            continue
-        if not hasattr(tg, "kind"):
+        if not isinstance(tg, ChessboardTarget) and not hasattr(tg, "kind"):
             out_images.append({"path": rel, "skipped": f"target {getattr(tg, 'name', spec)!r} is neither a dot "
                                                        "field nor a chessboard"})
             continue
         img = read_image(path)
         t_read = time.perf_counter() - t0
         try:
-            ms = detect_markers(img, tg, path=rel, **options)
+            if isinstance(tg, ChessboardTarget):
+                d = _chessboard_entry(img, tg, rel, t_read)
+            else:
+                ms = detect_markers(img, tg, path=rel, **options)
         except DetectionError as exc:
             if strict:
                 raise
             first_error = first_error or exc
             out_images.append({"path": rel, "error": str(exc), "markers": []})
             continue
-        ms.timings_s["read_s"] = t_read
-        d = ms.to_dict()
-        d["target"] = getattr(tg, "name", str(spec))
-        if overlay_dir is not None:
-            op = _overlay_path(overlay_dir, root, path)
-            write_overlay(op, img, ms)
-            d["overlay"] = str(op)
+        if not isinstance(tg, ChessboardTarget):
+            ms.timings_s["read_s"] = t_read
+            d = ms.to_dict()
+            d["target"] = getattr(tg, "name", str(spec))
+            if overlay_dir is not None:
+                op = _overlay_path(overlay_dir, root, path)
+                write_overlay(op, img, ms)
+                d["overlay"] = str(op)
         out_images.append(d)
         n_ok += 1
     n_failed = sum(1 for d in out_images if "error" in d)

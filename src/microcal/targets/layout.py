@@ -27,7 +27,8 @@ from scipy.spatial import cKDTree
 from ..errors import InputError
 from .dots import marker_area_mm2
 
-__all__ = ["TargetLayout", "SpecialSignature", "describe", "check_target", "dot_levels", "native_lattice"]
+__all__ = ["TargetLayout", "SpecialSignature", "describe", "check_target", "cached_layout", "dot_levels",
+           "native_lattice"]
 
 
 @dataclass(frozen=True)
@@ -327,3 +328,18 @@ def check_target(target, *, where: str | None = None) -> TargetLayout:
                          "lattice onto themselves), so no image can tell the target's orientation; "
                          "move one, or make one a triangle")
     return lay
+
+
+_LAYOUT_CACHE: dict = {}
+
+
+def cached_layout(target) -> TargetLayout:
+    """:func:`check_target` of a target, cached by identity (detection and
+    assignment of every image of a job ask for the same target's layout)."""
+    key = id(target)
+    hit = _LAYOUT_CACHE.get(key)
+    if hit is None or hit[0] is not target:
+        if len(_LAYOUT_CACHE) > 32:
+            _LAYOUT_CACHE.clear()
+        hit = _LAYOUT_CACHE[key] = (target, check_target(target))
+    return hit[1]
