@@ -27,7 +27,7 @@ def test_info_keeps_preset_names_and_numbers_whole():
 
 
 def test_telecentric_jacobians_print_as_a_table(monkeypatch, capsys, tmp_path):
-    import microcal.cli_telecentric as ct
+    import microcal.cli.telecentric as ct
     from microcal.cli import main
 
     class _S:
@@ -60,7 +60,7 @@ def test_telecentric_measure_reuses_the_datasets_system_json(monkeypatch, capsys
     import json
 
     import microcal.calibrate.telecentric as calt
-    import microcal.cli_telecentric as ct
+    import microcal.cli.telecentric as ct
     import microcal.pipeline.telecentric as pt
     from microcal.cli import main
     from microcal.io import write_image

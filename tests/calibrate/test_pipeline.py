@@ -9,7 +9,7 @@ import pytest
 import typer
 from typer.testing import CliRunner
 
-from microcal.cli_calibrate import register
+from microcal.cli.calibrate import register
 from microcal.errors import InputError
 
 

@@ -52,7 +52,7 @@ def test_cli_correspond(dataset, tmp_path):
     import typer
     from typer.testing import CliRunner
 
-    from microcal.cli_correspond import register
+    from microcal.cli.correspond import register
 
     app = typer.Typer()
     register(app)
@@ -74,7 +74,7 @@ def test_cli_bad_dataset_is_a_user_error(tmp_path):
     import typer
     from typer.testing import CliRunner
 
-    from microcal.cli_correspond import register
+    from microcal.cli.correspond import register
     from microcal.errors import InputError
 
     app = typer.Typer()

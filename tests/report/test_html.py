@@ -134,7 +134,7 @@ def test_report_cli(tmp_path):
     import typer
     from typer.testing import CliRunner
 
-    from microcal.cli_report import register
+    from microcal.cli.report import register
     from microcal.io import write_json
 
     app = typer.Typer()

@@ -121,7 +121,7 @@ def test_bench_camera_is_the_normal_case_with_a_small_tilt():
 
 
 def test_cli_simulate_perspective_and_telecentric_command(tmp_path):
-    from microcal.cli_simulate import register
+    from microcal.cli.simulate import register
 
     app = typer.Typer()
     register(app)

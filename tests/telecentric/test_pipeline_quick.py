@@ -8,7 +8,7 @@ import pytest
 import typer
 from typer.testing import CliRunner
 
-from microcal.cli_telecentric import register
+from microcal.cli.telecentric import register
 from microcal.io import read_json
 from microcal.pipeline.telecentric import run_telecentric
 from microcal.simulate.telecentric import TABLE1_VECTORS_UM, simulate_telecentric

@@ -1,9 +1,9 @@
 """The ``microcal`` command: parse arguments, call a pipeline, print results.
 
-Thin by design: each stage registers its commands from its own
-``microcal.cli_<stage>`` module (the static table :data:`COMMANDS`), heavy imports happen inside the commands
-(so ``microcal --help`` is quick), and every :class:`MicrocalError` becomes
-one line on stderr with exit code 2.
+Thin by design: each stage adds its commands from its own module of this
+package, ``microcal.cli.<stage>`` (the static table :data:`COMMANDS`), heavy
+imports happen inside the commands (so ``microcal --help`` is quick), and
+every :class:`MicrocalError` becomes one line on stderr with exit code 2.
 
 Example::
 
@@ -25,18 +25,19 @@ def _early_interrupt(signum, frame):  # pragma: no cover - start-up only
 
 
 # Ctrl-C while the command's libraries load: one line and 130, not a traceback
-# (only when this process is the microcal command, not a test importing us)
-if os.path.basename(sys.argv[0] if sys.argv else "") in ("microcal", "cli.py", "__main__.py"):
+# (only when this process is the microcal command, not a test importing us;
+# ``python -m microcal.cli`` imports this package while ``sys.argv[0]`` is "-m")
+if os.path.basename(sys.argv[0] if sys.argv else "") in ("microcal", "__main__.py", "-m"):
     for _sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(_sig, _early_interrupt)
 
-import json  # noqa: E402
 
 import typer  # noqa: E402
 
-from . import (__version__, cli_calibrate, cli_convert, cli_correspond, cli_demo, cli_detect,  # noqa: E402
-               cli_init, cli_inspect, cli_report, cli_simulate, cli_study, cli_target, cli_telecentric)
-from .errors import Interrupted, MicrocalError  # noqa: E402
+from microcal import __version__  # noqa: E402
+from microcal.cli import (calibrate, convert, correspond, demo, detect, info, init, inspect, report,  # noqa: E402
+                          simulate, study, target, telecentric)
+from microcal.errors import Interrupted, MicrocalError  # noqa: E402
 
 app = typer.Typer(
     name="microcal",
@@ -50,7 +51,7 @@ app = typer.Typer(
 )
 
 #: The stage modules that add commands, in the order of the help text.
-STAGES = ("init", "simulate", "detect", "correspond", "calibrate", "convert", "target", "telecentric", "inspect",
+STAGES = ("info", "init", "simulate", "detect", "correspond", "calibrate", "convert", "target", "telecentric", "inspect",
           "study", "report", "demo")
 
 
@@ -69,86 +70,9 @@ def _root(
 ):
     """microcal: calibration for cameras ordinary tools cannot handle."""
     if limit:
-        from . import limits
+        from microcal import limits
 
         limits.set_limits(**dict(limits.parse_assignment(x) for x in limit))
-
-
-@app.command()
-def info(json_out: bool = typer.Option(False, "--json", help="Print one JSON object on stdout.")):
-    """List the built-in targets, lens presets and telecentric presets.
-
-    Example: microcal info --json
-    """
-    from .targets import BUILTIN, load_target
-
-    targets = {}
-    for name in BUILTIN:
-        t = load_target(name)
-        targets[name] = {"markers": len(t), "layout": getattr(t, "layout", {})}
-    out = {"version": __version__, "targets": targets}
-    try:
-        from .simulate import optics
-
-        keys = ("focal_mm", "spacer_mm", "magnification", "object_distance_mm", "principal_distance_px", "dof_um", "table_dof_um")
-        out["lens_presets"] = {
-            name: {k: v for k, v in p.to_dict().items() if k in keys} for name, p in optics.PRESETS.items()
-        }
-    except (ImportError, AttributeError):
-        out["lens_presets"] = {}
-    try:
-        from .simulate import telecentric as tsim
-
-        out["telecentric_presets"] = tsim.presets_summary()
-    except (ImportError, AttributeError):
-        out["telecentric_presets"] = {}
-    try:
-        from .targets import balls
-
-        out["ball_targets"] = balls.builtin_summary()
-    except (ImportError, AttributeError):
-        pass
-    from .io import to_jsonable
-
-    if json_out:
-        typer.echo(json.dumps(to_jsonable(out)))
-        return
-    from rich.console import Console
-    from rich.table import Table
-
-    con = Console()
-    con.print(f"microcal {__version__}")
-    tab = Table(title="Built-in targets")
-    tab.add_column("name")
-    tab.add_column("markers", justify="right")
-    for name, t in targets.items():
-        tab.add_row(name, str(t["markers"]))
-    con.print(tab)
-    if out["lens_presets"]:
-        short = {"focal_mm": "f mm", "spacer_mm": "spacer mm", "magnification": "magn.", "object_distance_mm": "object mm",
-                 "principal_distance_px": "c px", "dof_um": "DOF um", "table_dof_um": "H DOF um"}
-        tab = Table(title="Lens presets (H Table 1; DOF: ours, H's)")
-        tab.add_column("preset", no_wrap=True)
-        for k in short.values():
-            tab.add_column(k, justify="right", no_wrap=True)
-
-        def num(v):  # whole numbers stay whole (no 2.351e+…), at any width
-            return str(v) if not isinstance(v, float) else (f"{v:.0f}" if abs(v) >= 1000 else f"{v:.4g}")
-
-        for name, s in out["lens_presets"].items():
-            tab.add_row(name, *[num(s.get(k, "")) for k in short])
-        con.print(tab)
-    tp = out["telecentric_presets"]
-    if tp:
-        tab = Table(title="Telecentric presets")
-        for c in ("aperture", "PSF growth px/um", "min PSF sigma px", "true DOF um"):
-            tab.add_column(c, justify="right", no_wrap=True)
-        for name, a in (tp.get("apertures") or {}).items():
-            tab.add_row(str(name), *[f"{a.get(k, float('nan')):.4g}" for k in ("k_px_per_um", "sigma_min_px", "true_dof_um")])
-        con.print(tab)
-        sen = tp.get("sensor") or {}
-        con.print("sensor: " + ", ".join(f"{k} {v}" for k, v in sen.items())
-                  + f"; ESW threshold {tp.get('esw_threshold_px')} px", soft_wrap=True)
 
 
 #: The command table: stage name -> the module that adds its commands (a
@@ -156,9 +80,9 @@ def info(json_out: bool = typer.Option(False, "--json", help="Print one JSON obj
 #: silently absent command).  Each module imports its heavy dependencies
 #: inside its commands, so ``microcal --help`` stays quick.
 COMMANDS = {
-    "init": cli_init, "simulate": cli_simulate, "detect": cli_detect, "correspond": cli_correspond,
-    "calibrate": cli_calibrate, "convert": cli_convert, "target": cli_target, "telecentric": cli_telecentric,
-    "inspect": cli_inspect, "study": cli_study, "report": cli_report, "demo": cli_demo,
+    "info": info, "init": init, "simulate": simulate, "detect": detect, "correspond": correspond,
+    "calibrate": calibrate, "convert": convert, "target": target, "telecentric": telecentric,
+    "inspect": inspect, "study": study, "report": report, "demo": demo,
 }
 for _stage in STAGES:
     COMMANDS[_stage].register(app)
@@ -221,7 +145,7 @@ def main(argv: list[str] | None = None) -> int:
     """
     old = _install_signals()
     _SIGNALLED.clear()
-    from . import limits
+    from microcal import limits
 
     try:
         with limits.raised():  # --limit holds for this run only
@@ -286,7 +210,3 @@ def _run(argv) -> int:
         )
         return 1
     return 0
-
-
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())

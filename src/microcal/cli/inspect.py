@@ -37,10 +37,10 @@ def register(app: typer.Typer) -> None:
         from rich.console import Console
         from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
-        from .errors import InputError
-        from .inspect import Thresholds
-        from .io import to_jsonable
-        from .pipeline.inspect import inspect_dataset, write_outputs
+        from microcal.errors import InputError
+        from microcal.inspect import Thresholds
+        from microcal.io import to_jsonable
+        from microcal.pipeline.inspect import inspect_dataset, write_outputs
 
         org = None
         if origin:

@@ -1,6 +1,6 @@
 """The ``microcal simulate`` sub-command: write simulated datasets
 (perspective bench here; the telecentric bench from
-:mod:`microcal.cli_telecentric`)."""
+:mod:`microcal.cli.telecentric`)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from pathlib import Path
 
 import typer
 
-from .errors import InputError
+from microcal.errors import InputError
 
 
 def _parse_grid(grid: str) -> tuple[int, int]:
@@ -55,9 +55,9 @@ def register(app: typer.Typer) -> None:
 
         from rich.console import Console
 
-        from . import limits
-        from .io import atomic_folder
-        from .simulate.scenes import simulate_perspective
+        from microcal import limits
+        from microcal.io import atomic_folder
+        from microcal.simulate.scenes import simulate_perspective
 
         con = Console(stderr=True)
         g = _parse_grid(grid) if grid else None
@@ -108,7 +108,7 @@ def register(app: typer.Typer) -> None:
 
         from rich.console import Console
 
-        from .simulate.board import simulate_board
+        from microcal.simulate.board import simulate_board
 
         try:
             vols = [float(v) for v in volumes.split(",") if v.strip()]
@@ -141,11 +141,11 @@ def register(app: typer.Typer) -> None:
 
         Example: microcal simulate telecentric --out tele/ [--ideal]
         """
-        from .cli_telecentric import simulate_command
+        from microcal.cli.telecentric import simulate_command
 
         res = simulate_command(out, seed, quick, ideal=ideal, overwrite=overwrite)
         if json_out:
-            from .io import to_jsonable
+            from microcal.io import to_jsonable
 
             if not isinstance(res, dict):
                 res = {"dataset": str(res if res is not None else out)}
@@ -165,7 +165,7 @@ def register(app: typer.Typer) -> None:
 
         Example: microcal simulate scene --scene plate-oblique --target plate.yaml --out plate/
         """
-        from .simulate.scenes import simulate_scene
+        from microcal.simulate.scenes import simulate_scene
 
         path = simulate_scene(out, name, target=target, seed=seed, n_planes=planes, artefacts=not no_artefacts)
         if json_out:

@@ -33,7 +33,7 @@ def _progress(con):
 
 
 def _emit(obj, json_out: bool, title: str, rows=None):
-    from .io import to_jsonable
+    from microcal.io import to_jsonable
 
     if json_out:
         typer.echo(json.dumps(to_jsonable(obj)))
@@ -55,7 +55,7 @@ def _emit(obj, json_out: bool, title: str, rows=None):
 
 
 def _cal(dataset, steps, con):
-    from .pipeline.telecentric import calibrate_system
+    from microcal.pipeline.telecentric import calibrate_system
 
     return calibrate_system(dataset, progress=_progress(con), steps=steps)
 
@@ -69,7 +69,7 @@ def dof_cmd(dataset: Path = typer.Argument(..., help="Dataset folder."), json_ou
     con = _console()
     s = _cal(dataset, ["dof"], con)
     d = s.report["dof"]
-    from .pipeline.checks import check_telecentric_system
+    from microcal.pipeline.checks import check_telecentric_system
 
     check_telecentric_system({"dof": d}, where=str(dataset))
     rows = [["sweep", "DOF (Q) um", "DOF fit um", "best focus um", "ESW min px"]]
@@ -114,7 +114,7 @@ def rotation_cmd(dataset: Path = typer.Argument(...), json_out: bool = _JSON):
     s = _cal(dataset, ["rotation"], con)
     r = s.report.get("rotation")
     if r is None:
-        from .errors import CalibrationError
+        from microcal.errors import CalibrationError
 
         raise CalibrationError(f"{dataset}: no two-ball images from two cameras; cannot compute the rotation")
     rows = [["quantity", "value"], ["omega deg", r["euler_deg"][0]], ["phi deg", r["euler_deg"][1]], ["kappa deg", r["euler_deg"][2]], ["E (Q Eq. 21)", r["E"]], ["angle 1-sigma deg", r["angle_std_deg"]]]
@@ -147,8 +147,8 @@ def _saved_system(dataset, con):
     p = Path(dataset) / "system.json"
     if not p.is_file():
         return None
-    from .calibrate.telecentric import TelecentricSystem
-    from .io import read_json
+    from microcal.calibrate.telecentric import TelecentricSystem
+    from microcal.io import read_json
 
     con.print(f"using {p} (from 'telecentric calibrate'; remove it to calibrate again)", highlight=False)
     return TelecentricSystem.from_dict(read_json(p))
@@ -176,9 +176,9 @@ def measure_cmd(
 
     Example: microcal telecentric measure data/tele --json
     """
-    from .calibrate.telecentric import TelecentricSystem
-    from .io import load_dataset, read_json
-    from .pipeline.telecentric import load_truth, measure_table
+    from microcal.calibrate.telecentric import TelecentricSystem
+    from microcal.io import load_dataset, read_json
+    from microcal.pipeline.telecentric import load_truth, measure_table
 
     con = _console()
     ds = load_dataset(dataset)
@@ -221,8 +221,8 @@ def autofocus_cmd(
 
     Example: microcal telecentric autofocus data/tele --camera 1 --json
     """
-    from .io import load_dataset
-    from .pipeline.telecentric import replay_autofocus
+    from microcal.io import load_dataset
+    from microcal.pipeline.telecentric import replay_autofocus
 
     d = replay_autofocus(load_dataset(dataset), camera, aperture)
     rows = [["quantity", "value"], ["best focus um", d["best_focus_um"]], ["ESW px", d["esw_px"]], ["images used", d["images_read"]]]
@@ -241,8 +241,8 @@ def calibrate_cmd(
 
     Example: microcal telecentric calibrate data/tele --out system.json
     """
-    from .io import check_outputs, write_json
-    from .pipeline.checks import check_telecentric_system
+    from microcal.io import check_outputs, write_json
+    from microcal.pipeline.checks import check_telecentric_system
 
     check_outputs(out, inputs=[dataset], overwrite=overwrite)
     con = _console()
@@ -267,12 +267,12 @@ def plate_cmd(
 
     Example: microcal telecentric plate data/tele --camera 1 --out plate_c1.json
     """
-    from .pipeline.telecentric_plate import calibrate_plate
-    from .io import write_json
+    from microcal.pipeline.telecentric_plate import calibrate_plate
+    from microcal.io import write_json
 
     con = _console()
     if out is not None and Path(out).exists():
-        from .errors import InputError
+        from microcal.errors import InputError
 
         raise InputError(f"{out}: exists; choose a new file for --out (nothing a user gave is overwritten)")
     d = calibrate_plate(dataset, camera, tangential=tangential, progress=_progress(con)).to_dict()
@@ -303,11 +303,11 @@ def budget_cmd(
 
     Example: microcal telecentric budget data/tele --seeds 3 --json
     """
-    from .errors import InputError
-    from .io import load_dataset, read_json, write_json
-    from .pipeline.telecentric import load_truth
-    from .pipeline.telecentric_budget import budget_rows, run_budget
-    from .simulate.telecentric import BenchErrors
+    from microcal.errors import InputError
+    from microcal.io import load_dataset, read_json, write_json
+    from microcal.pipeline.telecentric import load_truth
+    from microcal.pipeline.telecentric_budget import budget_rows, run_budget
+    from microcal.simulate.telecentric import BenchErrors
 
     con = _console()
     if out is not None and Path(out).exists():
@@ -332,7 +332,7 @@ def budget_cmd(
         write_json(out, d, overwrite=False)
         con.print(f"wrote {out}")
     if report is not None:
-        from .report.html import write_report
+        from microcal.report.html import write_report
 
         write_report({"telecentric": {"dataset": str(ds.root), "budget": d}}, report, overwrite=False)
         con.print(f"wrote {report}")
@@ -343,8 +343,8 @@ def simulate_command(out: Path, seed: int = 0, quick: bool = False, ideal: bool 
                      overwrite: bool = False) -> Path:
     """Body of ``microcal simulate telecentric --out DIR [--seed N] [--quick] [--ideal]``;
     the folder appears whole or not at all."""
-    from .io import atomic_folder
-    from .simulate.telecentric import simulate_telecentric
+    from microcal.io import atomic_folder
+    from microcal.simulate.telecentric import simulate_telecentric
 
     con = _console()
     with atomic_folder(out, overwrite=overwrite) as tmp:
