@@ -35,7 +35,7 @@ for s in range(300):
     rvec = r.normal(size=3)
     cam = cam.with_pose(cv2.Rodrigues(rvec)[0], cam.C)
     X = points_in_view(cam, r, max_r=0.45)
-    ref, _ = cv2.projectPoints(X.reshape(-1, 1, 3), rvec, cam.t, cam.K, np.array(cam.distortion.to_opencv()))
+    ref, _ = cv2.projectPoints(X.reshape(-1, 1, 3), rvec, cam.t_cam_world, cam.K, np.array(cam.distortion.to_opencv()))
     w = max(w, np.abs(ref.reshape(-1, 2) - cam.project(X)).max())
 print(f"cv2.projectPoints max |diff| px over 300 cameras x 40 points (target <= 1e-9): {w:.2e}")
 # 3 Jacobians

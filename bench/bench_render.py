@@ -61,7 +61,7 @@ def peer_cv2_circles(cam, xyz, diam, optics):
     img = np.full((h, w), 14.0, np.float32)
     uv = cam.project(xyz)
     depth = (xyz - cam.C) @ cam.R[2]
-    r_px = 0.5 * diam * cam.cx / depth
+    r_px = 0.5 * diam * cam.fx / depth
     S = 256
     for (u, v), r in zip(uv, r_px):
         if -r < u < w + r and -r < v < h + r:
@@ -74,7 +74,7 @@ def peer_cv2_circles(cam, xyz, diam, optics):
 
 
 def centroid_accuracy(n=40, supersample=8):
-    cam = PinholeCamera(cx=2644.6, cy=2644.6, hx=80.3, hy=79.8, R=np.diag([1.0, -1, -1]),
+    cam = PinholeCamera(fx=2644.6, fy=2644.6, cx=80.3, cy=79.8, R=np.diag([1.0, -1, -1]),
                         C=np.array([0.0, 0.0, 32.0]), image_size=(160, 160))
     rng = np.random.default_rng(11)
     worst_sim = worst_peer = 0.0

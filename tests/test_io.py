@@ -130,7 +130,7 @@ def test_missing_manifest(tmp_path):
 def test_opencv_yaml_export_read_by_filestorage(tmp_path, convention):
     from microcal.camera import Distortion, PinholeCamera
 
-    cam = PinholeCamera(cx=2600.0, cy=2601.0, hx=1020.0, hy=1030.0,
+    cam = PinholeCamera(fx=2600.0, fy=2601.0, cx=1020.0, cy=1030.0,
                         distortion=Distortion(k=(-0.05, 0.01), t=(1e-4, -2e-4), convention=convention),
                         image_size=(2048, 2048))
     p = tmp_path / "cam.yml"

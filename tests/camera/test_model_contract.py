@@ -94,7 +94,7 @@ def _column(J, lay, name, img):
 @pytest.mark.parametrize("convention", ["opencv", "undistort"])
 def test_pinhole_camera_contract(convention):
     rng = np.random.default_rng(5)
-    cam = PinholeCamera(cx=2600.0, cy=2601.0, hx=1023.0, hy=1030.0, s=0.3,
+    cam = PinholeCamera(fx=2600.0, fy=2601.0, cx=1023.0, cy=1030.0, s=0.3,
                         distortion=Distortion(k=(-0.12, 0.03), t=(3e-4, -2e-4), convention=convention),
                         R=np.diag([1.0, -1.0, -1.0]), C=[0.3, -0.2, 15.0])
     X = _points(rng)

@@ -33,8 +33,8 @@ def random_camera(rng, convention="opencv", skew=True, n_k=4) -> PinholeCamera:
     k = tuple(rng.uniform(-0.3, 0.3, 4) * [1, 1, 0.5, 0.3])[:n_k]
     t = tuple(rng.uniform(-1e-3, 1e-3, 2))
     return PinholeCamera(
-        cx=rng.uniform(1500, 6000), cy=rng.uniform(1500, 6000),
-        hx=rng.uniform(900, 1150), hy=rng.uniform(900, 1150),
+        fx=rng.uniform(1500, 6000), fy=rng.uniform(1500, 6000),
+        cx=rng.uniform(900, 1150), cy=rng.uniform(900, 1150),
         s=rng.uniform(-5, 5) if skew else 0.0,
         distortion=Distortion(k=k, t=t, convention=convention),
         R=random_rotation(rng), C=rng.uniform(-50, 50, 3),
@@ -63,7 +63,7 @@ def test_opencv_projection_equals_cv2_project_points(seed):
     rvec = rng.normal(size=3)
     cam = cam.with_pose(cv2.Rodrigues(rvec)[0], cam.C)
     X = points_in_view(cam, rng, max_r=0.45)
-    ref, _ = cv2.projectPoints(X.reshape(-1, 1, 3), rvec, cam.t, cam.K,
+    ref, _ = cv2.projectPoints(X.reshape(-1, 1, 3), rvec, cam.t_cam_world, cam.K,
                                np.array(cam.distortion.to_opencv()))
     assert np.abs(ref.reshape(-1, 2) - cam.project(X)).max() <= 1e-9
 
@@ -75,18 +75,18 @@ def test_projection_formula_with_skew():
     xc = (X - cam.C) @ cam.R.T
     xn = xc[:, :2] / xc[:, 2:]
     xd = cam.distortion.distort(xn)
-    u = cam.cx * xd[:, 0] + cam.s * xd[:, 1] + cam.hx
-    v = cam.cy * xd[:, 1] + cam.hy
+    u = cam.fx * xd[:, 0] + cam.s * xd[:, 1] + cam.cx
+    v = cam.fy * xd[:, 1] + cam.cy
     np.testing.assert_allclose(cam.project(X), np.c_[u, v], rtol=0, atol=1e-9)
     # P = K R [I | -C] projects the ideal points
     xh = np.c_[X, np.ones(len(X))] @ cam.P.T
     np.testing.assert_allclose(xh[:, :2] / xh[:, 2:], cam.normalised_to_pixel(xn), rtol=0, atol=1e-9)
-    np.testing.assert_allclose(cam.t, -cam.R @ cam.C)
+    np.testing.assert_allclose(cam.t_cam_world, -cam.R @ cam.C)
 
 
 def test_normal_case_camera_looking_down():
     """docs/conventions.md: R = diag(1, -1, -1) looks down; world +Y is image up."""
-    cam = PinholeCamera(cx=2600, cy=2600, hx=1024, hy=1024,
+    cam = PinholeCamera(fx=2600, fy=2600, cx=1024, cy=1024,
                         R=np.diag([1.0, -1.0, -1.0]), C=[0.0, 0.0, 20.0])
     uv = cam.project([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]])
     np.testing.assert_allclose(uv[0], [1024, 1024])
@@ -98,7 +98,7 @@ def test_normal_case_camera_looking_down():
     np.testing.assert_array_equal(moved.R, cam.R)
     np.testing.assert_allclose(moved.project([[1.0, 0.0, 0.0]]), [[1024, 1024]])
     again = cam.with_pose(np.eye(3), [0, 0, -5])
-    assert again.cx == cam.cx and np.array_equal(again.C, [0, 0, -5])
+    assert again.fx == cam.fx and np.array_equal(again.C, [0, 0, -5])
 
 
 # ---------------------------------------------------------------------------
@@ -178,7 +178,7 @@ def test_from_P_round_trip(seed, sign, scale):
     np.testing.assert_allclose(back.R, cam.R, rtol=0, atol=1e-10)
     np.testing.assert_allclose(back.C, cam.C, rtol=0, atol=1e-8)
     assert np.linalg.det(back.R) == pytest.approx(1.0, abs=1e-12)
-    assert back.cx > 0 and back.cy > 0
+    assert back.fx > 0 and back.fy > 0
     assert back.distortion.is_identity
 
 
@@ -234,7 +234,7 @@ def test_dict_round_trip():
 
 
 def _good() -> dict:
-    return PinholeCamera(cx=2600, cy=2600, hx=1024, hy=1024).to_dict()
+    return PinholeCamera(fx=2600, fy=2600, cx=1024, cy=1024).to_dict()
 
 
 def _set(path, value):
@@ -278,7 +278,7 @@ def test_from_dict_names_the_bad_key(d, key):
 
 
 def test_bad_arguments_name_the_argument():
-    cam = PinholeCamera(cx=2600, cy=2600, hx=1024, hy=1024, C=[0, 0, -10])
+    cam = PinholeCamera(fx=2600, fy=2600, cx=1024, cy=1024, C=[0, 0, -10])
     with pytest.raises(InputError, match="^X:"):
         cam.project(np.zeros((4, 2)))
     with pytest.raises(InputError, match="^X:.*NaN"):
@@ -287,23 +287,23 @@ def test_bad_arguments_name_the_argument():
         cam.backproject(np.zeros((2, 3)))
     with pytest.raises(InputError, match="on_fail"):
         cam.project([[0, 0, 1]], on_fail="skip")
-    with pytest.raises(InputError, match="^cx:"):
-        PinholeCamera(cx=-1, cy=2600, hx=0, hy=0)
-    with pytest.raises(InputError, match="^hy:"):
-        PinholeCamera(cx=1, cy=2600, hx=0, hy=np.inf)
+    with pytest.raises(InputError, match="^fx:"):
+        PinholeCamera(fx=-1, fy=2600, cx=0, cy=0)
+    with pytest.raises(InputError, match="^cy:"):
+        PinholeCamera(fx=1, fy=2600, cx=0, cy=np.inf)
     with pytest.raises(InputError, match="^R:"):
-        PinholeCamera(cx=1, cy=1, hx=0, hy=0, R=2 * np.eye(3))
+        PinholeCamera(fx=1, fy=1, cx=0, cy=0, R=2 * np.eye(3))
     with pytest.raises(InputError, match="^C:"):
-        PinholeCamera(cx=1, cy=1, hx=0, hy=0, C=[1, 2])
+        PinholeCamera(fx=1, fy=1, cx=0, cy=0, C=[1, 2])
     with pytest.raises(InputError, match="^image_size:"):
-        PinholeCamera(cx=1, cy=1, hx=0, hy=0, image_size=(10.5, 3))
+        PinholeCamera(fx=1, fy=1, cx=0, cy=0, image_size=(10.5, 3))
     with pytest.raises(InputError, match="^distortion:"):
-        PinholeCamera(cx=1, cy=1, hx=0, hy=0, distortion=(0.1,))
+        PinholeCamera(fx=1, fy=1, cx=0, cy=0, distortion=(0.1,))
     with pytest.raises(InputError, match="^dx:"):
         cam.moved(float("nan"), 0)
     # frozen
     with pytest.raises(AttributeError):
-        cam.cx = 3.0
+        cam.fx = 3.0
     with pytest.raises(ValueError):
         cam.R[0, 0] = 2.0
 

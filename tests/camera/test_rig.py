@@ -60,7 +60,7 @@ def test_a_version_2_pose_reads_as_a_pinhole_camera(v1):
     cam = PinholeCamera.from_dict(d, pose=1)
     assert np.allclose(cam.R, v1["poses"][1]["R"]) and np.allclose(cam.C, v1["poses"][1]["C"])
     # PinholeCamera keeps H's field names: cx is the principal distance there
-    assert cam.cx == v1["K"][0][0] and cam.hx == v1["K"][0][2]
+    assert cam.fx == v1["K"][0][0] and cam.cx == v1["K"][0][2]
 
 
 @pytest.mark.parametrize("bad, msg", [({"version": 3}, "version: expected 1 or 2, got 3"),

@@ -104,11 +104,11 @@ def test_as_distortion_is_a_starting_point_for_the_camera_model():
     lat = grow_lattice(obs)
     pc = precorrect(obs, size, neighbours=lattice_right_angle_triples(lat.pq, lat.mask, STEPS_5MM))
     cam = perspective_camera("10mm-5.9")
-    d = pc.as_distortion(cam.cx)
-    xn = (obs - pc.centre_px) / cam.cx
+    d = pc.as_distortion(cam.fx)
+    xn = (obs - pc.centre_px) / cam.fx
     assert d.convention == "undistort"
     und = d.undistort(xn)
-    ideal_n = (ideal - np.array([cam.hx, cam.hy])) / cam.cx
+    ideal_n = (ideal - np.array([cam.cx, cam.cy])) / cam.fx
     # up to a similarity (the centre is only the image centre, the scale is free)
     err = _similarity_residual(und, ideal_n)
     raw = _similarity_residual(xn, ideal_n)

@@ -19,7 +19,7 @@ DOWN = np.diag([1.0, -1.0, -1.0])
 
 
 def _cam(size=160, dist=Distortion(), R=DOWN, c=2644.6, z=32.0):
-    return PinholeCamera(cx=c, cy=c, hx=(size - 1) / 2 + 0.3, hy=(size - 1) / 2 - 0.2,
+    return PinholeCamera(fx=c, fy=c, cx=(size - 1) / 2 + 0.3, cy=(size - 1) / 2 - 0.2,
                          distortion=dist, R=R, C=np.array([0.0, 0.0, z]), image_size=(size, size))
 
 
@@ -55,7 +55,7 @@ def test_coverage_area_matches_the_analytic_ellipse_and_truth_is_its_centre():
     img, tr = render_dots(cam, X0[None], [Shape("circle", 2 * r)], noise=False, blur=False,
                           shading=False, ground_dn=0.0, mark_dn=1.0, return_float=True)
     # homography plane (s, t, 1) -> pixels for the plane Z = 0 around X0
-    K, Rm, t = cam.K, cam.R, cam.t
+    K, Rm, t = cam.K, cam.R, cam.t_cam_world
     H = K @ np.column_stack([Rm[:, 0], Rm[:, 1], Rm @ X0 + t])
     Cc = np.diag([1.0, 1.0, -r * r])
     Hi = np.linalg.inv(H)
@@ -80,7 +80,7 @@ def test_pixel_to_ideal_inverts_the_cameras_projection():
     X = np.column_stack([rng.uniform(-12, 12, 500), rng.uniform(-12, 12, 500), rng.uniform(0, 1, 500)])
     uv = cam.project(X)
     xy = pixel_to_ideal(cam, uv)
-    assert np.abs(xy - cam.project_normalised(X)).max() * cam.cx < 1e-8
+    assert np.abs(xy - cam.project_normalised(X)).max() * cam.fx < 1e-8
 
 
 def test_distortion_bias_of_ellipse_centres_is_present_under_the_10mm_lens():
@@ -168,7 +168,7 @@ def test_artefacts_of_h_sec_2_4_are_drawn():
 def test_markers_cut_by_the_border_are_drawn_and_flagged():
     cam = _cam(size=120)
     # a dot whose centre projects onto the left border
-    u_left = -cam.hx / cam.cx * 32.0
+    u_left = -cam.cx / cam.fx * 32.0
     X = np.array([[u_left, 0.0, 0.0]])
     img, tr = render_dots(cam, X, [Shape("circle", 0.8)], noise=False, blur=False,
                           shading=False, ground_dn=0.0, mark_dn=1.0, return_float=True)

@@ -73,6 +73,7 @@ __all__ = [
     "CONVENTIONS",
     "PARAM_NAMES",
     "Distortion",
+    "brown_polynomial",
     "convert",
 ]
 
@@ -220,6 +221,40 @@ def _poly(xy: np.ndarray, k4: Any, a: float, b: float, level: int = 0):
     jp[..., 0, 5] = r2 + 2.0 * x * x
     jp[..., 1, 5] = 2.0 * xy_
     return out, jx, jp
+
+
+def brown_polynomial(xy: Any, k: Any, p1: float = 0.0, p2: float = 0.0, level: int = 0):
+    """The OpenCV-form Brown polynomial and its Jacobians: the one kernel of
+    the camera layer (projection, undistortion and the report all use it).
+
+    Parameters
+    ----------
+    xy : (..., 2) array_like
+        Normalised ideal points (finite).
+    k : sequence of float
+        Radial coefficients k1..k4 (0 to 4 terms; missing terms are 0).
+    p1, p2 : float
+        OpenCV's tangential coefficients.
+    level : {0, 1, 2}
+        0: the value; 1: also d value / d xy; 2: also d value / d
+        ``[k1, k2, k3, k4, p1, p2]``.
+
+    Returns
+    -------
+    xy_obs : (..., 2) ndarray
+    d_xy : (..., 2, 2) ndarray, only for ``level >= 1``
+    d_params : (..., 2, 6) ndarray, only for ``level == 2``
+
+    Examples
+    --------
+    >>> out, d_xy = brown_polynomial([[0.1, 0.0]], (-0.2,), level=1)
+    >>> np.round(out, 6).tolist(), (np.round(d_xy[0], 6) + 0.0).tolist()
+    ([[0.0998, 0.0]], [[0.994, 0.0], [0.0, 0.998]])
+    """
+    kk = np.zeros(4)
+    kv = np.asarray(k, dtype=np.float64).ravel()
+    kk[: kv.size] = kv[:4]
+    return _poly(np.asarray(xy, dtype=np.float64), kk, float(p1), float(p2), level)
 
 
 def _inv2(j: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -3,11 +3,12 @@ Jacobians, back-projection to rays, P = K R [I | -C] and its RQ decomposition.
 
 Conventions (docs/conventions.md): ``x_cam = R (X - C)``,
 ``x_n = x_cam[:2] / x_cam[2]``, ``x_d = distortion.distort(x_n)``,
-``u = c_x x_d + s y_d + h_x``, ``v = c_y y_d + h_y`` (H Eqs. 2–3).
+``u = fx x_d + s y_d + cx``, ``v = fy y_d + cy`` (H Eqs. 2–3 with H's
+``c_x, c_y, h_x, h_y`` named ``fx, fy, cx, cy``).
 
 Jacobian blocks of :meth:`PinholeCamera.project_jacobian` (all ``(N, 2, k)``):
 
-- ``"intrinsics"``: ``[cx, cy, hx, hy, s]``
+- ``"intrinsics"``: ``[fx, fy, cx, cy, s]``
 - ``"distortion"``: ``[k1, k2, k3, k4, t1, t2]`` of the camera's own
   convention (for ``"undistort"`` the forward map is the iterated inverse;
   its derivative comes from the implicit function theorem)
@@ -20,7 +21,7 @@ Jacobian blocks of :meth:`PinholeCamera.project_jacobian` (all ``(N, 2, k)``):
 Examples
 --------
 >>> import numpy as np
->>> cam = PinholeCamera(cx=2600.0, cy=2600.0, hx=1024.0, hy=1024.0,
+>>> cam = PinholeCamera(fx=2600.0, fy=2600.0, cx=1024.0, cy=1024.0,
 ...                     R=np.diag([1.0, -1.0, -1.0]), C=[0.0, 0.0, 20.0])
 >>> cam.project([[1.0, 1.0, 0.0]])               # 20 mm below the camera
 array([[1154.,  894.]])
@@ -49,7 +50,7 @@ from microcal.geometry import as_points, is_rotation, rodrigues
 __all__ = ["INTRINSIC_NAMES", "POSE_NAMES", "PinholeCamera"]
 
 #: Column order of the "intrinsics" Jacobian block.
-INTRINSIC_NAMES = ("cx", "cy", "hx", "hy", "s")
+INTRINSIC_NAMES = ("fx", "fy", "cx", "cy", "s")
 #: Column order of the "pose" Jacobian block (left rotation perturbation, centre).
 POSE_NAMES = ("w1", "w2", "w3", "C_X", "C_Y", "C_Z")
 
@@ -101,12 +102,11 @@ class PinholeCamera:
 
     Parameters
     ----------
+    fx, fy : float
+        Principal distances in px (H Eq. 3: c_x, c_y), positive.
     cx, cy : float
-        Principal distances in px (H Eq. 3: c_x, c_y), positive; the camera
-        model JSON and the CLI name them ``fx, fy`` (docs/conventions.md).
-    hx, hy : float
-        Principal point in px (H's h_x, h_y; ``cx, cy`` in the camera model
-        JSON).
+        Principal point in px (H's h_x, h_y).  The names are the ecosystem's
+        (OpenCV, mrcal, COLMAP); docs/conventions.md maps them to H's.
     s : float
         Skew (K[0, 1]).
     distortion : Distortion
@@ -123,10 +123,10 @@ class PinholeCamera:
     every field exactly.  Note that ``cv2.projectPoints`` ignores skew.
     """
 
+    fx: float
+    fy: float
     cx: float
     cy: float
-    hx: float
-    hy: float
     s: float = 0.0
     distortion: Distortion = Distortion()
     R: np.ndarray = field(default_factory=lambda: np.eye(3))
@@ -134,10 +134,10 @@ class PinholeCamera:
     image_size: tuple[int, int] = (2048, 2048)
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "cx", _finite(self.cx, "cx", positive=True))
-        object.__setattr__(self, "cy", _finite(self.cy, "cy", positive=True))
-        object.__setattr__(self, "hx", _finite(self.hx, "hx"))
-        object.__setattr__(self, "hy", _finite(self.hy, "hy"))
+        object.__setattr__(self, "fx", _finite(self.fx, "fx", positive=True))
+        object.__setattr__(self, "fy", _finite(self.fy, "fy", positive=True))
+        object.__setattr__(self, "cx", _finite(self.cx, "cx"))
+        object.__setattr__(self, "cy", _finite(self.cy, "cy"))
         object.__setattr__(self, "s", _finite(self.s, "s"))
         if not isinstance(self.distortion, Distortion):
             raise InputError(
@@ -157,7 +157,7 @@ class PinholeCamera:
         if not isinstance(other, PinholeCamera):
             return NotImplemented
         return (
-            (self.cx, self.cy, self.hx, self.hy, self.s) == (other.cx, other.cy, other.hx, other.hy, other.s)
+            (self.fx, self.fy, self.cx, self.cy, self.s) == (other.fx, other.fy, other.cx, other.cy, other.s)
             and self.distortion == other.distortion
             and np.array_equal(self.R, other.R)
             and np.array_equal(self.C, other.C)
@@ -168,29 +168,29 @@ class PinholeCamera:
 
     def __reduce__(self):
         # rebuild through __init__ so that R and C come back validated and read-only
-        return (PinholeCamera, (self.cx, self.cy, self.hx, self.hy, self.s, self.distortion,
+        return (PinholeCamera, (self.fx, self.fy, self.cx, self.cy, self.s, self.distortion,
                                 self.R, self.C, self.image_size))
 
     # -- derived matrices -------------------------------------------------
     @property
     def K(self) -> np.ndarray:
         """Calibration matrix (H Eq. 3)."""
-        return np.array([[self.cx, self.s, self.hx], [0.0, self.cy, self.hy], [0.0, 0.0, 1.0]])
+        return np.array([[self.fx, self.s, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
 
     @property
-    def t(self) -> np.ndarray:
-        """``t_cam_world = -R C``."""
+    def t_cam_world(self) -> np.ndarray:
+        """Translation ``t_cam_world = -R C`` (``x_cam = R X + t_cam_world``)."""
         return -self.R @ self.C
 
     @property
     def P(self) -> np.ndarray:
         """Projection matrix ``K R [I | -C]`` (3, 4) (H Eq. 2), without distortion."""
-        return self.K @ np.hstack([self.R, self.t[:, None]])
+        return self.K @ np.hstack([self.R, self.t_cam_world[:, None]])
 
     @property
     def intrinsics(self) -> np.ndarray:
-        """``[cx, cy, hx, hy, s]`` (order of the "intrinsics" Jacobian block)."""
-        return np.array([self.cx, self.cy, self.hx, self.hy, self.s])
+        """``[fx, fy, cx, cy, s]`` (order of the "intrinsics" Jacobian block)."""
+        return np.array([self.fx, self.fy, self.cx, self.cy, self.s])
 
     # -- new cameras --------------------------------------------------------
     def with_pose(self, R: Any, C: Any) -> "PinholeCamera":
@@ -211,16 +211,16 @@ class PinholeCamera:
         return self._replace(R=u @ vt, C=self.C + dC)
 
     def with_intrinsics(self, params: Any) -> "PinholeCamera":
-        """New ``[cx, cy, hx, hy, s]``."""
+        """New ``[fx, fy, cx, cy, s]``."""
         p = _matrix(params, (5,), "params")
-        return self._replace(cx=p[0], cy=p[1], hx=p[2], hy=p[3], s=p[4])
+        return self._replace(fx=p[0], fy=p[1], cx=p[2], cy=p[3], s=p[4])
 
     def with_distortion(self, distortion: Distortion) -> "PinholeCamera":
         """Same camera, other distortion."""
         return self._replace(distortion=distortion)
 
     def _replace(self, **kw: Any) -> "PinholeCamera":
-        args = dict(cx=self.cx, cy=self.cy, hx=self.hx, hy=self.hy, s=self.s,
+        args = dict(fx=self.fx, fy=self.fy, cx=self.cx, cy=self.cy, s=self.s,
                     distortion=self.distortion, R=self.R, C=self.C, image_size=self.image_size)
         args.update(kw)
         return PinholeCamera(**args)
@@ -229,15 +229,15 @@ class PinholeCamera:
     def pixel_to_normalised(self, uv: Any) -> np.ndarray:
         """(N, 2) px -> (N, 2) normalised (skew removed), no distortion change."""
         uv = as_points(uv, 2, "uv")
-        y = (uv[:, 1] - self.hy) / self.cy
-        x = (uv[:, 0] - self.hx - self.s * y) / self.cx
+        y = (uv[:, 1] - self.cy) / self.fy
+        x = (uv[:, 0] - self.cx - self.s * y) / self.fx
         return np.stack([x, y], axis=-1)
 
     def normalised_to_pixel(self, xy: Any) -> np.ndarray:
         """(N, 2) normalised -> (N, 2) px (NaN rows pass through)."""
         xy = as_points(xy, 2, "xy", allow_nan=True)
-        return np.stack([self.cx * xy[:, 0] + self.s * xy[:, 1] + self.hx,
-                         self.cy * xy[:, 1] + self.hy], axis=-1)
+        return np.stack([self.fx * xy[:, 0] + self.s * xy[:, 1] + self.cx,
+                         self.fy * xy[:, 1] + self.cy], axis=-1)
 
     def undistort_points(self, uv: Any, *, on_fail: str = "raise") -> np.ndarray:
         """Observed px -> ideal (distortion-free) px, (N, 2)."""
@@ -314,8 +314,8 @@ class PinholeCamera:
         idx = np.flatnonzero(front)[ok]
         xf, z, xd, jd_xy, jd_p = xf[ok], z[ok], xd[ok], jd_xy[ok], jd_p[ok]
         m = len(idx)
-        M = np.array([[self.cx, self.s], [0.0, self.cy]])
-        uv[idx] = xd @ M.T + [self.hx, self.hy]
+        M = np.array([[self.fx, self.s], [0.0, self.fy]])
+        uv[idx] = xd @ M.T + [self.cx, self.cy]
         ji = np.zeros((m, 2, 5))
         ji[:, 0, 0] = xd[:, 0]
         ji[:, 1, 1] = xd[:, 1]
@@ -382,7 +382,7 @@ class PinholeCamera:
         C = -np.linalg.solve(M, P[:, 3])
         u, _, vt = np.linalg.svd(R)
         R = u @ vt
-        return cls(cx=K[0, 0], cy=K[1, 1], hx=K[0, 2], hy=K[1, 2], s=K[0, 1],
+        return cls(fx=K[0, 0], fy=K[1, 1], cx=K[0, 2], cy=K[1, 2], s=K[0, 1],
                    distortion=distortion if distortion is not None else Distortion(),
                    R=R, C=C, image_size=image_size)
 
@@ -425,7 +425,7 @@ class PinholeCamera:
             raise InputError("K: K[2][2] must be non-zero")
         K = K / K[2, 2]
         if abs(K[1, 0]) > 1e-12 * abs(K[1, 1]) or abs(K[2, 0]) > 1e-12 or abs(K[2, 1]) > 1e-12:
-            raise InputError("K: expected an upper-triangular calibration matrix [[cx, s, hx], [0, cy, hy], [0, 0, 1]]")
+            raise InputError("K: expected an upper-triangular calibration matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]]")
         if K[0, 0] <= 0 or K[1, 1] <= 0:
             raise InputError("K: principal distances K[0][0], K[1][1] must be positive")
         dist = Distortion.from_dict(d["distortion"], where="distortion")
@@ -445,5 +445,5 @@ class PinholeCamera:
         C = _matrix(src[ck], (3,), where + ck) if ck in src else np.zeros(3)
         if not is_rotation(R, tol=_ROT_TOL):
             raise InputError(f"{where}R: not a proper rotation (R.T R != I or det(R) != +1)")
-        return cls(cx=K[0, 0], cy=K[1, 1], hx=K[0, 2], hy=K[1, 2], s=K[0, 1],
+        return cls(fx=K[0, 0], fy=K[1, 1], cx=K[0, 2], cy=K[1, 2], s=K[0, 1],
                    distortion=dist, R=R, C=C, image_size=size)

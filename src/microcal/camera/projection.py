@@ -1,5 +1,6 @@
 """Projection of the perspective pinhole model with its analytic Jacobians
-(the one place the solvers, the evaluation and the simulator's checks share).
+(the one place the solvers, the evaluation and the simulator's checks share),
+on the distortion kernel of :func:`microcal.camera.distortion.brown_polynomial`.
 
 The camera is the pinhole model of docs/api.md (``x_cam = R (X - C)``,
 OpenCV forward distortion on normalised coordinates, ``u = fx xd + s yd +
@@ -16,6 +17,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from microcal.camera.distortion import brown_polynomial
 from microcal.camera.params import CameraState
 
 __all__ = ["rotation_and_jr", "project_state"]
@@ -45,24 +47,11 @@ def _bmv(A: np.ndarray, v: np.ndarray) -> np.ndarray:
 
 
 def _distort(xy: np.ndarray, k: np.ndarray, p1: float, p2: float) -> np.ndarray:
-    x, y = xy[:, 0], xy[:, 1]
-    r2 = x * x + y * y
-    g = 1 + r2 * (k[0] + r2 * (k[1] + r2 * (k[2] + r2 * k[3])))
-    return np.stack([x * g + 2 * p1 * x * y + p2 * (r2 + 2 * x * x),
-                     y * g + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y], 1)
+    return brown_polynomial(xy, k, p1, p2)
 
 
 def _distort_jac(xy: np.ndarray, k: np.ndarray, p1: float, p2: float) -> np.ndarray:
-    x, y = xy[:, 0], xy[:, 1]
-    r2 = x * x + y * y
-    g = 1 + r2 * (k[0] + r2 * (k[1] + r2 * (k[2] + r2 * k[3])))
-    gp = k[0] + r2 * (2 * k[1] + r2 * (3 * k[2] + r2 * 4 * k[3]))
-    D = np.empty((len(x), 2, 2))
-    D[:, 0, 0] = g + 2 * x * x * gp + 2 * p1 * y + 6 * p2 * x
-    D[:, 0, 1] = 2 * x * y * gp + 2 * p1 * x + 2 * p2 * y
-    D[:, 1, 0] = D[:, 0, 1]
-    D[:, 1, 1] = g + 2 * y * y * gp + 6 * p1 * y + 2 * p2 * x
-    return D
+    return brown_polynomial(xy, k, p1, p2, 1)[1]
 
 
 def _conic_correction(xy0, ap, bp, k, p1, p2) -> np.ndarray:
@@ -107,22 +96,6 @@ def rotation_and_jr(rvecs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     b = np.where(small, 1.0 / 6.0 - th**2 / 120.0, (ths - np.sin(ths)) / ths**3)
     Jr = np.eye(3)[None] - a[:, None, None] * W + b[:, None, None] * W2
     return R, Jr
-
-
-def _distortion_block(x, y, r2) -> np.ndarray:
-    """d(xd, yd) / d(k1..k4, p1, p2) of the OpenCV forward distortion, (n, 2, 6)."""
-    n = x.shape[0]
-    Jdd = np.zeros((n, 2, 6))
-    rp = np.ones(n)
-    for i in range(4):
-        rp = rp * r2
-        Jdd[:, 0, i] = x * rp
-        Jdd[:, 1, i] = y * rp
-    Jdd[:, 0, 4] = 2 * x * y
-    Jdd[:, 1, 4] = r2 + 2 * y * y
-    Jdd[:, 0, 5] = r2 + 2 * x * x
-    Jdd[:, 1, 5] = 2 * x * y
-    return Jdd
 
 
 def _conic_correction_block(xy0, ap, bp, k, p1, p2, corr) -> np.ndarray:
@@ -194,10 +167,10 @@ def project_state(
     k = np.zeros(4)
     k[: state.k.size] = state.k
     p1, p2 = (state.t if state.t.size == 2 else np.zeros(2))
-    r2 = x * x + y * y
-    g = 1 + r2 * (k[0] + r2 * (k[1] + r2 * (k[2] + r2 * k[3])))
-    xd = x * g + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
-    yd = y * g + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+    xy0 = np.stack([x, y], 1)
+    res = brown_polynomial(xy0, k, p1, p2, 2 if jac else 0)
+    xyd = res[0] if jac else res
+    xd, yd = xyd[:, 0], xyd[:, 1]
     conic_dist = bool(np.any(rho)) and (bool(np.any(k)) or bool(p1) or bool(p2))
     if conic_dist:
         # second order of the distortion across the outline (see
@@ -205,7 +178,6 @@ def project_state(
         cz = c[:, 2:3]
         ap = (a[:, :2] * cz - c[:, :2] * a[:, 2:3]) / cz**2
         bp = (b[:, :2] * cz - c[:, :2] * b[:, 2:3]) / cz**2
-        xy0 = np.stack([x, y], 1)
         corr = _conic_correction(xy0, ap, bp, k, p1, p2)
         xd = xd + corr[:, 0]
         yd = yd + corr[:, 1]
@@ -213,20 +185,13 @@ def project_state(
     uv = np.stack([fx * xd + s * yd + cx, fy * yd + cy], -1)
     if not jac:
         return uv
-    gp = k[0] + r2 * (2 * k[1] + r2 * (3 * k[2] + r2 * 4 * k[3]))
-    # d(xd, yd)/d(x, y)
-    Dxy = np.empty((n, 2, 2))
-    Dxy[:, 0, 0] = g + 2 * x * x * gp + 2 * p1 * y + 6 * p2 * x
-    Dxy[:, 0, 1] = 2 * x * y * gp + 2 * p1 * x + 2 * p2 * y
-    Dxy[:, 1, 0] = 2 * x * y * gp + 2 * p1 * x + 2 * p2 * y
-    Dxy[:, 1, 1] = g + 2 * y * y * gp + 6 * p1 * y + 2 * p2 * x
+    Dxy, Jdd = res[1], res[2]  # d(xd, yd)/d(x, y) and /d(k1..k4, p1, p2)
     Jint = np.zeros((n, 2, 5))
     Jint[:, 0, 0] = xd
     Jint[:, 1, 1] = yd
     Jint[:, 0, 2] = 1
     Jint[:, 1, 3] = 1
     Jint[:, 0, 4] = yd
-    Jdd = _distortion_block(x, y, r2)
     if conic_dist:
         Jdd += _conic_correction_block(xy0, ap, bp, k, p1, p2, corr)
     # A = [[fx, s], [0, fy]]: d uv / d (xd, yd); all products below are

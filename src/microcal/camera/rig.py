@@ -228,7 +228,7 @@ class CalibrationResult:
         """``microcal.camera.PinholeCamera`` of image ``j``."""
         i = self.intrinsics
         return PinholeCamera(
-            cx=i["fx"], cy=i["fy"], hx=i["cx"], hy=i["cy"], s=i["s"],  # H's names
+            fx=i["fx"], fy=i["fy"], cx=i["cx"], cy=i["cy"], s=i["s"],
             distortion=Distortion(k=tuple(self.k), t=tuple(self.t), convention="opencv"),
             R=np.asarray(self.R[j]), C=np.asarray(self.C[j]), image_size=tuple(self.image_size),
         )

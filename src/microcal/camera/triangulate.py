@@ -1,83 +1,72 @@
 """The normalisation, undistortion and linear multi-view triangulation
 primitives of calibrated pinhole cameras (DLT on undistorted, normalised
-observations, N views per point)."""
+observations, N views per point), on the one distortion kernel of
+:mod:`microcal.camera.distortion`."""
 
 from __future__ import annotations
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from microcal.camera.distortion import Distortion, brown_polynomial
 from microcal.camera.projection import project_state
 from microcal.errors import ConvergenceError, InputError
 
-__all__ = ["distort_normalised", "undistort_normalised", "normalise_pixels",
+__all__ = ["distort_normalised", "undistort_normalised", "normalise_pixels", "pixels_from_normalised",
            "triangulate", "triangulate_state", "remove_outline_bias"]
 
 
-def distort_normalised(xy: np.ndarray, k, t) -> np.ndarray:
-    """OpenCV forward distortion of normalised ideal points (k1..k4, p1, p2)."""
-    kk = np.zeros(4)
+def _lens(k, t) -> Distortion:
+    """The OpenCV-convention :class:`Distortion` of solver coefficients."""
     k = np.asarray(k, float).ravel()
-    kk[: k.size] = k
+    p = (np.asarray(t, float).ravel().tolist() + [0.0, 0.0])[:2]
+    return Distortion(k=tuple(k[:4]), t=tuple(p), convention="opencv")
+
+
+def distort_normalised(xy: np.ndarray, k, t) -> np.ndarray:
+    """OpenCV forward distortion of normalised ideal points (k1..k4, p1, p2),
+    :func:`~microcal.camera.distortion.brown_polynomial`."""
     p1, p2 = (np.asarray(t, float).ravel().tolist() + [0.0, 0.0])[:2]
-    x, y = xy[..., 0], xy[..., 1]
-    r2 = x * x + y * y
-    g = 1 + r2 * (kk[0] + r2 * (kk[1] + r2 * (kk[2] + r2 * kk[3])))
-    return np.stack([x * g + 2 * p1 * x * y + p2 * (r2 + 2 * x * x),
-                     y * g + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y], -1)
+    return brown_polynomial(xy, k, p1, p2)
 
 
 def undistort_normalised(xy_obs: np.ndarray, k, t, *, tol: float = 1e-14,
-                         max_iter: int = 50, on_fail: str = "nan") -> np.ndarray:
-    """Invert :func:`distort_normalised` by Newton's method.
+                         max_iter: int = 60, on_fail: str = "nan") -> np.ndarray:
+    """Invert :func:`distort_normalised` (:meth:`Distortion.undistort`).
 
     Parameters
     ----------
     xy_obs : (n, 2) ndarray
-        Observed (distorted) normalised coordinates.
+        Observed (distorted) normalised coordinates; NaN rows stay NaN.
     on_fail : {"nan", "raise"}
         Rows that do not converge become NaN, or raise ConvergenceError.
     """
     xy_obs = np.asarray(xy_obs, float)
-    kk = np.zeros(4)
-    k = np.asarray(k, float).ravel()
-    kk[: k.size] = k
-    p1, p2 = (np.asarray(t, float).ravel().tolist() + [0.0, 0.0])[:2]
-    if not np.any(kk) and p1 == 0 and p2 == 0:
+    lens = _lens(k, t)
+    if lens.is_identity:
         return xy_obs.copy()
-    xy = xy_obs.copy()
-    for _ in range(max_iter):
-        x, y = xy[:, 0], xy[:, 1]
-        r2 = x * x + y * y
-        g = 1 + r2 * (kk[0] + r2 * (kk[1] + r2 * (kk[2] + r2 * kk[3])))
-        gp = kk[0] + r2 * (2 * kk[1] + r2 * (3 * kk[2] + r2 * 4 * kk[3]))
-        f = distort_normalised(xy, kk, (p1, p2)) - xy_obs
-        a = g + 2 * x * x * gp + 2 * p1 * y + 6 * p2 * x
-        b = 2 * x * y * gp + 2 * p1 * x + 2 * p2 * y
-        d = g + 2 * y * y * gp + 6 * p1 * y + 2 * p2 * x
-        det = a * d - b * b
-        dx = (d * f[:, 0] - b * f[:, 1]) / det
-        dy = (-b * f[:, 0] + a * f[:, 1]) / det
-        xy[:, 0] -= dx
-        xy[:, 1] -= dy
-        if np.nanmax(np.abs(np.r_[dx, dy]), initial=0.0) < tol:
-            break
-    bad = ~np.all(np.isfinite(xy), 1) | (np.abs(distort_normalised(xy, kk, (p1, p2)) - xy_obs).max(1) > 1e-10)
-    if np.any(bad):
-        if on_fail == "raise":
-            raise ConvergenceError(f"undistort: {int(bad.sum())} points did not converge")
-        xy[bad] = np.nan
-    return xy
+    ok = np.all(np.isfinite(xy_obs), -1)
+    out = np.full_like(xy_obs, np.nan)
+    if ok.any():
+        out[ok] = lens.undistort(xy_obs[ok], on_fail=on_fail, tol=tol, max_iter=max_iter)
+    return out
 
 
 def normalise_pixels(uv: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """Pixel -> normalised (distorted) coordinates, skew removed."""
+    """Pixel -> normalised (distorted) coordinates, skew removed, (n, 2)."""
     uv = np.asarray(uv, float)
     fx, s, cx = K[0]
     fy, cy = K[1, 1], K[1, 2]
     y = (uv[:, 1] - cy) / fy
     x = (uv[:, 0] - cx - s * y) / fx
     return np.stack([x, y], 1)
+
+
+def pixels_from_normalised(xy: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`normalise_pixels`: normalised -> pixel, (n, 2)."""
+    xy = np.asarray(xy, float)
+    return np.stack([K[0, 0] * xy[:, 0] + K[0, 1] * xy[:, 1] + K[0, 2],
+                     K[1, 1] * xy[:, 1] + K[1, 2]], 1)
 
 
 def triangulate(Rs: np.ndarray, Cs: np.ndarray, img: np.ndarray, pt: np.ndarray,

@@ -28,6 +28,8 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
+from microcal.camera.distortion import Distortion
+from microcal.camera.triangulate import normalise_pixels, pixels_from_normalised
 from microcal.errors import InputError
 
 from . import plots
@@ -176,8 +178,6 @@ def camera_parameters(camera: Mapping) -> list[tuple[str, float, float | None, s
 
 def distortion_grid(camera: Mapping, n: int = 25) -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
     """Ideal pixel grid (n*n, 2) and its distortion displacement (observed - ideal), px."""
-    from microcal.camera.distortion import Distortion
-
     size = tuple(int(v) for v in camera.get("image_size", (2048, 2048)))
     K = np.asarray(camera["K"], float)
     dist = Distortion.from_dict(camera["distortion"])
@@ -185,11 +185,8 @@ def distortion_grid(camera: Mapping, n: int = 25) -> tuple[np.ndarray, np.ndarra
     v = np.linspace(0, size[1] - 1, n)
     U, V = np.meshgrid(u, v)
     uv = np.stack([U.ravel(), V.ravel()], axis=1)
-    y = (uv[:, 1] - K[1, 2]) / K[1, 1]
-    x = (uv[:, 0] - K[0, 2] - K[0, 1] * y) / K[0, 0]
-    xd = dist.distort(np.stack([x, y], axis=1), on_fail="nan")
-    obs = np.stack([K[0, 0] * xd[:, 0] + K[0, 1] * xd[:, 1] + K[0, 2], K[1, 1] * xd[:, 1] + K[1, 2]], axis=1)
-    return uv, obs - uv, size
+    xd = dist.distort(normalise_pixels(uv, K), on_fail="nan")
+    return uv, pixels_from_normalised(xd, K) - uv, size
 
 
 def residual_sets(camera: Mapping) -> list[tuple[str, np.ndarray, np.ndarray]]:

@@ -126,7 +126,7 @@ _IDEAL_CACHE: dict = {}
 
 def _camera_key(camera) -> tuple:
     d = camera.distortion
-    return (float(camera.cx), float(camera.cy), float(camera.hx), float(camera.hy),
+    return (float(camera.fx), float(camera.fy), float(camera.cx), float(camera.cy),
             float(camera.s), d.convention, tuple(d.k), tuple(d.t), tuple(camera.image_size))
 
 
@@ -593,7 +593,7 @@ def _defocus_px(camera, optics, depth_mm: np.ndarray, z_focus_cam: float):
     depths ``depth_mm`` with the focus plane at ``z_focus_cam``.  The
     magnification is the camera's own (principal distance / focus depth)."""
     pitch_mm = optics.pixel_pitch_um / 1000.0
-    m = camera.cx * pitch_mm / z_focus_cam
+    m = camera.fx * pitch_mm / z_focus_cam
     dz = np.abs(np.asarray(depth_mm, float) - z_focus_cam)
     d_px = m * m * dz / (optics.f_number * (1.0 + m)) / pitch_mm
     return d_px
@@ -707,7 +707,7 @@ def render_dots(camera, xyz: np.ndarray, shapes: list[Shape], *, ids=None,
     uvc = camera.project(xyz, on_fail="nan")
     rad = np.array([sh.radius for sh in shapes])
     with np.errstate(invalid="ignore", divide="ignore"):
-        r_px = 1.3 * rad * camera.cx / np.where(depth > 0, depth, np.nan) + 4.0
+        r_px = 1.3 * rad * camera.fx / np.where(depth > 0, depth, np.nan) + 4.0
     near = (np.isfinite(uvc).all(axis=1) & np.isfinite(r_px) & (uvc[:, 0] > -r_px)
             & (uvc[:, 0] < w - 1 + r_px) & (uvc[:, 1] > -r_px) & (uvc[:, 1] < h - 1 + r_px))
     sel_idx = np.flatnonzero(near)

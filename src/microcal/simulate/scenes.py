@@ -108,8 +108,8 @@ def perspective_camera(preset: Any = "10mm-5.9", *, stage_xy_mm=(0.0, 0.0),
     Rr = rodrigues(np.array([0.0, 0.0, math.radians(roll_deg)]))
     R = Rr @ np.diag([1.0, -1.0, -1.0]) @ Rt
     C = np.array([float(stage_xy_mm[0]), float(stage_xy_mm[1]), focus_z_mm + p.object_distance_mm])
-    return PinholeCamera(cx=c, cy=c, hx=(w - 1) / 2 + principal_offset_px[0],
-                         hy=(h - 1) / 2 + principal_offset_px[1], s=0.0,
+    return PinholeCamera(fx=c, fy=c, cx=(w - 1) / 2 + principal_offset_px[0],
+                         cy=(h - 1) / 2 + principal_offset_px[1], s=0.0,
                          distortion=p.distortion() if distortion is None else distortion,
                          R=R, C=C, image_size=(w, h))
 
@@ -569,7 +569,7 @@ def scene_camera(tilt_deg: float = 0.0, distance_mm: float = 500.0, f_px: float 
     y = np.cross(z, x)
     R = rodrigues(np.array([0.0, 0.0, math.radians(SCENE_CAMERA["roll_deg"])])) @ np.array([x, y, z])
     off = SCENE_CAMERA["principal_offset_px"]
-    return PinholeCamera(cx=f_px, cy=f_px, hx=(w - 1) / 2 + off[0], hy=(h - 1) / 2 + off[1], s=0.0,
+    return PinholeCamera(fx=f_px, fy=f_px, cx=(w - 1) / 2 + off[0], cy=(h - 1) / 2 + off[1], s=0.0,
                          distortion=Distortion(k=SCENE_CAMERA["k"], t=SCENE_CAMERA["t"], convention="opencv"),
                          R=R, C=C, image_size=(w, h))
 
