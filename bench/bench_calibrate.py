@@ -27,7 +27,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
 
-from microcal.calibrate.methods import CalibrationResult, as_views, calibrate, detect_chessboard  # noqa: E402
+from microcal.calibrate.methods import CalibrationResult, as_correspondences, calibrate, detect_chessboard  # noqa: E402
 from microcal.measure.evaluate import evaluate_reconstruction  # noqa: E402
 from microcal.pipeline.perspective import (calibrate_dataset, calibration_views,  # noqa: E402
                                            evaluate_dataset, evaluation_views)
@@ -179,7 +179,7 @@ def section_peer(quick=False):
     print("\n== Peer run: same correspondences (10 mm / 5.9 mm, 9 images), lens k1,k2,p1,p2,k3 ==")
     d, corr = dataset("10mm-5.9", quick=quick)
     cal = calibration_views(d, corr)
-    views = as_views(cal)
+    views = as_correspondences(cal)
     ev_views = evaluation_views(d, corr)
     from microcal.pipeline.dataset import open_dataset
 

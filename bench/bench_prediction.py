@@ -30,7 +30,7 @@ sys.path.insert(0, str(ROOT / "bench"))
 
 from _synth import project_views  # noqa: E402
 from microcal.calibrate import calibrate  # noqa: E402
-from microcal.calibrate.methods import as_views  # noqa: E402
+from microcal.calibrate.methods import as_correspondences  # noqa: E402
 from microcal.calibrate.params import CameraState  # noqa: E402
 from microcal.io import read_json  # noqa: E402
 from microcal.measure.evaluate import (_layout_of, _obs, eval_cameras,  # noqa: E402
@@ -70,7 +70,7 @@ def main(argv=None) -> int:
     lay, x, cov = _layout_of(r)
     free = np.flatnonzero(lay.free_mask())
     sd = np.sqrt(np.diag(cov))
-    views = as_views(ev)
+    views = as_correspondences(ev)
     gi, img, pt, uv = _obs(views)
     X0, nv = reconstruct(eval_cameras(r, views, lay.unpack(x)), img, pt, uv, len(gi))
     ok = nv >= 2

@@ -42,3 +42,26 @@ def test_a_backward_import_breaks_a_contract(tmp_path):
     assert r.returncode != 0
     assert "calibrate and measure are independent of each other BROKEN" in r.stdout
 
+
+
+#: copies still to move onto microcal.camera.distortion.brown_polynomial
+#: (the telecentric plate model's distortion); empty this when they go
+_KERNEL_COPIES_TO_MOVE = {"src/microcal/calibrate/telecentric_plate.py"}
+
+
+def test_the_distortion_polynomial_is_written_once():
+    """The Brown polynomial (its radial factor in Horner form or its
+    tangential terms) appears only in camera/distortion.py: projection,
+    undistortion, the simulator and the report call that kernel."""
+    import re
+
+    pattern = re.compile(r"r2 \* \(k|\* \(r2 \+ 2(\.0)? \* [xy]|2(\.0)? \* p1 \* x \* y")
+    hits = []
+    for path in sorted((ROOT / "src" / "microcal").rglob("*.py")):
+        rel = path.relative_to(ROOT).as_posix()
+        if rel == "src/microcal/camera/distortion.py" or rel in _KERNEL_COPIES_TO_MOVE:
+            continue
+        for n, line in enumerate(path.read_text().splitlines(), 1):
+            if pattern.search(line):
+                hits.append(f"{rel}:{n}: {line.strip()}")
+    assert not hits, "copies of the distortion polynomial:\n" + "\n".join(hits)

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import cv2
 
-from microcal.calibrate.methods import calibrate, as_views
+from microcal.calibrate.methods import calibrate, as_correspondences
 from microcal.errors import DegenerateGeometryError, InputError
 from microcal.targets import stepped_field
 

@@ -158,3 +158,56 @@ def test_the_rig_value_projects_as_its_pinhole_cameras():
         np.testing.assert_allclose(cal.camera(j).project(X), uv, atol=1e-9)
     with pytest.raises(dataclasses.FrozenInstanceError):
         cal.K = np.eye(3)  # built once, frozen
+
+
+@pytest.mark.parametrize("convention", ["opencv", "undistort"])
+def test_the_distortion_kernel_and_its_jacobians(convention):
+    """The one kernel (brown_polynomial, behind Distortion): its Jacobians by
+    xy and by the coefficients against central differences, in both
+    directions of both conventions, and the round trip."""
+    rng = np.random.default_rng(11)
+    d = Distortion(k=(-0.12, 0.03, -0.004, 0.0005), t=(3e-4, -2e-4), convention=convention)
+    xy = rng.uniform(-0.35, 0.35, (20, 2))
+    for fwd, jac, inv in ((d.distort, d.distort_jacobian, d.undistort),
+                          (d.undistort, d.undistort_jacobian, d.distort)):
+        out, j_xy, j_p = jac(xy)
+        np.testing.assert_allclose(out, fwd(xy), atol=1e-15)
+        np.testing.assert_allclose(inv(out), xy, atol=1e-13)
+        h = 1e-6
+        for a in range(2):
+            e = np.zeros(2)
+            e[a] = h
+            np.testing.assert_allclose(j_xy[:, :, a], (fwd(xy + e) - fwd(xy - e)) / (2 * h), atol=1e-8)
+        for i in range(6):
+            pp, pm = d.params.copy(), d.params.copy()
+            pp[i] += h
+            pm[i] -= h
+            dp = Distortion.from_params(pp, convention)
+            dm = Distortion.from_params(pm, convention)
+            f = (lambda m: m.distort) if fwd == d.distort else (lambda m: m.undistort)
+            np.testing.assert_allclose(j_p[:, :, i], (f(dp)(xy) - f(dm)(xy)) / (2 * h), atol=1e-8)
+
+
+def test_every_user_of_the_distortion_sees_the_same_numbers():
+    """Projection (solver and pinhole), the solver's undistortion and the
+    report's distortion grid all give what Distortion gives."""
+    from microcal.camera.triangulate import distort_normalised, pixels_from_normalised
+    from microcal.report.html import distortion_grid
+
+    rng = np.random.default_rng(13)
+    st = _state("k1-k4-t1-t2", rng, n_img=1)
+    dist = Distortion(k=tuple(st.k), t=tuple(st.t), convention="opencv")
+    X = _points(rng, 30)
+    img = np.zeros(len(X), int)
+    R = st.R(0)
+    xc = (X - st.C[0]) @ R.T
+    xn = xc[:, :2] / xc[:, 2:]
+    uv = pixels_from_normalised(dist.distort(xn), st.K)
+    np.testing.assert_allclose(project_state(st, img, X), uv, atol=1e-9)
+    cam = PinholeCamera(*st.intrinsics, distortion=dist, R=R, C=st.C[0])
+    np.testing.assert_allclose(cam.project(X), uv, atol=1e-9)
+    np.testing.assert_allclose(distort_normalised(xn, st.k, st.t), dist.distort(xn), atol=1e-15)
+    np.testing.assert_allclose(undistort_normalised(normalise_pixels(uv, st.K), st.k, st.t), xn, atol=1e-12)
+    grid, disp, _ = distortion_grid({"K": st.K.tolist(), "image_size": [2048, 2048],
+                                     "distortion": dist.to_dict()}, n=7)
+    np.testing.assert_allclose(grid + disp, cam.distort_points(grid), atol=1e-9)

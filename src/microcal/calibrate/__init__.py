@@ -11,12 +11,12 @@ Public surface: :func:`calibrate`, :class:`CalibrationResult`,
 
 from microcal.calibrate.bundle import BundleResult, Observations, project_state, solve_bundle
 from microcal.calibrate.dlt import decompose_projection, homography
-from microcal.calibrate.methods import (METHODS, CalibrationResult, View, as_views, calibrate,
+from microcal.calibrate.methods import (METHODS, CalibrationResult, Correspondences, as_correspondences, calibrate,
                                         detect_chessboard, resect)
 from microcal.camera.params import LENS_MODELS, CameraState, ParamLayout
 
 __all__ = [
-    "METHODS", "LENS_MODELS", "CalibrationResult", "View", "as_views", "calibrate", "resect",
+    "METHODS", "LENS_MODELS", "CalibrationResult", "Correspondences", "as_correspondences", "calibrate", "resect",
     "detect_chessboard", "ParamLayout", "CameraState", "solve_bundle", "BundleResult",
     "Observations", "project_state", "decompose_projection", "homography",
 ]

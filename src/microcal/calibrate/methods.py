@@ -26,15 +26,16 @@ from scipy.spatial.transform import Rotation
 from microcal.calibrate.bundle import BundleResult, Observations, project_state, solve_bundle
 from microcal.calibrate.dlt import check_geometry, decompose_projection, dlt, homography
 from microcal.camera.params import CameraState, ParamLayout, lens_spec
-from microcal.camera.rig import CalibrationResult, View, as_views
+from microcal.camera.observations import Correspondences, as_correspondences
+from microcal.camera.rig import CalibrationResult
 from microcal.camera.triangulate import triangulate_state
 from microcal.errors import CalibrationError, DegenerateGeometryError, InputError
 from microcal.geometry import umeyama
 
 __all__ = [
     "METHODS",
-    "View",
-    "as_views",
+    "Correspondences",
+    "as_correspondences",
     "CalibrationResult",
     "calibrate",
     "resect",
@@ -51,7 +52,7 @@ __all__ = [
 METHODS = ("dlt", "sc", "mc", "mcco", "mcco-joint", "zhang", "sc2d")
 
 
-def _point_table(views: list[View], diameters: dict | None = None):
+def _point_table(views: list[Correspondences], diameters: dict | None = None):
     """Union of ids over views -> (ids, xyz, rho, Observations indices)."""
     all_ids = np.unique(np.concatenate([v.ids for v in views]))
     xyz = np.full((len(all_ids), 3), np.nan)
@@ -98,8 +99,8 @@ def _linear_distortion(K, R, C, uv, xyz, n_k, tangential):
     return k, t
 
 
-def _dlt_view(v: View):
-    uv = v.uv_corr if v.uv_corr is not None else v.uv
+def _dlt_view(v: Correspondences):
+    uv = v.uv_corrected
     P = dlt(uv, v.xyz, what=v.path)
     return decompose_projection(P)
 
@@ -165,7 +166,7 @@ def _pose_from_homography(K, H):
     return R, -R.T @ t
 
 
-def _is_planar(v: View) -> bool:
+def _is_planar(v: Correspondences) -> bool:
     try:
         check_geometry(v.xyz, what=v.path)
         return False
@@ -175,7 +176,7 @@ def _is_planar(v: View) -> bool:
         raise
 
 
-def _initial_state(views: list[View], lens: str, image_size, start=None) -> CameraState:
+def _initial_state(views: list[Correspondences], lens: str, image_size, start=None) -> CameraState:
     """Start values: given ``start``, or DLT per image (3D field), or Zhang's
     closed form from homographies (planar targets)."""
     n_k, tang = lens_spec(lens)
@@ -200,7 +201,7 @@ def _initial_state(views: list[View], lens: str, image_size, start=None) -> Came
         raise InputError("correspondences: mixes planar and non-planar views")
     if all(planar):
         Hs = [homography(v.xyz[:, :2] if np.ptp(v.xyz[:, 2]) < 1e-9 else _plane_xy(v),
-                         v.uv_corr if v.uv_corr is not None else v.uv) for v in views]
+                         v.uv_corrected) for v in views]
         if any(np.ptp(v.xyz[:, 2]) > 1e-9 for v in views):
             raise DegenerateGeometryError("planar views: the target plane must be Z = const")
         K = _zhang_closed_form(Hs, image_size)
@@ -227,29 +228,30 @@ def _plane_xy(v):
     return v.xyz[:, :2]
 
 
-def _resect_init(K, v: View):
+def _resect_init(K, v: Correspondences):
     """Pose start for fixed intrinsics: DLT for 3D points, homography for planar."""
     if _is_planar(v):
         H = homography(v.xyz[:, :2], v.uv)
         R, C = _pose_from_homography(K, H)
         return R, C + np.array([0, 0, v.xyz[0, 2]])
-    _, R, C = decompose_projection(dlt(v.uv_corr if v.uv_corr is not None else v.uv, v.xyz, what=v.path))
+    _, R, C = decompose_projection(dlt(v.uv_corrected, v.xyz, what=v.path))
     return R, C
 
 
 # --------------------------------------------------------------------------- solves
-def _subset_view(v: View, keep_ids: set) -> View:
+def _subset_view(v: Correspondences, keep_ids: set) -> Correspondences:
     """The view restricted to the markers in ``keep_ids``."""
     m = np.array([i in keep_ids for i in v.ids.tolist()], bool)
     cut = (lambda a: None if a is None else np.asarray(a)[m])
-    return View(v.path, v.ids[m], v.uv[m], v.xyz[m], cut(v.uv_corr), cut(v.kind),
-                cut(v.diameter_mm), v.stage_xy_mm)
+    return replace(v, ids=v.ids[m], uv=v.uv[m], uv_corrected=v.uv_corrected[m], xyz=v.xyz[m],
+                   kind=v.kind[m], axes_px=v.axes_px[m], angle_deg=v.angle_deg[m],
+                   diameter_mm=cut(v.diameter_mm))
 
 
-def _with_points(v: View, xyz_of: dict) -> View:
+def _with_points(v: Correspondences, xyz_of: dict) -> Correspondences:
     """The view with its field coordinates replaced from ``xyz_of`` (id -> XYZ)."""
     xyz = np.array([xyz_of[i] for i in v.ids.tolist()], float).reshape(-1, 3)
-    return View(v.path, v.ids, v.uv, xyz, v.uv_corr, v.kind, v.diameter_mm, v.stage_xy_mm)
+    return replace(v, xyz=xyz)
 
 
 def _make_obs(views, points_xyz=None, diameters=None):
@@ -424,7 +426,7 @@ def _calibrate_sc_each(views, c: Common) -> CalibrationResult:
     )
 
 
-def _single_view(views, method, image: int) -> View:
+def _single_view(views, method, image: int) -> Correspondences:
     if not 0 <= image < len(views):
         raise InputError(f"image: index {image} out of range for {len(views)} images")
     v = views[image]
@@ -662,7 +664,7 @@ def calibrate(
     Parameters
     ----------
     correspondences : list
-        One entry per image (see :func:`as_views`).  For ``zhang`` and
+        One entry per image (see :func:`as_correspondences`).  For ``zhang`` and
         ``sc2d`` the views of a planar target.
     method : str
         ``"dlt"`` (H Eq. 17, per image; the shared K is the median),
@@ -759,7 +761,7 @@ def calibrate(
     if method not in METHOD_TABLE:
         raise InputError(f"method: unknown method {method!r}; expected one of {list(METHODS)}")
     lens_spec(lens)
-    views = as_views(correspondences)
+    views = as_correspondences(correspondences)
     if image_size is None:
         raise InputError("image_size: expected (width, height) in px, got None (the dataset's "
                          "camera.image_size, or the size of its images)")
@@ -841,7 +843,7 @@ def resect(cal: CalibrationResult, correspondences, *, conic=False, diameters=No
     Returns a :class:`CalibrationResult` with ``cal``'s intrinsics and one
     pose per given image (each pose solved on its own image).
     """
-    views = as_views(correspondences)
+    views = as_correspondences(correspondences)
     st = cal.state()
     n_k = len(cal.k)
     lens = cal.lens if cal.lens in ("none", "k1", "k1-k2", "k1-k3", "k1-k4", "k1-k4-t1-t2",
@@ -870,7 +872,7 @@ def zhang_on_field(zhang: CalibrationResult, correspondences) -> CalibrationResu
     resection's; the resection's covariance is not kept (it holds the
     intrinsics exact), the chessboard calibration is recorded in ``zhang``.
     """
-    views = as_views(correspondences)
+    views = as_correspondences(correspondences)
     res = resect(zhang, views)
     std = {**zhang.std, **{k: v for k, v in res.std.items() if k.startswith("pose")}}
     stage = [tuple(v.stage_xy_mm) if v.stage_xy_mm is not None else None for v in views]
@@ -883,7 +885,7 @@ def zhang_on_field(zhang: CalibrationResult, correspondences) -> CalibrationResu
 
 # --------------------------------------------------------------------------- zhang
 def detect_chessboard(images: Sequence, pattern=(9, 6), square_mm: float = 1.0, *,
-                      paths: Sequence[str] | None = None) -> list[View]:
+                      paths: Sequence[str] | None = None) -> list[Correspondences]:
     """Chessboard inner corners by cv2.findChessboardCorners + cornerSubPix.
 
     Parameters
@@ -895,7 +897,7 @@ def detect_chessboard(images: Sequence, pattern=(9, 6), square_mm: float = 1.0, 
 
     Returns
     -------
-    list of View
+    list of Correspondences
         One per image where the board was found (planar, Z = 0, ids
         ``row * cols + col``); images without a board are left out.
     """
@@ -915,8 +917,8 @@ def detect_chessboard(images: Sequence, pattern=(9, 6), square_mm: float = 1.0, 
             continue
         corners = cv2.cornerSubPix(g, corners, (11, 11), (-1, -1), crit)
         name = paths[i] if paths is not None else f"image{i}"
-        out.append(View(str(name), np.arange(rows * cols), corners.reshape(-1, 2).astype(float),
-                        obj.copy()))
+        out.append(Correspondences(str(name), np.arange(rows * cols), corners.reshape(-1, 2).astype(float),
+                                   xyz=obj.copy()))
     return out
 
 

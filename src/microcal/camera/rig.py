@@ -1,7 +1,7 @@
-"""The calibrated camera rig as a value: the observations it was fitted to
-(:class:`View`, one per image) and the cameras (:class:`CalibrationResult`:
-one intrinsics set, a pose per image, uncertainty and solver record) with
-their camera-model JSON.
+"""The calibrated camera rig as a value (:class:`CalibrationResult`: one
+intrinsics set, a pose per image, uncertainty, solver record and the
+observations it was fitted to) with its camera-model JSON; the
+observations themselves are :class:`microcal.camera.observations.Correspondences`.
 """
 
 from __future__ import annotations
@@ -17,104 +17,10 @@ from microcal.camera.params import CameraState
 from microcal.camera.pinhole import PinholeCamera
 from microcal.errors import CalibrationError, InputError
 
-__all__ = ["View", "as_views", "CalibrationResult", "CAMERA_JSON_VERSION", "camera_json_from_v1"]
+__all__ = ["CalibrationResult", "CAMERA_JSON_VERSION", "camera_json_from_v1"]
 
 #: version of the camera model JSON written by :meth:`CalibrationResult.to_dict`
 CAMERA_JSON_VERSION = 2
-
-
-# --------------------------------------------------------------------------- input
-@dataclass
-class View:
-    """The correspondences of one image, as the calibration sees them.
-
-    Attributes
-    ----------
-    path : str
-    ids : (n,) int
-    uv : (n, 2) float
-        Observed image points (px).
-    uv_corr : (n, 2) float or None
-        Pre-corrected image points (start values only).
-    xyz : (n, 3) float
-        Field coordinates (mm).
-    kind : (n,) str or None
-    diameter_mm : (n,) float or None
-        Circle diameter per point (conic model).
-    stage_xy_mm : (2,) or None
-    """
-
-    path: str
-    ids: np.ndarray
-    uv: np.ndarray
-    xyz: np.ndarray
-    uv_corr: np.ndarray | None = None
-    kind: np.ndarray | None = None
-    diameter_mm: np.ndarray | None = None
-    stage_xy_mm: tuple | None = None
-
-
-def _view_from_dict(d: dict, i: int) -> View:
-    pts = d.get("points")
-    if pts is None:
-        raise InputError(f"correspondences[{i}]: missing key 'points'")
-    path = str(d.get("path", f"image{i}"))
-    if len(pts) == 0:
-        return View(path, np.zeros(0, int), np.zeros((0, 2)), np.zeros((0, 3)))
-    try:
-        ids = np.array([p["id"] for p in pts], int)
-        uv = np.array([[p["u"], p["v"]] for p in pts], float)
-        xyz = np.array([[p["X"], p["Y"], p["Z"]] for p in pts], float)
-    except KeyError as e:
-        raise InputError(f"correspondences[{i}] ({path}): point lacks key {e}") from None
-    uvc = None
-    if all("u_corr" in p and p["u_corr"] is not None for p in pts):
-        uvc = np.array([[p["u_corr"], p["v_corr"]] for p in pts], float)
-    kind = np.array([p.get("kind", "dot") for p in pts]) if any("kind" in p for p in pts) else None
-    dia = None
-    if all("diameter_mm" in p for p in pts):
-        dia = np.array([p["diameter_mm"] for p in pts], float)
-    st = d.get("stage_xy_mm")
-    return View(path, ids, uv, xyz, uvc, kind, dia, None if st is None else tuple(st))
-
-
-def as_views(correspondences: Any) -> list[View]:
-    """Normalise the accepted inputs to a list of :class:`View`.
-
-    Accepts a list of :class:`View`, of ``microcal.correspond.Correspondences``
-    objects (attributes ``ids, uv, uv_corrected, xyz, kind``), of dicts
-    ``{"path", "points": [{"id", "u", "v", "X", "Y", "Z", ["u_corr", "v_corr"]}]}``
-    or the whole ``{"images": [...]}`` document of ``microcal correspond``.
-    """
-    if isinstance(correspondences, dict) and "images" in correspondences:
-        correspondences = correspondences["images"]
-    if correspondences is None or len(correspondences) == 0:
-        raise InputError("correspondences: no images given")
-    out = []
-    for i, c in enumerate(correspondences):
-        if isinstance(c, View):
-            out.append(c)
-        elif isinstance(c, dict):
-            out.append(_view_from_dict(c, i))
-        elif hasattr(c, "uv") and hasattr(c, "xyz"):
-            uvc = getattr(c, "uv_corrected", None)
-            out.append(View(
-                str(getattr(c, "path", None) or f"image{i}"),
-                np.asarray(getattr(c, "ids", np.arange(len(c.uv))), int),
-                np.asarray(c.uv, float).reshape(-1, 2), np.asarray(c.xyz, float).reshape(-1, 3),
-                None if uvc is None else np.asarray(uvc, float).reshape(-1, 2),
-                None if getattr(c, "kind", None) is None else np.asarray(c.kind),
-                getattr(c, "diameter_mm", None),
-                getattr(c, "stage_xy_mm", None),
-            ))
-        else:
-            raise InputError(f"correspondences[{i}]: expected a dict or Correspondences, got {type(c).__name__}")
-    for v in out:
-        if len(v.ids) != len(v.uv) or len(v.uv) != len(v.xyz):
-            raise InputError(f"{v.path}: ids, uv and xyz differ in length")
-        if len(np.unique(v.ids)) != len(v.ids):
-            raise InputError(f"{v.path}: a marker id occurs twice")
-    return out
 
 
 # --------------------------------------------------------------------------- result

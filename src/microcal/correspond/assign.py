@@ -31,8 +31,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
+from microcal.camera.observations import Correspondences
 from microcal.errors import CorrespondenceError, InputError
-from microcal.io import to_jsonable
 
 __all__ = [
     "Correspondences",
@@ -50,103 +50,6 @@ __all__ = [
 ]
 
 _NONE = np.iinfo(np.int64).min // 4
-
-
-@dataclass
-class Correspondences:
-    """2D-3D correspondences of one image.
-
-    Attributes
-    ----------
-    path : str or None
-    ids : (N,) int
-    uv : (N, 2) observed centres, px
-    uv_corrected : (N, 2) pre-corrected centres, px (equal to uv without pre-correction)
-    xyz : (N, 3) nominal target coordinates, mm
-    kind : (N,) str
-    axes_px : (N, 2) major, minor axis lengths carried from detection
-    angle_deg : (N,) ellipse angle carried from detection
-    n_markers : int
-        Markers given to the assignment.
-    n_dropped : int
-        Markers the checks removed (not assigned).
-    lattice_residual_px : float
-        RMS residual of the global polynomial check, px.
-    info : dict
-        Anything else (orientation, origin, checks).
-    """
-
-    path: str | None
-    ids: np.ndarray
-    uv: np.ndarray
-    uv_corrected: np.ndarray
-    xyz: np.ndarray
-    kind: np.ndarray
-    axes_px: np.ndarray
-    angle_deg: np.ndarray
-    n_markers: int = 0
-    n_dropped: int = 0
-    lattice_residual_px: float = float("nan")
-    info: dict = field(default_factory=dict)
-
-    def __len__(self) -> int:
-        return int(len(self.ids))
-
-    def to_dict(self) -> dict:
-        pts = []
-        for k in range(len(self.ids)):
-            pts.append(
-                {
-                    "id": int(self.ids[k]),
-                    "kind": str(self.kind[k]),
-                    "u": float(self.uv[k, 0]),
-                    "v": float(self.uv[k, 1]),
-                    "u_corr": float(self.uv_corrected[k, 0]),
-                    "v_corr": float(self.uv_corrected[k, 1]),
-                    "X": float(self.xyz[k, 0]),
-                    "Y": float(self.xyz[k, 1]),
-                    "Z": float(self.xyz[k, 2]),
-                    "axes_px": [float(self.axes_px[k, 0]), float(self.axes_px[k, 1])],
-                    "angle_deg": float(self.angle_deg[k]),
-                }
-            )
-        return {
-            "path": self.path,
-            "points": pts,
-            "n_markers": int(self.n_markers),
-            "n_assigned": int(len(self.ids)),
-            "n_dropped": int(self.n_dropped),
-            "lattice_residual_px": float(self.lattice_residual_px),
-            "info": _jsonable(self.info),
-        }
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "Correspondences":
-        try:
-            pts = d["points"]
-            n = len(pts)
-            return cls(
-                path=d.get("path"),
-                ids=np.array([p["id"] for p in pts], dtype=np.int64),
-                uv=np.array([[p["u"], p["v"]] for p in pts], dtype=np.float64).reshape(n, 2),
-                uv_corrected=np.array(
-                    [[p.get("u_corr", p["u"]), p.get("v_corr", p["v"])] for p in pts], dtype=np.float64
-                ).reshape(n, 2),
-                xyz=np.array([[p["X"], p["Y"], p["Z"]] for p in pts], dtype=np.float64).reshape(n, 3),
-                kind=np.array([p.get("kind", "dot") for p in pts], dtype="<U8"),
-                axes_px=np.array([p.get("axes_px", [np.nan, np.nan]) for p in pts], dtype=np.float64).reshape(n, 2),
-                angle_deg=np.array([p.get("angle_deg", np.nan) for p in pts], dtype=np.float64),
-                n_markers=int(d.get("n_markers", n)),
-                n_dropped=int(d.get("n_dropped", 0)),
-                lattice_residual_px=float(d.get("lattice_residual_px", float("nan"))),
-                info=dict(d.get("info", {})),
-            )
-        except (KeyError, TypeError, ValueError) as exc:
-            raise InputError(f"correspondences: bad dictionary ({exc})") from None
-
-
-def _jsonable(o):
-    return to_jsonable(o, nan_to_none=False)
 
 
 # ----------------------------------------------------------------------------- lattice growth

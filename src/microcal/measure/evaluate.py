@@ -26,7 +26,8 @@ from scipy.spatial.transform import Rotation
 
 from microcal.camera.params import CameraState, ParamLayout
 from microcal.camera.projection import project_state
-from microcal.camera.rig import CalibrationResult, View, as_views
+from microcal.camera.observations import Correspondences, as_correspondences
+from microcal.camera.rig import CalibrationResult
 from microcal.camera.triangulate import (normalise_pixels, remove_outline_bias, triangulate,
                                          undistort_normalised)
 from microcal.errors import CalibrationError, InputError
@@ -41,7 +42,7 @@ def kabsch_align(A: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return kabsch(A, B)
 
 
-def _pose_map(cal: CalibrationResult, views: list[View]) -> list[tuple[int, np.ndarray]]:
+def _pose_map(cal: CalibrationResult, views: list[Correspondences]) -> list[tuple[int, np.ndarray]]:
     """For each evaluation view: (calibration pose index, centre offset).
 
     Matched by stage position when both sides know it (a position the
@@ -115,7 +116,7 @@ class ViewCameras:
         return xy
 
 
-def eval_cameras(cal: CalibrationResult, views: list[View], state: CameraState | None = None
+def eval_cameras(cal: CalibrationResult, views: list[Correspondences], state: CameraState | None = None
                  ) -> ViewCameras:
     """One camera per evaluation view (pose matched by stage position)."""
     st = cal.state() if state is None else state
@@ -134,7 +135,7 @@ def eval_cameras(cal: CalibrationResult, views: list[View], state: CameraState |
     return ViewCameras(out)
 
 
-def _obs(views: list[View]):
+def _obs(views: list[Correspondences]):
     ids = np.unique(np.concatenate([v.ids for v in views]))
     img, pt, uv = [], [], []
     for j, v in enumerate(views):
@@ -299,7 +300,7 @@ def evaluate_reconstruction(cal: CalibrationResult, evaluation, field_ids, field
     cal : CalibrationResult
         The calibrated cameras (poses at the calibration's stage positions).
     evaluation : list
-        Correspondences of the evaluation images (:func:`as_views` forms),
+        Correspondences of the evaluation images (:func:`as_correspondences` forms),
         each ideally with ``stage_xy_mm``.
     field_ids, field_xyz : (P,) int, (P, 3) float
         The evaluation field's marker ids and coordinates (mm).
@@ -329,7 +330,7 @@ def evaluate_reconstruction(cal: CalibrationResult, evaluation, field_ids, field
         "predicted_um": {...}, "n_images", "per_point_um"}`` (see the module
         docstring for the definitions).
     """
-    views = as_views(evaluation)
+    views = as_correspondences(evaluation)
     field_ids = np.asarray(field_ids, int)
     field_xyz = np.asarray(field_xyz, float)
     ids, img, pt, uv = _obs(views)
