@@ -9,6 +9,9 @@ import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
+# no on-disk detection cache in tests (they count detections); the cache's
+# own tests give it a folder of their own
+os.environ["MICROCAL_CACHE_DIR"] = "off"
 # the real photographs of tests/data/real (MICROCAL_REAL_DATA: another folder of the same layout)
 REAL = Path(os.environ.get("MICROCAL_REAL_DATA") or ROOT / "tests" / "data" / "real")
 

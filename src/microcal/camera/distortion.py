@@ -201,11 +201,17 @@ def _poly(xy: np.ndarray, k4: Any, a: float, b: float, level: int = 0):
     x = np.ascontiguousarray(xy[..., 0])
     y = np.ascontiguousarray(xy[..., 1])
     res = _kern(x, y, k4, a, b, level > 0)
-    out = np.stack(res[:2], axis=-1)
+    out = np.empty(xy.shape)
+    out[..., 0] = res[0]
+    out[..., 1] = res[1]
     if level == 0:
         return out
     _, _, j00, j01, j11 = res
-    jx = np.stack([np.stack([j00, j01], -1), np.stack([j01, j11], -1)], -2)
+    jx = np.empty(xy.shape + (2,))
+    jx[..., 0, 0] = j00
+    jx[..., 0, 1] = j01
+    jx[..., 1, 0] = j01
+    jx[..., 1, 1] = j11
     if level == 1:
         return out, jx
     r2 = x * x + y * y

@@ -6,6 +6,8 @@ is used anywhere (H Sec. 2.5.1-2.5.2).
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 
 from microcal.correspond import (
@@ -21,9 +23,11 @@ from microcal.correspond import (
 from microcal.detect import markers as _dm
 from microcal.errors import CorrespondenceError, DegenerateGeometryError, MicrocalError
 from microcal.io import read_image
+from microcal.pipeline import cache
 from microcal.pipeline.dataset import open_dataset
 
-__all__ = ["precorrect_markers", "correspond_markers", "correspond_dataset"]
+__all__ = ["precorrect_markers", "correspond_markers", "correspond_images", "correspond_dataset",
+           "correspondences_json"]
 
 
 def _identity(uv, image_size, why):
@@ -139,6 +143,23 @@ def correspond_markers(markers, target, image_size=None, *, precorrection=True, 
 
 
 def correspond_dataset(dataset_dir, progress=None, *, roles=None) -> dict:
+    """:func:`correspond_images` as the correspondences JSON (``microcal correspond``)."""
+    return correspondences_json(correspond_images(dataset_dir, progress, roles=roles))
+
+
+def correspondences_json(res: dict) -> dict:
+    """The JSON form of :func:`correspond_images`' result (the file edge)."""
+    pcs = res.get("precorrection", {})
+    images = []
+    for c in res["images"]:
+        d = c.to_dict()
+        pc = pcs.get(c.path)
+        d["precorrection"] = pc.to_dict() if pc is not None else None
+        images.append(d)
+    return {**{k: v for k, v in res.items() if k != "precorrection"}, "images": images}
+
+
+def correspond_images(dataset_dir, progress=None, *, roles=None) -> dict:
     """Detect, pre-correct and assign the images of a dataset.
 
     Parameters
@@ -155,11 +176,13 @@ def correspond_dataset(dataset_dir, progress=None, *, roles=None) -> dict:
     Returns
     -------
     dict
-        ``{"images": [{"path", "points": [{"id", "u", "v", "u_corr",
-        "v_corr", "X", "Y", "Z", ...}], "precorrection": {...}, ...}],
-        "failed": [{"path", "error"}], "note": ...}``. Chessboard images
+        ``{"images": [Correspondences], "precorrection": {path:
+        PreCorrection or None}, "failed": [{"path", "error"}], "skipped":
+        [{"path", "reason"}], "note": ...}``; each image's correspondences
+        carry its ``path``, ``role`` and ``stage_xy_mm``.  Chessboard images
         (Zhang baseline) are left to their own detector and listed in
-        ``"skipped"``.
+        ``"skipped"``.  A detection made before of the same image bytes and
+        target is read from the cache (:mod:`microcal.pipeline.cache`).
 
     Raises
     ------
@@ -170,7 +193,7 @@ def correspond_dataset(dataset_dir, progress=None, *, roles=None) -> dict:
     """
     ds = open_dataset(dataset_dir)
     records = [r for r in ds.images if roles is None or r.role in roles]
-    out_images, failed, skipped = [], [], []
+    out_images, failed, skipped, pcs = [], [], [], {}
     pending = []  # stepped-field images waiting for an up direction
     ups = []
     n = len(records)
@@ -183,13 +206,19 @@ def correspond_dataset(dataset_dir, progress=None, *, roles=None) -> dict:
                                                         "(its corners are found by calibrate)"})
             continue
         try:
-            img = read_image(rec.path)
-            image_size = (img.shape[1], img.shape[0])
-            try:
-                ms = _dm.detect_markers(img, target, path=rec.name)
-            except (ValueError, IndexError, ZeroDivisionError) as exc:  # a detector bug must not sink the dataset
-                failed.append({"path": rec.name, "error": f"{rec.name}: detection failed ({type(exc).__name__}: {exc})"})
-                continue
+            key = cache.marker_key(rec.path, target)
+            hit = cache.load_markers(key, rec.name)
+            if hit is not None:
+                ms, image_size = hit
+            else:
+                img = read_image(rec.path)
+                image_size = (img.shape[1], img.shape[0])
+                try:
+                    ms = _dm.detect_markers(img, target, path=rec.name)
+                except (ValueError, IndexError, ZeroDivisionError) as exc:  # a detector bug must not sink the dataset
+                    failed.append({"path": rec.name, "error": f"{rec.name}: detection failed ({type(exc).__name__}: {exc})"})
+                    continue
+                cache.store_markers(key, ms, image_size)
             corr, pc = correspond_markers(ms, target, image_size)
         except CorrespondenceError as exc:
             if "orientation unknown" in str(exc):
@@ -202,7 +231,7 @@ def correspond_dataset(dataset_dir, progress=None, *, roles=None) -> dict:
             continue
         if "y_direction" in corr.info:
             ups.append(np.asarray(corr.info["y_direction"], float))
-        out_images.append(_image_entry(rec, corr, pc))
+        out_images.append(_image_entry(rec, corr, pc, pcs))
     for rec, target, ms, image_size in pending:
         # the normal case moves the stage in x-y only: the field keeps its
         # orientation from image to image, so borrow it from the others
@@ -212,20 +241,18 @@ def correspond_dataset(dataset_dir, progress=None, *, roles=None) -> dict:
         up = np.mean(ups, axis=0)
         try:
             corr, pc = correspond_markers(ms, target, image_size, up_direction=up / np.linalg.norm(up))
-            out_images.append(_image_entry(rec, corr, pc))
+            out_images.append(_image_entry(rec, corr, pc, pcs))
         except MicrocalError as exc:
             failed.append({"path": rec.name, "error": str(exc)})
     if not out_images:
         first = failed[0]["error"] if failed else "no image with a dot target"
         raise CorrespondenceError(f"{ds.root}: no image could be assigned ({first})")
     order = {r.name: k for k, r in enumerate(ds.images)}
-    out_images.sort(key=lambda e: order.get(e["path"], 0))
-    return {"images": out_images, "failed": failed, "skipped": skipped, "note": NOTE}
+    out_images.sort(key=lambda e: order.get(e.path, 0))
+    return {"images": out_images, "precorrection": pcs, "failed": failed, "skipped": skipped, "note": NOTE}
 
 
-def _image_entry(rec, corr, pc):
-    d = corr.to_dict()
-    d["path"] = rec.name
-    d["role"] = rec.role
-    d["precorrection"] = pc.to_dict() if pc is not None else None
-    return d
+def _image_entry(rec, corr, pc, pcs):
+    """The image's correspondences with its dataset facts attached."""
+    pcs[rec.name] = pc
+    return replace(corr, path=rec.name, role=rec.role, stage_xy_mm=rec.stage_xy_mm)

@@ -9,6 +9,7 @@ dataset; everything numeric lives in :mod:`microcal.calibrate` and
 from __future__ import annotations
 
 import os
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -20,7 +21,8 @@ from microcal.camera.rig import CalibrationResult
 from microcal.errors import CalibrationError, InputError
 from microcal.io import read_image, read_json
 from microcal.measure.evaluate import evaluate_reconstruction
-from microcal.pipeline.correspond import correspond_dataset
+from microcal.camera.observations import Correspondences
+from microcal.pipeline.correspond import correspond_images
 from microcal.pipeline.checks import check_calibration, check_camera_matches, check_evaluation
 from microcal.pipeline.dataset import OpenDataset, open_dataset
 from microcal.targets import ChessboardTarget
@@ -39,12 +41,17 @@ _CACHE: dict = {}
 def _select_roles(corr: dict, roles) -> dict:
     if roles is None:
         return corr
-    keep = [im for im in corr["images"] if im.get("role") in roles]
+    keep = [im for im in corr["images"] if im.role in roles]
     return {**corr, "images": keep}
 
 
 def correspondences_of(dataset, *, source: str = "detect", roles=None) -> dict:
-    """Correspondences of the images of a dataset (cached per process).
+    """Correspondences of the images of a dataset (cached per process; the
+    detections also on disk, :mod:`microcal.pipeline.cache`).
+
+    Returns ``{"images": [Correspondences], "failed", "skipped", ...}``
+    (:func:`microcal.pipeline.correspond.correspond_images`), each image
+    with its ``role`` and ``stage_xy_mm``.
 
     Parameters
     ----------
@@ -69,7 +76,7 @@ def correspondences_of(dataset, *, source: str = "detect", roles=None) -> dict:
         if have is None or (want is not None and want <= have):
             return _select_roles(out, want)
     if source == "detect":
-        out = correspond_dataset(job, roles=want)
+        out = correspond_images(job, roles=want)
     else:
         out = _select_roles(_truth_correspondences(job), want)
     _CACHE.setdefault(key, []).append((want, out))
@@ -94,8 +101,9 @@ def _truth_correspondences(job: OpenDataset) -> dict:
             X, Y, Z = nom[m["id"]]
             pts.append({"id": int(m["id"]), "kind": m.get("kind", "dot"), "u": m["u"], "v": m["v"],
                         "u_corr": m["u"], "v_corr": m["v"], "X": X, "Y": Y, "Z": Z})
-        out.append({"path": im["path"], "role": rec.role if rec is not None else im.get("role"),
-                    "points": pts})
+        out.append(Correspondences.from_dict({
+            "path": im["path"], "role": rec.role if rec is not None else im.get("role"), "points": pts,
+            "stage_xy_mm": None if rec is None else rec.stage_xy_mm}, len(out)))
     return {"images": out, "failed": [], "source": "truth"}
 
 
@@ -106,23 +114,27 @@ def _diameters(target) -> dict | None:
 
 
 def calibration_views(dataset, corr: dict | None = None, *, role: str = "calibration",
-                      source: str = "detect") -> list[dict]:
-    """The correspondences of one role with their stage positions attached."""
+                      source: str = "detect") -> list[Correspondences]:
+    """The correspondences of one role, with the manifest's roles and stage
+    positions attached.
+
+    ``corr``: :func:`correspondences_of`' result, or a correspondences file
+    (``{"images": [dict]}``), which is read here (the JSON edge).
+    """
     job = open_dataset(dataset)
     corr = corr if corr is not None else correspondences_of(job, source=source, roles=(role,))
-    stage = {r.name: r.stage_xy_mm for r in job.images}
-    roles = {r.name: r.role for r in job.images}
+    recs = {r.name: r for r in job.images}
     out = []
     for n, im in enumerate(corr["images"]):
-        if im["path"] not in roles:
-            raise InputError(f"correspondences: images[{n}].path: {str(im['path'])[:80]!r} is not an image of "
-                             f"{ds.root / 'dataset.json'}")
-        if roles.get(im["path"], im.get("role")) != role:
+        if not isinstance(im, Correspondences):
+            im = Correspondences.from_dict(im, n)
+        rec = recs.get(im.path)
+        if rec is None:
+            raise InputError(f"correspondences: images[{n}].path: {str(im.path)[:80]!r} is not an image of "
+                             f"{job.root / 'dataset.json'}")
+        if rec.role != role:
             continue
-        v = dict(im)
-        st = stage.get(im["path"])
-        v["stage_xy_mm"] = None if st is None else list(st)
-        out.append(v)
+        out.append(replace(im, role=rec.role, stage_xy_mm=rec.stage_xy_mm))
     if not out:
         failed = [f["path"] + ": " + f["error"] for f in corr.get("failed", [])][:3]
         raise CalibrationError(f"{job.root}: no {role} image has correspondences"
@@ -315,7 +327,7 @@ def calibrate_dataset(dataset_dir, method: str = "mcco", lens: str | None = None
         out = res.to_dict()
     out["dataset"] = str(Path(dataset_dir))
     out["correspondences"] = corr.get("source", "detect") if corr else source
-    out["n_observations"] = int(sum(len(v["points"]) for v in views))
+    out["n_observations"] = int(sum(len(v) for v in views))
     out["warnings"] = _warnings(method, views)
     out["images_not_used"] = _not_used(corr, job)
     return check_calibration(out, force=force, where=str(dataset_dir))
