@@ -8,6 +8,12 @@ with ``mcco``: the number of manifest reads, target builds and detected
 images, the wall time (median of ``--runs``), and the same for the peer;
 then ``evaluate_dataset`` after it, with the images it detects and how many
 of them the calibration had detected already (none may be detected twice).
+These in-process figures run with the on-disk detection cache off.  Then,
+as a user runs them, the commands in new processes with the cache on:
+``microcal calibrate``, ``microcal evaluate`` twice and ``microcal
+calibrate`` again, each with its wall time and the images it detected
+(the second evaluate and the second calibrate must detect none and print
+the same figures).
 
 Run:  PYTHONPATH=src python bench/bench_pipeline.py [--runs 3] [--data DIR]
 (the dataset is simulated once into $MICROCAL_BENCH_DIR, default
@@ -17,9 +23,12 @@ Run:  PYTHONPATH=src python bench/bench_pipeline.py [--runs 3] [--data DIR]
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import statistics
+import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -32,6 +41,23 @@ from microcal.pipeline import dataset as pds  # noqa: E402
 from microcal.pipeline import perspective as pp  # noqa: E402
 
 BENCH_DIR = Path(os.environ.get("MICROCAL_BENCH_DIR", "/tmp/microcal_bench"))
+os.environ["MICROCAL_CACHE_DIR"] = "off"  # the in-process figures: every detection counted and timed
+
+#: one CLI command in a new process, counting the detections it makes
+_COUNTED_CLI = """
+import json, sys
+from microcal.pipeline import correspond as pcorr
+calls = []
+real = pcorr._dm.detect_markers
+def counted(image, target, path=None, **kw):
+    calls.append(path)
+    return real(image, target, path=path, **kw)
+pcorr._dm.detect_markers = counted
+from microcal.cli import main
+code = main(sys.argv[1:])
+print(json.dumps({"detected": calls}), file=sys.stderr)
+sys.exit(code)
+"""
 
 
 class Counted:
@@ -134,6 +160,44 @@ def main(argv=None) -> None:
     print(f"== microcal evaluate after it: images detected {len(c.detected)} "
           f"(evaluation {sum(roles.get(p) == 'evaluation' for p in c.detected)}), "
           f"detected again {len(again)}; recon rms {ev['recon_error_um']['rms']:.3f} um; {dt:.2f} s")
+    new_processes(d)
+
+
+def _cli(args, cache: Path):
+    """Run ``microcal ARGS`` in a new process with the cache in ``cache``:
+    (wall s, images detected, stdout)."""
+    env = dict(os.environ, MICROCAL_CACHE_DIR=str(cache),
+               PYTHONPATH=str(ROOT / "src") + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    t = time.perf_counter()
+    r = subprocess.run([sys.executable, "-c", _COUNTED_CLI, *args], env=env, capture_output=True, text=True)
+    dt = time.perf_counter() - t
+    if r.returncode:
+        raise SystemExit(f"microcal {' '.join(args)} failed: {r.stderr[-2000:]}")
+    detected = json.loads(r.stderr.strip().splitlines()[-1])["detected"]
+    return dt, detected, r.stdout
+
+
+def new_processes(d: Path) -> None:
+    """The commands as a user runs them, each in a new process, cache on."""
+    with tempfile.TemporaryDirectory(prefix="microcal_bench_cache_") as tmp:
+        cache, cam = Path(tmp) / "cache", Path(tmp) / "camera.json"
+        cal = ["calibrate", str(d), "--method", "mcco", "--lens", "k1-k2", "--out", str(cam), "--overwrite"]
+        ev = ["evaluate", str(d), "--camera", str(cam), "--json"]
+        print("== the commands in new processes, on-disk detection cache on (empty at the start)")
+        rows = [("calibrate", *_cli(cal, cache)), ("evaluate", *_cli(ev, cache)),
+                ("evaluate again", *_cli(ev, cache)), ("calibrate again", *_cli(cal, cache))]
+        n_entries = sum(1 for _ in cache.rglob("*.json"))
+        recon = []
+        for name, dt, detected, out in rows:
+            extra = ""
+            if name.startswith("evaluate"):
+                rms = json.loads(out)["recon_error_um"]["rms"]
+                recon.append(rms)
+                extra = f", recon rms {rms:.3f} um"
+            print(f"  {name:16s} images detected {len(detected):2d}; wall {dt:6.2f} s{extra}")
+        print(f"  cache entries {n_entries}; second evaluate / first: wall ratio {rows[2][1] / rows[1][1]:.2f}, "
+              f"same recon rms: {recon[0] == recon[1]}; second calibrate / first: "
+              f"{rows[3][1] / rows[0][1]:.2f}")
 
 
 if __name__ == "__main__":

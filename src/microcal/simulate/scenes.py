@@ -39,12 +39,22 @@ The bench (defaults, each with its source)
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from microcal.camera.pinhole import PinholeCamera
+from microcal.camera.rig import CalibrationResult
 from microcal.errors import InputError
+from microcal.geometry import rodrigues
+from microcal.io import read_json, write_dataset, write_image, write_json
+from microcal.targets import ChessboardTarget, chessboard, glass_field, load_target, marker_shape, stepped_field
+
+from .optics import get_preset
+from .render import (DEFAULTS, Shape, board_height_mm, render_chessboard, render_dots,
+                     warm_ideal_cache)
 
 __all__ = [
     "BENCH",
@@ -96,11 +106,6 @@ def perspective_camera(preset: Any = "10mm-5.9", *, stage_xy_mm=(0.0, 0.0),
     preset's (2048 x 2048); a smaller size crops the sensor around its
     centre (same pitch and principal distance).
     """
-    from microcal.camera.pinhole import PinholeCamera
-    from microcal.geometry import rodrigues
-
-    from .optics import get_preset
-
     p = get_preset(preset)
     w, h = p.image_size if image_size is None else (int(image_size[0]), int(image_size[1]))
     c = p.principal_distance_px
@@ -123,10 +128,6 @@ def target_shapes(target) -> list:
     marker position, apex towards +Y; the cross: arm length and width
     (``layout["cross"]``, else H's 1.3 : 0.35).
     """
-    from microcal.targets import marker_shape
-
-    from .render import Shape
-
     out = []
     for r in range(len(target.kind)):
         k, d, e = marker_shape(target, r)
@@ -153,8 +154,6 @@ def field_with_deviations(target, sd_um=BENCH["field_sd_um"], seed=0) -> np.ndar
 def _looks_for(target) -> dict:
     """Grey levels and textures: chromium on glass (smooth) or laser marks on
     anodised aluminium (grainy) -- see render.DEFAULTS / render_dots."""
-    from .render import DEFAULTS
-
     if getattr(target, "name", "") == "glass-field":
         return {"ground_dn": DEFAULTS.glass_ground_dn, "mark_dn": DEFAULTS.glass_mark_dn,
                 "mark_grain": 0.005, "ground_texture": (0.02, 0.01), "mark_variation": 0.005}
@@ -203,10 +202,6 @@ def render_target(camera, target, *, seed=0, noise: bool = True, artefacts: bool
         inner corners with ``kind = "corner"``), ``"artefacts"``,
         ``"focus_z_mm"``.
     """
-    from microcal.targets import ChessboardTarget, load_target
-
-    from .render import render_chessboard, render_dots
-
     target = load_target(target)
     Rw = np.eye(3) if R_world_target is None else np.asarray(R_world_target, dtype=np.float64)
     tw = np.zeros(3) if t_world_target is None else np.asarray(t_world_target, dtype=np.float64)
@@ -247,10 +242,6 @@ def render_target(camera, target, *, seed=0, noise: bool = True, artefacts: bool
 def chessboard_for(preset: Any, image_size=None, corners: int = BENCH["chess_corners"]):
     """A square chessboard spanning ~78 % of the preset's field of view:
     ``corners x corners`` inner corners, square rounded to 0.05 mm."""
-    from microcal.targets import chessboard
-
-    from .optics import get_preset
-
     p = get_preset(preset)
     w = p.image_size[0] if image_size is None else image_size[0]
     fov = w * p.mm_per_px
@@ -260,8 +251,6 @@ def chessboard_for(preset: Any, image_size=None, corners: int = BENCH["chess_cor
 
 def _board_corners(board, line_dev, bow_mm) -> np.ndarray:
     """True inner corners of a displaced, bowed board in its own frame (N, 3)."""
-    from .render import board_height_mm
-
     cs = np.arange(board.cols) * board.square_mm + np.asarray(line_dev[0])[1:-1]
     rt = np.arange(board.rows) * board.square_mm + np.asarray(line_dev[1])[1:-1]
     xy = np.stack(np.meshgrid(cs, -rt), axis=-1).reshape(-1, 2)
@@ -320,19 +309,103 @@ def simulate_perspective(out_dir, preset: str = "10mm-5.9", grid=None, seed: int
     -------
     Path of the written ``dataset.json``.
     """
-    from microcal.io import write_dataset, write_image, write_json
-    from microcal.targets import glass_field, stepped_field
+    o = _perspective_setup(preset, grid, quick, step_mm, zhang_views, overrides)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    ss = np.random.SeedSequence(int(seed))
+    s_field, s_glass, s_stage, s_img, s_chess = ss.spawn(5)
+    field = stepped_field()
+    field_xyz = field_with_deviations(field, overrides.get("field_sd_um", BENCH["field_sd_um"]),
+                                      np.random.default_rng(s_field))
+    glass = glass_field()
+    glass_xyz_t = field_with_deviations(glass, overrides.get("glass_sd_um", BENCH["glass_sd_um"]),
+                                        np.random.default_rng(s_glass))
+    a = math.radians(BENCH["glass_rot_deg"])
+    R_glass = np.array([[math.cos(a), -math.sin(a), 0.0], [math.sin(a), math.cos(a), 0.0],
+                        [0.0, 0.0, 1.0]])
+    gc = glass.xyz.mean(axis=0)
+    t_glass = np.array([0.0, 0.0, o.focus_z]) - R_glass @ np.array([gc[0], gc[1], 0.0])
+    rep = float(overrides.get("stage_repeat_um", BENCH["stage_repeat_um"])) / 1000.0
+    positions = _stage_positions(o.nx, o.ny, o.step_mm, rep, np.random.default_rng(s_stage))
+    # every image shares the intrinsics: invert the distortion once
+    warm_ideal_cache(perspective_camera(o.p, focus_z_mm=o.focus_z, image_size=o.image_size, **o.cam_kw))
+    scenes = {"calibration": (field, field_xyz, {}),
+              "evaluation": (glass, glass_xyz_t, {"R_world_target": R_glass, "t_world_target": t_glass,
+                                                  "artefact_density": 0.3})}
+    images, truth_images = _field_images(out, o, positions, scenes, s_img.spawn(2 * len(positions)),
+                                         artefacts, bool(overrides.get("evaluation", True)))
+    board, board_truth, cam0 = _chessboard_images(out, o, s_chess, artefacts, overrides, images, truth_images)
+    manifest = {
+        "kind": "perspective",
+        "target": "stepped-field",
+        "camera": {"pixel_pitch_um": o.p.pixel_pitch_um, "image_size": list(o.image_size)},
+        "lens": o.p.name,
+        "simulated": True,
+        "evaluation_field_sd_um": float(overrides.get("glass_sd_um", BENCH["glass_sd_um"])),
+        "images": images,
+    }
+    truth = {
+        "seed": int(seed),
+        "preset": o.p.name,
+        "quick": bool(quick),
+        "optics": o.p.to_dict(),
+        "bench": {"focus_z_mm": o.focus_z, "step_mm": o.step_mm, "grid": [o.nx, o.ny],
+                  "stage_repeat_um": rep * 1000.0,
+                  "field_sd_um": list(np.broadcast_to(np.asarray(
+                      overrides.get("field_sd_um", BENCH["field_sd_um"]), float), (3,))),
+                  "glass_sd_um": float(overrides.get("glass_sd_um", BENCH["glass_sd_um"])),
+                  "chessboard_max_tilt_deg": board_truth.pop("max_tilt_deg"),
+                  "truth_centre": "u, v: centroid of the area enclosed by the projected "
+                                  "outline (720 samples); u_ell, v_ell: centre of the conic "
+                                  "fitted to it; u_proj, v_proj: projected marker centre"},
+        "cameras": {"calibration": cam0.to_dict()},
+        "field_true": {"ids": field.ids.tolist(), "xyz": field_xyz.tolist(),
+                       "kind": [str(k) for k in field.kind]},
+        "field_nominal": {"ids": field.ids.tolist(), "xyz": field.xyz.tolist()},
+        "glass_true": {"ids": glass.ids.tolist(),
+                       "xyz": (glass_xyz_t @ R_glass.T + t_glass).tolist(),
+                       "xyz_target": glass_xyz_t.tolist()},
+        "glass_nominal": {"ids": glass.ids.tolist(), "xyz": glass.xyz.tolist()},
+        "glass_pose": {"R_world_target": R_glass.tolist(), "t_world_target": t_glass.tolist()},
+        "chessboard": board_truth,
+        "images": truth_images,
+    }
+    write_json(out / "truth.json", truth)
+    return write_dataset(out, manifest)
 
-    from .optics import get_preset
 
-    allowed = {"field_sd_um", "glass_sd_um", "stage_repeat_um", "focus_z_mm",
-               "chess_line_sd_um", "chess_bow_um",
-               "principal_offset_px", "tilt_rvec_deg", "roll_deg", "image_size", "noise",
-               "blur", "shading", "psf", "evaluation", "supersample", "pixel_pitch_um"}
-    bad = set(overrides) - allowed
+@dataclass(frozen=True)
+class _PerspectiveSetup:
+    """The checked options of one :func:`simulate_perspective` run."""
+
+    p: Any
+    nx: int
+    ny: int
+    image_size: tuple
+    zhang_views: int
+    supersample: int
+    focus_z: float
+    noise: bool
+    blur: bool
+    shading: bool
+    psf: Any
+    cam_kw: dict
+    fov: float
+    step_mm: float
+
+
+_PERSPECTIVE_OPTIONS = {"field_sd_um", "glass_sd_um", "stage_repeat_um", "focus_z_mm",
+                        "chess_line_sd_um", "chess_bow_um",
+                        "principal_offset_px", "tilt_rvec_deg", "roll_deg", "image_size", "noise",
+                        "blur", "shading", "psf", "evaluation", "supersample", "pixel_pitch_um"}
+
+
+def _perspective_setup(preset, grid, quick, step_mm, zhang_views, overrides) -> _PerspectiveSetup:
+    """Validate :func:`simulate_perspective`'s options and fill the defaults."""
+    bad = set(overrides) - _PERSPECTIVE_OPTIONS
     if bad:
         raise InputError(f"simulate_perspective: unknown option(s) {sorted(bad)}; "
-                         f"known: {sorted(allowed)}")
+                         f"known: {sorted(_PERSPECTIVE_OPTIONS)}")
     if grid is None:
         grid = (2, 2) if quick else (3, 3)
     try:
@@ -348,14 +421,6 @@ def simulate_perspective(out_dir, preset: str = "10mm-5.9", grid=None, seed: int
     image_size = (int(image_size[0]), int(image_size[1]))
     if zhang_views is None:
         zhang_views = 4 if quick else BENCH["zhang_views"]
-    supersample = int(overrides.get("supersample", 4 if quick else 8))
-    focus_z = float(overrides.get("focus_z_mm", BENCH["focus_z_mm"]))
-    noise = bool(overrides.get("noise", True))
-    blur = bool(overrides.get("blur", True))
-    shading = bool(overrides.get("shading", True))
-    psf = overrides.get("psf", "gaussian")
-    cam_kw = {k: overrides[k] for k in ("principal_offset_px", "tilt_rvec_deg", "roll_deg")
-              if k in overrides}
     fov = image_size[0] * p.mm_per_px
     if step_mm is None:
         # 25 % of the field of view, but no more than the 3D field (30 x 60 mm)
@@ -364,58 +429,45 @@ def simulate_perspective(out_dir, preset: str = "10mm-5.9", grid=None, seed: int
     step_mm = float(step_mm)
     if not step_mm >= 0:
         raise InputError(f"step_mm: expected a number >= 0, got {step_mm!r}")
+    return _PerspectiveSetup(
+        p=p, nx=nx, ny=ny, image_size=image_size, zhang_views=zhang_views,
+        supersample=int(overrides.get("supersample", 4 if quick else 8)),
+        focus_z=float(overrides.get("focus_z_mm", BENCH["focus_z_mm"])),
+        noise=bool(overrides.get("noise", True)), blur=bool(overrides.get("blur", True)),
+        shading=bool(overrides.get("shading", True)), psf=overrides.get("psf", "gaussian"),
+        cam_kw={k: overrides[k] for k in ("principal_offset_px", "tilt_rvec_deg", "roll_deg") if k in overrides},
+        fov=fov, step_mm=step_mm)
 
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    ss = np.random.SeedSequence(int(seed))
-    s_field, s_glass, s_stage, s_img, s_chess = ss.spawn(5)
-    field = stepped_field()
-    field_xyz = field_with_deviations(field, overrides.get("field_sd_um", BENCH["field_sd_um"]),
-                                      np.random.default_rng(s_field))
-    glass = glass_field()
-    glass_xyz_t = field_with_deviations(glass, overrides.get("glass_sd_um", BENCH["glass_sd_um"]),
-                                        np.random.default_rng(s_glass))
-    a = math.radians(BENCH["glass_rot_deg"])
-    R_glass = np.array([[math.cos(a), -math.sin(a), 0.0], [math.sin(a), math.cos(a), 0.0],
-                        [0.0, 0.0, 1.0]])
-    gc = glass.xyz.mean(axis=0)
-    t_glass = np.array([0.0, 0.0, focus_z]) - R_glass @ np.array([gc[0], gc[1], 0.0])
-    rng_stage = np.random.default_rng(s_stage)
-    rep = float(overrides.get("stage_repeat_um", BENCH["stage_repeat_um"])) / 1000.0
+
+def _stage_positions(nx: int, ny: int, step_mm: float, rep: float, rng) -> list:
+    """``[(commanded, true)]`` stage positions (mm), row by row, centred."""
     positions = []
     for iy in range(ny):
         for ix in range(nx):
             cmd = ((ix - (nx - 1) / 2) * step_mm, ((ny - 1) / 2 - iy) * step_mm)
-            true = (cmd[0] + rep * rng_stage.standard_normal(),
-                    cmd[1] + rep * rng_stage.standard_normal())
+            true = (cmd[0] + rep * rng.standard_normal(),
+                    cmd[1] + rep * rng.standard_normal())
             positions.append((cmd, true))
-    img_seeds = s_img.spawn(2 * len(positions))
-    from .render import warm_ideal_cache
+    return positions
 
-    # every image shares the intrinsics: invert the distortion once
-    warm_ideal_cache(perspective_camera(p, focus_z_mm=focus_z, image_size=image_size, **cam_kw))
+
+def _field_images(out, o: _PerspectiveSetup, positions, scenes, img_seeds, artefacts, evaluation):
+    """Render and write the stepped-field (and glass-field) images:
+    ``(manifest records, truth records)``."""
     images, truth_images = [], []
-    ev = bool(overrides.get("evaluation", True))
     jobs = [("calibration", "stepped-field", k) for k in range(len(positions))]
-    if ev:
+    if evaluation:
         jobs += [("evaluation", "glass-field", k) for k in range(len(positions))]
     for role, tname, k in jobs:
         cmd, true = positions[k]
-        cam = perspective_camera(p, stage_xy_mm=true, focus_z_mm=focus_z,
-                                 image_size=image_size, **cam_kw)
-        if role == "calibration":
-            name = f"cal_{k:02d}.png"
-            img, tr = render_target(cam, field, xyz=field_xyz, seed=np.random.default_rng(img_seeds[k]),
-                                    noise=noise, artefacts=artefacts, blur=blur, shading=shading,
-                                    focus_z_mm=focus_z, optics=p, psf=psf, supersample=supersample)
-        else:
-            name = f"eval_{k:02d}.png"
-            img, tr = render_target(cam, glass, xyz=glass_xyz_t, R_world_target=R_glass,
-                                    t_world_target=t_glass,
-                                    seed=np.random.default_rng(img_seeds[len(positions) + k]),
-                                    noise=noise, artefacts=artefacts, artefact_density=0.3,
-                                    blur=blur, shading=shading, focus_z_mm=focus_z, optics=p,
-                                    psf=psf, supersample=supersample)
+        cam = perspective_camera(o.p, stage_xy_mm=true, focus_z_mm=o.focus_z,
+                                 image_size=o.image_size, **o.cam_kw)
+        target, xyz, kw = scenes[role]
+        seed = img_seeds[k] if role == "calibration" else img_seeds[len(positions) + k]
+        name = f"{'cal' if role == 'calibration' else 'eval'}_{k:02d}.png"
+        img, tr = render_target(cam, target, xyz=xyz, seed=np.random.default_rng(seed), noise=o.noise,
+                                artefacts=artefacts, blur=o.blur, shading=o.shading, focus_z_mm=o.focus_z,
+                                optics=o.p, psf=o.psf, supersample=o.supersample, **kw)
         write_image(out / name, img)
         rec = {"path": name, "role": role, "stage_xy_mm": [float(cmd[0]), float(cmd[1])]}
         if role == "evaluation":
@@ -426,35 +478,39 @@ def simulate_perspective(out_dir, preset: str = "10mm-5.9", grid=None, seed: int
                              "stage_xy_true_mm": [float(true[0]), float(true[1])],
                              "camera": cam.to_dict(), "markers": _marker_list(tr),
                              "artefacts": tr["artefacts"], "focus_z_mm": tr["focus_z_mm"]})
-    # chessboard views for the Zhang baseline
-    board = chessboard_for(p, image_size)
+    return images, truth_images
+
+
+def _chessboard_images(out, o: _PerspectiveSetup, s_chess, artefacts, overrides, images, truth_images):
+    """Render and write the chessboard views of the Zhang baseline (appended
+    to ``images`` and ``truth_images``): ``(board, truth of the board, camera)``."""
+    p, focus_z, fov = o.p, o.focus_z, o.fov
+    board = chessboard_for(p, o.image_size)
     board_name = f"chessboard:{board.cols}x{board.rows}:{board.square_mm:g}"
     rng_ch = np.random.default_rng(s_chess)
     tilt_max = min(math.atan(p.dof_um / 1000.0 / fov), math.radians(20.0))
     cam0 = perspective_camera(p, stage_xy_mm=(0.0, 0.0), focus_z_mm=focus_z,
-                              image_size=image_size, **cam_kw)
-    ch_seeds = s_chess.spawn(max(zhang_views, 0))
+                              image_size=o.image_size, **o.cam_kw)
+    n = max(o.zhang_views, 0)
+    ch_seeds = s_chess.spawn(n)
     rng_board = np.random.default_rng(s_chess.spawn(1)[0])
     lsd = float(overrides.get("chess_line_sd_um", BENCH["chess_line_sd_um"])) / 1000.0
     bow = float(overrides.get("chess_bow_um", BENCH["chess_bow_um"])) / 1000.0
     line_dev = (lsd * rng_board.standard_normal(board.cols + 2),
                 lsd * rng_board.standard_normal(board.rows + 2))
-    from microcal.geometry import rodrigues
-
-    for k in range(max(zhang_views, 0)):
+    half = np.array([(board.cols - 1) / 2 * board.square_mm, -(board.rows - 1) / 2 * board.square_mm, 0.0])
+    for k in range(n):
         mag = tilt_max * rng_ch.uniform(0.5, 1.0)
-        phi = 2 * math.pi * (k / max(zhang_views, 1)) + rng_ch.uniform(-0.3, 0.3)
+        phi = 2 * math.pi * (k / max(o.zhang_views, 1)) + rng_ch.uniform(-0.3, 0.3)
         rot_z = math.radians(rng_ch.uniform(-10, 10))
         Rb = rodrigues(np.array([mag * math.cos(phi), mag * math.sin(phi), 0.0])) @ \
             rodrigues(np.array([0.0, 0.0, rot_z]))
-        half = np.array([(board.cols - 1) / 2 * board.square_mm,
-                         -(board.rows - 1) / 2 * board.square_mm, 0.0])
         shift = np.array([rng_ch.uniform(-0.03, 0.03) * fov, rng_ch.uniform(-0.03, 0.03) * fov, 0.0])
         tb = np.array([0.0, 0.0, focus_z]) + shift - Rb @ half
         img, tr = render_target(cam0, board, R_world_target=Rb, t_world_target=tb,
-                                seed=np.random.default_rng(ch_seeds[k]), noise=noise,
-                                artefacts=artefacts, blur=blur, shading=shading,
-                                focus_z_mm=focus_z, optics=p, supersample=min(supersample, 4),
+                                seed=np.random.default_rng(ch_seeds[k]), noise=o.noise,
+                                artefacts=artefacts, blur=o.blur, shading=o.shading,
+                                focus_z_mm=focus_z, optics=p, supersample=min(o.supersample, 4),
                                 line_dev_mm=line_dev, bow_mm=bow)
         name = f"zhang_{k:02d}.png"
         write_image(out / name, img)
@@ -466,46 +522,12 @@ def simulate_perspective(out_dir, preset: str = "10mm-5.9", grid=None, seed: int
                              "tilt_deg": math.degrees(mag),
                              "corners_world_mm": tr["corners_world_mm"],
                              "artefacts": tr["artefacts"], "focus_z_mm": tr["focus_z_mm"]})
-    manifest = {
-        "kind": "perspective",
-        "target": "stepped-field",
-        "camera": {"pixel_pitch_um": p.pixel_pitch_um, "image_size": list(image_size)},
-        "lens": p.name,
-        "simulated": True,
-        "evaluation_field_sd_um": float(overrides.get("glass_sd_um", BENCH["glass_sd_um"])),
-        "images": images,
-    }
-    truth = {
-        "seed": int(seed),
-        "preset": p.name,
-        "quick": bool(quick),
-        "optics": p.to_dict(),
-        "bench": {"focus_z_mm": focus_z, "step_mm": step_mm, "grid": [nx, ny],
-                  "stage_repeat_um": rep * 1000.0,
-                  "field_sd_um": list(np.broadcast_to(np.asarray(
-                      overrides.get("field_sd_um", BENCH["field_sd_um"]), float), (3,))),
-                  "glass_sd_um": float(overrides.get("glass_sd_um", BENCH["glass_sd_um"])),
-                  "chessboard_max_tilt_deg": math.degrees(tilt_max),
-                  "truth_centre": "u, v: centroid of the area enclosed by the projected "
-                                  "outline (720 samples); u_ell, v_ell: centre of the conic "
-                                  "fitted to it; u_proj, v_proj: projected marker centre"},
-        "cameras": {"calibration": cam0.to_dict()},
-        "field_true": {"ids": field.ids.tolist(), "xyz": field_xyz.tolist(),
-                       "kind": [str(k) for k in field.kind]},
-        "field_nominal": {"ids": field.ids.tolist(), "xyz": field.xyz.tolist()},
-        "glass_true": {"ids": glass.ids.tolist(),
-                       "xyz": (glass_xyz_t @ R_glass.T + t_glass).tolist(),
-                       "xyz_target": glass_xyz_t.tolist()},
-        "glass_nominal": {"ids": glass.ids.tolist(), "xyz": glass.xyz.tolist()},
-        "glass_pose": {"R_world_target": R_glass.tolist(), "t_world_target": t_glass.tolist()},
-        "chessboard": {"name": board_name, "cols": board.cols, "rows": board.rows,
-                       "square_mm": board.square_mm, "bow_um": bow * 1000.0,
-                       "line_dev_um": [(line_dev[0] * 1000).tolist(), (line_dev[1] * 1000).tolist()],
-                       "corners_true_board_mm": _board_corners(board, line_dev, bow).tolist()},
-        "images": truth_images,
-    }
-    write_json(out / "truth.json", truth)
-    return write_dataset(out, manifest)
+    truth = {"name": board_name, "cols": board.cols, "rows": board.rows,
+             "square_mm": board.square_mm, "bow_um": bow * 1000.0,
+             "line_dev_um": [(line_dev[0] * 1000).tolist(), (line_dev[1] * 1000).tolist()],
+             "corners_true_board_mm": _board_corners(board, line_dev, bow).tolist(),
+             "max_tilt_deg": math.degrees(tilt_max)}
+    return board, truth, cam0
 
 
 def truth_calibration(dataset_dir):
@@ -514,9 +536,6 @@ def truth_calibration(dataset_dir):
     the true poses at the true stage positions, recorded stage moves
     attached): the reference that benches and tests perturb or compare with.
     """
-    from microcal.camera.rig import CalibrationResult
-    from microcal.io import read_json
-
     tr = read_json(Path(dataset_dir) / "truth.json")
     cal = [im for im in tr["images"] if im["role"] == "calibration"]
     if not cal:
