@@ -10,23 +10,28 @@ follow docs/conventions.md.
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
 from microcal.errors import DetectionError
+from microcal.targets import load_target
+from microcal.targets.layout import cached_layout
 
 from . import preprocess as pp
-from .centres import refine_markers
+from .centres import SubpixelResult, refine_markers
+from .grid import detect_dot_grid, estimate_dot_diameter_px
 from .markerset import CENTRE_NOTE, MarkerSet, _finish
 from .regions import Regions, property_filter, region_properties
+from .specials import classify_generic
 
 __all__ = ["MarkerSet", "CENTRE_NOTE"]
 
 
 def _take_sub(sub, m):
-    from .centres import SubpixelResult
     return SubpixelResult(*(getattr(sub, f)[m] for f in (
         "uv_ellipse", "uv_centroid", "axes_px", "angle_deg", "fit_rms_px", "contrast", "n_edge")))
 
@@ -62,7 +67,6 @@ DEFAULTS = {
 
 def _target(target):
     if isinstance(target, str) or hasattr(target, "__fspath__"):
-        from microcal.targets import load_target
         return load_target(target)
     return target
 
@@ -482,7 +486,6 @@ def _candidates(level_img, scale, dot_px_est, opts, full_shape):
 
 def _estimate_dot_px(img_bright, target):
     """Typical dot diameter (px) of the image (mode of blob sizes)."""
-    from .grid import estimate_dot_diameter_px
     try:
         return estimate_dot_diameter_px(img_bright, max_eccentricity=0.9)
     except DetectionError:
@@ -638,8 +641,6 @@ _WRONG_TARGET = "target mismatch:"
 def _lattice_instead(img) -> list[str]:
     """``[reason]`` when the image holds a plain lattice of >= 50 dots (a
     circle grid, say) though the field's markers were not found, else []."""
-    from .grid import detect_dot_grid
-
     try:
         n = len(detect_dot_grid(img).uv)
     except DetectionError:
@@ -654,13 +655,6 @@ class _Fail(Exception):
 #: which rule found each marker on H's fields (the markers JSON's "rule" key)
 _H_RULES = {"square": "H Eq. 8", "triangle": "H Fig. 3e", "cross": "H layout", "dot": "H Eqs. 9-14"}
 _H_RULES_GLASS = {"dot": "H Eqs. 9-14"}
-
-
-def _cached_layout(target):
-    """:func:`microcal.targets.layout.cached_layout` (imported when first needed)."""
-    from microcal.targets.layout import cached_layout
-
-    return cached_layout(target)
 
 
 def detect_markers(image, target="stepped-field", path: str | None = None, **options) -> MarkerSet:
@@ -704,11 +698,9 @@ def detect_markers(image, target="stepped-field", path: str | None = None, **opt
         raise DetectionError(f"unknown detect_markers option(s): {sorted(unknown)}")
     opts = dict(DEFAULTS)
     opts.update(options)
-    name = path or "image"
     target = _target(target)
     gen = (getattr(target, "layout", {}) or {}).get("generator", getattr(target, "name", ""))
     if gen == "circle-grid" or getattr(target, "name", "") == "circle-grid":
-        from .grid import detect_dot_grid
         lay = target.layout
         return detect_dot_grid(
             image, rows=lay.get("rows"), cols=lay.get("cols"), hexagonal=bool(lay.get("hexagonal")),
@@ -717,140 +709,205 @@ def detect_markers(image, target="stepped-field", path: str | None = None, **opt
     if not hasattr(target, "kind"):
         raise DetectionError(f"detect_markers: target {getattr(target, 'name', target)!r} is not a dot target "
                              "(chessboards go to the Zhang baseline's corner detector)")
-    generic = gen not in ("stepped-field", "glass-field")
-    lay = _cached_layout(target) if generic else None
-    raw = None if image is None else np.asarray(image)
-    img = pp.as_grey_float(raw, name)
-    fs = pp.full_scale(raw.dtype) if raw.dtype.kind in "ui" else max(1.0, float(img.max()))
-    pp.check_image_quality(img, fs, name)
-    polarity = opts["polarity"] or getattr(target, "polarity", "bright")
-    bright = pp.to_bright_on_dark(img, polarity)
-    is_glass = not generic and (gen == "glass-field" or (len(np.unique(target.classes)) > 1 and not np.any(target.kind == "square")))
-    kinds = np.asarray(target.kind)
-    dotsel = kinds == "dot"
-    dot_mm = float(np.median(target.diameter[dotsel]))
-    opts["_max_marker_ratio"] = 2.5 * float(np.max(target.diameter)) / float(np.min(target.diameter[dotsel]))
-    k = int(opts["k_neighbours"])
-    opts["_use_rel_v"] = (k <= 8) if opts["use_rel_v"] is None else bool(opts["use_rel_v"])
-    if generic:
-        models = None
-    elif is_glass:
-        models = {int(c): _cached_model(target.xyz[target.classes == c], k) for c in np.unique(target.classes)}
-    else:
-        models = _cached_model(target.xyz[kinds != "cross"], k)  # specials take lattice places
+    job = _DetectJob.start(image, target, gen, path, opts)
     t_pre = time.perf_counter()
-    pyr = [bright]  # scale space; the dot-size estimate's levels are its first ones
-    small, f_est, share = bright, 1, True
-    while max(small.shape) > 1024:
-        share = share and min(small.shape) >= 64  # as level() below builds them
-        small = cv2.pyrDown(small)
-        if share:
-            pyr.append(small)
-        f_est *= 2
-    dot_px = _estimate_dot_px(small, target)
-    if dot_px is not None:
-        dot_px *= f_est
-    n_levels = int(opts["n_scales"])
-
-    def level(s):
-        while len(pyr) <= s:
-            if min(pyr[-1].shape) < 64:
-                return None
-            pyr.append(cv2.pyrDown(pyr[-1]))
-        return pyr[s]
-
-    s0 = opts["start_scale"]
-    if s0 is None:
-        s0 = 0
-        if dot_px is not None:
-            # the smallest marker class must stay >= 8 px (the mode may be any class)
-            small_px = dot_px * float(np.min(target.diameter)) / float(np.max(target.diameter[dotsel])) if is_glass else dot_px
-            need = 8.0 if is_glass else 12.0
-            while s0 + 1 < n_levels and small_px / 2 ** (s0 + 1) >= need:
-                s0 += 1
-    order = list(range(int(s0), n_levels)) + list(range(int(s0) - 1, -1, -1))
     timings = {"validate_s": t_pre - t_start}
+    found, reasons = _search_scales(job, timings)
+    if found is None:
+        raise _no_markers_error(job, reasons)
+    s, full, res, _ = found
+    t1 = time.perf_counter()
+    sel = np.nonzero(res["kind"] != "")[0]
+    regs = full.take(sel)
+    t2 = time.perf_counter()
+    rs, sub = _refine_at_scale(job, regs, s)
+    t3 = time.perf_counter()
+    ms = _finish(regs, sub, opts["method"], s, {}, path, job.img.shape, kind=res["kind"][sel])
+    ms, sub, regs, sel, n_bad_fit = _drop_unclean(job, ms, sub, regs, res["kind"][sel] == "dot", sel)
+    _annotate(job, ms, sub, regs, res, sel, rs, reasons, n_bad_fit)
+    timings.update({"classify_s": t1 - t_pre, "subpixel_s": t3 - t2,
+                    "total_s": time.perf_counter() - t_start})
+    ms.timings_s = timings
+    return ms
+
+
+@dataclass
+class _DetectJob:
+    """One image's detection: the image, the target facts and the scale space."""
+
+    target: Any
+    name: str
+    opts: dict
+    generic: bool
+    lay: Any
+    img: np.ndarray
+    bright: np.ndarray
+    polarity: str
+    is_glass: bool
+    models: Any
+    dot_px: float | None
+    pyr: list
+
+    @classmethod
+    def start(cls, image, target, gen, path, opts) -> "_DetectJob":
+        """Validation, polarity, the marker models and the dot-size estimate."""
+        name = path or "image"
+        generic = gen not in ("stepped-field", "glass-field")
+        lay = cached_layout(target) if generic else None
+        raw = None if image is None else np.asarray(image)
+        img = pp.as_grey_float(raw, name)
+        fs = pp.full_scale(raw.dtype) if raw.dtype.kind in "ui" else max(1.0, float(img.max()))
+        pp.check_image_quality(img, fs, name)
+        polarity = opts["polarity"] or getattr(target, "polarity", "bright")
+        bright = pp.to_bright_on_dark(img, polarity)
+        is_glass = not generic and (gen == "glass-field" or (len(np.unique(target.classes)) > 1
+                                                             and not np.any(target.kind == "square")))
+        kinds = np.asarray(target.kind)
+        dotsel = kinds == "dot"
+        opts["_max_marker_ratio"] = 2.5 * float(np.max(target.diameter)) / float(np.min(target.diameter[dotsel]))
+        k = int(opts["k_neighbours"])
+        opts["_use_rel_v"] = (k <= 8) if opts["use_rel_v"] is None else bool(opts["use_rel_v"])
+        if generic:
+            models = None
+        elif is_glass:
+            models = {int(c): _cached_model(target.xyz[target.classes == c], k) for c in np.unique(target.classes)}
+        else:
+            models = _cached_model(target.xyz[kinds != "cross"], k)  # specials take lattice places
+        pyr = [bright]  # scale space; the dot-size estimate's levels are its first ones
+        small, f_est, share = bright, 1, True
+        while max(small.shape) > 1024:
+            share = share and min(small.shape) >= 64  # as level() builds them
+            small = cv2.pyrDown(small)
+            if share:
+                pyr.append(small)
+            f_est *= 2
+        dot_px = _estimate_dot_px(small, target)
+        if dot_px is not None:
+            dot_px *= f_est
+        return cls(target, name, opts, generic, lay, img, bright, polarity, is_glass, models, dot_px, pyr)
+
+    def level(self, s: int):
+        """Scale-space level ``s`` (built on demand), None below 64 px."""
+        while len(self.pyr) <= s:
+            if min(self.pyr[-1].shape) < 64:
+                return None
+            self.pyr.append(cv2.pyrDown(self.pyr[-1]))
+        return self.pyr[s]
+
+    def scale_order(self) -> list[int]:
+        """The levels to try: from the start scale down, then the finer ones."""
+        n_levels = int(self.opts["n_scales"])
+        s0 = self.opts["start_scale"]
+        if s0 is None:
+            s0 = 0
+            if self.dot_px is not None:
+                # the smallest marker class must stay >= 8 px (the mode may be any class)
+                t = self.target
+                small_px = (self.dot_px * float(np.min(t.diameter)) / float(np.max(t.diameter[t.kind == "dot"]))
+                            if self.is_glass else self.dot_px)
+                need = 8.0 if self.is_glass else 12.0
+                while s0 + 1 < n_levels and small_px / 2 ** (s0 + 1) >= need:
+                    s0 += 1
+        return list(range(int(s0), n_levels)) + list(range(int(s0) - 1, -1, -1))
+
+
+def _classify_on_scale(job: _DetectJob, lv, s: int):
+    """Candidates of one level, classified; raises _Fail when too few pass."""
+    opts, target = job.opts, job.target
+    full, reg_s, labels, flat_s = _candidates(lv, s, job.dot_px, opts, job.bright.shape)
+    if job.generic:
+        shapes = shape_descriptors(labels, reg_s, range(len(reg_s)))
+        res = classify_generic(full, shapes, labels, reg_s, s, target, job.lay, opts,
+                               _not_cut(full, shapes, float(np.median(full.area)) if len(full) else 0.0, s),
+                               level_img=lv)
+    elif job.is_glass:
+        res = _glass_on_scale(full, reg_s, labels, s, target, opts, job.models)
+    else:
+        res = _stepped_on_scale(full, reg_s, labels, s, target, opts, job.models)
+    nm = int(np.sum(res["kind"] != ""))
+    need = opts["min_markers"]
+    if need is None:
+        need = _default_min_markers(target, res.get("px_per_mm"), job.bright.shape, job.is_glass)
+    if nm < need:
+        raise _Fail(f"only {nm} markers pass the geometric filter (need {need})")
+    return full, res, flat_s
+
+
+def _search_scales(job: _DetectJob, timings: dict):
+    """The first level whose markers pass: ``((s, full, res, flat), reasons)``
+    or ``(None, reasons)`` with why each level failed."""
     reasons = []
-    found = None
-    for s in order:
+    for s in job.scale_order():
         t0 = time.perf_counter()
-        if dot_px is not None and dot_px / 2**s < 3.0:
+        if job.dot_px is not None and job.dot_px / 2**s < 3.0:
             reasons.append(f"scale {s}: dots below 3 px")
             continue
-        lv = level(s)
+        lv = job.level(s)
         if lv is None:
             continue
-        full, reg_s, labels, flat_s = _candidates(lv, s, dot_px, opts, bright.shape)
         try:
-            if generic:
-                from .specials import classify_generic
-                shapes = shape_descriptors(labels, reg_s, range(len(reg_s)))
-                res = classify_generic(full, shapes, labels, reg_s, s, target, lay, opts,
-                                       _not_cut(full, shapes, float(np.median(full.area)) if len(full) else 0.0, s),
-                                       level_img=lv)
-            elif is_glass:
-                res = _glass_on_scale(full, reg_s, labels, s, target, opts, models)
-            else:
-                res = _stepped_on_scale(full, reg_s, labels, s, target, opts, models)
-            nm = int(np.sum(res["kind"] != ""))
-            need = opts["min_markers"]
-            if need is None:
-                need = _default_min_markers(target, res.get("px_per_mm"), bright.shape, is_glass)
-            if nm < need:
-                raise _Fail(f"only {nm} markers pass the geometric filter (need {need})")
+            full, res, flat_s = _classify_on_scale(job, lv, s)
         except _Fail as e:
             reasons.append(f"scale {s}: {e}")
             timings[f"scale{s}_s"] = time.perf_counter() - t0
             continue
         timings[f"scale{s}_s"] = time.perf_counter() - t0
-        found = (s, full, res, flat_s)
-        break
-    if found is None:
-        wrong = [r for r in reasons if _WRONG_TARGET in r] or _lattice_instead(img)
-        if wrong:
-            tname = getattr(target, "name", "the target")
-            if not is_glass and "square" not in wrong[0]:
-                wrong = [wrong[0] + " (no square marker passing H Eq. 8)"]
-            raise DetectionError(f"wrong target? {name} holds a regular lattice but not "
-                                 f"{tname!r} ({wrong[0].split(_WRONG_TARGET, 1)[1].strip()}); "
-                                 "give the target the image shows (--target, or the manifest's 'target')")
-        raise DetectionError(f"poor image quality: {name}: " + "; ".join(reasons or ["no scale to try"])
-                             + f" (is target {getattr(target, 'name', '?')!r} the one in the image?)")
-    s, full, res, flat_s = found
-    t1 = time.perf_counter()
-    sel = np.nonzero(res["kind"] != "")[0]
-    regs = full.take(sel)
-    # sub-pixel work at full resolution; each ROI removes its own background plane
-    t2 = time.perf_counter()
-    is_dot = res["kind"][sel] == "dot"
+        return (s, full, res, flat_s), reasons
+    return None, reasons
+
+
+def _no_markers_error(job: _DetectJob, reasons) -> DetectionError:
+    """The DetectionError when no level passed: a wrong target, or poor quality."""
+    target, name = job.target, job.name
+    wrong = [r for r in reasons if _WRONG_TARGET in r] or _lattice_instead(job.img)
+    if wrong:
+        tname = getattr(target, "name", "the target")
+        if not job.is_glass and "square" not in wrong[0]:
+            wrong = [wrong[0] + " (no square marker passing H Eq. 8)"]
+        return DetectionError(f"wrong target? {name} holds a regular lattice but not "
+                              f"{tname!r} ({wrong[0].split(_WRONG_TARGET, 1)[1].strip()}); "
+                              "give the target the image shows (--target, or the manifest's 'target')")
+    return DetectionError(f"poor image quality: {name}: " + "; ".join(reasons or ["no scale to try"])
+                          + f" (is target {getattr(target, 'name', '?')!r} the one in the image?)")
+
+
+def _refine_at_scale(job: _DetectJob, regs, s: int):
+    """Sub-pixel centres of the selected regions, ``(refine scale, result)``;
+    each ROI removes its own background plane."""
+    opts, dot_px = job.opts, job.dot_px
     rs = opts["refine_scale"]
     if rs is None:  # refine where the dots are still >= refine_min_px across (speed; docs/detection.md)
         rs = 0
         while dot_px is not None and dot_px / 2 ** (rs + 1) >= opts["refine_min_px"] and rs + 1 <= s:
             rs += 1
-    lv = level(int(rs))
+    lv = job.level(int(rs))
     f = 2 ** int(rs)
-    if f > 1:
-        bb = regs.bbox.astype(float)
-        boxes = np.stack([np.floor(bb[:, 0] / f), np.floor(bb[:, 1] / f), np.ceil(bb[:, 2] / f) + 1, np.ceil(bb[:, 3] / f) + 1], 1)
-        sub = refine_markers(lv, boxes.astype(int), regs.centroid / f, blur_px=max(0.7, opts["blur_px"] / f))
-        sub.uv_ellipse *= f
-        sub.uv_centroid *= f
-        sub.axes_px *= f
-        sub.fit_rms_px *= f
-    else:
-        sub = refine_markers(bright, regs.bbox, regs.centroid, blur_px=opts["blur_px"])
-    # special markers: centroid is their centre (not ellipses)
-    t3 = time.perf_counter()
-    ms = _finish(regs, sub, opts["method"], s, {}, path, img.shape, kind=res["kind"][sel])
-    # H's border rule at full resolution: a dot whose fitted outline leaves the image is not fully visible
+    if f == 1:
+        return rs, refine_markers(job.bright, regs.bbox, regs.centroid, blur_px=opts["blur_px"])
+    bb = regs.bbox.astype(float)
+    boxes = np.stack([np.floor(bb[:, 0] / f), np.floor(bb[:, 1] / f), np.ceil(bb[:, 2] / f) + 1,
+                      np.ceil(bb[:, 3] / f) + 1], 1)
+    sub = refine_markers(lv, boxes.astype(int), regs.centroid / f, blur_px=max(0.7, opts["blur_px"] / f))
+    sub.uv_ellipse *= f
+    sub.uv_centroid *= f
+    sub.axes_px *= f
+    sub.fit_rms_px *= f
+    return rs, sub
+
+
+def _drop_unclean(job: _DetectJob, ms, sub, regs, is_dot, sel):
+    """Drop dots cut by the image border (H's rule, at full resolution) and,
+    for any target, dots whose outline is no clean ellipse.
+
+    Returns ``(ms, sub, regs, sel, n_bad_fit)``.
+    """
     if len(ms):
-        cut = is_dot & ~_inside_image(ms.uv_ellipse, sub.axes_px, sub.angle_deg, img.shape)
+        cut = is_dot & ~_inside_image(ms.uv_ellipse, sub.axes_px, sub.angle_deg, job.img.shape)
         if cut.any():
             keep = ~cut
             ms, sub, regs, is_dot, sel = ms.take(keep), _take_sub(sub, keep), regs.take(np.nonzero(keep)[0]), is_dot[keep], sel[keep]
     n_bad_fit = 0
-    if generic and len(ms) and sub.fit_rms_px is not None:
+    if job.generic and len(ms) and sub.fit_rms_px is not None:
         # a dot whose outline is no ellipse (a scratch or a speck across it) is not a clean dot:
         # its centre would be off by up to px; counted in extra["n_dropped_fit"]
         fr = np.asarray(sub.fit_rms_px, float)
@@ -864,30 +921,33 @@ def detect_markers(image, target="stepped-field", path: str | None = None, **opt
         if n_bad_fit:
             keep = ~bad
             ms, sub, regs, is_dot, sel = ms.take(keep), _take_sub(sub, keep), regs.take(np.nonzero(keep)[0]), is_dot[keep], sel[keep]
-    spec = ~is_dot
-    if spec.any():
+    return ms, sub, regs, sel, n_bad_fit
+
+
+def _annotate(job: _DetectJob, ms, sub, regs, res, sel, rs, reasons, n_bad_fit) -> None:
+    """Special markers' centres, classes, rules, directions and ``extra`` (in place)."""
+    target = job.target
+    spec = ms.kind != "dot"
+    if spec.any():  # special markers: the centroid is their centre (not ellipses)
         ms.uv[spec] = np.where(np.isfinite(sub.uv_centroid[spec]), sub.uv_centroid[spec], regs.weighted_centroid[spec])
     if "size_class" in res:
         ms.size_class = res["size_class"][sel].astype(int)
     if "rule" in res:
         ms.rule = res["rule"][sel]
     else:
-        names = _H_RULES_GLASS if is_glass else _H_RULES
+        names = _H_RULES_GLASS if job.is_glass else _H_RULES
         ms.rule = np.array([names.get(str(kk), "") for kk in ms.kind], dtype="<U16")
     ms.field_direction = None if res["line_dir"] is None else np.asarray(res["line_dir"], float)
     ms.up_direction = None if res["up"] is None else np.asarray(res["up"], float)
-    ms.extra = {"refine_scale": int(rs), "polarity": polarity, "dot_diameter_px": dot_px, "px_per_mm": res.get("px_per_mm"),
-                "scale_failures": reasons, "target": getattr(target, "name", None)}
+    ms.extra = {"refine_scale": int(rs), "polarity": job.polarity, "dot_diameter_px": job.dot_px,
+                "px_per_mm": res.get("px_per_mm"), "scale_failures": reasons, "target": getattr(target, "name", None)}
     if "class_counts" in res:
         ms.extra["class_counts"] = res["class_counts"]
-    if generic:
+    if job.generic:
+        lay = job.lay
         ms.extra["n_dropped_fit"] = n_bad_fit
         ms.extra["n_dark_ring"] = int(res.get("n_dark_ring", 0))
         ms.extra["special_rule"] = lay.special_rule
         ms.extra["lattice"] = lay.lattice_kind
         ms.extra["special_scores"] = [{"kind": sp["kind"], "target_id": int(target.ids[sp["row"]]),
                                        "score": round(float(sp["score"]), 4)} for sp in res.get("specials", [])]
-    timings.update({"classify_s": t1 - t_pre, "subpixel_s": t3 - t2,
-                    "total_s": time.perf_counter() - t_start})
-    ms.timings_s = timings
-    return ms
