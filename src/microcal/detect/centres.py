@@ -497,32 +497,12 @@ def refine_markers(
     (:func:`_mosaic_crossings`) and the ellipse fits vectorised over markers
     (speed, docs/detection.md section 4).
     """
-    H, W = flat.shape
     K = boxes.shape[0]
-    uv_e = np.full((K, 2), np.nan)
     uv_c = np.full((K, 2), np.nan)
-    axes = np.full((K, 2), np.nan)
-    ang = np.full(K, np.nan)
-    rms = np.full(K, np.nan)
     contrast = np.full(K, np.nan)
-    n_edge = np.zeros(K, int)
     grow = int(np.ceil(2 * blur_px + 1))
     el_grow = _ellipse_el(grow)
-    # ROI geometry of every candidate, vectorised
-    bx = np.asarray(boxes).astype(np.int64).reshape(-1, 4)
-    if margin_px is not None:
-        mm = np.full(K, int(np.ceil(margin_px)), np.int64)
-    else:
-        mm = np.ceil(np.maximum(3.0 * blur_px + 3, 0.12 * np.maximum(bx[:, 2], bx[:, 3]))).astype(np.int64)
-    A0 = np.maximum(0, bx[:, 0] - mm)
-    B0 = np.maximum(0, bx[:, 1] - mm)
-    A1 = np.minimum(W, bx[:, 0] + bx[:, 2] + mm)
-    B1 = np.minimum(H, bx[:, 1] + bx[:, 3] + mm)
-    RW, RH = A1 - A0, B1 - B0
-    usable = (RW >= 5) & (RH >= 5)
-    seeds = np.asarray(seeds_uv, float).reshape(-1, 2)
-    SI = np.clip(np.round(seeds[:, 1] - B0), 0, np.maximum(RH - 1, 0)).astype(np.int64)
-    SJ = np.clip(np.round(seeds[:, 0] - A0), 0, np.maximum(RW - 1, 0)).astype(np.int64)
+    A0, B0, RW, RH, geo, usable = _roi_geometry(flat.shape, boxes, seeds_uv, margin_px, blur_px)
     # edge-crossing mosaics: the ROIs of equal width stacked with one empty row between
     # them, so the crossings of all markers come from a few whole-array operations
     groups: dict = {}
@@ -536,77 +516,14 @@ def refine_markers(
         mosaic = {w: (np.zeros((n, w), np.float32), np.zeros((n, w), bool)) for w, (n, _) in groups.items()}
     all_pts, all_seg, all_w = [], [], []
     frames: dict = {}
-    xs_all = np.arange(max(H, W) + 1, dtype=np.float64)
-    geo = np.stack([A0, B0, A1, B1, mm, SI, SJ], 1).tolist()
+    xs_all = np.arange(max(flat.shape) + 1, dtype=np.float64)
     for k in np.nonzero(usable)[0].tolist():
         a0, b0, a1, b1, m, si, sj = geo[k]
-        roi = flat[b0:b1, a0:a1]
-        rh, rw = roi.shape
-        # first split: halfway between the ROI's 5 % and 98 % grey levels
-        qq = roi.flatten()  # own copy, partitioned in place
-        n_roi = qq.size
-        k05 = int(round(0.05 * (n_roi - 1)))
-        k98 = int(round(0.98 * (n_roi - 1)))
-        qq.partition(k05)
-        lo = float(qq[k05])
-        if k98 > k05:
-            up = qq[k05 + 1:]  # the values above the 5 % level, a view
-            up.partition(k98 - k05 - 1)
-            hi = float(up[k98 - k05 - 1])
-        else:
-            hi = lo
-        if not hi > lo:
+        lv = _roi_level(flat[b0:b1, a0:a1], si, sj, m, el_grow, frames, xs_all)
+        if lv is None:
             continue
-        fg = np.greater(roi, 0.5 * (lo + hi)).view(np.uint8)
-        ncc, lab = cv2.connectedComponents(fg, connectivity=8)
-        lid = lab[si, sj]
-        if lid == 0:
-            # seed on a hole/edge: take the component with most pixels
-            if ncc <= 1:
-                continue
-            lid = 1 + int(np.argmax(np.bincount(lab.ravel(), minlength=ncc)[1:]))
-        me = np.equal(lab, lid).view(np.uint8)
-        any_fg = cv2.dilate(fg, _EL3)
-        # ground plane from a frame of width fw along the ROI border (markers excluded)
-        fw = max(2, m // 2)
-        key = (rh, rw, fw)
-        frame = frames.get(key)
-        if frame is None:
-            frame = np.zeros(fg.shape, np.uint8)
-            frame[:fw] = frame[-fw:] = 1
-            frame[:, :fw] = frame[:, -fw:] = 1
-            frames[key] = frame
-        ground = np.greater(frame, any_fg).view(np.uint8)
-        mg = cv2.moments(ground, binaryImage=True)
-        if mg["m00"] < 12:
-            ground = 1 - fg
-            mg = cv2.moments(ground, binaryImage=True)
-        r = None
-        if mg["m00"] >= 12:
-            mz = cv2.moments(roi * ground, binaryImage=False)
-            # plane z = c0 + c1 x + c2 y (x, y pixel indices) by the normal equations from moments
-            coef = _plane_from_moments(mg, mz)
-            if coef is not None:
-                plane = np.add((coef[0] + coef[1] * xs_all[:rw])[None, :], (coef[2] * xs_all[:rh])[:, None],
-                               dtype=np.float32, casting="unsafe")
-                r = np.subtract(roi, plane, out=plane)
-        if r is None:
-            r = roi - np.float32(lo)
-        filled = _outer_filled(me)
-        me_d = cv2.dilate(filled, el_grow)
-        inner = cv2.erode(filled, el_grow)
-        if ncc > 2:
-            others = cv2.dilate(fg & (1 - me), _EL3) & (1 - me_d)
-            if others.any():
-                ob = others > 0
-                r[ob] = np.minimum(r[ob], 0.0)
-        innb = inner.view(bool)
-        if innb.any():
-            level = _quantile(r[innb], 0.5)
-        else:
-            level = float(np.max(r[me > 0]))
-        if not level > 0:
-            continue
+        r, level, me_d, inner = lv
+        rh = r.shape[0]
         contrast[k] = level
         # intensity-weighted centroid over the grown region
         wgt = np.multiply(r, np.float32(1.0 / level))
@@ -626,7 +543,7 @@ def refine_markers(
             all_seg.append(np.full(pts.shape[0], k))
             all_w.append(pw)
         else:
-            am, bm = mosaic[rw]
+            am, bm = mosaic[r.shape[1]]
             o = int(row_off[k])
             np.subtract(rc, np.float32(0.5 * level), out=am[o:o + rh])
             np.greater(me_d, inner, out=bm[o:o + rh])
@@ -634,56 +551,163 @@ def refine_markers(
         P, sg = _mosaic_crossings(groups, mosaic, row_off, A0, B0, K)
         if P is not None:
             all_pts, all_seg = [P], [sg]
-    # ellipse fits of all markers at once (vectorised), one robust re-fit
-    if all_pts:
-        P = np.concatenate(all_pts)
-        sg = np.concatenate(all_seg)
-        Wt = np.concatenate(all_w) if weighted else None
-        st = None if weighted else _scatter_state(P, sg, K)
-        if weighted:
-            con = _fit_batch(P, sg, K, Wt)
-        elif st is None:
-            con = np.full((K, 6), np.nan)
-        else:
-            con = _conics_from_sums(st["sums"], st["good"], st["mean"], st["scale"])
-        if robust:
-            res = _residuals_batch(con, P, sg)
-            med = _seg_median(res, sg, K)
-            dev = np.abs(res - med[sg])
-            mad = 1.4826 * _seg_median(dev, sg, K)
-            keep = dev <= np.maximum(3.0 * mad, 0.15)[sg]
-            keep |= ~np.isfinite(res)
-            nk = np.bincount(sg[keep], minlength=K)
-            redo = (nk >= 6) & (nk < np.bincount(sg, minlength=K))
-            if redo.any():
-                if st is None:
-                    sel = keep & redo[sg]
-                    con2 = _fit_batch(P[sel], sg[sel], K, None if Wt is None else Wt[sel])
-                else:
-                    # the re-fit's sums are the first fit's minus those of the dropped points
-                    # (same normalisation frame: the direct fit is similarity-invariant)
-                    dr = ~keep & redo[sg]
-                    sums = st["sums"] - _seg_sums(st["x"][dr], st["y"][dr], sg[dr], K)
-                    con2 = _conics_from_sums(sums, redo & st["good"], st["mean"], st["scale"])
-                ok2 = redo & np.isfinite(con2).all(axis=1)
-                con[ok2] = con2[ok2]
-                drop = ~keep & ok2[sg]
-                P, sg = P[~drop], sg[~drop]
-        cen, maj, mino, an = conics_to_ellipses(con)
-        good = np.isfinite(cen).all(axis=1)
-        uv_e[good] = cen[good]
-        axes[good, 0] = maj[good]
-        axes[good, 1] = mino[good]
-        ang[good] = an[good]
-        res = _residuals_batch(con, P, sg)
-        fin = np.isfinite(res)
-        cnt = np.bincount(sg[fin], minlength=K)
-        ss = np.bincount(sg[fin], res[fin] ** 2, minlength=K)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            r_ = np.sqrt(ss / cnt)
-        rms[good] = r_[good]
-        n_edge[good] = cnt[good]
+    uv_e, axes, ang, rms, n_edge = _fit_outlines(all_pts, all_seg, all_w, weighted, robust, K)
     return SubpixelResult(uv_e, uv_c, axes, ang, rms, contrast, n_edge)
+
+
+def _roi_geometry(shape, boxes, seeds_uv, margin_px, blur_px):
+    """ROI of every candidate (vectorised): ``(A0, B0, RW, RH, geo, usable)``
+    with ``geo[k] = [a0, b0, a1, b1, margin, seed row, seed col]``."""
+    H, W = shape
+    K = boxes.shape[0]
+    bx = np.asarray(boxes).astype(np.int64).reshape(-1, 4)
+    if margin_px is not None:
+        mm = np.full(K, int(np.ceil(margin_px)), np.int64)
+    else:
+        mm = np.ceil(np.maximum(3.0 * blur_px + 3, 0.12 * np.maximum(bx[:, 2], bx[:, 3]))).astype(np.int64)
+    A0 = np.maximum(0, bx[:, 0] - mm)
+    B0 = np.maximum(0, bx[:, 1] - mm)
+    A1 = np.minimum(W, bx[:, 0] + bx[:, 2] + mm)
+    B1 = np.minimum(H, bx[:, 1] + bx[:, 3] + mm)
+    RW, RH = A1 - A0, B1 - B0
+    usable = (RW >= 5) & (RH >= 5)
+    seeds = np.asarray(seeds_uv, float).reshape(-1, 2)
+    SI = np.clip(np.round(seeds[:, 1] - B0), 0, np.maximum(RH - 1, 0)).astype(np.int64)
+    SJ = np.clip(np.round(seeds[:, 0] - A0), 0, np.maximum(RW - 1, 0)).astype(np.int64)
+    geo = np.stack([A0, B0, A1, B1, mm, SI, SJ], 1).tolist()
+    return A0, B0, RW, RH, geo, usable
+
+
+def _roi_level(roi, si, sj, m, el_grow, frames, xs_all):
+    """One ROI with its ground plane removed: ``(r, level, grown mask, inner
+    mask)``, or None when the marker has no contrast there."""
+    rh, rw = roi.shape
+    # first split: halfway between the ROI's 5 % and 98 % grey levels
+    qq = roi.flatten()  # own copy, partitioned in place
+    n_roi = qq.size
+    k05 = int(round(0.05 * (n_roi - 1)))
+    k98 = int(round(0.98 * (n_roi - 1)))
+    qq.partition(k05)
+    lo = float(qq[k05])
+    if k98 > k05:
+        up = qq[k05 + 1:]  # the values above the 5 % level, a view
+        up.partition(k98 - k05 - 1)
+        hi = float(up[k98 - k05 - 1])
+    else:
+        hi = lo
+    if not hi > lo:
+        return None
+    fg = np.greater(roi, 0.5 * (lo + hi)).view(np.uint8)
+    ncc, lab = cv2.connectedComponents(fg, connectivity=8)
+    lid = lab[si, sj]
+    if lid == 0:
+        # seed on a hole/edge: take the component with most pixels
+        if ncc <= 1:
+            return None
+        lid = 1 + int(np.argmax(np.bincount(lab.ravel(), minlength=ncc)[1:]))
+    me = np.equal(lab, lid).view(np.uint8)
+    any_fg = cv2.dilate(fg, _EL3)
+    # ground plane from a frame of width fw along the ROI border (markers excluded)
+    fw = max(2, m // 2)
+    key = (rh, rw, fw)
+    frame = frames.get(key)
+    if frame is None:
+        frame = np.zeros(fg.shape, np.uint8)
+        frame[:fw] = frame[-fw:] = 1
+        frame[:, :fw] = frame[:, -fw:] = 1
+        frames[key] = frame
+    ground = np.greater(frame, any_fg).view(np.uint8)
+    mg = cv2.moments(ground, binaryImage=True)
+    if mg["m00"] < 12:
+        ground = 1 - fg
+        mg = cv2.moments(ground, binaryImage=True)
+    r = None
+    if mg["m00"] >= 12:
+        mz = cv2.moments(roi * ground, binaryImage=False)
+        # plane z = c0 + c1 x + c2 y (x, y pixel indices) by the normal equations from moments
+        coef = _plane_from_moments(mg, mz)
+        if coef is not None:
+            plane = np.add((coef[0] + coef[1] * xs_all[:rw])[None, :], (coef[2] * xs_all[:rh])[:, None],
+                           dtype=np.float32, casting="unsafe")
+            r = np.subtract(roi, plane, out=plane)
+    if r is None:
+        r = roi - np.float32(lo)
+    filled = _outer_filled(me)
+    me_d = cv2.dilate(filled, el_grow)
+    inner = cv2.erode(filled, el_grow)
+    if ncc > 2:
+        others = cv2.dilate(fg & (1 - me), _EL3) & (1 - me_d)
+        if others.any():
+            ob = others > 0
+            r[ob] = np.minimum(r[ob], 0.0)
+    innb = inner.view(bool)
+    if innb.any():
+        level = _quantile(r[innb], 0.5)
+    else:
+        level = float(np.max(r[me > 0]))
+    if not level > 0:
+        return None
+    return r, level, me_d, inner
+
+
+def _fit_outlines(all_pts, all_seg, all_w, weighted, robust, K):
+    """Ellipse fits of all markers' edge points at once (vectorised), with one
+    robust re-fit: ``(centres, axes, angles, rms, n_edge)``."""
+    uv_e = np.full((K, 2), np.nan)
+    axes = np.full((K, 2), np.nan)
+    ang = np.full(K, np.nan)
+    rms = np.full(K, np.nan)
+    n_edge = np.zeros(K, int)
+    if not all_pts:
+        return uv_e, axes, ang, rms, n_edge
+    P = np.concatenate(all_pts)
+    sg = np.concatenate(all_seg)
+    Wt = np.concatenate(all_w) if weighted else None
+    st = None if weighted else _scatter_state(P, sg, K)
+    if weighted:
+        con = _fit_batch(P, sg, K, Wt)
+    elif st is None:
+        con = np.full((K, 6), np.nan)
+    else:
+        con = _conics_from_sums(st["sums"], st["good"], st["mean"], st["scale"])
+    if robust:
+        res = _residuals_batch(con, P, sg)
+        med = _seg_median(res, sg, K)
+        dev = np.abs(res - med[sg])
+        mad = 1.4826 * _seg_median(dev, sg, K)
+        keep = dev <= np.maximum(3.0 * mad, 0.15)[sg]
+        keep |= ~np.isfinite(res)
+        nk = np.bincount(sg[keep], minlength=K)
+        redo = (nk >= 6) & (nk < np.bincount(sg, minlength=K))
+        if redo.any():
+            if st is None:
+                sel = keep & redo[sg]
+                con2 = _fit_batch(P[sel], sg[sel], K, None if Wt is None else Wt[sel])
+            else:
+                # the re-fit's sums are the first fit's minus those of the dropped points
+                # (same normalisation frame: the direct fit is similarity-invariant)
+                dr = ~keep & redo[sg]
+                sums = st["sums"] - _seg_sums(st["x"][dr], st["y"][dr], sg[dr], K)
+                con2 = _conics_from_sums(sums, redo & st["good"], st["mean"], st["scale"])
+            ok2 = redo & np.isfinite(con2).all(axis=1)
+            con[ok2] = con2[ok2]
+            drop = ~keep & ok2[sg]
+            P, sg = P[~drop], sg[~drop]
+    cen, maj, mino, an = conics_to_ellipses(con)
+    good = np.isfinite(cen).all(axis=1)
+    uv_e[good] = cen[good]
+    axes[good, 0] = maj[good]
+    axes[good, 1] = mino[good]
+    ang[good] = an[good]
+    res = _residuals_batch(con, P, sg)
+    fin = np.isfinite(res)
+    cnt = np.bincount(sg[fin], minlength=K)
+    ss = np.bincount(sg[fin], res[fin] ** 2, minlength=K)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        r_ = np.sqrt(ss / cnt)
+    rms[good] = r_[good]
+    n_edge[good] = cnt[good]
+    return uv_e, axes, ang, rms, n_edge
 
 
 _EL_CACHE: dict = {}
