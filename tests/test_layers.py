@@ -65,3 +65,61 @@ def test_the_distortion_polynomial_is_written_once():
             if pattern.search(line):
                 hits.append(f"{rel}:{n}: {line.strip()}")
     assert not hits, "copies of the distortion polynomial:\n" + "\n".join(hits)
+
+
+#: functions over the limit that are still to be split, by "module:function"
+#: (empty this as they are split; a new long function fails the test)
+_LONG_FUNCTIONS_TO_SPLIT = {
+    "simulate/telecentric.py:simulate_telecentric",
+    "correspond/assign.py:grow_lattice",
+    "correspond/assign.py:assign_glass_field",
+    "correspond/assign.py:assign_stepped_field",
+    "correspond/assign.py:assign_dot_target",
+    "simulate/board.py:make_board",
+    "simulate/render.py:render_dots",
+    "inspect/deposits.py:measure_deposits",
+    "cli_simulate.py:register",
+    "cli_calibrate.py:register",
+}
+MAX_FUNCTION_LINES = 100
+
+
+def _code_lines(fn, lines) -> int:
+    """Lines of code of a function body: no blank, comment-only or docstring lines."""
+    import ast
+
+    body = fn.body
+    doc = set()
+    if isinstance(body[0], ast.Expr) and isinstance(body[0].value, ast.Constant) \
+            and isinstance(body[0].value.value, str):
+        doc = set(range(body[0].lineno, body[0].end_lineno + 1))
+    n = 0
+    for i in range(body[0].lineno, fn.end_lineno + 1):
+        text = lines[i - 1].strip()
+        if i not in doc and text and not text.startswith("#"):
+            n += 1
+    return n
+
+
+def test_no_function_is_longer_than_100_lines_of_code():
+    import ast
+
+    pkg = ROOT / "src" / "microcal"
+    long = {}
+    for path in sorted(pkg.rglob("*.py")):
+        src = path.read_text()
+        lines = src.splitlines()
+        for node in ast.walk(ast.parse(src)):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                n = _code_lines(node, lines)
+                if n > MAX_FUNCTION_LINES:
+                    long[f"{path.relative_to(pkg).as_posix()}:{node.name}"] = n
+    new = {k: v for k, v in long.items() if k not in _LONG_FUNCTIONS_TO_SPLIT}
+    assert not new, f"functions over {MAX_FUNCTION_LINES} lines of code: {new}"
+
+
+def test_the_line_count_counts_code_only():
+    import ast
+
+    src = 'def f(x):\n    """Doc\n    string."""\n    # a comment\n\n    y = x\n    return y\n'
+    assert _code_lines(ast.parse(src).body[0], src.splitlines()) == 2

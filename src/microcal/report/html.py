@@ -421,6 +421,21 @@ def _section_telecentric(t: Mapping) -> str:
     out = ['<section id="telecentric"><h2>Telecentric micro-vision system</h2>']
     if "dataset" in t:
         out.append(f'<p class="note"><b>dataset</b>: <code>{_e(t["dataset"])}</code></p>')
+    out += _tele_dof(t)
+    out += _tele_intrinsics(t)
+    out += _tele_offsets(t)
+    out += _tele_rotation(t)
+    out += _tele_jacobians(t)
+    out += _tele_vectors(t)
+    out += _tele_truth(t, q_table1_rows(t))
+    out += _tele_budget(t)
+    out.append("</section>")
+    return "".join(out)
+
+
+def _tele_dof(t: Mapping) -> list[str]:
+    """Depth of field from the ESW per aperture (Q Sec. III.A), with the Q Fig. 5 curves."""
+    out: list[str] = []
     aps = _aperture_list(_get(t, "dof", "DOF"))
     if aps:
         out.append("<h3>Depth of field from the edge spread width (Q Sec. III.A)</h3>")
@@ -444,6 +459,12 @@ def _section_telecentric(t: Mapping) -> str:
         out.append(_table(["camera / aperture", "DOF, samples (um)", "DOF, fitted (um)", "DOF true (um)",
                            "best focus (um)", "ESW threshold (px)"], rows))
         out.append("".join(figs))
+    return out
+
+
+def _tele_intrinsics(t: Mapping) -> list[str]:
+    """Intrinsics per camera from the ball's ellipse (Q Eq. 16), with the truth."""
+    out: list[str] = []
     intr = _cameras_of(_get(t, "intrinsics"))
     if intr:
         out.append("<h3>Intrinsics from the ball's ellipse (Q Eq. 16)</h3>")
@@ -460,6 +481,12 @@ def _section_telecentric(t: Mapping) -> str:
             if isinstance(tr, Mapping):
                 rows.append([f"camera {cid} (true)"] + [_scalar(tr.get(k)) for k in keys])
         out.append(_table(["camera"] + keys, rows))
+    return out
+
+
+def _tele_offsets(t: Mapping) -> list[str]:
+    """Image offset matrices of the focus stage (Q Sec. III.C), with the Q Fig. 6 plots."""
+    out: list[str] = []
     offs = _cameras_of(_get(t, "offset", "offsets"))
     if offs:
         out.append("<h3>Image offset matrices of the focus stage (Q Sec. III.C)</h3>")
@@ -483,6 +510,12 @@ def _section_telecentric(t: Mapping) -> str:
         out.append(_table(["camera", "du/dl (px/um)", "dv/dl (px/um)", "du/dl true", "dv/dl true", "RMS u (px)",
                            "RMS v (px)"], rows))
         out.append("".join(figs))
+    return out
+
+
+def _tele_rotation(t: Mapping) -> list[str]:
+    """Rotation between the cameras from the two-ball object (Q Sec. III.D)."""
+    out: list[str] = []
     rot = _get(t, "rotation")
     if isinstance(rot, Mapping):
         out.append("<h3>Rotation between the cameras from the two-ball object (Q Sec. III.D)</h3>")
@@ -509,6 +542,12 @@ def _section_telecentric(t: Mapping) -> str:
             notes.append(f"rotation error against the truth = {_num(err)} deg")
         if notes:
             out.append('<p class="note">' + " &middot; ".join(notes) + "</p>")
+    return out
+
+
+def _tele_jacobians(t: Mapping) -> list[str]:
+    """Image Jacobians (Q Eqs. 23-24), two-ball and active-motion."""
+    out: list[str] = []
     jac = _get(t, "jacobians", "jacobian")
     if isinstance(jac, Mapping):
         out.append("<h3>Image Jacobians (Q Eqs. 23-24)</h3>")
@@ -520,6 +559,12 @@ def _section_telecentric(t: Mapping) -> str:
             J = v.get("J") if isinstance(v, Mapping) else None
             if J is not None:
                 out.append(_matrix_html(J, f"J{cid} (active-motion baseline, RMS {_num(v.get('rms_px'))} px)"))
+    return out
+
+
+def _tele_vectors(t: Mapping) -> list[str]:
+    """3D relative vector measurement (like Q Table I) and its plot."""
+    out: list[str] = []
     rows = q_table1_rows(t)
     if rows:
         out.append("<h3>3D relative vector measurement (like Q Table I)</h3>")
@@ -540,15 +585,27 @@ def _section_telecentric(t: Mapping) -> str:
                                  caption="Q Table I: measured against true lengths, e_l and e_psi per vector "
                                          "(two-ball calibration in camera 1's frame; active motion in the "
                                          "manipulator's)."))
+    return out
+
+
+def _tele_truth(t: Mapping, vector_rows) -> list[str]:
+    """The comparison with the simulator's truth, and a plain results table."""
+    out: list[str] = []
     cmp = _get(t, "truth_comparison")
     if isinstance(cmp, Mapping) and cmp:
         out.append("<h3>Against the simulator's truth</h3>")
         out.append(_table(["quantity", "error"], [[_words(k), _scalar(v)] for k, v in cmp.items()]))
     tab = _get(t, "table", "table1", "rows")
-    if isinstance(tab, list) and tab and isinstance(tab[0], Mapping) and not rows:
+    if isinstance(tab, list) and tab and isinstance(tab[0], Mapping) and not vector_rows:
         keys = list(tab[0].keys())
         out.append(_table(keys, [[r.get(k) if not isinstance(r.get(k), list) else str(r.get(k)) for k in keys]
                                  for r in tab]))
+    return out
+
+
+def _tele_budget(t: Mapping) -> list[str]:
+    """The Monte Carlo error budget: each source alone and all together."""
+    out: list[str] = []
     bud = t.get("budget")
     if isinstance(bud, Mapping) and isinstance(bud.get("figures"), Mapping):
         out.append("<h3>Error budget: each bench error source alone and all together (Monte Carlo)</h3>")
@@ -561,8 +618,7 @@ def _section_telecentric(t: Mapping) -> str:
         out.append(_table(head, rows))
         out.append(_safe_fig(plots.budget_bars, srcs, {f: figs[f]["share"] for f in figs},
                              caption="Share of each error source in each figure's variance."))
-    out.append("</section>")
-    return "".join(out)
+    return out
 
 
 #: Words for the telecentric truth comparison's keys (regex -> template).
