@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from types import SimpleNamespace
 
 import numpy as np
 import scipy.sparse as sp
@@ -178,8 +179,6 @@ def _lm(fun, normal, x0, *, max_nfev, ftol, xtol, gtol):
 
     Returns a namespace like scipy's OptimizeResult.
     """
-    from types import SimpleNamespace
-
     x = np.array(x0, float)
     r = fun(x)
     cost = 0.5 * float(r @ r)

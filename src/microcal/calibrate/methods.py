@@ -20,6 +20,7 @@ import time
 from dataclasses import dataclass, replace
 from typing import Any, Sequence
 
+import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -901,8 +902,6 @@ def detect_chessboard(images: Sequence, pattern=(9, 6), square_mm: float = 1.0, 
         One per image where the board was found (planar, Z = 0, ids
         ``row * cols + col``); images without a board are left out.
     """
-    import cv2
-
     cols, rows = pattern
     obj = np.zeros((rows * cols, 3))
     obj[:, :2] = np.mgrid[0:cols, 0:rows].T.reshape(-1, 2) * square_mm
@@ -923,8 +922,6 @@ def detect_chessboard(images: Sequence, pattern=(9, 6), square_mm: float = 1.0, 
 
 
 def _zhang(views, lens, image_size, flags, stage, t0) -> CalibrationResult:
-    import cv2
-
     for v in views:
         if not _is_planar(v):
             raise InputError(f"{v.path}: zhang expects planar views (Z = const)")

@@ -13,6 +13,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 
 from microcal.calibrate.methods import METHODS, calibrate, detect_chessboard, zhang_on_field
@@ -25,6 +26,7 @@ from microcal.camera.observations import Correspondences
 from microcal.pipeline.correspond import correspond_images
 from microcal.pipeline.checks import check_calibration, check_camera_matches, check_evaluation
 from microcal.pipeline.dataset import OpenDataset, open_dataset
+from microcal.schemas import validate
 from microcal.targets import ChessboardTarget
 
 __all__ = ["correspondences_of", "calibration_views", "evaluation_views",
@@ -172,8 +174,6 @@ def _zhang_views(job: OpenDataset, roles=("zhang",)):
 
 def _may_hold_chessboard(img, pattern) -> bool:
     """cv2.checkChessboard: False when the image cannot hold the board."""
-    import cv2
-
     g = np.asarray(img)
     if g.dtype != np.uint8:
         g = cv2.normalize(g, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
@@ -347,11 +347,6 @@ def _not_used(corr, ds) -> list[dict]:
 
 def load_camera(camera) -> CalibrationResult:
     """A camera model from a dict or a JSON file path."""
-    from microcal.camera.rig import CalibrationResult
-    from microcal.io import read_json
-
-    from microcal.schemas import validate
-
     d = camera if isinstance(camera, dict) else read_json(camera)
     validate("camera", d, where=str(camera) if not isinstance(camera, dict) else "camera")
     return CalibrationResult.from_dict(d)

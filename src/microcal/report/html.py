@@ -23,14 +23,17 @@ from __future__ import annotations
 import base64
 import html
 import math
+import re
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 import numpy as np
 
+from microcal import __version__
 from microcal.camera.distortion import Distortion
 from microcal.camera.triangulate import normalise_pixels, pixels_from_normalised
 from microcal.errors import InputError
+from microcal.io import atomic_write, read_json
 
 from . import plots
 
@@ -640,8 +643,6 @@ _TRUTH_WORDS = (
 
 def _words(key) -> str:
     """A truth-comparison key as words (``"alpha_rel_error_cam1"`` -> ``"alpha relative error, camera 1"``)."""
-    import re
-
     for pat, words in _TRUTH_WORDS:
         m = re.fullmatch(pat, str(key))
         if m:
@@ -700,7 +701,6 @@ def _section_study(s: Mapping) -> str:
 # ----------------------------------------------------------------------------- public
 def load_results(path) -> dict:
     """Read a results JSON file, or ``results.json`` in a results folder (InputError otherwise)."""
-    from microcal.io import read_json
 
     p = Path(path)
     if p.is_dir():
@@ -752,7 +752,6 @@ def build_report(results: Mapping, sections: Mapping[str, str] | None = None) ->
             nav.append((key, label))
     if not parts:
         parts.append('<section><h2>Empty</h2><p>No results to report.</p></section>')
-    from microcal import __version__
 
     navhtml = "".join(f'<a href="#{a}">{_e(b)}</a>' for a, b in nav)
     return (
@@ -768,7 +767,6 @@ def build_report(results: Mapping, sections: Mapping[str, str] | None = None) ->
 def write_report(results: Mapping, out_path, *, overwrite: bool = True,
                  sections: Mapping[str, str] | None = None) -> Path:
     """Build the report and write it atomically to ``out_path``; returns the path."""
-    from microcal.io import atomic_write
 
     text = build_report(results, sections)
     out = Path(out_path)

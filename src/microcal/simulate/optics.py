@@ -60,6 +60,7 @@ from typing import Any
 
 import numpy as np
 
+from microcal.camera.distortion import Distortion
 from microcal.errors import InputError
 
 __all__ = [
@@ -240,8 +241,6 @@ def pillbox_psf(diameter_px: float, oversample: int = 8) -> np.ndarray:
 def lens_distortion(focal_mm: float):
     """The simulated lens's distortion as a ``microcal.camera.distortion.Distortion``
     ("opencv" convention, normalised coordinates); source in the module docstring."""
-    from microcal.camera.distortion import Distortion
-
     key = float(focal_mm)
     if key not in _DISTORTION:
         raise InputError(f"focal_mm: no distortion model for a {focal_mm} mm lens "
