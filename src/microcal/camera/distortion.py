@@ -479,8 +479,8 @@ class Distortion:
             y = ty / g
         idx = np.arange(n)
         xa, ya, txa, tya, tha = x, y, tx, ty, thr
+        ox, oy, j00, j01, j11 = _kern(xa, ya, kk, a, b, True)
         for _ in range(max_iter):
-            ox, oy, j00, j01, j11 = _kern(xa, ya, kk, a, b, True)
             rx = ox - txa
             ry = oy - tya
             e = np.maximum(np.abs(rx), np.abs(ry))
@@ -503,19 +503,20 @@ class Distortion:
                 sy[bad] = ry[bad]
             cx = xa - sx
             cy = ya - sy
-            ox, oy = _kern(cx, cy, kk, a, b, False)
+            # the trial point's value and Jacobian: the next iteration's, where it is taken
+            ox, oy, j00, j01, j11 = _kern(cx, cy, kk, a, b, True)
             with np.errstate(invalid="ignore"):
                 worse = ~(np.maximum(np.abs(ox - txa), np.abs(oy - tya)) < e)
             if worse.any():  # backtracking: halve the steps that do not reduce the residual
-                w = np.flatnonzero(worse)
+                w0 = w = np.flatnonzero(worse)
                 lam = 1.0
                 for _ in range(30):
                     lam *= 0.5
                     wx = xa[w] - lam * sx[w]
                     wy = ya[w] - lam * sy[w]
-                    ox, oy = _kern(wx, wy, kk, a, b, False)
+                    bx, by = _kern(wx, wy, kk, a, b, False)
                     with np.errstate(invalid="ignore"):
-                        better = np.maximum(np.abs(ox - txa[w]), np.abs(oy - tya[w])) < e[w]
+                        better = np.maximum(np.abs(bx - txa[w]), np.abs(by - tya[w])) < e[w]
                     cx[w[better]] = wx[better]
                     cy[w[better]] = wy[better]
                     w = w[~better]
@@ -524,6 +525,7 @@ class Distortion:
                 if w.size:
                     cx[w] = xa[w] - lam * sx[w]
                     cy[w] = ya[w] - lam * sy[w]
+                ox[w0], oy[w0], j00[w0], j01[w0], j11[w0] = _kern(cx[w0], cy[w0], kk, a, b, True)
             xa, ya = cx, cy
         if idx.size:
             x[idx] = xa
