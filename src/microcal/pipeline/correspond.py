@@ -21,7 +21,7 @@ from microcal.correspond import (
     precorrect_lines,
 )
 from microcal.detect import markers as _dm
-from microcal.errors import CorrespondenceError, DegenerateGeometryError, MicrocalError
+from microcal.errors import CorrespondenceError, DegenerateGeometryError, DetectionError, MicrocalError
 from microcal.io import read_image
 from microcal.pipeline import cache
 from microcal.pipeline.dataset import open_dataset
@@ -154,7 +154,7 @@ def correspondences_json(res: dict) -> dict:
     for c in res["images"]:
         d = c.to_dict()
         pc = pcs.get(c.path)
-        d["precorrection"] = pc.to_dict() if pc is not None else None
+        d["precorrection"] = pc if pc is None or isinstance(pc, dict) else pc.to_dict()
         images.append(d)
     return {**{k: v for k, v in res.items() if k != "precorrection"}, "images": images}
 
@@ -207,19 +207,14 @@ def correspond_images(dataset_dir, progress=None, *, roles=None) -> dict:
             continue
         try:
             key = cache.marker_key(rec.path, target)
-            hit = cache.load_markers(key, rec.name)
-            if hit is not None:
-                ms, image_size = hit
+            ckey = cache.correspondence_key(key)
+            hit = cache.load_correspondences(ckey)
+            if hit is None:
+                ms, image_size = _markers_of(rec, target, key)
+                corr, pc = correspond_markers(ms, target, image_size)
+                cache.store_correspondences(ckey, corr, pc)
             else:
-                img = read_image(rec.path)
-                image_size = (img.shape[1], img.shape[0])
-                try:
-                    ms = _dm.detect_markers(img, target, path=rec.name)
-                except (ValueError, IndexError, ZeroDivisionError) as exc:  # a detector bug must not sink the dataset
-                    failed.append({"path": rec.name, "error": f"{rec.name}: detection failed ({type(exc).__name__}: {exc})"})
-                    continue
-                cache.store_markers(key, ms, image_size)
-            corr, pc = correspond_markers(ms, target, image_size)
+                corr, pc = hit
         except CorrespondenceError as exc:
             if "orientation unknown" in str(exc):
                 pending.append((rec, target, ms, image_size))
@@ -250,6 +245,23 @@ def correspond_images(dataset_dir, progress=None, *, roles=None) -> dict:
     order = {r.name: k for k, r in enumerate(ds.images)}
     out_images.sort(key=lambda e: order.get(e.path, 0))
     return {"images": out_images, "precorrection": pcs, "failed": failed, "skipped": skipped, "note": NOTE}
+
+
+def _markers_of(rec, target, key):
+    """``(MarkerSet, image_size)`` of one image: from the cache, else detected
+    (and kept there).  A detector failure that is a bug raises DetectionError
+    naming the image, so it fails that image, not the dataset."""
+    hit = cache.load_markers(key, rec.name)
+    if hit is not None:
+        return hit
+    img = read_image(rec.path)
+    image_size = (img.shape[1], img.shape[0])
+    try:
+        ms = _dm.detect_markers(img, target, path=rec.name)
+    except (ValueError, IndexError, ZeroDivisionError) as exc:  # a detector bug must not sink the dataset
+        raise DetectionError(f"{rec.name}: detection failed ({type(exc).__name__}: {exc})") from None
+    cache.store_markers(key, ms, image_size)
+    return ms, image_size
 
 
 def _image_entry(rec, corr, pc, pcs):
