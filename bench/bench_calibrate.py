@@ -326,7 +326,7 @@ def section_real():
             print(f"  {name}: not calibrated ({type(exc).__name__}: {exc})")
             continue
         print(f"  {name}: {len(res.paths)} views, repro rms {res.repro_error_px['rms']:.3f} px, "
-              f"cx {res.K[0, 0]:.1f} cy {res.K[1, 1]:.1f} hx {res.K[0, 2]:.1f} hy {res.K[1, 2]:.1f}")
+              f"fx {res.K[0, 0]:.1f} fy {res.K[1, 1]:.1f} cx {res.K[0, 2]:.1f} cy {res.K[1, 2]:.1f}")
         for p, r in zip(res.paths, res.per_image_rms_px):
             print(f"      {p}: rms {r:.3f} px")
 
