@@ -123,3 +123,37 @@ def test_the_line_count_counts_code_only():
 
     src = 'def f(x):\n    """Doc\n    string."""\n    # a comment\n\n    y = x\n    return y\n'
     assert _code_lines(ast.parse(src).body[0], src.splitlines()) == 2
+
+
+def imports_inside_functions(pkg=ROOT / "src" / "microcal") -> dict:
+    """``{module: count}`` of import statements inside function bodies."""
+    import ast
+
+    out = {}
+    for path in sorted(Path(pkg).rglob("*.py")):
+        tree = ast.parse(path.read_text())
+        n = 0
+        for fn in ast.walk(tree):
+            if isinstance(fn, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                # the imports whose nearest enclosing function is fn
+                stack = list(ast.iter_child_nodes(fn))
+                while stack:
+                    node = stack.pop()
+                    if isinstance(node, (ast.Import, ast.ImportFrom)):
+                        n += 1
+                    elif not isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                        stack.extend(ast.iter_child_nodes(node))
+        if n:
+            out[path.relative_to(pkg).as_posix()] = n
+    return out
+
+
+def test_the_import_count_counts_imports_in_functions_only(tmp_path):
+    (tmp_path / "m.py").write_text("import os\n\ndef f():\n    import re\n    def g():\n"
+                                   "        from json import dumps\n    if 1:\n        import ast\n")
+    assert imports_inside_functions(tmp_path) == {"m.py": 3}
+
+
+if __name__ == "__main__":  # python tests/test_layers.py: the figures of the layers' README rows
+    counts = imports_inside_functions()
+    print(f"imports inside function bodies: {sum(counts.values())}")
