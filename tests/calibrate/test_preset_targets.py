@@ -87,6 +87,8 @@ def test_conic_triangulation_removes_the_outline_centre_bias(preset10):
     """With the simulator's true cameras and its exact outline centres, the
     conic-aware triangulation reproduces the true glass field; treating the
     outline centres as projected centres leaves ~1.1 um of relief."""
+    import dataclasses
+
     from microcal.measure.evaluate import evaluate_reconstruction
     from microcal.pipeline.dataset import open_dataset
     from microcal.pipeline.perspective import evaluation_views
@@ -98,10 +100,13 @@ def test_conic_triangulation_removes_the_outline_centre_bias(preset10):
     tr = json.loads((d / "truth.json").read_text())
     marks = {im["path"]: {m["id"]: m for m in im["markers"]} for im in tr["images"]}
     views = []
-    for v in evaluation_views(d, corr):
-        pts = [dict(p, u=marks[v["path"]][p["id"]]["u"], v=marks[v["path"]][p["id"]]["v"])
-               for p in v["points"] if p["id"] in marks[v["path"]]]
-        views.append(dict(v, points=pts))
+    for v in evaluation_views(d, corr):  # the detections' ids, the simulator's exact outline centres
+        m = marks[v.path]
+        keep = np.array([i in m for i in v.ids.tolist()], bool)
+        uv = np.array([[m[i]["u"], m[i]["v"]] for i in v.ids[keep].tolist()], float).reshape(-1, 2)
+        views.append(dataclasses.replace(v, ids=v.ids[keep], uv=uv, uv_corrected=v.uv_corrected[keep],
+                                         xyz=v.xyz[keep], kind=v.kind[keep], axes_px=v.axes_px[keep],
+                                         angle_deg=v.angle_deg[keep]))
     glass = open_dataset(d)
     gt = glass.target_of(glass.by_role("evaluation")[0])
     ids, xyz = np.array(tr["glass_true"]["ids"]), np.array(tr["glass_true"]["xyz"])
