@@ -11,13 +11,12 @@ give the ``microcal correspond`` format (one image of ``{"images": [...]}``).
 Examples
 --------
 >>> import numpy as np
->>> c = Correspondences("a.png", np.array([3, 5]), np.array([[10.0, 20.0], [30.0, 40.0]]),
-...                     xyz=np.zeros((2, 3)))
+>>> c = Correspondences("a.png", np.array([3, 5]), np.array([[10.0, 20.0], [30.0, 40.0]]), np.zeros((2, 3)))
 >>> c.uv_corrected.tolist(), c.kind.tolist()      # no pre-correction: the observed points
 ([[10.0, 20.0], [30.0, 40.0]], ['dot', 'dot'])
 >>> Correspondences.from_dict(c.to_dict()).ids.tolist()
 [3, 5]
->>> Correspondences("b.png", np.array([1]), np.zeros((2, 2)), xyz=np.zeros((2, 3)))
+>>> Correspondences("b.png", np.array([1]), np.zeros((2, 2)), np.zeros((2, 3)))
 Traceback (most recent call last):
 ...
 microcal.errors.InputError: b.png: ids (1), uv (2) and xyz (2) differ in length
@@ -47,11 +46,11 @@ class Correspondences:
         Target marker ids.
     uv : (N, 2) float
         Observed centres, px.
+    xyz : (N, 3) float
+        Nominal target coordinates, mm.
     uv_corrected : (N, 2) float
         Pre-corrected centres, px (start values only); ``uv`` when the image
         was not pre-corrected.
-    xyz : (N, 3) float
-        Nominal target coordinates, mm.
     kind : (N,) str
         ``"dot"``, ``"square"``, ``"triangle"`` or ``"cross"`` (default dot).
     axes_px : (N, 2) float
@@ -77,8 +76,8 @@ class Correspondences:
     path: str | None
     ids: np.ndarray
     uv: np.ndarray
+    xyz: np.ndarray
     uv_corrected: np.ndarray | None = None
-    xyz: np.ndarray | None = None
     kind: np.ndarray | None = None
     axes_px: np.ndarray | None = None
     angle_deg: np.ndarray | None = None
@@ -92,8 +91,6 @@ class Correspondences:
 
     def __post_init__(self) -> None:
         where = self.path or "correspondences"
-        if self.xyz is None:
-            raise InputError(f"{where}: xyz (the target coordinates) missing")
         ids = np.asarray(self.ids).astype(np.int64).reshape(-1)
         uv = np.asarray(self.uv, dtype=np.float64).reshape(-1, 2)
         xyz = np.asarray(self.xyz, dtype=np.float64).reshape(-1, 3)
@@ -175,7 +172,7 @@ class Correspondences:
             axes = np.array([p.get("axes_px") or [np.nan, np.nan] for p in pts], float).reshape(n, 2)
             ang = np.array([np.nan if p.get("angle_deg") is None else p["angle_deg"] for p in pts], float)
             st = d.get("stage_xy_mm")
-            return cls(path, ids, uv, uvc, xyz, np.array([p.get("kind", "dot") for p in pts], "<U8"),
+            return cls(path, ids, uv, xyz, uvc, np.array([p.get("kind", "dot") for p in pts], "<U8"),
                        axes, ang, int(d.get("n_markers", n)), int(d.get("n_dropped", 0)),
                        float(d.get("lattice_residual_px", float("nan")) if d.get("lattice_residual_px")
                              is not None else float("nan")),
@@ -207,8 +204,8 @@ def as_correspondences(correspondences: Any) -> list[Correspondences]:
         elif hasattr(c, "uv") and hasattr(c, "xyz"):
             out.append(Correspondences(
                 str(getattr(c, "path", None) or f"image{i}"),
-                np.asarray(getattr(c, "ids", np.arange(len(c.uv))), int), c.uv,
-                getattr(c, "uv_corrected", None), c.xyz, getattr(c, "kind", None),
+                np.asarray(getattr(c, "ids", np.arange(len(c.uv))), int), c.uv, c.xyz,
+                getattr(c, "uv_corrected", None), getattr(c, "kind", None),
                 diameter_mm=getattr(c, "diameter_mm", None), stage_xy_mm=getattr(c, "stage_xy_mm", None)))
         else:
             raise InputError(f"correspondences[{i}]: expected a dict or Correspondences, got {type(c).__name__}")
