@@ -73,6 +73,7 @@ __all__ = [
     "CONVENTIONS",
     "PARAM_NAMES",
     "Distortion",
+    "brown_polynomial",
     "convert",
 ]
 
@@ -200,11 +201,17 @@ def _poly(xy: np.ndarray, k4: Any, a: float, b: float, level: int = 0):
     x = np.ascontiguousarray(xy[..., 0])
     y = np.ascontiguousarray(xy[..., 1])
     res = _kern(x, y, k4, a, b, level > 0)
-    out = np.stack(res[:2], axis=-1)
+    out = np.empty(xy.shape)
+    out[..., 0] = res[0]
+    out[..., 1] = res[1]
     if level == 0:
         return out
     _, _, j00, j01, j11 = res
-    jx = np.stack([np.stack([j00, j01], -1), np.stack([j01, j11], -1)], -2)
+    jx = np.empty(xy.shape + (2,))
+    jx[..., 0, 0] = j00
+    jx[..., 0, 1] = j01
+    jx[..., 1, 0] = j01
+    jx[..., 1, 1] = j11
     if level == 1:
         return out, jx
     r2 = x * x + y * y
@@ -220,6 +227,40 @@ def _poly(xy: np.ndarray, k4: Any, a: float, b: float, level: int = 0):
     jp[..., 0, 5] = r2 + 2.0 * x * x
     jp[..., 1, 5] = 2.0 * xy_
     return out, jx, jp
+
+
+def brown_polynomial(xy: Any, k: Any, p1: float = 0.0, p2: float = 0.0, level: int = 0):
+    """The OpenCV-form Brown polynomial and its Jacobians: the one kernel of
+    the camera layer (projection, undistortion and the report all use it).
+
+    Parameters
+    ----------
+    xy : (..., 2) array_like
+        Normalised ideal points (finite).
+    k : sequence of float
+        Radial coefficients k1..k4 (0 to 4 terms; missing terms are 0).
+    p1, p2 : float
+        OpenCV's tangential coefficients.
+    level : {0, 1, 2}
+        0: the value; 1: also d value / d xy; 2: also d value / d
+        ``[k1, k2, k3, k4, p1, p2]``.
+
+    Returns
+    -------
+    xy_obs : (..., 2) ndarray
+    d_xy : (..., 2, 2) ndarray, only for ``level >= 1``
+    d_params : (..., 2, 6) ndarray, only for ``level == 2``
+
+    Examples
+    --------
+    >>> out, d_xy = brown_polynomial([[0.1, 0.0]], (-0.2,), level=1)
+    >>> np.round(out, 6).tolist(), (np.round(d_xy[0], 6) + 0.0).tolist()
+    ([[0.0998, 0.0]], [[0.994, 0.0], [0.0, 0.998]])
+    """
+    kk = np.zeros(4)
+    kv = np.asarray(k, dtype=np.float64).ravel()
+    kk[: kv.size] = kv[:4]
+    return _poly(np.asarray(xy, dtype=np.float64), kk, float(p1), float(p2), level)
 
 
 def _inv2(j: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -438,8 +479,8 @@ class Distortion:
             y = ty / g
         idx = np.arange(n)
         xa, ya, txa, tya, tha = x, y, tx, ty, thr
+        ox, oy, j00, j01, j11 = _kern(xa, ya, kk, a, b, True)
         for _ in range(max_iter):
-            ox, oy, j00, j01, j11 = _kern(xa, ya, kk, a, b, True)
             rx = ox - txa
             ry = oy - tya
             e = np.maximum(np.abs(rx), np.abs(ry))
@@ -462,19 +503,20 @@ class Distortion:
                 sy[bad] = ry[bad]
             cx = xa - sx
             cy = ya - sy
-            ox, oy = _kern(cx, cy, kk, a, b, False)
+            # the trial point's value and Jacobian: the next iteration's, where it is taken
+            ox, oy, j00, j01, j11 = _kern(cx, cy, kk, a, b, True)
             with np.errstate(invalid="ignore"):
                 worse = ~(np.maximum(np.abs(ox - txa), np.abs(oy - tya)) < e)
             if worse.any():  # backtracking: halve the steps that do not reduce the residual
-                w = np.flatnonzero(worse)
+                w0 = w = np.flatnonzero(worse)
                 lam = 1.0
                 for _ in range(30):
                     lam *= 0.5
                     wx = xa[w] - lam * sx[w]
                     wy = ya[w] - lam * sy[w]
-                    ox, oy = _kern(wx, wy, kk, a, b, False)
+                    bx, by = _kern(wx, wy, kk, a, b, False)
                     with np.errstate(invalid="ignore"):
-                        better = np.maximum(np.abs(ox - txa[w]), np.abs(oy - tya[w])) < e[w]
+                        better = np.maximum(np.abs(bx - txa[w]), np.abs(by - tya[w])) < e[w]
                     cx[w[better]] = wx[better]
                     cy[w[better]] = wy[better]
                     w = w[~better]
@@ -483,6 +525,7 @@ class Distortion:
                 if w.size:
                     cx[w] = xa[w] - lam * sx[w]
                     cy[w] = ya[w] - lam * sy[w]
+                ox[w0], oy[w0], j00[w0], j01[w0], j11[w0] = _kern(cx[w0], cy[w0], kk, a, b, True)
             xa, ya = cx, cy
         if idx.size:
             x[idx] = xa

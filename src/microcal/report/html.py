@@ -23,12 +23,17 @@ from __future__ import annotations
 import base64
 import html
 import math
+import re
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 import numpy as np
 
+from microcal import __version__
+from microcal.camera.distortion import Distortion
+from microcal.camera.triangulate import normalise_pixels, pixels_from_normalised
 from microcal.errors import InputError
+from microcal.io import atomic_write, read_json
 
 from . import plots
 
@@ -176,8 +181,6 @@ def camera_parameters(camera: Mapping) -> list[tuple[str, float, float | None, s
 
 def distortion_grid(camera: Mapping, n: int = 25) -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
     """Ideal pixel grid (n*n, 2) and its distortion displacement (observed - ideal), px."""
-    from microcal.camera.distortion import Distortion
-
     size = tuple(int(v) for v in camera.get("image_size", (2048, 2048)))
     K = np.asarray(camera["K"], float)
     dist = Distortion.from_dict(camera["distortion"])
@@ -185,11 +188,8 @@ def distortion_grid(camera: Mapping, n: int = 25) -> tuple[np.ndarray, np.ndarra
     v = np.linspace(0, size[1] - 1, n)
     U, V = np.meshgrid(u, v)
     uv = np.stack([U.ravel(), V.ravel()], axis=1)
-    y = (uv[:, 1] - K[1, 2]) / K[1, 1]
-    x = (uv[:, 0] - K[0, 2] - K[0, 1] * y) / K[0, 0]
-    xd = dist.distort(np.stack([x, y], axis=1), on_fail="nan")
-    obs = np.stack([K[0, 0] * xd[:, 0] + K[0, 1] * xd[:, 1] + K[0, 2], K[1, 1] * xd[:, 1] + K[1, 2]], axis=1)
-    return uv, obs - uv, size
+    xd = dist.distort(normalise_pixels(uv, K), on_fail="nan")
+    return uv, pixels_from_normalised(xd, K) - uv, size
 
 
 def residual_sets(camera: Mapping) -> list[tuple[str, np.ndarray, np.ndarray]]:
@@ -424,6 +424,21 @@ def _section_telecentric(t: Mapping) -> str:
     out = ['<section id="telecentric"><h2>Telecentric micro-vision system</h2>']
     if "dataset" in t:
         out.append(f'<p class="note"><b>dataset</b>: <code>{_e(t["dataset"])}</code></p>')
+    out += _tele_dof(t)
+    out += _tele_intrinsics(t)
+    out += _tele_offsets(t)
+    out += _tele_rotation(t)
+    out += _tele_jacobians(t)
+    out += _tele_vectors(t)
+    out += _tele_truth(t, q_table1_rows(t))
+    out += _tele_budget(t)
+    out.append("</section>")
+    return "".join(out)
+
+
+def _tele_dof(t: Mapping) -> list[str]:
+    """Depth of field from the ESW per aperture (Q Sec. III.A), with the Q Fig. 5 curves."""
+    out: list[str] = []
     aps = _aperture_list(_get(t, "dof", "DOF"))
     if aps:
         out.append("<h3>Depth of field from the edge spread width (Q Sec. III.A)</h3>")
@@ -447,6 +462,12 @@ def _section_telecentric(t: Mapping) -> str:
         out.append(_table(["camera / aperture", "DOF, samples (um)", "DOF, fitted (um)", "DOF true (um)",
                            "best focus (um)", "ESW threshold (px)"], rows))
         out.append("".join(figs))
+    return out
+
+
+def _tele_intrinsics(t: Mapping) -> list[str]:
+    """Intrinsics per camera from the ball's ellipse (Q Eq. 16), with the truth."""
+    out: list[str] = []
     intr = _cameras_of(_get(t, "intrinsics"))
     if intr:
         out.append("<h3>Intrinsics from the ball's ellipse (Q Eq. 16)</h3>")
@@ -463,6 +484,12 @@ def _section_telecentric(t: Mapping) -> str:
             if isinstance(tr, Mapping):
                 rows.append([f"camera {cid} (true)"] + [_scalar(tr.get(k)) for k in keys])
         out.append(_table(["camera"] + keys, rows))
+    return out
+
+
+def _tele_offsets(t: Mapping) -> list[str]:
+    """Image offset matrices of the focus stage (Q Sec. III.C), with the Q Fig. 6 plots."""
+    out: list[str] = []
     offs = _cameras_of(_get(t, "offset", "offsets"))
     if offs:
         out.append("<h3>Image offset matrices of the focus stage (Q Sec. III.C)</h3>")
@@ -486,6 +513,12 @@ def _section_telecentric(t: Mapping) -> str:
         out.append(_table(["camera", "du/dl (px/um)", "dv/dl (px/um)", "du/dl true", "dv/dl true", "RMS u (px)",
                            "RMS v (px)"], rows))
         out.append("".join(figs))
+    return out
+
+
+def _tele_rotation(t: Mapping) -> list[str]:
+    """Rotation between the cameras from the two-ball object (Q Sec. III.D)."""
+    out: list[str] = []
     rot = _get(t, "rotation")
     if isinstance(rot, Mapping):
         out.append("<h3>Rotation between the cameras from the two-ball object (Q Sec. III.D)</h3>")
@@ -512,6 +545,12 @@ def _section_telecentric(t: Mapping) -> str:
             notes.append(f"rotation error against the truth = {_num(err)} deg")
         if notes:
             out.append('<p class="note">' + " &middot; ".join(notes) + "</p>")
+    return out
+
+
+def _tele_jacobians(t: Mapping) -> list[str]:
+    """Image Jacobians (Q Eqs. 23-24), two-ball and active-motion."""
+    out: list[str] = []
     jac = _get(t, "jacobians", "jacobian")
     if isinstance(jac, Mapping):
         out.append("<h3>Image Jacobians (Q Eqs. 23-24)</h3>")
@@ -523,6 +562,12 @@ def _section_telecentric(t: Mapping) -> str:
             J = v.get("J") if isinstance(v, Mapping) else None
             if J is not None:
                 out.append(_matrix_html(J, f"J{cid} (active-motion baseline, RMS {_num(v.get('rms_px'))} px)"))
+    return out
+
+
+def _tele_vectors(t: Mapping) -> list[str]:
+    """3D relative vector measurement (like Q Table I) and its plot."""
+    out: list[str] = []
     rows = q_table1_rows(t)
     if rows:
         out.append("<h3>3D relative vector measurement (like Q Table I)</h3>")
@@ -543,15 +588,27 @@ def _section_telecentric(t: Mapping) -> str:
                                  caption="Q Table I: measured against true lengths, e_l and e_psi per vector "
                                          "(two-ball calibration in camera 1's frame; active motion in the "
                                          "manipulator's)."))
+    return out
+
+
+def _tele_truth(t: Mapping, vector_rows) -> list[str]:
+    """The comparison with the simulator's truth, and a plain results table."""
+    out: list[str] = []
     cmp = _get(t, "truth_comparison")
     if isinstance(cmp, Mapping) and cmp:
         out.append("<h3>Against the simulator's truth</h3>")
         out.append(_table(["quantity", "error"], [[_words(k), _scalar(v)] for k, v in cmp.items()]))
     tab = _get(t, "table", "table1", "rows")
-    if isinstance(tab, list) and tab and isinstance(tab[0], Mapping) and not rows:
+    if isinstance(tab, list) and tab and isinstance(tab[0], Mapping) and not vector_rows:
         keys = list(tab[0].keys())
         out.append(_table(keys, [[r.get(k) if not isinstance(r.get(k), list) else str(r.get(k)) for k in keys]
                                  for r in tab]))
+    return out
+
+
+def _tele_budget(t: Mapping) -> list[str]:
+    """The Monte Carlo error budget: each source alone and all together."""
+    out: list[str] = []
     bud = t.get("budget")
     if isinstance(bud, Mapping) and isinstance(bud.get("figures"), Mapping):
         out.append("<h3>Error budget: each bench error source alone and all together (Monte Carlo)</h3>")
@@ -564,8 +621,7 @@ def _section_telecentric(t: Mapping) -> str:
         out.append(_table(head, rows))
         out.append(_safe_fig(plots.budget_bars, srcs, {f: figs[f]["share"] for f in figs},
                              caption="Share of each error source in each figure's variance."))
-    out.append("</section>")
-    return "".join(out)
+    return out
 
 
 #: Words for the telecentric truth comparison's keys (regex -> template).
@@ -587,8 +643,6 @@ _TRUTH_WORDS = (
 
 def _words(key) -> str:
     """A truth-comparison key as words (``"alpha_rel_error_cam1"`` -> ``"alpha relative error, camera 1"``)."""
-    import re
-
     for pat, words in _TRUTH_WORDS:
         m = re.fullmatch(pat, str(key))
         if m:
@@ -647,7 +701,6 @@ def _section_study(s: Mapping) -> str:
 # ----------------------------------------------------------------------------- public
 def load_results(path) -> dict:
     """Read a results JSON file, or ``results.json`` in a results folder (InputError otherwise)."""
-    from microcal.io import read_json
 
     p = Path(path)
     if p.is_dir():
@@ -699,7 +752,6 @@ def build_report(results: Mapping, sections: Mapping[str, str] | None = None) ->
             nav.append((key, label))
     if not parts:
         parts.append('<section><h2>Empty</h2><p>No results to report.</p></section>')
-    from microcal import __version__
 
     navhtml = "".join(f'<a href="#{a}">{_e(b)}</a>' for a, b in nav)
     return (
@@ -715,7 +767,6 @@ def build_report(results: Mapping, sections: Mapping[str, str] | None = None) ->
 def write_report(results: Mapping, out_path, *, overwrite: bool = True,
                  sections: Mapping[str, str] | None = None) -> Path:
     """Build the report and write it atomically to ``out_path``; returns the path."""
-    from microcal.io import atomic_write
 
     text = build_report(results, sections)
     out = Path(out_path)
