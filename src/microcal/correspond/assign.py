@@ -1218,10 +1218,11 @@ def _target_layout(target):
 
 
 
-def _hypotheses(lat, uvd, uvc, kind, cands, lay, target):
-    """(B, o) labellings fixed by a detected special marker on a target special of its kind."""
-    Gi = np.linalg.inv(lay.basis_mm.T)
-    t_nat = {s.row: Gi @ (s.xy_mm - lay.origin_mm) for s in lay.specials}
+def _hypotheses(lat, uvd, uvc, kind, cands, frame, specials):
+    """(B, o) labellings fixed by a detected special marker on a target special
+    of its kind (``frame``: the lattice's ``basis_mm`` and ``origin_mm``)."""
+    Gi = np.linalg.inv(frame.basis_mm.T)
+    t_nat = {s.row: Gi @ (s.xy_mm - frame.origin_mm) for s in specials}
     hyps = {}
     for k in np.nonzero(kind != "dot")[0]:
         p = _place_of(uvc[k], lat, uvd)
@@ -1229,7 +1230,7 @@ def _hypotheses(lat, uvd, uvc, kind, cands, lay, target):
             continue
         for _metric, _x, B, L in cands:
             nk = B @ p
-            for s in lay.specials:
+            for s in specials:
                 if s.kind != kind[k]:
                     continue
                 o = t_nat[s.row] - nk
@@ -1240,7 +1241,7 @@ def _hypotheses(lat, uvd, uvc, kind, cands, lay, target):
     return list(hyps.values()), t_nat
 
 
-def _score(h, lat, uvd, uvc, kind, lay, t_nat, lookup, up):
+def _score(h, lat, uvd, uvc, kind, specials, t_nat, lookup, up):
     B, o, L = h
     placed = np.nonzero(lat.mask)[0]
     nat = lat.pq[placed] @ B.T + o
@@ -1251,7 +1252,7 @@ def _score(h, lat, uvd, uvc, kind, lay, t_nat, lookup, up):
         if p is None:
             continue
         nk = B @ p + o
-        for s in lay.specials:
+        for s in specials:
             if s.kind == kind[k] and np.max(np.abs(nk - t_nat[s.row])) < 0.3:
                 sp.append((int(k), s.row))
                 break
@@ -1260,8 +1261,91 @@ def _score(h, lat, uvd, uvc, kind, lay, t_nat, lookup, up):
     return len({r for _, r in sp}), up_ok, hits, sp
 
 
+def _x_angle_deg(L):
+    ex = L @ np.array([1.0, 0.0])
+    return float(np.degrees(np.arccos(np.clip(ex[0] / np.linalg.norm(ex), -1, 1))))
+
+
+def _choose_labelling(scored, specials, name, up):
+    """The best scored labelling, or CorrespondenceError when another explains
+    the image as well (a single symmetric special marker: target +X nearest
+    image +u). Returns (best, how the orientation was fixed)."""
+    scored.sort(key=lambda t: t[0], reverse=True)
+    best = scored[0]
+    src = "special markers" + (" and the triangle's apex" if up is not None else "")
+    if len(scored) < 2:
+        return best, src
+    second = scored[1]
+    if not (second[0][:2] == best[0][:2] and second[0][2] >= best[0][2] - 1):
+        return best, src
+    rivals = [s for s in scored if s[0][:2] == best[0][:2] and s[0][2] >= best[0][2] - 1]
+    single = len(specials) == 1 and specials[0].kind != "triangle"
+    if not single:
+        raise CorrespondenceError(
+            f"{name}: {len(rivals)} labellings of the lattice explain the special markers equally well "
+            f"(symmetric special markers?); refusing to guess")
+    # one symmetric marker: target +X nearest image +u (as for circle grids)
+    rivals.sort(key=lambda s: _x_angle_deg(s[1][2]))
+    if len(rivals) > 1 and abs(_x_angle_deg(rivals[1][1][2]) - _x_angle_deg(rivals[0][1][2])) < 30:
+        raise CorrespondenceError(f"{name}: the {specials[0].kind} and the lattice leave the orientation "
+                                  "open and the image axes do not decide it; refusing to guess")
+    return rivals[0], f"the {specials[0].kind} plus the lattice, symmetry resolved by target +X nearest image +u"
+
+
+def _label_rows(lat, dots, B, o, lookup):
+    """Marker rows and target rows of the placed dots under native = B pq + o."""
+    rows, trows = [], []
+    n_out = 0
+    for m in np.nonzero(lat.mask)[0]:
+        r = lookup.get(tuple(int(x) for x in (B @ lat.pq[m] + o)))
+        if r is None:
+            n_out += 1
+            continue
+        rows.append(int(dots[m]))
+        trows.append(r)
+    return rows, trows, n_out
+
+
+def _checked(target, rows, trows, uvc, tol_px, with_z, name):
+    """:func:`_drop_worst_iter` over the assigned markers; refuses an assignment
+    of which more than a fifth fails. Returns (rows, trows, keep, rms)."""
+    rows, trows = np.array(rows, dtype=np.int64), np.array(trows, dtype=np.int64)
+    if len(rows) < 6:
+        raise CorrespondenceError(f"{name}: only {len(rows)} markers could be assigned")
+    keep, rms = _drop_worst_iter(target.xyz[trows], uvc[rows], tol_px, with_z, max_drop=max(3, len(rows) // 5))
+    if keep.sum() < 0.8 * len(rows):
+        raise CorrespondenceError(
+            f"{name}: {len(rows) - keep.sum()} of {len(rows)} assigned markers fail the global check; refusing to assign")
+    return rows, trows, keep, rms
+
+
+def _orientation_candidates(lat, uvd, frame, mirrored, name, what):
+    A, _ = _lattice_J(lat, uvd)
+    cands = [c for c in _candidates(A, frame.basis_mm.T, frame.steps, x_dir=None, mirrored=mirrored, max_metric=0.9)
+             if abs(round(np.linalg.det(c[2]))) == 1]
+    if not cands:
+        raise CorrespondenceError(f"{name}: the grown lattice matches the target's {what} lattice in no orientation")
+    return cands
+
+
+def _label_lattice(lat, uvd, uvc, kind, frame, specials, lookup, up, mirrored, name, what):
+    """Best labelling (B, o, L) of one grown lattice by the special markers,
+    with the special markers it explains; None when no special marker of
+    ``specials`` is seen on it."""
+    cands = _orientation_candidates(lat, uvd, frame, mirrored, name, what)
+    hyps, t_nat = _hypotheses(lat, uvd, uvc, kind, cands, frame, specials)
+    if not hyps:
+        return None
+    scored = []
+    for h in hyps:
+        n_sp, up_ok, hits, sp = _score(h, lat, uvd, uvc, kind, specials, t_nat, lookup, up)
+        scored.append(((n_sp, 0 if up_ok is False else 1, hits), h, sp))
+    best, src = _choose_labelling(scored, specials, name, up)
+    return best[1], best[2], src, len(scored)
+
+
 def assign_dot_target(markers, target, precorrection=None, *, tol: float = 0.33, check_tol: float = 0.08,
-                      mirrored: bool = False, up_direction=None, lattice: Lattice | None = None):
+                      mirrored: bool = False, up_direction=None, lattice: Lattice | None = None, levels=None):
     """Assign the markers of one image of any dot target (two-level plates,
     square and hexagonal lattices, explicit marker lists).
 
@@ -1281,6 +1365,10 @@ def assign_dot_target(markers, target, precorrection=None, *, tol: float = 0.33,
     (target XY(Z) -> image polynomial) drops outliers, here with
     ``check_tol`` 0.08 lattice steps (the plates' steps are 100 px and more:
     a quarter step would keep a centre 10 px off).
+
+    A target whose levels have their own lattices (a different pitch per
+    level) goes to :func:`_assign_per_level`; ``levels`` are its
+    :func:`microcal.correspond.levels.split_levels` (from the pre-correction).
 
     Raises
     ------
@@ -1304,90 +1392,150 @@ def assign_dot_target(markers, target, precorrection=None, *, tol: float = 0.33,
         return assign_grid(markers, grid, precorrection, tol=tol, mirrored=mirrored)
     if not np.any(kind != "dot"):
         raise CorrespondenceError(f"{name}: no special marker visible; the origin of target {target.name!r} is unknown")
+    up = _get(markers, "up_direction")
+    if up is None:
+        up = up_direction
+    if lay.level_lattices:
+        return _assign_per_level(markers, target, lay, uvc, kind, dots, axes, ang, name, up,
+                                 tol=tol, check_tol=check_tol, mirrored=mirrored, levels=levels)
     try:
         lat = lattice if lattice is not None else grow_lattice(
             uvc[dots], tol=tol, two_level=lay.lattice_kind == "staggered-two-level")
     except CorrespondenceError as exc:
         raise CorrespondenceError(f"{name}: {exc}") from None
     uvd = uvc[dots]
-    A, _ = _lattice_J(lat, uvd)
-    G = lay.basis_mm.T
-    cands = [c for c in _candidates(A, G, lay.steps, x_dir=None, mirrored=mirrored, max_metric=0.9)
-             if abs(round(np.linalg.det(c[2]))) == 1]
-    if not cands:
-        raise CorrespondenceError(f"{name}: the grown lattice matches the target's {lay.lattice_kind} lattice in no orientation")
-    hyps, t_nat = _hypotheses(lat, uvd, uvc, kind, cands, lay, target)
-    if not hyps:
+    lookup = {tuple(int(x) for x in n): int(r) for n, r in zip(lay.native, lay.dot_rows)}
+    res = _label_lattice(lat, uvd, uvc, kind, lay, lay.specials, lookup, up, mirrored, name, lay.lattice_kind)
+    if res is None:
         raise CorrespondenceError(f"{name}: no special marker sits where the target's lattice has one; refusing to assign")
-    drows = lay.dot_rows
-    lookup = {tuple(int(x) for x in n): int(r) for n, r in zip(lay.native, drows)}
-    up = _get(markers, "up_direction")
-    if up is None:
-        up = up_direction
-    scored = []
-    for h in hyps:
-        n_sp, up_ok, hits, sp = _score(h, lat, uvd, uvc, kind, lay, t_nat, lookup, up)
-        scored.append(((n_sp, 0 if up_ok is False else 1, hits), h, sp))
-    scored.sort(key=lambda t: t[0], reverse=True)
-    best = scored[0]
-    src = "special markers" + (" and the triangle's apex" if up is not None else "")
-    if len(scored) > 1:
-        second = scored[1]
-        if second[0][:2] == best[0][:2] and second[0][2] >= best[0][2] - 1:
-            rivals = [s for s in scored if s[0][:2] == best[0][:2] and s[0][2] >= best[0][2] - 1]
-            single = len(lay.specials) == 1 and lay.specials[0].kind != "triangle"
-            if not single:
-                raise CorrespondenceError(
-                    f"{name}: {len(rivals)} labellings of the lattice explain the special markers equally well "
-                    f"(symmetric special markers?); refusing to guess")
-            # one symmetric marker: target +X nearest image +u (as for circle grids)
-            def xang(s):
-                ex = s[1][2] @ np.array([1.0, 0.0])
-                return float(np.degrees(np.arccos(np.clip(ex[0] / np.linalg.norm(ex), -1, 1))))
-            rivals.sort(key=xang)
-            if len(rivals) > 1 and abs(xang(rivals[1]) - xang(rivals[0])) < 30:
-                raise CorrespondenceError(f"{name}: the {lay.specials[0].kind} and the lattice leave the orientation "
-                                          "open and the image axes do not decide it; refusing to guess")
-            best = rivals[0]
-            src = f"the {lay.specials[0].kind} plus the lattice, symmetry resolved by target +X nearest image +u"
-    (n_sp, _, hits), (B, o, L), sp = best
-    placed = np.nonzero(lat.mask)[0]
-    rows, trows = [], []
-    n_out = 0
-    for m in placed:
-        r = lookup.get(tuple(int(x) for x in (B @ lat.pq[m] + o)))
-        if r is None:
-            n_out += 1
-            continue
-        rows.append(int(dots[m]))
-        trows.append(r)
+    (B, o, L), sp, src, n_lab = res
+    rows, trows, n_out = _label_rows(lat, dots, B, o, lookup)
     for k, r in sp:
         rows.append(k)
         trows.append(r)
-    rows, trows = np.array(rows, dtype=np.int64), np.array(trows, dtype=np.int64)
-    if len(rows) < 6:
-        raise CorrespondenceError(f"{name}: only {len(rows)} markers could be assigned")
-    with_z = lay.n_levels > 1
-    keep, rms = _drop_worst_iter(target.xyz[trows], uvc[rows], check_tol * lat.spacing_px, with_z,
-                                 max_drop=max(3, len(rows) // 5))
-    if keep.sum() < 0.8 * len(rows):
-        raise CorrespondenceError(
-            f"{name}: {len(rows) - keep.sum()} of {len(rows)} assigned markers fail the global check; refusing to assign")
+    rows, trows, keep, rms = _checked(target, rows, trows, uvc, check_tol * lat.spacing_px, lay.n_levels > 1, name)
     n_dropped = int((len(dots) - lat.mask.sum()) + n_out + (~keep).sum())
     rows, trows = rows[keep], trows[keep]
-    ex = L @ np.array([1.0, 0.0])
-    ey = L @ np.array([0.0, 1.0])
     info = {
         "target": target.name,
         "lattice": lay.lattice_kind,
         "levels_z_mm": lay.level_z_mm,
         "orientation_from": src,
-        "x_direction": _unit(ex),
-        "y_direction": _unit(ey),
+        "x_direction": _unit(L @ np.array([1.0, 0.0])),
+        "y_direction": _unit(L @ np.array([0.0, 1.0])),
         "special_markers": [{"kind": str(kind[k]), "id": int(target.ids[r])} for k, r in sp],
-        "n_labellings": len(scored),
+        "n_labellings": n_lab,
         "spacing_px": lat.spacing_px,
         "n_lattice": int(lat.mask.sum()),
+        "n_outside_target": int(n_out),
+        "n_failed_check": int((~keep).sum()),
+    }
+    return _build(markers, rows, target.ids[trows], target.xyz[trows], target.kind[trows], uvc, info, n_dropped, rms)
+
+
+# ----------------------------------------------------------------------------- a lattice per level
+
+
+def _transfer_labelling(lat, uvd, ll, cands, ref, name):
+    """Labelling (B, o, L) of a level that shows no special marker of its own,
+    from a labelled level: the image -> target (X, Y) map of the labelled
+    dots (quadratic) places this level's dots; their common offset from the
+    level's lattice is the parallax between the levels, which must stay below
+    a third of this level's pitch (else the level is left out: None)."""
+    uv_ref, xy_ref, L_ref = ref
+    c = uv_ref.mean(axis=0)
+    s = float(np.max(np.abs(uv_ref - c))) or 1.0
+
+    def design(u):
+        x, y = ((u - c) / s).T
+        return np.column_stack([np.ones_like(x), x, y, x * x, x * y, y * y])
+
+    sol, *_ = np.linalg.lstsq(design(uv_ref), xy_ref, rcond=None)
+    placed = np.nonzero(lat.mask)[0]
+    xy = design(uvd[placed]) @ sol
+    frac = (xy - ll.origin_mm) @ np.linalg.inv(ll.basis_mm.T).T
+    best = min(cands, key=lambda t: np.linalg.norm(t[3] - L_ref) / np.linalg.norm(L_ref))
+    B, L = best[2], best[3]
+    o_frac = np.median(frac - lat.pq[placed] @ B.T, axis=0)
+    o = np.round(o_frac).astype(np.int64)
+    if np.max(np.abs(o_frac - o)) > 1.0 / 3.0:
+        return None
+    return B, o, L
+
+
+def _assign_per_level(markers, target, lay, uvc, kind, dots, axes, ang, name, up, *, tol, check_tol, mirrored,
+                      levels=None):
+    """:func:`assign_dot_target` for a target whose levels have their own
+    lattices: the dots are split into levels (:func:`~microcal.correspond.levels.split_levels`),
+    each level's lattice is labelled by the special markers on that level
+    (same-level steps carry no parallax), a level without one of its own
+    seen is labelled from a labelled level (:func:`_transfer_labelling`),
+    and the global check runs over all levels together."""
+    from .levels import split_levels
+
+    if levels is None:
+        try:
+            levels = split_levels(uvc[dots], axes[dots], ang[dots], lay, grow_tol=tol, name=name)
+        except CorrespondenceError as exc:
+            raise CorrespondenceError(f"{name}: {exc}") from None
+    by_level = {ll.level: ll for ll in lay.level_lattices}
+    labelled, pending, srcs = {}, [], []
+    for sp_ in levels:
+        ll = by_level[sp_.level]
+        lookup = {tuple(int(x) for x in n): int(r) for n, r in zip(ll.native, ll.dot_rows)}
+        uvd = uvc[dots[sp_.index]]
+        specials = [s for s in lay.specials if s.level == ll.level]
+        what = f"level {ll.level} {ll.lattice_kind}"
+        res = _label_lattice(sp_.lattice, uvd, uvc, kind, ll, specials, lookup, up, mirrored, name, what) \
+            if specials else None
+        if res is None:
+            pending.append((sp_, ll, lookup, uvd))
+            continue
+        (B, o, L), sp, src, _ = res
+        labelled[ll.level] = (sp_, ll, lookup, B, o, L, sp)
+        srcs.append(f"level {ll.level}: {src}")
+    if not labelled:
+        raise CorrespondenceError(f"{name}: no special marker sits where the target's levels have one; refusing to assign")
+    rows, trows, n_out, sp_all = [], [], 0, []
+    for sp_, ll, lookup, B, o, L, sp in labelled.values():
+        r, t, n = _label_rows(sp_.lattice, dots[sp_.index], B, o, lookup)
+        rows += r
+        trows += t
+        n_out += n
+        sp_all += sp
+    ref = (uvc[rows], target.xyz[trows, :2], next(iter(labelled.values()))[5])
+    skipped = []
+    for sp_, ll, lookup, uvd in pending:
+        cands = _orientation_candidates(sp_.lattice, uvd, ll, mirrored, name, f"level {ll.level} {ll.lattice_kind}")
+        h = _transfer_labelling(sp_.lattice, uvd, ll, cands, ref, name)
+        if h is None:
+            skipped.append(f"level {ll.level}: no special marker of its own and a parallax near half its pitch")
+            continue
+        r, t, n = _label_rows(sp_.lattice, dots[sp_.index], h[0], h[1], lookup)
+        rows += r
+        trows += t
+        n_out += n
+        srcs.append(f"level {ll.level}: from the labelled levels")
+    for k, r in sp_all:
+        rows.append(k)
+        trows.append(r)
+    spacing = min(float(sp_.lattice.spacing_px) for sp_ in levels)
+    rows, trows, keep, rms = _checked(target, rows, trows, uvc, check_tol * spacing, True, name)
+    n_dropped = int(len(dots) - (len(rows) - len(sp_all)) + (~keep).sum())
+    rows, trows = rows[keep], trows[keep]
+    L = next(iter(labelled.values()))[5]
+    info = {
+        "target": target.name,
+        "lattice": lay.lattice_kind,
+        "levels_z_mm": lay.level_z_mm,
+        "level_lattices": [{"level": int(s.level), "n_lattice": int(s.lattice.mask.sum()),
+                            "spacing_px": float(s.lattice.spacing_px)} for s in levels],
+        "orientation_from": "; ".join(srcs),
+        "x_direction": _unit(L @ np.array([1.0, 0.0])),
+        "y_direction": _unit(L @ np.array([0.0, 1.0])),
+        "special_markers": [{"kind": str(kind[k]), "id": int(target.ids[r])} for k, r in sp_all],
+        "skipped": skipped,
+        "spacing_px": spacing,
         "n_outside_target": int(n_out),
         "n_failed_check": int((~keep).sum()),
     }

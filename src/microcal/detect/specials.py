@@ -24,7 +24,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
-__all__ = ["RULE", "first_shell_mm", "local_maps", "find_specials_geometry", "dark_ring", "classify_generic"]
+__all__ = ["RULE", "first_shell_mm", "local_maps", "signature_maps", "ellipse_metric", "find_specials_geometry",
+           "dark_ring", "classify_generic"]
 
 RULE = "target geometry"
 
@@ -88,6 +89,62 @@ def _triangle_up_score(pix_uv, centre, L):
     return float(m[1] / n) if n > 0 else -1.0
 
 
+def ellipse_metric(major, minor, angle_deg) -> np.ndarray:
+    """Shape matrices ``(N, 2, 2)`` of moment ellipses (full axis lengths,
+    major axis ``angle_deg`` from +u towards +v): a disc of radius r seen
+    through the local affine map ``L`` images as ``L L^T r^2``."""
+    t = np.radians(np.asarray(angle_deg, float))
+    c, s = np.cos(t), np.sin(t)
+    a2, b2 = (0.5 * np.asarray(major, float)) ** 2, (0.5 * np.asarray(minor, float)) ** 2
+    return np.stack([np.stack([a2 * c * c + b2 * s * s, (a2 - b2) * c * s], -1),
+                     np.stack([(a2 - b2) * c * s, a2 * s * s + b2 * c * c], -1)], -2)
+
+
+def signature_maps(Wc, sig, E_px, radius_mm, max_res: float = 0.15, max_metric: float = 0.3):
+    """Local maps ``(L, shift)`` fitted to a candidate's own neighbourhood.
+
+    For targets whose levels have their own lattices (no common first shell
+    to measure the map at a dot): the image vectors ``Wc`` from the
+    candidate to its ``K`` nearest dots are paired, in angular order, with
+    the signature's ``K`` vectors; an affine map plus one shift for the
+    neighbours on the other level (the parallax) is fitted, and kept when
+    the fit is close (``max_res`` of the vectors' length, where the fit has
+    spare equations) and the map's metric agrees with the dots' own image
+    shape ``E_px`` (:func:`ellipse_metric` of a dot of radius ``radius_mm``)
+    within ``max_metric``. The shift must stay below half the shortest
+    neighbour vector. Mirrored maps are not returned.
+    """
+    V = sig.vectors_mm
+    K = len(V)
+    if len(Wc) != K or K < 3:
+        return []
+    other = (sig.neighbour_levels != sig.level).astype(float)
+    W = Wc[_angle_order(Wc, True)]
+    oV = _angle_order(V, False)
+    V, other = V[oV], other[oV]
+    scale = float(np.sqrt(np.mean(np.sum(W ** 2, axis=1))))
+    w, U = np.linalg.eigh(E_px)
+    E_isqrt = U @ np.diag(1.0 / np.sqrt(np.maximum(w, 1e-12))) @ U.T
+    out = []
+    for r in range(K):
+        Vm, om = np.roll(V, r, axis=0), np.roll(other, r)
+        cols = [Vm] + ([om[:, None]] if 0 < om.sum() else [])
+        X = np.column_stack(cols)
+        sol, *_ = np.linalg.lstsq(X, W, rcond=None)
+        L = sol[:2].T
+        sh = sol[2] if X.shape[1] == 3 else np.zeros(2)
+        res = float(np.sqrt(np.mean(np.sum((X @ sol - W) ** 2, axis=1)))) / scale
+        if np.linalg.det(L) >= 0 or (2 * K > 2 * X.shape[1] and res > max_res):
+            continue
+        M = E_isqrt @ (L @ L.T * radius_mm ** 2) @ E_isqrt
+        if np.linalg.norm(M - np.eye(2)) > max_metric:
+            continue
+        if np.linalg.norm(sh) > 0.5 * float(np.min(np.linalg.norm(Vm @ L.T, axis=1))):
+            continue
+        out.append((L, sh, res))
+    return out
+
+
 def _region_pixels(labels, reg_s, row, f):
     u0, v0, w, h = reg_s.bbox[row]
     rr, cc = np.nonzero(labels[v0:v0 + h, u0:u0 + w] == reg_s.label[row])
@@ -95,7 +152,7 @@ def _region_pixels(labels, reg_s, row, f):
 
 
 def find_specials_geometry(uv, area, fill, is_dot, lay, target, dot_area, *, labels=None, reg_s=None, f=1,
-                           tol: float = 0.3):
+                           tol: float = 0.3, shapes=None):
     """Special markers by the target-geometry rule (module docstring).
 
     Parameters
@@ -112,6 +169,9 @@ def find_specials_geometry(uv, area, fill, is_dot, lay, target, dot_area, *, lab
         Label image, regions and factor of the scale (for the triangle's pixels).
     tol : float
         Largest mismatch of a predicted neighbour vector, relative to its length.
+    shapes : (major, minor, angle_deg) arrays, optional
+        The regions' moment ellipses; needed for a target whose levels have
+        their own lattices (:func:`signature_maps`).
 
     Returns
     -------
@@ -123,8 +183,13 @@ def find_specials_geometry(uv, area, fill, is_dot, lay, target, dot_area, *, lab
     dots = np.nonzero(is_dot)[0]
     if len(dots) < 4 or not lay.specials:
         return []
-    T = first_shell_mm(lay, target)
-    k = len(T)
+    per_level = bool(getattr(lay, "level_lattices", ()))
+    if per_level and shapes is None:
+        return []
+    T = None if per_level else first_shell_mm(lay, target)
+    k = 0 if per_level else len(T)
+    E_dots = ellipse_metric(*(np.asarray(a)[dots] for a in shapes)) if per_level else None
+    r_mm = 0.5 * float(np.median(target.diameter[lay.dot_rows]))
     tree = cKDTree(uv[dots])
     found = []
     used = set()
@@ -143,17 +208,22 @@ def find_specials_geometry(uv, area, fill, is_dot, lay, target, dot_area, *, lab
             jc = [j for j in np.atleast_1d(jc) if dots[j] != c][:K]
             if len(jc) < K:
                 continue
-            d0 = dots[jc[0]]
-            _, jj = tree.query(uv[d0], k=min(k + 2, len(dots)))
-            jj = [j for j in np.atleast_1d(jj) if dots[j] != c and dots[j] != d0][:k]
-            W = uv[dots[jj]] - uv[d0]
-            maps = local_maps(W, T)
+            Wc = uv[dots[jc]] - uv[c]
+            if per_level:
+                maps = signature_maps(Wc, sig, np.median(E_dots[jc], axis=0), r_mm)
+                signs = (1.0,)
+            else:
+                d0 = dots[jc[0]]
+                _, jj = tree.query(uv[d0], k=min(k + 2, len(dots)))
+                jj = [j for j in np.atleast_1d(jj) if dots[j] != c and dots[j] != d0][:k]
+                W = uv[dots[jj]] - uv[d0]
+                maps = local_maps(W, T)
+                signs = (0.0, 1.0, -1.0)
             if not maps:
                 continue
-            Wc = uv[dots[jc]] - uv[c]
             other = (sig.neighbour_levels != sig.level).astype(float)
             for L, sh, _r in maps:
-                for sgn in (0.0, 1.0, -1.0):
+                for sgn in signs:
                     P = sig.vectors_mm @ L.T + sgn * other[:, None] * sh[None, :]
                     pn = np.linalg.norm(P, axis=1)
                     cost = np.linalg.norm(Wc[:, None, :] - P[None, :, :], axis=2) / pn[None, :]
@@ -214,6 +284,17 @@ def dark_ring(level_img, uv_s, r_s) -> np.ndarray:
     return out
 
 
+def _neighbour_gap_mm(lay, target) -> float:
+    """Distance (mm) within which every dot of the target has two neighbours:
+    the nearest-neighbour distance of a shared lattice; for levels with their
+    own lattices the largest second-nearest distance of any dot."""
+    if not getattr(lay, "level_lattices", ()):
+        return float(lay.d_nn_mm)
+    xy = target.xyz[lay.dot_rows, :2]
+    d, _ = cKDTree(xy).query(xy, k=3)
+    return float(np.max(d[:, 2]))
+
+
 def classify_generic(full, shapes, labels, reg_s, scale, target, lay, opts, not_cut, level_img=None):
     """Dots and special markers of one scale for any dot target.
 
@@ -246,11 +327,12 @@ def classify_generic(full, shapes, labels, reg_s, scale, target, lay, opts, not_
     dot_mm = float(np.median(target.diameter[lay.dot_rows]))
     if len(sel) >= 3:
         diam = 0.5 * (full.major[sel] + full.minor[sel])
-        good = grid_consistency_filter(uv[sel], diam, full.area[sel], max_gap=1.5 * lay.d_nn_mm / dot_mm,
+        good = grid_consistency_filter(uv[sel], diam, full.area[sel], max_gap=1.5 * _neighbour_gap_mm(lay, target) / dot_mm,
                                        min_neighbours=2, area_ratio=2.2)
         kind[sel[good]] = "dot"
     specials = find_specials_geometry(uv, full.area, fill, kind == "dot", lay, target, dot_area,
-                                      labels=labels, reg_s=reg_s, f=2 ** scale)
+                                      labels=labels, reg_s=reg_s, f=2 ** scale,
+                                      shapes=(full.major, full.minor, full.angle_deg))
     up = None
     for s in specials:
         kind[s["region"]] = s["kind"]

@@ -72,7 +72,7 @@ def precorrect_markers(markers, target, image_size=None, n_k: int = 4) -> PreCor
         elif gen == "glass-field" or not hasattr(target, "kind"):
             pc = precorrect(uv[dots], image_size, n_k=n_k)
         else:
-            pc = _precorrect_any(uv[dots], target, image_size, n_k)
+            pc = _precorrect_any(uv[dots], target, image_size, n_k, _shape_of(markers, dots))
             if pc is None:
                 return _identity(uv, image_size, "the levels of this lattice break its lines and angles")
     except (DegenerateGeometryError, CorrespondenceError) as exc:
@@ -93,7 +93,50 @@ _SAME_LEVEL_LINES = {"staggered-two-level": [(1, 1), (1, -1)], "square": [(1, 0)
                      "oblique": [(1, 0), (0, 1)]}
 
 
-def _precorrect_any(uv, target, image_size, n_k):
+def _shape_of(markers, rows):
+    """(axes_px, angle_deg) of the given marker rows (NaN when not given)."""
+    get = markers.get if isinstance(markers, dict) else lambda k, d=None: getattr(markers, k, d)
+    n = len(np.asarray(get("uv")).reshape(-1, 2))
+    axes = get("axes_px")
+    ang = get("angle_deg")
+    axes = np.full((n, 2), np.nan) if axes is None else np.asarray(axes, float).reshape(n, 2)
+    ang = np.full(n, np.nan) if ang is None else np.asarray(ang, float).reshape(n)
+    return axes[rows], ang[rows]
+
+
+def _precorrect_per_level(uv, lay, image_size, n_k, shape):
+    """Pre-correction for a target whose levels have their own lattices: the
+    dots split into levels (:func:`microcal.correspond.levels.split_levels`),
+    then H Eq. 15 over each level's right angles (a view square to the
+    target) or the straightness of each level's lines (an oblique view)."""
+    from microcal.correspond.assign import _candidates, _lattice_J
+    from microcal.correspond.levels import split_levels
+
+    splits = split_levels(uv, shape[0], shape[1], lay)
+    by_level = {ll.level: ll for ll in lay.level_lattices}
+    first = max(splits, key=lambda s: int(s.lattice.mask.sum()))
+    ll0 = by_level[first.level]
+    A, _ = _lattice_J(first.lattice, uv[first.index])
+    cands = _candidates(A, ll0.basis_mm.T, ll0.steps, x_dir=None, mirrored=False, max_metric=np.inf)
+    frontal = bool(cands) and cands[0][0] < 0.05
+    tri, lines = [], []
+    for sp in splits:
+        kind = by_level[sp.level].lattice_kind
+        if frontal and kind in _SAME_LEVEL_RIGHT:
+            t = lattice_right_angle_triples(sp.lattice.pq, sp.lattice.mask, _SAME_LEVEL_RIGHT[kind])
+            tri.append(sp.index[t])
+        else:
+            lines += [sp.index[ln] for d in _SAME_LEVEL_LINES[kind]
+                      for ln in lattice_lines(sp.lattice.pq, sp.lattice.mask, d, min_points=4)]
+    if frontal and tri:
+        pc = precorrect(uv, image_size, n_k=n_k, neighbours=np.concatenate(tri).reshape(-1, 3))
+    else:
+        pc = precorrect_lines(uv, lines, image_size, n_k=min(n_k, 2))
+    pc.levels = splits
+    return pc
+
+
+def _precorrect_any(uv, target, image_size, n_k, shape=None):
     """Pre-correction for any dot target's lattice (levels from the target).
 
     A view square to the target (its lattice's image metric a similarity
@@ -107,6 +150,8 @@ def _precorrect_any(uv, target, image_size, n_k):
 
     lay = _target_layout(target)
     kind = lay.lattice_kind
+    if lay.level_lattices:
+        return _precorrect_per_level(uv, lay, image_size, n_k, shape)
     if lay.n_levels > 1 and kind != "staggered-two-level":
         return None
     lat = grow_lattice(uv, two_level=kind == "staggered-two-level")
@@ -134,6 +179,9 @@ def correspond_markers(markers, target, image_size=None, *, precorrection=True, 
     lat = getattr(pc, "lattice", None)
     if lat is not None and _gen(target) not in ("glass-field", "circle-grid") and "lattice" not in options:
         options = dict(options, lattice=lat)
+    levels = getattr(pc, "levels", None)
+    if levels is not None and "levels" not in options:
+        options = dict(options, levels=levels)  # same dots, same order (the image's dots)
     corr = assign(markers, target, pc, **options)
     return corr, pc
 

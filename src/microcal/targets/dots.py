@@ -330,6 +330,8 @@ def two_level_plate(
     holes: tuple = (),
     hole_diameter_mm: float = 5.0,
     polarity: str = "bright",
+    back_pitch_mm: float | None = None,
+    back_offset_mm: tuple[float, float] | None = None,
 ) -> DotTarget:
     """A two-level staggered dot plate (stereo-PIV / 3D metrology style).
 
@@ -355,33 +357,59 @@ def two_level_plate(
     drilled holes (``hole_diameter_mm``) in the front level; they are not
     markers (the layout keeps them as ``holes_xyz_mm`` for the simulator,
     which draws each as a dark ring around a bright bore).
+
+    A different pitch on the back level: ``back_pitch_mm`` (e.g. 7.5 mm
+    behind a 15 mm front level). The back dots then sit at
+    ``back_offset_mm + back_pitch (k, l)`` (default offset half a back pitch
+    in X and Y) inside the front level's extent; the levels share no
+    lattice, so each level has its own (:func:`microcal.targets.layout.describe`).
+    Lattice indices of the back dots are ``(k, l)``, their ids
+    ``2000000 + lattice_id(k, l)``; the special markers' gap places stay in
+    units of half a front pitch, and a gap of one level need not be a gap of
+    the other (the target check refuses a special marker that overlaps a dot).
     """
     _positive("two_level_plate", pitch_mm=pitch_mm, level_gap_mm=level_gap_mm, dot_diameter_mm=dot_diameter_mm)
     if i_range[0] >= i_range[1] or j_range[0] >= j_range[1]:
         raise InputError(f"two_level_plate: needs at least 2 x 2 front dots, got i {i_range}, j {j_range}")
+    per_level = back_pitch_mm is not None and back_pitch_mm != pitch_mm
+    if per_level:
+        _positive("two_level_plate", back_pitch_mm=back_pitch_mm)
     nat, lev = [], []
     for j in range(j_range[0], j_range[1] + 1):
         for i in range(i_range[0], i_range[1] + 1):
             nat.append((2 * i, 2 * j)); lev.append(0)
-    for j in range(j_range[0], j_range[1]):
-        for i in range(i_range[0], i_range[1]):
-            nat.append((2 * i + 1, 2 * j + 1)); lev.append(1)
-    kind = ["dot"] * len(nat)
-    dia = [float(dot_diameter_mm)] * len(nat)
+    if per_level:
+        back_nat, back_xy = _back_level(pitch_mm, float(back_pitch_mm), back_offset_mm, i_range, j_range,
+                                        dot_diameter_mm)
+    else:
+        for j in range(j_range[0], j_range[1]):
+            for i in range(i_range[0], i_range[1]):
+                nat.append((2 * i + 1, 2 * j + 1)); lev.append(1)
+        back_nat, back_xy = np.zeros((0, 2), np.int64), np.zeros((0, 2))
+    n_front_grid = len(nat)
+    kind = ["dot"] * (len(nat) + len(back_nat))
+    dia = [float(dot_diameter_mm)] * (len(nat) + len(back_nat))
+    spec_nat, spec_lev = [], []
     for name, size, gap, level in (("square", square_mm, square_gap, 0), ("triangle", triangle, triangle_gap, 1)):
         if size is None:
             continue
         g = (int(gap[0]), int(gap[1]))
-        if (g[0] + g[1]) % 2 == 0:
+        if not per_level and (g[0] + g[1]) % 2 == 0:
             raise InputError(f"two_level_plate: {name}_gap {list(g)} is a dot place, not a gap (one index odd, one even)")
-        nat.append(g); lev.append(level); kind.append(name)
+        spec_nat.append(g); spec_lev.append(level); kind.append(name)
         dia.append(float(size if name == "square" else size[0]))
-    nat = np.array(nat, dtype=np.int64)
-    lev = np.array(lev)
-    xyz = np.column_stack([nat * (pitch_mm / 2.0), -level_gap_mm * lev]).astype(np.float64)
+    grid_nat = np.array(nat + spec_nat, dtype=np.int64).reshape(-1, 2)
+    grid_lev = np.array(lev + spec_lev)
+    grid_xyz = np.column_stack([grid_nat * (pitch_mm / 2.0), -level_gap_mm * grid_lev]).astype(np.float64)
+    back_xyz = np.column_stack([back_xy, np.full(len(back_xy), -float(level_gap_mm))]).reshape(-1, 3)
+    xyz = np.concatenate([grid_xyz[:n_front_grid], back_xyz, grid_xyz[n_front_grid:]])
+    nat = np.concatenate([grid_nat[:n_front_grid], back_nat, grid_nat[n_front_grid:]]).astype(np.int64)
+    ids = np.concatenate([lattice_id(grid_nat[:n_front_grid, 0], grid_nat[:n_front_grid, 1]),
+                          2000000 + lattice_id(back_nat[:, 0], back_nat[:, 1]),
+                          lattice_id(grid_nat[n_front_grid:, 0], grid_nat[n_front_grid:, 1])])
     return DotTarget(
         name="two-level-plate",
-        ids=lattice_id(nat[:, 0], nat[:, 1]),
+        ids=ids.astype(np.int64),
         xyz=xyz,
         diameter=np.array(dia),
         kind=np.array(kind, dtype="<U8"),
@@ -401,8 +429,35 @@ def two_level_plate(
             "triangle_gap": list(triangle_gap),
             "holes_xyz_mm": [[float(g[0]) * pitch_mm / 2, float(g[1]) * pitch_mm / 2, 0.0] for g in holes],
             "hole_diameter_mm": float(hole_diameter_mm),
+            "back_pitch_mm": float(back_pitch_mm) if per_level else None,
+            "back_offset_mm": [float(v) for v in back_xy[0] - back_nat[0] * float(back_pitch_mm)] if per_level else None,
         },
     )
+
+
+def _back_level(pitch_mm, back_pitch_mm, back_offset_mm, i_range, j_range, dot_diameter_mm):
+    """Back-level places ``(k, l)`` and (X, Y) of a two-level plate with its own
+    back pitch: inside the front level's extent, none overlapping a front dot."""
+    off = (0.5 * back_pitch_mm, 0.5 * back_pitch_mm) if back_offset_mm is None else tuple(map(float, back_offset_mm))
+    if len(off) != 2:
+        raise InputError(f"two_level_plate: back_offset_mm must be two numbers, got {back_offset_mm!r}")
+    lo = np.array([i_range[0], j_range[0]], float) * pitch_mm
+    hi = np.array([i_range[1], j_range[1]], float) * pitch_mm
+    k0 = np.ceil((lo - off) / back_pitch_mm - 1e-9).astype(int)
+    k1 = np.floor((hi - off) / back_pitch_mm + 1e-9).astype(int)
+    kk, ll = np.meshgrid(np.arange(k0[0], k1[0] + 1), np.arange(k0[1], k1[1] + 1))
+    nat = np.stack([kk.ravel(), ll.ravel()], axis=1).astype(np.int64)
+    xy = nat * back_pitch_mm + np.array(off)
+    if len(xy) < 4:
+        raise InputError(f"two_level_plate: back_pitch_mm {back_pitch_mm:g} leaves fewer than 4 back dots")
+    fi, fj = np.meshgrid(np.arange(i_range[0], i_range[1] + 1), np.arange(j_range[0], j_range[1] + 1))
+    front = np.stack([fi.ravel(), fj.ravel()], axis=1) * pitch_mm
+    d = np.min(np.linalg.norm(xy[:, None, :] - front[None, :, :], axis=2))
+    if d < 1.5 * dot_diameter_mm:
+        raise InputError(f"two_level_plate: with back_pitch_mm {back_pitch_mm:g} and back_offset_mm {list(off)} a back "
+                         f"dot lies {d:g} mm from a front dot (dots {dot_diameter_mm:g} mm); expected at least "
+                         f"1.5 dot diameters: choose another back_offset_mm")
+    return nat, xy
 
 
 def hex_plate(

@@ -27,8 +27,45 @@ from scipy.spatial import cKDTree
 from ..errors import InputError
 from .dots import marker_area_mm2
 
-__all__ = ["TargetLayout", "SpecialSignature", "describe", "check_target", "cached_layout", "dot_levels",
-           "native_lattice"]
+__all__ = ["TargetLayout", "SpecialSignature", "LevelLattice", "describe", "check_target", "cached_layout",
+           "dot_levels", "native_lattice"]
+
+
+@dataclass(frozen=True)
+class LevelLattice:
+    """The lattice of one level of a target whose levels share none (a
+    different pitch per level).
+
+    Attributes
+    ----------
+    level : int
+        Index into :attr:`TargetLayout.level_z_mm`.
+    lattice_kind : str
+        ``"square"``, ``"hexagonal"``, ``"rectangular"`` or ``"oblique"``.
+    basis_mm, origin_mm : (2, 2), (2,)
+        As :attr:`TargetLayout.basis_mm` and ``origin_mm``, for this level.
+    native : (n, 2) int
+        Native place of each of the level's dots.
+    dot_rows : (n,) int
+        Target rows of the level's dots.
+    d_nn_mm : float
+        The level's own pitch (nearest-neighbour distance).
+    dot_diameter_mm : float
+    steps : (K, 2) int
+        Native differences of the level's nearest-neighbour pairs.
+    symmetry_order : int
+    """
+
+    level: int
+    lattice_kind: str
+    basis_mm: np.ndarray
+    origin_mm: np.ndarray
+    native: np.ndarray
+    dot_rows: np.ndarray
+    d_nn_mm: float
+    dot_diameter_mm: float
+    steps: np.ndarray
+    symmetry_order: int
 
 
 @dataclass(frozen=True)
@@ -45,7 +82,8 @@ class SpecialSignature:
         Index of its Z among the dot levels (nearest).
     vectors_mm : (K, 2)
         Vectors from the marker to its first shell of dots (those within
-        1.3 x the nearest dot's distance).
+        1.3 x the nearest dot's distance; 1.6 x when the levels have their
+        own lattices).
     neighbour_levels : (K,) int
     area_ratio : float
         Its outline's area over a dot's.
@@ -91,6 +129,11 @@ class TargetLayout:
     symmetry_order : int
         Rotations that map the (infinite) dot lattice with its levels onto
         itself (4 square, 6 hexagonal, 2 otherwise).
+    level_lattices : tuple of LevelLattice
+        Empty when all dots share one lattice; else one lattice per level
+        (``lattice_kind`` is then ``"per-level"``, ``basis_mm``,
+        ``origin_mm``, ``native`` and ``steps`` are the first level's and
+        ``d_nn_mm`` is the nearest-neighbour distance over all dots).
     """
 
     lattice_kind: str
@@ -106,6 +149,7 @@ class TargetLayout:
     special_rule: str = "none"
     orientation: str = ""
     symmetry_order: int = 2
+    level_lattices: tuple = ()
 
     @property
     def n_levels(self) -> int:
@@ -113,8 +157,14 @@ class TargetLayout:
 
     def summary(self) -> dict:
         """A JSON-able summary (``microcal target check``)."""
+        extra = {}
+        if self.level_lattices:
+            extra["level_lattices"] = [{"level": int(ll.level), "z_mm": round(float(self.level_z_mm[ll.level]), 6),
+                                        "lattice": ll.lattice_kind, "pitch_mm": round(float(ll.d_nn_mm), 6),
+                                        "dots": int(len(ll.dot_rows))} for ll in self.level_lattices]
         return {
             "lattice": self.lattice_kind,
+            **extra,
             "pitch_mm": round(float(self.d_nn_mm), 6),
             "levels_z_mm": [round(float(z), 6) for z in self.level_z_mm],
             "dots": int(len(self.dot_rows)),
@@ -217,9 +267,25 @@ def describe(target, *, where: str | None = None) -> TargetLayout:
     kind = np.asarray(target.kind).astype(str)
     dot_rows = np.nonzero(kind == "dot")[0]
     xy = target.xyz[dot_rows, :2]
-    basis, origin, native, d_nn = native_lattice(xy, where=where)
-    level_z, dot_level = dot_levels(target.xyz[dot_rows, 2], tol_mm=max(0.02, 0.03 * d_nn))
-    lkind, order = _lattice_kind(basis, dot_level, native, len(level_z))
+    level_lats = ()
+    try:
+        basis, origin, native, d_nn = native_lattice(xy, where=where)
+        failure = None
+    except InputError as exc:
+        failure, d_nn = exc, _median_nn(xy)
+    level_z, dot_level = _levels(target, dot_rows, d_nn)
+    if len(level_z) > 1 and (failure is not None or not _shared_lattice_usable(xy, d_nn)):
+        level_lats = _level_lattices(target, dot_rows, dot_level, level_z, where)
+        first = level_lats[0]
+        basis, origin, native = first.basis_mm, first.origin_mm, np.zeros((len(dot_rows), 2), np.int64)
+        native[np.searchsorted(dot_rows, first.dot_rows)] = first.native
+        lkind, order = "per-level", min(ll.symmetry_order for ll in level_lats)
+        steps_arr = first.steps
+    elif failure is not None:
+        raise failure
+    else:
+        lkind, order = _lattice_kind(basis, dot_level, native, len(level_z))
+        steps_arr = None
     tree = cKDTree(xy)
     pairs = np.array(sorted(tree.query_pairs(1.05 * d_nn)), dtype=np.int64).reshape(-1, 2)
     steps = set()
@@ -232,7 +298,9 @@ def describe(target, *, where: str | None = None) -> TargetLayout:
     for r in np.nonzero(kind != "dot")[0]:
         p = target.xyz[r, :2]
         dd, ii = tree.query(p, k=min(12, len(xy)))
-        shell = dd <= 1.3 * dd[0]
+        # levels with their own lattices: a wider shell, so that the parallax
+        # of an oblique view cannot move a dot of the other level into it
+        shell = dd <= (1.6 if level_lats else 1.3) * dd[0]
         lev = int(np.argmin(np.abs(level_z - target.xyz[r, 2])))
         specials.append(SpecialSignature(
             row=int(r), kind=str(kind[r]), xy_mm=p.copy(), level=lev,
@@ -255,10 +323,64 @@ def describe(target, *, where: str | None = None) -> TargetLayout:
         else:
             orient = (f"the {kinds[0]} plus the lattice; the lattice's symmetry is resolved by "
                       "target +X nearest image +u")
+    if steps_arr is None:
+        steps_arr = np.array(sorted(steps), dtype=np.int64).reshape(-1, 2)
     return TargetLayout(lattice_kind=lkind, basis_mm=basis, origin_mm=origin, native=native, dot_rows=dot_rows,
-                        level_z_mm=level_z, dot_level=dot_level, d_nn_mm=d_nn,
-                        steps=np.array(sorted(steps), dtype=np.int64).reshape(-1, 2), specials=specials,
-                        special_rule=rule, orientation=orient, symmetry_order=order)
+                        level_z_mm=level_z, dot_level=dot_level, d_nn_mm=d_nn, steps=steps_arr, specials=specials,
+                        special_rule=rule, orientation=orient, symmetry_order=order, level_lattices=level_lats)
+
+
+def _median_nn(xy) -> float:
+    d, _ = cKDTree(xy).query(xy, k=2)
+    return float(np.median(d[:, 1]))
+
+
+def _levels(target, dot_rows, d_nn):
+    """Dot levels: the ``level`` keys of an explicit list when it gives them
+    (checked against Z by :func:`check_target`), else the distinct heights."""
+    given = (getattr(target, "layout", {}) or {}).get("levels_given")
+    z = target.xyz[dot_rows, 2]
+    if given:
+        lv = np.asarray(target.layout["marker_levels"], dtype=np.int64)[dot_rows]
+        names = np.unique(lv)
+        idx = np.searchsorted(names, lv)
+        return np.array([float(np.mean(z[idx == k])) for k in range(len(names))]), idx
+    return dot_levels(z, tol_mm=max(0.02, 0.03 * d_nn))
+
+
+def _shared_lattice_usable(xy, d_nn) -> bool:
+    """A combined lattice that lattice growth can walk: most dots have at
+    least two neighbours one lattice step away (a plate whose levels have
+    different pitches may still lie on a fine common lattice, mostly empty)."""
+    tree = cKDTree(xy)
+    cnt = np.array([len(v) - 1 for v in tree.query_ball_point(xy, 1.05 * d_nn)])
+    return bool(np.median(cnt) >= 2)
+
+
+def _level_lattices(target, dot_rows, dot_level, level_z, where):
+    """One :class:`LevelLattice` per level; InputError when a level is no
+    lattice or two levels share a pitch (their dots could not be told apart)."""
+    out = []
+    for lv in range(len(level_z)):
+        rows = dot_rows[dot_level == lv]
+        at = f"{where}: level {lv} (Z = {level_z[lv]:g} mm)"
+        basis, origin, native, d_nn = native_lattice(target.xyz[rows, :2], where=at)
+        kind, order = _lattice_kind(basis, np.zeros(len(rows), int), native, 1)
+        tree = cKDTree(target.xyz[rows, :2])
+        steps = set()
+        for i, j in tree.query_pairs(1.05 * d_nn):
+            s = tuple(int(v) for v in native[j] - native[i])
+            steps.update({s, (-s[0], -s[1])})
+        out.append(LevelLattice(level=lv, lattice_kind=kind, basis_mm=basis, origin_mm=origin, native=native,
+                                dot_rows=rows, d_nn_mm=d_nn, dot_diameter_mm=float(np.median(target.diameter[rows])),
+                                steps=np.array(sorted(steps), dtype=np.int64).reshape(-1, 2), symmetry_order=order))
+    pitches = sorted((ll.d_nn_mm, ll.level) for ll in out)
+    for (p0, l0), (p1, l1) in zip(pitches, pitches[1:]):
+        if p1 < 1.15 * p0:
+            raise InputError(f"{where}: levels {l0} and {l1} have their own lattices but nearly the same pitch "
+                             f"({p0:g} and {p1:g} mm), so their dots cannot be told apart in an image; expected the "
+                             "levels on one shared lattice, or pitches that differ by more than 15 %")
+    return tuple(out)
 
 
 def _symmetric(lay: TargetLayout, target) -> str | None:
