@@ -120,7 +120,7 @@ def split_levels(uv, axes_px, angle_deg, layout, *, tol: float = 0.08, grow_tol:
         deg = np.bincount(pairs.ravel(), minlength=len(left))
         sizes = np.bincount(lab[deg >= 2], minlength=ncomp)
         best = int(np.argmax(sizes))
-        members = left[(lab == best) & (deg >= 2)]
+        members = left[(lab == best) & (deg >= 1)]  # a corner dot of the view may have one step only
         if len(members) < 4:
             continue
         try:
