@@ -283,144 +283,191 @@ def grow_lattice(uv, *, tol: float = 0.33, seed_index: int | None = None, verify
     spacing = float(np.median(dist[:, 1]))
     if not spacing > 0:
         raise CorrespondenceError("lattice: markers coincide")
-    # seed: 4 nearest neighbours at a regular distance; nearest the centroid
-    regular = (dist[:, 1:min(5, kk)] > 0.7 * spacing) & (dist[:, 1:min(5, kk)] < 1.45 * spacing)
-    nreg = np.sum(np.cumprod(regular, axis=1), axis=1)
-    c = np.median(uv, axis=0)
-    if seed_index is None:
-        top = min(4, kk - 1)
-        cand = np.zeros(0, dtype=np.int64)
-        for need in range(top, 1, -1):
-            cand = np.nonzero(nreg >= need)[0]
-            if cand.size:
-                break
-        if cand.size == 0:
-            raise CorrespondenceError("lattice: no marker with a regular neighbourhood to start from")
-        cand = cand[np.argsort(np.linalg.norm(uv[cand] - c, axis=1))]
-    else:
-        cand = np.array([int(seed_index)])
-    lo = uv.min(axis=0) - 2 * spacing
-    hi = uv.max(axis=0) + 2 * spacing
-
-    def basis_at(s):
-        a_idx = idx[s, 1]
-        a = uv[a_idx] - uv[s]
-        b_idx, best = None, None
-        for m in range(2, kk):
-            v = uv[idx[s, m]] - uv[s]
-            if np.linalg.norm(v) > 1.8 * np.linalg.norm(a):
-                break
-            ang = np.degrees(np.arccos(np.clip(v @ a / (np.linalg.norm(v) * np.linalg.norm(a)), -1, 1)))
-            if 35 <= ang <= 145:
-                score = np.linalg.norm(v)  # shortest independent neighbour: a primitive basis
-                if best is None or score < best:
-                    best, b_idx = score, idx[s, m]
-        if b_idx is None:
-            return None
-        b = uv[b_idx] - uv[s]
-        # confirm the basis: the points at -a, -b and a+b exist (two levels:
-        # -a and -b lie on the other level, shifted by twice the parallax)
-        extra = {}
-        for w, place in ((-a, (-1, 0)), (-b, (0, -1)), (a + b, (1, 1))):
-            dd, jj = tree.query(uv[s] + w)
-            lim = 0.5 if two_level else 0.2
-            if dd > lim * np.linalg.norm(a):
-                return None
-            extra[place] = int(jj)
-        if len(set(extra.values()) | {s, int(a_idx), int(b_idx)}) < 6:
-            return None
-        return int(a_idx), int(b_idx), a, b, extra
-
-    def grow_from(s, a_idx, b_idx, extra):
-        sites = {(0, 0): s, (1, 0): a_idx, (0, 1): b_idx}
-        if two_level:  # both parities from the start, so the shift between the levels is fitted
-            sites.update(extra)
-        owner = {k: t for t, k in sites.items()}
-        failed = set()
-        heap = []
-
-        def support(t):
-            return sum(((t[0] + e, t[1] + f) in sites) for e in (-1, 0, 1) for f in (-1, 0, 1))
-
-        def push_neighbours(site):
-            p, q = site
-            for dp in (-1, 0, 1):
-                for dq in (-1, 0, 1):
-                    t = (p + dp, q + dq)
-                    if t in sites or t in failed:
-                        continue
-                    heapq.heappush(heap, (-support(t), abs(t[0]) + abs(t[1]), t))
-
-        for st in list(sites):
-            push_neighbours(st)
-        while heap:
-            negsup, _, t = heapq.heappop(heap)
-            if t in sites or t in failed:
-                continue
-            sup = support(t)
-            if sup != -negsup:
-                heapq.heappush(heap, (-sup, abs(t[0]) + abs(t[1]), t))
-                continue
-            fit, _ = _local_affine(sites, uv, t, min_pts=3, two_level=two_level)
-            if fit is None:
-                failed.add(t)
-                continue
-            A, b0 = fit
-            pred = A @ np.array(t, float) + b0
-            step = float(min(np.linalg.norm(A[:, 0]), np.linalg.norm(A[:, 1])))
-            if np.any(pred < lo) or np.any(pred > hi) or step <= 0:
-                failed.add(t)
-                continue
-            dd, ii = tree.query(pred, k=2)
-            if dd[0] > tol * step or dd[1] < 2.0 * dd[0] or int(ii[0]) in owner:
-                failed.add(t)
-                continue
-            k = int(ii[0])
-            sites[t] = k
-            owner[k] = t
-            push_neighbours(t)
-        return sites
-
-    best_sites, basis = None, None
-    tries = 0
-    for s in cand:
-        bs = basis_at(int(s))
-        if bs is None:
-            continue
-        tries += 1
-        st = grow_from(int(s), bs[0], bs[1], bs[4])
-        if best_sites is None or len(st) > len(best_sites):
-            best_sites, basis = st, (bs[2], bs[3])
-        if len(best_sites) >= 0.6 * n or tries >= 5:
+    cand = _seed_candidates(uv, dist, spacing, kk, seed_index)
+    g = _Growth(uv=uv, tree=tree, idx=idx, kk=kk, tol=tol, two_level=two_level,
+                lo=uv.min(axis=0) - 2 * spacing, hi=uv.max(axis=0) + 2 * spacing)
+    # two levels: -a and -b lie on the other level, shifted by twice the
+    # parallax; when no seed confirms its basis, a looser confirmation (the
+    # rows of a multi-level plate seen obliquely shift against each other)
+    for lim in ((0.5, 0.65) if two_level else (0.2, 0.45)):
+        best_sites, basis = _grow_from_seeds(g, cand, n, lim)
+        if best_sites is not None:
             break
     if best_sites is None:
         raise CorrespondenceError("lattice: could not find two independent neighbour directions at any seed")
     sites = best_sites
     a, b = basis
-    n_rej = 0
-    if verify:
-        for _ in range(3):
-            bad = []
-            for t, k in sites.items():
-                fit, _ = _local_affine(sites, uv, t, exclude=k, min_pts=4, two_level=two_level)
-                if fit is None:
-                    bad.append(t)
-                    continue
-                A, b0 = fit
-                step = float(min(np.linalg.norm(A[:, 0]), np.linalg.norm(A[:, 1])))
-                if np.linalg.norm(A @ np.array(t, float) + b0 - uv[k]) > tol * step:
-                    bad.append(t)
-            if not bad:
-                break
-            for t in bad:
-                del sites[t]
-            n_rej += len(bad)
+    n_rej = _verify_sites(sites, uv, tol, two_level) if verify else 0
     pq = np.full((n, 2), _NONE, dtype=np.int64)
     mask = np.zeros(n, dtype=bool)
     for t, k in sites.items():
         pq[k] = t
         mask[k] = True
     return Lattice(pq=pq, mask=mask, basis_px=np.array([a, b]), spacing_px=spacing, n_rejected=n_rej)
+
+
+@dataclass
+class _Growth:
+    """What one lattice growth over image points works with."""
+
+    uv: np.ndarray
+    tree: cKDTree
+    idx: np.ndarray
+    kk: int
+    tol: float
+    two_level: bool
+    lo: np.ndarray
+    hi: np.ndarray
+
+
+def _seed_candidates(uv, dist, spacing, kk, seed_index):
+    """Seed points: 4 nearest neighbours at a regular distance; nearest the centroid first."""
+    if seed_index is not None:
+        return np.array([int(seed_index)])
+    regular = (dist[:, 1:min(5, kk)] > 0.7 * spacing) & (dist[:, 1:min(5, kk)] < 1.45 * spacing)
+    nreg = np.sum(np.cumprod(regular, axis=1), axis=1)
+    c = np.median(uv, axis=0)
+    top = min(4, kk - 1)
+    cand = np.zeros(0, dtype=np.int64)
+    for need in range(top, 1, -1):
+        cand = np.nonzero(nreg >= need)[0]
+        if cand.size:
+            break
+    if cand.size == 0:
+        raise CorrespondenceError("lattice: no marker with a regular neighbourhood to start from")
+    return cand[np.argsort(np.linalg.norm(uv[cand] - c, axis=1))]
+
+
+def _basis_at(g: _Growth, s, lim):
+    """Primitive basis (a, b) at seed ``s``, confirmed by points at -a, -b and
+    a + b within ``lim`` of |a|; None when the seed has none."""
+    uv, idx = g.uv, g.idx
+    a_idx = idx[s, 1]
+    a = uv[a_idx] - uv[s]
+    b_idx, best = None, None
+    for m in range(2, g.kk):
+        v = uv[idx[s, m]] - uv[s]
+        if np.linalg.norm(v) > 1.8 * np.linalg.norm(a):
+            break
+        ang = np.degrees(np.arccos(np.clip(v @ a / (np.linalg.norm(v) * np.linalg.norm(a)), -1, 1)))
+        if 35 <= ang <= 145:
+            score = np.linalg.norm(v)  # shortest independent neighbour: a primitive basis
+            if best is None or score < best:
+                best, b_idx = score, idx[s, m]
+    if b_idx is None:
+        return None
+    b = uv[b_idx] - uv[s]
+    extra = {}
+    for w, place in ((-a, (-1, 0)), (-b, (0, -1)), (a + b, (1, 1))):
+        dd, jj = g.tree.query(uv[s] + w)
+        if dd > lim * np.linalg.norm(a):
+            return None
+        extra[place] = int(jj)
+    if len(set(extra.values()) | {s, int(a_idx), int(b_idx)}) < 6:
+        return None
+    return int(a_idx), int(b_idx), a, b, extra
+
+
+def _grow_from_seeds(g: _Growth, cand, n, lim):
+    """The largest growth from the first seeds with a basis (at most 5 tried,
+    stop once 60 % of the points are placed): (sites, (a, b)) or (None, None)."""
+    best_sites, basis = None, None
+    tries = 0
+    for s in cand:
+        bs = _basis_at(g, int(s), lim)
+        if bs is None:
+            continue
+        tries += 1
+        st = _grow_from(g, int(s), bs[0], bs[1], bs[4])
+        if best_sites is None or len(st) > len(best_sites):
+            best_sites, basis = st, (bs[2], bs[3])
+        if len(best_sites) >= 0.6 * n or tries >= 5:
+            break
+    return best_sites, basis
+
+
+def _grow_from(g: _Growth, s, a_idx, b_idx, extra):
+    """Sites {place: point} grown from seed ``s`` by local affine prediction,
+    most supported empty place first."""
+    uv, tree, two_level = g.uv, g.tree, g.two_level
+    sites = {(0, 0): s, (1, 0): a_idx, (0, 1): b_idx}
+    if two_level:  # both parities from the start, so the shift between the levels is fitted
+        sites.update(extra)
+    owner = {k: t for t, k in sites.items()}
+    failed = set()
+    heap = []
+
+    def support(t):
+        return sum(((t[0] + e, t[1] + f) in sites) for e in (-1, 0, 1) for f in (-1, 0, 1))
+
+    def push_neighbours(site):
+        p, q = site
+        for dp in (-1, 0, 1):
+            for dq in (-1, 0, 1):
+                t = (p + dp, q + dq)
+                if t in sites or t in failed:
+                    continue
+                heapq.heappush(heap, (-support(t), abs(t[0]) + abs(t[1]), t))
+
+    for st in list(sites):
+        push_neighbours(st)
+    while heap:
+        negsup, _, t = heapq.heappop(heap)
+        if t in sites or t in failed:
+            continue
+        sup = support(t)
+        if sup != -negsup:
+            heapq.heappush(heap, (-sup, abs(t[0]) + abs(t[1]), t))
+            continue
+        k = _predict_take(g, sites, owner, t)
+        if k is None:
+            failed.add(t)
+            continue
+        sites[t] = k
+        owner[k] = t
+        push_neighbours(t)
+    return sites
+
+
+def _predict_take(g: _Growth, sites, owner, t):
+    """The point that lattice place ``t`` takes: the nearest to the local
+    affine prediction, within ``tol`` steps, unambiguous and not placed yet."""
+    fit, _ = _local_affine(sites, g.uv, t, min_pts=3, two_level=g.two_level)
+    if fit is None:
+        return None
+    A, b0 = fit
+    pred = A @ np.array(t, float) + b0
+    step = float(min(np.linalg.norm(A[:, 0]), np.linalg.norm(A[:, 1])))
+    if np.any(pred < g.lo) or np.any(pred > g.hi) or step <= 0:
+        return None
+    dd, ii = g.tree.query(pred, k=2)
+    if dd[0] > g.tol * step or dd[1] < 2.0 * dd[0] or int(ii[0]) in owner:
+        return None
+    return int(ii[0])
+
+
+def _verify_sites(sites, uv, tol, two_level):
+    """Leave-one-out check, in place: points farther than ``tol`` steps from
+    their neighbours' affine prediction lose their place (3 rounds). Returns
+    the number removed."""
+    n_rej = 0
+    for _ in range(3):
+        bad = []
+        for t, k in sites.items():
+            fit, _ = _local_affine(sites, uv, t, exclude=k, min_pts=4, two_level=two_level)
+            if fit is None:
+                bad.append(t)
+                continue
+            A, b0 = fit
+            step = float(min(np.linalg.norm(A[:, 0]), np.linalg.norm(A[:, 1])))
+            if np.linalg.norm(A @ np.array(t, float) + b0 - uv[k]) > tol * step:
+                bad.append(t)
+        if not bad:
+            break
+        for t in bad:
+            del sites[t]
+        n_rej += len(bad)
+    return n_rej
 
 
 def lattice_right_angle_triples(pq, mask, steps) -> np.ndarray:

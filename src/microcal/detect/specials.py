@@ -187,75 +187,105 @@ def find_specials_geometry(uv, area, fill, is_dot, lay, target, dot_area, *, lab
     if per_level and shapes is None:
         return []
     T = None if per_level else first_shell_mm(lay, target)
-    k = 0 if per_level else len(T)
-    E_dots = ellipse_metric(*(np.asarray(a)[dots] for a in shapes)) if per_level else None
-    r_mm = 0.5 * float(np.median(target.diameter[lay.dot_rows]))
-    tree = cKDTree(uv[dots])
+    ctx = {"uv": uv, "area": area, "dots": dots, "tree": cKDTree(uv[dots]), "T": T, "per_level": per_level,
+           "E_dots": ellipse_metric(*(np.asarray(a)[dots] for a in shapes)) if per_level else None,
+           "r_mm": 0.5 * float(np.median(target.diameter[lay.dot_rows])), "tol": tol,
+           "labels": labels, "reg_s": reg_s, "f": f}
     found = []
     used = set()
     for sig in lay.specials:
         lo_f, hi_f = _FILL.get(sig.kind, (0.0, 1.0))
         exp_area = sig.area_ratio * dot_area
         cands = np.nonzero((area > 0.5 * exp_area) & (area < 2.0 * exp_area) & (fill >= lo_f) & (fill <= hi_f))[0]
+        cands = [int(c) for c in cands if int(c) not in used]
         best = None
-        for c in cands:
-            if int(c) in used:
-                continue
-            # local maps at the nearest dot (from its own first shell); the
-            # candidate itself is never its own neighbour
-            K = len(sig.vectors_mm)
-            _, jc = tree.query(uv[c], k=min(K + 1, len(dots)))
-            jc = [j for j in np.atleast_1d(jc) if dots[j] != c][:K]
-            if len(jc) < K:
-                continue
-            Wc = uv[dots[jc]] - uv[c]
-            if per_level:
-                maps = signature_maps(Wc, sig, np.median(E_dots[jc], axis=0), r_mm)
-                signs = (1.0,)
-            else:
-                d0 = dots[jc[0]]
-                _, jj = tree.query(uv[d0], k=min(k + 2, len(dots)))
-                jj = [j for j in np.atleast_1d(jj) if dots[j] != c and dots[j] != d0][:k]
-                W = uv[dots[jj]] - uv[d0]
-                maps = local_maps(W, T)
-                signs = (0.0, 1.0, -1.0)
-            if not maps:
-                continue
-            other = (sig.neighbour_levels != sig.level).astype(float)
-            for L, sh, _r in maps:
-                for sgn in signs:
-                    P = sig.vectors_mm @ L.T + sgn * other[:, None] * sh[None, :]
-                    pn = np.linalg.norm(P, axis=1)
-                    cost = np.linalg.norm(Wc[:, None, :] - P[None, :, :], axis=2) / pn[None, :]
-                    # each predicted neighbour must be matched by a distinct image neighbour
-                    m = np.argmin(cost, axis=0)
-                    if len(set(m.tolist())) < K:
-                        continue
-                    score = float(np.max(cost[m, np.arange(K)]))
-                    if score > tol:
-                        continue
-                    # the size of the marker under this map
-                    ar = area[c] / (abs(np.linalg.det(L)) * sig.area_ratio * np.pi / 4
-                                    * float(np.median(target.diameter[lay.dot_rows])) ** 2)
-                    if not 0.5 < ar < 2.0:
-                        continue
-                    up = None
-                    if sig.kind == "triangle":
-                        if labels is None:
-                            continue
-                        pix = _region_pixels(labels, reg_s, int(c), f)
-                        cos = _triangle_up_score(pix, uv[c], L)
-                        if cos < 0.8:
-                            continue
-                        y = L @ np.array([0.0, 1.0])
-                        up = y / np.linalg.norm(y)
-                    if best is None or score < best["score"]:
-                        best = {"region": int(c), "row": int(sig.row), "kind": sig.kind, "score": score, "L": L,
-                                "up": up}
+        # first with exactly the signature's neighbours; when no candidate
+        # passes, with two more image neighbours (a steep view's parallax can
+        # bring a dot of the other level nearer than one of the first shell)
+        for wide in (False, True):
+            for c in cands:
+                res = _test_candidate(c, sig, ctx, wide)
+                if res is not None and (best is None or res["score"] < best["score"]):
+                    best = res
+            if best is not None or per_level:
+                break
         if best is not None:
             used.add(best["region"])
             found.append(best)
     return found
+
+
+def _subset_maps(W, T):
+    """:func:`local_maps` over every choice of ``len(T)`` of the vectors ``W``."""
+    from itertools import combinations
+
+    out = []
+    for comb in combinations(range(len(W)), len(T)):
+        out += local_maps(W[list(comb)], T)
+    return out
+
+
+def _candidate_maps(c, sig, ctx, wide):
+    """(image vectors from candidate ``c`` to its nearest dots, local maps, shift signs)."""
+    uv, dots, tree = ctx["uv"], ctx["dots"], ctx["tree"]
+    K = len(sig.vectors_mm)
+    extra = 2 if wide else 0
+    _, jc = tree.query(uv[c], k=min(K + 1 + extra, len(dots)))
+    jc = [j for j in np.atleast_1d(jc) if dots[j] != c][:K + extra]
+    if len(jc) < K:
+        return None, [], ()
+    Wc = uv[dots[jc]] - uv[c]
+    if ctx["per_level"]:
+        return Wc, signature_maps(Wc, sig, np.median(ctx["E_dots"][jc], axis=0), ctx["r_mm"]), (1.0,)
+    # local maps at the nearest dot (from its own first shell); the candidate
+    # itself is never its own neighbour
+    k = len(ctx["T"])
+    d0 = dots[jc[0]]
+    _, jj = tree.query(uv[d0], k=min(k + 2 + extra, len(dots)))
+    jj = [j for j in np.atleast_1d(jj) if dots[j] != c and dots[j] != d0][:k + extra]
+    W = uv[dots[jj]] - uv[d0]
+    maps = _subset_maps(W, ctx["T"]) if wide else local_maps(W, ctx["T"])
+    return Wc, maps, (0.0, 1.0, -1.0)
+
+
+def _test_candidate(c, sig, ctx, wide):
+    """The best match of candidate region ``c`` to special marker ``sig``
+    (the dict of :func:`find_specials_geometry`), or None."""
+    Wc, maps, signs = _candidate_maps(c, sig, ctx, wide)
+    if not maps:
+        return None
+    K = len(sig.vectors_mm)
+    other = (sig.neighbour_levels != sig.level).astype(float)
+    best = None
+    for L, sh, _r in maps:
+        for sgn in signs:
+            P = sig.vectors_mm @ L.T + sgn * other[:, None] * sh[None, :]
+            pn = np.linalg.norm(P, axis=1)
+            cost = np.linalg.norm(Wc[:, None, :] - P[None, :, :], axis=2) / pn[None, :]
+            # each predicted neighbour must be matched by a distinct image neighbour
+            m = np.argmin(cost, axis=0)
+            if len(set(m.tolist())) < K:
+                continue
+            score = float(np.max(cost[m, np.arange(K)]))
+            if score > ctx["tol"]:
+                continue
+            # the size of the marker under this map
+            ar = ctx["area"][c] / (abs(np.linalg.det(L)) * sig.area_ratio * np.pi * ctx["r_mm"] ** 2)
+            if not 0.5 < ar < 2.0:
+                continue
+            up = None
+            if sig.kind == "triangle":
+                if ctx["labels"] is None:
+                    continue
+                pix = _region_pixels(ctx["labels"], ctx["reg_s"], int(c), ctx["f"])
+                cos = _triangle_up_score(pix, ctx["uv"][c], L)
+                if cos < 0.8:
+                    continue
+                y = L @ np.array([0.0, 1.0])
+                up = y / np.linalg.norm(y)
+            if best is None or score < best["score"]:
+                best = {"region": int(c), "row": int(sig.row), "kind": sig.kind, "score": score, "L": L, "up": up}
+    return best
 
 
 def dark_ring(level_img, uv_s, r_s) -> np.ndarray:
