@@ -148,8 +148,12 @@ class DotTarget:
     def subset(self, mask) -> "DotTarget":
         """A copy with only the rows in ``mask``."""
         m = np.asarray(mask)
+        layout = self.layout
+        if (layout or {}).get("marker_levels") is not None:
+            layout = dict(layout, marker_levels=np.asarray(layout["marker_levels"])[m].tolist())
         return dataclasses.replace(
             self,
+            layout=layout,
             ids=self.ids[m],
             xyz=self.xyz[m],
             diameter=self.diameter[m],
@@ -161,26 +165,31 @@ class DotTarget:
     # -- serialisation --------------------------------------------------
     def to_dict(self, *, explicit: bool = True) -> dict:
         """JSON-able dict (``"model": "dot-target"``)."""
+        lay = self.layout or {}
+        derived = ("levels_given", "marker_levels", "lattice_given", "lattice_shared")
         d = {
             "model": "dot-target",
             "version": 1,
             "name": self.name,
             "polarity": self.polarity,
-            "layout": _jsonable(self.layout),
+            "layout": _jsonable({k: v for k, v in lay.items() if k not in derived}),
             "source": self.source,
         }
         if explicit:
-            d["markers"] = [
-                {
-                    "id": int(i),
-                    "xyz_mm": [float(v) for v in p],
-                    "diameter_mm": float(dm),
-                    "kind": str(k),
-                    "lattice": [int(a) for a in lat],
-                    "class": int(c),
-                }
-                for i, p, dm, k, lat, c in zip(self.ids, self.xyz, self.diameter, self.kind, self.lattice, self.classes)
-            ]
+            # a hand-written list keeps the keys it was given: levels, and lattice
+            # indices only when it had them (the placeholders are no lattice)
+            with_lattice = bool(lay.get("generator") or lay.get("lattice_given"))
+            levels = lay.get("marker_levels") if lay.get("levels_given") else None
+            d["markers"] = []
+            for r, (i, p, dm, k, lat, c) in enumerate(zip(self.ids, self.xyz, self.diameter, self.kind, self.lattice,
+                                                          self.classes)):
+                m = {"id": int(i), "xyz_mm": [float(v) for v in p], "diameter_mm": float(dm), "kind": str(k)}
+                if with_lattice:
+                    m["lattice"] = [int(a) for a in lat]
+                if levels is not None:
+                    m["level"] = int(levels[r])
+                m["class"] = int(c)
+                d["markers"].append(m)
         return d
 
     @classmethod
@@ -194,6 +203,7 @@ class DotTarget:
         if not isinstance(ms, list) or not ms:
             raise InputError(f"{where}: key 'markers' must be a non-empty list")
         ids, xyz, dia, kind, lat, cls_ = [], [], [], [], [], []
+        levels, has_lattice = [], []
         for n, m in enumerate(ms):
             key = f"{where}: markers[{n}]"
             if not isinstance(m, dict):
@@ -220,25 +230,121 @@ class DotTarget:
             if k not in KINDS:
                 raise InputError(f"{key}.kind: expected one of {KINDS}, got {k!r}")
             kind.append(k)
-            if "level" in m and not isinstance(m["level"], int):
+            if "level" in m and (not isinstance(m["level"], int) or isinstance(m["level"], bool)):
                 raise InputError(f"{key}.level: expected an integer (0 = lowest Z), got {m['level']!r}")
+            levels.append(m.get("level"))
+            has_lattice.append("lattice" in m)
             lt = m.get("lattice", [n, 0])
             if not (isinstance(lt, (list, tuple)) and len(lt) == 2):
                 raise InputError(f"{key}.lattice: expected two integers, got {lt!r}")
             lat.append([int(lt[0]), int(lt[1])])
             cls_.append(int(m.get("class", 0)))
+        layout = dict(d.get("layout", {}))
+        xyz_a, kind_a = np.array(xyz, dtype=np.float64), np.array(kind, dtype="<U8")
+        ids_a, lat_a = np.array(ids, dtype=np.int64), np.array(lat, dtype=np.int64)
+        if not layout.get("generator"):  # a list written by hand: its levels and lattice indices are used
+            layout.update(_given_levels(levels, xyz_a, kind_a, ids_a, where))
+            layout.update(_given_lattice(has_lattice, lat_a, xyz_a, kind_a, ids_a, layout, where))
         return cls(
             name=str(d.get("name", "custom")),
-            ids=np.array(ids, dtype=np.int64),
-            xyz=np.array(xyz, dtype=np.float64),
+            ids=ids_a,
+            xyz=xyz_a,
             diameter=np.array(dia),
-            kind=np.array(kind, dtype="<U8"),
-            lattice=np.array(lat, dtype=np.int64),
+            kind=kind_a,
+            lattice=lat_a,
             classes=np.array(cls_, dtype=np.int64),
             polarity=str(d.get("polarity", "bright")),
-            layout=dict(d.get("layout", {})),
+            layout=layout,
             source=str(d.get("source", "nominal")),
         )
+
+
+def _z_clusters(z, tol_mm: float = 0.05):
+    """Level index of each Z (clusters split at gaps > ``tol_mm``, ascending)."""
+    o = np.argsort(z)
+    idx = np.empty(len(z), dtype=np.int64)
+    idx[o] = np.concatenate([[0], np.cumsum(np.diff(z[o]) > tol_mm)])
+    return idx
+
+
+def _given_levels(levels, xyz, kind, ids, where, tol_mm: float = 0.05) -> dict:
+    """Layout keys of the ``level`` keys of an explicit list (every dot has
+    one, or none does), after checking them against Z: one Z per level
+    (within ``tol_mm``), levels ascending with Z, no two levels at one Z."""
+    dots = np.nonzero(kind == "dot")[0]
+    given = [levels[r] is not None for r in dots]
+    if not any(given):
+        return {}
+    if not all(given):
+        r = int(dots[given.index(False)])
+        raise InputError(f"{where}: marker id {int(ids[r])}: key 'level' missing; give a level for every dot or for none")
+    lv = np.array([levels[r] for r in dots], dtype=np.int64)
+    z = xyz[dots, 2]
+    names = np.unique(lv)
+    zl = {int(L): float(np.median(z[lv == L])) for L in names}
+    for r, L, zz in zip(dots, lv, z):
+        if abs(zz - zl[int(L)]) > tol_mm:
+            raise InputError(f"{where}: marker id {int(ids[r])}: key 'level' is {int(L)}, but its Z = {zz:g} mm is not "
+                             f"the Z of the other dots of level {int(L)} ({zl[int(L)]:g} mm); expected one Z per level")
+    order = sorted(names, key=lambda L: zl[int(L)])
+    for a, b in zip(order, order[1:]):
+        bad = None
+        if zl[int(b)] - zl[int(a)] <= tol_mm:
+            bad = f"lies at the Z of level {int(a)} ({zl[int(a)]:g} mm)"
+        elif b < a:
+            bad = f"is below level {int(a)} (Z {zl[int(a)]:g} mm) but numbered higher"
+        if bad:
+            r = int(dots[np.nonzero(lv == b)[0][0]])
+            raise InputError(f"{where}: marker id {int(ids[r])}: key 'level' is {int(b)}, and level {int(b)} "
+                             f"(Z {zl[int(b)]:g} mm) {bad}; expected levels numbered by Z, 0 = lowest")
+    marker_levels = np.full(len(kind), -1, dtype=np.int64)
+    marker_levels[dots] = lv
+    for r in np.nonzero(kind != "dot")[0]:
+        marker_levels[r] = int(levels[r]) if levels[r] is not None else int(order[int(np.argmin(
+            [abs(xyz[r, 2] - zl[int(L)]) for L in order]))])
+    return {"levels_given": True, "marker_levels": marker_levels.tolist()}
+
+
+def _given_lattice(has_lattice, lat, xyz, kind, ids, layout, where) -> dict:
+    """Layout keys of the ``lattice`` keys of an explicit list (all dots or
+    none): on each level the indices must map to the coordinates by one
+    affine map (within a fifth of a step; measured coordinates are fine),
+    and whether one map holds all levels (a shared lattice) is kept."""
+    dots = np.nonzero(kind == "dot")[0]
+    given = [has_lattice[r] for r in dots]
+    if not any(given):
+        return {}
+    if not all(given):
+        r = int(dots[given.index(False)])
+        raise InputError(f"{where}: marker id {int(ids[r])}: key 'lattice' missing; give lattice indices for every "
+                         "dot or for none")
+    lv = (np.asarray(layout["marker_levels"])[dots] if layout.get("levels_given")
+          else _z_clusters(xyz[dots, 2]))
+
+    def fit(rows):
+        X = np.column_stack([lat[rows].astype(float), np.ones(len(rows))])
+        sol, *_ = np.linalg.lstsq(X, xyz[rows, :2], rcond=None)
+        step = float(min(np.linalg.norm(sol[0]), np.linalg.norm(sol[1])))
+        return X @ sol, step, np.linalg.matrix_rank(X) == 3
+
+    for L in np.unique(lv):
+        rows = dots[lv == L]
+        if len(rows) < 3:
+            continue
+        pred, step, ok = fit(rows)
+        r_err = np.linalg.norm(pred - xyz[rows, :2], axis=1)
+        if not ok or not step > 0:
+            raise InputError(f"{where}: marker id {int(ids[rows[0]])}: key 'lattice': the indices of level {int(L)} lie "
+                             "on a line; expected (i, j) places of a 2D lattice")
+        k = int(np.argmax(r_err))
+        if r_err[k] > 0.2 * step:
+            r = int(rows[k])
+            raise InputError(f"{where}: marker id {int(ids[r])}: key 'lattice' {lat[r].tolist()} contradicts its "
+                             f"coordinates X={xyz[r, 0]:g}, Y={xyz[r, 1]:g} mm (the lattice of the other dots of its "
+                             f"level puts it at X={pred[k, 0]:g}, Y={pred[k, 1]:g} mm)")
+    pred, step, ok = fit(dots)
+    shared = bool(ok and np.max(np.linalg.norm(pred - xyz[dots, :2], axis=1)) <= 0.2 * step)
+    return {"lattice_given": True, "lattice_shared": shared}
 
 
 @dataclass(frozen=True, eq=False)

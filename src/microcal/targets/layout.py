@@ -5,7 +5,12 @@ stage could use safely (a special marker outside the lattice, a symmetric
 set of special markers).
 
 Everything here is derived from the target's coordinates, so an explicit
-marker list without lattice indices or levels works like a generator.
+marker list without lattice indices or levels works like a generator. When
+an explicit list gives them, its ``level`` keys are the levels, and its
+``lattice`` keys decide whether the levels share one lattice or each has
+its own (both checked against the coordinates when the file is read:
+:meth:`microcal.targets.dots.DotTarget.from_dict`); the lattice places used
+are the primitive ones of the coordinates.
 
 Examples
 --------
@@ -274,7 +279,12 @@ def describe(target, *, where: str | None = None) -> TargetLayout:
     except InputError as exc:
         failure, d_nn = exc, _median_nn(xy)
     level_z, dot_level = _levels(target, dot_rows, d_nn)
-    if len(level_z) > 1 and (failure is not None or not _shared_lattice_usable(xy, d_nn)):
+    tl = getattr(target, "layout", {}) or {}
+    if tl.get("lattice_given"):  # an explicit list's lattice indices say whether the levels share one
+        own = not tl.get("lattice_shared")
+    else:
+        own = failure is not None or not _shared_lattice_usable(xy, d_nn)
+    if len(level_z) > 1 and own:
         level_lats = _level_lattices(target, dot_rows, dot_level, level_z, where)
         first = level_lats[0]
         basis, origin, native = first.basis_mm, first.origin_mm, np.zeros((len(dot_rows), 2), np.int64)
