@@ -7,6 +7,7 @@ import pytest
 from scipy.spatial import cKDTree
 
 from microcal.detect import detect_markers
+from microcal.errors import InputError
 from microcal.simulate.scenes import render_scene_image, scene_camera
 from microcal.targets import two_level_plate
 
@@ -35,3 +36,45 @@ def test_holes_borders_16bit(tilt_deg):
     assert cut
     assert {"square", "triangle"} <= set(ms.kind.tolist())
     assert set(ms.rule[ms.kind != "dot"]) == {"target geometry"}
+
+
+def test_holes_in_an_explicit_list_are_dark_rings_never_dots(tmp_path):
+    import json
+
+    from microcal.pipeline.correspond import correspond_markers
+    from microcal.targets import load_target
+
+    t = two_level_plate()
+    d = t.to_dict()
+    d["layout"] = {"triangle": list(t.layout["triangle"])}  # a hand-written list: no generator
+    for m in d["markers"]:
+        m.pop("lattice")
+    # drilled holes written as list entries, in two gaps of the front level, of two sizes
+    d["markers"] += [{"kind": "hole", "xyz_mm": [22.5, 15.0, 0.0], "diameter_mm": 5.0},
+                     {"kind": "hole", "id": 77, "xyz_mm": [-7.5, -15.0, 0.0], "diameter_mm": 4.0}]
+    (tmp_path / "plate.json").write_text(json.dumps(d))
+    tg = load_target(tmp_path / "plate.json")
+    assert "hole" not in set(tg.kind.tolist()) and len(tg) == len(t)
+    assert tg.layout["holes_diameter_mm"] == [5.0, 4.0]
+    cam = scene_camera(0.0, 500.0, 6400.0)
+    img, tr = render_scene_image(cam, tg, plane_mm=0.0, seed=4, artefacts=False)
+    huv = np.array(tr["holes_uv"])
+    # the simulator drew them: a dark ring (below the ground) around a bright bore
+    for (u, v), dm in zip(huv, (5.0, 4.0)):
+        r_px = 0.5 * dm * 6400.0 / 500.0
+        yy, xx = np.mgrid[0:img.shape[0], 0:img.shape[1]]
+        rr = np.hypot(xx - u, yy - v)
+        ring, bore = img[(rr > 0.7 * r_px) & (rr < 0.9 * r_px)], img[rr < 0.4 * r_px]
+        ground = img[(rr > 1.6 * r_px) & (rr < 2.0 * r_px)]
+        assert np.median(ring) < np.median(ground) < np.median(bore)
+    ms = detect_markers(img, tg)
+    assert np.min(np.linalg.norm(ms.uv[:, None] - huv[None], axis=2)) > 20
+    assert ms.extra["n_dark_ring"] == 2
+    corr, _ = correspond_markers(ms, tg, cam.image_size)
+    tid = {m["id"]: m for m in tr["markers"]}
+    assert max(np.hypot(u - tid[i]["u"], v - tid[i]["v"]) for i, (u, v) in zip(corr.ids, corr.uv)) < 0.5
+    # a hole without its diameter is a one-line error naming the entry
+    d["markers"][-1].pop("diameter_mm")
+    (tmp_path / "bad.json").write_text(json.dumps(d))
+    with pytest.raises(InputError, match=r"markers\[\d+\] \(a hole\)\.diameter_mm"):
+        load_target(tmp_path / "bad.json")

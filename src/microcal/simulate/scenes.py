@@ -606,11 +606,14 @@ def render_scene_image(camera, target, *, plane_mm: float = 0.0, seed=0, noise: 
                             seed=rng, noise=noise, artefacts=artefacts, optics=optics,
                             focus_z_mm=z_mid, supersample=supersample, return_float=True,
                             ground_dn=SCENE_CAMERA["ground_dn"], mark_dn=SCENE_CAMERA["mark_dn"])
-    holes = (getattr(target_obj, "layout", {}) or {}).get("holes_xyz_mm") or []
+    lay = getattr(target_obj, "layout", {}) or {}
+    holes = lay.get("holes_xyz_mm") or []
     if holes:
-        _draw_holes(img, camera, np.asarray(holes, float) + np.array([0.0, 0.0, plane_mm]),
-                    float(target_obj.layout.get("hole_diameter_mm", 5.0)))
-        tr["holes_uv"] = camera.project(np.asarray(holes, float) + np.array([0.0, 0.0, plane_mm])).tolist()
+        xyz_h = np.asarray(holes, float).reshape(-1, 3) + np.array([0.0, 0.0, plane_mm])
+        dia = lay.get("holes_diameter_mm") or [float(lay.get("hole_diameter_mm", 5.0))] * len(xyz_h)
+        for c, dm in zip(xyz_h, dia):  # each hole with its own diameter (explicit lists give one per hole)
+            _draw_holes(img, camera, c[None], float(dm))
+        tr["holes_uv"] = camera.project(xyz_h).tolist()
     return _noise16(img, rng, noise), tr
 
 

@@ -154,7 +154,9 @@ def target_from_dict(data: dict, *, where: str = "target"):
     if not isinstance(data, dict):
         raise InputError(f"{where}: expected a mapping, got {type(data).__name__}")
     from ..schemas import validate
+    from .dots import split_holes
 
+    data, _ = split_holes(data, where=where)  # holes are no markers (kind "hole" is not a marker kind)
     validate("target", data, where=where)
     if "boofcv.alg.fiducial.calib.ConfigCalibrationTarget" in data:
         return _boofcv(data, where)

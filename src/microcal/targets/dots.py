@@ -43,6 +43,7 @@ __all__ = [
     "two_level_plate",
     "hex_plate",
     "marker_shape",
+    "split_holes",
 ]
 
 
@@ -197,6 +198,7 @@ class DotTarget:
         """Inverse of :meth:`to_dict`; InputError names the offending key."""
         if not isinstance(d, dict):
             raise InputError(f"{where}: expected a mapping, got {type(d).__name__}")
+        d, _ = split_holes(d, where=where)
         if "markers" not in d:
             raise InputError(f"{where}: missing key 'markers' (or give 'target' and 'params' for a generator)")
         ms = d["markers"]
@@ -257,6 +259,46 @@ class DotTarget:
             layout=layout,
             source=str(d.get("source", "nominal")),
         )
+
+
+def split_holes(d: dict, *, where: str = "target") -> tuple[dict, dict]:
+    """Take the ``kind: hole`` entries out of an explicit list's ``markers``.
+
+    A drilled hole is no marker (nothing is detected at it; the simulator
+    draws it as a dark ring, :func:`microcal.simulate.scenes.render_scene_image`),
+    so it is kept in the layout: returns (the mapping without the holes,
+    layout keys ``holes_xyz_mm`` and ``holes_diameter_mm``). Each hole needs
+    ``xyz_mm`` (three numbers) and ``diameter_mm`` (> 0); ``id`` is optional.
+    """
+    ms = d.get("markers") if isinstance(d, dict) else None
+    if not isinstance(ms, list) or not any(isinstance(m, dict) and m.get("kind") == "hole" for m in ms):
+        return d, {}
+    keep, xyz, dia = [], [], []
+    for n, m in enumerate(ms):
+        if not (isinstance(m, dict) and m.get("kind") == "hole"):
+            keep.append(m)
+            continue
+        key = f"{where}: markers[{n}] (a hole)"
+        p = m.get("xyz_mm")
+        if not (isinstance(p, (list, tuple)) and len(p) == 3 and all(isinstance(v, (int, float)) and
+                                                                    not isinstance(v, bool) for v in p)):
+            raise InputError(f"{key}.xyz_mm: expected three numbers, got {p!r}")
+        try:
+            dm = float(m.get("diameter_mm"))
+        except (TypeError, ValueError):
+            raise InputError(f"{key}.diameter_mm: expected a number > 0, got {m.get('diameter_mm')!r}") from None
+        if not dm > 0:
+            raise InputError(f"{key}.diameter_mm: must be > 0, got {dm}")
+        xyz.append([float(v) for v in p])
+        dia.append(dm)
+    lay = dict(d.get("layout") or {})
+    out = dict(d, markers=keep)
+    holes = {"holes_xyz_mm": list(lay.get("holes_xyz_mm") or []) + xyz,
+             "holes_diameter_mm": (list(lay.get("holes_diameter_mm") or
+                                        [float(lay.get("hole_diameter_mm", 5.0))] * len(lay.get("holes_xyz_mm") or []))
+                                   + dia)}
+    out["layout"] = dict(lay, **holes)
+    return out, holes
 
 
 def _z_clusters(z, tol_mm: float = 0.05):
