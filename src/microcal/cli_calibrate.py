@@ -129,12 +129,14 @@ def register(app: typer.Typer) -> None:
         corr = read_json(correspondences, schema="correspondences") if correspondences else None
         res = evaluate_dataset(dataset, camera, correspondences=corr,
                                field_sd_um=field_sd_um)
+        for im in res.get("images_not_used", []):
+            con.print(f"not used: {im['path']}: {im['reason']}", highlight=False)
         if json_:
             typer.echo(json.dumps(to_jsonable(res)))
             return
         e = res["recon_error_um"]
         r = res["repro_error_px"]
-        con.print(f"recon error (glass field, aligned): mean {e['mean']:.3f} um, rms {e['rms']:.3f} um, "
+        con.print(f"recon error (evaluation field, aligned): mean {e['mean']:.3f} um, rms {e['rms']:.3f} um, "
                   f"rms xy {e['xy']:.3f} um, rms z {e['z']:.3f} um ({e['n_points']} points)", highlight=False)
         con.print(f"reprojection error: mean {r['mean']:.4f} px, rms {r['rms']:.4f} px", highlight=False)
         p = res.get("predicted_um")

@@ -154,11 +154,12 @@ def register(app: typer.Typer) -> None:
     @sim.command("scene")
     def scene(
         out: Path = typer.Option(..., "--out", help="Folder to write (dataset.json, truth.json, target.json, TIFFs)."),
-        name: str = typer.Option("plate-frontal", "--scene", help="plate-frontal | plate-oblique | stepped-oblique."),
+        name: str = typer.Option("plate-frontal", "--scene", help="plate-frontal | plate-oblique | stepped-oblique | pitches-frontal | pitches-oblique."),
         target: str = typer.Option(None, "--target", help="Any dot target (built-in name or target file) instead of the scene's."),
         planes: int = typer.Option(7, "--planes", help="Number of planes along the target's normal."),
         seed: int = typer.Option(0, "--seed", help="Seed: the same seed writes identical files."),
         no_artefacts: bool = typer.Option(False, "--no-artefacts", help="No dust, scratches or reflections."),
+        evaluation: int = typer.Option(0, "--evaluation", help="Evaluation images (0-5) of a second plate, the camera moved by a stage (for microcal evaluate)."),
         json_out: bool = typer.Option(False, "--json", help="Print one JSON object on stdout."),
     ):
         """Simulate a fixed 16-bit camera looking at any dot target moved along its normal.
@@ -167,7 +168,8 @@ def register(app: typer.Typer) -> None:
         """
         from .simulate.scenes import simulate_scene
 
-        path = simulate_scene(out, name, target=target, seed=seed, n_planes=planes, artefacts=not no_artefacts)
+        path = simulate_scene(out, name, target=target, seed=seed, n_planes=planes, artefacts=not no_artefacts,
+                              n_evaluation=evaluation)
         if json_out:
             typer.echo(json.dumps({"dataset": str(path), "scene": name, "planes": planes}))
         else:

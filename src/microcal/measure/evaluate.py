@@ -288,6 +288,35 @@ def _predict(cal, views, ids, img, pt, uv, X, ok, R_al, sigma_px, field_sd_um=No
     return out
 
 
+#: Smallest angle (deg) between two evaluation views' rays to the field centre
+#: that triangulation is asked to work with (H's stage moves give several
+#: degrees; a camera that only sees the target move along its normal gives
+#: hundredths of one).
+MIN_CONVERGENCE_DEG = 1.0
+
+
+def check_convergence(cams: ViewCameras, field_xyz) -> float:
+    """Largest angle (deg) between the evaluation views' rays to the field
+    centre; InputError when it is below :data:`MIN_CONVERGENCE_DEG` (the
+    reconstruction error would measure the views' geometry, not the
+    calibration)."""
+    if len(cams) < 2 or not len(field_xyz):
+        return float("nan")
+    c = np.mean(np.asarray(field_xyz, float), axis=0)
+    C = cams.Cs
+    r = c - C
+    r /= np.linalg.norm(r, axis=1, keepdims=True)
+    ang = float(np.degrees(np.arccos(np.clip(np.min(r @ r.T), -1.0, 1.0))))
+    if ang < MIN_CONVERGENCE_DEG:
+        span = float(np.max(np.linalg.norm(C[:, None] - C[None], axis=2)))
+        raise InputError(
+            f"evaluation: the {len(cams)} evaluation images, placed at the calibration's camera poses, see the field "
+            f"from directions at most {ang:.2g} deg apart (camera centres {span:.3g} mm apart), too few to triangulate "
+            f"(need {MIN_CONVERGENCE_DEG:g} deg); give every calibration and evaluation image its stage_xy_mm and take "
+            "the evaluation images at stage positions apart (H Sec. 2.6)")
+    return ang
+
+
 def evaluate_reconstruction(cal: CalibrationResult, evaluation, field_ids, field_xyz, *,
                             predict: bool = True, sigma_px: float | None = None,
                             field_diameter_mm=None, conic: bool | None = None,
@@ -334,6 +363,7 @@ def evaluate_reconstruction(cal: CalibrationResult, evaluation, field_ids, field
     field_xyz = np.asarray(field_xyz, float)
     ids, img, pt, uv = _obs(views)
     cams = eval_cameras(cal, views)
+    check_convergence(cams, field_xyz[np.isin(field_ids, ids)])
     rho = None
     if conic is None:
         conic = bool(getattr(cal, "conic", False)) and field_diameter_mm is not None

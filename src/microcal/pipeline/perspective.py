@@ -386,6 +386,7 @@ def evaluate_dataset(dataset_dir, camera_json, *, source: str = "detect",
                                   field_diameter_mm=dia, field_sd_um=field_sd_um)
     out["method"] = cal.method
     out["lens"] = cal.lens
+    out["images_not_used"] = _not_used(corr, ds)
     out.pop("per_point_um", None)
     if out.get("predicted_um"):
         judge_prediction(out["predicted_um"], cal.method)

@@ -648,7 +648,8 @@ def _draw_holes(img, camera, xyz, diameter_mm, ss: int = 8):
 
 def simulate_scene(out_dir, scene: str = "plate-frontal", *, target=None, seed: int = 0, n_planes: int = 7,
                    plane_step_mm: float = 1.0, noise: bool = True, artefacts: bool = True,
-                   field_sd_um: float = 2.0, supersample: int = 4) -> Path:
+                   field_sd_um: float = 2.0, supersample: int = 4, n_evaluation: int = 0,
+                   evaluation_stage_mm: float = 20.0) -> Path:
     """Write a dataset of one scene preset (:data:`SCENES`): ``n_planes``
     16-bit images of the target moved along its normal ``plane_step_mm``
     apart (centred on the start pose), with dataset.json and truth.json.
@@ -666,6 +667,14 @@ def simulate_scene(out_dir, scene: str = "plate-frontal", *, target=None, seed: 
     field_sd_um : float
         Manufacturing deviations of the plate (N(0, sd) per axis).
     supersample : int
+    n_evaluation : int
+        Evaluation images (role ``evaluation``) of a second plate of the
+        same design (its own deviations, ``evaluation.json`` its true
+        coordinates): the camera moved parallel to the plate by
+        ``evaluation_stage_mm`` (0, +-X, +-Y in turn, at most 5) from its
+        pose at the first plane, every image with its ``stage_xy_mm`` (the
+        calibration images then carry theirs, all (0, 0)), so that
+        ``microcal evaluate`` can triangulate the plate (H Sec. 2.6).
 
     Returns
     -------
@@ -715,5 +724,43 @@ def simulate_scene(out_dir, scene: str = "plate-frontal", *, target=None, seed: 
              "camera": cam.to_dict(), "field_true": {"ids": tg.ids.tolist(), "xyz": xyz_true.tolist(),
                                                      "kind": [str(k) for k in tg.kind]},
              "images": truth_images}
+    if n_evaluation:
+        _scene_evaluation(out, cam, tg, manifest, truth, int(n_evaluation), float(evaluation_stage_mm),
+                          -(int(n_planes) - 1) / 2.0 * float(plane_step_mm), field_sd_um, ss.spawn(1)[0],
+                          noise=noise, artefacts=artefacts, supersample=supersample)
     write_json(out / "truth.json", truth)
     return write_dataset(out, manifest)
+
+
+def _scene_evaluation(out, cam, tg, manifest, truth, n, stage_mm, dz0, field_sd_um, seq, **render):
+    """Evaluation images of a second plate of ``tg``'s design for
+    :func:`simulate_scene` (added to ``manifest`` and ``truth`` in place)."""
+    import dataclasses
+
+    from microcal.io import write_image, write_json
+
+    if not (1 <= n <= 5):
+        raise InputError(f"n_evaluation: expected 0..5, got {n}")
+    s_field, s_img = seq.spawn(2)
+    xyz_eval = field_with_deviations(tg, field_sd_um, np.random.default_rng(s_field))
+    write_json(out / "evaluation.json", tg.to_dict())
+    for im in manifest["images"]:
+        im["stage_xy_mm"] = [0.0, 0.0]
+    for im in truth["images"]:
+        im["stage_xy_mm"] = [0.0, 0.0]
+    stages = [(0.0, 0.0), (stage_mm, 0.0), (0.0, stage_mm), (-stage_mm, 0.0), (0.0, -stage_mm)][:n]
+    for k, (st, sd) in enumerate(zip(stages, s_img.spawn(n))):
+        # the camera at its first-plane pose, moved parallel to the plate by the stage
+        cam_e = dataclasses.replace(cam, C=np.asarray(cam.C) + np.array([st[0], st[1], -dz0]))
+        img, tr = render_scene_image(cam_e, tg, plane_mm=0.0, seed=np.random.default_rng(sd), xyz=xyz_eval, **render)
+        name = f"eval_{k:02d}.tif"
+        write_image(out / name, img)
+        manifest["images"].append({"path": name, "role": "evaluation", "target": "evaluation.json",
+                                   "stage_xy_mm": list(st)})
+        truth["images"].append({"path": name, "role": "evaluation", "stage_xy_mm": list(st),
+                                "camera": cam_e.to_dict(),
+                                "markers": [dict(mk, area_px=float(m0["area_px"])) for mk, m0 in
+                                            zip(_marker_list(tr), tr["markers"])],
+                                "artefacts": tr["artefacts"]})
+    manifest["evaluation_field_sd_um"] = float(field_sd_um)
+    truth["evaluation_field_true"] = {"ids": tg.ids.tolist(), "xyz": xyz_eval.tolist()}
