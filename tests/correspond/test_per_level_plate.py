@@ -1,6 +1,7 @@
 """A two-level plate with a different pitch per level (15 mm front, 7.5 mm
 back): the levels share no usable lattice, so each level gets its own; the
-plate through detect -> correspond over several planes, frontal and oblique.
+plate through detect -> correspond over two planes 4 mm apart (the 7 planes are in bench/bench_correspond.py),
+frontal and oblique.
 Truth from the simulator (truth.json), nothing from the code under test."""
 
 import json
@@ -49,14 +50,14 @@ def test_back_dots_on_front_dots_are_refused():
 @pytest.fixture(scope="module", params=["pitches-frontal", "pitches-oblique"])
 def run(request, tmp_path_factory):
     out = tmp_path_factory.mktemp(request.param)
-    simulate_scene(out, request.param, seed=5, artefacts=False, n_planes=3, plane_step_mm=3.0)
+    simulate_scene(out, request.param, seed=5, artefacts=False, n_planes=2, plane_step_mm=4.0)
     return request.param, correspond_dataset(out), json.loads((out / "truth.json").read_text())
 
 
 def test_every_dot_both_special_markers_no_wrong_id(run):
     scene, corr, truth = run
     size = SCENE_CAMERA["image_size"]
-    assert corr["failed"] == [] and len(corr["images"]) == 3
+    assert corr["failed"] == [] and len(corr["images"]) == 2
     for im, tim in zip(corr["images"], truth["images"]):
         tid = {m["id"]: m for m in tim["markers"]}
         got = {p["id"]: p for p in im["points"]}

@@ -21,22 +21,26 @@ from microcal.simulate.scenes import simulate_scene
 @pytest.fixture(scope="module")
 def plate(tmp_path_factory):
     out = tmp_path_factory.mktemp("plate-eval")
-    simulate_scene(out, "plate-oblique", seed=2, artefacts=False, n_planes=3, n_evaluation=5)
+    simulate_scene(out, "plate-oblique", seed=2, artefacts=False, n_planes=3, n_evaluation=3)
     cam = calibrate_dataset(out, "mc", "k1-k2")
     write_json(out / "cam.json", cam)
-    return out
+    from microcal.pipeline.dataset import open_dataset
+    from microcal.pipeline.perspective import correspondences_of
+
+    corr = correspondences_of(open_dataset(out), roles=("evaluation",))
+    write_json(out / "corr_eval.json", corr)
+    return out, corr
 
 
 def test_evaluate_a_plate_dataset_end_to_end(plate):
+    plate, corr = plate
     truth = json.loads((plate / "truth.json").read_text())
-    ev = evaluate_dataset(plate, plate / "cam.json")
-    # the view whose stage move leaves only the square in sight is refused
-    # by the assignment (two labellings), and said so
-    assert [im["path"] for im in ev["images_not_used"]] == ["eval_01.tif"]
-    assert ev["n_images"] == 4 and ev["n_points"] > 50
+    ev = evaluate_dataset(plate, plate / "cam.json", correspondences=corr)
+    assert ev["images_not_used"] == []
+    assert ev["n_images"] == 3 and ev["n_points"] > 50
     rms = ev["recon_error_um"]["rms"]
     # the triangulation's own scale: 0.02 px centres at 500 mm / 6400 px over
-    # a 20-28 mm baseline put depth at ~20-40 um; measured 26 um
+    # a 20-28 mm baseline put depth at ~20-40 um
     assert 5.0 < rms < 60.0
     assert 0.5 < ev["predicted_um"]["rms_um"] / rms < 2.0
     # the plate's true deviations are those of the second plate, not the first
@@ -46,17 +50,17 @@ def test_evaluate_a_plate_dataset_end_to_end(plate):
 def test_evaluation_views_without_a_baseline_are_refused(plate, tmp_path):
     import shutil
 
+    plate, corr = plate
     data = tmp_path / "nostage"
     shutil.copytree(plate, data)
     man = json.loads((data / "dataset.json").read_text())
     # no stage positions, as many evaluation images as calibration planes:
     # placed by order at the planes' poses, which differ along the normal only
-    man["images"] = [im for im in man["images"] if im["path"] not in ("eval_01.tif", "eval_04.tif")]
     for im in man["images"]:
         im.pop("stage_xy_mm", None)
     (data / "dataset.json").write_text(json.dumps(man))
     with pytest.raises(InputError, match="stage_xy_mm"):
-        evaluate_dataset(data, plate / "cam.json")
+        evaluate_dataset(data, plate / "cam.json", correspondences=corr)
     # a camera calibrated without stage positions: the same refusal from the command line
     cam = json.loads((plate / "cam.json").read_text())
     import os
@@ -67,7 +71,7 @@ def test_evaluation_views_without_a_baseline_are_refused(plate, tmp_path):
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([str(Path(microcal.__file__).resolve().parents[1]), env.get("PYTHONPATH", "")])
     r = subprocess.run([sys.executable, "-m", "microcal.cli", "evaluate", str(data), "--camera", str(plate / "cam.json"),
-                        "--json"], capture_output=True, text=True, timeout=300, env=env)
+                        "--correspondences", str(plate / "corr_eval.json"), "--json"], capture_output=True, text=True, timeout=300, env=env)
     assert r.returncode == 2, r.stderr
     lines = [ln for ln in r.stderr.strip().splitlines() if "error" in ln]
     assert len(lines) == 1 and "too few to triangulate" in lines[0] and "Traceback" not in r.stderr

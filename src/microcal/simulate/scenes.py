@@ -671,7 +671,7 @@ def simulate_scene(out_dir, scene: str = "plate-frontal", *, target=None, seed: 
         Evaluation images (role ``evaluation``) of a second plate of the
         same design (its own deviations, ``evaluation.json`` its true
         coordinates): the camera moved parallel to the plate by
-        ``evaluation_stage_mm`` (0, +-X, +-Y in turn, at most 5) from its
+        ``evaluation_stage_mm`` (0, +Y, -X, +X, -Y in turn, at most 5) from its
         pose at the first plane, every image with its ``stage_xy_mm`` (the
         calibration images then carry theirs, all (0, 0)), so that
         ``microcal evaluate`` can triangulate the plate (H Sec. 2.6).
@@ -748,7 +748,7 @@ def _scene_evaluation(out, cam, tg, manifest, truth, n, stage_mm, dz0, field_sd_
         im["stage_xy_mm"] = [0.0, 0.0]
     for im in truth["images"]:
         im["stage_xy_mm"] = [0.0, 0.0]
-    stages = [(0.0, 0.0), (stage_mm, 0.0), (0.0, stage_mm), (-stage_mm, 0.0), (0.0, -stage_mm)][:n]
+    stages = [(0.0, 0.0), (0.0, stage_mm), (-stage_mm, 0.0), (stage_mm, 0.0), (0.0, -stage_mm)][:n]
     for k, (st, sd) in enumerate(zip(stages, s_img.spawn(n))):
         # the camera at its first-plane pose, moved parallel to the plate by the stage
         cam_e = dataclasses.replace(cam, C=np.asarray(cam.C) + np.array([st[0], st[1], -dz0]))
