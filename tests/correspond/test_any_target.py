@@ -75,6 +75,21 @@ def test_hexagonal_lattice_3d_plate():
     _check(corr, tr, ["triangle"])
 
 
+def test_hexagonal_lattice_3d_plate_oblique():
+    # 35 deg: alternate rows (levels 2 mm apart) shift against each other by the parallax
+    ms, corr, tr = _run(hex_plate(), tilt_deg=35.0, seed=3)
+    assert corr.info["lattice"] == "hexagonal"
+    _check(corr, tr, ["triangle"])
+
+
+def test_two_level_plate_at_45_degrees():
+    # beyond the 35 deg scene: the parallax (3 mm x tan 45) brings dots of the
+    # other level nearer than some of a marker's own first shell
+    ms, corr, tr = _run(two_level_plate(), tilt_deg=45.0, seed=3)
+    assert corr.info["lattice"] == "staggered-two-level"
+    _check(corr, tr, ["square", "triangle"])
+
+
 @pytest.mark.parametrize("tilt_deg", [0.0, 35.0])
 def test_plate_with_a_single_special_marker(tilt_deg):
     # the triangle alone fixes origin and orientation (its apex is +Y), the lattice the rest

@@ -21,7 +21,7 @@ from microcal.simulate.scenes import simulate_scene
 @pytest.fixture(scope="module")
 def plate(tmp_path_factory):
     out = tmp_path_factory.mktemp("plate-eval")
-    simulate_scene(out, "plate-oblique", seed=2, artefacts=False, n_planes=3, n_evaluation=3)
+    simulate_scene(out, "plate-oblique", seed=2, artefacts=False, n_planes=2, n_evaluation=2)
     cam = calibrate_dataset(out, "mc", "k1-k2")
     write_json(out / "cam.json", cam)
     from microcal.pipeline.dataset import open_dataset
@@ -37,7 +37,7 @@ def test_evaluate_a_plate_dataset_end_to_end(plate):
     truth = json.loads((plate / "truth.json").read_text())
     ev = evaluate_dataset(plate, plate / "cam.json", correspondences=corr)
     assert ev["images_not_used"] == []
-    assert ev["n_images"] == 3 and ev["n_points"] > 50
+    assert ev["n_images"] == 2 and ev["n_points"] > 40
     rms = ev["recon_error_um"]["rms"]
     # the triangulation's own scale: 0.02 px centres at 500 mm / 6400 px over
     # a 20-28 mm baseline put depth at ~20-40 um

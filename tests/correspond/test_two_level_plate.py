@@ -73,3 +73,28 @@ def test_mc_over_seven_planes_recovers_the_camera(plate_run):
     rms = cam["repro_error_px"]["rms"]
     # measured: 0.036 px against 0.031 px expected (ratio 1.17 frontal, 1.19 oblique)
     assert rms < 1.5 * expect, (rms, noise, field_px)
+
+
+def test_mc_over_stepped_oblique_planes(tmp_path):
+    # H's stepped field seen obliquely (30 deg, 0.42 m), 2 planes 1 mm apart
+    # (the 7 planes are in bench/bench_correspond.py), 2 x 2 supersampling to keep it fast
+    out = tmp_path / "so"
+    simulate_scene(out, "stepped-oblique", seed=3, artefacts=False, n_planes=2, field_sd_um=FIELD_SD_UM,
+                   supersample=2)
+    corr = correspond_dataset(out)
+    truth = json.loads((out / "truth.json").read_text())
+    assert corr["failed"] == []
+    tid = {(t["path"], m["id"]): m for t in truth["images"] for m in t["markers"]}
+    e = [np.hypot(p["u"] - tid[(im["path"], p["id"])]["u"], p["v"] - tid[(im["path"], p["id"])]["v"])
+         for im in corr["images"] for p in im["points"]]
+    assert max(e) < 1.0 and min(len(im["points"]) for im in corr["images"]) > 600
+    cam = calibrate_dataset(out, "mc", "k1-k2", correspondences=corr)
+    K, K0, sd = np.array(cam["K"]), np.array(truth["camera"]["K"]), cam["std"]
+    z = [(K[0, 0] - K0[0, 0]) / sd["fx"], (K[1, 1] - K0[1, 1]) / sd["fy"], (K[0, 2] - K0[0, 2]) / sd["cx"],
+         (K[1, 2] - K0[1, 2]) / sd["cy"],
+         (cam["distortion"]["k"][0] - truth["camera"]["distortion"]["k"][0]) / sd["k1"]]
+    assert max(abs(v) for v in z) < 3.0, z
+    sc = SCENES["stepped-oblique"]
+    noise = float(np.sqrt(np.mean(np.square(e))))
+    expect = float(np.hypot(noise, FIELD_SD_UM / 1000.0 * sc["f_px"] / sc["distance_mm"] * np.sqrt(2)))
+    assert cam["repro_error_px"]["rms"] < 1.5 * expect, (cam["repro_error_px"]["rms"], expect)

@@ -615,7 +615,7 @@ def hex_plate(
     cols: int = 9,
     level_gap_mm: float = 2.0,
     dot_diameter_mm: float = 2.5,
-    triangle: tuple[float, float] | None = (4.0, 5.0),
+    triangle: tuple[float, float] | None = (3.0, 3.6),
     polarity: str = "bright",
 ) -> DotTarget:
     """A hexagonal-lattice 3D plate: rows of dots ``pitch_mm`` apart, every
@@ -623,7 +623,9 @@ def hex_plate(
     each dot has six neighbours at ``pitch_mm``; alternate rows on two levels
     (even rows Z = 0, odd rows Z = ``-level_gap_mm``). A triangle (apex +Y)
     sits in the gap at the centre of the triangle of dots (0, 0), (1, 0) and
-    (0, 1) on the front level. Our choice of a test plate; lattice indices
+    (0, 1) on the front level (3 mm base, 3.6 mm high: a larger one would
+    touch the back-level dot above it in an oblique view, whose parallax
+    moves that dot towards it). Our choice of a test plate; lattice indices
     ``(2 col + row mod 2, row)``, the origin at dot (0, 0).
     """
     _positive("hex_plate", pitch_mm=pitch_mm, rows=rows, cols=cols, level_gap_mm=level_gap_mm,
