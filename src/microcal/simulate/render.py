@@ -667,22 +667,10 @@ def render_dots(camera, xyz: np.ndarray, shapes: list[Shape], *, ids=None,
     optics = get_preset(optics if optics is not None else "10mm-5.9")
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
     xyz = np.asarray(xyz, dtype=np.float64)
-    if xyz.ndim != 2 or xyz.shape[1] != 3 or len(shapes) != len(xyz):
-        raise InputError(f"xyz/shapes: expected (N, 3) centres and N shapes, got {xyz.shape} "
-                         f"and {len(shapes)}")
+    ground_dn, mark_dn = _dot_levels(xyz, shapes, polarity, ground_dn, mark_dn, psf)
     ids = np.arange(len(xyz)) if ids is None else np.asarray(ids)
     if texture is None:
         texture = noise
-    if ground_dn is None:
-        ground_dn = DEFAULTS.stepped_ground_dn
-    if mark_dn is None:
-        mark_dn = DEFAULTS.stepped_mark_dn
-    if polarity not in ("bright", "dark"):
-        raise InputError(f"polarity: expected 'bright' or 'dark', got {polarity!r}")
-    if polarity == "dark" and mark_dn > ground_dn:
-        ground_dn, mark_dn = mark_dn, ground_dn  # dark marks on a bright ground
-    if psf not in ("gaussian", "pillbox"):
-        raise InputError(f"psf: expected 'gaussian' or 'pillbox', got {psf!r}")
     w, h = camera.image_size
     if focus_z_mm is None:
         focus_z_mm = float(np.median(xyz[:, 2])) if len(xyz) else 0.0
@@ -696,78 +684,21 @@ def render_dots(camera, xyz: np.ndarray, shapes: list[Shape], *, ids=None,
     contrast = mark_dn * gains - ground_dn
     # group markers into layers of equal blur (Gaussian sigma to 0.03 px)
     key = np.round(np.hypot(blur_d / 4.0, optics.blur_floor_px) / 0.03).astype(np.int64)
-    layers: dict[int, np.ndarray] = {}
-    extent: dict[int, list[int]] = {}  # bounding box (r0, r1, c0, c1) of each layer
     e1, e2 = np.array([1.0, 0, 0]), np.array([0.0, 1, 0])
     if plane_axes is not None:
         e1 = np.asarray(plane_axes[0], dtype=np.float64)
         e2 = np.asarray(plane_axes[1], dtype=np.float64)
-    # cull markers whose outline cannot reach the image (the truth lists
-    # only markers whose outline lies at least partly inside it)
-    uvc = camera.project(xyz, on_fail="nan")
-    rad = np.array([sh.radius for sh in shapes])
-    with np.errstate(invalid="ignore", divide="ignore"):
-        r_px = 1.3 * rad * camera.cx / np.where(depth > 0, depth, np.nan) + 4.0
-    near = (np.isfinite(uvc).all(axis=1) & np.isfinite(r_px) & (uvc[:, 0] > -r_px)
-            & (uvc[:, 0] < w - 1 + r_px) & (uvc[:, 1] > -r_px) & (uvc[:, 1] < h - 1 + r_px))
-    sel_idx = np.flatnonzero(near)
+    sel_idx = _near_image(camera, xyz, shapes, depth)
     truths_sel = outline_truth(camera, xyz[sel_idx], [shapes[k] for k in sel_idx], e1, e2)
-    truths = []
-    for k, tr in zip(sel_idx, truths_sel):
-        if tr["bbox"] is None:
-            continue
-        truths.append(tr)
-        tr["_k"] = int(k)
-        tr["id"] = int(ids[k])
-        tr["blur_px"] = float(blur_d[k])
-        if tr["bbox"] is None:
-            continue
-        box = _box_from_bbox(tr["bbox"], (w, h))
-        if box is None:
-            continue
-        g = _plane_grid(camera, box, xyz[k], e1, e2)
-        cov = coverage_patch(g, shapes[k].sdf, supersample)
-        r0, r1, c0, c1 = box
-        lay = layers.get(int(key[k]))
-        if lay is None:
-            lay = layers[int(key[k])] = np.zeros((h, w), dtype=np.float32)
-            extent[int(key[k])] = [r0, r1, c0, c1]
-        else:
-            ex = extent[int(key[k])]
-            ex[0], ex[1], ex[2], ex[3] = min(ex[0], r0), max(ex[1], r1), min(ex[2], c0), max(ex[3], c1)
-        patch = cov * contrast[k]
-        if texture:
-            import cv2
-
-            grain = cv2.GaussianBlur(rng.standard_normal(patch.shape, dtype=np.float32),
-                                     (5, 5), 0.7)
-            patch = patch * (1.0 + (mark_grain / 0.35) * grain)  # blurred grain has sd 0.35
-        lay[r0:r1, c0:c1] += patch.astype(np.float32)
+    truths, layers, extent = _paint_layers(camera, xyz, shapes, sel_idx, truths_sel, ids, blur_d, key, contrast,
+                                           e1, e2, supersample, rng if texture else None, mark_grain)
     if texture:
         img = _ground_texture((h, w), rng, float(ground_texture[0]), float(ground_texture[1]))
         img += 1.0
         img *= ground_dn
     else:
         img = np.full((h, w), ground_dn, dtype=np.float32)
-    for kk, lay in layers.items():
-        if not blur:
-            img += lay
-            continue
-        sel = key == kk
-        d = float(np.mean(blur_d[sel]))
-        sig = math.hypot(d / 4.0, optics.blur_floor_px)
-        # blur only the layer's extent plus the kernel's reach (zeros beyond)
-        m = int(math.ceil(4.0 * sig + d / 2.0)) + 2
-        r0, r1, c0, c1 = extent[kk]
-        r0, c0 = max(0, r0 - m), max(0, c0 - m)
-        r1, c1 = min(h, r1 + m), min(w, c1 + m)
-        sub = np.zeros((r1 - r0 + 2 * m, c1 - c0 + 2 * m), dtype=np.float32)
-        sub[m:-m, m:-m] = lay[r0:r1, c0:c1]
-        if psf == "gaussian":
-            sub = _blur(sub, sig)
-        else:
-            sub = _blur(sub, optics.blur_floor_px, pill_d=d)
-        img[r0:r1, c0:c1] += sub[m:-m, m:-m]
+    _add_layers(img, layers, extent, key, blur_d, optics, blur, psf)
     if shading:
         img *= shading_map((w, h), rng=rng if texture else None)
     arts: list[dict] = []
@@ -782,6 +713,102 @@ def render_dots(camera, xyz: np.ndarray, shapes: list[Shape], *, ids=None,
         return img, truth
     return add_sensor_noise(img, rng, full_well_e=full_well_e, read_noise_dn=read_noise_dn,
                             noise=noise), truth
+
+
+def _dot_levels(xyz, shapes, polarity, ground_dn, mark_dn, psf):
+    """Checked arguments of :func:`render_dots`: (ground, mark) grey levels
+    (defaults, swapped for dark marks on a bright ground)."""
+    if xyz.ndim != 2 or xyz.shape[1] != 3 or len(shapes) != len(xyz):
+        raise InputError(f"xyz/shapes: expected (N, 3) centres and N shapes, got {xyz.shape} "
+                         f"and {len(shapes)}")
+    if ground_dn is None:
+        ground_dn = DEFAULTS.stepped_ground_dn
+    if mark_dn is None:
+        mark_dn = DEFAULTS.stepped_mark_dn
+    if polarity not in ("bright", "dark"):
+        raise InputError(f"polarity: expected 'bright' or 'dark', got {polarity!r}")
+    if polarity == "dark" and mark_dn > ground_dn:
+        ground_dn, mark_dn = mark_dn, ground_dn  # dark marks on a bright ground
+    if psf not in ("gaussian", "pillbox"):
+        raise InputError(f"psf: expected 'gaussian' or 'pillbox', got {psf!r}")
+    return ground_dn, mark_dn
+
+
+def _near_image(camera, xyz, shapes, depth) -> np.ndarray:
+    """Rows of the markers whose outline can reach the image (the truth lists
+    only markers whose outline lies at least partly inside it)."""
+    w, h = camera.image_size
+    uvc = camera.project(xyz, on_fail="nan")
+    rad = np.array([sh.radius for sh in shapes])
+    with np.errstate(invalid="ignore", divide="ignore"):
+        r_px = 1.3 * rad * camera.cx / np.where(depth > 0, depth, np.nan) + 4.0
+    near = (np.isfinite(uvc).all(axis=1) & np.isfinite(r_px) & (uvc[:, 0] > -r_px)
+            & (uvc[:, 0] < w - 1 + r_px) & (uvc[:, 1] > -r_px) & (uvc[:, 1] < h - 1 + r_px))
+    return np.flatnonzero(near)
+
+
+def _paint_layers(camera, xyz, shapes, sel_idx, truths_sel, ids, blur_d, key, contrast, e1, e2, supersample,
+                  grain_rng, mark_grain):
+    """Each marker's area coverage times its contrast (with the marking's grain
+    when ``grain_rng``), summed into one unblurred layer per blur key.
+    Returns (truths, layers {key: (H, W) float32}, extent {key: [r0, r1, c0, c1]})."""
+    w, h = camera.image_size
+    layers: dict[int, np.ndarray] = {}
+    extent: dict[int, list[int]] = {}  # bounding box (r0, r1, c0, c1) of each layer
+    truths = []
+    for k, tr in zip(sel_idx, truths_sel):
+        if tr["bbox"] is None:
+            continue
+        truths.append(tr)
+        tr["_k"] = int(k)
+        tr["id"] = int(ids[k])
+        tr["blur_px"] = float(blur_d[k])
+        box = _box_from_bbox(tr["bbox"], (w, h))
+        if box is None:
+            continue
+        g = _plane_grid(camera, box, xyz[k], e1, e2)
+        cov = coverage_patch(g, shapes[k].sdf, supersample)
+        r0, r1, c0, c1 = box
+        lay = layers.get(int(key[k]))
+        if lay is None:
+            lay = layers[int(key[k])] = np.zeros((h, w), dtype=np.float32)
+            extent[int(key[k])] = [r0, r1, c0, c1]
+        else:
+            ex = extent[int(key[k])]
+            ex[0], ex[1], ex[2], ex[3] = min(ex[0], r0), max(ex[1], r1), min(ex[2], c0), max(ex[3], c1)
+        patch = cov * contrast[k]
+        if grain_rng is not None:
+            import cv2
+
+            grain = cv2.GaussianBlur(grain_rng.standard_normal(patch.shape, dtype=np.float32),
+                                     (5, 5), 0.7)
+            patch = patch * (1.0 + (mark_grain / 0.35) * grain)  # blurred grain has sd 0.35
+        lay[r0:r1, c0:c1] += patch.astype(np.float32)
+    return truths, layers, extent
+
+
+def _add_layers(img, layers, extent, key, blur_d, optics, blur, psf):
+    """Blur each layer by its defocus (only over its extent plus the kernel's
+    reach: zeros beyond) and add it to ``img`` in place."""
+    h, w = img.shape
+    for kk, lay in layers.items():
+        if not blur:
+            img += lay
+            continue
+        sel = key == kk
+        d = float(np.mean(blur_d[sel]))
+        sig = math.hypot(d / 4.0, optics.blur_floor_px)
+        m = int(math.ceil(4.0 * sig + d / 2.0)) + 2
+        r0, r1, c0, c1 = extent[kk]
+        r0, c0 = max(0, r0 - m), max(0, c0 - m)
+        r1, c1 = min(h, r1 + m), min(w, c1 + m)
+        sub = np.zeros((r1 - r0 + 2 * m, c1 - c0 + 2 * m), dtype=np.float32)
+        sub[m:-m, m:-m] = lay[r0:r1, c0:c1]
+        if psf == "gaussian":
+            sub = _blur(sub, sig)
+        else:
+            sub = _blur(sub, optics.blur_floor_px, pill_d=d)
+        img[r0:r1, c0:c1] += sub[m:-m, m:-m]
 
 
 def _checker_sdf(cols: int, rows: int, sq: float, dev_s=None, dev_t=None):
