@@ -1,6 +1,6 @@
 """The two-level plate scenes for bench_detect and bench_correspond: the
-simulator's 7-plane datasets (frontal and oblique camera) and the truth's
-fully visible markers."""
+simulator's 7-plane datasets (frontal, oblique and steep camera, and a plate
+with a different pitch per level) and the truth's fully visible markers."""
 
 from __future__ import annotations
 
@@ -12,6 +12,9 @@ import numpy as np
 from microcal.simulate.scenes import SCENE_CAMERA, simulate_scene
 
 SCENES = ("plate-frontal", "plate-oblique")
+#: printed after SCENES (so the rows above stay comparable with earlier runs):
+#: the plate at 45 deg and the plate with a different pitch per level
+MORE_SCENES = ("plate-steep", "pitches-frontal", "pitches-oblique")
 
 
 def dataset(root: Path, scene: str, *, artefacts: bool, seed: int = 3) -> tuple[Path, dict]:

@@ -9,9 +9,11 @@ line) on the same pre-corrected markers, and on the raw markers.
         [--target glass-field] [--no-plate]
 
 Then, in the same run, a two-level staggered plate (special markers in gaps, 16-bit,
-7 planes 1 mm apart, frontal and oblique camera, clean and with artefacts): fully visible
-dots assigned, wrong ids, square and triangle in every image, and mc over the 7 planes
-against the truth with its reprojection RMS beside the image noise.
+7 planes 1 mm apart, frontal, oblique (35 deg) and steep (45 deg) camera, clean and with
+artefacts), a plate with a different pitch per level (15 / 7.5 mm, "pitches-*") and H's
+stepped field seen obliquely ("stepped-oblique", 30 deg): fully visible markers assigned,
+wrong ids, square and triangle in every image, and mc over the 7 planes against the truth
+with its reprojection RMS beside the image noise.
 
 ang0/ang1: mean |alpha - 90| over the pre-correction's own pairs (same-height 5 mm
 diagonals on the stepped field) before/after; NN-pair ang0/ang1: over H Eq. 13
@@ -187,7 +189,7 @@ def plate_section():
     truth, with the plate's deviations seen at f / D)."""
     import tempfile
 
-    from _plate import SCENES, dataset, fully_visible
+    from _plate import MORE_SCENES, SCENES, dataset, fully_visible
 
     from microcal.pipeline.correspond import correspond_dataset
     from microcal.pipeline.perspective import calibrate_dataset
@@ -197,7 +199,7 @@ def plate_section():
     print(f"{'scene':14s} {'visible':>7s} {'assigned':>8s} {'wrong':>5s} {'specials':>8s} {'z fx':>6s} {'z fy':>6s} "
           f"{'z cx':>6s} {'z cy':>6s} {'z k1':>6s} {'rms px':>7s} {'noise px':>8s} {'ratio':>6s}")
     with tempfile.TemporaryDirectory() as tmp:
-        for scene in SCENES:
+        for scene in SCENES + MORE_SCENES + ("stepped-oblique",):
             for dirty in (False, True):
                 root, truth = dataset(Path(tmp), scene, artefacts=dirty)
                 corr = correspond_dataset(root)

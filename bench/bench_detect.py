@@ -11,7 +11,8 @@ Prints, each as a table:
   5. the kNN filter's neighbour count k (H: 5 for 2D, 30-40 for 3D) and H's
      Rel_v test on dirty images;
   6. a two-level staggered plate (special markers in gaps, 16-bit, 7 planes),
-     frontal and oblique camera, clean (noise only) and with artefacts: dots
+     frontal, oblique (35 deg) and steep (45 deg) camera, and a plate with a
+     different pitch per level (15 / 7.5 mm, "pitches-*"), clean (noise only) and with artefacts: dots
      found, square and triangle in every image, wrong kinds, RMS centre error
      beside cv2.SimpleBlobDetector's on the same images.
 
@@ -167,7 +168,7 @@ def section_knn(n=5, preset="10mm-3.4"):
 def section_plate():
     import tempfile
 
-    from _plate import SCENES, dataset, fully_visible
+    from _plate import MORE_SCENES, SCENES, dataset, fully_visible
 
     from microcal.io import read_image
     from microcal.targets import load_target
@@ -177,7 +178,7 @@ def section_plate():
           f"{'wrong':>5s} {'rms px':>7s} {'blob rms':>8s} {'ratio':>6s}")
     blob = blob_detector()
     with tempfile.TemporaryDirectory() as tmp:
-        for scene in SCENES:
+        for scene in SCENES + MORE_SCENES:
             for dirty in (False, True):
                 root, truth = dataset(Path(tmp), scene, artefacts=dirty)
                 tg = load_target(root / "target.json")

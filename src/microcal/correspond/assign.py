@@ -824,9 +824,52 @@ def assign_stepped_field(markers, target, precorrection=None, *, up_direction=No
         raise CorrespondenceError(f"{name}: {exc}") from None
     sel = np.arange(len(target.ids))
     nat_t, G, xy0, steps = _native(target, sel)
-    # orientation: +Y from triangle -> cross / square
     tri = np.nonzero(kind == "triangle")[0]
     crs = np.nonzero(kind == "cross")[0]
+    ydir, src = _stepped_up(markers, target, uvc, sq, tri, crs, up_direction, name)
+    xdir = np.array([-ydir[1], ydir[0]])
+    if mirrored:
+        xdir = -xdir
+    uvd = uvc[dots]
+    A, _ = _lattice_J(lat, uvd)
+    cands = _candidates(A, G, steps, x_dir=xdir, mirrored=mirrored)
+    if not cands or cands[0][0] > 30.0:
+        raise CorrespondenceError(f"{name}: lattice directions do not fit the field orientation ({src})")
+    B = cands[0][2]
+    pos = _place_of(uvc[sq], lat, uvd)
+    if pos is None or np.max(np.abs(pos - np.round(pos))) > 0.3:
+        raise CorrespondenceError(f"{name}: the square does not sit on the dot lattice")
+    pq_sq = np.round(pos).astype(np.int64)
+    nat_sq = nat_t[target.kind[sel] == "square"]
+    nat_sq = nat_sq[0] if len(nat_sq) else np.zeros(2, np.int64)
+    o = nat_sq - B @ pq_sq
+    lookup = {tuple(int(x) for x in nt): int(r) for nt, r in zip(nat_t, sel)}
+    special_rows, special_t = _stepped_specials(target, uvc, lat, uvd, B, o, nat_t, sel, lookup, sq, nat_sq,
+                                                tri, crs, name)
+    rows, trows, n_out = _stepped_rows(target, lat, dots, B, o, lookup)
+    for k, r in zip(special_rows, special_t):
+        if r is not None:
+            rows.append(int(k))
+            trows.append(r)
+    rows, trows, keep, rms = _checked(target, rows, trows, uvc, check_tol * lat.spacing_px, True, name)
+    n_dropped = int((len(dots) - lat.mask.sum()) + n_out + (~keep).sum())
+    rows, trows = rows[keep], trows[keep]
+    info = {
+        "target": "stepped-field",
+        "orientation_from": src,
+        "x_direction": xdir,
+        "y_direction": ydir,
+        "spacing_px": lat.spacing_px,
+        "n_lattice": int(lat.mask.sum()),
+        "n_outside_target": int(n_out),
+        "n_failed_check": int((~keep).sum()),
+    }
+    return _build(markers, rows, target.ids[trows], target.xyz[trows], target.kind[trows], uvc, info, n_dropped, rms)
+
+
+def _stepped_up(markers, target, uvc, sq, tri, crs, up_direction, name):
+    """Image direction of the stepped field's +Y: triangle -> cross / square,
+    else the detector's or the caller's up direction. Returns (ydir, source)."""
     lay = target.layout or {}
     tl, cl = int(lay.get("triangle_line", -2)), int(lay.get("cross_line", 2))
     ydir = None
@@ -845,24 +888,12 @@ def assign_stepped_field(markers, target, precorrection=None, *, up_direction=No
         raise CorrespondenceError(
             f"{name}: neither triangle nor cross visible and no up direction given; field orientation unknown"
         )
-    xdir = np.array([-ydir[1], ydir[0]])
-    if mirrored:
-        xdir = -xdir
-    uvd = uvc[dots]
-    A, _ = _lattice_J(lat, uvd)
-    cands = _candidates(A, G, steps, x_dir=xdir, mirrored=mirrored)
-    if not cands or cands[0][0] > 30.0:
-        raise CorrespondenceError(f"{name}: lattice directions do not fit the field orientation ({src})")
-    B = cands[0][2]
-    pos = _place_of(uvc[sq], lat, uvd)
-    if pos is None or np.max(np.abs(pos - np.round(pos))) > 0.3:
-        raise CorrespondenceError(f"{name}: the square does not sit on the dot lattice")
-    pq_sq = np.round(pos).astype(np.int64)
-    nat_sq = nat_t[target.kind[sel] == "square"]
-    nat_sq = nat_sq[0] if len(nat_sq) else np.zeros(2, np.int64)
-    o = nat_sq - B @ pq_sq
-    # the special markers must sit on their own places
-    lookup = {tuple(int(x) for x in nt): int(r) for nt, r in zip(nat_t, sel)}
+    return ydir, src
+
+
+def _stepped_specials(target, uvc, lat, uvd, B, o, nat_t, sel, lookup, sq, nat_sq, tri, crs, name):
+    """The square, triangle and cross rows with their target rows; the
+    triangle and cross must sit on their own places (else CorrespondenceError)."""
     special_rows, special_t = [sq], [lookup.get(tuple(int(x) for x in nat_sq))]
     for kname, ks in (("triangle", tri), ("cross", crs)):
         want = nat_t[target.kind[sel] == kname]
@@ -877,6 +908,12 @@ def assign_stepped_field(markers, target, precorrection=None, *, up_direction=No
                 )
             special_rows.append(int(k))
             special_t.append(lookup.get(tuple(int(x) for x in want[0])))
+    return special_rows, special_t
+
+
+def _stepped_rows(target, lat, dots, B, o, lookup):
+    """Marker and target rows of the lattice's dots on target dots (places
+    outside the field or on a special marker are counted, not assigned)."""
     rows, trows = [], []
     n_out = 0
     for m in np.nonzero(lat.mask)[0]:
@@ -887,32 +924,7 @@ def assign_stepped_field(markers, target, precorrection=None, *, up_direction=No
             continue
         rows.append(int(dots[m]))
         trows.append(r)
-    for k, r in zip(special_rows, special_t):
-        if r is not None:
-            rows.append(int(k))
-            trows.append(r)
-    rows, trows = np.array(rows, dtype=np.int64), np.array(trows, dtype=np.int64)
-    if len(rows) < 6:
-        raise CorrespondenceError(f"{name}: only {len(rows)} markers could be assigned")
-    tolpx = check_tol * lat.spacing_px
-    keep, rms = _drop_worst_iter(target.xyz[trows], uvc[rows], tolpx, True, max_drop=max(3, len(rows) // 5))
-    if keep.sum() < 0.8 * len(rows):
-        raise CorrespondenceError(
-            f"{name}: {len(rows) - keep.sum()} of {len(rows)} assigned markers fail the global check; refusing to assign"
-        )
-    n_dropped = int((len(dots) - lat.mask.sum()) + n_out + (~keep).sum())
-    rows, trows = rows[keep], trows[keep]
-    info = {
-        "target": "stepped-field",
-        "orientation_from": src,
-        "x_direction": xdir,
-        "y_direction": ydir,
-        "spacing_px": lat.spacing_px,
-        "n_lattice": int(lat.mask.sum()),
-        "n_outside_target": int(n_out),
-        "n_failed_check": int((~keep).sum()),
-    }
-    return _build(markers, rows, target.ids[trows], target.xyz[trows], target.kind[trows], uvc, info, n_dropped, rms)
+    return rows, trows, n_out
 
 
 # ----------------------------------------------------------------------------- glass field
@@ -958,109 +970,25 @@ def assign_glass_field(markers, target, precorrection=None, *, x_direction=(1.0,
         raise CorrespondenceError(f"{name}: no group of equally sized dots")
     pitches = list((target.layout or {}).get("pitches_mm", [0.5, 1.0, 2.0]))
     xdir = _unit(np.asarray(x_direction, dtype=np.float64))
-    img_size = _get(markers, "image_size")
-    lats = []
     skipped = []
-    kept_groups = []
-    for gi, g in enumerate(groups):
-        try:
-            lat = grow_lattice(uvc[g], tol=tol)
-        except CorrespondenceError as exc:
-            if gi == 0:
-                raise CorrespondenceError(f"{name}: smallest dots ({len(g)}): {exc}") from None
-            skipped.append(f"size group of {len(g)} dots not assigned: {exc}")
-            continue
-        lats.append(lat)
-        kept_groups.append(g)
-    groups = kept_groups
+    groups, lats = _glass_lattices(groups, uvc, tol, name, skipped)
     s0 = lats[0].spacing_px
-    classes = [0]
-    for lat in lats[1:]:
-        ratio = lat.spacing_px / s0
-        c = int(np.round(np.log2(ratio / (pitches[1] / pitches[0])) + 1)) if len(pitches) > 1 else -1
-        classes.append(c)
-    if len(set(classes)) != len(classes) or any(c < 0 or c >= len(pitches) for c in classes):
-        raise CorrespondenceError(f"{name}: size groups do not match the field's classes (spacings {[l.spacing_px for l in lats]})")
-    tcls = target.classes
-    # class 0 first
+    classes = _glass_classes(lats, pitches, name)
+    ctx = {"name": name, "target": target, "uvc": uvc, "uv_obs": uv_obs, "xdir": xdir, "mirrored": mirrored,
+           "precorrection": precorrection, "img_size": _get(markers, "image_size"), "skipped": skipped}
     out_rows, out_trows = [], []
     centre_img = None
     n_out = 0
     class_info = {}
     for gi, (g, lat, c) in enumerate(sorted(zip(groups, lats, classes), key=lambda t: t[2])):
-        sel = np.nonzero((tcls == c) & (target.kind == "dot"))[0]
-        nat_t, G, xy0, steps = _native(target, sel)
-        uvg = uvc[g]
-        A, b0 = _lattice_J(lat, uvg)
-        cands = _candidates(A, G, steps, x_dir=xdir, mirrored=mirrored)
-        if not cands or cands[0][0] > 40.0:
-            if c == 0:
-                raise CorrespondenceError(f"{name}: class 0 lattice does not fit the field orientation")
-            skipped.append(f"class {c}: lattice does not fit the field orientation")
+        res = _glass_class_rows(ctx, gi, g, lat, c, centre_img)
+        if res is None:
             continue
-        B = cands[0][2]
-        placed = np.nonzero(lat.mask)[0]
-        nat = lat.pq[placed] @ B.T
-        if c == 0:
-            if gi != 0:
-                raise CorrespondenceError(f"{name}: the smallest dots (class 0) are not visible")
-            # corner: smallest native col and row (native row grows downwards in the image)
-            cmin, rmin = nat[:, 0].min(), nat[:, 1].min()
-            # is it the corner? the places left of / above it must be inside the image
-            Bi = np.linalg.inv(B.astype(float))
-            if img_size is None:
-                w, h = uv_obs.max(axis=0) + 1
-            else:
-                w, h = img_size
-            sites = lat.sites()
-            for axis_, val in ((0, cmin), (1, rmin)):
-                edge = placed[nat[:, axis_] == val]
-                for m in edge[:3]:
-                    nn = (B @ lat.pq[m]).astype(float)
-                    nn[axis_] -= 1
-                    pqo = Bi @ nn
-                    fit, _ = _local_affine(sites, uvg, tuple(np.round(pqo).astype(int)), min_pts=3, max_radius=4)
-                    if fit is None:
-                        raise CorrespondenceError(f"{name}: cannot check the corner of the smallest dots")
-                    pred_obs = fit[0] @ pqo + fit[1]
-                    if precorrection is not None:
-                        pred_obs = _uncorrect(precorrection, pred_obs)
-                    marg = 0.5 * lat.spacing_px
-                    if not (marg <= pred_obs[0] <= w - 1 - marg and marg <= pred_obs[1] <= h - 1 - marg):
-                        raise CorrespondenceError(
-                            f"{name}: the upper-left corner of the smallest dots is not visible; cannot fix the origin"
-                        )
-            nat_min = nat_t.min(axis=0)
-            o = nat_min - np.array([cmin, rmin])
-            nat_all = nat + o
-            # class 0 centre in the image (target XY of the field centre)
-            ctr_nat = (nat_t.min(axis=0) + nat_t.max(axis=0)) / 2.0
-            pq_ctr = np.linalg.solve(B.astype(float), ctr_nat - o)
-            fit, _ = _local_affine(lat.sites(), uvg, tuple(np.round(pq_ctr).astype(int)), min_pts=3, max_radius=6)
-            if fit is None:
-                raise CorrespondenceError(f"{name}: cannot locate the centre of the smallest dots")
-            centre_img = fit[0] @ pq_ctr + fit[1]
-        else:
-            if centre_img is None:
-                raise CorrespondenceError(f"{name}: class {c} seen without the smallest dots")
-            p = _place_of(centre_img, lat, uvg)
-            ctr_nat = (nat_t.min(axis=0) + nat_t.max(axis=0)) / 2.0
-            if p is None or np.max(np.abs(p - np.round(p))) > 0.3:
-                skipped.append(f"class {c}: lattice not centred on the smallest dots")
-                continue
-            o = np.round(ctr_nat).astype(np.int64) - B @ np.round(p).astype(np.int64)
-            nat_all = nat + o
-        lookup = {tuple(int(x) for x in nt): int(r) for nt, r in zip(nat_t, sel)}
-        nin = 0
-        for m, nt in zip(placed, nat_all):
-            r = lookup.get(tuple(int(x) for x in nt))
-            if r is None:
-                n_out += 1
-                continue
-            out_rows.append(int(g[m]))
-            out_trows.append(r)
-            nin += 1
-        class_info[str(c)] = {"n": nin, "spacing_px": lat.spacing_px}
+        rows_c, trows_c, n_out_c, centre_img = res
+        out_rows += rows_c
+        out_trows += trows_c
+        n_out += n_out_c
+        class_info[str(c)] = {"n": len(rows_c), "spacing_px": lat.spacing_px}
     rows, trows = np.array(out_rows, np.int64), np.array(out_trows, np.int64)
     if len(rows) < 6:
         raise CorrespondenceError(f"{name}: only {len(rows)} markers could be assigned")
@@ -1073,6 +1001,122 @@ def assign_glass_field(markers, target, precorrection=None, *, x_direction=(1.0,
     rows, trows = rows[keep], trows[keep]
     info = {"target": "glass-field", "classes": class_info, "skipped": skipped, "x_direction": xdir, "n_failed_check": int((~keep).sum())}
     return _build(markers, rows, target.ids[trows], target.xyz[trows], target.kind[trows], uvc, info, n_dropped, rms)
+
+
+def _glass_lattices(groups, uvc, tol, name, skipped):
+    """A grown lattice per size group (a group other than the smallest that
+    grows none is noted in ``skipped``). Returns (groups kept, lattices)."""
+    lats, kept_groups = [], []
+    for gi, g in enumerate(groups):
+        try:
+            lat = grow_lattice(uvc[g], tol=tol)
+        except CorrespondenceError as exc:
+            if gi == 0:
+                raise CorrespondenceError(f"{name}: smallest dots ({len(g)}): {exc}") from None
+            skipped.append(f"size group of {len(g)} dots not assigned: {exc}")
+            continue
+        lats.append(lat)
+        kept_groups.append(g)
+    return kept_groups, lats
+
+
+def _glass_classes(lats, pitches, name):
+    """Class of each size group from its lattice spacing against class 0's."""
+    s0 = lats[0].spacing_px
+    classes = [0]
+    for lat in lats[1:]:
+        ratio = lat.spacing_px / s0
+        c = int(np.round(np.log2(ratio / (pitches[1] / pitches[0])) + 1)) if len(pitches) > 1 else -1
+        classes.append(c)
+    if len(set(classes)) != len(classes) or any(c < 0 or c >= len(pitches) for c in classes):
+        raise CorrespondenceError(f"{name}: size groups do not match the field's classes (spacings {[l.spacing_px for l in lats]})")
+    return classes
+
+
+def _glass_class_rows(ctx, gi, g, lat, c, centre_img):
+    """Marker and target rows of one size class (``gi``-th in class order):
+    class 0 from its upper-left corner, the others tied to class 0's centre.
+    Returns (rows, target rows, places outside the class, class 0's centre
+    in the image) or None for a class left out (noted in ``skipped``)."""
+    name, target, uvc = ctx["name"], ctx["target"], ctx["uvc"]
+    sel = np.nonzero((target.classes == c) & (target.kind == "dot"))[0]
+    nat_t, G, xy0, steps = _native(target, sel)
+    uvg = uvc[g]
+    A, b0 = _lattice_J(lat, uvg)
+    cands = _candidates(A, G, steps, x_dir=ctx["xdir"], mirrored=ctx["mirrored"])
+    if not cands or cands[0][0] > 40.0:
+        if c == 0:
+            raise CorrespondenceError(f"{name}: class 0 lattice does not fit the field orientation")
+        ctx["skipped"].append(f"class {c}: lattice does not fit the field orientation")
+        return None
+    B = cands[0][2]
+    placed = np.nonzero(lat.mask)[0]
+    nat = lat.pq[placed] @ B.T
+    if c == 0:
+        if gi != 0:
+            raise CorrespondenceError(f"{name}: the smallest dots (class 0) are not visible")
+        o, centre_img = _glass_origin(ctx, lat, uvg, placed, nat, nat_t, B)
+    else:
+        if centre_img is None:
+            raise CorrespondenceError(f"{name}: class {c} seen without the smallest dots")
+        p = _place_of(centre_img, lat, uvg)
+        ctr_nat = (nat_t.min(axis=0) + nat_t.max(axis=0)) / 2.0
+        if p is None or np.max(np.abs(p - np.round(p))) > 0.3:
+            ctx["skipped"].append(f"class {c}: lattice not centred on the smallest dots")
+            return None
+        o = np.round(ctr_nat).astype(np.int64) - B @ np.round(p).astype(np.int64)
+    nat_all = nat + o
+    lookup = {tuple(int(x) for x in nt): int(r) for nt, r in zip(nat_t, sel)}
+    rows, trows, n_out = [], [], 0
+    for m, nt in zip(placed, nat_all):
+        r = lookup.get(tuple(int(x) for x in nt))
+        if r is None:
+            n_out += 1
+            continue
+        rows.append(int(g[m]))
+        trows.append(r)
+    return rows, trows, n_out, centre_img
+
+
+def _glass_origin(ctx, lat, uvg, placed, nat, nat_t, B):
+    """Offset of class 0's native places (its upper-left dot the origin, which
+    must be seen to be the corner) and class 0's centre in the image."""
+    name = ctx["name"]
+    # corner: smallest native col and row (native row grows downwards in the image)
+    cmin, rmin = nat[:, 0].min(), nat[:, 1].min()
+    # is it the corner? the places left of / above it must be inside the image
+    Bi = np.linalg.inv(B.astype(float))
+    if ctx["img_size"] is None:
+        w, h = ctx["uv_obs"].max(axis=0) + 1
+    else:
+        w, h = ctx["img_size"]
+    sites = lat.sites()
+    for axis_, val in ((0, cmin), (1, rmin)):
+        edge = placed[nat[:, axis_] == val]
+        for m in edge[:3]:
+            nn = (B @ lat.pq[m]).astype(float)
+            nn[axis_] -= 1
+            pqo = Bi @ nn
+            fit, _ = _local_affine(sites, uvg, tuple(np.round(pqo).astype(int)), min_pts=3, max_radius=4)
+            if fit is None:
+                raise CorrespondenceError(f"{name}: cannot check the corner of the smallest dots")
+            pred_obs = fit[0] @ pqo + fit[1]
+            if ctx["precorrection"] is not None:
+                pred_obs = _uncorrect(ctx["precorrection"], pred_obs)
+            marg = 0.5 * lat.spacing_px
+            if not (marg <= pred_obs[0] <= w - 1 - marg and marg <= pred_obs[1] <= h - 1 - marg):
+                raise CorrespondenceError(
+                    f"{name}: the upper-left corner of the smallest dots is not visible; cannot fix the origin"
+                )
+    nat_min = nat_t.min(axis=0)
+    o = nat_min - np.array([cmin, rmin])
+    # class 0 centre in the image (target XY of the field centre)
+    ctr_nat = (nat_t.min(axis=0) + nat_t.max(axis=0)) / 2.0
+    pq_ctr = np.linalg.solve(B.astype(float), ctr_nat - o)
+    fit, _ = _local_affine(lat.sites(), uvg, tuple(np.round(pq_ctr).astype(int)), min_pts=3, max_radius=6)
+    if fit is None:
+        raise CorrespondenceError(f"{name}: cannot locate the centre of the smallest dots")
+    return o, fit[0] @ pq_ctr + fit[1]
 
 
 def _uncorrect(pre, uvc, iters=20):

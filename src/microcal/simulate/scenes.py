@@ -538,6 +538,7 @@ def truth_calibration(dataset_dir):
 #: with a telephoto lens (f = 6400 px, 0.5 m away; the plate moved along its
 #: normal through 7 planes 1 mm apart), the same plate seen by an oblique
 #: camera (35 deg), and H's stepped field seen obliquely (30 deg, 0.42 m).
+#: "plate-steep": the two-level plate at 45 deg (the steep end of 30-45 deg).
 #: "pitches-*": a two-level plate with a different pitch per level (15 mm
 #: front, 7.5 mm back, 3.5 mm square, 4 x 4.5 mm triangle) by the same cameras.
 PITCHES_PLATE = {"target": "two-level-plate",
@@ -546,6 +547,7 @@ SCENES = {
     "plate-frontal": {"target": "two-level-plate", "tilt_deg": 0.0, "distance_mm": 500.0, "f_px": 6400.0},
     "plate-oblique": {"target": "two-level-plate", "tilt_deg": 35.0, "distance_mm": 500.0, "f_px": 6400.0},
     "stepped-oblique": {"target": "stepped-field", "tilt_deg": 30.0, "distance_mm": 420.0, "f_px": 6400.0},
+    "plate-steep": {"target": "two-level-plate", "tilt_deg": 45.0, "distance_mm": 500.0, "f_px": 6400.0},
     "pitches-frontal": {"target": PITCHES_PLATE, "tilt_deg": 0.0, "distance_mm": 500.0, "f_px": 6400.0},
     "pitches-oblique": {"target": PITCHES_PLATE, "tilt_deg": 35.0, "distance_mm": 500.0, "f_px": 6400.0},
 }
