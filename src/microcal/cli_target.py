@@ -169,6 +169,9 @@ def register(app: typer.Typer) -> None:
         typer.echo(f"{file}: ok, {len(t)} markers ({res['dots']} dots) of target {t.name!r}")
         typer.echo(f"  lattice: {res['lattice']}, nearest-neighbour distance {res['pitch_mm']:g} mm, "
                    f"levels Z = {', '.join(f'{z:g}' for z in res['levels_z_mm'])} mm")
+        for ll in res.get("level_lattices", []):
+            typer.echo(f"  level Z = {ll['z_mm']:g} mm: its own {ll['lattice']} lattice, pitch {ll['pitch_mm']:g} mm, "
+                       f"{ll['dots']} dots")
         for s in res["special_markers"]:
             typer.echo(f"  special marker: {s['kind']} at X={s['xy_mm'][0]:g}, Y={s['xy_mm'][1]:g} mm, "
                        f"on the level Z = {s['z_mm']:g} mm, {s['neighbours']} nearest dots")
