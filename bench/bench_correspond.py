@@ -143,7 +143,12 @@ def main(argv=None):
     ap.add_argument("--all", action="store_true", help="every lens preset")
     ap.add_argument("--target", default="stepped-field", help="stepped-field or glass-field")
     ap.add_argument("--no-plate", action="store_true", help="leave the two-level plate section out")
+    ap.add_argument("--evaluate-only", action="store_true",
+                    help="only the plate evaluation section (evaluate on a second plate)")
     a = ap.parse_args(argv)
+    if a.evaluate_only:
+        evaluate_section()
+        return
     from microcal.simulate.optics import preset_names
 
     presets = preset_names() if a.all else a.presets.split(",")
@@ -180,6 +185,40 @@ def main(argv=None):
         print(f"10 mm presets: worst angle error after pre-correction {worst_ang10:.3f} deg (target < 0.2)")
     if not a.no_plate:
         plate_section()
+        evaluate_section()
+
+
+def evaluate_section():
+    """`evaluate` on plate datasets: 7 calibration planes, 5 evaluation images
+    of a second plate (its own 2 um deviations) with the camera moved 20 mm
+    by a stage; recon error of the mc camera beside the simulator's true
+    camera on the same observations (the peer: what the views and the image
+    noise alone give), and the error the calibration's covariance predicts."""
+    import tempfile
+
+    from microcal.measure.evaluate import evaluate_reconstruction
+    from microcal.pipeline.dataset import open_dataset
+    from microcal.pipeline.perspective import (calibrate_dataset, correspondences_of, evaluate_dataset,
+                                               evaluation_views)
+    from microcal.simulate.scenes import simulate_scene, truth_calibration
+
+    print("\nevaluate on a second plate, 5 evaluation images 20 mm stage moves apart (mc k1-k2 camera vs the true camera)")
+    print(f"{'scene':14s} {'images':>6s} {'points':>6s} {'recon rms um':>12s} {'true cam um':>11s} {'ratio':>6s} "
+          f"{'predicted um':>12s} {'not used':>8s}")
+    with tempfile.TemporaryDirectory() as tmp:
+        for scene in ("plate-frontal", "plate-oblique"):
+            root = Path(tmp) / scene
+            simulate_scene(root, scene, seed=3, artefacts=False, n_evaluation=5)
+            cam = calibrate_dataset(root, "mc", "k1-k2")
+            corr = correspondences_of(open_dataset(root), roles=("evaluation",))
+            ev = evaluate_dataset(root, cam, correspondences=corr)
+            ds = open_dataset(root)
+            tg = ds.target_of(ds.by_role("evaluation")[0])
+            tr = evaluate_reconstruction(truth_calibration(root), evaluation_views(ds, corr), tg.ids, tg.xyz,
+                                         predict=False)
+            r, r0 = ev["recon_error_um"]["rms"], tr["recon_error_um"]["rms"]
+            print(f"{scene:14s} {ev['n_images']:6d} {ev['n_points']:6d} {r:12.2f} {r0:11.2f} {r / r0:6.2f} "
+                  f"{ev['predicted_um']['rms_um']:12.2f} {len(ev['images_not_used']):8d}", flush=True)
 
 
 def plate_section():
