@@ -186,144 +186,191 @@ def grow_lattice(uv, *, tol: float = 0.33, seed_index: int | None = None, verify
     spacing = float(np.median(dist[:, 1]))
     if not spacing > 0:
         raise CorrespondenceError("lattice: markers coincide")
-    # seed: 4 nearest neighbours at a regular distance; nearest the centroid
-    regular = (dist[:, 1:min(5, kk)] > 0.7 * spacing) & (dist[:, 1:min(5, kk)] < 1.45 * spacing)
-    nreg = np.sum(np.cumprod(regular, axis=1), axis=1)
-    c = np.median(uv, axis=0)
-    if seed_index is None:
-        top = min(4, kk - 1)
-        cand = np.zeros(0, dtype=np.int64)
-        for need in range(top, 1, -1):
-            cand = np.nonzero(nreg >= need)[0]
-            if cand.size:
-                break
-        if cand.size == 0:
-            raise CorrespondenceError("lattice: no marker with a regular neighbourhood to start from")
-        cand = cand[np.argsort(np.linalg.norm(uv[cand] - c, axis=1))]
-    else:
-        cand = np.array([int(seed_index)])
-    lo = uv.min(axis=0) - 2 * spacing
-    hi = uv.max(axis=0) + 2 * spacing
-
-    def basis_at(s):
-        a_idx = idx[s, 1]
-        a = uv[a_idx] - uv[s]
-        b_idx, best = None, None
-        for m in range(2, kk):
-            v = uv[idx[s, m]] - uv[s]
-            if np.linalg.norm(v) > 1.8 * np.linalg.norm(a):
-                break
-            ang = np.degrees(np.arccos(np.clip(v @ a / (np.linalg.norm(v) * np.linalg.norm(a)), -1, 1)))
-            if 35 <= ang <= 145:
-                score = np.linalg.norm(v)  # shortest independent neighbour: a primitive basis
-                if best is None or score < best:
-                    best, b_idx = score, idx[s, m]
-        if b_idx is None:
-            return None
-        b = uv[b_idx] - uv[s]
-        # confirm the basis: the points at -a, -b and a+b exist (two levels:
-        # -a and -b lie on the other level, shifted by twice the parallax)
-        extra = {}
-        for w, place in ((-a, (-1, 0)), (-b, (0, -1)), (a + b, (1, 1))):
-            dd, jj = tree.query(uv[s] + w)
-            lim = 0.5 if two_level else 0.2
-            if dd > lim * np.linalg.norm(a):
-                return None
-            extra[place] = int(jj)
-        if len(set(extra.values()) | {s, int(a_idx), int(b_idx)}) < 6:
-            return None
-        return int(a_idx), int(b_idx), a, b, extra
-
-    def grow_from(s, a_idx, b_idx, extra):
-        sites = {(0, 0): s, (1, 0): a_idx, (0, 1): b_idx}
-        if two_level:  # both parities from the start, so the shift between the levels is fitted
-            sites.update(extra)
-        owner = {k: t for t, k in sites.items()}
-        failed = set()
-        heap = []
-
-        def support(t):
-            return sum(((t[0] + e, t[1] + f) in sites) for e in (-1, 0, 1) for f in (-1, 0, 1))
-
-        def push_neighbours(site):
-            p, q = site
-            for dp in (-1, 0, 1):
-                for dq in (-1, 0, 1):
-                    t = (p + dp, q + dq)
-                    if t in sites or t in failed:
-                        continue
-                    heapq.heappush(heap, (-support(t), abs(t[0]) + abs(t[1]), t))
-
-        for st in list(sites):
-            push_neighbours(st)
-        while heap:
-            negsup, _, t = heapq.heappop(heap)
-            if t in sites or t in failed:
-                continue
-            sup = support(t)
-            if sup != -negsup:
-                heapq.heappush(heap, (-sup, abs(t[0]) + abs(t[1]), t))
-                continue
-            fit, _ = _local_affine(sites, uv, t, min_pts=3, two_level=two_level)
-            if fit is None:
-                failed.add(t)
-                continue
-            A, b0 = fit
-            pred = A @ np.array(t, float) + b0
-            step = float(min(np.linalg.norm(A[:, 0]), np.linalg.norm(A[:, 1])))
-            if np.any(pred < lo) or np.any(pred > hi) or step <= 0:
-                failed.add(t)
-                continue
-            dd, ii = tree.query(pred, k=2)
-            if dd[0] > tol * step or dd[1] < 2.0 * dd[0] or int(ii[0]) in owner:
-                failed.add(t)
-                continue
-            k = int(ii[0])
-            sites[t] = k
-            owner[k] = t
-            push_neighbours(t)
-        return sites
-
-    best_sites, basis = None, None
-    tries = 0
-    for s in cand:
-        bs = basis_at(int(s))
-        if bs is None:
-            continue
-        tries += 1
-        st = grow_from(int(s), bs[0], bs[1], bs[4])
-        if best_sites is None or len(st) > len(best_sites):
-            best_sites, basis = st, (bs[2], bs[3])
-        if len(best_sites) >= 0.6 * n or tries >= 5:
+    cand = _seed_candidates(uv, dist, spacing, kk, seed_index)
+    g = _Growth(uv=uv, tree=tree, idx=idx, kk=kk, tol=tol, two_level=two_level,
+                lo=uv.min(axis=0) - 2 * spacing, hi=uv.max(axis=0) + 2 * spacing)
+    # two levels: -a and -b lie on the other level, shifted by twice the
+    # parallax; when no seed confirms its basis, a looser confirmation (the
+    # rows of a multi-level plate seen obliquely shift against each other)
+    for lim in ((0.5, 0.65) if two_level else (0.2, 0.45)):
+        best_sites, basis = _grow_from_seeds(g, cand, n, lim)
+        if best_sites is not None:
             break
     if best_sites is None:
         raise CorrespondenceError("lattice: could not find two independent neighbour directions at any seed")
     sites = best_sites
     a, b = basis
-    n_rej = 0
-    if verify:
-        for _ in range(3):
-            bad = []
-            for t, k in sites.items():
-                fit, _ = _local_affine(sites, uv, t, exclude=k, min_pts=4, two_level=two_level)
-                if fit is None:
-                    bad.append(t)
-                    continue
-                A, b0 = fit
-                step = float(min(np.linalg.norm(A[:, 0]), np.linalg.norm(A[:, 1])))
-                if np.linalg.norm(A @ np.array(t, float) + b0 - uv[k]) > tol * step:
-                    bad.append(t)
-            if not bad:
-                break
-            for t in bad:
-                del sites[t]
-            n_rej += len(bad)
+    n_rej = _verify_sites(sites, uv, tol, two_level) if verify else 0
     pq = np.full((n, 2), _NONE, dtype=np.int64)
     mask = np.zeros(n, dtype=bool)
     for t, k in sites.items():
         pq[k] = t
         mask[k] = True
     return Lattice(pq=pq, mask=mask, basis_px=np.array([a, b]), spacing_px=spacing, n_rejected=n_rej)
+
+
+@dataclass
+class _Growth:
+    """What one lattice growth over image points works with."""
+
+    uv: np.ndarray
+    tree: cKDTree
+    idx: np.ndarray
+    kk: int
+    tol: float
+    two_level: bool
+    lo: np.ndarray
+    hi: np.ndarray
+
+
+def _seed_candidates(uv, dist, spacing, kk, seed_index):
+    """Seed points: 4 nearest neighbours at a regular distance; nearest the centroid first."""
+    if seed_index is not None:
+        return np.array([int(seed_index)])
+    regular = (dist[:, 1:min(5, kk)] > 0.7 * spacing) & (dist[:, 1:min(5, kk)] < 1.45 * spacing)
+    nreg = np.sum(np.cumprod(regular, axis=1), axis=1)
+    c = np.median(uv, axis=0)
+    top = min(4, kk - 1)
+    cand = np.zeros(0, dtype=np.int64)
+    for need in range(top, 1, -1):
+        cand = np.nonzero(nreg >= need)[0]
+        if cand.size:
+            break
+    if cand.size == 0:
+        raise CorrespondenceError("lattice: no marker with a regular neighbourhood to start from")
+    return cand[np.argsort(np.linalg.norm(uv[cand] - c, axis=1))]
+
+
+def _basis_at(g: _Growth, s, lim):
+    """Primitive basis (a, b) at seed ``s``, confirmed by points at -a, -b and
+    a + b within ``lim`` of |a|; None when the seed has none."""
+    uv, idx = g.uv, g.idx
+    a_idx = idx[s, 1]
+    a = uv[a_idx] - uv[s]
+    b_idx, best = None, None
+    for m in range(2, g.kk):
+        v = uv[idx[s, m]] - uv[s]
+        if np.linalg.norm(v) > 1.8 * np.linalg.norm(a):
+            break
+        ang = np.degrees(np.arccos(np.clip(v @ a / (np.linalg.norm(v) * np.linalg.norm(a)), -1, 1)))
+        if 35 <= ang <= 145:
+            score = np.linalg.norm(v)  # shortest independent neighbour: a primitive basis
+            if best is None or score < best:
+                best, b_idx = score, idx[s, m]
+    if b_idx is None:
+        return None
+    b = uv[b_idx] - uv[s]
+    extra = {}
+    for w, place in ((-a, (-1, 0)), (-b, (0, -1)), (a + b, (1, 1))):
+        dd, jj = g.tree.query(uv[s] + w)
+        if dd > lim * np.linalg.norm(a):
+            return None
+        extra[place] = int(jj)
+    if len(set(extra.values()) | {s, int(a_idx), int(b_idx)}) < 6:
+        return None
+    return int(a_idx), int(b_idx), a, b, extra
+
+
+def _grow_from_seeds(g: _Growth, cand, n, lim):
+    """The largest growth from the first seeds with a basis (at most 5 tried,
+    stop once 60 % of the points are placed): (sites, (a, b)) or (None, None)."""
+    best_sites, basis = None, None
+    tries = 0
+    for s in cand:
+        bs = _basis_at(g, int(s), lim)
+        if bs is None:
+            continue
+        tries += 1
+        st = _grow_from(g, int(s), bs[0], bs[1], bs[4])
+        if best_sites is None or len(st) > len(best_sites):
+            best_sites, basis = st, (bs[2], bs[3])
+        if len(best_sites) >= 0.6 * n or tries >= 5:
+            break
+    return best_sites, basis
+
+
+def _grow_from(g: _Growth, s, a_idx, b_idx, extra):
+    """Sites {place: point} grown from seed ``s`` by local affine prediction,
+    most supported empty place first."""
+    uv, tree, two_level = g.uv, g.tree, g.two_level
+    sites = {(0, 0): s, (1, 0): a_idx, (0, 1): b_idx}
+    if two_level:  # both parities from the start, so the shift between the levels is fitted
+        sites.update(extra)
+    owner = {k: t for t, k in sites.items()}
+    failed = set()
+    heap = []
+
+    def support(t):
+        return sum(((t[0] + e, t[1] + f) in sites) for e in (-1, 0, 1) for f in (-1, 0, 1))
+
+    def push_neighbours(site):
+        p, q = site
+        for dp in (-1, 0, 1):
+            for dq in (-1, 0, 1):
+                t = (p + dp, q + dq)
+                if t in sites or t in failed:
+                    continue
+                heapq.heappush(heap, (-support(t), abs(t[0]) + abs(t[1]), t))
+
+    for st in list(sites):
+        push_neighbours(st)
+    while heap:
+        negsup, _, t = heapq.heappop(heap)
+        if t in sites or t in failed:
+            continue
+        sup = support(t)
+        if sup != -negsup:
+            heapq.heappush(heap, (-sup, abs(t[0]) + abs(t[1]), t))
+            continue
+        k = _predict_take(g, sites, owner, t)
+        if k is None:
+            failed.add(t)
+            continue
+        sites[t] = k
+        owner[k] = t
+        push_neighbours(t)
+    return sites
+
+
+def _predict_take(g: _Growth, sites, owner, t):
+    """The point that lattice place ``t`` takes: the nearest to the local
+    affine prediction, within ``tol`` steps, unambiguous and not placed yet."""
+    fit, _ = _local_affine(sites, g.uv, t, min_pts=3, two_level=g.two_level)
+    if fit is None:
+        return None
+    A, b0 = fit
+    pred = A @ np.array(t, float) + b0
+    step = float(min(np.linalg.norm(A[:, 0]), np.linalg.norm(A[:, 1])))
+    if np.any(pred < g.lo) or np.any(pred > g.hi) or step <= 0:
+        return None
+    dd, ii = g.tree.query(pred, k=2)
+    if dd[0] > g.tol * step or dd[1] < 2.0 * dd[0] or int(ii[0]) in owner:
+        return None
+    return int(ii[0])
+
+
+def _verify_sites(sites, uv, tol, two_level):
+    """Leave-one-out check, in place: points farther than ``tol`` steps from
+    their neighbours' affine prediction lose their place (3 rounds). Returns
+    the number removed."""
+    n_rej = 0
+    for _ in range(3):
+        bad = []
+        for t, k in sites.items():
+            fit, _ = _local_affine(sites, uv, t, exclude=k, min_pts=4, two_level=two_level)
+            if fit is None:
+                bad.append(t)
+                continue
+            A, b0 = fit
+            step = float(min(np.linalg.norm(A[:, 0]), np.linalg.norm(A[:, 1])))
+            if np.linalg.norm(A @ np.array(t, float) + b0 - uv[k]) > tol * step:
+                bad.append(t)
+        if not bad:
+            break
+        for t in bad:
+            del sites[t]
+        n_rej += len(bad)
+    return n_rej
 
 
 def lattice_right_angle_triples(pq, mask, steps) -> np.ndarray:
@@ -680,9 +727,52 @@ def assign_stepped_field(markers, target, precorrection=None, *, up_direction=No
         raise CorrespondenceError(f"{name}: {exc}") from None
     sel = np.arange(len(target.ids))
     nat_t, G, xy0, steps = _native(target, sel)
-    # orientation: +Y from triangle -> cross / square
     tri = np.nonzero(kind == "triangle")[0]
     crs = np.nonzero(kind == "cross")[0]
+    ydir, src = _stepped_up(markers, target, uvc, sq, tri, crs, up_direction, name)
+    xdir = np.array([-ydir[1], ydir[0]])
+    if mirrored:
+        xdir = -xdir
+    uvd = uvc[dots]
+    A, _ = _lattice_J(lat, uvd)
+    cands = _candidates(A, G, steps, x_dir=xdir, mirrored=mirrored)
+    if not cands or cands[0][0] > 30.0:
+        raise CorrespondenceError(f"{name}: lattice directions do not fit the field orientation ({src})")
+    B = cands[0][2]
+    pos = _place_of(uvc[sq], lat, uvd)
+    if pos is None or np.max(np.abs(pos - np.round(pos))) > 0.3:
+        raise CorrespondenceError(f"{name}: the square does not sit on the dot lattice")
+    pq_sq = np.round(pos).astype(np.int64)
+    nat_sq = nat_t[target.kind[sel] == "square"]
+    nat_sq = nat_sq[0] if len(nat_sq) else np.zeros(2, np.int64)
+    o = nat_sq - B @ pq_sq
+    lookup = {tuple(int(x) for x in nt): int(r) for nt, r in zip(nat_t, sel)}
+    special_rows, special_t = _stepped_specials(target, uvc, lat, uvd, B, o, nat_t, sel, lookup, sq, nat_sq,
+                                                tri, crs, name)
+    rows, trows, n_out = _stepped_rows(target, lat, dots, B, o, lookup)
+    for k, r in zip(special_rows, special_t):
+        if r is not None:
+            rows.append(int(k))
+            trows.append(r)
+    rows, trows, keep, rms = _checked(target, rows, trows, uvc, check_tol * lat.spacing_px, True, name)
+    n_dropped = int((len(dots) - lat.mask.sum()) + n_out + (~keep).sum())
+    rows, trows = rows[keep], trows[keep]
+    info = {
+        "target": "stepped-field",
+        "orientation_from": src,
+        "x_direction": xdir,
+        "y_direction": ydir,
+        "spacing_px": lat.spacing_px,
+        "n_lattice": int(lat.mask.sum()),
+        "n_outside_target": int(n_out),
+        "n_failed_check": int((~keep).sum()),
+    }
+    return _build(markers, rows, target.ids[trows], target.xyz[trows], target.kind[trows], uvc, info, n_dropped, rms)
+
+
+def _stepped_up(markers, target, uvc, sq, tri, crs, up_direction, name):
+    """Image direction of the stepped field's +Y: triangle -> cross / square,
+    else the detector's or the caller's up direction. Returns (ydir, source)."""
     lay = target.layout or {}
     tl, cl = int(lay.get("triangle_line", -2)), int(lay.get("cross_line", 2))
     ydir = None
@@ -701,24 +791,12 @@ def assign_stepped_field(markers, target, precorrection=None, *, up_direction=No
         raise CorrespondenceError(
             f"{name}: neither triangle nor cross visible and no up direction given; field orientation unknown"
         )
-    xdir = np.array([-ydir[1], ydir[0]])
-    if mirrored:
-        xdir = -xdir
-    uvd = uvc[dots]
-    A, _ = _lattice_J(lat, uvd)
-    cands = _candidates(A, G, steps, x_dir=xdir, mirrored=mirrored)
-    if not cands or cands[0][0] > 30.0:
-        raise CorrespondenceError(f"{name}: lattice directions do not fit the field orientation ({src})")
-    B = cands[0][2]
-    pos = _place_of(uvc[sq], lat, uvd)
-    if pos is None or np.max(np.abs(pos - np.round(pos))) > 0.3:
-        raise CorrespondenceError(f"{name}: the square does not sit on the dot lattice")
-    pq_sq = np.round(pos).astype(np.int64)
-    nat_sq = nat_t[target.kind[sel] == "square"]
-    nat_sq = nat_sq[0] if len(nat_sq) else np.zeros(2, np.int64)
-    o = nat_sq - B @ pq_sq
-    # the special markers must sit on their own places
-    lookup = {tuple(int(x) for x in nt): int(r) for nt, r in zip(nat_t, sel)}
+    return ydir, src
+
+
+def _stepped_specials(target, uvc, lat, uvd, B, o, nat_t, sel, lookup, sq, nat_sq, tri, crs, name):
+    """The square, triangle and cross rows with their target rows; the
+    triangle and cross must sit on their own places (else CorrespondenceError)."""
     special_rows, special_t = [sq], [lookup.get(tuple(int(x) for x in nat_sq))]
     for kname, ks in (("triangle", tri), ("cross", crs)):
         want = nat_t[target.kind[sel] == kname]
@@ -733,6 +811,12 @@ def assign_stepped_field(markers, target, precorrection=None, *, up_direction=No
                 )
             special_rows.append(int(k))
             special_t.append(lookup.get(tuple(int(x) for x in want[0])))
+    return special_rows, special_t
+
+
+def _stepped_rows(target, lat, dots, B, o, lookup):
+    """Marker and target rows of the lattice's dots on target dots (places
+    outside the field or on a special marker are counted, not assigned)."""
     rows, trows = [], []
     n_out = 0
     for m in np.nonzero(lat.mask)[0]:
@@ -743,32 +827,7 @@ def assign_stepped_field(markers, target, precorrection=None, *, up_direction=No
             continue
         rows.append(int(dots[m]))
         trows.append(r)
-    for k, r in zip(special_rows, special_t):
-        if r is not None:
-            rows.append(int(k))
-            trows.append(r)
-    rows, trows = np.array(rows, dtype=np.int64), np.array(trows, dtype=np.int64)
-    if len(rows) < 6:
-        raise CorrespondenceError(f"{name}: only {len(rows)} markers could be assigned")
-    tolpx = check_tol * lat.spacing_px
-    keep, rms = _drop_worst_iter(target.xyz[trows], uvc[rows], tolpx, True, max_drop=max(3, len(rows) // 5))
-    if keep.sum() < 0.8 * len(rows):
-        raise CorrespondenceError(
-            f"{name}: {len(rows) - keep.sum()} of {len(rows)} assigned markers fail the global check; refusing to assign"
-        )
-    n_dropped = int((len(dots) - lat.mask.sum()) + n_out + (~keep).sum())
-    rows, trows = rows[keep], trows[keep]
-    info = {
-        "target": "stepped-field",
-        "orientation_from": src,
-        "x_direction": xdir,
-        "y_direction": ydir,
-        "spacing_px": lat.spacing_px,
-        "n_lattice": int(lat.mask.sum()),
-        "n_outside_target": int(n_out),
-        "n_failed_check": int((~keep).sum()),
-    }
-    return _build(markers, rows, target.ids[trows], target.xyz[trows], target.kind[trows], uvc, info, n_dropped, rms)
+    return rows, trows, n_out
 
 
 # ----------------------------------------------------------------------------- glass field
@@ -814,109 +873,25 @@ def assign_glass_field(markers, target, precorrection=None, *, x_direction=(1.0,
         raise CorrespondenceError(f"{name}: no group of equally sized dots")
     pitches = list((target.layout or {}).get("pitches_mm", [0.5, 1.0, 2.0]))
     xdir = _unit(np.asarray(x_direction, dtype=np.float64))
-    img_size = _get(markers, "image_size")
-    lats = []
     skipped = []
-    kept_groups = []
-    for gi, g in enumerate(groups):
-        try:
-            lat = grow_lattice(uvc[g], tol=tol)
-        except CorrespondenceError as exc:
-            if gi == 0:
-                raise CorrespondenceError(f"{name}: smallest dots ({len(g)}): {exc}") from None
-            skipped.append(f"size group of {len(g)} dots not assigned: {exc}")
-            continue
-        lats.append(lat)
-        kept_groups.append(g)
-    groups = kept_groups
+    groups, lats = _glass_lattices(groups, uvc, tol, name, skipped)
     s0 = lats[0].spacing_px
-    classes = [0]
-    for lat in lats[1:]:
-        ratio = lat.spacing_px / s0
-        c = int(np.round(np.log2(ratio / (pitches[1] / pitches[0])) + 1)) if len(pitches) > 1 else -1
-        classes.append(c)
-    if len(set(classes)) != len(classes) or any(c < 0 or c >= len(pitches) for c in classes):
-        raise CorrespondenceError(f"{name}: size groups do not match the field's classes (spacings {[l.spacing_px for l in lats]})")
-    tcls = target.classes
-    # class 0 first
+    classes = _glass_classes(lats, pitches, name)
+    ctx = {"name": name, "target": target, "uvc": uvc, "uv_obs": uv_obs, "xdir": xdir, "mirrored": mirrored,
+           "precorrection": precorrection, "img_size": _get(markers, "image_size"), "skipped": skipped}
     out_rows, out_trows = [], []
     centre_img = None
     n_out = 0
     class_info = {}
     for gi, (g, lat, c) in enumerate(sorted(zip(groups, lats, classes), key=lambda t: t[2])):
-        sel = np.nonzero((tcls == c) & (target.kind == "dot"))[0]
-        nat_t, G, xy0, steps = _native(target, sel)
-        uvg = uvc[g]
-        A, b0 = _lattice_J(lat, uvg)
-        cands = _candidates(A, G, steps, x_dir=xdir, mirrored=mirrored)
-        if not cands or cands[0][0] > 40.0:
-            if c == 0:
-                raise CorrespondenceError(f"{name}: class 0 lattice does not fit the field orientation")
-            skipped.append(f"class {c}: lattice does not fit the field orientation")
+        res = _glass_class_rows(ctx, gi, g, lat, c, centre_img)
+        if res is None:
             continue
-        B = cands[0][2]
-        placed = np.nonzero(lat.mask)[0]
-        nat = lat.pq[placed] @ B.T
-        if c == 0:
-            if gi != 0:
-                raise CorrespondenceError(f"{name}: the smallest dots (class 0) are not visible")
-            # corner: smallest native col and row (native row grows downwards in the image)
-            cmin, rmin = nat[:, 0].min(), nat[:, 1].min()
-            # is it the corner? the places left of / above it must be inside the image
-            Bi = np.linalg.inv(B.astype(float))
-            if img_size is None:
-                w, h = uv_obs.max(axis=0) + 1
-            else:
-                w, h = img_size
-            sites = lat.sites()
-            for axis_, val in ((0, cmin), (1, rmin)):
-                edge = placed[nat[:, axis_] == val]
-                for m in edge[:3]:
-                    nn = (B @ lat.pq[m]).astype(float)
-                    nn[axis_] -= 1
-                    pqo = Bi @ nn
-                    fit, _ = _local_affine(sites, uvg, tuple(np.round(pqo).astype(int)), min_pts=3, max_radius=4)
-                    if fit is None:
-                        raise CorrespondenceError(f"{name}: cannot check the corner of the smallest dots")
-                    pred_obs = fit[0] @ pqo + fit[1]
-                    if precorrection is not None:
-                        pred_obs = _uncorrect(precorrection, pred_obs)
-                    marg = 0.5 * lat.spacing_px
-                    if not (marg <= pred_obs[0] <= w - 1 - marg and marg <= pred_obs[1] <= h - 1 - marg):
-                        raise CorrespondenceError(
-                            f"{name}: the upper-left corner of the smallest dots is not visible; cannot fix the origin"
-                        )
-            nat_min = nat_t.min(axis=0)
-            o = nat_min - np.array([cmin, rmin])
-            nat_all = nat + o
-            # class 0 centre in the image (target XY of the field centre)
-            ctr_nat = (nat_t.min(axis=0) + nat_t.max(axis=0)) / 2.0
-            pq_ctr = np.linalg.solve(B.astype(float), ctr_nat - o)
-            fit, _ = _local_affine(lat.sites(), uvg, tuple(np.round(pq_ctr).astype(int)), min_pts=3, max_radius=6)
-            if fit is None:
-                raise CorrespondenceError(f"{name}: cannot locate the centre of the smallest dots")
-            centre_img = fit[0] @ pq_ctr + fit[1]
-        else:
-            if centre_img is None:
-                raise CorrespondenceError(f"{name}: class {c} seen without the smallest dots")
-            p = _place_of(centre_img, lat, uvg)
-            ctr_nat = (nat_t.min(axis=0) + nat_t.max(axis=0)) / 2.0
-            if p is None or np.max(np.abs(p - np.round(p))) > 0.3:
-                skipped.append(f"class {c}: lattice not centred on the smallest dots")
-                continue
-            o = np.round(ctr_nat).astype(np.int64) - B @ np.round(p).astype(np.int64)
-            nat_all = nat + o
-        lookup = {tuple(int(x) for x in nt): int(r) for nt, r in zip(nat_t, sel)}
-        nin = 0
-        for m, nt in zip(placed, nat_all):
-            r = lookup.get(tuple(int(x) for x in nt))
-            if r is None:
-                n_out += 1
-                continue
-            out_rows.append(int(g[m]))
-            out_trows.append(r)
-            nin += 1
-        class_info[str(c)] = {"n": nin, "spacing_px": lat.spacing_px}
+        rows_c, trows_c, n_out_c, centre_img = res
+        out_rows += rows_c
+        out_trows += trows_c
+        n_out += n_out_c
+        class_info[str(c)] = {"n": len(rows_c), "spacing_px": lat.spacing_px}
     rows, trows = np.array(out_rows, np.int64), np.array(out_trows, np.int64)
     if len(rows) < 6:
         raise CorrespondenceError(f"{name}: only {len(rows)} markers could be assigned")
@@ -929,6 +904,122 @@ def assign_glass_field(markers, target, precorrection=None, *, x_direction=(1.0,
     rows, trows = rows[keep], trows[keep]
     info = {"target": "glass-field", "classes": class_info, "skipped": skipped, "x_direction": xdir, "n_failed_check": int((~keep).sum())}
     return _build(markers, rows, target.ids[trows], target.xyz[trows], target.kind[trows], uvc, info, n_dropped, rms)
+
+
+def _glass_lattices(groups, uvc, tol, name, skipped):
+    """A grown lattice per size group (a group other than the smallest that
+    grows none is noted in ``skipped``). Returns (groups kept, lattices)."""
+    lats, kept_groups = [], []
+    for gi, g in enumerate(groups):
+        try:
+            lat = grow_lattice(uvc[g], tol=tol)
+        except CorrespondenceError as exc:
+            if gi == 0:
+                raise CorrespondenceError(f"{name}: smallest dots ({len(g)}): {exc}") from None
+            skipped.append(f"size group of {len(g)} dots not assigned: {exc}")
+            continue
+        lats.append(lat)
+        kept_groups.append(g)
+    return kept_groups, lats
+
+
+def _glass_classes(lats, pitches, name):
+    """Class of each size group from its lattice spacing against class 0's."""
+    s0 = lats[0].spacing_px
+    classes = [0]
+    for lat in lats[1:]:
+        ratio = lat.spacing_px / s0
+        c = int(np.round(np.log2(ratio / (pitches[1] / pitches[0])) + 1)) if len(pitches) > 1 else -1
+        classes.append(c)
+    if len(set(classes)) != len(classes) or any(c < 0 or c >= len(pitches) for c in classes):
+        raise CorrespondenceError(f"{name}: size groups do not match the field's classes (spacings {[l.spacing_px for l in lats]})")
+    return classes
+
+
+def _glass_class_rows(ctx, gi, g, lat, c, centre_img):
+    """Marker and target rows of one size class (``gi``-th in class order):
+    class 0 from its upper-left corner, the others tied to class 0's centre.
+    Returns (rows, target rows, places outside the class, class 0's centre
+    in the image) or None for a class left out (noted in ``skipped``)."""
+    name, target, uvc = ctx["name"], ctx["target"], ctx["uvc"]
+    sel = np.nonzero((target.classes == c) & (target.kind == "dot"))[0]
+    nat_t, G, xy0, steps = _native(target, sel)
+    uvg = uvc[g]
+    A, b0 = _lattice_J(lat, uvg)
+    cands = _candidates(A, G, steps, x_dir=ctx["xdir"], mirrored=ctx["mirrored"])
+    if not cands or cands[0][0] > 40.0:
+        if c == 0:
+            raise CorrespondenceError(f"{name}: class 0 lattice does not fit the field orientation")
+        ctx["skipped"].append(f"class {c}: lattice does not fit the field orientation")
+        return None
+    B = cands[0][2]
+    placed = np.nonzero(lat.mask)[0]
+    nat = lat.pq[placed] @ B.T
+    if c == 0:
+        if gi != 0:
+            raise CorrespondenceError(f"{name}: the smallest dots (class 0) are not visible")
+        o, centre_img = _glass_origin(ctx, lat, uvg, placed, nat, nat_t, B)
+    else:
+        if centre_img is None:
+            raise CorrespondenceError(f"{name}: class {c} seen without the smallest dots")
+        p = _place_of(centre_img, lat, uvg)
+        ctr_nat = (nat_t.min(axis=0) + nat_t.max(axis=0)) / 2.0
+        if p is None or np.max(np.abs(p - np.round(p))) > 0.3:
+            ctx["skipped"].append(f"class {c}: lattice not centred on the smallest dots")
+            return None
+        o = np.round(ctr_nat).astype(np.int64) - B @ np.round(p).astype(np.int64)
+    nat_all = nat + o
+    lookup = {tuple(int(x) for x in nt): int(r) for nt, r in zip(nat_t, sel)}
+    rows, trows, n_out = [], [], 0
+    for m, nt in zip(placed, nat_all):
+        r = lookup.get(tuple(int(x) for x in nt))
+        if r is None:
+            n_out += 1
+            continue
+        rows.append(int(g[m]))
+        trows.append(r)
+    return rows, trows, n_out, centre_img
+
+
+def _glass_origin(ctx, lat, uvg, placed, nat, nat_t, B):
+    """Offset of class 0's native places (its upper-left dot the origin, which
+    must be seen to be the corner) and class 0's centre in the image."""
+    name = ctx["name"]
+    # corner: smallest native col and row (native row grows downwards in the image)
+    cmin, rmin = nat[:, 0].min(), nat[:, 1].min()
+    # is it the corner? the places left of / above it must be inside the image
+    Bi = np.linalg.inv(B.astype(float))
+    if ctx["img_size"] is None:
+        w, h = ctx["uv_obs"].max(axis=0) + 1
+    else:
+        w, h = ctx["img_size"]
+    sites = lat.sites()
+    for axis_, val in ((0, cmin), (1, rmin)):
+        edge = placed[nat[:, axis_] == val]
+        for m in edge[:3]:
+            nn = (B @ lat.pq[m]).astype(float)
+            nn[axis_] -= 1
+            pqo = Bi @ nn
+            fit, _ = _local_affine(sites, uvg, tuple(np.round(pqo).astype(int)), min_pts=3, max_radius=4)
+            if fit is None:
+                raise CorrespondenceError(f"{name}: cannot check the corner of the smallest dots")
+            pred_obs = fit[0] @ pqo + fit[1]
+            if ctx["precorrection"] is not None:
+                pred_obs = _uncorrect(ctx["precorrection"], pred_obs)
+            marg = 0.5 * lat.spacing_px
+            if not (marg <= pred_obs[0] <= w - 1 - marg and marg <= pred_obs[1] <= h - 1 - marg):
+                raise CorrespondenceError(
+                    f"{name}: the upper-left corner of the smallest dots is not visible; cannot fix the origin"
+                )
+    nat_min = nat_t.min(axis=0)
+    o = nat_min - np.array([cmin, rmin])
+    # class 0 centre in the image (target XY of the field centre)
+    ctr_nat = (nat_t.min(axis=0) + nat_t.max(axis=0)) / 2.0
+    pq_ctr = np.linalg.solve(B.astype(float), ctr_nat - o)
+    fit, _ = _local_affine(lat.sites(), uvg, tuple(np.round(pq_ctr).astype(int)), min_pts=3, max_radius=6)
+    if fit is None:
+        raise CorrespondenceError(f"{name}: cannot locate the centre of the smallest dots")
+    return o, fit[0] @ pq_ctr + fit[1]
 
 
 def _uncorrect(pre, uvc, iters=20):
@@ -1121,10 +1212,11 @@ def _target_layout(target):
 
 
 
-def _hypotheses(lat, uvd, uvc, kind, cands, lay, target):
-    """(B, o) labellings fixed by a detected special marker on a target special of its kind."""
-    Gi = np.linalg.inv(lay.basis_mm.T)
-    t_nat = {s.row: Gi @ (s.xy_mm - lay.origin_mm) for s in lay.specials}
+def _hypotheses(lat, uvd, uvc, kind, cands, frame, specials):
+    """(B, o) labellings fixed by a detected special marker on a target special
+    of its kind (``frame``: the lattice's ``basis_mm`` and ``origin_mm``)."""
+    Gi = np.linalg.inv(frame.basis_mm.T)
+    t_nat = {s.row: Gi @ (s.xy_mm - frame.origin_mm) for s in specials}
     hyps = {}
     for k in np.nonzero(kind != "dot")[0]:
         p = _place_of(uvc[k], lat, uvd)
@@ -1132,7 +1224,7 @@ def _hypotheses(lat, uvd, uvc, kind, cands, lay, target):
             continue
         for _metric, _x, B, L in cands:
             nk = B @ p
-            for s in lay.specials:
+            for s in specials:
                 if s.kind != kind[k]:
                     continue
                 o = t_nat[s.row] - nk
@@ -1143,7 +1235,7 @@ def _hypotheses(lat, uvd, uvc, kind, cands, lay, target):
     return list(hyps.values()), t_nat
 
 
-def _score(h, lat, uvd, uvc, kind, lay, t_nat, lookup, up):
+def _score(h, lat, uvd, uvc, kind, specials, t_nat, lookup, up):
     B, o, L = h
     placed = np.nonzero(lat.mask)[0]
     nat = lat.pq[placed] @ B.T + o
@@ -1154,7 +1246,7 @@ def _score(h, lat, uvd, uvc, kind, lay, t_nat, lookup, up):
         if p is None:
             continue
         nk = B @ p + o
-        for s in lay.specials:
+        for s in specials:
             if s.kind == kind[k] and np.max(np.abs(nk - t_nat[s.row])) < 0.3:
                 sp.append((int(k), s.row))
                 break
@@ -1163,8 +1255,91 @@ def _score(h, lat, uvd, uvc, kind, lay, t_nat, lookup, up):
     return len({r for _, r in sp}), up_ok, hits, sp
 
 
+def _x_angle_deg(L):
+    ex = L @ np.array([1.0, 0.0])
+    return float(np.degrees(np.arccos(np.clip(ex[0] / np.linalg.norm(ex), -1, 1))))
+
+
+def _choose_labelling(scored, specials, name, up):
+    """The best scored labelling, or CorrespondenceError when another explains
+    the image as well (a single symmetric special marker: target +X nearest
+    image +u). Returns (best, how the orientation was fixed)."""
+    scored.sort(key=lambda t: t[0], reverse=True)
+    best = scored[0]
+    src = "special markers" + (" and the triangle's apex" if up is not None else "")
+    if len(scored) < 2:
+        return best, src
+    second = scored[1]
+    if not (second[0][:2] == best[0][:2] and second[0][2] >= best[0][2] - 1):
+        return best, src
+    rivals = [s for s in scored if s[0][:2] == best[0][:2] and s[0][2] >= best[0][2] - 1]
+    single = len(specials) == 1 and specials[0].kind != "triangle"
+    if not single:
+        raise CorrespondenceError(
+            f"{name}: {len(rivals)} labellings of the lattice explain the special markers equally well "
+            f"(symmetric special markers?); refusing to guess")
+    # one symmetric marker: target +X nearest image +u (as for circle grids)
+    rivals.sort(key=lambda s: _x_angle_deg(s[1][2]))
+    if len(rivals) > 1 and abs(_x_angle_deg(rivals[1][1][2]) - _x_angle_deg(rivals[0][1][2])) < 30:
+        raise CorrespondenceError(f"{name}: the {specials[0].kind} and the lattice leave the orientation "
+                                  "open and the image axes do not decide it; refusing to guess")
+    return rivals[0], f"the {specials[0].kind} plus the lattice, symmetry resolved by target +X nearest image +u"
+
+
+def _label_rows(lat, dots, B, o, lookup):
+    """Marker rows and target rows of the placed dots under native = B pq + o."""
+    rows, trows = [], []
+    n_out = 0
+    for m in np.nonzero(lat.mask)[0]:
+        r = lookup.get(tuple(int(x) for x in (B @ lat.pq[m] + o)))
+        if r is None:
+            n_out += 1
+            continue
+        rows.append(int(dots[m]))
+        trows.append(r)
+    return rows, trows, n_out
+
+
+def _checked(target, rows, trows, uvc, tol_px, with_z, name):
+    """:func:`_drop_worst_iter` over the assigned markers; refuses an assignment
+    of which more than a fifth fails. Returns (rows, trows, keep, rms)."""
+    rows, trows = np.array(rows, dtype=np.int64), np.array(trows, dtype=np.int64)
+    if len(rows) < 6:
+        raise CorrespondenceError(f"{name}: only {len(rows)} markers could be assigned")
+    keep, rms = _drop_worst_iter(target.xyz[trows], uvc[rows], tol_px, with_z, max_drop=max(3, len(rows) // 5))
+    if keep.sum() < 0.8 * len(rows):
+        raise CorrespondenceError(
+            f"{name}: {len(rows) - keep.sum()} of {len(rows)} assigned markers fail the global check; refusing to assign")
+    return rows, trows, keep, rms
+
+
+def _orientation_candidates(lat, uvd, frame, mirrored, name, what):
+    A, _ = _lattice_J(lat, uvd)
+    cands = [c for c in _candidates(A, frame.basis_mm.T, frame.steps, x_dir=None, mirrored=mirrored, max_metric=0.9)
+             if abs(round(np.linalg.det(c[2]))) == 1]
+    if not cands:
+        raise CorrespondenceError(f"{name}: the grown lattice matches the target's {what} lattice in no orientation")
+    return cands
+
+
+def _label_lattice(lat, uvd, uvc, kind, frame, specials, lookup, up, mirrored, name, what):
+    """Best labelling (B, o, L) of one grown lattice by the special markers,
+    with the special markers it explains; None when no special marker of
+    ``specials`` is seen on it."""
+    cands = _orientation_candidates(lat, uvd, frame, mirrored, name, what)
+    hyps, t_nat = _hypotheses(lat, uvd, uvc, kind, cands, frame, specials)
+    if not hyps:
+        return None
+    scored = []
+    for h in hyps:
+        n_sp, up_ok, hits, sp = _score(h, lat, uvd, uvc, kind, specials, t_nat, lookup, up)
+        scored.append(((n_sp, 0 if up_ok is False else 1, hits), h, sp))
+    best, src = _choose_labelling(scored, specials, name, up)
+    return best[1], best[2], src, len(scored)
+
+
 def assign_dot_target(markers, target, precorrection=None, *, tol: float = 0.33, check_tol: float = 0.08,
-                      mirrored: bool = False, up_direction=None, lattice: Lattice | None = None):
+                      mirrored: bool = False, up_direction=None, lattice: Lattice | None = None, levels=None):
     """Assign the markers of one image of any dot target (two-level plates,
     square and hexagonal lattices, explicit marker lists).
 
@@ -1184,6 +1359,10 @@ def assign_dot_target(markers, target, precorrection=None, *, tol: float = 0.33,
     (target XY(Z) -> image polynomial) drops outliers, here with
     ``check_tol`` 0.08 lattice steps (the plates' steps are 100 px and more:
     a quarter step would keep a centre 10 px off).
+
+    A target whose levels have their own lattices (a different pitch per
+    level) goes to :func:`_assign_per_level`; ``levels`` are its
+    :func:`microcal.correspond.levels.split_levels` (from the pre-correction).
 
     Raises
     ------
@@ -1207,90 +1386,150 @@ def assign_dot_target(markers, target, precorrection=None, *, tol: float = 0.33,
         return assign_grid(markers, grid, precorrection, tol=tol, mirrored=mirrored)
     if not np.any(kind != "dot"):
         raise CorrespondenceError(f"{name}: no special marker visible; the origin of target {target.name!r} is unknown")
+    up = _get(markers, "up_direction")
+    if up is None:
+        up = up_direction
+    if lay.level_lattices:
+        return _assign_per_level(markers, target, lay, uvc, kind, dots, axes, ang, name, up,
+                                 tol=tol, check_tol=check_tol, mirrored=mirrored, levels=levels)
     try:
         lat = lattice if lattice is not None else grow_lattice(
             uvc[dots], tol=tol, two_level=lay.lattice_kind == "staggered-two-level")
     except CorrespondenceError as exc:
         raise CorrespondenceError(f"{name}: {exc}") from None
     uvd = uvc[dots]
-    A, _ = _lattice_J(lat, uvd)
-    G = lay.basis_mm.T
-    cands = [c for c in _candidates(A, G, lay.steps, x_dir=None, mirrored=mirrored, max_metric=0.9)
-             if abs(round(np.linalg.det(c[2]))) == 1]
-    if not cands:
-        raise CorrespondenceError(f"{name}: the grown lattice matches the target's {lay.lattice_kind} lattice in no orientation")
-    hyps, t_nat = _hypotheses(lat, uvd, uvc, kind, cands, lay, target)
-    if not hyps:
+    lookup = {tuple(int(x) for x in n): int(r) for n, r in zip(lay.native, lay.dot_rows)}
+    res = _label_lattice(lat, uvd, uvc, kind, lay, lay.specials, lookup, up, mirrored, name, lay.lattice_kind)
+    if res is None:
         raise CorrespondenceError(f"{name}: no special marker sits where the target's lattice has one; refusing to assign")
-    drows = lay.dot_rows
-    lookup = {tuple(int(x) for x in n): int(r) for n, r in zip(lay.native, drows)}
-    up = _get(markers, "up_direction")
-    if up is None:
-        up = up_direction
-    scored = []
-    for h in hyps:
-        n_sp, up_ok, hits, sp = _score(h, lat, uvd, uvc, kind, lay, t_nat, lookup, up)
-        scored.append(((n_sp, 0 if up_ok is False else 1, hits), h, sp))
-    scored.sort(key=lambda t: t[0], reverse=True)
-    best = scored[0]
-    src = "special markers" + (" and the triangle's apex" if up is not None else "")
-    if len(scored) > 1:
-        second = scored[1]
-        if second[0][:2] == best[0][:2] and second[0][2] >= best[0][2] - 1:
-            rivals = [s for s in scored if s[0][:2] == best[0][:2] and s[0][2] >= best[0][2] - 1]
-            single = len(lay.specials) == 1 and lay.specials[0].kind != "triangle"
-            if not single:
-                raise CorrespondenceError(
-                    f"{name}: {len(rivals)} labellings of the lattice explain the special markers equally well "
-                    f"(symmetric special markers?); refusing to guess")
-            # one symmetric marker: target +X nearest image +u (as for circle grids)
-            def xang(s):
-                ex = s[1][2] @ np.array([1.0, 0.0])
-                return float(np.degrees(np.arccos(np.clip(ex[0] / np.linalg.norm(ex), -1, 1))))
-            rivals.sort(key=xang)
-            if len(rivals) > 1 and abs(xang(rivals[1]) - xang(rivals[0])) < 30:
-                raise CorrespondenceError(f"{name}: the {lay.specials[0].kind} and the lattice leave the orientation "
-                                          "open and the image axes do not decide it; refusing to guess")
-            best = rivals[0]
-            src = f"the {lay.specials[0].kind} plus the lattice, symmetry resolved by target +X nearest image +u"
-    (n_sp, _, hits), (B, o, L), sp = best
-    placed = np.nonzero(lat.mask)[0]
-    rows, trows = [], []
-    n_out = 0
-    for m in placed:
-        r = lookup.get(tuple(int(x) for x in (B @ lat.pq[m] + o)))
-        if r is None:
-            n_out += 1
-            continue
-        rows.append(int(dots[m]))
-        trows.append(r)
+    (B, o, L), sp, src, n_lab = res
+    rows, trows, n_out = _label_rows(lat, dots, B, o, lookup)
     for k, r in sp:
         rows.append(k)
         trows.append(r)
-    rows, trows = np.array(rows, dtype=np.int64), np.array(trows, dtype=np.int64)
-    if len(rows) < 6:
-        raise CorrespondenceError(f"{name}: only {len(rows)} markers could be assigned")
-    with_z = lay.n_levels > 1
-    keep, rms = _drop_worst_iter(target.xyz[trows], uvc[rows], check_tol * lat.spacing_px, with_z,
-                                 max_drop=max(3, len(rows) // 5))
-    if keep.sum() < 0.8 * len(rows):
-        raise CorrespondenceError(
-            f"{name}: {len(rows) - keep.sum()} of {len(rows)} assigned markers fail the global check; refusing to assign")
+    rows, trows, keep, rms = _checked(target, rows, trows, uvc, check_tol * lat.spacing_px, lay.n_levels > 1, name)
     n_dropped = int((len(dots) - lat.mask.sum()) + n_out + (~keep).sum())
     rows, trows = rows[keep], trows[keep]
-    ex = L @ np.array([1.0, 0.0])
-    ey = L @ np.array([0.0, 1.0])
     info = {
         "target": target.name,
         "lattice": lay.lattice_kind,
         "levels_z_mm": lay.level_z_mm,
         "orientation_from": src,
-        "x_direction": _unit(ex),
-        "y_direction": _unit(ey),
+        "x_direction": _unit(L @ np.array([1.0, 0.0])),
+        "y_direction": _unit(L @ np.array([0.0, 1.0])),
         "special_markers": [{"kind": str(kind[k]), "id": int(target.ids[r])} for k, r in sp],
-        "n_labellings": len(scored),
+        "n_labellings": n_lab,
         "spacing_px": lat.spacing_px,
         "n_lattice": int(lat.mask.sum()),
+        "n_outside_target": int(n_out),
+        "n_failed_check": int((~keep).sum()),
+    }
+    return _build(markers, rows, target.ids[trows], target.xyz[trows], target.kind[trows], uvc, info, n_dropped, rms)
+
+
+# ----------------------------------------------------------------------------- a lattice per level
+
+
+def _transfer_labelling(lat, uvd, ll, cands, ref, name):
+    """Labelling (B, o, L) of a level that shows no special marker of its own,
+    from a labelled level: the image -> target (X, Y) map of the labelled
+    dots (quadratic) places this level's dots; their common offset from the
+    level's lattice is the parallax between the levels, which must stay below
+    a third of this level's pitch (else the level is left out: None)."""
+    uv_ref, xy_ref, L_ref = ref
+    c = uv_ref.mean(axis=0)
+    s = float(np.max(np.abs(uv_ref - c))) or 1.0
+
+    def design(u):
+        x, y = ((u - c) / s).T
+        return np.column_stack([np.ones_like(x), x, y, x * x, x * y, y * y])
+
+    sol, *_ = np.linalg.lstsq(design(uv_ref), xy_ref, rcond=None)
+    placed = np.nonzero(lat.mask)[0]
+    xy = design(uvd[placed]) @ sol
+    frac = (xy - ll.origin_mm) @ np.linalg.inv(ll.basis_mm.T).T
+    best = min(cands, key=lambda t: np.linalg.norm(t[3] - L_ref) / np.linalg.norm(L_ref))
+    B, L = best[2], best[3]
+    o_frac = np.median(frac - lat.pq[placed] @ B.T, axis=0)
+    o = np.round(o_frac).astype(np.int64)
+    if np.max(np.abs(o_frac - o)) > 1.0 / 3.0:
+        return None
+    return B, o, L
+
+
+def _assign_per_level(markers, target, lay, uvc, kind, dots, axes, ang, name, up, *, tol, check_tol, mirrored,
+                      levels=None):
+    """:func:`assign_dot_target` for a target whose levels have their own
+    lattices: the dots are split into levels (:func:`~microcal.correspond.levels.split_levels`),
+    each level's lattice is labelled by the special markers on that level
+    (same-level steps carry no parallax), a level without one of its own
+    seen is labelled from a labelled level (:func:`_transfer_labelling`),
+    and the global check runs over all levels together."""
+    from .levels import split_levels
+
+    if levels is None:
+        try:
+            levels = split_levels(uvc[dots], axes[dots], ang[dots], lay, grow_tol=tol, name=name)
+        except CorrespondenceError as exc:
+            raise CorrespondenceError(f"{name}: {exc}") from None
+    by_level = {ll.level: ll for ll in lay.level_lattices}
+    labelled, pending, srcs = {}, [], []
+    for sp_ in levels:
+        ll = by_level[sp_.level]
+        lookup = {tuple(int(x) for x in n): int(r) for n, r in zip(ll.native, ll.dot_rows)}
+        uvd = uvc[dots[sp_.index]]
+        specials = [s for s in lay.specials if s.level == ll.level]
+        what = f"level {ll.level} {ll.lattice_kind}"
+        res = _label_lattice(sp_.lattice, uvd, uvc, kind, ll, specials, lookup, up, mirrored, name, what) \
+            if specials else None
+        if res is None:
+            pending.append((sp_, ll, lookup, uvd))
+            continue
+        (B, o, L), sp, src, _ = res
+        labelled[ll.level] = (sp_, ll, lookup, B, o, L, sp)
+        srcs.append(f"level {ll.level}: {src}")
+    if not labelled:
+        raise CorrespondenceError(f"{name}: no special marker sits where the target's levels have one; refusing to assign")
+    rows, trows, n_out, sp_all = [], [], 0, []
+    for sp_, ll, lookup, B, o, L, sp in labelled.values():
+        r, t, n = _label_rows(sp_.lattice, dots[sp_.index], B, o, lookup)
+        rows += r
+        trows += t
+        n_out += n
+        sp_all += sp
+    ref = (uvc[rows], target.xyz[trows, :2], next(iter(labelled.values()))[5])
+    skipped = []
+    for sp_, ll, lookup, uvd in pending:
+        cands = _orientation_candidates(sp_.lattice, uvd, ll, mirrored, name, f"level {ll.level} {ll.lattice_kind}")
+        h = _transfer_labelling(sp_.lattice, uvd, ll, cands, ref, name)
+        if h is None:
+            skipped.append(f"level {ll.level}: no special marker of its own and a parallax near half its pitch")
+            continue
+        r, t, n = _label_rows(sp_.lattice, dots[sp_.index], h[0], h[1], lookup)
+        rows += r
+        trows += t
+        n_out += n
+        srcs.append(f"level {ll.level}: from the labelled levels")
+    for k, r in sp_all:
+        rows.append(k)
+        trows.append(r)
+    spacing = min(float(sp_.lattice.spacing_px) for sp_ in levels)
+    rows, trows, keep, rms = _checked(target, rows, trows, uvc, check_tol * spacing, True, name)
+    n_dropped = int(len(dots) - (len(rows) - len(sp_all)) + (~keep).sum())
+    rows, trows = rows[keep], trows[keep]
+    L = next(iter(labelled.values()))[5]
+    info = {
+        "target": target.name,
+        "lattice": lay.lattice_kind,
+        "levels_z_mm": lay.level_z_mm,
+        "level_lattices": [{"level": int(s.level), "n_lattice": int(s.lattice.mask.sum()),
+                            "spacing_px": float(s.lattice.spacing_px)} for s in levels],
+        "orientation_from": "; ".join(srcs),
+        "x_direction": _unit(L @ np.array([1.0, 0.0])),
+        "y_direction": _unit(L @ np.array([0.0, 1.0])),
+        "special_markers": [{"kind": str(kind[k]), "id": int(target.ids[r])} for k, r in sp_all],
+        "skipped": skipped,
+        "spacing_px": spacing,
         "n_outside_target": int(n_out),
         "n_failed_check": int((~keep).sum()),
     }

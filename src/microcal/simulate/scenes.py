@@ -557,10 +557,18 @@ def truth_calibration(dataset_dir):
 #: with a telephoto lens (f = 6400 px, 0.5 m away; the plate moved along its
 #: normal through 7 planes 1 mm apart), the same plate seen by an oblique
 #: camera (35 deg), and H's stepped field seen obliquely (30 deg, 0.42 m).
+#: "plate-steep": the two-level plate at 45 deg (the steep end of 30-45 deg).
+#: "pitches-*": a two-level plate with a different pitch per level (15 mm
+#: front, 7.5 mm back, 3.5 mm square, 4 x 4.5 mm triangle) by the same cameras.
+PITCHES_PLATE = {"target": "two-level-plate",
+                 "params": {"back_pitch_mm": 7.5, "square_mm": 3.5, "triangle": [4.0, 4.5]}}
 SCENES = {
     "plate-frontal": {"target": "two-level-plate", "tilt_deg": 0.0, "distance_mm": 500.0, "f_px": 6400.0},
     "plate-oblique": {"target": "two-level-plate", "tilt_deg": 35.0, "distance_mm": 500.0, "f_px": 6400.0},
     "stepped-oblique": {"target": "stepped-field", "tilt_deg": 30.0, "distance_mm": 420.0, "f_px": 6400.0},
+    "plate-steep": {"target": "two-level-plate", "tilt_deg": 45.0, "distance_mm": 500.0, "f_px": 6400.0},
+    "pitches-frontal": {"target": PITCHES_PLATE, "tilt_deg": 0.0, "distance_mm": 500.0, "f_px": 6400.0},
+    "pitches-oblique": {"target": PITCHES_PLATE, "tilt_deg": 35.0, "distance_mm": 500.0, "f_px": 6400.0},
 }
 
 #: the scene camera's sensor and lens (our choice: 5.5 um pixels, f/11, a
@@ -619,11 +627,14 @@ def render_scene_image(camera, target, *, plane_mm: float = 0.0, seed=0, noise: 
                             seed=rng, noise=noise, artefacts=artefacts, optics=optics,
                             focus_z_mm=z_mid, supersample=supersample, return_float=True,
                             ground_dn=SCENE_CAMERA["ground_dn"], mark_dn=SCENE_CAMERA["mark_dn"])
-    holes = (getattr(target_obj, "layout", {}) or {}).get("holes_xyz_mm") or []
+    lay = getattr(target_obj, "layout", {}) or {}
+    holes = lay.get("holes_xyz_mm") or []
     if holes:
-        _draw_holes(img, camera, np.asarray(holes, float) + np.array([0.0, 0.0, plane_mm]),
-                    float(target_obj.layout.get("hole_diameter_mm", 5.0)))
-        tr["holes_uv"] = camera.project(np.asarray(holes, float) + np.array([0.0, 0.0, plane_mm])).tolist()
+        xyz_h = np.asarray(holes, float).reshape(-1, 3) + np.array([0.0, 0.0, plane_mm])
+        dia = lay.get("holes_diameter_mm") or [float(lay.get("hole_diameter_mm", 5.0))] * len(xyz_h)
+        for c, dm in zip(xyz_h, dia):  # each hole with its own diameter (explicit lists give one per hole)
+            _draw_holes(img, camera, c[None], float(dm))
+        tr["holes_uv"] = camera.project(xyz_h).tolist()
     return _noise16(img, rng, noise), tr
 
 
@@ -658,7 +669,8 @@ def _draw_holes(img, camera, xyz, diameter_mm, ss: int = 8):
 
 def simulate_scene(out_dir, scene: str = "plate-frontal", *, target=None, seed: int = 0, n_planes: int = 7,
                    plane_step_mm: float = 1.0, noise: bool = True, artefacts: bool = True,
-                   field_sd_um: float = 2.0, supersample: int = 4) -> Path:
+                   field_sd_um: float = 2.0, supersample: int = 4, n_evaluation: int = 0,
+                   evaluation_stage_mm: float = 20.0) -> Path:
     """Write a dataset of one scene preset (:data:`SCENES`): ``n_planes``
     16-bit images of the target moved along its normal ``plane_step_mm``
     apart (centred on the start pose), with dataset.json and truth.json.
@@ -676,6 +688,14 @@ def simulate_scene(out_dir, scene: str = "plate-frontal", *, target=None, seed: 
     field_sd_um : float
         Manufacturing deviations of the plate (N(0, sd) per axis).
     supersample : int
+    n_evaluation : int
+        Evaluation images (role ``evaluation``) of a second plate of the
+        same design (its own deviations, ``evaluation.json`` its true
+        coordinates): the camera moved parallel to the plate by
+        ``evaluation_stage_mm`` (0, +Y, -X, +X, -Y in turn, at most 5) from its
+        pose at the first plane, every image with its ``stage_xy_mm`` (the
+        calibration images then carry theirs, all (0, 0)), so that
+        ``microcal evaluate`` can triangulate the plate (H Sec. 2.6).
 
     Returns
     -------
@@ -725,5 +745,43 @@ def simulate_scene(out_dir, scene: str = "plate-frontal", *, target=None, seed: 
              "camera": cam.to_dict(), "field_true": {"ids": tg.ids.tolist(), "xyz": xyz_true.tolist(),
                                                      "kind": [str(k) for k in tg.kind]},
              "images": truth_images}
+    if n_evaluation:
+        _scene_evaluation(out, cam, tg, manifest, truth, int(n_evaluation), float(evaluation_stage_mm),
+                          -(int(n_planes) - 1) / 2.0 * float(plane_step_mm), field_sd_um, ss.spawn(1)[0],
+                          noise=noise, artefacts=artefacts, supersample=supersample)
     write_json(out / "truth.json", truth)
     return write_dataset(out, manifest)
+
+
+def _scene_evaluation(out, cam, tg, manifest, truth, n, stage_mm, dz0, field_sd_um, seq, **render):
+    """Evaluation images of a second plate of ``tg``'s design for
+    :func:`simulate_scene` (added to ``manifest`` and ``truth`` in place)."""
+    import dataclasses
+
+    from microcal.io import write_image, write_json
+
+    if not (1 <= n <= 5):
+        raise InputError(f"n_evaluation: expected 0..5, got {n}")
+    s_field, s_img = seq.spawn(2)
+    xyz_eval = field_with_deviations(tg, field_sd_um, np.random.default_rng(s_field))
+    write_json(out / "evaluation.json", tg.to_dict())
+    for im in manifest["images"]:
+        im["stage_xy_mm"] = [0.0, 0.0]
+    for im in truth["images"]:
+        im["stage_xy_mm"] = [0.0, 0.0]
+    stages = [(0.0, 0.0), (0.0, stage_mm), (-stage_mm, 0.0), (stage_mm, 0.0), (0.0, -stage_mm)][:n]
+    for k, (st, sd) in enumerate(zip(stages, s_img.spawn(n))):
+        # the camera at its first-plane pose, moved parallel to the plate by the stage
+        cam_e = dataclasses.replace(cam, C=np.asarray(cam.C) + np.array([st[0], st[1], -dz0]))
+        img, tr = render_scene_image(cam_e, tg, plane_mm=0.0, seed=np.random.default_rng(sd), xyz=xyz_eval, **render)
+        name = f"eval_{k:02d}.tif"
+        write_image(out / name, img)
+        manifest["images"].append({"path": name, "role": "evaluation", "target": "evaluation.json",
+                                   "stage_xy_mm": list(st)})
+        truth["images"].append({"path": name, "role": "evaluation", "stage_xy_mm": list(st),
+                                "camera": cam_e.to_dict(),
+                                "markers": [dict(mk, area_px=float(m0["area_px"])) for mk, m0 in
+                                            zip(_marker_list(tr), tr["markers"])],
+                                "artefacts": tr["artefacts"]})
+    manifest["evaluation_field_sd_um"] = float(field_sd_um)
+    truth["evaluation_field_true"] = {"ids": tg.ids.tolist(), "xyz": xyz_eval.tolist()}

@@ -43,6 +43,7 @@ __all__ = [
     "two_level_plate",
     "hex_plate",
     "marker_shape",
+    "split_holes",
 ]
 
 
@@ -148,8 +149,12 @@ class DotTarget:
     def subset(self, mask) -> "DotTarget":
         """A copy with only the rows in ``mask``."""
         m = np.asarray(mask)
+        layout = self.layout
+        if (layout or {}).get("marker_levels") is not None:
+            layout = dict(layout, marker_levels=np.asarray(layout["marker_levels"])[m].tolist())
         return dataclasses.replace(
             self,
+            layout=layout,
             ids=self.ids[m],
             xyz=self.xyz[m],
             diameter=self.diameter[m],
@@ -161,26 +166,31 @@ class DotTarget:
     # -- serialisation --------------------------------------------------
     def to_dict(self, *, explicit: bool = True) -> dict:
         """JSON-able dict (``"model": "dot-target"``)."""
+        lay = self.layout or {}
+        derived = ("levels_given", "marker_levels", "lattice_given", "lattice_shared")
         d = {
             "model": "dot-target",
             "version": 1,
             "name": self.name,
             "polarity": self.polarity,
-            "layout": _jsonable(self.layout),
+            "layout": _jsonable({k: v for k, v in lay.items() if k not in derived}),
             "source": self.source,
         }
         if explicit:
-            d["markers"] = [
-                {
-                    "id": int(i),
-                    "xyz_mm": [float(v) for v in p],
-                    "diameter_mm": float(dm),
-                    "kind": str(k),
-                    "lattice": [int(a) for a in lat],
-                    "class": int(c),
-                }
-                for i, p, dm, k, lat, c in zip(self.ids, self.xyz, self.diameter, self.kind, self.lattice, self.classes)
-            ]
+            # a hand-written list keeps the keys it was given: levels, and lattice
+            # indices only when it had them (the placeholders are no lattice)
+            with_lattice = bool(lay.get("generator") or lay.get("lattice_given"))
+            levels = lay.get("marker_levels") if lay.get("levels_given") else None
+            d["markers"] = []
+            for r, (i, p, dm, k, lat, c) in enumerate(zip(self.ids, self.xyz, self.diameter, self.kind, self.lattice,
+                                                          self.classes)):
+                m = {"id": int(i), "xyz_mm": [float(v) for v in p], "diameter_mm": float(dm), "kind": str(k)}
+                if with_lattice:
+                    m["lattice"] = [int(a) for a in lat]
+                if levels is not None:
+                    m["level"] = int(levels[r])
+                m["class"] = int(c)
+                d["markers"].append(m)
         return d
 
     @classmethod
@@ -188,12 +198,14 @@ class DotTarget:
         """Inverse of :meth:`to_dict`; InputError names the offending key."""
         if not isinstance(d, dict):
             raise InputError(f"{where}: expected a mapping, got {type(d).__name__}")
+        d, _ = split_holes(d, where=where)
         if "markers" not in d:
             raise InputError(f"{where}: missing key 'markers' (or give 'target' and 'params' for a generator)")
         ms = d["markers"]
         if not isinstance(ms, list) or not ms:
             raise InputError(f"{where}: key 'markers' must be a non-empty list")
         ids, xyz, dia, kind, lat, cls_ = [], [], [], [], [], []
+        levels, has_lattice = [], []
         for n, m in enumerate(ms):
             key = f"{where}: markers[{n}]"
             if not isinstance(m, dict):
@@ -220,25 +232,161 @@ class DotTarget:
             if k not in KINDS:
                 raise InputError(f"{key}.kind: expected one of {KINDS}, got {k!r}")
             kind.append(k)
-            if "level" in m and not isinstance(m["level"], int):
+            if "level" in m and (not isinstance(m["level"], int) or isinstance(m["level"], bool)):
                 raise InputError(f"{key}.level: expected an integer (0 = lowest Z), got {m['level']!r}")
+            levels.append(m.get("level"))
+            has_lattice.append("lattice" in m)
             lt = m.get("lattice", [n, 0])
             if not (isinstance(lt, (list, tuple)) and len(lt) == 2):
                 raise InputError(f"{key}.lattice: expected two integers, got {lt!r}")
             lat.append([int(lt[0]), int(lt[1])])
             cls_.append(int(m.get("class", 0)))
+        layout = dict(d.get("layout", {}))
+        xyz_a, kind_a = np.array(xyz, dtype=np.float64), np.array(kind, dtype="<U8")
+        ids_a, lat_a = np.array(ids, dtype=np.int64), np.array(lat, dtype=np.int64)
+        if not layout.get("generator"):  # a list written by hand: its levels and lattice indices are used
+            layout.update(_given_levels(levels, xyz_a, kind_a, ids_a, where))
+            layout.update(_given_lattice(has_lattice, lat_a, xyz_a, kind_a, ids_a, layout, where))
         return cls(
             name=str(d.get("name", "custom")),
-            ids=np.array(ids, dtype=np.int64),
-            xyz=np.array(xyz, dtype=np.float64),
+            ids=ids_a,
+            xyz=xyz_a,
             diameter=np.array(dia),
-            kind=np.array(kind, dtype="<U8"),
-            lattice=np.array(lat, dtype=np.int64),
+            kind=kind_a,
+            lattice=lat_a,
             classes=np.array(cls_, dtype=np.int64),
             polarity=str(d.get("polarity", "bright")),
-            layout=dict(d.get("layout", {})),
+            layout=layout,
             source=str(d.get("source", "nominal")),
         )
+
+
+def split_holes(d: dict, *, where: str = "target") -> tuple[dict, dict]:
+    """Take the ``kind: hole`` entries out of an explicit list's ``markers``.
+
+    A drilled hole is no marker (nothing is detected at it; the simulator
+    draws it as a dark ring, :func:`microcal.simulate.scenes.render_scene_image`),
+    so it is kept in the layout: returns (the mapping without the holes,
+    layout keys ``holes_xyz_mm`` and ``holes_diameter_mm``). Each hole needs
+    ``xyz_mm`` (three numbers) and ``diameter_mm`` (> 0); ``id`` is optional.
+    """
+    ms = d.get("markers") if isinstance(d, dict) else None
+    if not isinstance(ms, list) or not any(isinstance(m, dict) and m.get("kind") == "hole" for m in ms):
+        return d, {}
+    keep, xyz, dia = [], [], []
+    for n, m in enumerate(ms):
+        if not (isinstance(m, dict) and m.get("kind") == "hole"):
+            keep.append(m)
+            continue
+        key = f"{where}: markers[{n}] (a hole)"
+        p = m.get("xyz_mm")
+        if not (isinstance(p, (list, tuple)) and len(p) == 3 and all(isinstance(v, (int, float)) and
+                                                                    not isinstance(v, bool) for v in p)):
+            raise InputError(f"{key}.xyz_mm: expected three numbers, got {p!r}")
+        try:
+            dm = float(m.get("diameter_mm"))
+        except (TypeError, ValueError):
+            raise InputError(f"{key}.diameter_mm: expected a number > 0, got {m.get('diameter_mm')!r}") from None
+        if not dm > 0:
+            raise InputError(f"{key}.diameter_mm: must be > 0, got {dm}")
+        xyz.append([float(v) for v in p])
+        dia.append(dm)
+    lay = dict(d.get("layout") or {})
+    out = dict(d, markers=keep)
+    holes = {"holes_xyz_mm": list(lay.get("holes_xyz_mm") or []) + xyz,
+             "holes_diameter_mm": (list(lay.get("holes_diameter_mm") or
+                                        [float(lay.get("hole_diameter_mm", 5.0))] * len(lay.get("holes_xyz_mm") or []))
+                                   + dia)}
+    out["layout"] = dict(lay, **holes)
+    return out, holes
+
+
+def _z_clusters(z, tol_mm: float = 0.05):
+    """Level index of each Z (clusters split at gaps > ``tol_mm``, ascending)."""
+    o = np.argsort(z)
+    idx = np.empty(len(z), dtype=np.int64)
+    idx[o] = np.concatenate([[0], np.cumsum(np.diff(z[o]) > tol_mm)])
+    return idx
+
+
+def _given_levels(levels, xyz, kind, ids, where, tol_mm: float = 0.05) -> dict:
+    """Layout keys of the ``level`` keys of an explicit list (every dot has
+    one, or none does), after checking them against Z: one Z per level
+    (within ``tol_mm``), levels ascending with Z, no two levels at one Z."""
+    dots = np.nonzero(kind == "dot")[0]
+    given = [levels[r] is not None for r in dots]
+    if not any(given):
+        return {}
+    if not all(given):
+        r = int(dots[given.index(False)])
+        raise InputError(f"{where}: marker id {int(ids[r])}: key 'level' missing; give a level for every dot or for none")
+    lv = np.array([levels[r] for r in dots], dtype=np.int64)
+    z = xyz[dots, 2]
+    names = np.unique(lv)
+    zl = {int(L): float(np.median(z[lv == L])) for L in names}
+    for r, L, zz in zip(dots, lv, z):
+        if abs(zz - zl[int(L)]) > tol_mm:
+            raise InputError(f"{where}: marker id {int(ids[r])}: key 'level' is {int(L)}, but its Z = {zz:g} mm is not "
+                             f"the Z of the other dots of level {int(L)} ({zl[int(L)]:g} mm); expected one Z per level")
+    order = sorted(names, key=lambda L: zl[int(L)])
+    for a, b in zip(order, order[1:]):
+        bad = None
+        if zl[int(b)] - zl[int(a)] <= tol_mm:
+            bad = f"lies at the Z of level {int(a)} ({zl[int(a)]:g} mm)"
+        elif b < a:
+            bad = f"is below level {int(a)} (Z {zl[int(a)]:g} mm) but numbered higher"
+        if bad:
+            r = int(dots[np.nonzero(lv == b)[0][0]])
+            raise InputError(f"{where}: marker id {int(ids[r])}: key 'level' is {int(b)}, and level {int(b)} "
+                             f"(Z {zl[int(b)]:g} mm) {bad}; expected levels numbered by Z, 0 = lowest")
+    marker_levels = np.full(len(kind), -1, dtype=np.int64)
+    marker_levels[dots] = lv
+    for r in np.nonzero(kind != "dot")[0]:
+        marker_levels[r] = int(levels[r]) if levels[r] is not None else int(order[int(np.argmin(
+            [abs(xyz[r, 2] - zl[int(L)]) for L in order]))])
+    return {"levels_given": True, "marker_levels": marker_levels.tolist()}
+
+
+def _given_lattice(has_lattice, lat, xyz, kind, ids, layout, where) -> dict:
+    """Layout keys of the ``lattice`` keys of an explicit list (all dots or
+    none): on each level the indices must map to the coordinates by one
+    affine map (within a fifth of a step; measured coordinates are fine),
+    and whether one map holds all levels (a shared lattice) is kept."""
+    dots = np.nonzero(kind == "dot")[0]
+    given = [has_lattice[r] for r in dots]
+    if not any(given):
+        return {}
+    if not all(given):
+        r = int(dots[given.index(False)])
+        raise InputError(f"{where}: marker id {int(ids[r])}: key 'lattice' missing; give lattice indices for every "
+                         "dot or for none")
+    lv = (np.asarray(layout["marker_levels"])[dots] if layout.get("levels_given")
+          else _z_clusters(xyz[dots, 2]))
+
+    def fit(rows):
+        X = np.column_stack([lat[rows].astype(float), np.ones(len(rows))])
+        sol, *_ = np.linalg.lstsq(X, xyz[rows, :2], rcond=None)
+        step = float(min(np.linalg.norm(sol[0]), np.linalg.norm(sol[1])))
+        return X @ sol, step, np.linalg.matrix_rank(X) == 3
+
+    for L in np.unique(lv):
+        rows = dots[lv == L]
+        if len(rows) < 3:
+            continue
+        pred, step, ok = fit(rows)
+        r_err = np.linalg.norm(pred - xyz[rows, :2], axis=1)
+        if not ok or not step > 0:
+            raise InputError(f"{where}: marker id {int(ids[rows[0]])}: key 'lattice': the indices of level {int(L)} lie "
+                             "on a line; expected (i, j) places of a 2D lattice")
+        k = int(np.argmax(r_err))
+        if r_err[k] > 0.2 * step:
+            r = int(rows[k])
+            raise InputError(f"{where}: marker id {int(ids[r])}: key 'lattice' {lat[r].tolist()} contradicts its "
+                             f"coordinates X={xyz[r, 0]:g}, Y={xyz[r, 1]:g} mm (the lattice of the other dots of its "
+                             f"level puts it at X={pred[k, 0]:g}, Y={pred[k, 1]:g} mm)")
+    pred, step, ok = fit(dots)
+    shared = bool(ok and np.max(np.linalg.norm(pred - xyz[dots, :2], axis=1)) <= 0.2 * step)
+    return {"lattice_given": True, "lattice_shared": shared}
 
 
 @dataclass(frozen=True, eq=False)
@@ -330,6 +478,8 @@ def two_level_plate(
     holes: tuple = (),
     hole_diameter_mm: float = 5.0,
     polarity: str = "bright",
+    back_pitch_mm: float | None = None,
+    back_offset_mm: tuple[float, float] | None = None,
 ) -> DotTarget:
     """A two-level staggered dot plate (stereo-PIV / 3D metrology style).
 
@@ -355,33 +505,59 @@ def two_level_plate(
     drilled holes (``hole_diameter_mm``) in the front level; they are not
     markers (the layout keeps them as ``holes_xyz_mm`` for the simulator,
     which draws each as a dark ring around a bright bore).
+
+    A different pitch on the back level: ``back_pitch_mm`` (e.g. 7.5 mm
+    behind a 15 mm front level). The back dots then sit at
+    ``back_offset_mm + back_pitch (k, l)`` (default offset half a back pitch
+    in X and Y) inside the front level's extent; the levels share no
+    lattice, so each level has its own (:func:`microcal.targets.layout.describe`).
+    Lattice indices of the back dots are ``(k, l)``, their ids
+    ``2000000 + lattice_id(k, l)``; the special markers' gap places stay in
+    units of half a front pitch, and a gap of one level need not be a gap of
+    the other (the target check refuses a special marker that overlaps a dot).
     """
     _positive("two_level_plate", pitch_mm=pitch_mm, level_gap_mm=level_gap_mm, dot_diameter_mm=dot_diameter_mm)
     if i_range[0] >= i_range[1] or j_range[0] >= j_range[1]:
         raise InputError(f"two_level_plate: needs at least 2 x 2 front dots, got i {i_range}, j {j_range}")
+    per_level = back_pitch_mm is not None and back_pitch_mm != pitch_mm
+    if per_level:
+        _positive("two_level_plate", back_pitch_mm=back_pitch_mm)
     nat, lev = [], []
     for j in range(j_range[0], j_range[1] + 1):
         for i in range(i_range[0], i_range[1] + 1):
             nat.append((2 * i, 2 * j)); lev.append(0)
-    for j in range(j_range[0], j_range[1]):
-        for i in range(i_range[0], i_range[1]):
-            nat.append((2 * i + 1, 2 * j + 1)); lev.append(1)
-    kind = ["dot"] * len(nat)
-    dia = [float(dot_diameter_mm)] * len(nat)
+    if per_level:
+        back_nat, back_xy = _back_level(pitch_mm, float(back_pitch_mm), back_offset_mm, i_range, j_range,
+                                        dot_diameter_mm)
+    else:
+        for j in range(j_range[0], j_range[1]):
+            for i in range(i_range[0], i_range[1]):
+                nat.append((2 * i + 1, 2 * j + 1)); lev.append(1)
+        back_nat, back_xy = np.zeros((0, 2), np.int64), np.zeros((0, 2))
+    n_front_grid = len(nat)
+    kind = ["dot"] * (len(nat) + len(back_nat))
+    dia = [float(dot_diameter_mm)] * (len(nat) + len(back_nat))
+    spec_nat, spec_lev = [], []
     for name, size, gap, level in (("square", square_mm, square_gap, 0), ("triangle", triangle, triangle_gap, 1)):
         if size is None:
             continue
         g = (int(gap[0]), int(gap[1]))
-        if (g[0] + g[1]) % 2 == 0:
+        if not per_level and (g[0] + g[1]) % 2 == 0:
             raise InputError(f"two_level_plate: {name}_gap {list(g)} is a dot place, not a gap (one index odd, one even)")
-        nat.append(g); lev.append(level); kind.append(name)
+        spec_nat.append(g); spec_lev.append(level); kind.append(name)
         dia.append(float(size if name == "square" else size[0]))
-    nat = np.array(nat, dtype=np.int64)
-    lev = np.array(lev)
-    xyz = np.column_stack([nat * (pitch_mm / 2.0), -level_gap_mm * lev]).astype(np.float64)
+    grid_nat = np.array(nat + spec_nat, dtype=np.int64).reshape(-1, 2)
+    grid_lev = np.array(lev + spec_lev)
+    grid_xyz = np.column_stack([grid_nat * (pitch_mm / 2.0), -level_gap_mm * grid_lev]).astype(np.float64)
+    back_xyz = np.column_stack([back_xy, np.full(len(back_xy), -float(level_gap_mm))]).reshape(-1, 3)
+    xyz = np.concatenate([grid_xyz[:n_front_grid], back_xyz, grid_xyz[n_front_grid:]])
+    nat = np.concatenate([grid_nat[:n_front_grid], back_nat, grid_nat[n_front_grid:]]).astype(np.int64)
+    ids = np.concatenate([lattice_id(grid_nat[:n_front_grid, 0], grid_nat[:n_front_grid, 1]),
+                          2000000 + lattice_id(back_nat[:, 0], back_nat[:, 1]),
+                          lattice_id(grid_nat[n_front_grid:, 0], grid_nat[n_front_grid:, 1])])
     return DotTarget(
         name="two-level-plate",
-        ids=lattice_id(nat[:, 0], nat[:, 1]),
+        ids=ids.astype(np.int64),
         xyz=xyz,
         diameter=np.array(dia),
         kind=np.array(kind, dtype="<U8"),
@@ -401,8 +577,35 @@ def two_level_plate(
             "triangle_gap": list(triangle_gap),
             "holes_xyz_mm": [[float(g[0]) * pitch_mm / 2, float(g[1]) * pitch_mm / 2, 0.0] for g in holes],
             "hole_diameter_mm": float(hole_diameter_mm),
+            "back_pitch_mm": float(back_pitch_mm) if per_level else None,
+            "back_offset_mm": [float(v) for v in back_xy[0] - back_nat[0] * float(back_pitch_mm)] if per_level else None,
         },
     )
+
+
+def _back_level(pitch_mm, back_pitch_mm, back_offset_mm, i_range, j_range, dot_diameter_mm):
+    """Back-level places ``(k, l)`` and (X, Y) of a two-level plate with its own
+    back pitch: inside the front level's extent, none overlapping a front dot."""
+    off = (0.5 * back_pitch_mm, 0.5 * back_pitch_mm) if back_offset_mm is None else tuple(map(float, back_offset_mm))
+    if len(off) != 2:
+        raise InputError(f"two_level_plate: back_offset_mm must be two numbers, got {back_offset_mm!r}")
+    lo = np.array([i_range[0], j_range[0]], float) * pitch_mm
+    hi = np.array([i_range[1], j_range[1]], float) * pitch_mm
+    k0 = np.ceil((lo - off) / back_pitch_mm - 1e-9).astype(int)
+    k1 = np.floor((hi - off) / back_pitch_mm + 1e-9).astype(int)
+    kk, ll = np.meshgrid(np.arange(k0[0], k1[0] + 1), np.arange(k0[1], k1[1] + 1))
+    nat = np.stack([kk.ravel(), ll.ravel()], axis=1).astype(np.int64)
+    xy = nat * back_pitch_mm + np.array(off)
+    if len(xy) < 4:
+        raise InputError(f"two_level_plate: back_pitch_mm {back_pitch_mm:g} leaves fewer than 4 back dots")
+    fi, fj = np.meshgrid(np.arange(i_range[0], i_range[1] + 1), np.arange(j_range[0], j_range[1] + 1))
+    front = np.stack([fi.ravel(), fj.ravel()], axis=1) * pitch_mm
+    d = np.min(np.linalg.norm(xy[:, None, :] - front[None, :, :], axis=2))
+    if d < 1.5 * dot_diameter_mm:
+        raise InputError(f"two_level_plate: with back_pitch_mm {back_pitch_mm:g} and back_offset_mm {list(off)} a back "
+                         f"dot lies {d:g} mm from a front dot (dots {dot_diameter_mm:g} mm); expected at least "
+                         f"1.5 dot diameters: choose another back_offset_mm")
+    return nat, xy
 
 
 def hex_plate(
@@ -412,7 +615,7 @@ def hex_plate(
     cols: int = 9,
     level_gap_mm: float = 2.0,
     dot_diameter_mm: float = 2.5,
-    triangle: tuple[float, float] | None = (4.0, 5.0),
+    triangle: tuple[float, float] | None = (3.0, 3.6),
     polarity: str = "bright",
 ) -> DotTarget:
     """A hexagonal-lattice 3D plate: rows of dots ``pitch_mm`` apart, every
@@ -420,7 +623,9 @@ def hex_plate(
     each dot has six neighbours at ``pitch_mm``; alternate rows on two levels
     (even rows Z = 0, odd rows Z = ``-level_gap_mm``). A triangle (apex +Y)
     sits in the gap at the centre of the triangle of dots (0, 0), (1, 0) and
-    (0, 1) on the front level. Our choice of a test plate; lattice indices
+    (0, 1) on the front level (3 mm base, 3.6 mm high: a larger one would
+    touch the back-level dot above it in an oblique view, whose parallax
+    moves that dot towards it). Our choice of a test plate; lattice indices
     ``(2 col + row mod 2, row)``, the origin at dot (0, 0).
     """
     _positive("hex_plate", pitch_mm=pitch_mm, rows=rows, cols=cols, level_gap_mm=level_gap_mm,
