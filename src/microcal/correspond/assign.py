@@ -1566,7 +1566,7 @@ def _assign_per_level(markers, target, lay, uvc, kind, dots, axes, ang, name, up
 
     if levels is None:
         try:
-            levels = split_levels(uvc[dots], axes[dots], ang[dots], lay, grow_tol=tol, name=name)
+            levels = split_levels(uvc[dots], axes[dots], ang[dots], lay, grow_lattice, grow_tol=tol, name=name)
         except CorrespondenceError as exc:
             raise CorrespondenceError(f"{name}: {exc}") from None
     by_level = {ll.level: ll for ll in lay.level_lattices}

@@ -73,7 +73,7 @@ def _pitch_graph(uv, Einv, rows, pitch_mm, radius_mm, tol):
     return pairs[np.abs(d_mm / pitch_mm - 1.0) < tol]
 
 
-def split_levels(uv, axes_px, angle_deg, layout, *, tol: float = 0.08, grow_tol: float = 0.33,
+def split_levels(uv, axes_px, angle_deg, layout, grow, *, tol: float = 0.08, grow_tol: float = 0.33,
                  name: str = "<image>") -> list:
     """Split an image's dots into the target's levels and grow each level's lattice.
 
@@ -84,6 +84,9 @@ def split_levels(uv, axes_px, angle_deg, layout, *, tol: float = 0.08, grow_tol:
     angle_deg : (N,) their major-axis directions
     layout : TargetLayout
         With ``level_lattices`` (:func:`microcal.targets.layout.describe`).
+    grow : callable
+        :func:`~microcal.correspond.assign.grow_lattice` (passed in: the
+        assignment imports this module).
     tol : float
         Relative tolerance of a step's length against the level's pitch.
     grow_tol : float
@@ -99,8 +102,6 @@ def split_levels(uv, axes_px, angle_deg, layout, *, tol: float = 0.08, grow_tol:
     CorrespondenceError
         The dots' ellipses are missing, or no level is seen.
     """
-    from .assign import grow_lattice
-
     uv = np.asarray(uv, float).reshape(-1, 2)
     axes_px = np.asarray(axes_px, float).reshape(-1, 2)
     if not np.all(np.isfinite(axes_px)) or np.any(axes_px <= 0):
@@ -124,7 +125,7 @@ def split_levels(uv, axes_px, angle_deg, layout, *, tol: float = 0.08, grow_tol:
         if len(members) < 4:
             continue
         try:
-            lat = grow_lattice(uv[members], tol=grow_tol)
+            lat = grow(uv[members], tol=grow_tol)
         except CorrespondenceError:
             continue
         idx = members[lat.mask]

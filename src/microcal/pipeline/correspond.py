@@ -112,7 +112,7 @@ def _precorrect_per_level(uv, lay, image_size, n_k, shape):
     from microcal.correspond.assign import _candidates, _lattice_J
     from microcal.correspond.levels import split_levels
 
-    splits = split_levels(uv, shape[0], shape[1], lay)
+    splits = split_levels(uv, shape[0], shape[1], lay, grow_lattice)
     by_level = {ll.level: ll for ll in lay.level_lattices}
     first = max(splits, key=lambda s: int(s.lattice.mask.sum()))
     ll0 = by_level[first.level]
