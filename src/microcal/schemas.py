@@ -90,6 +90,7 @@ class CameraBlock(_Open):
     pixel_pitch_um: Optional[PosLength] = None
     image_size: Optional[Size] = Field(None, description="[width, height] in px")
     magnification: Optional[PosLength] = None
+    focal_length_mm: Optional[PosLength] = Field(None, description="the lens's focal length (checks the principal distance)")
 
 
 class ImageEntry(_Open):

@@ -210,6 +210,15 @@ def _marker_list() -> dict:
     return {"model": "dot-target", "name": "fuzz", "markers": ms}
 
 
+def _stepped_heights() -> list[float]:
+    """The built-in stepped field's heights_mm (the default of its generator)."""
+    import inspect
+
+    from microcal.targets.dots import stepped_field
+
+    return list(inspect.signature(stepped_field).parameters["heights_mm"].default)
+
+
 # ----------------------------------------------------------------- the corpus
 def build_corpus(root: Path, base: Path, *, seed: int = 0, tele: Path | None = None,
                  system: dict | None = None, camera: dict | None = None,
@@ -300,6 +309,16 @@ def build_corpus(root: Path, base: Path, *, seed: int = 0, tele: Path | None = N
         (ds / "dataset.json").write_text(text, encoding="utf-8", errors="surrogateescape")
         out = str(ds / "out" / "camera.json")
         cases.append(Case("manifest", f"structure: {name}", ["calibrate", str(ds), "--out", out], outputs=[out]))
+    # a target file whose heights contradict the images (x 5 and / 5): the calibration must not succeed
+    if base_man.get("simulated") and not isinstance(base_man.get("target"), dict):
+        for name, factor in (("x 5", 5.0), ("/ 5", 0.2)):
+            ds = _clone(base, new_dir("manifest"))
+            heights = [factor * h for h in _stepped_heights()]
+            (ds / "target.json").write_text(json.dumps({"target": "stepped-field", "params": {"heights_mm": heights}}))
+            (ds / "dataset.json").write_text(json.dumps({**base_man, "target": "target.json"}))
+            out = str(ds / "out" / "camera.json")
+            cases.append(Case("manifest", f"target heights {name} (must not succeed)",
+                              ["calibrate", str(ds), "--out", out], outputs=[out], fast=False))
     # a symlink that points out of the folder; a sparse 300 MB manifest
     ds = _clone(base, new_dir("manifest"))
     os.unlink(ds / cal0)
@@ -417,8 +436,9 @@ def build_corpus(root: Path, base: Path, *, seed: int = 0, tele: Path | None = N
     # ---- camera.json for evaluate
     cam = camera or _camera_for(base)
     cdir = new_dir("camera")
+    rkey, ckey = ("R_cam_world", "C_world") if "R_cam_world" in (cam.get("poses") or [{}])[0] else ("R", "C")
     ckeys = [("K",), ("K", 0, 0), ("K", 1), ("image_size",), ("image_size", 0), ("distortion",), ("distortion", "k"),
-             ("distortion", "k", 0), ("distortion", "t"), ("poses",), ("poses", 0, "R"), ("poses", 0, "C", 2),
+             ("distortion", "k", 0), ("distortion", "t"), ("poses",), ("poses", 0, rkey), ("poses", 0, ckey, 2),
              ("covariance", "matrix"), ("model",), ("version",)]
     for key in ckeys:
         for vname, value in BAD_VALUES.items():

@@ -20,13 +20,25 @@ import numpy as np
 
 from microcal.errors import ResultCheckError
 
-__all__ = ["MAX_REPRO_RMS_PX", "check_calibration", "check_evaluation", "check_camera_matches",
-           "check_telecentric_system", "fail_or_mark"]
+__all__ = ["MAX_REPRO_RMS_PX", "STAGE_SCALE_TOL", "THIN_LENS_TOL", "check_calibration", "check_evaluation",
+           "check_camera_matches", "check_scale", "check_telecentric_system", "fail_or_mark", "lens_of_manifest",
+           "stage_scales"]
 
 #: A calibration's or evaluation's reprojection RMS above this is no calibration:
 #: detection noise of dot centres is a few hundredths of a pixel, a poor
 #: real set a few tenths.
 MAX_REPRO_RMS_PX = 3.0
+
+#: The stage check: the median image shift of a marker per mm of stage move
+#: may differ from the calibrated camera's scale at that marker by this
+#: fraction (lens distortion and stage errors make well under 1 %).
+STAGE_SCALE_TOL = 0.05
+
+#: The thin-lens check: the calibrated principal distance over the one the
+#: lens's focal length and the measured magnification give, ``F (1 + m)``
+#: (H Sec. 2.1), must lie in ``[1 / THIN_LENS_TOL, THIN_LENS_TOL]`` (nominal
+#: focal lengths are good to a few per cent; 25 % leaves room for thick lenses).
+THIN_LENS_TOL = 1.25
 
 
 def _finite(x) -> bool:
@@ -46,15 +58,24 @@ def fail_or_mark(result: dict, problems: list[str], *, force: bool, where: str, 
     return out
 
 
-def check_calibration(cam: dict, *, force: bool = False, where: str = "calibration") -> dict:
+def check_calibration(cam: dict, *, force: bool = False, where: str = "calibration", views=None,
+                      manifest: dict | None = None) -> dict:
     """Check a camera model JSON (``calibrate_dataset``'s result) before it is written.
 
     Fails on: a non-finite or implausibly large reprojection RMS (overall or
     of one image), a solver that stopped at its evaluation limit (scipy
     status 0) or reported no success, non-finite or non-positive principal
-    distances, a principal point far outside the image.
+    distances, a principal point far outside the image, and (given the
+    calibration ``views``) a scale that contradicts the stage moves or a
+    principal distance that contradicts the lens (:func:`check_scale`).
+    The scale check's figures are stored under ``"scale_check"``.
     """
     problems: list[str] = []
+    if views is not None:
+        focal, pitch = lens_of_manifest(manifest or {})
+        scale_problems, record = check_scale(cam, views, focal_length_mm=focal, pixel_pitch_um=pitch)
+        cam = {**cam, "scale_check": record}
+        problems += scale_problems
     rms = (cam.get("repro_error_px") or {}).get("rms")
     if not _finite(rms):
         problems.append(f"reprojection rms is {rms!r} (not a finite number)")
@@ -81,6 +102,153 @@ def check_calibration(cam: dict, *, force: bool = False, where: str = "calibrati
     elif w and h and abs(K[0, 0] / K[1, 1] - 1.0) > 0.2:
         problems.append(f"aspect fx/fy = {K[0, 0] / K[1, 1]:.3f} is implausible for square pixels")
     return fail_or_mark(cam, problems, force=force, where=where, what="calibration")
+
+
+def lens_of_manifest(manifest: dict) -> tuple[float | None, float | None]:
+    """The lens focal length (mm) and pixel pitch (um) a manifest states.
+
+    The focal length is ``camera.focal_length_mm``, else the focal length of
+    the lens preset named by ``lens`` (H Table 1, e.g. ``"10mm-5.9"``); the
+    pitch is ``camera.pixel_pitch_um``.  Either is None when not stated.
+    """
+    cam = manifest.get("camera") or {}
+    focal = cam.get("focal_length_mm")
+    if focal is None and isinstance(manifest.get("lens"), str):
+        from microcal.errors import InputError
+        from microcal.simulate.optics import get_preset
+
+        try:
+            focal = get_preset(manifest["lens"]).focal_mm
+        except InputError:
+            focal = None
+    pitch = cam.get("pixel_pitch_um")
+    return (float(focal) if _finite(focal) and focal > 0 else None,
+            float(pitch) if _finite(pitch) and pitch > 0 else None)
+
+
+def _pose(p: dict):
+    R = p.get("R_cam_world", p.get("R"))
+    C = p.get("C_world", p.get("C"))
+    if R is None or C is None:
+        return None
+    R, C = np.asarray(R, dtype=float), np.asarray(C, dtype=float)
+    return (R, C) if R.shape == (3, 3) and C.shape == (3,) and np.all(np.isfinite(R)) and np.all(np.isfinite(C)) \
+        else None
+
+
+def stage_scales(views) -> np.ndarray:
+    """The image scale the stage moves show, one row per marker seen in two views.
+
+    For every pair of views at different stage positions and every marker
+    id seen in both, the image shift of the marker (px) over the stage move
+    (mm).  Uses only the observations and the stage positions, no camera.
+
+    Returns
+    -------
+    (N, 4) ndarray
+        ``view index a, view index b, marker row in view b, px per mm``.
+    """
+    rows = []
+    for a, va in enumerate(views):
+        for b in range(a + 1, len(views)):
+            vb = views[b]
+            if va.get("stage_xy_mm") is None or vb.get("stage_xy_mm") is None:
+                continue
+            move = float(np.hypot(*np.subtract(vb["stage_xy_mm"], va["stage_xy_mm"])))
+            if not (move > 0):
+                continue
+            seen = {p["id"]: p for p in va["points"]}
+            for k, p in enumerate(vb["points"]):
+                q = seen.get(p["id"])
+                if q is not None:
+                    rows.append((a, b, k, float(np.hypot(p["u"] - q["u"], p["v"] - q["v"])) / move))
+    return np.asarray(rows, dtype=float).reshape(-1, 4)
+
+
+def check_scale(cam: dict, views, *, focal_length_mm: float | None = None,
+                pixel_pitch_um: float | None = None) -> tuple[list[str], dict]:
+    """Does the calibration's scale agree with the stage moves, and its
+    principal distance with the lens?
+
+    Two independent figures:
+
+    - **stage**: a marker at depth ``z`` (camera frame, mm) moved by a
+      stage move of ``d`` mm shifts by ``f d / z`` px in a normal-case
+      camera; the median of the measured shifts per mm
+      (:func:`stage_scales`) over the calibrated ``f / z`` must be 1 within
+      :data:`STAGE_SCALE_TOL` (catches a wrong target pitch, stage moves in
+      the wrong unit, a camera of another set).
+    - **thin lens**: with the lens's focal length ``F`` and the pixel pitch,
+      the magnification ``m`` (the scale in px per mm times the pitch,
+      from the stage moves, else from the calibration) fixes the principal
+      distance ``F (1 + m)`` (H Sec. 2.1); the calibrated one must agree
+      within a factor :data:`THIN_LENS_TOL`.  This catches target heights
+      in a wrong scale: the images alone cannot, since heights, principal
+      distance and distance scaled by one factor give the same images.
+
+    Returns
+    -------
+    problems : list of str
+        Empty when the figures agree (or cannot be made).
+    record : dict
+        The figures, and ``"not_checked"`` naming what was missing.
+    """
+    problems: list[str] = []
+    record: dict = {"not_checked": []}
+    K = np.asarray(cam.get("K", np.full((3, 3), np.nan)), dtype=float)
+    f = float(K[0, 0]) if K.shape == (3, 3) else float("nan")
+    poses = {p.get("path"): _pose(p) for p in cam.get("poses", [])}
+    if not (math.isfinite(f) and f > 0):
+        record["not_checked"].append("no finite principal distance")
+        return problems, record
+
+    def depth(view, point) -> float:
+        pose = poses.get(view.get("path"))
+        if pose is None:
+            return float("nan")
+        R, C = pose
+        return float((R @ (np.array([point["X"], point["Y"], point["Z"]], dtype=float) - C))[2])
+
+    cal_scales = [f / z for v in views for z in (depth(v, p) for p in v["points"]) if z > 0]
+    s_cal = float(np.median(cal_scales)) if cal_scales else None
+    rows = stage_scales(views)
+    s_stage = None
+    if len(rows):
+        ratios = []
+        for a, b, k, s in rows:
+            vb = views[int(b)]
+            z = depth(vb, vb["points"][int(k)])
+            if z > 0:
+                ratios.append(s / (f / z))
+        s_stage = float(np.median(rows[:, 3]))
+        record["stage_scale_px_per_mm"] = s_stage
+        if ratios:
+            r = float(np.median(ratios))
+            record["stage_over_calibrated_scale"] = r
+            if not abs(r - 1.0) <= STAGE_SCALE_TOL:
+                problems.append(f"the stage moves show an image scale of {s_stage:.4g} px/mm, {r:.3g} times the "
+                                f"calibrated camera's (tolerance {STAGE_SCALE_TOL:.0%}): is the target's pitch "
+                                "or are the stage positions (stage_xy_mm, in mm) wrong?")
+        else:
+            record["not_checked"].append("stage: no camera poses for the views")
+    else:
+        record["not_checked"].append("stage: no two calibration views at different stage positions share a marker")
+    scale = s_stage if s_stage is not None else s_cal
+    if focal_length_mm is None or pixel_pitch_um is None or scale is None:
+        record["not_checked"].append("thin lens: needs camera.focal_length_mm (or a lens preset) and "
+                                     "camera.pixel_pitch_um in the manifest")
+        return problems, record
+    m = scale * pixel_pitch_um * 1e-3
+    c_lens = focal_length_mm * (1.0 + m) / (pixel_pitch_um * 1e-3)
+    ratio = f / c_lens
+    record.update(magnification=m, focal_length_mm=focal_length_mm, principal_distance_thin_lens_px=c_lens,
+                  calibrated_over_thin_lens=ratio)
+    if not (1.0 / THIN_LENS_TOL <= ratio <= THIN_LENS_TOL):
+        problems.append(f"principal distance {f:.4g} px contradicts the lens: a {focal_length_mm:g} mm lens at "
+                        f"magnification {m:.3g} (from the {'stage moves' if s_stage is not None else 'calibration'}) "
+                        f"gives {c_lens:.4g} px (ratio {ratio:.3g}, tolerance x{THIN_LENS_TOL}); are the target's "
+                        "heights in mm?")
+    return problems, record
 
 
 def check_camera_matches(cam: dict, image_size, *, where: str) -> None:

@@ -318,7 +318,7 @@ def calibrate_dataset(dataset_dir, method: str = "mcco", lens: str | None = None
     out["n_observations"] = int(sum(len(v["points"]) for v in views))
     out["warnings"] = _warnings(method, views)
     out["images_not_used"] = _not_used(corr, job)
-    return check_calibration(out, force=force, where=str(dataset_dir))
+    return check_calibration(out, force=force, where=str(dataset_dir), views=views, manifest=job.manifest)
 
 
 def _not_used(corr, ds) -> list[dict]:
