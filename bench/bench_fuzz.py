@@ -3,7 +3,9 @@
 Builds a small simulated perspective dataset (and, unless ``--no-tele``, a
 telecentric one with its system.json), generates the seeded corpus of
 tests/fuzz/corpus.py from them, and runs every case with a 60 s wall-clock
-bound and a 4 GiB address-space limit, in its own process group.  Prints
+bound and a 4 GiB address-space limit, in its own process group.  A process
+of that group still there when the command has returned (no grace period,
+zombies included) is a leftover.  Prints
 per category the count of exit codes 0 / 2 / 130 / 143 / other, and the
 count of each way a run can go wrong: tracebacks, internal errors, runs
 over 60 s, memory kills, leftover processes, partial outputs, changed
@@ -59,7 +61,7 @@ def _cli(argv, cwd=None, **kw):
 
 
 def _group_alive(pgid: int) -> int:
-    """Processes left in the case's process group (0 when none)."""
+    """Processes left in the case's process group, zombies included (0 when none)."""
     try:
         out = subprocess.run(["ps", "-o", "pid=", "-g", str(pgid)], capture_output=True, text=True).stdout
         return len([x for x in out.split() if x.strip()])
@@ -88,13 +90,14 @@ def run_case(case) -> dict:
         os.killpg(proc.pid, signal.SIGKILL)
         out, err = proc.communicate()
     elapsed = time.perf_counter() - t0
-    # a process that ends on its own within 5 s of the command (a worker shutting down) is no leftover
-    for _ in range(25):
-        left = _group_alive(proc.pid)
-        if not left:
-            break
-        time.sleep(0.2)
-    if left:
+    # no grace: a process of the case's group (zombies included) still there when the command has
+    # returned is a leftover; how long it stays (up to 5 s) is recorded for the report
+    left = _group_alive(proc.pid)
+    t_left = time.perf_counter()
+    while _group_alive(proc.pid) and time.perf_counter() - t_left < 5.0:
+        time.sleep(0.1)
+    lingered_s = time.perf_counter() - t_left if left else 0.0
+    if _group_alive(proc.pid):
         try:
             os.killpg(proc.pid, signal.SIGKILL)
         except ProcessLookupError:
@@ -104,6 +107,7 @@ def run_case(case) -> dict:
         or "out of memory" in err
     res = judge(case, code, err, before, elapsed_s=elapsed, timed_out=timed_out, killed_for_memory=memory,
                 leftover_processes=left, existed_before=existed)
+    res["leftover_lingered_s"] = lingered_s
     return res
 
 

@@ -87,3 +87,35 @@ def test_permuted_stage_positions_are_refused(tmp_path):
     (ds / "dataset.json").write_text(json.dumps(man))
     with pytest.raises(ResultCheckError, match="sanity checks"):
         calibrate_dataset(ds, "mc", "k1-k2", use_stage=True, source="truth")
+
+
+@pytest.mark.parametrize("sig, code", [(signal.SIGINT, 130)])
+def test_study_interrupted_while_its_cluster_starts(tmp_path, sig, code):
+    """One line and 130, no traceback (dask's "Nanny failed to start"), and no
+    process of the command left when it has returned."""
+    import psutil
+
+    env = {**os.environ, "PYTHONPATH": str(SRC)}
+    out = tmp_path / "st"
+    p = subprocess.Popen([sys.executable, "-m", "microcal.cli", "study", "--out", str(out), "--quick", "--methods",
+                          "sc", "--workers", "2"], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    me = psutil.Process(p.pid)
+    seen: set[int] = set()
+    t0 = time.time()
+    while time.time() - t0 < 60 and p.poll() is None:
+        try:
+            kids = me.children(recursive=True)
+        except psutil.NoSuchProcess:
+            break
+        seen |= {k.pid for k in kids}
+        if len(kids) >= 2:  # the resource tracker and a first worker: the cluster is starting
+            break
+        time.sleep(0.05)
+    assert len(seen) >= 2, "the cluster never started"
+    p.send_signal(sig)
+    _, err = p.communicate(timeout=120)
+    left = [q for q in seen if psutil.pid_exists(q)]
+    assert p.returncode == code, err
+    assert err.strip().splitlines() == ["microcal: interrupted"], err
+    assert left == [], f"processes of the command still there when it returned: {left}"
+    assert not (out / "results.json").exists()

@@ -25,8 +25,16 @@ def _early_interrupt(signum, frame):  # pragma: no cover - start-up only
 
 
 # Ctrl-C while the command's libraries load: one line and 130, not a traceback
-# (only when this process is the microcal command, not a test importing us)
-if os.path.basename(sys.argv[0] if sys.argv else "") in ("microcal", "cli.py", "__main__.py"):
+# (only when this process is the microcal command, not a test importing us nor a
+# worker process that multiprocessing starts by re-running the command's module)
+def _is_command_process() -> bool:
+    import multiprocessing
+
+    return (os.path.basename(sys.argv[0] if sys.argv else "") in ("microcal", "cli.py", "__main__.py")
+            and multiprocessing.parent_process() is None)
+
+
+if _is_command_process():
     for _sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(_sig, _early_interrupt)
 
@@ -239,6 +247,24 @@ def main(argv: list[str] | None = None) -> int:
                 signal.signal(sig, handler)
             except (ValueError, OSError, TypeError):  # pragma: no cover
                 pass
+        if _is_command_process():
+            _reap_children()
+
+
+def _reap_children() -> None:
+    """No child process outlives the command: worker processes still alive
+    are stopped, finished ones reaped, and multiprocessing's resource
+    tracker (started by dask or a spawned branch) is stopped and reaped."""
+    import multiprocessing
+    from multiprocessing import resource_tracker
+
+    for child in multiprocessing.active_children():
+        child.terminate()
+        child.join(2.0)
+    try:
+        resource_tracker._resource_tracker._stop()
+    except Exception:  # noqa: BLE001 - best effort: the tracker also ends when this process does
+        pass
 
 
 def _run(argv) -> int:

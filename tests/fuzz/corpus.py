@@ -595,11 +595,12 @@ def build_corpus(root: Path, base: Path, *, seed: int = 0, tele: Path | None = N
                 cases.append(Case("signals", f"calibrate {signal.Signals(sig).name} at {delay} s",
                                   ["calibrate", str(base), "--out", out], expect=(code, 0, 2), outputs=[out],
                                   signal=(int(sig), delay), fast=False))
-            sdir = new_dir("signal")
-            cases.append(Case("signals", f"study {signal.Signals(sig).name} at 6 s",
-                              ["study", "--out", str(sdir / "st"), "--quick", "--methods", "sc", "--workers", "2"],
-                              expect=(code, 0), outputs=[str(sdir / "st" / "results.json")], signal=(int(sig), 6.0),
-                              fast=False))
+            for delay in (2.0, 4.0, 6.0, 9.0):  # before, while and after its LocalCluster starts
+                sdir = new_dir("signal")
+                cases.append(Case("signals", f"study {signal.Signals(sig).name} at {delay:g} s",
+                                  ["study", "--out", str(sdir / "st"), "--quick", "--methods", "sc", "--workers", "2"],
+                                  expect=(code, 0), outputs=[str(sdir / "st" / "results.json")],
+                                  signal=(int(sig), delay), fast=False))
             sdir = new_dir("signal")
             cases.append(Case("signals", f"demo {signal.Signals(sig).name} at 8 s",
                               ["demo", "--quick", "--out", str(sdir / "demo")], expect=(code, 0),

@@ -253,6 +253,46 @@ def _wall_clock(seconds: float, message: str):
         signal.signal(signal.SIGALRM, old)
 
 
+@contextlib.contextmanager
+def _signals_deferred():
+    """Hold SIGINT / SIGTERM back while the block runs, then deliver them.
+
+    Dask cannot stop a LocalCluster half started (its workers are left in
+    state ``init`` and its exit hook prints a traceback), so an interruption
+    while the cluster starts waits until the cluster is up (seconds) and is
+    then raised, and the caller's ``finally`` shuts the cluster down.  A
+    second signal is delivered at once.
+    """
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    held: list[int] = []
+    old = {}
+
+    def hold(signum, frame):
+        if held:  # the second one: the user insists
+            restore()
+            signal.raise_signal(signum)
+        held.append(signum)
+
+    def restore():
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
+        old.clear()
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        old[sig] = signal.signal(sig, hold)
+    try:
+        yield
+    finally:
+        restore()
+    if held:
+        signal.raise_signal(held[0])
+
+
 def _error_text(exc: BaseException) -> str:
     msg = str(exc).splitlines()[0] if str(exc) else ""
     where = ""
@@ -413,9 +453,10 @@ def run_study(out_dir, presets: Sequence[str] | None = None, methods: Sequence[s
         else:
             # no fixed dashboard port (":0" picks a free one); worker shutdown chatter is not the user's business:
             # every cell's error is in its row
-            cluster = LocalCluster(n_workers=int(n_workers), threads_per_worker=1, processes=True,
-                                   dashboard_address=":0", silence_logs=50)
-            client = Client(cluster)
+            with _signals_deferred():  # a signal while the cluster starts: shut it down once it is up
+                cluster = LocalCluster(n_workers=int(n_workers), threads_per_worker=1, processes=True,
+                                       dashboard_address=":0", silence_logs=50)
+                client = Client(cluster)
         t_ready = time.perf_counter()
         n_used = len(client.scheduler_info().get("workers", {}))
         sims: dict[tuple, Any] = {}
