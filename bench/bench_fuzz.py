@@ -226,6 +226,15 @@ def main() -> int:
     bad = [r for r in results if r["problems"]]
     for r in bad[:40]:
         print(f"  {r['category']}/{r['name']}: exit {r['code']}: {'; '.join(r['problems'])} {r['stderr']}")
+    cb = [r for r in results if r["category"] == "chessboard"]
+    if cb:
+        print("\nchessboard searches (bounded by the limit chessboard_timeout_s, whole command):")
+        for r in cb:
+            print(f"  {r['name']:70s} exit {r['code']}  {r['elapsed_s']:5.1f} s  {' '.join(r['stderr'])[:110]}")
+    lingered = [r for r in results if r.get("leftover_lingered_s")]
+    if lingered:
+        print(f"\nleftover processes stayed up to {max(r['leftover_lingered_s'] for r in lingered):.1f} s "
+              "after their command returned")
     clean = next((u for u in unusual if u["variant"] == "clean"), None)
     print("\ngood-but-unusual images (detect, markers vs the clean image in the same run):")
     for u in unusual:

@@ -146,3 +146,39 @@ def test_manifest_paths_stay_inside(tmp_path):
                                                  "images": [{"path": "a.png"}]}))
     with pytest.raises(InputError, match=r"camera.image_size: \[16, 8\] contradicts 'a.png', which is 8 x 8 px"):
         validate_manifest(ds)
+
+
+def test_within_time_bounds_a_call_that_cannot_be_interrupted():
+    import time
+
+    assert limits.within_time("chessboard_timeout_s", lambda a, b: a + b, 2, 3, what="sum") == 5
+    with pytest.raises(ZeroDivisionError):
+        limits.within_time("chessboard_timeout_s", lambda: 1 / 0, what="div")
+    t0 = time.perf_counter()
+    with limits.raised(chessboard_timeout_s=0.2):
+        with pytest.raises(LimitError, match=r"board: gave up after 0.2 s \(limit chessboard_timeout_s"):
+            limits.within_time("chessboard_timeout_s", time.sleep, 5.0, what="board")
+    assert time.perf_counter() - t0 < 2.0
+
+
+def test_chessboard_search_is_bounded(tmp_path, capsys):
+    """A texture that passes cv2.checkChessboard keeps cv2.findChessboardCorners
+    searching (a tiled glass field: minutes, bench/bench_fuzz.py); the search
+    gives up at the limit with exit 2 and the limit named."""
+    import time
+
+    import cv2
+
+    from microcal.cli import main
+
+    rng = np.random.default_rng(0)
+    checks = (rng.random((64, 64)) > 0.5).astype(np.uint8) * 255  # random black and white squares
+    img = cv2.resize(checks, (1536, 1536), interpolation=cv2.INTER_NEAREST)
+    assert cv2.checkChessboard(img, (15, 15))  # the screen alone would let it through
+    write_image(tmp_path / "checks.png", img)
+    t0 = time.perf_counter()
+    code = main(["--limit", "chessboard_timeout_s=0.05", "detect", str(tmp_path / "checks.png"), "--target",
+                 "chessboard:15x15:0.6"])
+    assert code == 2 and time.perf_counter() - t0 < 10.0
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert "gave up after 0.05 s (limit chessboard_timeout_s" in err and "checks.png" in err

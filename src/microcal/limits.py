@@ -24,10 +24,11 @@ from __future__ import annotations
 
 import contextlib
 import os
+import threading
 
 from .errors import InputError, LimitError
 
-__all__ = ["DEFAULTS", "get", "set_limits", "raised", "check", "parse_assignment"]
+__all__ = ["DEFAULTS", "get", "set_limits", "raised", "check", "parse_assignment", "within_time"]
 
 #: Default limits (name -> value).  Sizes in bytes, counts in items.
 DEFAULTS: dict[str, float] = {
@@ -49,6 +50,8 @@ DEFAULTS: dict[str, float] = {
     "max_simulated_images": 1000,
     # seconds to connect to a dask scheduler
     "scheduler_timeout_s": 10.0,
+    # seconds one cv2.findChessboardCorners search may take (a dot texture can keep it busy for minutes)
+    "chessboard_timeout_s": 30.0,
 }
 
 _OVERRIDES: dict[str, float] = {}
@@ -124,3 +127,31 @@ def parse_assignment(text: str) -> tuple[str, float]:
     if isinstance(DEFAULTS[name], int) and num.is_integer():
         num = int(num)
     return name, _coerce(name, num)
+
+
+def within_time(name: str, fn, *args, what: str):
+    """``fn(*args)``, or a LimitError once it has run for the limit ``name`` (seconds).
+
+    For a library call that cannot be interrupted and releases the GIL (an
+    OpenCV search): it runs in a daemon thread, which is left to finish on
+    its own when the limit is hit (the command then ends with exit 2, and
+    the thread with the process).
+    """
+    seconds = float(get(name))
+    box: dict = {}
+
+    def run():
+        try:
+            box["value"] = fn(*args)
+        except BaseException as exc:  # noqa: BLE001 - re-raised in the caller's thread
+            box["error"] = exc
+
+    t = threading.Thread(target=run, name=f"microcal-{name}", daemon=True)
+    t.start()
+    t.join(seconds)
+    if t.is_alive():
+        raise LimitError(f"{what}: gave up after {seconds:g} s (limit {name}; raise it with --limit {name}=S or "
+                         f"MICROCAL_LIMIT_{name.upper()})")
+    if "error" in box:
+        raise box["error"]
+    return box["value"]

@@ -580,6 +580,37 @@ def build_corpus(root: Path, base: Path, *, seed: int = 0, tele: Path | None = N
         cases.append(Case("options", name, argv, outputs=[sim_out, str(odir / "m.json")],
                           protect=[str(existing)]))
 
+    # ---- chessboard searches that cv2.checkChessboard does not screen out (slow: the search is bounded by
+    # the limit chessboard_timeout_s, 30 s by default)
+    ev0 = next((im["path"] for im in base_man["images"] if im.get("role") == "evaluation"), None)
+    if full and ev0 is not None and base_man.get("simulated"):
+        import cv2
+
+        cdir = new_dir("chessboard")
+        glass = cv2.imread(str(base / ev0), cv2.IMREAD_GRAYSCALE)
+        tiled = np.tile(glass, (2, 2))  # a dot texture that passes cv2.checkChessboard
+        cv2.imwrite(str(cdir / "tiled_glass.png"), tiled)
+        noise = np.random.default_rng(seed).integers(0, 256, glass.shape, dtype=np.uint8)
+        cv2.imwrite(str(cdir / "noise.png"), noise)
+        board = "chessboard:15x15:0.6"
+        for name, path in (("tiled glass field", cdir / "tiled_glass.png"), ("noise", cdir / "noise.png"),
+                           ("stepped field", base / cal0)):
+            cases.append(Case("chessboard", f"detect {name} as a 15x15 chessboard",
+                              ["detect", str(path), "--target", board, "--json"], fast=False))
+        ds = _clone(base, new_dir("chessboard"))
+        (ds / "dataset.json").write_text(json.dumps({**base_man, "target": board}))
+        out = str(ds / "camera.json")
+        cases.append(Case("chessboard", "calibrate: stepped-field images labelled as a chessboard",
+                          ["calibrate", str(ds), "--out", out], outputs=[out], fast=False))
+        ds = _clone(base, new_dir("chessboard"))
+        for im in base_man["images"]:
+            if im.get("role") == "zhang":
+                os.unlink(ds / im["path"])
+                cv2.imwrite(str(ds / im["path"]), tiled)
+        out = str(ds / "camera.json")
+        cases.append(Case("chessboard", "calibrate --method zhang: chessboard images replaced by a dot texture",
+                          ["calibrate", str(ds), "--method", "zhang", "--out", out], outputs=[out], fast=False))
+
     # ---- signals (slow: subprocesses only)
     if full:
         for sig, code in ((signal.SIGINT, 130), (signal.SIGTERM, 143)):

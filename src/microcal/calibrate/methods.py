@@ -23,6 +23,7 @@ from typing import Any, Sequence
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from microcal import limits
 from microcal.calibrate.bundle import BundleResult, Observations, project_state, solve_bundle
 from microcal.calibrate.dlt import check_geometry, decompose_projection, dlt, homography
 from microcal.camera.params import CameraState, ParamLayout, lens_spec
@@ -910,7 +911,9 @@ def detect_chessboard(images: Sequence, pattern=(9, 6), square_mm: float = 1.0, 
         g = np.asarray(img)
         if g.dtype != np.uint8:
             g = cv2.normalize(g, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
-        ok, corners = cv2.findChessboardCorners(g, (cols, rows), None)
+        ok, corners = limits.within_time("chessboard_timeout_s", cv2.findChessboardCorners, g, (cols, rows), None,
+                                         what=f"{paths[i] if paths is not None else f'image{i}'}: the {cols}x{rows} "
+                                              "chessboard search (cv2.findChessboardCorners)")
         if not ok:
             continue
         corners = cv2.cornerSubPix(g, corners, (11, 11), (-1, -1), crit)
