@@ -600,16 +600,17 @@ def build_corpus(root: Path, base: Path, *, seed: int = 0, tele: Path | None = N
         ds = _clone(base, new_dir("chessboard"))
         (ds / "dataset.json").write_text(json.dumps({**base_man, "target": board}))
         out = str(ds / "camera.json")
-        cases.append(Case("chessboard", "calibrate: stepped-field images labelled as a chessboard",
-                          ["calibrate", str(ds), "--out", out], outputs=[out], fast=False))
-        ds = _clone(base, new_dir("chessboard"))
-        for im in base_man["images"]:
-            if im.get("role") == "zhang":
-                os.unlink(ds / im["path"])
-                cv2.imwrite(str(ds / im["path"]), tiled)
-        out = str(ds / "camera.json")
-        cases.append(Case("chessboard", "calibrate --method zhang: chessboard images replaced by a dot texture",
+        cases.append(Case("chessboard", "calibrate --method zhang: stepped-field images labelled as a chessboard",
                           ["calibrate", str(ds), "--method", "zhang", "--out", out], outputs=[out], fast=False))
+        ds = _clone(base, new_dir("chessboard"))
+        z0 = next((im["path"] for im in base_man["images"] if im.get("role") == "zhang"), None)
+        if z0 is not None:  # one chessboard image replaced by a dot texture of its size that passes the screen
+            os.unlink(ds / z0)
+            half = cv2.resize(glass, (glass.shape[1] // 2, glass.shape[0] // 2), interpolation=cv2.INTER_AREA)
+            cv2.imwrite(str(ds / z0), np.tile(half, (2, 2)))
+            out = str(ds / "camera.json")
+            cases.append(Case("chessboard", "calibrate --method zhang: a chessboard image replaced by a dot texture",
+                              ["calibrate", str(ds), "--method", "zhang", "--out", out], outputs=[out], fast=False))
 
     # ---- signals (slow: subprocesses only)
     if full:

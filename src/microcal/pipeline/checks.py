@@ -136,6 +136,15 @@ def _pose(p: dict):
         else None
 
 
+def _arrays(view) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """ids (N,), observed uv (N, 2) and target XYZ (N, 3) of a view's points."""
+    pts = view["points"]
+    ids = np.array([p["id"] for p in pts])
+    uv = np.array([[p["u"], p["v"]] for p in pts], dtype=float).reshape(-1, 2)
+    xyz = np.array([[p["X"], p["Y"], p["Z"]] for p in pts], dtype=float).reshape(-1, 3)
+    return ids, uv, xyz
+
+
 def stage_scales(views) -> np.ndarray:
     """The image scale the stage moves show, one row per marker seen in two views.
 
@@ -148,6 +157,7 @@ def stage_scales(views) -> np.ndarray:
     (N, 4) ndarray
         ``view index a, view index b, marker row in view b, px per mm``.
     """
+    arrays = [_arrays(v) for v in views]
     rows = []
     for a, va in enumerate(views):
         for b in range(a + 1, len(views)):
@@ -157,12 +167,12 @@ def stage_scales(views) -> np.ndarray:
             move = float(np.hypot(*np.subtract(vb["stage_xy_mm"], va["stage_xy_mm"])))
             if not (move > 0):
                 continue
-            seen = {p["id"]: p for p in va["points"]}
-            for k, p in enumerate(vb["points"]):
-                q = seen.get(p["id"])
-                if q is not None:
-                    rows.append((a, b, k, float(np.hypot(p["u"] - q["u"], p["v"] - q["v"])) / move))
-    return np.asarray(rows, dtype=float).reshape(-1, 4)
+            (ia, uva, _), (ib, uvb, _) = arrays[a], arrays[b]
+            _, ka, kb = np.intersect1d(ia, ib, assume_unique=False, return_indices=True)
+            if len(kb):
+                shift = np.hypot(*(uvb[kb] - uva[ka]).T) / move
+                rows.append(np.column_stack([np.full(len(kb), a), np.full(len(kb), b), kb, shift]))
+    return np.concatenate(rows).astype(float) if rows else np.zeros((0, 4))
 
 
 def check_scale(cam: dict, views, *, focal_length_mm: float | None = None,
@@ -202,27 +212,28 @@ def check_scale(cam: dict, views, *, focal_length_mm: float | None = None,
         record["not_checked"].append("no finite principal distance")
         return problems, record
 
-    def depth(view, point) -> float:
+    def depths(view) -> np.ndarray:
+        """Depth (mm, camera frame) of each of the view's points under the calibrated pose (NaN: no pose)."""
+        xyz = _arrays(view)[2]
         pose = poses.get(view.get("path"))
         if pose is None:
-            return float("nan")
+            return np.full(len(xyz), np.nan)
         R, C = pose
-        return float((R @ (np.array([point["X"], point["Y"], point["Z"]], dtype=float) - C))[2])
+        return (xyz - C) @ R[2]
 
-    cal_scales = [f / z for v in views for z in (depth(v, p) for p in v["points"]) if z > 0]
-    s_cal = float(np.median(cal_scales)) if cal_scales else None
+    z_all = [depths(v) for v in views]
+    z_flat = np.concatenate(z_all) if z_all else np.zeros(0)
+    z_flat = z_flat[z_flat > 0]
+    s_cal = float(np.median(f / z_flat)) if len(z_flat) else None
     rows = stage_scales(views)
     s_stage = None
     if len(rows):
-        ratios = []
-        for a, b, k, s in rows:
-            vb = views[int(b)]
-            z = depth(vb, vb["points"][int(k)])
-            if z > 0:
-                ratios.append(s / (f / z))
+        z = np.array([z_all[int(b)][int(k)] for b, k in rows[:, 1:3]])
+        ok = z > 0
+        ratios = rows[ok, 3] / (f / z[ok])
         s_stage = float(np.median(rows[:, 3]))
         record["stage_scale_px_per_mm"] = s_stage
-        if ratios:
+        if len(ratios):
             r = float(np.median(ratios))
             record["stage_over_calibrated_scale"] = r
             if not abs(r - 1.0) <= STAGE_SCALE_TOL:
