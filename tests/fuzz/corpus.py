@@ -600,8 +600,10 @@ def build_corpus(root: Path, base: Path, *, seed: int = 0, tele: Path | None = N
         ds = _clone(base, new_dir("chessboard"))
         (ds / "dataset.json").write_text(json.dumps({**base_man, "target": board}))
         out = str(ds / "camera.json")
+        # the screen skips them (named as not used); the real chessboard images still calibrate: 0 is honest
         cases.append(Case("chessboard", "calibrate --method zhang: stepped-field images labelled as a chessboard",
-                          ["calibrate", str(ds), "--method", "zhang", "--out", out], outputs=[out], fast=False))
+                          ["calibrate", str(ds), "--method", "zhang", "--out", out], expect=(0, 2), outputs=[out],
+                          fast=False))
         ds = _clone(base, new_dir("chessboard"))
         z0 = next((im["path"] for im in base_man["images"] if im.get("role") == "zhang"), None)
         if z0 is not None:  # one chessboard image replaced by a dot texture of its size that passes the screen
