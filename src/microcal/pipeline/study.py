@@ -293,6 +293,20 @@ def _signals_deferred():
         signal.raise_signal(held[0])
 
 
+def _forget_half_started_cluster() -> None:
+    """A LocalCluster whose start was interrupted (a second signal) cannot be
+    closed (dask asserts on its workers' state, and its exit hook prints the
+    traceback): drop the hook; the command stops the worker processes."""
+    import atexit
+
+    try:
+        from distributed.deploy.spec import SpecCluster, close_clusters
+    except ImportError:  # pragma: no cover - another distributed layout
+        return
+    if any(getattr(c, "status", None) is not None and c.status.name != "closed" for c in SpecCluster._instances):
+        atexit.unregister(close_clusters)
+
+
 def _error_text(exc: BaseException) -> str:
     msg = str(exc).splitlines()[0] if str(exc) else ""
     where = ""
@@ -494,6 +508,8 @@ def run_study(out_dir, presets: Sequence[str] | None = None, methods: Sequence[s
             client.close()
         if cluster is not None:
             cluster.close()
+        elif not scheduler:
+            _forget_half_started_cluster()
     wall = time.perf_counter() - t0
     csv_path = out / "study.csv"
     with atomic_write(csv_path, "w") as fh:
