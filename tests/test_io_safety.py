@@ -182,3 +182,19 @@ def test_chessboard_search_is_bounded(tmp_path, capsys):
     assert code == 2 and time.perf_counter() - t0 < 10.0
     err = capsys.readouterr().err.strip().splitlines()[-1]
     assert "gave up after 0.05 s (limit chessboard_timeout_s" in err and "checks.png" in err
+
+
+def test_remove_created_takes_back_only_what_the_run_created(tmp_path):
+    from microcal.io import begin_run, remove_created, write_json
+
+    old = tmp_path / "old.json"
+    old.write_text("{}")
+    begin_run()
+    write_json(tmp_path / "new.json", {"a": 1})
+    write_json(old, {"b": 2})  # replaced, not created: stays
+    with atomic_folder(tmp_path / "ds") as d:
+        (d / "x.txt").write_text("x")
+    gone = remove_created()
+    assert sorted(p.name for p in gone) == ["ds", "new.json"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["old.json"]
+    assert json.loads(old.read_text()) == {"b": 2}

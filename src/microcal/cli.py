@@ -30,13 +30,31 @@ def _early_interrupt(signum, frame):  # pragma: no cover - start-up only
 def _is_command_process() -> bool:
     import multiprocessing
 
+    # a spawned child gets its name before it re-imports the main module, its parent only later
     return (os.path.basename(sys.argv[0] if sys.argv else "") in ("microcal", "cli.py", "__main__.py")
-            and multiprocessing.parent_process() is None)
+            and multiprocessing.current_process().name == "MainProcess" and multiprocessing.parent_process() is None)
+
+
+def _stop_resource_tracker() -> None:
+    """At exit, after multiprocessing's own exit hook has released its
+    semaphores: stop and reap the resource tracker (started by dask or the
+    demo's branch), so no process of the command outlives it."""
+    rt = sys.modules.get("multiprocessing.resource_tracker")
+    if rt is not None:
+        try:
+            rt._resource_tracker._stop()
+        except Exception:  # noqa: BLE001 - best effort: the tracker also ends after this process
+            pass
 
 
 if _is_command_process():
     for _sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(_sig, _early_interrupt)
+    import atexit
+
+    # registered before multiprocessing.util registers its exit hook, so it runs after it (last in, first out)
+    if "multiprocessing.util" not in sys.modules:
+        atexit.register(_stop_resource_tracker)
 
 import json  # noqa: E402
 
@@ -214,8 +232,12 @@ def _interrupted(code: int) -> int:
             signal.signal(sig, signal.SIG_IGN)
         except (ValueError, OSError):  # pragma: no cover - not the main thread
             pass
+    # an output written before the signal goes too: an interrupted run leaves none of its outputs
+    io = sys.modules.get("microcal.io")
+    gone = io.remove_created() if io is not None else []
     if not _SIGNALLED or _SIGNALLED[-1] != 0:
-        print("microcal: interrupted", file=sys.stderr)
+        extra = f" (removed {', '.join(map(str, gone[:3]))}, written before the signal)" if gone else ""
+        print(f"microcal: interrupted{extra}", file=sys.stderr)
         _SIGNALLED.append(0)  # printed
     return code
 
@@ -229,6 +251,8 @@ def main(argv: list[str] | None = None) -> int:
     """
     old = _install_signals()
     _SIGNALLED.clear()
+    if "microcal.io" in sys.modules:
+        sys.modules["microcal.io"].begin_run()
     from . import limits
 
     try:
@@ -253,18 +277,14 @@ def main(argv: list[str] | None = None) -> int:
 
 def _reap_children() -> None:
     """No child process outlives the command: worker processes still alive
-    are stopped, finished ones reaped, and multiprocessing's resource
-    tracker (started by dask or a spawned branch) is stopped and reaped."""
-    import multiprocessing
-    from multiprocessing import resource_tracker
-
-    for child in multiprocessing.active_children():
+    are stopped and finished ones reaped (the resource tracker is stopped at
+    exit, :func:`_stop_resource_tracker`)."""
+    mp = sys.modules.get("multiprocessing")
+    if mp is None:
+        return
+    for child in mp.active_children():
         child.terminate()
         child.join(2.0)
-    try:
-        resource_tracker._resource_tracker._stop()
-    except Exception:  # noqa: BLE001 - best effort: the tracker also ends when this process does
-        pass
 
 
 def _run(argv) -> int:

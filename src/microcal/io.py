@@ -34,6 +34,8 @@ from .errors import InputError, LimitError, OutputError
 __all__ = [
     "IMAGE_SUFFIXES",
     "atomic_write",
+    "begin_run",
+    "remove_created",
     "read_image",
     "image_size",
     "read_text",
@@ -77,6 +79,36 @@ def _umask() -> int:
     return mask
 
 
+#: Files and folders this process created (not replaced) since :func:`begin_run`.
+_CREATED: list[Path] = []
+
+
+def begin_run() -> None:
+    """Start recording the outputs a command creates (the CLI, at each run)."""
+    _CREATED.clear()
+
+
+def remove_created() -> list[Path]:
+    """Remove the files and folders created since :func:`begin_run` (a run
+    interrupted after writing some of its outputs leaves none); returns them."""
+    import shutil
+
+    gone = []
+    while _CREATED:
+        p = _CREATED.pop()
+        try:
+            if p.is_dir() and not p.is_symlink():
+                shutil.rmtree(p)
+            else:
+                p.unlink()
+            gone.append(p)
+        except FileNotFoundError:
+            pass
+        except OSError:  # pragma: no cover - best effort
+            pass
+    return gone
+
+
 @contextlib.contextmanager
 def atomic_write(path, mode: str = "w", *, overwrite: bool = True):
     """Open a temporary file beside ``path``; rename it over ``path`` on success.
@@ -100,7 +132,10 @@ def atomic_write(path, mode: str = "w", *, overwrite: bool = True):
             yield fh
             fh.flush()
             os.fsync(fh.fileno())
+        existed = os.path.lexists(path)
         os.replace(tmp, path)
+        if not existed:
+            _CREATED.append(path)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
@@ -392,7 +427,10 @@ def write_opencv_yaml(path, camera, *, overwrite: bool = True) -> None:
         fs.write("distortion_coefficients", coeffs)
         fs.write("conversion_residual_px", float(residual))
         fs.release()
+        existed = os.path.lexists(path)
         os.replace(tmp, path)
+        if not existed:
+            _CREATED.append(path)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
@@ -716,7 +754,10 @@ def atomic_folder(path, *, overwrite: bool = False, option: str = "--out"):
             os.replace(tmp, path)
             shutil.rmtree(old, ignore_errors=True)
         else:
+            existed = os.path.lexists(path)  # an empty folder
             os.replace(tmp, path)
+            if not existed:
+                _CREATED.append(path)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

@@ -576,8 +576,12 @@ def build_corpus(root: Path, base: Path, *, seed: int = 0, tele: Path | None = N
         "unknown command": ["frobnicate"],
         "unknown option": ["calibrate", "--frobnicate"],
     }
-    for name, argv in opts.items():
-        cases.append(Case("options", name, argv, outputs=[sim_out, str(odir / "m.json")],
+    for k, (name, argv) in enumerate(opts.items()):
+        # each case its own output names: a case running beside it must not look like its partial output
+        own = {sim_out: f"{sim_out}-{k}", str(odir / "m.json"): str(odir / f"m-{k}.json"),
+               str(odir / "st"): str(odir / f"st-{k}")}
+        argv = [own.get(a, a) for a in argv]
+        cases.append(Case("options", name, argv, outputs=[own[sim_out], own[str(odir / "m.json")]],
                           protect=[str(existing)]))
 
     # ---- chessboard searches that cv2.checkChessboard does not screen out (slow: the search is bounded by

@@ -116,7 +116,7 @@ def calibration_views(dataset, corr: dict | None = None, *, role: str = "calibra
     for n, im in enumerate(corr["images"]):
         if im["path"] not in roles:
             raise InputError(f"correspondences: images[{n}].path: {str(im['path'])[:80]!r} is not an image of "
-                             f"{ds.root / 'dataset.json'}")
+                             f"{job.root / 'dataset.json'}")
         if roles.get(im["path"], im.get("role")) != role:
             continue
         v = dict(im)
