@@ -172,7 +172,7 @@ def main() -> int:
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-tele", action="store_true")
-    ap.add_argument("--only", default=None, help="run one category")
+    ap.add_argument("--only", default=None, help="run these categories (comma separated)")
     ap.add_argument("--json", default=None, help="write every case's outcome here")
     ap.add_argument("--keep", action="store_true", help="keep the work folder")
     args = ap.parse_args()
@@ -183,7 +183,7 @@ def main() -> int:
         cases = build_corpus(work / "cases", base, seed=args.seed, tele=tdir, system=system, camera=camera,
                              correspondences=corr, full=True)
         if args.only:
-            cases = [c for c in cases if c.category == args.only]
+            cases = [c for c in cases if c.category in args.only.split(",")]
         print(f"{len(cases)} cases (seed {args.seed}), {args.jobs} at a time", file=sys.stderr)
         slow = [c for c in cases if c.signal is not None]
         rest = [c for c in cases if c.signal is None]
