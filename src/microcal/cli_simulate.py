@@ -65,6 +65,9 @@ def register(app: typer.Typer) -> None:
         if zhang_views is not None and zhang_views < 0:
             raise InputError(f"--zhang-views: expected a count >= 0, got {zhang_views}")
         limits.check("max_simulated_images", n_images, what="--grid and --zhang-views: images to simulate")
+        from .simulate.optics import get_preset
+
+        get_preset(preset)  # an unknown preset is refused before the output folder is started
         t0 = time.perf_counter()
         with con.status(f"simulating {preset} into {out}"), atomic_folder(out, overwrite=overwrite) as tmp:
             simulate_perspective(tmp, preset=preset, grid=g, seed=seed, step_mm=step_mm,

@@ -28,13 +28,15 @@ def snapshot(case) -> dict:
 
 
 def _leftovers(paths) -> list[str]:
-    """Temporary files or folders of atomic writes left beside the outputs."""
+    """Temporary files or folders of atomic writes of these outputs left beside them
+    (named ``.NAME.*`` or ``.STEM.*``, so a case running beside it is not mistaken for it)."""
     out = []
     for p in paths:
         d = Path(p).parent
+        own = (f".{Path(p).name}.", f".{Path(p).stem}.")
         try:
             for q in d.iterdir():
-                if q.name.startswith(".") and (q.name.endswith(".tmp") or q.name.endswith(".partial")
+                if q.name.startswith(own) and (q.name.endswith(".tmp") or q.name.endswith(".partial")
                                                or q.name.endswith(".old") or q.name.endswith(".yml")):
                     out.append(str(q))
         except OSError:
