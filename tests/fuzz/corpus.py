@@ -210,6 +210,15 @@ def _marker_list() -> dict:
     return {"model": "dot-target", "name": "fuzz", "markers": ms}
 
 
+def _stepped_heights() -> list[float]:
+    """The built-in stepped field's heights_mm (the default of its generator)."""
+    import inspect
+
+    from microcal.targets.dots import stepped_field
+
+    return list(inspect.signature(stepped_field).parameters["heights_mm"].default)
+
+
 # ----------------------------------------------------------------- the corpus
 def build_corpus(root: Path, base: Path, *, seed: int = 0, tele: Path | None = None,
                  system: dict | None = None, camera: dict | None = None,
@@ -300,6 +309,16 @@ def build_corpus(root: Path, base: Path, *, seed: int = 0, tele: Path | None = N
         (ds / "dataset.json").write_text(text, encoding="utf-8", errors="surrogateescape")
         out = str(ds / "out" / "camera.json")
         cases.append(Case("manifest", f"structure: {name}", ["calibrate", str(ds), "--out", out], outputs=[out]))
+    # a target file whose heights contradict the images (x 5 and / 5): the calibration must not succeed
+    if base_man.get("simulated") and not isinstance(base_man.get("target"), dict):
+        for name, factor in (("x 5", 5.0), ("/ 5", 0.2)):
+            ds = _clone(base, new_dir("manifest"))
+            heights = [factor * h for h in _stepped_heights()]
+            (ds / "target.json").write_text(json.dumps({"target": "stepped-field", "params": {"heights_mm": heights}}))
+            (ds / "dataset.json").write_text(json.dumps({**base_man, "target": "target.json"}))
+            out = str(ds / "out" / "camera.json")
+            cases.append(Case("manifest", f"target heights {name} (must not succeed)",
+                              ["calibrate", str(ds), "--out", out], outputs=[out], fast=False))
     # a symlink that points out of the folder; a sparse 300 MB manifest
     ds = _clone(base, new_dir("manifest"))
     os.unlink(ds / cal0)
@@ -417,8 +436,9 @@ def build_corpus(root: Path, base: Path, *, seed: int = 0, tele: Path | None = N
     # ---- camera.json for evaluate
     cam = camera or _camera_for(base)
     cdir = new_dir("camera")
+    rkey, ckey = ("R_cam_world", "C_world") if "R_cam_world" in (cam.get("poses") or [{}])[0] else ("R", "C")
     ckeys = [("K",), ("K", 0, 0), ("K", 1), ("image_size",), ("image_size", 0), ("distortion",), ("distortion", "k"),
-             ("distortion", "k", 0), ("distortion", "t"), ("poses",), ("poses", 0, "R"), ("poses", 0, "C", 2),
+             ("distortion", "k", 0), ("distortion", "t"), ("poses",), ("poses", 0, rkey), ("poses", 0, ckey, 2),
              ("covariance", "matrix"), ("model",), ("version",)]
     for key in ckeys:
         for vname, value in BAD_VALUES.items():
@@ -556,9 +576,47 @@ def build_corpus(root: Path, base: Path, *, seed: int = 0, tele: Path | None = N
         "unknown command": ["frobnicate"],
         "unknown option": ["calibrate", "--frobnicate"],
     }
-    for name, argv in opts.items():
-        cases.append(Case("options", name, argv, outputs=[sim_out, str(odir / "m.json")],
+    for k, (name, argv) in enumerate(opts.items()):
+        # each case its own output names: a case running beside it must not look like its partial output
+        own = {sim_out: f"{sim_out}-{k}", str(odir / "m.json"): str(odir / f"m-{k}.json"),
+               str(odir / "st"): str(odir / f"st-{k}")}
+        argv = [own.get(a, a) for a in argv]
+        cases.append(Case("options", name, argv, outputs=[own[sim_out], own[str(odir / "m.json")]],
                           protect=[str(existing)]))
+
+    # ---- chessboard searches that cv2.checkChessboard does not screen out (slow: the search is bounded by
+    # the limit chessboard_timeout_s, 30 s by default)
+    ev0 = next((im["path"] for im in base_man["images"] if im.get("role") == "evaluation"), None)
+    if full and ev0 is not None and base_man.get("simulated"):
+        import cv2
+
+        cdir = new_dir("chessboard")
+        glass = cv2.imread(str(base / ev0), cv2.IMREAD_GRAYSCALE)
+        tiled = np.tile(glass, (2, 2))  # a dot texture that passes cv2.checkChessboard
+        cv2.imwrite(str(cdir / "tiled_glass.png"), tiled)
+        noise = np.random.default_rng(seed).integers(0, 256, glass.shape, dtype=np.uint8)
+        cv2.imwrite(str(cdir / "noise.png"), noise)
+        board = "chessboard:15x15:0.6"
+        for name, path in (("tiled glass field", cdir / "tiled_glass.png"), ("noise", cdir / "noise.png"),
+                           ("stepped field", base / cal0)):
+            cases.append(Case("chessboard", f"detect {name} as a 15x15 chessboard",
+                              ["detect", str(path), "--target", board, "--json"], fast=False))
+        ds = _clone(base, new_dir("chessboard"))
+        (ds / "dataset.json").write_text(json.dumps({**base_man, "target": board}))
+        out = str(ds / "camera.json")
+        # the screen skips them (named as not used); the real chessboard images still calibrate: 0 is honest
+        cases.append(Case("chessboard", "calibrate --method zhang: stepped-field images labelled as a chessboard",
+                          ["calibrate", str(ds), "--method", "zhang", "--out", out], expect=(0, 2), outputs=[out],
+                          fast=False))
+        ds = _clone(base, new_dir("chessboard"))
+        z0 = next((im["path"] for im in base_man["images"] if im.get("role") == "zhang"), None)
+        if z0 is not None:  # one chessboard image replaced by a dot texture of its size that passes the screen
+            os.unlink(ds / z0)
+            half = cv2.resize(glass, (glass.shape[1] // 2, glass.shape[0] // 2), interpolation=cv2.INTER_AREA)
+            cv2.imwrite(str(ds / z0), np.tile(half, (2, 2)))
+            out = str(ds / "camera.json")
+            cases.append(Case("chessboard", "calibrate --method zhang: a chessboard image replaced by a dot texture",
+                              ["calibrate", str(ds), "--method", "zhang", "--out", out], outputs=[out], fast=False))
 
     # ---- signals (slow: subprocesses only)
     if full:
@@ -575,11 +633,12 @@ def build_corpus(root: Path, base: Path, *, seed: int = 0, tele: Path | None = N
                 cases.append(Case("signals", f"calibrate {signal.Signals(sig).name} at {delay} s",
                                   ["calibrate", str(base), "--out", out], expect=(code, 0, 2), outputs=[out],
                                   signal=(int(sig), delay), fast=False))
-            sdir = new_dir("signal")
-            cases.append(Case("signals", f"study {signal.Signals(sig).name} at 6 s",
-                              ["study", "--out", str(sdir / "st"), "--quick", "--methods", "sc", "--workers", "2"],
-                              expect=(code, 0), outputs=[str(sdir / "st" / "results.json")], signal=(int(sig), 6.0),
-                              fast=False))
+            for delay in (2.0, 4.0, 6.0, 9.0):  # before, while and after its LocalCluster starts
+                sdir = new_dir("signal")
+                cases.append(Case("signals", f"study {signal.Signals(sig).name} at {delay:g} s",
+                                  ["study", "--out", str(sdir / "st"), "--quick", "--methods", "sc", "--workers", "2"],
+                                  expect=(code, 0), outputs=[str(sdir / "st" / "results.json")],
+                                  signal=(int(sig), delay), fast=False))
             sdir = new_dir("signal")
             cases.append(Case("signals", f"demo {signal.Signals(sig).name} at 8 s",
                               ["demo", "--quick", "--out", str(sdir / "demo")], expect=(code, 0),

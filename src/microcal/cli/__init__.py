@@ -25,11 +25,37 @@ def _early_interrupt(signum, frame):  # pragma: no cover - start-up only
 
 
 # Ctrl-C while the command's libraries load: one line and 130, not a traceback
-# (only when this process is the microcal command, not a test importing us;
+# (only when this process is the microcal command, not a test importing us nor a
+# worker process that multiprocessing starts by re-running the command's module;
 # ``python -m microcal.cli`` imports this package while ``sys.argv[0]`` is "-m")
-if os.path.basename(sys.argv[0] if sys.argv else "") in ("microcal", "__main__.py", "-m"):
+def _is_command_process() -> bool:
+    import multiprocessing
+
+    # a spawned child gets its name before it re-imports the main module, its parent only later
+    return (os.path.basename(sys.argv[0] if sys.argv else "") in ("microcal", "__main__.py", "-m")
+            and multiprocessing.current_process().name == "MainProcess" and multiprocessing.parent_process() is None)
+
+
+def _stop_resource_tracker() -> None:
+    """At exit, after multiprocessing's own exit hook has released its
+    semaphores: stop and reap the resource tracker (started by dask or the
+    demo's branch), so no process of the command outlives it."""
+    rt = sys.modules.get("multiprocessing.resource_tracker")
+    if rt is not None:
+        try:
+            rt._resource_tracker._stop()
+        except Exception:  # noqa: BLE001 - best effort: the tracker also ends after this process
+            pass
+
+
+if _is_command_process():
     for _sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(_sig, _early_interrupt)
+    import atexit
+
+    # registered before multiprocessing.util registers its exit hook, so it runs after it (last in, first out)
+    if "multiprocessing.util" not in sys.modules:
+        atexit.register(_stop_resource_tracker)
 
 
 import typer  # noqa: E402
@@ -130,8 +156,12 @@ def _interrupted(code: int) -> int:
             signal.signal(sig, signal.SIG_IGN)
         except (ValueError, OSError):  # pragma: no cover - not the main thread
             pass
+    # an output written before the signal goes too: an interrupted run leaves none of its outputs
+    io = sys.modules.get("microcal.io")
+    gone = io.remove_created() if io is not None else []
     if not _SIGNALLED or _SIGNALLED[-1] != 0:
-        print("microcal: interrupted", file=sys.stderr)
+        extra = f" (removed {', '.join(map(str, gone[:3]))}, written before the signal)" if gone else ""
+        print(f"microcal: interrupted{extra}", file=sys.stderr)
         _SIGNALLED.append(0)  # printed
     return code
 
@@ -145,6 +175,8 @@ def main(argv: list[str] | None = None) -> int:
     """
     old = _install_signals()
     _SIGNALLED.clear()
+    if "microcal.io" in sys.modules:
+        sys.modules["microcal.io"].begin_run()
     from microcal import limits
 
     try:
@@ -163,6 +195,20 @@ def main(argv: list[str] | None = None) -> int:
                 signal.signal(sig, handler)
             except (ValueError, OSError, TypeError):  # pragma: no cover
                 pass
+        if _is_command_process():
+            _reap_children()
+
+
+def _reap_children() -> None:
+    """No child process outlives the command: worker processes still alive
+    are stopped and finished ones reaped (the resource tracker is stopped at
+    exit, :func:`_stop_resource_tracker`)."""
+    mp = sys.modules.get("multiprocessing")
+    if mp is None:
+        return
+    for child in mp.active_children():
+        child.terminate()
+        child.join(2.0)
 
 
 def _run(argv) -> int:
