@@ -22,6 +22,7 @@ the world origin; moving the stage by ``l`` moves the camera by
 from __future__ import annotations
 
 import math
+import zlib
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -47,6 +48,8 @@ __all__ = [
     "render_plate",
     "PLATE_TILTS_DEG",
     "PLATE_FOCUS_OFFSETS_UM",
+    "SHARED_PLATE_POSES_DEG",
+    "shared_plate_target",
     "plate_target",
     "make_move_and_grab",
     "simulate_telecentric",
@@ -663,50 +666,276 @@ def _attitudes(rng, n, L, r1, r2, cams, sensor, mid_um=150.0):
 PLATE_TILTS_DEG = ((3.0, 0.0, 10.0), (0.0, 3.0, -5.0), (-2.5, 2.5, 0.0), (2.0, -3.0, 5.0), (-3.0, -1.0, -8.0))
 #: Focus positions (um) of each plate attitude about the focus of the plate's centre.
 PLATE_FOCUS_OFFSETS_UM = (-150.0, 150.0)
+#: Poses of the plate seen by both cameras at once: (tilt about the cameras' common axis
+#: away from the 45-degree bisector, in-plane rotation), degrees.
+SHARED_PLATE_POSES_DEG = ((0.0, 0.0), (3.0, 4.0), (-3.0, -4.0))
 
 
-def _shoot_plates(out, cams, E, sensor, seed, images, truth_images, say):
-    """Plate images of every camera (own random stream); returns their truth."""
-    from ..io import write_image
+def _stream(seed, name: str, *more: int) -> np.random.Generator:
+    """The random stream of one named quantity of the bench (a source, the plan, one image's sensor noise).
+
+    Seeded by ``(seed, crc32(name), *more)``: switching a source's magnitude
+    never shifts the draws of another, so runs with one source and with all
+    sources are paired draw for draw.
+    """
+    return np.random.default_rng([int(seed), zlib.crc32(name.encode()), *(int(m) for m in more)])
+
+
+class _Bench:
+    """One simulated capture: the cameras, the error sources with their random streams, and the records written so far.
+
+    Every source draws on every use, whatever its magnitude (the draw is
+    scaled by it), from its own :func:`_stream`; each image's sensor noise
+    has its own stream keyed by the image's name.
+    """
+
+    def __init__(self, out: Path, seed: int, E: BenchErrors, plan: _Plan, sensor: Sensor, say):
+        self.out, self.seed, self.E, self.plan, self.sensor, self.say = out, int(seed), E, plan, sensor, say
+        self.cams = default_cameras(sensor)
+        names = ("plan", "focus repeat", "focus wobble", "autofocus", "manipulator repeat", "manipulator resolution", "ball diameter", "ball form", "vibration", "plate dots", "plate plan")
+        self.rng = {n: _stream(seed, n) for n in names}
+        self.images: list[dict] = []
+        self.truth_images: list[dict] = []
+        self.drawn = {"vibration_um": [], "focus_lateral_um": []}
+
+    def noise_rng(self, name: str) -> np.random.Generator:
+        return _stream(self.seed, "sensor", zlib.crc32(name.encode()))
+
+    def true_ball(self, r_nominal):
+        """True radius and lobed form of one physical ball."""
+        E = self.E
+        r = float(r_nominal) + 0.5 * E.ball_diameter_tol_um * self.rng["ball diameter"].uniform(-1.0, 1.0)
+        a = 0.25 * E.ball_form_um
+        phases = self.rng["ball form"].uniform(0, 2 * np.pi, 2)
+        return r, ((a, float(phases[0]), a, float(phases[1])) if a > 0 else None)
+
+    def focus_cmd(self, cam, X) -> float:
+        """Autofocus on the point ``X``: the commanded stage position (whole um)."""
+        return float(np.rint(cam.focus_for(X) + self.E.autofocus_um * self.rng["autofocus"].standard_normal()))
+
+    def stage_move(self, cmd_um: float):
+        """Actual stage position, lateral stage error (2,) and vibration (3,) of one move to ``cmd_um``."""
+        E = self.E
+        actual = cmd_um + E.focus_repeat_um * self.rng["focus repeat"].standard_normal()
+        lateral = E.focus_wobble_um * self.rng["focus wobble"].standard_normal(2)
+        lateral[0] += E.focus_straightness_um * (2.0 * actual / E.focus_travel_um) ** 2
+        vib = E.vibration_um * self.rng["vibration"].standard_normal(3)
+        self.drawn["focus_lateral_um"].append(lateral.tolist())
+        self.drawn["vibration_um"].append(vib.tolist())
+        return actual, lateral, vib
+
+    def manipulator(self, cmd):
+        """Actual manipulator positions (N, 3) for the commanded ones."""
+        E = self.E
+        actual = cmd + E.manipulator_repeat_um * self.rng["manipulator repeat"].standard_normal(cmd.shape)
+        return actual + 0.5 * E.manipulator_resolution_um * self.rng["manipulator resolution"].uniform(-1.0, 1.0, cmd.shape)
+
+    def shoot(self, name, cam_id, balls, focus_cmd_um, aperture, record, margin_px=30.0):
+        """Render and write one ball image; append its manifest and truth records."""
+        from ..io import write_image
+
+        cam, sensor = self.cams[cam_id], self.sensor
+        actual, lateral, vib = self.stage_move(focus_cmd_um)
+        forms = [b[2] if len(b) > 2 else None for b in balls]
+        w = cam.R.T @ np.array([lateral[0], lateral[1], 0.0]) - vib
+        balls = [(np.asarray(b[0], float) - w, float(b[1])) for b in balls]
+        smax = float(np.linalg.svd(cam.K, compute_uv=False)[0])
+        roi = None
+        if self.plan.crop:
+            ell = [(cam.project(c, actual), r * smax + 5 * float(aperture.sigma_px(cam.depth(c, actual)))) for c, r in balls]
+            roi = _roi_for(ell, sensor, margin_px)
+        for c, r in balls:
+            p = cam.project(c, actual)
+            if np.any(p - r * smax < 2) or p[0] + r * smax > sensor.width - 3 or p[1] + r * smax > sensor.height - 3:
+                raise InputError(f"capture plan: a ball of {name} leaves camera {cam_id}'s field of view; use smaller balls or moves")
+        img = render_balls(
+            cam, [(c, r, fm) for (c, r), fm in zip(balls, forms)], actual, aperture, sensor=sensor, rng=self.noise_rng(name), roi=roi,
+            tv_distortion=self.E.tv_distortion, illumination_gradient=self.E.illumination_gradient,
+        )
+        write_image(self.out / name, img)
+        rec = {"path": name, "camera_id": cam_id, "focus_um": focus_cmd_um, "aperture": aperture.name, **record}
+        if roi is not None:
+            rec["roi_px"] = [roi[0], roi[1]]
+        self.images.append(rec)
+        self.truth_images.append(
+            {
+                "path": name,
+                "camera_id": cam_id,
+                "focus_um_actual": actual,
+                "ball_centres_um": [list(map(float, c)) for c, _ in balls],
+                "radii_um": [float(r) for _, r in balls],
+                "centres_px": [cam.project(c, actual).tolist() for c, _ in balls],
+                "depth_um": [float(cam.depth(c, actual)) for c, _ in balls],
+                "psf_sigma_px": [float(aperture.sigma_px(cam.depth(c, actual))) for c, _ in balls],
+            }
+        )
+
+    def shoot_plate(self, name, cam_id, target, R_wp, t, cmd, record):
+        """Render and write one plate image (full frame, aperture 3); append its records."""
+        from ..io import write_image
+
+        cam = self.cams[cam_id]
+        actual, lateral, vib = self.stage_move(cmd)
+        tt = t - (cam.R.T @ np.array([lateral[0], lateral[1], 0.0]) - vib)
+        img = render_plate(
+            cam, target, R_wp, tt, actual, APERTURES["3"], sensor=self.sensor, rng=self.noise_rng(name),
+            tv_distortion=self.E.tv_distortion, illumination_gradient=self.E.illumination_gradient,
+        )
+        write_image(self.out / name, img)
+        self.images.append({"path": name, "role": "plate", "camera_id": cam_id, "focus_um": cmd, "aperture": "3", **record})
+        self.truth_images.append({"path": name, "camera_id": cam_id, "focus_um_actual": actual, "R_cam_plate": (cam.R @ R_wp).tolist(), "t_world_plate_um": tt.tolist()})
+
+
+def _shoot_one_ball(B: _Bench, focus_sweeps: bool) -> dict:
+    """Focus sweeps (camera 1, three apertures), offset sweeps and intrinsics images (both cameras) of the one-ball object."""
+    plan = B.plan
+    rb, form = B.true_ball(plan.one_ball.radius_um)
+    ball0 = np.array([35.0, -22.0, 12.0])
+    l_true = B.cams[1].focus_for(ball0)
+    steps = np.arange(-plan.sweep_half_um, plan.sweep_half_um + 1e-9, plan.sweep_step_um)
+    start = float(np.rint(l_true + 30.0 * B.rng["plan"].standard_normal()))  # a hand-focused start (Q IV.B)
+    one = [(ball0, rb, form)]
+    for ap_name, ap in APERTURES.items() if focus_sweeps else ():
+        B.say(f"focus sweep, aperture {ap_name}")
+        for i, s in enumerate(steps):
+            B.shoot(f"sweep_a{ap_name}_{i:03d}.png", 1, one, start + float(s), ap, {"role": "focus-sweep", "ball": "one"})
+    offs = np.arange(-plan.offset_half_um, plan.offset_half_um + 1e-9, plan.offset_step_um)
+    for cid, cam in B.cams.items():
+        B.say(f"offset sweep, camera {cid}")
+        af = B.focus_cmd(cam, ball0)
+        for i, s in enumerate(offs):
+            B.shoot(f"offset_c{cid}_{i:03d}.png", cid, one, af + float(s), APERTURES["3"], {"role": "offset-sweep", "ball": "one"})
+        B.shoot(f"intrinsics_c{cid}.png", cid, one, B.focus_cmd(cam, ball0), APERTURES["3"], {"role": "intrinsics", "ball": "one"})
+    return {"radius_um": rb, "form": form, "centre_um": ball0, "best_focus_um": l_true}
+
+
+def _shoot_two_ball(B: _Bench) -> dict:
+    """The two-ball object at the plan's attitudes, each camera focused on each ball (Q IV.E)."""
+    tb = B.plan.two_ball
+    (r1t, f1), (r2t, f2) = B.true_ball(tb.r1_um), B.true_ball(tb.r2_um)
+    L = r1t + r2t + B.E.glue_gap_um
+    dirs = _attitudes(B.rng["plan"], B.plan.n_attitudes, L, tb.r1_um, tb.r2_um, B.cams, B.sensor)
+    rows = []
+    B.say("two-ball attitudes")
+    for k, (d, mid) in enumerate(dirs):
+        A, Bb = mid - 0.5 * L * d, mid + 0.5 * L * d
+        balls = [(A, r1t, f1), (Bb, r2t, f2)]
+        for cid, cam in B.cams.items():
+            for name, X in (("A", A), ("B", Bb)):
+                rec = {"role": "two-ball", "ball": name, "attitude": k}
+                B.shoot(f"twoball_c{cid}_att{k}_{name}.png", cid, balls, B.focus_cmd(cam, X), APERTURES["3"], rec, margin_px=40.0)
+        rows.append({"attitude": k, "A_um": A.tolist(), "B_um": Bb.tolist(), "dP_c1_um": (Bb - A).tolist(), "dP_c2_um": (B.cams[2].R @ (Bb - A)).tolist()})
+    return {"radii_um": [r1t, r2t], "forms": [f1, f2], "distance_um": L, "attitudes": rows}
+
+
+def _shoot_manipulator(B: _Bench) -> dict:
+    """A ball on the manipulator through the active-motion cube and Q Table I's moves (Q IV.E-F)."""
+    plan = B.plan
+    rm, form = B.true_ball(plan.measure_radius_um)
+    cum = np.vstack([np.zeros(3), np.cumsum(plan.table1, axis=0)])
+    home = -0.5 * (cum.min(axis=0) + cum.max(axis=0))
+    # manipulator frame {M}: mounted at a small rotation to camera 1 (hand set-up)
+    R_w_m = euler_to_matrix(np.radians([0.8, -0.5, 1.2]), "xyz")
+    cube = plan.jacobian_cube_um * np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=float)
+    manip = {}
+    for set_name, cmd in (("jacobian", np.vstack([np.zeros(3), cube])), ("table1", cum)):
+        B.say(f"manipulator moves ({set_name})")
+        actual = B.manipulator(cmd)
+        # Table I runs from the home that centres its path; the cube about the manipulator's zero
+        base = home if set_name == "table1" else np.zeros(3)
+        world = (base + actual) @ R_w_m.T
+        manip[set_name] = {"commanded_um": cmd.tolist(), "actual_um": actual.tolist(), "centres_world_um": world.tolist()}
+        for i, Xw in enumerate(world):
+            for cid, cam in B.cams.items():
+                rec = {"role": "measure", "ball": "measure", "move_set": set_name, "position": i, "move_um": cmd[i].tolist()}
+                B.shoot(f"measure_{set_name}_{i:02d}_c{cid}.png", cid, [(Xw, rm, form)], B.focus_cmd(cam, Xw), APERTURES["3"], rec)
+    return {"radius_um": rm, "form": form, "home_um": home, "R_world_manipulator": R_w_m, "moves": manip}
+
+
+def shared_plate_target():
+    """The plate both cameras see at once: a 3 x 11 strip of 0.25 mm dots at 0.5 mm pitch.
+
+    Q's cameras look along nearly perpendicular axes, so a plate seen by both
+    stands at about 45 degrees to each optical axis; only a strip 1 mm wide
+    across the tilt stays within aperture 3's 950 um depth of field
+    (0.7 mm of depth), and 5 mm along the cameras' common axis fit both fields.
+    """
+    from ..targets.dots import circle_grid
+
+    return circle_grid(3, 11, diameter=0.25, spacing=0.5, polarity="dark")
+
+
+def _physical_plate(B: _Bench, tg, stream: str):
+    """The plate as made: each dot displaced by the plate tolerance (its own stream per plate)."""
+    xyz = tg.xyz.copy()
+    xyz[:, :2] += 1e-3 * B.E.plate_dot_sd_um * _stream(B.seed, stream).standard_normal((len(xyz), 2))
+    return tg.with_coordinates(tg.ids, xyz, source="simulated plate"), xyz
+
+
+def _shoot_plates(B: _Bench) -> dict:
+    """Each camera's own plate images (the tilts of :data:`PLATE_TILTS_DEG`) and the plate seen by both (:data:`SHARED_PLATE_POSES_DEG`)."""
     from ..targets import save_target
 
-    rng = np.random.default_rng([int(seed), 2])
     tg = plate_target()
-    save_target(tg, out / "plate_target.json")
-    xyz = tg.xyz.copy()
-    if E.plate_dot_sd_um > 0:
-        xyz[:, :2] += 1e-3 * E.plate_dot_sd_um * rng.standard_normal((len(xyz), 2))
-    physical = tg.with_coordinates(tg.ids, xyz, source="simulated plate")
+    save_target(tg, B.out / "plate_target.json")
+    physical, xyz = _physical_plate(B, tg, "plate dots")
     ctr = tg.xyz.mean(axis=0) * 1000.0
-    ap = APERTURES["3"]
     facing = np.diag([1.0, -1.0, -1.0])  # plate X right, Y up, Z towards the camera
     truth = {"target": "plate_target.json", "dot_xyz_mm": xyz.tolist(), "cameras": {}}
-    for cid, cam in cams.items():
-        say(f"plate, camera {cid}")
+    rp = B.rng["plate plan"]
+    for cid, cam in B.cams.items():
+        B.say(f"plate, camera {cid}")
         poses = []
         for a, ang in enumerate(PLATE_TILTS_DEG):
             R_cp = euler_to_matrix(np.radians(ang), "xyz") @ facing
             R_wp = cam.R.T @ R_cp
-            shift = np.array([rng.uniform(-300, 300), rng.uniform(-300, 300), 0.0])
+            shift = np.array([rp.uniform(-300, 300), rp.uniform(-300, 300), 0.0])
             t = cam.R.T @ shift - R_wp @ ctr
             l0 = cam.focus_for(R_wp @ ctr + t)
             for j, dl in enumerate(PLATE_FOCUS_OFFSETS_UM):
-                cmd = float(np.rint(l0 + dl + E.autofocus_um * rng.standard_normal()))
-                actual = cmd + E.focus_repeat_um * rng.standard_normal()
-                lateral = E.focus_wobble_um * rng.standard_normal(2)
-                lateral[0] += E.focus_straightness_um * (2.0 * actual / E.focus_travel_um) ** 2
-                vib = E.vibration_um * rng.standard_normal(3)
-                tt = t - (cam.R.T @ np.array([lateral[0], lateral[1], 0.0]) - vib)
-                img = render_plate(
-                    cam, physical, R_wp, tt, actual, ap, sensor=sensor, rng=rng, tv_distortion=E.tv_distortion, illumination_gradient=E.illumination_gradient
-                )
-                name = f"plate_c{cid}_att{a}_{j}.png"
-                write_image(out / name, img)
-                images.append({"path": name, "role": "plate", "camera_id": cid, "focus_um": cmd, "attitude": a, "aperture": ap.name})
-                truth_images.append({"path": name, "camera_id": cid, "focus_um_actual": actual, "R_cam_plate": R_cp.tolist(), "t_world_plate_um": tt.tolist()})
+                cmd = float(np.rint(l0 + dl + B.E.autofocus_um * B.rng["autofocus"].standard_normal()))
+                B.shoot_plate(f"plate_c{cid}_att{a}_{j}.png", cid, physical, R_wp, t, cmd, {"attitude": a})
             poses.append({"attitude": a, "R_cam_plate": R_cp.tolist(), "tilt_deg": float(np.degrees(np.arccos(abs(R_cp[2, 2]))))})
         truth["cameras"][str(cid)] = {"poses": poses}
+    truth["shared"] = _shoot_shared_plate(B)
     return truth
+
+
+def _shoot_shared_plate(B: _Bench) -> dict:
+    """The strip plate at poses both cameras see, each camera at the focus offsets of :data:`PLATE_FOCUS_OFFSETS_UM`."""
+    from ..targets import save_target
+
+    tg = shared_plate_target()
+    save_target(tg, B.out / "shared_plate_target.json")
+    physical, xyz = _physical_plate(B, tg, "shared plate dots")
+    ctr = tg.xyz.mean(axis=0) * 1000.0
+    z1, z2 = B.cams[1].R[2], B.cams[2].R[2]
+    axis = np.cross(z1, z2)
+    axis /= np.linalg.norm(axis)  # the cameras' common image direction
+    bis = -(z1 + z2) / np.linalg.norm(z1 + z2)  # plate normal towards both cameras
+    rp = B.rng["plate plan"]
+    poses = []
+    for k, (tilt, spin) in enumerate(SHARED_PLATE_POSES_DEG):
+        n = _rodrigues(axis, math.radians(tilt)) @ bis
+        ex = axis - (axis @ n) * n
+        ex /= np.linalg.norm(ex)
+        R_wp0 = np.column_stack([ex, np.cross(n, ex), n])  # plate X along the common axis, Z = n
+        R_wp = R_wp0 @ _rodrigues(np.array([0.0, 0.0, 1.0]), math.radians(spin))
+        t = rp.uniform(-200, 200, 3) - R_wp @ ctr
+        for cid, cam in B.cams.items():
+            l0 = cam.focus_for(R_wp @ ctr + t)
+            for j, dl in enumerate(PLATE_FOCUS_OFFSETS_UM):
+                cmd = float(np.rint(l0 + dl + B.E.autofocus_um * B.rng["autofocus"].standard_normal()))
+                B.shoot_plate(f"shared_plate_c{cid}_pose{k}_{j}.png", cid, physical, R_wp, t, cmd, {"attitude": k, "shared_pose": k, "target": "shared_plate_target.json"})
+        poses.append({"pose": k, "R_world_plate": R_wp.tolist(), "t_world_plate_um": t.tolist(), **{f"R_cam{c}_plate": (cam.R @ R_wp).tolist() for c, cam in B.cams.items()}})
+    return {"target": "shared_plate_target.json", "dot_xyz_mm": xyz.tolist(), "poses": poses}
+
+
+def _rodrigues(axis, angle):
+    """Rotation by ``angle`` (rad) about the unit ``axis``."""
+    a = np.asarray(axis, float)
+    Kx = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    return np.eye(3) + math.sin(angle) * Kx + (1 - math.cos(angle)) * Kx @ Kx
 
 
 def simulate_telecentric(
@@ -732,13 +961,17 @@ def simulate_telecentric(
     two-ball object at 8 attitudes, each camera focused on each ball
     (Q IV.E); a ball on the manipulator moved by Q Table I's eight vectors
     (Q IV.F) and, for the active-motion baseline, through the eight corners
-    of a +-700 um cube (Q IV.E's "translated for 8 times").  Stage and
-    manipulator repeatability 1 um (Q IV.A's resolution), autofocus error 2 um, manual
-    focus error of the sweeps' start 30 um (a hand-focused start, Q IV.B).
-    The bench's error sources (:class:`BenchErrors`) are on by default with
-    their documented defaults; ``ideal=True`` gives the earlier bench
-    (:meth:`BenchErrors.ideal`).  The manifest states the nominal ball sizes;
-    truth.json holds the sources' values and every drawn error.
+    of a +-700 um cube (Q IV.E's "translated for 8 times").  The manual
+    focus of the sweeps' start is off by 30 um (1-sigma, a hand-focused
+    start, Q IV.B).  The bench's error sources (:class:`BenchErrors`) are on
+    by default with their documented defaults; ``ideal=True`` gives
+    :meth:`BenchErrors.ideal` (1 um stage and manipulator repeatability, 2 um
+    autofocus).  Every source draws from its own random stream on every use,
+    scaled by its magnitude, and each image's sensor noise from a stream of
+    its own: two runs of one seed that differ in one source's magnitude share
+    every other draw (the error budget's runs are paired).  The manifest
+    states the nominal ball sizes; truth.json holds the sources' values and
+    every drawn error.
 
     ``quick=True`` keeps the cameras, optics, noise and moves, but reads out
     sensor windows around smaller balls (one-ball r = 1000 um, two-ball
@@ -770,185 +1003,42 @@ def simulate_telecentric(
         ``plate_target.json``) with each camera, full frames, aperture 3, at
         the tilts of :data:`PLATE_TILTS_DEG`, each at the focus positions
         of :data:`PLATE_FOCUS_OFFSETS_UM` about the plate centre's focus
-        (role ``"plate"``, keys ``attitude`` and ``focus_um``).
+        (role ``"plate"``, keys ``attitude`` and ``focus_um``), and the strip
+        plate of :func:`shared_plate_target` at the poses of
+        :data:`SHARED_PLATE_POSES_DEG`, seen by both cameras at once (role
+        ``"plate"`` with the key ``shared_pose`` and the image's ``target``).
     progress : callable(str), optional
 
     Returns
     -------
     Path of the dataset folder.
     """
-    from ..io import write_dataset, write_image, write_json
-
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    rng = np.random.default_rng(seed)
     E = errors if errors is not None else (BenchErrors.ideal() if ideal else BenchErrors())
     if stage_wobble_um is not None:
         E = E.with_(focus_wobble_um=float(stage_wobble_um))
     if two_ball_gap_um is not None:
         E = E.with_(glue_gap_um=float(two_ball_gap_um))
-    # the named sources draw from their own stream, so the earlier bench's images stay bit-identical
-    rng_e = np.random.default_rng([int(seed), 1])
-    plan = _plan(quick)
-    cams = default_cameras(sensor)
-    ap3 = APERTURES["3"]
-    stage_sigma = E.focus_repeat_um
-    manip_sigma = E.manipulator_repeat_um
-    af_sigma = E.autofocus_um
-    drawn = {"vibration_um": [], "focus_lateral_um": []}
+    B = _Bench(out, seed, E, _plan(quick), sensor, progress or (lambda s: None))
+    one = _shoot_one_ball(B, focus_sweeps)
+    two = _shoot_two_ball(B)
+    man = _shoot_manipulator(B)
+    plate_truth = _shoot_plates(B) if plate else None
+    _write_simulation(B, quick, one, two, man, plate_truth)
+    return out
 
-    def true_ball(r_nominal):
-        """True radius and lobed form of one physical ball."""
-        r = float(r_nominal) + 0.5 * E.ball_diameter_tol_um * rng_e.uniform(-1.0, 1.0)
-        a = 0.25 * E.ball_form_um
-        form = (a, rng_e.uniform(0, 2 * np.pi), a, rng_e.uniform(0, 2 * np.pi)) if a > 0 else None
-        return r, form
-    images: list[dict] = []
-    truth_images: list[dict] = []
-    say = progress or (lambda s: None)
 
-    def focus_cmd(cam, X):
-        return float(np.rint(cam.focus_for(X) + af_sigma * rng.standard_normal()))
+def _write_simulation(B: _Bench, quick: bool, one: dict, two: dict, man: dict, plate_truth) -> None:
+    """Write dataset.json (what a user would know) and truth.json (everything drawn)."""
+    from ..io import write_dataset, write_json
 
-    def shoot(name, cam_id, balls, focus_cmd_um, aperture, record, margin_px=30.0):
-        cam = cams[cam_id]
-        actual = focus_cmd_um + stage_sigma * rng.standard_normal()
-        forms = [b[2] if len(b) > 2 else None for b in balls]
-        balls = [(np.asarray(b[0], float), float(b[1])) for b in balls]
-        lateral = np.zeros(2)
-        if E.focus_wobble_um > 0:
-            lateral = lateral + E.focus_wobble_um * rng_e.standard_normal(2)
-        if E.focus_straightness_um > 0:
-            lateral[0] += E.focus_straightness_um * (2.0 * actual / E.focus_travel_um) ** 2
-        vib = E.vibration_um * rng_e.standard_normal(3) if E.vibration_um > 0 else np.zeros(3)
-        drawn["focus_lateral_um"].append(lateral.tolist())
-        drawn["vibration_um"].append(vib.tolist())
-        if np.any(lateral) or np.any(vib):
-            w = cam.R.T @ np.array([lateral[0], lateral[1], 0.0]) - vib
-            balls = [(c - w, r) for c, r in balls]
-        roi = None
-        if plan.crop:
-            ell = []
-            for c, r in balls:
-                depth = float(cam.depth(np.asarray(c), actual))
-                s = float(aperture.sigma_px(depth))
-                ell.append((cam.project(np.asarray(c), actual), r * np.linalg.svd(cam.K, compute_uv=False)[0] + 5 * s))
-            roi = _roi_for(ell, sensor, margin_px)
-        smax = float(np.linalg.svd(cam.K, compute_uv=False)[0])
-        for c, r in balls:
-            p = cam.project(np.asarray(c, float), actual)
-            if np.any(p - r * smax < 2) or p[0] + r * smax > sensor.width - 3 or p[1] + r * smax > sensor.height - 3:
-                raise InputError(f"capture plan: a ball of {name} leaves camera {cam_id}'s field of view; use smaller balls or moves")
-        img = render_balls(
-            cam,
-            [(c, r, fm) for (c, r), fm in zip(balls, forms)],
-            actual,
-            aperture,
-            sensor=sensor,
-            rng=rng,
-            roi=roi,
-            tv_distortion=E.tv_distortion,
-            illumination_gradient=E.illumination_gradient,
-        )
-        write_image(out / name, img)
-        rec = {"path": name, "camera_id": cam_id, "focus_um": focus_cmd_um, "aperture": aperture.name, **record}
-        if roi is not None:
-            rec["roi_px"] = [roi[0], roi[1]]
-        images.append(rec)
-        truth_images.append(
-            {
-                "path": name,
-                "camera_id": cam_id,
-                "focus_um_actual": actual,
-                "ball_centres_um": [list(map(float, c)) for c, _ in balls],
-                "radii_um": [float(r) for _, r in balls],
-                "centres_px": [cam.project(np.asarray(c), actual).tolist() for c, _ in balls],
-                "depth_um": [float(cam.depth(np.asarray(c), actual)) for c, _ in balls],
-                "psf_sigma_px": [float(aperture.sigma_px(cam.depth(np.asarray(c), actual))) for c, _ in balls],
-            }
-        )
-
-    # -- one-ball object near the world origin -------------------------
-    rb, form0 = true_ball(plan.one_ball.radius_um)
-    ball0 = np.array([35.0, -22.0, 12.0])
-    cam1 = cams[1]
-    l_true = cam1.focus_for(ball0)
-    steps = np.arange(-plan.sweep_half_um, plan.sweep_half_um + 1e-9, plan.sweep_step_um)
-    manual = 30.0 * rng.standard_normal()
-    start = float(np.rint(l_true + manual))
-    for ap_name, ap in APERTURES.items() if focus_sweeps else ():
-        say(f"focus sweep, aperture {ap_name}")
-        for i, s in enumerate(steps):
-            shoot(f"sweep_a{ap_name}_{i:03d}.png", 1, [(ball0, rb, form0)], start + float(s), ap, {"role": "focus-sweep", "ball": "one"})
-    # -- offset sweeps + intrinsics, both cameras, aperture 3 -------------
-    offs = np.arange(-plan.offset_half_um, plan.offset_half_um + 1e-9, plan.offset_step_um)
-    for cid, cam in cams.items():
-        say(f"offset sweep, camera {cid}")
-        af = focus_cmd(cam, ball0)
-        for i, s in enumerate(offs):
-            shoot(f"offset_c{cid}_{i:03d}.png", cid, [(ball0, rb, form0)], af + float(s), ap3, {"role": "offset-sweep", "ball": "one"})
-        shoot(f"intrinsics_c{cid}.png", cid, [(ball0, rb, form0)], focus_cmd(cam, ball0), ap3, {"role": "intrinsics", "ball": "one"})
-    # -- two-ball object ----------------------------------------------------
+    plan, sensor, cams, E = B.plan, B.sensor, B.cams, B.E
     tb = plan.two_ball
-    (r1t, f1), (r2t, f2) = true_ball(tb.r1_um), true_ball(tb.r2_um)
-    L = r1t + r2t + E.glue_gap_um
-    dirs = _attitudes(rng, plan.n_attitudes, L, tb.r1_um, tb.r2_um, cams, sensor)
-    two_truth = []
-    say("two-ball attitudes")
-    for k, (d, mid) in enumerate(dirs):
-        A = mid - 0.5 * L * d
-        B = mid + 0.5 * L * d
-        balls = [(A, r1t, f1), (B, r2t, f2)]
-        for cid, cam in cams.items():
-            for name, X in (("A", A), ("B", B)):
-                shoot(
-                    f"twoball_c{cid}_att{k}_{name}.png",
-                    cid,
-                    balls,
-                    focus_cmd(cam, X),
-                    ap3,
-                    {"role": "two-ball", "ball": name, "attitude": k},
-                    margin_px=40.0,
-                )
-        two_truth.append({"attitude": k, "A_um": A.tolist(), "B_um": B.tolist(), "dP_c1_um": (B - A).tolist(), "dP_c2_um": (cams[2].R @ (B - A)).tolist()})
-    # -- manipulator moves ------------------------------------------------
-    rm_nominal = plan.measure_radius_um
-    rm, fm_ = true_ball(rm_nominal)
-    table = plan.table1
-    cum = np.vstack([np.zeros(3), np.cumsum(table, axis=0)])
-    home = -0.5 * (cum.min(axis=0) + cum.max(axis=0))
-    # manipulator frame {M}: mounted at a small rotation to camera 1 (hand set-up)
-    R_w_m = euler_to_matrix(np.radians([0.8, -0.5, 1.2]), "xyz")
-    cube = plan.jacobian_cube_um * np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=float)
-    manip = {}
-    for set_name, cmd in (("jacobian", np.vstack([np.zeros(3), cube])), ("table1", cum)):
-        say(f"manipulator moves ({set_name})")
-        actual = cmd + manip_sigma * rng.standard_normal(cmd.shape)
-        if E.manipulator_resolution_um > 0:
-            actual = actual + 0.5 * E.manipulator_resolution_um * rng_e.uniform(-1.0, 1.0, cmd.shape)
-        # Table I runs from the home that centres its path; the cube about the manipulator's zero
-        base = home if set_name == "table1" else np.zeros(3)
-        world = (base + actual) @ R_w_m.T
-        manip[set_name] = {"commanded_um": cmd.tolist(), "actual_um": actual.tolist(), "centres_world_um": world.tolist()}
-        for i, Xw in enumerate(world):
-            for cid, cam in cams.items():
-                shoot(
-                    f"measure_{set_name}_{i:02d}_c{cid}.png",
-                    cid,
-                    [(Xw, rm, fm_)],
-                    focus_cmd(cam, Xw),
-                    ap3,
-                    {"role": "measure", "ball": "measure", "move_set": set_name, "position": i, "move_um": cmd[i].tolist()},
-                )
-    # -- glass dot plate ------------------------------------------------------
-    plate_truth = None
-    if plate:
-        plate_truth = _shoot_plates(out, cams, E, sensor, seed, images, truth_images, say)
-    # -- write -------------------------------------------------------------
     balls_meta = {
         "one_ball": plan.one_ball.to_dict(),
         "two_ball": tb.to_dict(),
-        "measure_ball": OneBall(rm_nominal).to_dict(),
+        "measure_ball": OneBall(plan.measure_radius_um).to_dict(),
     }
     manifest = {
         "kind": "telecentric",
@@ -956,26 +1046,26 @@ def simulate_telecentric(
         "camera": {"pixel_pitch_um": sensor.pixel_pitch_um, "image_size": [sensor.width, sensor.height], "magnification": 1.0},
         "balls": balls_meta,
         "esw_threshold_px": ESW_THRESHOLD_PX,
-        "images": images,
+        "images": B.images,
     }
-    if plate:
+    if plate_truth is not None:
         manifest["plate_target"] = "plate_target.json"
     R21 = cams[2].R @ cams[1].R.T
     truth = {
-        "seed": int(seed),
+        "seed": B.seed,
         "quick": bool(quick),
         "stage_wobble_um": float(E.focus_wobble_um),
         "two_ball_gap_um": float(E.glue_gap_um),
         "bench_errors": E.to_dict(),
         "true_balls": {
-            "one_ball_radius_um": rb,
-            "two_ball_radii_um": [r1t, r2t],
-            "two_ball_distance_um": L,
+            "one_ball_radius_um": one["radius_um"],
+            "two_ball_radii_um": two["radii_um"],
+            "two_ball_distance_um": two["distance_um"],
             "two_ball_nominal_L_b_um": tb.L_b,
-            "measure_ball_radius_um": rm,
-            "forms": {"one_ball": form0, "two_ball": [f1, f2], "measure_ball": fm_},
+            "measure_ball_radius_um": man["radius_um"],
+            "forms": {"one_ball": one["form"], "two_ball": two["forms"], "measure_ball": man["form"]},
         },
-        "drawn_errors": drawn,
+        "drawn_errors": B.drawn,
         "distortion": {"tv_distortion": E.tv_distortion, "k1": 2.0 * E.tv_distortion, "convention": "x_d = x (1 + k1 |x|^2), x = (p - sensor centre) / half-diagonal"},
         "plate": plate_truth,
         "cameras": {str(k): c.to_dict() for k, c in cams.items()},
@@ -985,14 +1075,13 @@ def simulate_telecentric(
             k: {"k_px_per_um": a.k_px_per_um, "sigma_min_px": a.sigma_min_px, "dof_um": a.true_dof_um()} for k, a in APERTURES.items()
         },
         "dof_um": {k: a.true_dof_um() for k, a in APERTURES.items()},
-        "best_focus_um": {"one_ball_camera_1": l_true},
+        "best_focus_um": {"one_ball_camera_1": one["best_focus_um"]},
         "balls": balls_meta,
-        "one_ball_centre_um": ball0.tolist(),
-        "two_ball": two_truth,
-        "manipulator": {"home_um": home.tolist(), "home_note": "table1 starts at home_um, the jacobian cube at the manipulator's zero", "R_world_manipulator": R_w_m.tolist(), **manip},
+        "one_ball_centre_um": one["centre_um"].tolist(),
+        "two_ball": two["attitudes"],
+        "manipulator": {"home_um": man["home_um"].tolist(), "home_note": "table1 starts at home_um, the jacobian cube at the manipulator's zero", "R_world_manipulator": man["R_world_manipulator"].tolist(), **man["moves"]},
         "sensor": asdict(sensor),
-        "images": truth_images,
+        "images": B.truth_images,
     }
-    write_json(out / "truth.json", truth)
-    write_dataset(out, manifest)
-    return out
+    write_json(B.out / "truth.json", truth)
+    write_dataset(B.out, manifest)
