@@ -72,7 +72,8 @@ def calibrate_plate(dataset, camera_id: int = 1, *, tangential: bool = False, pr
 
     ds = dataset if isinstance(dataset, Dataset) else load_dataset(dataset)
     where = ds.root / "dataset.json"
-    recs = [r for r in ds.by_role("plate") if int(r.extra.get("camera_id", -1)) == int(camera_id)]
+    # images of a plate seen by several cameras at once (``shared_pose``) relate the cameras; each camera is calibrated from its own
+    recs = [r for r in ds.by_role("plate") if int(r.extra.get("camera_id", -1)) == int(camera_id) and "shared_pose" not in r.extra]
     if not recs:
         raise InputError(f"{where}: camera {camera_id} has no 'plate' images")
     say = progress or (lambda s: None)
@@ -136,7 +137,7 @@ def plate_system(ds, *, tangential: bool = False, progress=None):
         Camera id -> :class:`~microcal.calibrate.telecentric_plate.PlateCalibration`.
     rotation : RotationResult
     """
-    cam_ids = sorted({int(r.extra["camera_id"]) for r in ds.by_role("plate")})
+    cam_ids = sorted({int(r.extra["camera_id"]) for r in ds.by_role("plate") if "shared_pose" not in r.extra})
     if not cam_ids:
         raise InputError(f"{ds.root / 'dataset.json'}: no 'plate' images")
     plates = {c: calibrate_plate(ds, c, tangential=tangential, progress=progress) for c in cam_ids}
