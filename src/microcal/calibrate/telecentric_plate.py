@@ -40,6 +40,7 @@ from scipy.spatial.transform import Rotation
 
 from ..camera.telecentric import TelecentricCamera
 from ..errors import DegenerateGeometryError, InputError
+from ..geometry import rotation_between
 
 __all__ = [
     "PlateView",
@@ -52,6 +53,9 @@ __all__ = [
     "fit_plate",
     "MIN_DOTS",
     "MIN_TILTS",
+    "plate_pose",
+    "PlateRelation",
+    "relate_by_plate",
 ]
 
 #: Fewest assigned dots one plate image must give (an affine fit plus distortion needs a spread of points).
@@ -437,3 +441,224 @@ def _tilt_sign(R, views, tau_z):
     best = min(rss, key=rss.get)
     ratio = rss[-best] / max(rss[best], 1e-300)
     return float(ratio), best
+
+
+# ----------------------------------------------------------------------
+# two cameras through one plate
+
+
+def plate_pose(views, K, offset, *, undistort=None, tau_z: float = 1.0, name: str = "plate") -> tuple[PlatePose, float]:
+    """Pose of one plate attitude seen by a calibrated camera, and its depth from focus.
+
+    Parameters
+    ----------
+    views : sequence of PlateView
+        One attitude of the plate at two or more focus positions.
+    K : (2, 2) array_like
+        The camera's affine intrinsics (px/um).
+    offset : (2,) array_like
+        The camera's offset matrix (px/um of focus travel).
+    undistort : callable, optional
+        Observed -> ideal pixels (the camera's distortion).
+    tau_z : float
+        As :func:`fit_plate`.
+
+    Returns
+    -------
+    pose : PlatePose
+        ``R_cam_plate`` with the tilt sign chosen by the blur, ``b_px`` the
+        image of the plate origin at focus position 0.
+    depth_um : float
+        Depth of the plate origin in the camera frame at focus position 0:
+        the vertex of the dots' ``blur^2`` parabola across the focus
+        positions (depth from focus, as coarse as the blur's measurement).
+
+    Raises
+    ------
+    DegenerateGeometryError
+        Fewer than two focus positions, or a blur that does not change
+        across them (no sign, no depth).
+    """
+    views = list(views)
+    K = np.asarray(K, float)
+    off = np.asarray(offset, float)
+    if len({round(v.focus_um, 3) for v in views}) < 2:
+        raise DegenerateGeometryError(f"{name}: the plate was imaged at one focus position; its tilt sign and depth need >= 2 focus positions")
+    und = undistort or (lambda uv: uv)
+    obs = [(v.xy_um, und(v.uv) - off * v.focus_um) for v in views]
+    M, b0 = _affine(np.vstack([o[0] for o in obs]), np.vstack([o[1] for o in obs]))
+    rv0 = Rotation.from_matrix(_rotation_from_B(np.linalg.solve(K, M))).as_rotvec()
+
+    def res(x):
+        R = Rotation.from_rotvec(x[:3]).as_matrix()
+        return np.concatenate([(xy @ (K @ R[:2, :2]).T + x[3:5] - p).ravel() for xy, p in obs])
+
+    sol = least_squares(res, np.concatenate([rv0, b0]), method="lm", x_scale="jac")
+    R = Rotation.from_rotvec(sol.x[:3]).as_matrix()
+    ratio, sgn = _tilt_sign(R, views, tau_z)
+    if sgn < 0:
+        R = np.diag([-1.0, -1.0, 1.0]) @ R @ np.diag([-1.0, -1.0, 1.0])
+    tilt = float(np.degrees(np.arccos(np.clip(abs(R[2, 2]), 0, 1))))
+    pose = PlatePose(int(views[0].attitude), R, sol.x[3:5].copy(), tilt, bool(ratio >= SIGN_RATIO), float(ratio), len({round(v.focus_um, 3) for v in views}))
+    return pose, _depth_from_focus(R, views, tau_z, name)
+
+
+def _depth_from_focus(R, views, tau_z, name):
+    """Depth of the plate origin at focus 0: ``blur^2 = c0 + c1 w + c2 w^2``, ``w = z - tau_z l``, in focus at ``w = -depth``."""
+    z, l, b = [], [], []
+    for v in views:
+        ok = np.isfinite(v.blur_px)
+        z.append(v.xy_um[ok] @ R[2, :2])
+        l.append(np.full(ok.sum(), v.focus_um))
+        b.append(v.blur_px[ok] ** 2)
+    w = np.concatenate(z) - tau_z * np.concatenate(l)
+    X = np.column_stack([np.ones_like(w), w, w * w])
+    coef, *_ = np.linalg.lstsq(X, np.concatenate(b), rcond=None)
+    if len(w) < 6 or not coef[2] > 0:
+        raise DegenerateGeometryError(f"{name}: the dots' blur does not change across the focus positions; the plate's depth cannot be found (use focus positions further apart)")
+    return float(coef[1] / (2.0 * coef[2]))
+
+
+@dataclass(frozen=True)
+class PlateRelation:
+    """Two telecentric cameras related through one plate both see at once.
+
+    ``x_cam2 = R_c2_c1 x_cam1 + t_c2_c1_um``, each camera frame with its
+    origin at the point that images at the sensor centre on the focus plane
+    of focus position 0.  The rotation is fully observable (each camera's
+    plate pose, tilt signs from the blur).  Of the translation only the
+    component along the cameras' common image direction (perpendicular to
+    both optical axes) comes from image positions; the components along the
+    optical axes are the telecentric depth ambiguity: an orthographic image
+    does not see along its axis, so they come only from depth from focus
+    (the blur's vertex, tens of um), and ``t_parts_um`` names them.
+    """
+
+    R_c2_c1: np.ndarray
+    angle_rms_deg: float
+    angle_se_deg: float
+    t_c2_c1_um: np.ndarray
+    t_parts_um: dict
+    axes_c2: dict
+    poses: list
+    n_poses: int
+    symmetric_alternative_deg: float = float("nan")
+
+    def to_dict(self) -> dict:
+        return {
+            "model": "telecentric-plate-relation",
+            "version": 1,
+            "R_c2_c1": self.R_c2_c1.tolist(),
+            "angle_rms_deg": self.angle_rms_deg,
+            "angle_se_deg": self.angle_se_deg,
+            "t_c2_c1_um": self.t_c2_c1_um.tolist(),
+            "t_parts_um": self.t_parts_um,
+            "axes_c2": {k: v.tolist() for k, v in self.axes_c2.items()},
+            "observable": {
+                "rotation": "yes",
+                "t along the common axis": "yes, from image positions",
+                "t along camera 1's axis": "only from camera 1's depth from focus",
+                "t along camera 2's axis": "only from camera 2's depth from focus",
+            },
+            "poses": self.poses,
+            "n_poses": self.n_poses,
+            "symmetric_alternative_spread_deg": self.symmetric_alternative_deg,
+        }
+
+
+def relate_by_plate(poses1, poses2, K1, K2, centre_xy_um, image_size=(2456, 2058), *, symmetry_deg=(0.0, 180.0), name: str = "shared plate") -> PlateRelation:
+    """Rotation and translation between two cameras from plate poses both saw.
+
+    A grid's ids are assigned up to its symmetry (a rectangular grid: a
+    half turn about its centre, each camera choosing the turn that puts the
+    grid's +X closest to its image +u), so camera 2's pose of a plate is
+    known up to a rotation about the plate normal by one of
+    ``symmetry_deg``.  The choice is the one that makes ``R_c2_c1`` the same
+    for every pose: two or more poses whose plate normals differ by a few
+    degrees tell the choices apart (a half turn about normals ``theta``
+    apart differs by a rotation of ``2 theta``).  Positions are those of the
+    plate's centre of symmetry, which no choice moves.
+
+    Parameters
+    ----------
+    poses1, poses2 : sequence of (PlatePose, depth_um)
+        :func:`plate_pose` of each shared plate pose in camera 1 and in
+        camera 2, in the same order.
+    K1, K2 : (2, 2) array_like
+        The cameras' intrinsics.
+    centre_xy_um : (2,) array_like
+        The plate's centre of symmetry in plate coordinates (um).
+    image_size : (width, height)
+        The sensor centre is each camera frame's lateral origin.
+    symmetry_deg : sequence of float
+        The in-plane rotations that map the grid onto itself.
+
+    Raises
+    ------
+    DegenerateGeometryError
+        Fewer than two poses, poses whose normals do not tell the symmetric
+        choices apart, or a pose whose tilt sign is unresolved in a camera.
+    """
+    if len(poses1) != len(poses2) or len(poses1) < 2:
+        raise DegenerateGeometryError(f"{name}: need the same >= 2 plate poses (of different tilt) in both cameras, got {len(poses1)} and {len(poses2)}")
+    for (q1, _), (q2, _) in zip(poses1, poses2):
+        if not (q1.sign_resolved and q2.sign_resolved):
+            raise DegenerateGeometryError(f"{name}: the tilt sign of plate pose {q1.attitude} is unresolved in a camera; image it at focus positions further apart")
+    turns = [Rotation.from_rotvec([0.0, 0.0, math.radians(a)]).as_matrix() for a in symmetry_deg]
+    R2s, spread = _symmetric_choice([q.R_cam_plate for q, _ in poses1], [q.R_cam_plate for q, _ in poses2], turns, name)
+    a = np.vstack([q.R_cam_plate.T for q, _ in poses1])  # plate axes in camera 1
+    b = np.vstack([R.T for R in R2s])
+    R = rotation_between(a, b)
+    ang = np.array([_angle_deg(R2 @ q1.R_cam_plate.T @ R.T) for (q1, _), R2 in zip(poses1, R2s)])
+    c, _ = _centre(image_size)
+    m = np.asarray(centre_xy_um, float)
+
+    def centre(q, d, K):
+        return np.append(np.linalg.solve(np.asarray(K, float), q.b_px - c) + q.R_cam_plate[:2, :2] @ m, d + q.R_cam_plate[2, :2] @ m)
+
+    ts = [centre(q2, d2, K2) - R @ centre(q1, d1, K1) for (q1, d1), (q2, d2) in zip(poses1, poses2)]
+    t = np.mean(ts, axis=0)
+    ez = np.array([0.0, 0.0, 1.0])
+    common = np.cross(R @ ez, ez)  # perpendicular to both axes, in camera 2
+    if np.linalg.norm(common) < 1e-6:
+        raise DegenerateGeometryError(f"{name}: the cameras' optical axes are parallel; a shared plate relates them only up to a translation along the axis")
+    common /= np.linalg.norm(common)
+    axes = {"common": common, "camera 1's depth": np.cross(ez, common), "camera 2's depth": ez}
+    parts = {k: float(t @ v) for k, v in axes.items()}
+    poses = [
+        {"pose": q1.attitude, "R_cam1_plate": q1.R_cam_plate.tolist(), "R_cam2_plate": R2.tolist(), "depth_cam1_um": d1, "depth_cam2_um": d2,
+         "sign_fit_ratio": [q1.sign_fit_ratio, q2.sign_fit_ratio], "angle_from_mean_deg": float(x)}
+        for (q1, d1), (q2, d2), R2, x in zip(poses1, poses2, R2s, ang)
+    ]
+    n = len(ang)
+    rms = float(np.sqrt(np.mean(ang**2)))
+    return PlateRelation(R, rms, rms / math.sqrt(n - 1), t, parts, axes, poses, n, spread)
+
+
+#: The symmetric choice of :func:`relate_by_plate` must fit at least this many times better than the next one.
+SYMMETRY_MARGIN = 10.0
+
+
+def _symmetric_choice(R1s, R2s, turns, name):
+    """Camera 2's poses turned by the grid symmetries so ``R2 R1^T`` agrees over the poses; and the next choice's spread (deg)."""
+    best = []
+    for T0 in turns:
+        ref = R2s[0] @ T0 @ R1s[0].T
+        chosen, cost = [R2s[0] @ T0], 0.0
+        for R1, R2 in zip(R1s[1:], R2s[1:]):
+            e, T = min((_angle_deg(R2 @ T @ R1.T @ ref.T), i) for i, T in enumerate(turns))
+            chosen.append(R2 @ turns[T])
+            cost += e * e
+        best.append((math.sqrt(cost / (len(R1s) - 1)), chosen))
+    best.sort(key=lambda x: x[0])
+    others = [x[0] for x in best[1:]]
+    if others and others[0] < SYMMETRY_MARGIN * max(best[0][0], 1e-3):
+        raise DegenerateGeometryError(
+            f"{name}: the plate poses' normals are too alike to tell the grid's symmetric orientations apart "
+            f"(spread {best[0][0]:.3f} deg against {others[0]:.3f} deg); tilt the plate by a few degrees more between poses"
+        )
+    return best[0][1], (others[0] if others else float("nan"))
+
+
+def _angle_deg(R) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))

@@ -7,12 +7,12 @@ import warnings
 import numpy as np
 
 from ..calibrate.telecentric import TelecentricSystem, TwoBallWarning, _roi, image_jacobians, rotation_between_cameras, two_ball_centre, two_ball_vector
-from ..calibrate.telecentric_plate import MIN_DOTS, PlateCalibration, PlateView, dot_blur_px, fit_plate, image_blur_px
+from ..calibrate.telecentric_plate import MIN_DOTS, PlateCalibration, PlateRelation, PlateView, dot_blur_px, fit_plate, image_blur_px, plate_pose, relate_by_plate
 from ..errors import CalibrationError, DetectionError, InputError
 from ..io import load_dataset, read_image, to_jsonable
 from .telecentric import _rot_angle_deg, load_truth, measure_table
 
-__all__ = ["plate_view", "calibrate_plate", "plate_system", "run_plate_route"]
+__all__ = ["plate_view", "calibrate_plate", "plate_system", "relate_through_shared_plate", "run_plate_route"]
 
 
 def plate_view(image, target, *, name: str, attitude: int, focus_um: float, esw_threshold_px: float = 11.6, roi_px=(0.0, 0.0)) -> PlateView:
@@ -155,6 +155,65 @@ def plate_system(ds, *, tangential: bool = False, progress=None):
     return TelecentricSystem(cams, R21, jac, {}, {}, report), plates, rot
 
 
+def relate_through_shared_plate(ds, plates: dict, *, progress=None) -> PlateRelation | None:
+    """The two cameras related through the plate images both saw (key ``shared_pose``), or None if there are none.
+
+    Each camera's pose of each shared plate pose with its own plate
+    calibration (intrinsics, distortion, offset matrix), then
+    :func:`~microcal.calibrate.telecentric_plate.relate_by_plate`.
+    """
+    from ..targets import load_target
+
+    where = ds.root / "dataset.json"
+    recs = [r for r in ds.by_role("plate") if "shared_pose" in r.extra]
+    if not recs:
+        return None
+    say = progress or (lambda s: None)
+    cam_ids = sorted(plates)[:2]
+    groups: dict = {}
+    targets: dict = {}
+    thr = float(ds.manifest.get("esw_threshold_px", 11.6))
+    for r in recs:
+        c = int(r.extra["camera_id"])
+        if c not in cam_ids:
+            continue
+        spec = r.target or ds.manifest.get("plate_target")
+        if spec is None:
+            raise InputError(f"{where}: shared plate image {r.name!r} names no 'target' and the manifest has no 'plate_target'")
+        key = spec if isinstance(spec, str) else repr(spec)
+        if key not in targets:
+            targets[key] = load_target(spec, base=ds.root)
+        say(f"shared plate: {r.name}")
+        k = int(r.extra["shared_pose"])
+        v = plate_view(read_image(r.path), targets[key], name=r.name, attitude=k, focus_um=float(r.extra["focus_um"]), esw_threshold_px=thr, roi_px=r.extra.get("roi_px", (0, 0)))
+        groups.setdefault(k, {}).setdefault(c, []).append(v)
+    both = [k for k in sorted(groups) if all(c in groups[k] for c in cam_ids)]
+    if len(cam_ids) < 2 or len(both) < 2:
+        raise InputError(f"{where}: the shared plate images show {len(both)} pose(s) seen by both cameras; need >= 2 (key 'shared_pose', each camera at >= 2 focus positions)")
+    poses = {c: [plate_pose(groups[k][c], plates[c].K, plates[c].offset, undistort=plates[c].undistort, name=f"{where} shared plate pose {k}, camera {c}") for k in both] for c in cam_ids}
+    centre = np.mean(np.vstack([v.xy_um for v in groups[both[0]][cam_ids[0]]]), axis=0)
+    c1, c2 = cam_ids
+    return relate_by_plate(poses[c1], poses[c2], plates[c1].K, plates[c2].K, centre, plates[c1].image_size, name=f"{where} shared plate")
+
+
+def _shared_truth(truth, rel: PlateRelation) -> dict:
+    """The relation's errors against truth.json: rotation angle and each translation part."""
+    R_true = np.asarray(truth["rotation"]["R_c2_c1"], float)
+    cams = truth["cameras"]
+    size = truth["sensor"]["width"], truth["sensor"]["height"]
+    ctr = np.array([(size[0] - 1) / 2.0, (size[1] - 1) / 2.0])
+
+    def lateral(cd):
+        K = np.array([[cd["alpha"], cd["gamma"]], [0.0, cd["beta"]]])
+        return np.append(np.linalg.solve(K, np.array([cd["u0"], cd["v0"]]) - ctr), 0.0)
+
+    t_true = lateral(cams["2"]) - R_true @ lateral(cams["1"])  # both focus planes at stage 0 through the world origin
+    out = {"shared_plate_rotation_error_deg": _rot_angle_deg(rel.R_c2_c1 @ R_true.T)}
+    for k, v in rel.axes_c2.items():
+        out[f"shared_plate_t_error_um_{k.replace(' ', '_').replace(chr(39), '')}"] = float((rel.t_c2_c1_um - t_true) @ v)
+    return out
+
+
 def run_plate_route(dataset_dir, *, tangential: bool = False, progress=None) -> dict:
     """The plate route end to end, with the truth comparison where a truth.json exists.
 
@@ -165,7 +224,11 @@ def run_plate_route(dataset_dir, *, tangential: bool = False, progress=None) -> 
     and ``truth_comparison`` (``alpha_rel_error_cam1``, ...,
     ``k1_error_sd_cam1``, ``offset_rel_error_cam1``,
     ``tilt_signs_correct_cam1``, ``pose_error_deg_max_cam1``,
-    ``rotation_error_deg``, Table I maxima).
+    ``rotation_error_deg``, Table I maxima); with shared plate images also
+    ``shared_plate`` (the cameras related through the plate both saw,
+    :func:`relate_through_shared_plate`), ``measure_shared_plate`` (Table I
+    with that rotation instead of the two-ball one) and the relation's
+    errors ``shared_plate_rotation_error_deg``, ``shared_plate_t_error_um_*``.
     """
     ds = load_dataset(dataset_dir)
     truth = load_truth(ds)
@@ -173,8 +236,17 @@ def run_plate_route(dataset_dir, *, tangential: bool = False, progress=None) -> 
     und = {c: p.undistort for c, p in plates.items()}
     out: dict = {"dataset": str(ds.root), "plate": {str(c): p.to_dict() for c, p in plates.items()}, "rotation": None if rot is None else rot.to_dict()}
     out["jacobians"] = {k: np.asarray(v).tolist() for k, v in system.jacobians.items()}
-    if any(r.extra.get("move_set") == "table1" for r in ds.by_role("measure")):
+    has_table = any(r.extra.get("move_set") == "table1" for r in ds.by_role("measure"))
+    if has_table:
         out["measure"] = measure_table(ds, system, move_set="table1", truth=truth, progress=progress, undistort=und)
+    rel = relate_through_shared_plate(ds, plates, progress=progress) if len(plates) >= 2 else None
+    out["shared_plate"] = None if rel is None else rel.to_dict()
+    if rel is not None and has_table:
+        ids = sorted(plates)[:2]
+        cams = {**system.cameras, ids[1]: system.cameras[ids[1]].with_(R=rel.R_c2_c1)}
+        J1, J2 = image_jacobians(cams[ids[0]].K, cams[ids[1]].K, rel.R_c2_c1)
+        plate_only = TelecentricSystem(cams, rel.R_c2_c1, {f"J{ids[0]}": J1, f"J{ids[1]}": J2}, {}, {}, {})
+        out["measure_shared_plate"] = measure_table(ds, plate_only, move_set="table1", truth=truth, progress=progress, undistort=und)
     cmp: dict = {}
     if truth is not None:
         for c, p in plates.items():
@@ -195,6 +267,8 @@ def run_plate_route(dataset_dir, *, tangential: bool = False, progress=None) -> 
                 cmp[f"tilt_signs_total_cam{c}"] = len(errs)
         if rot is not None:
             cmp["rotation_error_deg"] = _rot_angle_deg(rot.R @ np.asarray(truth["rotation"]["R_c2_c1"], float).T)
+        if rel is not None:
+            cmp.update(_shared_truth(truth, rel))
         if "measure" in out:
             for k in ("", "commanded_"):
                 if f"{k}max_abs_e_l_um" in out["measure"]:

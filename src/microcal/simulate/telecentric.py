@@ -31,7 +31,7 @@ from scipy.special import ndtr
 
 from ..camera.telecentric import ESW_THRESHOLD_PX, TelecentricCamera
 from ..errors import InputError
-from ..geometry import euler_to_matrix
+from ..geometry import euler_to_matrix, rodrigues
 from ..targets.balls import OneBall, TwoBall
 
 __all__ = [
@@ -668,7 +668,7 @@ PLATE_TILTS_DEG = ((3.0, 0.0, 10.0), (0.0, 3.0, -5.0), (-2.5, 2.5, 0.0), (2.0, -
 PLATE_FOCUS_OFFSETS_UM = (-150.0, 150.0)
 #: Poses of the plate seen by both cameras at once: (tilt about the cameras' common axis
 #: away from the 45-degree bisector, in-plane rotation), degrees.
-SHARED_PLATE_POSES_DEG = ((0.0, 0.0), (3.0, 4.0), (-3.0, -4.0))
+SHARED_PLATE_POSES_DEG = ((0.0, 0.0), (8.0, 4.0), (-8.0, -4.0))
 
 
 def _stream(seed, name: str, *more: int) -> np.random.Generator:
@@ -916,11 +916,11 @@ def _shoot_shared_plate(B: _Bench) -> dict:
     rp = B.rng["plate plan"]
     poses = []
     for k, (tilt, spin) in enumerate(SHARED_PLATE_POSES_DEG):
-        n = _rodrigues(axis, math.radians(tilt)) @ bis
+        n = rodrigues(axis * math.radians(tilt)) @ bis
         ex = axis - (axis @ n) * n
         ex /= np.linalg.norm(ex)
         R_wp0 = np.column_stack([ex, np.cross(n, ex), n])  # plate X along the common axis, Z = n
-        R_wp = R_wp0 @ _rodrigues(np.array([0.0, 0.0, 1.0]), math.radians(spin))
+        R_wp = R_wp0 @ rodrigues([0.0, 0.0, math.radians(spin)])
         t = rp.uniform(-200, 200, 3) - R_wp @ ctr
         for cid, cam in B.cams.items():
             l0 = cam.focus_for(R_wp @ ctr + t)
@@ -929,13 +929,6 @@ def _shoot_shared_plate(B: _Bench) -> dict:
                 B.shoot_plate(f"shared_plate_c{cid}_pose{k}_{j}.png", cid, physical, R_wp, t, cmd, {"attitude": k, "shared_pose": k, "target": "shared_plate_target.json"})
         poses.append({"pose": k, "R_world_plate": R_wp.tolist(), "t_world_plate_um": t.tolist(), **{f"R_cam{c}_plate": (cam.R @ R_wp).tolist() for c, cam in B.cams.items()}})
     return {"target": "shared_plate_target.json", "dot_xyz_mm": xyz.tolist(), "poses": poses}
-
-
-def _rodrigues(axis, angle):
-    """Rotation by ``angle`` (rad) about the unit ``axis``."""
-    a = np.asarray(axis, float)
-    Kx = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
-    return np.eye(3) + math.sin(angle) * Kx + (1 - math.cos(angle)) * Kx @ Kx
 
 
 def simulate_telecentric(
