@@ -15,7 +15,9 @@ Peer runs in the same process, on the same simulated bench and its error
 sources: the active-motion baseline (Q IV.E) on the same images, and the
 planar-plate route (plate intrinsics, distortion and offsets, Q's two-ball
 rotation, the same Table I images); the side-by-side Table I prints the
-ratios balls / active motion and plate / balls.
+ratios balls / active motion and plate / balls.  The cameras related
+through one plate both see (no balls at all) are printed beside Q's
+two-ball rotation, with the ratio of the rotation errors.
 """
 
 from __future__ import annotations
@@ -142,7 +144,14 @@ def main(argv=None):
             prow.append((f"plate cam{cam} k1 error (in sd)", f"{pc[f'k1_error_cam{cam}']:+.2e} ({pc[f'k1_error_sd_cam{cam}']:+.2f} sd)"))
             prow.append((f"plate cam{cam} offset rel. error", f"{100 * pc[f'offset_rel_error_cam{cam}']:.2f} %"))
             prow.append((f"plate cam{cam} tilt signs right / poses, max pose error deg", f"{pc[f'tilt_signs_correct_cam{cam}']} / {pc[f'tilt_signs_total_cam{cam}']}, {pc[f'pose_error_deg_max_cam{cam}']:.4f}"))
-        prow.append(("plate route rotation error deg", f"{pc['rotation_error_deg']:.4f}"))
+        prow.append(("plate route rotation error deg (Q's two-ball object)", f"{pc['rotation_error_deg']:.4f}"))
+        sh = pl.get("shared_plate")
+        if sh is not None:
+            prow.append(("shared plate rotation error deg (one plate seen by both)", f"{pc['shared_plate_rotation_error_deg']:.4f} (pose scatter {sh['angle_rms_deg']:.4f}, {sh['n_poses']} poses)"))
+            prow.append(("ratio rotation error shared plate / two-ball (plate intrinsics)", f"{pc['shared_plate_rotation_error_deg'] / max(pc['rotation_error_deg'], 1e-12):.3f}"))
+            prow.append(("ratio rotation error shared plate / two-ball (ball route)", f"{pc['shared_plate_rotation_error_deg'] / max(c['rotation_error_deg'], 1e-12):.3f}"))
+            prow.append(("shared plate translation error um: common axis / cam1 depth / cam2 depth",
+                         f"{pc['shared_plate_t_error_um_common']:+.3f} / {pc['shared_plate_t_error_um_camera_1s_depth']:+.2f} / {pc['shared_plate_t_error_um_camera_2s_depth']:+.2f} (depths: from focus only)"))
         prow.append(("plate route s", f"{t_pl:.1f}"))
         print("\nPlanar plate route (same bench, same two-ball and Table I images)")
         ww = max(len(x[0]) for x in prow)
@@ -158,6 +167,11 @@ def main(argv=None):
         print(f"{'max |.|':>26} | {cl:9.3f} {pm['commanded_max_abs_e_l_um']:9.3f} {bl:10.3f} | {cp:11.4f} {pm['commanded_max_abs_e_psi_deg']:11.4f} {bp:12.4f}")
         print(f"{'(vs actual moves)':>26} | {m['max_abs_e_l_um']:9.3f} {pm['max_abs_e_l_um']:9.3f} {m['baseline_max_abs_e_l_um']:10.3f} | "
               f"{m['max_abs_e_psi_deg']:11.4f} {pm['max_abs_e_psi_deg']:11.4f} {m['baseline_max_abs_e_psi_deg']:12.4f}")
+        ps = pl.get("measure_shared_plate")
+        if ps is not None:
+            print(f"{'shared plate (all from plates)':>26} | e_l max {ps['commanded_max_abs_e_l_um']:.3f} (vs actual {ps['max_abs_e_l_um']:.3f}) um, "
+                  f"e_psi max {ps['commanded_max_abs_e_psi_deg']:.4f} (vs actual {ps['max_abs_e_psi_deg']:.4f}) deg; "
+                  f"ratio to plate + two-ball, max |e_l| vs actual {ps['max_abs_e_l_um'] / pm['max_abs_e_l_um']:.3f}")
         print(f"ratios, max |e_l| vs commanded: plate / balls {pm['commanded_max_abs_e_l_um'] / cl:.3f}, balls / active {cl / bl:.3f}, plate / active {pm['commanded_max_abs_e_l_um'] / bl:.3f}")
         print(f"ratios, max |e_l| vs actual:    plate / balls {pm['max_abs_e_l_um'] / m['max_abs_e_l_um']:.3f}, balls / active {m['max_abs_e_l_um'] / m['baseline_max_abs_e_l_um']:.3f}, "
               f"plate / active {pm['max_abs_e_l_um'] / m['baseline_max_abs_e_l_um']:.3f}")
