@@ -260,6 +260,7 @@ def plate_cmd(
     dataset: Path = typer.Argument(..., help="Dataset folder with 'plate' images."),
     camera: int = typer.Option(1, "--camera", help="Camera id."),
     tangential: bool = typer.Option(False, "--tangential", help="Also fit the tangential distortion p1, p2."),
+    relate: bool = typer.Option(False, "--relate", help="Calibrate both cameras and relate them through the plate images both saw (key 'shared_pose')."),
     out: Path = typer.Option(None, "--out", help="Write the calibration JSON here (refuses to overwrite)."),
     json_out: bool = _JSON,
 ):
@@ -275,6 +276,8 @@ def plate_cmd(
         from .errors import InputError
 
         raise InputError(f"{out}: exists; choose a new file for --out (nothing a user gave is overwritten)")
+    if relate:
+        return _plate_relate(dataset, tangential, out, json_out, con)
     d = calibrate_plate(dataset, camera, tangential=tangential, progress=_progress(con)).to_dict()
     if out is not None:
         write_json(out, d, overwrite=False)
@@ -284,6 +287,30 @@ def plate_cmd(
     rows += [["k1", d["distortion"]["k"][0], d["std"]["k1"]], ["offset delta1 px/um", d["offset_px_per_um"][0], d["std"]["offset_1"]], ["offset delta2 px/um", d["offset_px_per_um"][1], d["std"]["offset_2"]]]
     rows += [[f"attitude {q['attitude']} tilt deg", q["tilt_deg"], "sign " + ("resolved" if q["tilt_sign_resolved"] else "NOT resolved") + f" (fit ratio {q['tilt_sign_fit_ratio']:.3g})"] for q in d["poses"]]
     _emit(d, json_out, "Plate calibration", rows)
+
+
+def _plate_relate(dataset, tangential, out, json_out, con):
+    """``plate --relate``: every camera from its own plate images, then the relation through the shared plate."""
+    from .errors import InputError
+    from .io import load_dataset, write_json
+    from .pipeline.telecentric_plate import calibrate_plate, relate_through_shared_plate
+
+    ds = load_dataset(dataset)
+    ids = sorted({int(r.extra["camera_id"]) for r in ds.by_role("plate") if "shared_pose" not in r.extra})
+    if len(ids) < 2:
+        raise InputError(f"{ds.root / 'dataset.json'}: --relate needs 'plate' images of two cameras, found camera(s) {ids}")
+    plates = {c: calibrate_plate(ds, c, tangential=tangential, progress=_progress(con)) for c in ids[:2]}
+    rel = relate_through_shared_plate(ds, plates, progress=_progress(con))
+    if rel is None:
+        raise InputError(f"{ds.root / 'dataset.json'}: --relate: no 'plate' image carries the key 'shared_pose' (a plate pose both cameras saw)")
+    d = {"cameras": {str(c): p.to_dict() for c, p in plates.items()}, "relation": rel.to_dict()}
+    if out is not None:
+        write_json(out, d, overwrite=False)
+        con.print(f"wrote {out}")
+    r = d["relation"]
+    rows = [["quantity", "value", "note"], ["R_c2_c1", r["R_c2_c1"], f"pose scatter {r['angle_rms_deg']:.4g} deg over {r['n_poses']} poses"]]
+    rows += [[f"t along {k} um", v, r["observable"]["t along the common axis" if k == "common" else f"t along {k[:-len(' depth')]} axis"]] for k, v in r["t_parts_um"].items()]
+    _emit(d, json_out, "Cameras related through one plate", rows)
 
 
 @tele_app.command("budget")

@@ -85,3 +85,18 @@ def test_one_shared_pose_or_alike_normals_are_clear_errors(shared):
     same = [poses[1][0], poses[1][0]], [poses[2][0], poses[2][0]]
     with pytest.raises(DegenerateGeometryError, match="too alike"):
         relate_by_plate(*same, cams[1].K, cams[2].K, ctr)
+
+
+def test_cli_relate_needs_two_cameras_one_line_exit_2(tmp_path, capsys):
+    from microcal.cli import main
+    from microcal.io import write_dataset, write_image
+
+    imgs = []
+    for j in range(2):
+        write_image(tmp_path / f"p{j}.png", np.full((8, 8), 200, np.uint8))
+        imgs.append({"path": f"p{j}.png", "role": "plate", "camera_id": 1, "focus_um": 100.0 * j, "attitude": 0, "target": "plate.json"})
+    write_dataset(tmp_path, {"kind": "telecentric", "target": "balls", "camera": {"pixel_pitch_um": 3.45, "image_size": [8, 8]}, "images": imgs})
+    code = main(["telecentric", "plate", str(tmp_path), "--relate"])
+    err = capsys.readouterr().err
+    errors = [ln for ln in err.splitlines() if ln.startswith("microcal:")]
+    assert code == 2 and len(errors) == 1 and "--relate needs 'plate' images of two cameras" in errors[0] and "dataset.json" in errors[0]
