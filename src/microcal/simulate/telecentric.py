@@ -52,6 +52,7 @@ __all__ = [
     "shared_plate_target",
     "plate_target",
     "make_move_and_grab",
+    "PixelNoise",
     "simulate_telecentric",
     "presets_summary",
     "true_dof_um",
@@ -400,7 +401,7 @@ def render_balls(
     aperture : Aperture
         Blur model.
     sensor : Sensor
-    rng : numpy.random.Generator, optional
+    rng : numpy.random.Generator or PixelNoise, optional
         Noise source; required when ``noise`` is True.
     roi : (x0, y0, w, h), optional
         Sensor window to read out (default: the full sensor).
@@ -438,7 +439,7 @@ def render_balls(
             continue
         (r0, r1, c0, c1), cov = res
         clear[r0:r1, c0:c1] *= 1.0 - cov
-    return _expose(sensor.ball_level + (bg - sensor.ball_level) * clear, sensor, noise, rng)
+    return _expose(sensor.ball_level + (bg - sensor.ball_level) * clear, sensor, noise, rng, (x0, y0))
 
 
 def plate_target(rows: int = 11, cols: int = 15, dot_mm: float = 0.25, pitch_mm: float = 0.5):
@@ -531,18 +532,52 @@ def render_plate(
     return _expose(sensor.ball_level + (bg - sensor.ball_level) * clear, sensor, noise, rng)
 
 
-def _expose(frac, sensor, noise, rng):
+class PixelNoise:
+    """Sensor noise tied to pixels: the draws of a pixel depend only on ``key`` and the pixel's position on the sensor.
+
+    The sensor is cut in tiles of :attr:`TILE` px, each with its own random
+    stream seeded by ``(*key, tile column, tile row)``, so two windows of
+    one image that overlap share the noise of their common pixels (a
+    window moved by an error source keeps the noise of the pixels it still
+    reads: runs are paired).
+    """
+
+    TILE = 128
+
+    def __init__(self, *key: int):
+        self.key = tuple(int(k) for k in key)
+
+    def normal(self, x0: int, y0: int, w: int, h: int, n: int = 2) -> np.ndarray:
+        """(n, h, w) standard normal draws of the window at ``(x0, y0)``."""
+        T = self.TILE
+        tx0, ty0, tx1, ty1 = x0 // T, y0 // T, (x0 + w - 1) // T, (y0 + h - 1) // T
+        big = np.empty((n, (ty1 - ty0 + 1) * T, (tx1 - tx0 + 1) * T))
+        for ty in range(ty0, ty1 + 1):
+            for tx in range(tx0, tx1 + 1):
+                r, c = (ty - ty0) * T, (tx - tx0) * T
+                big[:, r : r + T, c : c + T] = np.random.default_rng([*self.key, tx, ty]).standard_normal((n, T, T))
+        ox, oy = x0 - tx0 * T, y0 - ty0 * T
+        return big[:, oy : oy + h, ox : ox + w]
+
+
+def _expose(frac, sensor, noise, rng, origin=(0, 0)):
     """Fraction of full scale -> digital numbers: shot noise (Gaussian
     approximation of Poisson: every pixel holds > 500 e-), read noise,
-    rounding and clipping; ``noise=False`` returns the noiseless DN as floats."""
+    rounding and clipping; ``noise=False`` returns the noiseless DN as floats.
+    ``rng`` is a numpy Generator or a :class:`PixelNoise` (then ``origin``
+    is the window's top-left pixel)."""
     full = float(2**sensor.bits - 1)
     if not noise:
         return frac * full
     if rng is None:
         raise InputError("rng: a numpy Generator is needed to render sensor noise")
+    if isinstance(rng, PixelNoise):
+        z = rng.normal(int(origin[0]), int(origin[1]), frac.shape[1], frac.shape[0])
+    else:
+        z = None
     e = frac * sensor.full_well_e
-    e = e + np.sqrt(e) * rng.standard_normal(e.shape)
-    dn = e * (full / sensor.full_well_e) + sensor.read_noise_dn * rng.standard_normal(e.shape)
+    e = e + np.sqrt(e) * (rng.standard_normal(e.shape) if z is None else z[0])
+    dn = e * (full / sensor.full_well_e) + sensor.read_noise_dn * (rng.standard_normal(e.shape) if z is None else z[1])
     return np.clip(np.rint(dn), 0, full).astype(np.uint8 if sensor.bits <= 8 else np.uint16)
 
 
@@ -686,7 +721,7 @@ class _Bench:
 
     Every source draws on every use, whatever its magnitude (the draw is
     scaled by it), from its own :func:`_stream`; each image's sensor noise
-    has its own stream keyed by the image's name.
+    is a :class:`PixelNoise` keyed by the image's name.
     """
 
     def __init__(self, out: Path, seed: int, E: BenchErrors, plan: _Plan, sensor: Sensor, say):
@@ -698,8 +733,8 @@ class _Bench:
         self.truth_images: list[dict] = []
         self.drawn = {"vibration_um": [], "focus_lateral_um": []}
 
-    def noise_rng(self, name: str) -> np.random.Generator:
-        return _stream(self.seed, "sensor", zlib.crc32(name.encode()))
+    def noise_rng(self, name: str) -> PixelNoise:
+        return PixelNoise(self.seed, zlib.crc32(b"sensor"), zlib.crc32(name.encode()))
 
     def true_ball(self, r_nominal):
         """True radius and lobed form of one physical ball."""
@@ -962,7 +997,9 @@ def simulate_telecentric(
     autofocus).  Every source draws from its own random stream on every use,
     scaled by its magnitude, and each image's sensor noise from a stream of
     its own: two runs of one seed that differ in one source's magnitude share
-    every other draw (the error budget's runs are paired).  The manifest
+    every other draw (the error budget's runs are paired); the sensor noise
+    is tied to the pixel (:class:`PixelNoise`), so a sensor window that an
+    error source moves keeps the noise of the pixels it still reads.  The manifest
     states the nominal ball sizes; truth.json holds the sources' values and
     every drawn error.
 
