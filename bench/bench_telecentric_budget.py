@@ -6,9 +6,10 @@ Usage::
     PYTHONPATH=src python bench/bench_telecentric_budget.py --seeds 5 --json budget.json
 
 Peer in the same run: the active-motion baseline's e_l (Q IV.E) on the same
-images, and the all-sources run against the quadrature sum of the single
-sources (the budget's own consistency check, with its Monte Carlo standard
-error).
+images, and the all-sources run against the sum of its parts (the
+quadrature sum of the single sources and the covariance shares), within two
+Monte Carlo standard errors of the all-sources figure (the budget's own
+consistency check; pipeline/telecentric_budget.py defines it).
 """
 
 from __future__ import annotations
@@ -41,10 +42,13 @@ def main(argv=None):
         print("  ".join(c.ljust(w[i]) for i, c in enumerate(r)))
     print()
     for f, (lab, unit) in FIGURES.items():
-        ok = abs(b.diff[f]) <= 2 * b.diff_se[f]
-        print(f"{lab}: dominant source {b.dominant(f)!r} ({100 * b.share[f][b.dominant(f)]:.0f} %); "
-              f"quadrature sum {b.u_sum[f]:.4g} vs all together {b.u_all[f]:.4g} {unit} (ratio {b.u_sum[f] / max(b.u_all[f], 1e-300):.3f}); "
-              f"variance difference {b.diff[f]:+.3g} +- {b.diff_se[f]:.2g} (MC s.e.): {'adds up within 2 s.e.' if ok else 'does NOT add up within 2 s.e.'}")
+        ok = b.adds_up(f)
+        tol = 2 * b.u_all_se[f]
+        print(f"{lab}: dominant source {b.dominant(f)!r} ({100 * b.share[f][b.dominant(f)]:.0f} % of the quadrature sum, covariance share "
+              f"{100 * b.cov_share[f][b.dominant(f)]:.0f} %); all together u = {b.u_all[f]:.4g} {unit}; quadrature sum {b.u_sum[f]:.4g} (ratio "
+              f"{b.u_sum[f] / max(b.u_all[f], 1e-300):.3f}), variance difference {b.diff[f]:+.3g} (covariance term; 2 s.e. of u_all^2: {tol:.2g}): "
+              f"{'adds up' if ok['quadrature'] else 'does NOT add up'}; covariance shares sum {b.cov_sum[f]:.3f}: {'adds up' if ok['covariance'] else 'does NOT add up'} "
+              f"within 2 s.e.; not superposing: {100 * b.nonadditive[f]:.1f} % rms of u_all")
     print(f"ratio balls / active motion, RMS e_l all sources: {b.u_all['e_l_um'] / max(b.u_all['active_e_l_um'], 1e-300):.3f}")
     if a.json:
         a.json.write_text(json.dumps(b.to_dict()))

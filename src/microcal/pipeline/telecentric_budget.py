@@ -3,19 +3,35 @@
 Every run simulates the whole bench (images, the simulator's error sources
 of :class:`~microcal.simulate.telecentric.BenchErrors`) and runs the whole
 ball calibration and the Table I measurement on it
-(:func:`~microcal.pipeline.telecentric.run_telecentric`).  For each figure
-``F`` (a mean square over a run: of Table I's ``e_l`` and ``e_psi`` against
-the commanded moves as Q has them, of the active-motion baseline's ``e_l``,
-and of the intrinsics' relative errors) the standard uncertainty a source
-contributes is::
+(:func:`~microcal.pipeline.telecentric.run_telecentric`).  Each figure is
+the mean square of an additive error quantity ``eps`` of a run (signed, so
+that the errors of independent causes add; a maximum or an unsigned angle
+would not): Table I's signed ``e_l`` (8 values) and ``e_psi`` (Q's signed
+difference of the angles between consecutive vectors, 7 values) against
+the commanded moves, the active-motion baseline's signed ``e_l``, and the
+intrinsics' signed relative errors (ppm: alpha, beta of both cameras).
 
-    u_i^2 = mean_seeds F(source i alone) - mean_seeds F(no source)
+The simulator draws every source on every run from its own stream and ties
+the sensor noise to the pixel, so runs of one seed are paired: with
+``d_k = eps(config k) - eps(no source)`` (the sensor noise's own error,
+always on, cancels draw for draw)::
 
-(the sensor noise, always on, is the floor subtracted), its share
-``u_i^2 / sum_j u_j^2``.  Independent sources add in quadrature, so
-``sum_i u_i^2`` should equal ``u_all^2``; the table states the difference
-with its Monte Carlo standard error (over seeds; the same seeds in every
-configuration, so the differences are paired).
+    u_i^2   = mean over seeds and values of d_i^2          (source i alone)
+    u_all^2 = mean of d_all^2                              (all sources together)
+    share_i = u_i^2 / sum_j u_j^2                          (GUM: shares of the quadrature sum)
+    c_i     = mean(d_i . d_all) / u_all^2                  (covariance share)
+
+The quadrature sum ``sum_i u_i^2`` equals ``u_all^2`` when the sources'
+effects are uncorrelated; two systematic sources (e.g. the glue gap and the
+lens distortion, both the same on every seed) are correlated, and the
+difference ``sum_i u_i^2 - u_all^2 = -2 sum_{i<j} mean(d_i . d_j)`` is
+their covariance term, which the table states.  The covariance shares add
+up to 1 whenever the effects superpose (``d_all = sum_i d_i``), the
+first-order behaviour of a small-error bench, whatever their correlation;
+the table states the part that does not superpose,
+``rms(d_all - sum_i d_i) / u_all``.  "Adds up within the Monte Carlo
+scatter" means: the sum of the parts differs from ``u_all^2`` by at most
+two standard errors of ``u_all^2`` (over seeds).
 """
 
 from __future__ import annotations
@@ -41,14 +57,14 @@ FIGURES = {
 
 
 def figures_of(result: dict) -> dict:
-    """Mean squares of one run's figures (the budget's ``F``) from a :func:`run_telecentric` result."""
+    """The budget's additive error quantities ``eps`` of one run (lists) from a :func:`run_telecentric` result."""
     m = result["measure"]
-    el = np.array([v["commanded_e_l_um"] for v in m["vectors"]], float)
-    ep = np.array([v["commanded_e_psi_deg"] for v in m["vectors"] if v.get("commanded_e_psi_deg") is not None], float)
-    ea = np.array([v["commanded_baseline_e_l_um"] for v in m["vectors"]], float)
-    c = result["truth_comparison"]
-    intr = [1e6 * c[k] for k in c if k.startswith(("alpha_rel_error_cam", "beta_rel_error_cam"))]
-    return {"e_l_um": float(np.mean(el**2)), "e_psi_deg": float(np.mean(ep**2)), "active_e_l_um": float(np.mean(ea**2)), "intrinsics_ppm": float(np.mean(np.square(intr)))}
+    el = [v["commanded_e_l_um"] for v in m["vectors"]]
+    ep = [v["commanded_e_psi_deg"] for v in m["vectors"] if v.get("commanded_e_psi_deg") is not None]
+    ea = [v["commanded_baseline_e_l_um"] for v in m["vectors"]]
+    cmp = result["truth_comparison"]
+    intr = [1e6 * cmp[k] for k in sorted(cmp) if k.startswith(("alpha_rel_error_cam", "beta_rel_error_cam"))]
+    return {"e_l_um": el, "e_psi_deg": ep, "active_e_l_um": ea, "intrinsics_ppm": intr}
 
 
 @dataclass
@@ -65,6 +81,15 @@ class BudgetResult:
     diff_se: dict
     floor: dict
     runs: dict = field(default_factory=dict)
+    cov_share: dict = field(default_factory=dict)
+    cov_sum: dict = field(default_factory=dict)
+    u_all_se: dict = field(default_factory=dict)
+    nonadditive: dict = field(default_factory=dict)
+
+    def adds_up(self, figure: str) -> dict:
+        """Whether the quadrature sum and the covariance shares add up to ``u_all^2`` within 2 s.e. of it."""
+        tol = 2.0 * self.u_all_se[figure]
+        return {"quadrature": abs(self.diff[figure]) <= tol, "covariance": abs(self.cov_sum[figure] - 1.0) * self.u_all[figure] ** 2 <= tol}
 
     def dominant(self, figure: str = "e_l_um") -> str:
         return max(self.share[figure], key=self.share[figure].get)
@@ -85,7 +110,12 @@ class BudgetResult:
                     "u_quadrature_sum": self.u_sum[f],
                     "variance_sum_minus_all": self.diff[f],
                     "variance_sum_minus_all_se": self.diff_se[f],
-                    "adds_up_within_2_se": bool(abs(self.diff[f]) <= 2.0 * self.diff_se[f]),
+                    "u_all_squared_se": self.u_all_se[f],
+                    "covariance_share": self.cov_share[f],
+                    "covariance_share_sum": self.cov_sum[f],
+                    "nonadditive_rms_fraction": self.nonadditive[f],
+                    "quadrature_adds_up_within_2_se": bool(self.adds_up(f)["quadrature"]),
+                    "covariance_shares_add_up_within_2_se": bool(self.adds_up(f)["covariance"]),
                     "floor": self.floor[f],
                     "dominant": self.dominant(f),
                 }
@@ -96,14 +126,14 @@ class BudgetResult:
 
 
 def budget_from_runs(runs: dict, sources) -> BudgetResult:
-    """The budget from per-run figures.
+    """The budget from per-run error quantities.
 
     Parameters
     ----------
     runs : dict
         ``runs[config][seed] -> figures_of(...)`` with configs ``"none"``,
         ``"all"`` and each name in ``sources``; every config holds the same
-        seeds.
+        seeds, and one seed's runs are paired (the same draws).
     sources : sequence of str
     """
     sources = list(sources)
@@ -118,21 +148,33 @@ def budget_from_runs(runs: dict, sources) -> BudgetResult:
     n = len(seeds)
     if n < 2:
         raise InputError("budget: need >= 2 seeds for a Monte Carlo scatter")
-    u, share, u_all, u_sum, diff, diff_se, floor = {}, {}, {}, {}, {}, {}, {}
+    out = {q: {} for q in ("u", "share", "u_all", "u_sum", "diff", "diff_se", "floor", "cov_share", "cov_sum", "u_all_se", "nonadditive")}
     for f in FIGURES:
-        F = {k: np.array([runs[k][s][f] for s in seeds]) for k in need}
-        v = {k: float(np.mean(F[k] - F["none"])) for k in sources}
-        u[f] = {k: math.sqrt(max(x, 0.0)) for k, x in v.items()}
-        tot = sum(max(x, 0.0) for x in v.values())
-        share[f] = {k: (max(x, 0.0) / tot if tot > 0 else 0.0) for k, x in v.items()}
-        va = F["all"] - F["none"]
-        u_all[f] = math.sqrt(max(float(np.mean(va)), 0.0))
-        u_sum[f] = math.sqrt(tot)
-        d = sum(F[k] - F["none"] for k in sources) - va
-        diff[f] = float(np.mean(d))
-        diff_se[f] = float(np.std(d, ddof=1) / math.sqrt(n))
-        floor[f] = math.sqrt(float(np.mean(F["none"])))
-    return BudgetResult(sources, seeds, u, share, u_all, u_sum, diff, diff_se, floor, runs)
+        eps = {k: np.array([np.asarray(runs[k][s][f], float) for s in seeds]) for k in need}  # (seeds, values)
+        if any(e.shape != eps["none"].shape for e in eps.values()):
+            raise InputError(f"budget runs: figure {f!r} has a different number of values in some run")
+        d = {k: eps[k] - eps["none"] for k in ["all", *sources]}
+        ms = {k: np.mean(d[k] ** 2, axis=1) for k in d}  # per seed
+        v = {k: float(np.mean(ms[k])) for k in sources}
+        tot = sum(v.values())
+        va = float(np.mean(ms["all"]))
+        out["u"][f] = {k: math.sqrt(x) for k, x in v.items()}
+        out["share"][f] = {k: (x / tot if tot > 0 else 0.0) for k, x in v.items()}
+        out["u_all"][f] = math.sqrt(va)
+        out["u_sum"][f] = math.sqrt(tot)
+        per = sum(ms[k] for k in sources) - ms["all"]
+        out["diff"][f] = float(np.mean(per))
+        out["diff_se"][f] = float(np.std(per, ddof=1) / math.sqrt(n))
+        out["u_all_se"][f] = float(np.std(ms["all"], ddof=1) / math.sqrt(n))
+        out["floor"][f] = math.sqrt(float(np.mean(eps["none"] ** 2)))
+        cov = {k: float(np.mean(d[k] * d["all"])) for k in sources}
+        out["cov_share"][f] = {k: (x / va if va > 0 else 0.0) for k, x in cov.items()}
+        out["cov_sum"][f] = float(sum(out["cov_share"][f].values()))
+        resid = d["all"] - sum(d[k] for k in sources)
+        out["nonadditive"][f] = float(math.sqrt(np.mean(resid**2) / va)) if va > 0 else 0.0
+    o = out
+    return BudgetResult(sources, seeds, o["u"], o["share"], o["u_all"], o["u_sum"], o["diff"], o["diff_se"], o["floor"], runs,
+                        o["cov_share"], o["cov_sum"], o["u_all_se"], o["nonadditive"])
 
 
 def run_budget(errors=None, *, sources=None, seeds=(0, 1, 2), quick: bool = True, progress=None) -> BudgetResult:
@@ -173,30 +215,36 @@ def run_budget(errors=None, *, sources=None, seeds=(0, 1, 2), quick: bool = True
 
 
 def budget_rows(b: BudgetResult) -> list:
-    """GUM-style rows: per source the standard uncertainty and share of every figure, then the sums and the check."""
+    """GUM-style rows: per source the standard uncertainty, its share of the quadrature sum and its covariance share, then the sums and the checks."""
     head = ["source"]
     for f, (lab, unit) in FIGURES.items():
-        head += [f"u({f}) {unit}", "share %"]
+        head += [f"u({f}) {unit}", "share %", "cov. share %"]
     rows = [head]
     for s in b.sources:
         r = [s]
         for f in FIGURES:
-            r += [b.u[f][s], 100.0 * b.share[f][s]]
+            r += [b.u[f][s], 100.0 * b.share[f][s], 100.0 * b.cov_share[f][s]]
         rows.append(r)
-    r = ["quadrature sum"]
+    r = ["quadrature sum / covariance shares' sum"]
     for f in FIGURES:
-        r += [b.u_sum[f], 100.0]
+        r += [b.u_sum[f], 100.0, 100.0 * b.cov_sum[f]]
     rows.append(r)
     r = ["all sources together"]
     for f in FIGURES:
-        r += [b.u_all[f], ""]
+        r += [b.u_all[f], "", ""]
     rows.append(r)
-    r = ["sum - all (variance) +- MC s.e."]
+    r = ["sum - all (variance), 2 s.e. of all"]
     for f in FIGURES:
-        r += [f"{b.diff[f]:+.3g} +- {b.diff_se[f]:.2g}", "ok" if abs(b.diff[f]) <= 2 * b.diff_se[f] else "NOT within 2 s.e."]
+        ok = b.adds_up(f)
+        tol = 2 * b.u_all_se[f]
+        r += [f"{b.diff[f]:+.3g} / {(b.cov_sum[f] - 1) * b.u_all[f] ** 2:+.3g} (2 s.e. {tol:.2g})", "ok" if ok["quadrature"] else "NOT within", "ok" if ok["covariance"] else "NOT within"]
+    rows.append(r)
+    r = ["not superposing, rms / u_all"]
+    for f in FIGURES:
+        r += [b.nonadditive[f], "", ""]
     rows.append(r)
     r = ["floor (sensor noise only)"]
     for f in FIGURES:
-        r += [b.floor[f], ""]
+        r += [b.floor[f], "", ""]
     rows.append(r)
     return rows
