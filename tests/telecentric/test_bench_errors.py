@@ -84,54 +84,73 @@ def test_ball_form_lobes_stay_within_the_grade():
 # budget arithmetic on a model with known variances
 
 
-def _synthetic_runs(var, seeds, rng):
-    """Figures of a bench whose sources add independent errors of the given variances (an independent model)."""
+def _synthetic_runs(var, seeds, systematic=()):
+    """Error quantities of a bench whose sources add errors of the given variances, paired per seed.
+
+    Each source draws from its own stream of the seed (as the simulator's do);
+    a source in ``systematic`` adds the same pattern on every seed instead
+    (a fixed bias pattern such as a lens distortion's), of the same variance.
+    """
     runs = {}
     floor = 0.01
-    n = 400  # samples per run: each F is a mean square of n draws
+    n = 400  # values per run
+    pattern = np.sin(np.arange(n))  # one fixed error pattern, rms 1/sqrt(2)
     for cfg in ["none", "all", *var]:
         runs[cfg] = {}
         on = list(var) if cfg == "all" else ([] if cfg == "none" else [cfg])
         for s in seeds:
-            r = np.random.default_rng([s, 7])  # the same floor draws in every configuration (paired seeds)
-            base = math.sqrt(floor) * r.standard_normal(n)
             figs = {}
-            for f in FIGURES:
-                e = base.copy()
-                for k in on:
-                    e = e + math.sqrt(var[k]) * rng.standard_normal(n)
-                figs[f] = float(np.mean(e**2))
+            for fi, f in enumerate(FIGURES):
+                e = math.sqrt(floor) * np.random.default_rng([s, fi, 7]).standard_normal(n)
+                for j, k in enumerate(var):
+                    if k in on:
+                        draw = math.sqrt(2.0) * pattern if k in systematic else np.random.default_rng([s, fi, 100 + j]).standard_normal(n)
+                        e = e + math.sqrt(var[k]) * draw
+                figs[f] = e.tolist()
             runs[cfg][s] = figs
     return runs
 
 
 def test_budget_shares_add_up_on_a_known_model():
     var = {"a": 4.0, "b": 1.0, "c": 0.25}
-    b = budget_from_runs(_synthetic_runs(var, range(6), np.random.default_rng(0)), list(var))
+    b = budget_from_runs(_synthetic_runs(var, range(6)), list(var))
     tot = sum(var.values())
     for f in FIGURES:
         assert sum(b.share[f].values()) == pytest.approx(1.0)
         assert b.share[f]["a"] == pytest.approx(var["a"] / tot, abs=0.06)
         assert b.dominant(f) == "a"
-        assert abs(b.diff[f]) <= 3 * b.diff_se[f]  # sum of parts = whole within the MC scatter
+        assert b.adds_up(f) == {"quadrature": True, "covariance": True}  # sum of parts = whole within the MC scatter
+        assert b.cov_sum[f] == pytest.approx(1.0, abs=1e-9) and b.nonadditive[f] < 1e-9  # the model superposes exactly
         assert b.u_all[f] == pytest.approx(math.sqrt(tot), rel=0.1)
     rows = budget_rows(b)
     assert rows[0][0] == "source" and [r[0] for r in rows[1:4]] == ["a", "b", "c"]
 
 
+def test_correlated_systematic_sources_are_a_covariance_term():
+    """Two sources with one fixed pattern: their variances do not add (2 cov), their covariance shares do."""
+    var = {"gap": 1.0, "lens": 1.0, "noise": 0.5}
+    b = budget_from_runs(_synthetic_runs(var, range(4), systematic=("gap", "lens")), list(var))
+    f = "e_l_um"
+    # independent computation: u_all^2 = (1 + 1)^2 * mean(2 sin^2) + 0.5 = 4 + 0.5; quadrature sum 2.5
+    assert b.u_all[f] ** 2 == pytest.approx(4.5, rel=0.1)
+    assert b.diff[f] == pytest.approx(2.5 - 4.5, abs=0.3)  # -2 cov(gap, lens)
+    assert b.adds_up(f) == {"quadrature": False, "covariance": True}
+    assert b.cov_share[f]["gap"] == pytest.approx(2.0 / 4.5, abs=0.05)
+
+
 def test_budget_needs_paired_seeds():
-    runs = _synthetic_runs({"a": 1.0}, range(3), np.random.default_rng(1))
+    runs = _synthetic_runs({"a": 1.0}, range(3))
     del runs["a"][2]
     with pytest.raises(InputError, match="configuration 'a' has seeds"):
         budget_from_runs(runs, ["a"])
     with pytest.raises(InputError, match=">= 2 seeds"):
-        budget_from_runs(_synthetic_runs({"a": 1.0}, [0], np.random.default_rng(1)), ["a"])
+        budget_from_runs(_synthetic_runs({"a": 1.0}, [0]), ["a"])
 
 
 def test_budget_table_and_bar_plot_in_the_report(tmp_path):
     from microcal.report.html import write_report
 
-    b = budget_from_runs(_synthetic_runs({"glue gap": 2.0, "vibration": 0.5}, range(3), np.random.default_rng(2)), ["glue gap", "vibration"])
+    b = budget_from_runs(_synthetic_runs({"glue gap": 2.0, "vibration": 0.5}, range(3)), ["glue gap", "vibration"])
     out = write_report({"telecentric": {"budget": b.to_dict()}}, tmp_path / "r.html")
     html = out.read_text()
     sec = html[html.index("Error budget") :]
@@ -148,3 +167,23 @@ def test_budget_cli_bad_input_is_one_line(tmp_path, capsys):
     code = main(["telecentric", "budget", str(tmp_path), "--out", str(tmp_path / "b.json")])
     err = capsys.readouterr().err
     assert code == 2 and "exists" in err and (tmp_path / "b.json").read_text() == "{}"
+
+
+def test_sources_draw_paired_whatever_their_magnitude(tmp_path):
+    """Switching a source off changes no other source's draws; the sensor noise is tied to the pixel."""
+    plan = ts._plan(True)
+    on = ts._Bench(tmp_path, 3, ts.BenchErrors(), plan, ts.SENSOR, print)
+    off = ts._Bench(tmp_path, 3, ts.BenchErrors().with_(focus_wobble_um=0.0, ball_form_um=0.0, manipulator_resolution_um=0.0), plan, ts.SENSOR, print)
+    for B in (on, off):
+        B.true_ball(600.0)
+        B.moves = [B.stage_move(100.0 * i) for i in range(5)]
+        B.man = B.manipulator(np.zeros((4, 3)))
+    for (a1, l1, v1), (a2, l2, v2) in zip(on.moves, off.moves):
+        assert a1 == a2 and np.array_equal(v1, v2)  # focus repeatability and vibration: the same draws
+        assert l2[1] == 0.0 and l2[0] == pytest.approx(2.0 * (2 * a2 / 1e5) ** 2)  # wobble off: the straightness bow only
+    # manipulator: the resolution's part is off, the repeatability's draws stay
+    d = on.man - off.man
+    assert np.all(np.abs(d) <= 0.5 + 1e-12) and np.any(d != 0)
+    n = ts.PixelNoise(1, 2, 3)
+    a, b = n.normal(100, 50, 300, 200), n.normal(131, 77, 250, 100)
+    assert np.array_equal(a[:, 27:127, 31:281], b)
