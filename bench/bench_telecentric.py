@@ -37,31 +37,9 @@ from microcal.pipeline.telecentric import run_telecentric  # noqa: E402
 from microcal.simulate.telecentric import simulate_telecentric  # noqa: E402
 
 
-def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--data", type=Path, default=None)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--json", type=Path, default=None)
-    ap.add_argument("--ideal", action="store_true", help="the earlier bench without the named error sources")
-    ap.add_argument("--no-plate", action="store_true", help="skip the planar-plate route")
-    ap.add_argument("--gap-um", type=float, default=None, help="override the glue gap between the two balls (sensitivity run)")
-    ap.add_argument("--wobble-um", type=float, default=None, help="override the lateral focus-stage error (sensitivity run)")
-    a = ap.parse_args(argv)
-    tmp = None
-    t0 = time.perf_counter()
-    if a.data is None:
-        tmp = tempfile.TemporaryDirectory()
-        data = simulate_telecentric(Path(tmp.name) / "tele", seed=a.seed, quick=a.quick, ideal=a.ideal, stage_wobble_um=a.wobble_um, two_ball_gap_um=a.gap_um, plate=not a.no_plate, progress=lambda s: print("  sim:", s, file=sys.stderr))
-    else:
-        data = a.data
-    t_sim = time.perf_counter() - t0
-    n_img = len(json.loads((Path(data) / "dataset.json").read_text())["images"])
-    t0 = time.perf_counter()
-    res = run_telecentric(data, progress=lambda s: print("  run:", s, file=sys.stderr))
-    t_run = time.perf_counter() - t0
+def _rows(a, res, n_img, t_sim, t_run):
+    """The figure rows (name, measured, target, status) of the ball route and its active-motion peer."""
     c = res["truth_comparison"]
-
     rows = []
 
     def row(name, value, target, ok):
@@ -113,7 +91,12 @@ def main(argv=None):
     row("ratio balls / active motion, max |e_psi| (vs commanded)", f"{cp / bp:.3f}", "(info; Q: 4.5)", True)
     row("images", str(n_img), "", True)
     row("simulate s / run s / run s per image", f"{t_sim:.1f} / {t_run:.1f} / {t_run / n_img:.2f}", "(info)", True)
+    return rows
 
+
+def _print_balls(a, rows, m):
+    """The figure rows and Table I of the ball route."""
+    ideal = a.ideal
     w = max(len(x[0]) for x in rows)
     w2 = max(len(x[1]) for x in rows)
     bench = "ideal bench (no named error sources)" if ideal else "default bench (error sources on)"
@@ -128,6 +111,12 @@ def main(argv=None):
         ep = "-" if v["e_psi_deg"] is None else f"{v['e_psi_deg']:+.4f}"
         epb = "-" if v.get("baseline_e_psi_deg") is None else f"{v['baseline_e_psi_deg']:+.4f}"
         print(f"{f(v['true_um']):>28} {f(v['measured_um']):>30} {v['e_l_um']:+7.3f} {ep:>8} | {v['baseline_e_l_um']:+8.3f} {epb:>10} | {'':14}{v['commanded_e_l_um']:+7.3f} {v['commanded_baseline_e_l_um']:+8.3f}")
+
+
+def _plate_section(a, data, m, c):
+    """The planar-plate route on the same dataset, side by side with the balls and active motion (None if skipped)."""
+    cl, cp = m["commanded_max_abs_e_l_um"], m["commanded_max_abs_e_psi_deg"]
+    bl, bp = m["commanded_baseline_max_abs_e_l_um"], m["commanded_baseline_max_abs_e_psi_deg"]
     pl = None
     has_plate = any(im.get("role") == "plate" for im in json.loads((Path(data) / "dataset.json").read_text())["images"])
     if has_plate and not a.no_plate:
@@ -175,6 +164,37 @@ def main(argv=None):
         print(f"ratios, max |e_l| vs commanded: plate / balls {pm['commanded_max_abs_e_l_um'] / cl:.3f}, balls / active {cl / bl:.3f}, plate / active {pm['commanded_max_abs_e_l_um'] / bl:.3f}")
         print(f"ratios, max |e_l| vs actual:    plate / balls {pm['max_abs_e_l_um'] / m['max_abs_e_l_um']:.3f}, balls / active {m['max_abs_e_l_um'] / m['baseline_max_abs_e_l_um']:.3f}, "
               f"plate / active {pm['max_abs_e_l_um'] / m['baseline_max_abs_e_l_um']:.3f}")
+    return pl
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", type=Path, default=None)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--ideal", action="store_true", help="the earlier bench without the named error sources")
+    ap.add_argument("--no-plate", action="store_true", help="skip the planar-plate route")
+    ap.add_argument("--gap-um", type=float, default=None, help="override the glue gap between the two balls (sensitivity run)")
+    ap.add_argument("--wobble-um", type=float, default=None, help="override the lateral focus-stage error (sensitivity run)")
+    a = ap.parse_args(argv)
+    tmp = None
+    t0 = time.perf_counter()
+    if a.data is None:
+        tmp = tempfile.TemporaryDirectory()
+        data = simulate_telecentric(Path(tmp.name) / "tele", seed=a.seed, quick=a.quick, ideal=a.ideal, stage_wobble_um=a.wobble_um, two_ball_gap_um=a.gap_um, plate=not a.no_plate, progress=lambda s: print("  sim:", s, file=sys.stderr))
+    else:
+        data = a.data
+    t_sim = time.perf_counter() - t0
+    n_img = len(json.loads((Path(data) / "dataset.json").read_text())["images"])
+    t0 = time.perf_counter()
+    res = run_telecentric(data, progress=lambda s: print("  run:", s, file=sys.stderr))
+    t_run = time.perf_counter() - t0
+    c = res["truth_comparison"]
+    rows = _rows(a, res, n_img, t_sim, t_run)
+    m = res["measure"]
+    _print_balls(a, rows, m)
+    pl = _plate_section(a, data, m, c)
     missed = [x for x in rows if x[3] == "MISSED"]
     print(f"\n{len(rows) - len(missed)} of {len(rows)} rows met; missed: {', '.join(x[0] for x in missed) or 'none'}")
     if a.json:
