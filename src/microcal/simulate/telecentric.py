@@ -11,7 +11,9 @@ signed distance of the pixel centre to the outline, divided by
 projection on the edge normal has variance 1/12 for every edge direction),
 through the normal CDF.  The PSF's sigma grows with the distance from the
 focus plane (Q Sec. II.B).  Sensor noise (shot, read, 8-bit quantisation,
-saturation) comes from a seeded numpy Generator.
+saturation) comes from a seeded numpy Generator or, in a simulated capture,
+from a :class:`PixelNoise` tied to the pixel; every error source of the
+bench draws from its own stream (:func:`simulate_telecentric`).
 
 World frame: camera 1's frame with its focus stage at 0 (Q Sec. III.D), in
 micrometres.  Each camera's focus plane at stage position 0 passes through
