@@ -15,7 +15,9 @@ Peer runs in the same process, on the same simulated bench and its error
 sources: the active-motion baseline (Q IV.E) on the same images, and the
 planar-plate route (plate intrinsics, distortion and offsets, Q's two-ball
 rotation, the same Table I images); the side-by-side Table I prints the
-ratios balls / active motion and plate / balls.
+ratios balls / active motion and plate / balls.  The cameras related
+through one plate both see (no balls at all) are printed beside Q's
+two-ball rotation, with the ratio of the rotation errors.
 """
 
 from __future__ import annotations
@@ -35,31 +37,9 @@ from microcal.pipeline.telecentric import run_telecentric  # noqa: E402
 from microcal.simulate.telecentric import simulate_telecentric  # noqa: E402
 
 
-def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--data", type=Path, default=None)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--json", type=Path, default=None)
-    ap.add_argument("--ideal", action="store_true", help="the earlier bench without the named error sources")
-    ap.add_argument("--no-plate", action="store_true", help="skip the planar-plate route")
-    ap.add_argument("--gap-um", type=float, default=None, help="override the glue gap between the two balls (sensitivity run)")
-    ap.add_argument("--wobble-um", type=float, default=None, help="override the lateral focus-stage error (sensitivity run)")
-    a = ap.parse_args(argv)
-    tmp = None
-    t0 = time.perf_counter()
-    if a.data is None:
-        tmp = tempfile.TemporaryDirectory()
-        data = simulate_telecentric(Path(tmp.name) / "tele", seed=a.seed, quick=a.quick, ideal=a.ideal, stage_wobble_um=a.wobble_um, two_ball_gap_um=a.gap_um, plate=not a.no_plate, progress=lambda s: print("  sim:", s, file=sys.stderr))
-    else:
-        data = a.data
-    t_sim = time.perf_counter() - t0
-    n_img = len(json.loads((Path(data) / "dataset.json").read_text())["images"])
-    t0 = time.perf_counter()
-    res = run_telecentric(data, progress=lambda s: print("  run:", s, file=sys.stderr))
-    t_run = time.perf_counter() - t0
+def _rows(a, res, n_img, t_sim, t_run):
+    """The figure rows (name, measured, target, status) of the ball route and its active-motion peer."""
     c = res["truth_comparison"]
-
     rows = []
 
     def row(name, value, target, ok):
@@ -111,7 +91,12 @@ def main(argv=None):
     row("ratio balls / active motion, max |e_psi| (vs commanded)", f"{cp / bp:.3f}", "(info; Q: 4.5)", True)
     row("images", str(n_img), "", True)
     row("simulate s / run s / run s per image", f"{t_sim:.1f} / {t_run:.1f} / {t_run / n_img:.2f}", "(info)", True)
+    return rows
 
+
+def _print_balls(a, rows, m):
+    """The figure rows and Table I of the ball route."""
+    ideal = a.ideal
     w = max(len(x[0]) for x in rows)
     w2 = max(len(x[1]) for x in rows)
     bench = "ideal bench (no named error sources)" if ideal else "default bench (error sources on)"
@@ -126,6 +111,12 @@ def main(argv=None):
         ep = "-" if v["e_psi_deg"] is None else f"{v['e_psi_deg']:+.4f}"
         epb = "-" if v.get("baseline_e_psi_deg") is None else f"{v['baseline_e_psi_deg']:+.4f}"
         print(f"{f(v['true_um']):>28} {f(v['measured_um']):>30} {v['e_l_um']:+7.3f} {ep:>8} | {v['baseline_e_l_um']:+8.3f} {epb:>10} | {'':14}{v['commanded_e_l_um']:+7.3f} {v['commanded_baseline_e_l_um']:+8.3f}")
+
+
+def _plate_section(a, data, m, c):
+    """The planar-plate route on the same dataset, side by side with the balls and active motion (None if skipped)."""
+    cl, cp = m["commanded_max_abs_e_l_um"], m["commanded_max_abs_e_psi_deg"]
+    bl, bp = m["commanded_baseline_max_abs_e_l_um"], m["commanded_baseline_max_abs_e_psi_deg"]
     pl = None
     has_plate = any(im.get("role") == "plate" for im in json.loads((Path(data) / "dataset.json").read_text())["images"])
     if has_plate and not a.no_plate:
@@ -142,7 +133,14 @@ def main(argv=None):
             prow.append((f"plate cam{cam} k1 error (in sd)", f"{pc[f'k1_error_cam{cam}']:+.2e} ({pc[f'k1_error_sd_cam{cam}']:+.2f} sd)"))
             prow.append((f"plate cam{cam} offset rel. error", f"{100 * pc[f'offset_rel_error_cam{cam}']:.2f} %"))
             prow.append((f"plate cam{cam} tilt signs right / poses, max pose error deg", f"{pc[f'tilt_signs_correct_cam{cam}']} / {pc[f'tilt_signs_total_cam{cam}']}, {pc[f'pose_error_deg_max_cam{cam}']:.4f}"))
-        prow.append(("plate route rotation error deg", f"{pc['rotation_error_deg']:.4f}"))
+        prow.append(("plate route rotation error deg (Q's two-ball object)", f"{pc['rotation_error_deg']:.4f}"))
+        sh = pl.get("shared_plate")
+        if sh is not None:
+            prow.append(("shared plate rotation error deg (one plate seen by both)", f"{pc['shared_plate_rotation_error_deg']:.4f} (pose scatter {sh['angle_rms_deg']:.4f}, {sh['n_poses']} poses)"))
+            prow.append(("ratio rotation error shared plate / two-ball (plate intrinsics)", f"{pc['shared_plate_rotation_error_deg'] / max(pc['rotation_error_deg'], 1e-12):.3f}"))
+            prow.append(("ratio rotation error shared plate / two-ball (ball route)", f"{pc['shared_plate_rotation_error_deg'] / max(c['rotation_error_deg'], 1e-12):.3f}"))
+            prow.append(("shared plate translation error um: common axis / cam1 depth / cam2 depth",
+                         f"{pc['shared_plate_t_error_um_common']:+.3f} / {pc['shared_plate_t_error_um_camera_1s_depth']:+.2f} / {pc['shared_plate_t_error_um_camera_2s_depth']:+.2f} (depths: from focus only)"))
         prow.append(("plate route s", f"{t_pl:.1f}"))
         print("\nPlanar plate route (same bench, same two-ball and Table I images)")
         ww = max(len(x[0]) for x in prow)
@@ -158,9 +156,45 @@ def main(argv=None):
         print(f"{'max |.|':>26} | {cl:9.3f} {pm['commanded_max_abs_e_l_um']:9.3f} {bl:10.3f} | {cp:11.4f} {pm['commanded_max_abs_e_psi_deg']:11.4f} {bp:12.4f}")
         print(f"{'(vs actual moves)':>26} | {m['max_abs_e_l_um']:9.3f} {pm['max_abs_e_l_um']:9.3f} {m['baseline_max_abs_e_l_um']:10.3f} | "
               f"{m['max_abs_e_psi_deg']:11.4f} {pm['max_abs_e_psi_deg']:11.4f} {m['baseline_max_abs_e_psi_deg']:12.4f}")
+        ps = pl.get("measure_shared_plate")
+        if ps is not None:
+            print(f"{'shared plate (all from plates)':>26} | e_l max {ps['commanded_max_abs_e_l_um']:.3f} (vs actual {ps['max_abs_e_l_um']:.3f}) um, "
+                  f"e_psi max {ps['commanded_max_abs_e_psi_deg']:.4f} (vs actual {ps['max_abs_e_psi_deg']:.4f}) deg; "
+                  f"ratio to plate + two-ball, max |e_l| vs actual {ps['max_abs_e_l_um'] / pm['max_abs_e_l_um']:.3f}")
         print(f"ratios, max |e_l| vs commanded: plate / balls {pm['commanded_max_abs_e_l_um'] / cl:.3f}, balls / active {cl / bl:.3f}, plate / active {pm['commanded_max_abs_e_l_um'] / bl:.3f}")
         print(f"ratios, max |e_l| vs actual:    plate / balls {pm['max_abs_e_l_um'] / m['max_abs_e_l_um']:.3f}, balls / active {m['max_abs_e_l_um'] / m['baseline_max_abs_e_l_um']:.3f}, "
               f"plate / active {pm['max_abs_e_l_um'] / m['baseline_max_abs_e_l_um']:.3f}")
+    return pl
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", type=Path, default=None)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--ideal", action="store_true", help="the earlier bench without the named error sources")
+    ap.add_argument("--no-plate", action="store_true", help="skip the planar-plate route")
+    ap.add_argument("--gap-um", type=float, default=None, help="override the glue gap between the two balls (sensitivity run)")
+    ap.add_argument("--wobble-um", type=float, default=None, help="override the lateral focus-stage error (sensitivity run)")
+    a = ap.parse_args(argv)
+    tmp = None
+    t0 = time.perf_counter()
+    if a.data is None:
+        tmp = tempfile.TemporaryDirectory()
+        data = simulate_telecentric(Path(tmp.name) / "tele", seed=a.seed, quick=a.quick, ideal=a.ideal, stage_wobble_um=a.wobble_um, two_ball_gap_um=a.gap_um, plate=not a.no_plate, progress=lambda s: print("  sim:", s, file=sys.stderr))
+    else:
+        data = a.data
+    t_sim = time.perf_counter() - t0
+    n_img = len(json.loads((Path(data) / "dataset.json").read_text())["images"])
+    t0 = time.perf_counter()
+    res = run_telecentric(data, progress=lambda s: print("  run:", s, file=sys.stderr))
+    t_run = time.perf_counter() - t0
+    c = res["truth_comparison"]
+    rows = _rows(a, res, n_img, t_sim, t_run)
+    m = res["measure"]
+    _print_balls(a, rows, m)
+    pl = _plate_section(a, data, m, c)
     missed = [x for x in rows if x[3] == "MISSED"]
     print(f"\n{len(rows) - len(missed)} of {len(rows)} rows met; missed: {', '.join(x[0] for x in missed) or 'none'}")
     if a.json:
