@@ -291,9 +291,9 @@ def plate_cmd(
 
 def _plate_relate(dataset, tangential, out, json_out, con):
     """``plate --relate``: every camera from its own plate images, then the relation through the shared plate."""
-    from .errors import InputError
-    from .io import load_dataset, write_json
-    from .pipeline.telecentric_plate import calibrate_plate, relate_through_shared_plate
+    from microcal.errors import InputError
+    from microcal.io import load_dataset, write_json
+    from microcal.pipeline.telecentric_plate import calibrate_plate, relate_through_shared_plate
 
     ds = load_dataset(dataset)
     ids = sorted({int(r.extra["camera_id"]) for r in ds.by_role("plate") if "shared_pose" not in r.extra})
