@@ -46,7 +46,7 @@ def test_a_backward_import_breaks_a_contract(tmp_path):
 
 #: copies still to move onto microcal.camera.distortion.brown_polynomial
 #: (the telecentric plate model's distortion); empty this when they go
-_KERNEL_COPIES_TO_MOVE = {"src/microcal/calibrate/telecentric_plate.py"}
+_KERNEL_COPIES_TO_MOVE: set[str] = set()
 
 
 def test_the_distortion_polynomial_is_written_once():
@@ -70,16 +70,8 @@ def test_the_distortion_polynomial_is_written_once():
 #: functions over the limit that are still to be split, by "module:function"
 #: (empty this as they are split; a new long function fails the test)
 _LONG_FUNCTIONS_TO_SPLIT = {
-    "simulate/telecentric.py:simulate_telecentric",
-    "correspond/assign.py:grow_lattice",
-    "correspond/assign.py:assign_glass_field",
-    "correspond/assign.py:assign_stepped_field",
-    "correspond/assign.py:assign_dot_target",
     "simulate/board.py:make_board",
-    "simulate/render.py:render_dots",
     "inspect/deposits.py:measure_deposits",
-    "cli_simulate.py:register",
-    "cli_calibrate.py:register",
 }
 MAX_FUNCTION_LINES = 100
 
@@ -116,6 +108,8 @@ def test_no_function_is_longer_than_100_lines_of_code():
                     long[f"{path.relative_to(pkg).as_posix()}:{node.name}"] = n
     new = {k: v for k, v in long.items() if k not in _LONG_FUNCTIONS_TO_SPLIT}
     assert not new, f"functions over {MAX_FUNCTION_LINES} lines of code: {new}"
+    stale = _LONG_FUNCTIONS_TO_SPLIT - set(long)
+    assert not stale, f"split already, remove from _LONG_FUNCTIONS_TO_SPLIT: {sorted(stale)}"
 
 
 def test_the_line_count_counts_code_only():

@@ -38,6 +38,7 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
+from ..camera.distortion import brown_polynomial
 from ..camera.telecentric import TelecentricCamera
 from ..errors import DegenerateGeometryError, InputError
 from ..geometry import rotation_between
@@ -80,11 +81,7 @@ def distort_plate(uv_ideal, k1, p=(0.0, 0.0), image_size=(2456, 2058)) -> np.nda
     """Ideal -> observed pixels under the plate model's distortion (module docstring)."""
     c, rc = _centre(image_size)
     x = (np.asarray(uv_ideal, float) - c) / rc
-    r2 = (x**2).sum(axis=-1, keepdims=True)
-    xx, yy = x[..., :1], x[..., 1:]
-    p1, p2 = float(p[0]), float(p[1])
-    t = np.concatenate([2 * p1 * xx * yy + p2 * (r2 + 2 * xx * xx), p1 * (r2 + 2 * yy * yy) + 2 * p2 * xx * yy], axis=-1)
-    return c + rc * (x * (1.0 + k1 * r2) + t)
+    return c + rc * brown_polynomial(x, (float(k1),), float(p[0]), float(p[1]))
 
 
 def undistort_plate(uv_observed, k1, p=(0.0, 0.0), image_size=(2456, 2058), iterations: int = 5) -> np.ndarray:

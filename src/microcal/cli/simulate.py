@@ -23,159 +23,162 @@ def _parse_grid(grid: str) -> tuple[int, int]:
     return nx, ny
 
 
+def perspective(
+    out: Path = typer.Option(..., "--out", help="Folder to write (dataset.json, truth.json, PNGs)."),
+    preset: str = typer.Option("10mm-5.9", "--preset", help="Lens preset of H Table 1, e.g. 10mm-5.9, 16mm-10.1, 25mm-16.2."),
+    grid: str = typer.Option("", "--grid", help="Stage positions NXxNY (default 3x3; 2x2 with --quick)."),
+    seed: int = typer.Option(0, "--seed", help="Seed: the same seed writes identical files."),
+    step_mm: float = typer.Option(None, "--step-mm", help="Stage step in mm (default 25 % of the field of view)."),
+    zhang_views: int = typer.Option(None, "--zhang-views", help="Number of chessboard images (default 10; 4 with --quick)."),
+    no_artefacts: bool = typer.Option(False, "--no-artefacts", help="No dust, scratches or reflections."),
+    quick: bool = typer.Option(False, "--quick", help="Small, fast variant (1024 x 1024 crop, 2x2 grid)."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing, non-empty --out folder."),
+    json_out: bool = typer.Option(False, "--json", help="Print one JSON object on stdout."),
+):
+    """Simulate H's normal-case bench: stepped field, glass field, chessboard.
+
+    Calibration images of the 3D field and evaluation images of the glass
+    field from a grid of x-y stage positions, chessboard images for the
+    Zhang baseline (H Sec. 2.1), with truth.json.
+
+    Example: microcal simulate perspective --preset 10mm-5.9 --grid 3x3 --out data/
+    """
+    import time
+
+    from rich.console import Console
+
+    from microcal import limits
+    from microcal.io import atomic_folder
+    from microcal.simulate.scenes import simulate_perspective
+
+    con = Console(stderr=True)
+    g = _parse_grid(grid) if grid else None
+    n_images = 2 * (g[0] * g[1] if g else 9) + (zhang_views or 10)
+    if zhang_views is not None and zhang_views < 0:
+        raise InputError(f"--zhang-views: expected a count >= 0, got {zhang_views}")
+    limits.check("max_simulated_images", n_images, what="--grid and --zhang-views: images to simulate")
+    from microcal.simulate.optics import get_preset
+
+    get_preset(preset)  # an unknown preset is refused before the output folder is started
+    t0 = time.perf_counter()
+    with con.status(f"simulating {preset} into {out}"), atomic_folder(out, overwrite=overwrite) as tmp:
+        simulate_perspective(tmp, preset=preset, grid=g, seed=seed, step_mm=step_mm,
+                             artefacts=not no_artefacts, zhang_views=zhang_views, quick=quick)
+    path = Path(out) / "dataset.json"
+    manifest = json.loads(Path(path).read_text())
+    roles: dict[str, int] = {}
+    for im in manifest["images"]:
+        roles[im["role"]] = roles.get(im["role"], 0) + 1
+    res = {"dataset": str(path), "truth": str(Path(path).parent / "truth.json"),
+           "preset": preset, "seed": seed, "images": roles,
+           "elapsed_s": round(time.perf_counter() - t0, 2)}
+    if json_out:
+        typer.echo(json.dumps(res))
+    else:
+        con.print(f"wrote {path} ({', '.join(f'{v} {k}' for k, v in roles.items())}) "
+                  f"in {res['elapsed_s']} s")
+
+
+def board(
+    out: Path = typer.Option(..., "--out", help="Folder to write (dataset.json, deposits.csv, truth.json, PNGs)."),
+    preset: str = typer.Option("10mm-5.9", "--preset", help="Lens preset of H Table 1."),
+    grid: str = typer.Option("2x2", "--grid", help="Stage positions NXxNY (at least two images)."),
+    seed: int = typer.Option(0, "--seed", help="Seed: the same seed writes identical files."),
+    step_mm: float = typer.Option(None, "--step-mm", help="Stage step in mm (default 25 % of the field of view)."),
+    pitch_mm: float = typer.Option(1.5, "--pitch-mm", help="Deposit grid pitch, mm."),
+    volumes: str = typer.Option("5,10,20,35,50", "--volumes", help="Programmed volumes to draw from, nl."),
+    defect_rate: float = typer.Option(0.15, "--defect-rate", help="Fraction of deposits with a defect."),
+    specular: float = typer.Option(0.0, "--specular", help="Specular lobe of the paste, DN (0: none)."),
+    quick: bool = typer.Option(False, "--quick", help="Small, fast variant (512 x 512 crop)."),
+    json_out: bool = typer.Option(False, "--json", help="Print one JSON object on stdout."),
+):
+    """Simulate a PCB patch with jet-printed solder-paste deposits and defects.
+
+    Images from the bench's stage grid (ray cast into the height field),
+    the print program deposits.csv, truth.json and the true height map.
+
+    Example: microcal simulate board --grid 2x2 --out board/
+    """
+    import time
+
+    from rich.console import Console
+
+    from microcal.simulate.board import simulate_board
+
+    try:
+        vols = [float(v) for v in volumes.split(",") if v.strip()]
+    except ValueError:
+        raise InputError(f"--volumes: expected numbers in nl such as 5,10,50, got {volumes!r}") from None
+    con = Console(stderr=True)
+    t0 = time.perf_counter()
+    with con.status(f"simulating a board into {out}"):
+        path = simulate_board(out, preset=preset, grid=_parse_grid(grid), seed=seed, step_mm=step_mm,
+                              pitch_mm=pitch_mm, volumes_nl=vols, defect_rate=defect_rate, specular=specular, quick=quick)
+    truth = json.loads((Path(path).parent / "truth.json").read_text())
+    res = {"dataset": str(path), "truth": str(Path(path).parent / "truth.json"),
+           "program": str(Path(path).parent / "deposits.csv"), "deposits": len(truth["deposits"]),
+           "images": len(truth["images"]), "elapsed_s": round(time.perf_counter() - t0, 2)}
+    if json_out:
+        typer.echo(json.dumps(res))
+    else:
+        con.print(f"wrote {path} ({res['images']} images, {res['deposits']} deposits) in {res['elapsed_s']} s")
+
+
+def telecentric(
+    out: Path = typer.Option(..., "--out", help="Folder to write."),
+    seed: int = typer.Option(0, "--seed", help="Seed: the same seed writes identical files."),
+    quick: bool = typer.Option(False, "--quick", help="Small, fast variant."),
+    ideal: bool = typer.Option(False, "--ideal", help="The earlier bench without the named error sources."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing, non-empty --out folder."),
+    json_out: bool = typer.Option(False, "--json", help="Print one JSON object on stdout."),
+):
+    """Simulate the telecentric micro-vision bench (Q Sec. IV), its error sources on.
+
+    Example: microcal simulate telecentric --out tele/ [--ideal]
+    """
+    from microcal.cli.telecentric import simulate_command
+
+    res = simulate_command(out, seed, quick, ideal=ideal, overwrite=overwrite)
+    if json_out:
+        from microcal.io import to_jsonable
+
+        if not isinstance(res, dict):
+            res = {"dataset": str(res if res is not None else out)}
+        typer.echo(json.dumps(to_jsonable(res)))
+
+
+def scene(
+    out: Path = typer.Option(..., "--out", help="Folder to write (dataset.json, truth.json, target.json, TIFFs)."),
+    name: str = typer.Option("plate-frontal", "--scene", help="plate-frontal | plate-oblique | stepped-oblique | pitches-frontal | pitches-oblique."),
+    target: str = typer.Option(None, "--target", help="Any dot target (built-in name or target file) instead of the scene's."),
+    planes: int = typer.Option(7, "--planes", help="Number of planes along the target's normal."),
+    seed: int = typer.Option(0, "--seed", help="Seed: the same seed writes identical files."),
+    no_artefacts: bool = typer.Option(False, "--no-artefacts", help="No dust, scratches or reflections."),
+    evaluation: int = typer.Option(0, "--evaluation", help="Evaluation images (0-5) of a second plate, the camera moved by a stage (for microcal evaluate)."),
+    json_out: bool = typer.Option(False, "--json", help="Print one JSON object on stdout."),
+):
+    """Simulate a fixed 16-bit camera looking at any dot target moved along its normal.
+
+    Example: microcal simulate scene --scene plate-oblique --target plate.yaml --out plate/
+    """
+    from microcal.simulate.scenes import simulate_scene
+
+    path = simulate_scene(out, name, target=target, seed=seed, n_planes=planes, artefacts=not no_artefacts,
+                          n_evaluation=evaluation)
+    if json_out:
+        typer.echo(json.dumps({"dataset": str(path), "scene": name, "planes": planes}))
+    else:
+        typer.echo(f"wrote {path} ({planes} planes of scene {name})", err=True)
+
+
 def register(app: typer.Typer) -> None:
     """Add the ``simulate`` sub-app (``perspective``, ``board``, ``telecentric``) to ``app``."""
     sim = typer.Typer(help="Write simulated datasets with ground truth (truth.json).\n\n"
                            "Example: microcal simulate perspective --preset 10mm-5.9 "
                            "--grid 3x3 --out data/",
                       no_args_is_help=True)
-
-    @sim.command("perspective")
-    def perspective(
-        out: Path = typer.Option(..., "--out", help="Folder to write (dataset.json, truth.json, PNGs)."),
-        preset: str = typer.Option("10mm-5.9", "--preset", help="Lens preset of H Table 1, e.g. 10mm-5.9, 16mm-10.1, 25mm-16.2."),
-        grid: str = typer.Option("", "--grid", help="Stage positions NXxNY (default 3x3; 2x2 with --quick)."),
-        seed: int = typer.Option(0, "--seed", help="Seed: the same seed writes identical files."),
-        step_mm: float = typer.Option(None, "--step-mm", help="Stage step in mm (default 25 % of the field of view)."),
-        zhang_views: int = typer.Option(None, "--zhang-views", help="Number of chessboard images (default 10; 4 with --quick)."),
-        no_artefacts: bool = typer.Option(False, "--no-artefacts", help="No dust, scratches or reflections."),
-        quick: bool = typer.Option(False, "--quick", help="Small, fast variant (1024 x 1024 crop, 2x2 grid)."),
-        overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing, non-empty --out folder."),
-        json_out: bool = typer.Option(False, "--json", help="Print one JSON object on stdout."),
-    ):
-        """Simulate H's normal-case bench: stepped field, glass field, chessboard.
-
-        Calibration images of the 3D field and evaluation images of the glass
-        field from a grid of x-y stage positions, chessboard images for the
-        Zhang baseline (H Sec. 2.1), with truth.json.
-
-        Example: microcal simulate perspective --preset 10mm-5.9 --grid 3x3 --out data/
-        """
-        import time
-
-        from rich.console import Console
-
-        from microcal import limits
-        from microcal.io import atomic_folder
-        from microcal.simulate.scenes import simulate_perspective
-
-        con = Console(stderr=True)
-        g = _parse_grid(grid) if grid else None
-        n_images = 2 * (g[0] * g[1] if g else 9) + (zhang_views or 10)
-        if zhang_views is not None and zhang_views < 0:
-            raise InputError(f"--zhang-views: expected a count >= 0, got {zhang_views}")
-        limits.check("max_simulated_images", n_images, what="--grid and --zhang-views: images to simulate")
-        from microcal.simulate.optics import get_preset
-
-        get_preset(preset)  # an unknown preset is refused before the output folder is started
-        t0 = time.perf_counter()
-        with con.status(f"simulating {preset} into {out}"), atomic_folder(out, overwrite=overwrite) as tmp:
-            simulate_perspective(tmp, preset=preset, grid=g, seed=seed, step_mm=step_mm,
-                                 artefacts=not no_artefacts, zhang_views=zhang_views, quick=quick)
-        path = Path(out) / "dataset.json"
-        manifest = json.loads(Path(path).read_text())
-        roles: dict[str, int] = {}
-        for im in manifest["images"]:
-            roles[im["role"]] = roles.get(im["role"], 0) + 1
-        res = {"dataset": str(path), "truth": str(Path(path).parent / "truth.json"),
-               "preset": preset, "seed": seed, "images": roles,
-               "elapsed_s": round(time.perf_counter() - t0, 2)}
-        if json_out:
-            typer.echo(json.dumps(res))
-        else:
-            con.print(f"wrote {path} ({', '.join(f'{v} {k}' for k, v in roles.items())}) "
-                      f"in {res['elapsed_s']} s")
-
-    @sim.command("board")
-    def board(
-        out: Path = typer.Option(..., "--out", help="Folder to write (dataset.json, deposits.csv, truth.json, PNGs)."),
-        preset: str = typer.Option("10mm-5.9", "--preset", help="Lens preset of H Table 1."),
-        grid: str = typer.Option("2x2", "--grid", help="Stage positions NXxNY (at least two images)."),
-        seed: int = typer.Option(0, "--seed", help="Seed: the same seed writes identical files."),
-        step_mm: float = typer.Option(None, "--step-mm", help="Stage step in mm (default 25 % of the field of view)."),
-        pitch_mm: float = typer.Option(1.5, "--pitch-mm", help="Deposit grid pitch, mm."),
-        volumes: str = typer.Option("5,10,20,35,50", "--volumes", help="Programmed volumes to draw from, nl."),
-        defect_rate: float = typer.Option(0.15, "--defect-rate", help="Fraction of deposits with a defect."),
-        specular: float = typer.Option(0.0, "--specular", help="Specular lobe of the paste, DN (0: none)."),
-        quick: bool = typer.Option(False, "--quick", help="Small, fast variant (512 x 512 crop)."),
-        json_out: bool = typer.Option(False, "--json", help="Print one JSON object on stdout."),
-    ):
-        """Simulate a PCB patch with jet-printed solder-paste deposits and defects.
-
-        Images from the bench's stage grid (ray cast into the height field),
-        the print program deposits.csv, truth.json and the true height map.
-
-        Example: microcal simulate board --grid 2x2 --out board/
-        """
-        import time
-
-        from rich.console import Console
-
-        from microcal.simulate.board import simulate_board
-
-        try:
-            vols = [float(v) for v in volumes.split(",") if v.strip()]
-        except ValueError:
-            raise InputError(f"--volumes: expected numbers in nl such as 5,10,50, got {volumes!r}") from None
-        con = Console(stderr=True)
-        t0 = time.perf_counter()
-        with con.status(f"simulating a board into {out}"):
-            path = simulate_board(out, preset=preset, grid=_parse_grid(grid), seed=seed, step_mm=step_mm,
-                                  pitch_mm=pitch_mm, volumes_nl=vols, defect_rate=defect_rate, specular=specular, quick=quick)
-        truth = json.loads((Path(path).parent / "truth.json").read_text())
-        res = {"dataset": str(path), "truth": str(Path(path).parent / "truth.json"),
-               "program": str(Path(path).parent / "deposits.csv"), "deposits": len(truth["deposits"]),
-               "images": len(truth["images"]), "elapsed_s": round(time.perf_counter() - t0, 2)}
-        if json_out:
-            typer.echo(json.dumps(res))
-        else:
-            con.print(f"wrote {path} ({res['images']} images, {res['deposits']} deposits) in {res['elapsed_s']} s")
-
-    @sim.command("telecentric")
-    def telecentric(
-        out: Path = typer.Option(..., "--out", help="Folder to write."),
-        seed: int = typer.Option(0, "--seed", help="Seed: the same seed writes identical files."),
-        quick: bool = typer.Option(False, "--quick", help="Small, fast variant."),
-        ideal: bool = typer.Option(False, "--ideal", help="The earlier bench without the named error sources."),
-        overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing, non-empty --out folder."),
-        json_out: bool = typer.Option(False, "--json", help="Print one JSON object on stdout."),
-    ):
-        """Simulate the telecentric micro-vision bench (Q Sec. IV), its error sources on.
-
-        Example: microcal simulate telecentric --out tele/ [--ideal]
-        """
-        from microcal.cli.telecentric import simulate_command
-
-        res = simulate_command(out, seed, quick, ideal=ideal, overwrite=overwrite)
-        if json_out:
-            from microcal.io import to_jsonable
-
-            if not isinstance(res, dict):
-                res = {"dataset": str(res if res is not None else out)}
-            typer.echo(json.dumps(to_jsonable(res)))
-
-    @sim.command("scene")
-    def scene(
-        out: Path = typer.Option(..., "--out", help="Folder to write (dataset.json, truth.json, target.json, TIFFs)."),
-        name: str = typer.Option("plate-frontal", "--scene", help="plate-frontal | plate-oblique | stepped-oblique | pitches-frontal | pitches-oblique."),
-        target: str = typer.Option(None, "--target", help="Any dot target (built-in name or target file) instead of the scene's."),
-        planes: int = typer.Option(7, "--planes", help="Number of planes along the target's normal."),
-        seed: int = typer.Option(0, "--seed", help="Seed: the same seed writes identical files."),
-        no_artefacts: bool = typer.Option(False, "--no-artefacts", help="No dust, scratches or reflections."),
-        evaluation: int = typer.Option(0, "--evaluation", help="Evaluation images (0-5) of a second plate, the camera moved by a stage (for microcal evaluate)."),
-        json_out: bool = typer.Option(False, "--json", help="Print one JSON object on stdout."),
-    ):
-        """Simulate a fixed 16-bit camera looking at any dot target moved along its normal.
-
-        Example: microcal simulate scene --scene plate-oblique --target plate.yaml --out plate/
-        """
-        from microcal.simulate.scenes import simulate_scene
-
-        path = simulate_scene(out, name, target=target, seed=seed, n_planes=planes, artefacts=not no_artefacts,
-                              n_evaluation=evaluation)
-        if json_out:
-            typer.echo(json.dumps({"dataset": str(path), "scene": name, "planes": planes}))
-        else:
-            typer.echo(f"wrote {path} ({planes} planes of scene {name})", err=True)
-
+    sim.command("perspective")(perspective)
+    sim.command("board")(board)
+    sim.command("telecentric")(telecentric)
+    sim.command("scene")(scene)
     app.add_typer(sim, name="simulate")
