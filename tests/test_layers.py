@@ -142,6 +142,20 @@ def imports_inside_functions(pkg=ROOT / "src" / "microcal") -> dict:
     return out
 
 
+def test_one_import_style():
+    """The package imports its own modules by their full names
+    (``from microcal.camera import ...``), never relatively: a module moved
+    to another package keeps meaning what it imported."""
+    import ast
+
+    rel = []
+    for path in sorted((ROOT / "src" / "microcal").rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom) and node.level:
+                rel.append(f"{path.relative_to(ROOT).as_posix()}:{node.lineno}")
+    assert not rel, "relative imports: " + ", ".join(rel[:10])
+
+
 def test_the_import_count_counts_imports_in_functions_only(tmp_path):
     (tmp_path / "m.py").write_text("import os\n\ndef f():\n    import re\n    def g():\n"
                                    "        from json import dumps\n    if 1:\n        import ast\n")
