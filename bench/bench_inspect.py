@@ -30,6 +30,7 @@ from microcal.io import read_json, write_json  # noqa: E402
 WORK = Path(os.environ.get("MICROCAL_BENCH_DIR", "/tmp/microcal_bench")) / "inspect"
 PRESET = "10mm-5.9"
 GOOD = ("none",)
+MID_WINDOW = (75.0, 125.0)
 
 
 def cameras(methods=("mcco", "zhang", "sc")) -> dict:
@@ -73,7 +74,7 @@ def errors(run: dict, truth: dict) -> dict:
     for r in run["results"]:
         t = tr[r.id]
         rows.append({"id": r.id, "defect": t["defect"], "class_nl": r.volume_nominal_nl,
-                     "flags": list(r.flags),
+                     "flags": list(r.flags), "vol_pct": r.volume_pct,
                      "vol_err_pct": 100 * (r.volume_nl / t["volume_nl"] - 1) if t["volume_nl"] > 0 else np.nan,
                      "h_err_um": r.height_max_um - t["height_um"],
                      "c_err_um": 1000 * float(np.hypot(r.centroid_x_mm - t["centroid_mm"][0],
@@ -104,6 +105,17 @@ def summarise(rows: list) -> dict:
         rs = [r for r in rows if r["defect"] == dk]
         det[dk] = [sum(fl in r["flags"] or (dk == "volume-50" and "missing" in r["flags"]) for r in rs), len(rs)]
     out["detected"] = det
+    # the same with the volume window at 75-125 % (a user threshold halfway
+    # between the good deposits and the 50 % / 150 % defects: at the default
+    # 50-150 % a defect of exactly 150 % sits on the threshold)
+    lo, hi = MID_WINDOW
+    det2 = {}
+    for dk in want:
+        rs = [r for r in rows if r["defect"] == dk]
+        det2[dk] = [sum((r["vol_pct"] > hi) if dk == "volume-150" else (not r["vol_pct"] >= lo) for r in rs), len(rs)]
+    out["detected_75_125"] = det2
+    out["false_flags_good_75_125"] = sum(1 for r in good if not lo <= r["vol_pct"] <= hi
+                                         or any(f not in ("insufficient", "excess") for f in r["flags"]))
     out["false_flags_good"] = sum(1 for r in good if r["flags"])
     return out
 
@@ -138,6 +150,8 @@ def print_accuracy(res: dict) -> None:
         print(f"{k:32s} {a:10.2f} {b:10.2f} {b / a:10.2f}  {tgt}")
     print(f"good deposits: {ours['n_good']} (5 nl: {ours['n_5nl']}, 50 nl: {ours['n_50nl']})")
     print(f"defects flagged (ours): {ours['detected']}, false flags on good deposits: {ours['false_flags_good']}")
+    print(f"with the volume window at {MID_WINDOW[0]:.0f}-{MID_WINDOW[1]:.0f} %: flagged {ours['detected_75_125']}, "
+          f"false flags on good deposits {ours['false_flags_good_75_125']}")
     if peer:
         print(f"defects flagged (SGBM only): {peer['detected']}, false flags: {peer['false_flags_good']}")
     for m in ("zhang", "sc"):

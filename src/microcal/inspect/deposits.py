@@ -16,7 +16,7 @@ import numpy as np
 
 from microcal.errors import InputError
 
-__all__ = ["Thresholds", "DepositResult", "measure_deposits", "summary", "FLAGS"]
+__all__ = ["Thresholds", "DepositResult", "measure_deposits", "apply_cap_fit", "summary", "FLAGS"]
 
 #: Flag names in the order they are listed.
 FLAGS = ("not-seen", "missing", "insufficient", "excess", "offset", "bridged")
@@ -78,6 +78,7 @@ class DepositResult:
     offset_um: float = float("nan")
     confidence: float = 0.0
     plane_cells: int = 0
+    method: str = "dense"
     flags: list = field(default_factory=list)
 
     def to_dict(self) -> dict:
@@ -238,24 +239,53 @@ def measure_deposits(hmap, program, thresholds: Thresholds | None = None,
             res.offset_y_um = (cy - res.y_mm) * 1000.0
             res.offset_um = float(np.hypot(res.offset_x_um, res.offset_y_um))
         res.confidence = float(np.mean(cc[comp]))
-        flags = []
-        if res.volume_pct < th.missing_pct:
-            flags.append("missing")
-        elif res.volume_pct < th.insufficient_pct:
-            flags.append("insufficient")
-        elif res.volume_pct > th.excess_pct:
-            flags.append("excess")
-        if "missing" not in flags and res.offset_um > th.offset_fraction * program.diameter_um[n]:
-            flags.append("offset")
-        if bridged:
-            flags.append("bridged")
-        res.flags = flags
+        res.flags = _flags(res, th, bridged)
         if progress is not None:
             progress(n + 1)
     if not seen_any:
         raise InputError("program: no deposit lies inside the area the images reconstruct "
                          "(check the board origin and the program's coordinates)")
     return out
+
+
+def _flags(res: DepositResult, th: Thresholds, bridged: bool) -> list:
+    """The flags of a measured deposit under the thresholds ``th``."""
+    flags = []
+    if res.volume_pct < th.missing_pct:
+        flags.append("missing")
+    elif res.volume_pct < th.insufficient_pct:
+        flags.append("insufficient")
+    elif res.volume_pct > th.excess_pct:
+        flags.append("excess")
+    if "missing" not in flags and res.offset_um > th.offset_fraction * res.diameter_nominal_um:
+        flags.append("offset")
+    if bridged:
+        flags.append("bridged")
+    return flags
+
+
+def apply_cap_fit(res: DepositResult, centre_mm, a_mm: float, h_mm: float, volume_nl: float,
+                  board_origin_mm, thresholds: Thresholds | None = None) -> DepositResult:
+    """Replace a deposit's figures by those of its cap fit (centre in the
+    world frame, base radius, height, volume) and flag it again.
+
+    The area becomes the cap's base ``pi a^2``, the mean height volume /
+    area; the confidence and the bridged flag stay those of the dense map.
+    """
+    th = thresholds or Thresholds()
+    res.volume_nl = float(volume_nl)
+    res.volume_pct = 100.0 * res.volume_nl / res.volume_nominal_nl
+    res.height_max_um = 1000.0 * float(h_mm)
+    res.area_mm2 = float(np.pi * a_mm * a_mm)
+    res.height_mean_um = 1000.0 * res.volume_nl * 1e-3 / max(res.area_mm2, 1e-12)
+    res.centroid_x_mm = float(centre_mm[0] - board_origin_mm[0])
+    res.centroid_y_mm = float(centre_mm[1] - board_origin_mm[1])
+    res.offset_x_um = (res.centroid_x_mm - res.x_mm) * 1000.0
+    res.offset_y_um = (res.centroid_y_mm - res.y_mm) * 1000.0
+    res.offset_um = float(np.hypot(res.offset_x_um, res.offset_y_um))
+    res.method = "cap-fit"
+    res.flags = _flags(res, th, "bridged" in res.flags)
+    return res
 
 
 def _component(h, thr_um, rad, r_in, disc):

@@ -514,12 +514,25 @@ def reconstruct(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: flo
     # plane sticks to the ortho plane it started from (up to ~10 um off): take
     # the board plane again from the refined textured cells near it (pad
     # edges), and move the cells held on the board onto that plane
-    held = (z == np.float32(zb1)) | (conf <= 0)
-    near = ~held & np.isfinite(z) & (np.abs(z - zb1) < 0.02)
-    if near.sum() > 200:
+    for _ in range(3):
+        held = (z == np.float32(zb1)) | (conf <= 0)
+        near = ~held & np.isfinite(z) & (np.abs(z - zb1) < 0.02)
+        if near.sum() <= 200:
+            break
         zb2 = board_plane_z(z[near], bin_mm=0.0005)
         z = np.where(held & np.isfinite(z), zb2, z)
         zb1 = zb2
+        if abs(zb2 - z_ortho) < 0.002:
+            break
+        # the ortho plane was off the board: resample at the board plane (same
+        # grid) and refine again from the refined surface
+        z_ortho = zb2
+        orthos, masks = _orthos(images, cameras, grid, z_ortho)
+        trace.append(zb2)
+        z, conf, nv = refine_heights(orthos, masks, cameras, grid, z_ortho,
+                                     np.where(np.isfinite(z), z, zb2).astype(np.float32),
+                                     min_texture_dn=min_texture_dn, z_board=zb2,
+                                     **({} if sigmas is None else {"sigmas": sigmas}))
     tick("refine")
     return HeightMap(grid, z.astype(np.float32), zb1, conf, nv,
                      info={"method": "sgbm+multiview-ncc", "pairs": len(starts), "z_ortho_mm": z_ortho,

@@ -14,7 +14,7 @@ import numpy as np
 
 from microcal.errors import DegenerateGeometryError, InputError
 
-__all__ = ["board_cameras", "inspect_dataset", "write_outputs", "OUTPUT_FILES"]
+__all__ = ["board_cameras", "fit_caps", "inspect_dataset", "write_outputs", "OUTPUT_FILES"]
 
 #: The files ``write_outputs`` writes into the output folder.
 OUTPUT_FILES = ("deposits.csv", "deposits.json", "height_um.tiff", "height.png", "points.ply",
@@ -40,6 +40,39 @@ def board_cameras(camera, records, where: str) -> list:
     return out
 
 
+def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=None, *,
+             cell_mm: float = 0.01, progress=None) -> int:
+    """Measure the deposits again by least-squares image matching of a cap
+    on a local board plane (:func:`microcal.measure.deposit_fit.fit_deposit`),
+    started from the dense map's figures, and replace them in ``results``
+    (in place) where the fit converged inside its window.  Missing, unseen
+    and bridged deposits keep the dense figures.  Returns the number fitted.
+    """
+    from scipy.spatial import cKDTree
+
+    from microcal.inspect import apply_cap_fit
+    from microcal.measure.deposit_fit import fit_deposit
+
+    centres = program.stage_xy_mm
+    tree = cKDTree(centres)
+    done = 0
+    for n, r in enumerate(results):
+        if progress is not None:
+            progress(n + 1)
+        if (set(r.flags) & {"not-seen", "missing", "bridged"}) or not (r.area_mm2 > 0 and r.height_max_um > 0):
+            continue
+        c = np.array([r.centroid_x_mm, r.centroid_y_mm]) + program.board_origin_mm
+        a0 = float(np.sqrt(r.area_mm2 / np.pi))
+        h0 = min(1e-3 * r.height_max_um, 0.9 * a0)
+        near = [k for k in tree.query_ball_point(centres[n], 3.0 * a0 + 1.0) if k != n]
+        f = fit_deposit(images, cameras, c, a0, h0, z_board_mm, cell_mm=cell_mm, others_mm=centres[near])
+        if f.success:
+            apply_cap_fit(r, (f.x_mm, f.y_mm), f.a_mm, f.h_mm, f.volume_nl, program.board_origin_mm,
+                          thresholds)
+            done += 1
+    return done
+
+
 def _board_records(ds):
     recs = [r for r in ds.images if r.role == "other"]
     if len(recs) < 2:
@@ -49,7 +82,8 @@ def _board_records(ds):
 
 
 def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm: float = 0.01,
-                    refine: bool = True, board_origin_mm=None, progress=None) -> dict:
+                    refine: bool = True, fit: bool = True, board_origin_mm=None,
+                    progress=None) -> dict:
     """Inspect the board of a dataset.
 
     Parameters
@@ -65,6 +99,10 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
     thresholds : microcal.inspect.Thresholds, optional
     refine : bool
         False: StereoSGBM alone (the comparison peer).
+    fit : bool
+        True (default): every deposit the dense map found (not missing,
+        not bridged) is measured again by the cap fit of
+        :func:`fit_caps`; False: the dense map's figures.
     progress : callable, optional
         ``progress(step, fraction)``.
 
@@ -138,8 +176,12 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
     n = len(prog)
     res = measure_deposits(hmap, prog, thresholds, progress=lambda k: tick("measure", k / n))
     t2 = time.perf_counter()
+    if refine and fit:
+        fit_caps(res, imgs, cams, prog, hmap.z_board_mm, thresholds, cell_mm=cell_mm,
+                 progress=lambda k: tick("fit", k / n))
+    t3 = time.perf_counter()
     return {"results": res, "hmap": hmap, "program": prog, "summary": summary(res),
-            "timing_s": {"reconstruct": t1 - t0, "measure": t2 - t1, "total": t2 - t0},
+            "timing_s": {"reconstruct": t1 - t0, "measure": t2 - t1, "fit": t3 - t2, "total": t3 - t0},
             "dataset": str(ds.root), "n_images": len(imgs)}
 
 

@@ -1,0 +1,233 @@
+"""Least-squares image matching of one deposit: a cap surface on a local
+board plane fitted to the intensities of every image that sees it, which
+pools the thousands of cells of a deposit into a handful of parameters
+(volume, height, centre) instead of averaging per-cell heights.
+
+The model
+---------
+In the board grid's frame (world mm, :mod:`microcal.measure.stereo`) the
+surface is ``Z(x, y) = p0 + p1 dx + p2 dy + cap(dx - x0, dy - y0; a, h)``
+with ``dx, dy`` the offsets from the deposit's nominal centre, ``cap`` a
+spherical cap of base radius ``a`` and height ``h`` (zero outside its
+base; jet-printed deposits are cap-like, H Sec. 1.1) and the ``p`` a
+local board plane.  View ``i``, resampled onto the grid at the plane
+``Z = z_ref`` (:func:`microcal.measure.stereo.ortho_image`), sees the
+surface point above cell ``x`` at ``x + (x - C_i) k`` with
+``k = (Z - z_ref) / (C_z - Z)`` (the stereo module's closed-form ray
+intersection).  The residual of view ``i >= 1`` is
+``W_i(x) g_i + o_i - W_0(x)``: a gain and offset per view take the
+sensor-fixed shading (vignetting, bar lights) out of the comparison; the
+paste's albedo cancels between the views.  The parameters are found by
+:func:`scipy.optimize.least_squares` with the analytic Jacobian and a
+soft-L1 loss (a satellite drop or a neighbour inside the window is an
+outlier, not a pull).
+
+The volume is the cap's, ``pi h (3 a^2 + h^2) / 6``, measured from the
+local plane; the model error of a deposit that is not a cap is not
+estimated here (docs/inspection.md).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["CapFit", "fit_cap", "fit_deposit"]
+
+
+@dataclass(frozen=True)
+class CapFit:
+    """The fitted deposit (grid frame, mm; volume in nl).
+
+    ``rms_dn`` is the RMS intensity residual, ``cells`` the number of
+    cells matched, ``success`` False when the solver did not converge or the
+    fit left the window (then the dense measurement stands).
+    """
+
+    x_mm: float
+    y_mm: float
+    a_mm: float
+    h_mm: float
+    plane: tuple
+    volume_nl: float
+    rms_dn: float
+    cells: int
+    success: bool
+    message: str
+
+
+def _cap(dx, dy, a, h):
+    """Cap height and its derivatives d/d(x0, y0, a, h) at offsets (dx, dy)."""
+    R = (a * a + h * h) / (2 * h)
+    r2 = dx * dx + dy * dy
+    inside = r2 < a * a
+    s = np.sqrt(np.maximum(R * R - r2, 1e-18))
+    z = np.where(inside, s - (R - h), 0.0)
+    dzdR = R / s - 1.0
+    dRda = a / h
+    dRdh = (h * h - a * a) / (2 * h * h)
+    J = np.stack([np.where(inside, dx / s, 0.0), np.where(inside, dy / s, 0.0),
+                  np.where(inside, dzdR * dRda, 0.0), np.where(inside, dzdR * dRdh + 1.0, 0.0)])
+    return np.maximum(z, 0.0), J
+
+
+def fit_cap(orthos, grads, cameras, cell_xy, z_ref: float, start, weight=None,
+            max_nfev: int = 30, loss: str = "soft_l1") -> CapFit:
+    """Fit the cap-on-plane model (module docstring) to one deposit's window.
+
+    Parameters
+    ----------
+    orthos : sequence of (r, c) float32
+        Each view's ortho image over the window (at ``Z = z_ref``).
+    grads : sequence of ((r, c), (r, c)) float32
+        Their x and y gradients (DN per cell).
+    cameras : sequence of PinholeCamera
+        The views' cameras (centre ``C`` used).
+    cell_xy : ((r, c), (r, c), x_c, y_c, origin, cell_mm)
+        World X, Y of the window's cells, the nominal centre, the window's
+        origin (mm) and cell size.
+    z_ref : float
+        The ortho plane (mm).
+    start : (7,) float
+        ``x0, y0`` (offsets from the nominal centre, mm), ``a, h`` (mm),
+        ``p0`` (mm), ``p1, p2``.
+    weight : (r, c) bool, optional
+        Cells to use (default all).
+
+    Returns
+    -------
+    CapFit
+    """
+    import cv2
+    from scipy.optimize import least_squares
+
+    X, Y, xc, yc, org, cell = cell_xy
+    dX, dY = X - xc, Y - yc
+    use = np.ones(X.shape, bool) if weight is None else weight
+    cz = float(np.mean([c.C[2] for c in cameras]))
+    nv = len(orthos)
+    ex = [np.float32(X - c.C[0]) for c in cameras]
+    ey = [np.float32(Y - c.C[1]) for c in cameras]
+    nsl = 2 * (nv - 1)
+
+    def surface(p):
+        c, Jc = _cap(dX - p[0], dY - p[1], p[2], p[3])
+        Z = p[4] + p[5] * dX + p[6] * dY + c
+        JZ = np.concatenate([Jc[:2], Jc[2:], np.ones((1,) + X.shape), dX[None], dY[None]])
+        return Z, JZ
+
+    def sample(i, Z):
+        k = ((Z - z_ref) / (cz - Z)).astype(np.float32)
+        u = (X + ex[i] * k - org[0]) / cell
+        v = (Y + ey[i] * k - org[1]) / cell
+        u = u.astype(np.float32)
+        v = v.astype(np.float32)
+        W = cv2.remap(orthos[i], u, v, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
+        gx = cv2.remap(grads[i][0], u, v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        gy = cv2.remap(grads[i][1], u, v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        # d(sample)/dZ: the displacement (x - C) dk/dZ, in cells
+        dk = (cz - z_ref) / (cz - Z) ** 2
+        return W, (gx * ex[i] + gy * ey[i]) * dk / cell
+
+    cache = {}
+
+    def evaluate(q):
+        key = q.tobytes()
+        if key in cache:
+            return cache[key]
+        p = q[:7]
+        Z, JZ = surface(p)
+        W0, D0 = sample(0, Z)
+        res, jac = [], []
+        for i in range(1, nv):
+            g, o = q[7 + 2 * (i - 1)], q[8 + 2 * (i - 1)]
+            Wi, Di = sample(i, Z)
+            r = (Wi * g + o - W0)[use]
+            dZ = (Di * g - D0)[use]
+            Jg = np.zeros((r.size, nsl))
+            Jg[:, 2 * (i - 1)] = Wi[use]
+            Jg[:, 2 * (i - 1) + 1] = 1.0
+            res.append(r)
+            jac.append(np.concatenate([(JZ[:, use] * dZ).T, Jg], 1))
+        out = (np.concatenate(res).astype(np.float64), np.concatenate(jac).astype(np.float64))
+        cache.clear()
+        cache[key] = out
+        return out
+
+    q0 = np.concatenate([np.asarray(start, float), np.tile([1.0, 0.0], nv - 1)])
+    scale = np.concatenate([[1e-3, 1e-3, 1e-3, 1e-3, 1e-3, 1e-3, 1e-3], np.tile([1e-2, 1.0], nv - 1)])
+    lo = np.concatenate([[-np.inf, -np.inf, 0.2 * start[2], 1e-3, -np.inf, -np.inf, -np.inf],
+                         np.tile([0.5, -np.inf], nv - 1)])
+    hi = np.concatenate([[np.inf, np.inf, 3.0 * start[2], 2.0 * start[2], np.inf, np.inf, np.inf],
+                         np.tile([2.0, np.inf], nv - 1)])
+    q0 = np.clip(q0, lo + 1e-9, hi - 1e-9)
+    r0 = evaluate(q0)[0]
+    f_scale = max(3.0, 1.4826 * float(np.median(np.abs(r0))))
+    sol = least_squares(lambda q: evaluate(q)[0], q0, jac=lambda q: evaluate(q)[1], bounds=(lo, hi),
+                        x_scale=scale, loss=loss, f_scale=f_scale, max_nfev=max_nfev,
+                        method="trf")
+    p = sol.x
+    a, h = float(p[2]), float(p[3])
+    vol = np.pi * h * (3 * a * a + h * h) / 6.0 * 1e3
+    inside = np.hypot(p[0], p[1]) + a < 0.5 * min(X.shape) * cell
+    ok = bool(sol.status > 0 and inside and h < a)
+    return CapFit(float(xc + p[0]), float(yc + p[1]), a, h, (float(p[4]), float(p[5]), float(p[6])),
+                  float(vol), float(np.sqrt(np.mean(sol.fun ** 2))), int(use.sum()), ok, sol.message)
+
+
+def fit_deposit(images, cameras, centre_mm, a_mm: float, h_mm: float, z_board_mm: float, *,
+                cell_mm: float = 0.01, window_mm: float | None = None, others_mm=None,
+                edge_cells: float = 2.5, rounds: int = 1, **solver) -> CapFit:
+    """Fit one deposit seen by ``images`` (through ``cameras``).
+
+    Parameters
+    ----------
+    images : sequence of (H, W) arrays
+    cameras : sequence of PinholeCamera
+    centre_mm : (2,) float
+        Start of the deposit's centre (world x, y, mm).
+    a_mm, h_mm : float
+        Start of its base radius and height (mm), e.g. from the dense map.
+    z_board_mm : float
+        Start of the board plane's Z (mm); the ortho windows are made there.
+    window_mm : float, optional
+        Half width of the window (default ``1.35 a + 0.12`` mm: the pad edge
+        around the deposit and some board are in it).
+    others_mm : (M, 2) float, optional
+        Centres of the neighbouring deposits: cells nearer to one of them than
+        to this deposit are left out.
+    """
+    from .stereo import BoardGrid, ortho_image
+
+    import cv2
+
+    hw = float(window_mm) if window_mm is not None else 1.35 * a_mm + 0.12
+    n = int(np.ceil(hw / cell_mm))
+    c = np.asarray(centre_mm, float)
+    grid = BoardGrid((float(c[0] - n * cell_mm), float(c[1] - n * cell_mm)), cell_mm, (2 * n + 1, 2 * n + 1))
+    X, Y = grid.xy()
+    orthos, grads, keep = [], [], np.ones(X.shape, bool)
+    for im, cam in zip(images, cameras):
+        o, m = ortho_image(im, cam, grid, z_board_mm)
+        orthos.append(o)
+        grads.append((cv2.Sobel(o, cv2.CV_32F, 1, 0, ksize=1) * 0.5, cv2.Sobel(o, cv2.CV_32F, 0, 1, ksize=1) * 0.5))
+        keep &= m
+    d0 = np.hypot(X - c[0], Y - c[1])
+    keep &= d0 <= hw
+    if others_mm is not None and len(others_mm):
+        for q in np.asarray(others_mm, float).reshape(-1, 2):
+            keep &= d0 <= np.hypot(X - q[0], Y - q[1])
+    # a margin for the warp (the largest displacement is ~2 cells per 100 um)
+    keep[:4] = keep[-4:] = False
+    keep[:, :4] = keep[:, -4:] = False
+    start = [0.0, 0.0, a_mm, h_mm, z_board_mm, 0.0, 0.0]
+    geo = (X, Y, float(c[0]), float(c[1]), grid.origin_mm, cell_mm)
+    f = fit_cap(orthos, grads, cameras, geo, z_board_mm, start, keep, **solver)
+    for _ in range(rounds):
+        if edge_cells <= 0 or not f.success:
+            break
+        band = np.abs(np.hypot(X - f.x_mm, Y - f.y_mm) - f.a_mm) < edge_cells * cell_mm
+        start = [f.x_mm - c[0], f.y_mm - c[1], f.a_mm, f.h_mm, *f.plane]
+        f = fit_cap(orthos, grads, cameras, geo, z_board_mm, start, keep & ~band, **solver)
+    return f
