@@ -18,8 +18,8 @@ intersection).  The residual of view ``i >= 1`` is
 ``W_i(x) g_i + o_i - W_0(x)``: a gain and offset per view take the
 sensor-fixed shading (vignetting, bar lights) out of the comparison; the
 paste's albedo cancels between the views.  The parameters are found by
-:func:`scipy.optimize.least_squares` with the analytic Jacobian and a
-soft-L1 loss (a satellite drop or a neighbour inside the window is an
+a damped Gauss-Newton (Levenberg-Marquardt) on the normal equations with
+the analytic Jacobian and a soft-L1 loss (a satellite drop or a neighbour inside the window is an
 outlier, not a pull).
 
 The volume is the cap's, ``pi h (3 a^2 + h^2) / 6``, measured from the
@@ -33,7 +33,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["CapFit", "fit_cap", "fit_deposit"]
+__all__ = ["CapFit", "fit_cap", "fit_deposit", "pooled_planes"]
 
 
 @dataclass(frozen=True)
@@ -72,8 +72,70 @@ def _cap(dx, dy, a, h):
     return np.maximum(z, 0.0), J
 
 
+_STATUS = {0: "iteration limit reached", 1: "converged (step below tolerance)",
+           2: "converged (cost decrease below tolerance)"}
+
+
+def _levenberg_marquardt(evaluate, q0, lo, hi, scale, max_it: int, loss: str, xtol: float = 1e-4,
+                         ftol: float = 1e-7, fixed=None):
+    """Damped Gauss-Newton on the normal equations (the model has a handful
+    of parameters and thousands of residuals) with bounds by clipping and
+    a soft-L1 loss by iteratively re-weighted least squares.
+
+    Returns ``(q, cost, iterations, status)``; status 0: iteration limit,
+    1: the scaled step fell below ``xtol``, 2: the relative cost decrease
+    fell below ``ftol``.
+    """
+    def weights(r, f):
+        return 1.0 / np.sqrt(1.0 + (r / f) ** 2) if loss == "soft_l1" else np.ones_like(r)
+
+    def rho(r, f):
+        return float(np.sum(2 * f * f * (np.sqrt(1.0 + (r / f) ** 2) - 1.0))) if loss == "soft_l1" \
+            else float(np.sum(r * r))
+
+    q = np.clip(np.asarray(q0, float), lo, hi)
+    r, J = evaluate(q)
+    f = max(3.0, 1.4826 * float(np.median(np.abs(r))))
+    cost = rho(r, f)
+    lam = 1e-3
+    for it in range(1, max_it + 1):
+        w = weights(r, f)
+        Js = J * scale
+        if fixed is not None:
+            Js[:, fixed] = 0.0
+        A = Js.T @ (Js * w[:, None])
+        g = Js.T @ (w * r)
+        d = np.diag(A).copy()
+        if fixed is not None:
+            d[fixed] = 1.0
+            A[fixed, fixed] = 1.0
+        for _ in range(10):
+            try:
+                step = -np.linalg.solve(A + lam * np.diag(np.maximum(d, 1e-12)), g)
+            except np.linalg.LinAlgError:
+                lam *= 10
+                continue
+            qn = np.clip(q + step * scale, lo, hi)
+            rn, Jn = evaluate(qn)
+            cn = rho(rn, f)
+            if cn < cost:
+                break
+            lam *= 4.0
+        else:
+            return q, cost, it, 2
+        dec = (cost - cn) / max(cost, 1e-30)
+        small = np.max(np.abs((qn - q) / scale)) < xtol
+        q, r, J, cost = qn, rn, Jn, cn
+        lam = max(lam / 3.0, 1e-7)
+        if small:
+            return q, cost, it, 1
+        if dec < ftol:
+            return q, cost, it, 2
+    return q, cost, max_it, 0
+
+
 def fit_cap(orthos, grads, cameras, cell_xy, z_ref: float, start, weight=None,
-            max_nfev: int = 30, loss: str = "soft_l1") -> CapFit:
+            max_nfev: int = 30, loss: str = "soft_l1", fix_plane: bool = False) -> CapFit:
     """Fit the cap-on-plane model (module docstring) to one deposit's window.
 
     Parameters
@@ -94,13 +156,15 @@ def fit_cap(orthos, grads, cameras, cell_xy, z_ref: float, start, weight=None,
         ``p0`` (mm), ``p1, p2``.
     weight : (r, c) bool, optional
         Cells to use (default all).
+    fix_plane : bool
+        Keep the board plane ``p0, p1, p2`` of ``start`` (e.g. a plane
+        pooled over the neighbouring deposits, :func:`pooled_planes`).
 
     Returns
     -------
     CapFit
     """
     import cv2
-    from scipy.optimize import least_squares
 
     X, Y, xc, yc, org, cell = cell_xy
     dX, dY = X - xc, Y - yc
@@ -162,23 +226,23 @@ def fit_cap(orthos, grads, cameras, cell_xy, z_ref: float, start, weight=None,
     hi = np.concatenate([[np.inf, np.inf, 3.0 * start[2], 2.0 * start[2], np.inf, np.inf, np.inf],
                          np.tile([2.0, np.inf], nv - 1)])
     q0 = np.clip(q0, lo + 1e-9, hi - 1e-9)
-    r0 = evaluate(q0)[0]
-    f_scale = max(3.0, 1.4826 * float(np.median(np.abs(r0))))
-    sol = least_squares(lambda q: evaluate(q)[0], q0, jac=lambda q: evaluate(q)[1], bounds=(lo, hi),
-                        x_scale=scale, loss=loss, f_scale=f_scale, max_nfev=max_nfev,
-                        method="trf")
+    fixed = np.array([4, 5, 6]) if fix_plane else None
+    p, cost, it, status = _levenberg_marquardt(evaluate, q0, lo, hi, scale, max_nfev, loss, fixed=fixed)
+    sol = type("Sol", (), {"x": p, "fun": evaluate(p)[0], "status": status,
+                           "message": f"{_STATUS[status]} after {it} iterations"})
     p = sol.x
     a, h = float(p[2]), float(p[3])
     vol = np.pi * h * (3 * a * a + h * h) / 6.0 * 1e3
     inside = np.hypot(p[0], p[1]) + a < 0.5 * min(X.shape) * cell
-    ok = bool(sol.status > 0 and inside and h < a)
+    ok = bool(inside and h < a)
     return CapFit(float(xc + p[0]), float(yc + p[1]), a, h, (float(p[4]), float(p[5]), float(p[6])),
                   float(vol), float(np.sqrt(np.mean(sol.fun ** 2))), int(use.sum()), ok, sol.message)
 
 
 def fit_deposit(images, cameras, centre_mm, a_mm: float, h_mm: float, z_board_mm: float, *,
                 cell_mm: float = 0.01, window_mm: float | None = None, others_mm=None,
-                edge_cells: float = 2.5, rounds: int = 1, **solver) -> CapFit:
+                edge_cells: float = 2.5, rounds: int = 1, band_at_start: bool = False, plane=None,
+                **solver) -> CapFit:
     """Fit one deposit seen by ``images`` (through ``cameras``).
 
     Parameters
@@ -197,6 +261,15 @@ def fit_deposit(images, cameras, centre_mm, a_mm: float, h_mm: float, z_board_mm
     others_mm : (M, 2) float, optional
         Centres of the neighbouring deposits: cells nearer to one of them than
         to this deposit are left out.
+    edge_cells : float
+        After a first fit, the cells within this distance of the fitted base
+        circle are left out and the fit repeated ``rounds`` times: there the
+        blur mixes paste and board, whose displacements differ, and pulls the
+        base inwards.  ``band_at_start``: leave out the band around the
+        start circle from the first fit on (a start from an earlier fit).
+    plane : (3,) float, optional
+        ``(z, dz/dx, dz/dy)`` of the board plane at ``centre_mm``, held fixed
+        (default: fitted with the deposit).
     """
     from .stereo import BoardGrid, ortho_image
 
@@ -221,13 +294,73 @@ def fit_deposit(images, cameras, centre_mm, a_mm: float, h_mm: float, z_board_mm
     # a margin for the warp (the largest displacement is ~2 cells per 100 um)
     keep[:4] = keep[-4:] = False
     keep[:, :4] = keep[:, -4:] = False
-    start = [0.0, 0.0, a_mm, h_mm, z_board_mm, 0.0, 0.0]
+    pl = [z_board_mm, 0.0, 0.0] if plane is None else [float(v) for v in plane]
+    start = [0.0, 0.0, a_mm, h_mm, *pl]
+    if plane is not None:
+        solver["fix_plane"] = True
     geo = (X, Y, float(c[0]), float(c[1]), grid.origin_mm, cell_mm)
+    if band_at_start and edge_cells > 0:
+        keep &= np.abs(d0 - a_mm) >= edge_cells * cell_mm
     f = fit_cap(orthos, grads, cameras, geo, z_board_mm, start, keep, **solver)
     for _ in range(rounds):
         if edge_cells <= 0 or not f.success:
             break
         band = np.abs(np.hypot(X - f.x_mm, Y - f.y_mm) - f.a_mm) < edge_cells * cell_mm
-        start = [f.x_mm - c[0], f.y_mm - c[1], f.a_mm, f.h_mm, *f.plane]
+        start = [f.x_mm - c[0], f.y_mm - c[1], f.a_mm, f.h_mm, *f.plane]  # plane at the window centre
         f = fit_cap(orthos, grads, cameras, geo, z_board_mm, start, keep & ~band, **solver)
     return f
+
+
+def pooled_planes(centres_mm, z_mm, sigma_mm: float = 1.5, radius_mm: float = 4.0, min_points: int = 4):
+    """The board plane at every deposit, pooled over its neighbours' fits.
+
+    Each deposit's own fit sees little board texture (the pad edge and a
+    weakly textured mask) and its plane offset goes straight into the volume
+    (1 um over the base is ~1.7 % of a 5 nl deposit).  The board is smooth
+    on the scale of the deposit pitch, so a plane fitted by weighted least
+    squares (Gaussian weights of ``sigma_mm``, neighbours within
+    ``radius_mm``, two rounds of 3-sigma rejection) to the board heights
+    ``z_mm`` that the neighbouring fits found at their centres is a better
+    estimate of the board under each deposit.
+
+    Parameters
+    ----------
+    centres_mm : (N, 2) float
+    z_mm : (N,) float
+        Board height under each deposit's centre (NaN: no fit).
+
+    Returns
+    -------
+    (N, 3) float
+        ``(z, dz/dx, dz/dy)`` at each centre; NaN rows where fewer than
+        ``min_points`` neighbours have a fit.
+    """
+    from scipy.spatial import cKDTree
+
+    c = np.asarray(centres_mm, float).reshape(-1, 2)
+    z = np.asarray(z_mm, float).reshape(-1)
+    ok = np.isfinite(z)
+    out = np.full((len(c), 3), np.nan)
+    if ok.sum() < min_points:
+        return out
+    idx = np.flatnonzero(ok)
+    tree = cKDTree(c[idx])
+    for n in range(len(c)):
+        nb = idx[tree.query_ball_point(c[n], radius_mm)]
+        if nb.size < min_points:
+            continue
+        d = c[nb] - c[n]
+        w = np.exp(-0.5 * np.sum(d * d, 1) / sigma_mm ** 2)
+        A = np.concatenate([np.ones((nb.size, 1)), d], 1)
+        keep = np.ones(nb.size, bool)
+        coef = np.array([np.median(z[nb]), 0.0, 0.0])
+        for _ in range(3):
+            if keep.sum() < min_points:
+                break
+            sw = np.sqrt(w[keep])
+            coef, *_ = np.linalg.lstsq(A[keep] * sw[:, None], z[nb][keep] * sw, rcond=None)
+            r = z[nb] - A @ coef
+            s = 1.4826 * np.median(np.abs(r[keep])) + 1e-7
+            keep = np.abs(r) < 3 * s
+        out[n] = coef
+    return out

@@ -45,31 +45,56 @@ def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=No
     """Measure the deposits again by least-squares image matching of a cap
     on a local board plane (:func:`microcal.measure.deposit_fit.fit_deposit`),
     started from the dense map's figures, and replace them in ``results``
-    (in place) where the fit converged inside its window.  Missing, unseen
+    (in place) where the fit converged inside its window.  Two passes: each
+    deposit with its own board plane, then again, without the band around
+    the first pass's base circle, with the board plane held at the one
+    pooled over its neighbours
+    (:func:`microcal.measure.deposit_fit.pooled_planes`).  Missing, unseen
     and bridged deposits keep the dense figures.  Returns the number fitted.
     """
     from scipy.spatial import cKDTree
 
     from microcal.inspect import apply_cap_fit
-    from microcal.measure.deposit_fit import fit_deposit
+    from microcal.measure.deposit_fit import fit_deposit, pooled_planes
 
     centres = program.stage_xy_mm
     tree = cKDTree(centres)
-    done = 0
-    for n, r in enumerate(results):
-        if progress is not None:
-            progress(n + 1)
-        if (set(r.flags) & {"not-seen", "missing", "bridged"}) or not (r.area_mm2 > 0 and r.height_max_um > 0):
-            continue
+    todo = [n for n, r in enumerate(results)
+            if not (set(r.flags) & {"not-seen", "missing", "bridged"}) and r.area_mm2 > 0 and r.height_max_um > 0]
+    # first pass: each deposit with its own board plane
+    first = {}
+    for k, n in enumerate(todo):
+        r = results[n]
         c = np.array([r.centroid_x_mm, r.centroid_y_mm]) + program.board_origin_mm
         a0 = float(np.sqrt(r.area_mm2 / np.pi))
         h0 = min(1e-3 * r.height_max_um, 0.9 * a0)
-        near = [k for k in tree.query_ball_point(centres[n], 3.0 * a0 + 1.0) if k != n]
-        f = fit_deposit(images, cameras, c, a0, h0, z_board_mm, cell_mm=cell_mm, others_mm=centres[near])
+        near = [j for j in tree.query_ball_point(centres[n], 3.0 * a0 + 1.0) if j != n]
+        f = fit_deposit(images, cameras, c, a0, h0, z_board_mm, cell_mm=cell_mm, others_mm=centres[near],
+                        rounds=0)
         if f.success:
-            apply_cap_fit(r, (f.x_mm, f.y_mm), f.a_mm, f.h_mm, f.volume_nl, program.board_origin_mm,
-                          thresholds)
-            done += 1
+            first[n] = (f, c, near)
+        if progress is not None:
+            progress(0.5 * (k + 1) * len(results) / max(len(todo), 1))
+    # second pass: the board plane pooled over the neighbours' fits, held
+    xy = np.full((len(results), 2), np.nan)
+    zb = np.full(len(results), np.nan)
+    for n, (f, c, _) in first.items():
+        xy[n] = (f.x_mm, f.y_mm)
+        zb[n] = f.plane[0] + f.plane[1] * (f.x_mm - c[0]) + f.plane[2] * (f.y_mm - c[1])
+    pooled = pooled_planes(np.where(np.isfinite(xy), xy, centres), zb)
+    done = 0
+    for k, (n, (f, c, near)) in enumerate(first.items()):
+        pl = pooled[n]
+        if np.all(np.isfinite(pl)):
+            cc = np.array([f.x_mm, f.y_mm])
+            f2 = fit_deposit(images, cameras, cc, f.a_mm, f.h_mm, float(pl[0]), cell_mm=cell_mm,
+                             others_mm=centres[near], plane=pl, rounds=0, band_at_start=True)
+            f = f2 if f2.success else f
+        apply_cap_fit(results[n], (f.x_mm, f.y_mm), f.a_mm, f.h_mm, f.volume_nl, program.board_origin_mm,
+                      thresholds)
+        done += 1
+        if progress is not None:
+            progress(0.5 * len(results) * (1 + (k + 1) / max(len(first), 1)))
     return done
 
 
