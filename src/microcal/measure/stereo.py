@@ -403,6 +403,25 @@ def refine_heights(orthos: Sequence[np.ndarray], masks: Sequence[np.ndarray], ca
     return zz, conf, nv
 
 
+def _off_deposits(z: np.ndarray, grid: BoardGrid, discs) -> np.ndarray:
+    """``z`` with NaN inside the discs ``(x, y, r)`` (world mm)."""
+    if discs is None or len(discs) == 0:
+        return z
+    X, Y = grid.xy()
+    out = np.array(z, dtype=float, copy=True)
+    for x, y, r in np.asarray(discs, float).reshape(-1, 3):
+        j0 = max(0, int(np.floor((x - r - grid.origin_mm[0]) / grid.cell_mm)))
+        j1 = min(grid.shape[1], int(np.ceil((x + r - grid.origin_mm[0]) / grid.cell_mm)) + 1)
+        i0 = max(0, int(np.floor((y - r - grid.origin_mm[1]) / grid.cell_mm)))
+        i1 = min(grid.shape[0], int(np.ceil((y + r - grid.origin_mm[1]) / grid.cell_mm)) + 1)
+        if j1 <= j0 or i1 <= i0:
+            continue
+        sub = (X[i0:i1, j0:j1] - x) ** 2 + (Y[i0:i1, j0:j1] - y) ** 2 <= r * r
+        out[i0:i1, j0:j1][sub] = np.nan
+    # keep the plane findable when the discs cover nearly everything
+    return out if np.isfinite(out).sum() >= 100 else z
+
+
 def _orthos(images, cameras, grid, z):
     out = [ortho_image(im, cam, grid, z) for im, cam in zip(images, cameras)]
     return [o for o, _ in out], [m for _, m in out]
@@ -422,7 +441,7 @@ def _axis_pairs(cameras, masks) -> list:
 
 def reconstruct(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: float = 0.01,
                 bbox_mm=None, z_guess_mm: float | None = None, refine: bool = True,
-                sigmas=None, min_texture_dn: float = 6.0, progress=None) -> HeightMap:
+                sigmas=None, min_texture_dn: float = 6.0, not_board_mm=None, progress=None) -> HeightMap:
     """Images of one board from several stage positions -> fused height map.
 
     Parameters
@@ -439,6 +458,10 @@ def reconstruct(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: flo
         within +-2 mm of it).
     refine : bool
         False: the StereoSGBM start alone (the peer of the bench).
+    not_board_mm : (N, 3) float, optional
+        Discs ``(x, y, radius)`` (world mm) where the board plane is not to
+        be looked for (the programmed deposits): on a small patch crowded
+        with large deposits the commonest height may be the paste's.
     progress : callable, optional
         ``progress(step_name)`` after each step.
 
@@ -475,7 +498,7 @@ def reconstruct(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: flo
     zc = sgbm_heights(sm(orthos[i]), sm(orthos[j]), sm(masks[i].astype(np.uint8)) > 0,
                       sm(masks[j].astype(np.uint8)) > 0, cameras[i], cameras[j], cg, z0,
                       h_range_mm=(-2.0, 2.0), min_texture_dn=1.0)
-    zb = board_plane_z(zc, bin_mm=0.004)
+    zb = board_plane_z(_off_deposits(zc, cg, not_board_mm), bin_mm=0.004)
     # then at full resolution, until the board sits at zero disparity: the
     # ortho plane is the board plane (textureless cells are held on it)
     trace = [zb]
@@ -490,7 +513,7 @@ def reconstruct(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: flo
             zs = np.nanmedian(np.stack(starts), axis=0) if len(starts) > 1 else starts[0]
         tex = texture_map(orthos, masks) > min_texture_dn
         zs = np.where(tex, zs, np.nan)
-        zb = board_plane_z(zs, bin_mm=0.001)
+        zb = board_plane_z(_off_deposits(zs, grid, not_board_mm), bin_mm=0.001)
         trace.append(zb)
         if abs(zb - z_ortho) < 0.001:
             break
@@ -517,6 +540,7 @@ def reconstruct(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: flo
     for _ in range(3):
         held = (z == np.float32(zb1)) | (conf <= 0)
         near = ~held & np.isfinite(z) & (np.abs(z - zb1) < 0.02)
+        near &= np.isfinite(_off_deposits(z, grid, not_board_mm))
         if near.sum() <= 200:
             break
         zb2 = board_plane_z(z[near], bin_mm=0.0005)

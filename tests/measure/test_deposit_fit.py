@@ -1,0 +1,87 @@
+"""The per-deposit cap fit (least-squares image matching) against the board
+simulator's truth, its cap Jacobian against finite differences, and the
+pooled board plane against a known plane."""
+
+import numpy as np
+import pytest
+
+from microcal.measure import deposit_fit
+from microcal.targets.board import cap_height_mm
+
+
+def test_cap_jacobian_matches_finite_differences():
+    rng = np.random.default_rng(0)
+    dx, dy = rng.uniform(-0.2, 0.2, (2, 500))
+    a, h = 0.18, 0.09
+    z, J = deposit_fit._cap(dx, dy, a, h)
+    inside = dx * dx + dy * dy < (a - 1e-3) ** 2
+    eps = 1e-7
+    # d/dx0 and d/dy0 move the cap: (dx - x0) -> derivative of z(dx - eps)
+    num = [(deposit_fit._cap(dx - eps, dy, a, h)[0] - deposit_fit._cap(dx + eps, dy, a, h)[0]) / (2 * eps),
+           (deposit_fit._cap(dx, dy - eps, a, h)[0] - deposit_fit._cap(dx, dy + eps, a, h)[0]) / (2 * eps),
+           (deposit_fit._cap(dx, dy, a + eps, h)[0] - deposit_fit._cap(dx, dy, a - eps, h)[0]) / (2 * eps),
+           (deposit_fit._cap(dx, dy, a, h + eps)[0] - deposit_fit._cap(dx, dy, a, h - eps)[0]) / (2 * eps)]
+    for k in range(4):
+        np.testing.assert_allclose(J[k][inside], num[k][inside], rtol=1e-5, atol=1e-7)
+    # the cap's volume is pi h (3 a^2 + h^2) / 6 (an independent quadrature)
+    g = np.linspace(-a, a, 1201)
+    X, Y = np.meshgrid(g, g)
+    vol = deposit_fit._cap(X, Y, a, h)[0].sum() * (g[1] - g[0]) ** 2
+    assert vol == pytest.approx(np.pi * h * (3 * a * a + h * h) / 6, rel=2e-3)
+
+
+def test_pooled_planes_recover_a_tilted_board_despite_outliers():
+    rng = np.random.default_rng(1)
+    c = rng.uniform(-5, 5, (120, 2))
+    z = 0.45 + 0.002 * c[:, 0] - 0.001 * c[:, 1] + 0.0005 * rng.standard_normal(120)
+    z[:6] += 0.02        # six deposits whose own fit went wrong
+    z[6] = np.nan        # one without a fit
+    out = deposit_fit.pooled_planes(c, z)
+    ok = np.all(np.isfinite(out), 1)
+    assert ok.sum() >= 110
+    true = 0.45 + 0.002 * c[:, 0] - 0.001 * c[:, 1]
+    # pooled over ~15 neighbours: well below the 0.5 um scatter of one fit
+    assert np.sqrt(np.mean((out[ok, 0] - true[ok]) ** 2)) < 0.0003
+    np.testing.assert_allclose(out[ok, 1], 0.002, atol=0.0006)
+    np.testing.assert_allclose(out[ok, 2], -0.001, atol=0.0006)
+
+
+@pytest.fixture(scope="module")
+def small_board(tmp_path_factory):
+    from microcal.camera.pinhole import PinholeCamera
+    from microcal.io import read_image, read_json
+    from microcal.simulate.board import simulate_board
+
+    d = tmp_path_factory.mktemp("capfit")
+    simulate_board(d, grid=(2, 1), image_size=(640, 640), step_mm=3.9, seed=5, volumes_nl=(5.0, 50.0),
+                   defect_rate=0.0)
+    tr = read_json(d / "truth.json")
+    cams = [PinholeCamera.from_dict(im["camera"]) for im in tr["images"]]
+    imgs = [read_image(d / im["path"]) for im in tr["images"]]
+    return tr, cams, imgs
+
+
+def test_cap_fit_recovers_the_deposits_of_a_simulated_board(small_board):
+    # true cameras; the fit starts from the print program perturbed by 14 um in
+    # position, +10 % in radius and -10 % in height, and sees its own board plane
+    tr, cams, imgs = small_board
+    deps = tr["deposits"]
+    cs = np.array([t["centroid_mm"] for t in deps])
+    ev, eh, ec = [], [], []
+    for t in deps:
+        c = np.array(t["centroid_mm"])
+        a0 = 0.5e-3 * t["diameter_um"]
+        h0 = float(cap_height_mm(t["volume_nl"] * 1e-3, 2 * a0))
+        f = deposit_fit.fit_deposit(imgs, cams, c + [0.01, -0.01], 1.1 * a0, 0.9 * h0, 0.0,
+                                    others_mm=cs[np.hypot(*(cs - c).T) > 1e-9])
+        assert f.success, f.message
+        ev.append(f.volume_nl / t["volume_nl"] - 1)
+        eh.append(1000 * f.h_mm - t["height_um"])
+        ec.append(1000 * np.hypot(f.x_mm - c[0], f.y_mm - c[1]))
+    rms = lambda e: float(np.sqrt(np.mean(np.square(e))))  # noqa: E731
+    assert len(ev) == 8
+    # measured: height 1.6 um, centre 3.4 um, volume 6.7 % RMS (a single
+    # deposit's own board plane; the inspection pools it over neighbours)
+    assert rms(eh) < 2.5
+    assert rms(ec) < 5.0
+    assert rms(ev) < 0.09
