@@ -120,18 +120,23 @@ def summarise(rows: list) -> dict:
     return out
 
 
-def accuracy(n_boards: int, cams: dict, methods=("mcco",), peer: bool = True) -> dict:
+def accuracy(n_boards: int, cams: dict, methods=("mcco",), peer: bool = True, dense: bool = False) -> dict:
     from microcal.pipeline.inspect import inspect_dataset
 
     res = {}
     for m in methods:
-        for refine in ((True, False) if m == "mcco" and peer else (True,)):
-            key = f"{m}{'' if refine else '-sgbm-only'}"
+        variants = [(True, True)]
+        if m == "mcco" and peer:
+            variants.append((False, False))
+        if m == "mcco" and dense:
+            variants.append((True, False))
+        for refine, fit in variants:
+            key = f"{m}{'' if refine and fit else '-dense-only' if refine else '-sgbm-only'}"
             rows = []
             t0 = time.perf_counter()
             for k in range(n_boards):
                 d = board(k)
-                run = inspect_dataset(d, cams[m], refine=refine)
+                run = inspect_dataset(d, cams[m], refine=refine, fit=fit)
                 rows += errors(run, read_json(d / "truth.json"))
             s = summarise(rows)
             s["wall_s"] = time.perf_counter() - t0
@@ -154,6 +159,10 @@ def print_accuracy(res: dict) -> None:
           f"false flags on good deposits {ours['false_flags_good_75_125']}")
     if peer:
         print(f"defects flagged (SGBM only): {peer['detected']}, false flags: {peer['false_flags_good']}")
+    if "mcco-dense-only" in res:
+        r = res["mcco-dense-only"]
+        print(f"dense map alone (no cap fit): vol rms 5 nl {r['vol_rms_pct_5nl']:.2f} %, 50 nl "
+              f"{r['vol_rms_pct_50nl']:.2f} %, h rms {r['h_rms_um']:.2f} um, centroid rms {r['c_rms_um']:.2f} um")
     for m in ("zhang", "sc"):
         if m in res:
             r = res[m]
@@ -232,13 +241,14 @@ def main() -> None:
     ap.add_argument("--boards", type=int, default=6, help="boards of ~176 deposits (2 images each)")
     ap.add_argument("--sections", default="accuracy,cameras,speed,scaling")
     ap.add_argument("--no-peer", action="store_true", help="skip the StereoSGBM-only run")
+    ap.add_argument("--dense", action="store_true", help="also the dense map's figures without the cap fit")
     a = ap.parse_args()
     secs = a.sections.split(",")
     cams = cameras()
     res = {}
     if "accuracy" in secs or "cameras" in secs:
         ms = (("mcco",) if "accuracy" in secs else ()) + (("zhang", "sc") if "cameras" in secs else ())
-        res.update(accuracy(a.boards, cams, ms, peer=not a.no_peer))
+        res.update(accuracy(a.boards, cams, ms, peer=not a.no_peer, dense=a.dense))
         if "mcco" in res:
             print_accuracy(res)
     if "speed" in secs:

@@ -28,6 +28,8 @@ def register(app: typer.Typer) -> None:
                                                                              "fraction of the diameter: offset."),
         cell_um: float = typer.Option(10.0, "--cell-um", help="Height map cell, um."),
         sgbm_only: bool = typer.Option(False, "--sgbm-only", help="StereoSGBM alone, no refinement (the peer)."),
+        dense_only: bool = typer.Option(False, "--dense-only", help="The dense height map's figures, no "
+                                                                   "per-deposit cap fit."),
         json_out: bool = typer.Option(False, "--json", help="Print one JSON object on stdout."),
     ):
         """Measure every deposit's volume, height, area and offset; flag the bad ones.
@@ -56,7 +58,7 @@ def register(app: typer.Typer) -> None:
                       console=con, transient=True) as bar:
             task = bar.add_task("inspect", total=1.0)
             run = inspect_dataset(data, camera, program, thresholds=th, cell_mm=cell_um * 1e-3,
-                                  refine=not sgbm_only, board_origin_mm=org,
+                                  refine=not sgbm_only, fit=not dense_only, board_origin_mm=org,
                                   progress=lambda step, f: bar.update(task, description=step,
                                                                       completed=f))
         files = write_outputs(out, run, {"camera": str(camera),
