@@ -188,7 +188,7 @@ def speed(cams: dict) -> dict:
         inspect_dataset(d, cams["mcco"])
         ts.append(time.perf_counter() - t0)
     ds = load_dataset(d)
-    recs = [r for r in ds.images if r.role == "other"]
+    recs = [r for r in ds.images if r.role in ("inspection", "other")]
     cs = board_cameras(load_camera(cams["mcco"]), recs, "bench")
     ims = [read_image(r.path) for r in recs]
     g = stereo.grid_for(cs, 0.45, 0.01)

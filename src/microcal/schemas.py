@@ -80,7 +80,7 @@ MARKER_KINDS = ("dot", "square", "triangle", "cross")
 
 
 # ----------------------------------------------------------------- dataset manifest
-ROLES_PERSPECTIVE = ("calibration", "evaluation", "zhang", "other")
+ROLES_PERSPECTIVE = ("calibration", "evaluation", "zhang", "inspection", "other")
 ROLES_TELECENTRIC = ("focus-sweep", "offset-sweep", "intrinsics", "two-ball", "measure", "plate", "other")
 
 

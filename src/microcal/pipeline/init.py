@@ -341,6 +341,7 @@ _USES_PERSPECTIVE = {
                    "zhang: resection)",
     "evaluation": "detect, correspond; evaluate (reconstruction error); calibrate --method sc2d",
     "zhang": "calibrate --method zhang (chessboard corners)",
+    "inspection": "inspect (board images with stage_xy_mm)",
     "other": "nothing (left out)",
 }
 _USES_CHESSBOARD = ("detect (chessboard corners); calibrate (zhang: cv2.calibrateCamera; mc, sc, dlt: "

@@ -99,10 +99,12 @@ def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=No
 
 
 def _board_records(ds):
-    recs = [r for r in ds.images if r.role == "other"]
+    recs = [r for r in ds.images if r.role == "inspection"]
+    if not recs:   # datasets written before the role existed
+        recs = [r for r in ds.images if r.role == "other"]
     if len(recs) < 2:
         raise InputError(f"{ds.root / 'dataset.json'}: expected two or more board images "
-                         f"(role 'other', with stage_xy_mm), found {len(recs)}")
+                         f"(role 'inspection', with stage_xy_mm), found {len(recs)}")
     return recs
 
 
@@ -114,7 +116,8 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
     Parameters
     ----------
     data_dir : path
-        Folder with ``dataset.json`` and the board images (role ``other``,
+        Folder with ``dataset.json`` and the board images (role
+        ``inspection``, or ``other`` when no image has that role;
         ``stage_xy_mm`` each); its ``"board"`` object may name the program
         file and the board origin (docs/inspection.md).
     camera : path, dict or CalibrationResult

@@ -509,7 +509,7 @@ def simulate_board(out_dir, preset: str = "10mm-5.9", grid=(2, 2), seed: int = 0
                    stage_repeat_um: float = 1.0, truth_cell_mm: float = 0.01,
                    board_origin_mm=(0.0, 0.0)) -> Path:
     """Write a board dataset: ``board_NN.png``, ``dataset.json`` (images with
-    role ``other`` and ``stage_xy_mm``, the program's file name and the board
+    role ``inspection`` and ``stage_xy_mm``, the program's file name and the board
     origin), ``deposits.csv`` (the print program), ``truth.json`` and
     ``truth_height_um.tiff``.
 
@@ -571,7 +571,7 @@ def simulate_board(out_dir, preset: str = "10mm-5.9", grid=(2, 2), seed: int = 0
         img = render_board(scene, cam, optics=p, rays=rays, seed=rng, noise=noise, focus_z_mm=focus)
         name = f"board_{k:02d}.png"
         write_image(out / name, img)
-        images.append({"path": name, "role": "other", "stage_xy_mm": [float(s[0]), float(s[1])]})
+        images.append({"path": name, "role": "inspection", "stage_xy_mm": [float(s[0]), float(s[1])]})
         timgs.append({"path": name, "stage_xy_mm": [float(s[0]), float(s[1])],
                       "stage_xy_true_mm": st.tolist(), "camera": cam.to_dict()})
     with atomic_write(out / "deposits.csv") as fh:
