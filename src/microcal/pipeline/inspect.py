@@ -189,11 +189,8 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
                          f"image of {ds.root} (board origin {list(map(float, prog.board_origin_mm))} mm; "
                          "check the origin and the program's units, mm)")
     try:
-        # the board plane is looked for off the programmed deposits (their
-        # diameter plus the jet's and the pad's margin)
-        discs = np.concatenate([c, 0.8e-3 * prog.diameter_um[:, None]], 1)
         hmap = reconstruct(imgs, cams, cell_mm=cell_mm, bbox_mm=bbox, refine=refine,
-                           z_guess_mm=None, not_board_mm=discs,
+                           z_guess_mm=None,
                            progress=lambda name: tick(name, 1.0))
     except DegenerateGeometryError as exc:
         raise InputError(f"{where}: {exc} (stage positions "
