@@ -30,6 +30,7 @@ from microcal.io import read_json, write_json  # noqa: E402
 WORK = Path(os.environ.get("MICROCAL_BENCH_DIR", "/tmp/microcal_bench")) / "inspect"
 PRESET = "10mm-5.9"
 GOOD = ("none",)
+MID_WINDOW = (75.0, 125.0)
 
 
 def cameras(methods=("mcco", "zhang", "sc")) -> dict:
@@ -73,7 +74,7 @@ def errors(run: dict, truth: dict) -> dict:
     for r in run["results"]:
         t = tr[r.id]
         rows.append({"id": r.id, "defect": t["defect"], "class_nl": r.volume_nominal_nl,
-                     "flags": list(r.flags),
+                     "flags": list(r.flags), "vol_pct": r.volume_pct,
                      "vol_err_pct": 100 * (r.volume_nl / t["volume_nl"] - 1) if t["volume_nl"] > 0 else np.nan,
                      "h_err_um": r.height_max_um - t["height_um"],
                      "c_err_um": 1000 * float(np.hypot(r.centroid_x_mm - t["centroid_mm"][0],
@@ -104,22 +105,38 @@ def summarise(rows: list) -> dict:
         rs = [r for r in rows if r["defect"] == dk]
         det[dk] = [sum(fl in r["flags"] or (dk == "volume-50" and "missing" in r["flags"]) for r in rs), len(rs)]
     out["detected"] = det
+    # the same with the volume window at 75-125 % (a user threshold halfway
+    # between the good deposits and the 50 % / 150 % defects: at the default
+    # 50-150 % a defect of exactly 150 % sits on the threshold)
+    lo, hi = MID_WINDOW
+    det2 = {}
+    for dk in want:
+        rs = [r for r in rows if r["defect"] == dk]
+        det2[dk] = [sum((r["vol_pct"] > hi) if dk == "volume-150" else (not r["vol_pct"] >= lo) for r in rs), len(rs)]
+    out["detected_75_125"] = det2
+    out["false_flags_good_75_125"] = sum(1 for r in good if not lo <= r["vol_pct"] <= hi
+                                         or any(f not in ("insufficient", "excess") for f in r["flags"]))
     out["false_flags_good"] = sum(1 for r in good if r["flags"])
     return out
 
 
-def accuracy(n_boards: int, cams: dict, methods=("mcco",), peer: bool = True) -> dict:
+def accuracy(n_boards: int, cams: dict, methods=("mcco",), peer: bool = True, dense: bool = False) -> dict:
     from microcal.pipeline.inspect import inspect_dataset
 
     res = {}
     for m in methods:
-        for refine in ((True, False) if m == "mcco" and peer else (True,)):
-            key = f"{m}{'' if refine else '-sgbm-only'}"
+        variants = [(True, True)]
+        if m == "mcco" and peer:
+            variants.append((False, False))
+        if m == "mcco" and dense:
+            variants.append((True, False))
+        for refine, fit in variants:
+            key = f"{m}{'' if refine and fit else '-dense-only' if refine else '-sgbm-only'}"
             rows = []
             t0 = time.perf_counter()
             for k in range(n_boards):
                 d = board(k)
-                run = inspect_dataset(d, cams[m], refine=refine)
+                run = inspect_dataset(d, cams[m], refine=refine, fit=fit)
                 rows += errors(run, read_json(d / "truth.json"))
             s = summarise(rows)
             s["wall_s"] = time.perf_counter() - t0
@@ -138,8 +155,14 @@ def print_accuracy(res: dict) -> None:
         print(f"{k:32s} {a:10.2f} {b:10.2f} {b / a:10.2f}  {tgt}")
     print(f"good deposits: {ours['n_good']} (5 nl: {ours['n_5nl']}, 50 nl: {ours['n_50nl']})")
     print(f"defects flagged (ours): {ours['detected']}, false flags on good deposits: {ours['false_flags_good']}")
+    print(f"with the volume window at {MID_WINDOW[0]:.0f}-{MID_WINDOW[1]:.0f} %: flagged {ours['detected_75_125']}, "
+          f"false flags on good deposits {ours['false_flags_good_75_125']}")
     if peer:
         print(f"defects flagged (SGBM only): {peer['detected']}, false flags: {peer['false_flags_good']}")
+    if "mcco-dense-only" in res:
+        r = res["mcco-dense-only"]
+        print(f"dense map alone (no cap fit): vol rms 5 nl {r['vol_rms_pct_5nl']:.2f} %, 50 nl "
+              f"{r['vol_rms_pct_50nl']:.2f} %, h rms {r['h_rms_um']:.2f} um, centroid rms {r['c_rms_um']:.2f} um")
     for m in ("zhang", "sc"):
         if m in res:
             r = res[m]
@@ -165,7 +188,7 @@ def speed(cams: dict) -> dict:
         inspect_dataset(d, cams["mcco"])
         ts.append(time.perf_counter() - t0)
     ds = load_dataset(d)
-    recs = [r for r in ds.images if r.role == "other"]
+    recs = [r for r in ds.images if r.role in ("inspection", "other")]
     cs = board_cameras(load_camera(cams["mcco"]), recs, "bench")
     ims = [read_image(r.path) for r in recs]
     g = stereo.grid_for(cs, 0.45, 0.01)
@@ -218,13 +241,14 @@ def main() -> None:
     ap.add_argument("--boards", type=int, default=6, help="boards of ~176 deposits (2 images each)")
     ap.add_argument("--sections", default="accuracy,cameras,speed,scaling")
     ap.add_argument("--no-peer", action="store_true", help="skip the StereoSGBM-only run")
+    ap.add_argument("--dense", action="store_true", help="also the dense map's figures without the cap fit")
     a = ap.parse_args()
     secs = a.sections.split(",")
     cams = cameras()
     res = {}
     if "accuracy" in secs or "cameras" in secs:
         ms = (("mcco",) if "accuracy" in secs else ()) + (("zhang", "sc") if "cameras" in secs else ())
-        res.update(accuracy(a.boards, cams, ms, peer=not a.no_peer))
+        res.update(accuracy(a.boards, cams, ms, peer=not a.no_peer, dense=a.dense))
         if "mcco" in res:
             print_accuracy(res)
     if "speed" in secs:

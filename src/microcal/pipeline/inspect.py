@@ -14,7 +14,7 @@ import numpy as np
 
 from microcal.errors import DegenerateGeometryError, InputError
 
-__all__ = ["board_cameras", "inspect_dataset", "write_outputs", "OUTPUT_FILES"]
+__all__ = ["board_cameras", "fit_caps", "inspect_dataset", "write_outputs", "OUTPUT_FILES"]
 
 #: The files ``write_outputs`` writes into the output folder.
 OUTPUT_FILES = ("deposits.csv", "deposits.json", "height_um.tiff", "height.png", "points.ply",
@@ -40,22 +40,84 @@ def board_cameras(camera, records, where: str) -> list:
     return out
 
 
+def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=None, *,
+             cell_mm: float = 0.01, progress=None) -> int:
+    """Measure the deposits again by least-squares image matching of a cap
+    on a local board plane (:func:`microcal.measure.deposit_fit.fit_deposit`),
+    started from the dense map's figures, and replace them in ``results``
+    (in place) where the fit converged inside its window.  Two passes: each
+    deposit with its own board plane, then again, without the band around
+    the first pass's base circle, with the board plane held at the one
+    pooled over its neighbours
+    (:func:`microcal.measure.deposit_fit.pooled_planes`).  Missing, unseen
+    and bridged deposits keep the dense figures.  Returns the number fitted.
+    """
+    from scipy.spatial import cKDTree
+
+    from microcal.inspect import apply_cap_fit
+    from microcal.measure.deposit_fit import fit_deposit, pooled_planes
+
+    centres = program.stage_xy_mm
+    tree = cKDTree(centres)
+    todo = [n for n, r in enumerate(results)
+            if not (set(r.flags) & {"not-seen", "missing", "bridged"}) and r.area_mm2 > 0 and r.height_max_um > 0]
+    # first pass: each deposit with its own board plane
+    first = {}
+    for k, n in enumerate(todo):
+        r = results[n]
+        c = np.array([r.centroid_x_mm, r.centroid_y_mm]) + program.board_origin_mm
+        a0 = float(np.sqrt(r.area_mm2 / np.pi))
+        h0 = min(1e-3 * r.height_max_um, 0.9 * a0)
+        near = [j for j in tree.query_ball_point(centres[n], 3.0 * a0 + 1.0) if j != n]
+        f = fit_deposit(images, cameras, c, a0, h0, z_board_mm, cell_mm=cell_mm, others_mm=centres[near],
+                        rounds=0)
+        if f.success:
+            first[n] = (f, c, near)
+        if progress is not None:
+            progress(0.5 * (k + 1) * len(results) / max(len(todo), 1))
+    # second pass: the board plane pooled over the neighbours' fits, held
+    xy = np.full((len(results), 2), np.nan)
+    zb = np.full(len(results), np.nan)
+    for n, (f, c, _) in first.items():
+        xy[n] = (f.x_mm, f.y_mm)
+        zb[n] = f.plane[0] + f.plane[1] * (f.x_mm - c[0]) + f.plane[2] * (f.y_mm - c[1])
+    pooled = pooled_planes(np.where(np.isfinite(xy), xy, centres), zb)
+    done = 0
+    for k, (n, (f, c, near)) in enumerate(first.items()):
+        pl = pooled[n]
+        if np.all(np.isfinite(pl)):
+            cc = np.array([f.x_mm, f.y_mm])
+            f2 = fit_deposit(images, cameras, cc, f.a_mm, f.h_mm, float(pl[0]), cell_mm=cell_mm,
+                             others_mm=centres[near], plane=pl, rounds=0, band_at_start=True)
+            f = f2 if f2.success else f
+        apply_cap_fit(results[n], (f.x_mm, f.y_mm), f.a_mm, f.h_mm, f.volume_nl, program.board_origin_mm,
+                      thresholds)
+        done += 1
+        if progress is not None:
+            progress(0.5 * len(results) * (1 + (k + 1) / max(len(first), 1)))
+    return done
+
+
 def _board_records(ds):
-    recs = [r for r in ds.images if r.role == "other"]
+    recs = [r for r in ds.images if r.role == "inspection"]
+    if not recs:   # datasets written before the role existed
+        recs = [r for r in ds.images if r.role == "other"]
     if len(recs) < 2:
         raise InputError(f"{ds.root / 'dataset.json'}: expected two or more board images "
-                         f"(role 'other', with stage_xy_mm), found {len(recs)}")
+                         f"(role 'inspection', with stage_xy_mm), found {len(recs)}")
     return recs
 
 
 def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm: float = 0.01,
-                    refine: bool = True, board_origin_mm=None, progress=None) -> dict:
+                    refine: bool = True, fit: bool = True, board_origin_mm=None,
+                    progress=None) -> dict:
     """Inspect the board of a dataset.
 
     Parameters
     ----------
     data_dir : path
-        Folder with ``dataset.json`` and the board images (role ``other``,
+        Folder with ``dataset.json`` and the board images (role
+        ``inspection``, or ``other`` when no image has that role;
         ``stage_xy_mm`` each); its ``"board"`` object may name the program
         file and the board origin (docs/inspection.md).
     camera : path, dict or CalibrationResult
@@ -65,6 +127,10 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
     thresholds : microcal.inspect.Thresholds, optional
     refine : bool
         False: StereoSGBM alone (the comparison peer).
+    fit : bool
+        True (default): every deposit the dense map found (not missing,
+        not bridged) is measured again by the cap fit of
+        :func:`fit_caps`; False: the dense map's figures.
     progress : callable, optional
         ``progress(step, fraction)``.
 
@@ -138,8 +204,12 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
     n = len(prog)
     res = measure_deposits(hmap, prog, thresholds, progress=lambda k: tick("measure", k / n))
     t2 = time.perf_counter()
+    if refine and fit:
+        fit_caps(res, imgs, cams, prog, hmap.z_board_mm, thresholds, cell_mm=cell_mm,
+                 progress=lambda k: tick("fit", k / n))
+    t3 = time.perf_counter()
     return {"results": res, "hmap": hmap, "program": prog, "summary": summary(res),
-            "timing_s": {"reconstruct": t1 - t0, "measure": t2 - t1, "total": t2 - t0},
+            "timing_s": {"reconstruct": t1 - t0, "measure": t2 - t1, "fit": t3 - t2, "total": t3 - t0},
             "dataset": str(ds.root), "n_images": len(imgs)}
 
 
