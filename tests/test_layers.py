@@ -69,10 +69,7 @@ def test_the_distortion_polynomial_is_written_once():
 
 #: functions over the limit that are still to be split, by "module:function"
 #: (empty this as they are split; a new long function fails the test)
-_LONG_FUNCTIONS_TO_SPLIT = {
-    "simulate/board.py:make_board",
-    "inspect/deposits.py:measure_deposits",
-}
+_LONG_FUNCTIONS_TO_SPLIT: set[str] = set()
 MAX_FUNCTION_LINES = 100
 
 

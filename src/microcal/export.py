@@ -32,8 +32,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError
-from .io import atomic_write
+from microcal.errors import InputError
+from microcal.io import atomic_write
 
 __all__ = [
     "FORMATS",
@@ -85,8 +85,8 @@ def format_of(path, fmt: str | None = None) -> str:
 def pinhole_from_opencv(K, coeffs, image_size, R=None, C=None):
     """A :class:`~microcal.camera.pinhole.PinholeCamera` from OpenCV's K and
     distortion coefficients (pose: identity at the origin unless given)."""
-    from .camera.distortion import Distortion
-    from .camera.pinhole import PinholeCamera
+    from microcal.camera.distortion import Distortion
+    from microcal.camera.pinhole import PinholeCamera
 
     d = {"model": "pinhole", "version": 1, "image_size": [int(image_size[0]), int(image_size[1])],
          "K": np.asarray(K, float).tolist(),
@@ -99,7 +99,7 @@ def pinhole_from_opencv(K, coeffs, image_size, R=None, C=None):
 def opencv_form(camera) -> tuple[np.ndarray, np.ndarray, float]:
     """``(K, (k1, k2, p1, p2, k3), residual_px)`` of a pinhole camera; the
     residual is 0.0 where the camera's lens has that form exactly."""
-    from .camera.distortion import convert
+    from microcal.camera.distortion import convert
 
     K = np.asarray(camera.K, float)
     dist, residual = convert(camera.distortion, "opencv", K=K, image_size=camera.image_size)
@@ -225,9 +225,9 @@ def read_ros_camera_info(path):
 
 
 def _read_microcal(path, pose: int = 0):
-    from .calibrate.methods import CalibrationResult
-    from .camera.pinhole import PinholeCamera
-    from .io import read_json
+    from microcal.calibrate.methods import CalibrationResult
+    from microcal.camera.pinhole import PinholeCamera
+    from microcal.io import read_json
 
     d = read_json(path)
     if not isinstance(d, dict) or d.get("model") != "pinhole":
@@ -241,7 +241,7 @@ def _read_microcal(path, pose: int = 0):
 
 def read_model(path, fmt: str | None = None):
     """A pinhole camera from a model file of any format of :data:`FORMATS`."""
-    from .io import read_opencv_yaml
+    from microcal.io import read_opencv_yaml
 
     path = Path(path)
     if not path.is_file():
@@ -263,7 +263,7 @@ def read_model(path, fmt: str | None = None):
 def write_model(path, camera, fmt: str | None = None, *, overwrite: bool = True) -> float:
     """Write a pinhole camera in ``fmt`` (default from the name); returns the
     conversion residual in px (0.0 when exact)."""
-    from .io import write_json, write_opencv_yaml
+    from microcal.io import write_json, write_opencv_yaml
 
     fmt = format_of(path, fmt)
     if fmt == "mrcal":

@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError, LimitError, OutputError
+from microcal.errors import InputError, LimitError, OutputError
 
 __all__ = [
     "IMAGE_SUFFIXES",
@@ -182,7 +182,7 @@ def _input_file(path, what: str, limit: str) -> Path:
     is not larger than the limit ``limit``; InputError otherwise."""
     import stat as _stat
 
-    from . import limits
+    from microcal import limits
 
     path = Path(path)
     try:
@@ -223,7 +223,7 @@ def _depth(obj, max_depth: int) -> int:
 def parse_json_text(text: str, where) -> object:
     """Parse JSON text with the limits of :mod:`microcal.limits` (depth, digits);
     InputError names ``where`` and the position of a fault."""
-    from . import limits
+    from microcal import limits
 
     max_depth = int(limits.get("max_json_depth"))
     try:
@@ -265,7 +265,7 @@ def read_json(path, schema: str | None = None) -> object:
         raise InputError(f"{path}: file is empty")
     data = parse_json_text(text, path)
     if schema is not None:
-        from .schemas import validate
+        from microcal.schemas import validate
 
         validate(schema, data, where=str(path))
     return data
@@ -281,7 +281,7 @@ def image_size(path) -> tuple[int, int]:
         The header cannot be read (LimitError: it claims more pixels than
         the limits allow).
     """
-    from . import limits
+    from microcal import limits
 
     path = Path(path)
     size = None
@@ -407,7 +407,7 @@ def write_opencv_yaml(path, camera, *, overwrite: bool = True) -> None:
     """
     import cv2
 
-    from .camera.distortion import convert
+    from microcal.camera.distortion import convert
 
     path = Path(path)
     dist, residual = convert(camera.distortion, "opencv", K=camera.K, image_size=camera.image_size)
@@ -543,8 +543,8 @@ def validate_manifest(path, *, allow_outside: bool = False, check_images: bool =
     InputError
         Naming ``dataset.json``, the key path and what was expected.
     """
-    from . import limits
-    from .schemas import validate
+    from microcal import limits
+    from microcal.schemas import validate
 
     root = Path(path)
     if root.name == "dataset.json" and not root.is_dir():

@@ -26,7 +26,7 @@ import contextlib
 import os
 import threading
 
-from .errors import InputError, LimitError
+from microcal.errors import InputError, LimitError
 
 __all__ = ["DEFAULTS", "get", "set_limits", "raised", "check", "parse_assignment", "within_time"]
 

@@ -25,8 +25,8 @@ from typing import Annotated, Any, Literal, Optional, Union
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from .errors import InputError
-from . import limits
+from microcal.errors import InputError
+from microcal import limits
 
 __all__ = [
     "SCHEMAS",
@@ -619,7 +619,7 @@ def validate(schema: str | type[BaseModel], data: Any, *, where: str):
 
     Returns the model instance (unknown keys kept in ``model_extra``).
     """
-    from .errors import LimitError
+    from microcal.errors import LimitError
 
     model = SCHEMAS[schema] if isinstance(schema, str) else schema
     if isinstance(schema, str) and schema == "camera" and isinstance(data, dict):

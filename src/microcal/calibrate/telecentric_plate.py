@@ -38,10 +38,10 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
-from ..camera.distortion import brown_polynomial
-from ..camera.telecentric import TelecentricCamera
-from ..errors import DegenerateGeometryError, InputError
-from ..geometry import rotation_between
+from microcal.camera.distortion import brown_polynomial
+from microcal.camera.telecentric import TelecentricCamera
+from microcal.errors import DegenerateGeometryError, InputError
+from microcal.geometry import rotation_between
 
 __all__ = [
     "PlateView",

@@ -1,7 +1,7 @@
 """microcal.correspond: markers -> 2D-3D correspondences without a camera model
 (geometry-based distortion pre-correction H Eq. 15, assignment H Sec. 2.5.2)."""
 
-from .assign import (
+from microcal.correspond.assign import (
     Correspondences,
     Lattice,
     assign,
@@ -15,7 +15,7 @@ from .assign import (
     lattice_lines,
     lattice_right_angle_triples,
 )
-from .precorrect import (
+from microcal.correspond.precorrect import (
     NOTE,
     PreCorrection,
     angle_errors_deg,

@@ -1465,7 +1465,7 @@ def _assign_per_level(markers, target, lay, uvc, kind, dots, axes, ang, name, up
     (same-level steps carry no parallax), a level without one of its own
     seen is labelled from a labelled level (:func:`_transfer_labelling`),
     and the global check runs over all levels together."""
-    from .levels import split_levels
+    from microcal.correspond.levels import split_levels
 
     if levels is None:
         try:

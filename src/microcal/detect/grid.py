@@ -19,10 +19,10 @@ from scipy.spatial import cKDTree
 
 from microcal.errors import DetectionError
 
-from . import preprocess as pp
-from .centres import refine_markers
-from .markerset import _finish
-from .regions import property_filter, region_properties
+from microcal.detect import preprocess as pp
+from microcal.detect.centres import refine_markers
+from microcal.detect.markerset import _finish
+from microcal.detect.regions import property_filter, region_properties
 
 __all__ = ["detect_dot_grid", "grid_consistency_filter", "estimate_dot_diameter_px"]
 

@@ -21,12 +21,12 @@ from microcal.errors import DetectionError
 from microcal.targets import load_target
 from microcal.targets.layout import cached_layout
 
-from . import preprocess as pp
-from .centres import SubpixelResult, refine_markers
-from .grid import detect_dot_grid, estimate_dot_diameter_px
-from .markerset import CENTRE_NOTE, MarkerSet, _finish
-from .regions import Regions, property_filter, region_properties
-from .specials import classify_generic
+from microcal.detect import preprocess as pp
+from microcal.detect.centres import SubpixelResult, refine_markers
+from microcal.detect.grid import detect_dot_grid, estimate_dot_diameter_px
+from microcal.detect.markerset import CENTRE_NOTE, MarkerSet, _finish
+from microcal.detect.regions import Regions, property_filter, region_properties
+from microcal.detect.specials import classify_generic
 
 __all__ = ["MarkerSet", "CENTRE_NOTE"]
 

@@ -337,7 +337,7 @@ def classify_generic(full, shapes, labels, reg_s, scale, target, lay, opts, not_
     :func:`microcal.detect.markers.detect_markers` (``kind``, ``rule``,
     ``up``, ``px_per_mm``, ``specials``).
     """
-    from .grid import grid_consistency_filter
+    from microcal.detect.grid import grid_consistency_filter
 
     n = len(full)
     uv = full.centroid

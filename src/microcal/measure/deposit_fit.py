@@ -271,7 +271,7 @@ def fit_deposit(images, cameras, centre_mm, a_mm: float, h_mm: float, z_board_mm
         ``(z, dz/dx, dz/dy)`` of the board plane at ``centre_mm``, held fixed
         (default: fitted with the deposit).
     """
-    from .stereo import BoardGrid, ortho_image
+    from microcal.measure.stereo import BoardGrid, ortho_image
 
     import cv2
 

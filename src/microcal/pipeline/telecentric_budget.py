@@ -43,7 +43,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import InputError
+from microcal.errors import InputError
 
 __all__ = ["FIGURES", "BudgetResult", "figures_of", "budget_from_runs", "run_budget", "budget_rows"]
 
@@ -193,8 +193,8 @@ def run_budget(errors=None, *, sources=None, seeds=(0, 1, 2), quick: bool = True
     quick : bool
         The quick capture plan (windows, smaller balls), without DOF sweeps.
     """
-    from ..simulate.telecentric import ERROR_SOURCES, BenchErrors, simulate_telecentric
-    from .telecentric import run_telecentric
+    from microcal.simulate.telecentric import ERROR_SOURCES, BenchErrors, simulate_telecentric
+    from microcal.pipeline.telecentric import run_telecentric
 
     E = errors if errors is not None else BenchErrors()
     sources = [s for s in ERROR_SOURCES if s != "plate tolerance"] if sources is None else list(sources)

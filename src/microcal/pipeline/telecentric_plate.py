@@ -6,11 +6,11 @@ import warnings
 
 import numpy as np
 
-from ..calibrate.telecentric import TelecentricSystem, TwoBallWarning, _roi, image_jacobians, rotation_between_cameras, two_ball_centre, two_ball_vector
-from ..calibrate.telecentric_plate import MIN_DOTS, PlateCalibration, PlateRelation, PlateView, dot_blur_px, fit_plate, image_blur_px, plate_pose, relate_by_plate
-from ..errors import CalibrationError, DetectionError, InputError
-from ..io import load_dataset, read_image, to_jsonable
-from .telecentric import _rot_angle_deg, load_truth, measure_table
+from microcal.calibrate.telecentric import TelecentricSystem, TwoBallWarning, _roi, image_jacobians, rotation_between_cameras, two_ball_centre, two_ball_vector
+from microcal.calibrate.telecentric_plate import MIN_DOTS, PlateCalibration, PlateRelation, PlateView, dot_blur_px, fit_plate, image_blur_px, plate_pose, relate_by_plate
+from microcal.errors import CalibrationError, DetectionError, InputError
+from microcal.io import load_dataset, read_image, to_jsonable
+from microcal.pipeline.telecentric import _rot_angle_deg, load_truth, measure_table
 
 __all__ = ["plate_view", "calibrate_plate", "plate_system", "relate_through_shared_plate", "run_plate_route"]
 
@@ -26,9 +26,9 @@ def plate_view(image, target, *, name: str, attitude: int, focus_um: float, esw_
     CalibrationError
         Fewer than :data:`MIN_DOTS` dots assigned.
     """
-    from ..correspond.assign import assign
-    from ..detect.markers import detect_markers
-    from ..errors import MicrocalError
+    from microcal.correspond.assign import assign
+    from microcal.detect.markers import detect_markers
+    from microcal.errors import MicrocalError
 
     def out_of_focus(esw):
         return DetectionError(
@@ -67,8 +67,8 @@ def calibrate_plate(dataset, camera_id: int = 1, *, tangential: bool = False, pr
     ``target`` (built-in name or target file; the manifest's
     ``"plate_target"`` otherwise).
     """
-    from ..io import Dataset
-    from ..targets import load_target
+    from microcal.io import Dataset
+    from microcal.targets import load_target
 
     ds = dataset if isinstance(dataset, Dataset) else load_dataset(dataset)
     where = ds.root / "dataset.json"
@@ -162,7 +162,7 @@ def relate_through_shared_plate(ds, plates: dict, *, progress=None) -> PlateRela
     calibration (intrinsics, distortion, offset matrix), then
     :func:`~microcal.calibrate.telecentric_plate.relate_by_plate`.
     """
-    from ..targets import load_target
+    from microcal.targets import load_target
 
     where = ds.root / "dataset.json"
     recs = [r for r in ds.by_role("plate") if "shared_pose" in r.extra]

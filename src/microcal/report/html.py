@@ -35,7 +35,7 @@ from microcal.camera.triangulate import normalise_pixels, pixels_from_normalised
 from microcal.errors import InputError
 from microcal.io import atomic_write, read_json
 
-from . import plots
+from microcal.report import plots
 
 __all__ = ["build_report", "write_report", "load_results", "render_section", "camera_parameters", "distortion_grid",
            "residual_sets", "h_table2_rows", "q_table1_rows"]

@@ -8,8 +8,8 @@ from typing import Sequence
 
 import numpy as np
 
-from . import plots
-from .html import _e, _img, _table
+from microcal.report import plots
+from microcal.report.html import _e, _img, _table
 
 __all__ = ["inspection_html", "height_png"]
 

@@ -199,8 +199,6 @@ def make_board(region_mm, *, seed=0, pitch_mm: float = BOARD["pitch_mm"],
     mm_per_px : float
         Pixel footprint on the board (pre-filter of the paste texture).
     """
-    import cv2
-
     rng = np.random.default_rng(seed)
     vols = np.asarray(volumes_nl, float)
     if vols.size == 0 or np.any(vols <= 0):
@@ -232,18 +230,7 @@ def make_board(region_mm, *, seed=0, pitch_mm: float = BOARD["pitch_mm"],
     kind = np.array(["none"] * n, dtype=object)
     has = rng.random(n) < defect_rate
     kind[has] = rng.choice(list(defects), size=int(has.sum()))
-    partner = np.full(n, -1)
-    for i in np.flatnonzero(kind == "bridged"):
-        if partner[i] >= 0:
-            continue
-        j = i + 1 if (i + 1) % nx != 0 else i - 1   # the row neighbour
-        if j < 0 or j >= n or partner[j] >= 0 or kind[j] not in ("none", "bridged"):
-            kind[i] = "none"
-            continue
-        kind[j] = "bridged"
-        partner[i], partner[j] = j, i
-    for i in np.flatnonzero((kind == "bridged") & (partner < 0)):
-        kind[i] = "none"
+    partner = _pair_bridges(kind, nx)
     vt = V * (1 + BOARD["jet_volume_sd"] * rng.standard_normal(n))
     pos = nom + BOARD["jet_position_sd_um"] * 1e-3 * rng.standard_normal((n, 2))
     ang = rng.uniform(0, 2 * np.pi, n)
@@ -284,6 +271,43 @@ def make_board(region_mm, *, seed=0, pitch_mm: float = BOARD["pitch_mm"],
                             "height_um": rh * 1000})
     caps_a = np.array(caps, float).reshape(-1, 4)
     ridges_a = np.array(ridges, float).reshape(-1, 6)
+    patches = _height_patches(caps_a, ridges_a, kind, partner, mm_per_px, rng)
+    pads = np.concatenate([nom, (0.5e-3 * BOARD["pad_scale"] * D)[:, None]], 1)
+    tex, mres = _mask_texture((x0, y0, x1, y1), pads, rng)
+    return BoardScene(program=prog, truth=truth, satellites=sats, bridges=bridges, caps=caps_a,
+                      ridges=ridges_a, pads=pads, patches=patches,
+                      region_mm=(x0, y0, x1, y1), mask_tex=tex, mask_res=mres,
+                      params={"pitch_mm": pitch_mm, "defect_rate": defect_rate,
+                              "volumes_nl": vols.tolist(), "specular": float(specular),
+                              "mask_origin_mm": [x0 - 15.0, y0 - 15.0]})
+
+
+def _pair_bridges(kind, nx: int) -> np.ndarray:
+    """Pair each ``bridged`` deposit with its row neighbour (``kind`` is
+    edited: a deposit without a free neighbour is made ``none``); the
+    partner's row per deposit, -1 for none."""
+    n = len(kind)
+    partner = np.full(n, -1)
+    for i in np.flatnonzero(kind == "bridged"):
+        if partner[i] >= 0:
+            continue
+        j = i + 1 if (i + 1) % nx != 0 else i - 1   # the row neighbour
+        if j < 0 or j >= n or partner[j] >= 0 or kind[j] not in ("none", "bridged"):
+            kind[i] = "none"
+            continue
+        kind[j] = "bridged"
+        partner[i], partner[j] = j, i
+    for i in np.flatnonzero((kind == "bridged") & (partner < 0)):
+        kind[i] = "none"
+    return partner
+
+
+def _height_patches(caps_a, ridges_a, kind, partner, mm_per_px: float, rng) -> list:
+    """The height patches: one per cap (a satellite is a cap of its own),
+    merged along the ridges of bridged pairs, each with its paste texture."""
+    import cv2
+
+    n = len(kind)
     # height patches: one per cap, merged along ridges
     res = BOARD["raster_mm"]
     groups: list[list[int]] = [[k] for k in range(len(caps_a))]
@@ -319,7 +343,16 @@ def make_board(region_mm, *, seed=0, pitch_mm: float = BOARD["pitch_mm"],
         alb = _paste_texture((H, W), res, rng)
         alb = cv2.GaussianBlur(alb, (0, 0), sig)
         patches.append(_Patch(bx0, by0, res, z, alb, gx.astype(np.float32), gy.astype(np.float32)))
-    pads = np.concatenate([nom, (0.5e-3 * BOARD["pad_scale"] * D)[:, None]], 1)
+    return patches
+
+
+def _mask_texture(region, pads, rng) -> tuple[np.ndarray, float]:
+    """The solder mask's weak texture with the copper pads drawn in
+    (anti-aliased), on a 10 um raster over the region + 15 mm each side;
+    returns the raster and its resolution (mm)."""
+    import cv2
+
+    x0, y0, x1, y1 = region
     # weak solder-mask texture on a 10 um raster over the region + 2 mm
     mres = 0.01
     mw = int((x1 - x0 + 30) / mres)
@@ -336,12 +369,7 @@ def make_board(region_mm, *, seed=0, pitch_mm: float = BOARD["pitch_mm"],
         cv2.circle(cov, (int(round((x - x0 + 15.0) / mres * 16)), int(round((y - y0 + 15.0) / mres * 16))),
                    int(round(r / mres * 16)), 1.0, -1, cv2.LINE_AA, 4)
     tex += cov * (BOARD["copper_dn"] * (1 + 0.5 * fi) - tex)
-    return BoardScene(program=prog, truth=truth, satellites=sats, bridges=bridges, caps=caps_a,
-                      ridges=ridges_a, pads=pads, patches=patches,
-                      region_mm=(x0, y0, x1, y1), mask_tex=tex, mask_res=mres,
-                      params={"pitch_mm": pitch_mm, "defect_rate": defect_rate,
-                              "volumes_nl": vols.tolist(), "specular": float(specular),
-                              "mask_origin_mm": [x0 - 15.0, y0 - 15.0]})
+    return tex, mres
 
 
 def _paste_texture(shape, res, rng) -> np.ndarray:
@@ -436,8 +464,8 @@ def render_board(scene: BoardScene, camera, *, optics=None, rays=None, seed=0,
     """
     import cv2
 
-    from .optics import get_preset
-    from .render import _defocus_px, _focus_depth, add_sensor_noise, shading_map
+    from microcal.simulate.optics import get_preset
+    from microcal.simulate.render import _defocus_px, _focus_depth, add_sensor_noise, shading_map
 
     rng = np.random.default_rng(seed)
     optics = get_preset("10mm-5.9") if optics is None else optics
@@ -493,7 +521,7 @@ def render_board(scene: BoardScene, camera, *, optics=None, rays=None, seed=0,
     if blur:
         zf = _focus_depth(camera, focus_z_mm)
         dpx = float(_defocus_px(camera, optics, np.array([zf + focus_z_mm]), zf)[0])
-        from .optics import gaussian_sigma_px
+        from microcal.simulate.optics import gaussian_sigma_px
 
         sg = float(gaussian_sigma_px(dpx, optics.blur_floor_px))
         img = cv2.GaussianBlur(img.astype(np.float32), (0, 0), sg, borderType=cv2.BORDER_REFLECT)
@@ -531,8 +559,8 @@ def simulate_board(out_dir, preset: str = "10mm-5.9", grid=(2, 2), seed: int = 0
 
     from microcal.io import atomic_write, write_dataset, write_image, write_json
 
-    from .optics import get_preset
-    from .scenes import perspective_camera
+    from microcal.simulate.optics import get_preset
+    from microcal.simulate.scenes import perspective_camera
 
     p = get_preset(preset)
     try:

@@ -414,7 +414,7 @@ def _blur(img: np.ndarray, sigma: float, pill_d: float | None = None) -> np.ndar
 
     out = img
     if pill_d is not None and pill_d > 0.5:
-        from .optics import pillbox_psf
+        from microcal.simulate.optics import pillbox_psf
 
         out = cv2.filter2D(out, -1, pillbox_psf(pill_d).astype(np.float32),
                            borderType=cv2.BORDER_REFLECT)
@@ -662,7 +662,7 @@ def render_dots(camera, xyz: np.ndarray, shapes: list[Shape], *, ids=None,
     truth : dict with "markers" (list of per-marker dicts, see module doc),
         "artefacts", "focus_z_mm", "blur_px" (per marker blur-circle diameter).
     """
-    from .optics import get_preset
+    from microcal.simulate.optics import get_preset
 
     optics = get_preset(optics if optics is not None else "10mm-5.9")
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
@@ -875,7 +875,7 @@ def render_chessboard(camera, cols: int, rows: int, square_mm: float, R_world_bo
     per pixel by its depth.  Returns (uint8 image, truth) with truth
     "corners": [{"id", "u", "v", "visible"}] (the projected inner corners).
     """
-    from .optics import get_preset
+    from microcal.simulate.optics import get_preset
 
     optics = get_preset(optics if optics is not None else "10mm-5.9")
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)

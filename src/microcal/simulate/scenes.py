@@ -52,8 +52,8 @@ from microcal.geometry import rodrigues
 from microcal.io import read_json, write_dataset, write_image, write_json
 from microcal.targets import ChessboardTarget, chessboard, glass_field, load_target, marker_shape, stepped_field
 
-from .optics import get_preset
-from .render import (DEFAULTS, Shape, board_height_mm, render_chessboard, render_dots,
+from microcal.simulate.optics import get_preset
+from microcal.simulate.render import (DEFAULTS, Shape, board_height_mm, render_chessboard, render_dots,
                      warm_ideal_cache)
 
 __all__ = [
@@ -616,7 +616,7 @@ def render_scene_image(camera, target, *, plane_mm: float = 0.0, seed=0, noise: 
                        artefacts: bool = False, xyz=None, supersample: int = 4):
     """One 16-bit image of ``target`` (any dot target) moved by ``plane_mm``
     along its normal, through ``camera``; returns (image uint16, truth)."""
-    from .optics import get_preset
+    from microcal.simulate.optics import get_preset
 
     target_obj = target
     optics = get_preset("10mm-5.9").with_options(pixel_pitch_um=SCENE_CAMERA["pixel_pitch_um"],

@@ -31,10 +31,10 @@ from pathlib import Path
 import numpy as np
 from scipy.special import ndtr
 
-from ..camera.telecentric import ESW_THRESHOLD_PX, TelecentricCamera
-from ..errors import InputError
-from ..geometry import euler_to_matrix, rodrigues
-from ..targets.balls import OneBall, TwoBall
+from microcal.camera.telecentric import ESW_THRESHOLD_PX, TelecentricCamera
+from microcal.errors import InputError
+from microcal.geometry import euler_to_matrix, rodrigues
+from microcal.targets.balls import OneBall, TwoBall
 
 __all__ = [
     "BenchErrors",
@@ -452,7 +452,7 @@ def plate_target(rows: int = 11, cols: int = 15, dot_mm: float = 0.25, pitch_mm:
     tilt), as a :func:`microcal.targets.dots.circle_grid` so that the
     perspective side's grid detection and assignment apply unchanged.
     """
-    from ..targets.dots import circle_grid
+    from microcal.targets.dots import circle_grid
 
     return circle_grid(rows, cols, diameter=dot_mm, spacing=pitch_mm, polarity="dark")
 
@@ -769,7 +769,7 @@ class _Bench:
 
     def shoot(self, name, cam_id, balls, focus_cmd_um, aperture, record, margin_px=30.0):
         """Render and write one ball image; append its manifest and truth records."""
-        from ..io import write_image
+        from microcal.io import write_image
 
         cam, sensor = self.cams[cam_id], self.sensor
         actual, lateral, vib = self.stage_move(focus_cmd_um)
@@ -809,7 +809,7 @@ class _Bench:
 
     def shoot_plate(self, name, cam_id, target, R_wp, t, cmd, record):
         """Render and write one plate image (full frame, aperture 3); append its records."""
-        from ..io import write_image
+        from microcal.io import write_image
 
         cam = self.cams[cam_id]
         actual, lateral, vib = self.stage_move(cmd)
@@ -897,7 +897,7 @@ def shared_plate_target():
     across the tilt stays within aperture 3's 950 um depth of field
     (0.7 mm of depth), and 5 mm along the cameras' common axis fit both fields.
     """
-    from ..targets.dots import circle_grid
+    from microcal.targets.dots import circle_grid
 
     return circle_grid(3, 11, diameter=0.25, spacing=0.5, polarity="dark")
 
@@ -911,7 +911,7 @@ def _physical_plate(B: _Bench, tg, stream: str):
 
 def _shoot_plates(B: _Bench) -> dict:
     """Each camera's own plate images (the tilts of :data:`PLATE_TILTS_DEG`) and the plate seen by both (:data:`SHARED_PLATE_POSES_DEG`)."""
-    from ..targets import save_target
+    from microcal.targets import save_target
 
     tg = plate_target()
     save_target(tg, B.out / "plate_target.json")
@@ -940,7 +940,7 @@ def _shoot_plates(B: _Bench) -> dict:
 
 def _shoot_shared_plate(B: _Bench) -> dict:
     """The strip plate at poses both cameras see, each camera at the focus offsets of :data:`PLATE_FOCUS_OFFSETS_UM`."""
-    from ..targets import save_target
+    from microcal.targets import save_target
 
     tg = shared_plate_target()
     save_target(tg, B.out / "shared_plate_target.json")
@@ -1063,7 +1063,7 @@ def simulate_telecentric(
 
 def _write_simulation(B: _Bench, quick: bool, one: dict, two: dict, man: dict, plate_truth) -> None:
     """Write dataset.json (what a user would know) and truth.json (everything drawn)."""
-    from ..io import write_dataset, write_json
+    from microcal.io import write_dataset, write_json
 
     plan, sensor, cams, E = B.plan, B.sensor, B.cams, B.E
     tb = plan.two_ball

@@ -29,8 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import InputError
-from .dots import (
+from microcal.errors import InputError
+from microcal.targets.dots import (
     ChessboardTarget,
     DotTarget,
     chessboard,
@@ -42,7 +42,7 @@ from .dots import (
     stepped_field,
     two_level_plate,
 )
-from .layout import TargetLayout, check_target, describe
+from microcal.targets.layout import TargetLayout, check_target, describe
 
 __all__ = [
     "DotTarget",
@@ -88,14 +88,14 @@ _GENERATORS = {
 
 
 def _read_mapping(path: Path) -> dict:
-    from ..io import read_text
+    from microcal.io import read_text
 
     text = read_text(path, "target file")
     if not text.strip():
         raise InputError(f"{path}: target file is empty")
     try:
         if path.suffix.lower() == ".json":
-            from ..io import parse_json_text
+            from microcal.io import parse_json_text
 
             return _mapping(parse_json_text(text, path), path)
         else:
@@ -112,13 +112,13 @@ def _read_mapping(path: Path) -> dict:
 
 
 def _mapping(data, path) -> dict:
-    from .. import limits
-    from ..io import _depth
+    from microcal import limits
+    from microcal.io import _depth
 
     if not isinstance(data, dict):
         raise InputError(f"{path}: expected a mapping at the top level, got {type(data).__name__}")
     if _depth(data, int(limits.get("max_json_depth"))) > limits.get("max_json_depth"):
-        from ..errors import LimitError
+        from microcal.errors import LimitError
 
         raise LimitError(f"{path}: nested deeper than the limit max_json_depth = {limits.get('max_json_depth')}")
     return data
@@ -153,8 +153,8 @@ def target_from_dict(data: dict, *, where: str = "target"):
     """Build a target from a parsed target file (see the module docstring)."""
     if not isinstance(data, dict):
         raise InputError(f"{where}: expected a mapping, got {type(data).__name__}")
-    from ..schemas import validate
-    from .dots import split_holes
+    from microcal.schemas import validate
+    from microcal.targets.dots import split_holes
 
     data, _ = split_holes(data, where=where)  # holes are no markers (kind "hole" is not a marker kind)
     validate("target", data, where=where)
@@ -204,7 +204,7 @@ def load_target(spec, *, base: Path | None = None):
             c, r, sq = int(c), int(r), float(sq)
         except ValueError:
             raise InputError(f"target {s!r}: expected 'chessboard:COLSxROWS:SQUARE_MM', e.g. 'chessboard:9x6:25'") from None
-        from ..schemas import ChessboardParams, validate
+        from microcal.schemas import ChessboardParams, validate
 
         validate(ChessboardParams, {"cols": c, "rows": r, "square_mm": sq}, where=f"target {s!r}")
         return chessboard(c, r, sq)
@@ -222,7 +222,7 @@ def load_target(spec, *, base: Path | None = None):
 
 def save_target(target, path) -> None:
     """Write a target as JSON (explicit marker list), atomically."""
-    from ..io import write_json
+    from microcal.io import write_json
 
     write_json(path, target.to_dict())
 

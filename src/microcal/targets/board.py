@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import InputError
+from microcal.errors import InputError
 
 __all__ = ["PrintProgram", "read_program", "cap_height_mm", "cap_volume_mm3",
            "diameter_for_volume_um", "PROGRAM_COLUMNS"]

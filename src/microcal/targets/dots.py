@@ -27,8 +27,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..errors import InputError
-from ..schemas import MARKER_KINDS
+from microcal.errors import InputError
+from microcal.schemas import MARKER_KINDS
 
 KINDS = MARKER_KINDS
 
@@ -656,7 +656,7 @@ def hex_plate(
 
 
 def _jsonable(obj):
-    from ..io import to_jsonable
+    from microcal.io import to_jsonable
 
     return to_jsonable(obj, nan_to_none=False)
 

@@ -29,8 +29,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
-from ..errors import InputError
-from .dots import marker_area_mm2
+from microcal.errors import InputError
+from microcal.targets.dots import marker_area_mm2
 
 __all__ = ["TargetLayout", "SpecialSignature", "LevelLattice", "describe", "check_target", "cached_layout",
            "dot_levels", "native_lattice"]
