@@ -273,6 +273,10 @@ def main(argv: list[str] | None = None) -> int:
                 pass
         if _is_command_process():
             _reap_children()
+            # the run is over and its outputs are whole: a signal during the interpreter's shutdown
+            # (which restores the default handlers) must not kill the process with a signal status
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                signal.signal(sig, signal.SIG_IGN)
 
 
 def _reap_children() -> None:
