@@ -417,15 +417,22 @@ def _tilt_count(Bs) -> int:
     return len(ns)
 
 
-def _tilt_sign(R, views, tau_z):
-    """(fit ratio, sign) for one attitude: ``blur^2 = c0 + c1 w + c2 w^2`` with ``w = s z - tau_z l``."""
+def _blur_samples(R, views):
+    """Each dot's height along the optical axis under the attitude ``R``
+    (um), its image's focus position (um) and its squared blur (px^2), over
+    all ``views`` (dots without a blur figure left out)."""
     z, l, b = [], [], []
     for v in views:
         ok = np.isfinite(v.blur_px)
         z.append(v.xy_um[ok] @ R[2, :2])
         l.append(np.full(ok.sum(), v.focus_um))
         b.append(v.blur_px[ok] ** 2)
-    z, l, b = (np.concatenate(q) for q in (z, l, b))
+    return tuple(np.concatenate(q) for q in (z, l, b))
+
+
+def _tilt_sign(R, views, tau_z):
+    """(fit ratio, sign) for one attitude: ``blur^2 = c0 + c1 w + c2 w^2`` with ``w = s z - tau_z l``."""
+    z, l, b = _blur_samples(R, views)
     if len({round(q, 3) for q in l}) < 2 or len(b) < 6:
         return 1.0, 1
     rss = {}
@@ -502,15 +509,10 @@ def plate_pose(views, K, offset, *, undistort=None, tau_z: float = 1.0, name: st
 
 def _depth_from_focus(R, views, tau_z, name):
     """Depth of the plate origin at focus 0: ``blur^2 = c0 + c1 w + c2 w^2``, ``w = z - tau_z l``, in focus at ``w = -depth``."""
-    z, l, b = [], [], []
-    for v in views:
-        ok = np.isfinite(v.blur_px)
-        z.append(v.xy_um[ok] @ R[2, :2])
-        l.append(np.full(ok.sum(), v.focus_um))
-        b.append(v.blur_px[ok] ** 2)
-    w = np.concatenate(z) - tau_z * np.concatenate(l)
+    z, l, b = _blur_samples(R, views)
+    w = z - tau_z * l
     X = np.column_stack([np.ones_like(w), w, w * w])
-    coef, *_ = np.linalg.lstsq(X, np.concatenate(b), rcond=None)
+    coef, *_ = np.linalg.lstsq(X, b, rcond=None)
     if len(w) < 6 or not coef[2] > 0:
         raise DegenerateGeometryError(f"{name}: the dots' blur does not change across the focus positions; the plate's depth cannot be found (use focus positions further apart)")
     return float(coef[1] / (2.0 * coef[2]))

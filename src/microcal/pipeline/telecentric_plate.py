@@ -68,7 +68,6 @@ def calibrate_plate(dataset, camera_id: int = 1, *, tangential: bool = False, pr
     ``"plate_target"`` otherwise).
     """
     from microcal.io import Dataset
-    from microcal.targets import load_target
 
     ds = dataset if isinstance(dataset, Dataset) else load_dataset(dataset)
     where = ds.root / "dataset.json"
@@ -84,16 +83,27 @@ def calibrate_plate(dataset, camera_id: int = 1, *, tangential: bool = False, pr
         for k in ("focus_um", "attitude"):
             if k not in r.extra:
                 raise InputError(f"{where}: plate image {r.name!r} lacks key {k!r}")
-        spec = r.target or ds.manifest.get("plate_target")
-        if spec is None:
-            raise InputError(f"{where}: plate image {r.name!r} names no 'target' and the manifest has no 'plate_target'")
-        key = spec if isinstance(spec, str) else repr(spec)
-        if key not in cache:
-            cache[key] = load_target(spec, base=ds.root)
         say(f"plate: {r.name}")
-        views.append(plate_view(read_image(r.path), cache[key], name=r.name, attitude=int(r.extra["attitude"]), focus_um=float(r.extra["focus_um"]), esw_threshold_px=thr, roi_px=r.extra.get("roi_px", (0, 0))))
+        views.append(_plate_image_view(ds, r, cache, what="plate", attitude=int(r.extra["attitude"]), thr=thr))
     size = tuple(ds.image_size or (2456, 2058))
     return fit_plate(views, size, tangential=tangential, name=f"{where} camera {camera_id}")
+
+
+def _plate_image_view(ds, r, cache: dict, *, what: str, attitude: int, thr: float):
+    """One plate image's view: its target (the image's own or the
+    manifest's ``plate_target``, loaded once per ``cache``) detected and
+    assigned (:func:`plate_view`)."""
+    from microcal.targets import load_target
+
+    spec = r.target or ds.manifest.get("plate_target")
+    if spec is None:
+        raise InputError(f"{ds.root / 'dataset.json'}: {what} image {r.name!r} names no 'target' and the manifest "
+                          "has no 'plate_target'")
+    key = spec if isinstance(spec, str) else repr(spec)
+    if key not in cache:
+        cache[key] = load_target(spec, base=ds.root)
+    return plate_view(read_image(r.path), cache[key], name=r.name, attitude=attitude,
+                      focus_um=float(r.extra["focus_um"]), esw_threshold_px=thr, roi_px=r.extra.get("roi_px", (0, 0)))
 
 
 def _two_ball_rotation(ds, cams, undistort, progress=None):
@@ -162,7 +172,6 @@ def relate_through_shared_plate(ds, plates: dict, *, progress=None) -> PlateRela
     calibration (intrinsics, distortion, offset matrix), then
     :func:`~microcal.calibrate.telecentric_plate.relate_by_plate`.
     """
-    from microcal.targets import load_target
 
     where = ds.root / "dataset.json"
     recs = [r for r in ds.by_role("plate") if "shared_pose" in r.extra]
@@ -177,15 +186,9 @@ def relate_through_shared_plate(ds, plates: dict, *, progress=None) -> PlateRela
         c = int(r.extra["camera_id"])
         if c not in cam_ids:
             continue
-        spec = r.target or ds.manifest.get("plate_target")
-        if spec is None:
-            raise InputError(f"{where}: shared plate image {r.name!r} names no 'target' and the manifest has no 'plate_target'")
-        key = spec if isinstance(spec, str) else repr(spec)
-        if key not in targets:
-            targets[key] = load_target(spec, base=ds.root)
         say(f"shared plate: {r.name}")
         k = int(r.extra["shared_pose"])
-        v = plate_view(read_image(r.path), targets[key], name=r.name, attitude=k, focus_um=float(r.extra["focus_um"]), esw_threshold_px=thr, roi_px=r.extra.get("roi_px", (0, 0)))
+        v = _plate_image_view(ds, r, targets, what="shared plate", attitude=k, thr=thr)
         groups.setdefault(k, {}).setdefault(c, []).append(v)
     both = [k for k in sorted(groups) if all(c in groups[k] for c in cam_ids)]
     if len(cam_ids) < 2 or len(both) < 2:
