@@ -41,8 +41,11 @@ def board(tmp_path_factory):
     from microcal.simulate.board import simulate_board
 
     d = tmp_path_factory.mktemp("board")
+    # the point-sampled render these figures were measured on (on the default
+    # 3 x 3 supersampled render of the same board: 20.8 um against 23.0 um
+    # for SGBM alone, board plane -1.1 um)
     simulate_board(d, grid=(2, 1), image_size=(768, 768), step_mm=4.65, seed=1,
-                   volumes_nl=(5.0, 20.0, 50.0))
+                   volumes_nl=(5.0, 20.0, 50.0), supersample=1)
     tr = read_json(d / "truth.json")
     cams = [PinholeCamera.from_dict(im["camera"]) for im in tr["images"]]
     imgs = [read_image(d / im["path"]) for im in tr["images"]]

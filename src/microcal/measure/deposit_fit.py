@@ -33,7 +33,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["CapFit", "fit_cap", "fit_deposit", "pooled_planes"]
+__all__ = ["CapFit", "fit_cap", "fit_deposit", "map_orthos", "ortho_gradients", "pooled_planes"]
 
 
 @dataclass(frozen=True)
@@ -181,18 +181,17 @@ def fit_cap(orthos, grads, cameras, cell_xy, z_ref: float, start, weight=None,
         JZ = np.concatenate([Jc[:2], Jc[2:], np.ones((1,) + X.shape), dX[None], dY[None]])
         return Z, JZ
 
+    # each view's window with its gradients as one 3-channel image: one remap per sample
+    stacks = [np.ascontiguousarray(np.dstack([o, gx, gy]), dtype=np.float32) for o, (gx, gy) in zip(orthos, grads)]
+
     def sample(i, Z):
         k = ((Z - z_ref) / (cz - Z)).astype(np.float32)
-        u = (X + ex[i] * k - org[0]) / cell
-        v = (Y + ey[i] * k - org[1]) / cell
-        u = u.astype(np.float32)
-        v = v.astype(np.float32)
-        W = cv2.remap(orthos[i], u, v, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
-        gx = cv2.remap(grads[i][0], u, v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        gy = cv2.remap(grads[i][1], u, v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        u = ((X + ex[i] * k - org[0]) / cell).astype(np.float32)
+        v = ((Y + ey[i] * k - org[1]) / cell).astype(np.float32)
+        S = cv2.remap(stacks[i], u, v, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
         # d(sample)/dZ: the displacement (x - C) dk/dZ, in cells
         dk = (cz - z_ref) / (cz - Z) ** 2
-        return W, (gx * ex[i] + gy * ey[i]) * dk / cell
+        return S[..., 0], (S[..., 1] * ex[i] + S[..., 2] * ey[i]) * dk / cell
 
     cache = {}
 
@@ -242,7 +241,7 @@ def fit_cap(orthos, grads, cameras, cell_xy, z_ref: float, start, weight=None,
 def fit_deposit(images, cameras, centre_mm, a_mm: float, h_mm: float, z_board_mm: float, *,
                 cell_mm: float = 0.01, window_mm: float | None = None, others_mm=None,
                 edge_cells: float = 2.5, rounds: int = 1, band_at_start: bool = False, plane=None,
-                **solver) -> CapFit:
+                ortho=None, **solver) -> CapFit:
     """Fit one deposit seen by ``images`` (through ``cameras``).
 
     Parameters
@@ -270,6 +269,10 @@ def fit_deposit(images, cameras, centre_mm, a_mm: float, h_mm: float, z_board_mm
     plane : (3,) float, optional
         ``(z, dz/dx, dz/dy)`` of the board plane at ``centre_mm``, held fixed
         (default: fitted with the deposit).
+    ortho : tuple, optional
+        ``(orthos, gradients, masks, grid, z_ref)`` of the whole height map
+        (:func:`map_orthos`): the window is cut from them (same cells, no
+        resampling per deposit) instead of resampled from ``images``.
     """
     from microcal.measure.stereo import BoardGrid, ortho_image
 
@@ -278,14 +281,32 @@ def fit_deposit(images, cameras, centre_mm, a_mm: float, h_mm: float, z_board_mm
     hw = float(window_mm) if window_mm is not None else 1.35 * a_mm + 0.12
     n = int(np.ceil(hw / cell_mm))
     c = np.asarray(centre_mm, float)
-    grid = BoardGrid((float(c[0] - n * cell_mm), float(c[1] - n * cell_mm)), cell_mm, (2 * n + 1, 2 * n + 1))
-    X, Y = grid.xy()
-    orthos, grads, keep = [], [], np.ones(X.shape, bool)
-    for im, cam in zip(images, cameras):
-        o, m = ortho_image(im, cam, grid, z_board_mm)
-        orthos.append(o)
-        grads.append((cv2.Sobel(o, cv2.CV_32F, 1, 0, ksize=1) * 0.5, cv2.Sobel(o, cv2.CV_32F, 0, 1, ksize=1) * 0.5))
-        keep &= m
+    z_ref = float(z_board_mm)
+    if ortho is not None:
+        # a window cut from the whole map's ortho images
+        O, Gr, M, g, z_ref = ortho
+        cell_mm = g.cell_mm
+        j = int(round((c[0] - g.origin_mm[0]) / cell_mm))
+        i = int(round((c[1] - g.origin_mm[1]) / cell_mm))
+        if i - n < 0 or j - n < 0 or i + n + 1 > g.shape[0] or j + n + 1 > g.shape[1]:
+            return CapFit(float(c[0]), float(c[1]), float(a_mm), float(h_mm), (z_ref, 0.0, 0.0), float("nan"),
+                          float("nan"), 0, False, "the window leaves the height map")
+        sl = (slice(i - n, i + n + 1), slice(j - n, j + n + 1))
+        grid = BoardGrid((float(g.origin_mm[0] + (j - n) * cell_mm), float(g.origin_mm[1] + (i - n) * cell_mm)),
+                         cell_mm, (2 * n + 1, 2 * n + 1))
+        X, Y = grid.xy()
+        orthos = [o[sl] for o in O]
+        grads = [(gx[sl], gy[sl]) for gx, gy in Gr]
+        keep = np.logical_and.reduce([m[sl] for m in M])
+    else:
+        grid = BoardGrid((float(c[0] - n * cell_mm), float(c[1] - n * cell_mm)), cell_mm, (2 * n + 1, 2 * n + 1))
+        X, Y = grid.xy()
+        orthos, grads, keep = [], [], np.ones(X.shape, bool)
+        for im, cam in zip(images, cameras):
+            o, m = ortho_image(im, cam, grid, z_ref)
+            orthos.append(o)
+            grads.append(ortho_gradients(o))
+            keep &= m
     d0 = np.hypot(X - c[0], Y - c[1])
     keep &= d0 <= hw
     if others_mm is not None and len(others_mm):
@@ -301,14 +322,31 @@ def fit_deposit(images, cameras, centre_mm, a_mm: float, h_mm: float, z_board_mm
     geo = (X, Y, float(c[0]), float(c[1]), grid.origin_mm, cell_mm)
     if band_at_start and edge_cells > 0:
         keep &= np.abs(d0 - a_mm) >= edge_cells * cell_mm
-    f = fit_cap(orthos, grads, cameras, geo, z_board_mm, start, keep, **solver)
+    f = fit_cap(orthos, grads, cameras, geo, z_ref, start, keep, **solver)
     for _ in range(rounds):
         if edge_cells <= 0 or not f.success:
             break
         band = np.abs(np.hypot(X - f.x_mm, Y - f.y_mm) - f.a_mm) < edge_cells * cell_mm
         start = [f.x_mm - c[0], f.y_mm - c[1], f.a_mm, f.h_mm, *f.plane]  # plane at the window centre
-        f = fit_cap(orthos, grads, cameras, geo, z_board_mm, start, keep & ~band, **solver)
+        f = fit_cap(orthos, grads, cameras, geo, z_ref, start, keep & ~band, **solver)
     return f
+
+
+def ortho_gradients(o: np.ndarray):
+    """Central-difference x and y gradients (DN per cell) of an ortho image."""
+    import cv2
+
+    return (cv2.Sobel(o, cv2.CV_32F, 1, 0, ksize=1) * 0.5, cv2.Sobel(o, cv2.CV_32F, 0, 1, ksize=1) * 0.5)
+
+
+def map_orthos(images, cameras, grid, z_ref: float):
+    """The ``ortho`` argument of :func:`fit_deposit` for a whole map: every
+    view resampled onto ``grid`` at ``Z = z_ref`` once, with its gradients
+    and mask."""
+    from microcal.measure.stereo import ortho_image
+
+    out = [ortho_image(im, cam, grid, z_ref) for im, cam in zip(images, cameras)]
+    return ([o for o, _ in out], [ortho_gradients(o) for o, _ in out], [m for _, m in out], grid, float(z_ref))
 
 
 def pooled_planes(centres_mm, z_mm, sigma_mm: float = 1.5, radius_mm: float = 4.0, min_points: int = 4):

@@ -38,6 +38,7 @@ the calibrated camera by the stage); docs/inspection.md.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 from typing import Any, Sequence
@@ -155,14 +156,30 @@ def _project_map(camera, grid: BoardGrid, z_mm, step: int = 8) -> tuple[np.ndarr
     XX, YY = np.meshgrid(X, Y)
     P = np.stack([XX.ravel(), YY.ravel(), np.full(XX.size, float(z_mm))], 1)
     uv = camera.project(P, on_fail="nan").reshape(len(rs), len(cs), 2)
-    # bicubic upsampling of the smooth map (exact at the nodes)
-    full = [uv[..., 0].astype(np.float64), uv[..., 1].astype(np.float64)]
+    # bicubic spline upsampling of the smooth map (exact at the nodes); the
+    # spline is separable, so it is two small matrix products
+    Ar = _spline_upsampler(len(rs), rows, step)
+    Ac = _spline_upsampler(len(cs), cols, step)
+    u = Ar @ uv[..., 0].astype(np.float64) @ Ac.T
+    v = Ar @ uv[..., 1].astype(np.float64) @ Ac.T
+    return u.astype(np.float32), v.astype(np.float32)
+
+
+@functools.lru_cache(maxsize=64)
+def _spline_upsampler(n_in: int, n_out: int, step: int) -> np.ndarray:
+    """(n_out, n_in) matrix of cubic B-spline interpolation (scipy's
+    ``map_coordinates(order=3, mode="nearest")``) at ``arange(n_out) / step``:
+    the 1-D interpolant of every unit vector."""
     from scipy.ndimage import map_coordinates
 
-    jj, ii = np.meshgrid(np.arange(cols) / step, np.arange(rows) / step)
-    u = map_coordinates(full[0], [ii, jj], order=3, mode="nearest")
-    v = map_coordinates(full[1], [ii, jj], order=3, mode="nearest")
-    return u.astype(np.float32), v.astype(np.float32)
+    t = np.arange(n_out, dtype=np.float64)[None, :] / step
+    A = np.empty((n_out, n_in))
+    for k in range(n_in):
+        e = np.zeros(n_in)
+        e[k] = 1.0
+        A[:, k] = map_coordinates(e, t, order=3, mode="nearest")
+    A.flags.writeable = False
+    return A
 
 
 def ortho_image(image: np.ndarray, camera, grid: BoardGrid, z_mm: float) -> tuple[np.ndarray, np.ndarray]:

@@ -41,7 +41,7 @@ def board_cameras(camera, records, where: str) -> list:
 
 
 def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=None, *,
-             cell_mm: float = 0.01, progress=None) -> int:
+             cell_mm: float = 0.01, grid=None, progress=None) -> int:
     """Measure the deposits again by least-squares image matching of a cap
     on a local board plane (:func:`microcal.measure.deposit_fit.fit_deposit`),
     started from the dense map's figures, and replace them in ``results``
@@ -51,14 +51,17 @@ def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=No
     pooled over its neighbours
     (:func:`microcal.measure.deposit_fit.pooled_planes`).  Missing, unseen
     and bridged deposits keep the dense figures.  Returns the number fitted.
+    With the height map's ``grid`` the views are resampled onto it once at
+    the board plane and every window is cut from them.
     """
     from scipy.spatial import cKDTree
 
     from microcal.inspect import apply_cap_fit
-    from microcal.measure.deposit_fit import fit_deposit, pooled_planes
+    from microcal.measure.deposit_fit import fit_deposit, map_orthos, pooled_planes
 
     centres = program.stage_xy_mm
     tree = cKDTree(centres)
+    ortho = map_orthos(images, cameras, grid, z_board_mm) if grid is not None else None
     todo = [n for n, r in enumerate(results)
             if not (set(r.flags) & {"not-seen", "missing", "bridged"}) and r.area_mm2 > 0 and r.height_max_um > 0]
     # first pass: each deposit with its own board plane
@@ -70,7 +73,7 @@ def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=No
         h0 = min(1e-3 * r.height_max_um, 0.9 * a0)
         near = [j for j in tree.query_ball_point(centres[n], 3.0 * a0 + 1.0) if j != n]
         f = fit_deposit(images, cameras, c, a0, h0, z_board_mm, cell_mm=cell_mm, others_mm=centres[near],
-                        rounds=0)
+                        rounds=0, ortho=ortho)
         if f.success:
             first[n] = (f, c, near)
         if progress is not None:
@@ -88,7 +91,7 @@ def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=No
         if np.all(np.isfinite(pl)):
             cc = np.array([f.x_mm, f.y_mm])
             f2 = fit_deposit(images, cameras, cc, f.a_mm, f.h_mm, float(pl[0]), cell_mm=cell_mm,
-                             others_mm=centres[near], plane=pl, rounds=0, band_at_start=True)
+                             others_mm=centres[near], plane=pl, rounds=0, band_at_start=True, ortho=ortho)
             f = f2 if f2.success else f
         apply_cap_fit(results[n], (f.x_mm, f.y_mm), f.a_mm, f.h_mm, f.volume_nl, program.board_origin_mm,
                       thresholds)
@@ -205,7 +208,7 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
     res = measure_deposits(hmap, prog, thresholds, progress=lambda k: tick("measure", k / n))
     t2 = time.perf_counter()
     if refine and fit:
-        fit_caps(res, imgs, cams, prog, hmap.z_board_mm, thresholds, cell_mm=cell_mm,
+        fit_caps(res, imgs, cams, prog, hmap.z_board_mm, thresholds, cell_mm=cell_mm, grid=hmap.grid,
                  progress=lambda k: tick("fit", k / n))
     t3 = time.perf_counter()
     return {"results": res, "hmap": hmap, "program": prog, "summary": summary(res),

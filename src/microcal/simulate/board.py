@@ -24,12 +24,15 @@ The board (defaults, each with its source)
 - Defects from a seeded list (``defect_rate`` of the deposits): missing,
   50 % and 150 % volume, 60 um offset, a satellite drop (80 um, 0.02 nl,
   0.35-0.5 mm away), two neighbours bridged by a paste ridge.
-- Images: a ray per pixel centre through the camera model (distortion
-  inverted), marched down into each deposit's height raster (2 um cells)
-  and refined by bisection to 0.1 um; the paste albedo is pre-filtered to
-  the pixel footprint.  Then the bench's shading (two bar lights and
-  vignetting, fixed to the sensor), the preset's blur at the board's
-  defocus and the calibration images' sensor noise
+- Images: 3 x 3 rays per pixel (``supersample``) through the camera model
+  (distortion inverted), marched down into each deposit's height raster
+  (2 um cells) and refined by bisection to 0.1 um; the paste albedo is
+  pre-filtered to the sub-pixel footprint.  The preset's blur at the
+  board's defocus is applied on the sub-pixel grid and each pixel averages
+  its rays (the sensor integrates over its area: a point-sampled edge
+  moves in whole pixels and biases sub-pixel matching).  Then the bench's
+  shading (two bar lights and vignetting, fixed to the sensor) and the
+  calibration images' sensor noise
   (:func:`microcal.simulate.render.add_sensor_noise`).
 
 truth.json
@@ -56,7 +59,7 @@ import numpy as np
 from microcal.errors import InputError
 from microcal.targets.board import PrintProgram, cap_height_mm, diameter_for_volume_um
 
-__all__ = ["BOARD", "DEFECTS", "BoardScene", "make_board", "render_board",
+__all__ = ["BOARD", "DEFECTS", "BoardScene", "board_rays", "make_board", "render_board",
            "simulate_board", "true_height_map"]
 
 #: Board defaults (module docstring).
@@ -454,29 +457,16 @@ def _cast_patch(p: _Patch, C: np.ndarray, d: np.ndarray):
     return z, C[0] + lm * d[:, 0], C[1] + lm * d[:, 1]
 
 
-def render_board(scene: BoardScene, camera, *, optics=None, rays=None, seed=0,
-                 noise: bool = True, blur: bool = True, shading: bool = True,
-                 focus_z_mm: float = BOARD["focus_above_board_mm"]) -> np.ndarray:
-    """One uint8 image of the board through ``camera`` (a PinholeCamera).
-
-    ``rays``: the world directions of :func:`_pixel_rays` (the same for every
-    stage position of the normal case; pass them to save the inversion).
-    """
-    import cv2
-
-    from microcal.simulate.optics import get_preset
-    from microcal.simulate.render import _defocus_px, _focus_depth, add_sensor_noise, shading_map
-
-    rng = np.random.default_rng(seed)
-    optics = get_preset("10mm-5.9") if optics is None else optics
-    d = _pixel_rays(camera) if rays is None else rays
+def _radiance(scene: BoardScene, camera, d: np.ndarray) -> np.ndarray:
+    """The board's radiance (DN, float32) at the ray of every pixel centre
+    of ``camera`` (directions ``d``, (H, W, 3)): the mask and pads where the
+    ray meets the board plane, the shaded paste where it meets a deposit."""
     h, w = d.shape[:2]
     C = np.asarray(camera.C, float)
     lam0 = -C[2] / d[..., 2]
     X0 = C[0] + lam0 * d[..., 0]
     Y0 = C[1] + lam0 * d[..., 1]
-    mmpp = optics.mm_per_px
-    img = _board_albedo(scene, X0, Y0, mmpp)
+    img = _board_albedo(scene, X0, Y0, 0.0)
     spec = float(scene.params.get("specular", 0.0))
     sig_s = math.radians(BOARD["specular_sigma_deg"])
     for p in scene.patches:
@@ -493,7 +483,7 @@ def render_board(scene: BoardScene, camera, *, optics=None, rays=None, seed=0,
             continue
         rr, cc = np.mgrid[r0:r1, c0:c1]
         rr, cc = rr.ravel(), cc.ravel()
-        dd = d[rr, cc]
+        dd = d[rr, cc].astype(np.float64)
         z, x, y = _cast_patch(p, C, dd)
         on = z > 1e-5
         if not on.any():
@@ -516,15 +506,86 @@ def render_board(scene: BoardScene, camera, *, optics=None, rays=None, seed=0,
         wgt = np.clip(z / 0.002, 0, 1).astype(np.float32)
         cur = img[rr[on], cc[on]]
         img[rr[on], cc[on]] = cur + wgt[on] * (val[on] - cur)
-    if shading:
-        img = img * shading_map((w, h), rng=rng)
+    return img
+
+
+def _fine_camera(camera, ss: int, row0: int = 0, rows: int | None = None):
+    """The camera of an ``ss`` x ``ss`` sub-pixel grid (fine pixel ``(U, V)``
+    centred at coarse ``((U + 0.5) / ss - 0.5, ...)``), cropped to the fine
+    rows ``row0 .. row0 + rows``."""
+    w, h = camera.image_size
+    rows = h * ss - row0 if rows is None else rows
+    return camera._replace(fx=camera.fx * ss, fy=camera.fy * ss, s=camera.s * ss,
+                           cx=(camera.cx + 0.5) * ss - 0.5, cy=(camera.cy + 0.5) * ss - 0.5 - row0,
+                           image_size=(w * ss, rows))
+
+
+def board_rays(camera, supersample: int = 1, strip_rows: int = 128) -> list:
+    """The world ray directions of every (sub-)pixel, as strips of
+    ``strip_rows`` sensor rows: ``[(row0, d), ...]`` with ``d`` (rows * ss,
+    W * ss, 3) float32.  The same for every stage position of the normal case,
+    so a dataset computes them once."""
+    ss = int(supersample)
+    h = camera.image_size[1]
+    out = []
+    for r0 in range(0, h, strip_rows):
+        n = min(strip_rows, h - r0)
+        fc = _fine_camera(camera, ss, r0 * ss, n * ss)
+        out.append((r0, _pixel_rays(fc).astype(np.float32)))
+    return out
+
+
+def render_board(scene: BoardScene, camera, *, optics=None, rays=None, seed=0,
+                 noise: bool = True, blur: bool = True, shading: bool = True,
+                 focus_z_mm: float = BOARD["focus_above_board_mm"], supersample: int = 1) -> np.ndarray:
+    """One uint8 image of the board through ``camera`` (a PinholeCamera).
+
+    ``supersample``: rays per pixel along each axis.  1 samples the scene at
+    the pixel centres and blurs the sampled image (the renders of earlier
+    versions); ``ss > 1`` casts ``ss x ss`` rays per pixel, blurs with the
+    optics' PSF on that fine grid and averages each pixel's rays: the
+    sensor integrates the blurred irradiance over the pixel's area, so an
+    edge's sub-pixel position reaches the image (a point-sampled edge moves
+    in whole pixels, which biases every sub-pixel matcher).
+    ``rays``: :func:`_pixel_rays` of the camera (``supersample`` 1) or
+    :func:`board_rays` (any), the same for every stage position of the
+    normal case: pass them to save the distortion inversion.
+    """
+    import cv2
+
+    from microcal.simulate.optics import gaussian_sigma_px, get_preset
+    from microcal.simulate.render import _defocus_px, _focus_depth, add_sensor_noise, shading_map
+
+    rng = np.random.default_rng(seed)
+    optics = get_preset("10mm-5.9") if optics is None else optics
+    ss = int(supersample)
+    if ss < 1:
+        raise InputError(f"supersample: expected an integer >= 1, got {supersample!r}")
+    w, h = camera.image_size
+    sg = 0.0
     if blur:
         zf = _focus_depth(camera, focus_z_mm)
         dpx = float(_defocus_px(camera, optics, np.array([zf + focus_z_mm]), zf)[0])
-        from microcal.simulate.optics import gaussian_sigma_px
-
         sg = float(gaussian_sigma_px(dpx, optics.blur_floor_px))
-        img = cv2.GaussianBlur(img.astype(np.float32), (0, 0), sg, borderType=cv2.BORDER_REFLECT)
+    if ss == 1 and (rays is None or not isinstance(rays, list)):
+        d = _pixel_rays(camera) if rays is None else rays
+        img = _radiance(scene, camera, d)
+        if shading:
+            img = img * shading_map((w, h), rng=rng)
+        if blur:
+            img = cv2.GaussianBlur(img.astype(np.float32), (0, 0), sg, borderType=cv2.BORDER_REFLECT)
+        return add_sensor_noise(img, rng, noise=noise)
+    strips = board_rays(camera, ss) if rays is None else rays
+    fine = np.empty((h * ss, w * ss), np.float32)
+    for r0, d in strips:
+        fc = _fine_camera(camera, ss, r0 * ss, d.shape[0])
+        fine[r0 * ss:r0 * ss + d.shape[0]] = _radiance(scene, fc, d)
+    if blur:
+        fine = cv2.GaussianBlur(fine, (0, 0), sg * ss, borderType=cv2.BORDER_REFLECT)
+    img = fine.reshape(h, ss, w, ss).mean(axis=(1, 3), dtype=np.float64).astype(np.float32)
+    del fine
+    if shading:
+        img = img * shading_map((w, h), rng=rng)
     return add_sensor_noise(img, rng, noise=noise)
 
 
@@ -535,7 +596,7 @@ def simulate_board(out_dir, preset: str = "10mm-5.9", grid=(2, 2), seed: int = 0
                    defect_rate: float = BOARD["defect_rate"], defects=DEFECTS,
                    specular: float = BOARD["specular"], noise: bool = True,
                    stage_repeat_um: float = 1.0, truth_cell_mm: float = 0.01,
-                   board_origin_mm=(0.0, 0.0)) -> Path:
+                   board_origin_mm=(0.0, 0.0), supersample: int = 3) -> Path:
     """Write a board dataset: ``board_NN.png``, ``dataset.json`` (images with
     role ``inspection`` and ``stage_xy_mm``, the program's file name and the board
     origin), ``deposits.csv`` (the print program), ``truth.json`` and
@@ -550,6 +611,10 @@ def simulate_board(out_dir, preset: str = "10mm-5.9", grid=(2, 2), seed: int = 0
         Sensor crop (default the preset's 2048 x 2048; 512 x 512 with ``quick``).
     pitch_mm, volumes_nl, defect_rate, defects, specular
         See :func:`make_board` and the module docstring.
+    supersample : int
+        Rays per pixel along each axis (:func:`render_board`; default 3: the
+        sensor integrates over the pixel; 1 is the point-sampled render of
+        earlier versions).
 
     Returns
     -------
@@ -583,7 +648,7 @@ def simulate_board(out_dir, preset: str = "10mm-5.9", grid=(2, 2), seed: int = 0
         raise InputError(f"step_mm: {step} mm leaves no area seen by every image of the {nx}x{ny} grid")
     scene = make_board(region, seed=rng, pitch_mm=pitch_mm, volumes_nl=volumes_nl,
                        defect_rate=defect_rate, defects=defects, board_origin_mm=board_origin_mm,
-                       mm_per_px=p.mm_per_px, specular=specular)
+                       mm_per_px=p.mm_per_px / max(int(supersample), 1), specular=specular)
     focus = BOARD["focus_above_board_mm"]
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -594,9 +659,10 @@ def simulate_board(out_dir, preset: str = "10mm-5.9", grid=(2, 2), seed: int = 0
         st = np.array(s) + stage_repeat_um * 1e-3 * rng.standard_normal(2)
         cam = perspective_camera(p, stage_xy_mm=st, focus_z_mm=focus, image_size=size)
         if rays is None:
-            rays = _pixel_rays(cam)
+            rays = _pixel_rays(cam) if supersample == 1 else board_rays(cam, supersample)
         cams.append(cam)
-        img = render_board(scene, cam, optics=p, rays=rays, seed=rng, noise=noise, focus_z_mm=focus)
+        img = render_board(scene, cam, optics=p, rays=rays, seed=rng, noise=noise, focus_z_mm=focus,
+                           supersample=supersample)
         name = f"board_{k:02d}.png"
         write_image(out / name, img)
         images.append({"path": name, "role": "inspection", "stage_xy_mm": [float(s[0]), float(s[1])]})
@@ -616,7 +682,8 @@ def simulate_board(out_dir, preset: str = "10mm-5.9", grid=(2, 2), seed: int = 0
     truth = {
         "seed": seed, "preset": p.name, "optics": p.to_dict(),
         "board": {"z_mm": 0.0, "origin_stage_xy_mm": list(map(float, board_origin_mm)),
-                  "focus_z_mm": focus, "grid": [nx, ny], "step_mm": step, **scene.params,
+                  "focus_z_mm": focus, "grid": [nx, ny], "step_mm": step, "supersample": int(supersample),
+                  **scene.params,
                   "region_mm": list(region)},
         "deposits": scene.truth, "satellites": scene.satellites, "bridges": scene.bridges,
         "height_map": {"path": "truth_height_um.tiff", "origin_mm": org.tolist(),
