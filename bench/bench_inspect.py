@@ -5,7 +5,12 @@ true camera); the StereoSGBM-only peer on the same images with the ratio;
 defect flags; speed against StereoSGBM on one 2048 x 2048 pair; cost per
 image as the board grows; the same inspection with the Zhang and SC cameras.
 
-Run:  PYTHONPATH=src python bench/bench_inspect.py [--boards 6] [--sections accuracy,speed,scaling,cameras]
+Run:  PYTHONPATH=src python bench/bench_inspect.py [--boards 9] [--grid 2x2] [--supersample 3]
+          [--sections accuracy,speed,scaling,cameras]
+
+The accuracy boards are seen from a 2 x 2 stage grid (every deposit in four
+images, baselines along x and y; seeds 100, 101, ...); the speed section
+inspects one 2 x 1 pair.
 
 Simulated data and the calibrated cameras are cached in
 $MICROCAL_BENCH_DIR/inspect (default /tmp/microcal_bench/inspect).
@@ -58,12 +63,20 @@ def cameras(methods=("mcco", "zhang", "sc")) -> dict:
     return out
 
 
-def board(k: int, grid=(2, 1), image_size=None, tag="") -> Path:
+#: Stage grid and rays per pixel of the accuracy boards (``--grid``, ``--supersample``).
+OPTS = {"grid": (2, 2), "supersample": 3}
+
+
+def board(k: int, grid=None, image_size=None, tag="") -> Path:
     from microcal.simulate.board import simulate_board
 
-    d = WORK / f"board_{k}{tag}"
+    grid = OPTS["grid"] if grid is None else grid
+    ss = OPTS["supersample"]
+    d = WORK / f"board_{k}_g{grid[0]}x{grid[1]}_ss{ss}{tag}"
     if not (d / "dataset.json").is_file():
-        simulate_board(d, preset=PRESET, grid=grid, seed=100 + k, image_size=image_size)
+        t0 = time.perf_counter()
+        simulate_board(d, preset=PRESET, grid=grid, seed=100 + k, image_size=image_size, supersample=ss)
+        print(f"simulated {d.name} in {time.perf_counter() - t0:.0f} s", flush=True)
     return d
 
 
@@ -147,7 +160,8 @@ def accuracy(n_boards: int, cams: dict, methods=("mcco",), peer: bool = True, de
 
 def print_accuracy(res: dict) -> None:
     ours, peer = res.get("mcco"), res.get("mcco-sgbm-only")
-    print("\n== Accuracy over the good deposits (camera: our MCCo calibration) ==")
+    print(f"\n== Accuracy over the good deposits (camera: our MCCo calibration; {OPTS['grid'][0]}x{OPTS['grid'][1]} "
+          f"stage grid, {OPTS['supersample']}x{OPTS['supersample']} rays per pixel) ==")
     print(f"{'figure':32s} {'ours':>10s} {'SGBM only':>10s} {'peer/ours':>10s}  target")
     for k, tgt in (("vol_rms_pct_5nl", "<= 2 %"), ("vol_rms_pct_50nl", "<= 1 %"), ("vol_rms_pct_all", ""),
                    ("h_rms_um", "<= 3 um"), ("c_rms_um", "<= 5 um")):
@@ -181,7 +195,7 @@ def speed(cams: dict) -> dict:
     from microcal.io import load_dataset, read_image
     from microcal.pipeline.perspective import load_camera
 
-    d = board(0)
+    d = board(0, grid=(2, 1))
     ts, tp = [], []
     for _ in range(2):
         t0 = time.perf_counter()
@@ -238,11 +252,15 @@ def scaling(cams: dict) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--boards", type=int, default=6, help="boards of ~176 deposits (2 images each)")
+    ap.add_argument("--boards", type=int, default=9, help="boards of ~120 deposits (4 images each at 2x2)")
+    ap.add_argument("--grid", default="2x2", help="stage grid of the accuracy boards, NXxNY")
+    ap.add_argument("--supersample", type=int, default=3, help="rays per pixel along each axis (1: point-sampled)")
     ap.add_argument("--sections", default="accuracy,cameras,speed,scaling")
     ap.add_argument("--no-peer", action="store_true", help="skip the StereoSGBM-only run")
     ap.add_argument("--dense", action="store_true", help="also the dense map's figures without the cap fit")
     a = ap.parse_args()
+    OPTS["grid"] = tuple(int(v) for v in a.grid.lower().split("x"))
+    OPTS["supersample"] = a.supersample
     secs = a.sections.split(",")
     cams = cameras()
     res = {}
@@ -255,6 +273,7 @@ def main() -> None:
         res["speed"] = speed(cams)
     if "scaling" in secs:
         res["scaling"] = scaling(cams)
+    res["options"] = {"grid": list(OPTS["grid"]), "supersample": OPTS["supersample"], "boards": a.boards}
     write_json(WORK / "results.json", res)
 
 
