@@ -37,8 +37,13 @@ class Thresholds:
     paste_texture_dn : local grey-level standard deviation (DN) above which
         a cell looks like paste (grains) rather than flat copper or mask;
         the segmentation keeps only such cells, which undoes the fattening
-        of window matching over the flat surroundings (default 10 DN; 0
-        switches it off).
+        of window matching over the flat surroundings (default 0: off).
+    missing_texture_dn : a deposit whose programmed footprint (its inner
+        60 %) shows a median local grey-level standard deviation below this
+        has no paste there: ``missing``, whatever height the matching read
+        on the textureless pad (default 5 DN: the simulated paste reads 11-15
+        DN, a bare pad 1-2 DN; 0 switches the test off, e.g. for a paste
+        without visible grains).
     """
 
     missing_pct: float = 25.0
@@ -47,6 +52,7 @@ class Thresholds:
     offset_fraction: float = 0.5
     segment_um: float = 15.0
     paste_texture_dn: float = 0.0
+    missing_texture_dn: float = 5.0
 
     def __post_init__(self) -> None:
         for k, v in asdict(self).items():
@@ -162,6 +168,7 @@ def measure_deposits(hmap, program, thresholds: Thresholds | None = None,
     tree = cKDTree(centres)
     D = program.diameter_um * 1e-3
     out: list[DepositResult] = []
+    partners: dict[int, set] = {}
     seen_any = False
     for n in range(len(program)):
         c = centres[n]
@@ -195,6 +202,11 @@ def measure_deposits(hmap, program, thresholds: Thresholds | None = None,
             res.flags = ["not-seen"]
             continue
         seen_any = True
+        if hmap.texture_dn is not None and th.missing_texture_dn > 0 and \
+                float(np.median(hmap.texture_dn[i0:i1, j0:j1][rad < 0.3 * D[n]])) < th.missing_texture_dn:
+            # no paste texture where the deposit should be (a bare pad: any height fits it)
+            _missing(res, cc, rad, D[n])
+            continue
         # the deposit's own region: nearer to it than to any other nominal centre
         _, owner = tree.query(np.stack([X.ravel(), Y.ravel()], 1), k=1)
         own = (owner.reshape(X.shape) == n) & disc
@@ -212,14 +224,12 @@ def measure_deposits(hmap, program, thresholds: Thresholds | None = None,
         comp_all = _component(h, th.segment_um, rad, 0.5 * D[n] + 0.1, disc & pt)
         comp = comp_all & own
         bridged = bool(np.any(comp_all & ~own & disc))
+        if bridged:
+            # the paste runs into the regions of these neighbours: they are bridged too
+            for m in np.unique(owner.reshape(X.shape)[comp_all & ~own & disc]):
+                partners.setdefault(int(m), set()).add(n)
         if not comp.any():
-            res.volume_nl = 0.0
-            res.volume_pct = 0.0
-            res.height_max_um = 0.0
-            res.height_mean_um = 0.0
-            res.area_mm2 = 0.0
-            res.confidence = float(np.mean(cc[rad < 0.5 * D[n]]))
-            res.flags = ["missing"]
+            _missing(res, cc, rad, D[n])
             continue
         skirt = (cv2.dilate(comp.astype(np.uint8), np.ones((11, 11), np.uint8)) > 0) & own
         hv = np.where(skirt & np.isfinite(h), h, 0.0)
@@ -242,10 +252,26 @@ def measure_deposits(hmap, program, thresholds: Thresholds | None = None,
         res.flags = _flags(res, th, bridged)
         if progress is not None:
             progress(n + 1)
+    # a bridge joins two deposits: the neighbour a deposit's paste runs into
+    # is bridged too, even where its own disc does not reach the bridge
+    for m, ns in partners.items():
+        r = out[m]
+        if "bridged" not in r.flags and not set(r.flags) & {"not-seen", "missing"}:
+            r.flags = [f for f in r.flags if f != "bridged"] + ["bridged"]
     if not seen_any:
         raise InputError("program: no deposit lies inside the area the images reconstruct "
                          "(check the board origin and the program's coordinates)")
     return out
+
+
+def _missing(res: DepositResult, cc, rad, d_mm: float) -> None:
+    res.volume_nl = 0.0
+    res.volume_pct = 0.0
+    res.height_max_um = 0.0
+    res.height_mean_um = 0.0
+    res.area_mm2 = 0.0
+    res.confidence = float(np.mean(cc[rad < 0.5 * d_mm]))
+    res.flags = ["missing"]
 
 
 def _flags(res: DepositResult, th: Thresholds, bridged: bool) -> list:

@@ -54,6 +54,8 @@ def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=No
     With the height map's ``grid`` the views are resampled onto it once at
     the board plane and every window is cut from them.
     """
+    from concurrent.futures import ThreadPoolExecutor
+
     from scipy.spatial import cKDTree
 
     from microcal.inspect import apply_cap_fit
@@ -64,9 +66,9 @@ def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=No
     ortho = map_orthos(images, cameras, grid, z_board_mm) if grid is not None else None
     todo = [n for n, r in enumerate(results)
             if not (set(r.flags) & {"not-seen", "missing", "bridged"}) and r.area_mm2 > 0 and r.height_max_um > 0]
-    # first pass: each deposit with its own board plane
-    first = {}
-    for k, n in enumerate(todo):
+    # first pass: each deposit with its own board plane (deposits in
+    # parallel threads: the fit's array work releases the GIL)
+    def first_fit(n):
         r = results[n]
         c = np.array([r.centroid_x_mm, r.centroid_y_mm]) + program.board_origin_mm
         a0 = float(np.sqrt(r.area_mm2 / np.pi))
@@ -74,10 +76,15 @@ def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=No
         near = [j for j in tree.query_ball_point(centres[n], 3.0 * a0 + 1.0) if j != n]
         f = fit_deposit(images, cameras, c, a0, h0, z_board_mm, cell_mm=cell_mm, others_mm=centres[near],
                         rounds=0, ortho=ortho)
-        if f.success:
-            first[n] = (f, c, near)
-        if progress is not None:
-            progress(0.5 * (k + 1) * len(results) / max(len(todo), 1))
+        return n, f, c, near
+
+    first = {}
+    with ThreadPoolExecutor(max_workers=_workers()) as pool:
+        for k, (n, f, c, near) in enumerate(pool.map(first_fit, todo)):
+            if f.success:
+                first[n] = (f, c, near)
+            if progress is not None:
+                progress(0.5 * (k + 1) * len(results) / max(len(todo), 1))
     # second pass: the board plane pooled over the neighbours' fits, held
     xy = np.full((len(results), 2), np.nan)
     zb = np.full(len(results), np.nan)
@@ -85,20 +92,37 @@ def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=No
         xy[n] = (f.x_mm, f.y_mm)
         zb[n] = f.plane[0] + f.plane[1] * (f.x_mm - c[0]) + f.plane[2] * (f.y_mm - c[1])
     pooled = pooled_planes(np.where(np.isfinite(xy), xy, centres), zb)
-    done = 0
-    for k, (n, (f, c, near)) in enumerate(first.items()):
+
+    def second_fit(item):
+        n, (f, c, near) = item
         pl = pooled[n]
         if np.all(np.isfinite(pl)):
             cc = np.array([f.x_mm, f.y_mm])
             f2 = fit_deposit(images, cameras, cc, f.a_mm, f.h_mm, float(pl[0]), cell_mm=cell_mm,
                              others_mm=centres[near], plane=pl, rounds=0, band_at_start=True, ortho=ortho)
             f = f2 if f2.success else f
-        apply_cap_fit(results[n], (f.x_mm, f.y_mm), f.a_mm, f.h_mm, f.volume_nl, program.board_origin_mm,
-                      thresholds)
-        done += 1
-        if progress is not None:
-            progress(0.5 * len(results) * (1 + (k + 1) / max(len(first), 1)))
+        return n, f
+
+    done = 0
+    with ThreadPoolExecutor(max_workers=_workers()) as pool:
+        for k, (n, f) in enumerate(pool.map(second_fit, list(first.items()))):
+            apply_cap_fit(results[n], (f.x_mm, f.y_mm), f.a_mm, f.h_mm, f.volume_nl, program.board_origin_mm,
+                          thresholds)
+            done += 1
+            if progress is not None:
+                progress(0.5 * len(results) * (1 + (k + 1) / max(len(first), 1)))
     return done
+
+
+def _workers() -> int:
+    """Threads for the per-deposit fits: the cores this process may use."""
+    import os
+
+    try:
+        n = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        n = os.cpu_count() or 1
+    return max(1, min(n, 8))
 
 
 def _board_records(ds):
