@@ -58,6 +58,39 @@ def test_bridge_is_flagged():
     assert all("bridged" in r.flags for r in res)
 
 
+def test_the_neighbour_a_bridge_runs_into_is_bridged_too():
+    # a 50 nl deposit bridged to a 5 nl one 1.455 mm away: the small one's
+    # disc (radius + 0.35 mm) does not reach the half-way line, yet the
+    # ridge joins it to its neighbour (the bench's board 0, ids 34 and 35)
+    prog = PrintProgram(ids=[1, 2, 3], xy_mm=[[0.0, 0.0], [1.455, 0.0], [0.0, 1.5]], volume_nl=[50.0, 5.0, 5.0],
+                        diameter_um=[1000.0, 330.0, 330.0])
+    hm = _caps_map([(0.0, 0.0, 50.0, 1000.0), (1.455, 0.0, 5.0, 330.0), (0.0, 1.5, 5.0, 330.0)])
+    X, Y = hm.grid.xy()
+    ridge = (np.abs(Y) < 0.08) & (X > 0) & (X < 1.455)
+    hm.z_mm[ridge] = np.maximum(hm.z_mm[ridge], 0.45 + 0.04)
+    res = {r.id: r for r in measure_deposits(hm, prog)}
+    assert "bridged" in res[1].flags and "bridged" in res[2].flags
+    assert res[3].flags == []
+
+
+def test_a_footprint_without_paste_texture_is_missing():
+    # the matching reads a phantom cap on a bare pad (no texture: any height
+    # fits it); the texture of the footprint says there is no paste
+    prog = PrintProgram(ids=[1, 2], xy_mm=[[0.0, 0.0], [1.5, 0.0]], volume_nl=[5.0, 5.0],
+                        diameter_um=[330.0, 330.0])
+    hm = _caps_map([(0.0, 0.0, 5.0, 330.0), (1.5, 0.0, 4.5, 330.0)])
+    X, Y = hm.grid.xy()
+    tex = np.full(hm.grid.shape, 1.5, np.float32)          # mask and pads: 1-2 DN
+    tex[np.hypot(X, Y) < 0.165] = 13.0                      # the paste's grains: 11-15 DN
+    hm.texture_dn = tex
+    res = {r.id: r for r in measure_deposits(hm, prog)}
+    assert res[1].flags == [] and abs(res[1].volume_pct - 100) < 1.0
+    assert res[2].flags == ["missing"] and res[2].volume_nl == 0.0
+    # the test switched off: the phantom is measured as the map has it
+    off = {r.id: r for r in measure_deposits(hm, prog, Thresholds(missing_texture_dn=0))}
+    assert off[2].flags == [] and abs(off[2].volume_pct - 90) < 1.0
+
+
 def test_noise_averages_out_of_the_volume():
     # 5 um of white noise per cell: the 5 nl volume stays within 2 %
     prog = PrintProgram(ids=[1], xy_mm=[[0.5, 0.5]], volume_nl=[5.0], diameter_um=[330.0])
