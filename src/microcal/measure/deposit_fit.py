@@ -171,14 +171,34 @@ def fit_cap(orthos, grads, cameras, cell_xy, z_ref: float, start, weight=None,
     use = np.ones(X.shape, bool) if weight is None else weight
     cz = float(np.mean([c.C[2] for c in cameras]))
     nv = len(orthos)
-    ex = [np.float32(X - c.C[0]) for c in cameras]
-    ey = [np.float32(Y - c.C[1]) for c in cameras]
     nsl = 2 * (nv - 1)
+    # only the cells used, as flat arrays (the remap maps are blocks of them)
+    sel = np.flatnonzero(use.ravel())
+    N = sel.size
+    Xs, Ys = X.ravel()[sel], Y.ravel()[sel]
+    dXs, dYs = dX.ravel()[sel], dY.ravel()[sel]
+    ex = [np.float32(Xs - c.C[0]) for c in cameras]
+    ey = [np.float32(Ys - c.C[1]) for c in cameras]
+    blk = 4096
+    npad = -N % blk
+
+    def remap_flat(img, u, v):
+        """``img`` at the flat float32 coordinates ``u, v`` (bicubic)."""
+        if npad:
+            u = np.concatenate([u, np.full(npad, u[-1], np.float32)])
+            v = np.concatenate([v, np.full(npad, v[-1], np.float32)])
+        out = cv2.remap(img, u.reshape(-1, blk), v.reshape(-1, blk), cv2.INTER_CUBIC,
+                        borderMode=cv2.BORDER_REPLICATE)
+        return out.reshape(-1, img.shape[2])[:N]
 
     def surface(p):
-        c, Jc = _cap(dX - p[0], dY - p[1], p[2], p[3])
-        Z = p[4] + p[5] * dX + p[6] * dY + c
-        JZ = np.concatenate([Jc[:2], Jc[2:], np.ones((1,) + X.shape), dX[None], dY[None]])
+        c, Jc = _cap(dXs - p[0], dYs - p[1], p[2], p[3])
+        Z = p[4] + p[5] * dXs + p[6] * dYs + c
+        JZ = np.empty((N, 7))
+        JZ[:, :4] = Jc.T
+        JZ[:, 4] = 1.0
+        JZ[:, 5] = dXs
+        JZ[:, 6] = dYs
         return Z, JZ
 
     # each view's window with its gradients as one 3-channel image: one remap per sample
@@ -186,12 +206,12 @@ def fit_cap(orthos, grads, cameras, cell_xy, z_ref: float, start, weight=None,
 
     def sample(i, Z):
         k = ((Z - z_ref) / (cz - Z)).astype(np.float32)
-        u = ((X + ex[i] * k - org[0]) / cell).astype(np.float32)
-        v = ((Y + ey[i] * k - org[1]) / cell).astype(np.float32)
-        S = cv2.remap(stacks[i], u, v, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
+        u = ((Xs + ex[i] * k - org[0]) / cell).astype(np.float32)
+        v = ((Ys + ey[i] * k - org[1]) / cell).astype(np.float32)
+        S = remap_flat(stacks[i], u, v)
         # d(sample)/dZ: the displacement (x - C) dk/dZ, in cells
         dk = (cz - z_ref) / (cz - Z) ** 2
-        return S[..., 0], (S[..., 1] * ex[i] + S[..., 2] * ey[i]) * dk / cell
+        return S[:, 0].astype(np.float64), (S[:, 1] * ex[i] + S[:, 2] * ey[i]) * dk / cell
 
     cache = {}
 
@@ -202,18 +222,17 @@ def fit_cap(orthos, grads, cameras, cell_xy, z_ref: float, start, weight=None,
         p = q[:7]
         Z, JZ = surface(p)
         W0, D0 = sample(0, Z)
-        res, jac = [], []
+        res = np.empty((nv - 1) * N)
+        jac = np.zeros(((nv - 1) * N, 7 + nsl))
         for i in range(1, nv):
             g, o = q[7 + 2 * (i - 1)], q[8 + 2 * (i - 1)]
             Wi, Di = sample(i, Z)
-            r = (Wi * g + o - W0)[use]
-            dZ = (Di * g - D0)[use]
-            Jg = np.zeros((r.size, nsl))
-            Jg[:, 2 * (i - 1)] = Wi[use]
-            Jg[:, 2 * (i - 1) + 1] = 1.0
-            res.append(r)
-            jac.append(np.concatenate([(JZ[:, use] * dZ).T, Jg], 1))
-        out = (np.concatenate(res).astype(np.float64), np.concatenate(jac).astype(np.float64))
+            rows = slice((i - 1) * N, i * N)
+            res[rows] = Wi * g + o - W0
+            jac[rows, :7] = JZ * (Di * g - D0)[:, None]
+            jac[rows, 7 + 2 * (i - 1)] = Wi
+            jac[rows, 8 + 2 * (i - 1)] = 1.0
+        out = (res, jac)
         cache.clear()
         cache[key] = out
         return out
