@@ -208,8 +208,11 @@ def measure_deposits(hmap, program, thresholds: Thresholds | None = None,
             _missing(res, cc, rad, D[n])
             continue
         # the deposit's own region: nearer to it than to any other nominal centre
-        _, owner = tree.query(np.stack([X.ravel(), Y.ravel()], 1), k=1)
-        own = (owner.reshape(X.shape) == n) & disc
+        # (a cell of the disc has its nearest centre within 2 r_out of this one)
+        cand = np.asarray(tree.query_ball_point(c, 2 * r_out + 1e-9), int)
+        d2 = (X[..., None] - centres[cand, 0]) ** 2 + (Y[..., None] - centres[cand, 1]) ** 2
+        owner = cand[np.argmin(d2, axis=-1)]
+        own = (owner == n) & disc
         # first pass: board plane from the global level, segment, then the local plane
         h = (zz - hmap.z_board_mm) * 1000.0
         comp_all = _component(h, th.segment_um, rad, 0.5 * D[n] + 0.1, disc)
@@ -226,7 +229,7 @@ def measure_deposits(hmap, program, thresholds: Thresholds | None = None,
         bridged = bool(np.any(comp_all & ~own & disc))
         if bridged:
             # the paste runs into the regions of these neighbours: they are bridged too
-            for m in np.unique(owner.reshape(X.shape)[comp_all & ~own & disc]):
+            for m in np.unique(owner[comp_all & ~own & disc]):
                 partners.setdefault(int(m), set()).add(n)
         if not comp.any():
             _missing(res, cc, rad, D[n])
