@@ -67,7 +67,7 @@ def cameras(methods=("mcco", "zhang", "sc")) -> dict:
 OPTS = {"grid": (2, 2), "supersample": 3}
 
 
-def board(k: int, grid=None, image_size=None, tag="") -> Path:
+def board(k: int, grid=None, image_size=None, tag="", area: str = "common") -> Path:
     from microcal.simulate.board import simulate_board
 
     grid = OPTS["grid"] if grid is None else grid
@@ -75,7 +75,7 @@ def board(k: int, grid=None, image_size=None, tag="") -> Path:
     d = WORK / f"board_{k}_g{grid[0]}x{grid[1]}_ss{ss}{tag}"
     if not (d / "dataset.json").is_file():
         t0 = time.perf_counter()
-        simulate_board(d, preset=PRESET, grid=grid, seed=100 + k, image_size=image_size, supersample=ss)
+        simulate_board(d, preset=PRESET, grid=grid, seed=100 + k, image_size=image_size, supersample=ss, area=area)
         print(f"simulated {d.name} in {time.perf_counter() - t0:.0f} s", flush=True)
     return d
 
@@ -224,8 +224,9 @@ def speed(cams: dict) -> dict:
 
 def scaling(cams: dict) -> dict:
     """Cost per image as the board grows: 2, 4 and 16 images (768 x 768
-    crops of the sensor to keep the 16-image grid in memory).  One image
-    cannot be inspected (stereo needs two)."""
+    crops of the sensor; deposits over every area two or more images see,
+    so the board grows with the grid).  One image cannot be inspected
+    (stereo needs two)."""
     from microcal.pipeline.inspect import inspect_dataset
     from microcal.pipeline.perspective import load_camera
 
@@ -240,13 +241,16 @@ def scaling(cams: dict) -> dict:
     out = {}
     print("\n== Cost per image as the board grows (768 x 768 crops) ==")
     for grid in ((2, 1), (2, 2), (4, 4)):
-        d = board(0, grid=grid, image_size=(768, 768), tag=f"_crop{grid[0]}x{grid[1]}")
+        d = board(0, grid=grid, image_size=(768, 768), tag="_crop_union", area="union")
         t0 = time.perf_counter()
         run = inspect_dataset(d, cd)
         dt = time.perf_counter() - t0
         n = grid[0] * grid[1]
-        out[n] = {"total_s": dt, "per_image_s": dt / n, "deposits": len(run["results"])}
-        print(f"{n:3d} images: {dt:6.2f} s, {dt / n:5.2f} s per image, {len(run['results'])} deposits", flush=True)
+        nd = len(run["results"])
+        seen = sum("not-seen" not in r.flags for r in run["results"])
+        out[n] = {"total_s": dt, "per_image_s": dt / n, "deposits": nd, "seen": seen, "per_deposit_s": dt / max(nd, 1)}
+        print(f"{n:3d} images: {dt:6.2f} s, {dt / n:5.2f} s per image, {nd} deposits ({seen} seen by two "
+              f"images or more), {dt / max(nd, 1):.3f} s per deposit", flush=True)
     return out
 
 

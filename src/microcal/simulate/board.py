@@ -596,7 +596,7 @@ def simulate_board(out_dir, preset: str = "10mm-5.9", grid=(2, 2), seed: int = 0
                    defect_rate: float = BOARD["defect_rate"], defects=DEFECTS,
                    specular: float = BOARD["specular"], noise: bool = True,
                    stage_repeat_um: float = 1.0, truth_cell_mm: float = 0.01,
-                   board_origin_mm=(0.0, 0.0), supersample: int = 3) -> Path:
+                   board_origin_mm=(0.0, 0.0), supersample: int = 3, area: str = "common") -> Path:
     """Write a board dataset: ``board_NN.png``, ``dataset.json`` (images with
     role ``inspection`` and ``stage_xy_mm``, the program's file name and the board
     origin), ``deposits.csv`` (the print program), ``truth.json`` and
@@ -611,6 +611,10 @@ def simulate_board(out_dir, preset: str = "10mm-5.9", grid=(2, 2), seed: int = 0
         Sensor crop (default the preset's 2048 x 2048; 512 x 512 with ``quick``).
     pitch_mm, volumes_nl, defect_rate, defects, specular
         See :func:`make_board` and the module docstring.
+    area : {"common", "union"}
+        Where deposits are laid out: the area every image sees ("common"),
+        or all of the grid's footprints that two or more images see
+        ("union": a board that grows with the grid).
     supersample : int
         Rays per pixel along each axis (:func:`render_board`; default 3: the
         sensor integrates over the pixel; 1 is the point-sampled render of
@@ -643,7 +647,15 @@ def simulate_board(out_dir, preset: str = "10mm-5.9", grid=(2, 2), seed: int = 0
     mx, my = 0.5 * fov[0] - 0.5, 0.5 * fov[1] - 0.5
     xs = [s[0] for s in stages]
     ys = [s[1] for s in stages]
-    region = (max(xs) - mx, max(ys) - my, min(xs) + mx, min(ys) + my)
+    if area == "common":
+        region = (max(xs) - mx, max(ys) - my, min(xs) + mx, min(ys) + my)
+    elif area == "union":
+        # inset by one step along an axis with two or more positions: every
+        # point is then inside the footprints of two neighbouring positions
+        ix, iy = (step if nx > 1 else 0.0), (step if ny > 1 else 0.0)
+        region = (min(xs) - mx + ix, min(ys) - my + iy, max(xs) + mx - ix, max(ys) + my - iy)
+    else:
+        raise InputError(f"area: expected 'common' or 'union', got {area!r}")
     if region[2] <= region[0] or region[3] <= region[1]:
         raise InputError(f"step_mm: {step} mm leaves no area seen by every image of the {nx}x{ny} grid")
     scene = make_board(region, seed=rng, pitch_mm=pitch_mm, volumes_nl=volumes_nl,
