@@ -26,6 +26,8 @@ def register(app: typer.Typer) -> None:
         excess_pct: float = typer.Option(150.0, "--excess-pct", help="Above this volume (%): excess."),
         offset_fraction: float = typer.Option(0.5, "--offset-fraction", help="Centroid offset beyond this "
                                                                              "fraction of the diameter: offset."),
+        missing_texture_dn: float = typer.Option(5.0, "--missing-texture-dn", help="A footprint whose median "
+                                                 "grey-level sd (DN) is below this has no paste: missing (0: off)."),
         cell_um: float = typer.Option(10.0, "--cell-um", help="Height map cell, um."),
         sgbm_only: bool = typer.Option(False, "--sgbm-only", help="StereoSGBM alone, no refinement (the peer)."),
         dense_only: bool = typer.Option(False, "--dense-only", help="The dense height map's figures, no "
@@ -52,7 +54,7 @@ def register(app: typer.Typer) -> None:
             except (ValueError, AssertionError):
                 raise InputError(f"--board-origin: expected X,Y in mm, got {origin!r}") from None
         th = Thresholds(missing_pct=missing_pct, insufficient_pct=insufficient_pct, excess_pct=excess_pct,
-                        offset_fraction=offset_fraction)
+                        offset_fraction=offset_fraction, missing_texture_dn=missing_texture_dn)
         con = Console(stderr=True)
         with Progress(TextColumn("{task.description}"), BarColumn(), TimeElapsedColumn(),
                       console=con, transient=True) as bar:
