@@ -90,6 +90,8 @@ def board(
     defect_rate: float = typer.Option(0.15, "--defect-rate", help="Fraction of deposits with a defect."),
     specular: float = typer.Option(0.0, "--specular", help="Specular lobe of the paste, DN (0: none)."),
     quick: bool = typer.Option(False, "--quick", help="Small, fast variant (512 x 512 crop)."),
+    area: str = typer.Option("common", "--area", help="Deposits where every image sees ('common') or where two "
+                             "images or more see ('union': the board grows with the grid)."),
     supersample: int = typer.Option(3, "--supersample", min=1, max=8,
                                     help="Rays per pixel along each axis (1: the pixel centre only)."),
     json_out: bool = typer.Option(False, "--json", help="Print one JSON object on stdout."),
@@ -116,7 +118,7 @@ def board(
     with con.status(f"simulating a board into {out}"):
         path = simulate_board(out, preset=preset, grid=_parse_grid(grid), seed=seed, step_mm=step_mm,
                               pitch_mm=pitch_mm, volumes_nl=vols, defect_rate=defect_rate, specular=specular, quick=quick,
-                              supersample=supersample)
+                              supersample=supersample, area=area)
     truth = json.loads((Path(path).parent / "truth.json").read_text())
     res = {"dataset": str(path), "truth": str(Path(path).parent / "truth.json"),
            "program": str(Path(path).parent / "deposits.csv"), "deposits": len(truth["deposits"]),
