@@ -94,3 +94,34 @@ def test_no_overlap_is_an_error(board):
     far = cams[1].moved(40.0, 0.0)
     with pytest.raises(DegenerateGeometryError, match="overlap"):
         stereo.reconstruct(imgs, [cams[0], far], bbox_mm=(-20, -5, 60, 5))
+
+
+def test_registration_recovers_the_stage_errors(tmp_path):
+    # a 2 x 2 board whose stage positions are off by 3 um (sd) from the
+    # manifest's: registered on the bare board at its true plane (Z = 0), the
+    # shifts are the truth's errors (relative to their mean), sign reversed
+    from microcal.camera.pinhole import PinholeCamera
+    from microcal.io import read_image, read_json
+    from microcal.simulate.board import simulate_board
+
+    simulate_board(tmp_path, grid=(2, 2), image_size=(768, 768), step_mm=2.3, seed=4, stage_repeat_um=3.0,
+                   volumes_nl=(5.0, 20.0))
+    tr = read_json(tmp_path / "truth.json")
+    imgs = [read_image(tmp_path / im["path"]) for im in tr["images"]]
+    c0 = PinholeCamera.from_dict(tr["images"][0]["camera"])
+    # the cameras where the manifest's stage positions put them
+    s = np.array([im["stage_xy_mm"] for im in tr["images"]])
+    st = np.array([im["stage_xy_true_mm"] for im in tr["images"]])
+    cams = [c0.with_pose(c0.R, np.r_[np.asarray(c0.C[:2]) - st[0] + p, c0.C[2]]) for p in s]
+    prog = [t for t in tr["deposits"]]
+    discs = [(t["centroid_mm"][0], t["centroid_mm"][1], 0.55e-3 * max(t["diameter_um"], 330.0) + 0.005) for t in prog]
+    grid = stereo.grid_for(cams, 0.0, 0.01)
+    fixed, shifts = stereo.register_views(imgs, cams, grid, 0.0, discs)
+    err = st - s                                   # true minus believed stage position (mm)
+    want = -(err - err.mean(axis=0))
+    assert np.abs(err).max() > 2e-3                # the errors are there to find
+    # measured: within 0.30 um of the truth's 1.1-6.2 um (a small board: 16 pads)
+    np.testing.assert_allclose(shifts, want, atol=4e-4)
+    # the corrected centres are the true ones but for the views' mean error
+    for c, e, cam in zip(fixed, err, cams):
+        np.testing.assert_allclose(np.asarray(c.C[:2]) - (np.asarray(cam.C[:2]) + e), -err.mean(axis=0), atol=4e-4)

@@ -48,7 +48,7 @@ import numpy as np
 from microcal.errors import DegenerateGeometryError, InputError
 
 __all__ = ["BoardGrid", "HeightMap", "grid_for", "ortho_image", "board_plane_z",
-           "sgbm_heights", "refine_heights", "reconstruct", "height_to_z"]
+           "sgbm_heights", "refine_heights", "reconstruct", "height_to_z", "register_views"]
 
 
 @dataclass(frozen=True)
@@ -579,3 +579,92 @@ def reconstruct(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: flo
                      info={"method": "sgbm+multiview-ncc", "pairs": len(starts), "z_ortho_mm": z_ortho,
                            "board_plane_trace_mm": trace},
                      texture_dn=_mean_texture(orthos, masks))
+
+
+def register_views(images, cameras, grid: BoardGrid, z_ref: float, not_board_mm=None, *,
+                   iterations: int = 4, highpass_cells: float = 8.0, min_cells: int = 2000):
+    """Correct each view's camera centre for the stage's repeatability error
+    by registering the bare board between the views.
+
+    Points of the plane ``Z = z_ref`` appear in an ortho image at their true
+    position minus the error of the camera centre (``C_true - C``), whatever
+    the height of the camera; so the shift ``s_i`` that aligns view ``i``'s
+    ortho image with view 0's over the board (discs ``not_board_mm = (x, y,
+    radius)`` left out, cells with an edge only: pad outlines) is
+    ``C_0 error - C_i error``, and ``C_i - s_i`` puts every view in one
+    frame.  A board plane off ``z_ref`` appears as a shift proportional to
+    the baseline and is absorbed with the rest: the plane becomes
+    ``z_ref``, which changes no height measured against a local plane.
+    Both images are high-passed (Gaussian of ``highpass_cells``) so the
+    sensor-fixed shading does not pull, and a gain per view is fitted.
+
+    Returns
+    -------
+    (cameras, shifts_mm)
+        The corrected cameras ``C_i - s_i`` and the (n, 2) shifts ``s_i``,
+        taken relative to their mean (the frame of the views' mean, in
+        which each view's own error averages).
+        Too few board edges (fewer than ``min_cells``): the cameras as given
+        and shifts of NaN.
+    """
+    import cv2
+
+    out = [ortho_image(im, cam, grid, z_ref) for im, cam in zip(images, cameras)]
+    hp = [o - cv2.GaussianBlur(o, (0, 0), highpass_cells) for o, _ in out]
+    ok = np.logical_and.reduce([m for _, m in out])
+    X, Y = grid.xy()
+    if not_board_mm is not None:
+        for x, y, r in np.asarray(not_board_mm, float).reshape(-1, 3):
+            j0, i0 = (int(np.floor(v)) for v in grid.to_cell([[x - r, y - r]])[0])
+            j1, i1 = (int(np.ceil(v)) + 1 for v in grid.to_cell([[x + r, y + r]])[0])
+            i0, j0 = max(i0, 0), max(j0, 0)
+            sub = (slice(i0, max(i1, i0)), slice(j0, max(j1, j0)))
+            ok[sub] &= np.hypot(X[sub] - x, Y[sub] - y) > r
+    gx0 = cv2.Sobel(hp[0], cv2.CV_32F, 1, 0, ksize=1) * 0.5
+    gy0 = cv2.Sobel(hp[0], cv2.CV_32F, 0, 1, ksize=1) * 0.5
+    edge = np.hypot(gx0, gy0)
+    thr = 4.0 * 1.4826 * float(np.median(edge[ok])) if ok.any() else np.inf
+    use = ok & (edge > thr)
+    use[:8] = use[-8:] = False
+    use[:, :8] = use[:, -8:] = False
+    shifts = np.zeros((len(images), 2))
+    if use.sum() < min_cells:
+        shifts[1:] = np.nan
+        return list(cameras), shifts
+    ii, jj = np.nonzero(use)
+    ref = hp[0][ii, jj].astype(np.float64)
+    for n in range(1, len(images)):
+        s = np.zeros(2)
+        g = 1.0
+        gx = cv2.Sobel(hp[n], cv2.CV_32F, 1, 0, ksize=1) * 0.5
+        gy = cv2.Sobel(hp[n], cv2.CV_32F, 0, 1, ksize=1) * 0.5
+        stack = np.dstack([hp[n], gx, gy]).astype(np.float32)
+        for _ in range(iterations):
+            S = _remap_points(stack, jj + s[0] / grid.cell_mm, ii + s[1] / grid.cell_mm).astype(np.float64)
+            r = g * S[:, 0] - ref
+            J = np.stack([g * S[:, 1] / grid.cell_mm, g * S[:, 2] / grid.cell_mm, S[:, 0]], 1)
+            w = 1.0 / np.sqrt(1.0 + (r / (3.0 * 1.4826 * np.median(np.abs(r)) + 1e-6)) ** 2)
+            step = np.linalg.solve(J.T @ (J * w[:, None]), -(J.T @ (w * r)))
+            s += step[:2]
+            g += step[2]
+            if np.max(np.abs(step[:2])) < 1e-6:
+                break
+        shifts[n] = s
+    # in the frame of the views' mean (each view's own error averages in)
+    shifts -= shifts.mean(axis=0)
+    cams = [c.with_pose(c.R, np.asarray(c.C, float) - np.r_[d, 0.0]) for c, d in zip(cameras, shifts)]
+    return cams, shifts
+
+
+def _remap_points(img: np.ndarray, u, v, block: int = 4096) -> np.ndarray:
+    """Bicubic samples (N, channels) of ``img`` at N points (cv2.remap's
+    maps must stay below 32767 wide: the points go in rows of ``block``)."""
+    import cv2
+
+    n = len(u)
+    pad = -n % block
+    uu = np.concatenate([np.asarray(u, np.float32), np.zeros(pad, np.float32)]).reshape(-1, block)
+    vv = np.concatenate([np.asarray(v, np.float32), np.zeros(pad, np.float32)]).reshape(-1, block)
+    out = cv2.remap(img, uu, vv, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
+    return out.reshape(uu.size, -1)[:n]
+

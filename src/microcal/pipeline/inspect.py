@@ -41,7 +41,7 @@ def board_cameras(camera, records, where: str) -> list:
 
 
 def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=None, *,
-             cell_mm: float = 0.01, grid=None, progress=None) -> int:
+             cell_mm: float = 0.01, grid=None, plane_rounds: int = 3, progress=None) -> int:
     """Measure the deposits again by least-squares image matching of a cap
     on a local board plane (:func:`microcal.measure.deposit_fit.fit_deposit`),
     started from the dense map's figures, and replace them in ``results``
@@ -52,7 +52,12 @@ def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=No
     (:func:`microcal.measure.deposit_fit.pooled_planes`).  Missing, unseen
     and bridged deposits keep the dense figures.  Returns the number fitted.
     With the height map's ``grid`` the views are resampled onto it once at
-    the board plane and every window is cut from them.
+    the board plane and every window is cut from them; the first pass is
+    repeated (up to ``plane_rounds`` times) with the views resampled at the
+    median of its fitted planes, since a fitted plane is pulled part of the
+    way towards the plane the views were resampled at (with sensor noise
+    ~60 % on the simulated bench: the pooled plane 0.45 um high, volumes
+    ~1 % low, after one round; 0.13 um after three).
     """
     from concurrent.futures import ThreadPoolExecutor
 
@@ -63,28 +68,53 @@ def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=No
 
     centres = program.stage_xy_mm
     tree = cKDTree(centres)
-    ortho = map_orthos(images, cameras, grid, z_board_mm) if grid is not None else None
     todo = [n for n, r in enumerate(results)
             if not (set(r.flags) & {"not-seen", "missing", "bridged"}) and r.area_mm2 > 0 and r.height_max_um > 0]
     # first pass: each deposit with its own board plane (deposits in
     # parallel threads: the fit's array work releases the GIL)
-    def first_fit(n):
+    def first_fit(n, prev=None):
         r = results[n]
         c = np.array([r.centroid_x_mm, r.centroid_y_mm]) + program.board_origin_mm
         a0 = float(np.sqrt(r.area_mm2 / np.pi))
         h0 = min(1e-3 * r.height_max_um, 0.9 * a0)
+        if prev is not None:
+            a0, h0 = prev.a_mm, prev.h_mm
         near = [j for j in tree.query_ball_point(centres[n], 3.0 * a0 + 1.0) if j != n]
-        f = fit_deposit(images, cameras, c, a0, h0, z_board_mm, cell_mm=cell_mm, others_mm=centres[near],
+        f = fit_deposit(images, cameras, c, a0, h0, z_ref, cell_mm=cell_mm, others_mm=centres[near],
                         rounds=0, ortho=ortho)
         return n, f, c, near
 
-    first = {}
-    with ThreadPoolExecutor(max_workers=_workers()) as pool:
-        for k, (n, f, c, near) in enumerate(pool.map(first_fit, todo)):
-            if f.success:
-                first[n] = (f, c, near)
-            if progress is not None:
-                progress(0.5 * (k + 1) * len(results) / max(len(todo), 1))
+    # the first pass's planes are pulled towards the plane the views are
+    # resampled at (with sensor noise, ~60 % of the way): resample at the
+    # median of the fitted planes and fit again while it moves by > 0.2 um
+    z_ref = float(z_board_mm)
+    last = (z_ref, z_ref)
+    first: dict = {}
+    for rnd in range(max(1, int(plane_rounds))):
+        ortho = map_orthos(images, cameras, grid, z_ref) if grid is not None else None
+        prev = first
+        first = {}
+        items = todo if rnd == 0 else list(prev)
+        with ThreadPoolExecutor(max_workers=_workers()) as pool:
+            jobs = pool.map(lambda n: first_fit(n, prev[n][0] if n in prev else None), items)
+            for k, (n, f, c, near) in enumerate(jobs):
+                if f.success:
+                    first[n] = (f, c, near)
+                if progress is not None and rnd == 0:
+                    progress(0.5 * (k + 1) * len(results) / max(len(todo), 1))
+        zs = [f.plane[0] + f.plane[1] * (f.x_mm - c[0]) + f.plane[2] * (f.y_mm - c[1]) for f, c, _ in first.values()]
+        if len(zs) < 4 or grid is None:
+            break
+        z_new = float(np.median(zs))
+        if abs(z_new - z_ref) < 2e-4:
+            break
+        # the fitted plane moves a fraction alpha of the resampling plane's
+        # move: aim at the fixed point (secant on the last two rounds)
+        alpha = 0.0
+        if rnd > 0 and abs(z_ref - last[0]) > 1e-6:
+            alpha = float(np.clip((z_new - last[1]) / (z_ref - last[0]), 0.0, 0.8))
+        last = (z_ref, z_new)
+        z_ref = (z_new - alpha * z_ref) / (1.0 - alpha)
     # second pass: the board plane pooled over the neighbours' fits, held
     xy = np.full((len(results), 2), np.nan)
     zb = np.full(len(results), np.nan)
@@ -170,7 +200,7 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
 
     from microcal.inspect import measure_deposits, summary
     from microcal.io import load_dataset, read_image
-    from microcal.measure.stereo import reconstruct
+    from microcal.measure.stereo import reconstruct, register_views
     from microcal.pipeline.perspective import load_camera
     from microcal.targets.board import PrintProgram, read_program
 
@@ -231,12 +261,18 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
     n = len(prog)
     res = measure_deposits(hmap, prog, thresholds, progress=lambda k: tick("measure", k / n))
     t2 = time.perf_counter()
+    shifts = None
     if refine and fit:
-        fit_caps(res, imgs, cams, prog, hmap.z_board_mm, thresholds, cell_mm=cell_mm, grid=hmap.grid,
+        # the stage's repeatability error of each view, from the bare board
+        discs = np.c_[prog.stage_xy_mm, 0.55e-3 * prog.diameter_um + 0.005]
+        cams_fit, shifts = register_views(imgs, cams, hmap.grid, hmap.z_board_mm, discs)
+        tick("register", 1.0)
+        fit_caps(res, imgs, cams_fit, prog, hmap.z_board_mm, thresholds, cell_mm=cell_mm, grid=hmap.grid,
                  progress=lambda k: tick("fit", k / n))
     t3 = time.perf_counter()
     return {"results": res, "hmap": hmap, "program": prog, "summary": summary(res),
             "timing_s": {"reconstruct": t1 - t0, "measure": t2 - t1, "fit": t3 - t2, "total": t3 - t0},
+            "stage_correction_um": None if shifts is None else [[round(1000 * float(v), 3) for v in d] for d in shifts],
             "dataset": str(ds.root), "n_images": len(imgs)}
 
 
@@ -279,7 +315,8 @@ def write_outputs(out_dir, run: dict, meta: dict | None = None) -> dict:
         fh.write(buf.getvalue())
     doc = {"model": "inspection", "version": 1, "summary": run["summary"],
            "grid": hmap.grid.to_dict(), "z_board_mm": hmap.z_board_mm,
-           "method": hmap.info.get("method"), "timing_s": run["timing_s"], **(meta or {}),
+           "method": hmap.info.get("method"), "timing_s": run["timing_s"],
+           "stage_correction_um": run.get("stage_correction_um"), **(meta or {}),
            "deposits": rows}
     write_json(out / "deposits.json", doc, overwrite=False)
     h = hmap.height_um
