@@ -255,16 +255,20 @@ def measure_deposits(hmap, program, thresholds: Thresholds | None = None,
         res.flags = _flags(res, th, bridged)
         if progress is not None:
             progress(n + 1)
-    # a bridge joins two deposits: the neighbour a deposit's paste runs into
-    # is bridged too, even where its own disc does not reach the bridge
-    for m, ns in partners.items():
-        r = out[m]
-        if "bridged" not in r.flags and not set(r.flags) & {"not-seen", "missing"}:
-            r.flags = [f for f in r.flags if f != "bridged"] + ["bridged"]
+    _flag_bridge_partners(out, partners)
     if not seen_any:
         raise InputError("program: no deposit lies inside the area the images reconstruct "
                          "(check the board origin and the program's coordinates)")
     return out
+
+
+def _flag_bridge_partners(out: list, partners: dict) -> None:
+    """A bridge joins two deposits: the neighbour a deposit's paste runs into
+    is bridged too, even where its own disc does not reach the bridge."""
+    for m in partners:
+        r = out[m]
+        if "bridged" not in r.flags and not set(r.flags) & {"not-seen", "missing"}:
+            r.flags = r.flags + ["bridged"]
 
 
 def _missing(res: DepositResult, cc, rad, d_mm: float) -> None:
