@@ -119,9 +119,15 @@ def test_registration_recovers_the_stage_errors(tmp_path):
     fixed, shifts = stereo.register_views(imgs, cams, grid, 0.0, discs)
     err = st - s                                   # true minus believed stage position (mm)
     want = -(err - err.mean(axis=0))
+    # less the part a board plane off z_ref would make (shifts in proportion
+    # to the camera centres), which the registration leaves to the planes
+    dc = s - s.mean(axis=0)
+    want_err = err - err.mean(axis=0)
+    want = want - np.sum(dc * want) / np.sum(dc * dc) * dc
+    want_err = -want
     assert np.abs(err).max() > 2e-3                # the errors are there to find
     # measured: within 0.30 um of the truth's 1.1-6.2 um (a small board: 16 pads)
     np.testing.assert_allclose(shifts, want, atol=4e-4)
-    # the corrected centres are the true ones but for the views' mean error
-    for c, e, cam in zip(fixed, err, cams):
-        np.testing.assert_allclose(np.asarray(c.C[:2]) - (np.asarray(cam.C[:2]) + e), -err.mean(axis=0), atol=4e-4)
+    # the corrected centres move by the stage errors so found
+    for c, e, cam in zip(fixed, want_err, cams):
+        np.testing.assert_allclose(np.asarray(c.C[:2]) - np.asarray(cam.C[:2]), e, atol=4e-4)

@@ -592,9 +592,9 @@ def register_views(images, cameras, grid: BoardGrid, z_ref: float, not_board_mm=
     ortho image with view 0's over the board (discs ``not_board_mm = (x, y,
     radius)`` left out, cells with an edge only: pad outlines) is
     ``C_0 error - C_i error``, and ``C_i - s_i`` puts every view in one
-    frame.  A board plane off ``z_ref`` appears as a shift proportional to
-    the baseline and is absorbed with the rest: the plane becomes
-    ``z_ref``, which changes no height measured against a local plane.
+    frame.  A board plane off ``z_ref`` appears as shifts proportional to
+    the camera centres: that pattern is taken out of the shifts (the
+    stage errors' own share of it is lost with it).
     Both images are high-passed (Gaussian of ``highpass_cells``) so the
     sensor-fixed shading does not pull, and a gain per view is fitted.
 
@@ -652,6 +652,15 @@ def register_views(images, cameras, grid: BoardGrid, z_ref: float, not_board_mm=
         shifts[n] = s
     # in the frame of the views' mean (each view's own error averages in)
     shifts -= shifts.mean(axis=0)
+    # a board plane off z_ref shifts the views in proportion to their
+    # centres, (C_i - mean C) k: that part is the plane's (the local planes
+    # take it), not the stage's; taken as stage error it would scale the
+    # board laterally (k of 0.3 % is 14 um at 5 mm from the middle)
+    dc = np.array([np.asarray(c.C[:2], float) for c in cameras])
+    dc -= dc.mean(axis=0)
+    if np.sum(dc * dc) > 0:
+        k = float(np.sum(dc * shifts) / np.sum(dc * dc))
+        shifts -= k * dc
     cams = [c.with_pose(c.R, np.asarray(c.C, float) - np.r_[d, 0.0]) for c, d in zip(cameras, shifts)]
     return cams, shifts
 

@@ -246,8 +246,11 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
                          f"image of {ds.root} (board origin {list(map(float, prog.board_origin_mm))} mm; "
                          "check the origin and the program's units, mm)")
     try:
+        # the board plane is looked for off the programmed paste (0.6 D: a
+        # 150 % deposit's radius, inside the pad's edge at 0.625 D); on a
+        # board crowded with large deposits its mode lands on the paste
         hmap = reconstruct(imgs, cams, cell_mm=cell_mm, bbox_mm=bbox, refine=refine,
-                           z_guess_mm=None,
+                           z_guess_mm=None, not_board_mm=np.c_[c, 0.6e-3 * prog.diameter_um],
                            progress=lambda name: tick(name, 1.0))
     except DegenerateGeometryError as exc:
         raise InputError(f"{where}: {exc} (stage positions "
