@@ -275,7 +275,8 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
     t3 = time.perf_counter()
     return {"results": res, "hmap": hmap, "program": prog, "summary": summary(res),
             "timing_s": {"reconstruct": t1 - t0, "measure": t2 - t1, "fit": t3 - t2, "total": t3 - t0},
-            "stage_correction_um": None if shifts is None else [[round(1000 * float(v), 3) for v in d] for d in shifts],
+            "stage_correction_um": None if shifts is None or not np.all(np.isfinite(shifts))
+            else [[round(1000 * float(v), 3) for v in d] for d in shifts],
             "dataset": str(ds.root), "n_images": len(imgs)}
 
 
