@@ -1,0 +1,52 @@
+"""The whole inspection chain on one simulated 2 x 2 board against the
+simulator's truth: the accuracy figures of docs/inspection.md on a small
+scale (the true camera; the bench's nine boards use our MCCo camera)."""
+
+import numpy as np
+import pytest
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    from microcal.io import read_json
+    from microcal.pipeline.inspect import inspect_dataset
+    from microcal.simulate.board import simulate_board
+
+    d = tmp_path_factory.mktemp("acc") / "board"
+    # 1536 x 1536 crops, the bench's 6.2 mm stage step (the parallax a height
+    # makes grows with the baseline), 1 um stage errors
+    simulate_board(d, grid=(2, 2), image_size=(1536, 1536), step_mm=6.2, seed=11, volumes_nl=(5.0, 20.0, 50.0),
+                   defect_rate=0.2, defects=("missing", "volume-50", "volume-150"))
+    tr = read_json(d / "truth.json")
+    c = dict(tr["images"][0]["camera"])
+    R, C = c.pop("R"), c.pop("C")
+    st0 = tr["images"][0]["stage_xy_mm"]       # the calibration's stage position: the manifest's
+    cam = dict(c, poses=[{"path": "true", "R": R, "C": C}], stage_xy_mm=[st0])
+    return inspect_dataset(d, cam), tr
+
+
+def test_the_chain_measures_the_deposits(run):
+    res, tr = run
+    truth = {t["id"]: t for t in tr["deposits"]}
+    good = [r for r in res["results"] if truth[r.id]["defect"] == "none" and "not-seen" not in r.flags]
+    assert len(good) >= 15
+    ve = np.array([r.volume_nl / truth[r.id]["volume_nl"] - 1 for r in good])
+    he = np.array([r.height_max_um - truth[r.id]["height_um"] for r in good])
+    ce = np.array([1000 * np.hypot(r.centroid_x_mm - truth[r.id]["centroid_mm"][0],
+                                   r.centroid_y_mm - truth[r.id]["centroid_mm"][1]) for r in good])
+    rms = lambda e: float(np.sqrt(np.mean(np.square(e))))  # noqa: E731
+    assert all(r.method == "cap-fit" for r in good)
+    assert rms(ve) < 0.03          # 3 % over 5-50 nl (the bench: 1.45 % over nine boards, MCCo)
+    assert rms(he) < 2.0           # um
+    assert rms(ce) < 4.0           # um
+    assert not any(r.flags for r in good)
+    # the stage errors were estimated (1 um sd on this bench) and reported
+    sc = np.array(res["stage_correction_um"])
+    assert sc.shape == (4, 2) and np.abs(sc).max() < 5.0
+
+
+def test_every_missing_deposit_is_flagged(run):
+    res, tr = run
+    kind = {t["id"]: t["defect"] for t in tr["deposits"]}
+    miss = [r for r in res["results"] if kind[r.id] == "missing" and "not-seen" not in r.flags]
+    assert miss and all(r.flags == ["missing"] for r in miss)
