@@ -85,3 +85,14 @@ def test_cap_fit_recovers_the_deposits_of_a_simulated_board(small_board):
     assert rms(eh) < 2.5
     assert rms(ec) < 5.0
     assert rms(ev) < 0.09
+
+
+def test_a_window_without_usable_cells_is_a_failed_fit_not_an_error(small_board):
+    # e.g. a deposit at the height map's edge: the dense figures stand
+    _, cams, _ = small_board
+    g = np.arange(21) * 0.01
+    X, Y = np.meshgrid(g, g)
+    o = np.zeros(X.shape, np.float32)
+    f = deposit_fit.fit_cap([o, o], [(o, o), (o, o)], cams, (X, Y, 0.1, 0.1, (0.0, 0.0), 0.01), 0.0,
+                            [0.0, 0.0, 0.05, 0.03, 0.0, 0.0, 0.0], weight=np.zeros(X.shape, bool))
+    assert not f.success and "too few cells" in f.message

@@ -175,6 +175,11 @@ def fit_cap(orthos, grads, cameras, cell_xy, z_ref: float, start, weight=None,
     # only the cells used, as flat arrays (the remap maps are blocks of them)
     sel = np.flatnonzero(use.ravel())
     N = sel.size
+    if N < 7 + nsl + 20:
+        # (a window at the map's edge, or wholly inside a neighbour's cells)
+        return CapFit(float(xc + start[0]), float(yc + start[1]), float(start[2]), float(start[3]),
+                      (float(start[4]), float(start[5]), float(start[6])), float("nan"), float("nan"), int(N),
+                      False, f"too few cells to fit ({N})")
     Xs, Ys = X.ravel()[sel], Y.ravel()[sel]
     dXs, dYs = dX.ravel()[sel], dY.ravel()[sel]
     ex = [np.float32(Xs - c.C[0]) for c in cameras]
