@@ -319,9 +319,16 @@ def fit_deposit(images, cameras, centre_mm, a_mm: float, h_mm: float, z_board_mm
         grid = BoardGrid((float(g.origin_mm[0] + (j - n) * cell_mm), float(g.origin_mm[1] + (i - n) * cell_mm)),
                          cell_mm, (2 * n + 1, 2 * n + 1))
         X, Y = grid.xy()
-        orthos = [o[sl] for o in O]
-        grads = [(gx[sl], gy[sl]) for gx, gy in Gr]
-        keep = np.logical_and.reduce([m[sl] for m in M])
+        # the views that see the whole window (a board larger than one view)
+        disc = np.hypot(X - c[0], Y - c[1]) <= hw
+        views = [i for i, m in enumerate(M) if np.all(m[sl][disc])]
+        if len(views) < 2:
+            return CapFit(float(c[0]), float(c[1]), float(a_mm), float(h_mm), (z_ref, 0.0, 0.0), float("nan"),
+                          float("nan"), 0, False, f"{len(views)} view(s) see the whole window")
+        orthos = [O[i][sl] for i in views]
+        grads = [(Gr[i][0][sl], Gr[i][1][sl]) for i in views]
+        cameras = [cameras[i] for i in views]
+        keep = np.logical_and.reduce([M[i][sl] for i in views])
     else:
         grid = BoardGrid((float(c[0] - n * cell_mm), float(c[1] - n * cell_mm)), cell_mm, (2 * n + 1, 2 * n + 1))
         X, Y = grid.xy()
