@@ -33,7 +33,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["CapFit", "fit_cap", "fit_deposit", "map_orthos", "ortho_gradients", "pooled_planes"]
+from microcal.measure.stereo import _orthos, ortho_gradients, remap_points
+
+__all__ = ["CapFit", "fit_cap", "fit_deposit", "map_orthos", "pooled_planes"]
 
 
 @dataclass(frozen=True)
@@ -184,18 +186,6 @@ def fit_cap(orthos, grads, cameras, cell_xy, z_ref: float, start, weight=None,
     dXs, dYs = dX.ravel()[sel], dY.ravel()[sel]
     ex = [np.float32(Xs - c.C[0]) for c in cameras]
     ey = [np.float32(Ys - c.C[1]) for c in cameras]
-    blk = 4096
-    npad = -N % blk
-
-    def remap_flat(img, u, v):
-        """``img`` at the flat float32 coordinates ``u, v`` (bicubic)."""
-        if npad:
-            u = np.concatenate([u, np.full(npad, u[-1], np.float32)])
-            v = np.concatenate([v, np.full(npad, v[-1], np.float32)])
-        out = cv2.remap(img, u.reshape(-1, blk), v.reshape(-1, blk), cv2.INTER_CUBIC,
-                        borderMode=cv2.BORDER_REPLICATE)
-        return out.reshape(-1, img.shape[2])[:N]
-
     def surface(p):
         c, Jc = _cap(dXs - p[0], dYs - p[1], p[2], p[3])
         Z = p[4] + p[5] * dXs + p[6] * dYs + c
@@ -213,7 +203,7 @@ def fit_cap(orthos, grads, cameras, cell_xy, z_ref: float, start, weight=None,
         k = ((Z - z_ref) / (cz - Z)).astype(np.float32)
         u = ((Xs + ex[i] * k - org[0]) / cell).astype(np.float32)
         v = ((Ys + ey[i] * k - org[1]) / cell).astype(np.float32)
-        S = remap_flat(stacks[i], u, v)
+        S = remap_points(stacks[i], u, v)
         # d(sample)/dZ: the displacement (x - C) dk/dZ, in cells
         dk = (cz - z_ref) / (cz - Z) ** 2
         return S[:, 0].astype(np.float64), (S[:, 1] * ex[i] + S[:, 2] * ey[i]) * dk / cell
@@ -363,21 +353,12 @@ def fit_deposit(images, cameras, centre_mm, a_mm: float, h_mm: float, z_board_mm
     return f
 
 
-def ortho_gradients(o: np.ndarray):
-    """Central-difference x and y gradients (DN per cell) of an ortho image."""
-    import cv2
-
-    return (cv2.Sobel(o, cv2.CV_32F, 1, 0, ksize=1) * 0.5, cv2.Sobel(o, cv2.CV_32F, 0, 1, ksize=1) * 0.5)
-
-
 def map_orthos(images, cameras, grid, z_ref: float):
     """The ``ortho`` argument of :func:`fit_deposit` for a whole map: every
     view resampled onto ``grid`` at ``Z = z_ref`` once, with its gradients
     and mask."""
-    from microcal.measure.stereo import ortho_image
-
-    out = [ortho_image(im, cam, grid, z_ref) for im, cam in zip(images, cameras)]
-    return ([o for o, _ in out], [ortho_gradients(o) for o, _ in out], [m for _, m in out], grid, float(z_ref))
+    O, M = _orthos(images, cameras, grid, z_ref)
+    return O, [ortho_gradients(o) for o in O], M, grid, float(z_ref)
 
 
 def pooled_planes(centres_mm, z_mm, sigma_mm: float = 1.5, radius_mm: float = 4.0, min_points: int = 4):

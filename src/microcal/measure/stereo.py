@@ -48,7 +48,8 @@ import numpy as np
 from microcal.errors import DegenerateGeometryError, InputError
 
 __all__ = ["BoardGrid", "HeightMap", "grid_for", "ortho_image", "board_plane_z",
-           "sgbm_heights", "refine_heights", "reconstruct", "height_to_z", "register_views"]
+           "sgbm_heights", "refine_heights", "reconstruct", "height_to_z", "register_views",
+           "ortho_gradients", "remap_points"]
 
 
 @dataclass(frozen=True)
@@ -620,8 +621,7 @@ def register_views(images, cameras, grid: BoardGrid, z_ref: float, not_board_mm=
             i0, j0 = max(i0, 0), max(j0, 0)
             sub = (slice(i0, max(i1, i0)), slice(j0, max(j1, j0)))
             ok[sub] &= np.hypot(X[sub] - x, Y[sub] - y) > r
-    gx0 = cv2.Sobel(hp[0], cv2.CV_32F, 1, 0, ksize=1) * 0.5
-    gy0 = cv2.Sobel(hp[0], cv2.CV_32F, 0, 1, ksize=1) * 0.5
+    gx0, gy0 = ortho_gradients(hp[0])
     edge = np.hypot(gx0, gy0)
     thr = 4.0 * 1.4826 * float(np.median(edge[ok])) if ok.any() else np.inf
     use = ok & (edge > thr)
@@ -636,11 +636,10 @@ def register_views(images, cameras, grid: BoardGrid, z_ref: float, not_board_mm=
     for n in range(1, len(images)):
         s = np.zeros(2)
         g = 1.0
-        gx = cv2.Sobel(hp[n], cv2.CV_32F, 1, 0, ksize=1) * 0.5
-        gy = cv2.Sobel(hp[n], cv2.CV_32F, 0, 1, ksize=1) * 0.5
+        gx, gy = ortho_gradients(hp[n])
         stack = np.dstack([hp[n], gx, gy]).astype(np.float32)
         for _ in range(iterations):
-            S = _remap_points(stack, jj + s[0] / grid.cell_mm, ii + s[1] / grid.cell_mm).astype(np.float64)
+            S = remap_points(stack, jj + s[0] / grid.cell_mm, ii + s[1] / grid.cell_mm).astype(np.float64)
             r = g * S[:, 0] - ref
             J = np.stack([g * S[:, 1] / grid.cell_mm, g * S[:, 2] / grid.cell_mm, S[:, 0]], 1)
             w = 1.0 / np.sqrt(1.0 + (r / (3.0 * 1.4826 * np.median(np.abs(r)) + 1e-6)) ** 2)
@@ -665,7 +664,14 @@ def register_views(images, cameras, grid: BoardGrid, z_ref: float, not_board_mm=
     return cams, shifts
 
 
-def _remap_points(img: np.ndarray, u, v, block: int = 4096) -> np.ndarray:
+def ortho_gradients(o: np.ndarray):
+    """Central-difference x and y gradients (DN per cell) of an ortho image."""
+    import cv2
+
+    return (cv2.Sobel(o, cv2.CV_32F, 1, 0, ksize=1) * 0.5, cv2.Sobel(o, cv2.CV_32F, 0, 1, ksize=1) * 0.5)
+
+
+def remap_points(img: np.ndarray, u, v, block: int = 4096) -> np.ndarray:
     """Bicubic samples (N, channels) of ``img`` at N points (cv2.remap's
     maps must stay below 32767 wide: the points go in rows of ``block``)."""
     import cv2
