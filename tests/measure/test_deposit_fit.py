@@ -93,6 +93,6 @@ def test_a_window_without_usable_cells_is_a_failed_fit_not_an_error(small_board)
     g = np.arange(21) * 0.01
     X, Y = np.meshgrid(g, g)
     o = np.zeros(X.shape, np.float32)
-    f = deposit_fit.fit_cap([o, o], [(o, o), (o, o)], cams, (X, Y, 0.1, 0.1, (0.0, 0.0), 0.01), 0.0,
+    f = deposit_fit.fit_cap([o, o], cams, (X, Y, 0.1, 0.1, (0.0, 0.0), 0.01), 0.0,
                             [0.0, 0.0, 0.05, 0.03, 0.0, 0.0, 0.0], weight=np.zeros(X.shape, bool))
     assert not f.success and "too few cells" in f.message

@@ -38,6 +38,13 @@ class Thresholds:
         a cell looks like paste (grains) rather than flat copper or mask;
         the segmentation keeps only such cells, which undoes the fattening
         of window matching over the flat surroundings (default 0: off).
+    guard : the coverage factor ``k`` of the guard bands (default 2, the
+        expanded uncertainty of ISO 14253-1 at ~95 %): a deposit passes the
+        volume window only when ``volume_pct +- k u`` lies inside it, ``u``
+        its standard uncertainty (``volume_u_pct``); the offset likewise with
+        ``offset_u_um``.  A measurement on the threshold is not proof of a
+        good deposit.  0: the plain window (a deposit without an
+        uncertainty, e.g. a dense-map figure, is always judged so).
     missing_texture_dn : a deposit whose programmed footprint (its inner
         60 %) shows a median local grey-level standard deviation below this
         has no paste there: ``missing``, whatever height the matching read
@@ -53,6 +60,7 @@ class Thresholds:
     segment_um: float = 15.0
     paste_texture_dn: float = 0.0
     missing_texture_dn: float = 5.0
+    guard: float = 2.0
 
     def __post_init__(self) -> None:
         for k, v in asdict(self).items():
@@ -65,7 +73,12 @@ class Thresholds:
 
 @dataclass
 class DepositResult:
-    """One deposit's measurement (board frame, units in the names)."""
+    """One deposit's measurement (board frame, units in the names).
+
+    ``*_u_*`` are standard uncertainties (k = 1) of the cap fit from its
+    intensity residuals (the image noise and the misfit they show, the board
+    plane's spread): NaN for a dense-map figure.  They do not hold the
+    camera's calibration error (docs/inspection.md)."""
 
     id: int
     x_mm: float
@@ -74,7 +87,9 @@ class DepositResult:
     diameter_nominal_um: float
     volume_nl: float = float("nan")
     volume_pct: float = float("nan")
+    volume_u_pct: float = float("nan")
     height_max_um: float = float("nan")
+    height_u_um: float = float("nan")
     height_mean_um: float = float("nan")
     area_mm2: float = float("nan")
     centroid_x_mm: float = float("nan")
@@ -82,6 +97,7 @@ class DepositResult:
     offset_x_um: float = float("nan")
     offset_y_um: float = float("nan")
     offset_um: float = float("nan")
+    offset_u_um: float = float("nan")
     confidence: float = 0.0
     plane_cells: int = 0
     method: str = "dense"
@@ -282,15 +298,19 @@ def _missing(res: DepositResult, cc, rad, d_mm: float) -> None:
 
 
 def _flags(res: DepositResult, th: Thresholds, bridged: bool) -> list:
-    """The flags of a measured deposit under the thresholds ``th``."""
+    """The flags of a measured deposit under the thresholds ``th`` (with the
+    guard bands of ``th.guard`` where the deposit has an uncertainty)."""
+    k = th.guard
+    gv = k * res.volume_u_pct if np.isfinite(res.volume_u_pct) else 0.0
+    go = k * res.offset_u_um if np.isfinite(res.offset_u_um) else 0.0
     flags = []
     if res.volume_pct < th.missing_pct:
         flags.append("missing")
-    elif res.volume_pct < th.insufficient_pct:
+    elif res.volume_pct < th.insufficient_pct + gv:
         flags.append("insufficient")
-    elif res.volume_pct > th.excess_pct:
+    elif res.volume_pct > th.excess_pct - gv:
         flags.append("excess")
-    if "missing" not in flags and res.offset_um > th.offset_fraction * res.diameter_nominal_um:
+    if "missing" not in flags and res.offset_um > th.offset_fraction * res.diameter_nominal_um - go:
         flags.append("offset")
     if bridged:
         flags.append("bridged")
@@ -298,9 +318,11 @@ def _flags(res: DepositResult, th: Thresholds, bridged: bool) -> list:
 
 
 def apply_cap_fit(res: DepositResult, centre_mm, a_mm: float, h_mm: float, volume_nl: float,
-                  board_origin_mm, thresholds: Thresholds | None = None) -> DepositResult:
+                  board_origin_mm, thresholds: Thresholds | None = None, *, u_volume_nl: float = float("nan"),
+                  u_height_um: float = float("nan"), u_centre_um: float = float("nan")) -> DepositResult:
     """Replace a deposit's figures by those of its cap fit (centre in the
-    world frame, base radius, height, volume) and flag it again.
+    world frame, base radius, height, volume, and their standard
+    uncertainties) and flag it again.
 
     The area becomes the cap's base ``pi a^2``, the mean height volume /
     area; the confidence and the bridged flag stay those of the dense map.
@@ -316,6 +338,9 @@ def apply_cap_fit(res: DepositResult, centre_mm, a_mm: float, h_mm: float, volum
     res.offset_x_um = (res.centroid_x_mm - res.x_mm) * 1000.0
     res.offset_y_um = (res.centroid_y_mm - res.y_mm) * 1000.0
     res.offset_um = float(np.hypot(res.offset_x_um, res.offset_y_um))
+    res.volume_u_pct = 100.0 * float(u_volume_nl) / res.volume_nominal_nl
+    res.height_u_um = float(u_height_um)
+    res.offset_u_um = float(u_centre_um)
     res.method = "cap-fit"
     res.flags = _flags(res, th, "bridged" in res.flags)
     return res

@@ -14,13 +14,21 @@ local board plane.  View ``i``, resampled onto the grid at the plane
 ``Z = z_ref`` (:func:`microcal.measure.stereo.ortho_image`), sees the
 surface point above cell ``x`` at ``x + (x - C_i) k`` with
 ``k = (Z - z_ref) / (C_z - Z)`` (the stereo module's closed-form ray
-intersection).  The residual of view ``i >= 1`` is
-``W_i(x) g_i + o_i - W_0(x)``: a gain and offset per view take the
-sensor-fixed shading (vignetting, bar lights) out of the comparison; the
-paste's albedo cancels between the views.  The parameters are found by
-a damped Gauss-Newton (Levenberg-Marquardt) on the normal equations with
-the analytic Jacobian and a soft-L1 loss (a satellite drop or a neighbour inside the window is an
-outlier, not a pull).
+intersection).  Each view's sample there, ``W_i(x)``, is read from the
+cubic B-spline of its ortho image (:mod:`microcal.measure.spline`: OpenCV's
+bicubic kernel misreads ramps by up to 0.05 cell, which the comparison of
+views turned into ~1 % of volume), with its exact derivatives for the
+Jacobian.  The residual of view ``i`` is ``W_i(x) g_i + o_i - T(x)``, ``T``
+the mean over the views of ``W_j g_j + o_j`` (``g_0 = 1, o_0 = 0``): the
+paste's texture is the nuisance, eliminated, so no view's noise is counted
+twice as it is against a reference view (5 nl volumes 2.15 -> 1.96 % RMS on
+two bench boards); a gain and offset per view take the sensor-fixed
+shading (vignetting, bar lights) out of the comparison.  The parameters are
+found by a damped Gauss-Newton (Levenberg-Marquardt) on the normal
+equations with the analytic Jacobian and a soft-L1 loss (a satellite drop
+or a neighbour inside the window is an outlier, not a pull).  Their
+standard uncertainties come from the cluster-robust covariance of the
+solution (:func:`_sandwich`).
 
 The volume is the cap's, ``pi h (3 a^2 + h^2) / 6``, measured from the
 local plane; the model error of a deposit that is not a cap is not
@@ -33,9 +41,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from microcal.measure.stereo import _orthos, ortho_gradients, remap_points
+from microcal.measure.spline import SPLINE_PAD, spline_coefficients, spline_points
+from microcal.measure.stereo import _orthos
 
-__all__ = ["CapFit", "fit_cap", "fit_deposit", "map_orthos", "pooled_planes"]
+__all__ = ["CapFit", "fit_cap", "fit_deposit", "map_orthos", "pooled_planes", "volume_uncertainty"]
 
 
 @dataclass(frozen=True)
@@ -44,7 +53,11 @@ class CapFit:
 
     ``rms_dn`` is the RMS intensity residual, ``cells`` the number of
     cells matched, ``success`` False when the solver did not converge or the
-    fit left the window (then the dense measurement stands).
+    fit left the window (then the dense measurement stands).  ``u_volume_nl``,
+    ``u_h_mm`` and ``u_xy_mm`` are standard uncertainties of the volume, the
+    height and the centre (radial) from the fit's cluster-robust covariance
+    (:func:`_sandwich`); a held board plane's own uncertainty is added by the
+    caller (:func:`volume_uncertainty`).
     """
 
     x_mm: float
@@ -57,6 +70,9 @@ class CapFit:
     cells: int
     success: bool
     message: str
+    u_volume_nl: float = float("nan")
+    u_xy_mm: float = float("nan")
+    u_h_mm: float = float("nan")
 
 
 def _cap(dx, dy, a, h):
@@ -136,16 +152,16 @@ def _levenberg_marquardt(evaluate, q0, lo, hi, scale, max_it: int, loss: str, xt
     return q, cost, max_it, 0
 
 
-def fit_cap(orthos, grads, cameras, cell_xy, z_ref: float, start, weight=None,
+def fit_cap(coefs, cameras, cell_xy, z_ref: float, start, weight=None,
             max_nfev: int = 30, loss: str = "soft_l1", fix_plane: bool = False) -> CapFit:
     """Fit the cap-on-plane model (module docstring) to one deposit's window.
 
     Parameters
     ----------
-    orthos : sequence of (r, c) float32
-        Each view's ortho image over the window (at ``Z = z_ref``).
-    grads : sequence of ((r, c), (r, c)) float32
-        Their x and y gradients (DN per cell).
+    coefs : sequence of (r, c) float64
+        Each view's ortho image over the window (at ``Z = z_ref``) as cubic
+        B-spline coefficients (:mod:`microcal.measure.spline`; computed on
+        the window padded by ``SPLINE_PAD`` cells, then cropped).
     cameras : sequence of PinholeCamera
         The views' cameras (centre ``C`` used).
     cell_xy : ((r, c), (r, c), x_c, y_c, origin, cell_mm)
@@ -166,13 +182,11 @@ def fit_cap(orthos, grads, cameras, cell_xy, z_ref: float, start, weight=None,
     -------
     CapFit
     """
-    import cv2
-
     X, Y, xc, yc, org, cell = cell_xy
     dX, dY = X - xc, Y - yc
     use = np.ones(X.shape, bool) if weight is None else weight
     cz = float(np.mean([c.C[2] for c in cameras]))
-    nv = len(orthos)
+    nv = len(coefs)
     nsl = 2 * (nv - 1)
     # only the cells used, as flat arrays (the remap maps are blocks of them)
     sel = np.flatnonzero(use.ravel())
@@ -184,8 +198,8 @@ def fit_cap(orthos, grads, cameras, cell_xy, z_ref: float, start, weight=None,
                       False, f"too few cells to fit ({N})")
     Xs, Ys = X.ravel()[sel], Y.ravel()[sel]
     dXs, dYs = dX.ravel()[sel], dY.ravel()[sel]
-    ex = [np.float32(Xs - c.C[0]) for c in cameras]
-    ey = [np.float32(Ys - c.C[1]) for c in cameras]
+    ex = [Xs - c.C[0] for c in cameras]
+    ey = [Ys - c.C[1] for c in cameras]
     def surface(p):
         c, Jc = _cap(dXs - p[0], dYs - p[1], p[2], p[3])
         Z = p[4] + p[5] * dXs + p[6] * dYs + c
@@ -196,17 +210,13 @@ def fit_cap(orthos, grads, cameras, cell_xy, z_ref: float, start, weight=None,
         JZ[:, 6] = dYs
         return Z, JZ
 
-    # each view's window with its gradients as one 3-channel image: one remap per sample
-    stacks = [np.ascontiguousarray(np.dstack([o, gx, gy]), dtype=np.float32) for o, (gx, gy) in zip(orthos, grads)]
-
     def sample(i, Z):
-        k = ((Z - z_ref) / (cz - Z)).astype(np.float32)
-        u = ((Xs + ex[i] * k - org[0]) / cell).astype(np.float32)
-        v = ((Ys + ey[i] * k - org[1]) / cell).astype(np.float32)
-        S = remap_points(stacks[i], u, v)
+        # the spline of view i's window at the point the surface above each cell projects to
+        k = (Z - z_ref) / (cz - Z)
+        S, Su, Sv = spline_points(coefs[i], (Xs + ex[i] * k - org[0]) / cell, (Ys + ey[i] * k - org[1]) / cell)
         # d(sample)/dZ: the displacement (x - C) dk/dZ, in cells
         dk = (cz - z_ref) / (cz - Z) ** 2
-        return S[:, 0].astype(np.float64), (S[:, 1] * ex[i] + S[:, 2] * ey[i]) * dk / cell
+        return S, (Su * ex[i] + Sv * ey[i]) * dk / cell
 
     cache = {}
 
@@ -216,17 +226,26 @@ def fit_cap(orthos, grads, cameras, cell_xy, z_ref: float, start, weight=None,
             return cache[key]
         p = q[:7]
         Z, JZ = surface(p)
-        W0, D0 = sample(0, Z)
-        res = np.empty((nv - 1) * N)
-        jac = np.zeros(((nv - 1) * N, 7 + nsl))
-        for i in range(1, nv):
-            g, o = q[7 + 2 * (i - 1)], q[8 + 2 * (i - 1)]
+        # every view against the mean of all (the paste's texture is the
+        # nuisance eliminated: no view's noise is counted twice)
+        Ws, Ds = [], []
+        for i in range(nv):
             Wi, Di = sample(i, Z)
-            rows = slice((i - 1) * N, i * N)
-            res[rows] = Wi * g + o - W0
-            jac[rows, :7] = JZ * (Di * g - D0)[:, None]
-            jac[rows, 7 + 2 * (i - 1)] = Wi
-            jac[rows, 8 + 2 * (i - 1)] = 1.0
+            g, o = (1.0, 0.0) if i == 0 else (q[7 + 2 * (i - 1)], q[8 + 2 * (i - 1)])
+            Ws.append((Wi, Wi * g + o))
+            Ds.append(Di * g)
+        Tm = np.mean([w for _, w in Ws], axis=0)
+        Dm = np.mean(Ds, axis=0)
+        res = np.empty(nv * N)
+        jac = np.zeros((nv * N, 7 + nsl))
+        for i in range(nv):
+            rows = slice(i * N, (i + 1) * N)
+            res[rows] = Ws[i][1] - Tm
+            jac[rows, :7] = JZ * (Ds[i] - Dm)[:, None]
+            for k in range(1, nv):
+                c = (1.0 if k == i else 0.0) - 1.0 / nv
+                jac[rows, 7 + 2 * (k - 1)] = Ws[k][0] * c
+                jac[rows, 8 + 2 * (k - 1)] = c
         out = (res, jac)
         cache.clear()
         cache[key] = out
@@ -248,8 +267,62 @@ def fit_cap(orthos, grads, cameras, cell_xy, z_ref: float, start, weight=None,
     vol = np.pi * h * (3 * a * a + h * h) / 6.0 * 1e3
     inside = np.hypot(p[0], p[1]) + a < 0.5 * min(X.shape) * cell
     ok = bool(inside and h < a)
+    res, jac = evaluate(p)
+    free = np.ones(p.size, bool)
+    if fixed is not None:
+        free[fixed] = False
+    f = max(3.0, 1.4826 * float(np.median(np.abs(res))))
+    w = 1.0 / np.sqrt(1.0 + (res / f) ** 2) if loss == "soft_l1" else np.ones_like(res)
+    rc = np.divmod(sel, X.shape[1])
+    block = np.tile((rc[0] // _BLOCK) * (X.shape[1] // _BLOCK + 1) + rc[1] // _BLOCK, nv)
+    cov = np.full((p.size, p.size), np.nan)
+    sf = scale[free]
+    cov[np.ix_(free, free)] = _sandwich(jac[:, free] * sf, res, w, block) * np.outer(sf, sf)
+    # volume pi h (3 a^2 + h^2) / 6 with its own plane: d/da, d/dh (and the plane's offset)
+    gv = np.zeros(p.size)
+    gv[2] = np.pi * h * a * 1e3
+    gv[3] = np.pi * (a * a + h * h) / 2.0 * 1e3
+    u_v = float(np.sqrt(max(gv[free] @ cov[np.ix_(free, free)] @ gv[free], 0.0)))
     return CapFit(float(xc + p[0]), float(yc + p[1]), a, h, (float(p[4]), float(p[5]), float(p[6])),
-                  float(vol), float(np.sqrt(np.mean(sol.fun ** 2))), int(use.sum()), ok, sol.message)
+                  float(vol), float(np.sqrt(np.mean(sol.fun ** 2))), int(use.sum()), ok, sol.message,
+                  u_volume_nl=u_v, u_xy_mm=float(np.sqrt(max(cov[0, 0] + cov[1, 1], 0.0))),
+                  u_h_mm=float(np.sqrt(max(cov[3, 3], 0.0))))
+
+
+#: Cells per side of the clusters of the robust covariance (the resampling
+#: and interpolation correlate the residuals of neighbouring cells).
+_BLOCK = 4
+
+
+def _sandwich(J, r, w, block) -> np.ndarray:
+    """Cluster-robust ("sandwich") covariance of a weighted least-squares
+    solution: ``B^-1 M B^-1`` with ``B = J^T W J`` and ``M`` the sum over
+    clusters of ``g g^T``, ``g = J_c^T W_c r_c`` (one cluster: the residuals of
+    a block of cells in every view, which share the mean template and the
+    interpolation), times ``G / (G - P)`` for ``G`` clusters and ``P``
+    parameters.  Unlike ``s^2 B^-1`` it holds when neighbouring residuals are
+    correlated or their spread differs across the window.  NaN when there
+    are no more clusters than parameters."""
+    P = J.shape[1]
+    B = J.T @ (J * w[:, None])
+    ids, inv = np.unique(block, return_inverse=True)
+    G = ids.size
+    if G <= P + 1:
+        return np.full((P, P), np.nan)
+    g = np.zeros((G, P))
+    np.add.at(g, inv, J * (w * r)[:, None])
+    try:
+        Bi = np.linalg.inv(B)
+    except np.linalg.LinAlgError:
+        return np.full((P, P), np.nan)
+    return Bi @ (g.T @ g) @ Bi * (G / (G - P))
+
+
+def volume_uncertainty(fit: CapFit, u_plane_mm: float) -> float:
+    """A fit's volume uncertainty (nl) with a held board plane's own
+    standard uncertainty ``u_plane_mm`` added: the base area times the
+    plane's offset."""
+    return float(np.hypot(fit.u_volume_nl, np.pi * fit.a_mm ** 2 * u_plane_mm * 1e3))
 
 
 def fit_deposit(images, cameras, centre_mm, a_mm: float, h_mm: float, z_board_mm: float, *,
@@ -284,13 +357,11 @@ def fit_deposit(images, cameras, centre_mm, a_mm: float, h_mm: float, z_board_mm
         ``(z, dz/dx, dz/dy)`` of the board plane at ``centre_mm``, held fixed
         (default: fitted with the deposit).
     ortho : tuple, optional
-        ``(orthos, gradients, masks, grid, z_ref)`` of the whole height map
+        ``(orthos, masks, grid, z_ref)`` of the whole height map
         (:func:`map_orthos`): the window is cut from them (same cells, no
         resampling per deposit) instead of resampled from ``images``.
     """
     from microcal.measure.stereo import BoardGrid, ortho_image
-
-    import cv2
 
     hw = float(window_mm) if window_mm is not None else 1.35 * a_mm + 0.12
     n = int(np.ceil(hw / cell_mm))
@@ -298,7 +369,7 @@ def fit_deposit(images, cameras, centre_mm, a_mm: float, h_mm: float, z_board_mm
     z_ref = float(z_board_mm)
     if ortho is not None:
         # a window cut from the whole map's ortho images
-        O, Gr, M, g, z_ref = ortho
+        O, M, g, z_ref = ortho
         cell_mm = g.cell_mm
         j = int(round((c[0] - g.origin_mm[0]) / cell_mm))
         i = int(round((c[1] - g.origin_mm[1]) / cell_mm))
@@ -311,23 +382,30 @@ def fit_deposit(images, cameras, centre_mm, a_mm: float, h_mm: float, z_board_mm
         X, Y = grid.xy()
         # the views that see the whole window (a board larger than one view)
         disc = np.hypot(X - c[0], Y - c[1]) <= hw
-        views = [i for i, m in enumerate(M) if np.all(m[sl][disc])]
+        views = [v for v, m in enumerate(M) if np.all(m[sl][disc])]
         if len(views) < 2:
             return CapFit(float(c[0]), float(c[1]), float(a_mm), float(h_mm), (z_ref, 0.0, 0.0), float("nan"),
                           float("nan"), 0, False, f"{len(views)} view(s) see the whole window")
-        orthos = [O[i][sl] for i in views]
-        grads = [(Gr[i][0][sl], Gr[i][1][sl]) for i in views]
-        cameras = [cameras[i] for i in views]
-        keep = np.logical_and.reduce([M[i][sl] for i in views])
+        # the spline of each window from the window padded (as far as the map goes)
+        P = SPLINE_PAD
+        i0, j0 = max(0, i - n - P), max(0, j - n - P)
+        pad = (slice(i0, min(g.shape[0], i + n + 1 + P)), slice(j0, min(g.shape[1], j + n + 1 + P)))
+        crop = (slice(i - n - i0, i + n + 1 - i0), slice(j - n - j0, j + n + 1 - j0))
+        coefs = [spline_coefficients(O[v][pad])[crop] for v in views]
+        cameras = [cameras[v] for v in views]
+        keep = np.logical_and.reduce([M[v][sl] for v in views])
     else:
         grid = BoardGrid((float(c[0] - n * cell_mm), float(c[1] - n * cell_mm)), cell_mm, (2 * n + 1, 2 * n + 1))
         X, Y = grid.xy()
-        orthos, grads, keep = [], [], np.ones(X.shape, bool)
+        P = SPLINE_PAD
+        big = BoardGrid((grid.origin_mm[0] - P * cell_mm, grid.origin_mm[1] - P * cell_mm), cell_mm,
+                        (2 * (n + P) + 1, 2 * (n + P) + 1))
+        crop = (slice(P, P + 2 * n + 1), slice(P, P + 2 * n + 1))
+        coefs, keep = [], np.ones(X.shape, bool)
         for im, cam in zip(images, cameras):
-            o, m = ortho_image(im, cam, grid, z_ref)
-            orthos.append(o)
-            grads.append(ortho_gradients(o))
-            keep &= m
+            o, m = ortho_image(im, cam, big, z_ref)
+            coefs.append(spline_coefficients(o)[crop])
+            keep &= m[crop]
     d0 = np.hypot(X - c[0], Y - c[1])
     keep &= d0 <= hw
     if others_mm is not None and len(others_mm):
@@ -343,25 +421,25 @@ def fit_deposit(images, cameras, centre_mm, a_mm: float, h_mm: float, z_board_mm
     geo = (X, Y, float(c[0]), float(c[1]), grid.origin_mm, cell_mm)
     if band_at_start and edge_cells > 0:
         keep &= np.abs(d0 - a_mm) >= edge_cells * cell_mm
-    f = fit_cap(orthos, grads, cameras, geo, z_ref, start, keep, **solver)
+    f = fit_cap(coefs, cameras, geo, z_ref, start, keep, **solver)
     for _ in range(rounds):
         if edge_cells <= 0 or not f.success:
             break
         band = np.abs(np.hypot(X - f.x_mm, Y - f.y_mm) - f.a_mm) < edge_cells * cell_mm
         start = [f.x_mm - c[0], f.y_mm - c[1], f.a_mm, f.h_mm, *f.plane]  # plane at the window centre
-        f = fit_cap(orthos, grads, cameras, geo, z_ref, start, keep & ~band, **solver)
+        f = fit_cap(coefs, cameras, geo, z_ref, start, keep & ~band, **solver)
     return f
 
 
 def map_orthos(images, cameras, grid, z_ref: float):
     """The ``ortho`` argument of :func:`fit_deposit` for a whole map: every
-    view resampled onto ``grid`` at ``Z = z_ref`` once, with its gradients
-    and mask."""
+    view resampled onto ``grid`` at ``Z = z_ref`` once, with its mask."""
     O, M = _orthos(images, cameras, grid, z_ref)
-    return O, [ortho_gradients(o) for o in O], M, grid, float(z_ref)
+    return O, M, grid, float(z_ref)
 
 
-def pooled_planes(centres_mm, z_mm, sigma_mm: float = 1.5, radius_mm: float = 4.0, min_points: int = 4):
+def pooled_planes(centres_mm, z_mm, sigma_mm: float = 1.5, radius_mm: float = 4.0, min_points: int = 4,
+                  with_uncertainty: bool = False):
     """The board plane at every deposit, pooled over its neighbours' fits.
 
     Each deposit's own fit sees little board texture (the pad edge and a
@@ -384,6 +462,10 @@ def pooled_planes(centres_mm, z_mm, sigma_mm: float = 1.5, radius_mm: float = 4.
     (N, 3) float
         ``(z, dz/dx, dz/dy)`` at each centre; NaN rows where fewer than
         ``min_points`` neighbours have a fit.
+    (N,) float
+        With ``with_uncertainty``: the standard uncertainty of each ``z``
+        (mm; the weighted fit's covariance with the spread of the kept
+        neighbours' heights about it).
     """
     from scipy.spatial import cKDTree
 
@@ -391,8 +473,9 @@ def pooled_planes(centres_mm, z_mm, sigma_mm: float = 1.5, radius_mm: float = 4.
     z = np.asarray(z_mm, float).reshape(-1)
     ok = np.isfinite(z)
     out = np.full((len(c), 3), np.nan)
+    u = np.full(len(c), np.nan)
     if ok.sum() < min_points:
-        return out
+        return (out, u) if with_uncertainty else out
     idx = np.flatnonzero(ok)
     tree = cKDTree(c[idx])
     for n in range(len(c)):
@@ -413,4 +496,13 @@ def pooled_planes(centres_mm, z_mm, sigma_mm: float = 1.5, radius_mm: float = 4.
             s = 1.4826 * np.median(np.abs(r[keep])) + 1e-7
             keep = np.abs(r) < 3 * s
         out[n] = coef
-    return out
+        k = np.abs(z[nb] - A @ coef) < 3 * s
+        if k.sum() > 3:
+            Aw = A[k] * w[k, None]
+            try:
+                M = np.linalg.inv(A[k].T @ Aw)
+            except np.linalg.LinAlgError:
+                continue
+            s2 = float(np.sum((z[nb][k] - A[k] @ coef) ** 2)) / (k.sum() - 3)
+            u[n] = float(np.sqrt(max((M @ (Aw.T @ Aw) @ M)[0, 0] * s2, 0.0)))
+    return (out, u) if with_uncertainty else out

@@ -64,7 +64,7 @@ def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=No
     from scipy.spatial import cKDTree
 
     from microcal.inspect import apply_cap_fit
-    from microcal.measure.deposit_fit import fit_deposit, map_orthos, pooled_planes
+    from microcal.measure.deposit_fit import fit_deposit, map_orthos, pooled_planes, volume_uncertainty
 
     centres = program.stage_xy_mm
     tree = cKDTree(centres)
@@ -121,23 +121,28 @@ def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=No
     for n, (f, c, _) in first.items():
         xy[n] = (f.x_mm, f.y_mm)
         zb[n] = f.plane[0] + f.plane[1] * (f.x_mm - c[0]) + f.plane[2] * (f.y_mm - c[1])
-    pooled = pooled_planes(np.where(np.isfinite(xy), xy, centres), zb)
+    pooled, u_pooled = pooled_planes(np.where(np.isfinite(xy), xy, centres), zb, with_uncertainty=True)
 
     def second_fit(item):
+        # -> the fit, its volume and height uncertainty with the plane's
         n, (f, c, near) = item
         pl = pooled[n]
+        u_v, u_h = f.u_volume_nl, f.u_h_mm
         if np.all(np.isfinite(pl)):
             cc = np.array([f.x_mm, f.y_mm])
             f2 = fit_deposit(images, cameras, cc, f.a_mm, f.h_mm, float(pl[0]), cell_mm=cell_mm,
                              others_mm=centres[near], plane=pl, rounds=0, band_at_start=True, ortho=ortho)
-            f = f2 if f2.success else f
-        return n, f
+            if f2.success:
+                f = f2
+                u_v = volume_uncertainty(f2, u_pooled[n])
+                u_h = float(np.hypot(f2.u_h_mm, u_pooled[n]))
+        return n, f, u_v, u_h
 
     done = 0
     with ThreadPoolExecutor(max_workers=_workers()) as pool:
-        for k, (n, f) in enumerate(pool.map(second_fit, list(first.items()))):
+        for k, (n, f, u_v, u_h) in enumerate(pool.map(second_fit, list(first.items()))):
             apply_cap_fit(results[n], (f.x_mm, f.y_mm), f.a_mm, f.h_mm, f.volume_nl, program.board_origin_mm,
-                          thresholds)
+                          thresholds, u_volume_nl=u_v, u_height_um=1000.0 * u_h, u_centre_um=1000.0 * f.u_xy_mm)
             done += 1
             if progress is not None:
                 progress(0.5 * len(results) * (1 + (k + 1) / max(len(first), 1)))

@@ -1,0 +1,65 @@
+"""Cubic B-spline interpolation of images at scattered points, with the
+derivatives of the same interpolant.
+
+Why not ``cv2.remap(..., INTER_CUBIC)``: OpenCV's bicubic kernel is Keys'
+cubic convolution with ``a = -0.75``, which reproduces constants but not
+linear ramps: on a ramp it reads up to 0.048 pixel off, periodic in the
+sub-pixel phase (``tests/measure/test_spline.py``).  Image matching that
+compares views sampled at different phases turns that into a position
+error; in the deposit fit it was most of the volume error of large
+deposits.  The interpolating cubic B-spline (coefficients by
+:func:`scipy.ndimage.spline_filter`) reproduces cubics exactly, and its
+analytic derivatives are the exact gradients of the interpolant (a
+consistent Jacobian for Gauss-Newton).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["spline_coefficients", "spline_points", "SPLINE_PAD"]
+
+#: Cells to pad a window by before its coefficients are computed: the
+#: prefilter's response decays as 0.268 per cell, so 8 cells leave < 3e-5 of
+#: a border's effect inside.
+SPLINE_PAD = 8
+
+
+def spline_coefficients(image: np.ndarray) -> np.ndarray:
+    """The cubic B-spline coefficients of a 2-D image (float64, mirror
+    border)."""
+    from scipy import ndimage
+
+    return ndimage.spline_filter(np.asarray(image, np.float64), order=3, mode="mirror")
+
+
+def _basis(t: np.ndarray):
+    """Cubic B-spline weights of the four taps at offsets -1, 0, 1, 2 and
+    their derivatives, for fractional positions ``t`` in [0, 1)."""
+    s = 1.0 - t
+    t2 = t * t
+    t3 = t2 * t
+    w = np.stack([s * s * s / 6.0, (3 * t3 - 6 * t2 + 4) / 6.0, (-3 * t3 + 3 * t2 + 3 * t + 1) / 6.0, t3 / 6.0], 1)
+    d = np.stack([-0.5 * s * s, 0.5 * (3 * t2 - 4 * t), 0.5 * (-3 * t2 + 2 * t + 1), 0.5 * t2], 1)
+    return w, d
+
+
+def spline_points(coef: np.ndarray, u, v) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Values and x, y derivatives (per cell) of the spline of ``coef`` at
+    the points ``(u, v)`` (column, row; float cells).  Points are clamped to
+    the interior (one cell from the border on the low side, two on the high
+    side)."""
+    H, W = coef.shape
+    u = np.clip(np.asarray(u, np.float64), 1.0, W - 2.000001)
+    v = np.clip(np.asarray(v, np.float64), 1.0, H - 2.000001)
+    iu = np.floor(u).astype(np.intp)
+    iv = np.floor(v).astype(np.intp)
+    wu, du = _basis(u - iu)
+    wv, dv = _basis(v - iv)
+    base = (iv - 1) * W + (iu - 1)
+    off = (np.arange(4)[:, None] * W + np.arange(4)[None, :]).ravel()
+    C = coef.ravel()[base[:, None] + off[None, :]].reshape(-1, 4, 4)   # (N, row tap, column tap)
+    rows = np.einsum("nij,nj->ni", C, wu)
+    rows_d = np.einsum("nij,nj->ni", C, du)
+    return (np.einsum("ni,ni->n", rows, wv), np.einsum("ni,ni->n", rows_d, wv),
+            np.einsum("ni,ni->n", rows, dv))
