@@ -300,115 +300,193 @@ def _mean_texture(orthos, masks) -> np.ndarray:
     return _local_sd(mean, 1.5).astype(np.float32)
 
 
+def _cell_maps(Xr, Yc, ex, ey, k, ox, oy, cell, out=None):
+    """Fractional (col, row) of the points seen at the cells ``(X, Y)``
+    displaced by ``(X - C) k``: ``X`` and ``ex = X - C_x`` are (1, cols)
+    rows, ``Y`` and ``ey`` (rows, 1) columns, ``k`` a full array (float32;
+    the same arithmetic, element by element, as on full X, Y arrays)."""
+    u = np.multiply(k, ex, out=None if out is None else out[0])
+    u += Xr
+    u -= ox
+    u /= cell
+    v = np.multiply(k, ey, out=None if out is None else out[1])
+    v += Yc
+    v -= oy
+    v /= cell
+    return u, v
+
+
+def _grid_axes(grid: BoardGrid):
+    """The float32 world X of the grid's columns (1, cols) and Y of its rows (rows, 1)."""
+    x = grid.origin_mm[0] + np.arange(grid.shape[1]) * grid.cell_mm
+    y = grid.origin_mm[1] + np.arange(grid.shape[0]) * grid.cell_mm
+    return x.astype(np.float32)[None, :], y.astype(np.float32)[:, None]
+
+
+def _mask8(m) -> np.ndarray:
+    """A mask as uint8 (a bool mask's own memory)."""
+    m = np.asarray(m)
+    return np.ascontiguousarray(m).view(np.uint8) if m.dtype == bool else m.astype(np.uint8)
+
+
+def _warp_mask(m8, u, v):
+    """The view's mask (uint8) at the maps, float32 0/1 (0 outside)."""
+    import cv2
+
+    out = cv2.remap(m8, u, v, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    return out.astype(np.float32)
+
+
 def _residual(orthos, masks, cameras, grid, z_ref, z, s) -> np.ndarray:
     """Windowed disagreement (DN^2) of the views' samples at the surface
     ``z`` (Gaussian window ``s`` cells)."""
     import cv2
 
-    X, Y = grid.xy()
-    X = X.astype(np.float32)
-    Y = Y.astype(np.float32)
+    Xr, Yc = _grid_axes(grid)
     cz = float(np.mean([c.C[2] for c in cameras]))
     k = ((z - z_ref) / (cz - z)).astype(np.float32)
-    G = lambda a: cv2.GaussianBlur(a, (0, 0), s)  # noqa: E731
     Ns, Ms = [], []
     for o, m, cam in zip(orthos, masks, cameras):
-        u = (X + (X - np.float32(cam.C[0])) * k - grid.origin_mm[0]) / grid.cell_mm
-        v = (Y + (Y - np.float32(cam.C[1])) * k - grid.origin_mm[1]) / grid.cell_mm
-        W = cv2.remap(o, u, v, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
-        Ns.append(W)
-        Ms.append(cv2.remap(m.astype(np.float32), u, v, cv2.INTER_NEAREST,
-                            borderMode=cv2.BORDER_CONSTANT, borderValue=0.0))
-    Msum = np.maximum(np.sum(Ms, axis=0), 1.0)
-    Nbar = np.sum([n * m for n, m in zip(Ns, Ms)], axis=0) / Msum
-    return G(np.sum([(n - Nbar) ** 2 * m for n, m in zip(Ns, Ms)], axis=0) / Msum)
+        u, v = _cell_maps(Xr, Yc, Xr - np.float32(cam.C[0]), Yc - np.float32(cam.C[1]), k,
+                          grid.origin_mm[0], grid.origin_mm[1], grid.cell_mm)
+        Ns.append(cv2.remap(o, u, v, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE))
+        Ms.append(_warp_mask(_mask8(m), u, v))
+    Msum = _accumulate(Ms)
+    np.maximum(Msum, 1.0, out=Msum)
+    Nbar = _accumulate([n * m for n, m in zip(Ns, Ms)])
+    Nbar /= Msum
+    acc = np.zeros_like(Msum)
+    for n, m in zip(Ns, Ms):
+        n -= Nbar
+        n *= n
+        n *= m
+        acc += n
+    acc /= Msum
+    return cv2.GaussianBlur(acc, (0, 0), s)
+
+
+def _accumulate(arrays) -> np.ndarray:
+    """The element-wise sum of equal arrays, in order (as ``np.sum(arrays, axis=0)``)."""
+    acc = np.array(arrays[0], copy=True)
+    for a in arrays[1:]:
+        acc += a
+    return acc
+
+
+def _view_terms(o, m8, Xr, Yc, cam, ks, grid, G, hz, eps):
+    """One view's terms of the Gauss-Newton step at the surface ``k = ks[0]``:
+    the locally normalised samples N, their derivative in height A (both
+    divided by the local standard deviation) and the view's mask there.
+    ``ks = (k, k(z + hz), k(z - hz))``."""
+    import cv2
+
+    ox, oy = grid.origin_mm
+    ex = Xr - np.float32(cam.C[0])
+    ey = Yc - np.float32(cam.C[1])
+    W = g = mm = None
+    maps = None
+    for n, kk in enumerate(ks):
+        maps = _cell_maps(Xr, Yc, ex, ey, kk, ox, oy, grid.cell_mm, out=maps)
+        w = cv2.remap(o, maps[0], maps[1], cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
+        if n == 0:
+            W = w
+            mm = _warp_mask(m8, *maps)
+        elif n == 1:
+            g = w
+        else:
+            # the derivative of the interpolated warp itself (a central difference
+            # over +-hz of height: exact for the interpolant, unlike a gradient
+            # filter, which under-reads fine texture)
+            g -= w
+            g /= 2 * hz
+    mu = G(W)
+    sd = G(W * W)
+    sd -= mu * mu
+    np.maximum(sd, 0.0, out=sd)
+    np.sqrt(sd, out=sd)
+    sd += eps
+    W -= mu
+    W /= sd
+    gb = G(g)
+    g -= gb
+    g /= sd
+    return W, g, mm
 
 
 def refine_heights(orthos: Sequence[np.ndarray], masks: Sequence[np.ndarray], cameras: Sequence,
                    grid: BoardGrid, z_ref: float, z_start: np.ndarray, *,
                    sigmas=(2.5, 2.0, 1.5), prior_weight: float = 0.002,
                    max_step_mm: float = 0.02, min_texture_dn: float = 6.0,
-                   z_board: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                   z_board: float | None = None, texture=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Multi-view Gauss-Newton refinement of the surface Z (module docstring).
+
+    ``texture``: :func:`texture_map` of ``orthos, masks`` when the caller
+    has it already (the same array; computed otherwise).
 
     Returns
     -------
     z : (rows, cols) float64, mm
     confidence : (rows, cols) float32
     n_views : (rows, cols) uint8
-    texture_dn : (rows, cols) float32 or None
-        Local grey-level standard deviation of the mean ortho image (DN,
-        Gaussian window of 1.5 cells): the grain texture of the paste.
     """
     import cv2
 
-    X, Y = grid.xy()
-    X = X.astype(np.float32)
-    Y = Y.astype(np.float32)
+    Xr, Yc = _grid_axes(grid)
     cz = float(np.mean([c.C[2] for c in cameras]))
     z = z_start.astype(np.float32).copy()
-    ox, oy = grid.origin_mm
-    cell = grid.cell_mm
+    m8s = [_mask8(m) for m in masks]
     nv = np.zeros(grid.shape, np.uint8)
     eps = 1.0
+    zb = z_ref if z_board is None else z_board
     # cells without texture (bare mask, the middle of a copper pad) keep the start
-    free = texture_map(orthos, masks) > min_texture_dn
+    free = (texture_map(orthos, masks) if texture is None else texture) > min_texture_dn
+    hz = np.float32(0.003)
     for it, s in enumerate(sigmas):
         G = lambda a: cv2.GaussianBlur(a, (0, 0), s)  # noqa: E731
-        k = (z - z_ref) / (cz - z)
-        Ns, As, Ms = [], [], []
-        hz = np.float32(0.003)
-        kp = (z + hz - z_ref) / (cz - z - hz)
-        km = (z - hz - z_ref) / (cz - z + hz)
-        for o, m, cam in zip(orthos, masks, cameras):
-            ex = X - np.float32(cam.C[0])
-            ey = Y - np.float32(cam.C[1])
-
-            def at(kk):
-                return cv2.remap(o, (X + ex * kk - ox) / cell, (Y + ey * kk - oy) / cell,
-                                 cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
-
-            u = (X + ex * k - ox) / cell
-            v = (Y + ey * k - oy) / cell
-            W = at(k)
-            # the derivative of the interpolated warp itself (a central difference
-            # over +-3 um of height: exact for the interpolant, unlike a gradient
-            # filter, which under-reads fine texture)
-            g = (at(kp) - at(km)) / (2 * hz)
-            mm = cv2.remap(m.astype(np.float32), u, v, cv2.INTER_NEAREST,
-                           borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
-            mu = G(W)
-            sd = np.sqrt(np.maximum(G(W * W) - mu * mu, 0.0)) + eps
-            Ns.append((W - mu) / sd)
-            As.append((g - G(g)) / sd)
-            Ms.append(mm)
-        Msum = np.sum(Ms, axis=0)
+        ks = ((z - z_ref) / (cz - z), (z + hz - z_ref) / (cz - z - hz), (z - hz - z_ref) / (cz - z + hz))
+        Ns, As, Ms = zip(*[_view_terms(o, m8, Xr, Yc, cam, ks, grid, G, hz, eps)
+                           for o, m8, cam in zip(orthos, m8s, cameras)])
+        del ks
+        Msum = _accumulate(Ms)
         nv = Msum.astype(np.uint8)
         den_v = np.maximum(Msum, 1.0)
-        Nbar = np.sum([n * m for n, m in zip(Ns, Ms)], axis=0) / den_v
-        Abar = np.sum([a * m for a, m in zip(As, Ms)], axis=0) / den_v
+        Nbar = _accumulate([n * m for n, m in zip(Ns, Ms)])
+        Nbar /= den_v
+        Abar = _accumulate([a * m for a, m in zip(As, Ms)])
+        Abar /= den_v
         num = np.zeros(grid.shape, np.float32)
         den = np.zeros(grid.shape, np.float32)
-        res = np.zeros(grid.shape, np.float32)
+        res = np.zeros(grid.shape, np.float32) if it == len(sigmas) - 1 else None
         for n, a, m in zip(Ns, As, Ms):
-            r = (n - Nbar) * m
-            aa = (a - Abar) * m
-            num += r * aa
-            den += aa * aa
-            res += r * r
+            n -= Nbar      # r = (n - Nbar) m
+            n *= m
+            a -= Abar      # aa = (a - Abar) m
+            a *= m
+            num += n * a
+            a *= a
+            den += a
+            if res is not None:
+                n *= n
+                res += n
+        del Ns, As, Ms, Nbar, Abar
         num = G(num)
         den = G(den)
-        lam = np.float32(prior_weight * np.median(den[Msum >= 2]) if np.any(Msum >= 2) else 1.0)
+        two = Msum >= 2
+        lam = np.float32(prior_weight * np.median(den[two]) if np.any(two) else 1.0)
         # the prior pulls cells without information towards the board plane
-        dz = -(num + lam * (z - (z_ref if z_board is None else z_board))) / (den + lam)
-        dz = np.clip(dz, -max_step_mm, max_step_mm)
-        dz[(Msum < 2) | ~free] = 0.0
-        z = z + dz
+        dz = z - zb
+        dz *= lam
+        dz += num
+        np.negative(dz, out=dz)
+        dz /= den + lam
+        np.clip(dz, -max_step_mm, max_step_mm, out=dz)
+        dz[~two | ~free] = 0.0
+        z += dz
     # the board-plane test: a cell whose views agree better on the board plane
     # than on the refined surface lies on the board (the windows fatten a
     # deposit over the flat copper around it; this takes that skirt back)
     # (ties, as on flat copper where every height looks alike, go to the board)
-    zbd = np.float32(z_ref if z_board is None else z_board)
+    zbd = np.float32(zb)
     on_board = _residual(orthos, masks, cameras, grid, z_ref, np.full_like(z, zbd), 1.0) <= \
         1.2 * _residual(orthos, masks, cameras, grid, z_ref, z, 1.0)
     z = np.where(on_board & (z > zbd), zbd, z)
@@ -529,8 +607,8 @@ def reconstruct(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: flo
                                z_ortho) for i, j in pairs]
         with np.errstate(all="ignore"):
             zs = np.nanmedian(np.stack(starts), axis=0) if len(starts) > 1 else starts[0]
-        tex = texture_map(orthos, masks) > min_texture_dn
-        zs = np.where(tex, zs, np.nan)
+        texm = texture_map(orthos, masks)
+        zs = np.where(texm > min_texture_dn, zs, np.nan)
         zb = board_plane_z(_off_deposits(zs, grid, not_board_mm), bin_mm=0.001)
         trace.append(zb)
         if abs(zb - z_ortho) < 0.001:
@@ -550,7 +628,7 @@ def reconstruct(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: flo
     zf = np.where(np.isfinite(zs), zs, zb1)
     zf = cv2.GaussianBlur(cv2.medianBlur(zf.astype(np.float32), 5), (0, 0), 1.5)
     z, conf, nv = refine_heights(orthos, masks, cameras, grid, z_ortho, zf, min_texture_dn=min_texture_dn,
-                                 z_board=zb1, **({} if sigmas is None else {"sigmas": sigmas}))
+                                 z_board=zb1, texture=texm, **({} if sigmas is None else {"sigmas": sigmas}))
     # SGBM's sub-pixel disparities lock onto whole disparities, so its board
     # plane sticks to the ortho plane it started from (up to ~10 um off): take
     # the board plane again from the refined textured cells near it (pad
