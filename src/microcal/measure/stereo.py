@@ -158,29 +158,41 @@ def _project_map(camera, grid: BoardGrid, z_mm, step: int = 8) -> tuple[np.ndarr
     P = np.stack([XX.ravel(), YY.ravel(), np.full(XX.size, float(z_mm))], 1)
     uv = camera.project(P, on_fail="nan").reshape(len(rs), len(cs), 2)
     # bicubic spline upsampling of the smooth map (exact at the nodes); the
-    # spline is separable, so it is two small matrix products
-    Ar = _spline_upsampler(len(rs), rows, step)
-    Ac = _spline_upsampler(len(cs), cols, step)
-    u = Ar @ uv[..., 0].astype(np.float64) @ Ac.T
-    v = Ar @ uv[..., 1].astype(np.float64) @ Ac.T
-    return u.astype(np.float32), v.astype(np.float32)
+    # spline is separable: its prefilter is a small dense matrix on the
+    # nodes, its evaluation four taps per cell (a sparse matrix)
+    Pr, Br = _spline_factors(len(rs), rows, step)
+    Pc, Bc = _spline_factors(len(cs), cols, step)
+    out = []
+    for c in (0, 1):
+        coef = Pr @ uv[..., c].astype(np.float64) @ Pc.T
+        out.append(np.asarray(Br @ (Bc @ coef.T).T).astype(np.float32))
+    return out[0], out[1]
 
 
 @functools.lru_cache(maxsize=64)
-def _spline_upsampler(n_in: int, n_out: int, step: int) -> np.ndarray:
-    """(n_out, n_in) matrix of cubic B-spline interpolation (scipy's
-    ``map_coordinates(order=3, mode="nearest")``) at ``arange(n_out) / step``:
-    the 1-D interpolant of every unit vector."""
-    from scipy.ndimage import map_coordinates
+def _spline_factors(n_in: int, n_out: int, step: int, pad: int = 12):
+    """The cubic B-spline interpolation of scipy's ``map_coordinates(order=3,
+    mode="nearest")`` at ``arange(n_out) / step`` as two factors: the
+    (n_in + 2 pad, n_in) prefilter of the edge-padded nodes (scipy pads
+    12 nodes for that mode) and the sparse (n_out, n_in + 2 pad) evaluation
+    (four taps a row); their product is the dense interpolation matrix to
+    rounding."""
+    from scipy.ndimage import map_coordinates, spline_filter1d
+    from scipy.sparse import csr_matrix
 
     t = np.arange(n_out, dtype=np.float64)[None, :] / step
-    A = np.empty((n_out, n_in))
+    P = np.empty((n_in + 2 * pad, n_in))
     for k in range(n_in):
         e = np.zeros(n_in)
         e[k] = 1.0
-        A[:, k] = map_coordinates(e, t, order=3, mode="nearest")
-    A.flags.writeable = False
-    return A
+        P[:, k] = spline_filter1d(np.pad(e, pad, mode="edge"), order=3, mode="nearest")
+    B = np.empty((n_out, n_in + 2 * pad))
+    for k in range(n_in + 2 * pad):
+        e = np.zeros(n_in + 2 * pad)
+        e[k] = 1.0
+        B[:, k] = map_coordinates(e, t + pad, order=3, mode="nearest", prefilter=False)
+    P.flags.writeable = False
+    return P, csr_matrix(B)
 
 
 def ortho_image(image: np.ndarray, camera, grid: BoardGrid, z_mm: float) -> tuple[np.ndarray, np.ndarray]:
