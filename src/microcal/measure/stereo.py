@@ -282,15 +282,29 @@ def sgbm_heights(ortho_i, ortho_j, mask_i, mask_j, cam_i, cam_j, grid: BoardGrid
     k[~m] = np.nan
     # d is at the left view's position q = x + (x - C_left) k: move it onto x
     cl = cam_i if b[ax] > 0 else cam_j
-    X, Y = grid.xy()
-    kf = np.where(np.isfinite(k), k, 0.0).astype(np.float32)
-    u = ((X + (X - cl.C[0]) * kf - grid.origin_mm[0]) / grid.cell_mm).astype(np.float32)
-    v = ((Y + (Y - cl.C[1]) * kf - grid.origin_mm[1]) / grid.cell_mm).astype(np.float32)
+    # (float64 arithmetic on the grid's X row and Y column, cast to float32)
+    x = (grid.origin_mm[0] + np.arange(grid.shape[1]) * grid.cell_mm)[None, :]
+    y = (grid.origin_mm[1] + np.arange(grid.shape[0]) * grid.cell_mm)[:, None]
+    kf = k.astype(np.float64)
+    kf[~np.isfinite(kf)] = 0.0
+    maps = []
+    for w, c, o in ((x, cl.C[0], grid.origin_mm[0]), (y, cl.C[1], grid.origin_mm[1])):
+        t = kf * (w - c)
+        t += w
+        t -= o
+        t /= grid.cell_mm
+        maps.append(t.astype(np.float32))
+    del kf, t
     import cv2
 
-    kk = np.where(np.isfinite(k), k, np.nan).astype(np.float32)
-    out = cv2.remap(kk, u, v, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=np.nan)
-    return height_to_z(out.astype(np.float64), z_ref, cz)
+    out = cv2.remap(np.ascontiguousarray(k, np.float32), maps[0], maps[1], cv2.INTER_NEAREST,
+                    borderMode=cv2.BORDER_CONSTANT, borderValue=np.nan).astype(np.float64)
+    # height_to_z in place: (z_ref + k cz) / (1 + k)
+    den = out + 1.0
+    out *= cz
+    out += z_ref
+    out /= den
+    return out
 
 
 def _local_sd(img: np.ndarray, s: float = 2.0) -> np.ndarray:
@@ -300,10 +314,38 @@ def _local_sd(img: np.ndarray, s: float = 2.0) -> np.ndarray:
     return np.sqrt(np.maximum(cv2.GaussianBlur(img * img, (0, 0), s) - mu * mu, 0.0))
 
 
+def _threads() -> int:
+    """Threads for the per-view work: the cores this process may use."""
+    import os
+
+    try:
+        n = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        n = os.cpu_count() or 1
+    return max(1, min(n, 8))
+
+
+def _per_view(fn, *iterables) -> list:
+    """``[fn(*args) for args in zip(*iterables)]``, the views in threads
+    (numpy and OpenCV release the GIL on full-size arrays; each view's
+    arithmetic is its own, so the results are those of the plain loop)."""
+    args = list(zip(*iterables))
+    n = min(_threads(), len(args))
+    if n <= 1:
+        return [fn(*a) for a in args]
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(n) as ex:
+        return list(ex.map(lambda a: fn(*a), args))
+
+
 def texture_map(orthos, masks, sigma: float = 1.0) -> np.ndarray:
     """Mean over the views of the local grey-level standard deviation (DN)
     in a Gaussian window of ``sigma`` cells: where matching has texture."""
-    return np.mean([_local_sd(o, sigma) * m for o, m in zip(orthos, masks)], axis=0)
+    sds = _per_view(lambda o, m: _local_sd(o, sigma) * m, orthos, masks)
+    acc = _accumulate(sds)
+    acc /= len(sds)
+    return acc
 
 
 def _mean_texture(orthos, masks) -> np.ndarray:
@@ -357,12 +399,13 @@ def _residual(orthos, masks, cameras, grid, z_ref, z, s) -> np.ndarray:
     Xr, Yc = _grid_axes(grid)
     cz = float(np.mean([c.C[2] for c in cameras]))
     k = ((z - z_ref) / (cz - z)).astype(np.float32)
-    Ns, Ms = [], []
-    for o, m, cam in zip(orthos, masks, cameras):
+
+    def view(o, m, cam):
         u, v = _cell_maps(Xr, Yc, Xr - np.float32(cam.C[0]), Yc - np.float32(cam.C[1]), k,
                           grid.origin_mm[0], grid.origin_mm[1], grid.cell_mm)
-        Ns.append(cv2.remap(o, u, v, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE))
-        Ms.append(_warp_mask(_mask8(m), u, v))
+        return cv2.remap(o, u, v, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE), _warp_mask(_mask8(m), u, v)
+
+    Ns, Ms = zip(*_per_view(view, orthos, masks, cameras))
     Msum = _accumulate(Ms)
     np.maximum(Msum, 1.0, out=Msum)
     Nbar = _accumulate([n * m for n, m in zip(Ns, Ms)])
@@ -456,8 +499,8 @@ def refine_heights(orthos: Sequence[np.ndarray], masks: Sequence[np.ndarray], ca
     for it, s in enumerate(sigmas):
         G = lambda a: cv2.GaussianBlur(a, (0, 0), s)  # noqa: E731
         ks = ((z - z_ref) / (cz - z), (z + hz - z_ref) / (cz - z - hz), (z - hz - z_ref) / (cz - z + hz))
-        Ns, As, Ms = zip(*[_view_terms(o, m8, Xr, Yc, cam, ks, grid, G, hz, eps)
-                           for o, m8, cam in zip(orthos, m8s, cameras)])
+        Ns, As, Ms = zip(*_per_view(lambda o, m8, cam: _view_terms(o, m8, Xr, Yc, cam, ks, grid, G, hz, eps),
+                                    orthos, m8s, cameras))
         del ks
         Msum = _accumulate(Ms)
         nv = Msum.astype(np.uint8)
@@ -484,7 +527,7 @@ def refine_heights(orthos: Sequence[np.ndarray], masks: Sequence[np.ndarray], ca
         num = G(num)
         den = G(den)
         two = Msum >= 2
-        lam = np.float32(prior_weight * np.median(den[two]) if np.any(two) else 1.0)
+        lam = np.float32(prior_weight * np.median(den[two], overwrite_input=True) if np.any(two) else 1.0)
         # the prior pulls cells without information towards the board plane
         dz = z - zb
         dz *= lam
@@ -499,8 +542,9 @@ def refine_heights(orthos: Sequence[np.ndarray], masks: Sequence[np.ndarray], ca
     # deposit over the flat copper around it; this takes that skirt back)
     # (ties, as on flat copper where every height looks alike, go to the board)
     zbd = np.float32(zb)
-    on_board = _residual(orthos, masks, cameras, grid, z_ref, np.full_like(z, zbd), 1.0) <= \
-        1.2 * _residual(orthos, masks, cameras, grid, z_ref, z, 1.0)
+    r_board, r_surface = _per_view(lambda zz: _residual(orthos, masks, cameras, grid, z_ref, zz, 1.0),
+                                   [np.full_like(z, zbd), z])
+    on_board = r_board <= 1.2 * r_surface
     z = np.where(on_board & (z > zbd), zbd, z)
     info = den / (den + lam)
     agree = np.exp(-G(res) / np.maximum(Msum, 1.0))
@@ -509,6 +553,20 @@ def refine_heights(orthos: Sequence[np.ndarray], masks: Sequence[np.ndarray], ca
     zz = z.astype(np.float64)
     zz[nv < 2] = np.nan
     return zz, conf, nv
+
+
+def _nanmedian0(arrays) -> np.ndarray:
+    """``np.nanmedian(np.stack(arrays), axis=0)`` (NaN where every array
+    is), by one sort along the stack: the middle value, or the mean of the
+    two middle values, of the finite ones."""
+    s = np.sort(np.stack(arrays), axis=0)     # NaN sorts last
+    n = np.isfinite(s).sum(axis=0)
+    lo = np.take_along_axis(s, np.maximum((n - 1) // 2, 0)[None], 0)[0]
+    hi = np.take_along_axis(s, (n // 2)[None], 0)[0]
+    with np.errstate(all="ignore"):
+        out = np.where(n % 2 == 1, lo, (lo + hi) / 2)
+    out[n == 0] = np.nan
+    return out
 
 
 def _off_deposits(z: np.ndarray, grid: BoardGrid, discs) -> np.ndarray:
@@ -531,7 +589,7 @@ def _off_deposits(z: np.ndarray, grid: BoardGrid, discs) -> np.ndarray:
 
 
 def _orthos(images, cameras, grid, z):
-    out = [ortho_image(im, cam, grid, z) for im, cam in zip(images, cameras)]
+    out = _per_view(lambda im, cam: ortho_image(im, cam, grid, z), images, cameras)
     return [o for o, _ in out], [m for _, m in out]
 
 
@@ -615,10 +673,9 @@ def reconstruct(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: flo
         grid = grid_for(cameras, z_ortho, cell_mm, bbox_mm)
         orthos, masks = _orthos(images, cameras, grid, z_ortho)
         pairs = _axis_pairs(cameras, masks)
-        starts = [sgbm_heights(orthos[i], orthos[j], masks[i], masks[j], cameras[i], cameras[j], grid,
-                               z_ortho) for i, j in pairs]
-        with np.errstate(all="ignore"):
-            zs = np.nanmedian(np.stack(starts), axis=0) if len(starts) > 1 else starts[0]
+        starts = _per_view(lambda i, j: sgbm_heights(orthos[i], orthos[j], masks[i], masks[j], cameras[i],
+                                                     cameras[j], grid, z_ortho), *zip(*pairs))
+        zs = _nanmedian0(starts) if len(starts) > 1 else starts[0]
         texm = texture_map(orthos, masks)
         zs = np.where(texm > min_texture_dn, zs, np.nan)
         zb = board_plane_z(_off_deposits(zs, grid, not_board_mm), bin_mm=0.001)
