@@ -131,3 +131,54 @@ def test_registration_recovers_the_stage_errors(tmp_path):
     # the corrected centres move by the stage errors so found
     for c, e, cam in zip(fixed, want_err, cams):
         np.testing.assert_allclose(np.asarray(c.C[:2]) - np.asarray(cam.C[:2]), e, atol=4e-4)
+
+
+def test_project_map_is_the_bicubic_spline_of_the_nodes():
+    # the factored upsampling (prefilter on the nodes, four-tap evaluation)
+    # is scipy's map_coordinates(order=3, mode="nearest") of the node map
+    from scipy.ndimage import map_coordinates
+
+    cam = perspective_camera("10mm-5.9", stage_xy_mm=(0.4, -0.3))
+    grid = stereo.BoardGrid((-1.3, -0.9), 0.01, (203, 157))
+    u, v = stereo._project_map(cam, grid, 0.2, step=8)
+    rs, cs = np.arange(0, 203 + 8, 8), np.arange(0, 157 + 8, 8)
+    XX, YY = np.meshgrid(-1.3 + cs * 0.01, -0.9 + rs * 0.01)
+    uv = cam.project(np.stack([XX.ravel(), YY.ravel(), np.full(XX.size, 0.2)], 1)).reshape(len(rs), len(cs), 2)
+    ii, jj = np.mgrid[0:203, 0:157] / 8.0
+    for got, c in ((u, 0), (v, 1)):
+        want = map_coordinates(uv[..., c], [ii, jj], order=3, mode="nearest")
+        assert got.dtype == np.float32
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-3)
+    # and exact at the nodes: the camera model itself
+    np.testing.assert_allclose(u[::8, ::8], uv[:len(range(0, 203, 8)), :len(range(0, 157, 8)), 0], atol=1e-3)
+
+
+def test_nanmedian_of_the_starts():
+    rng = np.random.default_rng(2)
+    for n in (2, 3, 4, 5):
+        a = [np.where(rng.random((40, 30)) < 0.4, np.nan, rng.normal(0.45, 0.01, (40, 30))) for _ in range(n)]
+        with np.errstate(all="ignore"), pytest.warns(RuntimeWarning):
+            want = np.nanmedian(np.stack(a), axis=0)
+        np.testing.assert_array_equal(stereo._nanmedian0(a), want)
+
+
+def test_refinement_is_the_same_threaded_or_not(board, monkeypatch):
+    # the views' work in threads changes nothing (each view's arithmetic is its own)
+    d, tr, cams, imgs = board
+    r = tr["board"]["region_mm"]
+    bbox = (r[0] - 0.2, r[1] - 0.2, r[2] + 0.2, r[3] + 0.2)
+    a = stereo.reconstruct(imgs, cams, bbox_mm=bbox)
+    monkeypatch.setattr(stereo, "_threads", lambda: 1)
+    b = stereo.reconstruct(imgs, cams, bbox_mm=bbox)
+    np.testing.assert_array_equal(a.z_mm, b.z_mm)
+    np.testing.assert_array_equal(a.confidence, b.confidence)
+    np.testing.assert_array_equal(a.n_views, b.n_views)
+    # and the texture map handed in is the one computed inside
+    grid = a.grid
+    o, m = stereo._orthos(imgs, cams, grid, a.z_board_mm)
+    z0 = np.full(grid.shape, a.z_board_mm, np.float32)
+    tex = stereo.texture_map(o, m)
+    p = stereo.refine_heights(o, m, cams, grid, a.z_board_mm, z0, texture=tex)
+    q = stereo.refine_heights(o, m, cams, grid, a.z_board_mm, z0)
+    for x, y in zip(p, q):
+        np.testing.assert_array_equal(x, y)
