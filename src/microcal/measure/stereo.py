@@ -573,7 +573,9 @@ def _off_deposits(z: np.ndarray, grid: BoardGrid, discs) -> np.ndarray:
     """``z`` with NaN inside the discs ``(x, y, r)`` (world mm)."""
     if discs is None or len(discs) == 0:
         return z
-    X, Y = grid.xy()
+    # the grid's X of each column and Y of each row (as grid.xy(), without the full arrays)
+    X = (grid.origin_mm[0] + np.arange(grid.shape[1]) * grid.cell_mm)[None, :]
+    Y = (grid.origin_mm[1] + np.arange(grid.shape[0]) * grid.cell_mm)[:, None]
     out = np.array(z, dtype=float, copy=True)
     for x, y, r in np.asarray(discs, float).reshape(-1, 3):
         j0 = max(0, int(np.floor((x - r - grid.origin_mm[0]) / grid.cell_mm)))
@@ -582,7 +584,7 @@ def _off_deposits(z: np.ndarray, grid: BoardGrid, discs) -> np.ndarray:
         i1 = min(grid.shape[0], int(np.ceil((y + r - grid.origin_mm[1]) / grid.cell_mm)) + 1)
         if j1 <= j0 or i1 <= i0:
             continue
-        sub = (X[i0:i1, j0:j1] - x) ** 2 + (Y[i0:i1, j0:j1] - y) ** 2 <= r * r
+        sub = (X[:, j0:j1] - x) ** 2 + (Y[i0:i1] - y) ** 2 <= r * r
         out[i0:i1, j0:j1][sub] = np.nan
     # keep the plane findable when the discs cover nearly everything
     return out if np.isfinite(out).sum() >= 100 else z
@@ -684,9 +686,9 @@ def reconstruct(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: flo
             break
     tick("rectify")
     tick("sgbm")
-    nvm = np.sum(masks, axis=0).astype(np.uint8)
     zb1 = zb       # the board plane; the ortho images are at z_ortho (within a few um of it)
     if not refine:
+        nvm = np.sum(masks, axis=0).astype(np.uint8)
         conf = np.isfinite(zs).astype(np.float32)
         zz = np.where(np.isfinite(zs), zs, zb1)
         zz[nvm < 2] = np.nan
