@@ -196,11 +196,12 @@ def speed(cams: dict) -> dict:
     from microcal.pipeline.perspective import load_camera
 
     d = board(0, grid=(2, 1))
-    ts, tp = [], []
+    ts, tp, parts = [], [], []
     for _ in range(2):
         t0 = time.perf_counter()
-        inspect_dataset(d, cams["mcco"])
+        run = inspect_dataset(d, cams["mcco"])
         ts.append(time.perf_counter() - t0)
+        parts.append(run["timing_s"])
     ds = load_dataset(d)
     recs = [r for r in ds.images if r.role in ("inspection", "other")]
     cs = board_cameras(load_camera(cams["mcco"]), recs, "bench")
@@ -215,10 +216,14 @@ def speed(cams: dict) -> dict:
         t0 = time.perf_counter()
         sg.compute(L, R)
         tp.append(time.perf_counter() - t0)
-    out = {"ours_s": min(ts), "sgbm_s": min(tp), "grid": list(g.shape), "ratio": min(ts) / min(tp)}
+    out = {"ours_s": min(ts), "sgbm_s": min(tp), "grid": list(g.shape), "ratio": min(ts) / min(tp),
+           "breakdown_s": parts[int(np.argmin(ts))]}
     print(f"\n== Speed: one 2048 x 2048 pair ==\nwhole inspection {out['ours_s']:.2f} s, StereoSGBM alone on the "
           f"rectified pair ({g.shape[1]} x {g.shape[0]} cells, 16 disparities) {out['sgbm_s']:.2f} s, "
           f"ratio {out['ratio']:.1f} (target <= 3)", flush=True)
+    b = out["breakdown_s"]
+    print(f"of which: load and dense reconstruction {b['reconstruct']:.2f} s (ratio {b['reconstruct'] / min(tp):.1f}), "
+          f"dense figures {b['measure']:.2f} s, registration and cap fits {b['fit']:.2f} s", flush=True)
     return out
 
 
