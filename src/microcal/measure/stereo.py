@@ -158,29 +158,41 @@ def _project_map(camera, grid: BoardGrid, z_mm, step: int = 8) -> tuple[np.ndarr
     P = np.stack([XX.ravel(), YY.ravel(), np.full(XX.size, float(z_mm))], 1)
     uv = camera.project(P, on_fail="nan").reshape(len(rs), len(cs), 2)
     # bicubic spline upsampling of the smooth map (exact at the nodes); the
-    # spline is separable, so it is two small matrix products
-    Ar = _spline_upsampler(len(rs), rows, step)
-    Ac = _spline_upsampler(len(cs), cols, step)
-    u = Ar @ uv[..., 0].astype(np.float64) @ Ac.T
-    v = Ar @ uv[..., 1].astype(np.float64) @ Ac.T
-    return u.astype(np.float32), v.astype(np.float32)
+    # spline is separable: its prefilter is a small dense matrix on the
+    # nodes, its evaluation four taps per cell (a sparse matrix)
+    Pr, Br = _spline_factors(len(rs), rows, step)
+    Pc, Bc = _spline_factors(len(cs), cols, step)
+    out = []
+    for c in (0, 1):
+        coef = Pr @ uv[..., c].astype(np.float64) @ Pc.T
+        out.append(np.asarray(Br @ (Bc @ coef.T).T).astype(np.float32))
+    return out[0], out[1]
 
 
 @functools.lru_cache(maxsize=64)
-def _spline_upsampler(n_in: int, n_out: int, step: int) -> np.ndarray:
-    """(n_out, n_in) matrix of cubic B-spline interpolation (scipy's
-    ``map_coordinates(order=3, mode="nearest")``) at ``arange(n_out) / step``:
-    the 1-D interpolant of every unit vector."""
-    from scipy.ndimage import map_coordinates
+def _spline_factors(n_in: int, n_out: int, step: int, pad: int = 12):
+    """The cubic B-spline interpolation of scipy's ``map_coordinates(order=3,
+    mode="nearest")`` at ``arange(n_out) / step`` as two factors: the
+    (n_in + 2 pad, n_in) prefilter of the edge-padded nodes (scipy pads
+    12 nodes for that mode) and the sparse (n_out, n_in + 2 pad) evaluation
+    (four taps a row); their product is the dense interpolation matrix to
+    rounding."""
+    from scipy.ndimage import map_coordinates, spline_filter1d
+    from scipy.sparse import csr_matrix
 
     t = np.arange(n_out, dtype=np.float64)[None, :] / step
-    A = np.empty((n_out, n_in))
+    P = np.empty((n_in + 2 * pad, n_in))
     for k in range(n_in):
         e = np.zeros(n_in)
         e[k] = 1.0
-        A[:, k] = map_coordinates(e, t, order=3, mode="nearest")
-    A.flags.writeable = False
-    return A
+        P[:, k] = spline_filter1d(np.pad(e, pad, mode="edge"), order=3, mode="nearest")
+    B = np.empty((n_out, n_in + 2 * pad))
+    for k in range(n_in + 2 * pad):
+        e = np.zeros(n_in + 2 * pad)
+        e[k] = 1.0
+        B[:, k] = map_coordinates(e, t + pad, order=3, mode="nearest", prefilter=False)
+    P.flags.writeable = False
+    return P, csr_matrix(B)
 
 
 def ortho_image(image: np.ndarray, camera, grid: BoardGrid, z_mm: float) -> tuple[np.ndarray, np.ndarray]:
@@ -270,15 +282,29 @@ def sgbm_heights(ortho_i, ortho_j, mask_i, mask_j, cam_i, cam_j, grid: BoardGrid
     k[~m] = np.nan
     # d is at the left view's position q = x + (x - C_left) k: move it onto x
     cl = cam_i if b[ax] > 0 else cam_j
-    X, Y = grid.xy()
-    kf = np.where(np.isfinite(k), k, 0.0).astype(np.float32)
-    u = ((X + (X - cl.C[0]) * kf - grid.origin_mm[0]) / grid.cell_mm).astype(np.float32)
-    v = ((Y + (Y - cl.C[1]) * kf - grid.origin_mm[1]) / grid.cell_mm).astype(np.float32)
+    # (float64 arithmetic on the grid's X row and Y column, cast to float32)
+    x = (grid.origin_mm[0] + np.arange(grid.shape[1]) * grid.cell_mm)[None, :]
+    y = (grid.origin_mm[1] + np.arange(grid.shape[0]) * grid.cell_mm)[:, None]
+    kf = k.astype(np.float64)
+    kf[~np.isfinite(kf)] = 0.0
+    maps = []
+    for w, c, o in ((x, cl.C[0], grid.origin_mm[0]), (y, cl.C[1], grid.origin_mm[1])):
+        t = kf * (w - c)
+        t += w
+        t -= o
+        t /= grid.cell_mm
+        maps.append(t.astype(np.float32))
+    del kf, t
     import cv2
 
-    kk = np.where(np.isfinite(k), k, np.nan).astype(np.float32)
-    out = cv2.remap(kk, u, v, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=np.nan)
-    return height_to_z(out.astype(np.float64), z_ref, cz)
+    out = cv2.remap(np.ascontiguousarray(k, np.float32), maps[0], maps[1], cv2.INTER_NEAREST,
+                    borderMode=cv2.BORDER_CONSTANT, borderValue=np.nan).astype(np.float64)
+    # height_to_z in place: (z_ref + k cz) / (1 + k)
+    den = out + 1.0
+    out *= cz
+    out += z_ref
+    out /= den
+    return out
 
 
 def _local_sd(img: np.ndarray, s: float = 2.0) -> np.ndarray:
@@ -288,10 +314,38 @@ def _local_sd(img: np.ndarray, s: float = 2.0) -> np.ndarray:
     return np.sqrt(np.maximum(cv2.GaussianBlur(img * img, (0, 0), s) - mu * mu, 0.0))
 
 
+def _threads() -> int:
+    """Threads for the per-view work: the cores this process may use."""
+    import os
+
+    try:
+        n = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        n = os.cpu_count() or 1
+    return max(1, min(n, 8))
+
+
+def _per_view(fn, *iterables) -> list:
+    """``[fn(*args) for args in zip(*iterables)]``, the views in threads
+    (numpy and OpenCV release the GIL on full-size arrays; each view's
+    arithmetic is its own, so the results are those of the plain loop)."""
+    args = list(zip(*iterables))
+    n = min(_threads(), len(args))
+    if n <= 1:
+        return [fn(*a) for a in args]
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(n) as ex:
+        return list(ex.map(lambda a: fn(*a), args))
+
+
 def texture_map(orthos, masks, sigma: float = 1.0) -> np.ndarray:
     """Mean over the views of the local grey-level standard deviation (DN)
     in a Gaussian window of ``sigma`` cells: where matching has texture."""
-    return np.mean([_local_sd(o, sigma) * m for o, m in zip(orthos, masks)], axis=0)
+    sds = _per_view(lambda o, m: _local_sd(o, sigma) * m, orthos, masks)
+    acc = _accumulate(sds)
+    acc /= len(sds)
+    return acc
 
 
 def _mean_texture(orthos, masks) -> np.ndarray:
@@ -300,117 +354,197 @@ def _mean_texture(orthos, masks) -> np.ndarray:
     return _local_sd(mean, 1.5).astype(np.float32)
 
 
+def _cell_maps(Xr, Yc, ex, ey, k, ox, oy, cell, out=None):
+    """Fractional (col, row) of the points seen at the cells ``(X, Y)``
+    displaced by ``(X - C) k``: ``X`` and ``ex = X - C_x`` are (1, cols)
+    rows, ``Y`` and ``ey`` (rows, 1) columns, ``k`` a full array (float32;
+    the same arithmetic, element by element, as on full X, Y arrays)."""
+    u = np.multiply(k, ex, out=None if out is None else out[0])
+    u += Xr
+    u -= ox
+    u /= cell
+    v = np.multiply(k, ey, out=None if out is None else out[1])
+    v += Yc
+    v -= oy
+    v /= cell
+    return u, v
+
+
+def _grid_axes(grid: BoardGrid):
+    """The float32 world X of the grid's columns (1, cols) and Y of its rows (rows, 1)."""
+    x = grid.origin_mm[0] + np.arange(grid.shape[1]) * grid.cell_mm
+    y = grid.origin_mm[1] + np.arange(grid.shape[0]) * grid.cell_mm
+    return x.astype(np.float32)[None, :], y.astype(np.float32)[:, None]
+
+
+def _mask8(m) -> np.ndarray:
+    """A mask as uint8 (a bool mask's own memory)."""
+    m = np.asarray(m)
+    return np.ascontiguousarray(m).view(np.uint8) if m.dtype == bool else m.astype(np.uint8)
+
+
+def _warp_mask(m8, u, v):
+    """The view's mask (uint8) at the maps, float32 0/1 (0 outside)."""
+    import cv2
+
+    out = cv2.remap(m8, u, v, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    return out.astype(np.float32)
+
+
 def _residual(orthos, masks, cameras, grid, z_ref, z, s) -> np.ndarray:
     """Windowed disagreement (DN^2) of the views' samples at the surface
     ``z`` (Gaussian window ``s`` cells)."""
     import cv2
 
-    X, Y = grid.xy()
-    X = X.astype(np.float32)
-    Y = Y.astype(np.float32)
+    Xr, Yc = _grid_axes(grid)
     cz = float(np.mean([c.C[2] for c in cameras]))
     k = ((z - z_ref) / (cz - z)).astype(np.float32)
-    G = lambda a: cv2.GaussianBlur(a, (0, 0), s)  # noqa: E731
-    Ns, Ms = [], []
-    for o, m, cam in zip(orthos, masks, cameras):
-        u = (X + (X - np.float32(cam.C[0])) * k - grid.origin_mm[0]) / grid.cell_mm
-        v = (Y + (Y - np.float32(cam.C[1])) * k - grid.origin_mm[1]) / grid.cell_mm
-        W = cv2.remap(o, u, v, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
-        Ns.append(W)
-        Ms.append(cv2.remap(m.astype(np.float32), u, v, cv2.INTER_NEAREST,
-                            borderMode=cv2.BORDER_CONSTANT, borderValue=0.0))
-    Msum = np.maximum(np.sum(Ms, axis=0), 1.0)
-    Nbar = np.sum([n * m for n, m in zip(Ns, Ms)], axis=0) / Msum
-    return G(np.sum([(n - Nbar) ** 2 * m for n, m in zip(Ns, Ms)], axis=0) / Msum)
+
+    def view(o, m, cam):
+        u, v = _cell_maps(Xr, Yc, Xr - np.float32(cam.C[0]), Yc - np.float32(cam.C[1]), k,
+                          grid.origin_mm[0], grid.origin_mm[1], grid.cell_mm)
+        return cv2.remap(o, u, v, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE), _warp_mask(_mask8(m), u, v)
+
+    Ns, Ms = zip(*_per_view(view, orthos, masks, cameras))
+    Msum = _accumulate(Ms)
+    np.maximum(Msum, 1.0, out=Msum)
+    Nbar = _accumulate([n * m for n, m in zip(Ns, Ms)])
+    Nbar /= Msum
+    acc = np.zeros_like(Msum)
+    for n, m in zip(Ns, Ms):
+        n -= Nbar
+        n *= n
+        n *= m
+        acc += n
+    acc /= Msum
+    return cv2.GaussianBlur(acc, (0, 0), s)
+
+
+def _accumulate(arrays) -> np.ndarray:
+    """The element-wise sum of equal arrays, in order (as ``np.sum(arrays, axis=0)``)."""
+    acc = np.array(arrays[0], copy=True)
+    for a in arrays[1:]:
+        acc += a
+    return acc
+
+
+def _view_terms(o, m8, Xr, Yc, cam, ks, grid, G, hz, eps):
+    """One view's terms of the Gauss-Newton step at the surface ``k = ks[0]``:
+    the locally normalised samples N, their derivative in height A (both
+    divided by the local standard deviation) and the view's mask there.
+    ``ks = (k, k(z + hz), k(z - hz))``."""
+    import cv2
+
+    ox, oy = grid.origin_mm
+    ex = Xr - np.float32(cam.C[0])
+    ey = Yc - np.float32(cam.C[1])
+    W = g = mm = None
+    maps = None
+    for n, kk in enumerate(ks):
+        maps = _cell_maps(Xr, Yc, ex, ey, kk, ox, oy, grid.cell_mm, out=maps)
+        w = cv2.remap(o, maps[0], maps[1], cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
+        if n == 0:
+            W = w
+            mm = _warp_mask(m8, *maps)
+        elif n == 1:
+            g = w
+        else:
+            # the derivative of the interpolated warp itself (a central difference
+            # over +-hz of height: exact for the interpolant, unlike a gradient
+            # filter, which under-reads fine texture)
+            g -= w
+            g /= 2 * hz
+    mu = G(W)
+    sd = G(W * W)
+    sd -= mu * mu
+    np.maximum(sd, 0.0, out=sd)
+    np.sqrt(sd, out=sd)
+    sd += eps
+    W -= mu
+    W /= sd
+    gb = G(g)
+    g -= gb
+    g /= sd
+    return W, g, mm
 
 
 def refine_heights(orthos: Sequence[np.ndarray], masks: Sequence[np.ndarray], cameras: Sequence,
                    grid: BoardGrid, z_ref: float, z_start: np.ndarray, *,
                    sigmas=(2.5, 2.0, 1.5), prior_weight: float = 0.002,
                    max_step_mm: float = 0.02, min_texture_dn: float = 6.0,
-                   z_board: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                   z_board: float | None = None, texture=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Multi-view Gauss-Newton refinement of the surface Z (module docstring).
+
+    ``texture``: :func:`texture_map` of ``orthos, masks`` when the caller
+    has it already (the same array; computed otherwise).
 
     Returns
     -------
     z : (rows, cols) float64, mm
     confidence : (rows, cols) float32
     n_views : (rows, cols) uint8
-    texture_dn : (rows, cols) float32 or None
-        Local grey-level standard deviation of the mean ortho image (DN,
-        Gaussian window of 1.5 cells): the grain texture of the paste.
     """
     import cv2
 
-    X, Y = grid.xy()
-    X = X.astype(np.float32)
-    Y = Y.astype(np.float32)
+    Xr, Yc = _grid_axes(grid)
     cz = float(np.mean([c.C[2] for c in cameras]))
     z = z_start.astype(np.float32).copy()
-    ox, oy = grid.origin_mm
-    cell = grid.cell_mm
+    m8s = [_mask8(m) for m in masks]
     nv = np.zeros(grid.shape, np.uint8)
     eps = 1.0
+    zb = z_ref if z_board is None else z_board
     # cells without texture (bare mask, the middle of a copper pad) keep the start
-    free = texture_map(orthos, masks) > min_texture_dn
+    free = (texture_map(orthos, masks) if texture is None else texture) > min_texture_dn
+    hz = np.float32(0.003)
     for it, s in enumerate(sigmas):
         G = lambda a: cv2.GaussianBlur(a, (0, 0), s)  # noqa: E731
-        k = (z - z_ref) / (cz - z)
-        Ns, As, Ms = [], [], []
-        hz = np.float32(0.003)
-        kp = (z + hz - z_ref) / (cz - z - hz)
-        km = (z - hz - z_ref) / (cz - z + hz)
-        for o, m, cam in zip(orthos, masks, cameras):
-            ex = X - np.float32(cam.C[0])
-            ey = Y - np.float32(cam.C[1])
-
-            def at(kk):
-                return cv2.remap(o, (X + ex * kk - ox) / cell, (Y + ey * kk - oy) / cell,
-                                 cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
-
-            u = (X + ex * k - ox) / cell
-            v = (Y + ey * k - oy) / cell
-            W = at(k)
-            # the derivative of the interpolated warp itself (a central difference
-            # over +-3 um of height: exact for the interpolant, unlike a gradient
-            # filter, which under-reads fine texture)
-            g = (at(kp) - at(km)) / (2 * hz)
-            mm = cv2.remap(m.astype(np.float32), u, v, cv2.INTER_NEAREST,
-                           borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
-            mu = G(W)
-            sd = np.sqrt(np.maximum(G(W * W) - mu * mu, 0.0)) + eps
-            Ns.append((W - mu) / sd)
-            As.append((g - G(g)) / sd)
-            Ms.append(mm)
-        Msum = np.sum(Ms, axis=0)
+        ks = ((z - z_ref) / (cz - z), (z + hz - z_ref) / (cz - z - hz), (z - hz - z_ref) / (cz - z + hz))
+        Ns, As, Ms = zip(*_per_view(lambda o, m8, cam: _view_terms(o, m8, Xr, Yc, cam, ks, grid, G, hz, eps),
+                                    orthos, m8s, cameras))
+        del ks
+        Msum = _accumulate(Ms)
         nv = Msum.astype(np.uint8)
         den_v = np.maximum(Msum, 1.0)
-        Nbar = np.sum([n * m for n, m in zip(Ns, Ms)], axis=0) / den_v
-        Abar = np.sum([a * m for a, m in zip(As, Ms)], axis=0) / den_v
+        Nbar = _accumulate([n * m for n, m in zip(Ns, Ms)])
+        Nbar /= den_v
+        Abar = _accumulate([a * m for a, m in zip(As, Ms)])
+        Abar /= den_v
         num = np.zeros(grid.shape, np.float32)
         den = np.zeros(grid.shape, np.float32)
-        res = np.zeros(grid.shape, np.float32)
+        res = np.zeros(grid.shape, np.float32) if it == len(sigmas) - 1 else None
         for n, a, m in zip(Ns, As, Ms):
-            r = (n - Nbar) * m
-            aa = (a - Abar) * m
-            num += r * aa
-            den += aa * aa
-            res += r * r
+            n -= Nbar      # r = (n - Nbar) m
+            n *= m
+            a -= Abar      # aa = (a - Abar) m
+            a *= m
+            num += n * a
+            a *= a
+            den += a
+            if res is not None:
+                n *= n
+                res += n
+        del Ns, As, Ms, Nbar, Abar
         num = G(num)
         den = G(den)
-        lam = np.float32(prior_weight * np.median(den[Msum >= 2]) if np.any(Msum >= 2) else 1.0)
+        two = Msum >= 2
+        lam = np.float32(prior_weight * np.median(den[two], overwrite_input=True) if np.any(two) else 1.0)
         # the prior pulls cells without information towards the board plane
-        dz = -(num + lam * (z - (z_ref if z_board is None else z_board))) / (den + lam)
-        dz = np.clip(dz, -max_step_mm, max_step_mm)
-        dz[(Msum < 2) | ~free] = 0.0
-        z = z + dz
+        dz = z - zb
+        dz *= lam
+        dz += num
+        np.negative(dz, out=dz)
+        dz /= den + lam
+        np.clip(dz, -max_step_mm, max_step_mm, out=dz)
+        dz[~two | ~free] = 0.0
+        z += dz
     # the board-plane test: a cell whose views agree better on the board plane
     # than on the refined surface lies on the board (the windows fatten a
     # deposit over the flat copper around it; this takes that skirt back)
     # (ties, as on flat copper where every height looks alike, go to the board)
-    zbd = np.float32(z_ref if z_board is None else z_board)
-    on_board = _residual(orthos, masks, cameras, grid, z_ref, np.full_like(z, zbd), 1.0) <= \
-        1.2 * _residual(orthos, masks, cameras, grid, z_ref, z, 1.0)
+    zbd = np.float32(zb)
+    r_board, r_surface = _per_view(lambda zz: _residual(orthos, masks, cameras, grid, z_ref, zz, 1.0),
+                                   [np.full_like(z, zbd), z])
+    on_board = r_board <= 1.2 * r_surface
     z = np.where(on_board & (z > zbd), zbd, z)
     info = den / (den + lam)
     agree = np.exp(-G(res) / np.maximum(Msum, 1.0))
@@ -421,11 +555,27 @@ def refine_heights(orthos: Sequence[np.ndarray], masks: Sequence[np.ndarray], ca
     return zz, conf, nv
 
 
+def _nanmedian0(arrays) -> np.ndarray:
+    """``np.nanmedian(np.stack(arrays), axis=0)`` (NaN where every array
+    is), by one sort along the stack: the middle value, or the mean of the
+    two middle values, of the finite ones."""
+    s = np.sort(np.stack(arrays), axis=0)     # NaN sorts last
+    n = np.isfinite(s).sum(axis=0)
+    lo = np.take_along_axis(s, np.maximum((n - 1) // 2, 0)[None], 0)[0]
+    hi = np.take_along_axis(s, (n // 2)[None], 0)[0]
+    with np.errstate(all="ignore"):
+        out = np.where(n % 2 == 1, lo, (lo + hi) / 2)
+    out[n == 0] = np.nan
+    return out
+
+
 def _off_deposits(z: np.ndarray, grid: BoardGrid, discs) -> np.ndarray:
     """``z`` with NaN inside the discs ``(x, y, r)`` (world mm)."""
     if discs is None or len(discs) == 0:
         return z
-    X, Y = grid.xy()
+    # the grid's X of each column and Y of each row (as grid.xy(), without the full arrays)
+    X = (grid.origin_mm[0] + np.arange(grid.shape[1]) * grid.cell_mm)[None, :]
+    Y = (grid.origin_mm[1] + np.arange(grid.shape[0]) * grid.cell_mm)[:, None]
     out = np.array(z, dtype=float, copy=True)
     for x, y, r in np.asarray(discs, float).reshape(-1, 3):
         j0 = max(0, int(np.floor((x - r - grid.origin_mm[0]) / grid.cell_mm)))
@@ -434,14 +584,14 @@ def _off_deposits(z: np.ndarray, grid: BoardGrid, discs) -> np.ndarray:
         i1 = min(grid.shape[0], int(np.ceil((y + r - grid.origin_mm[1]) / grid.cell_mm)) + 1)
         if j1 <= j0 or i1 <= i0:
             continue
-        sub = (X[i0:i1, j0:j1] - x) ** 2 + (Y[i0:i1, j0:j1] - y) ** 2 <= r * r
+        sub = (X[:, j0:j1] - x) ** 2 + (Y[i0:i1] - y) ** 2 <= r * r
         out[i0:i1, j0:j1][sub] = np.nan
     # keep the plane findable when the discs cover nearly everything
     return out if np.isfinite(out).sum() >= 100 else z
 
 
 def _orthos(images, cameras, grid, z):
-    out = [ortho_image(im, cam, grid, z) for im, cam in zip(images, cameras)]
+    out = _per_view(lambda im, cam: ortho_image(im, cam, grid, z), images, cameras)
     return [o for o, _ in out], [m for _, m in out]
 
 
@@ -525,21 +675,20 @@ def reconstruct(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: flo
         grid = grid_for(cameras, z_ortho, cell_mm, bbox_mm)
         orthos, masks = _orthos(images, cameras, grid, z_ortho)
         pairs = _axis_pairs(cameras, masks)
-        starts = [sgbm_heights(orthos[i], orthos[j], masks[i], masks[j], cameras[i], cameras[j], grid,
-                               z_ortho) for i, j in pairs]
-        with np.errstate(all="ignore"):
-            zs = np.nanmedian(np.stack(starts), axis=0) if len(starts) > 1 else starts[0]
-        tex = texture_map(orthos, masks) > min_texture_dn
-        zs = np.where(tex, zs, np.nan)
+        starts = _per_view(lambda i, j: sgbm_heights(orthos[i], orthos[j], masks[i], masks[j], cameras[i],
+                                                     cameras[j], grid, z_ortho), *zip(*pairs))
+        zs = _nanmedian0(starts) if len(starts) > 1 else starts[0]
+        texm = texture_map(orthos, masks)
+        zs = np.where(texm > min_texture_dn, zs, np.nan)
         zb = board_plane_z(_off_deposits(zs, grid, not_board_mm), bin_mm=0.001)
         trace.append(zb)
         if abs(zb - z_ortho) < 0.001:
             break
     tick("rectify")
     tick("sgbm")
-    nvm = np.sum(masks, axis=0).astype(np.uint8)
     zb1 = zb       # the board plane; the ortho images are at z_ortho (within a few um of it)
     if not refine:
+        nvm = np.sum(masks, axis=0).astype(np.uint8)
         conf = np.isfinite(zs).astype(np.float32)
         zz = np.where(np.isfinite(zs), zs, zb1)
         zz[nvm < 2] = np.nan
@@ -550,7 +699,7 @@ def reconstruct(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: flo
     zf = np.where(np.isfinite(zs), zs, zb1)
     zf = cv2.GaussianBlur(cv2.medianBlur(zf.astype(np.float32), 5), (0, 0), 1.5)
     z, conf, nv = refine_heights(orthos, masks, cameras, grid, z_ortho, zf, min_texture_dn=min_texture_dn,
-                                 z_board=zb1, **({} if sigmas is None else {"sigmas": sigmas}))
+                                 z_board=zb1, texture=texm, **({} if sigmas is None else {"sigmas": sigmas}))
     # SGBM's sub-pixel disparities lock onto whole disparities, so its board
     # plane sticks to the ortho plane it started from (up to ~10 um off): take
     # the board plane again from the refined textured cells near it (pad
