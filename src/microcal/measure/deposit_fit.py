@@ -17,8 +17,9 @@ surface point above cell ``x`` at ``x + (x - C_i) k`` with
 intersection).  Each view's sample there, ``W_i(x)``, is read from the
 cubic B-spline of its ortho image (:mod:`microcal.measure.spline`: OpenCV's
 bicubic kernel misreads ramps by up to 0.05 cell, which the comparison of
-views turned into ~1 % of volume), with its exact derivatives for the
-Jacobian.  The residual of view ``i`` is ``W_i(x) g_i + o_i - T(x)``, ``T``
+views turned into ~1 % of volume); the Jacobian uses the spline of its
+central-difference gradients (the exact derivative weights the aliased
+finest texture and was worse, :mod:`microcal.measure.spline`).  The residual of view ``i`` is ``W_i(x) g_i + o_i - T(x)``, ``T``
 the mean over the views of ``W_j g_j + o_j`` (``g_0 = 1, o_0 = 0``): the
 paste's texture is the nuisance, eliminated, so no view's noise is counted
 twice as it is against a reference view (5 nl volumes 2.15 -> 1.96 % RMS on
@@ -41,7 +42,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from microcal.measure.spline import SPLINE_PAD, spline_coefficients, spline_points
+from microcal.measure.spline import SPLINE_PAD, gradient_stack, spline_coefficients, stack_points
 from microcal.measure.stereo import _orthos
 
 __all__ = ["CapFit", "fit_cap", "fit_deposit", "map_orthos", "pooled_planes", "volume_uncertainty"]
@@ -210,13 +211,16 @@ def fit_cap(coefs, cameras, cell_xy, z_ref: float, start, weight=None,
         JZ[:, 6] = dYs
         return Z, JZ
 
+    stacks = [gradient_stack(c) for c in coefs]
+
     def sample(i, Z):
         # the spline of view i's window at the point the surface above each cell projects to
         k = (Z - z_ref) / (cz - Z)
-        S, Su, Sv = spline_points(coefs[i], (Xs + ex[i] * k - org[0]) / cell, (Ys + ey[i] * k - org[1]) / cell)
-        # d(sample)/dZ: the displacement (x - C) dk/dZ, in cells
+        S = stack_points(stacks[i], (Xs + ex[i] * k - org[0]) / cell, (Ys + ey[i] * k - org[1]) / cell)
+        # d(sample)/dZ: the displacement (x - C) dk/dZ, in cells, times the
+        # (central-difference) gradient
         dk = (cz - z_ref) / (cz - Z) ** 2
-        return S, (Su * ex[i] + Sv * ey[i]) * dk / cell
+        return S[:, 0], (S[:, 1] * ex[i] + S[:, 2] * ey[i]) * dk / cell
 
     cache = {}
 

@@ -11,13 +11,20 @@ deposits.  The interpolating cubic B-spline (coefficients by
 :func:`scipy.ndimage.spline_filter`) reproduces cubics exactly, and its
 analytic derivatives are the exact gradients of the interpolant (a
 consistent Jacobian for Gauss-Newton).
+
+The deposit fit takes its Jacobian not from those exact derivatives but
+from the spline of the central-difference gradients
+(:func:`gradient_stack`), whose response falls off towards the Nyquist
+frequency: the exact derivative weights the aliased, finest texture most,
+where the views disagree, and on the bench it doubled the volume error of
+large deposits (0.34 % -> 1.48 % RMS for 50 nl on one board).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["spline_coefficients", "spline_points", "SPLINE_PAD"]
+__all__ = ["spline_coefficients", "spline_points", "gradient_stack", "stack_points", "SPLINE_PAD"]
 
 #: Cells to pad a window by before its coefficients are computed: the
 #: prefilter's response decays as 0.268 per cell, so 8 cells leave < 3e-5 of
@@ -63,3 +70,30 @@ def spline_points(coef: np.ndarray, u, v) -> tuple[np.ndarray, np.ndarray, np.nd
     rows_d = np.einsum("nij,nj->ni", C, du)
     return (np.einsum("ni,ni->n", rows, wv), np.einsum("ni,ni->n", rows_d, wv),
             np.einsum("ni,ni->n", rows, dv))
+
+
+def gradient_stack(coef: np.ndarray) -> np.ndarray:
+    """``(H, W, 3)`` coefficients of the image and of its central-difference
+    x and y gradients (the spline is linear and shift-invariant, so the
+    coefficients of a difference of shifted images are that difference of
+    the coefficients; the border column or row is replicated)."""
+    c = np.asarray(coef, np.float64)
+    p = np.pad(c, 1, mode="edge")
+    return np.stack([c, 0.5 * (p[1:-1, 2:] - p[1:-1, :-2]), 0.5 * (p[2:, 1:-1] - p[:-2, 1:-1])], axis=-1)
+
+
+def stack_points(stack: np.ndarray, u, v) -> np.ndarray:
+    """The spline of every channel of a :func:`gradient_stack` at the points
+    ``(u, v)``: ``(N, 3)``, value and x, y gradients (clamped as in
+    :func:`spline_points`)."""
+    H, W, K = stack.shape
+    u = np.clip(np.asarray(u, np.float64), 1.0, W - 2.000001)
+    v = np.clip(np.asarray(v, np.float64), 1.0, H - 2.000001)
+    iu = np.floor(u).astype(np.intp)
+    iv = np.floor(v).astype(np.intp)
+    wu, _ = _basis(u - iu)
+    wv, _ = _basis(v - iv)
+    base = (iv - 1) * W + (iu - 1)
+    off = (np.arange(4)[:, None] * W + np.arange(4)[None, :]).ravel()
+    C = stack.reshape(-1, K)[base[:, None] + off[None, :]].reshape(-1, 4, 4, K)
+    return np.einsum("nijk,ni,nj->nk", C, wv, wu, optimize=True)
