@@ -90,6 +90,8 @@ def errors(run: dict, truth: dict) -> dict:
                      "flags": list(r.flags), "vol_pct": r.volume_pct,
                      "vol_err_pct": 100 * (r.volume_nl / t["volume_nl"] - 1) if t["volume_nl"] > 0 else np.nan,
                      "h_err_um": r.height_max_um - t["height_um"],
+                     "vol_u_rel_pct": 100 * r.volume_u_pct / r.volume_pct if r.volume_pct > 0 else np.nan,
+                     "h_u_um": r.height_u_um,
                      "c_err_um": 1000 * float(np.hypot(r.centroid_x_mm - t["centroid_mm"][0],
                                                        r.centroid_y_mm - t["centroid_mm"][1]))})
     return rows
@@ -108,7 +110,13 @@ def summarise(rows: list) -> dict:
         v = [r["vol_err_pct"] for r in good if r["class_nl"] == c]
         out[f"vol_rms_pct_{int(c)}nl"] = _rms(v)
         out[f"n_{int(c)}nl"] = len(v)
+        # the stated uncertainty against the error: RMS of error / u (1: honest)
+        z = [r["vol_err_pct"] / r["vol_u_rel_pct"] for r in good if r["class_nl"] == c]
+        out[f"vol_z_rms_{int(c)}nl"] = _rms(z)
+        out[f"vol_u_rms_pct_{int(c)}nl"] = _rms([r["vol_u_rel_pct"] for r in good if r["class_nl"] == c])
     out["vol_rms_pct_all"] = _rms([r["vol_err_pct"] for r in good])
+    out["vol_z_rms_all"] = _rms([r["vol_err_pct"] / r["vol_u_rel_pct"] for r in good])
+    out["h_z_rms"] = _rms([r["h_err_um"] / r["h_u_um"] for r in good])
     out["h_rms_um"] = _rms([r["h_err_um"] for r in good])
     out["h_mean_um"] = float(np.nanmean([r["h_err_um"] for r in good]))
     out["c_rms_um"] = _rms([r["c_err_um"] for r in good])
@@ -118,6 +126,13 @@ def summarise(rows: list) -> dict:
         rs = [r for r in rows if r["defect"] == dk]
         det[dk] = [sum(fl in r["flags"] or (dk == "volume-50" and "missing" in r["flags"]) for r in rs), len(rs)]
     out["detected"] = det
+    # the plain window (no guard band): flagged when the reading itself is outside
+    lo0, hi0 = 50.0, 150.0
+    det0 = {}
+    for dk in want:
+        rs = [r for r in rows if r["defect"] == dk]
+        det0[dk] = [sum((r["vol_pct"] > hi0) if dk == "volume-150" else (not r["vol_pct"] >= lo0) for r in rs), len(rs)]
+    out["detected_plain_50_150"] = det0
     # the same with the volume window at 75-125 % (a user threshold halfway
     # between the good deposits and the 50 % / 150 % defects: at the default
     # 50-150 % a defect of exactly 150 % sits on the threshold)
@@ -168,7 +183,11 @@ def print_accuracy(res: dict) -> None:
         a, b = ours[k], peer[k] if peer else float("nan")
         print(f"{k:32s} {a:10.2f} {b:10.2f} {b / a:10.2f}  {tgt}")
     print(f"good deposits: {ours['n_good']} (5 nl: {ours['n_5nl']}, 50 nl: {ours['n_50nl']})")
-    print(f"defects flagged (ours): {ours['detected']}, false flags on good deposits: {ours['false_flags_good']}")
+    print(f"defects flagged (ours, guard bands k = 2): {ours['detected']}, false flags on good deposits: "
+          f"{ours['false_flags_good']}; by the plain 50-150 % window: {ours['detected_plain_50_150']}")
+    print(f"stated volume uncertainty: RMS u {ours['vol_u_rms_pct_5nl']:.2f} % (5 nl), {ours['vol_u_rms_pct_50nl']:.2f} % "
+          f"(50 nl); RMS of error / u {ours['vol_z_rms_5nl']:.2f}, {ours['vol_z_rms_50nl']:.2f}, all sizes "
+          f"{ours['vol_z_rms_all']:.2f}; height {ours['h_z_rms']:.2f} (1 = honest)")
     print(f"with the volume window at {MID_WINDOW[0]:.0f}-{MID_WINDOW[1]:.0f} %: flagged {ours['detected_75_125']}, "
           f"false flags on good deposits {ours['false_flags_good_75_125']}")
     if peer:

@@ -188,7 +188,7 @@ def fit_cap(coefs, cameras, cell_xy, z_ref: float, start, weight=None,
     use = np.ones(X.shape, bool) if weight is None else weight
     cz = float(np.mean([c.C[2] for c in cameras]))
     nv = len(coefs)
-    nsl = 2 * (nv - 1)
+    nsl = _NS * (nv - 1)
     # only the cells used, as flat arrays (the remap maps are blocks of them)
     sel = np.flatnonzero(use.ravel())
     N = sel.size
@@ -235,9 +235,14 @@ def fit_cap(coefs, cameras, cell_xy, z_ref: float, start, weight=None,
         Ws, Ds = [], []
         for i in range(nv):
             Wi, Di = sample(i, Z)
-            g, o = (1.0, 0.0) if i == 0 else (q[7 + 2 * (i - 1)], q[8 + 2 * (i - 1)])
-            Ws.append((Wi, Wi * g + o))
-            Ds.append(Di * g)
+            if i == 0:
+                Ws.append((Wi, Wi))
+                Ds.append(Di)
+                continue
+            g, o, gx, gy = q[7 + _NS * (i - 1):7 + _NS * i]
+            gain = g + gx * dXs + gy * dYs
+            Ws.append((Wi, Wi * gain + o))
+            Ds.append(Di * gain)
         Tm = np.mean([w for _, w in Ws], axis=0)
         Dm = np.mean(Ds, axis=0)
         res = np.empty(nv * N)
@@ -248,19 +253,22 @@ def fit_cap(coefs, cameras, cell_xy, z_ref: float, start, weight=None,
             jac[rows, :7] = JZ * (Ds[i] - Dm)[:, None]
             for k in range(1, nv):
                 c = (1.0 if k == i else 0.0) - 1.0 / nv
-                jac[rows, 7 + 2 * (k - 1)] = Ws[k][0] * c
-                jac[rows, 8 + 2 * (k - 1)] = c
+                b = 7 + _NS * (k - 1)
+                jac[rows, b] = Ws[k][0] * c
+                jac[rows, b + 1] = c
+                jac[rows, b + 2] = Ws[k][0] * dXs * c
+                jac[rows, b + 3] = Ws[k][0] * dYs * c
         out = (res, jac)
         cache.clear()
         cache[key] = out
         return out
 
-    q0 = np.concatenate([np.asarray(start, float), np.tile([1.0, 0.0], nv - 1)])
-    scale = np.concatenate([[1e-3, 1e-3, 1e-3, 1e-3, 1e-3, 1e-3, 1e-3], np.tile([1e-2, 1.0], nv - 1)])
+    q0 = np.concatenate([np.asarray(start, float), np.tile([1.0, 0.0, 0.0, 0.0], nv - 1)])
+    scale = np.concatenate([[1e-3, 1e-3, 1e-3, 1e-3, 1e-3, 1e-3, 1e-3], np.tile([1e-2, 1.0, 1e-2, 1e-2], nv - 1)])
     lo = np.concatenate([[-np.inf, -np.inf, 0.2 * start[2], 1e-3, -np.inf, -np.inf, -np.inf],
-                         np.tile([0.5, -np.inf], nv - 1)])
+                         np.tile([0.5, -np.inf, -np.inf, -np.inf], nv - 1)])
     hi = np.concatenate([[np.inf, np.inf, 3.0 * start[2], 2.0 * start[2], np.inf, np.inf, np.inf],
-                         np.tile([2.0, np.inf], nv - 1)])
+                         np.tile([2.0, np.inf, np.inf, np.inf], nv - 1)])
     q0 = np.clip(q0, lo + 1e-9, hi - 1e-9)
     fixed = np.array([4, 5, 6]) if fix_plane else None
     p, cost, it, status = _levenberg_marquardt(evaluate, q0, lo, hi, scale, max_nfev, loss, fixed=fixed)
@@ -292,6 +300,11 @@ def fit_cap(coefs, cameras, cell_xy, z_ref: float, start, weight=None,
                   u_volume_nl=u_v, u_xy_mm=float(np.sqrt(max(cov[0, 0] + cov[1, 1], 0.0))),
                   u_h_mm=float(np.sqrt(max(cov[3, 3], 0.0))))
 
+
+#: Photometric parameters per view after the first: gain, offset and the
+#: gain's x and y gradients (per mm): the bar lights' and the vignetting's
+#: fall-off differ between views across a window.
+_NS = 4
 
 #: Cells per side of the clusters of the robust covariance (the resampling
 #: and interpolation correlate the residuals of neighbouring cells).
