@@ -127,3 +127,23 @@ def test_program_file_errors(tmp_path):
 def test_cap_formulas_round_trip():
     h = cap_height_mm(np.array([5e-3, 50e-3]), np.array([0.33, 1.0]))
     np.testing.assert_allclose(cap_volume_mm3(h, np.array([0.33, 1.0])), [5e-3, 50e-3], rtol=1e-12)
+
+
+def test_guard_bands_flag_what_the_reading_cannot_prove_inside_the_window():
+    # a deposit read at 51 % with a standard uncertainty of 1 % of the
+    # programmed volume cannot be shown to hold 50 % or more at k = 2
+    from microcal.inspect import DepositResult, apply_cap_fit
+
+    def dep(pct, u_pct):
+        r = DepositResult(id=1, x_mm=0.0, y_mm=0.0, volume_nominal_nl=10.0, diameter_nominal_um=500.0)
+        return apply_cap_fit(r, (0.0, 0.0), 0.25, 0.1, pct / 10.0, (0.0, 0.0), Thresholds(guard=g),
+                             u_volume_nl=u_pct / 10.0, u_height_um=0.5, u_centre_um=1.0)
+
+    for g, want in ((2.0, (["insufficient"], [], ["excess"], [])), (0.0, ([], [], [], []))):
+        got = (dep(51.0, 1.0).flags, dep(53.0, 1.0).flags, dep(149.0, 1.0).flags, dep(100.0, 1.0).flags)
+        assert tuple(got) == want, (g, got)
+    # no uncertainty (NaN): the plain window
+    g = 2.0
+    assert dep(51.0, float("nan")).flags == []
+    r = dep(51.0, 1.0)
+    assert r.volume_u_pct == pytest.approx(1.0) and r.height_u_um == 0.5 and r.offset_u_um == 1.0

@@ -96,3 +96,39 @@ def test_a_window_without_usable_cells_is_a_failed_fit_not_an_error(small_board)
     f = deposit_fit.fit_cap([o, o], cams, (X, Y, 0.1, 0.1, (0.0, 0.0), 0.01), 0.0,
                             [0.0, 0.0, 0.05, 0.03, 0.0, 0.0, 0.0], weight=np.zeros(X.shape, bool))
     assert not f.success and "too few cells" in f.message
+
+
+def test_cluster_robust_covariance_matches_the_spread_of_correlated_fits():
+    # a straight-line fit to residuals correlated within blocks of 4 samples:
+    # the sandwich covariance must match the Monte-Carlo spread of the fits
+    # (the plain s^2 (J^T J)^-1 would be too small by about 2)
+    from microcal.measure.deposit_fit import _sandwich
+
+    rng = np.random.default_rng(0)
+    n = 400
+    x = np.linspace(-1, 1, n)
+    J = np.stack([np.ones(n), x], 1)
+    block = np.arange(n) // 4
+    est, covs = [], []
+    for _ in range(400):
+        e = rng.normal(0, 1, n // 4)[block] + 0.3 * rng.normal(0, 1, n)
+        y = 0.5 + 2.0 * x + e
+        p = np.linalg.lstsq(J, y, rcond=None)[0]
+        est.append(p)
+        covs.append(_sandwich(J, y - J @ p, np.ones(n), block))
+    sd_mc = np.std(est, axis=0)
+    sd_sw = np.sqrt(np.mean([np.diag(c) for c in covs], axis=0))
+    np.testing.assert_allclose(sd_sw, sd_mc, rtol=0.15)
+
+
+def test_pooled_plane_uncertainty_matches_its_spread():
+    rng = np.random.default_rng(1)
+    gx, gy = np.meshgrid(np.arange(12) * 1.5, np.arange(12) * 1.5)
+    c = np.stack([gx.ravel(), gy.ravel()], 1)
+    errs, us = [], []
+    for _ in range(60):
+        z = 0.45 + 0.0005 * rng.normal(size=len(c))
+        out, u = deposit_fit.pooled_planes(c, z, with_uncertainty=True)
+        errs.append(out[70, 0] - 0.45)
+        us.append(u[70])
+    assert np.sqrt(np.mean(np.square(errs))) == pytest.approx(np.sqrt(np.mean(np.square(us))), rel=0.3)

@@ -28,6 +28,9 @@ def register(app: typer.Typer) -> None:
                                                                              "fraction of the diameter: offset."),
         missing_texture_dn: float = typer.Option(5.0, "--missing-texture-dn", help="A footprint whose median "
                                                  "grey-level sd (DN) is below this has no paste: missing (0: off)."),
+        guard: float = typer.Option(2.0, "--guard", help="Coverage factor k of the guard bands: a deposit "
+                                    "passes only when its reading +- k standard uncertainties lies inside the "
+                                    "window (0: the plain window)."),
         cell_um: float = typer.Option(10.0, "--cell-um", help="Height map cell, um."),
         sgbm_only: bool = typer.Option(False, "--sgbm-only", help="StereoSGBM alone, no refinement (the peer)."),
         dense_only: bool = typer.Option(False, "--dense-only", help="The dense height map's figures, no "
@@ -54,7 +57,7 @@ def register(app: typer.Typer) -> None:
             except (ValueError, AssertionError):
                 raise InputError(f"--board-origin: expected X,Y in mm, got {origin!r}") from None
         th = Thresholds(missing_pct=missing_pct, insufficient_pct=insufficient_pct, excess_pct=excess_pct,
-                        offset_fraction=offset_fraction, missing_texture_dn=missing_texture_dn)
+                        offset_fraction=offset_fraction, missing_texture_dn=missing_texture_dn, guard=guard)
         con = Console(stderr=True)
         with Progress(TextColumn("{task.description}"), BarColumn(), TimeElapsedColumn(),
                       console=con, transient=True) as bar:

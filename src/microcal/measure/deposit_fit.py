@@ -279,26 +279,10 @@ def fit_cap(coefs, cameras, cell_xy, z_ref: float, start, weight=None,
     vol = np.pi * h * (3 * a * a + h * h) / 6.0 * 1e3
     inside = np.hypot(p[0], p[1]) + a < 0.5 * min(X.shape) * cell
     ok = bool(inside and h < a)
-    res, jac = evaluate(p)
-    free = np.ones(p.size, bool)
-    if fixed is not None:
-        free[fixed] = False
-    f = max(3.0, 1.4826 * float(np.median(np.abs(res))))
-    w = 1.0 / np.sqrt(1.0 + (res / f) ** 2) if loss == "soft_l1" else np.ones_like(res)
-    rc = np.divmod(sel, X.shape[1])
-    block = np.tile((rc[0] // _BLOCK) * (X.shape[1] // _BLOCK + 1) + rc[1] // _BLOCK, nv)
-    cov = np.full((p.size, p.size), np.nan)
-    sf = scale[free]
-    cov[np.ix_(free, free)] = _sandwich(jac[:, free] * sf, res, w, block) * np.outer(sf, sf)
-    # volume pi h (3 a^2 + h^2) / 6 with its own plane: d/da, d/dh (and the plane's offset)
-    gv = np.zeros(p.size)
-    gv[2] = np.pi * h * a * 1e3
-    gv[3] = np.pi * (a * a + h * h) / 2.0 * 1e3
-    u_v = float(np.sqrt(max(gv[free] @ cov[np.ix_(free, free)] @ gv[free], 0.0)))
+    u_v, u_xy, u_h = _uncertainties(p, *evaluate(p), scale, fixed, loss, sel, X.shape, nv)
     return CapFit(float(xc + p[0]), float(yc + p[1]), a, h, (float(p[4]), float(p[5]), float(p[6])),
                   float(vol), float(np.sqrt(np.mean(sol.fun ** 2))), int(use.sum()), ok, sol.message,
-                  u_volume_nl=u_v, u_xy_mm=float(np.sqrt(max(cov[0, 0] + cov[1, 1], 0.0))),
-                  u_h_mm=float(np.sqrt(max(cov[3, 3], 0.0))))
+                  u_volume_nl=u_v, u_xy_mm=u_xy, u_h_mm=u_h)
 
 
 #: Photometric parameters per view after the first: gain, offset and the
@@ -309,6 +293,30 @@ _NS = 4
 #: Cells per side of the clusters of the robust covariance (the resampling
 #: and interpolation correlate the residuals of neighbouring cells).
 _BLOCK = 4
+
+
+def _uncertainties(p, res, jac, scale, fixed, loss: str, sel, shape, nv: int) -> tuple[float, float, float]:
+    """Standard uncertainties of the volume (nl), the centre (radial, mm)
+    and the height (mm) of a solution ``p`` from its residuals and Jacobian
+    (:func:`_sandwich`, clusters of ``_BLOCK`` cells in every view)."""
+    free = np.ones(p.size, bool)
+    if fixed is not None:
+        free[fixed] = False
+    f = max(3.0, 1.4826 * float(np.median(np.abs(res))))
+    w = 1.0 / np.sqrt(1.0 + (res / f) ** 2) if loss == "soft_l1" else np.ones_like(res)
+    rc = np.divmod(sel, shape[1])
+    block = np.tile((rc[0] // _BLOCK) * (shape[1] // _BLOCK + 1) + rc[1] // _BLOCK, nv)
+    sf = scale[free]
+    cov = np.full((p.size, p.size), np.nan)
+    cov[np.ix_(free, free)] = _sandwich(jac[:, free] * sf, res, w, block) * np.outer(sf, sf)
+    # volume pi h (3 a^2 + h^2) / 6 from its own plane: d/da, d/dh
+    a, h = float(p[2]), float(p[3])
+    gv = np.zeros(p.size)
+    gv[2] = np.pi * h * a * 1e3
+    gv[3] = np.pi * (a * a + h * h) / 2.0 * 1e3
+    cf = cov[np.ix_(free, free)]
+    u_v = float(np.sqrt(max(gv[free] @ cf @ gv[free], 0.0)))
+    return u_v, float(np.sqrt(max(cov[0, 0] + cov[1, 1], 0.0))), float(np.sqrt(max(cov[3, 3], 0.0)))
 
 
 def _sandwich(J, r, w, block) -> np.ndarray:
