@@ -36,9 +36,14 @@ def test_the_chain_measures_the_deposits(run):
                                    r.centroid_y_mm - truth[r.id]["centroid_mm"][1]) for r in good])
     rms = lambda e: float(np.sqrt(np.mean(np.square(e))))  # noqa: E731
     assert all(r.method == "cap-fit" for r in good)
-    assert rms(ve) < 0.03          # 3 % over 5-50 nl (the bench: 1.45 % over nine boards, MCCo)
-    assert rms(he) < 2.0           # um
-    assert rms(ce) < 4.0           # um
+    # measured: 0.69 %, 0.53 um, 1.39 um over 40 good deposits of 5-50 nl
+    assert rms(ve) < 0.015
+    assert rms(he) < 1.0           # um
+    assert rms(ce) < 2.5           # um
+    # the stated volume uncertainty is near the truth (measured RMS of error / u: 1.27)
+    u = np.array([r.volume_u_pct * r.volume_nominal_nl / 100 / r.volume_nl for r in good])
+    assert np.all(np.isfinite(u)) and np.all(u > 0)
+    assert 0.5 < rms(ve / u) < 2.0
     assert not any(r.flags for r in good)
     # the stage errors were estimated (1 um sd on this bench) and reported
     sc = np.array(res["stage_correction_um"])
@@ -50,3 +55,13 @@ def test_every_missing_deposit_is_flagged(run):
     kind = {t["id"]: t["defect"] for t in tr["deposits"]}
     miss = [r for r in res["results"] if kind[r.id] == "missing" and "not-seen" not in r.flags]
     assert miss and all(r.flags == ["missing"] for r in miss)
+
+
+def test_every_50_and_150_percent_deposit_is_flagged_at_the_default_window(run):
+    # the defects sit exactly on the 50-150 % window: the guard bands flag them
+    res, tr = run
+    kind = {t["id"]: t["defect"] for t in tr["deposits"]}
+    want = {"volume-50": "insufficient", "volume-150": "excess"}
+    bad = [r for r in res["results"] if kind[r.id] in want and "not-seen" not in r.flags]
+    assert len(bad) >= 6
+    assert all(want[kind[r.id]] in r.flags for r in bad), [(kind[r.id], r.volume_pct, r.flags) for r in bad]

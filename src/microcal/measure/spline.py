@@ -51,21 +51,28 @@ def _basis(t: np.ndarray):
     return w, d
 
 
-def spline_points(coef: np.ndarray, u, v) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Values and x, y derivatives (per cell) of the spline of ``coef`` at
-    the points ``(u, v)`` (column, row; float cells).  Points are clamped to
-    the interior (one cell from the border on the low side, two on the high
-    side)."""
-    H, W = coef.shape
+def _taps(shape, u, v):
+    """Flat indices ``(N, 16)`` of the 4 x 4 coefficients around each point
+    (clamped to the interior: one cell on the low side, two on the high
+    side) and the column and row weights and their derivatives."""
+    H, W = shape[:2]
     u = np.clip(np.asarray(u, np.float64), 1.0, W - 2.000001)
     v = np.clip(np.asarray(v, np.float64), 1.0, H - 2.000001)
     iu = np.floor(u).astype(np.intp)
     iv = np.floor(v).astype(np.intp)
     wu, du = _basis(u - iu)
     wv, dv = _basis(v - iv)
-    base = (iv - 1) * W + (iu - 1)
     off = (np.arange(4)[:, None] * W + np.arange(4)[None, :]).ravel()
-    C = coef.ravel()[base[:, None] + off[None, :]].reshape(-1, 4, 4)   # (N, row tap, column tap)
+    return ((iv - 1) * W + (iu - 1))[:, None] + off[None, :], wu, du, wv, dv
+
+
+def spline_points(coef: np.ndarray, u, v) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Values and x, y derivatives (per cell) of the spline of ``coef`` at
+    the points ``(u, v)`` (column, row; float cells).  Points are clamped to
+    the interior (one cell from the border on the low side, two on the high
+    side)."""
+    idx, wu, du, wv, dv = _taps(coef.shape, u, v)
+    C = coef.ravel()[idx].reshape(-1, 4, 4)   # (N, row tap, column tap)
     rows = np.einsum("nij,nj->ni", C, wu)
     rows_d = np.einsum("nij,nj->ni", C, du)
     return (np.einsum("ni,ni->n", rows, wv), np.einsum("ni,ni->n", rows_d, wv),
@@ -87,13 +94,6 @@ def stack_points(stack: np.ndarray, u, v) -> np.ndarray:
     ``(u, v)``: ``(N, 3)``, value and x, y gradients (clamped as in
     :func:`spline_points`)."""
     H, W, K = stack.shape
-    u = np.clip(np.asarray(u, np.float64), 1.0, W - 2.000001)
-    v = np.clip(np.asarray(v, np.float64), 1.0, H - 2.000001)
-    iu = np.floor(u).astype(np.intp)
-    iv = np.floor(v).astype(np.intp)
-    wu, _ = _basis(u - iu)
-    wv, _ = _basis(v - iv)
-    base = (iv - 1) * W + (iu - 1)
-    off = (np.arange(4)[:, None] * W + np.arange(4)[None, :]).ravel()
-    C = stack.reshape(-1, K)[base[:, None] + off[None, :]].reshape(-1, 4, 4, K)
+    idx, wu, _, wv, _ = _taps((H, W), u, v)
+    C = stack.reshape(-1, K)[idx].reshape(-1, 4, 4, K)
     return np.einsum("nijk,ni,nj->nk", C, wv, wu, optimize=True)

@@ -314,8 +314,9 @@ def _local_sd(img: np.ndarray, s: float = 2.0) -> np.ndarray:
     return np.sqrt(np.maximum(cv2.GaussianBlur(img * img, (0, 0), s) - mu * mu, 0.0))
 
 
-def _threads() -> int:
-    """Threads for the per-view work: the cores this process may use."""
+def workerworker_threads() -> int:
+    """Threads for per-view and per-deposit work: the cores this process may
+    use (at most 8)."""
     import os
 
     try:
@@ -330,7 +331,7 @@ def _per_view(fn, *iterables) -> list:
     (numpy and OpenCV release the GIL on full-size arrays; each view's
     arithmetic is its own, so the results are those of the plain loop)."""
     args = list(zip(*iterables))
-    n = min(_threads(), len(args))
+    n = min(worker_threads(), len(args))
     if n <= 1:
         return [fn(*a) for a in args]
     from concurrent.futures import ThreadPoolExecutor

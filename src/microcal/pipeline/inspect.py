@@ -65,6 +65,7 @@ def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=No
 
     from microcal.inspect import apply_cap_fit
     from microcal.measure.deposit_fit import fit_deposit, map_orthos, pooled_planes, volume_uncertainty
+    from microcal.measure.stereo import worker_threads
 
     centres = program.stage_xy_mm
     tree = cKDTree(centres)
@@ -95,7 +96,7 @@ def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=No
         prev = first
         first = {}
         items = todo if rnd == 0 else list(prev)
-        with ThreadPoolExecutor(max_workers=_workers()) as pool:
+        with ThreadPoolExecutor(max_workers=worker_threads()) as pool:
             jobs = pool.map(lambda n: first_fit(n, prev[n][0] if n in prev else None), items)
             for k, (n, f, c, near) in enumerate(jobs):
                 if f.success:
@@ -139,7 +140,7 @@ def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=No
         return n, f, u_v, u_h
 
     done = 0
-    with ThreadPoolExecutor(max_workers=_workers()) as pool:
+    with ThreadPoolExecutor(max_workers=worker_threads()) as pool:
         for k, (n, f, u_v, u_h) in enumerate(pool.map(second_fit, list(first.items()))):
             apply_cap_fit(results[n], (f.x_mm, f.y_mm), f.a_mm, f.h_mm, f.volume_nl, program.board_origin_mm,
                           thresholds, u_volume_nl=u_v, u_height_um=1000.0 * u_h, u_centre_um=1000.0 * f.u_xy_mm)
@@ -147,17 +148,6 @@ def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=No
             if progress is not None:
                 progress(0.5 * len(results) * (1 + (k + 1) / max(len(first), 1)))
     return done
-
-
-def _workers() -> int:
-    """Threads for the per-deposit fits: the cores this process may use."""
-    import os
-
-    try:
-        n = len(os.sched_getaffinity(0))
-    except (AttributeError, OSError):
-        n = os.cpu_count() or 1
-    return max(1, min(n, 8))
 
 
 def _board_records(ds):

@@ -92,11 +92,11 @@ def _fig_zooms(h_um, grid, results, program, limit: int = 48) -> bytes | None:
 
 def inspection_html(h_um: np.ndarray, grid, results: Sequence, program, meta: dict) -> str:
     """The whole page as a string (figures embedded as PNG)."""
-    head = ["id", "x mm", "y mm", "volume nl", "volume %", "max height um", "mean height um",
+    head = ["id", "x mm", "y mm", "volume nl", "volume %", "u volume %", "max height um", "mean height um",
             "area mm2", "offset um", "confidence", "flags"]
     rows, classes = [], []
     for r in results:
-        rows.append([str(r.id), r.x_mm, r.y_mm, r.volume_nl, r.volume_pct, r.height_max_um,
+        rows.append([str(r.id), r.x_mm, r.y_mm, r.volume_nl, r.volume_pct, r.volume_u_pct, r.height_max_um,
                      r.height_mean_um, r.area_mm2, r.offset_um, r.confidence, ", ".join(r.flags) or "-"])
         classes.append("bad" if r.flags else "")
     zoom = _fig_zooms(h_um, grid, results, program)
