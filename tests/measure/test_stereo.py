@@ -168,7 +168,7 @@ def test_refinement_is_the_same_threaded_or_not(board, monkeypatch):
     r = tr["board"]["region_mm"]
     bbox = (r[0] - 0.2, r[1] - 0.2, r[2] + 0.2, r[3] + 0.2)
     a = stereo.reconstruct(imgs, cams, bbox_mm=bbox)
-    monkeypatch.setattr(stereo, "_threads", lambda: 1)
+    monkeypatch.setattr(stereo, "worker_threads", lambda: 1)
     b = stereo.reconstruct(imgs, cams, bbox_mm=bbox)
     np.testing.assert_array_equal(a.z_mm, b.z_mm)
     np.testing.assert_array_equal(a.confidence, b.confidence)

@@ -314,7 +314,7 @@ def _local_sd(img: np.ndarray, s: float = 2.0) -> np.ndarray:
     return np.sqrt(np.maximum(cv2.GaussianBlur(img * img, (0, 0), s) - mu * mu, 0.0))
 
 
-def workerworker_threads() -> int:
+def worker_threads() -> int:
     """Threads for per-view and per-deposit work: the cores this process may
     use (at most 8)."""
     import os
