@@ -334,8 +334,8 @@ def _sandwich(J, r, w, block) -> np.ndarray:
     G = ids.size
     if G <= P + 1:
         return np.full((P, P), np.nan)
-    g = np.zeros((G, P))
-    np.add.at(g, inv, J * (w * r)[:, None])
+    wr = w * r
+    g = np.stack([np.bincount(inv, weights=J[:, k] * wr, minlength=G) for k in range(P)], axis=1)
     try:
         Bi = np.linalg.inv(B)
     except np.linalg.LinAlgError:
