@@ -103,6 +103,17 @@ def _rms(a):
     return float(np.sqrt(np.mean(a * a))) if a.size else float("nan")
 
 
+def _window_detections(rows: list, kinds, lo: float, hi: float) -> dict:
+    """Per defect kind ``[flagged, count]`` by the plain volume window
+    ``lo-hi`` % applied to the readings (a 150 % defect: above ``hi``; the
+    others: below ``lo``)."""
+    out = {}
+    for dk in kinds:
+        rs = [r for r in rows if r["defect"] == dk]
+        out[dk] = [sum((r["vol_pct"] > hi) if dk == "volume-150" else (not r["vol_pct"] >= lo) for r in rs), len(rs)]
+    return out
+
+
 def summarise(rows: list) -> dict:
     good = [r for r in rows if r["defect"] in GOOD and "not-seen" not in r["flags"]]
     out = {"n_good": len(good)}
@@ -127,21 +138,12 @@ def summarise(rows: list) -> dict:
         det[dk] = [sum(fl in r["flags"] or (dk == "volume-50" and "missing" in r["flags"]) for r in rs), len(rs)]
     out["detected"] = det
     # the plain window (no guard band): flagged when the reading itself is outside
-    lo0, hi0 = 50.0, 150.0
-    det0 = {}
-    for dk in want:
-        rs = [r for r in rows if r["defect"] == dk]
-        det0[dk] = [sum((r["vol_pct"] > hi0) if dk == "volume-150" else (not r["vol_pct"] >= lo0) for r in rs), len(rs)]
-    out["detected_plain_50_150"] = det0
+    out["detected_plain_50_150"] = _window_detections(rows, want, 50.0, 150.0)
     # the same with the volume window at 75-125 % (a user threshold halfway
     # between the good deposits and the 50 % / 150 % defects: at the default
     # 50-150 % a defect of exactly 150 % sits on the threshold)
     lo, hi = MID_WINDOW
-    det2 = {}
-    for dk in want:
-        rs = [r for r in rows if r["defect"] == dk]
-        det2[dk] = [sum((r["vol_pct"] > hi) if dk == "volume-150" else (not r["vol_pct"] >= lo) for r in rs), len(rs)]
-    out["detected_75_125"] = det2
+    out["detected_75_125"] = _window_detections(rows, want, lo, hi)
     out["false_flags_good_75_125"] = sum(1 for r in good if not lo <= r["vol_pct"] <= hi
                                          or any(f not in ("insufficient", "excess") for f in r["flags"]))
     out["false_flags_good"] = sum(1 for r in good if r["flags"])

@@ -45,7 +45,7 @@ import numpy as np
 from microcal.measure.spline import SPLINE_PAD, gradient_stack, spline_coefficients, stack_points
 from microcal.measure.stereo import _orthos
 
-__all__ = ["CapFit", "fit_cap", "fit_deposit", "map_orthos", "pooled_planes", "volume_uncertainty"]
+__all__ = ["CapFit", "fit_cap", "fit_deposit", "map_orthos", "pooled_planes", "held_plane_uncertainty"]
 
 
 @dataclass(frozen=True)
@@ -58,7 +58,7 @@ class CapFit:
     ``u_h_mm`` and ``u_xy_mm`` are standard uncertainties of the volume, the
     height and the centre (radial) from the fit's cluster-robust covariance
     (:func:`_sandwich`); a held board plane's own uncertainty is added by the
-    caller (:func:`volume_uncertainty`).
+    caller (:func:`held_plane_uncertainty`).
     """
 
     x_mm: float
@@ -343,11 +343,12 @@ def _sandwich(J, r, w, block) -> np.ndarray:
     return Bi @ (g.T @ g) @ Bi * (G / (G - P))
 
 
-def volume_uncertainty(fit: CapFit, u_plane_mm: float) -> float:
-    """A fit's volume uncertainty (nl) with a held board plane's own
-    standard uncertainty ``u_plane_mm`` added: the base area times the
-    plane's offset."""
-    return float(np.hypot(fit.u_volume_nl, np.pi * fit.a_mm ** 2 * u_plane_mm * 1e3))
+def held_plane_uncertainty(fit: CapFit, u_plane_mm: float) -> tuple[float, float]:
+    """A fit's volume (nl) and height (mm) uncertainties with a held board
+    plane's own standard uncertainty ``u_plane_mm`` added: the base area
+    times the plane's offset, and the offset itself."""
+    return (float(np.hypot(fit.u_volume_nl, np.pi * fit.a_mm ** 2 * u_plane_mm * 1e3)),
+            float(np.hypot(fit.u_h_mm, u_plane_mm)))
 
 
 def fit_deposit(images, cameras, centre_mm, a_mm: float, h_mm: float, z_board_mm: float, *,

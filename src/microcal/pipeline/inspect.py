@@ -64,7 +64,7 @@ def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=No
     from scipy.spatial import cKDTree
 
     from microcal.inspect import apply_cap_fit
-    from microcal.measure.deposit_fit import fit_deposit, map_orthos, pooled_planes, volume_uncertainty
+    from microcal.measure.deposit_fit import fit_deposit, map_orthos, pooled_planes, held_plane_uncertainty
     from microcal.measure.stereo import worker_threads
 
     centres = program.stage_xy_mm
@@ -135,8 +135,7 @@ def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=No
                              others_mm=centres[near], plane=pl, rounds=0, band_at_start=True, ortho=ortho)
             if f2.success:
                 f = f2
-                u_v = volume_uncertainty(f2, u_pooled[n])
-                u_h = float(np.hypot(f2.u_h_mm, u_pooled[n]))
+                u_v, u_h = held_plane_uncertainty(f2, u_pooled[n])
         return n, f, u_v, u_h
 
     done = 0
