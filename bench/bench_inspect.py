@@ -6,7 +6,11 @@ defect flags; speed against StereoSGBM on one 2048 x 2048 pair; cost per
 image as the board grows; the same inspection with the Zhang and SC cameras.
 
 Run:  PYTHONPATH=src python bench/bench_inspect.py [--boards 9] [--grid 2x2] [--supersample 3]
-          [--sections accuracy,speed,scaling,cameras]
+          [--sections accuracy,speed,scaling,cameras] [--blur]
+
+``--blur`` adds the accuracy run with ``--blur-um`` set to the blur a
+knife-edge image of the simulated bench would show (the simulator's PSF at
+the board and the pixel's area; :func:`optics_blur_mm`).
 
 The accuracy boards are seen from a 2 x 2 stage grid (every deposit in four
 images, baselines along x and y; seeds 100, 101, ...); the speed section
@@ -120,6 +124,7 @@ def summarise(rows: list) -> dict:
     for c in (5.0, 50.0):
         v = [r["vol_err_pct"] for r in good if r["class_nl"] == c]
         out[f"vol_rms_pct_{int(c)}nl"] = _rms(v)
+        out[f"vol_mean_pct_{int(c)}nl"] = float(np.nanmean(v)) if v else float("nan")
         out[f"n_{int(c)}nl"] = len(v)
         # the stated uncertainty against the error: RMS of error / u (1: honest)
         z = [r["vol_err_pct"] / r["vol_u_rel_pct"] for r in good if r["class_nl"] == c]
@@ -150,23 +155,45 @@ def summarise(rows: list) -> dict:
     return out
 
 
-def accuracy(n_boards: int, cams: dict, methods=("mcco",), peer: bool = True, dense: bool = False) -> dict:
+def optics_blur_mm(d: Path) -> float:
+    """The blur a knife-edge image of the simulated bench would show: the
+    standard deviation of the simulator's Gaussian PSF at the board (its
+    defocus and floor) and of the pixel's area (1/12 px^2), in mm on the
+    board.  The user's input ``--blur-um``, from the simulator's truth."""
+    from microcal.camera.pinhole import PinholeCamera
+    from microcal.simulate.optics import gaussian_sigma_px, get_preset
+    from microcal.simulate.render import _defocus_px, _focus_depth
+
+    tr = read_json(d / "truth.json")
+    cam = PinholeCamera.from_dict(tr["images"][0]["camera"])
+    optics = get_preset(tr.get("preset", PRESET))
+    fz = tr["board"]["focus_z_mm"]
+    zf = _focus_depth(cam, fz)
+    s_px = float(gaussian_sigma_px(_defocus_px(cam, optics, np.array([zf + fz]), zf)[0], optics.blur_floor_px))
+    return float(np.sqrt(s_px ** 2 + 1.0 / 12.0)) * zf / cam.fx
+
+
+def accuracy(n_boards: int, cams: dict, methods=("mcco",), peer: bool = True, dense: bool = False,
+             blur: bool = False) -> dict:
     from microcal.pipeline.inspect import inspect_dataset
 
     res = {}
     for m in methods:
-        variants = [(True, True)]
+        variants = [(True, True, False)]
         if m == "mcco" and peer:
-            variants.append((False, False))
+            variants.append((False, False, False))
         if m == "mcco" and dense:
-            variants.append((True, False))
-        for refine, fit in variants:
-            key = f"{m}{'' if refine and fit else '-dense-only' if refine else '-sgbm-only'}"
+            variants.append((True, False, False))
+        if m == "mcco" and blur:
+            variants.append((True, True, True))
+        for refine, fit, corr in variants:
+            key = f"{m}{'' if refine and fit else '-dense-only' if refine else '-sgbm-only'}{'-blur' if corr else ''}"
             rows = []
             t0 = time.perf_counter()
             for k in range(n_boards):
                 d = board(k)
-                run = inspect_dataset(d, cams[m], refine=refine, fit=fit)
+                run = inspect_dataset(d, cams[m], refine=refine, fit=fit,
+                                      blur_mm=optics_blur_mm(d) if corr else 0.0)
                 rows += errors(run, read_json(d / "truth.json"))
             s = summarise(rows)
             s["wall_s"] = time.perf_counter() - t0
@@ -194,6 +221,15 @@ def print_accuracy(res: dict) -> None:
           f"false flags on good deposits {ours['false_flags_good_75_125']}")
     if peer:
         print(f"defects flagged (SGBM only): {peer['detected']}, false flags: {peer['false_flags_good']}")
+    print(f"mean volume error (the bias): 5 nl {ours['vol_mean_pct_5nl']:+.2f} %, 50 nl {ours['vol_mean_pct_50nl']:+.2f} %; "
+          f"height {ours['h_mean_um']:+.2f} um")
+    if "mcco-blur" in res:
+        r = res["mcco-blur"]
+        print(f"with the blur corrected (--blur-um {1000 * optics_blur_mm(board(0)):.2f}): vol rms 5 nl "
+              f"{r['vol_rms_pct_5nl']:.2f} % (mean {r['vol_mean_pct_5nl']:+.2f}), 50 nl {r['vol_rms_pct_50nl']:.2f} % "
+              f"(mean {r['vol_mean_pct_50nl']:+.2f}), h rms {r['h_rms_um']:.2f} um (mean {r['h_mean_um']:+.2f}), "
+              f"centroid rms {r['c_rms_um']:.2f} um; flagged {r['detected']}, false flags {r['false_flags_good']}; "
+              f"RMS of error / u {r['vol_z_rms_5nl']:.2f}, {r['vol_z_rms_50nl']:.2f}")
     if "mcco-dense-only" in res:
         r = res["mcco-dense-only"]
         print(f"dense map alone (no cap fit): vol rms 5 nl {r['vol_rms_pct_5nl']:.2f} %, 50 nl "
@@ -288,6 +324,8 @@ def main() -> None:
     ap.add_argument("--sections", default="accuracy,cameras,speed,scaling")
     ap.add_argument("--no-peer", action="store_true", help="skip the StereoSGBM-only run")
     ap.add_argument("--dense", action="store_true", help="also the dense map's figures without the cap fit")
+    ap.add_argument("--blur", action="store_true",
+                    help="also with the blur corrected (--blur-um: the simulator's PSF and pixel, optics_blur_mm)")
     a = ap.parse_args()
     OPTS["grid"] = tuple(int(v) for v in a.grid.lower().split("x"))
     OPTS["supersample"] = a.supersample
@@ -296,7 +334,7 @@ def main() -> None:
     res = {}
     if "accuracy" in secs or "cameras" in secs:
         ms = (("mcco",) if "accuracy" in secs else ()) + (("zhang", "sc") if "cameras" in secs else ())
-        res.update(accuracy(a.boards, cams, ms, peer=not a.no_peer, dense=a.dense))
+        res.update(accuracy(a.boards, cams, ms, peer=not a.no_peer, dense=a.dense, blur=a.blur))
         if "mcco" in res:
             print_accuracy(res)
     if "speed" in secs:

@@ -90,3 +90,11 @@ def test_images_that_do_not_overlap(board, tmp_path):
     m["images"][1]["stage_xy_mm"] = [60.0, 0.0]
     (d2 / "dataset.json").write_text(json.dumps(m))
     _one_line_error(run("inspect", d2, "--camera", cam, "--out", tmp_path / "o"), "dataset.json", "overlap")
+
+
+@pytest.mark.parametrize("value", ["-1", "nan", "250"])
+def test_blur_out_of_range(board, tmp_path, value):
+    d, cam, _ = board
+    _one_line_error(run("inspect", d, "--camera", cam, "--out", tmp_path / "o", f"--blur-um={value}"),
+                    "--blur-um", "0 to 100")
+    assert not (tmp_path / "o").exists()

@@ -30,6 +30,34 @@ def test_cap_jacobian_matches_finite_differences():
     assert vol == pytest.approx(np.pi * h * (3 * a * a + h * h) / 6, rel=2e-3)
 
 
+@pytest.mark.parametrize("volume_nl, diameter_mm", [(5.0, 0.33), (50.0, 1.0)])
+def test_blurred_cap_is_the_cap_smoothed_by_the_blur(volume_nl, diameter_mm):
+    """The cap that the fit matches with ``blur_mm`` is the cap convolved with
+    the Gaussian blur (an independent computation: the cap on a 1 um raster
+    smoothed by scipy), away from the foot's kink (the fit leaves the band
+    around the foot out)."""
+    from scipy import ndimage
+
+    a = 0.5 * diameter_mm
+    h = float(cap_height_mm(volume_nl * 1e-3, diameter_mm))
+    sigma = 0.007
+    res = 0.001
+    g = np.arange(-a - 0.05, a + 0.05 + 1e-9, res)
+    X, Y = np.meshgrid(g, g)
+    sharp = deposit_fit._cap(X, Y, a, h)[0]
+    smooth = ndimage.gaussian_filter(sharp, sigma / res, mode="constant", truncate=5.0)
+    model = deposit_fit._cap(X, Y, a, h, blur_mm=sigma)[0]
+    interior = np.hypot(X, Y) < a - 0.025
+    drop = (sharp - smooth)[interior]
+    # the blur lowers the cap by ~sigma^2 / R at the top (0.26 um for 5 nl)
+    R = (a * a + h * h) / (2 * h)
+    assert drop[np.argmin(np.hypot(X, Y)[interior])] == pytest.approx(sigma ** 2 / R, rel=0.03)
+    # the model follows the smoothed cap to 2 % of the drop
+    np.testing.assert_allclose(model[interior], smooth[interior], atol=0.02 * float(drop.max()))
+    # and without blur it is the sharp cap
+    np.testing.assert_array_equal(deposit_fit._cap(X, Y, a, h, blur_mm=0.0)[0], sharp)
+
+
 def test_pooled_planes_recover_a_tilted_board_despite_outliers():
     rng = np.random.default_rng(1)
     c = rng.uniform(-5, 5, (120, 2))

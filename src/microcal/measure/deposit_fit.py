@@ -76,13 +76,31 @@ class CapFit:
     u_h_mm: float = float("nan")
 
 
-def _cap(dx, dy, a, h):
-    """Cap height and its derivatives d/d(x0, y0, a, h) at offsets (dx, dy)."""
+def _cap(dx, dy, a, h, blur_mm: float = 0.0):
+    """Cap height and its derivatives d/d(x0, y0, a, h) at offsets (dx, dy).
+
+    ``blur_mm``: the standard deviation of the imaging's point spread (per
+    axis, in the grid frame).  Views of a curved surface through a blur
+    agree on the blur-weighted mean of its displacement, so the surface the
+    matching sees is the cap smoothed by the PSF; to second order that is
+    ``z + (sigma^2 / 2) lap z`` with ``lap z = -(R^2 + s^2) / s^3`` for the
+    sphere (``s = sqrt(R^2 - r^2)``; -2 / R at the top).  The term is what
+    is returned, so the fitted ``a, h`` are the cap's own: without it a
+    5 nl deposit (R ~ 0.19 mm) seen through a 7 um blur reads ~0.3 um low
+    everywhere, ~0.5 % of its volume.  Near the foot the expansion fails
+    (the slope's kink, which the blur rounds upwards); those cells are left
+    out of the final fit (:func:`fit_deposit`, ``edge_cells``).  The term is
+    bounded (``s >= R - h`` on the cap) and its own derivatives are left out
+    of the Jacobian (it is ~1 % of the height).
+    """
     R = (a * a + h * h) / (2 * h)
     r2 = dx * dx + dy * dy
     inside = r2 < a * a
     s = np.sqrt(np.maximum(R * R - r2, 1e-18))
     z = np.where(inside, s - (R - h), 0.0)
+    if blur_mm > 0:
+        se = np.maximum(s, 3.0 * blur_mm)   # (a near-hemisphere's foot)
+        z = z - np.where(inside, 0.5 * blur_mm * blur_mm * (R * R + se * se) / se ** 3, 0.0)
     dzdR = R / s - 1.0
     dRda = a / h
     dRdh = (h * h - a * a) / (2 * h * h)
@@ -154,7 +172,8 @@ def _levenberg_marquardt(evaluate, q0, lo, hi, scale, max_it: int, loss: str, xt
 
 
 def fit_cap(coefs, cameras, cell_xy, z_ref: float, start, weight=None,
-            max_nfev: int = 30, loss: str = "soft_l1", fix_plane: bool = False) -> CapFit:
+            max_nfev: int = 30, loss: str = "soft_l1", fix_plane: bool = False,
+            blur_mm: float = 0.0) -> CapFit:
     """Fit the cap-on-plane model (module docstring) to one deposit's window.
 
     Parameters
@@ -178,6 +197,10 @@ def fit_cap(coefs, cameras, cell_xy, z_ref: float, start, weight=None,
     fix_plane : bool
         Keep the board plane ``p0, p1, p2`` of ``start`` (e.g. a plane
         pooled over the neighbouring deposits, :func:`pooled_planes`).
+    blur_mm : float
+        The blur's standard deviation on the board (mm; the optics' point
+        spread and the pixel's area together): the cap is seen smoothed by
+        it and the fit undoes that (:func:`_cap`).  0: no correction.
 
     Returns
     -------
@@ -202,7 +225,7 @@ def fit_cap(coefs, cameras, cell_xy, z_ref: float, start, weight=None,
     ex = [Xs - c.C[0] for c in cameras]
     ey = [Ys - c.C[1] for c in cameras]
     def surface(p):
-        c, Jc = _cap(dXs - p[0], dYs - p[1], p[2], p[3])
+        c, Jc = _cap(dXs - p[0], dYs - p[1], p[2], p[3], blur_mm)
         Z = p[4] + p[5] * dXs + p[6] * dYs + c
         JZ = np.empty((N, 7))
         JZ[:, :4] = Jc.T

@@ -41,7 +41,8 @@ def board_cameras(camera, records, where: str) -> list:
 
 
 def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=None, *,
-             cell_mm: float = 0.01, grid=None, plane_rounds: int = 3, progress=None) -> int:
+             cell_mm: float = 0.01, grid=None, plane_rounds: int = 3, blur_mm: float = 0.0,
+             progress=None) -> int:
     """Measure the deposits again by least-squares image matching of a cap
     on a local board plane (:func:`microcal.measure.deposit_fit.fit_deposit`),
     started from the dense map's figures, and replace them in ``results``
@@ -82,7 +83,7 @@ def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=No
             a0, h0 = prev.a_mm, prev.h_mm
         near = [j for j in tree.query_ball_point(centres[n], 3.0 * a0 + 1.0) if j != n]
         f = fit_deposit(images, cameras, c, a0, h0, z_ref, cell_mm=cell_mm, others_mm=centres[near],
-                        rounds=0, ortho=ortho)
+                        rounds=0, ortho=ortho, blur_mm=blur_mm)
         return n, f, c, near
 
     # the first pass's planes are pulled towards the plane the views are
@@ -132,7 +133,8 @@ def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=No
         if np.all(np.isfinite(pl)):
             cc = np.array([f.x_mm, f.y_mm])
             f2 = fit_deposit(images, cameras, cc, f.a_mm, f.h_mm, float(pl[0]), cell_mm=cell_mm,
-                             others_mm=centres[near], plane=pl, rounds=0, band_at_start=True, ortho=ortho)
+                             others_mm=centres[near], plane=pl, rounds=0, band_at_start=True, ortho=ortho,
+                             blur_mm=blur_mm)
             if f2.success:
                 f = f2
                 u_v, u_h = held_plane_uncertainty(f2, u_pooled[n])
@@ -161,7 +163,7 @@ def _board_records(ds):
 
 def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm: float = 0.01,
                     refine: bool = True, fit: bool = True, board_origin_mm=None,
-                    progress=None) -> dict:
+                    blur_mm: float = 0.0, progress=None) -> dict:
     """Inspect the board of a dataset.
 
     Parameters
@@ -182,6 +184,14 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
         True (default): every deposit the dense map found (not missing,
         not bridged) is measured again by the cap fit of
         :func:`fit_caps`; False: the dense map's figures.
+    blur_mm : float
+        The blur's standard deviation on the board (mm; the optics' point
+        spread and the pixel's area together, e.g. from a knife-edge image
+        or the lens data).  The views of a curved deposit agree on its
+        blurred surface, which is lower by ``(sigma^2 / 2) |lap z|``; the
+        cap fit undoes that (:func:`microcal.measure.deposit_fit.fit_cap`).
+        0 (default): not corrected, and small deposits read low (~0.5 % of
+        a 5 nl deposit for a 7 um blur; docs/inspection.md).
     progress : callable, optional
         ``progress(step, fraction)``.
 
@@ -199,6 +209,8 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
     from microcal.targets.board import PrintProgram, read_program
 
     tick = progress or (lambda step, frac: None)
+    if not (0.0 <= float(blur_mm) < 0.1):
+        raise InputError(f"blur_mm: expected the blur's standard deviation in mm, 0 to 0.1, got {blur_mm!r}")
     t0 = time.perf_counter()
     ds = load_dataset(data_dir)
     where = str(ds.root / "dataset.json")
@@ -265,13 +277,13 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
         cams_fit, shifts = register_views(imgs, cams, hmap.grid, hmap.z_board_mm, discs)
         tick("register", 1.0)
         fit_caps(res, imgs, cams_fit, prog, hmap.z_board_mm, thresholds, cell_mm=cell_mm, grid=hmap.grid,
-                 progress=lambda k: tick("fit", k / n))
+                 blur_mm=float(blur_mm), progress=lambda k: tick("fit", k / n))
     t3 = time.perf_counter()
     return {"results": res, "hmap": hmap, "program": prog, "summary": summary(res),
             "timing_s": {"reconstruct": t1 - t0, "measure": t2 - t1, "fit": t3 - t2, "total": t3 - t0},
             "stage_correction_um": None if shifts is None or not np.all(np.isfinite(shifts))
             else [[round(1000 * float(v), 3) for v in d] for d in shifts],
-            "dataset": str(ds.root), "n_images": len(imgs)}
+            "dataset": str(ds.root), "n_images": len(imgs), "blur_um": 1000.0 * float(blur_mm)}
 
 
 def _ply(hmap, step: int = 2) -> bytes:
