@@ -17,9 +17,17 @@ whose response keeps rising towards the Nyquist frequency: it weights the
 aliased, finest texture most, where the views disagree, and on the bench
 it made the volume error of large deposits 4 x larger (0.34 % -> 1.48 %
 RMS for 50 nl on one board).
+
+The three channels are evaluated together (:func:`stack_points`): the
+sixteen B-spline weights of each point are computed once, as a sparse
+(points x cells) matrix, and applied to the channel-interleaved stack in one
+product; three ``map_coordinates`` passes computed them three times and
+were the largest cost of the deposit fit (same values to ~1e-15).
 """
 
 from __future__ import annotations
+
+import functools
 
 import numpy as np
 
@@ -43,19 +51,69 @@ def gradient_stack(coef: np.ndarray) -> np.ndarray:
     """``(3, H, W)`` coefficients of the image and of its central-difference
     x and y gradients (the spline is linear and shift-invariant, so the
     coefficients of a difference of shifted images are that difference of
-    the coefficients; the border column or row is replicated)."""
+    the coefficients; the border column or row is replicated).  The array is
+    a view of a channel-interleaved ``(H, W, 3)`` block, the layout
+    :func:`stack_points` reads all three channels of a cell from at once."""
     c = np.asarray(coef, np.float64)
     p = np.pad(c, 1, mode="edge")
-    return np.stack([c, 0.5 * (p[1:-1, 2:] - p[1:-1, :-2]), 0.5 * (p[2:, 1:-1] - p[:-2, 1:-1])], axis=0)
+    out = np.empty(c.shape + (3,))
+    out[..., 0] = c
+    np.subtract(p[1:-1, 2:], p[1:-1, :-2], out=out[..., 1])
+    np.subtract(p[2:, 1:-1], p[:-2, 1:-1], out=out[..., 2])
+    out[..., 1:] *= 0.5
+    return np.moveaxis(out, -1, 0)
+
+
+def _taps(x, n: int):
+    """The four cubic B-spline taps along one axis of ``n`` nodes at the
+    points ``x``: ``(4, N)`` node indices (int32, mirrored at the border as
+    scipy's ``mode="mirror"``) and weights; None when a point lies more than
+    one node outside, where a single reflection is not the mirror."""
+    f = np.floor(x)
+    t = x - f
+    s = 1.0 - t
+    t2 = t * t
+    w = np.empty((4, x.size))
+    np.multiply(s * s, s * (1.0 / 6.0), out=w[0])
+    np.multiply(t2, t * (1.0 / 6.0), out=w[3])
+    w[1] = 2.0 / 3.0 - t2 + 0.5 * t2 * t
+    w[2] = 1.0 - w[0] - w[1] - w[3]
+    j = f.astype(np.int32) - 1 + np.arange(4, dtype=np.int32)[:, None]
+    if x.size and (j[0].min() < 0 or j[3].max() > n - 1):
+        if j[0].min() < -(n - 1) or j[3].max() > 2 * (n - 1):
+            return None
+        j = np.abs(j)
+        j = np.where(j > n - 1, 2 * (n - 1) - j, j)
+    return j, w
+
+
+@functools.lru_cache(maxsize=8)
+def _rows(n: int) -> np.ndarray:
+    """Row index of each of the 16 taps of ``n`` points, tap-major (read only)."""
+    r = np.tile(np.arange(n, dtype=np.int32), 16)
+    r.flags.writeable = False
+    return r
 
 
 def stack_points(stack: np.ndarray, u, v) -> np.ndarray:
     """The spline of every channel of a :func:`gradient_stack` at the points
     ``(u, v)`` (column, row; float cells): ``(N, 3)``, value and x, y
-    gradients (scipy's B-spline evaluation of the coefficients, mirror
-    beyond the border)."""
-    from scipy import ndimage
+    gradients (the B-spline evaluation of the coefficients, mirror beyond
+    the border; the weights once for all channels, module docstring)."""
+    from scipy import ndimage, sparse
 
-    uv = [np.asarray(v, np.float64), np.asarray(u, np.float64)]
-    return np.stack([ndimage.map_coordinates(ch, uv, order=3, prefilter=False, mode="mirror") for ch in stack],
-                    axis=1)
+    u = np.asarray(u, np.float64).ravel()
+    v = np.asarray(v, np.float64).ravel()
+    C, H, W = stack.shape
+    tx, ty = _taps(u, W), _taps(v, H)
+    if tx is None or ty is None or min(H, W) < 2 or H * W >= 2 ** 31:
+        return np.stack([ndimage.map_coordinates(ch, [v, u], order=3, prefilter=False, mode="mirror")
+                         for ch in stack], axis=1)
+    (jx, wx), (jy, wy) = tx, ty
+    N = u.size
+    jy *= W
+    cols = np.add(jy[:, None, :], jx[None, :, :]).reshape(-1)
+    w = np.multiply(wy[:, None, :], wx[None, :, :]).reshape(-1)
+    M = sparse.coo_array((w, (_rows(N), cols)), shape=(N, H * W))
+    flat = np.moveaxis(stack, 0, -1).reshape(H * W, C)   # a view for a gradient_stack
+    return np.asarray(M @ flat)
