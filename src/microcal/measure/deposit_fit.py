@@ -74,6 +74,13 @@ class CapFit:
     u_volume_nl: float = float("nan")
     u_xy_mm: float = float("nan")
     u_h_mm: float = float("nan")
+    #: The window's nominal centre (mm; ``plane`` and the gains are about it),
+    #: the views' camera centres (x, y) in the fit's order and the
+    #: photometric parameters of the views after the first: what a later fit
+    #: of the same deposit starts from (``fit_cap(..., warm=)``).
+    centre_mm: tuple = ()
+    views: tuple = ()
+    photometric: tuple = ()
 
 
 def _cap(dx, dy, a, h):
@@ -103,7 +110,10 @@ def _levenberg_marquardt(evaluate, q0, lo, hi, scale, max_it: int, loss: str, xt
 
     Returns ``(q, cost, iterations, status)``; status 0: iteration limit,
     1: the scaled step fell below ``xtol``, 2: the relative cost decrease
-    fell below ``ftol``.
+    fell below ``ftol``.  A step is not evaluated (each evaluation samples
+    every view) when it is already below ``xtol`` or the quadratic model
+    predicts a decrease below ``ftol``: the solution stays where it is,
+    which those tests would have accepted a step away from.
     """
     def weights(r, f):
         return 1.0 / np.sqrt(1.0 + (r / f) ** 2) if loss == "soft_l1" else np.ones_like(r)
@@ -128,12 +138,20 @@ def _levenberg_marquardt(evaluate, q0, lo, hi, scale, max_it: int, loss: str, xt
         if fixed is not None:
             d[fixed] = 1.0
             A[fixed, fixed] = 1.0
-        for _ in range(10):
+        for tries in range(10):
             try:
                 step = -np.linalg.solve(A + lam * np.diag(np.maximum(d, 1e-12)), g)
             except np.linalg.LinAlgError:
                 lam *= 10
                 continue
+            # converged without evaluating the step: it is below xtol, or the
+            # re-weighted quadratic model's decrease of the cost (gradient
+            # 2 g, Hessian 2 A) is below ftol, the test an evaluated step
+            # would be held to
+            if tries == 0 and np.max(np.abs(step)) < xtol:
+                return q, cost, it, 1
+            if -(2.0 * (g @ step) + step @ A @ step) < ftol * cost:
+                return q, cost, it, 2
             qn = np.clip(q + step * scale, lo, hi)
             rn, Jn = evaluate(qn)
             cn = rho(rn, f)
@@ -153,8 +171,30 @@ def _levenberg_marquardt(evaluate, q0, lo, hi, scale, max_it: int, loss: str, xt
     return q, cost, max_it, 0
 
 
+def _warm_start(q0, warm: CapFit, views: tuple, xc: float, yc: float, fix_plane: bool):
+    """``q0`` with the solution of an earlier fit of the same deposit in it:
+    its centre, cap and (unless held) plane, re-expressed about this
+    window's centre ``(xc, yc)``, and its photometric parameters when it saw
+    the same views in the same order (they are relative to the first)."""
+    q = np.array(q0, float)
+    if len(warm.centre_mm) != 2 or not np.all(np.isfinite([warm.x_mm, warm.y_mm, warm.a_mm, warm.h_mm])):
+        return q
+    sx, sy = xc - warm.centre_mm[0], yc - warm.centre_mm[1]
+    q[0], q[1], q[2], q[3] = warm.x_mm - xc, warm.y_mm - yc, warm.a_mm, warm.h_mm
+    if not fix_plane and np.all(np.isfinite(warm.plane)):
+        p0, p1, p2 = warm.plane
+        q[4:7] = (p0 + p1 * sx + p2 * sy, p1, p2)
+    if warm.views == views and len(warm.photometric) == q.size - 7:
+        ph = np.asarray(warm.photometric, float).reshape(-1, _NS).copy()
+        ph[:, 0] += ph[:, 2] * sx + ph[:, 3] * sy   # the gain about the new centre
+        if np.all(np.isfinite(ph)):
+            q[7:] = ph.ravel()
+    return q
+
+
 def fit_cap(coefs, cameras, cell_xy, z_ref: float, start, weight=None,
-            max_nfev: int = 30, loss: str = "soft_l1", fix_plane: bool = False) -> CapFit:
+            max_nfev: int = 30, loss: str = "soft_l1", fix_plane: bool = False,
+            warm: CapFit | None = None) -> CapFit:
     """Fit the cap-on-plane model (module docstring) to one deposit's window.
 
     Parameters
@@ -178,6 +218,11 @@ def fit_cap(coefs, cameras, cell_xy, z_ref: float, start, weight=None,
     fix_plane : bool
         Keep the board plane ``p0, p1, p2`` of ``start`` (e.g. a plane
         pooled over the neighbouring deposits, :func:`pooled_planes`).
+    warm : CapFit, optional
+        An earlier fit of the same deposit (another resampling plane, or the
+        plane now held): the solver starts from its solution, photometric
+        parameters included (:func:`_warm_start`), which takes fewer
+        evaluations than the nominal start; the bounds stay those of ``start``.
 
     Returns
     -------
@@ -269,6 +314,9 @@ def fit_cap(coefs, cameras, cell_xy, z_ref: float, start, weight=None,
                          np.tile([0.5, -np.inf, -np.inf, -np.inf], nv - 1)])
     hi = np.concatenate([[np.inf, np.inf, 3.0 * start[2], 2.0 * start[2], np.inf, np.inf, np.inf],
                          np.tile([2.0, np.inf, np.inf, np.inf], nv - 1)])
+    views = tuple((float(c.C[0]), float(c.C[1])) for c in cameras)
+    if warm is not None:
+        q0 = _warm_start(q0, warm, views, xc, yc, fix_plane)
     q0 = np.clip(q0, lo + 1e-9, hi - 1e-9)
     fixed = np.array([4, 5, 6]) if fix_plane else None
     p, cost, it, status = _levenberg_marquardt(evaluate, q0, lo, hi, scale, max_nfev, loss, fixed=fixed)
@@ -282,7 +330,8 @@ def fit_cap(coefs, cameras, cell_xy, z_ref: float, start, weight=None,
     u_v, u_xy, u_h = _uncertainties(p, *evaluate(p), scale, fixed, loss, sel, X.shape, nv)
     return CapFit(float(xc + p[0]), float(yc + p[1]), a, h, (float(p[4]), float(p[5]), float(p[6])),
                   float(vol), float(np.sqrt(np.mean(sol.fun ** 2))), int(use.sum()), ok, sol.message,
-                  u_volume_nl=u_v, u_xy_mm=u_xy, u_h_mm=u_h)
+                  u_volume_nl=u_v, u_xy_mm=u_xy, u_h_mm=u_h, centre_mm=(float(xc), float(yc)), views=views,
+                  photometric=tuple(float(v) for v in p[7:]))
 
 
 #: Photometric parameters per view after the first: gain, offset and the

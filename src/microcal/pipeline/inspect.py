@@ -41,7 +41,8 @@ def board_cameras(camera, records, where: str) -> list:
 
 
 def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=None, *,
-             cell_mm: float = 0.01, grid=None, plane_rounds: int = 3, progress=None) -> int:
+             cell_mm: float = 0.01, grid=None, plane_rounds: int = 3, progress=None,
+             warm_start: bool = True) -> int:
     """Measure the deposits again by least-squares image matching of a cap
     on a local board plane (:func:`microcal.measure.deposit_fit.fit_deposit`),
     started from the dense map's figures, and replace them in ``results``
@@ -57,7 +58,10 @@ def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=No
     median of its fitted planes, since a fitted plane is pulled part of the
     way towards the plane the views were resampled at (with sensor noise
     ~60 % on the simulated bench: the pooled plane 0.45 um high, volumes
-    ~1 % low, after one round; 0.13 um after three).
+    ~1 % low, after one round; 0.13 um after three).  With ``warm_start``
+    every fit after a deposit's first starts from its previous solution,
+    photometric parameters included (``fit_cap(..., warm=)``): fewer
+    evaluations than the dense map's start.
     """
     from concurrent.futures import ThreadPoolExecutor
 
@@ -81,8 +85,10 @@ def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=No
         if prev is not None:
             a0, h0 = prev.a_mm, prev.h_mm
         near = [j for j in tree.query_ball_point(centres[n], 3.0 * a0 + 1.0) if j != n]
+        # a later round starts from the previous round's whole solution (the
+        # same window, the views resampled a little higher or lower)
         f = fit_deposit(images, cameras, c, a0, h0, z_ref, cell_mm=cell_mm, others_mm=centres[near],
-                        rounds=0, ortho=ortho)
+                        rounds=0, ortho=ortho, **({"warm": prev} if warm_start and prev is not None else {}))
         return n, f, c, near
 
     # the first pass's planes are pulled towards the plane the views are
@@ -132,7 +138,8 @@ def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=No
         if np.all(np.isfinite(pl)):
             cc = np.array([f.x_mm, f.y_mm])
             f2 = fit_deposit(images, cameras, cc, f.a_mm, f.h_mm, float(pl[0]), cell_mm=cell_mm,
-                             others_mm=centres[near], plane=pl, rounds=0, band_at_start=True, ortho=ortho)
+                             others_mm=centres[near], plane=pl, rounds=0, band_at_start=True, ortho=ortho,
+                             **({"warm": f} if warm_start else {}))
             if f2.success:
                 f = f2
                 u_v, u_h = held_plane_uncertainty(f2, u_pooled[n])
