@@ -102,6 +102,31 @@ _STATUS = {0: "iteration limit reached", 1: "converged (step below tolerance)",
            2: "converged (cost decrease below tolerance)"}
 
 
+def _normal_equations(J, w, r, scale, fixed=None) -> tuple[np.ndarray, np.ndarray]:
+    """``A = Js^T W Js`` and ``g = Js^T W r`` of the scaled Jacobian ``Js = J
+    scale`` (the columns of ``fixed`` zero), summed over blocks of rows: a
+    block's products stay below the size at which OpenBLAS splits them over
+    threads (for this tall, narrow Jacobian that cost ~4 x the CPU time of one
+    thread, the more so with the deposits already fitted in parallel) and its
+    temporaries stay in cache (bench: 17 -> 2 ms per iteration for 4 views)."""
+    P = J.shape[1]
+    rows = int(np.clip(2 ** 19 // (P * P), 256, 2048))
+    A = np.zeros((P, P))
+    g = np.zeros(P)
+    wr = w * r
+    for s in range(0, J.shape[0], rows):
+        Jc = J[s:s + rows]
+        A += Jc.T @ (Jc * w[s:s + rows, None])
+        g += Jc.T @ wr[s:s + rows]
+    A *= np.outer(scale, scale)
+    g *= scale
+    if fixed is not None:
+        A[fixed, :] = 0.0
+        A[:, fixed] = 0.0
+        g[fixed] = 0.0
+    return A, g
+
+
 def _levenberg_marquardt(evaluate, q0, lo, hi, scale, max_it: int, loss: str, xtol: float = 1e-4,
                          ftol: float = 1e-7, fixed=None):
     """Damped Gauss-Newton on the normal equations (the model has a handful
@@ -128,12 +153,7 @@ def _levenberg_marquardt(evaluate, q0, lo, hi, scale, max_it: int, loss: str, xt
     cost = rho(r, f)
     lam = 1e-3
     for it in range(1, max_it + 1):
-        w = weights(r, f)
-        Js = J * scale
-        if fixed is not None:
-            Js[:, fixed] = 0.0
-        A = Js.T @ (Js * w[:, None])
-        g = Js.T @ (w * r)
+        A, g = _normal_equations(J, weights(r, f), r, scale, fixed)
         d = np.diag(A).copy()
         if fixed is not None:
             d[fixed] = 1.0
@@ -249,12 +269,12 @@ def fit_cap(coefs, cameras, cell_xy, z_ref: float, start, weight=None,
     def surface(p):
         c, Jc = _cap(dXs - p[0], dYs - p[1], p[2], p[3])
         Z = p[4] + p[5] * dXs + p[6] * dYs + c
-        JZ = np.empty((N, 7))
-        JZ[:, :4] = Jc.T
-        JZ[:, 4] = 1.0
-        JZ[:, 5] = dXs
-        JZ[:, 6] = dYs
-        return Z, JZ
+        JZ = np.empty((7, N))   # column-major (N, 7), as the Jacobian below
+        JZ[:4] = Jc
+        JZ[4] = 1.0
+        JZ[5] = dXs
+        JZ[6] = dYs
+        return Z, JZ.T
 
     stacks = [gradient_stack(c) for c in coefs]
 
@@ -291,18 +311,21 @@ def fit_cap(coefs, cameras, cell_xy, z_ref: float, start, weight=None,
         Tm = np.mean([w for _, w in Ws], axis=0)
         Dm = np.mean(Ds, axis=0)
         res = np.empty(nv * N)
-        jac = np.zeros((nv * N, 7 + nsl))
+        # column-major: every column is written (and later read) whole
+        jac = np.empty((7 + nsl, nv * N)).T
         for i in range(nv):
             rows = slice(i * N, (i + 1) * N)
-            res[rows] = Ws[i][1] - Tm
-            jac[rows, :7] = JZ * (Ds[i] - Dm)[:, None]
-            for k in range(1, nv):
-                c = (1.0 if k == i else 0.0) - 1.0 / nv
-                b = 7 + _NS * (k - 1)
-                jac[rows, b] = Ws[k][0] * c
-                jac[rows, b + 1] = c
-                jac[rows, b + 2] = Ws[k][0] * dXs * c
-                jac[rows, b + 3] = Ws[k][0] * dYs * c
+            np.subtract(Ws[i][1], Tm, out=res[rows])
+            np.multiply(JZ, (Ds[i] - Dm)[:, None], out=jac[rows, :7])
+        for k in range(1, nv):
+            # view k's photometric parameters move every view's residual
+            # through the mean: by (1 - 1/nv) its own, by -1/nv the others'
+            c = np.full((nv, 1), -1.0 / nv)
+            c[k] += 1.0
+            b = 7 + _NS * (k - 1)
+            Wk = Ws[k][0]
+            for col, x in enumerate((Wk, 1.0, Wk * dXs, Wk * dYs)):
+                np.multiply(c, x, out=jac[:, b + col].reshape(nv, N))
         out = (res, jac)
         cache.clear()
         cache[key] = out
