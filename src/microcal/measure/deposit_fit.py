@@ -138,7 +138,9 @@ def _levenberg_marquardt(evaluate, q0, lo, hi, scale, max_it: int, loss: str, xt
     fell below ``ftol``.  A step is not evaluated (each evaluation samples
     every view) when it is already below ``xtol`` or the quadratic model
     predicts a decrease below ``ftol``: the solution stays where it is,
-    which those tests would have accepted a step away from.
+    which those tests would have accepted a step away from; nor is a step
+    retried with more damping when the rejected one was predicted to gain
+    less than ``10 ftol``.
     """
     def weights(r, f):
         return 1.0 / np.sqrt(1.0 + (r / f) ** 2) if loss == "soft_l1" else np.ones_like(r)
@@ -170,14 +172,25 @@ def _levenberg_marquardt(evaluate, q0, lo, hi, scale, max_it: int, loss: str, xt
             # would be held to
             if tries == 0 and np.max(np.abs(step)) < xtol:
                 return q, cost, it, 1
-            if -(2.0 * (g @ step) + step @ A @ step) < ftol * cost:
+            pred = -(2.0 * (g @ step) + step @ A @ step)
+            if pred < ftol * cost:
                 return q, cost, it, 2
             qn = np.clip(q + step * scale, lo, hi)
             rn, Jn = evaluate(qn)
             cn = rho(rn, f)
             if cn < cost:
                 break
-            lam *= 4.0
+            if pred < 10.0 * ftol * cost:
+                # a step the model gives almost nothing for, and the cost
+                # rose: the Jacobian (central-difference gradients, not the
+                # interpolant's derivative) is at its noise floor here, and
+                # more damping only shortens a step of some nm; on the bench
+                # it cost 3-4 evaluations a fit
+                return q, cost, it, 2
+            # near the solution lam is ~1e-5 and a few fold more damping
+            # leaves the step as it was: the rejected ones there were taken
+            # at lam ~0.2-5 (bench), so go there at once
+            lam = max(4.0 * lam, 0.1)
         else:
             return q, cost, it, 2
         dec = (cost - cn) / max(cost, 1e-30)
