@@ -102,22 +102,88 @@ _STATUS = {0: "iteration limit reached", 1: "converged (step below tolerance)",
            2: "converged (cost decrease below tolerance)"}
 
 
+def _wgram(X, Y, s=None) -> np.ndarray:
+    """``X^T diag(s) Y`` (``s`` default ones) summed over blocks of rows: a
+    block's products stay below the size at which OpenBLAS splits them over
+    threads (for these tall, narrow matrices that cost ~4 x the CPU time of
+    one thread, the more so with the deposits already fitted in parallel)
+    and its temporaries stay in cache."""
+    rows = int(np.clip(2 ** 19 // (X.shape[1] * Y.shape[1]), 256, 4096))
+    out = np.zeros((X.shape[1], Y.shape[1]))
+    for a in range(0, X.shape[0], rows):
+        Yc = Y[a:a + rows] if s is None else Y[a:a + rows] * s[a:a + rows, None]
+        out += X[a:a + rows].T @ Yc
+    return out
+
+
+class _CapJacobian:
+    """The Jacobian of the residuals of all views (view-major rows; columns
+    the cap and plane, then ``_NS`` photometric parameters per view after
+    the first), kept as its blocks: view ``i``'s rows are the surface
+    Jacobian ``JZ`` times ``e_i`` (its sample's derivative less the mean's)
+    beside ``c_ik B_k`` for the views ``k >= 1``, ``B_k = (W_k, 1, W_k dX,
+    W_k dY)`` and ``c_ik = [i = k] - 1 / nv`` (each view's gain and offset move
+    every residual through the mean).  The solver's normal equations are
+    summed from those blocks (:meth:`normal`, ~6 x fewer products than on the
+    dense matrix for four views); the dense matrix is built once, for the
+    covariance (:meth:`dense`)."""
+
+    def __init__(self, JZ, e, W, dX, dY):
+        self.JZ, self.e, self.dX, self.dY = JZ, np.asarray(e), dX, dY
+        self.B = []
+        for Wk in W:
+            B = np.empty((_NS, Wk.size))
+            B[0] = Wk
+            B[1] = 1.0
+            np.multiply(Wk, dX, out=B[2])
+            np.multiply(Wk, dY, out=B[3])
+            self.B.append(B.T)   # column-major (N, 4)
+
+    def dense(self) -> np.ndarray:
+        """The ``(nv N, 7 + _NS (nv - 1))`` matrix, column-major."""
+        nv, N = self.e.shape
+        jac = np.empty((7 + _NS * (nv - 1), nv * N)).T
+        for i in range(nv):
+            np.multiply(self.JZ, self.e[i][:, None], out=jac[i * N:(i + 1) * N, :7])
+        for k in range(1, nv):
+            c = np.full((nv, 1, 1), -1.0 / nv)
+            c[k] += 1.0
+            b = 7 + _NS * (k - 1)
+            np.multiply(c, self.B[k - 1][None], out=jac[:, b:b + _NS].reshape(nv, N, _NS))
+        return jac
+
+    def normal(self, w, r) -> tuple[np.ndarray, np.ndarray]:
+        """``J^T diag(w) J`` and ``J^T diag(w) r`` from the blocks."""
+        nv, N = self.e.shape
+        w, r = w.reshape(nv, N), r.reshape(nv, N)
+        P = 7 + _NS * (nv - 1)
+        A, g = np.empty((P, P)), np.empty(P)
+        we, wr = w * self.e, w * r
+        A[:7, :7] = _wgram(self.JZ, self.JZ, np.sum(we * self.e, 0))
+        g[:7] = _wgram(self.JZ, np.sum(wr * self.e, 0)[:, None])[:, 0]
+        mwe, mw, mwr = we.mean(0), w.sum(0) / nv ** 2, wr.mean(0)
+        for k in range(1, nv):
+            bk = slice(7 + _NS * (k - 1), 7 + _NS * k)
+            Bk = self.B[k - 1]
+            A[:7, bk] = _wgram(self.JZ, Bk, we[k] - mwe)
+            A[bk, :7] = A[:7, bk].T
+            g[bk] = _wgram(Bk, (wr[k] - mwr)[:, None])[:, 0]
+            for m in range(k, nv):
+                bm = slice(7 + _NS * (m - 1), 7 + _NS * m)
+                om = mw - (w[k] + w[m]) / nv + (w[k] if m == k else 0.0)
+                A[bk, bm] = _wgram(Bk, self.B[m - 1], om)
+                A[bm, bk] = A[bk, bm].T
+        return A, g
+
+
 def _normal_equations(J, w, r, scale, fixed=None) -> tuple[np.ndarray, np.ndarray]:
     """``A = Js^T W Js`` and ``g = Js^T W r`` of the scaled Jacobian ``Js = J
-    scale`` (the columns of ``fixed`` zero), summed over blocks of rows: a
-    block's products stay below the size at which OpenBLAS splits them over
-    threads (for this tall, narrow Jacobian that cost ~4 x the CPU time of one
-    thread, the more so with the deposits already fitted in parallel) and its
-    temporaries stay in cache (bench: 17 -> 2 ms per iteration for 4 views)."""
-    P = J.shape[1]
-    rows = int(np.clip(2 ** 19 // (P * P), 256, 2048))
-    A = np.zeros((P, P))
-    g = np.zeros(P)
-    wr = w * r
-    for s in range(0, J.shape[0], rows):
-        Jc = J[s:s + rows]
-        A += Jc.T @ (Jc * w[s:s + rows, None])
-        g += Jc.T @ wr[s:s + rows]
+    scale`` (the columns of ``fixed`` zero): from the blocks of a
+    :class:`_CapJacobian`, else from the dense matrix by :func:`_wgram`."""
+    if isinstance(J, _CapJacobian):
+        A, g = J.normal(w, r)
+    else:
+        A, g = _wgram(J, J, w), _wgram(J, (w * r)[:, None])[:, 0]
     A *= np.outer(scale, scale)
     g *= scale
     if fixed is not None:
@@ -324,21 +390,9 @@ def fit_cap(coefs, cameras, cell_xy, z_ref: float, start, weight=None,
         Tm = np.mean([w for _, w in Ws], axis=0)
         Dm = np.mean(Ds, axis=0)
         res = np.empty(nv * N)
-        # column-major: every column is written (and later read) whole
-        jac = np.empty((7 + nsl, nv * N)).T
         for i in range(nv):
-            rows = slice(i * N, (i + 1) * N)
-            np.subtract(Ws[i][1], Tm, out=res[rows])
-            np.multiply(JZ, (Ds[i] - Dm)[:, None], out=jac[rows, :7])
-        for k in range(1, nv):
-            # view k's photometric parameters move every view's residual
-            # through the mean: by (1 - 1/nv) its own, by -1/nv the others'
-            c = np.full((nv, 1), -1.0 / nv)
-            c[k] += 1.0
-            b = 7 + _NS * (k - 1)
-            Wk = Ws[k][0]
-            for col, x in enumerate((Wk, 1.0, Wk * dXs, Wk * dYs)):
-                np.multiply(c, x, out=jac[:, b + col].reshape(nv, N))
+            np.subtract(Ws[i][1], Tm, out=res[i * N:(i + 1) * N])
+        jac = _CapJacobian(JZ, np.subtract(Ds, Dm), [w for w, _ in Ws[1:]], dXs, dYs)
         out = (res, jac)
         cache.clear()
         cache[key] = out
@@ -363,7 +417,8 @@ def fit_cap(coefs, cameras, cell_xy, z_ref: float, start, weight=None,
     vol = np.pi * h * (3 * a * a + h * h) / 6.0 * 1e3
     inside = np.hypot(p[0], p[1]) + a < 0.5 * min(X.shape) * cell
     ok = bool(inside and h < a)
-    u_v, u_xy, u_h = _uncertainties(p, *evaluate(p), scale, fixed, loss, sel, X.shape, nv)
+    r_p, J_p = evaluate(p)
+    u_v, u_xy, u_h = _uncertainties(p, r_p, J_p.dense(), scale, fixed, loss, sel, X.shape, nv)
     return CapFit(float(xc + p[0]), float(yc + p[1]), a, h, (float(p[4]), float(p[5]), float(p[6])),
                   float(vol), float(np.sqrt(np.mean(sol.fun ** 2))), int(use.sum()), ok, sol.message,
                   u_volume_nl=u_v, u_xy_mm=u_xy, u_h_mm=u_h, centre_mm=(float(xc), float(yc)), views=views,
