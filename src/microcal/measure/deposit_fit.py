@@ -31,6 +31,20 @@ or a neighbour inside the window is an outlier, not a pull).  Their
 standard uncertainties come from the cluster-robust covariance of the
 solution (:func:`_sandwich`).
 
+Each evaluation samples every view's spline at every cell, which is the
+cost of the inspection, so the solver spends few of them: a later fit of a
+deposit (another resampling plane, a held plane) starts from the earlier
+solution, photometric parameters included (``fit_cap(..., warm=)``); a step
+is not evaluated when the quadratic model gives it less than ``ftol``, and
+a rejected step the model gave little for ends the solve (the
+central-difference Jacobian is not the interpolant's derivative, so near
+the solution its steps are rejected at the nm level: retrying them with
+more damping cost 3-4 evaluations a fit and moved nothing that shows); the
+normal equations are summed from the Jacobian's blocks
+(:class:`_CapJacobian`).  On bench boards 1 and 2 this took ~11
+evaluations a fit to ~6; the RMS volume errors moved by +0.01 percentage
+points, height and centre by < 0.01 um.
+
 The volume is the cap's, ``pi h (3 a^2 + h^2) / 6``, measured from the
 local plane; the model error of a deposit that is not a cap is not
 estimated here (docs/inspection.md).
