@@ -310,7 +310,7 @@ def _warm_start(q0, warm: CapFit, views: tuple, xc: float, yc: float, fix_plane:
 
 def fit_cap(coefs, cameras, cell_xy, z_ref: float, start, weight=None,
             max_nfev: int = 30, loss: str = "soft_l1", fix_plane: bool = False,
-            warm: CapFit | None = None) -> CapFit:
+            warm: CapFit | None = None, uncertainty: bool = True) -> CapFit:
     """Fit the cap-on-plane model (module docstring) to one deposit's window.
 
     Parameters
@@ -339,6 +339,9 @@ def fit_cap(coefs, cameras, cell_xy, z_ref: float, start, weight=None,
         plane now held): the solver starts from its solution, photometric
         parameters included (:func:`_warm_start`), which takes fewer
         evaluations than the nominal start; the bounds stay those of ``start``.
+    uncertainty : bool
+        False: leave the ``u_*`` figures NaN (the covariance costs about a
+        sixth of a fit, wasted on a fit that a later one replaces).
 
     Returns
     -------
@@ -434,8 +437,10 @@ def fit_cap(coefs, cameras, cell_xy, z_ref: float, start, weight=None,
     vol = np.pi * h * (3 * a * a + h * h) / 6.0 * 1e3
     inside = np.hypot(p[0], p[1]) + a < 0.5 * min(X.shape) * cell
     ok = bool(inside and h < a)
-    r_p, J_p = evaluate(p)
-    u_v, u_xy, u_h = _uncertainties(p, r_p, J_p.dense(), scale, fixed, loss, sel, X.shape, nv)
+    u_v = u_xy = u_h = float("nan")
+    if uncertainty:
+        r_p, J_p = evaluate(p)
+        u_v, u_xy, u_h = _uncertainties(p, r_p, J_p.dense(), scale, fixed, loss, sel, X.shape, nv)
     return CapFit(float(xc + p[0]), float(yc + p[1]), a, h, (float(p[4]), float(p[5]), float(p[6])),
                   float(vol), float(np.sqrt(np.mean(sol.fun ** 2))), int(use.sum()), ok, sol.message,
                   u_volume_nl=u_v, u_xy_mm=u_xy, u_h_mm=u_h, centre_mm=(float(xc), float(yc)), views=views,

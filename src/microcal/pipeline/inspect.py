@@ -61,7 +61,9 @@ def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=No
     ~1 % low, after one round; 0.13 um after three).  With ``warm_start``
     every fit after a deposit's first starts from its previous solution,
     photometric parameters included (``fit_cap(..., warm=)``): fewer
-    evaluations than the dense map's start.
+    evaluations than the dense map's start.  The first pass leaves out the
+    covariance; a deposit whose held-plane fit fails is fitted once more
+    from its first-pass solution with it.
     """
     from concurrent.futures import ThreadPoolExecutor
 
@@ -77,7 +79,7 @@ def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=No
             if not (set(r.flags) & {"not-seen", "missing", "bridged"}) and r.area_mm2 > 0 and r.height_max_um > 0]
     # first pass: each deposit with its own board plane (deposits in
     # parallel threads: the fit's array work releases the GIL)
-    def first_fit(n, prev=None):
+    def first_fit(n, prev=None, uncertainty=False):
         r = results[n]
         c = np.array([r.centroid_x_mm, r.centroid_y_mm]) + program.board_origin_mm
         a0 = float(np.sqrt(r.area_mm2 / np.pi))
@@ -88,7 +90,8 @@ def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=No
         # a later round starts from the previous round's whole solution (the
         # same window, the views resampled a little higher or lower)
         f = fit_deposit(images, cameras, c, a0, h0, z_ref, cell_mm=cell_mm, others_mm=centres[near],
-                        rounds=0, ortho=ortho, **({"warm": prev} if warm_start and prev is not None else {}))
+                        rounds=0, ortho=ortho, uncertainty=uncertainty,
+                        **({"warm": prev} if warm_start and prev is not None else {}))
         return n, f, c, near
 
     # the first pass's planes are pulled towards the plane the views are
@@ -134,16 +137,20 @@ def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=No
         # -> the fit, its volume and height uncertainty with the plane's
         n, (f, c, near) = item
         pl = pooled[n]
-        u_v, u_h = f.u_volume_nl, f.u_h_mm
         if np.all(np.isfinite(pl)):
             cc = np.array([f.x_mm, f.y_mm])
             f2 = fit_deposit(images, cameras, cc, f.a_mm, f.h_mm, float(pl[0]), cell_mm=cell_mm,
                              others_mm=centres[near], plane=pl, rounds=0, band_at_start=True, ortho=ortho,
                              **({"warm": f} if warm_start else {}))
             if f2.success:
-                f = f2
-                u_v, u_h = held_plane_uncertainty(f2, u_pooled[n])
-        return n, f, u_v, u_h
+                return (n, f2, *held_plane_uncertainty(f2, u_pooled[n]))
+        # the first pass's fit stands: again from its own solution, now with
+        # the covariance (the first pass leaves it out, most fits being
+        # replaced by a later round's or the held plane's)
+        f1 = first_fit(n, f, uncertainty=True)[1]
+        if f1.success:
+            f = f1
+        return n, f, f.u_volume_nl, f.u_h_mm
 
     done = 0
     with ThreadPoolExecutor(max_workers=worker_threads()) as pool:
