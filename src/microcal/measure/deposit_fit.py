@@ -31,6 +31,20 @@ or a neighbour inside the window is an outlier, not a pull).  Their
 standard uncertainties come from the cluster-robust covariance of the
 solution (:func:`_sandwich`).
 
+Each evaluation samples every view's spline at every cell, which is the
+cost of the inspection, so the solver spends few of them: a later fit of a
+deposit (another resampling plane, a held plane) starts from the earlier
+solution, photometric parameters included (``fit_cap(..., warm=)``); a step
+is not evaluated when the quadratic model gives it less than ``ftol``, and
+a rejected step the model gave little for ends the solve (the
+central-difference Jacobian is not the interpolant's derivative, so near
+the solution its steps are rejected at the nm level: retrying them with
+more damping cost 3-4 evaluations a fit and moved nothing that shows); the
+normal equations are summed from the Jacobian's blocks
+(:class:`_CapJacobian`).  On bench boards 1 and 2 this took ~11
+evaluations a fit to ~6; the RMS volume errors moved by +0.01 percentage
+points, height and centre by < 0.01 um.
+
 The volume is the cap's, ``pi h (3 a^2 + h^2) / 6``, measured from the
 local plane; the model error of a deposit that is not a cap is not
 estimated here (docs/inspection.md).
@@ -74,6 +88,13 @@ class CapFit:
     u_volume_nl: float = float("nan")
     u_xy_mm: float = float("nan")
     u_h_mm: float = float("nan")
+    #: The window's nominal centre (mm; ``plane`` and the gains are about it),
+    #: the views' camera centres (x, y) in the fit's order and the
+    #: photometric parameters of the views after the first: what a later fit
+    #: of the same deposit starts from (``fit_cap(..., warm=)``).
+    centre_mm: tuple = ()
+    views: tuple = ()
+    photometric: tuple = ()
 
 
 def _cap(dx, dy, a, h, blur_mm: float = 0.0):
@@ -113,15 +134,114 @@ _STATUS = {0: "iteration limit reached", 1: "converged (step below tolerance)",
            2: "converged (cost decrease below tolerance)"}
 
 
+def _wgram(X, Y, s=None) -> np.ndarray:
+    """``X^T diag(s) Y`` (``s`` default ones) summed over blocks of rows: a
+    block's products stay below the size at which OpenBLAS splits them over
+    threads (for these tall, narrow matrices that cost ~4 x the CPU time of
+    one thread, the more so with the deposits already fitted in parallel)
+    and its temporaries stay in cache."""
+    rows = int(np.clip(2 ** 19 // (X.shape[1] * Y.shape[1]), 256, 4096))
+    out = np.zeros((X.shape[1], Y.shape[1]))
+    for a in range(0, X.shape[0], rows):
+        Yc = Y[a:a + rows] if s is None else Y[a:a + rows] * s[a:a + rows, None]
+        out += X[a:a + rows].T @ Yc
+    return out
+
+
+class _CapJacobian:
+    """The Jacobian of the residuals of all views (view-major rows; columns
+    the cap and plane, then ``_NS`` photometric parameters per view after
+    the first), kept as its blocks: view ``i``'s rows are the surface
+    Jacobian ``JZ`` times ``e_i`` (its sample's derivative less the mean's)
+    beside ``c_ik B_k`` for the views ``k >= 1``, ``B_k = (W_k, 1, W_k dX,
+    W_k dY)`` and ``c_ik = [i = k] - 1 / nv`` (each view's gain and offset move
+    every residual through the mean).  The solver's normal equations are
+    summed from those blocks (:meth:`normal`, ~6 x fewer products than on the
+    dense matrix for four views); the dense matrix is built once, for the
+    covariance (:meth:`dense`)."""
+
+    def __init__(self, JZ, e, W, dX, dY):
+        self.JZ, self.e, self.dX, self.dY = JZ, np.asarray(e), dX, dY
+        self.B = []
+        for Wk in W:
+            B = np.empty((_NS, Wk.size))
+            B[0] = Wk
+            B[1] = 1.0
+            np.multiply(Wk, dX, out=B[2])
+            np.multiply(Wk, dY, out=B[3])
+            self.B.append(B.T)   # column-major (N, 4)
+
+    def dense(self) -> np.ndarray:
+        """The ``(nv N, 7 + _NS (nv - 1))`` matrix, column-major."""
+        nv, N = self.e.shape
+        jac = np.empty((7 + _NS * (nv - 1), nv * N)).T
+        for i in range(nv):
+            np.multiply(self.JZ, self.e[i][:, None], out=jac[i * N:(i + 1) * N, :7])
+        for k in range(1, nv):
+            c = np.full((nv, 1, 1), -1.0 / nv)
+            c[k] += 1.0
+            b = 7 + _NS * (k - 1)
+            np.multiply(c, self.B[k - 1][None], out=jac[:, b:b + _NS].reshape(nv, N, _NS))
+        return jac
+
+    def normal(self, w, r) -> tuple[np.ndarray, np.ndarray]:
+        """``J^T diag(w) J`` and ``J^T diag(w) r`` from the blocks."""
+        nv, N = self.e.shape
+        w, r = w.reshape(nv, N), r.reshape(nv, N)
+        P = 7 + _NS * (nv - 1)
+        A, g = np.empty((P, P)), np.empty(P)
+        we, wr = w * self.e, w * r
+        A[:7, :7] = _wgram(self.JZ, self.JZ, np.sum(we * self.e, 0))
+        g[:7] = _wgram(self.JZ, np.sum(wr * self.e, 0)[:, None])[:, 0]
+        mwe, mw, mwr = we.mean(0), w.sum(0) / nv ** 2, wr.mean(0)
+        for k in range(1, nv):
+            bk = slice(7 + _NS * (k - 1), 7 + _NS * k)
+            Bk = self.B[k - 1]
+            A[:7, bk] = _wgram(self.JZ, Bk, we[k] - mwe)
+            A[bk, :7] = A[:7, bk].T
+            g[bk] = _wgram(Bk, (wr[k] - mwr)[:, None])[:, 0]
+            for m in range(k, nv):
+                bm = slice(7 + _NS * (m - 1), 7 + _NS * m)
+                om = mw - (w[k] + w[m]) / nv + (w[k] if m == k else 0.0)
+                A[bk, bm] = _wgram(Bk, self.B[m - 1], om)
+                A[bm, bk] = A[bk, bm].T
+        return A, g
+
+
+def _normal_equations(J, w, r, scale, fixed=None) -> tuple[np.ndarray, np.ndarray]:
+    """``A = Js^T W Js`` and ``g = Js^T W r`` of the scaled Jacobian ``Js = J
+    scale`` (the columns of ``fixed`` zero): from the blocks of a
+    :class:`_CapJacobian`, else from the dense matrix by :func:`_wgram`."""
+    if isinstance(J, _CapJacobian):
+        A, g = J.normal(w, r)
+    else:
+        A, g = _wgram(J, J, w), _wgram(J, (w * r)[:, None])[:, 0]
+    A *= np.outer(scale, scale)
+    g *= scale
+    if fixed is not None:
+        A[fixed, :] = 0.0
+        A[:, fixed] = 0.0
+        g[fixed] = 0.0
+    return A, g
+
+
 def _levenberg_marquardt(evaluate, q0, lo, hi, scale, max_it: int, loss: str, xtol: float = 1e-4,
-                         ftol: float = 1e-7, fixed=None):
+                         ftol: float = 1e-6, fixed=None):
     """Damped Gauss-Newton on the normal equations (the model has a handful
     of parameters and thousands of residuals) with bounds by clipping and
     a soft-L1 loss by iteratively re-weighted least squares.
 
     Returns ``(q, cost, iterations, status)``; status 0: iteration limit,
     1: the scaled step fell below ``xtol``, 2: the relative cost decrease
-    fell below ``ftol``.
+    fell below ``ftol``.  A step is not evaluated (each evaluation samples
+    every view) when it is already below ``xtol`` or the quadratic model
+    predicts a decrease below ``ftol``: the solution stays where it is,
+    which those tests would have accepted a step away from; nor is a step
+    retried with more damping when the rejected one was predicted to gain
+    less than ``10 ftol``.  ``ftol = 1e-6``: against 1e-7 the solutions of 40
+    bench deposits moved by 0.008 % RMS in volume (0.025 % at most), 0.002 um
+    in height and 0.009 um in centre, far inside their errors, for 30 % fewer
+    evaluations.
     """
     def weights(r, f):
         return 1.0 / np.sqrt(1.0 + (r / f) ** 2) if loss == "soft_l1" else np.ones_like(r)
@@ -136,28 +256,42 @@ def _levenberg_marquardt(evaluate, q0, lo, hi, scale, max_it: int, loss: str, xt
     cost = rho(r, f)
     lam = 1e-3
     for it in range(1, max_it + 1):
-        w = weights(r, f)
-        Js = J * scale
-        if fixed is not None:
-            Js[:, fixed] = 0.0
-        A = Js.T @ (Js * w[:, None])
-        g = Js.T @ (w * r)
+        A, g = _normal_equations(J, weights(r, f), r, scale, fixed)
         d = np.diag(A).copy()
         if fixed is not None:
             d[fixed] = 1.0
             A[fixed, fixed] = 1.0
-        for _ in range(10):
+        for tries in range(10):
             try:
                 step = -np.linalg.solve(A + lam * np.diag(np.maximum(d, 1e-12)), g)
             except np.linalg.LinAlgError:
                 lam *= 10
                 continue
+            # converged without evaluating the step: it is below xtol, or the
+            # re-weighted quadratic model's decrease of the cost (gradient
+            # 2 g, Hessian 2 A) is below ftol, the test an evaluated step
+            # would be held to
+            if tries == 0 and np.max(np.abs(step)) < xtol:
+                return q, cost, it, 1
+            pred = -(2.0 * (g @ step) + step @ A @ step)
+            if pred < ftol * cost:
+                return q, cost, it, 2
             qn = np.clip(q + step * scale, lo, hi)
             rn, Jn = evaluate(qn)
             cn = rho(rn, f)
             if cn < cost:
                 break
-            lam *= 4.0
+            if pred < 10.0 * ftol * cost:
+                # a step the model gives almost nothing for, and the cost
+                # rose: the Jacobian (central-difference gradients, not the
+                # interpolant's derivative) is at its noise floor here, and
+                # more damping only shortens a step of some nm; on the bench
+                # it cost 3-4 evaluations a fit
+                return q, cost, it, 2
+            # near the solution lam is ~1e-5 and a few fold more damping
+            # leaves the step as it was: the rejected ones there were taken
+            # at lam ~0.2-5 (bench), so go there at once
+            lam = max(4.0 * lam, 0.1)
         else:
             return q, cost, it, 2
         dec = (cost - cn) / max(cost, 1e-30)
@@ -171,9 +305,30 @@ def _levenberg_marquardt(evaluate, q0, lo, hi, scale, max_it: int, loss: str, xt
     return q, cost, max_it, 0
 
 
+def _warm_start(q0, warm: CapFit, views: tuple, xc: float, yc: float, fix_plane: bool):
+    """``q0`` with the solution of an earlier fit of the same deposit in it:
+    its centre, cap and (unless held) plane, re-expressed about this
+    window's centre ``(xc, yc)``, and its photometric parameters when it saw
+    the same views in the same order (they are relative to the first)."""
+    q = np.array(q0, float)
+    if len(warm.centre_mm) != 2 or not np.all(np.isfinite([warm.x_mm, warm.y_mm, warm.a_mm, warm.h_mm])):
+        return q
+    sx, sy = xc - warm.centre_mm[0], yc - warm.centre_mm[1]
+    q[0], q[1], q[2], q[3] = warm.x_mm - xc, warm.y_mm - yc, warm.a_mm, warm.h_mm
+    if not fix_plane and np.all(np.isfinite(warm.plane)):
+        p0, p1, p2 = warm.plane
+        q[4:7] = (p0 + p1 * sx + p2 * sy, p1, p2)
+    if warm.views == views and len(warm.photometric) == q.size - 7:
+        ph = np.asarray(warm.photometric, float).reshape(-1, _NS).copy()
+        ph[:, 0] += ph[:, 2] * sx + ph[:, 3] * sy   # the gain about the new centre
+        if np.all(np.isfinite(ph)):
+            q[7:] = ph.ravel()
+    return q
+
+
 def fit_cap(coefs, cameras, cell_xy, z_ref: float, start, weight=None,
             max_nfev: int = 30, loss: str = "soft_l1", fix_plane: bool = False,
-            blur_mm: float = 0.0) -> CapFit:
+            warm: CapFit | None = None, uncertainty: bool = True, blur_mm: float = 0.0) -> CapFit:
     """Fit the cap-on-plane model (module docstring) to one deposit's window.
 
     Parameters
@@ -197,6 +352,14 @@ def fit_cap(coefs, cameras, cell_xy, z_ref: float, start, weight=None,
     fix_plane : bool
         Keep the board plane ``p0, p1, p2`` of ``start`` (e.g. a plane
         pooled over the neighbouring deposits, :func:`pooled_planes`).
+    warm : CapFit, optional
+        An earlier fit of the same deposit (another resampling plane, or the
+        plane now held): the solver starts from its solution, photometric
+        parameters included (:func:`_warm_start`), which takes fewer
+        evaluations than the nominal start; the bounds stay those of ``start``.
+    uncertainty : bool
+        False: leave the ``u_*`` figures NaN (the covariance costs about a
+        sixth of a fit, wasted on a fit that a later one replaces).
     blur_mm : float
         The blur's standard deviation on the board (mm; the optics' point
         spread and the pixel's area together): the cap is seen smoothed by
@@ -227,12 +390,12 @@ def fit_cap(coefs, cameras, cell_xy, z_ref: float, start, weight=None,
     def surface(p):
         c, Jc = _cap(dXs - p[0], dYs - p[1], p[2], p[3], blur_mm)
         Z = p[4] + p[5] * dXs + p[6] * dYs + c
-        JZ = np.empty((N, 7))
-        JZ[:, :4] = Jc.T
-        JZ[:, 4] = 1.0
-        JZ[:, 5] = dXs
-        JZ[:, 6] = dYs
-        return Z, JZ
+        JZ = np.empty((7, N))   # column-major (N, 7), as the Jacobian below
+        JZ[:4] = Jc
+        JZ[4] = 1.0
+        JZ[5] = dXs
+        JZ[6] = dYs
+        return Z, JZ.T
 
     stacks = [gradient_stack(c) for c in coefs]
 
@@ -269,18 +432,9 @@ def fit_cap(coefs, cameras, cell_xy, z_ref: float, start, weight=None,
         Tm = np.mean([w for _, w in Ws], axis=0)
         Dm = np.mean(Ds, axis=0)
         res = np.empty(nv * N)
-        jac = np.zeros((nv * N, 7 + nsl))
         for i in range(nv):
-            rows = slice(i * N, (i + 1) * N)
-            res[rows] = Ws[i][1] - Tm
-            jac[rows, :7] = JZ * (Ds[i] - Dm)[:, None]
-            for k in range(1, nv):
-                c = (1.0 if k == i else 0.0) - 1.0 / nv
-                b = 7 + _NS * (k - 1)
-                jac[rows, b] = Ws[k][0] * c
-                jac[rows, b + 1] = c
-                jac[rows, b + 2] = Ws[k][0] * dXs * c
-                jac[rows, b + 3] = Ws[k][0] * dYs * c
+            np.subtract(Ws[i][1], Tm, out=res[i * N:(i + 1) * N])
+        jac = _CapJacobian(JZ, np.subtract(Ds, Dm), [w for w, _ in Ws[1:]], dXs, dYs)
         out = (res, jac)
         cache.clear()
         cache[key] = out
@@ -292,6 +446,9 @@ def fit_cap(coefs, cameras, cell_xy, z_ref: float, start, weight=None,
                          np.tile([0.5, -np.inf, -np.inf, -np.inf], nv - 1)])
     hi = np.concatenate([[np.inf, np.inf, 3.0 * start[2], 2.0 * start[2], np.inf, np.inf, np.inf],
                          np.tile([2.0, np.inf, np.inf, np.inf], nv - 1)])
+    views = tuple((float(c.C[0]), float(c.C[1])) for c in cameras)
+    if warm is not None:
+        q0 = _warm_start(q0, warm, views, xc, yc, fix_plane)
     q0 = np.clip(q0, lo + 1e-9, hi - 1e-9)
     fixed = np.array([4, 5, 6]) if fix_plane else None
     p, cost, it, status = _levenberg_marquardt(evaluate, q0, lo, hi, scale, max_nfev, loss, fixed=fixed)
@@ -302,10 +459,14 @@ def fit_cap(coefs, cameras, cell_xy, z_ref: float, start, weight=None,
     vol = np.pi * h * (3 * a * a + h * h) / 6.0 * 1e3
     inside = np.hypot(p[0], p[1]) + a < 0.5 * min(X.shape) * cell
     ok = bool(inside and h < a)
-    u_v, u_xy, u_h = _uncertainties(p, *evaluate(p), scale, fixed, loss, sel, X.shape, nv)
+    u_v = u_xy = u_h = float("nan")
+    if uncertainty:
+        r_p, J_p = evaluate(p)
+        u_v, u_xy, u_h = _uncertainties(p, r_p, J_p.dense(), scale, fixed, loss, sel, X.shape, nv)
     return CapFit(float(xc + p[0]), float(yc + p[1]), a, h, (float(p[4]), float(p[5]), float(p[6])),
                   float(vol), float(np.sqrt(np.mean(sol.fun ** 2))), int(use.sum()), ok, sol.message,
-                  u_volume_nl=u_v, u_xy_mm=u_xy, u_h_mm=u_h)
+                  u_volume_nl=u_v, u_xy_mm=u_xy, u_h_mm=u_h, centre_mm=(float(xc), float(yc)), views=views,
+                  photometric=tuple(float(v) for v in p[7:]))
 
 
 #: Photometric parameters per view after the first: gain, offset and the
