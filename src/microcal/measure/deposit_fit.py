@@ -19,7 +19,8 @@ cubic B-spline of its ortho image (:mod:`microcal.measure.spline`: OpenCV's
 bicubic kernel misreads ramps by up to 0.05 cell, which the comparison of
 views turned into ~1 % of volume); the Jacobian uses the spline of its
 central-difference gradients (the exact derivative weights the aliased
-finest texture and was worse, :mod:`microcal.measure.spline`).  The residual of view ``i`` is ``W_i(x) g_i + o_i - T(x)``, ``T``
+finest texture and was worse, :mod:`microcal.measure.spline`).  The
+residual of view ``i`` is ``W_i(x) g_i + o_i - T(x)``, ``T``
 the mean over the views of ``W_j g_j + o_j`` (``g_0 = 1, o_0 = 0``): the
 paste's texture is the nuisance, eliminated, so no view's noise is counted
 twice as it is against a reference view (5 nl volumes 2.15 -> 1.96 % RMS on
@@ -29,7 +30,9 @@ found by a damped Gauss-Newton (Levenberg-Marquardt) on the normal
 equations with the analytic Jacobian and a soft-L1 loss (a satellite drop
 or a neighbour inside the window is an outlier, not a pull).  Their
 standard uncertainties come from the cluster-robust covariance of the
-solution (:func:`_sandwich`).
+solution (:func:`_sandwich`).  Given the imaging blur (``blur_mm``), the
+cap in the model is the cap as the blur shows it (:func:`_cap`), so the
+fitted ``a, h`` are the deposit's own and not its blurred image's.
 
 Each evaluation samples every view's spline at every cell, which is the
 cost of the inspection, so the solver spends few of them: a later fit of a
