@@ -115,6 +115,30 @@ def test_cap_fit_recovers_the_deposits_of_a_simulated_board(small_board):
     assert rms(ev) < 0.09
 
 
+def test_a_warm_start_reaches_the_cold_start_solution_in_fewer_evaluations(small_board):
+    """A later fit of a deposit starts from an earlier fit's solution
+    (photometric parameters included); it must land where a cold start does
+    (to far below the errors above) and cost fewer evaluations."""
+    tr, cams, imgs = small_board
+    deps = tr["deposits"]
+    cs = np.array([t["centroid_mm"] for t in deps])
+    for t in deps[:3]:
+        c = np.array(t["centroid_mm"])
+        a0 = 0.5e-3 * t["diameter_um"]
+        h0 = float(cap_height_mm(t["volume_nl"] * 1e-3, 2 * a0))
+        kw = dict(others_mm=cs[np.hypot(*(cs - c).T) > 1e-9], rounds=0)
+        # the earlier fit: the views resampled 3 um higher (a plane round)
+        first = deposit_fit.fit_deposit(imgs, cams, c + [0.01, -0.01], 1.1 * a0, 0.9 * h0, 0.003, **kw)
+        cold = deposit_fit.fit_deposit(imgs, cams, c + [0.01, -0.01], 1.1 * a0, 0.9 * h0, 0.0, **kw)
+        warm = deposit_fit.fit_deposit(imgs, cams, c + [0.01, -0.01], 1.1 * a0, 0.9 * h0, 0.0, warm=first, **kw)
+        assert cold.success and warm.success
+        assert warm.volume_nl == pytest.approx(cold.volume_nl, rel=1e-3)
+        # (0.1 um: the solver stops at the nm level; the errors above are 1-3 um)
+        assert abs(warm.h_mm - cold.h_mm) < 1e-4 and np.hypot(warm.x_mm - cold.x_mm, warm.y_mm - cold.y_mm) < 1e-4
+        its = lambda f: int(f.message.split(" after ")[1].split()[0])  # noqa: E731
+        assert its(warm) < its(cold)
+
+
 def test_a_window_without_usable_cells_is_a_failed_fit_not_an_error(small_board):
     # e.g. a deposit at the height map's edge: the dense figures stand
     _, cams, _ = small_board
@@ -160,3 +184,31 @@ def test_pooled_plane_uncertainty_matches_its_spread():
         errs.append(out[70, 0] - 0.45)
         us.append(u[70])
     assert np.sqrt(np.mean(np.square(errs))) == pytest.approx(np.sqrt(np.mean(np.square(us))), rel=0.3)
+
+
+@pytest.mark.parametrize("nv", [2, 4])
+def test_block_normal_equations_equal_the_dense_ones(nv):
+    """The solver's normal equations summed from the Jacobian's blocks are
+    those of the dense matrix (numpy's products on the full matrix, an
+    independent computation), and the dense matrix is the view-major
+    layout: surface columns times each view's derivative less the mean,
+    photometric columns through the mean."""
+    rng = np.random.default_rng(nv)
+    N = 3000
+    JZ = rng.normal(size=(N, 7))
+    e = rng.normal(size=(nv, N))
+    W = [rng.uniform(50, 150, N) for _ in range(nv - 1)]
+    dX, dY = rng.uniform(-0.5, 0.5, (2, N))
+    J = deposit_fit._CapJacobian(JZ, e, W, dX, dY)
+    D = J.dense()
+    assert D.shape == (nv * N, 7 + deposit_fit._NS * (nv - 1))
+    np.testing.assert_allclose(D[N:2 * N, :7], JZ * e[1][:, None])
+    # view 0's rows: each other view's gain column is -W_k / nv (through the mean)
+    np.testing.assert_allclose(D[:N, 7], -W[0] / nv)
+    np.testing.assert_allclose(D[N:2 * N, 7], W[0] * (1 - 1 / nv))
+    np.testing.assert_allclose(D[N:2 * N, 10], W[0] * dY * (1 - 1 / nv))
+    w = rng.uniform(0.2, 1.0, nv * N)
+    r = rng.normal(size=nv * N)
+    A, g = J.normal(w, r)
+    np.testing.assert_allclose(A, D.T @ (D * w[:, None]), rtol=1e-10, atol=1e-8)
+    np.testing.assert_allclose(g, D.T @ (w * r), rtol=1e-10, atol=1e-8)
