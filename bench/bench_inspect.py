@@ -118,6 +118,25 @@ def _window_detections(rows: list, kinds, lo: float, hi: float) -> dict:
     return out
 
 
+def _guarded(r: dict, k: float) -> tuple[bool, bool]:
+    """(low, high): whether a row fails the default 50-150 % volume window
+    with guard bands of ``k`` stated uncertainties (the inspection's rule,
+    ``--guard k``, applied to the reading; a row without an uncertainty by
+    the plain window)."""
+    u = r["vol_u_rel_pct"] * r["vol_pct"] / 100.0 if np.isfinite(r["vol_u_rel_pct"]) else 0.0
+    return (not r["vol_pct"] >= 50.0 + k * u) or "missing" in r["flags"], r["vol_pct"] > 150.0 - k * u
+
+
+def _guard_detections(rows: list, kinds, k: float) -> dict:
+    """Per defect kind ``[flagged, count]`` by :func:`_guarded` (a 150 %
+    defect: high; the others: low)."""
+    out = {}
+    for dk in kinds:
+        rs = [r for r in rows if r["defect"] == dk]
+        out[dk] = [sum(_guarded(r, k)[1 if dk == "volume-150" else 0] for r in rs), len(rs)]
+    return out
+
+
 def summarise(rows: list) -> dict:
     good = [r for r in rows if r["defect"] in GOOD and "not-seen" not in r["flags"]]
     out = {"n_good": len(good)}
@@ -152,6 +171,10 @@ def summarise(rows: list) -> dict:
     out["false_flags_good_75_125"] = sum(1 for r in good if not lo <= r["vol_pct"] <= hi
                                          or any(f not in ("insufficient", "excess") for f in r["flags"]))
     out["false_flags_good"] = sum(1 for r in good if r["flags"])
+    # what a larger coverage factor would buy (the default is k = 2)
+    out["detected_guard_3"] = _guard_detections(rows, want, 3.0)
+    out["false_flags_good_guard_3"] = sum(1 for r in good if any(_guarded(r, 3.0))
+                                          or any(f not in ("insufficient", "excess") for f in r["flags"]))
     return out
 
 
@@ -217,6 +240,8 @@ def print_accuracy(res: dict) -> None:
     print(f"stated volume uncertainty: RMS u {ours['vol_u_rms_pct_5nl']:.2f} % (5 nl), {ours['vol_u_rms_pct_50nl']:.2f} % "
           f"(50 nl); RMS of error / u {ours['vol_z_rms_5nl']:.2f}, {ours['vol_z_rms_50nl']:.2f}, all sizes "
           f"{ours['vol_z_rms_all']:.2f}; height {ours['h_z_rms']:.2f} (1 = honest)")
+    print(f"the same with guard bands k = 3 (--guard 3): {ours['detected_guard_3']}, false flags on good deposits "
+          f"{ours['false_flags_good_guard_3']}")
     print(f"with the volume window at {MID_WINDOW[0]:.0f}-{MID_WINDOW[1]:.0f} %: flagged {ours['detected_75_125']}, "
           f"false flags on good deposits {ours['false_flags_good_75_125']}")
     if peer:
@@ -228,7 +253,9 @@ def print_accuracy(res: dict) -> None:
         print(f"with the blur corrected (--blur-um {1000 * optics_blur_mm(board(0)):.2f}): vol rms 5 nl "
               f"{r['vol_rms_pct_5nl']:.2f} % (mean {r['vol_mean_pct_5nl']:+.2f}), 50 nl {r['vol_rms_pct_50nl']:.2f} % "
               f"(mean {r['vol_mean_pct_50nl']:+.2f}), h rms {r['h_rms_um']:.2f} um (mean {r['h_mean_um']:+.2f}), "
-              f"centroid rms {r['c_rms_um']:.2f} um; flagged {r['detected']}, false flags {r['false_flags_good']}; "
+              f"centroid rms {r['c_rms_um']:.2f} um; flagged {r['detected']} (k = 3: {r['detected_guard_3']}, "
+              f"false {r['false_flags_good_guard_3']}), "
+              f"false flags {r['false_flags_good']}; "
               f"RMS of error / u {r['vol_z_rms_5nl']:.2f}, {r['vol_z_rms_50nl']:.2f}")
     if "mcco-dense-only" in res:
         r = res["mcco-dense-only"]
