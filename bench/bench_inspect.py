@@ -179,21 +179,12 @@ def summarise(rows: list) -> dict:
 
 
 def optics_blur_mm(d: Path) -> float:
-    """The blur a knife-edge image of the simulated bench would show: the
-    standard deviation of the simulator's Gaussian PSF at the board (its
-    defocus and floor) and of the pixel's area (1/12 px^2), in mm on the
-    board.  The user's input ``--blur-um``, from the simulator's truth."""
-    from microcal.camera.pinhole import PinholeCamera
-    from microcal.simulate.optics import gaussian_sigma_px, get_preset
-    from microcal.simulate.render import _defocus_px, _focus_depth
+    """The blur a knife-edge image of the simulated bench would show (the
+    simulator's PSF at the board and the pixel's area, mm): the user's input
+    ``--blur-um``, from the simulator's truth."""
+    from microcal.simulate.board import render_blur_mm
 
-    tr = read_json(d / "truth.json")
-    cam = PinholeCamera.from_dict(tr["images"][0]["camera"])
-    optics = get_preset(tr.get("preset", PRESET))
-    fz = tr["board"]["focus_z_mm"]
-    zf = _focus_depth(cam, fz)
-    s_px = float(gaussian_sigma_px(_defocus_px(cam, optics, np.array([zf + fz]), zf)[0], optics.blur_floor_px))
-    return float(np.sqrt(s_px ** 2 + 1.0 / 12.0)) * zf / cam.fx
+    return render_blur_mm(read_json(d / "truth.json"))
 
 
 def accuracy(n_boards: int, cams: dict, methods=("mcco",), peer: bool = True, dense: bool = False,

@@ -7,9 +7,8 @@ import pytest
 
 
 @pytest.fixture(scope="module")
-def run(tmp_path_factory):
+def board(tmp_path_factory):
     from microcal.io import read_json
-    from microcal.pipeline.inspect import inspect_dataset
     from microcal.simulate.board import simulate_board
 
     d = tmp_path_factory.mktemp("acc") / "board"
@@ -22,7 +21,42 @@ def run(tmp_path_factory):
     R, C = c.pop("R"), c.pop("C")
     st0 = tr["images"][0]["stage_xy_mm"]       # the calibration's stage position: the manifest's
     cam = dict(c, poses=[{"path": "true", "R": R, "C": C}], stage_xy_mm=[st0])
+    return d, cam, tr
+
+
+@pytest.fixture(scope="module")
+def run(board):
+    from microcal.pipeline.inspect import inspect_dataset
+
+    d, cam, tr = board
     return inspect_dataset(d, cam), tr
+
+
+def _good_volume_errors(res, tr):
+    truth = {t["id"]: t for t in tr["deposits"]}
+    good = [r for r in res["results"] if truth[r.id]["defect"] == "none" and "not-seen" not in r.flags]
+    return np.array([r.volume_nl / truth[r.id]["volume_nl"] - 1 for r in good])
+
+
+def test_the_blur_correction_takes_out_the_volume_bias(board, run):
+    """With ``blur_mm`` the simulator's imaging blur (its PSF and the pixel:
+    what a knife-edge image would show), the cap fit undoes the blur's
+    lowering of the caps: measured on this board, mean volume error
+    -0.33 % -> -0.02 %, RMS 0.70 % -> 0.57 % over 40 good deposits."""
+    from microcal.pipeline.inspect import inspect_dataset
+    from microcal.simulate.board import render_blur_mm
+
+    d, cam, tr = board
+    blur = render_blur_mm(tr)
+    assert 0.005 < blur < 0.009          # 7.09 um on the 10mm-5.9 bench
+    res = inspect_dataset(d, cam, blur_mm=blur)
+    assert res["blur_um"] == pytest.approx(1000 * blur)
+    e0, e1 = _good_volume_errors(run[0], tr), _good_volume_errors(res, tr)
+    assert e0.size == e1.size >= 15
+    rms = lambda e: float(np.sqrt(np.mean(np.square(e))))  # noqa: E731
+    assert np.mean(e0) < -0.002            # the blur's bias without the correction
+    assert abs(np.mean(e1)) < 0.001
+    assert rms(e1) < rms(e0)
 
 
 def test_the_chain_measures_the_deposits(run):

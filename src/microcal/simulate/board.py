@@ -59,7 +59,7 @@ import numpy as np
 from microcal.errors import InputError
 from microcal.targets.board import PrintProgram, cap_height_mm, diameter_for_volume_um
 
-__all__ = ["BOARD", "DEFECTS", "BoardScene", "board_rays", "make_board", "render_board",
+__all__ = ["BOARD", "DEFECTS", "BoardScene", "board_rays", "make_board", "render_blur_mm", "render_board",
            "simulate_board", "true_height_map"]
 
 #: Board defaults (module docstring).
@@ -587,6 +587,24 @@ def render_board(scene: BoardScene, camera, *, optics=None, rays=None, seed=0,
     if shading:
         img = img * shading_map((w, h), rng=rng)
     return add_sensor_noise(img, rng, noise=noise)
+
+
+def render_blur_mm(truth: dict) -> float:
+    """The blur a knife-edge image of a simulated board would show (the
+    truth's stand-in for a user's measurement of ``microcal inspect
+    --blur-um``): the standard deviation of :func:`render_board`'s Gaussian
+    PSF at the board (its defocus and floor) combined with the pixel's area
+    (1/12 px^2), in mm on the board.  ``truth``: the board's truth.json."""
+    from microcal.camera.pinhole import PinholeCamera
+    from microcal.simulate.optics import gaussian_sigma_px, get_preset
+    from microcal.simulate.render import _defocus_px, _focus_depth
+
+    cam = PinholeCamera.from_dict(truth["images"][0]["camera"])
+    optics = get_preset(truth["preset"])
+    fz = float(truth["board"]["focus_z_mm"])
+    zf = _focus_depth(cam, fz)
+    s_px = float(gaussian_sigma_px(_defocus_px(cam, optics, np.array([zf + fz]), zf)[0], optics.blur_floor_px))
+    return float(np.sqrt(s_px ** 2 + 1.0 / 12.0)) * zf / cam.fx
 
 
 # ----------------------------------------------------------------------------- dataset
