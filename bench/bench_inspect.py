@@ -85,13 +85,17 @@ def board(k: int, grid=None, image_size=None, tag="", area: str = "common") -> P
 
 
 def errors(run: dict, truth: dict) -> dict:
-    """Per-deposit errors of one inspection against truth.json."""
+    """Per-deposit errors of one inspection against truth.json, with the
+    flags the inspection's own rule gives under guard bands of k = 3."""
+    from microcal.inspect import Thresholds, flags_under
+
+    k3 = Thresholds(guard=3.0)
     tr = {t["id"]: t for t in truth["deposits"]}
     rows = []
     for r in run["results"]:
         t = tr[r.id]
         rows.append({"id": r.id, "defect": t["defect"], "class_nl": r.volume_nominal_nl,
-                     "flags": list(r.flags), "vol_pct": r.volume_pct,
+                     "flags": list(r.flags), "flags_guard_3": flags_under(r, k3), "vol_pct": r.volume_pct,
                      "vol_err_pct": 100 * (r.volume_nl / t["volume_nl"] - 1) if t["volume_nl"] > 0 else np.nan,
                      "h_err_um": r.height_max_um - t["height_um"],
                      "vol_u_rel_pct": 100 * r.volume_u_pct / r.volume_pct if r.volume_pct > 0 else np.nan,
@@ -118,22 +122,13 @@ def _window_detections(rows: list, kinds, lo: float, hi: float) -> dict:
     return out
 
 
-def _guarded(r: dict, k: float) -> tuple[bool, bool]:
-    """(low, high): whether a row fails the default 50-150 % volume window
-    with guard bands of ``k`` stated uncertainties (the inspection's rule,
-    ``--guard k``, applied to the reading; a row without an uncertainty by
-    the plain window)."""
-    u = r["vol_u_rel_pct"] * r["vol_pct"] / 100.0 if np.isfinite(r["vol_u_rel_pct"]) else 0.0
-    return (not r["vol_pct"] >= 50.0 + k * u) or "missing" in r["flags"], r["vol_pct"] > 150.0 - k * u
-
-
-def _guard_detections(rows: list, kinds, k: float) -> dict:
-    """Per defect kind ``[flagged, count]`` by :func:`_guarded` (a 150 %
-    defect: high; the others: low)."""
+def _flag_detections(rows: list, want: dict, key: str) -> dict:
+    """Per defect kind ``[flagged, count]`` by the flags in ``row[key]`` (a
+    50 % defect read as missing counts as flagged)."""
     out = {}
-    for dk in kinds:
+    for dk, fl in want.items():
         rs = [r for r in rows if r["defect"] == dk]
-        out[dk] = [sum(_guarded(r, k)[1 if dk == "volume-150" else 0] for r in rs), len(rs)]
+        out[dk] = [sum(fl in r[key] or (dk == "volume-50" and "missing" in r[key]) for r in rs), len(rs)]
     return out
 
 
@@ -156,11 +151,7 @@ def summarise(rows: list) -> dict:
     out["h_mean_um"] = float(np.nanmean([r["h_err_um"] for r in good]))
     out["c_rms_um"] = _rms([r["c_err_um"] for r in good])
     want = {"missing": "missing", "volume-50": "insufficient", "volume-150": "excess"}
-    det = {}
-    for dk, fl in want.items():
-        rs = [r for r in rows if r["defect"] == dk]
-        det[dk] = [sum(fl in r["flags"] or (dk == "volume-50" and "missing" in r["flags"]) for r in rs), len(rs)]
-    out["detected"] = det
+    out["detected"] = _flag_detections(rows, want, "flags")
     # the plain window (no guard band): flagged when the reading itself is outside
     out["detected_plain_50_150"] = _window_detections(rows, want, 50.0, 150.0)
     # the same with the volume window at 75-125 % (a user threshold halfway
@@ -172,9 +163,8 @@ def summarise(rows: list) -> dict:
                                          or any(f not in ("insufficient", "excess") for f in r["flags"]))
     out["false_flags_good"] = sum(1 for r in good if r["flags"])
     # what a larger coverage factor would buy (the default is k = 2)
-    out["detected_guard_3"] = _guard_detections(rows, want, 3.0)
-    out["false_flags_good_guard_3"] = sum(1 for r in good if any(_guarded(r, 3.0))
-                                          or any(f not in ("insufficient", "excess") for f in r["flags"]))
+    out["detected_guard_3"] = _flag_detections(rows, want, "flags_guard_3")
+    out["false_flags_good_guard_3"] = sum(1 for r in good if r["flags_guard_3"])
     return out
 
 

@@ -49,6 +49,7 @@ def test_inspect_writes_its_files(board, tmp_path):
     kinds = {t["defect"] for t in tr["deposits"]}
     assert {"missing", "volume-50", "volume-150"} <= kinds  # the seed draws every kind
     assert [d["id"] for d in doc["deposits"]] == [t["id"] for t in tr["deposits"]]
+    assert doc["blur_um"] == 0.0        # not corrected unless --blur-um is given
     assert all({"volume_nl", "height_max_um", "offset_um", "flags"} <= set(d) for d in doc["deposits"])
     assert all(np.isfinite(d["volume_nl"]) for d in doc["deposits"] if d["flags"] != ["not-seen"])
     assert res["deposits"] == len(tr["deposits"])

@@ -147,3 +147,19 @@ def test_guard_bands_flag_what_the_reading_cannot_prove_inside_the_window():
     assert dep(51.0, float("nan")).flags == []
     r = dep(51.0, 1.0)
     assert r.volume_u_pct == pytest.approx(1.0) and r.height_u_um == 0.5 and r.offset_u_um == 1.0
+
+
+def test_a_deposit_judged_again_under_other_thresholds():
+    # the inspection's own rule with another guard factor, the bridged and
+    # not-seen flags kept (the bench judges its readings at k = 3 this way)
+    from microcal.inspect import DepositResult, apply_cap_fit, flags_under
+
+    r = DepositResult(id=1, x_mm=0.0, y_mm=0.0, volume_nominal_nl=10.0, diameter_nominal_um=500.0)
+    r = apply_cap_fit(r, (0.0, 0.0), 0.25, 0.1, 14.75, (0.0, 0.0), Thresholds(guard=2.0),
+                      u_volume_nl=0.1, u_height_um=0.5, u_centre_um=1.0)
+    assert r.flags == []                                  # 147.5 % + 2 x 1 % < 150 %
+    assert flags_under(r, Thresholds(guard=3.0)) == ["excess"]
+    r.flags = ["bridged"]
+    assert flags_under(r, Thresholds(guard=3.0)) == ["excess", "bridged"]
+    r.flags = ["not-seen"]
+    assert flags_under(r, Thresholds(guard=3.0)) == ["not-seen"]

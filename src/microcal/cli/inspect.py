@@ -72,8 +72,7 @@ def register(app: typer.Typer) -> None:
                                   blur_mm=blur_um * 1e-3,
                                   progress=lambda step, f: bar.update(task, description=step,
                                                                       completed=f))
-        files = write_outputs(out, run, {"camera": str(camera), "blur_um": blur_um,
-                                         "thresholds": th.__dict__})
+        files = write_outputs(out, run, {"camera": str(camera), "thresholds": th.__dict__})
         res = {"out": str(out), "files": files, **run["summary"], "timing_s": run["timing_s"]}
         if json_out:
             typer.echo(json.dumps(to_jsonable(res)))

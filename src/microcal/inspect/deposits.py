@@ -16,7 +16,7 @@ import numpy as np
 
 from microcal.errors import InputError
 
-__all__ = ["Thresholds", "DepositResult", "measure_deposits", "apply_cap_fit", "summary", "FLAGS"]
+__all__ = ["Thresholds", "DepositResult", "measure_deposits", "apply_cap_fit", "flags_under", "summary", "FLAGS"]
 
 #: Flag names in the order they are listed.
 FLAGS = ("not-seen", "missing", "insufficient", "excess", "offset", "bridged")
@@ -317,6 +317,15 @@ def _flags(res: DepositResult, th: Thresholds, bridged: bool) -> list:
     return flags
 
 
+def flags_under(res: DepositResult, thresholds: Thresholds) -> list:
+    """The flags a measured deposit gets under other ``thresholds`` (e.g.
+    another guard factor), its bridged flag kept: the inspection's own rule,
+    for judging a run again without measuring it again."""
+    if "not-seen" in res.flags:
+        return list(res.flags)
+    return _flags(res, thresholds, "bridged" in res.flags)
+
+
 def apply_cap_fit(res: DepositResult, centre_mm, a_mm: float, h_mm: float, volume_nl: float,
                   board_origin_mm, thresholds: Thresholds | None = None, *, u_volume_nl: float = float("nan"),
                   u_height_um: float = float("nan"), u_centre_um: float = float("nan")) -> DepositResult:
@@ -342,7 +351,7 @@ def apply_cap_fit(res: DepositResult, centre_mm, a_mm: float, h_mm: float, volum
     res.height_u_um = float(u_height_um)
     res.offset_u_um = float(u_centre_um)
     res.method = "cap-fit"
-    res.flags = _flags(res, th, "bridged" in res.flags)
+    res.flags = flags_under(res, th)
     return res
 
 

@@ -339,7 +339,8 @@ def write_outputs(out_dir, run: dict, meta: dict | None = None) -> dict:
     doc = {"model": "inspection", "version": 1, "summary": run["summary"],
            "grid": hmap.grid.to_dict(), "z_board_mm": hmap.z_board_mm,
            "method": hmap.info.get("method"), "timing_s": run["timing_s"],
-           "stage_correction_um": run.get("stage_correction_um"), **(meta or {}),
+           "stage_correction_um": run.get("stage_correction_um"),
+           "blur_um": run.get("blur_um", 0.0), **(meta or {}),
            "deposits": rows}
     write_json(out / "deposits.json", doc, overwrite=False)
     h = hmap.height_um
