@@ -55,7 +55,7 @@ def cameras(methods=("mcco", "zhang", "sc")) -> dict:
     out = {}
     corr = None
     for m in methods:
-        f = WORK / "cameras" / f"{m}.json"
+        f = WORK / "cameras2" / f"{m}.json"   # (cameras2: camera.json with the dot-rim blur)
         if not f.is_file():
             if corr is None:
                 corr = correspond_dataset(d)

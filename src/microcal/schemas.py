@@ -416,6 +416,28 @@ class Covariance(_Open):
         return self
 
 
+class BlurTable(_Open):
+    """camera.json ``blur``: the imaging blur measured on the calibration
+    images' dot rims by camera depth (microcal.pipeline.blur)."""
+
+    method: Optional[Name] = None
+    depth_mm: Annotated[list[PosFinite], Field(min_length=1)]
+    sigma_px: list[PosFinite]
+    u_sigma_px: Optional[list[Annotated[float, Field(ge=0, allow_inf_nan=False)]]] = None
+    n_dots: Optional[list[NonNegInt]] = None
+
+    @model_validator(mode="after")
+    def _lengths(self):
+        n = len(self.depth_mm)
+        for key in ("sigma_px", "u_sigma_px", "n_dots"):
+            v = getattr(self, key)
+            if v is not None and len(v) != n:
+                raise ValueError(f"{key}: expected {n} values (one per depth_mm), got {len(v)}")
+        if any(b <= a for a, b in zip(self.depth_mm, self.depth_mm[1:])):
+            raise ValueError("depth_mm: expected increasing depths")
+        return self
+
+
 class PinholeCameraV1(_Open):
     """camera.json of ``microcal calibrate`` (model ``pinhole``, version 1).
 
@@ -432,6 +454,7 @@ class PinholeCameraV1(_Open):
     covariance: Optional[Covariance] = None
     use_stage: Optional[Bool] = None
     conic: Optional[Bool] = None
+    blur: Optional[BlurTable] = None
 
     @model_validator(mode="after")
     def _k(self):

@@ -104,6 +104,9 @@ class CalibrationResult:
     sigma0: float | None = None
     covariance_json: dict | None = None
     zhang: dict | None = None
+    #: The imaging blur measured on the calibration images' dot rims by
+    #: depth (``microcal.pipeline.blur``; camera.json key ``blur``).
+    blur: dict | None = None
 
     @property
     def intrinsics(self) -> dict:
@@ -178,6 +181,8 @@ class CalibrationResult:
             d["std_field_fixed"] = dict(self.std_field_fixed)
         if self.zhang is not None:
             d["zhang"] = dict(self.zhang)
+        if self.blur is not None:
+            d["blur"] = dict(self.blur)
         if b is not None and b.covariance is not None:
             names = b.layout.free_names()
             keep = [i for i, n in enumerate(names) if not n.startswith("point")]
@@ -234,6 +239,7 @@ class CalibrationResult:
                 sigma0=(d.get("solver") or {}).get("sigma0_px"),
                 std_field_fixed=d.get("std_field_fixed"),
                 zhang=d.get("zhang"),
+                blur=d.get("blur"),
                 field_ids=None if field_d is None else np.array(field_d["ids"], int),
                 field_xyz=None if field_d is None else np.array(field_d["xyz"], float),
             )

@@ -31,9 +31,10 @@ def register(app: typer.Typer) -> None:
         guard: float = typer.Option(2.0, "--guard", help="Coverage factor k of the guard bands: a deposit "
                                     "passes only when its reading +- k standard uncertainties lies inside the "
                                     "window (0: the plain window)."),
-        blur_um: float = typer.Option(0.0, "--blur-um", help="The blur's standard deviation on the board, um "
+        blur_um: float = typer.Option(None, "--blur-um", help="The blur's standard deviation on the board, um "
                                       "(optics and pixel together); the cap fit undoes the low reading it causes "
-                                      "on curved deposits (0: not corrected)."),
+                                      "on curved deposits. Default: the camera's own measurement on the "
+                                      "calibration plate's dot rims (camera.json 'blur'); 0: not corrected."),
         cell_um: float = typer.Option(10.0, "--cell-um", help="Height map cell, um."),
         sgbm_only: bool = typer.Option(False, "--sgbm-only", help="StereoSGBM alone, no refinement (the peer)."),
         dense_only: bool = typer.Option(False, "--dense-only", help="The dense height map's figures, no "
@@ -59,7 +60,7 @@ def register(app: typer.Typer) -> None:
                 assert len(org) == 2
             except (ValueError, AssertionError):
                 raise InputError(f"--board-origin: expected X,Y in mm, got {origin!r}") from None
-        if not (0.0 <= blur_um < 100.0):
+        if blur_um is not None and not (0.0 <= blur_um < 100.0):
             raise InputError(f"--blur-um: expected the blur's standard deviation in um, 0 to 100, got {blur_um!r}")
         th = Thresholds(missing_pct=missing_pct, insufficient_pct=insufficient_pct, excess_pct=excess_pct,
                         offset_fraction=offset_fraction, missing_texture_dn=missing_texture_dn, guard=guard)
@@ -69,9 +70,11 @@ def register(app: typer.Typer) -> None:
             task = bar.add_task("inspect", total=1.0)
             run = inspect_dataset(data, camera, program, thresholds=th, cell_mm=cell_um * 1e-3,
                                   refine=not sgbm_only, fit=not dense_only, board_origin_mm=org,
-                                  blur_mm=blur_um * 1e-3,
+                                  blur_mm=None if blur_um is None else blur_um * 1e-3,
                                   progress=lambda step, f: bar.update(task, description=step,
                                                                       completed=f))
+        for w in run.get("warnings", []):
+            con.print(f"warning: {w}")
         files = write_outputs(out, run, {"camera": str(camera), "thresholds": th.__dict__})
         res = {"out": str(out), "files": files, **run["summary"], "timing_s": run["timing_s"]}
         if json_out:

@@ -17,7 +17,7 @@ from microcal.detect.centres import conic_sampson_distance, fit_ellipse
 from microcal.errors import CalibrationError, DegenerateGeometryError, DetectionError, InputError
 from microcal.geometry import hartley_normalise
 
-__all__ = ["Blob", "EdgePoints", "ESWResult", "segment_balls", "edge_points", "edge_spread_width",
+__all__ = ["Blob", "EdgePoints", "ESWResult", "segment_balls", "edge_points", "edge_spread_width", "gaussian_profile_fit",
            "ConicFit", "fit_conic", "conic_centre", "ball_centre"]
 
 
@@ -343,16 +343,40 @@ def edge_spread_width(
     # centred differences -> gradient samples at r[1:-1]
     g = (vals[:, 2:] - vals[:, :-2]) / (2 * step_px)
     rr = r[1:-1]
-    # ML (least squares) fit of a/sigma exp(-(r-mu)^2 / 2 sigma^2): batched Gauss-Newton from moments
+    a, mu, sg = gaussian_profile_fit(g, rr, step_px, R, length_px)
+    good = np.isfinite(sg) & (a > 0) & (np.abs(mu - R) < length_px / 3) & (sg < length_px / 3.5)
+    if good.sum() < 10:
+        raise DetectionError(f"{name}: edge spread fit failed on all but {int(good.sum())} segments")
+    s = sg[good]
+    med = np.median(s)
+    mad = np.median(np.abs(s - med)) * 1.4826 + 1e-9
+    keep = np.abs(s - med) < 4 * mad
+    s = s[keep]
+    sbar = float(s.mean())
+    esw = 4.0 * np.sqrt(max(sbar**2 - sigma0**2, 0.0))
+    esw_psf = 4.0 * np.sqrt(max(sbar**2 - sigma0**2 - step_px**2 / 3.0 - 1.0 / 12.0, 0.0))
+    return ESWResult(float(esw), float(esw_psf), sbar, s, np.degrees(th[good][keep]), c, R)
+
+
+
+def gaussian_profile_fit(g: np.ndarray, rr, step_px: float, mu0, length_px: float, max_iter: int = 30):
+    """Fit ``G(r) = a / sigma exp(-(r - mu)^2 / 2 sigma^2)`` (Q Eq. 9) to
+    every row of the gradient samples ``g`` (n, m) taken at ``rr`` ((m,) or
+    (n, m), spaced ``step_px``): least squares (maximum likelihood under
+    i.i.d. Gaussian noise), a batched Gauss-Newton from the rows' moments.
+    ``mu0`` (scalar or (n,)) is the start of a row without positive
+    gradient; sigma is kept in [0.3, length_px / 3].  Returns ``a, mu, sigma``
+    (n,) each; ``max_iter`` bounds the Gauss-Newton steps."""
+    rr = np.broadcast_to(np.asarray(rr, float), g.shape)
     w = np.clip(g, 0, None)
     sw = w.sum(axis=1)
     ok = sw > 0
-    mu = np.where(ok, (w * rr).sum(axis=1) / np.where(ok, sw, 1), R)
+    mu = np.where(ok, (w * rr).sum(axis=1) / np.where(ok, sw, 1), mu0)
     var = np.where(ok, (w * (rr - mu[:, None]) ** 2).sum(axis=1) / np.where(ok, sw, 1), 4.0)
     sg = np.sqrt(np.clip(var, 0.25, (length_px / 4) ** 2))
     a = np.where(ok, sw * step_px / np.sqrt(2 * np.pi), 1.0)
-    for _ in range(30):
-        z = (rr[None, :] - mu[:, None]) / sg[:, None]
+    for _ in range(max_iter):
+        z = (rr - mu[:, None]) / sg[:, None]
         e = np.exp(-0.5 * z * z)
         f = a[:, None] / sg[:, None] * e
         res = g - f
@@ -367,18 +391,7 @@ def edge_spread_width(
         sg = np.clip(sg + np.clip(d[:, 2], -0.3 * sg, 0.3 * sg), 0.3, length_px / 3)
         if np.max(np.abs(d[:, 2])) < 1e-5:
             break
-    good = np.isfinite(sg) & (a > 0) & (np.abs(mu - R) < length_px / 3) & (sg < length_px / 3.5)
-    if good.sum() < 10:
-        raise DetectionError(f"{name}: edge spread fit failed on all but {int(good.sum())} segments")
-    s = sg[good]
-    med = np.median(s)
-    mad = np.median(np.abs(s - med)) * 1.4826 + 1e-9
-    keep = np.abs(s - med) < 4 * mad
-    s = s[keep]
-    sbar = float(s.mean())
-    esw = 4.0 * np.sqrt(max(sbar**2 - sigma0**2, 0.0))
-    esw_psf = 4.0 * np.sqrt(max(sbar**2 - sigma0**2 - step_px**2 / 3.0 - 1.0 / 12.0, 0.0))
-    return ESWResult(float(esw), float(esw_psf), sbar, s, np.degrees(th[good][keep]), c, R)
+    return a, mu, sg
 
 
 # ----------------------------------------------------------------------

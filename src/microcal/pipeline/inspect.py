@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 
 from microcal.errors import DegenerateGeometryError, InputError
+from microcal.pipeline.blur import blur_at_depth, check_blur_table
 
 __all__ = ["board_cameras", "fit_caps", "inspect_dataset", "write_outputs", "OUTPUT_FILES"]
 
@@ -176,7 +177,7 @@ def _board_records(ds):
 
 def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm: float = 0.01,
                     refine: bool = True, fit: bool = True, board_origin_mm=None,
-                    blur_mm: float = 0.0, progress=None) -> dict:
+                    blur_mm: float | None = None, progress=None) -> dict:
     """Inspect the board of a dataset.
 
     Parameters
@@ -197,14 +198,17 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
         True (default): every deposit the dense map found (not missing,
         not bridged) is measured again by the cap fit of
         :func:`fit_caps`; False: the dense map's figures.
-    blur_mm : float
+    blur_mm : float, optional
         The blur's standard deviation on the board (mm; the optics' point
-        spread and the pixel's area together, e.g. from a knife-edge image
-        or the lens data).  The views of a curved deposit agree on its
-        blurred surface, which is lower by ``(sigma^2 / 2) |lap z|``; the
-        cap fit undoes that (:func:`microcal.measure.deposit_fit.fit_cap`).
-        0 (default): not corrected, and small deposits read low (~0.5 % of
-        a 5 nl deposit for a 7 um blur; docs/inspection.md).
+        spread and the pixel's area together).  The views of a curved
+        deposit agree on its blurred surface, which is lower by
+        ``(sigma^2 / 2) |lap z|``; the cap fit undoes that
+        (:func:`microcal.measure.deposit_fit.fit_cap`).  None (default): the
+        camera's own measurement on the calibration plate's dot rims
+        (camera.json ``blur``, :mod:`microcal.pipeline.blur`) at the board's
+        depth, or 0 when the camera carries none (then small deposits read
+        low, ~0.5 % of a 5 nl deposit for a 7 um blur; docs/inspection.md).
+        0: not corrected.
     progress : callable, optional
         ``progress(step, fraction)``.
 
@@ -222,7 +226,7 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
     from microcal.targets.board import PrintProgram, read_program
 
     tick = progress or (lambda step, frac: None)
-    if not (0.0 <= float(blur_mm) < 0.1):
+    if blur_mm is not None and not (0.0 <= float(blur_mm) < 0.1):
         raise InputError(f"blur_mm: expected the blur's standard deviation in mm, 0 to 0.1, got {blur_mm!r}")
     t0 = time.perf_counter()
     ds = load_dataset(data_dir)
@@ -240,6 +244,8 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
     recs = _board_records(ds)
     cams = board_cameras(cal, recs, where)
     cam_name = camera if isinstance(camera, (str, Path)) else "the camera"
+    if blur_mm is None and cal.blur is not None:
+        check_blur_table(cal.blur, str(cam_name))
     imgs = []
     for r, cam in zip(recs, cams):
         im = read_image(r.path)
@@ -283,6 +289,7 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
     n = len(prog)
     res = measure_deposits(hmap, prog, thresholds, progress=lambda k: tick("measure", k / n))
     t2 = time.perf_counter()
+    blur_mm, blur_source, warnings = _board_blur(blur_mm, cal, cams[0], hmap.z_board_mm, str(cam_name))
     shifts = None
     if refine and fit:
         # the stage's repeatability error of each view, from the bare board
@@ -296,7 +303,28 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
             "timing_s": {"reconstruct": t1 - t0, "measure": t2 - t1, "fit": t3 - t2, "total": t3 - t0},
             "stage_correction_um": None if shifts is None or not np.all(np.isfinite(shifts))
             else [[round(1000 * float(v), 3) for v in d] for d in shifts],
-            "dataset": str(ds.root), "n_images": len(imgs), "blur_um": 1000.0 * float(blur_mm)}
+            "dataset": str(ds.root), "n_images": len(imgs), "blur_um": 1000.0 * float(blur_mm),
+            "blur_source": blur_source, "warnings": warnings}
+
+
+def _board_blur(blur_mm, cal, cam, z_board_mm: float, where: str) -> tuple[float, str, list]:
+    """The blur (mm) the cap fit corrects, where it came from and any
+    warning: ``blur_mm`` when given, else the camera's dot-rim measurement
+    at the board's depth (:func:`microcal.pipeline.blur.blur_at_depth`),
+    else 0."""
+    if blur_mm is not None:
+        return float(blur_mm), "given" if blur_mm > 0 else "off", []
+    if cal.blur is None:
+        return 0.0, "none", [f"{where} carries no blur measurement (camera.json 'blur', written by "
+                             "microcal calibrate on dot targets): the blur is not corrected and small deposits "
+                             "read low; give --blur-um to correct it"]
+    C = np.asarray(cam.C, float)
+    depth = float((np.asarray(cam.R) @ (np.array([C[0], C[1], z_board_mm]) - C))[2])
+    s_px, warn = blur_at_depth(cal.blur, depth, where=where)
+    n = int(sum(cal.blur.get("n_dots") or [0]))
+    src = (f"camera: {s_px:.3f} px at the board's depth {depth:.3f} mm, from {n} dot rims of the "
+           "calibration images")
+    return s_px * depth / float(cam.fx), src, [warn] if warn else []
 
 
 def _ply(hmap, step: int = 2) -> bytes:
@@ -340,7 +368,8 @@ def write_outputs(out_dir, run: dict, meta: dict | None = None) -> dict:
            "grid": hmap.grid.to_dict(), "z_board_mm": hmap.z_board_mm,
            "method": hmap.info.get("method"), "timing_s": run["timing_s"],
            "stage_correction_um": run.get("stage_correction_um"),
-           "blur_um": run.get("blur_um", 0.0), **(meta or {}),
+           "blur_um": run.get("blur_um", 0.0), "blur_source": run.get("blur_source"),
+           "warnings": run.get("warnings", []), **(meta or {}),
            "deposits": rows}
     write_json(out / "deposits.json", doc, overwrite=False)
     h = hmap.height_um

@@ -23,6 +23,7 @@ from microcal.errors import CalibrationError, InputError
 from microcal.io import read_image, read_json
 from microcal.measure.evaluate import evaluate_reconstruction
 from microcal.camera.observations import Correspondences
+from microcal.pipeline.blur import rim_blur_table
 from microcal.pipeline.correspond import correspond_images
 from microcal.pipeline.checks import check_calibration, check_camera_matches, check_evaluation
 from microcal.pipeline.dataset import OpenDataset, open_dataset
@@ -330,6 +331,9 @@ def calibrate_dataset(dataset_dir, method: str = "mcco", lens: str | None = None
     out["n_observations"] = int(sum(len(v) for v in views))
     out["warnings"] = _warnings(method, views)
     out["images_not_used"] = _not_used(corr, job)
+    blur = rim_blur_table(job, views, out)
+    if blur is not None:
+        out["blur"] = blur
     return check_calibration(out, force=force, where=str(dataset_dir), views=views, manifest=job.manifest)
 
 
