@@ -8,9 +8,12 @@ image as the board grows; the same inspection with the Zhang and SC cameras.
 Run:  PYTHONPATH=src python bench/bench_inspect.py [--boards 9] [--grid 2x2] [--supersample 3]
           [--sections accuracy,speed,scaling,cameras] [--blur]
 
-``--blur`` adds the accuracy run with ``--blur-um`` set to the blur a
-knife-edge image of the simulated bench would show (the simulator's PSF at
-the board and the pixel's area; :func:`optics_blur_mm`).
+By default the inspection corrects the blur the calibration measured on
+the plate's dot rims (camera.json ``blur``).  ``--blur`` adds two accuracy
+runs: the blur not corrected (``--blur-um 0``) and corrected by the blur
+the simulator states for its board (its PSF at the board and the pixel's
+area; :func:`optics_blur_mm`).  Defects are flagged with the default guard
+bands (k = 3); the flags at k = 2 are printed beside them.
 
 The accuracy boards are seen from a 2 x 2 stage grid (every deposit in four
 images, baselines along x and y; seeds 100, 101, ...); the speed section
@@ -86,16 +89,17 @@ def board(k: int, grid=None, image_size=None, tag="", area: str = "common") -> P
 
 def errors(run: dict, truth: dict) -> dict:
     """Per-deposit errors of one inspection against truth.json, with the
-    flags the inspection's own rule gives under guard bands of k = 3."""
+    flags the inspection's own rule gives under guard bands of k = 2 (the
+    default is k = 3)."""
     from microcal.inspect import Thresholds, flags_under
 
-    k3 = Thresholds(guard=3.0)
+    k2 = Thresholds(guard=2.0)
     tr = {t["id"]: t for t in truth["deposits"]}
     rows = []
     for r in run["results"]:
         t = tr[r.id]
         rows.append({"id": r.id, "defect": t["defect"], "class_nl": r.volume_nominal_nl,
-                     "flags": list(r.flags), "flags_guard_3": flags_under(r, k3), "vol_pct": r.volume_pct,
+                     "flags": list(r.flags), "flags_guard_2": flags_under(r, k2), "vol_pct": r.volume_pct,
                      "vol_err_pct": 100 * (r.volume_nl / t["volume_nl"] - 1) if t["volume_nl"] > 0 else np.nan,
                      "h_err_um": r.height_max_um - t["height_um"],
                      "vol_u_rel_pct": 100 * r.volume_u_pct / r.volume_pct if r.volume_pct > 0 else np.nan,
@@ -162,16 +166,17 @@ def summarise(rows: list) -> dict:
     out["false_flags_good_75_125"] = sum(1 for r in good if not lo <= r["vol_pct"] <= hi
                                          or any(f not in ("insufficient", "excess") for f in r["flags"]))
     out["false_flags_good"] = sum(1 for r in good if r["flags"])
-    # what a larger coverage factor would buy (the default is k = 2)
-    out["detected_guard_3"] = _flag_detections(rows, want, "flags_guard_3")
-    out["false_flags_good_guard_3"] = sum(1 for r in good if r["flags_guard_3"])
+    # what the smaller coverage factor of ISO 14253-1's 95 % gives (the default is k = 3)
+    out["detected_guard_2"] = _flag_detections(rows, want, "flags_guard_2")
+    out["false_flags_good_guard_2"] = sum(1 for r in good if r["flags_guard_2"])
     return out
 
 
 def optics_blur_mm(d: Path) -> float:
-    """The blur a knife-edge image of the simulated bench would show (the
-    simulator's PSF at the board and the pixel's area, mm): the user's input
-    ``--blur-um``, from the simulator's truth."""
+    """The blur the simulator states for its board (its PSF at the board and
+    the pixel's area, mm; ``simulate.board.render_blur_mm``): the truth's
+    value of ``--blur-um``, against which the camera's own measurement on
+    the plate's dot rims (the default) is compared."""
     from microcal.simulate.board import render_blur_mm
 
     return render_blur_mm(read_json(d / "truth.json"))
@@ -189,18 +194,21 @@ def accuracy(n_boards: int, cams: dict, methods=("mcco",), peer: bool = True, de
         if m == "mcco" and dense:
             variants.append((True, False, False))
         if m == "mcco" and blur:
-            variants.append((True, True, True))
+            variants += [(True, True, "off"), (True, True, "truth")]
         for refine, fit, corr in variants:
-            key = f"{m}{'' if refine and fit else '-dense-only' if refine else '-sgbm-only'}{'-blur' if corr else ''}"
+            key = f"{m}{'' if refine and fit else '-dense-only' if refine else '-sgbm-only'}{'-blur-' + corr if corr else ''}"
             rows = []
             t0 = time.perf_counter()
             for k in range(n_boards):
                 d = board(k)
+                # default: the camera's own blur (measured on the plate's dot rims)
                 run = inspect_dataset(d, cams[m], refine=refine, fit=fit,
-                                      blur_mm=optics_blur_mm(d) if corr else 0.0)
+                                      blur_mm={"off": 0.0, "truth": optics_blur_mm(d), False: None}[corr])
+                blur_um = run["blur_um"]
                 rows += errors(run, read_json(d / "truth.json"))
             s = summarise(rows)
             s["wall_s"] = time.perf_counter() - t0
+            s["blur_um_last_board"] = blur_um
             res[key] = s
             print(key, json.dumps(s), flush=True)
     return res
@@ -216,28 +224,30 @@ def print_accuracy(res: dict) -> None:
         a, b = ours[k], peer[k] if peer else float("nan")
         print(f"{k:32s} {a:10.2f} {b:10.2f} {b / a:10.2f}  {tgt}")
     print(f"good deposits: {ours['n_good']} (5 nl: {ours['n_5nl']}, 50 nl: {ours['n_50nl']})")
-    print(f"defects flagged (ours, guard bands k = 2): {ours['detected']}, false flags on good deposits: "
+    print(f"blur corrected (the camera's dot-rim measurement at the board's depth): {ours['blur_um_last_board']:.2f} um "
+          f"(the simulator states {1000 * optics_blur_mm(board(0)):.2f} um)")
+    print(f"defects flagged (ours, guard bands k = 3): {ours['detected']}, false flags on good deposits: "
           f"{ours['false_flags_good']}; by the plain 50-150 % window: {ours['detected_plain_50_150']}")
     print(f"stated volume uncertainty: RMS u {ours['vol_u_rms_pct_5nl']:.2f} % (5 nl), {ours['vol_u_rms_pct_50nl']:.2f} % "
           f"(50 nl); RMS of error / u {ours['vol_z_rms_5nl']:.2f}, {ours['vol_z_rms_50nl']:.2f}, all sizes "
           f"{ours['vol_z_rms_all']:.2f}; height {ours['h_z_rms']:.2f} (1 = honest)")
-    print(f"the same with guard bands k = 3 (--guard 3): {ours['detected_guard_3']}, false flags on good deposits "
-          f"{ours['false_flags_good_guard_3']}")
+    print(f"the same with guard bands k = 2 (--guard 2): {ours['detected_guard_2']}, false flags on good deposits "
+          f"{ours['false_flags_good_guard_2']}")
     print(f"with the volume window at {MID_WINDOW[0]:.0f}-{MID_WINDOW[1]:.0f} %: flagged {ours['detected_75_125']}, "
           f"false flags on good deposits {ours['false_flags_good_75_125']}")
     if peer:
         print(f"defects flagged (SGBM only): {peer['detected']}, false flags: {peer['false_flags_good']}")
     print(f"mean volume error (the bias): 5 nl {ours['vol_mean_pct_5nl']:+.2f} %, 50 nl {ours['vol_mean_pct_50nl']:+.2f} %; "
           f"height {ours['h_mean_um']:+.2f} um")
-    if "mcco-blur" in res:
-        r = res["mcco-blur"]
-        print(f"with the blur corrected (--blur-um {1000 * optics_blur_mm(board(0)):.2f}): vol rms 5 nl "
-              f"{r['vol_rms_pct_5nl']:.2f} % (mean {r['vol_mean_pct_5nl']:+.2f}), 50 nl {r['vol_rms_pct_50nl']:.2f} % "
-              f"(mean {r['vol_mean_pct_50nl']:+.2f}), h rms {r['h_rms_um']:.2f} um (mean {r['h_mean_um']:+.2f}), "
-              f"centroid rms {r['c_rms_um']:.2f} um; flagged {r['detected']} (k = 3: {r['detected_guard_3']}, "
-              f"false {r['false_flags_good_guard_3']}), "
-              f"false flags {r['false_flags_good']}; "
-              f"RMS of error / u {r['vol_z_rms_5nl']:.2f}, {r['vol_z_rms_50nl']:.2f}")
+    for key, what in (("mcco-blur-off", "blur not corrected (--blur-um 0)"),
+                      ("mcco-blur-truth", f"the simulator's stated blur (--blur-um {1000 * optics_blur_mm(board(0)):.2f})")):
+        if key in res:
+            r = res[key]
+            print(f"{what}: vol rms 5 nl {r['vol_rms_pct_5nl']:.2f} % (mean {r['vol_mean_pct_5nl']:+.2f}), 50 nl "
+                  f"{r['vol_rms_pct_50nl']:.2f} % (mean {r['vol_mean_pct_50nl']:+.2f}), h rms {r['h_rms_um']:.2f} um "
+                  f"(mean {r['h_mean_um']:+.2f}), centroid rms {r['c_rms_um']:.2f} um; flagged {r['detected']} "
+                  f"(k = 2: {r['detected_guard_2']}, false {r['false_flags_good_guard_2']}), false flags "
+                  f"{r['false_flags_good']}; RMS of error / u {r['vol_z_rms_5nl']:.2f}, {r['vol_z_rms_50nl']:.2f}")
     if "mcco-dense-only" in res:
         r = res["mcco-dense-only"]
         print(f"dense map alone (no cap fit): vol rms 5 nl {r['vol_rms_pct_5nl']:.2f} %, 50 nl "
@@ -333,7 +343,7 @@ def main() -> None:
     ap.add_argument("--no-peer", action="store_true", help="skip the StereoSGBM-only run")
     ap.add_argument("--dense", action="store_true", help="also the dense map's figures without the cap fit")
     ap.add_argument("--blur", action="store_true",
-                    help="also with the blur corrected (--blur-um: the simulator's PSF and pixel, optics_blur_mm)")
+                    help="also with the blur not corrected and with the simulator's stated blur (optics_blur_mm)")
     a = ap.parse_args()
     OPTS["grid"] = tuple(int(v) for v in a.grid.lower().split("x"))
     OPTS["supersample"] = a.supersample

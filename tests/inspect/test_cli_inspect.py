@@ -49,7 +49,9 @@ def test_inspect_writes_its_files(board, tmp_path):
     kinds = {t["defect"] for t in tr["deposits"]}
     assert {"missing", "volume-50", "volume-150"} <= kinds  # the seed draws every kind
     assert [d["id"] for d in doc["deposits"]] == [t["id"] for t in tr["deposits"]]
-    assert doc["blur_um"] == 0.0        # not corrected unless --blur-um is given
+    # the camera written above carries no blur measurement: not corrected, and said so
+    assert doc["blur_um"] == 0.0 and doc["blur_source"] == "none"
+    assert any("no blur measurement" in w for w in doc["warnings"]) and "warning: " in r.stderr
     assert all({"volume_nl", "height_max_um", "offset_um", "flags"} <= set(d) for d in doc["deposits"])
     assert all(np.isfinite(d["volume_nl"]) for d in doc["deposits"] if d["flags"] != ["not-seen"])
     assert res["deposits"] == len(tr["deposits"])
@@ -98,4 +100,40 @@ def test_blur_out_of_range(board, tmp_path, value):
     d, cam, _ = board
     _one_line_error(run("inspect", d, "--camera", cam, "--out", tmp_path / "o", f"--blur-um={value}"),
                     "--blur-um", "0 to 100")
+    assert not (tmp_path / "o").exists()
+
+
+def test_the_camera_blur_is_used_at_the_board_depth(board, tmp_path):
+    """A camera.json with a blur table (one level): the blur corrected is
+    that level's sigma times the pixel's footprint at the board's depth."""
+    d, cam, _ = board
+    c = json.loads(cam.read_text())
+    C = np.array(c["poses"][0]["C"], float)
+    c["blur"] = {"method": "dot-rim edge spread", "depth_mm": [float(C[2])], "sigma_px": [0.55],
+                 "u_sigma_px": [0.001], "n_dots": [100]}
+    cb = tmp_path / "camera_blur.json"
+    cb.write_text(json.dumps(c))
+    out = tmp_path / "o"
+    r = run("inspect", d, "--camera", cb, "--out", out)
+    assert r.returncode == 0, r.stderr
+    doc = json.loads((out / "deposits.json").read_text())
+    R = np.array(c["poses"][0]["R"], float)
+    depth = (R @ (np.r_[C[:2], doc["z_board_mm"]] - C))[2]
+    assert doc["blur_um"] == pytest.approx(1000 * 0.55 * depth / c["K"][0][0], rel=1e-6)
+    assert doc["blur_source"].startswith("camera: 0.550 px") and doc["warnings"] == []
+    # --blur-um overrides it; 0 turns the correction off
+    r = run("inspect", d, "--camera", cb, "--out", tmp_path / "o0", "--blur-um", "0")
+    assert r.returncode == 0, r.stderr
+    doc0 = json.loads((tmp_path / "o0" / "deposits.json").read_text())
+    assert doc0["blur_um"] == 0.0 and doc0["blur_source"] == "off"
+
+
+def test_a_broken_blur_table(board, tmp_path):
+    d, cam, _ = board
+    c = json.loads(cam.read_text())
+    c["blur"] = {"depth_mm": [32.0, 31.0], "sigma_px": [0.5, 0.6]}
+    bad = tmp_path / "camera_badblur.json"
+    bad.write_text(json.dumps(c))
+    _one_line_error(run("inspect", d, "--camera", bad, "--out", tmp_path / "o"), "camera_badblur.json",
+                    "blur", "depth_mm")
     assert not (tmp_path / "o").exists()

@@ -28,7 +28,7 @@ def register(app: typer.Typer) -> None:
                                                                              "fraction of the diameter: offset."),
         missing_texture_dn: float = typer.Option(5.0, "--missing-texture-dn", help="A footprint whose median "
                                                  "grey-level sd (DN) is below this has no paste: missing (0: off)."),
-        guard: float = typer.Option(2.0, "--guard", help="Coverage factor k of the guard bands: a deposit "
+        guard: float = typer.Option(3.0, "--guard", help="Coverage factor k of the guard bands: a deposit "
                                     "passes only when its reading +- k standard uncertainties lies inside the "
                                     "window (0: the plain window)."),
         blur_um: float = typer.Option(None, "--blur-um", help="The blur's standard deviation on the board, um "
@@ -51,7 +51,7 @@ def register(app: typer.Typer) -> None:
         from microcal.errors import InputError
         from microcal.inspect import Thresholds
         from microcal.io import to_jsonable
-        from microcal.pipeline.inspect import inspect_dataset, write_outputs
+        from microcal.pipeline.inspect import OUTPUT_FILES, inspect_dataset, write_outputs
 
         org = None
         if origin:
@@ -62,6 +62,9 @@ def register(app: typer.Typer) -> None:
                 raise InputError(f"--board-origin: expected X,Y in mm, got {origin!r}") from None
         if blur_um is not None and not (0.0 <= blur_um < 100.0):
             raise InputError(f"--blur-um: expected the blur's standard deviation in um, 0 to 100, got {blur_um!r}")
+        for f in OUTPUT_FILES:           # before minutes of work, not after
+            if (out / f).exists():
+                raise InputError(f"{out / f}: exists already; choose another --out folder (nothing was overwritten)")
         th = Thresholds(missing_pct=missing_pct, insufficient_pct=insufficient_pct, excess_pct=excess_pct,
                         offset_fraction=offset_fraction, missing_texture_dn=missing_texture_dn, guard=guard)
         con = Console(stderr=True)
@@ -74,7 +77,7 @@ def register(app: typer.Typer) -> None:
                                   progress=lambda step, f: bar.update(task, description=step,
                                                                       completed=f))
         for w in run.get("warnings", []):
-            con.print(f"warning: {w}")
+            typer.echo(f"warning: {w}", err=True)
         files = write_outputs(out, run, {"camera": str(camera), "thresholds": th.__dict__})
         res = {"out": str(out), "files": files, **run["summary"], "timing_s": run["timing_s"]}
         if json_out:

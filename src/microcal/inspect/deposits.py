@@ -38,13 +38,19 @@ class Thresholds:
         a cell looks like paste (grains) rather than flat copper or mask;
         the segmentation keeps only such cells, which undoes the fattening
         of window matching over the flat surroundings (default 0: off).
-    guard : the coverage factor ``k`` of the guard bands (default 2, the
-        expanded uncertainty of ISO 14253-1 at ~95 %): a deposit passes the
-        volume window only when ``volume_pct +- k u`` lies inside it, ``u``
-        its standard uncertainty (``volume_u_pct``); the offset likewise with
+    guard : the coverage factor ``k`` of the guard bands (ISO 14253-1's
+        rule for proving conformance): a deposit passes the volume window
+        only when ``volume_pct +- k u`` lies inside it, ``u`` its standard
+        uncertainty (``volume_u_pct``); the offset likewise with
         ``offset_u_um``.  A measurement on the threshold is not proof of a
-        good deposit.  0: the plain window (a deposit without an
-        uncertainty, e.g. a dense-map figure, is always judged so).
+        good deposit.  Default 3: a defect exactly at a limit (the jet's
+        50 % and 150 % drops are) is flagged with probability Phi(k) under
+        an honest u, 99.87 % at k = 3 against 97.7 % at k = 2, so of 23 such
+        defects k = 2 lets one escape in two runs out of five (1 - 0.977^23)
+        and k = 3 one in thirty-three.  A good deposit is flagged only when
+        it reads within ``k u`` of a limit (u is 1-2 % of the volume).  0:
+        the plain window (a deposit without an uncertainty, e.g. a
+        dense-map figure, is always judged so).
     missing_texture_dn : a deposit whose programmed footprint (its inner
         60 %) shows a median local grey-level standard deviation below this
         has no paste there: ``missing``, whatever height the matching read
@@ -60,7 +66,7 @@ class Thresholds:
     segment_um: float = 15.0
     paste_texture_dn: float = 0.0
     missing_texture_dn: float = 5.0
-    guard: float = 2.0
+    guard: float = 3.0
 
     def __post_init__(self) -> None:
         for k, v in asdict(self).items():

@@ -289,7 +289,10 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
     n = len(prog)
     res = measure_deposits(hmap, prog, thresholds, progress=lambda k: tick("measure", k / n))
     t2 = time.perf_counter()
-    blur_mm, blur_source, warnings = _board_blur(blur_mm, cal, cams[0], hmap.z_board_mm, str(cam_name))
+    if refine and fit:
+        blur_mm, blur_source, warnings = _board_blur(blur_mm, cal, cams[0], hmap.z_board_mm, str(cam_name))
+    else:
+        blur_mm, blur_source, warnings = 0.0, "not used (no cap fit)", []
     shifts = None
     if refine and fit:
         # the stage's repeatability error of each view, from the bare board
