@@ -75,6 +75,22 @@ def test_residual_plots_match_the_models_reprojection_error(demo_run):
         assert rms == pytest.approx(m["camera"]["repro_error_px"]["rms"], rel=0.05), m["method"]
 
 
+def test_printed_inspection_carries_the_measurement(demo_run):
+    """The demo's board is inspected with the MCCo camera it calibrated,
+    whose dot-rim blur is corrected; the printed row is results.json's."""
+    r, out = demo_run
+    ins = json.loads((out / "results.json").read_text())["inspection"]
+    assert ins["good"] > 0 and ins["blur_source"].startswith("camera: ")
+    assert 3.0 < ins["blur_um"] < 15.0          # the 10mm-5.9 optics: ~7 um on the board
+    line = next(ln for ln in r.stdout.splitlines() if f"{ins['deposits']}" in ln and _g3(ins["blur_um"]) in ln)
+    for v in (ins["volume_error_rms_pct"], ins["height_error_rms_um"]):
+        assert _g3(v) in line, (v, line)
+
+
+def _g3(v):
+    return f"{v:.3g}"
+
+
 def test_printed_q_table_carries_the_measurement(demo_run):
     r, out = demo_run
     res = json.loads((out / "results.json").read_text())

@@ -49,7 +49,8 @@ def _levels(depth: np.ndarray, sigma: np.ndarray) -> dict:
         med = np.median(s2)
         mad = 1.4826 * np.median(np.abs(s2 - med)) + 1e-12
         keep = np.abs(s2 - med) < 4 * mad
-        s2, d = s2[keep], d[keep]
+        if keep.sum() >= 3:
+            s2, d = s2[keep], d[keep]
         sig = float(np.sqrt(s2.mean()))
         out["depth_mm"].append(round(float(d.mean()), 5))
         out["sigma_px"].append(round(sig, 5))

@@ -429,6 +429,17 @@ def print_tables(results: dict, console=None) -> None:
                         f(_f(r["e_psi_deg"]), 3), f(_f(r.get("baseline_e_l_um")), 3),
                         f(_f(r.get("baseline_e_psi_deg")), 3), ref)
         con.print(tab)
+    ins = results.get("inspection") or {}
+    if ins.get("deposits"):
+        tab = Table(title="Solder-paste inspection of a simulated board with the MCCo camera",
+                    caption="errors against the simulator's truth over the good deposits (RMS); blur: the "
+                            "camera's own measurement on the plate's dot rims, at the board's depth")
+        for c in ("deposits", "good", "volume error (%)", "height error (um)", "blur corrected (um)", "flagged"):
+            tab.add_column(c, justify="right")
+        fl = ", ".join(f"{k} {v}" for k, v in (ins.get("flags") or {}).items() if v) or "none"
+        tab.add_row(str(ins["deposits"]), str(ins["good"]), f(ins.get("volume_error_rms_pct"), 3),
+                    f(ins.get("height_error_rms_um"), 3), f(ins.get("blur_um"), 3), fl)
+        con.print(tab)
     steps = results.get("steps") or []
     skipped = [s for s in steps if s["status"] != "ran"]
     if skipped:
@@ -538,6 +549,7 @@ def _inspection(run: _Runner, root: Path, persp: dict) -> dict:
         ve = [100 * (r.volume_nl / truth[r.id]["volume_nl"] - 1) for r in good]
         he = [r.height_max_um - truth[r.id]["height_um"] for r in good]
         return {"dataset": str(d), "deposits": len(res["results"]), "good": len(good),
+                "blur_um": res["blur_um"], "blur_source": res["blur_source"],
                 "volume_error_rms_pct": float(np.sqrt(np.mean(np.square(ve)))) if ve else None,
                 "height_error_rms_um": float(np.sqrt(np.mean(np.square(he)))) if he else None,
                 "flags": res["summary"]["flags"]}
