@@ -74,3 +74,12 @@ def test_cli_calibrate_and_evaluate(quick_ds, tmp_path):
     assert res.exit_code == 0, res.output
     ev = json.loads(res.stdout)
     assert ev["recon_error_um"]["rms"] > 0 and ev["repro_error_px"]["rms"] > 0
+    # the blur table is written and printed, one entry per level of the plate
+    out2 = tmp_path / "camera2.json"
+    res = r.invoke(app, ["calibrate", str(d), "--method", "mc", "--lens", "k1-k2", "--out", str(out2),
+                         "--correspondences", str(cj)])
+    assert res.exit_code == 0, res.output
+    b = json.loads(out2.read_text())["blur"]
+    assert len(b["depth_mm"]) == 3 and "imaging blur on the dot rims" in res.output
+    for z, sg in zip(b["depth_mm"], b["sigma_px"]):
+        assert f"{sg:.3f} px at depth {z:.3f} mm" in res.output

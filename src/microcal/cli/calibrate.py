@@ -96,6 +96,11 @@ def calibrate_cmd(
         con.print(f"  {p['path']}: reprojection rms {p.get('rms_px', float('nan')):.4f} px", highlight=False)
     con.print(f"reprojection error: mean {r['mean']:.4f} px, rms {r['rms']:.4f} px; "
               f"solver: {cam['solver']['message']}", highlight=False)
+    b = cam.get("blur")
+    if b:
+        con.print("imaging blur on the dot rims (sigma, pixel area included): " + ", ".join(
+            f"{s:.3f} px at depth {z:.3f} mm ({n} dots)" for z, s, n in
+            zip(b["depth_mm"], b["sigma_px"], b.get("n_dots") or [0] * len(b["depth_mm"]))), highlight=False)
     con.print(f"wrote {out} (camera model JSON)", highlight=False)
 
 
