@@ -17,6 +17,11 @@ is the blur of the image, pixel area included (unlike
 the pixel's 1/12 px^2 out to compare optics): the blur a textured surface
 at that depth is seen through, which is what the deposit fit needs
 (:mod:`microcal.measure.deposit_fit`, ``blur_mm``).
+
+On discs rendered on 16 x 16 sub-pixels (``tests/detect/test_rim_blur.py``)
+it reads 0.5-1.5 px to 2.5 % for dots of radius >= 9 px; on dots of 4-6 px
+radius it reads up to 4 % high (the rim's curvature and segments of only
+2.5 px), and an edge too wide for the segments gives NaN.
 """
 
 from __future__ import annotations
@@ -56,6 +61,17 @@ def _segments(uv, radius_px, half_px: float, step_px: float, angle_step_deg: flo
     return xs, ys, np.broadcast_to(r, xs.shape)
 
 
+def _gaps(uv: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """Distance from each dot's rim to the nearest other dot's rim, px."""
+    if len(uv) < 2:
+        return np.full(len(uv), np.inf)
+    from scipy.spatial import cKDTree
+
+    k = min(len(uv), 7)
+    d, j = cKDTree(uv).query(uv, k=k)
+    return np.min(d[:, 1:] - R[j[:, 1:]], axis=1) - R
+
+
 def dot_rim_blur(image, uv, radius_px, *, name: str = "image", sigma0: float = 0.7,
                  step_px: float = 0.5, angle_step_deg: float = 5.0, half_length_px: float | None = None,
                  min_segments: int = 24) -> RimBlur:
@@ -71,7 +87,11 @@ def dot_rim_blur(image, uv, radius_px, *, name: str = "image", sigma0: float = 0
         Dot radii, px (the mean of the outline's semi-axes; the segment
         finds the rim within ``half_length_px`` of it).
     half_length_px : float, optional
-        Half length of each radial segment; default ``min(0.5 R, 12)``.
+        Half length of each radial segment; default half the median radius
+        or 0.8 of the median gap between neighbouring rims, whichever is
+        less, within 2.5-12 px.  A dot whose segments would reach its
+        neighbour, or whose edge is too wide for them (sigma > half / 2),
+        gets NaN, not a truncated reading.
     """
     img = np.asarray(image)
     if img.ndim != 2 or img.size == 0:
@@ -82,11 +102,15 @@ def dot_rim_blur(image, uv, radius_px, *, name: str = "image", sigma0: float = 0
     nan = np.full(n, np.nan)
     if n == 0:
         return RimBlur(nan, nan, np.zeros(0, int))
-    half = float(half_length_px) if half_length_px is not None else float(np.clip(0.5 * np.nanmedian(R), 3.0, 12.0))
+    gap = _gaps(uv, R)
+    if half_length_px is not None:
+        half = float(half_length_px)
+    else:   # inside the dot, and short of the neighbour's rim
+        half = float(np.clip(min(0.5 * np.nanmedian(R), 0.8 * np.nanmedian(gap)), 2.5, 12.0))
     xs, ys, rr = _segments(uv, R, half, step_px, angle_step_deg)
     H, W = img.shape
     inside = (xs.min(axis=2) >= 2) & (ys.min(axis=2) >= 2) & (xs.max(axis=2) <= W - 3) & (ys.max(axis=2) <= H - 3)
-    inside &= np.isfinite(R)[:, None] & (R > 2 * half)[:, None]
+    inside &= (np.isfinite(R) & (R > half + 1.0) & (gap > half))[:, None]
     sm = cv2.GaussianBlur(img.astype(np.float32), (0, 0), sigmaX=sigma0, sigmaY=sigma0,
                           borderType=cv2.BORDER_REPLICATE) if sigma0 > 0 else img.astype(np.float32)
     di, ai = np.nonzero(inside)
