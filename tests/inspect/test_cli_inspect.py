@@ -52,6 +52,9 @@ def test_inspect_writes_its_files(board, tmp_path):
     # the camera written above carries no blur measurement: not corrected, and said so
     assert doc["blur_um"] == 0.0 and doc["blur_source"] == "none"
     assert any("no blur measurement" in w for w in doc["warnings"]) and "warning: " in r.stderr
+    # nor a covariance: the calibration's share is not in the uncertainties, and said so
+    assert doc["calibration_uncertainty"] == "none" and any("no covariance" in w for w in doc["warnings"])
+    assert all(np.isnan(d["volume_u_cal_pct"]) for d in doc["deposits"] if d["volume_u_cal_pct"] is not None)
     assert all({"volume_nl", "height_max_um", "offset_um", "flags"} <= set(d) for d in doc["deposits"])
     assert all(np.isfinite(d["volume_nl"]) for d in doc["deposits"] if d["flags"] != ["not-seen"])
     assert res["deposits"] == len(tr["deposits"])
@@ -120,7 +123,7 @@ def test_the_camera_blur_is_used_at_the_board_depth(board, tmp_path):
     R = np.array(c["poses"][0]["R"], float)
     depth = (R @ (np.r_[C[:2], doc["z_board_mm"]] - C))[2]
     assert doc["blur_um"] == pytest.approx(1000 * 0.55 * depth / c["K"][0][0], rel=1e-6)
-    assert doc["blur_source"].startswith("camera: 0.550 px") and doc["warnings"] == []
+    assert doc["blur_source"].startswith("camera: 0.550 px") and not any("no blur measurement" in w for w in doc["warnings"])
     # --blur-um overrides it; 0 turns the correction off
     r = run("inspect", d, "--camera", cb, "--out", tmp_path / "o0", "--blur-um", "0")
     assert r.returncode == 0, r.stderr

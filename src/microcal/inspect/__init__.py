@@ -2,6 +2,8 @@
 per-deposit volume, height, area, centroid offset and flags
 (:mod:`microcal.inspect.deposits`)."""
 
-from microcal.inspect.deposits import DepositResult, Thresholds, apply_cap_fit, flags_under, measure_deposits, summary
+from microcal.inspect.deposits import (DepositResult, Thresholds, add_calibration_uncertainty, apply_cap_fit, flags_under,
+                                       measure_deposits, summary)
 
-__all__ = ["DepositResult", "Thresholds", "apply_cap_fit", "flags_under", "measure_deposits", "summary"]
+__all__ = ["DepositResult", "Thresholds", "add_calibration_uncertainty", "apply_cap_fit", "flags_under",
+           "measure_deposits", "summary"]

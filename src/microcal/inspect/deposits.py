@@ -16,7 +16,8 @@ import numpy as np
 
 from microcal.errors import InputError
 
-__all__ = ["Thresholds", "DepositResult", "measure_deposits", "apply_cap_fit", "flags_under", "summary", "FLAGS"]
+__all__ = ["Thresholds", "DepositResult", "measure_deposits", "apply_cap_fit", "add_calibration_uncertainty",
+           "flags_under", "summary", "FLAGS"]
 
 #: Flag names in the order they are listed.
 FLAGS = ("not-seen", "missing", "insufficient", "excess", "offset", "bridged")
@@ -83,8 +84,10 @@ class DepositResult:
 
     ``*_u_*`` are standard uncertainties (k = 1) of the cap fit from its
     intensity residuals (the image noise and the misfit they show, the board
-    plane's spread): NaN for a dense-map figure.  They do not hold the
-    camera's calibration error (docs/inspection.md)."""
+    plane's spread), combined with the calibration's share where the camera
+    carries a covariance (``volume_u_cal_pct``, ``height_u_cal_um``, also
+    given alone; :func:`add_calibration_uncertainty`): NaN for a dense-map
+    figure (docs/inspection.md)."""
 
     id: int
     x_mm: float
@@ -104,6 +107,8 @@ class DepositResult:
     offset_y_um: float = float("nan")
     offset_um: float = float("nan")
     offset_u_um: float = float("nan")
+    volume_u_cal_pct: float = float("nan")
+    height_u_cal_um: float = float("nan")
     confidence: float = 0.0
     plane_cells: int = 0
     method: str = "dense"
@@ -387,3 +392,20 @@ def summary(results: list[DepositResult]) -> dict:
             counts[f] = counts.get(f, 0) + 1
     return {"deposits": len(results), "flagged": sum(1 for r in results if r.flags),
             "flags": counts}
+
+
+def add_calibration_uncertainty(res: DepositResult, u_volume_rel: float, u_height_um: float,
+                                thresholds: Thresholds | None = None) -> DepositResult:
+    """Combine a cap-fit deposit's uncertainties with the calibration's
+    share (``u_volume_rel``: relative standard uncertainty of the volume;
+    ``u_height_um``; :mod:`microcal.measure.cal_uncertainty`) in quadrature,
+    record the share alone and flag the deposit again.  A deposit without
+    a cap fit, or a share that is not finite, is left as it is."""
+    if res.method != "cap-fit" or not (np.isfinite(u_volume_rel) and np.isfinite(u_height_um)):
+        return res
+    res.volume_u_cal_pct = float(100.0 * u_volume_rel * res.volume_pct / 100.0)
+    res.height_u_cal_um = float(u_height_um)
+    res.volume_u_pct = float(np.hypot(res.volume_u_pct, res.volume_u_cal_pct))
+    res.height_u_um = float(np.hypot(res.height_u_um, res.height_u_cal_um))
+    res.flags = flags_under(res, thresholds or Thresholds())
+    return res

@@ -301,13 +301,41 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
         tick("register", 1.0)
         fit_caps(res, imgs, cams_fit, prog, hmap.z_board_mm, thresholds, cell_mm=cell_mm, grid=hmap.grid,
                  blur_mm=float(blur_mm), progress=lambda k: tick("fit", k / n))
+        cal_u, w = _calibration_share(res, cal, cams, prog, hmap.z_board_mm, thresholds, str(cam_name))
+        warnings += w
+    else:
+        cal_u = "not used (no cap fit)"
     t3 = time.perf_counter()
     return {"results": res, "hmap": hmap, "program": prog, "summary": summary(res),
             "timing_s": {"reconstruct": t1 - t0, "measure": t2 - t1, "fit": t3 - t2, "total": t3 - t0},
             "stage_correction_um": None if shifts is None or not np.all(np.isfinite(shifts))
             else [[round(1000 * float(v), 3) for v in d] for d in shifts],
             "dataset": str(ds.root), "n_images": len(imgs), "blur_um": 1000.0 * float(blur_mm),
-            "blur_source": blur_source, "warnings": warnings}
+            "blur_source": blur_source, "calibration_uncertainty": cal_u, "warnings": warnings}
+
+
+def _calibration_share(res, cal, cams, prog, z_board_mm: float, thresholds, where: str) -> tuple[str, list]:
+    """Add the camera covariance's share to every cap-fit deposit's
+    uncertainty (:mod:`microcal.measure.cal_uncertainty`); what was done
+    and any warning."""
+    from microcal.inspect import add_calibration_uncertainty
+    from microcal.measure.cal_uncertainty import calibration_uncertainty, camera_block
+
+    block = camera_block(getattr(cal, "covariance_json", None))
+    if block is None:
+        return "none", [f"{where} carries no covariance of its intrinsics and pose: the deposits' "
+                        "uncertainties do not hold the calibration's share"]
+    fitted = [r for r in res if r.method == "cap-fit"]
+    if not fitted:
+        return f"camera covariance ({len(block[0])} parameters)", []
+    org = np.asarray(prog.board_origin_mm, float)
+    xy = np.array([[r.centroid_x_mm, r.centroid_y_mm] for r in fitted]) + org
+    a = np.sqrt(np.array([r.area_mm2 for r in fitted]) / np.pi)
+    h = 1e-3 * np.array([r.height_max_um for r in fitted])
+    u_v, u_h = calibration_uncertainty(cams, block, xy, a, h, z_board_mm)
+    for r, uv, uh in zip(fitted, u_v, u_h):
+        add_calibration_uncertainty(r, float(uv), 1000.0 * float(uh), thresholds)
+    return f"camera covariance ({len(block[0])} parameters: {', '.join(block[0])})", []
 
 
 def _board_blur(blur_mm, cal, cam, z_board_mm: float, where: str) -> tuple[float, str, list]:
@@ -372,6 +400,7 @@ def write_outputs(out_dir, run: dict, meta: dict | None = None) -> dict:
            "method": hmap.info.get("method"), "timing_s": run["timing_s"],
            "stage_correction_um": run.get("stage_correction_um"),
            "blur_um": run.get("blur_um", 0.0), "blur_source": run.get("blur_source"),
+           "calibration_uncertainty": run.get("calibration_uncertainty"),
            "warnings": run.get("warnings", []), **(meta or {}),
            "deposits": rows}
     write_json(out / "deposits.json", doc, overwrite=False)

@@ -1,0 +1,159 @@
+"""The calibration's share of a deposit's uncertainty (a Type B term in
+the GUM's sense: it comes from the camera model, not from the board's
+images, and it is the same error for every deposit of a run).
+
+The inspection's cameras are the calibrated intrinsics and distortion and
+pose 0's orientation and centre, moved by the stage.  An error of those
+parameters moves every height the stereo reads, most of all through the
+principal distance and the camera's height together (the normal case's
+weak mode: their ratio, the pixel's footprint, is held by the plate's
+lateral scale; the height scale is not).  Here the camera covariance of
+camera.json (the block of those parameters) is propagated to each
+deposit's volume and height: the deposit's top, its base circle and the
+board ring around it are projected into the views with the calibrated
+cameras, triangulated again with cameras moved along each principal
+direction of the covariance (+- one standard deviation; central
+differences), and the cap's volume and height recomputed from the moved
+points.  The sum of squares over the directions is the variance.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from microcal.camera.distortion import Distortion
+from microcal.camera.triangulate import triangulate
+
+__all__ = ["camera_block", "calibration_uncertainty"]
+
+_INTRINSICS = ("fx", "fy", "cx", "cy", "s")
+
+
+def camera_block(covariance: dict | None) -> tuple[list, np.ndarray] | None:
+    """The names and covariance of the parameters the inspection's cameras
+    depend on (intrinsics, distortion, pose 0 or the stage-mode pose),
+    or None when camera.json
+    has no covariance or it holds none of them."""
+    if not covariance:
+        return None
+    names = list(covariance.get("names") or [])
+    M = np.asarray(covariance.get("matrix"), dtype=float)
+    idx = [i for i, n in enumerate(names) if n in _INTRINSICS or (n[:1] in "kt" and n[1:].isdigit())
+           or n.startswith(("pose0.", "stage."))]
+    if not idx or M.shape != (len(names), len(names)):
+        return None
+    B = M[np.ix_(idx, idx)]
+    if not np.all(np.isfinite(B)):
+        return None
+    return [names[i] for i in idx], 0.5 * (B + B.T)
+
+
+def _moved_camera(cam, names, delta):
+    intr = {"fx": cam.fx, "fy": cam.fy, "cx": cam.cx, "cy": cam.cy, "s": cam.s}
+    k = list(cam.distortion.k)
+    t = list(cam.distortion.t)
+    rv = Rotation.from_matrix(cam.R).as_rotvec()
+    C = np.array(cam.C, float)
+    for n, d in zip(names, delta):
+        if n in intr:
+            intr[n] += d
+        elif n.startswith(("pose0.r", "stage.r")):
+            rv[int(n[-1])] += d
+        elif n.startswith(("pose0.C", "stage.C")):
+            C[int(n[-1])] += d
+        elif n[0] == "k" and n[1:].isdigit() and int(n[1:]) <= len(k):
+            k[int(n[1:]) - 1] += d
+        elif n[0] == "t" and n[1:].isdigit() and int(n[1:]) <= len(t):
+            t[int(n[1:]) - 1] += d
+    c = cam.with_intrinsics([intr[n] for n in _INTRINSICS])
+    c = c.with_distortion(Distortion(k=tuple(k), t=tuple(t), convention=cam.distortion.convention))
+    return c.with_pose(Rotation.from_rotvec(rv).as_matrix(), C)
+
+
+def _deposit_points(xy, a, h, z_board, n_ring: int = 8):
+    """Per deposit: its top, ``n_ring`` base points and ``n_ring`` board
+    points at 1.5 a, (n, 1 + 2 n_ring, 3)."""
+    th = 2 * np.pi * np.arange(n_ring) / n_ring
+    ring = np.c_[np.cos(th), np.sin(th)]
+    n = len(xy)
+    P = np.empty((n, 1 + 2 * n_ring, 3))
+    P[:, 0, :2], P[:, 0, 2] = xy, z_board + h
+    P[:, 1:1 + n_ring, :2] = xy[:, None] + a[:, None, None] * ring[None]
+    P[:, 1 + n_ring:, :2] = xy[:, None] + 1.5 * a[:, None, None] * ring[None]
+    P[:, 1:, 2] = z_board
+    return P
+
+
+def _cap_figures(X, n_ring: int = 8):
+    """Volume (mm^3) and height (mm) of caps from their moved points."""
+    top, base, board = X[:, 0], X[:, 1:1 + n_ring], X[:, 1 + n_ring:]
+    # the board plane through the ring, at the top's xy
+    A = np.concatenate([np.ones(board.shape[:2] + (1,)), board[..., :2] - top[:, None, :2]], axis=2)
+    coef = np.linalg.solve(np.einsum("nki,nkj->nij", A, A), np.einsum("nki,nk->ni", A, board[..., 2])[..., None])[..., 0]
+    h = top[:, 2] - coef[:, 0]
+    a = np.mean(np.linalg.norm(base[..., :2] - top[:, None, :2], axis=2), axis=1)
+    return np.pi * h * (3 * a * a + h * h) / 6.0, h
+
+
+def _triangulate_points(cams, uv, seen):
+    """Points from their pixels ``uv`` (views, points, 2) in the views that
+    see them, with the cameras ``cams``."""
+    nv, npt = seen.shape
+    img, pt, xy = [], [], []
+    for i, cam in enumerate(cams):
+        s = seen[i]
+        if not s.any():
+            continue
+        xn = cam.distortion.undistort(cam.pixel_to_normalised(uv[i, s]), on_fail="nan")
+        img.append(np.full(int(s.sum()), i))
+        pt.append(np.nonzero(s)[0])
+        xy.append(xn)
+    X, _ = triangulate(np.stack([c.R for c in cams]), np.stack([c.C for c in cams]),
+                       np.concatenate(img), np.concatenate(pt), np.concatenate(xy), npt)
+    return X
+
+
+def calibration_uncertainty(cams, block, xy_mm, a_mm, h_mm, z_board_mm: float):
+    """Standard uncertainties of each deposit's volume (relative) and
+    height (mm) from the camera covariance ``block`` (:func:`camera_block`)
+    (module docstring).  ``cams``: the board images' cameras (pose 0's
+    orientation, centres moved by the stage); ``xy_mm, a_mm, h_mm``: the
+    deposits' centres (world), base radii and heights.  NaN for a deposit
+    fewer than two views see."""
+    names, S = block
+    xy = np.asarray(xy_mm, float).reshape(-1, 2)
+    a = np.asarray(a_mm, float).ravel()
+    h = np.asarray(h_mm, float).ravel()
+    n = len(xy)
+    if n == 0:
+        return np.zeros(0), np.zeros(0)
+    P = _deposit_points(xy, a, h, float(z_board_mm))
+    flat = P.reshape(-1, 3)
+    uv = np.stack([c.project(flat, on_fail="nan") for c in cams])
+    W, H = cams[0].image_size
+    seen = np.all(np.isfinite(uv), axis=2) & (uv[..., 0] >= 0) & (uv[..., 1] >= 0) & \
+        (uv[..., 0] <= W - 1) & (uv[..., 1] <= H - 1)
+    # a deposit counts in the views that see all its points
+    per = seen.reshape(len(cams), n, -1).all(axis=2)
+    seen = np.repeat(per, P.shape[1], axis=1)
+    lam, V = np.linalg.eigh(S)
+    keep = lam > lam.max() * 1e-12
+    dirs = (V[:, keep] * np.sqrt(lam[keep])).T
+    cam0 = cams[0]
+    offs = [np.asarray(c.C, float) - np.asarray(cam0.C, float) for c in cams]
+    v0, h0 = _cap_figures(_triangulate_points(cams, uv, seen).reshape(P.shape))
+    var_v, var_h = np.zeros(n), np.zeros(n)
+    for d in dirs:
+        out = []
+        for sgn in (1.0, -1.0):
+            c0 = _moved_camera(cam0, names, sgn * d)
+            moved = [c0.with_pose(c0.R, c0.C + o) for o in offs]
+            out.append(_cap_figures(_triangulate_points(moved, uv, seen).reshape(P.shape)))
+        var_v += (0.5 * (out[0][0] - out[1][0]) / v0) ** 2
+        var_h += (0.5 * (out[0][1] - out[1][1])) ** 2
+    bad = per.sum(axis=0) < 2
+    u_v, u_h = np.sqrt(var_v), np.sqrt(var_h)
+    u_v[bad] = np.nan
+    u_h[bad] = np.nan
+    return u_v, u_h
