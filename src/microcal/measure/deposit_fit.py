@@ -59,7 +59,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from microcal.measure.spline import SPLINE_PAD, gradient_stack, spline_coefficients, stack_points
+from microcal.measure.spline import SPLINE_PAD, SplineStacks, gradient_stack, spline_coefficients
 from microcal.measure.stereo import _orthos
 
 __all__ = ["CapFit", "fit_cap", "fit_deposit", "map_orthos", "pooled_planes", "held_plane_uncertainty"]
@@ -388,8 +388,10 @@ def fit_cap(coefs, cameras, cell_xy, z_ref: float, start, weight=None,
                       False, f"too few cells to fit ({N})")
     Xs, Ys = X.ravel()[sel], Y.ravel()[sel]
     dXs, dYs = dX.ravel()[sel], dY.ravel()[sel]
-    ex = [Xs - c.C[0] for c in cameras]
-    ey = [Ys - c.C[1] for c in cameras]
+    # (nv, N): each view's cell-to-camera offsets
+    ex = np.stack([Xs - c.C[0] for c in cameras])
+    ey = np.stack([Ys - c.C[1] for c in cameras])
+
     def surface(p):
         c, Jc = _cap(dXs - p[0], dYs - p[1], p[2], p[3], blur_mm)
         Z = p[4] + p[5] * dXs + p[6] * dYs + c
@@ -400,16 +402,17 @@ def fit_cap(coefs, cameras, cell_xy, z_ref: float, start, weight=None,
         JZ[6] = dYs
         return Z, JZ.T
 
-    stacks = [gradient_stack(c) for c in coefs]
+    sampler = SplineStacks([gradient_stack(c) for c in coefs])
 
-    def sample(i, Z):
-        # the spline of view i's window at the point the surface above each cell projects to
+    def sample(Z):
+        # the spline of every view's window at the point the surface above
+        # each cell projects to (all views in one gather: SplineStacks)
         k = (Z - z_ref) / (cz - Z)
-        S = stack_points(stacks[i], (Xs + ex[i] * k - org[0]) / cell, (Ys + ey[i] * k - org[1]) / cell)
+        S = sampler.points((Xs + ex * k - org[0]) / cell, (Ys + ey * k - org[1]) / cell)
         # d(sample)/dZ: the displacement (x - C) dk/dZ, in cells, times the
         # (central-difference) gradient
         dk = (cz - z_ref) / (cz - Z) ** 2
-        return S[:, 0], (S[:, 1] * ex[i] + S[:, 2] * ey[i]) * dk / cell
+        return S[..., 0], (S[..., 1] * ex + S[..., 2] * ey) * dk / cell
 
     cache = {}
 
@@ -417,28 +420,20 @@ def fit_cap(coefs, cameras, cell_xy, z_ref: float, start, weight=None,
         key = q.tobytes()
         if key in cache:
             return cache[key]
-        p = q[:7]
-        Z, JZ = surface(p)
+        Z, JZ = surface(q[:7])
+        W, D = sample(Z)
         # every view against the mean of all (the paste's texture is the
-        # nuisance eliminated: no view's noise is counted twice)
-        Ws, Ds = [], []
-        for i in range(nv):
-            Wi, Di = sample(i, Z)
-            if i == 0:
-                Ws.append((Wi, Wi))
-                Ds.append(Di)
-                continue
-            g, o, gx, gy = q[7 + _NS * (i - 1):7 + _NS * i]
-            gain = g + gx * dXs + gy * dYs
-            Ws.append((Wi, Wi * gain + o))
-            Ds.append(Di * gain)
-        Tm = np.mean([w for _, w in Ws], axis=0)
-        Dm = np.mean(Ds, axis=0)
-        res = np.empty(nv * N)
-        for i in range(nv):
-            np.subtract(Ws[i][1], Tm, out=res[i * N:(i + 1) * N])
-        jac = _CapJacobian(JZ, np.subtract(Ds, Dm), [w for w, _ in Ws[1:]], dXs, dYs)
-        out = (res, jac)
+        # nuisance eliminated: no view's noise is counted twice); view 0's
+        # gain is 1 and its offset 0
+        ph = q[7:].reshape(nv - 1, _NS)
+        gain = np.empty((nv, N))
+        gain[0] = 1.0
+        gain[1:] = ph[:, :1] + ph[:, 2:3] * dXs + ph[:, 3:4] * dYs
+        Wg = W * gain
+        Wg[1:] += ph[:, 1:2]
+        Ds = D * gain
+        res = np.subtract(Wg, Wg.mean(0)).ravel()
+        out = (res, _CapJacobian(JZ, Ds - Ds.mean(0), W[1:], dXs, dYs))
         cache.clear()
         cache[key] = out
         return out

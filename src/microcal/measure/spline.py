@@ -31,7 +31,7 @@ import functools
 
 import numpy as np
 
-__all__ = ["spline_coefficients", "gradient_stack", "stack_points", "SPLINE_PAD"]
+__all__ = ["spline_coefficients", "gradient_stack", "stack_points", "SplineStacks", "SPLINE_PAD"]
 
 #: Cells to pad a window by before its coefficients are computed: the
 #: prefilter's response decays as 0.268 per cell, so 8 cells leave < 3e-5 of
@@ -64,21 +64,27 @@ def gradient_stack(coef: np.ndarray) -> np.ndarray:
     return np.moveaxis(out, -1, 0)
 
 
-def _taps(x, n: int):
-    """The four cubic B-spline taps along one axis of ``n`` nodes at the
-    points ``x``: ``(4, N)`` node indices (int32, mirrored at the border as
-    scipy's ``mode="mirror"``) and weights; None when a point lies more than
-    one node outside, where a single reflection is not the mirror."""
-    f = np.floor(x)
-    t = x - f
+def _weights(t) -> np.ndarray:
+    """The four cubic B-spline weights at the fractional offsets ``t`` (any
+    shape): ``(4, *t.shape)``, the taps at ``floor - 1 ... floor + 2``."""
     s = 1.0 - t
     t2 = t * t
-    w = np.empty((4, x.size))
+    w = np.empty((4,) + t.shape)
     np.multiply(s * s, s * (1.0 / 6.0), out=w[0])
     np.multiply(t2, t * (1.0 / 6.0), out=w[3])
     w[1] = 2.0 / 3.0 - t2 + 0.5 * t2 * t
     w[2] = 1.0 - w[0] - w[1] - w[3]
-    j = f.astype(np.int32) - 1 + np.arange(4, dtype=np.int32)[:, None]
+    return w
+
+
+def _taps(x, n: int):
+    """The four cubic B-spline taps along one axis of ``n`` nodes at the
+    points ``x`` (any shape): ``(4, *x.shape)`` node indices (int32, mirrored at the border as
+    scipy's ``mode="mirror"``) and weights; None when a point lies more than
+    one node outside, where a single reflection is not the mirror."""
+    f = np.floor(x)
+    w = _weights(x - f)
+    j = f.astype(np.int32) - 1 + np.arange(4, dtype=np.int32).reshape((4,) + (1,) * f.ndim)
     if x.size and (j[0].min() < 0 or j[3].max() > n - 1):
         if j[0].min() < -(n - 1) or j[3].max() > 2 * (n - 1):
             return None
@@ -114,6 +120,72 @@ def stack_points(stack: np.ndarray, u, v) -> np.ndarray:
     jy *= W
     cols = np.add(jy[:, None, :], jx[None, :, :]).reshape(-1)
     w = np.multiply(wy[:, None, :], wx[None, :, :]).reshape(-1)
-    M = sparse.coo_array((w, (_rows(N), cols)), shape=(N, H * W))
     flat = np.moveaxis(stack, 0, -1).reshape(H * W, C)   # a view for a gradient_stack
+    return _product(w, cols, flat, N)
+
+
+
+def _coo_kernel():
+    """SciPy's compiled COO x dense product (``coo_matmat_dense``, what
+    ``coo_array @ ndarray`` calls after building and checking the matrix),
+    or None where this SciPy has no such kernel."""
+    try:
+        from scipy.sparse._sparsetools import coo_matmat_dense
+    except ImportError:
+        return None
+    return coo_matmat_dense
+
+
+def _product(w, cols, flat, n: int) -> np.ndarray:
+    """``M @ flat`` for the sparse ``(n, len(flat))`` matrix of the entries
+    ``w`` at ``(_rows(n), cols)`` (16 a row, tap-major): the compiled kernel
+    called directly when there is one, which skips the matrix's
+    construction and checks (a third of the cost of a window's
+    evaluation), else through ``scipy.sparse``; the same sums in the same
+    order either way."""
+    from scipy import sparse
+
+    kernel = _coo_kernel()
+    if kernel is not None and cols.dtype == np.int32 and flat.flags.c_contiguous:
+        out = np.zeros((n, flat.shape[1]))
+        kernel(w.size, flat.shape[1], _rows(n), cols, w, flat.reshape(-1), out)
+        return out
+    M = sparse.coo_array((w, (_rows(n), cols)), shape=(n, flat.shape[0]))
     return np.asarray(M @ flat)
+
+
+class SplineStacks:
+    """Several :func:`gradient_stack` of one shape (the views of a deposit's
+    window), evaluated together by :meth:`points`: one sparse product for
+    every view's points (the stacks' cells stacked into one array, a view's
+    weights pointing into its own block), not one per view; its rows hold
+    the sixteen weights of a point in :func:`stack_points`'s order, so the
+    values are the same."""
+
+    def __init__(self, stacks):
+        self.stacks = [np.asarray(s, np.float64) for s in stacks]
+        C, H, W = self.shape = self.stacks[0].shape
+        self.flat = None
+        if min(H, W) >= 2 and len(self.stacks) * H * W < 2 ** 31 and \
+                all(s.shape == self.shape for s in self.stacks):
+            self.flat = np.stack([np.moveaxis(s, 0, -1) for s in self.stacks]).reshape(-1, C)
+
+    def points(self, u, v) -> np.ndarray:
+        """Every stack's spline at its own points: ``u, v`` ``(n_stacks, N)``
+        (column, row; float cells) -> ``(n_stacks, N, 3)`` (value and x, y
+        gradients, as :func:`stack_points` gives for each stack)."""
+        nv = len(self.stacks)
+        C, H, W = self.shape
+        u = np.asarray(u, np.float64).reshape(nv, -1)
+        v = np.asarray(v, np.float64).reshape(nv, -1)
+        tx, ty = _taps(u, W), _taps(v, H)
+        if self.flat is None or tx is None or ty is None:
+            return np.stack([stack_points(s, ui, vi) for s, ui, vi in zip(self.stacks, u, v)])
+        (jx, wx), (jy, wy) = tx, ty
+        N = u.shape[1]
+        jy *= W
+        jy += (np.arange(nv, dtype=np.int32) * (H * W))[:, None]
+        # tap-major entries, as stack_points: (4, 4, nv N)
+        cols = np.add(jy.reshape(4, 1, -1), jx.reshape(1, 4, -1)).reshape(-1)
+        w = np.multiply(wy.reshape(4, 1, -1), wx.reshape(1, 4, -1)).reshape(-1)
+        return _product(w, cols, self.flat, nv * N).reshape(nv, N, C)
