@@ -212,3 +212,44 @@ def test_block_normal_equations_equal_the_dense_ones(nv):
     A, g = J.normal(w, r)
     np.testing.assert_allclose(A, D.T @ (D * w[:, None]), rtol=1e-10, atol=1e-8)
     np.testing.assert_allclose(g, D.T @ (w * r), rtol=1e-10, atol=1e-8)
+
+
+def test_the_residual_of_the_views_together_is_that_of_each_view_on_its_own():
+    """fit_cap evaluates every view in one pass (one spline product, the
+    photometric terms as arrays); its RMS residual at the solution equals
+    the model written per view: each view's spline at the point the surface
+    projects to, times its gain plus its offset, less the mean of the views
+    (three views: gains and offsets of two)."""
+    from types import SimpleNamespace
+
+    from microcal.measure.spline import gradient_stack, spline_coefficients, stack_points
+
+    rng = np.random.default_rng(11)
+    n, cell, z_ref = 41, 0.01, 0.0
+    g = (np.arange(n) - n // 2) * cell
+    X, Y = np.meshgrid(g, g)
+    coefs = [spline_coefficients(rng.normal(100, 20, X.shape)) for _ in range(3)]
+    cams = [SimpleNamespace(C=np.array([cx, cy, 60.0])) for cx, cy in ((-5.0, 0.0), (5.0, 1.0), (0.0, -6.0))]
+    geo = (X, Y, 0.0, 0.0, (g[0], g[0]), cell)
+    keep = np.hypot(X, Y) < 0.15
+    f = deposit_fit.fit_cap(coefs, cams, geo, z_ref, [0.01, -0.01, 0.1, 0.04, 0.001, 0.0, 0.0], keep,
+                            max_nfev=3, uncertainty=False)
+    assert np.isfinite(f.rms_dn) and f.cells == keep.sum()
+    ph = np.reshape(f.photometric, (2, deposit_fit._NS))
+    assert np.all(ph[:, 0] != 1.0)   # the gains moved: the photometric terms are exercised
+    dX, dY = X[keep], Y[keep]
+    cap = deposit_fit._cap(dX - (f.x_mm - 0.0), dY - (f.y_mm - 0.0), f.a_mm, f.h_mm)[0]
+    Z = f.plane[0] + f.plane[1] * dX + f.plane[2] * dY + cap
+    cz = np.mean([c.C[2] for c in cams])
+    k = (Z - z_ref) / (cz - Z)
+    samples = []
+    for i, (co, cam) in enumerate(zip(coefs, cams)):
+        u = (dX + (dX - cam.C[0]) * k - g[0]) / cell
+        v = (dY + (dY - cam.C[1]) * k - g[0]) / cell
+        s = stack_points(gradient_stack(co), u, v)[:, 0]
+        if i:
+            gain, off, gx, gy = ph[i - 1]
+            s = s * (gain + gx * dX + gy * dY) + off
+        samples.append(s)
+    r = np.concatenate([s - np.mean(samples, axis=0) for s in samples])
+    assert f.rms_dn == pytest.approx(float(np.sqrt(np.mean(r * r))), rel=1e-12)

@@ -41,3 +41,44 @@ def test_the_stack_is_the_spline_and_its_central_differences():
     ii, jj = rng.integers(2, 35, 50), rng.integers(2, 45, 50)
     c = gradient_stack(spline_coefficients(img))
     np.testing.assert_allclose(stack_points(c, jj.astype(float), ii.astype(float))[:, 0], img[ii, jj], atol=1e-9)
+
+
+def _channels_at(stack, u, v):
+    """Each channel's B-spline at (u, v) by scipy's own evaluation (no
+    prefilter: the stack holds coefficients), mirror beyond the border."""
+    from scipy import ndimage
+
+    return np.stack([ndimage.map_coordinates(ch, [v, u], order=3, prefilter=False, mode="mirror")
+                     for ch in stack], axis=1)
+
+
+def test_the_views_evaluated_together_equal_each_view_on_its_own():
+    """SplineStacks samples every view in one product; each view's values
+    are scipy's evaluation of that view alone: inside, within a cell of the
+    border (mirrored taps) and farther out (the per-view fallback)."""
+    from microcal.measure.spline import SplineStacks, gradient_stack, spline_coefficients
+
+    rng = np.random.default_rng(7)
+    stacks = [gradient_stack(spline_coefficients(rng.normal(100, 20, (37, 45)))) for _ in range(3)]
+    ss = SplineStacks(stacks)
+    for lo, hi in ((2.0, 34.0), (-0.99, 36.99), (-20.0, 50.0)):
+        u, v = rng.uniform(lo, hi, (2, 3, 400))
+        S = ss.points(u, v)
+        assert S.shape == (3, 400, 3)
+        for k in range(3):
+            np.testing.assert_allclose(S[k], _channels_at(stacks[k], u[k], v[k]), rtol=1e-12, atol=1e-10)
+
+
+def test_the_direct_kernel_gives_what_the_sparse_matrix_gives(monkeypatch):
+    """stack_points calls SciPy's COO kernel directly when it has one; the
+    coo_array product it stands for (the fallback) gives the same values."""
+    from microcal.measure import spline
+
+    rng = np.random.default_rng(8)
+    st = spline.gradient_stack(spline.spline_coefficients(rng.normal(100, 20, (30, 40))))
+    u, v = rng.uniform(-0.5, 38.5, 300), rng.uniform(-0.5, 28.5, 300)
+    direct = spline.stack_points(st, u, v)
+    monkeypatch.setattr(spline, "_coo_kernel", lambda: None)
+    via_matrix = spline.stack_points(st, u, v)
+    np.testing.assert_allclose(direct, via_matrix, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(direct, _channels_at(st, u, v), rtol=1e-12, atol=1e-10)
