@@ -59,14 +59,15 @@ def test_the_views_evaluated_together_equal_each_view_on_its_own():
     from microcal.measure.spline import SplineStacks, gradient_stack, spline_coefficients
 
     rng = np.random.default_rng(7)
-    stacks = [gradient_stack(spline_coefficients(rng.normal(100, 20, (37, 45)))) for _ in range(3)]
-    ss = SplineStacks(stacks)
-    for lo, hi in ((2.0, 34.0), (-0.99, 36.99), (-20.0, 50.0)):
-        u, v = rng.uniform(lo, hi, (2, 3, 400))
-        S = ss.points(u, v)
-        assert S.shape == (3, 400, 3)
-        for k in range(3):
-            np.testing.assert_allclose(S[k], _channels_at(stacks[k], u[k], v[k]), rtol=1e-12, atol=1e-10)
+    for shape in ((37, 45), (41, 41)):   # (a square window takes both axes' taps at once)
+        stacks = [gradient_stack(spline_coefficients(rng.normal(100, 20, shape))) for _ in range(3)]
+        ss = SplineStacks(stacks)
+        for lo, hi in ((2.0, 34.0), (-0.99, 36.99), (-20.0, 50.0)):
+            u, v = rng.uniform(lo, hi, (2, 3, 400))
+            S = ss.points(u, v)
+            assert S.shape == (3, 400, 3)
+            for k in range(3):
+                np.testing.assert_allclose(S[k], _channels_at(stacks[k], u[k], v[k]), rtol=1e-12, atol=1e-10)
 
 
 def test_the_direct_kernel_gives_what_the_sparse_matrix_gives(monkeypatch):

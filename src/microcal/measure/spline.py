@@ -178,7 +178,12 @@ class SplineStacks:
         C, H, W = self.shape
         u = np.asarray(u, np.float64).reshape(nv, -1)
         v = np.asarray(v, np.float64).reshape(nv, -1)
-        tx, ty = _taps(u, W), _taps(v, H)
+        if H == W:
+            # (a square window: both axes' taps in one pass)
+            t = _taps(np.stack([u, v]), W)
+            tx, ty = (None, None) if t is None else ((t[0][:, 0], t[1][:, 0]), (t[0][:, 1], t[1][:, 1]))
+        else:
+            tx, ty = _taps(u, W), _taps(v, H)
         if self.flat is None or tx is None or ty is None:
             return np.stack([stack_points(s, ui, vi) for s, ui, vi in zip(self.stacks, u, v)])
         (jx, wx), (jy, wy) = tx, ty
