@@ -253,3 +253,24 @@ def test_the_residual_of_the_views_together_is_that_of_each_view_on_its_own():
         samples.append(s)
     r = np.concatenate([s - np.mean(samples, axis=0) for s in samples])
     assert f.rms_dn == pytest.approx(float(np.sqrt(np.mean(r * r))), rel=1e-12)
+
+
+def test_a_neighbour_beyond_the_window_takes_no_cells_and_a_near_one_does(small_board):
+    """fit_deposit skips the nearer-neighbour test for a neighbour more than
+    the window's width away (no kept cell can be nearer to it): the same fit
+    as without it, while a neighbour inside that distance still takes the
+    cells nearer to it."""
+    tr, cams, imgs = small_board
+    t = tr["deposits"][0]
+    c = np.array(t["centroid_mm"])
+    a0 = 0.5e-3 * t["diameter_um"]
+    h0 = float(cap_height_mm(t["volume_nl"] * 1e-3, 2 * a0))
+    hw = 1.35 * a0 + 0.12
+    kw = dict(rounds=0, max_nfev=2, uncertainty=False)
+    alone = deposit_fit.fit_deposit(imgs, cams, c, a0, h0, 0.0, **kw)
+    far = deposit_fit.fit_deposit(imgs, cams, c, a0, h0, 0.0, others_mm=[c + [2 * hw + 0.011, 0.0]], **kw)
+    near = deposit_fit.fit_deposit(imgs, cams, c, a0, h0, 0.0, others_mm=[c + [1.5 * hw, 0.0]], **kw)
+    from dataclasses import astuple
+
+    np.testing.assert_equal(astuple(far), astuple(alone))   # (NaN u_*: left out here)
+    assert 0 < near.cells < alone.cells

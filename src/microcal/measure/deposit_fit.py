@@ -618,7 +618,10 @@ def fit_deposit(images, cameras, centre_mm, a_mm: float, h_mm: float, z_board_mm
     keep &= d0 <= hw
     if others_mm is not None and len(others_mm):
         for q in np.asarray(others_mm, float).reshape(-1, 2):
-            keep &= d0 <= np.hypot(X - q[0], Y - q[1])
+            # a neighbour farther than the window's width (and a cell) is
+            # farther from every kept cell than this deposit is: nothing to test
+            if np.hypot(q[0] - c[0], q[1] - c[1]) <= 2.0 * hw + cell_mm:
+                keep &= d0 <= np.hypot(X - q[0], Y - q[1])
     # a margin for the warp (the largest displacement is ~2 cells per 100 um)
     keep[:4] = keep[-4:] = False
     keep[:, :4] = keep[:, -4:] = False
