@@ -46,7 +46,11 @@ more damping cost 3-4 evaluations a fit and moved nothing that shows); the
 normal equations are summed from the Jacobian's blocks
 (:class:`_CapJacobian`).  On bench boards 1 and 2 this took ~11
 evaluations a fit to ~6; the RMS volume errors moved by +0.01 percentage
-points, height and centre by < 0.01 um.
+points, height and centre by < 0.01 um.  An evaluation samples all the
+views at once: one sparse product for every view's points
+(:class:`microcal.measure.spline.SplineStacks`), the photometric terms as
+``(views, cells)`` arrays; the same sums as view by view, so the same
+solutions.
 
 The volume is the cap's, ``pi h (3 a^2 + h^2) / 6``, measured from the
 local plane; the model error of a deposit that is not a cap is not

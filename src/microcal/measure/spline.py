@@ -22,7 +22,12 @@ The three channels are evaluated together (:func:`stack_points`): the
 sixteen B-spline weights of each point are computed once, as a sparse
 (points x cells) matrix, and applied to the channel-interleaved stack in one
 product; three ``map_coordinates`` passes computed them three times and
-were the largest cost of the deposit fit (same values to ~1e-15).
+were the largest cost of the deposit fit (same values to ~1e-15).  The
+product is SciPy's compiled COO kernel called directly (:func:`_product`;
+building and checking a ``coo_array`` per call cost about half as much
+again as the product), and :class:`SplineStacks` evaluates every view of a
+window in one product; both give the same sums in the same order.  The
+product itself is most of what is left of the sampling's cost.
 """
 
 from __future__ import annotations
