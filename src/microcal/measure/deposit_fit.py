@@ -410,7 +410,7 @@ def fit_cap(coefs, cameras, cell_xy, z_ref: float, start, weight=None,
 
     def sample(Z):
         # the spline of every view's window at the point the surface above
-        # each cell projects to (all views in one gather: SplineStacks)
+        # each cell projects to (all views in one sparse product: SplineStacks)
         k = (Z - z_ref) / (cz - Z)
         S = sampler.points((Xs + ex * k - org[0]) / cell, (Ys + ey * k - org[1]) / cell)
         # d(sample)/dZ: the displacement (x - C) dk/dZ, in cells, times the
