@@ -83,3 +83,10 @@ def test_the_direct_kernel_gives_what_the_sparse_matrix_gives(monkeypatch):
     via_matrix = spline.stack_points(st, u, v)
     np.testing.assert_allclose(direct, via_matrix, rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(direct, _channels_at(st, u, v), rtol=1e-12, atol=1e-10)
+
+    def other_signature(*args):
+        raise TypeError("coo_matmat_dense() takes 8 arguments")
+
+    # a SciPy whose private kernel takes other arguments: the sparse matrix
+    monkeypatch.setattr(spline, "_coo_kernel", lambda: other_signature)
+    np.testing.assert_allclose(spline.stack_points(st, u, v), via_matrix, rtol=1e-12, atol=1e-12)

@@ -145,16 +145,20 @@ def _product(w, cols, flat, n: int) -> np.ndarray:
     """``M @ flat`` for the sparse ``(n, len(flat))`` matrix of the entries
     ``w`` at ``(_rows(n), cols)`` (16 a row, tap-major): the compiled kernel
     called directly when there is one, which skips the matrix's
-    construction and checks (a third of the cost of a window's
-    evaluation), else through ``scipy.sparse``; the same sums in the same
+    construction and checks (on the bench about half the product's own
+    time), else through ``scipy.sparse`` (also when the private kernel
+    refuses the call: another SciPy's signature); the same sums in the same
     order either way."""
     from scipy import sparse
 
     kernel = _coo_kernel()
     if kernel is not None and cols.dtype == np.int32 and flat.flags.c_contiguous:
         out = np.zeros((n, flat.shape[1]))
-        kernel(w.size, flat.shape[1], _rows(n), cols, w, flat.reshape(-1), out)
-        return out
+        try:
+            kernel(w.size, flat.shape[1], _rows(n), cols, w, flat.reshape(-1), out)
+            return out
+        except (TypeError, ValueError):
+            pass
     M = sparse.coo_array((w, (_rows(n), cols)), shape=(n, flat.shape[0]))
     return np.asarray(M @ flat)
 
