@@ -46,7 +46,11 @@ more damping cost 3-4 evaluations a fit and moved nothing that shows); the
 normal equations are summed from the Jacobian's blocks
 (:class:`_CapJacobian`).  On bench boards 1 and 2 this took ~11
 evaluations a fit to ~6; the RMS volume errors moved by +0.01 percentage
-points, height and centre by < 0.01 um.
+points, height and centre by < 0.01 um.  An evaluation samples all the
+views at once: one sparse product for every view's points
+(:class:`microcal.measure.spline.SplineStacks`), the photometric terms as
+``(views, cells)`` arrays; the same sums as view by view, so the same
+solutions.
 
 The volume is the cap's, ``pi h (3 a^2 + h^2) / 6``, measured from the
 local plane; the model error of a deposit that is not a cap is not
@@ -59,7 +63,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from microcal.measure.spline import SPLINE_PAD, gradient_stack, spline_coefficients, stack_points
+from microcal.measure.spline import SPLINE_PAD, SplineStacks, gradient_stack, spline_coefficients
 from microcal.measure.stereo import _orthos
 
 __all__ = ["CapFit", "fit_cap", "fit_deposit", "map_orthos", "pooled_planes", "held_plane_uncertainty"]
@@ -388,8 +392,10 @@ def fit_cap(coefs, cameras, cell_xy, z_ref: float, start, weight=None,
                       False, f"too few cells to fit ({N})")
     Xs, Ys = X.ravel()[sel], Y.ravel()[sel]
     dXs, dYs = dX.ravel()[sel], dY.ravel()[sel]
-    ex = [Xs - c.C[0] for c in cameras]
-    ey = [Ys - c.C[1] for c in cameras]
+    # (nv, N): each view's cell-to-camera offsets
+    ex = np.stack([Xs - c.C[0] for c in cameras])
+    ey = np.stack([Ys - c.C[1] for c in cameras])
+
     def surface(p):
         c, Jc = _cap(dXs - p[0], dYs - p[1], p[2], p[3], blur_mm)
         Z = p[4] + p[5] * dXs + p[6] * dYs + c
@@ -400,16 +406,17 @@ def fit_cap(coefs, cameras, cell_xy, z_ref: float, start, weight=None,
         JZ[6] = dYs
         return Z, JZ.T
 
-    stacks = [gradient_stack(c) for c in coefs]
+    sampler = SplineStacks([gradient_stack(c) for c in coefs])
 
-    def sample(i, Z):
-        # the spline of view i's window at the point the surface above each cell projects to
+    def sample(Z):
+        # the spline of every view's window at the point the surface above
+        # each cell projects to (all views in one sparse product: SplineStacks)
         k = (Z - z_ref) / (cz - Z)
-        S = stack_points(stacks[i], (Xs + ex[i] * k - org[0]) / cell, (Ys + ey[i] * k - org[1]) / cell)
+        S = sampler.points((Xs + ex * k - org[0]) / cell, (Ys + ey * k - org[1]) / cell)
         # d(sample)/dZ: the displacement (x - C) dk/dZ, in cells, times the
         # (central-difference) gradient
         dk = (cz - z_ref) / (cz - Z) ** 2
-        return S[:, 0], (S[:, 1] * ex[i] + S[:, 2] * ey[i]) * dk / cell
+        return S[..., 0], (S[..., 1] * ex + S[..., 2] * ey) * dk / cell
 
     cache = {}
 
@@ -417,28 +424,20 @@ def fit_cap(coefs, cameras, cell_xy, z_ref: float, start, weight=None,
         key = q.tobytes()
         if key in cache:
             return cache[key]
-        p = q[:7]
-        Z, JZ = surface(p)
+        Z, JZ = surface(q[:7])
+        W, D = sample(Z)
         # every view against the mean of all (the paste's texture is the
-        # nuisance eliminated: no view's noise is counted twice)
-        Ws, Ds = [], []
-        for i in range(nv):
-            Wi, Di = sample(i, Z)
-            if i == 0:
-                Ws.append((Wi, Wi))
-                Ds.append(Di)
-                continue
-            g, o, gx, gy = q[7 + _NS * (i - 1):7 + _NS * i]
-            gain = g + gx * dXs + gy * dYs
-            Ws.append((Wi, Wi * gain + o))
-            Ds.append(Di * gain)
-        Tm = np.mean([w for _, w in Ws], axis=0)
-        Dm = np.mean(Ds, axis=0)
-        res = np.empty(nv * N)
-        for i in range(nv):
-            np.subtract(Ws[i][1], Tm, out=res[i * N:(i + 1) * N])
-        jac = _CapJacobian(JZ, np.subtract(Ds, Dm), [w for w, _ in Ws[1:]], dXs, dYs)
-        out = (res, jac)
+        # nuisance eliminated: no view's noise is counted twice); view 0's
+        # gain is 1 and its offset 0
+        ph = q[7:].reshape(nv - 1, _NS)
+        gain = np.empty((nv, N))
+        gain[0] = 1.0
+        gain[1:] = ph[:, :1] + ph[:, 2:3] * dXs + ph[:, 3:4] * dYs
+        Wg = W * gain
+        Wg[1:] += ph[:, 1:2]
+        Ds = D * gain
+        res = np.subtract(Wg, Wg.mean(0)).ravel()
+        out = (res, _CapJacobian(JZ, Ds - Ds.mean(0), W[1:], dXs, dYs))
         cache.clear()
         cache[key] = out
         return out
@@ -623,7 +622,10 @@ def fit_deposit(images, cameras, centre_mm, a_mm: float, h_mm: float, z_board_mm
     keep &= d0 <= hw
     if others_mm is not None and len(others_mm):
         for q in np.asarray(others_mm, float).reshape(-1, 2):
-            keep &= d0 <= np.hypot(X - q[0], Y - q[1])
+            # a neighbour farther than the window's width (and a cell) is
+            # farther from every kept cell than this deposit is: nothing to test
+            if np.hypot(q[0] - c[0], q[1] - c[1]) <= 2.0 * hw + cell_mm:
+                keep &= d0 <= np.hypot(X - q[0], Y - q[1])
     # a margin for the warp (the largest displacement is ~2 cells per 100 um)
     keep[:4] = keep[-4:] = False
     keep[:, :4] = keep[:, -4:] = False
