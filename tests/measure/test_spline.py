@@ -3,6 +3,7 @@
 gradients beside it."""
 
 import numpy as np
+import pytest
 
 
 def test_opencv_bicubic_misreads_a_ramp_and_the_spline_does_not():
@@ -90,3 +91,28 @@ def test_the_direct_kernel_gives_what_the_sparse_matrix_gives(monkeypatch):
     # a SciPy whose private kernel takes other arguments: the sparse matrix
     monkeypatch.setattr(spline, "_coo_kernel", lambda: other_signature)
     np.testing.assert_allclose(spline.stack_points(st, u, v), via_matrix, rtol=1e-12, atol=1e-12)
+
+
+def test_a_kernel_that_answers_wrongly_is_not_used(monkeypatch):
+    """The private kernel is checked once against coo_array: one that takes
+    the arguments but computes something else (another SciPy's meaning of
+    them) is refused, and the sparse matrix is used."""
+    import scipy.sparse._sparsetools as st_mod
+
+    from microcal.measure import spline
+
+    if not hasattr(st_mod, "coo_matmat_dense"):
+        pytest.skip("this SciPy has no coo_matmat_dense")
+    real = st_mod.coo_matmat_dense
+
+    def negated_weights(nnz, n, rows, cols, w, flat, out):
+        real(nnz, n, rows, cols, -w, flat, out)     # another meaning of the weights
+
+    spline._coo_kernel.cache_clear()
+    monkeypatch.setattr(st_mod, "coo_matmat_dense", negated_weights)
+    try:
+        assert spline._coo_kernel() is None
+    finally:
+        spline._coo_kernel.cache_clear()
+    monkeypatch.undo()
+    assert spline._coo_kernel() is real

@@ -130,15 +130,30 @@ def stack_points(stack: np.ndarray, u, v) -> np.ndarray:
 
 
 
+@functools.lru_cache(maxsize=1)
 def _coo_kernel():
     """SciPy's compiled COO x dense product (``coo_matmat_dense``, what
     ``coo_array @ ndarray`` calls after building and checking the matrix),
-    or None where this SciPy has no such kernel."""
+    or None where this SciPy has no such kernel or where it does not give,
+    on a small product checked once, what ``coo_array`` gives (the kernel
+    is private: another SciPy may take other arguments)."""
+    from scipy import sparse
+
     try:
         from scipy.sparse._sparsetools import coo_matmat_dense
     except ImportError:
         return None
-    return coo_matmat_dense
+    rows = np.array([0, 0, 1, 2, 2, 2], np.int32)
+    cols = np.array([1, 3, 0, 3, 2, 1], np.int32)
+    w = np.array([0.5, -1.25, 2.0, 0.75, 3.0, -0.5])
+    flat = np.arange(12.0).reshape(4, 3) ** 1.5
+    out = np.zeros((3, 3))
+    try:
+        coo_matmat_dense(w.size, 3, rows, cols, w, flat.reshape(-1), out)
+    except (TypeError, ValueError):
+        return None
+    want = np.asarray(sparse.coo_array((w, (rows, cols)), shape=(3, 4)) @ flat)
+    return coo_matmat_dense if np.allclose(out, want, rtol=1e-14, atol=0) else None
 
 
 def _product(w, cols, flat, n: int) -> np.ndarray:
@@ -152,7 +167,10 @@ def _product(w, cols, flat, n: int) -> np.ndarray:
     from scipy import sparse
 
     kernel = _coo_kernel()
-    if kernel is not None and cols.dtype == np.int32 and flat.flags.c_contiguous:
+    # (the kernel does not check its indices, as coo_array does: an index
+    # outside the matrix would write outside memory, not raise)
+    if kernel is not None and cols.dtype == np.int32 and flat.flags.c_contiguous and \
+            (cols.size == 0 or (cols.min() >= 0 and cols.max() < flat.shape[0])):
         out = np.zeros((n, flat.shape[1]))
         try:
             kernel(w.size, flat.shape[1], _rows(n), cols, w, flat.reshape(-1), out)
