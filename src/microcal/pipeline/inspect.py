@@ -335,7 +335,10 @@ def _calibration_share(res, cal, cams, prog, z_board_mm: float, thresholds, wher
     u_v, u_h = calibration_uncertainty(cams, block, xy, a, h, z_board_mm)
     for r, uv, uh in zip(fitted, u_v, u_h):
         add_calibration_uncertainty(r, float(uv), 1000.0 * float(uh), thresholds)
-    return f"camera covariance ({len(block[0])} parameters: {', '.join(block[0])})", []
+    miss = [r.id for r, uv in zip(fitted, u_v) if not np.isfinite(uv)]
+    warn = [f"{len(miss)} deposit(s) seen whole by fewer than two images have no calibration share in their "
+            f"uncertainty (ids {', '.join(map(str, miss[:10]))}{', ...' if len(miss) > 10 else ''})"] if miss else []
+    return f"camera covariance ({len(block[0])} parameters: {', '.join(block[0])})", warn
 
 
 def _board_blur(blur_mm, cal, cam, z_board_mm: float, where: str) -> tuple[float, str, list]:
