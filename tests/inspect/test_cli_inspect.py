@@ -140,3 +140,36 @@ def test_a_broken_blur_table(board, tmp_path):
     _one_line_error(run("inspect", d, "--camera", bad, "--out", tmp_path / "o"), "camera_badblur.json",
                     "blur", "depth_mm")
     assert not (tmp_path / "o").exists()
+
+
+def test_the_calibration_share_follows_the_principal_distance(board, tmp_path):
+    """A camera.json whose covariance holds only the principal distance
+    (sd 0.2 %): every cap-fit deposit's calibration share is what normal-case
+    stereo gives analytically (heights scale with f, the base does not), and
+    the stated u holds it in quadrature.  The law ignores the lens
+    distortion (k1 = -0.12 here): with another f the undistorted points move
+    by a position-dependent ~0.004 px, against ~1.2 px of disparity per
+    0.1 mm of height, which across a 1 mm base adds up to ~10 % of the
+    share; small deposits follow the law to 3 %."""
+    d, cam, _ = board
+    c = json.loads(cam.read_text())
+    f = c["K"][0][0]
+    e = 0.002
+    c["covariance"] = {"names": ["fx", "fy"], "matrix": [[(f * e) ** 2] * 2] * 2}   # fx, fy fully correlated
+    cc = tmp_path / "camera_cov.json"
+    cc.write_text(json.dumps(c))
+    out = tmp_path / "o"
+    r = run("inspect", d, "--camera", cc, "--out", out, "--blur-um", "0")
+    assert r.returncode == 0, r.stderr
+    doc = json.loads((out / "deposits.json").read_text())
+    assert doc["calibration_uncertainty"].startswith("camera covariance (2 parameters: fx, fy)")
+    fitted = [x for x in doc["deposits"] if x["method"] == "cap-fit"]
+    assert len(fitted) >= 5 and sum(x["area_mm2"] < np.pi * 0.25 ** 2 for x in fitted) >= 3
+    for x in fitted:
+        a2 = x["area_mm2"] / np.pi
+        h = x["height_max_um"] * 1e-3
+        want = x["volume_pct"] * e * (3 * a2 + 3 * h * h) / (3 * a2 + h * h)
+        tol = 0.03 if a2 < 0.25 ** 2 else 0.12
+        assert x["volume_u_cal_pct"] == pytest.approx(want, rel=tol), x["id"]
+        assert x["height_u_cal_um"] == pytest.approx(x["height_max_um"] * e, rel=tol), x["id"]
+        assert x["volume_u_pct"] > x["volume_u_cal_pct"]
