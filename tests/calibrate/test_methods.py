@@ -162,3 +162,15 @@ def test_mcco_datum_removes_similarity_and_relief_scale():
     np.testing.assert_array_equal(_datum(X, X0, "none"), X)
     with pytest.raises(InputError, match="mcco_datum"):
         _datum(X, X0, "bad")
+
+
+def test_sc_carries_its_first_images_covariance(synth):
+    """SC's camera (image 0's intrinsics and pose, what a normal-case
+    measurement uses) carries that image's own calibration covariance."""
+    views, _, _, _ = synth
+    sc = calibrate(views, "sc", lens="k1-k2", image_size=(2048, 2048))
+    own = calibrate(views[:1], "sc", lens="k1-k2", image_size=(2048, 2048), image=0).to_dict()["covariance"]
+    cov = sc.to_dict()["covariance"]
+    assert cov["names"] == own["names"] and cov["names"][:2] == ["fx", "fy"]
+    np.testing.assert_allclose(cov["matrix"], own["matrix"], rtol=1e-9)
+    assert np.sqrt(cov["matrix"][0][0]) == pytest.approx(sc.std["fx"], rel=1e-6)

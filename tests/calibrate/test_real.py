@@ -49,3 +49,18 @@ def test_zhang_reproduces_opencv_reference_file(chess_views):
     assert abs(z.K[0, 0] - Kref[0, 0]) < 0.5
     assert abs(z.K[0, 2] - Kref[0, 2]) < 0.5
     assert abs(z.K[1, 2] - Kref[1, 2]) < 0.5
+
+
+def test_zhang_covariance_is_opencvs_with_the_focal_lengths_tied(chess_views):
+    """OpenCV gives standard deviations, not correlations: the covariance is
+    their squares on the diagonal, fx and fy one parameter (aspect ratio
+    held), so fully correlated."""
+    res = calibrate(chess_views, "zhang", "k1-k2", (640, 480))
+    cov = res.to_dict()["covariance"]
+    names, M = cov["names"], np.array(cov["matrix"])
+    assert names[:4] == ["fx", "fy", "cx", "cy"]
+    np.testing.assert_allclose(np.sqrt(np.diag(M)), [res.std[n] for n in names], rtol=1e-12)
+    assert M[0, 1] == pytest.approx(M[0, 0]) and M[0, 1] == pytest.approx(M[1, 1])
+    off = M - np.diag(np.diag(M))
+    off[0, 1] = off[1, 0] = 0.0
+    assert not off.any()

@@ -425,6 +425,9 @@ def _calibrate_sc_each(views, c: Common) -> CalibrationResult:
         message="independent single-image calibrations (H SC)",
         success=all(r.success for r in singles), time_s=time.perf_counter() - c.t0,
         per_image=[{"K": r.K, "k": r.k, "t": r.t, "std": r.std} for r in singles],
+        # image 0's own covariance: its intrinsics and pose are the camera(0)
+        # a normal-case measurement uses
+        covariance_json=first.to_dict().get("covariance"),
     )
 
 
@@ -881,8 +884,22 @@ def zhang_on_field(zhang: CalibrationResult, correspondences) -> CalibrationResu
     b = res.bundle
     return replace(res, method="zhang", std=std, stage_xy_mm=stage, bundle=None,
                    nfev=b.nfev, sigma0=b.sigma0,
+                   covariance_json=_zhang_field_covariance(zhang.covariance_json, res.to_dict().get("covariance")),
                    zhang={"n_views": len(zhang.paths), "repro_error_px": zhang.repro_error_px,
                           "per_image_rms_px": zhang.per_image_rms_px})
+
+
+def _zhang_field_covariance(intrinsics: dict | None, poses: dict | None) -> dict | None:
+    """The chessboard's intrinsics covariance and the field resection's
+    pose covariance side by side (block-diagonal: the resection held the
+    intrinsics exact, so their correlation is not known)."""
+    if not intrinsics or not poses:
+        return None
+    n1, n2 = list(intrinsics["names"]), list(poses["names"])
+    M = np.zeros((len(n1) + len(n2),) * 2)
+    M[:len(n1), :len(n1)] = np.asarray(intrinsics["matrix"], float)
+    M[len(n1):, len(n1):] = np.asarray(poses["matrix"], float)
+    return {"names": n1 + n2, "matrix": M.tolist()}
 
 
 # --------------------------------------------------------------------------- zhang
@@ -958,6 +975,12 @@ def _zhang(views, lens, image_size, flags, stage, t0) -> CalibrationResult:
         f_sd = max(std.get("fx", 0.0), std.get("fy", 0.0))
         if f_sd > 0:
             std["fx"] = std["fy"] = f_sd
+    # OpenCV gives no correlations: a diagonal covariance, fx and fy one
+    # parameter when the aspect ratio is held
+    names = [n for n in ("fx", "fy", "cx", "cy", "k1", "k2", "t1", "t2", "k3") if n in std]
+    cov = np.diag([std[n] ** 2 for n in names])
+    if flags & cv2.CALIB_FIX_ASPECT_RATIO and "fx" in names and "fy" in names:
+        cov[names.index("fx"), names.index("fy")] = cov[names.index("fy"), names.index("fx")] = std["fx"] ** 2
     Rs, Cs = [], []
     for rv, tv, v in zip(rvecs, tvecs, views):
         R = cv2.Rodrigues(rv)[0]
@@ -978,4 +1001,5 @@ def _zhang(views, lens, image_size, flags, stage, t0) -> CalibrationResult:
         {"mean": float(allr.mean()), "rms": float(np.sqrt(np.mean(allr**2))),
          "opencv_rms": float(rms)}, per, std=std, stage_xy_mm=None, status=1,
         message=f"cv2.calibrateCamera flags={flags}", time_s=time.perf_counter() - t0,
+        covariance_json={"names": names, "matrix": cov.tolist()} if names else None,
     )
