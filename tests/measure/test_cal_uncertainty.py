@@ -51,6 +51,11 @@ def test_a_common_shift_moves_nothing():
 def test_one_view_is_no_measurement():
     u_v, u_h = calibration_uncertainty(cams(((0, 0),)), block(["fx"], [5.0]), XY, A, H, 0.0)
     assert np.all(np.isnan(u_v)) and np.all(np.isnan(u_h))
+    # two views, but one deposit outside the second: that one alone is NaN
+    xy = np.r_[XY, [[-30.0, 0.0]]]
+    u_v, _ = calibration_uncertainty(cams(((0, 0), (4.65, 0))), block(["fx"], [5.0]), xy,
+                                     np.r_[A, 0.2], np.r_[H, 0.1], 0.0)
+    assert np.all(np.isfinite(u_v[:3])) and np.isnan(u_v[3])
 
 
 def test_block_takes_the_inspections_parameters_only():

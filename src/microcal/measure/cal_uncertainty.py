@@ -136,6 +136,8 @@ def calibration_uncertainty(cams, block, xy_mm, a_mm, h_mm, z_board_mm: float):
         (uv[..., 0] <= W - 1) & (uv[..., 1] <= H - 1)
     # a deposit counts in the views that see all its points
     per = seen.reshape(len(cams), n, -1).all(axis=2)
+    if not (per.sum(axis=0) >= 2).any():
+        return np.full(n, np.nan), np.full(n, np.nan)
     seen = np.repeat(per, P.shape[1], axis=1)
     lam, V = np.linalg.eigh(S)
     keep = lam > lam.max() * 1e-12
