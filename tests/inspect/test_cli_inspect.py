@@ -55,6 +55,9 @@ def test_inspect_writes_its_files(board, tmp_path):
     # nor a covariance: the calibration's share is not in the uncertainties, and said so
     assert doc["calibration_uncertainty"] == "none" and any("no covariance" in w for w in doc["warnings"])
     assert all(np.isnan(d["volume_u_cal_pct"]) for d in doc["deposits"] if d["volume_u_cal_pct"] is not None)
+    # and the page a user reads says the same
+    page = (out / "report.html").read_text()
+    assert "blur corrected: 0.00 um (none)" in page and "no covariance" in page and "no blur measurement" in page
     assert all({"volume_nl", "height_max_um", "offset_um", "flags"} <= set(d) for d in doc["deposits"])
     assert all(np.isfinite(d["volume_nl"]) for d in doc["deposits"] if d["flags"] != ["not-seen"])
     assert res["deposits"] == len(tr["deposits"])

@@ -418,7 +418,10 @@ def write_outputs(out_dir, run: dict, meta: dict | None = None) -> dict:
         fh.write(_ply(hmap))
     page = inspection_html(h, hmap.grid, res, run["program"],
                            {"dataset": run.get("dataset"), "images": run.get("n_images"),
-                            **run["summary"]["flags"]})
+                            **run["summary"]["flags"],
+                            "blur corrected": f"{run.get('blur_um', 0.0):.2f} um ({run.get('blur_source')})",
+                            "calibration's share of u": run.get("calibration_uncertainty"),
+                            **({"warnings": " | ".join(run["warnings"])} if run.get("warnings") else {})})
     with atomic_write(out / "report.html", overwrite=False) as fh:
         fh.write(page)
     return {f: str(out / f) for f in OUTPUT_FILES}
