@@ -23,11 +23,14 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from microcal.camera.distortion import Distortion
+from microcal.camera.params import CameraState, ParamLayout
 from microcal.camera.triangulate import triangulate
 
 __all__ = ["camera_block", "calibration_uncertainty"]
 
-_INTRINSICS = ("fx", "fy", "cx", "cy", "s")
+#: One camera with every distortion term there is: the names (and their
+#: meaning) of the calibration's parameters this module may move.
+_LAYOUT = ParamLayout(n_images=1, lens="k1-k4-t1-t2")
 
 
 def camera_block(covariance: dict | None) -> tuple[list, np.ndarray] | None:
@@ -39,8 +42,8 @@ def camera_block(covariance: dict | None) -> tuple[list, np.ndarray] | None:
         return None
     names = list(covariance.get("names") or [])
     M = np.asarray(covariance.get("matrix"), dtype=float)
-    idx = [i for i, n in enumerate(names) if n in _INTRINSICS or (n[:1] in "kt" and n[1:].isdigit())
-           or n.startswith(("pose0.", "stage."))]
+    known = set(_LAYOUT.names)
+    idx = [i for i, n in enumerate(names) if _as_pose0(n) in known]
     if not idx or M.shape != (len(names), len(names)):
         return None
     B = M[np.ix_(idx, idx)]
@@ -49,26 +52,27 @@ def camera_block(covariance: dict | None) -> tuple[list, np.ndarray] | None:
     return [names[i] for i in idx], 0.5 * (B + B.T)
 
 
+def _as_pose0(name: str) -> str:
+    """A stage-mode pose parameter (``stage.r0``...) is pose 0's."""
+    return "pose0." + name[6:] if name.startswith("stage.") else name
+
+
 def _moved_camera(cam, names, delta):
-    intr = {"fx": cam.fx, "fy": cam.fy, "cx": cam.cx, "cy": cam.cy, "s": cam.s}
-    k = list(cam.distortion.k)
-    t = list(cam.distortion.t)
-    rv = Rotation.from_matrix(cam.R).as_rotvec()
-    C = np.array(cam.C, float)
+    """``cam`` with the named parameters (the calibration's names,
+    :class:`~microcal.camera.params.ParamLayout`) moved by ``delta``."""
+    k = np.asarray(cam.distortion.k, float)
+    state = CameraState(np.array([cam.fx, cam.fy, cam.cx, cam.cy, cam.s]), k,
+                        np.asarray(cam.distortion.t, float),
+                        Rotation.from_matrix(cam.R).as_rotvec()[None], np.asarray(cam.C, float)[None])
+    x = _LAYOUT.pack(state)
     for n, d in zip(names, delta):
-        if n in intr:
-            intr[n] += d
-        elif n.startswith(("pose0.r", "stage.r")):
-            rv[int(n[-1])] += d
-        elif n.startswith(("pose0.C", "stage.C")):
-            C[int(n[-1])] += d
-        elif n[0] == "k" and n[1:].isdigit() and int(n[1:]) <= len(k):
-            k[int(n[1:]) - 1] += d
-        elif n[0] == "t" and n[1:].isdigit() and int(n[1:]) <= len(t):
-            t[int(n[1:]) - 1] += d
-    c = cam.with_intrinsics([intr[n] for n in _INTRINSICS])
-    c = c.with_distortion(Distortion(k=tuple(k), t=tuple(t), convention=cam.distortion.convention))
-    return c.with_pose(Rotation.from_rotvec(rv).as_matrix(), C)
+        x[_LAYOUT.index(_as_pose0(n))] += d
+    st = _LAYOUT.unpack(x)
+    c = cam.with_intrinsics(st.intrinsics)
+    # (the layout's k4 slots beyond the camera's own stay 0 and are dropped)
+    nk = max(len(k), max((int(n[1:]) for n in names if n[0] == "k" and n[1:].isdigit()), default=0))
+    c = c.with_distortion(Distortion(k=tuple(st.k[:nk]), t=tuple(st.t), convention=cam.distortion.convention))
+    return c.with_pose(st.R(0), st.C[0])
 
 
 def _deposit_points(xy, a, h, z_board, n_ring: int = 8):
