@@ -17,8 +17,8 @@ from microcal.detect.centres import conic_sampson_distance, fit_ellipse
 from microcal.errors import CalibrationError, DegenerateGeometryError, DetectionError, InputError
 from microcal.geometry import hartley_normalise
 
-__all__ = ["Blob", "EdgePoints", "ESWResult", "segment_balls", "edge_points", "edge_spread_width", "gaussian_profile_fit",
-           "ConicFit", "fit_conic", "conic_centre", "ball_centre"]
+__all__ = ["Blob", "EdgePoints", "ESWResult", "segment_balls", "edge_points", "edge_spread_width",
+           "gaussian_profile_fit", "mad_inliers", "ConicFit", "fit_conic", "conic_centre", "ball_centre"]
 
 
 @dataclass
@@ -348,15 +348,21 @@ def edge_spread_width(
     if good.sum() < 10:
         raise DetectionError(f"{name}: edge spread fit failed on all but {int(good.sum())} segments")
     s = sg[good]
-    med = np.median(s)
-    mad = np.median(np.abs(s - med)) * 1.4826 + 1e-9
-    keep = np.abs(s - med) < 4 * mad
+    keep = mad_inliers(s)
     s = s[keep]
     sbar = float(s.mean())
     esw = 4.0 * np.sqrt(max(sbar**2 - sigma0**2, 0.0))
     esw_psf = 4.0 * np.sqrt(max(sbar**2 - sigma0**2 - step_px**2 / 3.0 - 1.0 / 12.0, 0.0))
     return ESWResult(float(esw), float(esw_psf), sbar, s, np.degrees(th[good][keep]), c, R)
 
+
+
+def mad_inliers(v: np.ndarray, k: float = 4.0) -> np.ndarray:
+    """Mask of the values within ``k`` robust standard deviations (1.4826
+    MAD) of their median: how the edge-spread fits drop their outliers."""
+    v = np.asarray(v, float)
+    med = np.median(v)
+    return np.abs(v - med) < k * (1.4826 * np.median(np.abs(v - med)) + 1e-12)
 
 
 def gaussian_profile_fit(g: np.ndarray, rr, step_px: float, mu0, length_px: float, max_iter: int = 30):

@@ -32,7 +32,7 @@ import cv2
 import numpy as np
 from scipy import ndimage
 
-from microcal.detect.ball import gaussian_profile_fit
+from microcal.detect.ball import gaussian_profile_fit, mad_inliers
 from microcal.errors import InputError
 
 __all__ = ["RimBlur", "dot_rim_blur"]
@@ -133,9 +133,7 @@ def dot_rim_blur(image, uv, radius_px, *, name: str = "image", sigma0: float = 0
     out, u, cnt = nan.copy(), nan.copy(), np.bincount(di[ok], minlength=n)
     for k in np.nonzero(cnt >= min_segments)[0]:
         v = s2[ok & (di == k)]
-        med = np.median(v)
-        mad = 1.4826 * np.median(np.abs(v - med)) + 1e-12
-        v = v[np.abs(v - med) < 4 * mad]
+        v = v[mad_inliers(v)]
         if len(v) < min_segments:
             continue
         var = v.mean() - sigma0 ** 2 - step_px ** 2 / 3.0

@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from microcal.camera.rig import CalibrationResult
+from microcal.detect.ball import mad_inliers
 from microcal.detect.rim_blur import dot_rim_blur
 from microcal.errors import InputError
 from microcal.io import read_image
@@ -48,9 +49,7 @@ def _levels(depth: np.ndarray, sigma: np.ndarray) -> dict:
         if len(s) < 5:
             continue
         s2 = s * s
-        med = np.median(s2)
-        mad = 1.4826 * np.median(np.abs(s2 - med)) + 1e-12
-        keep = np.abs(s2 - med) < 4 * mad
+        keep = mad_inliers(s2)
         if keep.sum() >= 3:
             s2, d = s2[keep], d[keep]
         sig = float(np.sqrt(s2.mean()))
