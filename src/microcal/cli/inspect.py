@@ -51,7 +51,7 @@ def register(app: typer.Typer) -> None:
         from microcal.errors import InputError
         from microcal.inspect import Thresholds
         from microcal.io import to_jsonable
-        from microcal.pipeline.inspect import OUTPUT_FILES, inspect_dataset, write_outputs
+        from microcal.pipeline.inspect import check_output_folder, inspect_dataset, write_outputs
 
         org = None
         if origin:
@@ -62,9 +62,7 @@ def register(app: typer.Typer) -> None:
                 raise InputError(f"--board-origin: expected X,Y in mm, got {origin!r}") from None
         if blur_um is not None and not (0.0 <= blur_um < 100.0):
             raise InputError(f"--blur-um: expected the blur's standard deviation in um, 0 to 100, got {blur_um!r}")
-        for f in OUTPUT_FILES:           # before minutes of work, not after
-            if (out / f).exists():
-                raise InputError(f"{out / f}: exists already; choose another --out folder (nothing was overwritten)")
+        check_output_folder(out)          # before minutes of work, not after
         th = Thresholds(missing_pct=missing_pct, insufficient_pct=insufficient_pct, excess_pct=excess_pct,
                         offset_fraction=offset_fraction, missing_texture_dn=missing_texture_dn, guard=guard)
         con = Console(stderr=True)

@@ -15,7 +15,7 @@ import numpy as np
 from microcal.errors import DegenerateGeometryError, InputError
 from microcal.pipeline.blur import blur_at_depth, check_blur_table
 
-__all__ = ["board_cameras", "fit_caps", "inspect_dataset", "write_outputs", "OUTPUT_FILES"]
+__all__ = ["board_cameras", "check_output_folder", "fit_caps", "inspect_dataset", "write_outputs", "OUTPUT_FILES"]
 
 #: The files ``write_outputs`` writes into the output folder.
 OUTPUT_FILES = ("deposits.csv", "deposits.json", "height_um.tiff", "height.png", "points.ply",
@@ -372,6 +372,18 @@ def _ply(hmap, step: int = 2) -> bytes:
     return head.encode("ascii") + P.tobytes()
 
 
+def check_output_folder(out_dir) -> Path:
+    """``out_dir`` as a Path; InputError when it is a file or already holds
+    one of :data:`OUTPUT_FILES` (nothing a user has is overwritten)."""
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"{out}: exists and is not a folder")
+    for f in OUTPUT_FILES:
+        if (out / f).exists():
+            raise InputError(f"{out / f}: exists already; choose another --out folder (nothing was overwritten)")
+    return out
+
+
 def write_outputs(out_dir, run: dict, meta: dict | None = None) -> dict:
     """Write :data:`OUTPUT_FILES` into ``out_dir`` atomically; an existing
     file is never overwritten (InputError)."""
@@ -380,12 +392,7 @@ def write_outputs(out_dir, run: dict, meta: dict | None = None) -> dict:
     from microcal.io import atomic_write, write_json
     from microcal.report.inspection import height_png, inspection_html
 
-    out = Path(out_dir)
-    if out.exists() and not out.is_dir():
-        raise InputError(f"{out}: exists and is not a folder")
-    for f in OUTPUT_FILES:
-        if (out / f).exists():
-            raise InputError(f"{out / f}: exists already; choose another --out folder (nothing was overwritten)")
+    out = check_output_folder(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     res = run["results"]
     hmap = run["hmap"]
