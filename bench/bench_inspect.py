@@ -262,7 +262,17 @@ def print_accuracy(res: dict) -> None:
 
 def speed(cams: dict) -> dict:
     """The whole inspection of one 2048 x 2048 pair against StereoSGBM on
-    the same (rectified) pair, same run."""
+    the same pair, same run.
+
+    The peer gets the pair rectified as the inspection rectifies it (the
+    views resampled onto the inspection's own board grid, the program's
+    area, at its board plane) and runs with the configuration of the
+    StereoSGBM-only peer of the accuracy section (``stereo._sgbm``: block 3,
+    the disparity range of the heights searched); only ``compute`` is
+    timed; again on the whole rectified pair (every cell either view sees,
+    which SGBM matches where both do).  A third peer is that whole
+    StereoSGBM-only inspection (load, rectify, SGBM, triangulate,
+    measure)."""
     import cv2
 
     from microcal.measure import stereo
@@ -271,33 +281,58 @@ def speed(cams: dict) -> dict:
     from microcal.pipeline.perspective import load_camera
 
     d = board(0, grid=(2, 1))
-    ts, tp, parts = [], [], []
+    ts, tw, parts = [], [], []
     for _ in range(2):
         t0 = time.perf_counter()
         run = inspect_dataset(d, cams["mcco"])
         ts.append(time.perf_counter() - t0)
         parts.append(run["timing_s"])
+    for _ in range(2):
+        t0 = time.perf_counter()
+        inspect_dataset(d, cams["mcco"], refine=False, fit=False)
+        tw.append(time.perf_counter() - t0)
     ds = load_dataset(d)
     recs = [r for r in ds.images if r.role in ("inspection", "other")]
     cs = board_cameras(load_camera(cams["mcco"]), recs, "bench")
     ims = [read_image(r.path) for r in recs]
-    g = stereo.grid_for(cs, 0.45, 0.01)
-    o, m = stereo._orthos(ims, cs, g, 0.45)
-    L = np.clip(o[1], 0, 255).astype(np.uint8)
-    R = np.clip(o[0], 0, 255).astype(np.uint8)
-    sg = cv2.StereoSGBM_create(minDisparity=-2, numDisparities=16, blockSize=5, P1=200, P2=800,
+    g = run["hmap"].grid
+    z = float(run["hmap"].info.get("z_ortho_mm", run["hmap"].z_board_mm))
+    # the disparity range the inspection searches (stereo.sgbm_heights's default heights)
+    b = abs(float(cs[1].C[0] - cs[0].C[0]))
+    cz = float(cs[0].C[2])
+    dmin = int(np.floor(-0.1 / (cz - z) * b / g.cell_mm)) - 1
+    dmax = int(np.ceil(0.4 / (cz - z) * b / g.cell_mm)) + 1
+    nd = int(np.ceil((dmax - dmin + 1) / 16.0)) * 16
+    sg = cv2.StereoSGBM_create(minDisparity=dmin, numDisparities=nd, blockSize=3, P1=72, P2=288,
+                               disp12MaxDiff=1, uniquenessRatio=5, speckleWindowSize=0, speckleRange=0,
                                mode=cv2.STEREO_SGBM_MODE_SGBM)
-    for _ in range(2):
-        t0 = time.perf_counter()
-        sg.compute(L, R)
-        tp.append(time.perf_counter() - t0)
-    out = {"ours_s": min(ts), "sgbm_s": min(tp), "grid": list(g.shape), "ratio": min(ts) / min(tp),
-           "breakdown_s": parts[int(np.argmin(ts))]}
-    print(f"\n== Speed: one 2048 x 2048 pair ==\nwhole inspection {out['ours_s']:.2f} s, StereoSGBM alone on the "
-          f"rectified pair ({g.shape[1]} x {g.shape[0]} cells, 16 disparities) {out['sgbm_s']:.2f} s, "
-          f"ratio {out['ratio']:.1f} (target <= 3)", flush=True)
+    peers = {}
+    # on the inspection's own grid (the program's area), and on the whole
+    # rectified pair (every cell either view sees)
+    for name, grid in (("grid", g), ("pair", stereo.grid_for(cs, z, g.cell_mm))):
+        o, m = stereo._orthos(ims, cs, grid, z)
+        L = np.clip(o[1], 0, 255).astype(np.uint8)
+        R = np.clip(o[0], 0, 255).astype(np.uint8)
+        tp = []
+        for _ in range(2):
+            t0 = time.perf_counter()
+            sg.compute(L, R)
+            tp.append(time.perf_counter() - t0)
+        peers[name] = (min(tp), list(grid.shape))
+    out = {"ours_s": min(ts), "sgbm_s": peers["grid"][0], "sgbm_pair_s": peers["pair"][0],
+           "sgbm_inspection_s": min(tw), "grid": peers["grid"][1], "pair_grid": peers["pair"][1],
+           "disparities": nd, "ratio": min(ts) / peers["grid"][0], "ratio_pair": min(ts) / peers["pair"][0],
+           "ratio_sgbm_inspection": min(ts) / min(tw), "breakdown_s": parts[int(np.argmin(ts))]}
+    (gh, gw), (ph, pw) = out["grid"], out["pair_grid"]
+    print(f"\n== Speed: one 2048 x 2048 pair (min of 2 runs each) ==\nwhole inspection {out['ours_s']:.2f} s "
+          f"against StereoSGBM alone ({nd} disparities, block 3) on the pair rectified as the inspection "
+          f"rectifies it, the program's area ({gw} x {gh} cells) {out['sgbm_s']:.2f} s: ratio "
+          f"{out['ratio']:.1f} (target <= 3); on the whole rectified pair ({pw} x {ph} cells) "
+          f"{out['sgbm_pair_s']:.2f} s: ratio {out['ratio_pair']:.1f}", flush=True)
+    print(f"the whole StereoSGBM-only inspection (load, rectify, SGBM, triangulate, measure) "
+          f"{out['sgbm_inspection_s']:.2f} s: ratio {out['ratio_sgbm_inspection']:.1f}", flush=True)
     b = out["breakdown_s"]
-    print(f"of which: load and dense reconstruction {b['reconstruct']:.2f} s (ratio {b['reconstruct'] / min(tp):.1f}), "
+    print(f"of which: load and dense reconstruction {b['reconstruct']:.2f} s (ratio {b['reconstruct'] / out['sgbm_s']:.1f}), "
           f"dense figures {b['measure']:.2f} s, registration and cap fits {b['fit']:.2f} s", flush=True)
     return out
 

@@ -277,29 +277,28 @@ def sgbm_heights(ortho_i, ortho_j, mask_i, mask_j, cam_i, cam_j, grid: BoardGrid
     d = _sgbm(np.ascontiguousarray(L), np.ascontiguousarray(R), dmax, dmin)
     if ax == 1:
         d = d.T
-    k = d * grid.cell_mm / bl
+    k = d * np.float32(grid.cell_mm / bl)
     m = mask_i & mask_j & (_local_sd(ortho_i) > min_texture_dn)
     k[~m] = np.nan
-    # d is at the left view's position q = x + (x - C_left) k: move it onto x
+    # d is at the left view's position q = x + (x - C_left) k: move it onto
+    # x.  In cells: column j + k (x_j - C) / cell (the offsets per column and
+    # row in float64, the products in float32: 1e-6 cell at the largest)
     cl = cam_i if b[ax] > 0 else cam_j
-    # (float64 arithmetic on the grid's X row and Y column, cast to float32)
-    x = (grid.origin_mm[0] + np.arange(grid.shape[1]) * grid.cell_mm)[None, :]
-    y = (grid.origin_mm[1] + np.arange(grid.shape[0]) * grid.cell_mm)[:, None]
-    kf = k.astype(np.float64)
-    kf[~np.isfinite(kf)] = 0.0
-    maps = []
-    for w, c, o in ((x, cl.C[0], grid.origin_mm[0]), (y, cl.C[1], grid.origin_mm[1])):
-        t = kf * (w - c)
-        t += w
-        t -= o
-        t /= grid.cell_mm
-        maps.append(t.astype(np.float32))
-    del kf, t
+    x = grid.origin_mm[0] + np.arange(grid.shape[1]) * grid.cell_mm
+    y = grid.origin_mm[1] + np.arange(grid.shape[0]) * grid.cell_mm
+    kf = np.where(np.isfinite(k), k, np.float32(0.0))
+    mx = kf * ((x - cl.C[0]) / grid.cell_mm).astype(np.float32)[None, :]
+    mx += np.arange(grid.shape[1], dtype=np.float32)[None, :]
+    my = kf * ((y - cl.C[1]) / grid.cell_mm).astype(np.float32)[:, None]
+    my += np.arange(grid.shape[0], dtype=np.float32)[:, None]
+    del kf
     import cv2
 
-    out = cv2.remap(np.ascontiguousarray(k, np.float32), maps[0], maps[1], cv2.INTER_NEAREST,
-                    borderMode=cv2.BORDER_CONSTANT, borderValue=np.nan).astype(np.float64)
-    # height_to_z in place: (z_ref + k cz) / (1 + k)
+    out = cv2.remap(np.ascontiguousarray(k), mx, my, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
+                    borderValue=np.nan)
+    del mx, my
+    # height_to_z in place: (z_ref + k cz) / (1 + k), in float64
+    out = out.astype(np.float64)
     den = out + 1.0
     out *= cz
     out += z_ref
@@ -662,29 +661,49 @@ def reconstruct(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: flo
 
     f = 4
     cg = BoardGrid(grid.origin_mm, grid.cell_mm * f, (grid.shape[0] // f, grid.shape[1] // f))
-    sm = lambda a: cv2.resize(a, (cg.shape[1], cg.shape[0]), interpolation=cv2.INTER_AREA)  # noqa: E731
+
+    def sm(a):
+        return cv2.resize(a, (cg.shape[1], cg.shape[0]), interpolation=cv2.INTER_AREA)
+
     i, j = max(pairs, key=lambda p: np.linalg.norm(np.asarray(cameras[p[1]].C[:2]) - cameras[p[0]].C[:2]))
     zc = sgbm_heights(sm(orthos[i]), sm(orthos[j]), sm(masks[i].astype(np.uint8)) > 0,
                       sm(masks[j].astype(np.uint8)) > 0, cameras[i], cameras[j], cg, z0,
                       h_range_mm=(-2.0, 2.0), min_texture_dn=1.0)
     zb = board_plane_z(_off_deposits(zc, cg, not_board_mm), bin_mm=0.004)
-    # then at full resolution, until the board sits at zero disparity: the
-    # ortho plane is the board plane (textureless cells are held on it)
+    # then the plane again from SGBM at half resolution (views resampled at
+    # that plane, some 10-40 um off the board), and SGBM at full resolution
+    # on views resampled at the plane found.  Its sub-pixel disparities
+    # lock onto whole disparities, so SGBM started 30 um off the board is a
+    # worse start for the refinement (bench, the dense figures alone: 5 nl
+    # volume error 8.1 % RMS against 6.1 % this way); a full-resolution pass
+    # to find the plane (as before) costs four times the half-resolution
+    # one and gave 7.0 %
     trace = [zb]
-    for _ in range(3):
+    z_ortho = zb
+    grid = grid_for(cameras, z_ortho, cell_mm, bbox_mm)
+    orthos, masks = _orthos(images, cameras, grid, z_ortho)
+    pairs = _axis_pairs(cameras, masks)
+    if not pairs:
+        raise DegenerateGeometryError("no two images overlap along a stage axis on the board: "
+                                      "nothing to reconstruct")
+    f = 2
+    cg = BoardGrid(grid.origin_mm, grid.cell_mm * f, (grid.shape[0] // f, grid.shape[1] // f))   # (sm's grid)
+    i, j = max(pairs, key=lambda p: np.linalg.norm(np.asarray(cameras[p[1]].C[:2]) - cameras[p[0]].C[:2]))
+    zc = sgbm_heights(sm(orthos[i]), sm(orthos[j]), sm(masks[i].astype(np.uint8)) > 0,
+                      sm(masks[j].astype(np.uint8)) > 0, cameras[i], cameras[j], cg, z_ortho)
+    zb = board_plane_z(_off_deposits(zc, cg, not_board_mm), bin_mm=0.001)
+    trace.append(zb)
+    if abs(zb - z_ortho) >= 0.001:
         z_ortho = zb
-        grid = grid_for(cameras, z_ortho, cell_mm, bbox_mm)
         orthos, masks = _orthos(images, cameras, grid, z_ortho)
         pairs = _axis_pairs(cameras, masks)
-        starts = _per_view(lambda i, j: sgbm_heights(orthos[i], orthos[j], masks[i], masks[j], cameras[i],
-                                                     cameras[j], grid, z_ortho), *zip(*pairs))
-        zs = _nanmedian0(starts) if len(starts) > 1 else starts[0]
-        texm = texture_map(orthos, masks)
-        zs = np.where(texm > min_texture_dn, zs, np.nan)
-        zb = board_plane_z(_off_deposits(zs, grid, not_board_mm), bin_mm=0.001)
-        trace.append(zb)
-        if abs(zb - z_ortho) < 0.001:
-            break
+    starts = _per_view(lambda i, j: sgbm_heights(orthos[i], orthos[j], masks[i], masks[j], cameras[i],
+                                                 cameras[j], grid, z_ortho), *zip(*pairs))
+    zs = _nanmedian0(starts) if len(starts) > 1 else starts[0]
+    texm = texture_map(orthos, masks)
+    zs = np.where(texm > min_texture_dn, zs, np.nan)
+    zb = board_plane_z(_off_deposits(zs, grid, not_board_mm), bin_mm=0.001)
+    trace.append(zb)
     tick("rectify")
     tick("sgbm")
     zb1 = zb       # the board plane; the ortho images are at z_ortho (within a few um of it)
