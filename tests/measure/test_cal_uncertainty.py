@@ -2,7 +2,8 @@
 normal-case stereo does analytically: with the stage baseline fixed, a
 principal distance f (1 + e) reads every depth, so every height, (1 + e)
 times, and leaves the lateral positions at the board; a common shift of the
-cameras moves nothing relative to the board."""
+cameras moves nothing relative to the board, and every point by the shift
+against the programmed positions."""
 
 import numpy as np
 import pytest
@@ -76,3 +77,28 @@ def test_the_share_is_combined_and_the_deposit_judged_again():
     add_calibration_uncertainty(r, 0.003, 0.3, th)
     assert r.volume_u_cal_pct == pytest.approx(0.444) and r.volume_u_pct == pytest.approx(np.hypot(0.5, 0.444))
     assert r.height_u_um == pytest.approx(np.hypot(0.4, 0.3)) and r.flags == ["excess"]   # 148 + 2.0 > 150
+
+
+def test_a_common_shift_moves_every_centre_by_itself():
+    # the rig moved by (dx, dy) reads every point (dx, dy) away: the radial
+    # u of the centre is the shift's, for any principal direction of it
+    S = np.array([[4e-4, 1e-4], [1e-4, 1e-4]])
+    u_v, u_h, u_c = calibration_uncertainty(cams(), (["pose0.C0", "pose0.C1"], S), XY, A, H, 0.0,
+                                            with_centre=True)
+    np.testing.assert_allclose(u_c, np.sqrt(np.trace(S)), rtol=1e-6)
+    assert np.all(u_v < 1e-6) and np.all(u_h < 1e-6)
+    # one view: no centre either
+    _, _, u_c = calibration_uncertainty(cams(((0, 0),)), block(["fx"], [5.0]), XY, A, H, 0.0, with_centre=True)
+    assert np.all(np.isnan(u_c))
+
+
+def test_the_centre_share_is_combined():
+    r = DepositResult(id=1, x_mm=0.0, y_mm=0.0, volume_nominal_nl=10.0, diameter_nominal_um=500.0,
+                      volume_nl=10.0, volume_pct=100.0, volume_u_pct=0.5, height_max_um=115.0, height_u_um=0.4,
+                      offset_u_um=1.2, method="cap-fit", flags=[])
+    add_calibration_uncertainty(r, 0.001, 0.1, Thresholds(), u_centre_um=1.6)
+    assert r.offset_u_cal_um == pytest.approx(1.6) and r.offset_u_um == pytest.approx(2.0)
+    # a dense-map figure keeps its (NaN) uncertainties
+    d = DepositResult(id=2, x_mm=0.0, y_mm=0.0, volume_nominal_nl=10.0, diameter_nominal_um=500.0)
+    add_calibration_uncertainty(d, 0.001, 0.1, Thresholds(), u_centre_um=1.6)
+    assert np.isnan(d.offset_u_um) and np.isnan(d.offset_u_cal_um)

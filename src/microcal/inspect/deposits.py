@@ -85,8 +85,8 @@ class DepositResult:
     ``*_u_*`` are standard uncertainties (k = 1) of the cap fit from its
     intensity residuals (the image noise and the misfit they show, the board
     plane's spread), combined with the calibration's share where the camera
-    carries a covariance (``volume_u_cal_pct``, ``height_u_cal_um``, also
-    given alone; :func:`add_calibration_uncertainty`): NaN for a dense-map
+    carries a covariance (``volume_u_cal_pct``, ``height_u_cal_um``,
+    ``offset_u_cal_um``, also given alone; :func:`add_calibration_uncertainty`): NaN for a dense-map
     figure (docs/inspection.md)."""
 
     id: int
@@ -109,6 +109,7 @@ class DepositResult:
     offset_u_um: float = float("nan")
     volume_u_cal_pct: float = float("nan")
     height_u_cal_um: float = float("nan")
+    offset_u_cal_um: float = float("nan")
     confidence: float = 0.0
     plane_cells: int = 0
     method: str = "dense"
@@ -395,17 +396,22 @@ def summary(results: list[DepositResult]) -> dict:
 
 
 def add_calibration_uncertainty(res: DepositResult, u_volume_rel: float, u_height_um: float,
-                                thresholds: Thresholds | None = None) -> DepositResult:
+                                thresholds: Thresholds | None = None,
+                                u_centre_um: float = float("nan")) -> DepositResult:
     """Combine a cap-fit deposit's uncertainties with the calibration's
     share (``u_volume_rel``: relative standard uncertainty of the volume;
-    ``u_height_um``; :mod:`microcal.measure.cal_uncertainty`) in quadrature,
-    record the share alone and flag the deposit again.  A deposit without
-    a cap fit, or a share that is not finite, is left as it is."""
+    ``u_height_um``; ``u_centre_um``, radial, when given;
+    :mod:`microcal.measure.cal_uncertainty`) in quadrature, record the
+    share alone and flag the deposit again.  A deposit without a cap fit,
+    or a volume or height share that is not finite, is left as it is."""
     if res.method != "cap-fit" or not (np.isfinite(u_volume_rel) and np.isfinite(u_height_um)):
         return res
     res.volume_u_cal_pct = float(100.0 * u_volume_rel * res.volume_pct / 100.0)
     res.height_u_cal_um = float(u_height_um)
     res.volume_u_pct = float(np.hypot(res.volume_u_pct, res.volume_u_cal_pct))
     res.height_u_um = float(np.hypot(res.height_u_um, res.height_u_cal_um))
+    if np.isfinite(u_centre_um):
+        res.offset_u_cal_um = float(u_centre_um)
+        res.offset_u_um = float(np.hypot(res.offset_u_um, res.offset_u_cal_um))
     res.flags = flags_under(res, thresholds or Thresholds())
     return res

@@ -118,13 +118,19 @@ def _triangulate_points(cams, uv, seen):
     return X
 
 
-def calibration_uncertainty(cams, block, xy_mm, a_mm, h_mm, z_board_mm: float):
+def calibration_uncertainty(cams, block, xy_mm, a_mm, h_mm, z_board_mm: float, with_centre: bool = False):
     """Standard uncertainties of each deposit's volume (relative) and
     height (mm) from the camera covariance ``block`` (:func:`camera_block`)
     (module docstring).  ``cams``: the board images' cameras (pose 0's
     orientation, centres moved by the stage); ``xy_mm, a_mm, h_mm``: the
     deposits' centres (world), base radii and heights.  NaN for a deposit
-    fewer than two views see."""
+    fewer than two views see.
+
+    ``with_centre``: also the radial standard uncertainty of the cap's
+    centre (mm; ``sqrt(u_x^2 + u_y^2)``, as the fit's own): the moved
+    cameras' triangulated top.  Unlike the volume and height it holds the
+    common shift of the cameras, which moves every deposit against the
+    programmed positions alike (pose 0 places the board frame)."""
     names, S = block
     xy = np.asarray(xy_mm, float).reshape(-1, 2)
     a = np.asarray(a_mm, float).ravel()
@@ -141,7 +147,8 @@ def calibration_uncertainty(cams, block, xy_mm, a_mm, h_mm, z_board_mm: float):
     # a deposit counts in the views that see all its points
     per = seen.reshape(len(cams), n, -1).all(axis=2)
     if not (per.sum(axis=0) >= 2).any():
-        return np.full(n, np.nan), np.full(n, np.nan)
+        out = (np.full(n, np.nan), np.full(n, np.nan))
+        return out + (np.full(n, np.nan),) if with_centre else out
     seen = np.repeat(per, P.shape[1], axis=1)
     lam, V = np.linalg.eigh(S)
     keep = lam > lam.max() * 1e-12
@@ -149,17 +156,20 @@ def calibration_uncertainty(cams, block, xy_mm, a_mm, h_mm, z_board_mm: float):
     cam0 = cams[0]
     offs = [np.asarray(c.C, float) - np.asarray(cam0.C, float) for c in cams]
     v0, h0 = _cap_figures(_triangulate_points(cams, uv, seen).reshape(P.shape))
-    var_v, var_h = np.zeros(n), np.zeros(n)
+    var_v, var_h, var_c = np.zeros(n), np.zeros(n), np.zeros(n)
     for d in dirs:
-        out = []
+        out, tops = [], []
         for sgn in (1.0, -1.0):
             c0 = _moved_camera(cam0, names, sgn * d)
             moved = [c0.with_pose(c0.R, c0.C + o) for o in offs]
-            out.append(_cap_figures(_triangulate_points(moved, uv, seen).reshape(P.shape)))
+            X = _triangulate_points(moved, uv, seen).reshape(P.shape)
+            out.append(_cap_figures(X))
+            tops.append(X[:, 0, :2])
         var_v += (0.5 * (out[0][0] - out[1][0]) / v0) ** 2
         var_h += (0.5 * (out[0][1] - out[1][1])) ** 2
+        var_c += np.sum((0.5 * (tops[0] - tops[1])) ** 2, axis=1)
     bad = per.sum(axis=0) < 2
-    u_v, u_h = np.sqrt(var_v), np.sqrt(var_h)
-    u_v[bad] = np.nan
-    u_h[bad] = np.nan
-    return u_v, u_h
+    u_v, u_h, u_c = np.sqrt(var_v), np.sqrt(var_h), np.sqrt(var_c)
+    for u in (u_v, u_h, u_c):
+        u[bad] = np.nan
+    return (u_v, u_h, u_c) if with_centre else (u_v, u_h)

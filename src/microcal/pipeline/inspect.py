@@ -332,9 +332,9 @@ def _calibration_share(res, cal, cams, prog, z_board_mm: float, thresholds, wher
     xy = np.array([[r.centroid_x_mm, r.centroid_y_mm] for r in fitted]) + org
     a = np.sqrt(np.array([r.area_mm2 for r in fitted]) / np.pi)
     h = 1e-3 * np.array([r.height_max_um for r in fitted])
-    u_v, u_h = calibration_uncertainty(cams, block, xy, a, h, z_board_mm)
-    for r, uv, uh in zip(fitted, u_v, u_h):
-        add_calibration_uncertainty(r, float(uv), 1000.0 * float(uh), thresholds)
+    u_v, u_h, u_c = calibration_uncertainty(cams, block, xy, a, h, z_board_mm, with_centre=True)
+    for r, uv, uh, uc in zip(fitted, u_v, u_h, u_c):
+        add_calibration_uncertainty(r, float(uv), 1000.0 * float(uh), thresholds, u_centre_um=1000.0 * float(uc))
     miss = [r.id for r, uv in zip(fitted, u_v) if not np.isfinite(uv)]
     warn = [f"{len(miss)} deposit(s) seen whole by fewer than two images have no calibration share in their "
             f"uncertainty (ids {', '.join(map(str, miss[:10]))}{', ...' if len(miss) > 10 else ''})"] if miss else []
