@@ -672,12 +672,16 @@ def reconstruct(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: flo
     zb = board_plane_z(_off_deposits(zc, cg, not_board_mm), bin_mm=0.004)
     # then the plane again from SGBM at half resolution (views resampled at
     # that plane, some 10-40 um off the board), and SGBM at full resolution
-    # on views resampled at the plane found.  Its sub-pixel disparities
-    # lock onto whole disparities, so SGBM started 30 um off the board is a
-    # worse start for the refinement (bench, the dense figures alone: 5 nl
-    # volume error 8.1 % RMS against 6.1 % this way); a full-resolution pass
-    # to find the plane (as before) costs four times the half-resolution
-    # one and gave 7.0 %
+    # once, on views resampled at the plane found.  Its sub-pixel
+    # disparities lock onto whole disparities, so SGBM started 30 um off the
+    # board is a worse start for the refinement (bench, the dense figures
+    # alone: 5 nl volume error 8.1 % RMS against 6.1 % this way); a
+    # full-resolution pass to find the plane costs four times the
+    # half-resolution one and gave 7.0 %.  StereoSGBM alone (the peer, no
+    # refinement) runs as it always has: at full resolution from the
+    # coarse plane until the board sits at zero disparity (its figures hang
+    # on where its locked plane lands: a few um of plane are 10 % of a 5 nl
+    # deposit)
     trace = [zb]
     z_ortho = zb
     grid = grid_for(cameras, z_ortho, cell_mm, bbox_mm)
@@ -686,24 +690,33 @@ def reconstruct(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: flo
     if not pairs:
         raise DegenerateGeometryError("no two images overlap along a stage axis on the board: "
                                       "nothing to reconstruct")
-    f = 2
-    cg = BoardGrid(grid.origin_mm, grid.cell_mm * f, (grid.shape[0] // f, grid.shape[1] // f))   # (sm's grid)
-    i, j = max(pairs, key=lambda p: np.linalg.norm(np.asarray(cameras[p[1]].C[:2]) - cameras[p[0]].C[:2]))
-    zc = sgbm_heights(sm(orthos[i]), sm(orthos[j]), sm(masks[i].astype(np.uint8)) > 0,
-                      sm(masks[j].astype(np.uint8)) > 0, cameras[i], cameras[j], cg, z_ortho)
-    zb = board_plane_z(_off_deposits(zc, cg, not_board_mm), bin_mm=0.001)
-    trace.append(zb)
-    if abs(zb - z_ortho) >= 0.001:
-        z_ortho = zb
-        orthos, masks = _orthos(images, cameras, grid, z_ortho)
-        pairs = _axis_pairs(cameras, masks)
-    starts = _per_view(lambda i, j: sgbm_heights(orthos[i], orthos[j], masks[i], masks[j], cameras[i],
-                                                 cameras[j], grid, z_ortho), *zip(*pairs))
-    zs = _nanmedian0(starts) if len(starts) > 1 else starts[0]
-    texm = texture_map(orthos, masks)
-    zs = np.where(texm > min_texture_dn, zs, np.nan)
-    zb = board_plane_z(_off_deposits(zs, grid, not_board_mm), bin_mm=0.001)
-    trace.append(zb)
+    if refine:
+        f = 2
+        cg = BoardGrid(grid.origin_mm, grid.cell_mm * f, (grid.shape[0] // f, grid.shape[1] // f))   # (sm's grid)
+        i, j = max(pairs, key=lambda p: np.linalg.norm(np.asarray(cameras[p[1]].C[:2]) - cameras[p[0]].C[:2]))
+        zc = sgbm_heights(sm(orthos[i]), sm(orthos[j]), sm(masks[i].astype(np.uint8)) > 0,
+                          sm(masks[j].astype(np.uint8)) > 0, cameras[i], cameras[j], cg, z_ortho)
+        zb = board_plane_z(_off_deposits(zc, cg, not_board_mm), bin_mm=0.001)
+        trace.append(zb)
+        if abs(zb - z_ortho) >= 0.001:
+            z_ortho = zb
+            orthos, masks = _orthos(images, cameras, grid, z_ortho)
+            pairs = _axis_pairs(cameras, masks)
+    for n in range(1 if refine else 3):
+        if n:
+            z_ortho = zb
+            grid = grid_for(cameras, z_ortho, cell_mm, bbox_mm)
+            orthos, masks = _orthos(images, cameras, grid, z_ortho)
+            pairs = _axis_pairs(cameras, masks)
+        starts = _per_view(lambda i, j: sgbm_heights(orthos[i], orthos[j], masks[i], masks[j], cameras[i],
+                                                     cameras[j], grid, z_ortho), *zip(*pairs))
+        zs = _nanmedian0(starts) if len(starts) > 1 else starts[0]
+        texm = texture_map(orthos, masks)
+        zs = np.where(texm > min_texture_dn, zs, np.nan)
+        zb = board_plane_z(_off_deposits(zs, grid, not_board_mm), bin_mm=0.001)
+        trace.append(zb)
+        if abs(zb - z_ortho) < 0.001:
+            break
     tick("rectify")
     tick("sgbm")
     zb1 = zb       # the board plane; the ortho images are at z_ortho (within a few um of it)
