@@ -223,6 +223,12 @@ def _normal_equations(J, w, r, scale, fixed=None) -> tuple[np.ndarray, np.ndarra
         A, g = J.normal(w, r)
     else:
         A, g = _wgram(J, J, w), _wgram(J, (w * r)[:, None])[:, 0]
+    return _scaled(A, g, scale, fixed)
+
+
+def _scaled(A, g, scale, fixed=None) -> tuple[np.ndarray, np.ndarray]:
+    """The normal equations ``A, g`` of ``J`` (in place) as those of ``J
+    scale`` with the columns of ``fixed`` zero."""
     A *= np.outer(scale, scale)
     g *= scale
     if fixed is not None:
@@ -232,38 +238,163 @@ def _normal_equations(J, w, r, scale, fixed=None) -> tuple[np.ndarray, np.ndarra
     return A, g
 
 
-def _levenberg_marquardt(evaluate, q0, lo, hi, scale, max_it: int, loss: str, xtol: float = 1e-4,
+def _irls_weights(r, f: float, loss: str) -> np.ndarray:
+    """The soft-L1 loss's weights of the residuals ``r`` at the scale ``f``
+    (ones for plain least squares)."""
+    return 1.0 / np.sqrt(1.0 + (r / f) ** 2) if loss == "soft_l1" else np.ones_like(r)
+
+
+def _rho(r, f: float, loss: str) -> float:
+    """The cost of the residuals ``r``: the soft-L1 loss at the scale ``f``,
+    or the sum of squares."""
+    return float(np.sum(2 * f * f * (np.sqrt(1.0 + (r / f) ** 2) - 1.0))) if loss == "soft_l1" \
+        else float(np.sum(r * r))
+
+
+class _Point:
+    """The model at one parameter vector, as the solver keeps it: the
+    residuals ``r`` (view-major) and either the :class:`_CapJacobian` ``J``
+    (the numpy path) or the kernel's buffers ``buf`` holding what the normal
+    equations and the dense Jacobian are made from; ``cost, A, g`` once
+    computed at the soft-L1 scale ``f`` (``A, g`` unscaled)."""
+
+    __slots__ = ("r", "J", "buf", "f", "cost", "A", "g")
+
+    def __init__(self, r, J=None, buf=None):
+        self.r, self.J, self.buf = r, J, buf
+        self.f = self.cost = self.A = self.g = None
+
+
+class _NumpyModel:
+    """The solver's view of an ``evaluate(q) -> (r, J)`` (the numpy path:
+    residuals and a :class:`_CapJacobian` or dense Jacobian)."""
+
+    def __init__(self, evaluate, loss: str):
+        self.evaluate, self.loss = evaluate, loss
+
+    def point(self, q, f=None, keep=None) -> _Point:
+        r, J = self.evaluate(q)
+        return _Point(r, J=J)
+
+    def cost(self, pt: _Point, f: float) -> float:
+        return _rho(pt.r, f, self.loss)
+
+    def normal(self, pt: _Point, f: float, scale, fixed=None):
+        return _normal_equations(pt.J, _irls_weights(pt.r, f, self.loss), pt.r, scale, fixed)
+
+    def jacobian(self, pt: _Point):
+        return pt.J
+
+
+def _kernel():
+    """The compiled evaluation (:func:`microcal.measure.cap_kernel.kernel`),
+    or None without numba."""
+    try:
+        from microcal.measure import cap_kernel
+    except ImportError:
+        return None
+    return cap_kernel.kernel()
+
+
+class _KernelModel:
+    """The solver's view of the compiled evaluation
+    (:mod:`microcal.measure.cap_kernel`): a point's residuals, cost and
+    normal equations in one pass over the cells when the loss's scale is
+    known, else the residuals first and the rest from what that pass
+    stored.  Two sets of buffers, one for the point the solver holds and one
+    for the step it tries; a point the kernel cannot evaluate (a sample
+    beyond the single reflection of the border, a non-finite point) is
+    evaluated by the numpy path (``evaluate``)."""
+
+    def __init__(self, kern, evaluate, loss: str, stacks, Xs, Ys, dXs, dYs, ex, ey, org, cell, z_ref, cz,
+                 blur_mm):
+        from microcal.measure import cap_kernel
+
+        self.kern, self.evaluate, self.loss = kern, evaluate, loss
+        self.modes = cap_kernel.MODE_SAMPLE, cap_kernel.MODE_FUSED, cap_kernel.MODE_NORMAL
+        f64 = lambda a: np.ascontiguousarray(a, np.float64)  # noqa: E731
+        self.args = (f64(stacks), f64(Xs), f64(Ys), f64(dXs), f64(dYs), f64(ex), f64(ey), float(org[0]),
+                     float(org[1]), float(cell), float(z_ref), float(cz), float(blur_mm))
+        self.dXs, self.dYs = self.args[3], self.args[4]
+        nv, N = self.args[5].shape
+        P = 7 + _NS * (nv - 1)
+        self.soft = 1 if loss == "soft_l1" else 0
+        self.q_none = np.zeros(0)   # (the normal equations alone read no parameters)
+        self.bufs = [tuple(np.empty(s) for s in ((nv, N), (nv, N), (nv, N), (N, 7), (P, P), (P,)))
+                     for _ in range(2)]
+
+    def point(self, q, f=None, keep=None) -> _Point:
+        buf = self.bufs[1] if keep is not None and keep.buf is self.bufs[0] else self.bufs[0]
+        q = np.ascontiguousarray(q, np.float64)
+        mode = self.modes[0] if f is None else self.modes[1]
+        ok, cost = self.kern(q, 0.0 if f is None else float(f), self.soft, mode, *self.args, *buf)
+        if not ok:
+            r, J = self.evaluate(q)
+            return _Point(r, J=J)
+        pt = _Point(buf[0].reshape(-1), buf=buf)
+        if f is not None:
+            pt.f, pt.cost, pt.A, pt.g = f, cost, buf[4], buf[5]
+        return pt
+
+    def _at(self, pt: _Point, f: float):
+        # the cost and normal equations of a sampled point at the scale f
+        if pt.f != f:
+            ok, pt.cost = self.kern(self.q_none, float(f), self.soft, self.modes[2], *self.args, *pt.buf)
+            pt.f, pt.A, pt.g = f, pt.buf[4], pt.buf[5]
+
+    def cost(self, pt: _Point, f: float) -> float:
+        if pt.J is not None:
+            return _rho(pt.r, f, self.loss)
+        self._at(pt, f)
+        return pt.cost
+
+    def normal(self, pt: _Point, f: float, scale, fixed=None):
+        if pt.J is not None:
+            return _normal_equations(pt.J, _irls_weights(pt.r, f, self.loss), pt.r, scale, fixed)
+        self._at(pt, f)
+        return _scaled(pt.A.copy(), pt.g.copy(), scale, fixed)
+
+    def jacobian(self, pt: _Point):
+        if pt.J is not None:
+            return pt.J
+        r, W, e, JZ = pt.buf[:4]
+        return _CapJacobian(JZ, e, W[1:], self.dXs, self.dYs)
+
+
+def _levenberg_marquardt(model, q0, lo, hi, scale, max_it: int, loss: str, xtol: float = 1e-4,
                          ftol: float = 1e-6, fixed=None):
     """Damped Gauss-Newton on the normal equations (the model has a handful
     of parameters and thousands of residuals) with bounds by clipping and
     a soft-L1 loss by iteratively re-weighted least squares.
 
-    Returns ``(q, cost, iterations, status)``; status 0: iteration limit,
-    1: the scaled step fell below ``xtol``, 2: the relative cost decrease
-    fell below ``ftol``.  A step is not evaluated (each evaluation samples
-    every view) when it is already below ``xtol`` or the quadratic model
-    predicts a decrease below ``ftol``: the solution stays where it is,
-    which those tests would have accepted a step away from; nor is a step
-    retried with more damping when the rejected one was predicted to gain
-    less than ``10 ftol``.  ``ftol = 1e-6``: against 1e-7 the solutions of 40
-    bench deposits moved by 0.008 % RMS in volume (0.025 % at most), 0.002 um
-    in height and 0.009 um in centre, far inside their errors, for 30 % fewer
-    evaluations.
+    ``model``: an ``evaluate(q) -> (residuals, Jacobian)``, or an object
+    with ``point(q, f, keep)`` (the model at ``q``; given the loss's scale
+    ``f`` it may compute the cost and the normal equations in the same pass;
+    ``keep``: the point the solver holds on to), ``cost(point, f)`` and
+    ``normal(point, f, scale, fixed)`` (:class:`_NumpyModel`,
+    :class:`_KernelModel`).
+
+    Returns ``(q, point, cost, iterations, status)``; status 0: iteration
+    limit, 1: the scaled step fell below ``xtol``, 2: the relative cost
+    decrease fell below ``ftol``.  A step is not evaluated (each evaluation
+    samples every view) when it is already below ``xtol`` or the quadratic
+    model predicts a decrease below ``ftol``: the solution stays where it
+    is, which those tests would have accepted a step away from; nor is a
+    step retried with more damping when the rejected one was predicted to
+    gain less than ``10 ftol``.  ``ftol = 1e-6``: against 1e-7 the solutions
+    of 40 bench deposits moved by 0.008 % RMS in volume (0.025 % at most),
+    0.002 um in height and 0.009 um in centre, far inside their errors, for
+    30 % fewer evaluations.
     """
-    def weights(r, f):
-        return 1.0 / np.sqrt(1.0 + (r / f) ** 2) if loss == "soft_l1" else np.ones_like(r)
-
-    def rho(r, f):
-        return float(np.sum(2 * f * f * (np.sqrt(1.0 + (r / f) ** 2) - 1.0))) if loss == "soft_l1" \
-            else float(np.sum(r * r))
-
+    if callable(model):
+        model = _NumpyModel(model, loss)
     q = np.clip(np.asarray(q0, float), lo, hi)
-    r, J = evaluate(q)
-    f = max(3.0, 1.4826 * float(np.median(np.abs(r))))
-    cost = rho(r, f)
+    pt = model.point(q)
+    f = max(3.0, 1.4826 * float(np.median(np.abs(pt.r))))
+    cost = model.cost(pt, f)
     lam = 1e-3
     for it in range(1, max_it + 1):
-        A, g = _normal_equations(J, weights(r, f), r, scale, fixed)
+        A, g = model.normal(pt, f, scale, fixed)
         d = np.diag(A).copy()
         if fixed is not None:
             d[fixed] = 1.0
@@ -279,13 +410,13 @@ def _levenberg_marquardt(evaluate, q0, lo, hi, scale, max_it: int, loss: str, xt
             # 2 g, Hessian 2 A) is below ftol, the test an evaluated step
             # would be held to
             if tries == 0 and np.max(np.abs(step)) < xtol:
-                return q, cost, it, 1
+                return q, pt, cost, it, 1
             pred = -(2.0 * (g @ step) + step @ A @ step)
             if pred < ftol * cost:
-                return q, cost, it, 2
+                return q, pt, cost, it, 2
             qn = np.clip(q + step * scale, lo, hi)
-            rn, Jn = evaluate(qn)
-            cn = rho(rn, f)
+            ptn = model.point(qn, f, keep=pt)
+            cn = model.cost(ptn, f)
             if cn < cost:
                 break
             if pred < 10.0 * ftol * cost:
@@ -294,22 +425,22 @@ def _levenberg_marquardt(evaluate, q0, lo, hi, scale, max_it: int, loss: str, xt
                 # interpolant's derivative) is at its noise floor here, and
                 # more damping only shortens a step of some nm; on the bench
                 # it cost 3-4 evaluations a fit
-                return q, cost, it, 2
+                return q, pt, cost, it, 2
             # near the solution lam is ~1e-5 and a few fold more damping
             # leaves the step as it was: the rejected ones there were taken
             # at lam ~0.2-5 (bench), so go there at once
             lam = max(4.0 * lam, 0.1)
         else:
-            return q, cost, it, 2
+            return q, pt, cost, it, 2
         dec = (cost - cn) / max(cost, 1e-30)
         small = np.max(np.abs((qn - q) / scale)) < xtol
-        q, r, J, cost = qn, rn, Jn, cn
+        q, pt, cost = qn, ptn, cn
         lam = max(lam / 3.0, 1e-7)
         if small:
-            return q, cost, it, 1
+            return q, pt, cost, it, 1
         if dec < ftol:
-            return q, cost, it, 2
-    return q, cost, max_it, 0
+            return q, pt, cost, it, 2
+    return q, pt, cost, max_it, 0
 
 
 def _warm_start(q0, warm: CapFit, views: tuple, xc: float, yc: float, fix_plane: bool):
@@ -333,63 +464,16 @@ def _warm_start(q0, warm: CapFit, views: tuple, xc: float, yc: float, fix_plane:
     return q
 
 
-def fit_cap(coefs, cameras, cell_xy, z_ref: float, start, weight=None,
-            max_nfev: int = 30, loss: str = "soft_l1", fix_plane: bool = False,
-            warm: CapFit | None = None, uncertainty: bool = True, blur_mm: float = 0.0) -> CapFit:
-    """Fit the cap-on-plane model (module docstring) to one deposit's window.
-
-    Parameters
-    ----------
-    coefs : sequence of (r, c) float64
-        Each view's ortho image over the window (at ``Z = z_ref``) as cubic
-        B-spline coefficients (:mod:`microcal.measure.spline`; computed on
-        the window padded by ``SPLINE_PAD`` cells, then cropped).
-    cameras : sequence of PinholeCamera
-        The views' cameras (centre ``C`` used).
-    cell_xy : ((r, c), (r, c), x_c, y_c, origin, cell_mm)
-        World X, Y of the window's cells, the nominal centre, the window's
-        origin (mm) and cell size.
-    z_ref : float
-        The ortho plane (mm).
-    start : (7,) float
-        ``x0, y0`` (offsets from the nominal centre, mm), ``a, h`` (mm),
-        ``p0`` (mm), ``p1, p2``.
-    weight : (r, c) bool, optional
-        Cells to use (default all).
-    fix_plane : bool
-        Keep the board plane ``p0, p1, p2`` of ``start`` (e.g. a plane
-        pooled over the neighbouring deposits, :func:`pooled_planes`).
-    warm : CapFit, optional
-        An earlier fit of the same deposit (another resampling plane, or the
-        plane now held): the solver starts from its solution, photometric
-        parameters included (:func:`_warm_start`), which takes fewer
-        evaluations than the nominal start; the bounds stay those of ``start``.
-    uncertainty : bool
-        False: leave the ``u_*`` figures NaN (the covariance costs about a
-        sixth of a fit, wasted on a fit that a later one replaces).
-    blur_mm : float
-        The blur's standard deviation on the board (mm; the optics' point
-        spread and the pixel's area together): the cap is seen smoothed by
-        it and the fit undoes that (:func:`_cap`).  0: no correction.
-
-    Returns
-    -------
-    CapFit
-    """
+def _models(coefs, cameras, cell_xy, z_ref: float, sel, loss: str, blur_mm: float, kernel: bool = True):
+    """The cap-on-plane model (module docstring) of the cells ``sel`` (flat
+    indices) of a window, as :func:`fit_cap` takes its arguments: the numpy
+    path (:class:`_NumpyModel`, the reference) and, where it applies and
+    ``kernel``, the compiled kernel's (:class:`_KernelModel`; else None)."""
     X, Y, xc, yc, org, cell = cell_xy
     dX, dY = X - xc, Y - yc
-    use = np.ones(X.shape, bool) if weight is None else weight
     cz = float(np.mean([c.C[2] for c in cameras]))
     nv = len(coefs)
-    nsl = _NS * (nv - 1)
-    # only the cells used, as flat arrays (the remap maps are blocks of them)
-    sel = np.flatnonzero(use.ravel())
     N = sel.size
-    if N < 7 + nsl + 20:
-        # (a window at the map's edge, or wholly inside a neighbour's cells)
-        return CapFit(float(xc + start[0]), float(yc + start[1]), float(start[2]), float(start[3]),
-                      (float(start[4]), float(start[5]), float(start[6])), float("nan"), float("nan"), int(N),
-                      False, f"too few cells to fit ({N})")
     Xs, Ys = X.ravel()[sel], Y.ravel()[sel]
     dXs, dYs = dX.ravel()[sel], dY.ravel()[sel]
     # (nv, N): each view's cell-to-camera offsets
@@ -442,6 +526,79 @@ def fit_cap(coefs, cameras, cell_xy, z_ref: float, start, weight=None,
         cache[key] = out
         return out
 
+    kernel_model = None
+    if kernel and sampler.flat is not None:
+        kern = _kernel()
+        if kern is not None:
+            kernel_model = _KernelModel(kern, evaluate, loss, sampler.flat.reshape((nv,) + sampler.shape[1:] + (3,)),
+                                        Xs, Ys, dXs, dYs, ex, ey, org, cell, z_ref, cz, blur_mm)
+    return _NumpyModel(evaluate, loss), kernel_model
+
+
+
+def fit_cap(coefs, cameras, cell_xy, z_ref: float, start, weight=None,
+            max_nfev: int = 30, loss: str = "soft_l1", fix_plane: bool = False,
+            warm: CapFit | None = None, uncertainty: bool = True, blur_mm: float = 0.0,
+            kernel: bool = True) -> CapFit:
+    """Fit the cap-on-plane model (module docstring) to one deposit's window.
+
+    Parameters
+    ----------
+    coefs : sequence of (r, c) float64
+        Each view's ortho image over the window (at ``Z = z_ref``) as cubic
+        B-spline coefficients (:mod:`microcal.measure.spline`; computed on
+        the window padded by ``SPLINE_PAD`` cells, then cropped).
+    cameras : sequence of PinholeCamera
+        The views' cameras (centre ``C`` used).
+    cell_xy : ((r, c), (r, c), x_c, y_c, origin, cell_mm)
+        World X, Y of the window's cells, the nominal centre, the window's
+        origin (mm) and cell size.
+    z_ref : float
+        The ortho plane (mm).
+    start : (7,) float
+        ``x0, y0`` (offsets from the nominal centre, mm), ``a, h`` (mm),
+        ``p0`` (mm), ``p1, p2``.
+    weight : (r, c) bool, optional
+        Cells to use (default all).
+    fix_plane : bool
+        Keep the board plane ``p0, p1, p2`` of ``start`` (e.g. a plane
+        pooled over the neighbouring deposits, :func:`pooled_planes`).
+    warm : CapFit, optional
+        An earlier fit of the same deposit (another resampling plane, or the
+        plane now held): the solver starts from its solution, photometric
+        parameters included (:func:`_warm_start`), which takes fewer
+        evaluations than the nominal start; the bounds stay those of ``start``.
+    uncertainty : bool
+        False: leave the ``u_*`` figures NaN (the covariance costs about a
+        sixth of a fit, wasted on a fit that a later one replaces).
+    blur_mm : float
+        The blur's standard deviation on the board (mm; the optics' point
+        spread and the pixel's area together): the cap is seen smoothed by
+        it and the fit undoes that (:func:`_cap`).  0: no correction.
+    kernel : bool
+        Evaluate the model by the compiled kernel
+        (:mod:`microcal.measure.cap_kernel`) where it applies; False: by the
+        numpy path alone (the reference; the same solution to ~1e-10).
+
+    Returns
+    -------
+    CapFit
+    """
+    X, Y, xc, yc, org, cell = cell_xy
+    use = np.ones(X.shape, bool) if weight is None else weight
+    nv = len(coefs)
+    nsl = _NS * (nv - 1)
+    # only the cells used, as flat arrays (the remap maps are blocks of them)
+    sel = np.flatnonzero(use.ravel())
+    N = sel.size
+    if N < 7 + nsl + 20:
+        # (a window at the map's edge, or wholly inside a neighbour's cells)
+        return CapFit(float(xc + start[0]), float(yc + start[1]), float(start[2]), float(start[3]),
+                      (float(start[4]), float(start[5]), float(start[6])), float("nan"), float("nan"), int(N),
+                      False, f"too few cells to fit ({N})")
+    numpy_model, kernel_model = _models(coefs, cameras, cell_xy, z_ref, sel, loss, blur_mm, kernel)
+    model = numpy_model if kernel_model is None else kernel_model
+
     q0 = np.concatenate([np.asarray(start, float), np.tile([1.0, 0.0, 0.0, 0.0], nv - 1)])
     scale = np.concatenate([[1e-3, 1e-3, 1e-3, 1e-3, 1e-3, 1e-3, 1e-3], np.tile([1e-2, 1.0, 1e-2, 1e-2], nv - 1)])
     lo = np.concatenate([[-np.inf, -np.inf, 0.2 * start[2], 1e-3, -np.inf, -np.inf, -np.inf],
@@ -453,20 +610,17 @@ def fit_cap(coefs, cameras, cell_xy, z_ref: float, start, weight=None,
         q0 = _warm_start(q0, warm, views, xc, yc, fix_plane)
     q0 = np.clip(q0, lo + 1e-9, hi - 1e-9)
     fixed = np.array([4, 5, 6]) if fix_plane else None
-    p, cost, it, status = _levenberg_marquardt(evaluate, q0, lo, hi, scale, max_nfev, loss, fixed=fixed)
-    sol = type("Sol", (), {"x": p, "fun": evaluate(p)[0], "status": status,
-                           "message": f"{_STATUS[status]} after {it} iterations"})
-    p = sol.x
+    p, pt, cost, it, status = _levenberg_marquardt(model, q0, lo, hi, scale, max_nfev, loss, fixed=fixed)
+    message = f"{_STATUS[status]} after {it} iterations"
     a, h = float(p[2]), float(p[3])
     vol = np.pi * h * (3 * a * a + h * h) / 6.0 * 1e3
     inside = np.hypot(p[0], p[1]) + a < 0.5 * min(X.shape) * cell
     ok = bool(inside and h < a)
     u_v = u_xy = u_h = float("nan")
     if uncertainty:
-        r_p, J_p = evaluate(p)
-        u_v, u_xy, u_h = _uncertainties(p, r_p, J_p.dense(), scale, fixed, loss, sel, X.shape, nv)
+        u_v, u_xy, u_h = _uncertainties(p, pt.r, model.jacobian(pt).dense(), scale, fixed, loss, sel, X.shape, nv)
     return CapFit(float(xc + p[0]), float(yc + p[1]), a, h, (float(p[4]), float(p[5]), float(p[6])),
-                  float(vol), float(np.sqrt(np.mean(sol.fun ** 2))), int(use.sum()), ok, sol.message,
+                  float(vol), float(np.sqrt(np.mean(pt.r ** 2))), int(use.sum()), ok, message,
                   u_volume_nl=u_v, u_xy_mm=u_xy, u_h_mm=u_h, centre_mm=(float(xc), float(yc)), views=views,
                   photometric=tuple(float(v) for v in p[7:]))
 
