@@ -92,11 +92,9 @@ def evaluate(q, f, soft, mode, stacks, Xs, Ys, dXs, dYs, ex, ey, ox, oy, cell, z
     cost = 0.0
     if sample and q.shape[0] != P:
         return False, 0.0
-    if accum:
-        for a in range(P):
-            g[a] = 0.0
-            for b in range(P):
-                A[a, b] = 0.0
+    flat = stacks.reshape(-1)
+    row_stride = 3 * Wd
+    view_stride = 3 * Wd * H
     x0 = y0 = ca = p0 = p1 = p2 = 0.0
     ch = 1.0
     if sample:
@@ -112,23 +110,69 @@ def evaluate(q, f, soft, mode, stacks, Xs, Ys, dXs, dYs, ex, ey, ox, oy, cell, z
     dRdh = (ch * ch - ca * ca) / (2 * ch * ch)
     a2 = ca * ca
     blur_lo = 3.0 * blur
+    # the photometric parameters, the cell's samples and residuals of every view
     gain = np.ones(nv)
     off = np.zeros(nv)
-    wgt = np.empty(nv)
-    B = np.empty((nv, _NS))
-    jz = np.empty(7)
-    wx = np.empty(4)
-    wy = np.empty(4)
-    ix = np.empty(4, np.int64)
-    iy = np.empty(4, np.int64)
-    Wg = np.empty(nv)
-    Ds = np.empty(nv)
+    gx = np.zeros(nv)
+    gy = np.zeros(nv)
+    for i in range(1, nv):
+        if sample:
+            b = 7 + _NS * (i - 1)
+            gain[i] = q[b]
+            off[i] = q[b + 1]
+            gx[i] = q[b + 2]
+            gy[i] = q[b + 3]
+    cW = np.empty(nv)
+    cWg = np.empty(nv)
+    cDs = np.empty(nv)
+    cr = np.empty(nv)
+    ce = np.empty(nv)
+    cw = np.empty(nv)
+    # the photometric blocks of A (the surface block is summed in scalars)
+    Ap = np.zeros((P, P))
+    gp = np.zeros(P)
+    g0 = 0.0
+    a00 = 0.0
+    a01 = 0.0
+    a02 = 0.0
+    a03 = 0.0
+    a04 = 0.0
+    a05 = 0.0
+    a06 = 0.0
+    g1 = 0.0
+    a11 = 0.0
+    a12 = 0.0
+    a13 = 0.0
+    a14 = 0.0
+    a15 = 0.0
+    a16 = 0.0
+    g2 = 0.0
+    a22 = 0.0
+    a23 = 0.0
+    a24 = 0.0
+    a25 = 0.0
+    a26 = 0.0
+    g3 = 0.0
+    a33 = 0.0
+    a34 = 0.0
+    a35 = 0.0
+    a36 = 0.0
+    g4 = 0.0
+    a44 = 0.0
+    a45 = 0.0
+    a46 = 0.0
+    g5 = 0.0
+    a55 = 0.0
+    a56 = 0.0
+    g6 = 0.0
+    a66 = 0.0
     inv_nv = 1.0 / nv
+    j0 = j1 = j2 = j3 = 0.0
     for n in range(N):
         dXn = dXs[n]
         dYn = dYs[n]
         if sample:
-            # the cap (deposit_fit._cap) and its plane
+            # the cap (deposit_fit._cap) on its plane
             dx = dXn - x0
             dy = dYn - y0
             r2 = dx * dx + dy * dy
@@ -140,141 +184,283 @@ def evaluate(q, f, soft, mode, stacks, Xs, Ys, dXs, dYs, ex, ey, ox, oy, cell, z
                     z = z - 0.5 * blur * blur * (R * R + se * se) / (se * se * se)
                 z = max(z, 0.0)
                 dzdR = R / s - 1.0
-                jz[0] = dx / s
-                jz[1] = dy / s
-                jz[2] = dzdR * dRda
-                jz[3] = dzdR * dRdh + 1.0
+                j0 = dx / s
+                j1 = dy / s
+                j2 = dzdR * dRda
+                j3 = dzdR * dRdh + 1.0
             else:
                 z = 0.0
-                jz[0] = 0.0
-                jz[1] = 0.0
-                jz[2] = 0.0
-                jz[3] = 0.0
-            jz[4] = 1.0
-            jz[5] = dXn
-            jz[6] = dYn
-            for c in range(7):
-                JZ[n, c] = jz[c]
+                j0 = j1 = j2 = j3 = 0.0
+            JZ[n, 0] = j0
+            JZ[n, 1] = j1
+            JZ[n, 2] = j2
+            JZ[n, 3] = j3
+            JZ[n, 4] = 1.0
+            JZ[n, 5] = dXn
+            JZ[n, 6] = dYn
             Z = p0 + p1 * dXn + p2 * dYn + z
             k = (Z - z_ref) / (cz - Z)
             dk = (cz - z_ref) / ((cz - Z) * (cz - Z))
-            # the photometric terms (view 0: gain 1, offset 0)
-            for i in range(1, nv):
-                b = 7 + _NS * (i - 1)
-                gain[i] = q[b] + q[b + 2] * dXn + q[b + 3] * dYn
-                off[i] = q[b + 1]
             mW = 0.0
             mD = 0.0
             for i in range(nv):
+                exn = ex[i, n]
+                eyn = ey[i, n]
                 # the point the surface above the cell projects to, in cells
-                u = (Xs[n] + ex[i, n] * k - ox) / cell
-                v = (Ys[n] + ey[i, n] * k - oy) / cell
+                u = (Xs[n] + exn * k - ox) / cell
+                v = (Ys[n] + eyn * k - oy) / cell
                 fu = math.floor(u)
                 fv = math.floor(v)
                 # (NaN fails these tests too)
                 if not (fu - 1.0 >= -(Wd - 1) and fu + 2.0 <= 2 * (Wd - 1)
                         and fv - 1.0 >= -(H - 1) and fv + 2.0 <= 2 * (H - 1)):
                     return False, 0.0
-                _weights(u - fu, wx)
-                _weights(v - fv, wy)
-                _taps(int(fu) - 1, Wd, ix)
-                _taps(int(fv) - 1, H, iy)
-                s0 = 0.0
-                s1 = 0.0
-                s2 = 0.0
-                for ta in range(4):
-                    row = iy[ta]
-                    wa = wy[ta]
-                    for tb in range(4):
-                        w = wa * wx[tb]
-                        col = ix[tb]
-                        s0 += w * stacks[i, row, col, 0]
-                        s1 += w * stacks[i, row, col, 1]
-                        s2 += w * stacks[i, row, col, 2]
-                D = (s1 * ex[i, n] + s2 * ey[i, n]) * dk / cell
-                Wv[i, n] = s0
+                wx0, wx1, wx2, wx3 = _weights(u - fu)
+                wy0, wy1, wy2, wy3 = _weights(v - fv)
+                c0, c1, c2, c3 = _taps(int(fu) - 1, Wd)
+                r0, r1, r2_, r3 = _taps(int(fv) - 1, H)
+                base = i * view_stride
+                c0 *= 3
+                c1 *= 3
+                c2 *= 3
+                c3 *= 3
+                # the sixteen taps in the sparse product's order (spline.SplineStacks)
+                s0, s1, s2 = _row(flat, base + r0 * row_stride, c0, c1, c2, c3, wy0, wx0, wx1, wx2, wx3,
+                                  0.0, 0.0, 0.0)
+                s0, s1, s2 = _row(flat, base + r1 * row_stride, c0, c1, c2, c3, wy1, wx0, wx1, wx2, wx3,
+                                  s0, s1, s2)
+                s0, s1, s2 = _row(flat, base + r2_ * row_stride, c0, c1, c2, c3, wy2, wx0, wx1, wx2, wx3,
+                                  s0, s1, s2)
+                s0, s1, s2 = _row(flat, base + r3 * row_stride, c0, c1, c2, c3, wy3, wx0, wx1, wx2, wx3,
+                                  s0, s1, s2)
+                D = (s1 * exn + s2 * eyn) * dk / cell
+                cW[i] = s0
                 if i == 0:
-                    Wg[i] = s0 * 1.0
+                    cWg[i] = s0 * 1.0
+                    cDs[i] = D * 1.0
                 else:
-                    Wg[i] = s0 * gain[i] + off[i]
-                Ds[i] = D * gain[i]
-                mW += Wg[i]
-                mD += Ds[i]
+                    gi = gain[i] + gx[i] * dXn + gy[i] * dYn
+                    cWg[i] = s0 * gi + off[i]
+                    cDs[i] = D * gi
+                mW += cWg[i]
+                mD += cDs[i]
             mW = mW / nv
             mD = mD / nv
             for i in range(nv):
-                r[i, n] = Wg[i] - mW
-                e[i, n] = Ds[i] - mD
-        if not accum:
-            continue
-        # the soft-L1 weights and cost of the cell's residuals
-        for i in range(nv):
-            ri = r[i, n]
-            if soft:
-                t = ri / f
-                sq = math.sqrt(1.0 + t * t)
-                wgt[i] = 1.0 / sq
-                cost += 2 * f * f * (sq - 1.0)
-            else:
-                wgt[i] = 1.0
-                cost += ri * ri
-        # the normal equations from the Jacobian's blocks (deposit_fit._CapJacobian.normal)
-        swee = 0.0
-        swre = 0.0
-        mwe = 0.0
-        mwr = 0.0
-        sw = 0.0
-        for i in range(nv):
-            wi = wgt[i]
-            ei = e[i, n]
-            swee += wi * ei * ei
-            swre += wi * r[i, n] * ei
-            mwe += wi * ei
-            mwr += wi * r[i, n]
-            sw += wi
-        mwe *= inv_nv
-        mwr *= inv_nv
-        mw = sw * inv_nv * inv_nv
-        if not sample:
-            for c in range(7):
-                jz[c] = JZ[n, c]
-        for a in range(7):
-            ja = jz[a]
-            g[a] += ja * swre
-            t = ja * swee
-            for b in range(a, 7):
-                A[a, b] += t * jz[b]
-        for kv in range(1, nv):
-            Wk = Wv[kv, n]
-            B[kv, 0] = Wk
-            B[kv, 1] = 1.0
-            B[kv, 2] = Wk * dXn
-            B[kv, 3] = Wk * dYn
-        for kv in range(1, nv):
-            bk = 7 + _NS * (kv - 1)
-            ck = wgt[kv] * e[kv, n] - mwe
-            dk_ = wgt[kv] * r[kv, n] - mwr
-            for a in range(7):
-                t = jz[a] * ck
-                for b in range(_NS):
-                    A[a, bk + b] += t * B[kv, b]
-            for b in range(_NS):
-                g[bk + b] += B[kv, b] * dk_
-            for m in range(kv, nv):
-                bm = 7 + _NS * (m - 1)
-                om = mw - (wgt[kv] + wgt[m]) * inv_nv
-                if m == kv:
-                    om += wgt[kv]
-                    for b in range(_NS):
-                        t = B[kv, b] * om
-                        for c in range(b, _NS):
-                            A[bk + b, bm + c] += t * B[m, c]
+                cr[i] = cWg[i] - mW
+                ce[i] = cDs[i] - mD
+                r[i, n] = cr[i]
+                e[i, n] = ce[i]
+                Wv[i, n] = cW[i]
+        else:
+            j0 = JZ[n, 0]
+            j1 = JZ[n, 1]
+            j2 = JZ[n, 2]
+            j3 = JZ[n, 3]
+            for i in range(nv):
+                cr[i] = r[i, n]
+                ce[i] = e[i, n]
+                cW[i] = Wv[i, n]
+        if accum:
+            # the soft-L1 weights and cost of the cell's residuals
+            swee = 0.0
+            swre = 0.0
+            mwe = 0.0
+            mwr = 0.0
+            sw = 0.0
+            for i in range(nv):
+                ri = cr[i]
+                if soft:
+                    t = ri / f
+                    sq = math.sqrt(1.0 + t * t)
+                    wi = 1.0 / sq
+                    cost += 2 * f * f * (sq - 1.0)
                 else:
-                    for b in range(_NS):
-                        t = B[kv, b] * om
-                        for c in range(_NS):
-                            A[bk + b, bm + c] += t * B[m, c]
+                    wi = 1.0
+                    cost += ri * ri
+                cw[i] = wi
+                ei = ce[i]
+                swee += wi * ei * ei
+                swre += wi * ri * ei
+                mwe += wi * ei
+                mwr += wi * ri
+                sw += wi
+            mwe *= inv_nv
+            mwr *= inv_nv
+            mw = sw * inv_nv * inv_nv
+            # the normal equations from the Jacobian's blocks
+            # (deposit_fit._CapJacobian.normal): the surface block
+            t = j0 * swee
+            g0 += j0 * swre
+            a00 += t * j0
+            a01 += t * j1
+            a02 += t * j2
+            a03 += t * j3
+            a04 += t
+            a05 += t * dXn
+            a06 += t * dYn
+            t = j1 * swee
+            g1 += j1 * swre
+            a11 += t * j1
+            a12 += t * j2
+            a13 += t * j3
+            a14 += t
+            a15 += t * dXn
+            a16 += t * dYn
+            t = j2 * swee
+            g2 += j2 * swre
+            a22 += t * j2
+            a23 += t * j3
+            a24 += t
+            a25 += t * dXn
+            a26 += t * dYn
+            t = j3 * swee
+            g3 += j3 * swre
+            a33 += t * j3
+            a34 += t
+            a35 += t * dXn
+            a36 += t * dYn
+            t = swee
+            g4 += swre
+            a44 += t
+            a45 += t * dXn
+            a46 += t * dYn
+            t = dXn * swee
+            g5 += dXn * swre
+            a55 += t * dXn
+            a56 += t * dYn
+            t = dYn * swee
+            g6 += dYn * swre
+            a66 += t * dYn
+            # the photometric blocks: view k's (W, 1, W dX, W dY) through the mean
+            for kv in range(1, nv):
+                bk = 7 + _NS * (kv - 1)
+                Wk = cW[kv]
+                b0 = Wk
+                b2 = Wk * dXn
+                b3 = Wk * dYn
+                ck = cw[kv] * ce[kv] - mwe
+                t = j0 * ck
+                Ap[0, bk] += t * b0
+                Ap[0, bk + 1] += t
+                Ap[0, bk + 2] += t * b2
+                Ap[0, bk + 3] += t * b3
+                t = j1 * ck
+                Ap[1, bk] += t * b0
+                Ap[1, bk + 1] += t
+                Ap[1, bk + 2] += t * b2
+                Ap[1, bk + 3] += t * b3
+                t = j2 * ck
+                Ap[2, bk] += t * b0
+                Ap[2, bk + 1] += t
+                Ap[2, bk + 2] += t * b2
+                Ap[2, bk + 3] += t * b3
+                t = j3 * ck
+                Ap[3, bk] += t * b0
+                Ap[3, bk + 1] += t
+                Ap[3, bk + 2] += t * b2
+                Ap[3, bk + 3] += t * b3
+                t = ck
+                Ap[4, bk] += t * b0
+                Ap[4, bk + 1] += t
+                Ap[4, bk + 2] += t * b2
+                Ap[4, bk + 3] += t * b3
+                t = dXn * ck
+                Ap[5, bk] += t * b0
+                Ap[5, bk + 1] += t
+                Ap[5, bk + 2] += t * b2
+                Ap[5, bk + 3] += t * b3
+                t = dYn * ck
+                Ap[6, bk] += t * b0
+                Ap[6, bk + 1] += t
+                Ap[6, bk + 2] += t * b2
+                Ap[6, bk + 3] += t * b3
+                dr = cw[kv] * cr[kv] - mwr
+                gp[bk] += b0 * dr
+                gp[bk + 1] += dr
+                gp[bk + 2] += b2 * dr
+                gp[bk + 3] += b3 * dr
+                for m in range(kv, nv):
+                    bm = 7 + _NS * (m - 1)
+                    om = mw - (cw[kv] + cw[m]) * inv_nv
+                    if m == kv:
+                        om += cw[kv]
+                        t = b0 * om
+                        Ap[bk, bk] += t * b0
+                        Ap[bk, bk + 1] += t
+                        Ap[bk, bk + 2] += t * b2
+                        Ap[bk, bk + 3] += t * b3
+                        Ap[bk + 1, bk + 1] += om
+                        Ap[bk + 1, bk + 2] += om * b2
+                        Ap[bk + 1, bk + 3] += om * b3
+                        t = b2 * om
+                        Ap[bk + 2, bk + 2] += t * b2
+                        Ap[bk + 2, bk + 3] += t * b3
+                        t = b3 * om
+                        Ap[bk + 3, bk + 3] += t * b3
+                    else:
+                        Wm = cW[m]
+                        m2 = Wm * dXn
+                        m3 = Wm * dYn
+                        t = b0 * om
+                        Ap[bk, bm] += t * Wm
+                        Ap[bk, bm + 1] += t
+                        Ap[bk, bm + 2] += t * m2
+                        Ap[bk, bm + 3] += t * m3
+                        Ap[bk + 1, bm] += om * Wm
+                        Ap[bk + 1, bm + 1] += om
+                        Ap[bk + 1, bm + 2] += om * m2
+                        Ap[bk + 1, bm + 3] += om * m3
+                        t = b2 * om
+                        Ap[bk + 2, bm] += t * Wm
+                        Ap[bk + 2, bm + 1] += t
+                        Ap[bk + 2, bm + 2] += t * m2
+                        Ap[bk + 2, bm + 3] += t * m3
+                        t = b3 * om
+                        Ap[bk + 3, bm] += t * Wm
+                        Ap[bk + 3, bm + 1] += t
+                        Ap[bk + 3, bm + 2] += t * m2
+                        Ap[bk + 3, bm + 3] += t * m3
     if accum:
+        for a in range(P):
+            g[a] = gp[a]
+            for b in range(a, P):
+                A[a, b] = Ap[a, b]
+        g[0] = g0
+        A[0, 0] = a00
+        A[0, 1] = a01
+        A[0, 2] = a02
+        A[0, 3] = a03
+        A[0, 4] = a04
+        A[0, 5] = a05
+        A[0, 6] = a06
+        g[1] = g1
+        A[1, 1] = a11
+        A[1, 2] = a12
+        A[1, 3] = a13
+        A[1, 4] = a14
+        A[1, 5] = a15
+        A[1, 6] = a16
+        g[2] = g2
+        A[2, 2] = a22
+        A[2, 3] = a23
+        A[2, 4] = a24
+        A[2, 5] = a25
+        A[2, 6] = a26
+        g[3] = g3
+        A[3, 3] = a33
+        A[3, 4] = a34
+        A[3, 5] = a35
+        A[3, 6] = a36
+        g[4] = g4
+        A[4, 4] = a44
+        A[4, 5] = a45
+        A[4, 6] = a46
+        g[5] = g5
+        A[5, 5] = a55
+        A[5, 6] = a56
+        g[6] = g6
+        A[6, 6] = a66
         for a in range(P):
             for b in range(a + 1, P):
                 A[b, a] = A[a, b]
@@ -282,29 +468,58 @@ def evaluate(q, f, soft, mode, stacks, Xs, Ys, dXs, dYs, ex, ey, ox, oy, cell, z
 
 
 @numba.njit(inline="always", error_model="numpy")
-def _weights(t, w):
-    """The four cubic B-spline weights at the fractional offset ``t`` into
-    ``w``, as :func:`microcal.measure.spline._weights` computes them."""
+def _weights(t):
+    """The four cubic B-spline weights at the fractional offset ``t``, as
+    :func:`microcal.measure.spline._weights` computes them."""
     s = 1.0 - t
     t2 = t * t
-    w[0] = (s * s) * (s * (1.0 / 6.0))
-    w[3] = t2 * (t * (1.0 / 6.0))
-    w[1] = 2.0 / 3.0 - t2 + 0.5 * t2 * t
-    w[2] = 1.0 - w[0] - w[1] - w[3]
+    w0 = (s * s) * (s * (1.0 / 6.0))
+    w3 = t2 * (t * (1.0 / 6.0))
+    w1 = 2.0 / 3.0 - t2 + 0.5 * t2 * t
+    w2 = 1.0 - w0 - w1 - w3
+    return w0, w1, w2, w3
 
 
 @numba.njit(inline="always", error_model="numpy")
-def _taps(j0, n, out):
-    """The four taps from ``j0`` along an axis of ``n`` nodes into ``out``,
-    mirrored once at the border (scipy's ``mode="mirror"``; the caller has
-    checked that one reflection reaches)."""
-    for t in range(4):
-        j = j0 + t
-        if j < 0:
-            j = -j
-        if j > n - 1:
-            j = 2 * (n - 1) - j
-        out[t] = j
+def _taps(j0, n):
+    """The four taps from ``j0`` along an axis of ``n`` nodes, mirrored once
+    at the border (scipy's ``mode="mirror"``; the caller has checked that
+    one reflection reaches)."""
+    if j0 >= 0 and j0 + 3 <= n - 1:
+        return j0, j0 + 1, j0 + 2, j0 + 3
+    return _mirror(j0, n), _mirror(j0 + 1, n), _mirror(j0 + 2, n), _mirror(j0 + 3, n)
+
+
+@numba.njit(inline="always", error_model="numpy")
+def _mirror(j, n):
+    if j < 0:
+        j = -j
+    if j > n - 1:
+        j = 2 * (n - 1) - j
+    return j
+
+
+@numba.njit(inline="always", error_model="numpy")
+def _row(flat, rb, c0, c1, c2, c3, wa, wx0, wx1, wx2, wx3, s0, s1, s2):
+    """One row's four taps added to the running sums of the three channels
+    (the weights ``wa wx_b``, in the order of the sparse product)."""
+    w = wa * wx0
+    s0 += w * flat[rb + c0]
+    s1 += w * flat[rb + c0 + 1]
+    s2 += w * flat[rb + c0 + 2]
+    w = wa * wx1
+    s0 += w * flat[rb + c1]
+    s1 += w * flat[rb + c1 + 1]
+    s2 += w * flat[rb + c1 + 2]
+    w = wa * wx2
+    s0 += w * flat[rb + c2]
+    s1 += w * flat[rb + c2 + 1]
+    s2 += w * flat[rb + c2 + 2]
+    w = wa * wx3
+    s0 += w * flat[rb + c3]
+    s1 += w * flat[rb + c3 + 1]
+    s2 += w * flat[rb + c3 + 2]
+    return s0, s1, s2
 
 
 _SIGNATURE = ("Tuple((boolean, float64))(float64[::1], float64, int64, int64, float64[:, :, :, ::1], "
@@ -330,15 +545,19 @@ def kernel():
 
 
 def _compile():
+    if numba.config.DISABLE_JIT:
+        # (NUMBA_DISABLE_JIT: the kernel would run as Python, far slower than numpy)
+        return None
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        for cache in (True, False):
-            try:
-                return numba.njit(_SIGNATURE, nogil=True, cache=cache, error_model="numpy")(evaluate)
-            except (RuntimeError, OSError):
-                # no cache directory that can be written (or one that broke
-                # while saving): compile without the cache
-                continue
-            except Exception:   # noqa: BLE001 (a numba that cannot compile this: the numpy path)
-                return None
-    return None
+        try:
+            return numba.njit(_SIGNATURE, nogil=True, cache=True, error_model="numpy")(evaluate)
+        except Exception:   # noqa: BLE001
+            # no cache folder that can be written, or a cache that cannot be
+            # read or saved (RuntimeError, OSError, a stale pickle): compile
+            # without the cache
+            pass
+        try:
+            return numba.njit(_SIGNATURE, nogil=True, cache=False, error_model="numpy")(evaluate)
+        except Exception:   # noqa: BLE001 (a numba that cannot compile this: the numpy path)
+            return None
