@@ -51,7 +51,19 @@ def _close(A_k, A_np, g_k, g_np, rtol=1e-10):
 def test_the_kernel_compiles_without_the_gil():
     k = cap_kernel.kernel()
     assert k is not None
-    assert k.targetoptions["nogil"] is True
+    assert k.evaluate.targetoptions["nogil"] is True and k.gradient_stacks.targetoptions["nogil"] is True
+
+
+@pytest.mark.parametrize("shape", [(23, 31), (2, 5)])
+def test_the_kernels_gradient_stacks_are_the_spline_modules(shape):
+    from microcal.measure.spline import gradient_stack
+
+    rng = np.random.default_rng(shape[0])
+    coefs = rng.normal(100, 20, (3,) + shape)
+    out = np.empty(coefs.shape + (3,))
+    cap_kernel.kernel().gradient_stacks(coefs, out)
+    want = np.stack([np.moveaxis(gradient_stack(c), 0, -1) for c in coefs])
+    np.testing.assert_array_equal(out, want)
 
 
 @pytest.mark.parametrize("nv", [2, 3, 4])
@@ -204,7 +216,7 @@ def test_without_a_writable_cache_the_kernel_is_compiled_in_the_process_without_
     (tmp_path / "__pycache__").write_text("")
     env = dict(os.environ, NUMBA_CACHE_DIR="/dev/null/numba", XDG_CACHE_HOME="/dev/null/cache", HOME="/dev/null")
     code = ("import sys; sys.path.insert(0, sys.argv[1]); import numpy as np, cap_kernel\n"
-            "k = cap_kernel.kernel(); assert k is not None\n"
+            "k = cap_kernel.kernel().evaluate\n"
             "st = np.zeros((2, 8, 8, 3)); x = np.full(4, 0.035); ex = np.zeros((2, 4))\n"
             "r, W, e = (np.empty((2, 4)) for _ in range(3))\n"
             "ok, cost = k(np.array([0, 0, .02, .01, 0, 0, 0, 1., 0, 0, 0]), 3.0, 1, 1, st, x, x, x * 0, x * 0, ex, ex,"

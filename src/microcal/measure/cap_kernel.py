@@ -45,7 +45,7 @@ import warnings
 import numba
 import numpy as np
 
-__all__ = ["kernel", "evaluate", "MODE_SAMPLE", "MODE_FUSED", "MODE_NORMAL"]
+__all__ = ["kernel", "evaluate", "gradient_stacks", "MODE_SAMPLE", "MODE_FUSED", "MODE_NORMAL"]
 
 #: ``mode`` of :func:`evaluate`: sample and store the residuals (and what
 #: the normal equations need) only; that and the cost and the normal
@@ -522,20 +522,42 @@ def _row(flat, rb, c0, c1, c2, c3, wa, wx0, wx1, wx2, wx3, s0, s1, s2):
     return s0, s1, s2
 
 
+def gradient_stacks(coefs, out):
+    """Every view's :func:`microcal.measure.spline.gradient_stack`,
+    channel-interleaved: ``coefs`` ``(views, H, W)`` B-spline coefficients
+    -> ``out`` ``(views, H, W, 3)``, the coefficients and their central
+    differences along x and y (the border column or row replicated), as
+    that function computes them."""
+    nv, H, W = coefs.shape
+    for i in range(nv):
+        for y in range(H):
+            ym = max(y - 1, 0)
+            yp = min(y + 1, H - 1)
+            for x in range(W):
+                xm = max(x - 1, 0)
+                xp = min(x + 1, W - 1)
+                out[i, y, x, 0] = coefs[i, y, x]
+                out[i, y, x, 1] = (coefs[i, y, xp] - coefs[i, y, xm]) * 0.5
+                out[i, y, x, 2] = (coefs[i, yp, x] - coefs[i, ym, x]) * 0.5
+
+
 _SIGNATURE = ("Tuple((boolean, float64))(float64[::1], float64, int64, int64, float64[:, :, :, ::1], "
               "float64[::1], float64[::1], float64[::1], float64[::1], float64[:, ::1], float64[:, ::1], "
               "float64, float64, float64, float64, float64, float64, "
               "float64[:, ::1], float64[:, ::1], float64[:, ::1], float64[:, ::1], float64[:, ::1], float64[::1])")
+
+_STACKS_SIGNATURE = "void(float64[:, :, ::1], float64[:, :, :, ::1])"
 
 _lock = threading.Lock()
 _compiled: list = []
 
 
 def kernel():
-    """The compiled :func:`evaluate` (``nogil``), or None where numba cannot
-    compile it (the numpy path is used then).  Compiled once per process,
-    from numba's on-disk cache where one can be written and read (module
-    docstring); numba's warnings about its cache are not passed on."""
+    """The compiled :func:`evaluate` and :func:`gradient_stacks` (both
+    ``nogil``) as a namespace, or None where numba cannot compile them (the
+    numpy path is used then).  Compiled once per process, from numba's
+    on-disk cache where one can be written and read (module docstring);
+    numba's warnings about its cache are not passed on."""
     if _compiled:
         return _compiled[0]
     with _lock:
@@ -545,19 +567,27 @@ def kernel():
 
 
 def _compile():
+    from types import SimpleNamespace
+
     if numba.config.DISABLE_JIT:
         # (NUMBA_DISABLE_JIT: the kernel would run as Python, far slower than numpy)
         return None
+
+    def build(cache):
+        opts = dict(nogil=True, cache=cache, error_model="numpy")
+        return SimpleNamespace(evaluate=numba.njit(_SIGNATURE, **opts)(evaluate),
+                               gradient_stacks=numba.njit(_STACKS_SIGNATURE, **opts)(gradient_stacks))
+
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         try:
-            return numba.njit(_SIGNATURE, nogil=True, cache=True, error_model="numpy")(evaluate)
+            return build(True)
         except Exception:   # noqa: BLE001
             # no cache folder that can be written, or a cache that cannot be
             # read or saved (RuntimeError, OSError, a stale pickle): compile
             # without the cache
             pass
         try:
-            return numba.njit(_SIGNATURE, nogil=True, cache=False, error_model="numpy")(evaluate)
+            return build(False)
         except Exception:   # noqa: BLE001 (a numba that cannot compile this: the numpy path)
             return None

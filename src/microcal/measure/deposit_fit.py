@@ -490,11 +490,24 @@ def _models(coefs, cameras, cell_xy, z_ref: float, sel, loss: str, blur_mm: floa
         JZ[6] = dYs
         return Z, JZ.T
 
-    sampler = SplineStacks([gradient_stack(c) for c in coefs])
+    kern = _kernel() if kernel else None
+    shape = np.shape(coefs[0])
+    if kern is not None and len(shape) == 2 and min(shape) >= 2 and nv * shape[0] * shape[1] < 2 ** 31 and \
+            all(np.shape(c) == shape for c in coefs):
+        stacks = np.empty((nv,) + shape + (3,))
+        kern.gradient_stacks(np.ascontiguousarray(np.stack([np.asarray(c, np.float64) for c in coefs])), stacks)
+        # (the numpy sampler only for the points the kernel cannot sample)
+        samplers = []
+    else:
+        kern, stacks = None, None
+        samplers = [SplineStacks([gradient_stack(c) for c in coefs])]
 
     def sample(Z):
         # the spline of every view's window at the point the surface above
         # each cell projects to (all views in one sparse product: SplineStacks)
+        if not samplers:
+            samplers.append(SplineStacks([gradient_stack(c) for c in coefs]))
+        sampler = samplers[0]
         k = (Z - z_ref) / (cz - Z)
         S = sampler.points((Xs + ex * k - org[0]) / cell, (Ys + ey * k - org[1]) / cell)
         # d(sample)/dZ: the displacement (x - C) dk/dZ, in cells, times the
@@ -527,11 +540,9 @@ def _models(coefs, cameras, cell_xy, z_ref: float, sel, loss: str, blur_mm: floa
         return out
 
     kernel_model = None
-    if kernel and sampler.flat is not None:
-        kern = _kernel()
-        if kern is not None:
-            kernel_model = _KernelModel(kern, evaluate, loss, sampler.flat.reshape((nv,) + sampler.shape[1:] + (3,)),
-                                        Xs, Ys, dXs, dYs, ex, ey, org, cell, z_ref, cz, blur_mm)
+    if kern is not None:
+        kernel_model = _KernelModel(kern.evaluate, evaluate, loss, stacks, Xs, Ys, dXs, dYs, ex, ey, org, cell,
+                                    z_ref, cz, blur_mm)
     return _NumpyModel(evaluate, loss), kernel_model
 
 
