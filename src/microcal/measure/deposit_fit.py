@@ -680,7 +680,10 @@ def _sandwich(J, r, w, block) -> np.ndarray:
     correlated or their spread differs across the window.  NaN when there
     are no more clusters than parameters."""
     P = J.shape[1]
-    B = J.T @ (J * w[:, None])
+    # (by blocks of rows, as the solver's: one product of the whole tall
+    # matrix is split over OpenBLAS's threads, which on a busy 2-core machine
+    # cost 0.5-2 s a fit instead of some ms)
+    B = _wgram(J, J, w)
     ids, inv = np.unique(block, return_inverse=True)
     G = ids.size
     if G <= P + 1:
