@@ -145,9 +145,12 @@ def _wgram(X, Y, s=None) -> np.ndarray:
     """``X^T diag(s) Y`` (``s`` default ones) summed over blocks of rows: a
     block's products stay below the size at which OpenBLAS splits them over
     threads (for these tall, narrow matrices that cost ~4 x the CPU time of
-    one thread, the more so with the deposits already fitted in parallel)
-    and its temporaries stay in cache."""
-    rows = int(np.clip(2 ** 19 // (X.shape[1] * Y.shape[1]), 256, 4096))
+    one thread, the more so with the deposits already fitted in parallel;
+    and on a busy machine waking its threads cost 0.5-2 s a product) and
+    its temporaries stay in cache.  That size is ``m n k = 2^18`` (OpenBLAS
+    0.3's threshold for its matrix product; a block of 2^19 is split for
+    the covariance's 16 columns, four views)."""
+    rows = int(np.clip(2 ** 18 // (X.shape[1] * Y.shape[1]), 256, 4096))
     out = np.zeros((X.shape[1], Y.shape[1]))
     for a in range(0, X.shape[0], rows):
         Yc = Y[a:a + rows] if s is None else Y[a:a + rows] * s[a:a + rows, None]
