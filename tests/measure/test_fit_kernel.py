@@ -228,3 +228,41 @@ def test_without_a_writable_cache_the_kernel_is_compiled_in_the_process_without_
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "NullCache"
     assert out.stderr == ""
+
+
+def test_the_kernel_lets_other_threads_run_while_it_works():
+    """The kernel releases the GIL: while a thread is inside it, the main
+    thread's Python loop goes on (it stops only for the scheduler's slices,
+    not for a whole call), which is what lets the deposits fitted in
+    threads run side by side."""
+    import threading
+    import time
+
+    k = cap_kernel.kernel().evaluate
+    rng = np.random.default_rng(0)
+    nv, N = 2, 150_000
+    st = rng.normal(100, 20, (nv, 61, 61, 3))
+    Xs, Ys = rng.uniform(0.15, 0.45, (2, N))
+    ex, ey = np.stack([Xs + 5, Xs - 5]), np.stack([Ys - 1, Ys + 1])
+    bufs = [np.empty((nv, N)), np.empty((nv, N)), np.empty((nv, N)), np.empty((N, 7)), np.empty((11, 11)),
+            np.empty(11)]
+    args = (np.array([0, 0, 0.1, 0.05, 0, 0, 0, 1.0, 0, 0, 0]), 5.0, 1, cap_kernel.MODE_FUSED, st, Xs, Ys,
+            Xs - 0.3, Ys - 0.3, ex, ey, 0.0, 0.0, 0.01, 0.0, 60.0, 0.0, *bufs)
+    assert k(*args)[0]
+    durations = []
+
+    def work():
+        for _ in range(4):
+            t = time.perf_counter()
+            k(*args)
+            durations.append(time.perf_counter() - t)
+
+    th = threading.Thread(target=work)
+    th.start()
+    last, pause, loops = time.perf_counter(), 0.0, 0
+    while th.is_alive():
+        now = time.perf_counter()
+        pause, last, loops = max(pause, now - last), now, loops + 1
+    th.join()
+    assert loops > 100
+    assert pause < 0.5 * min(durations), (pause, durations)
