@@ -8,21 +8,27 @@ Why compiled: :func:`microcal.measure.deposit_fit.fit_cap`'s numpy path
 forty passes over ``(views, cells)`` arrays an evaluation, each a small
 array operation that holds the GIL, so the deposits fitted in parallel
 threads took turns instead of running together.  Here one pass over the
-cells does it all with every cell's numbers in registers, no temporary
-arrays, and without the GIL (``nogil``): on the 2-core bench an
-evaluation with its normal equations costs about a fifth of the numpy
-path's and a second thread fits deposits nearly twice as fast.
+cells does it all, each cell's numbers in registers, no temporary arrays,
+and without the GIL (``nogil``: another thread's Python goes on while a
+fit is in here).  An evaluation with its normal equations costs about a
+quarter of the numpy path's for two views and half for four (a 11k-cell
+window: 1.9 against 7-8.5 ms, 4.1 against 8-9 ms); a bench fit ~14 ms
+against ~38 ms.  What is left of a fit outside the kernel (the window's
+spline coefficients, the solver's few small solves, the covariance) still
+holds the GIL.
 
 The arithmetic is the numpy path's, term by term and in the same order
 where it can be (the sixteen taps of a sample in the sparse product's
-order, so the samples are the same to the last bit or two); the sums over
-the cells are added in another order, so the normal equations agree to
-~1e-13 relative, not to the bit.  The normal equations are summed from
+order: on the tests' windows the samples and residuals are the numpy
+path's to the bit); the sums over the cells are added in another order,
+so the cost and the normal equations agree to ~1e-14 relative, not to the
+bit.  The normal equations are summed from
 the Jacobian's blocks as the numpy path does (its ``_CapJacobian``): the
 seven surface columns are the surface Jacobian times each view's sample
 derivative less the mean's, the photometric ones each view's
-``(W, 1, W dX, W dY)`` through the mean, so a cell adds a few times
-``P^2 / 2`` products for ``P`` parameters, not ``views x P^2``.
+``(W, 1, W dX, W dY)`` through the mean, so a cell adds about ``P^2 / 2``
+products for ``P`` parameters (66 for two views, 190 for four), not
+``views x P^2 / 2``; the 28 of the surface block are summed in scalars.
 
 A sample whose taps fall more than one node outside the window (where a
 single reflection is not scipy's mirror, the case the numpy path hands to
@@ -32,8 +38,9 @@ reports it: the caller then evaluates that point by the numpy path.
 The kernel is compiled on first use and kept in numba's cache beside this
 file (``__pycache__``), else in numba's user-wide cache; where neither can
 be written it is compiled in every process (:func:`kernel`), without a
-warning.  Compiling costs a few seconds; loading it from the cache a
-fraction of one.
+warning.  Compiling costs 4-9 s (the two functions, on the bench machine);
+loading them from the cache ~0.4 s, and importing numba ~0.5 s, both once
+per process and only when a deposit is fitted.
 """
 
 from __future__ import annotations

@@ -46,11 +46,29 @@ more damping cost 3-4 evaluations a fit and moved nothing that shows); the
 normal equations are summed from the Jacobian's blocks
 (:class:`_CapJacobian`).  On bench boards 1 and 2 this took ~11
 evaluations a fit to ~6; the RMS volume errors moved by +0.01 percentage
-points, height and centre by < 0.01 um.  An evaluation samples all the
-views at once: one sparse product for every view's points
-(:class:`microcal.measure.spline.SplineStacks`), the photometric terms as
-``(views, cells)`` arrays; the same sums as view by view, so the same
-solutions.
+points, height and centre by < 0.01 um.
+
+An evaluation is one compiled pass over the cells
+(:mod:`microcal.measure.cap_kernel`, numba): the cap, every view's sample
+and gradient, the residuals against the mean, the soft-L1 weights, the cost
+and the normal equations from the same blocks, cell by cell, without
+temporary arrays and without holding the GIL, so the deposits fitted in
+threads (:func:`microcal.pipeline.inspect.fit_caps`) are not made to take
+turns.  On the 2-core bench (with another job loading it) a fit took
+~14 ms against ~38 ms by numpy, the fit stage of a 2048 x 2048 pair
+8.6 s against 17.8 s; an evaluation with its normal equations costs a
+quarter of numpy's for two views, half for four.  The numpy path
+(:class:`_NumpyModel`: one sparse product for every view's points,
+:class:`microcal.measure.spline.SplineStacks`, the photometric terms as
+``(views, cells)`` arrays, the normal equations from
+:class:`_CapJacobian`'s blocks) is kept as the reference the kernel is
+tested against, for the points the kernel cannot sample (a tap more than
+one node outside the window, a non-finite point) and where numba is
+missing (``fit_cap(..., kernel=False)`` uses it alone); the two give the
+same residuals, normal equations to ~1e-13 and the same solutions to
+~1e-14 (every deposit of bench boards 0 and 1).  The covariance is
+computed once a fit, by numpy, from the dense Jacobian
+(:meth:`_CapJacobian.dense`) made from what the kernel stored.
 
 The volume is the cap's, ``pi h (3 a^2 + h^2) / 6``, measured from the
 local plane; the model error of a deposit that is not a cap is not

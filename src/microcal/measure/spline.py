@@ -27,7 +27,13 @@ product is SciPy's compiled COO kernel called directly (:func:`_product`;
 building and checking a ``coo_array`` per call cost about half as much
 again as the product), and :class:`SplineStacks` evaluates every view of a
 window in one product; both give the same sums in the same order.  The
-product itself is most of what is left of the sampling's cost.
+product itself is most of what is left of the sampling's cost here.
+
+The deposit fit samples its windows by its own compiled loop
+(:mod:`microcal.measure.cap_kernel`: the same weights and mirrored taps,
+the sixteen taps of a point added in this product's order, so the same
+values), which holds no GIL; this module's evaluation is the reference it
+is tested against and what it falls back to.
 """
 
 from __future__ import annotations

@@ -79,8 +79,8 @@ def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=No
     todo = [n for n, r in enumerate(results)
             if not (set(r.flags) & {"not-seen", "missing", "bridged"}) and r.area_mm2 > 0 and r.height_max_um > 0]
     # first pass: each deposit with its own board plane (deposits in
-    # parallel threads; on the 2-core bench the second thread gains nothing
-    # any more, the fit being mostly small array operations that hold the GIL)
+    # parallel threads: a fit's evaluations, most of its time, run without
+    # the GIL, measure.cap_kernel; its window's set-up and covariance hold it)
     def first_fit(n, prev=None, uncertainty=False):
         r = results[n]
         c = np.array([r.centroid_x_mm, r.centroid_y_mm]) + program.board_origin_mm
