@@ -28,7 +28,7 @@ seven surface columns are the surface Jacobian times each view's sample
 derivative less the mean's, the photometric ones each view's
 ``(W, 1, W dX, W dY)`` through the mean, so a cell adds about ``P^2 / 2``
 products for ``P`` parameters (66 for two views, 190 for four), not
-``views x P^2 / 2``; the 28 of the surface block are summed in scalars.
+``views x P^2 / 2``.
 
 A sample whose taps fall more than one node outside the window (where a
 single reflection is not scipy's mirror, the case the numpy path hands to
@@ -89,9 +89,7 @@ def evaluate(q, f, soft, mode, stacks, Xs, Ys, dXs, dYs, ex, ey, ox, oy, cell, z
     is not finite (then nothing written is to be used); the cost is 0 in
     ``MODE_SAMPLE``.
     """
-    nv = stacks.shape[0]
-    H = stacks.shape[1]
-    Wd = stacks.shape[2]
+    nv, H, Wd = stacks.shape[0], stacks.shape[1], stacks.shape[2]
     N = Xs.shape[0]
     P = 7 + _NS * (nv - 1)
     sample = mode != MODE_NORMAL
@@ -100,104 +98,34 @@ def evaluate(q, f, soft, mode, stacks, Xs, Ys, dXs, dYs, ex, ey, ox, oy, cell, z
     if sample and q.shape[0] != P:
         return False, 0.0
     flat = stacks.reshape(-1)
-    row_stride = 3 * Wd
-    view_stride = 3 * Wd * H
+    rs = 3 * Wd
+    # the cap's and plane's parameters, the photometric ones per view (view
+    # 0: gain 1, offset 0); the normal-equations pass alone reads none
     x0 = y0 = ca = p0 = p1 = p2 = 0.0
     ch = 1.0
+    ph = np.zeros((nv, _NS))
+    ph[0, 0] = 1.0
     if sample:
-        x0 = q[0]
-        y0 = q[1]
-        ca = q[2]
-        ch = q[3]
-        p0 = q[4]
-        p1 = q[5]
-        p2 = q[6]
-    R = (ca * ca + ch * ch) / (2 * ch)
-    dRda = ca / ch
-    dRdh = (ch * ch - ca * ca) / (2 * ch * ch)
-    a2 = ca * ca
-    blur_lo = 3.0 * blur
-    # the photometric parameters, the cell's samples and residuals of every view
-    gain = np.ones(nv)
-    off = np.zeros(nv)
-    gx = np.zeros(nv)
-    gy = np.zeros(nv)
-    for i in range(1, nv):
-        if sample:
-            b = 7 + _NS * (i - 1)
-            gain[i] = q[b]
-            off[i] = q[b + 1]
-            gx[i] = q[b + 2]
-            gy[i] = q[b + 3]
+        x0, y0, ca, ch, p0, p1, p2 = q[0], q[1], q[2], q[3], q[4], q[5], q[6]
+        for i in range(1, nv):
+            for c in range(_NS):
+                ph[i, c] = q[7 + _NS * (i - 1) + c]
+    cp = (ca, ch, (ca * ca + ch * ch) / (2 * ch), ca / ch, (ch * ch - ca * ca) / (2 * ch * ch), blur)
+    # the cell's samples, residuals, their derivatives and weights of every view
     cW = np.empty(nv)
     cWg = np.empty(nv)
     cDs = np.empty(nv)
     cr = np.empty(nv)
     ce = np.empty(nv)
     cw = np.empty(nv)
-    # the photometric blocks of A (the surface block is summed in scalars)
     Ap = np.zeros((P, P))
     gp = np.zeros(P)
-    g0 = 0.0
-    a00 = 0.0
-    a01 = 0.0
-    a02 = 0.0
-    a03 = 0.0
-    a04 = 0.0
-    a05 = 0.0
-    a06 = 0.0
-    g1 = 0.0
-    a11 = 0.0
-    a12 = 0.0
-    a13 = 0.0
-    a14 = 0.0
-    a15 = 0.0
-    a16 = 0.0
-    g2 = 0.0
-    a22 = 0.0
-    a23 = 0.0
-    a24 = 0.0
-    a25 = 0.0
-    a26 = 0.0
-    g3 = 0.0
-    a33 = 0.0
-    a34 = 0.0
-    a35 = 0.0
-    a36 = 0.0
-    g4 = 0.0
-    a44 = 0.0
-    a45 = 0.0
-    a46 = 0.0
-    g5 = 0.0
-    a55 = 0.0
-    a56 = 0.0
-    g6 = 0.0
-    a66 = 0.0
-    inv_nv = 1.0 / nv
-    j0 = j1 = j2 = j3 = 0.0
     for n in range(N):
         dXn = dXs[n]
         dYn = dYs[n]
         if sample:
-            # the cap (deposit_fit._cap) on its plane
-            dx = dXn - x0
-            dy = dYn - y0
-            r2 = dx * dx + dy * dy
-            s = math.sqrt(max(R * R - r2, 1e-18))
-            if r2 < a2:
-                z = s - (R - ch)
-                if blur > 0:
-                    se = max(s, blur_lo)
-                    z = z - 0.5 * blur * blur * (R * R + se * se) / (se * se * se)
-                z = max(z, 0.0)
-                dzdR = R / s - 1.0
-                j0 = dx / s
-                j1 = dy / s
-                j2 = dzdR * dRda
-                j3 = dzdR * dRdh + 1.0
-            else:
-                z = 0.0
-                j0 = j1 = j2 = j3 = 0.0
+            # the cap on its plane
+            z, j0, j1, j2, j3 = _cap_cell(dXn - x0, dYn - y0, cp)
             JZ[n, 0] = j0
             JZ[n, 1] = j1
             JZ[n, 2] = j2
@@ -225,29 +153,22 @@ def evaluate(q, f, soft, mode, stacks, Xs, Ys, dXs, dYs, ex, ey, ox, oy, cell, z
                 wx0, wx1, wx2, wx3 = _weights(u - fu)
                 wy0, wy1, wy2, wy3 = _weights(v - fv)
                 c0, c1, c2, c3 = _taps(int(fu) - 1, Wd)
-                r0, r1, r2_, r3 = _taps(int(fv) - 1, H)
-                base = i * view_stride
-                c0 *= 3
-                c1 *= 3
-                c2 *= 3
-                c3 *= 3
+                r0, r1, r2, r3 = _taps(int(fv) - 1, H)
+                base = i * rs * H
+                c0, c1, c2, c3 = 3 * c0, 3 * c1, 3 * c2, 3 * c3
                 # the sixteen taps in the sparse product's order (spline.SplineStacks)
-                s0, s1, s2 = _row(flat, base + r0 * row_stride, c0, c1, c2, c3, wy0, wx0, wx1, wx2, wx3,
-                                  0.0, 0.0, 0.0)
-                s0, s1, s2 = _row(flat, base + r1 * row_stride, c0, c1, c2, c3, wy1, wx0, wx1, wx2, wx3,
-                                  s0, s1, s2)
-                s0, s1, s2 = _row(flat, base + r2_ * row_stride, c0, c1, c2, c3, wy2, wx0, wx1, wx2, wx3,
-                                  s0, s1, s2)
-                s0, s1, s2 = _row(flat, base + r3 * row_stride, c0, c1, c2, c3, wy3, wx0, wx1, wx2, wx3,
-                                  s0, s1, s2)
+                s0, s1, s2 = _row(flat, base + r0 * rs, c0, c1, c2, c3, wy0, wx0, wx1, wx2, wx3, 0.0, 0.0, 0.0)
+                s0, s1, s2 = _row(flat, base + r1 * rs, c0, c1, c2, c3, wy1, wx0, wx1, wx2, wx3, s0, s1, s2)
+                s0, s1, s2 = _row(flat, base + r2 * rs, c0, c1, c2, c3, wy2, wx0, wx1, wx2, wx3, s0, s1, s2)
+                s0, s1, s2 = _row(flat, base + r3 * rs, c0, c1, c2, c3, wy3, wx0, wx1, wx2, wx3, s0, s1, s2)
                 D = (s1 * exn + s2 * eyn) * dk / cell
                 cW[i] = s0
                 if i == 0:
                     cWg[i] = s0 * 1.0
                     cDs[i] = D * 1.0
                 else:
-                    gi = gain[i] + gx[i] * dXn + gy[i] * dYn
-                    cWg[i] = s0 * gi + off[i]
+                    gi = ph[i, 0] + ph[i, 2] * dXn + ph[i, 3] * dYn
+                    cWg[i] = s0 * gi + ph[i, 1]
                     cDs[i] = D * gi
                 mW += cWg[i]
                 mD += cDs[i]
@@ -260,218 +181,124 @@ def evaluate(q, f, soft, mode, stacks, Xs, Ys, dXs, dYs, ex, ey, ox, oy, cell, z
                 e[i, n] = ce[i]
                 Wv[i, n] = cW[i]
         else:
-            j0 = JZ[n, 0]
-            j1 = JZ[n, 1]
-            j2 = JZ[n, 2]
-            j3 = JZ[n, 3]
             for i in range(nv):
                 cr[i] = r[i, n]
                 ce[i] = e[i, n]
                 cW[i] = Wv[i, n]
         if accum:
-            # the soft-L1 weights and cost of the cell's residuals
-            swee = 0.0
-            swre = 0.0
-            mwe = 0.0
-            mwr = 0.0
-            sw = 0.0
-            for i in range(nv):
-                ri = cr[i]
-                if soft:
-                    t = ri / f
-                    sq = math.sqrt(1.0 + t * t)
-                    wi = 1.0 / sq
-                    cost += 2 * f * f * (sq - 1.0)
-                else:
-                    wi = 1.0
-                    cost += ri * ri
-                cw[i] = wi
-                ei = ce[i]
-                swee += wi * ei * ei
-                swre += wi * ri * ei
-                mwe += wi * ei
-                mwr += wi * ri
-                sw += wi
-            mwe *= inv_nv
-            mwr *= inv_nv
-            mw = sw * inv_nv * inv_nv
-            # the normal equations from the Jacobian's blocks
-            # (deposit_fit._CapJacobian.normal): the surface block
-            t = j0 * swee
-            g0 += j0 * swre
-            a00 += t * j0
-            a01 += t * j1
-            a02 += t * j2
-            a03 += t * j3
-            a04 += t
-            a05 += t * dXn
-            a06 += t * dYn
-            t = j1 * swee
-            g1 += j1 * swre
-            a11 += t * j1
-            a12 += t * j2
-            a13 += t * j3
-            a14 += t
-            a15 += t * dXn
-            a16 += t * dYn
-            t = j2 * swee
-            g2 += j2 * swre
-            a22 += t * j2
-            a23 += t * j3
-            a24 += t
-            a25 += t * dXn
-            a26 += t * dYn
-            t = j3 * swee
-            g3 += j3 * swre
-            a33 += t * j3
-            a34 += t
-            a35 += t * dXn
-            a36 += t * dYn
-            t = swee
-            g4 += swre
-            a44 += t
-            a45 += t * dXn
-            a46 += t * dYn
-            t = dXn * swee
-            g5 += dXn * swre
-            a55 += t * dXn
-            a56 += t * dYn
-            t = dYn * swee
-            g6 += dYn * swre
-            a66 += t * dYn
-            # the photometric blocks: view k's (W, 1, W dX, W dY) through the mean
-            for kv in range(1, nv):
-                bk = 7 + _NS * (kv - 1)
-                Wk = cW[kv]
-                b0 = Wk
-                b2 = Wk * dXn
-                b3 = Wk * dYn
-                ck = cw[kv] * ce[kv] - mwe
-                t = j0 * ck
-                Ap[0, bk] += t * b0
-                Ap[0, bk + 1] += t
-                Ap[0, bk + 2] += t * b2
-                Ap[0, bk + 3] += t * b3
-                t = j1 * ck
-                Ap[1, bk] += t * b0
-                Ap[1, bk + 1] += t
-                Ap[1, bk + 2] += t * b2
-                Ap[1, bk + 3] += t * b3
-                t = j2 * ck
-                Ap[2, bk] += t * b0
-                Ap[2, bk + 1] += t
-                Ap[2, bk + 2] += t * b2
-                Ap[2, bk + 3] += t * b3
-                t = j3 * ck
-                Ap[3, bk] += t * b0
-                Ap[3, bk + 1] += t
-                Ap[3, bk + 2] += t * b2
-                Ap[3, bk + 3] += t * b3
-                t = ck
-                Ap[4, bk] += t * b0
-                Ap[4, bk + 1] += t
-                Ap[4, bk + 2] += t * b2
-                Ap[4, bk + 3] += t * b3
-                t = dXn * ck
-                Ap[5, bk] += t * b0
-                Ap[5, bk + 1] += t
-                Ap[5, bk + 2] += t * b2
-                Ap[5, bk + 3] += t * b3
-                t = dYn * ck
-                Ap[6, bk] += t * b0
-                Ap[6, bk + 1] += t
-                Ap[6, bk + 2] += t * b2
-                Ap[6, bk + 3] += t * b3
-                dr = cw[kv] * cr[kv] - mwr
-                gp[bk] += b0 * dr
-                gp[bk + 1] += dr
-                gp[bk + 2] += b2 * dr
-                gp[bk + 3] += b3 * dr
-                for m in range(kv, nv):
-                    bm = 7 + _NS * (m - 1)
-                    om = mw - (cw[kv] + cw[m]) * inv_nv
-                    if m == kv:
-                        om += cw[kv]
-                        t = b0 * om
-                        Ap[bk, bk] += t * b0
-                        Ap[bk, bk + 1] += t
-                        Ap[bk, bk + 2] += t * b2
-                        Ap[bk, bk + 3] += t * b3
-                        Ap[bk + 1, bk + 1] += om
-                        Ap[bk + 1, bk + 2] += om * b2
-                        Ap[bk + 1, bk + 3] += om * b3
-                        t = b2 * om
-                        Ap[bk + 2, bk + 2] += t * b2
-                        Ap[bk + 2, bk + 3] += t * b3
-                        t = b3 * om
-                        Ap[bk + 3, bk + 3] += t * b3
-                    else:
-                        Wm = cW[m]
-                        m2 = Wm * dXn
-                        m3 = Wm * dYn
-                        t = b0 * om
-                        Ap[bk, bm] += t * Wm
-                        Ap[bk, bm + 1] += t
-                        Ap[bk, bm + 2] += t * m2
-                        Ap[bk, bm + 3] += t * m3
-                        Ap[bk + 1, bm] += om * Wm
-                        Ap[bk + 1, bm + 1] += om
-                        Ap[bk + 1, bm + 2] += om * m2
-                        Ap[bk + 1, bm + 3] += om * m3
-                        t = b2 * om
-                        Ap[bk + 2, bm] += t * Wm
-                        Ap[bk + 2, bm + 1] += t
-                        Ap[bk + 2, bm + 2] += t * m2
-                        Ap[bk + 2, bm + 3] += t * m3
-                        t = b3 * om
-                        Ap[bk + 3, bm] += t * Wm
-                        Ap[bk + 3, bm + 1] += t
-                        Ap[bk + 3, bm + 2] += t * m2
-                        Ap[bk + 3, bm + 3] += t * m3
+            cost += _cell_weights(nv, cr, cw, f, soft)
+            _accumulate_cell(n, nv, cr, ce, cW, cw, JZ, dXn, dYn, Ap, gp)
     if accum:
         for a in range(P):
             g[a] = gp[a]
             for b in range(a, P):
                 A[a, b] = Ap[a, b]
-        g[0] = g0
-        A[0, 0] = a00
-        A[0, 1] = a01
-        A[0, 2] = a02
-        A[0, 3] = a03
-        A[0, 4] = a04
-        A[0, 5] = a05
-        A[0, 6] = a06
-        g[1] = g1
-        A[1, 1] = a11
-        A[1, 2] = a12
-        A[1, 3] = a13
-        A[1, 4] = a14
-        A[1, 5] = a15
-        A[1, 6] = a16
-        g[2] = g2
-        A[2, 2] = a22
-        A[2, 3] = a23
-        A[2, 4] = a24
-        A[2, 5] = a25
-        A[2, 6] = a26
-        g[3] = g3
-        A[3, 3] = a33
-        A[3, 4] = a34
-        A[3, 5] = a35
-        A[3, 6] = a36
-        g[4] = g4
-        A[4, 4] = a44
-        A[4, 5] = a45
-        A[4, 6] = a46
-        g[5] = g5
-        A[5, 5] = a55
-        A[5, 6] = a56
-        g[6] = g6
-        A[6, 6] = a66
-        for a in range(P):
-            for b in range(a + 1, P):
-                A[b, a] = A[a, b]
+                A[b, a] = Ap[a, b]
     return True, cost
+
+
+
+
+@numba.njit(inline="always", error_model="numpy")
+def _cap_cell(dx, dy, cp):
+    """The cap's height and its derivatives d/d(x0, y0, a, h) at the offset
+    ``(dx, dy)`` from its centre, as ``deposit_fit._cap`` (blur term
+    included); ``cp``: ``a, h``, the sphere's radius ``R`` and its
+    derivatives in ``a`` and ``h``, the blur."""
+    ca, ch, R, dRda, dRdh, blur = cp
+    r2 = dx * dx + dy * dy
+    s = math.sqrt(max(R * R - r2, 1e-18))
+    if not r2 < ca * ca:
+        return 0.0, 0.0, 0.0, 0.0, 0.0
+    z = s - (R - ch)
+    if blur > 0:
+        se = max(s, 3.0 * blur)
+        z = z - 0.5 * blur * blur * (R * R + se * se) / (se * se * se)
+    dzdR = R / s - 1.0
+    return max(z, 0.0), dx / s, dy / s, dzdR * dRda, dzdR * dRdh + 1.0
+
+
+@numba.njit(inline="always", error_model="numpy")
+def _cell_weights(nv, cr, cw, f, soft):
+    """The soft-L1 weights of a cell's residuals ``cr`` into ``cw`` (ones for
+    plain least squares); returns their cost."""
+    cost = 0.0
+    for i in range(nv):
+        if soft:
+            t = cr[i] / f
+            sq = math.sqrt(1.0 + t * t)
+            cw[i] = 1.0 / sq
+            cost += 2 * f * f * (sq - 1.0)
+        else:
+            cw[i] = 1.0
+            cost += cr[i] * cr[i]
+    return cost
+
+
+@numba.njit(inline="always", error_model="numpy")
+def _accumulate_cell(n, nv, cr, ce, cW, cw, JZ, dXn, dYn, A, g):
+    """Cell ``n``'s terms of the normal equations (upper triangle of ``A``)
+    from the Jacobian's blocks, as ``deposit_fit._CapJacobian.normal``: the
+    surface block ``sum_i w_i e_i^2 jz jz^T``, the surface-photometric ones
+    ``jz (w_k e_k - mean(w e)) B_k^T`` and the photometric ones
+    ``B_k B_m^T (sum(w) / nv^2 - (w_k + w_m) / nv + [k = m] w_k)``, with
+    ``B_k = (W_k, 1, W_k dX, W_k dY)``."""
+    swee = 0.0
+    swre = 0.0
+    mwe = 0.0
+    mwr = 0.0
+    sw = 0.0
+    for i in range(nv):
+        wi = cw[i]
+        swee += wi * ce[i] * ce[i]
+        swre += wi * cr[i] * ce[i]
+        mwe += wi * ce[i]
+        mwr += wi * cr[i]
+        sw += wi
+    mwe /= nv
+    mwr /= nv
+    mw = sw / nv / nv
+    for a in range(7):
+        ja = JZ[n, a]
+        g[a] += ja * swre
+        t = ja * swee
+        for b in range(a, 7):
+            A[a, b] += t * JZ[n, b]
+    for k in range(1, nv):
+        bk = 7 + _NS * (k - 1)
+        b0 = cW[k]
+        b2 = b0 * dXn
+        b3 = b0 * dYn
+        ck = cw[k] * ce[k] - mwe
+        for a in range(7):
+            t = JZ[n, a] * ck
+            A[a, bk] += t * b0
+            A[a, bk + 1] += t
+            A[a, bk + 2] += t * b2
+            A[a, bk + 3] += t * b3
+        dr = cw[k] * cr[k] - mwr
+        g[bk] += b0 * dr
+        g[bk + 1] += dr
+        g[bk + 2] += b2 * dr
+        g[bk + 3] += b3 * dr
+        for m in range(k, nv):
+            bm = 7 + _NS * (m - 1)
+            om = mw - (cw[k] + cw[m]) / nv
+            if m == k:
+                om += cw[k]
+            m0 = cW[m]
+            m2 = m0 * dXn
+            m3 = m0 * dYn
+            for row, bv in ((0, b0), (1, 1.0), (2, b2), (3, b3)):
+                t = bv * om
+                # (the diagonal block's upper triangle only)
+                if m != k or row <= 0:
+                    A[bk + row, bm] += t * m0
+                if m != k or row <= 1:
+                    A[bk + row, bm + 1] += t
+                if m != k or row <= 2:
+                    A[bk + row, bm + 2] += t * m2
+                A[bk + row, bm + 3] += t * m3
 
 
 @numba.njit(inline="always", error_model="numpy")
