@@ -56,8 +56,9 @@ temporary arrays and without holding the GIL, so the deposits fitted in
 threads (:func:`microcal.pipeline.inspect.fit_caps`) are not made to take
 turns.  On the 2-core bench (with another job loading it) a fit took
 ~14 ms against ~38 ms by numpy, the fit stage of a 2048 x 2048 pair
-8.6 s against 17.8 s; an evaluation with its normal equations costs a
-quarter of numpy's for two views, half for four.  The numpy path
+7.8 s against 13.6 s in one thread and 4.9 s against 10.0 s in two; an
+evaluation with its normal equations costs a quarter to a third of
+numpy's for two views, about half for four.  The numpy path
 (:class:`_NumpyModel`: one sparse product for every view's points,
 :class:`microcal.measure.spline.SplineStacks`, the photometric terms as
 ``(views, cells)`` arrays, the normal equations from
