@@ -74,21 +74,6 @@ def test_pooled_planes_recover_a_tilted_board_despite_outliers():
     np.testing.assert_allclose(out[ok, 2], -0.001, atol=0.0006)
 
 
-@pytest.fixture(scope="module")
-def small_board(tmp_path_factory):
-    from microcal.camera.pinhole import PinholeCamera
-    from microcal.io import read_image, read_json
-    from microcal.simulate.board import simulate_board
-
-    d = tmp_path_factory.mktemp("capfit")
-    simulate_board(d, grid=(2, 1), image_size=(640, 640), step_mm=3.9, seed=5, volumes_nl=(5.0, 50.0),
-                   defect_rate=0.0)
-    tr = read_json(d / "truth.json")
-    cams = [PinholeCamera.from_dict(im["camera"]) for im in tr["images"]]
-    imgs = [read_image(d / im["path"]) for im in tr["images"]]
-    return tr, cams, imgs
-
-
 def test_cap_fit_recovers_the_deposits_of_a_simulated_board(small_board):
     # true cameras; the fit starts from the print program perturbed by 14 um in
     # position, +10 % in radius and -10 % in height, and sees its own board plane

@@ -145,29 +145,14 @@ def test_a_sample_beyond_one_reflection_is_evaluated_by_the_numpy_path():
     assert not km.kern(q, 5.0, 1, cap_kernel.MODE_SAMPLE, *km.args, *buf)[0]
 
 
-@pytest.fixture(scope="module")
-def board(tmp_path_factory):
-    from microcal.camera.pinhole import PinholeCamera
-    from microcal.io import read_image, read_json
-    from microcal.simulate.board import simulate_board
-
-    d = tmp_path_factory.mktemp("kernelfit")
-    simulate_board(d, grid=(2, 1), image_size=(640, 640), step_mm=3.9, seed=5, volumes_nl=(5.0, 50.0),
-                   defect_rate=0.0)
-    tr = read_json(d / "truth.json")
-    cams = [PinholeCamera.from_dict(im["camera"]) for im in tr["images"]]
-    imgs = [read_image(d / im["path"]) for im in tr["images"]]
-    return tr, cams, imgs
-
-
 def _figures(f):
     return np.array([f.x_mm, f.y_mm, f.a_mm, f.h_mm, *f.plane, f.volume_nl, f.rms_dn, f.u_volume_nl, f.u_xy_mm,
                      f.u_h_mm, *f.photometric])
 
 
 @pytest.mark.parametrize("held_plane, blur_mm", [(False, 0.0), (True, 0.007)])
-def test_a_whole_fit_gives_the_numpy_paths_solution(board, held_plane, blur_mm):
-    tr, cams, imgs = board
+def test_a_whole_fit_gives_the_numpy_paths_solution(small_board, held_plane, blur_mm):
+    tr, cams, imgs = small_board
     deps = tr["deposits"]
     cs = np.array([t["centroid_mm"] for t in deps])
     for t in deps[:4]:
@@ -183,11 +168,11 @@ def test_a_whole_fit_gives_the_numpy_paths_solution(board, held_plane, blur_mm):
         np.testing.assert_allclose(_figures(fits[0]), _figures(fits[1]), rtol=1e-9, atol=1e-12)
 
 
-def test_nan_in_a_view_gives_what_the_numpy_path_gives(board):
+def test_nan_in_a_view_gives_what_the_numpy_path_gives(small_board):
     """A view with NaN in it (a corrupted image): the kernel's path ends as
     the numpy path does (the points it cannot sample are the numpy path's),
     with the same fit or the same error."""
-    tr, cams, imgs = board
+    tr, cams, imgs = small_board
     t = tr["deposits"][0]
     c = np.array(t["centroid_mm"])
     bad = [np.array(imgs[0], np.float64), imgs[1]]

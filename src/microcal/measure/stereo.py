@@ -607,6 +607,24 @@ def _axis_pairs(cameras, masks) -> list:
     return pairs
 
 
+def _sgbm_plane(orthos, masks, pairs, cameras, grid: BoardGrid, f: int, z_ref: float, not_board_mm,
+                bin_mm: float, **sgbm) -> float:
+    """The board plane's Z from StereoSGBM on ``f`` x ``f``-cell averages
+    of the views of the widest pair (:func:`sgbm_heights` with ``sgbm``),
+    off the programmed deposits."""
+    import cv2
+
+    cg = BoardGrid(grid.origin_mm, grid.cell_mm * f, (grid.shape[0] // f, grid.shape[1] // f))
+
+    def sm(a):
+        return cv2.resize(a, (cg.shape[1], cg.shape[0]), interpolation=cv2.INTER_AREA)
+
+    i, j = max(pairs, key=lambda p: np.linalg.norm(np.asarray(cameras[p[1]].C[:2]) - cameras[p[0]].C[:2]))
+    zc = sgbm_heights(sm(orthos[i]), sm(orthos[j]), sm(masks[i].astype(np.uint8)) > 0,
+                      sm(masks[j].astype(np.uint8)) > 0, cameras[i], cameras[j], cg, z_ref, **sgbm)
+    return board_plane_z(_off_deposits(zc, cg, not_board_mm), bin_mm=bin_mm)
+
+
 def reconstruct(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: float = 0.01,
                 bbox_mm=None, z_guess_mm: float | None = None, refine: bool = True,
                 sigmas=None, min_texture_dn: float = 6.0, not_board_mm=None, progress=None) -> HeightMap:
@@ -657,19 +675,8 @@ def reconstruct(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: flo
         raise DegenerateGeometryError("no two images overlap along a stage axis on the board: "
                                       "nothing to reconstruct")
     # the board plane from a coarse SGBM over a wide range (4 x 4 cells)
-    import cv2
-
-    f = 4
-    cg = BoardGrid(grid.origin_mm, grid.cell_mm * f, (grid.shape[0] // f, grid.shape[1] // f))
-
-    def sm(a):
-        return cv2.resize(a, (cg.shape[1], cg.shape[0]), interpolation=cv2.INTER_AREA)
-
-    i, j = max(pairs, key=lambda p: np.linalg.norm(np.asarray(cameras[p[1]].C[:2]) - cameras[p[0]].C[:2]))
-    zc = sgbm_heights(sm(orthos[i]), sm(orthos[j]), sm(masks[i].astype(np.uint8)) > 0,
-                      sm(masks[j].astype(np.uint8)) > 0, cameras[i], cameras[j], cg, z0,
-                      h_range_mm=(-2.0, 2.0), min_texture_dn=1.0)
-    zb = board_plane_z(_off_deposits(zc, cg, not_board_mm), bin_mm=0.004)
+    zb = _sgbm_plane(orthos, masks, pairs, cameras, grid, 4, z0, not_board_mm, 0.004,
+                     h_range_mm=(-2.0, 2.0), min_texture_dn=1.0)
     # then the plane again from SGBM at half resolution (views resampled at
     # that plane, some 10-40 um off the board), and SGBM at full resolution
     # once, on views resampled at the plane found.  Its sub-pixel
@@ -691,12 +698,7 @@ def reconstruct(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: flo
         raise DegenerateGeometryError("no two images overlap along a stage axis on the board: "
                                       "nothing to reconstruct")
     if refine:
-        f = 2
-        cg = BoardGrid(grid.origin_mm, grid.cell_mm * f, (grid.shape[0] // f, grid.shape[1] // f))   # (sm's grid)
-        i, j = max(pairs, key=lambda p: np.linalg.norm(np.asarray(cameras[p[1]].C[:2]) - cameras[p[0]].C[:2]))
-        zc = sgbm_heights(sm(orthos[i]), sm(orthos[j]), sm(masks[i].astype(np.uint8)) > 0,
-                          sm(masks[j].astype(np.uint8)) > 0, cameras[i], cameras[j], cg, z_ortho)
-        zb = board_plane_z(_off_deposits(zc, cg, not_board_mm), bin_mm=0.001)
+        zb = _sgbm_plane(orthos, masks, pairs, cameras, grid, 2, z_ortho, not_board_mm, 0.001)
         trace.append(zb)
         if abs(zb - z_ortho) >= 0.001:
             z_ortho = zb
@@ -729,6 +731,8 @@ def reconstruct(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: flo
                          info={"method": "sgbm", "pairs": len(starts)},
                          texture_dn=_mean_texture(orthos, masks))
     # cells SGBM could not match (no texture) start on the board plane
+    import cv2
+
     zf = np.where(np.isfinite(zs), zs, zb1)
     zf = cv2.GaussianBlur(cv2.medianBlur(zf.astype(np.float32), 5), (0, 0), 1.5)
     z, conf, nv = refine_heights(orthos, masks, cameras, grid, z_ortho, zf, min_texture_dn=min_texture_dn,
