@@ -41,7 +41,7 @@ from __future__ import annotations
 import functools
 import math
 from dataclasses import dataclass, field
-from typing import Any, Sequence
+from typing import Sequence
 
 import numpy as np
 
@@ -147,8 +147,6 @@ def grid_for(cameras: Sequence, z_mm: float, cell_mm: float, bbox_mm=None, margi
 def _project_map(camera, grid: BoardGrid, z_mm, step: int = 8) -> tuple[np.ndarray, np.ndarray]:
     """Pixel coordinates (u, v) of every cell at height ``z_mm`` (scalar),
     through the full camera model on every ``step``-th cell, bicubic between."""
-    import cv2
-
     rows, cols = grid.shape
     rs = np.arange(0, rows + step, step)
     cs = np.arange(0, cols + step, step)
@@ -668,12 +666,19 @@ def reconstruct(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: flo
                              f"{cam.image_size[0]} x {cam.image_size[1]} px")
     tick = progress or (lambda name: None)
     z0 = 0.0 if z_guess_mm is None else float(z_guess_mm)
-    grid = grid_for(cameras, z0, cell_mm, bbox_mm)
-    orthos, masks = _orthos(images, cameras, grid, z0)
-    pairs = _axis_pairs(cameras, masks)
-    if not pairs:
-        raise DegenerateGeometryError("no two images overlap along a stage axis on the board: "
-                                      "nothing to reconstruct")
+
+    def rectify(z, grid=None):
+        # the views resampled at the plane Z = z (on the grid for it unless
+        # given) and the pairs that overlap there
+        grid = grid_for(cameras, z, cell_mm, bbox_mm) if grid is None else grid
+        orthos, masks = _orthos(images, cameras, grid, z)
+        pairs = _axis_pairs(cameras, masks)
+        if not pairs:
+            raise DegenerateGeometryError("no two images overlap along a stage axis on the board: "
+                                          "nothing to reconstruct")
+        return grid, orthos, masks, pairs
+
+    grid, orthos, masks, pairs = rectify(z0)
     # the board plane from a coarse SGBM over a wide range (4 x 4 cells)
     zb = _sgbm_plane(orthos, masks, pairs, cameras, grid, 4, z0, not_board_mm, 0.004,
                      h_range_mm=(-2.0, 2.0), min_texture_dn=1.0)
@@ -691,25 +696,17 @@ def reconstruct(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: flo
     # deposit)
     trace = [zb]
     z_ortho = zb
-    grid = grid_for(cameras, z_ortho, cell_mm, bbox_mm)
-    orthos, masks = _orthos(images, cameras, grid, z_ortho)
-    pairs = _axis_pairs(cameras, masks)
-    if not pairs:
-        raise DegenerateGeometryError("no two images overlap along a stage axis on the board: "
-                                      "nothing to reconstruct")
+    grid, orthos, masks, pairs = rectify(z_ortho)
     if refine:
         zb = _sgbm_plane(orthos, masks, pairs, cameras, grid, 2, z_ortho, not_board_mm, 0.001)
         trace.append(zb)
         if abs(zb - z_ortho) >= 0.001:
             z_ortho = zb
-            orthos, masks = _orthos(images, cameras, grid, z_ortho)
-            pairs = _axis_pairs(cameras, masks)
+            grid, orthos, masks, pairs = rectify(z_ortho, grid)
     for n in range(1 if refine else 3):
         if n:
             z_ortho = zb
-            grid = grid_for(cameras, z_ortho, cell_mm, bbox_mm)
-            orthos, masks = _orthos(images, cameras, grid, z_ortho)
-            pairs = _axis_pairs(cameras, masks)
+            grid, orthos, masks, pairs = rectify(z_ortho)
         starts = _per_view(lambda i, j: sgbm_heights(orthos[i], orthos[j], masks[i], masks[j], cameras[i],
                                                      cameras[j], grid, z_ortho), *zip(*pairs))
         zs = _nanmedian0(starts) if len(starts) > 1 else starts[0]
