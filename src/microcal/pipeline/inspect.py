@@ -41,9 +41,14 @@ def board_cameras(camera, records, where: str) -> list:
     return out
 
 
+#: Half width of the held-plane fit's window, ``(p, q)``: ``p a + q`` mm
+#: around the first pass's cap of base radius ``a`` (:func:`fit_caps`).
+HELD_WINDOW = (1.15, 0.08)
+
+
 def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=None, *,
-             cell_mm: float = 0.01, grid=None, plane_rounds: int = 3, progress=None,
-             warm_start: bool = True, blur_mm: float = 0.0) -> int:
+             cell_mm: float = 0.01, grid=None, plane_rounds: int = 1, progress=None,
+             warm_start: bool = True, blur_mm: float = 0.0, held_window=HELD_WINDOW) -> int:
     """Measure the deposits again by least-squares image matching of a cap
     on a local board plane (:func:`microcal.measure.deposit_fit.fit_deposit`),
     started from the dense map's figures, and replace them in ``results``
@@ -53,13 +58,22 @@ def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=No
     pooled over its neighbours
     (:func:`microcal.measure.deposit_fit.pooled_planes`).  Missing, unseen
     and bridged deposits keep the dense figures.  Returns the number fitted.
-    With the height map's ``grid`` the views are resampled onto it once at
-    the board plane and every window is cut from them; the first pass is
-    repeated (up to ``plane_rounds`` times) with the views resampled at the
-    median of its fitted planes, since a fitted plane is pulled part of the
-    way towards the plane the views were resampled at (with sensor noise
-    ~60 % on the simulated bench: the pooled plane 0.45 um high, volumes
-    ~1 % low, after one round; 0.13 um after three).  With ``warm_start``
+    With the height map's ``grid`` the views are resampled onto it at the
+    dense map's board plane and every window is cut from them; before the
+    held-plane pass they are resampled again at the median of the first
+    pass's fitted planes (the dense map's plane was 0.2-5.6 um below it on
+    the bench's boards).  ``plane_rounds`` > 1 repeats the first pass at
+    that median too (a secant step towards the fixed point, while it moves
+    by > 0.2 um): an earlier version of the fit was pulled ~60 % of the
+    way towards the resampling plane, which made that necessary; now a
+    resampling plane 0.2-5.6 um off moves the median by -0.01 to -0.14 um
+    (9 bench boards), and the second round changed the RMS volume errors by
+    <= 0.01 percentage point for a third of the fits' time.  The held-plane
+    pass's window (half width ``held_window = (p, q)``: ``p a + q`` mm)
+    is smaller than the first pass's (``1.35 a + 0.12``): with the plane
+    held, the board cells far from the base only inform the views' gain
+    and offset (the bench's figures moved by <= 0.02 percentage point and
+    0.01 um for ~40 % less of that pass's time).  With ``warm_start``
     every fit after a deposit's first starts from its previous solution,
     photometric parameters included (``fit_cap(..., warm=)``): fewer
     evaluations than the dense map's start.  The first pass leaves out the
@@ -96,14 +110,15 @@ def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=No
                         **({"warm": prev} if warm_start and prev is not None else {}))
         return n, f, c, near
 
-    # the first pass's planes are pulled towards the plane the views are
-    # resampled at (with sensor noise, ~60 % of the way): resample at the
-    # median of the fitted planes and fit again while it moves by > 0.2 um
+    # the first pass at the dense map's board plane (and again at the median
+    # of its fitted planes while that moves by > 0.2 um, up to plane_rounds)
     z_ref = float(z_board_mm)
+    z_ortho = z_ref
     last = (z_ref, z_ref)
     first: dict = {}
     for rnd in range(max(1, int(plane_rounds))):
         ortho = map_orthos(images, cameras, grid, z_ref) if grid is not None else None
+        z_ortho = z_ref
         prev = first
         first = {}
         items = todo if rnd == 0 else list(prev)
@@ -127,6 +142,9 @@ def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=No
             alpha = float(np.clip((z_new - last[1]) / (z_ref - last[0]), 0.0, 0.8))
         last = (z_ref, z_new)
         z_ref = (z_new - alpha * z_ref) / (1.0 - alpha)
+    if grid is not None and abs(z_ref - z_ortho) >= 2e-4:
+        # the held-plane pass at the plane the first pass found
+        ortho = map_orthos(images, cameras, grid, z_ref)
     # second pass: the board plane pooled over the neighbours' fits, held
     xy = np.full((len(results), 2), np.nan)
     zb = np.full(len(results), np.nan)
@@ -143,7 +161,8 @@ def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=No
             cc = np.array([f.x_mm, f.y_mm])
             f2 = fit_deposit(images, cameras, cc, f.a_mm, f.h_mm, float(pl[0]), cell_mm=cell_mm,
                              others_mm=centres[near], plane=pl, rounds=0, band_at_start=True, ortho=ortho,
-                             blur_mm=blur_mm, **({"warm": f} if warm_start else {}))
+                             blur_mm=blur_mm, window_mm=held_window[0] * f.a_mm + held_window[1],
+                             **({"warm": f} if warm_start else {}))
             if f2.success:
                 return (n, f2, *held_plane_uncertainty(f2, u_pooled[n]))
         # the first pass's fit stands: again from its own solution, now with
