@@ -89,6 +89,19 @@ def test_image_size_must_match_the_camera(board):
         stereo.reconstruct(imgs, [c._replace(image_size=(1024, 768)) for c in cams])
 
 
+def test_images_that_are_not_grey_levels_are_refused(board):
+    # a NaN image once came out as "no two images overlap" (the NaN cells
+    # read as unseen), a colour one as numpy's broadcasting error
+    _, _, cams, imgs = board
+    bad = imgs[1].astype(np.float32)
+    bad[10, 20:23] = np.nan
+    with pytest.raises(InputError, match=r"image 1: 3 grey levels are NaN or infinite"):
+        stereo.reconstruct([imgs[0], bad], cams)
+    rgb = np.dstack([imgs[0]] * 3)
+    with pytest.raises(InputError, match=r"image 0: expected a 2-D array of grey levels, got shape \(768, 768, 3\)"):
+        stereo.reconstruct([rgb, imgs[1]], cams)
+
+
 def test_no_overlap_is_an_error(board):
     _, _, cams, imgs = board
     far = cams[1].moved(40.0, 0.0)

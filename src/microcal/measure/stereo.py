@@ -660,7 +660,14 @@ def reconstruct(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: flo
         raise InputError(f"reconstruct: expected two or more images with one camera each, "
                          f"got {len(images)} images and {len(cameras)} cameras")
     for n, (im, cam) in enumerate(zip(images, cameras)):
-        h, w = np.asarray(im).shape[:2]
+        a = np.asarray(im)
+        if a.ndim != 2 or not (np.issubdtype(a.dtype, np.integer) or np.issubdtype(a.dtype, np.floating)):
+            raise InputError(f"image {n}: expected a 2-D array of grey levels, got shape {a.shape} "
+                             f"of {a.dtype}")
+        if np.issubdtype(a.dtype, np.floating) and not np.all(np.isfinite(a)):
+            raise InputError(f"image {n}: {int(np.size(a) - np.isfinite(a).sum())} grey levels are NaN "
+                             "or infinite; expected finite grey levels")
+        h, w = a.shape
         if (w, h) != tuple(cam.image_size):
             raise InputError(f"image {n}: {w} x {h} px but the camera is calibrated for "
                              f"{cam.image_size[0]} x {cam.image_size[1]} px")
