@@ -176,3 +176,20 @@ def test_the_calibration_share_follows_the_principal_distance(board, tmp_path):
         assert x["volume_u_cal_pct"] == pytest.approx(want, rel=tol), x["id"]
         assert x["height_u_cal_um"] == pytest.approx(x["height_max_um"] * e, rel=tol), x["id"]
         assert x["volume_u_pct"] > x["volume_u_cal_pct"]
+
+
+def test_an_uncorrected_stage_is_said_so(board, monkeypatch):
+    # when the images cannot be registered on the bare board (too few pad
+    # edges where they overlap) the stage positions are used as given, with
+    # a warning, not silently
+    from microcal.measure import stereo
+    from microcal.pipeline.inspect import inspect_dataset
+
+    d, cam, _ = board
+    ok = inspect_dataset(d, cam, blur_mm=0.0)
+    assert ok["stage_correction_um"] is not None and not any("repeatability" in w for w in ok["warnings"])
+    monkeypatch.setattr(stereo, "register_views",
+                        lambda imgs, cams, *a, **k: (list(cams), np.full((len(cams), 2), np.nan)))
+    bad = inspect_dataset(d, cam, blur_mm=0.0)
+    assert bad["stage_correction_um"] is None
+    assert any("stage's repeatability error was not corrected" in w and "dataset.json" in w for w in bad["warnings"])

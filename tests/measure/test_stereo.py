@@ -146,6 +146,40 @@ def test_registration_recovers_the_stage_errors(tmp_path):
         np.testing.assert_allclose(np.asarray(c.C[:2]) - np.asarray(cam.C[:2]), e, atol=4e-4)
 
 
+def test_registration_needs_no_area_that_every_view_sees(tmp_path):
+    # a 3 x 3 board whose views share no area to speak of (16 cells): the
+    # pairs of views that overlap tie every view into one frame
+    from microcal.camera.pinhole import PinholeCamera
+    from microcal.io import read_image, read_json
+    from microcal.simulate.board import simulate_board
+
+    simulate_board(tmp_path, grid=(3, 3), image_size=(768, 768), step_mm=4.6, seed=4, stage_repeat_um=3.0,
+                   volumes_nl=(5.0, 20.0), area="union")
+    tr = read_json(tmp_path / "truth.json")
+    imgs = [read_image(tmp_path / im["path"]) for im in tr["images"]]
+    c0 = PinholeCamera.from_dict(tr["images"][0]["camera"])
+    s = np.array([im["stage_xy_mm"] for im in tr["images"]])
+    st = np.array([im["stage_xy_true_mm"] for im in tr["images"]])
+    cams = [c0.with_pose(c0.R, np.r_[np.asarray(c0.C[:2]) - st[0] + p, c0.C[2]]) for p in s]
+    discs = [(t["centroid_mm"][0], t["centroid_mm"][1], 0.55e-3 * max(t["diameter_um"], 330.0) + 0.005)
+             for t in tr["deposits"]]
+    grid = stereo.grid_for(cams, 0.0, 0.01)
+    _, masks = stereo._orthos(imgs, cams, grid, 0.0)
+    assert np.logical_and.reduce(masks).sum() < 2000      # what registering on the common area needed
+    _, shifts = stereo.register_views(imgs, cams, grid, 0.0, discs)
+    err = st - s
+    want = -(err - err.mean(axis=0))
+    dc = s - s.mean(axis=0)
+    want = want - np.sum(dc * want) / np.sum(dc * dc) * dc
+    assert np.abs(want).max() > 3e-3
+    # measured: within 0.22 um of the truth's up to 6.4 um
+    np.testing.assert_allclose(shifts, want, atol=4e-4)
+    # views that no pair ties to the rest: not corrected (NaN), not guessed
+    far = cams[:2] + [cams[2].moved(60.0, 0.0)]
+    _, sh = stereo.register_views(imgs[:3], far, stereo.grid_for(far, 0.0, 0.01), 0.0, discs)
+    assert np.all(np.isnan(sh))
+
+
 def test_project_map_is_the_bicubic_spline_of_the_nodes():
     # the factored upsampling (prefilter on the nodes, four-tap evaluation)
     # is scipy's map_coordinates(order=3, mode="nearest") of the node map

@@ -779,11 +779,16 @@ def register_views(images, cameras, grid: BoardGrid, z_ref: float, not_board_mm=
 
     Points of the plane ``Z = z_ref`` appear in an ortho image at their true
     position minus the error of the camera centre (``C_true - C``), whatever
-    the height of the camera; so the shift ``s_i`` that aligns view ``i``'s
-    ortho image with view 0's over the board (discs ``not_board_mm = (x, y,
-    radius)`` left out, cells with an edge only: pad outlines) is
-    ``C_0 error - C_i error``, and ``C_i - s_i`` puts every view in one
-    frame.  A board plane off ``z_ref`` appears as shifts proportional to
+    the height of the camera; so the shift that aligns view ``b``'s ortho
+    image with view ``a``'s over the board both see (discs ``not_board_mm =
+    (x, y, radius)`` left out, cells with an edge only: pad outlines) is
+    ``C_a error - C_b error``.  Every pair of views that shares at least
+    ``min_cells`` such cells gives one such difference; the shifts ``s_i``
+    are their least-squares solution (each pair weighted by its cells,
+    the shifts' mean zero), and ``C_i - s_i`` puts every view in one frame.
+    On a board larger than the views' common area (a 4 x 4 grid: no cell
+    that every view sees) that is what makes the correction possible at all.
+    A board plane off ``z_ref`` appears as shifts proportional to
     the camera centres: that pattern is taken out of the shifts (the
     stage errors' own share of it is lost with it).
     Both images are high-passed (Gaussian of ``highpass_cells``) so the
@@ -795,14 +800,14 @@ def register_views(images, cameras, grid: BoardGrid, z_ref: float, not_board_mm=
         The corrected cameras ``C_i - s_i`` and the (n, 2) shifts ``s_i``,
         taken relative to their mean (the frame of the views' mean, in
         which each view's own error averages).
-        Too few board edges (fewer than ``min_cells``): the cameras as given
-        and shifts of NaN.
+        Pairs with enough board edges that do not connect every view: the
+        cameras as given and shifts of NaN.
     """
     import cv2
 
     out = [ortho_image(im, cam, grid, z_ref) for im, cam in zip(images, cameras)]
     hp = [o - cv2.GaussianBlur(o, (0, 0), highpass_cells) for o, _ in out]
-    ok = np.logical_and.reduce([m for _, m in out])
+    board = np.ones(grid.shape, bool)
     X, Y = grid.xy()
     if not_board_mm is not None:
         for x, y, r in np.asarray(not_board_mm, float).reshape(-1, 3):
@@ -810,24 +815,31 @@ def register_views(images, cameras, grid: BoardGrid, z_ref: float, not_board_mm=
             j1, i1 = (int(np.ceil(v)) + 1 for v in grid.to_cell([[x + r, y + r]])[0])
             i0, j0 = max(i0, 0), max(j0, 0)
             sub = (slice(i0, max(i1, i0)), slice(j0, max(j1, j0)))
-            ok[sub] &= np.hypot(X[sub] - x, Y[sub] - y) > r
-    gx0, gy0 = ortho_gradients(hp[0])
-    edge = np.hypot(gx0, gy0)
-    thr = 4.0 * 1.4826 * float(np.median(edge[ok])) if ok.any() else np.inf
-    use = ok & (edge > thr)
-    use[:8] = use[-8:] = False
-    use[:, :8] = use[:, -8:] = False
-    shifts = np.zeros((len(images), 2))
-    if use.sum() < min_cells:
-        shifts[1:] = np.nan
-        return list(cameras), shifts
-    ii, jj = np.nonzero(use)
-    ref = hp[0][ii, jj].astype(np.float64)
-    for n in range(1, len(images)):
+            board[sub] &= np.hypot(X[sub] - x, Y[sub] - y) > r
+    board[:8] = board[-8:] = False
+    board[:, :8] = board[:, -8:] = False
+    # each view's cells away from its footprint's edge (the high-pass mixes
+    # in the zeros outside it within ~3 of its sigmas)
+    e = int(np.ceil(3.0 * highpass_cells)) + 2
+    inner = [cv2.erode(_mask8(m), np.ones((2 * e + 1, 2 * e + 1), np.uint8), borderType=cv2.BORDER_CONSTANT,
+                       borderValue=0) > 0 for _, m in out]
+    grads = [ortho_gradients(h) for h in hp]
+
+    def pair_shift(a, b):
+        # the shift of view b onto view a over the board both see (the cells
+        # with an edge in view a): (shift, cells) or None
+        ok = inner[a] & inner[b] & board
+        if ok.sum() < min_cells:
+            return None
+        edge = np.hypot(*grads[a])
+        use = ok & (edge > 4.0 * 1.4826 * float(np.median(edge[ok])))
+        if use.sum() < min_cells:
+            return None
+        ii, jj = np.nonzero(use)
+        ref = hp[a][ii, jj].astype(np.float64)
         s = np.zeros(2)
         g = 1.0
-        gx, gy = ortho_gradients(hp[n])
-        stack = np.dstack([hp[n], gx, gy]).astype(np.float32)
+        stack = np.dstack([hp[b], *grads[b]]).astype(np.float32)
         for _ in range(iterations):
             S = remap_points(stack, jj + s[0] / grid.cell_mm, ii + s[1] / grid.cell_mm).astype(np.float64)
             r = g * S[:, 0] - ref
@@ -838,7 +850,28 @@ def register_views(images, cameras, grid: BoardGrid, z_ref: float, not_board_mm=
             g += step[2]
             if np.max(np.abs(step[:2])) < 1e-6:
                 break
-        shifts[n] = s
+        return s, int(use.sum())
+
+    # every pair of views that shares enough board edges gives s_b - s_a;
+    # the views' shifts are the weighted least-squares solution of those
+    # differences (weights: the cells used), their mean zero
+    nv = len(images)
+    rows, rhs, wts = [], [], []
+    for a in range(nv):
+        for b in range(a + 1, nv):
+            got = pair_shift(a, b)
+            if got is not None:
+                row = np.zeros(nv)
+                row[a], row[b] = -1.0, 1.0
+                rows.append(row)
+                rhs.append(got[0])
+                wts.append(np.sqrt(got[1]))
+    shifts = np.full((nv, 2), np.nan)
+    if not rows or not _connected(nv, [(int(np.argmin(r)), int(np.argmax(r))) for r in rows]):
+        return list(cameras), shifts
+    A = np.vstack([np.asarray(rows) * np.asarray(wts)[:, None], np.ones((1, nv))])
+    B = np.vstack([np.asarray(rhs) * np.asarray(wts)[:, None], np.zeros((1, 2))])
+    shifts = np.linalg.lstsq(A, B, rcond=None)[0]
     # in the frame of the views' mean (each view's own error averages in)
     shifts -= shifts.mean(axis=0)
     # a board plane off z_ref shifts the views in proportion to their
@@ -852,6 +885,21 @@ def register_views(images, cameras, grid: BoardGrid, z_ref: float, not_board_mm=
         shifts -= k * dc
     cams = [c.with_pose(c.R, np.asarray(c.C, float) - np.r_[d, 0.0]) for c, d in zip(cameras, shifts)]
     return cams, shifts
+
+
+def _connected(n: int, edges) -> bool:
+    """Whether the graph of ``n`` nodes and ``edges`` (pairs) is connected."""
+    seen, todo = {0}, [0]
+    adj: dict = {}
+    for a, b in edges:
+        adj.setdefault(a, []).append(b)
+        adj.setdefault(b, []).append(a)
+    while todo:
+        for m in adj.get(todo.pop(), []):
+            if m not in seen:
+                seen.add(m)
+                todo.append(m)
+    return len(seen) == n
 
 
 def ortho_gradients(o: np.ndarray):

@@ -317,6 +317,10 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
         # the stage's repeatability error of each view, from the bare board
         discs = np.c_[prog.stage_xy_mm, 0.55e-3 * prog.diameter_um + 0.005]
         cams_fit, shifts = register_views(imgs, cams, hmap.grid, hmap.z_board_mm, discs)
+        if not np.all(np.isfinite(shifts)):
+            warnings = warnings + [f"{where}: the stage's repeatability error was not corrected: the images' "
+                                   "overlaps have too few board edges (pad outlines off the programmed "
+                                   "deposits) to register every image; the stage positions are used as given"]
         tick("register", 1.0)
         fit_caps(res, imgs, cams_fit, prog, hmap.z_board_mm, thresholds, cell_mm=cell_mm, grid=hmap.grid,
                  blur_mm=float(blur_mm), progress=lambda k: tick("fit", k / n))
