@@ -363,9 +363,14 @@ def scaling(cams: dict) -> dict:
         n = grid[0] * grid[1]
         nd = len(run["results"])
         seen = sum("not-seen" not in r.flags for r in run["results"])
-        out[n] = {"total_s": dt, "per_image_s": dt / n, "deposits": nd, "seen": seen, "per_deposit_s": dt / max(nd, 1)}
+        t = run["timing_s"]
+        cells = int(np.prod(run["hmap"].grid.shape))
+        out[n] = {"total_s": dt, "per_image_s": dt / n, "deposits": nd, "seen": seen, "per_deposit_s": dt / max(nd, 1),
+                  "breakdown_s": t, "grid_cells": cells}
         print(f"{n:3d} images: {dt:6.2f} s, {dt / n:5.2f} s per image, {nd} deposits ({seen} seen by two "
-              f"images or more), {dt / max(nd, 1):.3f} s per deposit", flush=True)
+              f"images or more), {dt / max(nd, 1):.3f} s per deposit; load and dense reconstruction "
+              f"{t['reconstruct']:.2f} s ({1e9 * t['reconstruct'] / (n * cells):.0f} ns per image and cell of "
+              f"the {cells / 1e6:.1f} M-cell grid), fits {t['fit']:.2f} s", flush=True)
     return out
 
 

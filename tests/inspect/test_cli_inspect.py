@@ -45,7 +45,6 @@ def test_inspect_writes_its_files(board, tmp_path):
     h = tifffile.imread(out / "height_um.tiff")
     assert h.dtype == np.float32 and np.nanmax(h) > 80
     doc = json.loads((out / "deposits.json").read_text())
-    truth = {t["id"]: t for t in tr["deposits"]}
     kinds = {t["defect"] for t in tr["deposits"]}
     assert {"missing", "volume-50", "volume-150"} <= kinds  # the seed draws every kind
     assert [d["id"] for d in doc["deposits"]] == [t["id"] for t in tr["deposits"]]

@@ -109,68 +109,56 @@ def test_no_overlap_is_an_error(board):
         stereo.reconstruct(imgs, [cams[0], far], bbox_mm=(-20, -5, 60, 5))
 
 
-def test_registration_recovers_the_stage_errors(tmp_path):
-    # a 2 x 2 board whose stage positions are off by 3 um (sd) from the
-    # manifest's: registered on the bare board at its true plane (Z = 0), the
-    # shifts are the truth's errors (relative to their mean), sign reversed
+def _registration_case(d, grid, step_mm, area="common"):
+    """A board whose stage positions are off by 3 um (sd) from the
+    manifest's: its images, the cameras where the manifest's positions put
+    them, the programmed discs, and the shifts the registration should find
+    at the board's true plane (Z = 0): the truth's errors relative to their
+    mean, sign reversed, less the part a board plane off z_ref would make
+    (shifts in proportion to the camera centres, which the registration
+    leaves to the planes)."""
     from microcal.camera.pinhole import PinholeCamera
     from microcal.io import read_image, read_json
     from microcal.simulate.board import simulate_board
 
-    simulate_board(tmp_path, grid=(2, 2), image_size=(768, 768), step_mm=2.3, seed=4, stage_repeat_um=3.0,
-                   volumes_nl=(5.0, 20.0))
-    tr = read_json(tmp_path / "truth.json")
-    imgs = [read_image(tmp_path / im["path"]) for im in tr["images"]]
-    c0 = PinholeCamera.from_dict(tr["images"][0]["camera"])
-    # the cameras where the manifest's stage positions put them
-    s = np.array([im["stage_xy_mm"] for im in tr["images"]])
-    st = np.array([im["stage_xy_true_mm"] for im in tr["images"]])
-    cams = [c0.with_pose(c0.R, np.r_[np.asarray(c0.C[:2]) - st[0] + p, c0.C[2]]) for p in s]
-    prog = [t for t in tr["deposits"]]
-    discs = [(t["centroid_mm"][0], t["centroid_mm"][1], 0.55e-3 * max(t["diameter_um"], 330.0) + 0.005) for t in prog]
-    grid = stereo.grid_for(cams, 0.0, 0.01)
-    fixed, shifts = stereo.register_views(imgs, cams, grid, 0.0, discs)
-    err = st - s                                   # true minus believed stage position (mm)
-    want = -(err - err.mean(axis=0))
-    # less the part a board plane off z_ref would make (shifts in proportion
-    # to the camera centres), which the registration leaves to the planes
-    dc = s - s.mean(axis=0)
-    want_err = err - err.mean(axis=0)
-    want = want - np.sum(dc * want) / np.sum(dc * dc) * dc
-    want_err = -want
-    assert np.abs(err).max() > 2e-3                # the errors are there to find
-    # measured: within 0.30 um of the truth's 1.1-6.2 um (a small board: 16 pads)
-    np.testing.assert_allclose(shifts, want, atol=4e-4)
-    # the corrected centres move by the stage errors so found
-    for c, e, cam in zip(fixed, want_err, cams):
-        np.testing.assert_allclose(np.asarray(c.C[:2]) - np.asarray(cam.C[:2]), e, atol=4e-4)
-
-
-def test_registration_needs_no_area_that_every_view_sees(tmp_path):
-    # a 3 x 3 board whose views share no area to speak of (16 cells): the
-    # pairs of views that overlap tie every view into one frame
-    from microcal.camera.pinhole import PinholeCamera
-    from microcal.io import read_image, read_json
-    from microcal.simulate.board import simulate_board
-
-    simulate_board(tmp_path, grid=(3, 3), image_size=(768, 768), step_mm=4.6, seed=4, stage_repeat_um=3.0,
-                   volumes_nl=(5.0, 20.0), area="union")
-    tr = read_json(tmp_path / "truth.json")
-    imgs = [read_image(tmp_path / im["path"]) for im in tr["images"]]
+    simulate_board(d, grid=grid, image_size=(768, 768), step_mm=step_mm, seed=4, stage_repeat_um=3.0,
+                   volumes_nl=(5.0, 20.0), area=area)
+    tr = read_json(d / "truth.json")
+    imgs = [read_image(d / im["path"]) for im in tr["images"]]
     c0 = PinholeCamera.from_dict(tr["images"][0]["camera"])
     s = np.array([im["stage_xy_mm"] for im in tr["images"]])
     st = np.array([im["stage_xy_true_mm"] for im in tr["images"]])
     cams = [c0.with_pose(c0.R, np.r_[np.asarray(c0.C[:2]) - st[0] + p, c0.C[2]]) for p in s]
     discs = [(t["centroid_mm"][0], t["centroid_mm"][1], 0.55e-3 * max(t["diameter_um"], 330.0) + 0.005)
              for t in tr["deposits"]]
+    err = st - s                                   # true minus believed stage position (mm)
+    want = -(err - err.mean(axis=0))
+    dc = s - s.mean(axis=0)
+    want = want - np.sum(dc * want) / np.sum(dc * dc) * dc
+    return imgs, cams, discs, err, want
+
+
+def test_registration_recovers_the_stage_errors(tmp_path):
+    # a 2 x 2 board, every view seeing the middle
+    imgs, cams, discs, err, want = _registration_case(tmp_path, (2, 2), 2.3)
+    grid = stereo.grid_for(cams, 0.0, 0.01)
+    fixed, shifts = stereo.register_views(imgs, cams, grid, 0.0, discs)
+    assert np.abs(err).max() > 2e-3                # the errors are there to find
+    # measured: within 0.19 um of the truth's 1.1-6.2 um (a small board: 16 pads)
+    np.testing.assert_allclose(shifts, want, atol=4e-4)
+    # the corrected centres move by the stage errors so found
+    for c, e, cam in zip(fixed, -want, cams):
+        np.testing.assert_allclose(np.asarray(c.C[:2]) - np.asarray(cam.C[:2]), e, atol=4e-4)
+
+
+def test_registration_needs_no_area_that_every_view_sees(tmp_path):
+    # a 3 x 3 board whose views share no area to speak of (16 cells): the
+    # pairs of views that overlap tie every view into one frame
+    imgs, cams, discs, err, want = _registration_case(tmp_path, (3, 3), 4.6, area="union")
     grid = stereo.grid_for(cams, 0.0, 0.01)
     _, masks = stereo._orthos(imgs, cams, grid, 0.0)
     assert np.logical_and.reduce(masks).sum() < 2000      # what registering on the common area needed
     _, shifts = stereo.register_views(imgs, cams, grid, 0.0, discs)
-    err = st - s
-    want = -(err - err.mean(axis=0))
-    dc = s - s.mean(axis=0)
-    want = want - np.sum(dc * want) / np.sum(dc * dc) * dc
     assert np.abs(want).max() > 3e-3
     # measured: within 0.22 um of the truth's up to 6.4 um
     np.testing.assert_allclose(shifts, want, atol=4e-4)
