@@ -217,3 +217,25 @@ def test_refinement_is_the_same_threaded_or_not(board, monkeypatch):
     q = stereo.refine_heights(o, m, cams, grid, a.z_board_mm, z0)
     for x, y in zip(p, q):
         np.testing.assert_array_equal(x, y)
+
+
+def test_texture_is_the_mean_over_the_views_that_see_the_cell():
+    # two views, the second seeing the left half only: on the right half the
+    # texture is the first view's own local standard deviation, not half of it
+    import cv2
+
+    rng = np.random.default_rng(3)
+    grid = stereo.BoardGrid((0.0, 0.0), 0.01, (120, 160))
+    o = [rng.normal(100.0, 20.0, grid.shape).astype(np.float32) for _ in range(2)]
+    m = [np.ones(grid.shape, bool), np.zeros(grid.shape, bool)]
+    m[1][:, :80] = True
+    t = stereo.texture_map(o, m)
+
+    def sd(a):
+        mu = cv2.GaussianBlur(a, (0, 0), 1.0)
+        return np.sqrt(np.maximum(cv2.GaussianBlur(a * a, (0, 0), 1.0) - mu * mu, 0.0))
+
+    np.testing.assert_allclose(t[:, 100:], sd(o[0])[:, 100:], rtol=1e-5)
+    np.testing.assert_allclose(t[:, :60], 0.5 * (sd(o[0]) + sd(o[1]))[:, :60], rtol=1e-5)
+    # and no view: 0
+    assert np.all(stereo.texture_map(o, [np.zeros(grid.shape, bool)] * 2) == 0)

@@ -338,18 +338,26 @@ def _per_view(fn, *iterables) -> list:
 
 
 def texture_map(orthos, masks, sigma: float = 1.0) -> np.ndarray:
-    """Mean over the views of the local grey-level standard deviation (DN)
-    in a Gaussian window of ``sigma`` cells: where matching has texture."""
-    sds = _per_view(lambda o, m: _local_sd(o, sigma) * m, orthos, masks)
-    acc = _accumulate(sds)
-    acc /= len(sds)
+    """Mean over the views that see each cell of the local grey-level
+    standard deviation (DN) in a Gaussian window of ``sigma`` cells: where
+    matching has texture (0 where no view sees the cell).  (Divided by all
+    the views instead, a cell that four of sixteen views see read a
+    quarter of its texture: on a 4 x 4 board most of the paste fell below
+    the texture threshold and was held on the board plane.)"""
+    boxes = [_box(m) for m in masks]
+    sds = _per_view(lambda o, m, b: _local_sd(o[b], sigma) * m[b], orthos, masks, boxes)
+    acc = _place(sds, boxes, np.shape(masks[0]))
+    n = _place([m[b] for m, b in zip(masks, boxes)], boxes, acc.shape)
+    np.maximum(n, 1.0, out=n)
+    acc /= n
     return acc
 
 
 def _mean_texture(orthos, masks) -> np.ndarray:
-    m = np.maximum(np.sum(masks, axis=0), 1)
-    mean = (np.sum([o * k for o, k in zip(orthos, masks)], axis=0) / m).astype(np.float32)
-    return _local_sd(mean, 1.5).astype(np.float32)
+    boxes = [_box(k) for k in masks]
+    m = np.maximum(_place([k[b] for k, b in zip(masks, boxes)], boxes, np.shape(masks[0])), 1)
+    mean = _place([o[b] * k[b] for o, k, b in zip(orthos, masks, boxes)], boxes, m.shape) / m
+    return _local_sd(mean.astype(np.float32), 1.5).astype(np.float32)
 
 
 def _cell_maps(Xr, Yc, ex, ey, k, ox, oy, cell, out=None):
@@ -398,24 +406,65 @@ def _residual(orthos, masks, cameras, grid, z_ref, z, s) -> np.ndarray:
     cz = float(np.mean([c.C[2] for c in cameras]))
     k = ((z - z_ref) / (cz - z)).astype(np.float32)
 
-    def view(o, m, cam):
-        u, v = _cell_maps(Xr, Yc, Xr - np.float32(cam.C[0]), Yc - np.float32(cam.C[1]), k,
+    def view(o, m, cam, b):
+        x, y = Xr[:, b[1]], Yc[b[0]]
+        u, v = _cell_maps(x, y, x - np.float32(cam.C[0]), y - np.float32(cam.C[1]), k[b],
                           grid.origin_mm[0], grid.origin_mm[1], grid.cell_mm)
         return cv2.remap(o, u, v, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE), _warp_mask(_mask8(m), u, v)
 
-    Ns, Ms = zip(*_per_view(view, orthos, masks, cameras))
-    Msum = _accumulate(Ms)
+    boxes = [_box(m) for m in masks]
+    Ns, Ms = zip(*_per_view(view, orthos, masks, cameras, boxes))
+    Msum = _place(Ms, boxes, grid.shape)
     np.maximum(Msum, 1.0, out=Msum)
-    Nbar = _accumulate([n * m for n, m in zip(Ns, Ms)])
+    Nbar = _place([n * m for n, m in zip(Ns, Ms)], boxes, grid.shape)
     Nbar /= Msum
     acc = np.zeros_like(Msum)
-    for n, m in zip(Ns, Ms):
-        n -= Nbar
+    for n, m, b in zip(Ns, Ms, boxes):
+        n -= Nbar[b]
         n *= n
         n *= m
-        acc += n
+        acc[b] += n
     acc /= Msum
     return cv2.GaussianBlur(acc, (0, 0), s)
+
+
+#: Cells kept around a view's footprint when its work is cut to it
+#: (:func:`_box`): more than the widest Gaussian window's reach (OpenCV's
+#: 4-sigma half width, 10 cells at sigma 2.5) plus the cubic taps and the
+#: largest displacement, so every cell a view sees is computed from the
+#: same numbers as over the whole grid.
+BOX_MARGIN = 32
+
+
+def _box(mask: np.ndarray, margin: int = BOX_MARGIN) -> tuple:
+    """The (rows, cols) slices of ``mask``'s True cells' bounding box,
+    widened by ``margin`` cells (clipped to the array); the first cell
+    (False there) when it has none.  A view's per-cell work is done over
+    its box only: on a board larger than a view the views' footprints are
+    a fraction of the grid each."""
+    rows = np.flatnonzero(mask.any(axis=1))
+    if rows.size == 0:
+        return slice(0, 1), slice(0, 1)
+    cols = np.flatnonzero(mask[rows[0]:rows[-1] + 1].any(axis=0))
+    h, w = mask.shape
+    return (slice(max(0, rows[0] - margin), min(h, rows[-1] + 1 + margin)),
+            slice(max(0, cols[0] - margin), min(w, cols[-1] + 1 + margin)))
+
+
+def _sub_grid(grid: BoardGrid, box) -> BoardGrid:
+    """The grid of the cells ``box`` (slices) of ``grid``."""
+    r, c = box
+    return BoardGrid((grid.origin_mm[0] + c.start * grid.cell_mm, grid.origin_mm[1] + r.start * grid.cell_mm),
+                     grid.cell_mm, (r.stop - r.start, c.stop - c.start))
+
+
+def _place(arrays, boxes, shape) -> np.ndarray:
+    """The sum over the views of their box-sized ``arrays``, each added at
+    its box of a zero grid of ``shape``, in order."""
+    acc = np.zeros(shape, np.float32)
+    for a, b in zip(arrays, boxes):
+        acc[b] += a
+    return acc
 
 
 def _accumulate(arrays) -> np.ndarray:
@@ -488,6 +537,9 @@ def refine_heights(orthos: Sequence[np.ndarray], masks: Sequence[np.ndarray], ca
     cz = float(np.mean([c.C[2] for c in cameras]))
     z = z_start.astype(np.float32).copy()
     m8s = [_mask8(m) for m in masks]
+    # each view's work over its footprint's box (on a board larger than a
+    # view, a fraction of the grid)
+    boxes = [_box(m) for m in masks]
     nv = np.zeros(grid.shape, np.uint8)
     eps = 1.0
     zb = z_ref if z_board is None else z_board
@@ -497,30 +549,32 @@ def refine_heights(orthos: Sequence[np.ndarray], masks: Sequence[np.ndarray], ca
     for it, s in enumerate(sigmas):
         G = lambda a: cv2.GaussianBlur(a, (0, 0), s)  # noqa: E731
         ks = ((z - z_ref) / (cz - z), (z + hz - z_ref) / (cz - z - hz), (z - hz - z_ref) / (cz - z + hz))
-        Ns, As, Ms = zip(*_per_view(lambda o, m8, cam: _view_terms(o, m8, Xr, Yc, cam, ks, grid, G, hz, eps),
-                                    orthos, m8s, cameras))
+        Ns, As, Ms = zip(*_per_view(
+            lambda o, m8, cam, b: _view_terms(o, m8, Xr[:, b[1]], Yc[b[0]], cam, tuple(k[b] for k in ks), grid,
+                                              G, hz, eps),
+            orthos, m8s, cameras, boxes))
         del ks
-        Msum = _accumulate(Ms)
+        Msum = _place(Ms, boxes, grid.shape)
         nv = Msum.astype(np.uint8)
         den_v = np.maximum(Msum, 1.0)
-        Nbar = _accumulate([n * m for n, m in zip(Ns, Ms)])
+        Nbar = _place([n * m for n, m in zip(Ns, Ms)], boxes, grid.shape)
         Nbar /= den_v
-        Abar = _accumulate([a * m for a, m in zip(As, Ms)])
+        Abar = _place([a * m for a, m in zip(As, Ms)], boxes, grid.shape)
         Abar /= den_v
         num = np.zeros(grid.shape, np.float32)
         den = np.zeros(grid.shape, np.float32)
         res = np.zeros(grid.shape, np.float32) if it == len(sigmas) - 1 else None
-        for n, a, m in zip(Ns, As, Ms):
-            n -= Nbar      # r = (n - Nbar) m
+        for n, a, m, b in zip(Ns, As, Ms, boxes):
+            n -= Nbar[b]      # r = (n - Nbar) m
             n *= m
-            a -= Abar      # aa = (a - Abar) m
+            a -= Abar[b]      # aa = (a - Abar) m
             a *= m
-            num += n * a
+            num[b] += n * a
             a *= a
-            den += a
+            den[b] += a
             if res is not None:
                 n *= n
-                res += n
+                res[b] += n
         del Ns, As, Ms, Nbar, Abar
         num = G(num)
         den = G(den)
@@ -603,6 +657,18 @@ def _axis_pairs(cameras, masks) -> list:
             if abs(b[1 - ax]) <= 0.05 * abs(b[ax]) and (masks[i] & masks[j]).sum() > 100:
                 pairs.append((i, j))
     return pairs
+
+
+def _pair_heights(orthos, masks, cameras, grid: BoardGrid, z_ref: float, i: int, j: int) -> np.ndarray:
+    """:func:`sgbm_heights` of the pair ``(i, j)`` over the box of the cells
+    both see (:func:`_box`), NaN elsewhere on the grid."""
+    both = masks[i] & masks[j]
+    out = np.full(grid.shape, np.nan)
+    if both.any():
+        b = _box(both)
+        out[b] = sgbm_heights(orthos[i][b], orthos[j][b], masks[i][b], masks[j][b], cameras[i], cameras[j],
+                              _sub_grid(grid, b), z_ref)
+    return out
 
 
 def _sgbm_plane(orthos, masks, pairs, cameras, grid: BoardGrid, f: int, z_ref: float, not_board_mm,
@@ -714,8 +780,7 @@ def reconstruct(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: flo
         if n:
             z_ortho = zb
             grid, orthos, masks, pairs = rectify(z_ortho)
-        starts = _per_view(lambda i, j: sgbm_heights(orthos[i], orthos[j], masks[i], masks[j], cameras[i],
-                                                     cameras[j], grid, z_ortho), *zip(*pairs))
+        starts = _per_view(lambda i, j: _pair_heights(orthos, masks, cameras, grid, z_ortho, i, j), *zip(*pairs))
         zs = _nanmedian0(starts) if len(starts) > 1 else starts[0]
         texm = texture_map(orthos, masks)
         zs = np.where(texm > min_texture_dn, zs, np.nan)
