@@ -365,12 +365,15 @@ def scaling(cams: dict) -> dict:
         seen = sum("not-seen" not in r.flags for r in run["results"])
         t = run["timing_s"]
         cells = int(np.prod(run["hmap"].grid.shape))
+        acc = summarise(errors(run, read_json(d / "truth.json")))
         out[n] = {"total_s": dt, "per_image_s": dt / n, "deposits": nd, "seen": seen, "per_deposit_s": dt / max(nd, 1),
-                  "breakdown_s": t, "grid_cells": cells}
+                  "breakdown_s": t, "grid_cells": cells, "vol_rms_pct_all": acc["vol_rms_pct_all"],
+                  "n_good": acc["n_good"], "false_flags_good": acc["false_flags_good"]}
         print(f"{n:3d} images: {dt:6.2f} s, {dt / n:5.2f} s per image, {nd} deposits ({seen} seen by two "
               f"images or more), {dt / max(nd, 1):.3f} s per deposit; load and dense reconstruction "
               f"{t['reconstruct']:.2f} s ({1e9 * t['reconstruct'] / (n * cells):.0f} ns per image and cell of "
-              f"the {cells / 1e6:.1f} M-cell grid), fits {t['fit']:.2f} s", flush=True)
+              f"the {cells / 1e6:.1f} M-cell grid), fits {t['fit']:.2f} s; volume error {acc['vol_rms_pct_all']:.2f} % "
+              f"RMS over {acc['n_good']} good deposits, {acc['false_flags_good']} flagged", flush=True)
     return out
 
 
