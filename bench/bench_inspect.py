@@ -5,7 +5,7 @@ true camera); the StereoSGBM-only peer on the same images with the ratio;
 defect flags; speed against StereoSGBM on one 2048 x 2048 pair; cost per
 image as the board grows; the same inspection with the Zhang and SC cameras.
 
-Run:  PYTHONPATH=src python bench/bench_inspect.py [--boards 9] [--grid 2x2] [--supersample 3]
+Run:  PYTHONPATH=src python bench/bench_inspect.py [--boards 12] [--grid 2x2] [--supersample 3]
           [--sections accuracy,speed,scaling,cameras] [--blur]
 
 By default the inspection corrects the blur the calibration measured on
@@ -379,7 +379,7 @@ def scaling(cams: dict) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--boards", type=int, default=9, help="boards of ~120 deposits (4 images each at 2x2)")
+    ap.add_argument("--boards", type=int, default=12, help="boards of ~120 deposits (4 images each at 2x2; 12: 1182 good)")
     ap.add_argument("--grid", default="2x2", help="stage grid of the accuracy boards, NXxNY")
     ap.add_argument("--supersample", type=int, default=3, help="rays per pixel along each axis (1: point-sampled)")
     ap.add_argument("--sections", default="accuracy,cameras,speed,scaling")
