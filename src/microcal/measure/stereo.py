@@ -889,28 +889,40 @@ def register_views(images, cameras, grid: BoardGrid, z_ref: float, not_board_mm=
     inner = [cv2.erode(_mask8(m), np.ones((2 * e + 1, 2 * e + 1), np.uint8), borderType=cv2.BORDER_CONSTANT,
                        borderValue=0) > 0 for _, m in out]
     grads = [ortho_gradients(h) for h in hp]
+    edges = [np.hypot(*g) for g in grads]
+    boxes = [_box(m, 0) for m in inner]
 
     def pair_shift(a, b):
         # the shift of view b onto view a over the board both see (the cells
-        # with an edge in view a): (shift, cells) or None
-        ok = inner[a] & inner[b] & board
+        # with an edge in view a): (shift, cells) or None; over the box of
+        # the cells both see (the whole grid where every view sees it)
+        r = slice(max(boxes[a][0].start, boxes[b][0].start), min(boxes[a][0].stop, boxes[b][0].stop))
+        c = slice(max(boxes[a][1].start, boxes[b][1].start), min(boxes[a][1].stop, boxes[b][1].stop))
+        if (r.stop - r.start) * (c.stop - c.start) < min_cells:
+            return None
+        ok = inner[a][r, c] & inner[b][r, c] & board[r, c]
         if ok.sum() < min_cells:
             return None
-        edge = np.hypot(*grads[a])
+        edge = edges[a][r, c]
         use = ok & (edge > 4.0 * 1.4826 * float(np.median(edge[ok])))
         if use.sum() < min_cells:
             return None
         ii, jj = np.nonzero(use)
-        ref = hp[a][ii, jj].astype(np.float64)
+        ref = hp[a][r, c][ii, jj].astype(np.float64)
+        # view b around that box (a shift is a fraction of a cell)
+        r2 = slice(max(0, r.start - 8), min(grid.shape[0], r.stop + 8))
+        c2 = slice(max(0, c.start - 8), min(grid.shape[1], c.stop + 8))
+        ii = ii + (r.start - r2.start)
+        jj = jj + (c.start - c2.start)
         s = np.zeros(2)
         g = 1.0
-        stack = np.dstack([hp[b], *grads[b]]).astype(np.float32)
+        stack = np.dstack([hp[b][r2, c2], grads[b][0][r2, c2], grads[b][1][r2, c2]]).astype(np.float32)
         for _ in range(iterations):
             S = remap_points(stack, jj + s[0] / grid.cell_mm, ii + s[1] / grid.cell_mm).astype(np.float64)
-            r = g * S[:, 0] - ref
+            res = g * S[:, 0] - ref
             J = np.stack([g * S[:, 1] / grid.cell_mm, g * S[:, 2] / grid.cell_mm, S[:, 0]], 1)
-            w = 1.0 / np.sqrt(1.0 + (r / (3.0 * 1.4826 * np.median(np.abs(r)) + 1e-6)) ** 2)
-            step = np.linalg.solve(J.T @ (J * w[:, None]), -(J.T @ (w * r)))
+            w = 1.0 / np.sqrt(1.0 + (res / (3.0 * 1.4826 * np.median(np.abs(res)) + 1e-6)) ** 2)
+            step = np.linalg.solve(J.T @ (J * w[:, None]), -(J.T @ (w * res)))
             s += step[:2]
             g += step[2]
             if np.max(np.abs(step[:2])) < 1e-6:
