@@ -467,14 +467,6 @@ def _place(arrays, boxes, shape) -> np.ndarray:
     return acc
 
 
-def _accumulate(arrays) -> np.ndarray:
-    """The element-wise sum of equal arrays, in order (as ``np.sum(arrays, axis=0)``)."""
-    acc = np.array(arrays[0], copy=True)
-    for a in arrays[1:]:
-        acc += a
-    return acc
-
-
 def _view_terms(o, m8, Xr, Yc, cam, ks, grid, G, hz, eps):
     """One view's terms of the Gauss-Newton step at the surface ``k = ks[0]``:
     the locally normalised samples N, their derivative in height A (both
@@ -932,21 +924,29 @@ def register_views(images, cameras, grid: BoardGrid, z_ref: float, not_board_mm=
     # every pair of views that shares enough board edges gives s_b - s_a;
     # the views' shifts are the weighted least-squares solution of those
     # differences (weights: the cells used), their mean zero
+    from scipy.sparse import coo_array
+    from scipy.sparse.csgraph import connected_components
+
     nv = len(images)
-    rows, rhs, wts = [], [], []
+    pairs, rhs, wts = [], [], []
     for a in range(nv):
         for b in range(a + 1, nv):
             got = pair_shift(a, b)
             if got is not None:
-                row = np.zeros(nv)
-                row[a], row[b] = -1.0, 1.0
-                rows.append(row)
+                pairs.append((a, b))
                 rhs.append(got[0])
                 wts.append(np.sqrt(got[1]))
     shifts = np.full((nv, 2), np.nan)
-    if not rows or not _connected(nv, [(int(np.argmin(r)), int(np.argmax(r))) for r in rows]):
+    if not pairs:
         return list(cameras), shifts
-    A = np.vstack([np.asarray(rows) * np.asarray(wts)[:, None], np.ones((1, nv))])
+    ab = np.asarray(pairs)
+    if connected_components(coo_array((np.ones(len(ab)), (ab[:, 0], ab[:, 1])), shape=(nv, nv)),
+                            directed=False)[0] > 1:
+        return list(cameras), shifts
+    rows = np.zeros((len(ab), nv))
+    rows[np.arange(len(ab)), ab[:, 0]] = -1.0
+    rows[np.arange(len(ab)), ab[:, 1]] = 1.0
+    A = np.vstack([rows * np.asarray(wts)[:, None], np.ones((1, nv))])
     B = np.vstack([np.asarray(rhs) * np.asarray(wts)[:, None], np.zeros((1, 2))])
     shifts = np.linalg.lstsq(A, B, rcond=None)[0]
     # in the frame of the views' mean (each view's own error averages in)
@@ -962,21 +962,6 @@ def register_views(images, cameras, grid: BoardGrid, z_ref: float, not_board_mm=
         shifts -= k * dc
     cams = [c.with_pose(c.R, np.asarray(c.C, float) - np.r_[d, 0.0]) for c, d in zip(cameras, shifts)]
     return cams, shifts
-
-
-def _connected(n: int, edges) -> bool:
-    """Whether the graph of ``n`` nodes and ``edges`` (pairs) is connected."""
-    seen, todo = {0}, [0]
-    adj: dict = {}
-    for a, b in edges:
-        adj.setdefault(a, []).append(b)
-        adj.setdefault(b, []).append(a)
-    while todo:
-        for m in adj.get(todo.pop(), []):
-            if m not in seen:
-                seen.add(m)
-                todo.append(m)
-    return len(seen) == n
 
 
 def ortho_gradients(o: np.ndarray):

@@ -112,12 +112,10 @@ def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=No
     # the first pass at the dense map's board plane (and again at the median
     # of its fitted planes while that moves by > 0.2 um, up to plane_rounds)
     z_ref = float(z_board_mm)
-    z_ortho = z_ref
     last = (z_ref, z_ref)
     first: dict = {}
     for rnd in range(max(1, int(plane_rounds))):
         ortho = map_orthos(images, cameras, grid, z_ref) if grid is not None else None
-        z_ortho = z_ref
         prev = first
         first = {}
         items = todo if rnd == 0 else list(prev)
@@ -141,8 +139,9 @@ def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=No
             alpha = float(np.clip((z_new - last[1]) / (z_ref - last[0]), 0.0, 0.8))
         last = (z_ref, z_new)
         z_ref = (z_new - alpha * z_ref) / (1.0 - alpha)
-    if grid is not None and abs(z_ref - z_ortho) >= 2e-4:
-        # the held-plane pass at the plane the first pass found
+    if grid is not None and abs(z_ref - ortho[3]) >= 2e-4:
+        # the held-plane pass at the plane the first pass found (ortho[3]:
+        # the plane the views are resampled at now)
         ortho = map_orthos(images, cameras, grid, z_ref)
     # second pass: the board plane pooled over the neighbours' fits, held
     xy = np.full((len(results), 2), np.nan)
