@@ -310,7 +310,9 @@ def speed(cams: dict) -> dict:
     # on the inspection's own grid (the program's area), and on the whole
     # rectified pair (every cell either view sees)
     for name, grid in (("grid", g), ("pair", stereo.grid_for(cs, z, g.cell_mm))):
-        o, m = stereo._orthos(ims, cs, grid, z)
+        # the whole rectified images (every cell of the grid, as a user
+        # would hand them to StereoSGBM)
+        o = [stereo.ortho_image(im, cam, grid, z)[0] for im, cam in zip(ims, cs)]
         L = np.clip(o[1], 0, 255).astype(np.uint8)
         R = np.clip(o[0], 0, 255).astype(np.uint8)
         tp = []

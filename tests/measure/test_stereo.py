@@ -156,8 +156,19 @@ def test_registration_needs_no_area_that_every_view_sees(tmp_path):
     # pairs of views that overlap tie every view into one frame
     imgs, cams, discs, err, want = _registration_case(tmp_path, (3, 3), 4.6, area="union")
     grid = stereo.grid_for(cams, 0.0, 0.01)
-    _, masks = stereo._orthos(imgs, cams, grid, 0.0)
+    full = [stereo.ortho_image(im, cam, grid, 0.0) for im, cam in zip(imgs, cams)]
+    masks = [m for _, m in full]
     assert np.logical_and.reduce(masks).sum() < 2000      # what registering on the common area needed
+    # each view is resampled over its footprint's box only: the cells and
+    # mask of the whole grid's resampling there (the camera map's nodes
+    # start at the box: inside the image the grey levels agree to 0.01 DN,
+    # 0.003 measured)
+    views = stereo._orthos(imgs, cams, grid, 0.0)
+    for (o, m), v in zip(full, views):
+        assert v.box == stereo._box(m)
+        assert v.image.size < 0.6 * o.size
+        assert np.array_equal(v.mask, m[v.box]) and not m.sum() - v.mask.sum()
+        np.testing.assert_allclose(v.image[v.mask], o[v.box][v.mask], rtol=0, atol=0.01)
     _, shifts = stereo.register_views(imgs, cams, grid, 0.0, discs)
     assert np.abs(want).max() > 3e-3
     # measured: within 0.22 um of the truth's up to 6.4 um
@@ -168,24 +179,29 @@ def test_registration_needs_no_area_that_every_view_sees(tmp_path):
     assert np.all(np.isnan(sh))
 
 
-def test_project_map_is_the_bicubic_spline_of_the_nodes():
+def test_project_map_is_the_camera_model_to_a_thousandth_of_a_pixel():
     # the factored upsampling (prefilter on the nodes, four-tap evaluation)
-    # is scipy's map_coordinates(order=3, mode="nearest") of the node map
+    # is scipy's map_coordinates(order=3, mode="nearest") of the node map,
+    # nodes beyond the grid included; and the camera model itself at every
+    # cell, to its edges (with the nodes ending at the grid's edge the
+    # spline rang there: 0.5 px off within 5 cells of it)
     from scipy.ndimage import map_coordinates
 
     cam = perspective_camera("10mm-5.9", stage_xy_mm=(0.4, -0.3))
     grid = stereo.BoardGrid((-1.3, -0.9), 0.01, (203, 157))
     u, v = stereo._project_map(cam, grid, 0.2, step=8)
-    rs, cs = np.arange(0, 203 + 8, 8), np.arange(0, 157 + 8, 8)
+    L = stereo.MAP_LEAD_NODES
+    rs, cs = np.arange(-8 * L, 203 + 8 + 8 * L, 8), np.arange(-8 * L, 157 + 8 + 8 * L, 8)
     XX, YY = np.meshgrid(-1.3 + cs * 0.01, -0.9 + rs * 0.01)
     uv = cam.project(np.stack([XX.ravel(), YY.ravel(), np.full(XX.size, 0.2)], 1)).reshape(len(rs), len(cs), 2)
-    ii, jj = np.mgrid[0:203, 0:157] / 8.0
+    ii, jj = np.mgrid[0:203, 0:157] / 8.0 + L
+    X, Y = grid.xy()
+    exact = cam.project(np.stack([X.ravel(), Y.ravel(), np.full(X.size, 0.2)], 1)).reshape(*grid.shape, 2)
     for got, c in ((u, 0), (v, 1)):
         want = map_coordinates(uv[..., c], [ii, jj], order=3, mode="nearest")
         assert got.dtype == np.float32
         np.testing.assert_allclose(got, want, rtol=0, atol=1e-3)
-    # and exact at the nodes: the camera model itself
-    np.testing.assert_allclose(u[::8, ::8], uv[:len(range(0, 203, 8)), :len(range(0, 157, 8)), 0], atol=1e-3)
+        np.testing.assert_allclose(got, exact[..., c], rtol=0, atol=1e-3)
 
 
 def test_nanmedian_of_the_starts():
@@ -195,6 +211,26 @@ def test_nanmedian_of_the_starts():
         with np.errstate(all="ignore"), pytest.warns(RuntimeWarning):
             want = np.nanmedian(np.stack(a), axis=0)
         np.testing.assert_array_equal(stereo._nanmedian0(a), want)
+
+
+def test_pairs_starts_fused_tile_by_tile_are_the_median_of_the_full_maps():
+    # each pair's start over its own box (NaN outside), fused in tiles of 64
+    # cells: numpy's nanmedian of the pairs' full-grid maps, cell by cell
+    rng = np.random.default_rng(5)
+    shape = (300, 230)
+    parts, full = [], []
+    for _ in range(9):
+        r0, c0 = rng.integers(0, 200), rng.integers(0, 150)
+        box = (slice(r0, min(shape[0], r0 + rng.integers(20, 160))), slice(c0, min(shape[1], c0 + rng.integers(20, 160))))
+        z = rng.normal(0.45, 0.01, (box[0].stop - box[0].start, box[1].stop - box[1].start))
+        z[rng.random(z.shape) < 0.3] = np.nan
+        parts.append((box, z))
+        f = np.full(shape, np.nan)
+        f[box] = z
+        full.append(f)
+    with np.errstate(all="ignore"), pytest.warns(RuntimeWarning):
+        want = np.nanmedian(np.stack(full), axis=0)
+    np.testing.assert_array_equal(stereo._fuse_starts(parts + [None], shape, tile=64), want)
 
 
 def test_refinement_is_the_same_threaded_or_not(board, monkeypatch):
@@ -210,11 +246,11 @@ def test_refinement_is_the_same_threaded_or_not(board, monkeypatch):
     np.testing.assert_array_equal(a.n_views, b.n_views)
     # and the texture map handed in is the one computed inside
     grid = a.grid
-    o, m = stereo._orthos(imgs, cams, grid, a.z_board_mm)
+    views = stereo._orthos(imgs, cams, grid, a.z_board_mm)
     z0 = np.full(grid.shape, a.z_board_mm, np.float32)
-    tex = stereo.texture_map(o, m)
-    p = stereo.refine_heights(o, m, cams, grid, a.z_board_mm, z0, texture=tex)
-    q = stereo.refine_heights(o, m, cams, grid, a.z_board_mm, z0)
+    tex = stereo.texture_map(views, grid.shape)
+    p = stereo.refine_heights(views, cams, grid, a.z_board_mm, z0, texture=tex)
+    q = stereo.refine_heights(views, cams, grid, a.z_board_mm, z0)
     for x, y in zip(p, q):
         np.testing.assert_array_equal(x, y)
 
@@ -229,7 +265,8 @@ def test_texture_is_the_mean_over_the_views_that_see_the_cell():
     o = [rng.normal(100.0, 20.0, grid.shape).astype(np.float32) for _ in range(2)]
     m = [np.ones(grid.shape, bool), np.zeros(grid.shape, bool)]
     m[1][:, :80] = True
-    t = stereo.texture_map(o, m)
+    whole = (slice(0, 120), slice(0, 160))
+    t = stereo.texture_map([stereo.View(a, k, whole) for a, k in zip(o, m)], grid.shape)
 
     def sd(a):
         mu = cv2.GaussianBlur(a, (0, 0), 1.0)
@@ -238,4 +275,5 @@ def test_texture_is_the_mean_over_the_views_that_see_the_cell():
     np.testing.assert_allclose(t[:, 100:], sd(o[0])[:, 100:], rtol=1e-5)
     np.testing.assert_allclose(t[:, :60], 0.5 * (sd(o[0]) + sd(o[1]))[:, :60], rtol=1e-5)
     # and no view: 0
-    assert np.all(stereo.texture_map(o, [np.zeros(grid.shape, bool)] * 2) == 0)
+    none = np.zeros(grid.shape, bool)
+    assert np.all(stereo.texture_map([stereo.View(a, none, whole) for a in o], grid.shape) == 0)

@@ -79,6 +79,7 @@ estimated here (docs/inspection.md).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -759,9 +760,10 @@ def fit_deposit(images, cameras, centre_mm, a_mm: float, h_mm: float, z_board_mm
         ``(z, dz/dx, dz/dy)`` of the board plane at ``centre_mm``, held fixed
         (default: fitted with the deposit).
     ortho : tuple, optional
-        ``(orthos, masks, grid, z_ref)`` of the whole height map
-        (:func:`map_orthos`): the window is cut from them (same cells, no
-        resampling per deposit) instead of resampled from ``images``.
+        ``(views, grid, z_ref)`` of the whole height map
+        (:func:`map_orthos`): the window is cut from the views
+        (:class:`microcal.measure.stereo.View`: same cells, no resampling
+        per deposit) instead of resampled from ``images``.
     """
     from microcal.measure.stereo import BoardGrid, ortho_image
 
@@ -771,7 +773,7 @@ def fit_deposit(images, cameras, centre_mm, a_mm: float, h_mm: float, z_board_mm
     z_ref = float(z_board_mm)
     if ortho is not None:
         # a window cut from the whole map's ortho images
-        O, M, g, z_ref = ortho
+        V, g, z_ref = ortho
         cell_mm = g.cell_mm
         j = int(round((c[0] - g.origin_mm[0]) / cell_mm))
         i = int(round((c[1] - g.origin_mm[1]) / cell_mm))
@@ -784,7 +786,10 @@ def fit_deposit(images, cameras, centre_mm, a_mm: float, h_mm: float, z_board_mm
         X, Y = grid.xy()
         # the views that see the whole window (a board larger than one view)
         disc = np.hypot(X - c[0], Y - c[1]) <= hw
-        views = [v for v, m in enumerate(M) if np.all(m[sl][disc])]
+        views = []
+        for v, vw in enumerate(V):
+            if np.all(vw.cut(sl)[1][disc]):
+                views.append(v)
         if len(views) < 2:
             return CapFit(float(c[0]), float(c[1]), float(a_mm), float(h_mm), (z_ref, 0.0, 0.0), float("nan"),
                           float("nan"), 0, False, f"{len(views)} view(s) see the whole window")
@@ -793,9 +798,9 @@ def fit_deposit(images, cameras, centre_mm, a_mm: float, h_mm: float, z_board_mm
         i0, j0 = max(0, i - n - P), max(0, j - n - P)
         pad = (slice(i0, min(g.shape[0], i + n + 1 + P)), slice(j0, min(g.shape[1], j + n + 1 + P)))
         crop = (slice(i - n - i0, i + n + 1 - i0), slice(j - n - j0, j + n + 1 - j0))
-        coefs = [spline_coefficients(O[v][pad])[crop] for v in views]
+        coefs = [spline_coefficients(V[v].cut(pad)[0])[crop] for v in views]
         cameras = [cameras[v] for v in views]
-        keep = np.logical_and.reduce([M[v][sl] for v in views])
+        keep = np.logical_and.reduce([V[v].cut(sl)[1] for v in views])
     else:
         grid = BoardGrid((float(c[0] - n * cell_mm), float(c[1] - n * cell_mm)), cell_mm, (2 * n + 1, 2 * n + 1))
         X, Y = grid.xy()
@@ -836,11 +841,19 @@ def fit_deposit(images, cameras, centre_mm, a_mm: float, h_mm: float, z_board_mm
     return f
 
 
-def map_orthos(images, cameras, grid, z_ref: float):
+class MapOrthos(NamedTuple):
+    """The ``ortho`` argument of :func:`fit_deposit` for a whole map."""
+
+    views: list      # microcal.measure.stereo.View, one per image
+    grid: object     # BoardGrid
+    z_ref: float     # the plane the views are resampled at (mm)
+
+
+def map_orthos(images, cameras, grid, z_ref: float) -> MapOrthos:
     """The ``ortho`` argument of :func:`fit_deposit` for a whole map: every
-    view resampled onto ``grid`` at ``Z = z_ref`` once, with its mask."""
-    O, M = _orthos(images, cameras, grid, z_ref)
-    return O, M, grid, float(z_ref)
+    view resampled onto its part of ``grid`` at ``Z = z_ref`` once, with
+    its mask (:func:`microcal.measure.stereo.view_ortho`)."""
+    return MapOrthos(_orthos(images, cameras, grid, z_ref), grid, float(z_ref))
 
 
 def pooled_planes(centres_mm, z_mm, sigma_mm: float = 1.5, radius_mm: float = 4.0, min_points: int = 4,

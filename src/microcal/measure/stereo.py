@@ -41,7 +41,7 @@ from __future__ import annotations
 import functools
 import math
 from dataclasses import dataclass, field
-from typing import Sequence
+from typing import NamedTuple, Sequence
 
 import numpy as np
 
@@ -144,12 +144,24 @@ def grid_for(cameras: Sequence, z_mm: float, cell_mm: float, bbox_mm=None, margi
     return BoardGrid((float(x0), float(y0)), float(cell_mm), (rows, cols))
 
 
+#: Nodes of the camera map projected beyond each end of the grid
+#: (:func:`_project_map`): the spline's end conditions (scipy's edge
+#: padding) make it ring near its last nodes, decaying ~0.27 x a node:
+#: ending at the grid's own edge the map was up to 0.5 px off within 5
+#: cells of it on the 10mm-5.9 camera, with three nodes beyond 0.01 px;
+#: with six, 2e-4 px.
+MAP_LEAD_NODES = 6
+
+
 def _project_map(camera, grid: BoardGrid, z_mm, step: int = 8) -> tuple[np.ndarray, np.ndarray]:
     """Pixel coordinates (u, v) of every cell at height ``z_mm`` (scalar),
-    through the full camera model on every ``step``-th cell, bicubic between."""
+    through the full camera model on every ``step``-th cell (from
+    :data:`MAP_LEAD_NODES` nodes before the grid to as many after it),
+    bicubic between."""
     rows, cols = grid.shape
-    rs = np.arange(0, rows + step, step)
-    cs = np.arange(0, cols + step, step)
+    L = MAP_LEAD_NODES
+    rs = np.arange(-L * step, rows + step + L * step, step)
+    cs = np.arange(-L * step, cols + step + L * step, step)
     X = grid.origin_mm[0] + cs * grid.cell_mm
     Y = grid.origin_mm[1] + rs * grid.cell_mm
     XX, YY = np.meshgrid(X, Y)
@@ -158,8 +170,8 @@ def _project_map(camera, grid: BoardGrid, z_mm, step: int = 8) -> tuple[np.ndarr
     # bicubic spline upsampling of the smooth map (exact at the nodes); the
     # spline is separable: its prefilter is a small dense matrix on the
     # nodes, its evaluation four taps per cell (a sparse matrix)
-    Pr, Br = _spline_factors(len(rs), rows, step)
-    Pc, Bc = _spline_factors(len(cs), cols, step)
+    Pr, Br = _spline_factors(len(rs), rows, step, L)
+    Pc, Bc = _spline_factors(len(cs), cols, step, L)
     out = []
     for c in (0, 1):
         coef = Pr @ uv[..., c].astype(np.float64) @ Pc.T
@@ -168,17 +180,17 @@ def _project_map(camera, grid: BoardGrid, z_mm, step: int = 8) -> tuple[np.ndarr
 
 
 @functools.lru_cache(maxsize=64)
-def _spline_factors(n_in: int, n_out: int, step: int, pad: int = 12):
+def _spline_factors(n_in: int, n_out: int, step: int, lead: int = 0, pad: int = 12):
     """The cubic B-spline interpolation of scipy's ``map_coordinates(order=3,
-    mode="nearest")`` at ``arange(n_out) / step`` as two factors: the
-    (n_in + 2 pad, n_in) prefilter of the edge-padded nodes (scipy pads
-    12 nodes for that mode) and the sparse (n_out, n_in + 2 pad) evaluation
-    (four taps a row); their product is the dense interpolation matrix to
-    rounding."""
+    mode="nearest")`` of ``n_in`` nodes at ``lead + arange(n_out) / step``
+    as two factors: the (n_in + 2 pad, n_in) prefilter of the edge-padded
+    nodes (scipy pads 12 nodes for that mode) and the sparse (n_out, n_in +
+    2 pad) evaluation (four taps a row); their product is the dense
+    interpolation matrix to rounding."""
     from scipy.ndimage import map_coordinates, spline_filter1d
     from scipy.sparse import csr_matrix
 
-    t = np.arange(n_out, dtype=np.float64)[None, :] / step
+    t = lead + np.arange(n_out, dtype=np.float64)[None, :] / step
     P = np.empty((n_in + 2 * pad, n_in))
     for k in range(n_in):
         e = np.zeros(n_in)
@@ -337,26 +349,27 @@ def _per_view(fn, *iterables) -> list:
         return list(ex.map(lambda a: fn(*a), args))
 
 
-def texture_map(orthos, masks, sigma: float = 1.0) -> np.ndarray:
+def texture_map(views, shape, sigma: float = 1.0) -> np.ndarray:
     """Mean over the views that see each cell of the local grey-level
     standard deviation (DN) in a Gaussian window of ``sigma`` cells: where
-    matching has texture (0 where no view sees the cell).  (Divided by all
-    the views instead, a cell that four of sixteen views see read a
-    quarter of its texture: on a 4 x 4 board most of the paste fell below
-    the texture threshold and was held on the board plane.)"""
-    boxes = [_box(m) for m in masks]
-    sds = _per_view(lambda o, m, b: _local_sd(o[b], sigma) * m[b], orthos, masks, boxes)
-    acc = _place(sds, boxes, np.shape(masks[0]))
-    n = _place([m[b] for m, b in zip(masks, boxes)], boxes, acc.shape)
+    matching has texture (0 where no view sees the cell).  ``views``:
+    :class:`View` s on a grid of ``shape``.  (Divided by all the views
+    instead, a cell that four of sixteen views see read a quarter of its
+    texture: on a 4 x 4 board most of the paste fell below the texture
+    threshold and was held on the board plane.)"""
+    boxes = [v.box for v in views]
+    sds = _per_view(lambda v: _local_sd(v.image, sigma) * v.mask, views)
+    acc = _place(sds, boxes, shape)
+    n = _place([v.mask for v in views], boxes, shape)
     np.maximum(n, 1.0, out=n)
     acc /= n
     return acc
 
 
-def _mean_texture(orthos, masks) -> np.ndarray:
-    boxes = [_box(k) for k in masks]
-    m = np.maximum(_place([k[b] for k, b in zip(masks, boxes)], boxes, np.shape(masks[0])), 1)
-    mean = _place([o[b] * k[b] for o, k, b in zip(orthos, masks, boxes)], boxes, m.shape) / m
+def _mean_texture(views, shape) -> np.ndarray:
+    boxes = [v.box for v in views]
+    m = np.maximum(_place([v.mask for v in views], boxes, shape), 1)
+    mean = _place([v.image * v.mask for v in views], boxes, shape) / m
     return _local_sd(mean.astype(np.float32), 1.5).astype(np.float32)
 
 
@@ -397,7 +410,7 @@ def _warp_mask(m8, u, v):
     return out.astype(np.float32)
 
 
-def _residual(orthos, masks, cameras, grid, z_ref, z, s) -> np.ndarray:
+def _residual(views, cameras, grid, z_ref, z, s) -> np.ndarray:
     """Windowed disagreement (DN^2) of the views' samples at the surface
     ``z`` (Gaussian window ``s`` cells)."""
     import cv2
@@ -406,14 +419,16 @@ def _residual(orthos, masks, cameras, grid, z_ref, z, s) -> np.ndarray:
     cz = float(np.mean([c.C[2] for c in cameras]))
     k = ((z - z_ref) / (cz - z)).astype(np.float32)
 
-    def view(o, m, cam, b):
+    def view(vw, cam):
+        b = vw.box
         x, y = Xr[:, b[1]], Yc[b[0]]
-        u, v = _cell_maps(x, y, x - np.float32(cam.C[0]), y - np.float32(cam.C[1]), k[b],
-                          grid.origin_mm[0], grid.origin_mm[1], grid.cell_mm)
-        return cv2.remap(o, u, v, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE), _warp_mask(_mask8(m), u, v)
+        ox, oy = _box_origin(grid, b)
+        u, v = _cell_maps(x, y, x - np.float32(cam.C[0]), y - np.float32(cam.C[1]), k[b], ox, oy, grid.cell_mm)
+        return (cv2.remap(vw.image, u, v, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE),
+                _warp_mask(_mask8(vw.mask), u, v))
 
-    boxes = [_box(m) for m in masks]
-    Ns, Ms = zip(*_per_view(view, orthos, masks, cameras, boxes))
+    boxes = [v.box for v in views]
+    Ns, Ms = zip(*_per_view(view, views, cameras))
     Msum = _place(Ms, boxes, grid.shape)
     np.maximum(Msum, 1.0, out=Msum)
     Nbar = _place([n * m for n, m in zip(Ns, Ms)], boxes, grid.shape)
@@ -467,11 +482,82 @@ def _place(arrays, boxes, shape) -> np.ndarray:
     return acc
 
 
+def _box_origin(grid: BoardGrid, box) -> tuple[float, float]:
+    """World (x, y) of the first cell of ``box``."""
+    return (grid.origin_mm[0] + box[1].start * grid.cell_mm, grid.origin_mm[1] + box[0].start * grid.cell_mm)
+
+
+class View(NamedTuple):
+    """One image resampled onto the part of the board grid it sees: the
+    ortho image and its mask (cells inside the image) over ``box``, the
+    bounding box of the cells it sees widened by :data:`BOX_MARGIN`
+    (clipped to the grid).  Every per-view array is box-sized, so memory
+    and time grow with the views' footprints, not with views x board."""
+
+    image: np.ndarray   # (box rows, box cols) float32
+    mask: np.ndarray    # (box rows, box cols) bool
+    box: tuple          # (rows, cols) slices of the grid
+
+    def cut(self, sl, fill_mask: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """The ortho image and mask over the grid slices ``sl``: outside the
+        box the image's edge values repeated and the mask False."""
+        (r, c), (br, bc) = sl, self.box
+        i0, i1 = max(r.start, br.start), min(r.stop, br.stop)
+        j0, j1 = max(c.start, bc.start), min(c.stop, bc.stop)
+        shape = (r.stop - r.start, c.stop - c.start)
+        if i1 <= i0 or j1 <= j0:
+            return np.zeros(shape, np.float32), np.zeros(shape, bool)
+        inner = (slice(i0 - br.start, i1 - br.start), slice(j0 - bc.start, j1 - bc.start))
+        pad = ((i0 - r.start, r.stop - i1), (j0 - c.start, c.stop - j1))
+        if not any(pad[0] + pad[1]):
+            return self.image[inner], self.mask[inner]
+        return np.pad(self.image[inner], pad, mode="edge"), np.pad(self.mask[inner], pad)
+
+
+def _footprint_box(camera, grid: BoardGrid, z_mm: float, margin: int) -> tuple:
+    """The grid slices of the cells within ``margin`` of the image's
+    footprint at ``Z = z_mm`` (its border, every 8 px, back-projected onto
+    the plane), clipped to the grid; None when it misses the grid."""
+    w, h = camera.image_size
+    t = lambda n: np.r_[np.arange(2.0, n - 3.0, 8.0), n - 3.0]  # noqa: E731
+    tu, tv = t(w), t(h)
+    uv = np.concatenate([np.c_[tu, np.full_like(tu, 2.0)], np.c_[tu, np.full_like(tu, h - 3.0)],
+                         np.c_[np.full_like(tv, 2.0), tv], np.c_[np.full_like(tv, w - 3.0), tv]])
+    o, d = camera.backproject(uv, on_fail="nan")
+    p = o[:, :2] + ((z_mm - o[:, 2]) / d[:, 2])[:, None] * d[:, :2]
+    if not np.all(np.isfinite(p)):
+        # a model that cannot back-project its whole border: the whole grid
+        return (slice(0, grid.shape[0]), slice(0, grid.shape[1]))
+    j = (p[:, 0] - grid.origin_mm[0]) / grid.cell_mm
+    i = (p[:, 1] - grid.origin_mm[1]) / grid.cell_mm
+    i0, i1 = max(0, int(np.floor(i.min())) - margin), min(grid.shape[0], int(np.ceil(i.max())) + 1 + margin)
+    j0, j1 = max(0, int(np.floor(j.min())) - margin), min(grid.shape[1], int(np.ceil(j.max())) + 1 + margin)
+    if i1 <= i0 or j1 <= j0:
+        return None
+    return (slice(i0, i1), slice(j0, j1))
+
+
+def view_ortho(image: np.ndarray, camera, grid: BoardGrid, z_mm: float) -> View:
+    """:func:`ortho_image` over the view's box only (:class:`View`): the
+    same cells as over the whole grid where the box is the whole grid."""
+    big = _footprint_box(camera, grid, z_mm, BOX_MARGIN + 4)
+    if big is None:
+        return View(np.zeros((1, 1), np.float32), np.zeros((1, 1), bool), (slice(0, 1), slice(0, 1)))
+    o, m = ortho_image(image, camera, _sub_grid(grid, big), z_mm)
+    if not m.any():
+        return View(np.zeros((1, 1), np.float32), np.zeros((1, 1), bool), (slice(0, 1), slice(0, 1)))
+    b = _box(m)
+    box = (slice(big[0].start + b[0].start, big[0].start + b[0].stop),
+           slice(big[1].start + b[1].start, big[1].start + b[1].stop))
+    return View(np.ascontiguousarray(o[b]), np.ascontiguousarray(m[b]), box)
+
+
 def _view_terms(o, m8, Xr, Yc, cam, ks, grid, G, hz, eps):
     """One view's terms of the Gauss-Newton step at the surface ``k = ks[0]``:
     the locally normalised samples N, their derivative in height A (both
     divided by the local standard deviation) and the view's mask there.
-    ``ks = (k, k(z + hz), k(z - hz))``."""
+    ``ks = (k, k(z + hz), k(z - hz))``; ``grid``: the view's box's (the
+    cells of ``o``, ``Xr`` and ``Yc``)."""
     import cv2
 
     ox, oy = grid.origin_mm
@@ -507,15 +593,16 @@ def _view_terms(o, m8, Xr, Yc, cam, ks, grid, G, hz, eps):
     return W, g, mm
 
 
-def refine_heights(orthos: Sequence[np.ndarray], masks: Sequence[np.ndarray], cameras: Sequence,
-                   grid: BoardGrid, z_ref: float, z_start: np.ndarray, *,
-                   sigmas=(2.5, 2.0, 1.5), prior_weight: float = 0.002,
+def refine_heights(views: Sequence[View], cameras: Sequence, grid: BoardGrid, z_ref: float,
+                   z_start: np.ndarray, *, sigmas=(2.5, 2.0, 1.5), prior_weight: float = 0.002,
                    max_step_mm: float = 0.02, min_texture_dn: float = 6.0,
                    z_board: float | None = None, texture=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Multi-view Gauss-Newton refinement of the surface Z (module docstring).
 
-    ``texture``: :func:`texture_map` of ``orthos, masks`` when the caller
-    has it already (the same array; computed otherwise).
+    ``views``: the :class:`View` s of the images at ``Z = z_ref``
+    (:func:`view_ortho`); each view's work is done over its box.
+    ``texture``: :func:`texture_map` of ``views`` when the caller has it
+    already (the same array; computed otherwise).
 
     Returns
     -------
@@ -528,23 +615,21 @@ def refine_heights(orthos: Sequence[np.ndarray], masks: Sequence[np.ndarray], ca
     Xr, Yc = _grid_axes(grid)
     cz = float(np.mean([c.C[2] for c in cameras]))
     z = z_start.astype(np.float32).copy()
-    m8s = [_mask8(m) for m in masks]
-    # each view's work over its footprint's box (on a board larger than a
-    # view, a fraction of the grid)
-    boxes = [_box(m) for m in masks]
+    m8s = [_mask8(v.mask) for v in views]
+    boxes = [v.box for v in views]
     nv = np.zeros(grid.shape, np.uint8)
     eps = 1.0
     zb = z_ref if z_board is None else z_board
     # cells without texture (bare mask, the middle of a copper pad) keep the start
-    free = (texture_map(orthos, masks) if texture is None else texture) > min_texture_dn
+    free = (texture_map(views, grid.shape) if texture is None else texture) > min_texture_dn
     hz = np.float32(0.003)
     for it, s in enumerate(sigmas):
         G = lambda a: cv2.GaussianBlur(a, (0, 0), s)  # noqa: E731
         ks = ((z - z_ref) / (cz - z), (z + hz - z_ref) / (cz - z - hz), (z - hz - z_ref) / (cz - z + hz))
         Ns, As, Ms = zip(*_per_view(
-            lambda o, m8, cam, b: _view_terms(o, m8, Xr[:, b[1]], Yc[b[0]], cam, tuple(k[b] for k in ks), grid,
-                                              G, hz, eps),
-            orthos, m8s, cameras, boxes))
+            lambda v, m8, cam: _view_terms(v.image, m8, Xr[:, v.box[1]], Yc[v.box[0]], cam,
+                                           tuple(k[v.box] for k in ks), _sub_grid(grid, v.box), G, hz, eps),
+            views, m8s, cameras))
         del ks
         Msum = _place(Ms, boxes, grid.shape)
         nv = Msum.astype(np.uint8)
@@ -586,7 +671,7 @@ def refine_heights(orthos: Sequence[np.ndarray], masks: Sequence[np.ndarray], ca
     # deposit over the flat copper around it; this takes that skirt back)
     # (ties, as on flat copper where every height looks alike, go to the board)
     zbd = np.float32(zb)
-    r_board, r_surface = _per_view(lambda zz: _residual(orthos, masks, cameras, grid, z_ref, zz, 1.0),
+    r_board, r_surface = _per_view(lambda zz: _residual(views, cameras, grid, z_ref, zz, 1.0),
                                    [np.full_like(z, zbd), z])
     on_board = r_board <= 1.2 * r_surface
     z = np.where(on_board & (z > zbd), zbd, z)
@@ -634,50 +719,104 @@ def _off_deposits(z: np.ndarray, grid: BoardGrid, discs) -> np.ndarray:
     return out if np.isfinite(out).sum() >= 100 else z
 
 
-def _orthos(images, cameras, grid, z):
-    out = _per_view(lambda im, cam: ortho_image(im, cam, grid, z), images, cameras)
-    return [o for o, _ in out], [m for _, m in out]
+def _orthos(images, cameras, grid, z) -> list:
+    """:func:`view_ortho` of every image (in threads)."""
+    return _per_view(lambda im, cam: view_ortho(im, cam, grid, z), images, cameras)
 
 
-def _axis_pairs(cameras, masks) -> list:
+def _overlap(a: View, b: View):
+    """The intersection of two views' boxes (grid slices), or None."""
+    r = slice(max(a.box[0].start, b.box[0].start), min(a.box[0].stop, b.box[0].stop))
+    c = slice(max(a.box[1].start, b.box[1].start), min(a.box[1].stop, b.box[1].stop))
+    return (r, c) if r.stop > r.start and c.stop > c.start else None
+
+
+def _axis_pairs(cameras, views) -> list:
     """Image pairs whose baseline is along x or y and that share cells."""
     pairs = []
     for i in range(len(cameras)):
         for j in range(i + 1, len(cameras)):
             b = np.asarray(cameras[j].C[:2]) - np.asarray(cameras[i].C[:2])
             ax = int(np.argmax(np.abs(b)))
-            if abs(b[1 - ax]) <= 0.05 * abs(b[ax]) and (masks[i] & masks[j]).sum() > 100:
+            if abs(b[1 - ax]) > 0.05 * abs(b[ax]):
+                continue
+            sl = _overlap(views[i], views[j])
+            if sl is not None and (views[i].cut(sl)[1] & views[j].cut(sl)[1]).sum() > 100:
                 pairs.append((i, j))
     return pairs
 
 
-def _pair_heights(orthos, masks, cameras, grid: BoardGrid, z_ref: float, i: int, j: int) -> np.ndarray:
+def _pair_heights(views, cameras, grid: BoardGrid, z_ref: float, i: int, j: int):
     """:func:`sgbm_heights` of the pair ``(i, j)`` over the box of the cells
-    both see (:func:`_box`), NaN elsewhere on the grid."""
-    both = masks[i] & masks[j]
-    out = np.full(grid.shape, np.nan)
-    if both.any():
-        b = _box(both)
-        out[b] = sgbm_heights(orthos[i][b], orthos[j][b], masks[i][b], masks[j][b], cameras[i], cameras[j],
-                              _sub_grid(grid, b), z_ref)
+    both see (:func:`_box`): ``(box, Z)``, or None when they share none."""
+    sl = _overlap(views[i], views[j])
+    if sl is None:
+        return None
+    (oi, mi), (oj, mj) = views[i].cut(sl), views[j].cut(sl)
+    both = mi & mj
+    if not both.any():
+        return None
+    b = _box(both)
+    box = (slice(sl[0].start + b[0].start, sl[0].start + b[0].stop),
+           slice(sl[1].start + b[1].start, sl[1].start + b[1].stop))
+    return box, sgbm_heights(oi[b], oj[b], mi[b], mj[b], cameras[i], cameras[j], _sub_grid(grid, box), z_ref)
+
+
+def _fuse_starts(parts, shape, tile: int = 256) -> np.ndarray:
+    """The per-cell median of the pairs' starts ``parts = [(box, Z)]``
+    (NaN where none has a value: :func:`_nanmedian0` of the pairs' full-grid
+    maps), tile by tile over the pairs that reach each tile, so memory
+    stays at a tile x the pairs there however large the board."""
+    out = np.full(shape, np.nan)
+    parts = [p for p in parts if p is not None]
+    for r0 in range(0, shape[0], tile):
+        for c0 in range(0, shape[1], tile):
+            t = (slice(r0, min(shape[0], r0 + tile)), slice(c0, min(shape[1], c0 + tile)))
+            here = []
+            for (br, bc), z in parts:
+                i0, i1 = max(br.start, t[0].start), min(br.stop, t[0].stop)
+                j0, j1 = max(bc.start, t[1].start), min(bc.stop, t[1].stop)
+                if i1 > i0 and j1 > j0:
+                    a = np.full((t[0].stop - r0, t[1].stop - c0), np.nan)
+                    a[i0 - r0:i1 - r0, j0 - c0:j1 - c0] = z[i0 - br.start:i1 - br.start, j0 - bc.start:j1 - bc.start]
+                    here.append(a)
+            if len(here) == 1:
+                out[t] = here[0]
+            elif here:
+                out[t] = _nanmedian0(here)
     return out
 
 
-def _sgbm_plane(orthos, masks, pairs, cameras, grid: BoardGrid, f: int, z_ref: float, not_board_mm,
+def _sgbm_plane(views, pairs, cameras, grid: BoardGrid, f: int, z_ref: float, not_board_mm,
                 bin_mm: float, **sgbm) -> float:
     """The board plane's Z from StereoSGBM on ``f`` x ``f``-cell averages
-    of the views of the widest pair (:func:`sgbm_heights` with ``sgbm``),
-    off the programmed deposits."""
+    of the views of one pair (:func:`sgbm_heights` with ``sgbm``),
+    over the overlap of their boxes (widened to whole ``f`` x ``f``
+    blocks), off the programmed deposits."""
     import cv2
 
-    cg = BoardGrid(grid.origin_mm, grid.cell_mm * f, (grid.shape[0] // f, grid.shape[1] // f))
+    # the pair that fixes the plane best: its baseline times the square root
+    # of the cells both see (the widest pair where every view sees the grid;
+    # on a board larger than the views, the widest pairs share a sliver)
+    def score(p):
+        sl = _overlap(views[p[0]], views[p[1]])
+        n = int((views[p[0]].cut(sl)[1] & views[p[1]].cut(sl)[1]).sum())
+        return np.linalg.norm(np.asarray(cameras[p[1]].C[:2]) - cameras[p[0]].C[:2]) * math.sqrt(n)
+
+    i, j = max(pairs, key=score)
+    r, c = _overlap(views[i], views[j])
+    rows, cols = grid.shape
+    r = slice(0, rows) if r.start < f and r.stop > rows - f else slice(r.start // f * f, min(rows, -(-r.stop // f) * f))
+    c = slice(0, cols) if c.start < f and c.stop > cols - f else slice(c.start // f * f, min(cols, -(-c.stop // f) * f))
+    sub = _sub_grid(grid, (r, c))
+    cg = BoardGrid(sub.origin_mm, grid.cell_mm * f, (sub.shape[0] // f, sub.shape[1] // f))
 
     def sm(a):
         return cv2.resize(a, (cg.shape[1], cg.shape[0]), interpolation=cv2.INTER_AREA)
 
-    i, j = max(pairs, key=lambda p: np.linalg.norm(np.asarray(cameras[p[1]].C[:2]) - cameras[p[0]].C[:2]))
-    zc = sgbm_heights(sm(orthos[i]), sm(orthos[j]), sm(masks[i].astype(np.uint8)) > 0,
-                      sm(masks[j].astype(np.uint8)) > 0, cameras[i], cameras[j], cg, z_ref, **sgbm)
+    (oi, mi), (oj, mj) = views[i].cut((r, c)), views[j].cut((r, c))
+    zc = sgbm_heights(sm(oi), sm(oj), sm(mi.astype(np.uint8)) > 0, sm(mj.astype(np.uint8)) > 0,
+                      cameras[i], cameras[j], cg, z_ref, **sgbm)
     return board_plane_z(_off_deposits(zc, cg, not_board_mm), bin_mm=bin_mm)
 
 
@@ -736,16 +875,16 @@ def reconstruct(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: flo
         # the views resampled at the plane Z = z (on the grid for it unless
         # given) and the pairs that overlap there
         grid = grid_for(cameras, z, cell_mm, bbox_mm) if grid is None else grid
-        orthos, masks = _orthos(images, cameras, grid, z)
-        pairs = _axis_pairs(cameras, masks)
+        views = _orthos(images, cameras, grid, z)
+        pairs = _axis_pairs(cameras, views)
         if not pairs:
             raise DegenerateGeometryError("no two images overlap along a stage axis on the board: "
                                           "nothing to reconstruct")
-        return grid, orthos, masks, pairs
+        return grid, views, pairs
 
-    grid, orthos, masks, pairs = rectify(z0)
+    grid, views, pairs = rectify(z0)
     # the board plane from a coarse SGBM over a wide range (4 x 4 cells)
-    zb = _sgbm_plane(orthos, masks, pairs, cameras, grid, 4, z0, not_board_mm, 0.004,
+    zb = _sgbm_plane(views, pairs, cameras, grid, 4, z0, not_board_mm, 0.004,
                      h_range_mm=(-2.0, 2.0), min_texture_dn=1.0)
     # then the plane again from SGBM at half resolution (views resampled at
     # that plane, some 10-40 um off the board), and SGBM at full resolution
@@ -761,20 +900,20 @@ def reconstruct(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: flo
     # deposit)
     trace = [zb]
     z_ortho = zb
-    grid, orthos, masks, pairs = rectify(z_ortho)
+    grid, views, pairs = rectify(z_ortho)
     if refine:
-        zb = _sgbm_plane(orthos, masks, pairs, cameras, grid, 2, z_ortho, not_board_mm, 0.001)
+        zb = _sgbm_plane(views, pairs, cameras, grid, 2, z_ortho, not_board_mm, 0.001)
         trace.append(zb)
         if abs(zb - z_ortho) >= 0.001:
             z_ortho = zb
-            grid, orthos, masks, pairs = rectify(z_ortho, grid)
+            grid, views, pairs = rectify(z_ortho, grid)
     for n in range(1 if refine else 3):
         if n:
             z_ortho = zb
-            grid, orthos, masks, pairs = rectify(z_ortho)
-        starts = _per_view(lambda i, j: _pair_heights(orthos, masks, cameras, grid, z_ortho, i, j), *zip(*pairs))
-        zs = _nanmedian0(starts) if len(starts) > 1 else starts[0]
-        texm = texture_map(orthos, masks)
+            grid, views, pairs = rectify(z_ortho)
+        starts = _per_view(lambda i, j: _pair_heights(views, cameras, grid, z_ortho, i, j), *zip(*pairs))
+        zs = _fuse_starts(starts, grid.shape)
+        texm = texture_map(views, grid.shape)
         zs = np.where(texm > min_texture_dn, zs, np.nan)
         zb = board_plane_z(_off_deposits(zs, grid, not_board_mm), bin_mm=0.001)
         trace.append(zb)
@@ -784,19 +923,19 @@ def reconstruct(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: flo
     tick("sgbm")
     zb1 = zb       # the board plane; the ortho images are at z_ortho (within a few um of it)
     if not refine:
-        nvm = np.sum(masks, axis=0).astype(np.uint8)
+        nvm = _place([v.mask for v in views], [v.box for v in views], grid.shape).astype(np.uint8)
         conf = np.isfinite(zs).astype(np.float32)
         zz = np.where(np.isfinite(zs), zs, zb1)
         zz[nvm < 2] = np.nan
         return HeightMap(grid, zz.astype(np.float32), zb1, conf, nvm,
                          info={"method": "sgbm", "pairs": len(starts)},
-                         texture_dn=_mean_texture(orthos, masks))
+                         texture_dn=_mean_texture(views, grid.shape))
     # cells SGBM could not match (no texture) start on the board plane
     import cv2
 
     zf = np.where(np.isfinite(zs), zs, zb1)
     zf = cv2.GaussianBlur(cv2.medianBlur(zf.astype(np.float32), 5), (0, 0), 1.5)
-    z, conf, nv = refine_heights(orthos, masks, cameras, grid, z_ortho, zf, min_texture_dn=min_texture_dn,
+    z, conf, nv = refine_heights(views, cameras, grid, z_ortho, zf, min_texture_dn=min_texture_dn,
                                  z_board=zb1, texture=texm, **({} if sigmas is None else {"sigmas": sigmas}))
     # SGBM's sub-pixel disparities lock onto whole disparities, so its board
     # plane sticks to the ortho plane it started from (up to ~10 um off): take
@@ -816,9 +955,9 @@ def reconstruct(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: flo
         # the ortho plane was off the board: resample at the board plane (same
         # grid) and refine again from the refined surface
         z_ortho = zb2
-        orthos, masks = _orthos(images, cameras, grid, z_ortho)
+        views = _orthos(images, cameras, grid, z_ortho)
         trace.append(zb2)
-        z, conf, nv = refine_heights(orthos, masks, cameras, grid, z_ortho,
+        z, conf, nv = refine_heights(views, cameras, grid, z_ortho,
                                      np.where(np.isfinite(z), z, zb2).astype(np.float32),
                                      min_texture_dn=min_texture_dn, z_board=zb2,
                                      **({} if sigmas is None else {"sigmas": sigmas}))
@@ -826,7 +965,7 @@ def reconstruct(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: flo
     return HeightMap(grid, z.astype(np.float32), zb1, conf, nv,
                      info={"method": "sgbm+multiview-ncc", "pairs": len(starts), "z_ortho_mm": z_ortho,
                            "board_plane_trace_mm": trace},
-                     texture_dn=_mean_texture(orthos, masks))
+                     texture_dn=_mean_texture(views, grid.shape))
 
 
 def register_views(images, cameras, grid: BoardGrid, z_ref: float, not_board_mm=None, *,
@@ -862,27 +1001,40 @@ def register_views(images, cameras, grid: BoardGrid, z_ref: float, not_board_mm=
     """
     import cv2
 
-    out = [ortho_image(im, cam, grid, z_ref) for im, cam in zip(images, cameras)]
-    hp = [o - cv2.GaussianBlur(o, (0, 0), highpass_cells) for o, _ in out]
+    views = _orthos(images, cameras, grid, z_ref)
+    hp = [v.image - cv2.GaussianBlur(v.image, (0, 0), highpass_cells) for v in views]
     board = np.ones(grid.shape, bool)
-    X, Y = grid.xy()
     if not_board_mm is not None:
         for x, y, r in np.asarray(not_board_mm, float).reshape(-1, 3):
             j0, i0 = (int(np.floor(v)) for v in grid.to_cell([[x - r, y - r]])[0])
             j1, i1 = (int(np.ceil(v)) + 1 for v in grid.to_cell([[x + r, y + r]])[0])
             i0, j0 = max(i0, 0), max(j0, 0)
-            sub = (slice(i0, max(i1, i0)), slice(j0, max(j1, j0)))
-            board[sub] &= np.hypot(X[sub] - x, Y[sub] - y) > r
+            i1, j1 = min(max(i1, i0), grid.shape[0]), min(max(j1, j0), grid.shape[1])
+            if i1 <= i0 or j1 <= j0:
+                continue
+            X = grid.origin_mm[0] + np.arange(j0, j1) * grid.cell_mm
+            Y = grid.origin_mm[1] + np.arange(i0, i1) * grid.cell_mm
+            board[i0:i1, j0:j1] &= np.hypot(X[None, :] - x, Y[:, None] - y) > r
     board[:8] = board[-8:] = False
     board[:, :8] = board[:, -8:] = False
     # each view's cells away from its footprint's edge (the high-pass mixes
     # in the zeros outside it within ~3 of its sigmas)
     e = int(np.ceil(3.0 * highpass_cells)) + 2
-    inner = [cv2.erode(_mask8(m), np.ones((2 * e + 1, 2 * e + 1), np.uint8), borderType=cv2.BORDER_CONSTANT,
-                       borderValue=0) > 0 for _, m in out]
+    inner = [cv2.erode(_mask8(v.mask), np.ones((2 * e + 1, 2 * e + 1), np.uint8), borderType=cv2.BORDER_CONSTANT,
+                       borderValue=0) > 0 for v in views]
     grads = [ortho_gradients(h) for h in hp]
     edges = [np.hypot(*g) for g in grads]
-    boxes = [_box(m, 0) for m in inner]
+    # the boxes of the inner cells (grid slices)
+    boxes = []
+    for v, m in zip(views, inner):
+        b = _box(m, 0)
+        boxes.append((slice(v.box[0].start + b[0].start, v.box[0].start + b[0].stop),
+                      slice(v.box[1].start + b[1].start, v.box[1].start + b[1].stop)))
+
+    def rel(n, r, c):
+        # grid slices (r, c) in view n's box
+        o = views[n].box
+        return slice(r.start - o[0].start, r.stop - o[0].start), slice(c.start - o[1].start, c.stop - o[1].start)
 
     def pair_shift(a, b):
         # the shift of view b onto view a over the board both see (the cells
@@ -890,25 +1042,28 @@ def register_views(images, cameras, grid: BoardGrid, z_ref: float, not_board_mm=
         # the cells both see (the whole grid where every view sees it)
         r = slice(max(boxes[a][0].start, boxes[b][0].start), min(boxes[a][0].stop, boxes[b][0].stop))
         c = slice(max(boxes[a][1].start, boxes[b][1].start), min(boxes[a][1].stop, boxes[b][1].stop))
-        if (r.stop - r.start) * (c.stop - c.start) < min_cells:
+        if r.stop <= r.start or c.stop <= c.start or (r.stop - r.start) * (c.stop - c.start) < min_cells:
             return None
-        ok = inner[a][r, c] & inner[b][r, c] & board[r, c]
+        ra, rb = rel(a, r, c), rel(b, r, c)
+        ok = inner[a][ra] & inner[b][rb] & board[r, c]
         if ok.sum() < min_cells:
             return None
-        edge = edges[a][r, c]
+        edge = edges[a][ra]
         use = ok & (edge > 4.0 * 1.4826 * float(np.median(edge[ok])))
         if use.sum() < min_cells:
             return None
         ii, jj = np.nonzero(use)
-        ref = hp[a][r, c][ii, jj].astype(np.float64)
-        # view b around that box (a shift is a fraction of a cell)
+        ref = hp[a][ra][ii, jj].astype(np.float64)
+        # view b around that box (a shift is a fraction of a cell; the inner
+        # cells lie far inside view b's box)
         r2 = slice(max(0, r.start - 8), min(grid.shape[0], r.stop + 8))
         c2 = slice(max(0, c.start - 8), min(grid.shape[1], c.stop + 8))
         ii = ii + (r.start - r2.start)
         jj = jj + (c.start - c2.start)
         s = np.zeros(2)
         g = 1.0
-        stack = np.dstack([hp[b][r2, c2], grads[b][0][r2, c2], grads[b][1][r2, c2]]).astype(np.float32)
+        b2 = rel(b, r2, c2)
+        stack = np.dstack([hp[b][b2], grads[b][0][b2], grads[b][1][b2]]).astype(np.float32)
         for _ in range(iterations):
             S = remap_points(stack, jj + s[0] / grid.cell_mm, ii + s[1] / grid.cell_mm).astype(np.float64)
             res = g * S[:, 0] - ref

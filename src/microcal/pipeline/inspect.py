@@ -139,8 +139,8 @@ def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=No
             alpha = float(np.clip((z_new - last[1]) / (z_ref - last[0]), 0.0, 0.8))
         last = (z_ref, z_new)
         z_ref = (z_new - alpha * z_ref) / (1.0 - alpha)
-    if grid is not None and abs(z_ref - ortho[3]) >= 2e-4:
-        # the held-plane pass at the plane the first pass found (ortho[3]:
+    if grid is not None and abs(z_ref - ortho.z_ref) >= 2e-4:
+        # the held-plane pass at the plane the first pass found (ortho.z_ref:
         # the plane the views are resampled at now)
         ortho = map_orthos(images, cameras, grid, z_ref)
     # second pass: the board plane pooled over the neighbours' fits, held
