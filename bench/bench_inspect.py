@@ -339,11 +339,40 @@ def speed(cams: dict) -> dict:
     return out
 
 
+_RSS_CHILD = """
+import json, resource, sys
+sys.path.insert(0, sys.argv[1])
+from microcal.io import read_json
+from microcal.pipeline.inspect import inspect_dataset
+cam = read_json(sys.argv[3])
+base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+inspect_dataset(sys.argv[2], cam)
+print(json.dumps({"base_kb": base, "peak_kb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss}))
+"""
+
+
+def peak_memory_mb(d: Path, cam: dict) -> tuple[float, float]:
+    """The peak resident memory (MB) of a fresh process that inspects ``d``
+    with ``cam``, and the part above what the process held before the
+    inspection (its imports)."""
+    import subprocess
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as t:
+        f = Path(t) / "camera.json"
+        write_json(f, cam)
+        out = subprocess.run([sys.executable, "-c", _RSS_CHILD, str(ROOT / "src"), str(d), str(f)],
+                             capture_output=True, text=True, check=True).stdout
+    r = json.loads(out.strip().splitlines()[-1])
+    return r["peak_kb"] / 1024.0, (r["peak_kb"] - r["base_kb"]) / 1024.0
+
+
 def scaling(cams: dict) -> dict:
     """Cost per image as the board grows: 2, 4 and 16 images (768 x 768
     crops of the sensor; deposits over every area two or more images see,
     so the board grows with the grid).  One image cannot be inspected
-    (stereo needs two)."""
+    (stereo needs two).  The peak memory comes from a second, untimed run
+    in a fresh process (:func:`peak_memory_mb`)."""
     from microcal.pipeline.inspect import inspect_dataset
     from microcal.pipeline.perspective import load_camera
 
@@ -368,14 +397,19 @@ def scaling(cams: dict) -> dict:
         t = run["timing_s"]
         cells = int(np.prod(run["hmap"].grid.shape))
         acc = summarise(errors(run, read_json(d / "truth.json")))
+        peak, used = peak_memory_mb(d, cd)
+        px = n * 768 * 768
         out[n] = {"total_s": dt, "per_image_s": dt / n, "deposits": nd, "seen": seen, "per_deposit_s": dt / max(nd, 1),
                   "breakdown_s": t, "grid_cells": cells, "vol_rms_pct_all": acc["vol_rms_pct_all"],
-                  "n_good": acc["n_good"], "false_flags_good": acc["false_flags_good"]}
+                  "n_good": acc["n_good"], "false_flags_good": acc["false_flags_good"],
+                  "peak_memory_mb": peak, "inspection_memory_mb": used, "bytes_per_image_pixel": used * 2 ** 20 / px}
         print(f"{n:3d} images: {dt:6.2f} s, {dt / n:5.2f} s per image, {nd} deposits ({seen} seen by two "
               f"images or more), {dt / max(nd, 1):.3f} s per deposit; load and dense reconstruction "
               f"{t['reconstruct']:.2f} s ({1e9 * t['reconstruct'] / (n * cells):.0f} ns per image and cell of "
               f"the {cells / 1e6:.1f} M-cell grid), fits {t['fit']:.2f} s; volume error {acc['vol_rms_pct_all']:.2f} % "
-              f"RMS over {acc['n_good']} good deposits, {acc['false_flags_good']} flagged", flush=True)
+              f"RMS over {acc['n_good']} good deposits, {acc['false_flags_good']} flagged; peak memory {peak:.0f} MB "
+              f"({used:.0f} MB above the process's imports: {used * 2 ** 20 / px:.0f} bytes per image pixel)",
+              flush=True)
     return out
 
 
