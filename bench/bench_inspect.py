@@ -339,15 +339,23 @@ def speed(cams: dict) -> dict:
     return out
 
 
+# (the peak resident set from /proc: getrusage's ru_maxrss survives the
+# exec and starts at the forking bench's own size)
 _RSS_CHILD = """
-import json, resource, sys
+import json, sys
 sys.path.insert(0, sys.argv[1])
 from microcal.io import read_json
 from microcal.pipeline.inspect import inspect_dataset
+
+def hwm():
+    for line in open("/proc/self/status"):
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1])
+
 cam = read_json(sys.argv[3])
-base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+base = hwm()
 inspect_dataset(sys.argv[2], cam)
-print(json.dumps({"base_kb": base, "peak_kb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss}))
+print(json.dumps({"base_kb": base, "peak_kb": hwm()}))
 """
 
 
