@@ -86,7 +86,7 @@ import numpy as np
 from microcal.measure.spline import SPLINE_PAD, SplineStacks, gradient_stack, spline_coefficients
 from microcal.measure.stereo import _orthos
 
-__all__ = ["CapFit", "fit_cap", "fit_deposit", "map_orthos", "pooled_planes", "held_plane_uncertainty"]
+__all__ = ["CapFit", "fit_cap", "fit_deposit", "MapOrthos", "map_orthos", "pooled_planes", "held_plane_uncertainty"]
 
 
 @dataclass(frozen=True)
@@ -786,10 +786,7 @@ def fit_deposit(images, cameras, centre_mm, a_mm: float, h_mm: float, z_board_mm
         X, Y = grid.xy()
         # the views that see the whole window (a board larger than one view)
         disc = np.hypot(X - c[0], Y - c[1]) <= hw
-        views = []
-        for v, vw in enumerate(V):
-            if np.all(vw.cut(sl)[1][disc]):
-                views.append(v)
+        views = [v for v, vw in enumerate(V) if np.all(vw.cut(sl)[1][disc])]
         if len(views) < 2:
             return CapFit(float(c[0]), float(c[1]), float(a_mm), float(h_mm), (z_ref, 0.0, 0.0), float("nan"),
                           float("nan"), 0, False, f"{len(views)} view(s) see the whole window")

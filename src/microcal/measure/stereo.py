@@ -47,7 +47,7 @@ import numpy as np
 
 from microcal.errors import DegenerateGeometryError, InputError
 
-__all__ = ["BoardGrid", "HeightMap", "grid_for", "ortho_image", "board_plane_z",
+__all__ = ["BoardGrid", "HeightMap", "View", "grid_for", "ortho_image", "view_ortho", "board_plane_z",
            "sgbm_heights", "refine_heights", "reconstruct", "height_to_z", "register_views",
            "ortho_gradients", "remap_points"]
 
@@ -519,8 +519,8 @@ def _footprint_box(camera, grid: BoardGrid, z_mm: float, margin: int) -> tuple:
     footprint at ``Z = z_mm`` (its border, every 8 px, back-projected onto
     the plane), clipped to the grid; None when it misses the grid."""
     w, h = camera.image_size
-    t = lambda n: np.r_[np.arange(2.0, n - 3.0, 8.0), n - 3.0]  # noqa: E731
-    tu, tv = t(w), t(h)
+    # the border of the cells the mask keeps (2 <= u <= w - 3), every 8 px
+    tu, tv = (np.r_[np.arange(2.0, n - 3.0, 8.0), n - 3.0] for n in (w, h))
     uv = np.concatenate([np.c_[tu, np.full_like(tu, 2.0)], np.c_[tu, np.full_like(tu, h - 3.0)],
                          np.c_[np.full_like(tv, 2.0), tv], np.c_[np.full_like(tv, w - 3.0), tv]])
     o, d = camera.backproject(uv, on_fail="nan")
