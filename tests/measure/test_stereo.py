@@ -109,6 +109,24 @@ def test_no_overlap_is_an_error(board):
         stereo.reconstruct(imgs, [cams[0], far], bbox_mm=(-20, -5, 60, 5))
 
 
+def test_a_view_that_misses_the_area_changes_nothing(board):
+    # a third image whose footprint lies off the area inspected: its view
+    # is empty (a one-cell box, nothing seen), it forms no pair, and the map
+    # is the two images' own, to the bit
+    d, tr, cams, imgs = board
+    r = tr["board"]["region_mm"]
+    bbox = (r[0] - 0.2, r[1] - 0.2, r[2] + 0.2, r[3] + 0.2)
+    far = cams[0].moved(40.0, 0.0)
+    v = stereo.view_ortho(imgs[0], far, stereo.grid_for(cams, 0.0, 0.01, bbox), 0.0)
+    assert v.image.shape == (1, 1) and not v.mask.any()
+    a = stereo.reconstruct(imgs, cams, bbox_mm=bbox)
+    b = stereo.reconstruct(imgs + [imgs[0]], cams + [far], bbox_mm=bbox)
+    assert a.grid == b.grid
+    np.testing.assert_array_equal(a.z_mm, b.z_mm)
+    np.testing.assert_array_equal(a.confidence, b.confidence)
+    np.testing.assert_array_equal(a.n_views, b.n_views)
+
+
 def _registration_case(d, grid, step_mm, area="common"):
     """A board whose stage positions are off by 3 um (sd) from the
     manifest's: its images, the cameras where the manifest's positions put
