@@ -354,23 +354,24 @@ def hwm():
 
 cam = read_json(sys.argv[3])
 base = hwm()
-inspect_dataset(sys.argv[2], cam)
+inspect_dataset(sys.argv[2], cam, tile_mm=float(sys.argv[4]) if len(sys.argv) > 4 else None)
 print(json.dumps({"base_kb": base, "peak_kb": hwm()}))
 """
 
 
-def peak_memory_mb(d: Path, cam: dict) -> tuple[float, float]:
+def peak_memory_mb(d: Path, cam: dict, tile_mm: float | None = None) -> tuple[float, float]:
     """The peak resident memory (MB) of a fresh process that inspects ``d``
-    with ``cam``, and the part above what the process held before the
-    inspection (its imports)."""
+    with ``cam`` (in tiles of ``tile_mm`` when given), and the part above
+    what the process held before the inspection (its imports)."""
     import subprocess
     import tempfile
 
     with tempfile.TemporaryDirectory() as t:
         f = Path(t) / "camera.json"
         write_json(f, cam)
-        out = subprocess.run([sys.executable, "-c", _RSS_CHILD, str(ROOT / "src"), str(d), str(f)],
-                             capture_output=True, text=True, check=True).stdout
+        out = subprocess.run([sys.executable, "-c", _RSS_CHILD, str(ROOT / "src"), str(d), str(f)]
+                             + ([] if tile_mm is None else [str(tile_mm)]), capture_output=True, text=True,
+                             check=True).stdout
     r = json.loads(out.strip().splitlines()[-1])
     return r["peak_kb"] / 1024.0, (r["peak_kb"] - r["base_kb"]) / 1024.0
 

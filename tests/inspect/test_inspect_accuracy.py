@@ -101,28 +101,76 @@ def test_every_50_and_150_percent_deposit_is_flagged_at_the_default_window(run):
     assert all(want[kind[r.id]] in r.flags for r in bad), [(kind[r.id], r.volume_pct, r.flags) for r in bad]
 
 
-def test_a_board_larger_than_what_every_view_sees(tmp_path):
-    """A 3 x 3 stage grid over a board larger than the views' common area:
-    most cells are seen by two to four of the nine views.  Measured:
-    1.35 % RMS volume error over 25 good deposits, none flagged (before the
-    texture was averaged over the views that see a cell, 38 % and five
-    good deposits flagged missing or insufficient)."""
+@pytest.fixture(scope="module")
+def union_board(tmp_path_factory):
+    """A 3 x 3 stage grid over a board larger than the views' common area,
+    the true camera, and its inspection in one area."""
     from microcal.io import read_json
     from microcal.pipeline.inspect import inspect_dataset
     from microcal.simulate.board import simulate_board
 
-    d = tmp_path / "board"
+    d = tmp_path_factory.mktemp("union") / "board"
     simulate_board(d, grid=(3, 3), image_size=(768, 768), step_mm=2.6, seed=12, volumes_nl=(5.0, 20.0, 50.0),
                    area="union", defect_rate=0.0)
     tr = read_json(d / "truth.json")
     c = dict(tr["images"][0]["camera"])
     R, C = c.pop("R"), c.pop("C")
     cam = dict(c, poses=[{"path": "true", "R": R, "C": C}], stage_xy_mm=[tr["images"][0]["stage_xy_mm"]])
-    run = inspect_dataset(d, cam, blur_mm=0.0)
+    return d, cam, tr, inspect_dataset(d, cam, blur_mm=0.0, tile_mm=0)
+
+
+def _volume_rms(run, tr):
     truth = {t["id"]: t for t in tr["deposits"]}
     seen = [r for r in run["results"] if "not-seen" not in r.flags]
-    assert len(seen) >= 20
     e = np.array([r.volume_nl / truth[r.id]["volume_nl"] - 1 for r in seen])
-    assert float(np.sqrt(np.mean(e * e))) < 0.025
+    return seen, float(np.sqrt(np.mean(e * e)))
+
+
+def test_a_board_larger_than_what_every_view_sees(union_board):
+    """Most cells are seen by two to four of the nine views.  Measured:
+    1.35 % RMS volume error over 25 good deposits, none flagged (before the
+    texture was averaged over the views that see a cell, 38 % and five
+    good deposits flagged missing or insufficient)."""
+    d, cam, tr, run = union_board
+    seen, rms = _volume_rms(run, tr)
+    assert len(seen) >= 20
+    assert rms < 0.025
     assert not any(r.flags for r in seen)
     assert run["stage_correction_um"] is not None      # every view registered over the pairs
+
+
+def test_a_board_inspected_in_tiles(union_board, monkeypatch):
+    """The same board in four tiles of 3.5 mm (each with the images that
+    reach it, the stage registered over the whole board at once): every
+    deposit measured once, by the tile its centre lies in, as well as in
+    one area (measured: 1.352 % against 1.349 % RMS, volumes within
+    0.034 nl of the one-area run's), and one height map on one grid."""
+    from microcal.pipeline import inspect as pi
+
+    d, cam, tr, one = union_board
+    run = pi.inspect_dataset(d, cam, blur_mm=0.0, tile_mm=3.5)
+    assert len(run["tiles"]) == 4
+    assert sum(t["deposits"] for t in run["tiles"]) == len(run["results"]) == len(one["results"])
+    assert [r.id for r in run["results"]] == [r.id for r in one["results"]]
+    seen, rms = _volume_rms(run, tr)
+    assert len(seen) >= 20 and rms < 0.025
+    assert not any(r.flags for r in seen)
+    a = np.array([r.volume_nl for r in one["results"]])
+    b = np.array([r.volume_nl for r in run["results"]])
+    np.testing.assert_allclose(b, a, rtol=0.01)
+    assert run["stage_correction_um"] is not None
+    assert run["hmap"].grid == one["hmap"].grid
+    assert np.isfinite(run["hmap"].z_mm).mean() > 0.99
+    # and on its own when the whole board would not fit in the memory available
+    from microcal.io import load_dataset
+    from microcal.pipeline.perspective import load_camera
+    from microcal.targets.board import read_program
+
+    prog = read_program(d / "deposits.csv")
+    cams = pi.board_cameras(load_camera(cam), pi._board_records(load_dataset(d)), "test")
+    assert pi.plan_tiles(prog, cams, np.ones(len(prog), bool), None, 9 * 768 * 768) is None
+    monkeypatch.setattr(pi, "_available_bytes", lambda: 2 * 9 * 768 * 768 * pi.BYTES_PER_IMAGE_PIXEL // 3)
+    tiles = pi.plan_tiles(prog, cams, np.ones(len(prog), bool), None, 9 * 768 * 768)
+    assert tiles is not None and len(tiles) > 1
+    # every deposit in the core of one tile
+    assert sorted(j for t in tiles for j, core in t["core"].items() if core) == list(range(len(prog)))

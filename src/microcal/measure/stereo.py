@@ -120,9 +120,12 @@ def height_to_z(k: np.ndarray, z_ref: float, cz: float) -> np.ndarray:
     return (z_ref + k * cz) / (1.0 + k)
 
 
-def grid_for(cameras: Sequence, z_mm: float, cell_mm: float, bbox_mm=None, margin_px: float = 8.0) -> BoardGrid:
+def grid_for(cameras: Sequence, z_mm: float, cell_mm: float, bbox_mm=None, margin_px: float = 8.0,
+             lattice_mm=None) -> BoardGrid:
     """The board grid over the union of the views' footprints at ``z_mm``
-    (clipped to ``bbox_mm = (x0, y0, x1, y1)`` when given)."""
+    (clipped to ``bbox_mm = (x0, y0, x1, y1)`` when given; with
+    ``lattice_mm = (x, y)`` its cells on the lattice of ``cell_mm`` through
+    that point)."""
     xs, ys = [], []
     for cam in cameras:
         w, h = cam.image_size
@@ -137,6 +140,9 @@ def grid_for(cameras: Sequence, z_mm: float, cell_mm: float, bbox_mm=None, margi
     if bbox_mm is not None:
         x0, y0 = max(x0, bbox_mm[0]), max(y0, bbox_mm[1])
         x1, y1 = min(x1, bbox_mm[2]), min(y1, bbox_mm[3])
+    if lattice_mm is not None:
+        x0 = lattice_mm[0] + math.ceil((x0 - lattice_mm[0]) / cell_mm - 1e-9) * cell_mm
+        y0 = lattice_mm[1] + math.ceil((y0 - lattice_mm[1]) / cell_mm - 1e-9) * cell_mm
     if x1 <= x0 or y1 <= y0:
         raise InputError("grid: the area asked for lies outside every image")
     cols = int(math.floor((x1 - x0) / cell_mm)) + 1
@@ -822,7 +828,8 @@ def _sgbm_plane(views, pairs, cameras, grid: BoardGrid, f: int, z_ref: float, no
 
 def reconstruct(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: float = 0.01,
                 bbox_mm=None, z_guess_mm: float | None = None, refine: bool = True,
-                sigmas=None, min_texture_dn: float = 6.0, not_board_mm=None, progress=None) -> HeightMap:
+                sigmas=None, min_texture_dn: float = 6.0, not_board_mm=None, lattice_mm=None,
+                progress=None) -> HeightMap:
     """Images of one board from several stage positions -> fused height map.
 
     Parameters
@@ -839,6 +846,9 @@ def reconstruct(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: flo
         within +-2 mm of it).
     refine : bool
         False: the StereoSGBM start alone (the peer of the bench).
+    lattice_mm : (x, y), optional
+        Put the grid's cells on the lattice of ``cell_mm`` through this
+        point (maps of neighbouring areas then mosaic cell for cell).
     not_board_mm : (N, 3) float, optional
         Discs ``(x, y, radius)`` (world mm) where the board plane is not to
         be looked for (the programmed deposits): on a small patch crowded
@@ -874,7 +884,7 @@ def reconstruct(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: flo
     def rectify(z, grid=None):
         # the views resampled at the plane Z = z (on the grid for it unless
         # given) and the pairs that overlap there
-        grid = grid_for(cameras, z, cell_mm, bbox_mm) if grid is None else grid
+        grid = grid_for(cameras, z, cell_mm, bbox_mm, lattice_mm=lattice_mm) if grid is None else grid
         views = _orthos(images, cameras, grid, z)
         pairs = _axis_pairs(cameras, views)
         if not pairs:
@@ -1002,7 +1012,6 @@ def register_views(images, cameras, grid: BoardGrid, z_ref: float, not_board_mm=
     import cv2
 
     views = _orthos(images, cameras, grid, z_ref)
-    hp = [v.image - cv2.GaussianBlur(v.image, (0, 0), highpass_cells) for v in views]
     board = np.ones(grid.shape, bool)
     if not_board_mm is not None:
         for x, y, r in np.asarray(not_board_mm, float).reshape(-1, 3):
@@ -1022,8 +1031,6 @@ def register_views(images, cameras, grid: BoardGrid, z_ref: float, not_board_mm=
     e = int(np.ceil(3.0 * highpass_cells)) + 2
     inner = [cv2.erode(_mask8(v.mask), np.ones((2 * e + 1, 2 * e + 1), np.uint8), borderType=cv2.BORDER_CONSTANT,
                        borderValue=0) > 0 for v in views]
-    grads = [ortho_gradients(h) for h in hp]
-    edges = [np.hypot(*g) for g in grads]
     # the boxes of the inner cells (grid slices)
     boxes = []
     for v, m in zip(views, inner):
@@ -1035,6 +1042,16 @@ def register_views(images, cameras, grid: BoardGrid, z_ref: float, not_board_mm=
         # grid slices (r, c) in view n's box
         o = views[n].box
         return slice(r.start - o[0].start, r.stop - o[0].start), slice(c.start - o[1].start, c.stop - o[1].start)
+
+    def highpass(n, ov):
+        # view n's high-passed ortho image over the grid slices ov (the
+        # overlap of two views' boxes: the blur's reach, 4 sigma, stays
+        # inside it from every inner cell, so the values there are those of
+        # the whole box) and its gradients; per pair, so that only the views
+        # themselves are held at once (a whole board's worth)
+        o = views[n].image[rel(n, *ov)]
+        h = o - cv2.GaussianBlur(o, (0, 0), highpass_cells)
+        return h, ortho_gradients(h)
 
     def pair_shift(a, b):
         # the shift of view b onto view a over the board both see (the cells
@@ -1048,12 +1065,16 @@ def register_views(images, cameras, grid: BoardGrid, z_ref: float, not_board_mm=
         ok = inner[a][ra] & inner[b][rb] & board[r, c]
         if ok.sum() < min_cells:
             return None
-        edge = edges[a][ra]
+        ov = _overlap(views[a], views[b])
+        ha, ga = highpass(a, ov)
+        ia = (slice(r.start - ov[0].start, r.stop - ov[0].start), slice(c.start - ov[1].start, c.stop - ov[1].start))
+        edge = np.hypot(ga[0][ia], ga[1][ia])
         use = ok & (edge > 4.0 * 1.4826 * float(np.median(edge[ok])))
         if use.sum() < min_cells:
             return None
         ii, jj = np.nonzero(use)
-        ref = hp[a][ra][ii, jj].astype(np.float64)
+        ref = ha[ia][ii, jj].astype(np.float64)
+        del ha, ga
         # view b around that box (a shift is a fraction of a cell; the inner
         # cells lie far inside view b's box)
         r2 = slice(max(0, r.start - 8), min(grid.shape[0], r.stop + 8))
@@ -1062,8 +1083,10 @@ def register_views(images, cameras, grid: BoardGrid, z_ref: float, not_board_mm=
         jj = jj + (c.start - c2.start)
         s = np.zeros(2)
         g = 1.0
-        b2 = rel(b, r2, c2)
-        stack = np.dstack([hp[b][b2], grads[b][0][b2], grads[b][1][b2]]).astype(np.float32)
+        hb, gb = highpass(b, ov)
+        b2 = (slice(r2.start - ov[0].start, r2.stop - ov[0].start), slice(c2.start - ov[1].start, c2.stop - ov[1].start))
+        stack = np.dstack([hb[b2], gb[0][b2], gb[1][b2]]).astype(np.float32)
+        del hb, gb
         for _ in range(iterations):
             S = remap_points(stack, jj + s[0] / grid.cell_mm, ii + s[1] / grid.cell_mm).astype(np.float64)
             res = g * S[:, 0] - ref

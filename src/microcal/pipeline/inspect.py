@@ -194,7 +194,7 @@ def _board_records(ds):
 
 def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm: float = 0.01,
                     refine: bool = True, fit: bool = True, board_origin_mm=None,
-                    blur_mm: float | None = None, progress=None) -> dict:
+                    blur_mm: float | None = None, tile_mm: float | None = None, progress=None) -> dict:
     """Inspect the board of a dataset.
 
     Parameters
@@ -226,19 +226,25 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
         depth, or 0 when the camera carries none (then small deposits read
         low, ~0.5 % of a 5 nl deposit for a 7 um blur; docs/inspection.md).
         0: not corrected.
+    tile_mm : float, optional
+        Inspect the board in square tiles of this side (mm; each with the
+        images that reach it: :func:`plan_tiles`), so memory stays at a
+        tile's.  None (default): tiles only when the whole board would not
+        fit in half of the memory available; 0: never.
     progress : callable, optional
         ``progress(step, fraction)``.
 
     Returns
     -------
     dict
-        ``{"results": [DepositResult], "hmap": HeightMap, "program", "summary", "timing_s"}``
+        ``{"results": [DepositResult], "hmap": HeightMap, "program", "summary", "timing_s"}``,
+        and ``"tiles"`` (each tile's square, images, deposits, board plane
+        and stage correction) when tiled.
     """
     import time
 
-    from microcal.inspect import measure_deposits, summary
+    from microcal.inspect import summary
     from microcal.io import load_dataset, read_image
-    from microcal.measure.stereo import reconstruct, register_views
     from microcal.pipeline.perspective import load_camera
     from microcal.targets.board import PrintProgram, read_program
 
@@ -272,11 +278,8 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
                              f"{cam.image_size[0]} x {cam.image_size[1]} px")
         imgs.append(im)
     tick("load", 1.0)
-    # the area to reconstruct: around the program's deposits
+    t_load = time.perf_counter()
     c = prog.stage_xy_mm
-    m = 0.5 * prog.diameter_um.max() * 1e-3 + 0.6
-    bbox = (float(c[:, 0].min() - m), float(c[:, 1].min() - m), float(c[:, 0].max() + m),
-            float(c[:, 1].max() + m))
     inside = np.zeros(len(prog), bool)
     for cam in cams:
         uv = cam.project(np.concatenate([c, np.zeros((len(c), 1))], 1), on_fail="nan")
@@ -287,52 +290,290 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
         raise InputError(f"{getattr(program, 'name', program)}: no deposit of the program lies inside any "
                          f"image of {ds.root} (board origin {list(map(float, prog.board_origin_mm))} mm; "
                          "check the origin and the program's units, mm)")
+    n_all = len(prog)
+    tiles = plan_tiles(prog, cams, inside, tile_mm, sum(int(np.prod(cam.image_size)) for cam in cams))
+    ctx = dict(cal=cal, cam_name=cam_name, where=where, thresholds=thresholds, cell_mm=cell_mm, refine=refine,
+               fit=fit, blur_mm=blur_mm, program=program, root=ds.root, recs=recs)
+    use_fit = refine and fit
+    areas = [(list(range(len(imgs))), prog, None)] if tiles is None else \
+        [(t["views"], _sub_program(prog, t["deposits"]), t) for t in tiles]
+    step = (lambda k: "") if tiles is None else (lambda k: f"tile {k + 1}/{len(tiles)}: ")
+    lattice = None if tiles is None else tuple(map(float, tiles.lattice_mm))
+    dense, timing = [], {"reconstruct": t_load - t0, "measure": 0.0, "fit": 0.0}
+    for k, (views, sub, _) in enumerate(areas):
+        a = _dense_area([imgs[v] for v in views], [cams[v] for v in views], sub,
+                        dict(ctx, tick=lambda name, f, k=k: tick(step(k) + name, f), lattice_mm=lattice))
+        dense.append(a)
+        timing["reconstruct"] += a["timing_s"]["reconstruct"]
+        timing["measure"] += a["timing_s"]["measure"]
+    warnings, shifts, cal_u, blurs = [], None, "not used (no cap fit)", []
+    if use_fit:
+        t2 = time.perf_counter()
+        # the stage registration over the whole board at once (a tile's
+        # overlaps alone may have too few board edges to tie its views)
+        if tiles is None:
+            grid, zb = dense[0]["hmap"].grid, dense[0]["hmap"].z_board_mm
+        else:
+            from microcal.measure.stereo import grid_for
+
+            zb = float(np.median([a["hmap"].z_board_mm for a in dense]))
+            grid = grid_for(cams, zb, cell_mm, _area_bbox(prog), lattice_mm=lattice)
+        cams_fit, shifts, reg_w = _register(imgs, cams, prog, grid, zb, where)
+        tick("register", 1.0)
+        timing["fit"] += time.perf_counter() - t2
+        blur_w, cal_w = [], []
+        for k, ((views, sub, _), a) in enumerate(zip(areas, dense)):
+            f = _fit_area(a, [imgs[v] for v in views], [cams[v] for v in views], [cams_fit[v] for v in views],
+                          sub, dict(ctx, tick=lambda name, fr, k=k: tick(step(k) + name, fr)))
+            blur_w += [w for w in f["blur_warnings"] if w not in blur_w]
+            cal_w += [w for w in f["warnings"] if w not in cal_w]
+            cal_u = f["calibration_uncertainty"]
+            blurs.append((f["blur_mm"], f["blur_source"]))
+            timing["fit"] += f["fit_s"]
+        # in the order a user reads them: the blur, the stage, the calibration
+        warnings = blur_w + reg_w + cal_w
+    blur_mm, blur_source = (float(np.median([b for b, _ in blurs])), blurs[0][1]) if blurs else \
+        (0.0, "not used (no cap fit)")
+    if tiles is None:
+        res, hmap, tile_info = dense[0]["results"], dense[0]["hmap"], None
+    else:
+        res = [None] * n_all
+        tile_info = []
+        for (views, sub, t), a in zip(areas, dense):
+            for j, r in zip(t["deposits"], a["results"]):
+                if t["core"][int(j)]:
+                    res[j] = r
+            tile_info.append({"rect_mm": [float(v) for v in t["rect_mm"]], "images": [int(v) for v in views],
+                              "deposits": int(sum(t["core"].values())),
+                              "z_board_mm": float(a["hmap"].z_board_mm)})
+        hmap = _mosaic([(a["hmap"], t["rect_mm"]) for (_, _, t), a in zip(areas, dense)], cell_mm, lattice)
+    timing["total"] = time.perf_counter() - t0
+    out = {"results": res, "hmap": hmap, "program": prog, "summary": summary(res), "timing_s": timing,
+           "stage_correction_um": None if shifts is None or not np.all(np.isfinite(shifts))
+           else [[round(1000 * float(v), 3) for v in d] for d in shifts],
+           "dataset": str(ds.root), "n_images": len(imgs), "blur_um": 1000.0 * float(blur_mm),
+           "blur_source": blur_source, "calibration_uncertainty": cal_u, "warnings": warnings}
+    if tile_info is not None:
+        out["tiles"] = tile_info
+    return out
+
+
+#: Bytes of working memory per image pixel that an inspection of one area
+#: may take (the bench's 16-image board measured 82 bytes above the
+#: imports; 2 images, 194): :func:`plan_tiles` cuts the board into tiles
+#: when the images' pixels times this exceed half of the memory available.
+BYTES_PER_IMAGE_PIXEL = 200
+
+
+class Tiles(list):
+    """The tiles of a board (:func:`plan_tiles`): a list of dicts, with the
+    lattice every tile's grid is snapped to (so that their maps mosaic)."""
+
+    lattice_mm: tuple = (0.0, 0.0)
+
+
+def _available_bytes() -> int:
+    """The memory this process may still use (Linux MemAvailable; else the
+    physical memory)."""
+    import os
+
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    try:
+        return int(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
+    except (ValueError, OSError, AttributeError):
+        return 8 * 2 ** 30
+
+
+def plan_tiles(prog, cams, inside, tile_mm=None, pixels: int | None = None):
+    """Cut the board into square tiles of ``tile_mm`` (board frame, over
+    the deposits that an image sees), or None for one area.
+
+    ``tile_mm=None``: one area while ``pixels`` (all the images') times
+    :data:`BYTES_PER_IMAGE_PIXEL` fits in half of the memory available,
+    else tiles of the largest side that fits.  ``tile_mm=0``: one area.
+    Each tile holds the deposits whose centres lie in its square (those no
+    image sees go to the nearest tile), is inspected with the deposits
+    within its reach around it too (so bridges and the fits' neighbours
+    across its edge are seen) and with the images whose footprints reach
+    it (at the board's nominal plane, widened by 1 mm)."""
+    c = prog.stage_xy_mm
+    if tile_mm is None:
+        need = (pixels or 0) * BYTES_PER_IMAGE_PIXEL
+        budget = 0.5 * _available_bytes()
+        if need <= budget:
+            return None
+        # the images per tile that fit, as a side: the stage's footprint per image
+        lo, hi = c[inside].min(0), c[inside].max(0)
+        side = float(max(hi - lo)) + 1.0
+        tile_mm = side * float(np.sqrt(budget / need))
+    elif float(tile_mm) < 0:
+        raise InputError(f"tile_mm: expected a tile side in mm (0: one area), got {tile_mm!r}")
+    elif float(tile_mm) == 0:
+        return None
+    t = float(tile_mm)
+    lo, hi = c[inside].min(0), c[inside].max(0)
+    nx, ny = (max(1, int(np.ceil((hi[k] - lo[k]) / t))) for k in (0, 1))
+    if nx * ny == 1:
+        return None
+    ix = np.clip(((c[:, 0] - lo[0]) / t).astype(int), 0, nx - 1)
+    iy = np.clip(((c[:, 1] - lo[1]) / t).astype(int), 0, ny - 1)
+    cell = ix + nx * iy
+    reach = 0.5 * prog.diameter_um.max() * 1e-3 + 0.6      # the area around a deposit an inspection needs
+    foot = []
+    for cam in cams:
+        w, h = cam.image_size
+        o, d = cam.backproject(np.array([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]], float))
+        q = o[:, :2] + (-o[:, 2] / d[:, 2])[:, None] * d[:, :2]
+        foot.append((q.min(0) - 1.0, q.max(0) + 1.0))
+    tiles = Tiles()
+    tiles.lattice_mm = (float(lo[0]), float(lo[1]))
+    for k in np.unique(cell[inside]):
+        core = cell == k
+        a, b = c[core].min(0) - reach, c[core].max(0) + reach
+        near = np.flatnonzero(np.all((c >= a - reach) & (c <= b + reach), 1) | core)
+        views = [v for v, (f0, f1) in enumerate(foot) if np.all(f0 <= b) and np.all(f1 >= a)]
+        x0, y0 = lo[0] + (k % nx) * t, lo[1] + (k // nx) * t
+        tiles.append({"deposits": near, "core": {int(j): bool(core[j]) for j in near}, "views": views,
+                      "rect_mm": (x0, y0, x0 + t, y0 + t)})
+    # deposits no image sees: with the tile of the nearest seen one
+    for j in np.flatnonzero(~inside):
+        if any(t_["core"].get(int(j)) for t_ in tiles):
+            continue
+        k = int(np.argmin([np.min(np.hypot(*(c[[i for i, v in t_["core"].items() if v]] - c[j]).T))
+                           for t_ in tiles]))
+        t_ = tiles[k]
+        if j not in t_["core"]:
+            t_["deposits"] = np.r_[t_["deposits"], j]
+        t_["core"][int(j)] = True
+    for t_ in tiles:
+        t_["deposits"] = np.sort(np.asarray(t_["deposits"], int))
+    return tiles
+
+
+def _sub_program(prog, idx):
+    """The deposits ``idx`` of ``prog`` as a program of their own."""
+    from microcal.targets.board import PrintProgram
+
+    return PrintProgram(ids=prog.ids[idx], xy_mm=prog.xy_mm[idx], volume_nl=prog.volume_nl[idx],
+                        diameter_um=prog.diameter_um[idx], board_origin_mm=prog.board_origin_mm)
+
+
+def _mosaic(maps, cell_mm: float, lattice_mm):
+    """One HeightMap from the tiles' maps ``[(hmap, rect_mm)]`` (grids on
+    one lattice): each cell from the tile whose square holds it (the outer
+    tiles' squares extend outwards), NaN where that tile's map does not
+    reach.  Its board plane is the median of the tiles'."""
+    from microcal.measure.stereo import BoardGrid, HeightMap
+
+    org = np.array([m.grid.origin_mm for m, _ in maps])
+    ends = np.array([np.asarray(m.grid.origin_mm) + (np.asarray(m.grid.shape[::-1]) - 1) * cell_mm
+                     for m, _ in maps])
+    o = org.min(0)
+    shape = tuple(int(round(v)) + 1 for v in ((ends.max(0) - o) / cell_mm)[::-1])
+    grid = BoardGrid((float(o[0]), float(o[1])), float(cell_mm), shape)
+    z = np.full(shape, np.nan, np.float32)
+    conf = np.zeros(shape, np.float32)
+    nv = np.zeros(shape, np.uint8)
+    tex = np.zeros(shape, np.float32)
+    rects = np.array([r for _, r in maps], float)
+    xs, ys = np.unique(rects[:, 0]), np.unique(rects[:, 1])
+    for m, r in maps:
+        i0, j0 = (int(round(v)) for v in ((np.asarray(m.grid.origin_mm) - o) / cell_mm)[::-1])
+        X = m.grid.origin_mm[0] + np.arange(m.grid.shape[1]) * cell_mm
+        Y = m.grid.origin_mm[1] + np.arange(m.grid.shape[0]) * cell_mm
+        # the squares' edges, the outer ones open
+        kx = (X >= (r[0] if r[0] > xs[0] else -np.inf)) & (X < (r[2] if r[0] < xs[-1] else np.inf))
+        ky = (Y >= (r[1] if r[1] > ys[0] else -np.inf)) & (Y < (r[3] if r[1] < ys[-1] else np.inf))
+        own = ky[:, None] & kx[None, :]
+        sl = (slice(i0, i0 + m.grid.shape[0]), slice(j0, j0 + m.grid.shape[1]))
+        z[sl] = np.where(own, m.z_mm, z[sl])
+        conf[sl] = np.where(own, m.confidence, conf[sl])
+        nv[sl] = np.where(own, m.n_views, nv[sl])
+        if m.texture_dn is not None:
+            tex[sl] = np.where(own, m.texture_dn, tex[sl])
+    info = dict(maps[0][0].info, tiles=len(maps), tile_board_planes_mm=[float(m.z_board_mm) for m, _ in maps])
+    return HeightMap(grid, z, float(np.median([m.z_board_mm for m, _ in maps])), conf, nv, info=info,
+                     texture_dn=tex)
+
+
+def _area_bbox(prog) -> tuple:
+    """The area to reconstruct: around the program's deposits."""
+    c = prog.stage_xy_mm
+    m = 0.5 * prog.diameter_um.max() * 1e-3 + 0.6
+    return (float(c[:, 0].min() - m), float(c[:, 1].min() - m), float(c[:, 0].max() + m),
+            float(c[:, 1].max() + m))
+
+
+def _dense_area(imgs, cams, prog, ctx: dict) -> dict:
+    """Reconstruct the area of ``prog``'s deposits from the images ``imgs``
+    (the whole board, or one tile of it) and measure them on the map."""
+    import time
+
+    from microcal.inspect import measure_deposits
+    from microcal.measure.stereo import reconstruct
+
+    tick, where, program = ctx["tick"], ctx["where"], ctx["program"]
+    t0 = time.perf_counter()
+    c = prog.stage_xy_mm
     try:
         # the board plane is looked for off the programmed paste (0.6 D: a
         # 150 % deposit's radius, inside the pad's edge at 0.625 D); on a
         # board crowded with large deposits its mode lands on the paste
-        hmap = reconstruct(imgs, cams, cell_mm=cell_mm, bbox_mm=bbox, refine=refine,
+        hmap = reconstruct(imgs, cams, cell_mm=ctx["cell_mm"], bbox_mm=_area_bbox(prog), refine=ctx["refine"],
                            z_guess_mm=None, not_board_mm=np.c_[c, 0.6e-3 * prog.diameter_um],
-                           progress=lambda name: tick(name, 1.0))
+                           lattice_mm=ctx.get("lattice_mm"), progress=lambda name: tick(name, 1.0))
     except DegenerateGeometryError as exc:
         raise InputError(f"{where}: {exc} (stage positions "
-                         f"{[list(r.stage_xy_mm) for r in recs]})") from None
+                         f"{[list(r.stage_xy_mm) for r in ctx['recs']]})") from None
     except InputError as exc:
         if "outside every image" in str(exc):
             raise InputError(f"{getattr(program, 'name', program)}: the program's deposits lie outside "
-                             f"every image of {ds.root}") from None
+                             f"every image of {ctx['root']}") from None
         raise
     t1 = time.perf_counter()
     n = len(prog)
-    res = measure_deposits(hmap, prog, thresholds, progress=lambda k: tick("measure", k / n))
-    t2 = time.perf_counter()
-    if refine and fit:
-        blur_mm, blur_source, warnings = _board_blur(blur_mm, cal, cams[0], hmap.z_board_mm, str(cam_name))
-    else:
-        blur_mm, blur_source, warnings = 0.0, "not used (no cap fit)", []
-    shifts = None
-    if refine and fit:
-        # the stage's repeatability error of each view, from the bare board
-        discs = np.c_[prog.stage_xy_mm, 0.55e-3 * prog.diameter_um + 0.005]
-        cams_fit, shifts = register_views(imgs, cams, hmap.grid, hmap.z_board_mm, discs)
-        if not np.all(np.isfinite(shifts)):
-            warnings = warnings + [f"{where}: the stage's repeatability error was not corrected: the images' "
-                                   "overlaps have too few board edges (pad outlines off the programmed "
-                                   "deposits) to register every image; the stage positions are used as given"]
-        tick("register", 1.0)
-        fit_caps(res, imgs, cams_fit, prog, hmap.z_board_mm, thresholds, cell_mm=cell_mm, grid=hmap.grid,
-                 blur_mm=float(blur_mm), progress=lambda k: tick("fit", k / n))
-        cal_u, w = _calibration_share(res, cal, cams, prog, hmap.z_board_mm, thresholds, str(cam_name))
-        warnings += w
-    else:
-        cal_u = "not used (no cap fit)"
-    t3 = time.perf_counter()
-    return {"results": res, "hmap": hmap, "program": prog, "summary": summary(res),
-            "timing_s": {"reconstruct": t1 - t0, "measure": t2 - t1, "fit": t3 - t2, "total": t3 - t0},
-            "stage_correction_um": None if shifts is None or not np.all(np.isfinite(shifts))
-            else [[round(1000 * float(v), 3) for v in d] for d in shifts],
-            "dataset": str(ds.root), "n_images": len(imgs), "blur_um": 1000.0 * float(blur_mm),
-            "blur_source": blur_source, "calibration_uncertainty": cal_u, "warnings": warnings}
+    res = measure_deposits(hmap, prog, ctx["thresholds"], progress=lambda k: tick("measure", k / n))
+    return {"results": res, "hmap": hmap, "timing_s": {"reconstruct": t1 - t0, "measure": time.perf_counter() - t1}}
+
+
+def _register(imgs, cams, prog, grid, z_board_mm: float, where: str):
+    """The stage's repeatability error of each view, from the bare board
+    (:func:`microcal.measure.stereo.register_views`): the corrected
+    cameras, the shifts and the warnings."""
+    from microcal.measure.stereo import register_views
+
+    discs = np.c_[prog.stage_xy_mm, 0.55e-3 * prog.diameter_um + 0.005]
+    cams_fit, shifts = register_views(imgs, cams, grid, z_board_mm, discs)
+    warnings = []
+    if not np.all(np.isfinite(shifts)):
+        warnings.append(f"{where}: the stage's repeatability error was not corrected: the images' "
+                        "overlaps have too few board edges (pad outlines off the programmed "
+                        "deposits) to register every image; the stage positions are used as given")
+    return cams_fit, shifts, warnings
+
+
+def _fit_area(dense: dict, imgs, cams, cams_fit, prog, ctx: dict) -> dict:
+    """The cap fits of an area's deposits (:func:`fit_caps`, in place in
+    ``dense["results"]``) with the registered cameras ``cams_fit``, and the
+    calibration's share of their uncertainty."""
+    import time
+
+    t0 = time.perf_counter()
+    res, hmap, tick, n = dense["results"], dense["hmap"], ctx["tick"], len(prog)
+    blur_mm, blur_source, warnings = _board_blur(ctx["blur_mm"], ctx["cal"], cams[0], hmap.z_board_mm,
+                                                 str(ctx["cam_name"]))
+    fit_caps(res, imgs, cams_fit, prog, hmap.z_board_mm, ctx["thresholds"], cell_mm=ctx["cell_mm"], grid=hmap.grid,
+             blur_mm=float(blur_mm), progress=lambda k: tick("fit", k / n))
+    cal_u, w = _calibration_share(res, ctx["cal"], cams, prog, hmap.z_board_mm, ctx["thresholds"],
+                                  str(ctx["cam_name"]))
+    return {"blur_warnings": warnings, "warnings": w, "calibration_uncertainty": cal_u, "blur_mm": blur_mm,
+            "blur_source": blur_source, "fit_s": time.perf_counter() - t0}
 
 
 def _calibration_share(res, cal, cams, prog, z_board_mm: float, thresholds, where: str) -> tuple[str, list]:
