@@ -47,7 +47,7 @@ HELD_WINDOW = (1.15, 0.08)
 
 def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=None, *,
              cell_mm: float = 0.01, grid=None, plane_rounds: int = 1, progress=None,
-             warm_start: bool = True, blur_mm: float = 0.0, held_window=HELD_WINDOW) -> int:
+             warm_start: bool = True, blur_mm: float = 0.0, held_window=HELD_WINDOW, only=None) -> int:
     """Measure the deposits again by least-squares image matching of a cap
     on a local board plane (:func:`microcal.measure.deposit_fit.fit_deposit`),
     started from the dense map's figures, and replace them in ``results``
@@ -77,7 +77,9 @@ def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=No
     photometric parameters included (``fit_cap(..., warm=)``): fewer
     evaluations than the dense map's start.  The first pass leaves out the
     covariance; a deposit whose held-plane fit fails is fitted once more
-    from its first-pass solution with it.
+    from its first-pass solution with it.  ``only``: the indices of the
+    deposits to fit (default all; a tile fits its own, the others around
+    it are its neighbours).
     """
     from concurrent.futures import ThreadPoolExecutor
 
@@ -90,7 +92,8 @@ def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=No
     centres = program.stage_xy_mm
     tree = cKDTree(centres)
     todo = [n for n, r in enumerate(results)
-            if not (set(r.flags) & {"not-seen", "missing", "bridged"}) and r.area_mm2 > 0 and r.height_max_um > 0]
+            if not (set(r.flags) & {"not-seen", "missing", "bridged"}) and r.area_mm2 > 0 and r.height_max_um > 0
+            and (only is None or n in only)]
     # first pass: each deposit with its own board plane (deposits in
     # parallel threads: a fit's evaluations, most of its time, run without
     # the GIL, measure.cap_kernel; its window's set-up and covariance hold it)
@@ -300,9 +303,10 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
     step = (lambda k: "") if tiles is None else (lambda k: f"tile {k + 1}/{len(tiles)}: ")
     lattice = None if tiles is None else tuple(map(float, tiles.lattice_mm))
     dense, timing = [], {"reconstruct": t_load - t0, "measure": 0.0, "fit": 0.0}
-    for k, (views, sub, _) in enumerate(areas):
+    for k, (views, sub, t) in enumerate(areas):
         a = _dense_area([imgs[v] for v in views], [cams[v] for v in views], sub,
-                        dict(ctx, tick=lambda name, f, k=k: tick(step(k) + name, f), lattice_mm=lattice))
+                        dict(ctx, tick=lambda name, f, k=k: tick(step(k) + name, f), lattice_mm=lattice,
+                             bbox_mm=None if t is None else t["bbox_mm"]))
         dense.append(a)
         timing["reconstruct"] += a["timing_s"]["reconstruct"]
         timing["measure"] += a["timing_s"]["measure"]
@@ -323,8 +327,10 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
         timing["fit"] += time.perf_counter() - t2
         blur_w, cal_w = [], []
         for k, ((views, sub, _), a) in enumerate(zip(areas, dense)):
+            t = areas[k][2]
+            only = None if t is None else {n for n, j in enumerate(t["deposits"]) if t["core"][int(j)]}
             f = _fit_area(a, [imgs[v] for v in views], [cams[v] for v in views], [cams_fit[v] for v in views],
-                          sub, dict(ctx, tick=lambda name, fr, k=k: tick(step(k) + name, fr)))
+                          sub, dict(ctx, tick=lambda name, fr, k=k: tick(step(k) + name, fr), only=only))
             blur_w += [w for w in f["blur_warnings"] if w not in blur_w]
             cal_w += [w for w in f["warnings"] if w not in cal_w]
             cal_u = f["calibration_uncertainty"]
@@ -437,10 +443,17 @@ def plan_tiles(prog, cams, inside, tile_mm=None, pixels: int | None = None):
         core = cell == k
         a, b = c[core].min(0) - reach, c[core].max(0) + reach
         near = np.flatnonzero(np.all((c >= a - reach) & (c <= b + reach), 1) | core)
-        views = [v for v, (f0, f1) in enumerate(foot) if np.all(f0 <= b) and np.all(f1 >= a)]
         x0, y0 = lo[0] + (k % nx) * t, lo[1] + (k // nx) * t
+        # the area reconstructed: the tile's square (within the board's
+        # area) and the surroundings of its deposits; the deposits around it
+        # are measured too, for bridges and as the fits' neighbours
+        sq0 = np.maximum([x0 if k % nx else -np.inf, y0 if k // nx else -np.inf], lo - reach)
+        sq1 = np.minimum([x0 + t if k % nx < nx - 1 else np.inf, y0 + t if k // nx < ny - 1 else np.inf],
+                         hi + reach)
+        a, b = np.minimum(a, sq0), np.maximum(b, sq1)
+        views = [v for v, (f0, f1) in enumerate(foot) if np.all(f0 <= b) and np.all(f1 >= a)]
         tiles.append({"deposits": near, "core": {int(j): bool(core[j]) for j in near}, "views": views,
-                      "rect_mm": (x0, y0, x0 + t, y0 + t)})
+                      "rect_mm": (x0, y0, x0 + t, y0 + t), "bbox_mm": (*map(float, a), *map(float, b))})
     # deposits no image sees: with the tile of the nearest seen one
     for j in np.flatnonzero(~inside):
         if any(t_["core"].get(int(j)) for t_ in tiles):
@@ -525,7 +538,8 @@ def _dense_area(imgs, cams, prog, ctx: dict) -> dict:
         # the board plane is looked for off the programmed paste (0.6 D: a
         # 150 % deposit's radius, inside the pad's edge at 0.625 D); on a
         # board crowded with large deposits its mode lands on the paste
-        hmap = reconstruct(imgs, cams, cell_mm=ctx["cell_mm"], bbox_mm=_area_bbox(prog), refine=ctx["refine"],
+        hmap = reconstruct(imgs, cams, cell_mm=ctx["cell_mm"], bbox_mm=ctx.get("bbox_mm") or _area_bbox(prog),
+                           refine=ctx["refine"],
                            z_guess_mm=None, not_board_mm=np.c_[c, 0.6e-3 * prog.diameter_um],
                            lattice_mm=ctx.get("lattice_mm"), progress=lambda name: tick(name, 1.0))
     except DegenerateGeometryError as exc:
@@ -569,7 +583,7 @@ def _fit_area(dense: dict, imgs, cams, cams_fit, prog, ctx: dict) -> dict:
     blur_mm, blur_source, warnings = _board_blur(ctx["blur_mm"], ctx["cal"], cams[0], hmap.z_board_mm,
                                                  str(ctx["cam_name"]))
     fit_caps(res, imgs, cams_fit, prog, hmap.z_board_mm, ctx["thresholds"], cell_mm=ctx["cell_mm"], grid=hmap.grid,
-             blur_mm=float(blur_mm), progress=lambda k: tick("fit", k / n))
+             blur_mm=float(blur_mm), progress=lambda k: tick("fit", k / n), only=ctx.get("only"))
     cal_u, w = _calibration_share(res, ctx["cal"], cams, prog, hmap.z_board_mm, ctx["thresholds"],
                                   str(ctx["cam_name"]))
     return {"blur_warnings": warnings, "warnings": w, "calibration_uncertainty": cal_u, "blur_mm": blur_mm,
