@@ -6,7 +6,7 @@ defect flags; speed against StereoSGBM on one 2048 x 2048 pair; cost per
 image as the board grows; the same inspection with the Zhang and SC cameras.
 
 Run:  PYTHONPATH=src python bench/bench_inspect.py [--boards 12] [--grid 2x2] [--supersample 3]
-          [--sections accuracy,speed,scaling,cameras] [--blur]
+          [--sections accuracy,speed,scaling,cameras,tiles] [--blur]
 
 By default the inspection corrects the blur the calibration measured on
 the plate's dot rims (camera.json ``blur``).  ``--blur`` adds two accuracy
@@ -422,12 +422,52 @@ def scaling(cams: dict) -> dict:
     return out
 
 
+def tiles(cams: dict, tile_mm: float = 8.0) -> dict:
+    """A board of 36 images (6 x 6 stage grid of 768 x 768 crops, stage
+    step 3.8 mm, half the field of view: every area in about four images)
+    inspected in one area and in square tiles of ``tile_mm``: time, peak
+    memory (a fresh process each), accuracy."""
+    from microcal.pipeline.inspect import inspect_dataset
+    from microcal.pipeline.perspective import load_camera
+    from microcal.simulate.board import simulate_board
+
+    d = WORK / "board_0_g6x6_step3.8_crop_union"
+    if not (d / "dataset.json").is_file():
+        simulate_board(d, preset=PRESET, grid=(6, 6), seed=100, image_size=(768, 768), step_mm=3.8,
+                       supersample=OPTS["supersample"], area="union")
+    cd = load_camera(cams["mcco"]).to_dict()
+    w, h = cd["image_size"]
+    K = np.array(cd["K"])
+    K[0, 2] -= (w - 768) / 2
+    K[1, 2] -= (h - 768) / 2
+    cd = dict(cd, K=K.tolist(), image_size=[768, 768])
+    out = {}
+    print("\n== A board of 36 images in one area and in tiles (768 x 768 crops, stage step 3.8 mm) ==")
+    for tm in (0.0, tile_mm):
+        t0 = time.perf_counter()
+        run = inspect_dataset(d, cd, tile_mm=tm)
+        dt = time.perf_counter() - t0
+        acc = summarise(errors(run, read_json(d / "truth.json")))
+        peak, used = peak_memory_mb(d, cd, tm)
+        ts = run.get("tiles", [])
+        out["one_area" if tm == 0 else "tiles"] = {
+            "total_s": dt, "peak_memory_mb": peak, "inspection_memory_mb": used, "tiles": len(ts),
+            "images_per_tile": [len(t["images"]) for t in ts], "vol_rms_pct_all": acc["vol_rms_pct_all"],
+            "n_good": acc["n_good"], "false_flags_good": acc["false_flags_good"]}
+        what = "one area" if tm == 0 else (f"{len(ts)} tiles of {tm:g} mm ({min(len(t['images']) for t in ts)}-"
+                                           f"{max(len(t['images']) for t in ts)} images each)")
+        print(f"{what}: {dt:.1f} s, peak memory {peak:.0f} MB ({used:.0f} MB above the imports); volume error "
+              f"{acc['vol_rms_pct_all']:.2f} % RMS over {acc['n_good']} good deposits, "
+              f"{acc['false_flags_good']} flagged", flush=True)
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--boards", type=int, default=12, help="boards of ~120 deposits (4 images each at 2x2; 12: 1182 good)")
     ap.add_argument("--grid", default="2x2", help="stage grid of the accuracy boards, NXxNY")
     ap.add_argument("--supersample", type=int, default=3, help="rays per pixel along each axis (1: point-sampled)")
-    ap.add_argument("--sections", default="accuracy,cameras,speed,scaling")
+    ap.add_argument("--sections", default="accuracy,cameras,speed,scaling,tiles")
     ap.add_argument("--no-peer", action="store_true", help="skip the StereoSGBM-only run")
     ap.add_argument("--dense", action="store_true", help="also the dense map's figures without the cap fit")
     ap.add_argument("--blur", action="store_true",
@@ -447,6 +487,8 @@ def main() -> None:
         res["speed"] = speed(cams)
     if "scaling" in secs:
         res["scaling"] = scaling(cams)
+    if "tiles" in secs:
+        res["tiles"] = tiles(cams)
     res["options"] = {"grid": list(OPTS["grid"]), "supersample": OPTS["supersample"], "boards": a.boards}
     write_json(WORK / "results.json", res)
 

@@ -72,6 +72,13 @@ def _one_line_error(r, *needles):
         assert n in r.stderr, r.stderr
 
 
+def test_a_negative_tile_is_refused(board, tmp_path):
+    d, cam, _ = board
+    _one_line_error(run("inspect", d, "--camera", cam, "--tile-mm", "-2", "--out", tmp_path / "o"),
+                    "--tile-mm", "expected a tile side in mm")
+    assert not (tmp_path / "o").exists()
+
+
 def test_program_outside_every_image(board, tmp_path):
     d, cam, _ = board
     p = tmp_path / "far.csv"

@@ -36,6 +36,10 @@ def register(app: typer.Typer) -> None:
                                       "on curved deposits. Default: the camera's own measurement on the "
                                       "calibration plate's dot rims (camera.json 'blur'); 0: not corrected."),
         cell_um: float = typer.Option(10.0, "--cell-um", help="Height map cell, um."),
+        tile_mm: float = typer.Option(None, "--tile-mm", help="Inspect the board in square tiles of this side, "
+                                      "mm, each with the images that reach it (memory stays at a tile's). "
+                                      "Default: tiles only when the whole board would not fit in half the "
+                                      "memory available; 0: never."),
         sgbm_only: bool = typer.Option(False, "--sgbm-only", help="StereoSGBM alone, no refinement (the peer)."),
         dense_only: bool = typer.Option(False, "--dense-only", help="The dense height map's figures, no "
                                                                    "per-deposit cap fit."),
@@ -62,6 +66,8 @@ def register(app: typer.Typer) -> None:
                 raise InputError(f"--board-origin: expected X,Y in mm, got {origin!r}") from None
         if blur_um is not None and not (0.0 <= blur_um < 100.0):
             raise InputError(f"--blur-um: expected the blur's standard deviation in um, 0 to 100, got {blur_um!r}")
+        if tile_mm is not None and not (0.0 <= tile_mm < float("inf")):
+            raise InputError(f"--tile-mm: expected a tile side in mm (0: one area), got {tile_mm!r}")
         check_output_folder(out)          # before minutes of work, not after
         th = Thresholds(missing_pct=missing_pct, insufficient_pct=insufficient_pct, excess_pct=excess_pct,
                         offset_fraction=offset_fraction, missing_texture_dn=missing_texture_dn, guard=guard)
@@ -71,7 +77,7 @@ def register(app: typer.Typer) -> None:
             task = bar.add_task("inspect", total=1.0)
             run = inspect_dataset(data, camera, program, thresholds=th, cell_mm=cell_um * 1e-3,
                                   refine=not sgbm_only, fit=not dense_only, board_origin_mm=org,
-                                  blur_mm=None if blur_um is None else blur_um * 1e-3,
+                                  blur_mm=None if blur_um is None else blur_um * 1e-3, tile_mm=tile_mm,
                                   progress=lambda step, f: bar.update(task, description=step,
                                                                       completed=f))
         for w in run.get("warnings", []):
