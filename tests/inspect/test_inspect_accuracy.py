@@ -139,7 +139,7 @@ def test_a_board_larger_than_what_every_view_sees(union_board):
     assert run["stage_correction_um"] is not None      # every view registered over the pairs
 
 
-def test_a_board_inspected_in_tiles(union_board, monkeypatch):
+def test_a_board_inspected_in_tiles(union_board, monkeypatch, tmp_path):
     """The same board in four tiles of 3.5 mm (each with the images that
     reach it, the stage registered over the whole board at once): every
     deposit measured once, by the tile its centre lies in, as well as in
@@ -161,6 +161,13 @@ def test_a_board_inspected_in_tiles(union_board, monkeypatch):
     assert run["stage_correction_um"] is not None
     assert run["hmap"].grid == one["hmap"].grid
     assert np.isfinite(run["hmap"].z_mm).mean() > 0.99
+    # its files as one area's, with each tile's square, images and plane
+    import json
+
+    pi.write_outputs(tmp_path / "out", run)
+    doc = json.loads((tmp_path / "out" / "deposits.json").read_text())
+    assert len(doc["tiles"]) == 4 and all(t["images"] and np.isfinite(t["z_board_mm"]) for t in doc["tiles"])
+    assert (tmp_path / "out" / "height_um.tiff").is_file() and (tmp_path / "out" / "report.html").is_file()
     # and on its own when the whole board would not fit in the memory available
     from microcal.io import load_dataset
     from microcal.pipeline.perspective import load_camera

@@ -685,6 +685,7 @@ def write_outputs(out_dir, run: dict, meta: dict | None = None) -> dict:
            "grid": hmap.grid.to_dict(), "z_board_mm": hmap.z_board_mm,
            "method": hmap.info.get("method"), "timing_s": run["timing_s"],
            "stage_correction_um": run.get("stage_correction_um"),
+           **({"tiles": run["tiles"]} if run.get("tiles") else {}),
            "blur_um": run.get("blur_um", 0.0), "blur_source": run.get("blur_source"),
            "calibration_uncertainty": run.get("calibration_uncertainty"),
            "warnings": run.get("warnings", []), **(meta or {}),
