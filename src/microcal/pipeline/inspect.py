@@ -397,8 +397,8 @@ def _available_bytes() -> int:
 
 
 def plan_tiles(prog, cams, inside, tile_mm=None, pixels: int | None = None):
-    """Cut the board into square tiles of ``tile_mm`` (board frame, over
-    the deposits that an image sees), or None for one area.
+    """Cut the board into square tiles of ``tile_mm`` (stage frame, mm,
+    over the deposits that an image sees), or None for one area.
 
     ``tile_mm=None``: one area while ``pixels`` (all the images') times
     :data:`BYTES_PER_IMAGE_PIXEL` fits in half of the memory available,
