@@ -143,8 +143,8 @@ def test_a_board_inspected_in_tiles(union_board, monkeypatch, tmp_path):
     """The same board in four tiles of 3.5 mm (each with the images that
     reach it, the stage registered over the whole board at once): every
     deposit measured once, by the tile its centre lies in, as well as in
-    one area (measured: 1.352 % against 1.349 % RMS, volumes within
-    0.034 nl of the one-area run's), and one height map on one grid."""
+    one area (measured: 1.25 % against 1.35 % RMS, volumes within 0.35 nl,
+    0.7 %, of the one-area run's), and one height map on one grid."""
     from microcal.pipeline import inspect as pi
 
     d, cam, tr, one = union_board
