@@ -978,6 +978,26 @@ def reconstruct(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: flo
                      texture_dn=_mean_texture(views, grid.shape))
 
 
+def _bare_board(grid: BoardGrid, not_board_mm) -> np.ndarray:
+    """The grid's cells outside the discs ``(x, y, radius)`` (world mm) and
+    8 cells in from its edge."""
+    board = np.ones(grid.shape, bool)
+    if not_board_mm is not None:
+        for x, y, r in np.asarray(not_board_mm, float).reshape(-1, 3):
+            j0, i0 = (int(np.floor(v)) for v in grid.to_cell([[x - r, y - r]])[0])
+            j1, i1 = (int(np.ceil(v)) + 1 for v in grid.to_cell([[x + r, y + r]])[0])
+            i0, j0 = max(i0, 0), max(j0, 0)
+            i1, j1 = min(max(i1, i0), grid.shape[0]), min(max(j1, j0), grid.shape[1])
+            if i1 <= i0 or j1 <= j0:
+                continue
+            X = grid.origin_mm[0] + np.arange(j0, j1) * grid.cell_mm
+            Y = grid.origin_mm[1] + np.arange(i0, i1) * grid.cell_mm
+            board[i0:i1, j0:j1] &= np.hypot(X[None, :] - x, Y[:, None] - y) > r
+    board[:8] = board[-8:] = False
+    board[:, :8] = board[:, -8:] = False
+    return board
+
+
 def register_views(images, cameras, grid: BoardGrid, z_ref: float, not_board_mm=None, *,
                    iterations: int = 4, highpass_cells: float = 8.0, min_cells: int = 2000):
     """Correct each view's camera centre for the stage's repeatability error
@@ -1012,20 +1032,7 @@ def register_views(images, cameras, grid: BoardGrid, z_ref: float, not_board_mm=
     import cv2
 
     views = _orthos(images, cameras, grid, z_ref)
-    board = np.ones(grid.shape, bool)
-    if not_board_mm is not None:
-        for x, y, r in np.asarray(not_board_mm, float).reshape(-1, 3):
-            j0, i0 = (int(np.floor(v)) for v in grid.to_cell([[x - r, y - r]])[0])
-            j1, i1 = (int(np.ceil(v)) + 1 for v in grid.to_cell([[x + r, y + r]])[0])
-            i0, j0 = max(i0, 0), max(j0, 0)
-            i1, j1 = min(max(i1, i0), grid.shape[0]), min(max(j1, j0), grid.shape[1])
-            if i1 <= i0 or j1 <= j0:
-                continue
-            X = grid.origin_mm[0] + np.arange(j0, j1) * grid.cell_mm
-            Y = grid.origin_mm[1] + np.arange(i0, i1) * grid.cell_mm
-            board[i0:i1, j0:j1] &= np.hypot(X[None, :] - x, Y[:, None] - y) > r
-    board[:8] = board[-8:] = False
-    board[:, :8] = board[:, -8:] = False
+    board = _bare_board(grid, not_board_mm)
     # each view's cells away from its footprint's edge (the high-pass mixes
     # in the zeros outside it within ~3 of its sigmas)
     e = int(np.ceil(3.0 * highpass_cells)) + 2

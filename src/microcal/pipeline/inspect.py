@@ -282,13 +282,7 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
         imgs.append(im)
     tick("load", 1.0)
     t_load = time.perf_counter()
-    c = prog.stage_xy_mm
-    inside = np.zeros(len(prog), bool)
-    for cam in cams:
-        uv = cam.project(np.concatenate([c, np.zeros((len(c), 1))], 1), on_fail="nan")
-        w, h = cam.image_size
-        inside |= np.all(np.isfinite(uv), 1) & (uv[:, 0] >= 0) & (uv[:, 1] >= 0) & \
-            (uv[:, 0] <= w - 1) & (uv[:, 1] <= h - 1)
+    inside = _in_some_image(prog, cams)
     if not inside.any():
         raise InputError(f"{getattr(program, 'name', program)}: no deposit of the program lies inside any "
                          f"image of {ds.root} (board origin {list(map(float, prog.board_origin_mm))} mm; "
@@ -343,16 +337,7 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
     if tiles is None:
         res, hmap, tile_info = dense[0]["results"], dense[0]["hmap"], None
     else:
-        res = [None] * n_all
-        tile_info = []
-        for (views, sub, t), a in zip(areas, dense):
-            for j, r in zip(t["deposits"], a["results"]):
-                if t["core"][int(j)]:
-                    res[j] = r
-            tile_info.append({"rect_mm": [float(v) for v in t["rect_mm"]], "images": [int(v) for v in views],
-                              "deposits": int(sum(t["core"].values())),
-                              "z_board_mm": float(a["hmap"].z_board_mm)})
-        hmap = _mosaic([(a["hmap"], t["rect_mm"]) for (_, _, t), a in zip(areas, dense)], cell_mm, lattice)
+        res, hmap, tile_info = _merge_tiles(areas, dense, n_all, cell_mm, lattice)
     timing["total"] = time.perf_counter() - t0
     out = {"results": res, "hmap": hmap, "program": prog, "summary": summary(res), "timing_s": timing,
            "stage_correction_um": None if shifts is None or not np.all(np.isfinite(shifts))
@@ -467,6 +452,33 @@ def plan_tiles(prog, cams, inside, tile_mm=None, pixels: int | None = None):
     for t_ in tiles:
         t_["deposits"] = np.sort(np.asarray(t_["deposits"], int))
     return tiles
+
+
+def _in_some_image(prog, cams) -> np.ndarray:
+    """Which programmed deposits' centres (at Z = 0) fall inside an image."""
+    c = prog.stage_xy_mm
+    inside = np.zeros(len(prog), bool)
+    for cam in cams:
+        uv = cam.project(np.concatenate([c, np.zeros((len(c), 1))], 1), on_fail="nan")
+        w, h = cam.image_size
+        inside |= np.all(np.isfinite(uv), 1) & (uv[:, 0] >= 0) & (uv[:, 1] >= 0) & \
+            (uv[:, 0] <= w - 1) & (uv[:, 1] <= h - 1)
+    return inside
+
+
+def _merge_tiles(areas, dense, n_all: int, cell_mm: float, lattice):
+    """The tiles' results (each deposit from the tile whose core holds it,
+    in program order), their mosaicked map and what each tile was."""
+    res = [None] * n_all
+    tile_info = []
+    for (views, sub, t), a in zip(areas, dense):
+        for j, r in zip(t["deposits"], a["results"]):
+            if t["core"][int(j)]:
+                res[j] = r
+        tile_info.append({"rect_mm": [float(v) for v in t["rect_mm"]], "images": [int(v) for v in views],
+                          "deposits": int(sum(t["core"].values())), "z_board_mm": float(a["hmap"].z_board_mm)})
+    hmap = _mosaic([(a["hmap"], t["rect_mm"]) for (_, _, t), a in zip(areas, dense)], cell_mm, lattice)
+    return res, hmap, tile_info
 
 
 def _sub_program(prog, idx):
