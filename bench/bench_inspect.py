@@ -376,6 +376,19 @@ def peak_memory_mb(d: Path, cam: dict, tile_mm: float | None = None) -> tuple[fl
     return r["peak_kb"] / 1024.0, (r["peak_kb"] - r["base_kb"]) / 1024.0
 
 
+def cropped_camera(cam: dict, size: int = 768) -> dict:
+    """The calibrated camera cropped like the crop boards' images: the
+    principal point moves with the centred ``size`` x ``size`` crop."""
+    from microcal.pipeline.perspective import load_camera
+
+    cd = load_camera(cam).to_dict()
+    w, h = cd["image_size"]
+    K = np.array(cd["K"])
+    K[0, 2] -= (w - size) / 2
+    K[1, 2] -= (h - size) / 2
+    return dict(cd, K=K.tolist(), image_size=[size, size])
+
+
 def scaling(cams: dict) -> dict:
     """Cost per image as the board grows: 2, 4 and 16 images (768 x 768
     crops of the sensor; deposits over every area two or more images see,
@@ -383,16 +396,8 @@ def scaling(cams: dict) -> dict:
     (stereo needs two).  The peak memory comes from a second, untimed run
     in a fresh process (:func:`peak_memory_mb`)."""
     from microcal.pipeline.inspect import inspect_dataset
-    from microcal.pipeline.perspective import load_camera
 
-    cal = load_camera(cams["mcco"])
-    cd = cal.to_dict()
-    # the calibrated camera cropped like the images: principal point moves with the crop
-    w, h = cd["image_size"]
-    K = np.array(cd["K"])
-    K[0, 2] -= (w - 768) / 2
-    K[1, 2] -= (h - 768) / 2
-    cd = dict(cd, K=K.tolist(), image_size=[768, 768])
+    cd = cropped_camera(cams["mcco"])
     out = {}
     print("\n== Cost per image as the board grows (768 x 768 crops) ==")
     for grid in ((2, 1), (2, 2), (4, 4)):
@@ -428,19 +433,13 @@ def tiles(cams: dict, tile_mm: float = 8.0) -> dict:
     inspected in one area and in square tiles of ``tile_mm``: time, peak
     memory (a fresh process each), accuracy."""
     from microcal.pipeline.inspect import inspect_dataset
-    from microcal.pipeline.perspective import load_camera
     from microcal.simulate.board import simulate_board
 
     d = WORK / "board_0_g6x6_step3.8_crop_union"
     if not (d / "dataset.json").is_file():
         simulate_board(d, preset=PRESET, grid=(6, 6), seed=100, image_size=(768, 768), step_mm=3.8,
                        supersample=OPTS["supersample"], area="union")
-    cd = load_camera(cams["mcco"]).to_dict()
-    w, h = cd["image_size"]
-    K = np.array(cd["K"])
-    K[0, 2] -= (w - 768) / 2
-    K[1, 2] -= (h - 768) / 2
-    cd = dict(cd, K=K.tolist(), image_size=[768, 768])
+    cd = cropped_camera(cams["mcco"])
     out = {}
     print("\n== A board of 36 images in one area and in tiles (768 x 768 crops, stage step 3.8 mm) ==")
     for tm in (0.0, tile_mm):
