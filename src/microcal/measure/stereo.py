@@ -553,9 +553,7 @@ def view_ortho(image: np.ndarray, camera, grid: BoardGrid, z_mm: float) -> View:
     if not m.any():
         return View(np.zeros((1, 1), np.float32), np.zeros((1, 1), bool), (slice(0, 1), slice(0, 1)))
     b = _box(m)
-    box = (slice(big[0].start + b[0].start, big[0].start + b[0].stop),
-           slice(big[1].start + b[1].start, big[1].start + b[1].stop))
-    return View(np.ascontiguousarray(o[b]), np.ascontiguousarray(m[b]), box)
+    return View(np.ascontiguousarray(o[b]), np.ascontiguousarray(m[b]), _in_grid(b, big))
 
 
 def _view_terms(o, m8, Xr, Yc, cam, ks, grid, G, hz, eps):
@@ -730,11 +728,28 @@ def _orthos(images, cameras, grid, z) -> list:
     return _per_view(lambda im, cam: view_ortho(im, cam, grid, z), images, cameras)
 
 
+def _intersect(p, q):
+    """The intersection of two boxes (grid slices), or None."""
+    r = slice(max(p[0].start, q[0].start), min(p[0].stop, q[0].stop))
+    c = slice(max(p[1].start, q[1].start), min(p[1].stop, q[1].stop))
+    return (r, c) if r.stop > r.start and c.stop > c.start else None
+
+
 def _overlap(a: View, b: View):
     """The intersection of two views' boxes (grid slices), or None."""
-    r = slice(max(a.box[0].start, b.box[0].start), min(a.box[0].stop, b.box[0].stop))
-    c = slice(max(a.box[1].start, b.box[1].start), min(a.box[1].stop, b.box[1].stop))
-    return (r, c) if r.stop > r.start and c.stop > c.start else None
+    return _intersect(a.box, b.box)
+
+
+def _in_grid(b, outer):
+    """The box ``b``, given within the box ``outer``, as grid slices."""
+    return (slice(outer[0].start + b[0].start, outer[0].start + b[0].stop),
+            slice(outer[1].start + b[1].start, outer[1].start + b[1].stop))
+
+
+def _in_box(sl, outer):
+    """The grid slices ``sl`` within the box ``outer``."""
+    return (slice(sl[0].start - outer[0].start, sl[0].stop - outer[0].start),
+            slice(sl[1].start - outer[1].start, sl[1].stop - outer[1].start))
 
 
 def _axis_pairs(cameras, views) -> list:
@@ -763,8 +778,7 @@ def _pair_heights(views, cameras, grid: BoardGrid, z_ref: float, i: int, j: int)
     if not both.any():
         return None
     b = _box(both)
-    box = (slice(sl[0].start + b[0].start, sl[0].start + b[0].stop),
-           slice(sl[1].start + b[1].start, sl[1].start + b[1].stop))
+    box = _in_grid(b, sl)
     return box, sgbm_heights(oi[b], oj[b], mi[b], mj[b], cameras[i], cameras[j], _sub_grid(grid, box), z_ref)
 
 
@@ -1039,16 +1053,7 @@ def register_views(images, cameras, grid: BoardGrid, z_ref: float, not_board_mm=
     inner = [cv2.erode(_mask8(v.mask), np.ones((2 * e + 1, 2 * e + 1), np.uint8), borderType=cv2.BORDER_CONSTANT,
                        borderValue=0) > 0 for v in views]
     # the boxes of the inner cells (grid slices)
-    boxes = []
-    for v, m in zip(views, inner):
-        b = _box(m, 0)
-        boxes.append((slice(v.box[0].start + b[0].start, v.box[0].start + b[0].stop),
-                      slice(v.box[1].start + b[1].start, v.box[1].start + b[1].stop)))
-
-    def rel(n, r, c):
-        # grid slices (r, c) in view n's box
-        o = views[n].box
-        return slice(r.start - o[0].start, r.stop - o[0].start), slice(c.start - o[1].start, c.stop - o[1].start)
+    boxes = [_in_grid(_box(m, 0), v.box) for v, m in zip(views, inner)]
 
     def highpass(n, ov):
         # view n's high-passed ortho image over the grid slices ov (the
@@ -1056,7 +1061,7 @@ def register_views(images, cameras, grid: BoardGrid, z_ref: float, not_board_mm=
         # inside it from every inner cell, so the values there are those of
         # the whole box) and its gradients; per pair, so that only the views
         # themselves are held at once (a whole board's worth)
-        o = views[n].image[rel(n, *ov)]
+        o = views[n].image[_in_box(ov, views[n].box)]
         h = o - cv2.GaussianBlur(o, (0, 0), highpass_cells)
         return h, ortho_gradients(h)
 
@@ -1064,17 +1069,17 @@ def register_views(images, cameras, grid: BoardGrid, z_ref: float, not_board_mm=
         # the shift of view b onto view a over the board both see (the cells
         # with an edge in view a): (shift, cells) or None; over the box of
         # the cells both see (the whole grid where every view sees it)
-        r = slice(max(boxes[a][0].start, boxes[b][0].start), min(boxes[a][0].stop, boxes[b][0].stop))
-        c = slice(max(boxes[a][1].start, boxes[b][1].start), min(boxes[a][1].stop, boxes[b][1].stop))
-        if r.stop <= r.start or c.stop <= c.start or (r.stop - r.start) * (c.stop - c.start) < min_cells:
+        rc = _intersect(boxes[a], boxes[b])
+        if rc is None or (rc[0].stop - rc[0].start) * (rc[1].stop - rc[1].start) < min_cells:
             return None
-        ra, rb = rel(a, r, c), rel(b, r, c)
+        r, c = rc
+        ra, rb = _in_box(rc, views[a].box), _in_box(rc, views[b].box)
         ok = inner[a][ra] & inner[b][rb] & board[r, c]
         if ok.sum() < min_cells:
             return None
         ov = _overlap(views[a], views[b])
         ha, ga = highpass(a, ov)
-        ia = (slice(r.start - ov[0].start, r.stop - ov[0].start), slice(c.start - ov[1].start, c.stop - ov[1].start))
+        ia = _in_box(rc, ov)
         edge = np.hypot(ga[0][ia], ga[1][ia])
         use = ok & (edge > 4.0 * 1.4826 * float(np.median(edge[ok])))
         if use.sum() < min_cells:
@@ -1091,7 +1096,7 @@ def register_views(images, cameras, grid: BoardGrid, z_ref: float, not_board_mm=
         s = np.zeros(2)
         g = 1.0
         hb, gb = highpass(b, ov)
-        b2 = (slice(r2.start - ov[0].start, r2.stop - ov[0].start), slice(c2.start - ov[1].start, c2.stop - ov[1].start))
+        b2 = _in_box((r2, c2), ov)
         stack = np.dstack([hb[b2], gb[0][b2], gb[1][b2]]).astype(np.float32)
         del hb, gb
         for _ in range(iterations):

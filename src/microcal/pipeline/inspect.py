@@ -320,8 +320,7 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
         tick("register", 1.0)
         timing["fit"] += time.perf_counter() - t2
         blur_w, cal_w = [], []
-        for k, ((views, sub, _), a) in enumerate(zip(areas, dense)):
-            t = areas[k][2]
+        for k, ((views, sub, t), a) in enumerate(zip(areas, dense)):
             only = None if t is None else {n for n, j in enumerate(t["deposits"]) if t["core"][int(j)]}
             f = _fit_area(a, [imgs[v] for v in views], [cams[v] for v in views], [cams_fit[v] for v in views],
                           sub, dict(ctx, tick=lambda name, fr, k=k: tick(step(k) + name, fr), only=only))
@@ -393,14 +392,16 @@ def plan_tiles(prog, cams, inside, tile_mm=None, pixels: int | None = None):
     within its reach around it too (so bridges and the fits' neighbours
     across its edge are seen) and with the images whose footprints reach
     it (at the board's nominal plane, widened by 1 mm)."""
+    from microcal.measure.stereo import grid_for
+
     c = prog.stage_xy_mm
+    lo, hi = c[inside].min(0), c[inside].max(0)
     if tile_mm is None:
         need = (pixels or 0) * BYTES_PER_IMAGE_PIXEL
         budget = 0.5 * _available_bytes()
         if need <= budget:
             return None
         # the images per tile that fit, as a side: the stage's footprint per image
-        lo, hi = c[inside].min(0), c[inside].max(0)
         side = float(max(hi - lo)) + 1.0
         tile_mm = side * float(np.sqrt(budget / need))
     elif float(tile_mm) < 0:
@@ -408,7 +409,6 @@ def plan_tiles(prog, cams, inside, tile_mm=None, pixels: int | None = None):
     elif float(tile_mm) == 0:
         return None
     t = float(tile_mm)
-    lo, hi = c[inside].min(0), c[inside].max(0)
     nx, ny = (max(1, int(np.ceil((hi[k] - lo[k]) / t))) for k in (0, 1))
     if nx * ny == 1:
         return None
@@ -418,10 +418,10 @@ def plan_tiles(prog, cams, inside, tile_mm=None, pixels: int | None = None):
     reach = 0.5 * prog.diameter_um.max() * 1e-3 + 0.6      # the area around a deposit an inspection needs
     foot = []
     for cam in cams:
-        w, h = cam.image_size
-        o, d = cam.backproject(np.array([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]], float))
-        q = o[:, :2] + (-o[:, 2] / d[:, 2])[:, None] * d[:, :2]
-        foot.append((q.min(0) - 1.0, q.max(0) + 1.0))
+        # the image's footprint at Z = 0 (the grid over it), widened by 1 mm
+        g = grid_for([cam], 0.0, 0.01, margin_px=0.0)
+        f0 = np.asarray(g.origin_mm)
+        foot.append((f0 - 1.0, f0 + (np.asarray(g.shape[::-1]) - 1) * g.cell_mm + 1.0))
     tiles = Tiles()
     tiles.lattice_mm = (float(lo[0]), float(lo[1]))
     for k in np.unique(cell[inside]):
