@@ -74,12 +74,14 @@ def test_reconstruction_beats_sgbm_on_the_paste(board):
     e_ours = (ours.height_um - t)[paste]
     e_peer = (peer.height_um - t)[paste]
     rms = lambda e: float(np.sqrt(np.nanmean(e * e)))  # noqa: E731
-    # the board plane is found to within a micrometre (the board is at Z = 0)
-    assert abs(ours.z_board_mm) < 0.002
-    # per cell on the paste of this small two-image board; measured 18.8 um
-    # (ours) against 21.4 um (SGBM alone)
-    assert rms(e_ours) < 20.0
-    assert rms(e_ours) < 0.92 * rms(e_peer)
+    # the board plane is found to within a micrometre (the board is at Z = 0;
+    # measured 0.07 um)
+    assert abs(ours.z_board_mm) < 0.001
+    # per cell on the paste of this small two-image board; measured 9.2 um
+    # (ours) against 21.4 um (SGBM alone); 18.8 um before the board-plane
+    # test moved the cells below the plane onto it too
+    assert rms(e_ours) < 12.0
+    assert rms(e_ours) < 0.6 * rms(e_peer)
     assert ours.confidence[paste].mean() > 0.5
 
 

@@ -600,7 +600,7 @@ def _view_terms(o, m8, Xr, Yc, cam, ks, grid, G, hz, eps):
 def refine_heights(views: Sequence[View], cameras: Sequence, grid: BoardGrid, z_ref: float,
                    z_start: np.ndarray, *, sigmas=(2.5, 2.0, 1.5), prior_weight: float = 0.002,
                    max_step_mm: float = 0.02, min_texture_dn: float = 6.0,
-                   z_board: float | None = None, texture=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                   z_board: float | None = None, texture=None, surface: bool = False) -> tuple:
     """Multi-view Gauss-Newton refinement of the surface Z (module docstring).
 
     ``views``: the :class:`View` s of the images at ``Z = z_ref``
@@ -613,6 +613,11 @@ def refine_heights(views: Sequence[View], cameras: Sequence, grid: BoardGrid, z_
     z : (rows, cols) float64, mm
     confidence : (rows, cols) float32
     n_views : (rows, cols) uint8
+    surface : (rows, cols) float32, mm
+        Only with ``surface=True``: the refined heights before the board-
+        plane test (the cells it moves onto the board plane at their own
+        heights), from which the board plane is estimated without the gap
+        the test leaves just above the plane it was given.
     """
     import cv2
 
@@ -674,18 +679,22 @@ def refine_heights(views: Sequence[View], cameras: Sequence, grid: BoardGrid, z_
     # than on the refined surface lies on the board (the windows fatten a
     # deposit over the flat copper around it; this takes that skirt back)
     # (ties, as on flat copper where every height looks alike, go to the board)
+    # on both sides of the plane: moving only the cells above it left the
+    # board around a deposit low by the cells below it (the dense figures'
+    # volumes read 8 % high for 5 nl; now 4.0 % RMS, mean -0.8 %, on four
+    # bench boards)
     zbd = np.float32(zb)
+    z_surface = z.copy() if surface else None
     r_board, r_surface = _per_view(lambda zz: _residual(views, cameras, grid, z_ref, zz, 1.0),
                                    [np.full_like(z, zbd), z])
-    on_board = r_board <= 1.2 * r_surface
-    z = np.where(on_board & (z > zbd), zbd, z)
+    z = np.where(r_board <= 1.2 * r_surface, zbd, z)
     info = den / (den + lam)
     agree = np.exp(-G(res) / np.maximum(Msum, 1.0))
     conf = (info * agree).astype(np.float32)
     conf[(nv < 2) | ~free] = 0.0
     zz = z.astype(np.float64)
     zz[nv < 2] = np.nan
-    return zz, conf, nv
+    return (zz, conf, nv, z_surface) if surface else (zz, conf, nv)
 
 
 def _nanmedian0(arrays) -> np.ndarray:
@@ -931,7 +940,19 @@ def reconstruct(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: flo
         if abs(zb - z_ortho) >= 0.001:
             z_ortho = zb
             grid, views, pairs = rectify(z_ortho, grid)
-    for n in range(1 if refine else 3):
+        # the surface and the board plane at half resolution (StereoSGBM the
+        # start, refined): the full-resolution refinement then runs once, on
+        # views resampled at the board plane
+        half, zh, zb = _half_resolution(views, pairs, cameras, grid, z_ortho, not_board_mm, min_texture_dn)
+        trace.append(zb)
+        if abs(zb - z_ortho) >= 0.001:
+            z_ortho = zb
+            grid, views, pairs = rectify(z_ortho, grid)
+        tick("rectify")
+        tick("sgbm")
+        return _refine_full(images, cameras, grid, views, z_ortho, zb, _full_from_half(zh, zb, grid.shape),
+                            min_texture_dn, not_board_mm, sigmas, trace, len(pairs), tick)
+    for n in range(3):
         if n:
             z_ortho = zb
             grid, views, pairs = rectify(z_ortho)
@@ -946,48 +967,130 @@ def reconstruct(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: flo
     tick("rectify")
     tick("sgbm")
     zb1 = zb       # the board plane; the ortho images are at z_ortho (within a few um of it)
-    if not refine:
-        nvm = _place([v.mask for v in views], [v.box for v in views], grid.shape).astype(np.uint8)
-        conf = np.isfinite(zs).astype(np.float32)
-        zz = np.where(np.isfinite(zs), zs, zb1)
-        zz[nvm < 2] = np.nan
-        return HeightMap(grid, zz.astype(np.float32), zb1, conf, nvm,
-                         info={"method": "sgbm", "pairs": len(starts)},
-                         texture_dn=_mean_texture(views, grid.shape))
-    # cells SGBM could not match (no texture) start on the board plane
+    nvm = _place([v.mask for v in views], [v.box for v in views], grid.shape).astype(np.uint8)
+    conf = np.isfinite(zs).astype(np.float32)
+    zz = np.where(np.isfinite(zs), zs, zb1)
+    zz[nvm < 2] = np.nan
+    return HeightMap(grid, zz.astype(np.float32), zb1, conf, nvm, info={"method": "sgbm", "pairs": len(starts)},
+                     texture_dn=_mean_texture(views, grid.shape))
+
+
+def _refined_plane(z_surface, conf, zb1: float, grid: BoardGrid, not_board_mm):
+    """The board plane from the refined surface (before the board-plane
+    test, :func:`refine_heights` ``surface=True``) at the cells with
+    texture and two views off the deposits, within 20 um of the plane: the
+    mode of those heights (:func:`board_plane_z`) about ``zb1`` first, then
+    about the plane found (the window centred on a start 10 um off cuts
+    one side of the board's spread), or None when 200 or fewer cells
+    qualify."""
+    ok = (conf > 0) & np.isfinite(z_surface)
+    ok &= np.isfinite(_off_deposits(np.where(ok, z_surface, np.nan), grid, not_board_mm))
+    zs = z_surface[ok]
+    c = float(zb1)
+    for _ in range(3):
+        near = zs[np.abs(zs - c) < 0.02]
+        if near.size <= 200:
+            return None
+        c_new = board_plane_z(near, bin_mm=0.0005)
+        done = abs(c_new - c) < 2e-4
+        c = c_new
+        if done:
+            break
+    return c
+
+
+def _halve(v: View) -> View:
+    """A view at 2 x 2 cells (the mean of each block; its mask where all
+    four cells are seen), on :func:`_half_grid`: the blocks of its box's
+    whole even-aligned part."""
     import cv2
 
-    zf = np.where(np.isfinite(zs), zs, zb1)
+    r, c = v.box
+    r0, c0 = -(-r.start // 2) * 2, -(-c.start // 2) * 2
+    r1, c1 = r.stop // 2 * 2, c.stop // 2 * 2
+    if r1 <= r0 or c1 <= c0:
+        return View(np.zeros((1, 1), np.float32), np.zeros((1, 1), bool), (slice(0, 1), slice(0, 1)))
+    cut = (slice(r0 - r.start, r1 - r.start), slice(c0 - c.start, c1 - c.start))
+    h, w = r1 - r0, c1 - c0
+    im = cv2.resize(np.ascontiguousarray(v.image[cut]), (w // 2, h // 2), interpolation=cv2.INTER_AREA)
+    m = v.mask[cut].reshape(h // 2, 2, w // 2, 2).all(axis=(1, 3))
+    return View(im, m, (slice(r0 // 2, r1 // 2), slice(c0 // 2, c1 // 2)))
+
+
+def _half_grid(grid: BoardGrid) -> BoardGrid:
+    """The grid of 2 x 2 blocks of ``grid``'s cells (each at its block's centre)."""
+    return BoardGrid((grid.origin_mm[0] + 0.5 * grid.cell_mm, grid.origin_mm[1] + 0.5 * grid.cell_mm),
+                     2.0 * grid.cell_mm, (grid.shape[0] // 2, grid.shape[1] // 2))
+
+
+def _full_from_half(zh: np.ndarray, zb: float, shape) -> np.ndarray:
+    """The half-resolution surface ``zh`` (NaN: ``zb``) interpolated onto the
+    full grid of ``shape`` (bilinear; an odd last row or column repeated)."""
+    import cv2
+
+    z = np.where(np.isfinite(zh), zh, zb).astype(np.float32)
+    up = cv2.resize(z, (2 * z.shape[1], 2 * z.shape[0]), interpolation=cv2.INTER_LINEAR)
+    return np.pad(up, ((0, shape[0] - up.shape[0]), (0, shape[1] - up.shape[1])), mode="edge")
+
+
+def _half_resolution(views, pairs, cameras, grid: BoardGrid, z_ref: float, not_board_mm,
+                     min_texture_dn: float):
+    """StereoSGBM on every pair at 2 x 2 cells (:func:`_halve`), refined
+    there (:func:`refine_heights`), and the board plane from it
+    (:func:`_refined_plane`): ``(half grid, surface, plane)``."""
+    import cv2
+
+    hg = _half_grid(grid)
+    hv = [_halve(v) for v in views]
+    starts = _per_view(lambda i, j: _pair_heights(hv, cameras, hg, z_ref, i, j), *zip(*pairs))
+    zs = _fuse_starts(starts, hg.shape)
+    texm = texture_map(hv, hg.shape)
+    zs = np.where(texm > min_texture_dn, zs, np.nan)
+    zb = board_plane_z(_off_deposits(zs, hg, not_board_mm), bin_mm=0.001)
+    zf = np.where(np.isfinite(zs), zs, zb)
     zf = cv2.GaussianBlur(cv2.medianBlur(zf.astype(np.float32), 5), (0, 0), 1.5)
-    z, conf, nv = refine_heights(views, cameras, grid, z_ortho, zf, min_texture_dn=min_texture_dn,
-                                 z_board=zb1, texture=texm, **({} if sigmas is None else {"sigmas": sigmas}))
-    # SGBM's sub-pixel disparities lock onto whole disparities, so its board
-    # plane sticks to the ortho plane it started from (up to ~10 um off): take
-    # the board plane again from the refined textured cells near it (pad
-    # edges), and move the cells held on the board onto that plane
+    z, conf, _, zsurf = refine_heights(hv, cameras, hg, z_ref, zf, min_texture_dn=min_texture_dn, z_board=zb,
+                                       texture=texm, surface=True)
+    zb2 = _refined_plane(zsurf, conf, zb, hg, not_board_mm)
+    return hg, z, zb if zb2 is None else zb2
+
+
+def _refine_full(images, cameras, grid, views, z_ortho: float, zb1: float, zf, min_texture_dn: float,
+                 not_board_mm, sigmas, trace: list, n_pairs: int, tick) -> HeightMap:
+    """The full-resolution refinement from the start ``zf`` (the
+    half-resolution surface) on the views at ``z_ortho`` (the
+    half-resolution plane, ``zb1``; :func:`refine_heights`); the board
+    plane of its textured cells checks ``zb1``, and where it lies 20 um or
+    more off, the views are resampled there and refined again (up to three
+    times)."""
+    texm = texture_map(views, grid.shape)
+    z, conf, nv, zsurf = refine_heights(views, cameras, grid, z_ortho, zf, min_texture_dn=min_texture_dn, z_board=zb1,
+                                        texture=texm, surface=True, **({} if sigmas is None else {"sigmas": sigmas}))
+    # the board plane stays the half-resolution pass's, at which the views are
+    # resampled: there each cell's heights are the mean of four, and the
+    # mode of the board's was nearer the cap fits' planes (0.3, 0.3, 4.7
+    # and 0.4 um on four bench boards) than the full-resolution surface's
+    # (1.7, 0.9, 5.8, 0.1 um; on the true camera's test board 2.6 um
+    # against 0.07 um, the board at Z = 0).  The full-resolution surface
+    # only checks that plane: 20 um or more off (the refined board's
+    # heights spread by some +-10 um, so a smaller move is no miss), the
+    # views are resampled at its plane and refined again from the surface
     for _ in range(3):
+        zb2 = _refined_plane(zsurf, conf, zb1, grid, not_board_mm)
+        if zb2 is None or abs(zb2 - z_ortho) < 0.02:
+            break
         held = (z == np.float32(zb1)) | (conf <= 0)
-        near = ~held & np.isfinite(z) & (np.abs(z - zb1) < 0.02)
-        near &= np.isfinite(_off_deposits(z, grid, not_board_mm))
-        if near.sum() <= 200:
-            break
-        zb2 = board_plane_z(z[near], bin_mm=0.0005)
         z = np.where(held & np.isfinite(z), zb2, z)
-        zb1 = zb2
-        if abs(zb2 - z_ortho) < 0.002:
-            break
-        # the ortho plane was off the board: resample at the board plane (same
-        # grid) and refine again from the refined surface
-        z_ortho = zb2
+        zb1 = z_ortho = zb2
         views = _orthos(images, cameras, grid, z_ortho)
         trace.append(zb2)
-        z, conf, nv = refine_heights(views, cameras, grid, z_ortho,
-                                     np.where(np.isfinite(z), z, zb2).astype(np.float32),
-                                     min_texture_dn=min_texture_dn, z_board=zb2,
-                                     **({} if sigmas is None else {"sigmas": sigmas}))
+        z, conf, nv, zsurf = refine_heights(views, cameras, grid, z_ortho,
+                                            np.where(np.isfinite(z), z, zb2).astype(np.float32),
+                                            min_texture_dn=min_texture_dn, z_board=zb2, surface=True,
+                                            **({} if sigmas is None else {"sigmas": sigmas}))
     tick("refine")
     return HeightMap(grid, z.astype(np.float32), zb1, conf, nv,
-                     info={"method": "sgbm+multiview-ncc", "pairs": len(starts), "z_ortho_mm": z_ortho,
+                     info={"method": "sgbm+multiview-ncc", "pairs": n_pairs, "z_ortho_mm": z_ortho,
                            "board_plane_trace_mm": trace},
                      texture_dn=_mean_texture(views, grid.shape))
 
