@@ -99,6 +99,10 @@ class HeightMap:
     texture_dn : (rows, cols) float32 or None
         Local grey-level standard deviation of the mean ortho image (DN,
         Gaussian window of 1.5 cells): the grain texture of the paste.
+    views : list of View or None
+        With ``reconstruct(keep_views=True)``: the images resampled at
+        ``info["z_ortho_mm"]`` on ``grid`` as the refinement used them (for
+        :func:`register_views`; the caller drops them when done).
     """
 
     grid: BoardGrid
@@ -108,6 +112,7 @@ class HeightMap:
     n_views: np.ndarray
     info: dict = field(default_factory=dict)
     texture_dn: np.ndarray | None = None
+    views: list | None = None
 
     @property
     def height_um(self) -> np.ndarray:
@@ -418,11 +423,17 @@ def _warp_mask(m8, u, v):
 
 def _residual(views, cameras, grid, z_ref, z, s) -> np.ndarray:
     """Windowed disagreement (DN^2) of the views' samples at the surface
-    ``z`` (Gaussian window ``s`` cells)."""
+    ``z`` (Gaussian window ``s`` cells; a scalar: the plane ``Z = z``, which
+    within a nanometre of ``z_ref`` is the views as they are)."""
     import cv2
 
     Xr, Yc = _grid_axes(grid)
     cz = float(np.mean([c.C[2] for c in cameras]))
+    if np.ndim(z) == 0:
+        if abs(float(z) - float(z_ref)) < 1e-6:
+            return _disagreement([v.image.copy() for v in views], [v.mask.astype(np.float32) for v in views],
+                                 [v.box for v in views], grid.shape, s)
+        z = np.full(grid.shape, z, np.float32)
     k = ((z - z_ref) / (cz - z)).astype(np.float32)
 
     def view(vw, cam):
@@ -433,11 +444,19 @@ def _residual(views, cameras, grid, z_ref, z, s) -> np.ndarray:
         return (cv2.remap(vw.image, u, v, cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE),
                 _warp_mask(_mask8(vw.mask), u, v))
 
-    boxes = [v.box for v in views]
     Ns, Ms = zip(*_per_view(view, views, cameras))
-    Msum = _place(Ms, boxes, grid.shape)
+    return _disagreement(list(Ns), list(Ms), [v.box for v in views], grid.shape, s)
+
+
+def _disagreement(Ns, Ms, boxes, shape, s) -> np.ndarray:
+    """The views' samples ``Ns`` (masks ``Ms``, over their ``boxes``)
+    against their mean, squared, averaged over the views and windowed
+    (Gaussian of ``s`` cells); ``Ns`` are overwritten."""
+    import cv2
+
+    Msum = _place(Ms, boxes, shape)
     np.maximum(Msum, 1.0, out=Msum)
-    Nbar = _place([n * m for n, m in zip(Ns, Ms)], boxes, grid.shape)
+    Nbar = _place([n * m for n, m in zip(Ns, Ms)], boxes, shape)
     Nbar /= Msum
     acc = np.zeros_like(Msum)
     for n, m, b in zip(Ns, Ms, boxes):
@@ -685,8 +704,7 @@ def refine_heights(views: Sequence[View], cameras: Sequence, grid: BoardGrid, z_
     # bench boards)
     zbd = np.float32(zb)
     z_surface = z.copy() if surface else None
-    r_board, r_surface = _per_view(lambda zz: _residual(views, cameras, grid, z_ref, zz, 1.0),
-                                   [np.full_like(z, zbd), z])
+    r_board, r_surface = _per_view(lambda zz: _residual(views, cameras, grid, z_ref, zz, 1.0), [zbd, z])
     z = np.where(r_board <= 1.2 * r_surface, zbd, z)
     info = den / (den + lam)
     agree = np.exp(-G(res) / np.maximum(Msum, 1.0))
@@ -852,7 +870,7 @@ def _sgbm_plane(views, pairs, cameras, grid: BoardGrid, f: int, z_ref: float, no
 def reconstruct(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: float = 0.01,
                 bbox_mm=None, z_guess_mm: float | None = None, refine: bool = True,
                 sigmas=None, min_texture_dn: float = 6.0, not_board_mm=None, lattice_mm=None,
-                progress=None) -> HeightMap:
+                progress=None, keep_views: bool = False) -> HeightMap:
     """Images of one board from several stage positions -> fused height map.
 
     Parameters
@@ -878,6 +896,8 @@ def reconstruct(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: flo
         with large deposits the commonest height may be the paste's.
     progress : callable, optional
         ``progress(step_name)`` after each step.
+    keep_views : bool
+        Keep the views the refinement used in the map (``HeightMap.views``).
 
     Raises
     ------
@@ -948,10 +968,16 @@ def reconstruct(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: flo
         if abs(zb - z_ortho) >= 0.001:
             z_ortho = zb
             grid, views, pairs = rectify(z_ortho, grid)
+        # (within a micrometre the plane is the views' own: the board-plane
+        # test then compares the views as they are)
+        zb = z_ortho
         tick("rectify")
         tick("sgbm")
-        return _refine_full(images, cameras, grid, views, z_ortho, zb, _full_from_half(zh, zb, grid.shape),
-                            min_texture_dn, not_board_mm, sigmas, trace, len(pairs), tick)
+        hm = _refine_full(images, cameras, grid, views, z_ortho, zb, _full_from_half(zh, zb, grid.shape),
+                          min_texture_dn, not_board_mm, sigmas, trace, len(pairs), tick)
+        if not keep_views:
+            hm.views = None
+        return hm
     for n in range(3):
         if n:
             z_ortho = zb
@@ -1055,6 +1081,16 @@ def _half_resolution(views, pairs, cameras, grid: BoardGrid, z_ref: float, not_b
     return hg, z, zb if zb2 is None else zb2
 
 
+#: The full-resolution refinement's Gaussian windows (cells), one
+#: Gauss-Newton step each: it starts from the half-resolution pass's
+#: refined surface (:func:`_half_resolution`, windows 2.5, 2.0 and 1.5 of
+#: its cells), where the 2.5-cell window added nothing (4 bench boards:
+#: the cap fits' figures the same to 0.005 percentage point, the dense
+#: map's 5 nl volume error 3.97 % RMS with it against 3.81 % without; one
+#: window of 1.5 cells alone: 4.11 %).
+FULL_SIGMAS = (2.0, 1.5)
+
+
 def _refine_full(images, cameras, grid, views, z_ortho: float, zb1: float, zf, min_texture_dn: float,
                  not_board_mm, sigmas, trace: list, n_pairs: int, tick) -> HeightMap:
     """The full-resolution refinement from the start ``zf`` (the
@@ -1064,8 +1100,9 @@ def _refine_full(images, cameras, grid, views, z_ortho: float, zb1: float, zf, m
     more off, the views are resampled there and refined again (up to three
     times)."""
     texm = texture_map(views, grid.shape)
+    sigmas = FULL_SIGMAS if sigmas is None else sigmas
     z, conf, nv, zsurf = refine_heights(views, cameras, grid, z_ortho, zf, min_texture_dn=min_texture_dn, z_board=zb1,
-                                        texture=texm, surface=True, **({} if sigmas is None else {"sigmas": sigmas}))
+                                        texture=texm, surface=True, sigmas=sigmas)
     # the board plane stays the half-resolution pass's, at which the views are
     # resampled: there each cell's heights are the mean of four, and the
     # mode of the board's was nearer the cap fits' planes (0.3, 0.3, 4.7
@@ -1087,12 +1124,12 @@ def _refine_full(images, cameras, grid, views, z_ortho: float, zb1: float, zf, m
         z, conf, nv, zsurf = refine_heights(views, cameras, grid, z_ortho,
                                             np.where(np.isfinite(z), z, zb2).astype(np.float32),
                                             min_texture_dn=min_texture_dn, z_board=zb2, surface=True,
-                                            **({} if sigmas is None else {"sigmas": sigmas}))
+                                            sigmas=sigmas)
     tick("refine")
     return HeightMap(grid, z.astype(np.float32), zb1, conf, nv,
                      info={"method": "sgbm+multiview-ncc", "pairs": n_pairs, "z_ortho_mm": z_ortho,
                            "board_plane_trace_mm": trace},
-                     texture_dn=_mean_texture(views, grid.shape))
+                     texture_dn=_mean_texture(views, grid.shape), views=views)
 
 
 def _bare_board(grid: BoardGrid, not_board_mm) -> np.ndarray:
@@ -1116,7 +1153,7 @@ def _bare_board(grid: BoardGrid, not_board_mm) -> np.ndarray:
 
 
 def register_views(images, cameras, grid: BoardGrid, z_ref: float, not_board_mm=None, *,
-                   iterations: int = 4, highpass_cells: float = 8.0, min_cells: int = 2000):
+                   iterations: int = 4, highpass_cells: float = 8.0, min_cells: int = 2000, views=None):
     """Correct each view's camera centre for the stage's repeatability error
     by registering the bare board between the views.
 
@@ -1136,6 +1173,8 @@ def register_views(images, cameras, grid: BoardGrid, z_ref: float, not_board_mm=
     stage errors' own share of it is lost with it).
     Both images are high-passed (Gaussian of ``highpass_cells``) so the
     sensor-fixed shading does not pull, and a gain per view is fitted.
+    ``views``: the images already resampled at ``z_ref`` on ``grid``
+    (:func:`view_ortho`, e.g. ``HeightMap.views``), else they are.
 
     Returns
     -------
@@ -1148,7 +1187,7 @@ def register_views(images, cameras, grid: BoardGrid, z_ref: float, not_board_mm=
     """
     import cv2
 
-    views = _orthos(images, cameras, grid, z_ref)
+    views = _orthos(images, cameras, grid, z_ref) if views is None else views
     board = _bare_board(grid, not_board_mm)
     # each view's cells away from its footprint's edge (the high-pass mixes
     # in the zeros outside it within ~3 of its sigmas)

@@ -316,7 +316,12 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
 
             zb = float(np.median([a["hmap"].z_board_mm for a in dense]))
             grid = grid_for(cams, zb, cell_mm, _area_bbox(prog), lattice_mm=lattice)
-        cams_fit, shifts, reg_w = _register(imgs, cams, prog, grid, zb, where)
+        # (in one area, the views the refinement used are at that plane on that grid)
+        hm = dense[0]["hmap"] if tiles is None else None
+        same = hm is not None and hm.views is not None and hm.info.get("z_ortho_mm") == zb
+        cams_fit, shifts, reg_w = _register(imgs, cams, prog, grid, zb, where, views=hm.views if same else None)
+        for a in dense:
+            a["hmap"].views = None
         tick("register", 1.0)
         timing["fit"] += time.perf_counter() - t2
         blur_w, cal_w = [], []
@@ -551,7 +556,7 @@ def _dense_area(imgs, cams, prog, ctx: dict) -> dict:
         # 150 % deposit's radius, inside the pad's edge at 0.625 D); on a
         # board crowded with large deposits its mode lands on the paste
         hmap = reconstruct(imgs, cams, cell_mm=ctx["cell_mm"], bbox_mm=ctx.get("bbox_mm") or _area_bbox(prog),
-                           refine=ctx["refine"],
+                           refine=ctx["refine"], keep_views=ctx.get("bbox_mm") is None and ctx["fit"],
                            z_guess_mm=None, not_board_mm=np.c_[c, 0.6e-3 * prog.diameter_um],
                            lattice_mm=ctx.get("lattice_mm"), progress=lambda name: tick(name, 1.0))
     except DegenerateGeometryError as exc:
@@ -568,14 +573,15 @@ def _dense_area(imgs, cams, prog, ctx: dict) -> dict:
     return {"results": res, "hmap": hmap, "timing_s": {"reconstruct": t1 - t0, "measure": time.perf_counter() - t1}}
 
 
-def _register(imgs, cams, prog, grid, z_board_mm: float, where: str):
+def _register(imgs, cams, prog, grid, z_board_mm: float, where: str, views=None):
     """The stage's repeatability error of each view, from the bare board
-    (:func:`microcal.measure.stereo.register_views`): the corrected
-    cameras, the shifts and the warnings."""
+    (:func:`microcal.measure.stereo.register_views`; ``views``: the images
+    already resampled there): the corrected cameras, the shifts and the
+    warnings."""
     from microcal.measure.stereo import register_views
 
     discs = np.c_[prog.stage_xy_mm, 0.55e-3 * prog.diameter_um + 0.005]
-    cams_fit, shifts = register_views(imgs, cams, grid, z_board_mm, discs)
+    cams_fit, shifts = register_views(imgs, cams, grid, z_board_mm, discs, views=views)
     warnings = []
     if not np.all(np.isfinite(shifts)):
         warnings.append(f"{where}: the stage's repeatability error was not corrected: the images' "
