@@ -40,6 +40,14 @@ def board_cameras(camera, records, where: str) -> list:
     return out
 
 
+#: The held-plane pass resamples the views at the median of the first
+#: pass's fitted planes when that lies this far (mm) or more from the plane
+#: they were resampled at: a resampling plane 0.2-5.6 um off moved the
+#: median by 0.01-0.14 um (2.5 % of the offset) on the bench's boards, so
+#: within 1 um the fitted planes move by < 0.03 um (< 0.05 % of a 5 nl
+#: deposit's volume) for one resampling less.
+REFIT_PLANE_MM = 1e-3
+
 #: Half width of the held-plane fit's window, ``(p, q)``: ``p a + q`` mm
 #: around the first pass's cap of base radius ``a`` (:func:`fit_caps`).
 HELD_WINDOW = (1.15, 0.08)
@@ -142,7 +150,7 @@ def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=No
             alpha = float(np.clip((z_new - last[1]) / (z_ref - last[0]), 0.0, 0.8))
         last = (z_ref, z_new)
         z_ref = (z_new - alpha * z_ref) / (1.0 - alpha)
-    if grid is not None and abs(z_ref - ortho.z_ref) >= 2e-4:
+    if grid is not None and abs(z_ref - ortho.z_ref) >= REFIT_PLANE_MM:
         # the held-plane pass at the plane the first pass found (ortho.z_ref:
         # the plane the views are resampled at now)
         ortho = map_orthos(images, cameras, grid, z_ref)
