@@ -935,10 +935,20 @@ def reconstruct(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: flo
                                           "nothing to reconstruct")
         return grid, views, pairs
 
-    grid, views, pairs = rectify(z0)
-    # the board plane from a coarse SGBM over a wide range (4 x 4 cells)
-    zb = _sgbm_plane(views, pairs, cameras, grid, 4, z0, not_board_mm, 0.004,
+    # the board plane from a coarse SGBM over a wide range (4 x 4 cells: the
+    # images blurred to that scale and resampled onto 4 x 4 cells, what the
+    # full-resolution views' 4 x 4-cell averages held, for a sixteenth of
+    # the resampling)
+    coarse = _coarse_grid(grid_for(cameras, z0, cell_mm, bbox_mm, lattice_mm=lattice_mm), 4)
+    cviews = _orthos([_prefilter(im, cam, coarse.cell_mm, z0) for im, cam in zip(images, cameras)], cameras,
+                     coarse, z0)
+    cpairs = _axis_pairs(cameras, cviews)
+    if not cpairs:
+        raise DegenerateGeometryError("no two images overlap along a stage axis on the board: "
+                                      "nothing to reconstruct")
+    zb = _sgbm_plane(cviews, cpairs, cameras, coarse, 1, z0, not_board_mm, 0.004,
                      h_range_mm=(-2.0, 2.0), min_texture_dn=1.0)
+    del cviews
     # then the plane again from SGBM at half resolution (views resampled at
     # that plane, some 10-40 um off the board), and SGBM at full resolution
     # once, on views resampled at the plane found.  Its sub-pixel
@@ -999,6 +1009,25 @@ def reconstruct(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: flo
     zz[nvm < 2] = np.nan
     return HeightMap(grid, zz.astype(np.float32), zb1, conf, nvm, info={"method": "sgbm", "pairs": len(starts)},
                      texture_dn=_mean_texture(views, grid.shape))
+
+
+def _coarse_grid(grid: BoardGrid, f: int) -> BoardGrid:
+    """The grid of ``f`` x ``f`` blocks of ``grid``'s cells (each at its
+    block's centre; a last partial block dropped)."""
+    h = 0.5 * (f - 1) * grid.cell_mm
+    return BoardGrid((grid.origin_mm[0] + h, grid.origin_mm[1] + h), f * grid.cell_mm,
+                     (max(1, grid.shape[0] // f), max(1, grid.shape[1] // f)))
+
+
+def _prefilter(image, camera, cell_mm: float, z_mm: float) -> np.ndarray:
+    """The image blurred to the scale of ``cell_mm`` cells on the plane
+    ``Z = z_mm`` (a Gaussian of a cell's box's standard deviation, in
+    pixels of the camera's footprint there), float32."""
+    import cv2
+
+    fpx = 0.5 * float(camera.K[0, 0] + camera.K[1, 1])
+    sigma = cell_mm / math.sqrt(12.0) * fpx / float(camera.C[2] - z_mm)
+    return cv2.GaussianBlur(np.asarray(image, np.float32), (0, 0), sigma)
 
 
 def _refined_plane(z_surface, conf, zb1: float, grid: BoardGrid, not_board_mm):
