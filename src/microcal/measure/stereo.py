@@ -855,8 +855,7 @@ def _sgbm_plane(views, pairs, cameras, grid: BoardGrid, f: int, z_ref: float, no
     rows, cols = grid.shape
     r = slice(0, rows) if r.start < f and r.stop > rows - f else slice(r.start // f * f, min(rows, -(-r.stop // f) * f))
     c = slice(0, cols) if c.start < f and c.stop > cols - f else slice(c.start // f * f, min(cols, -(-c.stop // f) * f))
-    sub = _sub_grid(grid, (r, c))
-    cg = BoardGrid(sub.origin_mm, grid.cell_mm * f, (sub.shape[0] // f, sub.shape[1] // f))
+    cg = _coarse_grid(_sub_grid(grid, (r, c)), f)
 
     def sm(a):
         return cv2.resize(a, (cg.shape[1], cg.shape[0]), interpolation=cv2.INTER_AREA)
@@ -949,14 +948,15 @@ def reconstruct(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: flo
     zb = _sgbm_plane(cviews, cpairs, cameras, coarse, 1, z0, not_board_mm, 0.004,
                      h_range_mm=(-2.0, 2.0), min_texture_dn=1.0)
     del cviews
-    # then the plane again from SGBM at half resolution (views resampled at
-    # that plane, some 10-40 um off the board), and SGBM at full resolution
-    # once, on views resampled at the plane found.  Its sub-pixel
-    # disparities lock onto whole disparities, so SGBM started 30 um off the
-    # board is a worse start for the refinement (bench, the dense figures
-    # alone: 5 nl volume error 8.1 % RMS against 6.1 % this way); a
-    # full-resolution pass to find the plane costs four times the
-    # half-resolution one and gave 7.0 %.  StereoSGBM alone (the peer, no
+    # then the plane again from SGBM on 2 x 2-cell averages of views
+    # resampled at that plane (some 10-40 um off the board), and the views
+    # resampled at the plane found; there the half-resolution pass
+    # (:func:`_half_resolution`) gives the start and the board plane of the
+    # one full-resolution refinement.  StereoSGBM's sub-pixel disparities
+    # lock onto whole disparities (at full resolution one is ~50 um of
+    # height on this bench), so its plane can be several um off and its
+    # heights are a poor start; refined at half resolution the board's
+    # heights average four cells each.  StereoSGBM alone (the peer, no
     # refinement) runs as it always has: at full resolution from the
     # coarse plane until the board sits at zero disparity (its figures hang
     # on where its locked plane lands: a few um of plane are 10 % of a 5 nl
@@ -973,7 +973,7 @@ def reconstruct(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: flo
         # the surface and the board plane at half resolution (StereoSGBM the
         # start, refined): the full-resolution refinement then runs once, on
         # views resampled at the board plane
-        half, zh, zb = _half_resolution(views, pairs, cameras, grid, z_ortho, not_board_mm, min_texture_dn)
+        zh, zb = _half_resolution(views, pairs, cameras, grid, z_ortho, not_board_mm, min_texture_dn)
         trace.append(zb)
         if abs(zb - z_ortho) >= 0.001:
             z_ortho = zb
@@ -1056,7 +1056,7 @@ def _refined_plane(z_surface, conf, zb1: float, grid: BoardGrid, not_board_mm):
 
 def _halve(v: View) -> View:
     """A view at 2 x 2 cells (the mean of each block; its mask where all
-    four cells are seen), on :func:`_half_grid`: the blocks of its box's
+    four cells are seen), on ``_coarse_grid(grid, 2)``: the blocks of its box's
     whole even-aligned part."""
     import cv2
 
@@ -1070,12 +1070,6 @@ def _halve(v: View) -> View:
     im = cv2.resize(np.ascontiguousarray(v.image[cut]), (w // 2, h // 2), interpolation=cv2.INTER_AREA)
     m = v.mask[cut].reshape(h // 2, 2, w // 2, 2).all(axis=(1, 3))
     return View(im, m, (slice(r0 // 2, r1 // 2), slice(c0 // 2, c1 // 2)))
-
-
-def _half_grid(grid: BoardGrid) -> BoardGrid:
-    """The grid of 2 x 2 blocks of ``grid``'s cells (each at its block's centre)."""
-    return BoardGrid((grid.origin_mm[0] + 0.5 * grid.cell_mm, grid.origin_mm[1] + 0.5 * grid.cell_mm),
-                     2.0 * grid.cell_mm, (grid.shape[0] // 2, grid.shape[1] // 2))
 
 
 def _full_from_half(zh: np.ndarray, zb: float, shape) -> np.ndarray:
@@ -1092,10 +1086,10 @@ def _half_resolution(views, pairs, cameras, grid: BoardGrid, z_ref: float, not_b
                      min_texture_dn: float):
     """StereoSGBM on every pair at 2 x 2 cells (:func:`_halve`), refined
     there (:func:`refine_heights`), and the board plane from it
-    (:func:`_refined_plane`): ``(half grid, surface, plane)``."""
+    (:func:`_refined_plane`): ``(surface on the half grid, plane)``."""
     import cv2
 
-    hg = _half_grid(grid)
+    hg = _coarse_grid(grid, 2)
     hv = [_halve(v) for v in views]
     starts = _per_view(lambda i, j: _pair_heights(hv, cameras, hg, z_ref, i, j), *zip(*pairs))
     zs = _fuse_starts(starts, hg.shape)
@@ -1107,7 +1101,7 @@ def _half_resolution(views, pairs, cameras, grid: BoardGrid, z_ref: float, not_b
     z, conf, _, zsurf = refine_heights(hv, cameras, hg, z_ref, zf, min_texture_dn=min_texture_dn, z_board=zb,
                                        texture=texm, surface=True)
     zb2 = _refined_plane(zsurf, conf, zb, hg, not_board_mm)
-    return hg, z, zb if zb2 is None else zb2
+    return z, zb if zb2 is None else zb2
 
 
 #: The full-resolution refinement's Gaussian windows (cells), one
