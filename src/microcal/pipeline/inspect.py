@@ -55,7 +55,8 @@ HELD_WINDOW = (1.15, 0.08)
 
 def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=None, *,
              cell_mm: float = 0.01, grid=None, plane_rounds: int = 1, progress=None,
-             warm_start: bool = True, blur_mm: float = 0.0, held_window=HELD_WINDOW, only=None) -> int:
+             warm_start: bool = True, blur_mm: float = 0.0, held_window=HELD_WINDOW, only=None,
+             ortho=None) -> int:
     """Measure the deposits again by least-squares image matching of a cap
     on a local board plane (:func:`microcal.measure.deposit_fit.fit_deposit`),
     started from the dense map's figures, and replace them in ``results``
@@ -87,7 +88,9 @@ def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=No
     covariance; a deposit whose held-plane fit fails is fitted once more
     from its first-pass solution with it.  ``only``: the indices of the
     deposits to fit (default all; a tile fits its own, the others around
-    it are its neighbours).
+    it are its neighbours).  ``ortho``: the views already resampled onto
+    ``grid`` at ``z_board_mm`` with ``cameras``
+    (:func:`microcal.measure.deposit_fit.map_orthos`), else they are.
     """
     from concurrent.futures import ThreadPoolExecutor
 
@@ -125,8 +128,12 @@ def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=No
     z_ref = float(z_board_mm)
     last = (z_ref, z_ref)
     first: dict = {}
+    given = ortho if ortho is not None and grid is not None and ortho.z_ref == z_ref else None
     for rnd in range(max(1, int(plane_rounds))):
-        ortho = map_orthos(images, cameras, grid, z_ref) if grid is not None else None
+        if rnd == 0 and given is not None:
+            ortho = given
+        else:
+            ortho = map_orthos(images, cameras, grid, z_ref) if grid is not None else None
         prev = first
         first = {}
         items = todo if rnd == 0 else list(prev)
@@ -305,38 +312,39 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
     step = (lambda k: "") if tiles is None else (lambda k: f"tile {k + 1}/{len(tiles)}: ")
     lattice = None if tiles is None else tuple(map(float, tiles.lattice_mm))
     dense, timing = [], {"reconstruct": t_load - t0, "measure": 0.0, "fit": 0.0}
+    # in one area the stage registration runs beside the dense figures (it
+    # needs the map's grid, plane and views only; the figures hold the GIL,
+    # the registration mostly OpenCV and numpy, which release it)
+    beside = {"during_measure": lambda hm: _register_on_map(imgs, cams, prog, where, hm)} \
+        if tiles is None and use_fit else {}
     for k, (views, sub, t) in enumerate(areas):
         a = _dense_area([imgs[v] for v in views], [cams[v] for v in views], sub,
                         dict(ctx, tick=lambda name, f, k=k: tick(step(k) + name, f), lattice_mm=lattice,
-                             bbox_mm=None if t is None else t["bbox_mm"]))
+                             bbox_mm=None if t is None else t["bbox_mm"], **beside))
         dense.append(a)
         timing["reconstruct"] += a["timing_s"]["reconstruct"]
         timing["measure"] += a["timing_s"]["measure"]
     warnings, shifts, cal_u, blurs = [], None, "not used (no cap fit)", []
     if use_fit:
         t2 = time.perf_counter()
-        # the stage registration over the whole board at once (a tile's
-        # overlaps alone may have too few board edges to tie its views)
+        ortho = None
         if tiles is None:
-            grid, zb = dense[0]["hmap"].grid, dense[0]["hmap"].z_board_mm
+            (cams_fit, shifts, reg_w), ortho = dense[0].pop("during_measure")
         else:
+            # the stage registration over the whole board at once (a tile's
+            # overlaps alone may have too few board edges to tie its views)
             from microcal.measure.stereo import grid_for
 
             zb = float(np.median([a["hmap"].z_board_mm for a in dense]))
             grid = grid_for(cams, zb, cell_mm, _area_bbox(prog), lattice_mm=lattice)
-        # (in one area, the views the refinement used are at that plane on that grid)
-        hm = dense[0]["hmap"] if tiles is None else None
-        same = hm is not None and hm.views is not None and hm.info.get("z_ortho_mm") == zb
-        cams_fit, shifts, reg_w = _register(imgs, cams, prog, grid, zb, where, views=hm.views if same else None)
-        for a in dense:
-            a["hmap"].views = None
+            cams_fit, shifts, reg_w = _register(imgs, cams, prog, grid, zb, where)
         tick("register", 1.0)
         timing["fit"] += time.perf_counter() - t2
         blur_w, cal_w = [], []
         for k, ((views, sub, t), a) in enumerate(zip(areas, dense)):
             only = None if t is None else {n for n, j in enumerate(t["deposits"]) if t["core"][int(j)]}
             f = _fit_area(a, [imgs[v] for v in views], [cams[v] for v in views], [cams_fit[v] for v in views],
-                          sub, dict(ctx, tick=lambda name, fr, k=k: tick(step(k) + name, fr), only=only))
+                          sub, dict(ctx, tick=lambda name, fr, k=k: tick(step(k) + name, fr), only=only, ortho=ortho))
             blur_w += [w for w in f["blur_warnings"] if w not in blur_w]
             cal_w += [w for w in f["warnings"] if w not in cal_w]
             cal_u = f["calibration_uncertainty"]
@@ -550,7 +558,9 @@ def _area_bbox(prog) -> tuple:
 
 def _dense_area(imgs, cams, prog, ctx: dict) -> dict:
     """Reconstruct the area of ``prog``'s deposits from the images ``imgs``
-    (the whole board, or one tile of it) and measure them on the map."""
+    (the whole board, or one tile of it) and measure them on the map;
+    ``ctx["during_measure"](hmap)``, when given, runs beside the
+    measurement (in a thread), its result in ``"during_measure"``."""
     import time
 
     from microcal.inspect import measure_deposits
@@ -564,7 +574,7 @@ def _dense_area(imgs, cams, prog, ctx: dict) -> dict:
         # 150 % deposit's radius, inside the pad's edge at 0.625 D); on a
         # board crowded with large deposits its mode lands on the paste
         hmap = reconstruct(imgs, cams, cell_mm=ctx["cell_mm"], bbox_mm=ctx.get("bbox_mm") or _area_bbox(prog),
-                           refine=ctx["refine"], keep_views=ctx.get("bbox_mm") is None and ctx["fit"],
+                           refine=ctx["refine"], keep_views="during_measure" in ctx,
                            z_guess_mm=None, not_board_mm=np.c_[c, 0.6e-3 * prog.diameter_um],
                            lattice_mm=ctx.get("lattice_mm"), progress=lambda name: tick(name, 1.0))
     except DegenerateGeometryError as exc:
@@ -577,8 +587,33 @@ def _dense_area(imgs, cams, prog, ctx: dict) -> dict:
         raise
     t1 = time.perf_counter()
     n = len(prog)
-    res = measure_deposits(hmap, prog, ctx["thresholds"], progress=lambda k: tick("measure", k / n))
-    return {"results": res, "hmap": hmap, "timing_s": {"reconstruct": t1 - t0, "measure": time.perf_counter() - t1}}
+    out = {"hmap": hmap}
+    beside = ctx.get("during_measure")
+    if beside is None:
+        res = measure_deposits(hmap, prog, ctx["thresholds"], progress=lambda k: tick("measure", k / n))
+    else:
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(1) as ex:
+            job = ex.submit(beside, hmap)
+            res = measure_deposits(hmap, prog, ctx["thresholds"], progress=lambda k: tick("measure", k / n))
+            out["during_measure"] = job.result()
+    # (the views are the registration's only; not kept with the map)
+    hmap.views = None
+    return dict(out, results=res, timing_s={"reconstruct": t1 - t0, "measure": time.perf_counter() - t1})
+
+
+def _register_on_map(imgs, cams, prog, where: str, hm):
+    """The stage registration on the map ``hm``'s grid and plane (on the
+    views the refinement used, when they are at that plane: :func:`_register`),
+    and the images resampled there through the registered cameras, where
+    the cap fits' first pass starts: ``((cameras, shifts, warnings), ortho)``."""
+    from microcal.measure.deposit_fit import map_orthos
+
+    same = hm.info.get("z_ortho_mm") == hm.z_board_mm
+    reg = _register(imgs, cams, prog, hm.grid, hm.z_board_mm, where, views=hm.views if same else None)
+    hm.views = None     # (done with them: not held beside the next ones)
+    return reg, map_orthos(imgs, reg[0], hm.grid, hm.z_board_mm)
 
 
 def _register(imgs, cams, prog, grid, z_board_mm: float, where: str, views=None):
@@ -609,7 +644,8 @@ def _fit_area(dense: dict, imgs, cams, cams_fit, prog, ctx: dict) -> dict:
     blur_mm, blur_source, warnings = _board_blur(ctx["blur_mm"], ctx["cal"], cams[0], hmap.z_board_mm,
                                                  str(ctx["cam_name"]))
     fit_caps(res, imgs, cams_fit, prog, hmap.z_board_mm, ctx["thresholds"], cell_mm=ctx["cell_mm"], grid=hmap.grid,
-             blur_mm=float(blur_mm), progress=lambda k: tick("fit", k / n), only=ctx.get("only"))
+             blur_mm=float(blur_mm), progress=lambda k: tick("fit", k / n), only=ctx.get("only"),
+             ortho=ctx.get("ortho"))
     cal_u, w = _calibration_share(res, ctx["cal"], cams, prog, hmap.z_board_mm, ctx["thresholds"],
                                   str(ctx["cam_name"]))
     return {"blur_warnings": warnings, "warnings": w, "calibration_uncertainty": cal_u, "blur_mm": blur_mm,
