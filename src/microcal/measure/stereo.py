@@ -835,11 +835,12 @@ def _fuse_starts(parts, shape, tile: int = 256) -> np.ndarray:
 
 
 def _sgbm_plane(views, pairs, cameras, grid: BoardGrid, f: int, z_ref: float, not_board_mm,
-                bin_mm: float, **sgbm) -> float:
+                bin_mm: float, window: int | None = None, **sgbm) -> float:
     """The board plane's Z from StereoSGBM on ``f`` x ``f``-cell averages
     of the views of one pair (:func:`sgbm_heights` with ``sgbm``),
     over the overlap of their boxes (widened to whole ``f`` x ``f``
-    blocks), off the programmed deposits."""
+    blocks; with ``window``, its middle ``window`` x ``window`` cells at
+    most), off the programmed deposits."""
     import cv2
 
     # the pair that fixes the plane best: its baseline times the square root
@@ -852,6 +853,9 @@ def _sgbm_plane(views, pairs, cameras, grid: BoardGrid, f: int, z_ref: float, no
 
     i, j = max(pairs, key=score)
     r, c = _overlap(views[i], views[j])
+    if window is not None:
+        r, c = (slice(max(a.start, (a.start + a.stop - window) // 2), min(a.stop, (a.start + a.stop + window) // 2))
+                for a in (r, c))
     rows, cols = grid.shape
     r = slice(0, rows) if r.start < f and r.stop > rows - f else slice(r.start // f * f, min(rows, -(-r.stop // f) * f))
     c = slice(0, cols) if c.start < f and c.stop > cols - f else slice(c.start // f * f, min(cols, -(-c.stop // f) * f))
@@ -965,7 +969,8 @@ def reconstruct(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: flo
     z_ortho = zb
     grid, views, pairs = rectify(z_ortho)
     if refine:
-        zb = _sgbm_plane(views, pairs, cameras, grid, 2, z_ortho, not_board_mm, 0.001)
+        zb = _sgbm_plane(views, pairs, cameras, grid, 1, z_ortho, not_board_mm, 0.001, window=PLANE_WINDOW,
+                         h_range_mm=(-0.4, 0.4))
         trace.append(zb)
         if abs(zb - z_ortho) >= 0.001:
             z_ortho = zb
@@ -973,11 +978,20 @@ def reconstruct(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: flo
         # the surface and the board plane at half resolution (StereoSGBM the
         # start, refined): the full-resolution refinement then runs once, on
         # views resampled at the board plane
-        zh, zb = _half_resolution(views, pairs, cameras, grid, z_ortho, not_board_mm, min_texture_dn)
-        trace.append(zb)
-        if abs(zb - z_ortho) >= 0.001:
-            z_ortho = zb
-            grid, views, pairs = rectify(z_ortho, grid)
+        # (again at the plane found while it moves by 20 um or more: on a
+        # short baseline a whole disparity is a large height, StereoSGBM
+        # locks onto the plane it is given, and the refinement's steps,
+        # 20 um at most, take it only part of the way: the scaling section's
+        # 768 x 768 crops, 2.3 mm apart, started 105 um above the board)
+        for _ in range(3):
+            zh, zb = _half_resolution(views, pairs, cameras, grid, z_ortho, not_board_mm, min_texture_dn)
+            trace.append(zb)
+            moved = abs(zb - z_ortho)
+            if moved >= 0.001:
+                z_ortho = zb
+                grid, views, pairs = rectify(z_ortho, grid)
+            if moved < 0.02:
+                break
         # (within a micrometre the plane is the views' own: the board-plane
         # test then compares the views as they are)
         zb = z_ortho
@@ -1009,6 +1023,15 @@ def reconstruct(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: flo
     zz[nvm < 2] = np.nan
     return HeightMap(grid, zz.astype(np.float32), zb1, conf, nvm, info={"method": "sgbm", "pairs": len(starts)},
                      texture_dn=_mean_texture(views, grid.shape))
+
+
+#: Cells (per side) of the full-resolution StereoSGBM window that finds
+#: the board plane after the coarse search (the middle of the best pair's
+#: overlap).  At full resolution a sixteenth of a disparity is a small
+#: height on a short baseline too (the scaling section's 2.3 mm: 8.6 um),
+#: where at 2 x 2 cells StereoSGBM locked onto the plane it was given
+#: (105 um off on those crops) and the refinement could not leave it.
+PLANE_WINDOW = 1024
 
 
 def _coarse_grid(grid: BoardGrid, f: int) -> BoardGrid:
@@ -1098,8 +1121,14 @@ def _half_resolution(views, pairs, cameras, grid: BoardGrid, z_ref: float, not_b
     zb = board_plane_z(_off_deposits(zs, hg, not_board_mm), bin_mm=0.001)
     zf = np.where(np.isfinite(zs), zs, zb)
     zf = cv2.GaussianBlur(cv2.medianBlur(zf.astype(np.float32), 5), (0, 0), 1.5)
+    # each step at most 0.2 of a (half-resolution) cell of parallax on the
+    # widest pair, 20 um at least: on a short baseline a cell of parallax is
+    # a large height, and a plane 100 um off needs more than 3 x 20 um
+    cz = float(np.mean([c.C[2] for c in cameras]))
+    b = max(float(np.linalg.norm(np.asarray(cameras[j].C[:2]) - cameras[i].C[:2])) for i, j in pairs)
+    step = max(0.02, 0.2 * hg.cell_mm * (cz - z_ref) / b)
     z, conf, _, zsurf = refine_heights(hv, cameras, hg, z_ref, zf, min_texture_dn=min_texture_dn, z_board=zb,
-                                       texture=texm, surface=True)
+                                       texture=texm, surface=True, max_step_mm=step)
     zb2 = _refined_plane(zsurf, conf, zb, hg, not_board_mm)
     return z, zb if zb2 is None else zb2
 
