@@ -969,12 +969,16 @@ def reconstruct(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: flo
     z_ortho = zb
     grid, views, pairs = rectify(z_ortho)
     if refine:
-        zb = _sgbm_plane(views, pairs, cameras, grid, 1, z_ortho, not_board_mm, 0.001, window=PLANE_WINDOW,
-                         h_range_mm=(-0.4, 0.4))
-        trace.append(zb)
-        if abs(zb - z_ortho) >= 0.001:
-            z_ortho = zb
-            grid, views, pairs = rectify(z_ortho, grid)
+        # on 2 x 2-cell averages, then at full resolution over a window (at
+        # 2 x 2 cells a sixteenth of a disparity is a large height on a short
+        # baseline and StereoSGBM locks onto the plane it is given)
+        for f, window, hr in ((2, None, (-0.1, 0.4)), (1, PLANE_WINDOW, (-0.4, 0.4))):
+            zb = _sgbm_plane(views, pairs, cameras, grid, f, z_ortho, not_board_mm, 0.001, window=window,
+                             h_range_mm=hr)
+            trace.append(zb)
+            if abs(zb - z_ortho) >= 0.001:
+                z_ortho = zb
+                grid, views, pairs = rectify(z_ortho, grid)
         # the surface and the board plane at half resolution (StereoSGBM the
         # start, refined): the full-resolution refinement then runs once, on
         # views resampled at the board plane
@@ -1025,12 +1029,15 @@ def reconstruct(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: flo
                      texture_dn=_mean_texture(views, grid.shape))
 
 
-#: Cells (per side) of the full-resolution StereoSGBM window that finds
-#: the board plane after the coarse search (the middle of the best pair's
+#: Cells (per side) of the full-resolution StereoSGBM window that checks
+#: the board plane of the 2 x 2-cell search (the middle of the best pair's
 #: overlap).  At full resolution a sixteenth of a disparity is a small
 #: height on a short baseline too (the scaling section's 2.3 mm: 8.6 um),
 #: where at 2 x 2 cells StereoSGBM locked onto the plane it was given
-#: (105 um off on those crops) and the refinement could not leave it.
+#: (105 um off on those crops) and the refinement could not leave it; on
+#: the bench's 6.2 mm the 2 x 2-cell plane is the nearer one (4-17 um off,
+#: the window's alone 20-30 um: locked one disparity above), and there the
+#: window finds the plane it is given.
 PLANE_WINDOW = 1024
 
 
@@ -1158,7 +1165,8 @@ def _refine_full(images, cameras, grid, views, z_ortho: float, zb1: float, zf, m
     # the board plane stays the half-resolution pass's, at which the views are
     # resampled: there each cell's heights are the mean of four, and the
     # mode of the board's was nearer the cap fits' planes (0.3, 0.3, 4.7
-    # and 0.4 um on four bench boards) than the full-resolution surface's
+    # and 0.4 um on four bench boards; 0.2, 1.3, 4.1, 1.0 um with the
+    # plane search from the 1024-cell window) than the full-resolution surface's
     # (1.7, 0.9, 5.8, 0.1 um; on the true camera's test board 2.6 um
     # against 0.07 um, the board at Z = 0).  The full-resolution surface
     # only checks that plane: 20 um or more off (the refined board's
