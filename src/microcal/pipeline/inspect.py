@@ -370,8 +370,8 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
 
 
 #: Bytes of working memory per image pixel that an inspection of one area
-#: may take (the bench's 16-image board measured 82 bytes above the
-#: imports; 2 images, 194): :func:`plan_tiles` cuts the board into tiles
+#: may take (the bench's 16-image board measured 68 bytes above the
+#: imports; 2 images, 181): :func:`plan_tiles` cuts the board into tiles
 #: when the images' pixels times this exceed half of the memory available.
 BYTES_PER_IMAGE_PIXEL = 200
 
