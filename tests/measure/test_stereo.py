@@ -297,3 +297,51 @@ def test_texture_is_the_mean_over_the_views_that_see_the_cell():
     # and no view: 0
     none = np.zeros(grid.shape, bool)
     assert np.all(stereo.texture_map([stereo.View(a, none, whole) for a in o], grid.shape) == 0)
+
+
+def test_half_resolution_views_sit_on_their_blocks_centres():
+    # a view whose grey level is the world x (and y) of its cell: each 2 x 2
+    # block's mean must be the coordinate of the half grid's cell there
+    grid = stereo.BoardGrid((-1.234, 0.567), 0.01, (41, 37))
+    box = (slice(3, 40), slice(5, 36))            # odd starts: the first row and column are dropped
+    sub = stereo._sub_grid(grid, box)
+    X, Y = sub.xy()
+    for coord, axis in ((X, 0), (Y, 1)):
+        v = stereo.View(coord.astype(np.float32), np.ones(X.shape, bool), box)
+        h = stereo._halve(v)
+        hg = stereo._coarse_grid(grid, 2)
+        hX, hY = stereo._sub_grid(hg, h.box).xy()
+        np.testing.assert_allclose(h.image, (hX, hY)[axis], atol=1e-6)
+        assert h.mask.all() and h.box == (slice(2, 20), slice(3, 18))
+    # a cell missing from a block leaves that block out of the mask
+    m = np.ones(X.shape, bool)
+    m[1, 1] = False                  # row 4, column 6 of the grid: block (2, 3)
+    h = stereo._halve(stereo.View(X.astype(np.float32), m, box))
+    assert not h.mask[0, 0] and h.mask.sum() == h.mask.size - 1
+    # the half-resolution surface back on the full grid: a plane stays that plane
+    zh = 0.1 + 0.02 * hX + 0.01 * hY
+    up = stereo._full_from_half(zh.astype(np.float32), 0.0, (2 * zh.shape[0] + 1, 2 * zh.shape[1]))
+    fX, fY = stereo._sub_grid(grid, (slice(h.box[0].start * 2, h.box[0].start * 2 + up.shape[0]),
+                                     slice(h.box[1].start * 2, h.box[1].start * 2 + up.shape[1]))).xy()
+    inner = (slice(1, -2), slice(1, -1))
+    np.testing.assert_allclose(up[inner], (0.1 + 0.02 * fX + 0.01 * fY)[inner], atol=1e-6)
+
+
+def test_the_board_residual_on_the_views_own_plane_needs_no_resampling(board):
+    # at Z = z_ref the warp is the identity: the views as they are give the
+    # resampled views' residual (to the cubic kernel's rounding)
+    d, tr, cams, imgs = board
+    grid = stereo.grid_for(cams, 0.0, 0.01)
+    views = stereo._orthos(imgs, cams, grid, 0.0)
+    fast = stereo._residual(views, cams, grid, 0.0, np.float32(0.0), 1.0)
+    slow = stereo._residual(views, cams, grid, 0.0, np.zeros(grid.shape, np.float32), 1.0)
+    assert fast.shape == slow.shape == grid.shape and float(np.max(slow)) > 10.0
+    np.testing.assert_allclose(fast, slow, rtol=0, atol=1e-3 * float(np.max(slow)))
+
+
+def test_registration_on_views_already_resampled_is_the_same(tmp_path):
+    imgs, cams, discs, err, want = _registration_case(tmp_path, (2, 2), 2.3)
+    grid = stereo.grid_for(cams, 0.0, 0.01)
+    a = stereo.register_views(imgs, cams, grid, 0.0, discs)[1]
+    b = stereo.register_views(imgs, cams, grid, 0.0, discs, views=stereo._orthos(imgs, cams, grid, 0.0))[1]
+    assert np.array_equal(a, b) and np.all(np.isfinite(a))
