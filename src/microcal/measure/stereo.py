@@ -14,22 +14,27 @@ The method
    This is the exact intersection of the two rays, so the heights below are
    a triangulation with the camera model, in closed form.
 2. *Board plane* (:func:`board_plane_z`): the mode of the heights of a
-   coarse StereoSGBM (4 x 4 cells, +-2 mm), then of the full-resolution one
-   until the board sits at zero disparity; the ortho plane is then the
-   board plane.
-3. *Start* (:func:`sgbm_heights`): OpenCV's StereoSGBM on each rectified
-   pair with an axis-aligned baseline (a y baseline is transposed);
-   disparity -> height by the relation above.
+   coarse StereoSGBM (4 x 4 cells, +-2 mm), then of StereoSGBM on 2 x 2
+   cells and at full resolution over a window (StereoSGBM locks onto whole
+   disparities, so each scale mostly keeps the plane it is given unless
+   that is far off), the views resampled at each plane found.
+3. *Half resolution* (:func:`_half_resolution`): OpenCV's StereoSGBM
+   (:func:`sgbm_heights`) on each rectified pair with an axis-aligned
+   baseline (a y baseline is transposed), on 2 x 2-cell averages of the
+   views, disparity -> height by the relation above, refined there (step
+   4); the mode of its refined board heights is the board plane, at which
+   the views are resampled for the full-resolution refinement.
 4. *Refinement* (:func:`refine_heights`): Gauss-Newton on the heights of
    all cells at once, over every image that sees a cell: the locally
    normalised (zero-mean, unit-variance in a Gaussian window: normalised
    cross-correlation) samples of all views at the cell's current 3D point
    are pulled together, the update is solved per window (sigma shrinking
-   from 2.5 to 1.5 cells over three iterations), textureless cells stay on
-   the board plane, and cells whose views agree better on the board plane
-   than on the refined surface go back to it.  The confidence of a cell is the windowed
-   information ``sum a^2`` against the prior's weight, times the agreement
-   of the views.
+   from 2.5 to 1.5 cells over three iterations at half resolution; 2.0 and
+   1.5 at full resolution, from the half-resolution surface), textureless
+   cells stay on the board plane, and cells whose views agree better on
+   the board plane than on the refined surface go onto it.  The confidence
+   of a cell is the windowed information ``sum a^2`` against the prior's
+   weight, times the agreement of the views.
 
 Frames: the world is the calibrated camera's (mm), x-y as the stage moves;
 the camera of each image is given (:mod:`microcal.pipeline.inspect` moves
