@@ -75,9 +75,10 @@ def test_reconstruction_beats_sgbm_on_the_paste(board):
     e_peer = (peer.height_um - t)[paste]
     rms = lambda e: float(np.sqrt(np.nanmean(e * e)))  # noqa: E731
     # the board plane is found to within a micrometre (the board is at Z = 0;
-    # measured 0.07 um)
+    # the half-resolution pass measured -0.28 um, within a micrometre of the
+    # views' own plane, which the map keeps: 0)
     assert abs(ours.z_board_mm) < 0.001
-    # per cell on the paste of this small two-image board; measured 9.2 um
+    # per cell on the paste of this small two-image board; measured 8.9 um
     # (ours) against 21.4 um (SGBM alone); 18.8 um before the board-plane
     # test moved the cells below the plane onto it too
     assert rms(e_ours) < 12.0

@@ -1170,8 +1170,8 @@ def _refine_full(images, cameras, grid, views, z_ortho: float, zb1: float, zf, m
     # the board plane stays the half-resolution pass's, at which the views are
     # resampled: there each cell's heights are the mean of four, and the
     # mode of the board's was nearer the cap fits' planes (0.3, 0.3, 4.7
-    # and 0.4 um on four bench boards; 0.2, 1.3, 4.1, 1.0 um with the
-    # plane search from the 1024-cell window) than the full-resolution surface's
+    # and 0.4 um on four bench boards; 1.1, 0.3, 3.4, 0.4 um with the
+    # plane search as it is now) than the full-resolution surface's
     # (1.7, 0.9, 5.8, 0.1 um; on the true camera's test board 2.6 um
     # against 0.07 um, the board at Z = 0).  The full-resolution surface
     # only checks that plane: 20 um or more off (the refined board's
