@@ -1015,11 +1015,7 @@ def reconstruct(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: flo
         if n:
             z_ortho = zb
             grid, views, pairs = rectify(z_ortho)
-        starts = _per_view(lambda i, j: _pair_heights(views, cameras, grid, z_ortho, i, j), *zip(*pairs))
-        zs = _fuse_starts(starts, grid.shape)
-        texm = texture_map(views, grid.shape)
-        zs = np.where(texm > min_texture_dn, zs, np.nan)
-        zb = board_plane_z(_off_deposits(zs, grid, not_board_mm), bin_mm=0.001)
+        zs, _, zb = _sgbm_start(views, pairs, cameras, grid, z_ortho, not_board_mm, min_texture_dn)
         trace.append(zb)
         if abs(zb - z_ortho) < 0.001:
             break
@@ -1030,7 +1026,7 @@ def reconstruct(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: flo
     conf = np.isfinite(zs).astype(np.float32)
     zz = np.where(np.isfinite(zs), zs, zb1)
     zz[nvm < 2] = np.nan
-    return HeightMap(grid, zz.astype(np.float32), zb1, conf, nvm, info={"method": "sgbm", "pairs": len(starts)},
+    return HeightMap(grid, zz.astype(np.float32), zb1, conf, nvm, info={"method": "sgbm", "pairs": len(pairs)},
                      texture_dn=_mean_texture(views, grid.shape))
 
 
@@ -1044,6 +1040,17 @@ def reconstruct(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: flo
 #: the window's alone 20-30 um: locked one disparity above), and there the
 #: window finds the plane it is given.
 PLANE_WINDOW = 1024
+
+
+def _sgbm_start(views, pairs, cameras, grid: BoardGrid, z_ref: float, not_board_mm, min_texture_dn: float):
+    """StereoSGBM on every pair (:func:`_pair_heights`), fused
+    (:func:`_fuse_starts`), NaN where the views have no texture
+    (:func:`texture_map`), and the mode of it off the deposits:
+    ``(heights, texture, plane)``."""
+    starts = _per_view(lambda i, j: _pair_heights(views, cameras, grid, z_ref, i, j), *zip(*pairs))
+    texm = texture_map(views, grid.shape)
+    zs = np.where(texm > min_texture_dn, _fuse_starts(starts, grid.shape), np.nan)
+    return zs, texm, board_plane_z(_off_deposits(zs, grid, not_board_mm), bin_mm=0.001)
 
 
 def _coarse_grid(grid: BoardGrid, f: int) -> BoardGrid:
@@ -1126,11 +1133,7 @@ def _half_resolution(views, pairs, cameras, grid: BoardGrid, z_ref: float, not_b
 
     hg = _coarse_grid(grid, 2)
     hv = [_halve(v) for v in views]
-    starts = _per_view(lambda i, j: _pair_heights(hv, cameras, hg, z_ref, i, j), *zip(*pairs))
-    zs = _fuse_starts(starts, hg.shape)
-    texm = texture_map(hv, hg.shape)
-    zs = np.where(texm > min_texture_dn, zs, np.nan)
-    zb = board_plane_z(_off_deposits(zs, hg, not_board_mm), bin_mm=0.001)
+    zs, texm, zb = _sgbm_start(hv, pairs, cameras, hg, z_ref, not_board_mm, min_texture_dn)
     zf = np.where(np.isfinite(zs), zs, zb)
     zf = cv2.GaussianBlur(cv2.medianBlur(zf.astype(np.float32), 5), (0, 0), 1.5)
     # each step at most 0.2 of a (half-resolution) cell of parallax on the

@@ -598,8 +598,6 @@ def _dense_area(imgs, cams, prog, ctx: dict) -> dict:
             job = ex.submit(beside, hmap)
             res = measure_deposits(hmap, prog, ctx["thresholds"], progress=lambda k: tick("measure", k / n))
             out["during_measure"] = job.result()
-    # (the views are the registration's only; not kept with the map)
-    hmap.views = None
     return dict(out, results=res, timing_s={"reconstruct": t1 - t0, "measure": time.perf_counter() - t1})
 
 
