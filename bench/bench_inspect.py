@@ -103,6 +103,7 @@ def errors(run: dict, truth: dict) -> dict:
                      "vol_err_pct": 100 * (r.volume_nl / t["volume_nl"] - 1) if t["volume_nl"] > 0 else np.nan,
                      "h_err_um": r.height_max_um - t["height_um"],
                      "vol_u_rel_pct": 100 * r.volume_u_pct / r.volume_pct if r.volume_pct > 0 else np.nan,
+                     "vol_u_pct": r.volume_u_pct,
                      "h_u_um": r.height_u_um,
                      "c_err_um": 1000 * float(np.hypot(r.centroid_x_mm - t["centroid_mm"][0],
                                                        r.centroid_y_mm - t["centroid_mm"][1]))})
@@ -166,6 +167,11 @@ def summarise(rows: list) -> dict:
     out["false_flags_good_75_125"] = sum(1 for r in good if not lo <= r["vol_pct"] <= hi
                                          or any(f not in ("insufficient", "excess") for f in r["flags"]))
     out["false_flags_good"] = sum(1 for r in good if r["flags"])
+    # of which "uncertain" (the reading too uncertain to judge: measure again), and on the defects
+    out["uncertain_good"] = sum(1 for r in good if "uncertain" in r["flags"])
+    out["uncertain_defects"] = sum(1 for r in rows if r["defect"] in want and "uncertain" in r["flags"])
+    # the largest stated volume uncertainty of a good deposit (% of the programmed volume)
+    out["vol_u_max_pct_good"] = float(np.nanmax([r["vol_u_pct"] for r in good])) if good else float("nan")
     # what the smaller coverage factor of ISO 14253-1's 95 % gives (the default is k = 3)
     out["detected_guard_2"] = _flag_detections(rows, want, "flags_guard_2")
     out["false_flags_good_guard_2"] = sum(1 for r in good if r["flags_guard_2"])
@@ -227,7 +233,10 @@ def print_accuracy(res: dict) -> None:
     print(f"blur corrected (the camera's dot-rim measurement at the board's depth): {ours['blur_um_last_board']:.2f} um "
           f"(the simulator states {1000 * optics_blur_mm(board(0)):.2f} um)")
     print(f"defects flagged (ours, guard bands k = 3): {ours['detected']}, false flags on good deposits: "
-          f"{ours['false_flags_good']}; by the plain 50-150 % window: {ours['detected_plain_50_150']}")
+          f"{ours['false_flags_good']} (of which 'uncertain': {ours['uncertain_good']}; defects 'uncertain': "
+          f"{ours['uncertain_defects']}); by the plain 50-150 % window: {ours['detected_plain_50_150']}")
+    print(f"largest stated volume uncertainty of a good deposit: {ours['vol_u_max_pct_good']:.2f} % of the "
+          f"programmed volume (a reading within k u of a limit with u above 5 % is 'uncertain')")
     print(f"stated volume uncertainty: RMS u {ours['vol_u_rms_pct_5nl']:.2f} % (5 nl), {ours['vol_u_rms_pct_50nl']:.2f} % "
           f"(50 nl); RMS of error / u {ours['vol_z_rms_5nl']:.2f}, {ours['vol_z_rms_50nl']:.2f}, all sizes "
           f"{ours['vol_z_rms_all']:.2f}; height {ours['h_z_rms']:.2f} (1 = honest)")
@@ -416,12 +425,13 @@ def scaling(cams: dict) -> dict:
         out[n] = {"total_s": dt, "per_image_s": dt / n, "deposits": nd, "seen": seen, "per_deposit_s": dt / max(nd, 1),
                   "breakdown_s": t, "grid_cells": cells, "vol_rms_pct_all": acc["vol_rms_pct_all"],
                   "n_good": acc["n_good"], "false_flags_good": acc["false_flags_good"],
-                  "peak_memory_mb": peak, "inspection_memory_mb": used, "bytes_per_image_pixel": used * 2 ** 20 / px}
+                  "uncertain_good": acc["uncertain_good"], "peak_memory_mb": peak, "inspection_memory_mb": used, "bytes_per_image_pixel": used * 2 ** 20 / px}
         print(f"{n:3d} images: {dt:6.2f} s, {dt / n:5.2f} s per image, {nd} deposits ({seen} seen by two "
               f"images or more), {dt / max(nd, 1):.3f} s per deposit; load and dense reconstruction "
               f"{t['reconstruct']:.2f} s ({1e9 * t['reconstruct'] / (n * cells):.0f} ns per image and cell of "
               f"the {cells / 1e6:.1f} M-cell grid), fits {t['fit']:.2f} s; volume error {acc['vol_rms_pct_all']:.2f} % "
-              f"RMS over {acc['n_good']} good deposits, {acc['false_flags_good']} flagged; peak memory {peak:.0f} MB "
+              f"RMS over {acc['n_good']} good deposits, {acc['false_flags_good']} flagged ({acc['uncertain_good']} "
+              f"'uncertain', largest u {acc['vol_u_max_pct_good']:.1f} %); peak memory {peak:.0f} MB "
               f"({used:.0f} MB above the process's imports: {used * 2 ** 20 / px:.0f} bytes per image pixel)",
               flush=True)
     return out
@@ -457,7 +467,7 @@ def tiles(cams: dict, tile_mm: float = 8.0) -> dict:
                                            f"{max(len(t['images']) for t in ts)} images each)")
         print(f"{what}: {dt:.1f} s, peak memory {peak:.0f} MB ({used:.0f} MB above the imports); volume error "
               f"{acc['vol_rms_pct_all']:.2f} % RMS over {acc['n_good']} good deposits, "
-              f"{acc['false_flags_good']} flagged", flush=True)
+              f"{acc['false_flags_good']} flagged ({acc['uncertain_good']} 'uncertain')", flush=True)
     return out
 
 

@@ -57,6 +57,12 @@ def test_inspect_writes_its_files(board, tmp_path):
     # and the page a user reads says the same
     page = (out / "report.html").read_text()
     assert "blur corrected: 0.00 um (none)" in page and "no covariance" in page and "no blur measurement" in page
+    # with what each flag on the board means
+    from microcal.inspect import FLAG_MEANINGS
+
+    flagged = {f for d in doc["deposits"] for f in d["flags"]}
+    assert "missing" in flagged and all(f"<b>{f}</b>" in page for f in flagged)
+    assert FLAG_MEANINGS["missing"].split(",")[0] in page
     assert all({"volume_nl", "height_max_um", "offset_um", "flags"} <= set(d) for d in doc["deposits"])
     assert all(np.isfinite(d["volume_nl"]) for d in doc["deposits"] if d["flags"] != ["not-seen"])
     assert res["deposits"] == len(tr["deposits"])

@@ -149,6 +149,39 @@ def test_guard_bands_flag_what_the_reading_cannot_prove_inside_the_window():
     assert r.volume_u_pct == pytest.approx(1.0) and r.height_u_um == 0.5 and r.offset_u_um == 1.0
 
 
+def test_a_reading_too_uncertain_to_judge_is_uncertain_not_a_defect():
+    # a deposit read at 109 % with u = 17 % (the edge of a single short stage
+    # pair) is within k u of both limits: neither good nor excess can be
+    # shown, and calling it "excess" would send a good deposit to rework
+    from microcal.inspect import DepositResult, apply_cap_fit
+
+    def dep(pct, u_pct, **th):
+        r = DepositResult(id=1, x_mm=0.0, y_mm=0.0, volume_nominal_nl=10.0, diameter_nominal_um=500.0)
+        return apply_cap_fit(r, (0.0, 0.0), 0.25, 0.1, pct / 10.0, (0.0, 0.0), Thresholds(**th),
+                             u_volume_nl=u_pct / 10.0, u_height_um=0.5, u_centre_um=1.0).flags
+
+    assert dep(109.0, 17.0) == ["uncertain"]
+    assert dep(60.0, 6.0) == ["uncertain"]                  # 60 - 3 x 6 < 50
+    assert dep(100.0, 6.0) == []                            # 82-118 %: proven inside, large u or not
+    assert dep(160.0, 17.0) == ["excess"]                   # the reading itself is outside the window
+    assert dep(45.0, 17.0) == ["insufficient"]
+    assert dep(20.0, 17.0) == ["missing"]
+    assert dep(149.0, 1.0) == ["excess"]                    # a capable reading at the limit
+    assert dep(149.0, 5.0) == ["excess"]                    # u at the limit itself is still judged
+    assert dep(109.0, 17.0, max_u_pct=0.0) == ["excess"]    # off: against the nearer limit
+    assert dep(109.0, 17.0, max_u_pct=20.0) == ["excess"]
+    assert dep(109.0, 17.0, guard=0.0) == []                # the plain window
+    assert dep(109.0, float("nan")) == []                   # no uncertainty: the plain window
+    with pytest.raises(InputError, match="max_u_pct"):
+        Thresholds(max_u_pct=-1.0)
+
+
+def test_every_flag_has_a_meaning_for_the_report():
+    from microcal.inspect import FLAG_MEANINGS, FLAGS
+
+    assert set(FLAG_MEANINGS) == set(FLAGS) and all(FLAG_MEANINGS[f] for f in FLAGS)
+
+
 def test_a_deposit_judged_again_under_other_thresholds():
     # the inspection's own rule with another guard factor, the bridged and
     # not-seen flags kept (the bench judges its readings at k = 3 this way)

@@ -31,6 +31,10 @@ def register(app: typer.Typer) -> None:
         guard: float = typer.Option(3.0, "--guard", help="Coverage factor k of the guard bands: a deposit "
                                     "passes only when its reading +- k standard uncertainties lies inside the "
                                     "window (0: the plain window)."),
+        max_u_pct: float = typer.Option(5.0, "--max-u-pct", help="A reading inside the volume window but within "
+                                        "the guard band whose standard uncertainty (% of the programmed volume) "
+                                        "exceeds this is flagged 'uncertain' (measure it again), not judged "
+                                        "against the nearer limit (0: off)."),
         blur_um: float = typer.Option(None, "--blur-um", help="The blur's standard deviation on the board, um "
                                       "(optics and pixel together); the cap fit undoes the low reading it causes "
                                       "on curved deposits. Default: the camera's own measurement on the "
@@ -70,7 +74,8 @@ def register(app: typer.Typer) -> None:
             raise InputError(f"--tile-mm: expected a tile side in mm (0: one area), got {tile_mm!r}")
         check_output_folder(out)          # before minutes of work, not after
         th = Thresholds(missing_pct=missing_pct, insufficient_pct=insufficient_pct, excess_pct=excess_pct,
-                        offset_fraction=offset_fraction, missing_texture_dn=missing_texture_dn, guard=guard)
+                        offset_fraction=offset_fraction, missing_texture_dn=missing_texture_dn, guard=guard,
+                        max_u_pct=max_u_pct)
         con = Console(stderr=True)
         with Progress(TextColumn("{task.description}"), BarColumn(), TimeElapsedColumn(),
                       console=con, transient=True) as bar:

@@ -2,8 +2,8 @@
 per-deposit volume, height, area, centroid offset and flags
 (:mod:`microcal.inspect.deposits`)."""
 
-from microcal.inspect.deposits import (DepositResult, Thresholds, add_calibration_uncertainty, apply_cap_fit, flags_under,
-                                       measure_deposits, summary)
+from microcal.inspect.deposits import (FLAG_MEANINGS, FLAGS, DepositResult, Thresholds, add_calibration_uncertainty,
+                                       apply_cap_fit, flags_under, measure_deposits, summary)
 
-__all__ = ["DepositResult", "Thresholds", "add_calibration_uncertainty", "apply_cap_fit", "flags_under",
-           "measure_deposits", "summary"]
+__all__ = ["FLAGS", "FLAG_MEANINGS", "DepositResult", "Thresholds", "add_calibration_uncertainty", "apply_cap_fit",
+           "flags_under", "measure_deposits", "summary"]

@@ -1,7 +1,8 @@
 """Per-deposit measurement on a fused height map: segmentation near the
 nominal position, the bare board plane fitted around each deposit, volume
 (nl), maximum and mean height (um), area, centroid offset against the print
-program (um) and the flags (missing, insufficient, excess, offset, bridged).
+program (um) and the flags (missing, insufficient, excess, uncertain, offset,
+bridged; :data:`FLAG_MEANINGS`).
 
 Defaults of the flags follow IPC-7527 practice: volume outside 50-150 % of
 the programmed volume, the centroid more than half the programmed diameter
@@ -17,10 +18,23 @@ import numpy as np
 from microcal.errors import InputError
 
 __all__ = ["Thresholds", "DepositResult", "measure_deposits", "apply_cap_fit", "add_calibration_uncertainty",
-           "flags_under", "summary", "FLAGS"]
+           "flags_under", "summary", "FLAGS", "FLAG_MEANINGS"]
 
 #: Flag names in the order they are listed.
-FLAGS = ("not-seen", "missing", "insufficient", "excess", "offset", "bridged")
+FLAGS = ("not-seen", "missing", "insufficient", "excess", "uncertain", "offset", "bridged")
+
+#: What each flag says, as a report prints it.
+FLAG_MEANINGS = {
+    "not-seen": "fewer than two images see the deposit's surroundings: not measured",
+    "missing": "volume below the missing threshold, or no paste texture on the footprint",
+    "insufficient": "volume below the window, or too near its lower limit to prove it inside "
+                    "(the guard band: reading - k u)",
+    "excess": "volume above the window, or too near its upper limit to prove it inside (reading + k u)",
+    "uncertain": "the reading is inside the volume window, but its standard uncertainty exceeds the "
+                 "measurement's limit (max_u_pct): neither good nor bad can be shown; measure it again",
+    "offset": "centroid farther off the program than the offset threshold (less the guard band)",
+    "bridged": "the paste runs into a neighbour's footprint",
+}
 
 
 @dataclass(frozen=True)
@@ -52,6 +66,19 @@ class Thresholds:
         it reads within ``k u`` of a limit (u is 1-2 % of the volume).  0:
         the plain window (a deposit without an uncertainty, e.g. a
         dense-map figure, is always judged so).
+    max_u_pct : the largest standard uncertainty of the volume (percent of
+        the programmed volume) with which a reading inside the window but
+        within ``k u`` of a limit is judged against that limit
+        (``insufficient`` / ``excess``).  Above it the measurement cannot
+        tell a good deposit from a bad one and the deposit is ``uncertain``
+        instead: it is not passed, but neither is a 109 % reading with u =
+        17 % (a deposit at the edge of a single short stage pair) called
+        ``excess``.  A reading outside the window keeps its flag whatever
+        its u.  Default 5 %: six standard uncertainties are then at most 30 %
+        of the default window's 100 % width (a precision-to-tolerance ratio
+        of 0.3, the edge of what gauge studies call marginal); the bench's
+        deposits read 0.3-2 %.  0: off (every such reading is judged
+        against the nearer limit, as before).
     missing_texture_dn : a deposit whose programmed footprint (its inner
         60 %) shows a median local grey-level standard deviation below this
         has no paste there: ``missing``, whatever height the matching read
@@ -68,6 +95,7 @@ class Thresholds:
     paste_texture_dn: float = 0.0
     missing_texture_dn: float = 5.0
     guard: float = 3.0
+    max_u_pct: float = 5.0
 
     def __post_init__(self) -> None:
         for k, v in asdict(self).items():
@@ -316,8 +344,13 @@ def _flags(res: DepositResult, th: Thresholds, bridged: bool) -> list:
     gv = k * res.volume_u_pct if np.isfinite(res.volume_u_pct) else 0.0
     go = k * res.offset_u_um if np.isfinite(res.offset_u_um) else 0.0
     flags = []
+    near = res.volume_pct < th.insufficient_pct + gv or res.volume_pct > th.excess_pct - gv
+    inside = th.insufficient_pct <= res.volume_pct <= th.excess_pct
     if res.volume_pct < th.missing_pct:
         flags.append("missing")
+    elif near and inside and 0 < th.max_u_pct < res.volume_u_pct:
+        # inside the window, within k u of a limit, and u too large to judge
+        flags.append("uncertain")
     elif res.volume_pct < th.insufficient_pct + gv:
         flags.append("insufficient")
     elif res.volume_pct > th.excess_pct - gv:

@@ -8,6 +8,7 @@ from typing import Sequence
 
 import numpy as np
 
+from microcal.inspect import FLAG_MEANINGS, FLAGS
 from microcal.report import plots
 from microcal.report.html import _e, _img, _table
 
@@ -100,6 +101,9 @@ def inspection_html(h_um: np.ndarray, grid, results: Sequence, program, meta: di
                      r.height_mean_um, r.area_mm2, r.offset_um, r.confidence, ", ".join(r.flags) or "-"])
         classes.append("bad" if r.flags else "")
     zoom = _fig_zooms(h_um, grid, results, program)
+    # what each flag on this board means
+    seen = {f for r in results for f in r.flags}
+    legend = "".join(f"<li><b>{_e(f)}</b>: {_e(FLAG_MEANINGS[f])}</li>" for f in FLAGS if f in seen)
     css = ("body{font-family:sans-serif;margin:2em;max-width:1200px}table{border-collapse:collapse;"
            "font-size:12px}td,th{padding:2px 6px;border-bottom:1px solid #ddd;text-align:right}"
            ".l{text-align:left}tr.bad td{background:#fde0dd}figure{margin:1em 0}img{max-width:100%}")
@@ -108,7 +112,7 @@ def inspection_html(h_um: np.ndarray, grid, results: Sequence, program, meta: di
              "<p>" + _e("; ".join(f"{k}: {v}" for k, v in meta.items())) + "</p>",
              _img(_fig_map(h_um, grid, results, program), "fused height map"),
              _img(_fig_hist(results), "volume error against the program"),
-             "<h2>Flagged deposits</h2>",
+             "<h2>Flagged deposits</h2>", f"<ul>{legend}</ul>" if legend else "",
              _img(zoom, "zoom of every flagged deposit (same colour scale)") if zoom else "<p>none</p>",
              "<h2>Deposits</h2>", _table(head, rows, classes), "</body></html>"]
     return "".join(parts)
