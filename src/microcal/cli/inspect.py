@@ -21,6 +21,14 @@ def register(app: typer.Typer) -> None:
         out: Path = typer.Option(..., "--out", help="New output folder (existing files are never overwritten)."),
         origin: str = typer.Option("", "--board-origin", help="X,Y: the board frame's origin in the stage "
                                                                "frame, mm (default: the dataset's)."),
+        fiducials: Path = typer.Option(None, "--fiducials", help="The board's fiducials, CSV id,x_mm,y_mm,"
+                                       "diameter_um or JSON (board frame); the board's origin and rotation are "
+                                       "measured on them. Default: the program's, else the dataset's "
+                                       "board.fiducials."),
+        no_fiducials: bool = typer.Option(False, "--no-fiducials", help="Use no fiducials: the board origin "
+                                          "as given."),
+        fiducial_search_mm: float = typer.Option(0.5, "--fiducial-search-mm", help="How far from where the "
+                                                 "given origin puts it a fiducial is looked for, mm."),
         missing_pct: float = typer.Option(25.0, "--missing-pct", help="Below this volume (%): missing."),
         insufficient_pct: float = typer.Option(50.0, "--insufficient-pct", help="Below this volume (%): insufficient."),
         excess_pct: float = typer.Option(150.0, "--excess-pct", help="Above this volume (%): excess."),
@@ -72,6 +80,10 @@ def register(app: typer.Typer) -> None:
             raise InputError(f"--blur-um: expected the blur's standard deviation in um, 0 to 100, got {blur_um!r}")
         if tile_mm is not None and not (0.0 <= tile_mm < float("inf")):
             raise InputError(f"--tile-mm: expected a tile side in mm (0: one area), got {tile_mm!r}")
+        if not (0.0 < fiducial_search_mm < float("inf")):
+            raise InputError(f"--fiducial-search-mm: expected a radius in mm > 0, got {fiducial_search_mm!r}")
+        if no_fiducials and fiducials is not None:
+            raise InputError("--fiducials and --no-fiducials: give one or the other")
         check_output_folder(out)          # before minutes of work, not after
         th = Thresholds(missing_pct=missing_pct, insufficient_pct=insufficient_pct, excess_pct=excess_pct,
                         offset_fraction=offset_fraction, missing_texture_dn=missing_texture_dn, guard=guard,
@@ -83,6 +95,8 @@ def register(app: typer.Typer) -> None:
             run = inspect_dataset(data, camera, program, thresholds=th, cell_mm=cell_um * 1e-3,
                                   refine=not sgbm_only, fit=not dense_only, board_origin_mm=org,
                                   blur_mm=None if blur_um is None else blur_um * 1e-3, tile_mm=tile_mm,
+                                  fiducials=False if no_fiducials else fiducials,
+                                  fiducial_search_mm=fiducial_search_mm,
                                   progress=lambda step, f: bar.update(task, description=step,
                                                                       completed=f))
         for w in run.get("warnings", []):

@@ -94,6 +94,10 @@ def board(
                              "images or more see ('union': the board grows with the grid)."),
     supersample: int = typer.Option(3, "--supersample", min=1, max=8,
                                     help="Rays per pixel along each axis (1: the pixel centre only)."),
+    fiducials: bool = typer.Option(False, "--fiducials", help="Three fiducials (1 mm copper discs) at the "
+                                   "deposit grid's corners instead of deposits: fiducials.csv."),
+    placement: str = typer.Option("0,0,0", "--placement", help="DX,DY,DEG: the board clamped DX, DY um and DEG "
+                                  "degrees off the origin the manifest gives (truth.json board.placement)."),
     json_out: bool = typer.Option(False, "--json", help="Print one JSON object on stdout."),
 ):
     """Simulate a PCB patch with jet-printed solder-paste deposits and defects.
@@ -107,18 +111,27 @@ def board(
 
     from rich.console import Console
 
+    import numpy as np
+
     from microcal.simulate.board import simulate_board
 
     try:
         vols = [float(v) for v in volumes.split(",") if v.strip()]
     except ValueError:
         raise InputError(f"--volumes: expected numbers in nl such as 5,10,50, got {volumes!r}") from None
+    try:
+        dx, dy, deg = (float(v) for v in placement.split(","))
+        assert all(np.isfinite([dx, dy, deg])) and abs(deg) <= 10
+    except (ValueError, AssertionError):
+        raise InputError(f"--placement: expected DX,DY,DEG (um, um, degrees within +-10) such as 120,-80,0.3, "
+                         f"got {placement!r}") from None
     con = Console(stderr=True)
     t0 = time.perf_counter()
     with con.status(f"simulating a board into {out}"):
         path = simulate_board(out, preset=preset, grid=_parse_grid(grid), seed=seed, step_mm=step_mm,
                               pitch_mm=pitch_mm, volumes_nl=vols, defect_rate=defect_rate, specular=specular, quick=quick,
-                              supersample=supersample, area=area)
+                              supersample=supersample, area=area, fiducials=fiducials, placement_um=(dx, dy),
+                              placement_deg=deg)
     truth = json.loads((Path(path).parent / "truth.json").read_text())
     res = {"dataset": str(path), "truth": str(Path(path).parent / "truth.json"),
            "program": str(Path(path).parent / "deposits.csv"), "deposits": len(truth["deposits"]),

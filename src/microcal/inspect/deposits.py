@@ -301,8 +301,7 @@ def measure_deposits(hmap, program, thresholds: Thresholds | None = None,
         w = np.clip(hv, 0, None)
         sw = float(w.sum())
         if sw > 0:
-            cx = float((w * X).sum() / sw) - program.board_origin_mm[0]
-            cy = float((w * Y).sum() / sw) - program.board_origin_mm[1]
+            cx, cy = (float(v) for v in program.to_board([(w * X).sum() / sw, (w * Y).sum() / sw]))
             res.centroid_x_mm, res.centroid_y_mm = cx, cy
             res.offset_x_um = (cx - res.x_mm) * 1000.0
             res.offset_y_um = (cy - res.y_mm) * 1000.0
@@ -376,7 +375,9 @@ def apply_cap_fit(res: DepositResult, centre_mm, a_mm: float, h_mm: float, volum
                   u_height_um: float = float("nan"), u_centre_um: float = float("nan")) -> DepositResult:
     """Replace a deposit's figures by those of its cap fit (centre in the
     world frame, base radius, height, volume, and their standard
-    uncertainties) and flag it again.
+    uncertainties) and flag it again.  ``board_origin_mm``: the board
+    frame's origin in the world (stage) frame, or the program (its
+    placement: :meth:`microcal.targets.board.PrintProgram.to_board`).
 
     The area becomes the cap's base ``pi a^2``, the mean height volume /
     area; the confidence and the bridged flag stay those of the dense map.
@@ -387,8 +388,9 @@ def apply_cap_fit(res: DepositResult, centre_mm, a_mm: float, h_mm: float, volum
     res.height_max_um = 1000.0 * float(h_mm)
     res.area_mm2 = float(np.pi * a_mm * a_mm)
     res.height_mean_um = 1000.0 * res.volume_nl * 1e-3 / max(res.area_mm2, 1e-12)
-    res.centroid_x_mm = float(centre_mm[0] - board_origin_mm[0])
-    res.centroid_y_mm = float(centre_mm[1] - board_origin_mm[1])
+    b = board_origin_mm.to_board(centre_mm) if hasattr(board_origin_mm, "to_board") else \
+        np.asarray(centre_mm, float) - np.asarray(board_origin_mm, float)
+    res.centroid_x_mm, res.centroid_y_mm = float(b[0]), float(b[1])
     res.offset_x_um = (res.centroid_x_mm - res.x_mm) * 1000.0
     res.offset_y_um = (res.centroid_y_mm - res.y_mm) * 1000.0
     res.offset_um = float(np.hypot(res.offset_x_um, res.offset_y_um))

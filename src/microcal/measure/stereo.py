@@ -53,7 +53,7 @@ import numpy as np
 from microcal.errors import DegenerateGeometryError, InputError
 
 __all__ = ["BoardGrid", "HeightMap", "View", "grid_for", "ortho_image", "view_ortho", "board_plane_z",
-           "sgbm_heights", "refine_heights", "reconstruct", "height_to_z", "register_views",
+           "sgbm_heights", "refine_heights", "coarse_plane", "reconstruct", "height_to_z", "register_views",
            "ortho_gradients", "remap_points"]
 
 
@@ -875,6 +875,25 @@ def _sgbm_plane(views, pairs, cameras, grid: BoardGrid, f: int, z_ref: float, no
     return board_plane_z(_off_deposits(zc, cg, not_board_mm), bin_mm=bin_mm)
 
 
+def coarse_plane(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: float = 0.01, bbox_mm=None,
+                 z_guess_mm: float = 0.0, not_board_mm=None, lattice_mm=None) -> float:
+    """The board plane's Z (mm) to some 10-40 um, from StereoSGBM over
+    +-2 mm of ``z_guess_mm`` on 4 x 4 cells of ``cell_mm`` (the images
+    blurred to that scale and resampled onto those cells: a sixteenth of a
+    full resampling), off the discs ``not_board_mm``: the first step of
+    :func:`reconstruct`, and where the board's fiducials are looked for."""
+    z0 = float(z_guess_mm)
+    coarse = _coarse_grid(grid_for(cameras, z0, cell_mm, bbox_mm, lattice_mm=lattice_mm), 4)
+    cviews = _orthos([_prefilter(im, cam, coarse.cell_mm, z0) for im, cam in zip(images, cameras)], cameras,
+                     coarse, z0)
+    cpairs = _axis_pairs(cameras, cviews)
+    if not cpairs:
+        raise DegenerateGeometryError("no two images overlap along a stage axis on the board: "
+                                      "nothing to reconstruct")
+    return _sgbm_plane(cviews, cpairs, cameras, coarse, 1, z0, not_board_mm, 0.004,
+                       h_range_mm=(-2.0, 2.0), min_texture_dn=1.0)
+
+
 def reconstruct(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: float = 0.01,
                 bbox_mm=None, z_guess_mm: float | None = None, refine: bool = True,
                 sigmas=None, min_texture_dn: float = 6.0, not_board_mm=None, lattice_mm=None,
@@ -947,16 +966,8 @@ def reconstruct(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: flo
     # images blurred to that scale and resampled onto 4 x 4 cells, what the
     # full-resolution views' 4 x 4-cell averages held, for a sixteenth of
     # the resampling)
-    coarse = _coarse_grid(grid_for(cameras, z0, cell_mm, bbox_mm, lattice_mm=lattice_mm), 4)
-    cviews = _orthos([_prefilter(im, cam, coarse.cell_mm, z0) for im, cam in zip(images, cameras)], cameras,
-                     coarse, z0)
-    cpairs = _axis_pairs(cameras, cviews)
-    if not cpairs:
-        raise DegenerateGeometryError("no two images overlap along a stage axis on the board: "
-                                      "nothing to reconstruct")
-    zb = _sgbm_plane(cviews, cpairs, cameras, coarse, 1, z0, not_board_mm, 0.004,
-                     h_range_mm=(-2.0, 2.0), min_texture_dn=1.0)
-    del cviews
+    zb = coarse_plane(images, cameras, cell_mm=cell_mm, bbox_mm=bbox_mm, z_guess_mm=z0, not_board_mm=not_board_mm,
+                      lattice_mm=lattice_mm)
     # then the plane again from SGBM on 2 x 2-cell averages of views
     # resampled at that plane (some 10-40 um off the board), and the views
     # resampled at the plane found; there the half-resolution pass

@@ -110,7 +110,7 @@ def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=No
     # the GIL, measure.cap_kernel; its window's set-up and covariance hold it)
     def first_fit(n, prev=None, uncertainty=False):
         r = results[n]
-        c = np.array([r.centroid_x_mm, r.centroid_y_mm]) + program.board_origin_mm
+        c = program.to_stage([r.centroid_x_mm, r.centroid_y_mm])
         a0 = float(np.sqrt(r.area_mm2 / np.pi))
         h0 = min(1e-3 * r.height_max_um, 0.9 * a0)
         if prev is not None:
@@ -192,12 +192,96 @@ def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=No
     done = 0
     with ThreadPoolExecutor(max_workers=worker_threads()) as pool:
         for k, (n, f, u_v, u_h) in enumerate(pool.map(second_fit, list(first.items()))):
-            apply_cap_fit(results[n], (f.x_mm, f.y_mm), f.a_mm, f.h_mm, f.volume_nl, program.board_origin_mm,
+            apply_cap_fit(results[n], (f.x_mm, f.y_mm), f.a_mm, f.h_mm, f.volume_nl, program,
                           thresholds, u_volume_nl=u_v, u_height_um=1000.0 * u_h, u_centre_um=1000.0 * f.u_xy_mm)
             done += 1
             if progress is not None:
                 progress(0.5 * len(results) * (1 + (k + 1) / max(len(first), 1)))
     return done
+
+
+def _board_program(ds, where: str, program, board_origin_mm, fiducials):
+    """The print program (and the argument it came from) with its placement
+    as given and the board's fiducials: the arguments, else what the
+    dataset's ``board`` object names."""
+    from microcal.targets.board import Fiducials, PrintProgram, read_fiducials, read_program
+
+    board = ds.manifest.get("board") or {}
+    if not isinstance(board, dict):
+        raise InputError(f"{where}: key 'board' must be an object")
+    org = board_origin_mm if board_origin_mm is not None else board.get("origin_stage_xy_mm", (0.0, 0.0))
+    if program is None:
+        if "program" not in board:
+            raise InputError(f"{where}: no --program given and the manifest names none (board.program)")
+        program = ds.root / str(board["program"])
+    prog = program if isinstance(program, PrintProgram) else read_program(program, board_origin_mm=org)
+    if fiducials is False:
+        return prog.with_fiducials(None), program
+    if fiducials is None and prog.fiducials is None and board.get("fiducials"):
+        fiducials = ds.root / str(board["fiducials"])
+    if fiducials is not None:
+        prog = prog.with_fiducials(fiducials if isinstance(fiducials, Fiducials) else read_fiducials(fiducials))
+    return prog, program
+
+
+#: A fiducial farther than this from where the others place the board is a
+#: wrong list or a wrong mark (mm).
+PLACEMENT_TOLERANCE_MM = 0.05
+
+
+def _place_on_fiducials(imgs, cams, prog, recs, cell_mm: float, search_mm: float, tick):
+    """``prog`` placed where its fiducials are found, and the placement
+    (``None`` without fiducials): the board plane from the coarse StereoSGBM
+    search around the program's area (:func:`microcal.measure.stereo.coarse_plane`),
+    the fiducials looked for at that plane and triangulated
+    (:func:`microcal.detect.fiducials.locate_fiducials`), the origin and
+    rotation fitted to them (one fiducial: the origin alone, the rotation
+    as given, and a warning)."""
+    from microcal.detect.fiducials import locate_fiducials
+    from microcal.measure.stereo import coarse_plane
+    from microcal.targets.board import fit_placement
+
+    fid = prog.fiducials
+    if fid is None:
+        return prog, None
+    if not (np.isfinite(search_mm) and search_mm > 0):
+        raise InputError(f"fiducial_search_mm: expected a search radius in mm > 0, got {search_mm!r}")
+    x0, y0, x1, y1 = _area_bbox(prog)
+    m = search_mm + 0.5
+    try:
+        z = coarse_plane(imgs, cams, cell_mm=cell_mm, bbox_mm=(x0 - m, y0 - m, x1 + m, y1 + m),
+                         not_board_mm=np.c_[prog.stage_xy_mm, 0.6e-3 * prog.diameter_um + search_mm])
+    except DegenerateGeometryError as exc:
+        raise InputError(f"{recs[0].path.parent}: {exc}") from None
+    fixes = locate_fiducials(imgs, cams, fid, prog.to_stage, z, search_mm=search_mm,
+                             names=[r.path.name for r in recs])
+    board_xy = np.array([f.board_xy_mm for f in fixes])
+    stage_xy = np.array([f.stage_xy_mm for f in fixes])
+    warnings = []
+    if len(fixes) >= 2:
+        origin, rot, resid = fit_placement(board_xy, stage_xy)
+    else:
+        rot = prog.rotation_deg
+        origin = stage_xy[0] - prog.placed((0.0, 0.0), rot).to_stage(board_xy[0])
+        resid = np.zeros((1, 2))
+        warnings.append(f"one fiducial ({fixes[0].id!r}): the board's origin is measured on it, its rotation is "
+                        f"not (held at {rot:g} deg); give two or more fiducials")
+    far = np.hypot(resid[:, 0], resid[:, 1])
+    if far.max() > PLACEMENT_TOLERANCE_MM:
+        k = int(np.argmax(far))
+        raise InputError(f"fiducial {fixes[k].id!r}: found {far[k]:.3f} mm from where the other fiducials place "
+                         f"the board (expected < {PLACEMENT_TOLERANCE_MM} mm): the fiducial list does not match "
+                         "the board, or another mark was found")
+    placed = prog.placed(origin, rot)
+    tick("fiducials", 1.0)
+    return placed, {"origin_stage_xy_mm": [float(v) for v in origin], "rotation_deg": float(rot),
+                    "given_origin_stage_xy_mm": [float(v) for v in prog.board_origin_mm],
+                    "given_rotation_deg": float(prog.rotation_deg),
+                    "moved_um": [round(1000.0 * float(v), 2) for v in origin - prog.board_origin_mm],
+                    "board_plane_mm": float(z),
+                    "residual_rms_um": float(1000.0 * np.sqrt(np.mean(far ** 2))),
+                    "fiducials": [dict(f.to_dict(), residual_um=round(1000.0 * float(d), 3))
+                                  for f, d in zip(fixes, far)], "warnings": warnings}
 
 
 def _board_records(ds):
@@ -212,7 +296,8 @@ def _board_records(ds):
 
 def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm: float = 0.01,
                     refine: bool = True, fit: bool = True, board_origin_mm=None,
-                    blur_mm: float | None = None, tile_mm: float | None = None, progress=None) -> dict:
+                    blur_mm: float | None = None, tile_mm: float | None = None, progress=None,
+                    fiducials=None, fiducial_search_mm: float = 0.5) -> dict:
     """Inspect the board of a dataset.
 
     Parameters
@@ -226,6 +311,14 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
         The calibrated camera (``microcal calibrate`` output).
     program : path or PrintProgram, optional
         Default: the dataset's ``board.program``.
+    fiducials : path, Fiducials or False, optional
+        The board's fiducial marks (default: the program's own, else the
+        dataset's ``board.fiducials`` file; False: none, the origin as
+        given).  With them the board's
+        placement (origin and rotation) is measured
+        (:func:`microcal.detect.fiducials.locate_fiducials`, each within
+        ``fiducial_search_mm`` of where the given origin puts it) and the
+        program placed there; the result's ``"placement"`` says where.
     thresholds : microcal.inspect.Thresholds, optional
     refine : bool
         False: StereoSGBM alone (the comparison peer).
@@ -264,7 +357,6 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
     from microcal.inspect import summary
     from microcal.io import load_dataset, read_image
     from microcal.pipeline.perspective import load_camera
-    from microcal.targets.board import PrintProgram, read_program
 
     tick = progress or (lambda step, frac: None)
     if blur_mm is not None and not (0.0 <= float(blur_mm) < 0.1):
@@ -272,15 +364,7 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
     t0 = time.perf_counter()
     ds = load_dataset(data_dir)
     where = str(ds.root / "dataset.json")
-    board = ds.manifest.get("board") or {}
-    if not isinstance(board, dict):
-        raise InputError(f"{where}: key 'board' must be an object")
-    org = board_origin_mm if board_origin_mm is not None else board.get("origin_stage_xy_mm", (0.0, 0.0))
-    if program is None:
-        if "program" not in board:
-            raise InputError(f"{where}: no --program given and the manifest names none (board.program)")
-        program = ds.root / str(board["program"])
-    prog = program if isinstance(program, PrintProgram) else read_program(program, board_origin_mm=org)
+    prog, program = _board_program(ds, where, program, board_origin_mm, fiducials)
     cal = camera if hasattr(camera, "camera") else load_camera(camera)
     recs = _board_records(ds)
     cams = board_cameras(cal, recs, where)
@@ -296,6 +380,7 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
                              f"{cam.image_size[0]} x {cam.image_size[1]} px")
         imgs.append(im)
     tick("load", 1.0)
+    prog, placement = _place_on_fiducials(imgs, cams, prog, recs, cell_mm, fiducial_search_mm, tick)
     t_load = time.perf_counter()
     inside = _in_some_image(prog, cams)
     if not inside.any():
@@ -363,7 +448,10 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
            "stage_correction_um": None if shifts is None or not np.all(np.isfinite(shifts))
            else [[round(1000 * float(v), 3) for v in d] for d in shifts],
            "dataset": str(ds.root), "n_images": len(imgs), "blur_um": 1000.0 * float(blur_mm),
-           "blur_source": blur_source, "calibration_uncertainty": cal_u, "warnings": warnings}
+           "blur_source": blur_source, "calibration_uncertainty": cal_u,
+           "warnings": (placement or {}).get("warnings", []) + warnings}
+    if placement is not None:
+        out["placement"] = {k: v for k, v in placement.items() if k != "warnings"}
     if tile_info is not None:
         out["tiles"] = tile_info
     return out
@@ -504,10 +592,7 @@ def _merge_tiles(areas, dense, n_all: int, cell_mm: float, lattice):
 
 def _sub_program(prog, idx):
     """The deposits ``idx`` of ``prog`` as a program of their own."""
-    from microcal.targets.board import PrintProgram
-
-    return PrintProgram(ids=prog.ids[idx], xy_mm=prog.xy_mm[idx], volume_nl=prog.volume_nl[idx],
-                        diameter_um=prog.diameter_um[idx], board_origin_mm=prog.board_origin_mm)
+    return prog.subset(idx)
 
 
 def _mosaic(maps, cell_mm: float, lattice_mm):
@@ -664,8 +749,7 @@ def _calibration_share(res, cal, cams, prog, z_board_mm: float, thresholds, wher
     fitted = [r for r in res if r.method == "cap-fit"]
     if not fitted:
         return f"camera covariance ({len(block[0])} parameters)", []
-    org = np.asarray(prog.board_origin_mm, float)
-    xy = np.array([[r.centroid_x_mm, r.centroid_y_mm] for r in fitted]) + org
+    xy = prog.to_stage(np.array([[r.centroid_x_mm, r.centroid_y_mm] for r in fitted]))
     a = np.sqrt(np.array([r.area_mm2 for r in fitted]) / np.pi)
     h = 1e-3 * np.array([r.height_max_um for r in fitted])
     u_v, u_h, u_c = calibration_uncertainty(cams, block, xy, a, h, z_board_mm, with_centre=True)
@@ -720,6 +804,13 @@ def check_output_folder(out_dir) -> Path:
     return out
 
 
+def _placement_line(pl: dict) -> str:
+    (x, y), (dx, dy) = pl["origin_stage_xy_mm"], pl["moved_um"]
+    return (f"origin ({x:.4f}, {y:.4f}) mm, rotation {pl['rotation_deg']:.4f} deg, from "
+            f"{len(pl['fiducials'])} fiducial(s) ({', '.join(f['id'] for f in pl['fiducials'])}; residual RMS "
+            f"{pl['residual_rms_um']:.2f} um); {dx:+.1f}, {dy:+.1f} um from the origin given")
+
+
 def write_outputs(out_dir, run: dict, meta: dict | None = None) -> dict:
     """Write :data:`OUTPUT_FILES` into ``out_dir`` atomically; an existing
     file is never overwritten (InputError)."""
@@ -748,7 +839,8 @@ def write_outputs(out_dir, run: dict, meta: dict | None = None) -> dict:
            **({"tiles": run["tiles"]} if run.get("tiles") else {}),
            "blur_um": run.get("blur_um", 0.0), "blur_source": run.get("blur_source"),
            "calibration_uncertainty": run.get("calibration_uncertainty"),
-           "warnings": run.get("warnings", []), **(meta or {}),
+           "warnings": run.get("warnings", []),
+           **({"placement": run["placement"]} if run.get("placement") else {}), **(meta or {}),
            "deposits": rows}
     write_json(out / "deposits.json", doc, overwrite=False)
     h = hmap.height_um
@@ -765,6 +857,7 @@ def write_outputs(out_dir, run: dict, meta: dict | None = None) -> dict:
                             **run["summary"]["flags"],
                             "blur corrected": f"{run.get('blur_um', 0.0):.2f} um ({run.get('blur_source')})",
                             "calibration's share of u": run.get("calibration_uncertainty"),
+                            **({"board placement": _placement_line(run["placement"])} if run.get("placement") else {}),
                             **({"warnings": " | ".join(run["warnings"])} if run.get("warnings") else {})})
     with atomic_write(out / "report.html", overwrite=False) as fh:
         fh.write(page)

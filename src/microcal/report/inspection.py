@@ -46,8 +46,7 @@ def _fig_map(h_um, grid, results, program) -> bytes:
     fig.colorbar(im, ax=ax, label="height above the board (um)")
     for r in results:
         if r.flags:
-            x = r.x_mm + program.board_origin_mm[0]
-            y = r.y_mm + program.board_origin_mm[1]
+            x, y = program.to_stage([r.x_mm, r.y_mm])
             ax.plot(x, y, "r+", ms=8)
             ax.annotate(f"{r.id}", (x, y), color="r", fontsize=7)
     ax.set_xlabel("x (mm, stage)")
@@ -81,7 +80,7 @@ def _fig_zooms(h_um, grid, results, program, limit: int = 48) -> bytes | None:
     for ax in axs.ravel():
         ax.axis("off")
     for ax, r in zip(axs.ravel(), fl):
-        c = np.array([r.x_mm, r.y_mm]) + program.board_origin_mm
+        c = program.to_stage([r.x_mm, r.y_mm])
         half = 0.5 * r.diameter_nominal_um * 1e-3 + 0.3
         j0, i0 = np.floor(grid.to_cell(c - half)[0]).astype(int)
         j1, i1 = np.ceil(grid.to_cell(c + half)[0]).astype(int)

@@ -52,12 +52,11 @@ import io
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
 from microcal.errors import InputError
-from microcal.targets.board import PrintProgram, cap_height_mm, diameter_for_volume_um
+from microcal.targets.board import Fiducials, PrintProgram, cap_height_mm, diameter_for_volume_um
 
 __all__ = ["BOARD", "DEFECTS", "BoardScene", "board_rays", "make_board", "render_blur_mm", "render_board",
            "simulate_board", "true_height_map"]
@@ -81,6 +80,7 @@ BOARD = {
     "raster_mm": 0.002,
     "specular": 0.0,
     "specular_sigma_deg": 8.0,
+    "fiducial_um": 1000.0,
 }
 
 #: The defect kinds the simulator draws from.
@@ -129,6 +129,7 @@ class BoardScene:
     mask_tex: np.ndarray
     mask_res: float
     params: dict
+    fiducials: Fiducials | None = None
 
 
 # ----------------------------------------------------------------------------- geometry
@@ -184,7 +185,8 @@ def true_height_map(scene: BoardScene, origin_mm, cell_mm: float, shape) -> np.n
 def make_board(region_mm, *, seed=0, pitch_mm: float = BOARD["pitch_mm"],
                volumes_nl=BOARD["volumes_nl"], defect_rate: float = BOARD["defect_rate"],
                defects=DEFECTS, board_origin_mm=(0.0, 0.0), mm_per_px: float = 0.0121,
-               specular: float = BOARD["specular"]) -> BoardScene:
+               specular: float = BOARD["specular"], fiducials: bool = False,
+               placement_um=(0.0, 0.0), placement_deg: float = 0.0) -> BoardScene:
     """Lay out deposits on a jittered grid inside ``region_mm`` (world
     ``x0, y0, x1, y1``), draw the jet's scatter and the defects, and build
     the height patches.
@@ -201,6 +203,14 @@ def make_board(region_mm, *, seed=0, pitch_mm: float = BOARD["pitch_mm"],
         Fraction of deposits given a defect from ``defects``.
     mm_per_px : float
         Pixel footprint on the board (pre-filter of the paste texture).
+    fiducials : bool
+        Three of the grid's corners hold a fiducial (a bare copper disc of
+        ``BOARD["fiducial_um"]``) instead of a deposit: ``scene.fiducials``.
+    placement_um, placement_deg : the board's placement error: the board
+        lies at ``origin + placement + R(placement_deg) board`` on the
+        stage, while the program and the manifest give ``origin`` (a board
+        clamped off where it was meant to be).  The truth is in the board
+        frame.
     """
     rng = np.random.default_rng(seed)
     vols = np.asarray(volumes_nl, float)
@@ -220,20 +230,22 @@ def make_board(region_mm, *, seed=0, pitch_mm: float = BOARD["pitch_mm"],
         raise InputError(f"region_mm: {region_mm} holds no deposit at pitch {pitch_mm} mm")
     cx = 0.5 * (x0 + x1) + (np.arange(nx) - (nx - 1) / 2) * pitch_mm
     cy = 0.5 * (y0 + y1) + (np.arange(ny) - (ny - 1) / 2) * pitch_mm
-    GX, GY = np.meshgrid(cx, cy)
+    GX, GY, fid_xy = _fiducial_corners(*np.meshgrid(cx, cy), fiducials, region_mm)
     n = GX.size
     V = rng.choice(vols, size=n)
     D = diameter_for_volume_um(V)
     jit = 0.1 * (pitch_mm - D[:, None] / 1000.0) * rng.uniform(-1, 1, (n, 2))
     nom = np.stack([GX.ravel(), GY.ravel()], 1) + jit
     origin = np.asarray(board_origin_mm, float)
+    placed, to_board, moved = _placement(origin, placement_um, placement_deg)
     prog = PrintProgram(ids=np.arange(1, n + 1), xy_mm=nom - origin, volume_nl=V, diameter_um=D,
                         board_origin_mm=origin)
     # defects
     kind = np.array(["none"] * n, dtype=object)
     has = rng.random(n) < defect_rate
     kind[has] = rng.choice(list(defects), size=int(has.sum()))
-    partner = _pair_bridges(kind, nx)
+    partner = _pair_bridges(kind, nx) if not fiducials else _pair_bridges_xy(kind, nom, pitch_mm)
+    nom = placed(nom)
     vt = V * (1 + BOARD["jet_volume_sd"] * rng.standard_normal(n))
     pos = nom + BOARD["jet_position_sd_um"] * 1e-3 * rng.standard_normal((n, 2))
     ang = rng.uniform(0, 2 * np.pi, n)
@@ -248,7 +260,7 @@ def make_board(region_mm, *, seed=0, pitch_mm: float = BOARD["pitch_mm"],
     caps, truth, sats, bridges, ridges = [], [], [], [], []
     for i in range(n):
         t = {"id": int(prog.ids[i]), "defect": str(kind[i]),
-             "volume_nl": 0.0, "height_um": 0.0, "centroid_mm": [float(v) for v in pos[i] - origin],
+             "volume_nl": 0.0, "height_um": 0.0, "centroid_mm": [float(v) for v in to_board(pos[i])],
              "diameter_um": 0.0, "area_mm2": 0.0,
              "bridged_with": int(prog.ids[partner[i]]) if partner[i] >= 0 else None}
         if kind[i] != "missing":
@@ -263,7 +275,7 @@ def make_board(region_mm, *, seed=0, pitch_mm: float = BOARD["pitch_mm"],
             sv = 0.02e-3
             sh = float(cap_height_mm(sv, 2 * sa))
             caps.append((s[0], s[1], sa, sh))
-            sats.append({"of": int(prog.ids[i]), "centroid_mm": [float(v) for v in s - origin],
+            sats.append({"of": int(prog.ids[i]), "centroid_mm": [float(v) for v in to_board(s)],
                          "volume_nl": 0.02, "diameter_um": BOARD["satellite_um"], "height_um": sh * 1000})
         if kind[i] == "bridged" and partner[i] > i:
             j = partner[i]
@@ -276,13 +288,26 @@ def make_board(region_mm, *, seed=0, pitch_mm: float = BOARD["pitch_mm"],
     ridges_a = np.array(ridges, float).reshape(-1, 6)
     patches = _height_patches(caps_a, ridges_a, kind, partner, mm_per_px, rng)
     pads = np.concatenate([nom, (0.5e-3 * BOARD["pad_scale"] * D)[:, None]], 1)
+    fid_board = fid_xy - origin
+    if len(fid_xy):
+        # the fiducials: bare copper discs (no paste), drawn as pads
+        pads = np.concatenate([pads, np.c_[placed(fid_xy), np.full(len(fid_xy), 0.5e-3 * BOARD["fiducial_um"])]])
     tex, mres = _mask_texture((x0, y0, x1, y1), pads, rng)
+    fid = None
+    if len(fid_xy):
+        fid = Fiducials(tuple(f"F{k + 1}" for k in range(len(fid_xy))), fid_board,
+                        np.full(len(fid_xy), BOARD["fiducial_um"]))
     return BoardScene(program=prog, truth=truth, satellites=sats, bridges=bridges, caps=caps_a,
                       ridges=ridges_a, pads=pads, patches=patches,
                       region_mm=(x0, y0, x1, y1), mask_tex=tex, mask_res=mres,
                       params={"pitch_mm": pitch_mm, "defect_rate": defect_rate,
                               "volumes_nl": vols.tolist(), "specular": float(specular),
-                              "mask_origin_mm": [x0 - 15.0, y0 - 15.0]})
+                              "mask_origin_mm": [x0 - 15.0, y0 - 15.0],
+                              **({"placement": {"offset_um": [float(v) for v in placement_um],
+                                                "rotation_deg": float(placement_deg),
+                                                "origin_stage_xy_mm": [float(v) for v in moved]}}
+                                 if fiducials or moved is not origin else {})},
+                      fiducials=fid)
 
 
 def _pair_bridges(kind, nx: int) -> np.ndarray:
@@ -296,6 +321,65 @@ def _pair_bridges(kind, nx: int) -> np.ndarray:
             continue
         j = i + 1 if (i + 1) % nx != 0 else i - 1   # the row neighbour
         if j < 0 or j >= n or partner[j] >= 0 or kind[j] not in ("none", "bridged"):
+            kind[i] = "none"
+            continue
+        kind[j] = "bridged"
+        partner[i], partner[j] = j, i
+    for i in np.flatnonzero((kind == "bridged") & (partner < 0)):
+        kind[i] = "none"
+    return partner
+
+
+def _fiducial_corners(GX, GY, fiducials: bool, region_mm):
+    """The grid's centres less three corners, and those corners (world mm):
+    where the fiducials go (none without ``fiducials``)."""
+    if not fiducials:
+        return GX, GY, np.zeros((0, 2))
+    corner = np.zeros(GX.shape, bool)
+    corner[0, 0] = corner[0, -1] = corner[-1, 0] = True
+    if corner.sum() < 3:
+        raise InputError(f"region_mm: {region_mm} holds too few grid positions for three fiducials")
+    return GX[~corner], GY[~corner], np.stack([GX[corner], GY[corner]], 1)
+
+
+def _placement(origin, placement_um, placement_deg: float):
+    """Where the board really lies, ``stage = origin + offset + R board``:
+    the maps from the stage position a point was meant to have (``origin +
+    board``) to where it is, and from the stage to the board frame, and the
+    real origin (``origin`` itself without a placement error)."""
+    t = math.radians(float(placement_deg))
+    Rp = np.array([[math.cos(t), -math.sin(t)], [math.sin(t), math.cos(t)]])
+    off = 1e-3 * np.asarray(placement_um, float)
+    if not np.any(off) and t == 0:
+        # (no placement error: the points as they are, to the bit)
+        return (lambda w: np.asarray(w, float)), (lambda w: np.asarray(w, float) - origin), origin
+    moved = origin + off
+
+    def placed(world_nominal):
+        return moved + (np.asarray(world_nominal, float) - origin) @ Rp.T
+
+    def to_board(world):
+        return (np.asarray(world, float) - moved) @ Rp
+
+    return placed, to_board, moved
+
+
+def _pair_bridges_xy(kind, nom, pitch_mm: float) -> np.ndarray:
+    """:func:`_pair_bridges` for a grid with positions left out (the
+    fiducials' corners): the row neighbour is the deposit one pitch to the
+    right (else to the left) of the nominal centre ``nom``."""
+    n = len(kind)
+    partner = np.full(n, -1)
+    for i in np.flatnonzero(kind == "bridged"):
+        if partner[i] >= 0:
+            continue
+        j = -1
+        for dx in (pitch_mm, -pitch_mm):
+            d = np.hypot(nom[:, 0] - nom[i, 0] - dx, nom[:, 1] - nom[i, 1])
+            if d.min() < 0.5 * pitch_mm:
+                j = int(np.argmin(d))
+                break
+        if j < 0 or partner[j] >= 0 or kind[j] not in ("none", "bridged"):
             kind[i] = "none"
             continue
         kind[j] = "bridged"
@@ -614,7 +698,8 @@ def simulate_board(out_dir, preset: str = "10mm-5.9", grid=(2, 2), seed: int = 0
                    defect_rate: float = BOARD["defect_rate"], defects=DEFECTS,
                    specular: float = BOARD["specular"], noise: bool = True,
                    stage_repeat_um: float = 1.0, truth_cell_mm: float = 0.01,
-                   board_origin_mm=(0.0, 0.0), supersample: int = 3, area: str = "common") -> Path:
+                   board_origin_mm=(0.0, 0.0), supersample: int = 3, area: str = "common",
+                   fiducials: bool = False, placement_um=(0.0, 0.0), placement_deg: float = 0.0) -> Path:
     """Write a board dataset: ``board_NN.png``, ``dataset.json`` (images with
     role ``inspection`` and ``stage_xy_mm``, the program's file name and the board
     origin), ``deposits.csv`` (the print program), ``truth.json`` and
@@ -629,6 +714,11 @@ def simulate_board(out_dir, preset: str = "10mm-5.9", grid=(2, 2), seed: int = 0
         Sensor crop (default the preset's 2048 x 2048; 512 x 512 with ``quick``).
     pitch_mm, volumes_nl, defect_rate, defects, specular
         See :func:`make_board` and the module docstring.
+    fiducials, placement_um, placement_deg
+        Three fiducials at the deposit grid's corners (``fiducials.csv``,
+        named by the manifest's ``board.fiducials``), and the board's
+        placement error against the origin the manifest gives
+        (:func:`make_board`; truth.json ``board.placement``).
     area : {"common", "union"}
         Where deposits are laid out: the area every image sees ("common"),
         or all of the grid's footprints that two or more images see
@@ -678,7 +768,8 @@ def simulate_board(out_dir, preset: str = "10mm-5.9", grid=(2, 2), seed: int = 0
         raise InputError(f"step_mm: {step} mm leaves no area seen by every image of the {nx}x{ny} grid")
     scene = make_board(region, seed=rng, pitch_mm=pitch_mm, volumes_nl=volumes_nl,
                        defect_rate=defect_rate, defects=defects, board_origin_mm=board_origin_mm,
-                       mm_per_px=p.mm_per_px / max(int(supersample), 1), specular=specular)
+                       mm_per_px=p.mm_per_px / max(int(supersample), 1), specular=specular,
+                       fiducials=fiducials, placement_um=placement_um, placement_deg=placement_deg)
     focus = BOARD["focus_above_board_mm"]
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -700,6 +791,9 @@ def simulate_board(out_dir, preset: str = "10mm-5.9", grid=(2, 2), seed: int = 0
                       "stage_xy_true_mm": st.tolist(), "camera": cam.to_dict()})
     with atomic_write(out / "deposits.csv") as fh:
         fh.write(scene.program.to_csv())
+    if scene.fiducials is not None:
+        with atomic_write(out / "fiducials.csv") as fh:
+            fh.write(scene.fiducials.to_csv())
     # the true height map on a 10 um board grid over the region
     x0, y0, x1, y1 = region
     org = np.array([x0 - 1.0, y0 - 1.0]) - scene.program.board_origin_mm
@@ -716,6 +810,7 @@ def simulate_board(out_dir, preset: str = "10mm-5.9", grid=(2, 2), seed: int = 0
                   **scene.params,
                   "region_mm": list(region)},
         "deposits": scene.truth, "satellites": scene.satellites, "bridges": scene.bridges,
+        **({"fiducials": scene.fiducials.to_rows()} if scene.fiducials is not None else {}),
         "height_map": {"path": "truth_height_um.tiff", "origin_mm": org.tolist(),
                        "cell_mm": truth_cell_mm, "shape": list(shape), "unit": "um"},
         "images": timgs,
@@ -724,6 +819,7 @@ def simulate_board(out_dir, preset: str = "10mm-5.9", grid=(2, 2), seed: int = 0
     manifest = {"kind": "perspective", "target": "board",
                 "camera": {"pixel_pitch_um": p.pixel_pitch_um, "image_size": list(size)},
                 "board": {"program": "deposits.csv",
-                          "origin_stage_xy_mm": list(map(float, board_origin_mm))},
+                          "origin_stage_xy_mm": list(map(float, board_origin_mm)),
+                          **({"fiducials": "fiducials.csv"} if scene.fiducials is not None else {})},
                 "images": images}
     return write_dataset(out, manifest)

@@ -8,9 +8,13 @@ File formats
 ------------
 CSV with a header row ``id,x_mm,y_mm,volume_nl,diameter_um`` (more columns
 are ignored), or JSON ``{"deposits": [{"id", "x_mm", "y_mm", "volume_nl",
-"diameter_um"}], "board_origin_mm": [x, y]}`` (``board_origin_mm``
-optional).  ``x_mm, y_mm`` are in the board frame; the dataset ties it to the
-stage (docs/inspection.md).
+"diameter_um"}], "board_origin_mm": [x, y], "fiducials": [{"id", "x_mm",
+"y_mm", "diameter_um"}]}`` (``board_origin_mm`` and ``fiducials`` optional).
+``x_mm, y_mm`` are in the board frame; the dataset ties it to the stage
+(docs/inspection.md): ``stage = origin + R(rotation) board``, the origin
+given, or measured on the board's fiducials (:func:`fit_placement`).
+Fiducials may also come as a CSV of their own, ``id,x_mm,y_mm,diameter_um``
+(:func:`read_fiducials`; ``id`` any name).
 
 Examples
 --------
@@ -36,11 +40,14 @@ import numpy as np
 
 from microcal.errors import InputError
 
-__all__ = ["PrintProgram", "read_program", "cap_height_mm", "cap_volume_mm3",
-           "diameter_for_volume_um", "PROGRAM_COLUMNS"]
+__all__ = ["PrintProgram", "Fiducials", "read_program", "read_fiducials", "fit_placement", "cap_height_mm",
+           "cap_volume_mm3", "diameter_for_volume_um", "PROGRAM_COLUMNS", "FIDUCIAL_COLUMNS"]
 
 #: The columns a program file must have.
 PROGRAM_COLUMNS = ("id", "x_mm", "y_mm", "volume_nl", "diameter_um")
+
+#: The columns of a fiducials file.
+FIDUCIAL_COLUMNS = ("id", "x_mm", "y_mm", "diameter_um")
 
 
 def cap_volume_mm3(height_mm, diameter_mm):
@@ -85,6 +92,99 @@ def _col(v: Any, name: str, n: int | None = None, cols: int = 1) -> np.ndarray:
 
 
 @dataclass(frozen=True, eq=False)
+class Fiducials:
+    """The board's fiducial marks (copper discs with a clearance around
+    them) in the board frame: names, centres (mm) and diameters (um)."""
+
+    ids: tuple
+    xy_mm: np.ndarray
+    diameter_um: np.ndarray
+
+    def __post_init__(self) -> None:
+        ids = tuple(str(i) for i in self.ids)
+        n = len(ids)
+        if n == 0:
+            raise InputError("fiducials: expected at least one")
+        if len(set(ids)) < n:
+            raise InputError(f"fiducials: id {next(i for i in ids if ids.count(i) > 1)!r} appears twice")
+        xy = _col(self.xy_mm, "fiducial x_mm, y_mm", n, 2)
+        dia = _col(self.diameter_um, "fiducial diameter_um", n)
+        if np.any(dia <= 0):
+            raise InputError(f"fiducials: diameter_um must be positive (fiducial {ids[int(np.argmax(dia <= 0))]!r})")
+        for name, a in (("xy_mm", xy), ("diameter_um", dia)):
+            a.flags.writeable = False
+            object.__setattr__(self, name, a)
+        object.__setattr__(self, "ids", ids)
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    def to_rows(self) -> list:
+        return [{"id": i, "x_mm": float(x), "y_mm": float(y), "diameter_um": float(d)}
+                for i, (x, y), d in zip(self.ids, self.xy_mm, self.diameter_um)]
+
+    def to_csv(self) -> str:
+        buf = _io.StringIO()
+        w = csv.writer(buf, lineterminator="\n")
+        w.writerow(FIDUCIAL_COLUMNS)
+        for r in self.to_rows():
+            w.writerow([r["id"], f"{r['x_mm']:.6f}", f"{r['y_mm']:.6f}", f"{r['diameter_um']:.6g}"])
+        return buf.getvalue()
+
+    @classmethod
+    def from_rows(cls, rows: list, where: str) -> "Fiducials":
+        vals: dict[str, list] = {k: [] for k in FIDUCIAL_COLUMNS}
+        if not isinstance(rows, list) or not rows:
+            raise InputError(f"{where}: expected a list of fiducials with keys {', '.join(FIDUCIAL_COLUMNS)}")
+        for n, r in enumerate(rows):
+            if not isinstance(r, dict):
+                raise InputError(f"{where}: fiducial {n}: expected an object with keys {', '.join(FIDUCIAL_COLUMNS)}")
+            for k in FIDUCIAL_COLUMNS:
+                if k not in r or r[k] in (None, ""):
+                    raise InputError(f"{where}: fiducial {n}: missing key {k!r}")
+                if k == "id":
+                    vals[k].append(str(r[k]))
+                    continue
+                try:
+                    vals[k].append(float(r[k]))
+                except (TypeError, ValueError):
+                    raise InputError(f"{where}: fiducial {n}: key {k!r} expected a number, got {r[k]!r}") from None
+        try:
+            return cls(tuple(vals["id"]), np.stack([vals["x_mm"], vals["y_mm"]], 1), vals["diameter_um"])
+        except InputError as exc:
+            raise InputError(f"{where}: {exc}") from None
+
+
+def _rotation(deg: float) -> np.ndarray:
+    t = np.radians(float(deg))
+    return np.array([[np.cos(t), -np.sin(t)], [np.sin(t), np.cos(t)]])
+
+
+def fit_placement(board_xy_mm, stage_xy_mm, weights=None) -> tuple[np.ndarray, float, np.ndarray]:
+    """The board's placement on the stage from points known in both frames
+    (fiducials): ``stage = origin + R(rotation) board`` by weighted least
+    squares (the 2-D Kabsch solution); one point gives the translation
+    alone (rotation 0).  Returns ``(origin_mm, rotation_deg, residuals_mm)``
+    (``(N, 2)``: measured less placed)."""
+    b = np.asarray(board_xy_mm, float).reshape(-1, 2)
+    s = np.asarray(stage_xy_mm, float).reshape(-1, 2)
+    if b.shape != s.shape or len(b) == 0 or not (np.all(np.isfinite(b)) and np.all(np.isfinite(s))):
+        raise InputError(f"fit_placement: expected matching finite (N, 2) points, got {b.shape} and {s.shape}")
+    w = np.ones(len(b)) if weights is None else np.asarray(weights, float).ravel()
+    w = w / w.sum()
+    mb, ms = w @ b, w @ s
+    deg = 0.0
+    if len(b) >= 2:
+        db, ds = b - mb, s - ms
+        c = float(np.sum(w * (db[:, 0] * ds[:, 0] + db[:, 1] * ds[:, 1])))
+        sn = float(np.sum(w * (db[:, 0] * ds[:, 1] - db[:, 1] * ds[:, 0])))
+        deg = float(np.degrees(np.arctan2(sn, c)))
+    R = _rotation(deg)
+    origin = ms - R @ mb
+    return origin, deg, s - (origin + b @ R.T)
+
+
+@dataclass(frozen=True, eq=False)
 class PrintProgram:
     """The deposits a printer was told to print, in the board frame.
 
@@ -101,6 +201,12 @@ class PrintProgram:
     board_origin_mm : (2,) float
         Where the board frame's origin lies in the stage frame (mm);
         docs/inspection.md.
+    rotation_deg : float
+        The board frame's rotation in the stage frame (degrees,
+        counter-clockwise from the stage's x axis): ``stage = origin +
+        R board``.  0 unless measured on the fiducials (:meth:`placed`).
+    fiducials : Fiducials, optional
+        The board's fiducial marks, where the placement is measured.
     """
 
     ids: np.ndarray
@@ -108,6 +214,8 @@ class PrintProgram:
     volume_nl: np.ndarray
     diameter_um: np.ndarray
     board_origin_mm: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    rotation_deg: float = 0.0
+    fiducials: Fiducials | None = None
 
     def __post_init__(self) -> None:
         try:
@@ -132,6 +240,12 @@ class PrintProgram:
                         ("board_origin_mm", org)):
             a.flags.writeable = False
             object.__setattr__(self, name, a)
+        rot = float(_col(self.rotation_deg, "rotation_deg"))
+        if not abs(rot) <= 180.0:
+            raise InputError(f"program: rotation_deg must lie within +-180, got {rot}")
+        object.__setattr__(self, "rotation_deg", rot)
+        if self.fiducials is not None and not isinstance(self.fiducials, Fiducials):
+            raise InputError(f"program: fiducials must be a Fiducials, got {type(self.fiducials).__name__}")
 
     def __len__(self) -> int:
         return int(self.ids.size)
@@ -139,7 +253,37 @@ class PrintProgram:
     @property
     def stage_xy_mm(self) -> np.ndarray:
         """Nominal centres in the stage frame, (N, 2) mm."""
-        return self.xy_mm + self.board_origin_mm
+        return self.to_stage(self.xy_mm)
+
+    def to_stage(self, board_xy_mm) -> np.ndarray:
+        """Board-frame points -> stage frame (``origin + R board``; (2,) or (N, 2))."""
+        b = np.asarray(board_xy_mm, float)
+        if self.rotation_deg == 0.0:
+            return b + self.board_origin_mm
+        return b @ _rotation(self.rotation_deg).T + self.board_origin_mm
+
+    def to_board(self, stage_xy_mm) -> np.ndarray:
+        """Stage-frame points -> board frame (the inverse of :meth:`to_stage`)."""
+        s = np.asarray(stage_xy_mm, float) - self.board_origin_mm
+        if self.rotation_deg == 0.0:
+            return s
+        return s @ _rotation(self.rotation_deg)
+
+    def subset(self, idx) -> "PrintProgram":
+        """The deposits at rows ``idx``, with the same placement and fiducials."""
+        return PrintProgram(self.ids[idx], self.xy_mm[idx], self.volume_nl[idx], self.diameter_um[idx],
+                            board_origin_mm=self.board_origin_mm, rotation_deg=self.rotation_deg,
+                            fiducials=self.fiducials)
+
+    def placed(self, board_origin_mm, rotation_deg: float = 0.0) -> "PrintProgram":
+        """The same program on another placement (e.g. measured on the fiducials)."""
+        return PrintProgram(self.ids, self.xy_mm, self.volume_nl, self.diameter_um,
+                            board_origin_mm=board_origin_mm, rotation_deg=rotation_deg, fiducials=self.fiducials)
+
+    def with_fiducials(self, fiducials: Fiducials | None) -> "PrintProgram":
+        return PrintProgram(self.ids, self.xy_mm, self.volume_nl, self.diameter_um,
+                            board_origin_mm=self.board_origin_mm, rotation_deg=self.rotation_deg,
+                            fiducials=fiducials)
 
     @property
     def height_um(self) -> np.ndarray:
@@ -148,12 +292,17 @@ class PrintProgram:
 
     def to_dict(self) -> dict:
         """``{"model": "print-program", "version": 1, "board_origin_mm", "deposits": [...]}``."""
-        return {"model": "print-program", "version": 1,
-                "board_origin_mm": self.board_origin_mm.tolist(),
-                "deposits": [{"id": int(i), "x_mm": float(x), "y_mm": float(y),
-                              "volume_nl": float(v), "diameter_um": float(d)}
-                             for i, (x, y), v, d in zip(self.ids, self.xy_mm, self.volume_nl,
-                                                        self.diameter_um)]}
+        out = {"model": "print-program", "version": 1,
+               "board_origin_mm": self.board_origin_mm.tolist(),
+               "deposits": [{"id": int(i), "x_mm": float(x), "y_mm": float(y),
+                             "volume_nl": float(v), "diameter_um": float(d)}
+                            for i, (x, y), v, d in zip(self.ids, self.xy_mm, self.volume_nl,
+                                                       self.diameter_um)]}
+        if self.rotation_deg != 0.0:
+            out["rotation_deg"] = self.rotation_deg
+        if self.fiducials is not None:
+            out["fiducials"] = self.fiducials.to_rows()
+        return out
 
     def to_csv(self) -> str:
         """The program as CSV text (header ``id,x_mm,y_mm,volume_nl,diameter_um``)."""
@@ -194,7 +343,17 @@ class PrintProgram:
         if not isinstance(d, dict) or not isinstance(d.get("deposits"), list):
             raise InputError(f"{where}: expected a JSON object with a 'deposits' list")
         org = d.get("board_origin_mm", (0.0, 0.0))
-        return cls.from_rows(d["deposits"], where, board_origin_mm=org)
+        prog = cls.from_rows(d["deposits"], where, board_origin_mm=org)
+        fid = Fiducials.from_rows(d["fiducials"], where) if d.get("fiducials") is not None else None
+        try:
+            rot = float(d.get("rotation_deg", 0.0))
+        except (TypeError, ValueError):
+            raise InputError(f"{where}: key 'rotation_deg' expected a number, got {d.get('rotation_deg')!r}") from None
+        try:
+            return PrintProgram(prog.ids, prog.xy_mm, prog.volume_nl, prog.diameter_um, board_origin_mm=org,
+                                rotation_deg=rot, fiducials=fid)
+        except InputError as exc:
+            raise InputError(f"{where}: {exc}") from None
 
 
 def read_program(path, board_origin_mm=None) -> PrintProgram:
@@ -220,6 +379,26 @@ def read_program(path, board_origin_mm=None) -> PrintProgram:
                              f"missing {', '.join(missing)}")
         prog = PrintProgram.from_rows(list(reader), str(path))
     if board_origin_mm is not None:
-        prog = PrintProgram(prog.ids, prog.xy_mm, prog.volume_nl, prog.diameter_um,
-                            board_origin_mm=board_origin_mm)
+        prog = prog.placed(board_origin_mm, prog.rotation_deg)
     return prog
+
+
+def read_fiducials(path) -> Fiducials:
+    """Read the board's fiducials from a CSV (``id,x_mm,y_mm,diameter_um``)
+    or a JSON file (a program's ``{"fiducials": [...]}``, or the list)."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: fiducials file not found")
+    text = path.read_text(encoding="utf-8", errors="replace")
+    if path.suffix.lower() == ".json":
+        try:
+            d = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise InputError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno})") from None
+        rows = d.get("fiducials") if isinstance(d, dict) else d
+        return Fiducials.from_rows(rows, str(path))
+    reader = csv.DictReader(_io.StringIO(text))
+    missing = [k for k in FIDUCIAL_COLUMNS if k not in (reader.fieldnames or [])]
+    if missing:
+        raise InputError(f"{path}: expected CSV columns {','.join(FIDUCIAL_COLUMNS)}; missing {', '.join(missing)}")
+    return Fiducials.from_rows(list(reader), str(path))
