@@ -6,7 +6,7 @@ defect flags; speed against StereoSGBM on one 2048 x 2048 pair; cost per
 image as the board grows; the same inspection with the Zhang and SC cameras.
 
 Run:  PYTHONPATH=src python bench/bench_inspect.py [--boards 12] [--grid 2x2] [--supersample 3]
-          [--sections accuracy,speed,scaling,cameras,tiles] [--blur]
+          [--sections accuracy,speed,scaling,cameras,tiles,placement] [--blur]
 
 By default the inspection corrects the blur the calibration measured on
 the plate's dot rims (camera.json ``blur``).  ``--blur`` adds two accuracy
@@ -471,12 +471,63 @@ def tiles(cams: dict, tile_mm: float = 8.0) -> dict:
     return out
 
 
+#: The placement section's board: clamped this far off its given origin (um, um, degrees).
+PLACEMENT = (150.0, -100.0, 0.25)
+
+
+def placement(cams: dict) -> dict:
+    """The board's placement measured on its fiducials: a 2 x 2 board of
+    2048 x 2048 images (seed 200) with three fiducials, clamped
+    :data:`PLACEMENT` off the origin its manifest gives, inspected with our
+    MCCo camera with the fiducials and with the origin as given: the
+    placement's error against the truth, the deposits' centroid and volume
+    errors in the board frame, the good deposits flagged, the time."""
+    from microcal.pipeline.inspect import inspect_dataset
+    from microcal.simulate.board import simulate_board
+
+    dx, dy, deg = PLACEMENT
+    d = WORK / f"board_fid_g2x2_ss{OPTS['supersample']}"
+    if not (d / "dataset.json").is_file():
+        simulate_board(d, preset=PRESET, grid=(2, 2), seed=200, supersample=OPTS["supersample"], fiducials=True,
+                       placement_um=(dx, dy), placement_deg=deg)
+    tr = read_json(d / "truth.json")
+    true = tr["board"]["placement"]
+    out = {}
+    print(f"\n== The board's placement from its fiducials (2 x 2 board, clamped {dx:g} / {dy:g} um and {deg:g} deg "
+          "off its given origin; our MCCo camera) ==")
+    for use in (True, False):
+        t0 = time.perf_counter()
+        run = inspect_dataset(d, cams["mcco"], fiducials=None if use else False)
+        dt = time.perf_counter() - t0
+        acc = summarise(errors(run, tr))
+        r = {"total_s": dt, "c_rms_um": acc["c_rms_um"], "vol_rms_pct_all": acc["vol_rms_pct_all"],
+             "n_good": acc["n_good"], "false_flags_good": acc["false_flags_good"]}
+        if use:
+            pl = run["placement"]
+            t = np.radians(deg)
+            R = np.array([[np.cos(t), -np.sin(t)], [np.sin(t), np.cos(t)]])
+            fe = [1000 * float(np.hypot(*(np.array(f["stage_xy_mm"]) - np.array(true["origin_stage_xy_mm"])
+                                         - R @ [ft["x_mm"], ft["y_mm"]])))
+                  for f, ft in zip(pl["fiducials"], tr["fiducials"])]
+            r.update(origin_err_um=[1000 * (a - b) for a, b in zip(pl["origin_stage_xy_mm"], true["origin_stage_xy_mm"])],
+                     rotation_err_deg=pl["rotation_deg"] - deg, fiducial_err_um=fe,
+                     residual_rms_um=pl["residual_rms_um"])
+            print(f"placement: origin off the truth by {r['origin_err_um'][0]:+.2f} / {r['origin_err_um'][1]:+.2f} um, "
+                  f"rotation by {r['rotation_err_deg']:+.4f} deg; the fiducials {min(fe):.2f}-{max(fe):.2f} um from "
+                  f"their true places (fit residual RMS {r['residual_rms_um']:.2f} um)")
+        print(f"{'with the fiducials' if use else 'the origin as given'}: centroid error {acc['c_rms_um']:.2f} um RMS, "
+              f"volume error {acc['vol_rms_pct_all']:.2f} % RMS over {acc['n_good']} good deposits, "
+              f"{acc['false_flags_good']} flagged; {dt:.1f} s", flush=True)
+        out["fiducials" if use else "given_origin"] = r
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--boards", type=int, default=12, help="boards of ~120 deposits (4 images each at 2x2; 12: 1182 good)")
     ap.add_argument("--grid", default="2x2", help="stage grid of the accuracy boards, NXxNY")
     ap.add_argument("--supersample", type=int, default=3, help="rays per pixel along each axis (1: point-sampled)")
-    ap.add_argument("--sections", default="accuracy,cameras,speed,scaling,tiles")
+    ap.add_argument("--sections", default="accuracy,cameras,speed,scaling,tiles,placement")
     ap.add_argument("--no-peer", action="store_true", help="skip the StereoSGBM-only run")
     ap.add_argument("--dense", action="store_true", help="also the dense map's figures without the cap fit")
     ap.add_argument("--blur", action="store_true",
@@ -498,6 +549,8 @@ def main() -> None:
         res["scaling"] = scaling(cams)
     if "tiles" in secs:
         res["tiles"] = tiles(cams)
+    if "placement" in secs:
+        res["placement"] = placement(cams)
     res["options"] = {"grid": list(OPTS["grid"]), "supersample": OPTS["supersample"], "boards": a.boards}
     write_json(WORK / "results.json", res)
 
