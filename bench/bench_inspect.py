@@ -6,7 +6,7 @@ defect flags; speed against StereoSGBM on one 2048 x 2048 pair; cost per
 image as the board grows; the same inspection with the Zhang and SC cameras.
 
 Run:  PYTHONPATH=src python bench/bench_inspect.py [--boards 12] [--grid 2x2] [--supersample 3]
-          [--sections accuracy,speed,scaling,cameras,tiles,placement] [--blur]
+          [--sections accuracy,speed,scaling,cameras,tiles,placement,repeatability] [--blur]
 
 By default the inspection corrects the blur the calibration measured on
 the plate's dot rims (camera.json ``blur``).  ``--blur`` adds two accuracy
@@ -104,7 +104,7 @@ def errors(run: dict, truth: dict) -> dict:
                      "h_err_um": r.height_max_um - t["height_um"],
                      "vol_u_rel_pct": 100 * r.volume_u_pct / r.volume_pct if r.volume_pct > 0 else np.nan,
                      "vol_u_pct": r.volume_u_pct,
-                     "h_u_um": r.height_u_um,
+                     "h_u_um": r.height_u_um, "c_u_um": r.offset_u_um,
                      "c_err_um": 1000 * float(np.hypot(r.centroid_x_mm - t["centroid_mm"][0],
                                                        r.centroid_y_mm - t["centroid_mm"][1]))})
     return rows
@@ -152,6 +152,8 @@ def summarise(rows: list) -> dict:
     out["vol_rms_pct_all"] = _rms([r["vol_err_pct"] for r in good])
     out["vol_z_rms_all"] = _rms([r["vol_err_pct"] / r["vol_u_rel_pct"] for r in good])
     out["h_z_rms"] = _rms([r["h_err_um"] / r["h_u_um"] for r in good])
+    # the centroid's error (radial) against its stated radial u (sqrt(u_x^2 + u_y^2))
+    out["c_z_rms"] = _rms([r["c_err_um"] / r["c_u_um"] for r in good])
     out["h_rms_um"] = _rms([r["h_err_um"] for r in good])
     out["h_mean_um"] = float(np.nanmean([r["h_err_um"] for r in good]))
     out["c_rms_um"] = _rms([r["c_err_um"] for r in good])
@@ -239,7 +241,7 @@ def print_accuracy(res: dict) -> None:
           f"programmed volume (a reading within k u of a limit with u above 5 % is 'uncertain')")
     print(f"stated volume uncertainty: RMS u {ours['vol_u_rms_pct_5nl']:.2f} % (5 nl), {ours['vol_u_rms_pct_50nl']:.2f} % "
           f"(50 nl); RMS of error / u {ours['vol_z_rms_5nl']:.2f}, {ours['vol_z_rms_50nl']:.2f}, all sizes "
-          f"{ours['vol_z_rms_all']:.2f}; height {ours['h_z_rms']:.2f} (1 = honest)")
+          f"{ours['vol_z_rms_all']:.2f}; height {ours['h_z_rms']:.2f}; centroid {ours['c_z_rms']:.2f} (1 = honest)")
     print(f"the same with guard bands k = 2 (--guard 2): {ours['detected_guard_2']}, false flags on good deposits "
           f"{ours['false_flags_good_guard_2']}")
     print(f"with the volume window at {MID_WINDOW[0]:.0f}-{MID_WINDOW[1]:.0f} %: flagged {ours['detected_75_125']}, "
@@ -471,6 +473,49 @@ def tiles(cams: dict, tile_mm: float = 8.0) -> dict:
     return out
 
 
+#: The repeatability section: the noise seeds of the re-imaged board (accuracy board 0, seed 100).
+REPEATS = (1, 2, 3, 4, 5)
+
+
+def repeat_study(cams: dict) -> dict:
+    """The same board (accuracy board 0: seed 100, 2 x 2 stage grid) imaged
+    again with new sensor noise and stage errors (``noise_seed`` 1-5) and
+    inspected with our MCCo camera each time: each deposit's spread over
+    the runs, pooled (:mod:`microcal.inspect.repeatability`), against the
+    uncertainty the runs stated less the calibration's share."""
+    from microcal.inspect.repeatability import repeatability
+    from microcal.pipeline.inspect import inspect_dataset
+    from microcal.simulate.board import simulate_board
+
+    runs = []
+    for ns in REPEATS:
+        d = WORK / f"board_0_g2x2_ss{OPTS['supersample']}_noise{ns}"
+        if not (d / "dataset.json").is_file():
+            t0 = time.perf_counter()
+            simulate_board(d, preset=PRESET, grid=(2, 2), seed=100, supersample=OPTS["supersample"], noise_seed=ns)
+            print(f"simulated {d.name} in {time.perf_counter() - t0:.0f} s", flush=True)
+        runs.append([r.to_dict() for r in inspect_dataset(d, cams["mcco"])["results"]])
+    res = repeatability(runs, [f"noise seed {ns}" for ns in REPEATS])
+    p = res["pooled"]
+    print(f"\n== Repeatability: board seed 100 imaged {len(REPEATS)} times (new sensor noise and stage errors), "
+          "our MCCo camera ==")
+    print(f"{p['deposits']} deposits pooled ({res['left_out']} left out: missing or not seen; {p['not_pooled']} "
+          f"not pooled: bridged, dense figures); flags differ between runs on {len(res['flag_changes'])}")
+    print(f"volume sd {p['sd_volume_pct']:.2f} % of the programmed volume (median {p['median_sd_volume_pct']:.2f} %; "
+          f"P/T {p['p_to_t_volume']:.3f} of the "
+          f"50-150 % window), height sd {p['sd_height_um']:.2f} um, centroid sd {p['sd_centroid_um']:.2f} um "
+          f"(the board's shift from run to run {p['sd_board_shift_um']:.2f} um, each deposit's own "
+          f"{p['sd_centroid_local_um']:.2f} um)")
+    print(f"sd / stated u less the calibration's share (1: honest): volume {p['sd_over_u_volume']:.2f}, height "
+          f"{p['sd_over_u_height']:.2f}, centroid {p['sd_over_u_centroid']:.2f}")
+    for nl, q in res["by_volume_nl"].items():
+        print(f"  {nl:>3s} nl ({q['deposits']:3d}): volume sd {q['sd_volume_pct']:.2f} % (stated u "
+              f"{q['u_volume_random_pct']:.2f} %), height sd {q['sd_height_um']:.2f} um, centroid sd "
+              f"{q['sd_centroid_um']:.2f} um", flush=True)
+    res.pop("deposits")
+    return res
+
+
 #: The placement section's board: clamped this far off its given origin (um, um, degrees).
 PLACEMENT = (150.0, -100.0, 0.25)
 
@@ -527,7 +572,7 @@ def main() -> None:
     ap.add_argument("--boards", type=int, default=12, help="boards of ~120 deposits (4 images each at 2x2; 12: 1182 good)")
     ap.add_argument("--grid", default="2x2", help="stage grid of the accuracy boards, NXxNY")
     ap.add_argument("--supersample", type=int, default=3, help="rays per pixel along each axis (1: point-sampled)")
-    ap.add_argument("--sections", default="accuracy,cameras,speed,scaling,tiles,placement")
+    ap.add_argument("--sections", default="accuracy,cameras,speed,scaling,tiles,placement,repeatability")
     ap.add_argument("--no-peer", action="store_true", help="skip the StereoSGBM-only run")
     ap.add_argument("--dense", action="store_true", help="also the dense map's figures without the cap fit")
     ap.add_argument("--blur", action="store_true",
@@ -551,6 +596,8 @@ def main() -> None:
         res["tiles"] = tiles(cams)
     if "placement" in secs:
         res["placement"] = placement(cams)
+    if "repeatability" in secs:
+        res["repeatability"] = repeat_study(cams)
     res["options"] = {"grid": list(OPTS["grid"]), "supersample": OPTS["supersample"], "boards": a.boards}
     write_json(WORK / "results.json", res)
 

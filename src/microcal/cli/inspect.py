@@ -109,3 +109,44 @@ def register(app: typer.Typer) -> None:
             s = run["summary"]
             con.print(f"{s['deposits']} deposits, {s['flagged']} flagged "
                       f"({', '.join(f'{k} {v}' for k, v in s['flags'].items() if v)}); wrote {out}/")
+
+    app.command("repeatability")(repeatability)
+
+
+def repeatability(
+    inspections: list[Path] = typer.Argument(..., help="Two or more folders written by `microcal inspect` "
+                                             "of one board (or their deposits.json)."),
+    out: Path = typer.Option(None, "--out", help="New folder for repeatability.json and .csv (default: "
+                             "print only)."),
+    json_out: bool = typer.Option(False, "--json", help="Print one JSON object on stdout."),
+):
+    """The repeatability of inspections of one board: each deposit's spread over the runs, pooled, against
+    the uncertainty the runs stated.
+
+    Example: microcal repeatability run1/ run2/ run3/ --out repeatability/
+    """
+    from microcal.io import to_jsonable
+    from microcal.pipeline.repeatability import repeatability_study
+
+    res = repeatability_study(inspections, out)
+    p = res["pooled"]
+    summary = {"runs": len(res["runs"]), "deposits": p["deposits"], "left_out": res["left_out"],
+               "pooled": p, "by_volume_nl": res["by_volume_nl"], "flag_changes": res["flag_changes"],
+               **({"out": str(out)} if out is not None else {})}
+    if json_out:
+        typer.echo(json.dumps(to_jsonable(summary)))
+        return
+    typer.echo(f"{len(res['runs'])} runs, {p['deposits']} deposits measured alike in every run "
+               f"({res['left_out']} left out, missing or not seen; {p['not_pooled']} bridged): volume sd {p['sd_volume_pct']:.2f} % of the programmed volume "
+               f"(P/T {p['p_to_t_volume']:.3f}), height sd {p['sd_height_um']:.2f} um, centroid sd "
+               f"{p['sd_centroid_um']:.2f} um; sd / stated u (less the calibration's share) "
+               f"{p['sd_over_u_volume']:.2f} (1: honest)")
+    for nl, q in res["by_volume_nl"].items():
+        typer.echo(f"  {nl} nl ({q['deposits']}): volume sd {q['sd_volume_pct']:.2f} %, stated u "
+                   f"{q['u_volume_random_pct']:.2f} %, height sd {q['sd_height_um']:.2f} um, centroid sd "
+                   f"{q['sd_centroid_um']:.2f} um")
+    if res["flag_changes"]:
+        typer.echo(f"flags differ between runs on {len(res['flag_changes'])} deposit(s): ids "
+                   f"{', '.join(map(str, res['flag_changes'][:20]))}")
+    if out is not None:
+        typer.echo(f"wrote {out}/")

@@ -96,6 +96,8 @@ def board(
                                     help="Rays per pixel along each axis (1: the pixel centre only)."),
     fiducials: bool = typer.Option(False, "--fiducials", help="Three fiducials (1 mm copper discs) at the "
                                    "deposit grid's corners instead of deposits: fiducials.csv."),
+    noise_seed: int = typer.Option(None, "--noise-seed", help="The sensor noise and the stage's errors from this "
+                                   "seed, the board from --seed: the same board imaged again."),
     placement: str = typer.Option("0,0,0", "--placement", help="DX,DY,DEG: the board clamped DX, DY um and DEG "
                                   "degrees off the origin the manifest gives (truth.json board.placement)."),
     json_out: bool = typer.Option(False, "--json", help="Print one JSON object on stdout."),
@@ -131,7 +133,7 @@ def board(
         path = simulate_board(out, preset=preset, grid=_parse_grid(grid), seed=seed, step_mm=step_mm,
                               pitch_mm=pitch_mm, volumes_nl=vols, defect_rate=defect_rate, specular=specular, quick=quick,
                               supersample=supersample, area=area, fiducials=fiducials, placement_um=(dx, dy),
-                              placement_deg=deg)
+                              placement_deg=deg, noise_seed=noise_seed)
     truth = json.loads((Path(path).parent / "truth.json").read_text())
     res = {"dataset": str(path), "truth": str(Path(path).parent / "truth.json"),
            "program": str(Path(path).parent / "deposits.csv"), "deposits": len(truth["deposits"]),

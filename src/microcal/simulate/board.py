@@ -699,7 +699,8 @@ def simulate_board(out_dir, preset: str = "10mm-5.9", grid=(2, 2), seed: int = 0
                    specular: float = BOARD["specular"], noise: bool = True,
                    stage_repeat_um: float = 1.0, truth_cell_mm: float = 0.01,
                    board_origin_mm=(0.0, 0.0), supersample: int = 3, area: str = "common",
-                   fiducials: bool = False, placement_um=(0.0, 0.0), placement_deg: float = 0.0) -> Path:
+                   fiducials: bool = False, placement_um=(0.0, 0.0), placement_deg: float = 0.0,
+                   noise_seed: int | None = None) -> Path:
     """Write a board dataset: ``board_NN.png``, ``dataset.json`` (images with
     role ``inspection`` and ``stage_xy_mm``, the program's file name and the board
     origin), ``deposits.csv`` (the print program), ``truth.json`` and
@@ -719,6 +720,10 @@ def simulate_board(out_dir, preset: str = "10mm-5.9", grid=(2, 2), seed: int = 0
         named by the manifest's ``board.fiducials``), and the board's
         placement error against the origin the manifest gives
         (:func:`make_board`; truth.json ``board.placement``).
+    noise_seed : int, optional
+        The stage's repeatability errors and the sensor noise from this
+        seed, the board from ``seed``: the same board imaged again (e.g.
+        for a repeatability study); default: both from ``seed``.
     area : {"common", "union"}
         Where deposits are laid out: the area every image sees ("common"),
         or all of the grid's footprints that two or more images see
@@ -770,6 +775,8 @@ def simulate_board(out_dir, preset: str = "10mm-5.9", grid=(2, 2), seed: int = 0
                        defect_rate=defect_rate, defects=defects, board_origin_mm=board_origin_mm,
                        mm_per_px=p.mm_per_px / max(int(supersample), 1), specular=specular,
                        fiducials=fiducials, placement_um=placement_um, placement_deg=placement_deg)
+    if noise_seed is not None:
+        rng = np.random.default_rng([int(seed), int(noise_seed)])
     focus = BOARD["focus_above_board_mm"]
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -804,7 +811,8 @@ def simulate_board(out_dir, preset: str = "10mm-5.9", grid=(2, 2), seed: int = 0
     with atomic_write(out / "truth_height_um.tiff", "wb") as fh:
         fh.write(buf.getvalue())
     truth = {
-        "seed": seed, "preset": p.name, "optics": p.to_dict(),
+        "seed": seed, **({"noise_seed": int(noise_seed)} if noise_seed is not None else {}),
+        "preset": p.name, "optics": p.to_dict(),
         "board": {"z_mm": 0.0, "origin_stage_xy_mm": list(map(float, board_origin_mm)),
                   "focus_z_mm": focus, "grid": [nx, ny], "step_mm": step, "supersample": int(supersample),
                   **scene.params,
