@@ -93,6 +93,10 @@ def test_one_board_imaged_three_times(three_runs, tmp_path):
     images' noise and the stage's 1 um errors are new each time; the board
     and the camera the same)."""
     root, outs = three_runs
+    # the same board (its truth), imaged anew (other images)
+    t1, t2 = (json.loads((root / f"board{k}" / "truth.json").read_text()) for k in (1, 2))
+    assert t1["deposits"] == t2["deposits"] and t1["noise_seed"] == 1 and t2["noise_seed"] == 2
+    assert (root / "board1" / "board_00.png").read_bytes() != (root / "board2" / "board_00.png").read_bytes()
     r = run("repeatability", *outs, "--out", tmp_path / "rep", "--json")
     assert r.returncode == 0, r.stderr
     res = json.loads(r.stdout)

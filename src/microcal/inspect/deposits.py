@@ -76,9 +76,9 @@ class Thresholds:
         ``excess``.  A reading outside the window keeps its flag whatever
         its u.  Default 5 %: six standard uncertainties are then at most 30 %
         of the default window's 100 % width (a precision-to-tolerance ratio
-        of 0.3, the edge of what gauge studies call marginal); the bench's
-        deposits read 0.3-2 %.  0: off (every such reading is judged
-        against the nearer limit, as before).
+        of 0.3, the edge of what gauge studies call marginal); on the
+        bench's 12 boards no good deposit's u exceeds 2.2 %.  0: off
+        (every such reading is judged against the nearer limit, as before).
     missing_texture_dn : a deposit whose programmed footprint (its inner
         60 %) shows a median local grey-level standard deviation below this
         has no paste there: ``missing``, whatever height the matching read
