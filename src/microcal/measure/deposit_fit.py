@@ -573,7 +573,7 @@ def _models(coefs, cameras, cell_xy, z_ref: float, sel, loss: str, blur_mm: floa
 def fit_cap(coefs, cameras, cell_xy, z_ref: float, start, weight=None,
             max_nfev: int = 30, loss: str = "soft_l1", fix_plane: bool = False,
             warm: CapFit | None = None, uncertainty: bool = True, blur_mm: float = 0.0,
-            kernel: bool = True) -> CapFit:
+            kernel: bool = True, ftol: float = 1e-6) -> CapFit:
     """Fit the cap-on-plane model (module docstring) to one deposit's window.
 
     Parameters
@@ -613,6 +613,9 @@ def fit_cap(coefs, cameras, cell_xy, z_ref: float, start, weight=None,
         Evaluate the model by the compiled kernel
         (:mod:`microcal.measure.cap_kernel`) where it applies; False: by the
         numpy path alone (the reference; the same solution to ~1e-10).
+    ftol : float
+        The solver's relative cost decrease at which it stops
+        (:func:`_levenberg_marquardt`).
 
     Returns
     -------
@@ -644,7 +647,7 @@ def fit_cap(coefs, cameras, cell_xy, z_ref: float, start, weight=None,
         q0 = _warm_start(q0, warm, views, xc, yc, fix_plane)
     q0 = np.clip(q0, lo + 1e-9, hi - 1e-9)
     fixed = np.array([4, 5, 6]) if fix_plane else None
-    p, pt, cost, it, status = _levenberg_marquardt(model, q0, lo, hi, scale, max_nfev, loss, fixed=fixed)
+    p, pt, cost, it, status = _levenberg_marquardt(model, q0, lo, hi, scale, max_nfev, loss, ftol=ftol, fixed=fixed)
     message = f"{_STATUS[status]} after {it} iterations"
     a, h = float(p[2]), float(p[3])
     vol = np.pi * h * (3 * a * a + h * h) / 6.0 * 1e3

@@ -53,6 +53,17 @@ REFIT_PLANE_MM = 1e-3
 HELD_WINDOW = (1.15, 0.08)
 
 
+#: The first pass's stopping tolerance (relative cost decrease): its fits
+#: give the pooled planes and the held-plane pass's start, and each is
+#: fitted again.  Against the held pass's 1e-6 it takes 5.1 evaluations a
+#: fit instead of 6.7 on the speed section's board (2.6 of 11.6 ms a fit);
+#: on the bench's 12 boards the RMS volume errors moved by -0.01 / +0.00
+#: percentage point (5 / 50 nl), the flags not at all; on the true camera's
+#: 2 x 2 test board (40 good deposits) 0.72 -> 0.74 % RMS, mean -0.32 ->
+#: -0.34 %, height 0.54 -> 0.55 um.
+FIRST_PASS_FTOL = 1e-5
+
+
 def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=None, *,
              cell_mm: float = 0.01, grid=None, plane_rounds: int = 1, progress=None,
              warm_start: bool = True, blur_mm: float = 0.0, held_window=HELD_WINDOW, only=None,
@@ -120,6 +131,7 @@ def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=No
         # same window, the views resampled a little higher or lower)
         f = fit_deposit(images, cameras, c, a0, h0, z_ref, cell_mm=cell_mm, others_mm=centres[near],
                         rounds=0, ortho=ortho, uncertainty=uncertainty, blur_mm=blur_mm,
+                        ftol=FIRST_PASS_FTOL if not uncertainty else 1e-6,
                         **({"warm": prev} if warm_start and prev is not None else {}))
         return n, f, c, near
 
