@@ -168,3 +168,39 @@ def test_one_fiducial_places_the_origin_and_says_the_rotation_is_not_measured(pl
     run = inspect_dataset(d, cam, blur_mm=0.0, fiducials=one, fit=False)
     assert run["placement"]["rotation_deg"] == 0.0 and len(run["placement"]["fiducials"]) == 1
     assert any("rotation is not" in w for w in run["warnings"])
+
+
+def test_your_own_board_from_a_folder_of_images(placed_board, tmp_path):
+    """A user's walk: board images and their stage positions (no manifest),
+    `microcal init --role inspection --stage-csv`, `init --check`, then
+    `microcal inspect` with the program, the fiducials and the origin as
+    options: the same placement as from the simulator's own manifest."""
+    import shutil
+
+    d, cam, tr, run0, _ = placed_board
+    own = tmp_path / "own"
+    own.mkdir()
+    man = json.loads((d / "dataset.json").read_text())
+    with open(tmp_path / "stage.csv", "w") as fh:
+        fh.write("path,x_mm,y_mm\n")
+        for im in man["images"]:
+            shutil.copy(d / im["path"], own / im["path"])
+            fh.write(f"{im['path']},{im['stage_xy_mm'][0]},{im['stage_xy_mm'][1]}\n")
+    r = _run("init", own, "--role", "inspection", "--stage-csv", tmp_path / "stage.csv")
+    assert r.returncode == 0 and "none (board images)" in r.stdout + r.stderr, r.stdout + r.stderr
+    r = _run("init", "--check", own)
+    assert r.returncode == 0, r.stdout + r.stderr
+    cj = tmp_path / "camera.json"
+    cj.write_text(json.dumps(dict(cam, model="pinhole", version=1)))
+    out = tmp_path / "out"
+    r = _run("inspect", own, "--camera", cj, "--program", d / "deposits.csv", "--fiducials", d / "fiducials.csv",
+             "--board-origin", "0,0", "--blur-um", "0", "--dense-only", "--out", out)
+    assert r.returncode == 0, r.stderr
+    pl = json.loads((out / "deposits.json").read_text())["placement"]
+    assert pl["origin_stage_xy_mm"] == pytest.approx(run0["placement"]["origin_stage_xy_mm"], abs=1e-9)
+    # a board object naming a file that is not there is a problem the check names
+    m = json.loads((own / "dataset.json").read_text())
+    m["board"] = {"program": "deposits.csv"}
+    (own / "dataset.json").write_text(json.dumps(m))
+    r = _run("init", "--check", own)
+    assert r.returncode == 2 and "board.program" in r.stdout + r.stderr

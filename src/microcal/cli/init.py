@@ -91,7 +91,9 @@ def register(app: typer.Typer) -> None:
         imgs = man["images"]
         w, h = man["camera"]["image_size"]
         con.print(f"wrote {path}: {len(imgs)} images ({w}x{h} px, {man['camera']['bit_depth']}-bit), "
-                  f"role {imgs[0]['role']}, target {man.get('target') or 'NOT SET'}", highlight=False)
+                  f"role {imgs[0]['role']}, target "
+                  f"{man.get('target') or ('none (board images)' if imgs[0]['role'] == 'inspection' else 'NOT SET')}",
+                  highlight=False)
         for c in man["_comments"]:
             if c.isupper() or c.startswith(("NO ", "THE ")):
                 con.print(f"warning: {c}", highlight=False)

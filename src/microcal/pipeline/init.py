@@ -279,7 +279,14 @@ def build_manifest(folder, kind: str = "perspective", *, target=None, role: str 
     stage = read_stage_csv(stage_csv, [im["path"] for im in images]) if stage_csv is not None else {}
     tgt = resolve_target(target, root, cwd) if target is not None else find_target(root)
     comments = list(_COMMENTS_PERSPECTIVE if kind == "perspective" else _COMMENTS_TELECENTRIC)
-    if tgt is None:
+    if role == "inspection":
+        # board images need no target; the program, origin and fiducials
+        # come from the manifest's "board" object or from `microcal inspect`
+        comments.insert(1, "Board images (role inspection): no target needed. Name the print program, the "
+                           "board origin and the fiducials here as \"board\": {\"program\": \"deposits.csv\", "
+                           "\"origin_stage_xy_mm\": [x, y], \"fiducials\": \"fiducials.csv\"} or give them to "
+                           "microcal inspect (--program, --board-origin, --fiducials).")
+    elif tgt is None:
         comments.insert(1, f"NO TARGET FOUND: set 'target' to {builtin_hint()}.")
     if len(sizes) > 1:
         comments.insert(1, f"THE IMAGES DIFFER IN SIZE ({', '.join(f'{w}x{h}' for w, h in sizes)}): "
@@ -377,6 +384,25 @@ def _target_word(job, rec) -> tuple[str, str | None]:
     return f"{spec} ({len(t)} markers)", None
 
 
+def _board_problems(ds) -> list:
+    """What is wrong with a board dataset's ``board`` object (files it names
+    that are not there)."""
+    board = ds.manifest.get("board")
+    if board is None:
+        return []
+    if not isinstance(board, dict):
+        return ["'board' must be an object: {\"program\": ..., \"origin_stage_xy_mm\": [x, y], \"fiducials\": ...}"]
+    out = []
+    for k in ("program", "fiducials"):
+        if board.get(k) and not (ds.root / str(board[k])).is_file():
+            out.append(f"board.{k}: {ds.root / str(board[k])} not found")
+    org = board.get("origin_stage_xy_mm")
+    if org is not None and not (isinstance(org, (list, tuple)) and len(org) == 2
+                                and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in org)):
+        out.append(f"board.origin_stage_xy_mm: expected [x, y] in mm, got {org!r}")
+    return out
+
+
 def check_dataset(folder) -> dict:
     """Validate a manifest and say what each command will do with each image.
 
@@ -413,10 +439,12 @@ def check_dataset(folder) -> dict:
             if key not in targets:
                 targets[key] = _target_word(job, rec)
             tword, tprob = targets[key]
-            if tprob and rec.role != "other":
+            if tprob and rec.role not in ("other", "inspection"):
                 probs.append(tprob)
         else:
             tword = "-"
+        if rec.role == "inspection" and rec.stage_xy_mm is None:
+            probs.append("role 'inspection' needs stage_xy_mm (the stage position of the image)")
         if ds.kind == "telecentric":
             missing = [k for k in _NEEDS_TELECENTRIC.get(rec.role, ()) if k not in rec.extra]
             if missing:
@@ -429,10 +457,14 @@ def check_dataset(folder) -> dict:
                      "problems": probs})
         problems.extend(f"{rec.name}: {p}" for p in probs)
     if ds.kind == "perspective":
-        by = {r: len(ds.by_role(r)) for r in ("calibration", "evaluation", "zhang")}
-        if by["calibration"] == 0 and by["zhang"] == 0:
+        by = {r: len(ds.by_role(r)) for r in ("calibration", "evaluation", "zhang", "inspection")}
+        if by["calibration"] == 0 and by["zhang"] == 0 and by["inspection"] == 0:
             problems.append("no image has role 'calibration' or 'zhang': 'microcal calibrate' has nothing to use")
-        if by["evaluation"] == 0:
+        elif by["calibration"] == 0 and by["zhang"] == 0:
+            notes.append("board images only: 'microcal inspect' with a camera calibrated on another dataset")
+        if by["inspection"]:
+            problems.extend(_board_problems(ds))
+        if by["evaluation"] == 0 and by["inspection"] == 0:
             notes.append("no image has role 'evaluation': 'microcal evaluate' and --method sc2d cannot run")
         if by["calibration"] == 1:
             notes.append("one calibration image: mc, mcco and mcco-joint need several views (they warn)")
