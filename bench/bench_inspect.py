@@ -511,8 +511,9 @@ def repeat_study(cams: dict) -> dict:
           f"{p['sd_over_u_height']:.2f}, centroid {p['sd_over_u_centroid']:.2f}")
     for nl, q in res["by_volume_nl"].items():
         print(f"  {nl:>3s} nl ({q['deposits']:3d}): volume sd {q['sd_volume_pct']:.2f} % (stated u "
-              f"{q['u_volume_random_pct']:.2f} %), height sd {q['sd_height_um']:.2f} um, centroid sd "
-              f"{q['sd_centroid_um']:.2f} um", flush=True)
+              f"{q['u_volume_random_pct']:.2f} %, sd / u {q['sd_over_u_volume']:.2f}), height sd "
+              f"{q['sd_height_um']:.2f} um, centroid sd {q['sd_centroid_um']:.2f} um (sd / u "
+              f"{q['sd_over_u_centroid']:.2f})", flush=True)
     res.pop("deposits")
     return res
 
