@@ -804,13 +804,14 @@ def _ply(hmap, step: int = 2) -> bytes:
     return head.encode("ascii") + P.tobytes()
 
 
-def check_output_folder(out_dir) -> Path:
+def check_output_folder(out_dir, files=OUTPUT_FILES) -> Path:
     """``out_dir`` as a Path; InputError when it is a file or already holds
-    one of :data:`OUTPUT_FILES` (nothing a user has is overwritten)."""
+    one of ``files`` (default :data:`OUTPUT_FILES`; nothing a user has is
+    overwritten)."""
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise InputError(f"{out}: exists and is not a folder")
-    for f in OUTPUT_FILES:
+    for f in files:
         if (out / f).exists():
             raise InputError(f"{out / f}: exists already; choose another --out folder (nothing was overwritten)")
     return out

@@ -44,6 +44,7 @@ def repeatability_study(inspections, out_dir=None) -> dict:
     must agree."""
     from microcal.inspect.repeatability import repeatability
     from microcal.io import atomic_write, write_json
+    from microcal.pipeline.inspect import check_output_folder
 
     names = [str(d) for d in inspections]
     runs, wins = [], []
@@ -57,12 +58,7 @@ def repeatability_study(inspections, out_dir=None) -> dict:
                          f"({wins[0][0]:g}-{wins[0][1]:g} %): judge the runs alike")
     res = repeatability(runs, names, window_pct=wins[0] if wins else (50.0, 150.0))
     if out_dir is not None:
-        out = Path(out_dir)
-        if out.exists() and not out.is_dir():
-            raise InputError(f"{out}: exists and is not a folder")
-        for f in OUTPUT_FILES:
-            if (out / f).exists():
-                raise InputError(f"{out / f}: exists already; choose another --out folder (nothing was overwritten)")
+        out = check_output_folder(out_dir, OUTPUT_FILES)
         out.mkdir(parents=True, exist_ok=True)
         write_json(out / "repeatability.json", {"model": "repeatability", "version": 1, **res}, overwrite=False)
         keys = ["id", "volume_nominal_nl", "n", "mean_volume_pct", "sd_volume_pct", "u_volume_random_pct",

@@ -314,12 +314,18 @@ def _pair_bridges(kind, nx: int) -> np.ndarray:
     """Pair each ``bridged`` deposit with its row neighbour (``kind`` is
     edited: a deposit without a free neighbour is made ``none``); the
     partner's row per deposit, -1 for none."""
+    return _pair(kind, lambda i: i + 1 if (i + 1) % nx != 0 else i - 1)
+
+
+def _pair(kind, neighbour) -> np.ndarray:
+    """:func:`_pair_bridges` with the row neighbour of deposit ``i`` given by
+    ``neighbour(i)`` (-1 or out of range: none)."""
     n = len(kind)
     partner = np.full(n, -1)
     for i in np.flatnonzero(kind == "bridged"):
         if partner[i] >= 0:
             continue
-        j = i + 1 if (i + 1) % nx != 0 else i - 1   # the row neighbour
+        j = neighbour(i)
         if j < 0 or j >= n or partner[j] >= 0 or kind[j] not in ("none", "bridged"):
             kind[i] = "none"
             continue
@@ -368,25 +374,14 @@ def _pair_bridges_xy(kind, nom, pitch_mm: float) -> np.ndarray:
     """:func:`_pair_bridges` for a grid with positions left out (the
     fiducials' corners): the row neighbour is the deposit one pitch to the
     right (else to the left) of the nominal centre ``nom``."""
-    n = len(kind)
-    partner = np.full(n, -1)
-    for i in np.flatnonzero(kind == "bridged"):
-        if partner[i] >= 0:
-            continue
-        j = -1
+    def neighbour(i):
         for dx in (pitch_mm, -pitch_mm):
             d = np.hypot(nom[:, 0] - nom[i, 0] - dx, nom[:, 1] - nom[i, 1])
             if d.min() < 0.5 * pitch_mm:
-                j = int(np.argmin(d))
-                break
-        if j < 0 or partner[j] >= 0 or kind[j] not in ("none", "bridged"):
-            kind[i] = "none"
-            continue
-        kind[j] = "bridged"
-        partner[i], partner[j] = j, i
-    for i in np.flatnonzero((kind == "bridged") & (partner < 0)):
-        kind[i] = "none"
-    return partner
+                return int(np.argmin(d))
+        return -1
+
+    return _pair(kind, neighbour)
 
 
 def _height_patches(caps_a, ridges_a, kind, partner, mm_per_px: float, rng) -> list:

@@ -356,28 +356,32 @@ class PrintProgram:
             raise InputError(f"{where}: {exc}") from None
 
 
+def _read_table(path, what: str, columns) -> tuple:
+    """A program's or fiducials' file: ``("json", the parsed object)`` or
+    ``("csv", its rows)`` (the header checked for ``columns``)."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: {what} file not found")
+    text = path.read_text(encoding="utf-8", errors="replace")
+    if path.suffix.lower() == ".json":
+        try:
+            return "json", json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise InputError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno})") from None
+    reader = csv.DictReader(_io.StringIO(text))
+    missing = [k for k in columns if k not in (reader.fieldnames or [])]
+    if missing:
+        raise InputError(f"{path}: expected CSV columns {','.join(columns)}; missing {', '.join(missing)}")
+    return "csv", list(reader)
+
+
 def read_program(path, board_origin_mm=None) -> PrintProgram:
     """Read a print program from a CSV or JSON file (module docstring).
 
     ``board_origin_mm`` overrides the file's own.
     """
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(f"{path}: program file not found")
-    text = path.read_text(encoding="utf-8", errors="replace")
-    if path.suffix.lower() == ".json":
-        try:
-            d = json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise InputError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno})") from None
-        prog = PrintProgram.from_dict(d, where=str(path))
-    else:
-        reader = csv.DictReader(_io.StringIO(text))
-        missing = [k for k in PROGRAM_COLUMNS if k not in (reader.fieldnames or [])]
-        if missing:
-            raise InputError(f"{path}: expected CSV columns {','.join(PROGRAM_COLUMNS)}; "
-                             f"missing {', '.join(missing)}")
-        prog = PrintProgram.from_rows(list(reader), str(path))
+    kind, data = _read_table(path, "program", PROGRAM_COLUMNS)
+    prog = PrintProgram.from_dict(data, where=str(path)) if kind == "json" else PrintProgram.from_rows(data, str(path))
     if board_origin_mm is not None:
         prog = prog.placed(board_origin_mm, prog.rotation_deg)
     return prog
@@ -386,19 +390,7 @@ def read_program(path, board_origin_mm=None) -> PrintProgram:
 def read_fiducials(path) -> Fiducials:
     """Read the board's fiducials from a CSV (``id,x_mm,y_mm,diameter_um``)
     or a JSON file (a program's ``{"fiducials": [...]}``, or the list)."""
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(f"{path}: fiducials file not found")
-    text = path.read_text(encoding="utf-8", errors="replace")
-    if path.suffix.lower() == ".json":
-        try:
-            d = json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise InputError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno})") from None
-        rows = d.get("fiducials") if isinstance(d, dict) else d
-        return Fiducials.from_rows(rows, str(path))
-    reader = csv.DictReader(_io.StringIO(text))
-    missing = [k for k in FIDUCIAL_COLUMNS if k not in (reader.fieldnames or [])]
-    if missing:
-        raise InputError(f"{path}: expected CSV columns {','.join(FIDUCIAL_COLUMNS)}; missing {', '.join(missing)}")
-    return Fiducials.from_rows(list(reader), str(path))
+    kind, data = _read_table(path, "fiducials", FIDUCIAL_COLUMNS)
+    if kind == "json":
+        data = data.get("fiducials") if isinstance(data, dict) else data
+    return Fiducials.from_rows(data, str(path))
