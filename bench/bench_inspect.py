@@ -478,28 +478,31 @@ def tiles(cams: dict, tile_mm: float = 8.0) -> dict:
 REPEATS = (1, 2, 3, 4, 5)
 
 
-def repeat_study(cams: dict) -> dict:
+def repeat_study(cams: dict, stage_um: float = 1.0) -> dict:
     """The same board (accuracy board 0: seed 100, 2 x 2 stage grid) imaged
     again with new sensor noise and stage errors (``noise_seed`` 1-5) and
     inspected with our MCCo camera each time: each deposit's spread over
     the runs, pooled (:mod:`microcal.inspect.repeatability`), against the
-    uncertainty the runs stated less the calibration's share."""
+    uncertainty the runs stated less the calibration's share.  ``stage_um``:
+    the stage's repeatability errors of the simulated images (1 um, the
+    bench's; ``--repeat-stage-um 0``: none, to see what they add)."""
     from microcal.inspect.repeatability import repeatability
     from microcal.pipeline.inspect import inspect_dataset
     from microcal.simulate.board import simulate_board
 
     runs = []
     for ns in REPEATS:
-        d = WORK / f"board_0_g2x2_ss{OPTS['supersample']}_noise{ns}"
+        d = WORK / (f"board_0_g2x2_ss{OPTS['supersample']}_noise{ns}" + ("" if stage_um == 1.0 else f"_stage{stage_um:g}"))
         if not (d / "dataset.json").is_file():
             t0 = time.perf_counter()
-            simulate_board(d, preset=PRESET, grid=(2, 2), seed=100, supersample=OPTS["supersample"], noise_seed=ns)
+            simulate_board(d, preset=PRESET, grid=(2, 2), seed=100, supersample=OPTS["supersample"], noise_seed=ns,
+                           stage_repeat_um=stage_um)
             print(f"simulated {d.name} in {time.perf_counter() - t0:.0f} s", flush=True)
         runs.append([r.to_dict() for r in inspect_dataset(d, cams["mcco"])["results"]])
     res = repeatability(runs, [f"noise seed {ns}" for ns in REPEATS])
     p = res["pooled"]
-    print(f"\n== Repeatability: board seed 100 imaged {len(REPEATS)} times (new sensor noise and stage errors), "
-          "our MCCo camera ==")
+    print(f"\n== Repeatability: board seed 100 imaged {len(REPEATS)} times (new sensor noise and stage errors of "
+          f"{stage_um:g} um), our MCCo camera ==")
     print(f"{p['deposits']} deposits pooled ({res['left_out']} left out: missing or not seen; {p['not_pooled']} "
           f"not pooled: bridged, dense figures); flags differ between runs on {len(res['flag_changes'])}")
     print(f"volume sd {p['sd_volume_pct']:.2f} % of the programmed volume (median {p['median_sd_volume_pct']:.2f} %; "
@@ -579,6 +582,8 @@ def main() -> None:
     ap.add_argument("--dense", action="store_true", help="also the dense map's figures without the cap fit")
     ap.add_argument("--blur", action="store_true",
                     help="also with the blur not corrected and with the simulator's stated blur (optics_blur_mm)")
+    ap.add_argument("--repeat-stage-um", type=float, default=1.0,
+                    help="the repeatability section's stage errors (um; 0: none)")
     a = ap.parse_args()
     OPTS["grid"] = tuple(int(v) for v in a.grid.lower().split("x"))
     OPTS["supersample"] = a.supersample
@@ -599,7 +604,7 @@ def main() -> None:
     if "placement" in secs:
         res["placement"] = placement(cams)
     if "repeatability" in secs:
-        res["repeatability"] = repeat_study(cams)
+        res["repeatability"] = repeat_study(cams, a.repeat_stage_um)
     res["options"] = {"grid": list(OPTS["grid"]), "supersample": OPTS["supersample"], "boards": a.boards}
     write_json(WORK / "results.json", res)
 
