@@ -27,3 +27,18 @@ def real_data() -> Path:
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(12345)
+
+
+def _one_line_error(r, *needles):
+    """A command's bad-input outcome: exit 2, one line on stderr, no
+    traceback, each of ``needles`` in it."""
+    assert r.returncode == 2, r.stderr
+    assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    for n in needles:
+        assert n in r.stderr, r.stderr
+
+
+@pytest.fixture
+def one_line_error():
+    """:func:`_one_line_error`, for the CLI tests' bad input."""
+    return _one_line_error

@@ -71,52 +71,45 @@ def test_inspect_writes_its_files(board, tmp_path):
     assert r2.returncode == 2 and "exists already" in r2.stderr and len(r2.stderr.strip().splitlines()) == 1
 
 
-def _one_line_error(r, *needles):
-    assert r.returncode == 2, r.stderr
-    assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
-    for n in needles:
-        assert n in r.stderr, r.stderr
-
-
-def test_a_negative_tile_is_refused(board, tmp_path):
+def test_a_negative_tile_is_refused(board, tmp_path, one_line_error):
     d, cam, _ = board
-    _one_line_error(run("inspect", d, "--camera", cam, "--tile-mm", "-2", "--out", tmp_path / "o"),
+    one_line_error(run("inspect", d, "--camera", cam, "--tile-mm", "-2", "--out", tmp_path / "o"),
                     "--tile-mm", "expected a tile side in mm")
     assert not (tmp_path / "o").exists()
 
 
-def test_program_outside_every_image(board, tmp_path):
+def test_program_outside_every_image(board, tmp_path, one_line_error):
     d, cam, _ = board
     p = tmp_path / "far.csv"
     p.write_text("id,x_mm,y_mm,volume_nl,diameter_um\n1,80,80,5,330\n2,81,80,5,330\n")
-    _one_line_error(run("inspect", d, "--camera", cam, "--program", p, "--out", tmp_path / "o"),
+    one_line_error(run("inspect", d, "--camera", cam, "--program", p, "--out", tmp_path / "o"),
                     "far.csv", "no deposit of the program lies inside any image")
 
 
-def test_camera_of_another_size(board, tmp_path):
+def test_camera_of_another_size(board, tmp_path, one_line_error):
     d, cam, _ = board
     c = json.loads(cam.read_text())
     c["image_size"] = [2048, 2048]
     bad = tmp_path / "camera2048.json"
     bad.write_text(json.dumps(c))
-    _one_line_error(run("inspect", d, "--camera", bad, "--out", tmp_path / "o"),
+    one_line_error(run("inspect", d, "--camera", bad, "--out", tmp_path / "o"),
                     "board_00.png", "768 x 768 px", "2048 x 2048")
 
 
-def test_images_that_do_not_overlap(board, tmp_path):
+def test_images_that_do_not_overlap(board, tmp_path, one_line_error):
     d, cam, _ = board
     d2 = tmp_path / "apart"
     shutil.copytree(d, d2)
     m = json.loads((d2 / "dataset.json").read_text())
     m["images"][1]["stage_xy_mm"] = [60.0, 0.0]
     (d2 / "dataset.json").write_text(json.dumps(m))
-    _one_line_error(run("inspect", d2, "--camera", cam, "--out", tmp_path / "o"), "dataset.json", "overlap")
+    one_line_error(run("inspect", d2, "--camera", cam, "--out", tmp_path / "o"), "dataset.json", "overlap")
 
 
 @pytest.mark.parametrize("value", ["-1", "nan", "250"])
-def test_blur_out_of_range(board, tmp_path, value):
+def test_blur_out_of_range(board, tmp_path, value, one_line_error):
     d, cam, _ = board
-    _one_line_error(run("inspect", d, "--camera", cam, "--out", tmp_path / "o", f"--blur-um={value}"),
+    one_line_error(run("inspect", d, "--camera", cam, "--out", tmp_path / "o", f"--blur-um={value}"),
                     "--blur-um", "0 to 100")
     assert not (tmp_path / "o").exists()
 
@@ -146,13 +139,13 @@ def test_the_camera_blur_is_used_at_the_board_depth(board, tmp_path):
     assert doc0["blur_um"] == 0.0 and doc0["blur_source"] == "off"
 
 
-def test_a_broken_blur_table(board, tmp_path):
+def test_a_broken_blur_table(board, tmp_path, one_line_error):
     d, cam, _ = board
     c = json.loads(cam.read_text())
     c["blur"] = {"depth_mm": [32.0, 31.0], "sigma_px": [0.5, 0.6]}
     bad = tmp_path / "camera_badblur.json"
     bad.write_text(json.dumps(c))
-    _one_line_error(run("inspect", d, "--camera", bad, "--out", tmp_path / "o"), "camera_badblur.json",
+    one_line_error(run("inspect", d, "--camera", bad, "--out", tmp_path / "o"), "camera_badblur.json",
                     "blur", "depth_mm")
     assert not (tmp_path / "o").exists()
 

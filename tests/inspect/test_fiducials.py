@@ -131,14 +131,7 @@ def test_the_placement_is_written_and_reported(placed_board, tmp_path):
     assert "board placement: origin (" in page and "from 3 fiducial(s) (F1, F2, F3" in page
 
 
-def _one_line_error(r, *needles):
-    assert r.returncode == 2, r.stderr
-    assert "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
-    for n in needles:
-        assert n in r.stderr, r.stderr
-
-
-def test_wrong_fiducials_are_one_line_errors(placed_board, tmp_path):
+def test_wrong_fiducials_are_one_line_errors(placed_board, tmp_path, one_line_error):
     d, cam, tr, _, _ = placed_board
     cj = tmp_path / "camera.json"
     cj.write_text(json.dumps(dict(cam, model="pinhole", version=1)))
@@ -146,14 +139,14 @@ def test_wrong_fiducials_are_one_line_errors(placed_board, tmp_path):
     # F2 listed 2 mm from where it is: nothing there
     far = tmp_path / "far.csv"
     far.write_text(Fiducials(fid.ids, fid.xy_mm + [[0, 0], [0, 2.0], [0, 0]], fid.diameter_um).to_csv())
-    _one_line_error(_run("inspect", d, "--camera", cj, "--out", tmp_path / "o1", "--fiducials", far),
+    one_line_error(_run("inspect", d, "--camera", cj, "--out", tmp_path / "o1", "--fiducials", far),
                     "fiducial 'F2'", "not found within 0.5 mm", "board_0")
     # F3 listed 0.2 mm off: found, but 0.2 mm from where the other two place the board
     off = tmp_path / "off.csv"
     off.write_text(Fiducials(fid.ids, fid.xy_mm + [[0, 0], [0, 0], [0.2, 0]], fid.diameter_um).to_csv())
-    _one_line_error(_run("inspect", d, "--camera", cj, "--out", tmp_path / "o2", "--fiducials", off),
+    one_line_error(_run("inspect", d, "--camera", cj, "--out", tmp_path / "o2", "--fiducials", off),
                     "from where the other fiducials place the board")
-    _one_line_error(_run("inspect", d, "--camera", cj, "--out", tmp_path / "o3", "--fiducial-search-mm", "-1"),
+    one_line_error(_run("inspect", d, "--camera", cj, "--out", tmp_path / "o3", "--fiducial-search-mm", "-1"),
                     "--fiducial-search-mm")
     for o in ("o1", "o2", "o3"):
         assert not (tmp_path / o).exists()
