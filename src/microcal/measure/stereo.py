@@ -897,7 +897,7 @@ def coarse_plane(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: fl
 def reconstruct(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: float = 0.01,
                 bbox_mm=None, z_guess_mm: float | None = None, refine: bool = True,
                 sigmas=None, min_texture_dn: float = 6.0, not_board_mm=None, lattice_mm=None,
-                progress=None, keep_views: bool = False) -> HeightMap:
+                progress=None, keep_views: bool = False, coarse_z_mm: float | None = None) -> HeightMap:
     """Images of one board from several stage positions -> fused height map.
 
     Parameters
@@ -925,6 +925,10 @@ def reconstruct(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: flo
         ``progress(step_name)`` after each step.
     keep_views : bool
         Keep the views the refinement used in the map (``HeightMap.views``).
+    coarse_z_mm : float, optional
+        The coarse search's board plane when the caller has it already
+        (:func:`coarse_plane`, e.g. where the fiducials were looked for):
+        that search is not run again.
 
     Raises
     ------
@@ -966,8 +970,9 @@ def reconstruct(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: flo
     # images blurred to that scale and resampled onto 4 x 4 cells, what the
     # full-resolution views' 4 x 4-cell averages held, for a sixteenth of
     # the resampling)
-    zb = coarse_plane(images, cameras, cell_mm=cell_mm, bbox_mm=bbox_mm, z_guess_mm=z0, not_board_mm=not_board_mm,
-                      lattice_mm=lattice_mm)
+    zb = float(coarse_z_mm) if coarse_z_mm is not None else \
+        coarse_plane(images, cameras, cell_mm=cell_mm, bbox_mm=bbox_mm, z_guess_mm=z0, not_board_mm=not_board_mm,
+                     lattice_mm=lattice_mm)
     # then the plane again from SGBM on 2 x 2-cell averages of views
     # resampled at that plane (some 10-40 um off the board), and the views
     # resampled at the plane found; there the half-resolution pass

@@ -402,7 +402,8 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
     n_all = len(prog)
     tiles = plan_tiles(prog, cams, inside, tile_mm, sum(int(np.prod(cam.image_size)) for cam in cams))
     ctx = dict(cal=cal, cam_name=cam_name, where=where, thresholds=thresholds, cell_mm=cell_mm, refine=refine,
-               fit=fit, blur_mm=blur_mm, program=program, root=ds.root, recs=recs)
+               fit=fit, blur_mm=blur_mm, program=program, root=ds.root, recs=recs,
+               coarse_z_mm=None if placement is None else placement["board_plane_mm"])
     use_fit = refine and fit
     areas = [(list(range(len(imgs))), prog, None)] if tiles is None else \
         [(t["views"], _sub_program(prog, t["deposits"]), t) for t in tiles]
@@ -673,7 +674,8 @@ def _dense_area(imgs, cams, prog, ctx: dict) -> dict:
         hmap = reconstruct(imgs, cams, cell_mm=ctx["cell_mm"], bbox_mm=ctx.get("bbox_mm") or _area_bbox(prog),
                            refine=ctx["refine"], keep_views="during_measure" in ctx,
                            z_guess_mm=None, not_board_mm=np.c_[c, 0.6e-3 * prog.diameter_um],
-                           lattice_mm=ctx.get("lattice_mm"), progress=lambda name: tick(name, 1.0))
+                           lattice_mm=ctx.get("lattice_mm"), progress=lambda name: tick(name, 1.0),
+                           coarse_z_mm=ctx.get("coarse_z_mm"))
     except DegenerateGeometryError as exc:
         raise InputError(f"{where}: {exc} (stage positions "
                          f"{[list(r.stage_xy_mm) for r in ctx['recs']]})") from None

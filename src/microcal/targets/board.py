@@ -32,7 +32,7 @@ from __future__ import annotations
 import csv
 import io as _io
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -271,19 +271,15 @@ class PrintProgram:
 
     def subset(self, idx) -> "PrintProgram":
         """The deposits at rows ``idx``, with the same placement and fiducials."""
-        return PrintProgram(self.ids[idx], self.xy_mm[idx], self.volume_nl[idx], self.diameter_um[idx],
-                            board_origin_mm=self.board_origin_mm, rotation_deg=self.rotation_deg,
-                            fiducials=self.fiducials)
+        return replace(self, ids=self.ids[idx], xy_mm=self.xy_mm[idx], volume_nl=self.volume_nl[idx],
+                       diameter_um=self.diameter_um[idx])
 
     def placed(self, board_origin_mm, rotation_deg: float = 0.0) -> "PrintProgram":
         """The same program on another placement (e.g. measured on the fiducials)."""
-        return PrintProgram(self.ids, self.xy_mm, self.volume_nl, self.diameter_um,
-                            board_origin_mm=board_origin_mm, rotation_deg=rotation_deg, fiducials=self.fiducials)
+        return replace(self, board_origin_mm=board_origin_mm, rotation_deg=rotation_deg)
 
     def with_fiducials(self, fiducials: Fiducials | None) -> "PrintProgram":
-        return PrintProgram(self.ids, self.xy_mm, self.volume_nl, self.diameter_um,
-                            board_origin_mm=self.board_origin_mm, rotation_deg=self.rotation_deg,
-                            fiducials=fiducials)
+        return replace(self, fiducials=fiducials)
 
     @property
     def height_um(self) -> np.ndarray:
@@ -350,8 +346,7 @@ class PrintProgram:
         except (TypeError, ValueError):
             raise InputError(f"{where}: key 'rotation_deg' expected a number, got {d.get('rotation_deg')!r}") from None
         try:
-            return PrintProgram(prog.ids, prog.xy_mm, prog.volume_nl, prog.diameter_um, board_origin_mm=org,
-                                rotation_deg=rot, fiducials=fid)
+            return replace(prog, rotation_deg=rot, fiducials=fid)
         except InputError as exc:
             raise InputError(f"{where}: {exc}") from None
 
