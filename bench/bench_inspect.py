@@ -106,7 +106,9 @@ def errors(run: dict, truth: dict) -> dict:
                      "vol_u_pct": r.volume_u_pct,
                      "h_u_um": r.height_u_um, "c_u_um": r.offset_u_um,
                      "c_err_um": 1000 * float(np.hypot(r.centroid_x_mm - t["centroid_mm"][0],
-                                                       r.centroid_y_mm - t["centroid_mm"][1]))})
+                                                       r.centroid_y_mm - t["centroid_mm"][1])),
+                     "c_err_xy_um": [1000 * (r.centroid_x_mm - t["centroid_mm"][0]),
+                                     1000 * (r.centroid_y_mm - t["centroid_mm"][1])]})
     return rows
 
 
@@ -157,6 +159,9 @@ def summarise(rows: list) -> dict:
     out["h_rms_um"] = _rms([r["h_err_um"] for r in good])
     out["h_mean_um"] = float(np.nanmean([r["h_err_um"] for r in good]))
     out["c_rms_um"] = _rms([r["c_err_um"] for r in good])
+    # the centroid errors' mean (x, y): what every board shares (the camera's)
+    xy = np.array([r["c_err_xy_um"] for r in good], float).reshape(-1, 2)
+    out["c_mean_xy_um"] = [float(v) for v in np.nanmean(xy, axis=0)] if len(xy) else [float("nan")] * 2
     want = {"missing": "missing", "volume-50": "insufficient", "volume-150": "excess"}
     out["detected"] = _flag_detections(rows, want, "flags")
     # the plain window (no guard band): flagged when the reading itself is outside
@@ -242,7 +247,8 @@ def print_accuracy(res: dict) -> None:
           f"programmed volume (a reading within k u of a limit with u above 5 % is 'uncertain')")
     print(f"stated volume uncertainty: RMS u {ours['vol_u_rms_pct_5nl']:.2f} % (5 nl), {ours['vol_u_rms_pct_50nl']:.2f} % "
           f"(50 nl); RMS of error / u {ours['vol_z_rms_5nl']:.2f}, {ours['vol_z_rms_50nl']:.2f}, all sizes "
-          f"{ours['vol_z_rms_all']:.2f}; height {ours['h_z_rms']:.2f}; centroid {ours['c_z_rms']:.2f} (1 = honest)")
+          f"{ours['vol_z_rms_all']:.2f}; height {ours['h_z_rms']:.2f}; centroid {ours['c_z_rms']:.2f} (1 = honest; "
+          f"the centroid errors' mean {ours['c_mean_xy_um'][0]:+.2f} / {ours['c_mean_xy_um'][1]:+.2f} um)")
     print(f"the same with guard bands k = 2 (--guard 2): {ours['detected_guard_2']}, false flags on good deposits "
           f"{ours['false_flags_good_guard_2']}")
     print(f"with the volume window at {MID_WINDOW[0]:.0f}-{MID_WINDOW[1]:.0f} %: flagged {ours['detected_75_125']}, "
@@ -550,7 +556,7 @@ def placement(cams: dict) -> dict:
         run = inspect_dataset(d, cams["mcco"], fiducials=None if use else False)
         dt = time.perf_counter() - t0
         acc = summarise(errors(run, tr))
-        r = {"total_s": dt, "c_rms_um": acc["c_rms_um"], "vol_rms_pct_all": acc["vol_rms_pct_all"],
+        r = {"total_s": dt, "c_rms_um": acc["c_rms_um"], "c_z_rms": acc["c_z_rms"], "vol_rms_pct_all": acc["vol_rms_pct_all"],
              "n_good": acc["n_good"], "false_flags_good": acc["false_flags_good"]}
         if use:
             pl = run["placement"]
@@ -565,7 +571,8 @@ def placement(cams: dict) -> dict:
             print(f"placement: origin off the truth by {r['origin_err_um'][0]:+.2f} / {r['origin_err_um'][1]:+.2f} um, "
                   f"rotation by {r['rotation_err_deg']:+.4f} deg; the fiducials {min(fe):.2f}-{max(fe):.2f} um from "
                   f"their true places (fit residual RMS {r['residual_rms_um']:.2f} um)")
-        print(f"{'with the fiducials' if use else 'the origin as given'}: centroid error {acc['c_rms_um']:.2f} um RMS, "
+        print(f"{'with the fiducials' if use else 'the origin as given'}: centroid error {acc['c_rms_um']:.2f} um RMS "
+              f"(error / u {acc['c_z_rms']:.2f}), "
               f"volume error {acc['vol_rms_pct_all']:.2f} % RMS over {acc['n_good']} good deposits, "
               f"{acc['false_flags_good']} flagged; {dt:.1f} s", flush=True)
         out["fiducials" if use else "given_origin"] = r

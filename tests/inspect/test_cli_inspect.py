@@ -192,9 +192,61 @@ def test_an_uncorrected_stage_is_said_so(board, monkeypatch):
 
     d, cam, _ = board
     ok = inspect_dataset(d, cam, blur_mm=0.0)
-    assert ok["stage_correction_um"] is not None and not any("repeatability" in w for w in ok["warnings"])
+    assert ok["stage_correction_um"] is not None and not any("not corrected" in w for w in ok["warnings"])
     monkeypatch.setattr(stereo, "register_views",
-                        lambda imgs, cams, *a, **k: (list(cams), np.full((len(cams), 2), np.nan)))
+                        lambda imgs, cams, *a, **k: stereo.Registration(
+                            list(cams), np.full((len(cams), 2), np.nan), np.full((2 * len(cams),) * 2, np.nan),
+                            np.array([c.C[:2] for c in cams])))
     bad = inspect_dataset(d, cam, blur_mm=0.0)
     assert bad["stage_correction_um"] is None
     assert any("stage's repeatability error was not corrected" in w and "dataset.json" in w for w in bad["warnings"])
+    # and the centres' u cannot hold a repeatability nobody measured or gave
+    assert any("do not hold the stage's repeatability" in w for w in bad["warnings"])
+    assert all(np.isnan(r.offset_u_stage_um) for r in bad["results"])
+
+
+def test_the_stage_share_of_the_centre_uncertainty(board, tmp_path, one_line_error):
+    # two images side by side: the registration measures the stage's
+    # repeatability on one degree of freedom, and says it may be far off
+    from microcal.pipeline.inspect import inspect_dataset
+
+    d, cam, tr = board
+    own = inspect_dataset(d, cam, blur_mm=0.0)
+    st = own["stage"]
+    assert st["source"].startswith("measured") and st["dof"] == 1
+    assert any("1 degree(s) of freedom" in w and "--stage-repeat-um" in w for w in own["warnings"])
+    # the stage's 1 um stated (the simulator's): every centre's u holds at
+    # least the stage errors' mean over the two views, sigma sqrt(2 / 2)
+    # radial, which no registration can see
+    given = inspect_dataset(d, cam, blur_mm=0.0, stage_repeat_um=1.0)
+    assert given["stage"]["source"] == "given" and 0.0 < given["stage"]["p_consistent"] <= 1.0
+    assert not any("degree(s) of freedom" in w for w in given["warnings"])
+    fitted = [r for r in given["results"] if r.method == "cap-fit"]
+    assert len(fitted) >= 5
+    for r in fitted:
+        assert r.offset_u_stage_um >= 1.0 - 1e-9
+        assert r.offset_u_um >= r.offset_u_stage_um
+    # a stage stated far better than the images show: said so
+    tight = inspect_dataset(d, cam, blur_mm=0.0, stage_repeat_um=0.01)
+    moved = np.max(np.abs(np.diff(np.array(tight["stage_correction_um"]), axis=0)))
+    assert moved > 0.2                     # the 1 um stage errors are there
+    assert any("more than a stage repeatable to 0.01 um" in w for w in tight["warnings"])
+    # in the files a user reads
+    out = tmp_path / "insp"
+    r = run("inspect", d, "--camera", cam, "--out", out, "--stage-repeat-um", "1", "--blur-um", "0")
+    assert r.returncode == 0, r.stderr
+    doc = json.loads((out / "deposits.json").read_text())
+    assert doc["stage"]["repeatability_um"] == 1.0 and doc["stage"]["source"] == "given"
+    assert "repeatability 1.00 um per axis (given)" in (out / "report.html").read_text()
+    assert all(row["offset_u_stage_um"] >= 1.0 - 1e-9 for row in doc["deposits"] if row["method"] == "cap-fit")
+    # bad figures: one line, exit 2, naming what
+    one_line_error(run("inspect", d, "--camera", cam, "--out", tmp_path / "x", "--stage-repeat-um", "-1"),
+                   "--stage-repeat-um", "0 to 1000")
+    man = json.loads((d / "dataset.json").read_text())
+    d2 = tmp_path / "board2"
+    shutil.copytree(d, d2)
+    man["board"] = dict(man.get("board") or {}, stage_repeat_um="fast")
+    (d2 / "dataset.json").write_text(json.dumps(man))
+    one_line_error(run("inspect", d2, "--camera", cam, "--out", tmp_path / "y"),
+                   "dataset.json", "board.stage_repeat_um", "'fast'")
+    assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()

@@ -86,8 +86,9 @@ def _centroid_errors_um(run, tr):
 
 def test_the_fiducials_give_the_board_placement(placed_board):
     """Measured: the origin 0.9 / 1.95 um and the rotation 0.0016 deg off
-    the truth (the three fiducials 0.9-2.6 um off their true places: the
-    stage's 1 um repeatability, which the fiducials do not correct), the
+    the truth (the three fiducials 0.9-2.6 um off their true places: what
+    no registration sees of the stage's 1 um errors, their mean and their
+    share in the board's scale, which the deposits share), the
     deposits' centroids 2.9 um RMS in the board frame against 145 um with
     the origin as given (two good deposits then flagged offset)."""
     d, cam, tr, run, plain = placed_board
@@ -197,3 +198,44 @@ def test_your_own_board_from_a_folder_of_images(placed_board, tmp_path):
     (own / "dataset.json").write_text(json.dumps(m))
     r = _run("init", "--check", own)
     assert r.returncode == 2 and "board.program" in r.stdout + r.stderr
+
+
+def test_fiducials_seen_by_some_views_are_moved_into_the_registered_frame(tmp_path):
+    """A 3 x 3 board of 768 x 768 crops: each corner fiducial is seen by
+    four of the nine views only, so it carries their stage errors; the stage
+    registration's shifts move it into the frame the deposits are measured
+    in (each fiducial by minus the mean shift of its views) and the board
+    is placed again there.  Measured: corrections of 0.4-0.6 um, the origin
+    0.32 um from the truth (0.52 um on the fiducials as measured), the
+    centroids 2.0 um RMS over 21 deposits."""
+    from microcal.io import read_json
+    from microcal.pipeline.inspect import inspect_dataset
+    from microcal.simulate.board import simulate_board
+
+    d = tmp_path / "board"
+    simulate_board(d, grid=(3, 3), image_size=(768, 768), step_mm=4.65, seed=23, area="union",
+                   volumes_nl=(5.0, 20.0, 50.0), defect_rate=0.0, fiducials=True, placement_um=PLACEMENT_UM, placement_deg=PLACEMENT_DEG)
+    tr = read_json(d / "truth.json")
+    c = dict(tr["images"][0]["camera"])
+    R, C = c.pop("R"), c.pop("C")
+    cam = dict(c, poses=[{"path": "true", "R": R, "C": C}], stage_xy_mm=[tr["images"][0]["stage_xy_mm"]])
+    run = inspect_dataset(d, cam, blur_mm=0.0, stage_repeat_um=1.0)
+    pl = run["placement"]
+    assert pl["frame"] == "registered"
+    names = [im["path"] for im in tr["images"]]
+    shifts = np.array(run["stage_correction_um"])
+    partial = 0
+    for f in pl["fiducials"]:
+        views = [names.index(v) for v in f["views"]]
+        np.testing.assert_allclose(f["registration_um"], -shifts[views].mean(axis=0), atol=1e-3)
+        partial += len(views) < len(names)
+    assert partial >= 1 and max(np.hypot(*f["registration_um"]) for f in pl["fiducials"]) > 0.1
+    err = 1000 * (np.array(pl["origin_stage_xy_mm"]) - tr["board"]["placement"]["origin_stage_xy_mm"])
+    assert np.hypot(*err) < 5.0
+    ce = _centroid_errors_um(run, tr)
+    assert ce.size >= 10 and np.sqrt(np.mean(ce ** 2)) < 5.0
+    # the centres' u holds the placement's share: the fiducials' noise
+    # through the fit, at least sigma_f sqrt(2 / n_f) radial
+    fitted = [r for r in run["results"] if r.method == "cap-fit"]
+    floor = 1e-3 * pl["fiducial_sigma_um"] * np.sqrt(2.0 / len(pl["fiducials"]))
+    assert fitted and all(1e-3 * r.offset_u_stage_um >= floor - 1e-9 for r in fitted)

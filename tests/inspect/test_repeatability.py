@@ -89,9 +89,11 @@ def three_runs(tmp_path_factory):
 def test_one_board_imaged_three_times(three_runs, tmp_path):
     """Measured: volume sd 2.54 % of the programmed volume over 35 deposits
     of 5-50 nl (one 4 mm stage pair of 1024 x 1024 crops), sd / stated u
-    1.08 for the volume, 1.24 for the height, 1.28 for the centroid (the
-    images' noise and the stage's 1 um errors are new each time; the board
-    and the camera the same)."""
+    1.09 for the volume, 1.25 for the height, 1.17 for the centroid (1.28
+    before its u held the stage errors the registration cannot correct;
+    1.04 with the stage's 1 um stated instead of measured on the pair's one
+    degree of freedom) (the images' noise and the stage's 1 um errors are
+    new each time; the board and the camera the same)."""
     root, outs = three_runs
     # the same board (its truth), imaged anew (other images)
     t1, t2 = (json.loads((root / f"board{k}" / "truth.json").read_text()) for k in (1, 2))
@@ -111,6 +113,8 @@ def test_one_board_imaged_three_times(three_runs, tmp_path):
     assert 0.1 < res["pooled"]["sd_volume_pct"] < 4.0
     # the stated uncertainty is of the order of the spread
     assert 0.5 < res["pooled"]["sd_over_u_volume"] < 2.5
+    # the centroid's too, now that it holds the stage's share
+    assert 0.6 < res["pooled"]["sd_over_u_centroid"] < 1.6
     # nothing overwritten; bad input is one line
     r2 = run("repeatability", *outs, "--out", tmp_path / "rep")
     assert r2.returncode == 2 and "exists already" in r2.stderr and len(r2.stderr.strip().splitlines()) == 1

@@ -163,7 +163,7 @@ def test_registration_recovers_the_stage_errors(tmp_path):
     # a 2 x 2 board, every view seeing the middle
     imgs, cams, discs, err, want = _registration_case(tmp_path, (2, 2), 2.3)
     grid = stereo.grid_for(cams, 0.0, 0.01)
-    fixed, shifts = stereo.register_views(imgs, cams, grid, 0.0, discs)
+    fixed, shifts = stereo.register_views(imgs, cams, grid, 0.0, discs)[:2]
     assert np.abs(err).max() > 2e-3                # the errors are there to find
     # measured: within 0.19 um of the truth's 1.1-6.2 um (a small board: 16 pads)
     np.testing.assert_allclose(shifts, want, atol=4e-4)
@@ -190,13 +190,13 @@ def test_registration_needs_no_area_that_every_view_sees(tmp_path):
         assert v.image.size < 0.6 * o.size
         assert np.array_equal(v.mask, m[v.box]) and not m.sum() - v.mask.sum()
         np.testing.assert_allclose(v.image[v.mask], o[v.box][v.mask], rtol=0, atol=0.01)
-    _, shifts = stereo.register_views(imgs, cams, grid, 0.0, discs)
+    shifts = stereo.register_views(imgs, cams, grid, 0.0, discs).shifts_mm
     assert np.abs(want).max() > 3e-3
     # measured: within 0.22 um of the truth's up to 6.4 um
     np.testing.assert_allclose(shifts, want, atol=4e-4)
     # views that no pair ties to the rest: not corrected (NaN), not guessed
     far = cams[:2] + [cams[2].moved(60.0, 0.0)]
-    _, sh = stereo.register_views(imgs[:3], far, stereo.grid_for(far, 0.0, 0.01), 0.0, discs)
+    sh = stereo.register_views(imgs[:3], far, stereo.grid_for(far, 0.0, 0.01), 0.0, discs).shifts_mm
     assert np.all(np.isnan(sh))
 
 

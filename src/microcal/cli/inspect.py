@@ -29,6 +29,11 @@ def register(app: typer.Typer) -> None:
                                           "as given."),
         fiducial_search_mm: float = typer.Option(0.5, "--fiducial-search-mm", help="How far from where the "
                                                  "given origin puts it a fiducial is looked for, mm."),
+        stage_repeat_um: float = typer.Option(None, "--stage-repeat-um", help="The stage's repeatability, um "
+                                              "(standard deviation per axis, from its specification): the share "
+                                              "of its errors the image registration cannot correct goes into "
+                                              "each centre's uncertainty. Default: the dataset's "
+                                              "board.stage_repeat_um, else what the registration measures."),
         missing_pct: float = typer.Option(25.0, "--missing-pct", help="Below this volume (%): missing."),
         insufficient_pct: float = typer.Option(50.0, "--insufficient-pct", help="Below this volume (%): insufficient."),
         excess_pct: float = typer.Option(150.0, "--excess-pct", help="Above this volume (%): excess."),
@@ -82,6 +87,9 @@ def register(app: typer.Typer) -> None:
             raise InputError(f"--tile-mm: expected a tile side in mm (0: one area), got {tile_mm!r}")
         if not (0.0 < fiducial_search_mm < float("inf")):
             raise InputError(f"--fiducial-search-mm: expected a radius in mm > 0, got {fiducial_search_mm!r}")
+        if stage_repeat_um is not None and not (0.0 <= stage_repeat_um < 1000.0):
+            raise InputError(f"--stage-repeat-um: expected the stage's repeatability in um, 0 to 1000, "
+                             f"got {stage_repeat_um!r}")
         if no_fiducials and fiducials is not None:
             raise InputError("--fiducials and --no-fiducials: give one or the other")
         check_output_folder(out)          # before minutes of work, not after
@@ -96,7 +104,7 @@ def register(app: typer.Typer) -> None:
                                   refine=not sgbm_only, fit=not dense_only, board_origin_mm=org,
                                   blur_mm=None if blur_um is None else blur_um * 1e-3, tile_mm=tile_mm,
                                   fiducials=False if no_fiducials else fiducials,
-                                  fiducial_search_mm=fiducial_search_mm,
+                                  fiducial_search_mm=fiducial_search_mm, stage_repeat_um=stage_repeat_um,
                                   progress=lambda step, f: bar.update(task, description=step,
                                                                       completed=f))
         for w in run.get("warnings", []):

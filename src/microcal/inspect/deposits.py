@@ -114,8 +114,9 @@ class DepositResult:
     intensity residuals (the image noise and the misfit they show, the board
     plane's spread), combined with the calibration's share where the camera
     carries a covariance (``volume_u_cal_pct``, ``height_u_cal_um``,
-    ``offset_u_cal_um``, also given alone; :func:`add_calibration_uncertainty`): NaN for a dense-map
-    figure (docs/inspection.md)."""
+    ``offset_u_cal_um``, also given alone; :func:`add_calibration_uncertainty`), and the centre's
+    with the stage errors' share the stage registration cannot correct (``offset_u_stage_um``;
+    :func:`add_stage_uncertainty`): NaN for a dense-map figure (docs/inspection.md)."""
 
     id: int
     x_mm: float
@@ -138,6 +139,7 @@ class DepositResult:
     volume_u_cal_pct: float = float("nan")
     height_u_cal_um: float = float("nan")
     offset_u_cal_um: float = float("nan")
+    offset_u_stage_um: float = float("nan")
     confidence: float = 0.0
     plane_cells: int = 0
     method: str = "dense"
@@ -448,5 +450,20 @@ def add_calibration_uncertainty(res: DepositResult, u_volume_rel: float, u_heigh
     if np.isfinite(u_centre_um):
         res.offset_u_cal_um = float(u_centre_um)
         res.offset_u_um = float(np.hypot(res.offset_u_um, res.offset_u_cal_um))
+    res.flags = flags_under(res, thresholds or Thresholds())
+    return res
+
+
+def add_stage_uncertainty(res: DepositResult, u_centre_um: float,
+                          thresholds: Thresholds | None = None) -> DepositResult:
+    """Combine a cap-fit deposit's centre uncertainty with the stage
+    errors' share (radial, um; :mod:`microcal.measure.stage_uncertainty`)
+    in quadrature, record the share alone and flag the deposit again.  A
+    deposit without a cap fit, or a share that is not finite, is left as
+    it is."""
+    if res.method != "cap-fit" or not np.isfinite(u_centre_um):
+        return res
+    res.offset_u_stage_um = float(u_centre_um)
+    res.offset_u_um = float(np.hypot(res.offset_u_um, res.offset_u_stage_um))
     res.flags = flags_under(res, thresholds or Thresholds())
     return res

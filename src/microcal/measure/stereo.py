@@ -53,8 +53,8 @@ import numpy as np
 from microcal.errors import DegenerateGeometryError, InputError
 
 __all__ = ["BoardGrid", "HeightMap", "View", "grid_for", "ortho_image", "view_ortho", "board_plane_z",
-           "sgbm_heights", "refine_heights", "coarse_plane", "reconstruct", "height_to_z", "register_views",
-           "ortho_gradients", "remap_points"]
+           "sgbm_heights", "refine_heights", "coarse_plane", "reconstruct", "height_to_z", "Registration",
+           "register_views", "ortho_gradients", "remap_points"]
 
 
 @dataclass(frozen=True)
@@ -1236,6 +1236,18 @@ def _bare_board(grid: BoardGrid, not_board_mm) -> np.ndarray:
     return board
 
 
+class Registration(NamedTuple):
+    """What :func:`register_views` found.  What it cannot find (the
+    stage errors' mean, and their share in the pattern of a board plane off
+    its plane) and what its shifts' noise leaves: the module
+    :mod:`microcal.measure.stage_uncertainty`."""
+
+    cameras: list              # the corrected cameras C_i - s_i
+    shifts_mm: np.ndarray      # (n, 2) s_i; NaN when not registered
+    noise_cov_mm2: np.ndarray  # (2n, 2n) the shifts' covariance from the image noise (x0, y0, x1, ...)
+    centres_mm: np.ndarray     # (n, 2) the cameras' centres as given (x, y)
+
+
 def register_views(images, cameras, grid: BoardGrid, z_ref: float, not_board_mm=None, *,
                    iterations: int = 4, highpass_cells: float = 8.0, min_cells: int = 2000, views=None):
     """Correct each view's camera centre for the stage's repeatability error
@@ -1262,12 +1274,12 @@ def register_views(images, cameras, grid: BoardGrid, z_ref: float, not_board_mm=
 
     Returns
     -------
-    (cameras, shifts_mm)
-        The corrected cameras ``C_i - s_i`` and the (n, 2) shifts ``s_i``,
+    Registration
+        The corrected cameras ``C_i - s_i``, the (n, 2) shifts ``s_i``
         taken relative to their mean (the frame of the views' mean, in
-        which each view's own error averages).
-        Pairs with enough board edges that do not connect every view: the
-        cameras as given and shifts of NaN.
+        which each view's own error averages) and their covariance from
+        the image noise.  Pairs with enough board edges that do not
+        connect every view: the cameras as given and shifts of NaN.
     """
     import cv2
 
@@ -1335,16 +1347,25 @@ def register_views(images, cameras, grid: BoardGrid, z_ref: float, not_board_mm=
             g += step[2]
             if np.max(np.abs(step[:2])) < 1e-6:
                 break
-        return s, int(use.sum())
+        # the shift's covariance from the image noise (the weighted residuals'
+        # variance through the normal equations at the solution)
+        S = remap_points(stack, jj + s[0] / grid.cell_mm, ii + s[1] / grid.cell_mm).astype(np.float64)
+        res = g * S[:, 0] - ref
+        J = np.stack([g * S[:, 1] / grid.cell_mm, g * S[:, 2] / grid.cell_mm, S[:, 0]], 1)
+        w = 1.0 / np.sqrt(1.0 + (res / (3.0 * 1.4826 * np.median(np.abs(res)) + 1e-6)) ** 2)
+        var = float(np.sum(w * res * res) / max(len(res) - 3, 1))
+        cov = var * np.linalg.inv(J.T @ (J * w[:, None]))[:2, :2]
+        return s, int(use.sum()), cov
 
     # every pair of views that shares enough board edges gives s_b - s_a;
     # the views' shifts are the weighted least-squares solution of those
     # differences (weights: the cells used), their mean zero
+    from scipy.linalg import block_diag
     from scipy.sparse import coo_array
     from scipy.sparse.csgraph import connected_components
 
     nv = len(images)
-    pairs, rhs, wts = [], [], []
+    pairs, rhs, wts, covs = [], [], [], []
     for a in range(nv):
         for b in range(a + 1, nv):
             got = pair_shift(a, b)
@@ -1352,32 +1373,40 @@ def register_views(images, cameras, grid: BoardGrid, z_ref: float, not_board_mm=
                 pairs.append((a, b))
                 rhs.append(got[0])
                 wts.append(np.sqrt(got[1]))
-    shifts = np.full((nv, 2), np.nan)
+                covs.append(got[2])
+    centres = np.array([np.asarray(c.C[:2], float) for c in cameras])
+    failed = Registration(list(cameras), np.full((nv, 2), np.nan), np.full((2 * nv, 2 * nv), np.nan), centres)
     if not pairs:
-        return list(cameras), shifts
+        return failed
     ab = np.asarray(pairs)
     if connected_components(coo_array((np.ones(len(ab)), (ab[:, 0], ab[:, 1])), shape=(nv, nv)),
                             directed=False)[0] > 1:
-        return list(cameras), shifts
+        return failed
     rows = np.zeros((len(ab), nv))
     rows[np.arange(len(ab)), ab[:, 0]] = -1.0
     rows[np.arange(len(ab)), ab[:, 1]] = 1.0
     A = np.vstack([rows * np.asarray(wts)[:, None], np.ones((1, nv))])
-    B = np.vstack([np.asarray(rhs) * np.asarray(wts)[:, None], np.zeros((1, 2))])
-    shifts = np.linalg.lstsq(A, B, rcond=None)[0]
+    # the shifts are linear in the pairs' shifts: M (views x pairs), the
+    # same for x and y
+    M = np.linalg.lstsq(A, np.vstack([np.diag(wts), np.zeros((1, len(ab)))]), rcond=None)[0]
     # in the frame of the views' mean (each view's own error averages in)
-    shifts -= shifts.mean(axis=0)
+    M -= M.mean(axis=0)
+    shifts = M @ np.asarray(rhs)
     # a board plane off z_ref shifts the views in proportion to their
     # centres, (C_i - mean C) k: that part is the plane's (the local planes
     # take it), not the stage's; taken as stage error it would scale the
     # board laterally (k of 0.3 % is 14 um at 5 mm from the middle)
-    dc = np.array([np.asarray(c.C[:2], float) for c in cameras])
-    dc -= dc.mean(axis=0)
+    dc = centres - centres.mean(axis=0)
+    Q = np.eye(2 * nv)
     if np.sum(dc * dc) > 0:
         k = float(np.sum(dc * shifts) / np.sum(dc * dc))
         shifts -= k * dc
+        Q -= np.outer(dc.ravel(), dc.ravel()) / np.sum(dc * dc)
+    # the shifts' covariance from the pairs' (view-major x, y): Q M cov M^T Q^T
+    Mk = np.kron(M, np.eye(2))
+    cov = Mk @ block_diag(*covs) @ Mk.T
     cams = [c.with_pose(c.R, np.asarray(c.C, float) - np.r_[d, 0.0]) for c, d in zip(cameras, shifts)]
-    return cams, shifts
+    return Registration(cams, shifts, Q @ cov @ Q.T, centres)
 
 
 def ortho_gradients(o: np.ndarray):

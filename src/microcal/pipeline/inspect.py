@@ -309,7 +309,7 @@ def _board_records(ds):
 def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm: float = 0.01,
                     refine: bool = True, fit: bool = True, board_origin_mm=None,
                     blur_mm: float | None = None, tile_mm: float | None = None, progress=None,
-                    fiducials=None, fiducial_search_mm: float = 0.5) -> dict:
+                    fiducials=None, fiducial_search_mm: float = 0.5, stage_repeat_um: float | None = None) -> dict:
     """Inspect the board of a dataset.
 
     Parameters
@@ -354,6 +354,13 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
         images that reach it: :func:`plan_tiles`), so memory stays at a
         tile's.  None (default): tiles only when the whole board would not
         fit in half of the memory available; 0: never.
+    stage_repeat_um : float, optional
+        The stage's repeatability (um, standard deviation per axis), for
+        the share of its errors the stage registration cannot correct in
+        each deposit centre's uncertainty
+        (:mod:`microcal.measure.stage_uncertainty`).  Default: the
+        dataset's ``board.stage_repeat_um``, else what the registration
+        measured; the result's ``"stage"`` says which.
     progress : callable, optional
         ``progress(step, fraction)``.
 
@@ -377,6 +384,7 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
     ds = load_dataset(data_dir)
     where = str(ds.root / "dataset.json")
     prog, program = _board_program(ds, where, program, board_origin_mm, fiducials)
+    stage_um = _stage_repeat(ds, where, stage_repeat_um)
     cal = camera if hasattr(camera, "camera") else load_camera(camera)
     recs = _board_records(ds)
     cams = board_cameras(cal, recs, where)
@@ -403,7 +411,7 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
     tiles = plan_tiles(prog, cams, inside, tile_mm, sum(int(np.prod(cam.image_size)) for cam in cams))
     ctx = dict(cal=cal, cam_name=cam_name, where=where, thresholds=thresholds, cell_mm=cell_mm, refine=refine,
                fit=fit, blur_mm=blur_mm, program=program, root=ds.root, recs=recs,
-               coarse_z_mm=None if placement is None else placement["board_plane_mm"])
+               coarse_z_mm=None if placement is None else placement["board_plane_mm"], stage_um=stage_um)
     use_fit = refine and fit
     areas = [(list(range(len(imgs))), prog, None)] if tiles is None else \
         [(t["views"], _sub_program(prog, t["deposits"]), t) for t in tiles]
@@ -422,12 +430,12 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
         dense.append(a)
         timing["reconstruct"] += a["timing_s"]["reconstruct"]
         timing["measure"] += a["timing_s"]["measure"]
-    warnings, shifts, cal_u, blurs = [], None, "not used (no cap fit)", []
+    warnings, reg, cal_u, blurs = [], None, "not used (no cap fit)", []
     if use_fit:
         t2 = time.perf_counter()
         ortho = None
         if tiles is None:
-            (cams_fit, shifts, reg_w), ortho = dense[0].pop("during_measure")
+            (reg, reg_w), ortho = dense[0].pop("during_measure")
         else:
             # the stage registration over the whole board at once (a tile's
             # overlaps alone may have too few board edges to tie its views)
@@ -435,21 +443,31 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
 
             zb = float(np.median([a["hmap"].z_board_mm for a in dense]))
             grid = grid_for(cams, zb, cell_mm, _area_bbox(prog), lattice_mm=lattice)
-            cams_fit, shifts, reg_w = _register(imgs, cams, prog, grid, zb, where)
+            reg, reg_w = _register(imgs, cams, prog, grid, zb, where)
         tick("register", 1.0)
         timing["fit"] += time.perf_counter() - t2
+        stage, stage_w = _stage_record(reg, stage_um, where)
+        if placement is not None and np.all(np.isfinite(reg.shifts_mm)):
+            # the fiducials in the registered frame, the board placed again there
+            old = prog
+            prog, placement = _placed_registered(prog, placement, reg, cams, [r.path.name for r in recs])
+            areas = [(v, _replaced(sub, old, prog), t) for v, sub, t in areas]
+            for a in dense:
+                _move_results(a["results"], old, prog, thresholds)
         blur_w, cal_w = [], []
         for k, ((views, sub, t), a) in enumerate(zip(areas, dense)):
             only = None if t is None else {n for n, j in enumerate(t["deposits"]) if t["core"][int(j)]}
-            f = _fit_area(a, [imgs[v] for v in views], [cams[v] for v in views], [cams_fit[v] for v in views],
-                          sub, dict(ctx, tick=lambda name, fr, k=k: tick(step(k) + name, fr), only=only, ortho=ortho))
+            f = _fit_area(a, [imgs[v] for v in views], [cams[v] for v in views], [reg.cameras[v] for v in views],
+                          sub, dict(ctx, tick=lambda name, fr, k=k: tick(step(k) + name, fr), only=only, ortho=ortho,
+                                    registration=reg, stage_mm=1e-3 * stage["repeatability_um"],
+                                    fiducials_mm=None if placement is None else placement.get("_sigma")))
             blur_w += [w for w in f["blur_warnings"] if w not in blur_w]
             cal_w += [w for w in f["warnings"] if w not in cal_w]
             cal_u = f["calibration_uncertainty"]
             blurs.append((f["blur_mm"], f["blur_source"]))
             timing["fit"] += f["fit_s"]
         # in the order a user reads them: the blur, the stage, the calibration
-        warnings = blur_w + reg_w + cal_w
+        warnings = blur_w + reg_w + stage_w + cal_w
     blur_mm, blur_source = (float(np.median([b for b, _ in blurs])), blurs[0][1]) if blurs else \
         (0.0, "not used (no cap fit)")
     if tiles is None:
@@ -457,14 +475,17 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
     else:
         res, hmap, tile_info = _merge_tiles(areas, dense, n_all, cell_mm, lattice)
     timing["total"] = time.perf_counter() - t0
+    shifts = None if reg is None else reg.shifts_mm
     out = {"results": res, "hmap": hmap, "program": prog, "summary": summary(res), "timing_s": timing,
            "stage_correction_um": None if shifts is None or not np.all(np.isfinite(shifts))
            else [[round(1000 * float(v), 3) for v in d] for d in shifts],
            "dataset": str(ds.root), "n_images": len(imgs), "blur_um": 1000.0 * float(blur_mm),
            "blur_source": blur_source, "calibration_uncertainty": cal_u,
            "warnings": (placement or {}).get("warnings", []) + warnings}
+    if reg is not None:
+        out["stage"] = stage
     if placement is not None:
-        out["placement"] = {k: v for k, v in placement.items() if k != "warnings"}
+        out["placement"] = {k: v for k, v in placement.items() if k not in ("warnings", "_sigma")}
     if tile_info is not None:
         out["tiles"] = tile_info
     return out
@@ -708,26 +729,152 @@ def _register_on_map(imgs, cams, prog, where: str, hm):
     from microcal.measure.deposit_fit import map_orthos
 
     same = hm.info.get("z_ortho_mm") == hm.z_board_mm
-    reg = _register(imgs, cams, prog, hm.grid, hm.z_board_mm, where, views=hm.views if same else None)
+    reg, warnings = _register(imgs, cams, prog, hm.grid, hm.z_board_mm, where, views=hm.views if same else None)
     hm.views = None     # (done with them: not held beside the next ones)
-    return reg, map_orthos(imgs, reg[0], hm.grid, hm.z_board_mm)
+    return (reg, warnings), map_orthos(imgs, reg.cameras, hm.grid, hm.z_board_mm)
 
 
 def _register(imgs, cams, prog, grid, z_board_mm: float, where: str, views=None):
     """The stage's repeatability error of each view, from the bare board
     (:func:`microcal.measure.stereo.register_views`; ``views``: the images
-    already resampled there): the corrected cameras, the shifts and the
-    warnings."""
-    from microcal.measure.stereo import register_views
+    already resampled there): the registration and the warnings."""
+    from microcal.measure import stereo
 
     discs = np.c_[prog.stage_xy_mm, 0.55e-3 * prog.diameter_um + 0.005]
-    cams_fit, shifts = register_views(imgs, cams, grid, z_board_mm, discs, views=views)
+    reg = stereo.register_views(imgs, cams, grid, z_board_mm, discs, views=views)
     warnings = []
-    if not np.all(np.isfinite(shifts)):
+    if not np.all(np.isfinite(reg.shifts_mm)):
         warnings.append(f"{where}: the stage's repeatability error was not corrected: the images' "
                         "overlaps have too few board edges (pad outlines off the programmed "
                         "deposits) to register every image; the stage positions are used as given")
-    return cams_fit, shifts, warnings
+    return reg, warnings
+
+
+def _stage_repeat(ds, where: str, stage_repeat_um) -> float | None:
+    """The stage's stated repeatability (um per axis): the argument, else
+    the dataset's ``board.stage_repeat_um``, else None (measured)."""
+    key = "stage_repeat_um"
+    if stage_repeat_um is None:
+        stage_repeat_um = (ds.manifest.get("board") or {}).get(key)
+        key = "board.stage_repeat_um"
+        if stage_repeat_um is None:
+            return None
+    try:
+        v = float(stage_repeat_um)
+    except (TypeError, ValueError):
+        v = float("nan")
+    if isinstance(stage_repeat_um, bool) or not (np.isfinite(v) and 0.0 <= v < 1000.0):
+        raise InputError((f"{where}: key {key!r}" if key.startswith("board") else key) + ": expected the stage's "
+                         f"repeatability in um, 0 to 1000, got {stage_repeat_um!r}")
+    return v
+
+
+def _placed_registered(prog, placement: dict, reg, cams, names):
+    """The board placed again on its fiducials moved into the registered
+    frame (each less the mean shift of the views it was measured in), so
+    that the stage errors' mean cancels between them and the deposits; the
+    placement record updated, with the fiducials' noise per axis under
+    ``"_sigma"`` (``(F (n, 2) mm, sigma mm)``: from the rigid fit's residual
+    with three or more fiducials, else from their reprojection RMS, at
+    least 0.1 px)."""
+    from microcal.targets.board import fit_placement
+
+    fids = placement["fiducials"]
+    board_xy = np.array([f["board_xy_mm"] for f in fids])
+    F = np.array([np.asarray(f["stage_xy_mm"], float) - reg.shifts_mm[[names.index(v) for v in f["views"]]].mean(axis=0)
+                  for f in fids])
+    if len(F) >= 2:
+        origin, rot, resid = fit_placement(board_xy, F)
+    else:
+        rot = prog.rotation_deg
+        origin = F[0] - prog.placed((0.0, 0.0), rot).to_stage(board_xy[0])
+        resid = np.zeros((1, 2))
+    far = np.hypot(resid[:, 0], resid[:, 1])
+    if len(F) >= 3:
+        sigma = float(np.sqrt(np.sum(resid ** 2) / (2 * len(F) - 3)))
+        how = f"the rigid fit's residual ({2 * len(F) - 3} degrees of freedom)"
+    else:
+        c = cams[0]
+        mm_px = (float(c.C[2]) - placement["board_plane_mm"]) / float(c.fx)
+        sigma = max(max(f["rms_px"], 0.1) * mm_px / np.sqrt(len(f["views"])) for f in fids)
+        how = "the fiducials' reprojection RMS, at least 0.1 px (too few fiducials for a residual)"
+    rec = dict(placement, origin_stage_xy_mm=[float(v) for v in origin], rotation_deg=float(rot),
+               moved_um=[round(1000.0 * float(v), 2) for v in origin - np.asarray(placement["given_origin_stage_xy_mm"])],
+               residual_rms_um=float(1000.0 * np.sqrt(np.mean(far ** 2))), frame="registered",
+               fiducial_sigma_um=round(1000.0 * sigma, 3), fiducial_sigma_source=how,
+               fiducials=[dict(f, stage_xy_mm=[float(v) for v in x], residual_um=round(1000.0 * float(d), 3),
+                               registration_um=[round(1000.0 * (float(a) - float(b)), 4)
+                                                for a, b in zip(x, f["stage_xy_mm"])])
+                          for f, x, d in zip(fids, F, far)], _sigma=(F, sigma))
+    return prog.placed(origin, rot), rec
+
+
+def _replaced(sub, old, new):
+    """A tile's (or the area's) program on the new placement."""
+    return new if sub is old else sub.placed(new.board_origin_mm, new.rotation_deg)
+
+
+def _move_results(results, old, new, thresholds) -> None:
+    """The dense figures' centroids (board frame) and offsets moved from
+    placement ``old`` to ``new``, flagged again."""
+    from microcal.inspect import Thresholds, flags_under
+
+    for r in results:
+        if not np.isfinite(r.centroid_x_mm):
+            continue
+        b = new.to_board(old.to_stage([r.centroid_x_mm, r.centroid_y_mm]))
+        r.centroid_x_mm, r.centroid_y_mm = float(b[0]), float(b[1])
+        r.offset_x_um = (r.centroid_x_mm - r.x_mm) * 1000.0
+        r.offset_y_um = (r.centroid_y_mm - r.y_mm) * 1000.0
+        r.offset_um = float(np.hypot(r.offset_x_um, r.offset_y_um))
+        r.flags = flags_under(r, thresholds or Thresholds())
+
+
+def _stage_record(reg, stage_um, where: str) -> tuple[dict, list]:
+    """What the run takes as the stage's repeatability (the stated figure,
+    else the registration's own), how the registration bears it out, and
+    the warnings (:mod:`microcal.measure.stage_uncertainty`)."""
+    from microcal.measure.stage_uncertainty import stage_consistency, stage_repeatability
+
+    sig, dof = stage_repeatability(reg)
+    noise = float(np.sqrt(np.mean(np.diag(reg.noise_cov_mm2)))) if np.isfinite(sig) else float("nan")
+    rec = {"measured_um": None if not np.isfinite(sig) else round(1000.0 * sig, 3), "dof": dof,
+           "registration_noise_um": None if not np.isfinite(noise) else round(1000.0 * noise, 4)}
+    warnings = []
+    if stage_um is not None:
+        p = stage_consistency(reg, 1e-3 * stage_um)
+        rec.update(repeatability_um=float(stage_um), source="given", p_consistent=None if not np.isfinite(p) else p)
+        if np.isfinite(p) and p < 1e-3:
+            warnings.append(f"{where}: the stage registration moved the images by {1000.0 * sig:.2f} um per axis "
+                            f"({dof} degrees of freedom), more than a stage repeatable to {stage_um:g} um would "
+                            f"(p = {p:.1g}): the stated repeatability is too small, or the images moved")
+    elif dof > 0:
+        rec.update(repeatability_um=1000.0 * sig, source=f"measured by the stage registration ({dof} degrees of "
+                                                          "freedom)")
+        if dof < 3:
+            warnings.append(f"{where}: the stage's repeatability ({1000.0 * sig:.2f} um) is measured on "
+                            f"{len(reg.shifts_mm)} images ({dof} degree(s) of freedom) and may be far off; give "
+                            "--stage-repeat-um (or board.stage_repeat_um) from the stage's specification")
+    else:
+        rec.update(repeatability_um=float("nan"), source="unknown")
+        warnings.append(f"{where}: the deposits' centre uncertainties do not hold the stage's repeatability "
+                        "(not registered, and none given: --stage-repeat-um)")
+    return rec, warnings
+
+
+def _stage_share(res, reg, prog, z_board_mm: float, sigma_mm: float, thresholds, fiducials=None) -> None:
+    """Add the stage errors' share to each cap-fit deposit's centre
+    uncertainty (:func:`microcal.measure.stage_uncertainty.stage_uncertainty`)."""
+    from microcal.inspect import add_stage_uncertainty
+    from microcal.measure.stage_uncertainty import stage_uncertainty
+
+    fitted = [r for r in res if r.method == "cap-fit"]
+    if not fitted or not np.isfinite(sigma_mm):
+        return
+    xy = prog.to_stage(np.array([[r.centroid_x_mm, r.centroid_y_mm] for r in fitted]))
+    u = stage_uncertainty(reg, xy, z_board_mm, sigma_mm, fiducials=fiducials)
+    for r, uc in zip(fitted, u):
+        add_stage_uncertainty(r, 1000.0 * float(uc), thresholds)
 
 
 def _fit_area(dense: dict, imgs, cams, cams_fit, prog, ctx: dict) -> dict:
@@ -743,6 +890,8 @@ def _fit_area(dense: dict, imgs, cams, cams_fit, prog, ctx: dict) -> dict:
     fit_caps(res, imgs, cams_fit, prog, hmap.z_board_mm, ctx["thresholds"], cell_mm=ctx["cell_mm"], grid=hmap.grid,
              blur_mm=float(blur_mm), progress=lambda k: tick("fit", k / n), only=ctx.get("only"),
              ortho=ctx.get("ortho"))
+    _stage_share(res, ctx["registration"], prog, hmap.z_board_mm, ctx["stage_mm"], ctx["thresholds"],
+                 ctx.get("fiducials_mm"))
     cal_u, w = _calibration_share(res, ctx["cal"], cams, prog, hmap.z_board_mm, ctx["thresholds"],
                                   str(ctx["cam_name"]))
     return {"blur_warnings": warnings, "warnings": w, "calibration_uncertainty": cal_u, "blur_mm": blur_mm,
@@ -826,6 +975,14 @@ def _placement_line(pl: dict) -> str:
             f"{pl['residual_rms_um']:.2f} um); {dx:+.1f}, {dy:+.1f} um from the origin given")
 
 
+def _stage_line(st: dict) -> str:
+    r = st.get("repeatability_um")
+    noise = st.get("registration_noise_um")
+    return (f"repeatability {r:.2f} um per axis ({st['source']}) in the centres' u" if r is not None and np.isfinite(r)
+            else "repeatability unknown: not in the centres' u") + \
+        ("" if noise is None else f"; the registration's own noise {noise:.3f} um")
+
+
 def write_outputs(out_dir, run: dict, meta: dict | None = None) -> dict:
     """Write :data:`OUTPUT_FILES` into ``out_dir`` atomically; an existing
     file is never overwritten (InputError)."""
@@ -851,6 +1008,7 @@ def write_outputs(out_dir, run: dict, meta: dict | None = None) -> dict:
            "grid": hmap.grid.to_dict(), "z_board_mm": hmap.z_board_mm,
            "method": hmap.info.get("method"), "timing_s": run["timing_s"],
            "stage_correction_um": run.get("stage_correction_um"),
+           **({"stage": run["stage"]} if run.get("stage") else {}),
            **({"tiles": run["tiles"]} if run.get("tiles") else {}),
            "blur_um": run.get("blur_um", 0.0), "blur_source": run.get("blur_source"),
            "calibration_uncertainty": run.get("calibration_uncertainty"),
@@ -873,6 +1031,7 @@ def write_outputs(out_dir, run: dict, meta: dict | None = None) -> dict:
                             "blur corrected": f"{run.get('blur_um', 0.0):.2f} um ({run.get('blur_source')})",
                             "calibration's share of u": run.get("calibration_uncertainty"),
                             **({"board placement": _placement_line(run["placement"])} if run.get("placement") else {}),
+                            **({"stage": _stage_line(run["stage"])} if run.get("stage") else {}),
                             **({"warnings": " | ".join(run["warnings"])} if run.get("warnings") else {})})
     with atomic_write(out / "report.html", overwrite=False) as fh:
         fh.write(page)
