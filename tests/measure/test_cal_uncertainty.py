@@ -102,3 +102,19 @@ def test_the_centre_share_is_combined():
     d = DepositResult(id=2, x_mm=0.0, y_mm=0.0, volume_nominal_nl=10.0, diameter_nominal_um=500.0)
     add_calibration_uncertainty(d, 0.001, 0.1, Thresholds(), u_centre_um=1.6)
     assert np.isnan(d.offset_u_um) and np.isnan(d.offset_u_cal_um)
+
+
+def test_a_common_shift_moves_nothing_against_the_fiducials():
+    # the board placed on fiducials that the same cameras measure: the rig's
+    # shift moves them with the deposits, and the placement takes it
+    S = np.array([[4e-4, 1e-4], [1e-4, 1e-4]])
+    F = np.array([[0.5, 0.5, 0.03], [4.0, 0.6, 0.03], [0.7, 4.1, 0.03]])
+    _, _, u_c = calibration_uncertainty(cams(), (["pose0.C0", "pose0.C1"], S), XY, A, H, 0.0, with_centre=True,
+                                        fiducials_mm=F)
+    assert np.all(u_c < 1e-3 * np.sqrt(np.trace(S)))
+    # a fiducial one view sees cannot be triangulated again: left out, the
+    # placement's change from the others
+    far = np.r_[F, [[-12.0, -12.0, 0.03]]]
+    _, _, u_far = calibration_uncertainty(cams(), (["pose0.C0", "pose0.C1"], S), XY, A, H, 0.0, with_centre=True,
+                                          fiducials_mm=far)
+    np.testing.assert_allclose(u_far, u_c, atol=1e-9)

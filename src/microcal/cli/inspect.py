@@ -9,6 +9,33 @@ from pathlib import Path
 import typer
 
 
+def _checked_options(origin: str, blur_um, tile_mm, fiducial_search_mm: float, stage_repeat_um,
+                     both_fiducial_options: bool):
+    """The inspect command's options checked before minutes of work (one
+    line naming the option and what was expected), and the board origin."""
+    from microcal.errors import InputError
+
+    org = None
+    if origin:
+        try:
+            org = [float(v) for v in origin.split(",")]
+            assert len(org) == 2
+        except (ValueError, AssertionError):
+            raise InputError(f"--board-origin: expected X,Y in mm, got {origin!r}") from None
+    if blur_um is not None and not (0.0 <= blur_um < 100.0):
+        raise InputError(f"--blur-um: expected the blur's standard deviation in um, 0 to 100, got {blur_um!r}")
+    if tile_mm is not None and not (0.0 <= tile_mm < float("inf")):
+        raise InputError(f"--tile-mm: expected a tile side in mm (0: one area), got {tile_mm!r}")
+    if not (0.0 < fiducial_search_mm < float("inf")):
+        raise InputError(f"--fiducial-search-mm: expected a radius in mm > 0, got {fiducial_search_mm!r}")
+    if stage_repeat_um is not None and not (0.0 <= stage_repeat_um < 1000.0):
+        raise InputError(f"--stage-repeat-um: expected the stage's repeatability in um, 0 to 1000, "
+                         f"got {stage_repeat_um!r}")
+    if both_fiducial_options:
+        raise InputError("--fiducials and --no-fiducials: give one or the other")
+    return org
+
+
 def register(app: typer.Typer) -> None:
     """Add ``microcal inspect`` to ``app``."""
 
@@ -69,29 +96,12 @@ def register(app: typer.Typer) -> None:
         from rich.console import Console
         from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
-        from microcal.errors import InputError
         from microcal.inspect import Thresholds
         from microcal.io import to_jsonable
         from microcal.pipeline.inspect import check_output_folder, inspect_dataset, write_outputs
 
-        org = None
-        if origin:
-            try:
-                org = [float(v) for v in origin.split(",")]
-                assert len(org) == 2
-            except (ValueError, AssertionError):
-                raise InputError(f"--board-origin: expected X,Y in mm, got {origin!r}") from None
-        if blur_um is not None and not (0.0 <= blur_um < 100.0):
-            raise InputError(f"--blur-um: expected the blur's standard deviation in um, 0 to 100, got {blur_um!r}")
-        if tile_mm is not None and not (0.0 <= tile_mm < float("inf")):
-            raise InputError(f"--tile-mm: expected a tile side in mm (0: one area), got {tile_mm!r}")
-        if not (0.0 < fiducial_search_mm < float("inf")):
-            raise InputError(f"--fiducial-search-mm: expected a radius in mm > 0, got {fiducial_search_mm!r}")
-        if stage_repeat_um is not None and not (0.0 <= stage_repeat_um < 1000.0):
-            raise InputError(f"--stage-repeat-um: expected the stage's repeatability in um, 0 to 1000, "
-                             f"got {stage_repeat_um!r}")
-        if no_fiducials and fiducials is not None:
-            raise InputError("--fiducials and --no-fiducials: give one or the other")
+        org = _checked_options(origin, blur_um, tile_mm, fiducial_search_mm, stage_repeat_um,
+                               no_fiducials and fiducials is not None)
         check_output_folder(out)          # before minutes of work, not after
         th = Thresholds(missing_pct=missing_pct, insufficient_pct=insufficient_pct, excess_pct=excess_pct,
                         offset_fraction=offset_fraction, missing_texture_dn=missing_texture_dn, guard=guard,

@@ -118,7 +118,21 @@ def _triangulate_points(cams, uv, seen):
     return X
 
 
-def calibration_uncertainty(cams, block, xy_mm, a_mm, h_mm, z_board_mm: float, with_centre: bool = False):
+def _rigid_change(F, dF, X):
+    """The change at ``X`` (N, 2) of the rigid placement fitted to points
+    ``F`` (n, 2) when they move by ``dF`` (linearised: the mean move and
+    the rotation about their mean; one point: the move alone)."""
+    fbar = F.mean(axis=0)
+    d = F - fbar
+    t = dF.mean(axis=0)
+    dd = float(np.sum(d * d))
+    th = float(np.sum(d[:, 0] * dF[:, 1] - d[:, 1] * dF[:, 0]) / dd) if len(F) >= 2 and dd > 0 else 0.0
+    r = X - fbar
+    return t + th * np.c_[-r[:, 1], r[:, 0]]
+
+
+def calibration_uncertainty(cams, block, xy_mm, a_mm, h_mm, z_board_mm: float, with_centre: bool = False,
+                            fiducials_mm=None):
     """Standard uncertainties of each deposit's volume (relative) and
     height (mm) from the camera covariance ``block`` (:func:`camera_block`)
     (module docstring).  ``cams``: the board images' cameras (pose 0's
@@ -130,7 +144,11 @@ def calibration_uncertainty(cams, block, xy_mm, a_mm, h_mm, z_board_mm: float, w
     centre (mm; ``sqrt(u_x^2 + u_y^2)``, as the fit's own): the moved
     cameras' triangulated top.  Unlike the volume and height it holds the
     common shift of the cameras, which moves every deposit against the
-    programmed positions alike (pose 0 places the board frame)."""
+    programmed positions alike (pose 0 places the board frame).
+    ``fiducials_mm``: ``(n_f, 3)`` points the board was placed on (rigid
+    fit), triangulated with the same cameras: the centre's share is then
+    the move against the placement the moved cameras would give, in which
+    a common shift cancels."""
     names, S = block
     xy = np.asarray(xy_mm, float).reshape(-1, 2)
     a = np.asarray(a_mm, float).ravel()
@@ -139,14 +157,25 @@ def calibration_uncertainty(cams, block, xy_mm, a_mm, h_mm, z_board_mm: float, w
     if n == 0:
         return np.zeros(0), np.zeros(0)
     P = _deposit_points(xy, a, h, float(z_board_mm))
-    flat = P.reshape(-1, 3)
-    uv = np.stack([c.project(flat, on_fail="nan") for c in cams])
     W, H = cams[0].image_size
-    seen = np.all(np.isfinite(uv), axis=2) & (uv[..., 0] >= 0) & (uv[..., 1] >= 0) & \
-        (uv[..., 0] <= W - 1) & (uv[..., 1] <= H - 1)
+
+    def seen_in(points):
+        uv = np.stack([c.project(points, on_fail="nan") for c in cams])
+        return uv, np.all(np.isfinite(uv), axis=2) & (uv[..., 0] >= 0) & (uv[..., 1] >= 0) & \
+            (uv[..., 0] <= W - 1) & (uv[..., 1] <= H - 1)
+
+    nf = 0
+    if fiducials_mm is not None:
+        # the fiducials two or more views see ride along as extra "deposits"
+        # (all their points at the fiducial's centre)
+        Fp = np.asarray(fiducials_mm, float).reshape(-1, 3)
+        Fp = Fp[seen_in(Fp)[1].sum(axis=0) >= 2]
+        nf = len(Fp)
+        P = np.concatenate([P, np.repeat(Fp[:, None], P.shape[1], axis=1)], axis=0)
+    uv, seen = seen_in(P.reshape(-1, 3))
     # a deposit counts in the views that see all its points
-    per = seen.reshape(len(cams), n, -1).all(axis=2)
-    if not (per.sum(axis=0) >= 2).any():
+    per = seen.reshape(len(cams), n + nf, -1).all(axis=2)
+    if not (per[:, :n].sum(axis=0) >= 2).any():
         out = (np.full(n, np.nan), np.full(n, np.nan))
         return out + (np.full(n, np.nan),) if with_centre else out
     seen = np.repeat(per, P.shape[1], axis=1)
@@ -155,7 +184,7 @@ def calibration_uncertainty(cams, block, xy_mm, a_mm, h_mm, z_board_mm: float, w
     dirs = (V[:, keep] * np.sqrt(lam[keep])).T
     cam0 = cams[0]
     offs = [np.asarray(c.C, float) - np.asarray(cam0.C, float) for c in cams]
-    v0, h0 = _cap_figures(_triangulate_points(cams, uv, seen).reshape(P.shape))
+    v0, h0 = _cap_figures(_triangulate_points(cams, uv, seen).reshape(P.shape)[:n])
     var_v, var_h, var_c = np.zeros(n), np.zeros(n), np.zeros(n)
     for d in dirs:
         out, tops = [], []
@@ -163,12 +192,16 @@ def calibration_uncertainty(cams, block, xy_mm, a_mm, h_mm, z_board_mm: float, w
             c0 = _moved_camera(cam0, names, sgn * d)
             moved = [c0.with_pose(c0.R, c0.C + o) for o in offs]
             X = _triangulate_points(moved, uv, seen).reshape(P.shape)
-            out.append(_cap_figures(X))
+            out.append(_cap_figures(X[:n]))
             tops.append(X[:, 0, :2])
+        dtop = 0.5 * (tops[0] - tops[1])
         var_v += (0.5 * (out[0][0] - out[1][0]) / v0) ** 2
         var_h += (0.5 * (out[0][1] - out[1][1])) ** 2
-        var_c += np.sum((0.5 * (tops[0] - tops[1])) ** 2, axis=1)
-    bad = per.sum(axis=0) < 2
+        dc = dtop[:n]
+        if nf:
+            dc = dc - _rigid_change(Fp[:, :2], dtop[n:], xy)
+        var_c += np.sum(dc ** 2, axis=1)
+    bad = per[:, :n].sum(axis=0) < 2
     u_v, u_h, u_c = np.sqrt(var_v), np.sqrt(var_h), np.sqrt(var_c)
     for u in (u_v, u_h, u_c):
         u[bad] = np.nan

@@ -374,7 +374,7 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
     import time
 
     from microcal.inspect import summary
-    from microcal.io import load_dataset, read_image
+    from microcal.io import load_dataset
     from microcal.pipeline.perspective import load_camera
 
     tick = progress or (lambda step, frac: None)
@@ -391,14 +391,7 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
     cam_name = camera if isinstance(camera, (str, Path)) else "the camera"
     if blur_mm is None and cal.blur is not None:
         check_blur_table(cal.blur, str(cam_name))
-    imgs = []
-    for r, cam in zip(recs, cams):
-        im = read_image(r.path)
-        h, w = im.shape[:2]
-        if (w, h) != tuple(cam.image_size):
-            raise InputError(f"{r.path}: {w} x {h} px, but {cam_name} is calibrated for "
-                             f"{cam.image_size[0]} x {cam.image_size[1]} px")
-        imgs.append(im)
+    imgs = _load_images(recs, cams, cam_name)
     tick("load", 1.0)
     prog, placement = _place_on_fiducials(imgs, cams, prog, recs, cell_mm, fiducial_search_mm, tick)
     t_load = time.perf_counter()
@@ -411,7 +404,8 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
     tiles = plan_tiles(prog, cams, inside, tile_mm, sum(int(np.prod(cam.image_size)) for cam in cams))
     ctx = dict(cal=cal, cam_name=cam_name, where=where, thresholds=thresholds, cell_mm=cell_mm, refine=refine,
                fit=fit, blur_mm=blur_mm, program=program, root=ds.root, recs=recs,
-               coarse_z_mm=None if placement is None else placement["board_plane_mm"], stage_um=stage_um)
+               coarse_z_mm=None if placement is None else placement["board_plane_mm"], stage_um=stage_um,
+               all_cameras=cams)
     use_fit = refine and fit
     areas = [(list(range(len(imgs))), prog, None)] if tiles is None else \
         [(t["views"], _sub_program(prog, t["deposits"]), t) for t in tiles]
@@ -433,17 +427,7 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
     warnings, reg, cal_u, blurs = [], None, "not used (no cap fit)", []
     if use_fit:
         t2 = time.perf_counter()
-        ortho = None
-        if tiles is None:
-            (reg, reg_w), ortho = dense[0].pop("during_measure")
-        else:
-            # the stage registration over the whole board at once (a tile's
-            # overlaps alone may have too few board edges to tie its views)
-            from microcal.measure.stereo import grid_for
-
-            zb = float(np.median([a["hmap"].z_board_mm for a in dense]))
-            grid = grid_for(cams, zb, cell_mm, _area_bbox(prog), lattice_mm=lattice)
-            reg, reg_w = _register(imgs, cams, prog, grid, zb, where)
+        (reg, reg_w), ortho = _board_registration(dense, tiles, imgs, cams, prog, cell_mm, lattice, where)
         tick("register", 1.0)
         timing["fit"] += time.perf_counter() - t2
         stage, stage_w = _stage_record(reg, stage_um, where)
@@ -721,6 +705,35 @@ def _dense_area(imgs, cams, prog, ctx: dict) -> dict:
     return dict(out, results=res, timing_s={"reconstruct": t1 - t0, "measure": time.perf_counter() - t1})
 
 
+def _load_images(recs, cams, cam_name) -> list:
+    """The board images, each checked against its camera's size."""
+    from microcal.io import read_image
+
+    imgs = []
+    for r, cam in zip(recs, cams):
+        im = read_image(r.path)
+        h, w = im.shape[:2]
+        if (w, h) != tuple(cam.image_size):
+            raise InputError(f"{r.path}: {w} x {h} px, but {cam_name} is calibrated for "
+                             f"{cam.image_size[0]} x {cam.image_size[1]} px")
+        imgs.append(im)
+    return imgs
+
+
+def _board_registration(dense, tiles, imgs, cams, prog, cell_mm: float, lattice, where: str):
+    """``((registration, warnings), ortho)``: in one area what ran beside
+    the dense figures (:func:`_register_on_map`); in tiles the stage
+    registration over the whole board at once (a tile's overlaps alone may
+    have too few board edges to tie its views), no ortho views."""
+    if tiles is None:
+        return dense[0].pop("during_measure")
+    from microcal.measure.stereo import grid_for
+
+    zb = float(np.median([a["hmap"].z_board_mm for a in dense]))
+    grid = grid_for(cams, zb, cell_mm, _area_bbox(prog), lattice_mm=lattice)
+    return _register(imgs, cams, prog, grid, zb, where), None
+
+
 def _register_on_map(imgs, cams, prog, where: str, hm):
     """The stage registration on the map ``hm``'s grid and plane (on the
     views the refinement used, when they are at that plane: :func:`_register`),
@@ -805,7 +818,7 @@ def _placed_registered(prog, placement: dict, reg, cams, names):
                fiducials=[dict(f, stage_xy_mm=[float(v) for v in x], residual_um=round(1000.0 * float(d), 3),
                                registration_um=[round(1000.0 * (float(a) - float(b)), 4)
                                                 for a, b in zip(x, f["stage_xy_mm"])])
-                          for f, x, d in zip(fids, F, far)], _sigma=(F, sigma))
+                          for f, x, d in zip(fids, F, far)], _sigma=(F, sigma, np.array([f["z_mm"] for f in fids])))
     return prog.placed(origin, rot), rec
 
 
@@ -890,18 +903,22 @@ def _fit_area(dense: dict, imgs, cams, cams_fit, prog, ctx: dict) -> dict:
     fit_caps(res, imgs, cams_fit, prog, hmap.z_board_mm, ctx["thresholds"], cell_mm=ctx["cell_mm"], grid=hmap.grid,
              blur_mm=float(blur_mm), progress=lambda k: tick("fit", k / n), only=ctx.get("only"),
              ortho=ctx.get("ortho"))
+    fid = ctx.get("fiducials_mm")
     _stage_share(res, ctx["registration"], prog, hmap.z_board_mm, ctx["stage_mm"], ctx["thresholds"],
-                 ctx.get("fiducials_mm"))
-    cal_u, w = _calibration_share(res, ctx["cal"], cams, prog, hmap.z_board_mm, ctx["thresholds"],
-                                  str(ctx["cam_name"]))
+                 None if fid is None else fid[:2])
+    cal_u, w = _calibration_share(res, ctx["cal"], ctx.get("all_cameras", cams), prog, hmap.z_board_mm,
+                                  ctx["thresholds"], str(ctx["cam_name"]),
+                                  None if fid is None else np.c_[fid[0], fid[2]])
     return {"blur_warnings": warnings, "warnings": w, "calibration_uncertainty": cal_u, "blur_mm": blur_mm,
             "blur_source": blur_source, "fit_s": time.perf_counter() - t0}
 
 
-def _calibration_share(res, cal, cams, prog, z_board_mm: float, thresholds, where: str) -> tuple[str, list]:
+def _calibration_share(res, cal, cams, prog, z_board_mm: float, thresholds, where: str,
+                       fiducials_mm=None) -> tuple[str, list]:
     """Add the camera covariance's share to every cap-fit deposit's
-    uncertainty (:mod:`microcal.measure.cal_uncertainty`); what was done
-    and any warning."""
+    uncertainty (:mod:`microcal.measure.cal_uncertainty`; ``fiducials_mm``:
+    the points the board was placed on, (n, 3), in the registered frame);
+    what was done and any warning."""
     from microcal.inspect import add_calibration_uncertainty
     from microcal.measure.cal_uncertainty import calibration_uncertainty, camera_block
 
@@ -915,7 +932,8 @@ def _calibration_share(res, cal, cams, prog, z_board_mm: float, thresholds, wher
     xy = prog.to_stage(np.array([[r.centroid_x_mm, r.centroid_y_mm] for r in fitted]))
     a = np.sqrt(np.array([r.area_mm2 for r in fitted]) / np.pi)
     h = 1e-3 * np.array([r.height_max_um for r in fitted])
-    u_v, u_h, u_c = calibration_uncertainty(cams, block, xy, a, h, z_board_mm, with_centre=True)
+    u_v, u_h, u_c = calibration_uncertainty(cams, block, xy, a, h, z_board_mm, with_centre=True,
+                                            fiducials_mm=fiducials_mm)
     for r, uv, uh, uc in zip(fitted, u_v, u_h, u_c):
         add_calibration_uncertainty(r, float(uv), 1000.0 * float(uh), thresholds, u_centre_um=1000.0 * float(uc))
     miss = [r.id for r, uv in zip(fitted, u_v) if not np.isfinite(uv)]
