@@ -529,53 +529,61 @@ def repeat_study(cams: dict, stage_um: float = 1.0) -> dict:
 
 #: The placement section's board: clamped this far off its given origin (um, um, degrees).
 PLACEMENT = (150.0, -100.0, 0.25)
+#: ... and the stretched one: this much larger than its program (ppm; PCBs move by some 100s).
+STRETCH_PPM = 300.0
 
 
 def placement(cams: dict) -> dict:
-    """The board's placement measured on its fiducials: a 2 x 2 board of
+    """The board's placement measured on its fiducials: 2 x 2 boards of
     2048 x 2048 images (seed 200) with three fiducials, clamped
-    :data:`PLACEMENT` off the origin its manifest gives, inspected with our
-    MCCo camera with the fiducials and with the origin as given: the
-    placement's error against the truth, the deposits' centroid and volume
-    errors in the board frame, the good deposits flagged, the time."""
+    :data:`PLACEMENT` off the origin their manifest gives, one of them also
+    :data:`STRETCH_PPM` larger than its program (a PCB's stretch), each
+    inspected with our MCCo camera placed on the fiducials with their scale
+    (the default with three), placed rigidly (``--rigid-placement``) and
+    with the origin as given: the placement's error against the truth, the
+    deposits' centroid and volume errors in the board frame and the
+    centroids' error / u, the good deposits flagged, the time."""
     from microcal.pipeline.inspect import inspect_dataset
     from microcal.simulate.board import simulate_board
 
     dx, dy, deg = PLACEMENT
-    d = WORK / f"board_fid_g2x2_ss{OPTS['supersample']}"
-    if not (d / "dataset.json").is_file():
-        simulate_board(d, preset=PRESET, grid=(2, 2), seed=200, supersample=OPTS["supersample"], fiducials=True,
-                       placement_um=(dx, dy), placement_deg=deg)
-    tr = read_json(d / "truth.json")
-    true = tr["board"]["placement"]
     out = {}
-    print(f"\n== The board's placement from its fiducials (2 x 2 board, clamped {dx:g} / {dy:g} um and {deg:g} deg "
-          "off its given origin; our MCCo camera) ==")
-    for use in (True, False):
-        t0 = time.perf_counter()
-        run = inspect_dataset(d, cams["mcco"], fiducials=None if use else False)
-        dt = time.perf_counter() - t0
-        acc = summarise(errors(run, tr))
-        r = {"total_s": dt, "c_rms_um": acc["c_rms_um"], "c_z_rms": acc["c_z_rms"], "vol_rms_pct_all": acc["vol_rms_pct_all"],
-             "n_good": acc["n_good"], "false_flags_good": acc["false_flags_good"]}
-        if use:
-            pl = run["placement"]
-            t = np.radians(deg)
-            R = np.array([[np.cos(t), -np.sin(t)], [np.sin(t), np.cos(t)]])
-            fe = [1000 * float(np.hypot(*(np.array(f["stage_xy_mm"]) - np.array(true["origin_stage_xy_mm"])
-                                         - R @ [ft["x_mm"], ft["y_mm"]])))
-                  for f, ft in zip(pl["fiducials"], tr["fiducials"])]
-            r.update(origin_err_um=[1000 * (a - b) for a, b in zip(pl["origin_stage_xy_mm"], true["origin_stage_xy_mm"])],
-                     rotation_err_deg=pl["rotation_deg"] - deg, fiducial_err_um=fe,
-                     residual_rms_um=pl["residual_rms_um"])
-            print(f"placement: origin off the truth by {r['origin_err_um'][0]:+.2f} / {r['origin_err_um'][1]:+.2f} um, "
-                  f"rotation by {r['rotation_err_deg']:+.4f} deg; the fiducials {min(fe):.2f}-{max(fe):.2f} um from "
-                  f"their true places (fit residual RMS {r['residual_rms_um']:.2f} um)")
-        print(f"{'with the fiducials' if use else 'the origin as given'}: centroid error {acc['c_rms_um']:.2f} um RMS "
-              f"(error / u {acc['c_z_rms']:.2f}), "
-              f"volume error {acc['vol_rms_pct_all']:.2f} % RMS over {acc['n_good']} good deposits, "
-              f"{acc['false_flags_good']} flagged; {dt:.1f} s", flush=True)
-        out["fiducials" if use else "given_origin"] = r
+    for ppm in (0.0, STRETCH_PPM):
+        d = WORK / (f"board_fid_g2x2_ss{OPTS['supersample']}" + (f"_ppm{ppm:g}" if ppm else ""))
+        if not (d / "dataset.json").is_file():
+            simulate_board(d, preset=PRESET, grid=(2, 2), seed=200, supersample=OPTS["supersample"], fiducials=True,
+                           placement_um=(dx, dy), placement_deg=deg, placement_ppm=ppm)
+        tr = read_json(d / "truth.json")
+        true = tr["board"]["placement"]
+        print(f"\n== The board's placement from its fiducials (2 x 2 board, clamped {dx:g} / {dy:g} um and {deg:g} "
+              f"deg off its given origin, {ppm:g} ppm larger than its program; our MCCo camera) ==")
+        t = np.radians(deg)
+        R = (1.0 + 1e-6 * ppm) * np.array([[np.cos(t), -np.sin(t)], [np.sin(t), np.cos(t)]])
+        for how, kw in (("scale", {}), ("rigid", {"placement_scale": False}), ("given", {"fiducials": False})):
+            t0 = time.perf_counter()
+            run = inspect_dataset(d, cams["mcco"], **kw)
+            dt = time.perf_counter() - t0
+            acc = summarise(errors(run, tr))
+            r = {"total_s": dt, "c_rms_um": acc["c_rms_um"], "c_z_rms": acc["c_z_rms"],
+                 "vol_rms_pct_all": acc["vol_rms_pct_all"], "n_good": acc["n_good"],
+                 "false_flags_good": acc["false_flags_good"]}
+            if how != "given":
+                pl = run["placement"]
+                fe = [1000 * float(np.hypot(*(np.array(f["stage_xy_mm"]) - np.array(true["origin_stage_xy_mm"])
+                                             - R @ [ft["x_mm"], ft["y_mm"]])))
+                      for f, ft in zip(pl["fiducials"], tr["fiducials"])]
+                r.update(origin_err_um=[1000 * (a - b) for a, b in zip(pl["origin_stage_xy_mm"],
+                                                                        true["origin_stage_xy_mm"])],
+                         rotation_err_deg=pl["rotation_deg"] - deg, scale_ppm=pl["scale_ppm"], fiducial_err_um=fe,
+                         residual_rms_um=pl["residual_rms_um"], fiducial_sigma_um=pl["fiducial_sigma_um"])
+                print(f"{how} placement: origin off the truth by {r['origin_err_um'][0]:+.2f} / "
+                      f"{r['origin_err_um'][1]:+.2f} um, rotation by {r['rotation_err_deg']:+.4f} deg, scale "
+                      f"{r['scale_ppm']:+.1f} ppm (true {ppm:+g}); the fiducials {min(fe):.2f}-{max(fe):.2f} um from "
+                      f"their true places, fit residual RMS {r['residual_rms_um']:.2f} um")
+            print(f"  {how}: centroid error {acc['c_rms_um']:.2f} um RMS (error / u {acc['c_z_rms']:.2f}), volume error "
+                  f"{acc['vol_rms_pct_all']:.2f} % RMS over {acc['n_good']} good deposits, {acc['false_flags_good']} "
+                  f"flagged; {dt:.1f} s", flush=True)
+            out[f"{ppm:g}ppm_{how}"] = r
     return out
 
 

@@ -20,15 +20,39 @@ def test_the_placement_fit_recovers_a_rigid_motion(rng):
     t = np.radians(0.7)
     R = np.array([[np.cos(t), -np.sin(t)], [np.sin(t), np.cos(t)]])
     s = np.array([3.0, -2.0]) + b @ R.T
-    origin, deg, resid = fit_placement(b, s)
+    origin, deg, resid, _ = fit_placement(b, s)
     np.testing.assert_allclose(origin, [3.0, -2.0], atol=1e-12)
     assert deg == pytest.approx(0.7, abs=1e-12) and np.abs(resid).max() < 1e-12
     # one point: the translation alone
-    origin, deg, _ = fit_placement(b[:1], s[:1])
+    origin, deg, _, _ = fit_placement(b[:1], s[:1])
     assert deg == 0.0 and np.allclose(origin, s[0] - b[0])
     p = PrintProgram([1, 2], b[:2], [5, 5], [330, 330]).placed([3.0, -2.0], 0.7)
     np.testing.assert_allclose(p.stage_xy_mm, s[:2], atol=1e-12)
     np.testing.assert_allclose(p.to_board(p.stage_xy_mm), b[:2], atol=1e-12)
+
+
+def test_the_placement_fit_recovers_a_similarity(rng):
+    # a board 250 ppm larger than its program (a PCB's stretch), rotated and moved
+    b = rng.uniform(-10, 10, (4, 2))
+    t = np.radians(-0.4)
+    k = 1.00025
+    R = k * np.array([[np.cos(t), -np.sin(t)], [np.sin(t), np.cos(t)]])
+    s = np.array([0.12, 0.08]) + b @ R.T
+    pl = fit_placement(b, s, scale=True)
+    np.testing.assert_allclose(pl.origin_mm, [0.12, 0.08], atol=1e-12)
+    assert pl.rotation_deg == pytest.approx(-0.4, abs=1e-10) and pl.scale == pytest.approx(k, abs=1e-12)
+    assert np.abs(pl.residuals_mm).max() < 1e-12
+    # rigid: the scale is left in the residuals (2.5 um at 10 mm)
+    rigid = fit_placement(b, s)
+    assert rigid.scale == 1.0 and np.abs(rigid.residuals_mm).max() > 1e-3
+    # the program placed so maps both ways, and keeps its scale through a JSON round trip
+    p = PrintProgram([1, 2, 3, 4], b, [5] * 4, [330] * 4).placed(pl.origin_mm, pl.rotation_deg, pl.scale)
+    np.testing.assert_allclose(p.stage_xy_mm, s, atol=1e-12)
+    np.testing.assert_allclose(p.to_board(s), b, atol=1e-12)
+    q = PrintProgram.from_dict(p.to_dict())
+    assert q.scale == p.scale and q.rotation_deg == p.rotation_deg
+    with pytest.raises(InputError, match="scale must lie within"):
+        PrintProgram([1], b[:1], [5], [330], scale=1.2)
 
 
 def test_fiducial_files_are_read_and_checked(tmp_path):
@@ -85,12 +109,14 @@ def _centroid_errors_um(run, tr):
 
 
 def test_the_fiducials_give_the_board_placement(placed_board):
-    """Measured: the origin 0.9 / 1.95 um and the rotation 0.0016 deg off
-    the truth (the three fiducials 0.9-2.6 um off their true places: what
-    no registration sees of the stage's 1 um errors, their mean and their
-    share in the board's scale, which the deposits share), the
-    deposits' centroids 2.9 um RMS in the board frame against 145 um with
-    the origin as given (two good deposits then flagged offset)."""
+    """Measured: the origin 0.76 / 1.73 um and the rotation 0.0016 deg off
+    the truth, the board's scale -149 ppm (the three fiducials 1.3-2.8 um
+    off their true places: what no registration sees of the stage's 1 um
+    errors, their mean and their share in the board's scale, some 350 ppm
+    on a 4 mm pair; the deposits share them, and the scale fitted on three
+    fiducials takes them out), the deposits' centroids 2.86 um RMS in the
+    board frame against 145 um with the origin as given (two good deposits
+    then flagged offset)."""
     d, cam, tr, run, plain = placed_board
     pl = run["placement"]
     true = tr["board"]["placement"]
@@ -239,3 +265,50 @@ def test_fiducials_seen_by_some_views_are_moved_into_the_registered_frame(tmp_pa
     fitted = [r for r in run["results"] if r.method == "cap-fit"]
     floor = 1e-3 * pl["fiducial_sigma_um"] * np.sqrt(2.0 / len(pl["fiducials"]))
     assert fitted and all(1e-3 * r.offset_u_stage_um >= floor - 1e-9 for r in fitted)
+
+
+def test_a_stretched_board_is_measured_at_its_own_scale(tmp_path):
+    """A board 400 ppm larger than its program (the stage exact, so only
+    the board's own scale is there to find): three fiducials measure it and
+    the deposits are judged against the board as it is.  Measured: +315
+    ppm (u 64 ppm: the fiducials' 0.3-1 um detection errors over their 9 mm
+    span); the scale left in the deposits' offsets against the truth +66
+    ppm, against +384 ppm placed rigidly (centroids 3.0 against 3.4 um RMS:
+    on this short pair the fit's own noise is the most of it)."""
+    from microcal.io import read_json
+    from microcal.pipeline.inspect import inspect_dataset
+    from microcal.simulate.board import simulate_board
+
+    d = tmp_path / "board"
+    simulate_board(d, grid=(2, 1), image_size=(1024, 1024), step_mm=4.0, seed=21, volumes_nl=(5.0, 20.0, 50.0),
+                   defect_rate=0.0, fiducials=True, placement_um=PLACEMENT_UM, placement_deg=PLACEMENT_DEG,
+                   placement_ppm=400.0, stage_repeat_um=0.0)
+    tr = read_json(d / "truth.json")
+    assert tr["board"]["placement"]["scale_ppm"] == 400.0
+    c = dict(tr["images"][0]["camera"])
+    R, C = c.pop("R"), c.pop("C")
+    cam = dict(c, poses=[{"path": "true", "R": R, "C": C}], stage_xy_mm=[tr["images"][0]["stage_xy_mm"]])
+    run = inspect_dataset(d, cam, blur_mm=0.0)
+    rigid = inspect_dataset(d, cam, blur_mm=0.0, placement_scale=False)
+    pl = run["placement"]
+    assert pl["scale_fitted"] and not rigid["placement"]["scale_fitted"] and rigid["placement"]["scale_ppm"] == 0.0
+    # within three of its stated standard uncertainties (the fiducials'
+    # noise through the fit)
+    assert 0.0 < pl["scale_u_ppm"] < 200.0
+    assert abs(pl["scale_ppm"] - 400.0) < 3.0 * pl["scale_u_ppm"]
+    # the stretch in the deposits' offsets: their errors against the truth
+    # grow with the distance from the middle, by the scale left in them
+    def scale_left_ppm(res):
+        truth = {t["id"]: t for t in tr["deposits"]}
+        rs = [r for r in res["results"] if r.method == "cap-fit"]
+        X = np.array([truth[r.id]["centroid_mm"] for r in rs])
+        e = np.array([[r.centroid_x_mm, r.centroid_y_mm] for r in rs]) - X
+        X = X - X.mean(axis=0)
+        return 1e6 * float(np.sum(X * e) / np.sum(X * X)), len(rs)
+
+    left, n = scale_left_ppm(run)
+    left_rigid, _ = scale_left_ppm(rigid)
+    assert n >= 20
+    assert abs(left_rigid - 400.0) < 3.0 * pl["scale_u_ppm"]     # rigid: the stretch stays
+    assert abs(left) < 3.0 * pl["scale_u_ppm"] and abs(left) < 0.5 * abs(left_rigid)
+    assert pl["residual_rms_um"] < rigid["placement"]["residual_rms_um"]

@@ -86,7 +86,7 @@ def test_fiducials_measured_in_the_registered_frame_take_the_mean():
         got = _seen_by(true_cams, reg.cameras, np.r_[X, FX])[:, :2]
         fid = got[len(X):] + sf * rng.standard_normal(F.shape)
         # the board placed on the fiducials (its frame: the stage's, unrotated)
-        origin, deg, _ = fit_placement(F, fid)
+        origin, deg, _, _ = fit_placement(F, fid)
         t = np.radians(deg)
         R = np.array([[np.cos(t), -np.sin(t)], [np.sin(t), np.cos(t)]])
         err.append(R.T @ (got[:len(X)] - origin).T - XY.T)

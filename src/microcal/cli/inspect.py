@@ -56,6 +56,9 @@ def register(app: typer.Typer) -> None:
                                           "as given."),
         fiducial_search_mm: float = typer.Option(0.5, "--fiducial-search-mm", help="How far from where the "
                                                  "given origin puts it a fiducial is looked for, mm."),
+        rigid_placement: bool = typer.Option(False, "--rigid-placement", help="Place the board on its fiducials "
+                                             "by origin and rotation only (default: with three or more "
+                                             "fiducials its scale, a PCB's shrink or stretch, too)."),
         stage_repeat_um: float = typer.Option(None, "--stage-repeat-um", help="The stage's repeatability, um "
                                               "(standard deviation per axis, from its specification): the share "
                                               "of its errors the image registration cannot correct goes into "
@@ -115,6 +118,7 @@ def register(app: typer.Typer) -> None:
                                   blur_mm=None if blur_um is None else blur_um * 1e-3, tile_mm=tile_mm,
                                   fiducials=False if no_fiducials else fiducials,
                                   fiducial_search_mm=fiducial_search_mm, stage_repeat_um=stage_repeat_um,
+                                  placement_scale=False if rigid_placement else None,
                                   progress=lambda step, f: bar.update(task, description=step,
                                                                       completed=f))
         for w in run.get("warnings", []):

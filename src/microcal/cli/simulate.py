@@ -98,8 +98,9 @@ def board(
                                    "deposit grid's corners instead of deposits: fiducials.csv."),
     noise_seed: int = typer.Option(None, "--noise-seed", help="The sensor noise and the stage's errors from this "
                                    "seed, the board from --seed: the same board imaged again."),
-    placement: str = typer.Option("0,0,0", "--placement", help="DX,DY,DEG: the board clamped DX, DY um and DEG "
-                                  "degrees off the origin the manifest gives (truth.json board.placement)."),
+    placement: str = typer.Option("0,0,0", "--placement", help="DX,DY,DEG[,PPM]: the board clamped DX, DY um and "
+                                  "DEG degrees off the origin the manifest gives, and PPM parts per million "
+                                  "larger than its program (a PCB's stretch; truth.json board.placement)."),
     json_out: bool = typer.Option(False, "--json", help="Print one JSON object on stdout."),
 ):
     """Simulate a PCB patch with jet-printed solder-paste deposits and defects.
@@ -122,18 +123,20 @@ def board(
     except ValueError:
         raise InputError(f"--volumes: expected numbers in nl such as 5,10,50, got {volumes!r}") from None
     try:
-        dx, dy, deg = (float(v) for v in placement.split(","))
-        assert all(np.isfinite([dx, dy, deg])) and abs(deg) <= 10
+        vals = [float(v) for v in placement.split(",")]
+        assert len(vals) in (3, 4)
+        dx, dy, deg, ppm = (vals + [0.0])[:4]
+        assert all(np.isfinite(vals)) and abs(deg) <= 10 and abs(ppm) <= 10000
     except (ValueError, AssertionError):
-        raise InputError(f"--placement: expected DX,DY,DEG (um, um, degrees within +-10) such as 120,-80,0.3, "
-                         f"got {placement!r}") from None
+        raise InputError(f"--placement: expected DX,DY,DEG[,PPM] (um, um, degrees within +-10, parts per million "
+                         f"within +-10000) such as 120,-80,0.3,150, got {placement!r}") from None
     con = Console(stderr=True)
     t0 = time.perf_counter()
     with con.status(f"simulating a board into {out}"):
         path = simulate_board(out, preset=preset, grid=_parse_grid(grid), seed=seed, step_mm=step_mm,
                               pitch_mm=pitch_mm, volumes_nl=vols, defect_rate=defect_rate, specular=specular, quick=quick,
                               supersample=supersample, area=area, fiducials=fiducials, placement_um=(dx, dy),
-                              placement_deg=deg, noise_seed=noise_seed)
+                              placement_deg=deg, placement_ppm=ppm, noise_seed=noise_seed)
     truth = json.loads((Path(path).parent / "truth.json").read_text())
     res = {"dataset": str(path), "truth": str(Path(path).parent / "truth.json"),
            "program": str(Path(path).parent / "deposits.csv"), "deposits": len(truth["deposits"]),

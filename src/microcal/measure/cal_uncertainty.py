@@ -118,21 +118,25 @@ def _triangulate_points(cams, uv, seen):
     return X
 
 
-def _rigid_change(F, dF, X):
-    """The change at ``X`` (N, 2) of the rigid placement fitted to points
-    ``F`` (n, 2) when they move by ``dF`` (linearised: the mean move and
-    the rotation about their mean; one point: the move alone)."""
+def _placement_change(F, dF, X, scale: bool = False):
+    """The change at ``X`` (N, 2) of the placement fitted to points ``F``
+    (n, 2) when they move by ``dF`` (linearised: the mean move, the
+    rotation about their mean and, with ``scale``, the scale about it; one
+    point: the move alone)."""
     fbar = F.mean(axis=0)
     d = F - fbar
     t = dF.mean(axis=0)
     dd = float(np.sum(d * d))
-    th = float(np.sum(d[:, 0] * dF[:, 1] - d[:, 1] * dF[:, 0]) / dd) if len(F) >= 2 and dd > 0 else 0.0
+    if len(F) < 2 or dd <= 0:
+        return np.broadcast_to(t, X.shape)
+    th = float(np.sum(d[:, 0] * dF[:, 1] - d[:, 1] * dF[:, 0]) / dd)
+    k = float(np.sum(d * dF) / dd) if scale else 0.0
     r = X - fbar
-    return t + th * np.c_[-r[:, 1], r[:, 0]]
+    return t + th * np.c_[-r[:, 1], r[:, 0]] + k * r
 
 
 def calibration_uncertainty(cams, block, xy_mm, a_mm, h_mm, z_board_mm: float, with_centre: bool = False,
-                            fiducials_mm=None):
+                            fiducials_mm=None, fiducial_scale: bool = False):
     """Standard uncertainties of each deposit's volume (relative) and
     height (mm) from the camera covariance ``block`` (:func:`camera_block`)
     (module docstring).  ``cams``: the board images' cameras (pose 0's
@@ -146,9 +150,9 @@ def calibration_uncertainty(cams, block, xy_mm, a_mm, h_mm, z_board_mm: float, w
     common shift of the cameras, which moves every deposit against the
     programmed positions alike (pose 0 places the board frame).
     ``fiducials_mm``: ``(n_f, 3)`` points the board was placed on (rigid
-    fit), triangulated with the same cameras: the centre's share is then
-    the move against the placement the moved cameras would give, in which
-    a common shift cancels."""
+    fit; ``fiducial_scale``: with the board's scale), triangulated with the
+    same cameras: the centre's share is then the move against the placement
+    the moved cameras would give, in which a common shift cancels."""
     names, S = block
     xy = np.asarray(xy_mm, float).reshape(-1, 2)
     a = np.asarray(a_mm, float).ravel()
@@ -199,7 +203,7 @@ def calibration_uncertainty(cams, block, xy_mm, a_mm, h_mm, z_board_mm: float, w
         var_h += (0.5 * (out[0][1] - out[1][1])) ** 2
         dc = dtop[:n]
         if nf:
-            dc = dc - _rigid_change(Fp[:, :2], dtop[n:], xy)
+            dc = dc - _placement_change(Fp[:, :2], dtop[n:], xy, fiducial_scale)
         var_c += np.sum(dc ** 2, axis=1)
     bad = per[:, :n].sum(axis=0) < 2
     u_v, u_h, u_c = np.sqrt(var_v), np.sqrt(var_h), np.sqrt(var_c)

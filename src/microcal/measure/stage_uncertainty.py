@@ -26,11 +26,13 @@ registration every view keeps its own error: ``2 sigma^2 sum w_i^2``
 (``w_i``: the views' shares of the deposit, equal over those that see it).
 
 When the board is placed on its fiducials measured in the registered
-frame, the mean cancels between deposits and fiducials and the placement
-fit takes up the scale's shift at the fiducials' mean ``F``: what stays is
-``k (X - F)`` and the fiducials' own noise through the fit (per axis
-``sigma_f``: ``2 sigma_f^2 / n_f + sigma_f^2 |X - F|^2 / sum |F_j - F|^2``,
-the rotation's term with two or more fiducials).
+frame, the mean cancels between deposits and fiducials and a rigid
+placement takes up the scale's shift at the fiducials' mean ``F``: what
+stays is ``k (X - F)`` and the fiducials' own noise through the fit (per
+axis ``sigma_f``: ``2 sigma_f^2 / n_f + sigma_f^2 |X - F|^2 / sum |F_j -
+F|^2``, the rotation's term with two or more fiducials).  A placement that
+fits the board's scale takes ``k`` whole, and adds the scale's own noise
+term, ``sigma_f^2 |X - F|^2 / sum |F_j - F|^2`` again.
 
 ``sigma`` is the stage's stated repeatability when the user gives it, else
 the registration's own estimate (:func:`stage_repeatability`): the shifts
@@ -98,9 +100,10 @@ def stage_uncertainty(reg, xy_mm, z_board_mm: float, sigma_mm: float, fiducials=
     """Radial standard uncertainty (mm, ``sqrt(u_x^2 + u_y^2)``) of each
     deposit centre ``xy_mm`` (world, (N, 2)) from the stage errors and the
     registration ``reg`` (module docstring); ``sigma_mm``: the stage's
-    repeatability per axis.  ``fiducials``: ``(F_xy (n_f, 2), sigma_f_mm)``,
-    the fiducials the board was placed on, measured in the registered
-    frame, and their noise per axis."""
+    repeatability per axis.  ``fiducials``: ``(F_xy (n_f, 2), sigma_f_mm,
+    scale)``, the fiducials the board was placed on, measured in the
+    registered frame, their noise per axis and whether the placement
+    fitted the board's scale."""
     xy = np.asarray(xy_mm, float).reshape(-1, 2)
     n = len(reg.centres_mm)
     w = _shares(reg.cameras, xy, z_board_mm)
@@ -119,11 +122,13 @@ def stage_uncertainty(reg, xy_mm, z_board_mm: float, sigma_mm: float, fiducials=
         return np.sqrt(var)
     F = np.asarray(fiducials[0], float).reshape(-1, 2)
     sf2 = float(fiducials[1]) ** 2
+    scale = len(fiducials) > 2 and bool(fiducials[2])
     fbar = F.mean(axis=0)
     r2 = np.sum((xy - fbar) ** 2, axis=1)
-    var += s2 * r2 / dd if dd > 0 else 0.0
+    if not scale:
+        var += s2 * r2 / dd if dd > 0 else 0.0
     var += 2.0 * sf2 / len(F)
     spread = float(np.sum((F - fbar) ** 2))
     if len(F) >= 2 and spread > 0:
-        var += sf2 * r2 / spread
+        var += (2.0 if scale else 1.0) * sf2 * r2 / spread
     return np.sqrt(var)

@@ -8,6 +8,7 @@ from __future__ import annotations
 import csv
 import io
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -241,7 +242,31 @@ def _board_program(ds, where: str, program, board_origin_mm, fiducials):
 PLACEMENT_TOLERANCE_MM = 0.05
 
 
-def _place_on_fiducials(imgs, cams, prog, recs, cell_mm: float, search_mm: float, tick):
+def _fit_on_fiducials(prog, board_xy, stage_xy, scale):
+    """The placement fitted on the fiducials (:func:`fit_placement`), with
+    ``fitted``: whether the board's scale was (``scale`` None: with three or
+    more fiducials; True: with two or more; False: never); one fiducial:
+    the origin alone, the program's rotation held."""
+    from microcal.targets.board import Placement, fit_placement
+
+    fitted = len(board_xy) >= (3 if scale is None else 2) and scale is not False
+    if len(board_xy) >= 2:
+        pl = fit_placement(board_xy, stage_xy, scale=fitted)
+    else:
+        rot = prog.rotation_deg
+        pl = Placement(stage_xy[0] - prog.placed((0.0, 0.0), rot).to_stage(board_xy[0]), rot, np.zeros((1, 2)))
+    return _Fitted(*pl, fitted)
+
+
+class _Fitted(NamedTuple):
+    origin_mm: np.ndarray
+    rotation_deg: float
+    residuals_mm: np.ndarray
+    scale: float
+    fitted: bool
+
+
+def _place_on_fiducials(imgs, cams, prog, recs, cell_mm: float, search_mm: float, tick, scale=None):
     """``prog`` placed where its fiducials are found, and the placement
     (``None`` without fiducials): the board plane from the coarse StereoSGBM
     search around the program's area (:func:`microcal.measure.stereo.coarse_plane`),
@@ -251,7 +276,6 @@ def _place_on_fiducials(imgs, cams, prog, recs, cell_mm: float, search_mm: float
     as given, and a warning)."""
     from microcal.detect.fiducials import locate_fiducials
     from microcal.measure.stereo import coarse_plane
-    from microcal.targets.board import fit_placement
 
     fid = prog.fiducials
     if fid is None:
@@ -270,12 +294,9 @@ def _place_on_fiducials(imgs, cams, prog, recs, cell_mm: float, search_mm: float
     board_xy = np.array([f.board_xy_mm for f in fixes])
     stage_xy = np.array([f.stage_xy_mm for f in fixes])
     warnings = []
-    if len(fixes) >= 2:
-        origin, rot, resid = fit_placement(board_xy, stage_xy)
-    else:
-        rot = prog.rotation_deg
-        origin = stage_xy[0] - prog.placed((0.0, 0.0), rot).to_stage(board_xy[0])
-        resid = np.zeros((1, 2))
+    pl = _fit_on_fiducials(prog, board_xy, stage_xy, scale)
+    origin, rot, resid = pl.origin_mm, pl.rotation_deg, pl.residuals_mm
+    if len(fixes) == 1:
         warnings.append(f"one fiducial ({fixes[0].id!r}): the board's origin is measured on it, its rotation is "
                         f"not (held at {rot:g} deg); give two or more fiducials")
     far = np.hypot(resid[:, 0], resid[:, 1])
@@ -284,9 +305,10 @@ def _place_on_fiducials(imgs, cams, prog, recs, cell_mm: float, search_mm: float
         raise InputError(f"fiducial {fixes[k].id!r}: found {far[k]:.3f} mm from where the other fiducials place "
                          f"the board (expected < {PLACEMENT_TOLERANCE_MM} mm): the fiducial list does not match "
                          "the board, or another mark was found")
-    placed = prog.placed(origin, rot)
+    placed = prog.placed(origin, rot, pl.scale)
     tick("fiducials", 1.0)
     return placed, {"origin_stage_xy_mm": [float(v) for v in origin], "rotation_deg": float(rot),
+                    "scale_ppm": round(1e6 * (pl.scale - 1.0), 2), "scale_fitted": bool(pl.fitted),
                     "given_origin_stage_xy_mm": [float(v) for v in prog.board_origin_mm],
                     "given_rotation_deg": float(prog.rotation_deg),
                     "moved_um": [round(1000.0 * float(v), 2) for v in origin - prog.board_origin_mm],
@@ -309,7 +331,8 @@ def _board_records(ds):
 def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm: float = 0.01,
                     refine: bool = True, fit: bool = True, board_origin_mm=None,
                     blur_mm: float | None = None, tile_mm: float | None = None, progress=None,
-                    fiducials=None, fiducial_search_mm: float = 0.5, stage_repeat_um: float | None = None) -> dict:
+                    fiducials=None, fiducial_search_mm: float = 0.5, stage_repeat_um: float | None = None,
+                    placement_scale: bool | None = None) -> dict:
     """Inspect the board of a dataset.
 
     Parameters
@@ -331,6 +354,10 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
         (:func:`microcal.detect.fiducials.locate_fiducials`, each within
         ``fiducial_search_mm`` of where the given origin puts it) and the
         program placed there; the result's ``"placement"`` says where.
+    placement_scale : bool, optional
+        Whether the placement fits the board's scale (a PCB's shrink or
+        stretch) too: None (default) with three or more fiducials, True
+        with two or more, False never (rigid).
     thresholds : microcal.inspect.Thresholds, optional
     refine : bool
         False: StereoSGBM alone (the comparison peer).
@@ -393,7 +420,8 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
         check_blur_table(cal.blur, str(cam_name))
     imgs = _load_images(recs, cams, cam_name)
     tick("load", 1.0)
-    prog, placement = _place_on_fiducials(imgs, cams, prog, recs, cell_mm, fiducial_search_mm, tick)
+    prog, placement = _place_on_fiducials(imgs, cams, prog, recs, cell_mm, fiducial_search_mm, tick,
+                                          placement_scale)
     t_load = time.perf_counter()
     inside = _in_some_image(prog, cams)
     if not inside.any():
@@ -790,41 +818,42 @@ def _placed_registered(prog, placement: dict, reg, cams, names):
     ``"_sigma"`` (``(F (n, 2) mm, sigma mm)``: from the rigid fit's residual
     with three or more fiducials, else from their reprojection RMS, at
     least 0.1 px)."""
-    from microcal.targets.board import fit_placement
-
     fids = placement["fiducials"]
     board_xy = np.array([f["board_xy_mm"] for f in fids])
     F = np.array([np.asarray(f["stage_xy_mm"], float) - reg.shifts_mm[[names.index(v) for v in f["views"]]].mean(axis=0)
                   for f in fids])
-    if len(F) >= 2:
-        origin, rot, resid = fit_placement(board_xy, F)
-    else:
-        rot = prog.rotation_deg
-        origin = F[0] - prog.placed((0.0, 0.0), rot).to_stage(board_xy[0])
-        resid = np.zeros((1, 2))
+    pl = _fit_on_fiducials(prog, board_xy, F, placement["scale_fitted"] if len(F) >= 2 else None)
+    origin, rot, resid = pl.origin_mm, pl.rotation_deg, pl.residuals_mm
     far = np.hypot(resid[:, 0], resid[:, 1])
-    if len(F) >= 3:
-        sigma = float(np.sqrt(np.sum(resid ** 2) / (2 * len(F) - 3)))
-        how = f"the rigid fit's residual ({2 * len(F) - 3} degrees of freedom)"
+    dof = 2 * len(F) - 3 - int(pl.fitted)
+    if len(F) >= 2 and dof > 0:
+        sigma = float(np.sqrt(np.sum(resid ** 2) / dof))
+        how = f"the placement fit's residual ({dof} degree(s) of freedom)"
     else:
         c = cams[0]
         mm_px = (float(c.C[2]) - placement["board_plane_mm"]) / float(c.fx)
         sigma = max(max(f["rms_px"], 0.1) * mm_px / np.sqrt(len(f["views"])) for f in fids)
         how = "the fiducials' reprojection RMS, at least 0.1 px (too few fiducials for a residual)"
+    spread = float(np.sum((board_xy - board_xy.mean(axis=0)) ** 2))
+    u_turn = sigma / np.sqrt(spread) if len(F) >= 2 and spread > 0 else float("nan")
     rec = dict(placement, origin_stage_xy_mm=[float(v) for v in origin], rotation_deg=float(rot),
+               scale_ppm=round(1e6 * (pl.scale - 1.0), 2),
+               rotation_u_deg=None if not np.isfinite(u_turn) else round(float(np.degrees(u_turn)), 5),
+               scale_u_ppm=round(1e6 * u_turn, 1) if pl.fitted and np.isfinite(u_turn) else None,
                moved_um=[round(1000.0 * float(v), 2) for v in origin - np.asarray(placement["given_origin_stage_xy_mm"])],
                residual_rms_um=float(1000.0 * np.sqrt(np.mean(far ** 2))), frame="registered",
                fiducial_sigma_um=round(1000.0 * sigma, 3), fiducial_sigma_source=how,
                fiducials=[dict(f, stage_xy_mm=[float(v) for v in x], residual_um=round(1000.0 * float(d), 3),
                                registration_um=[round(1000.0 * (float(a) - float(b)), 4)
                                                 for a, b in zip(x, f["stage_xy_mm"])])
-                          for f, x, d in zip(fids, F, far)], _sigma=(F, sigma, np.array([f["z_mm"] for f in fids])))
-    return prog.placed(origin, rot), rec
+                          for f, x, d in zip(fids, F, far)],
+               _sigma=(F, sigma, pl.fitted, np.array([f["z_mm"] for f in fids])))
+    return prog.placed(origin, rot, pl.scale), rec
 
 
 def _replaced(sub, old, new):
     """A tile's (or the area's) program on the new placement."""
-    return new if sub is old else sub.placed(new.board_origin_mm, new.rotation_deg)
+    return new if sub is old else sub.placed(new.board_origin_mm, new.rotation_deg, new.scale)
 
 
 def _move_results(results, old, new, thresholds) -> None:
@@ -905,10 +934,10 @@ def _fit_area(dense: dict, imgs, cams, cams_fit, prog, ctx: dict) -> dict:
              ortho=ctx.get("ortho"))
     fid = ctx.get("fiducials_mm")
     _stage_share(res, ctx["registration"], prog, hmap.z_board_mm, ctx["stage_mm"], ctx["thresholds"],
-                 None if fid is None else fid[:2])
+                 None if fid is None else fid[:3])
     cal_u, w = _calibration_share(res, ctx["cal"], ctx.get("all_cameras", cams), prog, hmap.z_board_mm,
                                   ctx["thresholds"], str(ctx["cam_name"]),
-                                  None if fid is None else np.c_[fid[0], fid[2]])
+                                  None if fid is None else (np.c_[fid[0], fid[3]], fid[2]))
     return {"blur_warnings": warnings, "warnings": w, "calibration_uncertainty": cal_u, "blur_mm": blur_mm,
             "blur_source": blur_source, "fit_s": time.perf_counter() - t0}
 
@@ -917,7 +946,8 @@ def _calibration_share(res, cal, cams, prog, z_board_mm: float, thresholds, wher
                        fiducials_mm=None) -> tuple[str, list]:
     """Add the camera covariance's share to every cap-fit deposit's
     uncertainty (:mod:`microcal.measure.cal_uncertainty`; ``fiducials_mm``:
-    the points the board was placed on, (n, 3), in the registered frame);
+    the points the board was placed on, (n, 3), in the registered frame,
+    and whether the placement fitted the board's scale);
     what was done and any warning."""
     from microcal.inspect import add_calibration_uncertainty
     from microcal.measure.cal_uncertainty import calibration_uncertainty, camera_block
@@ -933,7 +963,8 @@ def _calibration_share(res, cal, cams, prog, z_board_mm: float, thresholds, wher
     a = np.sqrt(np.array([r.area_mm2 for r in fitted]) / np.pi)
     h = 1e-3 * np.array([r.height_max_um for r in fitted])
     u_v, u_h, u_c = calibration_uncertainty(cams, block, xy, a, h, z_board_mm, with_centre=True,
-                                            fiducials_mm=fiducials_mm)
+                                            fiducials_mm=None if fiducials_mm is None else fiducials_mm[0],
+                                            fiducial_scale=fiducials_mm is not None and fiducials_mm[1])
     for r, uv, uh, uc in zip(fitted, u_v, u_h, u_c):
         add_calibration_uncertainty(r, float(uv), 1000.0 * float(uh), thresholds, u_centre_um=1000.0 * float(uc))
     miss = [r.id for r, uv in zip(fitted, u_v) if not np.isfinite(uv)]
@@ -988,7 +1019,8 @@ def check_output_folder(out_dir, files=OUTPUT_FILES) -> Path:
 
 def _placement_line(pl: dict) -> str:
     (x, y), (dx, dy) = pl["origin_stage_xy_mm"], pl["moved_um"]
-    return (f"origin ({x:.4f}, {y:.4f}) mm, rotation {pl['rotation_deg']:.4f} deg, from "
+    sc = f"scale {pl['scale_ppm']:+.0f} ppm, " if pl.get("scale_fitted") else ""
+    return (f"origin ({x:.4f}, {y:.4f}) mm, rotation {pl['rotation_deg']:.4f} deg, {sc}from "
             f"{len(pl['fiducials'])} fiducial(s) ({', '.join(f['id'] for f in pl['fiducials'])}; residual RMS "
             f"{pl['residual_rms_um']:.2f} um); {dx:+.1f}, {dy:+.1f} um from the origin given")
 

@@ -186,7 +186,7 @@ def make_board(region_mm, *, seed=0, pitch_mm: float = BOARD["pitch_mm"],
                volumes_nl=BOARD["volumes_nl"], defect_rate: float = BOARD["defect_rate"],
                defects=DEFECTS, board_origin_mm=(0.0, 0.0), mm_per_px: float = 0.0121,
                specular: float = BOARD["specular"], fiducials: bool = False,
-               placement_um=(0.0, 0.0), placement_deg: float = 0.0) -> BoardScene:
+               placement_um=(0.0, 0.0), placement_deg: float = 0.0, placement_ppm: float = 0.0) -> BoardScene:
     """Lay out deposits on a jittered grid inside ``region_mm`` (world
     ``x0, y0, x1, y1``), draw the jet's scatter and the defects, and build
     the height patches.
@@ -207,10 +207,13 @@ def make_board(region_mm, *, seed=0, pitch_mm: float = BOARD["pitch_mm"],
         Three of the grid's corners hold a fiducial (a bare copper disc of
         ``BOARD["fiducial_um"]``) instead of a deposit: ``scene.fiducials``.
     placement_um, placement_deg : the board's placement error: the board
-        lies at ``origin + placement + R(placement_deg) board`` on the
+        lies at ``origin + placement + s R(placement_deg) board`` on the
         stage, while the program and the manifest give ``origin`` (a board
         clamped off where it was meant to be).  The truth is in the board
         frame.
+    placement_ppm : the board's scale ``s = 1 + ppm 1e-6`` against its
+        program (a PCB's shrink or stretch: its pads, fiducials and the
+        deposits printed on them).
     """
     rng = np.random.default_rng(seed)
     vols = np.asarray(volumes_nl, float)
@@ -237,7 +240,7 @@ def make_board(region_mm, *, seed=0, pitch_mm: float = BOARD["pitch_mm"],
     jit = 0.1 * (pitch_mm - D[:, None] / 1000.0) * rng.uniform(-1, 1, (n, 2))
     nom = np.stack([GX.ravel(), GY.ravel()], 1) + jit
     origin = np.asarray(board_origin_mm, float)
-    placed, to_board, moved = _placement(origin, placement_um, placement_deg)
+    placed, to_board, moved = _placement(origin, placement_um, placement_deg, placement_ppm)
     prog = PrintProgram(ids=np.arange(1, n + 1), xy_mm=nom - origin, volume_nl=V, diameter_um=D,
                         board_origin_mm=origin)
     # defects
@@ -305,6 +308,7 @@ def make_board(region_mm, *, seed=0, pitch_mm: float = BOARD["pitch_mm"],
                               "mask_origin_mm": [x0 - 15.0, y0 - 15.0],
                               **({"placement": {"offset_um": [float(v) for v in placement_um],
                                                 "rotation_deg": float(placement_deg),
+                                                "scale_ppm": float(placement_ppm),
                                                 "origin_stage_xy_mm": [float(v) for v in moved]}}
                                  if fiducials or moved is not origin else {})},
                       fiducials=fid)
@@ -348,15 +352,16 @@ def _fiducial_corners(GX, GY, fiducials: bool, region_mm):
     return GX[~corner], GY[~corner], np.stack([GX[corner], GY[corner]], 1)
 
 
-def _placement(origin, placement_um, placement_deg: float):
-    """Where the board really lies, ``stage = origin + offset + R board``:
+def _placement(origin, placement_um, placement_deg: float, placement_ppm: float = 0.0):
+    """Where the board really lies, ``stage = origin + offset + s R board``:
     the maps from the stage position a point was meant to have (``origin +
     board``) to where it is, and from the stage to the board frame, and the
     real origin (``origin`` itself without a placement error)."""
     t = math.radians(float(placement_deg))
-    Rp = np.array([[math.cos(t), -math.sin(t)], [math.sin(t), math.cos(t)]])
+    k = 1.0 + 1e-6 * float(placement_ppm)
+    Rp = k * np.array([[math.cos(t), -math.sin(t)], [math.sin(t), math.cos(t)]])
     off = 1e-3 * np.asarray(placement_um, float)
-    if not np.any(off) and t == 0:
+    if not np.any(off) and t == 0 and k == 1.0:
         # (no placement error: the points as they are, to the bit)
         return (lambda w: np.asarray(w, float)), (lambda w: np.asarray(w, float) - origin), origin
     moved = origin + off
@@ -365,7 +370,7 @@ def _placement(origin, placement_um, placement_deg: float):
         return moved + (np.asarray(world_nominal, float) - origin) @ Rp.T
 
     def to_board(world):
-        return (np.asarray(world, float) - moved) @ Rp
+        return (np.asarray(world, float) - moved) @ Rp / (k * k)
 
     return placed, to_board, moved
 
@@ -695,7 +700,7 @@ def simulate_board(out_dir, preset: str = "10mm-5.9", grid=(2, 2), seed: int = 0
                    stage_repeat_um: float = 1.0, truth_cell_mm: float = 0.01,
                    board_origin_mm=(0.0, 0.0), supersample: int = 3, area: str = "common",
                    fiducials: bool = False, placement_um=(0.0, 0.0), placement_deg: float = 0.0,
-                   noise_seed: int | None = None) -> Path:
+                   placement_ppm: float = 0.0, noise_seed: int | None = None) -> Path:
     """Write a board dataset: ``board_NN.png``, ``dataset.json`` (images with
     role ``inspection`` and ``stage_xy_mm``, the program's file name and the board
     origin), ``deposits.csv`` (the print program), ``truth.json`` and
@@ -710,7 +715,7 @@ def simulate_board(out_dir, preset: str = "10mm-5.9", grid=(2, 2), seed: int = 0
         Sensor crop (default the preset's 2048 x 2048; 512 x 512 with ``quick``).
     pitch_mm, volumes_nl, defect_rate, defects, specular
         See :func:`make_board` and the module docstring.
-    fiducials, placement_um, placement_deg
+    fiducials, placement_um, placement_deg, placement_ppm
         Three fiducials at the deposit grid's corners (``fiducials.csv``,
         named by the manifest's ``board.fiducials``), and the board's
         placement error against the origin the manifest gives
@@ -769,7 +774,8 @@ def simulate_board(out_dir, preset: str = "10mm-5.9", grid=(2, 2), seed: int = 0
     scene = make_board(region, seed=rng, pitch_mm=pitch_mm, volumes_nl=volumes_nl,
                        defect_rate=defect_rate, defects=defects, board_origin_mm=board_origin_mm,
                        mm_per_px=p.mm_per_px / max(int(supersample), 1), specular=specular,
-                       fiducials=fiducials, placement_um=placement_um, placement_deg=placement_deg)
+                       fiducials=fiducials, placement_um=placement_um, placement_deg=placement_deg,
+                       placement_ppm=placement_ppm)
     if noise_seed is not None:
         rng = np.random.default_rng([int(seed), int(noise_seed)])
     focus = BOARD["focus_above_board_mm"]

@@ -34,14 +34,14 @@ import io as _io
 import json
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
 from microcal.errors import InputError
 
-__all__ = ["PrintProgram", "Fiducials", "read_program", "read_fiducials", "fit_placement", "cap_height_mm",
-           "cap_volume_mm3", "diameter_for_volume_um", "PROGRAM_COLUMNS", "FIDUCIAL_COLUMNS"]
+__all__ = ["PrintProgram", "Fiducials", "Placement", "read_program", "read_fiducials", "fit_placement",
+           "cap_height_mm", "cap_volume_mm3", "diameter_for_volume_um", "PROGRAM_COLUMNS", "FIDUCIAL_COLUMNS"]
 
 #: The columns a program file must have.
 PROGRAM_COLUMNS = ("id", "x_mm", "y_mm", "volume_nl", "diameter_um")
@@ -160,12 +160,22 @@ def _rotation(deg: float) -> np.ndarray:
     return np.array([[np.cos(t), -np.sin(t)], [np.sin(t), np.cos(t)]])
 
 
-def fit_placement(board_xy_mm, stage_xy_mm, weights=None) -> tuple[np.ndarray, float, np.ndarray]:
+class Placement(NamedTuple):
+    """A board's placement fitted on points known in both frames
+    (:func:`fit_placement`)."""
+
+    origin_mm: np.ndarray    # (2,) the board origin in the stage frame
+    rotation_deg: float
+    residuals_mm: np.ndarray  # (N, 2) measured less placed
+    scale: float = 1.0       # the board's scale against its program
+
+
+def fit_placement(board_xy_mm, stage_xy_mm, weights=None, *, scale: bool = False) -> Placement:
     """The board's placement on the stage from points known in both frames
-    (fiducials): ``stage = origin + R(rotation) board`` by weighted least
-    squares (the 2-D Kabsch solution); one point gives the translation
-    alone (rotation 0).  Returns ``(origin_mm, rotation_deg, residuals_mm)``
-    (``(N, 2)``: measured less placed)."""
+    (fiducials): ``stage = origin + s R(rotation) board`` by weighted least
+    squares (the 2-D Kabsch solution, with ``scale`` Umeyama's: ``s`` fitted
+    too, else 1); one point gives the translation alone (rotation 0, scale
+    1), two points with ``scale`` fit exactly."""
     b = np.asarray(board_xy_mm, float).reshape(-1, 2)
     s = np.asarray(stage_xy_mm, float).reshape(-1, 2)
     if b.shape != s.shape or len(b) == 0 or not (np.all(np.isfinite(b)) and np.all(np.isfinite(s))):
@@ -173,15 +183,18 @@ def fit_placement(board_xy_mm, stage_xy_mm, weights=None) -> tuple[np.ndarray, f
     w = np.ones(len(b)) if weights is None else np.asarray(weights, float).ravel()
     w = w / w.sum()
     mb, ms = w @ b, w @ s
-    deg = 0.0
+    deg, k = 0.0, 1.0
     if len(b) >= 2:
         db, ds = b - mb, s - ms
         c = float(np.sum(w * (db[:, 0] * ds[:, 0] + db[:, 1] * ds[:, 1])))
         sn = float(np.sum(w * (db[:, 0] * ds[:, 1] - db[:, 1] * ds[:, 0])))
         deg = float(np.degrees(np.arctan2(sn, c)))
-    R = _rotation(deg)
+        spread = float(np.sum(w * np.sum(db * db, axis=1)))
+        if scale and spread > 0:
+            k = float(np.hypot(c, sn) / spread)
+    R = k * _rotation(deg)
     origin = ms - R @ mb
-    return origin, deg, s - (origin + b @ R.T)
+    return Placement(origin, deg, s - (origin + b @ R.T), k)
 
 
 @dataclass(frozen=True, eq=False)
@@ -204,7 +217,10 @@ class PrintProgram:
     rotation_deg : float
         The board frame's rotation in the stage frame (degrees,
         counter-clockwise from the stage's x axis): ``stage = origin +
-        R board``.  0 unless measured on the fiducials (:meth:`placed`).
+        s R board``.  0 unless measured on the fiducials (:meth:`placed`).
+    scale : float
+        The board's scale ``s`` against its program (a PCB's shrink or
+        stretch; within +-5 %).  1 unless measured on the fiducials.
     fiducials : Fiducials, optional
         The board's fiducial marks, where the placement is measured.
     """
@@ -216,6 +232,7 @@ class PrintProgram:
     board_origin_mm: np.ndarray = field(default_factory=lambda: np.zeros(2))
     rotation_deg: float = 0.0
     fiducials: Fiducials | None = None
+    scale: float = 1.0
 
     def __post_init__(self) -> None:
         try:
@@ -244,6 +261,10 @@ class PrintProgram:
         if not abs(rot) <= 180.0:
             raise InputError(f"program: rotation_deg must lie within +-180, got {rot}")
         object.__setattr__(self, "rotation_deg", rot)
+        k = float(_col(self.scale, "scale"))
+        if not 0.95 <= k <= 1.05:
+            raise InputError(f"program: scale must lie within 0.95-1.05, got {k}")
+        object.__setattr__(self, "scale", k)
         if self.fiducials is not None and not isinstance(self.fiducials, Fiducials):
             raise InputError(f"program: fiducials must be a Fiducials, got {type(self.fiducials).__name__}")
 
@@ -256,27 +277,27 @@ class PrintProgram:
         return self.to_stage(self.xy_mm)
 
     def to_stage(self, board_xy_mm) -> np.ndarray:
-        """Board-frame points -> stage frame (``origin + R board``; (2,) or (N, 2))."""
+        """Board-frame points -> stage frame (``origin + s R board``; (2,) or (N, 2))."""
         b = np.asarray(board_xy_mm, float)
-        if self.rotation_deg == 0.0:
+        if self.rotation_deg == 0.0 and self.scale == 1.0:
             return b + self.board_origin_mm
-        return b @ _rotation(self.rotation_deg).T + self.board_origin_mm
+        return b @ (self.scale * _rotation(self.rotation_deg)).T + self.board_origin_mm
 
     def to_board(self, stage_xy_mm) -> np.ndarray:
         """Stage-frame points -> board frame (the inverse of :meth:`to_stage`)."""
         s = np.asarray(stage_xy_mm, float) - self.board_origin_mm
-        if self.rotation_deg == 0.0:
+        if self.rotation_deg == 0.0 and self.scale == 1.0:
             return s
-        return s @ _rotation(self.rotation_deg)
+        return s @ _rotation(self.rotation_deg) / self.scale
 
     def subset(self, idx) -> "PrintProgram":
         """The deposits at rows ``idx``, with the same placement and fiducials."""
         return replace(self, ids=self.ids[idx], xy_mm=self.xy_mm[idx], volume_nl=self.volume_nl[idx],
                        diameter_um=self.diameter_um[idx])
 
-    def placed(self, board_origin_mm, rotation_deg: float = 0.0) -> "PrintProgram":
+    def placed(self, board_origin_mm, rotation_deg: float = 0.0, scale: float = 1.0) -> "PrintProgram":
         """The same program on another placement (e.g. measured on the fiducials)."""
-        return replace(self, board_origin_mm=board_origin_mm, rotation_deg=rotation_deg)
+        return replace(self, board_origin_mm=board_origin_mm, rotation_deg=rotation_deg, scale=scale)
 
     def with_fiducials(self, fiducials: Fiducials | None) -> "PrintProgram":
         return replace(self, fiducials=fiducials)
@@ -296,6 +317,8 @@ class PrintProgram:
                                                        self.diameter_um)]}
         if self.rotation_deg != 0.0:
             out["rotation_deg"] = self.rotation_deg
+        if self.scale != 1.0:
+            out["scale"] = self.scale
         if self.fiducials is not None:
             out["fiducials"] = self.fiducials.to_rows()
         return out
@@ -341,12 +364,14 @@ class PrintProgram:
         org = d.get("board_origin_mm", (0.0, 0.0))
         prog = cls.from_rows(d["deposits"], where, board_origin_mm=org)
         fid = Fiducials.from_rows(d["fiducials"], where) if d.get("fiducials") is not None else None
+        num = {}
+        for k, default in (("rotation_deg", 0.0), ("scale", 1.0)):
+            try:
+                num[k] = float(d.get(k, default))
+            except (TypeError, ValueError):
+                raise InputError(f"{where}: key {k!r} expected a number, got {d.get(k)!r}") from None
         try:
-            rot = float(d.get("rotation_deg", 0.0))
-        except (TypeError, ValueError):
-            raise InputError(f"{where}: key 'rotation_deg' expected a number, got {d.get('rotation_deg')!r}") from None
-        try:
-            return replace(prog, rotation_deg=rot, fiducials=fid)
+            return replace(prog, fiducials=fid, **num)
         except InputError as exc:
             raise InputError(f"{where}: {exc}") from None
 
@@ -378,7 +403,7 @@ def read_program(path, board_origin_mm=None) -> PrintProgram:
     kind, data = _read_table(path, "program", PROGRAM_COLUMNS)
     prog = PrintProgram.from_dict(data, where=str(path)) if kind == "json" else PrintProgram.from_rows(data, str(path))
     if board_origin_mm is not None:
-        prog = prog.placed(board_origin_mm, prog.rotation_deg)
+        prog = prog.placed(board_origin_mm, prog.rotation_deg, prog.scale)
     return prog
 
 
