@@ -196,6 +196,26 @@ def optics_blur_mm(d: Path) -> float:
     return render_blur_mm(read_json(d / "truth.json"))
 
 
+def board_scale_ppm(run: dict, truth: dict) -> tuple[float, float]:
+    """The scale of one board's centroid errors against the truth (their
+    least-squares growth with the distance from the deposits' middle, ppm)
+    and the stage errors' share in the board plane's pattern, which no
+    registration can see (``sum D_i . e_i / |D|^2``, ``D_i`` the believed
+    stage positions less their mean, ``e_i`` their errors; ppm): the
+    reconstruction is scaled by the latter, so the two agree but for the
+    camera's own scale error (docs/inspection.md)."""
+    ims = truth["images"]
+    e = np.array([np.subtract(i["stage_xy_mm"], i["stage_xy_true_mm"]) for i in ims])
+    dc = np.array([i["stage_xy_mm"] for i in ims], float)
+    dc -= dc.mean(axis=0)
+    tr = {t["id"]: t for t in truth["deposits"]}
+    rs = [r for r in run["results"] if r.method == "cap-fit" and tr[r.id]["defect"] == "none"]
+    X = np.array([tr[r.id]["centroid_mm"] for r in rs], float)
+    err = np.array([[r.centroid_x_mm, r.centroid_y_mm] for r in rs]) - X
+    X -= X.mean(axis=0)
+    return 1e6 * float(np.sum(X * err) / np.sum(X * X)), 1e6 * float(np.sum(dc * e) / np.sum(dc * dc))
+
+
 def accuracy(n_boards: int, cams: dict, methods=("mcco",), peer: bool = True, dense: bool = False,
              blur: bool = False) -> dict:
     from microcal.pipeline.inspect import inspect_dataset
@@ -211,7 +231,7 @@ def accuracy(n_boards: int, cams: dict, methods=("mcco",), peer: bool = True, de
             variants += [(True, True, "off"), (True, True, "truth")]
         for refine, fit, corr in variants:
             key = f"{m}{'' if refine and fit else '-dense-only' if refine else '-sgbm-only'}{'-blur-' + corr if corr else ''}"
-            rows = []
+            rows, scales = [], []
             t0 = time.perf_counter()
             for k in range(n_boards):
                 d = board(k)
@@ -219,8 +239,16 @@ def accuracy(n_boards: int, cams: dict, methods=("mcco",), peer: bool = True, de
                 run = inspect_dataset(d, cams[m], refine=refine, fit=fit,
                                       blur_mm={"off": 0.0, "truth": optics_blur_mm(d), False: None}[corr])
                 blur_um = run["blur_um"]
-                rows += errors(run, read_json(d / "truth.json"))
+                tr = read_json(d / "truth.json")
+                rows += errors(run, tr)
+                if refine and fit:
+                    scales.append(board_scale_ppm(run, tr))
             s = summarise(rows)
+            if scales:
+                sc = np.array(scales)
+                s.update(scale_rms_ppm=float(np.sqrt(np.mean(sc[:, 0] ** 2))),
+                         scale_less_stage_mean_ppm=float(np.mean(sc[:, 0] - sc[:, 1])),
+                         scale_less_stage_sd_ppm=float(np.std(sc[:, 0] - sc[:, 1], ddof=1)) if len(sc) > 1 else 0.0)
             s["wall_s"] = time.perf_counter() - t0
             s["blur_um_last_board"] = blur_um
             res[key] = s
@@ -249,6 +277,10 @@ def print_accuracy(res: dict) -> None:
           f"(50 nl); RMS of error / u {ours['vol_z_rms_5nl']:.2f}, {ours['vol_z_rms_50nl']:.2f}, all sizes "
           f"{ours['vol_z_rms_all']:.2f}; height {ours['h_z_rms']:.2f}; centroid {ours['c_z_rms']:.2f} (1 = honest; "
           f"the centroid errors' mean {ours['c_mean_xy_um'][0]:+.2f} / {ours['c_mean_xy_um'][1]:+.2f} um)")
+    if "scale_rms_ppm" in ours:
+        print(f"the boards' scale (the centroid errors' growth from the middle): {ours['scale_rms_ppm']:.0f} ppm RMS; "
+              f"less the stage errors' share that no registration sees: {ours['scale_less_stage_mean_ppm']:+.1f} ppm "
+              f"(sd {ours['scale_less_stage_sd_ppm']:.1f} over the boards: the camera's own)")
     print(f"the same with guard bands k = 2 (--guard 2): {ours['detected_guard_2']}, false flags on good deposits "
           f"{ours['false_flags_good_guard_2']}")
     print(f"with the volume window at {MID_WINDOW[0]:.0f}-{MID_WINDOW[1]:.0f} %: flagged {ours['detected_75_125']}, "
@@ -574,11 +606,12 @@ def placement(cams: dict) -> dict:
                       for f, ft in zip(pl["fiducials"], tr["fiducials"])]
                 r.update(origin_err_um=[1000 * (a - b) for a, b in zip(pl["origin_stage_xy_mm"],
                                                                         true["origin_stage_xy_mm"])],
-                         rotation_err_deg=pl["rotation_deg"] - deg, scale_ppm=pl["scale_ppm"], fiducial_err_um=fe,
+                         rotation_err_deg=pl["rotation_deg"] - deg, scale_ppm=pl["scale_ppm"],
+                         scale_u_ppm=pl.get("scale_u_ppm"), fiducial_err_um=fe,
                          residual_rms_um=pl["residual_rms_um"], fiducial_sigma_um=pl["fiducial_sigma_um"])
                 print(f"{how} placement: origin off the truth by {r['origin_err_um'][0]:+.2f} / "
                       f"{r['origin_err_um'][1]:+.2f} um, rotation by {r['rotation_err_deg']:+.4f} deg, scale "
-                      f"{r['scale_ppm']:+.1f} ppm (true {ppm:+g}); the fiducials {min(fe):.2f}-{max(fe):.2f} um from "
+                      f"{r['scale_ppm']:+.1f} ppm (u {r['scale_u_ppm'] or 0:.0f}, true {ppm:+g}); the fiducials {min(fe):.2f}-{max(fe):.2f} um from "
                       f"their true places, fit residual RMS {r['residual_rms_um']:.2f} um")
             print(f"  {how}: centroid error {acc['c_rms_um']:.2f} um RMS (error / u {acc['c_z_rms']:.2f}), volume error "
                   f"{acc['vol_rms_pct_all']:.2f} % RMS over {acc['n_good']} good deposits, {acc['false_flags_good']} "

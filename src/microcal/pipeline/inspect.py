@@ -462,7 +462,8 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
         if placement is not None and np.all(np.isfinite(reg.shifts_mm)):
             # the fiducials in the registered frame, the board placed again there
             old = prog
-            prog, placement = _placed_registered(prog, placement, reg, cams, [r.path.name for r in recs])
+            prog, placement = _placed_registered(prog, placement, reg, cams, [r.path.name for r in recs],
+                                                 1e-3 * stage["repeatability_um"])
             areas = [(v, _replaced(sub, old, prog), t) for v, sub, t in areas]
             for a in dense:
                 _move_results(a["results"], old, prog, thresholds)
@@ -810,14 +811,16 @@ def _stage_repeat(ds, where: str, stage_repeat_um) -> float | None:
     return v
 
 
-def _placed_registered(prog, placement: dict, reg, cams, names):
+def _placed_registered(prog, placement: dict, reg, cams, names, stage_mm: float):
     """The board placed again on its fiducials moved into the registered
     frame (each less the mean shift of the views it was measured in), so
     that the stage errors' mean cancels between them and the deposits; the
     placement record updated, with the fiducials' noise per axis under
     ``"_sigma"`` (``(F (n, 2) mm, sigma mm)``: from the rigid fit's residual
     with three or more fiducials, else from their reprojection RMS, at
-    least 0.1 px)."""
+    least 0.1 px).  The scale's u holds the reconstruction's own scale
+    error from the stage errors (``stage_mm`` per axis; their share in the
+    board plane's pattern: :mod:`microcal.measure.stage_uncertainty`)."""
     fids = placement["fiducials"]
     board_xy = np.array([f["board_xy_mm"] for f in fids])
     F = np.array([np.asarray(f["stage_xy_mm"], float) - reg.shifts_mm[[names.index(v) for v in f["views"]]].mean(axis=0)
@@ -836,10 +839,12 @@ def _placed_registered(prog, placement: dict, reg, cams, names):
         how = "the fiducials' reprojection RMS, at least 0.1 px (too few fiducials for a residual)"
     spread = float(np.sum((board_xy - board_xy.mean(axis=0)) ** 2))
     u_turn = sigma / np.sqrt(spread) if len(F) >= 2 and spread > 0 else float("nan")
+    dc = reg.centres_mm - reg.centres_mm.mean(axis=0)
+    u_k = stage_mm / np.sqrt(np.sum(dc * dc)) if np.sum(dc * dc) > 0 and np.isfinite(stage_mm) else 0.0
     rec = dict(placement, origin_stage_xy_mm=[float(v) for v in origin], rotation_deg=float(rot),
                scale_ppm=round(1e6 * (pl.scale - 1.0), 2),
                rotation_u_deg=None if not np.isfinite(u_turn) else round(float(np.degrees(u_turn)), 5),
-               scale_u_ppm=round(1e6 * u_turn, 1) if pl.fitted and np.isfinite(u_turn) else None,
+               scale_u_ppm=round(1e6 * float(np.hypot(u_turn, u_k)), 1) if pl.fitted and np.isfinite(u_turn) else None,
                moved_um=[round(1000.0 * float(v), 2) for v in origin - np.asarray(placement["given_origin_stage_xy_mm"])],
                residual_rms_um=float(1000.0 * np.sqrt(np.mean(far ** 2))), frame="registered",
                fiducial_sigma_um=round(1000.0 * sigma, 3), fiducial_sigma_source=how,
