@@ -516,31 +516,46 @@ def tiles(cams: dict, tile_mm: float = 8.0) -> dict:
 REPEATS = (1, 2, 3, 4, 5)
 
 
-def repeat_study(cams: dict, stage_um: float = 1.0) -> dict:
+def repeat_study(cams: dict, stage_um: float = 1.0, reclamp: bool = False) -> dict:
     """The same board (accuracy board 0: seed 100, 2 x 2 stage grid) imaged
     again with new sensor noise and stage errors (``noise_seed`` 1-5) and
     inspected with our MCCo camera each time: each deposit's spread over
     the runs, pooled (:mod:`microcal.inspect.repeatability`), against the
     uncertainty the runs stated less the calibration's share.  ``stage_um``:
     the stage's repeatability errors of the simulated images (1 um, the
-    bench's; ``--repeat-stage-um 0``: none, to see what they add)."""
-    from microcal.inspect.repeatability import repeatability
+    bench's; ``--repeat-stage-um 0``: none, to see what they add).
+    ``reclamp`` (``--reclamp``): the placement section's board (seed 200,
+    three fiducials, :data:`STRETCH_PPM` stretched) clamped anew for each
+    run (origin +-150 um, rotation +-0.3 deg, from the noise seed) and
+    placed on its fiducials: the deposits' spread in the board frame and
+    the placement's over the runs."""
+    from microcal.inspect.repeatability import placement_spread, repeatability
     from microcal.pipeline.inspect import inspect_dataset
     from microcal.simulate.board import simulate_board
 
-    runs = []
+    runs, places = [], []
     for ns in REPEATS:
-        d = WORK / (f"board_0_g2x2_ss{OPTS['supersample']}_noise{ns}" + ("" if stage_um == 1.0 else f"_stage{stage_um:g}"))
+        if reclamp:
+            c = np.random.default_rng(1000 + ns).uniform(-1.0, 1.0, 3) * (150.0, 150.0, 0.3)
+            d = WORK / f"board_fid_g2x2_ss{OPTS['supersample']}_reclamp{ns}"
+            kw = dict(seed=200, fiducials=True, placement_um=tuple(c[:2]), placement_deg=float(c[2]),
+                      placement_ppm=STRETCH_PPM)
+        else:
+            d = WORK / (f"board_0_g2x2_ss{OPTS['supersample']}_noise{ns}" + ("" if stage_um == 1.0 else f"_stage{stage_um:g}"))
+            kw = dict(seed=100)
         if not (d / "dataset.json").is_file():
             t0 = time.perf_counter()
-            simulate_board(d, preset=PRESET, grid=(2, 2), seed=100, supersample=OPTS["supersample"], noise_seed=ns,
-                           stage_repeat_um=stage_um)
+            simulate_board(d, preset=PRESET, grid=(2, 2), supersample=OPTS["supersample"], noise_seed=ns,
+                           stage_repeat_um=stage_um, **kw)
             print(f"simulated {d.name} in {time.perf_counter() - t0:.0f} s", flush=True)
-        runs.append([r.to_dict() for r in inspect_dataset(d, cams["mcco"])["results"]])
+        run = inspect_dataset(d, cams["mcco"])
+        runs.append([r.to_dict() for r in run["results"]])
+        places.append(run.get("placement"))
     res = repeatability(runs, [f"noise seed {ns}" for ns in REPEATS])
     p = res["pooled"]
-    print(f"\n== Repeatability: board seed 100 imaged {len(REPEATS)} times (new sensor noise and stage errors of "
-          f"{stage_um:g} um), our MCCo camera ==")
+    what = (f"board seed 200 clamped anew {len(REPEATS)} times ({STRETCH_PPM:g} ppm stretched, placed on three "
+            "fiducials)" if reclamp else f"board seed 100 imaged {len(REPEATS)} times")
+    print(f"\n== Repeatability: {what} (new sensor noise and stage errors of {stage_um:g} um), our MCCo camera ==")
     print(f"{p['deposits']} deposits pooled ({res['left_out']} left out: missing or not seen; {p['not_pooled']} "
           f"not pooled: bridged, dense figures); flags differ between runs on {len(res['flag_changes'])}")
     print(f"volume sd {p['sd_volume_pct']:.2f} % of the programmed volume (median {p['median_sd_volume_pct']:.2f} %; "
@@ -555,6 +570,13 @@ def repeat_study(cams: dict, stage_um: float = 1.0) -> dict:
               f"{q['u_volume_random_pct']:.2f} %, sd / u {q['sd_over_u_volume']:.2f}), height sd "
               f"{q['sd_height_um']:.2f} um, centroid sd {q['sd_centroid_um']:.2f} um (sd / u "
               f"{q['sd_over_u_centroid']:.2f})", flush=True)
+    q = placement_spread(places)
+    if q is not None:
+        res["placement"] = q
+        print(f"the placement over the runs: origin sd {q['sd_origin_um'][0]:.1f} / {q['sd_origin_um'][1]:.1f} um and "
+              f"rotation sd {q['sd_rotation_deg']:.3f} deg (the clamps'), scale sd {q['sd_scale_ppm']:.1f} ppm "
+              f"(stated u {q.get('u_scale_ppm', float('nan')):.1f} ppm, sd / u {q.get('sd_over_u_scale', float('nan')):.2f}); "
+              f"scales {', '.join(format(x['scale_ppm'], '+.0f') for x in places)} ppm (true {STRETCH_PPM:+g})", flush=True)
     res.pop("deposits")
     return res
 
@@ -630,6 +652,8 @@ def main() -> None:
     ap.add_argument("--dense", action="store_true", help="also the dense map's figures without the cap fit")
     ap.add_argument("--blur", action="store_true",
                     help="also with the blur not corrected and with the simulator's stated blur (optics_blur_mm)")
+    ap.add_argument("--reclamp", action="store_true", help="the repeatability section on a board clamped anew for "
+                    "each run and placed on its fiducials")
     ap.add_argument("--repeat-stage-um", type=float, default=1.0,
                     help="the repeatability section's stage errors (um; 0: none)")
     a = ap.parse_args()
@@ -652,7 +676,7 @@ def main() -> None:
     if "placement" in secs:
         res["placement"] = placement(cams)
     if "repeatability" in secs:
-        res["repeatability"] = repeat_study(cams, a.repeat_stage_um)
+        res["repeatability"] = repeat_study(cams, a.repeat_stage_um, a.reclamp)
     res["options"] = {"grid": list(OPTS["grid"]), "supersample": OPTS["supersample"], "boards": a.boards}
     write_json(WORK / "results.json", res)
 

@@ -122,3 +122,24 @@ def test_one_board_imaged_three_times(three_runs, tmp_path):
     assert r3.returncode == 2 and "deposits.json" in r3.stderr and "Traceback" not in r3.stderr
     r4 = run("repeatability", outs[0])
     assert r4.returncode == 2 and "two or more" in r4.stderr
+
+
+def test_the_placement_over_the_runs():
+    from microcal.inspect.repeatability import placement_spread
+
+    rng = np.random.default_rng(5)
+    o = rng.normal(0.0, 0.1, (4, 2))
+    rot = rng.normal(0.0, 0.2, 4)
+    ppm = 300.0 + rng.normal(0.0, 50.0, 4)
+    pl = [{"origin_stage_xy_mm": list(a), "rotation_deg": float(r), "scale_ppm": float(p), "scale_fitted": True,
+           "scale_u_ppm": u} for a, r, p, u in zip(o, rot, ppm, (40.0, 50.0, 60.0, 50.0))]
+    q = placement_spread(pl)
+    np.testing.assert_allclose(q["sd_origin_um"], 1000.0 * np.std(o, axis=0, ddof=1), rtol=1e-12)
+    assert q["sd_rotation_deg"] == pytest.approx(np.std(rot, ddof=1), rel=1e-12)
+    assert q["sd_scale_ppm"] == pytest.approx(np.std(ppm, ddof=1), rel=1e-12)
+    assert q["u_scale_ppm"] == pytest.approx(np.sqrt(np.mean(np.square([40.0, 50.0, 60.0, 50.0]))), rel=1e-12)
+    assert q["sd_over_u_scale"] == pytest.approx(q["sd_scale_ppm"] / q["u_scale_ppm"], rel=1e-12)
+    # a run without fiducials: no placement to compare; a rigid placement: no scale u
+    assert placement_spread(pl[:3] + [None]) is None
+    rigid = [dict(p, scale_fitted=False, scale_ppm=0.0, scale_u_ppm=None) for p in pl]
+    assert "u_scale_ppm" not in placement_spread(rigid) and placement_spread(rigid)["sd_scale_ppm"] == 0.0

@@ -154,6 +154,7 @@ def repeatability(
     p = res["pooled"]
     summary = {"runs": len(res["runs"]), "deposits": p["deposits"], "left_out": res["left_out"],
                "pooled": p, "by_volume_nl": res["by_volume_nl"], "flag_changes": res["flag_changes"],
+               **({"placement": res["placement"]} if "placement" in res else {}),
                **({"out": str(out)} if out is not None else {})}
     if json_out:
         typer.echo(json.dumps(to_jsonable(summary)))
@@ -162,11 +163,18 @@ def repeatability(
                f"({res['left_out']} left out, missing or not seen; {p['not_pooled']} bridged): volume sd {p['sd_volume_pct']:.2f} % of the programmed volume "
                f"(P/T {p['p_to_t_volume']:.3f}), height sd {p['sd_height_um']:.2f} um, centroid sd "
                f"{p['sd_centroid_um']:.2f} um; sd / stated u (less the calibration's share) "
-               f"{p['sd_over_u_volume']:.2f} (1: honest)")
+               f"{p['sd_over_u_volume']:.2f} (1: honest), centroid {p['sd_over_u_centroid']:.2f}")
     for nl, q in res["by_volume_nl"].items():
         typer.echo(f"  {nl} nl ({q['deposits']}): volume sd {q['sd_volume_pct']:.2f} %, stated u "
                    f"{q['u_volume_random_pct']:.2f} %, height sd {q['sd_height_um']:.2f} um, centroid sd "
                    f"{q['sd_centroid_um']:.2f} um")
+    if "placement" in res:
+        q = res["placement"]
+        typer.echo(f"placement on the fiducials over the runs: origin sd {q['sd_origin_um'][0]:.2f} / "
+                   f"{q['sd_origin_um'][1]:.2f} um, rotation sd {q['sd_rotation_deg']:.4f} deg (the clamp's, when "
+                   f"re-clamped), scale sd {q['sd_scale_ppm']:.1f} ppm"
+                   + (f" (stated u {q['u_scale_ppm']:.1f} ppm, sd / u {q['sd_over_u_scale']:.2f})"
+                      if "u_scale_ppm" in q else ""))
     if res["flag_changes"]:
         typer.echo(f"flags differ between runs on {len(res['flag_changes'])} deposit(s): ids "
                    f"{', '.join(map(str, res['flag_changes'][:20]))}")

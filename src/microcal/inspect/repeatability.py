@@ -36,7 +36,7 @@ import numpy as np
 
 from microcal.errors import InputError
 
-__all__ = ["repeatability", "FIGURES"]
+__all__ = ["repeatability", "placement_spread", "FIGURES"]
 
 #: The per-run keys read from each deposit (deposits.json rows).
 FIGURES = ("volume_pct", "height_max_um", "centroid_x_mm", "centroid_y_mm")
@@ -137,3 +137,27 @@ def repeatability(runs: list, names=None, window_pct=(50.0, 150.0)) -> dict:
         if len(sel) > 1 else float("nan")
     return {"runs": names, "deposits": rows, "pooled": out, "by_volume_nl": by,
             "flag_changes": changes, "left_out": left_out, "window_pct": [lo, hi]}
+
+
+def placement_spread(placements: list) -> dict | None:
+    """The board's placement on its fiducials over the runs (each run's
+    deposits.json ``"placement"``): the standard deviations (``ddof = 1``)
+    of the origin's x and y (um), the rotation (degrees) and the scale
+    (ppm), and the scale's against the u the runs stated (RMS).  A board
+    re-clamped between the runs moves its origin and rotation for real, so
+    those spreads are the clamp's; its scale is the board's own, so the
+    scale's spread is the measurement's whether it was re-clamped or
+    re-imaged.  None unless every run has a placement."""
+    if not placements or any(not isinstance(p, dict) for p in placements):
+        return None
+    o = np.array([p["origin_stage_xy_mm"] for p in placements], float)
+    rot = np.array([p["rotation_deg"] for p in placements], float)
+    ppm = np.array([p.get("scale_ppm", 0.0) for p in placements], float)
+    out = {"runs": len(placements), "sd_origin_um": [float(v) for v in 1000.0 * o.std(axis=0, ddof=1)],
+           "sd_rotation_deg": float(rot.std(ddof=1)), "sd_scale_ppm": float(ppm.std(ddof=1)),
+           "scale_fitted": all(bool(p.get("scale_fitted")) for p in placements)}
+    u = [p.get("scale_u_ppm") for p in placements]
+    if out["scale_fitted"] and all(v is not None and v > 0 for v in u):
+        out["u_scale_ppm"] = float(np.sqrt(np.mean(np.square(u))))
+        out["sd_over_u_scale"] = out["sd_scale_ppm"] / out["u_scale_ppm"]
+    return out

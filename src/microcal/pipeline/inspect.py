@@ -8,7 +8,6 @@ from __future__ import annotations
 import csv
 import io
 from pathlib import Path
-from typing import NamedTuple
 
 import numpy as np
 
@@ -243,27 +242,17 @@ PLACEMENT_TOLERANCE_MM = 0.05
 
 
 def _fit_on_fiducials(prog, board_xy, stage_xy, scale):
-    """The placement fitted on the fiducials (:func:`fit_placement`), with
-    ``fitted``: whether the board's scale was (``scale`` None: with three or
-    more fiducials; True: with two or more; False: never); one fiducial:
-    the origin alone, the program's rotation held."""
+    """The placement fitted on the fiducials (:func:`fit_placement`) and
+    whether the board's scale was (``scale`` None: with three or more
+    fiducials; True: with two or more; False: never); one fiducial: the
+    origin alone, the program's rotation held."""
     from microcal.targets.board import Placement, fit_placement
 
     fitted = len(board_xy) >= (3 if scale is None else 2) and scale is not False
     if len(board_xy) >= 2:
-        pl = fit_placement(board_xy, stage_xy, scale=fitted)
-    else:
-        rot = prog.rotation_deg
-        pl = Placement(stage_xy[0] - prog.placed((0.0, 0.0), rot).to_stage(board_xy[0]), rot, np.zeros((1, 2)))
-    return _Fitted(*pl, fitted)
-
-
-class _Fitted(NamedTuple):
-    origin_mm: np.ndarray
-    rotation_deg: float
-    residuals_mm: np.ndarray
-    scale: float
-    fitted: bool
+        return fit_placement(board_xy, stage_xy, scale=fitted), fitted
+    rot = prog.rotation_deg
+    return Placement(stage_xy[0] - prog.placed((0.0, 0.0), rot).to_stage(board_xy[0]), rot, np.zeros((1, 2))), False
 
 
 def _place_on_fiducials(imgs, cams, prog, recs, cell_mm: float, search_mm: float, tick, scale=None):
@@ -271,9 +260,9 @@ def _place_on_fiducials(imgs, cams, prog, recs, cell_mm: float, search_mm: float
     (``None`` without fiducials): the board plane from the coarse StereoSGBM
     search around the program's area (:func:`microcal.measure.stereo.coarse_plane`),
     the fiducials looked for at that plane and triangulated
-    (:func:`microcal.detect.fiducials.locate_fiducials`), the origin and
-    rotation fitted to them (one fiducial: the origin alone, the rotation
-    as given, and a warning)."""
+    (:func:`microcal.detect.fiducials.locate_fiducials`), the origin,
+    rotation and scale fitted to them (``scale``: :func:`_fit_on_fiducials`;
+    one fiducial: the origin alone, the rotation as given, and a warning)."""
     from microcal.detect.fiducials import locate_fiducials
     from microcal.measure.stereo import coarse_plane
 
@@ -294,7 +283,7 @@ def _place_on_fiducials(imgs, cams, prog, recs, cell_mm: float, search_mm: float
     board_xy = np.array([f.board_xy_mm for f in fixes])
     stage_xy = np.array([f.stage_xy_mm for f in fixes])
     warnings = []
-    pl = _fit_on_fiducials(prog, board_xy, stage_xy, scale)
+    pl, fitted = _fit_on_fiducials(prog, board_xy, stage_xy, scale)
     origin, rot, resid = pl.origin_mm, pl.rotation_deg, pl.residuals_mm
     if len(fixes) == 1:
         warnings.append(f"one fiducial ({fixes[0].id!r}): the board's origin is measured on it, its rotation is "
@@ -308,7 +297,7 @@ def _place_on_fiducials(imgs, cams, prog, recs, cell_mm: float, search_mm: float
     placed = prog.placed(origin, rot, pl.scale)
     tick("fiducials", 1.0)
     return placed, {"origin_stage_xy_mm": [float(v) for v in origin], "rotation_deg": float(rot),
-                    "scale_ppm": round(1e6 * (pl.scale - 1.0), 2), "scale_fitted": bool(pl.fitted),
+                    "scale_ppm": round(1e6 * (pl.scale - 1.0), 2), "scale_fitted": bool(fitted),
                     "given_origin_stage_xy_mm": [float(v) for v in prog.board_origin_mm],
                     "given_rotation_deg": float(prog.rotation_deg),
                     "moved_um": [round(1000.0 * float(v), 2) for v in origin - prog.board_origin_mm],
@@ -815,9 +804,10 @@ def _placed_registered(prog, placement: dict, reg, cams, names, stage_mm: float)
     """The board placed again on its fiducials moved into the registered
     frame (each less the mean shift of the views it was measured in), so
     that the stage errors' mean cancels between them and the deposits; the
-    placement record updated, with the fiducials' noise per axis under
-    ``"_sigma"`` (``(F (n, 2) mm, sigma mm)``: from the rigid fit's residual
-    with three or more fiducials, else from their reprojection RMS, at
+    placement record updated, with what the centres' uncertainty needs of
+    it under ``"_sigma"``: ``(F (n, 2) mm, sigma mm, scale fitted, z (n,)
+    mm)``, the fiducials' noise per axis from the placement fit's residual
+    when it has degrees of freedom, else from their reprojection RMS (at
     least 0.1 px).  The scale's u holds the reconstruction's own scale
     error from the stage errors (``stage_mm`` per axis; their share in the
     board plane's pattern: :mod:`microcal.measure.stage_uncertainty`)."""
@@ -825,10 +815,10 @@ def _placed_registered(prog, placement: dict, reg, cams, names, stage_mm: float)
     board_xy = np.array([f["board_xy_mm"] for f in fids])
     F = np.array([np.asarray(f["stage_xy_mm"], float) - reg.shifts_mm[[names.index(v) for v in f["views"]]].mean(axis=0)
                   for f in fids])
-    pl = _fit_on_fiducials(prog, board_xy, F, placement["scale_fitted"] if len(F) >= 2 else None)
+    pl, fitted = _fit_on_fiducials(prog, board_xy, F, placement["scale_fitted"] if len(F) >= 2 else None)
     origin, rot, resid = pl.origin_mm, pl.rotation_deg, pl.residuals_mm
     far = np.hypot(resid[:, 0], resid[:, 1])
-    dof = 2 * len(F) - 3 - int(pl.fitted)
+    dof = 2 * len(F) - 3 - int(fitted)
     if len(F) >= 2 and dof > 0:
         sigma = float(np.sqrt(np.sum(resid ** 2) / dof))
         how = f"the placement fit's residual ({dof} degree(s) of freedom)"
@@ -844,7 +834,7 @@ def _placed_registered(prog, placement: dict, reg, cams, names, stage_mm: float)
     rec = dict(placement, origin_stage_xy_mm=[float(v) for v in origin], rotation_deg=float(rot),
                scale_ppm=round(1e6 * (pl.scale - 1.0), 2),
                rotation_u_deg=None if not np.isfinite(u_turn) else round(float(np.degrees(u_turn)), 5),
-               scale_u_ppm=round(1e6 * float(np.hypot(u_turn, u_k)), 1) if pl.fitted and np.isfinite(u_turn) else None,
+               scale_u_ppm=round(1e6 * float(np.hypot(u_turn, u_k)), 1) if fitted and np.isfinite(u_turn) else None,
                moved_um=[round(1000.0 * float(v), 2) for v in origin - np.asarray(placement["given_origin_stage_xy_mm"])],
                residual_rms_um=float(1000.0 * np.sqrt(np.mean(far ** 2))), frame="registered",
                fiducial_sigma_um=round(1000.0 * sigma, 3), fiducial_sigma_source=how,
@@ -852,7 +842,7 @@ def _placed_registered(prog, placement: dict, reg, cams, names, stage_mm: float)
                                registration_um=[round(1000.0 * (float(a) - float(b)), 4)
                                                 for a, b in zip(x, f["stage_xy_mm"])])
                           for f, x, d in zip(fids, F, far)],
-               _sigma=(F, sigma, pl.fitted, np.array([f["z_mm"] for f in fids])))
+               _sigma=(F, sigma, fitted, np.array([f["z_mm"] for f in fids])))
     return prog.placed(origin, rot, pl.scale), rec
 
 
@@ -896,7 +886,7 @@ def _stage_record(reg, stage_um, where: str) -> tuple[dict, list]:
                             f"({dof} degrees of freedom), more than a stage repeatable to {stage_um:g} um would "
                             f"(p = {p:.1g}): the stated repeatability is too small, or the images moved")
     elif dof > 0:
-        rec.update(repeatability_um=1000.0 * sig, source=f"measured by the stage registration ({dof} degrees of "
+        rec.update(repeatability_um=1000.0 * sig, source=f"measured by the stage registration ({dof} degree(s) of "
                                                           "freedom)")
         if dof < 3:
             warnings.append(f"{where}: the stage's repeatability ({1000.0 * sig:.2f} um) is measured on "

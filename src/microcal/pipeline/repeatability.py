@@ -16,7 +16,7 @@ from microcal.errors import InputError
 OUTPUT_FILES = ("repeatability.json", "repeatability.csv")
 
 
-def _read_run(d) -> tuple[list, dict]:
+def _read_run(d) -> tuple[list, dict, dict | None]:
     p = Path(d)
     f = p / "deposits.json" if p.is_dir() else p
     if not f.is_file():
@@ -33,7 +33,7 @@ def _read_run(d) -> tuple[list, dict]:
                   "centroid_y_mm"):
             if not isinstance(r, dict) or k not in r:
                 raise InputError(f"{f}: deposits[{n}]: missing key {k!r}")
-    return doc["deposits"], doc.get("thresholds") or {}
+    return doc["deposits"], doc.get("thresholds") or {}, doc.get("placement")
 
 
 def repeatability_study(inspections, out_dir=None) -> dict:
@@ -42,21 +42,25 @@ def repeatability_study(inspections, out_dir=None) -> dict:
     ``out_dir`` (:data:`OUTPUT_FILES`, never over an existing file) when
     given.  The volume window is the runs' own (their thresholds), which
     must agree."""
-    from microcal.inspect.repeatability import repeatability
+    from microcal.inspect.repeatability import placement_spread, repeatability
     from microcal.io import atomic_write, write_json
     from microcal.pipeline.inspect import check_output_folder
 
     names = [str(d) for d in inspections]
-    runs, wins = [], []
+    runs, wins, places = [], [], []
     for d in inspections:
-        rows, th = _read_run(d)
+        rows, th, pl = _read_run(d)
         runs.append(rows)
+        places.append(pl)
         wins.append((float(th.get("insufficient_pct", 50.0)), float(th.get("excess_pct", 150.0))))
     if len(set(wins)) > 1:
         k = next(k for k, w in enumerate(wins) if w != wins[0])
         raise InputError(f"{names[k]}: its volume window {wins[k][0]:g}-{wins[k][1]:g} % is not that of {names[0]} "
                          f"({wins[0][0]:g}-{wins[0][1]:g} %): judge the runs alike")
     res = repeatability(runs, names, window_pct=wins[0] if wins else (50.0, 150.0))
+    spread = placement_spread(places)
+    if spread is not None:
+        res["placement"] = spread
     if out_dir is not None:
         out = check_output_folder(out_dir, OUTPUT_FILES)
         out.mkdir(parents=True, exist_ok=True)
