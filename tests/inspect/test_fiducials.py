@@ -312,3 +312,16 @@ def test_a_stretched_board_is_measured_at_its_own_scale(tmp_path):
     assert abs(left_rigid - 400.0) < 3.0 * pl["scale_u_ppm"]     # rigid: the stretch stays
     assert abs(left) < 3.0 * pl["scale_u_ppm"] and abs(left) < 0.5 * abs(left_rigid)
     assert pl["residual_rms_um"] < rigid["placement"]["residual_rms_um"]
+
+
+def test_simulate_board_draws_a_clamped_stretched_board(tmp_path, one_line_error):
+    r = _run("simulate", "board", "--quick", "--fiducials", "--placement", "120,-80,0.3,300", "--out",
+             tmp_path / "b", "--json")
+    assert r.returncode == 0, r.stderr
+    pl = json.loads((tmp_path / "b" / "truth.json").read_text())["board"]["placement"]
+    assert pl == {"offset_um": [120.0, -80.0], "rotation_deg": 0.3, "scale_ppm": 300.0,
+                  "origin_stage_xy_mm": [pytest.approx(0.12), pytest.approx(-0.08)]}
+    for bad in ("1,2", "1,2,0,99999", "a,b,c"):
+        one_line_error(_run("simulate", "board", "--quick", "--placement", bad, "--out", tmp_path / "x"),
+                       "--placement", "DX,DY,DEG[,PPM]")
+    assert not (tmp_path / "x").exists()
