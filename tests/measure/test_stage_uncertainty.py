@@ -128,3 +128,11 @@ def test_the_registration_measures_the_stage_and_judges_a_stated_one():
     noise = np.eye(8) * (0.3e-3) ** 2
     reg = _registration(true_cams, np.zeros((4, 2)), noise)
     assert stage_repeatability(reg)[0] == 0.0
+
+
+def test_a_perfect_stage_stated_is_judged_against_the_noise():
+    # 0 um stated: shifts of 1 um are far beyond the registration's own noise
+    true_cams = cams(GRID)
+    noise = np.eye(8) * (0.01e-3) ** 2
+    reg = _registration(true_cams, SIGMA * np.random.default_rng(3).standard_normal((4, 2)), noise)
+    assert stage_consistency(reg, 0.0) < 1e-6

@@ -76,9 +76,11 @@ def stage_consistency(reg, sigma_mm: float) -> float:
 
     s = np.asarray(reg.shifts_mm, float)
     dof = _dof(reg)
-    if not np.all(np.isfinite(s)) or dof <= 0 or not sigma_mm > 0:
+    if not np.all(np.isfinite(s)) or dof <= 0 or not sigma_mm >= 0:
         return float("nan")
     var = sigma_mm ** 2 + np.trace(reg.noise_cov_mm2) / (2 * len(s))
+    if not var > 0:
+        return float("nan")
     return float(chi2.sf(float(np.sum(s * s)) / var, dof))
 
 
