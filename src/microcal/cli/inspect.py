@@ -49,8 +49,8 @@ def register(app: typer.Typer) -> None:
         origin: str = typer.Option("", "--board-origin", help="X,Y: the board frame's origin in the stage "
                                                                "frame, mm (default: the dataset's)."),
         fiducials: Path = typer.Option(None, "--fiducials", help="The board's fiducials, CSV id,x_mm,y_mm,"
-                                       "diameter_um or JSON (board frame); the board's origin and rotation are "
-                                       "measured on them. Default: the program's, else the dataset's "
+                                       "diameter_um or JSON (board frame); the board's origin, rotation and (three "
+                                       "or more) scale are measured on them. Default: the program's, else the dataset's "
                                        "board.fiducials."),
         no_fiducials: bool = typer.Option(False, "--no-fiducials", help="Use no fiducials: the board origin "
                                           "as given."),
