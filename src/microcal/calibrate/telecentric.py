@@ -14,8 +14,7 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from microcal.camera.telecentric import ESW_THRESHOLD_PX, TelecentricCamera
-from microcal.detect.ball import (ConicFit, _roi, _sampson_rms, ball_centre, conic_centre, edge_points,
-                                  edge_spread_width, fit_conic, segment_balls)
+from microcal.detect.ball import _roi, edge_points, edge_spread_width, segment_balls  # noqa: F401 (_roi: re-exported)
 from microcal.errors import CalibrationError, DegenerateGeometryError, DetectionError, InputError
 from microcal.geometry import euler_to_matrix, matrix_to_euler, rotation_between
 

@@ -26,7 +26,7 @@ assignment is inconsistent raises :class:`CorrespondenceError` naming it.
 from __future__ import annotations
 
 import heapq
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -292,7 +292,7 @@ def _grow_from_seeds(g: _Growth, cand, n, lim):
 def _grow_from(g: _Growth, s, a_idx, b_idx, extra):
     """Sites {place: point} grown from seed ``s`` by local affine prediction,
     most supported empty place first."""
-    uv, tree, two_level = g.uv, g.tree, g.two_level
+    two_level = g.two_level
     sites = {(0, 0): s, (1, 0): a_idx, (0, 1): b_idx}
     if two_level:  # both parities from the start, so the shift between the levels is fitted
         sites.update(extra)

@@ -24,7 +24,6 @@ JSON (``{points: [{id, X, Y, Z}]}``) and replaces the nominal coordinates.
 from __future__ import annotations
 
 import csv
-import json
 from pathlib import Path
 
 import numpy as np
