@@ -120,19 +120,14 @@ def _triangulate_points(cams, uv, seen):
 
 def _placement_change(F, dF, X, scale: bool = False):
     """The change at ``X`` (N, 2) of the placement fitted to points ``F``
-    (n, 2) when they move by ``dF`` (linearised: the mean move, the
-    rotation about their mean and, with ``scale``, the scale about it; one
-    point: the move alone)."""
-    fbar = F.mean(axis=0)
-    d = F - fbar
-    t = dF.mean(axis=0)
-    dd = float(np.sum(d * d))
-    if len(F) < 2 or dd <= 0:
-        return np.broadcast_to(t, X.shape)
-    th = float(np.sum(d[:, 0] * dF[:, 1] - d[:, 1] * dF[:, 0]) / dd)
-    k = float(np.sum(d * dF) / dd) if scale else 0.0
-    r = X - fbar
-    return t + th * np.c_[-r[:, 1], r[:, 0]] + k * r
+    (n, 2) when they move by ``dF`` (:func:`microcal.targets.board.fit_placement`
+    of the moved points on the points as they were)."""
+    from microcal.targets.board import fit_placement
+
+    pl = fit_placement(F, F + dF, scale=scale)
+    t = np.radians(pl.rotation_deg)
+    R = pl.scale * np.array([[np.cos(t), -np.sin(t)], [np.sin(t), np.cos(t)]])
+    return pl.origin_mm + X @ R.T - X
 
 
 def calibration_uncertainty(cams, block, xy_mm, a_mm, h_mm, z_board_mm: float, with_centre: bool = False,

@@ -45,13 +45,26 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["stage_repeatability", "stage_consistency", "stage_uncertainty"]
+__all__ = ["stage_repeatability", "stage_consistency", "stage_scale_u", "stage_uncertainty"]
+
+
+def _pattern(reg) -> float:
+    """``|D|^2``: the sum of squares of the cameras' centres less their mean (mm^2)."""
+    dc = reg.centres_mm - reg.centres_mm.mean(axis=0)
+    return float(np.sum(dc * dc))
+
+
+def stage_scale_u(reg, sigma_mm: float) -> float:
+    """The standard uncertainty of the reconstruction's scale (relative)
+    from the stage errors' unseen share of the plane's pattern,
+    ``sigma / |D|``; 0 when the views' centres coincide or ``sigma`` is
+    unknown."""
+    dd = _pattern(reg)
+    return float(sigma_mm) / np.sqrt(dd) if dd > 0 and np.isfinite(sigma_mm) else 0.0
 
 
 def _dof(reg) -> int:
-    n = len(reg.centres_mm)
-    dc = reg.centres_mm - reg.centres_mm.mean(axis=0)
-    return 2 * n - 2 - (1 if np.sum(dc * dc) > 0 else 0)
+    return 2 * len(reg.centres_mm) - 2 - (1 if _pattern(reg) > 0 else 0)
 
 
 def stage_repeatability(reg) -> tuple[float, int]:
@@ -114,8 +127,7 @@ def stage_uncertainty(reg, xy_mm, z_board_mm: float, sigma_mm: float, fiducials=
         # not registered: every view keeps its own error
         return np.sqrt(2.0 * s2 * np.sum(w * w, axis=1))
     cbar = reg.centres_mm.mean(axis=0)
-    dc = reg.centres_mm - cbar
-    dd = float(np.sum(dc * dc))
+    dd = _pattern(reg)
     # the registration noise: the mean of the seeing views' shift errors
     Wk = np.kron(w, np.eye(2)).reshape(len(xy), 2, 2 * n)
     var = np.einsum("nij,jk,nik->n", Wk, reg.noise_cov_mm2, Wk)

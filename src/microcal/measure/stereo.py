@@ -1342,20 +1342,17 @@ def register_views(images, cameras, grid: BoardGrid, z_ref: float, not_board_mm=
             res = g * S[:, 0] - ref
             J = np.stack([g * S[:, 1] / grid.cell_mm, g * S[:, 2] / grid.cell_mm, S[:, 0]], 1)
             w = 1.0 / np.sqrt(1.0 + (res / (3.0 * 1.4826 * np.median(np.abs(res)) + 1e-6)) ** 2)
-            step = np.linalg.solve(J.T @ (J * w[:, None]), -(J.T @ (w * res)))
+            N = J.T @ (J * w[:, None])
+            step = np.linalg.solve(N, -(J.T @ (w * res)))
             s += step[:2]
             g += step[2]
             if np.max(np.abs(step[:2])) < 1e-6:
                 break
-        # the shift's covariance from the image noise (the weighted residuals'
-        # variance through the normal equations at the solution)
-        S = remap_points(stack, jj + s[0] / grid.cell_mm, ii + s[1] / grid.cell_mm).astype(np.float64)
-        res = g * S[:, 0] - ref
-        J = np.stack([g * S[:, 1] / grid.cell_mm, g * S[:, 2] / grid.cell_mm, S[:, 0]], 1)
-        w = 1.0 / np.sqrt(1.0 + (res / (3.0 * 1.4826 * np.median(np.abs(res)) + 1e-6)) ** 2)
+        # the shift's covariance from the image noise: the weighted residuals'
+        # variance through the last step's normal equations (the step that
+        # ended the iteration moved the shift by < 1e-6 cell)
         var = float(np.sum(w * res * res) / max(len(res) - 3, 1))
-        cov = var * np.linalg.inv(J.T @ (J * w[:, None]))[:2, :2]
-        return s, int(use.sum()), cov
+        return s, int(use.sum()), var * np.linalg.inv(N)[:2, :2]
 
     # every pair of views that shares enough board edges gives s_b - s_a;
     # the views' shifts are the weighted least-squares solution of those

@@ -811,6 +811,8 @@ def _placed_registered(prog, placement: dict, reg, cams, names, stage_mm: float)
     least 0.1 px).  The scale's u holds the reconstruction's own scale
     error from the stage errors (``stage_mm`` per axis; their share in the
     board plane's pattern: :mod:`microcal.measure.stage_uncertainty`)."""
+    from microcal.measure.stage_uncertainty import stage_scale_u
+
     fids = placement["fiducials"]
     board_xy = np.array([f["board_xy_mm"] for f in fids])
     F = np.array([np.asarray(f["stage_xy_mm"], float) - reg.shifts_mm[[names.index(v) for v in f["views"]]].mean(axis=0)
@@ -829,8 +831,7 @@ def _placed_registered(prog, placement: dict, reg, cams, names, stage_mm: float)
         how = "the fiducials' reprojection RMS, at least 0.1 px (too few fiducials for a residual)"
     spread = float(np.sum((board_xy - board_xy.mean(axis=0)) ** 2))
     u_turn = sigma / np.sqrt(spread) if len(F) >= 2 and spread > 0 else float("nan")
-    dc = reg.centres_mm - reg.centres_mm.mean(axis=0)
-    u_k = stage_mm / np.sqrt(np.sum(dc * dc)) if np.sum(dc * dc) > 0 and np.isfinite(stage_mm) else 0.0
+    u_k = stage_scale_u(reg, stage_mm)
     rec = dict(placement, origin_stage_xy_mm=[float(v) for v in origin], rotation_deg=float(rot),
                scale_ppm=round(1e6 * (pl.scale - 1.0), 2),
                rotation_u_deg=None if not np.isfinite(u_turn) else round(float(np.degrees(u_turn)), 5),
