@@ -300,32 +300,22 @@ def test_texture_is_the_mean_over_the_views_that_see_the_cell():
     assert np.all(stereo.texture_map([stereo.View(a, none, whole) for a in o], grid.shape) == 0)
 
 
-def test_half_resolution_views_sit_on_their_blocks_centres():
-    # a view whose grey level is the world x (and y) of its cell: each 2 x 2
-    # block's mean must be the coordinate of the half grid's cell there
+def test_half_resolution_grid_sits_on_the_blocks_centres():
+    # each cell of the 2 x 2-cell grid the half-resolution pass resamples
+    # onto is the centre of its block of full cells (the mean of their world
+    # x and y), and its surface back on the full grid keeps a plane a plane
     grid = stereo.BoardGrid((-1.234, 0.567), 0.01, (41, 37))
-    box = (slice(3, 40), slice(5, 36))            # odd starts: the first row and column are dropped
-    sub = stereo._sub_grid(grid, box)
-    X, Y = sub.xy()
-    for coord, axis in ((X, 0), (Y, 1)):
-        v = stereo.View(coord.astype(np.float32), np.ones(X.shape, bool), box)
-        h = stereo._halve(v)
-        hg = stereo._coarse_grid(grid, 2)
-        hX, hY = stereo._sub_grid(hg, h.box).xy()
-        np.testing.assert_allclose(h.image, (hX, hY)[axis], atol=1e-6)
-        assert h.mask.all() and h.box == (slice(2, 20), slice(3, 18))
-    # a cell missing from a block leaves that block out of the mask
-    m = np.ones(X.shape, bool)
-    m[1, 1] = False                  # row 4, column 6 of the grid: block (2, 3)
-    h = stereo._halve(stereo.View(X.astype(np.float32), m, box))
-    assert not h.mask[0, 0] and h.mask.sum() == h.mask.size - 1
-    # the half-resolution surface back on the full grid: a plane stays that plane
+    X, Y = grid.xy()
+    hg = stereo._coarse_grid(grid, 2)
+    hX, hY = hg.xy()
+    assert hg.shape == (20, 18)
+    for full, half in ((X, hX), (Y, hY)):
+        blocks = full[:40, :36].reshape(20, 2, 18, 2).mean(axis=(1, 3))
+        np.testing.assert_allclose(half, blocks, atol=1e-9)
     zh = 0.1 + 0.02 * hX + 0.01 * hY
-    up = stereo._full_from_half(zh.astype(np.float32), 0.0, (2 * zh.shape[0] + 1, 2 * zh.shape[1]))
-    fX, fY = stereo._sub_grid(grid, (slice(h.box[0].start * 2, h.box[0].start * 2 + up.shape[0]),
-                                     slice(h.box[1].start * 2, h.box[1].start * 2 + up.shape[1]))).xy()
-    inner = (slice(1, -2), slice(1, -1))
-    np.testing.assert_allclose(up[inner], (0.1 + 0.02 * fX + 0.01 * fY)[inner], atol=1e-6)
+    up = stereo._full_from_half(zh.astype(np.float32), 0.0, grid.shape)
+    inner = (slice(1, -2), slice(1, -2))
+    np.testing.assert_allclose(up[inner], (0.1 + 0.02 * X + 0.01 * Y)[inner], atol=1e-6)
 
 
 def test_the_board_residual_on_the_views_own_plane_needs_no_resampling(board):

@@ -17,11 +17,12 @@ The method
    coarse StereoSGBM (4 x 4 cells, +-2 mm), then of StereoSGBM on 2 x 2
    cells and at full resolution over a window (StereoSGBM locks onto whole
    disparities, so each scale mostly keeps the plane it is given unless
-   that is far off), the views resampled at each plane found.
+   that is far off), the views resampled at each plane found (at 4 x 4
+   and 2 x 2 cells from the images blurred to that scale).
 3. *Half resolution* (:func:`_half_resolution`): OpenCV's StereoSGBM
    (:func:`sgbm_heights`) on each rectified pair with an axis-aligned
-   baseline (a y baseline is transposed), on 2 x 2-cell averages of the
-   views, disparity -> height by the relation above, refined there (step
+   baseline (a y baseline is transposed), on the views at 2 x 2 cells,
+   disparity -> height by the relation above, refined there (step
    4); the mode of its refined board heights is the board plane, at which
    the views are resampled for the full-resolution refinement.
 4. *Refinement* (:func:`refine_heights`): Gauss-Newton on the heights of
@@ -839,40 +840,31 @@ def _fuse_starts(parts, shape, tile: int = 256) -> np.ndarray:
     return out
 
 
-def _sgbm_plane(views, pairs, cameras, grid: BoardGrid, f: int, z_ref: float, not_board_mm,
-                bin_mm: float, window: int | None = None, **sgbm) -> float:
-    """The board plane's Z from StereoSGBM on ``f`` x ``f``-cell averages
-    of the views of one pair (:func:`sgbm_heights` with ``sgbm``),
-    over the overlap of their boxes (widened to whole ``f`` x ``f``
-    blocks; with ``window``, its middle ``window`` x ``window`` cells at
-    most), off the programmed deposits."""
-    import cv2
-
-    # the pair that fixes the plane best: its baseline times the square root
-    # of the cells both see (the widest pair where every view sees the grid;
-    # on a board larger than the views, the widest pairs share a sliver)
+def _best_pair(views, pairs, cameras) -> tuple:
+    """The pair that fixes the board plane best: its baseline times the
+    square root of the cells both see (the widest pair where every view
+    sees the grid; on a board larger than the views, the widest pairs share
+    a sliver)."""
     def score(p):
         sl = _overlap(views[p[0]], views[p[1]])
         n = int((views[p[0]].cut(sl)[1] & views[p[1]].cut(sl)[1]).sum())
         return np.linalg.norm(np.asarray(cameras[p[1]].C[:2]) - cameras[p[0]].C[:2]) * math.sqrt(n)
 
-    i, j = max(pairs, key=score)
-    r, c = _overlap(views[i], views[j])
-    if window is not None:
-        r, c = (slice(max(a.start, (a.start + a.stop - window) // 2), min(a.stop, (a.start + a.stop + window) // 2))
-                for a in (r, c))
-    rows, cols = grid.shape
-    r = slice(0, rows) if r.start < f and r.stop > rows - f else slice(r.start // f * f, min(rows, -(-r.stop // f) * f))
-    c = slice(0, cols) if c.start < f and c.stop > cols - f else slice(c.start // f * f, min(cols, -(-c.stop // f) * f))
-    cg = _coarse_grid(_sub_grid(grid, (r, c)), f)
+    return max(pairs, key=score)
 
-    def sm(a):
-        return cv2.resize(a, (cg.shape[1], cg.shape[0]), interpolation=cv2.INTER_AREA)
 
-    (oi, mi), (oj, mj) = views[i].cut((r, c)), views[j].cut((r, c))
-    zc = sgbm_heights(sm(oi), sm(oj), sm(mi.astype(np.uint8)) > 0, sm(mj.astype(np.uint8)) > 0,
-                      cameras[i], cameras[j], cg, z_ref, **sgbm)
-    return board_plane_z(_off_deposits(zc, cg, not_board_mm), bin_mm=bin_mm)
+def _sgbm_plane(views, pairs, cameras, grid: BoardGrid, z_ref: float, not_board_mm, bin_mm: float,
+                **sgbm) -> float:
+    """The board plane's Z from StereoSGBM (:func:`sgbm_heights` with
+    ``sgbm``) on the views of the pair that fixes it best
+    (:func:`_best_pair`), over the overlap of their boxes, off the
+    programmed deposits."""
+    i, j = _best_pair(views, pairs, cameras)
+    sl = _overlap(views[i], views[j])
+    (oi, mi), (oj, mj) = views[i].cut(sl), views[j].cut(sl)
+    sub = _sub_grid(grid, sl)
+    zc = sgbm_heights(oi, oj, mi, mj, cameras[i], cameras[j], sub, z_ref, **sgbm)
+    return board_plane_z(_off_deposits(zc, sub, not_board_mm), bin_mm=bin_mm)
 
 
 def coarse_plane(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: float = 0.01, bbox_mm=None,
@@ -890,7 +882,7 @@ def coarse_plane(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: fl
     if not cpairs:
         raise DegenerateGeometryError("no two images overlap along a stage axis on the board: "
                                       "nothing to reconstruct")
-    return _sgbm_plane(cviews, cpairs, cameras, coarse, 1, z0, not_board_mm, 0.004,
+    return _sgbm_plane(cviews, cpairs, cameras, coarse, z0, not_board_mm, 0.004,
                        h_range_mm=(-2.0, 2.0), min_texture_dn=1.0)
 
 
@@ -973,50 +965,66 @@ def reconstruct(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: flo
     zb = float(coarse_z_mm) if coarse_z_mm is not None else \
         coarse_plane(images, cameras, cell_mm=cell_mm, bbox_mm=bbox_mm, z_guess_mm=z0, not_board_mm=not_board_mm,
                      lattice_mm=lattice_mm)
-    # then the plane again from SGBM on 2 x 2-cell averages of views
-    # resampled at that plane (some 10-40 um off the board), and the views
-    # resampled at the plane found; there the half-resolution pass
-    # (:func:`_half_resolution`) gives the start and the board plane of the
-    # one full-resolution refinement.  StereoSGBM's sub-pixel disparities
-    # lock onto whole disparities (at full resolution one is ~50 um of
-    # height on this bench), so its plane can be several um off and its
-    # heights are a poor start; refined at half resolution the board's
-    # heights average four cells each.  StereoSGBM alone (the peer, no
-    # refinement) runs as it always has: at full resolution from the
-    # coarse plane until the board sits at zero disparity (its figures hang
-    # on where its locked plane lands: a few um of plane are 10 % of a 5 nl
-    # deposit)
+    # then the plane again from SGBM on views resampled onto 2 x 2 cells at
+    # that plane (some 10-40 um off the board) and at full resolution over
+    # a window, the views resampled at each plane found; there the
+    # half-resolution pass (:func:`_half_resolution`) gives the start and
+    # the board plane of the one full-resolution refinement.  StereoSGBM's
+    # sub-pixel disparities lock onto whole disparities (at full resolution
+    # one is ~50 um of height on this bench), so its plane can be several
+    # um off and its heights are a poor start; refined at half resolution
+    # the board's heights average four cells each.  StereoSGBM alone (the
+    # peer, no refinement) runs as it always has: at full resolution from
+    # the coarse plane until the board sits at zero disparity (its figures
+    # hang on where its locked plane lands: a few um of plane are 10 % of a
+    # 5 nl deposit)
     trace = [zb]
     z_ortho = zb
-    grid, views, pairs = rectify(z_ortho)
     if refine:
-        # on 2 x 2-cell averages, then at full resolution over a window (at
-        # 2 x 2 cells a sixteenth of a disparity is a large height on a short
-        # baseline and StereoSGBM locks onto the plane it is given)
-        for f, window, hr in ((2, None, (-0.1, 0.4)), (1, PLANE_WINDOW, (-0.4, 0.4))):
-            zb = _sgbm_plane(views, pairs, cameras, grid, f, z_ortho, not_board_mm, 0.001, window=window,
-                             h_range_mm=hr)
-            trace.append(zb)
-            if abs(zb - z_ortho) >= 0.001:
-                z_ortho = zb
-                grid, views, pairs = rectify(z_ortho, grid)
-        # the surface and the board plane at half resolution (StereoSGBM the
-        # start, refined): the full-resolution refinement then runs once, on
-        # views resampled at the board plane
-        # (again at the plane found while it moves by 20 um or more: on a
-        # short baseline a whole disparity is a large height, StereoSGBM
-        # locks onto the plane it is given, and the refinement's steps,
-        # 20 um at most, take it only part of the way: the scaling section's
-        # 768 x 768 crops, 2.3 mm apart, started 105 um above the board)
+        grid = grid_for(cameras, z_ortho, cell_mm, bbox_mm, lattice_mm=lattice_mm)
+        hg = _coarse_grid(grid, 2)
+        # the plane searches and the half-resolution pass work on views
+        # resampled onto 2 x 2 cells from the images blurred to that scale
+        # (:func:`_prefilter`: a quarter of a full resampling each time the
+        # plane moves), the full-resolution StereoSGBM window on that window
+        # alone (:func:`_window_plane`), and the full-resolution views are
+        # resampled once, at the plane found.  (Each search resampled the
+        # whole views at full resolution before, three or four times a
+        # board, and took 2 x 2-cell averages of them: 0.4-0.5 s of the
+        # bench's 2048 x 2048 pair.)
+        blurred = [_prefilter(im, cam, hg.cell_mm, z_ortho) for im, cam in zip(images, cameras)]
+
+        def rectify_half(z):
+            hv = _orthos(blurred, cameras, hg, z)
+            hp = _axis_pairs(cameras, hv)
+            if not hp:
+                raise DegenerateGeometryError("no two images overlap along a stage axis on the board: "
+                                              "nothing to reconstruct")
+            return hv, hp
+
+        hv, pairs = rectify_half(z_ortho)
+        zb = _sgbm_plane(hv, pairs, cameras, hg, z_ortho, not_board_mm, 0.001, h_range_mm=(-0.1, 0.4))
+        trace.append(zb)
+        if abs(zb - z_ortho) >= 0.001:
+            z_ortho = zb
+            hv, pairs = rectify_half(z_ortho)
+        zb = _window_plane(images, cameras, grid, hv, pairs, z_ortho, not_board_mm)
+        trace.append(zb)
+        if abs(zb - z_ortho) >= 0.001:
+            z_ortho = zb
+            hv, pairs = rectify_half(z_ortho)
         for _ in range(3):
-            zh, zb = _half_resolution(views, pairs, cameras, grid, z_ortho, not_board_mm, min_texture_dn)
+            zh, zb = _half_resolution(hv, pairs, cameras, hg, z_ortho, not_board_mm, min_texture_dn)
             trace.append(zb)
             moved = abs(zb - z_ortho)
             if moved >= 0.001:
                 z_ortho = zb
-                grid, views, pairs = rectify(z_ortho, grid)
+                if moved >= 0.02:
+                    hv, pairs = rectify_half(z_ortho)
             if moved < 0.02:
                 break
+        del hv, blurred
+        grid, views, pairs = rectify(z_ortho, grid)
         # (within a micrometre the plane is the views' own: the board-plane
         # test then compares the views as they are)
         zb = z_ortho
@@ -1030,7 +1038,7 @@ def reconstruct(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: flo
     for n in range(3):
         if n:
             z_ortho = zb
-            grid, views, pairs = rectify(z_ortho)
+        grid, views, pairs = rectify(z_ortho)
         zs, _, zb = _sgbm_start(views, pairs, cameras, grid, z_ortho, not_board_mm, min_texture_dn)
         trace.append(zb)
         if abs(zb - z_ortho) < 0.001:
@@ -1112,22 +1120,20 @@ def _refined_plane(z_surface, conf, zb1: float, grid: BoardGrid, not_board_mm):
     return c
 
 
-def _halve(v: View) -> View:
-    """A view at 2 x 2 cells (the mean of each block; its mask where all
-    four cells are seen), on ``_coarse_grid(grid, 2)``: the blocks of its box's
-    whole even-aligned part."""
-    import cv2
-
-    r, c = v.box
-    r0, c0 = -(-r.start // 2) * 2, -(-c.start // 2) * 2
-    r1, c1 = r.stop // 2 * 2, c.stop // 2 * 2
-    if r1 <= r0 or c1 <= c0:
-        return View(np.zeros((1, 1), np.float32), np.zeros((1, 1), bool), (slice(0, 1), slice(0, 1)))
-    cut = (slice(r0 - r.start, r1 - r.start), slice(c0 - c.start, c1 - c.start))
-    h, w = r1 - r0, c1 - c0
-    im = cv2.resize(np.ascontiguousarray(v.image[cut]), (w // 2, h // 2), interpolation=cv2.INTER_AREA)
-    m = v.mask[cut].reshape(h // 2, 2, w // 2, 2).all(axis=(1, 3))
-    return View(im, m, (slice(r0 // 2, r1 // 2), slice(c0 // 2, c1 // 2)))
+def _window_plane(images, cameras, grid: BoardGrid, hviews, pairs, z_ref: float, not_board_mm) -> float:
+    """The board plane from full-resolution StereoSGBM over the middle
+    :data:`PLANE_WINDOW` x :data:`PLANE_WINDOW` cells of the best pair's
+    overlap (found on its half-resolution views ``hviews``), the images
+    resampled over that window alone."""
+    i, j = _best_pair(hviews, pairs, cameras)
+    r, c = _overlap(hviews[i], hviews[j])
+    r, c = (slice(2 * a.start, min(n, 2 * a.stop)) for a, n in zip((r, c), grid.shape))
+    r, c = (slice(max(a.start, (a.start + a.stop - PLANE_WINDOW) // 2), min(a.stop, (a.start + a.stop + PLANE_WINDOW) // 2))
+            for a in (r, c))
+    wg = _sub_grid(grid, (r, c))
+    wv = [_orthos([images[k]], [cameras[k]], wg, z_ref)[0] for k in (i, j)]
+    return _sgbm_plane(wv, [(0, 1)], [cameras[i], cameras[j]], wg, z_ref, not_board_mm, 0.001,
+                       h_range_mm=(-0.4, 0.4))
 
 
 def _full_from_half(zh: np.ndarray, zb: float, shape) -> np.ndarray:
@@ -1140,15 +1146,14 @@ def _full_from_half(zh: np.ndarray, zb: float, shape) -> np.ndarray:
     return np.pad(up, ((0, shape[0] - up.shape[0]), (0, shape[1] - up.shape[1])), mode="edge")
 
 
-def _half_resolution(views, pairs, cameras, grid: BoardGrid, z_ref: float, not_board_mm,
+def _half_resolution(hv, pairs, cameras, hg: BoardGrid, z_ref: float, not_board_mm,
                      min_texture_dn: float):
-    """StereoSGBM on every pair at 2 x 2 cells (:func:`_halve`), refined
-    there (:func:`refine_heights`), and the board plane from it
-    (:func:`_refined_plane`): ``(surface on the half grid, plane)``."""
+    """StereoSGBM on every pair of the views ``hv`` on the 2 x 2-cell grid
+    ``hg`` (:func:`_coarse_grid` of the full one), refined there
+    (:func:`refine_heights`), and the board plane from it
+    (:func:`_refined_plane`): ``(surface on hg, plane)``."""
     import cv2
 
-    hg = _coarse_grid(grid, 2)
-    hv = [_halve(v) for v in views]
     zs, texm, zb = _sgbm_start(hv, pairs, cameras, hg, z_ref, not_board_mm, min_texture_dn)
     zf = np.where(np.isfinite(zs), zs, zb)
     zf = cv2.GaussianBlur(cv2.medianBlur(zf.astype(np.float32), 5), (0, 0), 1.5)
