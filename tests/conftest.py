@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 import os
+import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
+# the tests' shared helpers (tests/_cli.py) import as top-level modules
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 # no on-disk detection cache in tests (they count detections); the cache's
 # own tests give it a folder of their own
 os.environ["MICROCAL_CACHE_DIR"] = "off"

@@ -1,16 +1,10 @@
 """The command line: version, info, --json, and user errors as one line + exit 2."""
 
 import json
-import subprocess
-import sys
 
-import pytest
+from _cli import run_cli as run
 
 from microcal.cli import STAGES, main
-
-
-def run(*args):
-    return subprocess.run([sys.executable, "-m", "microcal.cli", *args], capture_output=True, text=True, timeout=120)
 
 
 def test_version():
@@ -32,12 +26,9 @@ def test_unknown_command_is_usage_error():
 
 def test_user_error_is_one_line(tmp_path, capsys):
     from microcal.cli import app
-    import typer
 
     # a command that raises a MicrocalError must print one line and return 2
     from microcal.errors import InputError
-
-    sub = typer.Typer()
 
     @app.command("_raise-for-test", hidden=True)
     def _boom():

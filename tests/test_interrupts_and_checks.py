@@ -8,7 +8,6 @@ import json
 import os
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -17,16 +16,14 @@ import pytest
 
 from microcal.errors import ResultCheckError
 from microcal.pipeline.checks import check_calibration, check_telecentric_system
-
-SRC = Path(__file__).resolve().parents[1] / "src"
+from _cli import cli_command, cli_env
 
 
 @pytest.mark.parametrize("sig, code", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
 def test_signal_exit_code_and_no_partial_folder(tmp_path, sig, code):
-    env = {**os.environ, "PYTHONPATH": str(SRC)}
     out = tmp_path / "sim"
-    p = subprocess.Popen([sys.executable, "-m", "microcal.cli", "simulate", "perspective", "--quick", "--out", str(out)],
-                         env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    p = subprocess.Popen(cli_command("simulate", "perspective", "--quick", "--out", out),
+                         env=cli_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     t0 = time.time()
     while time.time() - t0 < 30 and not any(q.name.endswith(".partial") for q in tmp_path.iterdir()):
         time.sleep(0.05)  # the simulation has started writing
@@ -95,10 +92,9 @@ def test_study_interrupted_while_its_cluster_starts(tmp_path, sig, code):
     process of the command left when it has returned."""
     import psutil
 
-    env = {**os.environ, "PYTHONPATH": str(SRC)}
     out = tmp_path / "st"
-    p = subprocess.Popen([sys.executable, "-m", "microcal.cli", "study", "--out", str(out), "--quick", "--methods",
-                          "sc", "--workers", "2"], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    p = subprocess.Popen(cli_command("study", "--out", out, "--quick", "--methods", "sc", "--workers", "2"),
+                         env=cli_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     me = psutil.Process(p.pid)
     seen: set[int] = set()
     t0 = time.time()

@@ -1,17 +1,13 @@
 """Output people can read: key columns whole at 80 columns and when piped,
 units in the headers, the telecentric Jacobians as a table."""
 
-import os
-import subprocess
-import sys
 
 import numpy as np
+from _cli import run_cli
 
 
 def _run(*args, columns=80):
-    env = dict(os.environ, COLUMNS=str(columns))
-    return subprocess.run([sys.executable, "-m", "microcal.cli", *args], capture_output=True, text=True,
-                          timeout=120, env=env)
+    return run_cli(*args, timeout=120, COLUMNS=columns)
 
 
 def test_info_keeps_preset_names_and_numbers_whole():

@@ -4,8 +4,6 @@ and the refusals: symmetric special markers, a special marker outside the
 lattice, the wrong target for the images. Truth from the simulator."""
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -17,6 +15,7 @@ from microcal.errors import CorrespondenceError, InputError
 from microcal.pipeline.correspond import correspond_markers
 from microcal.simulate.scenes import render_scene_image, scene_camera, simulate_scene
 from microcal.targets import hex_plate, load_target, two_level_plate
+from _cli import run_cli as _cli
 
 
 def _run(target, tilt_deg=0.0, seed=1, plane_mm=0.0):
@@ -137,21 +136,8 @@ def test_special_marker_outside_the_lattice(tmp_path):
         load_target(p)
 
 
-def _env():
-    """The subprocess imports the microcal under test, whatever the working folder."""
-    import os
-    from pathlib import Path
-
-    import microcal
-
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join([str(Path(microcal.__file__).resolve().parents[1]), env.get("PYTHONPATH", "")])
-    return env
 
 
-def _cli(*args, cwd=None):
-    return subprocess.run([sys.executable, "-m", "microcal.cli", *args], capture_output=True, text=True, timeout=300,
-                          cwd=cwd, env=_env())
 
 
 @pytest.fixture(scope="module")

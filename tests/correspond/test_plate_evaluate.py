@@ -6,8 +6,6 @@ camera that only saw the plate move along its normal). Truth from the
 simulator."""
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -16,6 +14,7 @@ from microcal.errors import InputError
 from microcal.io import write_json
 from microcal.pipeline.perspective import calibrate_dataset, evaluate_dataset
 from microcal.simulate.scenes import simulate_scene
+from _cli import run_cli
 
 
 @pytest.fixture(scope="module")
@@ -63,15 +62,8 @@ def test_evaluation_views_without_a_baseline_are_refused(plate, tmp_path):
         evaluate_dataset(data, plate / "cam.json", correspondences=corr)
     # a camera calibrated without stage positions: the same refusal from the command line
     cam = json.loads((plate / "cam.json").read_text())
-    import os
-    from pathlib import Path
-
-    import microcal
-
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join([str(Path(microcal.__file__).resolve().parents[1]), env.get("PYTHONPATH", "")])
-    r = subprocess.run([sys.executable, "-m", "microcal.cli", "evaluate", str(data), "--camera", str(plate / "cam.json"),
-                        "--correspondences", str(plate / "corr_eval.json"), "--json"], capture_output=True, text=True, timeout=300, env=env)
+    r = run_cli("evaluate", data, "--camera", plate / "cam.json", "--correspondences", plate / "corr_eval.json",
+                "--json")
     assert r.returncode == 2, r.stderr
     lines = [ln for ln in r.stderr.strip().splitlines() if "error" in ln]
     assert len(lines) == 1 and "too few to triangulate" in lines[0] and "Traceback" not in r.stderr

@@ -3,16 +3,12 @@ its files, and bad input as one line + exit 2."""
 
 import json
 import shutil
-import subprocess
-import sys
 
 import numpy as np
 import pytest
+from _cli import run_cli as run
 
 
-def run(*args):
-    return subprocess.run([sys.executable, "-m", "microcal.cli", *map(str, args)], capture_output=True,
-                          text=True, timeout=300)
 
 
 @pytest.fixture(scope="module")

@@ -3,14 +3,13 @@ clamped 120 um and 0.3 deg off the origin its manifest gives, against the
 simulator's truth."""
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 
 from microcal.errors import InputError
 from microcal.targets.board import Fiducials, PrintProgram, fit_placement, read_fiducials, read_program
+from _cli import run_cli as _run
 
 PLACEMENT_UM, PLACEMENT_DEG = (120.0, -80.0), 0.3
 
@@ -140,9 +139,6 @@ def test_the_fiducials_give_the_board_placement(placed_board):
     assert "placement" not in plain
 
 
-def _run(*args):
-    return subprocess.run([sys.executable, "-m", "microcal.cli", *map(str, args)], capture_output=True, text=True,
-                          timeout=300)
 
 
 def test_the_placement_is_written_and_reported(placed_board, tmp_path):

@@ -3,14 +3,13 @@ here, and `microcal repeatability` on one simulated board imaged three
 times (new sensor noise and stage errors each time)."""
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 
 from microcal.errors import InputError
 from microcal.inspect.repeatability import repeatability
+from _cli import run_cli as run
 
 
 def _row(i, v, h, x, y, u=1.0, uc=0.0, flags=(), nl=10.0):
@@ -57,9 +56,6 @@ def test_missing_runs_are_left_out_and_changed_flags_listed():
         repeatability([a])
 
 
-def run(*args):
-    return subprocess.run([sys.executable, "-m", "microcal.cli", *map(str, args)], capture_output=True, text=True,
-                          timeout=300)
 
 
 @pytest.fixture(scope="module")

@@ -1,8 +1,6 @@
 """`microcal target show | check | new` and the layout derived from a target's own coordinates."""
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -10,23 +8,11 @@ import pytest
 from microcal.errors import InputError
 from microcal.targets import describe, hex_plate, load_target, stepped_field, two_level_plate
 from microcal.targets.layout import check_target, native_lattice
+from _cli import run_cli as _cli
 
 
-def _env():
-    """The subprocess imports the microcal under test, whatever the working folder."""
-    import os
-    from pathlib import Path
-
-    import microcal
-
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join([str(Path(microcal.__file__).resolve().parents[1]), env.get("PYTHONPATH", "")])
-    return env
 
 
-def _cli(*args, cwd=None):
-    return subprocess.run([sys.executable, "-m", "microcal.cli", *args], capture_output=True, text=True,
-                          timeout=120, cwd=cwd, env=_env())
 
 
 def test_two_level_plate_geometry():

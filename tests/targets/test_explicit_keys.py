@@ -3,14 +3,13 @@ given, and checked against the coordinates: a contradiction is a one-line
 error (exit 2) naming the file, the marker id and the key."""
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 
 from microcal.errors import InputError
 from microcal.targets import describe, load_target, two_level_plate
+from _cli import run_cli as _cli
 
 
 def _list(target, *, level=False, lattice=None):
@@ -36,16 +35,6 @@ def _write(tmp_path, d, name="plate.json"):
     return p
 
 
-def _cli(*args):
-    import os
-    from pathlib import Path
-
-    import microcal
-
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join([str(Path(microcal.__file__).resolve().parents[1]), env.get("PYTHONPATH", "")])
-    return subprocess.run([sys.executable, "-m", "microcal.cli", *args], capture_output=True, text=True, timeout=120,
-                          env=env)
 
 
 def test_given_levels_are_used_not_rederived(tmp_path):
