@@ -108,7 +108,10 @@ def errors(run: dict, truth: dict) -> dict:
                      "c_err_um": 1000 * float(np.hypot(r.centroid_x_mm - t["centroid_mm"][0],
                                                        r.centroid_y_mm - t["centroid_mm"][1])),
                      "c_err_xy_um": [1000 * (r.centroid_x_mm - t["centroid_mm"][0]),
-                                     1000 * (r.centroid_y_mm - t["centroid_mm"][1])]})
+                                     1000 * (r.centroid_y_mm - t["centroid_mm"][1])],
+                     "offset_um": r.offset_um,
+                     "true_offset_um": 1000 * float(np.hypot(t["centroid_mm"][0] - r.x_mm, t["centroid_mm"][1] - r.y_mm)),
+                     "area_err_pct": 100 * (r.area_mm2 / t["area_mm2"] - 1) if t["area_mm2"] > 0 else np.nan})
     return rows
 
 
@@ -159,6 +162,23 @@ def summarise(rows: list) -> dict:
     out["h_rms_um"] = _rms([r["h_err_um"] for r in good])
     out["h_mean_um"] = float(np.nanmean([r["h_err_um"] for r in good]))
     out["c_rms_um"] = _rms([r["c_err_um"] for r in good])
+    out["area_rms_pct"] = _rms([r["area_err_pct"] for r in good])
+    out["area_mean_pct"] = float(np.nanmean([r["area_err_pct"] for r in good]))
+    # the other defects the simulator draws: bridged pairs flagged; the
+    # 60 um misplaced deposits' offsets read (not flagged at the default
+    # limit, half the diameter); deposits with satellite drops beside them
+    br = [r for r in rows if r["defect"] == "bridged"]
+    out["bridged_flagged"] = [sum("bridged" in r["flags"] for r in br), len(br)]
+    off = [r for r in rows if r["defect"] == "offset-60um" and "not-seen" not in r["flags"]]
+    out["offset_60_n"] = len(off)
+    out["offset_60_read_mean_um"] = float(np.nanmean([r["offset_um"] for r in off])) if off else float("nan")
+    out["offset_60_true_mean_um"] = float(np.nanmean([r["true_offset_um"] for r in off])) if off else float("nan")
+    out["offset_60_c_rms_um"] = _rms([r["c_err_um"] for r in off])
+    out["offset_60_flagged"] = sum(1 for r in off if r["flags"])
+    sat = [r for r in rows if r["defect"] == "satellite" and "not-seen" not in r["flags"]]
+    out["satellite_n"] = len(sat)
+    out["satellite_vol_rms_pct"] = _rms([r["vol_err_pct"] for r in sat])
+    out["satellite_flagged"] = sum(1 for r in sat if r["flags"])
     # the centroid errors' mean (x, y): what every board shares (the camera's)
     xy = np.array([r["c_err_xy_um"] for r in good], float).reshape(-1, 2)
     out["c_mean_xy_um"] = [float(v) for v in np.nanmean(xy, axis=0)] if len(xy) else [float("nan")] * 2
@@ -289,6 +309,14 @@ def print_accuracy(res: dict) -> None:
         print(f"defects flagged (SGBM only): {peer['detected']}, false flags: {peer['false_flags_good']}")
     print(f"mean volume error (the bias): 5 nl {ours['vol_mean_pct_5nl']:+.2f} %, 50 nl {ours['vol_mean_pct_50nl']:+.2f} %; "
           f"height {ours['h_mean_um']:+.2f} um")
+    print(f"area (the footprint): {ours['area_rms_pct']:.2f} % RMS (mean {ours['area_mean_pct']:+.2f} %) over the good "
+          f"deposits")
+    print(f"the other defects: bridged deposits flagged {ours['bridged_flagged']}; {ours['offset_60_n']} deposits "
+          f"printed 60 um off: offset read {ours['offset_60_read_mean_um']:.1f} um (mean; true "
+          f"{ours['offset_60_true_mean_um']:.1f} um), centroid error {ours['offset_60_c_rms_um']:.2f} um RMS, "
+          f"{ours['offset_60_flagged']} flagged (the default offset limit is half the diameter); {ours['satellite_n']} "
+          f"with satellite drops beside them: volume error {ours['satellite_vol_rms_pct']:.2f} % RMS, "
+          f"{ours['satellite_flagged']} flagged")
     for key, what in (("mcco-blur-off", "blur not corrected (--blur-um 0)"),
                       ("mcco-blur-truth", f"the simulator's stated blur (--blur-um {1000 * optics_blur_mm(board(0)):.2f})")):
         if key in res:

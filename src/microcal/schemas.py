@@ -91,6 +91,8 @@ class CameraBlock(_Open):
     image_size: Optional[Size] = Field(None, description="[width, height] in px")
     magnification: Optional[PosLength] = None
     focal_length_mm: Optional[PosLength] = Field(None, description="the lens's focal length (checks the principal distance)")
+    bit_depth: Optional[Annotated[int, Field(strict=True, ge=8, le=16)]] = Field(
+        None, description="bits per grey level of the sensor (12-bit data in 16-bit files: 12)")
 
 
 class ImageEntry(_Open):

@@ -136,10 +136,6 @@ def test_special_marker_outside_the_lattice(tmp_path):
         load_target(p)
 
 
-
-
-
-
 @pytest.fixture(scope="module")
 def plate_data(tmp_path_factory):
     out = tmp_path_factory.mktemp("plate2")

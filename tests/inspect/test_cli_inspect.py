@@ -9,8 +9,6 @@ import pytest
 from _cli import run_cli as run
 
 
-
-
 @pytest.fixture(scope="module")
 def board(tmp_path_factory):
     from microcal.io import read_json, write_json

@@ -139,8 +139,6 @@ def test_the_fiducials_give_the_board_placement(placed_board):
     assert "placement" not in plain
 
 
-
-
 def test_the_placement_is_written_and_reported(placed_board, tmp_path):
     d, cam, tr, run, _ = placed_board
     cj = tmp_path / "camera.json"

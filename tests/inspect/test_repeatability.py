@@ -56,8 +56,6 @@ def test_missing_runs_are_left_out_and_changed_flags_listed():
         repeatability([a])
 
 
-
-
 @pytest.fixture(scope="module")
 def three_runs(tmp_path_factory):
     from microcal.io import read_json, write_json

@@ -11,10 +11,6 @@ from microcal.targets.layout import check_target, native_lattice
 from _cli import run_cli as _cli
 
 
-
-
-
-
 def test_two_level_plate_geometry():
     t = two_level_plate()
     dots = t.xyz[t.kind == "dot"]

@@ -35,8 +35,6 @@ def _write(tmp_path, d, name="plate.json"):
     return p
 
 
-
-
 def test_given_levels_are_used_not_rederived(tmp_path):
     # levels 0.2 mm apart: the coordinates alone (15 mm pitch) read them as one level
     t = two_level_plate(level_gap_mm=0.2)

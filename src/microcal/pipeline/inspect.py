@@ -321,7 +321,7 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
                     refine: bool = True, fit: bool = True, board_origin_mm=None,
                     blur_mm: float | None = None, tile_mm: float | None = None, progress=None,
                     fiducials=None, fiducial_search_mm: float = 0.5, stage_repeat_um: float | None = None,
-                    placement_scale: bool | None = None) -> dict:
+                    placement_scale: bool | None = None, bit_depth: int | None = None) -> dict:
     """Inspect the board of a dataset.
 
     Parameters
@@ -377,6 +377,16 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
         (:mod:`microcal.measure.stage_uncertainty`).  Default: the
         dataset's ``board.stage_repeat_um``, else what the registration
         measured; the result's ``"stage"`` says which.
+    bit_depth : int, optional
+        The bits of the sensor's grey levels (8-16) in 16-bit images.
+        Every grey-level threshold of the inspection is in 8-bit levels
+        (DN of 255): 16-bit images are scaled by ``255 / (2^bits - 1)``
+        (:func:`_grey_levels`).  Default: the dataset's
+        ``camera.bit_depth``, else the fewest of 10, 12, 14 and 16 bits
+        that hold the largest grey level of the board's images (12-bit
+        data stored in 16-bit files, as most machine-vision cameras write
+        it, reads as 12-bit, with a warning that says so; data shifted to
+        the top bits as 16-bit); the result's ``"grey_levels"`` says which.
     progress : callable, optional
         ``progress(step, fraction)``.
 
@@ -407,7 +417,7 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
     cam_name = camera if isinstance(camera, (str, Path)) else "the camera"
     if blur_mm is None and cal.blur is not None:
         check_blur_table(cal.blur, str(cam_name))
-    imgs = _load_images(recs, cams, cam_name)
+    imgs, grey = _grey_levels(_load_images(recs, cams, cam_name), recs, ds, where, bit_depth)
     tick("load", 1.0)
     prog, placement = _place_on_fiducials(imgs, cams, prog, recs, cell_mm, fiducial_search_mm, tick,
                                           placement_scale)
@@ -481,9 +491,9 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
     out = {"results": res, "hmap": hmap, "program": prog, "summary": summary(res), "timing_s": timing,
            "stage_correction_um": None if shifts is None or not np.all(np.isfinite(shifts))
            else [[round(1000 * float(v), 3) for v in d] for d in shifts],
-           "dataset": str(ds.root), "n_images": len(imgs), "blur_um": 1000.0 * float(blur_mm),
+           "dataset": str(ds.root), "n_images": len(imgs), "grey_levels": grey, "blur_um": 1000.0 * float(blur_mm),
            "blur_source": blur_source, "calibration_uncertainty": cal_u,
-           "warnings": (placement or {}).get("warnings", []) + warnings}
+           "warnings": grey.pop("warnings", []) + (placement or {}).get("warnings", []) + warnings}
     if reg is not None:
         out["stage"] = stage
     if placement is not None:
@@ -736,6 +746,71 @@ def _load_images(recs, cams, cam_name) -> list:
                              f"{cam.image_size[0]} x {cam.image_size[1]} px")
         imgs.append(im)
     return imgs
+
+
+def _grey_levels(imgs, recs, ds, where: str, bit_depth=None) -> tuple[list, dict]:
+    """The board images in 8-bit grey levels, the scale every grey-level
+    threshold of the inspection is in (texture, the matching's noise
+    floor, StereoSGBM's 8-bit input), and what was done.  8-bit images are
+    used as they are; 16-bit ones become float32 scaled by ``255 / (2^b -
+    1)``, ``b`` the bits of ``bit_depth``, else of the dataset's
+    ``camera.bit_depth``, else the fewest of 10, 12, 14 and 16 that hold
+    the largest grey level of all the images (below 16 with a warning).  (Unscaled, a 16-bit board read 100 %
+    off at every deposit, every one flagged: StereoSGBM saw its grey
+    levels clipped at 255.)"""
+    key = "bit_depth"
+    if bit_depth is None:
+        bit_depth = (ds.manifest.get("camera") or {}).get("bit_depth")
+        key = "camera.bit_depth"
+    if bit_depth is not None and (isinstance(bit_depth, bool) or not isinstance(bit_depth, (int, np.integer))
+                                  or not 8 <= int(bit_depth) <= 16):
+        raise InputError((f"{where}: key {key!r}" if key.startswith("camera") else key) +
+                         f": expected the sensor's bits per grey level, an integer 8 to 16, got {bit_depth!r}")
+    wide = [im.dtype == np.uint16 for im in imgs]
+    if any(wide) and not all(wide):
+        n = wide.index(not wide[0])
+        raise InputError(f"{recs[n].path}: {imgs[n].dtype} grey levels, but {recs[0].path.name} has "
+                         f"{imgs[0].dtype}: expected every board image at the same bit depth")
+    top = max(int(im.max()) for im in imgs)
+    if top == 0:
+        raise InputError(f"{recs[0].path}: every board image is black (all grey levels 0): expected "
+                         "images of the lit board")
+    if not wide[0]:
+        if bit_depth is not None and int(bit_depth) != 8:
+            raise InputError(f"{where}: key {key!r}: {bit_depth} bits given, but the board images are 8-bit")
+        return imgs, {"dtype": "uint8", "bits": 8, "source": "8-bit images", "largest_dn": top}
+    warnings = []
+    if bit_depth is None:
+        # the sensors' depths: 10, 12, 14 or 16 bits (a dark image need not
+        # reach its top bit, and a depth read too small only brightens it)
+        bits = next(b for b in (10, 12, 14, 16) if top <= 2 ** b - 1)
+        source = f"the fewest of 10, 12, 14 and 16 bits that hold the largest grey level ({top})"
+        if bits < 16:
+            warnings.append(f"{where}: the board images are 16-bit files with grey levels up to {top}: read as "
+                            f"{bits}-bit data; if the sensor has more bits per grey level, give --bit-depth "
+                            "(or camera.bit_depth in dataset.json)")
+    else:
+        bits, source = int(bit_depth), ("given" if key == "bit_depth" else f"the dataset's {key}")
+        if top > 2 ** bits - 1:
+            n = int(np.argmax([int(im.max()) for im in imgs]))
+            raise InputError(f"{recs[n].path}: grey level {top} exceeds the {bits}-bit range ({key} {bits}): "
+                             "expected the sensor's bits per grey level")
+    k = np.float32(255.0 / (2 ** bits - 1))
+    out = []
+    for im in imgs:
+        a = im.astype(np.float32)
+        a *= k
+        out.append(a)
+    return out, {"dtype": "uint16", "bits": bits, "source": source, "largest_dn": top,
+                 "scale_to_8bit": float(k), "warnings": warnings}
+
+
+def _grey_line(g: dict) -> str:
+    """The report's line on the images' grey levels."""
+    if g.get("bits", 8) == 8 and g.get("dtype") == "uint8":
+        return "8-bit"
+    return (f"{g['bits']}-bit in {g['dtype']} images ({g['source']}), scaled by {g['scale_to_8bit']:.5g} "
+            "to the 8-bit levels the thresholds are in")
 
 
 def _board_registration(dense, tiles, imgs, cams, prog, cell_mm: float, lattice, where: str):
@@ -1056,6 +1131,7 @@ def write_outputs(out_dir, run: dict, meta: dict | None = None) -> dict:
            "stage_correction_um": run.get("stage_correction_um"),
            **({"stage": run["stage"]} if run.get("stage") else {}),
            **({"tiles": run["tiles"]} if run.get("tiles") else {}),
+           **({"grey_levels": run["grey_levels"]} if run.get("grey_levels") else {}),
            "blur_um": run.get("blur_um", 0.0), "blur_source": run.get("blur_source"),
            "calibration_uncertainty": run.get("calibration_uncertainty"),
            "warnings": run.get("warnings", []),
@@ -1073,6 +1149,7 @@ def write_outputs(out_dir, run: dict, meta: dict | None = None) -> dict:
         fh.write(_ply(hmap))
     page = inspection_html(h, hmap.grid, res, run["program"],
                            {"dataset": run.get("dataset"), "images": run.get("n_images"),
+                            **({"grey levels": _grey_line(run["grey_levels"])} if run.get("grey_levels") else {}),
                             **run["summary"]["flags"],
                             "blur corrected": f"{run.get('blur_um', 0.0):.2f} um ({run.get('blur_source')})",
                             "calibration's share of u": run.get("calibration_uncertainty"),
