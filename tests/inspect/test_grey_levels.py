@@ -25,7 +25,7 @@ def _ds(camera=None):
 
 
 def test_8_bit_images_are_used_as_they_are():
-    ims = [np.full((4, 4), 7, np.uint8), np.full((4, 4), 200, np.uint8)]
+    ims = [np.arange(16, dtype=np.uint8).reshape(4, 4), np.arange(100, 116, dtype=np.uint8).reshape(4, 4)]
     out, rec = _grey_levels(ims, _recs(2), _ds(), "ds")
     assert all(a is b for a, b in zip(out, ims))
     assert rec["bits"] == 8 and rec["source"] == "8-bit images"
@@ -58,31 +58,39 @@ def test_16_bit_images_are_scaled_to_8_bit_levels(data_bits, shift, bits):
 def test_a_dark_image_reads_as_the_next_sensor_depth():
     # 12-bit data that reaches only 600: read as 10-bit (brighter, never
     # darker than it is), with the warning that names the option
-    ims = [np.full((4, 4), 600, np.uint16), np.full((4, 4), 20, np.uint16)]
+    ims = [np.linspace(300, 600, 16).astype(np.uint16).reshape(4, 4),
+           np.linspace(20, 100, 16).astype(np.uint16).reshape(4, 4)]
     out, rec = _grey_levels(ims, _recs(2), _ds(), "ds/dataset.json")
     assert rec["bits"] == 10 and "--bit-depth" in rec["warnings"][0] and "600" in rec["warnings"][0]
-    np.testing.assert_allclose(out[0], 600 * 255 / 1023, rtol=1e-6)
+    np.testing.assert_allclose(out[0], ims[0].astype(float) * 255 / 1023, rtol=1e-6)
 
 
 def test_the_bit_depth_given_or_in_the_manifest_wins():
-    ims = [np.full((4, 4), 1000, np.uint16), np.full((4, 4), 3000, np.uint16)]   # 12 bits would hold them
+    ims = [np.linspace(0, 1000, 16).astype(np.uint16).reshape(4, 4),
+           np.linspace(0, 3000, 16).astype(np.uint16).reshape(4, 4)]   # 12 bits would hold them
     out, rec = _grey_levels(ims, _recs(2), _ds({"bit_depth": 14}), "ds")
     assert rec["bits"] == 14 and "camera.bit_depth" in rec["source"] and not rec["warnings"]
-    np.testing.assert_allclose(out[1], 3000 * 255 / 16383, rtol=1e-6)
+    np.testing.assert_allclose(out[1], ims[1].astype(float) * 255 / 16383, rtol=1e-6)
     out, rec = _grey_levels(ims, _recs(2), _ds({"bit_depth": 14}), "ds", bit_depth=16)
     assert rec["bits"] == 16 and rec["source"] == "given"
 
 
 @pytest.mark.parametrize("ims, kw, needles", [
     # a grey level the stated depth cannot hold: that image, the key
-    ([np.full((3, 3), 100, np.uint16), np.full((3, 3), 5000, np.uint16)], {"camera": {"bit_depth": 12}},
-     ["board_01.png", "5000", "12-bit", "camera.bit_depth"]),
+    ([np.arange(100, 109, dtype=np.uint16).reshape(3, 3), np.arange(5000, 9500, 500, dtype=np.uint16).reshape(3, 3)],
+     {"camera": {"bit_depth": 12}},
+     ["board_01.png", "9000", "12-bit", "camera.bit_depth"]),
     # 8- and 16-bit images mixed: the odd one named
-    ([np.full((3, 3), 100, np.uint8), np.full((3, 3), 100, np.uint16)], {}, ["board_01.png", "same bit depth"]),
-    # a black board
-    ([np.zeros((3, 3), np.uint8)] * 2, {}, ["black"]),
+    ([np.arange(9, dtype=np.uint8).reshape(3, 3), np.arange(9, dtype=np.uint16).reshape(3, 3)], {},
+     ["board_01.png", "same bit depth"]),
+    # a black image, a saturated one among good ones: that image named
+    ([np.zeros((3, 3), np.uint8)] * 2, {}, ["board_00.png", "blank", "every grey level 0)"]),
+    ([np.arange(9, dtype=np.uint8).reshape(3, 3), np.full((3, 3), 255, np.uint8)], {},
+     ["board_01.png", "blank", "255"]),
+    ([np.arange(0, 9000, 1000, dtype=np.uint16).reshape(3, 3), np.full((3, 3), 4095, np.uint16)], {},
+     ["board_01.png", "blank", "4095"]),
     # 8-bit images said to be 12-bit
-    ([np.full((3, 3), 100, np.uint8)] * 2, {"camera": {"bit_depth": 12}}, ["12 bits", "8-bit"]),
+    ([np.arange(9, dtype=np.uint8).reshape(3, 3)] * 2, {"camera": {"bit_depth": 12}}, ["12 bits", "8-bit"]),
 ])
 def test_grey_levels_that_do_not_fit_are_one_line(ims, kw, needles):
     with pytest.raises(InputError) as e:
@@ -92,7 +100,7 @@ def test_grey_levels_that_do_not_fit_are_one_line(ims, kw, needles):
 
 
 def test_an_argument_out_of_range_is_refused():
-    ims = [np.full((3, 3), 100, np.uint16)] * 2
+    ims = [np.arange(0, 900, 100, dtype=np.uint16).reshape(3, 3)] * 2
     for bad in (7, 17, 12.0, True):
         with pytest.raises(InputError, match="bit_depth: expected the sensor's bits per grey level"):
             _grey_levels(ims, _recs(2), _ds(), "ds", bit_depth=bad)

@@ -753,11 +753,11 @@ def _grey_levels(imgs, recs, ds, where: str, bit_depth=None) -> tuple[list, dict
     threshold of the inspection is in (texture, the matching's noise
     floor, StereoSGBM's 8-bit input), and what was done.  8-bit images are
     used as they are; 16-bit ones become float32 scaled by ``255 / (2^b -
-    1)``, ``b`` the bits of ``bit_depth``, else of the dataset's
-    ``camera.bit_depth``, else the fewest of 10, 12, 14 and 16 that hold
-    the largest grey level of all the images (below 16 with a warning).  (Unscaled, a 16-bit board read 100 %
-    off at every deposit, every one flagged: StereoSGBM saw its grey
-    levels clipped at 255.)"""
+    1)``, ``b`` from :func:`_bit_depth`.  (Unscaled, a 16-bit board read
+    100 % off at every deposit, every one flagged: StereoSGBM saw its grey
+    levels clipped at 255.)  A blank image (its grey levels within 2 of
+    each other, 8-bit) is refused: it would only pull the other views'
+    mean towards its own flat grey."""
     key = "bit_depth"
     if bit_depth is None:
         bit_depth = (ds.manifest.get("camera") or {}).get("bit_depth")
@@ -771,38 +771,47 @@ def _grey_levels(imgs, recs, ds, where: str, bit_depth=None) -> tuple[list, dict
         n = wide.index(not wide[0])
         raise InputError(f"{recs[n].path}: {imgs[n].dtype} grey levels, but {recs[0].path.name} has "
                          f"{imgs[0].dtype}: expected every board image at the same bit depth")
-    top = max(int(im.max()) for im in imgs)
-    if top == 0:
-        raise InputError(f"{recs[0].path}: every board image is black (all grey levels 0): expected "
-                         "images of the lit board")
+    span = [(int(im.min()), int(im.max())) for im in imgs]
+    top = max(hi for _, hi in span)
+    if not wide[0] and bit_depth is not None and int(bit_depth) != 8:
+        raise InputError(f"{where}: key {key!r}: {bit_depth} bits given, but the board images are 8-bit")
+    bits, source, warnings = _bit_depth(span, recs, where, key, bit_depth) if wide[0] else (8, "8-bit images", [])
+    k = 255.0 / (2 ** bits - 1)
+    for r, (lo, hi) in zip(recs, span):
+        if (hi - lo) * k < 2.0:
+            raise InputError(f"{r.path}: the image is blank (every grey level {lo}" +
+                             (f" to {hi}" if hi > lo else "") + "): expected an image of the lit board")
+    rec = {"dtype": str(imgs[0].dtype), "bits": bits, "source": source, "largest_dn": top, "warnings": warnings}
     if not wide[0]:
-        if bit_depth is not None and int(bit_depth) != 8:
-            raise InputError(f"{where}: key {key!r}: {bit_depth} bits given, but the board images are 8-bit")
-        return imgs, {"dtype": "uint8", "bits": 8, "source": "8-bit images", "largest_dn": top}
-    warnings = []
-    if bit_depth is None:
-        # the sensors' depths: 10, 12, 14 or 16 bits (a dark image need not
-        # reach its top bit, and a depth read too small only brightens it)
-        bits = next(b for b in (10, 12, 14, 16) if top <= 2 ** b - 1)
-        source = f"the fewest of 10, 12, 14 and 16 bits that hold the largest grey level ({top})"
-        if bits < 16:
-            warnings.append(f"{where}: the board images are 16-bit files with grey levels up to {top}: read as "
-                            f"{bits}-bit data; if the sensor has more bits per grey level, give --bit-depth "
-                            "(or camera.bit_depth in dataset.json)")
-    else:
-        bits, source = int(bit_depth), ("given" if key == "bit_depth" else f"the dataset's {key}")
-        if top > 2 ** bits - 1:
-            n = int(np.argmax([int(im.max()) for im in imgs]))
-            raise InputError(f"{recs[n].path}: grey level {top} exceeds the {bits}-bit range ({key} {bits}): "
-                             "expected the sensor's bits per grey level")
-    k = np.float32(255.0 / (2 ** bits - 1))
+        return imgs, rec
     out = []
     for im in imgs:
         a = im.astype(np.float32)
-        a *= k
+        a *= np.float32(k)
         out.append(a)
-    return out, {"dtype": "uint16", "bits": bits, "source": source, "largest_dn": top,
-                 "scale_to_8bit": float(k), "warnings": warnings}
+    return out, dict(rec, scale_to_8bit=float(np.float32(k)))
+
+
+def _bit_depth(span, recs, where: str, key: str, bit_depth) -> tuple[int, str, list]:
+    """The bits per grey level of 16-bit board images (``span``: each
+    one's smallest and largest grey level): ``bit_depth`` (given as
+    ``key``), else the fewest of the sensors' 10, 12, 14 and 16 that hold
+    the largest grey level (a dark image need not reach its top bit, and a
+    depth read too small only brightens it; below 16 with a warning);
+    with its source and the warnings."""
+    top = max(hi for _, hi in span)
+    if bit_depth is None:
+        bits = next(b for b in (10, 12, 14, 16) if top <= 2 ** b - 1)
+        warnings = [] if bits == 16 else [
+            f"{where}: the board images are 16-bit files with grey levels up to {top}: read as {bits}-bit data; "
+            "if the sensor has more bits per grey level, give --bit-depth (or camera.bit_depth in dataset.json)"]
+        return bits, f"the fewest of 10, 12, 14 and 16 bits that hold the largest grey level ({top})", warnings
+    bits = int(bit_depth)
+    if top > 2 ** bits - 1:
+        n = int(np.argmax([hi for _, hi in span]))
+        raise InputError(f"{recs[n].path}: grey level {top} exceeds the {bits}-bit range ({key} {bits}): "
+                         "expected the sensor's bits per grey level")
+    return bits, "given" if key == "bit_depth" else f"the dataset's {key}", []
 
 
 def _grey_line(g: dict) -> str:
