@@ -73,6 +73,24 @@ def test_the_neighbour_a_bridge_runs_into_is_bridged_too():
     assert res[3].flags == []
 
 
+def test_two_small_deposits_far_apart_are_bridged_by_a_ridge_neither_disc_reaches():
+    # two 10 nl deposits (450 um) 1.5 mm apart: each one's disc (radius +
+    # 0.35 mm = 0.58 mm) stops short of the half-way line (0.75 mm), yet a
+    # 180 um ridge 44 um high joins them (the bench's board 1, ids 61 and
+    # 62, neither flagged before); the unbridged pair beside them is not
+    xy = [[0.0, 0.0], [1.5, 0.0], [0.0, 1.5], [1.5, 1.5]]
+    prog = PrintProgram(ids=[1, 2, 3, 4], xy_mm=xy, volume_nl=[10.0] * 4, diameter_um=[455.0] * 4)
+    hm = _caps_map([(x, y, 10.0, 455.0) for x, y in xy], noise_um=1.0)
+    X, Y = hm.grid.xy()
+    ridge = (np.abs(Y) < 0.09) & (X > 0) & (X < 1.5)
+    hm.z_mm[ridge] = np.maximum(hm.z_mm[ridge], 0.45 + 0.044)
+    res = {r.id: r for r in measure_deposits(hm, prog)}
+    assert "bridged" in res[1].flags and "bridged" in res[2].flags
+    assert res[3].flags == [] and res[4].flags == []
+    # their volumes are read as before (the wider look is the bridge test's alone)
+    assert abs(res[3].volume_nl - 10.0) < 0.2
+
+
 def test_a_footprint_without_paste_texture_is_missing():
     # the matching reads a phantom cap on a bare pad (no texture: any height
     # fits it); the texture of the footprint says there is no paste

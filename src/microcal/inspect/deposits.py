@@ -225,6 +225,9 @@ def measure_deposits(hmap, program, thresholds: Thresholds | None = None,
     centres = program.stage_xy_mm
     tree = cKDTree(centres)
     D = program.diameter_um * 1e-3
+    # how far the bridge test looks: into the nearest neighbour's cells
+    # (the nearer half of the way between the two centres, and 0.1 mm on)
+    d_nn = tree.query(centres, k=2)[0][:, 1] if len(centres) > 1 else np.full(len(centres), np.inf)
     out: list[DepositResult] = []
     partners: dict[int, set] = {}
     seen_any = False
@@ -280,15 +283,16 @@ def measure_deposits(hmap, program, thresholds: Thresholds | None = None,
             coef, res.plane_cells = _plane_fit(X[ring] - c[0], Y[ring] - c[1], zz[ring])
             plane = coef[0] + coef[1] * (X - c[0]) + coef[2] * (Y - c[1])
         else:
-            plane = np.full_like(zz, hmap.z_board_mm)
+            coef, plane = None, np.full_like(zz, hmap.z_board_mm)
         h = (zz - plane) * 1000.0
         comp_all = _component(h, th.segment_um, rad, 0.5 * D[n] + 0.1, disc & pt)
         comp = comp_all & own
-        bridged = bool(np.any(comp_all & ~own & disc))
-        if bridged:
+        reached = _bridged_to(owner[comp_all & ~own & disc], hmap, c, n, centres, tree, coef, r_out,
+                              float(d_nn[n]), 0.5 * D[n] + 0.1, th)
+        bridged = bool(reached)
+        for m in reached:
             # the paste runs into the regions of these neighbours: they are bridged too
-            for m in np.unique(owner[comp_all & ~own & disc]):
-                partners.setdefault(int(m), set()).add(n)
+            partners.setdefault(m, set()).add(n)
         if not comp.any():
             _missing(res, cc, rad, D[n])
             continue
@@ -317,6 +321,47 @@ def measure_deposits(hmap, program, thresholds: Thresholds | None = None,
         raise InputError("program: no deposit lies inside the area the images reconstruct "
                          "(check the board origin and the program's coordinates)")
     return out
+
+
+def _bridged_to(seen, hmap, c, n: int, centres, tree, coef, r_out: float, d_nn: float, r_in_mm: float,
+                th) -> set:
+    """The neighbours into whose cells (those nearer to their nominal centre
+    than to deposit ``n``'s) the paste connected to deposit ``n`` runs:
+    those of ``seen`` (the owners of its paste's cells in its measuring
+    disc, radius ``r_out``), else those it reaches within half the way to
+    its nearest neighbour (``d_nn`` away) and 0.1 mm on (at most ``r_out +
+    1`` mm; the window clipped to the map; the board plane ``coef`` about
+    its centre ``c``, else the map's).  Two small deposits 1.5 mm apart
+    were not seen bridged by a 180 um ridge from either disc."""
+    import cv2
+
+    reached = {int(m) for m in np.unique(seen)}
+    r_mm = min(0.5 * d_nn + 0.1, r_out + 1.0)
+    if reached or r_mm <= r_out:
+        return reached
+    g = hmap.grid
+    cell = g.cell_mm
+    cj, ci = g.to_cell(c)[0]
+    rr = int(np.ceil(r_mm / cell))
+    i0, i1 = max(0, int(round(ci)) - rr), min(g.shape[0], int(round(ci)) + rr + 1)
+    j0, j1 = max(0, int(round(cj)) - rr), min(g.shape[1], int(round(cj)) + rr + 1)
+    if i1 <= i0 or j1 <= j0:
+        return set()
+    zz = hmap.z_mm[i0:i1, j0:j1].astype(np.float64)
+    X = g.origin_mm[0] + np.arange(j0, j1)[None, :] * cell
+    Y = g.origin_mm[1] + np.arange(i0, i1)[:, None] * cell
+    rad = np.hypot(X - c[0], Y - c[1])
+    plane = hmap.z_board_mm if coef is None else coef[0] + coef[1] * (X - c[0]) + coef[2] * (Y - c[1])
+    h = (zz - plane) * 1000.0
+    reach = rad <= r_mm
+    if hmap.texture_dn is not None and th.paste_texture_dn > 0:
+        reach &= cv2.dilate((hmap.texture_dn[i0:i1, j0:j1] > th.paste_texture_dn).astype(np.uint8),
+                            np.ones((3, 3), np.uint8)) > 0
+    cand = np.asarray(tree.query_ball_point(c, 2 * r_mm + 1e-9), int)
+    d2 = (X[..., None] - centres[cand, 0]) ** 2 + (Y[..., None] - centres[cand, 1]) ** 2
+    owner = cand[np.argmin(d2, axis=-1)]
+    comp = _component(h, th.segment_um, rad, r_in_mm, reach)
+    return {int(m) for m in np.unique(owner[comp & (owner != n)])}
 
 
 def _flag_bridge_partners(out: list, partners: dict) -> None:
