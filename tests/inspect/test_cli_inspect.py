@@ -100,6 +100,22 @@ def test_images_that_do_not_overlap(board, tmp_path, one_line_error):
     one_line_error(run("inspect", d2, "--camera", cam, "--out", tmp_path / "o"), "dataset.json", "overlap")
 
 
+def test_stage_positions_of_a_stage_that_moves_the_board(board, tmp_path, one_line_error):
+    # the second image's stage move given the other way round (the board
+    # moved under a fixed camera): the images say so, one line, exit 2,
+    # before any reconstruction (nothing written)
+    d, cam, _ = board
+    d2 = tmp_path / "mirrored"
+    shutil.copytree(d, d2)
+    m = json.loads((d2 / "dataset.json").read_text())
+    s0, s1 = (np.asarray(im["stage_xy_mm"], float) for im in m["images"][:2])
+    m["images"][1]["stage_xy_mm"] = list(2 * s0 - s1)
+    (d2 / "dataset.json").write_text(json.dumps(m))
+    one_line_error(run("inspect", d2, "--camera", cam, "--out", tmp_path / "o"), "dataset.json",
+                   "x negated", "the camera's moves")
+    assert not (tmp_path / "o").exists()
+
+
 @pytest.mark.parametrize("value", ["-1", "nan", "250"])
 def test_blur_out_of_range(board, tmp_path, value, one_line_error):
     d, cam, _ = board

@@ -225,9 +225,10 @@ def measure_deposits(hmap, program, thresholds: Thresholds | None = None,
     centres = program.stage_xy_mm
     tree = cKDTree(centres)
     D = program.diameter_um * 1e-3
-    # how far the bridge test looks: into the nearest neighbour's cells
-    # (the nearer half of the way between the two centres, and 0.1 mm on)
-    d_nn = tree.query(centres, k=2)[0][:, 1] if len(centres) > 1 else np.full(len(centres), np.inf)
+    # how far the bridge test looks: into the cells of the neighbours beside
+    # each deposit (those within 1.5 x the nearest one's distance: on a grid
+    # the row, the column and the diagonal), half the way to the farthest
+    d_nn = _neighbour_reach(centres, tree)
     out: list[DepositResult] = []
     partners: dict[int, set] = {}
     seen_any = False
@@ -283,11 +284,11 @@ def measure_deposits(hmap, program, thresholds: Thresholds | None = None,
             coef, res.plane_cells = _plane_fit(X[ring] - c[0], Y[ring] - c[1], zz[ring])
             plane = coef[0] + coef[1] * (X - c[0]) + coef[2] * (Y - c[1])
         else:
-            coef, plane = None, np.full_like(zz, hmap.z_board_mm)
+            plane = np.full_like(zz, hmap.z_board_mm)
         h = (zz - plane) * 1000.0
         comp_all = _component(h, th.segment_um, rad, 0.5 * D[n] + 0.1, disc & pt)
         comp = comp_all & own
-        reached = _bridged_to(owner[comp_all & ~own & disc], hmap, c, n, centres, tree, coef, r_out,
+        reached = _bridged_to(owner[comp_all & ~own & disc], hmap, c, n, centres, tree, D, r_out,
                               float(d_nn[n]), 0.5 * D[n] + 0.1, th)
         bridged = bool(reached)
         for m in reached:
@@ -323,16 +324,34 @@ def measure_deposits(hmap, program, thresholds: Thresholds | None = None,
     return out
 
 
-def _bridged_to(seen, hmap, c, n: int, centres, tree, coef, r_out: float, d_nn: float, r_in_mm: float,
+def _neighbour_reach(centres, tree) -> np.ndarray:
+    """Per deposit, the distance (mm) to the farthest of its neighbours
+    within 1.5 x its nearest one's (inf for a lone deposit)."""
+    out = np.full(len(centres), np.inf)
+    if len(centres) < 2:
+        return out
+    nearest = tree.query(centres, k=2)[0][:, 1]
+    for n, c in enumerate(centres):
+        near = [m for m in tree.query_ball_point(c, 1.5 * nearest[n] + 1e-9) if m != n]
+        out[n] = max(float(np.hypot(*(centres[m] - c))) for m in near)
+    return out
+
+
+def _bridged_to(seen, hmap, c, n: int, centres, tree, D_mm, r_out: float, d_nn: float, r_in_mm: float,
                 th) -> set:
     """The neighbours into whose cells (those nearer to their nominal centre
     than to deposit ``n``'s) the paste connected to deposit ``n`` runs:
     those of ``seen`` (the owners of its paste's cells in its measuring
     disc, radius ``r_out``), else those it reaches within half the way to
-    its nearest neighbour (``d_nn`` away) and 0.1 mm on (at most ``r_out +
-    1`` mm; the window clipped to the map; the board plane ``coef`` about
-    its centre ``c``, else the map's).  Two small deposits 1.5 mm apart
-    were not seen bridged by a 180 um ridge from either disc."""
+    the farthest neighbour beside it (``d_nn`` away: :func:`_neighbour_reach`)
+    and 0.1 mm on (at most ``r_out + 1`` mm; the window clipped to the
+    map), above the board plane fitted
+    to that window's cells off every programmed deposit (discs of 0.6 D +
+    0.1 mm; ``D_mm`` the programmed diameters), else the map's.  Two small
+    deposits 1.5 mm apart were not seen bridged by a 180 um ridge from
+    either disc, nor two 1.7 mm apart with a third deposit nearer.  (The deposit's own plane, fitted on its ring, is no
+    plane to look this far on: one tilted 64 um per mm by a misplaced
+    deposit's paste made paste of the bare board around it.)"""
     import cv2
 
     reached = {int(m) for m in np.unique(seen)}
@@ -351,15 +370,20 @@ def _bridged_to(seen, hmap, c, n: int, centres, tree, coef, r_out: float, d_nn: 
     X = g.origin_mm[0] + np.arange(j0, j1)[None, :] * cell
     Y = g.origin_mm[1] + np.arange(i0, i1)[:, None] * cell
     rad = np.hypot(X - c[0], Y - c[1])
-    plane = hmap.z_board_mm if coef is None else coef[0] + coef[1] * (X - c[0]) + coef[2] * (Y - c[1])
-    h = (zz - plane) * 1000.0
     reach = rad <= r_mm
-    if hmap.texture_dn is not None and th.paste_texture_dn > 0:
-        reach &= cv2.dilate((hmap.texture_dn[i0:i1, j0:j1] > th.paste_texture_dn).astype(np.uint8),
-                            np.ones((3, 3), np.uint8)) > 0
     cand = np.asarray(tree.query_ball_point(c, 2 * r_mm + 1e-9), int)
     d2 = (X[..., None] - centres[cand, 0]) ** 2 + (Y[..., None] - centres[cand, 1]) ** 2
     owner = cand[np.argmin(d2, axis=-1)]
+    board = reach & np.isfinite(zz) & np.all(d2 > (0.6 * D_mm[cand] + 0.1) ** 2, axis=-1)
+    plane = np.full_like(zz, hmap.z_board_mm)
+    if board.sum() >= 30:
+        coef, _ = _plane_fit(np.broadcast_to(X, zz.shape)[board] - c[0], np.broadcast_to(Y, zz.shape)[board] - c[1],
+                             zz[board])
+        plane = coef[0] + coef[1] * (X - c[0]) + coef[2] * (Y - c[1])
+    h = (zz - plane) * 1000.0
+    if hmap.texture_dn is not None and th.paste_texture_dn > 0:
+        reach &= cv2.dilate((hmap.texture_dn[i0:i1, j0:j1] > th.paste_texture_dn).astype(np.uint8),
+                            np.ones((3, 3), np.uint8)) > 0
     comp = _component(h, th.segment_um, rad, r_in_mm, reach)
     return {int(m) for m in np.unique(owner[comp & (owner != n)])}
 

@@ -418,6 +418,7 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
     if blur_mm is None and cal.blur is not None:
         check_blur_table(cal.blur, str(cam_name))
     imgs, grey = _grey_levels(_load_images(recs, cams, cam_name), recs, ds, where, bit_depth)
+    _check_stage_motion(imgs, cams, recs, where)
     tick("load", 1.0)
     prog, placement = _place_on_fiducials(imgs, cams, prog, recs, cell_mm, fiducial_search_mm, tick,
                                           placement_scale)
@@ -812,6 +813,30 @@ def _bit_depth(span, recs, where: str, key: str, bit_depth) -> tuple[int, str, l
         raise InputError(f"{recs[n].path}: grey level {top} exceeds the {bits}-bit range ({key} {bits}): "
                          "expected the sensor's bits per grey level")
     return bits, "given" if key == "bit_depth" else f"the dataset's {key}", []
+
+
+def _check_stage_motion(imgs, cams, recs, where: str) -> None:
+    """Refuse stage positions the images contradict: when the images agree
+    (:func:`microcal.measure.stage_check.motion_scores`, a correlation) to
+    0.8 or more where another reading of the stage puts the board and
+    0.2 or more better than where the positions as given put it (a stage
+    that moves the board under a fixed camera reads x and y negated; its
+    axes may be swapped against the camera's).  Anything less proves
+    nothing (a board too plain to match, its depth far from the
+    calibration's): the inspection goes on."""
+    from microcal.measure.stage_check import motion_scores
+
+    pairs, sc = motion_scores(imgs, cams)
+    given = sc.get("as given", float("nan"))
+    best = max((k for k in sc if np.isfinite(sc[k])), key=sc.get, default="as given")
+    if best == "as given" or sc[best] < 0.8 or (np.isfinite(given) and sc[best] - given < 0.2):
+        return
+    ties = [k for k in sc if k != "as given" and np.isfinite(sc[k]) and sc[k] >= sc[best] - 0.02]
+    names = ", ".join(f"{recs[i].path.name} / {recs[j].path.name}" for i, j in pairs)
+    raise InputError(f"{where}: the board images ({names}) agree to {sc[best]:.2f} where stage_xy_mm with "
+                     f"{' or '.join(ties)} puts the board, to {given:.2f} where it does as given: the stage "
+                     "positions must be the camera's moves (a stage that moves the board under a fixed "
+                     "camera reads x and y negated)")
 
 
 def _grey_line(g: dict) -> str:

@@ -1,0 +1,126 @@
+"""Do the board images move as their stage positions say?
+
+The inspection places the camera of each board image at the calibrated
+centre moved by the stage (the normal case: the stage moves the camera in
+x-y).  A stage that moves the board under a fixed camera instead reads the
+other way round, and one whose axes are swapped against the camera's
+reads its x as y: either way every view is misplaced by millimetres, the
+stereo matches nothing, and every deposit reads as garbage with nothing to
+say why (a board with its stage positions negated read 198 % off at every
+deposit, each one flagged).
+
+:func:`motion_scores` tests that directly, before any reconstruction: for
+the nearest pair of images it predicts, under each reading of the stage
+(:data:`READINGS`), where a board point between the two views appears in
+each image, and scores how well the images agree there (the largest
+normalised cross-correlation of a patch of one image over the other within
+the shift a +-2 mm error of the board's depth gives, on images reduced to
+some 500 px or more a side, 4 x 4 at most).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["READINGS", "motion_scores"]
+
+#: The smallest patch (half its side, in reduced pixels) a pair is scored on.
+MIN_HALF = 16
+
+#: The readings of the stage tested: the matrix that takes the stage
+#: move between two images as given to the camera's move under it.
+READINGS = {
+    "as given": np.eye(2),
+    "x and y negated": -np.eye(2),
+    "x negated": np.diag([-1.0, 1.0]),
+    "y negated": np.diag([1.0, -1.0]),
+    "x and y swapped": np.array([[0.0, 1.0], [1.0, 0.0]]),
+}
+
+
+def _nearest_pairs(cameras) -> list:
+    """The nearest pair of images whose stage move is mostly along x, and
+    the nearest mostly along y (those there are)."""
+    C = np.array([np.asarray(c.C, float)[:2] for c in cameras])
+    best = {0: (np.inf, None), 1: (np.inf, None)}
+    for i in range(len(C)):
+        for j in range(i + 1, len(C)):
+            d = C[j] - C[i]
+            n = float(np.hypot(*d))
+            if n < 1e-6:
+                continue
+            ax = int(abs(d[1]) > abs(d[0]))
+            if n < best[ax][0]:
+                best[ax] = (n, (i, j))
+    return [p for _, p in best.values() if p is not None]
+
+
+def _small(image, factor: int) -> np.ndarray:
+    import cv2
+
+    a = np.asarray(image, np.float32)
+    h, w = a.shape[0] // factor, a.shape[1] // factor
+    return cv2.resize(a[:h * factor, :w * factor], (w, h), interpolation=cv2.INTER_AREA)
+
+
+def _score(small_i, small_j, cam_i, cam_j, z_mm: float, dz_mm: float, factor: int, half: int) -> float:
+    """The best normalised cross-correlation of image j's patch at the
+    point between the two cameras at ``Z = z_mm`` with image i near where
+    that point appears in it (within the shift of +-``dz_mm`` of depth);
+    NaN where the patch or the search leaves an image."""
+    import cv2
+
+    xy = 0.5 * (np.asarray(cam_i.C, float)[:2] + np.asarray(cam_j.C, float)[:2])
+    P = np.array([[xy[0], xy[1], z] for z in (z_mm - dz_mm, z_mm, z_mm + dz_mm)])
+    ui = np.asarray(cam_i.project(P, on_fail="nan"), float) / factor
+    uj = np.asarray(cam_j.project(P, on_fail="nan"), float) / factor
+    if not (np.all(np.isfinite(ui)) and np.all(np.isfinite(uj))):
+        return float("nan")
+    # the patch of j at the point; the search in i around it, as wide as the
+    # depth's range moves the point between the two images, and 4 px on
+    d = (ui - ui[1]) - (uj - uj[1])
+    r = int(np.ceil(np.max(np.abs(d)))) + 4
+    cj, ci = np.round(uj[1]).astype(int), np.round(ui[1]).astype(int)
+    hj, wj = small_j.shape
+    hi, wi = small_i.shape
+    # the patch as large as both images leave room for, up to `half`
+    room = min(cj[0], wj - 1 - cj[0], cj[1], hj - 1 - cj[1], ci[0] - r, wi - 1 - ci[0] - r, ci[1] - r,
+               hi - 1 - ci[1] - r)
+    half = min(half, int(room))
+    if half < MIN_HALF:
+        return float("nan")
+    tpl = small_j[cj[1] - half:cj[1] + half, cj[0] - half:cj[0] + half]
+    if float(tpl.std()) < 1e-3:
+        return float("nan")
+    area = small_i[ci[1] - half - r:ci[1] + half + r, ci[0] - half - r:ci[0] + half + r]
+    return float(cv2.matchTemplate(area, tpl, cv2.TM_CCOEFF_NORMED).max())
+
+
+def motion_scores(images, cameras, z_mm: float = 0.0, dz_mm: float = 2.0, factor: int | None = None,
+                  half: int = 48) -> tuple[list, dict]:
+    """How well the board images agree where each reading of the stage
+    (:data:`READINGS`) puts the board (module docstring), on the nearest
+    pair along x and the nearest along y: ``(pairs, {reading: score})``,
+    the score the smaller of the pairs' correlations (in [-1, 1]; NaN
+    where a reading puts the point outside an image).  On a pair along x
+    alone the readings that differ only in y tie.  ``cameras``: the
+    images' cameras placed as given (the same R); the board is looked for
+    within ``z_mm +- dz_mm``."""
+    pairs = _nearest_pairs(cameras)
+    if factor is None:
+        # images reduced to some 500 px or more a side
+        factor = max(1, min(4, min(np.asarray(images[0]).shape[:2]) // 500))
+    small = {}
+    out = {name: float("inf") for name in READINGS}
+    for i, j in pairs:
+        for k in (i, j):
+            if k not in small:
+                small[k] = _small(images[k], factor)
+        ci, cj = cameras[i], cameras[j]
+        base = np.asarray(cj.C, float)[:2] - np.asarray(ci.C, float)[:2]
+        for name, M in READINGS.items():
+            C = np.asarray(cj.C, float).copy()
+            C[:2] = np.asarray(ci.C, float)[:2] + M @ base
+            s = _score(small[i], small[j], ci, cj.with_pose(cj.R, C), z_mm, dz_mm, factor, half)
+            out[name] = float("nan") if not np.isfinite(s) or np.isnan(out[name]) else min(out[name], s)
+    return pairs, ({} if not pairs else out)
