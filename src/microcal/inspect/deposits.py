@@ -288,8 +288,10 @@ def measure_deposits(hmap, program, thresholds: Thresholds | None = None,
         h = (zz - plane) * 1000.0
         comp_all = _component(h, th.segment_um, rad, 0.5 * D[n] + 0.1, disc & pt)
         comp = comp_all & own
+        # (paste that stops inside the disc bridges nothing beyond it)
         reached = _bridged_to(owner[comp_all & ~own & disc], hmap, c, n, centres, tree, D, r_out,
-                              float(d_nn[n]), 0.5 * D[n] + 0.1, th)
+                              float(d_nn[n]) if np.any(comp_all & (rad >= r_out - 2 * cell)) else 0.0,
+                              0.5 * D[n] + 0.1, th)
         bridged = bool(reached)
         for m in reached:
             # the paste runs into the regions of these neighbours: they are bridged too
@@ -343,9 +345,9 @@ def _bridged_to(seen, hmap, c, n: int, centres, tree, D_mm, r_out: float, d_nn: 
     than to deposit ``n``'s) the paste connected to deposit ``n`` runs:
     those of ``seen`` (the owners of its paste's cells in its measuring
     disc, radius ``r_out``), else those it reaches within half the way to
-    the farthest neighbour beside it (``d_nn`` away: :func:`_neighbour_reach`)
-    and 0.1 mm on (at most ``r_out + 1`` mm; the window clipped to the
-    map), above the board plane fitted
+    the farthest neighbour beside it (``d_nn`` away: :func:`_neighbour_reach`;
+    0 when its paste stops inside the disc) and 0.1 mm on (at most ``r_out
+    + 1`` mm; the window clipped to the map), above the board plane fitted
     to that window's cells off every programmed deposit (discs of 0.6 D +
     0.1 mm; ``D_mm`` the programmed diameters), else the map's.  Two small
     deposits 1.5 mm apart were not seen bridged by a 180 um ridge from
