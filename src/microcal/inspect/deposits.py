@@ -248,11 +248,7 @@ def measure_deposits(hmap, program, thresholds: Thresholds | None = None,
             res.flags = ["not-seen"]
             continue
         zz = z[i0:i1, j0:j1]
-        if hmap.texture_dn is not None and th.paste_texture_dn > 0:
-            pt = cv2.dilate((hmap.texture_dn[i0:i1, j0:j1] > th.paste_texture_dn).astype(np.uint8),
-                            np.ones((3, 3), np.uint8)) > 0
-        else:
-            pt = np.ones(zz.shape, bool)
+        pt = _paste_cells(hmap, (slice(i0, i1), slice(j0, j1)), th)
         cc = conf[i0:i1, j0:j1]
         nv = hmap.n_views[i0:i1, j0:j1]
         ii, jj = np.mgrid[i0:i1, j0:j1]
@@ -271,9 +267,7 @@ def measure_deposits(hmap, program, thresholds: Thresholds | None = None,
             continue
         # the deposit's own region: nearer to it than to any other nominal centre
         # (a cell of the disc has its nearest centre within 2 r_out of this one)
-        cand = np.asarray(tree.query_ball_point(c, 2 * r_out + 1e-9), int)
-        d2 = (X[..., None] - centres[cand, 0]) ** 2 + (Y[..., None] - centres[cand, 1]) ** 2
-        owner = cand[np.argmin(d2, axis=-1)]
+        owner, _ = _owners(X, Y, c, centres, tree, 2 * r_out)
         own = (owner == n) & disc
         # first pass: board plane from the global level, segment, then the local plane
         h = (zz - hmap.z_board_mm) * 1000.0
@@ -326,6 +320,28 @@ def measure_deposits(hmap, program, thresholds: Thresholds | None = None,
     return out
 
 
+def _paste_cells(hmap, sl, th) -> np.ndarray:
+    """The cells of the map's slices ``sl`` that may hold paste: where the
+    grey level's texture exceeds ``th.paste_texture_dn`` (dilated by a
+    cell), all of them when that test is off."""
+    import cv2
+
+    shape = hmap.z_mm[sl].shape
+    if hmap.texture_dn is None or th.paste_texture_dn <= 0:
+        return np.ones(shape, bool)
+    return cv2.dilate((hmap.texture_dn[sl] > th.paste_texture_dn).astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+
+
+def _owners(X, Y, c, centres, tree, radius_mm: float):
+    """Each cell's deposit (the index of the nominal centre nearest to it,
+    of those within ``radius_mm`` of ``c``) and ``(those indices, the
+    squared distances (cells, indices))``; ``X``, ``Y`` the cells' world x
+    and y (arrays that broadcast to the cells' shape)."""
+    cand = np.asarray(tree.query_ball_point(c, radius_mm + 1e-9), int)
+    d2 = (X[..., None] - centres[cand, 0]) ** 2 + (Y[..., None] - centres[cand, 1]) ** 2
+    return cand[np.argmin(d2, axis=-1)], (cand, d2)
+
+
 def _neighbour_reach(centres, tree) -> np.ndarray:
     """Per deposit, the distance (mm) to the farthest of its neighbours
     within 1.5 x its nearest one's (inf for a lone deposit)."""
@@ -351,11 +367,10 @@ def _bridged_to(seen, hmap, c, n: int, centres, tree, D_mm, r_out: float, d_nn: 
     to that window's cells off every programmed deposit (discs of 0.6 D +
     0.1 mm; ``D_mm`` the programmed diameters), else the map's.  Two small
     deposits 1.5 mm apart were not seen bridged by a 180 um ridge from
-    either disc, nor two 1.7 mm apart with a third deposit nearer.  (The deposit's own plane, fitted on its ring, is no
-    plane to look this far on: one tilted 64 um per mm by a misplaced
-    deposit's paste made paste of the bare board around it.)"""
-    import cv2
-
+    either disc, nor two 1.7 mm apart with a third deposit nearer.  (The
+    deposit's own plane, fitted on its ring, is no plane to look this far
+    on: one tilted 64 um per mm by a misplaced deposit's paste made paste
+    of the bare board around it.)"""
     reached = {int(m) for m in np.unique(seen)}
     r_mm = min(0.5 * d_nn + 0.1, r_out + 1.0)
     if reached or r_mm <= r_out:
@@ -373,20 +388,15 @@ def _bridged_to(seen, hmap, c, n: int, centres, tree, D_mm, r_out: float, d_nn: 
     Y = g.origin_mm[1] + np.arange(i0, i1)[:, None] * cell
     rad = np.hypot(X - c[0], Y - c[1])
     reach = rad <= r_mm
-    cand = np.asarray(tree.query_ball_point(c, 2 * r_mm + 1e-9), int)
-    d2 = (X[..., None] - centres[cand, 0]) ** 2 + (Y[..., None] - centres[cand, 1]) ** 2
-    owner = cand[np.argmin(d2, axis=-1)]
+    owner, (cand, d2) = _owners(X, Y, c, centres, tree, 2 * r_mm)
     board = reach & np.isfinite(zz) & np.all(d2 > (0.6 * D_mm[cand] + 0.1) ** 2, axis=-1)
     plane = np.full_like(zz, hmap.z_board_mm)
     if board.sum() >= 30:
-        coef, _ = _plane_fit(np.broadcast_to(X, zz.shape)[board] - c[0], np.broadcast_to(Y, zz.shape)[board] - c[1],
-                             zz[board])
+        Xb, Yb = (np.broadcast_to(a, zz.shape)[board] for a in (X, Y))
+        coef, _ = _plane_fit(Xb - c[0], Yb - c[1], zz[board])
         plane = coef[0] + coef[1] * (X - c[0]) + coef[2] * (Y - c[1])
     h = (zz - plane) * 1000.0
-    if hmap.texture_dn is not None and th.paste_texture_dn > 0:
-        reach &= cv2.dilate((hmap.texture_dn[i0:i1, j0:j1] > th.paste_texture_dn).astype(np.uint8),
-                            np.ones((3, 3), np.uint8)) > 0
-    comp = _component(h, th.segment_um, rad, r_in_mm, reach)
+    comp = _component(h, th.segment_um, rad, r_in_mm, reach & _paste_cells(hmap, (slice(i0, i1), slice(j0, j1)), th))
     return {int(m) for m in np.unique(owner[comp & (owner != n)])}
 
 
