@@ -761,6 +761,24 @@ def _orthos(images, cameras, grid, z) -> list:
     return _per_view(lambda im, cam: view_ortho(im, cam, grid, z), images, cameras)
 
 
+def _resampled(images, cameras, grid, z) -> tuple[list, list]:
+    """The views of ``images`` resampled onto ``grid`` at ``Z = z``
+    (:func:`_orthos`) and the pairs of them that overlap along a stage
+    axis (:func:`_axis_pairs`).
+
+    Raises
+    ------
+    DegenerateGeometryError
+        No two views overlap so.
+    """
+    views = _orthos(images, cameras, grid, z)
+    pairs = _axis_pairs(cameras, views)
+    if not pairs:
+        raise DegenerateGeometryError("no two images overlap along a stage axis on the board: "
+                                      "nothing to reconstruct")
+    return views, pairs
+
+
 def _intersect(p, q):
     """The intersection of two boxes (grid slices), or None."""
     r = slice(max(p[0].start, q[0].start), min(p[0].stop, q[0].stop))
@@ -876,12 +894,8 @@ def coarse_plane(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: fl
     :func:`reconstruct`, and where the board's fiducials are looked for."""
     z0 = float(z_guess_mm)
     coarse = _coarse_grid(grid_for(cameras, z0, cell_mm, bbox_mm, lattice_mm=lattice_mm), 4)
-    cviews = _orthos([_prefilter(im, cam, coarse.cell_mm, z0) for im, cam in zip(images, cameras)], cameras,
-                     coarse, z0)
-    cpairs = _axis_pairs(cameras, cviews)
-    if not cpairs:
-        raise DegenerateGeometryError("no two images overlap along a stage axis on the board: "
-                                      "nothing to reconstruct")
+    cviews, cpairs = _resampled([_prefilter(im, cam, coarse.cell_mm, z0) for im, cam in zip(images, cameras)],
+                                cameras, coarse, z0)
     return _sgbm_plane(cviews, cpairs, cameras, coarse, z0, not_board_mm, 0.004,
                        h_range_mm=(-2.0, 2.0), min_texture_dn=1.0)
 
@@ -951,12 +965,7 @@ def reconstruct(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: flo
         # the views resampled at the plane Z = z (on the grid for it unless
         # given) and the pairs that overlap there
         grid = grid_for(cameras, z, cell_mm, bbox_mm, lattice_mm=lattice_mm) if grid is None else grid
-        views = _orthos(images, cameras, grid, z)
-        pairs = _axis_pairs(cameras, views)
-        if not pairs:
-            raise DegenerateGeometryError("no two images overlap along a stage axis on the board: "
-                                          "nothing to reconstruct")
-        return grid, views, pairs
+        return (grid, *_resampled(images, cameras, grid, z))
 
     # the board plane from a coarse SGBM over a wide range (4 x 4 cells: the
     # images blurred to that scale and resampled onto 4 x 4 cells, what the
@@ -995,12 +1004,7 @@ def reconstruct(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: flo
         blurred = [_prefilter(im, cam, hg.cell_mm, z_ortho) for im, cam in zip(images, cameras)]
 
         def rectify_half(z):
-            hv = _orthos(blurred, cameras, hg, z)
-            hp = _axis_pairs(cameras, hv)
-            if not hp:
-                raise DegenerateGeometryError("no two images overlap along a stage axis on the board: "
-                                              "nothing to reconstruct")
-            return hv, hp
+            return _resampled(blurred, cameras, hg, z)
 
         hv, pairs = rectify_half(z_ortho)
         zb = _sgbm_plane(hv, pairs, cameras, hg, z_ortho, not_board_mm, 0.001, h_range_mm=(-0.1, 0.4))
