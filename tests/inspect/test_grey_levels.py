@@ -26,7 +26,7 @@ def _ds(camera=None):
 
 def test_8_bit_images_are_used_as_they_are():
     ims = [np.arange(16, dtype=np.uint8).reshape(4, 4), np.arange(100, 116, dtype=np.uint8).reshape(4, 4)]
-    out, rec = _grey_levels(ims, _recs(2), _ds(), "ds")
+    out, rec, warns = _grey_levels(ims, _recs(2), _ds(), "ds")
     assert all(a is b for a, b in zip(out, ims))
     assert rec["bits"] == 8 and rec["source"] == "8-bit images"
 
@@ -44,10 +44,10 @@ def test_16_bit_images_are_scaled_to_8_bit_levels(data_bits, shift, bits):
     v[0, 0, 0] = 255
     full = 2 ** data_bits - 1
     ims = [np.asarray(((vv * full + 127) // 255) << shift, np.uint16) for vv in v]
-    out, rec = _grey_levels(ims, _recs(2), _ds(), "ds")
+    out, rec, warns = _grey_levels(ims, _recs(2), _ds(), "ds")
     assert rec["bits"] == bits and rec["dtype"] == "uint16" and "largest grey level" in rec["source"]
     # a depth below the files' 16 bits is an assumption, and said so
-    assert len(rec["warnings"]) == (bits < 16) and all(f"read as {bits}-bit" in w for w in rec["warnings"])
+    assert len(warns) == (bits < 16) and all(f"read as {bits}-bit" in w for w in warns)
     assert all(o.dtype == np.float32 for o in out)
     # back on the 8-bit scale to within the rounding of the stored levels
     # (data in the top bits: also 255 x 15 / 65535 = 0.06 DN at full scale,
@@ -60,18 +60,18 @@ def test_a_dark_image_reads_as_the_next_sensor_depth():
     # darker than it is), with the warning that names the option
     ims = [np.linspace(300, 600, 16).astype(np.uint16).reshape(4, 4),
            np.linspace(20, 100, 16).astype(np.uint16).reshape(4, 4)]
-    out, rec = _grey_levels(ims, _recs(2), _ds(), "ds/dataset.json")
-    assert rec["bits"] == 10 and "--bit-depth" in rec["warnings"][0] and "600" in rec["warnings"][0]
+    out, rec, warns = _grey_levels(ims, _recs(2), _ds(), "ds/dataset.json")
+    assert rec["bits"] == 10 and "--bit-depth" in warns[0] and "600" in warns[0]
     np.testing.assert_allclose(out[0], ims[0].astype(float) * 255 / 1023, rtol=1e-6)
 
 
 def test_the_bit_depth_given_or_in_the_manifest_wins():
     ims = [np.linspace(0, 1000, 16).astype(np.uint16).reshape(4, 4),
            np.linspace(0, 3000, 16).astype(np.uint16).reshape(4, 4)]   # 12 bits would hold them
-    out, rec = _grey_levels(ims, _recs(2), _ds({"bit_depth": 14}), "ds")
-    assert rec["bits"] == 14 and "camera.bit_depth" in rec["source"] and not rec["warnings"]
+    out, rec, warns = _grey_levels(ims, _recs(2), _ds({"bit_depth": 14}), "ds")
+    assert rec["bits"] == 14 and "camera.bit_depth" in rec["source"] and not warns
     np.testing.assert_allclose(out[1], ims[1].astype(float) * 255 / 16383, rtol=1e-6)
-    out, rec = _grey_levels(ims, _recs(2), _ds({"bit_depth": 14}), "ds", bit_depth=16)
+    out, rec, warns = _grey_levels(ims, _recs(2), _ds({"bit_depth": 14}), "ds", bit_depth=16)
     assert rec["bits"] == 16 and rec["source"] == "given"
 
 

@@ -417,7 +417,7 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
     cam_name = camera if isinstance(camera, (str, Path)) else "the camera"
     if blur_mm is None and cal.blur is not None:
         check_blur_table(cal.blur, str(cam_name))
-    imgs, grey = _grey_levels(_load_images(recs, cams, cam_name), recs, ds, where, bit_depth)
+    imgs, grey, grey_w = _grey_levels(_load_images(recs, cams, cam_name), recs, ds, where, bit_depth)
     _check_stage_motion(imgs, cams, recs, where)
     tick("load", 1.0)
     prog, placement = _place_on_fiducials(imgs, cams, prog, recs, cell_mm, fiducial_search_mm, tick,
@@ -494,7 +494,7 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
            else [[round(1000 * float(v), 3) for v in d] for d in shifts],
            "dataset": str(ds.root), "n_images": len(imgs), "grey_levels": grey, "blur_um": 1000.0 * float(blur_mm),
            "blur_source": blur_source, "calibration_uncertainty": cal_u,
-           "warnings": grey.pop("warnings", []) + (placement or {}).get("warnings", []) + warnings}
+           "warnings": grey_w + (placement or {}).get("warnings", []) + warnings}
     if reg is not None:
         out["stage"] = stage
     if placement is not None:
@@ -749,10 +749,10 @@ def _load_images(recs, cams, cam_name) -> list:
     return imgs
 
 
-def _grey_levels(imgs, recs, ds, where: str, bit_depth=None) -> tuple[list, dict]:
+def _grey_levels(imgs, recs, ds, where: str, bit_depth=None) -> tuple[list, dict, list]:
     """The board images in 8-bit grey levels, the scale every grey-level
     threshold of the inspection is in (texture, the matching's noise
-    floor, StereoSGBM's 8-bit input), and what was done.  8-bit images are
+    floor, StereoSGBM's 8-bit input), what was done and the warnings.  8-bit images are
     used as they are; 16-bit ones become float32 scaled by ``255 / (2^b -
     1)``, ``b`` from :func:`_bit_depth`.  (Unscaled, a 16-bit board read
     100 % off at every deposit, every one flagged: StereoSGBM saw its grey
@@ -782,15 +782,15 @@ def _grey_levels(imgs, recs, ds, where: str, bit_depth=None) -> tuple[list, dict
         if (hi - lo) * k < 2.0:
             raise InputError(f"{r.path}: the image is blank (every grey level {lo}" +
                              (f" to {hi}" if hi > lo else "") + "): expected an image of the lit board")
-    rec = {"dtype": str(imgs[0].dtype), "bits": bits, "source": source, "largest_dn": top, "warnings": warnings}
+    rec = {"dtype": str(imgs[0].dtype), "bits": bits, "source": source, "largest_dn": top}
     if not wide[0]:
-        return imgs, rec
+        return imgs, rec, warnings
     out = []
     for im in imgs:
         a = im.astype(np.float32)
         a *= np.float32(k)
         out.append(a)
-    return out, dict(rec, scale_to_8bit=float(np.float32(k)))
+    return out, dict(rec, scale_to_8bit=float(np.float32(k))), warnings
 
 
 def _bit_depth(span, recs, where: str, key: str, bit_depth) -> tuple[int, str, list]:
