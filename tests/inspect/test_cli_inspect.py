@@ -260,3 +260,38 @@ def test_the_stage_share_of_the_centre_uncertainty(board, tmp_path, one_line_err
     one_line_error(run("inspect", d2, "--camera", cam, "--out", tmp_path / "y"),
                    "dataset.json", "board.stage_repeat_um", "'fast'")
     assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()
+
+
+def test_a_program_that_does_not_match_the_board_is_said_so(board, tmp_path):
+    # the program's y mirrored (a CAD frame with y up): most deposits land
+    # off their paste and read as defects; the run says what to check
+    import csv
+
+    d, cam, _ = board
+    rows = list(csv.DictReader((d / "deposits.csv").open()))
+    ys = [float(r["y_mm"]) for r in rows]
+    xs = [float(r["x_mm"]) for r in rows]
+    for r in rows:
+        # mirrored in x too, about the program's middle: a 2 x 1 board's
+        # rows are few, so both axes keep the deposits inside the images
+        r["x_mm"] = str(min(xs) + max(xs) - float(r["x_mm"]))
+        r["y_mm"] = str(min(ys) + max(ys) - float(r["y_mm"]))
+    p = tmp_path / "mirrored.csv"
+    with p.open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    out = tmp_path / "o"
+    r = run("inspect", d, "--camera", cam, "--program", p, "--out", out, "--dense-only", "--json")
+    assert r.returncode == 0, r.stderr
+    doc = json.loads((out / "deposits.json").read_text())
+    seen = [x for x in doc["deposits"] if "not-seen" not in x["flags"]]
+    bad = sum(1 for x in seen if x["flags"])
+    assert 2 * bad > len(seen) >= 10
+    assert any(f"{bad} of the {len(seen)} deposits" in w and "mirrored.csv" in w and "mirrored axis" in w
+               for w in doc["warnings"]), doc["warnings"]
+    # the program as printed draws no such warning
+    out2 = tmp_path / "o2"
+    assert run("inspect", d, "--camera", cam, "--out", out2, "--dense-only").returncode == 0
+    assert not any("deposits the images see are flagged" in w
+                   for w in json.loads((out2 / "deposits.json").read_text())["warnings"])

@@ -494,7 +494,7 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
            else [[round(1000 * float(v), 3) for v in d] for d in shifts],
            "dataset": str(ds.root), "n_images": len(imgs), "grey_levels": grey, "blur_um": 1000.0 * float(blur_mm),
            "blur_source": blur_source, "calibration_uncertainty": cal_u,
-           "warnings": grey_w + (placement or {}).get("warnings", []) + warnings}
+           "warnings": grey_w + (placement or {}).get("warnings", []) + warnings + _most_flagged(res, program)}
     if reg is not None:
         out["stage"] = stage
     if placement is not None:
@@ -837,6 +837,22 @@ def _check_stage_motion(imgs, cams, recs, where: str) -> None:
                      f"{' or '.join(ties)} puts the board, to {given:.2f} where it does as given: the stage "
                      "positions must be the camera's moves (a stage that moves the board under a fixed "
                      "camera reads x and y negated)")
+
+
+def _most_flagged(res, program) -> list:
+    """A warning when more than half of the deposits the images see (ten
+    or more) are flagged: a board printed that badly is rarer than a
+    program that does not match it (its frame's origin or rotation, a
+    mirrored axis, its units), which reads as a board of defects (the
+    bench's board 0 with its program's y mirrored: 82 of 121 flagged)."""
+    seen = [r for r in res if "not-seen" not in r.flags]
+    bad = sum(1 for r in seen if r.flags)
+    if len(seen) < 10 or 2 * bad <= len(seen):
+        return []
+    name = Path(program).name if isinstance(program, (str, Path)) else "the program"
+    return [f"{bad} of the {len(seen)} deposits the images see are flagged: check that "
+            f"{name} is this board's and placed as it lies (its origin and "
+            "rotation, a mirrored axis, its units) before reading them as defects"]
 
 
 def _grey_line(g: dict) -> str:
