@@ -419,6 +419,7 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
         check_blur_table(cal.blur, str(cam_name))
     imgs, grey, grey_w = _grey_levels(_load_images(recs, cams, cam_name), recs, ds, where, bit_depth)
     _check_stage_motion(imgs, cams, recs, where)
+    imgs, grey["exposure"], expo_w = _equal_exposure(imgs, cams, recs)
     tick("load", 1.0)
     prog, placement = _place_on_fiducials(imgs, cams, prog, recs, cell_mm, fiducial_search_mm, tick,
                                           placement_scale)
@@ -494,7 +495,8 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
            else [[round(1000 * float(v), 3) for v in d] for d in shifts],
            "dataset": str(ds.root), "n_images": len(imgs), "grey_levels": grey, "blur_um": 1000.0 * float(blur_mm),
            "blur_source": blur_source, "calibration_uncertainty": cal_u,
-           "warnings": grey_w + (placement or {}).get("warnings", []) + warnings + _most_flagged(res, program)}
+           "warnings": grey_w + expo_w + (placement or {}).get("warnings", []) + warnings +
+           _most_flagged(res, program)}
     if reg is not None:
         out["stage"] = stage
     if placement is not None:
@@ -837,6 +839,37 @@ def _check_stage_motion(imgs, cams, recs, where: str) -> None:
                      f"{' or '.join(ties)} puts the board, to {given:.2f} where it does as given: the stage "
                      "positions must be the camera's moves (a stage that moves the board under a fixed "
                      "camera reads x and y negated)")
+
+
+#: Exposures within these of each other (gain, relative; offset, 8-bit
+#: levels) are left as they are: the bench's boards, lit alike, read
+#: within 0.8 % and 0.4 DN of each other (:mod:`microcal.measure.exposure`).
+EXPOSURE_TOLERANCE = (0.02, 2.0)
+
+
+def _equal_exposure(imgs, cams, recs) -> tuple[list, dict, list]:
+    """The board images at one exposure (:func:`microcal.measure.exposure.exposure`:
+    each ``(image - offset) / gain``) when their gains or offsets differ by
+    more than :data:`EXPOSURE_TOLERANCE`, with a warning; what was
+    measured; the warnings."""
+    from microcal.measure.exposure import exposure
+
+    gain, offset, pairs = exposure(imgs, cams)
+    rec = {"gain": [round(float(g), 4) for g in gain], "offset_dn": [round(float(o), 2) for o in offset],
+           "pairs": len(pairs), "equalised": False}
+    tol_g, tol_o = EXPOSURE_TOLERANCE
+    if np.all(np.abs(gain - 1.0) <= tol_g) and np.all(np.abs(offset) <= tol_o):
+        return imgs, rec, []
+    out = []
+    for im, g, o in zip(imgs, gain, offset):
+        a = np.asarray(im, np.float32) - np.float32(o)
+        a /= np.float32(g)
+        out.append(a)
+    k = int(np.argmax(np.abs(np.log(gain))))
+    return out, dict(rec, equalised=True), [
+        f"the board images' exposures differ (gain {gain.min():.3f} to {gain.max():.3f}, offset "
+        f"{offset.min():+.1f} to {offset.max():+.1f} DN; {recs[k].path.name} the most): equalised before "
+        "matching; an exposure held fixed over the board's images is better"]
 
 
 def _most_flagged(res, program) -> list:
