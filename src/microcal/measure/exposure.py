@@ -34,7 +34,7 @@ def exposure(images, cameras, z_mm: float = 0.0, px_per_cell: int = 16, min_cell
     for images no other overlaps; and the pairs used."""
     import cv2
 
-    from microcal.measure.stereo import _prefilter, grid_for, view_ortho
+    from microcal.measure.stereo import _overlap, _prefilter, grid_for, view_ortho
 
     n = len(images)
     fpx = 0.5 * float(cameras[0].K[0, 0] + cameras[0].K[1, 1])
@@ -44,11 +44,10 @@ def exposure(images, cameras, z_mm: float = 0.0, px_per_cell: int = 16, min_cell
     rows = []   # (i, j, log a_ij, b_ij): I_j = a_ij I_i + b_ij on the same board
     for i in range(n):
         for j in range(i + 1, n):
-            r = slice(max(views[i].box[0].start, views[j].box[0].start), min(views[i].box[0].stop, views[j].box[0].stop))
-            c = slice(max(views[i].box[1].start, views[j].box[1].start), min(views[i].box[1].stop, views[j].box[1].stop))
-            if r.stop <= r.start or c.stop <= c.start:
+            sl = _overlap(views[i], views[j])
+            if sl is None:
                 continue
-            (oi, mi), (oj, mj) = views[i].cut((r, c)), views[j].cut((r, c))
+            (oi, mi), (oj, mj) = views[i].cut(sl), views[j].cut(sl)
             # cells both see, two cells in from either edge
             both = cv2.erode((mi & mj).astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
             if both.sum() < min_cells:
