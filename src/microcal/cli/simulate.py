@@ -101,6 +101,9 @@ def board(
     placement: str = typer.Option("0,0,0", "--placement", help="DX,DY,DEG[,PPM]: the board clamped DX, DY um and "
                                   "DEG degrees off the origin the manifest gives, and PPM parts per million "
                                   "larger than its program (a PCB's stretch; truth.json board.placement)."),
+    surface: str = typer.Option("0,0,0", "--surface", help="TX,TY,BOW: the bare board tilted TX, TY mrad about "
+                                "x and y and bowed, the deposit area's corners BOW um below its centre (a board "
+                                "not level in its clamp, a warped PCB; truth.json board.surface)."),
     json_out: bool = typer.Option(False, "--json", help="Print one JSON object on stdout."),
 ):
     """Simulate a PCB patch with jet-printed solder-paste deposits and defects.
@@ -130,13 +133,20 @@ def board(
     except (ValueError, AssertionError):
         raise InputError(f"--placement: expected DX,DY,DEG[,PPM] (um, um, degrees within +-10, parts per million "
                          f"within +-10000) such as 120,-80,0.3,150, got {placement!r}") from None
+    try:
+        tx, ty, bow = (float(v) for v in surface.split(","))
+        assert all(np.isfinite([tx, ty, bow])) and max(abs(tx), abs(ty)) <= 50 and abs(bow) <= 500
+    except (ValueError, AssertionError):
+        raise InputError(f"--surface: expected TX,TY,BOW (mrad within +-50, mrad, um within +-500) such as "
+                         f"2,-1,20, got {surface!r}") from None
     con = Console(stderr=True)
     t0 = time.perf_counter()
     with con.status(f"simulating a board into {out}"):
         path = simulate_board(out, preset=preset, grid=_parse_grid(grid), seed=seed, step_mm=step_mm,
                               pitch_mm=pitch_mm, volumes_nl=vols, defect_rate=defect_rate, specular=specular, quick=quick,
                               supersample=supersample, area=area, fiducials=fiducials, placement_um=(dx, dy),
-                              placement_deg=deg, placement_ppm=ppm, noise_seed=noise_seed)
+                              placement_deg=deg, placement_ppm=ppm, noise_seed=noise_seed,
+                              tilt_mrad=(tx, ty), bow_um=bow)
     truth = json.loads((Path(path).parent / "truth.json").read_text())
     res = {"dataset": str(path), "truth": str(Path(path).parent / "truth.json"),
            "program": str(Path(path).parent / "deposits.csv"), "deposits": len(truth["deposits"]),

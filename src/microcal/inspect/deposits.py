@@ -269,8 +269,14 @@ def measure_deposits(hmap, program, thresholds: Thresholds | None = None,
         # (a cell of the disc has its nearest centre within 2 r_out of this one)
         owner, _ = _owners(X, Y, c, centres, tree, 2 * r_out)
         own = (owner == n) & disc
-        # first pass: board plane from the global level, segment, then the local plane
-        h = (zz - hmap.z_board_mm) * 1000.0
+        # first pass: the board from the map's plane (a board not level in
+        # its clamp) and the median of the disc's outer ring (one bowed),
+        # segment, then the local plane
+        base = hmap.board_z(X, Y)
+        h = (zz - base) * 1000.0
+        outer = disc & own & np.isfinite(h) & (rad > 0.5 * D[n] + 0.15)
+        if outer.sum() >= 30:
+            h = h - float(np.median(h[outer]))
         comp_all = _component(h, th.segment_um, rad, 0.5 * D[n] + 0.1, disc)
         near = cv2.dilate(comp_all.astype(np.uint8), np.ones((11, 11), np.uint8)) > 0
         ring = disc & own & ~near & (cc > 0.2) & np.isfinite(zz) & (rad > 0.5 * D[n] + 0.05)
@@ -278,7 +284,7 @@ def measure_deposits(hmap, program, thresholds: Thresholds | None = None,
             coef, res.plane_cells = _plane_fit(X[ring] - c[0], Y[ring] - c[1], zz[ring])
             plane = coef[0] + coef[1] * (X - c[0]) + coef[2] * (Y - c[1])
         else:
-            plane = np.full_like(zz, hmap.z_board_mm)
+            plane = base
         h = (zz - plane) * 1000.0
         comp_all = _component(h, th.segment_um, rad, 0.5 * D[n] + 0.1, disc & pt)
         comp = comp_all & own
@@ -365,7 +371,8 @@ def _bridged_to(seen, hmap, c, n: int, centres, tree, D_mm, r_out: float, d_nn: 
     0 when its paste stops inside the disc) and 0.1 mm on (at most ``r_out
     + 1`` mm; the window clipped to the map), above the board plane fitted
     to that window's cells off every programmed deposit (discs of 0.6 D +
-    0.1 mm; ``D_mm`` the programmed diameters), else the map's.  Two small
+    0.1 mm; ``D_mm`` the programmed diameters), else the map's
+    (:meth:`~microcal.measure.stereo.HeightMap.board_z`).  Two small
     deposits 1.5 mm apart were not seen bridged by a 180 um ridge from
     either disc, nor two 1.7 mm apart with a third deposit nearer.  (The
     deposit's own plane, fitted on its ring, is no plane to look this far
@@ -390,7 +397,7 @@ def _bridged_to(seen, hmap, c, n: int, centres, tree, D_mm, r_out: float, d_nn: 
     reach = rad <= r_mm
     owner, (cand, d2) = _owners(X, Y, c, centres, tree, 2 * r_mm)
     board = reach & np.isfinite(zz) & np.all(d2 > (0.6 * D_mm[cand] + 0.1) ** 2, axis=-1)
-    plane = np.full_like(zz, hmap.z_board_mm)
+    plane = np.broadcast_to(hmap.board_z(X, Y), zz.shape)
     if board.sum() >= 30:
         Xb, Yb = (np.broadcast_to(a, zz.shape)[board] for a in (X, Y))
         coef, _ = _plane_fit(Xb - c[0], Yb - c[1], zz[board])

@@ -54,6 +54,7 @@ import numpy as np
 from microcal.errors import DegenerateGeometryError, InputError
 
 __all__ = ["BoardGrid", "HeightMap", "View", "grid_for", "ortho_image", "view_ortho", "board_plane_z",
+           "fit_board_plane",
            "sgbm_heights", "refine_heights", "coarse_plane", "reconstruct", "height_to_z", "Registration",
            "register_views", "ortho_gradients", "remap_points"]
 
@@ -109,6 +110,10 @@ class HeightMap:
         With ``reconstruct(keep_views=True)``: the images resampled at
         ``info["z_ortho_mm"]`` on ``grid`` as the refinement used them (for
         :func:`register_views`; the caller drops them when done).
+    board_plane : (5,) tuple or None
+        The bare board's plane ``(z, dz/dx, dz/dy, x, y)``: its Z at world
+        ``(x, y)`` and its slopes (:func:`fit_board_plane`; a board not
+        level in its clamp); None: level at ``z_board_mm``.
     """
 
     grid: BoardGrid
@@ -119,11 +124,21 @@ class HeightMap:
     info: dict = field(default_factory=dict)
     texture_dn: np.ndarray | None = None
     views: list | None = None
+    board_plane: tuple | None = None
+
+    def board_z(self, X, Y) -> np.ndarray:
+        """The bare board's Z (mm) at world ``(X, Y)`` (broadcast): its
+        fitted plane, else the level ``z_board_mm``."""
+        if self.board_plane is None:
+            return np.full(np.broadcast(X, Y).shape, self.z_board_mm)
+        z, sx, sy, x, y = self.board_plane
+        return z + sx * (np.asarray(X) - x) + sy * (np.asarray(Y) - y)
 
     @property
     def height_um(self) -> np.ndarray:
-        """Height above the global board plane, um (float32)."""
-        return ((self.z_mm - self.z_board_mm) * 1000.0).astype(np.float32)
+        """Height above the board's plane (:meth:`board_z`), um (float32)."""
+        X, Y = self.grid.xy()
+        return ((self.z_mm - self.board_z(X, Y)) * 1000.0).astype(np.float32)
 
 
 def height_to_z(k: np.ndarray, z_ref: float, cz: float) -> np.ndarray:
@@ -265,6 +280,75 @@ def board_plane_z(z_mm: np.ndarray, bin_mm: float = 0.002) -> float:
     c = 0.5 * (edges[:-1] + edges[1:])[int(np.argmax(hs))]
     near = z[np.abs(z - c) < 2 * bin_mm]
     return float(near.mean()) if near.size else float(c)
+
+
+def fit_board_plane(z_mm: np.ndarray, confidence: np.ndarray, grid: BoardGrid, not_board_mm=None,
+                    step: int = 4) -> tuple | None:
+    """The bare board's plane ``(z, dz/dx, dz/dy, x, y)`` (Z at the grid's
+    middle ``(x, y)``, slopes): least squares on every ``step``-th cell
+    off the discs ``not_board_mm`` (:func:`_bare_board`) with confidence
+    above 0.2, three rounds of rejection beyond 3 sigma (MAD) of the
+    residuals, started at their median (a tilt of ~2 mrad across the
+    bench's 17 mm area lifts one corner 30 um above the level, where the
+    level alone made paste of the bare board).  None with fewer than 100
+    cells."""
+    bare = _bare_board(grid, not_board_mm)[::step, ::step]
+    zs = np.asarray(z_mm, float)[::step, ::step]
+    ok = bare & np.isfinite(zs) & (np.asarray(confidence)[::step, ::step] > 0.2)
+    if ok.sum() < 100:
+        return None
+    xm = float(grid.origin_mm[0] + 0.5 * (grid.shape[1] - 1) * grid.cell_mm)
+    ym = float(grid.origin_mm[1] + 0.5 * (grid.shape[0] - 1) * grid.cell_mm)
+    X = grid.origin_mm[0] + np.arange(0, grid.shape[1], step)[None, :] * grid.cell_mm - xm
+    Y = grid.origin_mm[1] + np.arange(0, grid.shape[0], step)[:, None] * grid.cell_mm - ym
+    dx, dy, zv = np.broadcast_to(X, ok.shape)[ok], np.broadcast_to(Y, ok.shape)[ok], zs[ok]
+    A = np.stack([np.ones_like(dx), dx, dy], 1)
+    coef = np.array([np.median(zv), 0.0, 0.0])
+    keep = np.ones(zv.size, bool)
+    for _ in range(3):
+        r = zv - A @ coef
+        s = 1.4826 * np.median(np.abs(r[keep])) + 1e-7
+        keep = np.abs(r) < 3 * s
+        if keep.sum() < 100:
+            return None
+        coef, *_ = np.linalg.lstsq(A[keep], zv[keep], rcond=None)
+    return float(coef[0]), float(coef[1]), float(coef[2]), xm, ym
+
+
+#: A board tilt that moves the board by less than this (mm) anywhere over
+#: the area is left out of the refinement (which then works at the level,
+#: as on a flat board: the bench's flat boards fit 0.1-0.5 um of tilt).
+TILT_MIN_MM = 0.003
+
+
+def _board_tilt(z_mm, grid: BoardGrid, not_board_mm, step: int = 2) -> tuple | None:
+    """The bare board's slopes ``(dz/dx, dz/dy, x, y)`` about the grid's
+    middle ``(x, y)`` from the finite heights ``z_mm`` (:func:`fit_board_plane`),
+    or None where they move the board by less than :data:`TILT_MIN_MM`."""
+    pl = fit_board_plane(z_mm, np.isfinite(z_mm).astype(np.float32), grid, not_board_mm, step)
+    if pl is None:
+        return None
+    half = 0.5 * grid.cell_mm * np.array(grid.shape[::-1], float)
+    if abs(pl[1]) * half[0] + abs(pl[2]) * half[1] < TILT_MIN_MM:
+        return None
+    return pl[1:]
+
+
+def _on_board(grid: BoardGrid, zb: float, tilt):
+    """The board at level ``zb`` (at the tilt's ``(x, y)``) with ``tilt``
+    (:func:`_board_tilt`) over ``grid``: a float32 array, the scalar ``zb``
+    without a tilt."""
+    if tilt is None:
+        return zb
+    sx, sy, xm, ym = tilt
+    Xr, Yc = _grid_axes(grid)
+    return (np.float32(zb) + np.float32(sx) * (Xr - np.float32(xm)) + np.float32(sy) * (Yc - np.float32(ym))
+            ).astype(np.float32)
+
+
+def _level(z_mm, grid: BoardGrid, tilt):
+    """``z_mm`` less the tilt's share (the heights of a level board)."""
+    return z_mm if tilt is None else z_mm - (_on_board(grid, 0.0, tilt))
 
 
 def _sgbm(left: np.ndarray, right: np.ndarray, max_disp: int, min_disp: int, block: int = 3):
@@ -1018,7 +1102,7 @@ def reconstruct(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: flo
             z_ortho = zb
             hv, pairs = rectify_half(z_ortho)
         for _ in range(3):
-            zh, zb = _half_resolution(hv, pairs, cameras, hg, z_ortho, not_board_mm, min_texture_dn)
+            zh, zb, tilt = _half_resolution(hv, pairs, cameras, hg, z_ortho, not_board_mm, min_texture_dn)
             trace.append(zb)
             moved = abs(zb - z_ortho)
             if moved >= 0.001:
@@ -1035,7 +1119,7 @@ def reconstruct(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: flo
         tick("rectify")
         tick("sgbm")
         hm = _refine_full(images, cameras, grid, views, z_ortho, zb, _full_from_half(zh, zb, grid.shape),
-                          min_texture_dn, not_board_mm, sigmas, trace, len(pairs), tick)
+                          min_texture_dn, not_board_mm, sigmas, trace, len(pairs), tick, tilt)
         if not keep_views:
             hm.views = None
         return hm
@@ -1052,10 +1136,15 @@ def reconstruct(images: Sequence[np.ndarray], cameras: Sequence, *, cell_mm: flo
     zb1 = zb       # the board plane; the ortho images are at z_ortho (within a few um of it)
     nvm = _place([v.mask for v in views], [v.box for v in views], grid.shape).astype(np.uint8)
     conf = np.isfinite(zs).astype(np.float32)
-    zz = np.where(np.isfinite(zs), zs, zb1)
+    # a board not level in its clamp: the level under its tilt
+    tilt = _board_tilt(zs, grid, not_board_mm, step=4)
+    if tilt is not None:
+        zb1 = board_plane_z(_off_deposits(_level(zs, grid, tilt), grid, not_board_mm), bin_mm=0.001)
+    zz = np.where(np.isfinite(zs), zs, _on_board(grid, zb1, tilt))
     zz[nvm < 2] = np.nan
     return HeightMap(grid, zz.astype(np.float32), zb1, conf, nvm, info={"method": "sgbm", "pairs": len(pairs)},
-                     texture_dn=_mean_texture(views, grid.shape))
+                     texture_dn=_mean_texture(views, grid.shape),
+                     board_plane=(zb1, *tilt) if tilt is not None else None)
 
 
 #: Cells (per side) of the full-resolution StereoSGBM window that checks
@@ -1155,11 +1244,20 @@ def _half_resolution(hv, pairs, cameras, hg: BoardGrid, z_ref: float, not_board_
     """StereoSGBM on every pair of the views ``hv`` on the 2 x 2-cell grid
     ``hg`` (:func:`_coarse_grid` of the full one), refined there
     (:func:`refine_heights`), and the board plane from it
-    (:func:`_refined_plane`): ``(surface on hg, plane)``."""
+    (:func:`_refined_plane`): ``(surface on hg, plane, tilt)``, the
+    board's level at ``plane`` with ``tilt`` (:func:`_board_tilt`; None:
+    level)."""
     import cv2
 
     zs, texm, zb = _sgbm_start(hv, pairs, cameras, hg, z_ref, not_board_mm, min_texture_dn)
-    zf = np.where(np.isfinite(zs), zs, zb)
+    # a board not level in its clamp: its tilt (from StereoSGBM's heights)
+    # is where the cells without texture start and the prior pulls, and
+    # the board-plane test's plane (the level alone left one corner of a
+    # board tilted 5 mrad 55 um below its board)
+    tilt = _board_tilt(zs, hg, not_board_mm)
+    if tilt is not None:
+        zb = board_plane_z(_off_deposits(_level(zs, hg, tilt), hg, not_board_mm), bin_mm=0.001)
+    zf = np.where(np.isfinite(zs), zs, _on_board(hg, zb, tilt))
     zf = cv2.GaussianBlur(cv2.medianBlur(zf.astype(np.float32), 5), (0, 0), 1.5)
     # each step at most 0.2 of a (half-resolution) cell of parallax on the
     # widest pair, 20 um at least: on a short baseline a cell of parallax is
@@ -1167,10 +1265,14 @@ def _half_resolution(hv, pairs, cameras, hg: BoardGrid, z_ref: float, not_board_
     cz = float(np.mean([c.C[2] for c in cameras]))
     b = max(float(np.linalg.norm(np.asarray(cameras[j].C[:2]) - cameras[i].C[:2])) for i, j in pairs)
     step = max(0.02, 0.2 * hg.cell_mm * (cz - z_ref) / b)
-    z, conf, _, zsurf = refine_heights(hv, cameras, hg, z_ref, zf, min_texture_dn=min_texture_dn, z_board=zb,
-                                       texture=texm, surface=True, max_step_mm=step)
-    zb2 = _refined_plane(zsurf, conf, zb, hg, not_board_mm)
-    return z, zb if zb2 is None else zb2
+    z, conf, _, zsurf = refine_heights(hv, cameras, hg, z_ref, zf, min_texture_dn=min_texture_dn,
+                                       z_board=_on_board(hg, zb, tilt), texture=texm, surface=True,
+                                       max_step_mm=step)
+    if tilt is not None:
+        # the tilt again from the refined surface, and the level under it
+        tilt = _board_tilt(np.where(conf > 0, zsurf, np.nan), hg, not_board_mm)
+    zb2 = _refined_plane(_level(zsurf, hg, tilt), conf, zb, hg, not_board_mm)
+    return z, zb if zb2 is None else zb2, tilt
 
 
 #: The full-resolution refinement's Gaussian windows (cells), one
@@ -1184,17 +1286,19 @@ FULL_SIGMAS = (2.0, 1.5)
 
 
 def _refine_full(images, cameras, grid, views, z_ortho: float, zb1: float, zf, min_texture_dn: float,
-                 not_board_mm, sigmas, trace: list, n_pairs: int, tick) -> HeightMap:
+                 not_board_mm, sigmas, trace: list, n_pairs: int, tick, tilt=None) -> HeightMap:
     """The full-resolution refinement from the start ``zf`` (the
     half-resolution surface) on the views at ``z_ortho`` (the
     half-resolution plane, ``zb1``; :func:`refine_heights`); the board
     plane of its textured cells checks ``zb1``, and where it lies 20 um or
     more off, the views are resampled there and refined again (up to three
-    times)."""
+    times).  ``tilt``: the board's (:func:`_board_tilt`), the board plane
+    then the level ``zb1`` under it."""
     texm = texture_map(views, grid.shape)
     sigmas = FULL_SIGMAS if sigmas is None else sigmas
-    z, conf, nv, zsurf = refine_heights(views, cameras, grid, z_ortho, zf, min_texture_dn=min_texture_dn, z_board=zb1,
-                                        texture=texm, surface=True, sigmas=sigmas)
+    z, conf, nv, zsurf = refine_heights(views, cameras, grid, z_ortho, zf, min_texture_dn=min_texture_dn,
+                                        z_board=_on_board(grid, zb1, tilt), texture=texm, surface=True,
+                                        sigmas=sigmas)
     # the board plane stays the half-resolution pass's, at which the views are
     # resampled: there each cell's heights are the mean of four, and the
     # mode of the board's was nearer the cap fits' planes (0.3, 0.3, 4.7
@@ -1206,23 +1310,25 @@ def _refine_full(images, cameras, grid, views, z_ortho: float, zb1: float, zf, m
     # heights spread by some +-10 um, so a smaller move is no miss), the
     # views are resampled at its plane and refined again from the surface
     for _ in range(3):
-        zb2 = _refined_plane(zsurf, conf, zb1, grid, not_board_mm)
+        zb2 = _refined_plane(_level(zsurf, grid, tilt), conf, zb1, grid, not_board_mm)
         if zb2 is None or abs(zb2 - z_ortho) < 0.02:
             break
-        held = (z == np.float32(zb1)) | (conf <= 0)
-        z = np.where(held & np.isfinite(z), zb2, z)
+        held = (z == _on_board(grid, zb1, tilt)) | (conf <= 0)
+        z = np.where(held & np.isfinite(z), _on_board(grid, zb2, tilt), z)
         zb1 = z_ortho = zb2
         views = _orthos(images, cameras, grid, z_ortho)
         trace.append(zb2)
         z, conf, nv, zsurf = refine_heights(views, cameras, grid, z_ortho,
-                                            np.where(np.isfinite(z), z, zb2).astype(np.float32),
-                                            min_texture_dn=min_texture_dn, z_board=zb2, surface=True,
-                                            sigmas=sigmas)
+                                            np.where(np.isfinite(z), z, _on_board(grid, zb2, tilt)).astype(np.float32),
+                                            min_texture_dn=min_texture_dn, z_board=_on_board(grid, zb2, tilt),
+                                            surface=True, sigmas=sigmas)
     tick("refine")
-    return HeightMap(grid, z.astype(np.float32), zb1, conf, nv,
-                     info={"method": "sgbm+multiview-ncc", "pairs": n_pairs, "z_ortho_mm": z_ortho,
-                           "board_plane_trace_mm": trace},
-                     texture_dn=_mean_texture(views, grid.shape), views=views)
+    info = {"method": "sgbm+multiview-ncc", "pairs": n_pairs, "z_ortho_mm": z_ortho, "board_plane_trace_mm": trace}
+    if tilt is not None:
+        info["board_tilt_mrad"] = [1e3 * tilt[0], 1e3 * tilt[1]]
+    plane = (zb1, *tilt) if tilt is not None else None
+    return HeightMap(grid, z.astype(np.float32), zb1, conf, nv, info=info,
+                     texture_dn=_mean_texture(views, grid.shape), views=views, board_plane=plane)
 
 
 def _bare_board(grid: BoardGrid, not_board_mm) -> np.ndarray:

@@ -678,8 +678,21 @@ def _mosaic(maps, cell_mm: float, lattice_mm):
         if m.texture_dn is not None:
             tex[sl] = np.where(own, m.texture_dn, tex[sl])
     info = dict(maps[0][0].info, tiles=len(maps), tile_board_planes_mm=[float(m.z_board_mm) for m, _ in maps])
+    # one board plane through the tiles' own, each sampled over its square
+    pts = []
+    for m, r in maps:
+        if m.board_plane is not None:
+            gx, gy = np.meshgrid(np.linspace(r[0], r[2], 5), np.linspace(r[1], r[3], 5))
+            pts.append(np.c_[gx.ravel(), gy.ravel(), m.board_z(gx, gy).ravel()])
+    plane = None
+    if pts:
+        P = np.concatenate(pts)
+        c = P[:, :2].mean(0)
+        A = np.c_[np.ones(len(P)), P[:, :2] - c]
+        k, *_ = np.linalg.lstsq(A, P[:, 2], rcond=None)
+        plane = (float(k[0]), float(k[1]), float(k[2]), float(c[0]), float(c[1]))
     return HeightMap(grid, z, float(np.median([m.z_board_mm for m, _ in maps])), conf, nv, info=info,
-                     texture_dn=tex)
+                     texture_dn=tex, board_plane=plane)
 
 
 def _area_bbox(prog) -> tuple:

@@ -162,6 +162,32 @@ def _surface(X, Y, caps, ridges):
     return z
 
 
+def board_surface(params: dict):
+    """The bare board's height ``Z_b(X, Y)`` (world mm) of a scene whose
+    ``params["surface"]`` tilts or bows it, as a function with its
+    gradient ``(Z, dZ/dX, dZ/dY)``; None for the flat board at ``Z = 0``.
+
+    ``Z_b = tx dX + ty dY - bow (dX^2 + dY^2) / R^2`` about the deposit
+    region's centre (``dX, dY``), ``R`` the region's half diagonal: tilts
+    ``tx, ty`` (mrad) and a bow that leaves the region's corners ``bow``
+    below its centre (a PCB's warp, domed up for ``bow > 0``).  Deposits
+    stand on it as the flat board's, their heights added along Z (a shear:
+    the volume, the height above the board and the footprint are the flat
+    board's), so the truth does not change."""
+    sf = params.get("surface")
+    if not sf:
+        return None
+    tx, ty = (1e-3 * float(v) for v in sf["tilt_mrad"])
+    b = 1e-3 * float(sf["bow_um"]) / float(sf["radius_mm"]) ** 2
+    xc, yc = (float(v) for v in sf["centre_mm"])
+
+    def zb(X, Y):
+        dX, dY = X - xc, Y - yc
+        return tx * dX + ty * dY - b * (dX * dX + dY * dY), tx - 2 * b * dX, ty - 2 * b * dY
+
+    return zb
+
+
 def true_height_map(scene: BoardScene, origin_mm, cell_mm: float, shape) -> np.ndarray:
     """The true height (um, float32) at cell centres ``origin + (j, i) cell``
     of a board-frame grid of ``shape = (rows, cols)`` (row = y)."""
@@ -186,7 +212,8 @@ def make_board(region_mm, *, seed=0, pitch_mm: float = BOARD["pitch_mm"],
                volumes_nl=BOARD["volumes_nl"], defect_rate: float = BOARD["defect_rate"],
                defects=DEFECTS, board_origin_mm=(0.0, 0.0), mm_per_px: float = 0.0121,
                specular: float = BOARD["specular"], fiducials: bool = False,
-               placement_um=(0.0, 0.0), placement_deg: float = 0.0, placement_ppm: float = 0.0) -> BoardScene:
+               placement_um=(0.0, 0.0), placement_deg: float = 0.0, placement_ppm: float = 0.0,
+               tilt_mrad=(0.0, 0.0), bow_um: float = 0.0) -> BoardScene:
     """Lay out deposits on a jittered grid inside ``region_mm`` (world
     ``x0, y0, x1, y1``), draw the jet's scatter and the defects, and build
     the height patches.
@@ -214,6 +241,9 @@ def make_board(region_mm, *, seed=0, pitch_mm: float = BOARD["pitch_mm"],
     placement_ppm : the board's scale ``s = 1 + ppm 1e-6`` against its
         program (a PCB's shrink or stretch: its pads, fiducials and the
         deposits printed on them).
+    tilt_mrad, bow_um : the bare board tilted and bowed about the region's
+        centre (:func:`board_surface`; a board not level in its clamp, a
+        warped PCB); default flat at ``Z = 0``.
     """
     rng = np.random.default_rng(seed)
     vols = np.asarray(volumes_nl, float)
@@ -306,6 +336,10 @@ def make_board(region_mm, *, seed=0, pitch_mm: float = BOARD["pitch_mm"],
                       params={"pitch_mm": pitch_mm, "defect_rate": defect_rate,
                               "volumes_nl": vols.tolist(), "specular": float(specular),
                               "mask_origin_mm": [x0 - 15.0, y0 - 15.0],
+                              **({"surface": {"tilt_mrad": [float(v) for v in tilt_mrad], "bow_um": float(bow_um),
+                                              "centre_mm": [0.5 * (x0 + x1), 0.5 * (y0 + y1)],
+                                              "radius_mm": 0.5 * float(np.hypot(x1 - x0, y1 - y0))}}
+                                 if any(float(v) != 0.0 for v in tilt_mrad) or float(bow_um) != 0.0 else {}),
                               **({"placement": {"offset_um": [float(v) for v in placement_um],
                                                 "rotation_deg": float(placement_deg),
                                                 "scale_ppm": float(placement_ppm),
@@ -514,15 +548,25 @@ def _pixel_rays(camera):
     return d.reshape(h, w, 3)
 
 
-def _cast_patch(p: _Patch, C: np.ndarray, d: np.ndarray):
-    """March rays (m, 3) from C down into patch ``p``: hit height (mm), x, y."""
-    hmax = p.hmax + 1e-4
-    nz = max(4, int(math.ceil(hmax / 0.006)) + 1)
-    Zs = np.linspace(hmax, 0.0, nz)
+def _cast_patch(p: _Patch, C: np.ndarray, d: np.ndarray, base=None, zrange=None):
+    """March rays (m, 3) from C down into patch ``p``: the paste's height
+    above the board at the hit (mm; 0 on the bare board), x, y.  ``base``:
+    the board's surface (:func:`board_surface`; None: ``Z = 0``) and
+    ``zrange`` its lowest and highest Z over the patch."""
+    b0, b1 = (0.0, 0.0) if base is None else zrange
+    hmax = p.hmax + b1 + 1e-4
+    lo_z = b0 - 1e-4 if base is not None else 0.0
+    nz = max(4, int(math.ceil((hmax - lo_z) / 0.006)) + 1)
+    Zs = np.linspace(hmax, lo_z, nz)
+
+    def surface(X, Y):
+        Hs = _sample(p.height, (X - p.x0) / p.res, (Y - p.y0) / p.res)
+        return Hs if base is None else Hs + base(X, Y)[0]
+
     lam = (Zs[:, None] - C[2]) / d[None, :, 2]
     X = C[0] + lam * d[None, :, 0]
     Y = C[1] + lam * d[None, :, 1]
-    Hs = _sample(p.height, (X - p.x0) / p.res, (Y - p.y0) / p.res)
+    Hs = surface(X, Y)
     below = Zs[:, None] <= Hs + 1e-9
     below[-1] = True
     k = np.argmax(below, axis=0)
@@ -532,13 +576,16 @@ def _cast_patch(p: _Patch, C: np.ndarray, d: np.ndarray):
     for _ in range(7):
         mid = 0.5 * (hi + lo)
         lm = (mid - C[2]) / d[:, 2]
-        hm = _sample(p.height, (C[0] + lm * d[:, 0] - p.x0) / p.res, (C[1] + lm * d[:, 1] - p.y0) / p.res)
+        hm = surface(C[0] + lm * d[:, 0], C[1] + lm * d[:, 1])
         inside = mid <= hm
         lo = np.where(inside, mid, lo)
         hi = np.where(inside, hi, mid)
     z = lo
     lm = (z - C[2]) / d[:, 2]
-    return z, C[0] + lm * d[:, 0], C[1] + lm * d[:, 1]
+    x, y = C[0] + lm * d[:, 0], C[1] + lm * d[:, 1]
+    if base is not None:
+        z = z - base(x, y)[0]
+    return z, x, y
 
 
 def _radiance(scene: BoardScene, camera, d: np.ndarray) -> np.ndarray:
@@ -550,12 +597,25 @@ def _radiance(scene: BoardScene, camera, d: np.ndarray) -> np.ndarray:
     lam0 = -C[2] / d[..., 2]
     X0 = C[0] + lam0 * d[..., 0]
     Y0 = C[1] + lam0 * d[..., 1]
+    base = board_surface(scene.params)
+    if base is not None:
+        # where the ray meets the tilted or bowed board (fixed point: the
+        # board's slopes times the ray's are ~1e-3)
+        for _ in range(4):
+            lam0 = (base(X0, Y0)[0] - C[2]) / d[..., 2]
+            X0 = C[0] + lam0 * d[..., 0]
+            Y0 = C[1] + lam0 * d[..., 1]
     img = _board_albedo(scene, X0, Y0, 0.0)
     spec = float(scene.params.get("specular", 0.0))
     sig_s = math.radians(BOARD["specular_sigma_deg"])
     for p in scene.patches:
         bx0, by0, bx1, by1 = p.bbox
-        corners = np.array([[x, y, z] for x in (bx0, bx1) for y in (by0, by1) for z in (0.0, p.hmax)])
+        zr = (0.0, 0.0)
+        if base is not None:
+            gx_, gy_ = np.meshgrid(np.linspace(bx0, bx1, 5), np.linspace(by0, by1, 5))
+            zb_ = base(gx_, gy_)[0]
+            zr = (float(zb_.min()) - 1e-4, float(zb_.max()) + 1e-4)
+        corners = np.array([[x, y, z] for x in (bx0, bx1) for y in (by0, by1) for z in (zr[0], p.hmax + zr[1])])
         uv = camera.project(corners, on_fail="nan")
         if not np.all(np.isfinite(uv)):
             continue
@@ -568,7 +628,7 @@ def _radiance(scene: BoardScene, camera, d: np.ndarray) -> np.ndarray:
         rr, cc = np.mgrid[r0:r1, c0:c1]
         rr, cc = rr.ravel(), cc.ravel()
         dd = d[rr, cc].astype(np.float64)
-        z, x, y = _cast_patch(p, C, dd)
+        z, x, y = _cast_patch(p, C, dd, base, zr)
         on = z > 1e-5
         if not on.any():
             continue
@@ -577,6 +637,9 @@ def _radiance(scene: BoardScene, camera, d: np.ndarray) -> np.ndarray:
         alb = _sample(p.albedo, u, v, border=BOARD["paste_dn"])
         gx = _sample(p.gx, u, v)
         gy = _sample(p.gy, u, v)
+        if base is not None:
+            _, sx, sy = base(x, y)
+            gx, gy = gx + sx, gy + sy
         nrm = np.stack([-gx, -gy, np.ones_like(gx)], 1)
         nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
         val = alb * (0.75 + 0.25 * nrm[:, 2])
@@ -700,7 +763,8 @@ def simulate_board(out_dir, preset: str = "10mm-5.9", grid=(2, 2), seed: int = 0
                    stage_repeat_um: float = 1.0, truth_cell_mm: float = 0.01,
                    board_origin_mm=(0.0, 0.0), supersample: int = 3, area: str = "common",
                    fiducials: bool = False, placement_um=(0.0, 0.0), placement_deg: float = 0.0,
-                   placement_ppm: float = 0.0, noise_seed: int | None = None) -> Path:
+                   placement_ppm: float = 0.0, noise_seed: int | None = None, tilt_mrad=(0.0, 0.0),
+                   bow_um: float = 0.0) -> Path:
     """Write a board dataset: ``board_NN.png``, ``dataset.json`` (images with
     role ``inspection`` and ``stage_xy_mm``, the program's file name and the board
     origin), ``deposits.csv`` (the print program), ``truth.json`` and
@@ -720,6 +784,10 @@ def simulate_board(out_dir, preset: str = "10mm-5.9", grid=(2, 2), seed: int = 0
         named by the manifest's ``board.fiducials``), and the board's
         placement error against the origin the manifest gives
         (:func:`make_board`; truth.json ``board.placement``).
+    tilt_mrad, bow_um
+        The bare board tilted (mrad about x and y) and bowed (its region's
+        corners ``bow_um`` below its centre), :func:`board_surface`
+        (truth.json ``board.surface``); default flat.
     noise_seed : int, optional
         The stage's repeatability errors and the sensor noise from this
         seed, the board from ``seed``: the same board imaged again (e.g.
@@ -775,7 +843,7 @@ def simulate_board(out_dir, preset: str = "10mm-5.9", grid=(2, 2), seed: int = 0
                        defect_rate=defect_rate, defects=defects, board_origin_mm=board_origin_mm,
                        mm_per_px=p.mm_per_px / max(int(supersample), 1), specular=specular,
                        fiducials=fiducials, placement_um=placement_um, placement_deg=placement_deg,
-                       placement_ppm=placement_ppm)
+                       placement_ppm=placement_ppm, tilt_mrad=tilt_mrad, bow_um=bow_um)
     if noise_seed is not None:
         rng = np.random.default_rng([int(seed), int(noise_seed)])
     focus = BOARD["focus_above_board_mm"]
