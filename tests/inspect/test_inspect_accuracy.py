@@ -181,3 +181,45 @@ def test_a_board_inspected_in_tiles(union_board, monkeypatch, tmp_path):
     assert tiles is not None and len(tiles) > 1
     # every deposit in the core of one tile
     assert sorted(j for t in tiles for j, core in t["core"].items() if core) == list(range(len(prog)))
+
+
+def test_a_warped_board_not_level_in_its_clamp(tmp_path):
+    """A board tilted 8 and -6 mrad (its corners 60 um above and below its
+    middle) and bowed 30 um: measured as a flat one.  Before the board's
+    tilt was fitted, the tilted corner read as paste and the deposits there
+    tens of per cent off; before its curvature was taken out of the pooled
+    planes, a bow biased every volume high."""
+    from microcal.io import read_json
+    from microcal.pipeline.inspect import inspect_dataset
+    from microcal.simulate.board import simulate_board
+
+    d = tmp_path / "warped"
+    simulate_board(d, grid=(2, 1), image_size=(1024, 1024), step_mm=4.0, seed=31, volumes_nl=(5.0, 20.0, 50.0),
+                   defect_rate=0.2, defects=("missing", "volume-50", "volume-150"), tilt_mrad=(8.0, -6.0),
+                   bow_um=30.0)
+    tr = read_json(d / "truth.json")
+    c = dict(tr["images"][0]["camera"])
+    R, C = c.pop("R"), c.pop("C")
+    cam = dict(c, poses=[{"path": "true", "R": R, "C": C}], stage_xy_mm=[tr["images"][0]["stage_xy_mm"]])
+    res = inspect_dataset(d, cam)
+    # the tilt the map fitted (from the pad edges, the only bare board with
+    # texture, refined towards the level: 7.7 and -5.1 measured)
+    np.testing.assert_allclose(res["hmap"].info["board_tilt_mrad"], [8.0, -6.0], atol=1.5)
+    truth = {t["id"]: t for t in tr["deposits"]}
+    good = [r for r in res["results"] if truth[r.id]["defect"] == "none" and "not-seen" not in r.flags]
+    assert len(good) >= 15
+    ve = np.array([r.volume_nl / truth[r.id]["volume_nl"] - 1 for r in good])
+    # (this 2 x 1 pair of 1024 x 1024 crops reads 2.6 % RMS, mean -0.7 %,
+    # level and flat; warped 3.1 %, -0.5 %; before, the tilted corner's
+    # deposits read tens of per cent off)
+    assert float(np.sqrt(np.mean(ve ** 2))) < 0.045 and abs(float(np.mean(ve))) < 0.015
+    assert not any(r.flags for r in good), [(r.id, r.flags, r.volume_pct) for r in good if r.flags]
+    kind = {t["id"]: t["defect"] for t in tr["deposits"]}
+    want = {"missing": "missing", "volume-50": "insufficient", "volume-150": "excess"}
+    bad = [r for r in res["results"] if kind[r.id] in want and "not-seen" not in r.flags]
+    # none passed: each its flag, or "uncertain" (measure again: one 50 %
+    # deposit of this pair reads 50.2 % warped, 54.2 % level, where the
+    # guard band cannot tell it from a good one)
+    assert len(bad) >= 10
+    assert all(want[kind[r.id]] in r.flags or r.flags == ["uncertain"] for r in bad)
+    assert sum(want[kind[r.id]] in r.flags for r in bad) >= len(bad) - 1

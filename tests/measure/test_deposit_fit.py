@@ -74,6 +74,30 @@ def test_pooled_planes_recover_a_tilted_board_despite_outliers():
     np.testing.assert_allclose(out[ok, 2], -0.001, atol=0.0006)
 
 
+def test_pooled_planes_follow_a_warped_board():
+    # a board bowed and twisted (a PCB's warp: corners some 40 um off its
+    # middle over the bench's area) with the scatter of the deposits' own fits
+    rng = np.random.default_rng(2)
+    g = np.arange(-8.0, 8.01, 1.5)
+    c = np.stack(np.meshgrid(g, g), -1).reshape(-1, 2) + rng.uniform(-0.1, 0.1, (len(g) ** 2, 2))
+    x, y = c.T
+    true = 0.45 + 0.001 * x - 2.6e-4 * (x * x + y * y) + 1e-4 * x * y
+    z = true + 0.0005 * rng.standard_normal(len(c))
+    out = deposit_fit.pooled_planes(c, z)
+    inner = np.all(np.abs(c) < 7, axis=1)
+    err = out[inner, 0] - true[inner]
+    # a plane through the neighbours of a dome lies below it by the
+    # curvature times their mean squared distance (~1 um here): now the
+    # error is the scatter's share alone, without a bias
+    assert abs(np.mean(err)) < 0.0001
+    assert np.sqrt(np.mean(err ** 2)) < 0.0003
+    np.testing.assert_allclose(out[inner, 1], (0.001 - 5.2e-4 * x + 1e-4 * y)[inner], atol=0.0006)
+    np.testing.assert_allclose(out[inner, 2], (-5.2e-4 * y + 1e-4 * x)[inner], atol=0.0006)
+    # the flat board's pooling is the plain local planes' (no curvature to take out)
+    flat = 0.45 + 0.0005 * rng.standard_normal(len(c))
+    assert np.sqrt(np.mean((deposit_fit.pooled_planes(c, flat)[inner, 0] - 0.45) ** 2)) < 0.0003
+
+
 def test_cap_fit_recovers_the_deposits_of_a_simulated_board(small_board):
     # true cameras; the fit starts from the print program perturbed by 14 um in
     # position, +10 % in radius and -10 % in height, and sees its own board plane

@@ -856,6 +856,53 @@ def map_orthos(images, cameras, grid, z_ref: float) -> MapOrthos:
     return MapOrthos(_orthos(images, cameras, grid, z_ref), grid, float(z_ref))
 
 
+#: Fewest deposits with a board height for the board's curvature
+#: (:func:`_curvature`; six parameters).
+CURVATURE_MIN_POINTS = 12
+
+
+def _curvature(c, z):
+    """The second-order part ``q(x, y) = d x^2 + e x y + f y^2`` (about the
+    points' mean) of a quadratic surface fitted to the board heights ``z``
+    at ``c`` ((N, 2) mm; least squares, two rounds of 3-sigma rejection),
+    and its gradient: ``(q, grad q)`` as functions of ``(M, 2)`` points and
+    one point.  Zero with fewer than :data:`CURVATURE_MIN_POINTS` points or
+    a spread too small to tell a curvature (both axes under 2 mm).
+
+    The local planes (Gaussian weights of sigma 1.5 mm) see a curved board
+    through their neighbours: a plane fitted to a dome's neighbours lies
+    below its top by the curvature times their mean squared distance (on
+    the bench's board bowed 40 um over its 12.4 mm half diagonal, 1.2 um:
+    +1.9 % on the 5 nl deposits, +1.2 % on the 50 nl ones).  A PCB's warp
+    is smooth over the field of view, so its curvature is one quadratic
+    over the whole area; what it leaves is the local planes' work."""
+    m = c.mean(axis=0) if len(c) else np.zeros(2)
+    zero = (lambda p: np.zeros(len(p)), lambda p: np.zeros(2))
+    if len(c) < CURVATURE_MIN_POINTS or np.all(np.ptp(c, axis=0) < 2.0):
+        return zero
+    x, y = (c - m).T
+    A = np.stack([np.ones_like(x), x, y, x * x, x * y, y * y], 1)
+    keep = np.ones(len(z), bool)
+    for _ in range(3):
+        if keep.sum() < CURVATURE_MIN_POINTS:
+            return zero
+        k, *_ = np.linalg.lstsq(A[keep], z[keep], rcond=None)
+        r = z - A @ k
+        s = 1.4826 * np.median(np.abs(r[keep])) + 1e-7
+        keep = np.abs(r) < 3 * s
+    d, e, f = k[3:]
+
+    def q(p):
+        px, py = (np.asarray(p, float).reshape(-1, 2) - m).T
+        return d * px * px + e * px * py + f * py * py
+
+    def dq(p):
+        px, py = np.asarray(p, float).reshape(2) - m
+        return np.array([2 * d * px + e * py, e * px + 2 * f * py])
+
+    return q, dq
+
+
 def pooled_planes(centres_mm, z_mm, sigma_mm: float = 1.5, radius_mm: float = 4.0, min_points: int = 4,
                   with_uncertainty: bool = False):
     """The board plane at every deposit, pooled over its neighbours' fits.
@@ -867,7 +914,8 @@ def pooled_planes(centres_mm, z_mm, sigma_mm: float = 1.5, radius_mm: float = 4.
     squares (Gaussian weights of ``sigma_mm``, neighbours within
     ``radius_mm``, two rounds of 3-sigma rejection) to the board heights
     ``z_mm`` that the neighbouring fits found at their centres is a better
-    estimate of the board under each deposit.
+    estimate of the board under each deposit.  A warped board's
+    curvature is taken out first (:func:`_curvature`).
 
     Parameters
     ----------
@@ -896,6 +944,10 @@ def pooled_planes(centres_mm, z_mm, sigma_mm: float = 1.5, radius_mm: float = 4.
         return (out, u) if with_uncertainty else out
     idx = np.flatnonzero(ok)
     tree = cKDTree(c[idx])
+    # a warped board's curvature, fitted over all the deposits, taken out
+    # before the local planes and added back after (``_curvature``)
+    q, dq = _curvature(c[idx], z[idx])
+    z = z - q(c)
     for n in range(len(c)):
         nb = idx[tree.query_ball_point(c[n], radius_mm)]
         if nb.size < min_points:
@@ -913,7 +965,7 @@ def pooled_planes(centres_mm, z_mm, sigma_mm: float = 1.5, radius_mm: float = 4.
             r = z[nb] - A @ coef
             s = 1.4826 * np.median(np.abs(r[keep])) + 1e-7
             keep = np.abs(r) < 3 * s
-        out[n] = coef
+        out[n] = coef + np.r_[q(c[n:n + 1]), dq(c[n])]
         k = np.abs(z[nb] - A @ coef) < 3 * s
         if k.sum() > 3:
             Aw = A[k] * w[k, None]

@@ -316,9 +316,12 @@ def fit_board_plane(z_mm: np.ndarray, confidence: np.ndarray, grid: BoardGrid, n
 
 
 #: A board tilt that moves the board by less than this (mm) anywhere over
-#: the area is left out of the refinement (which then works at the level,
-#: as on a flat board: the bench's flat boards fit 0.1-0.5 um of tilt).
-TILT_MIN_MM = 0.003
+#: the area is left out of the refinement, which then works at the level
+#: as on a flat board: well inside the 15 um that segments paste, and the
+#: bench's twelve flat boards, in our MCCo camera's frame, read 0.27-0.40
+#: and -0.11 to -0.19 mrad (3.4-5.0 um over the area: the calibrated
+#: frame's own tilt against the stage, the same on every board).
+TILT_MIN_MM = 0.010
 
 
 def _board_tilt(z_mm, grid: BoardGrid, not_board_mm, step: int = 2) -> tuple | None:
@@ -1250,27 +1253,32 @@ def _half_resolution(hv, pairs, cameras, hg: BoardGrid, z_ref: float, not_board_
     import cv2
 
     zs, texm, zb = _sgbm_start(hv, pairs, cameras, hg, z_ref, not_board_mm, min_texture_dn)
-    # a board not level in its clamp: its tilt (from StereoSGBM's heights)
-    # is where the cells without texture start and the prior pulls, and
-    # the board-plane test's plane (the level alone left one corner of a
-    # board tilted 5 mrad 55 um below its board)
-    tilt = _board_tilt(zs, hg, not_board_mm)
-    if tilt is not None:
-        zb = board_plane_z(_off_deposits(_level(zs, hg, tilt), hg, not_board_mm), bin_mm=0.001)
-    zf = np.where(np.isfinite(zs), zs, _on_board(hg, zb, tilt))
-    zf = cv2.GaussianBlur(cv2.medianBlur(zf.astype(np.float32), 5), (0, 0), 1.5)
     # each step at most 0.2 of a (half-resolution) cell of parallax on the
     # widest pair, 20 um at least: on a short baseline a cell of parallax is
     # a large height, and a plane 100 um off needs more than 3 x 20 um
     cz = float(np.mean([c.C[2] for c in cameras]))
     b = max(float(np.linalg.norm(np.asarray(cameras[j].C[:2]) - cameras[i].C[:2])) for i, j in pairs)
     step = max(0.02, 0.2 * hg.cell_mm * (cz - z_ref) / b)
-    z, conf, _, zsurf = refine_heights(hv, cameras, hg, z_ref, zf, min_texture_dn=min_texture_dn,
-                                       z_board=_on_board(hg, zb, tilt), texture=texm, surface=True,
-                                       max_step_mm=step)
+
+    def refined(board):
+        # the cells without texture start on the board, and the prior pulls there
+        zf = np.where(np.isfinite(zs), zs, board)
+        zf = cv2.GaussianBlur(cv2.medianBlur(zf.astype(np.float32), 5), (0, 0), 1.5)
+        return refine_heights(hv, cameras, hg, z_ref, zf, min_texture_dn=min_texture_dn, z_board=board,
+                              texture=texm, surface=True, max_step_mm=step)
+
+    z, conf, _, zsurf = refined(zb)
+    # a board not level in its clamp: its tilt from the refined surface
+    # (StereoSGBM's heights lock onto whole disparities, at the plane most
+    # of the board's on one), and where it moves the board by
+    # TILT_MIN_MM or more, refined again with the board on that plane: the
+    # level alone left one corner of a board tilted 5 mrad 55 um below
+    # its board and read it as paste
+    tilt = _board_tilt(np.where(conf > 0, zsurf, np.nan), hg, not_board_mm)
     if tilt is not None:
-        # the tilt again from the refined surface, and the level under it
-        tilt = _board_tilt(np.where(conf > 0, zsurf, np.nan), hg, not_board_mm)
+        zl = _refined_plane(_level(zsurf, hg, tilt), conf, zb, hg, not_board_mm)
+        zb = zb if zl is None else zl
+        z, conf, _, zsurf = refined(_on_board(hg, zb, tilt))
     zb2 = _refined_plane(_level(zsurf, hg, tilt), conf, zb, hg, not_board_mm)
     return z, zb if zb2 is None else zb2, tilt
 
