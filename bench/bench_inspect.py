@@ -3,10 +3,11 @@ volume, height and centroid errors against the simulator's truth over
 >= 1000 deposits, with the camera from our own MCCo calibration (not the
 true camera); the StereoSGBM-only peer on the same images with the ratio;
 defect flags; speed against StereoSGBM on one 2048 x 2048 pair; cost per
-image as the board grows; the same inspection with the Zhang and SC cameras.
+image as the board grows; the same inspection with the Zhang and SC cameras;
+the first three boards again tilted and bowed (``warped``).
 
 Run:  PYTHONPATH=src python bench/bench_inspect.py [--boards 12] [--grid 2x2] [--supersample 3]
-          [--sections accuracy,speed,scaling,cameras,tiles,placement,repeatability] [--blur]
+          [--sections accuracy,speed,scaling,cameras,warped,tiles,placement,repeatability] [--blur]
 
 By default the inspection corrects the blur the calibration measured on
 the plate's dot rims (camera.json ``blur``).  ``--blur`` adds two accuracy
@@ -74,7 +75,12 @@ def cameras(methods=("mcco", "zhang", "sc")) -> dict:
 OPTS = {"grid": (2, 2), "supersample": 3}
 
 
-def board(k: int, grid=None, image_size=None, tag="", area: str = "common") -> Path:
+#: The warped boards of the ``warped`` section: ``(tag, tilt_mrad, bow_um)``.
+WARPS = (("_tilt", (5.0, -3.0), 0.0), ("_bow", (0.0, 0.0), 40.0))
+
+
+def board(k: int, grid=None, image_size=None, tag="", area: str = "common", tilt_mrad=(0.0, 0.0),
+          bow_um: float = 0.0) -> Path:
     from microcal.simulate.board import simulate_board
 
     grid = OPTS["grid"] if grid is None else grid
@@ -82,7 +88,8 @@ def board(k: int, grid=None, image_size=None, tag="", area: str = "common") -> P
     d = WORK / f"board_{k}_g{grid[0]}x{grid[1]}_ss{ss}{tag}"
     if not (d / "dataset.json").is_file():
         t0 = time.perf_counter()
-        simulate_board(d, preset=PRESET, grid=grid, seed=100 + k, image_size=image_size, supersample=ss, area=area)
+        simulate_board(d, preset=PRESET, grid=grid, seed=100 + k, image_size=image_size, supersample=ss, area=area,
+                       tilt_mrad=tilt_mrad, bow_um=bow_um)
         print(f"simulated {d.name} in {time.perf_counter() - t0:.0f} s", flush=True)
     return d
 
@@ -336,6 +343,34 @@ def print_accuracy(res: dict) -> None:
             print(f"camera {m:6s}: vol rms 5 nl {r['vol_rms_pct_5nl']:.2f} %, 50 nl {r['vol_rms_pct_50nl']:.2f} %, "
                   f"h rms {r['h_rms_um']:.2f} um, centroid rms {r['c_rms_um']:.2f} um, "
                   f"false flags {r['false_flags_good']}, flagged {r['detected']}")
+
+
+def warped(n_boards: int, cams: dict) -> dict:
+    """The accuracy boards ``0 .. n_boards - 1`` as simulated, tilted 5 and
+    -3 mrad (a board not level in its clamp: one corner of the 17.6 mm
+    area 60 um up) and bowed 40 um (the area's corners below its middle:
+    a 100 mm PCB at IPC's 0.75 % bow limit), each inspected with our MCCo
+    camera: the same deposits, so the differences are the board's shape."""
+    from microcal.pipeline.inspect import inspect_dataset
+
+    out = {}
+    for tag, tilt, bow in (("", (0.0, 0.0), 0.0),) + WARPS:
+        rows, tilts = [], []
+        for k in range(n_boards):
+            d = board(k, tag=tag, tilt_mrad=tilt, bow_um=bow)
+            run = inspect_dataset(d, cams["mcco"])
+            rows += errors(run, read_json(d / "truth.json"))
+            tilts.append(run["hmap"].info.get("board_tilt_mrad"))
+        s = summarise(rows)
+        s["tilt_mrad_read"] = tilts
+        out[tag.strip("_") or "flat"] = s
+    print(f"\n== Warped boards (boards 0-{n_boards - 1}, our MCCo camera, RMS over the good deposits) ==")
+    for name, s in out.items():
+        print(f"{name:5s}: vol 5 nl {s['vol_rms_pct_5nl']:.2f} % (mean {s['vol_mean_pct_5nl']:+.2f}), 50 nl "
+              f"{s['vol_rms_pct_50nl']:.2f} % (mean {s['vol_mean_pct_50nl']:+.2f}), h {s['h_rms_um']:.2f} um, "
+              f"centroid {s['c_rms_um']:.2f} um, good {s['n_good']}, false flags {s['false_flags_good']}, "
+              f"flagged {s['detected']}, tilt read {s['tilt_mrad_read']}", flush=True)
+    return out
 
 
 def speed(cams: dict) -> dict:
@@ -675,7 +710,7 @@ def main() -> None:
     ap.add_argument("--boards", type=int, default=12, help="boards of ~120 deposits (4 images each at 2x2; 12: 1182 good)")
     ap.add_argument("--grid", default="2x2", help="stage grid of the accuracy boards, NXxNY")
     ap.add_argument("--supersample", type=int, default=3, help="rays per pixel along each axis (1: point-sampled)")
-    ap.add_argument("--sections", default="accuracy,cameras,speed,scaling,tiles,placement,repeatability")
+    ap.add_argument("--sections", default="accuracy,cameras,warped,speed,scaling,tiles,placement,repeatability")
     ap.add_argument("--no-peer", action="store_true", help="skip the StereoSGBM-only run")
     ap.add_argument("--dense", action="store_true", help="also the dense map's figures without the cap fit")
     ap.add_argument("--blur", action="store_true",
@@ -695,6 +730,8 @@ def main() -> None:
         res.update(accuracy(a.boards, cams, ms, peer=not a.no_peer, dense=a.dense, blur=a.blur))
         if "mcco" in res:
             print_accuracy(res)
+    if "warped" in secs:
+        res["warped"] = warped(min(a.boards, 3), cams)
     if "speed" in secs:
         res["speed"] = speed(cams)
     if "scaling" in secs:

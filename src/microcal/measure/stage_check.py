@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["READINGS", "motion_scores"]
+__all__ = ["READINGS", "motion_scores", "neighbour_scores"]
 
 #: The smallest patch (half its side, in reduced pixels) a pair is scored on.
 MIN_HALF = 16
@@ -63,11 +63,13 @@ def _small(image, factor: int) -> np.ndarray:
     return cv2.resize(a[:h * factor, :w * factor], (w, h), interpolation=cv2.INTER_AREA)
 
 
-def _score(small_i, small_j, cam_i, cam_j, z_mm: float, dz_mm: float, factor: int, half: int) -> float:
+def _score(small_i, small_j, cam_i, cam_j, z_mm: float, dz_mm: float, factor: int, half: int,
+           min_sd: float = 1e-3) -> float:
     """The best normalised cross-correlation of image j's patch at the
     point between the two cameras at ``Z = z_mm`` with image i near where
     that point appears in it (within the shift of +-``dz_mm`` of depth);
-    NaN where the patch or the search leaves an image."""
+    NaN where the patch or the search leaves an image, or the patch's grey
+    levels spread by less than ``min_sd``."""
     import cv2
 
     xy = 0.5 * (np.asarray(cam_i.C, float)[:2] + np.asarray(cam_j.C, float)[:2])
@@ -90,7 +92,7 @@ def _score(small_i, small_j, cam_i, cam_j, z_mm: float, dz_mm: float, factor: in
     if half < MIN_HALF:
         return float("nan")
     tpl = small_j[cj[1] - half:cj[1] + half, cj[0] - half:cj[0] + half]
-    if float(tpl.std()) < 1e-3:
+    if float(tpl.std()) < min_sd:
         return float("nan")
     area = small_i[ci[1] - half - r:ci[1] + half + r, ci[0] - half - r:ci[0] + half + r]
     return float(cv2.matchTemplate(area, tpl, cv2.TM_CCOEFF_NORMED).max())
@@ -124,3 +126,42 @@ def motion_scores(images, cameras, z_mm: float = 0.0, dz_mm: float = 2.0, factor
             s = _score(small[i], small[j], ci, cj.with_pose(cj.R, C), z_mm, dz_mm, factor, half)
             out[name] = float("nan") if not np.isfinite(s) or np.isnan(out[name]) else min(out[name], s)
     return pairs, ({} if not pairs else out)
+
+
+#: The least grey-level spread (sd, DN) of a patch that
+#: :func:`neighbour_scores` counts as evidence: a plain patch (bare mask)
+#: correlates poorly wherever it is.
+MIN_PATCH_SD = 4.0
+
+
+def _neighbour_pairs(cameras) -> list:
+    """Every pair of images no farther apart than 1.5 x the nearer of the
+    two's nearest neighbour (on a grid: the row, the column, the diagonal)."""
+    C = np.array([np.asarray(c.C, float)[:2] for c in cameras])
+    n = len(C)
+    D = np.hypot(*(C[:, None] - C[None, :]).transpose(2, 0, 1))
+    np.fill_diagonal(D, np.inf)
+    near = D.min(axis=1)
+    return [(i, j) for i in range(n) for j in range(i + 1, n)
+            if np.isfinite(D[i, j]) and D[i, j] <= 1.5 * min(near[i], near[j]) + 1e-9]
+
+
+def neighbour_scores(images, cameras, z_mm: float = 0.0, dz_mm: float = 2.0, factor: int | None = None,
+                     half: int = 48) -> dict:
+    """How well each pair of neighbouring images (:func:`_neighbour_pairs`)
+    agrees where their stage positions as given put the board (the score
+    of :func:`motion_scores`): ``{(i, j): score}``, NaN where the patch
+    leaves an image or is too plain to tell (:data:`MIN_PATCH_SD`).  An
+    image in another's place (the images' order against their stage
+    positions) agrees with none of its neighbours, the others with theirs."""
+    if factor is None:
+        factor = max(1, min(4, min(np.asarray(images[0]).shape[:2]) // 500))
+    small: dict = {}
+    out = {}
+    for i, j in _neighbour_pairs(cameras):
+        for k in (i, j):
+            if k not in small:
+                small[k] = _small(images[k], factor)
+        out[(i, j)] = _score(small[i], small[j], cameras[i], cameras[j], z_mm, dz_mm, factor, half,
+                             min_sd=MIN_PATCH_SD)
+    return out

@@ -419,6 +419,7 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
         check_blur_table(cal.blur, str(cam_name))
     imgs, grey, grey_w = _grey_levels(_load_images(recs, cams, cam_name), recs, ds, where, bit_depth)
     _check_stage_motion(imgs, cams, recs, where)
+    _check_image_order(imgs, cams, recs, where)
     imgs, grey["exposure"], expo_w = _equal_exposure(imgs, cams, recs)
     tick("load", 1.0)
     prog, placement = _place_on_fiducials(imgs, cams, prog, recs, cell_mm, fiducial_search_mm, tick,
@@ -852,6 +853,37 @@ def _check_stage_motion(imgs, cams, recs, where: str) -> None:
                      f"{' or '.join(ties)} puts the board, to {given:.2f} where it does as given: the stage "
                      "positions must be the camera's moves (a stage that moves the board under a fixed "
                      "camera reads x and y negated)")
+
+
+def _check_image_order(imgs, cams, recs, where: str) -> None:
+    """Refuse an image that agrees with none of its neighbours where the
+    stage positions put the board (below 0.75, each pair with texture to
+    tell, :func:`microcal.measure.stage_check.neighbour_scores`) while
+    the others agree with theirs (0.9 or more, and half the images or
+    more; the bench's boards agree to 0.95-1.0, the two swapped images of
+    one to 0.61 at best): images
+    listed against the wrong stage positions (two swapped read 116 of
+    121 deposits flagged, the only hint a warning to check the program).
+    A stage misread as a whole is :func:`_check_stage_motion`'s; a plain
+    or ambiguous board proves nothing and the inspection goes on."""
+    from microcal.measure.stage_check import neighbour_scores
+
+    sc = neighbour_scores(imgs, cams)
+    best = {}
+    for (i, j), s in sc.items():
+        for k in (i, j):
+            best.setdefault(k, []).append(s)
+    # an image with a neighbour to tell by, all of them disagreeing
+    off = sorted(k for k, v in best.items() if all(np.isfinite(v)) and max(v) < 0.75)
+    good = [k for k, v in best.items() if k not in off and np.nanmax(np.r_[v, -1.0]) >= 0.9]
+    if not off or len(good) < max(2, len(off)) or len(good) < 0.5 * len(imgs):
+        return
+    names = ", ".join(f"{recs[k].path.name} (stage_xy_mm {[round(float(v), 4) for v in recs[k].stage_xy_mm]}, "
+                      f"best {max(best[k]):.2f})" for k in off)
+    raise InputError(f"{where}: {names} {'agrees' if len(off) == 1 else 'agree'} with none of the neighbouring "
+                     f"images where the stage positions put the board, while {len(good)} others agree with "
+                     "theirs to 0.9 or more: check that each image is listed with its own stage position "
+                     "(the images' order)")
 
 
 #: Exposures within these of each other (gain, relative; offset, 8-bit
