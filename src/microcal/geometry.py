@@ -35,6 +35,7 @@ __all__ = [
     "from_homogeneous",
     "is_rotation",
     "hartley_normalise",
+    "robust_lstsq",
 ]
 
 
@@ -292,3 +293,41 @@ def hartley_normalise(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     normalised points in homogeneous form (N, d + 1), ``(T @ [x, 1]^T)^T``."""
     T = _normaliser(x)
     return T, (T @ np.c_[x, np.ones(len(x))].T).T
+
+
+def robust_lstsq(A, z, *, weights=None, rounds: int = 3, k: float = 3.0, min_points: int = 1, start=None,
+                 floor: float = 1e-7) -> tuple[np.ndarray, np.ndarray, float]:
+    """Least squares ``A coef ~ z`` with rejection: ``rounds`` times, fit
+    the kept rows (weighted by ``weights`` when given), then keep the rows
+    whose residual is within ``k`` robust sigmas (1.4826 x the kept rows'
+    median absolute residual, plus ``floor``).  Stops early when fewer than
+    ``min_points`` rows are kept.
+
+    Returns ``(coef, keep, sigma)``: the last fit, the rows its rejection
+    kept and its sigma (``start`` or zeros, all rows and inf when no round
+    ran).
+
+    >>> x = np.arange(20.0)
+    >>> z = 2.0 + 0.5 * x + 0.01 * np.cos(3 * x)
+    >>> z[7] += 5.0
+    >>> coef, keep, _ = robust_lstsq(np.c_[np.ones(20), x], z)
+    >>> np.round(coef, 2), np.flatnonzero(~keep).tolist()
+    (array([2. , 0.5]), [7])
+    """
+    A = np.asarray(A, float)
+    z = np.asarray(z, float)
+    keep = np.ones(len(z), bool)
+    coef = np.zeros(A.shape[1]) if start is None else np.asarray(start, float)
+    s = float("inf")
+    for _ in range(rounds):
+        if keep.sum() < min_points:
+            break
+        if weights is None:
+            coef, *_ = np.linalg.lstsq(A[keep], z[keep], rcond=None)
+        else:
+            sw = np.sqrt(np.asarray(weights, float)[keep])
+            coef, *_ = np.linalg.lstsq(A[keep] * sw[:, None], z[keep] * sw, rcond=None)
+        r = z - A @ coef
+        s = 1.4826 * float(np.median(np.abs(r[keep]))) + floor
+        keep = np.abs(r) < k * s
+    return coef, keep, s

@@ -151,16 +151,10 @@ class DepositResult:
 
 def _plane_fit(x, y, z):
     """Least-squares plane z = a + b x + c y with two rounds of 3-sigma rejection."""
-    keep = np.ones(z.size, bool)
-    coef = np.array([np.median(z), 0.0, 0.0])
-    for _ in range(3):
-        if keep.sum() < 10:
-            break
-        A = np.stack([np.ones(keep.sum()), x[keep], y[keep]], 1)
-        coef, *_ = np.linalg.lstsq(A, z[keep], rcond=None)
-        r = z - (coef[0] + coef[1] * x + coef[2] * y)
-        s = 1.4826 * np.median(np.abs(r[keep])) + 1e-6
-        keep = np.abs(r) < 3 * s
+    from microcal.geometry import robust_lstsq
+
+    coef, keep, _ = robust_lstsq(np.stack([np.ones_like(x), x, y], 1), z, min_points=10, floor=1e-6,
+                                 start=[np.median(z), 0.0, 0.0])
     return coef, int(keep.sum())
 
 

@@ -876,20 +876,17 @@ def _curvature(c, z):
     +1.9 % on the 5 nl deposits, +1.2 % on the 50 nl ones).  A PCB's warp
     is smooth over the field of view, so its curvature is one quadratic
     over the whole area; what it leaves is the local planes' work."""
+    from microcal.geometry import robust_lstsq
+
     m = c.mean(axis=0) if len(c) else np.zeros(2)
     zero = (lambda p: np.zeros(len(p)), lambda p: np.zeros(2))
     if len(c) < CURVATURE_MIN_POINTS or np.all(np.ptp(c, axis=0) < 2.0):
         return zero
     x, y = (c - m).T
-    A = np.stack([np.ones_like(x), x, y, x * x, x * y, y * y], 1)
-    keep = np.ones(len(z), bool)
-    for _ in range(3):
-        if keep.sum() < CURVATURE_MIN_POINTS:
-            return zero
-        k, *_ = np.linalg.lstsq(A[keep], z[keep], rcond=None)
-        r = z - A @ k
-        s = 1.4826 * np.median(np.abs(r[keep])) + 1e-7
-        keep = np.abs(r) < 3 * s
+    k, keep, _ = robust_lstsq(np.stack([np.ones_like(x), x, y, x * x, x * y, y * y], 1), z,
+                              min_points=CURVATURE_MIN_POINTS)
+    if keep.sum() < CURVATURE_MIN_POINTS:
+        return zero
     d, e, f = k[3:]
 
     def q(p):
@@ -935,6 +932,8 @@ def pooled_planes(centres_mm, z_mm, sigma_mm: float = 1.5, radius_mm: float = 4.
     """
     from scipy.spatial import cKDTree
 
+    from microcal.geometry import robust_lstsq
+
     c = np.asarray(centres_mm, float).reshape(-1, 2)
     z = np.asarray(z_mm, float).reshape(-1)
     ok = np.isfinite(z)
@@ -955,16 +954,7 @@ def pooled_planes(centres_mm, z_mm, sigma_mm: float = 1.5, radius_mm: float = 4.
         d = c[nb] - c[n]
         w = np.exp(-0.5 * np.sum(d * d, 1) / sigma_mm ** 2)
         A = np.concatenate([np.ones((nb.size, 1)), d], 1)
-        keep = np.ones(nb.size, bool)
-        coef = np.array([np.median(z[nb]), 0.0, 0.0])
-        for _ in range(3):
-            if keep.sum() < min_points:
-                break
-            sw = np.sqrt(w[keep])
-            coef, *_ = np.linalg.lstsq(A[keep] * sw[:, None], z[nb][keep] * sw, rcond=None)
-            r = z[nb] - A @ coef
-            s = 1.4826 * np.median(np.abs(r[keep])) + 1e-7
-            keep = np.abs(r) < 3 * s
+        coef, _, s = robust_lstsq(A, z[nb], weights=w, min_points=min_points, start=[np.median(z[nb]), 0.0, 0.0])
         out[n] = coef + np.r_[q(c[n:n + 1]), dq(c[n])]
         k = np.abs(z[nb] - A @ coef) < 3 * s
         if k.sum() > 3:
