@@ -4,10 +4,12 @@ volume, height and centroid errors against the simulator's truth over
 true camera); the StereoSGBM-only peer on the same images with the ratio;
 defect flags; speed against StereoSGBM on one 2048 x 2048 pair; cost per
 image as the board grows; the same inspection with the Zhang and SC cameras;
-the first three boards again tilted and bowed (``warped``).
+the first three boards again tilted and bowed (``warped``) and with a
+specular lobe on the paste (``specular``).
 
 Run:  PYTHONPATH=src python bench/bench_inspect.py [--boards 12] [--grid 2x2] [--supersample 3]
-          [--sections accuracy,speed,scaling,cameras,warped,tiles,placement,repeatability] [--blur]
+          [--sections accuracy,speed,scaling,cameras,warped,specular,tiles,placement,repeatability]
+          [--blur]
 
 By default the inspection corrects the blur the calibration measured on
 the plate's dot rims (camera.json ``blur``).  ``--blur`` adds two accuracy
@@ -80,7 +82,7 @@ WARPS = (("_tilt", (5.0, -3.0), 0.0), ("_bow", (0.0, 0.0), 40.0))
 
 
 def board(k: int, grid=None, image_size=None, tag="", area: str = "common", tilt_mrad=(0.0, 0.0),
-          bow_um: float = 0.0) -> Path:
+          bow_um: float = 0.0, specular: float = 0.0) -> Path:
     from microcal.simulate.board import simulate_board
 
     grid = OPTS["grid"] if grid is None else grid
@@ -89,7 +91,7 @@ def board(k: int, grid=None, image_size=None, tag="", area: str = "common", tilt
     if not (d / "dataset.json").is_file():
         t0 = time.perf_counter()
         simulate_board(d, preset=PRESET, grid=grid, seed=100 + k, image_size=image_size, supersample=ss, area=area,
-                       tilt_mrad=tilt_mrad, bow_um=bow_um)
+                       tilt_mrad=tilt_mrad, bow_um=bow_um, specular=specular)
         print(f"simulated {d.name} in {time.perf_counter() - t0:.0f} s", flush=True)
     return d
 
@@ -370,6 +372,34 @@ def warped(n_boards: int, cams: dict) -> dict:
               f"{s['vol_rms_pct_50nl']:.2f} % (mean {s['vol_mean_pct_50nl']:+.2f}), h {s['h_rms_um']:.2f} um, "
               f"centroid {s['c_rms_um']:.2f} um, good {s['n_good']}, false flags {s['false_flags_good']}, "
               f"flagged {s['detected']}, tilt read {s['tilt_mrad_read']}", flush=True)
+    return out
+
+
+#: The specular lobes of the ``specular`` section (DN at the mirror direction).
+LOBES = (20.0, 40.0)
+
+
+def specular(n_boards: int, cams: dict) -> dict:
+    """The accuracy boards ``0 .. n_boards - 1`` matte (as simulated) and
+    with the paste's specular lobe (``simulate board --specular``: DN at
+    the mirror direction of the ring light, Gaussian in the half-vector's
+    angle, sigma 8 deg): a view-dependent glow on each cap, which no
+    per-view gain and offset models."""
+    from microcal.pipeline.inspect import inspect_dataset
+
+    out = {}
+    for lobe in (0.0,) + LOBES:
+        rows = []
+        for k in range(n_boards):
+            d = board(k, tag=f"_spec{int(lobe)}" if lobe else "", specular=lobe)
+            rows += errors(inspect_dataset(d, cams["mcco"]), read_json(d / "truth.json"))
+        out[f"{lobe:g}"] = summarise(rows)
+    print(f"\n== Specular paste (boards 0-{n_boards - 1}, our MCCo camera, RMS over the good deposits) ==")
+    for lobe, s in out.items():
+        print(f"lobe {lobe:>2s} DN: vol 5 nl {s['vol_rms_pct_5nl']:.2f} % (mean {s['vol_mean_pct_5nl']:+.2f}), 50 nl "
+              f"{s['vol_rms_pct_50nl']:.2f} % (mean {s['vol_mean_pct_50nl']:+.2f}), h {s['h_rms_um']:.2f} um "
+              f"(mean {s['h_mean_um']:+.2f}), centroid {s['c_rms_um']:.2f} um, good {s['n_good']}, false flags "
+              f"{s['false_flags_good']}, flagged {s['detected']}", flush=True)
     return out
 
 
@@ -710,7 +740,8 @@ def main() -> None:
     ap.add_argument("--boards", type=int, default=12, help="boards of ~120 deposits (4 images each at 2x2; 12: 1182 good)")
     ap.add_argument("--grid", default="2x2", help="stage grid of the accuracy boards, NXxNY")
     ap.add_argument("--supersample", type=int, default=3, help="rays per pixel along each axis (1: point-sampled)")
-    ap.add_argument("--sections", default="accuracy,cameras,warped,speed,scaling,tiles,placement,repeatability")
+    ap.add_argument("--sections", default="accuracy,cameras,warped,specular,speed,scaling,tiles,placement,"
+                    "repeatability")
     ap.add_argument("--no-peer", action="store_true", help="skip the StereoSGBM-only run")
     ap.add_argument("--dense", action="store_true", help="also the dense map's figures without the cap fit")
     ap.add_argument("--blur", action="store_true",
@@ -732,6 +763,8 @@ def main() -> None:
             print_accuracy(res)
     if "warped" in secs:
         res["warped"] = warped(min(a.boards, 3), cams)
+    if "specular" in secs:
+        res["specular"] = specular(min(a.boards, 3), cams)
     if "speed" in secs:
         res["speed"] = speed(cams)
     if "scaling" in secs:
