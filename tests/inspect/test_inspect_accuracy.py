@@ -205,6 +205,13 @@ def test_a_warped_board_not_level_in_its_clamp(tmp_path):
     # the tilt the map fitted (from the pad edges, the only bare board with
     # texture, refined towards the level: 7.7 and -5.1 measured)
     np.testing.assert_allclose(res["hmap"].info["board_tilt_mrad"], [8.0, -6.0], atol=1.5)
+    # and deposits.json says which plane the heights stand on
+    from microcal.pipeline.inspect import write_outputs
+
+    write_outputs(tmp_path / "o", res)
+    bp = read_json(tmp_path / "o" / "deposits.json")["board_plane"]
+    assert bp["fitted"] and np.allclose(bp["tilt_mrad"], res["hmap"].info["board_tilt_mrad"])
+    assert "board tilt" in (tmp_path / "o" / "report.html").read_text()
     truth = {t["id"]: t for t in tr["deposits"]}
     good = [r for r in res["results"] if truth[r.id]["defect"] == "none" and "not-seen" not in r.flags]
     assert len(good) >= 15

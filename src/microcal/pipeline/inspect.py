@@ -933,6 +933,16 @@ def _most_flagged(res, program) -> list:
             "rotation, a mirrored axis, its units) before reading them as defects"]
 
 
+def _board_plane_record(hmap) -> dict:
+    """The bare board's plane the map and the deposits' first segmentation
+    stand on: its Z at a point, and its tilt (mrad about x and y) when the
+    board was not level (``HeightMap.board_plane``; else level)."""
+    if hmap.board_plane is None:
+        return {"z_mm": float(hmap.z_board_mm), "tilt_mrad": [0.0, 0.0], "fitted": False}
+    z, sx, sy, x, y = (float(v) for v in hmap.board_plane)
+    return {"z_mm": z, "at_mm": [x, y], "tilt_mrad": [1e3 * sx, 1e3 * sy], "fitted": True}
+
+
 def _grey_line(g: dict) -> str:
     """The report's line on the images' grey levels."""
     if g.get("bits", 8) == 8 and g.get("dtype") == "uint8":
@@ -1254,7 +1264,7 @@ def write_outputs(out_dir, run: dict, meta: dict | None = None) -> dict:
     with atomic_write(out / "deposits.csv", overwrite=False) as fh:
         fh.write(buf.getvalue())
     doc = {"model": "inspection", "version": 1, "summary": run["summary"],
-           "grid": hmap.grid.to_dict(), "z_board_mm": hmap.z_board_mm,
+           "grid": hmap.grid.to_dict(), "z_board_mm": hmap.z_board_mm, "board_plane": _board_plane_record(hmap),
            "method": hmap.info.get("method"), "timing_s": run["timing_s"],
            "stage_correction_um": run.get("stage_correction_um"),
            **({"stage": run["stage"]} if run.get("stage") else {}),
@@ -1278,6 +1288,9 @@ def write_outputs(out_dir, run: dict, meta: dict | None = None) -> dict:
     page = inspection_html(h, hmap.grid, res, run["program"],
                            {"dataset": run.get("dataset"), "images": run.get("n_images"),
                             **({"grey levels": _grey_line(run["grey_levels"])} if run.get("grey_levels") else {}),
+                            **({"board tilt": "{:.2f} / {:.2f} mrad about x / y (fitted on the bare board; the "
+                                "heights are above that plane)".format(*_board_plane_record(hmap)["tilt_mrad"])}
+                               if hmap.board_plane is not None else {}),
                             **run["summary"]["flags"],
                             "blur corrected": f"{run.get('blur_um', 0.0):.2f} um ({run.get('blur_source')})",
                             "calibration's share of u": run.get("calibration_uncertainty"),
