@@ -86,7 +86,8 @@ import numpy as np
 from microcal.measure.spline import SPLINE_PAD, SplineStacks, gradient_stack, spline_coefficients
 from microcal.measure.stereo import _orthos
 
-__all__ = ["CapFit", "fit_cap", "fit_deposit", "MapOrthos", "map_orthos", "pooled_planes", "held_plane_uncertainty"]
+__all__ = ["CapFit", "fit_cap", "fit_deposit", "MapOrthos", "map_orthos", "shading_flattened", "pooled_planes",
+           "held_plane_uncertainty"]
 
 
 @dataclass(frozen=True)
@@ -854,6 +855,43 @@ def map_orthos(images, cameras, grid, z_ref: float) -> MapOrthos:
     view resampled onto its part of ``grid`` at ``Z = z_ref`` once, with
     its mask (:func:`microcal.measure.stereo.view_ortho`)."""
     return MapOrthos(_orthos(images, cameras, grid, z_ref), grid, float(z_ref))
+
+
+#: The high-pass (Gaussian sigma, mm) of the views the larger deposits are
+#: fitted on (:func:`shading_flattened`), and the programmed diameter (mm)
+#: from which a deposit is.
+SHADING_SIGMA_MM = 0.12
+SHADING_MIN_DIAMETER_MM = 0.6
+
+
+def shading_flattened(ortho: MapOrthos, sigma_mm: float = SHADING_SIGMA_MM) -> MapOrthos:
+    """``ortho`` with every view high-passed: less its Gaussian low-pass of
+    ``sigma_mm`` (over the cells the view sees), plus a constant 100 DN.
+
+    Shiny paste (a specular lobe of the ring light on each cap) shows each
+    view a glow where the cap's normal bisects light and view: a broad
+    patch on a large, flat cap that moves with the viewpoint, which no
+    per-view gain and offset models and the fit reads as parallax (the
+    bench's boards with a 20 DN lobe read 50 nl deposits 1.4 % low, two of
+    seven 150 % defects escaping; 40 DN: 3.4 % low).  On a large deposit
+    the glow spans some 0.3 x the cap's radius of curvature (1 mm at 50 nl),
+    so a 0.12 mm high-pass takes most of it out and keeps the paste's 15-40
+    um grains and the deposit's edge; on a small one (curvature radius
+    0.19 mm at 5 nl) the glow is as fine as the grains and the high-pass
+    only takes information away (5 nl on matte boards 1.53 -> 1.80 %), so
+    only deposits of :data:`SHADING_MIN_DIAMETER_MM` or more are fitted on
+    these views (``pipeline.inspect.fit_caps``)."""
+    import cv2
+
+    from microcal.measure.stereo import View
+
+    s = float(sigma_mm) / float(ortho.grid.cell_mm)
+    out = []
+    for v in ortho.views:
+        m = v.mask.astype(np.float32)
+        low = cv2.GaussianBlur(v.image * m, (0, 0), s) / np.maximum(cv2.GaussianBlur(m, (0, 0), s), 1e-3)
+        out.append(View((v.image - low + np.float32(100.0)).astype(np.float32), v.mask, v.box))
+    return MapOrthos(out, ortho.grid, ortho.z_ref)
 
 
 #: Fewest deposits with a board height for the board's curvature

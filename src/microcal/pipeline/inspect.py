@@ -108,11 +108,22 @@ def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=No
     from scipy.spatial import cKDTree
 
     from microcal.inspect import apply_cap_fit
-    from microcal.measure.deposit_fit import fit_deposit, map_orthos, pooled_planes, held_plane_uncertainty
+    from microcal.measure.deposit_fit import (SHADING_MIN_DIAMETER_MM, fit_deposit, held_plane_uncertainty,
+                                              map_orthos, pooled_planes, shading_flattened)
     from microcal.measure.stereo import worker_threads
 
     centres = program.stage_xy_mm
     tree = cKDTree(centres)
+    # the larger deposits are fitted on views high-passed against shiny
+    # paste's glow (deposit_fit.shading_flattened); None: grid None or none so large
+    large = 1e-3 * np.asarray(program.diameter_um, float) >= SHADING_MIN_DIAMETER_MM
+
+    def views_for(n, ortho, flat):
+        return flat if (flat is not None and large[n]) else ortho
+
+    def flat_of(ortho):
+        return shading_flattened(ortho) if ortho is not None and large.any() else None
+
     todo = [n for n, r in enumerate(results)
             if not (set(r.flags) & {"not-seen", "missing", "bridged"}) and r.area_mm2 > 0 and r.height_max_um > 0
             and (only is None or n in only)]
@@ -130,7 +141,7 @@ def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=No
         # a later round starts from the previous round's whole solution (the
         # same window, the views resampled a little higher or lower)
         f = fit_deposit(images, cameras, c, a0, h0, z_ref, cell_mm=cell_mm, others_mm=centres[near],
-                        rounds=0, ortho=ortho, uncertainty=uncertainty, blur_mm=blur_mm,
+                        rounds=0, ortho=views_for(n, ortho, flat), uncertainty=uncertainty, blur_mm=blur_mm,
                         ftol=FIRST_PASS_FTOL if not uncertainty else 1e-6,
                         **({"warm": prev} if warm_start and prev is not None else {}))
         return n, f, c, near
@@ -146,6 +157,7 @@ def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=No
             ortho = given
         else:
             ortho = map_orthos(images, cameras, grid, z_ref) if grid is not None else None
+        flat = flat_of(ortho)
         prev = first
         first = {}
         items = todo if rnd == 0 else list(prev)
@@ -173,6 +185,7 @@ def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=No
         # the held-plane pass at the plane the first pass found (ortho.z_ref:
         # the plane the views are resampled at now)
         ortho = map_orthos(images, cameras, grid, z_ref)
+        flat = flat_of(ortho)
     # second pass: the board plane pooled over the neighbours' fits, held
     xy = np.full((len(results), 2), np.nan)
     zb = np.full(len(results), np.nan)
@@ -188,7 +201,8 @@ def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=No
         if np.all(np.isfinite(pl)):
             cc = np.array([f.x_mm, f.y_mm])
             f2 = fit_deposit(images, cameras, cc, f.a_mm, f.h_mm, float(pl[0]), cell_mm=cell_mm,
-                             others_mm=centres[near], plane=pl, rounds=0, band_at_start=True, ortho=ortho,
+                             others_mm=centres[near], plane=pl, rounds=0, band_at_start=True,
+                             ortho=views_for(n, ortho, flat),
                              blur_mm=blur_mm, window_mm=held_window[0] * f.a_mm + held_window[1],
                              **({"warm": f} if warm_start else {}))
             if f2.success:
