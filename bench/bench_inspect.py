@@ -384,19 +384,22 @@ def specular(n_boards: int, cams: dict) -> dict:
     with the paste's specular lobe (``simulate board --specular``: DN at
     the mirror direction of the ring light, Gaussian in the half-vector's
     angle, sigma 8 deg): a view-dependent glow on each cap, which no
-    per-view gain and offset models."""
+    per-view gain and offset models; each at the defaults and with
+    ``--glare-highpass-um 120`` (the deposits of 0.6 mm or more fitted on
+    high-passed views)."""
     from microcal.pipeline.inspect import inspect_dataset
 
     out = {}
-    for lobe in (0.0,) + LOBES:
-        rows = []
-        for k in range(n_boards):
-            d = board(k, tag=f"_spec{int(lobe)}" if lobe else "", specular=lobe)
-            rows += errors(inspect_dataset(d, cams["mcco"]), read_json(d / "truth.json"))
-        out[f"{lobe:g}"] = summarise(rows)
+    for hp in (0.0, 0.12):
+        for lobe in (0.0,) + LOBES:
+            rows = []
+            for k in range(n_boards):
+                d = board(k, tag=f"_spec{int(lobe)}" if lobe else "", specular=lobe)
+                rows += errors(inspect_dataset(d, cams["mcco"], glare_highpass_mm=hp), read_json(d / "truth.json"))
+            out[f"lobe {lobe:g} DN, high-pass {1000 * hp:g} um"] = summarise(rows)
     print(f"\n== Specular paste (boards 0-{n_boards - 1}, our MCCo camera, RMS over the good deposits) ==")
-    for lobe, s in out.items():
-        print(f"lobe {lobe:>2s} DN: vol 5 nl {s['vol_rms_pct_5nl']:.2f} % (mean {s['vol_mean_pct_5nl']:+.2f}), 50 nl "
+    for name, s in out.items():
+        print(f"{name}: vol 5 nl {s['vol_rms_pct_5nl']:.2f} % (mean {s['vol_mean_pct_5nl']:+.2f}), 50 nl "
               f"{s['vol_rms_pct_50nl']:.2f} % (mean {s['vol_mean_pct_50nl']:+.2f}), h {s['h_rms_um']:.2f} um "
               f"(mean {s['h_mean_um']:+.2f}), centroid {s['c_rms_um']:.2f} um, good {s['n_good']}, false flags "
               f"{s['false_flags_good']}, flagged {s['detected']}", flush=True)

@@ -124,6 +124,14 @@ def test_blur_out_of_range(board, tmp_path, value, one_line_error):
     assert not (tmp_path / "o").exists()
 
 
+@pytest.mark.parametrize("value", ["-5", "nan", "5000"])
+def test_glare_highpass_out_of_range(board, tmp_path, value, one_line_error):
+    d, cam, _ = board
+    one_line_error(run("inspect", d, "--camera", cam, "--out", tmp_path / "o", f"--glare-highpass-um={value}"),
+                   "--glare-highpass-um", "0 (off) to 1000")
+    assert not (tmp_path / "o").exists()
+
+
 def test_the_camera_blur_is_used_at_the_board_depth(board, tmp_path):
     """A camera.json with a blur table (one level): the blur corrected is
     that level's sigma times the pixel's footprint at the board's depth."""

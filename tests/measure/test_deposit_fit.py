@@ -285,14 +285,12 @@ def test_a_neighbour_beyond_the_window_takes_no_cells_and_a_near_one_does(small_
     assert 0 < near.cells < alone.cells
 
 
-def test_shading_flattened_takes_out_a_glow_and_keeps_the_grains():
+def test_flatten_takes_out_a_glow_and_keeps_the_grains():
     # a view of fine paste-like grains (20-40 um, at 10 um cells) under a
     # broad glow (sigma 0.3 mm, 40 DN): the high-pass leaves the grains and
     # takes out most of the glow (a Gaussian high-pass of sigma s keeps
     # 1 - g^2 / (g^2 + s^2) of a Gaussian glow's peak of sigma g: 14 % here)
     import cv2
-
-    from microcal.measure.stereo import BoardGrid, View
 
     rng = np.random.default_rng(4)
     grains = cv2.GaussianBlur(rng.normal(0, 1, (300, 300)).astype(np.float32), (0, 0), 1.5)
@@ -300,40 +298,35 @@ def test_shading_flattened_takes_out_a_glow_and_keeps_the_grains():
     yy, xx = np.mgrid[0:300, 0:300]
     glow = 40.0 * np.exp(-0.5 * ((xx - 150) ** 2 + (yy - 150) ** 2) / 30.0 ** 2)
     img = (115.0 + grains + glow).astype(np.float32)
-    mo = deposit_fit.MapOrthos([View(img, np.ones(img.shape, bool), (slice(0, 300), slice(0, 300)))],
-                               BoardGrid((0.0, 0.0), 0.01, (300, 300)), 0.0)
-    out = deposit_fit.shading_flattened(mo).views[0].image
+    out = deposit_fit._flatten(img, np.ones(img.shape, bool), 12.0)
     inner = (slice(40, 260), slice(40, 260))
     resid = out[inner] - 100.0 - grains[inner]
-    # what is left of the glow against the 40 DN it had
     assert np.abs(cv2.GaussianBlur(resid, (0, 0), 5.0)).max() < 0.3 * 40.0
     assert np.corrcoef(out[inner].ravel(), grains[inner].ravel())[0, 1] > 0.97
+    # over a mask the low-pass is the masked cells' own: a view seen over
+    # its left half only is flattened there as if it ended there
+    half = np.zeros(img.shape, bool)
+    half[:, :150] = True
+    cut = deposit_fit._flatten(np.where(half, img, 0.0), half, 12.0)
+    assert np.abs(np.mean(cut[40:260, 40:140]) - 100.0) < 1.0
 
 
-def test_only_the_larger_deposits_are_fitted_on_the_flattened_views(monkeypatch):
-    # fit_caps hands deposits of 0.6 mm or more the high-passed views and the
-    # smaller ones the views as resampled
-    from microcal.measure import deposit_fit as dfm
-    from microcal.pipeline import inspect as pi
-
-    seen = {}
-    real = dfm.shading_flattened
-
-    def spy_flat(mo, *a, **k):
-        out = real(mo, *a, **k)
-        seen.setdefault("flat", set()).add(id(out))
-        return out
-
-    def fake_fit(images, cameras, c, a0, h0, z_ref, ortho=None, **k):
-        seen.setdefault("calls", []).append((round(a0, 3), id(ortho)))
-        return dfm.CapFit(float(c[0]), float(c[1]), a0, h0, (z_ref, 0.0, 0.0), float("nan"), float("nan"),
-                          0, False, "spy")
-    monkeypatch.setattr(dfm, "shading_flattened", spy_flat)
-    monkeypatch.setattr(dfm, "fit_deposit", fake_fit)
+def test_only_the_larger_deposits_are_fitted_high_passed(monkeypatch):
+    # with glare_highpass_mm, fit_caps fits deposits of 0.6 mm or more on
+    # views high-passed at it and the smaller ones on the views as resampled
     from microcal.inspect import DepositResult
+    from microcal.measure import deposit_fit as dfm
     from microcal.measure.stereo import BoardGrid, View
+    from microcal.pipeline import inspect as pi
     from microcal.targets.board import PrintProgram
 
+    calls = []
+
+    def fake_fit(images, cameras, c, a0, h0, z_ref, highpass_mm=0.0, **k):
+        calls.append((a0, highpass_mm))
+        return dfm.CapFit(float(c[0]), float(c[1]), a0, h0, (z_ref, 0.0, 0.0), float("nan"), float("nan"),
+                          0, False, "spy")
+    monkeypatch.setattr(dfm, "fit_deposit", fake_fit)
     prog = PrintProgram(ids=np.array([1, 2]), xy_mm=np.array([[0.5, 0.5], [2.0, 0.5]]), volume_nl=np.array([5.0, 50.0]),
                         diameter_um=np.array([330.0, 1000.0]), board_origin_mm=np.zeros(2))
     res = [DepositResult(id=i, x_mm=x, y_mm=y, volume_nominal_nl=v, diameter_nominal_um=d, area_mm2=np.pi * (5e-4 * d) ** 2,
@@ -341,10 +334,10 @@ def test_only_the_larger_deposits_are_fitted_on_the_flattened_views(monkeypatch)
            for i, (x, y), v, d in zip((1, 2), prog.xy_mm, prog.volume_nl, prog.diameter_um)]
     g = BoardGrid((0.0, 0.0), 0.01, (100, 300))
     v = View(np.full((100, 300), 100.0, np.float32), np.ones((100, 300), bool), (slice(0, 100), slice(0, 300)))
-    ortho = dfm.MapOrthos([v, v], g, 0.0)
-    pi.fit_caps(res, [None, None], [None, None], prog, 0.0, grid=g, ortho=ortho)
-    small = [o for a, o in seen["calls"] if a < 0.3]
-    large = [o for a, o in seen["calls"] if a >= 0.3]
-    assert small and large
-    assert all(o == id(ortho) for o in small)
-    assert all(o in seen["flat"] for o in large)
+    pi.fit_caps(res, [None, None], [None, None], prog, 0.0, grid=g, ortho=dfm.MapOrthos([v, v], g, 0.0),
+                glare_highpass_mm=0.12)
+    assert sorted(set((round(a, 3), hp) for a, hp in calls)) == [(0.165, 0.0), (0.5, 0.12)]
+    # off by default
+    calls.clear()
+    pi.fit_caps(res, [None, None], [None, None], prog, 0.0, grid=g, ortho=dfm.MapOrthos([v, v], g, 0.0))
+    assert {hp for _, hp in calls} == {0.0}

@@ -86,8 +86,7 @@ import numpy as np
 from microcal.measure.spline import SPLINE_PAD, SplineStacks, gradient_stack, spline_coefficients
 from microcal.measure.stereo import _orthos
 
-__all__ = ["CapFit", "fit_cap", "fit_deposit", "MapOrthos", "map_orthos", "shading_flattened", "pooled_planes",
-           "held_plane_uncertainty"]
+__all__ = ["CapFit", "fit_cap", "fit_deposit", "MapOrthos", "map_orthos", "pooled_planes", "held_plane_uncertainty"]
 
 
 @dataclass(frozen=True)
@@ -735,7 +734,7 @@ def held_plane_uncertainty(fit: CapFit, u_plane_mm: float) -> tuple[float, float
 def fit_deposit(images, cameras, centre_mm, a_mm: float, h_mm: float, z_board_mm: float, *,
                 cell_mm: float = 0.01, window_mm: float | None = None, others_mm=None,
                 edge_cells: float = 2.5, rounds: int = 1, band_at_start: bool = False, plane=None,
-                ortho=None, **solver) -> CapFit:
+                ortho=None, highpass_mm: float = 0.0, **solver) -> CapFit:
     """Fit one deposit seen by ``images`` (through ``cameras``).
 
     Parameters
@@ -768,6 +767,9 @@ def fit_deposit(images, cameras, centre_mm, a_mm: float, h_mm: float, z_board_mm
         (:func:`map_orthos`): the window is cut from the views
         (:class:`microcal.measure.stereo.View`: same cells, no resampling
         per deposit) instead of resampled from ``images``.
+    highpass_mm : float
+        Fit on the views high-passed at this Gaussian sigma (:func:`_flatten`,
+        over the cells every view of the fit sees; 0: as resampled).
     """
     from microcal.measure.stereo import BoardGrid, ortho_image
 
@@ -795,25 +797,30 @@ def fit_deposit(images, cameras, centre_mm, a_mm: float, h_mm: float, z_board_mm
             return CapFit(float(c[0]), float(c[1]), float(a_mm), float(h_mm), (z_ref, 0.0, 0.0), float("nan"),
                           float("nan"), 0, False, f"{len(views)} view(s) see the whole window")
         # the spline of each window from the window padded (as far as the map goes)
-        P = SPLINE_PAD
+        P = SPLINE_PAD + (int(np.ceil(3.0 * highpass_mm / cell_mm)) if highpass_mm > 0 else 0)
         i0, j0 = max(0, i - n - P), max(0, j - n - P)
         pad = (slice(i0, min(g.shape[0], i + n + 1 + P)), slice(j0, min(g.shape[1], j + n + 1 + P)))
         crop = (slice(i - n - i0, i + n + 1 - i0), slice(j - n - j0, j + n + 1 - j0))
-        coefs = [spline_coefficients(V[v].cut(pad)[0])[crop] for v in views]
+        cuts = [V[v].cut(pad) for v in views]
+        if highpass_mm > 0:
+            common = np.logical_and.reduce([m for _, m in cuts])
+            cuts = [(_flatten(o, common, highpass_mm / cell_mm), m) for o, m in cuts]
+        coefs = [spline_coefficients(o)[crop] for o, _ in cuts]
         cameras = [cameras[v] for v in views]
         keep = np.logical_and.reduce([V[v].cut(sl)[1] for v in views])
     else:
         grid = BoardGrid((float(c[0] - n * cell_mm), float(c[1] - n * cell_mm)), cell_mm, (2 * n + 1, 2 * n + 1))
         X, Y = grid.xy()
-        P = SPLINE_PAD
+        P = SPLINE_PAD + (int(np.ceil(3.0 * highpass_mm / cell_mm)) if highpass_mm > 0 else 0)
         big = BoardGrid((grid.origin_mm[0] - P * cell_mm, grid.origin_mm[1] - P * cell_mm), cell_mm,
                         (2 * (n + P) + 1, 2 * (n + P) + 1))
         crop = (slice(P, P + 2 * n + 1), slice(P, P + 2 * n + 1))
-        coefs, keep = [], np.ones(X.shape, bool)
-        for im, cam in zip(images, cameras):
-            o, m = ortho_image(im, cam, big, z_ref)
-            coefs.append(spline_coefficients(o)[crop])
-            keep &= m[crop]
+        cuts = [ortho_image(im, cam, big, z_ref) for im, cam in zip(images, cameras)]
+        common = np.logical_and.reduce([m for _, m in cuts])
+        if highpass_mm > 0:
+            cuts = [(_flatten(o, common, highpass_mm / cell_mm), m) for o, m in cuts]
+        coefs = [spline_coefficients(o)[crop] for o, _ in cuts]
+        keep = common[crop].copy()
     d0 = np.hypot(X - c[0], Y - c[1])
     keep &= d0 <= hw
     if others_mm is not None and len(others_mm):
@@ -857,16 +864,17 @@ def map_orthos(images, cameras, grid, z_ref: float) -> MapOrthos:
     return MapOrthos(_orthos(images, cameras, grid, z_ref), grid, float(z_ref))
 
 
-#: The high-pass (Gaussian sigma, mm) of the views the larger deposits are
-#: fitted on (:func:`shading_flattened`), and the programmed diameter (mm)
-#: from which a deposit is.
+#: Shiny paste (``microcal inspect --glare-highpass-um``, off by default):
+#: the high-pass (Gaussian sigma, mm) recommended for the views the larger
+#: deposits are fitted on (:func:`_flatten`), and the programmed diameter
+#: (mm) from which a deposit is.
 SHADING_SIGMA_MM = 0.12
 SHADING_MIN_DIAMETER_MM = 0.6
 
 
-def shading_flattened(ortho: MapOrthos, sigma_mm: float = SHADING_SIGMA_MM) -> MapOrthos:
-    """``ortho`` with every view high-passed: less its Gaussian low-pass of
-    ``sigma_mm`` (over the cells the view sees), plus a constant 100 DN.
+def _flatten(image, mask, sigma_cells: float) -> np.ndarray:
+    """``image`` less its Gaussian low-pass of ``sigma_cells`` over the
+    cells of ``mask`` (normalised there), plus a constant 100 DN.
 
     Shiny paste (a specular lobe of the ring light on each cap) shows each
     view a glow where the cap's normal bisects light and view: a broad
@@ -878,20 +886,22 @@ def shading_flattened(ortho: MapOrthos, sigma_mm: float = SHADING_SIGMA_MM) -> M
     so a 0.12 mm high-pass takes most of it out and keeps the paste's 15-40
     um grains and the deposit's edge; on a small one (curvature radius
     0.19 mm at 5 nl) the glow is as fine as the grains and the high-pass
-    only takes information away (5 nl on matte boards 1.53 -> 1.80 %), so
-    only deposits of :data:`SHADING_MIN_DIAMETER_MM` or more are fitted on
-    these views (``pipeline.inspect.fit_caps``)."""
+    only takes information away, so only deposits of
+    :data:`SHADING_MIN_DIAMETER_MM` or more are fitted so
+    (``pipeline.inspect.fit_caps``, when asked: on matte paste it costs
+    0.29 -> 0.35 % at 50 nl over the bench's twelve boards, and on the
+    2-image crop board of the scaling section, a 2.3 mm baseline, 3.3 % ->
+    6.6 % RMS with three deposits `uncertain`).  ``mask``: the cells every view of
+    the fit sees, the same for all of them (each view's own, where one
+    view's edge runs through the window, made the views' low-passes
+    differ there)."""
     import cv2
 
-    from microcal.measure.stereo import View
-
-    s = float(sigma_mm) / float(ortho.grid.cell_mm)
-    out = []
-    for v in ortho.views:
-        m = v.mask.astype(np.float32)
-        low = cv2.GaussianBlur(v.image * m, (0, 0), s) / np.maximum(cv2.GaussianBlur(m, (0, 0), s), 1e-3)
-        out.append(View((v.image - low + np.float32(100.0)).astype(np.float32), v.mask, v.box))
-    return MapOrthos(out, ortho.grid, ortho.z_ref)
+    m = np.asarray(mask, np.float32)
+    im = np.asarray(image, np.float32)
+    low = cv2.GaussianBlur(im * m, (0, 0), float(sigma_cells)) / np.maximum(
+        cv2.GaussianBlur(m, (0, 0), float(sigma_cells)), 1e-3)
+    return (im - low + np.float32(100.0)).astype(np.float32)
 
 
 #: Fewest deposits with a board height for the board's curvature

@@ -67,7 +67,7 @@ FIRST_PASS_FTOL = 1e-5
 def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=None, *,
              cell_mm: float = 0.01, grid=None, plane_rounds: int = 1, progress=None,
              warm_start: bool = True, blur_mm: float = 0.0, held_window=HELD_WINDOW, only=None,
-             ortho=None) -> int:
+             ortho=None, glare_highpass_mm: float = 0.0) -> int:
     """Measure the deposits again by least-squares image matching of a cap
     on a local board plane (:func:`microcal.measure.deposit_fit.fit_deposit`),
     started from the dense map's figures, and replace them in ``results``
@@ -102,6 +102,10 @@ def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=No
     it are its neighbours).  ``ortho``: the views already resampled onto
     ``grid`` at ``z_board_mm`` with ``cameras``
     (:func:`microcal.measure.deposit_fit.map_orthos`), else they are.
+    ``glare_highpass_mm`` > 0: deposits of
+    :data:`~microcal.measure.deposit_fit.SHADING_MIN_DIAMETER_MM` or more
+    are fitted on views high-passed at that sigma (shiny paste; off by
+    default, docs/inspection.md).
     """
     from concurrent.futures import ThreadPoolExecutor
 
@@ -109,20 +113,15 @@ def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=No
 
     from microcal.inspect import apply_cap_fit
     from microcal.measure.deposit_fit import (SHADING_MIN_DIAMETER_MM, fit_deposit, held_plane_uncertainty,
-                                              map_orthos, pooled_planes, shading_flattened)
+                                              map_orthos, pooled_planes)
     from microcal.measure.stereo import worker_threads
 
     centres = program.stage_xy_mm
     tree = cKDTree(centres)
-    # the larger deposits are fitted on views high-passed against shiny
-    # paste's glow (deposit_fit.shading_flattened); None: grid None or none so large
+    # with glare_highpass_mm, the larger deposits are fitted on views
+    # high-passed against shiny paste's glow (deposit_fit._flatten)
     large = 1e-3 * np.asarray(program.diameter_um, float) >= SHADING_MIN_DIAMETER_MM
-
-    def views_for(n, ortho, flat):
-        return flat if (flat is not None and large[n]) else ortho
-
-    def flat_of(ortho):
-        return shading_flattened(ortho) if ortho is not None and large.any() else None
+    hp = np.where(large, float(glare_highpass_mm), 0.0)
 
     todo = [n for n, r in enumerate(results)
             if not (set(r.flags) & {"not-seen", "missing", "bridged"}) and r.area_mm2 > 0 and r.height_max_um > 0
@@ -141,7 +140,7 @@ def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=No
         # a later round starts from the previous round's whole solution (the
         # same window, the views resampled a little higher or lower)
         f = fit_deposit(images, cameras, c, a0, h0, z_ref, cell_mm=cell_mm, others_mm=centres[near],
-                        rounds=0, ortho=views_for(n, ortho, flat), uncertainty=uncertainty, blur_mm=blur_mm,
+                        rounds=0, ortho=ortho, highpass_mm=float(hp[n]), uncertainty=uncertainty, blur_mm=blur_mm,
                         ftol=FIRST_PASS_FTOL if not uncertainty else 1e-6,
                         **({"warm": prev} if warm_start and prev is not None else {}))
         return n, f, c, near
@@ -157,7 +156,6 @@ def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=No
             ortho = given
         else:
             ortho = map_orthos(images, cameras, grid, z_ref) if grid is not None else None
-        flat = flat_of(ortho)
         prev = first
         first = {}
         items = todo if rnd == 0 else list(prev)
@@ -185,7 +183,6 @@ def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=No
         # the held-plane pass at the plane the first pass found (ortho.z_ref:
         # the plane the views are resampled at now)
         ortho = map_orthos(images, cameras, grid, z_ref)
-        flat = flat_of(ortho)
     # second pass: the board plane pooled over the neighbours' fits, held
     xy = np.full((len(results), 2), np.nan)
     zb = np.full(len(results), np.nan)
@@ -202,7 +199,7 @@ def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=No
             cc = np.array([f.x_mm, f.y_mm])
             f2 = fit_deposit(images, cameras, cc, f.a_mm, f.h_mm, float(pl[0]), cell_mm=cell_mm,
                              others_mm=centres[near], plane=pl, rounds=0, band_at_start=True,
-                             ortho=views_for(n, ortho, flat),
+                             ortho=ortho, highpass_mm=float(hp[n]),
                              blur_mm=blur_mm, window_mm=held_window[0] * f.a_mm + held_window[1],
                              **({"warm": f} if warm_start else {}))
             if f2.success:
@@ -335,7 +332,8 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
                     refine: bool = True, fit: bool = True, board_origin_mm=None,
                     blur_mm: float | None = None, tile_mm: float | None = None, progress=None,
                     fiducials=None, fiducial_search_mm: float = 0.5, stage_repeat_um: float | None = None,
-                    placement_scale: bool | None = None, bit_depth: int | None = None) -> dict:
+                    placement_scale: bool | None = None, bit_depth: int | None = None,
+                    glare_highpass_mm: float = 0.0) -> dict:
     """Inspect the board of a dataset.
 
     Parameters
@@ -368,6 +366,10 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
         True (default): every deposit the dense map found (not missing,
         not bridged) is measured again by the cap fit of
         :func:`fit_caps`; False: the dense map's figures.
+    glare_highpass_mm : float
+        Shiny paste: the deposits of 0.6 mm or more are fitted on views
+        high-passed at this Gaussian sigma (mm; 0.12 recommended; 0, the
+        default: off).  See docs/inspection.md, "Shiny paste".
     blur_mm : float, optional
         The blur's standard deviation on the board (mm; the optics' point
         spread and the pixel's area together).  The views of a curved
@@ -420,6 +422,9 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
     tick = progress or (lambda step, frac: None)
     if blur_mm is not None and not (0.0 <= float(blur_mm) < 0.1):
         raise InputError(f"blur_mm: expected the blur's standard deviation in mm, 0 to 0.1, got {blur_mm!r}")
+    if not (0.0 <= float(glare_highpass_mm) <= 1.0):
+        raise InputError(f"glare_highpass_mm: expected a high-pass sigma in mm, 0 (off) to 1, got "
+                         f"{glare_highpass_mm!r}")
     t0 = time.perf_counter()
     ds = load_dataset(data_dir)
     where = str(ds.root / "dataset.json")
@@ -448,6 +453,7 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
     tiles = plan_tiles(prog, cams, inside, tile_mm, sum(int(np.prod(cam.image_size)) for cam in cams))
     ctx = dict(cal=cal, cam_name=cam_name, where=where, thresholds=thresholds, cell_mm=cell_mm, refine=refine,
                fit=fit, blur_mm=blur_mm, program=program, root=ds.root, recs=recs,
+               glare_highpass_mm=float(glare_highpass_mm),
                coarse_z_mm=None if placement is None else placement["board_plane_mm"], stage_um=stage_um,
                all_cameras=cams)
     use_fit = refine and fit
@@ -509,6 +515,7 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
            "stage_correction_um": None if shifts is None or not np.all(np.isfinite(shifts))
            else [[round(1000 * float(v), 3) for v in d] for d in shifts],
            "dataset": str(ds.root), "n_images": len(imgs), "grey_levels": grey, "blur_um": 1000.0 * float(blur_mm),
+           "glare_highpass_um": 1000.0 * float(glare_highpass_mm),
            "blur_source": blur_source, "calibration_uncertainty": cal_u,
            "warnings": grey_w + expo_w + (placement or {}).get("warnings", []) + warnings +
            _most_flagged(res, program)}
@@ -1154,7 +1161,7 @@ def _fit_area(dense: dict, imgs, cams, cams_fit, prog, ctx: dict) -> dict:
                                                  str(ctx["cam_name"]))
     fit_caps(res, imgs, cams_fit, prog, hmap.z_board_mm, ctx["thresholds"], cell_mm=ctx["cell_mm"], grid=hmap.grid,
              blur_mm=float(blur_mm), progress=lambda k: tick("fit", k / n), only=ctx.get("only"),
-             ortho=ctx.get("ortho"))
+             ortho=ctx.get("ortho"), glare_highpass_mm=ctx.get("glare_highpass_mm", 0.0))
     fid = ctx.get("fiducials_mm")
     _stage_share(res, ctx["registration"], prog, hmap.z_board_mm, ctx["stage_mm"], ctx["thresholds"],
                  None if fid is None else fid[:3])
@@ -1285,6 +1292,7 @@ def write_outputs(out_dir, run: dict, meta: dict | None = None) -> dict:
            **({"tiles": run["tiles"]} if run.get("tiles") else {}),
            **({"grey_levels": run["grey_levels"]} if run.get("grey_levels") else {}),
            "blur_um": run.get("blur_um", 0.0), "blur_source": run.get("blur_source"),
+           "glare_highpass_um": run.get("glare_highpass_um", 0.0),
            "calibration_uncertainty": run.get("calibration_uncertainty"),
            "warnings": run.get("warnings", []),
            **({"placement": run["placement"]} if run.get("placement") else {}), **(meta or {}),
