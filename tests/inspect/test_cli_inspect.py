@@ -124,10 +124,9 @@ def test_blur_out_of_range(board, tmp_path, value, one_line_error):
     assert not (tmp_path / "o").exists()
 
 
-@pytest.mark.parametrize("value", ["-5", "nan", "5000"])
-def test_glare_highpass_out_of_range(board, tmp_path, value, one_line_error):
+def test_glare_highpass_out_of_range(board, tmp_path, one_line_error):
     d, cam, _ = board
-    one_line_error(run("inspect", d, "--camera", cam, "--out", tmp_path / "o", f"--glare-highpass-um={value}"),
+    one_line_error(run("inspect", d, "--camera", cam, "--out", tmp_path / "o", "--glare-highpass-um=5000"),
                    "--glare-highpass-um", "0 (off) to 1000")
     assert not (tmp_path / "o").exists()
 
@@ -303,3 +302,13 @@ def test_a_program_that_does_not_match_the_board_is_said_so(board, tmp_path):
     assert run("inspect", d, "--camera", cam, "--out", out2, "--dense-only").returncode == 0
     assert not any("deposits the images see are flagged" in w
                    for w in json.loads((out2 / "deposits.json").read_text())["warnings"])
+
+
+@pytest.mark.parametrize("value", [-5.0, float("nan"), 5000.0])
+def test_glare_highpass_values_checked_before_any_work(value):
+    from microcal.cli.inspect import _checked_options
+    from microcal.errors import InputError
+
+    with pytest.raises(InputError, match="--glare-highpass-um: expected a high-pass sigma in um, 0 .off. to 1000"):
+        _checked_options("", None, None, 0.5, None, False, None, value)
+    assert _checked_options("", None, None, 0.5, None, False, None, 120.0) is None
