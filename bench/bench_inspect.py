@@ -368,11 +368,16 @@ def warped(n_boards: int, cams: dict) -> dict:
         out[tag.strip("_") or "flat"] = s
     print(f"\n== Warped boards (boards 0-{n_boards - 1}, our MCCo camera, RMS over the good deposits) ==")
     for name, s in out.items():
-        print(f"{name:5s}: vol 5 nl {s['vol_rms_pct_5nl']:.2f} % (mean {s['vol_mean_pct_5nl']:+.2f}), 50 nl "
-              f"{s['vol_rms_pct_50nl']:.2f} % (mean {s['vol_mean_pct_50nl']:+.2f}), h {s['h_rms_um']:.2f} um, "
-              f"centroid {s['c_rms_um']:.2f} um, good {s['n_good']}, false flags {s['false_flags_good']}, "
-              f"flagged {s['detected']}, tilt read {s['tilt_mrad_read']}", flush=True)
+        print(f"{name:5s}: {_group_line(s)}, tilt read {s['tilt_mrad_read']}", flush=True)
     return out
+
+
+def _group_line(s: dict) -> str:
+    """One group of boards' figures (:func:`summarise`) on a line."""
+    return (f"vol 5 nl {s['vol_rms_pct_5nl']:.2f} % (mean {s['vol_mean_pct_5nl']:+.2f}), 50 nl "
+            f"{s['vol_rms_pct_50nl']:.2f} % (mean {s['vol_mean_pct_50nl']:+.2f}), h {s['h_rms_um']:.2f} um "
+            f"(mean {s['h_mean_um']:+.2f}), centroid {s['c_rms_um']:.2f} um, good {s['n_good']}, false flags "
+            f"{s['false_flags_good']}, flagged {s['detected']}")
 
 
 #: The specular lobes of the ``specular`` section (DN at the mirror direction).
@@ -399,10 +404,7 @@ def specular(n_boards: int, cams: dict) -> dict:
             out[f"lobe {lobe:g} DN, high-pass {1000 * hp:g} um"] = summarise(rows)
     print(f"\n== Specular paste (boards 0-{n_boards - 1}, our MCCo camera, RMS over the good deposits) ==")
     for name, s in out.items():
-        print(f"{name}: vol 5 nl {s['vol_rms_pct_5nl']:.2f} % (mean {s['vol_mean_pct_5nl']:+.2f}), 50 nl "
-              f"{s['vol_rms_pct_50nl']:.2f} % (mean {s['vol_mean_pct_50nl']:+.2f}), h {s['h_rms_um']:.2f} um "
-              f"(mean {s['h_mean_um']:+.2f}), centroid {s['c_rms_um']:.2f} um, good {s['n_good']}, false flags "
-              f"{s['false_flags_good']}, flagged {s['detected']}", flush=True)
+        print(f"{name}: {_group_line(s)}", flush=True)
     return out
 
 
