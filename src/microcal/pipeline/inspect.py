@@ -420,11 +420,7 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
     from microcal.pipeline.perspective import load_camera
 
     tick = progress or (lambda step, frac: None)
-    if blur_mm is not None and not (0.0 <= float(blur_mm) < 0.1):
-        raise InputError(f"blur_mm: expected the blur's standard deviation in mm, 0 to 0.1, got {blur_mm!r}")
-    if not (0.0 <= float(glare_highpass_mm) <= 1.0):
-        raise InputError(f"glare_highpass_mm: expected a high-pass sigma in mm, 0 (off) to 1, got "
-                         f"{glare_highpass_mm!r}")
+    _check_fit_options(blur_mm, glare_highpass_mm)
     t0 = time.perf_counter()
     ds = load_dataset(data_dir)
     where = str(ds.root / "dataset.json")
@@ -437,8 +433,7 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
     if blur_mm is None and cal.blur is not None:
         check_blur_table(cal.blur, str(cam_name))
     imgs, grey, grey_w = _grey_levels(_load_images(recs, cams, cam_name), recs, ds, where, bit_depth)
-    _check_stage_motion(imgs, cams, recs, where)
-    _check_image_order(imgs, cams, recs, where)
+    _check_stage_positions(imgs, cams, recs, where)
     imgs, grey["exposure"], expo_w = _equal_exposure(imgs, cams, recs)
     tick("load", 1.0)
     prog, placement = _place_on_fiducials(imgs, cams, prog, recs, cell_mm, fiducial_search_mm, tick,
@@ -452,8 +447,7 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
     n_all = len(prog)
     tiles = plan_tiles(prog, cams, inside, tile_mm, sum(int(np.prod(cam.image_size)) for cam in cams))
     ctx = dict(cal=cal, cam_name=cam_name, where=where, thresholds=thresholds, cell_mm=cell_mm, refine=refine,
-               fit=fit, blur_mm=blur_mm, program=program, root=ds.root, recs=recs,
-               glare_highpass_mm=float(glare_highpass_mm),
+               fit=fit, blur_mm=blur_mm, program=program, root=ds.root, recs=recs, glare_highpass_mm=glare_highpass_mm,
                coarse_z_mm=None if placement is None else placement["board_plane_mm"], stage_um=stage_um,
                all_cameras=cams)
     use_fit = refine and fit
@@ -850,6 +844,23 @@ def _bit_depth(span, recs, where: str, key: str, bit_depth) -> tuple[int, str, l
         raise InputError(f"{recs[n].path}: grey level {top} exceeds the {bits}-bit range ({key} {bits}): "
                          "expected the sensor's bits per grey level")
     return bits, "given" if key == "bit_depth" else f"the dataset's {key}", []
+
+
+def _check_fit_options(blur_mm, glare_highpass_mm) -> None:
+    """``inspect_dataset``'s blur and glare high-pass, checked before any work."""
+    if blur_mm is not None and not (0.0 <= float(blur_mm) < 0.1):
+        raise InputError(f"blur_mm: expected the blur's standard deviation in mm, 0 to 0.1, got {blur_mm!r}")
+    if not (0.0 <= float(glare_highpass_mm) <= 1.0):
+        raise InputError(f"glare_highpass_mm: expected a high-pass sigma in mm, 0 (off) to 1, got "
+                         f"{glare_highpass_mm!r}")
+
+
+def _check_stage_positions(imgs, cams, recs, where: str) -> None:
+    """The stage positions against the images, before anything is
+    reconstructed: read as a whole (:func:`_check_stage_motion`), then each
+    image at its own (:func:`_check_image_order`)."""
+    _check_stage_motion(imgs, cams, recs, where)
+    _check_image_order(imgs, cams, recs, where)
 
 
 def _check_stage_motion(imgs, cams, recs, where: str) -> None:
