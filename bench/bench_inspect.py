@@ -5,10 +5,14 @@ true camera); the StereoSGBM-only peer on the same images with the ratio;
 defect flags; speed against StereoSGBM on one 2048 x 2048 pair; cost per
 image as the board grows; the same inspection with the Zhang and SC cameras;
 the first three boards again tilted and bowed (``warped``) and with a
-specular lobe on the paste (``specular``).
+specular lobe on the paste (``specular``); board 0 altered as a user's
+bench might give it (``robustness``: 16-bit, unequal exposures, one
+image vignetted, the stage read the other way, two images swapped, the
+program mirrored).
 
 Run:  PYTHONPATH=src python bench/bench_inspect.py [--boards 12] [--grid 2x2] [--supersample 3]
-          [--sections accuracy,speed,scaling,cameras,warped,specular,tiles,placement,repeatability]
+          [--sections accuracy,speed,scaling,cameras,warped,specular,robustness,tiles,placement,
+                      repeatability]
           [--blur]
 
 By default the inspection corrects the blur the calibration measured on
@@ -408,6 +412,113 @@ def specular(n_boards: int, cams: dict) -> dict:
     return out
 
 
+def _derived(name: str, images=None, manifest=None, program=None) -> Path:
+    """Board 0 copied to ``robust_<name>`` with its images (``images(k,
+    a) -> array``), manifest (``manifest(dict)``, in place) or program
+    rows (``program(rows)``, in place; dicts of deposits.csv) altered;
+    truth.json as it was."""
+    import csv
+    import shutil
+
+    import imageio.v3 as iio
+
+    src = board(0)
+    d = WORK / f"robust_{name}"
+    if (d / "dataset.json").is_file():
+        return d
+    tmp = WORK / f"robust_{name}.part"
+    shutil.rmtree(tmp, ignore_errors=True)
+    shutil.copytree(src, tmp)
+    m = read_json(tmp / "dataset.json")
+    if images is not None:
+        for k, im in enumerate(m["images"]):
+            iio.imwrite(tmp / im["path"], images(k, iio.imread(tmp / im["path"])))
+    if manifest is not None:
+        manifest(m)
+        write_json(tmp / "dataset.json", m)
+    if program is not None:
+        with open(tmp / "deposits.csv", newline="") as fh:
+            rows = list(csv.DictReader(fh))
+        program(rows)
+        with open(tmp / "deposits.csv", "w", newline="") as fh:
+            w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+            w.writeheader()
+            w.writerows(rows)
+    tmp.rename(d)
+    return d
+
+
+def _vignetted(k: int, a):
+    """Image 1 darkened 15 % more at its corners than at its middle."""
+    if k != 1:
+        return a
+    h, w = a.shape
+    yy, xx = np.mgrid[0:h, 0:w]
+    r2 = ((xx - w / 2) ** 2 + (yy - h / 2) ** 2) / ((w / 2) ** 2 + (h / 2) ** 2)
+    return np.clip(a * (1 - 0.15 * r2), 0, 255).round().astype(np.uint8)
+
+
+def _exposed(k: int, a):
+    """Image 1 at 1.25 x the exposure and 10 DN of offset, image 2 at 0.8 x."""
+    g, o = {1: (1.25, 10.0), 2: (0.8, 0.0)}.get(k, (1.0, 0.0))
+    return np.clip(a * g + o, 0, 255).round().astype(np.uint8)
+
+
+def _mirrored_program(rows) -> None:
+    xs = [float(r["x_mm"]) for r in rows]
+    for r in rows:
+        r["x_mm"] = f"{max(xs) + min(xs) - float(r['x_mm']):.6f}"
+
+
+def _swapped_images(m) -> None:
+    ims = m["images"]
+    ims[0]["path"], ims[3]["path"] = ims[3]["path"], ims[0]["path"]
+
+
+def _stage_negated(m) -> None:
+    for im in m["images"]:
+        im["stage_xy_mm"] = [-v for v in im["stage_xy_mm"]]
+
+
+#: The altered copies of board 0 of the ``robustness`` section.
+ALTERED = {
+    "as simulated": {},
+    "16-bit images (x 257)": {"images": lambda k, a: (a.astype(np.uint16) * 257)},
+    "unequal exposures (1.25 x + 10 DN, 0.8 x)": {"images": _exposed},
+    "one image vignetted 15 % more": {"images": _vignetted},
+    "stage positions negated (a stage that moves the board)": {"manifest": _stage_negated},
+    "first and last images swapped": {"manifest": _swapped_images},
+    "program mirrored in x": {"program": _mirrored_program},
+}
+
+
+def robustness(cams: dict) -> dict:
+    """Board 0 as a user's bench might give it: each alteration of
+    :data:`ALTERED` inspected at the defaults, the figures it reads or the
+    one-line error it stops with, and its warnings."""
+    from microcal.errors import InputError
+    from microcal.pipeline.inspect import inspect_dataset
+
+    out = {}
+    print("\n== Robustness: board 0 altered (our MCCo camera, RMS over the good deposits) ==")
+    for name, how in ALTERED.items():
+        tag = "".join(c if c.isalnum() else "_" for c in name)[:40]
+        d = _derived(tag, **how) if how else board(0)
+        try:
+            run = inspect_dataset(d, cams["mcco"])
+        except InputError as exc:
+            out[name] = {"error": str(exc)}
+            print(f"{name}: stops: {str(exc)[:160]}", flush=True)
+            continue
+        s = summarise(errors(run, read_json(d / "truth.json")))
+        s["warnings"] = list(run.get("warnings", []))
+        s["flagged_all"] = sum(1 for r in run["results"] if r.flags)
+        out[name] = s
+        print(f"{name}: {_group_line(s)}; {s['flagged_all']} of {len(run['results'])} deposits flagged; "
+              f"warnings: {[w[:70] for w in s['warnings']]}", flush=True)
+    return out
+
+
 def speed(cams: dict) -> dict:
     """The whole inspection of one 2048 x 2048 pair against StereoSGBM on
     the same pair, same run.
@@ -745,8 +856,8 @@ def main() -> None:
     ap.add_argument("--boards", type=int, default=12, help="boards of ~120 deposits (4 images each at 2x2; 12: 1182 good)")
     ap.add_argument("--grid", default="2x2", help="stage grid of the accuracy boards, NXxNY")
     ap.add_argument("--supersample", type=int, default=3, help="rays per pixel along each axis (1: point-sampled)")
-    ap.add_argument("--sections", default="accuracy,cameras,warped,specular,speed,scaling,tiles,placement,"
-                    "repeatability")
+    ap.add_argument("--sections", default="accuracy,cameras,warped,specular,robustness,speed,scaling,tiles,"
+                    "placement,repeatability")
     ap.add_argument("--no-peer", action="store_true", help="skip the StereoSGBM-only run")
     ap.add_argument("--dense", action="store_true", help="also the dense map's figures without the cap fit")
     ap.add_argument("--blur", action="store_true",
@@ -770,6 +881,8 @@ def main() -> None:
         res["warped"] = warped(min(a.boards, 3), cams)
     if "specular" in secs:
         res["specular"] = specular(min(a.boards, 3), cams)
+    if "robustness" in secs:
+        res["robustness"] = robustness(cams)
     if "speed" in secs:
         res["speed"] = speed(cams)
     if "scaling" in secs:
