@@ -864,11 +864,9 @@ def map_orthos(images, cameras, grid, z_ref: float) -> MapOrthos:
     return MapOrthos(_orthos(images, cameras, grid, z_ref), grid, float(z_ref))
 
 
-#: Shiny paste (``microcal inspect --glare-highpass-um``, off by default):
-#: the high-pass (Gaussian sigma, mm) recommended for the views the larger
-#: deposits are fitted on (:func:`_flatten`), and the programmed diameter
-#: (mm) from which a deposit is.
-SHADING_SIGMA_MM = 0.12
+#: Shiny paste (``microcal inspect --glare-highpass-um``, off by default;
+#: 120 um recommended): the programmed diameter (mm) from which a deposit
+#: is fitted on high-passed views (:func:`_flatten`).
 SHADING_MIN_DIAMETER_MM = 0.6
 
 

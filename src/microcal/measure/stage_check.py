@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["READINGS", "motion_scores", "neighbour_scores"]
+__all__ = ["READINGS", "Reduced", "motion_scores", "neighbour_scores"]
 
 #: The smallest patch (half its side, in reduced pixels) a pair is scored on.
 MIN_HALF = 16
@@ -61,6 +61,30 @@ def _small(image, factor: int) -> np.ndarray:
     a = np.asarray(image, np.float32)
     h, w = a.shape[0] // factor, a.shape[1] // factor
     return cv2.resize(a[:h * factor, :w * factor], (w, h), interpolation=cv2.INTER_AREA)
+
+
+class Reduced:
+    """The board images reduced by ``factor`` (default: to some 500 px or
+    more a side, 4 x 4 at most), each when first asked for: what
+    :func:`motion_scores` and :func:`neighbour_scores` compare; pass one
+    to both and each image is reduced once."""
+
+    def __init__(self, images, factor: int | None = None):
+        self.images = images
+        self.factor = max(1, min(4, min(np.asarray(images[0]).shape[:2]) // 500)) if factor is None else int(factor)
+        self._small: dict = {}
+
+    def __len__(self) -> int:
+        return len(self.images)
+
+    def __getitem__(self, k: int) -> np.ndarray:
+        if k not in self._small:
+            self._small[k] = _small(self.images[k], self.factor)
+        return self._small[k]
+
+
+def _reduced(images, factor) -> Reduced:
+    return images if isinstance(images, Reduced) else Reduced(images, factor)
 
 
 def _score(small_i, small_j, cam_i, cam_j, z_mm: float, dz_mm: float, factor: int, half: int,
@@ -109,21 +133,15 @@ def motion_scores(images, cameras, z_mm: float = 0.0, dz_mm: float = 2.0, factor
     images' cameras placed as given (the same R); the board is looked for
     within ``z_mm +- dz_mm``."""
     pairs = _nearest_pairs(cameras)
-    if factor is None:
-        # images reduced to some 500 px or more a side
-        factor = max(1, min(4, min(np.asarray(images[0]).shape[:2]) // 500))
-    small = {}
+    small = _reduced(images, factor)
     out = {name: float("inf") for name in READINGS}
     for i, j in pairs:
-        for k in (i, j):
-            if k not in small:
-                small[k] = _small(images[k], factor)
         ci, cj = cameras[i], cameras[j]
         base = np.asarray(cj.C, float)[:2] - np.asarray(ci.C, float)[:2]
         for name, M in READINGS.items():
             C = np.asarray(cj.C, float).copy()
             C[:2] = np.asarray(ci.C, float)[:2] + M @ base
-            s = _score(small[i], small[j], ci, cj.with_pose(cj.R, C), z_mm, dz_mm, factor, half)
+            s = _score(small[i], small[j], ci, cj.with_pose(cj.R, C), z_mm, dz_mm, small.factor, half)
             out[name] = float("nan") if not np.isfinite(s) or np.isnan(out[name]) else min(out[name], s)
     return pairs, ({} if not pairs else out)
 
@@ -154,14 +172,9 @@ def neighbour_scores(images, cameras, z_mm: float = 0.0, dz_mm: float = 2.0, fac
     leaves an image or is too plain to tell (:data:`MIN_PATCH_SD`).  An
     image in another's place (the images' order against their stage
     positions) agrees with none of its neighbours, the others with theirs."""
-    if factor is None:
-        factor = max(1, min(4, min(np.asarray(images[0]).shape[:2]) // 500))
-    small: dict = {}
+    small = _reduced(images, factor)
     out = {}
     for i, j in _neighbour_pairs(cameras):
-        for k in (i, j):
-            if k not in small:
-                small[k] = _small(images[k], factor)
-        out[(i, j)] = _score(small[i], small[j], cameras[i], cameras[j], z_mm, dz_mm, factor, half,
+        out[(i, j)] = _score(small[i], small[j], cameras[i], cameras[j], z_mm, dz_mm, small.factor, half,
                              min_sd=MIN_PATCH_SD)
     return out

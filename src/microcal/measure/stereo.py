@@ -137,7 +137,7 @@ class HeightMap:
     @property
     def height_um(self) -> np.ndarray:
         """Height above the board's plane (:meth:`board_z`), um (float32)."""
-        X, Y = self.grid.xy()
+        X, Y = _grid_axes(self.grid) if self.board_plane is not None else (0.0, 0.0)
         return ((self.z_mm - self.board_z(X, Y)) * 1000.0).astype(np.float32)
 
 
@@ -1304,9 +1304,9 @@ def _refine_full(images, cameras, grid, views, z_ortho: float, zb1: float, zf, m
     then the level ``zb1`` under it."""
     texm = texture_map(views, grid.shape)
     sigmas = FULL_SIGMAS if sigmas is None else sigmas
+    board = _on_board(grid, zb1, tilt)
     z, conf, nv, zsurf = refine_heights(views, cameras, grid, z_ortho, zf, min_texture_dn=min_texture_dn,
-                                        z_board=_on_board(grid, zb1, tilt), texture=texm, surface=True,
-                                        sigmas=sigmas)
+                                        z_board=board, texture=texm, surface=True, sigmas=sigmas)
     # the board plane stays the half-resolution pass's, at which the views are
     # resampled: there each cell's heights are the mean of four, and the
     # mode of the board's was nearer the cap fits' planes (0.3, 0.3, 4.7
@@ -1321,14 +1321,15 @@ def _refine_full(images, cameras, grid, views, z_ortho: float, zb1: float, zf, m
         zb2 = _refined_plane(_level(zsurf, grid, tilt), conf, zb1, grid, not_board_mm)
         if zb2 is None or abs(zb2 - z_ortho) < 0.02:
             break
-        held = (z == _on_board(grid, zb1, tilt)) | (conf <= 0)
-        z = np.where(held & np.isfinite(z), _on_board(grid, zb2, tilt), z)
+        held = (z == np.float32(board)) | (conf <= 0)
+        board = _on_board(grid, zb2, tilt)
+        z = np.where(held & np.isfinite(z), board, z)
         zb1 = z_ortho = zb2
         views = _orthos(images, cameras, grid, z_ortho)
         trace.append(zb2)
         z, conf, nv, zsurf = refine_heights(views, cameras, grid, z_ortho,
-                                            np.where(np.isfinite(z), z, _on_board(grid, zb2, tilt)).astype(np.float32),
-                                            min_texture_dn=min_texture_dn, z_board=_on_board(grid, zb2, tilt),
+                                            np.where(np.isfinite(z), z, board).astype(np.float32),
+                                            min_texture_dn=min_texture_dn, z_board=board,
                                             surface=True, sigmas=sigmas)
     tick("refine")
     info = {"method": "sgbm+multiview-ncc", "pairs": n_pairs, "z_ortho_mm": z_ortho, "board_plane_trace_mm": trace}

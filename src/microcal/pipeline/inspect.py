@@ -858,9 +858,13 @@ def _check_fit_options(blur_mm, glare_highpass_mm) -> None:
 def _check_stage_positions(imgs, cams, recs, where: str) -> None:
     """The stage positions against the images, before anything is
     reconstructed: read as a whole (:func:`_check_stage_motion`), then each
-    image at its own (:func:`_check_image_order`)."""
-    _check_stage_motion(imgs, cams, recs, where)
-    _check_image_order(imgs, cams, recs, where)
+    image at its own (:func:`_check_image_order`), on the images reduced
+    once for both."""
+    from microcal.measure.stage_check import Reduced
+
+    small = Reduced(imgs)
+    _check_stage_motion(small, cams, recs, where)
+    _check_image_order(small, cams, recs, where)
 
 
 def _check_stage_motion(imgs, cams, recs, where: str) -> None:
@@ -1287,6 +1291,7 @@ def write_outputs(out_dir, run: dict, meta: dict | None = None) -> dict:
     res = run["results"]
     hmap = run["hmap"]
     rows = [r.to_dict() for r in res]
+    plane = _board_plane_record(hmap)
     keys = [k for k in rows[0] if k != "flags"] + ["flags"]
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
@@ -1296,7 +1301,7 @@ def write_outputs(out_dir, run: dict, meta: dict | None = None) -> dict:
     with atomic_write(out / "deposits.csv", overwrite=False) as fh:
         fh.write(buf.getvalue())
     doc = {"model": "inspection", "version": 1, "summary": run["summary"],
-           "grid": hmap.grid.to_dict(), "z_board_mm": hmap.z_board_mm, "board_plane": _board_plane_record(hmap),
+           "grid": hmap.grid.to_dict(), "z_board_mm": hmap.z_board_mm, "board_plane": plane,
            "method": hmap.info.get("method"), "timing_s": run["timing_s"],
            "stage_correction_um": run.get("stage_correction_um"),
            **({"stage": run["stage"]} if run.get("stage") else {}),
@@ -1322,8 +1327,8 @@ def write_outputs(out_dir, run: dict, meta: dict | None = None) -> dict:
                            {"dataset": run.get("dataset"), "images": run.get("n_images"),
                             **({"grey levels": _grey_line(run["grey_levels"])} if run.get("grey_levels") else {}),
                             **({"board tilt": "{:.2f} / {:.2f} mrad about x / y (fitted on the bare board; the "
-                                "heights are above that plane)".format(*_board_plane_record(hmap)["tilt_mrad"])}
-                               if hmap.board_plane is not None else {}),
+                                "heights are above that plane)".format(*plane["tilt_mrad"])}
+                               if plane["fitted"] else {}),
                             **run["summary"]["flags"],
                             "blur corrected": f"{run.get('blur_um', 0.0):.2f} um ({run.get('blur_source')})",
                             "calibration's share of u": run.get("calibration_uncertainty"),
