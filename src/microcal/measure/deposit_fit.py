@@ -466,9 +466,10 @@ def _levenberg_marquardt(model, q0, lo, hi, scale, max_it: int, loss: str, xtol:
     return q, pt, cost, max_it, 0
 
 
-def _warm_start(q0, warm: CapFit, views: tuple, xc: float, yc: float, fix_plane: bool):
+def _warm_start(q0, warm: CapFit, views: tuple, xc: float, yc: float, fix_plane):
     """``q0`` with the solution of an earlier fit of the same deposit in it:
-    its centre, cap and (unless held) plane, re-expressed about this
+    its centre, cap and (unless held) plane (``fix_plane="slopes"``: its
+    offset, the slopes of ``q0``), re-expressed about this
     window's centre ``(xc, yc)``, and its photometric parameters when it saw
     the same views in the same order (they are relative to the first)."""
     q = np.array(q0, float)
@@ -476,9 +477,11 @@ def _warm_start(q0, warm: CapFit, views: tuple, xc: float, yc: float, fix_plane:
         return q
     sx, sy = xc - warm.centre_mm[0], yc - warm.centre_mm[1]
     q[0], q[1], q[2], q[3] = warm.x_mm - xc, warm.y_mm - yc, warm.a_mm, warm.h_mm
-    if not fix_plane and np.all(np.isfinite(warm.plane)):
+    if fix_plane is not True and np.all(np.isfinite(warm.plane)):
         p0, p1, p2 = warm.plane
         q[4:7] = (p0 + p1 * sx + p2 * sy, p1, p2)
+        if fix_plane == "slopes":
+            q[5:7] = q0[5:7]
     if warm.views == views and len(warm.photometric) == q.size - 7:
         ph = np.asarray(warm.photometric, float).reshape(-1, _NS).copy()
         ph[:, 0] += ph[:, 2] * sx + ph[:, 3] * sy   # the gain about the new centre
@@ -570,8 +573,15 @@ def _models(coefs, cameras, cell_xy, z_ref: float, sel, loss: str, blur_mm: floa
 
 
 
+#: The largest board slope a fit's own plane may take (50 mrad, ten times a
+#: PCB tilted in its clamp on the bench): on a 2 x 1 pair of 512 x 512
+#: crops a 5 nl deposit's own plane took slopes of -0.2 / -0.13 and read
+#: it 240 % (true 99 %), flagged excess; the bench's boards never come near.
+MAX_SLOPE = 0.05
+
+
 def fit_cap(coefs, cameras, cell_xy, z_ref: float, start, weight=None,
-            max_nfev: int = 30, loss: str = "soft_l1", fix_plane: bool = False,
+            max_nfev: int = 30, loss: str = "soft_l1", fix_plane: bool | str = False,
             warm: CapFit | None = None, uncertainty: bool = True, blur_mm: float = 0.0,
             kernel: bool = True, ftol: float = 1e-6) -> CapFit:
     """Fit the cap-on-plane model (module docstring) to one deposit's window.
@@ -594,9 +604,14 @@ def fit_cap(coefs, cameras, cell_xy, z_ref: float, start, weight=None,
         ``p0`` (mm), ``p1, p2``.
     weight : (r, c) bool, optional
         Cells to use (default all).
-    fix_plane : bool
+    fix_plane : bool or "slopes"
         Keep the board plane ``p0, p1, p2`` of ``start`` (e.g. a plane
-        pooled over the neighbouring deposits, :func:`pooled_planes`).
+        pooled over the neighbouring deposits, :func:`pooled_planes`);
+        ``"slopes"``: keep its slopes ``p1, p2`` and fit its offset (a
+        deposit with too few neighbours to pool over: its own window's
+        board, mostly an untextured pad, hardly tells a slope, and a free
+        one took up part of the cap).  The free slopes are bounded by
+        :data:`MAX_SLOPE` either way.
     warm : CapFit, optional
         An earlier fit of the same deposit (another resampling plane, or the
         plane now held): the solver starts from its solution, photometric
@@ -638,15 +653,15 @@ def fit_cap(coefs, cameras, cell_xy, z_ref: float, start, weight=None,
 
     q0 = np.concatenate([np.asarray(start, float), np.tile([1.0, 0.0, 0.0, 0.0], nv - 1)])
     scale = np.concatenate([[1e-3, 1e-3, 1e-3, 1e-3, 1e-3, 1e-3, 1e-3], np.tile([1e-2, 1.0, 1e-2, 1e-2], nv - 1)])
-    lo = np.concatenate([[-np.inf, -np.inf, 0.2 * start[2], 1e-3, -np.inf, -np.inf, -np.inf],
+    lo = np.concatenate([[-np.inf, -np.inf, 0.2 * start[2], 1e-3, -np.inf, -MAX_SLOPE, -MAX_SLOPE],
                          np.tile([0.5, -np.inf, -np.inf, -np.inf], nv - 1)])
-    hi = np.concatenate([[np.inf, np.inf, 3.0 * start[2], 2.0 * start[2], np.inf, np.inf, np.inf],
+    hi = np.concatenate([[np.inf, np.inf, 3.0 * start[2], 2.0 * start[2], np.inf, MAX_SLOPE, MAX_SLOPE],
                          np.tile([2.0, np.inf, np.inf, np.inf], nv - 1)])
     views = tuple((float(c.C[0]), float(c.C[1])) for c in cameras)
     if warm is not None:
         q0 = _warm_start(q0, warm, views, xc, yc, fix_plane)
     q0 = np.clip(q0, lo + 1e-9, hi - 1e-9)
-    fixed = np.array([4, 5, 6]) if fix_plane else None
+    fixed = (np.array([5, 6]) if fix_plane == "slopes" else np.array([4, 5, 6])) if fix_plane else None
     p, pt, cost, it, status = _levenberg_marquardt(model, q0, lo, hi, scale, max_nfev, loss, ftol=ftol, fixed=fixed)
     message = f"{_STATUS[status]} after {it} iterations"
     a, h = float(p[2]), float(p[3])
@@ -734,7 +749,7 @@ def held_plane_uncertainty(fit: CapFit, u_plane_mm: float) -> tuple[float, float
 def fit_deposit(images, cameras, centre_mm, a_mm: float, h_mm: float, z_board_mm: float, *,
                 cell_mm: float = 0.01, window_mm: float | None = None, others_mm=None,
                 edge_cells: float = 2.5, rounds: int = 1, band_at_start: bool = False, plane=None,
-                ortho=None, highpass_mm: float = 0.0, **solver) -> CapFit:
+                slopes=None, ortho=None, highpass_mm: float = 0.0, **solver) -> CapFit:
     """Fit one deposit seen by ``images`` (through ``cameras``).
 
     Parameters
@@ -762,6 +777,9 @@ def fit_deposit(images, cameras, centre_mm, a_mm: float, h_mm: float, z_board_mm
     plane : (3,) float, optional
         ``(z, dz/dx, dz/dy)`` of the board plane at ``centre_mm``, held fixed
         (default: fitted with the deposit).
+    slopes : (2,) float, optional
+        ``(dz/dx, dz/dy)`` of the board held, its offset fitted from
+        ``z_board_mm`` (``fit_cap(fix_plane="slopes")``; not with ``plane``).
     ortho : tuple, optional
         ``(views, grid, z_ref)`` of the whole height map
         (:func:`map_orthos`): the window is cut from the views
@@ -832,10 +850,11 @@ def fit_deposit(images, cameras, centre_mm, a_mm: float, h_mm: float, z_board_mm
     # a margin for the warp (the largest displacement is ~2 cells per 100 um)
     keep[:4] = keep[-4:] = False
     keep[:, :4] = keep[:, -4:] = False
-    pl = [z_board_mm, 0.0, 0.0] if plane is None else [float(v) for v in plane]
+    pl = [z_board_mm, *((0.0, 0.0) if slopes is None else (float(v) for v in slopes))] if plane is None \
+        else [float(v) for v in plane]
     start = [0.0, 0.0, a_mm, h_mm, *pl]
-    if plane is not None:
-        solver["fix_plane"] = True
+    if plane is not None or slopes is not None:
+        solver["fix_plane"] = True if plane is not None else "slopes"
     geo = (X, Y, float(c[0]), float(c[1]), grid.origin_mm, cell_mm)
     if band_at_start and edge_cells > 0:
         keep &= np.abs(d0 - a_mm) >= edge_cells * cell_mm

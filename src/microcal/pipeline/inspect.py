@@ -67,7 +67,7 @@ FIRST_PASS_FTOL = 1e-5
 def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=None, *,
              cell_mm: float = 0.01, grid=None, plane_rounds: int = 1, progress=None,
              warm_start: bool = True, blur_mm: float = 0.0, held_window=HELD_WINDOW, only=None,
-             ortho=None, glare_highpass_mm: float = 0.0) -> int:
+             ortho=None, glare_highpass_mm: float = 0.0, board_slopes=(0.0, 0.0)) -> int:
     """Measure the deposits again by least-squares image matching of a cap
     on a local board plane (:func:`microcal.measure.deposit_fit.fit_deposit`),
     started from the dense map's figures, and replace them in ``results``
@@ -102,7 +102,9 @@ def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=No
     it are its neighbours).  ``ortho``: the views already resampled onto
     ``grid`` at ``z_board_mm`` with ``cameras``
     (:func:`microcal.measure.deposit_fit.map_orthos`), else they are.
-    ``glare_highpass_mm`` > 0: deposits of
+    ``board_slopes``: the height map's board plane's (dz/dx, dz/dy), held
+    for a deposit with fewer than four fitted neighbours within 4 mm to
+    pool a plane over.  ``glare_highpass_mm`` > 0: deposits of
     :data:`~microcal.measure.deposit_fit.SHADING_MIN_DIAMETER_MM` or more
     are fitted on views high-passed at that sigma (shiny paste; off by
     default, docs/inspection.md).
@@ -129,7 +131,7 @@ def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=No
     # first pass: each deposit with its own board plane (deposits in
     # parallel threads: a fit's evaluations, most of its time, run without
     # the GIL, measure.cap_kernel; its window's set-up and covariance hold it)
-    def first_fit(n, prev=None, uncertainty=False):
+    def first_fit(n, prev=None, uncertainty=False, slopes=None):
         r = results[n]
         c = program.to_stage([r.centroid_x_mm, r.centroid_y_mm])
         a0 = float(np.sqrt(r.area_mm2 / np.pi))
@@ -141,6 +143,7 @@ def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=No
         # same window, the views resampled a little higher or lower)
         f = fit_deposit(images, cameras, c, a0, h0, z_ref, cell_mm=cell_mm, others_mm=centres[near],
                         rounds=0, ortho=ortho, highpass_mm=float(hp[n]), uncertainty=uncertainty, blur_mm=blur_mm,
+                        slopes=slopes,
                         ftol=FIRST_PASS_FTOL if not uncertainty else 1e-6,
                         **({"warm": prev} if warm_start and prev is not None else {}))
         return n, f, c, near
@@ -204,10 +207,12 @@ def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=No
                              **({"warm": f} if warm_start else {}))
             if f2.success:
                 return (n, f2, *held_plane_uncertainty(f2, u_pooled[n]))
-        # the first pass's fit stands: again from its own solution, now with
-        # the covariance (the first pass leaves it out, most fits being
-        # replaced by a later round's or the held plane's)
-        f1 = first_fit(n, f, uncertainty=True)[1]
+        # too few neighbours to pool over (a sparse board): the plane's offset
+        # fitted with the deposit, its slopes held at the height map's
+        # board's; else the first pass's fit stands, again from its own
+        # solution, now with the covariance (the first pass leaves it out,
+        # most fits being replaced by a later round's or the held plane's)
+        f1 = first_fit(n, f, uncertainty=True, slopes=None if np.all(np.isfinite(pl)) else board_slopes)[1]
         if f1.success:
             f = f1
         return n, f, f.u_volume_nl, f.u_h_mm
@@ -1176,13 +1181,20 @@ def _fit_area(dense: dict, imgs, cams, cams_fit, prog, ctx: dict) -> dict:
                                                  str(ctx["cam_name"]))
     fit_caps(res, imgs, cams_fit, prog, hmap.z_board_mm, ctx["thresholds"], cell_mm=ctx["cell_mm"], grid=hmap.grid,
              blur_mm=float(blur_mm), progress=lambda k: tick("fit", k / n), only=ctx.get("only"),
-             ortho=ctx.get("ortho"), glare_highpass_mm=ctx.get("glare_highpass_mm", 0.0))
+             ortho=ctx.get("ortho"), glare_highpass_mm=ctx.get("glare_highpass_mm", 0.0),
+             board_slopes=(0.0, 0.0) if hmap.board_plane is None else tuple(hmap.board_plane[1:3]))
     fid = ctx.get("fiducials_mm")
     _stage_share(res, ctx["registration"], prog, hmap.z_board_mm, ctx["stage_mm"], ctx["thresholds"],
                  None if fid is None else fid[:3])
     cal_u, w = _calibration_share(res, ctx["cal"], ctx.get("all_cameras", cams), prog, hmap.z_board_mm,
                                   ctx["thresholds"], str(ctx["cam_name"]),
                                   None if fid is None else (np.c_[fid[0], fid[3]], fid[2]))
+    # a fit whose covariance could not be had (its refit with it failed) is
+    # judged on the plain volume window, as a dense figure is: said so
+    bare = [r.id for r in res if r.method == "cap-fit" and not np.isfinite(r.volume_u_pct)]
+    if bare:
+        w = w + [f"{len(bare)} deposit(s) fitted without an uncertainty (ids {', '.join(map(str, bare[:10]))}"
+                 f"{', ...' if len(bare) > 10 else ''}): judged on the plain volume window, no guard band"]
     return {"blur_warnings": warnings, "warnings": w, "calibration_uncertainty": cal_u, "blur_mm": blur_mm,
             "blur_source": blur_source, "fit_s": time.perf_counter() - t0}
 
