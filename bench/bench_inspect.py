@@ -393,22 +393,29 @@ def specular(n_boards: int, cams: dict) -> dict:
     with the paste's specular lobe (``simulate board --specular``: DN at
     the mirror direction of the ring light, Gaussian in the half-vector's
     angle, sigma 8 deg): a view-dependent glow on each cap, which no
-    per-view gain and offset models; each at the defaults and with
-    ``--glare-highpass-um 120`` (the deposits of 0.6 mm or more fitted on
-    high-passed views)."""
+    per-view gain and offset models; each at the default (``auto``: the
+    high-pass where the first fits find the paste shiny, with the glare
+    scores each board got), never (``--glare-highpass-um 0``) and always
+    (``120``: the deposits of 0.6 mm or more fitted on high-passed views)."""
     from microcal.pipeline.inspect import inspect_dataset
 
     out = {}
-    for hp in (0.0, 0.12):
+    for name, hp in (("auto", None), ("never", 0.0), ("120 um", 0.12)):
         for lobe in (0.0,) + LOBES:
-            rows = []
+            rows, scores = [], []
             for k in range(n_boards):
                 d = board(k, tag=f"_spec{int(lobe)}" if lobe else "", specular=lobe)
-                rows += errors(inspect_dataset(d, cams["mcco"], glare_highpass_mm=hp), read_json(d / "truth.json"))
-            out[f"lobe {lobe:g} DN, high-pass {1000 * hp:g} um"] = summarise(rows)
+                run = inspect_dataset(d, cams["mcco"], glare_highpass_mm=hp)
+                rows += errors(run, read_json(d / "truth.json"))
+                if isinstance(run.get("glare"), list):
+                    scores += [round(v["score"], 2) for v in run["glare"]]
+            s = summarise(rows)
+            s["glare_scores"] = scores
+            out[f"lobe {lobe:g} DN, high-pass {name}"] = s
     print(f"\n== Specular paste (boards 0-{n_boards - 1}, our MCCo camera, RMS over the good deposits) ==")
     for name, s in out.items():
-        print(f"{name}: {_group_line(s)}", flush=True)
+        sc = f", glare scores {s['glare_scores']}" if s["glare_scores"] else ""
+        print(f"{name}: {_group_line(s)}{sc}", flush=True)
     return out
 
 

@@ -643,4 +643,8 @@ def build_corpus(root: Path, base: Path, *, seed: int = 0, tele: Path | None = N
             cases.append(Case("signals", f"demo {signal.Signals(sig).name} at 8 s",
                               ["demo", "--quick", "--out", str(sdir / "demo")], expect=(code, 0),
                               outputs=[str(sdir / "demo")], signal=(int(sig), 8.0), fast=False))
+    # ---- microcal inspect: a small simulated board, broken one input at a time
+    from inspect_corpus import inspect_cases
+
+    cases += inspect_cases(root / "inspect", Case, BAD_VALUES, _label, _set, full=full)
     return cases

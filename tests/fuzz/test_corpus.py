@@ -24,17 +24,17 @@ def corpus(tmp_path_factory):
 
 
 def _ci_part(cases):
-    """Every output and option case, and a seeded third of the others (CI time)."""
+    """Every output, option and inspect case, and a seeded third of the others (CI time)."""
     import random
 
     pick = random.Random(7)
-    return [c for c in cases if c.category in ("outputs", "options") or pick.random() < 0.33]
+    return [c for c in cases if c.category in ("outputs", "options", "inspect") or pick.random() < 0.33]
 
 
 def test_corpus_is_large(corpus):
     assert len(corpus) >= 500
     assert {c.category for c in corpus} >= {"manifest", "image", "target", "camera", "correspondences",
-                                             "outputs", "options"}
+                                             "outputs", "options", "inspect"}
 
 
 def test_fast_corpus_in_process(corpus, capsys, monkeypatch):

@@ -127,7 +127,7 @@ def test_blur_out_of_range(board, tmp_path, value, one_line_error):
 def test_glare_highpass_out_of_range(board, tmp_path, one_line_error):
     d, cam, _ = board
     one_line_error(run("inspect", d, "--camera", cam, "--out", tmp_path / "o", "--glare-highpass-um=5000"),
-                   "--glare-highpass-um", "0 (off) to 1000")
+                   "--glare-highpass-um", "auto, or a high-pass sigma in um, 0 (never) to 1000")
     assert not (tmp_path / "o").exists()
 
 
@@ -304,11 +304,13 @@ def test_a_program_that_does_not_match_the_board_is_said_so(board, tmp_path):
                    for w in json.loads((out2 / "deposits.json").read_text())["warnings"])
 
 
-@pytest.mark.parametrize("value", [-5.0, float("nan"), 5000.0])
+@pytest.mark.parametrize("value", ["-5", "nan", "5000", "shiny", ""])
 def test_glare_highpass_values_checked_before_any_work(value):
     from microcal.cli.inspect import _checked_options
     from microcal.errors import InputError
 
-    with pytest.raises(InputError, match="--glare-highpass-um: expected a high-pass sigma in um, 0 .off. to 1000"):
+    with pytest.raises(InputError, match="--glare-highpass-um: expected auto, or a high-pass sigma in um, "
+                                         "0 .never. to 1000"):
         _checked_options("", None, None, 0.5, None, False, None, value)
-    assert _checked_options("", None, None, 0.5, None, False, None, 120.0) is None
+    assert _checked_options("", None, None, 0.5, None, False, None, "120") == (None, 120.0)
+    assert _checked_options("", None, None, 0.5, None, False, None, "Auto") == (None, None)

@@ -10,7 +10,8 @@ import typer
 
 
 def _checked_options(origin: str, blur_um, tile_mm, fiducial_search_mm: float, stage_repeat_um,
-                     both_fiducial_options: bool, bit_depth=None, glare_highpass_um: float = 0.0):
+                     both_fiducial_options: bool, bit_depth=None, glare_highpass_um: str = "auto",
+                     cell_um: float = 10.0):
     """The inspect command's options checked before minutes of work (one
     line naming the option and what was expected), and the board origin."""
     from microcal.errors import InputError
@@ -33,12 +34,19 @@ def _checked_options(origin: str, blur_um, tile_mm, fiducial_search_mm: float, s
                          f"got {stage_repeat_um!r}")
     if both_fiducial_options:
         raise InputError("--fiducials and --no-fiducials: give one or the other")
-    if not (0.0 <= glare_highpass_um <= 1000.0):
-        raise InputError(f"--glare-highpass-um: expected a high-pass sigma in um, 0 (off) to 1000, got "
-                         f"{glare_highpass_um!r}")
+    glare = None
+    if str(glare_highpass_um).strip().lower() != "auto":
+        try:
+            glare = float(glare_highpass_um)
+            assert 0.0 <= glare <= 1000.0
+        except (ValueError, AssertionError):
+            raise InputError(f"--glare-highpass-um: expected auto, or a high-pass sigma in um, 0 (never) to "
+                             f"1000, got {glare_highpass_um!r}") from None
+    if not (1.0 <= cell_um <= 100.0):
+        raise InputError(f"--cell-um: expected the height map's cell in um, 1 to 100, got {cell_um!r}")
     if bit_depth is not None and not 8 <= bit_depth <= 16:
         raise InputError(f"--bit-depth: expected the sensor's bits per grey level, 8 to 16, got {bit_depth!r}")
-    return org
+    return org, glare
 
 
 def register(app: typer.Typer) -> None:
@@ -90,10 +98,12 @@ def register(app: typer.Typer) -> None:
         bit_depth: int = typer.Option(None, "--bit-depth", help="Bits per grey level of 16-bit images (e.g. 12 "
                                       "for 12-bit data in 16-bit files). Default: the dataset's "
                                       "camera.bit_depth, else the fewest that hold the largest grey level."),
-        glare_highpass_um: float = typer.Option(0.0, "--glare-highpass-um", help="Shiny paste: fit the "
-                                                "deposits of 0.6 mm or more on the images high-passed at this "
-                                                "sigma, um (120 against a specular glow; costs some accuracy "
-                                                "on matte paste and on short baselines; 0: off)."),
+        glare_highpass_um: str = typer.Option("auto", "--glare-highpass-um", help="Shiny paste: fit the "
+                                              "deposits of 0.6 mm or more on the images high-passed at this "
+                                              "sigma, um (against a specular glow; it costs some accuracy on "
+                                              "matte paste). auto: at 120 um where the first fits find the "
+                                              "paste shiny (the views' smooth disagreement over the caps), "
+                                              "else not; 0: never."),
         cell_um: float = typer.Option(10.0, "--cell-um", help="Height map cell, um."),
         tile_mm: float = typer.Option(None, "--tile-mm", help="Inspect the board in square tiles of this side, "
                                       "mm, each with the images that reach it (memory stays at a tile's). "
@@ -115,8 +125,8 @@ def register(app: typer.Typer) -> None:
         from microcal.io import to_jsonable
         from microcal.pipeline.inspect import check_output_folder, inspect_dataset, write_outputs
 
-        org = _checked_options(origin, blur_um, tile_mm, fiducial_search_mm, stage_repeat_um,
-                               no_fiducials and fiducials is not None, bit_depth, glare_highpass_um)
+        org, glare = _checked_options(origin, blur_um, tile_mm, fiducial_search_mm, stage_repeat_um,
+                               no_fiducials and fiducials is not None, bit_depth, glare_highpass_um, cell_um)
         check_output_folder(out)          # before minutes of work, not after
         th = Thresholds(missing_pct=missing_pct, insufficient_pct=insufficient_pct, excess_pct=excess_pct,
                         offset_fraction=offset_fraction, missing_texture_dn=missing_texture_dn, guard=guard,
@@ -131,7 +141,7 @@ def register(app: typer.Typer) -> None:
                                   fiducials=False if no_fiducials else fiducials,
                                   fiducial_search_mm=fiducial_search_mm, stage_repeat_um=stage_repeat_um,
                                   placement_scale=False if rigid_placement else None, bit_depth=bit_depth,
-                                  glare_highpass_mm=1e-3 * glare_highpass_um,
+                                  glare_highpass_mm=None if glare is None else 1e-3 * glare,
                                   progress=lambda step, f: bar.update(task, description=step,
                                                                       completed=f))
         for w in run.get("warnings", []):

@@ -22,10 +22,23 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["READINGS", "Reduced", "motion_scores", "neighbour_scores"]
+__all__ = ["READINGS", "Reduced", "motion_scores", "neighbour_scores", "same_pictures"]
 
 #: The smallest patch (half its side, in reduced pixels) a pair is scored on.
 MIN_HALF = 16
+
+#: Half the side of the patch a pair is scored on, in the images' own
+#: pixels (2.3 mm of the bench's board; 48 px of the 2048 x 2048 images
+#: reduced 4 x 4): as much board whatever the reduction, so a smaller
+#: image's patch holds several deposits, not one.  At 48 reduced pixels
+#: whatever the factor, a 768 x 768 board (not reduced: 0.6 mm, one
+#: deposit of the 1.5 mm grid) scored a stage read with y negated 0.67
+#: where it put the board and 0.88 as given, and 0.71-0.76 against
+#: 0.86-0.90 with the board 1 mm above or below the focus (its blur
+#: blending one deposit into the next): too close to stop it; now every
+#: wrong reading 0.16-0.18 against 0.99 (the bench's 2048 x 2048 boards:
+#: 48 reduced pixels, as before).
+HALF_PX = 192
 
 #: The readings of the stage tested: the matrix that takes the stage
 #: move between two images as given to the camera's move under it.
@@ -87,21 +100,50 @@ def _reduced(images, factor) -> Reduced:
     return images if isinstance(images, Reduced) else Reduced(images, factor)
 
 
+#: Where the patch at the point between two cameras is plain (grey levels
+#: spreading by less than :data:`MIN_PATCH_SD`), the points tried instead,
+#: across the baseline in units of the patch's side (a 3 x 3 board of
+#: 768 x 768 crops had bare mask there on both of its nearest pairs and
+#: scored 0.22 as given, its diagonal pairs 0.98-0.99).
+ACROSS = (1.0, -1.0, 2.0, -2.0)
+
+
 def _score(small_i, small_j, cam_i, cam_j, z_mm: float, dz_mm: float, factor: int, half: int,
            min_sd: float = 1e-3) -> float:
     """The best normalised cross-correlation of image j's patch at the
     point between the two cameras at ``Z = z_mm`` with image i near where
     that point appears in it (within the shift of +-``dz_mm`` of depth);
-    NaN where the patch or the search leaves an image, or the patch's grey
-    levels spread by less than ``min_sd``."""
+    where that patch is plain, at the first point across the baseline
+    (:data:`ACROSS`) whose patch is not; NaN where the patch or the search
+    leaves an image, or the patch's grey levels spread by less than
+    ``min_sd``."""
+    mid = 0.5 * (np.asarray(cam_i.C, float)[:2] + np.asarray(cam_j.C, float)[:2])
+    b = np.asarray(cam_j.C, float)[:2] - np.asarray(cam_i.C, float)[:2]
+    across = np.array([-b[1], b[0]]) / max(float(np.hypot(*b)), 1e-12)
+    # a patch's side on the board (mm): its pixels at the cameras' distance
+    side = 2 * half * factor * float(cam_j.C[2] - z_mm) / float(cam_j.K[0, 0])
+    first = _score_at(small_i, small_j, cam_i, cam_j, mid, z_mm, dz_mm, factor, half, min_sd)
+    if first[1] >= MIN_PATCH_SD or not np.isfinite(first[1]):
+        return first[0]
+    for t in ACROSS:
+        s, sd = _score_at(small_i, small_j, cam_i, cam_j, mid + t * side * across, z_mm, dz_mm, factor, half, min_sd)
+        if np.isfinite(sd) and sd >= MIN_PATCH_SD:
+            return s
+    return first[0]
+
+
+def _score_at(small_i, small_j, cam_i, cam_j, xy, z_mm: float, dz_mm: float, factor: int, half: int,
+              min_sd: float) -> tuple[float, float]:
+    """:func:`_score` at the board point ``xy``: ``(score, the patch's grey-
+    level sd)``, ``(NaN, NaN)`` where the patch or the search leaves an
+    image."""
     import cv2
 
-    xy = 0.5 * (np.asarray(cam_i.C, float)[:2] + np.asarray(cam_j.C, float)[:2])
     P = np.array([[xy[0], xy[1], z] for z in (z_mm - dz_mm, z_mm, z_mm + dz_mm)])
     ui = np.asarray(cam_i.project(P, on_fail="nan"), float) / factor
     uj = np.asarray(cam_j.project(P, on_fail="nan"), float) / factor
     if not (np.all(np.isfinite(ui)) and np.all(np.isfinite(uj))):
-        return float("nan")
+        return float("nan"), float("nan")
     # the patch of j at the point; the search in i around it, as wide as the
     # depth's range moves the point between the two images, and 4 px on
     d = (ui - ui[1]) - (uj - uj[1])
@@ -114,16 +156,17 @@ def _score(small_i, small_j, cam_i, cam_j, z_mm: float, dz_mm: float, factor: in
                hi - 1 - ci[1] - r)
     half = min(half, int(room))
     if half < MIN_HALF:
-        return float("nan")
+        return float("nan"), float("nan")
     tpl = small_j[cj[1] - half:cj[1] + half, cj[0] - half:cj[0] + half]
-    if float(tpl.std()) < min_sd:
-        return float("nan")
+    sd = float(tpl.std())
+    if sd < min_sd:
+        return float("nan"), sd
     area = small_i[ci[1] - half - r:ci[1] + half + r, ci[0] - half - r:ci[0] + half + r]
-    return float(cv2.matchTemplate(area, tpl, cv2.TM_CCOEFF_NORMED).max())
+    return float(cv2.matchTemplate(area, tpl, cv2.TM_CCOEFF_NORMED).max()), sd
 
 
 def motion_scores(images, cameras, z_mm: float = 0.0, dz_mm: float = 2.0, factor: int | None = None,
-                  half: int = 48) -> tuple[list, dict]:
+                  half: int | None = None, min_sd: float = 1e-3, readings=None) -> tuple[list, dict]:
     """How well the board images agree where each reading of the stage
     (:data:`READINGS`) puts the board (module docstring), on the nearest
     pair along x and the nearest along y: ``(pairs, {reading: score})``,
@@ -131,17 +174,21 @@ def motion_scores(images, cameras, z_mm: float = 0.0, dz_mm: float = 2.0, factor
     where a reading puts the point outside an image).  On a pair along x
     alone the readings that differ only in y tie.  ``cameras``: the
     images' cameras placed as given (the same R); the board is looked for
-    within ``z_mm +- dz_mm``."""
+    within ``z_mm +- dz_mm``.  ``min_sd``: a plainer patch scores NaN
+    (:data:`MIN_PATCH_SD`: only evidence); ``readings``: the names of
+    those to score (default all)."""
     pairs = _nearest_pairs(cameras)
     small = _reduced(images, factor)
-    out = {name: float("inf") for name in READINGS}
+    half = HALF_PX // small.factor if half is None else int(half)
+    use = {k: READINGS[k] for k in (READINGS if readings is None else readings)}
+    out = {name: float("inf") for name in use}
     for i, j in pairs:
         ci, cj = cameras[i], cameras[j]
         base = np.asarray(cj.C, float)[:2] - np.asarray(ci.C, float)[:2]
-        for name, M in READINGS.items():
+        for name, M in use.items():
             C = np.asarray(cj.C, float).copy()
             C[:2] = np.asarray(ci.C, float)[:2] + M @ base
-            s = _score(small[i], small[j], ci, cj.with_pose(cj.R, C), z_mm, dz_mm, small.factor, half)
+            s = _score(small[i], small[j], ci, cj.with_pose(cj.R, C), z_mm, dz_mm, small.factor, half, min_sd)
             out[name] = float("nan") if not np.isfinite(s) or np.isnan(out[name]) else min(out[name], s)
     return pairs, ({} if not pairs else out)
 
@@ -165,7 +212,7 @@ def _neighbour_pairs(cameras) -> list:
 
 
 def neighbour_scores(images, cameras, z_mm: float = 0.0, dz_mm: float = 2.0, factor: int | None = None,
-                     half: int = 48) -> dict:
+                     half: int | None = None) -> dict:
     """How well each pair of neighbouring images (:func:`_neighbour_pairs`)
     agrees where their stage positions as given put the board (the score
     of :func:`motion_scores`): ``{(i, j): score}``, NaN where the patch
@@ -173,8 +220,27 @@ def neighbour_scores(images, cameras, z_mm: float = 0.0, dz_mm: float = 2.0, fac
     image in another's place (the images' order against their stage
     positions) agrees with none of its neighbours, the others with theirs."""
     small = _reduced(images, factor)
+    half = HALF_PX // small.factor if half is None else int(half)
     out = {}
     for i, j in _neighbour_pairs(cameras):
         out[(i, j)] = _score(small[i], small[j], cameras[i], cameras[j], z_mm, dz_mm, small.factor, half,
                              min_sd=MIN_PATCH_SD)
+    return out
+
+
+def same_pictures(images, cameras, factor: int | None = None, min_corr: float = 0.995) -> list:
+    """The pairs of neighbouring images (:func:`_neighbour_pairs`) that are
+    one picture, pixel for pixel (reduced, correlated at no shift to
+    ``min_corr`` or more), though their stage positions differ: a file
+    copied twice, or a camera that handed over its last frame again.  The
+    board moves under the camera between them, so two pictures of it agree
+    at no shift only as far as the plain parts of the board do."""
+    small = _reduced(images, factor)
+    out = []
+    for i, j in _neighbour_pairs(cameras):
+        a, b = (np.asarray(small[k], np.float64).ravel() for k in (i, j))
+        if a.shape != b.shape or a.std() < 1e-6 or b.std() < 1e-6:
+            continue
+        if float(np.corrcoef(a, b)[0, 1]) >= min_corr:
+            out.append((i, j))
     return out

@@ -891,13 +891,14 @@ def _in_box(sl, outer):
 
 
 def _axis_pairs(cameras, views) -> list:
-    """Image pairs whose baseline is along x or y and that share cells."""
+    """Image pairs whose baseline is along x or y and that share cells
+    (two images from one stage position, no baseline, are no pair)."""
     pairs = []
     for i in range(len(cameras)):
         for j in range(i + 1, len(cameras)):
             b = np.asarray(cameras[j].C[:2]) - np.asarray(cameras[i].C[:2])
             ax = int(np.argmax(np.abs(b)))
-            if abs(b[1 - ax]) > 0.05 * abs(b[ax]):
+            if abs(b[ax]) < 1e-6 or abs(b[1 - ax]) > 0.05 * abs(b[ax]):
                 continue
             sl = _overlap(views[i], views[j])
             if sl is not None and (views[i].cut(sl)[1] & views[j].cut(sl)[1]).sum() > 100:

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import csv
 import io
+import json
 from pathlib import Path
 
 import numpy as np
@@ -21,11 +22,14 @@ OUTPUT_FILES = ("deposits.csv", "deposits.json", "height_um.tiff", "height.png",
                 "report.html")
 
 
-def board_cameras(camera, records, where: str) -> list:
+def board_cameras(camera, records, where: str, camera_name: str = "the camera model") -> list:
     """One PinholeCamera per board image: the calibrated intrinsics and
     orientation (pose 0), the centre moved by the stage from where the
     calibration placed it: ``C = C_0 + (s - s_0, 0)`` when the calibration
     recorded its stage position ``s_0``, else ``(s_x, s_y, C_0z)``."""
+    if hasattr(camera, "camera") and len(camera.R) == 0:
+        raise InputError(f"{camera_name}: poses: expected the calibration's "
+                         "poses (pose 0 places the camera over the board), got none")
     cam0 = camera.camera(0) if hasattr(camera, "camera") else camera
     st = getattr(camera, "stage_xy_mm", None)
     s0 = np.asarray(st[0], float) if st and st[0] is not None else None
@@ -67,7 +71,7 @@ FIRST_PASS_FTOL = 1e-5
 def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=None, *,
              cell_mm: float = 0.01, grid=None, plane_rounds: int = 1, progress=None,
              warm_start: bool = True, blur_mm: float = 0.0, held_window=HELD_WINDOW, only=None,
-             ortho=None, glare_highpass_mm: float = 0.0, board_slopes=(0.0, 0.0)) -> int:
+             ortho=None, glare_highpass_mm: float | None = 0.0, board_slopes=(0.0, 0.0), info=None) -> int:
     """Measure the deposits again by least-squares image matching of a cap
     on a local board plane (:func:`microcal.measure.deposit_fit.fit_deposit`),
     started from the dense map's figures, and replace them in ``results``
@@ -106,8 +110,10 @@ def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=No
     for a deposit with fewer than four fitted neighbours within 4 mm to
     pool a plane over.  ``glare_highpass_mm`` > 0: deposits of
     :data:`~microcal.measure.deposit_fit.SHADING_MIN_DIAMETER_MM` or more
-    are fitted on views high-passed at that sigma (shiny paste; off by
-    default, docs/inspection.md).
+    are fitted on views high-passed at that sigma (shiny paste); 0: never;
+    None: at :data:`GLARE_HIGHPASS_MM` when the first pass's fits find the
+    paste shiny (:func:`_glare_verdict`), the verdict in ``info["glare"]``
+    (a dict the caller gives).
     """
     from concurrent.futures import ThreadPoolExecutor
 
@@ -123,7 +129,8 @@ def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=No
     # with glare_highpass_mm, the larger deposits are fitted on views
     # high-passed against shiny paste's glow (deposit_fit._flatten)
     large = 1e-3 * np.asarray(program.diameter_um, float) >= SHADING_MIN_DIAMETER_MM
-    hp = np.where(large, float(glare_highpass_mm), 0.0)
+    auto = glare_highpass_mm is None
+    hp = np.where(large, 0.0 if auto else float(glare_highpass_mm), 0.0)
 
     todo = [n for n, r in enumerate(results)
             if not (set(r.flags) & {"not-seen", "missing", "bridged"}) and r.area_mm2 > 0 and r.height_max_um > 0
@@ -182,6 +189,16 @@ def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=No
             alpha = float(np.clip((z_new - last[1]) / (z_ref - last[0]), 0.0, 0.8))
         last = (z_ref, z_new)
         z_ref = (z_new - alpha * z_ref) / (1.0 - alpha)
+    if auto and ortho is not None:
+        # shiny paste told from matte by the first pass's fits, on the views
+        # they were fitted on; shiny: the large deposits fitted again on
+        # high-passed views (first_fit and second_fit read hp when called)
+        verdict = _glare_verdict(first, large, ortho, cameras, blur_mm)
+        if info is not None:
+            info["glare"] = verdict
+        if verdict["shiny"]:
+            hp[large] = GLARE_HIGHPASS_MM
+            _refit(first, [n for n in first if large[n]], first_fit)
     if grid is not None and abs(z_ref - ortho.z_ref) >= REFIT_PLANE_MM:
         # the held-plane pass at the plane the first pass found (ortho.z_ref:
         # the plane the views are resampled at now)
@@ -228,6 +245,49 @@ def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=No
     return done
 
 
+#: The high-pass sigma (mm) the large deposits of a board found shiny are
+#: fitted at (``inspect_dataset(glare_highpass_mm=None)``, the default):
+#: on the bench's boards with a 20 / 40 DN specular lobe it took the 50 nl
+#: error from 1.47 / 3.40 % to 0.52 / 0.70 % RMS.
+GLARE_HIGHPASS_MM = 0.12
+
+#: The most large deposits the glare verdict is scored on (evenly over the
+#: program): a median of 15 stands where the bench's matte and shiny
+#: boards' medians lie 6.6 x apart, at ~10 ms a deposit.
+GLARE_SCORED = 15
+
+
+def _refit(first: dict, items, first_fit) -> None:
+    """The first pass's fits of the deposits ``items`` made again from their
+    own (``first_fit(n, prev)``, in threads): replaced in ``first``, or
+    dropped where the new fit fails."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from microcal.measure.stereo import worker_threads
+
+    with ThreadPoolExecutor(max_workers=worker_threads()) as pool:
+        for n, f, c, near in pool.map(lambda n: first_fit(n, first[n][0]), items):
+            if f.success:
+                first[n] = (f, c, near)
+            else:
+                del first[n]
+
+
+def _glare_verdict(first: dict, large, ortho, cameras, blur_mm: float) -> dict:
+    """Whether a board's paste is shiny, from up to :data:`GLARE_SCORED`
+    of its large deposits' first-pass fits (:func:`microcal.measure.glare.glare_score`,
+    :func:`~microcal.measure.glare.board_glare`): ``{"shiny", "score",
+    "deposits", "threshold"}`` (``score`` the median, NaN when fewer than
+    three could be scored: no verdict, not shiny)."""
+    from microcal.measure.glare import GLARE_THRESHOLD, board_glare, glare_score
+
+    big = [n for n in sorted(first) if large[n]]
+    pick = [big[int(k)] for k in np.unique(np.linspace(0, len(big) - 1, min(len(big), GLARE_SCORED)).round())] \
+        if big else []
+    shiny, med, n = board_glare([glare_score(first[k][0], ortho, cameras, blur_mm=blur_mm) for k in pick])
+    return {"shiny": bool(shiny), "score": med, "deposits": int(n), "threshold": GLARE_THRESHOLD}
+
+
 def _board_program(ds, where: str, program, board_origin_mm, fiducials):
     """The print program (and the argument it came from) with its placement
     as given and the board's fiducials: the arguments, else what the
@@ -238,6 +298,7 @@ def _board_program(ds, where: str, program, board_origin_mm, fiducials):
     if not isinstance(board, dict):
         raise InputError(f"{where}: key 'board' must be an object")
     org = board_origin_mm if board_origin_mm is not None else board.get("origin_stage_xy_mm", (0.0, 0.0))
+    _check_board_keys(board, where)
     if program is None:
         if "program" not in board:
             raise InputError(f"{where}: no --program given and the manifest names none (board.program)")
@@ -250,6 +311,19 @@ def _board_program(ds, where: str, program, board_origin_mm, fiducials):
     if fiducials is not None:
         prog = prog.with_fiducials(fiducials if isinstance(fiducials, Fiducials) else read_fiducials(fiducials))
     return prog, program
+
+
+def _check_board_keys(board: dict, where: str) -> None:
+    """The manifest's ``board`` keys of the right kinds (a JSON ``true``
+    is no coordinate, a ``0`` no file name)."""
+    o = board.get("origin_stage_xy_mm")
+    if o is not None and not (isinstance(o, list) and len(o) == 2 and all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) for v in o)):
+        raise InputError(f"{where}: key 'board.origin_stage_xy_mm': expected [x, y] in mm, got {json.dumps(o)[:60]}")
+    for key in ("program", "fiducials"):
+        v = board.get(key)
+        if v is not None and not (isinstance(v, str) and v.strip()):
+            raise InputError(f"{where}: key 'board.{key}': expected a file name, got {json.dumps(v)[:60]}")
 
 
 #: A fiducial farther than this from where the others place the board is a
@@ -338,7 +412,7 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
                     blur_mm: float | None = None, tile_mm: float | None = None, progress=None,
                     fiducials=None, fiducial_search_mm: float = 0.5, stage_repeat_um: float | None = None,
                     placement_scale: bool | None = None, bit_depth: int | None = None,
-                    glare_highpass_mm: float = 0.0) -> dict:
+                    glare_highpass_mm: float | None = None) -> dict:
     """Inspect the board of a dataset.
 
     Parameters
@@ -371,10 +445,12 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
         True (default): every deposit the dense map found (not missing,
         not bridged) is measured again by the cap fit of
         :func:`fit_caps`; False: the dense map's figures.
-    glare_highpass_mm : float
+    glare_highpass_mm : float, optional
         Shiny paste: the deposits of 0.6 mm or more are fitted on views
-        high-passed at this Gaussian sigma (mm; 0.12 recommended; 0, the
-        default: off).  See docs/inspection.md, "Shiny paste".
+        high-passed at this Gaussian sigma (mm; 0: never); None (the
+        default): at :data:`GLARE_HIGHPASS_MM` when the first fits find the
+        paste shiny (:func:`fit_caps`; the result's ``"glare"``: each
+        area's verdict).  See docs/inspection.md, "Shiny paste".
     blur_mm : float, optional
         The blur's standard deviation on the board (mm; the optics' point
         spread and the pixel's area together).  The views of a curved
@@ -433,8 +509,8 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
     stage_um = _stage_repeat(ds, where, stage_repeat_um)
     cal = camera if hasattr(camera, "camera") else load_camera(camera)
     recs = _board_records(ds)
-    cams = board_cameras(cal, recs, where)
     cam_name = camera if isinstance(camera, (str, Path)) else "the camera"
+    cams = board_cameras(cal, recs, where, str(cam_name))
     if blur_mm is None and cal.blur is not None:
         check_blur_table(cal.blur, str(cam_name))
     imgs, grey, grey_w = _grey_levels(_load_images(recs, cams, cam_name), recs, ds, where, bit_depth)
@@ -498,11 +574,11 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
             blur_w += [w for w in f["blur_warnings"] if w not in blur_w]
             cal_w += [w for w in f["warnings"] if w not in cal_w]
             cal_u = f["calibration_uncertainty"]
-            blurs.append((f["blur_mm"], f["blur_source"]))
+            blurs.append((f["blur_mm"], f["blur_source"], f["glare"]))
             timing["fit"] += f["fit_s"]
         # in the order a user reads them: the blur, the stage, the calibration
         warnings = blur_w + reg_w + stage_w + cal_w
-    blur_mm, blur_source = (float(np.median([b for b, _ in blurs])), blurs[0][1]) if blurs else \
+    blur_mm, blur_source = (float(np.median([b[0] for b in blurs])), blurs[0][1]) if blurs else \
         (0.0, "not used (no cap fit)")
     if tiles is None:
         res, hmap, tile_info = dense[0]["results"], dense[0]["hmap"], None
@@ -514,10 +590,10 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
            "stage_correction_um": None if shifts is None or not np.all(np.isfinite(shifts))
            else [[round(1000 * float(v), 3) for v in d] for d in shifts],
            "dataset": str(ds.root), "n_images": len(imgs), "grey_levels": grey, "blur_um": 1000.0 * float(blur_mm),
-           "glare_highpass_um": 1000.0 * float(glare_highpass_mm),
+           **_glare_record(glare_highpass_mm, [b[2] for b in blurs]),
            "blur_source": blur_source, "calibration_uncertainty": cal_u,
            "warnings": grey_w + expo_w + (placement or {}).get("warnings", []) + warnings +
-           _most_flagged(res, program)}
+           _glare_warning([b[2] for b in blurs]) + _most_flagged(res, program)}
     if reg is not None:
         out["stage"] = stage
     if placement is not None:
@@ -851,11 +927,44 @@ def _bit_depth(span, recs, where: str, key: str, bit_depth) -> tuple[int, str, l
     return bits, "given" if key == "bit_depth" else f"the dataset's {key}", []
 
 
+def _glare_record(glare_highpass_mm, verdicts: list) -> dict:
+    """The result's glare high-pass (um, the sigma the large deposits were
+    fitted at: 0 none) and how it was chosen (``"glare"``: ``"given"``, or
+    each area's verdict, :func:`_glare_verdict`)."""
+    if glare_highpass_mm is not None:
+        return {"glare_highpass_um": 1000.0 * float(glare_highpass_mm), "glare": "given"}
+    shiny = any(v and v["shiny"] for v in verdicts)
+    return {"glare_highpass_um": 1000.0 * GLARE_HIGHPASS_MM if shiny else 0.0,
+            "glare": [v for v in verdicts if v is not None] or "not judged (no cap fit)"}
+
+
+def _glare_warning(verdicts: list) -> list:
+    """A line for an area whose paste the fits found shiny (the user's
+    paste or light changed, or the board is not what the program says)."""
+    shiny = [v for v in verdicts if v and v["shiny"]]
+    if not shiny:
+        return []
+    return [f"the paste looks shiny (glare score {shiny[0]['score']:.1f} over {shiny[0]['deposits']} deposits, "
+            f"matte below {shiny[0]['threshold']:g}): the deposits of 0.6 mm or more were fitted on images "
+            f"high-passed at {1000.0 * GLARE_HIGHPASS_MM:g} um (--glare-highpass-um 0: never)"]
+
+
+def _glare_line(run: dict) -> str:
+    """The report's line on the glare high-pass: the sigma and why."""
+    um, g = run.get("glare_highpass_um", 0.0), run.get("glare", "given")
+    head = f"{um:g} um" if um else "off"
+    if not isinstance(g, list):
+        return f"{head} ({g})"
+    scores = ", ".join("no verdict (too few large deposits)" if not np.isfinite(v["score"]) else
+                       f"score {v['score']:.1f} over {v['deposits']} deposits" for v in g)
+    return f"{head} (auto: {scores}; shiny above {g[0]['threshold']:g})" if g else head
+
+
 def _check_fit_options(blur_mm, glare_highpass_mm) -> None:
     """``inspect_dataset``'s blur and glare high-pass, checked before any work."""
     if blur_mm is not None and not (0.0 <= float(blur_mm) < 0.1):
         raise InputError(f"blur_mm: expected the blur's standard deviation in mm, 0 to 0.1, got {blur_mm!r}")
-    if not (0.0 <= float(glare_highpass_mm) <= 1.0):
+    if glare_highpass_mm is not None and not (0.0 <= float(glare_highpass_mm) <= 1.0):
         raise InputError(f"glare_highpass_mm: expected a high-pass sigma in mm, 0 (off) to 1, got "
                          f"{glare_highpass_mm!r}")
 
@@ -864,12 +973,32 @@ def _check_stage_positions(imgs, cams, recs, where: str) -> None:
     """The stage positions against the images, before anything is
     reconstructed: read as a whole (:func:`_check_stage_motion`), then each
     image at its own (:func:`_check_image_order`), on the images reduced
-    once for both."""
-    from microcal.measure.stage_check import Reduced
+    once for both; two images at one stage position are refused first
+    (no baseline: nothing to triangulate between them)."""
+    from microcal.measure.stage_check import Reduced, same_pictures
 
+    xy = np.array([np.asarray(r.stage_xy_mm, float) for r in recs])
+    for i in range(len(xy)):
+        for j in range(i + 1, len(xy)):
+            if np.hypot(*(xy[j] - xy[i])) < 1e-3:
+                raise InputError(f"{where}: {recs[i].path.name} and {recs[j].path.name} are at one stage position "
+                                 f"(stage_xy_mm {[round(float(v), 4) for v in xy[i]]}): two views from one place "
+                                 "show no parallax; expected each board image at its own stage position")
     small = Reduced(imgs)
+    same = same_pictures(small, cams)
+    if same:
+        i, j = same[0]
+        raise InputError(f"{where}: {recs[i].path.name} and {recs[j].path.name} are one picture, though their "
+                         f"stage positions lie {np.hypot(*(xy[j] - xy[i])):.3f} mm apart: a file copied twice, or a "
+                         "camera that handed over its last frame again; expected an image from each position")
     _check_stage_motion(small, cams, recs, where)
     _check_image_order(small, cams, recs, where)
+
+
+#: The least agreement (:func:`microcal.measure.stage_check.motion_scores`)
+#: of board images under the best reading of the stage below which they are
+#: refused as not one board (:func:`_check_stage_motion`).
+MIN_AGREEMENT = 0.5
 
 
 def _check_stage_motion(imgs, cams, recs, where: str) -> None:
@@ -880,11 +1009,25 @@ def _check_stage_motion(imgs, cams, recs, where: str) -> None:
     that moves the board under a fixed camera reads x and y negated; its
     axes may be swapped against the camera's).  Anything less proves
     nothing (a board too plain to match, its depth far from the
-    calibration's): the inspection goes on."""
-    from microcal.measure.stage_check import motion_scores
+    calibration's): the inspection goes on.  But images that agree to
+    less than :data:`MIN_AGREEMENT` under every reading, with texture to
+    tell, are not one board where the stage and the camera put it (one
+    image of noise, rotated 180 deg or a copy of the other read 0.03-0.37
+    at best and were inspected, every deposit flagged; the bench's boards
+    read 0.96-0.98 as given): refused."""
+    from microcal.measure.stage_check import MIN_PATCH_SD, motion_scores, neighbour_scores
 
     pairs, sc = motion_scores(imgs, cams)
     given = sc.get("as given", float("nan"))
+    # the evidence that they are not: the positions as given, on patches with texture to tell
+    g = motion_scores(imgs, cams, min_sd=MIN_PATCH_SD, readings=("as given",))[1].get("as given", float("nan"))
+    if np.isfinite(g) and max([g, *sc.values()]) < MIN_AGREEMENT and \
+            not any(v >= MIN_AGREEMENT for v in neighbour_scores(imgs, cams).values()):
+        names = ", ".join(f"{recs[i].path.name} / {recs[j].path.name}" for i, j in pairs)
+        raise InputError(f"{where}: the board images ({names}) agree to {max([g, *sc.values()]):.2f} at best "
+                         f"wherever stage_xy_mm puts the board, read any way (expected {MIN_AGREEMENT} or more for "
+                         "images of one board): images of another board or a broken image, or a camera.json of "
+                         "another lens or setting")
     best = max((k for k in sc if np.isfinite(sc[k])), key=sc.get, default="as given")
     if best == "as given" or sc[best] < 0.8 or (np.isfinite(given) and sc[best] - given < 0.2):
         return
@@ -1045,7 +1188,7 @@ def _stage_repeat(ds, where: str, stage_repeat_um) -> float | None:
         if stage_repeat_um is None:
             return None
     try:
-        v = float(stage_repeat_um)
+        v = float(stage_repeat_um) if not isinstance(stage_repeat_um, str) else float("nan")
     except (TypeError, ValueError):
         v = float("nan")
     if isinstance(stage_repeat_um, bool) or not (np.isfinite(v) and 0.0 <= v < 1000.0):
@@ -1179,9 +1322,10 @@ def _fit_area(dense: dict, imgs, cams, cams_fit, prog, ctx: dict) -> dict:
     res, hmap, tick, n = dense["results"], dense["hmap"], ctx["tick"], len(prog)
     blur_mm, blur_source, warnings = _board_blur(ctx["blur_mm"], ctx["cal"], cams[0], hmap.z_board_mm,
                                                  str(ctx["cam_name"]))
+    info: dict = {}
     fit_caps(res, imgs, cams_fit, prog, hmap.z_board_mm, ctx["thresholds"], cell_mm=ctx["cell_mm"], grid=hmap.grid,
              blur_mm=float(blur_mm), progress=lambda k: tick("fit", k / n), only=ctx.get("only"),
-             ortho=ctx.get("ortho"), glare_highpass_mm=ctx.get("glare_highpass_mm", 0.0),
+             ortho=ctx.get("ortho"), glare_highpass_mm=ctx.get("glare_highpass_mm"), info=info,
              board_slopes=(0.0, 0.0) if hmap.board_plane is None else tuple(hmap.board_plane[1:3]))
     fid = ctx.get("fiducials_mm")
     _stage_share(res, ctx["registration"], prog, hmap.z_board_mm, ctx["stage_mm"], ctx["thresholds"],
@@ -1196,7 +1340,7 @@ def _fit_area(dense: dict, imgs, cams, cams_fit, prog, ctx: dict) -> dict:
         w = w + [f"{len(bare)} deposit(s) fitted without an uncertainty (ids {', '.join(map(str, bare[:10]))}"
                  f"{', ...' if len(bare) > 10 else ''}): judged on the plain volume window, no guard band"]
     return {"blur_warnings": warnings, "warnings": w, "calibration_uncertainty": cal_u, "blur_mm": blur_mm,
-            "blur_source": blur_source, "fit_s": time.perf_counter() - t0}
+            "blur_source": blur_source, "glare": info.get("glare"), "fit_s": time.perf_counter() - t0}
 
 
 def _calibration_share(res, cal, cams, prog, z_board_mm: float, thresholds, where: str,
@@ -1320,7 +1464,7 @@ def write_outputs(out_dir, run: dict, meta: dict | None = None) -> dict:
            **({"tiles": run["tiles"]} if run.get("tiles") else {}),
            **({"grey_levels": run["grey_levels"]} if run.get("grey_levels") else {}),
            "blur_um": run.get("blur_um", 0.0), "blur_source": run.get("blur_source"),
-           "glare_highpass_um": run.get("glare_highpass_um", 0.0),
+           "glare_highpass_um": run.get("glare_highpass_um", 0.0), "glare": run.get("glare", "given"),
            "calibration_uncertainty": run.get("calibration_uncertainty"),
            "warnings": run.get("warnings", []),
            **({"placement": run["placement"]} if run.get("placement") else {}), **(meta or {}),
@@ -1343,6 +1487,7 @@ def write_outputs(out_dir, run: dict, meta: dict | None = None) -> dict:
                                if plane["fitted"] else {}),
                             **run["summary"]["flags"],
                             "blur corrected": f"{run.get('blur_um', 0.0):.2f} um ({run.get('blur_source')})",
+                            "glare high-pass": _glare_line(run),
                             "calibration's share of u": run.get("calibration_uncertainty"),
                             **({"board placement": _placement_line(run["placement"])} if run.get("placement") else {}),
                             **({"stage": _stage_line(run["stage"])} if run.get("stage") else {}),

@@ -78,8 +78,59 @@ def diameter_for_volume_um(volume_nl):
     return 330.0 * (v / 5.0) ** e
 
 
+#: The largest |x|, |y| (mm) of a programmed deposit and of a board origin:
+#: a board of 10 m is no PCB (and 1e300 overflowed the neighbour search).
+MAX_COORDINATE_MM = 1e4
+
+
+def _plausible(ids, xy, vol, dia) -> None:
+    """Refuse positions beyond :data:`MAX_COORDINATE_MM` and a volume that
+    would stand taller than its diameter on its footprint (a cap of height
+    2 a is a sphere: a volume in pl or a diameter in mm read as nl / um)."""
+    if np.any(np.abs(xy) > MAX_COORDINATE_MM):
+        k = int(np.argmax(np.any(np.abs(xy) > MAX_COORDINATE_MM, axis=1)))
+        raise InputError(f"program: deposit id {int(ids[k])} at {xy[k].tolist()} mm: expected x_mm, y_mm within "
+                         f"+-{MAX_COORDINATE_MM:g} mm")
+    with np.errstate(all="ignore"):
+        h = cap_height_mm(vol * 1e-3, dia * 1e-3) * 1e3
+    bad = ~(h <= dia)
+    if np.any(bad):
+        k = int(np.argmax(bad))
+        raise InputError(f"program: deposit id {int(ids[k])}: {vol[k]:g} nl on a {dia[k]:g} um footprint would stand "
+                         f"{h[k]:.4g} um high, more than its diameter: expected volume_nl in nl and diameter_um in um")
+
+
+def _no_stacked_deposits(ids, xy, dia) -> None:
+    """Refuse two deposits one of whose centres lies inside the other's
+    footprint: one deposit listed twice (each would read the other's paste
+    as a bridge, one of them missing)."""
+    if len(ids) < 2:
+        return
+    from scipy.spatial import cKDTree
+
+    r = 0.5e-3 * dia
+    for i, j in sorted(cKDTree(xy).query_pairs(float(r.max()))):
+        d = float(np.hypot(*(xy[j] - xy[i])))
+        if d < max(r[i], r[j]):
+            raise InputError(f"program: deposits {int(ids[i])} and {int(ids[j])} lie {d:.3f} mm apart, one inside "
+                             f"the other's footprint ({max(dia[i], dia[j]):g} um): expected each deposit listed once")
+
+
+def _not_numbers(v) -> bool:
+    """Whether ``v`` (a number, a list of them or an array) holds a bool or
+    a string: JSON's ``true`` and ``"1.5"`` are no coordinates, though
+    numpy reads them as 1 and 1.5."""
+    if isinstance(v, (bool, np.bool_, str)):
+        return True
+    if isinstance(v, np.ndarray):
+        return v.dtype == bool or v.dtype.kind in "USO" and any(_not_numbers(x) for x in v.ravel().tolist())
+    return isinstance(v, (list, tuple)) and any(_not_numbers(x) for x in v)
+
+
 def _col(v: Any, name: str, n: int | None = None, cols: int = 1) -> np.ndarray:
     try:
+        if _not_numbers(v):
+            raise TypeError
         a = np.array(v, dtype=np.float64)
     except (TypeError, ValueError):
         raise InputError(f"program: {name} must be numbers") from None
@@ -237,8 +288,10 @@ class PrintProgram:
     def __post_init__(self) -> None:
         try:
             ids = np.array(self.ids).astype(np.int64)
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, OverflowError):
             raise InputError("program: id must be integers") from None
+        if not np.array_equal(np.asarray(self.ids, dtype=float).ravel(), ids.astype(float).ravel()):
+            raise InputError("program: id must be integers")
         if ids.ndim != 1 or ids.size == 0:
             raise InputError("program: expected at least one deposit")
         n = ids.size
@@ -252,7 +305,11 @@ class PrintProgram:
             raise InputError(f"program: volume_nl must be positive (deposit id {int(ids[np.argmax(vol <= 0)])})")
         if np.any(dia <= 0):
             raise InputError(f"program: diameter_um must be positive (deposit id {int(ids[np.argmax(dia <= 0)])})")
+        _plausible(ids, xy, vol, dia)
+        _no_stacked_deposits(ids, xy, dia)
         org = _col(self.board_origin_mm, "board_origin_mm", 2)
+        if np.any(np.abs(org) > MAX_COORDINATE_MM):
+            raise InputError(f"program: board_origin_mm {org.tolist()}: expected within +-{MAX_COORDINATE_MM:g} mm")
         for name, a in (("ids", ids), ("xy_mm", xy), ("volume_nl", vol), ("diameter_um", dia),
                         ("board_origin_mm", org)):
             a.flags.writeable = False
@@ -333,9 +390,10 @@ class PrintProgram:
         return buf.getvalue()
 
     @classmethod
-    def from_rows(cls, rows: list, where: str, board_origin_mm=(0.0, 0.0)) -> "PrintProgram":
+    def from_rows(cls, rows: list, where: str, board_origin_mm=(0.0, 0.0), text: bool = True) -> "PrintProgram":
         """From a list of dicts with the keys of :data:`PROGRAM_COLUMNS`;
-        InputError names ``where``, the row and the key."""
+        InputError names ``where``, the row and the key.  ``text``: the
+        values may be strings (a CSV's); False: numbers only (JSON's)."""
         vals: dict[str, list] = {k: [] for k in PROGRAM_COLUMNS}
         for n, r in enumerate(rows):
             if not isinstance(r, dict):
@@ -344,9 +402,13 @@ class PrintProgram:
                 if k not in r or r[k] in (None, ""):
                     raise InputError(f"{where}: deposit {n}: missing key {k!r}")
                 try:
+                    if isinstance(r[k], bool) or (isinstance(r[k], str) and not text) or \
+                            (k == "id" and isinstance(r[k], float) and not r[k].is_integer()):
+                        raise TypeError
                     vals[k].append(int(r[k]) if k == "id" else float(r[k]))
-                except (TypeError, ValueError):
-                    raise InputError(f"{where}: deposit {n}: key {k!r} expected a number, got {r[k]!r}") from None
+                except (TypeError, ValueError, OverflowError):
+                    raise InputError(f"{where}: deposit {n}: key {k!r} expected {'an integer' if k == 'id' else 'a number'}, "
+                                     f"got {r[k]!r}") from None
         if not rows:
             raise InputError(f"{where}: the program lists no deposits")
         try:
@@ -362,7 +424,7 @@ class PrintProgram:
         if not isinstance(d, dict) or not isinstance(d.get("deposits"), list):
             raise InputError(f"{where}: expected a JSON object with a 'deposits' list")
         org = d.get("board_origin_mm", (0.0, 0.0))
-        prog = cls.from_rows(d["deposits"], where, board_origin_mm=org)
+        prog = cls.from_rows(d["deposits"], where, board_origin_mm=org, text=False)
         fid = Fiducials.from_rows(d["fiducials"], where) if d.get("fiducials") is not None else None
         num = {}
         for k, default in (("rotation_deg", 0.0), ("scale", 1.0)):
@@ -380,15 +442,23 @@ def _read_table(path, what: str, columns) -> tuple:
     """A program's or fiducials' file: ``("json", the parsed object)`` or
     ``("csv", its rows)`` (the header checked for ``columns``)."""
     path = Path(path)
-    if not path.is_file():
+    try:
+        found = path.is_file()
+    except OSError as exc:       # a name too long for the file system
+        raise InputError(f"{str(path)[:120]}: cannot read the {what} file ({exc.strerror})") from None
+    if not found:
         raise InputError(f"{path}: {what} file not found")
-    text = path.read_text(encoding="utf-8", errors="replace")
+    # (utf-8-sig: a spreadsheet's CSV starts with a byte-order mark)
+    text = path.read_text(encoding="utf-8-sig", errors="replace")
     if path.suffix.lower() == ".json":
         try:
             return "json", json.loads(text)
         except json.JSONDecodeError as exc:
             raise InputError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno})") from None
     reader = csv.DictReader(_io.StringIO(text))
+    if reader.fieldnames:
+        # a header written "id, x_mm, ..." names the same columns
+        reader.fieldnames = [f.strip() for f in reader.fieldnames]
     missing = [k for k in columns if k not in (reader.fieldnames or [])]
     if missing:
         raise InputError(f"{path}: expected CSV columns {','.join(columns)}; missing {', '.join(missing)}")
