@@ -23,6 +23,22 @@ def _parse_grid(grid: str) -> tuple[int, int]:
     return nx, ny
 
 
+def _parse_warp(warp: str) -> tuple[float, float, float]:
+    """``--warp S,AMP,WAVELENGTH``: um within +-500, um within +-200, mm
+    within 2-500 (a wavelength under 2 mm is no board warp: the deposit
+    pitch is 1.5 mm)."""
+    import math
+
+    try:
+        s_um, amp, wl = (float(v) for v in warp.split(","))
+        assert all(math.isfinite(v) for v in (s_um, amp, wl))
+        assert abs(s_um) <= 500 and abs(amp) <= 200 and 2 <= wl <= 500
+    except (ValueError, AssertionError):
+        raise InputError(f"--warp: expected S,AMP,WAVELENGTH (um within +-500, um within +-200, mm within 2-500) "
+                         f"such as 40,20,10, got {warp!r}") from None
+    return s_um, amp, wl
+
+
 def perspective(
     out: Path = typer.Option(..., "--out", help="Folder to write (dataset.json, truth.json, PNGs)."),
     preset: str = typer.Option("10mm-5.9", "--preset", help="Lens preset of H Table 1, e.g. 10mm-5.9, 16mm-10.1, 25mm-16.2."),
@@ -104,6 +120,13 @@ def board(
     surface: str = typer.Option("0,0,0", "--surface", help="TX,TY,BOW: the bare board tilted TX, TY mrad about "
                                 "x and y and bowed, the deposit area's corners BOW um below its centre (a board "
                                 "not level in its clamp, a warped PCB; truth.json board.surface)."),
+    warp: str = typer.Option("0,0,10", "--warp", help="S,AMP,WAVELENGTH: warps no quadratic describes, an "
+                             "S-shape along x (the deposit area's left and right edges S um below and above its "
+                             "middle) and a sinusoid of AMP um and WAVELENGTH mm along the diagonal (truth.json "
+                             "board.surface)."),
+    board_z_mm: float = typer.Option(0.0, "--board-z-mm", help="The board this far above the plane the bench "
+                                     "focuses on and is calibrated for (mm; negative: below; truth.json "
+                                     "board.z_mm)."),
     json_out: bool = typer.Option(False, "--json", help="Print one JSON object on stdout."),
 ):
     """Simulate a PCB patch with jet-printed solder-paste deposits and defects.
@@ -139,6 +162,9 @@ def board(
     except (ValueError, AssertionError):
         raise InputError(f"--surface: expected TX,TY,BOW (mrad within +-50, mrad, um within +-500) such as "
                          f"2,-1,20, got {surface!r}") from None
+    s_um, wave_um, wave_mm = _parse_warp(warp)
+    if not (np.isfinite(board_z_mm) and abs(board_z_mm) <= 3.0):
+        raise InputError(f"--board-z-mm: expected a height in mm within +-3 such as 0.6, got {board_z_mm!r}")
     con = Console(stderr=True)
     t0 = time.perf_counter()
     with con.status(f"simulating a board into {out}"):
@@ -146,7 +172,8 @@ def board(
                               pitch_mm=pitch_mm, volumes_nl=vols, defect_rate=defect_rate, specular=specular, quick=quick,
                               supersample=supersample, area=area, fiducials=fiducials, placement_um=(dx, dy),
                               placement_deg=deg, placement_ppm=ppm, noise_seed=noise_seed,
-                              tilt_mrad=(tx, ty), bow_um=bow)
+                              tilt_mrad=(tx, ty), bow_um=bow, s_um=s_um, wave_um=wave_um, wave_mm=wave_mm,
+                              z_mm=board_z_mm)
     truth = json.loads((Path(path).parent / "truth.json").read_text())
     res = {"dataset": str(path), "truth": str(Path(path).parent / "truth.json"),
            "program": str(Path(path).parent / "deposits.csv"), "deposits": len(truth["deposits"]),

@@ -164,8 +164,9 @@ def _surface(X, Y, caps, ridges):
 
 def board_surface(params: dict):
     """The bare board's height ``Z_b(X, Y)`` (world mm) of a scene whose
-    ``params["surface"]`` tilts or bows it, as a function with its
-    gradient ``(Z, dZ/dX, dZ/dY)``; None for the flat board at ``Z = 0``.
+    ``params["surface"]`` tilts, bows, warps or raises it, as a function
+    with its gradient ``(Z, dZ/dX, dZ/dY)``; None for the flat board at
+    ``Z = 0``.
 
     ``Z_b = tx dX + ty dY - bow (dX^2 + dY^2) / R^2`` about the deposit
     region's centre (``dX, dY``), ``R`` the region's half diagonal: tilts
@@ -173,19 +174,55 @@ def board_surface(params: dict):
     below its centre (a PCB's warp, domed up for ``bow > 0``).  Deposits
     stand on it as the flat board's, their heights added along Z (a shear:
     the volume, the height above the board and the footprint are the flat
-    board's), so the truth does not change."""
+    board's), so the truth does not change.
+
+    Warps no quadratic describes, each added when its key is there:
+    ``s_um``, an S-shaped warp along x, ``s (dX / hx)^3`` (``hx`` the
+    region's half width: its left and right edges ``s`` below and above its
+    middle, the curvature changing sign there); ``wave_um`` and
+    ``wave_mm``, a sinusoidal warp ``A cos(2 pi w / L)`` along the diagonal
+    ``w = (dX + dY) / sqrt 2`` (a crest through the centre: local bumps
+    and dips of amplitude ``A`` and wavelength ``L``); and ``z_mm``, the
+    whole board raised by ``z`` (above the plane the bench focuses on and
+    the calibration's board plane; the camera stays where it was)."""
     sf = params.get("surface")
     if not sf:
         return None
     tx, ty = (1e-3 * float(v) for v in sf["tilt_mrad"])
     b = 1e-3 * float(sf["bow_um"]) / float(sf["radius_mm"]) ** 2
     xc, yc = (float(v) for v in sf["centre_mm"])
+    extra = _warp_terms(sf)
 
     def zb(X, Y):
         dX, dY = X - xc, Y - yc
-        return tx * dX + ty * dY - b * (dX * dX + dY * dY), tx - 2 * b * dX, ty - 2 * b * dY
+        out = tx * dX + ty * dY - b * (dX * dX + dY * dY), tx - 2 * b * dX, ty - 2 * b * dY
+        return out if extra is None else extra(dX, dY, out)
 
     return zb
+
+
+def _warp_terms(sf: dict):
+    """The terms of :func:`board_surface` beyond the tilt and bow (S-warp,
+    sinusoid, height), as a function adding them to ``(Z, dZ/dX, dZ/dY)``
+    at offsets ``dX, dY`` from the centre; None when there are none (the
+    tilted and bowed boards' arithmetic as it was)."""
+    s = 1e-3 * float(sf.get("s_um", 0.0))
+    amp = 1e-3 * float(sf.get("wave_um", 0.0))
+    z0 = float(sf.get("z_mm", 0.0))
+    if s == 0.0 and amp == 0.0 and z0 == 0.0:
+        return None
+    hx = float(sf.get("half_width_mm", 1.0))
+    k = 2 * math.pi / float(sf.get("wave_mm", 1.0))
+    r2 = math.sqrt(0.5)
+
+    def add(dX, dY, zg):
+        z, gx, gy = zg
+        u = dX / hx
+        w = (dX + dY) * r2
+        slope = -amp * k * np.sin(k * w) * r2
+        return (z + s * u ** 3 + amp * np.cos(k * w) + z0, gx + 3 * s * u * u / hx + slope, gy + slope)
+
+    return add
 
 
 def true_height_map(scene: BoardScene, origin_mm, cell_mm: float, shape) -> np.ndarray:
@@ -213,7 +250,8 @@ def make_board(region_mm, *, seed=0, pitch_mm: float = BOARD["pitch_mm"],
                defects=DEFECTS, board_origin_mm=(0.0, 0.0), mm_per_px: float = 0.0121,
                specular: float = BOARD["specular"], fiducials: bool = False,
                placement_um=(0.0, 0.0), placement_deg: float = 0.0, placement_ppm: float = 0.0,
-               tilt_mrad=(0.0, 0.0), bow_um: float = 0.0) -> BoardScene:
+               tilt_mrad=(0.0, 0.0), bow_um: float = 0.0, s_um: float = 0.0, wave_um: float = 0.0,
+               wave_mm: float = 10.0, z_mm: float = 0.0) -> BoardScene:
     """Lay out deposits on a jittered grid inside ``region_mm`` (world
     ``x0, y0, x1, y1``), draw the jet's scatter and the defects, and build
     the height patches.
@@ -244,6 +282,9 @@ def make_board(region_mm, *, seed=0, pitch_mm: float = BOARD["pitch_mm"],
     tilt_mrad, bow_um : the bare board tilted and bowed about the region's
         centre (:func:`board_surface`; a board not level in its clamp, a
         warped PCB); default flat at ``Z = 0``.
+    s_um, wave_um, wave_mm, z_mm : an S-shaped warp along x, a sinusoidal
+        warp of amplitude ``wave_um`` and wavelength ``wave_mm`` along the
+        diagonal, and the board raised by ``z_mm`` (:func:`board_surface`).
     """
     rng = np.random.default_rng(seed)
     vols = np.asarray(volumes_nl, float)
@@ -336,16 +377,36 @@ def make_board(region_mm, *, seed=0, pitch_mm: float = BOARD["pitch_mm"],
                       params={"pitch_mm": pitch_mm, "defect_rate": defect_rate,
                               "volumes_nl": vols.tolist(), "specular": float(specular),
                               "mask_origin_mm": [x0 - 15.0, y0 - 15.0],
-                              **({"surface": {"tilt_mrad": [float(v) for v in tilt_mrad], "bow_um": float(bow_um),
-                                              "centre_mm": [0.5 * (x0 + x1), 0.5 * (y0 + y1)],
-                                              "radius_mm": 0.5 * float(np.hypot(x1 - x0, y1 - y0))}}
-                                 if any(float(v) != 0.0 for v in tilt_mrad) or float(bow_um) != 0.0 else {}),
+                              **_surface_params((x0, y0, x1, y1), tilt_mrad, bow_um, s_um, wave_um, wave_mm,
+                                                z_mm),
                               **({"placement": {"offset_um": [float(v) for v in placement_um],
                                                 "rotation_deg": float(placement_deg),
                                                 "scale_ppm": float(placement_ppm),
                                                 "origin_stage_xy_mm": [float(v) for v in moved]}}
                                  if fiducials or moved is not origin else {})},
                       fiducials=fid)
+
+
+def _surface_params(region, tilt_mrad, bow_um, s_um, wave_um, wave_mm, z_mm) -> dict:
+    """``{"surface": {...}}`` for :func:`board_surface` (truth.json
+    ``board.surface``), ``{}`` for the flat board; the warp terms' keys
+    only when they are not zero (the tilted and bowed boards' record as it
+    was)."""
+    x0, y0, x1, y1 = region
+    warped = float(s_um) != 0.0 or float(wave_um) != 0.0 or float(z_mm) != 0.0
+    if not (warped or any(float(v) != 0.0 for v in tilt_mrad) or float(bow_um) != 0.0):
+        return {}
+    sf = {"tilt_mrad": [float(v) for v in tilt_mrad], "bow_um": float(bow_um),
+          "centre_mm": [0.5 * (x0 + x1), 0.5 * (y0 + y1)], "radius_mm": 0.5 * float(np.hypot(x1 - x0, y1 - y0))}
+    if float(s_um) != 0.0:
+        sf.update(s_um=float(s_um), half_width_mm=0.5 * (x1 - x0))
+    if float(wave_um) != 0.0:
+        if not float(wave_mm) > 0.0:
+            raise InputError(f"wave_mm: expected a positive wavelength in mm, got {wave_mm!r}")
+        sf.update(wave_um=float(wave_um), wave_mm=float(wave_mm))
+    if float(z_mm) != 0.0:
+        sf["z_mm"] = float(z_mm)
+    return {"surface": sf}
 
 
 def _pair_bridges(kind, nx: int) -> np.ndarray:
@@ -588,6 +649,25 @@ def _cast_patch(p: _Patch, C: np.ndarray, d: np.ndarray, base=None, zrange=None)
     return z, x, y
 
 
+def _zrange(base, sf: dict, bbox) -> tuple[float, float]:
+    """The lowest and highest Z of the board's surface ``base`` over a
+    patch's ``bbox``, 0.1 um wider each way: from a 5 x 5 grid for the
+    tilted and bowed board (its extremes at the corners or within 0.1 um
+    of a grid point), from a 0.05 mm grid widened by the curvature's bound
+    between its points for the S-warp and the sinusoid."""
+    bx0, by0, bx1, by1 = bbox
+    n, pad = 5, 1e-4
+    if "s_um" in sf or "wave_um" in sf:
+        n = max(5, int(math.ceil(max(bx1 - bx0, by1 - by0) / 0.05)) + 1)
+        h = max(bx1 - bx0, by1 - by0) / (n - 1)
+        curv = 6e-3 * abs(float(sf.get("s_um", 0.0))) / float(sf.get("half_width_mm", 1.0)) ** 2 * 2.0
+        curv += 1e-3 * abs(float(sf.get("wave_um", 0.0))) * (2 * math.pi / float(sf.get("wave_mm", 1.0))) ** 2
+        pad += curv * h * h / 4
+    gx_, gy_ = np.meshgrid(np.linspace(bx0, bx1, n), np.linspace(by0, by1, n))
+    zb_ = base(gx_, gy_)[0]
+    return float(zb_.min()) - pad, float(zb_.max()) + pad
+
+
 def _radiance(scene: BoardScene, camera, d: np.ndarray) -> np.ndarray:
     """The board's radiance (DN, float32) at the ray of every pixel centre
     of ``camera`` (directions ``d``, (H, W, 3)): the mask and pads where the
@@ -610,11 +690,7 @@ def _radiance(scene: BoardScene, camera, d: np.ndarray) -> np.ndarray:
     sig_s = math.radians(BOARD["specular_sigma_deg"])
     for p in scene.patches:
         bx0, by0, bx1, by1 = p.bbox
-        zr = (0.0, 0.0)
-        if base is not None:
-            gx_, gy_ = np.meshgrid(np.linspace(bx0, bx1, 5), np.linspace(by0, by1, 5))
-            zb_ = base(gx_, gy_)[0]
-            zr = (float(zb_.min()) - 1e-4, float(zb_.max()) + 1e-4)
+        zr = (0.0, 0.0) if base is None else _zrange(base, scene.params["surface"], p.bbox)
         corners = np.array([[x, y, z] for x in (bx0, bx1) for y in (by0, by1) for z in (zr[0], p.hmax + zr[1])])
         uv = camera.project(corners, on_fail="nan")
         if not np.all(np.isfinite(uv)):
@@ -712,7 +788,9 @@ def render_board(scene: BoardScene, camera, *, optics=None, rays=None, seed=0,
     sg = 0.0
     if blur:
         zf = _focus_depth(camera, focus_z_mm)
-        dpx = float(_defocus_px(camera, optics, np.array([zf + focus_z_mm]), zf)[0])
+        # the board's defocus (a board raised by z_mm is nearer the camera)
+        z0 = float((scene.params.get("surface") or {}).get("z_mm", 0.0))
+        dpx = float(_defocus_px(camera, optics, np.array([zf + focus_z_mm - z0]), zf)[0])
         sg = float(gaussian_sigma_px(dpx, optics.blur_floor_px))
     if ss == 1 and (rays is None or not isinstance(rays, list)):
         d = _pixel_rays(camera) if rays is None else rays
@@ -749,8 +827,9 @@ def render_blur_mm(truth: dict) -> float:
     cam = PinholeCamera.from_dict(truth["images"][0]["camera"])
     optics = get_preset(truth["preset"])
     fz = float(truth["board"]["focus_z_mm"])
+    z0 = float(truth["board"].get("z_mm", 0.0))
     zf = _focus_depth(cam, fz)
-    s_px = float(gaussian_sigma_px(_defocus_px(cam, optics, np.array([zf + fz]), zf)[0], optics.blur_floor_px))
+    s_px = float(gaussian_sigma_px(_defocus_px(cam, optics, np.array([zf + fz - z0]), zf)[0], optics.blur_floor_px))
     return float(np.sqrt(s_px ** 2 + 1.0 / 12.0)) * zf / cam.fx
 
 
@@ -764,7 +843,8 @@ def simulate_board(out_dir, preset: str = "10mm-5.9", grid=(2, 2), seed: int = 0
                    board_origin_mm=(0.0, 0.0), supersample: int = 3, area: str = "common",
                    fiducials: bool = False, placement_um=(0.0, 0.0), placement_deg: float = 0.0,
                    placement_ppm: float = 0.0, noise_seed: int | None = None, tilt_mrad=(0.0, 0.0),
-                   bow_um: float = 0.0) -> Path:
+                   bow_um: float = 0.0, s_um: float = 0.0, wave_um: float = 0.0, wave_mm: float = 10.0,
+                   z_mm: float = 0.0) -> Path:
     """Write a board dataset: ``board_NN.png``, ``dataset.json`` (images with
     role ``inspection`` and ``stage_xy_mm``, the program's file name and the board
     origin), ``deposits.csv`` (the print program), ``truth.json`` and
@@ -788,6 +868,15 @@ def simulate_board(out_dir, preset: str = "10mm-5.9", grid=(2, 2), seed: int = 0
         The bare board tilted (mrad about x and y) and bowed (its region's
         corners ``bow_um`` below its centre), :func:`board_surface`
         (truth.json ``board.surface``); default flat.
+    s_um, wave_um, wave_mm
+        Warps no quadratic describes: an S-shaped warp along x (the
+        region's left and right edges ``s_um`` below and above its
+        middle) and a sinusoid of amplitude ``wave_um`` and wavelength
+        ``wave_mm`` along the diagonal (:func:`board_surface`).
+    z_mm
+        The board ``z_mm`` above the plane the bench focuses on and its
+        calibration was made for (truth.json ``board.z_mm``); the camera
+        stays, so the board is defocused and seen nearer or farther.
     noise_seed : int, optional
         The stage's repeatability errors and the sensor noise from this
         seed, the board from ``seed``: the same board imaged again (e.g.
@@ -843,7 +932,8 @@ def simulate_board(out_dir, preset: str = "10mm-5.9", grid=(2, 2), seed: int = 0
                        defect_rate=defect_rate, defects=defects, board_origin_mm=board_origin_mm,
                        mm_per_px=p.mm_per_px / max(int(supersample), 1), specular=specular,
                        fiducials=fiducials, placement_um=placement_um, placement_deg=placement_deg,
-                       placement_ppm=placement_ppm, tilt_mrad=tilt_mrad, bow_um=bow_um)
+                       placement_ppm=placement_ppm, tilt_mrad=tilt_mrad, bow_um=bow_um, s_um=s_um,
+                       wave_um=wave_um, wave_mm=wave_mm, z_mm=z_mm)
     if noise_seed is not None:
         rng = np.random.default_rng([int(seed), int(noise_seed)])
     focus = BOARD["focus_above_board_mm"]
@@ -882,7 +972,7 @@ def simulate_board(out_dir, preset: str = "10mm-5.9", grid=(2, 2), seed: int = 0
     truth = {
         "seed": seed, **({"noise_seed": int(noise_seed)} if noise_seed is not None else {}),
         "preset": p.name, "optics": p.to_dict(),
-        "board": {"z_mm": 0.0, "origin_stage_xy_mm": list(map(float, board_origin_mm)),
+        "board": {"z_mm": float(z_mm), "origin_stage_xy_mm": list(map(float, board_origin_mm)),
                   "focus_z_mm": focus, "grid": [nx, ny], "step_mm": step, "supersample": int(supersample),
                   **scene.params,
                   "region_mm": list(region)},
