@@ -926,24 +926,47 @@ def _flatten(image, mask, sigma_cells: float) -> np.ndarray:
 CURVATURE_MIN_POINTS = 12
 
 
-def _curvature(c, z):
-    """The second-order part ``q(x, y) = d x^2 + e x y + f y^2`` (about the
-    points' mean) of a quadratic surface fitted to the board heights ``z``
+def _curvature(c, z, degree: int = 2):
+    """The part of order two and up ``q(x, y)`` (about the points' mean)
+    of a polynomial surface of ``degree`` fitted to the board heights ``z``
     at ``c`` ((N, 2) mm; least squares, two rounds of 3-sigma rejection),
     and its gradient: ``(q, grad q)`` as functions of ``(M, 2)`` points and
-    one point.  Zero with fewer than :data:`CURVATURE_MIN_POINTS` points or
-    a spread too small to tell a curvature (both axes under 2 mm).
+    one point.  Degree 2 (``q = d x^2 + e x y + f y^2``): zero with fewer
+    than :data:`CURVATURE_MIN_POINTS` points or a spread too small to tell
+    a curvature (both axes under 2 mm).  A higher degree (coordinates
+    scaled by their spread): None with fewer than twice its terms or a
+    spread under 2 mm along either axis (no surface to choose).
 
     The local planes (Gaussian weights of sigma 1.5 mm) see a curved board
     through their neighbours: a plane fitted to a dome's neighbours lies
     below its top by the curvature times their mean squared distance (on
     the bench's board bowed 40 um over its 12.4 mm half diagonal, 1.2 um:
-    +1.9 % on the 5 nl deposits, +1.2 % on the 50 nl ones).  A PCB's warp
-    is smooth over the field of view, so its curvature is one quadratic
-    over the whole area; what it leaves is the local planes' work."""
+    +1.9 % on the 5 nl deposits, +1.2 % on the 50 nl ones).  A PCB's bow
+    is smooth over the field of view, one quadratic over the whole area;
+    a warp whose curvature changes over it (an S-shape, a bump) is a higher
+    degree's (:func:`pooled_planes` chooses)."""
     from microcal.geometry import robust_lstsq
 
     m = c.mean(axis=0) if len(c) else np.zeros(2)
+    if degree > 2:
+        pw = [(i - j, j) for i in range(degree + 1) for j in range(i + 1)]
+        sc = np.ptp(c, axis=0) if len(c) else np.zeros(2)
+        if len(c) < 2 * len(pw) or np.any(sc < 2.0):
+            return None
+        sc = 0.5 * sc
+
+        def terms(p, grad=False):
+            u, v = ((np.asarray(p, float).reshape(-1, 2) - m) / sc).T
+            if not grad:
+                return np.stack([u ** a * v ** b for a, b in pw], 1)
+            return (np.stack([a * u ** max(a - 1, 0) * v ** b for a, b in pw], 1) / sc[0],
+                    np.stack([b * u ** a * v ** max(b - 1, 0) for a, b in pw], 1) / sc[1])
+
+        k, keep, _ = robust_lstsq(terms(c), z, min_points=2 * len(pw))
+        if keep.sum() < 2 * len(pw):
+            return None
+        k = np.where([a + b >= 2 for a, b in pw], k, 0.0)
+        return (lambda p: terms(p) @ k), (lambda p: np.array([g[0] @ k for g in terms(p, grad=True)]))
     zero = (lambda p: np.zeros(len(p)), lambda p: np.zeros(2))
     if len(c) < CURVATURE_MIN_POINTS or np.all(np.ptp(c, axis=0) < 2.0):
         return zero
@@ -966,7 +989,8 @@ def _curvature(c, z):
 
 
 def pooled_planes(centres_mm, z_mm, sigma_mm: float = 1.5, radius_mm: float = 4.0, min_points: int = 4,
-                  with_uncertainty: bool = False):
+                  with_uncertainty: bool = False, models=((2, 1), (3, 1), (4, 1), (2, 2, 0.8)),
+                  margin: float = 0.8):
     """The board plane at every deposit, pooled over its neighbours' fits.
 
     Each deposit's own fit sees little board texture (the pad edge and a
@@ -978,6 +1002,24 @@ def pooled_planes(centres_mm, z_mm, sigma_mm: float = 1.5, radius_mm: float = 4.
     ``z_mm`` that the neighbouring fits found at their centres is a better
     estimate of the board under each deposit.  A warped board's
     curvature is taken out first (:func:`_curvature`).
+
+    The board's shape is chosen among ``models``, each ``(degree, order[,
+    narrow])``: a global polynomial of ``degree`` taken out
+    (:func:`_curvature`), then local surfaces of ``order`` (1: planes, 2:
+    quadratics) with Gaussian weights of ``narrow * sigma_mm``.  The
+    first (one quadratic, local planes) stands unless another predicts
+    each deposit's height from its neighbours better (leave-one-out, the
+    median squared error: its root under ``margin`` times the first's);
+    then the simplest within 5 % of the best.  Why: a warp no quadratic describes biases the local planes
+    by its changing curvature (the bench's boards 0-2, 303 good deposits,
+    5 / 50 nl RMS: an S-warp with the area's edges 40 um off its middle
+    read 2.19 / 1.55 % with the first alone, 1.46 / 0.32 % now; a 20 um
+    sinusoid of 10 mm wavelength 5.98 / 5.97 %, now 1.62 / 0.93 %).  A
+    board one quadratic describes keeps the first, its planes as before
+    (the flat, tilted and bowed boards 0-2 read the same to the printed
+    digit; noise-only heights with wrong fits among them kept it in 54 of
+    54 trials).  The choice costs the other models' fits: ~0.25 s more on
+    a board of 121 deposits.
 
     Parameters
     ----------
@@ -1000,34 +1042,64 @@ def pooled_planes(centres_mm, z_mm, sigma_mm: float = 1.5, radius_mm: float = 4.
     from microcal.geometry import robust_lstsq
 
     c = np.asarray(centres_mm, float).reshape(-1, 2)
-    z = np.asarray(z_mm, float).reshape(-1)
-    ok = np.isfinite(z)
-    out = np.full((len(c), 3), np.nan)
-    u = np.full(len(c), np.nan)
+    z0 = np.asarray(z_mm, float).reshape(-1)
+    ok = np.isfinite(z0)
     if ok.sum() < min_points:
-        return (out, u) if with_uncertainty else out
+        return (np.full((len(c), 3), np.nan), np.full(len(c), np.nan)) if with_uncertainty else \
+            np.full((len(c), 3), np.nan)
     idx = np.flatnonzero(ok)
     tree = cKDTree(c[idx])
-    # a warped board's curvature, fitted over all the deposits, taken out
-    # before the local planes and added back after (``_curvature``)
-    q, dq = _curvature(c[idx], z[idx])
-    z = z - q(c)
-    for n in range(len(c)):
-        nb = idx[tree.query_ball_point(c[n], radius_mm)]
-        if nb.size < min_points:
-            continue
-        d = c[nb] - c[n]
-        w = np.exp(-0.5 * np.sum(d * d, 1) / sigma_mm ** 2)
-        A = np.concatenate([np.ones((nb.size, 1)), d], 1)
-        coef, _, s = robust_lstsq(A, z[nb], weights=w, min_points=min_points, start=[np.median(z[nb]), 0.0, 0.0])
-        out[n] = coef + np.r_[q(c[n:n + 1]), dq(c[n])]
-        k = np.abs(z[nb] - A @ coef) < 3 * s
-        if k.sum() > 3:
-            Aw = A[k] * w[k, None]
-            try:
-                M = np.linalg.inv(A[k].T @ Aw)
-            except np.linalg.LinAlgError:
+    nbs = [idx[tree.query_ball_point(c[n], radius_mm)] for n in range(len(c))]
+
+    def pool(degree: int, order: int, narrow: float = 1.0):
+        # a warped board's curvature (or higher-order shape), fitted over
+        # all the deposits, taken out before the local surfaces and added
+        # back after (``_curvature``); -> (planes, u, leave-one-out errors)
+        qd = _curvature(c[idx], z0[idx], degree)
+        if qd is None:
+            return None
+        q, dq = qd
+        z = z0 - q(c)
+        out, u, loo = np.full((len(c), 3), np.nan), np.full(len(c), np.nan), np.full(len(c), np.nan)
+        npar = 3 if order == 1 else 6
+        for n in range(len(c)):
+            nb = nbs[n]
+            if nb.size < (min_points if order == 1 else max(min_points, npar + 1)):
                 continue
-            s2 = float(np.sum((z[nb][k] - A[k] @ coef) ** 2)) / (k.sum() - 3)
-            u[n] = float(np.sqrt(max((M @ (Aw.T @ Aw) @ M)[0, 0] * s2, 0.0)))
+            d = c[nb] - c[n]
+            w = np.exp(-0.5 * np.sum(d * d, 1) / (sigma_mm * narrow) ** 2)
+            A = np.concatenate([np.ones((nb.size, 1)), d], 1)
+            if order == 2:
+                A = np.concatenate([A, d * d, d[:, :1] * d[:, 1:]], 1)
+            coef, _, s = robust_lstsq(A, z[nb], weights=w, min_points=min_points,
+                                      start=[np.median(z[nb])] + [0.0] * (npar - 1))
+            out[n] = coef[:3] + np.r_[q(c[n:n + 1]), dq(c[n])]
+            k = np.abs(z[nb] - A @ coef) < 3 * s
+            if k.sum() > npar:
+                Aw = A[k] * w[k, None]
+                try:
+                    M = np.linalg.inv(A[k].T @ Aw)
+                except np.linalg.LinAlgError:
+                    continue
+                s2 = float(np.sum((z[nb][k] - A[k] @ coef) ** 2)) / (k.sum() - npar)
+                u[n] = float(np.sqrt(max((M @ (Aw.T @ Aw) @ M)[0, 0] * s2, 0.0)))
+                own = np.flatnonzero(nb == n)
+                if own.size and len(models) > 1:
+                    i = int(own[0])
+                    h = float(w[i] * A[i] @ M @ A[i]) if k[i] else 0.0
+                    loo[n] = (z[n] - A[i] @ coef) / max(1.0 - h, 1e-3)
+        return out, u, loo
+
+    fits = {models[0]: pool(*models[0])}
+    if len(models) > 1:
+        fits.update((mo, pool(*mo)) for mo in models[1:])
+        fits = {mo: f for mo, f in fits.items() if f is not None}
+        both = np.all([np.isfinite(f[2]) for f in fits.values()], axis=0)
+        if both.sum() >= 2 * min_points:
+            score = {mo: float(np.median(f[2][both] ** 2)) for mo, f in fits.items()}
+            best = min(score.values())
+            pick = next(mo for mo in fits if score[mo] <= 1.05 ** 2 * best)
+            if score[pick] < margin ** 2 * score[models[0]]:
+                fits[models[0]] = fits[pick]
+    out, u, _ = fits[models[0]]
     return (out, u) if with_uncertainty else out
