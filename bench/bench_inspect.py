@@ -858,6 +858,151 @@ def placement(cams: dict) -> dict:
     return out
 
 
+#: The warps of the ``warp2`` section, no quadratic among them:
+#: ``(tag, simulate_board's keywords)``.
+WARPS2 = (("_s40", {"s_um": 40.0}), ("_wave20x10", {"wave_um": 20.0, "wave_mm": 10.0}),
+          ("_wave20x25", {"wave_um": 20.0, "wave_mm": 25.0}))
+
+
+def board_as(k: int, tag: str, **kw) -> Path:
+    """Accuracy board ``k`` (:func:`board`'s seed, grid and rays) simulated
+    with ``simulate_board``'s keywords ``kw`` (a warp, a height), cached
+    under ``tag`` beside it: the same deposits as the flat board's."""
+    from microcal.simulate.board import simulate_board
+
+    grid, ss = OPTS["grid"], OPTS["supersample"]
+    d = WORK / f"board_{k}_g{grid[0]}x{grid[1]}_ss{ss}{tag}"
+    if not (d / "dataset.json").is_file():
+        t0 = time.perf_counter()
+        simulate_board(d, preset=PRESET, grid=grid, seed=100 + k, supersample=ss, **kw)
+        print(f"simulated {d.name} in {time.perf_counter() - t0:.0f} s", flush=True)
+    return d
+
+
+def warp2(n_boards: int, cams: dict) -> dict:
+    """The accuracy boards ``0 .. n_boards - 1`` flat and warped in ways
+    no quadratic describes (:data:`WARPS2`), inspected with our MCCo
+    camera: the inspection takes one quadratic out over the whole board
+    and fits local planes to what is left, which a warp of changing
+    curvature leaves biased.
+
+    The warps, against the IPC limit (IPC-A-600 / IPC-6012: 0.75 % bow and
+    twist, a 100 mm board 0.75 mm off: a curvature radius of ~1.7 m, which
+    the ``warped`` section's 40 um bow over the 12.4 mm half diagonal is):
+    an S-warp with the 17.6 mm area's left and right edges 40 um below and
+    above its middle (``s (x / 8.8 mm)^3``: curvature radius 320 mm at the
+    edges, a board bent one way on one side of a stiffener and the other
+    way on the other, as shadow-moire warpage maps of BGA sites show); a
+    sinusoid of 20 um and 25 mm (radius 0.8 m: a bump and dip at a BGA
+    site's scale, twice the IPC-limit curvature); and one of 20 um and
+    10 mm (radius 0.13 m, 13 times the IPC limit's curvature: a local bump
+    from a support pin or a thick copper plane's edge under a thin board,
+    the stress case).  Measured (5 / 50 nl RMS, 303 good deposits): flat
+    1.53 / 0.26 %; with one quadratic and local planes alone S-warp 2.19 /
+    1.55 %, 10 mm sinusoid 5.98 / 5.97 %, 25 mm 1.73 / 0.87 %; with the
+    pooled planes' choice of shape (deposit_fit.pooled_planes) 1.46 /
+    0.32 %, 1.62 / 0.93 %, 1.52 / 0.33 %, flat the same; no false flags,
+    every defect flagged in all."""
+    from microcal.pipeline.inspect import inspect_dataset
+
+    out = {}
+    for tag, kw in (("", {}),) + WARPS2:
+        rows = []
+        for k in range(n_boards):
+            d = board_as(k, tag, **kw) if kw else board(k)
+            rows += errors(inspect_dataset(d, cams["mcco"]), read_json(d / "truth.json"))
+        out[tag.strip("_") or "flat"] = summarise(rows)
+    print(f"\n== Warps no quadratic describes (boards 0-{n_boards - 1}, our MCCo camera, RMS over the good "
+          "deposits) ==")
+    for name, s in out.items():
+        print(f"{name:10s}: {_group_line(s)}", flush=True)
+    return out
+
+
+#: The board heights of the ``depth`` section (mm above the plane the
+#: bench focuses on and calibrates for).
+DEPTHS = (-1.0, -0.6, -0.3, 0.0, 0.3, 0.6, 1.0)
+
+
+def _stage_check_figures(d: Path, cam: dict) -> dict:
+    """The stage checks of :func:`microcal.pipeline.inspect.inspect_dataset`
+    on board ``d``: the scores with the positions as given, read through
+    each wrong reading of :data:`microcal.measure.stage_check.READINGS`
+    (the moves from the first image), and with the first and last images
+    swapped, and whether the checks stop each."""
+    from microcal.errors import InputError
+    from microcal.io import load_dataset, read_image
+    from microcal.measure.stage_check import READINGS, motion_scores, neighbour_scores
+    from microcal.pipeline import inspect as pi
+    from microcal.pipeline.perspective import load_camera
+
+    recs = pi._board_records(load_dataset(d))
+    cams = pi.board_cameras(load_camera(cam), recs, "bench")
+    imgs = [read_image(r.path) for r in recs]
+    c0 = np.asarray(cams[0].C, float)
+
+    def read(M):
+        return [c.with_pose(c.R, np.r_[c0[:2] + np.linalg.solve(M, np.asarray(c.C, float)[:2] - c0[:2]), c.C[2]])
+                for c in cams]
+
+    cases = {"as given": (imgs, cams), "swapped": ([imgs[3], imgs[1], imgs[2], imgs[0]], cams)}
+    cases.update((name, (imgs, read(M))) for name, M in READINGS.items() if name != "as given")
+    out = {}
+    for name, (ims, cs) in cases.items():
+        _, ms = motion_scores(ims, cs)
+        ns = neighbour_scores(ims, cs)
+        try:
+            pi._check_stage_positions(ims, cs, recs, "bench")
+            stops = False
+        except InputError:
+            stops = True
+        best = max((k for k in ms if np.isfinite(ms[k])), key=ms.get) if ms else None
+        out[name] = {"motion": ms, "best": best, "neighbour_min": float(np.nanmin(list(ns.values()))),
+                     "stops": stops}
+    return out
+
+
+def depth(cams: dict) -> dict:
+    """Board 0 simulated :data:`DEPTHS` above (below) the plane the bench
+    focuses on and calibrates for, the camera where it was (the 10mm-5.9
+    depth of field is 743 um: at 1 mm the board is blurred): the stage
+    checks' scores as given, with the stage read the other way and with
+    two images swapped (:func:`_stage_check_figures`), and the
+    inspection's figures.  Measured: the checks pass as given (0.96-0.99,
+    the next reading 0.63-0.68) and stop every wrong reading and the swap
+    at every height; the inspection holds near the focus only (5 / 50 nl
+    RMS 1.56 / 0.24 % at 0, 2.01 / 0.24 % at +0.3 mm with one 50 % defect
+    missed, 4.10 / 0.46 % at -0.3 mm, 31 % with 4 false flags at +0.6 mm,
+    every deposit missing at +-1 mm: blur 24-26 um against 7 um)."""
+    from microcal.errors import InputError
+    from microcal.pipeline.inspect import inspect_dataset
+
+    out = {}
+    print("\n== Board depth: board 0 raised or lowered (our MCCo camera, RMS over the good deposits) ==")
+    for z in DEPTHS:
+        d = board_as(0, f"_z{z:+.1f}", z_mm=z) if z else board(0)
+        r = {"checks": _stage_check_figures(d, cams["mcco"]), "blur_um": 1000 * optics_blur_mm(d)}
+        try:
+            run = inspect_dataset(d, cams["mcco"])
+            r.update(summarise(errors(run, read_json(d / "truth.json"))), z_board_mm=float(run["hmap"].z_board_mm))
+            line = f"{_group_line(r)}, board plane {r['z_board_mm']:.3f} mm"
+        except InputError as exc:
+            r["error"] = str(exc)
+            line = f"stops: {str(exc)[:160]}"
+        out[f"{z:+.1f}"] = r
+        c = r["checks"]
+        ok = c["as given"]
+        wrong = {k: v for k, v in c.items() if k not in ("as given", "swapped")}
+        print(f"z {z:+.1f} mm (blur {r['blur_um']:.1f} um): as given {ok['motion']['as given']:.2f} (next "
+              f"{max(v for k, v in ok['motion'].items() if k != 'as given'):.2f}), neighbours >= "
+              f"{ok['neighbour_min']:.2f}, stops {ok['stops']}; read wrong: "
+              + ", ".join(f"{k} {v['motion'][k]:.2f} vs {v['motion']['as given']:.2f} stops {v['stops']}"
+                          for k, v in wrong.items())
+              + f"; swapped: neighbours >= {c['swapped']['neighbour_min']:.2f}, stops {c['swapped']['stops']}; "
+              f"{line}", flush=True)
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--boards", type=int, default=12, help="boards of ~120 deposits (4 images each at 2x2; 12: 1182 good)")
@@ -900,6 +1045,10 @@ def main() -> None:
         res["placement"] = placement(cams)
     if "repeatability" in secs:
         res["repeatability"] = repeat_study(cams, a.repeat_stage_um, a.reclamp)
+    if "warp2" in secs:
+        res["warp2"] = warp2(min(a.boards, 3), cams)
+    if "depth" in secs:
+        res["depth"] = depth(cams)
     res["options"] = {"grid": list(OPTS["grid"]), "supersample": OPTS["supersample"], "boards": a.boards}
     write_json(WORK / "results.json", res)
 
