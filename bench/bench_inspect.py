@@ -11,8 +11,8 @@ image vignetted, the stage read the other way, two images swapped, the
 program mirrored).
 
 Run:  PYTHONPATH=src python bench/bench_inspect.py [--boards 12] [--grid 2x2] [--supersample 3]
-          [--sections accuracy,speed,scaling,cameras,warped,specular,robustness,tiles,placement,
-                      repeatability]
+          [--sections accuracy,speed,scaling,cameras,warped,warp2,depth,specular,robustness,tiles,
+                      placement,repeatability]
           [--blur]
 
 By default the inspection corrects the blur the calibration measured on

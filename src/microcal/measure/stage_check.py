@@ -104,8 +104,9 @@ def _reduced(images, factor) -> Reduced:
 #: spreading by less than :data:`MIN_PATCH_SD`), the points tried instead,
 #: across the baseline in units of the patch's side (a 3 x 3 board of
 #: 768 x 768 crops had bare mask there on both of its nearest pairs and
-#: scored 0.22 as given, its diagonal pairs 0.98-0.99).
-ACROSS = (1.0, -1.0, 2.0, -2.0)
+#: scored 0.22 as given, its diagonal pairs 0.98-0.99; on a small image
+#: the patch is cut to what it leaves room for, and the larger steps leave it).
+ACROSS = (0.25, -0.25, 0.5, -0.5, 1.0, -1.0, 2.0, -2.0)
 
 
 def _score(small_i, small_j, cam_i, cam_j, z_mm: float, dz_mm: float, factor: int, half: int,

@@ -832,6 +832,7 @@ def _dense_area(imgs, cams, prog, ctx: dict) -> dict:
         raise
     t1 = time.perf_counter()
     n = len(prog)
+    hmap.info["focus"] = _in_focus(ctx["cal"], cams[0], hmap.z_board_mm, str(ctx["cam_name"]))
     out = {"hmap": hmap}
     beside = ctx.get("during_measure")
     if beside is None:
@@ -975,7 +976,7 @@ def _check_stage_positions(imgs, cams, recs, where: str) -> None:
     image at its own (:func:`_check_image_order`), on the images reduced
     once for both; two images at one stage position are refused first
     (no baseline: nothing to triangulate between them)."""
-    from microcal.measure.stage_check import Reduced, same_pictures
+    from microcal.measure.stage_check import Reduced, neighbour_scores, same_pictures
 
     xy = np.array([np.asarray(r.stage_xy_mm, float) for r in recs])
     for i in range(len(xy)):
@@ -991,8 +992,9 @@ def _check_stage_positions(imgs, cams, recs, where: str) -> None:
         raise InputError(f"{where}: {recs[i].path.name} and {recs[j].path.name} are one picture, though their "
                          f"stage positions lie {np.hypot(*(xy[j] - xy[i])):.3f} mm apart: a file copied twice, or a "
                          "camera that handed over its last frame again; expected an image from each position")
-    _check_stage_motion(small, cams, recs, where)
-    _check_image_order(small, cams, recs, where)
+    nb = neighbour_scores(small, cams)
+    _check_stage_motion(small, cams, recs, where, nb)
+    _check_image_order(small, cams, recs, where, nb)
 
 
 #: The least agreement (:func:`microcal.measure.stage_check.motion_scores`)
@@ -1001,7 +1003,7 @@ def _check_stage_positions(imgs, cams, recs, where: str) -> None:
 MIN_AGREEMENT = 0.5
 
 
-def _check_stage_motion(imgs, cams, recs, where: str) -> None:
+def _check_stage_motion(imgs, cams, recs, where: str, neighbours: dict | None = None) -> None:
     """Refuse stage positions the images contradict: when the images agree
     (:func:`microcal.measure.stage_check.motion_scores`, a correlation) to
     0.8 or more where another reading of the stage puts the board and
@@ -1012,9 +1014,10 @@ def _check_stage_motion(imgs, cams, recs, where: str) -> None:
     calibration's): the inspection goes on.  But images that agree to
     less than :data:`MIN_AGREEMENT` under every reading, with texture to
     tell, are not one board where the stage and the camera put it (one
-    image of noise, rotated 180 deg or a copy of the other read 0.03-0.37
-    at best and were inspected, every deposit flagged; the bench's boards
-    read 0.96-0.98 as given): refused."""
+    image of noise read 0.02-0.04 at best and was inspected, every deposit
+    flagged; the bench's boards read 0.96-0.98 as given) and whose neighbours (``neighbours``,
+    :func:`microcal.measure.stage_check.neighbour_scores`) agree no better:
+    refused."""
     from microcal.measure.stage_check import MIN_PATCH_SD, motion_scores, neighbour_scores
 
     pairs, sc = motion_scores(imgs, cams)
@@ -1022,7 +1025,8 @@ def _check_stage_motion(imgs, cams, recs, where: str) -> None:
     # the evidence that they are not: the positions as given, on patches with texture to tell
     g = motion_scores(imgs, cams, min_sd=MIN_PATCH_SD, readings=("as given",))[1].get("as given", float("nan"))
     if np.isfinite(g) and max([g, *sc.values()]) < MIN_AGREEMENT and \
-            not any(v >= MIN_AGREEMENT for v in neighbour_scores(imgs, cams).values()):
+            not any(v >= MIN_AGREEMENT for v in (neighbours if neighbours is not None else
+                                                 neighbour_scores(imgs, cams)).values()):
         names = ", ".join(f"{recs[i].path.name} / {recs[j].path.name}" for i, j in pairs)
         raise InputError(f"{where}: the board images ({names}) agree to {max([g, *sc.values()]):.2f} at best "
                          f"wherever stage_xy_mm puts the board, read any way (expected {MIN_AGREEMENT} or more for "
@@ -1039,7 +1043,7 @@ def _check_stage_motion(imgs, cams, recs, where: str) -> None:
                      "camera reads x and y negated)")
 
 
-def _check_image_order(imgs, cams, recs, where: str) -> None:
+def _check_image_order(imgs, cams, recs, where: str, sc: dict | None = None) -> None:
     """Refuse an image that agrees with none of its neighbours where the
     stage positions put the board (below 0.75, each pair with texture to
     tell, :func:`microcal.measure.stage_check.neighbour_scores`) while
@@ -1049,10 +1053,11 @@ def _check_image_order(imgs, cams, recs, where: str) -> None:
     listed against the wrong stage positions (two swapped read 116 of
     121 deposits flagged, the only hint a warning to check the program).
     A stage misread as a whole is :func:`_check_stage_motion`'s; a plain
-    or ambiguous board proves nothing and the inspection goes on."""
+    or ambiguous board proves nothing and the inspection goes on.  ``sc``:
+    the neighbour scores when the caller has them."""
     from microcal.measure.stage_check import neighbour_scores
 
-    sc = neighbour_scores(imgs, cams)
+    sc = neighbour_scores(imgs, cams) if sc is None else sc
     best = {}
     for (i, j), s in sc.items():
         for k in (i, j):
@@ -1322,6 +1327,7 @@ def _fit_area(dense: dict, imgs, cams, cams_fit, prog, ctx: dict) -> dict:
     res, hmap, tick, n = dense["results"], dense["hmap"], ctx["tick"], len(prog)
     blur_mm, blur_source, warnings = _board_blur(ctx["blur_mm"], ctx["cal"], cams[0], hmap.z_board_mm,
                                                  str(ctx["cam_name"]))
+    warnings += [w for w in [(hmap.info.get("focus") or {}).get("warning")] if w]
     info: dict = {}
     fit_caps(res, imgs, cams_fit, prog, hmap.z_board_mm, ctx["thresholds"], cell_mm=ctx["cell_mm"], grid=hmap.grid,
              blur_mm=float(blur_mm), progress=lambda k: tick("fit", k / n), only=ctx.get("only"),
@@ -1372,6 +1378,50 @@ def _calibration_share(res, cal, cams, prog, z_board_mm: float, thresholds, wher
     warn = [f"{len(miss)} deposit(s) seen whole by fewer than two images have no calibration share in their "
             f"uncertainty (ids {', '.join(map(str, miss[:10]))}{', ...' if len(miss) > 10 else ''})"] if miss else []
     return f"camera covariance ({len(block[0])} parameters: {', '.join(block[0])})", warn
+
+
+#: The board's blur over the camera's best (its dot-rim measurement,
+#: camera.json ``blur``) from which the inspection warns, and from which it
+#: refuses: on the bench (best 0.55 px) a board 0.3 mm off the focus plane
+#: is blurred 1.5 x and read its 5 nl deposits at 2.0 / 4.1 % RMS (+ / -)
+#: with a 50 % defect missed, one 0.6 mm off 2.4 x and read 31 / 79 % with
+#: 4 / 51 false flags, one 1 mm off 3.8 x and read every deposit missing.
+FOCUS_LIMITS = (1.3, 2.0)
+
+
+def _in_focus(cal, cam, z_board_mm: float, where: str) -> dict | None:
+    """How far out of focus the board is (the camera's blur table at its
+    depth over the table's least, :data:`FOCUS_LIMITS`): ``{"ratio",
+    "off_mm", "warning"}`` (``off_mm`` from the best focus along the
+    axis), None without a table.
+
+    Raises
+    ------
+    InputError
+        The board blurred :data:`FOCUS_LIMITS` [1] x its best or more.
+    """
+    if cal.blur is None:
+        return None
+    C = np.asarray(cam.C, float)
+    depth = float((np.asarray(cam.R) @ (np.array([C[0], C[1], z_board_mm]) - C))[2])
+    d = np.asarray(cal.blur["depth_mm"], float)
+    # the best focus: the least blur over the plate's levels
+    xs = np.linspace(d.min(), d.max(), 41)
+    ss = [blur_at_depth(cal.blur, float(x), where=where)[0] for x in xs]
+    best, off = float(min(ss)), depth - float(xs[int(np.argmin(ss))])
+    s = blur_at_depth(cal.blur, depth, where=where)[0]
+    ratio = s / max(best, 1e-9)
+    lies = f"{abs(off):.3f} mm {'nearer the camera than' if off < 0 else 'beyond'} the camera's best focus"
+    if ratio >= FOCUS_LIMITS[1]:
+        raise InputError(f"{where}: the board lies {lies} (camera depth "
+                         f"{depth:.3f} mm), blurred {ratio:.1f} x its best ({s:.2f} px against {best:.2f} px, the "
+                         f"calibration's dot-rim measurement): expected within {FOCUS_LIMITS[1]:g} x, the deposits "
+                         "cannot be measured so far out of focus; refocus, or move the board's Z")
+    warn = None if ratio < FOCUS_LIMITS[0] else (
+        f"the board lies {lies}, blurred {ratio:.1f} x its best: the volumes "
+        f"degrade out of focus (a bench board 0.3 mm off, 1.5 x, read its 5 nl deposits at 2-4 % RMS against "
+        f"1.5 % in focus) and their uncertainties understate it")
+    return {"ratio": round(float(ratio), 3), "off_mm": round(off, 4), "warning": warn}
 
 
 def _board_blur(blur_mm, cal, cam, z_board_mm: float, where: str) -> tuple[float, str, list]:
@@ -1458,7 +1508,7 @@ def write_outputs(out_dir, run: dict, meta: dict | None = None) -> dict:
         fh.write(buf.getvalue())
     doc = {"model": "inspection", "version": 1, "summary": run["summary"],
            "grid": hmap.grid.to_dict(), "z_board_mm": hmap.z_board_mm, "board_plane": plane,
-           "method": hmap.info.get("method"), "timing_s": run["timing_s"],
+           "method": hmap.info.get("method"), "focus": hmap.info.get("focus"), "timing_s": run["timing_s"],
            "stage_correction_um": run.get("stage_correction_um"),
            **({"stage": run["stage"]} if run.get("stage") else {}),
            **({"tiles": run["tiles"]} if run.get("tiles") else {}),
