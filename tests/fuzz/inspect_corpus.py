@@ -90,32 +90,33 @@ def inspect_cases(root: Path, Case, bad_values: dict, label, set_key, full: bool
                          for r in rows], "board_origin_mm": [0.0, 0.0]}
     benign_json = {("deposits", 0, "id"): {"zero", "negative"}, ("deposits", 0, "x_mm"): {"zero", "negative"},
                    ("deposits", 0, "y_mm"): {"zero", "negative"}, ("board_origin_mm", 0): {"zero", "negative"}}
-    for key in [("deposits",), ("deposits", 0), ("deposits", 0, "id"), ("deposits", 0, "x_mm"), ("deposits", 0, "y_mm"),
-                ("deposits", 0, "volume_nl"), ("deposits", 0, "diameter_um"), ("board_origin_mm",), ("board_origin_mm", 0)]:
-        for vname, value in bad_values.items():
-            d = clone("program-json")
-            p = copy.deepcopy(prog)
-            set_key(p, key, copy.deepcopy(value))
-            (d / "deposits.json").write_text(json.dumps(p, allow_nan=True))
-            ok = vname in benign_json.get(key, set())
-            case(f"program JSON {label(key)}={vname}", d, "--program", str(d / "deposits.json"),
-                 expect=(0, 2) if ok else (2,), fast=not ok)
+    def every_bad_value(doc, keys, benign, name, tag, file, *extra):
+        # each bad value at each key of the JSON ``doc``, written as ``file``
+        # of a clone (a success is honest where ``benign`` says so)
+        for key in keys:
+            for vname, value in bad_values.items():
+                d = clone(tag)
+                m = copy.deepcopy(doc)
+                set_key(m, key, copy.deepcopy(value))
+                (d / file).write_text(json.dumps(m, allow_nan=True))
+                ok = vname in benign.get(key, set())
+                case(f"{name} {label(key)}={vname}", d, *[str(d / e) if e == file else e for e in extra],
+                     expect=(0, 2) if ok else (2,), fast=not ok)
+
+    every_bad_value(prog, [("deposits",), ("deposits", 0), ("deposits", 0, "id"), ("deposits", 0, "x_mm"),
+                           ("deposits", 0, "y_mm"), ("deposits", 0, "volume_nl"), ("deposits", 0, "diameter_um"),
+                           ("board_origin_mm",), ("board_origin_mm", 0)], benign_json, "program JSON",
+                    "program-json", "deposits.json", "--program", "deposits.json")
     # ---- the manifest's board keys and stage positions
     man = json.loads((base / "dataset.json").read_text())
     # (null: not given; no stage error is a stage's to claim)
     benign_man = {("board", "origin_stage_xy_mm"): {"null"}, ("board", "origin_stage_xy_mm", 0): {"zero", "negative"},
                   ("board", "fiducials"): {"null"}, ("board", "stage_repeat_um"): {"null", "zero"},
                   ("camera", "bit_depth"): {"null"}, ("images", 1, "stage_xy_mm", 1): {"zero"}}
-    for key in [("board",), ("board", "program"), ("board", "origin_stage_xy_mm"), ("board", "origin_stage_xy_mm", 0),
-                ("board", "fiducials"), ("board", "stage_repeat_um"), ("camera", "bit_depth"),
-                ("images", 1, "stage_xy_mm"), ("images", 1, "stage_xy_mm", 1)]:
-        for vname, value in bad_values.items():
-            d = clone("manifest")
-            m = copy.deepcopy(man)
-            set_key(m, key, copy.deepcopy(value))
-            (d / "dataset.json").write_text(json.dumps(m, allow_nan=True))
-            ok = vname in benign_man.get(key, set())
-            case(f"board manifest {label(key)}={vname}", d, expect=(0, 2) if ok else (2,), fast=not ok)
+    every_bad_value(man, [("board",), ("board", "program"), ("board", "origin_stage_xy_mm"),
+                          ("board", "origin_stage_xy_mm", 0), ("board", "fiducials"), ("board", "stage_repeat_um"),
+                          ("camera", "bit_depth"), ("images", 1, "stage_xy_mm"), ("images", 1, "stage_xy_mm", 1)],
+                    benign_man, "board manifest", "manifest", "dataset.json")
     for name, mut in {"two images at one stage position":
                       lambda m: m["images"][1].__setitem__("stage_xy_mm", m["images"][0]["stage_xy_mm"]),
                       "one board image": lambda m: m.__setitem__("images", m["images"][:1]),

@@ -26,15 +26,39 @@ def _pad_shifts(img, ref, uv, r_px):
     return np.array(out)
 
 
-@pytest.mark.parametrize("tilt, bow", [((40.0, -25.0), 0.0), ((0.0, 0.0), 150.0)])
-def test_pads_imaged_on_the_surface(tilt, bow):
+def _boards(**surface):
+    """The preset, a 640 x 640 camera, the region's half side, and one board
+    of 20 nl pads (all deposits missing) flat and with ``surface``."""
     p = get_preset("10mm-5.9")
     cam = perspective_camera(p, image_size=(640, 640))
     half = 0.5 * 640 * p.mm_per_px - 0.6
     region = (-half, -half, half, half)
     kw = dict(seed=3, volumes_nl=(20.0,), defect_rate=1.0, defects=("missing",), mm_per_px=p.mm_per_px)
-    flat = make_board(region, **kw)
-    bent = make_board(region, tilt_mrad=tilt, bow_um=bow, **kw)
+    return p, cam, half, make_board(region, **kw), make_board(region, **surface, **kw)
+
+
+def _pads_follow(img, img0, bent, cam, p, Z):
+    """Each pad's image moves from the flat board's ``img0`` to ``img`` as
+    the camera projects its centre at the heights ``Z`` (by phase
+    correlation, within 0.05 px; the moves over 0.5 px somewhere): the
+    projections on the surface and on the flat board, and which pads are
+    inside the image."""
+    pads = bent.pads[:, :2]
+    on_surface = cam.project(np.c_[pads, Z])
+    on_flat = cam.project(np.c_[pads, np.zeros(len(pads))])
+    inside = np.all((on_surface > 40) & (on_surface < 600), axis=1)
+    assert inside.sum() >= 9
+    r_px = 0.5e-3 * 1.25 * float(bent.program.diameter_um[0]) / p.mm_per_px
+    got = _pad_shifts(img.astype(float), img0.astype(float), on_surface[inside], r_px)
+    want = (on_surface - on_flat)[inside]
+    assert np.max(np.hypot(*want.T)) > 0.5                     # the surface matters here
+    assert np.max(np.hypot(*(got - want).T)) < 0.05
+    return want, on_flat, inside
+
+
+@pytest.mark.parametrize("tilt, bow", [((40.0, -25.0), 0.0), ((0.0, 0.0), 150.0)])
+def test_pads_imaged_on_the_surface(tilt, bow):
+    p, cam, half, flat, bent = _boards(tilt_mrad=tilt, bow_um=bow)
     sf = bent.params["surface"]
     assert sf["tilt_mrad"] == list(tilt) and sf["bow_um"] == bow
     img = render_board(bent, cam, optics=p, noise=False, shading=False, supersample=3)
@@ -44,17 +68,7 @@ def test_pads_imaged_on_the_surface(tilt, bow):
     xc, yc = sf["centre_mm"]
     dX, dY = pads[:, 0] - xc, pads[:, 1] - yc
     Z = 1e-3 * (tilt[0] * dX + tilt[1] * dY) - 1e-3 * bow * (dX ** 2 + dY ** 2) / sf["radius_mm"] ** 2
-    on_surface = cam.project(np.c_[pads, Z])
-    on_flat = cam.project(np.c_[pads, np.zeros(len(pads))])
-    inside = np.all((on_surface > 40) & (on_surface < 600), axis=1)
-    assert inside.sum() >= 9
-    r_px = 0.5e-3 * 1.25 * float(bent.program.diameter_um[0]) / p.mm_per_px
-    # each pad's image moves from the flat board's as the projections do
-    # (by phase correlation)
-    got = _pad_shifts(img.astype(float), img0.astype(float), on_surface[inside], r_px)
-    want = (on_surface - on_flat)[inside]
-    assert np.max(np.hypot(*want.T)) > 0.5                     # the surface matters here
-    assert np.max(np.hypot(*(got - want).T)) < 0.05
+    _pads_follow(img, img0, bent, cam, p, Z)
     # the flat scene is unchanged by the new code path (no surface key)
     assert "surface" not in flat.params
 
@@ -86,13 +100,7 @@ def test_pads_imaged_on_a_warp_no_quadratic_describes(warp):
     # diagonal on it: each pad is imaged where the camera projects it on the
     # documented surface (slopes of 0.1 or more bias the patches' phase
     # correlation itself by 0.06 px and more: these stay under 0.06)
-    p = get_preset("10mm-5.9")
-    cam = perspective_camera(p, image_size=(640, 640))
-    half = 0.5 * 640 * p.mm_per_px - 0.6
-    region = (-half, -half, half, half)
-    kw = dict(seed=3, volumes_nl=(20.0,), defect_rate=1.0, defects=("missing",), mm_per_px=p.mm_per_px)
-    flat = make_board(region, **kw)
-    bent = make_board(region, **warp, **kw)
+    p, cam, half, flat, bent = _boards(**warp)
     sf = bent.params["surface"]
     assert {k: sf[k] for k in warp} == warp and sf["tilt_mrad"] == [0.0, 0.0] and sf["bow_um"] == 0.0
     assert ("half_width_mm" in sf) == ("s_um" in warp) and ("wave_mm" in sf) == ("wave_um" in warp)
@@ -105,15 +113,7 @@ def test_pads_imaged_on_a_warp_no_quadratic_describes(warp):
     Z = (1e-3 * warp.get("s_um", 0.0) * (dX / half) ** 3
          + 1e-3 * warp.get("wave_um", 0.0) * np.cos(2 * np.pi * (dX + dY) / np.sqrt(2) / warp.get("wave_mm", 1.0))
          + warp.get("z_mm", 0.0))
-    on_surface = cam.project(np.c_[pads, Z])
-    on_flat = cam.project(np.c_[pads, np.zeros(len(pads))])
-    inside = np.all((on_surface > 40) & (on_surface < 600), axis=1)
-    assert inside.sum() >= 9
-    r_px = 0.5e-3 * 1.25 * float(bent.program.diameter_um[0]) / p.mm_per_px
-    got = _pad_shifts(img.astype(float), img0.astype(float), on_surface[inside], r_px)
-    want = (on_surface - on_flat)[inside]
-    assert np.max(np.hypot(*want.T)) > 0.5
-    assert np.max(np.hypot(*(got - want).T)) < 0.05
+    want, on_flat, inside = _pads_follow(img, img0, bent, cam, p, Z)
     # the warp's own share is seen, not only the height's
     level = cam.project(np.c_[pads, np.full(len(pads), warp["z_mm"])])[inside] - on_flat[inside]
     if len(warp) > 1:
