@@ -549,7 +549,7 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
         dense.append(a)
         timing["reconstruct"] += a["timing_s"]["reconstruct"]
         timing["measure"] += a["timing_s"]["measure"]
-    warnings, reg, cal_u, blurs = [], None, "not used (no cap fit)", []
+    warnings, reg, cal_u, per_area = [], None, "not used (no cap fit)", []
     if use_fit:
         t2 = time.perf_counter()
         (reg, reg_w), ortho = _board_registration(dense, tiles, imgs, cams, prog, cell_mm, lattice, where)
@@ -574,11 +574,11 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
             blur_w += [w for w in f["blur_warnings"] if w not in blur_w]
             cal_w += [w for w in f["warnings"] if w not in cal_w]
             cal_u = f["calibration_uncertainty"]
-            blurs.append((f["blur_mm"], f["blur_source"], f["glare"]))
+            per_area.append((f["blur_mm"], f["blur_source"], f["glare"]))
             timing["fit"] += f["fit_s"]
         # in the order a user reads them: the blur, the stage, the calibration
         warnings = blur_w + reg_w + stage_w + cal_w
-    blur_mm, blur_source = (float(np.median([b[0] for b in blurs])), blurs[0][1]) if blurs else \
+    blur_mm, blur_source = (float(np.median([b[0] for b in per_area])), per_area[0][1]) if per_area else \
         (0.0, "not used (no cap fit)")
     if tiles is None:
         res, hmap, tile_info = dense[0]["results"], dense[0]["hmap"], None
@@ -590,10 +590,10 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
            "stage_correction_um": None if shifts is None or not np.all(np.isfinite(shifts))
            else [[round(1000 * float(v), 3) for v in d] for d in shifts],
            "dataset": str(ds.root), "n_images": len(imgs), "grey_levels": grey, "blur_um": 1000.0 * float(blur_mm),
-           **_glare_record(glare_highpass_mm, [b[2] for b in blurs]),
+           **_glare_record(glare_highpass_mm, [b[2] for b in per_area]),
            "blur_source": blur_source, "calibration_uncertainty": cal_u,
            "warnings": grey_w + expo_w + (placement or {}).get("warnings", []) + warnings +
-           _glare_warning([b[2] for b in blurs]) + _most_flagged(res, program)}
+           _glare_warning([b[2] for b in per_area]) + _most_flagged(res, program)}
     if reg is not None:
         out["stage"] = stage
     if placement is not None:
