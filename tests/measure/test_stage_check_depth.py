@@ -18,8 +18,10 @@ def board(request, tmp_path_factory):
     from microcal.simulate.board import simulate_board
 
     d = tmp_path_factory.mktemp("stage_depth") / "board"
+    # (one ray per pixel: the scores below are the same to the printed digit
+    # as with 3 x 3, in a sixth of the time)
     simulate_board(d, grid=(2, 2), image_size=(768, 768), step_mm=2.3, seed=5, defect_rate=0.0,
-                   z_mm=request.param)
+                   z_mm=request.param, supersample=1)
     tr = read_json(d / "truth.json")
     assert tr["board"]["z_mm"] == request.param
     ims = [read_image(r.path) for r in load_dataset(d).images]
