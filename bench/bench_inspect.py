@@ -949,7 +949,7 @@ def _stage_check_figures(d: Path, cam: dict) -> dict:
     cases.update((name, (imgs, read(M))) for name, M in READINGS.items() if name != "as given")
     out = {}
     for name, (ims, cs) in cases.items():
-        _, ms = motion_scores(ims, cs)
+        ms = motion_scores(ims, cs).scores
         ns = neighbour_scores(ims, cs)
         try:
             pi._check_stage_positions(ims, cs, recs, "bench")

@@ -36,7 +36,7 @@ def _moved(cams, M):
 
 def test_the_true_stage_reading_is_the_one_the_images_agree_with(board):
     ims, cams, _ = board
-    pairs, sc = motion_scores(ims, cams)
+    pairs, sc, _ = motion_scores(ims, cams)
     assert len(pairs) == 2 and set(sc) == set(READINGS)
     assert sc["as given"] > 0.8
     assert all(sc["as given"] - v > 0.2 for k, v in sc.items() if k != "as given" and np.isfinite(v)), sc
@@ -48,7 +48,7 @@ def test_a_stage_read_the_wrong_way_is_found(board, reading):
     # images agree where that reading puts the board, not where they do
     ims, cams, _ = board
     given = _moved(cams, READINGS[reading])
-    _, sc = motion_scores(ims, given)
+    sc = motion_scores(ims, given).scores
     best = max((k for k in sc if np.isfinite(sc[k])), key=sc.get)
     assert best == reading and sc[best] > 0.8 and sc[best] - sc["as given"] > 0.2, sc
 
@@ -106,3 +106,26 @@ def test_swapped_images_on_the_command_line(board, tmp_path, one_line_error):
     one_line_error(run_cli("inspect", d2, "--camera", cam, "--out", tmp_path / "o"), "dataset.json",
                    m["images"][0]["path"], m["images"][3]["path"], "images' order")
     assert not (tmp_path / "o").exists()
+
+
+def test_the_textured_scores_are_the_scores_at_the_textured_threshold(board):
+    # one pass gives both: each reading's textured score is its score where
+    # every pair's patch spreads by MIN_PATCH_SD or more, NaN otherwise; the
+    # same as scoring that reading again with patches plainer than that refused
+    from microcal.measure.stage_check import MIN_PATCH_SD
+
+    ims, cams, _ = board
+    # every image but the first plain grey: each pair's patch (cut from its
+    # later image) has no texture
+    flat = [np.full_like(im, 128) if k else im for k, im in enumerate(ims)]
+    for images in (ims, flat):
+        m = motion_scores(images, cams)
+        again = motion_scores(images, cams, min_sd=MIN_PATCH_SD).scores
+        assert set(m.textured) == set(READINGS)
+        for k in READINGS:
+            assert np.isnan(m.textured[k]) == np.isnan(again[k]), (k, m.textured[k], again[k])
+            if np.isfinite(again[k]):
+                assert m.textured[k] == again[k]
+    # an image with no texture at all gives no evidence, and no score
+    m = motion_scores(flat, cams)
+    assert all(np.isnan(v) for v in m.textured.values()), m.textured

@@ -33,7 +33,7 @@ def board(request, tmp_path_factory):
 
 def test_the_positions_as_given_agree_at_a_far_depth(board):
     ims, cams = board
-    _, sc = motion_scores(ims, cams)
+    sc = motion_scores(ims, cams).scores
     assert sc["as given"] > 0.8
     assert all(sc["as given"] - v > 0.2 for k, v in sc.items() if k != "as given" and np.isfinite(v)), sc
     assert min(neighbour_scores(ims, cams).values()) > 0.8
@@ -51,7 +51,7 @@ def test_a_stage_read_the_wrong_way_is_found_at_a_far_depth(board, reading):
     M = READINGS[reading]
     given = [c.with_pose(c.R, np.r_[c0[:2] + np.linalg.solve(M, np.asarray(c.C, float)[:2] - c0[:2]), c.C[2]])
              for c in cams]
-    _, sc = motion_scores(ims, given)
+    sc = motion_scores(ims, given).scores
     best = max((k for k in sc if np.isfinite(sc[k])), key=sc.get)
     assert set(sc) == set(READINGS)
     assert best == reading and sc[best] > 0.8 and sc[best] - sc["as given"] > 0.2, sc

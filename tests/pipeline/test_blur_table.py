@@ -88,3 +88,24 @@ def test_two_levels_interpolate_and_one_level_is_constant():
 def test_bad_tables_are_named(bad):
     with pytest.raises(InputError, match=r"^cam.json: blur: expected"):
         blur_at_depth(bad, 32.0, where="cam.json")
+
+
+def test_the_best_focus_is_the_valleys_bottom_from_one_fit():
+    # sigma^2 = s0 + c (D - Df)^2 sampled at four levels: the least blur is
+    # sqrt(s0) at Df, wherever Df falls between the levels; beyond them, the
+    # nearest level
+    from microcal.pipeline.blur import BlurCurve
+
+    d = np.array([24.6, 24.8, 25.0, 25.2])
+    for df, want_at in ((24.93, 24.93), (24.71, 24.71), (25.5, 25.2), (24.0, 24.6)):
+        s = np.sqrt(0.81 + 9.0 * (d - df) ** 2)
+        table = {"depth_mm": d.tolist(), "sigma_px": s.tolist(), "u_sigma_px": [0.01] * 4}
+        at, best = BlurCurve(table).best()
+        assert at == pytest.approx(want_at, abs=1e-9)
+        assert best == pytest.approx(math.sqrt(0.81 + 9.0 * (want_at - df) ** 2), rel=1e-9)
+        # and the curve at a depth is blur_at_depth's
+        for x in (24.5, 24.77, 25.3):
+            assert BlurCurve(table).at(x) == blur_at_depth(table, x)
+    # two levels: no valley to fit; the sharper level is the best
+    table = {"depth_mm": [24.8, 25.0], "sigma_px": [1.4, 1.1], "u_sigma_px": [0.01, 0.01]}
+    assert BlurCurve(table).best() == (25.0, pytest.approx(1.1))

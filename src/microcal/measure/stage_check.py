@@ -20,9 +20,11 @@ some 500 px or more a side, 4 x 4 at most).
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
-__all__ = ["READINGS", "Reduced", "motion_scores", "neighbour_scores", "same_pictures"]
+__all__ = ["READINGS", "Motion", "Reduced", "motion_scores", "neighbour_scores", "same_pictures"]
 
 #: The smallest patch (half its side, in reduced pixels) a pair is scored on.
 MIN_HALF = 16
@@ -110,14 +112,14 @@ ACROSS = (0.25, -0.25, 0.5, -0.5, 1.0, -1.0, 2.0, -2.0)
 
 
 def _score(small_i, small_j, cam_i, cam_j, z_mm: float, dz_mm: float, factor: int, half: int,
-           min_sd: float = 1e-3) -> float:
+           min_sd: float = 1e-3) -> tuple[float, float]:
     """The best normalised cross-correlation of image j's patch at the
     point between the two cameras at ``Z = z_mm`` with image i near where
     that point appears in it (within the shift of +-``dz_mm`` of depth);
     where that patch is plain, at the first point across the baseline
-    (:data:`ACROSS`) whose patch is not; NaN where the patch or the search
-    leaves an image, or the patch's grey levels spread by less than
-    ``min_sd``."""
+    (:data:`ACROSS`) whose patch is not: ``(score, the scored patch's
+    grey-level sd)``; the score NaN where the patch or the search leaves
+    an image, or the patch's grey levels spread by less than ``min_sd``."""
     mid = 0.5 * (np.asarray(cam_i.C, float)[:2] + np.asarray(cam_j.C, float)[:2])
     b = np.asarray(cam_j.C, float)[:2] - np.asarray(cam_i.C, float)[:2]
     across = np.array([-b[1], b[0]]) / max(float(np.hypot(*b)), 1e-12)
@@ -125,12 +127,12 @@ def _score(small_i, small_j, cam_i, cam_j, z_mm: float, dz_mm: float, factor: in
     side = 2 * half * factor * float(cam_j.C[2] - z_mm) / float(cam_j.K[0, 0])
     first = _score_at(small_i, small_j, cam_i, cam_j, mid, z_mm, dz_mm, factor, half, min_sd)
     if first[1] >= MIN_PATCH_SD or not np.isfinite(first[1]):
-        return first[0]
+        return first
     for t in ACROSS:
         s, sd = _score_at(small_i, small_j, cam_i, cam_j, mid + t * side * across, z_mm, dz_mm, factor, half, min_sd)
         if np.isfinite(sd) and sd >= MIN_PATCH_SD:
-            return s
-    return first[0]
+            return s, sd
+    return first
 
 
 def _score_at(small_i, small_j, cam_i, cam_j, xy, z_mm: float, dz_mm: float, factor: int, half: int,
@@ -166,32 +168,49 @@ def _score_at(small_i, small_j, cam_i, cam_j, xy, z_mm: float, dz_mm: float, fac
     return float(cv2.matchTemplate(area, tpl, cv2.TM_CCOEFF_NORMED).max()), sd
 
 
+class Motion(NamedTuple):
+    """What :func:`motion_scores` finds: the pairs scored, each reading's
+    score, and each reading's score on patches with texture to tell
+    (:data:`MIN_PATCH_SD`; NaN where a pair's patch is plainer): the
+    evidence that a reading is wrong."""
+
+    pairs: list
+    scores: dict
+    textured: dict
+
+
 def motion_scores(images, cameras, z_mm: float = 0.0, dz_mm: float = 2.0, factor: int | None = None,
-                  half: int | None = None, min_sd: float = 1e-3, readings=None) -> tuple[list, dict]:
+                  half: int | None = None, min_sd: float = 1e-3, readings=None) -> Motion:
     """How well the board images agree where each reading of the stage
     (:data:`READINGS`) puts the board (module docstring), on the nearest
-    pair along x and the nearest along y: ``(pairs, {reading: score})``,
-    the score the smaller of the pairs' correlations (in [-1, 1]; NaN
-    where a reading puts the point outside an image).  On a pair along x
-    alone the readings that differ only in y tie.  ``cameras``: the
-    images' cameras placed as given (the same R); the board is looked for
-    within ``z_mm +- dz_mm``.  ``min_sd``: a plainer patch scores NaN
-    (:data:`MIN_PATCH_SD`: only evidence); ``readings``: the names of
-    those to score (default all)."""
+    pair along x and the nearest along y (:class:`Motion`), each score
+    the smaller of the pairs' correlations (in [-1, 1]; NaN where a
+    reading puts the point outside an image), in one pass for
+    ``scores`` and ``textured``.  On a pair along x alone the readings
+    that differ only in y tie.  ``cameras``: the images' cameras placed
+    as given (the same R); the board is looked for within ``z_mm +-
+    dz_mm``.  ``min_sd``: a plainer patch scores NaN in ``scores``;
+    ``readings``: the names of those to score (default all)."""
     pairs = _nearest_pairs(cameras)
     small = _reduced(images, factor)
     half = HALF_PX // small.factor if half is None else int(half)
     use = {k: READINGS[k] for k in (READINGS if readings is None else readings)}
     out = {name: float("inf") for name in use}
+    tex = dict(out)
+
+    def least(old, s):
+        return float("nan") if not np.isfinite(s) or np.isnan(old) else min(old, s)
+
     for i, j in pairs:
         ci, cj = cameras[i], cameras[j]
         base = np.asarray(cj.C, float)[:2] - np.asarray(ci.C, float)[:2]
         for name, M in use.items():
             C = np.asarray(cj.C, float).copy()
             C[:2] = np.asarray(ci.C, float)[:2] + M @ base
-            s = _score(small[i], small[j], ci, cj.with_pose(cj.R, C), z_mm, dz_mm, small.factor, half, min_sd)
-            out[name] = float("nan") if not np.isfinite(s) or np.isnan(out[name]) else min(out[name], s)
-    return pairs, ({} if not pairs else out)
+            s, sd = _score(small[i], small[j], ci, cj.with_pose(cj.R, C), z_mm, dz_mm, small.factor, half, min_sd)
+            out[name] = least(out[name], s)
+            tex[name] = least(tex[name], s if sd >= MIN_PATCH_SD else float("nan"))
+    return Motion(pairs, {} if not pairs else out, {} if not pairs else tex)
 
 
 #: The least grey-level spread (sd, DN) of a patch that
@@ -225,7 +244,7 @@ def neighbour_scores(images, cameras, z_mm: float = 0.0, dz_mm: float = 2.0, fac
     out = {}
     for i, j in _neighbour_pairs(cameras):
         out[(i, j)] = _score(small[i], small[j], cameras[i], cameras[j], z_mm, dz_mm, small.factor, half,
-                             min_sd=MIN_PATCH_SD)
+                             min_sd=MIN_PATCH_SD)[0]
     return out
 
 

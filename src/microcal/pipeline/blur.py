@@ -33,7 +33,7 @@ from microcal.detect.rim_blur import dot_rim_blur
 from microcal.errors import InputError
 from microcal.io import read_image
 
-__all__ = ["rim_blur_table", "blur_at_depth", "check_blur_table", "METHOD"]
+__all__ = ["rim_blur_table", "BlurCurve", "blur_at_depth", "check_blur_table", "METHOD"]
 
 METHOD = "dot-rim edge spread"
 #: Depths closer than this (mm) are one level of the plate.
@@ -132,26 +132,57 @@ def check_blur_table(table: dict, where: str) -> tuple[np.ndarray, np.ndarray, n
     return d, s, np.maximum(u, 1e-4)
 
 
+class BlurCurve:
+    """The blur by depth of a ``blur`` table (module docstring), fitted
+    once: :meth:`at` any depth, :meth:`best` the least over the plate's
+    levels.  InputError naming ``where`` for a table that is not one."""
+
+    def __init__(self, table: dict, where: str = "camera"):
+        d, s, u = check_blur_table(table, where)
+        self.depth_mm, self._s2 = d, s * s
+        self._mean = float(d.mean())
+        self._c = None
+        if len(d) >= 3:
+            w = 1.0 / (2 * s * u) ** 2
+            A = np.c_[np.ones_like(d), d - self._mean, (d - self._mean) ** 2] * np.sqrt(w)[:, None]
+            c = np.linalg.lstsq(A, self._s2 * np.sqrt(w), rcond=None)[0]
+            # a valley, or no fit: sigma^2 interpolated between the levels
+            self._c = c if c[2] > 0 else None
+
+    def _sigma2(self, x: float) -> float:
+        if self._c is not None:
+            t = x - self._mean
+            val = float(self._c[0] + self._c[1] * t + self._c[2] * t * t)
+            if val > 0:
+                return val
+        return float(np.interp(x, self.depth_mm, self._s2))
+
+    def at(self, depth_mm: float) -> tuple[float, str | None]:
+        """The blur (px) at camera depth ``depth_mm``, and a warning (or
+        None) when the depth lies beyond the measured levels."""
+        d = self.depth_mm
+        x = float(depth_mm)
+        reach = 0.5 * float(np.min(np.diff(d))) if len(d) > 1 else 0.1
+        warn = None
+        if x < d[0] - reach or x > d[-1] + reach:
+            warn = (f"the board's depth {x:.3f} mm lies beyond the calibration plate's levels "
+                    f"({d[0]:.3f} to {d[-1]:.3f} mm); its blur is extrapolated")
+        return float(np.sqrt(self._sigma2(x))), warn
+
+    def best(self) -> tuple[float, float]:
+        """``(depth_mm, sigma_px)`` of the least blur over the plate's
+        levels: the valley's bottom (clipped to the levels' span), else
+        the sharpest level."""
+        d = self.depth_mm
+        xs = list(d)
+        if self._c is not None:
+            xs.append(float(np.clip(self._mean - self._c[1] / (2 * self._c[2]), d[0], d[-1])))
+        k = int(np.argmin([self._sigma2(x) for x in xs]))
+        return float(xs[k]), float(np.sqrt(self._sigma2(xs[k])))
+
+
 def blur_at_depth(table: dict, depth_mm: float, *, where: str = "camera") -> tuple[float, str | None]:
     """The blur (px) at camera depth ``depth_mm`` from a ``blur`` table
-    (module docstring), and a warning (or None) when the depth lies beyond
-    the measured levels."""
-    d, s, u = check_blur_table(table, where)
-    x = float(depth_mm)
-    s2 = s * s
-    if len(d) >= 3:
-        w = 1.0 / (2 * s * u) ** 2
-        A = np.c_[np.ones_like(d), d - d.mean(), (d - d.mean()) ** 2] * np.sqrt(w)[:, None]
-        c = np.linalg.lstsq(A, s2 * np.sqrt(w), rcond=None)[0]
-        val = c[0] + c[1] * (x - d.mean()) + c[2] * (x - d.mean()) ** 2
-        ok = c[2] > 0 and val > 0
-    else:
-        ok = False
-    if not ok:
-        val = float(np.interp(x, d, s2))
-    reach = 0.5 * float(np.min(np.diff(d))) if len(d) > 1 else 0.1
-    warn = None
-    if x < d[0] - reach or x > d[-1] + reach:
-        warn = (f"the board's depth {x:.3f} mm lies beyond the calibration plate's levels "
-                f"({d[0]:.3f} to {d[-1]:.3f} mm); its blur is extrapolated")
-    return float(np.sqrt(val)), warn
+    (module docstring, :class:`BlurCurve`), and a warning (or None) when
+    the depth lies beyond the measured levels."""
+    return BlurCurve(table, where).at(depth_mm)

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from microcal.errors import DegenerateGeometryError, InputError
-from microcal.pipeline.blur import blur_at_depth, check_blur_table
+from microcal.pipeline.blur import BlurCurve, blur_at_depth, check_blur_table
 
 __all__ = ["board_cameras", "check_output_folder", "fit_caps", "inspect_dataset", "write_outputs", "OUTPUT_FILES"]
 
@@ -1018,12 +1018,12 @@ def _check_stage_motion(imgs, cams, recs, where: str, neighbours: dict | None = 
     flagged; the bench's boards read 0.96-0.98 as given) and whose neighbours (``neighbours``,
     :func:`microcal.measure.stage_check.neighbour_scores`) agree no better:
     refused."""
-    from microcal.measure.stage_check import MIN_PATCH_SD, motion_scores, neighbour_scores
+    from microcal.measure.stage_check import motion_scores, neighbour_scores
 
-    pairs, sc = motion_scores(imgs, cams)
+    pairs, sc, textured = motion_scores(imgs, cams)
     given = sc.get("as given", float("nan"))
     # the evidence that they are not: the positions as given, on patches with texture to tell
-    g = motion_scores(imgs, cams, min_sd=MIN_PATCH_SD, readings=("as given",))[1].get("as given", float("nan"))
+    g = textured.get("as given", float("nan"))
     if np.isfinite(g) and max([g, *sc.values()]) < MIN_AGREEMENT and \
             not any(v >= MIN_AGREEMENT for v in (neighbours if neighbours is not None else
                                                  neighbour_scores(imgs, cams)).values()):
@@ -1404,12 +1404,11 @@ def _in_focus(cal, cam, z_board_mm: float, where: str) -> dict | None:
         return None
     C = np.asarray(cam.C, float)
     depth = float((np.asarray(cam.R) @ (np.array([C[0], C[1], z_board_mm]) - C))[2])
-    d = np.asarray(cal.blur["depth_mm"], float)
+    curve = BlurCurve(cal.blur, where)
     # the best focus: the least blur over the plate's levels
-    xs = np.linspace(d.min(), d.max(), 41)
-    ss = [blur_at_depth(cal.blur, float(x), where=where)[0] for x in xs]
-    best, off = float(min(ss)), depth - float(xs[int(np.argmin(ss))])
-    s = blur_at_depth(cal.blur, depth, where=where)[0]
+    at, best = curve.best()
+    off = depth - at
+    s = curve.at(depth)[0]
     ratio = s / max(best, 1e-9)
     lies = f"{abs(off):.3f} mm {'nearer the camera than' if off < 0 else 'beyond'} the camera's best focus"
     if ratio >= FOCUS_LIMITS[1]:
