@@ -341,3 +341,57 @@ def test_only_the_larger_deposits_are_fitted_high_passed(monkeypatch):
     calls.clear()
     pi.fit_caps(res, [None, None], [None, None], prog, 0.0, grid=g, ortho=dfm.MapOrthos([v, v], g, 0.0))
     assert {hp for _, hp in calls} == {0.0}
+
+
+def _local_surface_one_by_one(c, z, nb, n, sigma, order, min_points):
+    """One centre's local surface as the plain loop fits it (robust_lstsq),
+    the reference for the vectorised fits: (z, dz/dx, dz/dy), u, leave-one-out error."""
+    from microcal.geometry import robust_lstsq
+
+    npar = 3 if order == 1 else 6
+    if nb.size < (min_points if order == 1 else max(min_points, npar + 1)):
+        return np.full(3, np.nan), np.nan, np.nan
+    d = c[nb] - c[n]
+    w = np.exp(-0.5 * np.sum(d * d, 1) / sigma ** 2)
+    A = np.concatenate([np.ones((nb.size, 1)), d], 1)
+    if order == 2:
+        A = np.concatenate([A, d * d, d[:, :1] * d[:, 1:]], 1)
+    coef, _, s = robust_lstsq(A, z[nb], weights=w, min_points=min_points, start=[np.median(z[nb])] + [0.0] * (npar - 1))
+    k = np.abs(z[nb] - A @ coef) < 3 * s
+    u = e = np.nan
+    if k.sum() > npar:
+        Aw = A[k] * w[k, None]
+        M = np.linalg.inv(A[k].T @ Aw)
+        s2 = float(np.sum((z[nb][k] - A[k] @ coef) ** 2)) / (k.sum() - npar)
+        u = float(np.sqrt(max((M @ (Aw.T @ Aw) @ M)[0, 0] * s2, 0.0)))
+        own = np.flatnonzero(nb == n)
+        if own.size:
+            i = int(own[0])
+            h = float(w[i] * A[i] @ M @ A[i]) if k[i] else 0.0
+            e = (z[n] - A[i] @ coef) / max(1.0 - h, 1e-3)
+    return coef[:3], u, e
+
+
+@pytest.mark.parametrize("order", [1, 2])
+def test_the_local_surfaces_fitted_at_once_are_those_fitted_one_by_one(order):
+    # a board with a sinusoidal warp, noise, outliers and deposits with no
+    # fit, on a jittered 1.5 mm grid (its edge deposits have few neighbours)
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(11)
+    gx, gy = np.meshgrid(np.arange(11) * 1.5, np.arange(9) * 1.5)
+    c = np.c_[gx.ravel(), gy.ravel()] + rng.normal(0, 0.02, (99, 2))
+    z = 0.45 + 0.003 * c[:, 0] + 0.02 * np.sin(c[:, 0] / 10 * 2 * np.pi) + rng.normal(0, 0.0007, 99)
+    z[rng.choice(99, 6, replace=False)] += 0.03
+    z[rng.choice(99, 5, replace=False)] = np.nan
+    idx = np.flatnonzero(np.isfinite(z))
+    tree = cKDTree(c[idx])
+    nbs = [idx[tree.query_ball_point(p, 4.0)] for p in c]
+    nbs[0] = nbs[0][:3]                      # too few for any surface
+    out, u, loo = deposit_fit._local_surfaces(c, z, nbs, 1.5, order, 4, True)
+    for n in range(len(c)):
+        p, un, en = _local_surface_one_by_one(c, z, nbs[n], n, 1.5, order, 4)
+        np.testing.assert_allclose(out[n], p, rtol=0, atol=1e-12, equal_nan=True)
+        np.testing.assert_allclose([u[n], loo[n]], [un, en], rtol=0, atol=1e-12, equal_nan=True)
+    assert np.isnan(out[0]).all() and np.isfinite(out[1:, 0]).all()
+    assert np.isnan(loo[np.isnan(z)]).all() and np.isfinite(loo).sum() > 80

@@ -988,6 +988,83 @@ def _curvature(c, z, degree: int = 2):
     return q, dq
 
 
+def _local_surfaces(c, z, nbs, sigma_mm: float, order: int, min_points: int, loo: bool):
+    """Local surfaces of ``order`` (1: planes, 2: quadratics) fitted to the
+    heights ``z`` of each centre's neighbours ``nbs`` (index arrays), all
+    centres at once: weighted least squares (Gaussian weights of
+    ``sigma_mm``) with three rounds of 3-sigma rejection, as
+    :func:`microcal.geometry.robust_lstsq` does each one (the same
+    minimum-norm solution, the same early stop under ``min_points`` kept).
+    -> ``(N, 3)`` ``(z, dz/dx, dz/dy)`` at each centre, the standard
+    uncertainty of ``z`` (the fit's covariance with its kept neighbours'
+    spread), and with ``loo`` each centre's own height's leave-one-out
+    error against its neighbours' surface (NaN where it is not among them
+    or not kept); NaN where too few neighbours."""
+    n = len(c)
+    npar = 3 if order == 1 else 6
+    out, u, err = np.full((n, 3), np.nan), np.full(n, np.nan), np.full(n, np.nan)
+    rows = np.array([k for k in range(n) if nbs[k].size >= (min_points if order == 1 else max(min_points, npar + 1))],
+                    int)
+    if rows.size == 0:
+        return out, u, err
+    kmax = max(nbs[k].size for k in rows)
+    nb = np.zeros((rows.size, kmax), int)
+    real = np.zeros((rows.size, kmax), bool)
+    for r, k in enumerate(rows):
+        nb[r, :nbs[k].size] = nbs[k]
+        real[r, :nbs[k].size] = True
+    d = c[nb] - c[rows][:, None, :]
+    w = np.where(real, np.exp(-0.5 * np.sum(d * d, 2) / sigma_mm ** 2), 0.0)
+    A = np.concatenate([np.ones(d.shape[:2] + (1,)), d], 2)
+    if order == 2:
+        A = np.concatenate([A, d * d, d[..., :1] * d[..., 1:]], 2)
+    zz = np.where(real, z[nb], 0.0)
+    keep = real.copy()
+    coef = np.zeros((rows.size, npar))
+    zmed = np.array([np.median(z[nbs[k]]) for k in rows])
+    coef[:, 0] = zmed
+    s = np.full(rows.size, np.inf)
+    live = np.ones(rows.size, bool)
+    for _ in range(3):
+        live &= keep.sum(1) >= min_points
+        if not live.any():
+            break
+        sw = np.sqrt(np.where(keep, w, 0.0))[live]
+        Aw, zw = A[live] * sw[..., None], zz[live] * sw
+        sol = np.einsum("rpk,rk->rp", np.linalg.pinv(Aw), zw)
+        coef[live] = sol
+        r = zz[live] - np.einsum("rkp,rp->rk", A[live], sol)
+        s[live] = 1.4826 * np.nanmedian(np.where(keep[live], np.abs(r), np.nan), axis=1) + 1e-7
+        keep[live] = real[live] & (np.abs(r) < 3.0 * s[live][:, None])
+    out[rows] = coef[:, :3]
+    res = zz - np.einsum("rkp,rp->rk", A, coef)
+    k = real & (np.abs(res) < 3.0 * s[:, None])
+    ok = k.sum(1) > npar
+    Ak = A * k[..., None]
+    Aw = Ak * w[..., None]
+    N = np.einsum("rkp,rkq->rpq", Ak, Aw)
+    good = ok & (np.linalg.cond(N) < 1e12)
+    if not good.any():
+        return out, u, err
+    M = np.linalg.inv(N[good])
+    B = np.einsum("rkp,rkq->rpq", Aw[good], Aw[good])
+    s2 = np.sum(np.where(k, res, 0.0) ** 2, 1)[good] / (k.sum(1)[good] - npar)
+    u[rows[good]] = np.sqrt(np.maximum((M @ B @ M)[:, 0, 0] * s2, 0.0))
+    if loo:
+        own = (nb == rows[:, None]) & real
+        has = own.any(1) & good
+        i = np.argmax(own, 1)
+        g = np.flatnonzero(good)
+        Mi = np.zeros((rows.size, npar, npar))
+        Mi[g] = M
+        Ai = A[np.arange(rows.size), i]
+        h = np.where(k[np.arange(rows.size), i], w[np.arange(rows.size), i] *
+                     np.einsum("rp,rpq,rq->r", Ai, Mi, Ai), 0.0)
+        e = (z[rows] - np.einsum("rp,rp->r", Ai, coef)) / np.maximum(1.0 - h, 1e-3)
+        err[rows[has]] = e[has]
+    return out, u, err
+
+
 def pooled_planes(centres_mm, z_mm, sigma_mm: float = 1.5, radius_mm: float = 4.0, min_points: int = 4,
                   with_uncertainty: bool = False, models=((2, 1), (3, 1), (4, 1), (2, 2, 0.8)),
                   margin: float = 0.8):
@@ -1039,8 +1116,6 @@ def pooled_planes(centres_mm, z_mm, sigma_mm: float = 1.5, radius_mm: float = 4.
     """
     from scipy.spatial import cKDTree
 
-    from microcal.geometry import robust_lstsq
-
     c = np.asarray(centres_mm, float).reshape(-1, 2)
     z0 = np.asarray(z_mm, float).reshape(-1)
     ok = np.isfinite(z0)
@@ -1059,35 +1134,9 @@ def pooled_planes(centres_mm, z_mm, sigma_mm: float = 1.5, radius_mm: float = 4.
         if qd is None:
             return None
         q, dq = qd
-        z = z0 - q(c)
-        out, u, loo = np.full((len(c), 3), np.nan), np.full(len(c), np.nan), np.full(len(c), np.nan)
-        npar = 3 if order == 1 else 6
-        for n in range(len(c)):
-            nb = nbs[n]
-            if nb.size < (min_points if order == 1 else max(min_points, npar + 1)):
-                continue
-            d = c[nb] - c[n]
-            w = np.exp(-0.5 * np.sum(d * d, 1) / (sigma_mm * narrow) ** 2)
-            A = np.concatenate([np.ones((nb.size, 1)), d], 1)
-            if order == 2:
-                A = np.concatenate([A, d * d, d[:, :1] * d[:, 1:]], 1)
-            coef, _, s = robust_lstsq(A, z[nb], weights=w, min_points=min_points,
-                                      start=[np.median(z[nb])] + [0.0] * (npar - 1))
-            out[n] = coef[:3] + np.r_[q(c[n:n + 1]), dq(c[n])]
-            k = np.abs(z[nb] - A @ coef) < 3 * s
-            if k.sum() > npar:
-                Aw = A[k] * w[k, None]
-                try:
-                    M = np.linalg.inv(A[k].T @ Aw)
-                except np.linalg.LinAlgError:
-                    continue
-                s2 = float(np.sum((z[nb][k] - A[k] @ coef) ** 2)) / (k.sum() - npar)
-                u[n] = float(np.sqrt(max((M @ (Aw.T @ Aw) @ M)[0, 0] * s2, 0.0)))
-                own = np.flatnonzero(nb == n)
-                if own.size and len(models) > 1:
-                    i = int(own[0])
-                    h = float(w[i] * A[i] @ M @ A[i]) if k[i] else 0.0
-                    loo[n] = (z[n] - A[i] @ coef) / max(1.0 - h, 1e-3)
+        out, u, loo = _local_surfaces(c, z0 - q(c), nbs, sigma_mm * narrow, order, min_points, len(models) > 1)
+        fit = np.isfinite(out[:, 0])
+        out[fit] += np.c_[q(c[fit]), np.array([dq(p) for p in c[fit]]).reshape(-1, 2)]
         return out, u, loo
 
     fits = {models[0]: pool(*models[0])}
