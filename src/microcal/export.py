@@ -235,6 +235,10 @@ def _read_microcal(path, pose: int = 0):
         raise InputError(f"{path}: key 'model': expected a pinhole camera model, got {got!r} "
                          "(telecentric systems are exported as their own JSON, docs/telecentric.md)")
     if "poses" in d:
+        # a calibration's camera.json: its schema, as every command reads it
+        from microcal.schemas import validate
+
+        validate("camera", d, where=str(path))
         return CalibrationResult.from_dict(d).camera(pose)
     return PinholeCamera.from_dict(d)
 

@@ -23,7 +23,7 @@ import json
 import math
 from typing import Annotated, Any, Literal, Optional, Union
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError, model_validator
 
 from microcal.errors import InputError
 from microcal import limits
@@ -33,6 +33,9 @@ __all__ = [
     "CAMERA_SCHEMAS",
     "Manifest",
     "ImageEntry",
+    "BoardBlock",
+    "ProgramFile",
+    "FiducialsFile",
     "TargetFile",
     "MarkersFile",
     "CorrespondencesFile",
@@ -67,6 +70,16 @@ Mat3 = tuple[Vec3, Vec3, Vec3]
 LVec2 = tuple[Length, Length]
 LVec3 = tuple[Length, Length, Length]
 Size = tuple[PosInt, PosInt]
+
+
+def _file_name(v):
+    if not (isinstance(v, str) and v.strip()):
+        raise ValueError(f"expected a file name, got {_short(v)}")
+    return v
+
+
+#: A file name: a string, not empty or blank (``"  "`` names no file).
+FileName = Annotated[PathStr, BeforeValidator(_file_name)]
 
 
 class _Open(BaseModel):
@@ -135,6 +148,17 @@ _TELECENTRIC_NEEDS = {
 }
 
 
+class BoardBlock(_Open):
+    """The manifest's ``board`` object: what ``microcal inspect`` is told of
+    the board (its options override these keys)."""
+
+    program: Optional[FileName] = Field(None, description="the print program (CSV or JSON), in the dataset folder")
+    fiducials: Optional[FileName] = Field(None, description="the board's fiducials (CSV or JSON)")
+    origin_stage_xy_mm: Optional[LVec2] = Field(None, description="[x, y] of the board origin in the stage frame")
+    stage_repeat_um: Optional[Annotated[float, Field(strict=True, allow_inf_nan=False, ge=0, lt=1000)]] = Field(
+        None, description="the stage's stated repeatability, um per axis (else measured)")
+
+
 class Manifest(_Open):
     """``dataset.json``: a folder of images and what they show."""
 
@@ -149,6 +173,7 @@ class Manifest(_Open):
     balls: Optional[dict[str, BallSpec]] = None
     lens: Optional[Name] = None
     simulated: Optional[Bool] = None
+    board: Optional[BoardBlock] = None
 
     @model_validator(mode="after")
     def _roles_and_keys(self):
@@ -383,6 +408,55 @@ class CorrespondencesFile(_Open):
     failed: Optional[list[dict]] = None
 
 
+# ----------------------------------------------------------------- print program
+def _integral(v):
+    # a JSON writer's 3.0 is the id 3; 3.5, 1e300 and inf stay floats (refused)
+    return int(v) if isinstance(v, float) and v.is_integer() and abs(v) < 2**63 else v
+
+
+#: A deposit id: an integer (int64; an integral float such as 3.0 is read as one).
+DepositId = Annotated[int, BeforeValidator(_integral), Field(strict=True, ge=-(2**63), le=2**63 - 1)]
+
+
+class FiducialEntry(_Open):
+    """One fiducial mark of the board (board frame)."""
+
+    id: Union[Name, Int] = Field(description="any name")
+    x_mm: Finite
+    y_mm: Finite
+    diameter_um: PosFinite
+
+
+class DepositEntry(_Open):
+    """One deposit of a print program (board frame)."""
+
+    id: DepositId
+    x_mm: Finite
+    y_mm: Finite
+    volume_nl: PosFinite
+    diameter_um: PosFinite
+
+
+class ProgramFile(_Open):
+    """A print program as JSON (``microcal.targets.board``; its CSV form
+    ``id,x_mm,y_mm,volume_nl,diameter_um`` is read as text)."""
+
+    model: Optional[Literal["print-program"]] = None
+    version: Optional[Annotated[int, Field(strict=True, ge=1, le=1)]] = None
+    deposits: list[DepositEntry] = Field(min_length=1)
+    board_origin_mm: Vec2 = Field((0.0, 0.0), description="the board origin in the stage frame (mm)")
+    rotation_deg: Annotated[float, Field(strict=True, allow_inf_nan=False, ge=-180, le=180)] = 0.0
+    scale: Annotated[float, Field(strict=True, allow_inf_nan=False, ge=0.95, le=1.05)] = 1.0
+    fiducials: Optional[list[FiducialEntry]] = Field(None, min_length=1)
+
+
+class FiducialsFile(_Open):
+    """The board's fiducials as JSON: ``{"fiducials": [...]}`` (a program's
+    key; a bare list is read as this key's value)."""
+
+    fiducials: list[FiducialEntry] = Field(min_length=1)
+
+
 # ----------------------------------------------------------------- camera models
 class Distortion(_Open):
     convention: Literal["opencv"] = "opencv"
@@ -451,7 +525,7 @@ class PinholeCameraV1(_Open):
     image_size: Size
     K: Mat3
     distortion: Distortion
-    poses: list[Pose]
+    poses: list[Pose] = Field(min_length=1, description="one per calibration image; pose 0 places the camera")
     repro_error_px: Optional[dict[str, Optional[Finite]]] = None
     covariance: Optional[Covariance] = None
     use_stage: Optional[Bool] = None
@@ -481,7 +555,7 @@ class PinholeCameraV2(PinholeCameraV1):
     (principal distance ``fx, fy``, principal point ``cx, cy``)."""
 
     version: Annotated[int, Field(strict=True, ge=2, le=2)] = 2
-    poses: list[PoseV2]
+    poses: list[PoseV2] = Field(min_length=1, description="one per calibration image; pose 0 places the camera")
 
 
 class TelecentricCameraV1(_Open):
@@ -566,12 +640,16 @@ SCHEMAS: dict[str, type[BaseModel]] = {
     "telecentric-camera": TelecentricCameraV1,
     "system": TelecentricSystemV1,
     "study": StudySpec,
+    "program": ProgramFile,
+    "fiducials": FiducialsFile,
 }
 
 
 # ----------------------------------------------------------------- errors
+# ("model" is no tag: pydantic tags a union's model member by its class name,
+# and a key named "model" is a key)
 _TAGS = {"str", "int", "float", "bool", "dict", "list", "tuple", "is-instance", "nullable", "none", "lax-or-strict",
-         "json-or-python", "default", "model", "chain"}
+         "json-or-python", "default", "chain"}
 
 
 def _loc(loc) -> str:
@@ -606,6 +684,18 @@ _EXPECT = {
 }
 
 
+def _length(e) -> str | None:
+    """A list (or object) of too few or too many entries."""
+    ctx = e.get("ctx") or {}
+    if e.get("type") == "too_short":
+        n = ctx.get("min_length")
+        return f"expected at least {n} entr{'y' if n == 1 else 'ies'}"
+    if e.get("type") == "too_long":
+        n = ctx.get("max_length")
+        return f"expected at most {n} entr{'y' if n == 1 else 'ies'}"
+    return None
+
+
 def _short(value) -> str:
     try:
         text = json.dumps(value)
@@ -628,11 +718,18 @@ def format_error(exc: ValidationError, where: str) -> str:
     if typ == "value_error":
         msg = str(e.get("ctx", {}).get("error", e["msg"]))
         text = f"{where}: {loc + ': ' if loc else ''}{msg}"
+    elif typ == "missing" and isinstance(e["loc"][-1], int):
+        # a list too short for its fixed length ([x] for [x, y]): one problem
+        same = [f for f in errs if f.get("type") == "missing" and f["loc"][:-1] == e["loc"][:-1]]
+        parent = _loc(e["loc"][:-1])
+        need = 1 + max(f["loc"][-1] for f in same if isinstance(f["loc"][-1], int))
+        text = f"{where}: {parent + ': ' if parent else ''}expected {need} entries, got {_short(e.get('input'))}"
+        errs = [f for f in errs if f not in same] + [e]
     elif typ == "missing":
         text = f"{where}: {loc}: missing key" if loc else f"{where}: missing key"
     else:
         raw = e["msg"].replace("Input should be", "expected").replace("Value should have", "expected")
-        expected = _EXPECT.get(typ) or raw[0].lower() + raw[1:]
+        expected = _EXPECT.get(typ) or _length(e) or raw[0].lower() + raw[1:]
         expected = expected.replace("expected greater", "expected a value greater").replace("expected less", "expected a value less")
         text = f"{where}: {loc + ': ' if loc else ''}{expected}, got {_short(e.get('input'))}"
     more = len(errs) - 1

@@ -69,6 +69,11 @@ VALID = {
     "telecentric-camera": {"model": "telecentric", "version": 1, "alpha": 1.0, "beta": 1.0, "gamma": 0.0,
                            "u0": 10.0, "v0": 10.0, "R": [[1, 0, 0], [0, 1, 0], [0, 0, 1]], "offset": [0.0, 0.0]},
     "study": {"presets": ["10mm-5.9"], "methods": ["sc"], "lens_models": ["k1-k2"], "seeds": 1, "workers": 1},
+    "program": {"model": "print-program", "version": 1, "board_origin_mm": [1.0, -2.0], "rotation_deg": 0.5,
+                "scale": 1.001, "deposits": [{"id": 1, "x_mm": 0.5, "y_mm": 1.5, "volume_nl": 5.0, "diameter_um": 330.0}],
+                "fiducials": [{"id": "F1", "x_mm": -1.0, "y_mm": 2.0, "diameter_um": 1000.0}]},
+    "fiducials": {"fiducials": [{"id": "F1", "x_mm": -1.0, "y_mm": 2.0, "diameter_um": 1000.0},
+                                {"id": 2, "x_mm": 3.0, "y_mm": 2.0, "diameter_um": 1000.0}]},
 }
 VALID["system"] = {"model": "telecentric-system", "version": 1, "cameras": {"1": VALID["telecentric-camera"]},
                    "rotation": {"R_c2_c1": [[1, 0, 0], [0, 1, 0], [0, 0, 1]]}, "jacobians": {"J1": [[1.0, 0.0]]}}

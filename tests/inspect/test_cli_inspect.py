@@ -265,7 +265,7 @@ def test_the_stage_share_of_the_centre_uncertainty(board, tmp_path, one_line_err
     man["board"] = dict(man.get("board") or {}, stage_repeat_um="fast")
     (d2 / "dataset.json").write_text(json.dumps(man))
     one_line_error(run("inspect", d2, "--camera", cam, "--out", tmp_path / "y"),
-                   "dataset.json", "board.stage_repeat_um", "'fast'")
+                   "dataset.json", "board.stage_repeat_um", '"fast"')
     assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()
 
 

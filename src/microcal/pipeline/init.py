@@ -385,21 +385,14 @@ def _target_word(job, rec) -> tuple[str, str | None]:
 
 
 def _board_problems(ds) -> list:
-    """What is wrong with a board dataset's ``board`` object (files it names
-    that are not there)."""
-    board = ds.manifest.get("board")
-    if board is None:
-        return []
-    if not isinstance(board, dict):
-        return ["'board' must be an object: {\"program\": ..., \"origin_stage_xy_mm\": [x, y], \"fiducials\": ...}"]
+    """What is wrong with a board dataset's ``board`` object: files it names
+    that are not there (its keys' kinds are the manifest schema's,
+    ``microcal.schemas.BoardBlock``)."""
+    board = ds.manifest.get("board") or {}
     out = []
     for k in ("program", "fiducials"):
-        if board.get(k) and not (ds.root / str(board[k])).is_file():
-            out.append(f"board.{k}: {ds.root / str(board[k])} not found")
-    org = board.get("origin_stage_xy_mm")
-    if org is not None and not (isinstance(org, (list, tuple)) and len(org) == 2
-                                and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in org)):
-        out.append(f"board.origin_stage_xy_mm: expected [x, y] in mm, got {org!r}")
+        if board.get(k) and not (ds.root / board[k]).is_file():
+            out.append(f"board.{k}: {ds.root / board[k]} not found")
     return out
 
 

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import csv
 import io
-import json
 from pathlib import Path
 
 import numpy as np
@@ -22,14 +21,12 @@ OUTPUT_FILES = ("deposits.csv", "deposits.json", "height_um.tiff", "height.png",
                 "report.html")
 
 
-def board_cameras(camera, records, where: str, camera_name: str = "the camera model") -> list:
+def board_cameras(camera, records, where: str) -> list:
     """One PinholeCamera per board image: the calibrated intrinsics and
     orientation (pose 0), the centre moved by the stage from where the
     calibration placed it: ``C = C_0 + (s - s_0, 0)`` when the calibration
-    recorded its stage position ``s_0``, else ``(s_x, s_y, C_0z)``."""
-    if hasattr(camera, "camera") and len(camera.R) == 0:
-        raise InputError(f"{camera_name}: poses: expected the calibration's "
-                         "poses (pose 0 places the camera over the board), got none")
+    recorded its stage position ``s_0``, else ``(s_x, s_y, C_0z)``.  A
+    calibration has a pose (the camera.json schema refuses none)."""
     cam0 = camera.camera(0) if hasattr(camera, "camera") else camera
     st = getattr(camera, "stage_xy_mm", None)
     s0 = np.asarray(st[0], float) if st and st[0] is not None else None
@@ -291,16 +288,14 @@ def _glare_verdict(first: dict, large, ortho, cameras, blur_mm: float) -> dict:
 def _board_program(ds, where: str, program, board_origin_mm, fiducials):
     """The print program (and the argument it came from) with its placement
     as given and the board's fiducials: the arguments, else what the
-    dataset's ``board`` object names."""
+    dataset's ``board`` object names (its keys' kinds checked where the
+    manifest was read: ``microcal.schemas.BoardBlock``)."""
     from microcal.targets.board import Fiducials, PrintProgram, read_fiducials, read_program
 
     board = ds.manifest.get("board") or {}
-    if not isinstance(board, dict):
-        raise InputError(f"{where}: key 'board' must be an object")
     org = board_origin_mm if board_origin_mm is not None else board.get("origin_stage_xy_mm", (0.0, 0.0))
-    _check_board_keys(board, where)
     if program is None:
-        if "program" not in board:
+        if board.get("program") is None:
             raise InputError(f"{where}: no --program given and the manifest names none (board.program)")
         program = ds.root / str(board["program"])
     prog = program if isinstance(program, PrintProgram) else read_program(program, board_origin_mm=org)
@@ -311,19 +306,6 @@ def _board_program(ds, where: str, program, board_origin_mm, fiducials):
     if fiducials is not None:
         prog = prog.with_fiducials(fiducials if isinstance(fiducials, Fiducials) else read_fiducials(fiducials))
     return prog, program
-
-
-def _check_board_keys(board: dict, where: str) -> None:
-    """The manifest's ``board`` keys of the right kinds (a JSON ``true``
-    is no coordinate, a ``0`` no file name)."""
-    o = board.get("origin_stage_xy_mm")
-    if o is not None and not (isinstance(o, list) and len(o) == 2 and all(
-            isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) for v in o)):
-        raise InputError(f"{where}: key 'board.origin_stage_xy_mm': expected [x, y] in mm, got {json.dumps(o)[:60]}")
-    for key in ("program", "fiducials"):
-        v = board.get(key)
-        if v is not None and not (isinstance(v, str) and v.strip()):
-            raise InputError(f"{where}: key 'board.{key}': expected a file name, got {json.dumps(v)[:60]}")
 
 
 #: A fiducial farther than this from where the others place the board is a
@@ -506,11 +488,11 @@ def inspect_dataset(data_dir, camera, program=None, *, thresholds=None, cell_mm:
     ds = load_dataset(data_dir)
     where = str(ds.root / "dataset.json")
     prog, program = _board_program(ds, where, program, board_origin_mm, fiducials)
-    stage_um = _stage_repeat(ds, where, stage_repeat_um)
+    stage_um = _stage_repeat(ds, stage_repeat_um)
     cal = camera if hasattr(camera, "camera") else load_camera(camera)
     recs = _board_records(ds)
     cam_name = camera if isinstance(camera, (str, Path)) else "the camera"
-    cams = board_cameras(cal, recs, where, str(cam_name))
+    cams = board_cameras(cal, recs, where)
     if blur_mm is None and cal.blur is not None:
         check_blur_table(cal.blur, str(cam_name))
     imgs, grey, grey_w = _grey_levels(_load_images(recs, cams, cam_name), recs, ds, where, bit_depth)
@@ -1183,22 +1165,20 @@ def _register(imgs, cams, prog, grid, z_board_mm: float, where: str, views=None)
     return reg, warnings
 
 
-def _stage_repeat(ds, where: str, stage_repeat_um) -> float | None:
+def _stage_repeat(ds, stage_repeat_um) -> float | None:
     """The stage's stated repeatability (um per axis): the argument, else
-    the dataset's ``board.stage_repeat_um``, else None (measured)."""
-    key = "stage_repeat_um"
+    the dataset's ``board.stage_repeat_um`` (0 to 1000 by the manifest's
+    schema), else None (measured)."""
     if stage_repeat_um is None:
-        stage_repeat_um = (ds.manifest.get("board") or {}).get(key)
-        key = "board.stage_repeat_um"
-        if stage_repeat_um is None:
-            return None
+        v = (ds.manifest.get("board") or {}).get("stage_repeat_um")
+        return None if v is None else float(v)
     try:
         v = float(stage_repeat_um) if not isinstance(stage_repeat_um, str) else float("nan")
     except (TypeError, ValueError):
         v = float("nan")
     if isinstance(stage_repeat_um, bool) or not (np.isfinite(v) and 0.0 <= v < 1000.0):
-        raise InputError((f"{where}: key {key!r}" if key.startswith("board") else key) + ": expected the stage's "
-                         f"repeatability in um, 0 to 1000, got {stage_repeat_um!r}")
+        raise InputError(f"stage_repeat_um: expected the stage's repeatability in um, 0 to 1000, "
+                         f"got {stage_repeat_um!r}")
     return v
 
 

@@ -9,7 +9,8 @@ File formats
 CSV with a header row ``id,x_mm,y_mm,volume_nl,diameter_um`` (more columns
 are ignored), or JSON ``{"deposits": [{"id", "x_mm", "y_mm", "volume_nl",
 "diameter_um"}], "board_origin_mm": [x, y], "fiducials": [{"id", "x_mm",
-"y_mm", "diameter_um"}]}`` (``board_origin_mm`` and ``fiducials`` optional).
+"y_mm", "diameter_um"}]}`` (``board_origin_mm`` and ``fiducials`` optional;
+the schema ``program`` of docs/schemas.md, numbers strict).
 ``x_mm, y_mm`` are in the board frame; the dataset ties it to the stage
 (docs/inspection.md): ``stage = origin + R(rotation) board``, the origin
 given, or measured on the board's fiducials (:func:`fit_placement`).
@@ -116,22 +117,16 @@ def _no_stacked_deposits(ids, xy, dia) -> None:
                              f"the other's footprint ({max(dia[i], dia[j]):g} um): expected each deposit listed once")
 
 
-def _not_numbers(v) -> bool:
-    """Whether ``v`` (a number, a list of them or an array) holds a bool or
-    a string: JSON's ``true`` and ``"1.5"`` are no coordinates, though
-    numpy reads them as 1 and 1.5."""
-    if isinstance(v, (bool, np.bool_, str)):
-        return True
-    if isinstance(v, np.ndarray):
-        return v.dtype == bool or v.dtype.kind in "USO" and any(_not_numbers(x) for x in v.ravel().tolist())
-    return isinstance(v, (list, tuple)) and any(_not_numbers(x) for x in v)
-
-
 def _col(v: Any, name: str, n: int | None = None, cols: int = 1) -> np.ndarray:
+    """``v`` as a float array of ``n`` (x ``cols``) finite values.  The
+    files' values arrive parsed (CSV cells by :meth:`PrintProgram.from_rows`,
+    JSON through its schema, ``microcal.schemas.ProgramFile``); an array of
+    booleans or strings handed over from Python is refused here."""
     try:
-        if _not_numbers(v):
+        a = np.asarray(v)
+        if a.dtype.kind not in "iuf":
             raise TypeError
-        a = np.array(v, dtype=np.float64)
+        a = a.astype(np.float64)
     except (TypeError, ValueError):
         raise InputError(f"program: {name} must be numbers") from None
     want = (n,) if cols == 1 else (n, cols)
@@ -390,10 +385,10 @@ class PrintProgram:
         return buf.getvalue()
 
     @classmethod
-    def from_rows(cls, rows: list, where: str, board_origin_mm=(0.0, 0.0), text: bool = True) -> "PrintProgram":
-        """From a list of dicts with the keys of :data:`PROGRAM_COLUMNS`;
-        InputError names ``where``, the row and the key.  ``text``: the
-        values may be strings (a CSV's); False: numbers only (JSON's)."""
+    def from_rows(cls, rows: list, where: str, board_origin_mm=(0.0, 0.0)) -> "PrintProgram":
+        """From a CSV's rows: dicts with the keys of :data:`PROGRAM_COLUMNS`,
+        their values text (a number's digits); InputError names ``where``,
+        the row and the key.  The JSON form is :meth:`from_dict`'s."""
         vals: dict[str, list] = {k: [] for k in PROGRAM_COLUMNS}
         for n, r in enumerate(rows):
             if not isinstance(r, dict):
@@ -402,8 +397,7 @@ class PrintProgram:
                 if k not in r or r[k] in (None, ""):
                     raise InputError(f"{where}: deposit {n}: missing key {k!r}")
                 try:
-                    if isinstance(r[k], bool) or (isinstance(r[k], str) and not text) or \
-                            (k == "id" and isinstance(r[k], float) and not r[k].is_integer()):
+                    if isinstance(r[k], bool) or (k == "id" and isinstance(r[k], float) and not r[k].is_integer()):
                         raise TypeError
                     vals[k].append(int(r[k]) if k == "id" else float(r[k]))
                 except (TypeError, ValueError, OverflowError):
@@ -420,22 +414,27 @@ class PrintProgram:
 
     @classmethod
     def from_dict(cls, d: Any, where: str = "program") -> "PrintProgram":
-        """Inverse of :meth:`to_dict` (``model``/``version`` optional)."""
-        if not isinstance(d, dict) or not isinstance(d.get("deposits"), list):
-            raise InputError(f"{where}: expected a JSON object with a 'deposits' list")
-        org = d.get("board_origin_mm", (0.0, 0.0))
-        prog = cls.from_rows(d["deposits"], where, board_origin_mm=org, text=False)
-        fid = Fiducials.from_rows(d["fiducials"], where) if d.get("fiducials") is not None else None
-        num = {}
-        for k, default in (("rotation_deg", 0.0), ("scale", 1.0)):
-            try:
-                num[k] = float(d.get(k, default))
-            except (TypeError, ValueError):
-                raise InputError(f"{where}: key {k!r} expected a number, got {d.get(k)!r}") from None
+        """Inverse of :meth:`to_dict` (``model``/``version`` optional),
+        validated by the schema ``program`` (``microcal.schemas.ProgramFile``:
+        InputError names ``where`` and the key)."""
+        from microcal.schemas import validate
+
+        doc = validate("program", d, where=where)
+        dep = doc.deposits
         try:
-            return replace(prog, fiducials=fid, **num)
+            fid = _fiducials_of(doc.fiducials) if doc.fiducials is not None else None
+            return cls(ids=[r.id for r in dep], xy_mm=[[r.x_mm, r.y_mm] for r in dep],
+                       volume_nl=[r.volume_nl for r in dep], diameter_um=[r.diameter_um for r in dep],
+                       board_origin_mm=doc.board_origin_mm, rotation_deg=doc.rotation_deg, scale=doc.scale,
+                       fiducials=fid)
         except InputError as exc:
             raise InputError(f"{where}: {exc}") from None
+
+
+def _fiducials_of(entries) -> Fiducials:
+    """Fiducials from the schema's validated entries (``FiducialEntry``)."""
+    return Fiducials(tuple(str(f.id) for f in entries), [[f.x_mm, f.y_mm] for f in entries],
+                     [f.diameter_um for f in entries])
 
 
 def _read_table(path, what: str, columns) -> tuple:
@@ -479,8 +478,15 @@ def read_program(path, board_origin_mm=None) -> PrintProgram:
 
 def read_fiducials(path) -> Fiducials:
     """Read the board's fiducials from a CSV (``id,x_mm,y_mm,diameter_um``)
-    or a JSON file (a program's ``{"fiducials": [...]}``, or the list)."""
+    or a JSON file (a program's ``{"fiducials": [...]}``, or the list;
+    validated by the schema ``fiducials``)."""
     kind, data = _read_table(path, "fiducials", FIDUCIAL_COLUMNS)
-    if kind == "json":
-        data = data.get("fiducials") if isinstance(data, dict) else data
-    return Fiducials.from_rows(data, str(path))
+    if kind == "csv":
+        return Fiducials.from_rows(data, str(path))
+    from microcal.schemas import validate
+
+    doc = validate("fiducials", data if isinstance(data, dict) else {"fiducials": data}, where=str(path))
+    try:
+        return _fiducials_of(doc.fiducials)
+    except InputError as exc:
+        raise InputError(f"{path}: {exc}") from None
