@@ -12,7 +12,7 @@ program mirrored).
 
 Run:  PYTHONPATH=src python bench/bench_inspect.py [--boards 12] [--grid 2x2] [--supersample 3]
           [--sections accuracy,speed,scaling,cameras,warped,warp2,depth,specular,robustness,tiles,
-                      placement,repeatability]
+                      placement,repeatability,models]
           [--blur]
 
 By default the inspection corrects the blur the calibration measured on
@@ -1003,6 +1003,70 @@ def depth(cams: dict) -> dict:
     return out
 
 
+def models(n_boards: int, cams: dict, methods=("mcco", "sc")) -> dict:
+    """The pooled planes' choice of the board's shape against the one
+    quadratic alone (``pooled_planes(models=((2, 1),))``), per camera over
+    the accuracy boards: the boards on which the choice moved a plane (and
+    by how much at most), the volume errors, and each defect's error over
+    its u (error: the reading less the defect's own 50 % or 150 %) with the
+    flags: does the choice decide which defects escape?"""
+    import functools
+
+    from microcal.measure import deposit_fit
+    from microcal.pipeline.inspect import inspect_dataset
+
+    orig = deposit_fit.pooled_planes
+    first = functools.partial(orig, models=((2, 1),))
+    moved: list = []
+
+    def spy(*a, **k):
+        out = orig(*a, **k)
+        one = first(*a, **k)
+        o0, o1 = (out[0], one[0]) if isinstance(out, tuple) else (out, one)
+        moved.append(1000.0 * float(np.nanmax(np.abs(o0[:, 0] - o1[:, 0]), initial=0.0)))
+        return out
+
+    res = {}
+    try:
+        for m in methods:
+            for mode, fn in (("choice", spy), ("quadratic", first)):
+                rows, z, esc, shifts = [], [], [], []
+                for k in range(n_boards):
+                    d = board(k)
+                    moved.clear()
+                    deposit_fit.pooled_planes = fn
+                    run = inspect_dataset(d, cams[m])
+                    tr = read_json(d / "truth.json")
+                    rows += errors(run, tr)
+                    shifts += moved
+                    want = {"volume-50": (50.0, "insufficient"), "volume-150": (150.0, "excess")}
+                    kind = {t["id"]: t["defect"] for t in tr["deposits"]}
+                    for r in run["results"]:
+                        if kind[r.id] in want and r.volume_u_pct > 0:
+                            pct, flag = want[kind[r.id]]
+                            z.append((r.volume_pct - pct) / r.volume_u_pct)
+                            if flag not in r.flags:
+                                esc.append((k, r.id, round(r.volume_pct, 2), round(r.volume_u_pct, 2)))
+                s = summarise(rows)
+                zz = np.array(z)
+                out = {"vol_rms_pct_5nl": s["vol_rms_pct_5nl"], "vol_rms_pct_50nl": s["vol_rms_pct_50nl"],
+                       "defects": len(zz), "defect_z_rms": float(np.sqrt(np.mean(zz ** 2))),
+                       "defects_over_2_5u": int(np.sum(np.abs(zz) > 2.5)), "escaped": esc,
+                       "false_flags_good": s["false_flags_good"]}
+                if mode == "choice":
+                    out["boards_moved"] = int(sum(v > 1e-6 for v in shifts))
+                    out["most_moved_um"] = float(max(shifts, default=0.0))
+                res[f"{m}-{mode}"] = out
+                print(f"{m:6s} {mode:9s} 5 / 50 nl {out['vol_rms_pct_5nl']:.2f} / {out['vol_rms_pct_50nl']:.2f} %; "
+                      f"{out['defects']} defects, error / u RMS {out['defect_z_rms']:.2f}, beyond 2.5 u "
+                      f"{out['defects_over_2_5u']}, escaped {esc or 'none'}; false flags {out['false_flags_good']}"
+                      + (f"; the choice moved the planes on {out['boards_moved']} of {n_boards} boards, by "
+                         f"{out['most_moved_um']:.2f} um at most" if mode == "choice" else ""), flush=True)
+    finally:
+        deposit_fit.pooled_planes = orig
+    return res
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--boards", type=int, default=12, help="boards of ~120 deposits (4 images each at 2x2; 12: 1182 good)")
@@ -1049,6 +1113,8 @@ def main() -> None:
         res["warp2"] = warp2(min(a.boards, 3), cams)
     if "depth" in secs:
         res["depth"] = depth(cams)
+    if "models" in secs:
+        res["models"] = models(a.boards, cams)
     res["options"] = {"grid": list(OPTS["grid"]), "supersample": OPTS["supersample"], "boards": a.boards}
     write_json(WORK / "results.json", res)
 

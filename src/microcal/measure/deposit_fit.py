@@ -1095,8 +1095,9 @@ def pooled_planes(centres_mm, z_mm, sigma_mm: float = 1.5, radius_mm: float = 4.
     board one quadratic describes keeps the first, its planes as before
     (the flat, tilted and bowed boards 0-2 read the same to the printed
     digit; noise-only heights with wrong fits among them kept it in 54 of
-    54 trials).  The choice costs the other models' fits: ~0.25 s more on
-    a board of 121 deposits.
+    54 trials).  The choice costs the other models' fits
+    (:func:`_local_surfaces`, every deposit at once): ~0.06 s more on a
+    board of 121 deposits.
 
     Parameters
     ----------
