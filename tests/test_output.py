@@ -76,6 +76,9 @@ def test_telecentric_measure_reuses_the_datasets_system_json(monkeypatch, capsys
 
     monkeypatch.setattr(ct, "_cal", no_calibration)
     monkeypatch.setattr(calt.TelecentricSystem, "from_dict", classmethod(lambda cls, d: "the saved system"))
+    # a narrow terminal: the path is printed whole, not wrapped across lines
+    # (a wrapped path cannot be pasted back)
+    monkeypatch.setenv("COLUMNS", "40")
     seen = {}
 
     def fake_measure(ds, system, **kw):

@@ -38,5 +38,5 @@ def register(app: typer.Typer) -> None:
         if json_out:
             typer.echo(json.dumps({"report": str(path), "bytes": path.stat().st_size, "sections": sections}))
         else:
-            Console(stderr=True).print(f"report written: {path} ({path.stat().st_size / 1e6:.2f} MB, "
+            Console(stderr=True, soft_wrap=True).print(f"report written: {path} ({path.stat().st_size / 1e6:.2f} MB, "
                                        f"sections: {', '.join(sections)})")

@@ -67,7 +67,7 @@ def perspective(
     from microcal.io import atomic_folder
     from microcal.simulate.scenes import simulate_perspective
 
-    con = Console(stderr=True)
+    con = Console(stderr=True, soft_wrap=True)
     g = _parse_grid(grid) if grid else None
     n_images = 2 * (g[0] * g[1] if g else 9) + (zhang_views or 10)
     if zhang_views is not None and zhang_views < 0:

@@ -25,7 +25,7 @@ _JSON = typer.Option(False, "--json", help="Print one JSON object on stdout.")
 def _console():
     from rich.console import Console
 
-    return Console(stderr=True)
+    return Console(stderr=True, soft_wrap=True)
 
 
 def _progress(con):
