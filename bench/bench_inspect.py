@@ -12,7 +12,7 @@ program mirrored).
 
 Run:  PYTHONPATH=src python bench/bench_inspect.py [--boards 12] [--grid 2x2] [--supersample 3]
           [--sections accuracy,speed,scaling,cameras,warped,warp2,depth,specular,robustness,tiles,
-                      placement,repeatability,models]
+                      placement,repeatability,models,sparse]
           [--blur]
 
 By default the inspection corrects the blur the calibration measured on
@@ -86,7 +86,7 @@ WARPS = (("_tilt", (5.0, -3.0), 0.0), ("_bow", (0.0, 0.0), 40.0))
 
 
 def board(k: int, grid=None, image_size=None, tag="", area: str = "common", tilt_mrad=(0.0, 0.0),
-          bow_um: float = 0.0, specular: float = 0.0) -> Path:
+          bow_um: float = 0.0, specular: float = 0.0, **kw) -> Path:
     from microcal.simulate.board import simulate_board
 
     grid = OPTS["grid"] if grid is None else grid
@@ -95,7 +95,7 @@ def board(k: int, grid=None, image_size=None, tag="", area: str = "common", tilt
     if not (d / "dataset.json").is_file():
         t0 = time.perf_counter()
         simulate_board(d, preset=PRESET, grid=grid, seed=100 + k, image_size=image_size, supersample=ss, area=area,
-                       tilt_mrad=tilt_mrad, bow_um=bow_um, specular=specular)
+                       tilt_mrad=tilt_mrad, bow_um=bow_um, specular=specular, **kw)
         print(f"simulated {d.name} in {time.perf_counter() - t0:.0f} s", flush=True)
     return d
 
@@ -374,6 +374,27 @@ def warped(n_boards: int, cams: dict) -> dict:
     for name, s in out.items():
         print(f"{name:5s}: {_group_line(s)}, tilt read {s['tilt_mrad_read']}", flush=True)
     return out
+
+
+def sparse(n_boards: int, cams: dict, pitch_mm: float = 4.5) -> dict:
+    """The accuracy boards ``0 .. n_boards - 1`` printed sparse: deposits
+    ``pitch_mm`` apart (the bench's 1.5 mm: every deposit has some twenty
+    neighbours within the pooled planes' 4 mm; at 4.5 mm none), so each
+    deposit's board plane is its own fit's, its slopes bounded or held at
+    the height map's board.  Prints the errors and how they stand against
+    the stated u (RMS of error / u: 1 for an honest u)."""
+    from microcal.pipeline.inspect import inspect_dataset
+
+    rows = []
+    for k in range(n_boards):
+        d = board(k, tag=f"_p{pitch_mm:g}", pitch_mm=pitch_mm)
+        rows += errors(inspect_dataset(d, cams["mcco"]), read_json(d / "truth.json"))
+    s = summarise(rows)
+    print(f"\n== Sparse boards (boards 0-{n_boards - 1}, deposits {pitch_mm:g} mm apart, our MCCo camera, RMS over "
+          f"the good deposits) ==\n{_group_line(s)}\nerror / u RMS: volume 5 nl {s['vol_z_rms_5nl']:.2f}, 50 nl "
+          f"{s['vol_z_rms_50nl']:.2f}, all {s['vol_z_rms_all']:.2f}; height {s['h_z_rms']:.2f}; centroid "
+          f"{s['c_z_rms']:.2f}", flush=True)
+    return s
 
 
 def _group_line(s: dict) -> str:
@@ -1115,6 +1136,8 @@ def main() -> None:
         res["depth"] = depth(cams)
     if "models" in secs:
         res["models"] = models(a.boards, cams)
+    if "sparse" in secs:
+        res["sparse"] = sparse(min(a.boards, 4), cams)
     res["options"] = {"grid": list(OPTS["grid"]), "supersample": OPTS["supersample"], "boards": a.boards}
     write_json(WORK / "results.json", res)
 
