@@ -198,3 +198,52 @@ def test_remove_created_takes_back_only_what_the_run_created(tmp_path):
     assert sorted(p.name for p in gone) == ["ds", "new.json"]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["old.json"]
     assert json.loads(old.read_text()) == {"b": 2}
+
+
+def test_an_output_folder_made_by_the_run_goes_with_it(tmp_path):
+    # the outermost folder the run made is taken back with what it holds;
+    # one that was there before stays, with what the user had in it
+    from microcal.io import begin_run, output_folder, remove_created, write_json
+
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("the user's")
+    begin_run()
+    a = output_folder(tmp_path / "a" / "b" / "c")
+    write_json(a / "deposits.json", {"n": 1})
+    output_folder(mine)
+    write_json(mine / "deposits.json", {"n": 2})
+    gone = remove_created()
+    assert sorted(p.name for p in gone) == ["a", "deposits.json", "deposits.json"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["mine"]
+    assert [p.name for p in mine.iterdir()] == ["notes.txt"]
+
+
+def test_an_inspection_interrupted_while_writing_leaves_no_folder(tmp_path, monkeypatch, capsys):
+    # interrupted after its first files are written: exit 143, "interrupted",
+    # and neither the files nor the folder the run made are left
+    import signal
+
+    import microcal.cli as cli
+    import microcal.report.inspection as rep
+    from microcal.cli import main
+    from microcal.simulate.board import simulate_board
+
+    d = tmp_path / "board"
+    simulate_board(d, grid=(2, 1), image_size=(512, 512), step_mm=3.1, seed=3, volumes_nl=(20.0,), defect_rate=0.0)
+    tr = json.loads((d / "truth.json").read_text())
+    c = tr["images"][0]["camera"]
+    cam = tmp_path / "camera.json"
+    cam.write_text(json.dumps({"model": "pinhole", "version": 1, "image_size": c["image_size"], "K": c["K"],
+                               "distortion": c["distortion"], "poses": [{"path": "true", "R": c["R"], "C": c["C"]}]}))
+
+    def stop(*a, **k):
+        # what the command's SIGTERM handler does
+        cli._raise_interrupted(signal.SIGTERM, None)
+
+    monkeypatch.setattr(rep, "inspection_html", stop)      # the last file, after the others are written
+    out = tmp_path / "out" / "inspection"
+    code = main(["inspect", str(d), "--camera", str(cam), "--program", str(d / "deposits.csv"), "--out", str(out)])
+    assert code == 143
+    assert capsys.readouterr().err.strip().splitlines()[-1].startswith("microcal: interrupted (removed ")
+    assert not (tmp_path / "out").exists()

@@ -109,6 +109,23 @@ def remove_created() -> list[Path]:
     return gone
 
 
+def output_folder(path) -> Path:
+    """``path`` made a folder (with its missing parents) for a command's
+    outputs; the outermost folder this made is recorded as created, so a
+    run interrupted after it leaves no empty folder behind
+    (:func:`remove_created`)."""
+    path = Path(path)
+    top = None
+    for p in (path, *path.parents):
+        if os.path.lexists(p):
+            break
+        top = p
+    path.mkdir(parents=True, exist_ok=True)
+    if top is not None:
+        _CREATED.append(top)
+    return path
+
+
 @contextlib.contextmanager
 def atomic_write(path, mode: str = "w", *, overwrite: bool = True):
     """Open a temporary file beside ``path``; rename it over ``path`` on success.

@@ -1468,11 +1468,10 @@ def write_outputs(out_dir, run: dict, meta: dict | None = None) -> dict:
     file is never overwritten (InputError)."""
     import tifffile
 
-    from microcal.io import atomic_write, write_json
+    from microcal.io import atomic_write, output_folder, write_json
     from microcal.report.inspection import height_png, inspection_html
 
-    out = check_output_folder(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    out = output_folder(check_output_folder(out_dir))
     res = run["results"]
     hmap = run["hmap"]
     rows = [r.to_dict() for r in res]
