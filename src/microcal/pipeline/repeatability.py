@@ -43,7 +43,7 @@ def repeatability_study(inspections, out_dir=None) -> dict:
     given.  The volume window is the runs' own (their thresholds), which
     must agree."""
     from microcal.inspect.repeatability import placement_spread, repeatability
-    from microcal.io import atomic_write, write_json
+    from microcal.io import atomic_write, output_folder, write_json
     from microcal.pipeline.inspect import check_output_folder
 
     names = [str(d) for d in inspections]
@@ -62,8 +62,7 @@ def repeatability_study(inspections, out_dir=None) -> dict:
     if spread is not None:
         res["placement"] = spread
     if out_dir is not None:
-        out = check_output_folder(out_dir, OUTPUT_FILES)
-        out.mkdir(parents=True, exist_ok=True)
+        out = output_folder(check_output_folder(out_dir, OUTPUT_FILES))
         write_json(out / "repeatability.json", {"model": "repeatability", "version": 1, **res}, overwrite=False)
         keys = ["id", "volume_nominal_nl", "n", "mean_volume_pct", "sd_volume_pct", "u_volume_random_pct",
                 "sd_height_um", "sd_centroid_um", "flags"]
