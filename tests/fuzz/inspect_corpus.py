@@ -130,13 +130,15 @@ def inspect_cases(root: Path, Case, bad_values: dict, label, set_key, full: bool
         (d / "dataset.json").write_text(json.dumps(m))
         case(f"board manifest: {name}", d)
     # ---- the images (each caught before the reconstruction; one of them
-    # rotated 180 deg is not: on this board of a 2 mm overlap the rotated
-    # image's texture lies outside the other's view, so nothing there can
-    # tell, and it is inspected with every deposit flagged)
+    # mirrored top to bottom is not: on this pair along x the rows through
+    # the middle of the overlap read alike either way, and it is inspected
+    # with every deposit flagged)
     im1 = cv2.imread(str(base / "board_01.png"), cv2.IMREAD_UNCHANGED)
     rng = np.random.default_rng(0)
     for name, img in {"black": np.zeros_like(im1), "white": np.full_like(im1, 255),
                       "noise": rng.integers(0, 256, im1.shape).astype(np.uint8),
+                      "rotated 180 deg": np.ascontiguousarray(im1[::-1, ::-1]),
+                      "mirrored left to right": np.ascontiguousarray(im1[:, ::-1]),
                       "the other image's copy": cv2.imread(str(base / "board_00.png"), cv2.IMREAD_UNCHANGED),
                       "another size": im1[:500]}.items():
         d = clone("image")

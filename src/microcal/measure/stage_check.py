@@ -128,10 +128,14 @@ def _score(small_i, small_j, cam_i, cam_j, z_mm: float, dz_mm: float, factor: in
     first = _score_at(small_i, small_j, cam_i, cam_j, mid, z_mm, dz_mm, factor, half, min_sd)
     if first[1] >= MIN_PATCH_SD or not np.isfinite(first[1]):
         return first
-    for t in ACROSS:
-        s, sd = _score_at(small_i, small_j, cam_i, cam_j, mid + t * side * across, z_mm, dz_mm, factor, half, min_sd)
-        if np.isfinite(sd) and sd >= MIN_PATCH_SD:
-            return s, sd
+    # the patch cut from j, then from i (searched in j): an image whose
+    # texture lies elsewhere (one rotated 180 deg against the other) may
+    # be plain at every point j's patch is tried
+    for a, b, ca, cb in ((small_i, small_j, cam_i, cam_j), (small_j, small_i, cam_j, cam_i)):
+        for t in (0.0,) + ACROSS if a is small_j else ACROSS:
+            s, sd = _score_at(a, b, ca, cb, mid + t * side * across, z_mm, dz_mm, factor, half, min_sd)
+            if np.isfinite(sd) and sd >= MIN_PATCH_SD:
+                return s, sd
     return first
 
 

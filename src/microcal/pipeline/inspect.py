@@ -994,26 +994,32 @@ def _check_stage_motion(imgs, cams, recs, where: str, neighbours: dict | None = 
     axes may be swapped against the camera's).  Anything less proves
     nothing (a board too plain to match, its depth far from the
     calibration's): the inspection goes on.  But images that agree to
-    less than :data:`MIN_AGREEMENT` under every reading, with texture to
-    tell, are not one board where the stage and the camera put it (one
-    image of noise read 0.02-0.04 at best and was inspected, every deposit
-    flagged; the bench's boards read 0.96-0.98 as given) and whose neighbours (``neighbours``,
-    :func:`microcal.measure.stage_check.neighbour_scores`) agree no better:
-    refused."""
+    less than :data:`MIN_AGREEMENT` where the positions as given put the
+    board, with texture to tell, whose neighbours (``neighbours``,
+    :func:`microcal.measure.stage_check.neighbour_scores`) agree no better
+    and which no other reading explains (0.8 or more), are not one board
+    where the stage and the camera put it: refused.  One image of noise
+    read 0.02-0.04 at best and was inspected, every deposit flagged; the
+    bench's pair with one image rotated 180 deg read 0.26 as given and
+    0.43-0.58 read the other ways, and was reconstructed 2.7 mm off and
+    refused as out of focus; the bench's boards read 0.96-0.98 as given,
+    and their wrong readings up to 0.55 by chance (so the best of every
+    reading is no measure of agreement)."""
     from microcal.measure.stage_check import motion_scores, neighbour_scores
 
     pairs, sc, textured = motion_scores(imgs, cams)
     given = sc.get("as given", float("nan"))
     # the evidence that they are not: the positions as given, on patches with texture to tell
     g = textured.get("as given", float("nan"))
-    if np.isfinite(g) and max([g, *sc.values()]) < MIN_AGREEMENT and \
+    other = max((v for k, v in sc.items() if k != "as given" and np.isfinite(v)), default=float("nan"))
+    if np.isfinite(g) and g < MIN_AGREEMENT and not other >= 0.8 and \
             not any(v >= MIN_AGREEMENT for v in (neighbours if neighbours is not None else
                                                  neighbour_scores(imgs, cams)).values()):
         names = ", ".join(f"{recs[i].path.name} / {recs[j].path.name}" for i, j in pairs)
-        raise InputError(f"{where}: the board images ({names}) agree to {max([g, *sc.values()]):.2f} at best "
-                         f"wherever stage_xy_mm puts the board, read any way (expected {MIN_AGREEMENT} or more for "
-                         "images of one board): images of another board or a broken image, or a camera.json of "
-                         "another lens or setting")
+        raise InputError(f"{where}: the board images ({names}) agree to {g:.2f} where stage_xy_mm puts the board "
+                         f"(expected {MIN_AGREEMENT} or more for images of one board), and to {other:.2f} at best "
+                         "with the stage read any other way: an image rotated or mirrored, of another board or "
+                         "broken, or a camera.json of another lens or setting")
     best = max((k for k in sc if np.isfinite(sc[k])), key=sc.get, default="as given")
     if best == "as given" or sc[best] < 0.8 or (np.isfinite(given) and sc[best] - given < 0.2):
         return
