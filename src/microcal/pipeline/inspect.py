@@ -1003,7 +1003,7 @@ def _check_stage_motion(imgs, cams, recs, where: str, neighbours: dict | None = 
     bench's pair with one image rotated 180 deg read 0.26 as given and
     0.43-0.58 read the other ways, and was reconstructed 2.7 mm off and
     refused as out of focus; the bench's boards read 0.96-0.98 as given,
-    and their wrong readings up to 0.55 by chance (so the best of every
+    and their wrong readings up to 0.63 by chance (so the best of every
     reading is no measure of agreement)."""
     from microcal.measure.stage_check import motion_scores, neighbour_scores
 
