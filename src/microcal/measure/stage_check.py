@@ -125,15 +125,17 @@ def _score(small_i, small_j, cam_i, cam_j, z_mm: float, dz_mm: float, factor: in
     across = np.array([-b[1], b[0]]) / max(float(np.hypot(*b)), 1e-12)
     # a patch's side on the board (mm): its pixels at the cameras' distance
     side = 2 * half * factor * float(cam_j.C[2] - z_mm) / float(cam_j.K[0, 0])
-    first = _score_at(small_i, small_j, cam_i, cam_j, mid, z_mm, dz_mm, factor, half, min_sd)
-    if first[1] >= MIN_PATCH_SD or not np.isfinite(first[1]):
-        return first
-    # the patch cut from j, then from i (searched in j): an image whose
-    # texture lies elsewhere (one rotated 180 deg against the other) may
-    # be plain at every point j's patch is tried
+    # the patch cut from j, then from i (searched in the other): an image
+    # whose texture lies elsewhere (one rotated 180 deg against the other)
+    # may be plain at every point j's patch is tried
+    first = None
     for a, b, ca, cb in ((small_i, small_j, cam_i, cam_j), (small_j, small_i, cam_j, cam_i)):
-        for t in (0.0,) + ACROSS if a is small_j else ACROSS:
+        for t in (0.0,) + ACROSS:
             s, sd = _score_at(a, b, ca, cb, mid + t * side * across, z_mm, dz_mm, factor, half, min_sd)
+            if first is None:
+                first = (s, sd)
+                if not np.isfinite(sd):
+                    return first
             if np.isfinite(sd) and sd >= MIN_PATCH_SD:
                 return s, sd
     return first
@@ -184,7 +186,7 @@ class Motion(NamedTuple):
 
 
 def motion_scores(images, cameras, z_mm: float = 0.0, dz_mm: float = 2.0, factor: int | None = None,
-                  half: int | None = None, min_sd: float = 1e-3, readings=None) -> Motion:
+                  half: int | None = None, min_sd: float = 1e-3) -> Motion:
     """How well the board images agree where each reading of the stage
     (:data:`READINGS`) puts the board (module docstring), on the nearest
     pair along x and the nearest along y (:class:`Motion`), each score
@@ -193,13 +195,11 @@ def motion_scores(images, cameras, z_mm: float = 0.0, dz_mm: float = 2.0, factor
     ``scores`` and ``textured``.  On a pair along x alone the readings
     that differ only in y tie.  ``cameras``: the images' cameras placed
     as given (the same R); the board is looked for within ``z_mm +-
-    dz_mm``.  ``min_sd``: a plainer patch scores NaN in ``scores``;
-    ``readings``: the names of those to score (default all)."""
+    dz_mm``.  ``min_sd``: a plainer patch scores NaN in ``scores``."""
     pairs = _nearest_pairs(cameras)
     small = _reduced(images, factor)
     half = HALF_PX // small.factor if half is None else int(half)
-    use = {k: READINGS[k] for k in (READINGS if readings is None else readings)}
-    out = {name: float("inf") for name in use}
+    out = {name: float("inf") for name in READINGS}
     tex = dict(out)
 
     def least(old, s):
@@ -208,7 +208,7 @@ def motion_scores(images, cameras, z_mm: float = 0.0, dz_mm: float = 2.0, factor
     for i, j in pairs:
         ci, cj = cameras[i], cameras[j]
         base = np.asarray(cj.C, float)[:2] - np.asarray(ci.C, float)[:2]
-        for name, M in use.items():
+        for name, M in READINGS.items():
             C = np.asarray(cj.C, float).copy()
             C[:2] = np.asarray(ci.C, float)[:2] + M @ base
             s, sd = _score(small[i], small[j], ci, cj.with_pose(cj.R, C), z_mm, dz_mm, small.factor, half, min_sd)
@@ -260,11 +260,21 @@ def same_pictures(images, cameras, factor: int | None = None, min_corr: float = 
     board moves under the camera between them, so two pictures of it agree
     at no shift only as far as the plain parts of the board do."""
     small = _reduced(images, factor)
+    norm: dict = {}
+
+    def standard(k):
+        # each image's grey levels as z-scores, once (None: a plain image)
+        if k not in norm:
+            a = np.asarray(small[k], np.float64).ravel()
+            sd = a.std()
+            norm[k] = None if sd < 1e-6 else (a - a.mean()) / sd
+        return norm[k]
+
     out = []
     for i, j in _neighbour_pairs(cameras):
-        a, b = (np.asarray(small[k], np.float64).ravel() for k in (i, j))
-        if a.shape != b.shape or a.std() < 1e-6 or b.std() < 1e-6:
+        a, b = standard(i), standard(j)
+        if a is None or b is None or a.shape != b.shape:
             continue
-        if float(np.corrcoef(a, b)[0, 1]) >= min_corr:
+        if float(np.mean(a * b)) >= min_corr:
             out.append((i, j))
     return out

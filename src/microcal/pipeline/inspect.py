@@ -1375,6 +1375,12 @@ def _calibration_share(res, cal, cams, prog, z_board_mm: float, thresholds, wher
 FOCUS_LIMITS = (1.3, 2.0)
 
 
+def _camera_depth(cam, z_board_mm: float) -> float:
+    """The depth (camera z, mm) of the board point under the camera's centre."""
+    C = np.asarray(cam.C, float)
+    return float((np.asarray(cam.R) @ (np.array([C[0], C[1], z_board_mm]) - C))[2])
+
+
 def _in_focus(cal, cam, z_board_mm: float, where: str) -> dict | None:
     """How far out of focus the board is (the camera's blur table at its
     depth over the table's least, :data:`FOCUS_LIMITS`): ``{"ratio",
@@ -1388,8 +1394,7 @@ def _in_focus(cal, cam, z_board_mm: float, where: str) -> dict | None:
     """
     if cal.blur is None:
         return None
-    C = np.asarray(cam.C, float)
-    depth = float((np.asarray(cam.R) @ (np.array([C[0], C[1], z_board_mm]) - C))[2])
+    depth = _camera_depth(cam, z_board_mm)
     curve = BlurCurve(cal.blur, where)
     # the best focus: the least blur over the plate's levels
     at, best = curve.best()
@@ -1420,8 +1425,7 @@ def _board_blur(blur_mm, cal, cam, z_board_mm: float, where: str) -> tuple[float
         return 0.0, "none", [f"{where} carries no blur measurement (camera.json 'blur', written by "
                              "microcal calibrate on dot targets): the blur is not corrected and small deposits "
                              "read low; give --blur-um to correct it"]
-    C = np.asarray(cam.C, float)
-    depth = float((np.asarray(cam.R) @ (np.array([C[0], C[1], z_board_mm]) - C))[2])
+    depth = _camera_depth(cam, z_board_mm)
     s_px, warn = blur_at_depth(cal.blur, depth, where=where)
     n = int(sum(cal.blur.get("n_dots") or [0]))
     src = (f"camera: {s_px:.3f} px at the board's depth {depth:.3f} mm, from {n} dot rims of the "
