@@ -921,20 +921,15 @@ def _flatten(image, mask, sigma_cells: float) -> np.ndarray:
     return (im - low + np.float32(100.0)).astype(np.float32)
 
 
-#: Fewest deposits with a board height for the board's curvature
-#: (:func:`_curvature`; six parameters).
-CURVATURE_MIN_POINTS = 12
-
-
 def _curvature(c, z, degree: int = 2):
     """The part of order two and up ``q(x, y)`` (about the points' mean)
     of a polynomial surface of ``degree`` fitted to the board heights ``z``
     at ``c`` ((N, 2) mm; least squares, two rounds of 3-sigma rejection),
     and its gradient: ``(q, grad q)`` as functions of ``(M, 2)`` points and
-    one point.  Degree 2 (``q = d x^2 + e x y + f y^2``): zero with fewer
-    than :data:`CURVATURE_MIN_POINTS` points or a spread too small to tell
-    a curvature (both axes under 2 mm).  A higher degree (coordinates
-    scaled by their spread): None with fewer than twice its terms or a
+    one point (coordinates scaled by their spread).  Degree 2 (``q = d x^2
+    + e x y + f y^2``): zero with fewer than twelve points (twice its
+    terms) or a spread too small to tell a curvature (both axes under
+    2 mm).  A higher degree: None with fewer than twice its terms or a
     spread under 2 mm along either axis (no surface to choose).
 
     The local planes (Gaussian weights of sigma 1.5 mm) see a curved board
@@ -948,44 +943,28 @@ def _curvature(c, z, degree: int = 2):
     from microcal.geometry import robust_lstsq
 
     m = c.mean(axis=0) if len(c) else np.zeros(2)
-    if degree > 2:
-        pw = [(i - j, j) for i in range(degree + 1) for j in range(i + 1)]
-        sc = np.ptp(c, axis=0) if len(c) else np.zeros(2)
-        if len(c) < 2 * len(pw) or np.any(sc < 2.0):
-            return None
-        sc = 0.5 * sc
+    pw = [(i - j, j) for i in range(degree + 1) for j in range(i + 1)]
+    spread = np.ptp(c, axis=0) if len(c) else np.zeros(2)
+    # no surface to tell: a quadratic is no curvature (zero), a higher
+    # degree no choice (None)
+    none = (lambda p: np.zeros(len(p)), lambda p: np.zeros(2)) if degree == 2 else None
+    if len(c) < 2 * len(pw) or (np.all(spread < 2.0) if degree == 2 else np.any(spread < 2.0)):
+        return none
+    # coordinates scaled by their spread (an axis of a quadratic without one, as it is)
+    sc = np.where(spread >= 2.0, 0.5 * spread, 1.0)
 
-        def terms(p, grad=False):
-            u, v = ((np.asarray(p, float).reshape(-1, 2) - m) / sc).T
-            if not grad:
-                return np.stack([u ** a * v ** b for a, b in pw], 1)
-            return (np.stack([a * u ** max(a - 1, 0) * v ** b for a, b in pw], 1) / sc[0],
-                    np.stack([b * u ** a * v ** max(b - 1, 0) for a, b in pw], 1) / sc[1])
+    def terms(p, grad=False):
+        u, v = ((np.asarray(p, float).reshape(-1, 2) - m) / sc).T
+        if not grad:
+            return np.stack([u ** a * v ** b for a, b in pw], 1)
+        return (np.stack([a * u ** max(a - 1, 0) * v ** b for a, b in pw], 1) / sc[0],
+                np.stack([b * u ** a * v ** max(b - 1, 0) for a, b in pw], 1) / sc[1])
 
-        k, keep, _ = robust_lstsq(terms(c), z, min_points=2 * len(pw))
-        if keep.sum() < 2 * len(pw):
-            return None
-        k = np.where([a + b >= 2 for a, b in pw], k, 0.0)
-        return (lambda p: terms(p) @ k), (lambda p: np.array([g[0] @ k for g in terms(p, grad=True)]))
-    zero = (lambda p: np.zeros(len(p)), lambda p: np.zeros(2))
-    if len(c) < CURVATURE_MIN_POINTS or np.all(np.ptp(c, axis=0) < 2.0):
-        return zero
-    x, y = (c - m).T
-    k, keep, _ = robust_lstsq(np.stack([np.ones_like(x), x, y, x * x, x * y, y * y], 1), z,
-                              min_points=CURVATURE_MIN_POINTS)
-    if keep.sum() < CURVATURE_MIN_POINTS:
-        return zero
-    d, e, f = k[3:]
-
-    def q(p):
-        px, py = (np.asarray(p, float).reshape(-1, 2) - m).T
-        return d * px * px + e * px * py + f * py * py
-
-    def dq(p):
-        px, py = np.asarray(p, float).reshape(2) - m
-        return np.array([2 * d * px + e * py, e * px + 2 * f * py])
-
-    return q, dq
+    k, keep, _ = robust_lstsq(terms(c), z, min_points=2 * len(pw))
+    if keep.sum() < 2 * len(pw):
+        return none
+    k = np.where([a + b >= 2 for a, b in pw], k, 0.0)
+    return (lambda p: terms(p) @ k), (lambda p: np.array([g[0] @ k for g in terms(p, grad=True)]))
 
 
 def _local_surfaces(c, z, nbs, sigma_mm: float, order: int, min_points: int, loo: bool):
