@@ -64,17 +64,6 @@ HELD_WINDOW = (1.15, 0.08)
 #: -0.34 %, height 0.54 -> 0.55 um.
 FIRST_PASS_FTOL = 1e-5
 
-#: The first pass fits on every other cell of each window, a checkerboard
-#: (``fit_deposit(checkerboard=True)``): half its evaluations' work, which
-#: was 1.76 of the fits' 3.1 CPU-s on the speed section's pair.  On the
-#: bench's 12 boards the figures stayed the same to the printed digit
-#: (volume 5 / 50 nl 1.53 / 0.29 % RMS, height 0.50 -> 0.51 um, centroid
-#: 1.93 um; error / u 1.25 -> 1.26, 0.85 -> 0.84; every defect flagged, none
-#: false), where a quarter of the cells (every other row and column) took
-#: the 50 nl error to 0.32 % and its u from 0.34 to 0.37 %: the planes the
-#: held pass pools are noisier.
-FIRST_PASS_CHECKERBOARD = True
-
 
 def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=None, *,
              cell_mm: float = 0.01, grid=None, plane_rounds: int = 1, progress=None,
@@ -158,7 +147,7 @@ def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=No
         # same window, the views resampled a little higher or lower)
         f = fit_deposit(images, cameras, c, a0, h0, z_ref, cell_mm=cell_mm, others_mm=centres[near],
                         rounds=0, ortho=ortho, highpass_mm=float(hp[n]), uncertainty=uncertainty, blur_mm=blur_mm,
-                        slopes=slopes, checkerboard=FIRST_PASS_CHECKERBOARD and not uncertainty,
+                        slopes=slopes,
                         ftol=FIRST_PASS_FTOL if not uncertainty else 1e-6,
                         **({"warm": prev} if warm_start and prev is not None else {}))
         return n, f, c, near
