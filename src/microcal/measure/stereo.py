@@ -1287,14 +1287,11 @@ def _half_resolution(hv, pairs, cameras, hg: BoardGrid, z_ref: float, not_board_
 #: The full-resolution refinement's Gaussian windows (cells), one
 #: Gauss-Newton step each: it starts from the half-resolution pass's
 #: refined surface (:func:`_half_resolution`, windows 2.5, 2.0 and 1.5 of
-#: its cells).  Once (2.5, 2.0, 1.5) and then (2.0, 1.5): each window
-#: dropped left the cap fits' figures as they were.  One window of 1.5
-#: cells against (2.0, 1.5), on the bench's 12 boards: the cap fits'
-#: figures the same to the printed digit (volume 5 / 50 nl 1.53 / 0.29 %
-#: RMS, height 0.50 um, centroid 1.93 um, error / u 1.24 / 0.86 against
-#: 1.25 / 0.85; every defect flagged, none false); the dense map's own
-#: DENSE_FIGURES; for ~40 % of the refinement's time.
-FULL_SIGMAS = (1.5,)
+#: its cells), where the 2.5-cell window added nothing (4 bench boards:
+#: the cap fits' figures the same to 0.005 percentage point, the dense
+#: map's 5 nl volume error 3.97 % RMS with it against 3.81 % without; one
+#: window of 1.5 cells alone: 4.11 %).
+FULL_SIGMAS = (2.0, 1.5)
 
 
 def _refine_full(images, cameras, grid, views, z_ortho: float, zb1: float, zf, min_texture_dn: float,
