@@ -4,11 +4,7 @@
 Before the fits' board slopes were bounded and held at the height map's
 for a deposit without neighbours, deposit 3 (5 nl, 4.93 nl true) read
 11.9 nl (240 %), flagged ``excess`` with no uncertainty: its own plane had
-taken slopes of -0.20 / -0.13 and part of the cap with them.  With the
-full-resolution refinement's one window, deposit 1's dense footprint read
-0.72 mm^2 (0.32 true), its cap fit's window left the map, and it kept its
-dense figure, 202 %, flagged excess, until a fit whose window leaves the
-map starts again from the programmed diameter."""
+taken slopes of -0.20 / -0.13 and part of the cap with them."""
 
 import numpy as np
 import pytest

@@ -124,35 +124,6 @@ def test_cap_fit_recovers_the_deposits_of_a_simulated_board(small_board):
     assert rms(ev) < 0.09
 
 
-def test_a_checkerboard_fit_uses_half_the_cells_and_finds_the_same_deposit(small_board):
-    """The inspection's first pass fits on every other cell of each window
-    (``checkerboard=True``): half the cells, and a solution as near the
-    truth as the fit on every cell (the bench's 12 boards: the same figures
-    to the printed digit)."""
-    tr, cams, imgs = small_board
-    deps = tr["deposits"]
-    cs = np.array([t["centroid_mm"] for t in deps])
-    eh = {False: [], True: []}
-    for t in deps:
-        c = np.array(t["centroid_mm"])
-        a0 = 0.5e-3 * t["diameter_um"]
-        h0 = float(cap_height_mm(t["volume_nl"] * 1e-3, 2 * a0))
-        kw = dict(others_mm=cs[np.hypot(*(cs - c).T) > 1e-9], rounds=0, uncertainty=False)
-        full = deposit_fit.fit_deposit(imgs, cams, c + [0.01, -0.01], 1.1 * a0, 0.9 * h0, 0.0, **kw)
-        half = deposit_fit.fit_deposit(imgs, cams, c + [0.01, -0.01], 1.1 * a0, 0.9 * h0, 0.0,
-                                       checkerboard=True, **kw)
-        assert full.success and half.success
-        assert abs(half.cells - full.cells / 2) <= 0.01 * full.cells
-        for k, f in ((False, full), (True, half)):
-            eh[k].append(1000 * f.h_mm - t["height_um"])
-        # the two solutions agree inside the errors of either (measured: height
-        # within 0.83 um, the plane within 0.21 um; the errors 0.2-2 um)
-        assert abs(half.h_mm - full.h_mm) < 1e-3
-        assert abs(half.plane[0] - full.plane[0]) < 0.5e-3
-    rms = lambda e: float(np.sqrt(np.mean(np.square(e))))  # noqa: E731
-    assert rms(eh[True]) < 2.5
-
-
 def test_a_warm_start_reaches_the_cold_start_solution_in_fewer_evaluations(small_board):
     """A later fit of a deposit starts from an earlier fit's solution
     (photometric parameters included); it must land where a cold start does

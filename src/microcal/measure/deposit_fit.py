@@ -746,16 +746,10 @@ def held_plane_uncertainty(fit: CapFit, u_plane_mm: float) -> tuple[float, float
             float(np.hypot(fit.u_h_mm, u_plane_mm)))
 
 
-#: :class:`CapFit` ``message`` of a fit whose window leaves the whole
-#: map's views (:func:`fit_deposit` with ``ortho``): nothing was fitted.
-LEAVES_MAP = "the window leaves the height map"
-
-
 def fit_deposit(images, cameras, centre_mm, a_mm: float, h_mm: float, z_board_mm: float, *,
                 cell_mm: float = 0.01, window_mm: float | None = None, others_mm=None,
                 edge_cells: float = 2.5, rounds: int = 1, band_at_start: bool = False, plane=None,
-                slopes=None, ortho=None, highpass_mm: float = 0.0, checkerboard: bool = False,
-                **solver) -> CapFit:
+                slopes=None, ortho=None, highpass_mm: float = 0.0, **solver) -> CapFit:
     """Fit one deposit seen by ``images`` (through ``cameras``).
 
     Parameters
@@ -794,13 +788,6 @@ def fit_deposit(images, cameras, centre_mm, a_mm: float, h_mm: float, z_board_mm
     highpass_mm : float
         Fit on the views high-passed at this Gaussian sigma (:func:`_flatten`,
         over the cells every view of the fit sees; 0: as resampled).
-    checkerboard : bool
-        Fit on every other cell of the window, as the white squares of a
-        checkerboard: each evaluation on half the cells (the first pass of
-        :func:`microcal.pipeline.inspect.fit_caps`, whose fits give the
-        board planes to pool and the next fit's start, for the deposits
-        with :data:`microcal.pipeline.inspect.CHECKERBOARD_NEIGHBOURS` or
-        more neighbours to pool over).
     """
     from microcal.measure.stereo import BoardGrid, ortho_image
 
@@ -816,7 +803,7 @@ def fit_deposit(images, cameras, centre_mm, a_mm: float, h_mm: float, z_board_mm
         i = int(round((c[1] - g.origin_mm[1]) / cell_mm))
         if i - n < 0 or j - n < 0 or i + n + 1 > g.shape[0] or j + n + 1 > g.shape[1]:
             return CapFit(float(c[0]), float(c[1]), float(a_mm), float(h_mm), (z_ref, 0.0, 0.0), float("nan"),
-                          float("nan"), 0, False, LEAVES_MAP)
+                          float("nan"), 0, False, "the window leaves the height map")
         sl = (slice(i - n, i + n + 1), slice(j - n, j + n + 1))
         grid = BoardGrid((float(g.origin_mm[0] + (j - n) * cell_mm), float(g.origin_mm[1] + (i - n) * cell_mm)),
                          cell_mm, (2 * n + 1, 2 * n + 1))
@@ -871,8 +858,6 @@ def fit_deposit(images, cameras, centre_mm, a_mm: float, h_mm: float, z_board_mm
     geo = (X, Y, float(c[0]), float(c[1]), grid.origin_mm, cell_mm)
     if band_at_start and edge_cells > 0:
         keep &= np.abs(d0 - a_mm) >= edge_cells * cell_mm
-    if checkerboard:
-        keep[1::2, ::2] = keep[::2, 1::2] = False
     f = fit_cap(coefs, cameras, geo, z_ref, start, keep, **solver)
     for _ in range(rounds):
         if edge_cells <= 0 or not f.success:

@@ -1287,18 +1287,11 @@ def _half_resolution(hv, pairs, cameras, hg: BoardGrid, z_ref: float, not_board_
 #: The full-resolution refinement's Gaussian windows (cells), one
 #: Gauss-Newton step each: it starts from the half-resolution pass's
 #: refined surface (:func:`_half_resolution`, windows 2.5, 2.0 and 1.5 of
-#: its cells).  The cap fits measure the deposits again, so the dense map
-#: need only start them: once (2.5, 2.0, 1.5), then (2.0, 1.5) and now one
-#: window of 1.5 cells, each dropped window leaving the cap fits' figures
-#: as they were (the bench's 12 boards against (2.0, 1.5): volume 5 / 50 nl
-#: 1.53 -> 1.54 / 0.29 % RMS, height 0.50 um, centroid 1.93 um, every
-#: defect flagged, none false, with the checkerboard first pass), for
-#: ~20 % of the refinement's time.  The dense map's own figures: 5 nl
-#: 4.27 -> 4.72 %, 50 nl 2.20 -> 2.19 %, height 2.38 -> 2.51 um.  Its
-#: footprints read wider on a small map, where a deposit's window may
-#: then leave the map: the cap fit starts again from the programmed
-#: diameter (:func:`microcal.pipeline.inspect.fit_caps`).
-FULL_SIGMAS = (1.5,)
+#: its cells), where the 2.5-cell window added nothing (4 bench boards:
+#: the cap fits' figures the same to 0.005 percentage point, the dense
+#: map's 5 nl volume error 3.97 % RMS with it against 3.81 % without; one
+#: window of 1.5 cells alone: 4.11 %).
+FULL_SIGMAS = (2.0, 1.5)
 
 
 def _refine_full(images, cameras, grid, views, z_ortho: float, zb1: float, zf, min_texture_dn: float,

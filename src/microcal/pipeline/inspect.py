@@ -64,17 +64,6 @@ HELD_WINDOW = (1.15, 0.08)
 #: -0.34 %, height 0.54 -> 0.55 um.
 FIRST_PASS_FTOL = 1e-5
 
-#: The first pass fits on every other cell of each window, a checkerboard
-#: (``fit_deposit(checkerboard=True)``), for a deposit with at least this
-#: many others fitted within the pooled planes' 4 mm: half its
-#: evaluations' work (that pass was 1.76 of the fits' 3.1 s of CPU on the
-#: speed section's pair), its own plane noisier by some sqrt(2), which
-#: the pooled plane averages over that many.  A deposit with fewer (a tile
-#: pools over the deposits it fits, a sparse board over few) fits every
-#: cell: with the checkerboard everywhere, one deposit of the tile test's
-#: board read 1.1 % apart in tiles and in one area (0.70 % with every cell).
-CHECKERBOARD_NEIGHBOURS = 12
-
 
 def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=None, *,
              cell_mm: float = 0.01, grid=None, plane_rounds: int = 1, progress=None,
@@ -109,10 +98,7 @@ def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=No
     photometric parameters included (``fit_cap(..., warm=)``): fewer
     evaluations than the dense map's start.  The first pass leaves out the
     covariance; a deposit whose held-plane fit fails is fitted once more
-    from its first-pass solution with it.  The first pass fits a deposit
-    with many neighbours on a checkerboard of its window's cells
-    (:data:`CHECKERBOARD_NEIGHBOURS`), and one whose window, sized by the
-    dense footprint, leaves the map again from the programmed diameter.  ``only``: the indices of the
+    from its first-pass solution with it.  ``only``: the indices of the
     deposits to fit (default all; a tile fits its own, the others around
     it are its neighbours).  ``ortho``: the views already resampled onto
     ``grid`` at ``z_board_mm`` with ``cameras``
@@ -131,8 +117,8 @@ def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=No
     from scipy.spatial import cKDTree
 
     from microcal.inspect import apply_cap_fit
-    from microcal.measure.deposit_fit import (LEAVES_MAP, SHADING_MIN_DIAMETER_MM, fit_deposit,
-                                              held_plane_uncertainty, map_orthos, pooled_planes)
+    from microcal.measure.deposit_fit import (SHADING_MIN_DIAMETER_MM, fit_deposit, held_plane_uncertainty,
+                                              map_orthos, pooled_planes)
     from microcal.measure.stereo import worker_threads
 
     centres = program.stage_xy_mm
@@ -143,7 +129,9 @@ def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=No
     auto = glare_highpass_mm is None
     hp = np.where(large, 0.0 if auto else float(glare_highpass_mm), 0.0)
 
-    todo, crowded = _to_fit(results, centres, only)
+    todo = [n for n, r in enumerate(results)
+            if not (set(r.flags) & {"not-seen", "missing", "bridged"}) and r.area_mm2 > 0 and r.height_max_um > 0
+            and (only is None or n in only)]
     # first pass: each deposit with its own board plane (deposits in
     # parallel threads: a fit's evaluations, most of its time, run without
     # the GIL, measure.cap_kernel; its window's set-up and covariance hold it)
@@ -157,17 +145,11 @@ def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=No
         near = [j for j in tree.query_ball_point(centres[n], 3.0 * a0 + 1.0) if j != n]
         # a later round starts from the previous round's whole solution (the
         # same window, the views resampled a little higher or lower)
-        kw = dict(cell_mm=cell_mm, others_mm=centres[near], rounds=0, ortho=ortho, highpass_mm=float(hp[n]),
-                  uncertainty=uncertainty, blur_mm=blur_mm, slopes=slopes,
-                  checkerboard=bool(crowded[n]) and not uncertainty,
-                  ftol=FIRST_PASS_FTOL if not uncertainty else 1e-6,
-                  **({"warm": prev} if warm_start and prev is not None else {}))
-        f = fit_deposit(images, cameras, c, a0, h0, z_ref, **kw)
-        a_prog = 0.5e-3 * float(program.diameter_um[n])
-        if prev is None and f.message == LEAVES_MAP and a0 > a_prog:
-            # a dense footprint wider than the programmed one (its skirt) may
-            # take the window off a small map: started from the program's
-            f = fit_deposit(images, cameras, c, a_prog, min(h0, 0.9 * a_prog), z_ref, **kw)
+        f = fit_deposit(images, cameras, c, a0, h0, z_ref, cell_mm=cell_mm, others_mm=centres[near],
+                        rounds=0, ortho=ortho, highpass_mm=float(hp[n]), uncertainty=uncertainty, blur_mm=blur_mm,
+                        slopes=slopes,
+                        ftol=FIRST_PASS_FTOL if not uncertainty else 1e-6,
+                        **({"warm": prev} if warm_start and prev is not None else {}))
         return n, f, c, near
 
     # the first pass at the dense map's board plane (and again at the median
@@ -258,23 +240,6 @@ def fit_caps(results, images, cameras, program, z_board_mm: float, thresholds=No
             if progress is not None:
                 progress(0.5 * len(results) * (1 + (k + 1) / max(len(first), 1)))
     return done
-
-
-def _to_fit(results, centres, only) -> tuple[list, np.ndarray]:
-    """The deposits :func:`fit_caps` fits (found on the dense map, not
-    missing, unseen or bridged; of ``only`` when given) and, per deposit,
-    whether more than :data:`CHECKERBOARD_NEIGHBOURS` others of them lie
-    within the pooled planes' 4 mm (its first pass on a checkerboard)."""
-    from scipy.spatial import cKDTree
-
-    todo = [n for n, r in enumerate(results)
-            if not (set(r.flags) & {"not-seen", "missing", "bridged"}) and r.area_mm2 > 0 and r.height_max_um > 0
-            and (only is None or n in only)]
-    crowded = np.zeros(len(results), bool)
-    if todo:
-        crowded[todo] = [len(m) - 1 >= CHECKERBOARD_NEIGHBOURS for m in
-                         cKDTree(centres[todo]).query_ball_point(centres[todo], 4.0)]
-    return todo, crowded
 
 
 #: The high-pass sigma (mm) the large deposits of a board found shiny are
