@@ -148,6 +148,12 @@ _TELECENTRIC_NEEDS = {
 }
 
 
+#: The largest stage repeatability (um per axis, exclusive) the inspection
+#: takes, from the manifest (``board.stage_repeat_um``) or its option: a
+#: stage a millimetre off at every move is no stage to inspect with.
+STAGE_REPEAT_MAX_UM = 1000
+
+
 class BoardBlock(_Open):
     """The manifest's ``board`` object: what ``microcal inspect`` is told of
     the board (its options override these keys)."""
@@ -155,7 +161,7 @@ class BoardBlock(_Open):
     program: Optional[FileName] = Field(None, description="the print program (CSV or JSON), in the dataset folder")
     fiducials: Optional[FileName] = Field(None, description="the board's fiducials (CSV or JSON)")
     origin_stage_xy_mm: Optional[LVec2] = Field(None, description="[x, y] of the board origin in the stage frame")
-    stage_repeat_um: Optional[Annotated[float, Field(strict=True, allow_inf_nan=False, ge=0, lt=1000)]] = Field(
+    stage_repeat_um: Optional[Annotated[float, Field(strict=True, allow_inf_nan=False, ge=0, lt=STAGE_REPEAT_MAX_UM)]] = Field(
         None, description="the stage's stated repeatability, um per axis (else measured)")
 
 

@@ -15,6 +15,7 @@ def _checked_options(origin: str, blur_um, tile_mm, fiducial_search_mm: float, s
     """The inspect command's options checked before minutes of work (one
     line naming the option and what was expected), and the board origin."""
     from microcal.errors import InputError
+    from microcal.schemas import STAGE_REPEAT_MAX_UM
 
     org = None
     if origin:
@@ -29,9 +30,9 @@ def _checked_options(origin: str, blur_um, tile_mm, fiducial_search_mm: float, s
         raise InputError(f"--tile-mm: expected a tile side in mm (0: one area), got {tile_mm!r}")
     if not (0.0 < fiducial_search_mm < float("inf")):
         raise InputError(f"--fiducial-search-mm: expected a radius in mm > 0, got {fiducial_search_mm!r}")
-    if stage_repeat_um is not None and not (0.0 <= stage_repeat_um < 1000.0):
-        raise InputError(f"--stage-repeat-um: expected the stage's repeatability in um, 0 to 1000, "
-                         f"got {stage_repeat_um!r}")
+    if stage_repeat_um is not None and not (0.0 <= stage_repeat_um < STAGE_REPEAT_MAX_UM):
+        raise InputError(f"--stage-repeat-um: expected the stage's repeatability in um, 0 to "
+                         f"{STAGE_REPEAT_MAX_UM:g}, got {stage_repeat_um!r}")
     if both_fiducial_options:
         raise InputError("--fiducials and --no-fiducials: give one or the other")
     glare = None

@@ -1173,8 +1173,11 @@ def _register(imgs, cams, prog, grid, z_board_mm: float, where: str, views=None)
 
 def _stage_repeat(ds, stage_repeat_um) -> float | None:
     """The stage's stated repeatability (um per axis): the argument, else
-    the dataset's ``board.stage_repeat_um`` (0 to 1000 by the manifest's
+    the dataset's ``board.stage_repeat_um`` (0 to
+    :data:`~microcal.schemas.STAGE_REPEAT_MAX_UM` by the manifest's
     schema), else None (measured)."""
+    from microcal.schemas import STAGE_REPEAT_MAX_UM
+
     if stage_repeat_um is None:
         v = (ds.manifest.get("board") or {}).get("stage_repeat_um")
         return None if v is None else float(v)
@@ -1182,9 +1185,9 @@ def _stage_repeat(ds, stage_repeat_um) -> float | None:
         v = float(stage_repeat_um) if not isinstance(stage_repeat_um, str) else float("nan")
     except (TypeError, ValueError):
         v = float("nan")
-    if isinstance(stage_repeat_um, bool) or not (np.isfinite(v) and 0.0 <= v < 1000.0):
-        raise InputError(f"stage_repeat_um: expected the stage's repeatability in um, 0 to 1000, "
-                         f"got {stage_repeat_um!r}")
+    if isinstance(stage_repeat_um, bool) or not (np.isfinite(v) and 0.0 <= v < STAGE_REPEAT_MAX_UM):
+        raise InputError(f"stage_repeat_um: expected the stage's repeatability in um, 0 to "
+                         f"{STAGE_REPEAT_MAX_UM:g}, got {stage_repeat_um!r}")
     return v
 
 
